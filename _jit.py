@@ -1,0 +1,28 @@
+"""The one module that imports numba.
+
+Kernels use :func:`njit` (``cache=True, nogil=True``, never ``fastmath``: background
+values and clamps rely on IEEE inf and NaN rules) and :func:`prange` for loops that
+spread over the cores.
+"""
+
+from __future__ import annotations
+
+import numba
+
+__all__ = ["njit", "prange", "set_num_threads", "get_num_threads"]
+
+prange = numba.prange
+set_num_threads = numba.set_num_threads
+get_num_threads = numba.get_num_threads
+
+
+def njit(*args, parallel: bool = False, **kwargs):
+    """``numba.njit`` with the house defaults (cached, GIL released, no fastmath)."""
+    kwargs.setdefault("cache", True)
+    kwargs.setdefault("nogil", True)
+    kwargs["fastmath"] = False
+    if parallel:
+        kwargs["parallel"] = True
+    if args and callable(args[0]) and len(args) == 1:
+        return numba.njit(**kwargs)(args[0])
+    return numba.njit(*args, **kwargs)

@@ -1,0 +1,113 @@
+"""Pick the reader or converter for an input path and the writer for an output path.
+
+Each converter module exposes ``convert_file(path, *, voxel_size=None, half_width=3.0,
+**options) -> GridSet``; each codec exposes ``read(path) -> GridSet`` and
+``write(path, grids, **options)``. The tables map suffixes to ``module:function``
+strings so heavy modules are imported only when used.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+from pathlib import Path
+
+from distmap.errors import InvalidInputError, UnsupportedFormatError
+from distmap.formats.grid import GridSet
+
+__all__ = ["INPUT_KINDS", "OUTPUT_FORMATS", "input_kind", "convert_path", "write_path", "read_path"]
+
+#: suffix -> (kind, "module:function")
+INPUT_KINDS: dict[str, tuple[str, str]] = {
+    ".toml": ("implicit", "distmap.converters.implicit:convert_file"),
+    ".vdb": ("grid", "distmap.formats.vdb:read"),
+    ".npz": ("grid", "distmap.formats.npz:read"),
+    **{s: ("mesh", "distmap.converters.mesh:convert_file")
+       for s in (".stl", ".obj", ".ply", ".off", ".glb", ".gltf", ".3mf")},
+    **{s: ("cad", "distmap.converters.cad:convert_file")
+       for s in (".step", ".stp", ".iges", ".igs", ".brep", ".brp", ".py")},
+    **{s: ("scan", "distmap.converters.scan:convert_file")
+       for s in (".nii", ".nii.gz", ".nrrd", ".nhdr", ".mhd", ".mha", ".dcm",
+                 ".tif", ".tiff", ".slc", ".raw")},
+}
+
+#: suffix -> "module:function"
+OUTPUT_FORMATS: dict[str, str] = {
+    ".vdb": "distmap.formats.vdb:write",
+    ".npz": "distmap.formats.npz:write",
+    ".nrrd": "distmap.formats.dense:write_nrrd",
+    ".nii": "distmap.formats.dense:write_nifti",
+    ".nii.gz": "distmap.formats.dense:write_nifti",
+    ".nvdb": "distmap.formats.nvdb:write",
+}
+
+
+def _suffix(path: Path, table) -> str | None:
+    name = path.name.lower()
+    for s in sorted(table, key=len, reverse=True):
+        if name.endswith(s):
+            return s
+    return None
+
+
+def _load(target: str):
+    mod, func = target.split(":")
+    return getattr(importlib.import_module(mod), func)
+
+
+def input_kind(path) -> str:
+    """``implicit``, ``grid``, ``mesh``, ``cad`` or ``scan`` for an input path.
+
+    A directory is a scan (a DICOM series or a TIFF stack).
+    """
+    p = Path(path)
+    if p.is_dir():
+        return "scan"
+    s = _suffix(p, INPUT_KINDS)
+    if s is None:
+        known = ", ".join(sorted(INPUT_KINDS))
+        raise UnsupportedFormatError(f"{p}: unknown input suffix; known: {known}")
+    return INPUT_KINDS[s][0]
+
+
+def convert_path(path, *, voxel_size=None, half_width: float = 3.0, **options) -> GridSet:
+    """Read or convert ``path`` into a :class:`GridSet`.
+
+    Options that the chosen converter does not take are refused, naming them.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise InvalidInputError(f"{p}: no such file or directory")
+    kind = input_kind(p)
+    target = "distmap.converters.scan:convert_file" if p.is_dir() else INPUT_KINDS[_suffix(p, INPUT_KINDS)][1]
+    func = _load(target)
+    if kind == "grid":
+        extra = {k: v for k, v in options.items() if v is not None}
+        if extra:
+            raise InvalidInputError(f"{p}: options {sorted(extra)} do not apply to a grid file")
+        return func(p)
+    params = inspect.signature(func).parameters
+    takes_any = any(v.kind is inspect.Parameter.VAR_KEYWORD for v in params.values())
+    unknown = [k for k, v in options.items() if v is not None and k not in params and not takes_any]
+    if unknown:
+        raise InvalidInputError(f"{p}: options {sorted(unknown)} do not apply to {kind} input")
+    kwargs = {k: v for k, v in options.items() if v is not None}
+    return func(p, voxel_size=voxel_size, half_width=half_width, **kwargs)
+
+
+def read_path(path) -> GridSet:
+    """Read a grid file (``.vdb`` or ``.npz``)."""
+    p = Path(path)
+    if input_kind(p) != "grid":
+        raise UnsupportedFormatError(f"{p}: not a grid file (.vdb or .npz)")
+    return convert_path(p)
+
+
+def write_path(path, grids: GridSet, **options) -> None:
+    """Write ``grids`` to ``path`` with the codec its suffix names."""
+    p = Path(path)
+    s = _suffix(p, OUTPUT_FORMATS)
+    if s is None:
+        known = ", ".join(sorted(OUTPUT_FORMATS))
+        raise UnsupportedFormatError(f"{p}: unknown output suffix; known: {known}")
+    _load(OUTPUT_FORMATS[s])(p, grids, **options)
