@@ -43,6 +43,7 @@ __all__ = [
     "GridSet",
     "block_keys",
     "DEFAULT_DENSE_LIMIT_BYTES",
+    "as_gridset",
 ]
 
 LEAF_LOG2 = 3
@@ -172,7 +173,10 @@ class Grid:
             origins, values, active = origins[order], values[order], active[order]
 
         self.transform = transform
-        self.background = background
+        # The tree stores values in the grid's precision (as OpenVDB does), so the
+        # background and tile values are rounded to it: lookups then agree bit for
+        # bit whether they land in a leaf, a tile or empty space.
+        self.background = float(values.dtype.type(background))
         self.grid_class = grid_class
         self.name = name
         self.leaf_origins = _readonly(np.ascontiguousarray(origins, dtype=np.int32))
@@ -191,6 +195,7 @@ class Grid:
         values = np.asarray(
             values if values is not None else np.full(t, self.background), dtype=np.float64
         ).reshape(-1)
+        values = values.astype(self.leaf_values.dtype).astype(np.float64)
         active = np.asarray(active if active is not None else np.zeros(t), dtype=bool).reshape(-1)
         if not (levels.shape[0] == values.shape[0] == active.shape[0] == t):
             raise InvalidInputError("tile_origins, tile_levels, tile_values, tile_active lengths differ")
@@ -630,3 +635,18 @@ class GridSet(Mapping):
 
     def __repr__(self) -> str:
         return f"GridSet({list(self._grids.values())!r})"
+
+
+def as_gridset(grids) -> GridSet:
+    """Coerce a Grid, an iterable of Grids, or a GridSet into a GridSet."""
+    if isinstance(grids, GridSet):
+        return grids
+    if isinstance(grids, Grid):
+        return GridSet([grids])
+    try:
+        items = list(grids)
+    except TypeError as exc:
+        raise InvalidInputError(
+            f"grids must be a Grid, a GridSet or an iterable of Grids, got {type(grids).__name__}"
+        ) from exc
+    return GridSet(items)
