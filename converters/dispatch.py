@@ -110,4 +110,10 @@ def write_path(path, grids: GridSet, **options) -> None:
     if s is None:
         known = ", ".join(sorted(OUTPUT_FORMATS))
         raise UnsupportedFormatError(f"{p}: unknown output suffix; known: {known}")
-    _load(OUTPUT_FORMATS[s])(p, grids, **options)
+    func = _load(OUTPUT_FORMATS[s])
+    params = inspect.signature(func).parameters
+    given = {k: v for k, v in options.items() if v is not None}
+    unknown = sorted(k for k in given if k not in params)
+    if unknown:
+        raise InvalidInputError(f"{p}: options {unknown} do not apply to {s} output")
+    func(p, grids, **given)

@@ -100,7 +100,8 @@ def read(path) -> GridSet:
     """
     p = Path(path)
     try:
-        with np.load(p, allow_pickle=False) as z:
+        # Open the file ourselves: np.load leaks its handle when the zip is corrupt.
+        with open(p, "rb") as fh, np.load(fh, allow_pickle=False) as z:
             if "header.json" not in z.files:
                 raise FormatError(f"{p}: not a distmap .npz file (no header.json member)")
             header = json.loads(bytes(z["header.json"]).decode("utf-8"))

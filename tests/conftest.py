@@ -32,3 +32,20 @@ def have_pyopenvdb() -> bool:
 
 def have_vdb_print() -> bool:
     return shutil.which("vdb_print") is not None
+
+
+def dense_sphere_grid(*, radius=1.0, voxel_size=0.1, half_width=3.0, center=(0.0, 0.0, 0.0), dtype="float32"):
+    """An exact sphere level set built densely (small sizes only): the test oracle's grid."""
+    import numpy as np
+
+    from distmap.formats.grid import Grid
+    from distmap.formats.transform import Transform
+
+    c = np.asarray(center, dtype=np.float64)
+    n = int(np.ceil((radius + half_width * voxel_size) / voxel_size)) + 2
+    ijk0 = np.floor(c / voxel_size).astype(int) - n
+    idx = np.arange(2 * n + 1)
+    t = Transform.uniform(voxel_size)
+    X, Y, Z = np.meshgrid(*[(ijk0[d] + idx) * voxel_size for d in range(3)], indexing="ij")
+    d = np.sqrt((X - c[0]) ** 2 + (Y - c[1]) ** 2 + (Z - c[2]) ** 2) - radius
+    return Grid.from_dense(d.astype(dtype), transform=t, background=half_width * voxel_size, ijk_min=ijk0)

@@ -1,0 +1,286 @@
+"""The ``distmap`` command line: parses arguments, calls the library, prints, exits.
+
+Exit codes: 0 success, 2 bad input (unreadable or invalid files, bad options,
+requests over a resource limit), 1 any other failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import sys
+import time
+from pathlib import Path
+
+from distmap import __version__
+from distmap.errors import DistmapError, InputError
+
+EXAMPLES = """\
+examples:
+  distmap convert samples/scene.toml -o out/scene.vdb --voxel-size 0.01 --half-width 3
+  distmap convert bunny.obj -o bunny.vdb --voxel-size 0.005 --sign auto
+  distmap convert part.step -o part.vdb --voxel-size 0.2mm
+  distmap convert head.nii.gz -o head.vdb --iso 500
+  distmap convert in.vdb -o out.npz            # copy through our reader and writer
+  distmap info out/scene.vdb --json
+  distmap render out/scene.vdb -o scene.png --size 512
+  distmap evaluate out/scene.vdb --truth samples/scene.toml --json err.json
+  distmap evaluate --phantom sphere --radius-voxels 16 --field distance
+  distmap samples samples -o out/samples       # the whole demo on the bundled samples
+"""
+
+
+def _length(text: str):
+    from distmap.units import parse_length
+
+    try:
+        return parse_length(text, name="--voxel-size")
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
+def _positive(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not v > 0 or v == float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return v
+
+
+def _iso(text: str):
+    if text == "auto":
+        return "auto"
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--iso takes a number or 'auto', got {text!r}") from None
+
+
+def _label(text: str):
+    if text == "all":
+        return "all"
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--label takes an integer or 'all', got {text!r}") from None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="distmap",
+        description="Narrow-band signed distance grids from implicit scenes, meshes, CAD and scans.",
+        epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--version", action="version", version=f"distmap {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    c = sub.add_parser("convert", help="convert a source into a grid file", epilog=EXAMPLES,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    c.add_argument("input", type=Path, help="scene .toml, mesh, CAD file, scan, or a .vdb/.npz grid")
+    c.add_argument("-o", "--output", type=Path, required=True, help="output .vdb, .npz, .nrrd, .nii[.gz], .nvdb")
+    c.add_argument("--voxel-size", type=_length, default=None,
+                   help="voxel edge length; a bare number is in the model's units, or give one: 0.2mm")
+    c.add_argument("--half-width", type=_positive, default=3.0, help="band half-width in voxels (default 3)")
+    c.add_argument("--interior", choices=("band", "fill"), default=None,
+                   help="fill: store distances through the whole interior")
+    c.add_argument("--sign", default=None, help="mesh sign method: auto, winding, pseudonormal, flood, parity")
+    c.add_argument("--repair", action="store_true", default=None, help="repair the mesh first (reported)")
+    c.add_argument("--iso", type=_iso, default=None, help="scan iso-value, or 'auto' (Otsu)")
+    c.add_argument("--label", type=_label, default=None, help="label map: one label, or 'all'")
+    c.add_argument("--sigma", type=_positive, default=None, help="scan Gaussian pre-filter sigma (voxels)")
+    c.add_argument("--exact", action="store_true", default=None, help="CAD: exact B-rep distances")
+    c.add_argument("--compression", choices=("blosc", "zip", "none"), default=None, help=".vdb compression")
+    c.add_argument("--half", action="store_true", default=None, help=".vdb: store values as half floats")
+    c.add_argument("--grid", default=None, help="dense export: which grid (default surface)")
+
+    i = sub.add_parser("info", help="describe the grids in a .vdb or .npz file")
+    i.add_argument("file", type=Path)
+    i.add_argument("--json", action="store_true", help="print a JSON object for scripts")
+
+    r = sub.add_parser("render", help="render a grid to PNG with the reference renderer")
+    r.add_argument("grid", type=Path)
+    r.add_argument("-o", "--output", type=Path, required=True)
+    r.add_argument("--size", type=int, default=512)
+    r.add_argument("--mode", choices=("surface", "volume"), default="surface")
+    r.add_argument("--normals", choices=("cd2", "cd4", "bspline"), default="cd2")
+
+    e = sub.add_parser("evaluate", help="normal and position error of a grid against ground truth")
+    e.add_argument("grid", type=Path, nargs="?")
+    e.add_argument("--truth", type=Path, default=None, help="mesh, CAD file or scene .toml")
+    e.add_argument("--phantom", choices=("sphere",), default=None)
+    e.add_argument("--radius-voxels", type=_positive, default=16.0)
+    e.add_argument("--field", choices=("distance", "binary", "gaussian"), default="distance")
+    e.add_argument("--samples", type=int, default=20000)
+    e.add_argument("--json", type=Path, default=None, dest="json_out")
+    e.add_argument("--html", type=Path, default=None)
+
+    s = sub.add_parser("samples", help="convert, render and evaluate every bundled sample")
+    s.add_argument("folder", type=Path, nargs="?", default=Path("samples"))
+    s.add_argument("-o", "--output", type=Path, default=Path("out/samples"))
+    return p
+
+
+@contextlib.contextmanager
+def _status(message: str):
+    """A spinner with elapsed time on a terminal; nothing otherwise."""
+    if sys.stderr.isatty():
+        try:
+            from rich.console import Console
+        except ImportError:
+            Console = None
+        if Console is not None:
+            with Console(stderr=True).status(message):
+                yield
+            return
+    yield
+
+
+def _cmd_convert(args) -> int:
+    from distmap.converters.dispatch import convert_path, write_path
+
+    voxel_size = voxel_unit = None
+    if args.voxel_size is not None:
+        voxel_size, voxel_unit = args.voxel_size
+    options = dict(
+        interior=args.interior, sign=args.sign, repair=args.repair, iso=args.iso, label=args.label,
+        sigma=args.sigma, exact=args.exact, voxel_unit=voxel_unit,
+    )
+    t0 = time.perf_counter()
+    with _status(f"converting {args.input}"):
+        grids = convert_path(args.input, voxel_size=voxel_size, half_width=args.half_width, **options)
+        write_path(args.output, grids, compression=args.compression, half=args.half, grid=args.grid)
+    dt = time.perf_counter() - t0
+    for g in grids.grids:
+        print(f"{g.name}: {g.grid_class.value}, voxel {g.voxel_size:g}, {g.active_voxels:,} active voxels")
+    print(f"wrote {args.output} in {dt:.2f} s")
+    return 0
+
+
+def _cmd_info(args) -> int:
+    from distmap.converters.dispatch import read_path
+
+    grids = read_path(args.file)
+    summary = {"file": str(args.file), "bytes": args.file.stat().st_size,
+               "metadata": {k: v for k, v in grids.metadata.items()},
+               "grids": [g.summary() for g in grids.grids]}
+    if args.json:
+        print(json.dumps(summary, indent=2, default=str))
+        return 0
+    print(f"{args.file} ({summary['bytes']:,} bytes), {len(grids)} grid(s)")
+    for s in summary["grids"]:
+        print(f"  {s['name'] or '(unnamed)'}: {s['class']}, {s['dtype']}")
+        print(f"    voxel size {s['voxel_size']:g}  background {s['background']:g}"
+              + (f"  half-width {s['half_width']:g} voxels" if s["half_width"] is not None else ""))
+        print(f"    active voxels {s['active_voxels']:,} in {s['leaf_count']:,} leaves, {s['tile_count']:,} tiles")
+        if s["bbox_world"] is not None:
+            lo, hi = s["bbox_world"]
+            print("    bbox world  [" + ", ".join(f"{v:g}" for v in lo) + "] -> [" + ", ".join(f"{v:g}" for v in hi) + "]")
+        if s["value_range"] is not None:
+            print(f"    values      {s['value_range'][0]:g} .. {s['value_range'][1]:g}")
+        print(f"    memory      {s['memory_bytes'] / 2**20:.2f} MiB")
+        m = s["transform"]
+        print("    transform   " + "; ".join(" ".join(f"{v:g}" for v in row) for row in m[:3]))
+        for k, v in s["metadata"].items():
+            print(f"    {k}: {v}")
+    return 0
+
+
+def _cmd_render(args) -> int:
+    from distmap.converters.dispatch import read_path
+    from distmap.render import render_grid, write_png
+
+    grids = read_path(args.grid)
+    with _status(f"rendering {args.grid}"):
+        image = render_grid(grids, size=(args.size, args.size), mode=args.mode, normals=args.normals)
+        write_png(args.output, image)
+    print(f"wrote {args.output}")
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    from distmap.render import evaluate, evaluate_phantom, truth_from_source, write_report_html
+
+    if args.phantom is not None:
+        if args.grid is not None or args.truth is not None:
+            raise _usage("--phantom takes no GRID and no --truth")
+        result = evaluate_phantom(args.phantom, radius_voxels=args.radius_voxels, field=args.field)
+    else:
+        if args.grid is None or args.truth is None:
+            raise _usage("give GRID and --truth SOURCE, or --phantom")
+        from distmap.converters.dispatch import read_path
+
+        grids = read_path(args.grid)
+        result = evaluate(grids.surface, truth_from_source(args.truth), samples=args.samples)
+    d = result.to_dict()
+    if args.json_out is not None:
+        from distmap.formats._atomic import atomic_path
+
+        with atomic_path(args.json_out) as tmp:
+            tmp.write_text(json.dumps(d, indent=2, default=str))
+    if args.html is not None:
+        write_report_html(result, args.html)
+    print(f"samples: {d['samples']}")
+    for est, st in d["normal_error_deg"].items():
+        print(f"  normal error {est:>8}: mean {st['mean']:.4f} deg  p95 {st['p95']:.4f}  max {st['max']:.4f}")
+    pe = d.get("position_error_voxels")
+    if pe:
+        print(f"  position error: mean {pe['mean']:.4f} voxels  max {pe['max']:.4f}")
+    return 0
+
+
+def _cmd_samples(args) -> int:
+    from distmap.pipeline import run_samples
+
+    summary = run_samples(args.folder, args.output)
+    for rec in summary["assets"]:
+        status = "ok" if rec["ok"] else f"FAILED: {rec['error']}"
+        extra = ""
+        if rec["ok"]:
+            extra = f"{rec['active_voxels']:,} active voxels, {rec['seconds']:.2f} s"
+            if rec.get("normal_error_deg_mean") is not None:
+                extra += f", normal error {rec['normal_error_deg_mean']:.3f} deg mean"
+        print(f"{rec['source']}: {status} {extra}")
+    print(f"results in {args.output} (summary.json, summary.md)")
+    return 0 if all(r["ok"] for r in summary["assets"]) else 1
+
+
+class _UsageError(InputError):
+    pass
+
+
+def _usage(msg: str) -> _UsageError:
+    return _UsageError(msg)
+
+
+COMMANDS = {
+    "convert": _cmd_convert,
+    "info": _cmd_info,
+    "render": _cmd_render,
+    "evaluate": _cmd_evaluate,
+    "samples": _cmd_samples,
+}
+
+
+def main(argv=None) -> int:
+    """Entry point; returns the exit code."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except InputError as exc:
+        print(f"distmap {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except DistmapError as exc:
+        print(f"distmap {args.command}: failed: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("distmap: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
