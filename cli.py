@@ -202,15 +202,15 @@ def _cmd_render(args) -> int:
 
 
 def _cmd_evaluate(args) -> int:
+    if args.phantom is not None and (args.grid is not None or args.truth is not None):
+        raise _usage("--phantom takes no GRID and no --truth")
+    if args.phantom is None and (args.grid is None or args.truth is None):
+        raise _usage("give GRID and --truth SOURCE, or --phantom")
     from distmap.render import evaluate, evaluate_phantom, truth_from_source, write_report_html
 
     if args.phantom is not None:
-        if args.grid is not None or args.truth is not None:
-            raise _usage("--phantom takes no GRID and no --truth")
         result = evaluate_phantom(args.phantom, radius_voxels=args.radius_voxels, field=args.field)
     else:
-        if args.grid is None or args.truth is None:
-            raise _usage("give GRID and --truth SOURCE, or --phantom")
         from distmap.converters.dispatch import read_path
 
         grids = read_path(args.grid)
