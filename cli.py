@@ -84,7 +84,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("-o", "--output", type=Path, required=True, help="output .vdb, .npz, .nrrd, .nii[.gz], .nvdb")
     c.add_argument("--voxel-size", type=_length, default=None,
                    help="voxel edge length; a bare number is in the model's units, or give one: 0.2mm")
-    c.add_argument("--half-width", type=_positive, default=3.0, help="band half-width in voxels (default 3)")
+    c.add_argument("--half-width", type=_positive, default=None,
+                   help="band half-width in voxels (default 3, or the scene file's)")
     c.add_argument("--interior", choices=("band", "fill"), default=None,
                    help="fill: store distances through the whole interior")
     c.add_argument("--sign", default=None, help="mesh sign method: auto, winding, pseudonormal, flood, parity")

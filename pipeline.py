@@ -72,7 +72,7 @@ def run_asset(asset: dict, out: Path) -> dict:
     try:
         t0 = time.perf_counter()
         grids = convert_path(src, voxel_size=asset.get("voxel_size"),
-                             half_width=float(asset.get("half_width", 3.0)), **asset.get("options", {}))
+                             half_width=asset.get("half_width"), **asset.get("options", {}))
         rec["stages"]["convert_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
         vdb = out / f"{name}.vdb"

@@ -70,10 +70,12 @@ def input_kind(path) -> str:
     return INPUT_KINDS[s][0]
 
 
-def convert_path(path, *, voxel_size=None, half_width: float = 3.0, **options) -> GridSet:
+def convert_path(path, *, voxel_size=None, half_width: float | None = None, **options) -> GridSet:
     """Read or convert ``path`` into a :class:`GridSet`.
 
-    Options that the chosen converter does not take are refused, naming them.
+    ``voxel_size`` and ``half_width`` left as None mean the converter's (or the
+    scene file's) own default. Options that the chosen converter does not take are
+    refused, naming them.
     """
     p = Path(path)
     if not p.exists():
@@ -92,7 +94,9 @@ def convert_path(path, *, voxel_size=None, half_width: float = 3.0, **options) -
     if unknown:
         raise InvalidInputError(f"{p}: options {sorted(unknown)} do not apply to {kind} input")
     kwargs = {k: v for k, v in options.items() if v is not None}
-    return func(p, voxel_size=voxel_size, half_width=half_width, **kwargs)
+    if half_width is not None:
+        kwargs["half_width"] = half_width
+    return func(p, voxel_size=voxel_size, **kwargs)
 
 
 def read_path(path) -> GridSet:
