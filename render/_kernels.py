@@ -1,0 +1,684 @@
+"""Numba kernels of the renderer and the normal estimators.
+
+Pure functions of contiguous arrays and scalars (rule 6 of the house style): a grid
+is passed as its sorted packed leaf keys, its (N, 512) leaf values and its three
+tile tables, exactly what :mod:`distmap.formats._grid_kernels` looks values up in;
+a world point goes to index space through a (3, 4) world-to-index affine. No Python
+objects, no logging, no I/O. The Python wrappers in :mod:`distmap.render.normals`
+and :mod:`distmap.render.raycast` check every input before calling in here.
+
+Estimator codes (see :class:`distmap.render.normals.Estimator` for the papers):
+``0`` CD2, ``1`` CD4, ``2`` cubic B-spline derivative, ``3`` Sobel, ``4`` Gaussian
+derivative. Every gradient is with respect to index coordinates; the wrappers map
+it to world space by the chain rule.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from distmap._jit import njit, prange
+from distmap.formats._grid_kernels import _search, _value_ijk, pack_key
+
+EST_CD2 = 0
+EST_CD4 = 1
+EST_BSPLINE = 2
+EST_SOBEL = 3
+EST_GAUSSIAN = 4
+
+
+# -- value lookups ----------------------------------------------------------------------
+@njit
+def _nonleaf_value(i, j, k, t1k, t1v, t2k, t2v, t3k, t3v, background):
+    """Value of a voxel known to lie in a block without a leaf: a tile or the background."""
+    if t1k.shape[0] > 0:
+        t = _search(t1k, pack_key(i >> 3, j >> 3, k >> 3))
+        if t >= 0:
+            return t1v[t]
+    if t2k.shape[0] > 0:
+        t = _search(t2k, pack_key(i >> 7, j >> 7, k >> 7))
+        if t >= 0:
+            return t2v[t]
+    if t3k.shape[0] > 0:
+        t = _search(t3k, pack_key(i >> 12, j >> 12, k >> 12))
+        if t >= 0:
+            return t3v[t]
+    return background
+
+
+@njit
+def _trilinear(x, y, z, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
+    """Trilinear interpolation at one index point (voxel centres at integers).
+
+    Two out of three points have their 2x2x2 stencil inside one 8^3 block: one leaf
+    search serves all eight corners there.
+    """
+    fx = math.floor(x)
+    fy = math.floor(y)
+    fz = math.floor(z)
+    i0 = np.int64(fx)
+    j0 = np.int64(fy)
+    k0 = np.int64(fz)
+    tx = x - fx
+    ty = y - fy
+    tz = z - fz
+    li = i0 & 7
+    lj = j0 & 7
+    lk = k0 & 7
+    if li < 7 and lj < 7 and lk < 7:
+        n = _search(keys, pack_key(i0 >> 3, j0 >> 3, k0 >> 3))
+        if n < 0:
+            return _nonleaf_value(i0, j0, k0, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+        b = (li << 6) | (lj << 3) | lk
+        c00 = vals[n, b] * (1.0 - tz) + vals[n, b + 1] * tz
+        c01 = vals[n, b + 8] * (1.0 - tz) + vals[n, b + 9] * tz
+        c10 = vals[n, b + 64] * (1.0 - tz) + vals[n, b + 65] * tz
+        c11 = vals[n, b + 72] * (1.0 - tz) + vals[n, b + 73] * tz
+        c0 = c00 * (1.0 - ty) + c01 * ty
+        c1 = c10 * (1.0 - ty) + c11 * ty
+        return c0 * (1.0 - tx) + c1 * tx
+    acc = 0.0
+    for di in range(2):
+        wx = tx if di == 1 else 1.0 - tx
+        for dj in range(2):
+            wy = ty if dj == 1 else 1.0 - ty
+            for dk in range(2):
+                wz = tz if dk == 1 else 1.0 - tz
+                acc += wx * wy * wz * _value_ijk(i0 + di, j0 + dj, k0 + dk, keys, vals,
+                                                 t1k, t1v, t2k, t2v, t3k, t3v, bg)
+    return acc
+
+
+@njit
+def _voxel(i, j, k, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
+    return _value_ijk(i, j, k, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+
+
+@njit(parallel=True)
+def trilinear_points(uvw, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
+    """Trilinear samples at (M, 3) float64 index points; (M,) float64."""
+    m = uvw.shape[0]
+    out = np.empty(m, dtype=np.float64)
+    for p in prange(m):
+        out[p] = _trilinear(uvw[p, 0], uvw[p, 1], uvw[p, 2], keys, vals,
+                            t1k, t1v, t2k, t2v, t3k, t3v, bg)
+    return out
+
+
+# -- gradient estimators ----------------------------------------------------------------
+@njit
+def _bspline_weights(t):
+    """Cubic B-spline weights and their derivatives at nodes -1, 0, 1, 2 for fraction t."""
+    s = 1.0 - t
+    w0 = s * s * s / 6.0
+    w1 = (3.0 * t * t * t - 6.0 * t * t + 4.0) / 6.0
+    w2 = (-3.0 * t * t * t + 3.0 * t * t + 3.0 * t + 1.0) / 6.0
+    w3 = t * t * t / 6.0
+    d0 = -0.5 * s * s
+    d1 = 1.5 * t * t - 2.0 * t
+    d2 = -1.5 * t * t + t + 0.5
+    d3 = 0.5 * t * t
+    return (w0, w1, w2, w3), (d0, d1, d2, d3)
+
+
+@njit
+def _cd4(x, y, z, ex, ey, ez, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
+    """Fourth-order central difference of trilinear samples along (ex, ey, ez)."""
+    p1 = _trilinear(x + ex, y + ey, z + ez, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+    m1 = _trilinear(x - ex, y - ey, z - ez, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+    p2 = _trilinear(x + 2.0 * ex, y + 2.0 * ey, z + 2.0 * ez, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+    m2 = _trilinear(x - 2.0 * ex, y - 2.0 * ey, z - 2.0 * ez, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+    return (8.0 * (p1 - m1) - (p2 - m2)) / 12.0
+
+
+@njit
+def _gradient(x, y, z, est, sigma, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
+    """Index-space gradient at one point by estimator ``est``; returns (gx, gy, gz)."""
+    if est == EST_CD2:
+        gx = 0.5 * (_trilinear(x + 1.0, y, z, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+                    - _trilinear(x - 1.0, y, z, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg))
+        gy = 0.5 * (_trilinear(x, y + 1.0, z, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+                    - _trilinear(x, y - 1.0, z, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg))
+        gz = 0.5 * (_trilinear(x, y, z + 1.0, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+                    - _trilinear(x, y, z - 1.0, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg))
+        return gx, gy, gz
+    if est == EST_CD4:
+        gx = _cd4(x, y, z, 1.0, 0.0, 0.0, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+        gy = _cd4(x, y, z, 0.0, 1.0, 0.0, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+        gz = _cd4(x, y, z, 0.0, 0.0, 1.0, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+        return gx, gy, gz
+    if est == EST_BSPLINE:
+        fx = math.floor(x)
+        fy = math.floor(y)
+        fz = math.floor(z)
+        i0 = np.int64(fx) - 1
+        j0 = np.int64(fy) - 1
+        k0 = np.int64(fz) - 1
+        wx, dx = _bspline_weights(x - fx)
+        wy, dy = _bspline_weights(y - fy)
+        wz, dz = _bspline_weights(z - fz)
+        gx = 0.0
+        gy = 0.0
+        gz = 0.0
+        for a in range(4):
+            for b in range(4):
+                for c in range(4):
+                    v = _value_ijk(i0 + a, j0 + b, k0 + c, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+                    gx += dx[a] * wy[b] * wz[c] * v
+                    gy += wx[a] * dy[b] * wz[c] * v
+                    gz += wx[a] * wy[b] * dz[c] * v
+        return gx, gy, gz
+    if est == EST_SOBEL:
+        # Trilinear interpolation of the 3x3x3 Sobel gradient at voxel centres equals the
+        # same stencil applied to trilinear samples (both are linear and shift-invariant).
+        gx = 0.0
+        gy = 0.0
+        gz = 0.0
+        for a in range(-1, 2):
+            sa = 2.0 if a == 0 else 1.0
+            for b in range(-1, 2):
+                sb = 2.0 if b == 0 else 1.0
+                for c in range(-1, 2):
+                    sc = 2.0 if c == 0 else 1.0
+                    if a == 0 and b == 0 and c == 0:
+                        continue
+                    v = _trilinear(x + a, y + b, z + c, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+                    gx += a * sb * sc * v
+                    gy += b * sa * sc * v
+                    gz += c * sa * sb * v
+        # Smoothing [1, 2, 1] / 4 on two axes, derivative [-1, 0, 1] / 2 on the third.
+        return gx / 32.0, gy / 32.0, gz / 32.0
+    # EST_GAUSSIAN: derivative of the Gaussian-filtered field at the point, with the
+    # weights on each axis normalised so that constants give 0 and linear ramps their
+    # exact slope despite the truncated window.
+    r = max(1, int(math.ceil(3.0 * sigma)))
+    n = 2 * r
+    cx = np.int64(math.floor(x)) - r + 1
+    cy = np.int64(math.floor(y)) - r + 1
+    cz = np.int64(math.floor(z)) - r + 1
+    wx = np.empty(n)
+    wy = np.empty(n)
+    wz = np.empty(n)
+    dxs = np.empty(n)
+    dys = np.empty(n)
+    dzs = np.empty(n)
+    _gauss_axis(x - cx, n, sigma, wx, dxs)
+    _gauss_axis(y - cy, n, sigma, wy, dys)
+    _gauss_axis(z - cz, n, sigma, wz, dzs)
+    gx = 0.0
+    gy = 0.0
+    gz = 0.0
+    for a in range(n):
+        for b in range(n):
+            for c in range(n):
+                v = _value_ijk(cx + a, cy + b, cz + c, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+                gx += dxs[a] * wy[b] * wz[c] * v
+                gy += wx[a] * dys[b] * wz[c] * v
+                gz += wx[a] * wy[b] * dzs[c] * v
+    return gx, gy, gz
+
+
+@njit
+def _gauss_axis(u, n, sigma, w, d):
+    """Gaussian weights ``w`` and derivative weights ``d`` at nodes ``0..n-1`` for a
+    point at ``u`` (node coordinates), normalised to sum(w) = 1, sum(d) = 0 and
+    sum(d * node) = 1."""
+    s = 0.0
+    for a in range(n):
+        e = (a - u) / sigma
+        w[a] = math.exp(-0.5 * e * e)
+        s += w[a]
+    mu = 0.0
+    for a in range(n):
+        w[a] /= s
+        mu += w[a] * (a - u)
+    m2 = 0.0
+    for a in range(n):
+        d[a] = w[a] * ((a - u) - mu)
+        m2 += d[a] * (a - u)
+    for a in range(n):
+        d[a] /= m2
+
+
+@njit(parallel=True)
+def gradient_points(uvw, est, sigma, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
+    """Index-space gradients at (M, 3) float64 index points; (M, 3) float64."""
+    m = uvw.shape[0]
+    out = np.empty((m, 3), dtype=np.float64)
+    for p in prange(m):
+        gx, gy, gz = _gradient(uvw[p, 0], uvw[p, 1], uvw[p, 2], est, sigma,
+                               keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+        out[p, 0] = gx
+        out[p, 1] = gy
+        out[p, 2] = gz
+    return out
+
+
+# -- shading ----------------------------------------------------------------------------
+@njit
+def _phong(nx, ny, nz, vx, vy, vz, cr, cg, cb, light_dirs, light_cols, ka, kd, ks, shininess, strength):
+    """Blinn-Phong colour of one sample (ambient + per light diffuse and specular).
+
+    ``n`` the unit normal, ``v`` the unit vector towards the eye, ``c`` the base colour,
+    ``light_dirs`` (L, 3) unit vectors towards each light, ``light_cols`` (L, 3),
+    ``strength`` the normal's magnitude (the patent scales diffuse and specular by it).
+    """
+    r = ka * cr
+    g = ka * cg
+    b = ka * cb
+    for i in range(light_dirs.shape[0]):
+        lx = light_dirs[i, 0]
+        ly = light_dirs[i, 1]
+        lz = light_dirs[i, 2]
+        ndl = nx * lx + ny * ly + nz * lz
+        if ndl <= 0.0:
+            continue
+        hx = lx + vx
+        hy = ly + vy
+        hz = lz + vz
+        hn = math.sqrt(hx * hx + hy * hy + hz * hz)
+        spec = 0.0
+        if hn > 0.0:
+            ndh = (nx * hx + ny * hy + nz * hz) / hn
+            if ndh > 0.0:
+                spec = ks * ndh ** shininess
+        dif = kd * ndl
+        r += strength * light_cols[i, 0] * (dif * cr + spec)
+        g += strength * light_cols[i, 1] * (dif * cg + spec)
+        b += strength * light_cols[i, 2] * (dif * cb + spec)
+    return r, g, b
+
+
+@njit(parallel=True)
+def shade_phong(normals, view, colors, light_dirs, light_cols, ka, kd, ks, shininess):
+    """Blinn-Phong colours of M samples.
+
+    Parameters
+    ----------
+    normals, view, colors : (M, 3) float64
+        Unit normals, unit vectors towards the eye, base colours.
+    light_dirs, light_cols : (L, 3) float64
+
+    Returns
+    -------
+    (M, 3) float64
+    """
+    m = normals.shape[0]
+    out = np.empty((m, 3), dtype=np.float64)
+    for p in prange(m):
+        r, g, b = _phong(normals[p, 0], normals[p, 1], normals[p, 2], view[p, 0], view[p, 1], view[p, 2],
+                         colors[p, 0], colors[p, 1], colors[p, 2], light_dirs, light_cols,
+                         ka, kd, ks, shininess, 1.0)
+        out[p, 0] = r
+        out[p, 1] = g
+        out[p, 2] = b
+    return out
+
+
+# -- ray set-up -------------------------------------------------------------------------
+@njit
+def _to_index(inv, px, py, pz):
+    return (inv[0, 0] * px + inv[0, 1] * py + inv[0, 2] * pz + inv[0, 3],
+            inv[1, 0] * px + inv[1, 1] * py + inv[1, 2] * pz + inv[1, 3],
+            inv[2, 0] * px + inv[2, 1] * py + inv[2, 2] * pz + inv[2, 3])
+
+
+@njit
+def _slab1(o, d, lo, hi, t0, t1):
+    """Clip the interval (t0, t1) of o + t d to lo <= x <= hi on one axis."""
+    if d != 0.0:
+        ta = (lo - o) / d
+        tb = (hi - o) / d
+        if ta > tb:
+            ta, tb = tb, ta
+        return max(t0, ta), min(t1, tb)
+    if o < lo or o > hi:
+        return 1.0, -1.0
+    return t0, t1
+
+
+@njit
+def _skip(ux, uy, uz, prox, plo, cell):
+    """Index-space distance that is safe to move from (u) without any trilinear stencil
+    touching an occupied cell, from the chessboard proximity map (0 if none).
+
+    Proximity clouds: Cohen and Sheffer, "Proximity clouds -- an acceleration technique
+    for 3D grid traversal", The Visual Computer 11 (1994).
+    """
+    if prox.shape[0] == 0:
+        return 0.0
+    cx = np.int64(math.floor((ux - plo[0]) / cell))
+    cy = np.int64(math.floor((uy - plo[1]) / cell))
+    cz = np.int64(math.floor((uz - plo[2]) / cell))
+    if cx < 0 or cy < 0 or cz < 0 or cx >= prox.shape[0] or cy >= prox.shape[1] or cz >= prox.shape[2]:
+        return 0.0
+    dcell = prox[cx, cy, cz]
+    if dcell < 2:
+        return 0.0
+    return (dcell - 1) * cell - 1.0
+
+
+# -- surface mode: sphere tracing -------------------------------------------------------
+@njit(parallel=True)
+def trace_surface(origins, dirs, inv, lo, hi, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg,
+                  iso, distance_step, step_scale, min_step, fixed_step, max_steps, refine_iters,
+                  prox, plo, cell):
+    """First crossing of ``value = iso`` along each ray, by sphere tracing.
+
+    The distance to the iso-surface bounds the step (Hart, "Sphere tracing", The Visual
+    Computer 12 (1996); the "distance map" acceleration of Zuiderveld and Sramek that
+    the patent cites), empty cells are crossed in one step from a proximity map, and
+    the bracketed crossing is refined by Illinois regula falsi (a secant step that
+    halves the stale end's weight) which never leaves the bracket.
+
+    Parameters
+    ----------
+    origins, dirs : (M, 3) float64
+        World ray origins and unit directions; ``t`` is world distance.
+    inv : (3, 4) float64
+        World-to-index affine.
+    lo, hi : (3,) float64
+        Index box that holds every leaf (padded for the trilinear stencil).
+    iso : float
+        Iso-value (0 for level sets).
+    distance_step : bool
+        True when values are world distances (level sets): step by ``|value - iso|``.
+    step_scale, min_step, fixed_step : float
+        Distance steps are scaled by ``step_scale`` and at least ``min_step`` (world);
+        without distances the step is ``fixed_step`` (world).
+    max_steps, refine_iters : int
+    prox : (X, Y, Z) int32, plo : (3,) float64, cell : float
+        Chessboard distance (in cells) to the nearest occupied cell, the index of the
+        map's minimum corner and the cell edge in voxels; an empty map disables skipping.
+
+    Returns
+    -------
+    t : (M,) float64
+        World distance to the hit along each ray (NaN where the ray misses).
+    steps : (M,) int32
+        Samples taken (a cost measure).
+    """
+    m = origins.shape[0]
+    t_out = np.full(m, np.nan)
+    steps_out = np.zeros(m, dtype=np.int32)
+    for p in prange(m):
+        o = origins[p]
+        d = dirs[p]
+        oi0, oi1, oi2 = _to_index(inv, o[0], o[1], o[2])
+        di0 = inv[0, 0] * d[0] + inv[0, 1] * d[1] + inv[0, 2] * d[2]
+        di1 = inv[1, 0] * d[0] + inv[1, 1] * d[1] + inv[1, 2] * d[2]
+        di2 = inv[2, 0] * d[0] + inv[2, 1] * d[1] + inv[2, 2] * d[2]
+        dlen = math.sqrt(di0 * di0 + di1 * di1 + di2 * di2)  # voxels per world unit
+        t0, t1 = _slab1(oi0, di0, lo[0], hi[0], 0.0, np.inf)
+        t0, t1 = _slab1(oi1, di1, lo[1], hi[1], t0, t1)
+        t0, t1 = _slab1(oi2, di2, lo[2], hi[2], t0, t1)
+        if not (t1 > t0):
+            continue
+        t = t0
+        f = _trilinear(oi0 + t * di0, oi1 + t * di1, oi2 + t * di2, keys, vals,
+                       t1k, t1v, t2k, t2v, t3k, t3v, bg) - iso
+        n = 1
+        hit = False
+        ta = t
+        fa = f
+        tb = t
+        fb = f
+        while n < max_steps:
+            if f == 0.0:
+                hit = True
+                ta = t
+                fa = 0.0
+                tb = t
+                fb = 0.0
+                break
+            skip = _skip(oi0 + t * di0, oi1 + t * di1, oi2 + t * di2, prox, plo, cell) / dlen
+            if distance_step:
+                step = max(abs(f) * step_scale, min_step)
+            else:
+                step = fixed_step
+            step = max(step, skip)
+            if t >= t1:
+                break
+            tn = min(t + step, t1)
+            fn = _trilinear(oi0 + tn * di0, oi1 + tn * di1, oi2 + tn * di2, keys, vals,
+                            t1k, t1v, t2k, t2v, t3k, t3v, bg) - iso
+            n += 1
+            if (f < 0.0) != (fn < 0.0) or fn == 0.0:
+                hit = True
+                ta = t
+                fa = f
+                tb = tn
+                fb = fn
+                break
+            t = tn
+            f = fn
+        if hit:
+            side = 0
+            for _ in range(refine_iters):
+                if fb == fa:
+                    break
+                tc = (ta * fb - tb * fa) / (fb - fa)
+                if not (tc > ta and tc < tb):
+                    tc = 0.5 * (ta + tb)
+                fc = _trilinear(oi0 + tc * di0, oi1 + tc * di1, oi2 + tc * di2, keys, vals,
+                                t1k, t1v, t2k, t2v, t3k, t3v, bg) - iso
+                n += 1
+                if fc == 0.0:
+                    ta = tc
+                    tb = tc
+                    fa = 0.0
+                    fb = 0.0
+                    break
+                if (fc < 0.0) == (fb < 0.0):
+                    tb = tc
+                    fb = fc
+                    if side == -1:
+                        fa *= 0.5
+                    side = -1
+                else:
+                    ta = tc
+                    fa = fc
+                    if side == 1:
+                        fb *= 0.5
+                    side = 1
+            if fb == fa:
+                t_out[p] = 0.5 * (ta + tb)
+            else:
+                tc = (ta * fb - tb * fa) / (fb - fa)
+                t_out[p] = tc if (tc >= ta and tc <= tb) else 0.5 * (ta + tb)
+        steps_out[p] = n
+    return t_out, steps_out
+
+
+# -- volume mode: the patent's ray caster -----------------------------------------------
+@njit
+def _classify(v, lut_lo, lut_scale, color_lut, opacity_lut):
+    """Colour and opacity of one value through the lookup tables (linear between entries)."""
+    nl = opacity_lut.shape[0]
+    u = (v - lut_lo) * lut_scale * (nl - 1)
+    if not (u > 0.0):
+        u = 0.0
+    if u > nl - 1:
+        u = nl - 1.0
+    i = min(int(u), nl - 2)
+    w = u - i
+    r = color_lut[i, 0] * (1.0 - w) + color_lut[i + 1, 0] * w
+    g = color_lut[i, 1] * (1.0 - w) + color_lut[i + 1, 1] * w
+    b = color_lut[i, 2] * (1.0 - w) + color_lut[i + 1, 2] * w
+    a = opacity_lut[i] * (1.0 - w) + opacity_lut[i + 1] * w
+    return r, g, b, a
+
+
+@njit
+def _classified_sample(x, y, z, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg,
+                       lut_lo, lut_scale, color_lut, opacity_lut):
+    """The patent's pre-classified sample: classify the 8 neighbours through the tables,
+    then interpolate colour and opacity trilinearly (``VisGetSampleColor`` and
+    ``VisGetSampleTransp``, with the weights the listing meant: its ``temp1`` is
+    ``ddx*ddz`` where ``ddx*dy`` is needed)."""
+    fx = math.floor(x)
+    fy = math.floor(y)
+    fz = math.floor(z)
+    i0 = np.int64(fx)
+    j0 = np.int64(fy)
+    k0 = np.int64(fz)
+    tx = x - fx
+    ty = y - fy
+    tz = z - fz
+    r = 0.0
+    g = 0.0
+    b = 0.0
+    a = 0.0
+    for di in range(2):
+        wx = tx if di == 1 else 1.0 - tx
+        for dj in range(2):
+            wy = ty if dj == 1 else 1.0 - ty
+            for dk in range(2):
+                wz = tz if dk == 1 else 1.0 - tz
+                w = wx * wy * wz
+                v = _value_ijk(i0 + di, j0 + dj, k0 + dk, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+                cr, cg, cb, ca = _classify(v, lut_lo, lut_scale, color_lut, opacity_lut)
+                r += w * cr
+                g += w * cg
+                b += w * cb
+                a += w * ca
+    return r, g, b, a
+
+
+@njit(parallel=True)
+def composite_volume(origins, dirs, t_near, t_far,
+                     dinv, dkeys, dvals, d1k, d1v, d2k, d2v, d3k, d3v, dbg,
+                     sinv, skeys, svals, s1k, s1v, s2k, s2v, s3k, s3v, sbg, has_distance,
+                     lut_lo, lut_scale, color_lut, opacity_lut, preclassify, step, step_voxels, max_opacity,
+                     est, sigma, light_dirs, light_cols, ka, kd, ks, shininess,
+                     surface_width, interior_only, prox, plo, cell):
+    """Front-to-back emission-absorption compositing along each ray (the patent's
+    ``VisProject``, with its bugs fixed).
+
+    At each sample the density channel gives colour and opacity through the lookup
+    tables, either classifying the 8 neighbours and interpolating (``preclassify``, as
+    the listing does) or interpolating the density and classifying it (post-
+    classification, which keeps a steep table from printing the voxel grid); opacity is corrected for the step length (opacity per voxel length in the
+    table); the distance channel, where present, decides which samples are inside the
+    object (``interior_only``), gives the shading normal by the chosen estimator and the
+    normal's magnitude ``max(0, 1 - |d| / surface_width)`` (the patent: large at the
+    surface, small away from it). Without a distance channel the normal is minus the
+    density gradient with magnitude 1. Samples are shaded only where the normal faces
+    the eye, as in the listing. Compositing is ``C += T * a * c``, ``T *= 1 - a``, and
+    stops once the opacity ``1 - T`` reaches ``max_opacity``; the listing instead adds
+    the sample transparency to the accumulated transparency and weights colours by it.
+
+    Returns
+    -------
+    (M, 4) float64 premultiplied RGB and opacity.
+    """
+    m = origins.shape[0]
+    out = np.zeros((m, 4), dtype=np.float64)
+    nl = light_dirs.shape[0]
+    for p in prange(m):
+        t0 = t_near[p]
+        t1 = t_far[p]
+        if not (t1 > t0):
+            continue
+        o = origins[p]
+        d = dirs[p]
+        vx = -d[0]
+        vy = -d[1]
+        vz = -d[2]
+        dl = math.sqrt((dinv[0, 0] * d[0] + dinv[0, 1] * d[1] + dinv[0, 2] * d[2]) ** 2
+                       + (dinv[1, 0] * d[0] + dinv[1, 1] * d[1] + dinv[1, 2] * d[2]) ** 2
+                       + (dinv[2, 0] * d[0] + dinv[2, 1] * d[1] + dinv[2, 2] * d[2]) ** 2)
+        trans = 1.0
+        cr = 0.0
+        cg = 0.0
+        cb = 0.0
+        t = t0
+        prev = np.inf
+        while t <= t1 and 1.0 - trans < max_opacity:
+            px = o[0] + t * d[0]
+            py = o[1] + t * d[1]
+            pz = o[2] + t * d[2]
+            ux, uy, uz = _to_index(dinv, px, py, pz)
+            skip = _skip(ux, uy, uz, prox, plo, cell) / dl
+            if skip >= step:
+                t += step * math.floor(skip / step)
+                continue
+            dist = 0.0
+            sx = 0.0
+            sy = 0.0
+            sz = 0.0
+            if has_distance:
+                sx, sy, sz = _to_index(sinv, px, py, pz)
+                dist = _trilinear(sx, sy, sz, skeys, svals, s1k, s1v, s2k, s2v, s3k, s3v, sbg)
+                if interior_only:
+                    if dist > 0.0:
+                        prev = dist
+                        t += step
+                        continue
+                    if prev > 0.0 and prev < np.inf:
+                        # Just entered: re-anchor the samples at the crossing, so the
+                        # depth of every sample below the surface is the same on every
+                        # ray (no wood-grain rings from the sample phase).
+                        t -= step * (-dist) / (prev - dist)
+                        px = o[0] + t * d[0]
+                        py = o[1] + t * d[1]
+                        pz = o[2] + t * d[2]
+                        ux, uy, uz = _to_index(dinv, px, py, pz)
+                        sx, sy, sz = _to_index(sinv, px, py, pz)
+                        dist = _trilinear(sx, sy, sz, skeys, svals, s1k, s1v, s2k, s2v, s3k, s3v, sbg)
+                    # Inside now, whatever the rounding of the re-anchored sample says.
+                    prev = min(dist, 0.0)
+            if preclassify:
+                r, g, b, a = _classified_sample(ux, uy, uz, dkeys, dvals, d1k, d1v, d2k, d2v, d3k, d3v, dbg,
+                                                lut_lo, lut_scale, color_lut, opacity_lut)
+            else:
+                rho = _trilinear(ux, uy, uz, dkeys, dvals, d1k, d1v, d2k, d2v, d3k, d3v, dbg)
+                r, g, b, a = _classify(rho, lut_lo, lut_scale, color_lut, opacity_lut)
+            if a <= 0.0:
+                t += step
+                continue
+            if a >= 1.0:
+                a = 1.0
+            else:
+                a = 1.0 - (1.0 - a) ** step_voxels
+            if nl > 0:
+                mag = 1.0
+                if has_distance:
+                    gx, gy, gz = _gradient(sx, sy, sz, est, sigma, skeys, svals,
+                                           s1k, s1v, s2k, s2v, s3k, s3v, sbg)
+                    wx = gx * sinv[0, 0] + gy * sinv[1, 0] + gz * sinv[2, 0]
+                    wy = gx * sinv[0, 1] + gy * sinv[1, 1] + gz * sinv[2, 1]
+                    wz = gx * sinv[0, 2] + gy * sinv[1, 2] + gz * sinv[2, 2]
+                    mag = max(0.0, 1.0 - abs(dist) / surface_width)
+                else:
+                    gx, gy, gz = _gradient(ux, uy, uz, est, sigma, dkeys, dvals,
+                                           d1k, d1v, d2k, d2v, d3k, d3v, dbg)
+                    wx = -(gx * dinv[0, 0] + gy * dinv[1, 0] + gz * dinv[2, 0])
+                    wy = -(gx * dinv[0, 1] + gy * dinv[1, 1] + gz * dinv[2, 1])
+                    wz = -(gx * dinv[0, 2] + gy * dinv[1, 2] + gz * dinv[2, 2])
+                gn = math.sqrt(wx * wx + wy * wy + wz * wz)
+                sr = ka * r
+                sg = ka * g
+                sb = ka * b
+                if gn > 0.0 and mag > 0.0:
+                    nx = wx / gn
+                    ny = wy / gn
+                    nz = wz / gn
+                    if nx * vx + ny * vy + nz * vz >= 0.0:
+                        sr, sg, sb = _phong(nx, ny, nz, vx, vy, vz, r, g, b, light_dirs, light_cols,
+                                            ka, kd, ks, shininess, mag)
+                r = sr
+                g = sg
+                b = sb
+            cr += trans * a * r
+            cg += trans * a * g
+            cb += trans * a * b
+            trans *= 1.0 - a
+            t += step
+        out[p, 0] = cr
+        out[p, 1] = cg
+        out[p, 2] = cb
+        out[p, 3] = 1.0 - trans
+    return out
