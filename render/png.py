@@ -1,0 +1,100 @@
+"""PNG output: 8-bit or 16-bit greyscale, RGB or RGBA, written atomically.
+
+The encoder is the PNG specification's minimum (ISO/IEC 15948: IHDR, one zlib IDAT
+with filter type 0 on every row, IEND), so 16-bit colour needs no imaging library.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from distmap.errors import InvalidInputError
+from distmap.formats._atomic import atomic_path
+
+__all__ = ["quantize", "encode_png", "write_png"]
+
+_COLOR_TYPES = {1: 0, 2: 4, 3: 2, 4: 6}  # channels -> PNG colour type (grey, grey+alpha, RGB, RGBA)
+
+
+def _check_image(image) -> np.ndarray:
+    a = np.asarray(image)
+    if a.ndim == 2:
+        a = a[..., None]
+    if a.ndim != 3 or a.shape[2] not in _COLOR_TYPES or a.shape[0] < 1 or a.shape[1] < 1:
+        raise InvalidInputError(f"image must be (H, W), (H, W, 1|2|3|4), got shape {np.shape(image)}")
+    return a
+
+
+def quantize(image, *, bits: int = 8) -> np.ndarray:
+    """Clip float values to [0, 1] and round to ``bits``-bit integers (NaN becomes 0).
+
+    Integer images are passed through when their dtype matches (uint8 for 8 bits,
+    uint16 for 16).
+
+    Returns
+    -------
+    (H, W, C) uint8 or big-endian uint16
+    """
+    if bits not in (8, 16):
+        raise InvalidInputError(f"bits must be 8 or 16, got {bits!r}")
+    a = _check_image(image)
+    want = np.uint8 if bits == 8 else np.uint16
+    if a.dtype.kind in "ui":
+        if a.dtype != want:
+            raise InvalidInputError(f"integer images must be {np.dtype(want).name} for {bits}-bit PNG, got {a.dtype}")
+        q = a
+    elif a.dtype.kind == "f":
+        top = (1 << bits) - 1
+        q = np.rint(np.clip(np.nan_to_num(a.astype(np.float64), nan=0.0), 0.0, 1.0) * top).astype(want)
+    else:
+        raise InvalidInputError(f"image must be float or unsigned integers, got dtype {a.dtype}")
+    return q.astype(q.dtype.newbyteorder(">")) if bits == 16 else q
+
+
+def _chunk(tag: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
+
+
+def encode_png(image, *, bits: int = 8, level: int = 6) -> bytes:
+    """PNG file bytes of an image (see :func:`write_png`)."""
+    q = quantize(image, bits=bits)
+    h, w, c = q.shape
+    header = struct.pack(">IIBBBBB", w, h, bits, _COLOR_TYPES[c], 0, 0, 0)
+    rows = np.ascontiguousarray(q).reshape(h, -1).view(np.uint8)
+    raw = np.concatenate([np.zeros((h, 1), np.uint8), rows], axis=1).tobytes()
+    return (b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", header) + _chunk(b"IDAT", zlib.compress(raw, level))
+            + _chunk(b"IEND", b""))
+
+
+def write_png(path, image, *, bits: int = 8) -> Path:
+    """Write an image as a PNG file.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        Output file; written to a temporary file first and renamed.
+    image : (H, W) or (H, W, C) array_like
+        C = 1, 2, 3 or 4 (grey, grey + alpha, RGB, RGBA). Floats are clipped to
+        [0, 1] (NaN as 0) and scaled to the full integer range, values as given (no
+        gamma is applied); uint8 (8-bit) or uint16 (16-bit) are written as they are.
+    bits : int
+        8 or 16 bits per channel.
+
+    Returns
+    -------
+    Path
+
+    Raises
+    ------
+    InvalidInputError
+        For a wrong shape, dtype or bit depth.
+    """
+    data = encode_png(image, bits=bits)
+    out = Path(path)
+    with atomic_path(out) as tmp:
+        tmp.write_bytes(data)
+    return out
