@@ -189,7 +189,7 @@ def read_metadata(r: ByteReader, what: str) -> dict:
     """
     count = r.u32(f"{what} entry count")
     if count > r.remaining // 12:
-        raise r.error(f"corrupt file: {what} claims {count} entries", at=r.pos - 4)
+        raise r.error(f"truncated or corrupt file: {what} claims {count} entries", at=r.pos - 4)
     out: dict = {}
     for _ in range(count):
         name = r.string(f"{what} entry name")

@@ -126,7 +126,7 @@ class ByteReader:
         """OpenVDB ``readString``: uint32 length then bytes, decoded as UTF-8."""
         n = self.u32(f"length of {what}")
         if n > limit:
-            raise self.error(f"corrupt file: {what} claims {n} bytes", at=self.pos - 4)
+            raise self.error(f"truncated or corrupt file: {what} claims {n} bytes", at=self.pos - 4)
         raw = bytes(self.take(n, what))
         try:
             return raw.decode("utf-8")

@@ -256,7 +256,7 @@ def decode_tree(r: ByteReader, codec_for, what: str) -> TreeArrays:
     n_up = r.u32(f"root child count of {what}")
     tile_rec = np.dtype([("o", "<i4", (3,)), ("v", vdt), ("a", "u1")])
     if n_tiles * tile_rec.itemsize > r.remaining or n_up * (12 + 2 * UPPER_SLOTS // 8) > r.remaining:
-        raise r.error(f"corrupt file: {what} claims {n_tiles} root tiles and {n_up} root children, "
+        raise r.error(f"truncated or corrupt file: {what} claims {n_tiles} root tiles and {n_up} root children, "
                       f"more than the {r.remaining} bytes left hold")
     root = r.array(tile_rec, n_tiles, f"root tiles of {what}")
     t_o = [root["o"].astype(np.int64)]

@@ -31,6 +31,8 @@ from enum import IntEnum
 import blosc
 import numpy as np
 
+from distmap.errors import FormatError
+from distmap.formats import _vdb_kernels as _k
 from distmap.formats._vdb_meta import COMPRESS_ACTIVE_MASK, COMPRESS_BLOSC, COMPRESS_ZIP
 from distmap.formats._vdb_stream import I64, ByteReader
 
@@ -53,9 +55,6 @@ class NodeFlag(IntEnum):
     MASK_AND_TWO_INACTIVE_VALS = 5  #: mask selects between two stored values
     NO_MASK_AND_ALL_VALS = 6  #: more than two inactive values: every value is stored
 
-
-_ONE_VAL = (2, 4, 5)
-_WITH_MASK = (3, 4, 5)
 
 
 @dataclass(frozen=True)
@@ -129,63 +128,12 @@ def classify_inactive(values: np.ndarray, active: np.ndarray, child: np.ndarray 
     byte. Nodes whose inactive values include a NaN store every value (flag 6),
     which keeps the NaN bits.
     """
-    v = values
-    n = v.shape[0]
-    bg = v.dtype.type(background)
-    nbg = -bg
-    inact = ~active if child is None else (~active & ~child)
-    pos = inact & (v == bg)
-    # With a zero background -0 == 0, and MaskCompress counts both as the background.
-    neg = np.zeros_like(pos) if nbg == bg else inact & (v == nbg)
-    oth = inact & ~(pos | neg)
-    rows = np.arange(n)
-    has_pos, has_neg, has_oth = pos.any(1), neg.any(1), oth.any(1)
-    i1 = oth.argmax(1)
-    o1 = v[rows, i1]
-    oth2 = oth & (v != o1[:, None])
-    has_oth2 = oth2.any(1)
-    o2 = v[rows, oth2.argmax(1)]
-    has_oth3 = (oth2 & (v != o2[:, None])).any(1)
-    has_nan = (inact & np.isnan(v)).any(1)
-    nuniq = has_pos.astype(np.int64) + has_neg + has_oth + has_oth2 + has_oth3
-
-    flags = np.full(n, NodeFlag.NO_MASK_AND_ALL_VALS, dtype=np.uint8)
-    iv0 = np.full(n, bg, dtype=v.dtype)
-    iv1 = np.full(n, bg, dtype=v.dtype)
-
-    one = nuniq == 1
-    flags[nuniq == 0] = NodeFlag.NO_MASK_OR_INACTIVE_VALS
-    flags[one & has_pos] = NodeFlag.NO_MASK_OR_INACTIVE_VALS
-    sel = one & has_neg
-    flags[sel] = NodeFlag.NO_MASK_AND_MINUS_BG
-    iv0[sel] = nbg
-    sel = one & has_oth
-    flags[sel] = NodeFlag.NO_MASK_AND_ONE_INACTIVE_VAL
-    iv0[sel] = o1[sel]
-
-    two = nuniq == 2
-    sel = two & has_pos & has_neg
-    flags[sel] = NodeFlag.MASK_AND_NO_INACTIVE_VALS
-    iv0[sel] = nbg
-    sel = two & has_pos & has_oth
-    flags[sel] = NodeFlag.MASK_AND_ONE_INACTIVE_VAL
-    iv0[sel] = o1[sel]
-    # Neither value is the background: both are stored, in order of first occurrence.
-    sel = two & has_neg & has_oth
-    neg_first = neg.argmax(1) < i1
-    a = sel & neg_first
-    b = sel & ~neg_first
-    flags[sel] = NodeFlag.MASK_AND_TWO_INACTIVE_VALS
-    iv0[a], iv1[a] = nbg, o1[a]
-    iv0[b], iv1[b] = o1[b], nbg
-    sel = two & has_oth2
-    flags[sel] = NodeFlag.MASK_AND_TWO_INACTIVE_VALS
-    iv0[sel], iv1[sel] = o1[sel], o2[sel]
-
-    flags[has_nan] = NodeFlag.NO_MASK_AND_ALL_VALS
-    masked = np.isin(flags, _WITH_MASK)
-    selection = masked[:, None] & ~active & (v == iv1[:, None])
-    return flags, iv0, iv1, selection
+    v = np.ascontiguousarray(values)
+    if v.dtype not in (np.float32, np.float64):
+        raise TypeError(f"values must be float32 or float64, got {v.dtype}")
+    a = np.ascontiguousarray(active, dtype=bool)
+    c = np.zeros(a.shape, dtype=bool) if child is None else np.ascontiguousarray(child, dtype=bool)
+    return _k.mask_compress(v, a, c, v.dtype.type(background))
 
 
 def _blosc_chunk(raw) -> bytes:
@@ -207,75 +155,75 @@ def encode_nodes(values: np.ndarray, active: np.ndarray, child: np.ndarray | Non
     with_masks : bool
         Prefix each node with its packed value mask (leaf buffers repeat it).
     parts : list
-        Byte strings are appended here (one ``b"".join`` at the end is cheap).
+        Bytes-like pieces are appended here (one ``writelines`` at the end).
 
     Notes
     -----
-    Classification, gathering of active values, half conversion and bit packing
-    are vectorised over all nodes; the loop over nodes only slices and compresses,
-    since each node is its own zlib stream or blosc frame.
+    Classification and byte assembly run in numba kernels
+    (:mod:`._vdb_kernels`); the Python loop over nodes only hands each node's
+    values to zlib or blosc, since each node is its own zlib stream or blosc frame.
+    Without compression there is no loop at all.
     """
     n, size = values.shape
     vdt = codec.value_dtype
     v = np.ascontiguousarray(values, dtype=vdt)
+    a = np.ascontiguousarray(active, dtype=bool)
     if codec.mask_compressed:
-        flags, iv0, iv1, selection = classify_inactive(v, active, child, codec.background)
+        flags, iv0, iv1, selection = classify_inactive(v, a, child, codec.background)
     else:
         flags = np.full(n, NodeFlag.NO_MASK_AND_ALL_VALS, dtype=np.uint8)
         iv0 = iv1 = np.zeros(n, dtype=vdt)
         selection = np.zeros((n, size), dtype=bool)
-    keep = active | (flags == NodeFlag.NO_MASK_AND_ALL_VALS)[:, None]
-    counts = np.count_nonzero(keep, axis=1)
-    flat = v[keep]
+    keep = a | (flags == NodeFlag.NO_MASK_AND_ALL_VALS)[:, None]
     if codec.half:
-        flat = flat.astype("<f2")
+        with np.errstate(over="ignore"):  # documented: beyond +-65504 becomes +-inf
+            stored = v.astype("<f2")
         # Inactive values are written at full size but truncated to half precision.
-        iv0 = iv0.astype(np.float16).astype(vdt)
-        iv1 = iv1.astype(np.float16).astype(vdt)
+        with np.errstate(over="ignore"):
+            iv0 = iv0.astype(np.float16).astype(vdt)
+            iv1 = iv1.astype(np.float16).astype(vdt)
+    else:
+        stored = v
     isz = codec.stored_dtype.itemsize
-    raw = memoryview(np.ascontiguousarray(flat, dtype=codec.stored_dtype).tobytes())
-    ends = (np.cumsum(counts) * isz).tolist()
-    starts = [0] + ends[:-1]
-    flag_list = flags.tolist()
-    vsz = vdt.itemsize
-    iv0_b = iv0.astype(vdt).tobytes()
-    iv1_b = iv1.astype(vdt).tobytes()
-    sel_b = np.packbits(selection, axis=1, bitorder="little").tobytes()
-    msz = size // 8
-    mask_b = np.packbits(active, axis=1, bitorder="little").tobytes() if with_masks else b""
-    blosc_on = bool(codec.flags & COMPRESS_BLOSC)
-    zip_on = bool(codec.flags & COMPRESS_ZIP) and not blosc_on
-    half = codec.half
+    inline = not codec.chunked
+    out, data, hdr, dat = _k.pack_nodes(
+        stored.view(np.uint8).reshape(n, size, isz), keep, flags,
+        np.ascontiguousarray(iv0, dtype=vdt).view(np.uint8).reshape(n, vdt.itemsize),
+        np.ascontiguousarray(iv1, dtype=vdt).view(np.uint8).reshape(n, vdt.itemsize),
+        selection, a, with_masks, inline,
+    )
+    if inline:
+        parts.append(out)
+        return
+    out_m = memoryview(out)
+    data_m = memoryview(data)
+    hdr_l = hdr.tolist()
+    dat_l = dat.tolist()
     append = parts.append
-    for k in range(n):
-        if with_masks:
-            append(mask_b[k * msz : (k + 1) * msz])
-        f = flag_list[k]
-        append(bytes((f,)))
-        if f in _ONE_VAL:
-            append(iv0_b[k * vsz : (k + 1) * vsz])
-            if f == 5:
-                append(iv1_b[k * vsz : (k + 1) * vsz])
-        if f in _WITH_MASK:
-            append(sel_b[k * msz : (k + 1) * msz])
-        s, e = starts[k], ends[k]
-        if half and s == e:
-            continue  # OpenVDB's HalfWriter writes nothing for an empty buffer
-        chunk = raw[s:e]
-        if blosc_on:
-            c = _blosc_chunk(chunk)
-            append(I64.pack(len(c)))
+    pack = I64.pack
+    if codec.flags & COMPRESS_BLOSC:
+        compress = _blosc_chunk
+        for k in range(n):
+            append(out_m[hdr_l[k] : hdr_l[k + 1]])
+            s, e = dat_l[k], dat_l[k + 1]
+            if codec.half and s == e:
+                continue  # OpenVDB's HalfWriter writes nothing for an empty buffer
+            c = compress(data_m[s:e])
+            append(pack(len(c)))
             append(c)
-        elif zip_on:
-            c = zlib.compress(chunk, ZIP_LEVEL)
-            if len(c) < e - s:
-                append(I64.pack(len(c)))
+    else:
+        for k in range(n):
+            append(out_m[hdr_l[k] : hdr_l[k + 1]])
+            s, e = dat_l[k], dat_l[k + 1]
+            if codec.half and s == e:
+                continue
+            c = zlib.compress(data_m[s:e], ZIP_LEVEL)
+            if len(c) < e - s:  # OpenVDB keeps raw bytes when zlib does not shrink them
+                append(pack(len(c)))
                 append(c)
             else:
-                append(I64.pack(-(e - s)))
-                append(chunk)
-        else:
-            append(chunk)
+                append(pack(-(e - s)))
+                append(data_m[s:e])
 
 
 # -- reading ------------------------------------------------------------------------
@@ -319,7 +267,7 @@ def decode_nodes(r: ByteReader, active: np.ndarray, codec: ValueCodec, *, with_m
     Parameters
     ----------
     r : ByteReader
-        Positioned at the first node's buffer.
+        Positioned at the first node's buffer; left just past the last.
     active : (n, S) bool
         Value masks from the topology.
     codec : ValueCodec
@@ -343,72 +291,55 @@ def decode_nodes(r: ByteReader, active: np.ndarray, codec: ValueCodec, *, with_m
     st = codec.stored_dtype
     isz = st.itemsize
     vsz = vdt.itemsize
-    bg = vdt.type(codec.background)
-    unpack_v = struct.Struct("<f" if vsz == 4 else "<d").unpack_from
     msz = size // 8
-    counts_active = np.count_nonzero(active, axis=1).tolist()
-    mask_compressed = codec.mask_compressed
-    blosc_on = bool(codec.flags & COMPRESS_BLOSC)
-    zip_on = bool(codec.flags & COMPRESS_ZIP) and not blosc_on
-    half = codec.half
-    flags = np.empty(n, dtype=np.uint8)
-    iv0 = np.empty(n, dtype=vdt)
-    iv1 = np.full(n, bg, dtype=vdt)
-    sel_at = np.full(n, -1, dtype=np.int64)
-    counts = np.empty(n, dtype=np.int64)
-    pieces = []
-    buf = r.buf
-    for k in range(n):
-        if with_masks:
-            r.skip(msz, f"value mask of node {k} in {what}")
-        f = r.u8(f"flag of node {k} in {what}")
-        if f > 6:
-            raise r.error(f"corrupt file: node {k} in {what} has unknown compression flag {f}", at=r.pos - 1)
-        flags[k] = f
-        if f in _ONE_VAL:
-            iv0[k] = unpack_v(bytes(r.take(vsz, f"inactive value of node {k} in {what}")))[0]
-            if f == 5:
-                iv1[k] = unpack_v(bytes(r.take(vsz, f"inactive value of node {k} in {what}")))[0]
-        else:
-            iv0[k] = bg if f == 0 else -bg
-        if f in _WITH_MASK:
-            sel_at[k] = r.pos
-            r.skip(msz, f"selection mask of node {k} in {what}")
-        count = counts_active[k] if (mask_compressed and f != 6) else size
-        counts[k] = count
-        nbytes = count * isz
-        if half and count == 0:
-            continue
-        if blosc_on or zip_on:
-            csize = r.i64(f"chunk size of node {k} in {what}")
-            if csize <= 0:
-                if -csize != nbytes:
-                    raise r.error(
-                        f"corrupt file: node {k} in {what} has a {-csize}-byte raw chunk, expected {nbytes}",
-                        at=r.pos - 8,
-                    )
-                pieces.append(r.take(nbytes, f"values of node {k} in {what}"))
-            else:
-                comp = r.take(csize, f"compressed values of node {k} in {what}")
-                if blosc_on:
-                    pieces.append(_unblosc(r, comp, nbytes, f"node {k} in {what}"))
-                else:
-                    pieces.append(_inflate(r, comp, nbytes, f"node {k} in {what}"))
-        else:
-            pieces.append(r.take(nbytes, f"values of node {k} in {what}"))
+    bg = vdt.type(codec.background)
+    whole = np.frombuffer(r.buf, dtype=np.uint8)
+    a = np.ascontiguousarray(active, dtype=bool)
+    status, bad, end, flags, iv0_at, iv1_at, sel_at, data_at, data_len, compressed, counts = _k.scan_nodes(
+        whole, r.pos, np.count_nonzero(a, axis=1).astype(np.int64), size, vsz, isz, with_masks,
+        codec.mask_compressed, codec.chunked, codec.half,
+    )
+    if status == _k.SCAN_TRUNCATED:
+        raise FormatError(f"{r.source}: truncated or corrupt file: node {bad} of {what} runs past the end "
+                          f"of the file (at byte {end})")
+    if status == _k.SCAN_BAD_FLAG:
+        raise r.error(f"corrupt file: node {bad} of {what} has unknown compression flag {whole[end]}", at=end)
+    if status == _k.SCAN_BAD_RAW_SIZE:
+        raise r.error(f"corrupt file: node {bad} of {what} has a raw chunk of the wrong size", at=end)
+    r.seek(int(end), f"end of {what}")
 
-    flat = np.frombuffer(b"".join(pieces), dtype=st).astype(vdt)
+    if not compressed.any():
+        # Raw values: one gather, no Python loop.
+        flat_b = _k.gather_bytes(whole, data_at, data_len)
+    else:
+        pieces = []
+        at_l, len_l, comp_l = data_at.tolist(), data_len.tolist(), compressed.tolist()
+        nb_l = (counts * isz).tolist()
+        buf = r.buf
+        unpack = _unblosc if codec.flags & COMPRESS_BLOSC else _inflate
+        for k in range(n):
+            chunk = buf[at_l[k] : at_l[k] + len_l[k]]
+            pieces.append(unpack(r, chunk, nb_l[k], f"node {k} of {what}") if comp_l[k] else chunk)
+        flat_b = np.frombuffer(b"".join(pieces), dtype=np.uint8)
+    flat = flat_b.view(st).astype(vdt)
+
+    iv0 = np.where(flags == 0, bg, -bg).astype(vdt)
+    iv1 = np.full(n, bg, dtype=vdt)
+    has0 = iv0_at >= 0
+    if has0.any():
+        iv0[has0] = whole[iv0_at[has0][:, None] + np.arange(vsz)].view(vdt).ravel()
+    has1 = iv1_at >= 0
+    if has1.any():
+        iv1[has1] = whole[iv1_at[has1][:, None] + np.arange(vsz)].view(vdt).ravel()
     out = np.empty((n, size), dtype=vdt)
     out[:] = iv0[:, None]
     masked = np.flatnonzero(sel_at >= 0)
     if masked.size:
-        whole = np.frombuffer(buf, dtype=np.uint8)
-        idx = sel_at[masked][:, None] + np.arange(msz)
-        sel = np.unpackbits(whole[idx], axis=1, bitorder="little").astype(bool)
+        sel = np.unpackbits(whole[sel_at[masked][:, None] + np.arange(msz)], axis=1, bitorder="little")
         rows = out[masked]
-        np.copyto(rows, iv1[masked][:, None], where=sel)
+        np.copyto(rows, iv1[masked][:, None], where=sel.astype(bool))
         out[masked] = rows
-    keep = active.copy()
+    keep = a.copy()
     keep[counts == size] = True
     out[keep] = flat
     return out

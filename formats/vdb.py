@@ -318,7 +318,7 @@ def read(path, *, names: str | Iterable[str] | None = None) -> GridSet:
     file_meta = M.read_metadata(r, "file metadata")
     count = r.i32("grid count")
     if count < 0 or count > r.remaining // 16:
-        raise r.error(f"corrupt file: grid count {count}", at=r.pos - 4)
+        raise r.error(f"truncated or corrupt file: grid count {count}", at=r.pos - 4)
 
     # Descriptors first (with offsets each grid can be found, and skipped, directly).
     entries: list[tuple[M.GridDescriptor, int]] = []
@@ -326,8 +326,8 @@ def read(path, *, names: str | Iterable[str] | None = None) -> GridSet:
         gd = M.read_descriptor(r, i)
         if header.has_grid_offsets:
             if not (r.pos <= gd.grid_pos <= gd.end_pos <= r.size):
-                raise r.error(f"corrupt file: grid descriptor {i} ({gd.display_name!r}) has positions "
-                              f"{gd.grid_pos}..{gd.end_pos} outside the file")
+                raise r.error(f"truncated or corrupt file: grid descriptor {i} ({gd.display_name!r}) has "
+                              f"positions {gd.grid_pos}..{gd.end_pos} outside the file ({r.size} bytes)")
             entries.append((gd, gd.grid_pos))
             r.seek(gd.end_pos, f"end of grid {gd.display_name!r}")
         else:

@@ -3,17 +3,21 @@
 Runs under Debian's ``/usr/bin/python3`` (``pyopenvdb`` needs its numpy 1.x); never
 import it in the venv. Usage::
 
-    /usr/bin/python3 tests/pyopenvdb_dump.py IN.vdb OUT.npz [PROBE.npy]
+    /usr/bin/python3 tests/pyopenvdb_dump.py IN.vdb OUT.npz [--probe PROBE.npy]
+        [--no-voxels] [--dense I0,J0,K0,NI,NJ,NK]
 
-For every float grid (in file order) it stores, with prefix ``g<k>_``: ``ijk``
-(A, 3) int32 and ``values`` (A,) float64 of the active leaf voxels, ``tile_min``,
-``tile_max`` (T, 3) and ``tile_values`` (T,) of active tiles, and, when PROBE.npy
-(an (M, 3) int array) is given, ``probe_values`` and ``probe_active`` from a value
-accessor at those voxels. ``info`` is a JSON string: per grid name, class,
-background, activeVoxelCount, leafCount, value type, and the index-to-world images
-of the origin and the three unit vectors; plus the file metadata.
+For every float grid (in OpenVDB's order, by name) it stores, with prefix ``g<k>_``:
+``ijk`` (A, 3) int32 and ``values`` (A,) float64 of the active leaf voxels,
+``tile_min``, ``tile_max`` (T, 3) and ``tile_values`` (T,) of active tiles (skipped
+with ``--no-voxels``: iterating a million voxels in Python takes seconds);
+``probe_values`` and ``probe_active`` from a value accessor at the (M, 3) voxels
+of PROBE.npy; ``dense`` (NI, NJ, NK) float32 from ``copyToArray`` of that box.
+``info`` is a JSON string: per grid name, class, background, activeVoxelCount,
+leafCount, value type, the index-to-world images of the origin and the three unit
+vectors, and metadata; plus the file metadata.
 """
 
+import argparse
 import json
 import sys
 
@@ -30,8 +34,16 @@ def _jsonable(v):
 
 
 def main(argv):
-    src, out = argv[1], argv[2]
-    probe = np.load(argv[3]).astype(np.int64) if len(argv) > 3 else None
+    ap = argparse.ArgumentParser()
+    ap.add_argument("src")
+    ap.add_argument("out")
+    ap.add_argument("--probe")
+    ap.add_argument("--no-voxels", action="store_true")
+    ap.add_argument("--dense")
+    args = ap.parse_args(argv[1:])
+    src, out = args.src, args.out
+    probe = np.load(args.probe).astype(np.int64) if args.probe else None
+    box = [int(x) for x in args.dense.split(",")] if args.dense else None
     grids, file_meta = vdb.readAll(src)
     arrays = {}
     info = {"file_metadata": {k: _jsonable(v) for k, v in file_meta.items()}, "grids": []}
@@ -41,7 +53,7 @@ def main(argv):
             info["grids"].append({"name": g.name, "value_type": g.valueTypeName, "skipped": True})
             continue
         ijk, vals, tmin, tmax, tval = [], [], [], [], []
-        for item in g.citerOnValues():
+        for item in ([] if args.no_voxels else g.citerOnValues()):
             if item.count == 1:
                 ijk.append(item.min)
                 vals.append(item.value)
@@ -65,6 +77,10 @@ def main(argv):
                 pa[n] = acc.isValueOn(c)
             arrays[p + "probe_values"] = pv
             arrays[p + "probe_active"] = pa
+        if box is not None:
+            dense = np.zeros(box[3:], dtype=np.float32)
+            g.copyToArray(dense, ijk=tuple(box[:3]))
+            arrays[p + "dense"] = dense
         t = g.transform
         frame = [list(t.indexToWorld(c)) for c in ((0, 0, 0), (1, 0, 0), (0, 1, 0), (0, 0, 1))]
         info["grids"].append({
