@@ -1,0 +1,1659 @@
+"""Batch conversion of asset libraries: manifests, resumable runs, sidecars, summaries.
+
+A run turns SOURCES (folders, globs, TOML or CSV manifests) into a list of
+:class:`AssetSpec`, keys each by a hash of its input file and its settings, skips
+what an earlier run already finished, and runs the rest on an executor:
+
+* :class:`LocalExecutor` (the default): ``jobs`` worker processes on this machine.
+  Each asset runs in a worker; the parent kills a worker that runs past the
+  asset's timeout and replaces a worker that dies (a crash, the OOM killer), so one
+  asset never takes the others down.
+* :class:`DaskExecutor`: the same tasks on a ``dask.distributed`` cluster
+  (``scheduler="tcp://host:8786"``). The output folder must be visible to every
+  worker under the same path (a shared file system). Dask retries a task whose
+  worker died on another worker and reports ``KilledWorker`` when that keeps
+  happening; a task past its timeout is cancelled and its worker restarted.
+* ``jobs=0``: in this process, without timeout or crash isolation (debugging).
+
+Per asset (:func:`run_asset`, run in the worker): resolve the voxel size (a target
+``resolution`` in voxels across the largest extent, from a cheap bounds read:
+256 when nothing is given), estimate the memory the conversion needs and refuse it
+over the limit, convert, write the grid file (``.vdb`` default, ``.nvdb``, ``.npz``,
+dense ``.nrrd`` for small grids; written to a temporary file and renamed), render a
+thumbnail and evaluate against the source when those are available and asked for,
+and write ``NAME.distmap.json``: the sidecar with the settings, key, timings per
+stage, grid summaries, active voxels, file size, diagnostics from the grid
+metadata, warnings, the evaluator's summary and, for a failure, the error.
+
+Resumable: an asset whose sidecar holds the same key, status ``converted`` and an
+output file of the recorded size is *up to date* and skipped. A failure caused by
+the input itself (:class:`~distmap.errors.InputError` other than a resource
+limit: a corrupt file, an option that does not apply) is deterministic for that
+key, so it is skipped too and reported as failed again; timeouts, dead workers,
+resource limits and converter errors are retried on the next run (and ``retry``
+times within a run). ``force=True`` redoes everything.
+
+The run writes ``summary.json``, ``summary.csv`` (one row per asset) and
+``summary.html`` (a table with thumbnails) into the output folder.
+
+Not done yet: splitting one asset too large for a worker into tiles of leaf blocks
+across workers; such an asset is refused by the memory estimate instead.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import hashlib
+import html
+import importlib
+import inspect
+import io
+import json
+import logging
+import math
+import os
+import re
+import socket
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+import traceback
+import uuid
+import warnings
+from collections import deque
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
+from enum import StrEnum
+from glob import glob, has_magic
+from pathlib import Path
+from types import MappingProxyType
+
+import numpy as np
+
+from distmap import __version__
+from distmap.errors import (
+    ConversionError,
+    FormatError,
+    InputError,
+    InvalidInputError,
+    ResourceLimitError,
+)
+from distmap.formats._atomic import atomic_path
+
+__all__ = [
+    "OutputFormat",
+    "Status",
+    "AssetSpec",
+    "AssetRecord",
+    "BatchResult",
+    "DEFAULT_RESOLUTION",
+    "collect_assets",
+    "load_manifest",
+    "load_config",
+    "asset_key",
+    "file_digest",
+    "probe_bounds",
+    "resolve_voxel_size",
+    "estimate_memory",
+    "run_asset",
+    "run_batch",
+    "LocalExecutor",
+    "DaskExecutor",
+    "parse_bytes",
+]
+
+logger = logging.getLogger(__name__)
+
+#: Voxels across the largest extent of an asset when neither a voxel size nor a
+#: resolution is given.
+DEFAULT_RESOLUTION = 256
+#: Version of the sidecar layout and of the key recipe; a change redoes every asset.
+SIDECAR_VERSION = 1
+THUMBNAIL_SIZE = 160
+_SUMMARY_FILES = ("summary.json", "summary.csv", "summary.html")
+
+
+class OutputFormat(StrEnum):
+    """File format of each asset's grids."""
+
+    VDB = "vdb"  #: OpenVDB (Houdini, Blender, OpenVDB tools); the default
+    NVDB = "nvdb"  #: NanoVDB, for GPU renderers
+    NPZ = "npz"  #: distmap's lossless NumPy archive
+    NRRD = "nrrd"  #: dense NRRD of the surface grid's active box (small grids only)
+
+
+class Status(StrEnum):
+    """Outcome of one asset in one run."""
+
+    CONVERTED = "converted"  #: converted and written in this run
+    UP_TO_DATE = "up_to_date"  #: an earlier run's output has the same key; nothing done
+    FAILED = "failed"  #: see ``error``; ``cached`` when an earlier run failed the same way
+
+
+def _coerce(enum, value, name: str):
+    try:
+        return enum(value)
+    except ValueError:
+        valid = ", ".join(e.value for e in enum)
+        raise InvalidInputError(f"{name} must be one of {valid}, got {value!r}") from None
+
+
+# -- asset specifications ---------------------------------------------------------
+#: Converter options that may appear as top-level manifest fields or CSV columns.
+CONVERTER_OPTIONS = ("sign", "interior", "repair", "iso", "label", "sigma", "exact", "method")
+#: Options of the output codec.
+EXPORT_OPTIONS = ("compression", "half")
+_SPEC_FIELDS = ("path", "name", "voxel_size", "resolution", "half_width", "format", "output", "converter",
+                "truth", "timeout", "options", "export")
+
+
+@dataclass(frozen=True)
+class AssetSpec:
+    """One asset of a batch: where it is and how to convert it.
+
+    Parameters
+    ----------
+    path : Path
+        The source: a mesh, CAD file, scan (a file or a DICOM/TIFF folder), scene
+        ``.toml`` or grid file.
+    name : str
+        Output base name (``NAME.vdb``, ``NAME.distmap.json``, ``NAME.png``); unique
+        within a run.
+    voxel_size : float, optional
+        Voxel edge, in the model's units (or ``voxel_unit`` in ``options``). Exclusive
+        with ``resolution``.
+    resolution : int, optional
+        Voxels across the largest extent of the asset's bounds; the default
+        (:data:`DEFAULT_RESOLUTION`) applies when neither is given.
+    half_width : float
+        Band half-width in voxels (background = ``half_width * voxel_size``).
+    format : OutputFormat
+    output : str, optional
+        Output file name in the output folder (default ``NAME.FORMAT``).
+    options : mapping
+        Converter options (``sign``, ``interior``, ``iso``, ...); refused per asset
+        by the converter when they do not apply.
+    export : mapping
+        Codec options (``compression``, ``half`` for ``.vdb``).
+    converter : str, optional
+        ``"module:function"`` taking ``(path, *, voxel_size, half_width, **options)``
+        and returning a GridSet, instead of the converter chosen by suffix. A module
+        that also has ``bounds(path) -> (lo, hi)`` serves resolution requests.
+    truth : Path, optional
+        Ground truth for ``evaluate`` (default: the source itself).
+    timeout : float, optional
+        Seconds this asset may take (default: the run's timeout).
+    """
+
+    path: Path
+    name: str
+    voxel_size: float | None = None
+    resolution: int | None = None
+    half_width: float = 3.0
+    format: OutputFormat = OutputFormat.VDB
+    output: str | None = None
+    options: Mapping = field(default_factory=dict)
+    export: Mapping = field(default_factory=dict)
+    converter: str | None = None
+    truth: Path | None = None
+    timeout: float | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "path", Path(self.path))
+        object.__setattr__(self, "format", _coerce(OutputFormat, self.format, "format"))
+        if self.truth is not None:
+            object.__setattr__(self, "truth", Path(self.truth))
+        if self.voxel_size is not None and self.resolution is not None:
+            raise InvalidInputError(f"{self.path}: give voxel_size or resolution, not both")
+        if self.voxel_size is not None:
+            v = float(self.voxel_size)
+            if not (math.isfinite(v) and v > 0):
+                raise InvalidInputError(f"{self.path}: voxel_size must be a positive number, got {self.voxel_size!r}")
+            object.__setattr__(self, "voxel_size", v)
+        if self.resolution is not None:
+            r = self.resolution
+            if isinstance(r, bool) or not isinstance(r, (int, np.integer)) or not 1 <= int(r) <= 1 << 20:
+                raise InvalidInputError(f"{self.path}: resolution must be a whole number of voxels, got {r!r}")
+            object.__setattr__(self, "resolution", int(r))
+        hw = float(self.half_width)
+        if not (math.isfinite(hw) and hw > 0):
+            raise InvalidInputError(f"{self.path}: half_width must be a positive number of voxels, got {self.half_width!r}")
+        object.__setattr__(self, "half_width", hw)
+        if self.timeout is not None:
+            t = float(self.timeout)
+            if not (t > 0):
+                raise InvalidInputError(f"{self.path}: timeout must be positive seconds, got {self.timeout!r}")
+            object.__setattr__(self, "timeout", t)
+        if not _SAFE_NAME.fullmatch(self.name):
+            raise InvalidInputError(f"{self.path}: name must be letters, digits, '_', '-' or '.', got {self.name!r}")
+        unknown = sorted(set(self.export) - set(EXPORT_OPTIONS))
+        if unknown:
+            raise InvalidInputError(f"{self.path}: unknown export options {unknown}; known: {list(EXPORT_OPTIONS)}")
+        object.__setattr__(self, "options", MappingProxyType(dict(self.options)))
+        object.__setattr__(self, "export", MappingProxyType(dict(self.export)))
+
+    @property
+    def output_name(self) -> str:
+        return self.output or f"{self.name}.{self.format.value}"
+
+    @property
+    def sidecar_name(self) -> str:
+        return f"{self.name}.distmap.json"
+
+    @property
+    def thumbnail_name(self) -> str:
+        return f"{self.name}.png"
+
+    def settings(self) -> dict:
+        """The settings that decide the output (what the key hashes, with the input)."""
+        return {
+            "voxel_size": self.voxel_size,
+            "resolution": self.resolution,
+            "half_width": self.half_width,
+            "format": self.format.value,
+            "output": self.output_name,
+            "options": _jsonable(dict(self.options)),
+            "export": _jsonable(dict(self.export)),
+            "converter": self.converter,
+        }
+
+    def to_dict(self) -> dict:
+        d = {"path": str(self.path), "name": self.name, **self.settings()}
+        d["truth"] = None if self.truth is None else str(self.truth)
+        d["timeout"] = self.timeout
+        d["output"] = self.output
+        return d
+
+    @classmethod
+    def from_dict(cls, data: Mapping) -> AssetSpec:
+        d = dict(data)
+        return cls(**{k: d[k] for k in _SPEC_FIELDS if k in d and d[k] is not None})
+
+
+_SAFE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]*")
+
+
+def _jsonable(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Path):
+        return str(value)
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, Mapping):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    return value
+
+
+def safe_name(text: str) -> str:
+    """A file and grid name Houdini, Blender and shells accept: ``[A-Za-z0-9_.-]``."""
+    s = re.sub(r"[^A-Za-z0-9_.\-]+", "_", text).strip("._-")
+    return s or "asset"
+
+
+# -- manifests and sources ----------------------------------------------------------
+def _merge(*layers: Mapping) -> dict:
+    """Later layers win; setting voxel_size clears an earlier resolution and back."""
+    out: dict = {}
+    for layer in layers:
+        for k, v in layer.items():
+            if v is None:
+                continue
+            if k == "voxel_size":
+                out.pop("resolution", None)
+            elif k == "resolution":
+                out.pop("voxel_size", None)
+            if k in ("options", "export") and isinstance(v, Mapping):
+                out[k] = {**out.get(k, {}), **v}
+            else:
+                out[k] = v
+    return out
+
+
+def _fields_to_spec(fields: Mapping, *, where: str) -> dict:
+    """Split flat manifest fields into spec fields, converter options and export options."""
+    spec, options, export = {}, {}, {}
+    for k, v in fields.items():
+        if k == "options":
+            if not isinstance(v, Mapping):
+                raise FormatError(f"{where}: 'options' must be a table, got {type(v).__name__}")
+            options.update(v)
+        elif k == "export":
+            if not isinstance(v, Mapping):
+                raise FormatError(f"{where}: 'export' must be a table, got {type(v).__name__}")
+            export.update(v)
+        elif k in EXPORT_OPTIONS:
+            export[k] = v
+        elif k in _SPEC_FIELDS:
+            spec[k] = v
+        else:
+            options[k] = v  # converter option (checked by the converter, per asset)
+    if options:
+        spec["options"] = options
+    if export:
+        spec["export"] = export
+    return spec
+
+
+def _parse_voxel_size(value, where: str) -> tuple[float, str | None]:
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return float(value), None
+    from distmap.units import parse_length
+
+    return parse_length(str(value), name=f"{where}: voxel_size")
+
+
+def _normalise(fields: Mapping, *, base: Path, where: str) -> dict:
+    """Coerce one manifest row (TOML values or CSV strings) into spec fields."""
+    spec = _fields_to_spec(fields, where=where)
+    if "path" in spec:
+        p = Path(str(spec["path"])).expanduser()
+        spec["path"] = p if p.is_absolute() else (base / p)
+    if "truth" in spec:
+        t = Path(str(spec["truth"])).expanduser()
+        spec["truth"] = t if t.is_absolute() else (base / t)
+    if "voxel_size" in spec:
+        value, unit = _parse_voxel_size(spec["voxel_size"], where)
+        spec["voxel_size"] = value
+        if unit is not None:
+            spec["options"] = {**spec.get("options", {}), "voxel_unit": unit}
+    for k, conv in (("resolution", int), ("half_width", float), ("timeout", float)):
+        if k in spec:
+            try:
+                v = spec[k]
+                spec[k] = conv(float(v)) if conv is int and isinstance(v, str) else conv(v)
+            except (TypeError, ValueError):
+                raise InvalidInputError(f"{where}: {k} must be a number, got {spec[k]!r}") from None
+    if "name" in spec:
+        spec["name"] = str(spec["name"])
+    return spec
+
+
+def _csv_value(text: str):
+    t = text.strip()
+    if t == "":
+        return None
+    low = t.lower()
+    if low in ("true", "yes"):
+        return True
+    if low in ("false", "no"):
+        return False
+    for conv in (int, float):
+        try:
+            return conv(t)
+        except ValueError:
+            pass
+    return t
+
+
+def load_config(path) -> dict:
+    """Default settings from a TOML file's ``[defaults]`` table (or its top level).
+
+    Raises
+    ------
+    FormatError
+        If the file is not valid TOML.
+    InvalidInputError
+        If it does not exist.
+    """
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text())
+    except FileNotFoundError:
+        raise InvalidInputError(f"{p}: no such config file") from None
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise FormatError(f"{p}: invalid TOML ({exc})") from exc
+    table = data.get("defaults", data)
+    if not isinstance(table, Mapping):
+        raise FormatError(f"{p}: [defaults] must be a table")
+    return _normalise({k: v for k, v in table.items() if k != "asset"}, base=p.parent, where=str(p))
+
+
+def is_manifest(path) -> bool:
+    """True for a ``.csv`` file or a ``.toml`` file with ``[[asset]]`` tables."""
+    p = Path(path)
+    if p.suffix.lower() == ".csv":
+        return True
+    if p.suffix.lower() != ".toml" or not p.is_file():
+        return False
+    try:
+        data = tomllib.loads(p.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError, OSError):
+        return False
+    return isinstance(data.get("asset"), list)
+
+
+def load_manifest(path) -> tuple[dict, list[dict]]:
+    """Read a TOML or CSV manifest.
+
+    TOML: an optional ``[defaults]`` table and ``[[asset]]`` tables, each with a
+    ``path`` and any of ``name``, ``voxel_size`` (a number or ``"0.2mm"``),
+    ``resolution``, ``half_width``, ``format``, ``output``, ``truth``, ``timeout``,
+    ``converter``, converter options (``sign = "winding"``, or an ``options`` table)
+    and codec options (``compression``, ``half``). CSV: a header row naming the same
+    fields as columns; empty cells take the defaults. Relative paths are relative to
+    the manifest's folder.
+
+    Returns
+    -------
+    defaults : dict
+    rows : list of dict
+        Spec fields per asset, paths absolute.
+
+    Raises
+    ------
+    FormatError
+        If the manifest cannot be parsed or a row has no path.
+    """
+    p = Path(path)
+    base = p.parent.resolve()
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise InvalidInputError(f"{p}: no such manifest") from None
+    except UnicodeDecodeError as exc:
+        raise FormatError(f"{p}: not a text manifest ({exc})") from exc
+    if p.suffix.lower() == ".csv":
+        reader = csv.DictReader(io.StringIO(text))
+        if reader.fieldnames is None or "path" not in [f.strip() for f in reader.fieldnames]:
+            raise FormatError(f"{p}: a CSV manifest needs a header row with a 'path' column")
+        rows_raw = []
+        for n, row in enumerate(reader, start=2):
+            if None in row:
+                raise FormatError(f"{p}: line {n} has more cells than the header")
+            rows_raw.append((n, {k.strip(): v for k, v in ((k, _csv_value(v or "")) for k, v in row.items())
+                                 if v is not None}))
+        defaults = {}
+    else:
+        try:
+            data = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise FormatError(f"{p}: invalid TOML ({exc})") from exc
+        assets = data.get("asset")
+        if not isinstance(assets, list) or not assets:
+            raise FormatError(f"{p}: expected one or more [[asset]] tables")
+        defaults = _normalise(data.get("defaults", {}), base=base, where=f"{p} [defaults]")
+        rows_raw = list(enumerate(assets, start=1))
+    rows = []
+    for n, raw in rows_raw:
+        where = f"{p}: {'line' if p.suffix.lower() == '.csv' else 'asset'} {n}"
+        if not isinstance(raw, Mapping) or not raw.get("path"):
+            raise FormatError(f"{where} has no 'path'")
+        rows.append(_normalise(raw, base=base, where=where))
+    return defaults, rows
+
+
+_HEADER_SUFFIXES = {".mhd": (".raw", ".zraw"), ".nhdr": (".raw", ".gz", ".bz2")}
+
+
+def _input_suffix(p: Path) -> str | None:
+    from distmap.converters.dispatch import INPUT_KINDS
+
+    name = p.name.lower()
+    for s in sorted(INPUT_KINDS, key=len, reverse=True):
+        if name.endswith(s):
+            return s
+    return None
+
+
+def _walk(folder: Path, exclude: Sequence[Path]) -> list[Path]:
+    """Asset paths under ``folder``: known input files, DICOM series and TIFF stacks as folders."""
+    found: list[Path] = []
+    for dirpath, dirnames, filenames in os.walk(folder):
+        d = Path(dirpath)
+        dirnames[:] = sorted(n for n in dirnames if not n.startswith(".")
+                             and not any(_same(d / n, e) for e in exclude))
+        files = sorted(f for f in filenames if not f.startswith("."))
+        lower = [f.lower() for f in files]
+        dcm = [f for f in lower if f.endswith(".dcm")]
+        tif = [f for f in lower if f.endswith((".tif", ".tiff"))]
+        if d != folder and (len(dcm) >= 2 or (len(tif) >= 2 and len(tif) == len(files))):
+            found.append(d)  # one series or stack is one asset
+            dirnames[:] = []
+            continue
+        stems_with_header = {f.rsplit(".", 1)[0] for f in lower if f.endswith(tuple(_HEADER_SUFFIXES))}
+        for f, low in zip(files, lower):
+            path = d / f
+            s = _input_suffix(path)
+            if s is None:
+                continue
+            if low.endswith((".raw", ".zraw")) and low.rsplit(".", 1)[0] in stems_with_header:
+                continue  # data file of a .mhd / .nhdr header next to it
+            if s == ".toml" and is_manifest(path):
+                continue
+            found.append(path)
+    return found
+
+
+def _same(a: Path, b: Path) -> bool:
+    try:
+        return a.resolve() == b.resolve()
+    except OSError:
+        return False
+
+
+def _unique_names(rows: list[dict]) -> None:
+    """Give each row a unique, safe name (stem; on a clash stem plus suffix, then a count)."""
+    taken: set[str] = set()
+    explicit = [r for r in rows if r.get("name")]
+    for r in explicit:
+        if r["name"] in taken:
+            raise InvalidInputError(f"two assets are both named {r['name']!r}; names must be unique")
+        taken.add(r["name"])
+    def stem(p: Path) -> str:
+        return safe_name(p.name.split(".")[0] if p.is_file() else p.name)
+
+    stems: dict[str, int] = {}
+    for r in rows:
+        if not r.get("name"):
+            s = stem(Path(r["path"]))
+            stems[s] = stems.get(s, 0) + 1
+    for r in rows:
+        if r.get("name"):
+            continue
+        p = Path(r["path"])
+        cand = stem(p)
+        if stems[cand] > 1 and p.is_file():
+            cand = f"{cand}_{safe_name(p.name.split('.', 1)[1].replace('.', '_'))}"
+        n, base = 2, cand
+        while cand in taken:
+            cand = f"{base}_{n}"
+            n += 1
+        taken.add(cand)
+        r["name"] = cand
+
+
+def collect_assets(sources: Iterable, *, defaults: Mapping | None = None, overrides: Mapping | None = None,
+                   exclude: Iterable = ()) -> list[AssetSpec]:
+    """Turn folders, globs, files and manifests into asset specifications.
+
+    Parameters
+    ----------
+    sources : iterable of path-like or str
+        Folders (walked recursively: every file with a known input suffix, a folder
+        of DICOM files or of TIFF slices as one scan, ``.raw`` files beside their
+        ``.mhd`` header skipped, hidden files skipped), glob patterns, single files,
+        or manifests (``.csv``, or ``.toml`` with ``[[asset]]`` tables).
+    defaults : mapping, optional
+        Settings for every asset (a config file's ``[defaults]``); a manifest's own
+        defaults and rows override them.
+    overrides : mapping, optional
+        Settings that override everything, manifest rows included (the command
+        line's ``--voxel-size``, ``--resolution``, ``--format``...).
+    exclude : iterable of path-like
+        Folders not to walk (the output folder).
+
+    Returns
+    -------
+    list of AssetSpec
+        In source order, each path once, names unique.
+
+    Raises
+    ------
+    InvalidInputError
+        If a source does not exist, a glob matches nothing, nothing is found, or a
+        setting is invalid.
+    FormatError
+        If a manifest cannot be read.
+    """
+    base_defaults = _normalise(defaults or {}, base=Path.cwd(), where="defaults") if defaults else {}
+    over = _normalise(overrides or {}, base=Path.cwd(), where="overrides") if overrides else {}
+    exclude = [Path(e) for e in exclude]
+    rows: list[dict] = []
+    seen: set[Path] = set()
+
+    def add(fields: dict) -> None:
+        p = Path(fields["path"]).resolve()
+        if p in seen:
+            return
+        seen.add(p)
+        fields["path"] = p
+        rows.append(fields)
+
+    for src in sources:
+        text = str(src)
+        paths = [Path(m) for m in sorted(glob(text, recursive=True))] if has_magic(text) else [Path(text)]
+        if not paths:
+            raise InvalidInputError(f"{text}: the pattern matches nothing")
+        for p in paths:
+            if not p.exists():
+                raise InvalidInputError(f"{p}: no such file or folder")
+            if p.is_file() and is_manifest(p):
+                mdef, mrows = load_manifest(p)
+                for r in mrows:
+                    add(_merge(base_defaults, mdef, r, over))
+            elif p.is_dir() and not _looks_like_series(p):
+                for f in _walk(p, exclude):
+                    add(_merge(base_defaults, {"path": f}, over))
+            else:
+                add(_merge(base_defaults, {"path": p}, over))
+    if not rows:
+        raise InvalidInputError("no assets found in " + ", ".join(str(s) for s in sources))
+    for r in rows:
+        if not Path(r["path"]).exists():
+            raise InvalidInputError(f"{r['path']}: no such file or folder (listed in a manifest)")
+    _unique_names(rows)
+    return [AssetSpec(**{k: v for k, v in r.items() if k in _SPEC_FIELDS}) for r in rows]
+
+
+def _looks_like_series(p: Path) -> bool:
+    """A folder given directly that is one scan (DICOM files or TIFF slices only)."""
+    files = [f for f in p.iterdir() if f.is_file() and not f.name.startswith(".")]
+    if not files or any(f.is_dir() for f in p.iterdir() if not f.name.startswith(".")):
+        return False
+    low = [f.name.lower() for f in files]
+    return all(n.endswith(".dcm") for n in low) or all(n.endswith((".tif", ".tiff")) for n in low)
+
+
+# -- keys ---------------------------------------------------------------------------
+def file_digest(path) -> str:
+    """SHA-256 of an input: a file's bytes; a folder's relative names and bytes.
+
+    A ``.mhd`` or ``.nhdr`` header also hashes the other files of its folder (its
+    detached data).
+    """
+    p = Path(path)
+    h = hashlib.sha256()
+    if p.is_dir():
+        files = sorted(f for f in p.rglob("*") if f.is_file())
+    elif p.suffix.lower() in _HEADER_SUFFIXES:
+        files = [p] + sorted(f for f in p.parent.iterdir() if f.is_file() and f != p)
+    else:
+        files = [p]
+    for f in files:
+        h.update(str(f.relative_to(p if p.is_dir() else p.parent)).encode() + b"\0")
+        with open(f, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+    return h.hexdigest()
+
+
+def asset_key(spec: AssetSpec, *, digest: str | None = None, evaluate: bool = False) -> str:
+    """The key of an asset's output: a hash of its input, settings and distmap version."""
+    blob = json.dumps({
+        "input": digest if digest is not None else file_digest(spec.path),
+        "settings": spec.settings(),
+        "evaluate": bool(evaluate),
+        "distmap": __version__,
+        "sidecar": SIDECAR_VERSION,
+    }, sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:32]
+
+
+# -- bounds, voxel size, memory -----------------------------------------------------
+def _converter_target(spec: AssetSpec) -> tuple[str, str]:
+    """``(kind, "module:function")`` of the converter for an asset."""
+    from distmap.converters.dispatch import INPUT_KINDS, input_kind
+
+    if spec.converter:
+        if ":" not in spec.converter:
+            raise InvalidInputError(f"converter must be 'module:function', got {spec.converter!r}")
+        return "custom", spec.converter
+    kind = input_kind(spec.path)
+    if spec.path.is_dir():
+        return kind, "distmap.converters.scan:convert_file"
+    return kind, INPUT_KINDS[_input_suffix(spec.path)][1]
+
+
+def _load(target: str):
+    mod, func = target.split(":")
+    return getattr(importlib.import_module(mod), func)
+
+
+def probe_bounds(path, kind: str, *, converter: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """World bounds ``(lo, hi)`` of a source, read as cheaply as its format allows.
+
+    The converter module's own ``bounds(path)`` is used when it has one; otherwise
+    meshes are read with trimesh (vertices only matter), CAD files with OCP's
+    readers and ``Bnd_Box``, scans by their volume's index box through its affine.
+
+    Raises
+    ------
+    InvalidInputError
+        If the bounds of this kind of source cannot be probed (give a voxel size).
+    FormatError
+        If the file holds no geometry.
+    """
+    p = Path(path)
+    if converter:
+        mod = importlib.import_module(converter.split(":")[0])
+        if hasattr(mod, "bounds"):
+            lo, hi = mod.bounds(p)
+            return np.asarray(lo, float), np.asarray(hi, float)
+    module = {"mesh": "distmap.converters.mesh", "cad": "distmap.converters.cad", "scan": "distmap.converters.scan",
+              "implicit": "distmap.converters.implicit"}.get(kind)
+    if module is not None:
+        with contextlib.suppress(ImportError):
+            mod = importlib.import_module(module)
+            if hasattr(mod, "bounds"):
+                lo, hi = mod.bounds(p)
+                return np.asarray(lo, float), np.asarray(hi, float)
+    if kind == "mesh":
+        from distmap._deps import optional_import
+
+        trimesh = optional_import("trimesh", extra="mesh")
+        try:
+            m = trimesh.load(str(p), force="mesh", process=False)
+        except (ValueError, KeyError, IndexError, OSError, TypeError) as exc:
+            raise FormatError(f"{p}: cannot read the mesh ({exc})") from exc
+        v = np.asarray(getattr(m, "vertices", np.zeros((0, 3))), float)
+        v = v[np.isfinite(v).all(1)] if v.size else v
+        if not len(v):
+            raise FormatError(f"{p}: the mesh has no vertices")
+        return v.min(0), v.max(0)
+    if kind == "scan":
+        from distmap.formats.volumes import read_volume
+
+        vol = read_volume(p)
+        n = np.array(vol.shape) - 1
+        corners = np.array([[(n[d] if (c >> d) & 1 else 0) for d in range(3)] for c in range(8)], float)
+        w = vol.transform.index_to_world(corners)
+        return w.min(0), w.max(0)
+    if kind == "cad" and p.suffix.lower() in (".step", ".stp", ".iges", ".igs", ".brep", ".brp"):
+        return _cad_bounds(p)
+    raise InvalidInputError(f"{p}: cannot read the bounds of a {kind} source; give a voxel_size")
+
+
+def _cad_bounds(p: Path) -> tuple[np.ndarray, np.ndarray]:
+    from distmap._deps import optional_import
+
+    optional_import("OCP", extra="cad")
+    from OCP.Bnd import Bnd_Box
+    from OCP.BRepBndLib import BRepBndLib
+    from OCP.IFSelect import IFSelect_RetDone
+
+    suffix = p.suffix.lower()
+    if suffix in (".brep", ".brp"):
+        from OCP.BRep import BRep_Builder
+        from OCP.BRepTools import BRepTools
+        from OCP.TopoDS import TopoDS_Shape
+
+        shape = TopoDS_Shape()
+        if not BRepTools.Read_s(shape, str(p), BRep_Builder()):
+            raise FormatError(f"{p}: not a readable BREP file")
+    else:
+        if suffix in (".step", ".stp"):
+            from OCP.STEPControl import STEPControl_Reader as Reader
+        else:
+            from OCP.IGESControl import IGESControl_Reader as Reader
+        r = Reader()
+        if r.ReadFile(str(p)) != IFSelect_RetDone:
+            raise FormatError(f"{p}: not a readable {suffix[1:].upper()} file")
+        r.TransferRoots()
+        shape = r.OneShape()
+    box = Bnd_Box()
+    BRepBndLib.Add_s(shape, box)
+    if box.IsVoid():
+        raise FormatError(f"{p}: the CAD file holds no geometry")
+    x0, y0, z0, x1, y1, z1 = box.Get()
+    return np.array([x0, y0, z0]), np.array([x1, y1, z1])
+
+
+def resolve_voxel_size(spec: AssetSpec, kind: str) -> tuple[float | None, dict]:
+    """Voxel size for an asset, and what was used to find it.
+
+    An explicit ``voxel_size`` is returned as is; otherwise the largest extent of
+    :func:`probe_bounds` divided by ``resolution`` (default
+    :data:`DEFAULT_RESOLUTION`). Grid files keep their own voxels (``None``).
+    """
+    if spec.voxel_size is not None:
+        return spec.voxel_size, {"voxel_size_from": "given"}
+    if kind == "grid":
+        return None, {"voxel_size_from": "grid file"}
+    res = spec.resolution or DEFAULT_RESOLUTION
+    lo, hi = probe_bounds(spec.path, kind, converter=spec.converter)
+    extent = float(np.max(hi - lo))
+    if not (math.isfinite(extent) and extent > 0):
+        raise FormatError(f"{spec.path}: bounds {lo.tolist()} .. {hi.tolist()} have no extent")
+    return extent / res, {"voxel_size_from": f"resolution {res}", "resolution": res,
+                          "bounds": [lo.tolist(), hi.tolist()]}
+
+
+def estimate_memory(kind: str, *, extent, voxel_size: float, half_width: float, input_bytes: int = 0) -> int:
+    """A rough upper estimate of a conversion's working set, bytes.
+
+    The band of a closed surface inside the asset's box is at most the box's surface
+    area (voxels) times ``2 * half_width + 1``, doubled for surfaces that fold, and
+    rounded up to 8^3 leaves; each band voxel costs about 32 bytes while converting
+    (float32 value and mask, float64 working arrays). Scans also hold the input
+    volume as float32 plus filter and spline copies (about 16 bytes a voxel, from
+    ``input_bytes`` at one byte a voxel as a floor). Grid files: 8 times their size.
+    """
+    if kind == "grid":
+        return int(8 * input_bytes)
+    n = np.ceil(np.asarray(extent, float) / voxel_size) + 2 * half_width + 2
+    area = 2.0 * (n[0] * n[1] + n[1] * n[2] + n[0] * n[2])
+    band = 2.0 * area * (2 * half_width + 1)
+    band = min(band, float(np.prod(n)))
+    leaf_voxels = band * 2.0  # partly filled 8^3 blocks
+    total = leaf_voxels * 32.0
+    if kind == "scan":
+        total += 16.0 * max(float(np.prod(n)), float(input_bytes))
+    return int(total)
+
+
+def _total_memory() -> int:
+    try:
+        return int(os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):
+        return 8 * 2**30
+
+
+_BYTES = re.compile(r"^\s*(\d+(?:\.\d*)?|\.\d+)\s*([kmgt]?i?b?)\s*$", re.IGNORECASE)
+
+
+def parse_bytes(text) -> int:
+    """``"4GiB"``, ``"512MB"``, ``"2e9"`` or a number of bytes -> int."""
+    if isinstance(text, (int, float)) and not isinstance(text, bool):
+        v = float(text)
+    else:
+        m = _BYTES.match(str(text))
+        if m is None:
+            try:
+                v = float(str(text))
+            except ValueError:
+                raise InvalidInputError(f"expected a size such as 4GiB or 512MB, got {text!r}") from None
+        else:
+            unit = m.group(2).lower().rstrip("b")
+            scale = {"": 1, "k": 1e3, "m": 1e6, "g": 1e9, "t": 1e12,
+                     "ki": 2**10, "mi": 2**20, "gi": 2**30, "ti": 2**40}.get(unit)
+            if scale is None:
+                raise InvalidInputError(f"unknown size unit in {text!r}")
+            v = float(m.group(1)) * scale
+    if not (math.isfinite(v) and v > 0):
+        raise InvalidInputError(f"a size must be positive, got {text!r}")
+    return int(v)
+
+
+# -- one asset (runs in a worker) ---------------------------------------------------
+AssetRecord = dict
+"""The sidecar of one asset (a JSON object); see :func:`run_asset`."""
+
+
+class _Capture(logging.Handler):
+    """distmap's warnings logged by this thread (a Dask worker runs several assets at once)."""
+
+    def __init__(self):
+        super().__init__(logging.WARNING)
+        self.thread = threading.get_ident()
+        self.messages: list[str] = []
+
+    def emit(self, record):
+        if record.thread == self.thread:
+            self.messages.append(f"{record.name}: {record.getMessage()}")
+
+
+def _peak_rss_mib() -> float | None:
+    try:
+        import resource
+
+        kb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        return round(kb / 1024.0 if sys.platform != "darwin" else kb / 2**20, 1)
+    except (ImportError, OSError):
+        return None
+
+
+def _write_json(path: Path, data) -> None:
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(_jsonable(data), indent=2, default=str))
+
+
+def _call_converter(target: str, path: Path, *, voxel_size, half_width, options: Mapping):
+    func = _load(target)
+    params = inspect.signature(func).parameters
+    takes_any = any(v.kind is inspect.Parameter.VAR_KEYWORD for v in params.values())
+    given = {k: v for k, v in options.items() if v is not None}
+    unknown = sorted(k for k in given if k not in params and not takes_any)
+    if unknown:
+        raise InvalidInputError(f"{path}: options {unknown} do not apply to this converter ({target})")
+    return func(path, voxel_size=voxel_size, half_width=half_width, **given)
+
+
+def _thumbnail(grids, out: Path, size: int) -> str | None:
+    """Render a thumbnail with the reference renderer when it is there."""
+    try:
+        from distmap.render import render_grid, write_png
+    except ImportError:
+        return None
+    image = render_grid(grids, size=(size, size))
+    write_png(out, image)
+    return out.name
+
+
+def _evaluate(surface, truth: Path, samples: int):
+    try:
+        from distmap.render import evaluate, truth_from_source
+    except ImportError:
+        return None
+    return evaluate(surface, truth_from_source(truth), samples=samples).to_dict()
+
+
+def run_asset(spec: AssetSpec, out_dir, *, key: str, evaluate: bool = False, thumbnails: bool = True,
+              memory_limit: int | None = None, attempt: int = 1, samples: int = 5000) -> AssetRecord:
+    """Convert one asset, write its grid file, thumbnail and sidecar; return the sidecar.
+
+    Every exception of the conversion is caught here and recorded with the asset
+    (type, message, traceback): in a batch one asset's failure, whatever its cause,
+    must not stop the others. Nothing is printed.
+
+    Parameters
+    ----------
+    spec : AssetSpec
+    out_dir : path-like
+    key : str
+        The asset's key (:func:`asset_key`), stored in the sidecar.
+    evaluate : bool
+        Evaluate the surface against ``spec.truth`` (default: the source) with
+        :func:`distmap.render.evaluate`, when that exists.
+    thumbnails : bool
+        Render ``NAME.png`` with :func:`distmap.render.render_grid`, when that exists.
+    memory_limit : int, optional
+        Bytes; an asset whose :func:`estimate_memory` is over it fails with
+        :class:`ResourceLimitError` before converting.
+    attempt : int
+        Which try this is (recorded).
+
+    Returns
+    -------
+    dict
+        The sidecar: ``name``, ``source``, ``kind``, ``status``, ``key``, ``settings``,
+        ``voxel_size``, ``stages`` (seconds per stage), ``seconds``, ``active_voxels``,
+        ``grids`` (summaries), ``file_bytes``, ``output``, ``thumbnail``,
+        ``diagnostics`` (grid metadata), ``warnings``, ``evaluation``,
+        ``peak_rss_mib``, ``worker``, ``attempt`` and, on failure, ``error``,
+        ``error_type``, ``deterministic``, ``traceback``.
+    """
+    out = Path(out_dir)
+    rec: dict = {
+        "name": spec.name, "source": str(spec.path), "status": Status.FAILED.value, "key": key,
+        "settings": spec.settings(), "spec": spec.to_dict(), "stages": {}, "warnings": [],
+        "worker": f"{socket.gethostname()}:{os.getpid()}", "attempt": attempt,
+        "distmap": __version__, "sidecar_version": SIDECAR_VERSION, "started": time.time(),
+    }
+    capture = _Capture()
+    root = logging.getLogger("distmap")
+    root.addHandler(capture)
+    stages = rec["stages"]
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            try:
+                _run_stages(spec, out, rec, stages, evaluate=evaluate, thumbnails=thumbnails,
+                            memory_limit=memory_limit, samples=samples)
+                rec["status"] = Status.CONVERTED.value
+            except Exception as exc:  # noqa: BLE001 - isolation: record any failure with the asset
+                rec["error"] = f"{type(exc).__name__}: {exc}"
+                rec["error_type"] = type(exc).__name__
+                rec["deterministic"] = isinstance(exc, InputError) and not isinstance(exc, ResourceLimitError)
+                rec["traceback"] = traceback.format_exc()
+        rec["warnings"] += [f"{w.category.__name__}: {w.message}" for w in caught]
+    finally:
+        root.removeHandler(capture)
+    rec["warnings"] = capture.messages + rec["warnings"]
+    if "error" in rec:
+        logger.warning("%s failed: %s", spec.path, rec["error"])
+    rec["seconds"] = round(sum(stages.values()), 6)
+    rec["peak_rss_mib"] = _peak_rss_mib()
+    rec["finished"] = time.time()
+    _write_json(out / spec.sidecar_name, rec)
+    return rec
+
+
+def _run_stages(spec: AssetSpec, out: Path, rec: dict, stages: dict, *, evaluate, thumbnails, memory_limit,
+                samples) -> None:
+    from distmap.converters.dispatch import convert_path, write_path
+
+    if not spec.path.exists():
+        raise InvalidInputError(f"{spec.path}: no such file or folder")
+    kind, target = _converter_target(spec)
+    rec["kind"] = kind
+    input_bytes = (sum(f.stat().st_size for f in spec.path.rglob("*") if f.is_file())
+                   if spec.path.is_dir() else spec.path.stat().st_size)
+    rec["input_bytes"] = input_bytes
+    t = time.perf_counter()
+    voxel_size, how = resolve_voxel_size(spec, kind)
+    if "bounds" not in how and kind != "grid" and memory_limit is not None:
+        # An explicit voxel size: the bounds are still wanted for the memory estimate.
+        with contextlib.suppress(InvalidInputError):
+            how["bounds"] = [b.tolist() for b in probe_bounds(spec.path, kind, converter=spec.converter)]
+    stages["bounds_s"] = time.perf_counter() - t
+    rec["voxel_size"] = voxel_size
+    rec.update(how)
+    need = None
+    if kind == "grid":
+        need = estimate_memory("grid", extent=(0, 0, 0), voxel_size=1.0, half_width=spec.half_width,
+                               input_bytes=input_bytes)
+    elif "bounds" in how:
+        lo, hi = (np.asarray(b, float) for b in how["bounds"])
+        need = estimate_memory(kind, extent=hi - lo, voxel_size=voxel_size, half_width=spec.half_width,
+                               input_bytes=input_bytes)
+    rec["memory_estimate_bytes"] = need
+    if memory_limit is not None and need is not None and need > memory_limit:
+        raise ResourceLimitError(
+            f"{spec.path}: converting needs about {need / 2**20:,.0f} MiB, over the limit of "
+            f"{memory_limit / 2**20:,.0f} MiB; give a larger voxel size or a smaller resolution"
+        )
+    t = time.perf_counter()
+    options = {k: v for k, v in spec.options.items() if v is not None}
+    if kind == "grid" and not spec.converter:
+        grids = convert_path(spec.path, **options)
+    elif spec.converter or spec.path.is_dir():
+        grids = _call_converter(target, spec.path, voxel_size=voxel_size, half_width=spec.half_width, options=options)
+    else:
+        grids = convert_path(spec.path, voxel_size=voxel_size, half_width=spec.half_width, **options)
+    stages["convert_s"] = time.perf_counter() - t
+    surface = grids.surface if any(g.grid_class.value == "level_set" for g in grids.grids) else grids.grids[0]
+    rec["grids"] = [_grid_summary(g) for g in grids.grids]
+    rec["active_voxels"] = int(surface.active_voxels)
+    rec["leaf_count"] = int(surface.leaf_count)
+    rec["diagnostics"] = {"file": _jsonable(dict(grids.metadata)),
+                          **{g.name: _jsonable(dict(g.metadata)) for g in grids.grids}}
+    t = time.perf_counter()
+    target_path = out / spec.output_name
+    write_path(target_path, grids, **dict(spec.export))
+    stages["write_s"] = time.perf_counter() - t
+    rec["output"] = spec.output_name
+    rec["file_bytes"] = target_path.stat().st_size
+    if thumbnails:
+        t = time.perf_counter()
+        rec["thumbnail"] = _thumbnail(grids, out / spec.thumbnail_name, THUMBNAIL_SIZE)
+        if rec["thumbnail"] is None:
+            rec["warnings"].append("thumbnail skipped: distmap.render.render_grid is not available")
+        stages["thumbnail_s"] = time.perf_counter() - t
+    if evaluate:
+        t = time.perf_counter()
+        truth = spec.truth or spec.path
+        rec["evaluation"] = _evaluate(surface, truth, samples)
+        if rec["evaluation"] is None:
+            rec["warnings"].append("evaluation skipped: distmap.render.evaluate is not available")
+        stages["evaluate_s"] = time.perf_counter() - t
+
+
+def _grid_summary(g) -> dict:
+    s = g.summary()
+    s.pop("metadata", None)
+    return s
+
+
+def _execute(task: dict) -> AssetRecord:
+    """Entry point of a worker: ``task`` is plain data (picklable, Dask-friendly)."""
+    spec = AssetSpec.from_dict(task["spec"])
+    return run_asset(spec, task["out_dir"], key=task["key"], evaluate=task["evaluate"],
+                     thumbnails=task["thumbnails"], memory_limit=task["memory_limit"], attempt=task["attempt"])
+
+
+def _failure(task: dict, error_type: str, message: str) -> AssetRecord:
+    """The sidecar the parent writes when a worker could not (timeout, death)."""
+    spec = AssetSpec.from_dict(task["spec"])
+    rec = {
+        "name": spec.name, "source": str(spec.path), "status": Status.FAILED.value, "key": task["key"],
+        "settings": spec.settings(), "spec": spec.to_dict(), "stages": {}, "warnings": [],
+        "attempt": task["attempt"], "distmap": __version__, "sidecar_version": SIDECAR_VERSION,
+        "error": f"{error_type}: {message}", "error_type": error_type, "deterministic": False,
+        "seconds": task.get("elapsed", 0.0), "finished": time.time(),
+    }
+    _write_json(Path(task["out_dir"]) / spec.sidecar_name, rec)
+    return rec
+
+
+# -- executors ------------------------------------------------------------------------
+def _worker_main(rfd: int, wfd: int) -> None:  # pragma: no cover - runs in the worker process
+    """Loop of a local worker: receive ``(id, task)``, send ``(id, record)``; ``None`` ends it."""
+    import signal
+    from multiprocessing.connection import Connection
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and ends us
+    logging.getLogger().addHandler(logging.NullHandler())  # warnings go to the sidecar, not stderr
+    inbox, outbox = Connection(rfd, writable=False), Connection(wfd, readable=False)
+    import distmap.converters.dispatch  # noqa: F401 - numpy, numba, the grid: loaded before the clock starts
+
+    outbox.send(("ready", os.getpid()))
+    while True:
+        try:
+            msg = inbox.recv()
+        except (EOFError, OSError):
+            return
+        if msg is None:
+            return
+        tid, task = msg
+        outbox.send((tid, _execute(task)))
+
+
+_WORKER_CMD = ("import sys; from distmap.batch import _worker_main; "
+               "_worker_main(int(sys.argv[1]), int(sys.argv[2]))")
+
+
+@dataclass
+class _Slot:
+    proc: subprocess.Popen
+    send: object
+    recv: object
+    task: dict | None = None
+    tid: int | None = None
+    started: float = 0.0
+    ready: bool = False
+
+
+class LocalExecutor:
+    """A pool of worker processes on this machine, one asset per worker at a time.
+
+    Workers are fresh interpreters (``python -c``, talking over two pipes), so the
+    caller's ``__main__`` is never re-imported. Unlike
+    :class:`concurrent.futures.ProcessPoolExecutor`, a worker that dies or runs
+    past an asset's timeout fails only that asset: the parent kills it if needed,
+    records the failure and starts a fresh worker for the next asset.
+
+    Parameters
+    ----------
+    jobs : int
+        Worker processes (started when there is work for them).
+    """
+
+    name = "local"
+
+    def __init__(self, jobs: int):
+        if jobs < 1:
+            raise InvalidInputError(f"jobs must be at least 1, got {jobs}")
+        self.jobs = int(jobs)
+        self._slots: list[_Slot] = []
+        self._queue: deque = deque()
+        self._next = 0
+        self._failed_starts = 0
+        self._done: list[tuple[dict, AssetRecord]] = []
+
+    def memory_limit(self) -> int:
+        return _total_memory() // self.jobs
+
+    def _start(self) -> _Slot:
+        from multiprocessing.connection import Connection
+
+        to_child_r, to_child_w = os.pipe()
+        to_parent_r, to_parent_w = os.pipe()
+        env = dict(os.environ)
+        # The worker finds what this process finds (distmap, plug-in converters).
+        env["PYTHONPATH"] = os.pathsep.join(p if p else os.getcwd() for p in sys.path)
+        try:
+            proc = subprocess.Popen([sys.executable, "-c", _WORKER_CMD, str(to_child_r), str(to_parent_w)],
+                                    pass_fds=(to_child_r, to_parent_w), stdin=subprocess.DEVNULL,
+                                    stdout=subprocess.DEVNULL, env=env)
+        finally:
+            os.close(to_child_r)
+            os.close(to_parent_w)
+        slot = _Slot(proc, Connection(to_child_w, readable=False), Connection(to_parent_r, writable=False))
+        self._slots.append(slot)
+        return slot
+
+    def submit(self, task: dict) -> None:
+        self._queue.append(task)
+        self._dispatch()
+
+    def _dispatch(self) -> None:
+        while self._queue:
+            idle = [s for s in self._slots if s.ready and s.task is None and s.proc.poll() is None]
+            if not idle:
+                starting = sum(1 for s in self._slots if not s.ready)
+                if len(self._slots) < self.jobs and starting < len(self._queue):
+                    self._start()
+                    continue
+                return
+            slot = idle[0]
+            task = self._queue.popleft()
+            self._next += 1
+            slot.task, slot.tid, slot.started = task, self._next, time.monotonic()
+            try:
+                slot.send.send((slot.tid, task))
+            except OSError:
+                slot.task = None
+                self._retire(slot)
+                self._queue.appendleft(task)
+
+    def _retire(self, slot: _Slot) -> None:
+        for c in (slot.send, slot.recv):
+            with contextlib.suppress(OSError):
+                c.close()
+        if slot.proc.poll() is None:
+            slot.proc.kill()
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            slot.proc.wait(5)
+        self._slots.remove(slot)
+
+    @property
+    def pending(self) -> int:
+        return len(self._queue) + sum(1 for s in self._slots if s.task is not None)
+
+    def poll(self, wait: float) -> list[tuple[dict, AssetRecord]]:
+        """Wait up to ``wait`` seconds; return ``(task, record)`` of finished assets."""
+        from multiprocessing.connection import wait as mp_wait
+
+        busy = [s for s in self._slots if s.task is not None]
+        starting = [s for s in self._slots if not s.ready]
+        if busy or starting:
+            now = time.monotonic()
+            deadlines = [s.started + s.task["timeout"] for s in busy if s.task.get("timeout")]
+            limit = max(0.0, min([wait] + [d - now for d in deadlines]))
+            ready = mp_wait([s.recv for s in busy + starting], timeout=limit)
+            for slot in starting:
+                if slot.recv in ready:
+                    try:
+                        msg = slot.recv.recv()
+                    except (EOFError, OSError):
+                        msg = None
+                    if isinstance(msg, tuple) and msg and msg[0] == "ready":
+                        slot.ready = True
+                    else:  # died while starting: nothing of ours was running in it
+                        self._retire(slot)
+                        self._failed_starts += 1
+                        if self._failed_starts > 3 * self.jobs:
+                            raise ConversionError("local batch workers keep dying while starting")
+            for slot in busy:
+                task = slot.task
+                elapsed = time.monotonic() - slot.started
+                if slot.recv in ready:
+                    try:
+                        tid, rec = slot.recv.recv()
+                    except (EOFError, OSError):  # the pipe closed: the worker is gone
+                        tid, rec = None, None
+                    if tid == slot.tid and rec is not None:
+                        slot.task = None
+                        self._done.append((task, rec))
+                        continue
+                    with contextlib.suppress(subprocess.TimeoutExpired):
+                        slot.proc.wait(2)
+                    code = slot.proc.returncode
+                    why = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
+                    task = {**task, "elapsed": elapsed}
+                    self._retire(slot)
+                    self._done.append((task, _failure(task, "WorkerDied", f"the worker process died ({why})")))
+                elif task.get("timeout") and elapsed > task["timeout"]:
+                    task = {**task, "elapsed": elapsed}
+                    self._retire(slot)
+                    self._done.append((task, _failure(task, "Timeout", f"did not finish in {task['timeout']:g} s")))
+        else:
+            time.sleep(min(wait, 0.05))
+        self._dispatch()
+        done, self._done = self._done, []
+        return done
+
+    def close(self) -> None:
+        for s in list(self._slots):
+            if s.task is None:
+                with contextlib.suppress(OSError):
+                    s.send.send(None)
+        for s in list(self._slots):
+            if s.task is None:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    s.proc.wait(2)
+            self._retire(s)
+
+
+def _executing_keys(dask_worker) -> list:
+    """Keys a Dask worker is executing now (run on the worker by ``Client.run``)."""
+    return [ts.key for ts in dask_worker.state.executing]
+
+
+async def _exit_worker() -> None:  # pragma: no cover - runs on a Dask worker
+    """End this Dask worker process at once (its nanny restarts it); a coroutine, so
+    ``Client.run(..., wait=False)`` can send it without waiting for an answer."""
+    os._exit(70)
+
+
+class DaskExecutor:
+    """The same tasks on a ``dask.distributed`` cluster.
+
+    Parameters
+    ----------
+    scheduler : str or distributed.Client
+        ``"tcp://host:8786"`` (a client is made and closed with the executor), or a
+        client to use.
+    """
+
+    name = "dask"
+
+    def __init__(self, scheduler):
+        from distmap._deps import optional_import
+
+        self._dist = optional_import("distributed", extra="batch")
+        if isinstance(scheduler, str):
+            try:
+                self.client = self._dist.Client(scheduler, timeout="20s", set_as_default=False)
+            except (OSError, TimeoutError) as exc:
+                raise InvalidInputError(f"cannot reach the Dask scheduler at {scheduler} ({exc})") from exc
+            self._own = True
+        else:
+            self.client, self._own = scheduler, False
+        self._futures: dict = {}  # key -> (future, task)
+        self._started: dict = {}  # key -> monotonic time first seen processing
+        self._last_check = 0.0
+
+    def memory_limit(self) -> int | None:
+        workers = self.client.scheduler_info().get("workers", {})
+        limits = [w.get("memory_limit") for w in workers.values() if w.get("memory_limit")]
+        return int(min(limits)) if limits else None
+
+    def submit(self, task: dict) -> None:
+        key = f"distmap-batch-{task['spec']['name']}-{uuid.uuid4().hex[:8]}"
+        fut = self.client.submit(_execute, task, key=key, pure=False)
+        self._futures[key] = (fut, task)
+
+    @property
+    def pending(self) -> int:
+        return len(self._futures)
+
+    def poll(self, wait: float) -> list[tuple[dict, AssetRecord]]:
+        done_out = []
+        if not self._futures:
+            time.sleep(min(wait, 0.05))
+            return done_out
+        end = time.monotonic() + wait
+        while time.monotonic() < end and not any(f.done() for f, _ in self._futures.values()):
+            time.sleep(0.02)
+        for key, (fut, task) in list(self._futures.items()):
+            if fut.status == "pending":
+                continue
+            del self._futures[key]
+            self._started.pop(key, None)
+            if fut.status == "finished":
+                done_out.append((task, fut.result()))
+            elif fut.status == "error":
+                exc = fut.exception()
+                if type(exc).__name__ == "KilledWorker":
+                    rec = _failure(task, "WorkerDied", f"the Dask worker running it died ({exc})")
+                else:
+                    rec = _failure(task, type(exc).__name__, str(exc))
+                done_out.append((task, rec))
+            else:  # cancelled or lost
+                done_out.append((task, _failure(task, "Cancelled", f"the Dask task was {fut.status}")))
+        self._check_timeouts(done_out)
+        return done_out
+
+    def _check_timeouts(self, done_out: list) -> None:
+        timed = {k: t for k, (_, t) in self._futures.items() if t.get("timeout")}
+        if not timed or time.monotonic() - self._last_check < 1.0:
+            return
+        self._last_check = now = time.monotonic()
+        # Tasks assigned to a worker may still wait in its queue: ask what really runs.
+        try:
+            running = self.client.run(_executing_keys, on_error="ignore")
+        except (OSError, TimeoutError) as exc:
+            logger.warning("cannot ask the Dask workers what they run: %s", exc)
+            return
+        where = {k: w for w, keys in running.items() if isinstance(keys, list) for k in keys}
+        for key, task in timed.items():
+            if key in where:
+                self._started.setdefault(key, now)
+            else:  # not (or no longer, after a worker died) running anywhere
+                self._started.pop(key, None)
+            start = self._started.get(key)
+            if start is not None and now - start > task["timeout"]:
+                fut, _ = self._futures.pop(key)
+                self._started.pop(key, None)
+                fut.cancel()
+                # A running task cannot be interrupted: end its worker process (the
+                # nanny starts a new one; tasks queued there go to other workers).
+                try:
+                    self.client.run(_exit_worker, workers=[where[key]], wait=False)
+                except Exception as exc:  # noqa: BLE001 - distributed re-raises remote errors as Exception
+                    logger.warning("could not stop Dask worker %s: %s", where[key], exc)
+                task = {**task, "elapsed": now - start}
+                done_out.append((task, _failure(task, "Timeout", f"did not finish in {task['timeout']:g} s")))
+
+    def close(self) -> None:
+        for fut, _ in self._futures.values():
+            fut.cancel()
+        if self._own:
+            self.client.close()
+
+
+# -- the run ------------------------------------------------------------------------
+@dataclass(frozen=True)
+class BatchResult:
+    """What a run did: one record per asset (the sidecars), in input order."""
+
+    out_dir: Path
+    records: tuple
+    seconds: float
+    executor: str
+
+    @property
+    def failed(self) -> list[AssetRecord]:
+        return [r for r in self.records if r["status"] == Status.FAILED.value]
+
+    @property
+    def converted(self) -> list[AssetRecord]:
+        return [r for r in self.records if r["status"] == Status.CONVERTED.value]
+
+    @property
+    def up_to_date(self) -> list[AssetRecord]:
+        return [r for r in self.records if r["status"] == Status.UP_TO_DATE.value]
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed
+
+    def counts(self) -> dict:
+        return {s.value: sum(1 for r in self.records if r["status"] == s.value) for s in Status}
+
+
+def _previous(out: Path, spec: AssetSpec, key: str) -> AssetRecord | None:
+    """The earlier sidecar if it has this key and its result still stands."""
+    p = out / spec.sidecar_name
+    try:
+        old = json.loads(p.read_text())
+    except (FileNotFoundError, json.JSONDecodeError, UnicodeDecodeError):
+        return None
+    if old.get("key") != key:
+        return None
+    if old.get("status") == Status.CONVERTED.value:
+        f = out / spec.output_name
+        if f.is_file() and f.stat().st_size == old.get("file_bytes"):
+            return old
+        return None
+    if old.get("status") == Status.FAILED.value and old.get("deterministic"):
+        return old
+    return None
+
+
+def run_batch(specs: Sequence[AssetSpec], out_dir, *, jobs: int | None = None, scheduler=None, force: bool = False,
+              retry: int = 0, timeout: float | None = None, memory_limit: int | None = None, evaluate: bool = False,
+              thumbnails: bool = True, on_start: Callable[[int, int], None] | None = None,
+              on_record: Callable[[AssetRecord], None] | None = None) -> BatchResult:
+    """Convert every asset that is not up to date; write sidecars and the run summary.
+
+    Parameters
+    ----------
+    specs : sequence of AssetSpec
+    out_dir : path-like
+        Created if needed; with ``scheduler``, it must be reachable by every worker.
+    jobs : int, optional
+        Local worker processes (default: the number of cores); 0 runs in this
+        process without isolation. Ignored with ``scheduler``.
+    scheduler : str or distributed.Client, optional
+        Run on this Dask cluster instead.
+    force : bool
+        Redo assets that are up to date.
+    retry : int
+        Tries after the first for failures that may be transient (timeouts, dead
+        workers, converter errors); failures caused by the input are not retried.
+    timeout : float, optional
+        Seconds per asset (an asset's own ``timeout`` wins).
+    memory_limit : int, optional
+        Bytes per asset; default: the memory of the machine divided by ``jobs``, or
+        the smallest Dask worker's limit.
+    evaluate, thumbnails : bool
+        See :func:`run_asset`.
+    on_start : callable(total, up_to_date), optional
+        Called once the plan is known.
+    on_record : callable(record), optional
+        Called for every asset as it finishes or is found up to date (progress).
+
+    Returns
+    -------
+    BatchResult
+
+    Raises
+    ------
+    InvalidInputError
+        If there are no specs, names clash, or ``jobs``/``retry`` are negative.
+    """
+    t0 = time.perf_counter()
+    specs = list(specs)
+    if not specs:
+        raise InvalidInputError("no assets to convert")
+    names = [s.name for s in specs]
+    if len(set(names)) != len(names):
+        dup = sorted({n for n in names if names.count(n) > 1})
+        raise InvalidInputError(f"asset names must be unique; repeated: {dup}")
+    if retry < 0:
+        raise InvalidInputError(f"retry must be 0 or more, got {retry}")
+    if timeout is not None and not timeout > 0:
+        raise InvalidInputError(f"timeout must be positive seconds, got {timeout}")
+    jobs = (os.cpu_count() or 1) if jobs is None else int(jobs)
+    if jobs < 0:
+        raise InvalidInputError(f"jobs must be 0 or more, got {jobs}")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+
+    records: dict[str, AssetRecord] = {}
+    todo = []
+    for spec in specs:
+        key = asset_key(spec, evaluate=evaluate)
+        old = None if force else _previous(out, spec, key)
+        if old is not None:
+            if old["status"] == Status.CONVERTED.value:
+                rec = {**old, "status": Status.UP_TO_DATE.value, "stages": {}, "seconds": 0.0,
+                       "converted_seconds": old.get("seconds")}
+            else:
+                rec = {**old, "cached": True}
+            records[spec.name] = rec
+        else:
+            todo.append((spec, key))
+    if on_start is not None:
+        on_start(len(specs), len(records))
+    for spec in specs:
+        if spec.name in records and on_record is not None:
+            on_record(records[spec.name])
+
+    executor = None
+    name = "none"
+    try:
+        if todo and jobs == 0 and scheduler is None:
+            name = "inline"
+            for spec, key in todo:
+                rec = None
+                for attempt in range(1, retry + 2):
+                    rec = run_asset(spec, out, key=key, evaluate=evaluate, thumbnails=thumbnails,
+                                    memory_limit=memory_limit, attempt=attempt)
+                    if rec["status"] != Status.FAILED.value or rec.get("deterministic"):
+                        break
+                records[spec.name] = rec
+                if on_record is not None:
+                    on_record(rec)
+        elif todo:
+            executor = DaskExecutor(scheduler) if scheduler is not None else LocalExecutor(min(jobs, len(todo)))
+            name = executor.name
+            limit = memory_limit if memory_limit is not None else executor.memory_limit()
+            for spec, key in todo:
+                executor.submit({"spec": spec.to_dict(), "out_dir": str(out), "key": key, "evaluate": evaluate,
+                                 "thumbnails": thumbnails, "memory_limit": limit, "attempt": 1,
+                                 "timeout": spec.timeout or timeout})
+            while executor.pending:
+                for task, rec in executor.poll(0.5):
+                    if (rec["status"] == Status.FAILED.value and not rec.get("deterministic")
+                            and task["attempt"] <= retry):
+                        logger.info("retrying %s after %s", task["spec"]["name"], rec.get("error"))
+                        executor.submit({**task, "attempt": task["attempt"] + 1})
+                        continue
+                    records[rec["name"]] = rec
+                    if on_record is not None:
+                        on_record(rec)
+    finally:
+        if executor is not None:
+            executor.close()
+        done = [records[s.name] for s in specs if s.name in records]
+        result = BatchResult(out, tuple(done), time.perf_counter() - t0, name)
+        write_summary(result)
+    return result
+
+
+# -- summaries ------------------------------------------------------------------------
+_CSV_COLUMNS = ("name", "status", "source", "kind", "output", "file_bytes", "voxel_size", "resolution",
+                "active_voxels", "seconds", "bounds_s", "convert_s", "write_s", "thumbnail_s", "evaluate_s",
+                "peak_rss_mib", "memory_estimate_bytes", "attempt", "warnings", "error")
+
+
+def _row(r: AssetRecord) -> dict:
+    row = {c: r.get(c) for c in _CSV_COLUMNS}
+    for k, v in (r.get("stages") or {}).items():
+        if k in row:
+            row[k] = round(v, 4)
+    row["warnings"] = len(r.get("warnings") or [])
+    if r["status"] == Status.UP_TO_DATE.value:
+        row["seconds"] = 0.0
+    return row
+
+
+def write_summary(result: BatchResult) -> list[Path]:
+    """``summary.json``, ``summary.csv`` and ``summary.html`` of a run, in its output folder."""
+    out = result.out_dir
+    _write_json(out / "summary.json", {
+        "distmap": __version__, "executor": result.executor, "seconds": result.seconds,
+        "counts": result.counts(), "assets": [{k: v for k, v in r.items() if k != "traceback"}
+                                              for r in result.records],
+    })
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=_CSV_COLUMNS, lineterminator="\n")
+    w.writeheader()
+    for r in result.records:
+        w.writerow(_row(r))
+    with atomic_path(out / "summary.csv") as tmp:
+        tmp.write_text(buf.getvalue())
+    with atomic_path(out / "summary.html") as tmp:
+        tmp.write_text(_html(result))
+    return [out / n for n in _SUMMARY_FILES]
+
+
+def _html(result: BatchResult) -> str:
+    e = html.escape
+    c = result.counts()
+    rows = []
+    for r in result.records:
+        thumb = r.get("thumbnail")
+        img = f'<img src="{e(thumb)}" width="{THUMBNAIL_SIZE}" alt="">' if thumb else ""
+        status = r["status"]
+        cls = {"failed": "bad", "converted": "ok", "up_to_date": "same"}.get(status, "")
+        ev = r.get("evaluation") or {}
+        ne = (ev.get("normal_error_deg") or {}).get("cd2", {}).get("mean") if isinstance(ev, dict) else None
+        cells = [
+            img, e(r["name"]), f'<span class="{cls}">{e(status)}</span>', e(Path(r.get("source", "")).name),
+            e(r.get("output") or ""), f"{r.get('active_voxels') or '':,}" if r.get("active_voxels") else "",
+            f"{r['voxel_size']:.4g}" if r.get("voxel_size") else "",
+            f"{r.get('file_bytes', 0) / 2**20:.2f}" if r.get("file_bytes") else "",
+            f"{r.get('seconds') or 0:.2f}" if status == "converted" else "",
+            "" if ne is None else f"{ne:.3f}",
+            e(r.get("error") or "; ".join(r.get("warnings") or [])),
+        ]
+        rows.append("<tr>" + "".join(f"<td>{x}</td>" for x in cells) + "</tr>")
+    head = ["", "asset", "status", "source", "output", "active voxels", "voxel size", "MiB", "seconds",
+            "normal error (deg)", "error / warnings"]
+    return (
+        "<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>distmap batch</title>\n<style>"
+        "body{font-family:sans-serif}table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:4px;"
+        "vertical-align:middle}.bad{color:#b00;font-weight:bold}.ok{color:#070}.same{color:#555}</style></head>\n"
+        f"<body><h1>distmap batch</h1><p>{c['converted']} converted, {c['up_to_date']} up to date, "
+        f"{c['failed']} failed, {result.seconds:.1f} s ({e(result.executor)})</p>\n<table><tr>"
+        + "".join(f"<th>{h}</th>" for h in head) + "</tr>\n" + "\n".join(rows) + "\n</table></body></html>\n"
+    )
+
+
+def replace_spec(spec: AssetSpec, **changes) -> AssetSpec:
+    """A copy of a spec with some fields changed (clears the other of voxel_size / resolution)."""
+    if changes.get("voxel_size") is not None:
+        changes.setdefault("resolution", None)
+    if changes.get("resolution") is not None:
+        changes.setdefault("voxel_size", None)
+    return replace(spec, **changes)
