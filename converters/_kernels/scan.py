@@ -1,0 +1,825 @@
+"""Numba kernels behind :mod:`distmap.converters.scan`: sub-voxel re-initialisation.
+
+The density is reconstructed by a tricubic B-spline (Unser, "Splines: a perfect fit
+for signal and image processing", IEEE Signal Processing Magazine 16(6), 1999); the
+caller supplies the spline coefficients (``scipy.ndimage.spline_filter``). Each
+output voxel next to the iso-surface is projected onto the spline's iso-surface by
+Chopp's Newton iteration (D. L. Chopp, "Some improvements of the fast marching
+method", SIAM J. Sci. Comput. 23(1), 2001, section 3), which converges to the
+closest point ``p`` of the reconstructed surface; its distance ``|x - p|`` is exact
+for that surface, which is what makes the method second order (and better) near
+the surface, rather than the first-order ``(f - iso) / |grad f|`` estimate. Voxels
+further out take the closest point of their best 26-neighbour (closest-point
+propagation, as OpenVDB's mesh-to-volume propagates primitive indices) and refine
+it by the same iteration.
+
+All geometry is done in world units: ``w`` is a world position relative to the
+input voxel ``(0, 0, 0)``, input index ``u = Ainv @ w - off`` (``off``: the index
+of the coefficient array's first voxel), world gradient ``Ainv.T @ grad_u``.
+
+Pure functions of contiguous arrays and scalars; no I/O, no logging.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from distmap._jit import njit, prange
+
+__all__ = [
+    "bspline_value_grad",
+    "bspline_hessian",
+    "project_point",
+    "reinit_slab",
+    "otsu_threshold_hist",
+]
+
+_TINY = 1e-30
+
+
+@njit
+def _weights(t):
+    """Cubic B-spline weights and first and second derivatives at fraction ``t``."""
+    s = 1.0 - t
+    t2 = t * t
+    t3 = t2 * t
+    w = (s * s * s / 6.0, (3.0 * t3 - 6.0 * t2 + 4.0) / 6.0,
+         (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0, t3 / 6.0)
+    d = (-0.5 * s * s, 1.5 * t2 - 2.0 * t, -1.5 * t2 + t + 0.5, 0.5 * t2)
+    h = (s, 3.0 * t - 2.0, 1.0 - 3.0 * t, t)
+    return w, d, h
+
+
+@njit
+def _clamp(i, n):
+    if i < 0:
+        return 0
+    if i >= n:
+        return n - 1
+    return i
+
+
+@njit
+def bspline_value_grad(coef, u0, u1, u2):
+    """Value and index-space gradient of the tricubic B-spline with coefficients ``coef``.
+
+    Parameters
+    ----------
+    coef : (X, Y, Z) float32 or float64
+        B-spline coefficients; indices outside the array are clamped to its edge.
+    u0, u1, u2 : float
+        Continuous index position (voxel centres at integers).
+
+    Returns
+    -------
+    (f, g0, g1, g2) : floats
+    """
+    n0, n1, n2 = coef.shape
+    f0 = np.floor(u0)
+    f1 = np.floor(u1)
+    f2 = np.floor(u2)
+    i0 = np.int64(f0) - 1
+    i1 = np.int64(f1) - 1
+    i2 = np.int64(f2) - 1
+    wa, da, _ = _weights(u0 - f0)
+    wb, db, _ = _weights(u1 - f1)
+    wc, dc, _ = _weights(u2 - f2)
+    f = 0.0
+    g0 = 0.0
+    g1 = 0.0
+    g2 = 0.0
+    inner = i0 >= 0 and i1 >= 0 and i2 >= 0 and i0 + 3 < n0 and i1 + 3 < n1 and i2 + 3 < n2
+    for a in range(4):
+        ia = i0 + a if inner else _clamp(i0 + a, n0)
+        va = 0.0
+        vb = 0.0
+        vc = 0.0
+        for b in range(4):
+            ib = i1 + b if inner else _clamp(i1 + b, n1)
+            if inner:
+                x0 = np.float64(coef[ia, ib, i2])
+                x1 = np.float64(coef[ia, ib, i2 + 1])
+                x2 = np.float64(coef[ia, ib, i2 + 2])
+                x3 = np.float64(coef[ia, ib, i2 + 3])
+            else:
+                x0 = np.float64(coef[ia, ib, _clamp(i2, n2)])
+                x1 = np.float64(coef[ia, ib, _clamp(i2 + 1, n2)])
+                x2 = np.float64(coef[ia, ib, _clamp(i2 + 2, n2)])
+                x3 = np.float64(coef[ia, ib, _clamp(i2 + 3, n2)])
+            s = wc[0] * x0 + wc[1] * x1 + wc[2] * x2 + wc[3] * x3
+            sd = dc[0] * x0 + dc[1] * x1 + dc[2] * x2 + dc[3] * x3
+            va += wb[b] * s
+            vb += db[b] * s
+            vc += wb[b] * sd
+        f += wa[a] * va
+        g0 += da[a] * va
+        g1 += wa[a] * vb
+        g2 += wa[a] * vc
+    return f, g0, g1, g2
+
+
+@njit
+def _value_grad_hess(coef, u0, u1, u2):
+    """Value, index gradient and Hessian ``(f, g0, g1, g2, h00, h11, h22, h01, h02, h12)``."""
+    n0, n1, n2 = coef.shape
+    f0 = np.floor(u0)
+    f1 = np.floor(u1)
+    f2 = np.floor(u2)
+    i0 = np.int64(f0) - 1
+    i1 = np.int64(f1) - 1
+    i2 = np.int64(f2) - 1
+    wa, da, ha = _weights(u0 - f0)
+    wb, db, hb = _weights(u1 - f1)
+    wc, dc, hc = _weights(u2 - f2)
+    f = 0.0
+    g0 = 0.0
+    g1 = 0.0
+    g2 = 0.0
+    h00 = 0.0
+    h11 = 0.0
+    h22 = 0.0
+    h01 = 0.0
+    h02 = 0.0
+    h12 = 0.0
+    for a in range(4):
+        ia = _clamp(i0 + a, n0)
+        aww = 0.0
+        adw = 0.0
+        ahw = 0.0
+        awd = 0.0
+        add = 0.0
+        awh = 0.0
+        for b in range(4):
+            ib = _clamp(i1 + b, n1)
+            x0 = np.float64(coef[ia, ib, _clamp(i2, n2)])
+            x1 = np.float64(coef[ia, ib, _clamp(i2 + 1, n2)])
+            x2 = np.float64(coef[ia, ib, _clamp(i2 + 2, n2)])
+            x3 = np.float64(coef[ia, ib, _clamp(i2 + 3, n2)])
+            cw = wc[0] * x0 + wc[1] * x1 + wc[2] * x2 + wc[3] * x3
+            cd = dc[0] * x0 + dc[1] * x1 + dc[2] * x2 + dc[3] * x3
+            ch = hc[0] * x0 + hc[1] * x1 + hc[2] * x2 + hc[3] * x3
+            aww += wb[b] * cw
+            adw += db[b] * cw
+            ahw += hb[b] * cw
+            awd += wb[b] * cd
+            add += db[b] * cd
+            awh += wb[b] * ch
+        f += wa[a] * aww
+        g0 += da[a] * aww
+        g1 += wa[a] * adw
+        g2 += wa[a] * awd
+        h00 += ha[a] * aww
+        h11 += wa[a] * ahw
+        h22 += wa[a] * awh
+        h01 += da[a] * adw
+        h02 += da[a] * awd
+        h12 += wa[a] * add
+    return f, g0, g1, g2, h00, h11, h22, h01, h02, h12
+
+
+@njit
+def bspline_hessian(coef, u0, u1, u2):
+    """(3, 3) index-space Hessian of the tricubic B-spline at ``u``."""
+    _, _, _, _, h00, h11, h22, h01, h02, h12 = _value_grad_hess(coef, u0, u1, u2)
+    H = np.empty((3, 3))
+    H[0, 0] = h00
+    H[1, 1] = h11
+    H[2, 2] = h22
+    H[0, 1] = H[1, 0] = h01
+    H[0, 2] = H[2, 0] = h02
+    H[1, 2] = H[2, 1] = h12
+    return H
+
+
+@njit
+def _world_fg(coef, Ainv, off, w0, w1, w2):
+    """Spline value and world gradient at world-relative point ``w``."""
+    u0 = Ainv[0, 0] * w0 + Ainv[0, 1] * w1 + Ainv[0, 2] * w2 - off[0]
+    u1 = Ainv[1, 0] * w0 + Ainv[1, 1] * w1 + Ainv[1, 2] * w2 - off[1]
+    u2 = Ainv[2, 0] * w0 + Ainv[2, 1] * w1 + Ainv[2, 2] * w2 - off[2]
+    f, a, b, c = bspline_value_grad(coef, u0, u1, u2)
+    # grad_w = Ainv^T grad_u
+    g0 = Ainv[0, 0] * a + Ainv[1, 0] * b + Ainv[2, 0] * c
+    g1 = Ainv[0, 1] * a + Ainv[1, 1] * b + Ainv[2, 1] * c
+    g2 = Ainv[0, 2] * a + Ainv[1, 2] * b + Ainv[2, 2] * c
+    return f, g0, g1, g2
+
+
+@njit
+def project_point(coef, Ainv, off, iso, x0, x1, x2, s0, s1, s2, maxit, tol, maxstep):
+    """Closest point on ``{spline = iso}`` to ``x`` by Chopp's (2001) iteration.
+
+    Starting at ``s``, each step moves onto the linearised surface
+    (``-(f - iso) g / |g|^2``) and along it towards ``x`` (the part of ``x - p``
+    normal to ``g``); at convergence ``x - p`` is parallel to the gradient, the
+    first-order condition of the closest point.
+
+    Parameters
+    ----------
+    coef : (X, Y, Z) float array
+        Spline coefficients.
+    Ainv : (3, 3) float64
+        World-to-input-index linear map.
+    off : (3,) float64
+        Input index of ``coef[0, 0, 0]``.
+    iso : float
+    x0, x1, x2 : float
+        The anchor point (world, relative to input voxel 0).
+    s0, s1, s2 : float
+        Start point.
+    maxit : int
+    tol : float
+        World length; stop after a step shorter than this.
+    maxstep : float
+        World length; longer steps are cut to it (keeps the iteration local).
+
+    Returns
+    -------
+    (p0, p1, p2, last_step, f_start) : the point, the length of the last step
+    (``inf`` if the gradient vanished; below ``tol`` when converged) and the spline
+    value at the start point.
+    """
+    p0 = s0
+    p1 = s1
+    p2 = s2
+    f_start = 0.0
+    dn = np.inf
+    for it in range(maxit):
+        f, g0, g1, g2 = _world_fg(coef, Ainv, off, p0, p1, p2)
+        if it == 0:
+            f_start = f
+        gg = g0 * g0 + g1 * g1 + g2 * g2
+        if not gg > _TINY:
+            return p0, p1, p2, np.inf, f_start
+        r = (f - iso) / gg
+        v0 = x0 - p0
+        v1 = x1 - p1
+        v2 = x2 - p2
+        vg = (v0 * g0 + v1 * g1 + v2 * g2) / gg
+        d0 = -r * g0 + v0 - vg * g0
+        d1 = -r * g1 + v1 - vg * g1
+        d2 = -r * g2 + v2 - vg * g2
+        dn = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if dn > maxstep:
+            k = maxstep / dn
+            d0 *= k
+            d1 *= k
+            d2 *= k
+        p0 += d0
+        p1 += d1
+        p2 += d2
+        if dn < tol:
+            break
+    return p0, p1, p2, dn, f_start
+
+
+@njit
+def _curvature_shift(coef, Ainv, off, Sigma, p0, p1, p2):
+    """First-order shift of the iso-surface caused by a Gaussian pre-filter.
+
+    Smoothing with covariance ``Sigma`` moves a step edge's mid level by
+    ``-1/2 tr(Sigma P Hphi P)`` along the normal (heat flow for time 1/2, i.e.
+    mean-curvature motion; for a sphere of radius r and isotropic sigma the 0.5
+    level shrinks by sigma^2 / r). With ``Hphi = -P Hf P / |g|`` this returns the
+    amount to add to the smoothed signed distance.
+    """
+    u0 = Ainv[0, 0] * p0 + Ainv[0, 1] * p1 + Ainv[0, 2] * p2 - off[0]
+    u1 = Ainv[1, 0] * p0 + Ainv[1, 1] * p1 + Ainv[1, 2] * p2 - off[1]
+    u2 = Ainv[2, 0] * p0 + Ainv[2, 1] * p1 + Ainv[2, 2] * p2 - off[2]
+    f, a, b, c, h00, h11, h22, h01, h02, h12 = _value_grad_hess(coef, u0, u1, u2)
+    g = np.empty(3)
+    for i in range(3):
+        g[i] = Ainv[0, i] * a + Ainv[1, i] * b + Ainv[2, i] * c
+    gg = g[0] * g[0] + g[1] * g[1] + g[2] * g[2]
+    if not gg > 1e-30:
+        return 0.0
+    gn = np.sqrt(gg)
+    n = g / gn
+    Hu = np.empty((3, 3))
+    Hu[0, 0] = h00
+    Hu[1, 1] = h11
+    Hu[2, 2] = h22
+    Hu[0, 1] = Hu[1, 0] = h01
+    Hu[0, 2] = Hu[2, 0] = h02
+    Hu[1, 2] = Hu[2, 1] = h12
+    # Hw = Ainv^T Hu Ainv (world Hessian); M = P Sigma P with P = I - n n^T.
+    T = np.zeros((3, 3))
+    for p in range(3):
+        for j in range(3):
+            T[p, j] = Hu[p, 0] * Ainv[0, j] + Hu[p, 1] * Ainv[1, j] + Hu[p, 2] * Ainv[2, j]
+    sn = np.empty(3)
+    for i in range(3):
+        sn[i] = Sigma[i, 0] * n[0] + Sigma[i, 1] * n[1] + Sigma[i, 2] * n[2]
+    nsn = n[0] * sn[0] + n[1] * sn[1] + n[2] * sn[2]
+    tr = 0.0
+    for i in range(3):
+        for j in range(3):
+            hw = Ainv[0, i] * T[0, j] + Ainv[1, i] * T[1, j] + Ainv[2, i] * T[2, j]
+            m = Sigma[i, j] - n[i] * sn[j] - sn[i] * n[j] + n[i] * n[j] * nsn
+            tr += m * hw
+    return 0.5 * tr / gn
+
+
+@njit
+def _trilinear_clamped(a, u0, u1, u2):
+    n0, n1, n2 = a.shape
+    if u0 < 0.0:
+        u0 = 0.0
+    if u1 < 0.0:
+        u1 = 0.0
+    if u2 < 0.0:
+        u2 = 0.0
+    if u0 > n0 - 1:
+        u0 = n0 - 1.0
+    if u1 > n1 - 1:
+        u1 = n1 - 1.0
+    if u2 > n2 - 1:
+        u2 = n2 - 1.0
+    f0 = np.floor(u0)
+    f1 = np.floor(u1)
+    f2 = np.floor(u2)
+    i0 = np.int64(f0)
+    i1 = np.int64(f1)
+    i2 = np.int64(f2)
+    t0 = u0 - f0
+    t1 = u1 - f1
+    t2 = u2 - f2
+    acc = 0.0
+    for a_ in range(2):
+        wa = t0 if a_ == 1 else 1.0 - t0
+        if wa == 0.0:
+            continue
+        ia = min(i0 + a_, n0 - 1)
+        for b_ in range(2):
+            wb = t1 if b_ == 1 else 1.0 - t1
+            if wb == 0.0:
+                continue
+            ib = min(i1 + b_, n1 - 1)
+            for c_ in range(2):
+                wc = t2 if c_ == 1 else 1.0 - t2
+                if wc == 0.0:
+                    continue
+                acc += wa * wb * wc * a[ia, ib, min(i2 + c_, n2 - 1)]
+    return acc
+
+
+@njit
+def _out_world(Lout, tout, out_lo, i, j, k):
+    a = out_lo[0] + i
+    b = out_lo[1] + j
+    c = out_lo[2] + k
+    return (Lout[0, 0] * a + Lout[0, 1] * b + Lout[0, 2] * c + tout[0],
+            Lout[1, 0] * a + Lout[1, 1] * b + Lout[1, 2] * c + tout[1],
+            Lout[2, 0] * a + Lout[2, 1] * b + Lout[2, 2] * c + tout[2])
+
+
+@njit(parallel=True)
+def _sign_and_valid(dens, off, Ainv, Lout, tout, out_lo, nx, ny, nz, valid_lo, valid_hi, iso):
+    """Inside flags (trilinear density > iso) and data-box flags of the slab's voxels."""
+    inside = np.zeros((nx, ny, nz), dtype=np.bool_)
+    valid = np.zeros((nx, ny, nz), dtype=np.bool_)
+    for i in prange(nx):
+        for j in range(ny):
+            for k in range(nz):
+                w0, w1, w2 = _out_world(Lout, tout, out_lo, i, j, k)
+                u0 = Ainv[0, 0] * w0 + Ainv[0, 1] * w1 + Ainv[0, 2] * w2
+                u1 = Ainv[1, 0] * w0 + Ainv[1, 1] * w1 + Ainv[1, 2] * w2
+                u2 = Ainv[2, 0] * w0 + Ainv[2, 1] * w1 + Ainv[2, 2] * w2
+                valid[i, j, k] = (valid_lo[0] <= u0 <= valid_hi[0] and valid_lo[1] <= u1 <= valid_hi[1]
+                                  and valid_lo[2] <= u2 <= valid_hi[2])
+                inside[i, j, k] = _trilinear_clamped(dens, u0 - off[0], u1 - off[1], u2 - off[2]) > iso
+    return inside, valid
+
+
+@njit(parallel=True)
+def _near_mask(inside, valid):
+    """Valid voxels with a valid 6-neighbour of the other sign."""
+    nx, ny, nz = inside.shape
+    near = np.zeros((nx, ny, nz), dtype=np.bool_)
+    for i in prange(nx):
+        for j in range(ny):
+            for k in range(nz):
+                if not valid[i, j, k]:
+                    continue
+                s = inside[i, j, k]
+                hit = False
+                if i > 0 and valid[i - 1, j, k] and inside[i - 1, j, k] != s:
+                    hit = True
+                elif i < nx - 1 and valid[i + 1, j, k] and inside[i + 1, j, k] != s:
+                    hit = True
+                elif j > 0 and valid[i, j - 1, k] and inside[i, j - 1, k] != s:
+                    hit = True
+                elif j < ny - 1 and valid[i, j + 1, k] and inside[i, j + 1, k] != s:
+                    hit = True
+                elif k > 0 and valid[i, j, k - 1] and inside[i, j, k - 1] != s:
+                    hit = True
+                elif k < nz - 1 and valid[i, j, k + 1] and inside[i, j, k + 1] != s:
+                    hit = True
+                near[i, j, k] = hit
+    return near
+
+
+@njit(parallel=True)
+def _project_near(coef, off, Ainv, Sigma, use_corr, Lout, tout, out_lo, ny, nz, idx, iso, maxit, tol, maxstep,
+                  cp, dist, corr, st, ins):
+    """Closest points of the near voxels, projected from their own centres (ring 1)."""
+    for q in prange(idx.size):
+        v = idx[q]
+        i = v // (ny * nz)
+        j = (v // nz) % ny
+        k = v % nz
+        x0, x1, x2 = _out_world(Lout, tout, out_lo, i, j, k)
+        p0, p1, p2, step, fs = project_point(coef, Ainv, off, iso, x0, x1, x2, x0, x1, x2, maxit, tol, maxstep)
+        if step < 10.0 * tol:
+            ins[v] = fs > iso
+            cp[v, 0] = p0
+            cp[v, 1] = p1
+            cp[v, 2] = p2
+            dist[v] = np.sqrt((x0 - p0) ** 2 + (x1 - p1) ** 2 + (x2 - p2) ** 2)
+            if use_corr:
+                corr[v] = _curvature_shift(coef, Ainv, off, Sigma, p0, p1, p2)
+            st[v] = 1
+
+
+@njit(parallel=True)
+def _average_shift(idx, near, st, corr, nx, ny, nz, radius):
+    """Mean of the ring-1 shifts within ``radius`` voxels (Chebyshev) of each ring-1 voxel.
+
+    The shift comes from second derivatives, which alias far more than values; it
+    varies on the scale of the curvature radius, so a local mean removes the noise.
+    """
+    out = np.zeros_like(corr)
+    for q in prange(idx.size):
+        v = idx[q]
+        if st[v] != 1:
+            continue
+        i = v // (ny * nz)
+        j = (v // nz) % ny
+        k = v % nz
+        acc = 0.0
+        cnt = 0
+        for ii in range(max(i - radius, 0), min(i + radius + 1, nx)):
+            for jj in range(max(j - radius, 0), min(j + radius + 1, ny)):
+                for kk in range(max(k - radius, 0), min(k + radius + 1, nz)):
+                    u = (ii * ny + jj) * nz + kk
+                    if near[ii, jj, kk] and st[u] == 1:
+                        acc += corr[u]
+                        cnt += 1
+        out[v] = acc / cnt
+    return out
+
+
+@njit(parallel=True)
+def _mark_ring(front, st, dist, valid, ring, background, cand, ny, nz):
+    """Flag the unassigned valid 26-neighbours of ring ``ring - 1`` voxels inside the band."""
+    nx = valid.shape[0]
+    for q in prange(front.size):
+        v = front[q]
+        if st[v] != ring - 1 or not dist[v] < background:
+            continue
+        i = v // (ny * nz)
+        j = (v // nz) % ny
+        k = v % nz
+        for ii in range(max(i - 1, 0), min(i + 2, nx)):
+            for jj in range(max(j - 1, 0), min(j + 2, ny)):
+                for kk in range(max(k - 1, 0), min(k + 2, nz)):
+                    u = (ii * ny + jj) * nz + kk
+                    if st[u] == 0 and valid[ii, jj, kk]:
+                        cand[u] = True  # idempotent write, no race on the value
+
+
+@njit(parallel=True)
+def _project_ring(coef, off, Ainv, Lout, tout, out_lo, nx, ny, nz, cidx, ring, iso, maxit, tol, maxstep,
+                  cp, dist, corr, st):
+    """Ring ``ring``: start from the best earlier neighbour's closest point and refine."""
+    for q in prange(cidx.size):
+        v = cidx[q]
+        i = v // (ny * nz)
+        j = (v // nz) % ny
+        k = v % nz
+        x0, x1, x2 = _out_world(Lout, tout, out_lo, i, j, k)
+        best = np.inf
+        bu = -1
+        for ii in range(max(i - 1, 0), min(i + 2, nx)):
+            for jj in range(max(j - 1, 0), min(j + 2, ny)):
+                for kk in range(max(k - 1, 0), min(k + 2, nz)):
+                    u = (ii * ny + jj) * nz + kk
+                    s = st[u]
+                    if s > 0 and s < ring:
+                        d = (x0 - cp[u, 0]) ** 2 + (x1 - cp[u, 1]) ** 2 + (x2 - cp[u, 2]) ** 2
+                        if d < best:
+                            best = d
+                            bu = u
+        c0 = np.float64(cp[bu, 0])
+        c1 = np.float64(cp[bu, 1])
+        c2 = np.float64(cp[bu, 2])
+        best = np.sqrt(best)
+        p0, p1, p2, step, fs = project_point(coef, Ainv, off, iso, x0, x1, x2, c0, c1, c2, maxit, tol, maxstep)
+        dd = np.sqrt((x0 - p0) ** 2 + (x1 - p1) ** 2 + (x2 - p2) ** 2)
+        # A ring starts on the surface near its answer; a last step under 100 tol
+        # leaves an error of order step^2, far below tol.
+        if step < 100.0 * tol and dd <= best + tol:
+            cp[v, 0] = p0
+            cp[v, 1] = p1
+            cp[v, 2] = p2
+            dist[v] = dd
+        else:
+            cp[v, 0] = c0
+            cp[v, 1] = c1
+            cp[v, 2] = c2
+            dist[v] = best
+        corr[v] = corr[bu]
+        st[v] = ring
+
+
+@njit(parallel=True)
+def _final_values(st, dist, corr, ins, background):
+    n = st.size
+    values = np.empty(n, dtype=np.float32)
+    active = np.zeros(n, dtype=np.bool_)
+    for v in prange(n):
+        sgn = -1.0 if ins[v] else 1.0
+        if st[v] > 0:
+            phi = sgn * dist[v] + corr[v]
+            if abs(phi) < background:
+                values[v] = phi
+                active[v] = True
+                continue
+        values[v] = sgn * background
+    return values, active
+
+
+def reinit_slab(coef, dens, off, Ainv, Sigma, Lout, tout, out_lo, out_shape, valid_lo, valid_hi,
+                iso, background, layers, maxit, tol, maxstep, shift_radius=2, ring_maxit=3):
+    """Signed distance to the iso-surface for one dense slab of output voxels.
+
+    Parameters
+    ----------
+    coef : (X, Y, Z) float32
+        Tricubic B-spline coefficients of the (smoothed) density over an input
+        region that covers the slab plus its margin.
+    dens : (X, Y, Z) float32
+        The (smoothed) density on the same region (for the sign far from the
+        surface, by trilinear interpolation).
+    off : (3,) float64
+        Input index of ``coef[0, 0, 0]``.
+    Ainv : (3, 3) float64
+        World-to-input-index linear map.
+    Sigma : (3, 3) float64
+        World covariance of the Gaussian pre-filter (zeros: no shift correction).
+    Lout : (3, 3) float64
+        Output index-to-world linear map.
+    tout : (3,) float64
+        World position (relative to input voxel 0) of output ``ijk = 0``.
+    out_lo : (3,) int64
+        Output index of the slab's first voxel.
+    out_shape : (3,) int64
+    valid_lo, valid_hi : (3,) float64
+        Input index box that holds data; output voxels outside it are never active.
+    iso : float
+    background : float
+        World units; distances at or beyond it are inactive.
+    layers : int
+        Propagation rings beyond the voxels next to the surface.
+    maxit, ring_maxit : int
+        Newton iterations for the voxels next to the surface and for the rings
+        (which start on the surface, near their answer).
+    tol, maxstep : float
+        World lengths for :func:`project_point`.
+    shift_radius : int
+        Voxels over which the pre-filter shift is averaged.
+
+    Returns
+    -------
+    values : (X, Y, Z) float32
+        Signed distance (negative where the density exceeds ``iso``), or
+        ``+-background`` where inactive.
+    active : (X, Y, Z) bool
+    """
+    nx, ny, nz = (int(x) for x in out_shape)
+    out_lo = np.ascontiguousarray(out_lo, dtype=np.int64)
+    inside, valid = _sign_and_valid(dens, off, Ainv, Lout, tout, out_lo, nx, ny, nz, valid_lo, valid_hi, iso)
+    near = _near_mask(inside, valid)
+    idx = np.flatnonzero(near)
+    n = nx * ny * nz
+    cp = np.zeros((n, 3), dtype=np.float32)
+    dist = np.full(n, np.inf, dtype=np.float32)
+    corr = np.zeros(n, dtype=np.float32)
+    st = np.zeros(n, dtype=np.int16)
+    ins = inside.reshape(-1)
+    use_corr = bool(np.any(Sigma != 0.0))
+    _project_near(coef, off, Ainv, Sigma, use_corr, Lout, tout, out_lo, ny, nz, idx, iso, maxit, tol, maxstep,
+                  cp, dist, corr, st, ins)
+    if use_corr and shift_radius > 0:
+        corr = _average_shift(idx, near, st, corr, nx, ny, nz, int(shift_radius))
+    del near
+    cand = np.zeros(n, dtype=np.bool_)
+    front = idx
+    for ring in range(2, layers + 2):
+        _mark_ring(front, st, dist, valid, ring, background, cand, ny, nz)
+        cidx = np.flatnonzero(cand)
+        if cidx.size == 0:
+            break
+        cand[cidx] = False
+        _project_ring(coef, off, Ainv, Lout, tout, out_lo, nx, ny, nz, cidx, ring, iso, ring_maxit, tol, maxstep,
+                      cp, dist, corr, st)
+        front = cidx
+    values, active = _final_values(st, dist, corr, ins, background)
+    return values.reshape((nx, ny, nz)), active.reshape((nx, ny, nz))
+
+
+@njit(parallel=True)
+def _correlate_axis(a, w, axis, out):
+    """``out = a`` correlated with the odd kernel ``w`` along ``axis``, edges clamped
+    (scipy.ndimage's ``mode="nearest"``). Inner loops run over the contiguous axis."""
+    nx, ny, nz = a.shape
+    r = (w.shape[0] - 1) // 2
+    if axis == 0:
+        for j in prange(ny):
+            for i in range(nx):
+                for k in range(nz):
+                    out[i, j, k] = 0.0
+                for t in range(-r, r + 1):
+                    ii = min(max(i + t, 0), nx - 1)
+                    wt = w[t + r]
+                    for k in range(nz):
+                        out[i, j, k] += wt * a[ii, j, k]
+    elif axis == 1:
+        for i in prange(nx):
+            for j in range(ny):
+                for k in range(nz):
+                    out[i, j, k] = 0.0
+                for t in range(-r, r + 1):
+                    jj = min(max(j + t, 0), ny - 1)
+                    wt = w[t + r]
+                    for k in range(nz):
+                        out[i, j, k] += wt * a[i, jj, k]
+    else:
+        for i in prange(nx):
+            buf = np.empty(nz + 2 * r, dtype=np.float64)
+            for j in range(ny):
+                for k in range(nz + 2 * r):
+                    buf[k] = a[i, j, min(max(k - r, 0), nz - 1)]
+                for k in range(nz):
+                    acc = 0.0
+                    for t in range(2 * r + 1):
+                        acc += w[t] * buf[k + t]
+                    out[i, j, k] = acc
+
+
+def gaussian_filter3(a, sigma, truncate=4.0):
+    """Separable Gaussian of ``sigma`` voxels per axis, edges clamped, float32 out.
+
+    The kernel is scipy.ndimage's: radius ``int(truncate * sigma + 0.5)``, weights
+    ``exp(-x^2 / (2 sigma^2))`` normalised; an axis with sigma 0 is copied.
+
+    Parameters
+    ----------
+    a : (X, Y, Z) float32, C-contiguous
+    sigma : (3,) float
+    truncate : float
+
+    Returns
+    -------
+    (X, Y, Z) float32
+    """
+    cur = np.ascontiguousarray(a, dtype=np.float32)
+    owned = cur is not a and not np.shares_memory(cur, a)
+    spare = None
+    for axis in range(3):
+        s = float(sigma[axis])
+        if s <= 0.0:
+            continue
+        r = int(truncate * s + 0.5)
+        x = np.arange(-r, r + 1, dtype=np.float64)
+        w = np.exp(-0.5 * (x / s) ** 2)
+        w /= w.sum()
+        if spare is None:
+            spare = np.empty_like(cur)
+        _correlate_axis(cur, w, axis, spare)
+        cur, spare = spare, cur
+        if not owned:
+            spare, owned = None, True  # never write into the caller's array
+    return cur if owned else cur.copy()
+
+
+_POLE = np.sqrt(3.0) - 2.0
+
+
+@njit(parallel=True)
+def _spline_axis(c, axis, horizon):
+    """In-place cubic B-spline prefilter along ``axis`` (mirror boundaries).
+
+    Causal and anti-causal first-order recursions with pole ``z = sqrt(3) - 2``
+    and gain 6 (Unser, Aldroubi & Eden, IEEE Trans. Signal Process. 41(2), 1993;
+    Unser 1999, Box 2); the causal start sums ``horizon`` terms of the mirrored
+    signal.
+    """
+    z = np.sqrt(3.0) - 2.0
+    nx, ny, nz = c.shape
+    if axis == 2:
+        for i in prange(nx):
+            for j in range(ny):
+                n = nz
+                if n == 1:
+                    continue
+                acc = 0.0
+                zk = 1.0
+                for k in range(min(horizon, n)):
+                    acc += zk * c[i, j, k]
+                    zk *= z
+                c[i, j, 0] = 6.0 * acc
+                for k in range(1, n):
+                    c[i, j, k] = 6.0 * c[i, j, k] + z * c[i, j, k - 1]
+                c[i, j, n - 1] = (z / (z * z - 1.0)) * (c[i, j, n - 1] + z * c[i, j, n - 2])
+                for k in range(n - 2, -1, -1):
+                    c[i, j, k] = z * (c[i, j, k + 1] - c[i, j, k])
+    else:
+        outer = ny if axis == 0 else nx
+        n = nx if axis == 0 else ny
+        if n > 1:
+            for o in prange(outer):
+                zk = 1.0
+                row = np.zeros(nz, dtype=np.float64)
+                for t in range(min(horizon, n)):
+                    for k in range(nz):
+                        row[k] += zk * (c[t, o, k] if axis == 0 else c[o, t, k])
+                    zk *= z
+                for k in range(nz):
+                    if axis == 0:
+                        c[0, o, k] = 6.0 * row[k]
+                    else:
+                        c[o, 0, k] = 6.0 * row[k]
+                for t in range(1, n):
+                    for k in range(nz):
+                        if axis == 0:
+                            c[t, o, k] = 6.0 * c[t, o, k] + z * c[t - 1, o, k]
+                        else:
+                            c[o, t, k] = 6.0 * c[o, t, k] + z * c[o, t - 1, k]
+                g = z / (z * z - 1.0)
+                for k in range(nz):
+                    if axis == 0:
+                        c[n - 1, o, k] = g * (c[n - 1, o, k] + z * c[n - 2, o, k])
+                    else:
+                        c[o, n - 1, k] = g * (c[o, n - 1, k] + z * c[o, n - 2, k])
+                for t in range(n - 2, -1, -1):
+                    for k in range(nz):
+                        if axis == 0:
+                            c[t, o, k] = z * (c[t + 1, o, k] - c[t, o, k])
+                        else:
+                            c[o, t, k] = z * (c[o, t + 1, k] - c[o, t, k])
+
+
+def bspline_prefilter3(a, horizon=16):
+    """Cubic B-spline interpolation coefficients of a 3-D array (float32 copy).
+
+    Parameters
+    ----------
+    a : (X, Y, Z) float array
+    horizon : int
+        Terms of the causal start sum (|z|^16 = 7e-10).
+
+    Returns
+    -------
+    (X, Y, Z) float32, such that the tricubic B-spline through them interpolates ``a``.
+    """
+    c = np.array(a, dtype=np.float32, order="C", copy=True)
+    for axis in range(3):
+        _spline_axis(c, axis, int(horizon))
+    return c
+
+
+@njit
+def otsu_threshold_hist(counts, centers):
+    """Otsu's threshold from a histogram (N. Otsu, "A threshold selection method from
+    gray-level histograms", IEEE Trans. SMC 9(1), 1979): the bin boundary that
+    maximises the between-class variance.
+
+    Parameters
+    ----------
+    counts : (B,) float64
+    centers : (B,) float64 bin centres
+
+    Returns
+    -------
+    float : the centre of the last bin of the lower class (as scikit-image).
+    """
+    total = counts.sum()
+    sum_all = (counts * centers).sum()
+    w0 = 0.0
+    s0 = 0.0
+    best = -1.0
+    arg = 0
+    for b in range(counts.shape[0] - 1):
+        w0 += counts[b]
+        s0 += counts[b] * centers[b]
+        w1 = total - w0
+        if w0 <= 0.0 or w1 <= 0.0:
+            continue
+        m0 = s0 / w0
+        m1 = (sum_all - s0) / w1
+        var = w0 * w1 * (m0 - m1) ** 2
+        if var > best:
+            best = var
+            arg = b
+    return centers[arg]

@@ -1,0 +1,515 @@
+"""Density scans and segmentations to sub-voxel-accurate narrow-band signed distance.
+
+A CT or MRI volume (or a label map) becomes a ``surface`` level set of the chosen
+iso-surface in world millimetres, with the original intensities kept beside it as a
+``density`` fog grid for the renderer's lookup tables (the patent's voxel of density
+plus distance, EP 0915434 Fig. 6B).
+
+Sign convention: **negative inside, where the density is greater than the
+iso-value** (bone in CT, tissue in MRI, the labelled region of a segmentation);
+distances are Euclidean in world units (millimetres) even for anisotropic or tilted
+voxels; the band half-width is in output voxels.
+
+Route (patent paragraph 0020), one :class:`Method` each:
+
+* ``reinit`` (default): direct sub-voxel re-initialisation. The (pre-filtered)
+  density is reconstructed by a tricubic B-spline and every output voxel near the
+  iso-surface gets its exact distance to that smooth surface by Chopp's closest-point
+  iteration (Chopp 2001); the band is filled by closest-point propagation. Binary
+  segmentations are smoothed first and iso-surfaced at their midpoint, as the
+  patent says.
+* ``edt``: the baseline: the Euclidean distance transform of the thresholded mask
+  (Maurer, Qi & Raghavan 2003, as ``scipy.ndimage.distance_transform_edt``), about
+  a voxel of error and faceted normals.
+
+Pre-filter: a Gaussian of ``sigma`` input voxels per axis. Partial-volume edges
+are about one voxel wide, narrower than any cubic can reconstruct without aliasing,
+so ``reinit`` defaults to ``sigma = 1`` voxel, and removes the first-order shrinkage
+that smoothing causes on curved step edges (``-1/2 tr(Sigma P H P)``, mean-curvature
+motion) at each closest point. ``sigma=0`` turns smoothing off. The sigma used is
+recorded in the grid metadata.
+
+Memory: the volume is processed in slabs along its first output axis, each with
+float32 working arrays; nothing is copied to float64.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from enum import StrEnum
+from pathlib import Path
+
+import numpy as np
+
+from distmap.converters._kernels import scan as _k
+from distmap.errors import InvalidInputError
+from distmap.formats.grid import LEAF_DIM, Grid, GridClass, GridSet
+from distmap.formats.transform import Transform, check_voxel_size
+from distmap.formats.volumes import Volume, read_volume
+
+__all__ = ["Method", "scan_to_sdf", "convert_file", "otsu_threshold", "output_transform", "read_volume"]
+
+logger = logging.getLogger(__name__)
+
+#: Working-set target of one slab, bytes (float32 arrays of the kernel and filters).
+SLAB_BYTES = 96 * 2**20
+#: Spline pre-filter margin, input voxels: the recursive filter's pole sqrt(3) - 2
+#: decays below 3e-5 after 8 samples.
+_SPLINE_MARGIN = 8
+_DEFAULT_SIGMA = 1.0
+
+
+class Method(StrEnum):
+    """How the signed distance is obtained from the density."""
+
+    #: Closest point on the tricubic B-spline iso-surface by Newton projection
+    #: (D. L. Chopp, SIAM J. Sci. Comput. 23(1), 2001; B-spline: M. Unser 1999).
+    REINIT = "reinit"
+    #: Baseline: EDT of the thresholded mask (Maurer, Qi & Raghavan, IEEE PAMI 25(2), 2003).
+    EDT = "edt"
+
+
+def _coerce_method(method) -> Method:
+    try:
+        return Method(method)
+    except ValueError as exc:
+        valid = ", ".join(m.value for m in Method)
+        raise InvalidInputError(f"method must be one of {valid}, got {method!r}") from exc
+
+
+# ---------------------------------------------------------------------------------
+# small public helpers
+# ---------------------------------------------------------------------------------
+def otsu_threshold(values, *, bins: int = 1024) -> float:
+    """Otsu's threshold of an array (Otsu 1979), from a ``bins``-bin histogram.
+
+    Integer volumes with fewer distinct levels than ``bins`` use one bin per level.
+
+    Parameters
+    ----------
+    values : ndarray
+    bins : int
+
+    Returns
+    -------
+    float
+
+    Raises
+    ------
+    InvalidInputError
+        If the array is constant or not finite.
+    """
+    a = np.asarray(values)
+    lo, hi = float(a.min()), float(a.max())
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        raise InvalidInputError("otsu_threshold needs finite values")
+    if hi <= lo:
+        raise InvalidInputError(f"otsu_threshold needs at least two values, the array is constant ({lo})")
+    if a.dtype.kind in "biu" and hi - lo + 1 <= bins:
+        counts = np.bincount((a.ravel() - a.dtype.type(lo)).astype(np.int64) if a.dtype.kind != "b"
+                             else a.ravel().astype(np.int64)).astype(np.float64)
+        centers = lo + np.arange(counts.size, dtype=np.float64)
+    else:
+        counts, edges = np.histogram(a, bins=bins, range=(lo, hi))
+        counts = counts.astype(np.float64)
+        centers = 0.5 * (edges[:-1] + edges[1:])
+    return float(_k.otsu_threshold_hist(counts, centers))
+
+
+def output_transform(volume: Volume, voxel_size: float | None = None) -> Transform:
+    """The output grid's transform: the input's rotation, cubic voxels of ``voxel_size``.
+
+    The rotation is the orthogonal polar factor of the input's linear part (exactly
+    its direction cosines when the index axes are orthogonal, a reflection included);
+    index ``0`` sits on the centre of input voxel ``(0, 0, 0)``.
+
+    Parameters
+    ----------
+    volume : Volume
+    voxel_size : float, optional
+        World units; default the finest input spacing.
+    """
+    a = volume.affine[:3, :3]
+    u, _, vt = np.linalg.svd(a)
+    rot = u @ vt
+    h = float(volume.spacing.min()) if voxel_size is None else check_voxel_size(voxel_size)
+    m = np.eye(4)
+    m[:3, :3] = rot * h
+    m[:3, 3] = volume.affine[:3, 3]
+    return Transform(m)
+
+
+# ---------------------------------------------------------------------------------
+# leaf assembly
+# ---------------------------------------------------------------------------------
+def _blocks(values: np.ndarray, active: np.ndarray, ijk_lo, *, background: float, level_set: bool):
+    """Cut a block-aligned dense array into leaves (and inside tiles for level sets)."""
+    nb = np.array(values.shape) // LEAF_DIM
+    v = values.reshape(nb[0], 8, nb[1], 8, nb[2], 8).transpose(0, 2, 4, 1, 3, 5).reshape(-1, 8, 8, 8)
+    a = active.reshape(nb[0], 8, nb[1], 8, nb[2], 8).transpose(0, 2, 4, 1, 3, 5).reshape(-1, 8, 8, 8)
+    bidx = np.stack(np.meshgrid(*[np.arange(n) for n in nb], indexing="ij"), -1).reshape(-1, 3)
+    origins = bidx * LEAF_DIM + np.asarray(ijk_lo, dtype=np.int64)
+    has = a.reshape(len(a), -1).any(1)
+    tiles = np.zeros((0, 3), np.int64)
+    if level_set:
+        inside = (~has) & (v.reshape(len(v), -1) < 0).all(1)
+        tiles = origins[inside]
+    return origins[has], np.ascontiguousarray(v[has]), np.ascontiguousarray(a[has]), tiles
+
+
+def _assemble(parts, *, transform, background, grid_class, name, metadata) -> Grid:
+    if parts:
+        o = np.concatenate([p[0] for p in parts])
+        v = np.concatenate([p[1] for p in parts])
+        a = np.concatenate([p[2] for p in parts])
+        t = np.concatenate([p[3] for p in parts])
+    else:
+        o = np.zeros((0, 3), np.int64)
+        v = np.zeros((0, 8, 8, 8), np.float32)
+        a = np.zeros((0, 8, 8, 8), bool)
+        t = np.zeros((0, 3), np.int64)
+    tiles = {}
+    if grid_class is GridClass.LEVEL_SET and len(t):
+        tiles = dict(tile_origins=t, tile_levels=np.ones(len(t), np.uint8),
+                     tile_values=np.full(len(t), -abs(background)), tile_active=np.zeros(len(t), bool))
+    return Grid(o, v, a, transform=transform, background=background, grid_class=grid_class,
+                name=name, metadata=metadata, **tiles)
+
+
+def density_grid(volume: Volume, *, name: str = "density", chunk: int = 64) -> Grid:
+    """The volume's values as a fog grid on the input transform (background 0).
+
+    Voxels whose value is not 0 are active; float32 leaves built ``chunk`` planes at a
+    time so no whole-volume float copy is made.
+    """
+    d = volume.data
+    nx, ny, nz = d.shape
+    py, pz = -ny % 8, -nz % 8
+    parts = []
+    chunk = max(8, chunk // 8 * 8)
+    for x0 in range(0, nx, chunk):
+        x1 = min(nx, x0 + chunk)
+        block = np.zeros((-(-(x1 - x0) // 8) * 8, ny + py, nz + pz), np.float32)
+        block[: x1 - x0, :ny, :nz] = d[x0:x1]
+        parts.append(_blocks(block, block != 0.0, (x0, 0, 0), background=0.0, level_set=False))
+    meta = {"source": volume.source, "source_format": volume.format,
+            "space": str(volume.metadata.get("space", "unknown")), "units": "source intensity"}
+    return _assemble(parts, transform=volume.transform, background=0.0, grid_class=GridClass.FOG_VOLUME,
+                     name=name, metadata=meta)
+
+
+# ---------------------------------------------------------------------------------
+# the re-initialisation driver
+# ---------------------------------------------------------------------------------
+def _box_to_output(volume: Volume, tout: Transform, in_lo, in_hi):
+    """Output index range [lo, hi] (inclusive) whose voxel centres may lie in the input box."""
+    corners = np.array([[(in_hi if (c >> d) & 1 else in_lo)[d] for d in range(3)] for c in range(8)], float)
+    world = volume.transform.index_to_world(corners)
+    ijk = tout.world_to_index(world)
+    return np.floor(ijk.min(0) + 1e-9).astype(np.int64), np.ceil(ijk.max(0) - 1e-9).astype(np.int64)
+
+
+def _smooth(region: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    if np.any(sigma > 0):
+        return _k.gaussian_filter3(region, sigma, truncate=4.0)
+    return region
+
+
+def _reinit_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_width, name, metadata):
+    """Level set of ``{prep(volume.data) > iso}`` within the input index box [in_lo, in_hi]."""
+    h = tout.voxel_size
+    bg = half_width * h
+    A = volume.affine[:3, :3]
+    Ainv = np.ascontiguousarray(np.linalg.inv(A))
+    Lout = np.ascontiguousarray(tout.linear)
+    t_rel = np.zeros(3)  # both transforms put index 0 on the same world point
+    Sigma = np.ascontiguousarray(A @ np.diag(sigma**2) @ A.T) if np.any(sigma > 0) else np.zeros((3, 3))
+    shape_in = np.array(volume.shape)
+    lo, hi = _box_to_output(volume, tout, in_lo, in_hi)
+    lo_b = (lo // 8) * 8
+    hi_b = -(-(hi + 1) // 8) * 8  # exclusive
+    ext = hi_b - lo_b
+    layers = int(math.ceil(half_width)) + 1
+    m = layers + 1
+    # Slab thickness (output planes, multiple of 8) from the working-set target.
+    plane_out = int(ext[1] * ext[2]) * 32
+    ratio = np.abs(np.linalg.inv(A) @ Lout).sum(1)  # input voxels per output voxel, per axis
+    in_plane = float((ratio[1] * ext[1] + 20) * (ratio[2] * ext[2] + 20)) * 12
+    per_plane = plane_out + in_plane * ratio[0]
+    thick = max(8, int(SLAB_BYTES // max(per_plane, 1.0)) // 8 * 8)
+    margin_in = int(math.ceil(4.0 * float(sigma.max()))) + _SPLINE_MARGIN + 2
+    parts = []
+    tol = 1e-4 * h
+    for c0 in range(int(lo_b[0]), int(hi_b[0]), thick):
+        c1 = min(int(hi_b[0]), c0 + thick)
+        a_lo = np.array([c0 - m, lo_b[1], lo_b[2]], np.int64)
+        a_shape = np.array([c1 - c0 + 2 * m, ext[1], ext[2]], np.int64)
+        # Input region covering this output array plus the filter margins.
+        corners = np.array([[(a_lo + a_shape - 1 if (c >> d) & 1 else a_lo)[d] for d in range(3)]
+                            for c in range(8)], float)
+        u = volume.transform.world_to_index(tout.index_to_world(corners))
+        r_lo = np.maximum(np.floor(u.min(0)).astype(np.int64) - margin_in, np.asarray(in_lo) - margin_in)
+        r_hi = np.minimum(np.ceil(u.max(0)).astype(np.int64) + margin_in, np.asarray(in_hi) + margin_in)
+        r_lo = np.clip(r_lo, 0, shape_in - 1)
+        r_hi = np.clip(r_hi, 0, shape_in - 1)
+        if np.any(r_hi < r_lo):
+            continue
+        raw = volume.data[r_lo[0]:r_hi[0] + 1, r_lo[1]:r_hi[1] + 1, r_lo[2]:r_hi[2] + 1]
+        dens = _smooth(np.ascontiguousarray(prep(raw), dtype=np.float32), sigma)
+        coef = _k.bspline_prefilter3(dens)
+        values, active = _k.reinit_slab(
+            coef, dens, r_lo.astype(np.float64), Ainv, Sigma, Lout, t_rel, a_lo, a_shape,
+            np.asarray(in_lo, np.float64), np.asarray(in_hi, np.float64),
+            float(iso), float(bg), layers, 12, tol, h,
+        )
+        del coef, dens
+        core = slice(m, m + (c1 - c0))
+        parts.append(_blocks(values[core], active[core], (c0, int(lo_b[1]), int(lo_b[2])),
+                             background=bg, level_set=True))
+    return _assemble(parts, transform=tout, background=bg, grid_class=GridClass.LEVEL_SET, name=name,
+                     metadata=metadata)
+
+
+def _edt_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_width, name, metadata):
+    """Baseline: EDT of the mask sampled at the output voxel centres, shifted half a voxel."""
+    from scipy import ndimage
+
+    h = tout.voxel_size
+    bg = half_width * h
+    lo, hi = _box_to_output(volume, tout, in_lo, in_hi)
+    lo_b = (lo // 8) * 8
+    hi_b = -(-(hi + 1) // 8) * 8
+    ext = hi_b - lo_b
+    raw = volume.data[in_lo[0]:in_hi[0] + 1, in_lo[1]:in_hi[1] + 1, in_lo[2]:in_hi[2] + 1]
+    dens = _smooth(np.ascontiguousarray(prep(raw), dtype=np.float32), sigma)
+    ijk = np.stack(np.meshgrid(*[np.arange(lo_b[d], hi_b[d]) for d in range(3)], indexing="ij"), -1)
+    u = volume.transform.world_to_index(tout.index_to_world(ijk.reshape(-1, 3))) - np.asarray(in_lo)
+    valid = np.all((u >= -1e-9) & (u <= np.array(dens.shape) - 1 + 1e-9), axis=1).reshape(tuple(ext))
+    vals = ndimage.map_coordinates(dens, u.T, order=1, mode="nearest").reshape(tuple(ext))
+    mask = vals > iso
+    d_out = ndimage.distance_transform_edt(~mask, sampling=h)
+    d_in = ndimage.distance_transform_edt(mask, sampling=h)
+    phi = np.where(mask, -(d_in - 0.5 * h), d_out - 0.5 * h).astype(np.float32)
+    act = valid & (np.abs(phi) < bg)
+    phi = np.where(act, phi, np.where(mask, -bg, bg)).astype(np.float32)
+    parts = [_blocks(phi, act, lo_b, background=bg, level_set=True)]
+    return _assemble(parts, transform=tout, background=bg, grid_class=GridClass.LEVEL_SET, name=name,
+                     metadata=metadata)
+
+
+# ---------------------------------------------------------------------------------
+# public API
+# ---------------------------------------------------------------------------------
+def _check_sigma(sigma, default: float, source: str) -> np.ndarray:
+    if sigma is None:
+        return np.full(3, default)
+    try:
+        s = np.asarray(sigma, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{source}: sigma must be a number or 3 numbers (voxels), got {sigma!r}") from exc
+    if s.size == 1:
+        s = np.repeat(s, 3)
+    if s.size != 3 or not np.all(np.isfinite(s)) or np.any(s < 0):
+        raise InvalidInputError(f"{source}: sigma must be >= 0 voxels (one or three values), got {sigma!r}")
+    return s
+
+
+def _labels_to_do(volume: Volume, label) -> list[int]:
+    d = volume.data
+    if d.dtype.kind not in "biu":
+        raise InvalidInputError(f"{volume.source}: label maps must hold integers, got {d.dtype}")
+    present = np.unique(d)
+    if isinstance(label, str):
+        if label.strip().lower() != "all":
+            try:
+                label = int(label)
+            except ValueError as exc:
+                raise InvalidInputError(f"{volume.source}: label must be an int, a list of ints or 'all', "
+                                        f"got {label!r}") from exc
+        else:
+            labs = [int(x) for x in present if x != 0]
+            if not labs:
+                raise InvalidInputError(f"{volume.source}: the label map holds no label other than 0")
+            return labs
+    labs = [label] if np.isscalar(label) else list(label)
+    out = []
+    for lab in labs:
+        if isinstance(lab, bool) or not isinstance(lab, int | np.integer):
+            raise InvalidInputError(f"{volume.source}: label must be an int, a list of ints or 'all', got {lab!r}")
+        if int(lab) not in set(int(x) for x in present):
+            raise InvalidInputError(f"{volume.source}: label {lab} is not in the volume; present: "
+                                    f"{[int(x) for x in present][:40]}")
+        out.append(int(lab))
+    return out
+
+
+def scan_to_sdf(
+    volume: Volume,
+    *,
+    iso=None,
+    label=None,
+    voxel_size: float | None = None,
+    half_width: float = 3.0,
+    method: Method | str = Method.REINIT,
+    sigma=None,
+    keep_density: bool = True,
+) -> GridSet:
+    """Narrow-band signed distance to an iso-surface (or labels) of a scan.
+
+    Parameters
+    ----------
+    volume : Volume
+        From :func:`distmap.formats.volumes.read_volume`, or ``Volume(array, affine)``.
+    iso : float or "auto", optional
+        Iso-value in the volume's units. ``None``: the midpoint of a two-valued
+        (binary) volume, else ``"auto"``: Otsu's threshold (recorded as
+        ``iso_method = "otsu"``). Ignored with ``label``.
+    label : int, list of int or "all", optional
+        Treat the volume as a label map: one level set per label of the mask
+        ``volume == label``, smoothed and iso-surfaced at 0.5. A single label gives
+        the grid ``surface``; several give ``label_<n>``.
+    voxel_size : float, optional
+        Output voxel edge, world units (default: the finest input spacing). The
+        output keeps the input's rotation; voxels are cubic.
+    half_width : float
+        Band half-width in output voxels (background ``half_width * voxel_size``).
+        Cost grows with it linearly.
+    method : Method or str
+        ``"reinit"`` (default) or ``"edt"`` (baseline).
+    sigma : float or (3,) float, optional
+        Gaussian pre-filter, input voxels per axis. Default 1 for ``reinit`` (anti-
+        aliasing, with the curvature shift corrected) and 0 for ``edt`` on
+        densities, 1 for segmentations with either method.
+    keep_density : bool
+        Also return the intensities as a ``density`` fog grid on the input transform.
+
+    Returns
+    -------
+    GridSet
+        ``surface`` (or ``label_<n>``) level sets, float32, negative where the
+        density exceeds ``iso``; ``density`` if kept. Level-set metadata records
+        ``iso``, ``iso_method``, ``sigma_voxels``, ``sigma_mm``, ``method``,
+        ``source`` and ``space``.
+
+    Raises
+    ------
+    InvalidInputError
+        Bad options; a volume with nothing above (or nothing below) the iso-value;
+        a label that is not present. Messages name the source file.
+    """
+    if not isinstance(volume, Volume):
+        raise InvalidInputError(f"volume must be a Volume (see read_volume), got {type(volume).__name__}")
+    src = volume.source
+    method = _coerce_method(method)
+    try:
+        hw = float(half_width)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{src}: half_width must be a number of voxels, got {half_width!r}") from exc
+    if not math.isfinite(hw) or hw < 1.0:
+        raise InvalidInputError(f"{src}: half_width must be >= 1 voxel, got {half_width!r}")
+    if voxel_size is not None:
+        voxel_size = check_voxel_size(voxel_size)
+    tout = output_transform(volume, voxel_size)
+    spacing = volume.spacing
+    base_meta = {
+        "source": src,
+        "source_format": volume.format,
+        "space": str(volume.metadata.get("space", "unknown")),
+        "method": method.value,
+        "sign": "negative where density > iso",
+        "units": "mm",
+    }
+    d = volume.data
+    shape = np.array(volume.shape)
+    jobs = []  # (name, prep, iso, in_lo, in_hi, meta)
+
+    if label is not None:
+        labs = _labels_to_do(volume, label)
+        sig = _check_sigma(sigma, _DEFAULT_SIGMA, src)
+        from scipy import ndimage
+
+        boxes = ndimage.find_objects(d) if d.dtype.kind in "iu" and d.min() >= 0 else None
+        for lab in labs:
+            if boxes is not None and lab >= 1 and lab - 1 < len(boxes) and boxes[lab - 1] is not None:
+                b = boxes[lab - 1]
+                in_lo = np.array([s.start for s in b])
+                in_hi = np.array([s.stop - 1 for s in b])
+            else:
+                nz = np.nonzero(d == lab)
+                in_lo = np.array([x.min() for x in nz])
+                in_hi = np.array([x.max() for x in nz])
+            pad = int(math.ceil(4 * sig.max())) + int(math.ceil(hw * tout.voxel_size / spacing.min())) + 3
+            in_lo = np.maximum(in_lo - pad, 0)
+            in_hi = np.minimum(in_hi + pad, shape - 1)
+            name = "surface" if len(labs) == 1 else f"label_{lab}"
+            meta = dict(base_meta, label=lab, iso=0.5, iso_method="label")
+            jobs.append((name, (lambda r, lab=lab: (r == lab).astype(np.float32)), 0.5, in_lo, in_hi, sig, meta))
+    else:
+        lo_v, hi_v = float(d.min()), float(d.max())
+        if not (math.isfinite(lo_v) and math.isfinite(hi_v)):
+            raise InvalidInputError(f"{src}: the volume holds NaN or infinite values")
+        binary = hi_v > lo_v and np.count_nonzero((d == d.dtype.type(lo_v)) | (d == d.dtype.type(hi_v))) == d.size
+        if isinstance(iso, str):
+            if iso.strip().lower() == "auto":
+                iso = "auto"
+            else:
+                try:
+                    iso = float(iso)
+                except ValueError as exc:
+                    raise InvalidInputError(f"{src}: iso must be a number or 'auto', got {iso!r}") from exc
+        if iso is None and binary:
+            iso_v, how = 0.5 * (lo_v + hi_v), "binary_midpoint"
+        elif iso is None or iso == "auto":
+            if hi_v <= lo_v:
+                raise InvalidInputError(f"{src}: the volume is constant ({lo_v}); no iso-surface to find")
+            iso_v, how = otsu_threshold(d), "otsu"
+            logger.info("%s: Otsu iso-value %g", src, iso_v)
+        else:
+            try:
+                iso_v = float(iso)
+            except (TypeError, ValueError) as exc:
+                raise InvalidInputError(f"{src}: iso must be a number or 'auto', got {iso!r}") from exc
+            if not math.isfinite(iso_v):
+                raise InvalidInputError(f"{src}: iso must be finite, got {iso!r}")
+            how = "given"
+        if not hi_v > iso_v:
+            raise InvalidInputError(f"{src}: nothing above iso {iso_v:g} (values {lo_v:g} .. {hi_v:g})")
+        if not lo_v < iso_v:
+            raise InvalidInputError(f"{src}: nothing below iso {iso_v:g} (values {lo_v:g} .. {hi_v:g}); "
+                                    "the whole volume is inside")
+        default = _DEFAULT_SIGMA if (binary or method is Method.REINIT) else 0.0
+        sig = _check_sigma(sigma, default, src)
+        meta = dict(base_meta, iso=iso_v, iso_method=how, binary=bool(binary))
+        jobs.append(("surface", (lambda r: r), iso_v, np.zeros(3, np.int64), shape - 1, sig, meta))
+
+    grids = []
+    for name, prep, iso_v, in_lo, in_hi, sig, meta in jobs:
+        meta = dict(meta, sigma_voxels=tuple(float(s) for s in sig),
+                    sigma_mm=tuple(float(s) for s in sig * spacing), half_width=hw)
+        run = _reinit_level_set if method is Method.REINIT else _edt_level_set
+        g = run(volume, prep, in_lo=np.asarray(in_lo, np.int64), in_hi=np.asarray(in_hi, np.int64), iso=iso_v,
+                sigma=sig, tout=tout, half_width=hw, name=name, metadata=meta)
+        if g.active_voxels == 0:
+            raise InvalidInputError(f"{src}: no iso-surface at {iso_v:g} inside the volume for {name}")
+        grids.append(g)
+    if keep_density:
+        grids.append(density_grid(volume))
+    return GridSet(grids, metadata={"source": src, "converter": "distmap.converters.scan"})
+
+
+def convert_file(path, *, voxel_size=None, half_width: float = 3.0, iso=None, label=None, sigma=None,
+                 method=None) -> GridSet:
+    """Read a scan (see :func:`read_volume`) and convert it with :func:`scan_to_sdf`.
+
+    ``iso`` and ``label`` may be strings as a command line gives them
+    (``"500"``, ``"auto"``, ``"3"``, ``"all"``).
+    """
+    vol = read_volume(Path(path))
+    if isinstance(label, str) and label.strip().lower() != "all":
+        try:
+            label = int(label)
+        except ValueError as exc:
+            raise InvalidInputError(f"{path}: label must be an int or 'all', got {label!r}") from exc
+    return scan_to_sdf(vol, iso=iso, label=label, voxel_size=voxel_size, half_width=half_width,
+                       method=Method.REINIT if method is None else method, sigma=sigma)
