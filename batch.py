@@ -319,6 +319,8 @@ def _fields_to_spec(fields: Mapping, *, where: str) -> dict:
     """Split flat manifest fields into spec fields, converter options and export options."""
     spec, options, export = {}, {}, {}
     for k, v in fields.items():
+        if v is None:
+            continue
         if k == "options":
             if not isinstance(v, Mapping):
                 raise FormatError(f"{where}: 'options' must be a table, got {type(v).__name__}")
@@ -351,6 +353,8 @@ def _parse_voxel_size(value, where: str) -> tuple[float, str | None]:
 def _normalise(fields: Mapping, *, base: Path, where: str) -> dict:
     """Coerce one manifest row (TOML values or CSV strings) into spec fields."""
     spec = _fields_to_spec(fields, where=where)
+    if "voxel_size" in spec and "resolution" in spec:
+        raise InvalidInputError(f"{where}: give voxel_size or resolution, not both")
     if "path" in spec:
         p = Path(str(spec["path"])).expanduser()
         spec["path"] = p if p.is_absolute() else (base / p)
@@ -734,14 +738,18 @@ def probe_bounds(path, kind: str, *, converter: str | None = None) -> tuple[np.n
                 lo, hi = mod.bounds(p)
                 return np.asarray(lo, float), np.asarray(hi, float)
     if kind == "mesh":
-        from distmap._deps import optional_import
+        load_mesh = _optional("distmap.converters._mesh_io", "load_mesh")
+        if load_mesh is not None:  # the mesh converter's own reader (tristrips, 3MF, glTF...)
+            v = np.asarray(load_mesh(p).vertices, float)
+        else:
+            from distmap._deps import optional_import
 
-        trimesh = optional_import("trimesh", extra="mesh")
-        try:
-            m = trimesh.load(str(p), force="mesh", process=False)
-        except (ValueError, KeyError, IndexError, OSError, TypeError) as exc:
-            raise FormatError(f"{p}: cannot read the mesh ({exc})") from exc
-        v = np.asarray(getattr(m, "vertices", np.zeros((0, 3))), float)
+            trimesh = optional_import("trimesh", extra="mesh")
+            try:
+                m = trimesh.load(str(p), force="mesh", process=False)
+            except (ValueError, KeyError, IndexError, OSError, TypeError) as exc:
+                raise FormatError(f"{p}: cannot read the mesh ({exc})") from exc
+            v = np.asarray(getattr(m, "vertices", np.zeros((0, 3))), float)
         v = v[np.isfinite(v).all(1)] if v.size else v
         if not len(v):
             raise FormatError(f"{p}: the mesh has no vertices")
@@ -790,8 +798,8 @@ def _cad_bounds(p: Path) -> tuple[np.ndarray, np.ndarray]:
     BRepBndLib.Add_s(shape, box)
     if box.IsVoid():
         raise FormatError(f"{p}: the CAD file holds no geometry")
-    x0, y0, z0, x1, y1, z1 = box.Get()
-    return np.array([x0, y0, z0]), np.array([x1, y1, z1])
+    lo, hi = box.CornerMin(), box.CornerMax()
+    return np.array([lo.X(), lo.Y(), lo.Z()]), np.array([hi.X(), hi.Y(), hi.Z()])
 
 
 def resolve_voxel_size(spec: AssetSpec, kind: str) -> tuple[float | None, dict]:
@@ -914,11 +922,19 @@ def _call_converter(target: str, path: Path, *, voxel_size, half_width, options:
     return func(path, voxel_size=voxel_size, half_width=half_width, **given)
 
 
+def _optional(module: str, name: str):
+    """``module.name`` if that module can be imported and has it, else None."""
+    try:
+        return getattr(importlib.import_module(module), name, None)
+    except ImportError:
+        return None
+
+
 def _thumbnail(grids, out: Path, size: int) -> str | None:
     """Render a thumbnail with the reference renderer when it is there."""
-    try:
-        from distmap.render import render_grid, write_png
-    except ImportError:
+    render_grid = _optional("distmap.render", "render_grid") or _optional("distmap.render.raycast", "render_grid")
+    write_png = _optional("distmap.render", "write_png") or _optional("distmap.render.png", "write_png")
+    if render_grid is None or write_png is None:
         return None
     image = render_grid(grids, size=(size, size))
     write_png(out, image)
@@ -926,11 +942,12 @@ def _thumbnail(grids, out: Path, size: int) -> str | None:
 
 
 def _evaluate(surface, truth: Path, samples: int):
-    try:
-        from distmap.render import evaluate, truth_from_source
-    except ImportError:
+    evaluate = _optional("distmap.render", "evaluate") or _optional("distmap.render.evaluate", "evaluate")
+    truth_from = (_optional("distmap.render", "truth_from_source")
+                  or _optional("distmap.render.truth", "truth_from_source"))
+    if evaluate is None or truth_from is None:
         return None
-    return evaluate(surface, truth_from_source(truth), samples=samples).to_dict()
+    return evaluate(surface, truth_from(truth), samples=samples).to_dict()
 
 
 def run_asset(spec: AssetSpec, out_dir, *, key: str, evaluate: bool = False, thumbnails: bool = True,
@@ -1016,22 +1033,35 @@ def _run_stages(spec: AssetSpec, out: Path, rec: dict, stages: dict, *, evaluate
                    if spec.path.is_dir() else spec.path.stat().st_size)
     rec["input_bytes"] = input_bytes
     t = time.perf_counter()
-    voxel_size, how = resolve_voxel_size(spec, kind)
-    if "bounds" not in how and kind != "grid" and memory_limit is not None:
-        # An explicit voxel size: the bounds are still wanted for the memory estimate.
-        with contextlib.suppress(InvalidInputError):
-            how["bounds"] = [b.tolist() for b in probe_bounds(spec.path, kind, converter=spec.converter)]
+    options = {k: v for k, v in spec.options.items() if v is not None}
+    bounds = None
+    if kind == "grid":
+        voxel_size, how = None, {"voxel_size_from": "grid file"}
+    elif spec.voxel_size is None and "resolution" in inspect.signature(_load(target)).parameters:
+        # The converter sizes its voxels itself (it knows its own scale options).
+        res = spec.resolution or DEFAULT_RESOLUTION
+        voxel_size, how = None, {"voxel_size_from": f"resolution {res} (by the converter)", "resolution": res}
+        options["resolution"] = res
+    else:
+        voxel_size, how = resolve_voxel_size(spec, kind)
+        bounds = how.get("bounds")
+    if bounds is None and kind != "grid" and memory_limit is not None:
+        with contextlib.suppress(InvalidInputError):  # unprobeable kinds go without an estimate
+            bounds = [b.tolist() for b in probe_bounds(spec.path, kind, converter=spec.converter)]
+            how["bounds"] = bounds
     stages["bounds_s"] = time.perf_counter() - t
-    rec["voxel_size"] = voxel_size
     rec.update(how)
+    rec["voxel_size"] = voxel_size
     need = None
     if kind == "grid":
         need = estimate_memory("grid", extent=(0, 0, 0), voxel_size=1.0, half_width=spec.half_width,
                                input_bytes=input_bytes)
-    elif "bounds" in how:
-        lo, hi = (np.asarray(b, float) for b in how["bounds"])
-        need = estimate_memory(kind, extent=hi - lo, voxel_size=voxel_size, half_width=spec.half_width,
-                               input_bytes=input_bytes)
+    elif bounds is not None:
+        lo, hi = (np.asarray(v, float) for v in bounds)
+        h = voxel_size if voxel_size is not None else float(np.max(hi - lo)) / how["resolution"]
+        if h > 0:
+            need = estimate_memory(kind, extent=hi - lo, voxel_size=h, half_width=spec.half_width,
+                                   input_bytes=input_bytes)
     rec["memory_estimate_bytes"] = need
     if memory_limit is not None and need is not None and need > memory_limit:
         raise ResourceLimitError(
@@ -1039,7 +1069,6 @@ def _run_stages(spec: AssetSpec, out: Path, rec: dict, stages: dict, *, evaluate
             f"{memory_limit / 2**20:,.0f} MiB; give a larger voxel size or a smaller resolution"
         )
     t = time.perf_counter()
-    options = {k: v for k, v in spec.options.items() if v is not None}
     if kind == "grid" and not spec.converter:
         grids = convert_path(spec.path, **options)
     elif spec.converter or spec.path.is_dir():
@@ -1048,6 +1077,7 @@ def _run_stages(spec: AssetSpec, out: Path, rec: dict, stages: dict, *, evaluate
         grids = convert_path(spec.path, voxel_size=voxel_size, half_width=spec.half_width, **options)
     stages["convert_s"] = time.perf_counter() - t
     surface = grids.surface if any(g.grid_class.value == "level_set" for g in grids.grids) else grids.grids[0]
+    rec["voxel_size"] = float(surface.voxel_size)
     rec["grids"] = [_grid_summary(g) for g in grids.grids]
     rec["active_voxels"] = int(surface.active_voxels)
     rec["leaf_count"] = int(surface.leaf_count)
