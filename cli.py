@@ -122,6 +122,30 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("samples", help="convert, render and evaluate every bundled sample")
     s.add_argument("folder", type=Path, nargs="?", default=Path("samples"))
     s.add_argument("-o", "--output", type=Path, default=Path("out/samples"))
+
+    b = sub.add_parser("batch", help="convert folders, globs or manifests of assets (resumable, parallel)",
+                       epilog=BATCH_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    b.add_argument("sources", nargs="+", help="folders, globs, files, or manifests (.toml with [[asset]], .csv)")
+    b.add_argument("-o", "--output", type=Path, required=True, help="output folder")
+    b.add_argument("--config", type=Path, default=None, help="TOML file whose [defaults] apply to every asset")
+    size = b.add_mutually_exclusive_group()
+    size.add_argument("--voxel-size", type=_length, default=None, help="voxel edge for every asset (0.2mm)")
+    size.add_argument("--resolution", type=int, default=None,
+                      help="voxels across each asset's largest extent for every asset (default 256)")
+    b.add_argument("--half-width", type=_positive, default=None, help="band half-width in voxels (default 3)")
+    b.add_argument("--format", choices=("vdb", "nvdb", "npz", "nrrd"), default=None, help="output format (vdb)")
+    b.add_argument("--sign", default=None, help="mesh sign method for every mesh")
+    b.add_argument("--compression", choices=("blosc", "zip", "none"), default=None, help="codec compression")
+    b.add_argument("--half", action="store_true", default=None, help=".vdb: half floats")
+    b.add_argument("-j", "--jobs", type=int, default=None, help="local worker processes (default: cores)")
+    b.add_argument("--scheduler", default=None, help="run on a Dask cluster: tcp://HOST:PORT")
+    b.add_argument("--force", action="store_true", help="redo assets that are up to date")
+    b.add_argument("--retry", type=int, default=0, help="retries of a failure that may be transient")
+    b.add_argument("--timeout", type=_positive, default=None, help="seconds per asset")
+    b.add_argument("--memory-limit", default=None, help="per asset, e.g. 4GiB (default: memory / jobs)")
+    b.add_argument("--evaluate", action="store_true", help="evaluate each surface against its source")
+    b.add_argument("--no-thumbnails", action="store_true", help="skip the thumbnails of the HTML summary")
+    b.add_argument("-q", "--quiet", action="store_true", help="plain log lines, no progress bar")
     return p
 
 
@@ -249,6 +273,86 @@ def _cmd_samples(args) -> int:
     return 0 if all(r["ok"] for r in summary["assets"]) else 1
 
 
+BATCH_EXAMPLES = """\
+examples:
+  distmap batch assets/ -o out/                      # every mesh, CAD part and scan, 256 voxels across
+  distmap batch "meshes/**/*.obj" cad/ -o out/ --resolution 128 --format nvdb -j 4
+  distmap batch library.csv -o out/ --timeout 600 --retry 1 --memory-limit 8GiB
+  distmap batch library.toml -o /shared/out --scheduler tcp://10.0.0.5:8786
+  distmap batch assets/ -o out/                      # again: only what changed is converted
+
+manifest.csv:  path,voxel_size,resolution,half_width,sign,format,name
+               parts/bracket.step,0.2mm,,3,,nvdb,bracket
+               scans/head.nii.gz,,192,,,,
+"""
+
+
+def _batch_line(n: int, total: int, rec: dict) -> str:
+    name, status = rec["name"], rec["status"]
+    if status == "failed":
+        return f"[{n}/{total}] {name}: FAILED: {rec.get('error')}"
+    if status == "up_to_date":
+        return f"[{n}/{total}] {name}: up to date ({rec.get('output')})"
+    return (f"[{n}/{total}] {name}: converted in {rec.get('seconds', 0):.2f} s, "
+            f"{rec.get('active_voxels', 0):,} active voxels -> {rec.get('output')}")
+
+
+def _cmd_batch(args) -> int:
+    from distmap.batch import collect_assets, load_config, parse_bytes, run_batch
+
+    defaults = load_config(args.config) if args.config is not None else {}
+    overrides = {"half_width": args.half_width, "format": args.format, "sign": args.sign,
+                 "compression": args.compression, "half": args.half, "resolution": args.resolution}
+    if args.voxel_size is not None:
+        value, unit = args.voxel_size
+        overrides["voxel_size"] = value if unit is None else f"{value}{unit}"
+    specs = collect_assets(args.sources, defaults=defaults, overrides=overrides, exclude=[args.output])
+    limit = parse_bytes(args.memory_limit) if args.memory_limit is not None else None
+    use_bar = sys.stderr.isatty() and not args.quiet
+    state = {"n": 0, "total": len(specs), "t0": time.perf_counter()}
+    bar = None
+
+    def on_start(total, up_to_date):
+        state["total"] = total
+        if not use_bar:
+            print(f"{total} assets, {up_to_date} up to date", flush=True)
+
+    def on_record(rec):
+        state["n"] += 1
+        line = _batch_line(state["n"], state["total"], rec)
+        if bar is not None:
+            progress, task = bar
+            progress.console.print(line, highlight=False, markup=False)
+            elapsed = time.perf_counter() - state["t0"]
+            progress.update(task, advance=1, rate=f"{state['n'] / elapsed * 60:.1f} assets/min" if elapsed else "")
+        else:
+            print(line, flush=True)
+
+    kwargs = dict(jobs=args.jobs, scheduler=args.scheduler, force=args.force, retry=args.retry,
+                  timeout=args.timeout, memory_limit=limit, evaluate=args.evaluate,
+                  thumbnails=not args.no_thumbnails, on_start=on_start, on_record=on_record)
+    if use_bar:
+        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                                   TimeRemainingColumn)
+
+        columns = (TextColumn("batch"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
+                   TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn())
+        with Progress(*columns, transient=False) as progress:
+            bar = (progress, progress.add_task("batch", total=len(specs), rate=""))
+            result = run_batch(specs, args.output, **kwargs)
+    else:
+        result = run_batch(specs, args.output, **kwargs)
+    c = result.counts()
+    worked = sum(1 for r in result.records if not r.get("cached") and r["status"] != "up_to_date")
+    rate = f", {worked / result.seconds * 60:.1f} assets/min on {result.executor}" if worked else ""
+    print(f"{c['converted']} converted, {c['up_to_date']} up to date, {c['failed']} failed in "
+          f"{result.seconds:.1f} s{rate}")
+    for rec in result.failed:
+        print(f"  failed: {rec['name']} ({rec['source']}): {rec.get('error')}")
+    print(f"summary: {args.output / 'summary.html'} and summary.csv")
+    return 0 if result.ok else 1
+
+
 class _UsageError(InputError):
     pass
 
@@ -263,6 +367,7 @@ COMMANDS = {
     "render": _cmd_render,
     "evaluate": _cmd_evaluate,
     "samples": _cmd_samples,
+    "batch": _cmd_batch,
 }
 
 
