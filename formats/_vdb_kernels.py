@@ -20,7 +20,7 @@ import numpy as np
 
 from distmap._jit import njit
 
-__all__ = ["mask_compress", "pack_nodes", "scan_nodes", "gather_bytes",
+__all__ = ["mask_compress", "pack_nodes", "scan_nodes", "gather_bytes", "expand_nodes",
            "SCAN_OK", "SCAN_TRUNCATED", "SCAN_BAD_FLAG", "SCAN_BAD_RAW_SIZE"]
 
 SCAN_OK = 0
@@ -339,4 +339,46 @@ def gather_bytes(buf, at, lengths):
         n = lengths[k]
         out[p : p + n] = buf[at[k] : at[k] + n]
         p += n
+    return out
+
+
+@njit
+def expand_nodes(flat, counts, active, iv0, iv1, buf, sel_at):
+    """Rebuild n nodes' S values from their stored values and inactive-value rules.
+
+    Parameters
+    ----------
+    flat : (sum(counts),) float32 or float64
+        Stored values of all nodes, in node order.
+    counts : (n,) int64
+        Values stored per node: S (every value) or the active count.
+    active : (n, S) bool
+    iv0, iv1 : (n,) flat.dtype
+        Inactive values where the selection mask is off / on.
+    buf : (B,) uint8
+        The file, holding the selection masks.
+    sel_at : (n,) int64
+        Offset of each node's selection mask in ``buf``, or -1 (all off).
+
+    Returns
+    -------
+    (n, S) flat.dtype
+    """
+    n, size = active.shape
+    out = np.empty((n, size), flat.dtype)
+    p = 0
+    for k in range(n):
+        if counts[k] == size:
+            out[k, :] = flat[p : p + size]
+            p += size
+            continue
+        s = sel_at[k]
+        for i in range(size):
+            if active[k, i]:
+                out[k, i] = flat[p]
+                p += 1
+            elif s >= 0 and (buf[s + (i >> 3)] >> (i & 7)) & 1:
+                out[k, i] = iv1[k]
+            else:
+                out[k, i] = iv0[k]
     return out

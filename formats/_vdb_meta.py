@@ -10,7 +10,7 @@ Museth, "VDB: High-resolution sparse volumes with dynamic topology", ACM TOG 32(
 File layout::
 
     int64   magic 0x56444220 ("VDB ")
-    uint32  file format version (222, 223, 224 read; 224 written)
+    uint32  file format version (222 to 225 read; 224 written)
     uint32  library major, uint32 library minor
     uint8   has grid offsets (1: each descriptor carries seek positions)
     char[36] UUID text
@@ -41,6 +41,7 @@ __all__ = [
     "MAGIC",
     "FILE_VERSION",
     "MIN_FILE_VERSION",
+    "MAX_KNOWN_FILE_VERSION",
     "LIBRARY_VERSION",
     "COMPRESS_NONE",
     "COMPRESS_ZIP",
@@ -67,6 +68,9 @@ logger = logging.getLogger(__name__)
 MAGIC = 0x56444220
 #: The format version written (OpenVDB 6 to 12 write 224).
 FILE_VERSION = 224
+#: Newest version known: 225 (OpenVDB 13, ``OPENVDB_FILE_VERSION_HALF_GRID``) only
+#: adds half-valued grid types, so its float and double grids read as 224's.
+MAX_KNOWN_FILE_VERSION = 225
 #: Oldest version read: 222 introduced per-grid compression flags and per-node
 #: mask compression, the layout every OpenVDB since 2.0 writes.
 MIN_FILE_VERSION = 222
@@ -133,9 +137,9 @@ def read_header(r: ByteReader) -> FileHeader:
             f"{r.source}: OpenVDB file format version {version} is older than {MIN_FILE_VERSION} "
             "(OpenVDB 2.0), which distmap does not read; re-save it with a newer OpenVDB"
         )
-    if version > FILE_VERSION:
+    if version > MAX_KNOWN_FILE_VERSION:
         logger.warning("%s: file format version %d is newer than %d; reading it as %d",
-                       r.source, version, FILE_VERSION, FILE_VERSION)
+                       r.source, version, MAX_KNOWN_FILE_VERSION, MAX_KNOWN_FILE_VERSION)
     major = r.u32("library major version")
     minor = r.u32("library minor version")
     offsets = r.u8("grid-offsets flag")

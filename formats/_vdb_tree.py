@@ -100,13 +100,7 @@ def _pack_mask(mask: np.ndarray) -> bytes:
 def _node_parts(values, active, child, codec) -> tuple[list, list]:
     """Encode internal nodes, returning (parts, starts) with node k in parts[starts[k]:starts[k+1]]."""
     parts: list = []
-    starts = []
-    # Internal nodes are few; encoding one at a time keeps the part boundaries simple.
-    for k in range(values.shape[0]):
-        starts.append(len(parts))
-        encode_nodes(values[k : k + 1], active[k : k + 1], child[k : k + 1], codec,
-                     with_masks=False, parts=parts)
-    starts.append(len(parts))
+    starts = encode_nodes(values, active, child, codec, with_masks=False, parts=parts, per_node=True)
     return parts, starts
 
 
@@ -128,9 +122,11 @@ def encode_tree(grid, codec: ValueCodec) -> tuple[list, list, TreeStats]:
     Notes
     -----
     Node membership, ordering (root map order, then slot order, depth first), masks
-    and slot values are computed with vectorised NumPy over all leaves and tiles; the
-    only Python loops run over internal nodes (tens to thousands) and, inside
-    :func:`~distmap.formats._vdb_values.encode_nodes`, over leaves for compression.
+    and slot values are computed with vectorised NumPy over all leaves and tiles, and
+    all nodes of a level are encoded in one kernel call; the only Python loops
+    interleave the internal nodes' parts (tens to thousands of nodes) and, inside
+    :func:`~distmap.formats._vdb_values.encode_nodes`, hand each node to zlib or
+    blosc.
     """
     vdt = codec.value_dtype
     bg = vdt.type(codec.background)

@@ -141,7 +141,7 @@ def _blosc_chunk(raw) -> bytes:
 
 
 def encode_nodes(values: np.ndarray, active: np.ndarray, child: np.ndarray | None, codec: ValueCodec,
-                 *, with_masks: bool, parts: list) -> None:
+                 *, with_masks: bool, parts: list, per_node: bool = False) -> list[int] | None:
     """Append the stored form of ``n`` nodes' value buffers to ``parts``.
 
     Parameters
@@ -156,6 +156,14 @@ def encode_nodes(values: np.ndarray, active: np.ndarray, child: np.ndarray | Non
         Prefix each node with its packed value mask (leaf buffers repeat it).
     parts : list
         Bytes-like pieces are appended here (one ``writelines`` at the end).
+    per_node : bool
+        Keep each node's bytes in separate parts and return where they start.
+
+    Returns
+    -------
+    list of int or None
+        With ``per_node``, ``n + 1`` indices into ``parts``: node k's bytes are
+        ``parts[b[k]:b[k + 1]]``.
 
     Notes
     -----
@@ -192,18 +200,24 @@ def encode_nodes(values: np.ndarray, active: np.ndarray, child: np.ndarray | Non
         np.ascontiguousarray(iv1, dtype=vdt).view(np.uint8).reshape(n, vdt.itemsize),
         selection, a, with_masks, inline,
     )
-    if inline:
-        parts.append(out)
-        return
-    out_m = memoryview(out)
-    data_m = memoryview(data)
     hdr_l = hdr.tolist()
+    out_m = memoryview(out)
+    if inline:
+        if not per_node:
+            parts.append(out)
+            return None
+        first = len(parts)
+        parts.extend(out_m[hdr_l[k] : hdr_l[k + 1]] for k in range(n))
+        return list(range(first, first + n + 1))
+    data_m = memoryview(data)
     dat_l = dat.tolist()
     append = parts.append
     pack = I64.pack
+    bounds = []
     if codec.flags & COMPRESS_BLOSC:
         compress = _blosc_chunk
         for k in range(n):
+            bounds.append(len(parts))
             append(out_m[hdr_l[k] : hdr_l[k + 1]])
             s, e = dat_l[k], dat_l[k + 1]
             if codec.half and s == e:
@@ -213,6 +227,7 @@ def encode_nodes(values: np.ndarray, active: np.ndarray, child: np.ndarray | Non
             append(c)
     else:
         for k in range(n):
+            bounds.append(len(parts))
             append(out_m[hdr_l[k] : hdr_l[k + 1]])
             s, e = dat_l[k], dat_l[k + 1]
             if codec.half and s == e:
@@ -224,6 +239,8 @@ def encode_nodes(values: np.ndarray, active: np.ndarray, child: np.ndarray | Non
             else:
                 append(pack(-(e - s)))
                 append(data_m[s:e])
+    bounds.append(len(parts))
+    return bounds if per_node else None
 
 
 # -- reading ------------------------------------------------------------------------
@@ -291,7 +308,6 @@ def decode_nodes(r: ByteReader, active: np.ndarray, codec: ValueCodec, *, with_m
     st = codec.stored_dtype
     isz = st.itemsize
     vsz = vdt.itemsize
-    msz = size // 8
     bg = vdt.type(codec.background)
     whole = np.frombuffer(r.buf, dtype=np.uint8)
     a = np.ascontiguousarray(active, dtype=bool)
@@ -321,7 +337,9 @@ def decode_nodes(r: ByteReader, active: np.ndarray, codec: ValueCodec, *, with_m
             chunk = buf[at_l[k] : at_l[k] + len_l[k]]
             pieces.append(unpack(r, chunk, nb_l[k], f"node {k} of {what}") if comp_l[k] else chunk)
         flat_b = np.frombuffer(b"".join(pieces), dtype=np.uint8)
-    flat = flat_b.view(st).astype(vdt)
+    flat = flat_b.view(st).astype(vdt, copy=False)
+    if flat.size != int(counts.sum()):
+        raise r.error(f"corrupt file: values of {what} do not add up to the node counts")
 
     iv0 = np.where(flags == 0, bg, -bg).astype(vdt)
     iv1 = np.full(n, bg, dtype=vdt)
@@ -331,15 +349,6 @@ def decode_nodes(r: ByteReader, active: np.ndarray, codec: ValueCodec, *, with_m
     has1 = iv1_at >= 0
     if has1.any():
         iv1[has1] = whole[iv1_at[has1][:, None] + np.arange(vsz)].view(vdt).ravel()
-    out = np.empty((n, size), dtype=vdt)
-    out[:] = iv0[:, None]
-    masked = np.flatnonzero(sel_at >= 0)
-    if masked.size:
-        sel = np.unpackbits(whole[sel_at[masked][:, None] + np.arange(msz)], axis=1, bitorder="little")
-        rows = out[masked]
-        np.copyto(rows, iv1[masked][:, None], where=sel.astype(bool))
-        out[masked] = rows
-    keep = a.copy()
-    keep[counts == size] = True
-    out[keep] = flat
-    return out
+    if (counts == size).all():
+        return flat.reshape(n, size)
+    return _k.expand_nodes(flat, counts, a, iv0, iv1, whole, sel_at)

@@ -1,9 +1,10 @@
 """OpenVDB ``.vdb`` files, read and written in our own code (NumPy, zlib, blosc).
 
 ``read(path)`` gives every float and double grid of a file written by OpenVDB
-(file format 222, 223 and 224: OpenVDB 2.0 to 12, Houdini, Blender); ``write(path,
-grids)`` writes format 224, as OpenVDB 10 and 11 do, which OpenVDB, Houdini and
-Blender open. The layers, bottom up:
+(file formats 222 to 224: OpenVDB 2.0 to 12, Houdini, Blender; and 225, OpenVDB 13,
+whose change concerns only half-valued grid types); ``write(path, grids)`` writes
+format 224, as OpenVDB 10 and 11 do, which OpenVDB, Houdini and Blender open. The
+layers, bottom up:
 
 * :mod:`~distmap.formats._vdb_stream`: bounds-checked little-endian reading;
 * :mod:`~distmap.formats._vdb_meta`: file header, metadata, transforms, descriptors;
@@ -27,8 +28,8 @@ an explicit inactive background tile of a Grid reads back as no tile.
 
 Choices
 -------
-* Grids distmap cannot hold (points, vectors, integers, booleans, masks) are
-  skipped and logged; :func:`read` raises :class:`UnsupportedFormatError` only when
+* Grids distmap cannot hold (points, vectors, integers, booleans, masks, OpenVDB
+  13's ``Tree_half_5_4_3``) are skipped and logged; :func:`read` raises :class:`UnsupportedFormatError` only when
   no float grid is left, or when ``names`` asks for one of them.
 * ``compression="zip"`` zips level sets and fog volumes too (OpenVDB's writer
   silently drops zip for those classes; its reader reads them either way).
@@ -148,9 +149,10 @@ def write(path, grids, *, compression: Compression | str = Compression.BLOSC, ha
         gives smaller files at several times the cost.
     half : bool
         Store values as IEEE half floats (``_HalfFloat`` grids): half the size,
-        about 3 significant digits (relative error <= 2**-11; a level set at voxel
-        size h keeps errors below 1e-3 h within a 3-voxel band). Values beyond
-        +-65504 become infinite.
+        relative rounding error <= 2**-11 (so a level set's error is below
+        2**-11 * half_width voxels, 1.5e-3 voxels for a 3-voxel band, and below 1e-3
+        voxels where the band's values lie below the next power of two, as for a
+        voxel size of 0.01). Values beyond +-65504 become infinite.
     active_mask : bool
         OpenVDB's active-mask compression: store only active values plus, per
         node, what reconstructs the inactive ones (lossless).

@@ -703,6 +703,26 @@ def test_scan_and_decode_invert_encode(flags, half):
     assert np.array_equal(back, ref, equal_nan=True)
 
 
+def test_expand_nodes_kernel_matches_oracle():
+    rng = np.random.default_rng(8)
+    n, size = 60, 512
+    active = rng.random((n, size)) < rng.choice([0.0, 0.4, 1.0], size=(n, 1))
+    counts = np.where(rng.random(n) < 0.3, size, active.sum(1)).astype(np.int64)
+    flat = rng.random(int(counts.sum())).astype(np.float32)
+    iv0 = rng.random(n).astype(np.float32)
+    iv1 = rng.random(n).astype(np.float32)
+    masks = rng.integers(0, 256, (n, size // 8)).astype(np.uint8)
+    buf = np.frombuffer(b"\x00" * 7 + masks.tobytes(), np.uint8)
+    sel_at = np.where(rng.random(n) < 0.5, 7 + np.arange(n) * (size // 8), -1).astype(np.int64)
+    # oracle: fill from the selection masks, then put the stored values where they belong
+    sel = np.unpackbits(masks, axis=1, bitorder="little").astype(bool) & (sel_at >= 0)[:, None]
+    want = np.where(sel, iv1[:, None], iv0[:, None])
+    keep = active | (counts == size)[:, None]
+    want[keep] = flat
+    got = K.expand_nodes(np.frombuffer(flat.tobytes(), np.float32), counts, active, iv0, iv1, buf, sel_at)
+    assert np.array_equal(got, want)
+
+
 def test_gather_bytes_kernel_matches_oracle():
     rng = np.random.default_rng(6)
     buf = np.frombuffer(rng.integers(0, 256, 5000).astype(np.uint8).tobytes(), np.uint8)  # read-only, as files
