@@ -1,0 +1,356 @@
+"""Regions of constant sign: union-find over band voxels and empty blocks.
+
+Two neighbouring voxel centres ``a`` and ``b`` (one voxel apart) lie on the same
+side of the surface when the segment between them touches no triangle. Two tests
+decide it: ``d(a) + d(b) > 1`` suffices (the open balls of radius ``d(a)`` and
+``d(b)`` hold no surface point and together cover the segment), and otherwise an
+exact segment-triangle test over the hierarchy (:func:`open_edges`). Joining every
+such pair (union-find with path halving; Tarjan, *Efficiency of a good but not
+linear set union algorithm*, JACM 22(2), 1975) splits the band into regions that
+each lie on one side, without any dense voxel array: blocks beyond the band enter
+as whole components of a block-resolution grid. Walls thinner than a voxel
+separate regions, because the pairs straddling them touch the wall.
+
+The regions are then signed by evaluating the chosen sign method at a few sample
+points each (:func:`component_samples`), which is what makes robust signs cheap.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from distmap._jit import njit, prange
+
+# Pairs whose distances sum to at most 1 + SAFE_MARGIN (voxels) are not joined.
+SAFE_MARGIN = 1e-9
+
+
+@njit
+def _find(parent, x):
+    while parent[x] != x:
+        parent[x] = parent[parent[x]]
+        x = parent[x]
+    return x
+
+
+@njit
+def _union(parent, a, b):
+    ra = _find(parent, a)
+    rb = _find(parent, b)
+    if ra == rb:
+        return
+    if ra < rb:
+        parent[rb] = ra
+    else:
+        parent[ra] = rb
+
+
+@njit
+def _search(keys, key):
+    lo = 0
+    hi = keys.shape[0]
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if keys[mid] < key:
+            lo = mid + 1
+        else:
+            hi = mid
+    if lo < keys.shape[0] and keys[lo] == key:
+        return lo
+    return -1
+
+
+@njit
+def _segment_crosses(ax, ay, az, bx, by, bz, tr):
+    """Does the closed segment ``ab`` touch triangle ``tr`` (Möller-Trumbore with s in [0, 1])?
+
+    A segment lying in the triangle's plane counts as not crossing: its ends are
+    then on the surface (distance 0) and their sign does not matter.
+    """
+    dx = bx - ax
+    dy = by - ay
+    dz = bz - az
+    e1x = tr[3] - tr[0]
+    e1y = tr[4] - tr[1]
+    e1z = tr[5] - tr[2]
+    e2x = tr[6] - tr[0]
+    e2y = tr[7] - tr[1]
+    e2z = tr[8] - tr[2]
+    px = dy * e2z - dz * e2y
+    py = dz * e2x - dx * e2z
+    pz = dx * e2y - dy * e2x
+    det = e1x * px + e1y * py + e1z * pz
+    if det == 0.0:
+        return False
+    inv = 1.0 / det
+    tx = ax - tr[0]
+    ty = ay - tr[1]
+    tz = az - tr[2]
+    u = (tx * px + ty * py + tz * pz) * inv
+    if u < 0.0 or u > 1.0:
+        return False
+    qx = ty * e1z - tz * e1y
+    qy = tz * e1x - tx * e1z
+    qz = tx * e1y - ty * e1x
+    v = (dx * qx + dy * qy + dz * qz) * inv
+    if v < 0.0 or u + v > 1.0:
+        return False
+    t = (e2x * qx + e2y * qy + e2z * qz) * inv
+    return 0.0 <= t <= 1.0
+
+
+@njit
+def _segment_blocked(ax, ay, az, bx, by, bz, tris, node_lo, node_hi, child, start, count, order, stack):
+    """Does any triangle touch the axis-aligned segment ``ab`` (``a <= b``)? BVH walk."""
+    top = 1
+    stack[0] = 0
+    while top > 0:
+        top -= 1
+        n = stack[top]
+        if (node_lo[n, 0] > bx or node_hi[n, 0] < ax or node_lo[n, 1] > by or node_hi[n, 1] < ay
+                or node_lo[n, 2] > bz or node_hi[n, 2] < az):
+            continue
+        c = child[n]
+        if c >= 0:
+            stack[top] = c
+            stack[top + 1] = c + 1
+            top += 2
+            continue
+        for q in range(start[n], start[n] + count[n]):
+            if _segment_crosses(ax, ay, az, bx, by, bz, tris[order[q]]):
+                return True
+    return False
+
+
+@njit(parallel=True)
+def open_edges(block_origins, dist, nearest, tris, node_lo, node_hi, child, start, count, order):
+    """Which +x/+y/+z neighbour pairs of each voxel cannot be separated by the surface.
+
+    A pair is open when ``d(a) + d(b) > 1`` (the balls argument in the module
+    docstring), or else when no triangle touches the segment between them (the
+    nearest triangles of both ends are tried first, then the hierarchy).
+
+    Parameters
+    ----------
+    block_origins : (N, 3) int64
+    dist : (N, 512) float64
+    nearest : (N, 512) int32
+    tris : (F, 9) float64
+    node_lo, node_hi, child, start, count, order
+        A :func:`~distmap.converters._kernels.bvh.build_bvh` hierarchy over ``tris``.
+
+    Returns
+    -------
+    (N, 512) uint8
+        Bit ``axis`` set when the pair (voxel, voxel + e_axis) is open. Pairs that
+        leave the block are decided by the segment test alone.
+    """
+    n = block_origins.shape[0]
+    out = np.zeros((n, 512), np.uint8)
+    lim = 1.0 + SAFE_MARGIN
+    for b in prange(n):
+        stack = np.empty(256, np.int64)
+        ox = block_origins[b, 0]
+        oy = block_origins[b, 1]
+        oz = block_origins[b, 2]
+        for off in range(512):
+            x = off >> 6
+            y = (off >> 3) & 7
+            z = off & 7
+            da = dist[b, off]
+            mask = 0
+            for axis in range(3):
+                c = x if axis == 0 else (y if axis == 1 else z)
+                ta = nearest[b, off]
+                tb = -1
+                if c < 7:
+                    o2 = off + (64 if axis == 0 else (8 if axis == 1 else 1))
+                    if da + dist[b, o2] > lim:
+                        mask |= 1 << axis
+                        continue
+                    tb = nearest[b, o2]
+                elif not np.isfinite(da):
+                    # At least the band width (>= 1 voxel) from every triangle: open.
+                    mask |= 1 << axis
+                    continue
+                ax = float(ox + x)
+                ay = float(oy + y)
+                az = float(oz + z)
+                bx = ax + (1.0 if axis == 0 else 0.0)
+                by = ay + (1.0 if axis == 1 else 0.0)
+                bz = az + (1.0 if axis == 2 else 0.0)
+                if ta >= 0 and _segment_crosses(ax, ay, az, bx, by, bz, tris[ta]):
+                    continue
+                if tb >= 0 and tb != ta and _segment_crosses(ax, ay, az, bx, by, bz, tris[tb]):
+                    continue
+                if not _segment_blocked(ax, ay, az, bx, by, bz, tris, node_lo, node_hi, child, start,
+                                        count, order, stack):
+                    mask |= 1 << axis
+            out[b, off] = mask
+    return out
+
+
+@njit
+def band_components(block_origins, keys, dist, opened, block_grid, grid_lo, n_empty, key_bias, key_bits):
+    """Label regions of constant sign.
+
+    Parameters
+    ----------
+    block_origins : (N, 3) int64
+        ``ijk`` of each band block's minimum corner, in the order of ``keys``.
+    keys : (N,) int64
+        Sorted packed block keys.
+    dist : (N, 512) float64
+        Unsigned distance in voxels, ``inf`` where not computed (beyond the width).
+    opened : (N, 512) uint8
+        From :func:`open_edges`.
+    block_grid : (X, Y, Z) int32
+        Block-resolution grid around the band: the empty-region label (0 ..
+        ``n_empty - 1``) of each block that is not a band block, -1 for band blocks.
+        It must have a margin of at least one empty block around the band.
+    grid_lo : (3,) int64
+        Block coordinates of ``block_grid[0, 0, 0]``.
+    n_empty : int
+        Number of empty-region labels.
+
+    Returns
+    -------
+    labels : (N * 512 + n_empty,) int32
+        Region of each band voxel (node ``n * 512 + offset``) then of each empty
+        region (node ``N * 512 + label``), numbered 0 .. K - 1 in order of first node.
+    k : int
+        Number of regions.
+    """
+    n = block_origins.shape[0]
+    nv = n * 512
+    total = nv + n_empty
+    parent = np.arange(total).astype(np.int64)
+    for b in range(n):
+        bx = block_origins[b, 0] >> 3
+        by = block_origins[b, 1] >> 3
+        bz = block_origins[b, 2] >> 3
+        for axis in range(3):
+            # Neighbour blocks along +axis and -axis.
+            nbp = -1
+            nbm = -1
+            lab_p = -1
+            lab_m = -1
+            for sgn in range(2):
+                cx = bx
+                cy = by
+                cz = bz
+                step = 1 if sgn == 0 else -1
+                if axis == 0:
+                    cx += step
+                elif axis == 1:
+                    cy += step
+                else:
+                    cz += step
+                key = ((cx + key_bias) << (2 * key_bits)) | ((cy + key_bias) << key_bits) | (cz + key_bias)
+                found = _search(keys, key)
+                lab = -1
+                if found < 0:
+                    lab = block_grid[cx - grid_lo[0], cy - grid_lo[1], cz - grid_lo[2]]
+                if sgn == 0:
+                    nbp = found
+                    lab_p = lab
+                else:
+                    nbm = found
+                    lab_m = lab
+            bit = np.uint8(1 << axis)
+            for x in range(8):
+                for y in range(8):
+                    for z in range(8):
+                        off = (x << 6) | (y << 3) | z
+                        a = b * 512 + off
+                        c = x if axis == 0 else (y if axis == 1 else z)
+                        if opened[b, off] & bit:
+                            if c < 7:
+                                _union(parent, a, a + (64 if axis == 0 else (8 if axis == 1 else 1)))
+                            elif nbp >= 0:
+                                o2 = off - (7 * 64 if axis == 0 else (7 * 8 if axis == 1 else 7))
+                                _union(parent, a, nbp * 512 + o2)
+                            elif lab_p >= 0:
+                                _union(parent, a, nv + lab_p)
+                        if c == 0 and nbm < 0 and lab_m >= 0:
+                            # From an empty block (beyond the width of every triangle) the
+                            # step into this block cannot cross the surface.
+                            _union(parent, a, nv + lab_m)
+    labels = np.empty(total, np.int32)
+    remap = np.full(total, -1, np.int64)
+    k = 0
+    for i in range(total):
+        r = _find(parent, i)
+        if remap[r] < 0:
+            remap[r] = k
+            k += 1
+        labels[i] = remap[r]
+    return labels, k
+
+
+@njit
+def _mix(x):
+    """splitmix64 finaliser: a fixed pseudo-random priority per node."""
+    z = (x + np.uint64(0x9E3779B97F4A7C15))
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+@njit
+def component_samples(labels, k, dist, per_component):
+    """Up to ``per_component`` sample nodes per region, plus the region's farthest voxel.
+
+    Empty-region nodes (``labels[N*512:]``, far from the surface) come first, then
+    voxel nodes by a fixed hash priority, so the choice is deterministic.
+
+    Returns
+    -------
+    samples : (k, per_component + 1) int64
+        Node indices, -1 padded.
+    size : (k,) int64
+        Number of voxel nodes per region.
+    """
+    nv = dist.shape[0] * 512
+    total = labels.shape[0]
+    samples = np.full((k, per_component + 1), -1, np.int64)
+    prio = np.full((k, per_component), np.iinfo(np.uint64).max, np.uint64)
+    far = np.full(k, -1, np.int64)
+    fard = np.full(k, -1.0)
+    size = np.zeros(k, np.int64)
+    for i in range(total):
+        lab = labels[i]
+        if i < nv:
+            size[lab] += 1
+            d = dist[i >> 9, i & 511]
+            if np.isfinite(d) and d > fard[lab]:
+                fard[lab] = d
+                far[lab] = i
+            # Far voxels first (top bits), then a fixed hash: winding numbers are
+            # cheapest and most telling away from the surface.
+            cls = np.uint64(0) if (not np.isfinite(d) or d >= 2.0) else (np.uint64(1) if d >= 1.0 else np.uint64(2))
+            h = (cls << np.uint64(62)) | (_mix(np.uint64(i)) >> np.uint64(2)) | np.uint64(1)
+        else:
+            h = np.uint64(0)  # empty regions lie beyond the band: the most telling samples
+        # Keep the per_component lowest priorities (insertion into a short sorted list).
+        if h < prio[lab, per_component - 1]:
+            j = per_component - 1
+            while j > 0 and prio[lab, j - 1] > h:
+                prio[lab, j] = prio[lab, j - 1]
+                samples[lab, j] = samples[lab, j - 1]
+                j -= 1
+            prio[lab, j] = h
+            samples[lab, j] = i
+    for lab in range(k):
+        samples[lab, per_component] = far[lab]
+    return samples, size
+
+
+@njit(parallel=True)
+def gather_nodes(labels, selected, nv):
+    """Voxel node indices whose region is flagged in ``selected`` (k,) bool, in order."""
+    m = nv
+    flags = np.zeros(m, np.bool_)
+    for i in prange(m):
+        flags[i] = selected[labels[i]]
+    return np.flatnonzero(flags)

@@ -1,0 +1,205 @@
+"""Generalized winding numbers, exact and fast.
+
+The winding number of a point ``q`` with respect to oriented triangles is the sum
+of their signed solid angles over ``4 pi`` (Jacobson, Kavan & Sorkine-Hornung,
+*Robust inside-outside segmentation using generalized winding numbers*, ACM TOG
+32(4), 2013). The solid angle of one triangle is Van Oosterom & Strackee's formula
+(*The solid angle of a plane triangle*, IEEE TBME 30(2), 1983).
+
+:func:`fast_winding_numbers` evaluates it hierarchically (Barill, Dickson, Schmidt,
+Levin & Jacobson, *Fast winding numbers for soups and clouds*, ACM TOG 37(4),
+2018): a node of the hierarchy far from ``q`` (distance over ``beta`` times its
+radius) is replaced by its dipole expansion to second order (the area vector
+``N = sum a_i n_i`` and the first moment ``M = sum a_i (c_i - p) n_i^T`` about its
+area centroid ``p``); near nodes are summed exactly. The expansion is exact for
+the node's flat triangles to the order taken, and the error decays as
+``(r / |q - p|)^3``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from distmap._jit import njit, prange
+from distmap.converters._kernels.bvh import STACK
+
+INV_4PI = 1.0 / (4.0 * np.pi)
+
+
+@njit
+def solid_angle(qx, qy, qz, tr):
+    """Signed solid angle of triangle ``tr`` (9 floats) seen from ``q``, in ``[-2 pi, 2 pi]``."""
+    ax = tr[0] - qx
+    ay = tr[1] - qy
+    az = tr[2] - qz
+    bx = tr[3] - qx
+    by = tr[4] - qy
+    bz = tr[5] - qz
+    cx = tr[6] - qx
+    cy = tr[7] - qy
+    cz = tr[8] - qz
+    la = np.sqrt(ax * ax + ay * ay + az * az)
+    lb = np.sqrt(bx * bx + by * by + bz * bz)
+    lc = np.sqrt(cx * cx + cy * cy + cz * cz)
+    det = ax * (by * cz - bz * cy) - ay * (bx * cz - bz * cx) + az * (bx * cy - by * cx)
+    den = (la * lb * lc + (ax * bx + ay * by + az * bz) * lc
+           + (ax * cx + ay * cy + az * cz) * lb + (bx * cx + by * cy + bz * cz) * la)
+    if det == 0.0 and den <= 0.0:
+        return 0.0  # q on the triangle's plane, outside or on it: no signed area
+    return 2.0 * np.arctan2(det, den)
+
+
+@njit(parallel=True)
+def exact_winding_numbers(points, tris):
+    """Winding number at each point by summing every triangle: (M,) float64."""
+    m = points.shape[0]
+    out = np.empty(m, np.float64)
+    for p in prange(m):
+        s = 0.0
+        for t in range(tris.shape[0]):
+            s += solid_angle(points[p, 0], points[p, 1], points[p, 2], tris[t])
+        out[p] = s * INV_4PI
+    return out
+
+
+@njit
+def winding_moments(tris, node_lo, node_hi, child, start, count, order):
+    """Per-node expansion data for :func:`fast_winding_numbers`.
+
+    Returns
+    -------
+    centre : (M, 3) float64
+        Area-weighted centroid (box centre for zero total area).
+    radius : (M,) float64
+        Distance from ``centre`` to the farthest box corner.
+    normal : (M, 3) float64
+        Sum of area vectors ``a_i n_i``.
+    moment : (M, 3, 3) float64
+        ``sum a_i (c_i - centre) n_i^T``.
+    """
+    m = node_lo.shape[0]
+    area = np.zeros(m, np.float64)
+    wc = np.zeros((m, 3), np.float64)
+    normal = np.zeros((m, 3), np.float64)
+    s = np.zeros((m, 3, 3), np.float64)  # sum c_i (a_i n_i)^T, about the origin
+    for n in range(m - 1, -1, -1):
+        c = child[n]
+        if c < 0:
+            for q in range(start[n], start[n] + count[n]):
+                tr = tris[order[q]]
+                e1x = tr[3] - tr[0]
+                e1y = tr[4] - tr[1]
+                e1z = tr[5] - tr[2]
+                e2x = tr[6] - tr[0]
+                e2y = tr[7] - tr[1]
+                e2z = tr[8] - tr[2]
+                nx = 0.5 * (e1y * e2z - e1z * e2y)
+                ny = 0.5 * (e1z * e2x - e1x * e2z)
+                nz = 0.5 * (e1x * e2y - e1y * e2x)
+                a = np.sqrt(nx * nx + ny * ny + nz * nz)
+                cx = (tr[0] + tr[3] + tr[6]) / 3.0
+                cy = (tr[1] + tr[4] + tr[7]) / 3.0
+                cz = (tr[2] + tr[5] + tr[8]) / 3.0
+                area[n] += a
+                wc[n, 0] += a * cx
+                wc[n, 1] += a * cy
+                wc[n, 2] += a * cz
+                normal[n, 0] += nx
+                normal[n, 1] += ny
+                normal[n, 2] += nz
+                cc = (cx, cy, cz)
+                nn = (nx, ny, nz)
+                for i in range(3):
+                    for j in range(3):
+                        s[n, i, j] += cc[i] * nn[j]
+        else:
+            for d in range(c, c + 2):
+                area[n] += area[d]
+                for i in range(3):
+                    wc[n, i] += wc[d, i]
+                    normal[n, i] += normal[d, i]
+                    for j in range(3):
+                        s[n, i, j] += s[d, i, j]
+    centre = np.empty((m, 3), np.float64)
+    radius = np.empty(m, np.float64)
+    moment = np.empty((m, 3, 3), np.float64)
+    for n in range(m):
+        for i in range(3):
+            if area[n] > 0.0:
+                centre[n, i] = wc[n, i] / area[n]
+            else:
+                centre[n, i] = 0.5 * (node_lo[n, i] + node_hi[n, i])
+        r2 = 0.0
+        for i in range(3):
+            d = max(abs(node_lo[n, i] - centre[n, i]), abs(node_hi[n, i] - centre[n, i]))
+            r2 += d * d
+        radius[n] = np.sqrt(r2)
+        for i in range(3):
+            for j in range(3):
+                moment[n, i, j] = s[n, i, j] - centre[n, i] * normal[n, j]
+    return centre, radius, normal, moment
+
+
+@njit(parallel=True)
+def fast_winding_numbers(points, tris, child, start, count, order, centre, radius, normal, moment, beta):
+    """Winding number at each point, hierarchically (Barill et al. 2018).
+
+    Parameters
+    ----------
+    points : (M, 3) float64
+    tris : (F, 9) float64
+    child, start, count, order
+        From :func:`distmap.converters._kernels.bvh.build_bvh`.
+    centre, radius, normal, moment
+        From :func:`winding_moments`.
+    beta : float
+        A node is expanded when ``|q - centre| > beta * radius`` (2 in the paper).
+
+    Returns
+    -------
+    (M,) float64
+    """
+    m = points.shape[0]
+    out = np.empty(m, np.float64)
+    for p in prange(m):
+        qx = points[p, 0]
+        qy = points[p, 1]
+        qz = points[p, 2]
+        acc = 0.0
+        stack = np.empty(STACK, np.int64)
+        top = 1
+        stack[0] = 0
+        while top > 0:
+            top -= 1
+            n = stack[top]
+            rx = centre[n, 0] - qx
+            ry = centre[n, 1] - qy
+            rz = centre[n, 2] - qz
+            r2 = rx * rx + ry * ry + rz * rz
+            lim = beta * radius[n]
+            if r2 > lim * lim:
+                # Dipole term g(r).N plus the gradient term tr(J M), g(r) = r/|r|^3.
+                rl = np.sqrt(r2)
+                inv3 = 1.0 / (r2 * rl)
+                inv5 = inv3 / r2
+                dip = (rx * normal[n, 0] + ry * normal[n, 1] + rz * normal[n, 2]) * inv3
+                rr = (rx, ry, rz)
+                tj = 0.0
+                for i in range(3):
+                    for j in range(3):
+                        jij = -3.0 * rr[i] * rr[j] * inv5
+                        if i == j:
+                            jij += inv3
+                        tj += jij * moment[n, j, i]
+                acc += INV_4PI * (dip + tj)
+                continue
+            c = child[n]
+            if c < 0:
+                for q in range(start[n], start[n] + count[n]):
+                    acc += INV_4PI * solid_angle(qx, qy, qz, tris[order[q]])
+                continue
+            stack[top] = c
+            stack[top + 1] = c + 1
+            top += 2
+        out[p] = acc
+    return out

@@ -1,0 +1,283 @@
+"""Mesh topology: welded vertex ids, edge tables, defects and pseudonormals.
+
+Everything here works on *welded* ids: vertices at bit-identical positions share
+an id, so an STL (which repeats every corner) has the same topology as the
+indexed mesh it came from. Welding never moves a vertex; merging *nearby*
+vertices is a repair (:mod:`distmap.converters._repair`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from functools import cached_property
+
+import numpy as np
+
+__all__ = ["Topology", "MeshDiagnostics"]
+
+
+def _scatter_add(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
+    """``out[index[i]] += values[i]`` for (M, 3) values: (n, 3) (bincount, not np.add.at)."""
+    return np.stack([np.bincount(index, weights=values[:, d], minlength=n) for d in range(3)], 1)
+
+
+@dataclass(frozen=True)
+class MeshDiagnostics:
+    """What :meth:`Topology.diagnostics` found; every count is of the welded mesh.
+
+    Attributes
+    ----------
+    triangles, vertices : int
+        Triangle count and distinct vertex positions.
+    degenerate_faces : int
+        Faces with a repeated corner or zero area.
+    duplicate_faces : int
+        Faces whose corner set repeats an earlier face.
+    boundary_edges, nonmanifold_edges : int
+        Edges with one face, and with three or more.
+    inconsistent_edges : int
+        Two-face edges whose faces traverse them in the same direction.
+    pieces : int
+        Connected pieces (through shared vertices).
+    self_intersecting_faces : int
+        Faces crossing a non-neighbouring face; -1 when not computed.
+    signed_volume : float
+        Sum of signed tetrahedron volumes (world units cubed); the enclosed volume
+        for a closed outward mesh, negative for an inside-out one.
+    """
+
+    triangles: int
+    vertices: int
+    degenerate_faces: int
+    duplicate_faces: int
+    boundary_edges: int
+    nonmanifold_edges: int
+    inconsistent_edges: int
+    pieces: int
+    self_intersecting_faces: int
+    signed_volume: float
+
+    @property
+    def watertight(self) -> bool:
+        """Every edge has exactly two faces."""
+        return self.boundary_edges == 0 and self.nonmanifold_edges == 0
+
+    @property
+    def oriented(self) -> bool:
+        """Neighbouring faces agree on their orientation."""
+        return self.inconsistent_edges == 0
+
+    @property
+    def clean(self) -> bool:
+        """Watertight, oriented, outward, with no self-intersections or degenerate faces.
+
+        The meshes for which the pseudonormal sign is exact (Bærentzen & Aanæs 2005).
+        """
+        return (self.watertight and self.oriented and self.self_intersecting_faces == 0
+                and self.degenerate_faces == 0 and self.duplicate_faces == 0
+                and self.signed_volume > 0.0)
+
+    def defects(self) -> list[str]:
+        """Short human-readable list of what is wrong (empty when clean)."""
+        out = []
+        for name in ("degenerate_faces", "duplicate_faces", "boundary_edges",
+                     "nonmanifold_edges", "inconsistent_edges", "self_intersecting_faces"):
+            v = getattr(self, name)
+            if v > 0:
+                out.append(f"{v} {name.replace('_', ' ')}")
+        if self.watertight and self.oriented and self.signed_volume <= 0.0:
+            out.append("inside out (negative volume)")
+        return out
+
+    def to_metadata(self, prefix: str = "mesh_") -> dict:
+        """Flat metadata entries (str keys, int/float/bool values)."""
+        d = {prefix + k: v for k, v in asdict(self).items()}
+        d[prefix + "watertight"] = self.watertight
+        d[prefix + "oriented"] = self.oriented
+        return d
+
+
+class Topology:
+    """Welded connectivity of a triangle mesh.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float64
+    faces : (F, 3) int64
+    """
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        self.vertices = vertices
+        self.faces = faces
+
+    @cached_property
+    def weld(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(ids (F, 3) int64, positions (U, 3) float64)``: corners by welded id."""
+        v = np.ascontiguousarray(self.vertices)
+        # Positions compared bit for bit (+0.0 and -0.0 made equal first).
+        v = v + 0.0
+        key = v.view(np.dtype((np.void, v.dtype.itemsize * 3))).ravel()
+        _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+        return inverse.reshape(-1)[self.faces], v[first]
+
+    @property
+    def ids(self) -> np.ndarray:
+        return self.weld[0]
+
+    @cached_property
+    def face_geometry(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(unit normals (F, 3), areas (F,))``; zero normal for zero-area faces."""
+        p = self.vertices[self.faces]
+        n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+        length = np.linalg.norm(n, axis=1)
+        unit = np.zeros_like(n)
+        ok = length > 0
+        unit[ok] = n[ok] / length[ok, None]
+        return unit, 0.5 * length
+
+    @cached_property
+    def degenerate(self) -> np.ndarray:
+        """(F,) bool: repeated welded corner or zero area."""
+        i = self.ids
+        return (i[:, 0] == i[:, 1]) | (i[:, 1] == i[:, 2]) | (i[:, 0] == i[:, 2]) | (self.face_geometry[1] == 0)
+
+    @cached_property
+    def edges(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Undirected edge table over non-degenerate faces.
+
+        Returns
+        -------
+        edge_of : (F, 3) int64
+            Edge index of edge ``e`` (ab, bc, ca) of each face; -1 for degenerate faces.
+        counts : (E,) int64
+            Faces per edge.
+        same_dir : (E,) int64
+            Number of extra faces that traverse the edge in an already-used direction.
+        """
+        i = self.ids
+        f = i.shape[0]
+        u = np.stack([i[:, 0], i[:, 1], i[:, 2]], 1).reshape(-1)
+        v = np.stack([i[:, 1], i[:, 2], i[:, 0]], 1).reshape(-1)
+        keep = np.repeat(~self.degenerate, 3)
+        lo = np.minimum(u, v)
+        hi = np.maximum(u, v)
+        n = int(max(i.max(initial=0) + 1, 1))
+        key = lo * n + hi
+        edge_of = np.full(3 * f, -1, np.int64)
+        if not keep.any():
+            return edge_of.reshape(f, 3), np.zeros(0, np.int64), np.zeros(0, np.int64)
+        uk, inv, counts = np.unique(key[keep], return_inverse=True, return_counts=True)
+        edge_of[keep] = inv
+        directed = u[keep] * n + v[keep]
+        dk, dcounts = np.unique(directed, return_counts=True)
+        # Edge of each directed key, and how many times a direction repeats.
+        d_lo = np.minimum(dk // n, dk % n)
+        d_hi = np.maximum(dk // n, dk % n)
+        d_edge = np.searchsorted(uk, d_lo * n + d_hi)
+        same_dir = np.bincount(d_edge, weights=dcounts - 1, minlength=len(uk)).astype(np.int64)
+        return edge_of.reshape(f, 3), counts, same_dir
+
+    def diagnostics(self, *, self_intersections: np.ndarray | None = None) -> MeshDiagnostics:
+        """Count the defects (see :class:`MeshDiagnostics`).
+
+        Parameters
+        ----------
+        self_intersections : (F,) bool, optional
+            Result of the self-intersection kernel, if computed.
+        """
+        import dataclasses
+
+        base = self._diagnostics
+        if self_intersections is None:
+            return base
+        return dataclasses.replace(base, self_intersecting_faces=int(np.count_nonzero(self_intersections)))
+
+    @cached_property
+    def _diagnostics(self) -> MeshDiagnostics:
+        ids, pos = self.weld
+        deg = self.degenerate
+        _, counts, same_dir = self.edges
+        good = ids[~deg]
+        if len(good):
+            s = np.sort(good, axis=1)
+            n = int(ids.max()) + 1
+            key = (s[:, 0] * n + s[:, 1]) * n + s[:, 2] if n < 2**20 else None
+            if key is not None:
+                key = np.sort(key)
+                duplicates = int(np.count_nonzero(key[1:] == key[:-1]))
+            else:
+                _, c = np.unique(s, axis=0, return_counts=True)
+                duplicates = int((c - 1).sum())
+        else:
+            duplicates = 0
+        two = counts == 2
+        p = self.vertices[self.faces]
+        vol = float(np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6.0)
+        return MeshDiagnostics(
+            triangles=int(len(self.faces)),
+            vertices=int(len(pos)),
+            degenerate_faces=int(deg.sum()),
+            duplicate_faces=duplicates,
+            boundary_edges=int((counts == 1).sum()),
+            nonmanifold_edges=int((counts > 2).sum()),
+            inconsistent_edges=int((two & (same_dir > 0)).sum()),
+            pieces=self.pieces,
+            self_intersecting_faces=-1,
+            signed_volume=vol,
+        )
+
+    @cached_property
+    def pieces(self) -> int:
+        """Connected pieces through shared (welded) vertices, over all faces."""
+        from scipy.sparse import coo_matrix
+        from scipy.sparse.csgraph import connected_components
+
+        ids, pos = self.weld
+        n = len(pos)
+        if not len(ids):
+            return 0
+        rows = np.concatenate([ids[:, 0], ids[:, 1]])
+        cols = np.concatenate([ids[:, 1], ids[:, 2]])
+        g = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n))
+        used = np.zeros(n, bool)
+        used[ids.ravel()] = True
+        _, lab = connected_components(g, directed=False)
+        return int(len(np.unique(lab[used])))
+
+    def pseudonormals(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Angle-weighted pseudonormals (Bærentzen & Aanæs 2005).
+
+        Returns
+        -------
+        face_n : (F, 3) float64
+            Unit face normals.
+        edge_n : (F, 3, 3) float64
+            For edge ``e`` (ab, bc, ca) of face ``f``: the sum of the unit normals of
+            every face on that edge (all of them on a non-manifold edge).
+        corner_n : (F, 3, 3) float64
+            For corner ``c`` of face ``f``: the sum over faces around that (welded)
+            vertex of the face's angle there times its unit normal.
+        """
+        face_n, _ = self.face_geometry
+        ids, pos = self.weld
+        f = len(ids)
+        edge_of, counts, _ = self.edges
+        ok = edge_of >= 0
+        rows = np.nonzero(ok)[0]
+        edge_sum = _scatter_add(edge_of[ok], face_n[rows], len(counts))
+        edge_n = np.zeros((f, 3, 3))
+        edge_n[ok] = edge_sum[edge_of[ok]]
+        # Corner angles from the actual corner positions.
+        p = self.vertices[self.faces]
+        angles = np.zeros((f, 3))
+        for c in range(3):
+            a = p[:, (c + 1) % 3] - p[:, c]
+            b = p[:, (c + 2) % 3] - p[:, c]
+            na = np.linalg.norm(a, axis=1)
+            nb = np.linalg.norm(b, axis=1)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                cos = np.einsum("ij,ij->i", a, b) / (na * nb)
+            angles[:, c] = np.where(np.isfinite(cos), np.arccos(np.clip(cos, -1.0, 1.0)), 0.0)
+        vert_sum = _scatter_add(ids.reshape(-1), np.repeat(face_n, 3, axis=0) * angles.reshape(-1, 1), len(pos))
+        corner_n = vert_sum[ids]
+        return face_n, edge_n, corner_n

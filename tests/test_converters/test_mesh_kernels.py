@@ -1,0 +1,439 @@
+"""Mesh kernels against slow, obvious NumPy oracles on small seeded inputs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from distmap.converters._kernels import bvh as kb
+from distmap.converters._kernels import components as kc
+from distmap.converters._kernels import pseudonormal as kp
+from distmap.converters._kernels import triangle_distance as kt
+from distmap.converters._kernels import winding as kw
+from distmap.converters._mesh_io import decode_tristrips
+from distmap.converters._topology import Topology
+from distmap.formats import _grid_kernels as gk
+
+
+# -- oracles ------------------------------------------------------------------------------
+def seg_d2(p, a, b):
+    """Squared distance from points (M, 3) to segment ab (3,), by clamped projection."""
+    e = b - a
+    ee = e @ e
+    t = np.zeros(len(p)) if ee == 0 else np.clip((p - a) @ e / ee, 0.0, 1.0)
+    q = a + t[:, None] * e
+    return ((p - q) ** 2).sum(1)
+
+
+def tri_d2(p, a, b, c):
+    """Squared point-triangle distance: the plane projection if it falls inside, else the edges."""
+    n = np.cross(b - a, c - a)
+    nn = n @ n
+    edges = np.minimum(np.minimum(seg_d2(p, a, b), seg_d2(p, b, c)), seg_d2(p, c, a))
+    if nn <= 1e-24 * ((b - a) @ (b - a)) * ((c - a) @ (c - a)) or nn == 0:
+        return edges
+    s = (p - a) @ n / nn
+    q = p - s[:, None] * n  # projection onto the plane
+    # Barycentric signs of the projection: inside when all three sub-areas agree with n.
+    inside = np.ones(len(p), bool)
+    for u, v in ((a, b), (b, c), (c, a)):
+        inside &= np.cross(v - u, q - u) @ n >= 0
+    return np.where(inside, s * s * nn, edges)
+
+
+def all_pairs_d2(points, tris):
+    """(M, F) squared distances, every point to every triangle."""
+    return np.stack([tri_d2(points, t[0], t[1], t[2]) for t in tris.reshape(-1, 3, 3)], 1)
+
+
+def solid_angle_girard(q, tris):
+    """Signed solid angles by the spherical excess (Girard / L'Huilier), not Van Oosterom."""
+    out = np.zeros((len(q), len(tris)))
+    for j, t in enumerate(tris.reshape(-1, 3, 3)):
+        u = t[None] - q[:, None, :]
+        u /= np.linalg.norm(u, axis=2, keepdims=True)
+        a = np.arccos(np.clip((u[:, 1] * u[:, 2]).sum(1), -1, 1))
+        b = np.arccos(np.clip((u[:, 2] * u[:, 0]).sum(1), -1, 1))
+        c = np.arccos(np.clip((u[:, 0] * u[:, 1]).sum(1), -1, 1))
+        s = 0.5 * (a + b + c)
+        x = np.tan(s / 2) * np.tan((s - a) / 2) * np.tan((s - b) / 2) * np.tan((s - c) / 2)
+        e = 4 * np.arctan(np.sqrt(np.clip(x, 0, None)))
+        sign = np.sign(np.einsum("ij,ij->i", u[:, 0], np.cross(u[:, 1], u[:, 2])))
+        out[:, j] = sign * e
+    return out
+
+
+def _cross(a, b):
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+                     a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], -1)
+
+
+def _inside(x, t, n):
+    """Is x (..., 3), on the plane of t (..., 3, 3) with normal n, inside t?"""
+    ok = np.ones(x.shape[:-1], bool)
+    for k in range(3):
+        e = t[..., (k + 1) % 3, :] - t[..., k, :]
+        ok &= (_cross(e, x - t[..., k, :]) * n).sum(-1) >= 0
+    return ok
+
+
+def ray_hits_oracle(o, d, tris):
+    """Crossings of the ray o + s d (s > 0) with the triangles, by plane hit + inside test."""
+    t = tris.reshape(-1, 3, 3)
+    n = _cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    den = n @ d
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = ((t[:, 0] - o) * n).sum(1) / den
+    x = o + s[:, None] * d
+    return int(((den != 0) & (s > 0) & _inside(x, t, n)).sum())
+
+
+def segments_cross_oracle(p, q, t):
+    """(A, B) bool: does segment p[a] q[a] pass through triangle t[b]'s plane inside it?"""
+    n = _cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
+    sp = ((p[:, None] - t[None, :, 0]) * n[None]).sum(-1)
+    sq = ((q[:, None] - t[None, :, 0]) * n[None]).sum(-1)
+    den = np.where(sp != sq, sp - sq, 1.0)
+    x = p[:, None] + (sp / den)[..., None] * (q - p)[:, None]
+    tt = np.broadcast_to(t[None], x.shape[:2] + (3, 3))
+    return (sp * sq <= 0) & (sp != sq) & _inside(x, tt, n[None])
+
+
+def random_tris(rng, f, degenerate=True):
+    t = rng.normal(size=(f, 3, 3))
+    if degenerate:
+        t[0, 1] = t[0, 0]  # two coincident corners
+        t[1, 2] = 0.3 * t[1, 0] + 0.7 * t[1, 1]  # collinear
+        t[2, :] = t[2, 0]  # a point
+        t[3, 1] = t[3, 0] + 1e-9 * rng.normal(size=3)  # needle
+    return t
+
+
+def icosphere(subdiv=2, radius=1.0, center=(0.0, 0.0, 0.0)):
+    """Icosahedron subdivided ``subdiv`` times onto the sphere; outward faces."""
+    g = (1 + 5 ** 0.5) / 2
+    v = [(-1, g, 0), (1, g, 0), (-1, -g, 0), (1, -g, 0), (0, -1, g), (0, 1, g), (0, -1, -g),
+         (0, 1, -g), (g, 0, -1), (g, 0, 1), (-g, 0, -1), (-g, 0, 1)]
+    f = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4),
+         (11, 10, 2), (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8), (3, 8, 9),
+         (4, 9, 5), (2, 4, 11), (6, 2, 10), (8, 6, 7), (9, 8, 1)]
+    v = [np.array(x, float) / np.linalg.norm(x) for x in v]
+    for _ in range(subdiv):
+        mid = {}
+
+        def m(a, b):
+            key = (min(a, b), max(a, b))
+            if key not in mid:
+                c = v[a] + v[b]
+                v.append(c / np.linalg.norm(c))
+                mid[key] = len(v) - 1
+            return mid[key]
+
+        f = [t for a, b, c in f for t in ((a, m(a, b), m(c, a)), (b, m(b, c), m(a, b)),
+                                          (c, m(c, a), m(b, c)), (m(a, b), m(b, c), m(c, a)))]
+    return np.array(v) * radius + np.asarray(center, float), np.array(f, np.int64)
+
+
+def box(extents, center=(0.0, 0.0, 0.0)):
+    """Closed outward box: (8, 3) vertices, (12, 3) faces."""
+    e = np.asarray(extents, float) / 2
+    v = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * e + center
+    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]], np.int64)
+    return v, f
+
+
+# -- closest point ------------------------------------------------------------------------
+@pytest.mark.parametrize("seed", [0, 1, 2], ids=lambda s: f"seed{s}")
+def test_closest_point_triangle_matches_oracle_including_degenerate(seed):
+    rng = np.random.default_rng(seed)
+    tris = random_tris(rng, 12)
+    pts = rng.normal(scale=1.5, size=(300, 3))
+    # Points right on the planes and edges too.
+    pts[:20] = tris[4, 0] + rng.uniform(0, 1, (20, 1)) * (tris[4, 1] - tris[4, 0])
+    t9 = np.ascontiguousarray(tris.reshape(-1, 9))
+    want = all_pairs_d2(pts, t9)
+    for j in range(len(tris)):
+        d2, region, vw = kt.closest_points(pts, np.repeat(t9[j:j + 1], len(pts), 0))
+        np.testing.assert_allclose(d2, want[:, j], rtol=1e-9, atol=1e-12)
+        # The reported closest point is at the reported distance and on the triangle.
+        a, b, c = tris[j]
+        q = a + vw[:, :1] * (b - a) + vw[:, 1:] * (c - a)
+        np.testing.assert_allclose(((pts - q) ** 2).sum(1), d2, rtol=1e-7, atol=1e-12)
+        assert np.all(vw >= -1e-12) and np.all(vw.sum(1) <= 1 + 1e-12)
+        assert set(np.unique(region)) <= set(range(7))
+
+
+def test_tetrahedron_distances_are_libigl_values():
+    # libigl's signed_distance test: the unit tetrahedron, and the distance from its
+    # centroid to each face, sqrt(1/12) for a regular tetrahedron of edge 1 (scaled).
+    v = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], float) / np.sqrt(8)
+    t9 = np.ascontiguousarray(v[[[0, 1, 2], [0, 2, 3], [0, 3, 1], [1, 3, 2]]].reshape(-1, 9))
+    centroid = np.zeros((4, 3))
+    d2, _, _ = kt.closest_points(centroid, t9)
+    np.testing.assert_allclose(np.sqrt(d2), np.sqrt(1 / 24), rtol=1e-14)  # inradius, edge 1
+    # Edge-1 regular tetrahedron: inradius = sqrt(1/24); edge sqrt(2): sqrt(1/12).
+    d2, _, _ = kt.closest_points(centroid, np.ascontiguousarray(t9 * np.sqrt(2)))
+    np.testing.assert_allclose(np.sqrt(d2), np.sqrt(1 / 12), rtol=1e-14)
+    # A vertex region and an edge region, with their regions reported.
+    p = np.array([[2.0, 2.0, 2.0], [0.0, 0.0, 1.0]]) / np.sqrt(8)
+    d2, region, _ = kt.closest_points(p, np.ascontiguousarray(t9[[0, 0]]))
+    np.testing.assert_allclose(d2[0], ((p[0] - v[0]) ** 2).sum())
+    assert region[0] == kt.REGION_VERTEX_A
+
+
+# -- band ---------------------------------------------------------------------------------
+def _band_inputs(tris9, width):
+    t3 = tris9.reshape(-1, 3, 3)
+    lo = np.ascontiguousarray(t3.min(1))
+    hi = np.ascontiguousarray(t3.max(1))
+    blo = np.ceil(lo - width).astype(np.int64) >> 3
+    bhi = np.floor(hi + width).astype(np.int64) >> 3
+    counts = kt.count_block_pairs(blo, bhi)
+    off = np.zeros(len(counts) + 1, np.int64)
+    np.cumsum(counts, out=off[1:])
+    keys, ptris = kt.block_pairs(blo, bhi, off, gk.KEY_BIAS, gk.KEY_BITS)
+    order = np.argsort(keys, kind="stable")
+    keys, ptris = keys[order], ptris[order]
+    first = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+    ukeys = keys[first]
+    starts = np.append(first, len(keys)).astype(np.int64)
+    m = gk.KEY_MASK
+    b = np.stack([((ukeys >> 42) & m) - gk.KEY_BIAS, ((ukeys >> 21) & m) - gk.KEY_BIAS, (ukeys & m) - gk.KEY_BIAS], 1)
+    origins = np.ascontiguousarray(b * 8, np.int64)
+    planes = kt.triangle_planes(tris9)
+    return ukeys, origins, starts, ptris, lo, hi, planes
+
+
+def _voxels(origins):
+    off = np.arange(512)
+    return (origins[:, None, :] + np.stack([off >> 6, (off >> 3) & 7, off & 7], 1)[None]).reshape(-1, 3)
+
+
+@pytest.mark.parametrize("width", [1.0, 2.5], ids=["w1", "w2.5"])
+@pytest.mark.parametrize("seed", [3, 4], ids=lambda s: f"seed{s}")
+def test_band_distance_is_brute_force_minimum(seed, width):
+    rng = np.random.default_rng(seed)
+    tris = random_tris(rng, 30) * 4.0 + 10.0
+    tris[5] = tris[6]  # an exact duplicate: ties go to the lower index
+    t9 = np.ascontiguousarray(tris.reshape(-1, 9))
+    ukeys, origins, starts, ptris, lo, hi, planes = _band_inputs(t9, width)
+    dist, nearest = kt.band_distance(t9, lo, hi, planes, origins, starts, ptris, width)
+    pts = _voxels(origins).astype(float)
+    d2 = all_pairs_d2(pts, t9)
+    best = d2.min(1)
+    within = best < width * width
+    got = dist.reshape(-1)
+    np.testing.assert_allclose(got[within], np.sqrt(best[within]), rtol=1e-12, atol=1e-12)
+    assert np.all(np.isinf(got[~within]))
+    idx = nearest.reshape(-1)
+    assert np.all(idx[~within] == -1)
+    # The reported triangle attains the minimum (and is the lowest index doing so, up to rounding).
+    np.testing.assert_allclose(d2[np.flatnonzero(within), idx[within]], best[within], rtol=1e-12, atol=1e-12)
+    assert not np.any(idx == 6)  # always beaten by its duplicate 5
+
+
+def test_nearest_triangles_bvh_is_brute_force():
+    rng = np.random.default_rng(5)
+    tris = random_tris(rng, 60)
+    t9 = np.ascontiguousarray(tris.reshape(-1, 9))
+    tree = kb.build_bvh(np.ascontiguousarray(tris.min(1)), np.ascontiguousarray(tris.max(1)), 4)
+    pts = rng.normal(scale=2, size=(400, 3))
+    d2, idx = kb.nearest_triangles(pts, t9, *tree, np.inf)
+    want = all_pairs_d2(pts, t9)
+    np.testing.assert_allclose(d2, want.min(1), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(want[np.arange(len(pts)), idx], want.min(1), rtol=1e-12, atol=1e-14)
+    # With an upper bound, farther points report nothing.
+    d2b, idxb = kb.nearest_triangles(pts, t9, *tree, 0.5)
+    far = want.min(1) >= 0.25
+    assert np.all(idxb[far] == -1) and np.all(idxb[~far] >= 0)
+
+
+def test_bvh_covers_every_triangle_once():
+    rng = np.random.default_rng(6)
+    tris = random_tris(rng, 500, degenerate=False)
+    tris[100:150] = tris[100]  # many identical centroids: one leaf, not an endless split
+    node_lo, node_hi, child, start, count, order = kb.build_bvh(
+        np.ascontiguousarray(tris.min(1)), np.ascontiguousarray(tris.max(1)), 8)
+    assert sorted(order.tolist()) == list(range(500))
+    leaves = child < 0
+    assert count[leaves].sum() == 500
+    for n in np.flatnonzero(leaves):
+        t = tris[order[start[n]:start[n] + count[n]]]
+        assert np.all(t.min((0, 1)) >= node_lo[n]) and np.all(t.max((0, 1)) <= node_hi[n])
+
+
+# -- winding numbers ----------------------------------------------------------------------
+def test_exact_winding_matches_spherical_excess_oracle():
+    rng = np.random.default_rng(7)
+    tris = random_tris(rng, 25, degenerate=False)
+    t9 = np.ascontiguousarray(tris.reshape(-1, 9))
+    q = rng.normal(scale=2, size=(200, 3))
+    want = solid_angle_girard(q, t9).sum(1) / (4 * np.pi)
+    np.testing.assert_allclose(kw.exact_winding_numbers(q, t9), want, atol=1e-9)
+
+
+@pytest.mark.parametrize("beta", [2.0, 4.0], ids=["beta2", "beta4"])
+def test_fast_winding_approximates_exact(beta):
+    v, f = icosphere(3)
+    rng = np.random.default_rng(8)
+    t9 = np.ascontiguousarray(v[f].reshape(-1, 9))
+    t3 = v[f]
+    tree = kb.build_bvh(np.ascontiguousarray(t3.min(1)), np.ascontiguousarray(t3.max(1)), 8)
+    _, _, ch, st, ct, od = tree
+    mom = kw.winding_moments(t9, *tree)
+    q = rng.uniform(-2, 2, size=(3000, 3))
+    exact = kw.exact_winding_numbers(q, t9)
+    fast = kw.fast_winding_numbers(q, t9, ch, st, ct, od, *mom, beta)
+    tol = 0.1 if beta == 2.0 else 0.01  # Barill et al. report ~1e-2 at beta 2
+    assert np.abs(fast - exact).max() < tol
+    r = np.linalg.norm(q, axis=1)
+    # A closed sphere: 1 inside, 0 outside (away from the polygonal surface).
+    assert np.all(np.abs(fast[r < 0.9] - 1) < tol) and np.all(np.abs(fast[r > 1.1]) < tol)
+    # Far from the mesh every node is expanded: the moments alone must be right.
+    far = rng.normal(size=(50, 3)) * 30
+    np.testing.assert_allclose(kw.fast_winding_numbers(far, t9, ch, st, ct, od, *mom, beta),
+                               kw.exact_winding_numbers(far, t9), atol=1e-5)
+
+
+def test_ray_parity_votes_match_oracle():
+    v, f = icosphere(1)
+    t9 = np.ascontiguousarray(v[f].reshape(-1, 9))
+    t3 = v[f]
+    tree = kb.build_bvh(np.ascontiguousarray(t3.min(1)), np.ascontiguousarray(t3.max(1)), 4)
+    rng = np.random.default_rng(9)
+    q = rng.uniform(-1.3, 1.3, size=(150, 3))
+    dirs = rng.normal(size=(3, 3))
+    votes = kb.ray_parity_votes(q, dirs, t9, *tree)
+    want = np.array([sum(ray_hits_oracle(p, d, t9) & 1 for d in dirs) for p in q])
+    assert 0 < (want == 3).sum() < len(q)  # points inside and outside
+    np.testing.assert_array_equal(votes, want)
+
+
+# -- self-intersections -------------------------------------------------------------------
+def test_self_intersections_found_only_where_faces_cross():
+    v1, f1 = icosphere(1)
+    v2, f2 = icosphere(1, center=(1.5, 0, 0))
+    v3, f3 = icosphere(1, center=(5.0, 0, 0))
+    v = np.concatenate([v1, v2, v3])
+    f = np.concatenate([f1, f2 + len(v1), f3 + len(v1) + len(v2)])
+    t9 = np.ascontiguousarray(v[f].reshape(-1, 9))
+    t3 = v[f]
+    tree = kb.build_bvh(np.ascontiguousarray(t3.min(1)), np.ascontiguousarray(t3.max(1)), 8)
+    flags = kb.self_intersecting(t9, Topology(v, f).ids, *tree)
+    n = len(f1)
+    assert flags[:2 * n].sum() > 0  # the two overlapping spheres
+    assert not flags[2 * n:].any()  # the separate one
+    # Oracle: faces of different spheres share no vertex; a pair crosses when an edge
+    # of one meets the other (plane crossing inside both).
+    a, b = t3[:n], t3[n:2 * n]
+    hit = np.zeros((n, n), bool)
+    for k in range(3):
+        hit |= segments_cross_oracle(a[:, k], a[:, (k + 1) % 3], b)
+        hit |= segments_cross_oracle(b[:, k], b[:, (k + 1) % 3], a).T
+    want = np.concatenate([hit.any(1), hit.any(0), np.zeros(n, bool)])
+    np.testing.assert_array_equal(flags, want)
+
+
+# -- regions ------------------------------------------------------------------------------
+def _open_oracle(origins, dist, t9):
+    """Open-edge bits by brute force: ball sum, else no triangle touches the segment."""
+    pts = _voxels(origins).astype(float)
+    out = np.zeros(len(pts), np.uint8)
+    dflat = dist.reshape(-1)
+    for i, p in enumerate(pts):
+        for axis in range(3):
+            q = p.copy()
+            q[axis] += 1
+            j = None
+            if (int(p[axis]) & 7) < 7:
+                j = i + (64, 8, 1)[axis]
+            if j is not None and dflat[i] + dflat[j] > 1 + kc.SAFE_MARGIN:
+                out[i] |= 1 << axis
+                continue
+            if j is None and not np.isfinite(dflat[i]):
+                out[i] |= 1 << axis
+                continue
+            touched = any(kc._segment_crosses(p[0], p[1], p[2], q[0], q[1], q[2], t) for t in t9)
+            if not touched:
+                out[i] |= 1 << axis
+    return out.reshape(-1, 512)
+
+
+def test_open_edges_match_brute_force():
+    v, f = icosphere(1, radius=4.3, center=(8.2, 8.4, 8.1))
+    t9 = np.ascontiguousarray(v[f].reshape(-1, 9))
+    t3 = v[f]
+    ukeys, origins, starts, ptris, lo, hi, planes = _band_inputs(t9, 1.5)
+    dist, nearest = kt.band_distance(t9, lo, hi, planes, origins, starts, ptris, 1.5)
+    tree = kb.build_bvh(lo, hi, 4)
+    got = kc.open_edges(origins, dist, nearest, t9, *tree)
+    np.testing.assert_array_equal(got, _open_oracle(origins, dist, t9))
+
+
+def test_regions_split_inside_from_outside_and_keep_thin_walls():
+    # A sphere (inside and outside regions) and a closed slab 0.3 voxels thick.
+    v1, f1 = icosphere(2, radius=6.0, center=(12.3, 12.1, 12.2))
+    v2, f2 = box((10.0, 10.0, 0.3), center=(30.2, 12.1, 12.35))
+    v = np.concatenate([v1, v2])
+    f = np.concatenate([f1, f2 + len(v1)])
+    t9 = np.ascontiguousarray(v[f].reshape(-1, 9))
+    ukeys, origins, starts, ptris, lo, hi, planes = _band_inputs(t9, 3.0)
+    dist, nearest = kt.band_distance(t9, lo, hi, planes, origins, starts, ptris, 3.0)
+    tree = kb.build_bvh(lo, hi, 8)
+    opened = kc.open_edges(origins, dist, nearest, t9, *tree)
+    from scipy import ndimage
+
+    b = origins >> 3
+    glo = b.min(0) - 1
+    shape = tuple(b.max(0) + 1 - glo + 1)
+    band = np.zeros(shape, bool)
+    band[tuple((b - glo).T)] = True
+    lab, n_empty = ndimage.label(~band)
+    grid = (lab - 1).astype(np.int32)
+    labels, k = kc.band_components(origins, ukeys, dist, opened, grid, glo, n_empty, gk.KEY_BIAS, gk.KEY_BITS)
+    pts = _voxels(origins).astype(float)
+    w = kw.exact_winding_numbers(pts, t9)
+    inside = np.abs(w) > 0.5
+    vl = labels[:len(pts)]
+    # Every region is on one side: no label holds both an inside and an outside voxel.
+    d = dist.reshape(-1)
+    sure = ~np.isclose(d, 0.0)
+    for lab_id in np.unique(vl):
+        sel = (vl == lab_id) & sure
+        assert inside[sel].all() or not inside[sel].any()
+    # Both faces of the slab are outside and distinct from the sphere's inside.
+    assert len(np.unique(vl[inside])) >= 1 and k >= 2
+
+
+def test_component_samples_prefer_far_nodes_and_cover_each_region():
+    labels = np.array([0, 0, 1, 1, 1, 0, 2, 2], np.int32)
+    dist = np.array([[0.1, 2.5, 0.2, np.inf, 0.3, 1.5, 0.4, 0.5] + [np.inf] * 504])
+    labels = np.concatenate([labels, np.full(504, 2, np.int32), np.array([1], np.int32)])
+    samples, size = kc.component_samples(labels, 3, dist, 2)
+    assert size.tolist() == [3, 3, 2 + 504]
+    # Region 0: the farthest (2.5) voxel is both a prior sample and the 'far' slot.
+    assert samples[0, 2] == 1 and 1 in samples[0, :2]
+    # Region 1 holds the empty-region node 512: it comes first.
+    assert samples[1, 0] == 512
+
+
+# -- pseudonormals and strips -------------------------------------------------------------
+def test_pseudonormal_signs_match_winding_on_a_closed_mesh():
+    v, f = icosphere(2, radius=5.0, center=(10.2, 10.3, 10.1))
+    t9 = np.ascontiguousarray(v[f].reshape(-1, 9))
+    ukeys, origins, starts, ptris, lo, hi, planes = _band_inputs(t9, 3.0)
+    dist, nearest = kt.band_distance(t9, lo, hi, planes, origins, starts, ptris, 3.0)
+    fn, en, cn = Topology(v, f).pseudonormals()
+    s = kp.pseudonormal_signs(origins, nearest, t9, fn, en, cn).reshape(-1)
+    pts = _voxels(origins).astype(float)
+    have = nearest.reshape(-1) >= 0
+    w = kw.exact_winding_numbers(pts[have], t9)
+    np.testing.assert_array_equal(s[have] < 0, w > 0.5)
+
+
+def test_decode_tristrips_keeps_orientation_and_drops_stitches():
+    strips = np.array([0, 1, 2, 3, 4, -1, 5, 6, 7, 7, 8, -1, 9, 10])
+    t = decode_tristrips(strips)
+    assert t.tolist() == [[0, 1, 2], [2, 1, 3], [2, 3, 4], [5, 6, 7]]
