@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
 import struct
 import subprocess
 import zlib
@@ -216,16 +217,17 @@ def test_empty_and_unnamed_grids(tmp_path):
 
 # -- real OpenVDB reads our files ---------------------------------------------------------------
 @needs_vdb_print
-def test_vdb_print_lists_our_grids(tmp_path, grid_set):
+@pytest.mark.parametrize("half", [False, True], ids=["full", "half"])
+def test_vdb_print_lists_our_grids(tmp_path, grid_set, half):
     path = tmp_path / "g.vdb"
-    vdb.write(path, grid_set)
+    vdb.write(path, grid_set, half=half)
     info = {g["name"]: g for g in vdb_print(path)}  # vdb_print lists grids by name
     assert sorted(info) == sorted(grid_set)
     for g in grid_set.grids:
         got = info[g.name]
         assert got["type"] == ("Tree_double_5_4_3" if g.dtype == np.float64 else "Tree_float_5_4_3")
         assert got["class"] == {"level_set": "level set", "fog_volume": "fog volume"}[g.grid_class.value]
-        assert float(got["background"]) == pytest.approx(g.background, rel=1e-6)
+        assert float(got["background"]) == pytest.approx(g.background, rel=1e-3 if half else 1e-6)
         assert got["active_voxels"] == g.active_voxels
         assert got["compression"] == "blosc + active values"
 
@@ -357,6 +359,26 @@ def test_files_written_by_openvdb_read_back(tmp_path, half):
     fog = gs["fog"]
     assert set(fog.tile_levels.tolist()) == {1, 2, 3}
     assert fog.values_at_ijk([[5000, 10, 10]])[0] == 0.25 and not fog.is_active_ijk([[5000, 10, 10]])[0]
+
+
+@pytest.mark.skipif(shutil.which("vdb_tool") is None, reason="vdb_tool (libopenvdb-tools) not installed")
+def test_stream_files_without_grid_offsets_and_duplicate_names(tmp_path):
+    """OpenVDB's io::Stream (vdb_tool writing to stdout) stores no grid offsets."""
+    make = ["vdb_tool", "-sphere", "voxel=0.1", "radius=1", "-sphere", "voxel=0.1", "radius=0.5", "-write"]
+    with open(tmp_path / "stream.vdb", "wb") as f:
+        subprocess.run(make + ["stdout.vdb"], stdout=f, check=True, timeout=60)
+    subprocess.run(make + [str(tmp_path / "file.vdb")], check=True, capture_output=True, timeout=60)
+    r = ByteReader((tmp_path / "stream.vdb").read_bytes(), source="s")
+    assert not M.read_header(r).has_grid_offsets
+    stream, file = vdb.read(tmp_path / "stream.vdb"), vdb.read(tmp_path / "file.vdb")
+    assert list(stream) == list(file) == ["sphere", "sphere[1]"]  # OpenVDB's names for duplicates
+    for name in stream:
+        assert stream[name].equals(file[name]), name
+    if HAVE_VDB_PRINT:
+        assert [g["active_voxels"] for g in vdb_print(tmp_path / "stream.vdb")] == [
+            g.active_voxels for g in stream.grids]
+    only = vdb.read(tmp_path / "stream.vdb", names=["sphere[1]"])
+    assert list(only) == ["sphere[1]"] and only["sphere[1]"].equals(file["sphere[1]"])
 
 
 def test_points_only_file_is_unsupported(data_dir):
