@@ -7,7 +7,14 @@ spread over the cores.
 
 from __future__ import annotations
 
-import numba
+import os
+
+# Prefer OpenMP, then numba's own work queue, and TBB last: numba's TBB layer loads
+# the system's older libtbb, after which libraries that bundle a newer TBB (the
+# adobe-lagrange wheel's OpenVDB) fail to import with an undefined symbol.
+os.environ.setdefault("NUMBA_THREADING_LAYER_PRIORITY", "omp workqueue tbb")
+
+import numba  # noqa: E402
 
 __all__ = ["njit", "prange", "set_num_threads", "get_num_threads"]
 

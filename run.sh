@@ -27,7 +27,9 @@ setup() {
   fi
   local uv
   uv=$(command -v uv || echo "$(python3 -m site --user-base)/bin/uv")
-  UV_PYTHON_DOWNLOADS=never "$uv" sync -q --frozen --extra test --python "$(command -v python3)"
+  # Bytecode compiled once at install: with PYTHONDONTWRITEBYTECODE set, every process
+  # would otherwise recompile numba's own sources (8-15 s each here).
+  UV_PYTHON_DOWNLOADS=never "$uv" sync -q --frozen --compile-bytecode --extra test --python "$(command -v python3)"
 }
 
 case "${1:-}" in
