@@ -25,8 +25,10 @@ from distmap.converters._kernels.triangle_distance import (
 @njit
 def _sign_at(px, py, pz, t, tris, face_n, edge_n, corner_n):
     tr = tris[t]
-    _, region, v, w = closest_point_triangle(px, py, pz, tr[0], tr[1], tr[2], tr[3], tr[4],
-                                             tr[5], tr[6], tr[7], tr[8])
+    d2, region, v, w = closest_point_triangle(px, py, pz, tr[0], tr[1], tr[2], tr[3], tr[4],
+                                              tr[5], tr[6], tr[7], tr[8])
+    if d2 == 0.0:
+        return 0  # on the surface: no side
     cx = tr[0] + v * (tr[3] - tr[0]) + w * (tr[6] - tr[0])
     cy = tr[1] + v * (tr[4] - tr[1]) + w * (tr[7] - tr[1])
     cz = tr[2] + v * (tr[5] - tr[2]) + w * (tr[8] - tr[2])

@@ -1,0 +1,339 @@
+"""Inside or outside: the sign methods of the mesh converter.
+
+The band's voxels and the empty blocks around it are first split into regions of
+constant sign (:mod:`distmap.converters._kernels.components`); each method then
+signs regions, and only where a region's samples disagree does it decide voxel by
+voxel. Inactive space keeps its sign the same way, so interior tiles come from
+the chosen method at block centres, never from a dense voxel array.
+
+Methods (:class:`Sign`):
+
+* ``winding`` — generalized winding number (Jacobson et al., ACM TOG 32(4), 2013),
+  evaluated hierarchically (Barill et al., ACM TOG 37(4), 2018); inside where
+  ``|w| > 1/2`` (orientation-agnostic, as libigl's ``signed_distance``), robust to
+  holes, flipped faces, self-intersections and soups.
+* ``pseudonormal`` — angle-weighted pseudonormal of the closest feature (Bærentzen
+  & Aanæs, IEEE TVCG 11(3), 2005); exact for watertight, consistently oriented
+  meshes, per voxel.
+* ``flood`` — exterior flood fill: what the outside of the grid reaches without
+  crossing the surface is outside, everything else inside (OpenVDB
+  ``meshToVolume``'s default; leaks through holes wider than a voxel).
+* ``parity`` — ray-crossing parity voted over five rays (Nooruddin & Turk,
+  *Simplification and repair of polygonal models using volumetric techniques*,
+  IEEE TVCG 9(2), 2003).
+* ``auto`` — inspects the mesh: ``pseudonormal`` when it is watertight, oriented,
+  outward and free of self-intersections, else ``winding``.
+
+Sign confidence: a voxel is *uncertain* when its winding number is near 1/2
+(``0.25 < |w| < 0.75``), when its region's samples were ambiguous, or when the
+pseudonormal sign disagrees with the chosen one.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from enum import StrEnum
+from functools import cached_property
+
+import numpy as np
+
+from distmap.converters._kernels import bvh as _bvh
+from distmap.converters._kernels import components as _cc
+from distmap.converters._kernels import pseudonormal as _pn
+from distmap.converters._kernels import winding as _wn
+from distmap.converters._topology import MeshDiagnostics, Topology
+from distmap.errors import InvalidInputError
+
+__all__ = ["Sign", "SignField", "SignContext", "coerce_sign", "choose_sign", "sign_band"]
+
+logger = logging.getLogger(__name__)
+
+#: Samples per region (plus its farthest voxel).
+SAMPLES_PER_REGION = 16
+#: ``|w|`` within this of 1/2 counts as ambiguous.
+WINDING_AMBIGUITY = 0.25
+#: Barnes-Hut accuracy of the fast winding number (Barill et al. recommend 2).
+WINDING_BETA = 2.0
+#: Five fixed ray directions for the parity vote, away from the axes and from each
+#: other so that no two rays meet the same edge of an axis-aligned mesh.
+PARITY_RAYS = np.array([
+    [0.9238795, 0.3017291, 0.2355124],
+    [-0.3328171, 0.8911208, -0.3083452],
+    [0.2159033, -0.4125217, 0.8850921],
+    [-0.7035817, -0.5124712, -0.4922413],
+    [0.1573194, 0.7314286, -0.6636210],
+])
+_LEAF_SIZE = 8
+
+
+class Sign(StrEnum):
+    """How the converter decides inside from outside (see the module docstring)."""
+
+    AUTO = "auto"  #: inspect the mesh and pick pseudonormal or winding
+    WINDING = "winding"  #: generalized winding number — Jacobson et al. 2013, Barill et al. 2018
+    PSEUDONORMAL = "pseudonormal"  #: angle-weighted pseudonormal — Bærentzen & Aanæs 2005
+    FLOOD = "flood"  #: exterior flood fill — OpenVDB meshToVolume
+    PARITY = "parity"  #: ray-crossing parity vote — Nooruddin & Turk 2003
+
+
+def coerce_sign(sign) -> Sign:
+    """``Sign(sign)`` with an error that lists the valid names."""
+    try:
+        return Sign(sign)
+    except ValueError as exc:
+        valid = ", ".join(s.value for s in Sign)
+        raise InvalidInputError(f"sign must be one of {valid}, got {sign!r}") from exc
+
+
+def choose_sign(diag: MeshDiagnostics) -> tuple[Sign, str]:
+    """The method ``auto`` picks for a mesh, and why (one line)."""
+    if diag.clean:
+        return Sign.PSEUDONORMAL, "watertight, oriented, outward, no self-intersections: pseudonormal is exact"
+    found = ", ".join(diag.defects()) or "not clean"
+    return Sign.WINDING, f"{found}: winding numbers are robust to these"
+
+
+@dataclass(frozen=True)
+class SignField:
+    """Signs for the band and the blocks around it.
+
+    Attributes
+    ----------
+    voxel_inside : (N, 512) bool
+        Per band-block voxel.
+    grid_inside : (X, Y, Z) bool
+        Per block of the block grid (meaningful where the grid holds a region label).
+    uncertain : (N, 512) bool
+        Voxels whose sign is not confidently known (see the module docstring).
+    regions : int
+        Regions of constant sign found.
+    split_regions : int
+        Regions decided voxel by voxel because their samples disagreed.
+    evaluations : int
+        Points at which the method was evaluated.
+    """
+
+    voxel_inside: np.ndarray
+    grid_inside: np.ndarray
+    uncertain: np.ndarray
+    regions: int
+    split_regions: int
+    evaluations: int
+
+
+class SignContext:
+    """The band and the mesh in index space, with lazily built search structures.
+
+    Parameters
+    ----------
+    tris : (F, 9) float64
+        Triangles in index space.
+    topology : Topology
+        Of the world-space mesh (normals do not change under uniform scaling).
+    block_origins : (N, 3) int64
+    dist : (N, 512) float64
+        Unsigned distance in voxels, ``inf`` beyond the band.
+    nearest : (N, 512) int32
+    block_grid : (X, Y, Z) int32
+        Empty-region label per block, -1 for band blocks.
+    grid_lo : (3,) int64
+        Block coordinates of ``block_grid[0, 0, 0]``.
+    labels : (N * 512 + n_empty,) int32
+        Region per node, from :func:`~distmap.converters._kernels.components.band_components`.
+    regions : int
+    """
+
+    def __init__(self, tris, topology: Topology, block_origins, dist, nearest, block_grid, grid_lo,
+                 labels, regions: int):
+        self.tris = tris
+        self.topology = topology
+        self.block_origins = block_origins
+        self.dist = dist
+        self.nearest = nearest
+        self.block_grid = block_grid
+        self.grid_lo = np.asarray(grid_lo, np.int64)
+        self.labels = labels
+        self.regions = regions
+        self.nv = dist.shape[0] * 512
+        self.evaluations = 0
+
+    # -- lazily built structures ----------------------------------------------------
+    @cached_property
+    def bvh(self):
+        t = self.tris.reshape(-1, 3, 3)
+        return _bvh.build_bvh(np.ascontiguousarray(t.min(1)), np.ascontiguousarray(t.max(1)), _LEAF_SIZE)
+
+    @cached_property
+    def moments(self):
+        nl, nh, ch, st, ct, od = self.bvh
+        return _wn.winding_moments(self.tris, nl, nh, ch, st, ct, od)
+
+    @cached_property
+    def pseudonormals(self):
+        return self.topology.pseudonormals()
+
+    @cached_property
+    def voxel_pseudonormal(self) -> np.ndarray:
+        """(N, 512) int8 pseudonormal sign of each band voxel (0 beyond the band)."""
+        fn, en, cn = self.pseudonormals
+        return _pn.pseudonormal_signs(self.block_origins, self.nearest, self.tris, fn, en, cn)
+
+    @cached_property
+    def empty_blocks(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(block coords (B, 3) int64, region label (B,))`` of every empty block of the grid."""
+        idx = np.argwhere(self.block_grid >= 0)
+        return idx + self.grid_lo, self.block_grid[tuple(idx.T)]
+
+    @cached_property
+    def empty_representatives(self) -> np.ndarray:
+        """(n_empty, 3) float64 index-space centre of one block of each empty region."""
+        coords, lab = self.empty_blocks
+        n_empty = self.labels.shape[0] - self.nv
+        rep = np.zeros((n_empty, 3))
+        if n_empty:
+            _, first = np.unique(lab, return_index=True)
+            rep[:] = coords[first] * 8 + 3.5
+        return rep
+
+    # -- point evaluators (index-space points) --------------------------------------
+    def winding(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(inside, ambiguous) by the fast winding number."""
+        self.evaluations += len(points)
+        if not len(points):
+            return np.zeros(0, bool), np.zeros(0, bool)
+        _, _, ch, st, ct, od = self.bvh
+        w = np.abs(_wn.fast_winding_numbers(np.ascontiguousarray(points, np.float64), self.tris,
+                                            ch, st, ct, od, *self.moments, WINDING_BETA))
+        return w > 0.5, np.abs(w - 0.5) < WINDING_AMBIGUITY
+
+    def parity(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(inside, ambiguous) by the ray-parity vote (ambiguous: the rays disagree)."""
+        self.evaluations += len(points)
+        if not len(points):
+            return np.zeros(0, bool), np.zeros(0, bool)
+        votes = _bvh.ray_parity_votes(np.ascontiguousarray(points, np.float64), PARITY_RAYS, self.tris,
+                                      *self.bvh)
+        r = len(PARITY_RAYS)
+        return 2 * votes > r, (votes > 0) & (votes < r)
+
+    # -- node helpers ---------------------------------------------------------------
+    def node_points(self, nodes: np.ndarray) -> np.ndarray:
+        """(M, 3) index-space points of region nodes (voxels, or empty-region centres)."""
+        nodes = np.asarray(nodes, np.int64)
+        out = np.empty((len(nodes), 3))
+        vox = nodes < self.nv
+        b = nodes[vox] >> 9
+        off = nodes[vox] & 511
+        out[vox] = self.block_origins[b] + np.stack([off >> 6, (off >> 3) & 7, off & 7], 1)
+        out[~vox] = self.empty_representatives[nodes[~vox] - self.nv]
+        return out
+
+    def exterior_region(self) -> int:
+        """Region of the grid's corner block (the margin is always empty and outside)."""
+        return int(self.labels[self.nv + self.block_grid[0, 0, 0]])
+
+
+def _sign_by_samples(ctx: SignContext, evaluate) -> SignField:
+    """Sign regions by sampling; decide voxel by voxel where samples disagree."""
+    k = ctx.regions
+    samples, _ = _cc.component_samples(ctx.labels, k, ctx.dist, SAMPLES_PER_REGION)
+    valid = samples >= 0
+    nodes = samples[valid]
+    region = np.nonzero(valid)[0]
+    inside, amb = evaluate(ctx.node_points(nodes))
+    n_in = np.bincount(region[inside], minlength=k)
+    n_out = np.bincount(region[~inside], minlength=k)
+    n_amb = np.bincount(region[amb], minlength=k)
+    split = ((n_in > 0) & (n_out > 0)) | (n_amb > 0) | (n_in + n_out == 0)
+    state = n_in > n_out
+
+    vox_labels = ctx.labels[:ctx.nv]
+    voxel_inside = state[vox_labels]
+    uncertain = np.zeros(ctx.nv, bool)
+    if split.any():
+        sel = _cc.gather_nodes(ctx.labels, split, ctx.nv)
+        ins, am = evaluate(ctx.node_points(sel))
+        voxel_inside[sel] = ins
+        uncertain[sel] = am
+    grid_inside = np.zeros(ctx.block_grid.shape, bool)
+    coords, lab = ctx.empty_blocks
+    if len(lab):
+        reg = ctx.labels[ctx.nv + lab]
+        gi = state[reg]
+        redo = split[reg]
+        if redo.any():
+            ins, _ = evaluate(coords[redo] * 8 + 3.5)
+            gi[redo] = ins
+        grid_inside[tuple((coords - ctx.grid_lo).T)] = gi
+    return SignField(voxel_inside.reshape(-1, 512), grid_inside, uncertain.reshape(-1, 512),
+                     k, int(split.sum()), ctx.evaluations)
+
+
+def _sign_flood(ctx: SignContext) -> SignField:
+    ext = ctx.exterior_region()
+    state = np.ones(ctx.regions, bool)
+    state[ext] = False
+    voxel_inside = state[ctx.labels[:ctx.nv]].reshape(-1, 512)
+    grid_inside = np.zeros(ctx.block_grid.shape, bool)
+    coords, lab = ctx.empty_blocks
+    if len(lab):
+        grid_inside[tuple((coords - ctx.grid_lo).T)] = state[ctx.labels[ctx.nv + lab]]
+    return SignField(voxel_inside, grid_inside, np.zeros(voxel_inside.shape, bool), ctx.regions, 0, 0)
+
+
+def _sign_pseudonormal(ctx: SignContext) -> SignField:
+    pn = ctx.voxel_pseudonormal.reshape(-1)
+    vox_labels = ctx.labels[:ctx.nv]
+    k = ctx.regions
+    n_in = np.bincount(vox_labels[pn < 0], minlength=k)
+    n_out = np.bincount(vox_labels[pn > 0], minlength=k)
+    state = n_in > n_out
+    # Regions with no band voxel of their own (rare: isolated empty pockets) ask the
+    # winding number at their samples.
+    orphan = (n_in + n_out) == 0
+    if orphan.any():
+        samples, _ = _cc.component_samples(ctx.labels, k, ctx.dist, 1)
+        reg = np.flatnonzero(orphan)
+        nodes = samples[reg, 0]
+        nodes = np.where(nodes >= 0, nodes, samples[reg, 1])
+        ok = nodes >= 0
+        ins, _ = ctx.winding(ctx.node_points(nodes[ok]))
+        state[reg[ok]] = ins
+    voxel_inside = np.where(pn != 0, pn < 0, state[vox_labels])
+    # A region is sign-constant by construction; voxels outvoted in theirs are suspect.
+    uncertain = (pn != 0) & ((pn < 0) != state[vox_labels])
+    grid_inside = np.zeros(ctx.block_grid.shape, bool)
+    coords, lab = ctx.empty_blocks
+    if len(lab):
+        grid_inside[tuple((coords - ctx.grid_lo).T)] = state[ctx.labels[ctx.nv + lab]]
+    split = int(((n_in > 0) & (n_out > 0)).sum())
+    return SignField(voxel_inside.reshape(-1, 512), grid_inside, uncertain.reshape(-1, 512),
+                     k, split, ctx.evaluations)
+
+
+def sign_band(method: Sign, ctx: SignContext) -> SignField:
+    """Signs of the band voxels and empty blocks by ``method`` (not ``AUTO``).
+
+    Voxels where the pseudonormal sign (where it exists) disagrees with the chosen
+    method are added to ``uncertain``.
+    """
+    method = coerce_sign(method)
+    if method is Sign.AUTO:
+        raise InvalidInputError("sign_band needs a concrete method; resolve auto with choose_sign first")
+    if method is Sign.PSEUDONORMAL:
+        field = _sign_pseudonormal(ctx)
+    elif method is Sign.FLOOD:
+        field = _sign_flood(ctx)
+    elif method is Sign.WINDING:
+        field = _sign_by_samples(ctx, ctx.winding)
+    else:
+        field = _sign_by_samples(ctx, ctx.parity)
+    if method is not Sign.PSEUDONORMAL:
+        pn = ctx.voxel_pseudonormal
+        disagree = (pn != 0) & ((pn < 0) != field.voxel_inside)
+        field = SignField(field.voxel_inside, field.grid_inside, field.uncertain | disagree,
+                          field.regions, field.split_regions, field.evaluations)
+    logger.debug("sign %s: %d regions, %d split, %d evaluations", method.value, field.regions,
+                 field.split_regions, field.evaluations)
+    return field

@@ -1,0 +1,567 @@
+"""Polygon meshes to narrow-band signed distance grids.
+
+``mesh_to_sdf(vertices, faces, voxel_size=h)`` computes, for every voxel within the
+band, the exact Euclidean distance to the nearest triangle, and signs it by the
+chosen method (:class:`~distmap.converters._sign.Sign`; ``auto`` inspects the
+mesh). The distance pass follows OpenVDB's ``meshToVolume`` (Museth, *VDB*, ACM TOG
+32(3), 2013): each triangle visits only the voxels of the 8^3 blocks within the
+band around it, and each block is one unit of parallel work so its voxels' minima
+need no locks. Ericson's closest-point test gives the exact distance (face, edge
+and vertex regions; *Real-Time Collision Detection*, 2005, section 5.1.5).
+
+Space outside the band keeps its sign, as OpenVDB level sets do: inactive voxels
+hold ``+-background`` and whole blocks inside become tiles of ``-background`` (at
+levels 1, 2 and 3), decided per region of constant sign, never from a dense
+voxel array of the bounding box.
+
+``load_mesh(path)`` reads STL, OBJ, PLY (with triangle strips), OFF, glTF/GLB
+(node transforms applied) and 3MF; ``convert_file(path)`` is the converter entry
+point the dispatcher calls.
+
+Conventions: negative inside; distances in world units; band widths in voxels;
+the grid's transform is ``Transform.uniform(voxel_size)`` with voxel centres at
+integer multiples of the voxel size (as OpenVDB's ``createLinearTransform``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from distmap.converters._kernels import components as _cc
+from distmap.converters._kernels import triangle_distance as _td
+from distmap.converters._mesh_io import Mesh, load_mesh
+from distmap.converters._repair import RepairReport, repair_mesh
+from distmap.converters._sign import Sign, SignContext, choose_sign, coerce_sign, sign_band
+from distmap.converters._topology import MeshDiagnostics, Topology
+from distmap.errors import InvalidInputError, ResourceLimitError
+from distmap.formats import _grid_kernels as _gk
+from distmap.formats.grid import LEAF_DIM, Grid, GridClass, GridSet, block_keys
+from distmap.formats.transform import Transform, check_voxel_size
+
+__all__ = [
+    "Sign",
+    "Mesh",
+    "MeshSDF",
+    "MeshDiagnostics",
+    "RepairReport",
+    "DEFAULT_RESOLUTION",
+    "DEFAULT_LIMIT_BYTES",
+    "mesh_to_sdf",
+    "load_mesh",
+    "convert_file",
+    "mesh_distance",
+]
+
+logger = logging.getLogger(__name__)
+
+#: Voxels across the largest extent of the mesh when ``convert_file`` gets no voxel size.
+DEFAULT_RESOLUTION = 256
+#: Default ceiling on the working memory of one conversion.
+DEFAULT_LIMIT_BYTES = 8 * 1024**3
+#: Working bytes per voxel of a band block (distances, nearest triangle, regions,
+#: union-find, signs, output values and masks, temporaries).
+_BYTES_PER_BAND_VOXEL = 56
+#: Working bytes per (block, triangle) pair (key, index, sort order and copies).
+_BYTES_PER_PAIR = 40
+#: Bytes per block of the block-resolution region grid (label, mask, scipy's labels).
+_BYTES_PER_GRID_BLOCK = 13
+#: Largest index coordinate the grid's block keys allow (with a margin for the band).
+_COORD_LIMIT = (1 << (_gk.KEY_BITS - 1)) * LEAF_DIM - 4 * LEAF_DIM
+#: Name of the optional sign-confidence grid.
+MASK_NAME = "sign_uncertain"
+
+
+@dataclass(frozen=True, eq=False)
+class MeshSDF:
+    """What :func:`mesh_to_sdf` returns.
+
+    Attributes
+    ----------
+    grid : Grid
+        The level set (``name="surface"``); its metadata carries the sign method,
+        the mesh diagnostics, the repair summary and the sign confidence.
+    mask : Grid or None
+        With ``confidence_mask=True``: a grid named ``sign_uncertain`` whose active
+        voxels (value 1.0) are the band voxels whose sign is uncertain.
+    sign : Sign
+        The method used (``auto`` resolved).
+    sign_reason : str
+        Why ``auto`` chose it (or ``"requested"``).
+    diagnostics : MeshDiagnostics
+        Defects of the mesh the distances were computed from (after repair).
+    repair : RepairReport or None
+        What repair changed, when it was asked for.
+    uncertain_voxels : int
+        Active voxels whose sign is uncertain (see :mod:`distmap.converters._sign`).
+    seconds : float
+        Wall time of the conversion.
+    """
+
+    grid: Grid
+    mask: Grid | None
+    sign: Sign
+    sign_reason: str
+    diagnostics: MeshDiagnostics
+    repair: RepairReport | None
+    uncertain_voxels: int
+    seconds: float
+
+    def grids(self) -> GridSet:
+        """The level set and, if computed, the confidence mask, as one :class:`GridSet`."""
+        return GridSet([self.grid] + ([self.mask] if self.mask is not None else []))
+
+
+# -- input checks -----------------------------------------------------------------------
+def _check_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
+    v = np.asarray(vertices)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise InvalidInputError(f"vertices must be (V, 3), got shape {v.shape}")
+    if not (np.issubdtype(v.dtype, np.floating) or np.issubdtype(v.dtype, np.integer)):
+        raise InvalidInputError(f"vertices must be numbers, got dtype {v.dtype}")
+    v = np.ascontiguousarray(v, dtype=np.float64)
+    f = np.asarray(faces)
+    if f.ndim != 2 or f.shape[1] != 3:
+        raise InvalidInputError(
+            f"faces must be (F, 3) triangles, got shape {f.shape}; load_mesh triangulates polygons"
+        )
+    if f.size and not np.issubdtype(f.dtype, np.integer):
+        raise InvalidInputError(f"faces must be integers, got dtype {f.dtype}")
+    if len(v) == 0 or len(f) == 0:
+        raise InvalidInputError(f"the mesh is empty ({len(v)} vertices, {len(f)} faces)")
+    bad = ~np.isfinite(v).all(axis=1)
+    if bad.any():
+        rows = np.flatnonzero(bad)
+        raise InvalidInputError(
+            f"vertices must be finite; {len(rows)} hold NaN or inf (first: vertex {rows[0]})"
+        )
+    f = np.ascontiguousarray(f, dtype=np.int64)
+    lo, hi = int(f.min()), int(f.max())
+    if lo < 0 or hi >= len(v):
+        raise InvalidInputError(f"face indices must lie in [0, {len(v) - 1}], got [{lo}, {hi}]")
+    return v, f
+
+
+def _check_width(value, name: str) -> float:
+    try:
+        w = float(value)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"{name} must be a number of voxels >= 1, got {value!r}") from exc
+    if not (math.isfinite(w) and w >= 1.0):
+        raise InvalidInputError(f"{name} must be a finite number of voxels >= 1, got {value!r}")
+    return w
+
+
+def _check_flag(value, name: str) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise InvalidInputError(f"{name} must be True or False, got {value!r}")
+    return bool(value)
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2**30:.2f} GiB"
+
+
+# -- the band ---------------------------------------------------------------------------
+def _block_origins(keys: np.ndarray) -> np.ndarray:
+    bias = _gk.KEY_BIAS
+    mask = _gk.KEY_MASK
+    bits = _gk.KEY_BITS
+    b = np.stack([((keys >> (2 * bits)) & mask) - bias, ((keys >> bits) & mask) - bias, (keys & mask) - bias], 1)
+    return np.ascontiguousarray(b * LEAF_DIM, dtype=np.int64)
+
+
+def _band(tris: np.ndarray, width: float, h: float, limit: int):
+    """Exact unsigned distances on every block within ``width`` voxels of a triangle."""
+    t3 = tris.reshape(-1, 3, 3)
+    lo = np.ascontiguousarray(t3.min(1))
+    hi = np.ascontiguousarray(t3.max(1))
+    blo = np.ceil(lo - width).astype(np.int64) >> 3
+    bhi = np.floor(hi + width).astype(np.int64) >> 3
+    dims = (bhi - blo + 1).astype(np.float64)
+    pairs = float(np.prod(dims, axis=1).sum())
+    if pairs * _BYTES_PER_PAIR > limit:
+        raise ResourceLimitError(
+            f"the band would touch {pairs:.3g} (block, triangle) pairs needing about "
+            f"{_gib(pairs * _BYTES_PER_PAIR)} at voxel size {h:g}, over the limit of {_gib(limit)}; "
+            "use a larger voxel size"
+        )
+    counts = _td.count_block_pairs(blo, bhi)
+    offsets = np.zeros(len(counts) + 1, np.int64)
+    np.cumsum(counts, out=offsets[1:])
+    keys, ptris = _td.block_pairs(blo, bhi, offsets, _gk.KEY_BIAS, _gk.KEY_BITS)
+    order = np.argsort(keys, kind="stable")
+    keys = keys[order]
+    ptris = ptris[order]
+    del order
+    first = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+    ukeys = keys[first]
+    starts = np.append(first, len(keys)).astype(np.int64)
+    del keys
+    n = len(ukeys)
+    need = n * 512 * _BYTES_PER_BAND_VOXEL
+    if need > limit:
+        raise ResourceLimitError(
+            f"the band needs about {_gib(need)} ({n} blocks of 8^3 voxels at voxel size {h:g}), "
+            f"over the limit of {_gib(limit)}; use a larger voxel size"
+        )
+    origins = _block_origins(ukeys)
+    planes = _td.triangle_planes(tris)
+    dist, nearest = _td.band_distance(tris, lo, hi, planes, origins, starts, ptris, width)
+    return ukeys, origins, dist, nearest, (lo, hi)
+
+
+def _block_grid(origins: np.ndarray, limit: int, h: float):
+    """Block-resolution grid of empty-region labels around the band (one-block margin)."""
+    from scipy import ndimage
+
+    b = origins >> 3
+    glo = b.min(0) - 1
+    ghi = b.max(0) + 1
+    shape = tuple(int(x) for x in ghi - glo + 1)
+    cells = float(np.prod(shape, dtype=np.float64))
+    if cells * _BYTES_PER_GRID_BLOCK > limit:
+        raise ResourceLimitError(
+            f"the block grid around the band needs about {_gib(cells * _BYTES_PER_GRID_BLOCK)} "
+            f"({shape[0]}x{shape[1]}x{shape[2]} blocks at voxel size {h:g}), over the limit of {_gib(limit)}"
+        )
+    band = np.zeros(shape, bool)
+    band[tuple((b - glo).T)] = True
+    labels, n_empty = ndimage.label(~band)
+    grid = labels.astype(np.int32) - 1  # band blocks -> -1, empty regions 0..n-1
+    return grid, glo, int(n_empty)
+
+
+def _inside_tiles(block_coords: np.ndarray):
+    """Level-1 tiles at the given block coordinates, folded into level 2/3 where complete."""
+    from distmap.converters._band import merge_tiles
+
+    if not len(block_coords):
+        return np.zeros((0, 3), np.int32), np.zeros(0, np.uint8)
+    return merge_tiles(block_coords * LEAF_DIM, np.ones(len(block_coords), np.uint8))
+
+
+def mesh_distance(vertices, faces, points) -> np.ndarray:
+    """Exact unsigned distance from points to a triangle mesh (a BVH query).
+
+    Parameters
+    ----------
+    vertices : (V, 3) float
+    faces : (F, 3) int
+    points : (M, 3) float
+        Query points, same units as ``vertices``.
+
+    Returns
+    -------
+    (M,) float64
+        Euclidean distance to the nearest triangle.
+    """
+    from distmap.converters._kernels import bvh as _bvh
+
+    v, f = _check_mesh(vertices, faces)
+    p = np.ascontiguousarray(np.asarray(points, np.float64).reshape(-1, 3))
+    t3 = v[f]
+    tris = np.ascontiguousarray(t3.reshape(-1, 9))
+    tree = _bvh.build_bvh(np.ascontiguousarray(t3.min(1)), np.ascontiguousarray(t3.max(1)), 8)
+    d2, _ = _bvh.nearest_triangles(p, tris, *tree, np.inf)
+    return np.sqrt(d2)
+
+
+def mesh_to_sdf(
+    vertices,
+    faces,
+    *,
+    voxel_size: float,
+    half_width: float = 3.0,
+    exterior_width: float | None = None,
+    interior_width: float | None = None,
+    fill_interior: bool = False,
+    sign: Sign | str = Sign.AUTO,
+    repair: bool = False,
+    confidence_mask: bool = False,
+    name: str = "surface",
+    memory_limit: int = DEFAULT_LIMIT_BYTES,
+) -> MeshSDF:
+    """Narrow-band signed distance grid of a triangle mesh.
+
+    Parameters
+    ----------
+    vertices : (V, 3) array_like of float
+        Vertex positions, world units.
+    faces : (F, 3) array_like of int
+        Triangles as vertex indices (any orientation; see ``sign``).
+    voxel_size : float
+        Voxel edge length, world units. Cost grows as ``1 / voxel_size**2``.
+    half_width : float
+        Band half-width in voxels (default 3, OpenVDB's), used for both sides
+        unless ``exterior_width``/``interior_width`` are given; >= 1.
+    exterior_width, interior_width : float, optional
+        Band width outside and inside the surface, voxels (>= 1). The background is
+        ``exterior_width * voxel_size``.
+    fill_interior : bool
+        Make every inside voxel active with its exact distance (OpenVDB's infinite
+        interior band). Memory grows with the enclosed volume.
+    sign : Sign or str
+        ``auto`` (default), ``winding``, ``pseudonormal``, ``flood`` or ``parity``;
+        see :mod:`distmap.converters._sign`.
+    repair : bool
+        Merge near vertices, drop duplicate and degenerate faces, fix orientation and
+        close holes before converting (:func:`~distmap.converters._repair.repair_mesh`);
+        what changed is reported in ``repair`` and the grid's metadata.
+    confidence_mask : bool
+        Also return the ``sign_uncertain`` mask grid.
+    name : str
+        Name of the level-set grid.
+    memory_limit : int
+        Bytes of working memory allowed; the need is estimated before allocating.
+
+    Returns
+    -------
+    MeshSDF
+        ``.grid`` is the level set: float32 values, negative inside, world units;
+        active where ``-interior_width < d / voxel_size < exterior_width``.
+
+    Raises
+    ------
+    InvalidInputError
+        Empty mesh, NaN or infinite vertices, face indices out of range, only
+        zero-area faces, a bad option value, or coordinates beyond the grid's range.
+    ResourceLimitError
+        If the band would need more than ``memory_limit`` bytes (the message gives
+        the estimate).
+    """
+    t_start = time.perf_counter()
+    v, f = _check_mesh(vertices, faces)
+    h = check_voxel_size(voxel_size)
+    hw = _check_width(half_width, "half_width")
+    ext_w = hw if exterior_width is None else _check_width(exterior_width, "exterior_width")
+    int_w = hw if interior_width is None else _check_width(interior_width, "interior_width")
+    fill_interior = _check_flag(fill_interior, "fill_interior")
+    repair = _check_flag(repair, "repair")
+    confidence_mask = _check_flag(confidence_mask, "confidence_mask")
+    requested = coerce_sign(sign)
+    if not isinstance(name, str) or not name:
+        raise InvalidInputError(f"name must be a non-empty str, got {name!r}")
+    try:
+        limit = int(memory_limit)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"memory_limit must be a number of bytes, got {memory_limit!r}") from exc
+    if limit <= 0:
+        raise InvalidInputError(f"memory_limit must be positive, got {memory_limit!r}")
+    extent = float(np.max(np.abs(v))) / h
+    if extent >= _COORD_LIMIT:
+        raise InvalidInputError(
+            f"the mesh reaches {extent:.3g} voxels from the origin at voxel size {h:g}; "
+            f"the grid allows {_COORD_LIMIT}; use a larger voxel size or move the mesh"
+        )
+
+    report = None
+    if repair:
+        v, f, report = repair_mesh(v, f)
+        if not len(f):
+            raise InvalidInputError("repair removed every face: the mesh has no area")
+    topo = Topology(v, f)
+    if topo.degenerate.all():
+        raise InvalidInputError(f"all {len(f)} faces have zero area: nothing to measure a distance to")
+
+    # A first estimate from the area, before any per-triangle work.
+    width = max(ext_w, int_w)
+    area = float(topo.face_geometry[1].sum()) / (h * h)
+    est = area * 2.0 * width * _BYTES_PER_BAND_VOXEL
+    if est > limit:
+        raise ResourceLimitError(
+            f"the band needs about {_gib(est)} (surface area {area:.3g} voxels^2 x {2 * width:g} voxels "
+            f"at voxel size {h:g}), over the limit of {_gib(limit)}; use a larger voxel size"
+        )
+
+    tris = np.ascontiguousarray((v / h)[f].reshape(-1, 9))
+    keys, origins, dist, nearest, (tlo, thi) = _band(tris, width, h, limit)
+    from distmap.converters._kernels import bvh as _bvh
+
+    tree = _bvh.build_bvh(tlo, thi, 8)
+    opened = _cc.open_edges(origins, dist, nearest, tris, *tree)
+    block_grid, glo, n_empty = _block_grid(origins, limit, h)
+    labels, regions = _cc.band_components(origins, keys, dist, opened, block_grid, glo, n_empty,
+                                          _gk.KEY_BIAS, _gk.KEY_BITS)
+    del opened
+
+    selfx = None
+    diag = topo.diagnostics()
+    if requested is Sign.AUTO and diag.watertight and diag.oriented:
+        # Only worth the search when the mesh could otherwise be clean.
+        selfx = _bvh.self_intersecting(tris, topo.ids, *tree)
+        diag = topo.diagnostics(self_intersections=selfx)
+    if requested is Sign.AUTO:
+        method, reason = choose_sign(diag)
+    else:
+        method, reason = requested, "requested"
+
+    ctx = SignContext(tris, topo, origins, dist, nearest, block_grid, glo, labels, regions)
+    ctx.bvh = tree  # one hierarchy for segments, winding numbers and nearest queries
+    field = sign_band(method, ctx)
+    inside = field.voxel_inside
+
+    # Active voxels: within the width of their side.
+    active = np.where(inside, dist < int_w, dist < ext_w)
+    background = ext_w * h
+    if fill_interior:
+        need_fill = inside & ~active
+        if need_fill.any():
+            pts = ctx.node_points(np.flatnonzero(need_fill.reshape(-1)))
+            d2, _ = _bvh.nearest_triangles(pts, tris, *ctx.bvh, np.inf)
+            dist = dist.copy()
+            dist.reshape(-1)[np.flatnonzero(need_fill.reshape(-1))] = np.sqrt(d2)
+            active = active | need_fill
+    keep = active.any(axis=1)
+    values = np.where(inside, -dist, dist) * h
+    values = np.where(active, values, np.where(inside, -background, background)).astype(np.float32)
+
+    # Inside blocks without active voxels become tiles (or, filled, leaves).
+    quiet_inside = (~keep) & (inside.sum(axis=1) > 256)
+    coords_empty = np.argwhere((block_grid >= 0) & field.grid_inside) + glo
+    tile_blocks = np.concatenate([origins[quiet_inside] >> 3, coords_empty])
+    leaf_origins = origins[keep]
+    leaf_values = values[keep]
+    leaf_active = active[keep]
+    uncertain = field.uncertain[keep] & leaf_active & (dist[keep] > 0)  # on the surface no side is wrong
+    if fill_interior and len(tile_blocks):
+        nfill = len(tile_blocks)
+        if nfill * 512 * 16 > limit:
+            raise ResourceLimitError(
+                f"filling the interior needs about {_gib(nfill * 512 * 16)} ({nfill} blocks at voxel size "
+                f"{h:g}), over the limit of {_gib(limit)}; use a larger voxel size or fill_interior=False"
+            )
+        fo = tile_blocks * LEAF_DIM
+        off = np.stack(np.meshgrid(np.arange(8), np.arange(8), np.arange(8), indexing="ij"), -1).reshape(-1, 3)
+        pts = (fo[:, None, :] + off[None]).reshape(-1, 3).astype(np.float64)
+        d2, _ = _bvh.nearest_triangles(pts, tris, *ctx.bvh, np.inf)
+        fv = (-np.sqrt(d2) * h).astype(np.float32).reshape(-1, 512)
+        leaf_origins = np.concatenate([leaf_origins, fo])
+        leaf_values = np.concatenate([leaf_values, fv])
+        leaf_active = np.concatenate([leaf_active, np.ones((nfill, 512), bool)])
+        uncertain = np.concatenate([uncertain, np.zeros((nfill, 512), bool)])
+        tile_blocks = np.zeros((0, 3), np.int64)
+    t_o, t_l = _inside_tiles(tile_blocks)
+    n_uncertain = int(np.count_nonzero(uncertain))
+
+    meta = {
+        "converter": "distmap.converters.mesh",
+        "sign_method": method.value,
+        "sign_requested": requested.value,
+        "sign_reason": reason,
+        "sign_uncertain_voxels": n_uncertain,
+        "sign_regions": int(field.regions),
+        "sign_split_regions": int(field.split_regions),
+        "sign_evaluations": int(field.evaluations),
+        "exterior_band_width": float(ext_w),
+        "interior_band_width": float(int_w),
+        "fill_interior": fill_interior,
+        "repair": report.summary() if report is not None else "not requested",
+        **diag.to_metadata(),
+    }
+    grid = Grid(
+        leaf_origins, leaf_values.reshape(-1, 8, 8, 8), leaf_active.reshape(-1, 8, 8, 8),
+        transform=Transform.uniform(h), background=background, grid_class=GridClass.LEVEL_SET,
+        name=name, tile_origins=t_o, tile_levels=t_l, tile_values=np.full(len(t_o), -background),
+        tile_active=np.zeros(len(t_o), bool), metadata=meta,
+    )
+    mask = None
+    if confidence_mask:
+        has = uncertain.any(axis=1)
+        mask = Grid(
+            leaf_origins[has], uncertain[has].astype(np.float32).reshape(-1, 8, 8, 8),
+            uncertain[has].reshape(-1, 8, 8, 8), transform=grid.transform, background=0.0,
+            grid_class=GridClass.FOG_VOLUME, name=MASK_NAME,
+            metadata={"description": "band voxels whose sign is uncertain", "sign_method": method.value},
+        )
+    seconds = time.perf_counter() - t_start
+    logger.debug("mesh_to_sdf: %d triangles, %d leaves, %d tiles, %.3f s", len(f), grid.leaf_count,
+                 grid.tile_count, seconds)
+    return MeshSDF(grid, mask, method, reason, diag, report, n_uncertain, seconds)
+
+
+def convert_file(
+    path,
+    *,
+    voxel_size: float | None = None,
+    half_width: float = 3.0,
+    sign: Sign | str | None = None,
+    repair: bool | None = None,
+    scale: float | None = None,
+    exterior_width: float | None = None,
+    interior_width: float | None = None,
+    fill_interior: bool | None = None,
+    confidence_mask: bool | None = None,
+    split_parts: bool | None = None,
+    resolution: int | None = None,
+) -> GridSet:
+    """Read a mesh file and convert it (the dispatcher's entry point).
+
+    Parameters
+    ----------
+    path : str or Path
+        ``.stl``, ``.obj``, ``.ply``, ``.off``, ``.glb``, ``.gltf`` or ``.3mf``.
+    voxel_size : float, optional
+        World units (after ``scale``). Default: the largest extent of the mesh over
+        ``resolution`` (256 voxels across).
+    half_width, exterior_width, interior_width, fill_interior, sign, repair, confidence_mask
+        As :func:`mesh_to_sdf` (``None`` means its default).
+    scale : float, optional
+        Multiply coordinates by this (a unit change, e.g. 0.001 for mm to m).
+    split_parts : bool, optional
+        One grid per part (glTF mesh node, 3MF object, OBJ object) instead of one
+        for the merged mesh; grids are named after the parts.
+    resolution : int, optional
+        Voxels across the largest extent when ``voxel_size`` is not given.
+
+    Returns
+    -------
+    GridSet
+        ``surface`` (or one grid per part) and, with ``confidence_mask``, the mask.
+
+    Raises
+    ------
+    FormatError, UnsupportedFormatError
+        If the file cannot be read completely.
+    InvalidInputError, ResourceLimitError
+        As :func:`mesh_to_sdf`.
+    """
+    mesh = load_mesh(path, scale=1.0 if scale is None else scale)
+    if resolution is None:
+        resolution = DEFAULT_RESOLUTION
+    if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 1:
+        raise InvalidInputError(f"resolution must be a positive int, got {resolution!r}")
+    if voxel_size is None:
+        ext = float(np.max(mesh.vertices.max(0) - mesh.vertices.min(0)))
+        if not ext > 0:
+            raise InvalidInputError(f"{mesh.path}: the mesh has no extent, so no default voxel size")
+        voxel_size = ext / int(resolution)
+    opts = dict(
+        voxel_size=voxel_size, half_width=half_width, exterior_width=exterior_width,
+        interior_width=interior_width, fill_interior=bool(fill_interior) if fill_interior is not None else False,
+        sign=Sign.AUTO if sign is None else sign, repair=bool(repair) if repair is not None else False,
+        confidence_mask=bool(confidence_mask) if confidence_mask is not None else False,
+    )
+    file_meta = {"source_path": str(mesh.path), "source_format": mesh.format,
+                 "source_triangles": int(len(mesh.faces)), "source_scale": float(mesh.scale)}
+    parts = [(None, mesh.vertices, mesh.faces)]
+    if split_parts:
+        parts = [(name, *mesh.part(i)) for i, name in enumerate(mesh.part_names)]
+    grids = []
+    for part_name, pv, pf in parts:
+        gname = "surface" if part_name is None else part_name
+        try:
+            res = mesh_to_sdf(pv, pf, name=gname, **opts)
+        except InvalidInputError as exc:
+            raise type(exc)(f"{mesh.path}: {exc}") from exc
+        except ResourceLimitError as exc:
+            raise ResourceLimitError(f"{mesh.path}: {exc}") from exc
+        g = res.grid.replace(metadata={**res.grid.metadata, **file_meta})
+        grids.append(g)
+        if res.mask is not None:
+            grids.append(res.mask.replace(name=res.mask.name if part_name is None else f"{gname}_{MASK_NAME}"))
+    return GridSet(grids, metadata=file_meta)

@@ -1,0 +1,367 @@
+"""mesh_to_sdf: exact distances, every sign method against winding-number truth, inactive
+space, widths, thin walls, confidence, repair and bad input."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from distmap._jit import get_num_threads, set_num_threads
+from distmap.converters._kernels import winding as kw
+from distmap.converters.mesh import MASK_NAME, Sign, mesh_distance, mesh_to_sdf
+from distmap.errors import InvalidInputError, ResourceLimitError
+from distmap.formats.grid import GridClass
+
+
+# -- shapes -------------------------------------------------------------------------------
+def icosphere(subdiv=2, radius=1.0, center=(0.0, 0.0, 0.0)):
+    """Icosahedron subdivided ``subdiv`` times onto the sphere; outward faces."""
+    g = (1 + 5 ** 0.5) / 2
+    v = [(-1, g, 0), (1, g, 0), (-1, -g, 0), (1, -g, 0), (0, -1, g), (0, 1, g), (0, -1, -g),
+         (0, 1, -g), (g, 0, -1), (g, 0, 1), (-g, 0, -1), (-g, 0, 1)]
+    f = [(0, 11, 5), (0, 5, 1), (0, 1, 7), (0, 7, 10), (0, 10, 11), (1, 5, 9), (5, 11, 4),
+         (11, 10, 2), (10, 7, 6), (7, 1, 8), (3, 9, 4), (3, 4, 2), (3, 2, 6), (3, 6, 8), (3, 8, 9),
+         (4, 9, 5), (2, 4, 11), (6, 2, 10), (8, 6, 7), (9, 8, 1)]
+    v = [np.array(x, float) / np.linalg.norm(x) for x in v]
+    for _ in range(subdiv):
+        mid = {}
+
+        def m(a, b):
+            key = (min(a, b), max(a, b))
+            if key not in mid:
+                c = v[a] + v[b]
+                v.append(c / np.linalg.norm(c))
+                mid[key] = len(v) - 1
+            return mid[key]
+
+        f = [t for a, b, c in f for t in ((a, m(a, b), m(c, a)), (b, m(b, c), m(a, b)),
+                                          (c, m(c, a), m(b, c)), (m(a, b), m(b, c), m(c, a)))]
+    return np.array(v) * radius + np.asarray(center, float), np.array(f, np.int64)
+
+
+def box(extents, center=(0.0, 0.0, 0.0)):
+    """Closed outward box: (8, 3) vertices, (12, 3) faces."""
+    e = np.asarray(extents, float) / 2
+    v = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float) * e + center
+    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]], np.int64)
+    return v, f
+
+
+def merge(*meshes):
+    vs, fs, n = [], [], 0
+    for v, f in meshes:
+        vs.append(v)
+        fs.append(f + n)
+        n += len(v)
+    return np.concatenate(vs), np.concatenate(fs)
+
+
+def torus(r_major=1.0, r_minor=0.4, n=32, m=16, center=(0.0, 0.0, 0.0)):
+    u = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    w = np.linspace(0, 2 * np.pi, m, endpoint=False)
+    uu, ww = np.meshgrid(u, w, indexing="ij")
+    v = np.stack([(r_major + r_minor * np.cos(ww)) * np.cos(uu),
+                  (r_major + r_minor * np.cos(ww)) * np.sin(uu), r_minor * np.sin(ww)], -1).reshape(-1, 3)
+    i, j = np.meshgrid(np.arange(n), np.arange(m), indexing="ij")
+    a = i * m + j
+    b = ((i + 1) % n) * m + j
+    c = ((i + 1) % n) * m + (j + 1) % m
+    d = i * m + (j + 1) % m
+    f = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    return v + center, f
+
+
+def voxel_points(grid, limit=4000, seed=0):
+    """Active voxels as (world xyz, values): all of them, or a seeded sample of ``limit``."""
+    ijk, val = grid.active_ijk()
+    if limit is not None and len(ijk) > limit:
+        sel = np.random.default_rng(seed).choice(len(ijk), limit, replace=False)
+        ijk, val = ijk[sel], val[sel]
+    return grid.transform.index_to_world(ijk), val.astype(np.float64)
+
+
+def winding_truth(v, f, xyz):
+    return np.abs(kw.exact_winding_numbers(np.ascontiguousarray(xyz), np.ascontiguousarray(v[f].reshape(-1, 9)))) > 0.5
+
+
+WATERTIGHT = {
+    "sphere": lambda: icosphere(3, 1.0, (0.013, -0.021, 0.007)),
+    "box": lambda: box((1.3, 0.9, 0.7), (0.011, 0.02, -0.013)),
+    "torus": lambda: torus(center=(0.01, 0.0, 0.02)),
+}
+METHODS = [Sign.WINDING, Sign.PSEUDONORMAL, Sign.FLOOD, Sign.PARITY]
+
+
+# -- distances and signs ------------------------------------------------------------------
+@pytest.mark.parametrize("shape", sorted(WATERTIGHT), ids=str)
+def test_band_distances_are_exact(shape):
+    v, f = WATERTIGHT[shape]()
+    r = mesh_to_sdf(v, f, voxel_size=0.05, sign="winding")
+    xyz, val = voxel_points(r.grid, limit=None)
+    want = mesh_distance(v, f, xyz)
+    # Exact up to float32 rounding of the stored value.
+    np.testing.assert_allclose(np.abs(val), want, rtol=2 ** -23, atol=1e-7)
+    assert np.all(np.abs(val) < 3 * 0.05)
+    assert r.grid.grid_class is GridClass.LEVEL_SET and r.grid.dtype == np.float32
+
+
+@pytest.mark.parametrize("method", METHODS, ids=str)
+@pytest.mark.parametrize("shape", sorted(WATERTIGHT), ids=str)
+def test_every_sign_method_matches_winding_truth_on_watertight_meshes(shape, method):
+    v, f = WATERTIGHT[shape]()
+    r = mesh_to_sdf(v, f, voxel_size=0.05, sign=method)
+    assert r.sign is method and r.grid.metadata["sign_method"] == method.value
+    xyz, val = voxel_points(r.grid)
+    truth = winding_truth(v, f, xyz)
+    on_surface = val == 0
+    assert np.array_equal((val < 0)[~on_surface], truth[~on_surface])
+    # Inactive space keeps its sign: every voxel of a box around the mesh.
+    lo = np.floor(v.min(0) / 0.05).astype(int) - 5
+    hi = np.ceil(v.max(0) / 0.05).astype(int) + 5
+    ijk = np.stack(np.meshgrid(*[np.arange(a, b + 1, 3) for a, b in zip(lo, hi)], indexing="ij"), -1).reshape(-1, 3)
+    got = r.grid.values_at_ijk(ijk)
+    pts = ijk * 0.05
+    want = winding_truth(v, f, pts)
+    sure = mesh_distance(v, f, pts) > 1e-9
+    assert np.array_equal((got < 0)[sure], want[sure])
+    assert r.uncertain_voxels == 0
+
+
+def test_tetrahedron_signed_distance_at_centroid_for_every_method():
+    # libigl's fixture: a regular tetrahedron of edge sqrt(2); its centroid is sqrt(1/12)
+    # inside each face. The centroid sits on a voxel centre (the origin).
+    v = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1]], float) / 2.0
+    f = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 1], [1, 3, 2]])
+    tol = {Sign.WINDING: 1e-7, Sign.PSEUDONORMAL: 1e-7, Sign.FLOOD: 1e-7, Sign.PARITY: 1e-7}
+    for method in METHODS:
+        r = mesh_to_sdf(v, f, voxel_size=0.05, interior_width=10, sign=method)
+        got = r.grid.values_at_ijk([[0, 0, 0]])[0]
+        assert abs(got + np.sqrt(1 / 12)) < tol[method], method
+        # The vertex (0.5, 0.5, 0.5) is 10 voxels from the origin; one voxel beyond it
+        # along the diagonal the distance is one diagonal voxel.
+        out = r.grid.values_at_ijk([[11, 11, 11]])[0]
+        assert abs(out - np.sqrt(3) * 0.05) < 1e-7
+
+
+def test_auto_picks_pseudonormal_for_clean_and_winding_for_open_meshes():
+    v, f = icosphere(2)
+    r = mesh_to_sdf(v, f, voxel_size=0.1)
+    assert r.sign is Sign.PSEUDONORMAL and r.grid.metadata["sign_requested"] == "auto"
+    assert r.diagnostics.watertight and r.diagnostics.self_intersecting_faces == 0
+    opened = f[:-3]
+    r = mesh_to_sdf(v, opened, voxel_size=0.1)
+    assert r.sign is Sign.WINDING
+    assert r.grid.metadata["mesh_boundary_edges"] == r.diagnostics.boundary_edges > 0
+    assert "boundary edges" in r.sign_reason
+    # Inside-out: watertight and oriented, but negative volume -> winding.
+    r = mesh_to_sdf(v, f[:, ::-1], voxel_size=0.1)
+    assert r.sign is Sign.WINDING and "inside out" in r.sign_reason
+    xyz, val = voxel_points(r.grid)
+    assert np.array_equal(val < 0, winding_truth(v, f, xyz))  # |w| > 1/2: still solid
+
+
+def test_two_overlapping_spheres_are_self_intersecting_and_signed_by_winding():
+    v, f = merge(icosphere(2, 1.0), icosphere(2, 1.0, (1.2, 0.0, 0.0)))
+    r = mesh_to_sdf(v, f, voxel_size=0.1)
+    assert r.sign is Sign.WINDING and r.diagnostics.self_intersecting_faces > 0
+    xyz, val = voxel_points(r.grid)
+    off = val != 0  # a vertex of one sphere lies on a voxel centre
+    assert np.array_equal((val < 0)[off], winding_truth(v, f, xyz)[off])
+
+
+def test_interior_tiles_cover_the_inside_hierarchically():
+    v, f = box((4.0, 4.0, 4.0), (0.013, 0.017, 0.021))
+    r = mesh_to_sdf(v, f, voxel_size=0.05, sign="pseudonormal")
+    g = r.grid
+    assert g.tile_count > 0 and np.all(g.tile_values == -g.background)
+    assert not g.tile_active.any()
+    # Tiles are inside, leaves never overlap them, deep inside is -background.
+    centres = g.transform.index_to_world(g.tile_origins + 0.5 * np.array([0, 8, 128, 4096])[g.tile_levels][:, None])
+    assert np.all(np.abs(centres - 0.015).max(1) < 2.0)
+    assert g.values_at_ijk([[0, 0, 0]])[0] == np.float32(-g.background)
+    assert g.values_at_ijk([[60, 0, 0]])[0] == np.float32(g.background)
+
+
+@pytest.mark.slow
+def test_level_two_tiles_for_a_large_interior():
+    v, f = box((8.0, 8.0, 8.0), (3.2 + 0.011, 3.2, 3.2))  # index box about [-16, 144]
+    r = mesh_to_sdf(v, f, voxel_size=0.05, sign="winding")
+    assert 2 in set(r.grid.tile_levels.tolist())
+    assert r.grid.values_at_ijk([[64, 64, 64]])[0] == np.float32(-r.grid.background)
+
+
+# -- widths and interior fill -------------------------------------------------------------
+def test_exterior_and_interior_widths_are_separate():
+    v, f = icosphere(3, 1.0, (0.01, 0.02, 0.0))
+    h = 0.04
+    r = mesh_to_sdf(v, f, voxel_size=h, exterior_width=2, interior_width=5, sign="winding")
+    xyz, val = voxel_points(r.grid)
+    assert val.max() < 2 * h and val.min() > -5 * h
+    assert val.max() > 1.5 * h and val.min() < -4.5 * h
+    assert r.grid.background == pytest.approx(2 * h)
+    assert r.grid.metadata["exterior_band_width"] == 2.0
+    assert r.grid.metadata["interior_band_width"] == 5.0
+    # Every voxel within the widths is active (against the exact distance).
+    lo, hi = np.floor(v.min(0) / h) - 3, np.ceil(v.max(0) / h) + 3
+    ijk = np.stack(np.meshgrid(*[np.arange(a, b + 1) for a, b in zip(lo, hi)], indexing="ij"), -1).reshape(-1, 3)
+    ijk = ijk[np.random.default_rng(1).choice(len(ijk), 6000, replace=False)]
+    pts = ijk * h
+    d = mesh_distance(v, f, pts)
+    ins = winding_truth(v, f, pts)
+    want = np.where(ins, d < 5 * h, d < 2 * h)
+    np.testing.assert_array_equal(r.grid.is_active_ijk(ijk), want)
+
+
+def test_fill_interior_makes_every_inside_voxel_exact():
+    v, f = icosphere(3, 1.0, (0.01, 0.02, 0.0))
+    h = 0.1
+    r = mesh_to_sdf(v, f, voxel_size=h, fill_interior=True, sign="winding")
+    lo, hi = np.floor(v.min(0) / h) - 2, np.ceil(v.max(0) / h) + 2
+    ijk = np.stack(np.meshgrid(*[np.arange(a, b + 1) for a, b in zip(lo, hi)], indexing="ij"), -1).reshape(-1, 3)
+    pts = ijk * h
+    ins = winding_truth(v, f, pts)
+    got = r.grid.values_at_ijk(ijk)
+    np.testing.assert_allclose(got[ins], -mesh_distance(v, f, pts[ins]), rtol=2 ** -23, atol=1e-7)
+    assert r.grid.is_active_ijk(ijk)[ins].all()
+    assert r.grid.tile_count == 0 and r.grid.metadata["fill_interior"] is True
+
+
+# -- thin walls ---------------------------------------------------------------------------
+@pytest.mark.parametrize("method", METHODS, ids=str)
+def test_thin_slab_keeps_positive_signs_on_both_sides(method):
+    h = 0.1
+    v, f = box((2.0, 2.0, 0.03), (0.013, 0.021, 0.05 + 0.003))  # 0.3 voxels thick, between two voxel planes
+    r = mesh_to_sdf(v, f, voxel_size=h, sign=method)
+    ijk = np.array([[i, j, k] for i in range(-5, 6) for j in range(-5, 6) for k in (-1, 0, 1, 2)])
+    got = r.grid.values_at_ijk(ijk)
+    assert np.all(got > 0), method  # no voxel centre lies inside the slab
+    np.testing.assert_allclose(got, mesh_distance(v, f, ijk * h), rtol=2 ** -23, atol=1e-7)
+
+
+@pytest.mark.parametrize("method", [Sign.WINDING, Sign.PSEUDONORMAL, Sign.PARITY], ids=str)
+def test_thin_hollow_shell_has_an_outside_cavity(method):
+    # A closed box with a 0.4-voxel wall: the cavity is outside the solid.
+    h = 0.1
+    # Walls between voxel planes on every side: centre offsets within (0.04, 0.06) voxels*h.
+    c = (0.05, 0.049, 0.051)
+    outer_v, outer_f = box((2.08, 2.08, 2.08), c)
+    inner_v, inner_f = box((2.0, 2.0, 2.0), c)
+    v, f = merge((outer_v, outer_f), (inner_v, inner_f[:, ::-1]))
+    r = mesh_to_sdf(v, f, voxel_size=h, sign=method)
+    ijk = np.array([[i, j, k] for i in range(-12, 13, 3) for j in range(-12, 13, 3) for k in range(-12, 13, 3)])
+    pts = ijk * h
+    got = r.grid.values_at_ijk(ijk)
+    assert np.all(got > 0), method  # cavity and outside alike; no centre falls in the wall
+    near = mesh_distance(v, f, pts) < 3 * h
+    np.testing.assert_allclose(got[near], mesh_distance(v, f, pts[near]), rtol=2 ** -23, atol=1e-7)
+
+
+def test_flood_fill_calls_an_enclosed_cavity_inside():
+    # The documented limit of flood fill: what the outside cannot reach is inside.
+    h = 0.1
+    c = (0.05, 0.049, 0.051)
+    v, f = merge(box((2.08, 2.08, 2.08), c), box((2.0, 2.0, 2.0), c))
+    f[12:] = f[12:, ::-1]
+    r = mesh_to_sdf(v, f, voxel_size=h, sign="flood")
+    assert r.grid.values_at_ijk([[0, 0, 0]])[0] < 0
+    assert r.uncertain_voxels > 0  # the pseudonormal disagrees, and it is reported
+
+
+# -- confidence ---------------------------------------------------------------------------
+def test_confidence_mask_marks_voxels_near_a_hole():
+    v, f = icosphere(3)
+    opened = f[np.abs(v[f].mean(1)[:, 2]) < 0.9]  # two polar caps removed
+    r = mesh_to_sdf(v, opened, voxel_size=0.05, sign="winding", confidence_mask=True)
+    assert r.uncertain_voxels > 0 and r.mask is not None
+    assert r.mask.name == MASK_NAME and r.mask.active_voxels == r.uncertain_voxels
+    assert r.grid.metadata["sign_uncertain_voxels"] == r.uncertain_voxels
+    gs = r.grids()
+    assert set(gs) == {"surface", MASK_NAME}
+    # Uncertain voxels are near the holes, not on the closed equator.
+    ijk, _ = r.mask.active_ijk()
+    z = np.abs(ijk[:, 2] * 0.05)
+    assert np.median(z) > 0.6
+    clean = mesh_to_sdf(v, f, voxel_size=0.05, sign="winding", confidence_mask=True)
+    assert clean.uncertain_voxels == 0 and clean.mask.active_voxels == 0
+
+
+# -- determinism --------------------------------------------------------------------------
+def test_result_does_not_depend_on_thread_count():
+    v, f = merge(icosphere(3), box((0.5, 0.5, 0.5), (0.9, 0.0, 0.0)))
+    f = np.concatenate([f, f[:7]])  # duplicated faces: exact ties
+    before = get_num_threads()
+    try:
+        set_num_threads(1)
+        a = mesh_to_sdf(v, f, voxel_size=0.05, sign="winding")
+        set_num_threads(before)
+        b = mesh_to_sdf(v, f, voxel_size=0.05, sign="winding")
+    finally:
+        set_num_threads(before)
+    assert a.grid.equals(b.grid)
+
+
+# -- repair -------------------------------------------------------------------------------
+def test_repair_is_reported_and_fixes_an_inside_out_mesh():
+    v, f = icosphere(2)
+    r = mesh_to_sdf(v, f[:, ::-1], voxel_size=0.1, repair=True, sign="pseudonormal")
+    assert r.repair is not None and r.repair.flipped_faces == len(f) and r.repair.inside_out_pieces == 1
+    assert "flipped 320 faces" in r.grid.metadata["repair"]
+    xyz, val = voxel_points(r.grid)
+    assert np.array_equal(val < 0, winding_truth(v, f, xyz))
+    plain = mesh_to_sdf(v, f, voxel_size=0.1)
+    assert plain.repair is None and plain.grid.metadata["repair"] == "not requested"
+
+
+def test_repair_merges_split_vertices_and_drops_bad_faces():
+    v, f = box((1.0, 1.0, 1.0))
+    soup_v = v[f].reshape(-1, 3) + np.random.default_rng(0).normal(scale=1e-9, size=(36, 3))
+    soup_f = np.arange(36).reshape(-1, 3)
+    soup_f = np.concatenate([soup_f, soup_f[:1], [[0, 0, 1]]])  # a duplicate and a degenerate face
+    r = mesh_to_sdf(soup_v, soup_f, voxel_size=0.1, repair=True)
+    assert r.repair.merged_vertices == 28
+    assert r.repair.duplicate_faces == 1 and r.repair.degenerate_faces == 1
+    assert r.diagnostics.watertight and r.sign is Sign.PSEUDONORMAL
+
+
+# -- bad input ----------------------------------------------------------------------------
+GOOD_V, GOOD_F = box((1.0, 1.0, 1.0))
+
+
+@pytest.mark.parametrize(
+    "vertices, faces, kwargs, match",
+    [
+        (np.zeros((0, 3)), np.zeros((0, 3), int), {}, "empty"),
+        (GOOD_V, np.zeros((0, 3), int), {}, "empty"),
+        (np.where(np.arange(8)[:, None] == 3, np.nan, GOOD_V), GOOD_F, {}, "finite.*vertex 3"),
+        (np.where(np.arange(8)[:, None] == 5, np.inf, GOOD_V), GOOD_F, {}, "finite.*vertex 5"),
+        (GOOD_V, GOOD_F + 1, {}, r"\[0, 7\], got \[1, 8\]"),
+        (GOOD_V, -GOOD_F, {}, "must lie in"),
+        (GOOD_V, GOOD_F.astype(float), {}, "integers"),
+        (GOOD_V[:, :2], GOOD_F, {}, r"vertices must be \(V, 3\)"),
+        (GOOD_V, GOOD_F[:, :2], {}, r"faces must be \(F, 3\)"),
+        (np.zeros((3, 3)), np.array([[0, 1, 2]]), {}, "zero area"),
+        (GOOD_V, GOOD_F, {"voxel_size": 0.0}, "voxel_size"),
+        (GOOD_V, GOOD_F, {"voxel_size": np.nan}, "voxel_size"),
+        (GOOD_V, GOOD_F, {"half_width": 0.5}, "half_width.*>= 1"),
+        (GOOD_V, GOOD_F, {"exterior_width": np.inf}, "exterior_width"),
+        (GOOD_V, GOOD_F, {"sign": "magic"}, "auto, winding, pseudonormal, flood, parity"),
+        (GOOD_V, GOOD_F, {"repair": "yes"}, "repair must be True or False"),
+        (GOOD_V, GOOD_F, {"voxel_size": 1e-9}, "reaches .* voxels from the origin"),
+    ],
+    ids=["empty", "no-faces", "nan", "inf", "index-high", "index-negative", "float-faces",
+         "2d-vertices", "2-column-faces", "zero-area", "zero-voxel", "nan-voxel", "narrow-band",
+         "inf-width", "bad-sign", "bad-flag", "coordinates"],
+)
+def test_bad_input_is_refused(vertices, faces, kwargs, match):
+    kw = {"voxel_size": 0.1, **kwargs}
+    with pytest.raises(InvalidInputError, match=match):
+        mesh_to_sdf(vertices, faces, **kw)
+
+
+def test_band_that_does_not_fit_is_refused_before_allocating():
+    with pytest.raises(ResourceLimitError, match=r"needs about [\d.]+ GiB .* over the limit of 0\.00 GiB"):
+        mesh_to_sdf(GOOD_V, GOOD_F, voxel_size=0.01, memory_limit=1000)
+    # A huge band at a tiny voxel size is refused from the area estimate, at once.
+    with pytest.raises(ResourceLimitError, match=r"surface area .* voxels\^2"):
+        mesh_to_sdf(GOOD_V * 1000, GOOD_F, voxel_size=0.01)
