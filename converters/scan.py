@@ -53,7 +53,7 @@ __all__ = ["Method", "scan_to_sdf", "convert_file", "otsu_threshold", "output_tr
 logger = logging.getLogger(__name__)
 
 #: Working-set target of one slab, bytes (float32 arrays of the kernel and filters).
-SLAB_BYTES = 96 * 2**20
+SLAB_BYTES = 192 * 2**20
 #: Spline pre-filter margin, input voxels: the recursive filter's pole sqrt(3) - 2
 #: decays below 3e-5 after 8 samples.
 _SPLINE_MARGIN = 8

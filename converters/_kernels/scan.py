@@ -30,6 +30,7 @@ __all__ = [
     "bspline_value_grad",
     "bspline_hessian",
     "project_point",
+    "project_point_newton",
     "reinit_slab",
     "otsu_threshold_hist",
 ]
@@ -274,6 +275,104 @@ def project_point(coef, Ainv, off, iso, x0, x1, x2, s0, s1, s2, maxit, tol, maxs
 
 
 @njit
+def _world_fgh(coef, Ainv, off, w0, w1, w2, g, H):
+    """Spline value at world point ``w``; world gradient into ``g`` (3,), Hessian into ``H`` (3, 3)."""
+    u0 = Ainv[0, 0] * w0 + Ainv[0, 1] * w1 + Ainv[0, 2] * w2 - off[0]
+    u1 = Ainv[1, 0] * w0 + Ainv[1, 1] * w1 + Ainv[1, 2] * w2 - off[1]
+    u2 = Ainv[2, 0] * w0 + Ainv[2, 1] * w1 + Ainv[2, 2] * w2 - off[2]
+    f, a, b, c, h00, h11, h22, h01, h02, h12 = _value_grad_hess(coef, u0, u1, u2)
+    for i in range(3):
+        g[i] = Ainv[0, i] * a + Ainv[1, i] * b + Ainv[2, i] * c
+    hu = ((h00, h01, h02), (h01, h11, h12), (h02, h12, h22))
+    for i in range(3):
+        for j in range(i, 3):
+            acc = 0.0
+            for p in range(3):
+                t = hu[p][0] * Ainv[0, j] + hu[p][1] * Ainv[1, j] + hu[p][2] * Ainv[2, j]
+                acc += Ainv[p, i] * t
+            H[i, j] = acc
+            H[j, i] = acc
+    return f
+
+
+@njit
+def project_point_newton(coef, Ainv, off, iso, x0, x1, x2, s0, s1, s2, maxit, tol, maxstep):
+    """Closest point on ``{spline = iso}`` to ``x`` by Newton's method on the Lagrangian.
+
+    Solves ``p - x + lam grad f(p) = 0``, ``f(p) = iso`` with the full Hessian
+    (quadratic convergence; R. I. Saye, "High-order methods for computing distances
+    to implicitly defined surfaces", Commun. Appl. Math. Comput. Sci. 9(1), 2014,
+    section 3). Meant for starts on the surface near the answer (a neighbour's
+    closest point), where Chopp's first-order tangential update converges only
+    linearly, at a rate of about distance times curvature.
+
+    Returns
+    -------
+    (p0, p1, p2, last_step) : as :func:`project_point`.
+    """
+    g = np.empty(3)
+    H = np.empty((3, 3))
+    p0 = s0
+    p1 = s1
+    p2 = s2
+    f = _world_fgh(coef, Ainv, off, p0, p1, p2, g, H)
+    gg = g[0] * g[0] + g[1] * g[1] + g[2] * g[2]
+    if not gg > _TINY:
+        return p0, p1, p2, np.inf
+    lam = ((x0 - p0) * g[0] + (x1 - p1) * g[1] + (x2 - p2) * g[2]) / gg
+    dn = np.inf
+    for it in range(maxit):
+        r0 = p0 - x0 + lam * g[0]
+        r1 = p1 - x1 + lam * g[1]
+        r2 = p2 - x2 + lam * g[2]
+        rf = f - iso
+        m00 = 1.0 + lam * H[0, 0]
+        m11 = 1.0 + lam * H[1, 1]
+        m22 = 1.0 + lam * H[2, 2]
+        m01 = lam * H[0, 1]
+        m02 = lam * H[0, 2]
+        m12 = lam * H[1, 2]
+        # inverse of the symmetric M by cofactors
+        c00 = m11 * m22 - m12 * m12
+        c01 = m02 * m12 - m01 * m22
+        c02 = m01 * m12 - m02 * m11
+        c11 = m00 * m22 - m02 * m02
+        c12 = m01 * m02 - m00 * m12
+        c22 = m00 * m11 - m01 * m01
+        det = m00 * c00 + m01 * c01 + m02 * c02
+        if not abs(det) > 1e-12:
+            return p0, p1, p2, np.inf
+        a0 = (c00 * r0 + c01 * r1 + c02 * r2) / det
+        a1 = (c01 * r0 + c11 * r1 + c12 * r2) / det
+        a2 = (c02 * r0 + c12 * r1 + c22 * r2) / det
+        b0 = (c00 * g[0] + c01 * g[1] + c02 * g[2]) / det
+        b1 = (c01 * g[0] + c11 * g[1] + c12 * g[2]) / det
+        b2 = (c02 * g[0] + c12 * g[1] + c22 * g[2]) / det
+        gb = g[0] * b0 + g[1] * b1 + g[2] * b2
+        if not abs(gb) > _TINY:
+            return p0, p1, p2, np.inf
+        dl = (rf - (g[0] * a0 + g[1] * a1 + g[2] * a2)) / gb
+        d0 = -(a0 + b0 * dl)
+        d1 = -(a1 + b1 * dl)
+        d2 = -(a2 + b2 * dl)
+        dn = np.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        if dn > maxstep:
+            k = maxstep / dn
+            d0 *= k
+            d1 *= k
+            d2 *= k
+            dl *= k
+        p0 += d0
+        p1 += d1
+        p2 += d2
+        lam += dl
+        if dn < tol:
+            break
+        f = _world_fgh(coef, Ainv, off, p0, p1, p2, g, H)
+    return p0, p1, p2, dn
+
+
+@njit
 def _curvature_shift(coef, Ainv, off, Sigma, p0, p1, p2):
     """First-order shift of the iso-surface caused by a Gaussian pre-filter.
 
@@ -374,7 +473,7 @@ def _out_world(Lout, tout, out_lo, i, j, k):
 
 
 @njit(parallel=True)
-def _sign_and_valid(dens, off, Ainv, Lout, tout, out_lo, nx, ny, nz, valid_lo, valid_hi, iso):
+def _sign_and_valid(dens, off, Ainv, Lout, tout, out_lo, nx, ny, nz, valid_lo, valid_hi, iso, on_nodes):
     """Inside flags (trilinear density > iso) and data-box flags of the slab's voxels."""
     inside = np.zeros((nx, ny, nz), dtype=np.bool_)
     valid = np.zeros((nx, ny, nz), dtype=np.bool_)
@@ -387,7 +486,15 @@ def _sign_and_valid(dens, off, Ainv, Lout, tout, out_lo, nx, ny, nz, valid_lo, v
                 u2 = Ainv[2, 0] * w0 + Ainv[2, 1] * w1 + Ainv[2, 2] * w2
                 valid[i, j, k] = (valid_lo[0] <= u0 <= valid_hi[0] and valid_lo[1] <= u1 <= valid_hi[1]
                                   and valid_lo[2] <= u2 <= valid_hi[2])
-                inside[i, j, k] = _trilinear_clamped(dens, u0 - off[0], u1 - off[1], u2 - off[2]) > iso
+                if on_nodes:
+                    # Output centres on input nodes: no interpolation needed.
+                    n0, n1, n2 = dens.shape
+                    a = min(max(np.int64(np.floor(u0 - off[0] + 0.5)), 0), n0 - 1)
+                    b = min(max(np.int64(np.floor(u1 - off[1] + 0.5)), 0), n1 - 1)
+                    c = min(max(np.int64(np.floor(u2 - off[2] + 0.5)), 0), n2 - 1)
+                    inside[i, j, k] = dens[a, b, c] > iso
+                else:
+                    inside[i, j, k] = _trilinear_clamped(dens, u0 - off[0], u1 - off[1], u2 - off[2]) > iso
     return inside, valid
 
 
@@ -514,10 +621,11 @@ def _project_ring(coef, off, Ainv, Lout, tout, out_lo, nx, ny, nz, cidx, ring, i
         c1 = np.float64(cp[bu, 1])
         c2 = np.float64(cp[bu, 2])
         best = np.sqrt(best)
-        p0, p1, p2, step, fs = project_point(coef, Ainv, off, iso, x0, x1, x2, c0, c1, c2, maxit, tol, maxstep)
+        p0, p1, p2, step = project_point_newton(coef, Ainv, off, iso, x0, x1, x2, c0, c1, c2, maxit, tol,
+                                                maxstep)
         dd = np.sqrt((x0 - p0) ** 2 + (x1 - p1) ** 2 + (x2 - p2) ** 2)
-        # A ring starts on the surface near its answer; a last step under 100 tol
-        # leaves an error of order step^2, far below tol.
+        # Newton converges quadratically: a last step under 100 tol leaves an
+        # error of order step^2, far below tol.
         if step < 100.0 * tol and dd <= best + tol:
             cp[v, 0] = p0
             cp[v, 1] = p1
@@ -550,7 +658,7 @@ def _final_values(st, dist, corr, ins, background):
 
 
 def reinit_slab(coef, dens, off, Ainv, Sigma, Lout, tout, out_lo, out_shape, valid_lo, valid_hi,
-                iso, background, layers, maxit, tol, maxstep, shift_radius=2, ring_maxit=3):
+                iso, background, layers, maxit, tol, maxstep, shift_radius=2, ring_maxit=4):
     """Signed distance to the iso-surface for one dense slab of output voxels.
 
     Parameters
@@ -598,7 +706,10 @@ def reinit_slab(coef, dens, off, Ainv, Sigma, Lout, tout, out_lo, out_shape, val
     """
     nx, ny, nz = (int(x) for x in out_shape)
     out_lo = np.ascontiguousarray(out_lo, dtype=np.int64)
-    inside, valid = _sign_and_valid(dens, off, Ainv, Lout, tout, out_lo, nx, ny, nz, valid_lo, valid_hi, iso)
+    m = Ainv @ Lout
+    on_nodes = bool(np.allclose(m, np.round(m), atol=1e-9) and np.allclose(tout, 0.0))
+    inside, valid = _sign_and_valid(dens, off, Ainv, Lout, tout, out_lo, nx, ny, nz, valid_lo, valid_hi, iso,
+                                    on_nodes)
     near = _near_mask(inside, valid)
     idx = np.flatnonzero(near)
     n = nx * ny * nz
