@@ -36,6 +36,16 @@ times within a run). ``force=True`` redoes everything.
 The run writes ``summary.json``, ``summary.csv`` (one row per asset) and
 ``summary.html`` (a table with thumbnails) into the output folder.
 
+Several machines (a shared folder, the same distmap install on each)::
+
+    host-a$ dask scheduler --host 0.0.0.0 --port 8786
+    host-b$ dask worker tcp://host-a:8786 --nworkers 4 --nthreads 1 --memory-limit 8GiB
+    host-c$ dask worker tcp://host-a:8786 --nworkers 4 --nthreads 1 --memory-limit 8GiB
+    host-a$ distmap batch /shared/assets -o /shared/out --scheduler tcp://host-a:8786
+
+One thread per worker process: converters use numba's threads themselves, and a
+timed-out task is ended by ending its worker process.
+
 Not done yet: splitting one asset too large for a worker into tiles of leaf blocks
 across workers; such an asset is refused by the memory estimate instead.
 """
@@ -549,6 +559,7 @@ def _unique_names(rows: list[dict]) -> None:
         if r["name"] in taken:
             raise InvalidInputError(f"two assets are both named {r['name']!r}; names must be unique")
         taken.add(r["name"])
+
     def stem(p: Path) -> str:
         return safe_name(p.name.split(".")[0] if p.is_file() else p.name)
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import signal
 import sys
 import time
 from pathlib import Path
@@ -297,6 +298,16 @@ def _batch_line(n: int, total: int, rec: dict) -> str:
             f"{rec.get('active_voxels', 0):,} active voxels -> {rec.get('output')}")
 
 
+@contextlib.contextmanager
+def _sigterm_exits():
+    """A plain ``kill`` ends a batch as Ctrl-C does: workers stopped, summary written."""
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def _cmd_batch(args) -> int:
     from distmap.batch import collect_assets, load_config, parse_bytes, run_batch
 
@@ -331,17 +342,18 @@ def _cmd_batch(args) -> int:
     kwargs = dict(jobs=args.jobs, scheduler=args.scheduler, force=args.force, retry=args.retry,
                   timeout=args.timeout, memory_limit=limit, evaluate=args.evaluate,
                   thumbnails=not args.no_thumbnails, on_start=on_start, on_record=on_record)
-    if use_bar:
-        from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
-                                   TimeRemainingColumn)
+    with _sigterm_exits():
+        if use_bar:
+            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                                       TimeRemainingColumn)
 
-        columns = (TextColumn("batch"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
-                   TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn())
-        with Progress(*columns, transient=False) as progress:
-            bar = (progress, progress.add_task("batch", total=len(specs), rate=""))
+            columns = (TextColumn("batch"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[rate]}"),
+                       TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn())
+            with Progress(*columns, transient=False) as progress:
+                bar = (progress, progress.add_task("batch", total=len(specs), rate=""))
+                result = run_batch(specs, args.output, **kwargs)
+        else:
             result = run_batch(specs, args.output, **kwargs)
-    else:
-        result = run_batch(specs, args.output, **kwargs)
     c = result.counts()
     worked = sum(1 for r in result.records if not r.get("cached") and r["status"] != "up_to_date")
     rate = f", {worked / result.seconds * 60:.1f} assets/min on {result.executor}" if worked else ""
