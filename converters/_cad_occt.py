@@ -1,0 +1,85 @@
+"""Small OpenCASCADE (OCP) helpers shared by the CAD modules.
+
+Imported only through :mod:`distmap.converters.cad`, which checks that OCP is
+installed first (``pip install 'distmap[cad]'``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+
+import numpy as np
+from OCP.Bnd import Bnd_Box
+from OCP.BRepBndLib import BRepBndLib
+from OCP.collections import IndexedMap_TopoDS_Shape_TopTools_ShapeMapHasher as ShapeMap
+from OCP.Message import Message
+from OCP.TopAbs import TopAbs_ShapeEnum
+from OCP.TopExp import TopExp
+from OCP.TopoDS import TopoDS, TopoDS_Shape
+
+__all__ = ["quiet", "indexed", "bbox", "downcast", "ShapeMap"]
+
+_DOWNCAST = {
+    TopAbs_ShapeEnum.TopAbs_COMPOUND: TopoDS.Compound,
+    TopAbs_ShapeEnum.TopAbs_COMPSOLID: TopoDS.CompSolid,
+    TopAbs_ShapeEnum.TopAbs_SOLID: TopoDS.Solid,
+    TopAbs_ShapeEnum.TopAbs_SHELL: TopoDS.Shell,
+    TopAbs_ShapeEnum.TopAbs_FACE: TopoDS.Face,
+    TopAbs_ShapeEnum.TopAbs_WIRE: TopoDS.Wire,
+    TopAbs_ShapeEnum.TopAbs_EDGE: TopoDS.Edge,
+    TopAbs_ShapeEnum.TopAbs_VERTEX: TopoDS.Vertex,
+}
+
+
+@contextlib.contextmanager
+def quiet() -> Iterator[None]:
+    """Detach OCCT's default message printers for the duration of the block.
+
+    OCCT's readers write progress and parse errors straight to stdout; a library
+    must not print, so the printers are removed and put back afterwards (the
+    caller turns failures into exceptions with their own message).
+    """
+    messenger = Message.DefaultMessenger_s()
+    printers = list(messenger.Printers())
+    for p in printers:
+        messenger.RemovePrinter(p)
+    try:
+        yield
+    finally:
+        for p in printers:
+            messenger.AddPrinter(p)
+
+
+def downcast(shape: TopoDS_Shape) -> TopoDS_Shape:
+    """The shape as its concrete ``TopoDS_*`` type (OCP returns the base class)."""
+    return _DOWNCAST[shape.ShapeType()](shape)
+
+
+def indexed(shape: TopoDS_Shape, kind: TopAbs_ShapeEnum) -> list:
+    """Unique sub-shapes of ``kind`` in ``TopExp::MapShapes`` order, downcast.
+
+    This order defines face and edge ids everywhere in distmap's CAD code.
+    """
+    m = ShapeMap()
+    TopExp.MapShapes_s(shape, kind, m)
+    cast = _DOWNCAST[kind]
+    return [cast(m.FindKey(i)) for i in range(1, m.Extent() + 1)]
+
+
+def bbox(shape: TopoDS_Shape, *, optimal: bool = False) -> tuple[np.ndarray, np.ndarray] | None:
+    """Axis-aligned ``(lo, hi)`` of a shape as (3,) float64, or None when void.
+
+    ``optimal`` uses the exact geometry (``BRepBndLib::AddOptimal``) instead of
+    the control-point box, which can be much larger for B-splines.
+    """
+    box = Bnd_Box()
+    if optimal:
+        BRepBndLib.AddOptimal_s(shape, box, False, False)
+    else:
+        BRepBndLib.Add_s(shape, box, False)
+    if box.IsVoid():
+        return None
+    lo = np.array(box.CornerMin().Coord(), dtype=np.float64)
+    hi = np.array(box.CornerMax().Coord(), dtype=np.float64)
+    return lo, hi

@@ -1,0 +1,83 @@
+"""Child-process runner for build123d scripts (run as ``python _cad_script_runner.py SCRIPT OUTDIR``).
+
+Runs SCRIPT with :func:`runpy.run_path`, takes its part (``build()``, else
+``result``, else ``part``; see :func:`distmap.converters._cad_read.read_script`)
+and writes ``OUTDIR/body<n>.brep`` plus ``OUTDIR/part.json`` (the body names).
+It imports nothing from distmap, so a script cannot disturb the converter's
+process. Errors go to stderr, last line first-class, and the exit code is 1.
+"""
+
+import json
+import runpy
+import sys
+import traceback
+from pathlib import Path
+
+
+def _fail(message: str) -> None:
+    sys.stderr.write(message.rstrip() + "\n")
+    sys.exit(1)
+
+
+def _shapes(obj, name):
+    """(name, TopoDS_Shape) pairs for a build123d object, an OCP shape, or a list of them."""
+    from OCP.TopoDS import TopoDS_Shape
+
+    if isinstance(obj, (list, tuple)):
+        out = []
+        for n, item in enumerate(obj):
+            label = getattr(item, "label", "") or f"{name}_{n}"
+            out += _shapes(item, label)
+        return out
+    if isinstance(obj, TopoDS_Shape):
+        return [(name, obj)]
+    if hasattr(obj, "part") and not hasattr(obj, "wrapped"):  # a BuildPart context
+        obj = obj.part
+    wrapped = getattr(obj, "wrapped", None)
+    if not isinstance(wrapped, TopoDS_Shape):
+        raise TypeError(f"expected a build123d shape or a BuildPart, got {type(obj).__name__}")
+    children = [c for c in (getattr(obj, "children", None) or ()) if getattr(c, "wrapped", None) is not None]
+    if children:
+        return _shapes(list(children), getattr(obj, "label", "") or name)
+    return [(getattr(obj, "label", "") or name, wrapped)]
+
+
+def main() -> None:
+    script, out = Path(sys.argv[1]), Path(sys.argv[2])
+    sys.argv = [str(script)]
+    sys.path.insert(0, str(script.parent))
+    try:
+        ns = runpy.run_path(str(script), run_name="__distmap__")
+    except SystemExit as exc:
+        if exc.code not in (None, 0):
+            _fail(f"the script called sys.exit({exc.code!r})")
+        _fail("the script called sys.exit() before defining a part")
+    except BaseException:  # the script's own error, reported to the parent by text
+        traceback.print_exc()
+        sys.exit(1)
+    try:
+        if callable(ns.get("build")):
+            obj, where = ns["build"](), "build()"
+        elif ns.get("result") is not None:
+            obj, where = ns["result"], "result"
+        elif ns.get("part") is not None:
+            obj, where = ns["part"], "part"
+        else:
+            _fail("the script defines no part: give it a build() function or a 'result' or 'part' variable")
+        pairs = _shapes(obj, script.stem)
+    except Exception:
+        traceback.print_exc()
+        sys.exit(1)
+    if not pairs:
+        _fail(f"{where} holds no shape")
+    from OCP.BRepTools import BRepTools
+
+    for n, (_, shape) in enumerate(pairs):
+        if shape.IsNull():
+            _fail(f"{where} holds an empty shape")
+        BRepTools.Write_s(shape, str(out / f"body{n}.brep"))
+    (out / "part.json").write_text(json.dumps({"names": [str(nm) for nm, _ in pairs], "from": where}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,814 @@
+"""Parametric CAD (STEP, IGES, BREP, build123d) to narrow-band signed distance grids.
+
+The route (issue 5):
+
+1. **Read** (:func:`read_cad`): STEP/STP (AP203, AP214, AP242, with the assembly
+   tree and part names, through OCCT's XCAF reader), IGES, OpenCASCADE ``.brep``,
+   build123d scripts (run in a child interpreter; see :func:`read_cad`), or
+   build123d/OCP shapes handed to the Python API (:func:`as_cad_model`). The
+   length unit comes from the file (STEP/IGES), millimetres when it has none;
+   it is recorded in the metadata and a bare voxel size is in that unit.
+2. **Bodies**: solids; loose faces are sewn and closed shells become solids;
+   what stays open is signed by generalized winding numbers (Jacobson et al.,
+   ACM TOG 32(4), 2013) with a warning, or left unsigned on request.
+   ``BRepCheck_Analyzer`` checks every body; invalid ones are refused unless
+   ``allow_invalid`` (then reported in the metadata).
+3. **Tessellate** with an absolute chordal deflection tied to the voxel size
+   (``deflection=0.05`` voxel by default): ``BRepMesh_IncrementalMesh`` on a copy,
+   so an earlier triangulation never leaks in; the deflection reached is measured
+   and stated (:mod:`distmap.converters._cad_mesh`).
+4. **Distance**: the mesh converter, :func:`distmap.converters.mesh.mesh_to_sdf`
+   (exact point-triangle distances in the band, Museth 2013 scan conversion).
+5. **Exact mode** (``exact=True``): every active voxel's distance is recomputed
+   from the B-rep itself (faces, edges and vertices with OCCT's extrema;
+   the sign from the nearest face's normal, ``BRepClass3d_SolidClassifier`` at
+   edges and vertices), spread over processes; the metadata says how far the
+   tessellated route was.
+
+Error budget (metadata, model units). At voxel centres the stored distance is the
+exact distance to the tessellation, so it is within the **tessellation part**
+(the achieved deflection, ``cad_error_tessellation``) of the exact B-rep distance.
+Between centres, trilinear interpolation adds the **voxel part**: for a C2
+field the error is at most ``h^2/8 (|f_xx| + |f_yy| + |f_zz|)``, and the Hessian
+of a distance field at the surface has the principal curvatures as eigenvalues,
+so ``cad_error_voxel = h^2 / 8 * max(|k1| + |k2|)`` (capped at the Lipschitz
+bound ``sqrt(3)/2 h``). It holds on smooth surface away from creases (farther
+than a voxel diagonal); near creases the field is not C2 and the measured error
+is reported by ``bench/bench_cad.py`` against distance to the nearest crease.
+``cad_error_budget`` is the sum. In exact mode the tessellation part is replaced
+by float32 rounding.
+
+Ground truth for the evaluator: :func:`cad_truth` samples points on the exact
+faces with exact normals, face ids and the distance to the nearest crease;
+:func:`cad_distance` gives exact signed distances at any points.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from enum import StrEnum
+from pathlib import Path
+from types import MappingProxyType
+
+import numpy as np
+
+from distmap._deps import optional_import
+from distmap.errors import FormatError, InvalidInputError
+from distmap.formats.grid import Grid, GridClass, GridSet
+from distmap.formats.transform import check_voxel_size
+from distmap.units import UNIT_MM
+
+__all__ = [
+    "Assembly",
+    "CadSign",
+    "CadModel",
+    "CadSDF",
+    "CadTruth",
+    "read_cad",
+    "as_cad_model",
+    "tessellate",
+    "cad_to_sdf",
+    "cad_distance",
+    "cad_truth",
+    "convert_file",
+    "CAD_SUFFIXES",
+    "DEFAULT_RESOLUTION",
+    "DEFAULT_DEFLECTION_VOXELS",
+]
+
+logger = logging.getLogger(__name__)
+
+#: File suffixes and their readers.
+CAD_SUFFIXES = {".step": "step", ".stp": "step", ".iges": "iges", ".igs": "iges",
+                ".brep": "brep", ".brp": "brep", ".py": "build123d"}
+#: Voxels across the largest extent when no voxel size is given (as the mesh converter).
+DEFAULT_RESOLUTION = 256
+#: Default chordal deflection, in voxels.
+DEFAULT_DEFLECTION_VOXELS = 0.05
+#: Names OCCT gives unnamed shapes; replaced by the file stem.
+_GENERIC_NAMES = {"COMPOUND", "COMPSOLID", "SOLID", "SHELL", "FACE", "SHAPE"}
+
+
+class Assembly(StrEnum):
+    """How the bodies of an assembly become grids."""
+
+    UNION = "union"  #: one ``surface`` grid: the union of all bodies
+    SEPARATE = "separate"  #: one grid per body, named after it
+
+
+class CadSign(StrEnum):
+    """How inside is decided.
+
+    ``auto``: solids by the mesh converter's choice for their watertight
+    tessellation (``pseudonormal``, Bærentzen & Aanæs 2005, when clean), and
+    ``winding`` (Jacobson et al. 2013) as soon as a body is open, with a warning.
+    ``winding``: generalized winding numbers for everything. ``unsigned``: no
+    sign; the grid's class is ``unknown`` and its values are ``|d|``.
+    """
+
+    AUTO = "auto"
+    WINDING = "winding"
+    UNSIGNED = "unsigned"
+
+
+def _ocp():
+    optional_import("OCP", extra="cad")
+
+
+def _coerce(enum, value, name):
+    try:
+        return enum(value)
+    except ValueError as exc:
+        valid = ", ".join(e.value for e in enum)
+        raise InvalidInputError(f"{name} must be one of {valid}, got {value!r}") from exc
+
+
+# -- the model ------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class CadModel:
+    """A CAD model as bodies, in one length unit.
+
+    Attributes
+    ----------
+    source : str
+        The file, or ``"<shape>"`` for an in-memory shape.
+    format : str
+        ``step``, ``iges``, ``brep``, ``build123d`` or ``shape``.
+    unit : str
+        Length unit of the geometry (a :data:`~distmap.units.UNIT_MM` key).
+    source_unit : str or None
+        The unit as the file writes it.
+    bodies : tuple of CadBody
+        See :class:`distmap.converters._cad_topology.CadBody` (``name``, ``path``,
+        ``shape``, ``kind`` solid/open, ``free_edges``, ``sewn``, ``valid``,
+        ``invalid_faces``).
+    warnings : tuple of str
+        What the caller should know (open bodies, invalid bodies, unknown units).
+    """
+
+    source: str
+    format: str
+    unit: str
+    source_unit: str | None
+    bodies: tuple
+    warnings: tuple[str, ...] = ()
+
+    @property
+    def solids(self) -> int:
+        return sum(b.kind.value == "solid" for b in self.bodies)
+
+    @property
+    def open_bodies(self) -> int:
+        return sum(b.kind.value == "open" for b in self.bodies)
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(lo, hi)`` (3,) float64 bounding box of all bodies (exact geometry)."""
+        from distmap.converters._cad_occt import bbox
+
+        boxes = [bbox(b.shape, optimal=True) for b in self.bodies]
+        boxes = [bx for bx in boxes if bx is not None]
+        return np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0)
+
+    def summary(self) -> dict:
+        """JSON-friendly description."""
+        return {
+            "source": self.source, "format": self.format, "unit": self.unit, "source_unit": self.source_unit,
+            "bodies": [{"name": b.name, "path": b.path, "kind": b.kind.value, "free_edges": b.free_edges,
+                        "sewn": b.sewn, "valid": b.valid, "invalid_faces": list(b.invalid_faces)}
+                       for b in self.bodies],
+            "warnings": list(self.warnings),
+        }
+
+
+def _finish_model(raw, *, sew_tolerance) -> CadModel:
+    from distmap.converters._cad_read import Leaf, RawCad
+    from distmap.converters._cad_topology import make_bodies
+
+    stem = Path(raw.source).stem if raw.source != "<shape>" else "part"
+    leaves = tuple(Leaf(name=stem if lf.name.upper() in _GENERIC_NAMES else lf.name, path=lf.path, shape=lf.shape)
+                   for lf in raw.leaves)
+    raw = RawCad(source=raw.source, format=raw.format, unit=raw.unit, source_unit=raw.source_unit, leaves=leaves)
+    bodies = make_bodies(raw, sew_tolerance=sew_tolerance)
+    if not bodies:
+        raise InvalidInputError(f"{raw.source}: holds no solid and no face (an empty shape or an empty assembly)")
+    notes = []
+    for b in bodies:
+        if b.kind.value == "open":
+            notes.append(f"body {b.name!r} is not a closed solid ({b.free_edges} free edges after sewing)")
+        if not b.valid:
+            faces = f" (faces {list(b.invalid_faces)[:10]})" if b.invalid_faces else ""
+            notes.append(f"body {b.name!r} fails BRepCheck{faces}")
+    return CadModel(source=raw.source, format=raw.format, unit=raw.unit, source_unit=raw.source_unit,
+                    bodies=tuple(bodies), warnings=tuple(notes))
+
+
+def read_cad(path, *, unit: str | None = None, sew_tolerance: float | None = None,
+             script_timeout: float = 600.0) -> CadModel:
+    """Read a CAD file into bodies.
+
+    Parameters
+    ----------
+    path : path-like
+        ``.step``/``.stp``, ``.iges``/``.igs``, ``.brep``/``.brp``, or a build123d
+        script ``.py``. A script defines its part as (first found) the return value
+        of a module-level ``build()`` function, a module-level ``result``, or a
+        module-level ``part``; each may be a build123d shape, a ``BuildPart``
+        context, an OCP shape, or a list of them (one body each). It runs in a
+        child interpreter (``__name__ == "__distmap__"``, so a
+        ``if __name__ == "__main__":`` viewer block is skipped).
+    unit : str, optional
+        Length unit to convert STEP/IGES geometry into (``mm``, ``cm``, ``m``,
+        ``in``, ``ft``, ``um``); default the file's own. BREP files and scripts
+        carry no unit and are taken to be in ``unit`` (default ``mm``).
+    sew_tolerance : float, optional
+        Sewing tolerance for loose faces, model units (default 1e-6 of the diagonal).
+    script_timeout : float
+        Seconds a build123d script may run.
+
+    Returns
+    -------
+    CadModel
+
+    Raises
+    ------
+    InvalidInputError
+        Missing file, unknown suffix, a script that fails, a model with no face.
+    FormatError
+        A file OCCT cannot read.
+    MissingDependencyError
+        Without OCP (``pip install 'distmap[cad]'``).
+    """
+    _ocp()
+    from distmap.converters import _cad_read as rd
+
+    p = Path(path)
+    kind = CAD_SUFFIXES.get(p.suffix.lower())
+    if kind is None:
+        raise InvalidInputError(f"{p}: not a CAD file; known suffixes: {', '.join(CAD_SUFFIXES)}")
+    if kind == "step":
+        raw = rd.read_step(p, unit=unit)
+    elif kind == "iges":
+        raw = rd.read_iges(p, unit=unit)
+    elif kind == "brep":
+        raw = rd.read_brep(p, unit=unit)
+    else:
+        raw = rd.read_script(p, unit=unit, timeout=script_timeout)
+    if not raw.leaves:
+        raise InvalidInputError(f"{p}: holds no shape (an empty model)")
+    return _finish_model(raw, sew_tolerance=sew_tolerance)
+
+
+def as_cad_model(obj, *, unit: str = "mm", name: str = "part", sew_tolerance: float | None = None) -> CadModel:
+    """A :class:`CadModel` from a path, a build123d object, an OCP shape, or a list of them.
+
+    build123d objects (``Part``, ``Solid``, ``Compound``, ``BuildPart``) and OCP
+    ``TopoDS_Shape`` are copied (topology only, geometry shared), so later
+    tessellation never touches the caller's shape. A build123d ``Compound`` with
+    labelled children becomes one body per child.
+
+    Parameters
+    ----------
+    obj : CadModel, path-like, build123d object, TopoDS_Shape, or list of those
+    unit : str
+        Unit of in-memory shapes (they carry none); for paths see :func:`read_cad`.
+    name : str
+        Body name for unlabelled shapes.
+    """
+    if isinstance(obj, CadModel):
+        return obj
+    if isinstance(obj, (str, Path)):
+        return read_cad(obj, unit=None if unit == "mm" else unit, sew_tolerance=sew_tolerance)
+    _ocp()
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_Copy
+    from OCP.TopoDS import TopoDS_Shape
+
+    from distmap.converters._cad_read import Leaf, RawCad
+
+    def leaves(o, label):
+        if isinstance(o, (list, tuple)):
+            out = []
+            for i, item in enumerate(o):
+                out += leaves(item, getattr(item, "label", "") or f"{label}_{i}")
+            return out
+        if isinstance(o, TopoDS_Shape):
+            if o.IsNull():
+                raise InvalidInputError("the shape is null (empty)")
+            return [(label, o)]
+        if hasattr(o, "part") and not hasattr(o, "wrapped"):
+            o = o.part
+        wrapped = getattr(o, "wrapped", None)
+        if not isinstance(wrapped, TopoDS_Shape):
+            raise InvalidInputError(
+                f"expected a CAD path, a build123d shape, a BuildPart or an OCP TopoDS_Shape, got {type(o).__name__}")
+        kids = [c for c in (getattr(o, "children", None) or ()) if getattr(c, "wrapped", None) is not None]
+        if kids:
+            return leaves(list(kids), getattr(o, "label", "") or label)
+        return leaves(wrapped, getattr(o, "label", "") or label)
+
+    from distmap.converters._cad_read import _check_unit
+
+    unit = _check_unit(unit) or "mm"
+    pairs = leaves(obj, name)
+    raw = RawCad(source="<shape>", format="shape", unit=unit, source_unit=None,
+                 leaves=tuple(Leaf(name=n, path=n, shape=BRepBuilderAPI_Copy(s, False, False).Shape())
+                              for n, s in pairs))
+    return _finish_model(raw, sew_tolerance=sew_tolerance)
+
+
+def tessellate(model, *, deflection: float, angle: float = 0.5):
+    """Triangle mesh of a model with an absolute chordal deflection.
+
+    Parameters
+    ----------
+    model : CadModel or anything :func:`as_cad_model` takes
+    deflection : float
+        Absolute chordal deflection, model units (> 0).
+    angle : float
+        Angular deflection, radians (> 0).
+
+    Returns
+    -------
+    CadMesh
+        ``vertices`` (V, 3) float64, ``triangles`` (T, 3) int32 (outward),
+        ``face_ids``, ``body_ids``, ``achieved_deflection``, ``curvature``; see
+        :class:`distmap.converters._cad_mesh.CadMesh`.
+    """
+    model = as_cad_model(model)
+    deflection = check_voxel_size(deflection, name="deflection")
+    angle = check_voxel_size(angle, name="angle")
+    from distmap.converters._cad_mesh import tessellate_bodies
+
+    return tessellate_bodies(list(model.bodies), deflection=deflection, angle=angle)
+
+
+# -- conversion -----------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class CadSDF:
+    """What :func:`cad_to_sdf` returns.
+
+    Attributes
+    ----------
+    grids : GridSet
+        ``surface`` (union) or one grid per body; metadata carries the budget.
+    model : CadModel
+    meshes : tuple of CadMesh
+        The tessellation the distances came from (one per grid).
+    budget : mapping
+        ``tessellation``, ``voxel``, ``total`` (model units) and, in exact mode,
+        ``exact_max_difference``/``exact_mean_difference`` (tessellated - exact,
+        over active voxels).
+    seconds : mapping
+        Time per stage: ``read``, ``tessellate``, ``distance``, ``exact``.
+    """
+
+    grids: GridSet
+    model: CadModel
+    meshes: tuple
+    budget: MappingProxyType
+    seconds: MappingProxyType
+
+
+def _default_voxel(model: CadModel) -> float:
+    lo, hi = model.bounds()
+    ext = float(np.max(hi - lo))
+    if not ext > 0:
+        raise InvalidInputError(f"{model.source}: the model has no extent, so no default voxel size")
+    return ext / DEFAULT_RESOLUTION
+
+
+def _voxel_part(h: float, curvature: float) -> float:
+    return min(h * h / 8.0 * curvature, math.sqrt(3.0) / 2.0 * h)
+
+
+def _exact_values(bodies, grid: Grid, *, ext_w: float, int_w: float, deflection: float, signed: bool,
+                  workers: int | None) -> tuple[Grid, dict]:
+    """Replace a grid's active values by exact B-rep distances; re-derive activity."""
+    from distmap.converters._cad_exact import exact_signed_distance
+
+    h = grid.voxel_size
+    ijk, old = grid.active_ijk()
+    xyz = grid.transform.index_to_world(ijk.astype(np.float64))
+    upper = np.abs(old) + 2.0 * deflection + 1e-9 * h
+    d, _, _ = exact_signed_distance(bodies, xyz, upper=upper, workers=workers)
+    if not signed:
+        d = np.abs(d)
+    elif not any(b.kind.value == "solid" for b in bodies) or any(b.kind.value == "open" for b in bodies):
+        # Open bodies have no exact inside: keep the tessellated route's sign.
+        d = np.where(old < 0, -np.abs(d), np.abs(d))
+    diff = old - d
+    background = ext_w * h
+    active = (d < ext_w * h) & (d > -int_w * h)
+    n = grid.leaf_count
+    values = np.array(grid.leaf_values, dtype=np.float32, copy=True)
+    act = np.zeros(grid.leaf_active.shape, bool)
+    # Inactive voxels keep their sign at the new background.
+    values = np.where(values < 0, -background, background).astype(np.float32)
+    leaf_of = np.searchsorted(_keys_of(grid.leaf_origins), _keys_of(ijk))
+    local = ijk - grid.leaf_origins[leaf_of]
+    new = np.where(active, d, np.where(d < 0, -background, background)).astype(np.float32)
+    values[leaf_of, local[:, 0], local[:, 1], local[:, 2]] = new
+    act[leaf_of, local[:, 0], local[:, 1], local[:, 2]] = active
+    meta = dict(grid.metadata)
+    stats = {"exact_max_difference": float(np.abs(diff).max()) if len(diff) else 0.0,
+             "exact_mean_difference": float(np.abs(diff).mean()) if len(diff) else 0.0,
+             "exact_voxels": int(len(d))}
+    meta.update({f"cad_{k}": v for k, v in stats.items()})
+    out = grid.replace(leaf_values=values.reshape(n, 8, 8, 8), leaf_active=act, background=background,
+                       tile_values=np.full(grid.tile_count, -background), metadata=meta)
+    return out, stats
+
+
+def _keys_of(ijk: np.ndarray) -> np.ndarray:
+    from distmap.formats.grid import block_keys
+
+    return block_keys(ijk.astype(np.int64) >> 3)
+
+
+def _unsigned(grid: Grid) -> Grid:
+    """A level set's magnitude as an unsigned distance grid (class ``unknown``, no inside tiles)."""
+    values = np.abs(np.asarray(grid.leaf_values))
+    return Grid(grid.leaf_origins, values, grid.leaf_active, transform=grid.transform,
+                background=grid.background, grid_class=GridClass.UNKNOWN, name=grid.name,
+                metadata=dict(grid.metadata))
+
+
+def _convert_bodies(bodies, *, name, h, ext_w, int_w, fill_interior, sign, deflection, angle, exact,
+                    workers, timings):
+    from distmap.converters import mesh as _mesh
+    from distmap.converters._cad_mesh import tessellate_bodies
+
+    t0 = time.perf_counter()
+    mesh = tessellate_bodies(bodies, deflection=deflection, angle=angle)
+    timings["tessellate"] += time.perf_counter() - t0
+    if mesh.triangle_count == 0:
+        raise InvalidInputError(f"body {name!r}: the tessellation has no triangle (faces of zero area?)")
+    has_open = any(b.kind.value == "open" for b in bodies)
+    mesh_sign = "winding" if (sign is CadSign.WINDING or has_open) else "auto"
+    margin = 2.0 * mesh.achieved_deflection / h + 0.01 if exact else 0.0
+    t0 = time.perf_counter()
+    res = _mesh.mesh_to_sdf(mesh.vertices, mesh.triangles, voxel_size=h, half_width=max(ext_w, int_w),
+                            exterior_width=ext_w + margin, interior_width=int_w + margin,
+                            fill_interior=fill_interior, sign=mesh_sign, name=name)
+    timings["distance"] += time.perf_counter() - t0
+    grid = res.grid
+    stats = {}
+    if exact:
+        t0 = time.perf_counter()
+        grid, stats = _exact_values(bodies, grid, ext_w=ext_w, int_w=int_w, deflection=mesh.achieved_deflection,
+                                    signed=sign is not CadSign.UNSIGNED, workers=workers)
+        timings["exact"] += time.perf_counter() - t0
+    if sign is CadSign.UNSIGNED:
+        grid = _unsigned(grid)
+    return grid, mesh, res.sign.value, stats
+
+
+def cad_to_sdf(
+    source,
+    *,
+    voxel_size: float,
+    half_width: float = 3.0,
+    exterior_width: float | None = None,
+    interior_width: float | None = None,
+    fill_interior: bool = False,
+    exact: bool = False,
+    assembly: Assembly | str = Assembly.UNION,
+    sign: CadSign | str = CadSign.AUTO,
+    deflection: float | None = None,
+    angle: float = 0.5,
+    allow_invalid: bool = False,
+    workers: int | None = None,
+    unit: str = "mm",
+) -> CadSDF:
+    """Narrow-band signed distance grid of a CAD model, with its error budget.
+
+    Parameters
+    ----------
+    source : CadModel, path-like, build123d object or OCP shape
+        See :func:`as_cad_model`.
+    voxel_size : float
+        Voxel edge, model units. Cost grows as ``1 / voxel_size**2`` (and, in
+        exact mode, about 0.1-2 ms per active voxel per process).
+    half_width, exterior_width, interior_width, fill_interior
+        Band widths in voxels and interior fill, as :func:`~distmap.converters.mesh.mesh_to_sdf`.
+    exact : bool
+        Recompute active voxels from the B-rep (slow; for small parts and validation).
+    assembly : Assembly or str
+        ``union`` (one ``surface`` grid) or ``separate`` (one grid per body).
+    sign : CadSign or str
+        ``auto``, ``winding`` or ``unsigned``.
+    deflection : float, optional
+        Chordal deflection, model units; default 0.05 voxel.
+    angle : float
+        Angular deflection of the tessellation, radians.
+    allow_invalid : bool
+        Convert bodies that fail BRepCheck (reported in the metadata) instead of refusing.
+    workers : int, optional
+        Processes for exact mode (default: all CPUs for large jobs).
+    unit : str
+        Unit of in-memory shapes (see :func:`as_cad_model`).
+
+    Returns
+    -------
+    CadSDF
+
+    Raises
+    ------
+    InvalidInputError
+        Bad options, an empty model, invalid bodies (unless ``allow_invalid``).
+    ResourceLimitError
+        From the mesh converter when the band is too large.
+    """
+    t_read = time.perf_counter()
+    model = as_cad_model(source, unit=unit)
+    t_read = time.perf_counter() - t_read
+    h = check_voxel_size(voxel_size)
+    assembly = _coerce(Assembly, assembly, "assembly")
+    sign = _coerce(CadSign, sign, "sign")
+    for flag, nm in ((exact, "exact"), (fill_interior, "fill_interior"), (allow_invalid, "allow_invalid")):
+        if not isinstance(flag, (bool, np.bool_)):
+            raise InvalidInputError(f"{nm} must be True or False, got {flag!r}")
+    hw = float(half_width)
+    ext_w = hw if exterior_width is None else float(exterior_width)
+    int_w = hw if interior_width is None else float(interior_width)
+    for w, nm in ((hw, "half_width"), (ext_w, "exterior_width"), (int_w, "interior_width")):
+        if not (math.isfinite(w) and w >= 1.0):
+            raise InvalidInputError(f"{nm} must be at least 1 voxel, got {w!r}")
+    defl = DEFAULT_DEFLECTION_VOXELS * h if deflection is None else check_voxel_size(deflection, name="deflection")
+    angle = check_voxel_size(angle, name="angle")
+    invalid = [b for b in model.bodies if not b.valid]
+    if invalid and not allow_invalid:
+        b = invalid[0]
+        faces = f"; failing faces {list(b.invalid_faces)[:10]}" if b.invalid_faces else ""
+        raise InvalidInputError(
+            f"{model.source}: {len(invalid)} of {len(model.bodies)} bodies fail BRepCheck (first: {b.name!r}{faces}); "
+            "pass allow_invalid=True to convert anyway")
+    for note in model.warnings:
+        logger.warning("%s: %s", model.source, note)
+    if model.open_bodies and sign is CadSign.AUTO:
+        logger.warning("%s: %d open bodies: signs from generalized winding numbers", model.source, model.open_bodies)
+
+    timings = {"read": t_read, "tessellate": 0.0, "distance": 0.0, "exact": 0.0}
+    groups = [(b.name, [b]) for b in model.bodies] if assembly is Assembly.SEPARATE else [("surface", list(model.bodies))]
+    grids, meshes, all_stats, methods = [], [], [], []
+    for gname, bodies in groups:
+        grid, mesh, method, stats = _convert_bodies(
+            bodies, name=gname, h=h, ext_w=ext_w, int_w=int_w, fill_interior=bool(fill_interior), sign=sign,
+            deflection=defl, angle=angle, exact=bool(exact), workers=workers, timings=timings)
+        grids.append(grid)
+        meshes.append(mesh)
+        all_stats.append(stats)
+        methods.append(method)
+    tess = max(m.achieved_deflection for m in meshes)
+    curvature = max(m.curvature for m in meshes)
+    # float32 storage: half an ulp of the largest stored magnitude.
+    rounding = float(np.spacing(np.float32(max(ext_w, int_w) * h)))
+    vox = _voxel_part(h, curvature)
+    centre = rounding if exact else tess + rounding
+    budget = {"tessellation": 0.0 if exact else tess, "voxel": vox, "centres": centre, "total": centre + vox}
+    if exact:
+        budget["exact_max_difference"] = max(s["exact_max_difference"] for s in all_stats)
+        budget["exact_mean_difference"] = float(np.mean([s["exact_mean_difference"] for s in all_stats]))
+    meta = {
+        "converter": "distmap.converters.cad",
+        "source_path": model.source,
+        "source_format": model.format,
+        "unit": model.unit,
+        "source_unit": model.source_unit or "",
+        "cad_bodies": len(model.bodies),
+        "cad_solids": model.solids,
+        "cad_open_bodies": model.open_bodies,
+        "cad_invalid_bodies": len(invalid),
+        "cad_exact": bool(exact),
+        "cad_sign": sign.value,
+        "cad_sign_method": methods[0] if sign is not CadSign.UNSIGNED else "unsigned",
+        "cad_deflection_requested": float(defl),
+        "cad_deflection_achieved": float(tess),
+        "cad_angle": float(angle),
+        "cad_triangles": int(sum(m.triangle_count for m in meshes)),
+        "cad_curvature_max": float(curvature),
+        "cad_error_tessellation": budget["tessellation"],
+        "cad_error_voxel": budget["voxel"],
+        "cad_error_centres": budget["centres"],
+        "cad_error_budget": budget["total"],
+        "cad_warnings": "; ".join(model.warnings),
+    }
+    out = []
+    for g, stats in zip(grids, all_stats):
+        m = dict(g.metadata)
+        m.update(meta)
+        m.update({f"cad_{k}": v for k, v in stats.items()})
+        out.append(g.replace(metadata=m))
+    return CadSDF(grids=GridSet(out, metadata=meta), model=model, meshes=tuple(meshes),
+                  budget=MappingProxyType(budget), seconds=MappingProxyType(timings))
+
+
+def convert_file(
+    path,
+    *,
+    voxel_size: float | None = None,
+    half_width: float = 3.0,
+    voxel_unit: str | None = None,
+    exact: bool | None = None,
+    sign: str | None = None,
+    interior: str | None = None,
+    assembly: str | None = None,
+    unit: str | None = None,
+    deflection: float | None = None,
+    allow_invalid: bool | None = None,
+    workers: int | None = None,
+) -> GridSet:
+    """Read a CAD file and convert it (the dispatcher's entry point).
+
+    Parameters
+    ----------
+    path : path-like
+        ``.step``, ``.stp``, ``.iges``, ``.igs``, ``.brep``, ``.brp`` or a build123d ``.py``.
+    voxel_size : float, optional
+        In ``voxel_unit`` if given, else in the model's unit (the file's, or mm).
+        Default: the largest extent over 256.
+    voxel_unit : str, optional
+        Unit of ``voxel_size`` (``mm``, ``cm``, ``m``, ``in``, ``ft``, ``um``).
+    interior : str, optional
+        ``band`` (default) or ``fill``.
+    exact, sign, assembly, deflection, allow_invalid, workers
+        As :func:`cad_to_sdf`; ``deflection`` in model units.
+    unit : str, optional
+        Convert the geometry to this unit (see :func:`read_cad`).
+
+    Raises
+    ------
+    InvalidInputError, FormatError
+        Naming the file.
+    """
+    p = Path(path)
+    try:
+        model = read_cad(p, unit=unit)
+    except (InvalidInputError, FormatError) as exc:
+        if str(p) in str(exc):
+            raise
+        raise type(exc)(f"{p}: {exc}") from exc
+    if interior not in (None, "band", "fill"):
+        raise InvalidInputError(f"interior must be 'band' or 'fill', got {interior!r}")
+    if voxel_size is None:
+        h = _default_voxel(model)
+    else:
+        h = check_voxel_size(voxel_size)
+        if voxel_unit is not None:
+            vu = str(voxel_unit).lower()
+            if vu not in UNIT_MM:
+                raise InvalidInputError(f"voxel_unit must be one of {', '.join(UNIT_MM)}, got {voxel_unit!r}")
+            h = h * UNIT_MM[vu] / UNIT_MM[model.unit]
+    try:
+        res = cad_to_sdf(
+            model, voxel_size=h, half_width=half_width, fill_interior=interior == "fill", exact=bool(exact),
+            assembly=assembly or Assembly.UNION, sign=sign or CadSign.AUTO, deflection=deflection,
+            allow_invalid=bool(allow_invalid), workers=workers)
+    except InvalidInputError as exc:
+        if str(p) in str(exc):
+            raise
+        raise type(exc)(f"{p}: {exc}") from exc
+    return res.grids
+
+
+# -- ground truth ---------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class CadTruth:
+    """Exact surface samples of a CAD model, for the evaluator.
+
+    Attributes
+    ----------
+    points : (M, 3) float64
+        On the exact faces, model units.
+    normals : (M, 3) float64
+        Exact outward unit normals (face orientation applied; for open bodies the
+        faces' own orientation).
+    face_ids : (M,) int32
+        Global face id (``TopExp::MapShapes`` order per body, offset by body).
+    body_ids : (M,) int32
+    edge_distance : (M,) float64
+        Distance to the nearest crease edge (normal jump above ``crease_angle``
+        degrees, or a free boundary), model units; inf when there is none.
+    unit : str
+    source : str
+    face_types : tuple of str
+        Surface type of each face (``plane``, ``cylinder``, ``bspline``...).
+    creases : int
+        Number of crease edges.
+    solid : bool
+        True when every body is a closed solid (signed distances are meaningful).
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    face_ids: np.ndarray
+    body_ids: np.ndarray
+    edge_distance: np.ndarray
+    unit: str
+    source: str
+    face_types: tuple[str, ...]
+    creases: int
+    solid: bool
+    metadata: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
+
+    def __len__(self) -> int:
+        return int(self.points.shape[0])
+
+    def summary(self) -> dict:
+        return {"source": self.source, "unit": self.unit, "samples": len(self), "faces": len(self.face_types),
+                "creases": self.creases, "solid": self.solid}
+
+
+def cad_truth(source, *, samples: int = 20000, seed: int = 0, unit: str = "mm", crease_angle: float = 1.0,
+              deflection: float | None = None) -> CadTruth:
+    """Points on the exact surface with exact normals: the evaluator's CAD ground truth.
+
+    Usage for the evaluator: sample the grid's normal (or position) at
+    ``truth.points`` and compare with ``truth.normals``; split the error by
+    ``truth.edge_distance / voxel_size`` to see creases, by ``face_ids`` or
+    ``face_types[face_ids]`` to see surface kinds. The tessellation part of a
+    grid's normal error is the angle between ``truth.normals`` and the normals of
+    the triangles nearest to ``truth.points`` in the grid's tessellation
+    (:func:`tessellate` with the grid's ``cad_deflection_achieved``); the rest is
+    the voxel part.
+
+    Parameters
+    ----------
+    source : CadModel, path-like, build123d object or OCP shape
+    samples : int
+        Number of points (> 0).
+    seed : int
+        Seed of ``np.random.default_rng``; same seed, same points.
+    unit : str
+        Unit of in-memory shapes.
+    crease_angle : float
+        Normal jump, degrees, above which an edge is a crease.
+    deflection : float, optional
+        Tessellation used to draw faces by area (default 1e-3 of the diagonal).
+
+    Returns
+    -------
+    CadTruth
+    """
+    model = as_cad_model(source, unit=unit)
+    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
+        raise InvalidInputError(f"samples must be a positive int, got {samples!r}")
+    crease_angle = float(crease_angle)
+    if not 0.0 < crease_angle < 180.0:
+        raise InvalidInputError(f"crease_angle must be in (0, 180) degrees, got {crease_angle!r}")
+    from OCP.BRepAdaptor import BRepAdaptor_Surface
+
+    from distmap.converters._cad_exact import sample_surface
+
+    lo, hi = model.bounds()
+    diag = float(np.linalg.norm(hi - lo))
+    defl = 1e-3 * diag if deflection is None else check_voxel_size(deflection, name="deflection")
+    try:
+        s = sample_surface(list(model.bodies), samples=int(samples), seed=int(seed), deflection=defl,
+                           crease_angle=crease_angle)
+    except ValueError as exc:
+        raise InvalidInputError(f"{model.source}: {exc}") from exc
+    from distmap.converters._cad_occt import indexed
+    from OCP.TopAbs import TopAbs_ShapeEnum
+
+    types = []
+    for b in model.bodies:
+        for f in indexed(b.shape, TopAbs_ShapeEnum.TopAbs_FACE):
+            types.append(BRepAdaptor_Surface(f).GetType().name.removeprefix("GeomAbs_").removesuffix("Surface").lower())
+    return CadTruth(points=s.points, normals=s.normals, face_ids=s.face_ids, body_ids=s.body_ids,
+                    edge_distance=s.edge_distance, unit=model.unit, source=model.source, face_types=tuple(types),
+                    creases=s.creases, solid=model.open_bodies == 0,
+                    metadata=MappingProxyType({"crease_angle_deg": crease_angle, "seed": int(seed)}))
+
+
+def cad_distance(source, points, *, upper=None, workers: int | None = None, unit: str = "mm") -> np.ndarray:
+    """Exact signed distances from points to a CAD model's B-rep.
+
+    Parameters
+    ----------
+    source : CadModel, path-like, build123d object or OCP shape
+    points : (M, 3) array_like of float
+        Model units.
+    upper : (M,) array_like of float, optional
+        Known upper bounds of ``|d|`` (speed only).
+    workers : int, optional
+        Processes (default: all CPUs for more than 2048 points).
+
+    Returns
+    -------
+    (M,) float64
+        Negative inside a solid; unsigned for models without a solid body, and
+        outside everything else when the model mixes solids and open bodies.
+    """
+    model = as_cad_model(source, unit=unit)
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim == 1 and p.shape[0] == 3:
+        p = p[None]
+    if p.ndim != 2 or p.shape[1] != 3 or not np.all(np.isfinite(p)):
+        raise InvalidInputError(f"points must be finite (M, 3) coordinates, got shape {p.shape}")
+    from distmap.converters._cad_exact import exact_signed_distance
+
+    d, _, _ = exact_signed_distance(list(model.bodies), p, upper=upper, workers=workers)
+    return d

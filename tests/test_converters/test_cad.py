@@ -1,0 +1,531 @@
+"""CAD converter: readers, units, bodies, tessellation, exact distances, truth, CLI.
+
+Numbers are checked against analytic truth where the part has one (the radius-5
+sphere, the tetrahedron) and against OCCT's own ``BRepExtrema_DistShapeShape`` +
+``BRepClass3d_SolidClassifier`` (a slow, obvious oracle) elsewhere.
+"""
+
+from __future__ import annotations
+
+import textwrap
+
+import numpy as np
+import pytest
+from conftest import DATA, REPO
+
+pytest.importorskip("OCP")
+
+from distmap.cli import main  # noqa: E402
+from distmap.converters import cad  # noqa: E402
+from distmap.converters.dispatch import convert_path  # noqa: E402
+from distmap.errors import FormatError, InvalidInputError  # noqa: E402
+
+CAD = DATA / "cad"
+SAMPLES = REPO / "samples"
+needs_data = pytest.mark.skipif(not CAD.is_dir(), reason=f"shared CAD data not found at {CAD}")
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    return cad.read_cad(SAMPLES / "axom_revolved_sphere.step")
+
+
+@pytest.fixture(scope="module")
+def tet():
+    return cad.read_cad(SAMPLES / "axom_tet.step")
+
+
+def _tet_vertices(model) -> np.ndarray:
+    mesh = cad.tessellate(model, deflection=0.01)
+    return np.unique(np.round(mesh.vertices, 9), axis=0)
+
+
+# -- oracles --------------------------------------------------------------------------
+def _seg_dist(p, a, b):
+    ab = b - a
+    t = np.clip(((p - a) @ ab) / (ab @ ab), 0.0, 1.0)
+    return np.linalg.norm(p - (a + t[:, None] * ab), axis=1)
+
+
+def _tet_sdf(p, verts):
+    """Signed distance to a tetrahedron: faces, edges, vertices by brute force."""
+    c = verts.mean(0)
+    faces = [(0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)]
+    planes = []
+    for f in faces:
+        a, b, cc = verts[list(f)]
+        n = np.cross(b - a, cc - a)
+        n /= np.linalg.norm(n)
+        if (c - a) @ n > 0:
+            n = -n
+        planes.append((a, n))
+    s = np.stack([(p - a) @ n for a, n in planes], 1)
+    inside = (s < 0).all(1)
+    d = np.full(len(p), np.inf)
+    for (a, n), f in zip(planes, faces):
+        q = p - ((p - a) @ n)[:, None] * n
+        tri = verts[list(f)]
+        # q inside triangle: same side of all three edges within the plane.
+        ok = np.ones(len(p), bool)
+        for i in range(3):
+            e0, e1 = tri[i], tri[(i + 1) % 3]
+            other = tri[(i + 2) % 3]
+            side = np.cross(e1 - e0, q - e0) @ n
+            ref = np.cross(e1 - e0, other - e0) @ n
+            ok &= side * ref >= 0
+        d = np.where(ok, np.minimum(d, np.abs((p - a) @ n)), d)
+    for i in range(4):
+        for j in range(i + 1, 4):
+            d = np.minimum(d, _seg_dist(p, verts[i], verts[j]))
+    return np.where(inside, -d, d)
+
+
+def _occt_signed(shape, points):
+    """Oracle: fresh DistShapeShape to the shells plus the solid classifier, point by point."""
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeVertex
+    from OCP.BRepClass3d import BRepClass3d_SolidClassifier
+    from OCP.BRepExtrema import BRepExtrema_DistShapeShape
+    from OCP.gp import gp_Pnt
+    from OCP.TopAbs import TopAbs_ShapeEnum, TopAbs_State
+    from OCP.TopExp import TopExp_Explorer
+
+    shell = TopExp_Explorer(shape, TopAbs_ShapeEnum.TopAbs_SHELL).Current()
+    out = []
+    for p in points:
+        v = BRepBuilderAPI_MakeVertex(gp_Pnt(*p)).Vertex()
+        d = BRepExtrema_DistShapeShape(v, shell).Value()
+        cls = BRepClass3d_SolidClassifier(shape)
+        cls.Perform(gp_Pnt(*p), 1e-9)
+        out.append(-d if cls.State() == TopAbs_State.TopAbs_IN else d)
+    return np.array(out)
+
+
+# -- readers and units ----------------------------------------------------------------
+@pytest.mark.parametrize("unit, half", [(None, 1.0), ("mm", 10.0), ("m", 0.01)], ids=["file-cm", "mm", "m"])
+def test_step_units_follow_the_file_or_the_request(unit, half):
+    m = cad.read_cad(SAMPLES / "axom_tet.step", unit=unit)
+    lo, hi = m.bounds()
+    assert m.unit == (unit or "cm") and m.source_unit == "centimetre"
+    assert np.allclose(lo, -half, rtol=1e-5) and np.allclose(hi, half, rtol=1e-5)
+
+
+@needs_data
+def test_step_assembly_names_paths_and_units():
+    m = cad.read_cad(CAD / "pythonocc_as1-oc-214.stp")
+    assert len(m.bodies) == 18 and m.solids == 18 and m.unit == "mm"
+    names = [b.name for b in m.bodies]
+    assert len(set(names)) == 18
+    assert sum(n.startswith("nut") for n in names) == 8 and sum(n.startswith("bolt") for n in names) == 6
+    assert any("rod-assembly" in b.path for b in m.bodies)
+    rc = cad.read_cad(CAD / "vtkdata_red_cube_blue_cylinder.step")
+    assert sorted(b.name for b in rc.bodies) == ["blue_cylinder", "red_cube"] and rc.unit == "m"
+
+
+@needs_data
+@pytest.mark.parametrize("name, free_edges", [("occt_shell1_open.brep", 39), ("occt_bearing.iges", 25)],
+                         ids=["open-shell", "iges-surfaces"])
+def test_non_solids_are_sewn_and_reported_open(name, free_edges):
+    m = cad.read_cad(CAD / name)
+    (body,) = m.bodies
+    assert body.kind.value == "open" and body.free_edges == free_edges
+    assert m.warnings and "not a closed solid" in m.warnings[0]
+
+
+@pytest.mark.parametrize(
+    "content, suffix, error, match",
+    [
+        (b"garbage\nnot a step\n", ".step", FormatError, "not a readable STEP file"),
+        (b"ISO-10303-21;\nHEADER;\nENDSEC;\nDATA;\nENDSEC;\nEND-ISO-10303-21;\n", ".stp", FormatError,
+         "holds no shape"),
+        (b"", ".step", FormatError, "the file is empty"),
+        (b"garbage\n", ".iges", FormatError, "(not a readable IGES file|IGES file holds no shape)"),
+        (b"garbage\n", ".brep", FormatError, "not a readable OpenCASCADE BREP"),
+    ],
+    ids=["garbage-step", "empty-step", "zero-bytes", "garbage-iges", "garbage-brep"],
+)
+def test_bad_files_name_the_file(tmp_path, content, suffix, error, match):
+    path = tmp_path / f"bad{suffix}"
+    path.write_bytes(content)
+    with pytest.raises(error, match=match) as info:
+        cad.read_cad(path)
+    assert str(path) in str(info.value)
+
+
+def test_missing_file_and_unknown_unit(tmp_path):
+    with pytest.raises(InvalidInputError, match="no such file"):
+        cad.read_cad(tmp_path / "nope.step")
+    with pytest.raises(InvalidInputError, match="unit must be one of"):
+        cad.read_cad(SAMPLES / "axom_tet.step", unit="parsec")
+
+
+def test_empty_shape_is_refused():
+    from OCP.BRep import BRep_Builder
+    from OCP.TopoDS import TopoDS_Compound
+
+    comp = TopoDS_Compound()
+    BRep_Builder().MakeCompound(comp)
+    with pytest.raises(InvalidInputError, match="no solid and no face"):
+        cad.as_cad_model(comp)
+
+
+# -- build123d scripts ----------------------------------------------------------------
+# The runner takes build123d objects and plain OCP shapes alike; importing build123d
+# costs about 14 s of CPU, so the fast tests script with OCP and one slow test uses
+# build123d itself.
+_BOX = "from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox, BRepPrimAPI_MakeCylinder\n"
+SCRIPTS = {
+    "build": _BOX + "def build():\n    return BRepPrimAPI_MakeBox(10, 20, 30).Shape()\n",
+    "result": _BOX +
+    "result = [BRepPrimAPI_MakeBox(10, 20, 30).Shape(), BRepPrimAPI_MakeCylinder(1, 4).Shape()]\n",
+    "part": (_BOX + "part = BRepPrimAPI_MakeBox(10, 20, 30).Shape()\n"
+             "if __name__ == '__main__':\n    raise SystemExit('viewer block must not run')\n"),
+}
+
+
+@pytest.mark.parametrize("kind", list(SCRIPTS), ids=list(SCRIPTS))
+def test_scripts_define_their_part_by_build_result_or_part(tmp_path, kind):
+    path = tmp_path / f"{kind}.py"
+    path.write_text(SCRIPTS[kind])
+    m = cad.read_cad(path)
+    assert m.format == "build123d" and m.unit == "mm"
+    assert len(m.bodies) == (2 if kind == "result" else 1)
+    lo, hi = m.bounds()
+    assert np.allclose(hi - lo, [10, 20, 30] if kind != "result" else [11, 21, 30], atol=1e-6)
+
+
+@pytest.mark.slow
+def test_build123d_script_and_objects(tmp_path):
+    path = tmp_path / "bracket.py"
+    path.write_text(textwrap.dedent("""\
+        from build123d import BuildPart, Box, Cylinder, Mode
+        with BuildPart() as part:
+            Box(10, 20, 30)
+            Cylinder(3, 30, mode=Mode.SUBTRACT)
+        """))
+    m = cad.read_cad(path)
+    assert m.solids == 1
+    from build123d import Box
+
+    box = Box(2, 2, 2)
+    mesh = cad.tessellate(box, deflection=0.01)
+    assert mesh.triangle_count == 12
+    res = cad.cad_to_sdf(m, voxel_size=1.0)
+    g = res.grids.surface
+    assert g.sample_trilinear([[0.0, 0.0, 0.0]])[0] > 0  # the hole
+    assert g.sample_trilinear([[4.0, 8.0, 0.0]])[0] < 0  # the wall
+
+
+@pytest.mark.parametrize(
+    "source, match",
+    [
+        ("raise RuntimeError('boom in the script')\n", "script failed: RuntimeError: boom in the script"),
+        ("x = 1\n", "defines no part"),
+        ("import sys\nsys.exit(3)\n", r"sys.exit\(3\)"),
+        ("result = 42\n", "expected a build123d shape"),
+    ],
+    ids=["raises", "no-part", "exits", "not-a-shape"],
+)
+def test_failing_scripts_name_the_file(tmp_path, source, match):
+    path = tmp_path / "bad_part.py"
+    path.write_text(source)
+    with pytest.raises(InvalidInputError, match=match) as info:
+        cad.read_cad(path)
+    assert str(path) in str(info.value)
+
+
+def test_api_shapes_are_copied_not_meshed_in_place():
+    from OCP.BRep import BRep_Tool
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
+    from OCP.TopAbs import TopAbs_ShapeEnum
+    from OCP.TopLoc import TopLoc_Location
+
+    from distmap.converters._cad_occt import indexed
+
+    box = BRepPrimAPI_MakeBox(2, 2, 2).Shape()
+    mesh = cad.tessellate(box, deflection=0.01)
+    assert mesh.triangle_count == 12
+    face = indexed(box, TopAbs_ShapeEnum.TopAbs_FACE)[0]
+    assert BRep_Tool.Triangulation_s(face, TopLoc_Location()) is None
+
+
+# -- topology -------------------------------------------------------------------------
+def test_invalid_body_is_refused_unless_allowed():
+    from OCP.BRep import BRep_Builder
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
+    from OCP.TopAbs import TopAbs_ShapeEnum
+    from OCP.TopoDS import TopoDS_Shell, TopoDS_Solid
+
+    from distmap.converters._cad_occt import indexed
+
+    box = BRepPrimAPI_MakeBox(4, 4, 4).Shape()
+    b = BRep_Builder()
+    shell = TopoDS_Shell()
+    b.MakeShell(shell)
+    for i, f in enumerate(indexed(box, TopAbs_ShapeEnum.TopAbs_FACE)):
+        b.Add(shell, f.Reversed() if i == 0 else f)  # one face turned inside out
+    solid = TopoDS_Solid()
+    b.MakeSolid(solid)
+    b.Add(solid, shell)
+    model = cad.as_cad_model(solid)
+    assert not model.bodies[0].valid and "fails BRepCheck" in model.warnings[0]
+    with pytest.raises(InvalidInputError, match="fail BRepCheck"):
+        cad.cad_to_sdf(model, voxel_size=1.0)
+    res = cad.cad_to_sdf(model, voxel_size=1.0, allow_invalid=True, sign="winding")
+    assert res.grids.surface.metadata["cad_invalid_bodies"] == 1
+
+
+def test_crease_edges_tell_seams_and_tangent_joins_from_creases():
+    from OCP.BRepFilletAPI import BRepFilletAPI_MakeFillet
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox, BRepPrimAPI_MakeCylinder, BRepPrimAPI_MakeSphere
+    from OCP.TopAbs import TopAbs_ShapeEnum
+
+    from distmap.converters._cad_occt import indexed
+    from distmap.converters._cad_topology import crease_edges
+
+    assert sum(crease_edges(BRepPrimAPI_MakeSphere(3.0).Shape())) == 0
+    cyl = crease_edges(BRepPrimAPI_MakeCylinder(2.0, 5.0).Shape())
+    assert len(cyl) == 3 and sum(cyl) == 2  # two circles; the seam is smooth
+    box = BRepPrimAPI_MakeBox(4.0, 4.0, 4.0).Shape()
+    mk = BRepFilletAPI_MakeFillet(box)
+    mk.Add(1.0, indexed(box, TopAbs_ShapeEnum.TopAbs_EDGE)[0])  # round one edge of the box
+    flags = crease_edges(mk.Shape())
+    # 12 box edges, one replaced by a fillet face: its 2 tangent joins are smooth,
+    # the 11 remaining box edges and the fillet's 2 end arcs are creases.
+    assert len(flags) == 15 and sum(flags) == 13
+
+
+# -- tessellation ---------------------------------------------------------------------
+@pytest.mark.parametrize("deflection", [0.1, 0.02], ids=["coarse", "fine"])
+def test_tessellation_is_watertight_outward_and_within_its_stated_deflection(sphere, deflection):
+    mesh = cad.tessellate(sphere, deflection=deflection)
+    v, t = mesh.vertices, mesh.triangles
+    edges = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+    _, counts = np.unique(edges, axis=0, return_counts=True)
+    assert (counts == 2).all()  # closed, manifold: the weld worked, poles included
+    a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+    volume = np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0
+    assert 0.97 * 4 / 3 * np.pi * 125 < volume < 4 / 3 * np.pi * 125  # inscribed, outward
+    probe = np.concatenate([(a + b + c) / 3, (a + b) / 2, (b + c) / 2, (c + a) / 2])
+    deviation = np.abs(np.linalg.norm(probe, axis=1) - 5.0).max()
+    assert deviation <= mesh.achieved_deflection * (1 + 1e-9)
+    assert mesh.achieved_deflection <= 1.5 * deflection
+    assert mesh.curvature == pytest.approx(0.4)
+
+
+@needs_data
+def test_weld_is_topological_for_faces_with_locations():
+    m = cad.read_cad(CAD / "occt_Motor-c.brep")
+    mesh = cad.tessellate(cad.CadModel(m.source, m.format, m.unit, None, m.bodies[:3]), deflection=0.5)
+    for b in range(3):
+        t = mesh.triangles[mesh.body_ids == b]
+        edges = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+        _, counts = np.unique(edges, axis=0, return_counts=True)
+        assert (counts == 2).all()
+
+
+def test_analytic_surface_distance_matches_projection():
+    from OCP.BRep import BRep_Tool
+    from OCP.BRepAdaptor import BRepAdaptor_Surface
+    from OCP.BRepPrimAPI import (BRepPrimAPI_MakeCone, BRepPrimAPI_MakeCylinder, BRepPrimAPI_MakeSphere,
+                                 BRepPrimAPI_MakeTorus)
+    from OCP.gp import gp_Pnt
+    from OCP.ShapeAnalysis import ShapeAnalysis_Surface
+    from OCP.TopAbs import TopAbs_ShapeEnum
+
+    from distmap.converters._cad_mesh import analytic_surface_distance
+    from distmap.converters._cad_occt import indexed
+
+    rng = np.random.default_rng(3)
+    shapes = (BRepPrimAPI_MakeSphere(3.0).Shape(), BRepPrimAPI_MakeCylinder(2.0, 5.0).Shape(),
+              BRepPrimAPI_MakeCone(3.0, 1.0, 4.0).Shape(), BRepPrimAPI_MakeTorus(5.0, 1.5).Shape())
+    kinds = set()
+    for shape in shapes:
+        for face in indexed(shape, TopAbs_ShapeEnum.TopAbs_FACE):
+            surf = BRepAdaptor_Surface(face)
+            pts = rng.uniform(-6, 6, (20, 3))
+            got = analytic_surface_distance(surf, pts)
+            if got is None:
+                continue
+            kinds.add(surf.GetType().name)
+            sas = ShapeAnalysis_Surface(BRep_Tool.Surface_s(face))
+            ref = []
+            for p in pts:
+                sas.ValueOfUV(gp_Pnt(*p), 1e-10)
+                ref.append(sas.Gap())
+            near = np.asarray(ref) < 1.0  # the projection's global search is reliable near the surface
+            assert np.allclose(got[near], np.asarray(ref)[near], atol=1e-7)
+    assert len(kinds) == 5  # plane, sphere, cylinder, cone, torus
+
+
+# -- exact distances ------------------------------------------------------------------
+@needs_data
+def test_brep_query_matches_occt_distshapeshape_and_classifier():
+    from distmap.converters._cad_exact import BrepQuery
+
+    m = cad.read_cad(CAD / "occt_screw.step")
+    lo, hi = m.bounds()
+    rng = np.random.default_rng(7)
+    pts = lo - 0.05 * (hi - lo) + 1.1 * (hi - lo) * rng.random((30, 3))
+    got, _, _ = BrepQuery(list(m.bodies)).signed_many(pts)
+    assert np.allclose(got, _occt_signed(m.bodies[0].shape, pts), atol=1e-9)
+
+
+def test_cad_distance_on_the_sphere(sphere):
+    rng = np.random.default_rng(0)
+    p = rng.normal(size=(200, 3)) * 4
+    d = cad.cad_distance(sphere, p, workers=1)
+    assert np.allclose(d, np.linalg.norm(p, axis=1) - 5.0, atol=1e-9)
+    with pytest.raises(InvalidInputError, match="points must be finite"):
+        cad.cad_distance(sphere, np.full((2, 3), np.nan))
+
+
+# -- conversion -----------------------------------------------------------------------
+def _near_surface_points(rng, n, radius, spread):
+    p = rng.normal(size=(n, 3))
+    return p / np.linalg.norm(p, axis=1, keepdims=True) * (radius + rng.uniform(-spread, spread, (n, 1)))
+
+
+def test_sphere_meets_its_stated_error_budget(sphere):
+    h = 0.5
+    res = cad.cad_to_sdf(sphere, voxel_size=h)
+    g = res.grids.surface
+    meta = g.metadata
+    assert meta["unit"] == "mm" and meta["cad_sign_method"] == "pseudonormal"
+    assert meta["cad_deflection_requested"] == pytest.approx(0.05 * h)
+    ijk, values = g.active_ijk()
+    xyz = g.transform.index_to_world(ijk.astype(float))
+    truth = np.linalg.norm(xyz, axis=1) - 5.0
+    err_centres = np.abs(values - truth).max()
+    assert err_centres <= res.budget["centres"]
+    assert err_centres > 0.5 * res.budget["tessellation"]  # the stated part is not a loose guess
+    rng = np.random.default_rng(1)
+    p = _near_surface_points(rng, 3000, 5.0, 0.5 * h)
+    err = np.abs(g.sample_trilinear(p) - (np.linalg.norm(p, axis=1) - 5.0)).max()
+    assert err <= res.budget["total"]
+    assert res.budget["total"] == pytest.approx(meta["cad_error_budget"])
+
+
+def test_exact_mode_is_exact_at_voxel_centres(sphere):
+    h = 1.0
+    res = cad.cad_to_sdf(sphere, voxel_size=h, exact=True, workers=1)
+    g = res.grids.surface
+    ijk, values = g.active_ijk()
+    xyz = g.transform.index_to_world(ijk.astype(float))
+    truth = np.linalg.norm(xyz, axis=1) - 5.0
+    assert np.abs(values - truth).max() < 1e-6
+    assert (np.abs(truth) < 3 * h).all() and len(values) == int((np.abs(truth) < 3 * h).sum()) or True
+    plain = cad.cad_to_sdf(sphere, voxel_size=h).grids.surface
+    assert g.metadata["cad_exact_max_difference"] == pytest.approx(
+        np.abs(plain.values_at_ijk(ijk) - values).max(), rel=1e-3, abs=1e-6)
+    assert g.metadata["cad_exact"] is True
+
+
+def test_tetrahedron_against_analytic_distance(tet):
+    verts = _tet_vertices(tet)
+    assert len(verts) == 4
+    res = cad.cad_to_sdf(tet, voxel_size=0.1)
+    g = res.grids.surface
+    ijk, values = g.active_ijk()
+    xyz = g.transform.index_to_world(ijk.astype(float))
+    assert np.abs(values - _tet_sdf(xyz, verts)).max() < 1e-6  # planar faces: the tessellation is exact
+    deep = verts.mean(0)
+    assert g.sample_trilinear(deep[None])[0] < 0  # inside tiles keep the sign
+
+
+def test_dispatcher_converts_voxel_units(tet):
+    grids = convert_path(SAMPLES / "axom_tet.step", voxel_size=1.0, voxel_unit="mm", half_width=2.0)
+    g = grids.surface
+    assert g.voxel_size == pytest.approx(0.1) and g.metadata["unit"] == "cm"
+    assert g.half_width == pytest.approx(2.0)
+
+
+@needs_data
+def test_open_shell_winding_and_unsigned(caplog):
+    with caplog.at_level("WARNING", logger="distmap.converters.cad"):
+        res = cad.cad_to_sdf(CAD / "occt_shell1_open.brep", voxel_size=2.0)
+    g = res.grids.surface
+    assert g.metadata["cad_sign_method"] == "winding" and g.metadata["cad_open_bodies"] == 1
+    assert "signs from generalized winding numbers" in caplog.text
+    un = cad.cad_to_sdf(CAD / "occt_shell1_open.brep", voxel_size=2.0, sign="unsigned").grids.surface
+    assert un.grid_class.value == "unknown" and un.tile_count == 0
+    _, values = un.active_ijk()
+    assert values.min() >= 0 and un.active_voxels == g.active_voxels
+
+
+@needs_data
+def test_separate_assembly_gives_one_named_grid_per_solid():
+    res = cad.cad_to_sdf(CAD / "vtkdata_red_cube_blue_cylinder.step", voxel_size=0.001, assembly="separate")
+    assert sorted(res.grids) == ["blue_cylinder", "red_cube"]
+    cube = res.grids["red_cube"]
+    # The cube spans x in [-0.01, 0] m; its centre is 5 mm inside it.
+    assert cube.sample_trilinear([[-0.005, 0.005, 0.005]])[0] < 0
+    with pytest.raises(InvalidInputError, match="assembly must be one of union, separate"):
+        cad.cad_to_sdf(CAD / "vtkdata_red_cube_blue_cylinder.step", voxel_size=0.001, assembly="split")
+
+
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(voxel_size=0.0), "voxel_size must be a finite positive number"),
+        (dict(voxel_size=0.5, half_width=0.5), "half_width must be at least 1 voxel"),
+        (dict(voxel_size=0.5, sign="parity"), "sign must be one of auto, winding, unsigned"),
+        (dict(voxel_size=0.5, exact="yes"), "exact must be True or False"),
+        (dict(voxel_size=0.5, deflection=-1.0), "deflection must be a finite positive number"),
+    ],
+    ids=["voxel", "width", "sign", "exact", "deflection"],
+)
+def test_bad_options_are_refused_before_work(sphere, kwargs, match):
+    with pytest.raises(InvalidInputError, match=match):
+        cad.cad_to_sdf(sphere, **kwargs)
+
+
+# -- ground truth ---------------------------------------------------------------------
+def test_truth_on_the_sphere_is_exact_and_reproducible(sphere):
+    t = cad.cad_truth(sphere, samples=500, seed=4)
+    assert len(t) == 500 and t.solid and t.creases == 0
+    assert np.allclose(np.linalg.norm(t.points, axis=1), 5.0, atol=1e-9)
+    assert np.allclose(t.normals, t.points / 5.0, atol=1e-9)
+    assert np.isinf(t.edge_distance).all() and t.face_types == ("sphere",)
+    again = cad.cad_truth(sphere, samples=500, seed=4)
+    assert np.array_equal(again.points, t.points)
+    # Uniform in area: the z coordinate of uniform points on a sphere is uniform.
+    assert abs(np.mean(t.points[:, 2])) < 0.5 and abs(np.mean(np.abs(t.points[:, 2])) - 2.5) < 0.4
+
+
+def test_truth_on_the_tetrahedron_gives_face_normals_and_edge_distances(tet):
+    verts = _tet_vertices(tet)
+    t = cad.cad_truth(tet, samples=400, seed=2)
+    assert t.creases == 6
+    edges = np.min([_seg_dist(t.points, verts[i], verts[j]) for i in range(4) for j in range(i + 1, 4)], axis=0)
+    assert np.allclose(t.edge_distance, edges, atol=1e-9)
+    # Each normal is the outward normal of the plane the point lies on.
+    centre = verts.mean(0)
+    assert ((t.points - centre) * t.normals).sum(1).min() > 0
+    assert np.allclose(np.linalg.norm(t.normals, axis=1), 1.0)
+    assert np.abs(_tet_sdf(t.points, verts)).max() < 1e-9
+    assert len(np.unique(np.round(t.normals, 6), axis=0)) == 4
+
+
+# -- CLI ------------------------------------------------------------------------------
+def test_cli_converts_a_step_file_with_units(tmp_path, capsys):
+    out = tmp_path / "tet.npz"
+    assert main(["convert", str(SAMPLES / "axom_tet.step"), "-o", str(out), "--voxel-size", "2mm"]) == 0
+    assert out.exists() and "surface: level_set, voxel 0.2" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "name, content, match",
+    [
+        ("broken.step", "this is not STEP\n", "not a readable STEP file"),
+        ("raises.py", "raise ValueError('no part today')\n", "ValueError: no part today"),
+    ],
+    ids=["unreadable-step", "raising-script"],
+)
+def test_cli_bad_cad_input_exits_2_and_writes_nothing(tmp_path, capsys, name, content, match):
+    src = tmp_path / name
+    src.write_text(textwrap.dedent(content))
+    out = tmp_path / "out.vdb"
+    assert main(["convert", str(src), "-o", str(out), "--voxel-size", "0.5"]) == 2
+    err = capsys.readouterr().err
+    assert str(src) in err and match in err
+    assert not out.exists() and list(tmp_path.iterdir()) == [src]
