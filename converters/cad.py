@@ -67,6 +67,7 @@ __all__ = [
     "CadModel",
     "CadSDF",
     "CadTruth",
+    "CadSurface",
     "read_cad",
     "as_cad_model",
     "tessellate",
@@ -781,6 +782,108 @@ def cad_truth(source, *, samples: int = 20000, seed: int = 0, unit: str = "mm", 
                     edge_distance=s.edge_distance, unit=model.unit, source=model.source, face_types=tuple(types),
                     creases=s.creases, solid=model.open_bodies == 0,
                     metadata=MappingProxyType({"crease_angle_deg": crease_angle, "seed": int(seed)}))
+
+
+class CadSurface:
+    """Exact queries on a CAD model's surface, with the methods of the evaluator's truths.
+
+    ``render.truth.Truth`` lives above the converters; a CAD truth there can
+    delegate every method to this object:
+
+    * :meth:`sample_surface` ``(n, rng)`` -> points and exact outward normals;
+    * :meth:`normals_near` -> exact normal of the nearest surface point;
+    * :meth:`sdf` -> exact signed distance (:func:`cad_distance`);
+    * :meth:`edge_distance` -> distance to the nearest crease;
+    * :meth:`bounds`, :attr:`max_curvature`, :attr:`query_cost`.
+
+    Parameters
+    ----------
+    source : CadModel, path-like, build123d object or OCP shape
+    unit : str
+        Unit of in-memory shapes.
+    """
+
+    kind = "cad"
+
+    def __init__(self, source, *, unit: str = "mm"):
+        self.model = as_cad_model(source, unit=unit)
+        self._query = None
+        self._creases: dict[float, np.ndarray] = {}
+        self._mesh = None
+
+    @property
+    def query(self):
+        """The :class:`~distmap.converters._cad_exact.BrepQuery` (built on first use)."""
+        if self._query is None:
+            from distmap.converters._cad_exact import BrepQuery
+
+            self._query = BrepQuery(list(self.model.bodies))
+        return self._query
+
+    @property
+    def max_curvature(self) -> float:
+        """Largest principal curvature sampled on the faces (1 / model units)."""
+        if self._mesh is None:
+            lo, hi = self.model.bounds()
+            self._mesh = tessellate(self.model, deflection=1e-3 * float(np.linalg.norm(hi - lo)))
+        return float(self._mesh.curvature)
+
+    @property
+    def query_cost(self) -> float:
+        """Relative cost of one :meth:`sdf` query (faces and edges searched)."""
+        return float(len(self.query.faces) + len(self.query.edges))
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.model.bounds()
+
+    def sample_surface(self, n, rng=None, *, spacing=None, bounds=None) -> tuple[np.ndarray, np.ndarray]:
+        """``n`` points on the exact faces and their exact unit outward normals, (n, 3) each."""
+        seed = int(np.random.default_rng(rng).integers(2**31)) if not isinstance(rng, (int, np.integer)) else int(rng)
+        t = cad_truth(self.model, samples=int(n), seed=seed)
+        return np.array(t.points), np.array(t.normals)
+
+    def sdf(self, xyz, *, workers: int | None = None) -> np.ndarray:
+        """Exact signed distance at (M, 3) points (negative inside solids)."""
+        return cad_distance(self.model, xyz, workers=workers)
+
+    def normals_near(self, xyz) -> np.ndarray:
+        """Exact unit normal of the nearest surface point to each of (M, 3) points.
+
+        Inside a face: the face's outward normal there. On an edge or a vertex,
+        where the surface has no normal: the direction from the nearest point to
+        the query, oriented outward (the gradient of the signed distance).
+        """
+        from distmap.converters._cad_exact import NEAREST_FACE
+
+        q = self.query
+        pts = np.asarray(xyz, np.float64).reshape(-1, 3)
+        out = np.empty_like(pts)
+        for i, p in enumerate(pts):
+            dist, kind, index, near, uv = q.nearest(p)
+            n = q.face_normal(index, *uv) if kind == NEAREST_FACE else None
+            if n is None:
+                d = p - near
+                norm = float(np.linalg.norm(d))
+                n = d / norm if norm > 0 else np.full(3, np.nan)
+                if q.signed(p)[0] < 0:
+                    n = -n
+            out[i] = n / np.linalg.norm(n)
+        return out
+
+    def edge_distance(self, xyz, *, angle_deg: float = 30.0) -> np.ndarray:
+        """Distance from (M, 3) points to the nearest crease sharper than ``angle_deg``; inf if none."""
+        from distmap.converters._cad_exact import _crease_polylines, segment_distance
+
+        key = float(angle_deg)
+        segs = self._creases.get(key)
+        if segs is None:
+            lo, hi = self.model.bounds()
+            segs, _ = _crease_polylines(list(self.model.bodies), 1e-5 * float(np.linalg.norm(hi - lo)), key)
+            self._creases[key] = segs
+        return segment_distance(np.asarray(xyz, np.float64).reshape(-1, 3), segs)
+
+    def describe(self) -> dict:
+        return {"kind": self.kind, **self.model.summary()}
 
 
 def cad_distance(source, points, *, upper=None, workers: int | None = None, unit: str = "mm") -> np.ndarray:

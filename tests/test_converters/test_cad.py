@@ -529,3 +529,21 @@ def test_cli_bad_cad_input_exits_2_and_writes_nothing(tmp_path, capsys, name, co
     err = capsys.readouterr().err
     assert str(src) in err and match in err
     assert not out.exists() and list(tmp_path.iterdir()) == [src]
+
+
+def test_cad_surface_answers_the_evaluator_queries(tet):
+    verts = _tet_vertices(tet)
+    surf = cad.CadSurface(tet)
+    pts, normals = surf.sample_surface(50, np.random.default_rng(5))
+    assert np.abs(_tet_sdf(pts, verts)).max() < 1e-9
+    rng = np.random.default_rng(6)
+    q = rng.uniform(-1.2, 1.2, (40, 3))
+    assert np.allclose(surf.sdf(q, workers=1), _tet_sdf(q, verts), atol=1e-9)
+    # Normals of the nearest point: the gradient of the exact distance (finite differences).
+    e = 1e-6
+    grad = np.stack([(_tet_sdf(q + e * np.eye(3)[k], verts) - _tet_sdf(q - e * np.eye(3)[k], verts)) / (2 * e)
+                     for k in range(3)], 1)
+    assert np.allclose(surf.normals_near(q), grad / np.linalg.norm(grad, axis=1, keepdims=True), atol=1e-5)
+    edges = np.min([_seg_dist(q, verts[i], verts[j]) for i in range(4) for j in range(i + 1, 4)], axis=0)
+    assert np.allclose(surf.edge_distance(q), edges, atol=1e-9)
+    assert surf.max_curvature == 0.0
