@@ -20,7 +20,7 @@ import math
 import numpy as np
 
 from distmap._jit import njit, prange
-from distmap.formats._grid_kernels import _search, _value_ijk, pack_key
+from distmap.formats._grid_kernels import _search, pack_key
 
 EST_CD2 = 0
 EST_CD4 = 1
@@ -30,13 +30,35 @@ EST_GAUSSIAN = 4
 
 
 # -- value lookups ----------------------------------------------------------------------
-@njit
-def _nonleaf_value(i, j, k, t1k, t1v, t2k, t2v, t3k, t3v, background):
-    """Value of a voxel known to lie in a block without a leaf: a tile or the background."""
+# A block code is the leaf index (>= 0), ``-2 - t`` for level-1 tile ``t``, or -1 for a
+# block with neither (an upper tile or the background). With a dense block table
+# (``bidx``, covering every leaf and level-1 tile) the code is one load; without one,
+# two binary searches.
+@njit(_nrt=False)
+def _block(bx, by, bz, bidx, blo, keys, t1k):
+    """Code of block (bx, by, bz) (see above)."""
+    if bidx.shape[0] > 0:
+        x = bx - blo[0]
+        y = by - blo[1]
+        z = bz - blo[2]
+        if 0 <= x < bidx.shape[0] and 0 <= y < bidx.shape[1] and 0 <= z < bidx.shape[2]:
+            return np.int64(bidx[x, y, z])
+        return np.int64(-1)
+    n = _search(keys, pack_key(bx, by, bz))
+    if n >= 0:
+        return n
     if t1k.shape[0] > 0:
-        t = _search(t1k, pack_key(i >> 3, j >> 3, k >> 3))
+        t = _search(t1k, pack_key(bx, by, bz))
         if t >= 0:
-            return t1v[t]
+            return -2 - t
+    return np.int64(-1)
+
+
+@njit(_nrt=False)
+def _const(code, i, j, k, t1v, t2k, t2v, t3k, t3v, background):
+    """Value of voxel (i, j, k) in a block without a leaf, from its code."""
+    if code <= -2:
+        return t1v[-2 - code]
     if t2k.shape[0] > 0:
         t = _search(t2k, pack_key(i >> 7, j >> 7, k >> 7))
         if t >= 0:
@@ -48,12 +70,22 @@ def _nonleaf_value(i, j, k, t1k, t1v, t2k, t2v, t3k, t3v, background):
     return background
 
 
-@njit
-def _trilinear(x, y, z, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
+@njit(_nrt=False)
+def _value_t(i, j, k, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
+    """Value of voxel (i, j, k)."""
+    c = _block(i >> 3, j >> 3, k >> 3, bidx, blo, keys, t1k)
+    if c >= 0:
+        return vals[c, ((i & 7) << 6) | ((j & 7) << 3) | (k & 7)]
+    return _const(c, i, j, k, t1v, t2k, t2v, t3k, t3v, bg)
+
+
+@njit(_nrt=False)
+def _trilinear(x, y, z, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
     """Trilinear interpolation at one index point (voxel centres at integers).
 
-    Two out of three points have their 2x2x2 stencil inside one 8^3 block: one leaf
-    search serves all eight corners there.
+    Two out of three points have their 2x2x2 stencil inside one 8^3 block: one block
+    lookup serves all eight corners there. Otherwise each of the (up to 8) blocks the
+    stencil touches is looked up once.
     """
     fx = math.floor(x)
     fy = math.floor(y)
@@ -68,9 +100,9 @@ def _trilinear(x, y, z, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
     lj = j0 & 7
     lk = k0 & 7
     if li < 7 and lj < 7 and lk < 7:
-        n = _search(keys, pack_key(i0 >> 3, j0 >> 3, k0 >> 3))
+        n = _block(i0 >> 3, j0 >> 3, k0 >> 3, bidx, blo, keys, t1k)
         if n < 0:
-            return _nonleaf_value(i0, j0, k0, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+            return _const(n, i0, j0, k0, t1v, t2k, t2v, t3k, t3v, bg)
         b = (li << 6) | (lj << 3) | lk
         c00 = vals[n, b] * (1.0 - tz) + vals[n, b + 1] * tz
         c01 = vals[n, b + 8] * (1.0 - tz) + vals[n, b + 9] * tz
@@ -86,29 +118,24 @@ def _trilinear(x, y, z, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
             wy = ty if dj == 1 else 1.0 - ty
             for dk in range(2):
                 wz = tz if dk == 1 else 1.0 - tz
-                acc += wx * wy * wz * _value_ijk(i0 + di, j0 + dj, k0 + dk, keys, vals,
-                                                 t1k, t1v, t2k, t2v, t3k, t3v, bg)
+                acc += wx * wy * wz * _value_t(i0 + di, j0 + dj, k0 + dk, bidx, blo, keys, vals,
+                                               t1k, t1v, t2k, t2v, t3k, t3v, bg)
     return acc
 
 
-@njit
-def _voxel(i, j, k, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
-    return _value_ijk(i, j, k, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
-
-
 @njit(parallel=True)
-def trilinear_points(uvw, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
+def trilinear_points(uvw, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
     """Trilinear samples at (M, 3) float64 index points; (M,) float64."""
     m = uvw.shape[0]
     out = np.empty(m, dtype=np.float64)
     for p in prange(m):
-        out[p] = _trilinear(uvw[p, 0], uvw[p, 1], uvw[p, 2], keys, vals,
+        out[p] = _trilinear(uvw[p, 0], uvw[p, 1], uvw[p, 2], bidx, blo, keys, vals,
                             t1k, t1v, t2k, t2v, t3k, t3v, bg)
     return out
 
 
 # -- gradient estimators ----------------------------------------------------------------
-@njit
+@njit(_nrt=False)
 def _bspline_weights(t):
     """Cubic B-spline weights and their derivatives at nodes -1, 0, 1, 2 for fraction t."""
     s = 1.0 - t
@@ -123,31 +150,31 @@ def _bspline_weights(t):
     return (w0, w1, w2, w3), (d0, d1, d2, d3)
 
 
-@njit
-def _cd4(x, y, z, ex, ey, ez, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
+@njit(_nrt=False)
+def _cd4(x, y, z, ex, ey, ez, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
     """Fourth-order central difference of trilinear samples along (ex, ey, ez)."""
-    p1 = _trilinear(x + ex, y + ey, z + ez, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
-    m1 = _trilinear(x - ex, y - ey, z - ez, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
-    p2 = _trilinear(x + 2.0 * ex, y + 2.0 * ey, z + 2.0 * ez, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
-    m2 = _trilinear(x - 2.0 * ex, y - 2.0 * ey, z - 2.0 * ez, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+    p1 = _trilinear(x + ex, y + ey, z + ez, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+    m1 = _trilinear(x - ex, y - ey, z - ez, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+    p2 = _trilinear(x + 2.0 * ex, y + 2.0 * ey, z + 2.0 * ez, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+    m2 = _trilinear(x - 2.0 * ex, y - 2.0 * ey, z - 2.0 * ez, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
     return (8.0 * (p1 - m1) - (p2 - m2)) / 12.0
 
 
-@njit
-def _gradient(x, y, z, est, sigma, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
+@njit(_nrt=False)
+def _gradient(x, y, z, est, sigma, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
     """Index-space gradient at one point by estimator ``est``; returns (gx, gy, gz)."""
     if est == EST_CD2:
-        gx = 0.5 * (_trilinear(x + 1.0, y, z, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
-                    - _trilinear(x - 1.0, y, z, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg))
-        gy = 0.5 * (_trilinear(x, y + 1.0, z, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
-                    - _trilinear(x, y - 1.0, z, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg))
-        gz = 0.5 * (_trilinear(x, y, z + 1.0, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
-                    - _trilinear(x, y, z - 1.0, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg))
+        gx = 0.5 * (_trilinear(x + 1.0, y, z, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+                    - _trilinear(x - 1.0, y, z, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg))
+        gy = 0.5 * (_trilinear(x, y + 1.0, z, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+                    - _trilinear(x, y - 1.0, z, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg))
+        gz = 0.5 * (_trilinear(x, y, z + 1.0, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+                    - _trilinear(x, y, z - 1.0, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg))
         return gx, gy, gz
     if est == EST_CD4:
-        gx = _cd4(x, y, z, 1.0, 0.0, 0.0, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
-        gy = _cd4(x, y, z, 0.0, 1.0, 0.0, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
-        gz = _cd4(x, y, z, 0.0, 0.0, 1.0, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+        gx = _cd4(x, y, z, 1.0, 0.0, 0.0, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+        gy = _cd4(x, y, z, 0.0, 1.0, 0.0, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+        gz = _cd4(x, y, z, 0.0, 0.0, 1.0, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
         return gx, gy, gz
     if est == EST_BSPLINE:
         fx = math.floor(x)
@@ -165,7 +192,7 @@ def _gradient(x, y, z, est, sigma, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
         for a in range(4):
             for b in range(4):
                 for c in range(4):
-                    v = _value_ijk(i0 + a, j0 + b, k0 + c, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+                    v = _value_t(i0 + a, j0 + b, k0 + c, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
                     gx += dx[a] * wy[b] * wz[c] * v
                     gy += wx[a] * dy[b] * wz[c] * v
                     gz += wx[a] * wy[b] * dz[c] * v
@@ -184,7 +211,7 @@ def _gradient(x, y, z, est, sigma, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
                     sc = 2.0 if c == 0 else 1.0
                     if a == 0 and b == 0 and c == 0:
                         continue
-                    v = _trilinear(x + a, y + b, z + c, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+                    v = _trilinear(x + a, y + b, z + c, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
                     gx += a * sb * sc * v
                     gy += b * sa * sc * v
                     gz += c * sa * sb * v
@@ -192,64 +219,70 @@ def _gradient(x, y, z, est, sigma, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
         return gx / 32.0, gy / 32.0, gz / 32.0
     # EST_GAUSSIAN: derivative of the Gaussian-filtered field at the point, with the
     # weights on each axis normalised so that constants give 0 and linear ramps their
-    # exact slope despite the truncated window.
+    # exact slope despite the truncated window. Weights are recomputed in the loops
+    # rather than stored, so the kernel allocates nothing.
     r = max(1, int(math.ceil(3.0 * sigma)))
     n = 2 * r
     cx = np.int64(math.floor(x)) - r + 1
     cy = np.int64(math.floor(y)) - r + 1
     cz = np.int64(math.floor(z)) - r + 1
-    wx = np.empty(n)
-    wy = np.empty(n)
-    wz = np.empty(n)
-    dxs = np.empty(n)
-    dys = np.empty(n)
-    dzs = np.empty(n)
-    _gauss_axis(x - cx, n, sigma, wx, dxs)
-    _gauss_axis(y - cy, n, sigma, wy, dys)
-    _gauss_axis(z - cz, n, sigma, wz, dzs)
+    ux = x - cx
+    uy = y - cy
+    uz = z - cz
+    sx, mx, qx = _gauss_moments(ux, n, sigma)
+    sy, my, qy = _gauss_moments(uy, n, sigma)
+    sz, mz, qz = _gauss_moments(uz, n, sigma)
     gx = 0.0
     gy = 0.0
     gz = 0.0
     for a in range(n):
+        wa, da = _gauss_weight(a, ux, sigma, sx, mx, qx)
         for b in range(n):
+            wb, db = _gauss_weight(b, uy, sigma, sy, my, qy)
             for c in range(n):
-                v = _value_ijk(cx + a, cy + b, cz + c, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
-                gx += dxs[a] * wy[b] * wz[c] * v
-                gy += wx[a] * dys[b] * wz[c] * v
-                gz += wx[a] * wy[b] * dzs[c] * v
+                wc, dc = _gauss_weight(c, uz, sigma, sz, mz, qz)
+                v = _value_t(cx + a, cy + b, cz + c, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+                gx += da * wb * wc * v
+                gy += wa * db * wc * v
+                gz += wa * wb * dc * v
     return gx, gy, gz
 
 
-@njit
-def _gauss_axis(u, n, sigma, w, d):
-    """Gaussian weights ``w`` and derivative weights ``d`` at nodes ``0..n-1`` for a
-    point at ``u`` (node coordinates), normalised to sum(w) = 1, sum(d) = 0 and
-    sum(d * node) = 1."""
+@njit(_nrt=False)
+def _gauss_moments(u, n, sigma):
+    """Normalisers of the Gaussian weights at nodes ``0..n-1`` for a point at ``u``:
+    ``(S, mu, M2)`` with ``w_a = exp(-((a - u) / sigma)^2 / 2) / S`` summing to 1,
+    ``mu = sum w_a (a - u)`` and ``M2 = sum w_a ((a - u) - mu) (a - u)``."""
     s = 0.0
+    s1 = 0.0
+    s2 = 0.0
     for a in range(n):
         e = (a - u) / sigma
-        w[a] = math.exp(-0.5 * e * e)
-        s += w[a]
-    mu = 0.0
-    for a in range(n):
-        w[a] /= s
-        mu += w[a] * (a - u)
-    m2 = 0.0
-    for a in range(n):
-        d[a] = w[a] * ((a - u) - mu)
-        m2 += d[a] * (a - u)
-    for a in range(n):
-        d[a] /= m2
+        w = math.exp(-0.5 * e * e)
+        s += w
+        s1 += w * (a - u)
+        s2 += w * (a - u) * (a - u)
+    mu = s1 / s
+    return s, mu, s2 / s - mu * s1 / s
+
+
+@njit(_nrt=False)
+def _gauss_weight(a, u, sigma, s, mu, m2):
+    """Smoothing weight and derivative weight of node ``a``: sum(w) = 1, sum(d) = 0,
+    sum(d * (a - u)) = 1."""
+    e = (a - u) / sigma
+    w = math.exp(-0.5 * e * e) / s
+    return w, w * ((a - u) - mu) / m2
 
 
 @njit(parallel=True)
-def gradient_points(uvw, est, sigma, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
+def gradient_points(uvw, est, sigma, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
     """Index-space gradients at (M, 3) float64 index points; (M, 3) float64."""
     m = uvw.shape[0]
     out = np.empty((m, 3), dtype=np.float64)
     for p in prange(m):
         gx, gy, gz = _gradient(uvw[p, 0], uvw[p, 1], uvw[p, 2], est, sigma,
-                               keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+                               bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
         out[p, 0] = gx
         out[p, 1] = gy
         out[p, 2] = gz
@@ -257,7 +290,7 @@ def gradient_points(uvw, est, sigma, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, b
 
 
 # -- shading ----------------------------------------------------------------------------
-@njit
+@njit(_nrt=False)
 def _phong(nx, ny, nz, vx, vy, vz, cr, cg, cb, light_dirs, light_cols, ka, kd, ks, shininess, strength):
     """Blinn-Phong colour of one sample (ambient + per light diffuse and specular).
 
@@ -318,14 +351,14 @@ def shade_phong(normals, view, colors, light_dirs, light_cols, ka, kd, ks, shini
 
 
 # -- ray set-up -------------------------------------------------------------------------
-@njit
+@njit(_nrt=False)
 def _to_index(inv, px, py, pz):
     return (inv[0, 0] * px + inv[0, 1] * py + inv[0, 2] * pz + inv[0, 3],
             inv[1, 0] * px + inv[1, 1] * py + inv[1, 2] * pz + inv[1, 3],
             inv[2, 0] * px + inv[2, 1] * py + inv[2, 2] * pz + inv[2, 3])
 
 
-@njit
+@njit(_nrt=False)
 def _slab1(o, d, lo, hi, t0, t1):
     """Clip the interval (t0, t1) of o + t d to lo <= x <= hi on one axis."""
     if d != 0.0:
@@ -339,7 +372,7 @@ def _slab1(o, d, lo, hi, t0, t1):
     return t0, t1
 
 
-@njit
+@njit(_nrt=False)
 def _skip(ux, uy, uz, prox, plo, cell):
     """Index-space distance that is safe to move from (u) without any trilinear stencil
     touching an occupied cell, from the chessboard proximity map (0 if none).
@@ -362,8 +395,8 @@ def _skip(ux, uy, uz, prox, plo, cell):
 
 # -- surface mode: sphere tracing -------------------------------------------------------
 @njit(parallel=True)
-def trace_surface(origins, dirs, inv, lo, hi, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg,
-                  iso, distance_step, step_scale, min_step, fixed_step, max_steps, refine_iters,
+def trace_surface(origins, dirs, inv, lo, hi, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg,
+                  iso, distance_step, step_scale, min_step, fixed_step, max_steps, refine_iters, tol,
                   prox, plo, cell):
     """First crossing of ``value = iso`` along each ray, by sphere tracing.
 
@@ -389,6 +422,8 @@ def trace_surface(origins, dirs, inv, lo, hi, keys, vals, t1k, t1v, t2k, t2v, t3
         Distance steps are scaled by ``step_scale`` and at least ``min_step`` (world);
         without distances the step is ``fixed_step`` (world).
     max_steps, refine_iters : int
+    tol : float
+        Refinement stops once the bracket is this short (world units).
     prox : (X, Y, Z) int32, plo : (3,) float64, cell : float
         Chessboard distance (in cells) to the nearest occupied cell, the index of the
         map's minimum corner and the cell edge in voxels; an empty map disables skipping.
@@ -404,96 +439,106 @@ def trace_surface(origins, dirs, inv, lo, hi, keys, vals, t1k, t1v, t2k, t2v, t3
     t_out = np.full(m, np.nan)
     steps_out = np.zeros(m, dtype=np.int32)
     for p in prange(m):
-        o = origins[p]
-        d = dirs[p]
-        oi0, oi1, oi2 = _to_index(inv, o[0], o[1], o[2])
-        di0 = inv[0, 0] * d[0] + inv[0, 1] * d[1] + inv[0, 2] * d[2]
-        di1 = inv[1, 0] * d[0] + inv[1, 1] * d[1] + inv[1, 2] * d[2]
-        di2 = inv[2, 0] * d[0] + inv[2, 1] * d[1] + inv[2, 2] * d[2]
-        dlen = math.sqrt(di0 * di0 + di1 * di1 + di2 * di2)  # voxels per world unit
-        t0, t1 = _slab1(oi0, di0, lo[0], hi[0], 0.0, np.inf)
-        t0, t1 = _slab1(oi1, di1, lo[1], hi[1], t0, t1)
-        t0, t1 = _slab1(oi2, di2, lo[2], hi[2], t0, t1)
-        if not (t1 > t0):
-            continue
-        t = t0
-        f = _trilinear(oi0 + t * di0, oi1 + t * di1, oi2 + t * di2, keys, vals,
-                       t1k, t1v, t2k, t2v, t3k, t3v, bg) - iso
-        n = 1
-        hit = False
-        ta = t
-        fa = f
-        tb = t
-        fb = f
-        while n < max_steps:
-            if f == 0.0:
-                hit = True
-                ta = t
-                fa = 0.0
-                tb = t
-                fb = 0.0
-                break
-            skip = _skip(oi0 + t * di0, oi1 + t * di1, oi2 + t * di2, prox, plo, cell) / dlen
-            if distance_step:
-                step = max(abs(f) * step_scale, min_step)
-            else:
-                step = fixed_step
-            step = max(step, skip)
-            if t >= t1:
-                break
-            tn = min(t + step, t1)
-            fn = _trilinear(oi0 + tn * di0, oi1 + tn * di1, oi2 + tn * di2, keys, vals,
-                            t1k, t1v, t2k, t2v, t3k, t3v, bg) - iso
-            n += 1
-            if (f < 0.0) != (fn < 0.0) or fn == 0.0:
-                hit = True
-                ta = t
-                fa = f
-                tb = tn
-                fb = fn
-                break
-            t = tn
-            f = fn
-        if hit:
-            side = 0
-            for _ in range(refine_iters):
-                if fb == fa:
-                    break
-                tc = (ta * fb - tb * fa) / (fb - fa)
-                if not (tc > ta and tc < tb):
-                    tc = 0.5 * (ta + tb)
-                fc = _trilinear(oi0 + tc * di0, oi1 + tc * di1, oi2 + tc * di2, keys, vals,
-                                t1k, t1v, t2k, t2v, t3k, t3v, bg) - iso
-                n += 1
-                if fc == 0.0:
-                    ta = tc
-                    tb = tc
-                    fa = 0.0
-                    fb = 0.0
-                    break
-                if (fc < 0.0) == (fb < 0.0):
-                    tb = tc
-                    fb = fc
-                    if side == -1:
-                        fa *= 0.5
-                    side = -1
-                else:
-                    ta = tc
-                    fa = fc
-                    if side == 1:
-                        fb *= 0.5
-                    side = 1
-            if fb == fa:
-                t_out[p] = 0.5 * (ta + tb)
-            else:
-                tc = (ta * fb - tb * fa) / (fb - fa)
-                t_out[p] = tc if (tc >= ta and tc <= tb) else 0.5 * (ta + tb)
+        t, n = _trace_ray(origins[p, 0], origins[p, 1], origins[p, 2], dirs[p, 0], dirs[p, 1], dirs[p, 2],
+                          inv, lo, hi, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg,
+                          iso, distance_step, step_scale, min_step, fixed_step, max_steps, refine_iters, tol,
+                          prox, plo, cell)
+        t_out[p] = t
         steps_out[p] = n
     return t_out, steps_out
 
 
+@njit(_nrt=False)
+def _trace_ray(ox, oy, oz, dx, dy, dz, inv, lo, hi, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg,
+               iso, distance_step, step_scale, min_step, fixed_step, max_steps, refine_iters, tol,
+               prox, plo, cell):
+    """One ray of :func:`trace_surface`: ``(t or NaN, samples taken)``.
+
+    A separate function compiled without reference counting, so the loop over
+    samples does no atomic increments on the arrays it reads.
+    """
+    oi0, oi1, oi2 = _to_index(inv, ox, oy, oz)
+    di0 = inv[0, 0] * dx + inv[0, 1] * dy + inv[0, 2] * dz
+    di1 = inv[1, 0] * dx + inv[1, 1] * dy + inv[1, 2] * dz
+    di2 = inv[2, 0] * dx + inv[2, 1] * dy + inv[2, 2] * dz
+    dlen = math.sqrt(di0 * di0 + di1 * di1 + di2 * di2)  # voxels per world unit
+    t0, t1 = _slab1(oi0, di0, lo[0], hi[0], 0.0, np.inf)
+    t0, t1 = _slab1(oi1, di1, lo[1], hi[1], t0, t1)
+    t0, t1 = _slab1(oi2, di2, lo[2], hi[2], t0, t1)
+    if not (t1 > t0):
+        return np.nan, 0
+    t = t0
+    f = _trilinear(oi0 + t * di0, oi1 + t * di1, oi2 + t * di2, bidx, blo, keys, vals,
+                   t1k, t1v, t2k, t2v, t3k, t3v, bg) - iso
+    n = 1
+    hit = False
+    ta = t
+    fa = f
+    tb = t
+    fb = f
+    while n < max_steps:
+        if f == 0.0:
+            hit = True
+            ta = t
+            fa = 0.0
+            tb = t
+            fb = 0.0
+            break
+        skip = _skip(oi0 + t * di0, oi1 + t * di1, oi2 + t * di2, prox, plo, cell) / dlen
+        if distance_step:
+            step = max(abs(f) * step_scale, min_step)
+        else:
+            step = fixed_step
+        step = max(step, skip)
+        if t >= t1:
+            break
+        tn = min(t + step, t1)
+        fn = _trilinear(oi0 + tn * di0, oi1 + tn * di1, oi2 + tn * di2, bidx, blo, keys, vals,
+                        t1k, t1v, t2k, t2v, t3k, t3v, bg) - iso
+        n += 1
+        if (f < 0.0) != (fn < 0.0) or fn == 0.0:
+            hit = True
+            ta = t
+            fa = f
+            tb = tn
+            fb = fn
+            break
+        t = tn
+        f = fn
+    if not hit:
+        return np.nan, n
+    side = 0
+    for _ in range(refine_iters):
+        if fb == fa or tb - ta <= tol:
+            break
+        tc = (ta * fb - tb * fa) / (fb - fa)
+        if not (tc > ta and tc < tb):
+            tc = 0.5 * (ta + tb)
+        fc = _trilinear(oi0 + tc * di0, oi1 + tc * di1, oi2 + tc * di2, bidx, blo, keys, vals,
+                        t1k, t1v, t2k, t2v, t3k, t3v, bg) - iso
+        n += 1
+        if fc == 0.0:
+            return tc, n
+        if (fc < 0.0) == (fb < 0.0):
+            tb = tc
+            fb = fc
+            if side == -1:
+                fa *= 0.5
+            side = -1
+        else:
+            ta = tc
+            fa = fc
+            if side == 1:
+                fb *= 0.5
+            side = 1
+    if fb == fa:
+        return 0.5 * (ta + tb), n
+    tc = (ta * fb - tb * fa) / (fb - fa)
+    return (tc if (tc >= ta and tc <= tb) else 0.5 * (ta + tb)), n
+
+
 # -- volume mode: the patent's ray caster -----------------------------------------------
-@njit
+@njit(_nrt=False)
 def _classify(v, lut_lo, lut_scale, color_lut, opacity_lut):
     """Colour and opacity of one value through the lookup tables (linear between entries)."""
     nl = opacity_lut.shape[0]
@@ -511,8 +556,8 @@ def _classify(v, lut_lo, lut_scale, color_lut, opacity_lut):
     return r, g, b, a
 
 
-@njit
-def _classified_sample(x, y, z, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg,
+@njit(_nrt=False)
+def _classified_sample(x, y, z, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg,
                        lut_lo, lut_scale, color_lut, opacity_lut):
     """The patent's pre-classified sample: classify the 8 neighbours through the tables,
     then interpolate colour and opacity trilinearly (``VisGetSampleColor`` and
@@ -538,7 +583,7 @@ def _classified_sample(x, y, z, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg,
             for dk in range(2):
                 wz = tz if dk == 1 else 1.0 - tz
                 w = wx * wy * wz
-                v = _value_ijk(i0 + di, j0 + dj, k0 + dk, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+                v = _value_t(i0 + di, j0 + dj, k0 + dk, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
                 cr, cg, cb, ca = _classify(v, lut_lo, lut_scale, color_lut, opacity_lut)
                 r += w * cr
                 g += w * cg
@@ -549,8 +594,8 @@ def _classified_sample(x, y, z, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg,
 
 @njit(parallel=True)
 def composite_volume(origins, dirs, t_near, t_far,
-                     dinv, dkeys, dvals, d1k, d1v, d2k, d2v, d3k, d3v, dbg,
-                     sinv, skeys, svals, s1k, s1v, s2k, s2v, s3k, s3v, sbg, has_distance,
+                     dinv, dbidx, dblo, dkeys, dvals, d1k, d1v, d2k, d2v, d3k, d3v, dbg,
+                     sinv, sbidx, sblo, skeys, svals, s1k, s1v, s2k, s2v, s3k, s3v, sbg, has_distance,
                      lut_lo, lut_scale, color_lut, opacity_lut, preclassify, step, step_voxels, max_opacity,
                      est, sigma, light_dirs, light_cols, ka, kd, ks, shininess,
                      surface_width, interior_only, prox, plo, cell):
@@ -576,109 +621,123 @@ def composite_volume(origins, dirs, t_near, t_far,
     """
     m = origins.shape[0]
     out = np.zeros((m, 4), dtype=np.float64)
-    nl = light_dirs.shape[0]
     for p in prange(m):
-        t0 = t_near[p]
-        t1 = t_far[p]
-        if not (t1 > t0):
-            continue
-        o = origins[p]
-        d = dirs[p]
-        vx = -d[0]
-        vy = -d[1]
-        vz = -d[2]
-        dl = math.sqrt((dinv[0, 0] * d[0] + dinv[0, 1] * d[1] + dinv[0, 2] * d[2]) ** 2
-                       + (dinv[1, 0] * d[0] + dinv[1, 1] * d[1] + dinv[1, 2] * d[2]) ** 2
-                       + (dinv[2, 0] * d[0] + dinv[2, 1] * d[1] + dinv[2, 2] * d[2]) ** 2)
-        trans = 1.0
-        cr = 0.0
-        cg = 0.0
-        cb = 0.0
-        t = t0
-        prev = np.inf
-        while t <= t1 and 1.0 - trans < max_opacity:
-            px = o[0] + t * d[0]
-            py = o[1] + t * d[1]
-            pz = o[2] + t * d[2]
-            ux, uy, uz = _to_index(dinv, px, py, pz)
-            skip = _skip(ux, uy, uz, prox, plo, cell) / dl
-            if skip >= step:
-                t += step * math.floor(skip / step)
-                continue
-            dist = 0.0
-            sx = 0.0
-            sy = 0.0
-            sz = 0.0
-            if has_distance:
-                sx, sy, sz = _to_index(sinv, px, py, pz)
-                dist = _trilinear(sx, sy, sz, skeys, svals, s1k, s1v, s2k, s2v, s3k, s3v, sbg)
-                if interior_only:
-                    if dist > 0.0:
-                        prev = dist
-                        t += step
-                        continue
-                    if prev > 0.0 and prev < np.inf:
-                        # Just entered: re-anchor the samples at the crossing, so the
-                        # depth of every sample below the surface is the same on every
-                        # ray (no wood-grain rings from the sample phase).
-                        t -= step * (-dist) / (prev - dist)
-                        px = o[0] + t * d[0]
-                        py = o[1] + t * d[1]
-                        pz = o[2] + t * d[2]
-                        ux, uy, uz = _to_index(dinv, px, py, pz)
-                        sx, sy, sz = _to_index(sinv, px, py, pz)
-                        dist = _trilinear(sx, sy, sz, skeys, svals, s1k, s1v, s2k, s2v, s3k, s3v, sbg)
-                    # Inside now, whatever the rounding of the re-anchored sample says.
-                    prev = min(dist, 0.0)
-            if preclassify:
-                r, g, b, a = _classified_sample(ux, uy, uz, dkeys, dvals, d1k, d1v, d2k, d2v, d3k, d3v, dbg,
-                                                lut_lo, lut_scale, color_lut, opacity_lut)
-            else:
-                rho = _trilinear(ux, uy, uz, dkeys, dvals, d1k, d1v, d2k, d2v, d3k, d3v, dbg)
-                r, g, b, a = _classify(rho, lut_lo, lut_scale, color_lut, opacity_lut)
-            if a <= 0.0:
-                t += step
-                continue
-            if a >= 1.0:
-                a = 1.0
-            else:
-                a = 1.0 - (1.0 - a) ** step_voxels
-            if nl > 0:
-                mag = 1.0
-                if has_distance:
-                    gx, gy, gz = _gradient(sx, sy, sz, est, sigma, skeys, svals,
-                                           s1k, s1v, s2k, s2v, s3k, s3v, sbg)
-                    wx = gx * sinv[0, 0] + gy * sinv[1, 0] + gz * sinv[2, 0]
-                    wy = gx * sinv[0, 1] + gy * sinv[1, 1] + gz * sinv[2, 1]
-                    wz = gx * sinv[0, 2] + gy * sinv[1, 2] + gz * sinv[2, 2]
-                    mag = max(0.0, 1.0 - abs(dist) / surface_width)
-                else:
-                    gx, gy, gz = _gradient(ux, uy, uz, est, sigma, dkeys, dvals,
-                                           d1k, d1v, d2k, d2v, d3k, d3v, dbg)
-                    wx = -(gx * dinv[0, 0] + gy * dinv[1, 0] + gz * dinv[2, 0])
-                    wy = -(gx * dinv[0, 1] + gy * dinv[1, 1] + gz * dinv[2, 1])
-                    wz = -(gx * dinv[0, 2] + gy * dinv[1, 2] + gz * dinv[2, 2])
-                gn = math.sqrt(wx * wx + wy * wy + wz * wz)
-                sr = ka * r
-                sg = ka * g
-                sb = ka * b
-                if gn > 0.0 and mag > 0.0:
-                    nx = wx / gn
-                    ny = wy / gn
-                    nz = wz / gn
-                    if nx * vx + ny * vy + nz * vz >= 0.0:
-                        sr, sg, sb = _phong(nx, ny, nz, vx, vy, vz, r, g, b, light_dirs, light_cols,
-                                            ka, kd, ks, shininess, mag)
-                r = sr
-                g = sg
-                b = sb
-            cr += trans * a * r
-            cg += trans * a * g
-            cb += trans * a * b
-            trans *= 1.0 - a
-            t += step
-        out[p, 0] = cr
-        out[p, 1] = cg
-        out[p, 2] = cb
-        out[p, 3] = 1.0 - trans
+        r, g, b, a = _composite_ray(
+            origins[p, 0], origins[p, 1], origins[p, 2], dirs[p, 0], dirs[p, 1], dirs[p, 2], t_near[p], t_far[p],
+            dinv, dbidx, dblo, dkeys, dvals, d1k, d1v, d2k, d2v, d3k, d3v, dbg,
+            sinv, sbidx, sblo, skeys, svals, s1k, s1v, s2k, s2v, s3k, s3v, sbg, has_distance,
+            lut_lo, lut_scale, color_lut, opacity_lut, preclassify, step, step_voxels, max_opacity,
+            est, sigma, light_dirs, light_cols, ka, kd, ks, shininess,
+            surface_width, interior_only, prox, plo, cell)
+        out[p, 0] = r
+        out[p, 1] = g
+        out[p, 2] = b
+        out[p, 3] = a
     return out
+
+
+@njit(_nrt=False)
+def _composite_ray(ox, oy, oz, dx, dy, dz, t0, t1,
+                   dinv, dbidx, dblo, dkeys, dvals, d1k, d1v, d2k, d2v, d3k, d3v, dbg,
+                   sinv, sbidx, sblo, skeys, svals, s1k, s1v, s2k, s2v, s3k, s3v, sbg, has_distance,
+                   lut_lo, lut_scale, color_lut, opacity_lut, preclassify, step, step_voxels, max_opacity,
+                   est, sigma, light_dirs, light_cols, ka, kd, ks, shininess,
+                   surface_width, interior_only, prox, plo, cell):
+    """One ray of :func:`composite_volume`: premultiplied ``(r, g, b, opacity)``."""
+    if not (t1 > t0):
+        return 0.0, 0.0, 0.0, 0.0
+    nl = light_dirs.shape[0]
+    vx = -dx
+    vy = -dy
+    vz = -dz
+    dl = math.sqrt((dinv[0, 0] * dx + dinv[0, 1] * dy + dinv[0, 2] * dz) ** 2
+                   + (dinv[1, 0] * dx + dinv[1, 1] * dy + dinv[1, 2] * dz) ** 2
+                   + (dinv[2, 0] * dx + dinv[2, 1] * dy + dinv[2, 2] * dz) ** 2)
+    trans = 1.0
+    cr = 0.0
+    cg = 0.0
+    cb = 0.0
+    t = t0
+    prev = np.inf
+    while t <= t1 and 1.0 - trans < max_opacity:
+        px = ox + t * dx
+        py = oy + t * dy
+        pz = oz + t * dz
+        ux, uy, uz = _to_index(dinv, px, py, pz)
+        skip = _skip(ux, uy, uz, prox, plo, cell) / dl
+        if skip >= step:
+            t += step * math.floor(skip / step)
+            continue
+        dist = 0.0
+        sx = 0.0
+        sy = 0.0
+        sz = 0.0
+        if has_distance:
+            sx, sy, sz = _to_index(sinv, px, py, pz)
+            dist = _trilinear(sx, sy, sz, sbidx, sblo, skeys, svals, s1k, s1v, s2k, s2v, s3k, s3v, sbg)
+            if interior_only:
+                if dist > 0.0:
+                    prev = dist
+                    t += step
+                    continue
+                if prev > 0.0 and prev < np.inf:
+                    # Just entered: re-anchor the samples at the crossing, so the
+                    # depth of every sample below the surface is the same on every
+                    # ray (no wood-grain rings from the sample phase).
+                    t -= step * (-dist) / (prev - dist)
+                    px = ox + t * dx
+                    py = oy + t * dy
+                    pz = oz + t * dz
+                    ux, uy, uz = _to_index(dinv, px, py, pz)
+                    sx, sy, sz = _to_index(sinv, px, py, pz)
+                    dist = _trilinear(sx, sy, sz, sbidx, sblo, skeys, svals, s1k, s1v, s2k, s2v, s3k, s3v, sbg)
+                # Inside now, whatever the rounding of the re-anchored sample says.
+                prev = min(dist, 0.0)
+        if preclassify:
+            r, g, b, a = _classified_sample(ux, uy, uz, dbidx, dblo, dkeys, dvals, d1k, d1v, d2k, d2v, d3k, d3v, dbg,
+                                            lut_lo, lut_scale, color_lut, opacity_lut)
+        else:
+            rho = _trilinear(ux, uy, uz, dbidx, dblo, dkeys, dvals, d1k, d1v, d2k, d2v, d3k, d3v, dbg)
+            r, g, b, a = _classify(rho, lut_lo, lut_scale, color_lut, opacity_lut)
+        if a <= 0.0:
+            t += step
+            continue
+        if a >= 1.0:
+            a = 1.0
+        else:
+            a = 1.0 - (1.0 - a) ** step_voxels
+        if nl > 0:
+            mag = 1.0
+            if has_distance:
+                gx, gy, gz = _gradient(sx, sy, sz, est, sigma, sbidx, sblo, skeys, svals,
+                                       s1k, s1v, s2k, s2v, s3k, s3v, sbg)
+                wx = gx * sinv[0, 0] + gy * sinv[1, 0] + gz * sinv[2, 0]
+                wy = gx * sinv[0, 1] + gy * sinv[1, 1] + gz * sinv[2, 1]
+                wz = gx * sinv[0, 2] + gy * sinv[1, 2] + gz * sinv[2, 2]
+                mag = max(0.0, 1.0 - abs(dist) / surface_width)
+            else:
+                gx, gy, gz = _gradient(ux, uy, uz, est, sigma, dbidx, dblo, dkeys, dvals,
+                                       d1k, d1v, d2k, d2v, d3k, d3v, dbg)
+                wx = -(gx * dinv[0, 0] + gy * dinv[1, 0] + gz * dinv[2, 0])
+                wy = -(gx * dinv[0, 1] + gy * dinv[1, 1] + gz * dinv[2, 1])
+                wz = -(gx * dinv[0, 2] + gy * dinv[1, 2] + gz * dinv[2, 2])
+            gn = math.sqrt(wx * wx + wy * wy + wz * wz)
+            sr = ka * r
+            sg = ka * g
+            sb = ka * b
+            if gn > 0.0 and mag > 0.0:
+                nx = wx / gn
+                ny = wy / gn
+                nz = wz / gn
+                if nx * vx + ny * vy + nz * vz >= 0.0:
+                    sr, sg, sb = _phong(nx, ny, nz, vx, vy, vz, r, g, b, light_dirs, light_cols,
+                                        ka, kd, ks, shininess, mag)
+            r = sr
+            g = sg
+            b = sb
+        cr += trans * a * r
+        cg += trans * a * g
+        cb += trans * a * b
+        trans *= 1.0 - a
+        t += step
+    return cr, cg, cb, 1.0 - trans

@@ -19,13 +19,14 @@ from enum import StrEnum
 import numpy as np
 
 from distmap.errors import InvalidInputError
-from distmap.formats.grid import Grid, GridClass
+from distmap.formats.grid import Grid, GridClass, block_keys
 from distmap.render import _kernels as _k
 
 __all__ = [
     "Estimator",
     "estimator_code",
     "grid_arrays",
+    "block_table",
     "field_sign",
     "estimate_gradient",
     "estimate_normals",
@@ -90,19 +91,67 @@ def _check_sigma(sigma) -> float:
     return s
 
 
-def grid_arrays(grid: Grid) -> tuple:
+#: Largest dense block table :func:`grid_arrays` builds (entries, 4 bytes each).
+MAX_BLOCK_TABLE = 1 << 23
+
+_EMPTY_TABLE = np.zeros((0, 0, 0), dtype=np.int32)
+
+
+def block_table(grid: Grid, *, limit: int = MAX_BLOCK_TABLE) -> tuple[np.ndarray, np.ndarray]:
+    """Dense (X, Y, Z) int32 table of block codes over the bounding box of the leaves
+    and level-1 tiles, and its minimum block coordinate (3,) int64.
+
+    A code is the leaf index (>= 0), ``-2 - t`` for the level-1 tile ``t`` (in the
+    grid's key order) or -1 for neither. It turns each lookup into one load, as
+    OpenVDB's value accessors amortise tree descents. Returns an empty table (lookups
+    fall back to binary search) when the box would hold more than ``limit`` blocks.
+    """
+    if not isinstance(grid, Grid):
+        raise InvalidInputError(f"grid must be a Grid, got {type(grid).__name__}")
+    b_leaf = grid.leaf_origins.astype(np.int64) >> 3
+    t1 = grid.tile_origins[grid.tile_levels == 1].astype(np.int64) >> 3
+    if t1.size:
+        order = np.argsort(block_keys(t1), kind="stable")
+        t1 = t1[order]
+        if not np.array_equal(block_keys(t1), grid._tile_tables[1][0]):
+            # The codes would not index the kernels' tile values: search instead.
+            return _EMPTY_TABLE, np.zeros(3, np.int64)
+    allb = np.concatenate([b_leaf, t1])
+    if not len(allb):
+        return _EMPTY_TABLE, np.zeros(3, np.int64)
+    lo = allb.min(0)
+    ext = allb.max(0) - lo + 1
+    if int(np.prod(ext)) > limit:
+        return _EMPTY_TABLE, np.zeros(3, np.int64)
+    table = np.full(tuple(int(e) for e in ext), -1, dtype=np.int32)
+    c = b_leaf - lo
+    table[c[:, 0], c[:, 1], c[:, 2]] = np.arange(len(b_leaf), dtype=np.int32)
+    c = t1 - lo
+    table[c[:, 0], c[:, 1], c[:, 2]] = -2 - np.arange(len(t1), dtype=np.int32)
+    return table, lo
+
+
+def grid_arrays(grid: Grid, *, table: bool = False) -> tuple:
     """The arrays the kernels look values up in.
+
+    Parameters
+    ----------
+    grid : Grid
+    table : bool
+        Also build the dense block table (:func:`block_table`); worth it when many
+        lookups follow (rendering), not for a few thousand points.
 
     Returns
     -------
     tuple
-        ``(keys, values, t1k, t1v, t2k, t2v, t3k, t3v, background)``: sorted packed leaf
-        keys (N,) int64, leaf values (N, 512), per-level tile keys and values, and the
-        background as float.
+        ``(table, table_lo, keys, values, t1k, t1v, t2k, t2v, t3k, t3v, background)``:
+        the block table (empty unless asked for), sorted packed leaf keys (N,) int64,
+        leaf values (N, 512), per-level tile keys and values, the background as float.
     """
     if not isinstance(grid, Grid):
         raise InvalidInputError(f"grid must be a Grid, got {type(grid).__name__}")
-    return (grid._leaf_keys, grid._flat_values(), *grid._tables(), float(grid.background))
+    bidx, blo = block_table(grid) if table else (_EMPTY_TABLE, np.zeros(3, np.int64))
+    return (bidx, blo, grid._leaf_keys, grid._flat_values(), *grid._tables(), float(grid.background))
 
 
 def _points(xyz) -> np.ndarray:

@@ -27,6 +27,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from distmap._jit import get_num_threads
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import TILE_SPANS, Grid, GridClass, GridSet, as_gridset
 from distmap.render import _kernels as _k
@@ -242,12 +243,58 @@ def _content_box(grid: Grid, *, tiles: bool) -> tuple[np.ndarray, np.ndarray] | 
     return np.min(los, 0), np.max(his, 0)
 
 
-def _proximity(grid: Grid, box, *, tiles: bool):
+#: Most blocks :func:`_crossing_blocks` examines; beyond it every leaf counts as occupied.
+_MAX_SIGN_BLOCKS = 1 << 23
+
+_OFFSETS = [(a, b, c) for a in (-1, 0, 1) for b in (-1, 0, 1) for c in (-1, 0, 1) if (a, b, c) != (0, 0, 0)]
+
+
+def _crossing_blocks(grid: Grid, iso: float) -> np.ndarray | None:
+    """Block coordinates (K, 3) int64 of every 8^3 block where ``value = iso`` may be
+    crossed by a trilinear sample, or None if the grid is too large to examine.
+
+    A block qualifies when its voxels take both sides of ``iso`` (a leaf with mixed
+    signs) or when its side differs from that of any of its 26 neighbours (the
+    crossing lies between them; a sign flip between two tiles is caught too). Every
+    other block holds one side only and borders only blocks on the same side, and the
+    2x2x2 stencil of a trilinear sample spans mutually adjacent blocks, so no sample
+    whose stencil avoids the qualifying blocks can change side: they are what the
+    proximity map must keep, and leaves that merely lie in the band are not.
+    """
+    if not grid.leaf_count:
+        return np.zeros((0, 3), np.int64)
+    b = grid.leaf_origins.astype(np.int64) >> 3
+    lo = b.min(0) - 1
+    ext = b.max(0) + 2 - lo
+    if int(np.prod(ext)) > _MAX_SIGN_BLOCKS:
+        return None
+    v = grid.leaf_values.reshape(grid.leaf_count, -1)
+    neg = v < iso
+    any_neg = neg.any(1)
+    all_neg = neg.all(1)
+    mixed = any_neg & ~all_neg
+    # Side of every block in the padded box: leaves by their values, other blocks by
+    # their constant tile or background value (read at the block's first voxel).
+    idx = np.stack(np.meshgrid(*[np.arange(int(e)) for e in ext], indexing="ij"), -1).reshape(-1, 3) + lo
+    side = (grid.values_at_ijk(idx * 8) < iso).reshape(tuple(int(e) for e in ext))
+    c = b - lo
+    side[c[:, 0], c[:, 1], c[:, 2]] = all_neg
+    occ = np.zeros(side.shape, dtype=bool)
+    occ[c[:, 0], c[:, 1], c[:, 2]] = mixed
+    pad = np.pad(side, 1, mode="edge")
+    X, Y, Z = side.shape
+    for a, bb, cc in _OFFSETS:
+        occ |= pad[1 + a:1 + a + X, 1 + bb:1 + bb + Y, 1 + cc:1 + cc + Z] != side
+    return np.argwhere(occ) + lo
+
+
+def _proximity(grid: Grid, box, *, tiles: bool, crossing_iso: float | None = None):
     """Chessboard distance, in cells, from every cell to the nearest occupied one.
 
     A cell is occupied when it holds a leaf (or, with ``tiles``, part of a tile whose
-    value is not the background). Returns ``(prox (X, Y, Z) int32, lo (3,) float64,
-    cell float)``.
+    value is not the background); with ``crossing_iso``, only when it holds a block
+    where that level may be crossed (:func:`_crossing_blocks`). Returns
+    ``(prox (X, Y, Z) int32, lo (3,) float64, cell float)``.
     """
     from scipy.ndimage import distance_transform_cdt
 
@@ -260,10 +307,16 @@ def _proximity(grid: Grid, box, *, tiles: bool):
             break
         cell *= 2
     mask = np.zeros(tuple(int(s) for s in shape), dtype=bool)
-    if grid.leaf_count:
+    blocks = None if crossing_iso is None else _crossing_blocks(grid, crossing_iso)
+    if blocks is not None:
+        c = (blocks * 8 - plo) // cell
+        ok = np.all((c >= 0) & (c < shape), axis=1)
+        c = c[ok]
+        mask[c[:, 0], c[:, 1], c[:, 2]] = True
+    elif grid.leaf_count:
         c = (grid.leaf_origins.astype(np.int64) - plo) // cell
         mask[c[:, 0], c[:, 1], c[:, 2]] = True
-    if tiles and grid.tile_count:
+    if tiles and grid.tile_count and blocks is None:
         sel = grid.tile_values != grid.background
         for lev in (1, 2, 3):
             s = sel & (grid.tile_levels == lev)
@@ -279,8 +332,19 @@ def _proximity(grid: Grid, box, *, tiles: bool):
                     c0 = np.maximum((a - plo) // cell, 0)
                     c1 = np.minimum((a + span - 1 - plo) // cell + 1, shape)
                     mask[c0[0]:c1[0], c0[1]:c1[1], c0[2]:c1[2]] = True
+    if not mask.any():
+        # Nothing to find: one big skip everywhere.
+        return np.full(mask.shape, np.iinfo(np.int32).max // (2 * cell), np.int32), plo.astype(np.float64), float(cell)
     prox = distance_transform_cdt(~mask, metric="chessboard").astype(np.int32)
     return np.ascontiguousarray(prox), plo.astype(np.float64), float(cell)
+
+
+def _interleave(h: int, w: int) -> np.ndarray:
+    """Ray order that deals image rows round-robin to the threads: the parallel loop
+    splits its range into equal contiguous chunks, and objects fill the middle rows."""
+    n = max(1, get_num_threads())
+    rows = np.concatenate([np.arange(i, h, n) for i in range(n)])
+    return (rows[:, None] * w + np.arange(w)[None, :]).reshape(-1)
 
 
 def default_camera(grid: Grid, size=(512, 512), **kwargs) -> Camera:
@@ -403,20 +467,24 @@ def trace_surface(grid: Grid, camera: Camera, size=(512, 512), *, normals: Estim
     if box is not None:
         lo = box[0].astype(np.float64) - 1.0
         hi = box[1].astype(np.float64) + 1.0
-        prox, plo, cell = _proximity(grid, box, tiles=not level_set)
+        prox, plo, cell = _proximity(grid, box, tiles=not level_set, crossing_iso=iso)
         vox = grid.voxel_size
         inv = np.ascontiguousarray(grid.transform.inverse_matrix[:3])
-        t, steps = _k.trace_surface(
-            origins, dirs, inv, lo, hi, *grid_arrays(grid), iso, level_set, step_scale,
-            min_step * vox, 0.5 * vox, max_steps, refine_iters, prox, plo, cell,
+        arrays = grid_arrays(grid, table=True)
+        order = _interleave(h, w)
+        t_o, steps_o = _k.trace_surface(
+            origins[order], dirs[order], inv, lo, hi, *arrays, iso, level_set, step_scale,
+            min_step * vox, 0.5 * vox, max_steps, refine_iters, 1e-4 * vox, prox, plo, cell,
         )
+        t[order] = t_o
+        steps[order] = steps_o
     hit = np.isfinite(t)
     pts = np.full((m, 3), np.nan)
     pts[hit] = origins[hit] + t[hit, None] * dirs[hit]
     nrm = np.full((m, 3), np.nan)
     if hit.any():
         uvw = np.ascontiguousarray(grid.transform.world_to_index(pts[hit]))
-        g = _k.gradient_points(uvw, est, sigma, *grid_arrays(grid))
+        g = _k.gradient_points(uvw, est, sigma, *(arrays if box is not None else grid_arrays(grid)))
         g = grid.transform.gradient_to_world(g) * field_sign(grid)
         gn = np.linalg.norm(g, axis=1, keepdims=True)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -527,7 +595,8 @@ def _render_volume(surface, dens, camera, w, h, *, est, sigma, lights, material,
     ld, lc = _light_arrays(lights)
     sw_world = sw * sgrid.voxel_size
     return _k.composite_volume(
-        origins, dirs, t_near, t_far, inv, *grid_arrays(dens), sinv, *grid_arrays(sgrid), has_distance,
+        origins, dirs, t_near, t_far, inv, *grid_arrays(dens, table=True), sinv,
+        *grid_arrays(sgrid, table=True), has_distance,
         float(lut_lo), float(lut_scale), clut, olut, classification is Classification.PRE, step, step_voxels, max_opacity, est, sigma, ld, lc,
         material.ka, material.kd, material.ks, material.shininess, sw_world, bool(interior_only and has_distance),
         prox, plo, cell,

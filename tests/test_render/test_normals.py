@@ -10,7 +10,7 @@ from distmap.errors import InvalidInputError
 from distmap.formats.grid import Grid, GridClass
 from distmap.formats.transform import Transform
 from distmap.render import _kernels as K
-from distmap.render.normals import Estimator, estimate_gradient, estimate_normals, grid_arrays
+from distmap.render.normals import Estimator, block_table, estimate_gradient, estimate_normals, grid_arrays
 
 N = 20
 
@@ -227,3 +227,22 @@ def test_points_and_grid_are_checked(field):
         estimate_gradient(g, np.zeros((4, 2)))
     with pytest.raises(InvalidInputError, match="grid must be a Grid"):
         estimate_gradient("grid", [[0.0, 0.0, 0.0]])
+
+
+def test_block_table_lookups_match_binary_search_with_tiles():
+    # Level-1 tiles inside a sphere level set: table codes and searched lookups agree.
+    n = 64
+    ii = np.indices((n, n, n)).astype(np.float64)
+    d = (np.sqrt(((ii - 31.3) ** 2).sum(0)) - 24.0).astype(np.float32) * 0.1
+    g = Grid.from_dense(d, transform=Transform.uniform(0.1), background=0.3, ijk_min=(-13, 5, -40))
+    table, lo = block_table(g)
+    assert table.size and (table <= -2).any() and (table >= 0).any()
+    rng = np.random.default_rng(8)
+    p = rng.uniform(-20, n + 10, size=(20000, 3)) + np.array([-13, 5, -40])
+    fast = K.trilinear_points(p, *grid_arrays(g, table=True))
+    slow = K.trilinear_points(p, *grid_arrays(g))
+    np.testing.assert_array_equal(fast, slow)
+    np.testing.assert_allclose(fast, g.sample_index(p), rtol=0, atol=1e-12)
+    gf = K.gradient_points(p[:2000], 1, 1.0, *grid_arrays(g, table=True))
+    gs = K.gradient_points(p[:2000], 1, 1.0, *grid_arrays(g))
+    np.testing.assert_array_equal(gf, gs)
