@@ -213,9 +213,11 @@ def read_nifti(path) -> Volume:
         raw = np.asarray(img.dataobj.get_unscaled()).reshape(shape, order="F")
     except (OSError, EOFError, ValueError, zlib.error) as exc:
         raise FormatError(f"{p}: truncated or corrupt NIfTI data ({exc})") from exc
-    slope, inter = hdr.get_slope_inter()
-    if slope is not None and (slope != 1.0 or (inter or 0.0) != 0.0):
-        raw = raw.astype(np.float32) * np.float32(slope) + np.float32(inter or 0.0)
+    # nibabel moves scl_slope/scl_inter from the header onto the array proxy on load.
+    slope = float(getattr(img.dataobj, "slope", 1.0))
+    inter = float(getattr(img.dataobj, "inter", 0.0))
+    if slope != 1.0 or inter != 0.0:
+        raw = raw.astype(np.float32) * np.float32(slope) + np.float32(inter)
     units = hdr.get_xyzt_units()[0]
     scale = {"meter": 1000.0, "mm": 1.0, "micron": 1e-3}.get(units, 1.0)
     affine = np.array(img.affine, dtype=np.float64)
