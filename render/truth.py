@@ -36,6 +36,7 @@ __all__ = [
     "BoxTruth",
     "ImplicitTruth",
     "MeshTruth",
+    "DelegateTruth",
     "truth_from_source",
     "random_rotation",
 ]
@@ -43,6 +44,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 _MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".glb", ".gltf", ".3mf")
+_CAD_SUFFIXES = (".step", ".stp", ".iges", ".igs", ".brep", ".brp")
 
 
 def _pts(xyz) -> np.ndarray:
@@ -688,6 +690,59 @@ class MeshTruth(Truth):
         return d
 
 
+# -- truths provided by converters -------------------------------------------------------
+class DelegateTruth(Truth):
+    """A truth whose queries another object answers (a converter's exact surface, such
+    as :class:`distmap.converters.cad.CadSurface` for CAD B-reps).
+
+    The object must have ``sample_surface(n, rng, *, spacing, bounds)`` and
+    ``normals_near(xyz)``; ``sdf``, ``edge_distance``, ``bounds``, ``describe``,
+    ``max_curvature`` and ``query_cost`` are used when present.
+    """
+
+    def __init__(self, source, *, name: str = ""):
+        for attr in ("sample_surface", "normals_near"):
+            if not callable(getattr(source, attr, None)):
+                raise InvalidInputError(f"a truth needs {attr}(); {type(source).__name__} lacks it")
+        self.source = source
+        self.name = name
+        self.kind = str(getattr(source, "kind", "delegate"))
+        self.query_cost = float(getattr(source, "query_cost", 1.0))
+        self._curv = None
+
+    @property
+    def max_curvature(self):
+        if self._curv is None:
+            self._curv = getattr(self.source, "max_curvature", None)
+        return self._curv
+
+    def sample_surface(self, n, rng, *, spacing=None, bounds=None):
+        p, nrm = self.source.sample_surface(_count(n), rng, spacing=spacing, bounds=bounds)
+        return np.asarray(p, dtype=np.float64), _unit_rows(np.asarray(nrm, dtype=np.float64))
+
+    def normals_near(self, xyz):
+        return _unit_rows(np.asarray(self.source.normals_near(_pts(xyz)), dtype=np.float64))
+
+    def sdf(self, xyz):
+        f = getattr(self.source, "sdf", None)
+        return None if f is None else np.asarray(f(_pts(xyz)), dtype=np.float64)
+
+    def edge_distance(self, xyz, *, angle_deg=30.0):
+        f = getattr(self.source, "edge_distance", None)
+        return None if f is None else np.asarray(f(_pts(xyz), angle_deg=angle_deg), dtype=np.float64)
+
+    def bounds(self):
+        f = getattr(self.source, "bounds", None)
+        return None if f is None else f()
+
+    def describe(self):
+        f = getattr(self.source, "describe", None)
+        d = dict(f()) if callable(f) else {"kind": self.kind}
+        if self.name:
+            d["name"] = self.name
+        return d
+
+
 # -- from a source ----------------------------------------------------------------------
 def _import(module: str, what: str):
     try:
@@ -718,8 +773,11 @@ def truth_from_source(path_or_shape, *, reference: Truth | None = None) -> Truth
         A :class:`Truth` is returned as is; an object with ``sdf``, ``normal`` and
         ``closest_point`` becomes an :class:`ImplicitTruth`; a ``(vertices, faces)``
         pair or an object with ``vertices`` and ``faces`` a :class:`MeshTruth`; a
-        ``.toml`` scene file is read with :func:`distmap.converters.implicit.load_scene`
-        and a mesh file with :func:`distmap.converters.mesh.load_mesh`.
+        ``.toml`` scene file is read with :func:`distmap.converters.implicit.load_scene`,
+        a mesh file with :func:`distmap.converters.mesh.load_mesh` and a CAD file
+        (STEP, IGES, BREP) becomes a :class:`DelegateTruth` over
+        :class:`distmap.converters.cad.CadSurface` (exact B-rep normals); any object
+        with ``sample_surface`` and ``normals_near`` is delegated to as well.
     reference : Truth, optional
         For meshes: the analytic shape they tessellate.
 
@@ -728,7 +786,7 @@ def truth_from_source(path_or_shape, *, reference: Truth | None = None) -> Truth
     InvalidInputError
         If the source is not understood or a file does not exist.
     UnsupportedFormatError
-        For a file kind with no truth yet (CAD) or whose reader is unavailable.
+        For a file kind with no truth or whose reader is unavailable.
     """
     src = path_or_shape
     if isinstance(src, Truth):
@@ -745,12 +803,17 @@ def truth_from_source(path_or_shape, *, reference: Truth | None = None) -> Truth
             mod = _import("distmap.converters.mesh", "mesh files")
             v, f = _mesh_arrays(mod.load_mesh(p))
             return MeshTruth(v, f, reference=reference, name=p.name)
+        if name.endswith(_CAD_SUFFIXES):
+            mod = _import("distmap.converters.cad", "CAD files")
+            return DelegateTruth(mod.CadSurface(p), name=p.name)
         raise UnsupportedFormatError(
-            f"{p}: no ground truth for this kind of file; use an implicit scene (.toml) or a mesh "
-            f"({', '.join(_MESH_SUFFIXES)})"
+            f"{p}: no ground truth for this kind of file; use an implicit scene (.toml), a mesh "
+            f"({', '.join(_MESH_SUFFIXES)}) or a CAD file ({', '.join(_CAD_SUFFIXES)})"
         )
     if all(callable(getattr(src, a, None)) for a in ("sdf", "normal", "closest_point")):
         return ImplicitTruth(src)
+    if all(callable(getattr(src, a, None)) for a in ("sample_surface", "normals_near")):
+        return DelegateTruth(src)
     if isinstance(src, tuple) or (hasattr(src, "vertices") and hasattr(src, "faces")):
         v, f = _mesh_arrays(src)
         return MeshTruth(v, f, reference=reference)

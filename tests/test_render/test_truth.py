@@ -8,6 +8,7 @@ import pytest
 from distmap.errors import InvalidInputError, UnsupportedFormatError
 from distmap.render.truth import (
     BoxTruth,
+    DelegateTruth,
     ImplicitTruth,
     MeshTruth,
     SphereTruth,
@@ -205,10 +206,10 @@ def test_truth_from_source_accepts_meshes_and_refuses_the_unknown(tmp_path):
     assert truth_from_source(t) is t
     with pytest.raises(InvalidInputError, match="no such file"):
         truth_from_source(tmp_path / "missing.toml")
-    step = tmp_path / "part.step"
-    step.write_text("ISO-10303-21;", encoding="utf-8")
+    other = tmp_path / "part.xyz"
+    other.write_text("1 2 3", encoding="utf-8")
     with pytest.raises(UnsupportedFormatError, match="no ground truth for this kind of file"):
-        truth_from_source(step)
+        truth_from_source(other)
     with pytest.raises(InvalidInputError, match="truth must be a Truth"):
         truth_from_source(42)
 
@@ -230,3 +231,39 @@ def test_truth_from_source_accepts_meshes_and_refuses_the_unknown(tmp_path):
 def test_truth_inputs_are_checked(call, match):
     with pytest.raises(InvalidInputError, match=match):
         call()
+
+
+def test_mesh_file_and_delegate_truths(data_dir):
+    pytest.importorskip("distmap.converters.mesh")
+    t = truth_from_source(data_dir / "meshes" / "classic" / "joint.obj")
+    assert isinstance(t, MeshTruth) and len(t.faces) == 446
+    p, n = t.sample_surface(200, np.random.default_rng(0))
+    np.testing.assert_allclose(np.linalg.norm(n, axis=1), 1.0)
+
+    class Exact:  # what a converter's exact surface offers
+        kind = "exact"
+
+        def sample_surface(self, n, rng, *, spacing=None, bounds=None):
+            return SphereTruth((0, 0, 0), 2.0).sample_surface(n, rng)
+
+        def normals_near(self, xyz):
+            return 3.0 * np.asarray(xyz)
+
+    d = truth_from_source(Exact())
+    assert isinstance(d, DelegateTruth) and d.kind == "exact" and d.sdf([[0, 0, 0]]) is None
+    p, n = d.sample_surface(10, np.random.default_rng(1))
+    np.testing.assert_allclose(d.normals_near(p), n, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_cad_truth_has_exact_normals():
+    pytest.importorskip("distmap.converters.cad")
+    from pathlib import Path
+
+    step = Path(__file__).resolve().parents[2] / "samples" / "axom_revolved_sphere.step"
+    t = truth_from_source(step)
+    assert isinstance(t, DelegateTruth) and t.kind == "cad"
+    p, n = t.sample_surface(300, np.random.default_rng(0))
+    np.testing.assert_allclose(np.linalg.norm(p, axis=1), 5.0, rtol=1e-9)
+    np.testing.assert_allclose(n, p / 5.0, atol=1e-9)
+    np.testing.assert_allclose(t.normals_near(1.2 * p[:20]), n[:20], atol=1e-9)
