@@ -773,9 +773,13 @@ def probe_bounds(path, kind: str, *, converter: str | None = None) -> tuple[np.n
         corners = np.array([[(n[d] if (c >> d) & 1 else 0) for d in range(3)] for c in range(8)], float)
         w = vol.transform.index_to_world(corners)
         return w.min(0), w.max(0)
-    if kind == "cad" and p.suffix.lower() in (".step", ".stp", ".iges", ".igs", ".brep", ".brp"):
+    if kind == "cad" and p.suffix.lower() in CAD_PROBE_SUFFIXES:
         return _cad_bounds(p)
     raise InvalidInputError(f"{p}: cannot read the bounds of a {kind} source; give a voxel_size")
+
+
+#: CAD files whose bounds OCP reads, in millimetres (OCCT's readers convert to mm).
+CAD_PROBE_SUFFIXES = (".step", ".stp", ".iges", ".igs", ".brep", ".brp")
 
 
 def _cad_bounds(p: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -829,8 +833,20 @@ def resolve_voxel_size(spec: AssetSpec, kind: str) -> tuple[float | None, dict]:
     extent = float(np.max(hi - lo))
     if not (math.isfinite(extent) and extent > 0):
         raise FormatError(f"{spec.path}: bounds {lo.tolist()} .. {hi.tolist()} have no extent")
-    return extent / res, {"voxel_size_from": f"resolution {res}", "resolution": res,
-                          "bounds": [lo.tolist(), hi.tolist()]}
+    how = {"voxel_size_from": f"resolution {res}", "resolution": res, "bounds": [lo.tolist(), hi.tolist()]}
+    if (kind == "cad" and not spec.converter and spec.path.suffix.lower() in CAD_PROBE_SUFFIXES
+            and not hasattr(_optional_module("distmap.converters.cad"), "bounds")):
+        # OCP's bounds are in mm whatever the file's unit, which the CAD converter keeps:
+        # say the voxel size is in mm.
+        how["voxel_unit"] = "mm"
+    return extent / res, how
+
+
+def _optional_module(name: str):
+    try:
+        return importlib.import_module(name)
+    except ImportError:
+        return None
 
 
 def estimate_memory(kind: str, *, extent, voxel_size: float, half_width: float, input_bytes: int = 0) -> int:
@@ -1056,6 +1072,8 @@ def _run_stages(spec: AssetSpec, out: Path, rec: dict, stages: dict, *, evaluate
     else:
         voxel_size, how = resolve_voxel_size(spec, kind)
         bounds = how.get("bounds")
+        if "voxel_unit" in how and "voxel_unit" not in options:
+            options["voxel_unit"] = how["voxel_unit"]
     if bounds is None and kind != "grid" and memory_limit is not None:
         with contextlib.suppress(InvalidInputError):  # unprobeable kinds go without an estimate
             bounds = [b.tolist() for b in probe_bounds(spec.path, kind, converter=spec.converter)]
