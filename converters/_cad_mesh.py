@@ -40,7 +40,7 @@ from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Iterator
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from distmap.converters._cad_occt import ShapeMap, indexed, quiet
+from distmap.converters._cad_occt import ShapeMap, indexed, quiet, shape_list
 from distmap.converters._cad_topology import CadBody
 
 __all__ = ["CadMesh", "tessellate_bodies"]
@@ -137,7 +137,7 @@ def _weld_pairs(shape, meshed: dict) -> tuple[list, list]:
     for i in range(1, anc.Extent() + 1):
         edge = TopoDS.Edge(anc.FindKey(i))
         lists = []
-        for f in anc.FindFromIndex(i):
+        for f in shape_list(anc.FindFromIndex(i)):
             fid = face_index.FindIndex(f) - 1
             if fid not in meshed:
                 continue

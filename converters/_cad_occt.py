@@ -18,7 +18,7 @@ from OCP.TopAbs import TopAbs_ShapeEnum
 from OCP.TopExp import TopExp
 from OCP.TopoDS import TopoDS, TopoDS_Shape
 
-__all__ = ["quiet", "indexed", "bbox", "downcast", "ShapeMap"]
+__all__ = ["quiet", "indexed", "bbox", "downcast", "ShapeMap", "shape_list"]
 
 _DOWNCAST = {
     TopAbs_ShapeEnum.TopAbs_COMPOUND: TopoDS.Compound,
@@ -65,6 +65,22 @@ def indexed(shape: TopoDS_Shape, kind: TopAbs_ShapeEnum) -> list:
     TopExp.MapShapes_s(shape, kind, m)
     cast = _DOWNCAST[kind]
     return [cast(m.FindKey(i)) for i in range(1, m.Extent() + 1)]
+
+
+def shape_list(shapes) -> list:
+    """An ``NCollection_List`` of shapes as a Python list.
+
+    Python iteration over OCP's lists costs about a millisecond per list; the
+    usual one or two entries (faces of an edge) are read with ``First``/``Last``.
+    """
+    n = shapes.Size()
+    if n == 0:
+        return []
+    if n == 1:
+        return [shapes.First()]
+    if n == 2:
+        return [shapes.First(), shapes.Last()]
+    return list(shapes)
 
 
 def bbox(shape: TopoDS_Shape, *, optimal: bool = False) -> tuple[np.ndarray, np.ndarray] | None:

@@ -31,7 +31,7 @@ from OCP.TopAbs import TopAbs_Orientation, TopAbs_ShapeEnum
 from OCP.TopExp import TopExp
 from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Shape
 
-from distmap.converters._cad_occt import ShapeMap, bbox, indexed, quiet
+from distmap.converters._cad_occt import ShapeMap, bbox, indexed, quiet, shape_list
 from distmap.converters._cad_read import RawCad
 
 __all__ = ["BodyKind", "CadBody", "make_bodies", "check_shape", "free_edge_count", "crease_edges"]
@@ -108,7 +108,7 @@ def check_shape(shape: TopoDS_Shape) -> tuple[bool, tuple[int, ...]]:
     when only the assembly of faces is at fault, an orientation or a shell).
     """
     with quiet():
-        if BRepCheck_Analyzer(shape).IsValid():
+        if BRepCheck_Analyzer(shape, True, True).IsValid():  # geometric controls, in parallel
             return True, ()
         bad = tuple(i for i, f in enumerate(indexed(shape, _FACE)) if not BRepCheck_Analyzer(f).IsValid())
     return False, bad
@@ -265,7 +265,7 @@ def crease_edges(shape: TopoDS_Shape, *, angle_deg: float = 1.0, probes: int = 5
             out.append(False)
             continue
         idx = anc.FindIndex(edge)
-        faces = [TopoDS.Face(f) for f in anc.FindFromIndex(idx)] if idx else []
+        faces = [TopoDS.Face(f) for f in shape_list(anc.FindFromIndex(idx))] if idx else []
         if len(faces) == 1:
             out.append(not BRep_Tool.IsClosed_s(edge, faces[0]))
             continue

@@ -27,16 +27,20 @@ The route (issue 5):
 
 Error budget (metadata, model units). At voxel centres the stored distance is the
 exact distance to the tessellation, so it is within the **tessellation part**
-(the achieved deflection, ``cad_error_tessellation``) of the exact B-rep distance.
-Between centres, trilinear interpolation adds the **voxel part**: for a C2
-field the error is at most ``h^2/8 (|f_xx| + |f_yy| + |f_zz|)``, and the Hessian
-of a distance field at the surface has the principal curvatures as eigenvalues,
-so ``cad_error_voxel = h^2 / 8 * max(|k1| + |k2|)`` (capped at the Lipschitz
-bound ``sqrt(3)/2 h``). It holds on smooth surface away from creases (farther
-than a voxel diagonal); near creases the field is not C2 and the measured error
-is reported by ``bench/bench_cad.py`` against distance to the nearest crease.
-``cad_error_budget`` is the sum. In exact mode the tessellation part is replaced
-by float32 rounding.
+(the achieved deflection, ``cad_error_tessellation``) plus the B-rep's own
+tolerance (``cad_error_tolerance``: its vertices and edges may sit that far off
+its surfaces) plus float32 rounding of the exact B-rep distance:
+``cad_error_centres``. Between centres, trilinear interpolation is a convex
+combination of corner values, so it keeps that error and adds the **voxel
+part** of the exact field: for a C2 field at most ``h^2/8 (|f_xx| + |f_yy| +
+|f_zz|)``, and a distance field's Hessian has the principal curvatures, grown
+by ``1 / (1 - k d)`` off the surface, as eigenvalues, so ``cad_error_voxel =
+h^2 / 8 * K / (1 - sqrt(3) h K)`` with ``K = max(|k1| + |k2|)`` sampled on the
+faces (capped at the Lipschitz bound ``sqrt(3)/2 h``). It holds in cells that
+touch smooth surface away from creases (farther than a voxel diagonal); near
+creases the field is not C2 and ``bench/bench_cad.py`` reports the measured
+error against distance to the nearest crease. ``cad_error_budget`` is the sum.
+In exact mode only float32 rounding is left at the centres.
 
 Ground truth for the evaluator: :func:`cad_truth` samples points on the exact
 faces with exact normals, face ids and the distance to the nearest crease;
@@ -381,7 +385,27 @@ def _default_voxel(model: CadModel) -> float:
 
 
 def _voxel_part(h: float, curvature: float) -> float:
-    return min(h * h / 8.0 * curvature, math.sqrt(3.0) / 2.0 * h)
+    """Trilinear interpolation error of a distance field on a cell touching the surface.
+
+    ``h^2/8 (|f_xx| + |f_yy| + |f_zz|)``; the Hessian's trace norm at distance
+    ``d`` is at most ``K / (1 - K |d|)`` with ``K = max(|k1| + |k2|)``, and a cell
+    touching the surface reaches ``|d| <= sqrt(3) h``. Capped by the Lipschitz
+    bound ``sqrt(3)/2 h`` (a convex combination of 1-Lipschitz values).
+    """
+    cap = math.sqrt(3.0) / 2.0 * h
+    reach = curvature * math.sqrt(3.0) * h
+    if reach >= 1.0:
+        return cap
+    return min(h * h / 8.0 * curvature / (1.0 - reach), cap)
+
+
+def _model_tolerance(model: CadModel) -> float:
+    """Largest face, edge or vertex tolerance: how far the B-rep's own pieces may disagree."""
+    from OCP.BRep import BRep_Tool
+    from OCP.TopAbs import TopAbs_ShapeEnum
+
+    kinds = (TopAbs_ShapeEnum.TopAbs_FACE, TopAbs_ShapeEnum.TopAbs_EDGE, TopAbs_ShapeEnum.TopAbs_VERTEX)
+    return max(BRep_Tool.MaxTolerance_s(b.shape, k) for b in model.bodies for k in kinds)
 
 
 def _exact_values(bodies, grid: Grid, *, ext_w: float, int_w: float, deflection: float, signed: bool,
@@ -447,7 +471,16 @@ def _convert_bodies(bodies, *, name, h, ext_w, int_w, fill_interior, sign, defle
     if mesh.triangle_count == 0:
         raise InvalidInputError(f"body {name!r}: the tessellation has no triangle (faces of zero area?)")
     has_open = any(b.kind.value == "open" for b in bodies)
-    mesh_sign = "winding" if (sign is CadSign.WINDING or has_open) else "auto"
+    if sign is CadSign.WINDING or has_open:
+        mesh_sign = "winding"
+    elif len(bodies) == 1 and bodies[0].valid:
+        # One valid solid, welded along its edges: closed and outward by
+        # construction, so the pseudonormal sign is exact (Baerentzen & Aanaes
+        # 2005) and the mesh converter's auto diagnostics can be skipped.
+        mesh_sign = "pseudonormal"
+    else:
+        mesh_sign = "auto"  # touching or overlapping solids: let it look
+    
     margin = 2.0 * mesh.achieved_deflection / h + 0.01 if exact else 0.0
     t0 = time.perf_counter()
     res = _mesh.mesh_to_sdf(mesh.vertices, mesh.triangles, voxel_size=h, half_width=max(ext_w, int_w),
@@ -567,8 +600,10 @@ def cad_to_sdf(
     # float32 storage: half an ulp of the largest stored magnitude.
     rounding = float(np.spacing(np.float32(max(ext_w, int_w) * h)))
     vox = _voxel_part(h, curvature)
-    centre = rounding if exact else tess + rounding
-    budget = {"tessellation": 0.0 if exact else tess, "voxel": vox, "centres": centre, "total": centre + vox}
+    tol = _model_tolerance(model)
+    centre = rounding if exact else tess + tol + rounding
+    budget = {"tessellation": 0.0 if exact else tess, "tolerance": 0.0 if exact else tol, "voxel": vox,
+              "centres": centre, "total": centre + vox}
     if exact:
         budget["exact_max_difference"] = max(s["exact_max_difference"] for s in all_stats)
         budget["exact_mean_difference"] = float(np.mean([s["exact_mean_difference"] for s in all_stats]))
@@ -591,6 +626,7 @@ def cad_to_sdf(
         "cad_triangles": int(sum(m.triangle_count for m in meshes)),
         "cad_curvature_max": float(curvature),
         "cad_error_tessellation": budget["tessellation"],
+        "cad_error_tolerance": budget["tolerance"],
         "cad_error_voxel": budget["voxel"],
         "cad_error_centres": budget["centres"],
         "cad_error_budget": budget["total"],
