@@ -1,0 +1,259 @@
+"""Voxel size from a normal-error target: a measured error model and its inverse.
+
+On a smooth surface sampled as an exact distance map, the angular error of the
+difference estimators grows as the square of the voxel size times the curvature:
+
+    theta  ~=  c * (h * kappa) ** 2      (radians)
+
+with ``h`` the voxel size and ``kappa`` the largest principal curvature. The
+constants ``c`` below were measured by ``bench/bench_error_model.py`` on spheres and
+(randomly rotated) tori of 4 to 24 voxels' curvature radius, 20 000 area-uniform
+samples each, and rounded up; the torus, whose two curvatures differ, is the worse
+case and sets them. They hold for ``h * kappa <= 0.25`` (at least 4 voxels per
+curvature radius). The issue's numpy experiments found ``theta_max ~= 0.3 (h kappa)^2``
+for CD2; the measured 0.27 agrees.
+
+Sharp edges are not smooth: within a voxel or two of a crease the estimated normal
+blends both sides whatever the voxel size (see the evaluator's edge bins), so the
+target applies to the smooth parts and the curvature estimate ignores creases.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from enum import StrEnum
+
+import numpy as np
+
+from distmap.errors import InvalidInputError
+from distmap.render.normals import Estimator, _coerce_estimator
+from distmap.render.truth import MeshTruth, truth_from_source
+
+__all__ = [
+    "Statistic",
+    "ERROR_MODEL",
+    "predict_normal_error_deg",
+    "voxel_size_for_normal_error",
+    "estimate_max_curvature",
+    "VoxelSizePlan",
+    "plan_voxel_size",
+]
+
+logger = logging.getLogger(__name__)
+
+
+class Statistic(StrEnum):
+    """Which statistic of the angular error a target bounds."""
+
+    MEAN = "mean"
+    P99 = "p99"
+    MAX = "max"
+
+
+#: ``c`` of ``theta = c (h kappa)^2`` radians, per estimator and statistic
+#: (bench/bench_error_model.py; sphere and torus, rounded up).
+ERROR_MODEL: dict[Estimator, dict[Statistic, float]] = {
+    Estimator.CD2: {Statistic.MEAN: 0.105, Statistic.P99: 0.235, Statistic.MAX: 0.28},
+    Estimator.CD4: {Statistic.MEAN: 0.045, Statistic.P99: 0.12, Statistic.MAX: 0.175},
+    Estimator.BSPLINE: {Statistic.MEAN: 0.047, Statistic.P99: 0.098, Statistic.MAX: 0.105},
+}
+#: The model's range of validity, ``h * kappa``.
+MAX_H_KAPPA = 0.25
+
+
+def _coerce_stat(statistic) -> Statistic:
+    try:
+        return Statistic(statistic)
+    except ValueError:
+        valid = ", ".join(s.value for s in Statistic)
+        raise InvalidInputError(f"statistic must be one of {valid}, got {statistic!r}") from None
+
+
+def _coefficient(estimator, statistic) -> float:
+    est = _coerce_estimator(estimator)
+    if est not in ERROR_MODEL:
+        valid = ", ".join(e.value for e in ERROR_MODEL)
+        raise InvalidInputError(f"the error model covers estimators {valid}, got {est.value!r}")
+    return ERROR_MODEL[est][_coerce_stat(statistic)]
+
+
+def _positive(value, name) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"{name} must be a positive number, got {value!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise InvalidInputError(f"{name} must be a positive number, got {value!r}")
+    return v
+
+
+def predict_normal_error_deg(voxel_size: float, curvature: float, *, estimator: Estimator | str = "cd2",
+                             statistic: Statistic | str = "max") -> float:
+    """Predicted angular normal error in degrees on a smooth surface.
+
+    Parameters
+    ----------
+    voxel_size : float
+        World units.
+    curvature : float
+        Largest principal curvature, 1 / world units (0 for flat surfaces).
+    estimator : {"cd2", "cd4", "bspline"}
+    statistic : {"mean", "p99", "max"}
+    """
+    h = _positive(voxel_size, "voxel_size")
+    k = float(curvature)
+    if not (math.isfinite(k) and k >= 0):
+        raise InvalidInputError(f"curvature must be a non-negative number, got {curvature!r}")
+    return math.degrees(_coefficient(estimator, statistic) * (h * k) ** 2)
+
+
+def voxel_size_for_normal_error(max_normal_error_deg: float, curvature: float, *,
+                                estimator: Estimator | str = "cd2", statistic: Statistic | str = "max") -> float:
+    """The coarsest voxel size whose predicted error meets the target.
+
+    ``h = sqrt(theta / c) / kappa``, capped at ``MAX_H_KAPPA / kappa`` where the model
+    stops holding. Returns ``inf`` for a flat surface (no curvature limit).
+    """
+    theta = math.radians(_positive(max_normal_error_deg, "max_normal_error_deg"))
+    k = float(curvature)
+    if not (math.isfinite(k) and k >= 0):
+        raise InvalidInputError(f"curvature must be a non-negative number, got {curvature!r}")
+    if k == 0:
+        return math.inf
+    c = _coefficient(estimator, statistic)
+    return min(math.sqrt(theta / c), MAX_H_KAPPA) / k
+
+
+def estimate_max_curvature(truth, *, samples: int = 4000, percentile: float = 99.0, seed: int = 0,
+                           spacing: float | None = None, bounds=None) -> float:
+    """Largest principal curvature of a truth's smooth parts (1 / world units).
+
+    Analytic truths know it; meshes use :meth:`MeshTruth.estimate_max_curvature`;
+    other truths are probed: at sampled surface points the shape operator is
+    estimated from normals a small step away along two tangents, and the given
+    percentile of the larger principal curvature is returned (creases, where normals
+    jump, fall in the discarded tail).
+    """
+    tr = truth_from_source(truth)
+    if tr.max_curvature is not None:
+        return float(tr.max_curvature)
+    if isinstance(tr, MeshTruth):
+        return tr.estimate_max_curvature(percentile=percentile)
+    rng = np.random.default_rng(seed)
+    p, n = tr.sample_surface(int(samples), rng, spacing=spacing, bounds=bounds)
+    b = tr.bounds() or bounds
+    size = float(np.linalg.norm(np.asarray(b[1]) - np.asarray(b[0]))) if b is not None else 1.0
+    eps = 1e-4 * size
+    a = np.where(np.abs(n[:, :1]) < 0.9, np.array([[1.0, 0, 0]]), np.array([[0, 1.0, 0]]))
+    t1 = np.cross(n, a)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    t2 = np.cross(n, t1)
+    dn1 = (tr.normals_near(p + eps * t1) - tr.normals_near(p - eps * t1)) / (2 * eps)
+    dn2 = (tr.normals_near(p + eps * t2) - tr.normals_near(p - eps * t2)) / (2 * eps)
+    s = np.stack([np.stack([(dn1 * t1).sum(1), (dn1 * t2).sum(1)], 1),
+                  np.stack([(dn2 * t1).sum(1), (dn2 * t2).sum(1)], 1)], 1)
+    s = 0.5 * (s + np.transpose(s, (0, 2, 1)))
+    kmax = np.abs(np.linalg.eigvalsh(s)).max(1)
+    kmax = kmax[np.isfinite(kmax)]
+    return float(np.percentile(kmax, percentile)) if kmax.size else 0.0
+
+
+@dataclass(frozen=True)
+class VoxelSizePlan:
+    """A voxel size chosen for a normal-error target, and what the model predicts.
+
+    Attributes
+    ----------
+    voxel_size : float
+        World units (``inf`` when the surface is flat).
+    curvature : float
+        Largest principal curvature used, 1 / world units.
+    target_deg, predicted_deg : float
+        The target and the model's prediction at ``voxel_size``.
+    estimator, statistic : str
+    coefficient : float
+        ``c`` of the model ``theta = c (h kappa)^2``.
+    """
+
+    voxel_size: float
+    curvature: float
+    target_deg: float
+    predicted_deg: float
+    estimator: str
+    statistic: str
+    coefficient: float
+
+    def to_dict(self) -> dict:
+        return {
+            "voxel_size": self.voxel_size if math.isfinite(self.voxel_size) else None,
+            "curvature": self.curvature, "target_deg": self.target_deg, "predicted_deg": self.predicted_deg,
+            "estimator": self.estimator, "statistic": self.statistic, "coefficient": self.coefficient,
+            "model": "theta = c (h kappa)^2 radians, smooth parts only",
+        }
+
+    def check(self, grid, truth, *, samples: int = 20000, seed: int = 0) -> dict:
+        """Evaluate a grid converted at this voxel size: predicted against measured.
+
+        Returns ``{"predicted_deg", "measured_deg", "target_deg", "meets_target",
+        "measured_smooth_deg"}``; the last one leaves out samples within 2 voxels of a
+        sharp edge, which the model does not cover.
+        """
+        from distmap.render.evaluate import evaluate
+
+        res = evaluate(grid, truth, estimators=(self.estimator,), samples=samples, seed=seed)
+        e = res.normal_errors[self.estimator]
+        stat = Statistic(self.statistic)
+
+        def value(v):
+            v = v[np.isfinite(v)]
+            if not v.size:
+                return None
+            return float({Statistic.MEAN: np.mean, Statistic.P99: lambda x: np.percentile(x, 99),
+                          Statistic.MAX: np.max}[stat](v))
+
+        measured = value(e)
+        smooth = measured
+        if res.edge_distance_voxels is not None:
+            smooth = value(e[~(res.edge_distance_voxels < 2.0)])
+        return {"predicted_deg": self.predicted_deg, "measured_deg": measured, "measured_smooth_deg": smooth,
+                "target_deg": self.target_deg,
+                "meets_target": smooth is not None and smooth <= self.target_deg}
+
+
+def plan_voxel_size(source, max_normal_error_deg: float, *, estimator: Estimator | str = "cd2",
+                    statistic: Statistic | str = "max", curvature: float | None = None,
+                    bounds=None) -> VoxelSizePlan:
+    """Choose the coarsest voxel size whose predicted normal error meets a target.
+
+    Parameters
+    ----------
+    source : Truth or source, optional when ``curvature`` is given
+        The surface (anything :func:`~distmap.render.truth.truth_from_source` takes).
+    max_normal_error_deg : float
+        Target angular error, degrees.
+    estimator : {"cd2", "cd4", "bspline"}
+        The estimator the error is measured with.
+    statistic : {"mean", "p99", "max"}
+        The statistic the target bounds.
+    curvature : float, optional
+        Largest principal curvature, instead of estimating it from ``source``.
+
+    Returns
+    -------
+    VoxelSizePlan
+    """
+    est = _coerce_estimator(estimator)
+    stat = _coerce_stat(statistic)
+    c = _coefficient(est, stat)
+    target = _positive(max_normal_error_deg, "max_normal_error_deg")
+    if curvature is None:
+        if source is None:
+            raise InvalidInputError("plan_voxel_size needs a source or a curvature")
+        curvature = estimate_max_curvature(source, bounds=bounds)
+    k = float(curvature)
+    h = voxel_size_for_normal_error(target, k, estimator=est, statistic=stat)
+    pred = predict_normal_error_deg(h, k, estimator=est, statistic=stat) if math.isfinite(h) else 0.0
+    logger.info("voxel size %.6g for %.4g deg (%s %s), curvature %.6g", h, target, est.value, stat.value, k)
+    return VoxelSizePlan(h, k, target, pred, est.value, stat.value, c)
