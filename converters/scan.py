@@ -283,11 +283,22 @@ def _edt_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_width, 
     ext = hi_b - lo_b
     raw = volume.data[in_lo[0]:in_hi[0] + 1, in_lo[1]:in_hi[1] + 1, in_lo[2]:in_hi[2] + 1]
     dens = _smooth(np.ascontiguousarray(prep(raw), dtype=np.float32), sigma)
-    ijk = np.stack(np.meshgrid(*[np.arange(lo_b[d], hi_b[d]) for d in range(3)], indexing="ij"), -1)
-    u = volume.transform.world_to_index(tout.index_to_world(ijk.reshape(-1, 3))) - np.asarray(in_lo)
-    valid = np.all((u >= -1e-9) & (u <= np.array(dens.shape) - 1 + 1e-9), axis=1).reshape(tuple(ext))
-    vals = ndimage.map_coordinates(dens, u.T, order=1, mode="nearest").reshape(tuple(ext))
-    mask = vals > iso
+    m = np.linalg.inv(volume.affine[:3, :3]) @ tout.linear
+    if np.allclose(m, np.eye(3), atol=1e-9):
+        # Output voxels are the input voxels: no resampling (the common case).
+        o = np.asarray(in_lo) - lo_b
+        mask = np.zeros(tuple(ext), bool)
+        valid = np.zeros(tuple(ext), bool)
+        sl = tuple(slice(int(o[d]), int(o[d]) + dens.shape[d]) for d in range(3))
+        mask[sl] = dens > iso
+        valid[sl] = True
+    else:
+        ijk = np.stack(np.meshgrid(*[np.arange(lo_b[d], hi_b[d]) for d in range(3)], indexing="ij"), -1)
+        u = volume.transform.world_to_index(tout.index_to_world(ijk.reshape(-1, 3))) - np.asarray(in_lo)
+        valid = np.all((u >= -1e-9) & (u <= np.array(dens.shape) - 1 + 1e-9), axis=1).reshape(tuple(ext))
+        vals = ndimage.map_coordinates(dens, u.T, order=1, mode="nearest").reshape(tuple(ext))
+        mask = vals > iso
+        del u, ijk, vals
     d_out = ndimage.distance_transform_edt(~mask, sampling=h)
     d_in = ndimage.distance_transform_edt(mask, sampling=h)
     phi = np.where(mask, -(d_in - 0.5 * h), d_out - 0.5 * h).astype(np.float32)

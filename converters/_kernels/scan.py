@@ -597,7 +597,7 @@ def _mark_ring(front, st, dist, valid, ring, background, cand, ny, nz):
 
 @njit(parallel=True)
 def _project_ring(coef, off, Ainv, Lout, tout, out_lo, nx, ny, nz, cidx, ring, iso, maxit, tol, maxstep,
-                  cp, dist, corr, st):
+                  background, cp, dist, corr, st):
     """Ring ``ring``: start from the best earlier neighbour's closest point and refine."""
     for q in prange(cidx.size):
         v = cidx[q]
@@ -621,6 +621,16 @@ def _project_ring(coef, off, Ainv, Lout, tout, out_lo, nx, ny, nz, cidx, ring, i
         c1 = np.float64(cp[bu, 1])
         c2 = np.float64(cp[bu, 2])
         best = np.sqrt(best)
+        corr[v] = corr[bu]
+        st[v] = ring
+        if best > background + maxstep:
+            # Beyond the band even after refinement (which moves a neighbour's foot
+            # by a fraction of a voxel): inactive, no need to be exact.
+            cp[v, 0] = c0
+            cp[v, 1] = c1
+            cp[v, 2] = c2
+            dist[v] = best
+            continue
         p0, p1, p2, step = project_point_newton(coef, Ainv, off, iso, x0, x1, x2, c0, c1, c2, maxit, tol,
                                                 maxstep)
         dd = np.sqrt((x0 - p0) ** 2 + (x1 - p1) ** 2 + (x2 - p2) ** 2)
@@ -636,8 +646,6 @@ def _project_ring(coef, off, Ainv, Lout, tout, out_lo, nx, ny, nz, cidx, ring, i
             cp[v, 1] = c1
             cp[v, 2] = c2
             dist[v] = best
-        corr[v] = corr[bu]
-        st[v] = ring
 
 
 @njit(parallel=True)
@@ -733,7 +741,7 @@ def reinit_slab(coef, dens, off, Ainv, Sigma, Lout, tout, out_lo, out_shape, val
             break
         cand[cidx] = False
         _project_ring(coef, off, Ainv, Lout, tout, out_lo, nx, ny, nz, cidx, ring, iso, ring_maxit, tol, maxstep,
-                      cp, dist, corr, st)
+                      background, cp, dist, corr, st)
         front = cidx
     values, active = _final_values(st, dist, corr, ins, background)
     return values.reshape((nx, ny, nz)), active.reshape((nx, ny, nz))
