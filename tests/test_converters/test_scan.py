@@ -315,3 +315,18 @@ def test_convert_path_dispatches_scans(data_dir):
 
     gs = convert_path(data_dir / "scans/HeadMRVolume/HeadMRVolume.mhd", iso="60", sigma=None)
     assert gs["surface"].metadata["iso"] == 60.0
+
+
+def test_sample_phantom_ct_bone_shell():
+    """The README demo sample: the iso-400 HU surface is the 28..31 mm bone shell."""
+    path = Path(__file__).resolve().parents[2] / "samples/phantom_ct.nii.gz"
+    if not path.exists():
+        pytest.skip("samples/phantom_ct.nii.gz not generated")
+    gs = scan.convert_file(path, iso="400")
+    g = gs["surface"]
+    x = np.array([[r, 0.0, 0.0] for r in (26.0, 29.5, 33.0)])
+    phi = g.sample_trilinear(x)
+    assert phi[0] > 0 and phi[1] < 0 and phi[2] > 0  # soft tissue, bone, air
+    for r in (28.0, 31.0):  # the shell's faces, blurred by 0.6 voxel of point spread
+        assert abs(g.sample_trilinear([[r, 0.0, 0.0]])[0]) < 0.35
+    assert gs["density"].sample_nearest([[0.0, 0.0, 0.0]])[0] == pytest.approx(40, abs=40)
