@@ -141,51 +141,60 @@ def _ear_clip(poly: list[int], v: np.ndarray) -> list[tuple[int, int, int]]:
     return out
 
 
-def triangulate(polygons: list, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """Triangulate polygons given as lists of vertex indices.
+def triangulate(flat: np.ndarray, sizes: np.ndarray, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Triangulate polygons given as concatenated corner indices and corner counts.
+
+    Parameters
+    ----------
+    flat : (sum(sizes),) int64
+    sizes : (P,) int64, each >= 3
+    vertices : (V, 3) float64
 
     Returns
     -------
     faces : (F, 3) int64
     source : (F,) int64
-        Polygon each triangle came from.
+        Polygon each triangle came from, in order.
     split : int
         Polygons with more than three corners.
     """
-    tri, tri_src, quad, quad_src, big = [], [], [], [], []
-    for i, poly in enumerate(polygons):
-        n = len(poly)
-        if n == 3:
-            tri.append(poly)
-            tri_src.append(i)
-        elif n == 4:
-            quad.append(poly)
-            quad_src.append(i)
-        else:
-            big.append(i)
-    faces = [np.asarray(tri, np.int64).reshape(-1, 3)]
-    source = [np.asarray(tri_src, np.int64)]
-    if quad:
-        q = np.asarray(quad, np.int64)
+    flat = np.asarray(flat, np.int64)
+    sizes = np.asarray(sizes, np.int64)
+    start = np.zeros(len(sizes) + 1, np.int64)
+    np.cumsum(sizes, out=start[1:])
+    faces, source = [], []
+    tri = np.flatnonzero(sizes == 3)
+    if len(tri):
+        faces.append(flat[start[tri][:, None] + np.arange(3)])
+        source.append(tri)
+    quad = np.flatnonzero(sizes == 4)
+    if len(quad):
+        q = flat[start[quad][:, None] + np.arange(4)]
         p = vertices[q]
         nrm = _newell(p)
-        # Diagonal 0-2 unless one of its halves faces against the quad.
+        # Diagonal 0-2 unless one of its halves faces against the quad's normal.
         t1 = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
         t2 = np.cross(p[:, 2] - p[:, 0], p[:, 3] - p[:, 0])
         alt = (np.einsum("ij,ij->i", t1, nrm) < 0) | (np.einsum("ij,ij->i", t2, nrm) < 0)
-        a = np.where(alt[:, None], q[:, [0, 1, 3]], q[:, [0, 1, 2]])
-        b = np.where(alt[:, None], q[:, [1, 2, 3]], q[:, [0, 2, 3]])
-        faces += [a, b]
-        qs = np.asarray(quad_src, np.int64)
-        source += [qs, qs]
-    for i in big:
-        t = _ear_clip(list(polygons[i]), vertices)
+        faces += [np.where(alt[:, None], q[:, [0, 1, 3]], q[:, [0, 1, 2]]),
+                  np.where(alt[:, None], q[:, [1, 2, 3]], q[:, [0, 2, 3]])]
+        source += [quad, quad]
+    for i in np.flatnonzero(sizes > 4):
+        t = _ear_clip(flat[start[i]:start[i + 1]].tolist(), vertices)
         faces.append(np.asarray(t, np.int64).reshape(-1, 3))
         source.append(np.full(len(t), i, np.int64))
+    if not faces:
+        return np.zeros((0, 3), np.int64), np.zeros(0, np.int64), 0
     f = np.concatenate(faces)
-    s = np.concatenate(source)
-    order = np.argsort(s, kind="stable")
-    return f[order], s[order], len(quad) + len(big)
+    src = np.concatenate(source)
+    order = np.argsort(src, kind="stable")
+    return f[order], src[order], int((sizes > 3).sum())
+
+
+def _polygons_from_lists(lists) -> tuple[np.ndarray, np.ndarray]:
+    sizes = np.fromiter((len(p) for p in lists), np.int64, count=len(lists))
+    flat = np.fromiter((i for p in lists for i in p), np.int64, count=int(sizes.sum()))
+    return flat, sizes
 
 
 def decode_tristrips(indices: np.ndarray) -> np.ndarray:
@@ -200,23 +209,20 @@ def decode_tristrips(indices: np.ndarray) -> np.ndarray:
     (F, 3) int64
     """
     s = np.asarray(indices, np.int64).reshape(-1)
-    cuts = np.flatnonzero(s < 0)
-    bounds = np.concatenate([[-1], cuts, [len(s)]])
-    out = []
-    for a, b in zip(bounds[:-1] + 1, bounds[1:]):
-        strip = s[a:b]
-        if len(strip) < 3:
-            continue
-        k = np.arange(len(strip) - 2)
-        t = np.stack([strip[k], strip[k + 1], strip[k + 2]], 1)
-        odd = (k & 1) == 1
-        t[odd] = t[odd][:, [1, 0, 2]]
-        out.append(t)
-    if not out:
+    if len(s) < 3:
         return np.zeros((0, 3), np.int64)
-    t = np.concatenate(out)
-    ok = (t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 0] != t[:, 2])
-    return t[ok]
+    # Position of each index within its strip: distance to the last restart before it.
+    pos = np.arange(len(s))
+    last_cut = np.maximum.accumulate(np.where(s < 0, pos, -1))
+    k = pos - last_cut - 1
+    i = np.arange(len(s) - 2)
+    ok = (s[i] >= 0) & (s[i + 1] >= 0) & (s[i + 2] >= 0)
+    i = i[ok]
+    t = np.stack([s[i], s[i + 1], s[i + 2]], 1)
+    odd = (k[i] & 1) == 1
+    t[odd] = t[odd][:, [1, 0, 2]]
+    keep = (t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 0] != t[:, 2])
+    return t[keep]
 
 
 # -- STL ----------------------------------------------------------------------------------
@@ -268,6 +274,28 @@ def read_stl(path: Path) -> dict:
 
 
 # -- OBJ ----------------------------------------------------------------------------------
+def _bulk_rows(lines: list[str], path: Path, what: str, ncol: int) -> np.ndarray:
+    """First ``ncol`` numbers of each line (after its tag), as (len(lines), ncol) float64."""
+    if not lines:
+        return np.zeros((0, ncol))
+    toks = " ".join(lines).split()
+    per = len(toks) // len(lines)
+    if per * len(lines) == len(toks) and per >= ncol + 1:
+        arr = np.array(toks, dtype=object).reshape(len(lines), per)
+        if np.all(arr[:, 0] == arr[0, 0]):
+            try:
+                return arr[:, 1:ncol + 1].astype(np.float64)
+            except ValueError as exc:
+                raise FormatError(f"{path}: a {what} line does not hold {ncol} numbers ({exc})") from exc
+    try:
+        return np.array([ln.split()[1:ncol + 1] for ln in lines], dtype=np.float64).reshape(-1, ncol)
+    except ValueError as exc:
+        raise FormatError(f"{path}: a {what} line does not hold {ncol} numbers ({exc})") from exc
+
+
+_OBJ_SLASH = re.compile(r"/\S*")
+
+
 def read_obj(path: Path) -> dict:
     """Wavefront OBJ (``v``, ``f``, ``o``/``g``) as a raw record."""
     try:
@@ -275,66 +303,67 @@ def read_obj(path: Path) -> dict:
     except UnicodeDecodeError as exc:
         raise FormatError(f"{path}: not a text OBJ file ({exc.reason} at byte {exc.start})") from exc
     text = text.replace("\\\r\n", " ").replace("\\\n", " ")
-    verts: list[str] = []
-    polys: list[list[int]] = []
-    part_of: list[int] = []
-    names: list[str] = []
-    cur = -1
     lines = text.splitlines()
-    have_o = any(line.lstrip().startswith("o ") for line in lines)
-    skipped = {}
-    for lineno, line in enumerate(lines, 1):
-        s = line.strip()
+    heads = np.array([ln[:2] for ln in lines], dtype="<U2")
+    is_v = heads == "v "
+    is_f = heads == "f "
+    vlines = [lines[i] for i in np.flatnonzero(is_v)]
+    flines = [lines[i] for i in np.flatnonzero(is_f)]
+    # Vertices defined before each face (for negative indices) and faces before each line.
+    face_nv = np.cumsum(is_v)[is_f]
+    faces_before = np.cumsum(is_f) - is_f
+    parts: list[tuple[int, str]] = []  # (first face, name)
+    tags_seen: dict[str, int] = {}
+    other = np.flatnonzero(~(is_v | is_f | (heads == "vt") | (heads == "vn") | (heads == "# ") | (heads == "")))
+    have_o = any(lines[i].lstrip().startswith("o ") for i in other)
+    for i in other:
+        s = lines[i].strip()
         if not s or s[0] == "#":
             continue
         tag, _, rest = s.partition(" ")
-        if tag == "v":
-            verts.append(rest)
-        elif tag == "f":
-            toks = rest.split()
-            if len(toks) < 3:
-                raise FormatError(f"{path}:{lineno}: a face needs at least 3 vertices, got {len(toks)}")
-            nv = len(verts)
-            idx = []
-            for tok in toks:
-                head = tok.split("/", 1)[0]
-                try:
-                    i = int(head)
-                except ValueError as exc:
-                    raise FormatError(f"{path}:{lineno}: bad face index {tok!r}") from exc
-                if i > 0:
-                    i -= 1
-                elif i < 0:
-                    i += nv
-                else:
-                    raise FormatError(f"{path}:{lineno}: face index 0 (OBJ indices start at 1)")
-                if not 0 <= i < nv:
-                    raise FormatError(f"{path}:{lineno}: face index {head} refers to a vertex not yet defined "
-                                      f"({nv} so far)")
-                idx.append(i)
-            if cur < 0:
-                names.append("mesh")
-                cur = 0
-            polys.append(idx)
-            part_of.append(cur)
-        elif tag == "o" or (tag == "g" and not have_o):
-            name = rest.strip() or f"part{len(names)}"
-            names.append(name)
-            cur = len(names) - 1
+        if tag in ("v", "f"):
+            # Indented or tab-separated statements: rare enough to refuse politely.
+            raise UnsupportedFormatError(f"{path}:{i + 1}: indented or tab-separated '{tag}' lines are not supported")
+        if tag == "o" or (tag == "g" and not have_o):
+            parts.append((int(faces_before[i]), rest.strip() or f"part{len(parts)}"))
         elif tag in ("cstype", "curv", "curv2", "surf", "deg", "bmat", "step"):
-            raise UnsupportedFormatError(f"{path}:{lineno}: freeform geometry ({tag}) is not supported")
+            raise UnsupportedFormatError(f"{path}:{i + 1}: freeform geometry ({tag}) is not supported")
         else:
-            skipped[tag] = skipped.get(tag, 0) + 1
+            tags_seen[tag] = tags_seen.get(tag, 0) + 1
+    v = _bulk_rows(vlines, path, "vertex", 3)
+    # Faces: drop texture/normal references, then corner counts from the 'f' tokens.
+    toks = np.array(_OBJ_SLASH.sub("", " ".join(flines)).split(), dtype=object)
+    is_f = toks == "f"
+    starts = np.flatnonzero(is_f)
+    sizes = np.diff(np.append(starts, len(toks))) - 1
+    if len(sizes) and sizes.min() < 3:
+        k = int(np.flatnonzero(sizes < 3)[0])
+        raise FormatError(f"{path}: face {k} ({flines[k].strip()!r}) has fewer than 3 corners")
     try:
-        v = np.array([r.split()[:3] for r in verts], dtype=np.float64).reshape(-1, 3)
+        flat = toks[~is_f].astype(np.int64)
     except ValueError as exc:
-        raise FormatError(f"{path}: a vertex line does not hold three numbers ({exc})") from exc
+        raise FormatError(f"{path}: a face index is not an integer ({exc})") from exc
+    nv_at = np.repeat(face_nv.astype(np.int64), sizes)
+    if np.any(flat == 0):
+        raise FormatError(f"{path}: face index 0 (OBJ indices start at 1)")
+    flat = np.where(flat > 0, flat - 1, flat + nv_at)
+    if len(flat) and (flat.min() < 0 or flat.max() >= len(v)):
+        bad = int(np.flatnonzero((flat < 0) | (flat >= len(v)))[0])
+        raise FormatError(f"{path}: a face refers to vertex {int(flat[bad]) + 1}, but the file has {len(v)}")
+    part_of = np.zeros(len(sizes), np.int64)
+    names = ["mesh"]
+    if parts:
+        firsts = [p[0] for p in parts]
+        names = [p[1] for p in parts]
+        part_of = np.searchsorted(np.asarray(firsts), np.arange(len(sizes)), side="right") - 1
+        if len(part_of) and part_of.min() < 0:  # faces before the first 'o'
+            names = ["mesh"] + names
+            part_of = part_of + 1
     notes = []
     for tag in ("l", "p"):
-        if tag in skipped:
-            notes.append(f"ignored {skipped[tag]} {'line' if tag == 'l' else 'point'} elements")
-    return dict(vertices=v, polygons_list=polys, part_of=np.asarray(part_of, np.int64), part_names=names,
-                notes=notes)
+        if tag in tags_seen:
+            notes.append(f"ignored {tags_seen[tag]} {'line' if tag == 'l' else 'point'} elements")
+    return dict(vertices=v, flat=flat, sizes=sizes, part_of=part_of, part_names=names, notes=notes)
 
 
 # -- OFF ----------------------------------------------------------------------------------
@@ -383,18 +412,38 @@ def read_off(path: Path) -> dict:
         v = np.array([ln.split()[:3] for ln in body[:nv]], dtype=np.float64).reshape(-1, 3)
     except ValueError as exc:
         raise FormatError(f"{path}: a vertex line does not hold three numbers ({exc})") from exc
-    polys = []
-    for k, ln in enumerate(body[nv:nv + nf]):
-        toks = ln.split()
+    flines = body[nv:nv + nf]
+    toks = " ".join(flines).split()
+    per = len(toks) // nf if nf else 0
+    flat = sizes = None
+    if nf and per * nf == len(toks) and per >= 4:
+        arr = np.array(toks, dtype=object).reshape(nf, per)
         try:
-            n = int(toks[0])
-            idx = [int(t) for t in toks[1:1 + n]]
-        except (ValueError, IndexError) as exc:
-            raise FormatError(f"{path}: bad face {k}: {ln!r}") from exc
-        if len(idx) != n or n < 3:
-            raise FormatError(f"{path}: face {k} announces {n} corners but has {len(idx)} (need >= 3)")
-        polys.append(idx)
-    return dict(vertices=v, polygons_list=polys, notes=[])
+            n = arr[:, 0].astype(np.int64)
+        except ValueError as exc:
+            raise FormatError(f"{path}: bad OFF face corner count ({exc})") from exc
+        if np.all(n == n[0]) and n[0] >= 3 and n[0] + 1 <= per:
+            try:
+                flat = arr[:, 1:1 + n[0]].astype(np.int64).reshape(-1)
+            except ValueError as exc:
+                raise FormatError(f"{path}: bad OFF face index ({exc})") from exc
+            sizes = n
+    if flat is None:
+        lists = []
+        for k, ln in enumerate(flines):
+            t = ln.split()
+            try:
+                n = int(t[0])
+                idx = [int(x) for x in t[1:1 + n]]
+            except (ValueError, IndexError) as exc:
+                raise FormatError(f"{path}: bad face {k}: {ln!r}") from exc
+            if len(idx) != n or n < 3:
+                raise FormatError(f"{path}: face {k} announces {n} corners but has {len(idx)} (need >= 3)")
+            lists.append(idx)
+        flat, sizes = _polygons_from_lists(lists)
+    if len(flat) and (flat.min() < 0 or flat.max() >= nv):
+        raise FormatError(f"{path}: OFF face indices must lie in [0, {nv - 1}]")
+    return dict(vertices=v, flat=flat, sizes=sizes, notes=[])
 
 
 # -- PLY ----------------------------------------------------------------------------------
@@ -558,7 +607,8 @@ def read_ply(path: Path) -> dict:
     if not all(k in vx for k in ("x", "y", "z")):
         raise FormatError(f"{path}: PLY vertex element lacks x, y or z")
     v = np.stack([np.asarray(vx[k], np.float64) for k in ("x", "y", "z")], 1)
-    polys: list = []
+    flat = np.zeros(0, np.int64)
+    sizes = np.zeros(0, np.int64)
     notes = []
     strips = np.zeros((0, 3), np.int64)
     if "face" in values:
@@ -568,12 +618,12 @@ def read_ply(path: Path) -> dict:
             raise FormatError(f"{path}: PLY face element has no vertex_indices list")
         col = fv[key]
         if isinstance(col, np.ndarray) and col.ndim == 2:
-            polys = col.astype(np.int64)
+            flat = col.astype(np.int64).reshape(-1)
+            sizes = np.full(len(col), col.shape[1], np.int64)
         else:
-            polys = [np.asarray(c, np.int64).tolist() for c in col]
-            short = [i for i, p in enumerate(polys) if len(p) < 3]
-            if short:
-                raise FormatError(f"{path}: PLY face {short[0]} has fewer than 3 corners")
+            flat, sizes = _polygons_from_lists([np.asarray(c, np.int64).tolist() for c in col])
+        if len(sizes) and sizes.min() < 3:
+            raise FormatError(f"{path}: PLY face {int(np.argmin(sizes))} has fewer than 3 corners")
     if "tristrips" in values:
         col = values["tristrips"].get("vertex_indices")
         if col is None:
@@ -584,7 +634,7 @@ def read_ply(path: Path) -> dict:
     others = [e.name for e in elements if e.name not in ("vertex", "face", "tristrips") and e.count]
     if others:
         notes.append(f"ignored PLY elements {others}")
-    return dict(vertices=v, polygons_list=polys, extra_triangles=strips, notes=notes)
+    return dict(vertices=v, flat=flat, sizes=sizes, extra_triangles=strips, notes=notes)
 
 
 # -- glTF ---------------------------------------------------------------------------------
@@ -979,15 +1029,11 @@ def load_mesh(path, *, scale: float = 1.0) -> Mesh:
         polygons = raw.get("polygons", len(f))
         names = ["mesh"]
     else:
-        polys = raw["polygons_list"]
-        if isinstance(polys, np.ndarray):
-            if polys.shape[1] == 3:
-                f, src, split = polys, np.arange(len(polys)), 0
-            else:
-                f, src, split = triangulate([list(r) for r in polys], v)
-        else:
-            f, src, split = triangulate(polys, v)
-        polygons = len(polys)
+        flat, sizes = raw["flat"], raw["sizes"]
+        if len(flat) and (flat.min() < 0 or flat.max() >= len(v)):
+            raise FormatError(f"{p}: face indices out of range [0, {len(v) - 1}]")
+        f, src, split = triangulate(flat, sizes, v)
+        polygons = len(sizes)
         if split:
             notes.append(f"triangulated {split} polygons with more than 3 corners")
         part_of = raw.get("part_of")

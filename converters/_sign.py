@@ -245,10 +245,17 @@ def _sign_by_samples(ctx: SignContext, evaluate) -> SignField:
     n_in = np.bincount(region[inside], minlength=k)
     n_out = np.bincount(region[~inside], minlength=k)
     n_amb = np.bincount(region[amb], minlength=k)
-    split = ((n_in > 0) & (n_out > 0)) | (n_amb > 0) | (n_in + n_out == 0)
+    # A region joins voxels that no surface separates, so its sign is one; when it is
+    # not (a hole lets inside and outside meet), the samples may still all fall on the
+    # larger side. The pseudonormal signs of its band voxels expose that: they disagree
+    # within a region only through a hole, a flipped face or a self-intersection.
+    pn = ctx.voxel_pseudonormal.reshape(-1)
+    vox_labels = ctx.labels[:ctx.nv]
+    pn_in = np.bincount(vox_labels[pn < 0], minlength=k)
+    pn_out = np.bincount(vox_labels[pn > 0], minlength=k)
+    split = ((n_in > 0) & (n_out > 0)) | (n_amb > 0) | (n_in + n_out == 0) | ((pn_in > 0) & (pn_out > 0))
     state = n_in > n_out
 
-    vox_labels = ctx.labels[:ctx.nv]
     voxel_inside = state[vox_labels]
     uncertain = np.zeros(ctx.nv, bool)
     if split.any():
