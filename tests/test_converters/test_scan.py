@@ -318,15 +318,22 @@ def test_convert_path_dispatches_scans(data_dir):
 
 
 def test_sample_phantom_ct_bone_shell():
-    """The README demo sample: the iso-400 HU surface is the 28..31 mm bone shell."""
+    """The README demo sample: at each face's mid-level the zero set is on the face.
+
+    The bone shell lies between the ellipsoids of semi-axes (28, 24, 25) and
+    (31, 27, 28) mm; tissue is 40 HU, bone 1200, air -1000, so the inner face's
+    mid-level is 620 HU and the outer face's 100 HU.
+    """
     path = Path(__file__).resolve().parents[2] / "samples/phantom_ct.nii.gz"
     if not path.exists():
         pytest.skip("samples/phantom_ct.nii.gz not generated")
-    gs = scan.convert_file(path, iso="400")
-    g = gs["surface"]
-    x = np.array([[r, 0.0, 0.0] for r in (26.0, 29.5, 33.0)])
-    phi = g.sample_trilinear(x)
-    assert phi[0] > 0 and phi[1] < 0 and phi[2] > 0  # soft tissue, bone, air
-    for r in (28.0, 31.0):  # the shell's faces, blurred by 0.6 voxel of point spread
-        assert abs(g.sample_trilinear([[r, 0.0, 0.0]])[0]) < 0.35
+    for iso, radii in ((620, (28.0, 24.0, 25.0)), (100, (31.0, 27.0, 28.0))):
+        gs = scan.convert_file(path, iso=str(iso))
+        g = gs["surface"]
+        for axis in range(3):
+            x = np.zeros(3)
+            x[axis] = radii[axis]
+            assert abs(g.sample_trilinear([x])[0]) < 0.15  # mm
+    x = np.array([[26.0, 0, 0], [29.5, 0, 0], [33.0, 0, 0]])
+    np.testing.assert_array_equal(np.sign(g.sample_trilinear(x)), [-1, -1, 1])  # iso 100: tissue, bone, air
     assert gs["density"].sample_nearest([[0.0, 0.0, 0.0]])[0] == pytest.approx(40, abs=40)
