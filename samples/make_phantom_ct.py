@@ -1,8 +1,9 @@
 """Regenerate ``phantom_ct.nii.gz``: a small synthetic CT head phantom for the scan demo.
 
 72 x 64 x 44 voxels of 1 x 1 x 1.5 mm, int16 Hounsfield units: air (-1000), soft
-tissue (40) inside a bone shell (1200, an ellipsoidal "skull" 3 mm thick) with a
-dense inclusion (800). Partial-volume edges, a Gaussian point-spread of 0.6 voxel
+tissue (40) inside a bone shell (1200, an ellipsoidal "skull") with a
+dense inclusion (800). The shell is 5 mm thick: 3.3 slices, so a one-voxel
+pre-filter keeps its full contrast. Partial-volume edges, a Gaussian point-spread of 0.6 voxel
 and +-8 HU noise (seeded). The bone surface is ``--iso 400``; the skin ``--iso -500``.
 
 Run: ``.venv/bin/python samples/make_phantom_ct.py`` (writes next to this file).
@@ -30,7 +31,7 @@ def main() -> None:
     affine[:3, 3] = [-35.5, -31.5, -32.25]  # centred on the world origin
     c = np.zeros(3)
     outer = ph.ellipsoid_density(shape, affine, c, (31, 27, 28), k=6)
-    inner = ph.ellipsoid_density(shape, affine, c, (28, 24, 25), k=6)
+    inner = ph.ellipsoid_density(shape, affine, c, (26, 22, 23), k=6)
     blob = ph.ellipsoid_density(shape, affine, (8.0, -6.0, 5.0), (5, 5, 5), k=6)
     hu = -1000 + outer * 1040  # soft tissue inside the outer surface
     hu += (outer - inner) * 1160  # the shell is bone

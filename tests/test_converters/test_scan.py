@@ -320,20 +320,21 @@ def test_convert_path_dispatches_scans(data_dir):
 def test_sample_phantom_ct_bone_shell():
     """The README demo sample: at each face's mid-level the zero set is on the face.
 
-    The bone shell lies between the ellipsoids of semi-axes (28, 24, 25) and
+    The bone shell lies between the ellipsoids of semi-axes (26, 22, 23) and
     (31, 27, 28) mm; tissue is 40 HU, bone 1200, air -1000, so the inner face's
     mid-level is 620 HU and the outer face's 100 HU.
     """
     path = Path(__file__).resolve().parents[2] / "samples/phantom_ct.nii.gz"
     if not path.exists():
         pytest.skip("samples/phantom_ct.nii.gz not generated")
-    for iso, radii in ((620, (28.0, 24.0, 25.0)), (100, (31.0, 27.0, 28.0))):
+    for iso, radii in ((620, (26.0, 22.0, 23.0)), (100, (31.0, 27.0, 28.0))):
         gs = scan.convert_file(path, iso=str(iso))
         g = gs["surface"]
         for axis in range(3):
             x = np.zeros(3)
             x[axis] = radii[axis]
             assert abs(g.sample_trilinear([x])[0]) < 0.15  # mm
-    x = np.array([[26.0, 0, 0], [29.5, 0, 0], [33.0, 0, 0]])
-    np.testing.assert_array_equal(np.sign(g.sample_trilinear(x)), [-1, -1, 1])  # iso 100: tissue, bone, air
+    x = np.array([[24.0, 0, 0], [28.5, 0, 0], [33.0, 0, 0]])
+    # iso 100: tissue (40 HU) is below it, so outside; bone inside; air outside.
+    np.testing.assert_array_equal(np.sign(g.sample_trilinear(x)), [1, -1, 1])
     assert gs["density"].sample_nearest([[0.0, 0.0, 0.0]])[0] == pytest.approx(40, abs=40)
