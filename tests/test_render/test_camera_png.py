@@ -155,3 +155,14 @@ def test_png_inputs_are_checked(tmp_path, image, bits, match):
 def test_encode_png_is_deterministic():
     img = np.linspace(0, 1, 30).reshape(5, 6)
     assert encode_png(img) == encode_png(img)
+
+
+def test_package_exports_are_lazy_and_complete():
+    import importlib
+
+    import distmap.render as r
+
+    for name in r.__all__:
+        assert getattr(r, name) is getattr(importlib.import_module(f"distmap.render.{r._EXPORTS[name]}"), name)
+    with pytest.raises(AttributeError, match="has no attribute 'nope'"):
+        r.nope  # noqa: B018
