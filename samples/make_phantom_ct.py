@@ -4,7 +4,8 @@
 tissue (40) inside a bone shell (1200, an ellipsoidal "skull") with a
 dense inclusion (800). The shell is 5 mm thick: 3.3 slices, so a one-voxel
 pre-filter keeps its full contrast. Partial-volume edges, a Gaussian point-spread of 0.6 voxel
-and +-8 HU noise (seeded). The bone surface is ``--iso 400``; the skin ``--iso -500``.
+and +-8 HU noise (seeded). Each face is found at its mid-level: ``--iso 620`` the
+inner bone face, ``--iso 100`` the outer one; Otsu (``--iso auto``) picks about -350 HU.
 
 Run: ``.venv/bin/python samples/make_phantom_ct.py`` (writes next to this file).
 """
