@@ -1682,7 +1682,7 @@ def _html(result: BatchResult) -> str:
     rows = []
     for r in result.records:
         thumb = r.get("thumbnail")
-        img = f'<img src="{e(thumb)}" width="{THUMBNAIL_SIZE}" alt="">' if thumb else ""
+        img = f'<img src="{e(thumb)}" width="96" height="96" alt="">' if thumb else ""
         status = r["status"]
         cls = {"failed": "bad", "converted": "ok", "up_to_date": "same"}.get(status, "")
         ev = r.get("evaluation") or {}
@@ -1692,19 +1692,23 @@ def _html(result: BatchResult) -> str:
             e(r.get("output") or ""), f"{r.get('active_voxels') or '':,}" if r.get("active_voxels") else "",
             f"{r['voxel_size']:.4g}" if r.get("voxel_size") else "",
             f"{r.get('file_bytes', 0) / 2**20:.2f}" if r.get("file_bytes") else "",
-            f"{r.get('seconds') or 0:.2f}" if status == "converted" else "",
+            (f"{r.get('seconds') or 0:.2f}" if status == "converted"
+             else f'<span class="same">{r["converted_seconds"]:.2f}</span>' if r.get("converted_seconds") else ""),
             "" if ne is None else f"{ne:.3f}",
             e(r.get("error") or "; ".join(r.get("warnings") or [])),
         ]
-        rows.append("<tr>" + "".join(f"<td>{x}</td>" for x in cells) + "</tr>")
+        rows.append("<tr>" + "".join(f"<td>{x}</td>" for x in cells[:-1]) + f'<td class="msg">{cells[-1]}</td></tr>')
     head = ["", "asset", "status", "source", "output", "active voxels", "voxel size", "MiB", "seconds",
             "normal error (deg)", "error / warnings"]
     return (
         "<!doctype html>\n<html><head><meta charset=\"utf-8\"><title>distmap batch</title>\n<style>"
         "body{font-family:sans-serif}table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:4px;"
-        "vertical-align:middle}.bad{color:#b00;font-weight:bold}.ok{color:#070}.same{color:#555}</style></head>\n"
+        "vertical-align:middle}td.msg{min-width:24em;max-width:48em;word-break:break-word;font-size:90%}"
+        ".bad{color:#b00;font-weight:bold}.ok{color:#070}.same{color:#777}</style></head>\n"
         f"<body><h1>distmap batch</h1><p>{c['converted']} converted, {c['up_to_date']} up to date, "
-        f"{c['failed']} failed, {result.seconds:.1f} s ({e(result.executor)})</p>\n<table><tr>"
+        f"{c['failed']} failed, {result.seconds:.1f} s"
+        + (f" on {e(result.executor)}" if result.executor != "none" else " (nothing to convert)")
+        + "; grey seconds: the earlier run that converted it</p>\n<table><tr>"
         + "".join(f"<th>{h}</th>" for h in head) + "</tr>\n" + "\n".join(rows) + "\n</table></body></html>\n"
     )
 
