@@ -3,14 +3,16 @@
 * :func:`render_grid` (:mod:`~distmap.render.raycast`): sphere-traced level sets and the
   patent's volume ray caster, Phong-shaded with the estimators of
   :mod:`~distmap.render.normals`; :func:`write_png` writes the image.
-* :func:`evaluate` and :func:`evaluate_phantom` (:mod:`~distmap.render.evaluate`):
+* :func:`distmap.render.evaluate.evaluate` and :func:`evaluate_phantom`:
   angular normal error against ground truth (:mod:`~distmap.render.truth`), the
   Fig. 7 phantoms, the error view; :func:`write_report_html`
   (:mod:`~distmap.render.report`) writes a self-contained report.
 * :func:`plan_voxel_size` (:mod:`~distmap.render.error_model`): the coarsest voxel
   size that meets a normal-error target.
 
-Names are imported on first use, so ``import distmap.render`` stays cheap.
+Names are imported on first use, so ``import distmap.render`` stays cheap. The
+evaluator's main function is not re-exported: ``distmap.render.evaluate`` is its
+module, so use ``from distmap.render.evaluate import evaluate``.
 """
 
 from __future__ import annotations
@@ -29,7 +31,6 @@ _EXPORTS = {
     "write_png": "png",
     "Estimator": "normals",
     "estimate_normals": "normals",
-    "evaluate": "evaluate",
     "evaluate_phantom": "evaluate",
     "make_phantom": "evaluate",
     "error_view": "evaluate",
