@@ -85,7 +85,7 @@ def main(argv=None) -> int:
         runs["tiny_local_2"] = _run(tiny, work / "tiny_2", jobs=2, force=True)
         t = time.perf_counter()
         with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
-                          dashboard_address=None, silence_logs=50) as cluster:
+                          dashboard_address=":0", silence_logs=50) as cluster:
             results["dask_cluster_start_seconds"] = time.perf_counter() - t
             runs["dask_2"] = _run(specs, work / "dask_2", scheduler=cluster.scheduler_address, force=True)
             print(f"dask, 2 workers : {runs['dask_2']['seconds']:8.1f} s", flush=True)
