@@ -232,7 +232,8 @@ def _cmd_evaluate(args) -> int:
         raise _usage("--phantom takes no GRID and no --truth")
     if args.phantom is None and (args.grid is None or args.truth is None):
         raise _usage("give GRID and --truth SOURCE, or --phantom")
-    from distmap.render import evaluate, evaluate_phantom, truth_from_source, write_report_html
+    from distmap.render import evaluate_phantom, truth_from_source, write_report_html
+    from distmap.render.evaluate import evaluate
 
     if args.phantom is not None:
         result = evaluate_phantom(args.phantom, radius_voxels=args.radius_voxels, field=args.field)

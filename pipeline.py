@@ -93,7 +93,8 @@ def run_asset(asset: dict, out: Path) -> dict:
         rec["render"] = f"{name}.png"
 
         if asset.get("truth") is not None:
-            from distmap.render import evaluate, truth_from_source
+            from distmap.render import truth_from_source
+            from distmap.render.evaluate import evaluate
 
             t3 = time.perf_counter()
             result = evaluate(surface, truth_from_source(asset["truth"]), samples=int(asset.get("samples", 5000)))
