@@ -19,20 +19,25 @@ Both routes run one after the other in this process, so they see the same load.
 Errors against the exact B-rep distance (:func:`distmap.converters.cad.cad_distance`):
 at a sample of active voxel centres of distmap's grid (both routes' values
 there), and at points near the surface (exact surface samples moved along the
-normal by up to half a voxel: trilinear interpolation), split into smooth points
-and points within a voxel diagonal of a crease. The stated budget is checked:
-``centres`` at voxel centres, ``total`` at smooth interpolated points.
+normal by up to half a voxel: trilinear interpolation), split into points
+farther than a voxel diagonal from a crease and the rest. The stated budget is
+checked: ``centres`` at voxel centres; ``total`` at surface points whose cell's
+8 corners all have their nearest point on the point's own face (the field is C2
+there: no crease and no medial axis in the cell), tested at the coarsest
+resolution. Elsewhere the error is reported, not bounded.
 
 Normals (the sharp-edge study): at exact surface samples
 (:func:`distmap.converters.cad.cad_truth`), the angle between the exact normal and
 
 * ``cd2``: central differences of the trilinear field (``Grid.normal``, distmap),
 * ``stl_cd2``: the same estimator on the STL route's grid,
-* ``side_nearest``, ``side_blend``, ``side_plane``: a side channel holding the
-  exact distance gradient at voxel centres (what an exact-normal channel would
-  store): the nearest centre's gradient; the trilinear blend of the 8 corners'
-  gradients; the gradient of the corner whose tangent plane best explains the
-  point (``argmin |d_i + g_i . (p - c_i)|``),
+* ``side_nearest``, ``side_blend``, ``side_plane``, ``side_cone25``: the exact
+  normal channel (``cad_to_sdf(..., normals=True)``: the exact distance gradient
+  at voxel centres): the nearest centre's gradient; the trilinear blend of the 8
+  corners' gradients; the gradient of the corner whose tangent plane best
+  explains the point (``argmin |d_i + g_i . (p - c_i)|``); and
+  :func:`distmap.converters.cad.side_normals`, the blend of the corners within
+  25 degrees of that corner's gradient,
 
 binned by distance to the nearest crease in voxels.
 
@@ -163,7 +168,10 @@ def distmap_route(path: Path, h: float, tmp: Path):
 
 
 def _side_channel(query, grid, points, exact_normals):
-    """Normal errors of three side-channel estimators built on exact gradients at voxel centres."""
+    """Normal errors of side-channel estimators built on exact distances and gradients at voxel centres.
+
+    Also returns the face of each of the 8 corners' nearest points, (M, 8), -1 on edges.
+    """
     tr = grid.transform
     uvw = tr.world_to_index(points)
     base = np.floor(uvw).astype(np.int64)
@@ -173,24 +181,30 @@ def _side_channel(query, grid, points, exact_normals):
     uniq, inv = np.unique(ijk, axis=0, return_inverse=True)
     xyz = tr.index_to_world(uniq.astype(float))
     grads = np.empty_like(xyz)
+    dist = np.empty(len(xyz))
+    face = np.empty(len(xyz), np.int64)
     for i, c in enumerate(xyz):
-        d, kind, index, q, uv = query.nearest(c)
-        g = (c - q) / d if d > 0 else query.face_normal(index, *uv)
-        s, _, _ = query.signed(c, d * (1 + 1e-9) + 1e-12)
-        grads[i] = -g if s < 0 else g
+        dist[i], face[i], _, grads[i] = query.signed(c)
+    grads = np.nan_to_num(grads, nan=0.0)
+    f8 = face[inv.reshape(-1)].reshape(len(points), 8)
     g8 = grads[inv.reshape(-1)].reshape(len(points), 8, 3)
     c8 = xyz[inv.reshape(-1)].reshape(len(points), 8, 3)
-    d8 = grid.values_at_ijk(ijk).reshape(len(points), 8)
+    d8 = dist[inv.reshape(-1)].reshape(len(points), 8)
     w = np.ones((len(points), 8))
     for n, (i, j, k) in enumerate(corners):
         w[:, n] = (frac[:, 0] if i else 1 - frac[:, 0]) * (frac[:, 1] if j else 1 - frac[:, 1]) * (
             frac[:, 2] if k else 1 - frac[:, 2])
+    from distmap.converters.cad import _blend_side_normals
+
     nearest = g8[np.arange(len(points)), np.argmax(w, axis=1)]
     blend = (w[:, :, None] * g8).sum(1)
     resid = np.abs(d8 + ((points[:, None, :] - c8) * g8).sum(-1))
     plane = g8[np.arange(len(points)), np.argmin(resid, axis=1)]
-    return {"side_nearest": _angle(nearest, exact_normals), "side_blend": _angle(blend, exact_normals),
-            "side_plane": _angle(plane, exact_normals)}
+    act = np.ones(w.shape, bool)
+    cone = _blend_side_normals(points, c8, d8, g8, w, act, 25.0)
+    errors = {"side_nearest": _angle(nearest, exact_normals), "side_blend": _angle(blend, exact_normals),
+              "side_plane": _angle(plane, exact_normals), "side_cone25": _angle(cone, exact_normals)}
+    return errors, f8
 
 
 def _lagrange_normals(grid, points_mm, h_mm):
@@ -273,12 +287,21 @@ def bench_part(path: Path, resolution: int, samples: int, side: int, rng, tmp: P
     if side and model.open_bodies == 0:
         q = BrepQuery(list(model.bodies))
         t0 = time.perf_counter()
-        extra = _side_channel(q, g, truth.points[sel], truth.normals[sel])
+        extra, f8 = _side_channel(q, g, truth.points[sel], truth.normals[sel])
         rec["side_channel_s"] = time.perf_counter() - t0
         for k, v in extra.items():
             full = np.full(len(truth), np.nan)
             full[sel] = v
             normals[k] = full
+        # Cells whose 8 corners all see the sample's own face: there the field is
+        # smooth (no crease, no medial axis) and the voxel bound must hold. The
+        # corners' values are the grid's, interpolated at the truth point itself.
+        clean = (f8 == truth.face_ids[sel][:, None]).all(1)
+        e_clean = np.abs(g.sample_trilinear(truth.points[sel][clean]))
+        rec["interpolated"]["clean_cells"] = int(clean.sum())
+        rec["interpolated"]["clean_vox"] = _stats(e_clean / h)
+        rec["interpolated"]["verified_clean"] = bool(e_clean.max() <= res.budget["total"] * (1 + 1e-6)) \
+            if clean.any() else None
     rec["normals_deg"] = {k: {"all": _stats(v), "by_edge_voxels": _binned(v, edge_vox)} for k, v in normals.items()}
     return rec
 
@@ -353,7 +376,7 @@ def chart(results: dict, path: Path) -> None:
     ax = axes[1]
     centers = [0.25, 0.75, 1.5, 3.0, 6.0]
     for key, style in (("cd2", "-o"), ("stl_cd2", "--o"), ("side_nearest", ":s"), ("side_blend", ":^"),
-                       ("side_plane", "-s")):
+                       ("side_plane", "-.s"), ("side_cone25", "-s")):
         means = []
         for b in range(len(centers)):
             vals = [r["normals_deg"][key]["by_edge_voxels"][b] for r in runs if key in r["normals_deg"]]
@@ -449,9 +472,12 @@ def _print_run(r: dict) -> None:
         msg += f", STL route max {c['stl_vox']['max']:.4f} vox"
     if i["smooth_vox"]:
         msg += (f"; interpolated smooth max {i['smooth_vox']['max']:.4f} vox (bound {i['bound_vox']:.4f}, "
-                f"{'ok' if i['verified_smooth'] else 'EXCEEDED'})")
+                f"{'within' if i['verified_smooth'] else 'above'} it: not a bound off clean cells)")
     if i["crease_vox"]:
         msg += f", near creases max {i['crease_vox']['max']:.4f} vox"
+    if i.get("clean_vox"):
+        msg += (f"; on {i['clean_cells']} smooth cells max {i['clean_vox']['max']:.4f} vox "
+                f"({'ok' if i['verified_clean'] else 'EXCEEDED'})")
     print(msg)
     n = r["normals_deg"]
     print("    normals mean deg: " + ", ".join(f"{k} {v['all']['mean']:.3f}" for k, v in n.items() if v["all"]))

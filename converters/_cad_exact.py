@@ -221,14 +221,33 @@ class BrepQuery:
             n = -n
         return n
 
-    def signed(self, p, upper: float = math.inf) -> tuple[float, int, int]:
-        """``(distance, nearest face or -1, kind)``; negative inside a solid, unsigned for open bodies."""
+    def _gradient(self, p, q, dist, kind, index, uv, inside: bool) -> np.ndarray:
+        """Unit gradient of the signed distance: ``(p - q) / d`` away from the surface."""
+        if dist > self._tol:
+            g = (p - q) / dist
+        elif kind == NEAREST_FACE:
+            g = self.face_normal(index, *uv)
+            g = np.full(3, np.nan) if g is None else g / np.linalg.norm(g)
+            return g
+        else:
+            return np.full(3, np.nan)
+        return -g if inside else g
+
+    def signed(self, p, upper: float = math.inf) -> tuple[float, int, int, np.ndarray]:
+        """``(distance, nearest face or -1, kind, gradient (3,))`` at one point.
+
+        Negative inside a solid, unsigned for open bodies (whose gradient then
+        points away from the surface on both sides). The gradient is the unit
+        vector from the nearest point to ``p`` (flipped inside), the face normal
+        on the surface, NaN on an edge or vertex.
+        """
         p = np.asarray(p, dtype=np.float64)
         dist, kind, index, q, uv = self.nearest(p, upper)
         owner = self._owner(kind, index)
         solid = [b for b, body in enumerate(self.bodies) if body.kind is BodyKind.SOLID]
+        face = index if kind == NEAREST_FACE else -1
         if not solid:
-            return dist, index if kind == NEAREST_FACE else -1, kind
+            return dist, face, kind, self._gradient(p, q, dist, kind, index, uv, False)
         inside = None
         if self.bodies[owner].kind is BodyKind.SOLID and kind == NEAREST_FACE and dist > self._tol:
             n = self.face_normal(index, *uv)
@@ -242,19 +261,25 @@ class BrepQuery:
             inside = self._classify(owner, p) if dist > self._tol else False
         if not inside:
             inside = any(self._classify(b, p) for b in solid if b != owner)
-        return (-dist if inside else dist), (index if kind == NEAREST_FACE else -1), kind
+        grad = self._gradient(p, q, dist, kind, index, uv, bool(inside))
+        return (-dist if inside else dist), face, kind, grad
 
     def signed_many(self, points: np.ndarray, upper: np.ndarray | None = None):
-        """:meth:`signed` for (M, 3) points: ``(distance (M,), face (M,) int32, kind (M,) int8)``."""
+        """:meth:`signed` for (M, 3) points.
+
+        Returns ``distance (M,)``, ``face (M,) int32``, ``kind (M,) int8``,
+        ``gradient (M, 3)``.
+        """
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         up = np.full(len(pts), math.inf) if upper is None else np.asarray(upper, np.float64).reshape(-1)
         d = np.empty(len(pts))
         f = np.empty(len(pts), np.int32)
         k = np.empty(len(pts), np.int8)
+        g = np.empty((len(pts), 3))
         with quiet():
             for i, p in enumerate(pts):
-                d[i], f[i], k[i] = self.signed(p, float(up[i]))
-        return d, f, k
+                d[i], f[i], k[i], g[i] = self.signed(p, float(up[i]))
+        return d, f, k, g
 
 
 # -- process pool ----------------------------------------------------------------------
@@ -282,7 +307,7 @@ def _work(points: np.ndarray, upper: np.ndarray):
 
 
 def exact_signed_distance(bodies: list[CadBody], points, *, upper=None, workers: int | None = None,
-                          chunk: int = 512):
+                          chunk: int = 4096):
     """Exact signed distances from points to bodies.
 
     Parameters
@@ -295,7 +320,10 @@ def exact_signed_distance(bodies: list[CadBody], points, *, upper=None, workers:
         small costs a second search, never a wrong answer).
     workers : int, optional
         Processes; default all CPUs when there are more than ``4 * chunk`` points,
-        else 1 (in this process).
+        else 1 (in this process). Workers start with ``spawn`` (OCCT and numba
+        run threads, which ``fork`` would copy mid-state) and import OCP, about
+        2 s each; a script that calls this with workers must guard its entry
+        point with ``if __name__ == "__main__":``.
     chunk : int
         Points per task.
 
@@ -307,6 +335,8 @@ def exact_signed_distance(bodies: list[CadBody], points, *, upper=None, workers:
         Face of the nearest point, -1 when it is an edge or a vertex.
     kind : (M,) int8
         ``NEAREST_FACE``, ``NEAREST_EDGE`` or ``NEAREST_VERTEX``.
+    gradient : (M, 3) float64
+        Unit gradient of the signed distance (see :meth:`BrepQuery.signed`).
     """
     pts = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
     up = np.full(len(pts), math.inf) if upper is None else np.asarray(upper, np.float64).reshape(-1)
@@ -324,8 +354,7 @@ def exact_signed_distance(bodies: list[CadBody], points, *, upper=None, workers:
         with ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
                                  initializer=_init_worker, initargs=(tmp, kinds, names)) as pool:
             parts = list(pool.map(_work, [pts[s:s + chunk] for s in starts], [up[s:s + chunk] for s in starts]))
-    return (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
-            np.concatenate([p[2] for p in parts]))
+    return tuple(np.concatenate([p[i] for p in parts]) for i in range(4))
 
 
 # -- surface samples -------------------------------------------------------------------

@@ -350,7 +350,7 @@ def _mesh_bodies(bodies: list[CadBody], deflection: float, angle: float) -> list
 
 
 def tessellate_bodies(bodies: list[CadBody], *, deflection: float, angle: float = 0.5,
-                      overshoot: float = 1.5) -> CadMesh:
+                      overshoot: float = 2.0) -> CadMesh:
     """Mesh bodies with an absolute deflection; one welded mesh per body, concatenated.
 
     Bodies are not welded to each other: touching solids of an assembly keep

@@ -22,12 +22,11 @@ from OCP.BRep import BRep_Builder, BRep_Tool
 from OCP.BRepAdaptor import BRepAdaptor_Curve2d, BRepAdaptor_Surface
 from OCP.BRepBuilderAPI import BRepBuilderAPI_Sewing
 from OCP.BRepCheck import BRepCheck_Analyzer
-from OCP.BRepGProp import BRepGProp
+from OCP.BRepClass3d import BRepClass3d_SolidClassifier
 from OCP.BRepLProp import BRepLProp_SLProps
 from OCP.collections import IndexedDataMap_TopoDS_Shape_List_TopoDS_Shape_TopTools_ShapeMapHasher as AncestorMap
-from OCP.GProp import GProp_GProps
 from OCP.ShapeFix import ShapeFix_Solid
-from OCP.TopAbs import TopAbs_Orientation, TopAbs_ShapeEnum
+from OCP.TopAbs import TopAbs_Orientation, TopAbs_ShapeEnum, TopAbs_State
 from OCP.TopExp import TopExp
 from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Shape
 
@@ -114,10 +113,15 @@ def check_shape(shape: TopoDS_Shape) -> tuple[bool, tuple[int, ...]]:
     return False, bad
 
 
-def _volume(shape: TopoDS_Shape) -> float:
-    props = GProp_GProps()
-    BRepGProp.VolumeProperties_s(shape, props)
-    return float(props.Mass())
+def _inside_out(solid: TopoDS_Shape) -> bool:
+    """True when a closed solid's faces point inward (the point at infinity classifies IN).
+
+    Much cheaper than the sign of ``BRepGProp`` volume integrals (1.5 s for the
+    17 solids of ``occt_Motor-c.brep``).
+    """
+    cls = BRepClass3d_SolidClassifier(solid)
+    cls.PerformInfinitePoint(1e-9)
+    return cls.State() == TopAbs_State.TopAbs_IN
 
 
 def _compound(shapes) -> TopoDS_Compound:
@@ -154,7 +158,7 @@ def _unique_names(names: list[str]) -> list[str]:
 
 
 def _solid_body(name: str, path: str, solid: TopoDS_Shape, *, sewn: bool = False) -> CadBody:
-    if _volume(solid) < 0.0:
+    if _inside_out(solid):
         # An inside-out solid (faces oriented inward): flip it so that the
         # tessellation and the classifier agree on outside.
         logger.info("%s: solid is oriented inside out; reversed", path)

@@ -60,7 +60,7 @@ from types import MappingProxyType
 import numpy as np
 
 from distmap._deps import optional_import
-from distmap.errors import FormatError, InvalidInputError
+from distmap.errors import FormatError, InvalidInputError, ResourceLimitError
 from distmap.formats.grid import Grid, GridClass, GridSet
 from distmap.formats.transform import check_voxel_size
 from distmap.units import UNIT_MM
@@ -78,10 +78,12 @@ __all__ = [
     "cad_to_sdf",
     "cad_distance",
     "cad_truth",
+    "side_normals",
     "convert_file",
     "CAD_SUFFIXES",
     "DEFAULT_RESOLUTION",
     "DEFAULT_DEFLECTION_VOXELS",
+    "DEFAULT_EXACT_LIMIT",
 ]
 
 logger = logging.getLogger(__name__)
@@ -93,6 +95,8 @@ CAD_SUFFIXES = {".step": "step", ".stp": "step", ".iges": "iges", ".igs": "iges"
 DEFAULT_RESOLUTION = 256
 #: Default chordal deflection, in voxels.
 DEFAULT_DEFLECTION_VOXELS = 0.05
+#: Most active voxels the exact pass takes on by default (about 0.2-3 ms each per process).
+DEFAULT_EXACT_LIMIT = 1_000_000
 #: Names OCCT gives unnamed shapes; replaced by the file stem.
 _GENERIC_NAMES = {"COMPOUND", "COMPSOLID", "SOLID", "SHELL", "FACE", "SHAPE"}
 
@@ -107,9 +111,11 @@ class Assembly(StrEnum):
 class CadSign(StrEnum):
     """How inside is decided.
 
-    ``auto``: solids by the mesh converter's choice for their watertight
-    tessellation (``pseudonormal``, Bærentzen & Aanæs 2005, when clean), and
-    ``winding`` (Jacobson et al. 2013) as soon as a body is open, with a warning.
+    ``auto``: one valid solid by the angle-weighted pseudonormal of its
+    watertight, outward tessellation (Bærentzen & Aanæs 2005, exact there);
+    several solids, an invalid solid (when allowed) or any open body by
+    generalized winding numbers (Jacobson et al. 2013), open bodies with a
+    warning.
     ``winding``: generalized winding numbers for everything. ``unsigned``: no
     sign; the grid's class is ``unknown`` and its values are ``|d|``.
     """
@@ -409,15 +415,18 @@ def _model_tolerance(model: CadModel) -> float:
 
 
 def _exact_values(bodies, grid: Grid, *, ext_w: float, int_w: float, deflection: float, signed: bool,
-                  workers: int | None) -> tuple[Grid, dict]:
-    """Replace a grid's active values by exact B-rep distances; re-derive activity."""
+                  workers: int | None, normals: bool = False) -> tuple[Grid, dict, list]:
+    """Replace a grid's active values by exact B-rep distances; re-derive activity.
+
+    With ``normals``, also the three ``normal_*`` channel grids (see :func:`side_normals`).
+    """
     from distmap.converters._cad_exact import exact_signed_distance
 
     h = grid.voxel_size
     ijk, old = grid.active_ijk()
     xyz = grid.transform.index_to_world(ijk.astype(np.float64))
     upper = np.abs(old) + 2.0 * deflection + 1e-9 * h
-    d, _, _ = exact_signed_distance(bodies, xyz, upper=upper, workers=workers)
+    d, _, _, grad = exact_signed_distance(bodies, xyz, upper=upper, workers=workers)
     if not signed:
         d = np.abs(d)
     elif not any(b.kind.value == "solid" for b in bodies) or any(b.kind.value == "open" for b in bodies):
@@ -443,7 +452,25 @@ def _exact_values(bodies, grid: Grid, *, ext_w: float, int_w: float, deflection:
     meta.update({f"cad_{k}": v for k, v in stats.items()})
     out = grid.replace(leaf_values=values.reshape(n, 8, 8, 8), leaf_active=act, background=background,
                        tile_values=np.full(grid.tile_count, -background), metadata=meta)
-    return out, stats
+    channels = []
+    if normals:
+        if signed and any(b.kind.value == "open" for b in bodies):
+            # Open bodies' exact gradients point away from the surface on both
+            # sides; the signed field's gradient flips where the sign says inside.
+            grad = grad * np.where(d < 0, -1.0, 1.0)[:, None]
+        # No gradient on an edge or vertex itself: stored as 0, which side_normals skips.
+        keep = leaf_of[active], local[active], np.nan_to_num(grad[active], nan=0.0)
+        for axis, nm in enumerate("xyz"):
+            v = np.zeros(grid.leaf_active.shape, np.float32)
+            a = np.zeros(grid.leaf_active.shape, bool)
+            v[keep[0], keep[1][:, 0], keep[1][:, 1], keep[1][:, 2]] = keep[2][:, axis]
+            a[keep[0], keep[1][:, 0], keep[1][:, 1], keep[1][:, 2]] = True
+            channels.append(Grid(grid.leaf_origins, v, a, transform=grid.transform, background=0.0,
+                                 grid_class=GridClass.UNKNOWN, name=f"{grid.name}_normal_{nm}" if grid.name != "surface"
+                                 else f"normal_{nm}",
+                                 metadata={"description": f"{nm} of the unit gradient of the exact B-rep distance "
+                                                          "at voxel centres (distmap.converters.cad.side_normals)"}))
+    return out, stats, channels
 
 
 def _keys_of(ijk: np.ndarray) -> np.ndarray:
@@ -461,7 +488,7 @@ def _unsigned(grid: Grid) -> Grid:
 
 
 def _convert_bodies(bodies, *, name, h, ext_w, int_w, fill_interior, sign, deflection, angle, exact,
-                    workers, timings):
+                    workers, timings, normals=False, exact_limit=DEFAULT_EXACT_LIMIT):
     from distmap.converters import mesh as _mesh
     from distmap.converters._cad_mesh import tessellate_bodies
 
@@ -479,8 +506,10 @@ def _convert_bodies(bodies, *, name, h, ext_w, int_w, fill_interior, sign, defle
         # 2005) and the mesh converter's auto diagnostics can be skipped.
         mesh_sign = "pseudonormal"
     else:
-        mesh_sign = "auto"  # touching or overlapping solids: let it look
-    
+        # Several solids touch or overlap: the winding number of their union is
+        # at least one inside any of them (Jacobson et al. 2013), whatever the
+        # contacts, so no mesh diagnostics are needed.
+        mesh_sign = "winding"
     margin = 2.0 * mesh.achieved_deflection / h + 0.01 if exact else 0.0
     t0 = time.perf_counter()
     res = _mesh.mesh_to_sdf(mesh.vertices, mesh.triangles, voxel_size=h, half_width=max(ext_w, int_w),
@@ -489,14 +518,20 @@ def _convert_bodies(bodies, *, name, h, ext_w, int_w, fill_interior, sign, defle
     timings["distance"] += time.perf_counter() - t0
     grid = res.grid
     stats = {}
+    channels = []
     if exact:
+        if grid.active_voxels > exact_limit:
+            raise ResourceLimitError(
+                f"the exact pass would query {grid.active_voxels:,} voxels (about 1 ms each per process), over "
+                f"exact_limit={exact_limit:,}; use a larger voxel size, or raise exact_limit")
         t0 = time.perf_counter()
-        grid, stats = _exact_values(bodies, grid, ext_w=ext_w, int_w=int_w, deflection=mesh.achieved_deflection,
-                                    signed=sign is not CadSign.UNSIGNED, workers=workers)
+        grid, stats, channels = _exact_values(
+            bodies, grid, ext_w=ext_w, int_w=int_w, deflection=mesh.achieved_deflection,
+            signed=sign is not CadSign.UNSIGNED, workers=workers, normals=normals)
         timings["exact"] += time.perf_counter() - t0
     if sign is CadSign.UNSIGNED:
         grid = _unsigned(grid)
-    return grid, mesh, res.sign.value, stats
+    return grid, mesh, res.sign.value, stats, channels
 
 
 def cad_to_sdf(
@@ -513,7 +548,9 @@ def cad_to_sdf(
     deflection: float | None = None,
     angle: float = 0.5,
     allow_invalid: bool = False,
+    normals: bool = False,
     workers: int | None = None,
+    exact_limit: int = DEFAULT_EXACT_LIMIT,
     unit: str = "mm",
 ) -> CadSDF:
     """Narrow-band signed distance grid of a CAD model, with its error budget.
@@ -539,8 +576,17 @@ def cad_to_sdf(
         Angular deflection of the tessellation, radians.
     allow_invalid : bool
         Convert bodies that fail BRepCheck (reported in the metadata) instead of refusing.
+    normals : bool
+        Also store the exact normal channel: grids ``normal_x``, ``normal_y``,
+        ``normal_z`` (class ``unknown``, the surface's active voxels) holding the
+        unit gradient of the exact B-rep distance at each voxel centre, for
+        :func:`side_normals`. Needs the exact pass, so it implies ``exact=True``
+        (its cost). Near creases it cuts the mean normal error about tenfold
+        against central differences (``bench/bench_cad.py``).
     workers : int, optional
         Processes for exact mode (default: all CPUs for large jobs).
+    exact_limit : int
+        Most active voxels the exact pass may query.
     unit : str
         Unit of in-memory shapes (see :func:`as_cad_model`).
 
@@ -553,7 +599,8 @@ def cad_to_sdf(
     InvalidInputError
         Bad options, an empty model, invalid bodies (unless ``allow_invalid``).
     ResourceLimitError
-        From the mesh converter when the band is too large.
+        From the mesh converter when the band is too large; in exact mode when
+        the band has more than ``exact_limit`` active voxels.
     """
     t_read = time.perf_counter()
     model = as_cad_model(source, unit=unit)
@@ -561,7 +608,8 @@ def cad_to_sdf(
     h = check_voxel_size(voxel_size)
     assembly = _coerce(Assembly, assembly, "assembly")
     sign = _coerce(CadSign, sign, "sign")
-    for flag, nm in ((exact, "exact"), (fill_interior, "fill_interior"), (allow_invalid, "allow_invalid")):
+    for flag, nm in ((exact, "exact"), (fill_interior, "fill_interior"), (allow_invalid, "allow_invalid"),
+                     (normals, "normals")):
         if not isinstance(flag, (bool, np.bool_)):
             raise InvalidInputError(f"{nm} must be True or False, got {flag!r}")
     hw = float(half_width)
@@ -586,11 +634,14 @@ def cad_to_sdf(
 
     timings = {"read": t_read, "tessellate": 0.0, "distance": 0.0, "exact": 0.0}
     groups = [(b.name, [b]) for b in model.bodies] if assembly is Assembly.SEPARATE else [("surface", list(model.bodies))]
-    grids, meshes, all_stats, methods = [], [], [], []
+    exact = bool(exact) or bool(normals)
+    grids, meshes, all_stats, methods, extra = [], [], [], [], []
     for gname, bodies in groups:
-        grid, mesh, method, stats = _convert_bodies(
+        grid, mesh, method, stats, channels = _convert_bodies(
             bodies, name=gname, h=h, ext_w=ext_w, int_w=int_w, fill_interior=bool(fill_interior), sign=sign,
-            deflection=defl, angle=angle, exact=bool(exact), workers=workers, timings=timings)
+            deflection=defl, angle=angle, exact=exact, workers=workers, timings=timings, normals=bool(normals),
+            exact_limit=int(exact_limit))
+        extra += channels
         grids.append(grid)
         meshes.append(mesh)
         all_stats.append(stats)
@@ -638,8 +689,76 @@ def cad_to_sdf(
         m.update(meta)
         m.update({f"cad_{k}": v for k, v in stats.items()})
         out.append(g.replace(metadata=m))
-    return CadSDF(grids=GridSet(out, metadata=meta), model=model, meshes=tuple(meshes),
+    return CadSDF(grids=GridSet(out + extra, metadata=meta), model=model, meshes=tuple(meshes),
                   budget=MappingProxyType(budget), seconds=MappingProxyType(timings))
+
+
+def side_normals(grids: GridSet, xyz, *, surface: str = "surface", cone_deg: float = 25.0) -> np.ndarray:
+    """Normals at world points from the exact normal channel (``cad_to_sdf(..., normals=True)``).
+
+    For each point, the 8 voxel centres around it each carry the exact distance
+    ``d_i`` and the unit gradient ``g_i`` of the B-rep distance. The corner whose
+    tangent plane best explains the point, ``argmin |d_i + g_i . (p - c_i)|``,
+    names the face the point is on; the normal is the trilinear blend of the
+    corners whose gradient lies within ``cone_deg`` of that corner's, normalised.
+    On smooth surface every corner agrees and the blend is a trilinear
+    interpolation of exact normals; at a crease, corners that see the other face
+    are left out, so the normal does not smear across the edge as central
+    differences do. Measured on the shared CAD parts at 64 voxels across
+    (``bench/bench_cad.py``): mean error 0.6 deg against 5.5 deg for CD2 on
+    ``occt_screw.step``, 0.9 against 8.8 deg on ``trimesh_featuretype.step``,
+    0.002 against 0.06 deg on the sphere.
+
+    Parameters
+    ----------
+    grids : GridSet
+        With ``surface`` (or ``surface``-named level set) and ``normal_x/y/z``
+        (``<surface>_normal_x`` ... for a separate body's grid).
+    xyz : (M, 3) array_like of float
+        World points, normally on or near the surface.
+    surface : str
+        Name of the level set.
+    cone_deg : float
+        Gradients within this angle of the chosen corner's are blended.
+
+    Returns
+    -------
+    (M, 3) float64
+        Unit normals; NaN where no corner is active.
+    """
+    g = grids[surface]
+    prefix = "normal_" if surface == "surface" else f"{surface}_normal_"
+    try:
+        comp = [grids[prefix + a] for a in "xyz"]
+    except KeyError as exc:
+        raise InvalidInputError(f"no exact normal channel {prefix}x/y/z in the grid set; convert with normals=True") from exc
+    p = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    uvw = g.transform.world_to_index(p)
+    base = np.floor(uvw).astype(np.int64)
+    frac = uvw - base
+    corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])
+    ijk = (base[:, None, :] + corners[None]).reshape(-1, 3)
+    d8 = g.values_at_ijk(ijk).reshape(-1, 8)
+    g8 = np.nan_to_num(np.stack([c.values_at_ijk(ijk) for c in comp], -1).reshape(-1, 8, 3), nan=0.0)
+    act = g.is_active_ijk(ijk).reshape(-1, 8) & (np.einsum("mki,mki->mk", g8, g8) > 0.5)
+    c8 = g.transform.index_to_world(ijk.astype(np.float64)).reshape(-1, 8, 3)
+    w = np.ones((len(p), 8))
+    for n, (i, j, k) in enumerate(corners):
+        w[:, n] = ((frac[:, 0] if i else 1 - frac[:, 0]) * (frac[:, 1] if j else 1 - frac[:, 1])
+                   * (frac[:, 2] if k else 1 - frac[:, 2]))
+    return _blend_side_normals(p, c8, d8, g8, w, act, cone_deg)
+
+
+def _blend_side_normals(p, c8, d8, g8, w, act, cone_deg: float) -> np.ndarray:
+    """The :func:`side_normals` rule on (M, 8) corner arrays: plane-chosen corner, cone-limited blend."""
+    resid = np.abs(d8 + np.einsum("mki,mki->mk", p[:, None, :] - c8, g8))
+    resid = np.where(act, resid, np.inf)
+    best = g8[np.arange(len(p)), np.argmin(resid, axis=1)]
+    agree = act & (np.einsum("mki,mi->mk", g8, best) >= math.cos(math.radians(float(cone_deg))))
+    n = np.einsum("mk,mki->mi", w * agree + 1e-12 * agree, g8)
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(norm > 0, n / norm, np.nan)
 
 
 def convert_file(
@@ -655,6 +774,7 @@ def convert_file(
     unit: str | None = None,
     deflection: float | None = None,
     allow_invalid: bool | None = None,
+    normals: bool | None = None,
     workers: int | None = None,
 ) -> GridSet:
     """Read a CAD file and convert it (the dispatcher's entry point).
@@ -670,7 +790,7 @@ def convert_file(
         Unit of ``voxel_size`` (``mm``, ``cm``, ``m``, ``in``, ``ft``, ``um``).
     interior : str, optional
         ``band`` (default) or ``fill``.
-    exact, sign, assembly, deflection, allow_invalid, workers
+    exact, sign, assembly, deflection, allow_invalid, normals, workers
         As :func:`cad_to_sdf`; ``deflection`` in model units.
     unit : str, optional
         Convert the geometry to this unit (see :func:`read_cad`).
@@ -702,7 +822,7 @@ def convert_file(
         res = cad_to_sdf(
             model, voxel_size=h, half_width=half_width, fill_interior=interior == "fill", exact=bool(exact),
             assembly=assembly or Assembly.UNION, sign=sign or CadSign.AUTO, deflection=deflection,
-            allow_invalid=bool(allow_invalid), workers=workers)
+            allow_invalid=bool(allow_invalid), normals=bool(normals), workers=workers)
     except InvalidInputError as exc:
         if str(p) in str(exc):
             raise
@@ -885,26 +1005,13 @@ class CadSurface:
     def normals_near(self, xyz) -> np.ndarray:
         """Exact unit normal of the nearest surface point to each of (M, 3) points.
 
-        Inside a face: the face's outward normal there. On an edge or a vertex,
-        where the surface has no normal: the direction from the nearest point to
-        the query, oriented outward (the gradient of the signed distance).
+        On a face: the face's outward normal there; off the surface: the gradient
+        of the signed distance (the direction from the nearest point, outward),
+        which is the nearest point's normal inside a face and the only normal an
+        edge or vertex has.
         """
-        from distmap.converters._cad_exact import NEAREST_FACE
-
-        q = self.query
-        pts = np.asarray(xyz, np.float64).reshape(-1, 3)
-        out = np.empty_like(pts)
-        for i, p in enumerate(pts):
-            dist, kind, index, near, uv = q.nearest(p)
-            n = q.face_normal(index, *uv) if kind == NEAREST_FACE else None
-            if n is None:
-                d = p - near
-                norm = float(np.linalg.norm(d))
-                n = d / norm if norm > 0 else np.full(3, np.nan)
-                if q.signed(p)[0] < 0:
-                    n = -n
-            out[i] = n / np.linalg.norm(n)
-        return out
+        _, _, _, g = self.query.signed_many(np.asarray(xyz, np.float64).reshape(-1, 3))
+        return g
 
     def edge_distance(self, xyz, *, angle_deg: float = 30.0) -> np.ndarray:
         """Distance from (M, 3) points to the nearest crease sharper than ``angle_deg``; inf if none."""
@@ -949,5 +1056,5 @@ def cad_distance(source, points, *, upper=None, workers: int | None = None, unit
         raise InvalidInputError(f"points must be finite (M, 3) coordinates, got shape {p.shape}")
     from distmap.converters._cad_exact import exact_signed_distance
 
-    d, _, _ = exact_signed_distance(list(model.bodies), p, upper=upper, workers=workers)
+    d, _, _, _ = exact_signed_distance(list(model.bodies), p, upper=upper, workers=workers)
     return d

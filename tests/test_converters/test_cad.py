@@ -18,7 +18,7 @@ pytest.importorskip("OCP")
 from distmap.cli import main  # noqa: E402
 from distmap.converters import cad  # noqa: E402
 from distmap.converters.dispatch import convert_path  # noqa: E402
-from distmap.errors import FormatError, InvalidInputError  # noqa: E402
+from distmap.errors import FormatError, InvalidInputError, ResourceLimitError  # noqa: E402
 
 CAD = DATA / "cad"
 SAMPLES = REPO / "samples"
@@ -174,11 +174,12 @@ def test_empty_shape_is_refused():
 # build123d itself.
 _BOX = "from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox, BRepPrimAPI_MakeCylinder\n"
 SCRIPTS = {
-    "build": _BOX + "def build():\n    return BRepPrimAPI_MakeBox(10, 20, 30).Shape()\n",
+    # build() wins over a module-level part; the __main__ block (a viewer) is skipped.
+    "build": (_BOX + "part = BRepPrimAPI_MakeCylinder(1, 4).Shape()\n"
+              "def build():\n    return BRepPrimAPI_MakeBox(10, 20, 30).Shape()\n"
+              "if __name__ == '__main__':\n    raise SystemExit('viewer block must not run')\n"),
     "result": _BOX +
     "result = [BRepPrimAPI_MakeBox(10, 20, 30).Shape(), BRepPrimAPI_MakeCylinder(1, 4).Shape()]\n",
-    "part": (_BOX + "part = BRepPrimAPI_MakeBox(10, 20, 30).Shape()\n"
-             "if __name__ == '__main__':\n    raise SystemExit('viewer block must not run')\n"),
 }
 
 
@@ -308,7 +309,7 @@ def test_tessellation_is_watertight_outward_and_within_its_stated_deflection(sph
     probe = np.concatenate([(a + b + c) / 3, (a + b) / 2, (b + c) / 2, (c + a) / 2])
     deviation = np.abs(np.linalg.norm(probe, axis=1) - 5.0).max()
     assert deviation <= mesh.achieved_deflection * (1 + 1e-9)
-    assert mesh.achieved_deflection <= 1.5 * deflection
+    assert mesh.achieved_deflection <= 2.0 * deflection  # the re-mesh threshold
     assert mesh.curvature == pytest.approx(0.4)
 
 
@@ -366,7 +367,7 @@ def test_brep_query_matches_occt_distshapeshape_and_classifier():
     lo, hi = m.bounds()
     rng = np.random.default_rng(7)
     pts = lo - 0.05 * (hi - lo) + 1.1 * (hi - lo) * rng.random((30, 3))
-    got, _, _ = BrepQuery(list(m.bodies)).signed_many(pts)
+    got, _, _, _ = BrepQuery(list(m.bodies)).signed_many(pts)
     assert np.allclose(got, _occt_signed(m.bodies[0].shape, pts), atol=1e-9)
 
 
@@ -547,3 +548,71 @@ def test_cad_surface_answers_the_evaluator_queries(tet):
     edges = np.min([_seg_dist(q, verts[i], verts[j]) for i in range(4) for j in range(i + 1, 4)], axis=0)
     assert np.allclose(surf.edge_distance(q), edges, atol=1e-9)
     assert surf.max_curvature == 0.0
+
+
+def test_exact_normal_channel_beats_central_differences_at_creases(tet):
+    h = 0.25
+    res = cad.cad_to_sdf(tet, voxel_size=h, normals=True, workers=1)
+    assert {"surface", "normal_x", "normal_y", "normal_z"} <= set(res.grids)
+    g = res.grids.surface
+    assert g.metadata["cad_exact"] is True and res.grids["normal_x"].active_voxels == g.active_voxels
+    truth = cad.cad_truth(tet, samples=400, seed=8)
+    near = truth.edge_distance < 2 * h
+    assert near.sum() > 40
+
+    def err(n):
+        return np.degrees(np.arccos(np.clip((n * truth.normals).sum(1), -1, 1)))
+
+    side = err(cad.side_normals(res.grids, truth.points))
+    cd2 = err(g.normal(truth.points))
+    # Planar faces: the channel is exact away from the edges and nearly so at them.
+    assert side[~near].max() < 1e-4
+    assert side[near].mean() < 0.2 * cd2[near].mean()
+    with pytest.raises(InvalidInputError, match="no exact normal channel"):
+        cad.side_normals(cad.cad_to_sdf(tet, voxel_size=h).grids, truth.points)
+    with pytest.raises(ResourceLimitError, match="exact pass would query"):
+        cad.cad_to_sdf(tet, voxel_size=h, exact=True, exact_limit=100)
+
+
+def _open_box():
+    """A 2 x 2 x 2 box at the origin with its top face (z = 2) removed: an open shell."""
+    from OCP.BRep import BRep_Builder
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
+    from OCP.TopAbs import TopAbs_ShapeEnum
+    from OCP.TopoDS import TopoDS_Shell
+
+    from distmap.converters._cad_occt import bbox, indexed
+
+    b = BRep_Builder()
+    shell = TopoDS_Shell()
+    b.MakeShell(shell)
+    for f in indexed(BRepPrimAPI_MakeBox(2.0, 2.0, 2.0).Shape(), TopAbs_ShapeEnum.TopAbs_FACE):
+        lo, hi = bbox(f)
+        if not (lo[2] > 1.99 and hi[2] < 2.01):
+            b.Add(shell, f)
+    return shell
+
+
+def _open_box_distance(p):
+    """Unsigned distance to the five faces of the open box, as distance to axis-aligned rectangles."""
+    d = np.full(len(p), np.inf)
+    for axis, value in ((0, 0.0), (0, 2.0), (1, 0.0), (1, 2.0), (2, 0.0)):
+        q = np.clip(p, 0.0, 2.0)
+        q[:, axis] = value
+        d = np.minimum(d, np.linalg.norm(p - q, axis=1))
+    return d
+
+
+def test_open_shell_exact_mode_keeps_winding_signs_and_exact_magnitudes():
+    model = cad.as_cad_model(_open_box())
+    assert model.bodies[0].kind.value == "open" and model.bodies[0].free_edges == 4
+    h = 0.25
+    plain = cad.cad_to_sdf(model, voxel_size=h).grids.surface
+    exact = cad.cad_to_sdf(model, voxel_size=h, exact=True, workers=1).grids.surface
+    ijk, values = exact.active_ijk()
+    xyz = exact.transform.index_to_world(ijk.astype(float))
+    assert np.allclose(np.abs(values), _open_box_distance(xyz), atol=1e-6)
+    # Winding numbers: inside the cup is inside (|w| ~ 1 below the rim), outside is outside.
+    assert exact.sample_trilinear([[1.0, 1.0, 0.5]])[0] < 0 < exact.sample_trilinear([[1.0, 1.0, -0.5]])[0]
+    same = np.sign(plain.values_at_ijk(ijk)) == np.sign(values)
+    assert same.mean() > 0.99
