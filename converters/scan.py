@@ -379,7 +379,9 @@ def scan_to_sdf(
     label : int, list of int or "all", optional
         Treat the volume as a label map: one level set per label of the mask
         ``volume == label``, smoothed and iso-surfaced at 0.5. A single label gives
-        the grid ``surface``; several give ``label_<n>``.
+        the grid ``surface``; several give ``label_<n>``. With several, a label too
+        small to survive the pre-filter is skipped with a logged warning and named
+        in the set's ``metadata["skipped"]``.
     voxel_size : float, optional
         Output voxel edge, world units (default: the finest input spacing). The
         output keeps the input's rotation; voxels are cubic.
@@ -495,6 +497,7 @@ def scan_to_sdf(
         jobs.append(("surface", (lambda r: r), iso_v, np.zeros(3, np.int64), shape - 1, sig, meta))
 
     grids = []
+    skipped = []
     for name, prep, iso_v, in_lo, in_hi, sig, meta in jobs:
         meta = dict(meta, sigma_voxels=tuple(float(s) for s in sig),
                     sigma_mm=tuple(float(s) for s in sig * spacing), half_width=hw)
@@ -502,11 +505,23 @@ def scan_to_sdf(
         g = run(volume, prep, in_lo=np.asarray(in_lo, np.int64), in_hi=np.asarray(in_hi, np.int64), iso=iso_v,
                 sigma=sig, tout=tout, half_width=hw, name=name, metadata=meta)
         if g.active_voxels == 0:
-            raise InvalidInputError(f"{src}: no iso-surface at {iso_v:g} inside the volume for {name}")
+            if len(jobs) > 1:
+                # One of many labels too small to survive the pre-filter: say so, go on.
+                logger.warning("%s: %s has no surface after a %s-voxel pre-filter; skipped", src, name,
+                               meta["sigma_voxels"][0])
+                skipped.append(name)
+                continue
+            raise InvalidInputError(f"{src}: no iso-surface at {iso_v:g} inside the volume for {name}"
+                                    + (" (too small for the pre-filter; try sigma=0)" if np.any(sig > 0) else ""))
         grids.append(g)
+    if not grids:
+        raise InvalidInputError(f"{src}: no label has a surface after the pre-filter; try sigma=0")
     if keep_density:
         grids.append(density_grid(volume))
-    return GridSet(grids, metadata={"source": src, "converter": "distmap.converters.scan"})
+    gmeta = {"source": src, "converter": "distmap.converters.scan"}
+    if skipped:
+        gmeta["skipped"] = ",".join(skipped)
+    return GridSet(grids, metadata=gmeta)
 
 
 def convert_file(path, *, voxel_size=None, half_width: float = 3.0, iso=None, label=None, sigma=None,

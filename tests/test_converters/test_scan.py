@@ -338,3 +338,15 @@ def test_sample_phantom_ct_bone_shell():
     # iso 100: tissue (40 HU) is below it, so outside; bone inside; air outside.
     np.testing.assert_array_equal(np.sign(g.sample_trilinear(x)), [1, -1, 1])
     assert gs["density"].sample_nearest([[0.0, 0.0, 0.0]])[0] == pytest.approx(40, abs=40)
+
+
+def test_tiny_label_is_skipped_among_many_but_refused_alone(caplog):
+    lab = _two_balls()
+    lab[2, 2, 2] = 5  # one voxel: the one-voxel pre-filter leaves it below 0.5
+    gs = scan.scan_to_sdf(Volume(lab, np.eye(4), source="seg.nrrd"), label="all", keep_density=False)
+    assert sorted(gs) == ["label_1", "label_3"] and gs.metadata["skipped"] == "label_5"
+    assert "label_5 has no surface" in caplog.text
+    with pytest.raises(InvalidInputError, match=r"seg\.nrrd: no iso-surface at 0\.5 .* try sigma=0"):
+        scan.scan_to_sdf(Volume(lab, np.eye(4), source="seg.nrrd"), label=5, keep_density=False)
+    one = scan.scan_to_sdf(Volume(lab, np.eye(4)), label=5, sigma=0, keep_density=False)["surface"]
+    assert one.sample_trilinear([(2.0, 2.0, 2.0)])[0] < 0
