@@ -32,7 +32,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from distmap.converters._kernels import bvh as _bvh
 from distmap.converters._kernels import components as _cc
+from distmap.converters._kernels import pseudonormal as _pn
 from distmap.converters._kernels import triangle_distance as _td
 from distmap.converters._mesh_io import Mesh, load_mesh
 from distmap.converters._repair import RepairReport, repair_mesh
@@ -260,8 +262,6 @@ def mesh_distance(vertices, faces, points) -> np.ndarray:
     (M,) float64
         Euclidean distance to the nearest triangle.
     """
-    from distmap.converters._kernels import bvh as _bvh
-
     v, f = _check_mesh(vertices, faces)
     p = np.ascontiguousarray(np.asarray(points, np.float64).reshape(-1, 3))
     t3 = v[f]
@@ -380,17 +380,19 @@ def mesh_to_sdf(
 
     tris = np.ascontiguousarray((v / h)[f].reshape(-1, 9))
     keys, origins, dist, nearest, (tlo, thi) = _band(tris, width, h, limit)
-    from distmap.converters._kernels import bvh as _bvh
-
     tree = _bvh.build_bvh(tlo, thi, 8)
-    opened = _cc.open_edges(origins, dist, nearest, tris, *tree)
+    diag = topo.diagnostics()
+    fn, en, cn = topo.pseudonormals()
+    pn = _pn.pseudonormal_signs(origins, nearest, tris, fn, en, cn)
+    # Exact pseudonormal signs (watertight, oriented) spare most segment searches.
+    trust = diag.watertight and diag.oriented
+    opened = _cc.open_edges(origins, keys, dist, nearest, pn, trust, tris, *tree, _gk.KEY_BIAS, _gk.KEY_BITS)
     block_grid, glo, n_empty = _block_grid(origins, limit, h)
     labels, regions = _cc.band_components(origins, keys, dist, opened, block_grid, glo, n_empty,
                                           _gk.KEY_BIAS, _gk.KEY_BITS)
     del opened
 
     selfx = None
-    diag = topo.diagnostics()
     if requested is Sign.AUTO and diag.watertight and diag.oriented:
         # Only worth the search when the mesh could otherwise be clean.
         selfx = _bvh.self_intersecting(tris, topo.ids, *tree)
@@ -402,6 +404,8 @@ def mesh_to_sdf(
 
     ctx = SignContext(tris, topo, origins, dist, nearest, block_grid, glo, labels, regions)
     ctx.bvh = tree  # one hierarchy for segments, winding numbers and nearest queries
+    ctx.pseudonormals = (fn, en, cn)
+    ctx.voxel_pseudonormal = pn
     field = sign_band(method, ctx)
     inside = field.voxel_inside
 

@@ -123,27 +123,39 @@ def _segment_blocked(ax, ay, az, bx, by, bz, tris, node_lo, node_hi, child, star
 
 
 @njit(parallel=True)
-def open_edges(block_origins, dist, nearest, tris, node_lo, node_hi, child, start, count, order):
+def open_edges(block_origins, keys, dist, nearest, signs, trust_signs, tris, node_lo, node_hi, child,
+               start, count, order, key_bias, key_bits):
     """Which +x/+y/+z neighbour pairs of each voxel cannot be separated by the surface.
 
     A pair is open when ``d(a) + d(b) > 1`` (the balls argument in the module
-    docstring), or else when no triangle touches the segment between them (the
-    nearest triangles of both ends are tried first, then the hierarchy).
+    docstring; a neighbour outside every band block is beyond the band width, so at
+    least one voxel from the surface), or else when no triangle touches the segment
+    between them (the nearest triangles of both ends are tried first, then the
+    hierarchy). With ``trust_signs`` (a watertight, consistently oriented mesh, whose
+    pseudonormal signs are exact), a segment that misses both nearest triangles is
+    open when both ends have the same sign and closed when they differ, skipping the
+    hierarchy; voxels on the surface (sign 0) still take the exact test.
 
     Parameters
     ----------
     block_origins : (N, 3) int64
+    keys : (N,) int64
+        Sorted packed block keys, in the order of ``block_origins``.
     dist : (N, 512) float64
     nearest : (N, 512) int32
+    signs : (N, 512) int8
+        Pseudonormal sign per voxel (0 where undecided).
+    trust_signs : bool
     tris : (F, 9) float64
     node_lo, node_hi, child, start, count, order
         A :func:`~distmap.converters._kernels.bvh.build_bvh` hierarchy over ``tris``.
+    key_bias, key_bits : int
+        Block key packing.
 
     Returns
     -------
     (N, 512) uint8
-        Bit ``axis`` set when the pair (voxel, voxel + e_axis) is open. Pairs that
-        leave the block are decided by the segment test alone.
+        Bit ``axis`` set when the pair (voxel, voxel + e_axis) is open.
     """
     n = block_origins.shape[0]
     out = np.zeros((n, 512), np.uint8)
@@ -153,26 +165,37 @@ def open_edges(block_origins, dist, nearest, tris, node_lo, node_hi, child, star
         ox = block_origins[b, 0]
         oy = block_origins[b, 1]
         oz = block_origins[b, 2]
+        nb = np.empty(3, np.int64)
+        for axis in range(3):
+            cx = (ox >> 3) + (1 if axis == 0 else 0)
+            cy = (oy >> 3) + (1 if axis == 1 else 0)
+            cz = (oz >> 3) + (1 if axis == 2 else 0)
+            nb[axis] = _search(keys, ((cx + key_bias) << (2 * key_bits)) | ((cy + key_bias) << key_bits)
+                               | (cz + key_bias))
         for off in range(512):
             x = off >> 6
             y = (off >> 3) & 7
             z = off & 7
             da = dist[b, off]
+            ta = nearest[b, off]
             mask = 0
             for axis in range(3):
                 c = x if axis == 0 else (y if axis == 1 else z)
-                ta = nearest[b, off]
-                tb = -1
+                step = 64 if axis == 0 else (8 if axis == 1 else 1)
                 if c < 7:
-                    o2 = off + (64 if axis == 0 else (8 if axis == 1 else 1))
-                    if da + dist[b, o2] > lim:
-                        mask |= 1 << axis
-                        continue
-                    tb = nearest[b, o2]
-                elif not np.isfinite(da):
-                    # At least the band width (>= 1 voxel) from every triangle: open.
+                    nbk = np.int64(b)
+                    o2 = off + step
+                else:
+                    nbk = nb[axis]
+                    o2 = off - 7 * step
+                if nbk < 0:
+                    mask |= 1 << axis  # the neighbour lies beyond the band width
+                    continue
+                db = dist[nbk, o2]
+                if da + db > lim:
                     mask |= 1 << axis
                     continue
+                tb = nearest[nbk, o2]
                 ax = float(ox + x)
                 ay = float(oy + y)
                 az = float(oz + z)
@@ -183,6 +206,13 @@ def open_edges(block_origins, dist, nearest, tris, node_lo, node_hi, child, star
                     continue
                 if tb >= 0 and tb != ta and _segment_crosses(ax, ay, az, bx, by, bz, tris[tb]):
                     continue
+                if trust_signs:
+                    sa = signs[b, off]
+                    sb = signs[nbk, o2]
+                    if sa != 0 and sb != 0:
+                        if sa == sb:
+                            mask |= 1 << axis
+                        continue
                 if not _segment_blocked(ax, ay, az, bx, by, bz, tris, node_lo, node_hi, child, start,
                                         count, order, stack):
                     mask |= 1 << axis

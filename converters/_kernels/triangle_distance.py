@@ -202,16 +202,35 @@ def closest_points(points, tris):
 
 @njit(parallel=True)
 def triangle_planes(tris):
-    """Unit normal and offset ``(nx, ny, nz, n.a)`` per triangle, for plane-distance bounds.
+    """Per-triangle data for lower bounds on the distance: plane and bounding sphere.
 
-    Triangles whose smallest corner sine is below 1e-4 get zeros (no bound): their
-    computed normal carries a relative error of about ``eps / sin``, which would make
-    the bound unsafe. (F, 9) float64 in, (F, 4) float64 out.
+    Returns
+    -------
+    (F, 8) float64
+        ``(nx, ny, nz, n.a, cx, cy, cz, r)``: the unit normal and offset of the plane,
+        and the centroid and the radius of the sphere about it through the farthest
+        corner. Triangles whose smallest corner sine is below 1e-4 get a zero normal
+        (no plane bound): their computed normal carries a relative error of about
+        ``eps / sin``, which would make the bound unsafe.
     """
     f = tris.shape[0]
-    out = np.zeros((f, 4), np.float64)
+    out = np.zeros((f, 8), np.float64)
     for t in prange(f):
         tr = tris[t]
+        cx = (tr[0] + tr[3] + tr[6]) / 3.0
+        cy = (tr[1] + tr[4] + tr[7]) / 3.0
+        cz = (tr[2] + tr[5] + tr[8]) / 3.0
+        r2 = 0.0
+        for c in range(3):
+            dx = tr[3 * c] - cx
+            dy = tr[3 * c + 1] - cy
+            dz = tr[3 * c + 2] - cz
+            r2 = max(r2, dx * dx + dy * dy + dz * dz)
+        out[t, 4] = cx
+        out[t, 5] = cy
+        out[t, 6] = cz
+        # Grown by a relative 1e-12 so rounding cannot make the bound exceed the truth.
+        out[t, 7] = np.sqrt(r2) * (1.0 + 1e-12)
         e1x = tr[3] - tr[0]
         e1y = tr[4] - tr[1]
         e1z = tr[5] - tr[2]
@@ -298,8 +317,8 @@ def band_distance(tris, tri_lo, tri_hi, planes, block_origins, starts, pair_tris
         Triangles in index space, ``ax ay az bx by bz cx cy cz``.
     tri_lo, tri_hi : (F, 3) float64
         Each triangle's bounding box (not expanded).
-    planes : (F, 4) float64
-        From :func:`triangle_planes` (only used as a lower bound).
+    planes : (F, 8) float64
+        From :func:`triangle_planes` (only used for lower bounds).
     block_origins : (N, 3) int64
         ``ijk`` of each block's minimum corner (multiples of 8).
     starts : (N + 1,) int64
@@ -341,6 +360,10 @@ def band_distance(tris, tri_lo, tri_hi, planes, block_origins, starts, pair_tris
             ny = planes[t, 1]
             nz = planes[t, 2]
             nd = planes[t, 3]
+            sx = planes[t, 4]
+            sy = planes[t, 5]
+            sz = planes[t, 6]
+            sr = planes[t, 7]
             # Voxels of this block inside the triangle's box grown by the width.
             i0 = max(ox, np.int64(np.ceil(lx - width)))
             i1 = min(ox + 7, np.int64(np.floor(hx + width)))
@@ -377,12 +400,24 @@ def band_distance(tris, tri_lo, tri_hi, planes, block_origins, starts, pair_tris
                             dz = k - hz
                         off = base | (k - oz)
                         cur = best[off]
-                        # Box and plane distances are lower bounds: skip triangles that cannot win.
-                        if dxy + dz * dz > cur:
+                        # Lower bounds, cheapest first: box, plane, then plane plus the
+                        # in-plane distance to the bounding circle (Pythagoras). Within a
+                        # block triangles come in index order, so a bound that only ties
+                        # cannot win the tie either.
+                        if dxy + dz * dz >= cur:
                             continue
                         s = pxy + nz * k
-                        if s * s > cur:
+                        s2 = s * s
+                        if s2 >= cur:
                             continue
+                        qx = i - sx
+                        qy = j - sy
+                        qz = k - sz
+                        q2 = qx * qx + qy * qy + qz * qz - s2
+                        if q2 > sr * sr:
+                            e = np.sqrt(q2) - sr
+                            if s2 + e * e >= cur:
+                                continue
                         tr = tris[t]
                         d2, _, _, _ = closest_point_triangle(
                             float(i), float(j), float(k),

@@ -368,8 +368,11 @@ def test_open_edges_match_brute_force():
     ukeys, origins, starts, ptris, lo, hi, planes = _band_inputs(t9, 1.5)
     dist, nearest = kt.band_distance(t9, lo, hi, planes, origins, starts, ptris, 1.5)
     tree = kb.build_bvh(lo, hi, 4)
-    got = kc.open_edges(origins, dist, nearest, t9, *tree)
-    np.testing.assert_array_equal(got, _open_oracle(origins, dist, t9))
+    signs = kp.pseudonormal_signs(origins, nearest, t9, *Topology(v, f).pseudonormals())
+    want = _open_oracle(origins, dist, t9)
+    for trust in (False, True):  # exact pseudonormals on a closed sphere: the same answer
+        got = kc.open_edges(origins, ukeys, dist, nearest, signs, trust, t9, *tree, gk.KEY_BIAS, gk.KEY_BITS)
+        np.testing.assert_array_equal(got, want)
 
 
 def test_regions_split_inside_from_outside_and_keep_thin_walls():
@@ -382,7 +385,8 @@ def test_regions_split_inside_from_outside_and_keep_thin_walls():
     ukeys, origins, starts, ptris, lo, hi, planes = _band_inputs(t9, 3.0)
     dist, nearest = kt.band_distance(t9, lo, hi, planes, origins, starts, ptris, 3.0)
     tree = kb.build_bvh(lo, hi, 8)
-    opened = kc.open_edges(origins, dist, nearest, t9, *tree)
+    signs = np.zeros(dist.shape, np.int8)
+    opened = kc.open_edges(origins, ukeys, dist, nearest, signs, False, t9, *tree, gk.KEY_BIAS, gk.KEY_BITS)
     from scipy import ndimage
 
     b = origins >> 3
