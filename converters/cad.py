@@ -12,7 +12,9 @@ The route (issue 5):
    what stays open is signed by generalized winding numbers (Jacobson et al.,
    ACM TOG 32(4), 2013) with a warning, or left unsigned on request.
    ``BRepCheck_Analyzer`` checks every body; invalid ones are refused unless
-   ``allow_invalid`` (then reported in the metadata).
+   ``allow_invalid`` (then reported in the metadata). Assemblies become one
+   ``surface`` grid (their union) or, with ``assembly="separate"``, one grid per
+   body named after its part (``nut_1``, ``nut_2``, ...).
 3. **Tessellate** with an absolute chordal deflection tied to the voxel size
    (``deflection=0.05`` voxel by default): ``BRepMesh_IncrementalMesh`` on a copy,
    so an earlier triangulation never leaks in; the deflection reached is measured
@@ -23,7 +25,12 @@ The route (issue 5):
    from the B-rep itself (faces, edges and vertices with OCCT's extrema;
    the sign from the nearest face's normal, ``BRepClass3d_SolidClassifier`` at
    edges and vertices), spread over processes; the metadata says how far the
-   tessellated route was.
+   tessellated route was (``cad_exact_max_difference``). About 0.2-3 ms per
+   voxel per process: for small parts and validation (``exact_limit``).
+6. **Exact normal channel** (``normals=True``, implies exact): grids
+   ``normal_x/y/z`` hold the exact distance gradient at the active voxels;
+   :func:`side_normals` reads them with a crease-aware blend, about ten times
+   more accurate than central differences within two voxels of a crease.
 
 Error budget (metadata, model units). At voxel centres the stored distance is the
 exact distance to the tessellation, so it is within the **tessellation part**
@@ -44,7 +51,11 @@ In exact mode only float32 rounding is left at the centres.
 
 Ground truth for the evaluator: :func:`cad_truth` samples points on the exact
 faces with exact normals, face ids and the distance to the nearest crease;
-:func:`cad_distance` gives exact signed distances at any points.
+:func:`cad_distance` gives exact signed distances at any points;
+:class:`CadSurface` bundles these behind the methods of the evaluator's truths.
+
+Command line: ``distmap convert part.step -o part.vdb --voxel-size 0.2mm``
+(``voxel_unit="mm"``; a bare number is in the model's unit) and ``--exact``.
 """
 
 from __future__ import annotations
