@@ -89,11 +89,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="band half-width in voxels (default 3, or the scene file's)")
     c.add_argument("--interior", choices=("band", "fill"), default=None,
                    help="fill: store distances through the whole interior")
+    c.add_argument("--resolution", type=int, default=None,
+                   help="mesh: voxels across the largest extent when no --voxel-size is given (256)")
+    c.add_argument("--scale", type=_positive, default=None, help="mesh: multiply coordinates (unit change)")
     c.add_argument("--sign", default=None, help="mesh sign method: auto, winding, pseudonormal, flood, parity")
     c.add_argument("--repair", action="store_true", default=None, help="repair the mesh first (reported)")
     c.add_argument("--iso", type=_iso, default=None, help="scan iso-value, or 'auto' (Otsu)")
     c.add_argument("--label", type=_label, default=None, help="label map: one label, or 'all'")
-    c.add_argument("--sigma", type=_positive, default=None, help="scan Gaussian pre-filter sigma (voxels)")
+    c.add_argument("--sigma", type=float, default=None,
+                   help="scan Gaussian pre-filter sigma in voxels (0 turns it off)")
+    c.add_argument("--method", default=None, help="scan route: reinit (default, sub-voxel) or edt (baseline)")
     c.add_argument("--exact", action="store_true", default=None, help="CAD: exact B-rep distances")
     c.add_argument("--compression", choices=("blosc", "zip", "none"), default=None, help=".vdb compression")
     c.add_argument("--half", action="store_true", default=None, help=".vdb: store values as half floats")
@@ -173,7 +178,7 @@ def _cmd_convert(args) -> int:
         voxel_size, voxel_unit = args.voxel_size
     options = dict(
         interior=args.interior, sign=args.sign, repair=args.repair, iso=args.iso, label=args.label,
-        sigma=args.sigma, exact=args.exact, voxel_unit=voxel_unit,
+        resolution=args.resolution, scale=args.scale, sigma=args.sigma, method=args.method, exact=args.exact, voxel_unit=voxel_unit,
     )
     t0 = time.perf_counter()
     with _status(f"converting {args.input}"):

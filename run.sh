@@ -29,7 +29,7 @@ setup() {
   uv=$(command -v uv || echo "$(python3 -m site --user-base)/bin/uv")
   # Bytecode compiled once at install: with PYTHONDONTWRITEBYTECODE set, every process
   # would otherwise recompile numba's own sources (8-15 s each here).
-  UV_PYTHON_DOWNLOADS=never "$uv" sync -q --frozen --compile-bytecode --extra test --python "$(command -v python3)"
+  UV_PYTHON_DOWNLOADS=never "$uv" sync -q --frozen --compile-bytecode --extra test --extra bench --python "$(command -v python3)"
 }
 
 case "${1:-}" in

@@ -22,6 +22,7 @@ INPUT_KINDS: dict[str, tuple[str, str]] = {
     ".toml": ("implicit", "distmap.converters.implicit:convert_file"),
     ".vdb": ("grid", "distmap.formats.vdb:read"),
     ".npz": ("grid", "distmap.formats.npz:read"),
+    ".nvdb": ("grid", "distmap.formats.nvdb:read"),
     **{s: ("mesh", "distmap.converters.mesh:convert_file")
        for s in (".stl", ".obj", ".ply", ".off", ".glb", ".gltf", ".3mf")},
     **{s: ("cad", "distmap.converters.cad:convert_file")
@@ -90,20 +91,28 @@ def convert_path(path, *, voxel_size=None, half_width: float | None = None, **op
         return func(p)
     params = inspect.signature(func).parameters
     takes_any = any(v.kind is inspect.Parameter.VAR_KEYWORD for v in params.values())
-    unknown = [k for k, v in options.items() if v is not None and k not in params and not takes_any]
+    aliases = {"interior": "fill_interior"} if kind == "mesh" else {}
+    unknown = [k for k, v in options.items()
+               if v is not None and aliases.get(k, k) not in params and not takes_any]
     if unknown:
         raise InvalidInputError(f"{p}: options {sorted(unknown)} do not apply to {kind} input")
     kwargs = {k: v for k, v in options.items() if v is not None}
+    if kind == "mesh" and "interior" in kwargs:
+        # The mesh converter names OpenVDB's infinite interior band ``fill_interior``.
+        interior = kwargs.pop("interior")
+        if interior not in ("band", "fill"):
+            raise InvalidInputError(f"{p}: interior must be 'band' or 'fill', got {interior!r}")
+        kwargs["fill_interior"] = interior == "fill"
     if half_width is not None:
         kwargs["half_width"] = half_width
     return func(p, voxel_size=voxel_size, **kwargs)
 
 
 def read_path(path) -> GridSet:
-    """Read a grid file (``.vdb`` or ``.npz``)."""
+    """Read a grid file (``.vdb``, ``.nvdb`` or ``.npz``)."""
     p = Path(path)
     if input_kind(p) != "grid":
-        raise UnsupportedFormatError(f"{p}: not a grid file (.vdb or .npz)")
+        raise UnsupportedFormatError(f"{p}: not a grid file (.vdb, .nvdb or .npz)")
     return convert_path(p)
 
 
