@@ -259,6 +259,29 @@ def _inside_at(x, y, z, sc, vals, stack):
     return _bound_at(x, y, z, sc, vals, stack) < 0.0
 
 
+@njit
+def _inside(x, y, z, sc, vals, stack):
+    """:func:`_inside_at` as an ordinary call (keeps rarely used sites small to compile)."""
+    return _inside_at(x, y, z, sc, vals, stack)
+
+
+@njit
+def _prim_sdf_grad_call(j, x, y, z, sc):
+    """:func:`_prim_sdf_grad` as an ordinary call."""
+    return _prim_sdf_grad(j, x, y, z, sc)
+
+
+@njit
+def _sensitive(j, vals, tmp, stack, prog):
+    """True if flipping primitive ``j``'s membership flips the CSG expression's."""
+    for q in range(vals.shape[0]):
+        tmp[q] = vals[q]
+    tmp[j] = -1.0
+    v_in = _run(prog, tmp, stack) < 0.0
+    tmp[j] = 1.0
+    return v_in != (_run(prog, tmp, stack) < 0.0)
+
+
 # --------------------------------------------------------------------------------------
 # supporting surfaces (each value an exact signed distance to the smooth surface)
 # --------------------------------------------------------------------------------------
@@ -276,7 +299,7 @@ def _perp(ax, ay, az):
     return ux / n, uy / n, uz / n
 
 
-@njit(inline="always")
+@njit
 def _surf_eval(s, x, y, z, sc):
     """Signed distance to supporting surface ``s`` and its unit gradient."""
     kind = sc[5][s]
@@ -313,7 +336,7 @@ def _surf_eval(s, x, y, z, sc):
     return -sp[s, 7], ux, uy, uz
 
 
-@njit(inline="always")
+@njit
 def _patch_gap(s, x, y, z, sc):
     """Distance from the point to the sphere enclosing surface ``s``'s patch (or less)."""
     sp = sc[8]
@@ -498,7 +521,7 @@ def _on_boundary(cx, cy, cz, nrm, m, eps, sc, vals, stack):
     return False
 
 
-@njit(inline="always")
+@njit
 def _allowed(s, t, sc):
     return sc[6][s] != sc[6][t] or sc[7][s] != sc[7][t]
 
@@ -506,6 +529,150 @@ def _allowed(s, t, sc):
 # --------------------------------------------------------------------------------------
 # exact distance at one point
 # --------------------------------------------------------------------------------------
+@njit
+def _own_points(x, y, z, eps, sc, vals, tmp, stack, order, nrm, state):
+    """Step 1: each primitive's own closest point, nearest primitive first.
+
+    The first one on the boundary is optimal among all points of primitives at least
+    as far, so the scan stops there. Updates ``state`` (best distance, point, normal)
+    and returns how many primitives came before the stop (those nearer).
+    """
+    npr = vals.shape[0]
+    for idx in range(npr):
+        j = order[idx]
+        a = abs(vals[j])
+        if a >= state[0]:
+            return idx
+        d, gx, gy, gz = _prim_sdf_grad_call(j, x, y, z, sc)
+        cx = x - d * gx
+        cy = y - d * gy
+        cz = z - d * gz
+        if idx == 0 and abs(vals[order[1]]) > a + 4.0 * eps:
+            # No other primitive's surface comes within |d| + eps of the point (only
+            # the nearest can be so isolated), so their memberships at the closest
+            # point are those at the point: flip primitive j in the CSG expression.
+            on = _sensitive(j, vals, tmp, stack, sc[4])
+        else:
+            nrm[0, 0], nrm[0, 1], nrm[0, 2] = gx, gy, gz
+            on = _on_boundary(cx, cy, cz, nrm, 1, eps, sc, tmp, stack)
+        if on:
+            state[0] = a
+            state[1], state[2], state[3] = cx, cy, cz
+            state[4], state[5], state[6] = gx, gy, gz
+            return idx
+    return npr
+
+
+@njit
+def _collect(x, y, z, hit, sc, vals, order, rel, relf, best):
+    """Supporting surfaces of the primitives before ``hit`` that could hold a nearer
+    boundary point: ``rel[:n]`` with lower bounds ``relf[:n]`` on their distance."""
+    pstart = sc[9]
+    nrel = 0
+    for idx in range(hit):
+        j = order[idx]
+        if abs(vals[j]) >= best:
+            break
+        for s in range(pstart[j], pstart[j + 1]):
+            f, gx, gy, gz = _surf_eval(s, x, y, z, sc)
+            lb = max(abs(f), _patch_gap(s, x, y, z, sc))
+            if lb < best:
+                rel[nrel] = s
+                relf[nrel] = lb
+                nrel += 1
+    return nrel
+
+
+@njit
+def _faces(x, y, z, nrel, eps, sc, tmp, stack, nrm, rel, relf, state):
+    """Step 2a: the foot point on each surface (its unique nearest point)."""
+    for r in range(nrel):
+        if relf[r] >= state[0]:
+            continue
+        f, gx, gy, gz = _surf_eval(rel[r], x, y, z, sc)
+        cx = x - f * gx
+        cy = y - f * gy
+        cz = z - f * gz
+        nrm[0, 0], nrm[0, 1], nrm[0, 2] = gx, gy, gz
+        if _on_boundary(cx, cy, cz, nrm, 1, eps, sc, tmp, stack):
+            state[0] = abs(f)
+            state[1], state[2], state[3] = cx, cy, cz
+            state[4], state[5], state[6] = gx, gy, gz
+
+
+@njit
+def _edges(x, y, z, nrel, eps, tol, scale, sc, tmp, stack, nrm, rel, relf, state, pts):
+    """Step 2b: the nearest point on the curve where two surfaces meet.
+
+    Seeded at either surface's foot point; converged points go to ``pts[r1, r2]`` as
+    seeds for the vertices.
+    """
+    for r1 in range(nrel):
+        for r2 in range(r1 + 1, nrel):
+            s = rel[r1]
+            t = rel[r2]
+            if not _allowed(s, t, sc) or max(relf[r1], relf[r2]) >= state[0]:
+                continue
+            ok = False
+            for seed in range(2):
+                f, gx, gy, gz = _surf_eval(s if seed == 0 else t, x, y, z, sc)
+                ok, px, py, pz, ax, ay, az, bx, by, bz = _curve_closest(
+                    s, t, x, y, z, x - f * gx, y - f * gy, z - f * gz, tol, scale, sc
+                )
+                if ok:
+                    break
+            if not ok:
+                continue
+            pts[r1, r2, 0], pts[r1, r2, 1], pts[r1, r2, 2] = px, py, pz
+            dd = math.sqrt((x - px) ** 2 + (y - py) ** 2 + (z - pz) ** 2)
+            if dd < state[0]:
+                nrm[0, 0], nrm[0, 1], nrm[0, 2] = ax, ay, az
+                nrm[1, 0], nrm[1, 1], nrm[1, 2] = bx, by, bz
+                if _on_boundary(px, py, pz, nrm, 2, eps, sc, tmp, stack):
+                    state[0] = dd
+                    state[1], state[2], state[3] = px, py, pz
+                    state[4], state[5], state[6] = ax + bx, ay + by, az + bz
+
+
+@njit
+def _vertices(x, y, z, nrel, eps, tol, sc, tmp, stack, nrm, rel, relf, state, pts):
+    """Step 2c: points where three surfaces meet, by Newton from the edge points."""
+    for r1 in range(nrel):
+        for r2 in range(r1 + 1, nrel):
+            for r3 in range(r2 + 1, nrel):
+                s = rel[r1]
+                t = rel[r2]
+                u = rel[r3]
+                if max(relf[r1], max(relf[r2], relf[r3])) >= state[0]:
+                    continue
+                if not (_allowed(s, t, sc) and _allowed(s, u, sc) and _allowed(t, u, sc)):
+                    continue
+                for seed in range(4):
+                    if seed == 0:
+                        qx, qy, qz = pts[r1, r2, 0], pts[r1, r2, 1], pts[r1, r2, 2]
+                    elif seed == 1:
+                        qx, qy, qz = pts[r1, r3, 0], pts[r1, r3, 1], pts[r1, r3, 2]
+                    elif seed == 2:
+                        qx, qy, qz = pts[r2, r3, 0], pts[r2, r3, 1], pts[r2, r3, 2]
+                    else:
+                        qx, qy, qz = x, y, z
+                    if qx != qx:
+                        continue
+                    ok, px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz = _vertex(s, t, u, qx, qy, qz, tol, sc)
+                    if not ok:
+                        continue
+                    dd = math.sqrt((x - px) ** 2 + (y - py) ** 2 + (z - pz) ** 2)
+                    if dd >= state[0]:
+                        continue
+                    nrm[0, 0], nrm[0, 1], nrm[0, 2] = ax, ay, az
+                    nrm[1, 0], nrm[1, 1], nrm[1, 2] = bx, by, bz
+                    nrm[2, 0], nrm[2, 1], nrm[2, 2] = cx, cy, cz
+                    if _on_boundary(px, py, pz, nrm, 3, eps, sc, tmp, stack):
+                        state[0] = dd
+                        state[1], state[2], state[3] = px, py, pz
+                        state[4], state[5], state[6] = ax + bx + cx, ay + by + cy, az + bz + cz
+
+
 @njit
 def _exact_point(x, y, z, b, reach, eps, tol, scale, sc, vals, tmp, stack, order, nrm, rel, relf):
     """Signed distance to the CSG boundary if it is below ``reach``.
@@ -517,14 +684,14 @@ def _exact_point(x, y, z, b, reach, eps, tol, scale, sc, vals, tmp, stack, order
 
     The caller has filled ``vals`` with the primitives' distances at the point and
     passes their CSG bound ``b``; ``tmp``, ``stack``, ``order``, ``nrm``, ``rel`` and
-    ``relf`` are scratch arrays.
+    ``relf`` are scratch arrays. The steps live in separate functions: numba's
+    compile time grows steeply with the size of one function.
     """
-    ptype, pstart = sc[0], sc[9]
-    npr = ptype.shape[0]
+    npr = vals.shape[0]
     sign = -1.0 if b < 0.0 else 1.0
     nan = np.nan
     if npr == 1:
-        d, gx, gy, gz = _prim_sdf_grad(0, x, y, z, sc)
+        d, gx, gy, gz = _prim_sdf_grad_call(0, x, y, z, sc)
         if abs(d) >= reach:
             return False, sign * reach, nan, nan, nan, nan, nan, nan
         return True, d, x - d * gx, y - d * gy, z - d * gz, gx, gy, gz
@@ -536,156 +703,56 @@ def _exact_point(x, y, z, b, reach, eps, tol, scale, sc, vals, tmp, stack, order
             order[j] = order[j - 1]
             j -= 1
         order[j] = idx
-    best = reach
-    bx = by = bz = nan
-    bnx = bny = bnz = nan
-    hit = npr
-    # 1. each primitive's own closest point, nearest primitive first: the first one on
-    #    the boundary is optimal among all points of primitives at least as far.
-    for idx in range(npr):
-        j = order[idx]
-        a = abs(vals[j])
-        if a >= best:
-            hit = idx
-            break
-        d, gx, gy, gz = _prim_sdf_grad(j, x, y, z, sc)
-        cx = x - d * gx
-        cy = y - d * gy
-        cz = z - d * gz
-        # Only the nearest primitive can be isolated: every earlier one is nearer.
-        isolated = idx == 0 and abs(vals[order[1]]) > a + 4.0 * eps
-        if isolated:
-            # No other primitive's surface comes within |d| + eps of the point, so
-            # their memberships at the closest point are those at the point: the
-            # boundary test reduces to flipping primitive j in the CSG expression.
-            for q in range(npr):
-                tmp[q] = vals[q]
-            tmp[j] = -1.0
-            v_in = _run(sc[4], tmp, stack) < 0.0
-            tmp[j] = 1.0
-            on = v_in != (_run(sc[4], tmp, stack) < 0.0)
-        else:
-            nrm[0, 0], nrm[0, 1], nrm[0, 2] = gx, gy, gz
-            on = _on_boundary(cx, cy, cz, nrm, 1, eps, sc, tmp, stack)
-        if on:
-            best = a
-            bx, by, bz = cx, cy, cz
-            bnx, bny, bnz = gx, gy, gz
-            hit = idx
-            break
+    state = np.full(7, nan)
+    state[0] = reach
+    hit = _own_points(x, y, z, eps, sc, vals, tmp, stack, order, nrm, state)
     if hit > 0:
-        # 2. nearer primitives whose closest point is hidden: faces, edges, vertices of
-        #    their supporting surfaces.
-        nrel = 0
-        for idx in range(hit):
-            j = order[idx]
-            if abs(vals[j]) >= best:
-                break
-            for s in range(pstart[j], pstart[j + 1]):
-                f, gx, gy, gz = _surf_eval(s, x, y, z, sc)
-                lb = max(abs(f), _patch_gap(s, x, y, z, sc))
-                if lb < best:
-                    rel[nrel] = s
-                    relf[nrel] = lb
-                    nrel += 1
-        # faces
-        for r in range(nrel):
-            if relf[r] >= best:
-                continue
-            s = rel[r]
-            f, gx, gy, gz = _surf_eval(s, x, y, z, sc)
-            cx = x - f * gx
-            cy = y - f * gy
-            cz = z - f * gz
-            nrm[0, 0], nrm[0, 1], nrm[0, 2] = gx, gy, gz
-            if _on_boundary(cx, cy, cz, nrm, 1, eps, sc, tmp, stack):
-                best = abs(f)
-                bx, by, bz = cx, cy, cz
-                bnx, bny, bnz = gx, gy, gz
-        # edges
+        # nearer primitives whose own closest point is hidden: faces, edges and
+        # vertices of their supporting surfaces
+        nrel = _collect(x, y, z, hit, sc, vals, order, rel, relf, state[0])
+        _faces(x, y, z, nrel, eps, sc, tmp, stack, nrm, rel, relf, state)
         if nrel >= 2:
             pts = np.full((nrel, nrel, 3), nan)
-            for r1 in range(nrel):
-                for r2 in range(r1 + 1, nrel):
-                    s = rel[r1]
-                    t = rel[r2]
-                    if not _allowed(s, t, sc) or max(relf[r1], relf[r2]) >= best:
-                        continue
-                    ok = False
-                    for seed in range(2):
-                        src = s if seed == 0 else t
-                        f, gx, gy, gz = _surf_eval(src, x, y, z, sc)
-                        ok, px, py, pz, ax, ay, az, cx2, cy2, cz2 = _curve_closest(
-                            s, t, x, y, z, x - f * gx, y - f * gy, z - f * gz, tol, scale, sc
-                        )
-                        if ok:
-                            break
-                    if not ok:
-                        continue
-                    pts[r1, r2, 0], pts[r1, r2, 1], pts[r1, r2, 2] = px, py, pz
-                    dd = math.sqrt((x - px) ** 2 + (y - py) ** 2 + (z - pz) ** 2)
-                    if dd < best:
-                        nrm[0, 0], nrm[0, 1], nrm[0, 2] = ax, ay, az
-                        nrm[1, 0], nrm[1, 1], nrm[1, 2] = cx2, cy2, cz2
-                        if _on_boundary(px, py, pz, nrm, 2, eps, sc, tmp, stack):
-                            best = dd
-                            bx, by, bz = px, py, pz
-                            bnx, bny, bnz = ax + cx2, ay + cy2, az + cz2
-            # vertices
-            for r1 in range(nrel):
-                for r2 in range(r1 + 1, nrel):
-                    for r3 in range(r2 + 1, nrel):
-                        s = rel[r1]
-                        t = rel[r2]
-                        u = rel[r3]
-                        if max(relf[r1], max(relf[r2], relf[r3])) >= best:
-                            continue
-                        if not (_allowed(s, t, sc) and _allowed(s, u, sc) and _allowed(t, u, sc)):
-                            continue
-                        for seed in range(4):
-                            if seed == 0:
-                                qx, qy, qz = pts[r1, r2, 0], pts[r1, r2, 1], pts[r1, r2, 2]
-                            elif seed == 1:
-                                qx, qy, qz = pts[r1, r3, 0], pts[r1, r3, 1], pts[r1, r3, 2]
-                            elif seed == 2:
-                                qx, qy, qz = pts[r2, r3, 0], pts[r2, r3, 1], pts[r2, r3, 2]
-                            else:
-                                qx, qy, qz = x, y, z
-                            if qx != qx:
-                                continue
-                            ok, px, py, pz, ax, ay, az, cx2, cy2, cz2, ex, ey, ez = _vertex(
-                                s, t, u, qx, qy, qz, tol, sc
-                            )
-                            if not ok:
-                                continue
-                            dd = math.sqrt((x - px) ** 2 + (y - py) ** 2 + (z - pz) ** 2)
-                            if dd >= best:
-                                continue
-                            nrm[0, 0], nrm[0, 1], nrm[0, 2] = ax, ay, az
-                            nrm[1, 0], nrm[1, 1], nrm[1, 2] = cx2, cy2, cz2
-                            nrm[2, 0], nrm[2, 1], nrm[2, 2] = ex, ey, ez
-                            if _on_boundary(px, py, pz, nrm, 3, eps, sc, tmp, stack):
-                                best = dd
-                                bx, by, bz = px, py, pz
-                                bnx, bny, bnz = ax + cx2 + ex, ay + cy2 + ey, az + cz2 + ez
+            _edges(x, y, z, nrel, eps, tol, scale, sc, tmp, stack, nrm, rel, relf, state, pts)
+            if nrel >= 3:
+                _vertices(x, y, z, nrel, eps, tol, sc, tmp, stack, nrm, rel, relf, state, pts)
+    best = state[0]
     if best >= reach:
         return False, sign * reach, nan, nan, nan, nan, nan, nan
+    bx, by, bz = state[1], state[2], state[3]
     if best > 0.0:
         nx = (x - bx) / (sign * best)
         ny = (y - by) / (sign * best)
         nz = (z - bz) / (sign * best)
     else:
         # On the boundary: the candidate's surface normal, turned outward.
-        nn = math.sqrt(bnx * bnx + bny * bny + bnz * bnz)
-        nx, ny, nz = bnx / nn, bny / nn, bnz / nn
-        if _inside_at(x + eps * nx, y + eps * ny, z + eps * nz, sc, tmp, stack):
+        nn = math.sqrt(state[4] ** 2 + state[5] ** 2 + state[6] ** 2)
+        nx, ny, nz = state[4] / nn, state[5] / nn, state[6] / nn
+        if _inside(x + eps * nx, y + eps * ny, z + eps * nz, sc, tmp, stack):
             nx, ny, nz = -nx, -ny, -nz
     return True, sign * best, bx, by, bz, nx, ny, nz
 
 
-# --------------------------------------------------------------------------------------
-# vectorised entry points
-# --------------------------------------------------------------------------------------
+@njit
+def _zero_sign(x, y, z, eps, sc, tmp, stack):
+    """Side of a point where the bound is exactly 0 (it lies on a primitive's surface).
+
+    Lattice-aligned scenes put voxel centres on faces that two primitives share (two
+    boxes side by side): the bound says 0 there whether the point is inside the
+    solid or on its boundary. Membership ``eps`` away along eight skew directions
+    (none in an axis-aligned or diagonal plane, so the samples leave the shared
+    face) decides: -1 if all are inside, else +1 (on the boundary the distance
+    then comes out 0 anyway).
+    """
+    for k in range(8):
+        ox = (0.5903 if k & 1 else -0.5903) * eps
+        oy = (0.7165 if k & 2 else -0.7165) * eps
+        oz = (0.3717 if k & 4 else -0.3717) * eps
+        if not _inside(x + ox, y + oy, z + oz, sc, tmp, stack):
+            return 1.0
+    return -1.0
+
+
 @njit(inline="always")
 def _fast_point(x, y, z, b, reach, eps, sc, vals, tmp, stack):
     """The common case, decided without re-distancing.
@@ -753,6 +820,8 @@ def _exact_deep(x, y, z, b, reach, eps, tol, scale, sc, vals, tmp, stack, order,
 
 
 _CHUNK = 256
+# The smallest positive float: a bound of exactly 0 given the sign _zero_sign found.
+_TINY = 5e-324
 
 
 @njit(parallel=True)
@@ -769,38 +838,105 @@ def bound_points(pts, sc, out):
             out[i] = _bound_at(pts[i, 0], pts[i, 1], pts[i, 2], sc, vals, stack)
 
 
+@njit
+def _exact_chunk(lo, hi, pts, reach, eps, tol, scale, sc, out_d, out_c, out_n):
+    npr = sc[0].shape[0]
+    vals = np.empty(npr)
+    tmp = np.empty(npr)
+    order = np.empty(npr, np.int64)
+    stack = np.empty(sc[4].shape[0] + 1)
+    nrm = np.empty((6, 3))
+    rel = np.empty(sc[5].shape[0] + 1, np.int64)
+    relf = np.empty(sc[5].shape[0] + 1)
+    for i in range(lo, hi):
+        x, y, z = pts[i, 0], pts[i, 1], pts[i, 2]
+        b = _bound_at(x, y, z, sc, vals, stack)
+        if b == 0.0 and npr > 1:
+            b = _zero_sign(x, y, z, eps, sc, tmp, stack) * _TINY
+        st, d, cx, cy, cz, nx, ny, nz = _fast_point(x, y, z, b, reach, eps, sc, vals, tmp, stack)
+        if st == 0:
+            d = reach if b >= 0.0 else -reach
+        elif st < 0:
+            ok, d, cx, cy, cz, nx, ny, nz = _exact_deep(
+                x, y, z, b, reach, eps, tol, scale, sc, vals, tmp, stack, order, nrm, rel, relf
+            )
+        out_d[i] = d
+        out_c[i, 0], out_c[i, 1], out_c[i, 2] = cx, cy, cz
+        out_n[i, 0], out_n[i, 1], out_n[i, 2] = nx, ny, nz
+
+
 @njit(parallel=True)
 def exact_points(pts, reach, eps, tol, scale, sc, out_d, out_c, out_n):
     """Exact signed distance, closest boundary point and outward normal at (M, 3) points.
 
     Points with no boundary point closer than ``reach`` get ``+-reach`` and NaN points.
+    The parallel loop only hands out chunks: the work is in a serial function, which
+    numba compiles much faster than the body of a parallel loop.
     """
     m = pts.shape[0]
     nchunk = (m + _CHUNK - 1) // _CHUNK
-    npr = sc[0].shape[0]
-    nst = sc[4].shape[0] + 1
-    nsu = sc[5].shape[0] + 1
     for c in prange(nchunk):
-        vals = np.empty(npr)
-        tmp = np.empty(npr)
-        order = np.empty(npr, np.int64)
-        stack = np.empty(nst)
-        nrm = np.empty((6, 3))
-        rel = np.empty(nsu, np.int64)
-        relf = np.empty(nsu)
-        for i in range(c * _CHUNK, min(m, (c + 1) * _CHUNK)):
-            x, y, z = pts[i, 0], pts[i, 1], pts[i, 2]
-            b = _bound_at(x, y, z, sc, vals, stack)
-            st, d, cx, cy, cz, nx, ny, nz = _fast_point(x, y, z, b, reach, eps, sc, vals, tmp, stack)
-            if st == 0:
-                d = reach if b >= 0.0 else -reach
-            elif st < 0:
-                ok, d, cx, cy, cz, nx, ny, nz = _exact_deep(
-                    x, y, z, b, reach, eps, tol, scale, sc, vals, tmp, stack, order, nrm, rel, relf
-                )
-            out_d[i] = d
-            out_c[i, 0], out_c[i, 1], out_c[i, 2] = cx, cy, cz
-            out_n[i, 0], out_n[i, 1], out_n[i, 2] = nx, ny, nz
+        _exact_chunk(c * _CHUNK, min(m, (c + 1) * _CHUNK), pts, reach, eps, tol, scale, sc, out_d, out_c, out_n)
+
+
+@njit
+def _eval_leaf(leaf, origins, h, ox, oy, oz, reach, background, fill, exact, eps, tol, scale, sc, values, active):
+    npr = sc[0].shape[0]
+    vals = np.empty(npr)
+    tmp = np.empty(npr)
+    order = np.empty(npr, np.int64)
+    stack = np.empty(sc[4].shape[0] + 1)
+    nrm = np.empty((6, 3))
+    rel = np.empty(sc[5].shape[0] + 1, np.int64)
+    relf = np.empty(sc[5].shape[0] + 1)
+    inf = np.inf
+    n_act = 0
+    n_in = 0
+    i0 = origins[leaf, 0]
+    j0 = origins[leaf, 1]
+    k0 = origins[leaf, 2]
+    for a in range(8):
+        x = ox + h * (i0 + a)
+        for b in range(8):
+            y = oy + h * (j0 + b)
+            for c in range(8):
+                z = oz + h * (k0 + c)
+                off = a * 64 + b * 8 + c
+                bnd = _bound_at(x, y, z, sc, vals, stack)
+                if bnd == 0.0 and npr > 1:
+                    bnd = _zero_sign(x, y, z, eps, sc, tmp, stack) * _TINY
+                inside = bnd < 0.0
+                r = inf if (fill and inside) else reach
+                found = False
+                d = 0.0
+                if abs(bnd) < r:
+                    if exact:
+                        d = bnd
+                        found = True
+                    else:
+                        st, d, cx, cy, cz, nx, ny, nz = _fast_point(x, y, z, bnd, r, eps, sc, vals, tmp, stack)
+                        if st > 0:
+                            found = True
+                        elif st < 0:
+                            found, d, cx, cy, cz, nx, ny, nz = _exact_deep(
+                                x, y, z, bnd, r, eps, tol, scale, sc, vals, tmp, stack, order, nrm, rel, relf
+                            )
+                if inside:
+                    n_in += 1
+                if found and abs(d) < r:
+                    values[leaf, off] = d
+                    active[leaf, off] = True
+                    n_act += 1
+                else:
+                    values[leaf, off] = -background if inside else background
+                    active[leaf, off] = False
+    if n_act > 0:
+        return 1
+    if n_in == 512:
+        return 2
+    if n_in == 0:
+        return 0
+    return 3
 
 
 @njit(parallel=True)
@@ -823,62 +959,7 @@ def eval_leaves(origins, h, ox, oy, oz, reach, background, fill, exact, eps, tol
         Output: 1 some voxel active; 2 none active, all inside; 0 none active, all
         outside; 3 none active, mixed signs.
     """
-    n = origins.shape[0]
-    npr = sc[0].shape[0]
-    nst = sc[4].shape[0] + 1
-    nsu = sc[5].shape[0] + 1
-    inf = np.inf
-    for leaf in prange(n):
-        vals = np.empty(npr)
-        tmp = np.empty(npr)
-        order = np.empty(npr, np.int64)
-        stack = np.empty(nst)
-        nrm = np.empty((6, 3))
-        rel = np.empty(nsu, np.int64)
-        relf = np.empty(nsu)
-        n_act = 0
-        n_in = 0
-        i0 = origins[leaf, 0]
-        j0 = origins[leaf, 1]
-        k0 = origins[leaf, 2]
-        for a in range(8):
-            x = ox + h * (i0 + a)
-            for b in range(8):
-                y = oy + h * (j0 + b)
-                for c in range(8):
-                    z = oz + h * (k0 + c)
-                    off = a * 64 + b * 8 + c
-                    bnd = _bound_at(x, y, z, sc, vals, stack)
-                    inside = bnd < 0.0
-                    r = inf if (fill and inside) else reach
-                    found = False
-                    d = 0.0
-                    if abs(bnd) < r:
-                        if exact:
-                            d = bnd
-                            found = True
-                        else:
-                            st, d, cx, cy, cz, nx, ny, nz = _fast_point(x, y, z, bnd, r, eps, sc, vals, tmp, stack)
-                            if st > 0:
-                                found = True
-                            elif st < 0:
-                                found, d, cx, cy, cz, nx, ny, nz = _exact_deep(
-                                    x, y, z, bnd, r, eps, tol, scale, sc, vals, tmp, stack, order, nrm, rel, relf
-                                )
-                    if inside:
-                        n_in += 1
-                    if found and abs(d) < r:
-                        values[leaf, off] = d
-                        active[leaf, off] = True
-                        n_act += 1
-                    else:
-                        values[leaf, off] = -background if inside else background
-                        active[leaf, off] = False
-        if n_act > 0:
-            status[leaf] = 1
-        elif n_in == 512:
-            status[leaf] = 2
-        elif n_in == 0:
-            status[leaf] = 0
-        else:
-            status[leaf] = 3
+    for leaf in prange(origins.shape[0]):
+        status[leaf] = _eval_leaf(
+            leaf, origins, h, ox, oy, oz, reach, background, fill, exact, eps, tol, scale, sc, values, active
+        )

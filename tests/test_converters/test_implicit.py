@@ -574,6 +574,24 @@ def test_grid_band_is_exact_and_complete(name):
     np.testing.assert_array_equal(v[~band], np.where(d[~band] < 0, -1, 1) * np.float32(g.background))
 
 
+def test_grid_of_lattice_aligned_shared_faces():
+    # Voxel centres on a face two boxes share are inside the union, not on a crack;
+    # likewise where a cutter's face coincides with the base's.
+    h = 0.05
+    pairs = [
+        (Box((1.0, 1.0, 1.0), (-0.5, 0, 0)) | Box((1.0, 1.0, 1.0), (0.5, 0, 0)), Box((2.0, 1.0, 1.0))),
+        (Box(2.0) - Box((2.0, 2.0, 3.0), (1.0, 0, 0)), Box((1.0, 2.0, 2.0), (-0.5, 0, 0))),
+    ]
+    for csg, box in pairs:
+        a = implicit_to_sdf(csg, voxel_size=h)
+        b = implicit_to_sdf(box, voxel_size=h)
+        ijk = dense_box(b, box)
+        np.testing.assert_array_equal(a.is_active_ijk(ijk), b.is_active_ijk(ijk))
+        np.testing.assert_allclose(a.values_at_ijk(ijk), b.values_at_ijk(ijk), atol=1e-7)
+    on_face = np.array([[0.0, 0.1, 0.2], [0.0, -0.3, 0.05]])
+    np.testing.assert_allclose(pairs[0][0].sdf(on_face), pairs[0][1].sdf(on_face), atol=1e-12)
+
+
 def test_grid_tiles_hold_inside_sign_at_every_level():
     r = 1.0
     shape = Sphere(r)
