@@ -373,12 +373,27 @@ def _slab1(o, d, lo, hi, t0, t1):
 
 
 @njit(_nrt=False)
-def _skip(ux, uy, uz, prox, plo, cell):
-    """Index-space distance that is safe to move from (u) without any trilinear stencil
-    touching an occupied cell, from the chessboard proximity map (0 if none).
+def _exit(u, d, lo, hi):
+    """Ray parameter at which u + t d leaves [lo, hi) on one axis (inf if parallel)."""
+    if d > 0.0:
+        return (hi - u) / d
+    if d < 0.0:
+        return (lo - u) / d
+    return np.inf
 
-    Proximity clouds: Cohen and Sheffer, "Proximity clouds -- an acceleration technique
-    for 3D grid traversal", The Visual Computer 11 (1994).
+
+@njit(_nrt=False)
+def _skip(ux, uy, uz, dx, dy, dz, dlen, prox, plo, cell):
+    """Ray parameter (world units) that is safe to advance from index point u along the
+    index-space direction d (``dlen = |d|``, voxels per world unit) without any trilinear
+    stencil touching an occupied cell; 0 if none.
+
+    From the chessboard proximity map (proximity clouds: Cohen and Sheffer, "Proximity
+    clouds -- an acceleration technique for 3D grid traversal", The Visual Computer 11
+    (1994)): at chessboard distance ``k >= 2`` cells every occupied voxel is at least
+    ``(k - 1) cell - 1`` voxels away. In an empty cell next to an occupied one
+    (``k == 1``) the ray may still cross the part of the cell where stencils stay
+    inside it, ``[lo, hi - 1)`` per axis, in one step.
     """
     if prox.shape[0] == 0:
         return 0.0
@@ -388,15 +403,24 @@ def _skip(ux, uy, uz, prox, plo, cell):
     if cx < 0 or cy < 0 or cz < 0 or cx >= prox.shape[0] or cy >= prox.shape[1] or cz >= prox.shape[2]:
         return 0.0
     dcell = prox[cx, cy, cz]
-    if dcell < 2:
-        return 0.0
-    return (dcell - 1) * cell - 1.0
+    if dcell >= 2:
+        return ((dcell - 1) * cell - 1.0) / dlen
+    if dcell == 1:
+        lx = plo[0] + cx * cell
+        ly = plo[1] + cy * cell
+        lz = plo[2] + cz * cell
+        if ux < lx or uy < ly or uz < lz or ux >= lx + cell - 1.0 or uy >= ly + cell - 1.0 or uz >= lz + cell - 1.0:
+            return 0.0
+        t = min(_exit(ux, dx, lx, lx + cell - 1.0), _exit(uy, dy, ly, ly + cell - 1.0),
+                _exit(uz, dz, lz, lz + cell - 1.0))
+        return t if t < np.inf else 0.0
+    return 0.0
 
 
 # -- surface mode: sphere tracing -------------------------------------------------------
 @njit(parallel=True)
 def trace_surface(origins, dirs, inv, lo, hi, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg,
-                  iso, distance_step, step_scale, min_step, fixed_step, max_steps, refine_iters, tol,
+                  iso, distance_step, step_scale, relax, min_step, fixed_step, max_steps, refine_iters, tol,
                   prox, plo, cell):
     """First crossing of ``value = iso`` along each ray, by sphere tracing.
 
@@ -421,6 +445,12 @@ def trace_surface(origins, dirs, inv, lo, hi, bidx, blo, keys, vals, t1k, t1v, t
     step_scale, min_step, fixed_step : float
         Distance steps are scaled by ``step_scale`` and at least ``min_step`` (world);
         without distances the step is ``fixed_step`` (world).
+    relax : float
+        Over-relaxation of distance steps, in [1, 2) (Keinert, Schaefer, Korndoerfer,
+        Ganse and Stamminger, "Enhanced sphere tracing", STAG 2014): a step of
+        ``relax * radius`` is kept only if the distance spheres at both ends overlap,
+        so no surface can be stepped over; otherwise it is undone and plain steps
+        follow. Oblique rays converge in a few steps instead of many.
     max_steps, refine_iters : int
     tol : float
         Refinement stops once the bracket is this short (world units).
@@ -441,8 +471,8 @@ def trace_surface(origins, dirs, inv, lo, hi, bidx, blo, keys, vals, t1k, t1v, t
     for p in prange(m):
         t, n = _trace_ray(origins[p, 0], origins[p, 1], origins[p, 2], dirs[p, 0], dirs[p, 1], dirs[p, 2],
                           inv, lo, hi, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg,
-                          iso, distance_step, step_scale, min_step, fixed_step, max_steps, refine_iters, tol,
-                          prox, plo, cell)
+                          iso, distance_step, step_scale, relax, min_step, fixed_step, max_steps, refine_iters,
+                          tol, prox, plo, cell)
         t_out[p] = t
         steps_out[p] = n
     return t_out, steps_out
@@ -450,7 +480,7 @@ def trace_surface(origins, dirs, inv, lo, hi, bidx, blo, keys, vals, t1k, t1v, t
 
 @njit(_nrt=False)
 def _trace_ray(ox, oy, oz, dx, dy, dz, inv, lo, hi, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg,
-               iso, distance_step, step_scale, min_step, fixed_step, max_steps, refine_iters, tol,
+               iso, distance_step, step_scale, relax, min_step, fixed_step, max_steps, refine_iters, tol,
                prox, plo, cell):
     """One ray of :func:`trace_surface`: ``(t or NaN, samples taken)``.
 
@@ -476,6 +506,7 @@ def _trace_ray(ox, oy, oz, dx, dy, dz, inv, lo, hi, bidx, blo, keys, vals, t1k, 
     fa = f
     tb = t
     fb = f
+    om = relax
     while n < max_steps:
         if f == 0.0:
             hit = True
@@ -484,11 +515,13 @@ def _trace_ray(ox, oy, oz, dx, dy, dz, inv, lo, hi, bidx, blo, keys, vals, t1k, 
             tb = t
             fb = 0.0
             break
-        skip = _skip(oi0 + t * di0, oi1 + t * di1, oi2 + t * di2, prox, plo, cell) / dlen
+        skip = _skip(oi0 + t * di0, oi1 + t * di1, oi2 + t * di2, di0, di1, di2, dlen, prox, plo, cell)
+        radius = abs(f) * step_scale
         if distance_step:
-            step = max(abs(f) * step_scale, min_step)
+            step = max(om * radius, min_step)
         else:
             step = fixed_step
+        relaxed = distance_step and skip < step and om > 1.0
         step = max(step, skip)
         if t >= t1:
             break
@@ -496,6 +529,12 @@ def _trace_ray(ox, oy, oz, dx, dy, dz, inv, lo, hi, bidx, blo, keys, vals, t1k, 
         fn = _trilinear(oi0 + tn * di0, oi1 + tn * di1, oi2 + tn * di2, bidx, blo, keys, vals,
                         t1k, t1v, t2k, t2v, t3k, t3v, bg) - iso
         n += 1
+        if relaxed and tn - t > radius + abs(fn) * step_scale:
+            # The over-relaxed step left a gap between the two distance spheres, where
+            # a thin part could hide: undo it and take plain steps from here on (a
+            # failed relaxation costs a sample, so retrying it would not pay).
+            om = 1.0
+            continue
         if (f < 0.0) != (fn < 0.0) or fn == 0.0:
             hit = True
             ta = t
@@ -664,7 +703,9 @@ def _composite_ray(ox, oy, oz, dx, dy, dz, t0, t1,
         py = oy + t * dy
         pz = oz + t * dz
         ux, uy, uz = _to_index(dinv, px, py, pz)
-        skip = _skip(ux, uy, uz, prox, plo, cell) / dl
+        skip = _skip(ux, uy, uz, dinv[0, 0] * dx + dinv[0, 1] * dy + dinv[0, 2] * dz,
+                     dinv[1, 0] * dx + dinv[1, 1] * dy + dinv[1, 2] * dz,
+                     dinv[2, 0] * dx + dinv[2, 1] * dy + dinv[2, 2] * dz, dl, prox, plo, cell)
         if skip >= step:
             t += step * math.floor(skip / step)
             continue

@@ -398,7 +398,8 @@ def _check_positive(value, name, *, upper=None) -> float:
 
 def trace_surface(grid: Grid, camera: Camera, size=(512, 512), *, normals: Estimator | str = Estimator.CD2,
                   sigma: float = 1.0, isovalue: float | None = None, step_scale: float = 0.9,
-                  min_step_voxels: float = 0.05, max_steps: int = 4096, refine_iters: int = 12) -> SurfaceHits:
+                  relax: float = 1.6, min_step_voxels: float = 0.05, max_steps: int = 4096,
+                  refine_iters: int = 12) -> SurfaceHits:
     """Cast one ray per pixel and find the first crossing of ``isovalue``.
 
     Parameters
@@ -418,6 +419,11 @@ def trace_surface(grid: Grid, camera: Camera, size=(512, 512), *, normals: Estim
     step_scale : float
         Fraction of the distance taken as a step, in (0, 1]; trilinear interpolation of
         a distance map can be slightly steeper than 1, so 0.9 by default.
+    relax : float
+        Over-relaxation of the sphere-tracing steps, in [1, 2); a relaxed step is kept
+        only when the distance spheres at its two ends overlap (Keinert et al.,
+        "Enhanced sphere tracing", 2014), so it never steps over a surface. 1 turns it
+        off.
     min_step_voxels : float
         Smallest step, voxels (bounds the cost of grazing rays).
     max_steps : int
@@ -442,6 +448,9 @@ def trace_surface(grid: Grid, camera: Camera, size=(512, 512), *, normals: Estim
     sigma = _check_sigma(sigma)
     w, h = image_size(size)
     step_scale = _check_positive(step_scale, "step_scale", upper=1.0)
+    relax = float(relax) if isinstance(relax, (int, float)) else relax
+    if not (isinstance(relax, float) and 1.0 <= relax < 2.0):
+        raise InvalidInputError(f"relax must be in [1, 2), got {relax!r}")
     min_step = _check_positive(min_step_voxels, "min_step_voxels", upper=8.0)
     max_steps = int(max_steps)
     refine_iters = int(refine_iters)
@@ -473,7 +482,7 @@ def trace_surface(grid: Grid, camera: Camera, size=(512, 512), *, normals: Estim
         arrays = grid_arrays(grid, table=True)
         order = _interleave(h, w)
         t_o, steps_o = _k.trace_surface(
-            origins[order], dirs[order], inv, lo, hi, *arrays, iso, level_set, step_scale,
+            origins[order], dirs[order], inv, lo, hi, *arrays, iso, level_set, step_scale, relax,
             min_step * vox, 0.5 * vox, max_steps, refine_iters, 1e-4 * vox, prox, plo, cell,
         )
         t[order] = t_o

@@ -278,3 +278,22 @@ def test_render_options_are_checked(sphere, kwargs, match):
 def test_light_and_material_are_checked(call, match):
     with pytest.raises(InvalidInputError, match=match):
         call()
+
+
+@pytest.mark.parametrize("relax", [1.0, 1.6, 1.95], ids=["plain", "relaxed", "max-relaxed"])
+def test_relaxed_sphere_tracing_never_steps_over_a_thin_wall(relax):
+    # A slab 1.4 voxels thick (its sampled field dips below zero at two voxel layers
+    # only) in front of a sphere: every ray must stop at the slab's front face,
+    # whatever the over-relaxation.
+    n = 48
+    ii = np.indices((n, n, n)).astype(np.float64)
+    sphere = np.sqrt(((ii - np.array([24.0, 24.0, 16.0])[:, None, None, None]) ** 2).sum(0)) - 10.0
+    slab = np.abs(ii[2] - 33.5) - 0.7
+    d = (np.minimum(sphere, slab) * H).astype(np.float32)
+    g = Grid.from_dense(d, transform=Transform.uniform(H), background=3 * H)
+    z_front = 34.2 * H
+    cam = Camera.look_at((24 * H, 24 * H, 80 * H), (24 * H, 24 * H, 0.0), fov_deg=40)
+    hits = trace_surface(g, cam, 32, relax=relax)
+    p = hits.points[hits.hit]
+    assert hits.hit.all()
+    np.testing.assert_allclose(p[:, 2], z_front, atol=0.02 * H)
