@@ -1197,18 +1197,22 @@ def load_scene(path) -> Shape:
     return read_scene(path).shape
 
 
-def convert_file(path, *, voxel_size=None, half_width=None, interior=None) -> GridSet:
+def convert_file(path, *, voxel_size=None, half_width=None, interior=None, resolution=None) -> GridSet:
     """Convert a TOML scene file into a grid set with one ``surface`` level set.
 
     Parameters
     ----------
     path : str or os.PathLike
     voxel_size : float, optional
-        Overrides the scene's ``voxel_size``; one of them is required.
+        Voxel edge, world units. Precedence: this, else ``resolution``, else the
+        scene's ``voxel_size``; one of them is required.
     half_width : float, optional
         Band half-width in voxels; overrides the scene's (default 3).
     interior : Interior or str, optional
         Overrides the scene's (default ``"band"``).
+    resolution : int, optional
+        Voxels across the largest extent of the shape's bounding box, when no
+        ``voxel_size`` is given.
 
     Raises
     ------
@@ -1218,7 +1222,16 @@ def convert_file(path, *, voxel_size=None, half_width=None, interior=None) -> Gr
         If the band would not fit the memory limit.
     """
     scene = read_scene(path)
-    vs = voxel_size if voxel_size is not None else scene.voxel_size
+    vs = voxel_size
+    if vs is None and resolution is not None:
+        if isinstance(resolution, bool) or not isinstance(resolution, int | np.integer) or resolution < 1:
+            raise InvalidInputError(f"resolution must be a positive int, got {resolution!r}")
+        box = scene.shape.bounds()
+        if box is None or np.any(box[0] > box[1]):
+            raise InvalidInputError(f"{path}: resolution needs a bounded, non-empty shape; give a voxel size")
+        vs = float(np.max(box[1] - box[0])) / int(resolution)
+    if vs is None:
+        vs = scene.voxel_size
     if vs is None:
         raise InvalidInputError(f"{path}: no voxel size; pass one (--voxel-size) or set voxel_size in the scene")
     hw = half_width if half_width is not None else (scene.half_width or 3.0)

@@ -805,8 +805,13 @@ def test_scene_defaults_and_overrides(tmp_path):
     assert (g.voxel_size, g.background) == (0.1, float(np.float32(2.0 * 0.1)))
     g = convert_file(path, voxel_size=0.05, half_width=3.0).surface
     assert (g.voxel_size, g.background) == (0.05, float(np.float32(3.0 * 0.05)))
+    # resolution: voxels across the largest extent, over the scene's voxel size
+    g = convert_file(path, resolution=40).surface
+    assert g.voxel_size == pytest.approx(2.0 / 40)
     with pytest.raises(InvalidInputError, match="no voxel size"):
         convert_file(write(tmp_path, MINIMAL, "bare.toml"))
+    with pytest.raises(InvalidInputError, match="resolution must be a positive int"):
+        convert_file(path, resolution=0)
 
 
 def test_sample_scene_size_at_its_default_voxel_size():
