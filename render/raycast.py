@@ -144,11 +144,12 @@ class Material:
 
 
 def default_lights(camera: Camera) -> tuple[Light, ...]:
-    """A key light above-left of the camera and a weaker fill light from the right."""
+    """A key light above-left of the camera and a weaker fill light from just right of
+    it, so every face turned towards the eye gets some diffuse light."""
     r, u, b = camera.right, camera.up, -camera.forward
     key = -0.45 * r + 0.55 * u + 1.0 * b
-    fill = 0.7 * r + 0.1 * u + 0.8 * b
-    return (Light(tuple(key), (0.85, 0.85, 0.85)), Light(tuple(fill), (0.3, 0.3, 0.32)))
+    fill = 0.25 * r - 0.1 * u + 1.0 * b
+    return (Light(tuple(key), (0.8, 0.8, 0.8)), Light(tuple(fill), (0.35, 0.35, 0.37)))
 
 
 def _light_arrays(lights) -> tuple[np.ndarray, np.ndarray]:
