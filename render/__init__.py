@@ -21,6 +21,7 @@ import importlib
 
 _EXPORTS = {
     "render_grid": "raycast",
+    "render_turntable": "raycast",
     "trace_surface": "raycast",
     "Light": "raycast",
     "Material": "raycast",

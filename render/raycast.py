@@ -44,6 +44,7 @@ __all__ = [
     "default_camera",
     "trace_surface",
     "render_grid",
+    "render_turntable",
     "phong",
     "density_from_level_set",
     "default_luts",
@@ -738,3 +739,29 @@ def render_grid(grids_or_grid, *, size=(512, 512), mode: Mode | str | None = Non
         return rgba.astype(np.float32)
     out = rgba[..., :3] + (1.0 - rgba[..., 3:4]) * bgc
     return out.astype(np.float32)
+
+
+def render_turntable(grids_or_grid, frames: int = 12, *, size=(512, 512), elevation_deg: float = 20.0,
+                     up=(0.0, 1.0, 0.0), projection: Projection | str = Projection.PERSPECTIVE,
+                     **kwargs) -> list[np.ndarray]:
+    """Images of the grid from ``frames`` cameras circling it about ``up``.
+
+    The cameras frame the rendered grid's active box (:func:`turntable`); other keyword
+    arguments go to :func:`render_grid` (the default lights follow each camera).
+
+    Returns
+    -------
+    list of (H, W, 3|4) float32
+    """
+    from distmap.render.camera import turntable
+
+    if "camera" in kwargs:
+        raise InvalidInputError("render_turntable places its own cameras; do not pass camera")
+    surface, dens = _pick(grids_or_grid, kwargs.get("density"))
+    mode = _coerce_mode(kwargs.get("mode") or (Mode.SURFACE if surface is not None else Mode.VOLUME))
+    target = surface if (mode is Mode.SURFACE and surface is not None) else (dens if dens is not None else surface)
+    bw = target.bbox_world
+    if bw is None:
+        raise InvalidInputError(f"grid {target.name!r} has no active voxels to frame")
+    cams = turntable(bw[0], bw[1], frames, size=size, elevation_deg=elevation_deg, up=up, projection=projection)
+    return [render_grid(grids_or_grid, size=size, camera=c, **kwargs) for c in cams]

@@ -297,3 +297,16 @@ def test_relaxed_sphere_tracing_never_steps_over_a_thin_wall(relax):
     p = hits.points[hits.hit]
     assert hits.hit.all()
     np.testing.assert_allclose(p[:, 2], z_front, atol=0.02 * H)
+
+
+def test_turntable_frames_circle_the_object(sphere):
+    from distmap.render.raycast import render_turntable
+
+    g, c, r = sphere
+    imgs = render_turntable(g, 4, size=24, background=None)
+    assert len(imgs) == 4 and all(i.shape == (24, 24, 4) for i in imgs)
+    # A sphere looks the same from every side: the same coverage in every frame.
+    cover = [int((i[..., 3] > 0).sum()) for i in imgs]
+    assert max(cover) - min(cover) <= 0.05 * max(cover)
+    with pytest.raises(InvalidInputError, match="places its own cameras"):
+        render_turntable(g, 2, size=8, camera=None)
