@@ -575,7 +575,8 @@ def _collect(x, y, z, hit, sc, vals, order, rel, relf, best):
             break
         for s in range(pstart[j], pstart[j + 1]):
             f, gx, gy, gz = _surf_eval(s, x, y, z, sc)
-            lb = max(abs(f), _patch_gap(s, x, y, z, sc))
+            # no point of the primitive's boundary is nearer than |vals[j]|
+            lb = max(max(abs(f), abs(vals[j])), _patch_gap(s, x, y, z, sc))
             if lb < best:
                 rel[nrel] = s
                 relf[nrel] = lb
