@@ -442,51 +442,19 @@ def trace_surface(grid: Grid, camera: Camera, size=(512, 512), *, normals: Estim
     InvalidInputError
         For a wrong grid, camera or option.
     """
-    if not isinstance(grid, Grid):
-        raise InvalidInputError(f"grid must be a Grid, got {type(grid).__name__}")
     if not isinstance(camera, Camera):
         raise InvalidInputError(f"camera must be a Camera, got {type(camera).__name__}")
-    est = estimator_code(normals)
-    sigma = _check_sigma(sigma)
     w, h = image_size(size)
-    step_scale = _check_positive(step_scale, "step_scale", upper=1.0)
-    relax = float(relax) if isinstance(relax, (int, float)) else relax
-    if not (isinstance(relax, float) and 1.0 <= relax < 2.0):
-        raise InvalidInputError(f"relax must be in [1, 2), got {relax!r}")
-    min_step = _check_positive(min_step_voxels, "min_step_voxels", upper=8.0)
-    max_steps = int(max_steps)
-    refine_iters = int(refine_iters)
-    if max_steps < 1 or refine_iters < 0:
-        raise InvalidInputError(f"max_steps must be >= 1 and refine_iters >= 0, got {max_steps}, {refine_iters}")
-    level_set = grid.grid_class is GridClass.LEVEL_SET
-    if isovalue is None:
-        if level_set:
-            iso = 0.0
-        else:
-            vr = grid.value_range
-            iso = 0.5 * (vr[0] + vr[1]) if vr is not None else 0.5
-    else:
-        iso = float(isovalue)
-        if not np.isfinite(iso):
-            raise InvalidInputError(f"isovalue must be finite, got {isovalue!r}")
-
+    setup = _SurfaceSetup.make(grid, normals=normals, sigma=sigma, isovalue=isovalue, step_scale=step_scale,
+                               relax=relax, min_step_voxels=min_step_voxels, max_steps=max_steps,
+                               refine_iters=refine_iters)
     origins, dirs = camera.rays((w, h))
     m = origins.shape[0]
-    box = _content_box(grid, tiles=not level_set)
     t = np.full(m, np.nan)
     steps = np.zeros(m, np.int32)
-    if box is not None:
-        lo = box[0].astype(np.float64) - 1.0
-        hi = box[1].astype(np.float64) + 1.0
-        prox, plo, cell = _proximity(grid, box, tiles=not level_set, crossing_iso=iso)
-        vox = grid.voxel_size
-        inv = np.ascontiguousarray(grid.transform.inverse_matrix[:3])
-        arrays = grid_arrays(grid, table=True)
+    if setup.box is not None:
         order = _interleave(h, w)
-        t_o, steps_o = _k.trace_surface(
-            origins[order], dirs[order], inv, lo, hi, *arrays, iso, level_set, step_scale, relax,
-            min_step * vox, 0.5 * vox, max_steps, refine_iters, 1e-4 * vox, prox, plo, cell,
-        )
+        t_o, steps_o = _k.trace_surface(origins[order], dirs[order], *setup.trace_args())
         t[order] = t_o
         steps[order] = steps_o
     hit = np.isfinite(t)
@@ -495,7 +463,7 @@ def trace_surface(grid: Grid, camera: Camera, size=(512, 512), *, normals: Estim
     nrm = np.full((m, 3), np.nan)
     if hit.any():
         uvw = np.ascontiguousarray(grid.transform.world_to_index(pts[hit]))
-        g = _k.gradient_points(uvw, est, sigma, *(arrays if box is not None else grid_arrays(grid)))
+        g = _k.gradient_points(uvw, setup.est, setup.sigma, *setup.arrays)
         g = grid.transform.gradient_to_world(g) * field_sign(grid)
         gn = np.linalg.norm(g, axis=1, keepdims=True)
         with np.errstate(invalid="ignore", divide="ignore"):
@@ -505,6 +473,95 @@ def trace_surface(grid: Grid, camera: Camera, size=(512, 512), *, normals: Estim
         t.reshape(h, w), pts.reshape(h, w, 3), nrm.reshape(h, w, 3), view.reshape(h, w, 3),
         steps.reshape(h, w),
     )
+
+
+@dataclass(frozen=True, eq=False)
+class _SurfaceSetup:
+    """Checked options and prepared arrays of a surface trace of one grid."""
+
+    grid: Grid
+    est: int
+    sigma: float
+    iso: float
+    level_set: bool
+    step_scale: float
+    relax: float
+    min_step: float
+    max_steps: int
+    refine_iters: int
+    box: tuple | None
+    arrays: tuple
+    lo: np.ndarray
+    hi: np.ndarray
+    prox: np.ndarray
+    plo: np.ndarray
+    cell: float
+
+    @classmethod
+    def make(cls, grid, *, normals, sigma, isovalue, step_scale, relax, min_step_voxels, max_steps, refine_iters):
+        if not isinstance(grid, Grid):
+            raise InvalidInputError(f"grid must be a Grid, got {type(grid).__name__}")
+        est = estimator_code(normals)
+        sigma = _check_sigma(sigma)
+        step_scale = _check_positive(step_scale, "step_scale", upper=1.0)
+        relax = float(relax) if isinstance(relax, (int, float)) else relax
+        if not (isinstance(relax, float) and 1.0 <= relax < 2.0):
+            raise InvalidInputError(f"relax must be in [1, 2), got {relax!r}")
+        min_step = _check_positive(min_step_voxels, "min_step_voxels", upper=8.0)
+        max_steps = int(max_steps)
+        refine_iters = int(refine_iters)
+        if max_steps < 1 or refine_iters < 0:
+            raise InvalidInputError(f"max_steps must be >= 1 and refine_iters >= 0, got {max_steps}, {refine_iters}")
+        level_set = grid.grid_class is GridClass.LEVEL_SET
+        if isovalue is None:
+            if level_set:
+                iso = 0.0
+            else:
+                vr = grid.value_range
+                iso = 0.5 * (vr[0] + vr[1]) if vr is not None else 0.5
+        else:
+            iso = float(isovalue)
+            if not np.isfinite(iso):
+                raise InvalidInputError(f"isovalue must be finite, got {isovalue!r}")
+        box = _content_box(grid, tiles=not level_set)
+        if box is None:
+            arrays = grid_arrays(grid)
+            lo = hi = plo = np.zeros(3)
+            prox, cell = np.zeros((0, 0, 0), np.int32), 8.0
+        else:
+            arrays = grid_arrays(grid, table=True)
+            lo = box[0].astype(np.float64) - 1.0
+            hi = box[1].astype(np.float64) + 1.0
+            prox, plo, cell = _proximity(grid, box, tiles=not level_set, crossing_iso=iso)
+        return cls(grid, est, sigma, iso, level_set, step_scale, relax, min_step * grid.voxel_size, max_steps,
+                   refine_iters, box, arrays, lo, hi, prox, plo, cell)
+
+    def trace_args(self) -> tuple:
+        """Arguments of the trace kernels after the rays."""
+        vox = self.grid.voxel_size
+        inv = np.ascontiguousarray(self.grid.transform.inverse_matrix[:3])
+        return (inv, self.lo, self.hi, *self.arrays, self.iso, self.level_set, self.step_scale, self.relax,
+                self.min_step, 0.5 * vox, self.max_steps, self.refine_iters, 1e-4 * vox,
+                self.prox, self.plo, self.cell)
+
+
+def _render_surface(grid, camera: Camera, w: int, h: int, *, normals, sigma, isovalue, lights, material) -> np.ndarray:
+    """Surface render in one fused kernel (rays, trace, normals and shading per pixel):
+    the same result as :func:`trace_surface` followed by :func:`phong`."""
+    setup = _SurfaceSetup.make(grid, normals=normals, sigma=sigma, isovalue=isovalue, step_scale=0.9,
+                               relax=1.6, min_step_voxels=0.05, max_steps=4096, refine_iters=12)
+    if setup.box is None:
+        return np.zeros((h * w, 4))
+    ld, lc = _light_arrays(lights)
+    persp = camera.projection is Projection.PERSPECTIVE
+    out = _k.render_surface(
+        camera.eye, camera.forward, camera.right, camera.up, persp, np.tan(np.radians(camera.fov_deg) / 2.0),
+        camera.height / 2.0, w, h, _interleave(h, 1),
+        *setup.trace_args(), setup.est, setup.sigma, field_sign(grid),
+        np.ascontiguousarray(np.asarray(material.color, dtype=np.float64)), ld, lc,
+        material.ka, material.kd, material.ks, material.shininess,
+    )
+    return out.reshape(h * w, 4)
 
 
 # -- volume mode helpers ----------------------------------------------------------------
@@ -717,16 +774,8 @@ def render_grid(grids_or_grid, *, size=(512, 512), mode: Mode | str | None = Non
     _light_arrays(lights)
 
     if mode is Mode.SURFACE:
-        hits = trace_surface(target, camera, (w, h), normals=normals, sigma=sigma, isovalue=isovalue)
-        hit = hits.hit.reshape(-1)
-        rgba = np.zeros((w * h, 4))
-        if hit.any():
-            n = hits.normals.reshape(-1, 3)[hit]
-            # A vanished gradient (a flat spot of a density) shades as ambient only.
-            n = np.where(np.isfinite(n), n, 0.0)
-            rgb = phong(n, hits.view.reshape(-1, 3)[hit], material.color, lights=lights, material=material)
-            rgba[hit, :3] = rgb
-            rgba[hit, 3] = 1.0
+        rgba = _render_surface(target, camera, w, h, normals=normals, sigma=sigma, isovalue=isovalue,
+                               lights=lights, material=material)
     else:
         rgba = _render_volume(
             surface, dens, camera, w, h, est=est, sigma=sigma, lights=lights, material=material,

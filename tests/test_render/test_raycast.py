@@ -310,3 +310,19 @@ def test_turntable_frames_circle_the_object(sphere):
     assert max(cover) - min(cover) <= 0.05 * max(cover)
     with pytest.raises(InvalidInputError, match="places its own cameras"):
         render_turntable(g, 2, size=8, camera=None)
+
+
+@pytest.mark.parametrize("projection", ["perspective", "orthographic"], ids=["persp", "ortho"])
+@pytest.mark.parametrize("normals", ["cd2", "bspline"], ids=["cd2", "bspline"])
+def test_fused_render_equals_trace_then_phong(sphere, projection, normals):
+    # render_grid's one-kernel path against the step-by-step oracle: rays, trace,
+    # normals, Blinn-Phong.
+    g, c, r = sphere
+    cam = frame_bbox(*g.bbox_world, size=(30, 20), projection=projection, view=(0.2, 0.5, 1.0))
+    lights = [Light((0.3, 0.6, 1.0), (0.9, 0.8, 0.7)), Light((-1.0, 0.0, 0.4), (0.2, 0.2, 0.3))]
+    mat = Material(color=(0.7, 0.5, 0.3))
+    img = render_grid(g, camera=cam, size=(30, 20), normals=normals, lights=lights, material=mat, background=None)
+    hits = trace_surface(g, cam, (30, 20), normals=normals)
+    np.testing.assert_array_equal(img[..., 3] > 0, hits.hit)
+    want = phong(hits.normals[hits.hit], hits.view[hits.hit], mat.color, lights=lights, material=mat)
+    np.testing.assert_allclose(img[hits.hit][:, :3], want, rtol=1e-5, atol=1e-6)
