@@ -13,12 +13,9 @@ from functools import cached_property
 
 import numpy as np
 
+from distmap.converters._kernels.pseudonormal import feature_normals
+
 __all__ = ["Topology", "MeshDiagnostics"]
-
-
-def _scatter_add(index: np.ndarray, values: np.ndarray, n: int) -> np.ndarray:
-    """``out[index[i]] += values[i]`` for (M, 3) values: (n, 3) (bincount, not np.add.at)."""
-    return np.stack([np.bincount(index, weights=values[:, d], minlength=n) for d in range(3)], 1)
 
 
 @dataclass(frozen=True)
@@ -258,26 +255,7 @@ class Topology:
             For corner ``c`` of face ``f``: the sum over faces around that (welded)
             vertex of the face's angle there times its unit normal.
         """
-        face_n, _ = self.face_geometry
         ids, pos = self.weld
-        f = len(ids)
         edge_of, counts, _ = self.edges
-        ok = edge_of >= 0
-        rows = np.nonzero(ok)[0]
-        edge_sum = _scatter_add(edge_of[ok], face_n[rows], len(counts))
-        edge_n = np.zeros((f, 3, 3))
-        edge_n[ok] = edge_sum[edge_of[ok]]
-        # Corner angles from the actual corner positions.
-        p = self.vertices[self.faces]
-        angles = np.zeros((f, 3))
-        for c in range(3):
-            a = p[:, (c + 1) % 3] - p[:, c]
-            b = p[:, (c + 2) % 3] - p[:, c]
-            na = np.linalg.norm(a, axis=1)
-            nb = np.linalg.norm(b, axis=1)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                cos = np.einsum("ij,ij->i", a, b) / (na * nb)
-            angles[:, c] = np.where(np.isfinite(cos), np.arccos(np.clip(cos, -1.0, 1.0)), 0.0)
-        vert_sum = _scatter_add(ids.reshape(-1), np.repeat(face_n, 3, axis=0) * angles.reshape(-1, 1), len(pos))
-        corner_n = vert_sum[ids]
-        return face_n, edge_n, corner_n
+        return feature_normals(np.ascontiguousarray(self.vertices), np.ascontiguousarray(self.faces),
+                               np.ascontiguousarray(ids), np.ascontiguousarray(edge_of), len(counts), len(pos))

@@ -118,6 +118,23 @@ class MeshSDF:
         return GridSet([self.grid] + ([self.mask] if self.mask is not None else []))
 
 
+class _Stages:
+    """Wall and CPU time per stage, for the debug log (``name=wall/cpu`` seconds)."""
+
+    def __init__(self):
+        self.last = (time.perf_counter(), time.process_time())
+        self.times: dict[str, tuple[float, float]] = {}
+
+    def mark(self, name: str) -> None:
+        now = (time.perf_counter(), time.process_time())
+        w, c = self.times.get(name, (0.0, 0.0))
+        self.times[name] = (w + now[0] - self.last[0], c + now[1] - self.last[1])
+        self.last = now
+
+    def __str__(self) -> str:
+        return " ".join(f"{k}={w:.3f}/{c:.3f}" for k, (w, c) in self.times.items())
+
+
 # -- input checks -----------------------------------------------------------------------
 def _check_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
     v = np.asarray(vertices)
@@ -175,6 +192,15 @@ def _block_origins(keys: np.ndarray) -> np.ndarray:
     bits = _gk.KEY_BITS
     b = np.stack([((keys >> (2 * bits)) & mask) - bias, ((keys >> bits) & mask) - bias, (keys & mask) - bias], 1)
     return np.ascontiguousarray(b * LEAF_DIM, dtype=np.int64)
+
+
+def _spatial_order(v: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Stable Morton order of triangle centroids (duplicates keep their order)."""
+    c = v[f].mean(axis=1)
+    lo = c.min(axis=0)
+    ext = float(np.max(c.max(axis=0) - lo))
+    scale = ((1 << 21) - 1) / ext if ext > 0 else 0.0
+    return np.argsort(_td.morton_codes(np.ascontiguousarray(c), lo, scale), kind="stable")
 
 
 def _band(tris: np.ndarray, width: float, h: float, limit: int):
@@ -335,6 +361,7 @@ def mesh_to_sdf(
         the estimate).
     """
     t_start = time.perf_counter()
+    stages = _Stages()
     v, f = _check_mesh(vertices, faces)
     h = check_voxel_size(voxel_size)
     hw = _check_width(half_width, "half_width")
@@ -359,6 +386,10 @@ def mesh_to_sdf(
             f"the grid allows {_COORD_LIMIT}; use a larger voxel size or move the mesh"
         )
 
+    # Triangles in Morton order of their centroids: neighbours in space are neighbours
+    # in memory, which every kernel below reads block by block or node by node.
+    f = f[_spatial_order(v, f)]
+
     report = None
     if repair:
         v, f, report = repair_mesh(v, f)
@@ -379,24 +410,32 @@ def mesh_to_sdf(
         )
 
     tris = np.ascontiguousarray((v / h)[f].reshape(-1, 9))
+    stages.mark("checks")
     keys, origins, dist, nearest, (tlo, thi) = _band(tris, width, h, limit)
+    stages.mark("band")
     tree = _bvh.build_bvh(tlo, thi, 8)
+    stages.mark("bvh")
     diag = topo.diagnostics()
+    stages.mark("diagnostics")
     fn, en, cn = topo.pseudonormals()
     pn = _pn.pseudonormal_signs(origins, nearest, tris, fn, en, cn)
+    stages.mark("pseudonormals")
     # Exact pseudonormal signs (watertight, oriented) spare most segment searches.
     trust = diag.watertight and diag.oriented
     opened = _cc.open_edges(origins, keys, dist, nearest, pn, trust, tris, *tree, _gk.KEY_BIAS, _gk.KEY_BITS)
+    stages.mark("open_edges")
     block_grid, glo, n_empty = _block_grid(origins, limit, h)
     labels, regions = _cc.band_components(origins, keys, dist, opened, block_grid, glo, n_empty,
                                           _gk.KEY_BIAS, _gk.KEY_BITS)
     del opened
+    stages.mark("regions")
 
     selfx = None
     if requested is Sign.AUTO and diag.watertight and diag.oriented:
         # Only worth the search when the mesh could otherwise be clean.
         selfx = _bvh.self_intersecting(tris, topo.ids, *tree)
         diag = topo.diagnostics(self_intersections=selfx)
+        stages.mark("self_intersections")
     if requested is Sign.AUTO:
         method, reason = choose_sign(diag)
     else:
@@ -407,6 +446,7 @@ def mesh_to_sdf(
     ctx.pseudonormals = (fn, en, cn)
     ctx.voxel_pseudonormal = pn
     field = sign_band(method, ctx)
+    stages.mark("signs")
     inside = field.voxel_inside
 
     # Active voxels: within the width of their side.
@@ -482,9 +522,10 @@ def mesh_to_sdf(
             grid_class=GridClass.FOG_VOLUME, name=MASK_NAME,
             metadata={"description": "band voxels whose sign is uncertain", "sign_method": method.value},
         )
+    stages.mark("assembly")
     seconds = time.perf_counter() - t_start
-    logger.debug("mesh_to_sdf: %d triangles, %d leaves, %d tiles, %.3f s", len(f), grid.leaf_count,
-                 grid.tile_count, seconds)
+    logger.debug("mesh_to_sdf: %d triangles, %d leaves, %d tiles, %.3f s (%s)", len(f), grid.leaf_count,
+                 grid.tile_count, seconds, stages)
     return MeshSDF(grid, mask, method, reason, diag, report, n_uncertain, seconds)
 
 

@@ -395,6 +395,34 @@ def _edges_cross(tr_a, ia, tr_b, ib):
     return False
 
 
+@njit
+def _one_side(tr_a, ia, tr_b, ib):
+    """Do the corners of ``b`` not shared with ``a`` lie strictly on one side of ``a``'s plane?"""
+    e1x = tr_a[3] - tr_a[0]
+    e1y = tr_a[4] - tr_a[1]
+    e1z = tr_a[5] - tr_a[2]
+    e2x = tr_a[6] - tr_a[0]
+    e2y = tr_a[7] - tr_a[1]
+    e2z = tr_a[8] - tr_a[2]
+    nx = e1y * e2z - e1z * e2y
+    ny = e1z * e2x - e1x * e2z
+    nz = e1x * e2y - e1y * e2x
+    pos = 0
+    neg = 0
+    for c in range(3):
+        if ib[c] == ia[0] or ib[c] == ia[1] or ib[c] == ia[2]:
+            continue
+        d = ((tr_b[3 * c] - tr_a[0]) * nx + (tr_b[3 * c + 1] - tr_a[1]) * ny
+             + (tr_b[3 * c + 2] - tr_a[2]) * nz)
+        if d > 0.0:
+            pos += 1
+        elif d < 0.0:
+            neg += 1
+        else:
+            return False  # touching the plane: let the exact test decide
+    return pos == 0 or neg == 0
+
+
 @njit(parallel=True)
 def self_intersecting(tris, ids, node_lo, node_hi, child, start, count, order):
     """Flag triangles that cross another triangle they share no edge with.
@@ -445,6 +473,11 @@ def self_intersecting(tris, ids, node_lo, node_hi, child, start, count, order):
                 b = order[q]
                 if b == a:
                     continue
+                tb = tris[b]
+                if (min(tb[0], tb[3], tb[6]) > hx or max(tb[0], tb[3], tb[6]) < lx
+                        or min(tb[1], tb[4], tb[7]) > hy or max(tb[1], tb[4], tb[7]) < ly
+                        or min(tb[2], tb[5], tb[8]) > hz or max(tb[2], tb[5], tb[8]) < lz):
+                    continue
                 ib = ids[b]
                 if ib[0] == ib[1] or ib[1] == ib[2] or ib[0] == ib[2]:
                     continue
@@ -455,7 +488,10 @@ def self_intersecting(tris, ids, node_lo, node_hi, child, start, count, order):
                             nshared += 1
                 if nshared >= 2:
                     continue
-                tb = tris[b]
+                # Möller's early rejection: all corners of one triangle strictly on one
+                # side of the other's plane (a shared corner, at distance 0, aside).
+                if _one_side(ta, ia, tb, ib) or _one_side(tb, ib, ta, ia):
+                    continue
                 if _edges_cross(ta, ia, tb, ib) or _edges_cross(tb, ib, ta, ia):
                     found = True
                     break

@@ -96,3 +96,91 @@ def pseudonormal_signs_at(points, nearest, tris, face_n, edge_n, corner_n):
         if t >= 0:
             out[p] = _sign_at(points[p, 0], points[p, 1], points[p, 2], t, tris, face_n, edge_n, corner_n)
     return out
+
+
+@njit
+def feature_normals(vertices, faces, ids, edge_of, n_edges, n_ids):
+    """Face, edge and vertex pseudonormals (Bærentzen & Aanæs 2005).
+
+    Parameters
+    ----------
+    vertices : (V, 3) float64
+    faces : (F, 3) int64
+    ids : (F, 3) int64
+        Welded vertex id of each corner (0 .. n_ids - 1).
+    edge_of : (F, 3) int64
+        Edge index of edges ab, bc, ca of each face (-1 for degenerate faces).
+    n_edges, n_ids : int
+
+    Returns
+    -------
+    face_n : (F, 3) float64
+        Unit face normals (zero for zero-area faces).
+    edge_n : (F, 3, 3) float64
+        Per face edge: the sum of the unit normals of every face on that edge.
+    corner_n : (F, 3, 3) float64
+        Per face corner: the sum over the faces around that welded vertex of the
+        face's angle there (``atan2(|u x v|, u . v)``) times its unit normal.
+    """
+    f = faces.shape[0]
+    face_n = np.zeros((f, 3), np.float64)
+    edge_sum = np.zeros((n_edges, 3), np.float64)
+    vert_sum = np.zeros((n_ids, 3), np.float64)
+    for t in range(f):
+        a = faces[t, 0]
+        b = faces[t, 1]
+        c = faces[t, 2]
+        e1x = vertices[b, 0] - vertices[a, 0]
+        e1y = vertices[b, 1] - vertices[a, 1]
+        e1z = vertices[b, 2] - vertices[a, 2]
+        e2x = vertices[c, 0] - vertices[a, 0]
+        e2y = vertices[c, 1] - vertices[a, 1]
+        e2z = vertices[c, 2] - vertices[a, 2]
+        nx = e1y * e2z - e1z * e2y
+        ny = e1z * e2x - e1x * e2z
+        nz = e1x * e2y - e1y * e2x
+        ln = np.sqrt(nx * nx + ny * ny + nz * nz)
+        if not ln > 0.0:
+            continue
+        nx /= ln
+        ny /= ln
+        nz /= ln
+        face_n[t, 0] = nx
+        face_n[t, 1] = ny
+        face_n[t, 2] = nz
+        for e in range(3):
+            k = edge_of[t, e]
+            if k >= 0:
+                edge_sum[k, 0] += nx
+                edge_sum[k, 1] += ny
+                edge_sum[k, 2] += nz
+        for q in range(3):
+            p0 = faces[t, q]
+            p1 = faces[t, (q + 1) % 3]
+            p2 = faces[t, (q + 2) % 3]
+            ux = vertices[p1, 0] - vertices[p0, 0]
+            uy = vertices[p1, 1] - vertices[p0, 1]
+            uz = vertices[p1, 2] - vertices[p0, 2]
+            vx = vertices[p2, 0] - vertices[p0, 0]
+            vy = vertices[p2, 1] - vertices[p0, 1]
+            vz = vertices[p2, 2] - vertices[p0, 2]
+            cx = uy * vz - uz * vy
+            cy = uz * vx - ux * vz
+            cz = ux * vy - uy * vx
+            ang = np.arctan2(np.sqrt(cx * cx + cy * cy + cz * cz), ux * vx + uy * vy + uz * vz)
+            i = ids[t, q]
+            vert_sum[i, 0] += ang * nx
+            vert_sum[i, 1] += ang * ny
+            vert_sum[i, 2] += ang * nz
+    edge_n = np.zeros((f, 3, 3), np.float64)
+    corner_n = np.zeros((f, 3, 3), np.float64)
+    for t in range(f):
+        for e in range(3):
+            k = edge_of[t, e]
+            if k >= 0:
+                for d in range(3):
+                    edge_n[t, e, d] = edge_sum[k, d]
+            i = ids[t, e]
+            for d in range(3):
+                corner_n[t, e, d] = vert_sum[i, d]
+    return face_n, edge_n, corner_n

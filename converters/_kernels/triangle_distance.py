@@ -202,35 +202,16 @@ def closest_points(points, tris):
 
 @njit(parallel=True)
 def triangle_planes(tris):
-    """Per-triangle data for lower bounds on the distance: plane and bounding sphere.
+    """Unit normal and offset ``(nx, ny, nz, n.a)`` per triangle, for plane-distance bounds.
 
-    Returns
-    -------
-    (F, 8) float64
-        ``(nx, ny, nz, n.a, cx, cy, cz, r)``: the unit normal and offset of the plane,
-        and the centroid and the radius of the sphere about it through the farthest
-        corner. Triangles whose smallest corner sine is below 1e-4 get a zero normal
-        (no plane bound): their computed normal carries a relative error of about
-        ``eps / sin``, which would make the bound unsafe.
+    Triangles whose smallest corner sine is below 1e-4 get zeros (no bound): their
+    computed normal carries a relative error of about ``eps / sin``, which would make
+    the bound unsafe. (F, 9) float64 in, (F, 4) float64 out.
     """
     f = tris.shape[0]
-    out = np.zeros((f, 8), np.float64)
+    out = np.zeros((f, 4), np.float64)
     for t in prange(f):
         tr = tris[t]
-        cx = (tr[0] + tr[3] + tr[6]) / 3.0
-        cy = (tr[1] + tr[4] + tr[7]) / 3.0
-        cz = (tr[2] + tr[5] + tr[8]) / 3.0
-        r2 = 0.0
-        for c in range(3):
-            dx = tr[3 * c] - cx
-            dy = tr[3 * c + 1] - cy
-            dz = tr[3 * c + 2] - cz
-            r2 = max(r2, dx * dx + dy * dy + dz * dz)
-        out[t, 4] = cx
-        out[t, 5] = cy
-        out[t, 6] = cz
-        # Grown by a relative 1e-12 so rounding cannot make the bound exceed the truth.
-        out[t, 7] = np.sqrt(r2) * (1.0 + 1e-12)
         e1x = tr[3] - tr[0]
         e1y = tr[4] - tr[1]
         e1z = tr[5] - tr[2]
@@ -317,8 +298,8 @@ def band_distance(tris, tri_lo, tri_hi, planes, block_origins, starts, pair_tris
         Triangles in index space, ``ax ay az bx by bz cx cy cz``.
     tri_lo, tri_hi : (F, 3) float64
         Each triangle's bounding box (not expanded).
-    planes : (F, 8) float64
-        From :func:`triangle_planes` (only used for lower bounds).
+    planes : (F, 4) float64
+        From :func:`triangle_planes` (only used as a lower bound).
     block_origins : (N, 3) int64
         ``ijk`` of each block's minimum corner (multiples of 8).
     starts : (N + 1,) int64
@@ -360,10 +341,15 @@ def band_distance(tris, tri_lo, tri_hi, planes, block_origins, starts, pair_tris
             ny = planes[t, 1]
             nz = planes[t, 2]
             nd = planes[t, 3]
-            sx = planes[t, 4]
-            sy = planes[t, 5]
-            sz = planes[t, 6]
-            sr = planes[t, 7]
+            ax = tris[t, 0]
+            ay = tris[t, 1]
+            az = tris[t, 2]
+            bx = tris[t, 3]
+            by = tris[t, 4]
+            bz = tris[t, 5]
+            cx = tris[t, 6]
+            cy = tris[t, 7]
+            cz = tris[t, 8]
             # Voxels of this block inside the triangle's box grown by the width.
             i0 = max(ox, np.int64(np.ceil(lx - width)))
             i1 = min(ox + 7, np.int64(np.floor(hx + width)))
@@ -386,13 +372,9 @@ def band_distance(tris, tri_lo, tri_hi, planes, block_origins, starts, pair_tris
                     dxy = dx * dx + dy * dy
                     if dxy >= w2:
                         continue
-                    # Only the k within the width of the box along this row.
-                    r = np.sqrt(w2 - dxy)
-                    kk0 = max(k0, np.int64(np.ceil(lz - r)))
-                    kk1 = min(k1, np.int64(np.floor(hz + r)))
                     base = ((i - ox) << 6) | ((j - oy) << 3)
                     pxy = nx * i + ny * j - nd
-                    for k in range(kk0, kk1 + 1):
+                    for k in range(k0, k1 + 1):
                         dz = 0.0
                         if k < lz:
                             dz = lz - k
@@ -400,28 +382,18 @@ def band_distance(tris, tri_lo, tri_hi, planes, block_origins, starts, pair_tris
                             dz = k - hz
                         off = base | (k - oz)
                         cur = best[off]
-                        # Lower bounds, cheapest first: box, plane, then plane plus the
-                        # in-plane distance to the bounding circle (Pythagoras). Within a
-                        # block triangles come in index order, so a bound that only ties
-                        # cannot win the tie either.
+                        # Box and plane distances are lower bounds: skip triangles that
+                        # cannot win. Within a block triangles come in index order, so a
+                        # bound that only ties cannot win the tie either.
+                        # (A bounding-sphere bound halves the exact tests but costs more
+                        # than it saves.)
                         if dxy + dz * dz >= cur:
                             continue
                         s = pxy + nz * k
-                        s2 = s * s
-                        if s2 >= cur:
+                        if s * s >= cur:
                             continue
-                        qx = i - sx
-                        qy = j - sy
-                        qz = k - sz
-                        q2 = qx * qx + qy * qy + qz * qz - s2
-                        if q2 > sr * sr:
-                            e = np.sqrt(q2) - sr
-                            if s2 + e * e >= cur:
-                                continue
-                        tr = tris[t]
-                        d2, _, _, _ = closest_point_triangle(
-                            float(i), float(j), float(k),
-                            tr[0], tr[1], tr[2], tr[3], tr[4], tr[5], tr[6], tr[7], tr[8])
+                        d2, _, _, _ = closest_point_triangle(float(i), float(j), float(k),
+                                                             ax, ay, az, bx, by, bz, cx, cy, cz)
                         # Ties go to the lower index (bt = -1: nothing within the width yet).
                         if d2 < cur or (d2 == cur and t < bt[off]):
                             best[off] = d2
@@ -432,3 +404,30 @@ def band_distance(tris, tri_lo, tri_hi, planes, block_origins, starts, pair_tris
             else:
                 best[v] = np.sqrt(best[v])
     return dist, nearest
+
+
+@njit
+def _spread_bits(x):
+    """Spread the low 21 bits of ``x`` to every third bit (for Morton codes)."""
+    x &= 0x1FFFFF
+    x = (x | (x << 32)) & 0x1F00000000FFFF
+    x = (x | (x << 16)) & 0x1F0000FF0000FF
+    x = (x | (x << 8)) & 0x100F00F00F00F00F
+    x = (x | (x << 4)) & 0x10C30C30C30C30C3
+    x = (x | (x << 2)) & 0x1249249249249249
+    return x
+
+
+@njit(parallel=True)
+def morton_codes(points, lo, scale):
+    """63-bit Morton codes of (M, 3) points quantised as ``(p - lo) * scale`` (clamped to 21 bits)."""
+    m = points.shape[0]
+    out = np.empty(m, np.int64)
+    for i in prange(m):
+        c = 0
+        for a in range(3):
+            q = np.int64((points[i, a] - lo[a]) * scale)
+            q = min(max(q, 0), (1 << 21) - 1)
+            c |= _spread_bits(q) << a
+        out[i] = c
+    return out

@@ -437,6 +437,42 @@ def test_pseudonormal_signs_match_winding_on_a_closed_mesh():
     np.testing.assert_array_equal(s[have] < 0, w > 0.5)
 
 
+def pseudonormals_oracle(v, f, ids, edge_of, n_edges):
+    """Face, edge and angle-weighted vertex normals by NumPy scatter-adds (arccos angles)."""
+    p = v[f]
+    n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    ln = np.linalg.norm(n, axis=1)
+    fn = np.zeros_like(n)
+    fn[ln > 0] = n[ln > 0] / ln[ln > 0, None]
+    es = np.zeros((n_edges, 3))
+    for e in range(3):
+        ok = edge_of[:, e] >= 0
+        np.add.at(es, edge_of[ok, e], fn[ok])
+    vs = np.zeros((ids.max() + 1, 3))
+    for c in range(3):
+        a = p[:, (c + 1) % 3] - p[:, c]
+        b = p[:, (c + 2) % 3] - p[:, c]
+        with np.errstate(invalid="ignore"):
+            cos = (a * b).sum(1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+        ang = np.where(np.isfinite(cos), np.arccos(np.clip(cos, -1, 1)), 0.0)
+        np.add.at(vs, ids[:, c], fn * ang[:, None])
+    en = np.where((edge_of >= 0)[..., None], es[np.maximum(edge_of, 0)], 0.0)
+    return fn, en, vs[ids]
+
+
+def test_feature_normals_match_oracle_with_defects():
+    v, f = icosphere(1)
+    v = v + np.random.default_rng(11).normal(scale=0.05, size=v.shape)
+    f = np.concatenate([f, [[0, 1, 1]], f[:1], [[f[0, 0], f[0, 1], 5]]])  # degenerate, duplicate, fin
+    topo = Topology(v, f)
+    edge_of, counts, _ = topo.edges
+    got = kp.feature_normals(v, f, topo.ids, edge_of, len(counts), len(topo.weld[1]))
+    want = pseudonormals_oracle(v, f, topo.ids, edge_of, len(counts))
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, w, atol=1e-12)
+    assert counts.max() >= 3  # the fin makes a non-manifold edge
+
+
 def test_decode_tristrips_keeps_orientation_and_drops_stitches():
     strips = np.array([0, 1, 2, 3, 4, -1, 5, 6, 7, 7, 8, -1, 9, 10])
     t = decode_tristrips(strips)
