@@ -250,13 +250,16 @@ def bench_part(path: Path, resolution: int, samples: int, side: int, rng, tmp: P
     t0 = time.perf_counter()
     exact = cad_distance(model, xyz, upper=upper)
     rec["exact_query_ms"] = 1e3 * (time.perf_counter() - t0) / len(xyz)
-    err = np.abs(vals[pick] - exact)
+    open_part = model.open_bodies > 0
+    # Open surfaces have no exact inside: compare magnitudes (the sign is the winding number's).
+    err = np.abs(np.abs(vals[pick]) - np.abs(exact)) if open_part else np.abs(vals[pick] - exact)
     rec["centres"] = {"distmap_vox": _stats(err / h), "bound_vox": res.budget["centres"] / h,
                       "verified": bool(err.max() <= res.budget["centres"] * (1 + 1e-6))}
     if lg is not None:
         lv = np.asarray(lg.sample_trilinear_world_space(np.ascontiguousarray(xyz * scale))) / scale
         inband = np.abs(lv) < 0.999 * 3 * h
-        rec["centres"]["stl_vox"] = _stats(np.abs(lv - exact)[inband] / h)
+        e_stl = np.abs(np.abs(lv) - np.abs(exact)) if open_part else np.abs(lv - exact)
+        rec["centres"]["stl_vox"] = _stats(e_stl[inband] / h)
         if model.open_bodies == 0:
             rec["centres"]["stl_sign_errors"] = int(np.sum((np.sign(lv) != np.sign(exact)) & (np.abs(exact) > 0.1 * h)))
         rec["centres"]["distmap_sign_errors"] = int(np.sum((np.sign(vals[pick]) != np.sign(exact)) & (np.abs(exact) > 0.1 * h)))
@@ -269,6 +272,8 @@ def bench_part(path: Path, resolution: int, samples: int, side: int, rng, tmp: P
     exact_p = cad_distance(model, p, upper=np.abs(off) + 1e-9 * h)
     smooth = edge_vox > np.sqrt(3.0)
     e_ours = np.abs(g.sample_trilinear(p) - exact_p)
+    if open_part:
+        e_ours = np.abs(np.abs(g.sample_trilinear(p)) - np.abs(exact_p))
     rec["interpolated"] = {
         "smooth_vox": _stats(e_ours[smooth] / h), "crease_vox": _stats(e_ours[~smooth] / h),
         "bound_vox": res.budget["total"] / h,
@@ -276,7 +281,7 @@ def bench_part(path: Path, resolution: int, samples: int, side: int, rng, tmp: P
     }
     if lg is not None:
         lv = np.asarray(lg.sample_trilinear_world_space(np.ascontiguousarray(p * scale))) / scale
-        e_stl = np.abs(lv - exact_p)
+        e_stl = np.abs(np.abs(lv) - np.abs(exact_p)) if open_part else np.abs(lv - exact_p)
         rec["interpolated"]["stl_smooth_vox"] = _stats(e_stl[smooth] / h)
         rec["interpolated"]["stl_crease_vox"] = _stats(e_stl[~smooth] / h)
     normals = {"cd2": _angle(g.normal(truth.points), truth.normals)}

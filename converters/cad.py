@@ -122,11 +122,11 @@ class Assembly(StrEnum):
 class CadSign(StrEnum):
     """How inside is decided.
 
-    ``auto``: one valid solid by the angle-weighted pseudonormal of its
-    watertight, outward tessellation (Bærentzen & Aanæs 2005, exact there);
-    several solids, an invalid solid (when allowed) or any open body by
-    generalized winding numbers (Jacobson et al. 2013), open bodies with a
-    warning.
+    ``auto``: valid solids by the angle-weighted pseudonormal of their
+    watertight, outward tessellations (Bærentzen & Aanæs 2005, exact there),
+    several solids one by one and united by the voxelwise minimum; an invalid
+    solid (when allowed) or any open body by generalized winding numbers
+    (Jacobson et al. 2013), open bodies with a warning.
     ``winding``: generalized winding numbers for everything. ``unsigned``: no
     sign; the grid's class is ``unknown`` and its values are ``|d|``.
     """
@@ -498,6 +498,71 @@ def _unsigned(grid: Grid) -> Grid:
                 metadata=dict(grid.metadata))
 
 
+def _tile_blocks(grid: Grid) -> np.ndarray:
+    """Block coordinates (ijk >> 3) of every level-1 block a grid's inside tiles cover, (B, 3) int64."""
+    from distmap.formats.grid import TILE_SPANS
+
+    out = []
+    for origin, level in zip(grid.tile_origins.astype(np.int64), grid.tile_levels):
+        n = TILE_SPANS[int(level)] // 8
+        if n == 1:
+            out.append(origin[None] >> 3)
+            continue
+        r = np.arange(n)
+        out.append(np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3) + (origin >> 3))
+    return np.concatenate(out) if out else np.zeros((0, 3), np.int64)
+
+
+def _union_grids(grids: list[Grid], *, ext_w: float, int_w: float, fill_interior: bool, name: str) -> Grid:
+    """CSG union of level sets on one transform: voxelwise minimum (Ricci 1973; OpenVDB ``csgUnion``).
+
+    Each grid is evaluated only on the union's leaves inside its own box (leaves
+    and tiles); elsewhere it is outside, ``+background``. Inside tiles are the
+    union of the inputs' inside blocks that no leaf covers, folded back into
+    level-2/3 tiles where complete.
+    """
+    from distmap.converters._band import merge_tiles
+    from distmap.formats.grid import LEAF_DIM, block_keys
+
+    h = grids[0].voxel_size
+    background = ext_w * h
+    origins = np.unique(np.concatenate([g.leaf_origins.astype(np.int64) for g in grids]), axis=0)
+    offsets = np.stack(np.meshgrid(np.arange(8), np.arange(8), np.arange(8), indexing="ij"), -1).reshape(-1, 3)
+    values = np.full((len(origins), 512), background, np.float64)
+    for g in grids:
+        parts = [g.leaf_origins.astype(np.int64)]
+        if g.tile_count:
+            spans = np.array([0, 8, 128, 4096])[g.tile_levels]
+            parts += [g.tile_origins.astype(np.int64), g.tile_origins.astype(np.int64) + spans[:, None] - 8]
+        box = np.concatenate(parts)
+        lo, hi = box.min(0), box.max(0)
+        sel = np.flatnonzero(((origins >= lo) & (origins <= hi)).all(1))
+        if not len(sel):
+            continue
+        ijk = (origins[sel][:, None, :] + offsets[None]).reshape(-1, 3)
+        values[sel] = np.minimum(values[sel], g.values_at_ijk(ijk).reshape(-1, 512))
+    # Inputs store their background rounded to float32: compare in that precision.
+    ext_bg = float(np.float32(background))
+    int_bg = float(np.float32(int_w * h))
+    if fill_interior:
+        active = values < ext_bg
+    else:
+        active = (values < ext_bg) & (values > -int_bg)
+    values = np.where(active, values, np.where(values < 0, -background, background)).astype(np.float32)
+    inside = np.concatenate([_tile_blocks(g) for g in grids])
+    if len(inside):
+        inside = np.unique(inside, axis=0)
+        inside = inside[~np.isin(block_keys(inside), block_keys(origins >> 3))]
+    t_o, t_l = merge_tiles(inside * LEAF_DIM, np.ones(len(inside), np.uint8)) if len(inside) else (
+        np.zeros((0, 3), np.int32), np.zeros(0, np.uint8))
+    meta = dict(grids[0].metadata)
+    meta["cad_union"] = f"voxelwise minimum of {len(grids)} per-body level sets"
+    return Grid(origins, values.reshape(-1, 8, 8, 8), active.reshape(-1, 8, 8, 8), transform=grids[0].transform,
+                background=background, grid_class=GridClass.LEVEL_SET, name=name, tile_origins=t_o,
+                tile_levels=t_l, tile_values=np.full(len(t_o), -background), tile_active=np.zeros(len(t_o), bool),
+                metadata=meta)
+
+
 def _convert_bodies(bodies, *, name, h, ext_w, int_w, fill_interior, sign, deflection, angle, exact,
                     workers, timings, normals=False, exact_limit=DEFAULT_EXACT_LIMIT):
     from distmap.converters import mesh as _mesh
@@ -509,25 +574,38 @@ def _convert_bodies(bodies, *, name, h, ext_w, int_w, fill_interior, sign, defle
     if mesh.triangle_count == 0:
         raise InvalidInputError(f"body {name!r}: the tessellation has no triangle (faces of zero area?)")
     has_open = any(b.kind.value == "open" for b in bodies)
-    if sign is CadSign.WINDING or has_open:
-        mesh_sign = "winding"
-    elif len(bodies) == 1 and bodies[0].valid:
-        # One valid solid, welded along its edges: closed and outward by
-        # construction, so the pseudonormal sign is exact (Baerentzen & Aanaes
-        # 2005) and the mesh converter's auto diagnostics can be skipped.
-        mesh_sign = "pseudonormal"
-    else:
-        # Several solids touch or overlap: the winding number of their union is
-        # at least one inside any of them (Jacobson et al. 2013), whatever the
-        # contacts, so no mesh diagnostics are needed.
-        mesh_sign = "winding"
+    all_valid = all(b.valid for b in bodies)
     margin = 2.0 * mesh.achieved_deflection / h + 0.01 if exact else 0.0
+    widths = dict(voxel_size=h, half_width=max(ext_w, int_w), exterior_width=ext_w + margin,
+                  interior_width=int_w + margin, fill_interior=fill_interior)
     t0 = time.perf_counter()
-    res = _mesh.mesh_to_sdf(mesh.vertices, mesh.triangles, voxel_size=h, half_width=max(ext_w, int_w),
-                            exterior_width=ext_w + margin, interior_width=int_w + margin,
-                            fill_interior=fill_interior, sign=mesh_sign, name=name)
+    if sign is CadSign.WINDING or has_open or not all_valid:
+        # Open or invalid bodies: generalized winding numbers (Jacobson et al.
+        # 2013) are robust to holes, flips and overlaps.
+        res = _mesh.mesh_to_sdf(mesh.vertices, mesh.triangles, sign="winding", name=name, **widths)
+        grid, method = res.grid, res.sign.value
+    else:
+        # Valid solids, each welded along its edges: closed and outward by
+        # construction, so the angle-weighted pseudonormal sign is exact per body
+        # (Baerentzen & Aanaes 2005) and needs no mesh diagnostics. Several
+        # solids are converted one by one and united by the voxelwise minimum,
+        # which keeps contact faces between touching parts right (a single mesh
+        # of all parts would need winding numbers there, about ten times slower).
+        per_body = []
+        for b in range(len(bodies)):
+            t = mesh.triangles[mesh.body_ids == b]
+            used, tri = np.unique(t, return_inverse=True)
+            res = _mesh.mesh_to_sdf(mesh.vertices[used], tri.reshape(-1, 3).astype(np.int32), sign="pseudonormal",
+                                    name=name, **widths)
+            per_body.append(res.grid)
+        method = "pseudonormal"
+        if len(per_body) == 1:
+            grid = per_body[0]
+        else:
+            grid = _union_grids(per_body, ext_w=ext_w + margin, int_w=int_w + margin, fill_interior=fill_interior,
+                                name=name)
+            method = "pseudonormal per body, union by minimum"
     timings["distance"] += time.perf_counter() - t0
-    grid = res.grid
     stats = {}
     channels = []
     if exact:
@@ -542,7 +620,7 @@ def _convert_bodies(bodies, *, name, h, ext_w, int_w, fill_interior, sign, defle
         timings["exact"] += time.perf_counter() - t0
     if sign is CadSign.UNSIGNED:
         grid = _unsigned(grid)
-    return grid, mesh, res.sign.value, stats, channels
+    return grid, mesh, method, stats, channels
 
 
 def cad_to_sdf(

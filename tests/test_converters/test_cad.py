@@ -616,3 +616,24 @@ def test_open_shell_exact_mode_keeps_winding_signs_and_exact_magnitudes():
     assert exact.sample_trilinear([[1.0, 1.0, 0.5]])[0] < 0 < exact.sample_trilinear([[1.0, 1.0, -0.5]])[0]
     same = np.sign(plain.values_at_ijk(ijk)) == np.sign(values)
     assert same.mean() > 0.99
+
+
+def test_touching_solids_unite_by_minimum_like_winding_numbers():
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
+    from OCP.gp import gp_Pnt
+
+    boxes = [BRepPrimAPI_MakeBox(gp_Pnt(0, 0, 0), 4.0, 4.0, 4.0).Shape(),
+             BRepPrimAPI_MakeBox(gp_Pnt(4, 0, 0), 4.0, 4.0, 4.0).Shape()]  # they share the face x = 4
+    model = cad.as_cad_model(boxes)
+    assert model.solids == 2
+    union = cad.cad_to_sdf(model, voxel_size=0.5).grids.surface
+    wind = cad.cad_to_sdf(model, voxel_size=0.5, sign="winding").grids.surface
+    assert union.metadata["cad_sign_method"].startswith("pseudonormal per body")
+    ijk, values = union.active_ijk()
+    assert np.allclose(values, wind.values_at_ijk(ijk), atol=1e-6)
+    assert union.active_voxels == wind.active_voxels
+    xyz = union.transform.index_to_world(ijk.astype(float))
+    outside = (xyz < 0).any(1) | (xyz > [8, 4, 4]).any(1)
+    box = np.linalg.norm(np.maximum(np.maximum(-xyz, xyz - [8, 4, 4]), 0), axis=1)
+    assert np.allclose(values[outside], box[outside], atol=1e-6)
+    assert (values[~outside] <= 0).all()
