@@ -508,10 +508,15 @@ def test_truth_on_the_tetrahedron_gives_face_normals_and_edge_distances(tet):
 
 
 # -- CLI ------------------------------------------------------------------------------
-def test_cli_converts_a_step_file_with_units(tmp_path, capsys):
+@pytest.mark.parametrize("extra", [[], ["--exact"]], ids=["tessellated", "exact"])
+def test_cli_converts_a_step_file_with_units(tmp_path, capsys, extra):
+    from distmap.formats import npz
+
     out = tmp_path / "tet.npz"
-    assert main(["convert", str(SAMPLES / "axom_tet.step"), "-o", str(out), "--voxel-size", "2mm"]) == 0
-    assert out.exists() and "surface: level_set, voxel 0.2" in capsys.readouterr().out
+    assert main(["convert", str(SAMPLES / "axom_tet.step"), "-o", str(out), "--voxel-size", "2.5mm"] + extra) == 0
+    assert "surface: level_set, voxel 0.25" in capsys.readouterr().out
+    meta = npz.read(out).surface.metadata
+    assert meta["unit"] == "cm" and meta["cad_exact"] is bool(extra)
 
 
 @pytest.mark.parametrize(
