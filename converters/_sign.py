@@ -237,7 +237,14 @@ class SignContext:
 def _sign_by_samples(ctx: SignContext, evaluate) -> SignField:
     """Sign regions by sampling; decide voxel by voxel where samples disagree."""
     k = ctx.regions
+    vox_labels = ctx.labels[:ctx.nv]
+    # Voxel centres on the surface (distance 0) are regions of their own with no side;
+    # they are left outside (their value is 0 either way) and not evaluated.
+    off_surface = np.bincount(vox_labels[ctx.dist.reshape(-1) > 0], minlength=k)
+    off_surface[ctx.labels[ctx.nv:]] += 1
+    on_surface = off_surface == 0
     samples, _ = _cc.component_samples(ctx.labels, k, ctx.dist, SAMPLES_PER_REGION)
+    samples[on_surface] = -1
     valid = samples >= 0
     nodes = samples[valid]
     region = np.nonzero(valid)[0]
@@ -250,10 +257,10 @@ def _sign_by_samples(ctx: SignContext, evaluate) -> SignField:
     # larger side. The pseudonormal signs of its band voxels expose that: they disagree
     # within a region only through a hole, a flipped face or a self-intersection.
     pn = ctx.voxel_pseudonormal.reshape(-1)
-    vox_labels = ctx.labels[:ctx.nv]
     pn_in = np.bincount(vox_labels[pn < 0], minlength=k)
     pn_out = np.bincount(vox_labels[pn > 0], minlength=k)
     split = ((n_in > 0) & (n_out > 0)) | (n_amb > 0) | (n_in + n_out == 0) | ((pn_in > 0) & (pn_out > 0))
+    split &= ~on_surface
     state = n_in > n_out
 
     voxel_inside = state[vox_labels]

@@ -60,43 +60,74 @@ def _search(keys, key):
     return -1
 
 
-@njit
-def _segment_crosses(ax, ay, az, bx, by, bz, tr):
-    """Does the closed segment ``ab`` touch triangle ``tr`` (Möller-Trumbore with s in [0, 1])?
+#: Plane and edge tolerance of the segment test, voxels: wider than float64 rounding
+#: of index coordinates, so a segment through a shared edge never slips between the
+#: two triangles (the test errs towards "crossed", which only splits regions).
+SEGMENT_TOL = 1e-9
 
-    A segment lying in the triangle's plane counts as not crossing: its ends are
-    then on the surface (distance 0) and their sign does not matter.
+
+@njit
+def _segment_crosses(ax, ay, az, bx, by, bz, tris, t):
+    """Might the closed segment ``ab`` touch triangle ``t`` of ``tris``? Conservative.
+
+    Both ends strictly on one side of the plane: no. Both within the tolerance of the
+    plane (the segment lies in it): yes when the boxes overlap. Otherwise the point
+    where the segment meets the plane is tested against the edges with the tolerance.
     """
-    dx = bx - ax
-    dy = by - ay
-    dz = bz - az
-    e1x = tr[3] - tr[0]
-    e1y = tr[4] - tr[1]
-    e1z = tr[5] - tr[2]
-    e2x = tr[6] - tr[0]
-    e2y = tr[7] - tr[1]
-    e2z = tr[8] - tr[2]
-    px = dy * e2z - dz * e2y
-    py = dz * e2x - dx * e2z
-    pz = dx * e2y - dy * e2x
-    det = e1x * px + e1y * py + e1z * pz
-    if det == 0.0:
+    p0x = tris[t, 0]
+    p0y = tris[t, 1]
+    p0z = tris[t, 2]
+    e1x = tris[t, 3] - p0x
+    e1y = tris[t, 4] - p0y
+    e1z = tris[t, 5] - p0z
+    e2x = tris[t, 6] - p0x
+    e2y = tris[t, 7] - p0y
+    e2z = tris[t, 8] - p0z
+    nx = e1y * e2z - e1z * e2y
+    ny = e1z * e2x - e1x * e2z
+    nz = e1x * e2y - e1y * e2x
+    nl = np.sqrt(nx * nx + ny * ny + nz * nz)
+    if nl == 0.0:
+        return False  # zero area: nothing to separate
+    da = ((ax - p0x) * nx + (ay - p0y) * ny + (az - p0z) * nz) / nl
+    db = ((bx - p0x) * nx + (by - p0y) * ny + (bz - p0z) * nz) / nl
+    tol = SEGMENT_TOL
+    if (da > tol and db > tol) or (da < -tol and db < -tol):
         return False
-    inv = 1.0 / det
-    tx = ax - tr[0]
-    ty = ay - tr[1]
-    tz = az - tr[2]
-    u = (tx * px + ty * py + tz * pz) * inv
-    if u < 0.0 or u > 1.0:
-        return False
-    qx = ty * e1z - tz * e1y
-    qy = tz * e1x - tx * e1z
-    qz = tx * e1y - ty * e1x
-    v = (dx * qx + dy * qy + dz * qz) * inv
-    if v < 0.0 or u + v > 1.0:
-        return False
-    t = (e2x * qx + e2y * qy + e2z * qz) * inv
-    return 0.0 <= t <= 1.0
+    if abs(da) <= tol and abs(db) <= tol:
+        lx = min(p0x, tris[t, 3], tris[t, 6])
+        hx = max(p0x, tris[t, 3], tris[t, 6])
+        ly = min(p0y, tris[t, 4], tris[t, 7])
+        hy = max(p0y, tris[t, 4], tris[t, 7])
+        lz = min(p0z, tris[t, 5], tris[t, 8])
+        hz = max(p0z, tris[t, 5], tris[t, 8])
+        return not (max(ax, bx) < lx - tol or min(ax, bx) > hx + tol or max(ay, by) < ly - tol
+                    or min(ay, by) > hy + tol or max(az, bz) < lz - tol or min(az, bz) > hz + tol)
+    w = da / (da - db)
+    w = min(max(w, 0.0), 1.0)
+    xx = ax + w * (bx - ax)
+    xy = ay + w * (by - ay)
+    xz = az + w * (bz - az)
+    nx /= nl
+    ny /= nl
+    nz /= nl
+    for e in range(3):
+        ux = tris[t, 3 * e]
+        uy = tris[t, 3 * e + 1]
+        uz = tris[t, 3 * e + 2]
+        vx = tris[t, (3 * e + 3) % 9]
+        vy = tris[t, (3 * e + 4) % 9]
+        vz = tris[t, (3 * e + 5) % 9]
+        ex = vx - ux
+        ey = vy - uy
+        ez = vz - uz
+        el = np.sqrt(ex * ex + ey * ey + ez * ez)
+        # Signed distance of x from the edge's line, within the plane, positive inside.
+        c = ((ey * (xz - uz) - ez * (xy - uy)) * nx + (ez * (xx - ux) - ex * (xz - uz)) * ny
+             + (ex * (xy - uy) - ey * (xx - ux)) * nz)
+        if c < -tol * el:
+            return False
+    return True
 
 
 @njit
@@ -117,7 +148,7 @@ def _segment_blocked(ax, ay, az, bx, by, bz, tris, node_lo, node_hi, child, star
             top += 2
             continue
         for q in range(start[n], start[n] + count[n]):
-            if _segment_crosses(ax, ay, az, bx, by, bz, tris[order[q]]):
+            if _segment_crosses(ax, ay, az, bx, by, bz, tris, order[q]):
                 return True
     return False
 
@@ -202,9 +233,9 @@ def open_edges(block_origins, keys, dist, nearest, signs, trust_signs, tris, nod
                 bx = ax + (1.0 if axis == 0 else 0.0)
                 by = ay + (1.0 if axis == 1 else 0.0)
                 bz = az + (1.0 if axis == 2 else 0.0)
-                if ta >= 0 and _segment_crosses(ax, ay, az, bx, by, bz, tris[ta]):
+                if ta >= 0 and _segment_crosses(ax, ay, az, bx, by, bz, tris, ta):
                     continue
-                if tb >= 0 and tb != ta and _segment_crosses(ax, ay, az, bx, by, bz, tris[tb]):
+                if tb >= 0 and tb != ta and _segment_crosses(ax, ay, az, bx, by, bz, tris, tb):
                     continue
                 if trust_signs:
                     sa = signs[b, off]

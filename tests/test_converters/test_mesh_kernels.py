@@ -89,15 +89,31 @@ def ray_hits_oracle(o, d, tris):
     return int(((den != 0) & (s > 0) & _inside(x, t, n)).sum())
 
 
-def segments_cross_oracle(p, q, t):
-    """(A, B) bool: does segment p[a] q[a] pass through triangle t[b]'s plane inside it?"""
+def segments_cross_oracle(p, q, t, tol=0.0):
+    """(A, B) bool: does segment p[a] q[a] pass through triangle t[b]'s plane inside it?
+
+    With ``tol`` (voxels): ends within ``tol`` of the plane count as on it, a segment in
+    the plane counts when the boxes overlap, and the inside test is widened by ``tol``.
+    """
     n = _cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0])
-    sp = ((p[:, None] - t[None, :, 0]) * n[None]).sum(-1)
-    sq = ((q[:, None] - t[None, :, 0]) * n[None]).sum(-1)
-    den = np.where(sp != sq, sp - sq, 1.0)
-    x = p[:, None] + (sp / den)[..., None] * (q - p)[:, None]
+    nl = np.linalg.norm(n, axis=1)
+    u = n / np.where(nl > 0, nl, 1.0)[:, None]
+    sp = ((p[:, None] - t[None, :, 0]) * u[None]).sum(-1)
+    sq = ((q[:, None] - t[None, :, 0]) * u[None]).sum(-1)
+    apart = ((sp > tol) & (sq > tol)) | ((sp < -tol) & (sq < -tol))
+    flat = (np.abs(sp) <= tol) & (np.abs(sq) <= tol)
+    den = np.where(flat | (sp == sq), 1.0, sp - sq)
+    w = np.clip(sp / den, 0.0, 1.0)
+    x = p[:, None] + w[..., None] * (q - p)[:, None]
     tt = np.broadcast_to(t[None], x.shape[:2] + (3, 3))
-    return (sp * sq <= 0) & (sp != sq) & _inside(x, tt, n[None])
+    inside = np.ones(x.shape[:2], bool)
+    for k in range(3):
+        e = tt[..., (k + 1) % 3, :] - tt[..., k, :]
+        c = (_cross(e, x - tt[..., k, :]) * u[None]).sum(-1)
+        inside &= c >= -tol * np.linalg.norm(e, axis=-1)
+    lo, hi = t.min(1), t.max(1)
+    box = np.all((np.maximum(p, q)[:, None] >= lo[None] - tol) & (np.minimum(p, q)[:, None] <= hi[None] + tol), -1)
+    return (nl[None] > 0) & ~apart & np.where(flat, box, inside)
 
 
 def random_tris(rng, f, degenerate=True):
@@ -355,7 +371,7 @@ def _open_oracle(origins, dist, t9):
             if j is None and not np.isfinite(dflat[i]):
                 out[i] |= 1 << axis
                 continue
-            touched = any(kc._segment_crosses(p[0], p[1], p[2], q[0], q[1], q[2], t) for t in t9)
+            touched = bool(segments_cross_oracle(p[None], q[None], t9.reshape(-1, 3, 3), tol=kc.SEGMENT_TOL).any())
             if not touched:
                 out[i] |= 1 << axis
     return out.reshape(-1, 512)
