@@ -767,7 +767,7 @@ def _fast_point(x, y, z, b, reach, eps, sc, vals, tmp, stack):
     npr = vals.shape[0]
     nan = np.nan
     if npr == 1:
-        d, gx, gy, gz = _prim_sdf_grad(0, x, y, z, sc)
+        d, gx, gy, gz = _prim_sdf_grad_call(0, x, y, z, sc)
         if abs(d) >= reach:
             return 0, d, nan, nan, nan, nan, nan, nan
         return 1, d, x - d * gx, y - d * gy, z - d * gz, gx, gy, gz
@@ -786,18 +786,13 @@ def _fast_point(x, y, z, b, reach, eps, sc, vals, tmp, stack):
         return 0, 0.0, nan, nan, nan, nan, nan, nan
     if a2 <= a1 + 4.0 * eps:
         return -1, 0.0, nan, nan, nan, nan, nan, nan
-    for q in range(npr):
-        tmp[q] = vals[q]
-    tmp[i1] = -1.0
-    v_in = _run(sc[4], tmp, stack) < 0.0
-    tmp[i1] = 1.0
-    v_out = _run(sc[4], tmp, stack) < 0.0
-    if v_in == v_out:
+    if not _sensitive(i1, vals, tmp, stack, sc[4]):
         if a2 >= reach:
             return 0, 0.0, nan, nan, nan, nan, nan, nan
         return -1, 0.0, nan, nan, nan, nan, nan, nan
-    d, gx, gy, gz = _prim_sdf_grad(i1, x, y, z, sc)
-    orient = 1.0 if v_in else -1.0
+    d, gx, gy, gz = _prim_sdf_grad_call(i1, x, y, z, sc)
+    tmp[i1] = -1.0
+    orient = 1.0 if _run(sc[4], tmp, stack) < 0.0 else -1.0
     sign = -1.0 if b < 0.0 else 1.0
     return 1, sign * a1, x - d * gx, y - d * gy, z - d * gz, orient * gx, orient * gy, orient * gz
 
@@ -842,6 +837,7 @@ def bound_points(pts, sc, out):
 @njit
 def _exact_chunk(lo, hi, pts, reach, eps, tol, scale, sc, out_d, out_c, out_n):
     npr = sc[0].shape[0]
+    prog = sc[4]
     vals = np.empty(npr)
     tmp = np.empty(npr)
     order = np.empty(npr, np.int64)
@@ -851,7 +847,11 @@ def _exact_chunk(lo, hi, pts, reach, eps, tol, scale, sc, out_d, out_c, out_n):
     relf = np.empty(sc[5].shape[0] + 1)
     for i in range(lo, hi):
         x, y, z = pts[i, 0], pts[i, 1], pts[i, 2]
-        b = _bound_at(x, y, z, sc, vals, stack)
+        # written out rather than through _bound_at: numba inlines one level of
+        # inline="always" cheaply, but a nested one costs ten times the arithmetic
+        for j in range(npr):
+            vals[j] = _prim_sdf(j, x, y, z, sc)
+        b = _run(prog, vals, stack)
         if b == 0.0 and npr > 1:
             b = _zero_sign(x, y, z, eps, sc, tmp, stack) * _TINY
         st, d, cx, cy, cz, nx, ny, nz = _fast_point(x, y, z, b, reach, eps, sc, vals, tmp, stack)
@@ -883,6 +883,7 @@ def exact_points(pts, reach, eps, tol, scale, sc, out_d, out_c, out_n):
 @njit
 def _eval_leaf(leaf, origins, h, ox, oy, oz, reach, background, fill, exact, eps, tol, scale, sc, values, active):
     npr = sc[0].shape[0]
+    prog = sc[4]
     vals = np.empty(npr)
     tmp = np.empty(npr)
     order = np.empty(npr, np.int64)
@@ -903,7 +904,9 @@ def _eval_leaf(leaf, origins, h, ox, oy, oz, reach, background, fill, exact, eps
             for c in range(8):
                 z = oz + h * (k0 + c)
                 off = a * 64 + b * 8 + c
-                bnd = _bound_at(x, y, z, sc, vals, stack)
+                for j in range(npr):  # _bound_at, written out (see _exact_chunk)
+                    vals[j] = _prim_sdf(j, x, y, z, sc)
+                bnd = _run(prog, vals, stack)
                 if bnd == 0.0 and npr > 1:
                     bnd = _zero_sign(x, y, z, eps, sc, tmp, stack) * _TINY
                 inside = bnd < 0.0
