@@ -969,7 +969,8 @@ def _thumbnail(grids, out: Path, size: int) -> str | None:
 
 
 def _evaluate(surface, truth: Path, samples: int):
-    evaluate = _optional("distmap.render", "evaluate") or _optional("distmap.render.evaluate", "evaluate")
+    # distmap.render.evaluate is also a submodule name, so ask the submodule for the function.
+    evaluate = _optional("distmap.render.evaluate", "evaluate")
     truth_from = (_optional("distmap.render", "truth_from_source")
                   or _optional("distmap.render.truth", "truth_from_source"))
     if evaluate is None or truth_from is None:
