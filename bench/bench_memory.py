@@ -8,7 +8,8 @@ doubling of N should multiply active voxels and peak memory by about 4, not 8.
 Each conversion runs in its own subprocess so its peak RSS (``ru_maxrss``) is its
 own; the parent also reads ``RUSAGE_CHILDREN`` as a cross-check. The peer is
 OpenVDB's ``createLevelSetSphere`` through Debian's pyopenvdb (``/usr/bin/python3``),
-when present. "Net" memory subtracts the peak of a tiny run of the same tool (the
+when present. Wall and CPU seconds are both recorded: on a shared machine the CPU
+time is the steadier of the two. "Net" memory subtracts the peak of a tiny run of the same tool (the
 interpreter, numpy, numba's compiled kernels).
 
 Run::
@@ -41,12 +42,17 @@ DISTMAP_CHILD = r"""
 import json, resource, sys, time
 n = int(sys.argv[1])
 from distmap.converters.implicit import Sphere, implicit_to_sdf
-t = time.perf_counter()
+implicit_to_sdf(Sphere(1.0), voxel_size=0.25)  # load numba's cached kernels first
+def cpu():
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+t, c = time.perf_counter(), cpu()
 g = implicit_to_sdf(Sphere(1.0), voxel_size=1.0 / n, half_width=3.0)
-dt = time.perf_counter() - t
+dt, dc = time.perf_counter() - t, cpu() - c
 print(json.dumps(dict(
     n=n, active_voxels=int(g.active_voxels), leaves=g.leaf_count, tiles=g.tile_count,
-    grid_bytes=g.nbytes, seconds=dt, peak_rss_kb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+    grid_bytes=g.nbytes, seconds=dt, cpu_seconds=dc,
+    peak_rss_kb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
 )))
 """
 
@@ -54,12 +60,15 @@ OPENVDB_CHILD = r"""
 import json, resource, sys, time
 n = int(sys.argv[1])
 import pyopenvdb as vdb
-t = time.perf_counter()
+def cpu():
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+t, c = time.perf_counter(), cpu()
 g = vdb.createLevelSetSphere(radius=1.0, center=(0.0, 0.0, 0.0), voxelSize=1.0 / n, halfWidth=3.0)
-dt = time.perf_counter() - t
+dt, dc = time.perf_counter() - t, cpu() - c
 print(json.dumps(dict(
     n=n, active_voxels=int(g.activeVoxelCount()), leaves=int(g.leafCount()), grid_bytes=int(g.memUsage()),
-    seconds=dt, peak_rss_kb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+    seconds=dt, cpu_seconds=dc, peak_rss_kb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
 )))
 """
 
@@ -154,7 +163,8 @@ def main(argv=None) -> int:
             runs.append(rec)
             print(
                 f"{tool:8s} N={n:5d}  active {rec['active_voxels']:>11,d}  leaves {rec['leaves']:>9,d}  "
-                f"peak {rec['peak_mb']:8.1f} MB (net {rec['net_peak_mb']:8.1f})  {rec['seconds']:7.2f} s",
+                f"peak {rec['peak_mb']:8.1f} MB (net {rec['net_peak_mb']:8.1f})  {rec['seconds']:7.2f} s "
+                f"({rec['cpu_seconds']:.2f} s CPU)",
                 flush=True,
             )
         result["tools"][tool] = runs
@@ -163,6 +173,7 @@ def main(argv=None) -> int:
             "active_voxels_per_doubling": ratios(runs, "active_voxels"),
             "net_peak_per_doubling": ratios(runs, "net_peak_mb"),
             "seconds_per_doubling": ratios(runs, "seconds"),
+            "cpu_seconds_per_doubling": ratios(runs, "cpu_seconds"),
         }
     d = result["tools"]["distmap"]
     biggest = max(d, key=lambda r: r["n"])
@@ -175,6 +186,7 @@ def main(argv=None) -> int:
                 "active_voxels": r["active_voxels"] / o[r["n"]]["active_voxels"],
                 "net_peak": r["net_peak_mb"] / max(o[r["n"]]["net_peak_mb"], 1e-9),
                 "seconds": r["seconds"] / max(o[r["n"]]["seconds"], 1e-9),
+                "cpu_seconds": r["cpu_seconds"] / max(o[r["n"]]["cpu_seconds"], 1e-9),
             }
             for r in d if r["n"] in o
         }
@@ -192,7 +204,7 @@ def main(argv=None) -> int:
               f"net peak x[{fmt(r['net_peak_per_doubling'])}], time x[{fmt(r['seconds_per_doubling'])}]")
     for n, r in result.get("ratios", {}).get("distmap_over_openvdb", {}).items():
         print(f"N={n}: distmap/OpenVDB active voxels {r['active_voxels']:.4f}, net peak {r['net_peak']:.2f}, "
-              f"time {r['seconds']:.2f}")
+              f"time {r['seconds']:.2f} (CPU {r['cpu_seconds']:.2f}; distmap uses both cores, OpenVDB's sphere one)")
     w = result["within_limit"]
     print(f"N={w['n']}: peak {w['peak_bytes'] / 1e9:.2f} GB, {'within' if w['ok'] else 'OVER'} the 4 GB limit")
     print(f"wrote {RESULTS / 'memory.json'}" + (f" and {RESULTS / 'memory.png'}" if drew else " (no matplotlib: no chart)"))
