@@ -14,8 +14,12 @@ its deflection). On ``occt_screw.step`` that is about 30x faster than a fresh
 The sign of a solid comes from the nearest point when it lies inside a face: the
 direction to the query point against the face's outward normal (``BRepLProp``,
 face orientation applied). When the nearest point is on an edge or a vertex,
-where that test is ambiguous, ``BRepClass3d_SolidClassifier`` decides. A point is
-inside the union if it is inside any solid. Open bodies get no sign here.
+where that test is ambiguous, ``BRepClass3d_SolidClassifier`` decides. Several
+solids are united by the minimum of their signed distances (as the converter
+unites their grids): outside all of them that is the distance to the nearest
+face of any; inside, the depth in the deepest solid containing the point, so
+faces of another part that passes through it do not count. Open bodies get no
+sign here.
 
 :func:`exact_signed_distance` spreads queries over processes (``spawn``; each
 worker reads the bodies once from BREP files). :func:`sample_surface` draws
@@ -130,8 +134,8 @@ class BrepQuery:
         return lo, hi
 
     # -- one point ---------------------------------------------------------------------
-    def nearest(self, p, upper: float = math.inf):
-        """Nearest point of the bodies to ``p``.
+    def nearest(self, p, upper: float = math.inf, body: int | None = None):
+        """Nearest point of the bodies (or of one body) to ``p``.
 
         Parameters
         ----------
@@ -139,6 +143,8 @@ class BrepQuery:
         upper : float
             A known upper bound of the distance (prunes the search); if it proves
             too small the search is repeated without it.
+        body : int, optional
+            Search only this body's faces, edges and vertices.
 
         Returns
         -------
@@ -156,12 +162,16 @@ class BrepQuery:
         found = None
         if len(self.vertices):
             dv = ((self.vertices - p) ** 2).sum(1)
+            if body is not None:
+                dv = np.where(self._vert_body == body, dv, np.inf)
             i = int(np.argmin(dv))
             if dv[i] <= best2:
                 best2 = float(dv[i])
                 found = (NEAREST_VERTEX, i, self.vertices[i].copy(), None)
         vertex = BRepBuilderAPI_MakeVertex(gp_Pnt(*p)).Vertex()
         bd = _box_distance(p, self.face_lo, self.face_hi)
+        if body is not None:
+            bd = np.where(self.face_body == body, bd, np.inf)
         for f in np.argsort(bd):
             if bd[f] * bd[f] >= best2:
                 break
@@ -175,6 +185,8 @@ class BrepQuery:
                     best2 = d2
                     found = (NEAREST_FACE, int(f), np.array(ext.Point(k).Coord()), ext.Parameter(k))
         be = _box_distance(p, self.edge_lo, self.edge_hi)
+        if body is not None:
+            be = np.where(self.edge_body == body, be, np.inf)
         for e in np.argsort(be):
             if be[e] * be[e] >= best2:
                 break
@@ -191,7 +203,7 @@ class BrepQuery:
                     found = (NEAREST_EDGE, int(e), np.array(ext.Point(k).Coord()), None)
         if found is None:
             if math.isfinite(upper):
-                return self.nearest(p)
+                return self.nearest(p, body=body)
             raise RuntimeError("no face, edge or vertex to measure a distance to")
         return (math.sqrt(best2),) + found
 
@@ -259,10 +271,20 @@ class BrepQuery:
                     inside = s < 0.0
         if inside is None and self.bodies[owner].kind is BodyKind.SOLID:
             inside = self._classify(owner, p) if dist > self._tol else False
-        if not inside:
-            inside = any(self._classify(b, p) for b in solid if b != owner)
-        grad = self._gradient(p, q, dist, kind, index, uv, bool(inside))
-        return (-dist if inside else dist), face, kind, grad
+        containing = [owner] if inside else []
+        containing += [b for b in solid if b != owner and self._classify(b, p)]
+        if len(containing) > 1 or (containing and containing[0] != owner):
+            # Inside the union: the CSG union by minimum takes the deepest body
+            # (faces of other parts that pass through it are not boundary).
+            best = None
+            for b in containing:
+                got = self.nearest(p, body=b)
+                if best is None or got[0] > best[0]:
+                    best = got
+            dist, kind, index, q, uv = best
+            face = index if kind == NEAREST_FACE else -1
+        grad = self._gradient(p, q, dist, kind, index, uv, bool(containing))
+        return (-dist if containing else dist), face, kind, grad
 
     def signed_many(self, points: np.ndarray, upper: np.ndarray | None = None):
         """:meth:`signed` for (M, 3) points.

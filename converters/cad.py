@@ -541,9 +541,10 @@ def _union_grids(grids: list[Grid], *, ext_w: float, int_w: float, fill_interior
             continue
         ijk = (origins[sel][:, None, :] + offsets[None]).reshape(-1, 3)
         values[sel] = np.minimum(values[sel], g.values_at_ijk(ijk).reshape(-1, 512))
-    # Inputs store their background rounded to float32: compare in that precision.
-    ext_bg = float(np.float32(background))
-    int_bg = float(np.float32(int_w * h))
+    # Inputs store their background rounded to float32 (from a voxel size that may
+    # differ from ours in the last bit): a value within 1e-6 of it is background.
+    ext_bg = background * (1.0 - 1e-6)
+    int_bg = int_w * h * (1.0 - 1e-6)
     if fill_interior:
         active = values < ext_bg
     else:

@@ -642,3 +642,15 @@ def test_touching_solids_unite_by_minimum_like_winding_numbers():
     box = np.linalg.norm(np.maximum(np.maximum(-xyz, xyz - [8, 4, 4]), 0), axis=1)
     assert np.allclose(values[outside], box[outside], atol=1e-6)
     assert (values[~outside] <= 0).all()
+
+
+def test_exact_distance_of_overlapping_solids_is_their_union_by_minimum():
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
+    from OCP.gp import gp_Pnt
+
+    model = cad.as_cad_model([BRepPrimAPI_MakeBox(gp_Pnt(0, 0, 0), 4.0, 4.0, 4.0).Shape(),
+                              BRepPrimAPI_MakeBox(gp_Pnt(2, 0, 0), 4.0, 4.0, 4.0).Shape()])
+    p = np.array([[3.5, 2.0, 2.0], [1.0, 2.0, 2.0], [7.0, 2.0, 2.0], [3.0, 2.0, 3.9]])
+    # Inside both at x = 3.5: 0.5 from the first box's x = 4 face (inside the
+    # second box, so no boundary), 1.5 deep in the second: the union's minimum.
+    assert np.allclose(cad.cad_distance(model, p, workers=1), [-1.5, -1.0, 1.0, -0.1], atol=1e-9)
