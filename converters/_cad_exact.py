@@ -109,7 +109,10 @@ class BrepQuery:
         self._adaptors = []
         for f in faces:
             ext = BRepExtrema_ExtPF()
-            ext.Initialize(f, Extrema_ExtFlag.Extrema_ExtFlag_MIN, Extrema_ExtAlgo.Extrema_ExtAlgo_Grad)
+            # MINMAX with the gradient algorithm, as BRepExtrema_DistShapeShape uses:
+            # MIN alone fails (IsDone false) on 2343 of 12780 point-face pairs of
+            # occt_bearing.iges, and MIN with the tree algorithm misses solutions.
+            ext.Initialize(f, Extrema_ExtFlag.Extrema_ExtFlag_MINMAX, Extrema_ExtAlgo.Extrema_ExtAlgo_Grad)
             self._ext_pf.append(ext)
             self._adaptors.append(BRepAdaptor_Surface(f))
         self._ext_pc = []

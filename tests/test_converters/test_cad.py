@@ -360,15 +360,29 @@ def test_analytic_surface_distance_matches_projection():
 
 # -- exact distances ------------------------------------------------------------------
 @needs_data
-def test_brep_query_matches_occt_distshapeshape_and_classifier():
+@pytest.mark.parametrize("name", ["occt_screw.step", "occt_bearing.iges"], ids=["solid", "iges-surfaces"])
+def test_brep_query_matches_occt_distshapeshape_and_classifier(name):
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeVertex
+    from OCP.BRepExtrema import BRepExtrema_DistShapeShape
+    from OCP.gp import gp_Pnt
+
     from distmap.converters._cad_exact import BrepQuery
 
-    m = cad.read_cad(CAD / "occt_screw.step")
+    m = cad.read_cad(CAD / name)
     lo, hi = m.bounds()
     rng = np.random.default_rng(7)
-    pts = lo - 0.05 * (hi - lo) + 1.1 * (hi - lo) * rng.random((30, 3))
+    box = lo - 0.05 * (hi - lo) + 1.1 * (hi - lo) * rng.random((15, 3))
+    # Points near the surface too, where B-spline projections are hardest.
+    mesh = cad.tessellate(m, deflection=1e-3 * float(np.linalg.norm(hi - lo)))
+    near = mesh.vertices[rng.choice(len(mesh.vertices), 15)] + rng.normal(size=(15, 3)) * 0.01 * (hi - lo)
+    pts = np.concatenate([box, near])
     got, _, _, _ = BrepQuery(list(m.bodies)).signed_many(pts)
-    assert np.allclose(got, _occt_signed(m.bodies[0].shape, pts), atol=1e-9)
+    if m.solids:
+        ref = _occt_signed(m.bodies[0].shape, pts)
+    else:
+        ref = np.array([BRepExtrema_DistShapeShape(BRepBuilderAPI_MakeVertex(gp_Pnt(*p)).Vertex(),
+                                                   m.bodies[0].shape).Value() for p in pts])
+    assert np.allclose(got, ref, atol=1e-9 * float(np.linalg.norm(hi - lo)))
 
 
 def test_cad_distance_on_the_sphere(sphere):
