@@ -498,6 +498,27 @@ def _unsigned(grid: Grid) -> Grid:
                 metadata=dict(grid.metadata))
 
 
+def _disjoint_groups(mesh, n_bodies: int) -> list[list[int]]:
+    """Bodies in groups whose bounding boxes are pairwise disjoint (greedy, largest first)."""
+    lo = np.full((n_bodies, 3), np.inf)
+    hi = np.full((n_bodies, 3), -np.inf)
+    for b in range(n_bodies):
+        t = mesh.triangles[mesh.body_ids == b]
+        if len(t):
+            v = mesh.vertices[np.unique(t)]
+            lo[b], hi[b] = v.min(0), v.max(0)
+    size = (hi - lo).prod(1)
+    groups: list[list[int]] = []
+    for b in np.argsort(-size):
+        for g in groups:
+            if all(((lo[b] > hi[o]) | (hi[b] < lo[o])).any() for o in g):
+                g.append(int(b))
+                break
+        else:
+            groups.append([int(b)])
+    return [sorted(g) for g in groups]
+
+
 def _tile_blocks(grid: Grid) -> np.ndarray:
     """Block coordinates (ijk >> 3) of every level-1 block a grid's inside tiles cover, (B, 3) int64."""
     from distmap.formats.grid import TILE_SPANS
@@ -588,24 +609,26 @@ def _convert_bodies(bodies, *, name, h, ext_w, int_w, fill_interior, sign, defle
     else:
         # Valid solids, each welded along its edges: closed and outward by
         # construction, so the angle-weighted pseudonormal sign is exact per body
-        # (Baerentzen & Aanaes 2005) and needs no mesh diagnostics. Several
-        # solids are converted one by one and united by the voxelwise minimum,
-        # which keeps contact faces between touching parts right (a single mesh
-        # of all parts would need winding numbers there, about ten times slower).
-        per_body = []
-        for b in range(len(bodies)):
-            t = mesh.triangles[mesh.body_ids == b]
+        # (Baerentzen & Aanaes 2005) and needs no mesh diagnostics. It stays exact
+        # for bodies with disjoint bounding boxes in one mesh (a point inside one
+        # is nearer its boundary than any other body), so such bodies share a
+        # call; groups are united by the voxelwise minimum, which keeps contact
+        # faces between touching parts right (one mesh of all parts would need
+        # winding numbers there, several times slower).
+        per_group = []
+        for group in _disjoint_groups(mesh, len(bodies)):
+            t = mesh.triangles[np.isin(mesh.body_ids, group)]
             used, tri = np.unique(t, return_inverse=True)
             res = _mesh.mesh_to_sdf(mesh.vertices[used], tri.reshape(-1, 3).astype(np.int32), sign="pseudonormal",
                                     name=name, **widths)
-            per_body.append(res.grid)
+            per_group.append(res.grid)
         method = "pseudonormal"
-        if len(per_body) == 1:
-            grid = per_body[0]
+        if len(per_group) == 1:
+            grid = per_group[0]
         else:
-            grid = _union_grids(per_body, ext_w=ext_w + margin, int_w=int_w + margin, fill_interior=fill_interior,
+            grid = _union_grids(per_group, ext_w=ext_w + margin, int_w=int_w + margin, fill_interior=fill_interior,
                                 name=name)
-            method = "pseudonormal per body, union by minimum"
+            method = f"pseudonormal per group of disjoint bodies ({len(per_group)}), union by minimum"
     timings["distance"] += time.perf_counter() - t0
     stats = {}
     channels = []

@@ -647,7 +647,7 @@ def test_touching_solids_unite_by_minimum_like_winding_numbers():
     assert model.solids == 2
     union = cad.cad_to_sdf(model, voxel_size=0.5).grids.surface
     wind = cad.cad_to_sdf(model, voxel_size=0.5, sign="winding").grids.surface
-    assert union.metadata["cad_sign_method"].startswith("pseudonormal per body")
+    assert union.metadata["cad_sign_method"].startswith("pseudonormal per group")
     ijk, values = union.active_ijk()
     assert np.allclose(values, wind.values_at_ijk(ijk), atol=1e-6)
     assert union.active_voxels == wind.active_voxels
