@@ -428,7 +428,11 @@ def test_exact_mode_is_exact_at_voxel_centres(sphere):
     xyz = g.transform.index_to_world(ijk.astype(float))
     truth = np.linalg.norm(xyz, axis=1) - 5.0
     assert np.abs(values - truth).max() < 1e-6
-    assert (np.abs(truth) < 3 * h).all() and len(values) == int((np.abs(truth) < 3 * h).sum()) or True
+    # Active exactly where the exact distance is inside the band: every lattice point of it.
+    assert (np.abs(truth) < 3 * h).all()
+    r = np.arange(-9, 10)
+    lattice = np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3) * h
+    assert len(values) == int((np.abs(np.linalg.norm(lattice, axis=1) - 5.0) < 3 * h).sum())
     plain = cad.cad_to_sdf(sphere, voxel_size=h).grids.surface
     assert g.metadata["cad_exact_max_difference"] == pytest.approx(
         np.abs(plain.values_at_ijk(ijk) - values).max(), rel=1e-3, abs=1e-6)
