@@ -426,7 +426,8 @@ def _model_tolerance(model: CadModel) -> float:
 
 
 def _exact_values(bodies, grid: Grid, *, ext_w: float, int_w: float, deflection: float, signed: bool,
-                  workers: int | None, normals: bool = False) -> tuple[Grid, dict, list]:
+                  workers: int | None, normals: bool = False, fill_interior: bool = False
+                  ) -> tuple[Grid, dict, list]:
     """Replace a grid's active values by exact B-rep distances; re-derive activity.
 
     With ``normals``, also the three ``normal_*`` channel grids (see :func:`side_normals`).
@@ -440,17 +441,16 @@ def _exact_values(bodies, grid: Grid, *, ext_w: float, int_w: float, deflection:
     d, _, _, grad = exact_signed_distance(bodies, xyz, upper=upper, workers=workers)
     if not signed:
         d = np.abs(d)
-    elif not any(b.kind.value == "solid" for b in bodies) or any(b.kind.value == "open" for b in bodies):
+    elif any(b.kind.value == "open" for b in bodies):
         # Open bodies have no exact inside: keep the tessellated route's sign.
         d = np.where(old < 0, -np.abs(d), np.abs(d))
     diff = old - d
     background = ext_w * h
-    active = (d < ext_w * h) & (d > -int_w * h)
+    active = (d < ext_w * h) & ((d > -int_w * h) | fill_interior)
     n = grid.leaf_count
-    values = np.array(grid.leaf_values, dtype=np.float32, copy=True)
     act = np.zeros(grid.leaf_active.shape, bool)
     # Inactive voxels keep their sign at the new background.
-    values = np.where(values < 0, -background, background).astype(np.float32)
+    values = np.where(np.asarray(grid.leaf_values) < 0, -background, background).astype(np.float32)
     leaf_of = np.searchsorted(_keys_of(grid.leaf_origins), _keys_of(ijk))
     local = ijk - grid.leaf_origins[leaf_of]
     new = np.where(active, d, np.where(d < 0, -background, background)).astype(np.float32)
@@ -640,7 +640,7 @@ def _convert_bodies(bodies, *, name, h, ext_w, int_w, fill_interior, sign, defle
         t0 = time.perf_counter()
         grid, stats, channels = _exact_values(
             bodies, grid, ext_w=ext_w, int_w=int_w, deflection=mesh.achieved_deflection,
-            signed=sign is not CadSign.UNSIGNED, workers=workers, normals=normals)
+            signed=sign is not CadSign.UNSIGNED, workers=workers, normals=normals, fill_interior=fill_interior)
         timings["exact"] += time.perf_counter() - t0
     if sign is CadSign.UNSIGNED:
         grid = _unsigned(grid)
