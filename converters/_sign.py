@@ -55,6 +55,10 @@ SAMPLES_PER_REGION = 16
 WINDING_AMBIGUITY = 0.25
 #: Barnes-Hut accuracy of the fast winding number (Barill et al. recommend 2).
 WINDING_BETA = 2.0
+#: Largest error of the fast winding number at that accuracy (measured 0.06; see tests).
+WINDING_ERROR = 0.1
+#: Work limit (blocks x open edges) for the gradient bounds; beyond it, voxel by voxel.
+GRADIENT_WORK_LIMIT = 3e8
 #: Five fixed ray directions for the parity vote, away from the axes and from each
 #: other so that no two rays meet the same edge of an axis-aligned mesh.
 PARITY_RAYS = np.array([
@@ -142,11 +146,18 @@ class SignContext:
     labels : (N * 512 + n_empty,) int32
         Region per node, from :func:`~distmap.converters._kernels.components.band_components`.
     regions : int
+    opened : (N, 512) uint8, optional
+        Open-edge bits; with them, split regions are decided per in-block part where the
+        winding number provably stays on one side of 1/2.
+    voxel_size : float
+        World size of a voxel (the topology is in world units).
     """
 
     def __init__(self, tris, topology: Topology, block_origins, dist, nearest, block_grid, grid_lo,
-                 labels, regions: int):
+                 labels, regions: int, *, opened=None, voxel_size: float = 1.0):
         self.tris = tris
+        self.opened = opened
+        self.voxel_size = voxel_size
         self.topology = topology
         self.block_origins = block_origins
         self.dist = dist
@@ -197,15 +208,29 @@ class SignContext:
         return rep
 
     # -- point evaluators (index-space points) --------------------------------------
-    def winding(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(inside, ambiguous) by the fast winding number."""
+    def winding_values(self, points: np.ndarray) -> np.ndarray:
+        """``|w|`` by the fast winding number at (M, 3) index-space points."""
         self.evaluations += len(points)
         if not len(points):
-            return np.zeros(0, bool), np.zeros(0, bool)
+            return np.zeros(0)
         _, _, ch, st, ct, od = self.bvh
-        w = np.abs(_wn.fast_winding_numbers(np.ascontiguousarray(points, np.float64), self.tris,
-                                            ch, st, ct, od, *self.moments, WINDING_BETA))
+        return np.abs(_wn.fast_winding_numbers(np.ascontiguousarray(points, np.float64), self.tris,
+                                               ch, st, ct, od, *self.moments, WINDING_BETA))
+
+    def winding(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(inside, ambiguous) by the fast winding number."""
+        w = self.winding_values(points)
         return w > 0.5, np.abs(w - 0.5) < WINDING_AMBIGUITY
+
+    def gradient_bounds(self, blocks: np.ndarray) -> np.ndarray:
+        """(B,) bound on ``|grad w|`` per voxel step over the given band blocks (inf: unknown)."""
+        seg, net = self.topology.open_edges
+        if not len(seg):
+            return np.zeros(len(blocks))
+        if float(len(blocks)) * len(seg) > GRADIENT_WORK_LIMIT:
+            return np.full(len(blocks), np.inf)
+        s = np.ascontiguousarray((seg / self.voxel_size).reshape(-1, 6))
+        return _wn.block_gradient_bounds(self.block_origins[blocks], s, net.astype(np.float64))
 
     def parity(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(inside, ambiguous) by the ray-parity vote (ambiguous: the rays disagree)."""
@@ -267,6 +292,8 @@ def _sign_by_samples(ctx: SignContext, evaluate) -> SignField:
     uncertain = np.zeros(ctx.nv, bool)
     if split.any():
         sel = _cc.gather_nodes(ctx.labels, split, ctx.nv)
+        if evaluate == ctx.winding and ctx.opened is not None and len(sel):
+            sel = _split_by_parts(ctx, split, sel, voxel_inside, uncertain)
         ins, am = evaluate(ctx.node_points(sel))
         voxel_inside[sel] = ins
         uncertain[sel] = am
@@ -282,6 +309,43 @@ def _sign_by_samples(ctx: SignContext, evaluate) -> SignField:
         grid_inside[tuple((coords - ctx.grid_lo).T)] = gi
     return SignField(voxel_inside.reshape(-1, 512), grid_inside, uncertain.reshape(-1, 512),
                      k, int(split.sum()), ctx.evaluations)
+
+
+def _split_by_parts(ctx: SignContext, split, sel, voxel_inside, uncertain) -> np.ndarray:
+    """Decide split regions' voxels from nearby seeds where ``w`` cannot cross 1/2.
+
+    Along a surface-free path of ``L`` voxel steps ``w`` changes by at most ``G * L``
+    (``G``: the block's gradient bound from the open edges), so a voxel whose nearest
+    seed (:func:`~distmap.converters._kernels.components.local_seeds`) has ``|w|``
+    farther than that, plus the fast winding error, from 1/2 takes the seed's side.
+    Voxels near open edges (where ``G`` is large) are left for voxel-by-voxel
+    evaluation. Sets ``voxel_inside`` and ``uncertain`` for decided voxels and returns
+    the rest of ``sel``.
+    """
+    blocks = np.unique(sel >> 9)
+    grad = ctx.gradient_bounds(blocks)
+    usable = grad < 0.5 * (0.5 - WINDING_ERROR)  # a seed can decide at least its neighbours
+    if not usable.any():
+        return sel
+    blocks, grad = blocks[usable], grad[usable]
+    seeds, owner, steps = _cc.local_seeds(blocks, ctx.labels, split, ctx.opened, ctx.dist)
+    bi, si = np.nonzero(seeds >= 0)
+    offs = seeds[bi, si].astype(np.int64)
+    pts = ctx.block_origins[blocks[bi]] + np.stack([offs >> 6, (offs >> 3) & 7, offs & 7], 1)
+    w = np.zeros(seeds.shape)
+    w[bi, si] = ctx.winding_values(pts)
+    vb, vo = np.nonzero(owner >= 0)
+    ws = w[vb, owner[vb, vo]]
+    margin = np.abs(ws - 0.5)
+    take = margin > grad[vb] * steps[vb, vo] + WINDING_ERROR
+    nodes = blocks[vb[take]] * 512 + vo[take]
+    voxel_inside[nodes] = ws[take] > 0.5
+    uncertain[nodes] = margin[take] < WINDING_AMBIGUITY
+    done = np.zeros(ctx.nv, bool)
+    done[nodes] = True
+    logger.debug("split regions: %d of %d blocks by seeds, %d seeds, %d voxels decided, %d left",
+                 len(blocks), len(usable), len(bi), len(nodes), int((~done[sel]).sum()))
+    return sel[~done[sel]]
 
 
 def _sign_flood(ctx: SignContext) -> SignField:

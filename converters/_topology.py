@@ -174,6 +174,37 @@ class Topology:
         same_dir = np.bincount(d_edge, weights=dcounts - 1, minlength=len(uk)).astype(np.int64)
         return edge_of.reshape(f, 3), counts, same_dir
 
+    @cached_property
+    def open_edges(self) -> tuple[np.ndarray, np.ndarray]:
+        """Edges whose faces do not pair up, with their multiplicity.
+
+        Returns
+        -------
+        segments : (E, 2, 3) float64
+            End points (welded positions), in the direction the faces' loops (a -> b,
+            b -> c, c -> a) run the edge more often.
+        net : (E,) int64
+            ``|uses in one direction - uses in the other|`` over non-degenerate faces:
+            1 for a boundary edge, 2 for an edge two faces run the same way, and so on.
+            Interior edges of a consistently oriented mesh have 0 and are left out.
+        """
+        ids, pos = self.weld
+        edge_of, counts, _ = self.edges
+        ok = edge_of >= 0
+        u = ids
+        v = np.roll(ids, -1, axis=1)
+        sign = np.where(u < v, 1, -1)
+        net = np.bincount(edge_of[ok], weights=sign[ok], minlength=len(counts)).astype(np.int64)
+        lo = np.where(u < v, u, v)[ok]
+        hi = np.where(u < v, v, u)[ok]
+        ends = np.zeros((len(counts), 2), np.int64)
+        ends[edge_of[ok], 0] = lo
+        ends[edge_of[ok], 1] = hi
+        keep = net != 0
+        # Orient each edge the way its faces' loops run it more often.
+        e = np.where((net > 0)[:, None], ends, ends[:, ::-1])[keep]
+        return pos[e], np.abs(net[keep])
+
     def diagnostics(self, *, self_intersections: np.ndarray | None = None) -> MeshDiagnostics:
         """Count the defects (see :class:`MeshDiagnostics`).
 

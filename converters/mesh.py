@@ -427,7 +427,6 @@ def mesh_to_sdf(
     block_grid, glo, n_empty = _block_grid(origins, limit, h)
     labels, regions = _cc.band_components(origins, keys, dist, opened, block_grid, glo, n_empty,
                                           _gk.KEY_BIAS, _gk.KEY_BITS)
-    del opened
     stages.mark("regions")
 
     selfx = None
@@ -441,7 +440,8 @@ def mesh_to_sdf(
     else:
         method, reason = requested, "requested"
 
-    ctx = SignContext(tris, topo, origins, dist, nearest, block_grid, glo, labels, regions)
+    ctx = SignContext(tris, topo, origins, dist, nearest, block_grid, glo, labels, regions,
+                      opened=opened, voxel_size=h)
     ctx.bvh = tree  # one hierarchy for segments, winding numbers and nearest queries
     ctx.pseudonormals = (fn, en, cn)
     ctx.voxel_pseudonormal = pn

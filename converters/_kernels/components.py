@@ -415,3 +415,111 @@ def gather_nodes(labels, selected, nv):
     for i in prange(m):
         flags[i] = selected[labels[i]]
     return np.flatnonzero(flags)
+
+
+@njit(parallel=True)
+def local_seeds(blocks, labels, selected, opened, dist):
+    """Seed voxels for the selected regions' voxels of each block, and who is near which.
+
+    Voxels are split into in-block parts (joined by open edges, so by surface-free
+    steps); each part gets a seed at its voxel farthest from the surface, and every
+    voxel of the lattice ``{2, 6}^3`` that belongs to a part is a seed too. A
+    multi-source breadth-first walk inside each part then gives every voxel its
+    nearest seed in steps.
+
+    Parameters
+    ----------
+    blocks : (B,) int64
+        Band blocks to process.
+    labels : (N * 512 + n_empty,) int32
+        Region per node.
+    selected : (k,) bool
+        Regions to split.
+    opened : (N, 512) uint8
+        Open-edge bits from :func:`open_edges`.
+    dist : (N, 512) float64
+
+    Returns
+    -------
+    seeds : (B, 512) int32
+        Seed offsets per block, -1 past the last.
+    owner : (B, 512) int32
+        Per voxel, the index (into ``seeds[i]``) of its nearest seed; -1 for voxels of
+        unselected regions.
+    steps : (B, 512) int32
+        Per voxel, the steps to that seed along open edges inside the block.
+    """
+    nb = blocks.shape[0]
+    seeds = np.full((nb, 512), -1, np.int32)
+    owner = np.full((nb, 512), -1, np.int32)
+    steps = np.zeros((nb, 512), np.int32)
+    for i in prange(nb):
+        b = blocks[i]
+        parent = np.arange(512)
+        sel = np.zeros(512, np.bool_)
+        for off in range(512):
+            sel[off] = selected[labels[b * 512 + off]]
+        for off in range(512):
+            if not sel[off]:
+                continue
+            x = off >> 6
+            y = (off >> 3) & 7
+            z = off & 7
+            for axis in range(3):
+                c = x if axis == 0 else (y if axis == 1 else z)
+                if c == 7 or not (opened[b, off] >> axis) & 1:
+                    continue
+                o2 = off + (64 if axis == 0 else (8 if axis == 1 else 1))
+                if sel[o2]:
+                    _union(parent, off, o2)
+        # One seed per part (its farthest voxel), then the lattice points.
+        best = np.full(512, -1.0)
+        far = np.full(512, -1, np.int64)
+        for off in range(512):
+            if not sel[off]:
+                continue
+            r = _find(parent, off)
+            d = dist[b, off]
+            dd = 1e300 if not np.isfinite(d) else d
+            if dd > best[r]:
+                best[r] = dd
+                far[r] = off
+        ns = 0
+        queue = np.empty(512, np.int64)
+        tail = 0
+        for off in range(512):
+            lattice = ((off >> 6) & 3) == 2 and ((off >> 3) & 3) == 2 and (off & 3) == 2
+            if sel[off] and (far[_find(parent, off)] == off or lattice):
+                seeds[i, ns] = off
+                owner[i, off] = ns
+                ns += 1
+                queue[tail] = off
+                tail += 1
+        head = 0
+        while head < tail:
+            u = queue[head]
+            head += 1
+            ux = u >> 6
+            uy = (u >> 3) & 7
+            uz = u & 7
+            for axis in range(3):
+                c = ux if axis == 0 else (uy if axis == 1 else uz)
+                step = 64 if axis == 0 else (8 if axis == 1 else 1)
+                # +axis through this voxel's open bit, -axis through the neighbour's.
+                for sgn in range(2):
+                    if sgn == 0:
+                        if c == 7 or not (opened[b, u] >> axis) & 1:
+                            continue
+                        v = u + step
+                    else:
+                        if c == 0:
+                            continue
+                        v = u - step
+                        if not (opened[b, v] >> axis) & 1:
+                            continue
+                    if sel[v] and owner[i, v] < 0:
+                        owner[i, v] = owner[i, u]
+                        steps[i, v] = steps[i, u] + 1
+                        queue[tail] = v
+                        tail += 1
+    return seeds, owner, steps

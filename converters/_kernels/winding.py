@@ -203,3 +203,96 @@ def fast_winding_numbers(points, tris, child, start, count, order, centre, radiu
             top += 2
         out[p] = acc
     return out
+
+
+@njit
+def _edge_field(cx, cy, cz, half, segments, weights):
+    """``(|field at c|, sum 3 net |e| / d^3, too close)`` for the oriented open edges."""
+    fx = 0.0
+    fy = 0.0
+    fz = 0.0
+    curv = 0.0
+    for e in range(segments.shape[0]):
+        ax = segments[e, 0] - cx
+        ay = segments[e, 1] - cy
+        az = segments[e, 2] - cz
+        bx = segments[e, 3] - cx
+        by = segments[e, 4] - cy
+        bz = segments[e, 5] - cz
+        ex = bx - ax
+        ey = by - ay
+        ez = bz - az
+        el = np.sqrt(ex * ex + ey * ey + ez * ez)
+        if el == 0.0:
+            continue
+        t = -(ax * ex + ay * ey + az * ez) / (el * el)
+        t = min(max(t, 0.0), 1.0)
+        px = ax + t * ex
+        py = ay + t * ey
+        pz = az + t * ez
+        d = np.sqrt(px * px + py * py + pz * pz) - half
+        if d < 1.0:
+            return 0.0, 0.0, True
+        curv += weights[e] * 3.0 * el / (d * d * d)
+        # Field of the straight segment at c: (u x r_a) / |u x r_a|^2 (u.r_b/|r_b| - u.r_a/|r_a|).
+        ux = ex / el
+        uy = ey / el
+        uz = ez / el
+        kx = uy * az - uz * ay
+        ky = uz * ax - ux * az
+        kz = ux * ay - uy * ax
+        kk = kx * kx + ky * ky + kz * kz
+        if kk == 0.0:
+            continue  # c on the edge's line, outside the segment: no field
+        la = np.sqrt(ax * ax + ay * ay + az * az)
+        lb = np.sqrt(bx * bx + by * by + bz * bz)
+        f = weights[e] * ((ux * bx + uy * by + uz * bz) / lb - (ux * ax + uy * ay + uz * az) / la) / kk
+        fx += f * kx
+        fy += f * ky
+        fz += f * kz
+    return np.sqrt(fx * fx + fy * fy + fz * fz), curv, False
+
+
+@njit(parallel=True)
+def block_gradient_bounds(block_origins, segments, weights):
+    """Upper bound on ``|grad w|`` over each 8^3 block, from the mesh's open edges.
+
+    The gradient of a surface's solid angle is the Biot-Savart field of its boundary
+    curve (the magnetic scalar potential of a current loop): interior edges of a
+    consistently oriented mesh cancel, and what remains are the oriented edges whose
+    faces do not pair up, each ``net`` times. So ``grad w(p)`` is the field of those
+    segments over ``4 pi``. It is computed exactly at the centres ``c`` of the eight
+    4^3 octants of the block; over an octant it can grow by at most
+    ``r * sum_e 3 net_e |e| / (4 pi d_e^3)`` (the field's derivative bound, ``r`` the
+    octant's centre-to-corner distance, ``d_e`` the least distance from it to the edge).
+
+    Parameters
+    ----------
+    block_origins : (N, 3) int64
+    segments : (E, 6) float64
+        Oriented open edges in index space, ``ax ay az bx by bz``.
+    weights : (E,) float64
+        ``net`` of each edge.
+
+    Returns
+    -------
+    (N,) float64
+        Bound per voxel step on the box of voxel centres ``[o, o + 7]^3``; ``inf``
+        where an open edge comes within a voxel of it.
+    """
+    n = block_origins.shape[0]
+    out = np.zeros(n, np.float64)
+    half = 1.5 * np.sqrt(3.0)  # octant centre to corner of its 4^3 voxel centres
+    for b in prange(n):
+        g = 0.0
+        for q in range(8):
+            cx = block_origins[b, 0] + (1.5 if (q & 4) == 0 else 5.5)
+            cy = block_origins[b, 1] + (1.5 if (q & 2) == 0 else 5.5)
+            cz = block_origins[b, 2] + (1.5 if (q & 1) == 0 else 5.5)
+            f, curv, close = _edge_field(cx, cy, cz, half, segments, weights)
+            if close:
+                g = np.inf
+                break
+            g = max(g, (f + half * curv) / (4.0 * np.pi))
+        out[b] = g
+    return out

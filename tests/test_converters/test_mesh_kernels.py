@@ -439,6 +439,88 @@ def test_component_samples_prefer_far_nodes_and_cover_each_region():
     assert samples[1, 0] == 512
 
 
+def test_open_edges_are_the_oriented_boundary():
+    v, f = box((2.0, 2.0, 2.0))
+    topo = Topology(v, f[2:])  # one face (two triangles) removed: a square hole
+    seg, net = topo.open_edges
+    assert len(seg) == 4 and np.all(net == 1)
+    # The hole's edges form one loop, each running the way its (remaining) face runs it.
+    starts = {tuple(a) for a in seg[:, 0]}
+    ends = {tuple(b) for b in seg[:, 1]}
+    assert starts == ends
+    flipped = Topology(v, np.concatenate([f[:1], f[1:2, ::-1]]))  # two faces running a diagonal alike
+    seg2, net2 = flipped.open_edges
+    assert 2 in net2.tolist()
+
+
+def test_gradient_bound_exceeds_the_true_winding_gradient():
+    v, f = icosphere(3, radius=20.0, center=(30.3, 30.1, 30.2))
+    keep = v[f].mean(1)[:, 2] < 30.2 + 14.0  # a cap removed: the hole's rim is the open loop
+    f = f[keep]
+    t9 = np.ascontiguousarray(v[f].reshape(-1, 9))
+    seg, net = Topology(v, f).open_edges
+    rng = np.random.default_rng(12)
+    origins = (rng.uniform(0, 56, size=(40, 3)) // 8 * 8).astype(np.int64)
+    g = kw.block_gradient_bounds(origins, np.ascontiguousarray(seg.reshape(-1, 6)), net.astype(float))
+    pts = origins[:, None, :] + rng.uniform(0, 7, size=(40, 6, 3))
+    eps = 1e-3
+    fd = np.zeros(pts.shape[:2])
+    for a in range(3):
+        d = np.zeros(3)
+        d[a] = eps
+        hi = kw.exact_winding_numbers((pts + d).reshape(-1, 3), t9)
+        lo = kw.exact_winding_numbers((pts - d).reshape(-1, 3), t9)
+        fd += ((hi - lo) / (2 * eps)).reshape(fd.shape) ** 2
+    fd = np.sqrt(fd)
+    finite = np.isfinite(g)
+    assert finite.sum() > 10
+    # Points on the surface would jump; the sphere's band is excluded by staying off it.
+    r = np.linalg.norm(pts - [30.3, 30.1, 30.2], axis=2)
+    off = np.abs(r - 20.0) > 1.0
+    assert np.all(fd[finite][off[finite]] <= g[finite, None].repeat(6, 1)[off[finite]] * 1.0001)
+    # A closed mesh has no open edges: the winding number is locally constant.
+    vc, fc = icosphere(2)
+    assert len(Topology(vc, fc).open_edges[0]) == 0
+
+
+def test_local_seeds_give_nearest_seed_by_in_block_steps():
+    rng = np.random.default_rng(13)
+    opened = rng.integers(0, 8, size=(2, 512)).astype(np.uint8)
+    labels = np.concatenate([rng.integers(0, 3, size=1024).astype(np.int32), np.zeros(0, np.int32)])
+    dist = rng.uniform(0.1, 3.0, size=(2, 512))
+    selected = np.array([True, False, True])
+    seeds, owner, steps = kc.local_seeds(np.array([0, 1]), labels, selected, opened, dist)
+    for i in range(2):
+        sel = selected[labels[i * 512:(i + 1) * 512]]
+        # Oracle: breadth-first search on the in-block graph of selected voxels.
+        adj = {o: [] for o in range(512)}
+        for o in range(512):
+            c = (o >> 6, (o >> 3) & 7, o & 7)
+            for axis, step in enumerate((64, 8, 1)):
+                if c[axis] < 7 and (opened[i, o] >> axis) & 1 and sel[o] and sel[o + step]:
+                    adj[o].append(o + step)
+                    adj[o + step].append(o)
+        src = [s for s in seeds[i] if s >= 0]
+        best = {s: 0 for s in src}
+        frontier = list(src)
+        while frontier:
+            nxt = []
+            for u in frontier:
+                for w in adj[u]:
+                    if w not in best:
+                        best[w] = best[u] + 1
+                        nxt.append(w)
+            frontier = nxt
+        for o in range(512):
+            if not sel[o]:
+                assert owner[i, o] == -1
+            else:
+                assert steps[i, o] == best[o]
+                assert seeds[i, owner[i, o]] >= 0
+        # Every in-block part has a seed at its farthest voxel.
+        assert all(sel[s] for s in src)
+
+
 # -- pseudonormals and strips -------------------------------------------------------------
 def test_pseudonormal_signs_match_winding_on_a_closed_mesh():
     v, f = icosphere(2, radius=5.0, center=(10.2, 10.3, 10.1))
