@@ -42,7 +42,7 @@ from distmap.converters._sign import Sign, SignContext, choose_sign, coerce_sign
 from distmap.converters._topology import MeshDiagnostics, Topology
 from distmap.errors import InvalidInputError, ResourceLimitError
 from distmap.formats import _grid_kernels as _gk
-from distmap.formats.grid import LEAF_DIM, Grid, GridClass, GridSet, block_keys
+from distmap.formats.grid import LEAF_DIM, Grid, GridClass, GridSet
 from distmap.formats.transform import Transform, check_voxel_size
 
 __all__ = [

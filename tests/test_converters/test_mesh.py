@@ -365,3 +365,12 @@ def test_band_that_does_not_fit_is_refused_before_allocating():
     # A huge band at a tiny voxel size is refused from the area estimate, at once.
     with pytest.raises(ResourceLimitError, match=r"surface area .* voxels\^2"):
         mesh_to_sdf(GOOD_V * 1000, GOOD_F, voxel_size=0.01)
+
+
+def test_public_entry_points():
+    import distmap.converters as conv
+
+    v, f = box((1.0, 1.0, 1.0))
+    r = conv.mesh_to_sdf(v, f, voxel_size=0.25, sign="winding")
+    assert r.grid.name == "surface" and r.grids().surface is r.grid
+    assert callable(conv.load_mesh)
