@@ -56,6 +56,10 @@ class Mesh:
         Faces in the file before triangulation (strips count their triangles).
     notes : tuple of str
         What the reader did beyond copying (triangulated, decoded strips, units...).
+    unit : str or None
+        Length unit the file declares (a :data:`distmap.units.UNIT_MM` key: 3MF's
+        ``unit`` attribute, metres for glTF), before ``scale``; None when the format
+        has none (STL, OBJ, PLY, OFF).
     """
 
     vertices: np.ndarray
@@ -67,6 +71,7 @@ class Mesh:
     part_names: tuple[str, ...] = ("mesh",)
     polygons: int = 0
     notes: tuple[str, ...] = field(default_factory=tuple)
+    unit: str | None = None
 
     def __post_init__(self):
         if self.part_ids is None:
@@ -840,12 +845,13 @@ def read_gltf(path: Path) -> dict:
     v = np.concatenate(verts) if verts else np.zeros((0, 3))
     f = np.concatenate(faces) if faces else np.zeros((0, 3), np.int64)
     pid = np.concatenate(part_of) if part_of else np.zeros(0, np.int64)
-    return dict(vertices=v, triangles=f, part_ids=pid, part_names=names, notes=notes)
+    return dict(vertices=v, triangles=f, part_ids=pid, part_names=names, notes=notes, unit="m")
 
 
 # -- 3MF ----------------------------------------------------------------------------------
 _NS3MF = "{http://schemas.microsoft.com/3dmanufacturing/core/2015/02}"
-_UNITS_3MF = {"micron": 1e-6, "millimeter": 1e-3, "centimeter": 1e-2, "inch": 0.0254, "foot": 0.3048, "meter": 1.0}
+#: 3MF unit names -> distmap.units keys.
+_UNITS_3MF = {"micron": "um", "millimeter": "mm", "centimeter": "cm", "inch": "in", "foot": "ft", "meter": "m"}
 
 
 def _matrix_3mf(text: str | None, path: Path) -> np.ndarray:
@@ -958,8 +964,10 @@ def read_3mf(path: Path) -> dict:
     v = np.concatenate(verts) if verts else np.zeros((0, 3))
     f = np.concatenate(faces) if faces else np.zeros((0, 3), np.int64)
     pid = np.concatenate(part_of) if part_of else np.zeros(0, np.int64)
-    return dict(vertices=v, triangles=f, part_ids=pid, part_names=pnames,
-                notes=[f"3MF unit {unit} ({_UNITS_3MF.get(unit, float('nan'))} m)"])
+    if unit not in _UNITS_3MF:
+        raise FormatError(f"{path}: unknown 3MF unit {unit!r}; known: {', '.join(_UNITS_3MF)}")
+    return dict(vertices=v, triangles=f, part_ids=pid, part_names=pnames, unit=_UNITS_3MF[unit],
+                notes=[f"3MF unit {unit}"])
 
 
 # -- the loader ---------------------------------------------------------------------------
@@ -1062,4 +1070,4 @@ def load_mesh(path, *, scale: float = 1.0) -> Mesh:
         v = v * s
         notes.append(f"scaled by {s:g}")
     return Mesh(np.ascontiguousarray(v), np.ascontiguousarray(f), p, fmt, s,
-                part_ids.astype(np.int32), _unique_names(names), int(polygons), tuple(notes))
+                part_ids.astype(np.int32), _unique_names(names), int(polygons), tuple(notes), raw.get("unit"))

@@ -540,9 +540,11 @@ def convert_file(
     exterior_width: float | None = None,
     interior_width: float | None = None,
     fill_interior: bool | None = None,
+    interior: str | None = None,
     confidence_mask: bool | None = None,
     split_parts: bool | None = None,
     resolution: int | None = None,
+    voxel_unit: str | None = None,
 ) -> GridSet:
     """Read a mesh file and convert it (the dispatcher's entry point).
 
@@ -551,10 +553,12 @@ def convert_file(
     path : str or Path
         ``.stl``, ``.obj``, ``.ply``, ``.off``, ``.glb``, ``.gltf`` or ``.3mf``.
     voxel_size : float, optional
-        World units (after ``scale``). Default: the largest extent of the mesh over
-        ``resolution`` (256 voxels across).
+        In the file's units times ``scale`` (or in ``voxel_unit``). Default: the
+        largest extent of the mesh over ``resolution`` (256 voxels across).
     half_width, exterior_width, interior_width, fill_interior, sign, repair, confidence_mask
         As :func:`mesh_to_sdf` (``None`` means its default).
+    interior : {"band", "fill"}, optional
+        The CLI's spelling of ``fill_interior``.
     scale : float, optional
         Multiply coordinates by this (a unit change, e.g. 0.001 for mm to m).
     split_parts : bool, optional
@@ -562,6 +566,9 @@ def convert_file(
         for the merged mesh; grids are named after the parts.
     resolution : int, optional
         Voxels across the largest extent when ``voxel_size`` is not given.
+    voxel_unit : str, optional
+        Unit of ``voxel_size`` (``mm``, ``m``...); only for files that declare their
+        unit (3MF, glTF).
 
     Returns
     -------
@@ -573,13 +580,31 @@ def convert_file(
     FormatError, UnsupportedFormatError
         If the file cannot be read completely.
     InvalidInputError, ResourceLimitError
-        As :func:`mesh_to_sdf`.
+        As :func:`mesh_to_sdf`, and for a ``voxel_unit`` the file gives no unit for.
     """
+    from distmap.units import UNIT_MM
+
     mesh = load_mesh(path, scale=1.0 if scale is None else scale)
     if resolution is None:
         resolution = DEFAULT_RESOLUTION
     if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 1:
         raise InvalidInputError(f"resolution must be a positive int, got {resolution!r}")
+    if interior is not None:
+        if interior not in ("band", "fill"):
+            raise InvalidInputError(f"interior must be 'band' or 'fill', got {interior!r}")
+        if fill_interior is not None and fill_interior != (interior == "fill"):
+            raise InvalidInputError("interior and fill_interior disagree")
+        fill_interior = interior == "fill"
+    if voxel_unit is not None and voxel_size is not None:
+        vu = str(voxel_unit).lower()
+        if vu not in UNIT_MM:
+            raise InvalidInputError(f"voxel_unit must be one of {', '.join(UNIT_MM)}, got {voxel_unit!r}")
+        if mesh.unit is None:
+            raise InvalidInputError(
+                f"{mesh.path}: {mesh.format.upper()} files declare no unit; give the voxel size as a bare "
+                "number in the file's units (and --scale to change units)"
+            )
+        voxel_size = float(voxel_size) * UNIT_MM[vu] / UNIT_MM[mesh.unit] * mesh.scale
     if voxel_size is None:
         ext = float(np.max(mesh.vertices.max(0) - mesh.vertices.min(0)))
         if not ext > 0:
@@ -592,7 +617,8 @@ def convert_file(
         confidence_mask=bool(confidence_mask) if confidence_mask is not None else False,
     )
     file_meta = {"source_path": str(mesh.path), "source_format": mesh.format,
-                 "source_triangles": int(len(mesh.faces)), "source_scale": float(mesh.scale)}
+                 "source_triangles": int(len(mesh.faces)), "source_scale": float(mesh.scale),
+                 "source_unit": mesh.unit or "unknown"}
     parts = [(None, mesh.vertices, mesh.faces)]
     if split_parts:
         parts = [(name, *mesh.part(i)) for i, name in enumerate(mesh.part_names)]

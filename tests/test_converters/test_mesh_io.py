@@ -431,3 +431,20 @@ def test_convert_file_errors_name_the_file(tmp_path):
     write_binary_stl(tmp_path / "c.stl", CUBE_V, CUBE_T)
     with pytest.raises(InvalidInputError, match="resolution must be a positive int"):
         convert_file(tmp_path / "c.stl", resolution=0)
+
+
+def test_convert_file_voxel_units_and_interior_through_the_dispatcher(tmp_path):
+    from distmap.converters.dispatch import convert_path
+
+    write_3mf(tmp_path / "mm.3mf", CUBE_V * 10, CUBE_T, transform="1 0 0 0 1 0 0 0 1 0 0 0")  # a 10 mm cube
+    g = convert_path(tmp_path / "mm.3mf", voxel_size=0.001, voxel_unit="m", half_width=3.0)["surface"]
+    assert g.voxel_size == pytest.approx(1.0) and g.metadata["source_unit"] == "mm"
+    write_binary_stl(tmp_path / "c.stl", CUBE_V, CUBE_T)
+    with pytest.raises(InvalidInputError, match="c.stl: STL files declare no unit"):
+        convert_path(tmp_path / "c.stl", voxel_size=0.1, voxel_unit="mm")
+    g = convert_path(tmp_path / "c.stl", voxel_size=0.25, interior="fill", sign="winding", repair=None)["surface"]
+    assert g.metadata["fill_interior"] is True and g.tile_count == 0
+    with pytest.raises(InvalidInputError, match="interior must be 'band' or 'fill'"):
+        convert_path(tmp_path / "c.stl", voxel_size=0.25, interior="solid")
+    with pytest.raises(InvalidInputError, match=r"options \['iso'\] do not apply to mesh input"):
+        convert_path(tmp_path / "c.stl", voxel_size=0.25, iso=0.5)
