@@ -32,6 +32,7 @@ pseudonormal sign disagrees with the chosen one.
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass
 from enum import StrEnum
 from functools import cached_property
@@ -230,7 +231,10 @@ class SignContext:
         if float(len(blocks)) * len(seg) > GRADIENT_WORK_LIMIT:
             return np.full(len(blocks), np.inf)
         s = np.ascontiguousarray((seg / self.voxel_size).reshape(-1, 6))
-        return _wn.block_gradient_bounds(self.block_origins[blocks], s, net.astype(np.float64))
+        # Far from open edges one bound per block suffices: a seed's reach is at most
+        # 21 steps in a block, so below this the farthest-voxel seed decides its part.
+        enough = (0.5 - WINDING_ERROR) / 21.0
+        return _wn.block_gradient_bounds(self.block_origins[blocks], s, net.astype(np.float64), enough)
 
     def parity(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(inside, ambiguous) by the ray-parity vote (ambiguous: the rays disagree)."""
@@ -292,9 +296,13 @@ def _sign_by_samples(ctx: SignContext, evaluate) -> SignField:
     uncertain = np.zeros(ctx.nv, bool)
     if split.any():
         sel = _cc.gather_nodes(ctx.labels, split, ctx.nv)
+        t0 = time.perf_counter()
         if evaluate == ctx.winding and ctx.opened is not None and len(sel):
             sel = _split_by_parts(ctx, split, sel, voxel_inside, uncertain)
+        t1 = time.perf_counter()
         ins, am = evaluate(ctx.node_points(sel))
+        logger.debug("split regions: seeds %.3f s, %d voxels one by one %.3f s", t1 - t0, len(sel),
+                     time.perf_counter() - t1)
         voxel_inside[sel] = ins
         uncertain[sel] = am
     grid_inside = np.zeros(ctx.block_grid.shape, bool)
@@ -304,8 +312,11 @@ def _sign_by_samples(ctx: SignContext, evaluate) -> SignField:
         gi = state[reg]
         redo = split[reg]
         if redo.any():
+            t0 = time.perf_counter()
             ins, _ = evaluate(coords[redo] * 8 + 3.5)
             gi[redo] = ins
+            logger.debug("split regions: %d empty blocks evaluated in %.3f s", int(redo.sum()),
+                         time.perf_counter() - t0)
         grid_inside[tuple((coords - ctx.grid_lo).T)] = gi
     return SignField(voxel_inside.reshape(-1, 512), grid_inside, uncertain.reshape(-1, 512),
                      k, int(split.sum()), ctx.evaluations)
@@ -328,23 +339,32 @@ def _split_by_parts(ctx: SignContext, split, sel, voxel_inside, uncertain) -> np
     if not usable.any():
         return sel
     blocks, grad = blocks[usable], grad[usable]
-    seeds, owner, steps = _cc.local_seeds(blocks, ctx.labels, split, ctx.opened, ctx.dist)
-    bi, si = np.nonzero(seeds >= 0)
-    offs = seeds[bi, si].astype(np.int64)
-    pts = ctx.block_origins[blocks[bi]] + np.stack([offs >> 6, (offs >> 3) & 7, offs & 7], 1)
-    w = np.zeros(seeds.shape)
-    w[bi, si] = ctx.winding_values(pts)
-    vb, vo = np.nonzero(owner >= 0)
-    ws = w[vb, owner[vb, vo]]
-    margin = np.abs(ws - 0.5)
-    take = margin > grad[vb] * steps[vb, vo] + WINDING_ERROR
-    nodes = blocks[vb[take]] * 512 + vo[take]
-    voxel_inside[nodes] = ws[take] > 0.5
-    uncertain[nodes] = margin[take] < WINDING_AMBIGUITY
     done = np.zeros(ctx.nv, bool)
-    done[nodes] = True
-    logger.debug("split regions: %d of %d blocks by seeds, %d seeds, %d voxels decided, %d left",
-                 len(blocks), len(usable), len(bi), len(nodes), int((~done[sel]).sum()))
+    n_seeds = 0
+    # Seeds at each part's farthest voxel first; where that leaves voxels undecided, a
+    # lattice of seeds in those blocks.
+    for lattice in (False, True):
+        seeds, owner, steps = _cc.local_seeds(blocks, ctx.labels, split, ctx.opened, ctx.dist, lattice)
+        bi, si = np.nonzero(seeds >= 0)
+        n_seeds += len(bi)
+        offs = seeds[bi, si].astype(np.int64)
+        pts = ctx.block_origins[blocks[bi]] + np.stack([offs >> 6, (offs >> 3) & 7, offs & 7], 1)
+        w = np.zeros(seeds.shape)
+        w[bi, si] = ctx.winding_values(pts)
+        vb, vo = np.nonzero(owner >= 0)
+        ws = w[vb, owner[vb, vo]]
+        margin = np.abs(ws - 0.5)
+        take = margin > grad[vb] * steps[vb, vo] + WINDING_ERROR
+        nodes = blocks[vb[take]] * 512 + vo[take]
+        voxel_inside[nodes] = ws[take] > 0.5
+        uncertain[nodes] = margin[take] < WINDING_AMBIGUITY
+        done[nodes] = True
+        left = np.unique(vb[~take])
+        if not len(left):
+            break
+        blocks, grad = blocks[left], grad[left]
+    logger.debug("split regions: %d of %d blocks by seeds, %d seeds, %d voxels left",
+                 int(usable.sum()), len(usable), n_seeds, int((~done[sel]).sum()))
     return sel[~done[sel]]
 
 

@@ -418,14 +418,14 @@ def gather_nodes(labels, selected, nv):
 
 
 @njit(parallel=True)
-def local_seeds(blocks, labels, selected, opened, dist):
+def local_seeds(blocks, labels, selected, opened, dist, lattice):
     """Seed voxels for the selected regions' voxels of each block, and who is near which.
 
     Voxels are split into in-block parts (joined by open edges, so by surface-free
-    steps); each part gets a seed at its voxel farthest from the surface, and every
-    voxel of the lattice ``{2, 6}^3`` that belongs to a part is a seed too. A
-    multi-source breadth-first walk inside each part then gives every voxel its
-    nearest seed in steps.
+    steps); each part gets a seed at its voxel farthest from the surface and, with
+    ``lattice``, every voxel of the lattice ``{2, 6}^3`` that belongs to a part is a
+    seed too. A multi-source breadth-first walk inside each part then gives every
+    voxel its nearest seed in steps.
 
     Parameters
     ----------
@@ -438,6 +438,7 @@ def local_seeds(blocks, labels, selected, opened, dist):
     opened : (N, 512) uint8
         Open-edge bits from :func:`open_edges`.
     dist : (N, 512) float64
+    lattice : bool
 
     Returns
     -------
@@ -488,8 +489,8 @@ def local_seeds(blocks, labels, selected, opened, dist):
         queue = np.empty(512, np.int64)
         tail = 0
         for off in range(512):
-            lattice = ((off >> 6) & 3) == 2 and ((off >> 3) & 3) == 2 and (off & 3) == 2
-            if sel[off] and (far[_find(parent, off)] == off or lattice):
+            grid = lattice and ((off >> 6) & 3) == 2 and ((off >> 3) & 3) == 2 and (off & 3) == 2
+            if sel[off] and (far[_find(parent, off)] == off or grid):
                 seeds[i, ns] = off
                 owner[i, off] = ns
                 ns += 1

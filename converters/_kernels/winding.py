@@ -254,17 +254,19 @@ def _edge_field(cx, cy, cz, half, segments, weights):
 
 
 @njit(parallel=True)
-def block_gradient_bounds(block_origins, segments, weights):
+def block_gradient_bounds(block_origins, segments, weights, enough):
     """Upper bound on ``|grad w|`` over each 8^3 block, from the mesh's open edges.
 
     The gradient of a surface's solid angle is the Biot-Savart field of its boundary
     curve (the magnetic scalar potential of a current loop): interior edges of a
     consistently oriented mesh cancel, and what remains are the oriented edges whose
     faces do not pair up, each ``net`` times. So ``grad w(p)`` is the field of those
-    segments over ``4 pi``. It is computed exactly at the centres ``c`` of the eight
-    4^3 octants of the block; over an octant it can grow by at most
-    ``r * sum_e 3 net_e |e| / (4 pi d_e^3)`` (the field's derivative bound, ``r`` the
-    octant's centre-to-corner distance, ``d_e`` the least distance from it to the edge).
+    segments over ``4 pi``, computed exactly at a centre ``c``; around it the field can
+    grow by at most ``r * sum_e 3 net_e |e| / (4 pi d_e^3)`` (its derivative bound,
+    ``r`` the distance from ``c`` to the farthest voxel centre, ``d_e`` the least
+    distance from those voxels to the edge). The block's centre is tried first; where
+    that bound exceeds ``enough``, the eight 4^3 octants are bounded separately (their
+    maximum is tighter) and the smaller of the two bounds is kept.
 
     Parameters
     ----------
@@ -273,6 +275,8 @@ def block_gradient_bounds(block_origins, segments, weights):
         Oriented open edges in index space, ``ax ay az bx by bz``.
     weights : (E,) float64
         ``net`` of each edge.
+    enough : float
+        A bound below this needs no refinement.
 
     Returns
     -------
@@ -282,17 +286,23 @@ def block_gradient_bounds(block_origins, segments, weights):
     """
     n = block_origins.shape[0]
     out = np.zeros(n, np.float64)
+    whole = 3.5 * np.sqrt(3.0)  # centre to corner of the 8^3 voxel centres
     half = 1.5 * np.sqrt(3.0)  # octant centre to corner of its 4^3 voxel centres
     for b in prange(n):
-        g = 0.0
-        for q in range(8):
-            cx = block_origins[b, 0] + (1.5 if (q & 4) == 0 else 5.5)
-            cy = block_origins[b, 1] + (1.5 if (q & 2) == 0 else 5.5)
-            cz = block_origins[b, 2] + (1.5 if (q & 1) == 0 else 5.5)
-            f, curv, close = _edge_field(cx, cy, cz, half, segments, weights)
-            if close:
-                g = np.inf
-                break
-            g = max(g, (f + half * curv) / (4.0 * np.pi))
+        f, curv, close = _edge_field(block_origins[b, 0] + 3.5, block_origins[b, 1] + 3.5,
+                                     block_origins[b, 2] + 3.5, whole, segments, weights)
+        g = np.inf if close else (f + whole * curv) / (4.0 * np.pi)
+        if g > enough:
+            go = 0.0
+            for q in range(8):
+                cx = block_origins[b, 0] + (1.5 if (q & 4) == 0 else 5.5)
+                cy = block_origins[b, 1] + (1.5 if (q & 2) == 0 else 5.5)
+                cz = block_origins[b, 2] + (1.5 if (q & 1) == 0 else 5.5)
+                f, curv, close = _edge_field(cx, cy, cz, half, segments, weights)
+                if close:
+                    go = np.inf
+                    break
+                go = max(go, (f + half * curv) / (4.0 * np.pi))
+            g = min(g, go)
         out[b] = g
     return out

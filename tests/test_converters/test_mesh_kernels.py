@@ -461,7 +461,10 @@ def test_gradient_bound_exceeds_the_true_winding_gradient():
     seg, net = Topology(v, f).open_edges
     rng = np.random.default_rng(12)
     origins = (rng.uniform(0, 56, size=(40, 3)) // 8 * 8).astype(np.int64)
-    g = kw.block_gradient_bounds(origins, np.ascontiguousarray(seg.reshape(-1, 6)), net.astype(float))
+    s6 = np.ascontiguousarray(seg.reshape(-1, 6))
+    g = kw.block_gradient_bounds(origins, s6, net.astype(float), np.inf)  # block centre only
+    g_oct = kw.block_gradient_bounds(origins, s6, net.astype(float), 0.0)  # octants refine
+    assert np.all(g_oct <= g)
     pts = origins[:, None, :] + rng.uniform(0, 7, size=(40, 6, 3))
     eps = 1e-3
     fd = np.zeros(pts.shape[:2])
@@ -477,7 +480,9 @@ def test_gradient_bound_exceeds_the_true_winding_gradient():
     # Points on the surface would jump; the sphere's band is excluded by staying off it.
     r = np.linalg.norm(pts - [30.3, 30.1, 30.2], axis=2)
     off = np.abs(r - 20.0) > 1.0
-    assert np.all(fd[finite][off[finite]] <= g[finite, None].repeat(6, 1)[off[finite]] * 1.0001)
+    for bound in (g, g_oct):
+        ok = np.isfinite(bound)
+        assert np.all(fd[ok][off[ok]] <= bound[ok, None].repeat(6, 1)[off[ok]] * 1.0001)
     # A closed mesh has no open edges: the winding number is locally constant.
     vc, fc = icosphere(2)
     assert len(Topology(vc, fc).open_edges[0]) == 0
@@ -489,7 +494,7 @@ def test_local_seeds_give_nearest_seed_by_in_block_steps():
     labels = np.concatenate([rng.integers(0, 3, size=1024).astype(np.int32), np.zeros(0, np.int32)])
     dist = rng.uniform(0.1, 3.0, size=(2, 512))
     selected = np.array([True, False, True])
-    seeds, owner, steps = kc.local_seeds(np.array([0, 1]), labels, selected, opened, dist)
+    seeds, owner, steps = kc.local_seeds(np.array([0, 1]), labels, selected, opened, dist, True)
     for i in range(2):
         sel = selected[labels[i * 512:(i + 1) * 512]]
         # Oracle: breadth-first search on the in-block graph of selected voxels.
