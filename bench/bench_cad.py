@@ -260,9 +260,11 @@ def bench_part(path: Path, resolution: int, samples: int, side: int, rng, tmp: P
         inband = np.abs(lv) < 0.999 * 3 * h
         e_stl = np.abs(np.abs(lv) - np.abs(exact)) if open_part else np.abs(lv - exact)
         rec["centres"]["stl_vox"] = _stats(e_stl[inband] / h)
-        if model.open_bodies == 0:
+        if not open_part:  # an open surface has no exact inside to compare signs with
             rec["centres"]["stl_sign_errors"] = int(np.sum((np.sign(lv) != np.sign(exact)) & (np.abs(exact) > 0.1 * h)))
-        rec["centres"]["distmap_sign_errors"] = int(np.sum((np.sign(vals[pick]) != np.sign(exact)) & (np.abs(exact) > 0.1 * h)))
+    if not open_part:
+        rec["centres"]["distmap_sign_errors"] = int(np.sum((np.sign(vals[pick]) != np.sign(exact))
+                                                           & (np.abs(exact) > 0.1 * h)))
 
     # Truth samples: interpolated distance errors and normals.
     truth = cad_truth(model, samples=samples, seed=int(rng.integers(2**31)))
