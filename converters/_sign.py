@@ -2,9 +2,17 @@
 
 The band's voxels and the empty blocks around it are first split into regions of
 constant sign (:mod:`distmap.converters._kernels.components`); each method then
-signs regions, and only where a region's samples disagree does it decide voxel by
-voxel. Inactive space keeps its sign the same way, so interior tiles come from
-the chosen method at block centres, never from a dense voxel array.
+signs regions from a few samples. Inactive space keeps its sign the same way, so
+interior tiles come from the chosen method at block centres, never from a dense
+voxel array.
+
+A region is *split* when its samples disagree or are ambiguous, or when the
+pseudonormal signs of its voxels disagree (a hole lets inside and outside meet).
+For the winding number a split region is decided from seeds: the gradient of the
+winding number is the Biot-Savart field of the mesh's open edges (boundary,
+inconsistent and non-manifold edges), so a bound on it per block says how far, in
+surface-free steps, a seed's ``|w|`` still decides the side
+(:func:`_split_by_parts`); only voxels close to open edges are evaluated one by one.
 
 Methods (:class:`Sign`):
 
