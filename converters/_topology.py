@@ -13,6 +13,7 @@ from functools import cached_property
 
 import numpy as np
 
+from distmap.converters._kernels import topology as _tk
 from distmap.converters._kernels.pseudonormal import feature_normals
 
 __all__ = ["Topology", "MeshDiagnostics"]
@@ -110,12 +111,11 @@ class Topology:
     @cached_property
     def weld(self) -> tuple[np.ndarray, np.ndarray]:
         """``(ids (F, 3) int64, positions (U, 3) float64)``: corners by welded id."""
-        v = np.ascontiguousarray(self.vertices)
+        v = np.ascontiguousarray(self.vertices, np.float64)
         # Positions compared bit for bit (+0.0 and -0.0 made equal first).
         v = v + 0.0
-        key = v.view(np.dtype((np.void, v.dtype.itemsize * 3))).ravel()
-        _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
-        return inverse.reshape(-1)[self.faces], v[first]
+        ids, first = _tk.weld(v.view(np.int64))
+        return ids[self.faces], v[first]
 
     @property
     def ids(self) -> np.ndarray:
@@ -124,13 +124,13 @@ class Topology:
     @cached_property
     def face_geometry(self) -> tuple[np.ndarray, np.ndarray]:
         """``(unit normals (F, 3), areas (F,))``; zero normal for zero-area faces."""
-        p = self.vertices[self.faces]
-        n = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
-        length = np.linalg.norm(n, axis=1)
-        unit = np.zeros_like(n)
-        ok = length > 0
-        unit[ok] = n[ok] / length[ok, None]
-        return unit, 0.5 * length
+        unit, area, _ = self._faces
+        return unit, area
+
+    @cached_property
+    def _faces(self):
+        return _tk.face_geometry(np.ascontiguousarray(self.vertices, np.float64),
+                                 np.ascontiguousarray(self.faces, np.int64))
 
     @cached_property
     def degenerate(self) -> np.ndarray:
@@ -151,28 +151,14 @@ class Topology:
         same_dir : (E,) int64
             Number of extra faces that traverse the edge in an already-used direction.
         """
-        i = self.ids
-        f = i.shape[0]
-        u = np.stack([i[:, 0], i[:, 1], i[:, 2]], 1).reshape(-1)
-        v = np.stack([i[:, 1], i[:, 2], i[:, 0]], 1).reshape(-1)
-        keep = np.repeat(~self.degenerate, 3)
-        lo = np.minimum(u, v)
-        hi = np.maximum(u, v)
-        n = int(max(i.max(initial=0) + 1, 1))
-        key = lo * n + hi
-        edge_of = np.full(3 * f, -1, np.int64)
-        if not keep.any():
-            return edge_of.reshape(f, 3), np.zeros(0, np.int64), np.zeros(0, np.int64)
-        uk, inv, counts = np.unique(key[keep], return_inverse=True, return_counts=True)
-        edge_of[keep] = inv
-        directed = u[keep] * n + v[keep]
-        dk, dcounts = np.unique(directed, return_counts=True)
-        # Edge of each directed key, and how many times a direction repeats.
-        d_lo = np.minimum(dk // n, dk % n)
-        d_hi = np.maximum(dk // n, dk % n)
-        d_edge = np.searchsorted(uk, d_lo * n + d_hi)
-        same_dir = np.bincount(d_edge, weights=dcounts - 1, minlength=len(uk)).astype(np.int64)
-        return edge_of.reshape(f, 3), counts, same_dir
+        edge_of, _, fwd, bwd = self._edge_table
+        counts = fwd + bwd
+        same_dir = np.maximum(fwd - 1, 0) + np.maximum(bwd - 1, 0)
+        return edge_of, counts, same_dir
+
+    @cached_property
+    def _edge_table(self):
+        return _tk.edge_table(np.ascontiguousarray(self.ids), np.ascontiguousarray(~self.degenerate))
 
     @cached_property
     def open_edges(self) -> tuple[np.ndarray, np.ndarray]:
@@ -188,18 +174,9 @@ class Topology:
             1 for a boundary edge, 2 for an edge two faces run the same way, and so on.
             Interior edges of a consistently oriented mesh have 0 and are left out.
         """
-        ids, pos = self.weld
-        edge_of, counts, _ = self.edges
-        ok = edge_of >= 0
-        u = ids
-        v = np.roll(ids, -1, axis=1)
-        sign = np.where(u < v, 1, -1)
-        net = np.bincount(edge_of[ok], weights=sign[ok], minlength=len(counts)).astype(np.int64)
-        lo = np.where(u < v, u, v)[ok]
-        hi = np.where(u < v, v, u)[ok]
-        ends = np.zeros((len(counts), 2), np.int64)
-        ends[edge_of[ok], 0] = lo
-        ends[edge_of[ok], 1] = hi
+        _, pos = self.weld
+        _, ends, fwd, bwd = self._edge_table
+        net = fwd - bwd
         keep = net != 0
         # Orient each edge the way its faces' loops run it more often.
         e = np.where((net > 0)[:, None], ends, ends[:, ::-1])[keep]
@@ -225,22 +202,9 @@ class Topology:
         ids, pos = self.weld
         deg = self.degenerate
         _, counts, same_dir = self.edges
-        good = ids[~deg]
-        if len(good):
-            s = np.sort(good, axis=1)
-            n = int(ids.max()) + 1
-            key = (s[:, 0] * n + s[:, 1]) * n + s[:, 2] if n < 2**20 else None
-            if key is not None:
-                key = np.sort(key)
-                duplicates = int(np.count_nonzero(key[1:] == key[:-1]))
-            else:
-                _, c = np.unique(s, axis=0, return_counts=True)
-                duplicates = int((c - 1).sum())
-        else:
-            duplicates = 0
+        duplicates = int(_tk.duplicate_faces(np.ascontiguousarray(ids), np.ascontiguousarray(~deg)))
         two = counts == 2
-        p = self.vertices[self.faces]
-        vol = float(np.einsum("ij,ij->i", p[:, 0], np.cross(p[:, 1], p[:, 2])).sum() / 6.0)
+        vol = float(self._faces[2])
         return MeshDiagnostics(
             triangles=int(len(self.faces)),
             vertices=int(len(pos)),
@@ -257,20 +221,10 @@ class Topology:
     @cached_property
     def pieces(self) -> int:
         """Connected pieces through shared (welded) vertices, over all faces."""
-        from scipy.sparse import coo_matrix
-        from scipy.sparse.csgraph import connected_components
-
         ids, pos = self.weld
-        n = len(pos)
         if not len(ids):
             return 0
-        rows = np.concatenate([ids[:, 0], ids[:, 1]])
-        cols = np.concatenate([ids[:, 1], ids[:, 2]])
-        g = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(n, n))
-        used = np.zeros(n, bool)
-        used[ids.ravel()] = True
-        _, lab = connected_components(g, directed=False)
-        return int(len(np.unique(lab[used])))
+        return int(_tk.count_pieces(np.ascontiguousarray(ids), len(pos)))
 
     def pseudonormals(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Angle-weighted pseudonormals (Bærentzen & Aanæs 2005).

@@ -580,3 +580,70 @@ def test_decode_tristrips_keeps_orientation_and_drops_stitches():
     strips = np.array([0, 1, 2, 3, 4, -1, 5, 6, 7, 7, 8, -1, 9, 10])
     t = decode_tristrips(strips)
     assert t.tolist() == [[0, 1, 2], [2, 1, 3], [2, 3, 4], [5, 6, 7]]
+
+
+def _topology_oracle(v, f):
+    """Sorting-based topology in plain Python: weld classes, edge multisets, pieces, duplicates."""
+    key = [tuple(p) for p in (np.asarray(v, np.float64) + 0.0).tolist()]
+    wid = {}
+    ids = np.array([[wid.setdefault(key[c], len(wid)) for c in face] for face in f.tolist()])
+    edges = {}
+    dup_seen, dups = set(), 0
+    for t, (a, b, c) in enumerate(ids.tolist()):
+        p = np.asarray(v, np.float64)[f[t]]
+        if len({a, b, c}) < 3 or not np.linalg.norm(np.cross(p[1] - p[0], p[2] - p[0])) > 0:
+            continue
+        s = tuple(sorted((a, b, c)))
+        dups += s in dup_seen
+        dup_seen.add(s)
+        for u, w in ((a, b), (b, c), (c, a)):
+            e = edges.setdefault((min(u, w), max(u, w)), [0, 0])
+            e[0 if u < w else 1] += 1
+    parent = list(range(len(wid)))
+
+    def find(x):
+        while parent[x] != x:
+            x = parent[x]
+        return x
+
+    for a, b, c in ids.tolist():
+        for u in (b, c):
+            ra, ru = find(a), find(u)
+            parent[max(ra, ru)] = min(ra, ru)
+    pieces = len({find(i) for i in set(ids.ravel().tolist())})
+    return ids, edges, pieces, dups
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_topology_kernels_match_a_python_oracle(seed):
+    rng = np.random.default_rng(seed)
+    # A welded grid surface with repeated corner positions, -0.0, duplicated,
+    # flipped, degenerate and non-manifold faces, and two separate pieces.
+    g = np.array([(x, y, 0.0) for x in range(5) for y in range(5)])
+    g[0, 0] = -0.0
+    quads = [(x * 5 + y, x * 5 + y + 1, (x + 1) * 5 + y) for x in range(4) for y in range(4)]
+    quads += [(x * 5 + y + 1, (x + 1) * 5 + y + 1, (x + 1) * 5 + y) for x in range(4) for y in range(4)]
+    f = np.array(quads)
+    extra = np.array([f[3], f[5][::-1], [0, 0, 1], [0, 1, 2], f[7]])  # duplicate, flipped, degenerates
+    far = np.array([[10.0, 0, 0], [11, 0, 0], [10, 1, 0]])
+    v = np.concatenate([g, g[rng.permutation(len(g))], far])  # every position twice
+    f = np.concatenate([f, extra, f[:4] + 25, [[50, 51, 52]]])
+    f = f[rng.permutation(len(f))]
+    topo = Topology(v, f)
+    ids, edges, pieces, dups = _topology_oracle(v, f)
+    # Weld: the same partition of corners (ids may be numbered differently).
+    pairs = set(zip(ids.ravel().tolist(), topo.ids.ravel().tolist()))
+    assert len(pairs) == len(set(ids.ravel().tolist())) == len(set(topo.ids.ravel().tolist()))
+    edge_of, counts, same_dir = topo.edges
+    d = topo.diagnostics()
+    assert sorted(counts.tolist()) == sorted(a + b for a, b in edges.values())
+    assert int(same_dir.sum()) == sum(max(a - 1, 0) + max(b - 1, 0) for a, b in edges.values())
+    assert d.boundary_edges == sum(a + b == 1 for a, b in edges.values())
+    assert d.nonmanifold_edges == sum(a + b > 2 for a, b in edges.values()) > 0
+    assert d.duplicate_faces == dups > 0
+    assert d.pieces == pieces == 2
+    seg, net = topo.open_edges
+    assert sorted(net.tolist()) == sorted(abs(a - b) for a, b in edges.values() if a != b)
+    # Every face's edge index names an edge with both its corners.
+    ok = edge_of >= 0
+    assert ok.sum() == 3 * sum(1 for t in range(len(f)) if not topo.degenerate[t])
