@@ -46,8 +46,17 @@ Several machines (a shared folder, the same distmap install on each)::
 One thread per worker process: converters use numba's threads themselves, and a
 timed-out task is ended by ending its worker process.
 
-Not done yet: splitting one asset too large for a worker into tiles of leaf blocks
-across workers; such an asset is refused by the memory estimate instead.
+Split assets: an asset whose memory estimate is over the per-worker limit is not
+refused but split (:mod:`distmap.converters.split`) when its converter takes
+``ijk_box`` (implicit scenes now; meshes and CAD once the mesh converter does;
+scans and grid files are refused): its first task plans leaf-aligned index boxes
+that each fit the limit, one task per box converts that box into a part
+(``OUTDIR/.distmap-parts/NAME-KEY/part-NNNN.npz``, lossless), and a last task
+stitches the parts into one grid, writes it and the sidecar (``split``: the boxes,
+the sign method, seconds per part) and removes the parts. The parts run on any
+worker, local or Dask, in parallel. Every voxel's sign must be decided where it
+lies for the parts to agree: a mesh's ``auto`` sign becomes ``winding`` when split
+and ``flood`` is refused.
 """
 
 from __future__ import annotations
@@ -92,6 +101,11 @@ from distmap.errors import (
     ResourceLimitError,
 )
 from distmap.formats._atomic import atomic_path
+
+#: Status of an asset's first task when it was split (never a final status).
+_SPLIT = "split"
+#: Hidden folder of the output folder that holds the parts of split assets.
+PARTS_DIR = ".distmap-parts"
 
 __all__ = [
     "OutputFormat",
@@ -979,7 +993,9 @@ def _evaluate(surface, truth: Path, samples: int):
 
 
 def run_asset(spec: AssetSpec, out_dir, *, key: str, evaluate: bool = False, thumbnails: bool = True,
-              memory_limit: int | None = None, attempt: int = 1, samples: int = 5000) -> AssetRecord:
+              memory_limit: int | None = None, attempt: int = 1, samples: int = 5000, split: bool = True,
+              thumbnail_size: int = THUMBNAIL_SIZE, default_resolution: int | None = DEFAULT_RESOLUTION,
+              parts: Mapping | None = None) -> AssetRecord:
     """Convert one asset, write its grid file, thumbnail and sidecar; return the sidecar.
 
     Every exception of the conversion is caught here and recorded with the asset
@@ -998,10 +1014,24 @@ def run_asset(spec: AssetSpec, out_dir, *, key: str, evaluate: bool = False, thu
     thumbnails : bool
         Render ``NAME.png`` with :func:`distmap.render.render_grid`, when that exists.
     memory_limit : int, optional
-        Bytes; an asset whose :func:`estimate_memory` is over it fails with
-        :class:`ResourceLimitError` before converting.
+        Bytes one worker may use; an asset whose :func:`estimate_memory` is over it
+        is planned as a split (status ``"split"``, the plan in ``split``; the run
+        converts the parts) when ``split`` and its converter allow, and otherwise
+        fails with :class:`ResourceLimitError` before converting.
     attempt : int
         Which try this is (recorded).
+    samples : int
+        Evaluator sample points.
+    split : bool
+        Allow splitting an asset over ``memory_limit`` (else it is refused).
+    thumbnail_size : int
+        Pixels across the thumbnail.
+    default_resolution : int or None
+        Voxels across an asset that gives neither voxel size nor resolution; None
+        leaves the voxel size to the converter (a scene's own, a scan's spacing).
+    parts : mapping, optional
+        Internal: the plan and part files of a split asset, to stitch instead of
+        converting.
 
     Returns
     -------
@@ -1028,9 +1058,10 @@ def run_asset(spec: AssetSpec, out_dir, *, key: str, evaluate: bool = False, thu
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             try:
-                _run_stages(spec, out, rec, stages, evaluate=evaluate, thumbnails=thumbnails,
-                            memory_limit=memory_limit, samples=samples)
-                rec["status"] = Status.CONVERTED.value
+                rec["status"] = _run_stages(spec, out, rec, stages, evaluate=evaluate, thumbnails=thumbnails,
+                                            memory_limit=memory_limit, samples=samples, split=split,
+                                            thumbnail_size=thumbnail_size, parts=parts,
+                                            default_resolution=default_resolution)
             except Exception as exc:  # noqa: BLE001 - isolation: record any failure with the asset
                 rec["error"] = f"{type(exc).__name__}: {exc}"
                 rec["error_type"] = type(exc).__name__
@@ -1050,8 +1081,55 @@ def run_asset(spec: AssetSpec, out_dir, *, key: str, evaluate: bool = False, thu
 
 
 def _run_stages(spec: AssetSpec, out: Path, rec: dict, stages: dict, *, evaluate, thumbnails, memory_limit,
-                samples) -> None:
-    from distmap.converters.dispatch import convert_path, write_path
+                samples, split, thumbnail_size, parts, default_resolution) -> str:
+    """The stages of one asset; returns its status (``converted``, or ``split`` with the plan)."""
+    from distmap.converters.dispatch import write_path
+
+    if parts is not None:
+        grids = _stitch_parts(spec, out, rec, stages, parts)
+    else:
+        grids = _convert(spec, rec, stages, memory_limit=memory_limit, split=split,
+                         default_resolution=default_resolution)
+        if grids is None:
+            return _SPLIT
+    surface = grids.surface if any(g.grid_class.value == "level_set" for g in grids.grids) else grids.grids[0]
+    rec["voxel_size"] = float(surface.voxel_size)
+    rec["grids"] = [_grid_summary(g) for g in grids.grids]
+    rec["active_voxels"] = int(surface.active_voxels)
+    rec["leaf_count"] = int(surface.leaf_count)
+    rec["diagnostics"] = {"file": _jsonable(dict(grids.metadata)),
+                          **{g.name: _jsonable(dict(g.metadata)) for g in grids.grids}}
+    t = time.perf_counter()
+    target_path = out / spec.output_name
+    write_path(target_path, grids, **dict(spec.export))
+    stages["write_s"] = time.perf_counter() - t
+    rec["output"] = spec.output_name
+    rec["file_bytes"] = target_path.stat().st_size
+    if parts is not None:  # the grid is written: its parts are no longer needed
+        import shutil
+
+        shutil.rmtree(out / parts["folder"], ignore_errors=True)
+        with contextlib.suppress(OSError):  # the last split asset takes the folder with it
+            (out / PARTS_DIR).rmdir()
+    if thumbnails:
+        t = time.perf_counter()
+        rec["thumbnail"] = _thumbnail(grids, out / spec.thumbnail_name, thumbnail_size)
+        if rec["thumbnail"] is None:
+            rec["warnings"].append("thumbnail skipped: distmap.render.render_grid is not available")
+        stages["thumbnail_s"] = time.perf_counter() - t
+    if evaluate:
+        t = time.perf_counter()
+        truth = spec.truth or spec.path
+        rec["evaluation"] = _evaluate(surface, truth, samples)
+        if rec["evaluation"] is None:
+            rec["warnings"].append("evaluation skipped: distmap.render.evaluate is not available")
+        stages["evaluate_s"] = time.perf_counter() - t
+    return Status.CONVERTED.value
+
+
+def _convert(spec: AssetSpec, rec: dict, stages: dict, *, memory_limit, split, default_resolution):
+    """Bounds, voxel size, memory estimate and conversion; None when the asset is to be split."""
+    from distmap.converters.dispatch import convert_path
 
     if not spec.path.exists():
         raise InvalidInputError(f"{spec.path}: no such file or folder")
@@ -1065,13 +1143,16 @@ def _run_stages(spec: AssetSpec, out: Path, rec: dict, stages: dict, *, evaluate
     bounds = None
     if kind == "grid":
         voxel_size, how = None, {"voxel_size_from": "grid file"}
+    elif spec.voxel_size is None and spec.resolution is None and default_resolution is None:
+        voxel_size, how = None, {"voxel_size_from": "the converter's default"}
     elif spec.voxel_size is None and "resolution" in inspect.signature(_load(target)).parameters:
         # The converter sizes its voxels itself (it knows its own scale options).
-        res = spec.resolution or DEFAULT_RESOLUTION
+        res = spec.resolution or default_resolution
         voxel_size, how = None, {"voxel_size_from": f"resolution {res} (by the converter)", "resolution": res}
         options["resolution"] = res
     else:
-        voxel_size, how = resolve_voxel_size(spec, kind)
+        voxel_size, how = resolve_voxel_size(spec if spec.resolution else replace(spec, resolution=default_resolution),
+                                             kind)
         bounds = how.get("bounds")
         if "voxel_unit" in how and "voxel_unit" not in options:
             options["voxel_unit"] = how["voxel_unit"]
@@ -1094,10 +1175,11 @@ def _run_stages(spec: AssetSpec, out: Path, rec: dict, stages: dict, *, evaluate
                                    input_bytes=input_bytes)
     rec["memory_estimate_bytes"] = need
     if memory_limit is not None and need is not None and need > memory_limit:
-        raise ResourceLimitError(
-            f"{spec.path}: converting needs about {need / 2**20:,.0f} MiB, over the limit of "
-            f"{memory_limit / 2**20:,.0f} MiB; give a larger voxel size or a smaller resolution"
-        )
+        t = time.perf_counter()
+        rec["split"] = _split_plan(spec, kind, target, options, bounds=bounds, voxel_size=voxel_size, how=how,
+                                   need=need, limit=memory_limit, allowed=split)
+        stages["plan_s"] = time.perf_counter() - t
+        return None
     t = time.perf_counter()
     if kind == "grid" and not spec.converter:
         grids = convert_path(spec.path, **options)
@@ -1106,32 +1188,145 @@ def _run_stages(spec: AssetSpec, out: Path, rec: dict, stages: dict, *, evaluate
     else:
         grids = convert_path(spec.path, voxel_size=voxel_size, half_width=spec.half_width, **options)
     stages["convert_s"] = time.perf_counter() - t
-    surface = grids.surface if any(g.grid_class.value == "level_set" for g in grids.grids) else grids.grids[0]
-    rec["voxel_size"] = float(surface.voxel_size)
-    rec["grids"] = [_grid_summary(g) for g in grids.grids]
-    rec["active_voxels"] = int(surface.active_voxels)
-    rec["leaf_count"] = int(surface.leaf_count)
-    rec["diagnostics"] = {"file": _jsonable(dict(grids.metadata)),
-                          **{g.name: _jsonable(dict(g.metadata)) for g in grids.grids}}
+    return grids
+
+
+#: Fields of a split asset's first record that its stitching record keeps.
+_PLAN_FIELDS = ("kind", "input_bytes", "voxel_size_from", "resolution", "bounds", "voxel_unit",
+                "memory_estimate_bytes")
+
+
+def _split_plan(spec: AssetSpec, kind: str, target: str, options: Mapping, *, bounds, voxel_size, how, need: int,
+                limit: int, allowed: bool) -> dict:
+    """Leaf-aligned index boxes for an asset over the memory limit, or why it cannot be split.
+
+    Raises
+    ------
+    ResourceLimitError
+        If splitting is off, the converter cannot convert one box, the voxel size is
+        given in another unit, the sign method is not decided voxel by voxel, or even
+        the smallest boxes are over the limit.
+    """
+    from distmap.converters.split import conversion_box, plan_boxes, splittable
+
+    over = (f"{spec.path}: converting needs about {need / 2**20:,.0f} MiB, over the limit of "
+            f"{limit / 2**20:,.0f} MiB per worker")
+    if not allowed:
+        raise ResourceLimitError(f"{over}; give a larger voxel size or a smaller resolution (splitting is off)")
+    if kind == "grid" or spec.path.is_dir() or not splittable(_load(target)):
+        raise ResourceLimitError(
+            f"{over}, and the {kind} converter cannot convert one index box (it takes no ijk_box), so the asset "
+            "cannot be split across workers; give a larger voxel size or a smaller resolution"
+        )
+    if options.get("voxel_unit") or options.get("scale"):
+        raise ResourceLimitError(f"{over}; a split needs the voxel size in the model's own units (no voxel_unit "
+                                 "or scale); give a larger voxel size or a smaller resolution")
+    if bounds is None or (voxel_size is None and "resolution" not in how):
+        raise ResourceLimitError(f"{over}; a split needs the asset's bounds and voxel size before converting; "
+                                 "give a voxel size or a resolution")
+    lo_w, hi_w = (np.asarray(b, float) for b in bounds)
+    # The converter's own arithmetic for a resolution, so every part has the voxels of the whole.
+    h = voxel_size if voxel_size is not None else float(np.max(hi_w - lo_w)) / how["resolution"]
+    opts = {k: v for k, v in options.items() if k != "resolution"}
+    if kind in ("mesh", "cad"):
+        sign = str(opts.get("sign") or "auto").lower()
+        if sign == "flood":
+            raise ResourceLimitError(f"{over}; sign 'flood' decides signs from the outside in over the whole band, "
+                                     "so the parts of a split could disagree: use sign=winding")
+        if sign == "auto":
+            opts["sign"] = "winding"
+            note = "winding (auto becomes winding when split: each voxel's winding number sums over every triangle)"
+        else:
+            note = f"{sign} (requested)"
+    else:
+        note = "exact at each voxel (from the source at that voxel alone)"
+    lo, hi = conversion_box(lo_w, hi_w, voxel_size=h, half_width=spec.half_width)
+
+    def need_box(a, b):
+        return estimate_memory(kind, extent=(b - a + 1) * h, voxel_size=h, half_width=spec.half_width)
+
+    boxes = plan_boxes(lo, hi, need=need_box, limit=limit)
+    return {"voxel_size": h, "options": _jsonable(opts), "sign": note, "limit_bytes": int(limit),
+            "index_box": [lo.tolist(), hi.tolist()], "boxes": [[a.tolist(), b.tolist()] for a, b in boxes],
+            "part_estimate_bytes": int(max(need_box(a, b) for a, b in boxes))}
+
+
+def _part_task(task: dict, rec: AssetRecord, n: int) -> dict:
+    """The task converting box ``n`` of a split asset (plain data, like every task)."""
+    plan = rec["split"]
+    folder = f"{PARTS_DIR}/{rec['name']}-{task['key'][:12]}"
+    return {**task, "kind": "part", "part": n, "part_count": len(plan["boxes"]), "box": plan["boxes"][n],
+            "voxel_size": plan["voxel_size"], "options": plan["options"], "folder": folder,
+            "file": f"{folder}/part-{n:04d}.npz", "attempt": 1}
+
+
+def _run_part(task: dict) -> dict:
+    """Convert one box of a split asset into its part file; return a small record."""
+    from distmap.converters.dispatch import convert_path
+    from distmap.formats import npz
+
+    spec = AssetSpec.from_dict(task["spec"])
+    rec = {"name": spec.name, "part": task["part"], "box": task["box"], "status": Status.FAILED.value,
+           "worker": f"{socket.gethostname()}:{os.getpid()}", "attempt": task["attempt"], "warnings": []}
     t = time.perf_counter()
-    target_path = out / spec.output_name
-    write_path(target_path, grids, **dict(spec.export))
-    stages["write_s"] = time.perf_counter() - t
-    rec["output"] = spec.output_name
-    rec["file_bytes"] = target_path.stat().st_size
-    if thumbnails:
-        t = time.perf_counter()
-        rec["thumbnail"] = _thumbnail(grids, out / spec.thumbnail_name, THUMBNAIL_SIZE)
-        if rec["thumbnail"] is None:
-            rec["warnings"].append("thumbnail skipped: distmap.render.render_grid is not available")
-        stages["thumbnail_s"] = time.perf_counter() - t
-    if evaluate:
-        t = time.perf_counter()
-        truth = spec.truth or spec.path
-        rec["evaluation"] = _evaluate(surface, truth, samples)
-        if rec["evaluation"] is None:
-            rec["warnings"].append("evaluation skipped: distmap.render.evaluate is not available")
-        stages["evaluate_s"] = time.perf_counter() - t
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            _, target = _converter_target(spec)
+            options = {**task["options"], "ijk_box": task["box"]}
+            if spec.converter:
+                grids = _call_converter(target, spec.path, voxel_size=task["voxel_size"],
+                                        half_width=spec.half_width, options=options)
+            else:
+                grids = convert_path(spec.path, voxel_size=task["voxel_size"], half_width=spec.half_width, **options)
+            path = Path(task["out_dir"]) / task["file"]
+            path.parent.mkdir(parents=True, exist_ok=True)
+            npz.write(path, grids)
+            rec["status"] = Status.CONVERTED.value
+            rec["leaf_count"] = int(sum(g.leaf_count for g in grids.grids))
+        except Exception as exc:  # noqa: BLE001 - isolation: the parent fails the asset with this
+            rec["error"] = f"{type(exc).__name__}: {exc}"
+            rec["error_type"] = type(exc).__name__
+            rec["deterministic"] = isinstance(exc, InputError) and not isinstance(exc, ResourceLimitError)
+            rec["traceback"] = traceback.format_exc()
+    rec["warnings"] = [f"{w.category.__name__}: {w.message}" for w in caught]
+    rec["seconds"] = round(time.perf_counter() - t, 6)
+    rec["peak_rss_mib"] = _peak_rss_mib()
+    return rec
+
+
+def _stitch_task(task: dict, plan_rec: AssetRecord, part_recs: list, started: float) -> dict:
+    """The task that stitches a split asset's parts and finishes it."""
+    pre = {k: plan_rec[k] for k in _PLAN_FIELDS if k in plan_rec}
+    parts = {"plan": plan_rec["split"], "pre": pre, "pre_stages": plan_rec.get("stages", {}),
+             "folder": f"{PARTS_DIR}/{plan_rec['name']}-{task['key'][:12]}",
+             "records": [{k: r.get(k) for k in ("part", "box", "seconds", "worker", "peak_rss_mib", "leaf_count",
+                                                "warnings")} for r in part_recs],
+             "started": started}
+    return {**task, "kind": "stitch", "parts": parts, "attempt": 1}
+
+
+def _stitch_parts(spec: AssetSpec, out: Path, rec: dict, stages: dict, parts: Mapping):
+    """Read a split asset's parts and stitch them into one grid set (the ``stitch_s`` stage)."""
+    from distmap.converters.split import stitch_sets
+    from distmap.formats import npz
+
+    rec.update(parts["pre"])
+    stages.update(parts["pre_stages"])
+    records = sorted(parts["records"], key=lambda r: r["part"])
+    # Seconds of the parts added up (they ran side by side: see split.wall_s for the elapsed time).
+    stages["convert_s"] = float(sum(r["seconds"] or 0.0 for r in records))
+    t = time.perf_counter()
+    grids = stitch_sets([npz.read(out / parts["folder"] / f"part-{r['part']:04d}.npz") for r in records])
+    stages["stitch_s"] = time.perf_counter() - t
+    for r in records:
+        rec["warnings"] += [f"part {r['part']}: {w}" for w in r.get("warnings") or []]
+    plan = parts["plan"]
+    rec["voxel_size"] = plan["voxel_size"]
+    rec["split"] = {**plan, "parts": len(records), "wall_s": round(time.time() - parts["started"], 3),
+                    "part_seconds": [r["seconds"] for r in records], "part_workers": [r["worker"] for r in records],
+                    "part_peak_rss_mib": [r["peak_rss_mib"] for r in records]}
+    return grids
 
 
 def _grid_summary(g) -> dict:
@@ -1141,23 +1336,36 @@ def _grid_summary(g) -> dict:
 
 
 def _execute(task: dict) -> AssetRecord:
-    """Entry point of a worker: ``task`` is plain data (picklable, Dask-friendly)."""
+    """Entry point of a worker: ``task`` is plain data (picklable, Dask-friendly).
+
+    ``kind`` is ``asset`` (convert, or plan a split), ``part`` (one box of a split
+    asset) or ``stitch`` (join a split asset's parts and finish it).
+    """
+    if task.get("kind") == "part":
+        return _run_part(task)
     spec = AssetSpec.from_dict(task["spec"])
     return run_asset(spec, task["out_dir"], key=task["key"], evaluate=task["evaluate"],
-                     thumbnails=task["thumbnails"], memory_limit=task["memory_limit"], attempt=task["attempt"])
+                     thumbnails=task["thumbnails"], memory_limit=task["memory_limit"], attempt=task["attempt"],
+                     split=task.get("split", True), parts=task.get("parts"))
 
 
-def _failure(task: dict, error_type: str, message: str) -> AssetRecord:
-    """The sidecar the parent writes when a worker could not (timeout, death)."""
+def _failure(task: dict, error_type: str, message: str, *, deterministic: bool = False) -> AssetRecord:
+    """The sidecar the parent writes when a worker could not (timeout, death).
+
+    For a part of a split asset nothing is written: the run fails the asset.
+    """
     spec = AssetSpec.from_dict(task["spec"])
     rec = {
         "name": spec.name, "source": str(spec.path), "status": Status.FAILED.value, "key": task["key"],
         "settings": spec.settings(), "spec": spec.to_dict(), "stages": {}, "warnings": [],
         "attempt": task["attempt"], "distmap": __version__, "sidecar_version": SIDECAR_VERSION,
-        "error": f"{error_type}: {message}", "error_type": error_type, "deterministic": False,
+        "error": f"{error_type}: {message}", "error_type": error_type, "deterministic": bool(deterministic),
         "seconds": task.get("elapsed", 0.0), "finished": time.time(),
     }
-    _write_json(Path(task["out_dir"]) / spec.sidecar_name, rec)
+    if task.get("kind") == "part":
+        rec["part"] = task["part"]
+    else:
+        _write_json(Path(task["out_dir"]) / spec.sidecar_name, rec)
     return rec
 
 
@@ -1396,7 +1604,9 @@ class DaskExecutor:
         return int(min(limits)) if limits else None
 
     def submit(self, task: dict) -> None:
-        key = f"distmap-batch-{task['spec']['name']}-{uuid.uuid4().hex[:8]}"
+        kind = task.get("kind", "asset")
+        what = f"part{task['part']}" if kind == "part" else kind
+        key = f"distmap-batch-{task['spec']['name']}-{what}-{uuid.uuid4().hex[:8]}"
         fut = self.client.submit(_execute, task, key=key, pure=False)
         self._futures[key] = (fut, task)
 
@@ -1469,6 +1679,77 @@ class DaskExecutor:
             self.client.close()
 
 
+class _InlineExecutor:
+    """Tasks run one by one in this process (``jobs=0``): no timeout or crash isolation."""
+
+    name = "inline"
+
+    def __init__(self):
+        self._queue: deque = deque()
+
+    def memory_limit(self) -> None:
+        return None
+
+    def submit(self, task: dict) -> None:
+        self._queue.append(task)
+
+    @property
+    def pending(self) -> int:
+        return len(self._queue)
+
+    def poll(self, wait: float) -> list[tuple[dict, AssetRecord]]:
+        task = self._queue.popleft()
+        return [(task, _execute(task))]
+
+    def close(self) -> None:
+        self._queue.clear()
+
+
+def _drive(executor, tasks: list[dict], *, retry: int, finished: Callable[[AssetRecord], None]) -> None:
+    """Run tasks to the end: retries, and the parts and stitching of split assets.
+
+    A failure that may be transient is tried again up to ``retry`` times (each part
+    of a split asset on its own); a part that still fails fails its asset, and the
+    asset's other parts are dropped as they come back.
+    """
+    splits: dict[str, dict] = {}  # asset name -> its first task and record, part records, parts left
+    for task in tasks:
+        executor.submit(task)
+    while executor.pending:
+        for task, rec in executor.poll(0.5):
+            name = task["spec"]["name"]
+            failed = rec["status"] == Status.FAILED.value
+            if failed and not rec.get("deterministic") and task["attempt"] <= retry:
+                logger.info("retrying %s after %s", name, rec.get("error"))
+                executor.submit({**task, "attempt": task["attempt"] + 1})
+                continue
+            kind = task.get("kind", "asset")
+            if kind == "part":
+                state = splits.get(name)
+                if state is None:  # the asset has failed already
+                    continue
+                if failed:
+                    del splits[name]
+                    a, b = task["box"]
+                    finished(_failure(state["task"], rec.get("error_type") or "Error",
+                                      f"part {task['part'] + 1} of {task['part_count']} (index box {a}..{b}): "
+                                      f"{rec.get('error')}", deterministic=bool(rec.get("deterministic"))))
+                    continue
+                state["parts"][task["part"]] = rec
+                if all(r is not None for r in state["parts"]):
+                    del splits[name]
+                    executor.submit(_stitch_task(state["task"], state["record"], state["parts"], state["started"]))
+                continue
+            if rec["status"] == _SPLIT:
+                n = len(rec["split"]["boxes"])
+                logger.info("%s: split into %d parts", name, n)
+                splits[name] = {"task": task, "record": rec, "parts": [None] * n, "started": time.time()}
+                for i in range(n):
+                    executor.submit(_part_task(task, rec, i))
+                continue
+            finished(rec)
+
+
 # -- the run ------------------------------------------------------------------------
 @dataclass(frozen=True)
 class BatchResult:
@@ -1520,7 +1801,7 @@ def _previous(out: Path, spec: AssetSpec, key: str) -> AssetRecord | None:
 
 def run_batch(specs: Sequence[AssetSpec], out_dir, *, jobs: int | None = None, scheduler=None, force: bool = False,
               retry: int = 0, timeout: float | None = None, memory_limit: int | None = None, evaluate: bool = False,
-              thumbnails: bool = True, on_start: Callable[[int, int], None] | None = None,
+              thumbnails: bool = True, split: bool = True, on_start: Callable[[int, int], None] | None = None,
               on_record: Callable[[AssetRecord], None] | None = None) -> BatchResult:
     """Convert every asset that is not up to date; write sidecars and the run summary.
 
@@ -1542,10 +1823,14 @@ def run_batch(specs: Sequence[AssetSpec], out_dir, *, jobs: int | None = None, s
     timeout : float, optional
         Seconds per asset (an asset's own ``timeout`` wins).
     memory_limit : int, optional
-        Bytes per asset; default: the memory of the machine divided by ``jobs``, or
-        the smallest Dask worker's limit.
+        Bytes one worker may use for one task; default: the memory of the machine
+        divided by ``jobs``, or the smallest Dask worker's limit (none with ``jobs=0``).
+        An asset estimated over it is split into parts that fit (see the module
+        docstring) or, where it cannot be, fails with a resource-limit error.
     evaluate, thumbnails : bool
         See :func:`run_asset`.
+    split : bool
+        Split assets over ``memory_limit`` across workers (default); False refuses them.
     on_start : callable(total, up_to_date), optional
         Called once the plan is known.
     on_record : callable(record), optional
@@ -1601,36 +1886,26 @@ def run_batch(specs: Sequence[AssetSpec], out_dir, *, jobs: int | None = None, s
     executor = None
     name = "none"
     try:
-        if todo and jobs == 0 and scheduler is None:
-            name = "inline"
-            for spec, key in todo:
-                rec = None
-                for attempt in range(1, retry + 2):
-                    rec = run_asset(spec, out, key=key, evaluate=evaluate, thumbnails=thumbnails,
-                                    memory_limit=memory_limit, attempt=attempt)
-                    if rec["status"] != Status.FAILED.value or rec.get("deterministic"):
-                        break
-                records[spec.name] = rec
-                if on_record is not None:
-                    on_record(rec)
-        elif todo:
-            executor = DaskExecutor(scheduler) if scheduler is not None else LocalExecutor(min(jobs, len(todo)))
+        if todo:
+            if scheduler is not None:
+                executor = DaskExecutor(scheduler)
+            elif jobs == 0:
+                executor = _InlineExecutor()
+            else:
+                # Not fewer workers than jobs for few assets: the parts of a split asset use them.
+                executor = LocalExecutor(jobs)
             name = executor.name
             limit = memory_limit if memory_limit is not None else executor.memory_limit()
-            for spec, key in todo:
-                executor.submit({"spec": spec.to_dict(), "out_dir": str(out), "key": key, "evaluate": evaluate,
-                                 "thumbnails": thumbnails, "memory_limit": limit, "attempt": 1,
-                                 "timeout": spec.timeout or timeout})
-            while executor.pending:
-                for task, rec in executor.poll(0.5):
-                    if (rec["status"] == Status.FAILED.value and not rec.get("deterministic")
-                            and task["attempt"] <= retry):
-                        logger.info("retrying %s after %s", task["spec"]["name"], rec.get("error"))
-                        executor.submit({**task, "attempt": task["attempt"] + 1})
-                        continue
-                    records[rec["name"]] = rec
-                    if on_record is not None:
-                        on_record(rec)
+            tasks = [{"kind": "asset", "spec": spec.to_dict(), "out_dir": str(out), "key": key,
+                      "evaluate": evaluate, "thumbnails": thumbnails, "memory_limit": limit, "attempt": 1,
+                      "timeout": spec.timeout or timeout, "split": split} for spec, key in todo]
+
+            def finished(rec):
+                records[rec["name"]] = rec
+                if on_record is not None:
+                    on_record(rec)
+
+            _drive(executor, tasks, retry=retry, finished=finished)
     finally:
         if executor is not None:
             executor.close()

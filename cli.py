@@ -148,7 +148,10 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--force", action="store_true", help="redo assets that are up to date")
     b.add_argument("--retry", type=int, default=0, help="retries of a failure that may be transient")
     b.add_argument("--timeout", type=_positive, default=None, help="seconds per asset")
-    b.add_argument("--memory-limit", default=None, help="per asset, e.g. 4GiB (default: memory / jobs)")
+    b.add_argument("--worker-memory", "--memory-limit", dest="memory_limit", default=None,
+                   help="memory one worker may use, e.g. 4GiB (default: memory / jobs, or the Dask workers' "
+                        "limit); an asset estimated over it is split into parts across workers")
+    b.add_argument("--no-split", action="store_true", help="refuse assets over --worker-memory instead of splitting")
     b.add_argument("--evaluate", action="store_true", help="evaluate each surface against its source")
     b.add_argument("--no-thumbnails", action="store_true", help="skip the thumbnails of the HTML summary")
     b.add_argument("-q", "--quiet", action="store_true", help="plain log lines, no progress bar")
@@ -284,7 +287,7 @@ BATCH_EXAMPLES = """\
 examples:
   distmap batch assets/ -o out/                      # every mesh, CAD part and scan, 256 voxels across
   distmap batch "meshes/**/*.obj" cad/ -o out/ --resolution 128 --format nvdb -j 4
-  distmap batch library.csv -o out/ --timeout 600 --retry 1 --memory-limit 8GiB
+  distmap batch library.csv -o out/ --timeout 600 --retry 1 --worker-memory 8GiB  # larger: split
   distmap batch library.toml -o /shared/out --scheduler tcp://10.0.0.5:8786
   distmap batch assets/ -o out/                      # again: only what changed is converted
 
@@ -346,7 +349,7 @@ def _cmd_batch(args) -> int:
             print(line, flush=True)
 
     kwargs = dict(jobs=args.jobs, scheduler=args.scheduler, force=args.force, retry=args.retry,
-                  timeout=args.timeout, memory_limit=limit, evaluate=args.evaluate,
+                  timeout=args.timeout, memory_limit=limit, split=not args.no_split, evaluate=args.evaluate,
                   thumbnails=not args.no_thumbnails, on_start=on_start, on_record=on_record)
     with _sigterm_exits():
         if use_bar:

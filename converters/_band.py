@@ -39,6 +39,8 @@ __all__ = [
     "merge_tiles",
     "compact_leaves",
     "index_box",
+    "check_ijk_box",
+    "clip_tiles",
 ]
 
 logger = logging.getLogger(__name__)
@@ -85,6 +87,85 @@ def index_box(lo_world, hi_world, *, voxel_size: float, pad: float) -> tuple[np.
     lo = np.floor((np.asarray(lo_world, np.float64) - pad) / voxel_size).astype(np.int64) - 1
     hi = np.ceil((np.asarray(hi_world, np.float64) + pad) / voxel_size).astype(np.int64) + 1
     return lo, hi
+
+
+def check_ijk_box(ijk_box) -> tuple[np.ndarray, np.ndarray]:
+    """Validate a converter's ``ijk_box``: inclusive ``(lo, hi)`` on 8^3 leaf boundaries.
+
+    A box whose faces lie between leaves keeps every leaf whole, so the leaves of
+    several boxes that tile space are exactly the leaves of one conversion.
+
+    Returns
+    -------
+    lo, hi : (3,) int64
+        ``lo`` a multiple of 8, ``hi + 1`` a multiple of 8, ``lo <= hi``.
+
+    Raises
+    ------
+    InvalidInputError
+        If the box is not two integer 3-vectors on leaf boundaries.
+    """
+    try:
+        box = np.asarray(ijk_box, dtype=np.float64).reshape(2, 3)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"ijk_box must be ((i, j, k), (i, j, k)), got {ijk_box!r}") from None
+    if not np.all(np.isfinite(box)) or np.any(box != np.round(box)):
+        raise InvalidInputError(f"ijk_box must hold whole voxel indices, got {box.tolist()}")
+    lo, hi = box.astype(np.int64)
+    if np.any(lo % LEAF_DIM) or np.any((hi + 1) % LEAF_DIM) or np.any(hi < lo):
+        raise InvalidInputError(
+            f"ijk_box must start on a multiple of 8 and end just before one (whole 8^3 leaves), "
+            f"got {lo.tolist()}..{hi.tolist()}"
+        )
+    return lo, hi
+
+
+def clip_tiles(origins, levels, lo, hi) -> tuple[np.ndarray, np.ndarray]:
+    """The parts of tiles inside the inclusive leaf-aligned box ``[lo, hi]``.
+
+    A tile that straddles a face of the box is replaced by the tiles of the level
+    below it that lie inside (down to level 1, which a leaf-aligned box never cuts).
+    :func:`merge_tiles` over the clipped tiles of boxes that partition space gives
+    back the tiles of the whole.
+
+    Parameters
+    ----------
+    origins : (T, 3) int
+    levels : (T,) uint8
+    lo, hi : (3,) int
+        From :func:`check_ijk_box`.
+
+    Returns
+    -------
+    origins (T', 3) int32, levels (T',) uint8
+    """
+    o = np.asarray(origins, np.int64).reshape(-1, 3)
+    lv = np.asarray(levels, np.uint8).reshape(-1)
+    lo = np.asarray(lo, np.int64)
+    hi = np.asarray(hi, np.int64)
+    out_o, out_l = [], []
+    for level in (3, 2, 1):
+        sel = lv == level
+        if not sel.any():
+            continue
+        to = o[sel]
+        span = TILE_SPANS[level]
+        inside = np.all((to >= lo) & (to + span - 1 <= hi), axis=1)
+        meets = np.all((to <= hi) & (to + span - 1 >= lo), axis=1)
+        out_o.append(to[inside])
+        out_l.append(np.full(int(inside.sum()), level, np.uint8))
+        cut = to[meets & ~inside]
+        if len(cut):  # level 1 is never cut: the box is leaf-aligned
+            child, n = TILE_SPANS[level - 1], span // TILE_SPANS[level - 1]
+            g = np.arange(n, dtype=np.int64) * child
+            off = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+            ch = (cut[:, None, :] + off[None]).reshape(-1, 3)
+            ch = ch[np.all((ch <= hi) & (ch + child - 1 >= lo), axis=1)]
+            o = np.concatenate([o, ch])
+            lv = np.concatenate([lv, np.full(len(ch), level - 1, np.uint8)])
+    if not out_o:
+        return np.zeros((0, 3), np.int32), np.zeros(0, np.uint8)
+    return np.concatenate(out_o).astype(np.int32), np.concatenate(out_l)
 
 
 def _tiles_for(origins: np.ndarray, span: int) -> tuple[np.ndarray, int]:

@@ -141,6 +141,7 @@ __all__ = [
     "Scene",
     "read_scene",
     "load_scene",
+    "bounds",
     "convert_file",
 ]
 
@@ -865,6 +866,7 @@ def implicit_to_sdf(
     interior: Interior | str = Interior.BAND,
     name: str = "surface",
     limit_bytes: int = _band.DEFAULT_LIMIT_BYTES,
+    ijk_box=None,
 ) -> Grid:
     """Convert a shape into a narrow-band level set with exact distances.
 
@@ -884,6 +886,13 @@ def implicit_to_sdf(
         Grid name.
     limit_bytes : int
         Refuse conversions whose leaves would need more memory than this.
+    ijk_box : ((3,) int, (3,) int), optional
+        Convert only the inclusive index box ``(lo, hi)``, on 8^3 leaf boundaries
+        (``lo`` a multiple of 8, ``hi + 1`` too): the leaves and inside tiles of the
+        whole conversion that lie in the box, bit for bit, so boxes that partition
+        space convert in separate processes and stitch into the whole (the batch
+        engine does this for assets too large for one worker). Every voxel's value
+        and sign come from the shape at that voxel alone, so tiles always agree.
 
     Returns
     -------
@@ -933,17 +942,28 @@ def implicit_to_sdf(
             f"+-{limit} voxels; use a larger voxel size"
         )
     comp = shape._compiled
+    # The tolerances scale with the whole box, clipped or not, so a clipped leaf is
+    # evaluated exactly as in the whole conversion.
+    scale = max(comp.scale, float(np.abs(np.concatenate([lo, hi])).max()) * h)
+    clip = None
+    if ijk_box is not None:
+        clip = _band.check_ijk_box(ijk_box)
+        lo, hi = np.maximum(lo, clip[0]), np.minimum(hi, clip[1])
+        if np.any(lo > hi):
+            return Grid(np.zeros((0, 3), np.int32), np.zeros((0, 8, 8, 8), np.float32), **empty)
     t0 = time.perf_counter()
     plan = _band.plan_band(
         shape.bound, transform=transform, index_lo=lo, index_hi=hi, reach=bg,
         tile_inside=interior is Interior.BAND, limit_bytes=limit_bytes,
     )
+    plan_tiles = (plan.tile_origins, plan.tile_levels)
+    if clip is not None:  # root and upper nodes reach past the box: keep their part in it
+        plan_tiles = _band.clip_tiles(*plan_tiles, *clip)
     t1 = time.perf_counter()
     n = len(plan.leaf_origins)
     values = np.empty((n, 8, 8, 8), np.float32)
     active = np.empty((n, 8, 8, 8), bool)
     status = np.empty(n, np.int8)
-    scale = max(comp.scale, float(np.abs(np.concatenate([lo, hi])).max()) * h)
     _k.eval_leaves(
         plan.leaf_origins, h, 0.0, 0.0, 0.0, bg, bg, interior is Interior.FILL, shape.is_exact,
         _EPS_REL * scale, _TOL_REL * scale, scale, comp.arrays,
@@ -953,12 +973,12 @@ def implicit_to_sdf(
     keep = (status == 1) | (status == 3)
     inside_leaves = plan.leaf_origins[status == 2]
     origins = plan.leaf_origins[keep]
-    count = _band.compact_leaves(values, active, keep)
+    count = _band.compact_leaves(values, active, keep) if n else 0  # a clipped box may hold no leaf
     values = values[:count]
     active = active[:count]
     t_o, t_l = _band.merge_tiles(
-        np.concatenate([plan.tile_origins, inside_leaves]),
-        np.concatenate([plan.tile_levels, np.ones(len(inside_leaves), np.uint8)]),
+        np.concatenate([plan_tiles[0], inside_leaves]),
+        np.concatenate([plan_tiles[1], np.ones(len(inside_leaves), np.uint8)]),
     )
     logger.debug(
         "implicit_to_sdf: %d nodes tested in %.3fs, %d leaves evaluated in %.3fs, %d kept, %d tiles",
@@ -1197,7 +1217,22 @@ def load_scene(path) -> Shape:
     return read_scene(path).shape
 
 
-def convert_file(path, *, voxel_size=None, half_width=None, interior=None, resolution=None) -> GridSet:
+def bounds(path) -> tuple[np.ndarray, np.ndarray]:
+    """World bounding box ``(lo, hi)`` of a scene file's shape (what ``resolution`` divides).
+
+    Raises
+    ------
+    InvalidInputError
+        If the shape is unbounded or empty.
+    """
+    box = read_scene(path).shape.bounds()
+    if box is None or np.any(box[0] > box[1]):
+        raise InvalidInputError(f"{path}: the scene's shape is unbounded or empty")
+    return box[0], box[1]
+
+
+def convert_file(path, *, voxel_size=None, half_width=None, interior=None, resolution=None,
+                 ijk_box=None) -> GridSet:
     """Convert a TOML scene file into a grid set with one ``surface`` level set.
 
     Parameters
@@ -1213,6 +1248,8 @@ def convert_file(path, *, voxel_size=None, half_width=None, interior=None, resol
     resolution : int, optional
         Voxels across the largest extent of the shape's bounding box, when no
         ``voxel_size`` is given.
+    ijk_box : ((3,) int, (3,) int), optional
+        Convert only this leaf-aligned index box (see :func:`implicit_to_sdf`).
 
     Raises
     ------
@@ -1236,7 +1273,7 @@ def convert_file(path, *, voxel_size=None, half_width=None, interior=None, resol
         raise InvalidInputError(f"{path}: no voxel size; pass one (--voxel-size) or set voxel_size in the scene")
     hw = half_width if half_width is not None else (scene.half_width or 3.0)
     inter = interior if interior is not None else (scene.interior or Interior.BAND)
-    grid = implicit_to_sdf(scene.shape, voxel_size=vs, half_width=hw, interior=inter)
+    grid = implicit_to_sdf(scene.shape, voxel_size=vs, half_width=hw, interior=inter, ijk_box=ijk_box)
     meta = {"source": Path(path).name}
     if scene.description:
         meta["description"] = scene.description

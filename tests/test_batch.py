@@ -401,6 +401,83 @@ def test_dask_timeout_ends_the_task_and_the_rest_go_on(tmp_path, dask_cluster):
     assert [recs[n]["status"] for n in ("s1", "s2")] == ["converted", "converted"]
 
 
+# -- split assets ---------------------------------------------------------------------------
+_SCENE = """
+[[shape]]
+type = "union"
+children = [
+  { type = "sphere", radius = 0.8 },
+  { type = "box", size = [1.6, 0.5, 0.5], translate = [0.6, 0.0, 0.3] },
+]
+"""
+
+
+def _scene_spec(tmp_path) -> list[AssetSpec]:
+    p = _touch(tmp_path / "src" / "blob.toml", _SCENE)
+    return collect_assets([p], overrides={"resolution": 64, "format": "npz"})
+
+
+def _assert_split_matches(whole: Path, split: Path, result) -> dict:
+    rec = result.records[0]
+    assert rec["status"] == "converted", rec.get("error")
+    a, b = npz.read(whole / "blob.npz"), npz.read(split / "blob.npz")
+    # Same leaves, masks, tiles and header; values bit for bit (each leaf is
+    # computed by one part exactly as by the whole conversion).
+    assert a.surface.equals(b.surface)
+    assert dict(a.surface.metadata) == dict(b.surface.metadata)
+    assert a.surface.tile_count > 0 and a.surface.leaf_count > 100
+    assert not (split / batch.PARTS_DIR).exists()  # the parts are removed once stitched
+    return rec
+
+
+def test_split_asset_is_identical_to_the_whole_on_the_local_pool(tmp_path):
+    specs = _scene_spec(tmp_path)
+    whole = run_batch(specs, tmp_path / "whole", jobs=0, thumbnails=False)
+    assert whole.ok and "split" not in whole.records[0]
+    r = run_batch(specs, tmp_path / "split", jobs=2, thumbnails=False, memory_limit=8 * 2**20)
+    rec = _assert_split_matches(tmp_path / "whole", tmp_path / "split", r)
+    sp = rec["split"]
+    assert sp["parts"] == len(sp["boxes"]) >= 4 and sp["part_estimate_bytes"] <= 8 * 2**20
+    assert rec["memory_estimate_bytes"] > 8 * 2**20 and "exact" in sp["sign"]
+    assert len(set(sp["part_workers"])) == 2  # the parts ran on both workers
+    again = run_batch(specs, tmp_path / "split", jobs=2, thumbnails=False, memory_limit=8 * 2**20)
+    assert again.records[0]["status"] == "up_to_date"
+
+
+def test_split_asset_is_identical_to_the_whole_on_dask(tmp_path, dask_cluster):
+    specs = _scene_spec(tmp_path)
+    run_batch(specs, tmp_path / "whole", jobs=0, thumbnails=False)
+    r = run_batch(specs, tmp_path / "split", scheduler=dask_cluster.scheduler_address, thumbnails=False,
+                  memory_limit=8 * 2**20)
+    assert r.executor == "dask"
+    assert _assert_split_matches(tmp_path / "whole", tmp_path / "split", r)["split"]["parts"] >= 4
+
+
+def test_split_refused_when_off_or_when_the_converter_cannot_clip(tmp_path):
+    off = run_batch(_scene_spec(tmp_path), tmp_path / "off", jobs=0, thumbnails=False, memory_limit=8 * 2**20,
+                    split=False)
+    assert off.records[0]["error_type"] == "ResourceLimitError" and "splitting is off" in off.records[0]["error"]
+    fake = run_batch(_specs([_fake(tmp_path / "src", "big", radius=1.0)], resolution=512), tmp_path / "fake",
+                     jobs=0, thumbnails=False, memory_limit=64 * 2**20)
+    assert "takes no ijk_box" in fake.records[0]["error"]
+
+
+def test_a_failing_part_fails_its_asset_with_the_box(tmp_path, monkeypatch):
+    specs = _scene_spec(tmp_path)
+    real = batch._run_part
+
+    def flaky(task):
+        return {**real(task), "status": "failed", "error": "ConversionError: boom", "error_type": "ConversionError",
+                "deterministic": False} if task["part"] == 1 else real(task)
+
+    monkeypatch.setattr(batch, "_run_part", flaky)
+    r = run_batch(specs, tmp_path / "out", jobs=0, thumbnails=False, memory_limit=8 * 2**20)
+    rec = r.records[0]
+    assert rec["status"] == "failed" and rec["error_type"] == "ConversionError"
+    assert rec["error"].startswith("ConversionError: part 2 of ") and "boom" in rec["error"]
+    assert not (tmp_path / "out" / "blob.npz").exists()
+
+
 # -- command line -----------------------------------------------------------------------------
 def test_cli_batch_exit_codes_and_lines(tmp_path, capsys):
     src, out = tmp_path / "src", tmp_path / "out"
