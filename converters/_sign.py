@@ -321,8 +321,10 @@ def _sign_by_samples(ctx: SignContext, evaluate) -> SignField:
         redo = split[reg]
         if redo.any():
             t0 = time.perf_counter()
-            ins, _ = evaluate(coords[redo] * 8 + 3.5)
-            gi[redo] = ins
+            if evaluate == ctx.winding:
+                gi[redo] = _empty_by_seeds(ctx, coords[redo])
+            else:
+                gi[redo] = evaluate(coords[redo] * 8 + 3.5)[0]
             logger.debug("split regions: %d empty blocks evaluated in %.3f s", int(redo.sum()),
                          time.perf_counter() - t0)
         grid_inside[tuple((coords - ctx.grid_lo).T)] = gi
@@ -353,27 +355,73 @@ def _split_by_parts(ctx: SignContext, split, sel, voxel_inside, uncertain) -> np
     # lattice of seeds in those blocks.
     for lattice in (False, True):
         seeds, owner, steps = _cc.local_seeds(blocks, ctx.labels, split, ctx.opened, ctx.dist, lattice)
-        bi, si = np.nonzero(seeds >= 0)
-        n_seeds += len(bi)
-        offs = seeds[bi, si].astype(np.int64)
-        pts = ctx.block_origins[blocks[bi]] + np.stack([offs >> 6, (offs >> 3) & 7, offs & 7], 1)
-        w = np.zeros(seeds.shape)
-        w[bi, si] = ctx.winding_values(pts)
-        vb, vo = np.nonzero(owner >= 0)
-        ws = w[vb, owner[vb, vo]]
-        margin = np.abs(ws - 0.5)
-        take = margin > grad[vb] * steps[vb, vo] + WINDING_ERROR
-        nodes = blocks[vb[take]] * 512 + vo[take]
-        voxel_inside[nodes] = ws[take] > 0.5
-        uncertain[nodes] = margin[take] < WINDING_AMBIGUITY
-        done[nodes] = True
-        left = np.unique(vb[~take])
-        if not len(left):
+        pts, ptr = _cc.seed_points(blocks, ctx.block_origins, seeds)
+        n_seeds += len(pts)
+        w_seed = ctx.winding_values(pts)
+        left = _cc.decide_by_seeds(blocks, owner, steps, w_seed, ptr, grad, WINDING_ERROR, WINDING_AMBIGUITY,
+                                   voxel_inside, uncertain, done)
+        if not left.any():
             break
         blocks, grad = blocks[left], grad[left]
     logger.debug("split regions: %d of %d blocks by seeds, %d seeds, %d voxels left",
                  int(usable.sum()), len(usable), n_seeds, int((~done[sel]).sum()))
     return sel[~done[sel]]
+
+
+def _empty_by_seeds(ctx: SignContext, coords: np.ndarray) -> np.ndarray:
+    """Inside flags of empty blocks (block coordinates (B, 3)) from a few seeds.
+
+    The argument of :func:`_split_by_parts` one level up: empty blocks hold no
+    surface, so within a cube of ``s^3`` blocks the blocks joined through empty
+    neighbours take their part's seed side wherever ``|w_seed - 1/2|`` exceeds the
+    cube's gradient bound times the path (8 voxels a step) plus the fast winding
+    error. Cubes of 8, 4 and 2 blocks are tried in turn on what is left, and only
+    the remaining blocks are evaluated one by one (far from open edges almost none).
+    """
+    shape = ctx.block_grid.shape
+    local = coords - ctx.grid_lo
+    pending = np.zeros(shape, bool)
+    pending[tuple(local.T)] = True
+    inside = np.zeros(shape, bool)
+    seg, net = ctx.topology.open_edges
+    s_seg = np.ascontiguousarray((seg / ctx.voxel_size).reshape(-1, 6))
+    weights = net.astype(np.float64)
+    for s in (8, 4, 2):
+        pad = [(0, -n % s) for n in shape]
+        p = np.pad(pending, pad)
+        cells = np.argwhere(p.reshape(p.shape[0] // s, s, p.shape[1] // s, s, p.shape[2] // s, s)
+                            .any(axis=(1, 3, 5))).astype(np.int64)
+        if not len(cells):
+            break
+        seeds, owner, steps = _cc.coarse_seeds(pending, s, cells)
+        ci, si = np.nonzero(seeds >= 0)
+        q = seeds[ci, si].astype(np.int64)
+        blk = cells[ci] * s + np.stack([q // (s * s), (q // s) % s, q % s], 1)
+        w = np.full(seeds.shape, 0.5)
+        w[ci, si] = ctx.winding_values((blk + ctx.grid_lo) * 8 + 3.5)
+        half = 0.5 * (8 * s - 1)
+        if not len(seg):
+            grad = np.zeros(len(cells))
+        elif float(len(cells)) * len(seg) > GRADIENT_WORK_LIMIT:
+            grad = np.full(len(cells), np.inf)
+        else:
+            centres = ((cells * s + ctx.grid_lo) * 8 + half).astype(np.float64)
+            grad = _wn.box_gradient_bounds(centres, half * np.sqrt(3.0), s_seg, weights)
+        c2, q2 = np.nonzero(owner >= 0)
+        ws = w[c2, owner[c2, q2]]
+        st = steps[c2, q2]
+        with np.errstate(invalid="ignore"):  # inf * 0 steps: the seed itself needs no bound
+            reach = np.where(st > 0, grad[c2] * 8.0 * st, 0.0)
+        take = np.abs(ws - 0.5) > reach + WINDING_ERROR
+        b = cells[c2[take]] * s + np.stack([q2[take] // (s * s), (q2[take] // s) % s, q2[take] % s], 1)
+        b = tuple(b.T)
+        inside[b] = ws[take] > 0.5
+        pending[b] = False
+    rest = np.argwhere(pending)
+    if len(rest):
+        inside[tuple(rest.T)] = ctx.winding((rest + ctx.grid_lo) * 8 + 3.5)[0]
+    logger.debug("empty blocks: %d decided, %d evaluated one by one", len(coords), len(rest))
+    return inside[tuple(local.T)]
 
 
 def _sign_flood(ctx: SignContext) -> SignField:

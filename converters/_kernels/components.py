@@ -524,3 +524,171 @@ def local_seeds(blocks, labels, selected, opened, dist, lattice):
                         queue[tail] = v
                         tail += 1
     return seeds, owner, steps
+
+
+@njit
+def seed_points(blocks, block_origins, seeds):
+    """Index-space points of the seeds from :func:`local_seeds`, block by block.
+
+    Returns
+    -------
+    points : (S, 3) float64
+    ptr : (B + 1,) int64
+        Block ``i``'s seeds are ``points[ptr[i]:ptr[i + 1]]``, in ``seeds[i]`` order.
+    """
+    nb = blocks.shape[0]
+    ptr = np.zeros(nb + 1, np.int64)
+    for i in range(nb):
+        k = 0
+        while k < 512 and seeds[i, k] >= 0:
+            k += 1
+        ptr[i + 1] = ptr[i] + k
+    pts = np.empty((ptr[nb], 3), np.float64)
+    for i in range(nb):
+        b = blocks[i]
+        for k in range(ptr[i + 1] - ptr[i]):
+            off = seeds[i, k]
+            q = ptr[i] + k
+            pts[q, 0] = block_origins[b, 0] + (off >> 6)
+            pts[q, 1] = block_origins[b, 1] + ((off >> 3) & 7)
+            pts[q, 2] = block_origins[b, 2] + (off & 7)
+    return pts, ptr
+
+
+@njit(parallel=True)
+def decide_by_seeds(blocks, owner, steps, w_seed, ptr, grad, error, ambiguity, inside, uncertain, done):
+    """Give each voxel its seed's side where ``w`` provably stays on it.
+
+    A voxel ``L`` steps from its seed (``owner``, ``steps`` from :func:`local_seeds`)
+    takes the seed's side when ``| |w_seed| - 1/2 | > grad * L + error`` (``grad``:
+    the block's bound on ``|grad w|`` per step). Writes ``inside``, ``uncertain``
+    (margin below ``ambiguity``) and ``done`` at node ``block * 512 + offset``.
+
+    Returns
+    -------
+    (B,) bool
+        Blocks that kept an undecided voxel.
+    """
+    nb = blocks.shape[0]
+    left = np.zeros(nb, np.bool_)
+    for i in prange(nb):
+        node0 = blocks[i] * 512
+        g = grad[i]
+        for off in range(512):
+            o = owner[i, off]
+            if o < 0:
+                continue
+            ws = w_seed[ptr[i] + o]
+            margin = abs(ws - 0.5)
+            if margin > g * steps[i, off] + error:
+                inside[node0 + off] = ws > 0.5
+                uncertain[node0 + off] = margin < ambiguity
+                done[node0 + off] = True
+            else:
+                left[i] = True
+    return left
+
+
+@njit(parallel=True)
+def coarse_seeds(redo, s, cells):
+    """Seeds for the empty blocks to decide, super-block by super-block.
+
+    The block grid is cut into cubes of ``s^3`` blocks. Inside each cube the blocks
+    to decide are split into 6-connected parts (empty blocks hold no surface, so
+    moving between neighbours crosses none); each part gets one seed, its block
+    nearest the cube's centre, and a breadth-first walk gives every block its steps
+    (of 8 voxels) to that seed.
+
+    Parameters
+    ----------
+    redo : (X, Y, Z) bool
+        Empty blocks whose side is to be decided.
+    s : int
+        Cube edge in blocks.
+    cells : (C, 3) int64
+        Cube coordinates to process (block ``cells * s + (i, j, k)``).
+
+    Returns
+    -------
+    seeds : (C, s^3) int32
+        Local index ``(i * s + j) * s + k`` of each part's seed, -1 past the last.
+    owner : (C, s^3) int32
+        Per local block, the part (index into ``seeds[c]``), -1 where not to decide.
+    steps : (C, s^3) int32
+        Block steps to the seed.
+    """
+    nc = cells.shape[0]
+    n = s * s * s
+    X, Y, Z = redo.shape
+    seeds = np.full((nc, n), -1, np.int32)
+    owner = np.full((nc, n), -1, np.int32)
+    steps = np.zeros((nc, n), np.int32)
+    mid = 0.5 * (s - 1)
+    for c in prange(nc):
+        sel = np.zeros(n, np.bool_)
+        for q in range(n):
+            x = cells[c, 0] * s + q // (s * s)
+            y = cells[c, 1] * s + (q // s) % s
+            z = cells[c, 2] * s + q % s
+            sel[q] = x < X and y < Y and z < Z and redo[x, y, z]
+        queue = np.empty(n, np.int64)
+        ns = 0
+        for start in range(n):
+            if not sel[start] or owner[c, start] >= 0:
+                continue
+            # Flood this part once to find its block nearest the centre, then walk from it.
+            tail = 1
+            queue[0] = start
+            owner[c, start] = ns
+            head = 0
+            best = start
+            bd = 1e300
+            while head < tail:
+                u = queue[head]
+                head += 1
+                ux = u // (s * s)
+                uy = (u // s) % s
+                uz = u % s
+                d = (ux - mid) ** 2 + (uy - mid) ** 2 + (uz - mid) ** 2
+                if d < bd:
+                    bd = d
+                    best = u
+                for a in range(6):
+                    vx = ux + (1 if a == 0 else (-1 if a == 1 else 0))
+                    vy = uy + (1 if a == 2 else (-1 if a == 3 else 0))
+                    vz = uz + (1 if a == 4 else (-1 if a == 5 else 0))
+                    if vx < 0 or vy < 0 or vz < 0 or vx >= s or vy >= s or vz >= s:
+                        continue
+                    v = (vx * s + vy) * s + vz
+                    if sel[v] and owner[c, v] < 0:
+                        owner[c, v] = ns
+                        queue[tail] = v
+                        tail += 1
+            # Steps from the seed, over the same part.
+            part = queue[:tail].copy()
+            for q in part:
+                steps[c, q] = -1
+            steps[c, best] = 0
+            queue[0] = best
+            head = 0
+            tail = 1
+            while head < tail:
+                u = queue[head]
+                head += 1
+                ux = u // (s * s)
+                uy = (u // s) % s
+                uz = u % s
+                for a in range(6):
+                    vx = ux + (1 if a == 0 else (-1 if a == 1 else 0))
+                    vy = uy + (1 if a == 2 else (-1 if a == 3 else 0))
+                    vz = uz + (1 if a == 4 else (-1 if a == 5 else 0))
+                    if vx < 0 or vy < 0 or vz < 0 or vx >= s or vy >= s or vz >= s:
+                        continue
+                    v = (vx * s + vy) * s + vz
+                    if owner[c, v] == ns and steps[c, v] < 0:
+                        steps[c, v] = steps[c, u] + 1
+                        queue[tail] = v
+                        tail += 1
+            seeds[c, ns] = best
+            ns += 1
+    return seeds, owner, steps

@@ -306,3 +306,32 @@ def block_gradient_bounds(block_origins, segments, weights, enough):
             g = min(g, go)
         out[b] = g
     return out
+
+
+@njit(parallel=True)
+def box_gradient_bounds(centres, half, segments, weights):
+    """Upper bound on ``|grad w|`` over boxes of voxel centres, from the open edges.
+
+    As :func:`block_gradient_bounds` (the field at the centre plus its derivative
+    bound times the radius) for boxes of any size, without refinement.
+
+    Parameters
+    ----------
+    centres : (M, 3) float64
+        Box centres in index space.
+    half : float
+        Distance from a centre to its box's farthest voxel centre.
+    segments : (E, 6) float64
+    weights : (E,) float64
+
+    Returns
+    -------
+    (M,) float64
+        Bound per voxel step; ``inf`` where an open edge comes within a voxel of the box.
+    """
+    m = centres.shape[0]
+    out = np.empty(m, np.float64)
+    for b in prange(m):
+        f, curv, close = _edge_field(centres[b, 0], centres[b, 1], centres[b, 2], half, segments, weights)
+        out[b] = np.inf if close else (f + half * curv) / (4.0 * np.pi)
+    return out

@@ -374,3 +374,29 @@ def test_public_entry_points():
     r = conv.mesh_to_sdf(v, f, voxel_size=0.25, sign="winding")
     assert r.grid.name == "surface" and r.grids().surface is r.grid
     assert callable(conv.load_mesh)
+
+
+def test_empty_blocks_decided_by_seeds_match_direct_winding_numbers():
+    """Blocks decided through gradient bounds take the side the winding number gives each."""
+    from distmap.converters import _sign
+
+    v, f = icosphere(4, radius=1.0)
+    f = f[v[f].mean(1)[:, 2] < 0.6]  # a hole: inside and outside meet, the region splits
+    h = 0.02
+    calls = {}
+    orig = _sign._empty_by_seeds
+
+    def spy(ctx, coords):
+        out = orig(ctx, coords)
+        calls["coords"], calls["out"] = coords, out
+        calls["truth"] = ctx.winding((coords * 8 + 3.5).astype(float))[0]
+        return out
+
+    _sign._empty_by_seeds = spy
+    try:
+        mesh_to_sdf(v, f, voxel_size=h, sign="winding")
+    finally:
+        _sign._empty_by_seeds = orig
+    assert len(calls["coords"]) > 1000
+    assert np.array_equal(calls["out"], calls["truth"])
+    assert calls["truth"].any() and not calls["truth"].all()

@@ -647,3 +647,62 @@ def test_topology_kernels_match_a_python_oracle(seed):
     # Every face's edge index names an edge with both its corners.
     ok = edge_of >= 0
     assert ok.sum() == 3 * sum(1 for t in range(len(f)) if not topo.degenerate[t])
+
+
+def test_box_gradient_bound_exceeds_the_true_winding_gradient():
+    v, f = icosphere(3, radius=20.0, center=(30.3, 30.1, 30.2))
+    f = f[v[f].mean(1)[:, 2] < 30.2 + 14.0]  # a cap removed
+    t9 = np.ascontiguousarray(v[f].reshape(-1, 9))
+    seg, net = Topology(v, f).open_edges
+    s6 = np.ascontiguousarray(seg.reshape(-1, 6))
+    rng = np.random.default_rng(21)
+    half = 7.5 * np.sqrt(3.0)  # cubes of 16 voxel centres a side
+    centres = rng.uniform(-40, 100, size=(60, 3))
+    g = kw.box_gradient_bounds(centres, half, s6, net.astype(float))
+    pts = centres[:, None, :] + rng.uniform(-7.5, 7.5, size=(60, 5, 3))
+    eps = 1e-3
+    fd = np.zeros(pts.shape[:2])
+    for a in range(3):
+        d = np.zeros(3)
+        d[a] = eps
+        hi = kw.exact_winding_numbers((pts + d).reshape(-1, 3), t9)
+        lo = kw.exact_winding_numbers((pts - d).reshape(-1, 3), t9)
+        fd += ((hi - lo) / (2 * eps)).reshape(fd.shape) ** 2
+    fd = np.sqrt(fd)
+    r = np.linalg.norm(pts - [30.3, 30.1, 30.2], axis=2)
+    off = np.abs(r - 20.0) > 1.0
+    ok = np.isfinite(g)
+    assert ok.sum() > 20 and (~ok).sum() > 0
+    assert np.all(fd[ok][off[ok]] <= np.repeat(g[ok, None], 5, 1)[off[ok]] * 1.0001)
+
+
+def test_coarse_seeds_give_steps_by_breadth_first_search():
+    rng = np.random.default_rng(22)
+    redo = rng.uniform(size=(11, 9, 13)) < 0.6
+    s = 4
+    cells = np.argwhere(np.ones((3, 3, 4), bool)).astype(np.int64)
+    seeds, owner, steps = kc.coarse_seeds(redo, s, cells)
+    for c, (cx, cy, cz) in enumerate(cells):
+        sub = np.zeros((s, s, s), bool)
+        blk = redo[cx * s:(cx + 1) * s, cy * s:(cy + 1) * s, cz * s:(cz + 1) * s]
+        sub[:blk.shape[0], :blk.shape[1], :blk.shape[2]] = blk
+        flat = sub.reshape(-1)
+        assert np.array_equal(owner[c] >= 0, flat)
+        for part, seed in enumerate(seeds[c][seeds[c] >= 0]):
+            # Oracle: breadth-first search from the seed over the selected blocks.
+            dist = {int(seed): 0}
+            frontier = [int(seed)]
+            while frontier:
+                nxt = []
+                for u in frontier:
+                    ux, uy, uz = u // (s * s), (u // s) % s, u % s
+                    for dx, dy, dz in ((1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0, 0, 1), (0, 0, -1)):
+                        x, y, z = ux + dx, uy + dy, uz + dz
+                        w = (x * s + y) * s + z
+                        if 0 <= x < s and 0 <= y < s and 0 <= z < s and flat[w] and w not in dist:
+                            dist[w] = dist[u] + 1
+                            nxt.append(w)
+                frontier = nxt
+            members = np.flatnonzero(owner[c] == part)
+            assert sorted(dist) == members.tolist()  # a part is exactly what the seed reaches
+            assert all(steps[c, w] == d for w, d in dist.items())
