@@ -20,6 +20,7 @@ counts of the bodies before it; the copy keeps that order.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -254,12 +255,44 @@ def _uv_deviation(face, tri, v: np.ndarray, t: np.ndarray, *, max_projections: i
     return best
 
 
-def _curvature_sum(face, tri, probes: int = 64) -> float:
-    """Largest ``|k1| + |k2|`` (principal curvatures, 1/model units) at up to ``probes`` nodes."""
-    if not tri.HasUVNodes():
-        return 0.0
+def _curvature_sum(face, tri, v: np.ndarray, probes: int = 64) -> float:
+    """Largest ``|k1| + |k2|`` (principal curvatures, 1/model units) on a meshed face.
+
+    Elementary surfaces in closed form at every node ``v`` (planes 0, cylinders
+    ``1/r``, spheres ``2/r``, cones ``cos(a)/rho`` with ``rho`` the distance to the
+    axis, tori ``1/r + |rho - R| / (r rho)``): exact and vectorised, where
+    ``BRepLProp`` probes cost about 20 us each from Python. Other surfaces:
+    ``BRepLProp_SLProps`` at up to ``probes`` nodes.
+    """
     surf = BRepAdaptor_Surface(face)
-    if surf.GetType() == GeomAbs_SurfaceType.GeomAbs_Plane:
+    kind = surf.GetType()
+    if kind == GeomAbs_SurfaceType.GeomAbs_Plane:
+        return 0.0
+    if kind == GeomAbs_SurfaceType.GeomAbs_Cylinder:
+        return 1.0 / surf.Cylinder().Radius()
+    if kind == GeomAbs_SurfaceType.GeomAbs_Sphere:
+        return 2.0 / surf.Sphere().Radius()
+    if kind in (GeomAbs_SurfaceType.GeomAbs_Cone, GeomAbs_SurfaceType.GeomAbs_Torus) and len(v):
+        prim = surf.Cone() if kind == GeomAbs_SurfaceType.GeomAbs_Cone else surf.Torus()
+        o, d = _axis_frame(prim.Position())
+        rel = v - o
+        z = rel @ d
+        rho = np.linalg.norm(rel - z[:, None] * d, axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            if kind == GeomAbs_SurfaceType.GeomAbs_Cone:
+                k = math.cos(prim.SemiAngle()) / rho
+            else:
+                # With R + r cos(phi) the signed distance to the axis, the
+                # curvatures are 1/r and cos(phi) / (R + r cos(phi)). A spindle
+                # torus (r > R) has nodes on the generator circle of the opposite
+                # azimuth too, where that signed distance is -rho.
+                big, small = prim.MajorRadius(), prim.MinorRadius()
+                far = np.abs(np.hypot(rho + big, z) - small) < np.abs(np.hypot(rho - big, z) - small)
+                k = 1.0 / small + np.where(far, rho + big, np.abs(rho - big)) / (small * rho)
+        # A node on the axis (cone apex, spindle torus) has no finite curvature:
+        # the cap of the voxel part takes over there.
+        return float(np.max(np.where(np.isfinite(k), k, np.inf)))
+    if not tri.HasUVNodes():
         return 0.0
     n = tri.NbNodes()
     worst = 0.0
@@ -301,7 +334,7 @@ def _extract(shape, request: float):
         if reached > request:
             reached = _uv_deviation(face, tri, v, t)
         worst = max(worst, reached)
-        curvature = max(curvature, _curvature_sum(face, tri))
+        curvature = max(curvature, _curvature_sum(face, tri, v))
         verts.append(v)
         tris.append(t + base)
         fids.append(np.full(len(t), fid, np.int32))
@@ -350,7 +383,7 @@ def _mesh_bodies(bodies: list[CadBody], deflection: float, angle: float) -> list
 
 
 def tessellate_bodies(bodies: list[CadBody], *, deflection: float, angle: float = 0.5,
-                      overshoot: float = 2.0) -> CadMesh:
+                      overshoot: float = 2.5) -> CadMesh:
     """Mesh bodies with an absolute deflection; one welded mesh per body, concatenated.
 
     Bodies are not welded to each other: touching solids of an assembly keep
@@ -366,8 +399,13 @@ def tessellate_bodies(bodies: list[CadBody], *, deflection: float, angle: float 
     overshoot : float
         A body whose achieved deflection exceeds ``overshoot * deflection`` is
         meshed once more with a proportionally smaller request. Smaller
-        overshoots are not chased (each pass costs a full mesh); the achieved
-        value is stated instead.
+        overshoots are not chased: each pass costs a full mesh, and BRepMesh's
+        deviation is not monotone in the request. On spheres it reaches about
+        2.05x the request at 0.02-0.06 voxel but 0.75x at 0.07 and 0.1
+        (``axom_revolved_sphere.step``, measured at triangle centroids), so a
+        2x threshold re-meshed the sphere at 0.022 voxel: 2.3x the triangles
+        and 5x the time of the first pass for the same error as a request of
+        0.06. The achieved value is stated in the budget instead.
 
     Returns
     -------

@@ -25,9 +25,9 @@ def _shapes(obj, name):
 
     if isinstance(obj, (list, tuple)):
         out = []
-        for n, item in enumerate(obj):
-            label = getattr(item, "label", "") or f"{name}_{n}"
-            out += _shapes(item, label)
+        for item in obj:
+            # Unlabelled items stay unnamed: the converter numbers them solid_0, solid_1...
+            out += _shapes(item, getattr(item, "label", "") or "")
         return out
     if isinstance(obj, TopoDS_Shape):
         return [(name, obj)]
@@ -64,7 +64,7 @@ def main() -> None:
             obj, where = ns["part"], "part"
         else:
             _fail("the script defines no part: give it a build() function or a 'result' or 'part' variable")
-        pairs = _shapes(obj, script.stem)
+        pairs = _shapes(obj, "")
     except Exception:
         traceback.print_exc()
         sys.exit(1)

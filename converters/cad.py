@@ -205,17 +205,59 @@ class CadModel:
         }
 
 
+#: Placeholder name of bodies whose file gives them none (see :func:`_name_unnamed`).
+_UNNAMED = "\x00unnamed"
+
+
+def _unnamed(name: str, stem: str) -> bool:
+    """True for a name the file did not really give: empty, OCCT's generic type names, or the file stem.
+
+    The readers fall back to the file stem for unnamed STEP/IGES labels and for
+    BREP files and unlabelled script shapes.
+    """
+    return not name.strip() or name.upper() in _GENERIC_NAMES or name == stem
+
+
+def _name_unnamed(bodies: list, stem: str) -> list:
+    """Names for bodies the file leaves unnamed: the file stem for a lone body, else ``solid_0``, ``solid_1``...
+
+    Open bodies are ``open_0``, ``open_1``... (they are not solids); numbers
+    count in body order and skip names the file already uses.
+    """
+    from dataclasses import replace
+
+    unnamed = [b.name.startswith(_UNNAMED) for b in bodies]
+    if not any(unnamed):
+        return bodies
+    if len(bodies) == 1:
+        return [replace(bodies[0], name=stem)]
+    taken = {b.name for b, u in zip(bodies, unnamed) if not u}
+    counts = {"solid": 0, "open": 0}
+    out = []
+    for b, u in zip(bodies, unnamed):
+        if u:
+            kind = b.kind.value
+            while f"{kind}_{counts[kind]}" in taken:
+                counts[kind] += 1
+            b = replace(b, name=f"{kind}_{counts[kind]}")
+            taken.add(b.name)
+            counts[kind] += 1
+        out.append(b)
+    return out
+
+
 def _finish_model(raw, *, sew_tolerance) -> CadModel:
     from distmap.converters._cad_read import Leaf, RawCad
     from distmap.converters._cad_topology import make_bodies
 
     stem = Path(raw.source).stem if raw.source != "<shape>" else "part"
-    leaves = tuple(Leaf(name=stem if lf.name.upper() in _GENERIC_NAMES else lf.name, path=lf.path, shape=lf.shape)
+    leaves = tuple(Leaf(name=_UNNAMED if _unnamed(lf.name, stem) else lf.name, path=lf.path, shape=lf.shape)
                    for lf in raw.leaves)
     raw = RawCad(source=raw.source, format=raw.format, unit=raw.unit, source_unit=raw.source_unit, leaves=leaves)
     bodies = make_bodies(raw, sew_tolerance=sew_tolerance)
     if not bodies:
         raise InvalidInputError(f"{raw.source}: holds no solid and no face (an empty shape or an empty assembly)")
+    bodies = _name_unnamed(bodies, stem)
     notes = []
     for b in bodies:
         if b.kind.value == "open":
@@ -312,8 +354,9 @@ def as_cad_model(obj, *, unit: str = "mm", name: str = "part", sew_tolerance: fl
     def leaves(o, label):
         if isinstance(o, (list, tuple)):
             out = []
-            for i, item in enumerate(o):
-                out += leaves(item, getattr(item, "label", "") or f"{label}_{i}")
+            for item in o:
+                # Unlabelled items stay unnamed: _finish_model numbers them solid_0, solid_1...
+                out += leaves(item, getattr(item, "label", "") or "")
             return out
         if isinstance(o, TopoDS_Shape):
             if o.IsNull():
