@@ -22,6 +22,7 @@ examples:
   distmap convert samples/scene.toml -o out/scene.vdb --voxel-size 0.01 --half-width 3
   distmap convert bunny.obj -o bunny.vdb --voxel-size 0.005 --sign auto
   distmap convert part.step -o part.vdb --voxel-size 0.2mm
+  distmap convert assembly.step -o parts.vdb --voxel-size 0.5mm --assembly separate --normals exact
   distmap convert head.nii.gz -o head.vdb --iso 500
   distmap convert in.vdb -o out.npz            # copy through our reader and writer
   distmap info out/scene.vdb --json
@@ -100,6 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="scan Gaussian pre-filter sigma in voxels (0 turns it off)")
     c.add_argument("--method", default=None, help="scan route: reinit (default, sub-voxel) or edt (baseline)")
     c.add_argument("--exact", action="store_true", default=None, help="CAD: exact B-rep distances")
+    c.add_argument("--assembly", choices=("union", "separate"), default=None,
+                   help="CAD: one 'surface' grid for the union of all solids (default), or one grid per solid "
+                        "named after its STEP product or label (solid_0, solid_1... when unnamed)")
+    c.add_argument("--normals", choices=("none", "exact"), default=None,
+                   help="CAD: 'exact' also stores grids normal_x/y/z, the exact B-rep normal at each active voxel "
+                        "(a side channel for sharp creases; implies --exact and its cost)")
     c.add_argument("--compression", choices=("blosc", "zip", "none"), default=None, help=".vdb compression")
     c.add_argument("--half", action="store_true", default=None, help=".vdb: store values as half floats")
     c.add_argument("--grid", default=None, help="dense export: which grid (default surface)")
@@ -182,6 +189,7 @@ def _cmd_convert(args) -> int:
     options = dict(
         interior=args.interior, sign=args.sign, repair=args.repair, iso=args.iso, label=args.label,
         resolution=args.resolution, scale=args.scale, sigma=args.sigma, method=args.method, exact=args.exact, voxel_unit=voxel_unit,
+        assembly=args.assembly, normals=None if args.normals in (None, "none") else True,
     )
     t0 = time.perf_counter()
     with _status(f"converting {args.input}"):
