@@ -203,13 +203,23 @@ def _spatial_order(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     return np.argsort(_td.morton_codes(np.ascontiguousarray(c), lo, scale), kind="stable")
 
 
-def _band(tris: np.ndarray, width: float, h: float, limit: int):
-    """Exact unsigned distances on every block within ``width`` voxels of a triangle."""
+def _band(tris: np.ndarray, width: float, h: float, limit: int, box=None):
+    """Exact unsigned distances on every block within ``width`` voxels of a triangle.
+
+    With ``box`` (inclusive ``ijk`` bounds on leaf boundaries) only the blocks inside
+    it: each triangle's block range is clipped first, so the pairs (and memory) are
+    those of the box, and a block's minimum runs over the same triangles as unclipped.
+    """
     t3 = tris.reshape(-1, 3, 3)
     lo = np.ascontiguousarray(t3.min(1))
     hi = np.ascontiguousarray(t3.max(1))
     blo = np.ceil(lo - width).astype(np.int64) >> 3
     bhi = np.floor(hi + width).astype(np.int64) >> 3
+    if box is not None:
+        blo = np.maximum(blo, box[0] >> 3)
+        bhi = np.minimum(bhi, box[1] >> 3)
+        miss = (bhi < blo).any(axis=1)
+        bhi[miss] = blo[miss] - 1  # no block on any axis: no pairs
     dims = (bhi - blo + 1).astype(np.float64)
     pairs = float(np.prod(dims, axis=1).sum())
     if pairs * _BYTES_PER_PAIR > limit:
@@ -222,6 +232,9 @@ def _band(tris: np.ndarray, width: float, h: float, limit: int):
     offsets = np.zeros(len(counts) + 1, np.int64)
     np.cumsum(counts, out=offsets[1:])
     keys, ptris = _td.block_pairs(blo, bhi, offsets, _gk.KEY_BIAS, _gk.KEY_BITS)
+    if not len(keys):  # a clip box the band does not reach
+        return (np.zeros(0, np.int64), np.zeros((0, 3), np.int64), np.zeros((0, 512)),
+                np.zeros((0, 512), np.int32), (lo, hi))
     order = np.argsort(keys, kind="stable")
     keys = keys[order]
     ptris = ptris[order]
@@ -243,13 +256,22 @@ def _band(tris: np.ndarray, width: float, h: float, limit: int):
     return ukeys, origins, dist, nearest, (lo, hi)
 
 
-def _block_grid(origins: np.ndarray, limit: int, h: float):
-    """Block-resolution grid of empty-region labels around the band (one-block margin)."""
+def _block_grid(origins: np.ndarray, limit: int, h: float, box=None):
+    """Block-resolution grid of empty-region labels around the band (one-block margin).
+
+    With a clip ``box`` the grid is the box's blocks and nothing else: blocks beyond
+    it may hold surface the clipped band does not know of, so they must not join
+    regions.
+    """
     from scipy import ndimage
 
     b = origins >> 3
-    glo = b.min(0) - 1
-    ghi = b.max(0) + 1
+    if box is not None:
+        glo = box[0] >> 3
+        ghi = box[1] >> 3
+    else:
+        glo = b.min(0) - 1
+        ghi = b.max(0) + 1
     shape = tuple(int(x) for x in ghi - glo + 1)
     cells = float(np.prod(shape, dtype=np.float64))
     if cells * _BYTES_PER_GRID_BLOCK > limit:
@@ -311,6 +333,7 @@ def mesh_to_sdf(
     confidence_mask: bool = False,
     name: str = "surface",
     memory_limit: int = DEFAULT_LIMIT_BYTES,
+    ijk_box=None,
 ) -> MeshSDF:
     """Narrow-band signed distance grid of a triangle mesh.
 
@@ -344,6 +367,13 @@ def mesh_to_sdf(
         Name of the level-set grid.
     memory_limit : int
         Bytes of working memory allowed; the need is estimated before allocating.
+    ijk_box : ((i0, j0, k0), (i1, j1, k1)), optional
+        Convert only the leaves inside this inclusive index box (on 8^3 leaf
+        boundaries; :func:`~distmap.converters._band.check_ijk_box`), for splitting
+        one large asset across workers. Distances and signs are those of the whole
+        conversion (pointwise against the whole mesh), so the parts of boxes that
+        tile space stitch into it; only the region counts in the metadata are the
+        part's. ``sign="flood"`` cannot be clipped (it needs the whole exterior).
 
     Returns
     -------
@@ -379,6 +409,14 @@ def mesh_to_sdf(
         raise InvalidInputError(f"memory_limit must be a number of bytes, got {memory_limit!r}") from exc
     if limit <= 0:
         raise InvalidInputError(f"memory_limit must be positive, got {memory_limit!r}")
+    box = None
+    if ijk_box is not None:
+        from distmap.converters._band import check_ijk_box
+
+        box = check_ijk_box(ijk_box)
+        if requested is Sign.FLOOD:
+            raise InvalidInputError("sign='flood' cannot be clipped to an ijk_box: the flood fill needs the "
+                                    "whole exterior; use winding or pseudonormal")
     extent = float(np.max(np.abs(v))) / h
     if extent >= _COORD_LIMIT:
         raise InvalidInputError(
@@ -403,7 +441,7 @@ def mesh_to_sdf(
     width = max(ext_w, int_w)
     area = float(topo.face_geometry[1].sum()) / (h * h)
     est = area * 2.0 * width * _BYTES_PER_BAND_VOXEL
-    if est > limit:
+    if est > limit and box is None:  # a box's share is checked on its pairs in _band
         raise ResourceLimitError(
             f"the band needs about {_gib(est)} (surface area {area:.3g} voxels^2 x {2 * width:g} voxels "
             f"at voxel size {h:g}), over the limit of {_gib(limit)}; use a larger voxel size"
@@ -411,7 +449,7 @@ def mesh_to_sdf(
 
     tris = np.ascontiguousarray((v / h)[f].reshape(-1, 9))
     stages.mark("checks")
-    keys, origins, dist, nearest, (tlo, thi) = _band(tris, width, h, limit)
+    keys, origins, dist, nearest, (tlo, thi) = _band(tris, width, h, limit, box)
     stages.mark("band")
     tree = _bvh.build_bvh(tlo, thi, 8)
     stages.mark("bvh")
@@ -424,7 +462,7 @@ def mesh_to_sdf(
     trust = diag.watertight and diag.oriented
     opened = _cc.open_edges(origins, keys, dist, nearest, pn, trust, tris, *tree, _gk.KEY_BIAS, _gk.KEY_BITS)
     stages.mark("open_edges")
-    block_grid, glo, n_empty = _block_grid(origins, limit, h)
+    block_grid, glo, n_empty = _block_grid(origins, limit, h, box)
     labels, regions = _cc.band_components(origins, keys, dist, opened, block_grid, glo, n_empty,
                                           _gk.KEY_BIAS, _gk.KEY_BITS)
     stages.mark("regions")
@@ -545,6 +583,7 @@ def convert_file(
     split_parts: bool | None = None,
     resolution: int | None = None,
     voxel_unit: str | None = None,
+    ijk_box=None,
 ) -> GridSet:
     """Read a mesh file and convert it (the dispatcher's entry point).
 
@@ -569,6 +608,8 @@ def convert_file(
     voxel_unit : str, optional
         Unit of ``voxel_size`` (``mm``, ``m``...); only for files that declare their
         unit (3MF, glTF).
+    ijk_box : optional
+        As :func:`mesh_to_sdf`: only the leaves of this index box.
 
     Returns
     -------
@@ -615,6 +656,7 @@ def convert_file(
         interior_width=interior_width, fill_interior=bool(fill_interior) if fill_interior is not None else False,
         sign=Sign.AUTO if sign is None else sign, repair=bool(repair) if repair is not None else False,
         confidence_mask=bool(confidence_mask) if confidence_mask is not None else False,
+        ijk_box=ijk_box,
     )
     file_meta = {"source_path": str(mesh.path), "source_format": mesh.format,
                  "source_triangles": int(len(mesh.faces)), "source_scale": float(mesh.scale),

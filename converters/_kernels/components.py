@@ -268,7 +268,8 @@ def band_components(block_origins, keys, dist, opened, block_grid, grid_lo, n_em
     block_grid : (X, Y, Z) int32
         Block-resolution grid around the band: the empty-region label (0 ..
         ``n_empty - 1``) of each block that is not a band block, -1 for band blocks.
-        It must have a margin of at least one empty block around the band.
+        Unclipped, it has a margin of at least one empty block around the band; a
+        neighbour beyond its edge (a clipped band) joins nothing.
     grid_lo : (3,) int64
         Block coordinates of ``block_grid[0, 0, 0]``.
     n_empty : int
@@ -310,8 +311,13 @@ def band_components(block_origins, keys, dist, opened, block_grid, grid_lo, n_em
                 key = ((cx + key_bias) << (2 * key_bits)) | ((cy + key_bias) << key_bits) | (cz + key_bias)
                 found = _search(keys, key)
                 lab = -1
-                if found < 0:
-                    lab = block_grid[cx - grid_lo[0], cy - grid_lo[1], cz - grid_lo[2]]
+                gx = cx - grid_lo[0]
+                gy = cy - grid_lo[1]
+                gz = cz - grid_lo[2]
+                # Beyond a clipped grid's edge nothing is known: no join.
+                if (found < 0 and 0 <= gx < block_grid.shape[0] and 0 <= gy < block_grid.shape[1]
+                        and 0 <= gz < block_grid.shape[2]):
+                    lab = block_grid[gx, gy, gz]
                 if sgn == 0:
                     nbp = found
                     lab_p = lab

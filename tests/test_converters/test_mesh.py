@@ -400,3 +400,39 @@ def test_empty_blocks_decided_by_seeds_match_direct_winding_numbers():
     assert len(calls["coords"]) > 1000
     assert np.array_equal(calls["out"], calls["truth"])
     assert calls["truth"].any() and not calls["truth"].all()
+
+
+def _boxes(grid, cut):
+    """27 leaf-aligned boxes tiling the grid's bounds, cut at -cut and +cut on each axis."""
+    lo = grid.leaf_origins.min(0) - 8
+    hi = grid.leaf_origins.max(0) + 15
+    spans = [[(lo[a], -cut - 1), (-cut, cut - 1), (cut, hi[a])] for a in range(3)]
+    return [tuple(zip(x, y, z)) for x in spans[0] for y in spans[1] for z in spans[2]]
+
+
+@pytest.mark.parametrize("case", ["closed", "holed"])
+def test_ijk_box_parts_stitch_into_the_whole_conversion_bit_for_bit(case):
+    from distmap.converters.split import stitch
+
+    v, f = icosphere(3, radius=1.0, center=(0.013, -0.021, 0.007))
+    sign = "auto"
+    if case == "holed":
+        f = f[v[f].mean(1)[:, 2] < 0.7]  # open: auto picks winding, one split region
+        sign = "winding"
+    h = 0.04  # 25 voxels of radius: the central box [-8, 7]^3 lies wholly inside the band
+    whole = mesh_to_sdf(v, f, voxel_size=h, sign=sign).grid
+    parts = [mesh_to_sdf(v, f, voxel_size=h, sign=sign, ijk_box=b).grid for b in _boxes(whole, 8)]
+    assert sum(p.leaf_count > 0 for p in parts) > 12  # faces and edges of the 3x3x3 cut hold surface
+    centre = parts[13]
+    assert centre.leaf_count == 0 and centre.tile_count > 0 and np.all(centre.tile_values < 0)
+    assert stitch(parts).equals(stitch([whole]))
+    for p in parts:
+        assert p.metadata["sign_method"] == whole.metadata["sign_method"]
+
+
+def test_ijk_box_refuses_flood_and_bad_boxes():
+    v, f = icosphere(2)
+    with pytest.raises(InvalidInputError, match="flood"):
+        mesh_to_sdf(v, f, voxel_size=0.1, sign="flood", ijk_box=((0, 0, 0), (7, 7, 7)))
+    with pytest.raises(InvalidInputError, match="ijk_box"):
+        mesh_to_sdf(v, f, voxel_size=0.1, ijk_box=((1, 0, 0), (7, 7, 7)))
