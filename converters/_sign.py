@@ -343,7 +343,8 @@ def _split_by_parts(ctx: SignContext, split, sel, voxel_inside, uncertain) -> np
     evaluation. Sets ``voxel_inside`` and ``uncertain`` for decided voxels and returns
     the rest of ``sel``.
     """
-    blocks = np.unique(sel >> 9)
+    b = sel >> 9  # sel is ascending (gather_nodes), so its blocks are runs
+    blocks = b[np.r_[True, b[1:] != b[:-1]]]
     grad = ctx.gradient_bounds(blocks)
     usable = grad < 0.5 * (0.5 - WINDING_ERROR)  # a seed can decide at least its neighbours
     if not usable.any():
