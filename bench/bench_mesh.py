@@ -221,6 +221,8 @@ def main(argv=None) -> int:
     ap.add_argument("--meshes", nargs="*", default=list(MESHES), choices=list(MESHES))
     ap.add_argument("--sizes", nargs="*", type=int, default=None)
     ap.add_argument("--timeout", type=float, default=900.0)
+    ap.add_argument("--methods", nargs="*", default=list(METHODS), choices=list(METHODS))
+    ap.add_argument("--redo", action="store_true", help="rerun cases already in the results file")
     ap.add_argument("--out", default=str(RESULTS / "mesh.json"))
     args = ap.parse_args(argv)
     if args.worker:
@@ -230,12 +232,14 @@ def main(argv=None) -> int:
     RESULTS.mkdir(parents=True, exist_ok=True)
     out = Path(args.out)
     rows = json.loads(out.read_text())["runs"] if out.exists() else []
-    done = {(r["mesh"], r["n"], r["method"]) for r in rows if "seconds" in r}
+    done = set() if args.redo else {(r["mesh"], r["n"], r["method"]) for r in rows if "seconds" in r}
     for spec in plan(args.quick, args.meshes, sizes):
         key = (spec["mesh"], spec["n"], spec["method"])
-        if key in done:
+        if key in done or spec["method"] not in args.methods:
             continue
+        load_before = os.getloadavg()[0]
         rec = run_one(spec, args.timeout)
+        rec["load_average_1min"] = [round(load_before, 2), round(os.getloadavg()[0], 2)]  # before, after
         rows = [r for r in rows if (r["mesh"], r["n"], r["method"]) != key] + [rec]
         msg = (f"{rec['mesh']:10s} n={rec['n']:4d} {rec['method']:22s} "
                + (f"{rec['seconds']:7.2f} s  cpu {rec['cpu_seconds']:7.2f}  +{rec['peak_rss_mb']:7.0f} MB  "
@@ -257,7 +261,7 @@ def main(argv=None) -> int:
                 r = next((r for r in rows if r["mesh"] == mesh and r["n"] == n and r["method"] == m
                           and "seconds" in r), None)
                 if r is not None and m != "openvdb flood":
-                    parts.append(f"{m} {r['seconds'] / ref['seconds']:.2f}")
+                    parts.append(f"{m} {r['seconds'] / ref['seconds']:.2f} (cpu {r['cpu_seconds'] / ref['cpu_seconds']:.2f})")
             print(f"  {mesh:10s} n={n:4d}: " + ", ".join(parts))
     chart(rows, RESULTS / "mesh.png")
     return 0

@@ -595,6 +595,17 @@ def decide_by_seeds(blocks, owner, steps, w_seed, ptr, grad, error, ambiguity, i
     return left
 
 
+@njit
+def _cube_neighbour(u, a, s):
+    """Neighbour of cell ``u`` of an ``s^3`` cube along direction ``a`` (+x -x +y -y +z -z), or -1."""
+    x = u // (s * s) + (1 if a == 0 else (-1 if a == 1 else 0))
+    y = (u // s) % s + (1 if a == 2 else (-1 if a == 3 else 0))
+    z = u % s + (1 if a == 4 else (-1 if a == 5 else 0))
+    if x < 0 or y < 0 or z < 0 or x >= s or y >= s or z >= s:
+        return -1
+    return (x * s + y) * s + z
+
+
 @njit(parallel=True)
 def coarse_seeds(redo, s, cells):
     """Seeds for the empty blocks to decide, super-block by super-block.
@@ -652,20 +663,14 @@ def coarse_seeds(redo, s, cells):
             while head < tail:
                 u = queue[head]
                 head += 1
-                ux = u // (s * s)
-                uy = (u // s) % s
-                uz = u % s
-                d = (ux - mid) ** 2 + (uy - mid) ** 2 + (uz - mid) ** 2
+                d = (u // (s * s) - mid) ** 2 + ((u // s) % s - mid) ** 2 + (u % s - mid) ** 2
                 if d < bd:
                     bd = d
                     best = u
                 for a in range(6):
-                    vx = ux + (1 if a == 0 else (-1 if a == 1 else 0))
-                    vy = uy + (1 if a == 2 else (-1 if a == 3 else 0))
-                    vz = uz + (1 if a == 4 else (-1 if a == 5 else 0))
-                    if vx < 0 or vy < 0 or vz < 0 or vx >= s or vy >= s or vz >= s:
+                    v = _cube_neighbour(u, a, s)
+                    if v < 0:
                         continue
-                    v = (vx * s + vy) * s + vz
                     if sel[v] and owner[c, v] < 0:
                         owner[c, v] = ns
                         queue[tail] = v
@@ -681,16 +686,10 @@ def coarse_seeds(redo, s, cells):
             while head < tail:
                 u = queue[head]
                 head += 1
-                ux = u // (s * s)
-                uy = (u // s) % s
-                uz = u % s
                 for a in range(6):
-                    vx = ux + (1 if a == 0 else (-1 if a == 1 else 0))
-                    vy = uy + (1 if a == 2 else (-1 if a == 3 else 0))
-                    vz = uz + (1 if a == 4 else (-1 if a == 5 else 0))
-                    if vx < 0 or vy < 0 or vz < 0 or vx >= s or vy >= s or vz >= s:
+                    v = _cube_neighbour(u, a, s)
+                    if v < 0:
                         continue
-                    v = (vx * s + vy) * s + vz
                     if owner[c, v] == ns and steps[c, v] < 0:
                         steps[c, v] = steps[c, u] + 1
                         queue[tail] = v

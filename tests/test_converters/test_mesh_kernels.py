@@ -453,6 +453,18 @@ def test_open_edges_are_the_oriented_boundary():
     assert 2 in net2.tolist()
 
 
+def _winding_gradient_norm(pts, t9, eps=1e-3):
+    """|grad w| at (..., 3) points by central differences of the exact winding number."""
+    fd = np.zeros(pts.shape[:-1])
+    for a in range(3):
+        d = np.zeros(3)
+        d[a] = eps
+        hi = kw.exact_winding_numbers((pts + d).reshape(-1, 3), t9)
+        lo = kw.exact_winding_numbers((pts - d).reshape(-1, 3), t9)
+        fd += ((hi - lo) / (2 * eps)).reshape(fd.shape) ** 2
+    return np.sqrt(fd)
+
+
 def test_gradient_bound_exceeds_the_true_winding_gradient():
     v, f = icosphere(3, radius=20.0, center=(30.3, 30.1, 30.2))
     keep = v[f].mean(1)[:, 2] < 30.2 + 14.0  # a cap removed: the hole's rim is the open loop
@@ -466,15 +478,7 @@ def test_gradient_bound_exceeds_the_true_winding_gradient():
     g_oct = kw.block_gradient_bounds(origins, s6, net.astype(float), 0.0)  # octants refine
     assert np.all(g_oct <= g)
     pts = origins[:, None, :] + rng.uniform(0, 7, size=(40, 6, 3))
-    eps = 1e-3
-    fd = np.zeros(pts.shape[:2])
-    for a in range(3):
-        d = np.zeros(3)
-        d[a] = eps
-        hi = kw.exact_winding_numbers((pts + d).reshape(-1, 3), t9)
-        lo = kw.exact_winding_numbers((pts - d).reshape(-1, 3), t9)
-        fd += ((hi - lo) / (2 * eps)).reshape(fd.shape) ** 2
-    fd = np.sqrt(fd)
+    fd = _winding_gradient_norm(pts, t9)
     finite = np.isfinite(g)
     assert finite.sum() > 10
     # Points on the surface would jump; the sphere's band is excluded by staying off it.
@@ -660,15 +664,7 @@ def test_box_gradient_bound_exceeds_the_true_winding_gradient():
     centres = rng.uniform(-40, 100, size=(60, 3))
     g = kw.box_gradient_bounds(centres, half, s6, net.astype(float))
     pts = centres[:, None, :] + rng.uniform(-7.5, 7.5, size=(60, 5, 3))
-    eps = 1e-3
-    fd = np.zeros(pts.shape[:2])
-    for a in range(3):
-        d = np.zeros(3)
-        d[a] = eps
-        hi = kw.exact_winding_numbers((pts + d).reshape(-1, 3), t9)
-        lo = kw.exact_winding_numbers((pts - d).reshape(-1, 3), t9)
-        fd += ((hi - lo) / (2 * eps)).reshape(fd.shape) ** 2
-    fd = np.sqrt(fd)
+    fd = _winding_gradient_norm(pts, t9)
     r = np.linalg.norm(pts - [30.3, 30.1, 30.2], axis=2)
     off = np.abs(r - 20.0) > 1.0
     ok = np.isfinite(g)
