@@ -3,6 +3,8 @@
 Methods compared in one run:
 
 * ``distmap reinit`` -- :func:`distmap.converters.scan.scan_to_sdf` (default method)
+* ``distmap mc`` -- ``method="mc"``: marching cubes, then exact distances to its
+  triangles through the mesh converter (the patent's first route)
 * ``distmap edt`` -- the same call with ``method="edt"`` (scipy EDT of the mask)
 * ``edt.sdf`` -- seung-lab's ``edt`` package, signed EDT of the thresholded mask
 * ``scikit-fmm`` -- ``skfmm.distance`` (second-order fast marching) of ``density - iso``
@@ -22,6 +24,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import platform
 import subprocess
 import sys
@@ -78,6 +81,7 @@ def run_skfmm(vol, iso, hw=3.0):
 def methods():
     out = {
         "distmap reinit": lambda vol, iso: scan.scan_to_sdf(vol, iso=iso, keep_density=False)["surface"],
+        "distmap mc": lambda vol, iso: scan.scan_to_sdf(vol, iso=iso, method="mc", keep_density=False)["surface"],
         "distmap edt": lambda vol, iso: scan.scan_to_sdf(vol, iso=iso, method="edt", keep_density=False)["surface"],
     }
     if EDT is not None:
@@ -130,7 +134,9 @@ import numpy as np
 sys.path.insert(0, {bench!r})
 import bench_scan as b
 from distmap.formats.volumes import read_volume, Volume
+t = time.perf_counter(); c = time.process_time()
 vol = read_volume({path!r})
+read_wall, read_cpu = time.perf_counter() - t, time.process_time() - c
 iso = {iso!r}
 fn = b.methods()[{name!r}]
 fn(Volume(np.asarray(vol.data[96:160, 96:160, 32:96]), vol.affine), iso)  # compile / warm
@@ -152,7 +158,8 @@ g = fn(vol, iso)
 wall = time.perf_counter() - t; cpu = time.process_time() - c
 done.set(); th.join()
 print(json.dumps(dict(wall_s=wall, cpu_s=cpu, extra_peak_mib=(max(peak[0], rss()) - base) / 2**20,
-                      active=int(g.active_voxels))))
+                      active=int(g.active_voxels), read_wall_s=read_wall, read_cpu_s=read_cpu,
+                      load_avg_1min=os.getloadavg()[0])))
 """
 
 
@@ -171,7 +178,7 @@ def speed(path: Path, iso: float):
         rows.append(d)
         print(f"  {name:15s} wall {d['wall_s']:6.2f} s  cpu {d['cpu_s']:6.2f} s  extra peak "
               f"{d['extra_peak_mib']:7.1f} MiB ({d['extra_peak_mib'] / d['input_mib']:.1f}x input)  "
-              f"active {d['active']}")
+              f"active {d['active']}  (read {d['read_wall_s']:.2f} s; load {d['load_avg_1min']:.1f})")
     return rows
 
 
@@ -212,8 +219,10 @@ def main() -> int:
             print(f"NOTE: {name} is not installed; its rows are missing (pip install {name})")
     print("accuracy (noiseless phantoms unless stated, iso 0.5):")
     acc = accuracy()
-    engine = DATA / "scans/engine.nii.gz"
+    found = sorted((DATA / "scans").glob("**/engine.nii.gz"))
+    engine = found[0] if found else DATA / "scans/engine.nii.gz"
     spd = []
+    load_before = list(os.getloadavg())
     if engine.exists():
         iso = scan.otsu_threshold(read_volume(engine).data)
         print(f"speed on {engine.name} (iso {iso:g}, Otsu), 2 cores, numba compiled beforehand:")
@@ -232,8 +241,9 @@ def main() -> int:
                 print(f"  sphere r16 normal error {m} / distmap reinit: "
                       f"{r['normal_mean_deg'] / ref['distmap reinit']['normal_mean_deg']:.1f}x")
     result = dict(
-        machine=dict(python=platform.python_version(), cpus=__import__("os").cpu_count(),
-                     load_avg=list(__import__("os").getloadavg())),
+        machine=dict(python=platform.python_version(), cpus=os.cpu_count(),
+                     numba_threads=int(os.environ.get("NUMBA_NUM_THREADS", os.cpu_count())),
+                     load_avg_before_speed=load_before, load_avg=list(os.getloadavg())),
         peers=dict(edt="installed" if EDT else "missing", scikit_fmm="installed" if SKFMM else "missing"),
         accuracy=acc, speed=spd,
     )

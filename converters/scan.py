@@ -18,6 +18,12 @@ Route (patent paragraph 0020), one :class:`Method` each:
   iteration (Chopp 2001); the band is filled by closest-point propagation. Binary
   segmentations are smoothed first and iso-surfaced at their midpoint, as the
   patent says.
+* ``mc``: the patent's other route: a marching-cubes iso-surface of the
+  (pre-filtered) density (Lorensen & Cline 1987, Lewiner et al. 2003, as
+  ``skimage.measure.marching_cubes``), then the exact distance to its triangles by
+  the mesh converter. Linear interpolation along cube edges puts the surface within
+  a few hundredths of a voxel, but the distance field of flat facets has faceted
+  normals (about a degree on a radius-16 sphere).
 * ``edt``: the baseline: the Euclidean distance transform of the thresholded mask
   (Maurer, Qi & Raghavan 2003, as ``scipy.ndimage.distance_transform_edt``), about
   a voxel of error and faceted normals.
@@ -68,6 +74,11 @@ class Method(StrEnum):
     REINIT = "reinit"
     #: Baseline: EDT of the thresholded mask (Maurer, Qi & Raghavan, IEEE PAMI 25(2), 2003).
     EDT = "edt"
+    #: Marching-cubes iso-surface (Lorensen & Cline, SIGGRAPH 1987; Lewiner et al.,
+    #: J. Graphics Tools 8(2), 2003, as scikit-image) and the exact distance to its
+    #: triangles (the mesh converter: Ericson 2005 closest points, pseudonormal sign,
+    #: Baerentzen & Aanaes, IEEE TVCG 11(3), 2005). The patent's first route.
+    MC = "mc"
 
 
 def _coerce_method(method) -> Method:
@@ -216,7 +227,55 @@ def _smooth(region: np.ndarray, sigma: np.ndarray) -> np.ndarray:
     return region
 
 
-def _reinit_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_width, name, metadata):
+def _block_classes(volume, prep, tout, in_lo, in_hi, iso, sigma, lo_b, hi_b):
+    """Classify the output blocks in ``[lo_b, hi_b)`` by the input values they can see.
+
+    Each output 8^3 block's footprint (the input index box of its voxel centres,
+    widened by the Gaussian radius, one trilinear cell and one output voxel, for the
+    6-neighbour sign test) is checked against per-input-block flags "holds a value
+    above iso" / "holds one at or below": a smoothed value is a convex combination
+    of the raw values within the filter radius, so a block whose footprint is on one
+    side of ``iso`` cannot contain the surface. Only blocks seeing both sides go to
+    the kernel (with the band around them); the rest are empty or inside tiles.
+
+    Returns
+    -------
+    surface, inside : (B0, B1, B2) bool
+        Footprint sees both sides / only values above ``iso``.
+    """
+    raw = volume.data[in_lo[0]:in_hi[0] + 1, in_lo[1]:in_hi[1] + 1, in_lo[2]:in_hi[2] + 1]
+    above, below = _k.block_sign_flags(prep(raw), float(iso))
+    sat = []
+    for f in (above, below):
+        s = np.zeros(tuple(np.array(f.shape) + 1), np.int32)
+        s[1:, 1:, 1:] = f.cumsum(0, dtype=np.int32).cumsum(1).cumsum(2)
+        sat.append(s)
+    nb = hi_b // LEAF_DIM - lo_b // LEAF_DIM
+    bidx = np.stack(np.meshgrid(*[np.arange(n) for n in nb], indexing="ij"), -1).reshape(-1, 3)
+    origins = bidx * LEAF_DIM + lo_b
+    Ainv = np.linalg.inv(volume.affine[:3, :3])
+    M = Ainv @ tout.linear  # output index -> input index, linear part
+    u0 = volume.transform.world_to_index(tout.index_to_world(origins.astype(np.float64)))
+    span = (LEAF_DIM - 1) * M
+    reach = (np.floor(4.0 * sigma + 0.5) + 2.0 + np.abs(M).sum(1))[None, :]
+    ulo = u0 + np.minimum(span, 0).sum(1)[None, :] - reach - in_lo
+    uhi = u0 + np.maximum(span, 0).sum(1)[None, :] + reach - in_lo
+    n_in = np.asarray(in_hi) - np.asarray(in_lo)
+    blo = np.clip(np.floor(ulo), 0, n_in).astype(np.int64) // 8
+    bhi = np.clip(np.ceil(uhi), 0, n_in).astype(np.int64) // 8 + 1
+    counts = []
+    for s in sat:
+        c = np.zeros(len(origins), np.int64)
+        for corner in range(8):
+            pick = [bhi[:, d] if (corner >> d) & 1 else blo[:, d] for d in range(3)]
+            sign = (-1) ** (3 - bin(corner).count("1"))
+            c += sign * s[pick[0], pick[1], pick[2]]
+        counts.append(c.reshape(tuple(nb)))
+    return (counts[0] > 0) & (counts[1] > 0), (counts[0] > 0) & (counts[1] == 0)
+
+
+def _reinit_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_width, name, metadata,
+                      slab_bytes=None):
     """Level set of ``{prep(volume.data) > iso}`` within the input index box [in_lo, in_hi]."""
     h = tout.voxel_size
     bg = half_width * h
@@ -229,22 +288,44 @@ def _reinit_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_widt
     lo, hi = _box_to_output(volume, tout, in_lo, in_hi)
     lo_b = (lo // 8) * 8
     hi_b = -(-(hi + 1) // 8) * 8  # exclusive
-    ext = hi_b - lo_b
     layers = int(math.ceil(half_width)) + 1
     m = layers + 1
+    surf, inside_b = _block_classes(volume, prep, tout, in_lo, in_hi, iso, sigma, lo_b, hi_b)
+    # Blocks the band can reach: those seeing the surface, dilated by the rings.
+    from scipy import ndimage
+
+    d = -(-(layers + 1) // LEAF_DIM)
+    work = ndimage.binary_dilation(surf, np.ones((2 * d + 1,) * 3, bool)) if surf.any() else surf
+    covered = np.zeros_like(work)
+    if work.any():
+        wy = np.flatnonzero(work.any((0, 2)))
+        wz = np.flatnonzero(work.any((0, 1)))
+        ext = np.array([hi_b[0] - lo_b[0], (wy[-1] + 1 - wy[0]) * 8, (wz[-1] + 1 - wz[0]) * 8])
+    else:
+        ext = np.zeros(3, np.int64)
     # Slab thickness (output planes, multiple of 8) from the working-set target.
-    plane_out = int(ext[1] * ext[2]) * 32
+    plane_out = int(ext[1] * ext[2]) * 40
     ratio = np.abs(np.linalg.inv(A) @ Lout).sum(1)  # input voxels per output voxel, per axis
     in_plane = float((ratio[1] * ext[1] + 20) * (ratio[2] * ext[2] + 20)) * 12
     per_plane = plane_out + in_plane * ratio[0]
-    thick = max(8, int(SLAB_BYTES // max(per_plane, 1.0)) // 8 * 8)
+    limit = SLAB_BYTES if slab_bytes is None else slab_bytes
+    thick = max(8, int(limit // max(per_plane, 1.0)) // 8 * 8)
     margin_in = int(math.ceil(4.0 * float(sigma.max()))) + _SPLINE_MARGIN + 2
     parts = []
     tol = 1e-4 * h
-    for c0 in range(int(lo_b[0]), int(hi_b[0]), thick):
+    for c0 in range(int(lo_b[0]), int(hi_b[0]), thick) if work.any() else ():
         c1 = min(int(hi_b[0]), c0 + thick)
-        a_lo = np.array([c0 - m, lo_b[1], lo_b[2]], np.int64)
-        a_shape = np.array([c1 - c0 + 2 * m, ext[1], ext[2]], np.int64)
+        # Blocks of the slab and its margin planes that the band reaches: their yz box.
+        b0 = max((c0 - m - int(lo_b[0])) // 8, 0)
+        b1 = min(-(-(c1 + m - int(lo_b[0])) // 8), work.shape[0])
+        w = work[b0:b1]
+        if not w.any():
+            continue
+        wy = np.flatnonzero(w.any((0, 2)))
+        wz = np.flatnonzero(w.any((0, 1)))
+        y0, y1, z0, z1 = int(wy[0]), int(wy[-1]) + 1, int(wz[0]), int(wz[-1]) + 1
+        a_lo = np.array([c0 - m, lo_b[1] + 8 * y0, lo_b[2] + 8 * z0], np.int64)
+        a_shape = np.array([c1 - c0 + 2 * m, 8 * (y1 - y0), 8 * (z1 - z0)], np.int64)
         # Input region covering this output array plus the filter margins.
         corners = np.array([[(a_lo + a_shape - 1 if (c >> d) & 1 else a_lo)[d] for d in range(3)]
                             for c in range(8)], float)
@@ -265,13 +346,21 @@ def _reinit_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_widt
         )
         del coef, dens
         core = slice(m, m + (c1 - c0))
-        parts.append(_blocks(values[core], active[core], (c0, int(lo_b[1]), int(lo_b[2])),
+        parts.append(_blocks(values[core], active[core], (c0, int(a_lo[1]), int(a_lo[2])),
                              background=bg, level_set=True))
+        cb0 = (c0 - int(lo_b[0])) // 8
+        covered[cb0:cb0 + (c1 - c0) // 8, y0:y1, z0:z1] = True
+    # Blocks no slab computed hold no band voxel: inside ones become tiles.
+    rest = np.argwhere(inside_b & ~covered) * LEAF_DIM + lo_b
+    if len(rest):
+        parts.append((np.zeros((0, 3), np.int64), np.zeros((0, 8, 8, 8), np.float32),
+                      np.zeros((0, 8, 8, 8), bool), rest.astype(np.int64)))
     return _assemble(parts, transform=tout, background=bg, grid_class=GridClass.LEVEL_SET, name=name,
                      metadata=metadata)
 
 
-def _edt_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_width, name, metadata):
+def _edt_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_width, name, metadata,
+                   slab_bytes=None):
     """Baseline: EDT of the mask sampled at the output voxel centres, shifted half a voxel."""
     from scipy import ndimage
 
@@ -307,6 +396,50 @@ def _edt_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_width, 
     parts = [_blocks(phi, act, lo_b, background=bg, level_set=True)]
     return _assemble(parts, transform=tout, background=bg, grid_class=GridClass.LEVEL_SET, name=name,
                      metadata=metadata)
+
+
+def _mc_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_width, name, metadata,
+                  slab_bytes=None):
+    """Iso-surface by marching cubes, then exact distances to its triangles.
+
+    The (pre-filtered) density of the box is padded by one voxel below ``iso`` so
+    a surface cut by the volume's edge is closed there; the closed, consistently
+    oriented Lewiner mesh is signed exactly by angle-weighted pseudonormals. The
+    mesh goes to :func:`distmap.converters.mesh.mesh_to_sdf` in output index units
+    (voxel size 1; the output transform is a similarity, so distances scale by the
+    voxel size).
+    """
+    try:
+        from skimage.measure import marching_cubes
+    except ImportError as exc:
+        raise InvalidInputError(f"{volume.source}: method 'mc' needs scikit-image "
+                                "(pip install scikit-image)") from exc
+    from distmap.converters.mesh import mesh_to_sdf
+
+    h = tout.voxel_size
+    bg = half_width * h
+    raw = volume.data[in_lo[0]:in_hi[0] + 1, in_lo[1]:in_hi[1] + 1, in_lo[2]:in_hi[2] + 1]
+    dens = _smooth(np.ascontiguousarray(prep(raw), dtype=np.float32), sigma)
+    low = np.float32(min(float(dens.min()), iso) - 1.0)
+    padded = np.pad(dens, 1, constant_values=low)
+    del dens
+    verts, faces, _, _ = marching_cubes(padded, level=float(iso), method="lewiner", allow_degenerate=False)
+    del padded
+    if len(faces) == 0:
+        return _assemble([], transform=tout, background=bg, grid_class=GridClass.LEVEL_SET, name=name,
+                         metadata=metadata)
+    u = verts.astype(np.float64) - 1.0 + np.asarray(in_lo, np.float64)
+    ijk = tout.world_to_index(volume.transform.index_to_world(u))
+    # scikit-image's winding is clockwise seen from the low-density side; the mesh
+    # converter's pseudonormals expect counter-clockwise from outside, so reverse it.
+    res = mesh_to_sdf(ijk, np.ascontiguousarray(faces[:, ::-1]), voxel_size=1.0, half_width=half_width,
+                      sign="pseudonormal", name=name)
+    g = res.grid
+    meta = dict(metadata, mc_vertices=int(len(verts)), mc_triangles=int(len(faces)))
+    return Grid(g.leaf_origins, g.leaf_values * np.float32(h), g.leaf_active, transform=tout, background=bg,
+                grid_class=GridClass.LEVEL_SET, name=name, metadata=meta,
+                tile_origins=g.tile_origins, tile_levels=g.tile_levels,
+                tile_values=np.asarray(g.tile_values) * h, tile_active=g.tile_active)
 
 
 # ---------------------------------------------------------------------------------
@@ -365,6 +498,7 @@ def scan_to_sdf(
     method: Method | str = Method.REINIT,
     sigma=None,
     keep_density: bool = True,
+    slab_memory: int | None = None,
 ) -> GridSet:
     """Narrow-band signed distance to an iso-surface (or labels) of a scan.
 
@@ -389,13 +523,21 @@ def scan_to_sdf(
         Band half-width in output voxels (background ``half_width * voxel_size``).
         Cost grows with it linearly.
     method : Method or str
-        ``"reinit"`` (default) or ``"edt"`` (baseline).
+        ``"reinit"`` (default), ``"mc"`` (marching cubes, then exact distances to
+        the triangles; needs scikit-image) or ``"edt"`` (baseline).
     sigma : float or (3,) float, optional
         Gaussian pre-filter, input voxels per axis. Default 1 for ``reinit`` (anti-
-        aliasing, with the curvature shift corrected) and 0 for ``edt`` on
-        densities, 1 for segmentations with either method.
+        aliasing, with the curvature shift corrected) and 0 for ``mc`` and ``edt``
+        on densities (neither corrects the shrinkage smoothing causes), 1 for
+        segmentations with any method.
     keep_density : bool
         Also return the intensities as a ``density`` fog grid on the input transform.
+    slab_memory : int, optional
+        Working-memory target of ``reinit``, bytes (default :data:`SLAB_BYTES`):
+        the band is computed in slabs of output planes (multiples of 8) sized to
+        it, so a volume of any size fits; smaller slabs cost more margin work but
+        give the same grid (to 1e-5 voxel: the spline prefilter's truncation at a
+        slab's margin). ``mc`` and ``edt`` work on the whole box at once.
 
     Returns
     -------
@@ -423,6 +565,9 @@ def scan_to_sdf(
         raise InvalidInputError(f"{src}: half_width must be >= 1 voxel, got {half_width!r}")
     if voxel_size is not None:
         voxel_size = check_voxel_size(voxel_size)
+    if slab_memory is not None:
+        if isinstance(slab_memory, bool) or not isinstance(slab_memory, int | np.integer) or slab_memory <= 0:
+            raise InvalidInputError(f"{src}: slab_memory must be a positive number of bytes, got {slab_memory!r}")
     tout = output_transform(volume, voxel_size)
     spacing = volume.spacing
     base_meta = {
@@ -501,9 +646,9 @@ def scan_to_sdf(
     for name, prep, iso_v, in_lo, in_hi, sig, meta in jobs:
         meta = dict(meta, sigma_voxels=tuple(float(s) for s in sig),
                     sigma_mm=tuple(float(s) for s in sig * spacing), half_width=hw)
-        run = _reinit_level_set if method is Method.REINIT else _edt_level_set
+        run = {Method.REINIT: _reinit_level_set, Method.EDT: _edt_level_set, Method.MC: _mc_level_set}[method]
         g = run(volume, prep, in_lo=np.asarray(in_lo, np.int64), in_hi=np.asarray(in_hi, np.int64), iso=iso_v,
-                sigma=sig, tout=tout, half_width=hw, name=name, metadata=meta)
+                sigma=sig, tout=tout, half_width=hw, name=name, metadata=meta, slab_bytes=slab_memory)
         if g.active_voxels == 0:
             if len(jobs) > 1:
                 # One of many labels too small to survive the pre-filter: say so, go on.
@@ -525,7 +670,7 @@ def scan_to_sdf(
 
 
 def convert_file(path, *, voxel_size=None, half_width: float = 3.0, iso=None, label=None, sigma=None,
-                 method=None) -> GridSet:
+                 method=None, slab_memory=None) -> GridSet:
     """Read a scan (see :func:`read_volume`) and convert it with :func:`scan_to_sdf`.
 
     ``iso`` and ``label`` may be strings as a command line gives them
@@ -538,4 +683,5 @@ def convert_file(path, *, voxel_size=None, half_width: float = 3.0, iso=None, la
         except ValueError as exc:
             raise InvalidInputError(f"{path}: label must be an int or 'all', got {label!r}") from exc
     return scan_to_sdf(vol, iso=iso, label=label, voxel_size=voxel_size, half_width=half_width,
-                       method=Method.REINIT if method is None else method, sigma=sigma)
+                       method=Method.REINIT if method is None else method, sigma=sigma,
+                       slab_memory=slab_memory)

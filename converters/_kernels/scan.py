@@ -142,8 +142,14 @@ def _value_grad_hess(coef, u0, u1, u2):
     h01 = 0.0
     h02 = 0.0
     h12 = 0.0
+    # Clamp only stencils that touch the array's edge (the common case needs none).
+    inner = i0 >= 0 and i1 >= 0 and i2 >= 0 and i0 + 3 < n0 and i1 + 3 < n1 and i2 + 3 < n2
+    k0 = i2 if inner else _clamp(i2, n2)
+    k1 = i2 + 1 if inner else _clamp(i2 + 1, n2)
+    k2 = i2 + 2 if inner else _clamp(i2 + 2, n2)
+    k3 = i2 + 3 if inner else _clamp(i2 + 3, n2)
     for a in range(4):
-        ia = _clamp(i0 + a, n0)
+        ia = i0 + a if inner else _clamp(i0 + a, n0)
         aww = 0.0
         adw = 0.0
         ahw = 0.0
@@ -151,11 +157,11 @@ def _value_grad_hess(coef, u0, u1, u2):
         add = 0.0
         awh = 0.0
         for b in range(4):
-            ib = _clamp(i1 + b, n1)
-            x0 = np.float64(coef[ia, ib, _clamp(i2, n2)])
-            x1 = np.float64(coef[ia, ib, _clamp(i2 + 1, n2)])
-            x2 = np.float64(coef[ia, ib, _clamp(i2 + 2, n2)])
-            x3 = np.float64(coef[ia, ib, _clamp(i2 + 3, n2)])
+            ib = i1 + b if inner else _clamp(i1 + b, n1)
+            x0 = np.float64(coef[ia, ib, k0])
+            x1 = np.float64(coef[ia, ib, k1])
+            x2 = np.float64(coef[ia, ib, k2])
+            x3 = np.float64(coef[ia, ib, k3])
             cw = wc[0] * x0 + wc[1] * x1 + wc[2] * x2 + wc[3] * x3
             cd = dc[0] * x0 + dc[1] * x1 + dc[2] * x2 + dc[3] * x3
             ch = hc[0] * x0 + hc[1] * x1 + hc[2] * x2 + hc[3] * x3
@@ -275,24 +281,46 @@ def project_point(coef, Ainv, off, iso, x0, x1, x2, s0, s1, s2, maxit, tol, maxs
 
 
 @njit
-def _world_fgh(coef, Ainv, off, w0, w1, w2, g, H):
-    """Spline value at world point ``w``; world gradient into ``g`` (3,), Hessian into ``H`` (3, 3)."""
+def _world_fgh(coef, Ainv, off, w0, w1, w2):
+    """Spline value, world gradient and world Hessian at world point ``w``, as scalars.
+
+    Returns ``(f, g0, g1, g2, H00, H11, H22, H01, H02, H12)``: ``g = Ainv^T grad_u``
+    and ``H = Ainv^T H_u Ainv``. Scalars, not arrays: a small array allocated per
+    call costs more than the spline evaluation in the parallel voxel loops.
+    """
     u0 = Ainv[0, 0] * w0 + Ainv[0, 1] * w1 + Ainv[0, 2] * w2 - off[0]
     u1 = Ainv[1, 0] * w0 + Ainv[1, 1] * w1 + Ainv[1, 2] * w2 - off[1]
     u2 = Ainv[2, 0] * w0 + Ainv[2, 1] * w1 + Ainv[2, 2] * w2 - off[2]
     f, a, b, c, h00, h11, h22, h01, h02, h12 = _value_grad_hess(coef, u0, u1, u2)
-    for i in range(3):
-        g[i] = Ainv[0, i] * a + Ainv[1, i] * b + Ainv[2, i] * c
-    hu = ((h00, h01, h02), (h01, h11, h12), (h02, h12, h22))
-    for i in range(3):
-        for j in range(i, 3):
-            acc = 0.0
-            for p in range(3):
-                t = hu[p][0] * Ainv[0, j] + hu[p][1] * Ainv[1, j] + hu[p][2] * Ainv[2, j]
-                acc += Ainv[p, i] * t
-            H[i, j] = acc
-            H[j, i] = acc
-    return f
+    a00 = Ainv[0, 0]
+    a01 = Ainv[0, 1]
+    a02 = Ainv[0, 2]
+    a10 = Ainv[1, 0]
+    a11 = Ainv[1, 1]
+    a12 = Ainv[1, 2]
+    a20 = Ainv[2, 0]
+    a21 = Ainv[2, 1]
+    a22 = Ainv[2, 2]
+    g0 = a00 * a + a10 * b + a20 * c
+    g1 = a01 * a + a11 * b + a21 * c
+    g2 = a02 * a + a12 * b + a22 * c
+    # T = H_u Ainv, column j
+    t00 = h00 * a00 + h01 * a10 + h02 * a20
+    t10 = h01 * a00 + h11 * a10 + h12 * a20
+    t20 = h02 * a00 + h12 * a10 + h22 * a20
+    t01 = h00 * a01 + h01 * a11 + h02 * a21
+    t11 = h01 * a01 + h11 * a11 + h12 * a21
+    t21 = h02 * a01 + h12 * a11 + h22 * a21
+    t02 = h00 * a02 + h01 * a12 + h02 * a22
+    t12 = h01 * a02 + h11 * a12 + h12 * a22
+    t22 = h02 * a02 + h12 * a12 + h22 * a22
+    H00 = a00 * t00 + a10 * t10 + a20 * t20
+    H11 = a01 * t01 + a11 * t11 + a21 * t21
+    H22 = a02 * t02 + a12 * t12 + a22 * t22
+    H01 = a00 * t01 + a10 * t11 + a20 * t21
+    H02 = a00 * t02 + a10 * t12 + a20 * t22
+    H12 = a01 * t02 + a11 * t12 + a21 * t22
+    return f, g0, g1, g2, H00, H11, H22, H01, H02, H12
 
 
 @njit
@@ -310,28 +338,26 @@ def project_point_newton(coef, Ainv, off, iso, x0, x1, x2, s0, s1, s2, maxit, to
     -------
     (p0, p1, p2, last_step) : as :func:`project_point`.
     """
-    g = np.empty(3)
-    H = np.empty((3, 3))
     p0 = s0
     p1 = s1
     p2 = s2
-    f = _world_fgh(coef, Ainv, off, p0, p1, p2, g, H)
-    gg = g[0] * g[0] + g[1] * g[1] + g[2] * g[2]
+    f, g0, g1, g2, H00, H11, H22, H01, H02, H12 = _world_fgh(coef, Ainv, off, p0, p1, p2)
+    gg = g0 * g0 + g1 * g1 + g2 * g2
     if not gg > _TINY:
         return p0, p1, p2, np.inf
-    lam = ((x0 - p0) * g[0] + (x1 - p1) * g[1] + (x2 - p2) * g[2]) / gg
+    lam = ((x0 - p0) * g0 + (x1 - p1) * g1 + (x2 - p2) * g2) / gg
     dn = np.inf
     for it in range(maxit):
-        r0 = p0 - x0 + lam * g[0]
-        r1 = p1 - x1 + lam * g[1]
-        r2 = p2 - x2 + lam * g[2]
+        r0 = p0 - x0 + lam * g0
+        r1 = p1 - x1 + lam * g1
+        r2 = p2 - x2 + lam * g2
         rf = f - iso
-        m00 = 1.0 + lam * H[0, 0]
-        m11 = 1.0 + lam * H[1, 1]
-        m22 = 1.0 + lam * H[2, 2]
-        m01 = lam * H[0, 1]
-        m02 = lam * H[0, 2]
-        m12 = lam * H[1, 2]
+        m00 = 1.0 + lam * H00
+        m11 = 1.0 + lam * H11
+        m22 = 1.0 + lam * H22
+        m01 = lam * H01
+        m02 = lam * H02
+        m12 = lam * H12
         # inverse of the symmetric M by cofactors
         c00 = m11 * m22 - m12 * m12
         c01 = m02 * m12 - m01 * m22
@@ -345,13 +371,13 @@ def project_point_newton(coef, Ainv, off, iso, x0, x1, x2, s0, s1, s2, maxit, to
         a0 = (c00 * r0 + c01 * r1 + c02 * r2) / det
         a1 = (c01 * r0 + c11 * r1 + c12 * r2) / det
         a2 = (c02 * r0 + c12 * r1 + c22 * r2) / det
-        b0 = (c00 * g[0] + c01 * g[1] + c02 * g[2]) / det
-        b1 = (c01 * g[0] + c11 * g[1] + c12 * g[2]) / det
-        b2 = (c02 * g[0] + c12 * g[1] + c22 * g[2]) / det
-        gb = g[0] * b0 + g[1] * b1 + g[2] * b2
+        b0 = (c00 * g0 + c01 * g1 + c02 * g2) / det
+        b1 = (c01 * g0 + c11 * g1 + c12 * g2) / det
+        b2 = (c02 * g0 + c12 * g1 + c22 * g2) / det
+        gb = g0 * b0 + g1 * b1 + g2 * b2
         if not abs(gb) > _TINY:
             return p0, p1, p2, np.inf
-        dl = (rf - (g[0] * a0 + g[1] * a1 + g[2] * a2)) / gb
+        dl = (rf - (g0 * a0 + g1 * a1 + g2 * a2)) / gb
         d0 = -(a0 + b0 * dl)
         d1 = -(a1 + b1 * dl)
         d2 = -(a2 + b2 * dl)
@@ -368,7 +394,7 @@ def project_point_newton(coef, Ainv, off, iso, x0, x1, x2, s0, s1, s2, maxit, to
         lam += dl
         if dn < tol:
             break
-        f = _world_fgh(coef, Ainv, off, p0, p1, p2, g, H)
+        f, g0, g1, g2, H00, H11, H22, H01, H02, H12 = _world_fgh(coef, Ainv, off, p0, p1, p2)
     return p0, p1, p2, dn
 
 
@@ -382,40 +408,32 @@ def _curvature_shift(coef, Ainv, off, Sigma, p0, p1, p2):
     level shrinks by sigma^2 / r). With ``Hphi = -P Hf P / |g|`` this returns the
     amount to add to the smoothed signed distance.
     """
-    u0 = Ainv[0, 0] * p0 + Ainv[0, 1] * p1 + Ainv[0, 2] * p2 - off[0]
-    u1 = Ainv[1, 0] * p0 + Ainv[1, 1] * p1 + Ainv[1, 2] * p2 - off[1]
-    u2 = Ainv[2, 0] * p0 + Ainv[2, 1] * p1 + Ainv[2, 2] * p2 - off[2]
-    f, a, b, c, h00, h11, h22, h01, h02, h12 = _value_grad_hess(coef, u0, u1, u2)
-    g = np.empty(3)
-    for i in range(3):
-        g[i] = Ainv[0, i] * a + Ainv[1, i] * b + Ainv[2, i] * c
-    gg = g[0] * g[0] + g[1] * g[1] + g[2] * g[2]
+    f, g0, g1, g2, H00, H11, H22, H01, H02, H12 = _world_fgh(coef, Ainv, off, p0, p1, p2)
+    return _shift_from_fgh(Sigma, g0, g1, g2, H00, H11, H22, H01, H02, H12)
+
+
+@njit
+def _shift_from_fgh(Sigma, g0, g1, g2, H00, H11, H22, H01, H02, H12):
+    """:func:`_curvature_shift` from a world gradient and Hessian already at hand."""
+    gg = g0 * g0 + g1 * g1 + g2 * g2
     if not gg > 1e-30:
         return 0.0
     gn = np.sqrt(gg)
-    n = g / gn
-    Hu = np.empty((3, 3))
-    Hu[0, 0] = h00
-    Hu[1, 1] = h11
-    Hu[2, 2] = h22
-    Hu[0, 1] = Hu[1, 0] = h01
-    Hu[0, 2] = Hu[2, 0] = h02
-    Hu[1, 2] = Hu[2, 1] = h12
-    # Hw = Ainv^T Hu Ainv (world Hessian); M = P Sigma P with P = I - n n^T.
-    T = np.zeros((3, 3))
-    for p in range(3):
-        for j in range(3):
-            T[p, j] = Hu[p, 0] * Ainv[0, j] + Hu[p, 1] * Ainv[1, j] + Hu[p, 2] * Ainv[2, j]
-    sn = np.empty(3)
-    for i in range(3):
-        sn[i] = Sigma[i, 0] * n[0] + Sigma[i, 1] * n[1] + Sigma[i, 2] * n[2]
-    nsn = n[0] * sn[0] + n[1] * sn[1] + n[2] * sn[2]
-    tr = 0.0
-    for i in range(3):
-        for j in range(3):
-            hw = Ainv[0, i] * T[0, j] + Ainv[1, i] * T[1, j] + Ainv[2, i] * T[2, j]
-            m = Sigma[i, j] - n[i] * sn[j] - sn[i] * n[j] + n[i] * n[j] * nsn
-            tr += m * hw
+    n0 = g0 / gn
+    n1 = g1 / gn
+    n2 = g2 / gn
+    # tr(M H) with M = P Sigma P, P = I - n n^T: M_ij = S_ij - n_i s_j - s_i n_j + n_i n_j (n.s).
+    s0 = Sigma[0, 0] * n0 + Sigma[0, 1] * n1 + Sigma[0, 2] * n2
+    s1 = Sigma[1, 0] * n0 + Sigma[1, 1] * n1 + Sigma[1, 2] * n2
+    s2 = Sigma[2, 0] * n0 + Sigma[2, 1] * n1 + Sigma[2, 2] * n2
+    nsn = n0 * s0 + n1 * s1 + n2 * s2
+    m00 = Sigma[0, 0] - 2.0 * n0 * s0 + n0 * n0 * nsn
+    m11 = Sigma[1, 1] - 2.0 * n1 * s1 + n1 * n1 * nsn
+    m22 = Sigma[2, 2] - 2.0 * n2 * s2 + n2 * n2 * nsn
+    m01 = 0.5 * (Sigma[0, 1] + Sigma[1, 0]) - n0 * s1 - s0 * n1 + n0 * n1 * nsn
+    m02 = 0.5 * (Sigma[0, 2] + Sigma[2, 0]) - n0 * s2 - s0 * n2 + n0 * n2 * nsn
+    m12 = 0.5 * (Sigma[1, 2] + Sigma[2, 1]) - n1 * s2 - s1 * n2 + n1 * n2 * nsn
+    tr = m00 * H00 + m11 * H11 + m22 * H22 + 2.0 * (m01 * H01 + m02 * H02 + m12 * H12)
     return 0.5 * tr / gn
 
 
@@ -577,6 +595,84 @@ def _average_shift(idx, near, st, corr, nx, ny, nz, radius):
 
 
 @njit(parallel=True)
+def _box_sum_lines(a, r, axis):
+    """In-place sum over a window of ``2 r + 1`` voxels along ``axis`` of a 3-D array (zero outside)."""
+    nx, ny, nz = a.shape
+    if axis == 2:
+        for i in prange(nx):
+            buf = np.empty(nz, dtype=a.dtype)
+            for j in range(ny):
+                acc = 0.0
+                for k in range(min(r, nz)):
+                    acc += a[i, j, k]
+                for k in range(nz):
+                    buf[k] = a[i, j, k]
+                for k in range(nz):
+                    if k + r < nz:
+                        acc += buf[k + r]
+                    a[i, j, k] = acc
+                    if k - r >= 0:
+                        acc -= buf[k - r]
+    else:
+        n = nx if axis == 0 else ny
+        outer = ny if axis == 0 else nx
+        for o in prange(outer):
+            acc = np.zeros(nz, dtype=np.float64)
+            buf = np.empty((n, nz), dtype=a.dtype)
+            for t in range(n):
+                for k in range(nz):
+                    buf[t, k] = a[t, o, k] if axis == 0 else a[o, t, k]
+            for t in range(min(r, n)):
+                for k in range(nz):
+                    acc[k] += buf[t, k]
+            for t in range(n):
+                if t + r < n:
+                    for k in range(nz):
+                        acc[k] += buf[t + r, k]
+                for k in range(nz):
+                    if axis == 0:
+                        a[t, o, k] = acc[k]
+                    else:
+                        a[o, t, k] = acc[k]
+                if t - r >= 0:
+                    for k in range(nz):
+                        acc[k] -= buf[t - r, k]
+
+
+@njit(parallel=True)
+def _ring1_sums(st, corr, n):
+    s = np.zeros(n, dtype=np.float64)
+    c = np.zeros(n, dtype=np.float32)
+    for v in prange(n):
+        if st[v] == 1:
+            s[v] = corr[v]
+            c[v] = 1.0
+    return s, c
+
+
+@njit(parallel=True)
+def _ring1_means(idx, st, s, c):
+    out = np.zeros(s.size, dtype=np.float32)
+    for q in prange(idx.size):
+        v = idx[q]
+        if st[v] == 1:
+            out[v] = s[v] / c[v]
+    return out
+
+
+def _average_shift_box(idx, st, corr, nx, ny, nz, radius):
+    """:func:`_average_shift` by separable box sums (three passes instead of a
+    ``(2 radius + 1)^3`` gather per voxel; the same mean up to rounding)."""
+    s, c = _ring1_sums(st, corr, nx * ny * nz)
+    s3 = s.reshape((nx, ny, nz))
+    c3 = c.reshape((nx, ny, nz))
+    for axis in range(3):
+        _box_sum_lines(s3, radius, axis)
+        _box_sum_lines(c3, radius, axis)
+    return _ring1_means(idx, st, s, c)
+
+
+@njit(parallel=True)
 def _mark_ring(front, st, dist, valid, ring, background, cand, ny, nz):
     """Flag the unassigned valid 26-neighbours of ring ``ring - 1`` voxels inside the band."""
     nx = valid.shape[0]
@@ -631,11 +727,12 @@ def _project_ring(coef, off, Ainv, Lout, tout, out_lo, nx, ny, nz, cidx, ring, i
             cp[v, 2] = c2
             dist[v] = best
             continue
-        p0, p1, p2, step = project_point_newton(coef, Ainv, off, iso, x0, x1, x2, c0, c1, c2, maxit, tol,
-                                                maxstep)
+        # Newton converges quadratically: a last step under 100 tol leaves an error
+        # of order step^2, far below tol, so it stops there rather than paying one
+        # more spline evaluation to confirm it.
+        p0, p1, p2, step = project_point_newton(coef, Ainv, off, iso, x0, x1, x2, c0, c1, c2, maxit,
+                                                100.0 * tol, maxstep)
         dd = np.sqrt((x0 - p0) ** 2 + (x1 - p1) ** 2 + (x2 - p2) ** 2)
-        # Newton converges quadratically: a last step under 100 tol leaves an
-        # error of order step^2, far below tol.
         if step < 100.0 * tol and dd <= best + tol:
             cp[v, 0] = p0
             cp[v, 1] = p1
@@ -730,7 +827,7 @@ def reinit_slab(coef, dens, off, Ainv, Sigma, Lout, tout, out_lo, out_shape, val
     _project_near(coef, off, Ainv, Sigma, use_corr, Lout, tout, out_lo, ny, nz, idx, iso, maxit, tol, maxstep,
                   cp, dist, corr, st, ins)
     if use_corr and shift_radius > 0:
-        corr = _average_shift(idx, near, st, corr, nx, ny, nz, int(shift_radius))
+        corr = _average_shift_box(idx, st, corr, nx, ny, nz, int(shift_radius))
     del near
     cand = np.zeros(n, dtype=np.bool_)
     front = idx
@@ -942,3 +1039,45 @@ def otsu_threshold_hist(counts, centers):
             best = var
             arg = b
     return centers[arg]
+
+
+@njit(parallel=True)
+def block_sign_flags(data, iso):
+    """Which 8^3 blocks of ``data`` hold a value above ``iso`` and which one at or below it.
+
+    Parameters
+    ----------
+    data : (X, Y, Z) numeric array, any layout
+    iso : float
+
+    Returns
+    -------
+    above, below : (ceil(X/8), ceil(Y/8), ceil(Z/8)) bool
+        A block holds at least one value ``> iso`` / ``<= iso``.
+    """
+    nx, ny, nz = data.shape
+    bx = (nx + 7) // 8
+    by = (ny + 7) // 8
+    bz = (nz + 7) // 8
+    above = np.zeros((bx, by, bz), dtype=np.bool_)
+    below = np.zeros((bx, by, bz), dtype=np.bool_)
+    for q in prange(bx * bz):
+        # One (i-block, k-block) column per task, i innermost: the readers' arrays
+        # are Fortran-ordered, so this walks memory in order.
+        ib = q // bz
+        kb = q % bz
+        for jb in range(by):
+            a = False
+            b = False
+            for k in range(kb * 8, min(kb * 8 + 8, nz)):
+                for j in range(jb * 8, min(jb * 8 + 8, ny)):
+                    for i in range(ib * 8, min(ib * 8 + 8, nx)):
+                        if data[i, j, k] > iso:
+                            a = True
+                        else:
+                            b = True
+                if a and b:
+                    break
+            above[ib, jb, kb] = a
+            below[ib, jb, kb] = b
+    return above, below

@@ -139,6 +139,35 @@ def test_otsu_matches_scikit_image():
     assert scan.otsu_threshold(f) == pytest.approx(filters.threshold_otsu(f, nbins=1024), abs=2e-3)
 
 
+def test_block_sign_flags_match_numpy():
+    rng = np.random.default_rng(7)
+    data = np.asfortranarray(rng.integers(0, 10, size=(19, 8, 13)).astype(np.uint8))
+    data[:8] = 9  # whole blocks above
+    data[16:] = 0  # and below
+    above, below = ks.block_sign_flags(data, 4.0)
+    pad = np.pad(data.astype(float), [(0, -n % 8) for n in data.shape], constant_values=np.nan)
+    blocks = pad.reshape(3, 8, 1, 8, 2, 8).transpose(0, 2, 4, 1, 3, 5).reshape(3, 1, 2, -1)
+    np.testing.assert_array_equal(above, (blocks > 4).any(-1))
+    np.testing.assert_array_equal(below, (blocks <= 4).any(-1))
+    assert above[0].all() and not below[0].any() and not above[2].any()
+
+
+def test_average_shift_box_matches_a_gather():
+    """Separable box sums against a direct 5^3 mean over the ring-1 voxels."""
+    rng = np.random.default_rng(3)
+    shape = (11, 9, 14)
+    st = np.where(rng.random(shape) < 0.3, 1, rng.integers(0, 3, shape) * 2).astype(np.int16).ravel()
+    corr = rng.normal(size=st.size).astype(np.float32)
+    idx = np.flatnonzero(st > 0)
+    got = ks._average_shift_box(idx, st, corr, *shape, 2)
+    ring1 = (st == 1).reshape(shape).astype(float)
+    box = np.ones((5, 5, 5))
+    s = ndimage.convolve(np.where(st == 1, corr, 0).reshape(shape).astype(float), box, mode="constant")
+    c = ndimage.convolve(ring1, box, mode="constant")
+    want = np.where(st == 1, (s / np.maximum(c, 1)).ravel(), 0.0)
+    np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-6)
+
+
 # -- phantoms -----------------------------------------------------------------------------
 def test_sphere_meets_accuracy_goal(sphere16):
     f, c, p, n = sphere16
@@ -224,6 +253,90 @@ def test_slabs_give_the_same_grid(sphere16, monkeypatch):
     np.testing.assert_allclose(one.leaf_values, many.leaf_values, atol=1e-5)
 
 
+def test_slab_memory_option_gives_the_same_grid(sphere16):
+    """A memory target small enough for one 8-plane slab at a time (five of them here).
+
+    Only the B-spline prefilter's truncation at each slab's input margin (``|z|^8``,
+    3e-5 of a coefficient) can differ, far below float32 distances of a voxel.
+    """
+    f = sphere16[0]
+    one = scan.scan_to_sdf(Volume(f, np.eye(4)), iso=0.5, keep_density=False)["surface"]
+    many = scan.scan_to_sdf(Volume(f, np.eye(4)), iso=0.5, keep_density=False, slab_memory=1)["surface"]
+    np.testing.assert_array_equal(one.leaf_origins, many.leaf_origins)
+    np.testing.assert_array_equal(one.leaf_active, many.leaf_active)
+    np.testing.assert_array_equal(one.tile_origins, many.tile_origins)
+    np.testing.assert_allclose(one.leaf_values, many.leaf_values, rtol=0, atol=1e-5)
+
+
+def test_far_blocks_are_skipped_but_keep_their_sign():
+    """A half-space: only the blocks near the plane are computed; the rest are tiles or empty.
+
+    ``x < 40.3`` is inside. The partial-volume ramp is one sample wide, so the
+    unsmoothed spline puts the 0.5 level within a tenth of a voxel of the plane;
+    band values are then ``x`` minus one constant, and deep voxels +-background.
+    """
+    x = np.arange(96, dtype=float)[:, None, None] * np.ones((1, 24, 24))
+    f = np.clip(40.3 - x + 0.5, 0.0, 1.0)
+    g = scan.scan_to_sdf(Volume(f, np.eye(4)), iso=0.5, sigma=0, keep_density=False)["surface"]
+    assert set(np.unique(g.leaf_origins[:, 0])) == {32, 40}  # the leaves at the plane, nothing else
+    assert set(np.unique(g.tile_origins[:, 0])) == {0, 8, 16, 24}  # inside tiles beyond the band
+    ijk, v = g.active_ijk()
+    offset = ijk[:, 0] - v
+    assert np.ptp(offset) < 1e-4 and abs(offset.mean() - 40.3) < 0.1
+    np.testing.assert_array_equal(g.values_at_ijk([[3, 5, 7], [90, 5, 7]]), [-3.0, 3.0])
+
+
+#: (method, mean and max position error in voxels, mean and max normal error in degrees) on the
+#: noiseless radius-16 sphere: measured 0.015/0.04 vox, 0.13/0.9 deg (reinit); 0.030/0.098 vox,
+#: 1.3/5.5 deg (mc: flat facets); 0.15/0.49 vox, 9.0/37 deg (edt).
+SPHERE_GOALS = [
+    ("reinit", 0.05, 0.1, 0.3, 2.0),
+    ("mc", 0.05, 0.1, 2.0, 8.0),
+    ("edt", 0.2, 0.6, 12.0, 45.0),
+]
+
+
+@pytest.mark.parametrize("method, pos_mean, pos_max, ang_mean, ang_max", SPHERE_GOALS,
+                         ids=[g[0] for g in SPHERE_GOALS])
+def test_every_method_on_the_sphere(sphere16, method, pos_mean, pos_max, ang_mean, ang_max):
+    f, c, p, n = sphere16
+    g = scan.scan_to_sdf(Volume(f, np.eye(4)), iso=0.5, method=method, keep_density=False)["surface"]
+    pos, ang = ph.surface_errors(g, p, n)
+    assert g.metadata["method"] == method
+    assert pos.mean() < pos_mean and pos.max() < pos_max
+    assert ang.mean() < ang_mean and ang.max() < ang_max
+    assert g.values_at_ijk([[20, 20, 20]])[0] == -3.0 and g.values_at_ijk([[0, 0, 0]])[0] == 3.0
+
+
+def test_marching_cubes_route_gives_distances_to_its_mesh(sphere16):
+    """Band values are exact distances to the Lewiner mesh, which lies on the sphere
+    to a tenth of a voxel; the mesh's size is recorded."""
+    pytest.importorskip("skimage")
+    f, c, _, _ = sphere16
+    g = scan.scan_to_sdf(Volume(f, np.eye(4)), iso=0.5, method="mc", keep_density=False)["surface"]
+    assert g.metadata["sigma_voxels"] == (0.0, 0.0, 0.0) and g.metadata["mc_triangles"] > 5000
+    ijk, v = g.active_ijk()
+    exact = np.linalg.norm(ijk - c, axis=1) - 16.0
+    assert np.abs(v - exact).max() < 0.15 and np.abs(v - exact).mean() < 0.04
+    assert np.all(np.abs(v) < 3.0)
+
+
+def test_marching_cubes_route_in_world_units():
+    """Tilted, anisotropic voxels: the mesh is built in input index space and measured in world mm."""
+    pytest.importorskip("skimage")
+    R = ph.rotation([0, 1, 1], 20)
+    A = np.eye(4)
+    A[:3, :3] = R @ np.diag([1.0, 1.0, 2.0])
+    shape = (36, 36, 18)
+    centre = A[:3, :3] @ (np.array(shape) / 2 - 0.5)
+    f = ph.ellipsoid_density(shape, A, centre, (12.0, 10.0, 9.0), k=8)
+    g = scan.scan_to_sdf(Volume(f, A), iso=0.5, method="mc", keep_density=False)["surface"]
+    p, n = ph.ellipsoid_truth(centre, (12.0, 10.0, 9.0), 2000)
+    pos, ang = ph.surface_errors(g, p, n)
+    assert g.voxel_size == pytest.approx(1.0)
+    assert pos.mean() < 0.1 and ang.mean() < 3.0
+
+
 # -- label maps, binary masks, density ----------------------------------------------------
 def _two_balls():
     ijk = np.argwhere(np.ones((40, 30, 30), bool)).astype(float)
@@ -276,14 +389,16 @@ def test_otsu_iso_and_density_grid():
     [
         (dict(iso=300.0), r"scan\.nii: nothing above iso 300"),
         (dict(iso=-1.0), r"scan\.nii: nothing below iso"),
-        (dict(method="mc"), r"method must be one of reinit, edt"),
+        (dict(method="fmm"), r"method must be one of reinit, edt, mc, got 'fmm'"),
+        (dict(slab_memory=0), r"scan\.nii: slab_memory must be a positive number of bytes"),
         (dict(sigma=-1), r"sigma must be >= 0"),
         (dict(half_width=0.5), r"half_width must be >= 1"),
         (dict(iso="bright"), r"iso must be a number or 'auto'"),
         (dict(label=7), r"label 7 is not in the volume"),
         (dict(voxel_size=0), r"voxel_size must be a finite positive number"),
     ],
-    ids=["nothing-above", "nothing-below", "method", "sigma", "half-width", "iso-str", "label", "voxel-size"],
+    ids=["nothing-above", "nothing-below", "method", "slab-memory", "sigma", "half-width", "iso-str", "label",
+         "voxel-size"],
 )
 def test_bad_options_are_refused(kwargs, match):
     vol = Volume(_two_balls(), np.eye(4), source="scan.nii")
