@@ -61,6 +61,15 @@ def _iso(text: str):
         raise argparse.ArgumentTypeError(f"--iso takes a number or 'auto', got {text!r}") from None
 
 
+def _size(text: str) -> int:
+    from distmap.batch import parse_bytes
+
+    try:
+        return parse_bytes(text)
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
 def _label(text: str):
     if text == "all":
         return "all"
@@ -99,7 +108,12 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--label", type=_label, default=None, help="label map: one label, or 'all'")
     c.add_argument("--sigma", type=float, default=None,
                    help="scan Gaussian pre-filter sigma in voxels (0 turns it off)")
-    c.add_argument("--method", default=None, help="scan route: reinit (default, sub-voxel) or edt (baseline)")
+    c.add_argument("--method", default=None,
+                   help="scan route: reinit (default, sub-voxel), mc (marching cubes, then exact distances "
+                        "to its triangles) or edt (baseline)")
+    c.add_argument("--slab-memory", type=_size, default=None,
+                   help="scan: working memory per slab, e.g. 64MiB (a larger volume is done in more slabs; "
+                        "the same grid)")
     c.add_argument("--exact", action="store_true", default=None, help="CAD: exact B-rep distances")
     c.add_argument("--assembly", choices=("union", "separate"), default=None,
                    help="CAD: one 'surface' grid for the union of all solids (default), or one grid per solid "
@@ -189,6 +203,7 @@ def _cmd_convert(args) -> int:
     options = dict(
         interior=args.interior, sign=args.sign, repair=args.repair, iso=args.iso, label=args.label,
         resolution=args.resolution, scale=args.scale, sigma=args.sigma, method=args.method, exact=args.exact, voxel_unit=voxel_unit,
+        slab_memory=args.slab_memory,
         assembly=args.assembly, normals=None if args.normals in (None, "none") else True,
     )
     t0 = time.perf_counter()
