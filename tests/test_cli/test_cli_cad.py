@@ -181,3 +181,19 @@ def test_bad_cad_input_exits_2_names_the_file_and_writes_nothing(tmp_path, capsy
     err = capsys.readouterr().err
     assert err.startswith("distmap convert: error: ") and str(src) in err and match in err
     assert list(tmp_path.iterdir()) == [src]
+
+
+@pytest.mark.slow
+def test_the_sample_build123d_script_converts_as_the_readme_says(tmp_path):
+    pytest.importorskip("build123d")
+    out = tmp_path / "bracket.vdb"
+    assert main(["convert", str(SAMPLES / "bracket.py"), "-o", str(out), "--voxel-size", "0.5mm"]) == 0
+    g = vdb.read(out).surface
+    assert g.metadata["source_format"] == "build123d" and g.metadata["cad_solids"] == 1
+    lo, hi = (np.asarray(b) for b in g.summary()["bbox_world"])
+    assert np.allclose(lo, -1.0) and np.allclose(hi, [41.0, 31.0, 31.0])  # the 40 x 30 x 30 part + 3 voxels
+    budget = float(g.metadata["cad_error_budget"])
+    # Half a voxel under the plate's top face, 4 mm from the hole and 11 mm from the fillet.
+    assert abs(float(g.sample_trilinear([[20.0, 15.0, 4.5]])[0]) + 0.5) <= budget
+    # In the hole (radius 4 about x = 28, y = 15), 3 mm from its axis: outside, 1 mm from its wall.
+    assert abs(float(g.sample_trilinear([[25.0, 15.0, 2.5]])[0]) - 1.0) <= budget + 0.5 ** 2 / 8 / 4.0
