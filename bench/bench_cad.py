@@ -4,7 +4,8 @@ For each part of ``../shared/data/cad`` at two or three voxel sizes (the largest
 extent over ``--resolutions``):
 
 * **distmap** (:func:`distmap.converters.cad.cad_to_sdf`): read (XCAF reader,
-  units, sewing, BRepCheck), tessellate (absolute deflection 0.05 voxel, measured),
+  units, sewing, BRepCheck), tessellate (absolute deflection 0.05 voxel requested;
+  what BRepMesh reaches, up to 2.5x that, is measured and stated),
   distance and sign (the mesh converter; one stage, it does not time them apart),
   write (``.vdb``).
 * **STL route**, what a user does without distmap: OCCT reads the file, BRepMesh
@@ -15,6 +16,9 @@ extent over ``--resolutions``):
   unit), same band (3 voxels each side).
 
 Both routes run one after the other in this process, so they see the same load.
+The machine is shared: wall seconds follow the neighbours' load, so CPU seconds
+(``time.process_time``, all threads of the process) are recorded beside them,
+with the load average, and both ratios are printed.
 
 Errors against the exact B-rep distance (:func:`distmap.converters.cad.cad_distance`):
 at a sample of active voxel centres of distmap's grid (both routes' values
@@ -107,6 +111,7 @@ def stl_route(path: Path, h_mm: float, deflection_mm: float, open_part: bool, tm
     from distmap.converters._cad_occt import quiet
 
     t = {}
+    c0 = time.process_time()
     t0 = time.perf_counter()
     with quiet():
         suffix = path.suffix.lower()
@@ -145,6 +150,7 @@ def stl_route(path: Path, h_mm: float, deflection_mm: float, open_part: bool, tm
     grid.save(tmp / "stl_route.vdb")
     t["write"] = time.perf_counter() - t0
     t["total"] = sum(t.values())
+    t["cpu"] = time.process_time() - c0
     return t, grid
 
 
@@ -154,6 +160,7 @@ def distmap_route(path: Path, h: float, tmp: Path):
     from distmap.formats import vdb
 
     t = {}
+    c0 = time.process_time()
     t0 = time.perf_counter()
     model = read_cad(path)
     t["read"] = time.perf_counter() - t0
@@ -164,6 +171,7 @@ def distmap_route(path: Path, h: float, tmp: Path):
     vdb.write(tmp / "distmap.vdb", res.grids)
     t["write"] = time.perf_counter() - t0
     t["total"] = sum(t.values())
+    t["cpu"] = time.process_time() - c0
     return t, model, res
 
 
@@ -241,6 +249,11 @@ def bench_part(path: Path, resolution: int, samples: int, side: int, rng, tmp: P
         stl_t, lg = stl_route(path, h * scale, 0.05 * h * scale, model.open_bodies > 0, tmp)
         rec["stl_s"] = stl_t
         rec["ratio"] = ours_t["total"] / stl_t["total"]
+        # CPU seconds of all threads: on a shared machine wall time follows the
+        # neighbours' load; both routes mesh with two threads (BRepMesh), and
+        # lagrange's meshToLevelSet uses TBB.
+        rec["ratio_cpu"] = ours_t["cpu"] / stl_t["cpu"]
+        rec["load_avg"] = list(os.getloadavg())
 
     # Distance errors at voxel centres.
     ijk, vals = g.active_ijk()
@@ -452,10 +465,13 @@ def main(argv=None) -> int:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(results, indent=1, default=float))
     chart(results, args.out.with_suffix(".png"))
-    ratios = [r["ratio"] for r in results["runs"] if "ratio" in r]
-    if ratios:
-        print(f"time ratio distmap / STL route: median {np.median(ratios):.2f}, max {max(ratios):.2f} "
-              f"(goal <= 1.5); {sum(r <= 1.5 for r in ratios)}/{len(ratios)} runs within")
+    results["machine"]["load_avg_end"] = os.getloadavg()
+    args.out.write_text(json.dumps(results, indent=1, default=float))
+    for key, what in (("ratio", "wall"), ("ratio_cpu", "CPU")):
+        ratios = [r[key] for r in results["runs"] if key in r]
+        if ratios:
+            print(f"{what} time ratio distmap / STL route: median {np.median(ratios):.2f}, max {max(ratios):.2f} "
+                  f"(goal <= 1.5); {sum(r <= 1.5 for r in ratios)}/{len(ratios)} runs within")
     ver = [r["centres"]["verified"] for r in results["runs"] if "centres" in r]
     print(f"budget at voxel centres verified in {sum(ver)}/{len(ver)} runs; results in {args.out}")
     return 0
@@ -469,7 +485,8 @@ def _print_run(r: dict) -> None:
     line = (f"{r['part']:<36} R={r['resolution']:<4} {r['active_voxels']:>9,} vox  distmap {d['total']:.2f} s "
             f"(read {d['read']:.2f} tess {d['tessellate']:.2f} dist+sign {d['distance_sign']:.2f} write {d['write']:.2f})")
     if s:
-        line += f"  STL {s['total']:.2f} s  ratio {r['ratio']:.2f}"
+        line += (f"  STL {s['total']:.2f} s  ratio {r['ratio']:.2f} (CPU {d['cpu']:.2f} / {s['cpu']:.2f} s = "
+                 f"{r['ratio_cpu']:.2f}, load {r['load_avg'][0]:.1f})")
     print(line)
     c = r["centres"]
     i = r["interpolated"]
