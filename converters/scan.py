@@ -155,18 +155,25 @@ def output_transform(volume: Volume, voxel_size: float | None = None) -> Transfo
 # leaf assembly
 # ---------------------------------------------------------------------------------
 def _blocks(values: np.ndarray, active: np.ndarray, ijk_lo, *, background: float, level_set: bool):
-    """Cut a block-aligned dense array into leaves (and inside tiles for level sets)."""
+    """Cut a block-aligned dense array into leaves (and inside tiles for level sets).
+
+    Only the leaves kept are copied (6-D views pick them), never the whole array.
+    """
     nb = np.array(values.shape) // LEAF_DIM
-    v = values.reshape(nb[0], 8, nb[1], 8, nb[2], 8).transpose(0, 2, 4, 1, 3, 5).reshape(-1, 8, 8, 8)
-    a = active.reshape(nb[0], 8, nb[1], 8, nb[2], 8).transpose(0, 2, 4, 1, 3, 5).reshape(-1, 8, 8, 8)
-    bidx = np.stack(np.meshgrid(*[np.arange(n) for n in nb], indexing="ij"), -1).reshape(-1, 3)
-    origins = bidx * LEAF_DIM + np.asarray(ijk_lo, dtype=np.int64)
-    has = a.reshape(len(a), -1).any(1)
+    v6 = values.reshape(nb[0], 8, nb[1], 8, nb[2], 8)
+    a6 = active.reshape(nb[0], 8, nb[1], 8, nb[2], 8)
+    has = a6.any(axis=(1, 3, 5))
+    b0, b1, b2 = np.nonzero(has)
+    lo = np.asarray(ijk_lo, dtype=np.int64)
+    origins = np.stack([b0, b1, b2], 1).astype(np.int64) * LEAF_DIM + lo
+    # Advanced indices split by slices put the leaf axis first: (K, 8, 8, 8) as [n, x, y, z].
+    leaves = np.ascontiguousarray(v6[b0, :, b1, :, b2, :])
+    masks = np.ascontiguousarray(a6[b0, :, b1, :, b2, :])
     tiles = np.zeros((0, 3), np.int64)
     if level_set:
-        inside = (~has) & (v.reshape(len(v), -1) < 0).all(1)
-        tiles = origins[inside]
-    return origins[has], np.ascontiguousarray(v[has]), np.ascontiguousarray(a[has]), tiles
+        inside = ~has & (v6 < 0).all(axis=(1, 3, 5))
+        tiles = np.argwhere(inside).astype(np.int64) * LEAF_DIM + lo
+    return origins, leaves, masks, tiles
 
 
 def _assemble(parts, *, transform, background, grid_class, name, metadata) -> Grid:
@@ -222,8 +229,11 @@ def _box_to_output(volume: Volume, tout: Transform, in_lo, in_hi):
 
 
 def _smooth(region: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """Gaussian pre-filter of a float32 region; a working copy of its own (never the
+    volume's read-only data) is reused by the passes."""
     if np.any(sigma > 0):
-        return _k.gaussian_filter3(region, sigma, truncate=4.0)
+        own = bool(region.flags.writeable and region.flags.owndata)
+        return _k.gaussian_filter3(region, sigma, truncate=4.0, overwrite_input=own)
     return region
 
 
@@ -561,8 +571,8 @@ def scan_to_sdf(
         hw = float(half_width)
     except (TypeError, ValueError) as exc:
         raise InvalidInputError(f"{src}: half_width must be a number of voxels, got {half_width!r}") from exc
-    if not math.isfinite(hw) or hw < 1.0:
-        raise InvalidInputError(f"{src}: half_width must be >= 1 voxel, got {half_width!r}")
+    if not math.isfinite(hw) or not 1.0 <= hw <= 100.0:
+        raise InvalidInputError(f"{src}: half_width must be >= 1 voxel (and at most 100), got {half_width!r}")
     if voxel_size is not None:
         voxel_size = check_voxel_size(voxel_size)
     if slab_memory is not None:

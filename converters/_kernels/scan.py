@@ -641,7 +641,7 @@ def _box_sum_lines(a, r, axis):
 
 @njit(parallel=True)
 def _ring1_sums(st, corr, n):
-    s = np.zeros(n, dtype=np.float64)
+    s = np.zeros(n, dtype=np.float32)
     c = np.zeros(n, dtype=np.float32)
     for v in prange(n):
         if st[v] == 1:
@@ -746,11 +746,12 @@ def _project_ring(coef, off, Ainv, Lout, tout, out_lo, nx, ny, nz, cidx, ring, i
 
 
 @njit(parallel=True)
-def _final_values(st, dist, corr, ins, background):
+def _final_values(st, dist, corr, ins, background, values, active):
+    """Signed, shifted values and active flags into ``values`` and ``active`` (which
+    may be ``dist`` itself: each voxel reads only its own entry)."""
     n = st.size
-    values = np.empty(n, dtype=np.float32)
-    active = np.zeros(n, dtype=np.bool_)
     for v in prange(n):
+        active[v] = False
         sgn = -1.0 if ins[v] else 1.0
         if st[v] > 0:
             phi = sgn * dist[v] + corr[v]
@@ -759,7 +760,6 @@ def _final_values(st, dist, corr, ins, background):
                 active[v] = True
                 continue
         values[v] = sgn * background
-    return values, active
 
 
 def reinit_slab(coef, dens, off, Ainv, Sigma, Lout, tout, out_lo, out_shape, valid_lo, valid_hi,
@@ -815,20 +815,21 @@ def reinit_slab(coef, dens, off, Ainv, Sigma, Lout, tout, out_lo, out_shape, val
     on_nodes = bool(np.allclose(m, np.round(m), atol=1e-9) and np.allclose(tout, 0.0))
     inside, valid = _sign_and_valid(dens, off, Ainv, Lout, tout, out_lo, nx, ny, nz, valid_lo, valid_hi, iso,
                                     on_nodes)
-    near = _near_mask(inside, valid)
-    idx = np.flatnonzero(near)
+    idx = np.flatnonzero(_near_mask(inside, valid))
     n = nx * ny * nz
+    if layers + 1 > 127:
+        raise ValueError("reinit_slab: at most 126 propagation layers")
+    # Per-voxel state, 22 bytes a voxel: closest point, distance, shift, ring.
     cp = np.zeros((n, 3), dtype=np.float32)
     dist = np.full(n, np.inf, dtype=np.float32)
     corr = np.zeros(n, dtype=np.float32)
-    st = np.zeros(n, dtype=np.int16)
+    st = np.zeros(n, dtype=np.int8)
     ins = inside.reshape(-1)
     use_corr = bool(np.any(Sigma != 0.0))
     _project_near(coef, off, Ainv, Sigma, use_corr, Lout, tout, out_lo, ny, nz, idx, iso, maxit, tol, maxstep,
                   cp, dist, corr, st, ins)
     if use_corr and shift_radius > 0:
         corr = _average_shift_box(idx, st, corr, nx, ny, nz, int(shift_radius))
-    del near
     cand = np.zeros(n, dtype=np.bool_)
     front = idx
     for ring in range(2, layers + 2):
@@ -840,8 +841,11 @@ def reinit_slab(coef, dens, off, Ainv, Sigma, Lout, tout, out_lo, out_shape, val
         _project_ring(coef, off, Ainv, Lout, tout, out_lo, nx, ny, nz, cidx, ring, iso, ring_maxit, tol, maxstep,
                       background, cp, dist, corr, st)
         front = cidx
-    values, active = _final_values(st, dist, corr, ins, background)
-    return values.reshape((nx, ny, nz)), active.reshape((nx, ny, nz))
+    del cp, valid
+    # The values overwrite the distances and the flags the candidate marks: no new
+    # whole-slab arrays at the working set's peak.
+    _final_values(st, dist, corr, ins, background, dist, cand)
+    return dist.reshape((nx, ny, nz)), cand.reshape((nx, ny, nz))
 
 
 @njit(parallel=True)
@@ -883,7 +887,7 @@ def _correlate_axis(a, w, axis, out):
                     out[i, j, k] = acc
 
 
-def gaussian_filter3(a, sigma, truncate=4.0):
+def gaussian_filter3(a, sigma, truncate=4.0, overwrite_input=False):
     """Separable Gaussian of ``sigma`` voxels per axis, edges clamped, float32 out.
 
     The kernel is scipy.ndimage's: radius ``int(truncate * sigma + 0.5)``, weights
@@ -894,13 +898,16 @@ def gaussian_filter3(a, sigma, truncate=4.0):
     a : (X, Y, Z) float32, C-contiguous
     sigma : (3,) float
     truncate : float
+    overwrite_input : bool
+        Let the passes reuse ``a``'s memory (two volume-sized arrays live instead
+        of three); its contents are then undefined.
 
     Returns
     -------
     (X, Y, Z) float32
     """
     cur = np.ascontiguousarray(a, dtype=np.float32)
-    owned = cur is not a and not np.shares_memory(cur, a)
+    owned = bool(overwrite_input) or (cur is not a and not np.shares_memory(cur, a))
     spare = None
     for axis in range(3):
         s = float(sigma[axis])
