@@ -291,19 +291,21 @@ def _cmd_evaluate(args) -> int:
 
 
 def _cmd_samples(args) -> int:
-    from distmap.pipeline import run_samples
+    from distmap.pipeline import headline, run_samples
 
     summary = run_samples(args.folder, args.output)
-    for rec in summary["assets"]:
-        status = "ok" if rec["ok"] else f"FAILED: {rec['error']}"
+    ok = [rec["status"] == "converted" for rec in summary["assets"]]
+    for rec, good in zip(summary["assets"], ok):
+        status = "ok" if good else f"FAILED: {rec['error']}"
         extra = ""
-        if rec["ok"]:
+        if good:
             extra = f"{rec['active_voxels']:,} active voxels, {rec['seconds']:.2f} s"
-            if rec.get("normal_error_deg_mean") is not None:
-                extra += f", normal error {rec['normal_error_deg_mean']:.3f} deg mean"
-        print(f"{rec['source']}: {status} {extra}")
+            ne = headline(rec)["normal_error_deg_mean"]
+            if ne is not None:
+                extra += f", normal error {ne:.3f} deg mean"
+        print(f"{Path(rec['source']).name}: {status} {extra}")
     print(f"results in {args.output} (summary.json, summary.md)")
-    return 0 if all(r["ok"] for r in summary["assets"]) else 1
+    return 0 if all(ok) else 1
 
 
 BATCH_EXAMPLES = """\
