@@ -80,12 +80,41 @@ def _value_t(i, j, k, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
 
 
 @njit(_nrt=False)
+def _value_cold(i, j, k, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
+    """:func:`_value_t` as a real call: the rare corners outside the block table or in
+    an upper tile, kept out of the inlined sampler so that it stays small."""
+    return _value_t(i, j, k, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+
+
+# The sampler below is inlined into its callers at numba IR level (``inline="always"``):
+# LLVM would not inline it, and as a call it passes every field of eleven arrays per
+# sample (about 90 arguments): 170 ns per sample along rays against 60 ns inlined, on
+# this 2-core machine under load. Everything off the table path goes through the
+# non-inlined :func:`_value_cold`, which keeps the inlined body small.
+@njit(_nrt=False, inline="always")
+def _corner(i, j, k, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
+    """Value of voxel (i, j, k): one table load where the table covers it."""
+    x = (i >> 3) - blo[0]
+    y = (j >> 3) - blo[1]
+    z = (k >> 3) - blo[2]
+    if 0 <= x < bidx.shape[0] and 0 <= y < bidx.shape[1] and 0 <= z < bidx.shape[2]:
+        c = bidx[x, y, z]
+        if c >= 0:
+            return np.float64(vals[c, ((i & 7) << 6) | ((j & 7) << 3) | (k & 7)])
+        if c <= -2:
+            return t1v[-2 - c]
+        if t2k.shape[0] == 0 and t3k.shape[0] == 0:
+            return bg
+    return _value_cold(i, j, k, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+
+
+@njit(_nrt=False, inline="always")
 def _trilinear(x, y, z, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg):
     """Trilinear interpolation at one index point (voxel centres at integers).
 
     Two out of three points have their 2x2x2 stencil inside one 8^3 block: one block
-    lookup serves all eight corners there. Otherwise each of the (up to 8) blocks the
-    stencil touches is looked up once.
+    lookup serves all eight corners there. Otherwise each corner is looked up alone
+    (:func:`_corner`).
     """
     fx = math.floor(x)
     fy = math.floor(y)
@@ -99,28 +128,40 @@ def _trilinear(x, y, z, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
     li = i0 & 7
     lj = j0 & 7
     lk = k0 & 7
-    if li < 7 and lj < 7 and lk < 7:
-        n = _block(i0 >> 3, j0 >> 3, k0 >> 3, bidx, blo, keys, t1k)
-        if n < 0:
-            return _const(n, i0, j0, k0, t1v, t2k, t2v, t3k, t3v, bg)
-        b = (li << 6) | (lj << 3) | lk
-        c00 = vals[n, b] * (1.0 - tz) + vals[n, b + 1] * tz
-        c01 = vals[n, b + 8] * (1.0 - tz) + vals[n, b + 9] * tz
-        c10 = vals[n, b + 64] * (1.0 - tz) + vals[n, b + 65] * tz
-        c11 = vals[n, b + 72] * (1.0 - tz) + vals[n, b + 73] * tz
-        c0 = c00 * (1.0 - ty) + c01 * ty
-        c1 = c10 * (1.0 - ty) + c11 * ty
-        return c0 * (1.0 - tx) + c1 * tx
-    acc = 0.0
-    for di in range(2):
-        wx = tx if di == 1 else 1.0 - tx
-        for dj in range(2):
-            wy = ty if dj == 1 else 1.0 - ty
-            for dk in range(2):
-                wz = tz if dk == 1 else 1.0 - tz
-                acc += wx * wy * wz * _value_t(i0 + di, j0 + dj, k0 + dk, bidx, blo, keys, vals,
-                                               t1k, t1v, t2k, t2v, t3k, t3v, bg)
-    return acc
+    if li < 7 and lj < 7 and lk < 7 and bidx.shape[0] > 0:
+        bx = (i0 >> 3) - blo[0]
+        by = (j0 >> 3) - blo[1]
+        bz = (k0 >> 3) - blo[2]
+        if 0 <= bx < bidx.shape[0] and 0 <= by < bidx.shape[1] and 0 <= bz < bidx.shape[2]:
+            n = bidx[bx, by, bz]
+            if n >= 0:
+                b = (li << 6) | (lj << 3) | lk
+                c00 = vals[n, b] * (1.0 - tz) + vals[n, b + 1] * tz
+                c01 = vals[n, b + 8] * (1.0 - tz) + vals[n, b + 9] * tz
+                c10 = vals[n, b + 64] * (1.0 - tz) + vals[n, b + 65] * tz
+                c11 = vals[n, b + 72] * (1.0 - tz) + vals[n, b + 73] * tz
+                c0 = c00 * (1.0 - ty) + c01 * ty
+                c1 = c10 * (1.0 - ty) + c11 * ty
+                return c0 * (1.0 - tx) + c1 * tx
+            if n <= -2:
+                return t1v[-2 - n]
+            if t2k.shape[0] == 0 and t3k.shape[0] == 0:
+                return bg
+    c000 = _corner(i0, j0, k0, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+    c001 = _corner(i0, j0, k0 + 1, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+    c010 = _corner(i0, j0 + 1, k0, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+    c011 = _corner(i0, j0 + 1, k0 + 1, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+    c100 = _corner(i0 + 1, j0, k0, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+    c101 = _corner(i0 + 1, j0, k0 + 1, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+    c110 = _corner(i0 + 1, j0 + 1, k0, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+    c111 = _corner(i0 + 1, j0 + 1, k0 + 1, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+    c00 = c000 * (1.0 - tz) + c001 * tz
+    c01 = c010 * (1.0 - tz) + c011 * tz
+    c10 = c100 * (1.0 - tz) + c101 * tz
+    c11 = c110 * (1.0 - tz) + c111 * tz
+    c0 = c00 * (1.0 - ty) + c01 * ty
+    c1 = c10 * (1.0 - ty) + c11 * ty
+    return c0 * (1.0 - tx) + c1 * tx
 
 
 @njit(parallel=True)
@@ -351,14 +392,14 @@ def shade_phong(normals, view, colors, light_dirs, light_cols, ka, kd, ks, shini
 
 
 # -- ray set-up -------------------------------------------------------------------------
-@njit(_nrt=False)
+@njit(_nrt=False, inline="always")
 def _to_index(inv, px, py, pz):
     return (inv[0, 0] * px + inv[0, 1] * py + inv[0, 2] * pz + inv[0, 3],
             inv[1, 0] * px + inv[1, 1] * py + inv[1, 2] * pz + inv[1, 3],
             inv[2, 0] * px + inv[2, 1] * py + inv[2, 2] * pz + inv[2, 3])
 
 
-@njit(_nrt=False)
+@njit(_nrt=False, inline="always")
 def _slab1(o, d, lo, hi, t0, t1):
     """Clip the interval (t0, t1) of o + t d to lo <= x <= hi on one axis."""
     if d != 0.0:
@@ -372,7 +413,7 @@ def _slab1(o, d, lo, hi, t0, t1):
     return t0, t1
 
 
-@njit(_nrt=False)
+@njit(_nrt=False, inline="always")
 def _exit(u, d, lo, hi):
     """Ray parameter at which u + t d leaves [lo, hi) on one axis (inf if parallel)."""
     if d > 0.0:
@@ -382,7 +423,7 @@ def _exit(u, d, lo, hi):
     return np.inf
 
 
-@njit(_nrt=False)
+@njit(_nrt=False, inline="always")
 def _skip(ux, uy, uz, dx, dy, dz, dlen, prox, plo, cell):
     """Ray parameter (world units) that is safe to advance from index point u along the
     index-space direction d (``dlen = |d|``, voxels per world unit) without any trilinear
@@ -498,9 +539,16 @@ def _trace_ray(ox, oy, oz, dx, dy, dz, inv, lo, hi, bidx, blo, keys, vals, t1k, 
     if not (t1 > t0):
         return np.nan, 0
     t = t0
-    f = _trilinear(oi0 + t * di0, oi1 + t * di1, oi2 + t * di2, bidx, blo, keys, vals,
-                   t1k, t1v, t2k, t2v, t3k, t3v, bg) - iso
-    n = 1
+    f = 0.0
+    # ``have``: f is the sample at t. After a step that the proximity map alone decided,
+    # the landing point is not sampled (nothing there can change side, by the map's
+    # construction) and the next sample is compared with the last one taken, (tp, fp):
+    # rays cross empty space with no field samples at all.
+    have = False
+    tp = t
+    fp = 0.0
+    sampled = False
+    n = 0
     hit = False
     ta = t
     fa = f
@@ -508,6 +556,27 @@ def _trace_ray(ox, oy, oz, dx, dy, dz, inv, lo, hi, bidx, blo, keys, vals, t1k, 
     fb = f
     om = relax
     while n < max_steps:
+        if t > t1:
+            break
+        skip = _skip(oi0 + t * di0, oi1 + t * di1, oi2 + t * di2, di0, di1, di2, dlen, prox, plo, cell)
+        if not have:
+            if skip >= min_step:
+                # (a skip shorter than the smallest step is ignored: a point that a
+                # rounding left just inside a cell boundary must not stall the ray)
+                t += skip
+                continue
+            f = _trilinear(oi0 + t * di0, oi1 + t * di1, oi2 + t * di2, bidx, blo, keys, vals,
+                           t1k, t1v, t2k, t2v, t3k, t3v, bg) - iso
+            n += 1
+            if sampled and (fp < 0.0) != (f < 0.0):
+                hit = True
+                ta = tp
+                fa = fp
+                tb = t
+                fb = f
+                break
+            have = True
+            sampled = True
         if f == 0.0:
             hit = True
             ta = t
@@ -515,14 +584,19 @@ def _trace_ray(ox, oy, oz, dx, dy, dz, inv, lo, hi, bidx, blo, keys, vals, t1k, 
             tb = t
             fb = 0.0
             break
-        skip = _skip(oi0 + t * di0, oi1 + t * di1, oi2 + t * di2, di0, di1, di2, dlen, prox, plo, cell)
         radius = abs(f) * step_scale
         if distance_step:
             step = max(om * radius, min_step)
         else:
             step = fixed_step
-        relaxed = distance_step and skip < step and om > 1.0
-        step = max(step, skip)
+        if skip >= step:
+            # Empty space ahead: jump without sampling the landing point.
+            tp = t
+            fp = f
+            have = False
+            t += skip
+            continue
+        relaxed = distance_step and om > 1.0
         if t >= t1:
             break
         tn = min(t + step, t1)
