@@ -357,6 +357,10 @@ def _warm_up() -> None:
     v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]])
     f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
     mesh_to_sdf(v, f, voxel_size=0.1)
+    # Open parts take the winding-number path: its kernels too, or the first open
+    # part pays numba's compilation whenever their cache is stale (occt_bearing.iges
+    # at 64 voxels: 22.9 s instead of about 2 s).
+    mesh_to_sdf(v, f[:3], voxel_size=0.1, sign="winding")
     m = lagrange.SurfaceMesh()
     m.add_vertices(v)
     m.add_triangles(f.astype(np.uint32))

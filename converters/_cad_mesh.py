@@ -383,11 +383,23 @@ def _mesh_bodies(bodies: list[CadBody], deflection: float, angle: float) -> list
 
 
 def tessellate_bodies(bodies: list[CadBody], *, deflection: float, angle: float = 0.5,
-                      overshoot: float = 2.5) -> CadMesh:
+                      retry_above: float = 1.5, coarser: float = 1.4, overshoot: float = 2.5) -> CadMesh:
     """Mesh bodies with an absolute deflection; one welded mesh per body, concatenated.
 
     Bodies are not welded to each other: touching solids of an assembly keep
     their own surfaces.
+
+    BRepMesh's reached deviation is not monotone in the request. Measured at
+    triangle centroids (0.05 voxel requested, 0.07 tried): the sphere of
+    ``axom_revolved_sphere.step`` reaches 2.05x the request at 64 and 256
+    voxels but 1.06x at the coarser request, with 30% fewer triangles;
+    ``trimesh_featuretype.step`` at 256 voxels 3.71x against 1.36x, 25% fewer;
+    ``occt_Motor-c.brep`` 2.22x against 2.04x. So a body that overshoots is first
+    meshed again with a *coarser* request (cheaper than the first pass), and
+    whichever pass reached less is kept; only a body still far over is refined,
+    proportionally (IGES faces whose edge tolerances defeat BRepMesh). Before
+    that rule a 2x threshold refined the sphere at 0.022 voxel: 2.3x the
+    triangles and 5x the time of the first pass for 0.045 voxel.
 
     Parameters
     ----------
@@ -396,22 +408,28 @@ def tessellate_bodies(bodies: list[CadBody], *, deflection: float, angle: float 
         Absolute chordal deflection, model units (> 0).
     angle : float
         Angular deflection, radians (> 0).
+    retry_above : float
+        A body whose achieved deflection exceeds ``retry_above * deflection``
+        is meshed once more at ``coarser * deflection``; the pass that reached
+        less is kept.
+    coarser : float
+        Factor of that second request (> 1).
     overshoot : float
-        A body whose achieved deflection exceeds ``overshoot * deflection`` is
-        meshed once more with a proportionally smaller request. Smaller
-        overshoots are not chased: each pass costs a full mesh, and BRepMesh's
-        deviation is not monotone in the request. On spheres it reaches about
-        2.05x the request at 0.02-0.06 voxel but 0.75x at 0.07 and 0.1
-        (``axom_revolved_sphere.step``, measured at triangle centroids), so a
-        2x threshold re-meshed the sphere at 0.022 voxel: 2.3x the triangles
-        and 5x the time of the first pass for the same error as a request of
-        0.06. The achieved value is stated in the budget instead.
+        A body still above ``overshoot * deflection`` is meshed once more with
+        a proportionally smaller request. Smaller overshoots are not chased
+        (each pass costs a full mesh); the achieved value is stated in the
+        budget instead.
 
     Returns
     -------
     CadMesh
     """
     per_body = _mesh_bodies(bodies, deflection, angle)
+    over = [b for b, got in enumerate(per_body) if got[3] > retry_above * deflection]
+    if over:
+        for b, got in zip(over, _mesh_bodies([bodies[b] for b in over], coarser * deflection, angle)):
+            if got[3] < per_body[b][3]:
+                per_body[b] = got
     for b, got in enumerate(per_body):
         if got[3] > overshoot * deflection:
             # Deflection falls about linearly with the request; aim a little below.
