@@ -244,6 +244,16 @@ class SignContext:
         enough = (0.5 - WINDING_ERROR) / 21.0
         return _wn.block_gradient_bounds(self.block_origins[blocks], s, net.astype(np.float64), enough)
 
+    def octant_bounds(self, blocks: np.ndarray) -> np.ndarray:
+        """(B, 8) bounds on ``|grad w|`` per voxel step over the octants of band blocks (inf: unknown)."""
+        seg, net = self.topology.open_edges
+        if not len(seg):
+            return np.zeros((len(blocks), 8))
+        if 8.0 * len(blocks) * len(seg) > GRADIENT_WORK_LIMIT:
+            return np.full((len(blocks), 8), np.inf)
+        s = np.ascontiguousarray((seg / self.voxel_size).reshape(-1, 6))
+        return _wn.octant_gradient_bounds(self.block_origins[blocks], s, net.astype(np.float64))
+
     def parity(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(inside, ambiguous) by the ray-parity vote (ambiguous: the rays disagree)."""
         self.evaluations += len(points)
@@ -347,23 +357,37 @@ def _split_by_parts(ctx: SignContext, split, sel, voxel_inside, uncertain) -> np
     blocks = b[np.r_[True, b[1:] != b[:-1]]]
     grad = ctx.gradient_bounds(blocks)
     usable = grad < 0.5 * (0.5 - WINDING_ERROR)  # a seed can decide at least its neighbours
-    if not usable.any():
-        return sel
-    blocks, grad = blocks[usable], grad[usable]
     done = np.zeros(ctx.nv, bool)
     n_seeds = 0
-    # Seeds at each part's farthest voxel first; where that leaves voxels undecided, a
-    # lattice of seeds in those blocks.
-    for lattice in (False, True):
-        seeds, owner, steps = _cc.local_seeds(blocks, ctx.labels, split, ctx.opened, ctx.dist, lattice)
+
+    def by_seeds(blocks, grad8, lattice, sub):
+        nonlocal n_seeds
+        seeds, owner, steps = _cc.local_seeds(blocks, ctx.labels, split, ctx.opened, ctx.dist, lattice, sub)
         pts, ptr = _cc.seed_points(blocks, ctx.block_origins, seeds)
         n_seeds += len(pts)
         w_seed = ctx.winding_values(pts)
-        left = _cc.decide_by_seeds(blocks, owner, steps, w_seed, ptr, grad, WINDING_ERROR, WINDING_AMBIGUITY,
+        return _cc.decide_by_seeds(blocks, owner, steps, w_seed, ptr, grad8, WINDING_ERROR, WINDING_AMBIGUITY,
                                    voxel_inside, uncertain, done)
-        if not left.any():
+
+    # Seeds at each part's farthest voxel first; where that leaves voxels undecided, a
+    # lattice of seeds in those blocks.
+    rest = [blocks[~usable]]
+    bl, g = blocks[usable], grad[usable]
+    for lattice in (False, True):
+        if not len(bl):
             break
-        blocks, grad = blocks[left], grad[left]
+        left = by_seeds(bl, np.repeat(g[:, None], 8, 1), lattice, 8)
+        if lattice:
+            rest.append(bl[left])
+        bl, g = bl[left], g[left]
+    # Near open edges the block's bound is too loose: octants have their own, and walks
+    # inside an octant from a denser lattice (every other voxel) need fewer steps.
+    rest = np.sort(np.concatenate(rest))
+    if len(rest):
+        g8 = ctx.octant_bounds(rest)
+        some = (g8 < 0.5 - WINDING_ERROR).any(axis=1)
+        if some.any():
+            by_seeds(rest[some], g8[some], True, 4)
     logger.debug("split regions: %d of %d blocks by seeds, %d seeds, %d voxels left",
                  int(usable.sum()), len(usable), n_seeds, int((~done[sel]).sum()))
     return sel[~done[sel]]

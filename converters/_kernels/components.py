@@ -424,14 +424,15 @@ def gather_nodes(labels, selected, nv):
 
 
 @njit(parallel=True)
-def local_seeds(blocks, labels, selected, opened, dist, lattice):
+def local_seeds(blocks, labels, selected, opened, dist, lattice, sub=8):
     """Seed voxels for the selected regions' voxels of each block, and who is near which.
 
-    Voxels are split into in-block parts (joined by open edges, so by surface-free
-    steps); each part gets a seed at its voxel farthest from the surface and, with
-    ``lattice``, every voxel of the lattice ``{2, 6}^3`` that belongs to a part is a
-    seed too. A multi-source breadth-first walk inside each part then gives every
-    voxel its nearest seed in steps.
+    Voxels are split into parts inside each ``sub^3`` cell of the block (joined by
+    open edges, so by surface-free steps); each part gets a seed at its voxel
+    farthest from the surface and, with ``lattice``, every voxel of the lattice
+    ``{2, 6}^3`` (``sub = 8``) or ``{1, 3, 5, 7}^3`` (``sub = 4``) that belongs to a
+    part is a seed too. A multi-source breadth-first walk inside each part then gives
+    every voxel its nearest seed in steps.
 
     Parameters
     ----------
@@ -445,6 +446,9 @@ def local_seeds(blocks, labels, selected, opened, dist, lattice):
         Open-edge bits from :func:`open_edges`.
     dist : (N, 512) float64
     lattice : bool
+    sub : int
+        Cell edge in voxels, 8 (the block) or 4 (its octants: walks stay inside
+        one octant, so an octant's gradient bound holds along them).
 
     Returns
     -------
@@ -474,7 +478,7 @@ def local_seeds(blocks, labels, selected, opened, dist, lattice):
             z = off & 7
             for axis in range(3):
                 c = x if axis == 0 else (y if axis == 1 else z)
-                if c == 7 or not (opened[b, off] >> axis) & 1:
+                if c % sub == sub - 1 or not (opened[b, off] >> axis) & 1:
                     continue
                 o2 = off + (64 if axis == 0 else (8 if axis == 1 else 1))
                 if sel[o2]:
@@ -495,7 +499,10 @@ def local_seeds(blocks, labels, selected, opened, dist, lattice):
         queue = np.empty(512, np.int64)
         tail = 0
         for off in range(512):
-            grid = lattice and ((off >> 6) & 3) == 2 and ((off >> 3) & 3) == 2 and (off & 3) == 2
+            if sub == 8:
+                grid = lattice and ((off >> 6) & 3) == 2 and ((off >> 3) & 3) == 2 and (off & 3) == 2
+            else:
+                grid = lattice and ((off >> 6) & 1) == 1 and ((off >> 3) & 1) == 1 and (off & 1) == 1
             if sel[off] and (far[_find(parent, off)] == off or grid):
                 seeds[i, ns] = off
                 owner[i, off] = ns
@@ -515,11 +522,11 @@ def local_seeds(blocks, labels, selected, opened, dist, lattice):
                 # +axis through this voxel's open bit, -axis through the neighbour's.
                 for sgn in range(2):
                     if sgn == 0:
-                        if c == 7 or not (opened[b, u] >> axis) & 1:
+                        if c % sub == sub - 1 or not (opened[b, u] >> axis) & 1:
                             continue
                         v = u + step
                     else:
-                        if c == 0:
+                        if c % sub == 0:
                             continue
                         v = u - step
                         if not (opened[b, v] >> axis) & 1:
@@ -566,9 +573,11 @@ def decide_by_seeds(blocks, owner, steps, w_seed, ptr, grad, error, ambiguity, i
     """Give each voxel its seed's side where ``w`` provably stays on it.
 
     A voxel ``L`` steps from its seed (``owner``, ``steps`` from :func:`local_seeds`)
-    takes the seed's side when ``| |w_seed| - 1/2 | > grad * L + error`` (``grad``:
-    the block's bound on ``|grad w|`` per step). Writes ``inside``, ``uncertain``
-    (margin below ``ambiguity``) and ``done`` at node ``block * 512 + offset``.
+    takes the seed's side when ``| |w_seed| - 1/2 | > grad * L + error`` (``grad``
+    (B, 8): the bound on ``|grad w|`` per step over the walk's cell, per octant
+    ``(x >> 2) * 4 + (y >> 2) * 2 + (z >> 2)``; all eight equal for block cells).
+    Writes ``inside``, ``uncertain`` (margin below ``ambiguity``) and ``done`` at node
+    ``block * 512 + offset``.
 
     Returns
     -------
@@ -579,14 +588,14 @@ def decide_by_seeds(blocks, owner, steps, w_seed, ptr, grad, error, ambiguity, i
     left = np.zeros(nb, np.bool_)
     for i in prange(nb):
         node0 = blocks[i] * 512
-        g = grad[i]
         for off in range(512):
             o = owner[i, off]
             if o < 0:
                 continue
             ws = w_seed[ptr[i] + o]
             margin = abs(ws - 0.5)
-            if margin > g * steps[i, off] + error:
+            g = grad[i, ((off >> 8) << 2) | (((off >> 5) & 1) << 1) | ((off >> 2) & 1)]
+            if margin > error and (steps[i, off] == 0 or margin > g * steps[i, off] + error):
                 inside[node0 + off] = ws > 0.5
                 uncertain[node0 + off] = margin < ambiguity
                 done[node0 + off] = True

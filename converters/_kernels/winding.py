@@ -335,3 +335,23 @@ def box_gradient_bounds(centres, half, segments, weights):
         f, curv, close = _edge_field(centres[b, 0], centres[b, 1], centres[b, 2], half, segments, weights)
         out[b] = np.inf if close else (f + half * curv) / (4.0 * np.pi)
     return out
+
+
+@njit(parallel=True)
+def octant_gradient_bounds(block_origins, segments, weights):
+    """(N, 8) bounds on ``|grad w|`` over each block's 4^3 octants (see :func:`block_gradient_bounds`).
+
+    Octant ``q = (x >> 2) * 4 + (y >> 2) * 2 + (z >> 2)``; ``inf`` where an open edge
+    comes within a voxel of the octant.
+    """
+    n = block_origins.shape[0]
+    out = np.empty((n, 8), np.float64)
+    half = 1.5 * np.sqrt(3.0)
+    for b in prange(n):
+        for q in range(8):
+            cx = block_origins[b, 0] + (1.5 if (q & 4) == 0 else 5.5)
+            cy = block_origins[b, 1] + (1.5 if (q & 2) == 0 else 5.5)
+            cz = block_origins[b, 2] + (1.5 if (q & 1) == 0 else 5.5)
+            f, curv, close = _edge_field(cx, cy, cz, half, segments, weights)
+            out[b, q] = np.inf if close else (f + half * curv) / (4.0 * np.pi)
+    return out

@@ -436,3 +436,18 @@ def test_ijk_box_refuses_flood_and_bad_boxes():
         mesh_to_sdf(v, f, voxel_size=0.1, sign="flood", ijk_box=((0, 0, 0), (7, 7, 7)))
     with pytest.raises(InvalidInputError, match="ijk_box"):
         mesh_to_sdf(v, f, voxel_size=0.1, ijk_box=((1, 0, 0), (7, 7, 7)))
+
+
+def test_winding_signs_near_a_hole_equal_exact_winding_numbers():
+    """Seeds, octant seeds and one-by-one voxels together give the exact winding sign."""
+    v, f = icosphere(4, radius=1.0)
+    f = f[v[f].mean(1)[:, 2] < 0.6]
+    g = mesh_to_sdf(v, f, voxel_size=0.01, sign="winding").grid
+    ijk, val = g.active_ijk()
+    near_rim = np.abs(g.transform.index_to_world(ijk)[:, 2] - 0.6) < 0.1  # where seeds cannot reach far
+    pick = np.random.default_rng(3).choice(np.flatnonzero(near_rim), 12000, replace=False)
+    xyz, val = g.transform.index_to_world(ijk[pick]), val[pick]
+    w = kw.exact_winding_numbers(np.ascontiguousarray(xyz), np.ascontiguousarray(v[f].reshape(-1, 9)))
+    clear = np.abs(np.abs(w) - 0.5) > 0.1  # beyond the fast winding number's error
+    assert clear.sum() > 0.8 * len(w)
+    assert np.array_equal((val < 0)[clear], (np.abs(w) > 0.5)[clear])

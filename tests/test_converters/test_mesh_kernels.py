@@ -487,18 +487,28 @@ def test_gradient_bound_exceeds_the_true_winding_gradient():
     for bound in (g, g_oct):
         ok = np.isfinite(bound)
         assert np.all(fd[ok][off[ok]] <= bound[ok, None].repeat(6, 1)[off[ok]] * 1.0001)
+    # Per octant: each point against its own octant's bound.
+    g8 = kw.octant_gradient_bounds(origins, s6, net.astype(float))
+    local = np.floor(pts - origins[:, None, :]).astype(int)
+    q = (local[..., 0] >> 2) * 4 + (local[..., 1] >> 2) * 2 + (local[..., 2] >> 2)
+    mine = np.take_along_axis(g8, q, axis=1)
+    ok = np.isfinite(mine) & off
+    assert ok.sum() > 100
+    assert np.all(fd[ok] <= mine[ok] * 1.0001)
+    assert np.all(g8.max(axis=1)[np.isfinite(g)] >= g_oct[np.isfinite(g)] * 0.9999)
     # A closed mesh has no open edges: the winding number is locally constant.
     vc, fc = icosphere(2)
     assert len(Topology(vc, fc).open_edges[0]) == 0
 
 
-def test_local_seeds_give_nearest_seed_by_in_block_steps():
+@pytest.mark.parametrize("sub", [8, 4])
+def test_local_seeds_give_nearest_seed_by_in_block_steps(sub):
     rng = np.random.default_rng(13)
     opened = rng.integers(0, 8, size=(2, 512)).astype(np.uint8)
     labels = np.concatenate([rng.integers(0, 3, size=1024).astype(np.int32), np.zeros(0, np.int32)])
     dist = rng.uniform(0.1, 3.0, size=(2, 512))
     selected = np.array([True, False, True])
-    seeds, owner, steps = kc.local_seeds(np.array([0, 1]), labels, selected, opened, dist, True)
+    seeds, owner, steps = kc.local_seeds(np.array([0, 1]), labels, selected, opened, dist, True, sub)
     for i in range(2):
         sel = selected[labels[i * 512:(i + 1) * 512]]
         # Oracle: breadth-first search on the in-block graph of selected voxels.
@@ -506,7 +516,7 @@ def test_local_seeds_give_nearest_seed_by_in_block_steps():
         for o in range(512):
             c = (o >> 6, (o >> 3) & 7, o & 7)
             for axis, step in enumerate((64, 8, 1)):
-                if c[axis] < 7 and (opened[i, o] >> axis) & 1 and sel[o] and sel[o + step]:
+                if c[axis] % sub != sub - 1 and (opened[i, o] >> axis) & 1 and sel[o] and sel[o + step]:
                     adj[o].append(o + step)
                     adj[o + step].append(o)
         src = [s for s in seeds[i] if s >= 0]
