@@ -7,12 +7,13 @@ shape that already has a triangulation), every call meshes a fresh topological c
 (``BRepBuilderAPI_Copy``, geometry shared, no mesh copied), so the result never
 depends on an earlier, coarser or finer triangulation.
 
-BRepMesh aims at the requested deflection but does not guarantee it: each face's
-``Poly_Triangulation::Deflection()`` holds the deflection it reached, which on
-curved faces can exceed the request (2x on a sphere at 1e-4 of its radius). The
-achieved maximum is what the error budget states; while it exceeds the request the
-body is meshed again with a proportionally smaller deflection (at most
-``refine`` times).
+BRepMesh aims at the requested deflection but does not guarantee it, and what it
+reaches is not monotone in the request. The deviation reached is measured per face
+(BRepMesh's ``Poly_Triangulation::Deflection()`` figure, replaced by the distance of
+triangle centroids and edge midpoints to the surface where that figure exceeds the
+request) and its maximum is what the error budget states. A body over 1.5x the
+request is meshed once more at a coarser request and the better pass kept; one
+still over 2.5x is refined in proportion (:func:`tessellate_bodies`).
 
 Face ids are ``TopExp::MapShapes`` order within each body, offset by the face
 counts of the bodies before it; the copy keeps that order.
