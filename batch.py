@@ -48,8 +48,8 @@ timed-out task is ended by ending its worker process.
 
 Split assets: an asset whose memory estimate is over the per-worker limit is not
 refused but split (:mod:`distmap.converters.split`) when its converter takes
-``ijk_box`` (implicit scenes now; meshes and CAD once the mesh converter does;
-scans and grid files are refused): its first task plans leaf-aligned index boxes
+``ijk_box`` (implicit scenes and meshes; CAD and scans not yet, grid files
+never: those are refused with the reason): its first task plans leaf-aligned index boxes
 that each fit the limit, one task per box converts that box into a part
 (``OUTDIR/.distmap-parts/NAME-KEY/part-NNNN.npz``, lossless), and a last task
 stitches the parts into one grid, writes it and the sidecar (``split``: the boxes,

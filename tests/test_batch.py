@@ -453,6 +453,41 @@ def test_split_asset_is_identical_to_the_whole_on_dask(tmp_path, dask_cluster):
     assert _assert_split_matches(tmp_path / "whole", tmp_path / "split", r)["split"]["parts"] >= 4
 
 
+def _mesh_specs(data_dir, **over) -> list[AssetSpec]:
+    from distmap.converters import mesh
+    from distmap.converters.split import splittable
+
+    if not splittable(mesh.convert_file):
+        pytest.skip("the mesh converter takes no ijk_box yet")
+    return collect_assets([data_dir / "meshes/classic/spot.obj"], overrides={"resolution": 72, "format": "npz",
+                                                                             **over})
+
+
+@pytest.mark.parametrize("executor", ["local", "dask"])
+def test_split_mesh_is_identical_to_the_whole(tmp_path, data_dir, executor, request):
+    specs = _mesh_specs(data_dir, sign="winding")
+    whole = run_batch(specs, tmp_path / "whole", jobs=0, thumbnails=False)
+    run = ({"scheduler": request.getfixturevalue("dask_cluster").scheduler_address} if executor == "dask"
+           else {"jobs": 2})
+    r = run_batch(specs, tmp_path / "split", thumbnails=False, memory_limit=8 * 2**20, **run)
+    rec = r.records[0]
+    assert rec["status"] == "converted", rec.get("error")
+    assert rec["split"]["parts"] >= 4 and rec["split"]["sign"] == "winding (requested)"
+    a, b = npz.read(tmp_path / "whole" / "spot.npz").surface, npz.read(tmp_path / "split" / "spot.npz").surface
+    assert a.equals(b) and a.tile_count > 0  # leaves, masks, inside tiles, values bit for bit
+    assert whole.records[0]["diagnostics"]["surface"]["sign_method"] == "winding"
+
+
+def test_split_mesh_sign_auto_becomes_winding_and_flood_is_refused(tmp_path, data_dir):
+    auto = run_batch(_mesh_specs(data_dir), tmp_path / "auto", jobs=0, thumbnails=False, memory_limit=8 * 2**20)
+    rec = auto.records[0]
+    assert rec["split"]["sign"].startswith("winding (auto becomes winding")
+    assert rec["diagnostics"]["surface"]["sign_method"] == "winding"
+    flood = run_batch(_mesh_specs(data_dir, sign="flood"), tmp_path / "flood", jobs=0, thumbnails=False,
+                      memory_limit=8 * 2**20)
+    assert flood.records[0]["error_type"] == "ResourceLimitError" and "sign 'flood'" in flood.records[0]["error"]
+
+
 def test_split_refused_when_off_or_when_the_converter_cannot_clip(tmp_path):
     off = run_batch(_scene_spec(tmp_path), tmp_path / "off", jobs=0, thumbnails=False, memory_limit=8 * 2**20,
                     split=False)
