@@ -35,8 +35,16 @@ that smoothing causes on curved step edges (``-1/2 tr(Sigma P H P)``, mean-curva
 motion) at each closest point. ``sigma=0`` turns smoothing off. The sigma used is
 recorded in the grid metadata.
 
-Memory: the volume is processed in slabs along its first output axis, each with
-float32 working arrays; nothing is copied to float64.
+Work and memory: before any filtering, each output 8^3 block is classified by the
+raw values its footprint can see (per-input-block "above iso" / "at or below"
+flags): only blocks that see both sides, and the band around them, reach the
+filters and kernels; the others become inside tiles or stay empty. The rest is
+processed in slabs along the first output axis (``slab_memory`` bytes of working
+set each, default :data:`SLAB_BYTES`), with float32 working arrays and about 35
+bytes of state per output voxel of the slab; nothing is copied to float64. On
+``engine.nii.gz`` (256 x 256 x 128 uint8) the default makes two slabs and peaks at
+about 165 MiB above the input; ``slab_memory=64 * 2**20`` halves that for about
+30 % more CPU time (each slab recomputes five margin planes).
 """
 
 from __future__ import annotations
