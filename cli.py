@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from distmap import __version__
-from distmap.errors import DistmapError, InputError
+from distmap.errors import DistmapError, InputError, InvalidInputError
 
 EXAMPLES = """\
 examples:
@@ -95,6 +95,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("-o", "--output", type=Path, required=True, help="output .vdb, .npz, .nrrd, .nii[.gz], .nvdb")
     c.add_argument("--voxel-size", type=_length, default=None,
                    help="voxel edge length; a bare number is in the model's units, or give one: 0.2mm")
+    c.add_argument("--max-normal-error", type=_positive, default=None, metavar="DEG",
+                   help="choose the voxel size from this normal-error target in degrees (CD2 mean on smooth "
+                        "parts, from the curvature and the measured error model), then check it; "
+                        "instead of --voxel-size / --resolution")
     c.add_argument("--half-width", type=_positive, default=None,
                    help="band half-width in voxels (default 3, or the scene file's)")
     c.add_argument("--interior", choices=("band", "fill"), default=None,
@@ -207,10 +211,38 @@ def _cmd_convert(args) -> int:
         assembly=args.assembly, normals=None if args.normals in (None, "none") else True,
     )
     t0 = time.perf_counter()
-    with _status(f"converting {args.input}"):
-        grids = convert_path(args.input, voxel_size=voxel_size, half_width=args.half_width, **options)
-        write_path(args.output, grids, compression=args.compression, half=args.half, grid=args.grid)
+    planned = None
+    if args.max_normal_error is not None:
+        if args.voxel_size is not None or args.resolution is not None:
+            raise InvalidInputError("--max-normal-error chooses the voxel size: give it without --voxel-size "
+                                    "and --resolution")
+        from distmap.render.error_model import convert_for_normal_error
+
+        options.pop("resolution")
+        options.pop("voxel_unit")
+        with _status(f"converting {args.input} for {args.max_normal_error:g} deg"):
+            planned = convert_for_normal_error(args.input, args.max_normal_error, half_width=args.half_width,
+                                               **options)
+            grids = planned.grids
+            write_path(args.output, grids, compression=args.compression, half=args.half, grid=args.grid)
+    else:
+        with _status(f"converting {args.input}"):
+            grids = convert_path(args.input, voxel_size=voxel_size, half_width=args.half_width, **options)
+            write_path(args.output, grids, compression=args.compression, half=args.half, grid=args.grid)
     dt = time.perf_counter() - t0
+    if planned is not None:
+        p, chk = planned.plan, planned.check
+
+        def deg(v):
+            return "n/a" if v is None else f"{v:.4g} deg"
+
+        print(f"model: voxel size {p.voxel_size:.6g} for {p.target_deg:g} deg {p.estimator} {p.statistic} "
+              f"(curvature {p.curvature:.4g}), predicted {deg(p.predicted_deg)}")
+        for a in planned.attempts:
+            print(f"  voxel size {a['voxel_size']:.6g}: measured {deg(a['measured_smooth_deg'])} away from sharp "
+                  f"edges ({deg(a['measured_deg'])} overall)" + ("" if a["meets_target"] else ", above the target"))
+        if chk is not None and not chk["meets_target"]:
+            print(f"target {p.target_deg:g} deg NOT met at voxel size {planned.voxel_size:.6g}")
     for g in grids.grids:
         print(f"{g.name}: {g.grid_class.value}, voxel {g.voxel_size:g}, {g.active_voxels:,} active voxels")
     print(f"wrote {args.output} in {dt:.2f} s")

@@ -39,6 +39,8 @@ __all__ = [
     "estimate_max_curvature",
     "VoxelSizePlan",
     "plan_voxel_size",
+    "ErrorTargetResult",
+    "convert_for_normal_error",
 ]
 
 logger = logging.getLogger(__name__)
@@ -257,3 +259,132 @@ def plan_voxel_size(source, max_normal_error_deg: float, *, estimator: Estimator
     pred = predict_normal_error_deg(h, k, estimator=est, statistic=stat) if math.isfinite(h) else 0.0
     logger.info("voxel size %.6g for %.4g deg (%s %s), curvature %.6g", h, target, est.value, stat.value, k)
     return VoxelSizePlan(h, k, target, pred, est.value, stat.value, c)
+
+
+@dataclass(frozen=True, eq=False)
+class ErrorTargetResult:
+    """A conversion whose voxel size was chosen for a normal-error target.
+
+    Attributes
+    ----------
+    grids : GridSet
+        The converted grids; the surface grid's metadata records the target
+        (``normal_error_target_deg``, ``normal_error_estimator``,
+        ``normal_error_statistic``), the model's voxel size and the one used
+        (``planned_voxel_size``, ``chosen_voxel_size``), the curvature used, the
+        predicted error and, when checked, the measured one.
+    plan : VoxelSizePlan
+        The model's choice (before any refinement).
+    voxel_size : float
+        The voxel size of ``grids``.
+    check : dict or None
+        :meth:`VoxelSizePlan.check` of ``grids`` against the source.
+    attempts : list of dict
+        ``{"voxel_size", "measured_deg", "measured_smooth_deg", "meets_target"}`` per
+        conversion, in order.
+    """
+
+    grids: object
+    plan: VoxelSizePlan
+    voxel_size: float
+    check: dict | None
+    attempts: list
+
+
+def convert_for_normal_error(path, max_normal_error_deg: float, *, estimator: Estimator | str = "cd2",
+                             statistic: Statistic | str = "mean", half_width: float | None = None,
+                             check: bool = True, max_refinements: int = 3, samples: int = 20000,
+                             seed: int = 0, **options) -> ErrorTargetResult:
+    """Convert a source at the coarsest voxel size whose normal error meets a target.
+
+    The surface's largest principal curvature comes from the source
+    (:func:`estimate_max_curvature`), the voxel size from the error model
+    (:func:`plan_voxel_size`); the source is then converted at that size
+    (:func:`distmap.converters.dispatch.convert_path`) and, with ``check``, the result
+    is evaluated against the source. The model covers smooth surfaces only: measured
+    against a mesh's own faces, the facets add an error (normals blend across each
+    facet edge within about a voxel of it) that does not fall until the voxel is
+    smaller than the facets (about 1 deg on an 8192-face sphere). So where the
+    measured error misses the target, the voxel size is scaled by
+    ``min(0.85, target / measured)`` and the source converted again, at most
+    ``max_refinements`` times; a miss that remains is reported, not raised.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        Any source ``convert_path`` takes that also has a ground truth
+        (:func:`~distmap.render.truth.truth_from_source`): a scene file, a mesh, a
+        CAD part.
+    max_normal_error_deg : float
+        Target angular normal error, degrees.
+    estimator : {"cd2", "cd4", "bspline"}
+        Estimator the target is for.
+    statistic : {"mean", "p99", "max"}
+        Statistic of the error the target bounds, on samples farther than 2 voxels
+        from sharp edges (default the mean: near creases the largest errors do not
+        fall with the voxel size).
+    half_width : float, optional
+        Band half-width in voxels (the converter's default when None).
+    check : bool
+        Evaluate the converted surface (``samples`` points, ``seed``) and refine; each
+        check costs about as much as a conversion for meshes.
+    max_refinements : int
+        Most extra conversions when a check misses the target (0: trust the model).
+    **options
+        Passed to ``convert_path``; ``voxel_size`` and ``resolution`` are refused,
+        since the target chooses the voxel size.
+
+    Returns
+    -------
+    ErrorTargetResult
+
+    Raises
+    ------
+    InvalidInputError
+        For a bad target, estimator, statistic or ``max_refinements``, a
+        ``voxel_size`` or ``resolution`` given with the target, or a flat surface
+        (the model sets no limit).
+    """
+    from distmap.converters.dispatch import convert_path
+    from distmap.formats.grid import GridSet
+
+    given = sorted(k for k in ("voxel_size", "resolution") if options.get(k) is not None)
+    if given:
+        raise InvalidInputError(f"max_normal_error_deg chooses the voxel size; do not also give {', '.join(given)}")
+    options.pop("voxel_size", None)
+    options.pop("resolution", None)
+    target = _positive(max_normal_error_deg, "max_normal_error_deg")
+    if isinstance(max_refinements, bool) or not isinstance(max_refinements, int) or max_refinements < 0:
+        raise InvalidInputError(f"max_refinements must be a non-negative integer, got {max_refinements!r}")
+    truth = truth_from_source(path)
+    plan = plan_voxel_size(truth, target, estimator=estimator, statistic=statistic)
+    if not math.isfinite(plan.voxel_size):
+        raise InvalidInputError(f"{path}: the surface has no curvature, so the normal-error model sets no voxel "
+                                "size; give a voxel size instead")
+    h = plan.voxel_size
+    attempts = []
+    while True:
+        grids = convert_path(path, voxel_size=h, half_width=half_width, **options)
+        result = plan.check(grids.surface, truth, samples=samples, seed=seed) if check else None
+        if result is None:
+            break
+        attempts.append({"voxel_size": h, "measured_deg": result["measured_deg"],
+                         "measured_smooth_deg": result["measured_smooth_deg"],
+                         "meets_target": result["meets_target"]})
+        got = result["measured_smooth_deg"]
+        if result["meets_target"] or got is None or len(attempts) > max_refinements:
+            break
+        logger.info("voxel size %.6g gave %.4g deg for a %.4g deg target: refining", h, got, target)
+        h *= min(0.85, target / got)
+    meta = {
+        "normal_error_target_deg": plan.target_deg, "normal_error_estimator": plan.estimator,
+        "normal_error_statistic": plan.statistic, "planned_voxel_size": plan.voxel_size,
+        "chosen_voxel_size": h, "planned_curvature": plan.curvature,
+        "normal_error_predicted_deg": plan.predicted_deg,
+    }
+    if result is not None and result["measured_smooth_deg"] is not None:
+        meta["normal_error_measured_deg"] = result["measured_smooth_deg"]
+        meta["normal_error_meets_target"] = bool(result["meets_target"])
+    surface = grids.surface
+    out = [g.replace(metadata={**g.metadata, **meta}) if g is surface else g for g in grids.grids]
+    return ErrorTargetResult(GridSet(out, metadata=grids.metadata), plan, h, result, attempts)
