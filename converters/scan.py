@@ -40,11 +40,11 @@ raw values its footprint can see (per-input-block "above iso" / "at or below"
 flags): only blocks that see both sides, and the band around them, reach the
 filters and kernels; the others become inside tiles or stay empty. The rest is
 processed in slabs along the first output axis (``slab_memory`` bytes of working
-set each, default :data:`SLAB_BYTES`), with float32 working arrays and about 35
+set each, default :data:`SLAB_BYTES`), with float32 working arrays and about 30
 bytes of state per output voxel of the slab; nothing is copied to float64. On
 ``engine.nii.gz`` (256 x 256 x 128 uint8) the default makes two slabs and peaks at
-about 165 MiB above the input; ``slab_memory=64 * 2**20`` halves that for about
-30 % more CPU time (each slab recomputes five margin planes).
+about 120 MiB above the input; ``slab_memory=64 * 2**20`` halves that for about
+20 % more CPU time (each slab recomputes five margin planes).
 """
 
 from __future__ import annotations
@@ -322,12 +322,16 @@ def _reinit_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_widt
     else:
         ext = np.zeros(3, np.int64)
     # Slab thickness (output planes, multiple of 8) from the working-set target.
-    plane_out = int(ext[1] * ext[2]) * 40
+    plane_out = int(ext[1] * ext[2]) * 30  # bytes of kernel state per output voxel
     ratio = np.abs(np.linalg.inv(A) @ Lout).sum(1)  # input voxels per output voxel, per axis
     in_plane = float((ratio[1] * ext[1] + 20) * (ratio[2] * ext[2] + 20)) * 12
     per_plane = plane_out + in_plane * ratio[0]
     limit = SLAB_BYTES if slab_bytes is None else slab_bytes
     thick = max(8, int(limit // max(per_plane, 1.0)) // 8 * 8)
+    # As many slabs as the target needs, of even thickness (no thin last slab paying
+    # the full margins).
+    span = int(hi_b[0] - lo_b[0])
+    thick = -(-span // -(-span // thick) // 8) * 8 if span > 0 else thick
     margin_in = int(math.ceil(4.0 * float(sigma.max()))) + _SPLINE_MARGIN + 2
     parts = []
     tol = 1e-4 * h
@@ -357,12 +361,13 @@ def _reinit_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_widt
         raw = volume.data[r_lo[0]:r_hi[0] + 1, r_lo[1]:r_hi[1] + 1, r_lo[2]:r_hi[2] + 1]
         dens = _smooth(np.ascontiguousarray(prep(raw), dtype=np.float32), sigma)
         coef = _k.bspline_prefilter3(dens)
-        values, active = _k.reinit_slab(
-            coef, dens, r_lo.astype(np.float64), Ainv, Sigma, Lout, t_rel, a_lo, a_shape,
-            np.asarray(in_lo, np.float64), np.asarray(in_hi, np.float64),
-            float(iso), float(bg), layers, 12, tol, h,
-        )
-        del coef, dens
+        off = r_lo.astype(np.float64)
+        inside, valid = _k.slab_signs(dens, off, Ainv, Lout, t_rel, a_lo, a_shape, np.asarray(in_lo, np.float64),
+                                      np.asarray(in_hi, np.float64), float(iso))
+        del dens  # the signs are all the kernel needs of it
+        values, active = _k.reinit_from_signs(coef, inside, valid, off, Ainv, Sigma, Lout, t_rel, a_lo,
+                                              float(iso), float(bg), layers, 12, tol, h)
+        del coef, inside, valid
         core = slice(m, m + (c1 - c0))
         parts.append(_blocks(values[core], active[core], (c0, int(a_lo[1]), int(a_lo[2])),
                              background=bg, level_set=True))

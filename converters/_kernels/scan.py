@@ -640,36 +640,35 @@ def _box_sum_lines(a, r, axis):
 
 
 @njit(parallel=True)
-def _ring1_sums(st, corr, n):
-    s = np.zeros(n, dtype=np.float32)
-    c = np.zeros(n, dtype=np.float32)
-    for v in prange(n):
+def _ring1_means(st, s, c):
+    """``s / c`` at ring-1 voxels, 0 elsewhere, in place in ``s``."""
+    for v in prange(st.size):
         if st[v] == 1:
-            s[v] = corr[v]
-            c[v] = 1.0
-    return s, c
+            s[v] = s[v] / c[v]
+        else:
+            s[v] = 0.0
 
 
 @njit(parallel=True)
-def _ring1_means(idx, st, s, c):
-    out = np.zeros(s.size, dtype=np.float32)
-    for q in prange(idx.size):
-        v = idx[q]
-        if st[v] == 1:
-            out[v] = s[v] / c[v]
-    return out
+def _ring1_counts(st, c):
+    for v in prange(st.size):
+        c[v] = 1 if st[v] == 1 else 0
 
 
 def _average_shift_box(idx, st, corr, nx, ny, nz, radius):
-    """:func:`_average_shift` by separable box sums (three passes instead of a
-    ``(2 radius + 1)^3`` gather per voxel; the same mean up to rounding)."""
-    s, c = _ring1_sums(st, corr, nx * ny * nz)
-    s3 = s.reshape((nx, ny, nz))
+    """:func:`_average_shift` by separable box sums, in place in ``corr`` (three
+    passes instead of a ``(2 radius + 1)^3`` gather per voxel; the same mean up to
+    rounding). ``corr`` must be 0 off ring 1, as :func:`_project_near` leaves it;
+    the counts take one byte a voxel (two beyond radius 2)."""
+    c = np.empty(nx * ny * nz, dtype=np.uint8 if radius <= 2 else np.uint16)
+    _ring1_counts(st, c)
+    s3 = corr.reshape((nx, ny, nz))
     c3 = c.reshape((nx, ny, nz))
     for axis in range(3):
         _box_sum_lines(s3, radius, axis)
         _box_sum_lines(c3, radius, axis)
-    return _ring1_means(idx, st, s, c)
+    _ring1_means(st, corr, c)
+    return corr
 
 
 @njit(parallel=True)
@@ -809,12 +808,34 @@ def reinit_slab(coef, dens, off, Ainv, Sigma, Lout, tout, out_lo, out_shape, val
         ``+-background`` where inactive.
     active : (X, Y, Z) bool
     """
+    inside, valid = slab_signs(dens, off, Ainv, Lout, tout, out_lo, out_shape, valid_lo, valid_hi, iso)
+    return reinit_from_signs(coef, inside, valid, off, Ainv, Sigma, Lout, tout, out_lo, iso, background, layers,
+                             maxit, tol, maxstep, shift_radius, ring_maxit)
+
+
+def slab_signs(dens, off, Ainv, Lout, tout, out_lo, out_shape, valid_lo, valid_hi, iso):
+    """The first phase of :func:`reinit_slab`: inside and data-box flags of the slab.
+
+    Split out so the caller can free the density before the projections (it is
+    needed for nothing else).
+
+    Returns
+    -------
+    inside, valid : (X, Y, Z) bool
+    """
     nx, ny, nz = (int(x) for x in out_shape)
     out_lo = np.ascontiguousarray(out_lo, dtype=np.int64)
     m = Ainv @ Lout
     on_nodes = bool(np.allclose(m, np.round(m), atol=1e-9) and np.allclose(tout, 0.0))
-    inside, valid = _sign_and_valid(dens, off, Ainv, Lout, tout, out_lo, nx, ny, nz, valid_lo, valid_hi, iso,
-                                    on_nodes)
+    return _sign_and_valid(dens, off, Ainv, Lout, tout, out_lo, nx, ny, nz, valid_lo, valid_hi, iso, on_nodes)
+
+
+def reinit_from_signs(coef, inside, valid, off, Ainv, Sigma, Lout, tout, out_lo, iso, background, layers, maxit,
+                      tol, maxstep, shift_radius=2, ring_maxit=4):
+    """The rest of :func:`reinit_slab`, from :func:`slab_signs`' flags (``inside`` is
+    updated in place by the projections)."""
+    nx, ny, nz = inside.shape
+    out_lo = np.ascontiguousarray(out_lo, dtype=np.int64)
     idx = np.flatnonzero(_near_mask(inside, valid))
     n = nx * ny * nz
     if layers + 1 > 127:

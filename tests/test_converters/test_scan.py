@@ -157,9 +157,9 @@ def test_average_shift_box_matches_a_gather():
     rng = np.random.default_rng(3)
     shape = (11, 9, 14)
     st = np.where(rng.random(shape) < 0.3, 1, rng.integers(0, 3, shape) * 2).astype(np.int16).ravel()
-    corr = rng.normal(size=st.size).astype(np.float32)
+    corr = np.where(st == 1, rng.normal(size=st.size), 0.0).astype(np.float32)  # as the near pass leaves it
     idx = np.flatnonzero(st > 0)
-    got = ks._average_shift_box(idx, st, corr, *shape, 2)
+    got = ks._average_shift_box(idx, st, corr.copy(), *shape, 2)
     ring1 = (st == 1).reshape(shape).astype(float)
     box = np.ones((5, 5, 5))
     s = ndimage.convolve(np.where(st == 1, corr, 0).reshape(shape).astype(float), box, mode="constant")
