@@ -298,13 +298,19 @@ def _cmd_evaluate(args) -> int:
     from distmap.render import evaluate_phantom, truth_from_source, write_report_html
     from distmap.render.evaluate import evaluate
 
+    grid = truth = None
     if args.phantom is not None:
         result = evaluate_phantom(args.phantom, radius_voxels=args.radius_voxels, field=args.field)
+        if args.html is not None:
+            from distmap.render.evaluate import make_phantom
+
+            # The same phantom again (same seed), for the report's error view and render.
+            grid, truth = make_phantom(args.phantom, radius_voxels=args.radius_voxels, field=args.field)
     else:
         from distmap.converters.dispatch import read_path
 
-        grids = read_path(args.grid)
-        result = evaluate(grids.surface, truth_from_source(args.truth), samples=args.samples)
+        grid, truth = read_path(args.grid).surface, truth_from_source(args.truth)
+        result = evaluate(grid, truth, samples=args.samples)
     d = result.to_dict()
     if args.json_out is not None:
         from distmap.formats._atomic import atomic_path
@@ -312,7 +318,9 @@ def _cmd_evaluate(args) -> int:
         with atomic_path(args.json_out) as tmp:
             tmp.write_text(json.dumps(d, indent=2, default=str))
     if args.html is not None:
-        write_report_html(result, args.html)
+        from distmap.render.raycast import render_grid
+
+        write_report_html(result, args.html, grid=grid, truth=truth, render=render_grid(grid, size=384))
     print(f"samples: {d['samples']}")
     for est, st in d["normal_error_deg"].items():
         print(f"  normal error {est:>8}: mean {st['mean']:.4f} deg  p95 {st['p95']:.4f}  max {st['max']:.4f}")

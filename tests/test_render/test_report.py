@@ -29,8 +29,56 @@ def report(tmp_path_factory):
     return path, res
 
 
+TORUS_SCENE = """
+[[shape]]
+type = "torus"
+major_radius = 1.0
+minor_radius = 0.35
+rotate = { euler_degrees = [30.0, 10.0, 0.0] }
+"""
+
+
+@pytest.fixture(scope="module")
+def cli_report(tmp_path_factory):
+    """The report that ``distmap evaluate GRID --truth SOURCE --html`` writes."""
+    from distmap.cli import main
+
+    d = tmp_path_factory.mktemp("cli_report")
+    (d / "torus.toml").write_text(TORUS_SCENE, encoding="utf-8")
+    assert main(["convert", str(d / "torus.toml"), "-o", str(d / "torus.vdb"), "--voxel-size", "0.06"]) == 0
+    path = d / "report.html"
+    assert main(["evaluate", str(d / "torus.vdb"), "--truth", str(d / "torus.toml"), "--samples", "3000",
+                 "--html", str(path)]) == 0
+    return path, None
+
+
 def _images(text):
     return re.findall(r'<img alt="([^"]*)" src="data:image/png;base64,([^"]+)"', text)
+
+
+def _error_view(text) -> np.ndarray:
+    """The decoded error-view image of a report (RGB float in [0, 255])."""
+    views = [b64 for alt, b64 in _images(text) if alt == "error view render"]
+    assert len(views) == 1, "the report has no error view"
+    return np.asarray(Image.open(io.BytesIO(base64.b64decode(views[0]))).convert("RGB"), dtype=float)
+
+
+def _assert_not_blank(img: np.ndarray) -> None:
+    # The view is a picture of the object in colour-mapped errors on a flat background
+    # (plus a colour bar): many distinct colours, and a good part of it away from the
+    # background colour of its corner.
+    flat = img.reshape(-1, 3)
+    assert len(np.unique(flat.round(), axis=0)) > 30
+    away = np.abs(flat - img[2, 2]).sum(1) > 30
+    assert 0.05 < away.mean() < 0.95
+
+
+def test_cli_report_includes_the_error_view(cli_report):
+    path, _ = cli_report
+    text = path.read_text(encoding="utf-8")
+    alts = {a for a, _ in _images(text)}
+    assert {"error view render", "render", "histogram of normal errors"} <= alts
+    _assert_not_blank(_error_view(text))
 
 
 def test_report_is_self_contained_with_valid_images(report):
@@ -63,21 +111,30 @@ def _chromium(args, tmp_path, timeout=120):
 
 
 @pytest.mark.skipif(CHROMIUM is None, reason="chromium is not installed")
-def test_report_renders_in_headless_chromium_with_its_images(report, tmp_path):
-    path, _ = report
-    n_img = len(_images(path.read_text(encoding="utf-8")))
-    # A copy with a probe that records how many images decoded, read back from the DOM.
+@pytest.mark.parametrize("which", ["library", "cli"], ids=["library", "cli"])
+def test_report_renders_in_headless_chromium_with_its_images(which, request, tmp_path):
+    path, _ = request.getfixturevalue({"library": "report", "cli": "cli_report"}[which])
+    text = path.read_text(encoding="utf-8")
+    n_img = len(_images(text))
+    # The error view is there and shows something.
+    _assert_not_blank(_error_view(text))
+    # A copy with a probe that records how many images decoded, and the decoded size of
+    # the error view, read back from the DOM.
     probe = tmp_path / "probe.html"
-    probe.write_text(path.read_text(encoding="utf-8").replace(
+    probe.write_text(text.replace(
         "</body>",
         "<script>window.addEventListener('load', () => { const ok = [...document.images].filter("
         "i => i.complete && i.naturalWidth > 0).length; document.body.setAttribute('data-loaded', "
-        "ok + '/' + document.images.length); });</script></body>"), encoding="utf-8")
+        "ok + '/' + document.images.length); const ev = [...document.images].find("
+        "i => i.alt === 'error view render'); document.body.setAttribute('data-error-view', "
+        "ev ? ev.naturalWidth + 'x' + ev.naturalHeight : 'none'); });</script></body>"), encoding="utf-8")
     r = _chromium(["--virtual-time-budget=10000", "--dump-dom", probe.as_uri()], tmp_path)
     assert r.returncode == 0, r.stderr[-2000:]
     m = re.search(r'data-loaded="(\d+)/(\d+)"', r.stdout)
     assert m, r.stdout[:500]
     assert int(m.group(1)) == int(m.group(2)) == n_img
+    ev = re.search(r'data-error-view="(\d+)x(\d+)"', r.stdout)
+    assert ev and int(ev.group(1)) > 50 and int(ev.group(2)) > 50, r.stdout[:500]
     # And a screenshot of the report itself is not blank.
     shot = tmp_path / "shot.png"
     r = _chromium([f"--screenshot={shot}", "--window-size=1100,1600", path.as_uri()], tmp_path)
