@@ -108,6 +108,14 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--scale", type=_positive, default=None, help="mesh: multiply coordinates (unit change)")
     c.add_argument("--sign", default=None, help="mesh sign method: auto, winding, pseudonormal, flood, parity")
     c.add_argument("--repair", action="store_true", default=None, help="repair the mesh first (reported)")
+    c.add_argument("--exterior-width", type=_positive, default=None,
+                   help="mesh: band width outside the surface, voxels (default --half-width)")
+    c.add_argument("--interior-width", type=_positive, default=None,
+                   help="mesh: band width inside the surface, voxels (default --half-width)")
+    c.add_argument("--confidence-mask", action="store_true", default=None,
+                   help="mesh: also write grid 'sign_uncertain', the band voxels whose sign is uncertain")
+    c.add_argument("--split-parts", action="store_true", default=None,
+                   help="mesh: one grid per part (glTF mesh node, 3MF object, OBJ object), named after it")
     c.add_argument("--iso", type=_iso, default=None, help="scan iso-value, or 'auto' (Otsu)")
     c.add_argument("--label", type=_label, default=None, help="label map: one label, or 'all'")
     c.add_argument("--sigma", type=float, default=None,
@@ -206,6 +214,8 @@ def _cmd_convert(args) -> int:
         voxel_size, voxel_unit = args.voxel_size
     options = dict(
         interior=args.interior, sign=args.sign, repair=args.repair, iso=args.iso, label=args.label,
+        exterior_width=args.exterior_width, interior_width=args.interior_width,
+        confidence_mask=args.confidence_mask, split_parts=args.split_parts,
         resolution=args.resolution, scale=args.scale, sigma=args.sigma, method=args.method, exact=args.exact, voxel_unit=voxel_unit,
         slab_memory=args.slab_memory,
         assembly=args.assembly, normals=None if args.normals in (None, "none") else True,

@@ -74,3 +74,36 @@ def test_winding_sign_of_the_open_sample_mesh_is_recorded(tmp_path, capsys):
     g = vdb.read(out)["surface"]
     assert g.metadata["sign_method"] == "winding" and g.metadata["sign_requested"] == "winding"
     assert g.active_voxels > 1000
+
+
+def test_band_widths_confidence_mask_and_parts_through_the_cli(tmp_path, capsys):
+    # Two objects in one OBJ: the unit cube and the same cube moved by 3 along x.
+    lines = ["o left"] + [f"v {x} {y} {z}" for x, y, z in CUBE_V]
+    lines += ["f " + " ".join(str(i + 1) for i in face) for face in CUBE_F]
+    lines += ["o right"] + [f"v {x + 3} {y} {z}" for x, y, z in CUBE_V]
+    lines += ["f " + " ".join(str(i + 9) for i in face) for face in CUBE_F]
+    src = tmp_path / "two.obj"
+    src.write_text("\n".join(lines) + "\n")
+    out = tmp_path / "two.vdb"
+    assert main(["convert", str(src), "-o", str(out), "--voxel-size", "0.05", "--exterior-width", "2",
+                 "--interior-width", "5", "--split-parts"]) == 0
+    gs = vdb.read(out)
+    assert set(gs) == {"left", "right"}
+    for name, dx in (("left", 0.0), ("right", 3.0)):
+        g = gs[name]
+        ijk, val = g.active_ijk()
+        p = g.transform.index_to_world(ijk) - [dx, 0, 0]
+        q = np.abs(p - 0.5) - 0.5
+        truth = np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0)
+        assert np.max(np.abs(val - truth)) < 1e-6
+        assert val.min() == pytest.approx(-0.2) and val.max() < 0.1  # active: 5 voxels in (0.25 is not < 5), 2 out
+        assert g.background == pytest.approx(0.1, rel=1e-6)
+    # A mesh with a hole: the uncertain voxels come out as a second grid.
+    holed = tmp_path / "holed.obj"
+    _obj(holed, CUBE_V, CUBE_F[2:])  # the bottom face removed
+    out2 = tmp_path / "holed.vdb"
+    assert main(["convert", str(holed), "-o", str(out2), "--voxel-size", "0.05", "--sign", "winding",
+                 "--confidence-mask"]) == 0
+    gs2 = vdb.read(out2)
+    assert set(gs2) == {"surface", "sign_uncertain"}
+    assert gs2["sign_uncertain"].active_voxels == gs2["surface"].metadata["sign_uncertain_voxels"] > 0
