@@ -35,6 +35,7 @@ import numpy as np
 from distmap.converters._kernels import bvh as _bvh
 from distmap.converters._kernels import components as _cc
 from distmap.converters._kernels import pseudonormal as _pn
+from distmap.converters._kernels import topology as _tk
 from distmap.converters._kernels import triangle_distance as _td
 from distmap.converters._mesh_io import Mesh, load_mesh
 from distmap.converters._repair import RepairReport, repair_mesh
@@ -235,14 +236,10 @@ def _band(tris: np.ndarray, width: float, h: float, limit: int, box=None):
     if not len(keys):  # a clip box the band does not reach
         return (np.zeros(0, np.int64), np.zeros((0, 3), np.int64), np.zeros((0, 512)),
                 np.zeros((0, 512), np.int32), (lo, hi))
-    order = np.argsort(keys, kind="stable")
-    keys = keys[order]
+    ukeys, starts, order = _tk.group_by_key(keys)  # a stable sort by block, in linear time
+    del keys
     ptris = ptris[order]
     del order
-    first = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
-    ukeys = keys[first]
-    starts = np.append(first, len(keys)).astype(np.int64)
-    del keys
     n = len(ukeys)
     need = n * 512 * _BYTES_PER_BAND_VOXEL
     if need > limit:

@@ -258,3 +258,63 @@ def duplicate_faces(ids, keep):
                 break
             h = (h + 1) & mask
     return dup
+
+
+@njit
+def group_by_key(keys):
+    """Stable grouping of int64 keys: what ``np.argsort(keys, kind="stable")`` gives, in O(n).
+
+    Keys are numbered by a hash table, counted, and scattered in input order into
+    the slots of their sorted distinct values (a counting sort over the distinct
+    keys, which are few next to the pairs).
+
+    Returns
+    -------
+    unique : (U,) int64
+        Distinct keys, ascending.
+    starts : (U + 1,) int64
+        Group ``u`` is ``order[starts[u]:starts[u + 1]]``.
+    order : (n,) int64
+        Input positions, grouped by key in ascending key order, ascending within a group.
+    """
+    n = keys.shape[0]
+    cap = _capacity(n)
+    mask = cap - 1
+    table = np.full(cap, -1, np.int64)
+    first_of = np.empty(n, np.int64)  # distinct key -> first position
+    gid = np.empty(n, np.int64)
+    nu = 0
+    for i in range(n):
+        k = keys[i]
+        h = _hash3(k, 0, 0, mask)
+        while True:
+            j = table[h]
+            if j < 0:
+                table[h] = nu
+                first_of[nu] = i
+                gid[i] = nu
+                nu += 1
+                break
+            if keys[first_of[j]] == k:
+                gid[i] = j
+                break
+            h = (h + 1) & mask
+    uk = np.empty(nu, np.int64)
+    for u in range(nu):
+        uk[u] = keys[first_of[u]]
+    rank_order = np.argsort(uk)
+    rank = np.empty(nu, np.int64)
+    for r in range(nu):
+        rank[rank_order[r]] = r
+    starts = np.zeros(nu + 1, np.int64)
+    for i in range(n):
+        starts[rank[gid[i]] + 1] += 1
+    for r in range(nu):
+        starts[r + 1] += starts[r]
+    fill = starts[:nu].copy()
+    order = np.empty(n, np.int64)
+    for i in range(n):
+        r = rank[gid[i]]
+        order[fill[r]] = i
+        fill[r] += 1
+    return uk[rank_order], starts, order

@@ -712,3 +712,15 @@ def test_coarse_seeds_give_steps_by_breadth_first_search():
             members = np.flatnonzero(owner[c] == part)
             assert sorted(dist) == members.tolist()  # a part is exactly what the seed reaches
             assert all(steps[c, w] == d for w, d in dist.items())
+
+
+def test_group_by_key_is_a_stable_argsort():
+    from distmap.converters._kernels import topology as ktop
+
+    rng = np.random.default_rng(5)
+    keys = rng.integers(-50, 50, size=5000) * 1_000_003 + (1 << 40)
+    uk, starts, order = ktop.group_by_key(keys)
+    ref = np.argsort(keys, kind="stable")
+    assert np.array_equal(order, ref)
+    assert np.array_equal(uk, np.unique(keys))
+    assert np.array_equal(np.diff(starts), np.unique(keys, return_counts=True)[1])
