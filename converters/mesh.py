@@ -197,7 +197,7 @@ def _block_origins(keys: np.ndarray) -> np.ndarray:
 
 def _spatial_order(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     """Stable Morton order of triangle centroids (duplicates keep their order)."""
-    c = v[f].mean(axis=1)
+    c = _tk.centroids(v, f)
     lo = c.min(axis=0)
     ext = float(np.max(c.max(axis=0) - lo))
     scale = ((1 << 21) - 1) / ext if ext > 0 else 0.0
@@ -444,7 +444,7 @@ def mesh_to_sdf(
             f"at voxel size {h:g}), over the limit of {_gib(limit)}; use a larger voxel size"
         )
 
-    tris = np.ascontiguousarray((v / h)[f].reshape(-1, 9))
+    tris = _tk.triangle_corners(v, f, h)  # bit for bit (v / h)[f]
     stages.mark("checks")
     keys, origins, dist, nearest, (tlo, thi) = _band(tris, width, h, limit, box)
     stages.mark("band")

@@ -318,3 +318,26 @@ def group_by_key(keys):
         order[fill[r]] = i
         fill[r] += 1
     return uk[rank_order], starts, order
+
+
+@njit(parallel=True)
+def triangle_corners(vertices, faces, h):
+    """(F, 9) corners ``ax ay az bx by bz cx cy cz`` of each face, divided by ``h`` (to index space)."""
+    f = faces.shape[0]
+    out = np.empty((f, 9), np.float64)
+    for t in prange(f):
+        for c in range(3):
+            for a in range(3):
+                out[t, 3 * c + a] = vertices[faces[t, c], a] / h
+    return out
+
+
+@njit(parallel=True)
+def centroids(vertices, faces):
+    """(F, 3) centroid of each face."""
+    f = faces.shape[0]
+    out = np.empty((f, 3), np.float64)
+    for t in prange(f):
+        for a in range(3):
+            out[t, a] = (vertices[faces[t, 0], a] + vertices[faces[t, 1], a] + vertices[faces[t, 2], a]) / 3.0
+    return out

@@ -724,3 +724,13 @@ def test_group_by_key_is_a_stable_argsort():
     assert np.array_equal(order, ref)
     assert np.array_equal(uk, np.unique(keys))
     assert np.array_equal(np.diff(starts), np.unique(keys, return_counts=True)[1])
+
+
+def test_triangle_corners_and_centroids_match_numpy_bit_for_bit():
+    from distmap.converters._kernels import topology as ktop
+
+    rng = np.random.default_rng(8)
+    v = rng.normal(size=(50, 3))
+    f = rng.integers(0, 50, size=(200, 3))
+    assert np.array_equal(ktop.triangle_corners(v, f, 0.013), (v / 0.013)[f].reshape(-1, 9))
+    assert np.allclose(ktop.centroids(v, f), v[f].mean(axis=1), rtol=0, atol=1e-15)
