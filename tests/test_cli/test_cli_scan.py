@@ -88,12 +88,30 @@ def _truncated_nifti(tmp_path: Path, ball: Path) -> Path:
     return p
 
 
+def _complex_nifti(tmp_path: Path, ball: Path) -> Path:
+    import nibabel as nib
+
+    p = tmp_path / "cplx.nii"
+    nib.save(nib.Nifti1Image(np.zeros((4, 4, 4), np.complex64), np.eye(4)), str(p))
+    return p
+
+
+def _short_mhd(tmp_path: Path, ball: Path) -> Path:
+    (tmp_path / "m.raw").write_bytes(b"\0" * 60)
+    p = tmp_path / "m.mhd"
+    p.write_text("ObjectType = Image\nNDims = 3\nDimSize = 4 4 4\nElementType = MET_UCHAR\n"
+                 "ElementDataFile = m.raw\n")
+    return p
+
+
 HEADER = "NRRD0004\ntype: {t}\ndimension: 3\nsizes: 4 4 4\nendian: little\nencoding: raw\n\n"
 
 BAD = {
     "size-mismatch": (lambda tmp, ball: _nrrd(tmp / "short.nrrd", HEADER.format(t="short"), b"\0" * 100),
                       [], r"short\.nrrd: header says 4x4x4 voxels of int16 \(128 bytes\), but .* holds 100 bytes"),
     "truncated-nifti": (_truncated_nifti, [], r"cut\.nii: "),
+    "mhd-size-mismatch": (_short_mhd, [], r"m\.mhd: .*64 bytes.*60 bytes"),
+    "unsupported-dtype-nifti": (_complex_nifti, [], r"cplx\.nii: unsupported voxel type complex64"),
     "unsupported-dtype": (lambda tmp, ball: _nrrd(tmp / "blk.nrrd", HEADER.format(t="block"), b"\0" * 64),
                           [], r"blk\.nrrd: NRRD type 'block'"),
     "nothing-above-iso": (lambda tmp, ball: ball, ["--iso", "5000"], r"ball\.nii\.gz: nothing above iso 5000"),
