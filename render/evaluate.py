@@ -45,12 +45,20 @@ __all__ = [
     "evaluate_phantom",
     "error_view",
     "EDGE_BINS_VOXELS",
+    "THICKNESS_BINS_VOXELS",
+    "local_thickness",
 ]
 
 logger = logging.getLogger(__name__)
 
 #: Bin edges (voxels) of the distance to the nearest sharp edge.
 EDGE_BINS_VOXELS = (0.0, 1.0, 2.0, 4.0, 8.0, np.inf)
+#: Bin edges (voxels) of the local thickness: features below a voxel, walls thinner
+#: than two voxels (their two bands overlap: the zero set and the normals of one side
+#: see the other), thinner than four, and the rest.
+THICKNESS_BINS_VOXELS = (0.0, 1.0, 2.0, 4.0, np.inf)
+#: Thickness is traced this far (voxels); beyond it a sample counts as thick (inf).
+_THICKNESS_REACH_VOXELS = 4.0
 _STAT_KEYS = ("mean", "rms", "median", "p95", "p99", "max")
 
 
@@ -116,10 +124,16 @@ def error_stats(values) -> dict:
     return out
 
 
+def _ratio(a, b):
+    return None if a is None or b is None or not b > 0 else float(a / b)
+
+
 def _binned(values, dist_vox, edges=EDGE_BINS_VOXELS) -> list[dict]:
     out = []
     for lo, hi in zip(edges[:-1], edges[1:]):
-        sel = (dist_vox >= lo) & (dist_vox < hi)
+        # The open last bin holds the infinite distances too (no edge, or thicker than
+        # the traced reach).
+        sel = (dist_vox >= lo) & ((dist_vox < hi) | (np.isinf(hi) & (dist_vox == np.inf)))
         s = error_stats(values[sel])
         out.append({"lo_voxels": lo, "hi_voxels": None if np.isinf(hi) else hi, "count": s["count"],
                     "mean": s["mean"], "p95": s["p95"], "max": s["max"]})
@@ -154,6 +168,9 @@ class EvaluationResult:
         Estimated normal against the reference shape's normal.
     params : dict
         Estimators, samples, seed, sigma, edge angle.
+    thickness_voxels : (N,) float64 or None
+        Local thickness at each sample (:func:`local_thickness`), voxels; ``inf``
+        beyond the traced reach (4 voxels); None where the truth has no distance.
     """
 
     grid_info: dict
@@ -168,6 +185,7 @@ class EvaluationResult:
     faceting_error_deg: np.ndarray | None = field(repr=False, default=None)
     reference_errors: dict | None = field(repr=False, default=None)
     params: dict = field(default_factory=dict)
+    thickness_voxels: np.ndarray | None = field(repr=False, default=None)
 
     @property
     def samples(self) -> int:
@@ -200,9 +218,75 @@ class EvaluationResult:
             "faceting_error_deg": None if self.faceting_error_deg is None else error_stats(self.faceting_error_deg),
             "normal_error_vs_reference_deg": None if self.reference_errors is None else
             {k: error_stats(v) for k, v in self.reference_errors.items()},
+            "stability": self.stability(),
             "grid": self.grid_info,
             "truth": self.truth_info,
             "params": self.params,
+        }
+
+    def stability(self) -> dict:
+        """Where the error is large, instead of a mean over the whole surface.
+
+        Returns
+        -------
+        dict
+            ``thickness_bins``: per estimator, the error by local thickness
+            (:data:`THICKNESS_BINS_VOXELS`), or None without thickness;
+            ``position_by_thickness``: ``|phi|`` at the true surface (voxels) in the
+            same bins; ``regions``: one entry per fragile region that holds samples,
+            ``{region, count, fraction, mean_deg, p95_deg, max_deg, rest_mean_deg,
+            ratio, position_mean_voxels, position_max_voxels,
+            rest_position_mean_voxels, position_ratio}`` for the first estimator, a
+            ratio being the region's mean over the rest's (regions: ``sharp edge < 1
+            voxel``, ``sharp edge 1-2 voxels``, ``wall < 2 voxels``, ``feature < 1
+            voxel``); ``present``: the regions holding at least 1% of the samples;
+            ``flagged``: those of them whose mean normal or position error is at
+            least twice the rest's.
+        """
+        est0 = next(iter(self.normal_errors))
+        e0 = self.normal_errors[est0]
+        th = self.thickness_voxels
+        masks = {}
+        if self.edge_distance_voxels is not None:
+            ed = self.edge_distance_voxels
+            masks["sharp edge < 1 voxel"] = ed < 1.0
+            masks["sharp edge 1-2 voxels"] = (ed >= 1.0) & (ed < 2.0)
+        if th is not None:
+            masks["wall < 2 voxels"] = th < 2.0
+            masks["feature < 1 voxel"] = th < 1.0
+        regions = []
+        present = []
+        flagged = []
+        n = max(len(e0), 1)
+        for name, m in masks.items():
+            if not m.any():
+                continue
+            inside = error_stats(e0[m])
+            rest = error_stats(e0[~m])
+            pin = error_stats(self.position_error_voxels[m])
+            prest = error_stats(self.position_error_voxels[~m])
+            frac = float(m.sum() / n)
+            row = {"region": name, "count": int(m.sum()), "fraction": frac, "mean_deg": inside["mean"],
+                   "p95_deg": inside["p95"], "max_deg": inside["max"], "rest_mean_deg": rest["mean"],
+                   "ratio": _ratio(inside["mean"], rest["mean"]),
+                   "position_mean_voxels": pin["mean"], "position_max_voxels": pin["max"],
+                   "rest_position_mean_voxels": prest["mean"],
+                   "position_ratio": _ratio(pin["mean"], prest["mean"])}
+            regions.append(row)
+            if frac >= 0.01:
+                present.append(name)
+                # A region that is the whole surface (no rest) has nothing to compare with.
+                if any(r is not None and r >= 2.0 for r in (row["ratio"], row["position_ratio"])):
+                    flagged.append(name)
+        return {
+            "estimator": est0,
+            "thickness_bins": None if th is None else
+            {k: _binned(v, th, THICKNESS_BINS_VOXELS) for k, v in self.normal_errors.items()},
+            "position_by_thickness": None if th is None else
+            _binned(self.position_error_voxels, th, THICKNESS_BINS_VOXELS),
+            "regions": regions,
+            "present": present,
+            "flagged": flagged,
         }
 
     def worst(self, estimator: str = "cd2", n: int = 10) -> list[dict]:
@@ -277,6 +361,89 @@ def _sign_errors(grid: Grid, truth: Truth, rng, limit: int, iso: float, tol_voxe
     n = int(far.sum())
     return {"checked": n, "errors": int(wrong.sum()), "fraction": float(wrong.sum() / n) if n else 0.0,
             "tolerance_voxels": tol_voxels}
+
+
+#: Budget of truth-query work for thickness tracing (points times steps times cost).
+_THICKNESS_BUDGET = 2e8
+
+
+def local_thickness(truth, points, normals, *, voxel_size: float, reach_voxels: float = _THICKNESS_REACH_VOXELS,
+                    max_steps: int = 96) -> np.ndarray | None:
+    """Thickness of the solid behind each surface point, in voxels.
+
+    From each point the ray along the inward normal is sphere-traced through the
+    truth's signed distance (inside, ``|sdf|`` is a safe step: Hart, "Sphere
+    tracing", The Visual Computer 12, 1996) to where it leaves the solid: a wall's
+    thickness on its faces, a wire's or a small part's diameter, the far side of a
+    convex part. Unlike the inscribed-ball radius it does not shrink at convex edges,
+    which the edge distance covers.
+
+    Parameters
+    ----------
+    truth : Truth
+    points, normals : (N, 3) float64
+        Surface points and their unit outward normals.
+    voxel_size : float
+        The unit of the result, world units.
+    reach_voxels : float
+        Rays are traced this far; samples thicker than it get ``inf``.
+    max_steps : int
+        Steps per ray; a ray that runs out (an inexact distance bound) gets ``inf``.
+
+    Returns
+    -------
+    (N,) float64 or None
+        Voxels; None when the truth has no signed distance, or when its queries are
+        so costly (a large mesh) that tracing every sample would exceed a fixed
+        budget; then the samples past the budget get NaN.
+    """
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    h = float(voxel_size)
+    if not len(p) or truth.sdf(p[:1]) is None:
+        return None
+    limit = int(_THICKNESS_BUDGET / max_steps / max(truth.query_cost, 1.0))
+    out = np.full(len(p), np.nan)
+    m = min(len(p), max(limit, 0))
+    if m == 0:
+        return None
+    p, n = p[:m], n[:m]
+    reach = reach_voxels * h
+    tol = 1e-3 * h
+    # Start just inside; a wall thinner than the start is found by the first sample.
+    t = np.full(m, 0.02 * h)
+    thick = np.full(m, np.inf)
+    live = np.ones(m, bool)
+    prev = np.zeros(m)
+    for _ in range(max_steps):
+        idx = np.flatnonzero(live)
+        if not idx.size:
+            break
+        d = truth.sdf(p[idx] - t[idx, None] * n[idx])
+        out_now = d >= -tol
+        # Left the solid: bisect between the last inside point and here.
+        done = idx[out_now]
+        if done.size:
+            lo = prev[done].copy()
+            hi = t[done].copy()
+            for _ in range(12):
+                mid = 0.5 * (lo + hi)
+                dm = truth.sdf(p[done] - mid[:, None] * n[done])
+                ins = dm < 0
+                lo = np.where(ins, mid, lo)
+                hi = np.where(ins, hi, mid)
+            thick[done] = 0.5 * (lo + hi)
+            live[done] = False
+        go = idx[~out_now]
+        prev[go] = t[go]
+        # At least 0.05 voxels a step: a ray that runs along a face just beside it
+        # (from a point at a rim) would otherwise crawl. A gap thinner than that
+        # between two parts can be stepped over.
+        t[go] = t[go] + np.maximum(-d[~out_now], 0.05 * h)
+        beyond = go[t[go] > reach]
+        live[beyond] = False
+    out[:m] = thick / h
+    return out
 
 
 def evaluate(grid, truth, *, estimators=("cd2", "cd4", "bspline"), samples: int = 20000, seed: int = 0,
@@ -366,13 +533,14 @@ def evaluate(grid, truth, *, estimators=("cd2", "cd4", "bspline"), samples: int 
 
     eik = _eikonal(g, rng, int(eikonal_samples)) if level_set else None
     sign = _sign_errors(g, tr, rng, int(sign_samples), iso, float(sign_tolerance_voxels))
+    thick = local_thickness(tr, points, true_n, voxel_size=h)
 
     info = {"name": g.name, "class": g.grid_class.value, "voxel_size": h, "background": g.background,
             "half_width": g.half_width if level_set else None, "active_voxels": g.active_voxels}
     params = {"estimators": [str(e) for e in ests], "samples": samples, "seed": int(seed), "sigma": sigma,
               "isovalue": iso, "edge_angle_deg": float(edge_angle_deg)}
     return EvaluationResult(info, tr.describe(), points, true_n, errors, pos, edge_vox, eik, sign, facet,
-                            ref_err, params)
+                            ref_err, params, thick)
 
 
 # -- phantoms ---------------------------------------------------------------------------
@@ -471,7 +639,7 @@ def evaluate_phantom(kind: Phantom | str = Phantom.SPHERE, *, radius_voxels: flo
                   radius_voxels=float(radius_voxels))
     return EvaluationResult(res.grid_info, res.truth_info, res.points, res.true_normals, res.normal_errors,
                             res.position_error_voxels, res.edge_distance_voxels, res.eikonal, res.sign,
-                            res.faceting_error_deg, res.reference_errors, params)
+                            res.faceting_error_deg, res.reference_errors, params, res.thickness_voxels)
 
 
 # -- error view -------------------------------------------------------------------------

@@ -197,6 +197,40 @@ def report_html(result: EvaluationResult, *, title: str | None = None, grid=None
     elif result.edge_distance_voxels is not None:
         parts.append("<p class='note'>The true surface has no sharp edges.</p>")
 
+    st = d["stability"]
+    if st["regions"] or st["thickness_bins"] is not None:
+        parts.append("<h2>Stability: where the error is large</h2>")
+        parts.append("<p class='note'>Error in fragile regions against the rest of the surface "
+                     f"({html.escape(str(st['estimator']))}): near sharp edges, across walls thinner than two "
+                     "voxels (local thickness along the inward normal), at features below a voxel. "
+                     "</p>")
+        present = ", ".join(html.escape(f) for f in st["present"]) or "none"
+        flagged = ", ".join(html.escape(f) for f in st["flagged"]) or "none"
+        parts.append(f"<p>Regions with at least 1% of the samples: {present}. <b>Flagged</b> (twice the rest's "
+                     f"mean normal or position error): {flagged}.</p>")
+        rows = []
+        for r in st["regions"]:
+            rows.append(f"<tr><td class='l'>{html.escape(r['region'])}</td><td>{r['count']}</td>"
+                        f"<td>{100 * r['fraction']:.2f}%</td><td>{_fmt(r['mean_deg'])}</td><td>{_fmt(r['p95_deg'])}</td>"
+                        f"<td>{_fmt(r['max_deg'])}</td><td>{_fmt(r['rest_mean_deg'])}</td><td>{_fmt(r['ratio'])}</td>"
+                        f"<td>{_fmt(r['position_mean_voxels'])}</td><td>{_fmt(r['position_ratio'])}</td></tr>")
+        if rows:
+            parts.append("<table><tr><th class='l'>region</th><th>samples</th><th>share</th><th>mean (deg)</th>"
+                         "<th>p95</th><th>max</th><th>rest mean</th><th>ratio</th><th>|phi| mean (voxels)</th>"
+                         "<th>ratio</th></tr>" + "".join(rows) + "</table>")
+        if st["thickness_bins"] is not None:
+            rows = []
+            pos = st["position_by_thickness"]
+            for name, bins in st["thickness_bins"].items():
+                for b, pb in zip(bins, pos):
+                    hi = "∞" if b["hi_voxels"] is None else _fmt(b["hi_voxels"])
+                    rows.append(f"<tr><td class='l'>{html.escape(name)}</td><td>{_fmt(b['lo_voxels'])}–{hi}</td>"
+                                f"<td>{b['count']}</td><td>{_fmt(b['mean'])}</td><td>{_fmt(b['p95'])}</td>"
+                                f"<td>{_fmt(b['max'])}</td><td>{_fmt(pb['mean'])}</td></tr>")
+            parts.append("<table><tr><th class='l'>estimator</th><th>thickness (voxels)</th><th>count</th>"
+                         "<th>mean (deg)</th><th>p95</th><th>max</th><th>|phi| mean (voxels)</th></tr>"
+                         + "".join(rows) + "</table>")
+
     if error_image is None and grid is not None and truth is not None:
         img, _, vmax = error_view(grid, truth, estimator=estimator, size=view_size, cmap=cmap)
         error_image = (img, vmax)

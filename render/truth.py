@@ -313,14 +313,20 @@ class BoxTruth(Truth):
 # -- generic implicit shapes ------------------------------------------------------------
 def _normal_creases(points: np.ndarray, normals: np.ndarray, angle_deg: float) -> np.ndarray:
     """Approximate distance to creases from samples: half the distance to the nearest
-    sample whose normal differs by more than ``angle_deg`` (``inf`` if none)."""
+    sample whose normal differs by more than ``angle_deg`` (``inf`` if none).
+
+    A sample facing more than 120 degrees away is no crease but the far side of a thin
+    wall: without this rule every point of a wall thinner than the sample spacing
+    would count as on an edge. Edges sharper than 60 degrees inside are then missed;
+    the evaluator's thickness bins catch their tips instead.
+    """
     from scipy.spatial import cKDTree
 
     tree = cKDTree(points)
     k = min(64, len(points))
     dist, idx = tree.query(points, k=k)
     cosang = np.einsum("ij,ikj->ik", normals, normals[idx])
-    far = cosang < np.cos(np.radians(angle_deg))
+    far = (cosang < np.cos(np.radians(angle_deg))) & (cosang >= -0.5)
     d = np.where(far, dist, np.inf).min(1)
     return 0.5 * d
 

@@ -175,3 +175,67 @@ def test_evaluate_checks_its_grid():
     g = Grid.from_dense(np.ones((8, 8, 8), np.float32), transform=Transform.uniform(1.0), background=3.0)
     with pytest.raises(InvalidInputError, match="estimators must name at least one"):
         evaluate(g, SphereTruth((0, 0, 0), 1.0), estimators=())
+
+
+# -- stability: thin walls and features below a voxel -------------------------------------
+def _rotation(seed):
+    q, _ = np.linalg.qr(np.random.default_rng(seed).normal(size=(3, 3)))
+    return q * np.sign(np.linalg.det(q))
+
+
+@pytest.mark.parametrize("thickness_voxels", [0.6, 1.5, 3.0], ids=["t0.6", "t1.5", "t3.0"])
+def test_local_thickness_of_a_rotated_slab_is_its_thickness(thickness_voxels):
+    from distmap.render.evaluate import local_thickness
+    from distmap.render.truth import BoxTruth
+
+    h = 0.1
+    slab = BoxTruth((0.013, -0.021, 0.0071), (1.5, 1.5, 0.5 * thickness_voxels * h), rotation=_rotation(4))
+    p, n = slab.sample_surface(3000, np.random.default_rng(2))
+    th = local_thickness(slab, p, n, voxel_size=h)
+    big = np.abs(np.abs(n @ slab.rotation[:, 2]) - 1.0) < 1e-9
+    # On the two large faces the ray through the wall meets the other face: exactly
+    # the thickness (a point within 0.01 voxels of the rim may run down the side face
+    # instead). From the rims it runs 30 voxels along the slab: beyond the reach
+    # (but for points on a rim's own edges, which may run down a large face).
+    rim = np.abs(slab._local(p)[:, :2]).max(1) > 1.5 - 0.001
+    np.testing.assert_allclose(th[big & ~rim], thickness_voxels, atol=1e-3)
+    assert np.mean(np.isinf(th[~big])) > 0.95
+
+
+def test_stability_flags_a_fin_below_a_voxel_and_not_a_thick_cube():
+    from distmap.converters.implicit import Box, Union, implicit_to_sdf
+
+    h = 0.1
+    cube = Box(size=(1.2, 1.2, 1.2), center=(0.013, -0.021, 0.0071))
+    fin = Box(size=(2.4, 2.4, 0.6 * h), center=(1.8, 0.0, 0.03))
+    # The fin's two faces are 2 x 2.4^2 of the 8.64 + 11.52 (less the small overlap).
+    fin_share = 2 * 2.4 * 2.4 / (6 * 1.2 ** 2 + 2 * 2.4 * 2.4 + 4 * 2.4 * 0.06)
+    shape = Union(cube, fin)
+    st = evaluate(implicit_to_sdf(shape, voxel_size=h), shape, estimators=("cd2",), samples=6000,
+                  seed=1).to_dict()["stability"]
+    regions = {r["region"]: r for r in st["regions"]}
+    sub = regions["feature < 1 voxel"]
+    assert sub["fraction"] == pytest.approx(fin_share, abs=0.03)
+    # The fin's surface is not where the grid puts it (its voxel centres barely reach
+    # inside): several times the rest's position error, so it is flagged.
+    assert sub["position_ratio"] > 2.0 and "feature < 1 voxel" in st["flagged"]
+    assert "wall < 2 voxels" in st["present"]
+    # Binned by thickness, the fin lands in the first bin and the cube's faces in the last.
+    bins = st["thickness_bins"]["cd2"]
+    assert bins[0]["count"] == sub["count"] and bins[-1]["count"] > 0.3 * 6000
+    # A thick cube alone has no thin region at all.
+    st = evaluate(implicit_to_sdf(cube, voxel_size=h), cube, estimators=("cd2",), samples=3000,
+                  seed=1).to_dict()["stability"]
+    assert "wall < 2 voxels" not in st["present"] and "feature < 1 voxel" not in st["present"]
+    assert "sharp edge < 1 voxel" in st["flagged"]
+
+
+def test_stability_is_in_the_json_and_the_report(tmp_path):
+    from distmap.render.report import report_html
+
+    grid, truth = make_phantom("box", radius_voxels=6, seed=5)
+    res = evaluate(grid, truth, estimators=("cd2",), samples=2000)
+    d = json.loads(json.dumps(res.to_dict()))
+    assert set(d["stability"]) >= {"thickness_bins", "position_by_thickness", "regions", "present", "flagged"}
+    text = report_html(res)
+    assert "Stability: where the error is large" in text and "sharp edge &lt; 1 voxel" in text
