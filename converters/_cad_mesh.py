@@ -208,6 +208,79 @@ def analytic_surface_distance(surf: BRepAdaptor_Surface, points: np.ndarray) -> 
     return None
 
 
+def _nearest_on_triangles(p0: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Distance from one point ``p0`` (3,) to each triangle ``(a, b, c)`` (T, 3), (T,).
+
+    The nearest point is the foot of the perpendicular on the plane when it falls
+    inside the triangle, else on an edge. Degenerate triangles (zero area: a
+    cylinder triangle seen along the axis) are the union of their edges.
+    """
+    def seg(q, s0, s1):
+        d = s1 - s0
+        dd = np.einsum("ij,ij->i", d, d)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            u = np.clip(np.where(dd > 0, np.einsum("ij,ij->i", q - s0, d) / dd, 0.0), 0.0, 1.0)
+        return np.linalg.norm(q - (s0 + u[:, None] * d), axis=1)
+
+    q = np.broadcast_to(p0, a.shape)
+    best = np.minimum(np.minimum(seg(q, a, b), seg(q, b, c)), seg(q, c, a))
+    n = np.cross(b - a, c - a)
+    nn = np.linalg.norm(n, axis=1)
+    ok = nn > 1e-14 * np.maximum(np.einsum("ij,ij->i", b - a, b - a), 1e-300)
+    nu = np.where(ok[:, None], n / np.where(ok, nn, 1.0)[:, None], 0.0)
+    h = np.einsum("ij,ij->i", q - a, nu)
+    f = q - h[:, None] * nu
+    # Inside when f is on the inner side of all three edges.
+    inside = ok.copy()
+    for s0, s1 in ((a, b), (b, c), (c, a)):
+        inside &= np.einsum("ij,ij->i", np.cross(s1 - s0, f - s0), nu) >= 0
+    return np.where(inside, np.abs(h), best)
+
+
+#: Barycentric samples per triangle for cones and tori: the order-8 lattice without its
+#: corners (42 points; on the tori of ``occt_screw.step`` within 0.6% of an order-24
+#: lattice's maximum, where centroids and edge midpoints were 3% low).
+_LATTICE = np.array([(i, j, 8 - i - j) for i in range(9) for j in range(9 - i)
+                     if max(i, j, 8 - i - j) < 8], dtype=np.float64) / 8.0
+
+
+def analytic_triangle_deviation(surf: BRepAdaptor_Surface, v: np.ndarray, t: np.ndarray) -> float | None:
+    """Largest distance from a face's triangles to its elementary surface, or None for free-form faces.
+
+    Nodes lie on the surface. Spheres and cylinders bound convex sets, so every
+    triangle lies inside and its deviation is ``r`` minus the distance from the
+    centre (the axis) to the triangle: exact (:func:`_nearest_on_triangles`).
+    Planes: exact. Cones and tori: the closed-form distance at the 42 points of
+    an order-8 barycentric lattice per triangle and the centroid (sampled, so
+    slightly low; centroids and edge midpoints alone missed 0.4% of the true
+    maximum on a sphere and 3% on a torus).
+    """
+    kind = surf.GetType()
+    a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+    if kind == GeomAbs_SurfaceType.GeomAbs_Plane:
+        o, n = _axis_frame(surf.Plane().Position())
+        return float(np.abs((v - o) @ n).max()) if len(v) else 0.0
+    if kind == GeomAbs_SurfaceType.GeomAbs_Sphere:
+        sph = surf.Sphere()
+        centre = np.array(sph.Location().Coord())
+        return float(np.max(np.abs(sph.Radius() - _nearest_on_triangles(centre, a, b, c)))) if len(t) else 0.0
+    if kind == GeomAbs_SurfaceType.GeomAbs_Cylinder:
+        cyl = surf.Cylinder()
+        o, d = _axis_frame(cyl.Position())
+
+        def flat(x):
+            return x - ((x - o) @ d)[:, None] * d
+
+        return float(np.max(np.abs(cyl.Radius() - _nearest_on_triangles(o, flat(a), flat(b), flat(c))))) \
+            if len(t) else 0.0
+    if kind not in (GeomAbs_SurfaceType.GeomAbs_Cone, GeomAbs_SurfaceType.GeomAbs_Torus):
+        return None
+    w = np.vstack([_LATTICE, [1 / 3, 1 / 3, 1 / 3]])
+    pts = (w[:, 0, None, None] * a[None] + w[:, 1, None, None] * b[None] + w[:, 2, None, None] * c[None]).reshape(-1, 3)
+    d = analytic_surface_distance(surf, pts)
+    return float(d.max()) if len(d) else 0.0
+
+
 def _uv_deviation(face, tri, v: np.ndarray, t: np.ndarray, *, max_projections: int = 256) -> float:
     """Largest distance from triangle centroids and edge midpoints to the face's surface.
 
@@ -331,9 +404,14 @@ def _extract(shape, request: float):
         if got is None:
             continue
         tri, loc, v, t = got
-        reached = float(tri.Deflection())
-        if reached > request:
-            reached = _uv_deviation(face, tri, v, t)
+        # Elementary faces: the deviation itself (BRepMesh's own figure missed the
+        # sphere's by 0.4%); free-form faces: BRepMesh's figure, measured where it
+        # exceeds the request.
+        reached = analytic_triangle_deviation(BRepAdaptor_Surface(face), v, t)
+        if reached is None:
+            reached = float(tri.Deflection())
+            if reached > request:
+                reached = _uv_deviation(face, tri, v, t)
         worst = max(worst, reached)
         curvature = max(curvature, _curvature_sum(face, tri, v))
         verts.append(v)

@@ -324,6 +324,39 @@ def test_weld_is_topological_for_faces_with_locations():
         assert (counts == 2).all()
 
 
+@pytest.mark.parametrize("shape", ["sphere", "cylinder", "torus"])
+def test_triangle_deviation_against_a_dense_lattice(sphere, shape):
+    """Exact on spheres and cylinders (never below an order-24 lattice), within 1% on tori."""
+    from OCP.BRepAdaptor import BRepAdaptor_Surface
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeCylinder, BRepPrimAPI_MakeTorus
+
+    from distmap.converters import _cad_mesh as cm
+    from distmap.converters._cad_topology import BodyKind, CadBody
+
+    solid = {"sphere": lambda: sphere.bodies[0].shape, "cylinder": lambda: BRepPrimAPI_MakeCylinder(3.0, 8.0).Shape(),
+             "torus": lambda: BRepPrimAPI_MakeTorus(6.0, 2.0).Shape()}[shape]()
+    n = 24
+    w = np.array([(i, j, n - i - j) for i in range(n + 1) for j in range(n + 1 - i)], float) / n
+    seen = 0
+    for raw in cm._mesh_bodies_raw([CadBody(name="b", path="b", shape=solid, kind=BodyKind.SOLID)], 0.02, 0.5):
+        for face in cm.indexed(raw, cm._FACE):
+            surf = BRepAdaptor_Surface(face)
+            if surf.GetType().name.removeprefix("GeomAbs_").lower() != shape:
+                continue
+            _, _, v, t = cm._face_nodes(face)
+            got = cm.analytic_triangle_deviation(surf, v, t)
+            a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+            pts = (w[:, 0, None, None] * a + w[:, 1, None, None] * b + w[:, 2, None, None] * c).reshape(-1, 3)
+            dense = float(cm.analytic_surface_distance(surf, pts).max())
+            assert got > 0
+            if shape == "torus":
+                assert got == pytest.approx(dense, rel=0.01)
+            else:
+                assert dense * (1 - 1e-9) <= got <= dense * 1.01
+            seen += 1
+    assert seen >= 1
+
+
 def test_analytic_surface_distance_matches_projection():
     from OCP.BRep import BRep_Tool
     from OCP.BRepAdaptor import BRepAdaptor_Surface
