@@ -239,3 +239,39 @@ def test_stability_is_in_the_json_and_the_report(tmp_path):
     assert set(d["stability"]) >= {"thickness_bins", "position_by_thickness", "regions", "present", "flagged"}
     text = report_html(res)
     assert "Stability: where the error is large" in text and "sharp edge &lt; 1 voxel" in text
+
+
+def test_stability_near_the_edges_of_a_rotated_cube():
+    # Exact distances of a randomly rotated cube: flat faces are exact far from the
+    # edges (CD2 of a linear field), and within a voxel of an edge the normals blend.
+    grid, truth = make_phantom("box", radius_voxels=10, seed=3)
+    res = evaluate(grid, truth, estimators=("cd2",), samples=4000)
+    d = res.to_dict()
+    far = [b for b in d["edge_bins"]["cd2"] if b["lo_voxels"] >= 4.0]
+    assert all(b["count"] > 0 and b["max"] < 1e-3 for b in far)
+    regions = {r["region"]: r for r in d["stability"]["regions"]}
+    near = regions["sharp edge < 1 voxel"]
+    assert near["mean_deg"] > 10.0 and near["ratio"] > 10.0
+    assert d["stability"]["flagged"] == ["sharp edge < 1 voxel"]
+    # Edge samples are a known share of the surface: 12 edges of length 20 voxels,
+    # a 1-voxel strip on each of their two faces, over 6 faces of 20^2 (corners aside).
+    assert near["fraction"] == pytest.approx(12 * 2 * 20 / (6 * 20 ** 2), abs=0.05)
+
+
+@pytest.mark.slow
+def test_stability_near_the_creases_of_fandisk():
+    from pathlib import Path
+
+    from distmap.converters.dispatch import convert_path
+
+    path = Path("/work/shared/data/meshes/classic/fandisk.off")
+    if not path.exists():
+        pytest.skip("shared meshes not available")
+    g = convert_path(path, resolution=64).surface
+    d = evaluate(g, path, estimators=("cd2",), samples=4000, sign_samples=2000).to_dict()
+    regions = {r["region"]: r for r in d["stability"]["regions"]}
+    # Near its creases the error is many times that of its smooth patches.
+    assert regions["sharp edge < 1 voxel"]["ratio"] > 5.0
+    assert "sharp edge < 1 voxel" in d["stability"]["flagged"]
+    bins = d["edge_bins"]["cd2"]
+    assert bins[0]["mean"] > 5 * bins[2]["mean"]
