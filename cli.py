@@ -25,8 +25,10 @@ examples:
   distmap convert assembly.step -o parts.vdb --voxel-size 0.5mm --assembly separate --normals exact
   distmap convert head.nii.gz -o head.vdb --iso 500
   distmap convert in.vdb -o out.npz            # copy through our reader and writer
+  distmap convert samples/scene.toml -o out/scene.vdb --max-normal-error 0.05   # voxel size from the target
   distmap info out/scene.vdb --json
   distmap render out/scene.vdb -o scene.png --size 512
+  distmap render out/scene.vdb -o scene.exr --exr-type float
   distmap evaluate out/scene.vdb --truth samples/scene.toml --json err.json
   distmap evaluate --phantom sphere --radius-voxels 16 --field distance
   distmap samples samples -o out/samples       # the whole demo on the bundled samples
@@ -147,6 +149,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--size", type=int, default=512)
     r.add_argument("--mode", choices=("surface", "volume"), default="surface")
     r.add_argument("--normals", choices=("cd2", "cd4", "bspline"), default="cd2")
+    r.add_argument("--bits", type=int, choices=(8, 16), default=8, help="PNG bits per channel")
+    r.add_argument("--exr-type", choices=("half", "float"), default="half",
+                   help="an .exr output (linear, unclipped, uncompressed): half or float samples")
 
     e = sub.add_parser("evaluate", help="normal and position error of a grid against ground truth")
     e.add_argument("grid", type=Path, nargs="?")
@@ -295,7 +300,12 @@ def _cmd_render(args) -> int:
     grids = read_path(args.grid)
     with _status(f"rendering {args.grid}"):
         image = render_grid(grids, size=(args.size, args.size), mode=args.mode, normals=args.normals)
-        write_png(args.output, image)
+        if args.output.suffix.lower() == ".exr":
+            from distmap.render.exr import write_exr
+
+            write_exr(args.output, image, pixel_type=args.exr_type)
+        else:
+            write_png(args.output, image, bits=args.bits)
     print(f"wrote {args.output}")
     return 0
 

@@ -2,13 +2,15 @@
 
 * :func:`render_grid` (:mod:`~distmap.render.raycast`): sphere-traced level sets and the
   patent's volume ray caster, Phong-shaded with the estimators of
-  :mod:`~distmap.render.normals`; :func:`write_png` writes the image.
+  :mod:`~distmap.render.normals`; :func:`write_png` (8 or 16 bits) or
+  :func:`write_exr` (half or float OpenEXR) writes the image.
 * :func:`distmap.render.evaluate.evaluate` and :func:`evaluate_phantom`:
   angular normal error against ground truth (:mod:`~distmap.render.truth`), the
   Fig. 7 phantoms, the error view; :func:`write_report_html`
   (:mod:`~distmap.render.report`) writes a self-contained report.
 * :func:`plan_voxel_size` (:mod:`~distmap.render.error_model`): the coarsest voxel
-  size that meets a normal-error target.
+  size that meets a normal-error target; :func:`convert_for_normal_error` converts
+  at it and checks the result.
 
 Names are imported on first use, so ``import distmap.render`` stays cheap. The
 evaluator's main function is not re-exported: ``distmap.render.evaluate`` is its
@@ -30,6 +32,7 @@ _EXPORTS = {
     "frame_bbox": "camera",
     "turntable": "camera",
     "write_png": "png",
+    "write_exr": "exr",
     "Estimator": "normals",
     "estimate_normals": "normals",
     "evaluate_phantom": "evaluate",
@@ -40,6 +43,7 @@ _EXPORTS = {
     "write_report_html": "report",
     "plan_voxel_size": "error_model",
     "VoxelSizePlan": "error_model",
+    "convert_for_normal_error": "error_model",
 }
 
 __all__ = sorted(_EXPORTS)
