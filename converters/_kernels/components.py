@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from distmap._jit import njit, prange
+from distmap.formats._grid_kernels import _search
 
 # Pairs whose distances sum to at most 1 + SAFE_MARGIN (voxels) are not joined.
 SAFE_MARGIN = 1e-9
@@ -43,21 +44,6 @@ def _union(parent, a, b):
         parent[rb] = ra
     else:
         parent[ra] = rb
-
-
-@njit
-def _search(keys, key):
-    lo = 0
-    hi = keys.shape[0]
-    while lo < hi:
-        mid = (lo + hi) >> 1
-        if keys[mid] < key:
-            lo = mid + 1
-        else:
-            hi = mid
-    if lo < keys.shape[0] and keys[lo] == key:
-        return lo
-    return -1
 
 
 #: Plane and edge tolerance of the segment test, voxels: wider than float64 rounding
