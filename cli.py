@@ -186,7 +186,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--force", action="store_true", help="redo assets that are up to date")
     b.add_argument("--retry", type=int, default=0, help="retries of a failure that may be transient")
     b.add_argument("--timeout", type=_positive, default=None, help="seconds per asset")
-    b.add_argument("--worker-memory", "--memory-limit", dest="memory_limit", default=None,
+    b.add_argument("--worker-memory", "--memory-limit", dest="memory_limit", default=None, metavar="SIZE",
                    help="memory one worker may use, e.g. 4GiB (default: memory / jobs, or the Dask workers' "
                         "limit); an asset estimated over it is split into parts across workers")
     b.add_argument("--no-split", action="store_true", help="refuse assets over --worker-memory instead of splitting")
