@@ -253,8 +253,13 @@ def _ray_box(ox, oy, oz, ix, iy, iz, node_lo, node_hi, n):
 
 
 @njit
-def _ray_hits_triangle(ox, oy, oz, dx, dy, dz, tr):
-    """Möller-Trumbore: does the open ray from ``o`` along ``d`` cross triangle ``tr``?"""
+def _crossing(ox, oy, oz, dx, dy, dz, tr):
+    """Möller-Trumbore: parameter ``s`` where the line ``o + s d`` crosses triangle ``tr``.
+
+    ``-inf`` when it misses the closed triangle or runs parallel to its plane
+    (T. Möller and B. Trumbore, *Fast, minimum storage ray-triangle intersection*,
+    J. Graphics Tools 2(1), 1997).
+    """
     e1x = tr[3] - tr[0]
     e1y = tr[4] - tr[1]
     e1z = tr[5] - tr[2]
@@ -266,22 +271,27 @@ def _ray_hits_triangle(ox, oy, oz, dx, dy, dz, tr):
     pz = dx * e2y - dy * e2x
     det = e1x * px + e1y * py + e1z * pz
     if det == 0.0:
-        return False
+        return -np.inf
     inv = 1.0 / det
     tx = ox - tr[0]
     ty = oy - tr[1]
     tz = oz - tr[2]
     u = (tx * px + ty * py + tz * pz) * inv
     if u < 0.0 or u > 1.0:
-        return False
+        return -np.inf
     qx = ty * e1z - tz * e1y
     qy = tz * e1x - tx * e1z
     qz = tx * e1y - ty * e1x
     v = (dx * qx + dy * qy + dz * qz) * inv
     if v < 0.0 or u + v > 1.0:
-        return False
-    s = (e2x * qx + e2y * qy + e2z * qz) * inv
-    return s > 0.0
+        return -np.inf
+    return (e2x * qx + e2y * qy + e2z * qz) * inv
+
+
+@njit
+def _ray_hits_triangle(ox, oy, oz, dx, dy, dz, tr):
+    """Does the open ray from ``o`` along ``d`` cross triangle ``tr``?"""
+    return _crossing(ox, oy, oz, dx, dy, dz, tr) > 0.0
 
 
 @njit(parallel=True)
@@ -339,37 +349,9 @@ def ray_parity_votes(points, directions, tris, node_lo, node_hi, child, start, c
 
 @njit
 def _segment_hits_triangle(ax, ay, az, bx, by, bz, tr):
-    """Does the closed segment ``ab`` cross triangle ``tr`` (Möller-Trumbore, s in [0, 1])?"""
-    dx = bx - ax
-    dy = by - ay
-    dz = bz - az
-    e1x = tr[3] - tr[0]
-    e1y = tr[4] - tr[1]
-    e1z = tr[5] - tr[2]
-    e2x = tr[6] - tr[0]
-    e2y = tr[7] - tr[1]
-    e2z = tr[8] - tr[2]
-    px = dy * e2z - dz * e2y
-    py = dz * e2x - dx * e2z
-    pz = dx * e2y - dy * e2x
-    det = e1x * px + e1y * py + e1z * pz
-    if det == 0.0:
-        return False
-    inv = 1.0 / det
-    tx = ax - tr[0]
-    ty = ay - tr[1]
-    tz = az - tr[2]
-    u = (tx * px + ty * py + tz * pz) * inv
-    if u < 0.0 or u > 1.0:
-        return False
-    qx = ty * e1z - tz * e1y
-    qy = tz * e1x - tx * e1z
-    qz = tx * e1y - ty * e1x
-    v = (dx * qx + dy * qy + dz * qz) * inv
-    if v < 0.0 or u + v > 1.0:
-        return False
-    s = (e2x * qx + e2y * qy + e2z * qz) * inv
-    return 0.0 <= s <= 1.0
+    """Does the closed segment ``ab`` cross triangle ``tr`` (``s`` in [0, 1])?"""
+    t = _crossing(ax, ay, az, bx - ax, by - ay, bz - az, tr)
+    return 0.0 <= t <= 1.0
 
 
 @njit
