@@ -5,7 +5,8 @@ extent over ``--resolutions``):
 
 * **distmap** (:func:`distmap.converters.cad.cad_to_sdf`): read (XCAF reader,
   units, sewing, BRepCheck), tessellate (absolute deflection 0.05 voxel requested;
-  what BRepMesh reaches, up to 2.5x that, is measured and stated),
+  what BRepMesh reaches is measured and stated; see ``tessellate_bodies`` for the
+  second, coarser pass of a body over 1.5x),
   distance and sign (the mesh converter; one stage, it does not time them apart),
   write (``.vdb``).
 * **STL route**, what a user does without distmap: OCCT reads the file, BRepMesh
