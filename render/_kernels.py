@@ -650,6 +650,67 @@ def _trace_ray(ox, oy, oz, dx, dy, dz, inv, lo, hi, bidx, blo, keys, vals, t1k, 
     return (tc if (tc >= ta and tc <= tb) else 0.5 * (ta + tb)), n
 
 
+@njit(_nrt=False)
+def _render_row(r, out, eye, fwd, right, up, perspective, tan_half, half_height, w, h, aspect,
+                 inv, lo, hi, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg,
+                 iso, distance_step, step_scale, relax, min_step, fixed_step, max_steps, refine_iters, tol,
+                 prox, plo, cell, est, sigma, sign, color, light_dirs, light_cols, ka, kd, ks, shininess):
+    """Row ``r`` of :func:`render_surface`, written into ``out[r]``.
+
+    One call per row: called per pixel from the parallel loop, which counts
+    references, every call increfs and decrefs each array argument (two dozen
+    atomic operations a pixel).
+    """
+    y = 1.0 - 2.0 * (r + 0.5) / h
+    for c in range(w):
+        x = (2.0 * (c + 0.5) / w - 1.0) * aspect
+        if perspective:
+            ox = eye[0]
+            oy = eye[1]
+            oz = eye[2]
+            dx = fwd[0] + tan_half * (x * right[0] + y * up[0])
+            dy = fwd[1] + tan_half * (x * right[1] + y * up[1])
+            dz = fwd[2] + tan_half * (x * right[2] + y * up[2])
+            dn = math.sqrt(dx * dx + dy * dy + dz * dz)
+            dx /= dn
+            dy /= dn
+            dz /= dn
+        else:
+            ox = eye[0] + half_height * (x * right[0] + y * up[0])
+            oy = eye[1] + half_height * (x * right[1] + y * up[1])
+            oz = eye[2] + half_height * (x * right[2] + y * up[2])
+            dx = fwd[0]
+            dy = fwd[1]
+            dz = fwd[2]
+        t, _ = _trace_ray(ox, oy, oz, dx, dy, dz, inv, lo, hi, bidx, blo, keys, vals,
+                          t1k, t1v, t2k, t2v, t3k, t3v, bg, iso, distance_step, step_scale, relax, min_step,
+                          fixed_step, max_steps, refine_iters, tol, prox, plo, cell)
+        if not (t == t):
+            continue
+        ux, uy, uz = _to_index(inv, ox + t * dx, oy + t * dy, oz + t * dz)
+        gx, gy, gz = _gradient(ux, uy, uz, est, sigma, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
+        # World gradient by the chain rule: g_world = A^-T g_index (inv holds A^-1).
+        wx = sign * (gx * inv[0, 0] + gy * inv[1, 0] + gz * inv[2, 0])
+        wy = sign * (gx * inv[0, 1] + gy * inv[1, 1] + gz * inv[2, 1])
+        wz = sign * (gx * inv[0, 2] + gy * inv[1, 2] + gz * inv[2, 2])
+        gn = math.sqrt(wx * wx + wy * wy + wz * wz)
+        if gn > 0.0:
+            wx /= gn
+            wy /= gn
+            wz /= gn
+        else:
+            # A vanished gradient (a flat spot of a density) shades as ambient only.
+            wx = 0.0
+            wy = 0.0
+            wz = 0.0
+        cr, cg, cb = _phong(wx, wy, wz, -dx, -dy, -dz, color[0], color[1], color[2], light_dirs, light_cols,
+                            ka, kd, ks, shininess, 1.0)
+        out[r, c, 0] = cr
+        out[r, c, 1] = cg
+        out[r, c, 2] = cb
+        out[r, c, 3] = 1.0
+
+
 @njit(parallel=True)
 def render_surface(eye, fwd, right, up, perspective, tan_half, half_height, w, h, rows,
                    inv, lo, hi, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg,
@@ -668,55 +729,10 @@ def render_surface(eye, fwd, right, up, perspective, tan_half, half_height, w, h
     out = np.zeros((h, w, 4), dtype=np.float64)
     aspect = w / h
     for q in prange(h):
-        r = rows[q]
-        y = 1.0 - 2.0 * (r + 0.5) / h
-        for c in range(w):
-            x = (2.0 * (c + 0.5) / w - 1.0) * aspect
-            if perspective:
-                ox = eye[0]
-                oy = eye[1]
-                oz = eye[2]
-                dx = fwd[0] + tan_half * (x * right[0] + y * up[0])
-                dy = fwd[1] + tan_half * (x * right[1] + y * up[1])
-                dz = fwd[2] + tan_half * (x * right[2] + y * up[2])
-                dn = math.sqrt(dx * dx + dy * dy + dz * dz)
-                dx /= dn
-                dy /= dn
-                dz /= dn
-            else:
-                ox = eye[0] + half_height * (x * right[0] + y * up[0])
-                oy = eye[1] + half_height * (x * right[1] + y * up[1])
-                oz = eye[2] + half_height * (x * right[2] + y * up[2])
-                dx = fwd[0]
-                dy = fwd[1]
-                dz = fwd[2]
-            t, _ = _trace_ray(ox, oy, oz, dx, dy, dz, inv, lo, hi, bidx, blo, keys, vals,
-                              t1k, t1v, t2k, t2v, t3k, t3v, bg, iso, distance_step, step_scale, relax, min_step,
-                              fixed_step, max_steps, refine_iters, tol, prox, plo, cell)
-            if not (t == t):
-                continue
-            ux, uy, uz = _to_index(inv, ox + t * dx, oy + t * dy, oz + t * dz)
-            gx, gy, gz = _gradient(ux, uy, uz, est, sigma, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg)
-            # World gradient by the chain rule: g_world = A^-T g_index (inv holds A^-1).
-            wx = sign * (gx * inv[0, 0] + gy * inv[1, 0] + gz * inv[2, 0])
-            wy = sign * (gx * inv[0, 1] + gy * inv[1, 1] + gz * inv[2, 1])
-            wz = sign * (gx * inv[0, 2] + gy * inv[1, 2] + gz * inv[2, 2])
-            gn = math.sqrt(wx * wx + wy * wy + wz * wz)
-            if gn > 0.0:
-                wx /= gn
-                wy /= gn
-                wz /= gn
-            else:
-                # A vanished gradient (a flat spot of a density) shades as ambient only.
-                wx = 0.0
-                wy = 0.0
-                wz = 0.0
-            cr, cg, cb = _phong(wx, wy, wz, -dx, -dy, -dz, color[0], color[1], color[2], light_dirs, light_cols,
-                                ka, kd, ks, shininess, 1.0)
-            out[r, c, 0] = cr
-            out[r, c, 1] = cg
-            out[r, c, 2] = cb
-            out[r, c, 3] = 1.0
+        _render_row(rows[q], out, eye, fwd, right, up, perspective, tan_half, half_height, w, h, aspect,
+                    inv, lo, hi, bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg,
+                    iso, distance_step, step_scale, relax, min_step, fixed_step, max_steps, refine_iters, tol,
+                    prox, plo, cell, est, sigma, sign, color, light_dirs, light_cols, ka, kd, ks, shininess)
     return out
 
 
