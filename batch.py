@@ -1547,6 +1547,10 @@ class LocalExecutor:
         done, self._done = self._done, []
         return done
 
+    def discard(self, name: str) -> None:
+        """Drop the queued parts of asset ``name`` (its running ones finish; the run ignores them)."""
+        self._queue = deque(t for t in self._queue if not (t.get("kind") == "part" and t["spec"]["name"] == name))
+
     def close(self) -> None:
         for s in list(self._slots):
             if s.task is None:
@@ -1672,6 +1676,14 @@ class DaskExecutor:
                 task = {**task, "elapsed": now - start}
                 done_out.append((task, _failure(task, "Timeout", f"did not finish in {task['timeout']:g} s")))
 
+    def discard(self, name: str) -> None:
+        """Cancel the parts of asset ``name`` that have not finished (the run ignores any result)."""
+        for key, (fut, task) in list(self._futures.items()):
+            if task.get("kind") == "part" and task["spec"]["name"] == name:
+                fut.cancel()
+                del self._futures[key]
+                self._started.pop(key, None)
+
     def close(self) -> None:
         for fut, _ in self._futures.values():
             fut.cancel()
@@ -1701,6 +1713,9 @@ class _InlineExecutor:
         task = self._queue.popleft()
         return [(task, _execute(task))]
 
+    def discard(self, name: str) -> None:
+        self._queue = deque(t for t in self._queue if not (t.get("kind") == "part" and t["spec"]["name"] == name))
+
     def close(self) -> None:
         self._queue.clear()
 
@@ -1709,8 +1724,8 @@ def _drive(executor, tasks: list[dict], *, retry: int, finished: Callable[[Asset
     """Run tasks to the end: retries, and the parts and stitching of split assets.
 
     A failure that may be transient is tried again up to ``retry`` times (each part
-    of a split asset on its own); a part that still fails fails its asset, and the
-    asset's other parts are dropped as they come back.
+    of a split asset on its own); a part that still fails fails its asset: its parts
+    not started yet are dropped, and those running are ignored when they come back.
     """
     splits: dict[str, dict] = {}  # asset name -> its first task and record, part records, parts left
     for task in tasks:
@@ -1730,6 +1745,7 @@ def _drive(executor, tasks: list[dict], *, retry: int, finished: Callable[[Asset
                     continue
                 if failed:
                     del splits[name]
+                    executor.discard(name)
                     a, b = task["box"]
                     finished(_failure(state["task"], rec.get("error_type") or "Error",
                                       f"part {task['part'] + 1} of {task['part_count']} (index box {a}..{b}): "

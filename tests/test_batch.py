@@ -500,8 +500,10 @@ def test_split_refused_when_off_or_when_the_converter_cannot_clip(tmp_path):
 def test_a_failing_part_fails_its_asset_with_the_box(tmp_path, monkeypatch):
     specs = _scene_spec(tmp_path)
     real = batch._run_part
+    ran = []
 
     def flaky(task):
+        ran.append(task["part"])
         return {**real(task), "status": "failed", "error": "ConversionError: boom", "error_type": "ConversionError",
                 "deterministic": False} if task["part"] == 1 else real(task)
 
@@ -511,6 +513,7 @@ def test_a_failing_part_fails_its_asset_with_the_box(tmp_path, monkeypatch):
     assert rec["status"] == "failed" and rec["error_type"] == "ConversionError"
     assert rec["error"].startswith("ConversionError: part 2 of ") and "boom" in rec["error"]
     assert not (tmp_path / "out" / "blob.npz").exists()
+    assert ran == [0, 1]  # the parts after the failed one were dropped, not converted
 
 
 # -- command line -----------------------------------------------------------------------------
