@@ -347,6 +347,13 @@ def _cmd_evaluate(args) -> int:
     pe = d.get("position_error_voxels")
     if pe:
         print(f"  position error: mean {pe['mean']:.4f} voxels  max {pe['max']:.4f}")
+    for r in d["stability"]["regions"]:
+        if r["region"] not in d["stability"]["present"]:
+            continue
+        mark = "  FLAGGED" if r["region"] in d["stability"]["flagged"] else ""
+        rest = "n/a" if r["rest_mean_deg"] is None else f"{r['rest_mean_deg']:.4f}"
+        print(f"  {r['region']}: {100 * r['fraction']:.1f}% of samples, mean {r['mean_deg']:.4f} deg "
+              f"(rest {rest}), |phi| mean {r['position_mean_voxels']:.4f} voxels{mark}")
     return 0
 
 
