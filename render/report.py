@@ -211,7 +211,8 @@ def report_html(result: EvaluationResult, *, title: str | None = None, grid=None
         rows = []
         for r in st["regions"]:
             rows.append(f"<tr><td class='l'>{html.escape(r['region'])}</td><td>{r['count']}</td>"
-                        f"<td>{100 * r['fraction']:.2f}%</td><td>{_fmt(r['mean_deg'])}</td><td>{_fmt(r['p95_deg'])}</td>"
+                        f"<td>{100 * r['fraction']:.2f}%</td><td>{_fmt(r['mean_deg'])}</td>"
+                        f"<td>{_fmt(r['p95_deg'])}</td>"
                         f"<td>{_fmt(r['max_deg'])}</td><td>{_fmt(r['rest_mean_deg'])}</td><td>{_fmt(r['ratio'])}</td>"
                         f"<td>{_fmt(r['position_mean_voxels'])}</td><td>{_fmt(r['position_ratio'])}</td></tr>")
         if rows:
