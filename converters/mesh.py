@@ -71,6 +71,9 @@ DEFAULT_LIMIT_BYTES = 8 * 1024**3
 _BYTES_PER_BAND_VOXEL = 56
 #: Working bytes per (block, triangle) pair (key, index, sort order and copies).
 _BYTES_PER_PAIR = 40
+#: Most (block, triangle) candidates of the triangles' band boxes to test for reach
+#: (about a minute of work): beyond it the voxel size is far too small for the mesh.
+_MAX_BLOCK_TESTS = 4e9
 #: Bytes per block of the block-resolution region grid (label, mask, scipy's labels).
 _BYTES_PER_GRID_BLOCK = 13
 #: Largest index coordinate the grid's block keys allow (with a margin for the band).
@@ -222,17 +225,23 @@ def _band(tris: np.ndarray, width: float, h: float, limit: int, box=None):
         miss = (bhi < blo).any(axis=1)
         bhi[miss] = blo[miss] - 1  # no block on any axis: no pairs
     dims = (bhi - blo + 1).astype(np.float64)
-    pairs = float(np.prod(dims, axis=1).sum())
+    boxes = float(np.prod(np.maximum(dims, 0.0), axis=1).sum())
+    if boxes > _MAX_BLOCK_TESTS:
+        raise ResourceLimitError(
+            f"the triangles' band boxes span {boxes:.3g} (block, triangle) candidates at voxel size {h:g}, "
+            f"over {_MAX_BLOCK_TESTS:.3g}; use a larger voxel size"
+        )
+    counts = _td.count_block_pairs(blo, bhi, tris, float(width))  # only blocks the band can reach
+    pairs = float(counts.sum())
     if pairs * _BYTES_PER_PAIR > limit:
         raise ResourceLimitError(
             f"the band would touch {pairs:.3g} (block, triangle) pairs needing about "
             f"{_gib(pairs * _BYTES_PER_PAIR)} at voxel size {h:g}, over the limit of {_gib(limit)}; "
             "use a larger voxel size"
         )
-    counts = _td.count_block_pairs(blo, bhi)
     offsets = np.zeros(len(counts) + 1, np.int64)
     np.cumsum(counts, out=offsets[1:])
-    keys, ptris = _td.block_pairs(blo, bhi, offsets, _gk.KEY_BIAS, _gk.KEY_BITS)
+    keys, ptris = _td.block_pairs(blo, bhi, offsets, _gk.KEY_BIAS, _gk.KEY_BITS, tris, float(width))
     if not len(keys):  # a clip box the band does not reach
         return (np.zeros(0, np.int64), np.zeros((0, 3), np.int64), np.zeros((0, 512)),
                 np.zeros((0, 512), np.int32), (lo, hi))

@@ -243,20 +243,58 @@ def triangle_planes(tris):
     return out
 
 
+#: Centre of an 8^3 block to its farthest voxel centre, voxels.
+BLOCK_REACH = 3.5 * np.sqrt(3.0)
+
+
 @njit
-def count_block_pairs(block_lo, block_hi):
-    """Number of 8^3 blocks in each triangle's band box: (F,) int64."""
+def _block_near(tr, bx, by, bz, reach2):
+    """Can a voxel of block ``(bx, by, bz)`` lie within the width of triangle ``tr``?
+
+    A voxel within ``width`` of the triangle puts the block's centre within
+    ``width + BLOCK_REACH`` of it, so blocks farther than that (``reach2`` is its
+    square) hold no voxel the triangle reaches: large triangles then touch the
+    blocks along their plane, not every block of their bounding box.
+    """
+    d2, _, _, _ = closest_point_triangle(8.0 * bx + 3.5, 8.0 * by + 3.5, 8.0 * bz + 3.5,
+                                         tr[0], tr[1], tr[2], tr[3], tr[4], tr[5], tr[6], tr[7], tr[8])
+    return d2 <= reach2
+
+
+@njit(parallel=True)
+def count_block_pairs(block_lo, block_hi, tris, width):
+    """Number of 8^3 blocks of each triangle's band box its band can reach: (F,) int64.
+
+    Boxes of at most 8 blocks are counted whole (testing them costs more than
+    the pairs); larger ones keep the blocks :func:`_block_near` admits.
+    """
     f = block_lo.shape[0]
     out = np.empty(f, np.int64)
-    for t in range(f):
-        out[t] = ((block_hi[t, 0] - block_lo[t, 0] + 1) * (block_hi[t, 1] - block_lo[t, 1] + 1)
-                  * (block_hi[t, 2] - block_lo[t, 2] + 1))
+    reach = width + BLOCK_REACH
+    reach2 = reach * reach
+    for t in prange(f):
+        nx = block_hi[t, 0] - block_lo[t, 0] + 1
+        ny = block_hi[t, 1] - block_lo[t, 1] + 1
+        nz = block_hi[t, 2] - block_lo[t, 2] + 1
+        if nx <= 0 or ny <= 0 or nz <= 0:
+            out[t] = 0
+            continue
+        if nx * ny * nz <= 8:
+            out[t] = nx * ny * nz
+            continue
+        c = 0
+        for bx in range(block_lo[t, 0], block_hi[t, 0] + 1):
+            for by in range(block_lo[t, 1], block_hi[t, 1] + 1):
+                for bz in range(block_lo[t, 2], block_hi[t, 2] + 1):
+                    if _block_near(tris[t], bx, by, bz, reach2):
+                        c += 1
+        out[t] = c
     return out
 
 
 @njit(parallel=True)
-def block_pairs(block_lo, block_hi, offsets, key_bias, key_bits):
-    """(block key, triangle) pairs for every block in every triangle's band box.
+def block_pairs(block_lo, block_hi, offsets, key_bias, key_bits, tris, width):
+    """(block key, triangle) pairs for the blocks :func:`count_block_pairs` counts.
 
     Parameters
     ----------
@@ -266,6 +304,9 @@ def block_pairs(block_lo, block_hi, offsets, key_bias, key_bits):
         Exclusive prefix sum of :func:`count_block_pairs`.
     key_bias, key_bits : int
         Block key packing of :mod:`distmap.formats.grid`.
+    tris : (F, 9) float64
+    width : float
+        Band width, voxels (the same as given to :func:`count_block_pairs`).
 
     Returns
     -------
@@ -275,17 +316,24 @@ def block_pairs(block_lo, block_hi, offsets, key_bias, key_bits):
     f = block_lo.shape[0]
     p = offsets[f]
     keys = np.empty(p, np.int64)
-    tris = np.empty(p, np.int32)
+    out_t = np.empty(p, np.int32)
+    reach = width + BLOCK_REACH
+    reach2 = reach * reach
     for t in prange(f):
         o = offsets[t]
+        if o == offsets[t + 1]:
+            continue
+        whole = ((block_hi[t, 0] - block_lo[t, 0] + 1) * (block_hi[t, 1] - block_lo[t, 1] + 1)
+                 * (block_hi[t, 2] - block_lo[t, 2] + 1)) <= 8
         for bx in range(block_lo[t, 0], block_hi[t, 0] + 1):
             for by in range(block_lo[t, 1], block_hi[t, 1] + 1):
                 for bz in range(block_lo[t, 2], block_hi[t, 2] + 1):
-                    keys[o] = (((bx + key_bias) << (2 * key_bits)) | ((by + key_bias) << key_bits)
-                               | (bz + key_bias))
-                    tris[o] = t
-                    o += 1
-    return keys, tris
+                    if whole or _block_near(tris[t], bx, by, bz, reach2):
+                        keys[o] = (((bx + key_bias) << (2 * key_bits)) | ((by + key_bias) << key_bits)
+                                   | (bz + key_bias))
+                        out_t[o] = t
+                        o += 1
+    return keys, out_t
 
 
 @njit(parallel=True)

@@ -175,10 +175,10 @@ def _band_inputs(tris9, width):
     hi = np.ascontiguousarray(t3.max(1))
     blo = np.ceil(lo - width).astype(np.int64) >> 3
     bhi = np.floor(hi + width).astype(np.int64) >> 3
-    counts = kt.count_block_pairs(blo, bhi)
+    counts = kt.count_block_pairs(blo, bhi, tris9, width)
     off = np.zeros(len(counts) + 1, np.int64)
     np.cumsum(counts, out=off[1:])
-    keys, ptris = kt.block_pairs(blo, bhi, off, gk.KEY_BIAS, gk.KEY_BITS)
+    keys, ptris = kt.block_pairs(blo, bhi, off, gk.KEY_BIAS, gk.KEY_BITS, tris9, width)
     order = np.argsort(keys, kind="stable")
     keys, ptris = keys[order], ptris[order]
     first = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
@@ -217,6 +217,27 @@ def test_band_distance_is_brute_force_minimum(seed, width):
     # The reported triangle attains the minimum (and is the lowest index doing so, up to rounding).
     np.testing.assert_allclose(d2[np.flatnonzero(within), idx[within]], best[within], rtol=1e-12, atol=1e-12)
     assert not np.any(idx == 6)  # always beaten by its duplicate 5
+
+
+def test_large_triangles_reach_only_blocks_along_their_plane():
+    """Blocks of a large triangle's box beyond its band are dropped, and no band voxel is lost."""
+    rng = np.random.default_rng(9)
+    tris = rng.uniform(0, 60, size=(6, 3, 3))  # triangles tens of voxels across
+    t9 = np.ascontiguousarray(tris.reshape(-1, 9))
+    width = 2.0
+    ukeys, origins, starts, ptris, lo, hi, planes = _band_inputs(t9, width)
+    blo = np.ceil(lo - width).astype(np.int64) >> 3
+    bhi = np.floor(hi + width).astype(np.int64) >> 3
+    assert len(ptris) < 0.5 * np.prod(bhi - blo + 1, axis=1).sum()
+    dist, _ = kt.band_distance(t9, lo, hi, planes, origins, starts, ptris, width)
+    # Oracle: every voxel of the boxes, brute force.
+    g = np.stack(np.meshgrid(*[np.arange(blo.min() * 8, (bhi.max() + 1) * 8)] * 3, indexing="ij"), -1)
+    pts = g.reshape(-1, 3).astype(float)
+    best = np.sqrt(all_pairs_d2(pts, t9).min(1))
+    inside = best < width
+    have = dict(zip(map(tuple, _voxels(origins).tolist()), dist.reshape(-1).tolist()))
+    got = np.array([have.get(tuple(p), np.inf) for p in pts[inside].astype(int).tolist()])
+    np.testing.assert_allclose(got, best[inside], rtol=1e-12, atol=1e-12)
 
 
 def test_nearest_triangles_bvh_is_brute_force():
