@@ -287,7 +287,8 @@ def _sign_by_samples(ctx: SignContext, evaluate) -> SignField:
     vox_labels = ctx.labels[:ctx.nv]
     # Voxel centres on the surface (distance 0) are regions of their own with no side;
     # they are left outside (their value is 0 either way) and not evaluated.
-    off_surface = np.bincount(vox_labels[ctx.dist.reshape(-1) > 0], minlength=k)
+    pn = ctx.voxel_pseudonormal.reshape(-1)
+    off_surface, pn_in, pn_out = _cc.region_counts(vox_labels, ctx.dist.reshape(-1), pn, k)
     off_surface[ctx.labels[ctx.nv:]] += 1
     on_surface = off_surface == 0
     samples, _ = _cc.component_samples(ctx.labels, k, ctx.dist, SAMPLES_PER_REGION)
@@ -303,9 +304,6 @@ def _sign_by_samples(ctx: SignContext, evaluate) -> SignField:
     # not (a hole lets inside and outside meet), the samples may still all fall on the
     # larger side. The pseudonormal signs of its band voxels expose that: they disagree
     # within a region only through a hole, a flipped face or a self-intersection.
-    pn = ctx.voxel_pseudonormal.reshape(-1)
-    pn_in = np.bincount(vox_labels[pn < 0], minlength=k)
-    pn_out = np.bincount(vox_labels[pn > 0], minlength=k)
     split = ((n_in > 0) & (n_out > 0)) | (n_amb > 0) | (n_in + n_out == 0) | ((pn_in > 0) & (pn_out > 0))
     split &= ~on_surface
     state = n_in > n_out
@@ -465,8 +463,7 @@ def _sign_pseudonormal(ctx: SignContext) -> SignField:
     pn = ctx.voxel_pseudonormal.reshape(-1)
     vox_labels = ctx.labels[:ctx.nv]
     k = ctx.regions
-    n_in = np.bincount(vox_labels[pn < 0], minlength=k)
-    n_out = np.bincount(vox_labels[pn > 0], minlength=k)
+    _, n_in, n_out = _cc.region_counts(vox_labels, ctx.dist.reshape(-1), pn, k)
     state = n_in > n_out
     # Regions with no band voxel of their own (rare: isolated empty pockets) ask the
     # winding number at their samples.

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from distmap.converters._kernels import band as _kband
 from distmap.converters._kernels import bvh as _bvh
 from distmap.converters._kernels import components as _cc
 from distmap.converters._kernels import pseudonormal as _pn
@@ -494,7 +495,7 @@ def mesh_to_sdf(
     inside = field.voxel_inside
 
     # Active voxels: within the width of their side.
-    active = np.where(inside, dist < int_w, dist < ext_w)
+    active = _kband.signed_band(inside, dist, float(int_w), float(ext_w))
     background = ext_w * h
     if fill_interior:
         need_fill = inside & ~active
@@ -504,12 +505,10 @@ def mesh_to_sdf(
             dist = dist.copy()
             dist.reshape(-1)[np.flatnonzero(need_fill.reshape(-1))] = np.sqrt(d2)
             active = active | need_fill
-    keep = active.any(axis=1)
-    values = np.where(inside, -dist, dist) * h
-    values = np.where(active, values, np.where(inside, -background, background)).astype(np.float32)
+    values, keep, n_inside = _kband.signed_values(inside, dist, active, float(h), float(background))
 
     # Inside blocks without active voxels become tiles (or, filled, leaves).
-    quiet_inside = (~keep) & (inside.sum(axis=1) > 256)
+    quiet_inside = (~keep) & (n_inside > 256)
     coords_empty = np.argwhere((block_grid >= 0) & field.grid_inside) + glo
     tile_blocks = np.concatenate([origins[quiet_inside] >> 3, coords_empty])
     leaf_origins = origins[keep]

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from distmap._jit import njit
+import numpy as np
+
+from distmap._jit import njit, prange
 
 
 @njit
@@ -28,3 +30,48 @@ def compact_rows(values, active, keep):
                 active[dst, :] = active[src, :]
             dst += 1
     return dst
+
+
+@njit(parallel=True)
+def signed_band(inside, dist, int_w, ext_w):
+    """(N, 512) bool: voxels within the band width of their side (``int_w`` inside, ``ext_w`` out)."""
+    n = dist.shape[0]
+    active = np.empty((n, 512), np.bool_)
+    for b in prange(n):
+        for v in range(512):
+            active[b, v] = dist[b, v] < (int_w if inside[b, v] else ext_w)
+    return active
+
+
+@njit(parallel=True)
+def signed_values(inside, dist, active, h, background):
+    """Level-set values and per-block counts of a signed band, in one pass.
+
+    Returns
+    -------
+    values : (N, 512) float32
+        ``-dist * h`` inside, ``dist * h`` outside where active; ``-/+ background`` elsewhere.
+    keep : (N,) bool
+        Blocks with an active voxel.
+    n_inside : (N,) int64
+        Inside voxels per block.
+    """
+    n = dist.shape[0]
+    values = np.empty((n, 512), np.float32)
+    keep = np.zeros(n, np.bool_)
+    n_inside = np.zeros(n, np.int64)
+    for b in prange(n):
+        c = 0
+        k = False
+        for v in range(512):
+            ins = inside[b, v]
+            c += ins
+            if active[b, v]:
+                k = True
+                d = dist[b, v]
+                values[b, v] = np.float32(-d * h if ins else d * h)
+            else:
+                values[b, v] = np.float32(-background if ins else background)
+        keep[b] = k
+        n_inside[b] = c
+    return values, keep, n_inside

@@ -237,7 +237,7 @@ def open_edges(block_origins, keys, dist, nearest, signs, trust_signs, tris, nod
     return out
 
 
-@njit
+@njit(parallel=True)
 def band_components(block_origins, keys, dist, opened, block_grid, grid_lo, n_empty, key_bias, key_bits):
     """Label regions of constant sign.
 
@@ -273,6 +273,22 @@ def band_components(block_origins, keys, dist, opened, block_grid, grid_lo, n_em
     nv = n * 512
     total = nv + n_empty
     parent = np.arange(total).astype(np.int64)
+    # Steps inside a block first, in parallel: a block's trees stay within its own 512
+    # nodes, so threads never touch the same entries. Labels are numbered by first node
+    # afterwards, so the order of unions does not change them.
+    for b in prange(n):
+        for off in range(512):
+            a = b * 512 + off
+            x = off >> 6
+            y = (off >> 3) & 7
+            z = off & 7
+            if x < 7 and opened[b, off] & 1:
+                _union(parent, a, a + 64)
+            if y < 7 and opened[b, off] & 2:
+                _union(parent, a, a + 8)
+            if z < 7 and opened[b, off] & 4:
+                _union(parent, a, a + 1)
+    # Then the steps across block faces (into a band block or an empty region).
     for b in range(n):
         bx = block_origins[b, 0] >> 3
         by = block_origins[b, 1] >> 3
@@ -311,24 +327,27 @@ def band_components(block_origins, keys, dist, opened, block_grid, grid_lo, n_em
                     nbm = found
                     lab_m = lab
             bit = np.uint8(1 << axis)
-            for x in range(8):
-                for y in range(8):
-                    for z in range(8):
-                        off = (x << 6) | (y << 3) | z
-                        a = b * 512 + off
-                        c = x if axis == 0 else (y if axis == 1 else z)
-                        if opened[b, off] & bit:
-                            if c < 7:
-                                _union(parent, a, a + (64 if axis == 0 else (8 if axis == 1 else 1)))
-                            elif nbp >= 0:
-                                o2 = off - (7 * 64 if axis == 0 else (7 * 8 if axis == 1 else 7))
-                                _union(parent, a, nbp * 512 + o2)
-                            elif lab_p >= 0:
-                                _union(parent, a, nv + lab_p)
-                        if c == 0 and nbm < 0 and lab_m >= 0:
-                            # From an empty block (beyond the width of every triangle) the
-                            # step into this block cannot cross the surface.
-                            _union(parent, a, nv + lab_m)
+            stride = 64 if axis == 0 else (8 if axis == 1 else 1)
+            for u in range(8):
+                for v in range(8):
+                    # Face voxels: coordinate `axis` is 7 (the + face) or 0 (the - face).
+                    if axis == 0:
+                        lo_off = (u << 3) | v
+                    elif axis == 1:
+                        lo_off = (u << 6) | v
+                    else:
+                        lo_off = (u << 6) | (v << 3)
+                    hi_off = lo_off + 7 * stride
+                    a = b * 512 + hi_off
+                    if opened[b, hi_off] & bit:
+                        if nbp >= 0:
+                            _union(parent, a, nbp * 512 + lo_off)
+                        elif lab_p >= 0:
+                            _union(parent, a, nv + lab_p)
+                    if nbm < 0 and lab_m >= 0:
+                        # From an empty block (beyond the width of every triangle) the
+                        # step into this block cannot cross the surface.
+                        _union(parent, b * 512 + lo_off, nv + lab_m)
     labels = np.empty(total, np.int32)
     remap = np.full(total, -1, np.int64)
     k = 0
@@ -692,3 +711,34 @@ def coarse_seeds(redo, s, cells):
             seeds[c, ns] = best
             ns += 1
     return seeds, owner, steps
+
+
+@njit
+def region_counts(vox_labels, dist, pn, k):
+    """Per region: voxels off the surface, and voxels the pseudonormal puts inside / outside.
+
+    Parameters
+    ----------
+    vox_labels : (M,) int32
+        Region of each band voxel.
+    dist : (M,) float64
+    pn : (M,) int8
+        Pseudonormal sign (-1 inside, +1 outside, 0 undecided).
+    k : int
+
+    Returns
+    -------
+    off_surface, pn_in, pn_out : (k,) int64
+    """
+    off = np.zeros(k, np.int64)
+    pin = np.zeros(k, np.int64)
+    pout = np.zeros(k, np.int64)
+    for i in range(vox_labels.shape[0]):
+        r = vox_labels[i]
+        if dist[i] > 0.0:
+            off[r] += 1
+        if pn[i] < 0:
+            pin[r] += 1
+        elif pn[i] > 0:
+            pout[r] += 1
+    return off, pin, pout
