@@ -532,47 +532,30 @@ class MeshTruth(Truth):
              + (r1 * r2)[:, None] * self._c[fi])
         return p, self.face_normals[fi].copy()
 
-    def _centroid_tree(self):
-        from scipy.spatial import cKDTree
-
+    def _hierarchy(self):
+        """Triangles (F, 9), their bounding-volume hierarchy and winding-number moments."""
         if self._tree is None:
-            cen = (self._a + self._b + self._c) / 3.0
-            rad = np.maximum.reduce([np.linalg.norm(x - cen, axis=1) for x in (self._a, self._b, self._c)])
-            self._tree = (cKDTree(cen), float(rad.max()))
+            from distmap.converters._kernels import bvh, winding
+
+            t9 = np.ascontiguousarray(np.concatenate([self._a, self._b, self._c], axis=1), np.float64)
+            t3 = t9.reshape(-1, 3, 3)
+            tree = bvh.build_bvh(np.ascontiguousarray(t3.min(1)), np.ascontiguousarray(t3.max(1)), 8)
+            self._tree = (t9, tree, winding.winding_moments(t9, *tree))
         return self._tree
 
     def closest(self, xyz) -> tuple[np.ndarray, np.ndarray]:
         """Nearest surface points (M, 3) and their face indices (M,).
 
-        Candidates are the faces whose centroids are nearest; a face is certain to be
-        among them once its centroid is within ``d + r_max`` (``r_max`` the largest
-        centroid-to-vertex radius), which is checked and widened as needed.
+        An exact nearest-triangle search over a bounding-volume hierarchy (the mesh
+        converter's kernel), then the closest point on that triangle.
         """
+        from distmap.converters._kernels import bvh
+
         p = _pts(xyz)
-        tree, rmax = self._centroid_tree()
-        nf = len(self.areas)
-        best = np.full(len(p), np.inf)
-        best_p = np.zeros_like(p)
-        best_f = np.zeros(len(p), np.int64)
-        todo = np.arange(len(p))
-        k = min(16, nf)
-        while todo.size:
-            dist, idx = tree.query(p[todo], k=k)
-            dist = dist.reshape(len(todo), -1)
-            idx = idx.reshape(len(todo), -1)
-            for j in range(idx.shape[1]):
-                fi = idx[:, j]
-                q = _closest_on_triangles(p[todo], self._a[fi], self._b[fi], self._c[fi])
-                d = np.linalg.norm(q - p[todo], axis=1)
-                better = d < best[todo]
-                best[todo[better]] = d[better]
-                best_p[todo[better]] = q[better]
-                best_f[todo[better]] = fi[better]
-            # Certain when the k-th centroid is farther than best + rmax (or all faces seen).
-            done = (dist[:, -1] > best[todo] + rmax) | (k >= nf)
-            todo = todo[~done]
-            k = min(4 * k, nf)
-        return best_p, best_f
+        t9, tree, _ = self._hierarchy()
+        _, fi = bvh.nearest_triangles(np.ascontiguousarray(p), t9, *tree, np.inf)
+        fi = fi.astype(np.int64)
+        return _closest_on_triangles(p, self._a[fi], self._b[fi], self._c[fi]), fi
 
     def normals_near(self, xyz):
         _, f = self.closest(xyz)
@@ -581,22 +564,20 @@ class MeshTruth(Truth):
     def inside(self, xyz):
         """Inside where the generalized winding number exceeds 1/2 (Jacobson, Kavan and
         Sorkine-Hornung, "Robust inside-outside segmentation using generalized winding
-        numbers", ACM TOG 32(4), 2013); brute force over faces."""
-        p = _pts(xyz)
-        out = np.empty(len(p), dtype=bool)
-        chunk = max(1, 2_000_000 // max(len(self.areas), 1))
-        for s in range(0, len(p), chunk):
-            q = p[s:s + chunk, None, :]
-            a = self._a[None] - q
-            b = self._b[None] - q
-            c = self._c[None] - q
-            la, lb, lc = (np.linalg.norm(x, axis=2) for x in (a, b, c))
-            det = np.einsum("ijk,ijk->ij", a, np.cross(b, c))
-            den = (la * lb * lc + np.einsum("ijk,ijk->ij", a, b) * lc + np.einsum("ijk,ijk->ij", a, c) * lb
-                   + np.einsum("ijk,ijk->ij", b, c) * la)
-            w = (2.0 * np.arctan2(det, den)).sum(1) / (4 * np.pi)
-            out[s:s + chunk] = np.abs(w) > 0.5
-        return out
+        numbers", ACM TOG 32(4), 2013).
+
+        Evaluated hierarchically (Barill et al., ACM TOG 37(4), 2018), and exactly, over
+        every face, wherever the fast value is within 0.2 of 1/2 (its error is below 0.1).
+        """
+        from distmap.converters._kernels import winding
+
+        p = np.ascontiguousarray(_pts(xyz))
+        t9, (_, _, ch, st, ct, od), moments = self._hierarchy()
+        w = np.abs(winding.fast_winding_numbers(p, t9, ch, st, ct, od, *moments, 2.0))
+        near = np.abs(w - 0.5) < 0.2
+        if near.any():
+            w[near] = np.abs(winding.exact_winding_numbers(np.ascontiguousarray(p[near]), t9))
+        return w > 0.5
 
     def sdf(self, xyz):
         p = _pts(xyz)

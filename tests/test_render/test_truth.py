@@ -267,3 +267,16 @@ def test_cad_truth_has_exact_normals():
     np.testing.assert_allclose(np.linalg.norm(p, axis=1), 5.0, rtol=1e-9)
     np.testing.assert_allclose(n, p / 5.0, atol=1e-9)
     np.testing.assert_allclose(t.normals_near(1.2 * p[:20]), n[:20], atol=1e-9)
+
+
+def test_mesh_inside_equals_the_exact_winding_number_on_an_open_mesh():
+    from distmap.converters._kernels import winding
+
+    v, f = icosphere(level=3, radius=1.0)
+    f = f[v[f].mean(1)[:, 2] < 0.5]  # a cap removed: w takes every value near the hole
+    t = MeshTruth(v, f)
+    rng = np.random.default_rng(11)
+    x = rng.uniform(-1.3, 1.3, size=(3000, 3))
+    w = np.abs(winding.exact_winding_numbers(x, np.ascontiguousarray(v[t.faces].reshape(-1, 9))))
+    assert ((w > 0.3) & (w < 0.7)).sum() > 100
+    np.testing.assert_array_equal(t.inside(x), w > 0.5)
