@@ -181,8 +181,7 @@ class SignContext:
     # -- lazily built structures ----------------------------------------------------
     @cached_property
     def bvh(self):
-        t = self.tris.reshape(-1, 3, 3)
-        return _bvh.build_bvh(np.ascontiguousarray(t.min(1)), np.ascontiguousarray(t.max(1)), _LEAF_SIZE)
+        return _bvh.triangle_bvh(self.tris, _LEAF_SIZE)
 
     @cached_property
     def moments(self):
@@ -231,28 +230,33 @@ class SignContext:
         w = self.winding_values(points)
         return w > 0.5, np.abs(w - 0.5) < WINDING_AMBIGUITY
 
+    @cached_property
+    def open_segments(self) -> tuple[np.ndarray, np.ndarray]:
+        """Open edges in index space, ``(segments (E, 6), weights (E,) float64)``: the
+        sources of ``grad w`` (see the module docstring)."""
+        seg, net = self.topology.open_edges
+        return np.ascontiguousarray((seg / self.voxel_size).reshape(-1, 6)), net.astype(np.float64)
+
     def gradient_bounds(self, blocks: np.ndarray) -> np.ndarray:
         """(B,) bound on ``|grad w|`` per voxel step over the given band blocks (inf: unknown)."""
-        seg, net = self.topology.open_edges
-        if not len(seg):
+        s, weights = self.open_segments
+        if not len(s):
             return np.zeros(len(blocks))
-        if float(len(blocks)) * len(seg) > GRADIENT_WORK_LIMIT:
+        if float(len(blocks)) * len(s) > GRADIENT_WORK_LIMIT:
             return np.full(len(blocks), np.inf)
-        s = np.ascontiguousarray((seg / self.voxel_size).reshape(-1, 6))
         # Far from open edges one bound per block suffices: a seed's reach is at most
         # 21 steps in a block, so below this the farthest-voxel seed decides its part.
         enough = (0.5 - WINDING_ERROR) / 21.0
-        return _wn.block_gradient_bounds(self.block_origins[blocks], s, net.astype(np.float64), enough)
+        return _wn.block_gradient_bounds(self.block_origins[blocks], s, weights, enough)
 
     def octant_bounds(self, blocks: np.ndarray) -> np.ndarray:
         """(B, 8) bounds on ``|grad w|`` per voxel step over the octants of band blocks (inf: unknown)."""
-        seg, net = self.topology.open_edges
-        if not len(seg):
+        s, weights = self.open_segments
+        if not len(s):
             return np.zeros((len(blocks), 8))
-        if 8.0 * len(blocks) * len(seg) > GRADIENT_WORK_LIMIT:
+        if 8.0 * len(blocks) * len(s) > GRADIENT_WORK_LIMIT:
             return np.full((len(blocks), 8), np.inf)
-        s = np.ascontiguousarray((seg / self.voxel_size).reshape(-1, 6))
-        return _wn.octant_gradient_bounds(self.block_origins[blocks], s, net.astype(np.float64))
+        return _wn.octant_gradient_bounds(self.block_origins[blocks], s, weights)
 
     def parity(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(inside, ambiguous) by the ray-parity vote (ambiguous: the rays disagree)."""
@@ -406,9 +410,7 @@ def _empty_by_seeds(ctx: SignContext, coords: np.ndarray) -> np.ndarray:
     pending = np.zeros(shape, bool)
     pending[tuple(local.T)] = True
     inside = np.zeros(shape, bool)
-    seg, net = ctx.topology.open_edges
-    s_seg = np.ascontiguousarray((seg / ctx.voxel_size).reshape(-1, 6))
-    weights = net.astype(np.float64)
+    s_seg, weights = ctx.open_segments
     for s in (8, 4, 2):
         pad = [(0, -n % s) for n in shape]
         p = np.pad(pending, pad)
@@ -423,9 +425,9 @@ def _empty_by_seeds(ctx: SignContext, coords: np.ndarray) -> np.ndarray:
         w = np.full(seeds.shape, 0.5)
         w[ci, si] = ctx.winding_values((blk + ctx.grid_lo) * 8 + 3.5)
         half = 0.5 * (8 * s - 1)
-        if not len(seg):
+        if not len(s_seg):
             grad = np.zeros(len(cells))
-        elif float(len(cells)) * len(seg) > GRADIENT_WORK_LIMIT:
+        elif float(len(cells)) * len(s_seg) > GRADIENT_WORK_LIMIT:
             grad = np.full(len(cells), np.inf)
         else:
             centres = ((cells * s + ctx.grid_lo) * 8 + half).astype(np.float64)

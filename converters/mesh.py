@@ -319,9 +319,8 @@ def mesh_distance(vertices, faces, points) -> np.ndarray:
     """
     v, f = _check_mesh(vertices, faces)
     p = np.ascontiguousarray(np.asarray(points, np.float64).reshape(-1, 3))
-    t3 = v[f]
-    tris = np.ascontiguousarray(t3.reshape(-1, 9))
-    tree = _bvh.build_bvh(np.ascontiguousarray(t3.min(1)), np.ascontiguousarray(t3.max(1)), 8)
+    tris = np.ascontiguousarray(v[f].reshape(-1, 9))
+    tree = _bvh.triangle_bvh(tris)
     d2, _ = _bvh.nearest_triangles(p, tris, *tree, np.inf)
     return np.sqrt(d2)
 

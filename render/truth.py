@@ -538,8 +538,7 @@ class MeshTruth(Truth):
             from distmap.converters._kernels import bvh, winding
 
             t9 = np.ascontiguousarray(np.concatenate([self._a, self._b, self._c], axis=1), np.float64)
-            t3 = t9.reshape(-1, 3, 3)
-            tree = bvh.build_bvh(np.ascontiguousarray(t3.min(1)), np.ascontiguousarray(t3.max(1)), 8)
+            tree = bvh.triangle_bvh(t9)
             self._tree = (t9, tree, winding.winding_moments(t9, *tree))
         return self._tree
 

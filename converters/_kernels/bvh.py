@@ -133,6 +133,12 @@ def build_bvh(lo, hi, leaf_size):
             start[:nodes].copy(), count[:nodes].copy(), order)
 
 
+def triangle_bvh(tris, leaf_size=8):
+    """:func:`build_bvh` over the boxes of (F, 9) triangles ``ax ay az bx by bz cx cy cz``."""
+    t3 = tris.reshape(-1, 3, 3)
+    return build_bvh(np.ascontiguousarray(t3.min(1)), np.ascontiguousarray(t3.max(1)), leaf_size)
+
+
 @njit
 def _box_d2(px, py, pz, node_lo, node_hi, n):
     d = 0.0
