@@ -49,3 +49,13 @@ def dense_sphere_grid(*, radius=1.0, voxel_size=0.1, half_width=3.0, center=(0.0
     X, Y, Z = np.meshgrid(*[(ijk0[d] + idx) * voxel_size for d in range(3)], indexing="ij")
     d = np.sqrt((X - c[0]) ** 2 + (Y - c[1]) ** 2 + (Z - c[2]) ** 2) - radius
     return Grid.from_dense(d.astype(dtype), transform=t, background=half_width * voxel_size, ijk_min=ijk0)
+
+
+#: A rotated torus scene (TOML) with a known normal-error model, for the render tests.
+TORUS_SCENE = """
+[[shape]]
+type = "torus"
+major_radius = 1.0
+minor_radius = 0.35
+rotate = { euler_degrees = [30.0, 10.0, 0.0] }
+"""

@@ -20,6 +20,7 @@ from distmap.render.evaluate import make_phantom
 from distmap.render.truth import MeshTruth, SphereTruth, TorusTruth
 
 from .test_truth import icosphere
+from conftest import TORUS_SCENE
 
 
 @pytest.mark.parametrize("est", ["cd2", "cd4", "bspline"], ids=["cd2", "cd4", "bspline"])
@@ -78,15 +79,6 @@ def test_curvature_estimates():
 def test_error_model_inputs_are_checked(call, match):
     with pytest.raises(InvalidInputError, match=match):
         call()
-
-
-TORUS_SCENE = """
-[[shape]]
-type = "torus"
-major_radius = 1.0
-minor_radius = 0.35
-rotate = { euler_degrees = [30.0, 10.0, 0.0] }
-"""
 
 
 def _write_off(path, v, f):

@@ -16,6 +16,7 @@ from distmap.errors import InvalidInputError
 from distmap.render.evaluate import evaluate, make_phantom
 from distmap.render.raycast import render_grid
 from distmap.render.report import write_report_html
+from conftest import TORUS_SCENE
 
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
@@ -27,15 +28,6 @@ def report(tmp_path_factory):
     path = tmp_path_factory.mktemp("report") / "report.html"
     write_report_html(res, path, grid=grid, truth=truth, view_size=96, render=render_grid(grid, size=96))
     return path, res
-
-
-TORUS_SCENE = """
-[[shape]]
-type = "torus"
-major_radius = 1.0
-minor_radius = 0.35
-rotate = { euler_degrees = [30.0, 10.0, 0.0] }
-"""
 
 
 @pytest.fixture(scope="module")
