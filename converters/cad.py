@@ -91,6 +91,7 @@ __all__ = [
     "cad_truth",
     "side_normals",
     "convert_file",
+    "bounds",
     "CAD_SUFFIXES",
     "DEFAULT_RESOLUTION",
     "DEFAULT_DEFLECTION_VOXELS",
@@ -599,6 +600,8 @@ def _union_grids(grids: list[Grid], *, ext_w: float, int_w: float, fill_interior
             spans = np.array([0, 8, 128, 4096])[g.tile_levels]
             parts += [g.tile_origins.astype(np.int64), g.tile_origins.astype(np.int64) + spans[:, None] - 8]
         box = np.concatenate(parts)
+        if not len(box):  # nothing of this group in the ijk_box of a split conversion
+            continue
         lo, hi = box.min(0), box.max(0)
         sel = np.flatnonzero(((origins >= lo) & (origins <= hi)).all(1))
         if not len(sel):
@@ -629,7 +632,7 @@ def _union_grids(grids: list[Grid], *, ext_w: float, int_w: float, fill_interior
 
 
 def _convert_bodies(bodies, *, name, h, ext_w, int_w, fill_interior, sign, deflection, angle, exact,
-                    workers, timings, normals=False, exact_limit=DEFAULT_EXACT_LIMIT):
+                    workers, timings, normals=False, exact_limit=DEFAULT_EXACT_LIMIT, box=None):
     from distmap.converters import mesh as _mesh
     from distmap.converters._cad_mesh import tessellate_bodies
 
@@ -642,7 +645,7 @@ def _convert_bodies(bodies, *, name, h, ext_w, int_w, fill_interior, sign, defle
     all_valid = all(b.valid for b in bodies)
     margin = 2.0 * mesh.achieved_deflection / h + 0.01 if exact else 0.0
     widths = dict(voxel_size=h, half_width=max(ext_w, int_w), exterior_width=ext_w + margin,
-                  interior_width=int_w + margin, fill_interior=fill_interior)
+                  interior_width=int_w + margin, fill_interior=fill_interior, ijk_box=box)
     t0 = time.perf_counter()
     if sign is CadSign.WINDING or has_open or not all_valid:
         # Open or invalid bodies: generalized winding numbers (Jacobson et al.
@@ -708,6 +711,7 @@ def cad_to_sdf(
     workers: int | None = None,
     exact_limit: int = DEFAULT_EXACT_LIMIT,
     unit: str = "mm",
+    ijk_box=None,
 ) -> CadSDF:
     """Narrow-band signed distance grid of a CAD model, with its error budget.
 
@@ -745,6 +749,16 @@ def cad_to_sdf(
         Most active voxels the exact pass may query.
     unit : str
         Unit of in-memory shapes (see :func:`as_cad_model`).
+    ijk_box : ((i0, j0, k0), (i1, j1, k1)), optional
+        Convert only the leaves inside this inclusive index box (on 8^3 leaf
+        boundaries; :func:`~distmap.converters._band.check_ijk_box`), for splitting
+        one large part across workers (:mod:`distmap.converters.split`). The whole
+        model is tessellated in every part (the tessellation depends on the voxel
+        size and the shape, not on the box) and the mesh converter clips its band
+        to the box; its distances and signs (pseudonormal, winding) are decided
+        voxel by voxel, so the parts of boxes that tile space stitch into the
+        whole conversion bit for bit. Not with ``exact`` or ``normals``: the exact
+        pass is for small parts (``exact_limit``), and the split is for large ones.
 
     Returns
     -------
@@ -753,11 +767,22 @@ def cad_to_sdf(
     Raises
     ------
     InvalidInputError
-        Bad options, an empty model, invalid bodies (unless ``allow_invalid``).
+        Bad options (an ``ijk_box`` off leaf boundaries, or with ``exact`` or
+        ``normals``), an empty model, invalid bodies (unless ``allow_invalid``).
     ResourceLimitError
         From the mesh converter when the band is too large; in exact mode when
         the band has more than ``exact_limit`` active voxels.
     """
+    box = None
+    if ijk_box is not None:
+        from distmap.converters._band import check_ijk_box
+
+        box = check_ijk_box(ijk_box)
+        if exact is True or normals is True:
+            raise InvalidInputError(
+                "ijk_box cannot be combined with exact=True or normals=True: the exact pass queries the B-rep at "
+                "every active voxel and is meant for small parts (exact_limit), a split for large ones; convert "
+                "the whole part in exact mode, or split the tessellated route")
     t_read = time.perf_counter()
     model = as_cad_model(source, unit=unit)
     t_read = time.perf_counter() - t_read
@@ -796,7 +821,7 @@ def cad_to_sdf(
         grid, mesh, method, stats, channels = _convert_bodies(
             bodies, name=gname, h=h, ext_w=ext_w, int_w=int_w, fill_interior=bool(fill_interior), sign=sign,
             deflection=defl, angle=angle, exact=exact, workers=workers, timings=timings, normals=bool(normals),
-            exact_limit=int(exact_limit))
+            exact_limit=int(exact_limit), box=box)
         extra += channels
         grids.append(grid)
         meshes.append(mesh)
@@ -932,6 +957,7 @@ def convert_file(
     allow_invalid: bool | None = None,
     normals: bool | None = None,
     workers: int | None = None,
+    ijk_box=None,
 ) -> GridSet:
     """Read a CAD file and convert it (the dispatcher's entry point).
 
@@ -950,6 +976,9 @@ def convert_file(
         As :func:`cad_to_sdf`; ``deflection`` in model units.
     unit : str, optional
         Convert the geometry to this unit (see :func:`read_cad`).
+    ijk_box : optional
+        As :func:`cad_to_sdf`: only the leaves of this index box (for a split
+        conversion; the voxel size must then be the same in every part).
 
     Raises
     ------
@@ -957,6 +986,12 @@ def convert_file(
         Naming the file.
     """
     p = Path(path)
+    if ijk_box is not None:
+        from distmap.converters._band import check_ijk_box
+
+        check_ijk_box(ijk_box)  # before reading the file
+        if exact or normals:
+            raise InvalidInputError(f"{p}: ijk_box cannot be combined with exact or normals (see cad_to_sdf)")
     try:
         model = read_cad(p, unit=unit)
     except (InvalidInputError, FormatError) as exc:
@@ -978,12 +1013,32 @@ def convert_file(
         res = cad_to_sdf(
             model, voxel_size=h, half_width=half_width, fill_interior=interior == "fill", exact=bool(exact),
             assembly=assembly or Assembly.UNION, sign=sign or CadSign.AUTO, deflection=deflection,
-            allow_invalid=bool(allow_invalid), normals=bool(normals), workers=workers)
+            allow_invalid=bool(allow_invalid), normals=bool(normals), workers=workers, ijk_box=ijk_box)
     except InvalidInputError as exc:
         if str(p) in str(exc):
             raise
         raise type(exc)(f"{p}: {exc}") from exc
     return res.grids
+
+
+def bounds(path, *, unit: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """World bounds of a CAD file in the unit :func:`convert_file` converts it in.
+
+    What ``distmap batch`` probes to plan a split (:mod:`distmap.converters.split`):
+    the model's exact bounding box (:meth:`CadModel.bounds`), in the file's own unit
+    (or ``unit``), so a bare voxel size and these bounds agree with the converter's.
+    Reads the whole file (and runs a script).
+
+    Returns
+    -------
+    lo, hi : (3,) float64
+
+    Raises
+    ------
+    InvalidInputError, FormatError
+        As :func:`read_cad`.
+    """
+    return read_cad(path, unit=unit).bounds()
 
 
 # -- ground truth ---------------------------------------------------------------------

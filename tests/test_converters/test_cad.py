@@ -705,3 +705,52 @@ def test_exact_distance_of_overlapping_solids_is_their_union_by_minimum():
     # Inside both at x = 3.5: 0.5 from the first box's x = 4 face (inside the
     # second box, so no boundary), 1.5 deep in the second: the union's minimum.
     assert np.allclose(cad.cad_distance(model, p, workers=1), [-1.5, -1.0, 1.0, -0.1], atol=1e-9)
+
+
+# -- split conversions ----------------------------------------------------------------
+def _octant_boxes(grid):
+    """8 leaf-aligned boxes tiling the grid's bounds, cut near its middle on each axis."""
+    lo = grid.leaf_origins.min(0) - 8
+    hi = grid.leaf_origins.max(0) + 15
+    mid = (lo + hi) // 2 // 8 * 8
+    spans = [[(lo[a], mid[a] - 1), (mid[a], hi[a])] for a in range(3)]
+    return [tuple(zip(x, y, z)) for x in spans[0] for y in spans[1] for z in spans[2]]
+
+
+@needs_data
+@pytest.mark.parametrize(
+    "name, sign, method",
+    [("pythonocc_as1-oc-214.stp", None, "pseudonormal per group"),
+     ("occt_shell1_open.brep", None, "winding"),
+     ("axom_revolved_sphere.step", "winding", "winding")],
+    ids=["assembly-union", "open-shell", "sphere-winding"],
+)
+def test_ijk_box_parts_stitch_into_the_whole_cad_conversion_bit_for_bit(name, sign, method):
+    from distmap.converters.split import splittable, stitch
+
+    assert splittable(cad.convert_file) and splittable(cad.cad_to_sdf)
+    lo, hi = cad.bounds(CAD / name)  # what batch probes to plan the boxes
+    assert np.array_equal(np.array([lo, hi]), np.array(cad.read_cad(CAD / name).bounds()))
+    h = float(np.max(hi - lo)) / 24
+    whole = cad.convert_file(CAD / name, voxel_size=h, sign=sign).surface
+    assert whole.metadata["cad_sign_method"].startswith(method)
+    parts = [cad.convert_file(CAD / name, voxel_size=h, sign=sign, ijk_box=b).surface for b in _octant_boxes(whole)]
+    assert sum(p.leaf_count > 0 for p in parts) >= 4
+    # The same tessellation in every part: it depends on the voxel size and the shape, not on the box.
+    for p in parts:
+        for key in ("cad_triangles", "cad_deflection_achieved", "cad_error_budget", "cad_sign_method"):
+            assert p.metadata[key] == whole.metadata[key]
+    joined = stitch(parts)
+    assert joined.equals(stitch([whole]))  # leaf origins, values, masks and tiles
+    assert joined.leaf_count == whole.leaf_count
+
+
+def test_ijk_box_is_checked_and_refused_with_exact_mode(sphere):
+    with pytest.raises(InvalidInputError, match="ijk_box must start on a multiple of 8"):
+        cad.cad_to_sdf(sphere, voxel_size=0.5, ijk_box=((1, 0, 0), (7, 7, 7)))
+    for flags in (dict(exact=True), dict(normals=True)):
+        with pytest.raises(InvalidInputError, match="ijk_box cannot be combined with exact"):
+            cad.cad_to_sdf(sphere, voxel_size=0.5, ijk_box=((0, 0, 0), (7, 7, 7)), **flags)
+    with pytest.raises(InvalidInputError, match="ijk_box cannot be combined with exact"):
+        cad.convert_file(SAMPLES / "axom_revolved_sphere.step", voxel_size=0.5, exact=True,
+                         ijk_box=((0, 0, 0), (7, 7, 7)))
