@@ -1,8 +1,9 @@
 """Batch conversion of asset libraries: manifests, resumable runs, sidecars, summaries.
 
 A run turns SOURCES (folders, globs, TOML or CSV manifests) into a list of
-:class:`AssetSpec`, keys each by a hash of its input file and its settings, skips
-what an earlier run already finished, and runs the rest on an executor:
+:class:`AssetSpec`, keys each by a hash of its input file, its settings and the
+converter code (:func:`code_fingerprint`), skips what an earlier run already
+finished, and runs the rest on an executor:
 
 * :class:`LocalExecutor` (the default): ``jobs`` worker processes on this machine.
   Each asset runs in a worker; the parent kills a worker that runs past the
@@ -63,6 +64,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import functools
 import hashlib
 import html
 import importlib
@@ -118,6 +120,7 @@ __all__ = [
     "load_manifest",
     "load_config",
     "asset_key",
+    "code_fingerprint",
     "file_digest",
     "probe_bounds",
     "resolve_voxel_size",
@@ -702,13 +705,48 @@ def file_digest(path) -> str:
     return h.hexdigest()
 
 
+#: Parts of the package whose source a conversion runs: the converters, the formats
+#: and the top-level modules (``tests/``, ``bench/`` and ``render/`` are not hashed;
+#: the renderer only draws thumbnails and evaluates).
+CODE_FOLDERS = ("converters", "formats")
+
+
+@functools.lru_cache(maxsize=1)
+def code_fingerprint() -> str:
+    """SHA-256 of the source that converts an asset, computed once per process.
+
+    Hashes the relative name and bytes of every ``.py`` file of ``converters/``,
+    ``formats/`` and the package's top level, so a changed converter changes
+    every :func:`asset_key` and a re-run converts again instead of calling the old
+    output up to date. Edits made after the first call in a process are not seen
+    by that process.
+    """
+    return source_fingerprint(Path(__file__).resolve().parent)
+
+
+def source_fingerprint(root) -> str:
+    """:func:`code_fingerprint` of the package tree at ``root`` (not cached)."""
+    root = Path(root)
+    files = sorted(root.glob("*.py"))
+    for folder in CODE_FOLDERS:
+        files += sorted((root / folder).rglob("*.py"))
+    h = hashlib.sha256()
+    for f in files:
+        h.update(f.relative_to(root).as_posix().encode() + b"\0")
+        h.update(f.read_bytes())
+        h.update(b"\0")
+    return h.hexdigest()
+
+
 def asset_key(spec: AssetSpec, *, digest: str | None = None, evaluate: bool = False) -> str:
-    """The key of an asset's output: a hash of its input, settings and distmap version."""
+    """The key of an asset's output: a hash of its input, settings, distmap's version
+    and the converter code (:func:`code_fingerprint`)."""
     blob = json.dumps({
         "input": digest if digest is not None else file_digest(spec.path),
         "settings": spec.settings(),
         "evaluate": bool(evaluate),
         "distmap": __version__,
+        "code": code_fingerprint(),
         "sidecar": SIDECAR_VERSION,
     }, sort_keys=True)
     return hashlib.sha256(blob.encode()).hexdigest()[:32]
@@ -1048,7 +1086,8 @@ def run_asset(spec: AssetSpec, out_dir, *, key: str, evaluate: bool = False, thu
         "name": spec.name, "source": str(spec.path), "status": Status.FAILED.value, "key": key,
         "settings": spec.settings(), "spec": spec.to_dict(), "stages": {}, "warnings": [],
         "worker": f"{socket.gethostname()}:{os.getpid()}", "attempt": attempt,
-        "distmap": __version__, "sidecar_version": SIDECAR_VERSION, "started": time.time(),
+        "distmap": __version__, "code": code_fingerprint(), "sidecar_version": SIDECAR_VERSION,
+        "started": time.time(),
     }
     capture = _Capture()
     root = logging.getLogger("distmap")

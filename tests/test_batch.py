@@ -193,6 +193,42 @@ def test_digest_follows_content_and_detached_data(tmp_path):
     assert batch.asset_key(batch.replace_spec(spec, timeout=5.0)) == k  # a limit, not a setting
 
 
+def test_code_fingerprint_follows_the_converter_source_only(tmp_path):
+    import shutil
+
+    root = Path(batch.__file__).resolve().parent
+    copy = tmp_path / "distmap"
+    shutil.copytree(root, copy, ignore=shutil.ignore_patterns(".venv", ".git", "__pycache__", "*.egg-info", "bench",
+                                                              "samples", "render", "tests"))
+    shutil.copytree(root / "tests", copy / "tests", ignore=shutil.ignore_patterns("__pycache__"))
+    assert batch.source_fingerprint(copy) == batch.code_fingerprint()
+    test_file = copy / "tests" / "test_batch.py"
+    test_file.write_text(test_file.read_text() + "\n# a test edit\n")
+    assert batch.source_fingerprint(copy) == batch.code_fingerprint()  # tests are not converter code
+    scan = copy / "converters" / "scan.py"
+    scan.write_text(scan.read_text() + "\n# a converter edit\n")
+    changed = batch.source_fingerprint(copy)
+    assert changed != batch.code_fingerprint()
+    (copy / "formats" / "new_codec.py").write_text("X = 1\n")
+    assert batch.source_fingerprint(copy) not in (changed, batch.code_fingerprint())
+
+
+def test_changed_converter_code_redoes_and_unchanged_code_skips(tmp_path, monkeypatch):
+    src, out = tmp_path / "src", tmp_path / "out"
+    specs = _specs([_fake(src, "s1"), _fake(src, "s2", radius=0.3)])
+    first = run_batch(specs, out, jobs=0, thumbnails=False)
+    assert first.counts()["converted"] == 2
+    assert _sidecar(out, "s1")["code"] == batch.code_fingerprint()
+    assert [r["status"] for r in run_batch(specs, out, jobs=0, thumbnails=False).records] == ["up_to_date"] * 2
+    key = batch.asset_key(specs[0])
+    monkeypatch.setattr(batch, "code_fingerprint", lambda: "0" * 64)
+    assert batch.asset_key(specs[0]) != key
+    redone = run_batch(specs, out, jobs=0, thumbnails=False)
+    assert [r["status"] for r in redone.records] == ["converted"] * 2
+    assert _sidecar(out, "s1")["code"] == "0" * 64
+    assert [r["status"] for r in run_batch(specs, out, jobs=0, thumbnails=False).records] == ["up_to_date"] * 2
+
+
 # -- one run, in this process -------------------------------------------------------------
 def test_inline_run_writes_everything_then_resumes(tmp_path):
     src, out = tmp_path / "src", tmp_path / "out"
