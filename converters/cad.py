@@ -581,33 +581,37 @@ def _tile_blocks(grid: Grid) -> np.ndarray:
 def _union_grids(grids: list[Grid], *, ext_w: float, int_w: float, fill_interior: bool, name: str) -> Grid:
     """CSG union of level sets on one transform: voxelwise minimum (Ricci 1973; OpenVDB ``csgUnion``).
 
-    Each grid is evaluated only on the union's leaves inside its own box (leaves
-    and tiles); elsewhere it is outside, ``+background``. Inside tiles are the
-    union of the inputs' inside blocks that no leaf covers, folded back into
-    level-2/3 tiles where complete.
+    Each grid contributes its own leaves, matched to the union's by block key
+    (no voxel lookups), and its inside tiles at the union's other leaves (one
+    lookup per leaf: a tile covers whole leaves); elsewhere it is outside,
+    ``+background``, which the minimum ignores. Inside tiles are the union of
+    the inputs' inside blocks that no leaf covers, folded back into level-2/3
+    tiles where complete.
     """
     from distmap.converters._band import merge_tiles
     from distmap.formats.grid import LEAF_DIM, block_keys
 
     h = grids[0].voxel_size
     background = ext_w * h
-    origins = np.unique(np.concatenate([g.leaf_origins.astype(np.int64) for g in grids]), axis=0)
-    offsets = np.stack(np.meshgrid(np.arange(8), np.arange(8), np.arange(8), indexing="ij"), -1).reshape(-1, 3)
-    values = np.full((len(origins), 512), background, np.float64)
+    every = np.concatenate([g.leaf_origins.astype(np.int64) for g in grids])
+    # Keys order blocks as their rows sort (lexicographically), so this is np.unique(axis=0), faster.
+    keys, first = np.unique(block_keys(every >> 3), return_index=True)
+    origins = every[first]
+    # float32 like the inputs: their minimum is exact, and the float64 background
+    # it starts from is only kept where the result is inactive (reset below).
+    values = np.full((len(origins), 512), background, np.float32)
     for g in grids:
-        parts = [g.leaf_origins.astype(np.int64)]
+        own = np.searchsorted(keys, block_keys(g.leaf_origins.astype(np.int64) >> 3))
+        if len(own):
+            values[own] = np.minimum(values[own], np.asarray(g.leaf_values, np.float32).reshape(-1, 512))
         if g.tile_count:
-            spans = np.array([0, 8, 128, 4096])[g.tile_levels]
-            parts += [g.tile_origins.astype(np.int64), g.tile_origins.astype(np.int64) + spans[:, None] - 8]
-        box = np.concatenate(parts)
-        if not len(box):  # nothing of this group in the ijk_box of a split conversion
-            continue
-        lo, hi = box.min(0), box.max(0)
-        sel = np.flatnonzero(((origins >= lo) & (origins <= hi)).all(1))
-        if not len(sel):
-            continue
-        ijk = (origins[sel][:, None, :] + offsets[None]).reshape(-1, 3)
-        values[sel] = np.minimum(values[sel], g.values_at_ijk(ijk).reshape(-1, 512))
+            rest = np.ones(len(origins), bool)
+            rest[own] = False
+            rest = np.flatnonzero(rest)
+            tv = g.values_at_ijk(origins[rest])  # no leaf of g there: its tile's value, or background
+            tiled = tv < 0
+            sel = rest[tiled]
+            values[sel] = np.minimum(values[sel], tv[tiled].astype(np.float32)[:, None])
     # Inputs store their background rounded to float32 (from a voxel size that may
     # differ from ours in the last bit): a value within 1e-6 of it is background.
     ext_bg = background * (1.0 - 1e-6)
@@ -616,11 +620,12 @@ def _union_grids(grids: list[Grid], *, ext_w: float, int_w: float, fill_interior
         active = values < ext_bg
     else:
         active = (values < ext_bg) & (values > -int_bg)
-    values = np.where(active, values, np.where(values < 0, -background, background)).astype(np.float32)
+    values[~active & (values < 0)] = -background
+    values[~active & (values >= 0)] = background
     inside = np.concatenate([_tile_blocks(g) for g in grids])
     if len(inside):
         inside = np.unique(inside, axis=0)
-        inside = inside[~np.isin(block_keys(inside), block_keys(origins >> 3))]
+        inside = inside[~np.isin(block_keys(inside), keys)]
     t_o, t_l = merge_tiles(inside * LEAF_DIM, np.ones(len(inside), np.uint8)) if len(inside) else (
         np.zeros((0, 3), np.int32), np.zeros(0, np.uint8))
     meta = dict(grids[0].metadata)
