@@ -118,12 +118,14 @@ def _face_nodes(face):
     if tri is None or tri.NbTriangles() == 0:
         return None
     n = tri.NbNodes()
-    if loc.IsIdentity():
-        v = np.array([tri.Node(i).Coord() for i in range(1, n + 1)], dtype=np.float64)
-    else:
+    node, triangle = tri.Node, tri.Triangle
+    v = np.array([p.Coord() for p in map(node, range(1, n + 1))], dtype=np.float64)
+    if not loc.IsIdentity():
+        # The location's affine map in numpy, not gp_Pnt.Transformed per node from Python.
         trsf = loc.Transformation()
-        v = np.array([tri.Node(i).Transformed(trsf).Coord() for i in range(1, n + 1)], dtype=np.float64)
-    t = np.array([tri.Triangle(i).Get() for i in range(1, tri.NbTriangles() + 1)], dtype=np.int64) - 1
+        m = np.array([[trsf.Value(r, c) for c in range(1, 5)] for r in range(1, 4)])
+        v = v @ m[:, :3].T + m[:, 3]
+    t = np.array([k.Get() for k in map(triangle, range(1, tri.NbTriangles() + 1))], dtype=np.int64) - 1
     if face.Orientation() == TopAbs_Orientation.TopAbs_REVERSED:
         t = t[:, ::-1]
     return tri, loc, v, t
@@ -208,8 +210,17 @@ def analytic_surface_distance(surf: BRepAdaptor_Surface, points: np.ndarray) -> 
     return None
 
 
+def _cross(u: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of (T, 3) arrays (np.cross's axis handling costs more than the arithmetic here)."""
+    out = np.empty(np.broadcast_shapes(u.shape, w.shape))
+    out[:, 0] = u[:, 1] * w[:, 2] - u[:, 2] * w[:, 1]
+    out[:, 1] = u[:, 2] * w[:, 0] - u[:, 0] * w[:, 2]
+    out[:, 2] = u[:, 0] * w[:, 1] - u[:, 1] * w[:, 0]
+    return out
+
+
 def _nearest_on_triangles(p0: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """Distance from one point ``p0`` (3,) to each triangle ``(a, b, c)`` (T, 3), (T,).
+    """Distance from a point ``p0`` (3,) (or one per triangle, (T, 3)) to each triangle ``(a, b, c)`` (T, 3), (T,).
 
     The nearest point is the foot of the perpendicular on the plane when it falls
     inside the triangle, else on an edge. Degenerate triangles (zero area: a
@@ -224,7 +235,7 @@ def _nearest_on_triangles(p0: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.nd
 
     q = np.broadcast_to(p0, a.shape)
     best = np.minimum(np.minimum(seg(q, a, b), seg(q, b, c)), seg(q, c, a))
-    n = np.cross(b - a, c - a)
+    n = _cross(b - a, c - a)
     nn = np.linalg.norm(n, axis=1)
     ok = nn > 1e-14 * np.maximum(np.einsum("ij,ij->i", b - a, b - a), 1e-300)
     nu = np.where(ok[:, None], n / np.where(ok, nn, 1.0)[:, None], 0.0)
@@ -233,7 +244,7 @@ def _nearest_on_triangles(p0: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.nd
     # Inside when f is on the inner side of all three edges.
     inside = ok.copy()
     for s0, s1 in ((a, b), (b, c), (c, a)):
-        inside &= np.einsum("ij,ij->i", np.cross(s1 - s0, f - s0), nu) >= 0
+        inside &= np.einsum("ij,ij->i", _cross(s1 - s0, f - s0), nu) >= 0
     return np.where(inside, np.abs(h), best)
 
 
@@ -279,6 +290,30 @@ def analytic_triangle_deviation(surf: BRepAdaptor_Surface, v: np.ndarray, t: np.
     pts = (w[:, 0, None, None] * a[None] + w[:, 1, None, None] * b[None] + w[:, 2, None, None] * c[None]).reshape(-1, 3)
     d = analytic_surface_distance(surf, pts)
     return float(d.max()) if len(d) else 0.0
+
+
+def _round_deviation(faces: list) -> float:
+    """:func:`analytic_triangle_deviation` of many sphere and cylinder faces in one vectorised pass.
+
+    ``faces``: ``(point, axis, radius, v, t)`` per face, ``axis`` None for a sphere
+    (``point`` its centre), else the cylinder's axis through ``point``. Per
+    triangle the arithmetic is that of the per-face function; the maximum over
+    all faces is returned (0 for none).
+    """
+    if not faces:
+        return 0.0
+    a, b, c, p0, r = [], [], [], [], []
+    for point, axis, radius, v, t in faces:
+        ta, tb, tc = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+        if axis is not None:
+            ta, tb, tc = (x - ((x - point) @ axis)[:, None] * axis for x in (ta, tb, tc))
+        a.append(ta)
+        b.append(tb)
+        c.append(tc)
+        p0.append(np.broadcast_to(point, ta.shape))
+        r.append(np.full(len(t), radius))
+    near = _nearest_on_triangles(np.concatenate(p0), np.concatenate(a), np.concatenate(b), np.concatenate(c))
+    return float(np.max(np.abs(np.concatenate(r) - near)))
 
 
 def _uv_deviation(face, tri, v: np.ndarray, t: np.ndarray, *, max_projections: int = 256) -> float:
@@ -329,16 +364,18 @@ def _uv_deviation(face, tri, v: np.ndarray, t: np.ndarray, *, max_projections: i
     return best
 
 
-def _curvature_sum(face, tri, v: np.ndarray, probes: int = 64) -> float:
+def _curvature_sum(face, tri, v: np.ndarray, probes: int = 64, surf: BRepAdaptor_Surface | None = None) -> float:
     """Largest ``|k1| + |k2|`` (principal curvatures, 1/model units) on a meshed face.
 
     Elementary surfaces in closed form at every node ``v`` (planes 0, cylinders
     ``1/r``, spheres ``2/r``, cones ``cos(a)/rho`` with ``rho`` the distance to the
     axis, tori ``1/r + |rho - R| / (r rho)``): exact and vectorised, where
     ``BRepLProp`` probes cost about 20 us each from Python. Other surfaces:
-    ``BRepLProp_SLProps`` at up to ``probes`` nodes.
+    ``BRepLProp_SLProps`` at up to ``probes`` nodes. ``surf``: the face's
+    adaptor, when the caller has one.
     """
-    surf = BRepAdaptor_Surface(face)
+    if surf is None:
+        surf = BRepAdaptor_Surface(face)
     kind = surf.GetType()
     if kind == GeomAbs_SurfaceType.GeomAbs_Plane:
         return 0.0
@@ -399,26 +436,41 @@ def _extract(shape, request: float):
     worst = 0.0
     curvature = 0.0
     base = 0
+    round_faces: list = []  # (centre or axis point, axis or None, radius, v, t) of spheres and cylinders
     for fid, face in enumerate(indexed(shape, _FACE)):
         got = _face_nodes(face)
         if got is None:
             continue
         tri, loc, v, t = got
+        surf = BRepAdaptor_Surface(face)
+        kind = surf.GetType()
         # Elementary faces: the deviation itself (BRepMesh's own figure missed the
-        # sphere's by 0.4%); free-form faces: BRepMesh's figure, measured where it
-        # exceeds the request.
-        reached = analytic_triangle_deviation(BRepAdaptor_Surface(face), v, t)
+        # sphere's by 0.4%); spheres and cylinders all at once after the loop (the
+        # same arithmetic per triangle, without numpy's per-call cost per face).
+        # Free-form faces: BRepMesh's figure, measured where it exceeds the request.
+        if kind == GeomAbs_SurfaceType.GeomAbs_Sphere and len(t):
+            sph = surf.Sphere()
+            round_faces.append((np.array(sph.Location().Coord()), None, sph.Radius(), v, t))
+            reached = 0.0
+        elif kind == GeomAbs_SurfaceType.GeomAbs_Cylinder and len(t):
+            cyl = surf.Cylinder()
+            o, d = _axis_frame(cyl.Position())
+            round_faces.append((o, d, cyl.Radius(), v, t))
+            reached = 0.0
+        else:
+            reached = analytic_triangle_deviation(surf, v, t)
         if reached is None:
             reached = float(tri.Deflection())
             if reached > request:
                 reached = _uv_deviation(face, tri, v, t)
         worst = max(worst, reached)
-        curvature = max(curvature, _curvature_sum(face, tri, v))
+        curvature = max(curvature, _curvature_sum(face, tri, v, surf=surf))
         verts.append(v)
         tris.append(t + base)
         fids.append(np.full(len(t), fid, np.int32))
         meshed[fid] = (tri, loc, base)
         base += len(v)
+    worst = max(worst, _round_deviation(round_faces))
     if not verts:
         return None, None, None, worst, curvature
     v = np.concatenate(verts)
