@@ -49,8 +49,9 @@ timed-out task is ended by ending its worker process.
 
 Split assets: an asset whose memory estimate is over the per-worker limit is not
 refused but split (:mod:`distmap.converters.split`) when its converter takes
-``ijk_box`` (implicit scenes and meshes; CAD and scans not yet, grid files
-never: those are refused with the reason): its first task plans leaf-aligned index boxes
+``ijk_box`` (implicit scenes, meshes, CAD parts and scans; grid files never, and
+options a converter cannot clip, such as a scan's ``mc`` or ``edt`` method, are
+refused with the reason): its first task plans leaf-aligned index boxes
 that each fit the limit, one task per box converts that box into a part
 (``OUTDIR/.distmap-parts/NAME-KEY/part-NNNN.npz``, lossless), and a last task
 stitches the parts into one grid, writes it and the sidecar (``split``: the boxes,
@@ -1252,11 +1253,17 @@ def _split_plan(spec: AssetSpec, kind: str, target: str, options: Mapping, *, bo
             f"{limit / 2**20:,.0f} MiB per worker")
     if not allowed:
         raise ResourceLimitError(f"{over}; give a larger voxel size or a smaller resolution (splitting is off)")
-    if kind == "grid" or spec.path.is_dir() or not splittable(_load(target)):
+    if kind == "grid" or not splittable(_load(target)):
         raise ResourceLimitError(
             f"{over}, and the {kind} converter cannot convert one index box (it takes no ijk_box), so the asset "
             "cannot be split across workers; give a larger voxel size or a smaller resolution"
         )
+    module = importlib.import_module(target.split(":")[0])
+    refusal = getattr(module, "clip_refusal", None)
+    reason = refusal(**{k: v for k, v in options.items() if k != "resolution"}) if refusal is not None else None
+    if reason:
+        raise ResourceLimitError(f"{over}, and {reason}, so the asset cannot be split across workers; give a larger "
+                                 "voxel size or a smaller resolution")
     if options.get("voxel_unit") or options.get("scale"):
         raise ResourceLimitError(f"{over}; a split needs the voxel size in the model's own units (no voxel_unit "
                                  "or scale); give a larger voxel size or a smaller resolution")
@@ -1277,9 +1284,17 @@ def _split_plan(spec: AssetSpec, kind: str, target: str, options: Mapping, *, bo
             note = "winding (auto becomes winding when split: each voxel's winding number sums over every triangle)"
         else:
             note = f"{sign} (requested)"
+    elif kind == "scan":
+        note = ("reinit: each box from the input its blocks can see plus the filter and sign margins, "
+                "bit for bit the whole conversion's")
     else:
         note = "exact at each voxel (from the source at that voxel alone)"
-    lo, hi = conversion_box(lo_w, hi_w, voxel_size=h, half_width=spec.half_width)
+    if hasattr(module, "index_box"):
+        # The converter's own index space (a scan's keeps the volume's rotation and origin).
+        lo, hi = (np.asarray(b, np.int64) for b in module.index_box(spec.path, voxel_size=h,
+                                                                    half_width=spec.half_width))
+    else:
+        lo, hi = conversion_box(lo_w, hi_w, voxel_size=h, half_width=spec.half_width)
 
     def need_box(a, b):
         return estimate_memory(kind, extent=(b - a + 1) * h, voxel_size=h, half_width=spec.half_width)
@@ -1313,7 +1328,7 @@ def _run_part(task: dict) -> dict:
         try:
             _, target = _converter_target(spec)
             options = {**task["options"], "ijk_box": task["box"]}
-            if spec.converter:
+            if spec.converter or spec.path.is_dir():
                 grids = _call_converter(target, spec.path, voxel_size=task["voxel_size"],
                                         half_width=spec.half_width, options=options)
             else:

@@ -44,7 +44,17 @@ set each, default :data:`SLAB_BYTES`), with float32 working arrays and about 30
 bytes of state per output voxel of the slab; nothing is copied to float64. On
 ``engine.nii.gz`` (256 x 256 x 128 uint8) the default makes two slabs and peaks at
 about 120 MiB above the input; ``slab_memory=64 * 2**20`` halves that for about
-20 % more CPU time (each slab recomputes five margin planes).
+20 % more CPU time (each slab recomputes its margin planes).
+
+Slabs and boxes: every output value is a function of the input near its voxel
+alone. The spline prefilter is the finite (truncated) form of the recursive one
+(:data:`distmap.converters._kernels.scan.FIR_TAPS` taps a side), the shift
+averages are fixed-order window sums, and a slab's array reaches
+``ceil(half_width) + 4`` voxels beyond its blocks in every axis. So any slab
+thickness gives the same grid bit for bit, and ``ijk_box=`` converts one
+leaf-aligned output box from the input it needs (batch splits large scans that
+way; :func:`index_box` is the box of the whole conversion). ``mc`` and ``edt``
+work on the whole volume and refuse ``ijk_box`` (:func:`clip_refusal`).
 """
 
 from __future__ import annotations
@@ -56,21 +66,24 @@ from pathlib import Path
 
 import numpy as np
 
+from distmap.converters._band import check_ijk_box
 from distmap.converters._kernels import scan as _k
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import LEAF_DIM, Grid, GridClass, GridSet
 from distmap.formats.transform import Transform, check_voxel_size
 from distmap.formats.volumes import Volume, read_volume
 
-__all__ = ["Method", "scan_to_sdf", "convert_file", "otsu_threshold", "output_transform", "read_volume"]
+__all__ = ["Method", "scan_to_sdf", "convert_file", "otsu_threshold", "output_transform", "read_volume", "index_box",
+           "clip_refusal"]
 
 logger = logging.getLogger(__name__)
 
 #: Working-set target of one slab, bytes (float32 arrays of the kernel and filters).
 SLAB_BYTES = 192 * 2**20
-#: Spline pre-filter margin, input voxels: the recursive filter's pole sqrt(3) - 2
-#: decays below 3e-5 after 8 samples.
-_SPLINE_MARGIN = 8
+#: Input voxels of a slab's region beyond the Gaussian radius and the finite prefilter's
+#: taps: the cubic spline's support (2) and rounding, with room for Newton iterates
+#: that step past the output array.
+_SPLINE_MARGIN = 4
 _DEFAULT_SIGMA = 1.0
 
 
@@ -162,15 +175,18 @@ def output_transform(volume: Volume, voxel_size: float | None = None) -> Transfo
 # ---------------------------------------------------------------------------------
 # leaf assembly
 # ---------------------------------------------------------------------------------
-def _blocks(values: np.ndarray, active: np.ndarray, ijk_lo, *, background: float, level_set: bool):
+def _blocks(values: np.ndarray, active: np.ndarray, ijk_lo, *, background: float, level_set: bool, keep=None):
     """Cut a block-aligned dense array into leaves (and inside tiles for level sets).
 
-    Only the leaves kept are copied (6-D views pick them), never the whole array.
+    Only the leaves kept are copied (6-D views pick them), never the whole array;
+    ``keep`` (one flag a block) limits the leaves and tiles to the blocks flagged.
     """
     nb = np.array(values.shape) // LEAF_DIM
     v6 = values.reshape(nb[0], 8, nb[1], 8, nb[2], 8)
     a6 = active.reshape(nb[0], 8, nb[1], 8, nb[2], 8)
     has = a6.any(axis=(1, 3, 5))
+    if keep is not None:
+        has &= keep
     b0, b1, b2 = np.nonzero(has)
     lo = np.asarray(ijk_lo, dtype=np.int64)
     origins = np.stack([b0, b1, b2], 1).astype(np.int64) * LEAF_DIM + lo
@@ -180,6 +196,8 @@ def _blocks(values: np.ndarray, active: np.ndarray, ijk_lo, *, background: float
     tiles = np.zeros((0, 3), np.int64)
     if level_set:
         inside = ~has & (v6 < 0).all(axis=(1, 3, 5))
+        if keep is not None:
+            inside &= keep
         tiles = np.argwhere(inside).astype(np.int64) * LEAF_DIM + lo
     return origins, leaves, masks, tiles
 
@@ -203,11 +221,12 @@ def _assemble(parts, *, transform, background, grid_class, name, metadata) -> Gr
                 name=name, metadata=metadata, **tiles)
 
 
-def density_grid(volume: Volume, *, name: str = "density", chunk: int = 64) -> Grid:
+def density_grid(volume: Volume, *, name: str = "density", chunk: int = 64, leaves=None) -> Grid:
     """The volume's values as a fog grid on the input transform (background 0).
 
     Voxels whose value is not 0 are active; float32 leaves built ``chunk`` planes at a
-    time so no whole-volume float copy is made.
+    time so no whole-volume float copy is made. ``leaves`` (one flag per 8^3 block
+    of the volume) keeps only the blocks flagged, and reads only their planes.
     """
     d = volume.data
     nx, ny, nz = d.shape
@@ -216,9 +235,12 @@ def density_grid(volume: Volume, *, name: str = "density", chunk: int = 64) -> G
     chunk = max(8, chunk // 8 * 8)
     for x0 in range(0, nx, chunk):
         x1 = min(nx, x0 + chunk)
+        keep = None if leaves is None else leaves[x0 // 8:-(-x1 // 8)]
+        if keep is not None and not keep.any():
+            continue
         block = np.zeros((-(-(x1 - x0) // 8) * 8, ny + py, nz + pz), np.float32)
         block[: x1 - x0, :ny, :nz] = d[x0:x1]
-        parts.append(_blocks(block, block != 0.0, (x0, 0, 0), background=0.0, level_set=False))
+        parts.append(_blocks(block, block != 0.0, (x0, 0, 0), background=0.0, level_set=False, keep=keep))
     meta = {"source": volume.source, "source_format": volume.format,
             "space": str(volume.metadata.get("space", "unknown")), "units": "source intensity"}
     return _assemble(parts, transform=volume.transform, background=0.0, grid_class=GridClass.FOG_VOLUME,
@@ -261,13 +283,6 @@ def _block_classes(volume, prep, tout, in_lo, in_hi, iso, sigma, lo_b, hi_b):
     surface, inside : (B0, B1, B2) bool
         Footprint sees both sides / only values above ``iso``.
     """
-    raw = volume.data[in_lo[0]:in_hi[0] + 1, in_lo[1]:in_hi[1] + 1, in_lo[2]:in_hi[2] + 1]
-    above, below = _k.block_sign_flags(prep(raw), float(iso))
-    sat = []
-    for f in (above, below):
-        s = np.zeros(tuple(np.array(f.shape) + 1), np.int32)
-        s[1:, 1:, 1:] = f.cumsum(0, dtype=np.int32).cumsum(1).cumsum(2)
-        sat.append(s)
     nb = hi_b // LEAF_DIM - lo_b // LEAF_DIM
     bidx = np.stack(np.meshgrid(*[np.arange(n) for n in nb], indexing="ij"), -1).reshape(-1, 3)
     origins = bidx * LEAF_DIM + lo_b
@@ -281,6 +296,18 @@ def _block_classes(volume, prep, tout, in_lo, in_hi, iso, sigma, lo_b, hi_b):
     n_in = np.asarray(in_hi) - np.asarray(in_lo)
     blo = np.clip(np.floor(ulo), 0, n_in).astype(np.int64) // 8
     bhi = np.clip(np.ceil(uhi), 0, n_in).astype(np.int64) // 8 + 1
+    # Only the input blocks (on the lattice of in_lo) that the footprints reach are read.
+    b0, b1 = blo.min(0), bhi.max(0)
+    r_lo = np.asarray(in_lo) + 8 * b0
+    r_hi = np.minimum(np.asarray(in_lo) + 8 * b1, np.asarray(in_hi) + 1)
+    raw = volume.data[r_lo[0]:r_hi[0], r_lo[1]:r_hi[1], r_lo[2]:r_hi[2]]
+    above, below = _k.block_sign_flags(prep(raw), float(iso))
+    blo, bhi = blo - b0, bhi - b0
+    sat = []
+    for f in (above, below):
+        s = np.zeros(tuple(np.array(f.shape) + 1), np.int32)
+        s[1:, 1:, 1:] = f.cumsum(0, dtype=np.int32).cumsum(1).cumsum(2)
+        sat.append(s)
     counts = []
     for s in sat:
         c = np.zeros(len(origins), np.int64)
@@ -293,8 +320,19 @@ def _block_classes(volume, prep, tout, in_lo, in_hi, iso, sigma, lo_b, hi_b):
 
 
 def _reinit_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_width, name, metadata,
-                      slab_bytes=None):
-    """Level set of ``{prep(volume.data) > iso}`` within the input index box [in_lo, in_hi]."""
+                      slab_bytes=None, ijk_box=None):
+    """Level set of ``{prep(volume.data) > iso}`` within the input index box [in_lo, in_hi].
+
+    With ``ijk_box`` (inclusive, leaf-aligned) only the output blocks inside it are
+    converted, from the input they can see. Every value is a function of the input
+    near its voxel alone, never of where a slab or box starts: a slab's output array
+    reaches :func:`_reinit_margin` voxels beyond its blocks in every axis (the rings,
+    the averaged shift and the 6-neighbour sign test of the voxels the core depends
+    on), its input region reaches the Gaussian radius plus the finite prefilter's
+    taps plus the spline's support beyond that, and the prefilter and box sums are
+    finite sums in a fixed order. So slabs of any thickness and boxes that tile the
+    output give the grid of one conversion bit for bit.
+    """
     h = tout.voxel_size
     bg = half_width * h
     A = volume.affine[:3, :3]
@@ -307,18 +345,34 @@ def _reinit_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_widt
     lo_b = (lo // 8) * 8
     hi_b = -(-(hi + 1) // 8) * 8  # exclusive
     layers = int(math.ceil(half_width)) + 1
-    m = layers + 1
-    surf, inside_b = _block_classes(volume, prep, tout, in_lo, in_hi, iso, sigma, lo_b, hi_b)
-    # Blocks the band can reach: those seeing the surface, dilated by the rings.
+    margin = _reinit_margin(half_width)
+    # The core: the output blocks this call converts.
+    c_lo, c_hi = lo_b.copy(), hi_b.copy()
+    if ijk_box is not None:
+        c_lo = np.maximum(c_lo, np.asarray(ijk_box[0], np.int64))
+        c_hi = np.minimum(c_hi, np.asarray(ijk_box[1], np.int64) + 1)
+    if np.any(c_hi <= c_lo):
+        return _assemble([], transform=tout, background=bg, grid_class=GridClass.LEVEL_SET, name=name,
+                         metadata=metadata)
+    # Blocks the band can reach: those seeing the surface, dilated by the rings. The
+    # classification covers the core, its margin's blocks and their dilation reach.
+    d = -(-(layers + 1) // LEAF_DIM)
+    e = 8 * (d + -(-margin // LEAF_DIM))
+    q_lo = np.maximum(lo_b, c_lo - e)
+    q_hi = np.minimum(hi_b, c_hi + e)
+    surf, inside_b = _block_classes(volume, prep, tout, in_lo, in_hi, iso, sigma, q_lo, q_hi)
     from scipy import ndimage
 
-    d = -(-(layers + 1) // LEAF_DIM)
     work = ndimage.binary_dilation(surf, np.ones((2 * d + 1,) * 3, bool)) if surf.any() else surf
-    covered = np.zeros_like(work)
-    if work.any():
-        wy = np.flatnonzero(work.any((0, 2)))
-        wz = np.flatnonzero(work.any((0, 1)))
-        ext = np.array([hi_b[0] - lo_b[0], (wy[-1] + 1 - wy[0]) * 8, (wz[-1] + 1 - wz[0]) * 8])
+    cb_lo = (c_lo - q_lo) // 8
+    cb_hi = (c_hi - q_lo) // 8
+    core = tuple(slice(int(cb_lo[k]), int(cb_hi[k])) for k in range(3))
+    w_core = work[core]
+    if w_core.any():
+        wy = np.flatnonzero(w_core.any((0, 2)))
+        wz = np.flatnonzero(w_core.any((0, 1)))
+        ext = np.array([c_hi[0] - c_lo[0], (wy[-1] + 1 - wy[0]) * 8 + 2 * margin,
+                        (wz[-1] + 1 - wz[0]) * 8 + 2 * margin])
     else:
         ext = np.zeros(3, np.int64)
     # Slab thickness (output planes, multiple of 8) from the working-set target.
@@ -330,56 +384,76 @@ def _reinit_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_widt
     thick = max(8, int(limit // max(per_plane, 1.0)) // 8 * 8)
     # As many slabs as the target needs, of even thickness (no thin last slab paying
     # the full margins).
-    span = int(hi_b[0] - lo_b[0])
+    span = int(c_hi[0] - c_lo[0])
     thick = -(-span // -(-span // thick) // 8) * 8 if span > 0 else thick
-    margin_in = int(math.ceil(4.0 * float(sigma.max()))) + _SPLINE_MARGIN + 2
+    margin_in = int(math.ceil(4.0 * float(sigma.max()))) + _k.FIR_TAPS + _SPLINE_MARGIN
     parts = []
     tol = 1e-4 * h
-    for c0 in range(int(lo_b[0]), int(hi_b[0]), thick) if work.any() else ():
-        c1 = min(int(hi_b[0]), c0 + thick)
-        # Blocks of the slab and its margin planes that the band reaches: their yz box.
-        b0 = max((c0 - m - int(lo_b[0])) // 8, 0)
-        b1 = min(-(-(c1 + m - int(lo_b[0])) // 8), work.shape[0])
-        w = work[b0:b1]
-        if not w.any():
+    for c0 in range(int(c_lo[0]), int(c_hi[0]), thick) if w_core.any() else ():
+        c1 = min(int(c_hi[0]), c0 + thick)
+        k_lo = np.array([c0, c_lo[1], c_lo[2]], np.int64)
+        k_hi = np.array([c1, c_hi[1], c_hi[2]], np.int64)
+        kb = tuple(slice(int((k_lo[k] - q_lo[k]) // 8), int((k_hi[k] - q_lo[k]) // 8)) for k in range(3))
+        if not work[kb].any():
             continue
-        wy = np.flatnonzero(w.any((0, 2)))
-        wz = np.flatnonzero(w.any((0, 1)))
-        y0, y1, z0, z1 = int(wy[0]), int(wy[-1]) + 1, int(wz[0]), int(wz[-1]) + 1
-        a_lo = np.array([c0 - m, lo_b[1] + 8 * y0, lo_b[2] + 8 * z0], np.int64)
-        a_shape = np.array([c1 - c0 + 2 * m, 8 * (y1 - y0), 8 * (z1 - z0)], np.int64)
+        # The slab's blocks and ``margin`` voxels around them, cut to the box of the
+        # work blocks there (nothing outside a work block holds or feeds a band voxel).
+        r_lo = k_lo - margin
+        r_hi = k_hi + margin
+        rb_lo = np.maximum((r_lo - q_lo) // 8, 0)
+        rb_hi = np.minimum(-(-(r_hi - q_lo) // 8), np.array(work.shape))
+        wr = work[tuple(slice(int(rb_lo[k]), int(rb_hi[k])) for k in range(3))]
+        bb_lo = np.array([np.flatnonzero(wr.any(tuple(x for x in range(3) if x != k)))[0] for k in range(3)])
+        bb_hi = np.array([np.flatnonzero(wr.any(tuple(x for x in range(3) if x != k)))[-1] + 1 for k in range(3)])
+        a_lo = np.maximum(r_lo, q_lo + 8 * (rb_lo + bb_lo)).astype(np.int64)
+        a_hi = np.minimum(r_hi, q_lo + 8 * (rb_lo + bb_hi)).astype(np.int64)
+        a_shape = a_hi - a_lo
         # Input region covering this output array plus the filter margins.
-        corners = np.array([[(a_lo + a_shape - 1 if (c >> d) & 1 else a_lo)[d] for d in range(3)]
+        corners = np.array([[(a_hi - 1 if (c >> dd) & 1 else a_lo)[dd] for dd in range(3)]
                             for c in range(8)], float)
         u = volume.transform.world_to_index(tout.index_to_world(corners))
-        r_lo = np.maximum(np.floor(u.min(0)).astype(np.int64) - margin_in, np.asarray(in_lo) - margin_in)
-        r_hi = np.minimum(np.ceil(u.max(0)).astype(np.int64) + margin_in, np.asarray(in_hi) + margin_in)
-        r_lo = np.clip(r_lo, 0, shape_in - 1)
-        r_hi = np.clip(r_hi, 0, shape_in - 1)
-        if np.any(r_hi < r_lo):
+        g_lo = np.maximum(np.floor(u.min(0)).astype(np.int64) - margin_in, np.asarray(in_lo) - margin_in)
+        g_hi = np.minimum(np.ceil(u.max(0)).astype(np.int64) + margin_in, np.asarray(in_hi) + margin_in)
+        g_lo = np.clip(g_lo, 0, shape_in - 1)
+        g_hi = np.clip(g_hi, 0, shape_in - 1)
+        if np.any(g_hi < g_lo):
             continue
-        raw = volume.data[r_lo[0]:r_hi[0] + 1, r_lo[1]:r_hi[1] + 1, r_lo[2]:r_hi[2] + 1]
+        raw = volume.data[g_lo[0]:g_hi[0] + 1, g_lo[1]:g_hi[1] + 1, g_lo[2]:g_hi[2] + 1]
         dens = _smooth(np.ascontiguousarray(prep(raw), dtype=np.float32), sigma)
-        coef = _k.bspline_prefilter3(dens)
-        off = r_lo.astype(np.float64)
+        coef = _k.bspline_prefilter3_fir(dens)
+        off = g_lo.astype(np.float64)
         inside, valid = _k.slab_signs(dens, off, Ainv, Lout, t_rel, a_lo, a_shape, np.asarray(in_lo, np.float64),
                                       np.asarray(in_hi, np.float64), float(iso))
         del dens  # the signs are all the kernel needs of it
         values, active = _k.reinit_from_signs(coef, inside, valid, off, Ainv, Sigma, Lout, t_rel, a_lo,
                                               float(iso), float(bg), layers, 12, tol, h)
         del coef, inside, valid
-        core = slice(m, m + (c1 - c0))
-        parts.append(_blocks(values[core], active[core], (c0, int(a_lo[1]), int(a_lo[2])),
-                             background=bg, level_set=True))
-        cb0 = (c0 - int(lo_b[0])) // 8
-        covered[cb0:cb0 + (c1 - c0) // 8, y0:y1, z0:z1] = True
-    # Blocks no slab computed hold no band voxel: inside ones become tiles.
-    rest = np.argwhere(inside_b & ~covered) * LEAF_DIM + lo_b
+        # The slab's work blocks inside the array (block-aligned: the array's cut is).
+        s_lo = np.maximum(k_lo, a_lo)
+        s_hi = np.minimum(k_hi, a_hi)
+        if np.any(s_hi <= s_lo):
+            continue
+        sub = tuple(slice(int(s_lo[k] - a_lo[k]), int(s_hi[k] - a_lo[k])) for k in range(3))
+        keep = work[tuple(slice(int((s_lo[k] - q_lo[k]) // 8), int((s_hi[k] - q_lo[k]) // 8)) for k in range(3))]
+        parts.append(_blocks(values[sub], active[sub], s_lo, background=bg, level_set=True, keep=keep))
+    # Blocks outside the band's reach hold no band voxel: inside ones become tiles.
+    rest = np.argwhere(inside_b[core] & ~w_core) * LEAF_DIM + c_lo
     if len(rest):
         parts.append((np.zeros((0, 3), np.int64), np.zeros((0, 8, 8, 8), np.float32),
                       np.zeros((0, 8, 8, 8), bool), rest.astype(np.int64)))
     return _assemble(parts, transform=tout, background=bg, grid_class=GridClass.LEVEL_SET, name=name,
                      metadata=metadata)
+
+
+def _reinit_margin(half_width: float) -> int:
+    """Output voxels a slab's array reaches beyond the blocks it converts.
+
+    A ring-``r`` voxel (``r <= layers + 1``) takes its closest point from a chain of
+    neighbours back to a ring-1 voxel ``r - 1`` voxels away, whose shift is the mean
+    over ring-1 voxels 2 further, whose ring-1 flag needs the sign of a neighbour one
+    further: ``layers + 3``.
+    """
+    return int(math.ceil(half_width)) + 1 + 3
 
 
 def _edt_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_width, name, metadata,
@@ -522,6 +596,7 @@ def scan_to_sdf(
     sigma=None,
     keep_density: bool = True,
     slab_memory: int | None = None,
+    ijk_box=None,
 ) -> GridSet:
     """Narrow-band signed distance to an iso-surface (or labels) of a scan.
 
@@ -559,8 +634,19 @@ def scan_to_sdf(
         Working-memory target of ``reinit``, bytes (default :data:`SLAB_BYTES`):
         the band is computed in slabs of output planes (multiples of 8) sized to
         it, so a volume of any size fits; smaller slabs cost more margin work but
-        give the same grid (to 1e-5 voxel: the spline prefilter's truncation at a
-        slab's margin). ``mc`` and ``edt`` work on the whole box at once.
+        give the same grid bit for bit. ``mc`` and ``edt`` work on the whole box
+        at once.
+    ijk_box : ((i, j, k), (i, j, k)), optional
+        Convert only the output leaves in this inclusive index box (leaf-aligned:
+        ``lo`` a multiple of 8, ``hi + 1`` one), reading only the input the box's
+        blocks can see plus the filter and sign margins, with values bit for bit
+        those of the whole conversion, so :func:`distmap.converters.split.stitch`
+        of boxes that tile :func:`index_box` gives the whole grid. ``reinit``
+        only (``mc`` and ``edt`` are whole-volume methods). The ``density`` grid
+        (input index space) keeps the leaves whose centre falls in the box, clamped
+        into :func:`index_box`. A box without surface gives an empty level set (the
+        whole conversion would refuse it), and every label is kept, even one with
+        no surface anywhere, which the whole conversion would skip.
 
     Returns
     -------
@@ -574,12 +660,18 @@ def scan_to_sdf(
     ------
     InvalidInputError
         Bad options; a volume with nothing above (or nothing below) the iso-value;
-        a label that is not present. Messages name the source file.
+        a label that is not present; an ``ijk_box`` off leaf boundaries or with a
+        method other than ``reinit``. Messages name the source file.
     """
     if not isinstance(volume, Volume):
         raise InvalidInputError(f"volume must be a Volume (see read_volume), got {type(volume).__name__}")
     src = volume.source
     method = _coerce_method(method)
+    if ijk_box is not None:
+        ijk_box = check_ijk_box(ijk_box)
+        reason = clip_refusal(method=method)
+        if reason:
+            raise InvalidInputError(f"{src}: {reason}")
     try:
         hw = float(half_width)
     except (TypeError, ValueError) as exc:
@@ -670,9 +762,10 @@ def scan_to_sdf(
         meta = dict(meta, sigma_voxels=tuple(float(s) for s in sig),
                     sigma_mm=tuple(float(s) for s in sig * spacing), half_width=hw)
         run = {Method.REINIT: _reinit_level_set, Method.EDT: _edt_level_set, Method.MC: _mc_level_set}[method]
+        kw = {} if ijk_box is None else {"ijk_box": ijk_box}
         g = run(volume, prep, in_lo=np.asarray(in_lo, np.int64), in_hi=np.asarray(in_hi, np.int64), iso=iso_v,
-                sigma=sig, tout=tout, half_width=hw, name=name, metadata=meta, slab_bytes=slab_memory)
-        if g.active_voxels == 0:
+                sigma=sig, tout=tout, half_width=hw, name=name, metadata=meta, slab_bytes=slab_memory, **kw)
+        if g.active_voxels == 0 and ijk_box is None:
             if len(jobs) > 1:
                 # One of many labels too small to survive the pre-filter: say so, go on.
                 logger.warning("%s: %s has no surface after a %s-voxel pre-filter; skipped", src, name,
@@ -685,7 +778,8 @@ def scan_to_sdf(
     if not grids:
         raise InvalidInputError(f"{src}: no label has a surface after the pre-filter; try sigma=0")
     if keep_density:
-        grids.append(density_grid(volume))
+        pick = None if ijk_box is None else _density_leaves_in(volume, tout, ijk_box)
+        grids.append(density_grid(volume, leaves=pick))
     gmeta = {"source": src, "converter": "distmap.converters.scan"}
     if skipped:
         gmeta["skipped"] = ",".join(skipped)
@@ -693,12 +787,18 @@ def scan_to_sdf(
 
 
 def convert_file(path, *, voxel_size=None, half_width: float = 3.0, iso=None, label=None, sigma=None,
-                 method=None, slab_memory=None) -> GridSet:
+                 method=None, slab_memory=None, ijk_box=None) -> GridSet:
     """Read a scan (see :func:`read_volume`) and convert it with :func:`scan_to_sdf`.
 
     ``iso`` and ``label`` may be strings as a command line gives them
-    (``"500"``, ``"auto"``, ``"3"``, ``"all"``).
+    (``"500"``, ``"auto"``, ``"3"``, ``"all"``). ``ijk_box`` and the method are
+    checked before the volume is read.
     """
+    if ijk_box is not None:
+        check_ijk_box(ijk_box)
+        reason = clip_refusal(method=method)
+        if reason:
+            raise InvalidInputError(f"{path}: {reason}")
     vol = read_volume(Path(path))
     if isinstance(label, str) and label.strip().lower() != "all":
         try:
@@ -707,4 +807,59 @@ def convert_file(path, *, voxel_size=None, half_width: float = 3.0, iso=None, la
             raise InvalidInputError(f"{path}: label must be an int or 'all', got {label!r}") from exc
     return scan_to_sdf(vol, iso=iso, label=label, voxel_size=voxel_size, half_width=half_width,
                        method=Method.REINIT if method is None else method, sigma=sigma,
-                       slab_memory=slab_memory)
+                       slab_memory=slab_memory, ijk_box=ijk_box)
+
+
+def clip_refusal(*, method=None, **options) -> str | None:
+    """Why a conversion with these options cannot convert one ``ijk_box``, or None.
+
+    Only ``reinit`` works box by box; ``mc`` meshes and ``edt`` transforms the whole
+    volume at once, so a box of it would not equal the whole conversion there.
+    Other options do not matter.
+    """
+    m = Method.REINIT if method is None else _coerce_method(method)
+    if m is Method.REINIT:
+        return None
+    return (f"method {m.value!r} works on the whole volume at once, so it cannot convert one index box "
+            "(ijk_box); only method 'reinit' can")
+
+
+def index_box(path, *, voxel_size=None, half_width: float = 3.0, volume: Volume | None = None):
+    """The leaf-aligned output index box ``(lo, hi)`` (inclusive) of a whole conversion.
+
+    Every leaf and tile of :func:`convert_file` with this voxel size (labels
+    included, whose boxes lie inside) falls in it, so boxes that tile it split
+    the conversion. The band half-width does not widen it: output voxels beyond
+    the volume are never active.
+
+    Parameters
+    ----------
+    path : path-like
+        A scan (read with :func:`read_volume` unless ``volume`` is given).
+    voxel_size : float, optional
+        As :func:`scan_to_sdf`.
+    half_width : float
+        Accepted for a uniform signature; unused.
+    volume : Volume, optional
+
+    Returns
+    -------
+    lo, hi : (3,) int64
+    """
+    vol = read_volume(Path(path)) if volume is None else volume
+    tout = output_transform(vol, None if voxel_size is None else check_voxel_size(voxel_size))
+    lo, hi = _box_to_output(vol, tout, np.zeros(3, np.int64), np.array(vol.shape) - 1)
+    return (lo // 8) * 8, -(-(hi + 1) // 8) * 8 - 1
+
+
+def _density_leaves_in(volume: Volume, tout: Transform, ijk_box) -> np.ndarray:
+    """Flags (one per density leaf, C order) of the leaves whose centre, in output
+    index space and clamped into :func:`index_box`, lies in ``ijk_box``: boxes that
+    tile the index box share the density leaves out, each to exactly one."""
+    nb = -(-np.array(volume.shape) // LEAF_DIM)
+    bidx = np.stack(np.meshgrid(*[np.arange(n) for n in nb], indexing="ij"), -1).reshape(-1, 3)
+    p = np.floor(tout.world_to_index(volume.transform.index_to_world(bidx * LEAF_DIM + 3.5)))
+    w_lo, w_hi = index_box(None, volume=volume, voxel_size=tout.voxel_size)
+    p = np.clip(p, w_lo, w_hi)
+    lo, hi = ijk_box
+    return np.all((p >= lo) & (p <= hi), axis=1).reshape(tuple(nb))

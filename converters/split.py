@@ -11,7 +11,11 @@ value and sign are decided from the source at that voxel alone: exact implicit
 distances are; a mesh's distances are (the nearest triangles within the band), and
 winding-number signs are (each voxel's winding number sums over every triangle,
 whichever box it lies in), but a flood fill from the outside is not, so it is refused
-for split meshes. Constant tiles that a box cuts are kept as the finer tiles inside it
+for split meshes. A scan's ``reinit`` values depend only on the input near each
+voxel (finite prefilter, margins in every axis), so its boxes agree too; its
+``mc`` and ``edt`` methods are whole-volume and refused. A converter whose index
+space is not ``ijk * voxel_size`` (a scan keeps its volume's rotation and origin)
+gives the box to cut with its own ``index_box(path, voxel_size=, half_width=)``. Constant tiles that a box cuts are kept as the finer tiles inside it
 (:func:`distmap.converters._band.clip_tiles`); :func:`stitch` folds complete sets
 back with :func:`distmap.converters._band.merge_tiles`, giving the same tiles as the
 whole conversion. This is the distributed layout of Museth's VDB (ACM TOG 32(3),

@@ -524,6 +524,77 @@ def test_split_mesh_sign_auto_becomes_winding_and_flood_is_refused(tmp_path, dat
     assert flood.records[0]["error_type"] == "ResourceLimitError" and "sign 'flood'" in flood.records[0]["error"]
 
 
+def _scan_nii(tmp_path) -> Path:
+    """A tilted, anisotropic partial-volume ellipsoid (0..1000) as a NIfTI file."""
+    import importlib.util
+
+    nib = pytest.importorskip("nibabel")
+    spec = importlib.util.spec_from_file_location(
+        "scan_phantoms", Path(__file__).parent / "test_converters" / "scan_phantoms.py")
+    ph = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ph)
+    th = 0.3
+    A = np.eye(4)
+    A[:3, :3] = np.array([[np.cos(th), -np.sin(th), 0], [np.sin(th), np.cos(th), 0], [0, 0, 1]]) @ np.diag([0.8, 1, 1.5])
+    A[:3, 3] = [3, -2, 5]
+    centre = A[:3, :3] @ np.array([22, 20, 12]) + A[:3, 3]
+    f = ph.ellipsoid_density((44, 40, 26), A, centre, (12, 9, 10), k=4) * 1000
+    path = tmp_path / "src" / "blob.nii.gz"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    nib.save(nib.Nifti1Image(f.astype(np.int16), A), str(path))
+    return path
+
+
+@pytest.mark.parametrize("executor", ["local", "dask"])
+def test_split_scan_is_identical_to_the_whole(tmp_path, executor, request):
+    specs = collect_assets([_scan_nii(tmp_path)], overrides={"resolution": 64, "format": "npz", "iso": 500})
+    whole = run_batch(specs, tmp_path / "whole", jobs=0, thumbnails=False)
+    rec0 = whole.records[0]
+    assert whole.ok and "split" not in rec0 and rec0["kind"] == "scan"
+    limit = rec0["memory_estimate_bytes"] // 4
+    run = ({"scheduler": request.getfixturevalue("dask_cluster").scheduler_address} if executor == "dask"
+           else {"jobs": 2})
+    r = run_batch(specs, tmp_path / "split", thumbnails=False, memory_limit=limit, **run)
+    rec = r.records[0]
+    assert rec["status"] == "converted", rec.get("error")
+    assert rec["split"]["parts"] >= 4 and rec["split"]["sign"].startswith("reinit")
+    a, b = npz.read(tmp_path / "whole" / "blob.npz"), npz.read(tmp_path / "split" / "blob.npz")
+    assert list(a) == list(b) == ["surface", "density"]
+    for name in a:  # leaves, masks, tiles, values bit for bit; the density shared out among the parts
+        assert a[name].equals(b[name]), name
+    assert a.surface.leaf_count > 50 and dict(a.surface.metadata) == dict(b.surface.metadata)
+
+
+def test_split_scan_with_a_whole_volume_method_is_refused(tmp_path):
+    specs = collect_assets([_scan_nii(tmp_path)], overrides={"resolution": 64, "format": "npz", "iso": 500,
+                                                              "method": "mc"})
+    r = run_batch(specs, tmp_path / "out", jobs=0, thumbnails=False, memory_limit=2**20)
+    rec = r.records[0]
+    assert rec["error_type"] == "ResourceLimitError"
+    assert "method 'mc' works on the whole volume at once" in rec["error"] and "cannot be split" in rec["error"]
+
+
+def test_split_cad_part_is_identical_to_the_whole(tmp_path, data_dir):
+    from distmap.converters import cad
+    from distmap.converters.split import splittable
+
+    if not splittable(cad.convert_file):
+        pytest.skip("the CAD converter takes no ijk_box yet")
+    pytest.importorskip("OCP")
+    specs = collect_assets([data_dir / "cad/occt_bottle.brep"], overrides={"resolution": 48, "format": "npz"})
+    whole = run_batch(specs, tmp_path / "whole", jobs=0, thumbnails=False)
+    rec0 = whole.records[0]
+    assert whole.ok, rec0.get("error")
+    r = run_batch(specs, tmp_path / "split", jobs=2, thumbnails=False,
+                  memory_limit=rec0["memory_estimate_bytes"] // 4)
+    rec = r.records[0]
+    assert rec["status"] == "converted", rec.get("error")
+    assert rec["split"]["parts"] >= 4
+    a = npz.read(tmp_path / "whole" / "occt_bottle.npz").surface
+    b = npz.read(tmp_path / "split" / "occt_bottle.npz").surface
+    assert a.equals(b) and a.leaf_count > 50
+
+
 def test_split_refused_when_off_or_when_the_converter_cannot_clip(tmp_path):
     off = run_batch(_scene_spec(tmp_path), tmp_path / "off", jobs=0, thumbnails=False, memory_limit=8 * 2**20,
                     split=False)

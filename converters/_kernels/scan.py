@@ -596,23 +596,24 @@ def _average_shift(idx, near, st, corr, nx, ny, nz, radius):
 
 @njit(parallel=True)
 def _box_sum_lines(a, r, axis):
-    """In-place sum over a window of ``2 r + 1`` voxels along ``axis`` of a 3-D array (zero outside)."""
+    """In-place sum over a window of ``2 r + 1`` voxels along ``axis`` of a 3-D array (zero outside).
+
+    Each sum is taken afresh in a fixed order (not as a running sum), so a voxel's
+    result depends only on the values in its window, never on where the array
+    starts: slabs and split boxes of one conversion agree bit for bit.
+    """
     nx, ny, nz = a.shape
     if axis == 2:
         for i in prange(nx):
             buf = np.empty(nz, dtype=a.dtype)
             for j in range(ny):
-                acc = 0.0
-                for k in range(min(r, nz)):
-                    acc += a[i, j, k]
                 for k in range(nz):
                     buf[k] = a[i, j, k]
                 for k in range(nz):
-                    if k + r < nz:
-                        acc += buf[k + r]
+                    acc = 0.0
+                    for t in range(max(k - r, 0), min(k + r + 1, nz)):
+                        acc += buf[t]
                     a[i, j, k] = acc
-                    if k - r >= 0:
-                        acc -= buf[k - r]
     else:
         n = nx if axis == 0 else ny
         outer = ny if axis == 0 else nx
@@ -622,21 +623,17 @@ def _box_sum_lines(a, r, axis):
             for t in range(n):
                 for k in range(nz):
                     buf[t, k] = a[t, o, k] if axis == 0 else a[o, t, k]
-            for t in range(min(r, n)):
-                for k in range(nz):
-                    acc[k] += buf[t, k]
             for t in range(n):
-                if t + r < n:
+                for k in range(nz):
+                    acc[k] = 0.0
+                for q in range(max(t - r, 0), min(t + r + 1, n)):
                     for k in range(nz):
-                        acc[k] += buf[t + r, k]
+                        acc[k] += buf[q, k]
                 for k in range(nz):
                     if axis == 0:
                         a[t, o, k] = acc[k]
                     else:
                         a[o, t, k] = acc[k]
-                if t - r >= 0:
-                    for k in range(nz):
-                        acc[k] -= buf[t - r, k]
 
 
 @njit(parallel=True)
@@ -1031,6 +1028,108 @@ def bspline_prefilter3(a, horizon=16):
     for axis in range(3):
         _spline_axis(c, axis, int(horizon))
     return c
+
+
+#: Half-length of the truncated cubic B-spline prefilter (:func:`bspline_prefilter3_fir`):
+#: the weights beyond it sum to ``2 sqrt(3) |z|^13 / (1 - |z|) = 1.8e-7`` of the data.
+FIR_TAPS = 12
+
+
+@njit
+def _mirror(j, n):
+    """Whole-sample mirror of index ``j`` into ``[0, n)`` (``-1 -> 1``, ``n -> n - 2``)."""
+    if n == 1:
+        return 0
+    p = 2 * (n - 1)
+    j = j % p
+    return p - j if j > n - 1 else j
+
+
+@njit(parallel=True)
+def _fir_axis(a, w, axis, out):
+    """``out = a`` correlated with the symmetric odd kernel ``w`` along ``axis``, mirror
+    boundaries at the array's ends; each output sums its taps in a fixed order
+    (centre, then pairs outward) in float64."""
+    nx, ny, nz = a.shape
+    r = (w.shape[0] - 1) // 2
+    if axis == 2:
+        for i in prange(nx):
+            buf = np.empty(nz + 2 * r, dtype=np.float64)
+            for j in range(ny):
+                for k in range(nz + 2 * r):
+                    buf[k] = a[i, j, _mirror(k - r, nz)]
+                for k in range(nz):
+                    acc = w[r] * buf[k + r]
+                    for q in range(1, r + 1):
+                        acc += w[r + q] * (buf[k + r - q] + buf[k + r + q])
+                    out[i, j, k] = acc
+    elif axis == 1:
+        for i in prange(nx):
+            acc = np.empty(nz, dtype=np.float64)
+            for t in range(ny):
+                w0 = w[r]
+                for k in range(nz):
+                    acc[k] = w0 * a[i, t, k]
+                for q in range(1, r + 1):
+                    lo = _mirror(t - q, ny)
+                    hi = _mirror(t + q, ny)
+                    wt = w[r + q]
+                    for k in range(nz):
+                        acc[k] += wt * (np.float64(a[i, lo, k]) + np.float64(a[i, hi, k]))
+                for k in range(nz):
+                    out[i, t, k] = acc[k]
+    else:
+        for o in prange(ny):
+            acc = np.empty(nz, dtype=np.float64)
+            for t in range(nx):
+                w0 = w[r]
+                for k in range(nz):
+                    acc[k] = w0 * a[t, o, k]
+                for q in range(1, r + 1):
+                    lo = _mirror(t - q, nx)
+                    hi = _mirror(t + q, nx)
+                    wt = w[r + q]
+                    for k in range(nz):
+                        acc[k] += wt * (np.float64(a[lo, o, k]) + np.float64(a[hi, o, k]))
+                for k in range(nz):
+                    out[t, o, k] = acc[k]
+
+
+def bspline_prefilter3_fir(a, taps=FIR_TAPS):
+    """Cubic B-spline interpolation coefficients by the truncated direct filter.
+
+    The inverse of the cubic B-spline's sampled kernel ``(1, 4, 1) / 6`` has the
+    impulse response ``sqrt(3) z^|k|``, ``z = sqrt(3) - 2`` (Unser, Aldroubi &
+    Eden, IEEE Trans. Signal Process. 41(2), 1993); it is applied here as a
+    finite filter of ``2 taps + 1`` weights per axis with mirror boundaries at
+    the array's ends. Unlike the recursive filter (:func:`bspline_prefilter3`),
+    a coefficient depends only on the data within ``taps`` samples per axis, so
+    any two regions holding that neighbourhood give it bit for bit: slabs and
+    split boxes of one conversion agree exactly.
+
+    Parameters
+    ----------
+    a : (X, Y, Z) float array
+    taps : int
+        Half-length (default :data:`FIR_TAPS`).
+
+    Returns
+    -------
+    (X, Y, Z) float32
+    """
+    k = np.arange(-int(taps), int(taps) + 1)
+    w = np.sqrt(3.0) * _POLE ** np.abs(k).astype(np.float64)
+    cur = np.ascontiguousarray(a, dtype=np.float32)
+    spare = np.empty_like(cur)
+    for axis in range(3):
+        if cur.shape[axis] == 1:
+            continue
+        _fir_axis(cur, w, axis, spare)
+        if cur is a or np.shares_memory(cur, a):
+            cur, spare = spare, np.empty_like(spare)
+        else:
+            cur, spare = spare, cur
+    return cur if not np.shares_memory(cur, a) else cur.copy()
 
 
 @njit

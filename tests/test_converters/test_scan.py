@@ -249,23 +249,97 @@ def test_slabs_give_the_same_grid(sphere16, monkeypatch):
     one = scan.scan_to_sdf(Volume(f, np.eye(4)), iso=0.5, keep_density=False)["surface"]
     monkeypatch.setattr(scan, "SLAB_BYTES", 1)  # one 8-plane slab at a time
     many = scan.scan_to_sdf(Volume(f, np.eye(4)), iso=0.5, keep_density=False)["surface"]
-    np.testing.assert_array_equal(one.leaf_origins, many.leaf_origins)
-    np.testing.assert_allclose(one.leaf_values, many.leaf_values, atol=1e-5)
+    assert one.equals(many)
 
 
 def test_slab_memory_option_gives_the_same_grid(sphere16):
     """A memory target small enough for one 8-plane slab at a time (five of them here).
 
-    Only the B-spline prefilter's truncation at each slab's input margin (``|z|^8``,
-    3e-5 of a coefficient) can differ, far below float32 distances of a voxel.
+    Every value depends only on the input near its voxel (finite prefilter, fixed-order
+    sums, margins in every axis), so the slabs give the one-slab grid bit for bit.
     """
     f = sphere16[0]
     one = scan.scan_to_sdf(Volume(f, np.eye(4)), iso=0.5, keep_density=False)["surface"]
     many = scan.scan_to_sdf(Volume(f, np.eye(4)), iso=0.5, keep_density=False, slab_memory=1)["surface"]
-    np.testing.assert_array_equal(one.leaf_origins, many.leaf_origins)
-    np.testing.assert_array_equal(one.leaf_active, many.leaf_active)
-    np.testing.assert_array_equal(one.tile_origins, many.tile_origins)
-    np.testing.assert_allclose(one.leaf_values, many.leaf_values, rtol=0, atol=1e-5)
+    assert one.equals(many)
+    np.testing.assert_array_equal(one.leaf_values, many.leaf_values)
+
+
+def test_fir_prefilter_is_local_and_matches_the_recursive_one():
+    rng = np.random.default_rng(3)
+    a = rng.random((40, 37, 33)).astype(np.float32)
+    whole = ks.bspline_prefilter3_fir(a)
+    np.testing.assert_allclose(whole, ks.bspline_prefilter3(a), rtol=0, atol=5e-6)
+    t = ks.FIR_TAPS
+    sub = ks.bspline_prefilter3_fir(a[5:35, 4:30, 6:28])
+    np.testing.assert_array_equal(sub[t:-t, t:-t, t:-t], whole[5 + t:35 - t, 4 + t:30 - t, 6 + t:28 - t])
+
+
+def _tiling(lo, hi, cuts):
+    """Boxes tiling [lo, hi] cut at the given planes per axis."""
+    import itertools
+
+    axes = []
+    for d in range(3):
+        pts = [int(lo[d])] + [c for c in cuts[d] if lo[d] < c <= hi[d]] + [int(hi[d]) + 1]
+        axes.append([(pts[i], pts[i + 1] - 1) for i in range(len(pts) - 1)])
+    return [((a[0], b[0], c[0]), (a[1], b[1], c[1])) for a, b, c in itertools.product(*axes)]
+
+
+def _tilted_ellipsoid():
+    th = 0.3
+    rot = np.array([[np.cos(th), -np.sin(th), 0], [np.sin(th), np.cos(th), 0], [0, 0, 1]])
+    A = np.eye(4)
+    A[:3, :3] = rot @ np.diag([0.8, 1.0, 1.5])
+    A[:3, 3] = [3, -2, 5]
+    centre = A[:3, :3] @ np.array([22, 20, 12]) + A[:3, 3]
+    return Volume(ph.ellipsoid_density((44, 40, 26), A, centre, (12, 9, 10), k=6), A)
+
+
+@pytest.mark.parametrize("voxel_size, cuts", [(None, [[8, 24], [16], [8]]), (1.3, [[-8, 16], [8, 32], [16]])],
+                         ids=["native", "resampled"])
+def test_ijk_box_parts_stitch_into_the_whole_bit_for_bit(voxel_size, cuts):
+    from distmap.converters.split import stitch_sets
+
+    vol = _tilted_ellipsoid()
+    whole = scan.scan_to_sdf(vol, iso=0.5, voxel_size=voxel_size)
+    lo, hi = scan.index_box(None, volume=vol, voxel_size=voxel_size)
+    boxes = _tiling(lo, hi, cuts)
+    parts = [scan.scan_to_sdf(vol, iso=0.5, voxel_size=voxel_size, ijk_box=b) for b in boxes]
+    assert len(boxes) >= 8 and sum(p["surface"].leaf_count > 0 for p in parts) >= 4
+    stitched = stitch_sets(parts)
+    for name in ("surface", "density"):
+        assert stitched[name].equals(whole[name]), name
+        np.testing.assert_array_equal(stitched[name].leaf_values, whole[name].leaf_values)
+
+
+def test_ijk_box_of_a_label_map_and_only_the_box_is_converted():
+    from distmap.converters.split import stitch
+
+    d = np.zeros((40, 36, 30), np.uint8)
+    d[6:20, 8:28, 5:25] = 1
+    d[22:36, 6:30, 8:22] = 2
+    vol = Volume(d, np.eye(4))
+    whole = scan.scan_to_sdf(vol, label="all", keep_density=False)
+    lo, hi = scan.index_box(None, volume=vol)
+    boxes = _tiling(lo, hi, [[16, 24], [16], []])
+    parts = [scan.scan_to_sdf(vol, label="all", keep_density=False, ijk_box=b) for b in boxes]
+    for name in ("label_1", "label_2"):
+        assert stitch([p[name] for p in parts]).equals(whole[name]), name
+    for b, p in zip(boxes, parts, strict=True):
+        o = p["label_1"].leaf_origins
+        assert np.all(o >= b[0]) and np.all(o + 7 <= b[1])
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(ijk_box=((0, 0, 0), (10, 7, 7))), r"ijk_box must start on a multiple of 8"),
+    (dict(ijk_box=((0, 0, 0), (7, 7, 7)), method="mc"), r"method 'mc' works on the whole volume"),
+    (dict(ijk_box=((0, 0, 0), (7, 7, 7)), method="edt"), r"method 'edt' works on the whole volume"),
+], ids=["off-leaf", "mc", "edt"])
+def test_ijk_box_refusals(sphere16, kwargs, match):
+    with pytest.raises(InvalidInputError, match=match):
+        scan.scan_to_sdf(Volume(sphere16[0], np.eye(4)), iso=0.5, **kwargs)
+    assert scan.clip_refusal(method=kwargs.get("method", "reinit")) is None or "method" in kwargs
 
 
 def test_far_blocks_are_skipped_but_keep_their_sign():
