@@ -12,8 +12,10 @@ Through the command line, as a user would run it:
    (:meth:`Grid.equals`: leaves, masks, tiles, values bit for bit).
 
 Writes ``bench/results/batch_acceptance.json`` (counts, failures with their reasons,
-wall times, the load average before and after each step) and prints a summary. It
-asserts nothing: the numbers are for the record.
+wall times, the load average before and after each step, ``uptime`` at the start
+and the end, the commit and the files that differed from it) after every step, so
+a run stopped part way keeps what it measured, and prints a summary. It asserts
+nothing: the numbers are for the record.
 
     nice -n 10 python bench/bench_batch_acceptance.py [--resolution 128] [--jobs 2] [--no-thumbnails]
 """
@@ -65,6 +67,18 @@ def _summary(out: Path) -> dict:
     return json.loads((out / "summary.json").read_text())
 
 
+def _uptime() -> str:
+    return subprocess.run(["uptime"], capture_output=True, text=True, check=False).stdout.strip()
+
+
+def _tree() -> dict:
+    """The commit of the tree that runs and the files that differ from it."""
+    def git(*a):
+        return subprocess.run(["git", *a], capture_output=True, text=True, cwd=REPO, check=False).stdout.strip()
+
+    return {"head": git("rev-parse", "HEAD"), "modified": git("status", "--short", "--untracked-files=no").splitlines()}
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--resolution", type=int, default=128)
@@ -83,6 +97,16 @@ def main(argv=None) -> int:
     res: dict = {"resolution": args.resolution, "jobs": args.jobs, "thumbnails": not args.no_thumbnails, "sources": sources, "corrupt_files": corrupt,
                  "cpus": os.cpu_count(), "work": str(work)}
 
+    res["tree"] = _tree()
+    res["uptime_start"] = _uptime()
+    args.out.mkdir(parents=True, exist_ok=True)
+    path = args.out / "batch_acceptance.json"
+
+    def save(step: str) -> None:
+        res["steps_done"] = [*res.get("steps_done", []), step]
+        res["uptime_end"] = _uptime()
+        path.write_text(json.dumps(res, indent=2))
+
     local = work / "local"
     res["load_before_local"] = os.getloadavg()
     rc, dt, text = _cli([*sources, "-o", str(local), "-j", str(args.jobs), *common], work / "local.log")
@@ -95,6 +119,7 @@ def main(argv=None) -> int:
                                         for a in s["assets"] if a["status"] == "converted"},
                     "last_line": text.strip().splitlines()[-2:]}
     print(f"local: exit {rc}, {dt:.0f} s, {s['counts']}", flush=True)
+    save("local")
 
     rc2, dt2, text2 = _cli([*sources, "-o", str(local), "-j", str(args.jobs), *common], work / "rerun.log")
     s2 = _summary(local)
@@ -104,6 +129,7 @@ def main(argv=None) -> int:
                     "failed_redone": sorted(a["name"] for a in s2["assets"]
                                             if a["status"] == "failed" and not a.get("cached"))}
     print(f"re-run: exit {rc2}, {dt2:.1f} s, {s2['counts']}", flush=True)
+    save("rerun")
 
     from distributed import LocalCluster
 
@@ -134,9 +160,7 @@ def main(argv=None) -> int:
     print(f"dask: exit {rc3}, {dt3:.0f} s, {s3['counts']}; identical {len(same)}, different {differ}, "
           f"missing {missing}", flush=True)
 
-    args.out.mkdir(parents=True, exist_ok=True)
-    path = args.out / "batch_acceptance.json"
-    path.write_text(json.dumps(res, indent=2))
+    save("dask")
     print("failures:")
     for n, f in res["local"]["failures"].items():
         print(f"  {n}: {f['error']}")
