@@ -45,6 +45,8 @@ logger = logging.getLogger(__name__)
 
 _MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".glb", ".gltf", ".3mf")
 _CAD_SUFFIXES = (".step", ".stp", ".iges", ".igs", ".brep", ".brp")
+#: build123d scripts: the CAD converter's convention (build(), else result, else part).
+_SCRIPT_SUFFIXES = (".py",)
 
 
 def _pts(xyz) -> np.ndarray:
@@ -761,9 +763,11 @@ def truth_from_source(path_or_shape, *, reference: Truth | None = None) -> Truth
         pair or an object with ``vertices`` and ``faces`` a :class:`MeshTruth`; a
         ``.toml`` scene file is read with :func:`distmap.converters.implicit.load_scene`,
         a mesh file with :func:`distmap.converters.mesh.load_mesh` and a CAD file
-        (STEP, IGES, BREP) becomes a :class:`DelegateTruth` over
-        :class:`distmap.converters.cad.CadSurface` (exact B-rep normals); any object
-        with ``sample_surface`` and ``normals_near`` is delegated to as well.
+        (STEP, IGES, BREP, or a build123d ``.py`` script, run in a child
+        interpreter as the CAD converter runs it: the part is what ``build()``
+        returns, else ``result``, else ``part``) becomes a :class:`DelegateTruth`
+        over :class:`distmap.converters.cad.CadSurface` (exact B-rep normals); any
+        object with ``sample_surface`` and ``normals_near`` is delegated to as well.
     reference : Truth, optional
         For meshes: the analytic shape they tessellate.
 
@@ -789,12 +793,13 @@ def truth_from_source(path_or_shape, *, reference: Truth | None = None) -> Truth
             mod = _import("distmap.converters.mesh", "mesh files")
             v, f = _mesh_arrays(mod.load_mesh(p))
             return MeshTruth(v, f, reference=reference, name=p.name)
-        if name.endswith(_CAD_SUFFIXES):
-            mod = _import("distmap.converters.cad", "CAD files")
+        if name.endswith(_CAD_SUFFIXES + _SCRIPT_SUFFIXES):
+            mod = _import("distmap.converters.cad", "CAD files and build123d scripts")
             return DelegateTruth(mod.CadSurface(p), name=p.name)
         raise UnsupportedFormatError(
             f"{p}: no ground truth for this kind of file; use an implicit scene (.toml), a mesh "
-            f"({', '.join(_MESH_SUFFIXES)}) or a CAD file ({', '.join(_CAD_SUFFIXES)})"
+            f"({', '.join(_MESH_SUFFIXES)}), a CAD file ({', '.join(_CAD_SUFFIXES)}) or a build123d "
+            "script (.py)"
         )
     if all(callable(getattr(src, a, None)) for a in ("sdf", "normal", "closest_point")):
         return ImplicitTruth(src)

@@ -197,3 +197,32 @@ def test_the_sample_build123d_script_converts_as_the_readme_says(tmp_path):
     assert abs(float(g.sample_trilinear([[20.0, 15.0, 4.5]])[0]) + 0.5) <= budget
     # In the hole (radius 4 about x = 28, y = 15), 3 mm from its axis: outside, 1 mm from its wall.
     assert abs(float(g.sample_trilinear([[25.0, 15.0, 2.5]])[0]) - 1.0) <= budget + 0.5 ** 2 / 8 / 4.0
+
+
+@pytest.mark.slow
+def test_evaluate_takes_a_build123d_script_as_truth(tmp_path, capsys):
+    """``distmap evaluate part.vdb --truth part.py``: the script is the exact B-rep truth."""
+    import json
+
+    pytest.importorskip("build123d")
+    script = tmp_path / "ball.py"
+    script.write_text(textwrap.dedent("""
+        from build123d import Sphere
+
+        result = Sphere(5.0)  # radius 5 mm about the origin
+    """))
+    out = tmp_path / "ball.vdb"
+    assert main(["convert", str(script), "-o", str(out), "--voxel-size", "0.5mm"]) == 0
+    report = tmp_path / "err.json"
+    assert main(["evaluate", str(out), "--truth", str(script), "--samples", "2000", "--json", str(report)]) == 0
+    d = json.loads(report.read_text())
+    assert d["samples"] == 2000
+    g = vdb.read(out).surface
+    # Exact surface points: |phi| there is within the grid's stated budget (in voxels).
+    assert d["position_error_voxels"]["max"] <= float(g.metadata["cad_error_budget"]) / 0.5
+    assert d["normal_error_deg"]["cd2"]["mean"] < 1.0  # 10 voxels of radius
+    assert "normal error" in capsys.readouterr().out
+    broken = tmp_path / "broken.py"
+    broken.write_text("raise RuntimeError('no part today')\n")
+    assert main(["evaluate", str(out), "--truth", str(broken)]) == 2
+    assert "broken.py" in capsys.readouterr().err
