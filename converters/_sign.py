@@ -315,10 +315,12 @@ def _sign_by_samples(ctx: SignContext, evaluate) -> SignField:
     voxel_inside = state[vox_labels]
     uncertain = np.zeros(ctx.nv, bool)
     if split.any():
-        sel = _cc.gather_nodes(ctx.labels, split, ctx.nv)
         t0 = time.perf_counter()
-        if evaluate == ctx.winding and ctx.opened is not None and len(sel):
-            sel = _split_by_parts(ctx, split, sel, voxel_inside, uncertain)
+        if evaluate == ctx.winding and ctx.opened is not None:
+            sel = _split_by_parts(ctx, split, _cc.selected_blocks(ctx.labels, split, ctx.dist.shape[0]),
+                                  voxel_inside, uncertain)
+        else:
+            sel = _cc.gather_nodes(ctx.labels, split, ctx.nv)
         t1 = time.perf_counter()
         ins, am = evaluate(ctx.node_points(sel))
         logger.debug("split regions: seeds %.3f s, %d voxels one by one %.3f s", t1 - t0, len(sel),
@@ -344,7 +346,7 @@ def _sign_by_samples(ctx: SignContext, evaluate) -> SignField:
                      k, int(split.sum()), ctx.evaluations)
 
 
-def _split_by_parts(ctx: SignContext, split, sel, voxel_inside, uncertain) -> np.ndarray:
+def _split_by_parts(ctx: SignContext, split, blocks, voxel_inside, uncertain) -> np.ndarray:
     """Decide split regions' voxels from nearby seeds where ``w`` cannot cross 1/2.
 
     Along a surface-free path of ``L`` voxel steps ``w`` changes by at most ``G * L``
@@ -352,33 +354,35 @@ def _split_by_parts(ctx: SignContext, split, sel, voxel_inside, uncertain) -> np
     seed (:func:`~distmap.converters._kernels.components.local_seeds`) has ``|w|``
     farther than that, plus the fast winding error, from 1/2 takes the seed's side.
     Voxels near open edges (where ``G`` is large) are left for voxel-by-voxel
-    evaluation. Sets ``voxel_inside`` and ``uncertain`` for decided voxels and returns
-    the rest of ``sel``.
+    evaluation. ``blocks`` (ascending) hold the split regions' voxels. Sets
+    ``voxel_inside`` and ``uncertain`` for decided voxels and returns the other voxel
+    nodes of the split regions, ascending.
     """
-    b = sel >> 9  # sel is ascending (gather_nodes), so its blocks are runs
-    blocks = b[np.r_[True, b[1:] != b[:-1]]]
+    if not len(blocks):
+        return np.zeros(0, np.int64)
     grad = ctx.gradient_bounds(blocks)
     usable = grad < 0.5 * (0.5 - WINDING_ERROR)  # a seed can decide at least its neighbours
     done = np.zeros(ctx.nv, bool)
     n_seeds = 0
 
-    def by_seeds(blocks, grad8, lattice, sub):
+    def by_seeds(blocks, grad8, lattice, sub, walk=True):
         nonlocal n_seeds
-        seeds, owner, steps = _cc.local_seeds(blocks, ctx.labels, split, ctx.opened, ctx.dist, lattice, sub)
+        seeds, owner, steps = _cc.local_seeds(blocks, ctx.labels, split, ctx.opened, ctx.dist, lattice, sub, walk)
         pts, ptr = _cc.seed_points(blocks, ctx.block_origins, seeds)
         n_seeds += len(pts)
         w_seed = ctx.winding_values(pts)
         return _cc.decide_by_seeds(blocks, owner, steps, w_seed, ptr, grad8, WINDING_ERROR, WINDING_AMBIGUITY,
                                    voxel_inside, uncertain, done)
 
-    # Seeds at each part's farthest voxel first; where that leaves voxels undecided, a
-    # lattice of seeds in those blocks.
+    # Seeds at each part's farthest voxel first, bounding every walk by the part's size
+    # (no walk needed far from open edges), then with the walks; where that leaves
+    # voxels undecided, a lattice of seeds in those blocks.
     rest = [blocks[~usable]]
     bl, g = blocks[usable], grad[usable]
-    for lattice in (False, True):
+    for lattice, walk in ((False, False), (False, True), (True, True)):
         if not len(bl):
             break
-        left = by_seeds(bl, np.repeat(g[:, None], 8, 1), lattice, 8)
+        left = by_seeds(bl, np.repeat(g[:, None], 8, 1), lattice, 8, walk)
         if lattice:
             rest.append(bl[left])
         bl, g = bl[left], g[left]
@@ -390,9 +394,10 @@ def _split_by_parts(ctx: SignContext, split, sel, voxel_inside, uncertain) -> np
         some = (g8 < 0.5 - WINDING_ERROR).any(axis=1)
         if some.any():
             by_seeds(rest[some], g8[some], True, 4)
+    sel = _cc.undecided_nodes(blocks, ctx.labels, split, done)
     logger.debug("split regions: %d of %d blocks by seeds, %d seeds, %d voxels left",
-                 int(usable.sum()), len(usable), n_seeds, int((~done[sel]).sum()))
-    return sel[~done[sel]]
+                 int(usable.sum()), len(usable), n_seeds, len(sel))
+    return sel
 
 
 def _empty_by_seeds(ctx: SignContext, coords: np.ndarray) -> np.ndarray:

@@ -237,6 +237,71 @@ def open_edges(block_origins, keys, dist, nearest, signs, trust_signs, tris, nod
     return out
 
 
+@njit
+def _block_face_pairs(block_origins, keys, parent, opened, b, block_grid, grid_lo, nv, key_bias, key_bits,
+                      scratch):
+    """Distinct joins ``(root, root)`` across block ``b``'s faces, in ``scratch[:n]``; returns ``n``.
+
+    A voxel on the ``+axis`` face joins the voxel beyond it (a band block's, or the
+    empty region's node) through its open bit; every voxel on a face towards an
+    empty region joins that region (an empty block is beyond the width of every
+    triangle, so the step cannot cross the surface). A neighbour beyond a clipped
+    grid's edge is unknown and joins nothing. ``parent`` holds each band voxel's
+    in-block root, so a face gives few distinct pairs.
+    """
+    n = 0
+    bx = block_origins[b, 0] >> 3
+    by = block_origins[b, 1] >> 3
+    bz = block_origins[b, 2] >> 3
+    for axis in range(3):
+        stride = 64 if axis == 0 else (8 if axis == 1 else 1)
+        bit = np.uint8(1 << axis)
+        for sgn in range(2):
+            cx = bx + (1 - 2 * sgn if axis == 0 else 0)
+            cy = by + (1 - 2 * sgn if axis == 1 else 0)
+            cz = bz + (1 - 2 * sgn if axis == 2 else 0)
+            nb = _search(keys, ((cx + key_bias) << (2 * key_bits)) | ((cy + key_bias) << key_bits)
+                         | (cz + key_bias))
+            if nb >= 0 and sgn == 1:
+                continue  # that block's own + face joins it
+            lab = -1
+            if nb < 0:
+                gx = cx - grid_lo[0]
+                gy = cy - grid_lo[1]
+                gz = cz - grid_lo[2]
+                if 0 <= gx < block_grid.shape[0] and 0 <= gy < block_grid.shape[1] and 0 <= gz < block_grid.shape[2]:
+                    lab = block_grid[gx, gy, gz]
+                if lab < 0:
+                    continue
+            for u in range(8):
+                for v in range(8):
+                    if axis == 0:
+                        lo_off = (u << 3) | v
+                    elif axis == 1:
+                        lo_off = (u << 6) | v
+                    else:
+                        lo_off = (u << 6) | (v << 3)
+                    hi_off = lo_off + 7 * stride
+                    if sgn == 0:
+                        if not opened[b, hi_off] & bit:
+                            continue
+                        ra = parent[b * 512 + hi_off]
+                        rb = parent[nb * 512 + lo_off] if nb >= 0 else nv + lab
+                    else:
+                        ra = parent[b * 512 + lo_off]
+                        rb = nv + lab
+                    seen = False
+                    for q in range(n - 1, -1, -1):
+                        if scratch[q, 0] == ra and scratch[q, 1] == rb:
+                            seen = True
+                            break
+                    if not seen:
+                        scratch[n, 0] = ra
+                        scratch[n, 1] = rb
+                        n += 1
+    return n
+
+
 @njit(parallel=True)
 def band_components(block_origins, keys, dist, opened, block_grid, grid_lo, n_empty, key_bias, key_bits):
     """Label regions of constant sign.
@@ -272,10 +337,14 @@ def band_components(block_origins, keys, dist, opened, block_grid, grid_lo, n_em
     n = block_origins.shape[0]
     nv = n * 512
     total = nv + n_empty
-    parent = np.arange(total).astype(np.int64)
-    # Steps inside a block first, in parallel: a block's trees stay within its own 512
-    # nodes, so threads never touch the same entries. Labels are numbered by first node
-    # afterwards, so the order of unions does not change them.
+    # Unions always hang the larger root under the smaller, so every tree's root is
+    # its smallest node: "numbered in order of first node" is the rank of the root,
+    # whatever order the unions ran in. That lets all but the small join step run in
+    # parallel.
+    parent = np.arange(total).astype(np.int32)  # < 2**31 nodes: memory runs out long before
+    # Steps inside a block, in parallel: a block's trees stay within its own 512
+    # nodes, so threads never touch the same entries; then each voxel points straight
+    # at its in-block root.
     for b in prange(n):
         for off in range(512):
             a = b * 512 + off
@@ -288,76 +357,50 @@ def band_components(block_origins, keys, dist, opened, block_grid, grid_lo, n_em
                 _union(parent, a, a + 8)
             if z < 7 and opened[b, off] & 4:
                 _union(parent, a, a + 1)
-    # Then the steps across block faces (into a band block or an empty region).
-    for b in range(n):
-        bx = block_origins[b, 0] >> 3
-        by = block_origins[b, 1] >> 3
-        bz = block_origins[b, 2] >> 3
-        for axis in range(3):
-            # Neighbour blocks along +axis and -axis.
-            nbp = -1
-            nbm = -1
-            lab_p = -1
-            lab_m = -1
-            for sgn in range(2):
-                cx = bx
-                cy = by
-                cz = bz
-                step = 1 if sgn == 0 else -1
-                if axis == 0:
-                    cx += step
-                elif axis == 1:
-                    cy += step
-                else:
-                    cz += step
-                key = ((cx + key_bias) << (2 * key_bits)) | ((cy + key_bias) << key_bits) | (cz + key_bias)
-                found = _search(keys, key)
-                lab = -1
-                gx = cx - grid_lo[0]
-                gy = cy - grid_lo[1]
-                gz = cz - grid_lo[2]
-                # Beyond a clipped grid's edge nothing is known: no join.
-                if (found < 0 and 0 <= gx < block_grid.shape[0] and 0 <= gy < block_grid.shape[1]
-                        and 0 <= gz < block_grid.shape[2]):
-                    lab = block_grid[gx, gy, gz]
-                if sgn == 0:
-                    nbp = found
-                    lab_p = lab
-                else:
-                    nbm = found
-                    lab_m = lab
-            bit = np.uint8(1 << axis)
-            stride = 64 if axis == 0 else (8 if axis == 1 else 1)
-            for u in range(8):
-                for v in range(8):
-                    # Face voxels: coordinate `axis` is 7 (the + face) or 0 (the - face).
-                    if axis == 0:
-                        lo_off = (u << 3) | v
-                    elif axis == 1:
-                        lo_off = (u << 6) | v
-                    else:
-                        lo_off = (u << 6) | (v << 3)
-                    hi_off = lo_off + 7 * stride
-                    a = b * 512 + hi_off
-                    if opened[b, hi_off] & bit:
-                        if nbp >= 0:
-                            _union(parent, a, nbp * 512 + lo_off)
-                        elif lab_p >= 0:
-                            _union(parent, a, nv + lab_p)
-                    if nbm < 0 and lab_m >= 0:
-                        # From an empty block (beyond the width of every triangle) the
-                        # step into this block cannot cross the surface.
-                        _union(parent, b * 512 + lo_off, nv + lab_m)
+        for off in range(512):
+            parent[b * 512 + off] = _find(parent, b * 512 + off)
+    # Steps across block faces, as distinct pairs of in-block roots: counted, then
+    # written, both in parallel (``parent`` is only read).
+    counts = np.zeros(n + 1, np.int64)
+    for b in prange(n):
+        scratch = np.empty((384, 2), np.int64)
+        counts[b + 1] = _block_face_pairs(block_origins, keys, parent, opened, b, block_grid, grid_lo, nv,
+                                          key_bias, key_bits, scratch)
+    ptr = np.cumsum(counts)
+    pairs = np.empty((ptr[n], 2), np.int64)
+    for b in prange(n):
+        scratch = np.empty((384, 2), np.int64)
+        m = _block_face_pairs(block_origins, keys, parent, opened, b, block_grid, grid_lo, nv, key_bias,
+                              key_bits, scratch)
+        pairs[ptr[b]:ptr[b] + m] = scratch[:m]
+    for q in range(pairs.shape[0]):
+        _union(parent, pairs[q, 0], pairs[q, 1])
+    # Roots ranked by a chunked prefix count, then every node takes its root's rank.
+    chunk = 1 << 16
+    nchunk = (total + chunk - 1) // chunk
+    per = np.zeros(nchunk + 1, np.int64)
+    for c in prange(nchunk):
+        s = 0
+        for i in range(c * chunk, min(total, (c + 1) * chunk)):
+            if parent[i] == i:
+                s += 1
+        per[c + 1] = s
+    base = np.cumsum(per)
     labels = np.empty(total, np.int32)
-    remap = np.full(total, -1, np.int64)
-    k = 0
-    for i in range(total):
-        r = _find(parent, i)
-        if remap[r] < 0:
-            remap[r] = k
-            k += 1
-        labels[i] = remap[r]
-    return labels, k
+    for c in prange(nchunk):
+        r = base[c]
+        for i in range(c * chunk, min(total, (c + 1) * chunk)):
+            if parent[i] == i:
+                labels[i] = r
+                r += 1
+    for c in prange(nchunk):
+        for i in range(c * chunk, min(total, (c + 1) * chunk)):
+            x = i
+            while parent[x] != x:  # read only: roots are fixed now
+                x = parent[x]
+            if x != i:
+                labels[i] = labels[x]
+    return labels, int(base[nchunk])
 
 
 @njit
@@ -429,7 +472,43 @@ def gather_nodes(labels, selected, nv):
 
 
 @njit(parallel=True)
-def local_seeds(blocks, labels, selected, opened, dist, lattice, sub=8):
+def selected_blocks(labels, selected, n_blocks):
+    """Band blocks (ascending) holding a voxel of a region flagged in ``selected`` (k,) bool."""
+    has = np.zeros(n_blocks, np.bool_)
+    for b in prange(n_blocks):
+        for off in range(512):
+            if selected[labels[b * 512 + off]]:
+                has[b] = True
+                break
+    return np.flatnonzero(has)
+
+
+@njit(parallel=True)
+def undecided_nodes(blocks, labels, selected, done):
+    """Voxel nodes (ascending) of ``blocks`` in selected regions that ``done`` does not mark."""
+    nb = blocks.shape[0]
+    counts = np.zeros(nb + 1, np.int64)
+    for i in prange(nb):
+        node0 = blocks[i] * 512
+        c = 0
+        for off in range(512):
+            if selected[labels[node0 + off]] and not done[node0 + off]:
+                c += 1
+        counts[i + 1] = c
+    ptr = np.cumsum(counts)
+    out = np.empty(ptr[nb], np.int64)
+    for i in prange(nb):
+        node0 = blocks[i] * 512
+        q = ptr[i]
+        for off in range(512):
+            if selected[labels[node0 + off]] and not done[node0 + off]:
+                out[q] = node0 + off
+                q += 1
+    return out
+
+
+@njit(parallel=True)
+def local_seeds(blocks, labels, selected, opened, dist, lattice, sub=8, walk=True):
     """Seed voxels for the selected regions' voxels of each block, and who is near which.
 
     Voxels are split into parts inside each ``sub^3`` cell of the block (joined by
@@ -454,6 +533,11 @@ def local_seeds(blocks, labels, selected, opened, dist, lattice, sub=8):
     sub : int
         Cell edge in voxels, 8 (the block) or 4 (its octants: walks stay inside
         one octant, so an octant's gradient bound holds along them).
+    walk : bool
+        Without ``lattice``, ``False`` skips the walk: each voxel's owner is its part's
+        seed and ``steps`` the part's size minus one, a bound on any shortest walk in
+        it (a walk visits distinct voxels). Far from open edges that bound already
+        decides, at half the cost.
 
     Returns
     -------
@@ -463,84 +547,108 @@ def local_seeds(blocks, labels, selected, opened, dist, lattice, sub=8):
         Per voxel, the index (into ``seeds[i]``) of its nearest seed; -1 for voxels of
         unselected regions.
     steps : (B, 512) int32
-        Per voxel, the steps to that seed along open edges inside the block.
+        Per voxel, the steps to that seed along open edges inside the block (with
+        ``walk=False``, the bound above).
     """
     nb = blocks.shape[0]
-    seeds = np.full((nb, 512), -1, np.int32)
-    owner = np.full((nb, 512), -1, np.int32)
-    steps = np.zeros((nb, 512), np.int32)
-    for i in prange(nb):
-        b = blocks[i]
-        parent = np.arange(512)
-        sel = np.zeros(512, np.bool_)
-        for off in range(512):
-            sel[off] = selected[labels[b * 512 + off]]
-        for off in range(512):
-            if not sel[off]:
-                continue
-            x = off >> 6
-            y = (off >> 3) & 7
-            z = off & 7
-            for axis in range(3):
-                c = x if axis == 0 else (y if axis == 1 else z)
-                if c % sub == sub - 1 or not (opened[b, off] >> axis) & 1:
-                    continue
-                o2 = off + (64 if axis == 0 else (8 if axis == 1 else 1))
-                if sel[o2]:
-                    _union(parent, off, o2)
-        # One seed per part (its farthest voxel), then the lattice points.
-        best = np.full(512, -1.0)
-        far = np.full(512, -1, np.int64)
-        for off in range(512):
-            if not sel[off]:
-                continue
-            r = _find(parent, off)
-            d = dist[b, off]
-            dd = 1e300 if not np.isfinite(d) else d
-            if dd > best[r]:
-                best[r] = dd
-                far[r] = off
-        ns = 0
+    seeds = np.empty((nb, 512), np.int32)
+    owner = np.empty((nb, 512), np.int32)
+    steps = np.empty((nb, 512), np.int32)
+    per = 32  # blocks per parallel chunk, sharing one set of scratch arrays
+    for ch in prange((nb + per - 1) // per):
+        sel = np.empty(512, np.bool_)
+        parent = np.empty(512, np.int64)
+        far = np.empty(512, np.int64)
+        best = np.empty(512, np.float64)
+        size = np.empty(512, np.int64)
         queue = np.empty(512, np.int64)
-        tail = 0
-        for off in range(512):
-            if sub == 8:
-                grid = lattice and ((off >> 6) & 3) == 2 and ((off >> 3) & 3) == 2 and (off & 3) == 2
-            else:
-                grid = lattice and ((off >> 6) & 1) == 1 and ((off >> 3) & 1) == 1 and (off & 1) == 1
-            if sel[off] and (far[_find(parent, off)] == off or grid):
-                seeds[i, ns] = off
-                owner[i, off] = ns
-                ns += 1
-                queue[tail] = off
-                tail += 1
-        head = 0
-        while head < tail:
-            u = queue[head]
-            head += 1
-            ux = u >> 6
-            uy = (u >> 3) & 7
-            uz = u & 7
-            for axis in range(3):
-                c = ux if axis == 0 else (uy if axis == 1 else uz)
-                step = 64 if axis == 0 else (8 if axis == 1 else 1)
-                # +axis through this voxel's open bit, -axis through the neighbour's.
-                for sgn in range(2):
-                    if sgn == 0:
-                        if c % sub == sub - 1 or not (opened[b, u] >> axis) & 1:
-                            continue
-                        v = u + step
-                    else:
-                        if c % sub == 0:
-                            continue
-                        v = u - step
-                        if not (opened[b, v] >> axis) & 1:
-                            continue
-                    if sel[v] and owner[i, v] < 0:
-                        owner[i, v] = owner[i, u]
-                        steps[i, v] = steps[i, u] + 1
-                        queue[tail] = v
-                        tail += 1
+        for i in range(ch * per, min(nb, (ch + 1) * per)):
+            b = blocks[i]
+            seeds[i, :] = -1
+            owner[i, :] = -1
+            steps[i, :] = 0
+            best[:] = -1.0
+            far[:] = -1
+            size[:] = 0
+            for off in range(512):
+                sel[off] = selected[labels[b * 512 + off]]
+                parent[off] = off
+            for off in range(512):
+                if not sel[off]:
+                    continue
+                x = off >> 6
+                y = (off >> 3) & 7
+                z = off & 7
+                for axis in range(3):
+                    c = x if axis == 0 else (y if axis == 1 else z)
+                    if c % sub == sub - 1 or not (opened[b, off] >> axis) & 1:
+                        continue
+                    o2 = off + (64 if axis == 0 else (8 if axis == 1 else 1))
+                    if sel[o2]:
+                        _union(parent, off, o2)
+            # Each part's farthest voxel from the surface (lowest offset among equals).
+            for off in range(512):
+                if not sel[off]:
+                    continue
+                r = _find(parent, off)
+                parent[off] = r
+                size[r] += 1
+                d = dist[b, off]
+                dd = 1e300 if not np.isfinite(d) else d
+                if dd > best[r]:
+                    best[r] = dd
+                    far[r] = off
+            # Seeds in offset order: each part's farthest voxel, then the lattice points.
+            ns = 0
+            tail = 0
+            for off in range(512):
+                if not sel[off]:
+                    continue
+                if sub == 8:
+                    grid = lattice and ((off >> 6) & 3) == 2 and ((off >> 3) & 3) == 2 and (off & 3) == 2
+                else:
+                    grid = lattice and ((off >> 6) & 1) == 1 and ((off >> 3) & 1) == 1 and (off & 1) == 1
+                if far[parent[off]] == off or grid:
+                    seeds[i, ns] = off
+                    owner[i, off] = ns
+                    ns += 1
+                    queue[tail] = off
+                    tail += 1
+            if not walk and not lattice:
+                for off in range(512):
+                    if sel[off] and owner[i, off] < 0:
+                        r = parent[off]
+                        owner[i, off] = owner[i, far[r]]
+                        steps[i, off] = size[r] - 1
+                continue
+            # Multi-source breadth-first walk: nearest seed in steps.
+            head = 0
+            while head < tail:
+                u = queue[head]
+                head += 1
+                ux = u >> 6
+                uy = (u >> 3) & 7
+                uz = u & 7
+                for axis in range(3):
+                    c = ux if axis == 0 else (uy if axis == 1 else uz)
+                    step = 64 if axis == 0 else (8 if axis == 1 else 1)
+                    # +axis through this voxel's open bit, -axis through the neighbour's.
+                    for sgn in range(2):
+                        if sgn == 0:
+                            if c % sub == sub - 1 or not (opened[b, u] >> axis) & 1:
+                                continue
+                            v = u + step
+                        else:
+                            if c % sub == 0:
+                                continue
+                            v = u - step
+                            if not (opened[b, v] >> axis) & 1:
+                                continue
+                        if sel[v] and owner[i, v] < 0:
+                            owner[i, v] = owner[i, u]
+                            steps[i, v] = steps[i, u] + 1
+                            queue[tail] = v
+                            tail += 1
     return seeds, owner, steps
 
 

@@ -140,7 +140,7 @@ def winding_moments(tris, node_lo, node_hi, child, start, count, order):
     return centre, radius, normal, moment
 
 
-@njit(parallel=True)
+@njit
 def fast_winding_numbers(points, tris, child, start, count, order, centre, radius, normal, moment, beta):
     """Winding number at each point, hierarchically (Barill et al. 2018).
 
@@ -159,49 +159,71 @@ def fast_winding_numbers(points, tris, child, start, count, order, centre, radiu
     -------
     (M,) float64
     """
+    # One cache line pair per node and the triangles in leaf order: a traversal
+    # reads what it needs contiguously (about 230 nodes and 45 triangles a point).
+    m = centre.shape[0]
+    node = np.empty((m, 16), np.float64)
+    for n in range(m):
+        for i in range(3):
+            node[n, i] = centre[n, i]
+            node[n, 4 + i] = normal[n, i]
+            for j in range(3):
+                node[n, 7 + 3 * i + j] = moment[n, i, j]
+        node[n, 3] = radius[n]
+    leaf_tris = np.empty((order.shape[0], 9), np.float64)
+    for q in range(order.shape[0]):
+        leaf_tris[q] = tris[order[q]]
+    return _fast_winding_packed(points, leaf_tris, child, start, count, node, beta)
+
+
+#: Points per parallel chunk of :func:`_fast_winding_packed` (one traversal stack each).
+_CHUNK = 256
+
+
+@njit(parallel=True)
+def _fast_winding_packed(points, leaf_tris, child, start, count, node, beta):
+    """:func:`fast_winding_numbers` on packed nodes ``(M, 16)``: centre, radius, area
+    vector, moment ``M[i, j]`` at ``7 + 3 i + j``; ``leaf_tris`` in leaf order."""
     m = points.shape[0]
     out = np.empty(m, np.float64)
-    for p in prange(m):
-        qx = points[p, 0]
-        qy = points[p, 1]
-        qz = points[p, 2]
-        acc = 0.0
+    for ch in prange((m + _CHUNK - 1) // _CHUNK):
         stack = np.empty(STACK, np.int64)
-        top = 1
-        stack[0] = 0
-        while top > 0:
-            top -= 1
-            n = stack[top]
-            rx = centre[n, 0] - qx
-            ry = centre[n, 1] - qy
-            rz = centre[n, 2] - qz
-            r2 = rx * rx + ry * ry + rz * rz
-            lim = beta * radius[n]
-            if r2 > lim * lim:
-                # Dipole term g(r).N plus the gradient term tr(J M), g(r) = r/|r|^3.
-                rl = np.sqrt(r2)
-                inv3 = 1.0 / (r2 * rl)
-                inv5 = inv3 / r2
-                dip = (rx * normal[n, 0] + ry * normal[n, 1] + rz * normal[n, 2]) * inv3
-                rr = (rx, ry, rz)
-                tj = 0.0
-                for i in range(3):
-                    for j in range(3):
-                        jij = -3.0 * rr[i] * rr[j] * inv5
-                        if i == j:
-                            jij += inv3
-                        tj += jij * moment[n, j, i]
-                acc += INV_4PI * (dip + tj)
-                continue
-            c = child[n]
-            if c < 0:
-                for q in range(start[n], start[n] + count[n]):
-                    acc += INV_4PI * solid_angle(qx, qy, qz, tris[order[q]])
-                continue
-            stack[top] = c
-            stack[top + 1] = c + 1
-            top += 2
-        out[p] = acc
+        for p in range(ch * _CHUNK, min(m, (ch + 1) * _CHUNK)):
+            qx = points[p, 0]
+            qy = points[p, 1]
+            qz = points[p, 2]
+            acc = 0.0
+            top = 1
+            stack[0] = 0
+            while top > 0:
+                top -= 1
+                n = stack[top]
+                rx = node[n, 0] - qx
+                ry = node[n, 1] - qy
+                rz = node[n, 2] - qz
+                r2 = rx * rx + ry * ry + rz * rz
+                lim = beta * node[n, 3]
+                if r2 > lim * lim:
+                    # Dipole term g(r).N plus the gradient term tr(J M), g(r) = r/|r|^3,
+                    # J = I/|r|^3 - 3 r r^T/|r|^5: tr(J M) = tr(M)/|r|^3 - 3 r^T M r/|r|^5.
+                    rl = np.sqrt(r2)
+                    inv3 = 1.0 / (r2 * rl)
+                    dip = (rx * node[n, 4] + ry * node[n, 5] + rz * node[n, 6]) * inv3
+                    mx = node[n, 7] * rx + node[n, 8] * ry + node[n, 9] * rz
+                    my = node[n, 10] * rx + node[n, 11] * ry + node[n, 12] * rz
+                    mz = node[n, 13] * rx + node[n, 14] * ry + node[n, 15] * rz
+                    acc += dip + (node[n, 7] + node[n, 11] + node[n, 15]) * inv3 \
+                        - 3.0 * inv3 / r2 * (rx * mx + ry * my + rz * mz)
+                    continue
+                c = child[n]
+                if c < 0:
+                    for q in range(start[n], start[n] + count[n]):
+                        acc += solid_angle(qx, qy, qz, leaf_tris[q])
+                    continue
+                stack[top] = c
+                stack[top + 1] = c + 1
+                top += 2
+            out[p] = acc * INV_4PI
     return out
 
 

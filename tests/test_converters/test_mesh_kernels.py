@@ -417,6 +417,81 @@ def test_regions_split_inside_from_outside_and_keep_thin_walls():
     assert len(np.unique(vl[inside])) >= 1 and k >= 2
 
 
+def _components_oracle(origins, opened, grid, glo, n_empty):
+    """Region labels by scipy's connected components over the explicit node graph."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    nv = len(origins) * 512
+    index = {tuple(o >> 3): i for i, o in enumerate(origins)}
+    edges = []
+    for b, o in enumerate(origins):
+        for off in range(512):
+            c = (off >> 6, (off >> 3) & 7, off & 7)
+            for axis, stride in enumerate((64, 8, 1)):
+                if c[axis] < 7:
+                    if opened[b, off] >> axis & 1:
+                        edges.append((b * 512 + off, b * 512 + off + stride))
+                    continue
+            for axis, stride in enumerate((64, 8, 1)):
+                for sgn in (1, -1):
+                    if c[axis] != (7 if sgn > 0 else 0):
+                        continue
+                    nb = list(o >> 3)
+                    nb[axis] += sgn
+                    other = c[axis] - 7 * sgn
+                    o2 = off + (other - c[axis]) * stride
+                    if tuple(nb) in index:
+                        if sgn > 0 and opened[b, off] >> axis & 1:
+                            edges.append((b * 512 + off, index[tuple(nb)] * 512 + o2))
+                        continue
+                    g = np.array(nb) - glo
+                    if (g < 0).any() or (g >= grid.shape).any():
+                        continue
+                    if sgn > 0 and not opened[b, off] >> axis & 1:
+                        continue
+                    edges.append((b * 512 + off, nv + int(grid[tuple(g)])))
+    e = np.array(edges, np.int64).reshape(-1, 2)
+    total = nv + n_empty
+    adj = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(total, total))
+    k, lab = connected_components(adj, directed=False)
+    # Number by first node, as band_components does.
+    _, first = np.unique(lab, return_index=True)
+    rank = np.empty(k, np.int64)
+    rank[np.argsort(first)] = np.arange(k)
+    return rank[lab], k
+
+
+@pytest.mark.parametrize("clip", [False, True])
+def test_regions_equal_connected_components_of_the_node_graph(clip):
+    # Two shells and a thin slab, so that regions, empty regions and face joins all occur;
+    # clipped, the block grid loses its margin on one side (joins beyond it are unknown).
+    v1, f1 = icosphere(2, radius=6.0, center=(12.3, 12.1, 12.2))
+    v2, f2 = box((10.0, 10.0, 0.3), center=(30.2, 12.1, 12.35))
+    v3, f3 = icosphere(1, radius=2.5, center=(12.3, 12.1, 12.2))
+    v = np.concatenate([v1, v2, v3])
+    f = np.concatenate([f1, f2 + len(v1), f3 + len(v1) + len(v2)])
+    t9 = np.ascontiguousarray(v[f].reshape(-1, 9))
+    ukeys, origins, starts, ptris, lo, hi, planes = _band_inputs(t9, 3.0)
+    dist, nearest = kt.band_distance(t9, lo, hi, planes, origins, starts, ptris, 3.0)
+    tree = kb.build_bvh(lo, hi, 8)
+    opened = kc.open_edges(origins, ukeys, dist, nearest, np.zeros(dist.shape, np.int8), False, t9, *tree,
+                           gk.KEY_BIAS, gk.KEY_BITS)
+    from scipy import ndimage
+
+    b = origins >> 3
+    glo = b.min(0) - (0 if clip else 1)
+    shape = tuple(b.max(0) + 1 - glo + 1)
+    band = np.zeros(shape, bool)
+    band[tuple((b - glo).T)] = True
+    lab, n_empty = ndimage.label(~band)
+    grid = (lab - 1).astype(np.int32)
+    labels, k = kc.band_components(origins, ukeys, dist, opened, grid, glo, n_empty, gk.KEY_BIAS, gk.KEY_BITS)
+    want, k_want = _components_oracle(origins, opened, grid, glo, n_empty)
+    assert k == k_want and k >= 3
+    np.testing.assert_array_equal(labels, want)
+
+
 def test_component_samples_prefer_far_nodes_and_cover_each_region():
     labels = np.array([0, 0, 1, 1, 1, 0, 2, 2], np.int32)
     dist = np.array([[0.1, 2.5, 0.2, np.inf, 0.3, 1.5, 0.4, 0.5] + [np.inf] * 504])
