@@ -349,7 +349,7 @@ def test_thumbnail_and_html(tmp_path):
 
 # -- bounds of real files -----------------------------------------------------------------
 @pytest.mark.parametrize(("rel", "kind", "extent"), [
-    ("cad/axom_tet.step", "cad", 20.0),
+    ("cad/axom_tet.step", "cad", 2.0),  # the converter's unit, the file's own (cm): 20 mm
     ("scans/neghip.slc", "scan", None),
     ("meshes/classic/bob_small.ply", "mesh", None),
 ], ids=["step", "slc", "ply"])
