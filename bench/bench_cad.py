@@ -16,10 +16,11 @@ extent over ``--resolutions``):
   set, written with ``Grid.save``. Same voxel size (in millimetres, OCCT's default
   unit), same band (3 voxels each side).
 
-Both routes run one after the other in this process, so they see the same load.
+Both routes run one after the other in this process, so they see the same load,
+``--repeat`` times each (default 3), alternating; the fastest run of each is kept.
 The machine is shared: wall seconds follow the neighbours' load, so CPU seconds
-(``time.process_time``, all threads of the process) are recorded beside them,
-with the load average, and both ratios are printed.
+(``time.process_time``, all threads of the process; the least of the runs) are
+recorded beside them, with the load average, and both ratios are printed.
 
 Errors against the exact B-rep distance (:func:`distmap.converters.cad.cad_distance`):
 at a sample of active voxel centres of distmap's grid (both routes' values
@@ -226,7 +227,8 @@ def _lagrange_normals(grid, points_mm, h_mm):
     return g
 
 
-def bench_part(path: Path, resolution: int, samples: int, side: int, rng, tmp: Path, stl: bool) -> dict:
+def bench_part(path: Path, resolution: int, samples: int, side: int, rng, tmp: Path, stl: bool,
+               repeat: int = 3) -> dict:
     from OCP.TopAbs import TopAbs_ShapeEnum
 
     from distmap.converters._cad_exact import BrepQuery
@@ -237,7 +239,17 @@ def bench_part(path: Path, resolution: int, samples: int, side: int, rng, tmp: P
     model0 = read_cad(path)
     lo, hi = model0.bounds()
     h = float(np.max(hi - lo)) / resolution
-    ours_t, model, res = distmap_route(path, h, tmp)
+    # Each route ``repeat`` times, alternating, and the fastest run of each kept: at
+    # 64 voxels a run takes 0.2-2 s, and one neighbour's burst on this shared
+    # machine doubled single runs.
+    ours_runs, stl_runs, lg = [], [], None
+    for _ in range(repeat):
+        ours_runs.append(distmap_route(path, h, tmp))
+        if stl:
+            stl_runs.append(stl_route(path, h * UNIT_MM[ours_runs[-1][1].unit], 0.05 * h * UNIT_MM[ours_runs[-1][1].unit],
+                                      ours_runs[-1][1].open_bodies > 0, tmp))
+    ours_t, model, res = min(ours_runs, key=lambda r: r[0]["total"])
+    ours_t = {**ours_t, "cpu": min(r[0]["cpu"] for r in ours_runs), "totals": [r[0]["total"] for r in ours_runs]}
     g = res.grids.surface
     scale = UNIT_MM[model.unit]  # mm per model unit
     rec = {"part": path.name, "resolution": resolution, "voxel_size": h, "unit": model.unit,
@@ -245,10 +257,11 @@ def bench_part(path: Path, resolution: int, samples: int, side: int, rng, tmp: P
            "bodies": len(model.bodies), "open_bodies": model.open_bodies, "active_voxels": g.active_voxels,
            "triangles": g.metadata["cad_triangles"], "sign_method": g.metadata["cad_sign_method"],
            "budget": {k: v for k, v in res.budget.items()}, "distmap_s": ours_t}
-    lg = None
     if stl:
-        stl_t, lg = stl_route(path, h * scale, 0.05 * h * scale, model.open_bodies > 0, tmp)
+        stl_t, lg = min(stl_runs, key=lambda r: r[0]["total"])
+        stl_t = {**stl_t, "cpu": min(r[0]["cpu"] for r in stl_runs), "totals": [r[0]["total"] for r in stl_runs]}
         rec["stl_s"] = stl_t
+        rec["repeats"] = len(stl_runs)
         rec["ratio"] = ours_t["total"] / stl_t["total"]
         # CPU seconds of all threads: on a shared machine wall time follows the
         # neighbours' load; both routes mesh with two threads (BRepMesh), and
@@ -434,6 +447,7 @@ def main(argv=None) -> int:
     ap.add_argument("--samples", type=int, default=2000)
     ap.add_argument("--side", type=int, default=400, help="points for the side-channel normal study (0: skip)")
     ap.add_argument("--no-stl", action="store_true")
+    ap.add_argument("--repeat", type=int, default=3, help="runs of each route per part; the fastest is kept")
     ap.add_argument("--quick", action="store_true", help="a few small parts at one resolution")
     ap.add_argument("--out", type=Path, default=RESULTS / "cad.json")
     args = ap.parse_args(argv)
@@ -455,7 +469,8 @@ def main(argv=None) -> int:
             for res in args.resolutions:
                 side = args.side if res == min(args.resolutions) else 0
                 try:
-                    rec = bench_part(DATA / name, res, args.samples, side, rng, Path(tmp), not args.no_stl)
+                    rec = bench_part(DATA / name, res, args.samples, side, rng, Path(tmp), not args.no_stl,
+                                     repeat=max(1, args.repeat))
                 except Exception as exc:  # one failing part is recorded, the rest go on
                     rec = {"part": name, "resolution": res, "error": f"{type(exc).__name__}: {exc}"}
                 results["runs"].append(rec)
