@@ -249,14 +249,17 @@ class SignContext:
         enough = (0.5 - WINDING_ERROR) / 21.0
         return _wn.block_gradient_bounds(self.block_origins[blocks], s, weights, enough)
 
-    def octant_bounds(self, blocks: np.ndarray) -> np.ndarray:
-        """(B, 8) bounds on ``|grad w|`` per voxel step over the octants of band blocks (inf: unknown)."""
+    def cell_bounds(self, blocks: np.ndarray, cell: int) -> np.ndarray:
+        """(B, (8 / cell)^3) bounds on ``|grad w|`` per voxel step over the ``cell^3`` cells
+        of band blocks (inf: unknown); cell order as
+        :func:`~distmap.converters._kernels.winding.cell_gradient_bounds`."""
         s, weights = self.open_segments
+        m = (8 // cell) ** 3
         if not len(s):
-            return np.zeros((len(blocks), 8))
-        if 8.0 * len(blocks) * len(s) > GRADIENT_WORK_LIMIT:
-            return np.full((len(blocks), 8), np.inf)
-        return _wn.octant_gradient_bounds(self.block_origins[blocks], s, weights)
+            return np.zeros((len(blocks), m))
+        if float(m) * len(blocks) * len(s) > GRADIENT_WORK_LIMIT:
+            return np.full((len(blocks), m), np.inf)
+        return _wn.cell_gradient_bounds(self.block_origins[blocks], s, weights, cell)
 
     def parity(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(inside, ambiguous) by the ray-parity vote (ambiguous: the rays disagree)."""
@@ -365,14 +368,14 @@ def _split_by_parts(ctx: SignContext, split, blocks, voxel_inside, uncertain) ->
     done = np.zeros(ctx.nv, bool)
     n_seeds = 0
 
-    def by_seeds(blocks, grad8, lattice, sub, walk=True):
+    def by_seeds(blocks, grad, lattice, sub, walk=True):
         nonlocal n_seeds
         seeds, owner, steps = _cc.local_seeds(blocks, ctx.labels, split, ctx.opened, ctx.dist, lattice, sub, walk)
         pts, ptr = _cc.seed_points(blocks, ctx.block_origins, seeds)
         n_seeds += len(pts)
         w_seed = ctx.winding_values(pts)
-        return _cc.decide_by_seeds(blocks, owner, steps, w_seed, ptr, grad8, WINDING_ERROR, WINDING_AMBIGUITY,
-                                   voxel_inside, uncertain, done)
+        return _cc.decide_by_seeds(blocks, owner, steps, w_seed, ptr, grad, WINDING_ERROR, WINDING_AMBIGUITY,
+                                   voxel_inside, uncertain, done, min(sub, 4))
 
     # Seeds at each part's farthest voxel first, bounding every walk by the part's size
     # (no walk needed far from open edges), then with the walks; where that leaves
@@ -388,12 +391,20 @@ def _split_by_parts(ctx: SignContext, split, blocks, voxel_inside, uncertain) ->
         bl, g = bl[left], g[left]
     # Near open edges the block's bound is too loose: octants have their own, and walks
     # inside an octant from a denser lattice (every other voxel) need fewer steps.
+    # Closer still, 2^3 cells (one seed per part, walks of at most 3 steps) leave only
+    # the voxels within about two voxels of an open edge to be evaluated one by one.
     rest = np.sort(np.concatenate(rest))
     if len(rest):
-        g8 = ctx.octant_bounds(rest)
+        g8 = ctx.cell_bounds(rest, 4)
         some = (g8 < 0.5 - WINDING_ERROR).any(axis=1)
         if some.any():
-            by_seeds(rest[some], g8[some], True, 4)
+            left = by_seeds(rest[some], g8[some], True, 4)
+            rest = np.sort(np.concatenate([rest[~some], rest[some][left]]))
+    if len(rest):
+        g64 = ctx.cell_bounds(rest, 2)
+        some = (g64 < 0.5 - WINDING_ERROR).any(axis=1)
+        if some.any():
+            by_seeds(rest[some], g64[some], False, 2)
     sel = _cc.undecided_nodes(blocks, ctx.labels, split, done)
     logger.debug("split regions: %d of %d blocks by seeds, %d seeds, %d voxels left",
                  int(usable.sum()), len(usable), n_seeds, len(sel))
@@ -513,10 +524,9 @@ def sign_band(method: Sign, ctx: SignContext) -> SignField:
     else:
         field = _sign_by_samples(ctx, ctx.parity)
     if method is not Sign.PSEUDONORMAL:
-        pn = ctx.voxel_pseudonormal
-        disagree = (pn != 0) & ((pn < 0) != field.voxel_inside)
-        field = SignField(field.voxel_inside, field.grid_inside, field.uncertain | disagree,
-                          field.regions, field.split_regions, field.evaluations)
+        uncertain = _pn.with_disagreement(ctx.voxel_pseudonormal, field.voxel_inside, field.uncertain)
+        field = SignField(field.voxel_inside, field.grid_inside, uncertain, field.regions,
+                          field.split_regions, field.evaluations)
     logger.debug("sign %s: %d regions, %d split, %d evaluations", method.value, field.regions,
                  field.split_regions, field.evaluations)
     return field

@@ -511,9 +511,7 @@ def mesh_to_sdf(
     coords_empty = np.argwhere((block_grid >= 0) & field.grid_inside) + glo
     tile_blocks = np.concatenate([origins[quiet_inside] >> 3, coords_empty])
     leaf_origins = origins[keep]
-    leaf_values = values[keep]
-    leaf_active = active[keep]
-    uncertain = field.uncertain[keep] & leaf_active & (dist[keep] > 0)  # on the surface no side is wrong
+    leaf_values, leaf_active, uncertain = _kband.kept_leaves(keep, values, active, field.uncertain, dist)
     if fill_interior and len(tile_blocks):
         nfill = len(tile_blocks)
         if nfill * 512 * 16 > limit:

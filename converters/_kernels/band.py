@@ -75,3 +75,34 @@ def signed_values(inside, dist, active, h, background):
         keep[b] = k
         n_inside[b] = c
     return values, keep, n_inside
+
+
+@njit(parallel=True)
+def kept_leaves(keep, values, active, uncertain, dist):
+    """The rows of ``keep`` blocks, gathered in one parallel pass.
+
+    Returns
+    -------
+    values : (K, 512) float32
+    active : (K, 512) bool
+    uncertain : (K, 512) bool
+        ``uncertain & active & (dist > 0)``: on the surface no side is wrong.
+    """
+    n = keep.shape[0]
+    ptr = np.zeros(n + 1, np.int64)
+    for b in range(n):
+        ptr[b + 1] = ptr[b] + (1 if keep[b] else 0)
+    k = ptr[n]
+    out_v = np.empty((k, 512), values.dtype)
+    out_a = np.empty((k, 512), np.bool_)
+    out_u = np.empty((k, 512), np.bool_)
+    for b in prange(n):
+        if not keep[b]:
+            continue
+        r = ptr[b]
+        for v in range(512):
+            a = active[b, v]
+            out_v[r, v] = values[b, v]
+            out_a[r, v] = a
+            out_u[r, v] = uncertain[b, v] and a and dist[b, v] > 0.0
+    return out_v, out_a, out_u

@@ -194,6 +194,9 @@ def open_edges(block_origins, keys, dist, nearest, signs, trust_signs, tris, nod
             y = (off >> 3) & 7
             z = off & 7
             da = dist[b, off]
+            if da > lim:
+                out[b, off] = 7  # da + db > lim for every neighbour: all three pairs open
+                continue
             ta = nearest[b, off]
             mask = 0
             for axis in range(3):
@@ -682,15 +685,17 @@ def seed_points(blocks, block_origins, seeds):
 
 
 @njit(parallel=True)
-def decide_by_seeds(blocks, owner, steps, w_seed, ptr, grad, error, ambiguity, inside, uncertain, done):
+def decide_by_seeds(blocks, owner, steps, w_seed, ptr, grad, error, ambiguity, inside, uncertain, done,
+                    cell=4):
     """Give each voxel its seed's side where ``w`` provably stays on it.
 
     A voxel ``L`` steps from its seed (``owner``, ``steps`` from :func:`local_seeds`)
     takes the seed's side when ``| |w_seed| - 1/2 | > grad * L + error`` (``grad``
-    (B, 8): the bound on ``|grad w|`` per step over the walk's cell, per octant
-    ``(x >> 2) * 4 + (y >> 2) * 2 + (z >> 2)``; all eight equal for block cells).
-    Writes ``inside``, ``uncertain`` (margin below ``ambiguity``) and ``done`` at node
-    ``block * 512 + offset``.
+    (B, (8 / cell)^3): the bound on ``|grad w|`` per step over the walk's cell, cell
+    ``(x // cell * m + y // cell) * m + z // cell`` with ``m = 8 // cell``; with
+    ``cell = 4`` and all eight equal for walks over the whole block). Writes
+    ``inside``, ``uncertain`` (the seed's margin below ``ambiguity``) and ``done`` at
+    node ``block * 512 + offset``.
 
     Returns
     -------
@@ -698,6 +703,7 @@ def decide_by_seeds(blocks, owner, steps, w_seed, ptr, grad, error, ambiguity, i
         Blocks that kept an undecided voxel.
     """
     nb = blocks.shape[0]
+    m = 8 // cell
     left = np.zeros(nb, np.bool_)
     for i in prange(nb):
         node0 = blocks[i] * 512
@@ -707,8 +713,9 @@ def decide_by_seeds(blocks, owner, steps, w_seed, ptr, grad, error, ambiguity, i
                 continue
             ws = w_seed[ptr[i] + o]
             margin = abs(ws - 0.5)
-            g = grad[i, ((off >> 8) << 2) | (((off >> 5) & 1) << 1) | ((off >> 2) & 1)]
-            if margin > error and (steps[i, off] == 0 or margin > g * steps[i, off] + error):
+            g = grad[i, (((off >> 6) // cell) * m + ((off >> 3) & 7) // cell) * m + (off & 7) // cell]
+            reach = 0.0 if steps[i, off] == 0 else g * steps[i, off]
+            if margin > error and margin > reach + error:
                 inside[node0 + off] = ws > 0.5
                 uncertain[node0 + off] = margin < ambiguity
                 done[node0 + off] = True

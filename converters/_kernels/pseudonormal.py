@@ -184,3 +184,18 @@ def feature_normals(vertices, faces, ids, edge_of, n_edges, n_ids):
             for d in range(3):
                 corner_n[t, e, d] = vert_sum[i, d]
     return face_n, edge_n, corner_n
+
+
+@njit(parallel=True)
+def with_disagreement(pn, inside, uncertain):
+    """``uncertain`` or where a pseudonormal sign exists and disagrees with ``inside``.
+
+    All (N, 512); ``pn`` int8 (0: none), ``inside`` and ``uncertain`` bool.
+    """
+    n = pn.shape[0]
+    out = np.empty((n, 512), np.bool_)
+    for b in prange(n):
+        for v in range(512):
+            s = pn[b, v]
+            out[b, v] = uncertain[b, v] or (s != 0 and (s < 0) != inside[b, v])
+    return out

@@ -359,21 +359,34 @@ def box_gradient_bounds(centres, half, segments, weights):
     return out
 
 
-@njit(parallel=True)
+@njit
 def octant_gradient_bounds(block_origins, segments, weights):
     """(N, 8) bounds on ``|grad w|`` over each block's 4^3 octants (see :func:`block_gradient_bounds`).
 
     Octant ``q = (x >> 2) * 4 + (y >> 2) * 2 + (z >> 2)``; ``inf`` where an open edge
     comes within a voxel of the octant.
     """
+    return cell_gradient_bounds(block_origins, segments, weights, 4)
+
+
+@njit(parallel=True)
+def cell_gradient_bounds(block_origins, segments, weights, cell):
+    """(N, (8 / cell)^3) bounds on ``|grad w|`` over each block's ``cell^3`` cells.
+
+    As :func:`block_gradient_bounds` per cell (``cell`` 4 or 2): cell ``q = (i * m + j)
+    * m + k`` for cell coordinates ``i = x // cell`` etc., ``m = 8 // cell``; ``inf``
+    where an open edge comes within a voxel of the cell's voxel centres.
+    """
     n = block_origins.shape[0]
-    out = np.empty((n, 8), np.float64)
-    half = 1.5 * np.sqrt(3.0)
+    m = 8 // cell
+    out = np.empty((n, m * m * m), np.float64)
+    half = 0.5 * (cell - 1) * np.sqrt(3.0)
+    mid = 0.5 * (cell - 1)
     for b in prange(n):
-        for q in range(8):
-            cx = block_origins[b, 0] + (1.5 if (q & 4) == 0 else 5.5)
-            cy = block_origins[b, 1] + (1.5 if (q & 2) == 0 else 5.5)
-            cz = block_origins[b, 2] + (1.5 if (q & 1) == 0 else 5.5)
+        for q in range(m * m * m):
+            cx = block_origins[b, 0] + cell * (q // (m * m)) + mid
+            cy = block_origins[b, 1] + cell * ((q // m) % m) + mid
+            cz = block_origins[b, 2] + cell * (q % m) + mid
             f, curv, close = _edge_field(cx, cy, cz, half, segments, weights)
             out[b, q] = np.inf if close else (f + half * curv) / (4.0 * np.pi)
     return out

@@ -566,6 +566,38 @@ def test_gradient_bound_exceeds_the_true_winding_gradient():
     assert len(Topology(vc, fc).open_edges[0]) == 0
 
 
+@pytest.mark.parametrize("cell", [4, 2])
+def test_cell_gradient_bounds_exceed_the_true_winding_gradient_at_voxel_centres(cell):
+    v, f = icosphere(3, radius=20.0, center=(30.3, 30.1, 30.2))
+    f = f[v[f].mean(1)[:, 2] < 30.2 + 14.0]  # a cap removed: the hole's rim is the open loop
+    t9 = np.ascontiguousarray(v[f].reshape(-1, 9))
+    seg, net = Topology(v, f).open_edges
+    s6 = np.ascontiguousarray(seg.reshape(-1, 6))
+    rng = np.random.default_rng(21)
+    # Blocks near the rim (z about 44), where cells matter.
+    origins = (rng.uniform([16, 16, 36], [44, 44, 48], size=(40, 3)) // 8 * 8).astype(np.int64)
+    g = kw.cell_gradient_bounds(origins, s6, net.astype(float), cell)
+    m = 8 // cell
+    assert g.shape == (40, m ** 3)
+    if cell == 4:
+        np.testing.assert_array_equal(g, kw.octant_gradient_bounds(origins, s6, net.astype(float)))
+    local = rng.integers(0, 8, size=(40, 30, 3))
+    pts = (origins[:, None, :] + local).astype(float)
+    fd = _winding_gradient_norm(pts, t9)
+    q = ((local[..., 0] // cell) * m + local[..., 1] // cell) * m + local[..., 2] // cell
+    mine = np.take_along_axis(g, q, axis=1)
+    r = np.linalg.norm(pts - [30.3, 30.1, 30.2], axis=2)
+    ok = np.isfinite(mine) & (np.abs(r - 20.0) > 1.0)  # off the surface, where w is smooth
+    assert ok.sum() > 200
+    assert np.all(fd[ok] <= mine[ok] * 1.0001)
+    # Smaller cells are never looser than the block's octants that hold them.
+    if cell == 2:
+        g8 = kw.octant_gradient_bounds(origins, s6, net.astype(float))
+        parent = np.array([((i // 2) * 2 + (j // 2)) * 2 + (k // 2) for i in range(4) for j in range(4) for k in range(4)])
+        fin = np.isfinite(g8[:, parent])
+        assert np.all(g[fin] <= g8[:, parent][fin] * 1.0001)
+
+
 @pytest.mark.parametrize("sub", [8, 4])
 def test_local_seeds_give_nearest_seed_by_in_block_steps(sub):
     rng = np.random.default_rng(13)
