@@ -13,6 +13,11 @@ import os
 # the system's older libtbb, after which libraries that bundle a newer TBB (the
 # adobe-lagrange wheel's OpenVDB) fail to import with an undefined symbol.
 os.environ.setdefault("NUMBA_THREADING_LAYER_PRIORITY", "omp workqueue tbb")
+# Idle OpenMP threads sleep instead of spinning between parallel loops: the serial
+# numpy between kernels, batch workers sharing the cores and other processes then keep
+# their CPU. Measured on the 2-core machine under load: a sphere 100 voxels across,
+# 0.39 s -> 0.17 s wall. Must be set before the OpenMP runtime starts.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 import numba  # noqa: E402
 
