@@ -68,6 +68,10 @@ WINDING_BETA = 2.0
 WINDING_ERROR = 0.1
 #: Work limit (blocks x open edges) for the gradient bounds; beyond it, voxel by voxel.
 GRADIENT_WORK_LIMIT = 3e8
+#: A block whose gradient bound is below this lets a seed decide its neighbours.
+USABLE_GRADIENT = 0.5 * (0.5 - WINDING_ERROR)
+#: Blocks probed before bounding many (see SignContext.gradient_bounds).
+_PROBE = 64
 #: Five fixed ray directions for the parity vote, away from the axes and from each
 #: other so that no two rays meet the same edge of an axis-aligned mesh.
 PARITY_RAYS = np.array([
@@ -247,7 +251,16 @@ class SignContext:
         # Far from open edges one bound per block suffices: a seed's reach is at most
         # 21 steps in a block, so below this the farthest-voxel seed decides its part.
         enough = (0.5 - WINDING_ERROR) / 21.0
-        return _wn.block_gradient_bounds(self.block_origins[blocks], s, weights, enough)
+        origins = self.block_origins[blocks]
+        if len(blocks) > 4 * _PROBE:
+            # Open edges everywhere (a soup, internal faces) make every bound useless and
+            # each one costly (eight octants scanned over all edges): a spread-out probe
+            # of blocks says so first. No bound is safe; it only means evaluating.
+            probe = np.linspace(0, len(blocks) - 1, _PROBE).astype(np.int64)
+            g = _wn.block_gradient_bounds(origins[probe], s, weights, enough)
+            if not (g < USABLE_GRADIENT).any():
+                return np.full(len(blocks), np.inf)
+        return _wn.block_gradient_bounds(origins, s, weights, enough)
 
     def cell_bounds(self, blocks: np.ndarray, cell: int) -> np.ndarray:
         """(B, (8 / cell)^3) bounds on ``|grad w|`` per voxel step over the ``cell^3`` cells
@@ -364,7 +377,7 @@ def _split_by_parts(ctx: SignContext, split, blocks, voxel_inside, uncertain) ->
     if not len(blocks):
         return np.zeros(0, np.int64)
     grad = ctx.gradient_bounds(blocks)
-    usable = grad < 0.5 * (0.5 - WINDING_ERROR)  # a seed can decide at least its neighbours
+    usable = grad < USABLE_GRADIENT  # a seed can decide at least its neighbours
     done = np.zeros(ctx.nv, bool)
     n_seeds = 0
 
