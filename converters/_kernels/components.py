@@ -344,7 +344,9 @@ def band_components(block_origins, keys, dist, opened, block_grid, grid_lo, n_em
     # its smallest node: "numbered in order of first node" is the rank of the root,
     # whatever order the unions ran in. That lets all but the small join step run in
     # parallel.
-    parent = np.arange(total).astype(np.int32)  # < 2**31 nodes: memory runs out long before
+    parent = np.empty(total, np.int32)  # < 2**31 nodes: memory runs out long before
+    for i in prange(total):
+        parent[i] = i
     # Steps inside a block, in parallel: a block's trees stay within its own 512
     # nodes, so threads never touch the same entries; then each voxel points straight
     # at its in-block root.
@@ -416,27 +418,10 @@ def _mix(x):
 
 
 @njit
-def component_samples(labels, k, dist, per_component):
-    """Up to ``per_component`` sample nodes per region, plus the region's farthest voxel.
-
-    Empty-region nodes (``labels[N*512:]``, far from the surface) come first, then
-    voxel nodes by a fixed hash priority, so the choice is deterministic.
-
-    Returns
-    -------
-    samples : (k, per_component + 1) int64
-        Node indices, -1 padded.
-    size : (k,) int64
-        Number of voxel nodes per region.
-    """
-    nv = dist.shape[0] * 512
-    total = labels.shape[0]
-    samples = np.full((k, per_component + 1), -1, np.int64)
-    prio = np.full((k, per_component), np.iinfo(np.uint64).max, np.uint64)
-    far = np.full(k, -1, np.int64)
-    fard = np.full(k, -1.0)
-    size = np.zeros(k, np.int64)
-    for i in range(total):
+def _sample_range(labels, nv, dist, lo, hi, samples, prio, far, fard, size):
+    """Fold nodes ``[lo, hi)`` into per-region lists of the lowest ``(priority, node)``."""
+    per_component = prio.shape[1]
+    for i in range(lo, hi):
         lab = labels[i]
         if i < nv:
             size[lab] += 1
@@ -450,7 +435,8 @@ def component_samples(labels, k, dist, per_component):
             h = (cls << np.uint64(62)) | (_mix(np.uint64(i)) >> np.uint64(2)) | np.uint64(1)
         else:
             h = np.uint64(0)  # empty regions lie beyond the band: the most telling samples
-        # Keep the per_component lowest priorities (insertion into a short sorted list).
+        # Keep the lowest priorities, earlier nodes first among equals (insertion into a
+        # short sorted list).
         if h < prio[lab, per_component - 1]:
             j = per_component - 1
             while j > 0 and prio[lab, j - 1] > h:
@@ -459,9 +445,69 @@ def component_samples(labels, k, dist, per_component):
                 j -= 1
             prio[lab, j] = h
             samples[lab, j] = i
+
+
+@njit(parallel=True)
+def component_samples(labels, k, dist, per_component, parts=0):
+    """Up to ``per_component`` sample nodes per region, plus the region's farthest voxel.
+
+    Empty-region nodes (``labels[N*512:]``, far from the surface) come first, then
+    voxel nodes by a fixed hash priority, so the choice is deterministic: the lowest
+    ``(priority, node)`` pairs, and the farthest voxel with the lowest node among
+    equals. Two halves of the nodes are folded in parallel and merged when the
+    regions are few enough for two sets of lists (``parts``: 0 chooses; 1 or more
+    forces that many).
+
+    Returns
+    -------
+    samples : (k, per_component + 1) int64
+        Node indices, -1 padded.
+    size : (k,) int64
+        Number of voxel nodes per region.
+    """
+    nv = dist.shape[0] * 512
+    total = labels.shape[0]
+    if parts <= 0:
+        parts = 2 if k <= 1 << 16 and total > 1 << 20 else 1
+    samples = np.full((parts, k, per_component + 1), -1, np.int64)
+    prio = np.full((parts, k, per_component), np.iinfo(np.uint64).max, np.uint64)
+    far = np.full((parts, k), -1, np.int64)
+    fard = np.full((parts, k), -1.0)
+    size = np.zeros((parts, k), np.int64)
+    cut = total // parts
+    for p in prange(parts):
+        _sample_range(labels, nv, dist, p * cut, total if p == parts - 1 else (p + 1) * cut, samples[p],
+                      prio[p], far[p], fard[p], size[p])
+    out = samples[0]
+    for p in range(1, parts):
+        # The second half's nodes are all later: on equal priority or distance the
+        # first half's stay first, as in one serial pass.
+        for lab in range(k):
+            size[0, lab] += size[p, lab]
+            if fard[p, lab] > fard[0, lab]:
+                fard[0, lab] = fard[p, lab]
+                far[0, lab] = far[p, lab]
+            if prio[p, lab, 0] >= prio[0, lab, per_component - 1]:
+                continue
+            mp = np.empty(per_component, np.uint64)
+            ms = np.empty(per_component, np.int64)
+            a = 0
+            c = 0
+            for j in range(per_component):
+                if c < per_component and prio[p, lab, c] < prio[0, lab, a]:
+                    mp[j] = prio[p, lab, c]
+                    ms[j] = samples[p, lab, c]
+                    c += 1
+                else:
+                    mp[j] = prio[0, lab, a]
+                    ms[j] = out[lab, a]
+                    a += 1
+            for j in range(per_component):
+                prio[0, lab, j] = mp[j]
+                out[lab, j] = ms[j]
     for lab in range(k):
-        samples[lab, per_component] = far[lab]
-    return samples, size
+        out[lab, per_component] = far[0, lab]
+    return out, size[0]
 
 
 @njit(parallel=True)

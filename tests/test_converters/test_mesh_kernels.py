@@ -492,6 +492,19 @@ def test_regions_equal_connected_components_of_the_node_graph(clip):
     np.testing.assert_array_equal(labels, want)
 
 
+def test_component_samples_in_parts_equal_one_serial_pass():
+    rng = np.random.default_rng(5)
+    nb, n_empty, k = 64, 7, 5
+    labels = rng.integers(0, k, size=nb * 512 + n_empty).astype(np.int32)
+    labels[-n_empty:] = rng.integers(0, k, size=n_empty)
+    dist = rng.choice([0.3, 1.5, 2.5, np.inf], size=(nb, 512))  # many equal distances and classes
+    one, size1 = kc.component_samples(labels, k, dist, 16, 1)
+    for parts in (2, 3):
+        got, size = kc.component_samples(labels, k, dist, 16, parts)
+        np.testing.assert_array_equal(got, one)
+        np.testing.assert_array_equal(size, size1)
+
+
 def test_component_samples_prefer_far_nodes_and_cover_each_region():
     labels = np.array([0, 0, 1, 1, 1, 0, 2, 2], np.int32)
     dist = np.array([[0.1, 2.5, 0.2, np.inf, 0.3, 1.5, 0.4, 0.5] + [np.inf] * 504])
