@@ -193,6 +193,11 @@ class SignContext:
         return _wn.winding_moments(self.tris, nl, nh, ch, st, ct, od)
 
     @cached_property
+    def packed_tree(self):
+        """The hierarchy packed once for the many fast winding number calls."""
+        return _wn.pack_winding_tree(self.tris, self.bvh[5], *self.moments)
+
+    @cached_property
     def pseudonormals(self):
         return self.topology.pseudonormals()
 
@@ -225,9 +230,10 @@ class SignContext:
         self.evaluations += len(points)
         if not len(points):
             return np.zeros(0)
-        _, _, ch, st, ct, od = self.bvh
-        return np.abs(_wn.fast_winding_numbers(np.ascontiguousarray(points, np.float64), self.tris,
-                                               ch, st, ct, od, *self.moments, WINDING_BETA))
+        _, _, ch, st, ct, _ = self.bvh
+        leaf_tris, node = self.packed_tree
+        return np.abs(_wn.fast_winding_packed(np.ascontiguousarray(points, np.float64), leaf_tris, ch, st, ct,
+                                              node, WINDING_BETA))
 
     def winding(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(inside, ambiguous) by the fast winding number."""

@@ -159,8 +159,17 @@ def fast_winding_numbers(points, tris, child, start, count, order, centre, radiu
     -------
     (M,) float64
     """
-    # One cache line pair per node and the triangles in leaf order: a traversal
-    # reads what it needs contiguously (about 230 nodes and 45 triangles a point).
+    leaf_tris, node = pack_winding_tree(tris, order, centre, radius, normal, moment)
+    return fast_winding_packed(points, leaf_tris, child, start, count, node, beta)
+
+
+@njit
+def pack_winding_tree(tris, order, centre, radius, normal, moment):
+    """``(leaf_tris (F, 9), node (M, 16))`` for :func:`fast_winding_packed`.
+
+    One cache line pair per node and the triangles in leaf order: a traversal reads
+    what it needs contiguously (about 230 nodes and 45 triangles a point).
+    """
     m = centre.shape[0]
     node = np.empty((m, 16), np.float64)
     for n in range(m):
@@ -173,17 +182,18 @@ def fast_winding_numbers(points, tris, child, start, count, order, centre, radiu
     leaf_tris = np.empty((order.shape[0], 9), np.float64)
     for q in range(order.shape[0]):
         leaf_tris[q] = tris[order[q]]
-    return _fast_winding_packed(points, leaf_tris, child, start, count, node, beta)
+    return leaf_tris, node
 
 
-#: Points per parallel chunk of :func:`_fast_winding_packed` (one traversal stack each).
+#: Points per parallel chunk of :func:`fast_winding_packed` (one traversal stack each).
 _CHUNK = 256
 
 
 @njit(parallel=True)
-def _fast_winding_packed(points, leaf_tris, child, start, count, node, beta):
-    """:func:`fast_winding_numbers` on packed nodes ``(M, 16)``: centre, radius, area
-    vector, moment ``M[i, j]`` at ``7 + 3 i + j``; ``leaf_tris`` in leaf order."""
+def fast_winding_packed(points, leaf_tris, child, start, count, node, beta):
+    """:func:`fast_winding_numbers` on :func:`pack_winding_tree`'s arrays: nodes
+    ``(M, 16)`` (centre, radius, area vector, moment ``M[i, j]`` at ``7 + 3 i + j``),
+    triangles in leaf order."""
     m = points.shape[0]
     out = np.empty(m, np.float64)
     for ch in prange((m + _CHUNK - 1) // _CHUNK):
