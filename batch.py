@@ -58,7 +58,8 @@ stitches the parts into one grid, writes it and the sidecar (``split``: the boxe
 the sign method, seconds per part) and removes the parts. The parts run on any
 worker, local or Dask, in parallel. Every voxel's sign must be decided where it
 lies for the parts to agree: a mesh's ``auto`` sign becomes ``winding`` when split
-and ``flood`` is refused.
+and ``flood`` is refused; a CAD part keeps its converter's ``auto``, which is decided
+from the whole shape in every part.
 """
 
 from __future__ import annotations
@@ -1279,9 +1280,14 @@ def _split_plan(spec: AssetSpec, kind: str, target: str, options: Mapping, *, bo
         if sign == "flood":
             raise ResourceLimitError(f"{over}; sign 'flood' decides signs from the outside in over the whole band, "
                                      "so the parts of a split could disagree: use sign=winding")
-        if sign == "auto":
+        if sign == "auto" and kind == "mesh":
             opts["sign"] = "winding"
             note = "winding (auto becomes winding when split: each voxel's winding number sums over every triangle)"
+        elif sign == "auto":
+            # The CAD converter's own choice is made from the whole shape in every part
+            # and its boxes stitch bit for bit; one winding mesh of touching solids would
+            # measure distances to their shared faces.
+            note = "auto (the CAD converter's choice, the same in every part)"
         else:
             note = f"{sign} (requested)"
     elif kind == "scan":

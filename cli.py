@@ -155,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     e = sub.add_parser("evaluate", help="normal and position error of a grid against ground truth")
     e.add_argument("grid", type=Path, nargs="?")
-    e.add_argument("--truth", type=Path, default=None, help="mesh, CAD file or scene .toml")
+    e.add_argument("--truth", type=Path, default=None, help="mesh, CAD file (STEP, IGES, BREP or a build123d .py script) or scene .toml")
     e.add_argument("--phantom", choices=("sphere",), default=None)
     e.add_argument("--radius-voxels", type=_positive, default=16.0)
     e.add_argument("--field", choices=("distance", "binary", "gaussian"), default="distance")

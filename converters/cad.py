@@ -1026,6 +1026,20 @@ def convert_file(
     return res.grids
 
 
+def clip_refusal(*, exact=False, normals=False, **options) -> str | None:
+    """Why a conversion with these options cannot convert one ``ijk_box``, or None.
+
+    The tessellated route clips exactly; ``exact`` and ``normals`` query the B-rep at
+    every active voxel and refuse a box (:func:`cad_to_sdf`), so batch refuses to split
+    them at planning rather than fail every part. Other options do not matter.
+    """
+    on = [name for name, value in (("exact", exact), ("normals", normals)) if value is True]
+    if not on:
+        return None
+    return (f"{' and '.join(on)}=True queries the B-rep at every active voxel and cannot convert one index box "
+            "(ijk_box); only the tessellated route can")
+
+
 def bounds(path, *, unit: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """World bounds of a CAD file in the unit :func:`convert_file` converts it in.
 

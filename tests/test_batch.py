@@ -574,6 +574,18 @@ def test_split_scan_with_a_whole_volume_method_is_refused(tmp_path):
     assert "method 'mc' works on the whole volume at once" in rec["error"] and "cannot be split" in rec["error"]
 
 
+def test_split_cad_part_in_exact_mode_is_refused_at_planning(tmp_path, data_dir):
+    pytest.importorskip("OCP")
+    specs = collect_assets([data_dir / "cad/occt_bottle.brep"],
+                           overrides={"resolution": 48, "format": "npz", "exact": True})
+    r = run_batch(specs, tmp_path / "out", jobs=0, thumbnails=False, memory_limit=2**20)
+    rec = r.records[0]
+    assert rec["error_type"] == "ResourceLimitError"
+    assert "exact=True queries the B-rep" in rec["error"] and "cannot be split" in rec["error"]
+    assert "split" not in rec or not rec["split"]  # refused before any part ran
+    assert not (tmp_path / "out" / ".distmap-parts").exists() or not any((tmp_path / "out" / ".distmap-parts").iterdir())
+
+
 def test_split_cad_part_is_identical_to_the_whole(tmp_path, data_dir):
     from distmap.converters import cad
     from distmap.converters.split import splittable
@@ -590,6 +602,8 @@ def test_split_cad_part_is_identical_to_the_whole(tmp_path, data_dir):
     rec = r.records[0]
     assert rec["status"] == "converted", rec.get("error")
     assert rec["split"]["parts"] >= 4
+    # The CAD converter keeps its own sign choice when split (no winding override for CAD).
+    assert rec["split"]["sign"].startswith("auto (the CAD converter")
     a = npz.read(tmp_path / "whole" / "occt_bottle.npz").surface
     b = npz.read(tmp_path / "split" / "occt_bottle.npz").surface
     assert a.equals(b) and a.leaf_count > 50
