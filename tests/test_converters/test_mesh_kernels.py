@@ -381,6 +381,19 @@ def test_open_edges_match_brute_force():
         np.testing.assert_array_equal(got, want)
 
 
+def _empty_block_grid(origins, margin):
+    """Block grid of empty-region labels around band blocks, as the converter builds it
+    (``margin`` blocks below the band, one above), by scipy's labelling."""
+    from scipy import ndimage
+
+    b = origins >> 3
+    glo = b.min(0) - margin
+    band = np.zeros(tuple(b.max(0) + 1 - glo + 1), bool)
+    band[tuple((b - glo).T)] = True
+    lab, n_empty = ndimage.label(~band)
+    return (lab - 1).astype(np.int32), glo, n_empty
+
+
 def test_regions_split_inside_from_outside_and_keep_thin_walls():
     # A sphere (inside and outside regions) and a closed slab 0.3 voxels thick.
     v1, f1 = icosphere(2, radius=6.0, center=(12.3, 12.1, 12.2))
@@ -393,15 +406,7 @@ def test_regions_split_inside_from_outside_and_keep_thin_walls():
     tree = kb.build_bvh(lo, hi, 8)
     signs = np.zeros(dist.shape, np.int8)
     opened = kc.open_edges(origins, ukeys, dist, nearest, signs, False, t9, *tree, gk.KEY_BIAS, gk.KEY_BITS)
-    from scipy import ndimage
-
-    b = origins >> 3
-    glo = b.min(0) - 1
-    shape = tuple(b.max(0) + 1 - glo + 1)
-    band = np.zeros(shape, bool)
-    band[tuple((b - glo).T)] = True
-    lab, n_empty = ndimage.label(~band)
-    grid = (lab - 1).astype(np.int32)
+    grid, glo, n_empty = _empty_block_grid(origins, margin=1)
     labels, k = kc.band_components(origins, ukeys, dist, opened, grid, glo, n_empty, gk.KEY_BIAS, gk.KEY_BITS)
     pts = _voxels(origins).astype(float)
     w = kw.exact_winding_numbers(pts, t9)
@@ -477,15 +482,7 @@ def test_regions_equal_connected_components_of_the_node_graph(clip):
     tree = kb.build_bvh(lo, hi, 8)
     opened = kc.open_edges(origins, ukeys, dist, nearest, np.zeros(dist.shape, np.int8), False, t9, *tree,
                            gk.KEY_BIAS, gk.KEY_BITS)
-    from scipy import ndimage
-
-    b = origins >> 3
-    glo = b.min(0) - (0 if clip else 1)
-    shape = tuple(b.max(0) + 1 - glo + 1)
-    band = np.zeros(shape, bool)
-    band[tuple((b - glo).T)] = True
-    lab, n_empty = ndimage.label(~band)
-    grid = (lab - 1).astype(np.int32)
+    grid, glo, n_empty = _empty_block_grid(origins, margin=0 if clip else 1)
     labels, k = kc.band_components(origins, ukeys, dist, opened, grid, glo, n_empty, gk.KEY_BIAS, gk.KEY_BITS)
     want, k_want = _components_oracle(origins, opened, grid, glo, n_empty)
     assert k == k_want and k >= 3
