@@ -475,7 +475,10 @@ def test_split_asset_is_identical_to_the_whole_on_the_local_pool(tmp_path):
     sp = rec["split"]
     assert sp["parts"] == len(sp["boxes"]) >= 4 and sp["part_estimate_bytes"] <= 8 * 2**20
     assert rec["memory_estimate_bytes"] > 8 * 2**20 and "exact" in sp["sign"]
-    assert len(set(sp["part_workers"])) == 2  # the parts ran on both workers
+    # Each part is its own task in the pool's worker processes (which of the two takes
+    # which is the scheduler's business: one fast worker may take them all).
+    pids = {int(w.rsplit(":", 1)[1]) for w in sp["part_workers"]}
+    assert len(sp["part_workers"]) == sp["parts"] and 1 <= len(pids) <= 2 and os.getpid() not in pids
     again = run_batch(specs, tmp_path / "split", jobs=2, thumbnails=False, memory_limit=8 * 2**20)
     assert again.records[0]["status"] == "up_to_date"
 
