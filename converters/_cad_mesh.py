@@ -5,7 +5,9 @@
 build123d's ``tessellate(tolerance)`` (relative to the shape size, and a no-op on a
 shape that already has a triangulation), every call meshes a fresh topological copy
 (``BRepBuilderAPI_Copy``, geometry shared, no mesh copied), so the result never
-depends on an earlier, coarser or finer triangulation.
+depends on an earlier, coarser or finer triangulation. Instances of one part
+(an assembly's nuts and bolts) are meshed and measured once, unplaced, and moved
+to each placement (:func:`_instances`).
 
 BRepMesh aims at the requested deflection but does not guarantee it, and what it
 reaches is not monotone in the request. The deviation reached is measured per face
@@ -31,7 +33,7 @@ from OCP.BRepAdaptor import BRepAdaptor_Surface
 from OCP.BRepLProp import BRepLProp_SLProps
 from OCP.BRepMesh import BRepMesh_IncrementalMesh
 from OCP.GeomAbs import GeomAbs_SurfaceType
-from OCP.gp import gp_Pnt, gp_Pnt2d
+from OCP.gp import gp_Pnt, gp_Pnt2d, gp_Vec
 from OCP.IMeshTools import IMeshTools_Parameters
 from OCP.ShapeAnalysis import ShapeAnalysis_Surface
 from OCP.collections import IndexedDataMap_TopoDS_Shape_List_TopoDS_Shape_TopTools_ShapeMapHasher as AncestorMap
@@ -42,7 +44,7 @@ from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Iterator
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from distmap.converters._cad_occt import ShapeMap, indexed, quiet, shape_list
+from distmap.converters._cad_occt import ShapeMap, indexed, part_of, quiet, shape_list
 from distmap.converters._cad_topology import CadBody
 
 __all__ = ["CadMesh", "tessellate_bodies"]
@@ -77,7 +79,8 @@ class CadMesh:
         request).
     curvature : float
         Largest ``|k1| + |k2|`` (sum of absolute principal curvatures, 1/model
-        units) sampled at the nodes: what the voxel part of the budget needs.
+        units) sampled at the nodes: what the voxel part of the budget needs
+        (sampling may stop at a threshold; see :func:`tessellate_bodies`).
     """
 
     vertices: np.ndarray
@@ -316,63 +319,197 @@ def _round_deviation(faces: list) -> float:
     return float(np.max(np.abs(np.concatenate(r) - near)))
 
 
-def _uv_deviation(face, tri, v: np.ndarray, t: np.ndarray, *, max_projections: int = 256) -> float:
-    """Largest distance from triangle centroids and edge midpoints to the face's surface.
+def _lattice_deviation(faces: list) -> float:
+    """:func:`analytic_triangle_deviation` of many cone and torus faces in one vectorised pass.
 
-    Elementary surfaces have closed forms (:func:`analytic_surface_distance`).
-    On free-form surfaces each sample's UV image (the same barycentric weights in the triangle's UV
-    nodes) is a point of the surface, so ``|S(uv) - p|`` bounds the sample's
-    distance from above; it is loose where the parametrisation is uneven (sphere
-    poles). Samples are therefore projected exactly
-    (``ShapeAnalysis_Surface::NextValueOfUV``, Newton from the UV image) in order
-    of decreasing bound, stopping once no remaining bound can beat the largest
-    exact distance found: branch and bound, exact at a fraction of the cost.
-    After ``max_projections`` the largest remaining bound is returned, which is
-    still an upper bound for every sample.
-
-    Used where BRepMesh's own figure exceeds the request: that figure is
-    sometimes far too pessimistic (100x on a B-spline patch of
-    ``occt_shell1_open.brep``) and sometimes right (2x on a torus).
+    ``faces``: ``(is_cone, origin, axis, p, q, v, t)`` per face, ``p, q`` the
+    semi-angle and reference radius of a cone, the major and minor radius of a
+    torus. The same samples (the order-8 lattice and the centroid) and closed
+    forms as :func:`analytic_surface_distance`; the height along the axis and
+    the offset from it are linear in the barycentric weights, so they are
+    formed per triangle corner and blended, not recomputed per sample. The
+    maximum over all faces is returned (0 for none).
     """
+    if not faces:
+        return 0.0
+    w = np.vstack([_LATTICE, [1 / 3, 1 / 3, 1 / 3]])
+    zs, qs, cone, p1, p2 = [], [], [], [], []
+    for is_cone, o, d, p, q, v, t in faces:
+        rel = v - o
+        z = rel @ d
+        off = rel - z[:, None] * d
+        zs.append(z[t])  # (T, 3) heights of the corners
+        qs.append(off[t])  # (T, 3, 3) offsets of the corners from the axis
+        cone.append(np.full(len(t), is_cone))
+        p1.append(np.full(len(t), p))
+        p2.append(np.full(len(t), q))
+    wt = np.ascontiguousarray(w.T)
+    z = np.concatenate(zs) @ wt  # (T, L)
+    corners = np.ascontiguousarray(np.concatenate(qs).transpose(2, 0, 1))  # (3, T, 3): coordinate, triangle, corner
+    rho = np.zeros_like(z)
+    for j in range(3):
+        qj = corners[j] @ wt
+        rho += qj * qj
+    np.sqrt(rho, out=rho)
+    cone = np.concatenate(cone)
+    p1 = np.concatenate(p1)[:, None]
+    p2 = np.concatenate(p2)[:, None]
+    worst = 0.0
+    c, r = np.flatnonzero(cone), np.flatnonzero(~cone)
+    if len(c):
+        ca, sa, rc, zc, r0 = np.cos(p1[c]), np.sin(p1[c]), rho[c], z[c], p2[c]
+        worst = max(worst, float(np.max(np.minimum(np.abs((rc - r0) * ca - zc * sa),
+                                                   np.abs((rc + r0) * ca + zc * sa)))))
+    if len(r):
+        # sqrt of squares, not np.hypot: eight times faster, and no overflow at model sizes.
+        rt, zt, big, small = rho[r], z[r] ** 2, p1[r], p2[r]
+        worst = max(worst, float(np.max(np.minimum(np.abs(np.sqrt((rt - big) ** 2 + zt) - small),
+                                                   np.abs(np.sqrt((rt + big) ** 2 + zt) - small)))))
+    return worst
+
+
+#: Barycentric weights of the samples :func:`_uv_deviation` measures: centroid and edge midpoints.
+_UV_WEIGHTS = np.array([[1 / 3, 1 / 3, 1 / 3], [0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5]])
+
+
+def _uv_samples(face, tri, v: np.ndarray, t: np.ndarray):
+    """A face's samples for :func:`_uv_deviation`: ``(p3, p2, bound)``, or a float when no projection is needed.
+
+    ``p3`` (M, 3): triangle centroids and edge midpoints; ``p2`` (M, 2): their
+    UV images (the same barycentric weights in the triangle's UV nodes);
+    ``bound`` (M,): ``|S(p2) - p3|``, an upper bound of each sample's distance
+    to the surface (``S(p2)`` is a point of it). Elementary surfaces give their
+    closed-form maximum (:func:`analytic_surface_distance`), a face without UV
+    nodes BRepMesh's figure.
+    """
+    w = _UV_WEIGHTS
     surf = BRepAdaptor_Surface(face)
-    weights = np.array([[1 / 3, 1 / 3, 1 / 3], [0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5]])
-    p3 = np.concatenate([w[0] * v[t[:, 0]] + w[1] * v[t[:, 1]] + w[2] * v[t[:, 2]] for w in weights])
+    p3 = np.concatenate([w[k, 0] * v[t[:, 0]] + w[k, 1] * v[t[:, 1]] + w[k, 2] * v[t[:, 2]] for k in range(len(w))])
     exact = analytic_surface_distance(surf, p3)
     if exact is not None:
         return float(exact.max())
     if not tri.HasUVNodes():
         return float(tri.Deflection())
     uv = np.array([tri.UVNode(i).Coord() for i in range(1, tri.NbNodes() + 1)], dtype=np.float64)
-    p2 = np.concatenate([w[0] * uv[t[:, 0]] + w[1] * uv[t[:, 1]] + w[2] * uv[t[:, 2]] for w in weights])
-    s3 = np.array([surf.Value(a, b).Coord() for a, b in p2])
-    bound = np.sqrt(((s3 - p3) ** 2).sum(1))
-    loc = TopLoc_Location()
-    geom = BRep_Tool.Surface_s(face, loc)
-    analysis = ShapeAnalysis_Surface(geom)
-    inv = loc.Transformation().Inverted()
+    p2 = np.concatenate([w[k, 0] * uv[t[:, 0]] + w[k, 1] * uv[t[:, 1]] + w[k, 2] * uv[t[:, 2]]
+                         for k in range(len(w))])
+    value = surf.Value
+    # Python floats, not numpy rows: unpacking a row into scalars costs more than the evaluation.
+    s3 = np.array([value(a, b).Coord() for a, b in p2.tolist()])
+    return p3, p2, np.sqrt(((s3 - p3) ** 2).sum(1))
+
+
+def _uv_deviation(faces: list, *, floor: float = 0.0, max_projections: int = 256) -> float:
+    """Largest distance from triangle centroids and edge midpoints to their faces' surfaces.
+
+    ``faces``: ``(face, tri, v, t)`` per face. On free-form surfaces each
+    sample's UV bound (:func:`_uv_samples`) is loose where the parametrisation
+    is uneven (sphere poles; 25x the exact distance in the median on
+    ``occt_shell1_open.brep``). Samples are taken in order of decreasing UV
+    bound, over all faces at once, until no remaining bound can beat the
+    largest distance found (branch and bound). Each is first bounded again from
+    one Gauss-Newton step off its UV image (another surface point, so another
+    upper bound, usually close to the exact distance), and only if that does
+    not dismiss it is it projected exactly
+    (``ShapeAnalysis_Surface::NextValueOfUV``, about 45 us each from Python).
+    After ``max_projections`` projections per face on average, the largest
+    remaining bound is returned, which is still an upper bound for every
+    sample.
+
+    Used where BRepMesh's own figure exceeds the request: that figure is
+    sometimes far too pessimistic (100x on a B-spline patch of
+    ``occt_shell1_open.brep``) and sometimes right (2x on a torus).
+
+    ``floor``: a deviation already reached elsewhere (the caller's maximum over
+    the other faces). Samples bounded by it are not examined, since they
+    cannot raise that maximum, so the result ``r`` is only promised to satisfy
+    ``max(r, floor) == max(deviation, floor)`` (exact for ``floor=0``).
+
+    Projections on ``occt_shell1_open.brep`` at 64 voxels (63 faces, 8952
+    samples), the maximum the same each time: face by face without a floor
+    3267; with the other faces' maximum as floor 872; with the Newton-step
+    bound 2 (at 256 voxels 7445 and 0).
+    """
     best = 0.0
-    order = np.argsort(-bound)
-    for n, k in enumerate(order):
-        if bound[k] <= best:
-            return best
-        if n == max_projections:
+    bounds, owner, p3s, p2s, per_face = [], [], [], [], []
+    for face, tri, v, t in faces:
+        got = _uv_samples(face, tri, v, t)
+        if isinstance(got, float):
+            best = max(best, got)
+            continue
+        p3, p2, bound = got
+        bounds.append(bound)
+        owner.append(np.full(len(bound), len(per_face)))
+        p3s.append(p3)
+        p2s.append(p2)
+        per_face.append(face)
+    if not bounds:
+        return best
+    bound = np.concatenate(bounds)
+    owner = np.concatenate(owner)
+    p3 = np.concatenate(p3s)
+    p2 = np.concatenate(p2s)
+    cand = np.flatnonzero(bound > max(best, floor))
+    order = cand[np.argsort(-bound[cand], kind="stable")]
+    cap = max_projections * len(per_face)
+    tools: dict[int, tuple] = {}
+    pnt, du, dv = gp_Pnt(), gp_Vec(), gp_Vec()
+    projected = 0
+    for k in order.tolist():
+        floor_k = max(best, floor)
+        if bound[k] <= floor_k:
+            break
+        if projected == cap:
             # Every sample left is bounded by its UV figure: still an upper bound.
             return max(best, float(bound[k]))
-        q = gp_Pnt(*p3[k]).Transformed(inv)
-        analysis.NextValueOfUV(gp_Pnt2d(*p2[k]), q, 1e-12, -1.0)
+        f = int(owner[k])
+        if f not in tools:
+            loc = TopLoc_Location()
+            geom = BRep_Tool.Surface_s(per_face[f], loc)
+            surf = BRepAdaptor_Surface(per_face[f])
+            box = (surf.FirstUParameter(), surf.LastUParameter(), surf.FirstVParameter(), surf.LastVParameter())
+            tools[f] = (ShapeAnalysis_Surface(geom), loc.Transformation().Inverted(), surf, box)
+        analysis, inv, surf, box = tools[f]
+        x, y, z = p3[k].tolist()
+        u, w = p2[k].tolist()
+        # A tighter bound first: one Gauss-Newton step from the UV image, kept
+        # in the face's UV box, gives another surface point, so its distance is
+        # an upper bound too and usually close to the exact one (the UV bound
+        # is 25x the exact distance in the median on occt_shell1_open.brep).
+        # Only samples it cannot dismiss are projected exactly.
+        surf.D1(u, w, pnt, du, dv)
+        sx, sy, sz = pnt.Coord()
+        ax, ay, az = du.Coord()
+        bx, by, bz = dv.Coord()
+        rx, ry, rz = x - sx, y - sy, z - sz
+        aa, ab, bb = ax * ax + ay * ay + az * az, ax * bx + ay * by + az * bz, bx * bx + by * by + bz * bz
+        det = aa * bb - ab * ab
+        if det > 1e-300:
+            ar, br = ax * rx + ay * ry + az * rz, bx * rx + by * ry + bz * rz
+            u1 = min(max(u + (bb * ar - ab * br) / det, box[0]), box[1])
+            w1 = min(max(w + (aa * br - ab * ar) / det, box[2]), box[3])
+            qx, qy, qz = surf.Value(u1, w1).Coord()
+            if math.sqrt((qx - x) ** 2 + (qy - y) ** 2 + (qz - z) ** 2) <= floor_k:
+                continue
+        projected += 1
+        q = gp_Pnt(x, y, z).Transformed(inv)
+        analysis.NextValueOfUV(gp_Pnt2d(u, w), q, 1e-12, -1.0)
         best = max(best, min(float(analysis.Gap()), float(bound[k])))
     return best
 
 
-def _curvature_sum(face, tri, v: np.ndarray, probes: int = 64, surf: BRepAdaptor_Surface | None = None) -> float:
+def _curvature_sum(face, tri, v: np.ndarray, probes: int = 64, surf: BRepAdaptor_Surface | None = None,
+                   enough: float = math.inf) -> float:
     """Largest ``|k1| + |k2|`` (principal curvatures, 1/model units) on a meshed face.
 
     Elementary surfaces in closed form at every node ``v`` (planes 0, cylinders
     ``1/r``, spheres ``2/r``, cones ``cos(a)/rho`` with ``rho`` the distance to the
     axis, tori ``1/r + |rho - R| / (r rho)``): exact and vectorised, where
     ``BRepLProp`` probes cost about 20 us each from Python. Other surfaces:
-    ``BRepLProp_SLProps`` at up to ``probes`` nodes. ``surf``: the face's
-    adaptor, when the caller has one.
+    ``BRepLProp_SLProps`` at up to ``probes`` nodes, stopping at the first
+    that reaches ``enough`` (what the caller needs to know; the value returned
+    is then that probe's). ``surf``: the face's adaptor, when the caller has
+    one.
     """
     if surf is None:
         surf = BRepAdaptor_Surface(face)
@@ -408,21 +545,28 @@ def _curvature_sum(face, tri, v: np.ndarray, probes: int = 64, surf: BRepAdaptor
     n = tri.NbNodes()
     worst = 0.0
     props = BRepLProp_SLProps(surf, 2, 1e-9)
-    for i in np.unique(np.linspace(1, n, min(n, probes)).astype(int)):
-        uv = tri.UVNode(int(i))
-        props.SetParameters(uv.X(), uv.Y())
-        if props.IsCurvatureDefined():
-            worst = max(worst, abs(props.MaxCurvature()) + abs(props.MinCurvature()))
+    # Bound methods and Python ints hoisted: the probes are Python calls, about
+    # as many as the C++ work they do.
+    uv_node, at, defined = tri.UVNode, props.SetParameters, props.IsCurvatureDefined
+    k_max, k_min = props.MaxCurvature, props.MinCurvature
+    for i in sorted(set(np.linspace(1, n, min(n, probes)).astype(int).tolist())):
+        at(*uv_node(i).Coord())
+        if defined():
+            worst = max(worst, abs(k_max()) + abs(k_min()))
+            if worst >= enough:
+                break
     return float(worst)
 
 
-def _extract(shape, request: float):
+def _extract(shape, request: float, *, curvature_enough: float = math.inf):
     """Nodes, triangles and face ids of a meshed shape, welded along its edges.
 
     Returns ``(vertices, triangles, face_ids, achieved_deflection, curvature)``,
     the arrays None when no face has a triangulation. The achieved deflection is
     BRepMesh's figure per face, replaced by :func:`_uv_deviation` where that
-    figure exceeds ``request``; the curvature is :func:`_curvature_sum`'s maximum.
+    figure exceeds ``request``; the curvature is :func:`_curvature_sum`'s
+    maximum, or the first value found at or above ``curvature_enough``: free-form
+    faces are not probed beyond it.
 
     Faces are triangulated separately; each edge is discretised once and its nodes
     are listed, in the same order, by every face that bounds it
@@ -437,6 +581,8 @@ def _extract(shape, request: float):
     curvature = 0.0
     base = 0
     round_faces: list = []  # (centre or axis point, axis or None, radius, v, t) of spheres and cylinders
+    measure: list = []  # (face, tri, v, t) of free-form faces whose BRepMesh figure exceeds the request
+    lattice_faces: list = []  # (is_cone, origin, axis, p, q, v, t) of cones and tori
     for fid, face in enumerate(indexed(shape, _FACE)):
         got = _face_nodes(face)
         if got is None:
@@ -445,8 +591,9 @@ def _extract(shape, request: float):
         surf = BRepAdaptor_Surface(face)
         kind = surf.GetType()
         # Elementary faces: the deviation itself (BRepMesh's own figure missed the
-        # sphere's by 0.4%); spheres and cylinders all at once after the loop (the
-        # same arithmetic per triangle, without numpy's per-call cost per face).
+        # sphere's by 0.4%); spheres and cylinders, cones and tori all at once
+        # after the loop (the same samples per triangle, without numpy's per-call
+        # cost per face).
         # Free-form faces: BRepMesh's figure, measured where it exceeds the request.
         if kind == GeomAbs_SurfaceType.GeomAbs_Sphere and len(t):
             sph = surf.Sphere()
@@ -457,20 +604,35 @@ def _extract(shape, request: float):
             o, d = _axis_frame(cyl.Position())
             round_faces.append((o, d, cyl.Radius(), v, t))
             reached = 0.0
+        elif kind == GeomAbs_SurfaceType.GeomAbs_Cone and len(t):
+            cone = surf.Cone()
+            o, d = _axis_frame(cone.Position())
+            lattice_faces.append((True, o, d, cone.SemiAngle(), cone.RefRadius(), v, t))
+            reached = 0.0
+        elif kind == GeomAbs_SurfaceType.GeomAbs_Torus and len(t):
+            torus = surf.Torus()
+            o, d = _axis_frame(torus.Position())
+            lattice_faces.append((False, o, d, torus.MajorRadius(), torus.MinorRadius(), v, t))
+            reached = 0.0
         else:
             reached = analytic_triangle_deviation(surf, v, t)
         if reached is None:
             reached = float(tri.Deflection())
             if reached > request:
-                reached = _uv_deviation(face, tri, v, t)
+                # Measured after every other face, above the maximum they reach.
+                measure.append((face, tri, v, t))
+                reached = 0.0
         worst = max(worst, reached)
-        curvature = max(curvature, _curvature_sum(face, tri, v, surf=surf))
+        if curvature < curvature_enough:
+            curvature = max(curvature, _curvature_sum(face, tri, v, surf=surf, enough=curvature_enough))
         verts.append(v)
         tris.append(t + base)
         fids.append(np.full(len(t), fid, np.int32))
         meshed[fid] = (tri, loc, base)
         base += len(v)
-    worst = max(worst, _round_deviation(round_faces))
+    worst = max(worst, _round_deviation(round_faces), _lattice_deviation(lattice_faces))
+    if measure:
+        worst = max(worst, _uv_deviation(measure, floor=worst))
     if not verts:
         return None, None, None, worst, curvature
     v = np.concatenate(verts)
@@ -494,11 +656,16 @@ def _extract(shape, request: float):
 
 def _mesh_bodies_raw(bodies: list[CadBody], deflection: float, angle: float) -> list:
     """Meshed copies of bodies, from one BRepMesh call (faces of every body in parallel)."""
+    return _mesh_shapes_raw([body.shape for body in bodies], deflection, angle)
+
+
+def _mesh_shapes_raw(shapes: list, deflection: float, angle: float) -> list:
+    """Meshed copies of shapes, from one BRepMesh call (faces of every shape in parallel)."""
     builder = BRep_Builder()
     comp = TopoDS_Compound()
     builder.MakeCompound(comp)
-    for body in bodies:
-        builder.Add(comp, body.shape)
+    for shape in shapes:
+        builder.Add(comp, shape)
     meshed = _mesh_copy(comp, deflection, angle)  # keep alive: the iterator does not own it
     it = TopoDS_Iterator(meshed)
     out = []
@@ -508,13 +675,50 @@ def _mesh_bodies_raw(bodies: list[CadBody], deflection: float, angle: float) -> 
     return out
 
 
-def _mesh_bodies(bodies: list[CadBody], deflection: float, angle: float) -> list:
-    """:func:`_extract` of each body, meshed together."""
-    return [_extract(m, deflection) for m in _mesh_bodies_raw(bodies, deflection, angle)]
+def _instances(bodies: list[CadBody]) -> tuple[list, list[tuple[int, np.ndarray | None, bool]]]:
+    """Distinct base shapes of bodies, and per body ``(base index, placement or None, reversed)``.
+
+    Assemblies place one part many times (``pythonocc_as1-oc-214.stp``: 18
+    bodies, 5 parts). An instance is its part (the shared ``TShape``, unplaced,
+    forward) moved by a rigid placement, so the part is meshed and measured once
+    and its nodes are moved per instance: deviations and curvatures do not
+    change under a rigid motion, face order and node lists do not depend on the
+    location. Placements with a scale or a mirror keep their own base.
+    """
+    keys = ShapeMap()
+    bases: list = []
+    index: dict[int, int] = {}
+    out = []
+    for body in bodies:
+        got = part_of(body.shape)
+        if got is None:
+            bases.append(body.shape)
+            out.append((len(bases) - 1, None, False))
+            continue
+        part, placement, reverse = got
+        key = keys.Add(part)
+        if key not in index:
+            index[key] = len(bases)
+            bases.append(part)
+        out.append((index[key], placement, reverse))
+    return bases, out
+
+
+def _place(got, placement: np.ndarray | None, reverse: bool):
+    """An :func:`_extract` result of a base shape, moved to one instance."""
+    v, t, f, reached, kappa = got
+    if v is None:
+        return got
+    if placement is not None:
+        v = v @ placement[:, :3].T + placement[:, 3]
+    if reverse:
+        t = t[:, ::-1]
+    return v, t, f, reached, kappa
 
 
 def tessellate_bodies(bodies: list[CadBody], *, deflection: float, angle: float = 0.5,
-                      retry_above: float = 1.5, coarser: float = 1.4, overshoot: float = 2.5) -> CadMesh:
+                      retry_above: float = 1.5, coarser: float = 1.4, overshoot: float = 2.5,
+                      curvature_enough: float = math.inf) -> CadMesh:
     """Mesh bodies with an absolute deflection; one welded mesh per body, concatenated.
 
     Bodies are not welded to each other: touching solids of an assembly keep
@@ -550,23 +754,44 @@ def tessellate_bodies(bodies: list[CadBody], *, deflection: float, angle: float 
         a proportionally smaller request. Smaller overshoots are not chased
         (each pass costs a full mesh); the achieved value is stated in the
         budget instead.
+    curvature_enough : float
+        Curvature (``|k1| + |k2|``, 1/model units) above which the caller's
+        use of it saturates (the voxel part of the CAD budget is capped there).
+        Once a probe reaches it, free-form faces are probed no further (64
+        ``BRepLProp`` probes per face, about 20 us each: 0.07-0.1 s of
+        ``occt_bearing.iges`` at 64 voxels, whose B-spline faces reach 809/m
+        where 280/m caps the budget) and ``CadMesh.curvature`` is the largest
+        value sampled in any pass, at least this. Default: probe everything.
 
     Returns
     -------
     CadMesh
     """
-    per_body = _mesh_bodies(bodies, deflection, angle)
-    over = [b for b, got in enumerate(per_body) if got[3] > retry_above * deflection]
+    bases, placed = _instances(bodies)
+    seen = [0.0]  # the largest curvature sampled in any pass
+
+    def extract(shapes, request):
+        out = []
+        for m in _mesh_shapes_raw(shapes, request, angle):
+            enough = curvature_enough if seen[0] < curvature_enough else 0.0  # 0: reached, probe nothing
+            got = _extract(m, request, curvature_enough=enough)
+            seen[0] = max(seen[0], got[4])
+            out.append(got)
+        return out
+
+    per_base = extract(bases, deflection)
+    over = [k for k, got in enumerate(per_base) if got[3] > retry_above * deflection]
     if over:
-        for b, got in zip(over, _mesh_bodies([bodies[b] for b in over], coarser * deflection, angle)):
-            if got[3] < per_body[b][3]:
-                per_body[b] = got
-    for b, got in enumerate(per_body):
+        for k, got in zip(over, extract([bases[k] for k in over], coarser * deflection)):
+            if got[3] < per_base[k][3]:
+                per_base[k] = got
+    for k, got in enumerate(per_base):
         if got[3] > overshoot * deflection:
             # Deflection falls about linearly with the request; aim a little below.
-            (again,) = _mesh_bodies([bodies[b]], 0.9 * deflection * deflection / got[3], angle)
+            (again,) = extract([bases[k]], 0.9 * deflection * deflection / got[3])
             if again[3] < got[3]:
-                per_body[b] = again
+                per_base[k] = again
+    per_body = [_place(per_base[k], placement, reverse) for k, placement, reverse in placed]
     all_v, all_t, all_f, all_b = [], [], [], []
     offsets = [0]
     achieved = 0.0
@@ -592,6 +817,9 @@ def tessellate_bodies(bodies: list[CadBody], *, deflection: float, angle: float 
         t = np.zeros((0, 3), np.int32)
         f = np.zeros(0, np.int32)
         bi = np.zeros(0, np.int32)
+    if seen[0] >= curvature_enough:
+        # Probing stopped once the threshold was reached, perhaps in a pass not kept.
+        curvature = max(curvature, seen[0])
     off = np.asarray(offsets, dtype=np.int64)
     for a in (v, t, f, bi, off):
         a.setflags(write=False)

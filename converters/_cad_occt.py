@@ -14,11 +14,12 @@ from OCP.Bnd import Bnd_Box
 from OCP.BRepBndLib import BRepBndLib
 from OCP.collections import IndexedMap_TopoDS_Shape_TopTools_ShapeMapHasher as ShapeMap
 from OCP.Message import Message
-from OCP.TopAbs import TopAbs_ShapeEnum
+from OCP.TopAbs import TopAbs_Orientation, TopAbs_ShapeEnum
 from OCP.TopExp import TopExp
+from OCP.TopLoc import TopLoc_Location
 from OCP.TopoDS import TopoDS, TopoDS_Shape
 
-__all__ = ["quiet", "indexed", "bbox", "downcast", "ShapeMap", "shape_list"]
+__all__ = ["quiet", "indexed", "bbox", "downcast", "ShapeMap", "shape_list", "rigid_placement", "part_of"]
 
 _DOWNCAST = {
     TopAbs_ShapeEnum.TopAbs_COMPOUND: TopoDS.Compound,
@@ -99,3 +100,35 @@ def bbox(shape: TopoDS_Shape, *, optimal: bool = False) -> tuple[np.ndarray, np.
     lo = np.array(box.CornerMin().Coord(), dtype=np.float64)
     hi = np.array(box.CornerMax().Coord(), dtype=np.float64)
     return lo, hi
+
+
+def rigid_placement(shape: TopoDS_Shape) -> np.ndarray | None:
+    """The (3, 4) matrix ``[R | t]`` of a shape's location if it is a rigid motion, else None.
+
+    Rigid: ``R`` orthonormal with determinant +1 (no scale, no mirror), so
+    distances, curvatures and the side a face faces do not change.
+    """
+    trsf = shape.Location().Transformation()
+    m = np.array([[trsf.Value(r, c) for c in range(1, 5)] for r in range(1, 4)])
+    rot = m[:, :3]
+    if np.abs(rot.T @ rot - np.eye(3)).max() > 1e-12 or np.linalg.det(rot) <= 0:
+        return None
+    return m
+
+
+def part_of(shape: TopoDS_Shape) -> tuple[TopoDS_Shape, np.ndarray | None, bool] | None:
+    """``(part, placement, reversed)`` of an instance, or None if its placement is not rigid.
+
+    The part is the shared ``TShape`` unplaced and forward; ``shape`` is the part
+    moved by ``placement`` (None: the identity) and reversed if ``reversed``.
+    Assemblies place one part many times, and what does not change under a
+    rigid motion (validity, orientation, a mesh's deviation) need only be found
+    once per part.
+    """
+    placement = None
+    if not shape.Location().IsIdentity():
+        placement = rigid_placement(shape)
+        if placement is None:
+            return None
+    part = shape.Located(TopLoc_Location()).Oriented(TopAbs_Orientation.TopAbs_FORWARD)
+    return part, placement, shape.Orientation() == TopAbs_Orientation.TopAbs_REVERSED

@@ -30,7 +30,7 @@ from OCP.TopAbs import TopAbs_Orientation, TopAbs_ShapeEnum, TopAbs_State
 from OCP.TopExp import TopExp
 from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Shape
 
-from distmap.converters._cad_occt import ShapeMap, bbox, indexed, quiet, shape_list
+from distmap.converters._cad_occt import ShapeMap, bbox, indexed, part_of, quiet, shape_list
 from distmap.converters._cad_read import RawCad
 
 __all__ = ["BodyKind", "CadBody", "make_bodies", "check_shape", "free_edge_count", "crease_edges"]
@@ -157,8 +157,8 @@ def _unique_names(names: list[str]) -> list[str]:
     return out
 
 
-def _solid_body(name: str, path: str, solid: TopoDS_Shape, *, sewn: bool = False) -> CadBody:
-    if _inside_out(solid):
+def _solid_body(name: str, path: str, solid: TopoDS_Shape, *, inside_out: bool, sewn: bool = False) -> CadBody:
+    if inside_out:
         # An inside-out solid (faces oriented inward): flip it so that the
         # tessellation and the classifier agree on outside.
         logger.info("%s: solid is oriented inside out; reversed", path)
@@ -224,13 +224,27 @@ def make_bodies(raw: RawCad, *, sew_tolerance: float | None = None) -> list[CadB
     pending = [pending[i] for i in order]
     names = _unique_names([p[0] for p in pending])
     bodies = []
+    # Instances of one part under rigid placements (assembly parts placed many
+    # times: 18 bodies, 5 parts in pythonocc_as1-oc-214.stp) share the verdicts,
+    # which a rigid motion does not change: checked once per part and side.
+    parts = ShapeMap()
+    seen: dict[tuple[int, bool], tuple[bool, bool, tuple[int, ...]]] = {}
     for name, (_, path, shape, how) in zip(names, pending):
         if how == "open":
             body = CadBody(name=name, path=path, shape=shape, kind=BodyKind.OPEN,
                            free_edges=free_edge_count(shape))
+            valid, bad = check_shape(body.shape)
         else:
-            body = _solid_body(name, path, shape, sewn=how == "sewn")
-        valid, bad = check_shape(body.shape)
+            inst = part_of(shape)
+            key = None if inst is None else (parts.Add(inst[0]), inst[2])
+            if key in seen:
+                flip, valid, bad = seen[key]
+            else:
+                flip = _inside_out(shape)
+                valid, bad = check_shape(shape.Reversed() if flip else shape)
+                if key is not None:
+                    seen[key] = (flip, valid, bad)
+            body = _solid_body(name, path, shape, inside_out=flip, sewn=how == "sewn")
         bodies.append(CadBody(name=body.name, path=body.path, shape=body.shape, kind=body.kind,
                               free_edges=body.free_edges, sewn=body.sewn, valid=valid, invalid_faces=bad))
     return bodies

@@ -43,7 +43,9 @@ part** of the exact field: for a C2 field at most ``h^2/8 (|f_xx| + |f_yy| +
 |f_zz|)``, and a distance field's Hessian has the principal curvatures, grown
 by ``1 / (1 - k d)`` off the surface, as eigenvalues, so ``cad_error_voxel =
 h^2 / 8 * K / (1 - sqrt(3) h K)`` with ``K = max(|k1| + |k2|)`` sampled on the
-faces (capped at the Lipschitz bound ``sqrt(3)/2 h``). It holds in cells that
+faces (capped at the Lipschitz bound ``sqrt(3)/2 h``; sampling stops once ``K``
+reaches the cap, so ``cad_curvature_max`` is then at least that value, not the
+largest sample). It holds in cells that
 touch smooth surface away from creases (farther than a voxel diagonal); near
 creases the field is not C2 and ``bench/bench_cad.py`` reports the measured
 error against distance to the nearest crease. ``cad_error_budget`` is the sum.
@@ -460,6 +462,16 @@ def _voxel_part(h: float, curvature: float) -> float:
     return min(h * h / 8.0 * curvature / (1.0 - reach), cap)
 
 
+def _capped_curvature(h: float) -> float:
+    """The curvature at and above which :func:`_voxel_part` is its cap: ``4 sqrt(3) / (13 h)``.
+
+    ``h^2/8 K / (1 - sqrt(3) h K) = sqrt(3)/2 h`` solved for ``K``; a larger
+    sampled curvature cannot change the budget, so the tessellation stops
+    probing there.
+    """
+    return 4.0 * math.sqrt(3.0) / (13.0 * h) * (1.0 + 1e-9)  # a hair above: rounding must not leave it under
+
+
 def _model_tolerance(model: CadModel) -> float:
     """Largest face, edge or vertex tolerance: how far the B-rep's own pieces may disagree."""
     from OCP.BRep import BRep_Tool
@@ -642,7 +654,7 @@ def _convert_bodies(bodies, *, name, h, ext_w, int_w, fill_interior, sign, defle
     from distmap.converters._cad_mesh import tessellate_bodies
 
     t0 = time.perf_counter()
-    mesh = tessellate_bodies(bodies, deflection=deflection, angle=angle)
+    mesh = tessellate_bodies(bodies, deflection=deflection, angle=angle, curvature_enough=_capped_curvature(h))
     timings["tessellate"] += time.perf_counter() - t0
     if mesh.triangle_count == 0:
         raise InvalidInputError(f"body {name!r}: the tessellation has no triangle (faces of zero area?)")

@@ -324,6 +324,152 @@ def test_weld_is_topological_for_faces_with_locations():
         assert (counts == 2).all()
 
 
+def _signed_volume(v, t):
+    a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+    return np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0
+
+
+def test_instances_of_one_part_are_meshed_once_and_placed():
+    """A rigidly placed instance is its part's mesh moved; reversed ones face inward; a mirror is its own part."""
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeCylinder
+    from OCP.gp import gp_Ax1, gp_Ax2, gp_Dir, gp_Pnt, gp_Trsf, gp_Vec
+    from OCP.TopLoc import TopLoc_Location
+
+    from distmap.converters import _cad_mesh as cm
+    from distmap.converters._cad_topology import BodyKind, CadBody
+
+    r, height = 3.0, 8.0
+    part = BRepPrimAPI_MakeCylinder(r, height).Shape()
+    rot = gp_Trsf()
+    rot.SetRotation(gp_Ax1(gp_Pnt(1.0, 2.0, 3.0), gp_Dir(1.0, 1.0, 0.5)), 0.7)
+    move = gp_Trsf()
+    move.SetTranslation(gp_Vec(20.0, -5.0, 2.0))
+    rigid = move.Multiplied(rot)
+    mirror = gp_Trsf()
+    mirror.SetMirror(gp_Ax2(gp_Pnt(-10.0, 0.0, 0.0), gp_Dir(1.0, 0.0, 0.0)))
+    shapes = [part, part.Moved(TopLoc_Location(rigid)), part.Reversed(), part.Moved(TopLoc_Location(mirror))]
+    bodies = [CadBody(name=f"b{i}", path=f"b{i}", shape=s, kind=BodyKind.SOLID) for i, s in enumerate(shapes)]
+    bases, placed = cm._instances(bodies)
+    assert len(bases) == 2 and [p[0] for p in placed] == [0, 0, 0, 1] and [p[2] for p in placed] == [0, 0, 1, 0]
+
+    mesh = cm.tessellate_bodies(bodies, deflection=0.02)
+    per = []
+    for b in range(4):
+        t = mesh.triangles[mesh.body_ids == b]
+        used = np.unique(t)
+        per.append((mesh.vertices[used], np.searchsorted(used, t)))
+    # The moved instance: the part's nodes under the placement, the same triangles.
+    m = np.array([[rigid.Value(i, j) for j in range(1, 5)] for i in range(1, 4)])
+    np.testing.assert_allclose(per[1][0], per[0][0] @ m[:, :3].T + m[:, 3], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(per[1][1], per[0][1])
+    # Ground truth: the nodes of the moved instance lie on the moved cylinder.
+    axis_o, axis_d = np.array(rigid.TranslationPart().Coord()), m[:, :3] @ [0.0, 0.0, 1.0]
+    rel = per[1][0] - axis_o
+    z = rel @ axis_d
+    rho = np.linalg.norm(rel - z[:, None] * axis_d, axis=1)
+    on_side = np.abs(rho - r) < 1e-9
+    on_caps = (np.abs(z) < 1e-9) | (np.abs(z - height) < 1e-9)
+    assert (on_side | (on_caps & (rho <= r + 1e-9))).all()
+    full = np.pi * r * r * height
+    vols = [_signed_volume(v, t) for v, t in per]
+    assert 0.99 * full < vols[0] < full and vols[1] == pytest.approx(vols[0], rel=1e-12)
+    assert vols[2] == pytest.approx(-vols[0], rel=1e-12)  # reversed: the same surface facing inward
+    assert 0.99 * full < abs(vols[3]) < full  # the mirror image, meshed on its own
+
+
+@needs_data
+def test_assembly_instances_share_checks_and_meshes(monkeypatch):
+    """as1 places 5 parts 18 times: BRepCheck and the orientation test run once per part, meshes stay per body."""
+    from distmap.converters import _cad_topology as ct
+
+    calls = {"check": 0, "inside_out": 0}
+    check, inside_out = ct.check_shape, ct._inside_out
+
+    def counted(name, f):
+        def g(*a, **k):
+            calls[name] += 1
+            return f(*a, **k)
+        return g
+
+    monkeypatch.setattr(ct, "check_shape", counted("check", check))
+    monkeypatch.setattr(ct, "_inside_out", counted("inside_out", inside_out))
+    m = cad.read_cad(CAD / "pythonocc_as1-oc-214.stp")
+    assert len(m.bodies) == 18 and all(b.valid for b in m.bodies)
+    assert calls == {"check": 5, "inside_out": 5}
+    mesh = cad.tessellate(m, deflection=0.2)
+    vols = {}
+    for b, body in enumerate(m.bodies):
+        t = mesh.triangles[mesh.body_ids == b]
+        edges = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+        _, counts = np.unique(edges, axis=0, return_counts=True)
+        assert (counts == 2).all()  # each instance closed
+        vols.setdefault(body.name.rstrip("_0123456789"), []).append(_signed_volume(mesh.vertices, t))
+    for name, v in vols.items():
+        assert min(v) > 0 and max(v) == pytest.approx(min(v), rel=1e-9), name  # outward; instances alike
+
+
+@needs_data
+def test_uv_deviation_branch_and_bound_matches_projecting_every_sample():
+    """The pruned maximum over the B-spline faces of an open shell equals exact projections of all samples."""
+    from OCP.BRep import BRep_Tool
+    from OCP.BRepAdaptor import BRepAdaptor_Surface
+    from OCP.gp import gp_Pnt, gp_Pnt2d
+    from OCP.ShapeAnalysis import ShapeAnalysis_Surface
+    from OCP.TopLoc import TopLoc_Location
+
+    from distmap.converters import _cad_mesh as cm
+
+    m = cad.read_cad(CAD / "occt_shell1_open.brep")
+    lo, hi = m.bounds()
+    d = 0.05 * float(np.max(hi - lo)) / 64
+    (meshed,) = cm._mesh_bodies_raw(list(m.bodies), d, 0.5)
+    faces, exact = [], 0.0
+    for face in cm.indexed(meshed, cm._FACE):
+        got = cm._face_nodes(face)
+        if got is None or cm.analytic_triangle_deviation(BRepAdaptor_Surface(face), got[2], got[3]) is not None:
+            continue
+        tri, _, v, t = got
+        if tri.Deflection() <= d:
+            continue
+        faces.append((face, tri, v, t))
+        p3, p2, bound = cm._uv_samples(face, tri, v, t)
+        loc = TopLoc_Location()
+        analysis = ShapeAnalysis_Surface(BRep_Tool.Surface_s(face, loc))
+        inv = loc.Transformation().Inverted()
+        for q, uv, b in zip(p3, p2, bound):
+            analysis.NextValueOfUV(gp_Pnt2d(*uv), gp_Pnt(*q).Transformed(inv), 1e-12, -1.0)
+            exact = max(exact, min(analysis.Gap(), b))
+    assert len(faces) >= 50 and 0.5 * d < exact < d
+    assert cm._uv_deviation(faces) == pytest.approx(exact, rel=1e-12)
+    for floor in (0.5 * exact, 0.999 * exact, 1.5 * exact):
+        assert max(cm._uv_deviation(faces, floor=floor), floor) == pytest.approx(max(exact, floor), rel=1e-12)
+
+
+@needs_data
+def test_curvature_probing_stops_where_the_voxel_budget_is_capped(sphere):
+    """The bearing's B-spline faces reach far above the cap's curvature: stopping there leaves the budget alone."""
+    from distmap.converters import _cad_mesh as cm
+    from distmap.converters.cad import _capped_curvature, _voxel_part
+
+    m = cad.read_cad(CAD / "occt_bearing.iges")
+    lo, hi = m.bounds()
+    h = float(np.max(hi - lo)) / 64
+    full = cm.tessellate_bodies(list(m.bodies), deflection=0.05 * h)
+    enough = _capped_curvature(h)
+    cut = cm.tessellate_bodies(list(m.bodies), deflection=0.05 * h, curvature_enough=enough)
+    assert full.curvature > 2 * enough  # 809/m sampled where 280/m caps the budget
+    assert enough <= cut.curvature <= full.curvature
+    assert _voxel_part(h, cut.curvature) == _voxel_part(h, full.curvature) == np.sqrt(3) / 2 * h
+    np.testing.assert_array_equal(cut.triangles, full.triangles)
+    assert cut.achieved_deflection == full.achieved_deflection
+    # Under the threshold nothing changes: the radius-5 sphere's 2/r exactly.
+    small = cm.tessellate_bodies(list(sphere.bodies), deflection=0.02, curvature_enough=_capped_curvature(0.1))
+    assert small.curvature == pytest.approx(0.4, rel=1e-12)
+    g = cad.cad_to_sdf(m, voxel_size=h).grids["surface"]
+    assert float(g.metadata["cad_error_voxel"]) == pytest.approx(np.sqrt(3) / 2 * h, rel=1e-12)
+    assert float(g.metadata["cad_curvature_max"]) >= enough
+
+
 @pytest.mark.parametrize("shape", ["sphere", "cylinder", "torus"])
 def test_triangle_deviation_against_a_dense_lattice(sphere, shape):
     """Exact on spheres and cylinders (never below an order-24 lattice), within 1% on tori."""
