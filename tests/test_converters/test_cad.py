@@ -324,6 +324,27 @@ def test_weld_is_topological_for_faces_with_locations():
         assert (counts == 2).all()
 
 
+@pytest.mark.parametrize("n, edges", [(1, 0), (50, 30), (2000, 1500), (400, 2000)], ids=["one", "sparse", "weld", "dense"])
+def test_weld_components_match_scipy_connected_components(n, edges):
+    """Lowest member and component of every node, as scipy's labelling orders them (increasing lowest member)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from distmap.converters._cad_mesh import _weld_components
+
+    rng = np.random.default_rng(n + edges)
+    a, b = rng.integers(0, n, edges), rng.integers(0, n, edges)
+    # Long chains as well, the worst case for label propagation.
+    chain = rng.permutation(n)
+    a, b = np.concatenate([a, chain[:-1][: n // 3]]), np.concatenate([b, chain[1:][: n // 3]])
+    _, label = connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(n, n)), directed=False)
+    first = np.full(label.max() + 1, n)
+    np.minimum.at(first, label, np.arange(n))
+    got_first, got_label = _weld_components(n, a, b)
+    np.testing.assert_array_equal(got_first, first)
+    np.testing.assert_array_equal(got_label, label)
+
+
 def _signed_volume(v, t):
     a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
     return np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6.0
