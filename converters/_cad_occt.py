@@ -33,6 +33,10 @@ _DOWNCAST = {
 }
 
 
+#: Depth of nested :func:`quiet` blocks; only the outermost one detaches and restores.
+_QUIET_DEPTH = 0
+
+
 @contextlib.contextmanager
 def quiet() -> Iterator[None]:
     """Detach OCCT's default message printers for the duration of the block.
@@ -40,14 +44,30 @@ def quiet() -> Iterator[None]:
     OCCT's readers write progress and parse errors straight to stdout; a library
     must not print, so the printers are removed and put back afterwards (the
     caller turns failures into exceptions with their own message).
+
+    Re-entrant: a block inside another costs nothing, where detaching and
+    restoring costs about 1 ms from Python (reading OCP's printer sequence;
+    ``occt_Motor-c.brep`` entered 40 blocks per conversion, one per body check).
+    Like OCCT's messenger, it is process-wide, not per thread.
     """
+    global _QUIET_DEPTH
+    if _QUIET_DEPTH:
+        _QUIET_DEPTH += 1
+        try:
+            yield
+        finally:
+            _QUIET_DEPTH -= 1
+        return
     messenger = Message.DefaultMessenger_s()
-    printers = list(messenger.Printers())
+    seq = messenger.Printers()
+    printers = [seq.Value(i) for i in range(1, seq.Length() + 1)]
     for p in printers:
         messenger.RemovePrinter(p)
+    _QUIET_DEPTH = 1
     try:
         yield
     finally:
+        _QUIET_DEPTH = 0
         for p in printers:
             messenger.AddPrinter(p)
 

@@ -181,6 +181,11 @@ def make_bodies(raw: RawCad, *, sew_tolerance: float | None = None) -> list[CadB
     list of CadBody
         Solids first in file order, then open bodies; names unique.
     """
+    with quiet():  # once for all the checks below, which each enter it again
+        return _make_bodies(raw, sew_tolerance)
+
+
+def _make_bodies(raw: RawCad, sew_tolerance: float | None) -> list[CadBody]:
     pending: list[tuple[str, str, TopoDS_Shape, str]] = []  # name, path, shape, how
     for leaf in raw.leaves:
         solids = indexed(leaf.shape, _SOLID)

@@ -324,6 +324,30 @@ def test_weld_is_topological_for_faces_with_locations():
         assert (counts == 2).all()
 
 
+def test_quiet_nests_and_restores_the_printers_once():
+    from OCP.Message import Message
+
+    from distmap.converters._cad_occt import quiet
+
+    messenger = Message.DefaultMessenger_s()
+    before = messenger.Printers().Length()
+    assert before >= 1
+    with quiet():
+        assert messenger.Printers().Length() == 0
+        with quiet():
+            assert messenger.Printers().Length() == 0
+        assert messenger.Printers().Length() == 0  # the inner block does not restore them early
+        with pytest.raises(ValueError):
+            with quiet():
+                raise ValueError
+        assert messenger.Printers().Length() == 0
+    assert messenger.Printers().Length() == before
+    with pytest.raises(ValueError):
+        with quiet():
+            raise ValueError
+    assert messenger.Printers().Length() == before
+
+
 @pytest.mark.parametrize("n, edges", [(1, 0), (50, 30), (2000, 1500), (400, 2000)], ids=["one", "sparse", "weld", "dense"])
 def test_weld_components_match_scipy_connected_components(n, edges):
     """Lowest member and component of every node, as scipy's labelling orders them (increasing lowest member)."""
