@@ -147,11 +147,15 @@ def _weld_pairs(shape, meshed: dict) -> tuple[list, list]:
             if fid not in meshed:
                 continue
             tri, loc, off = meshed[fid]
-            # A seam has one node list per side; asking with both orientations finds both.
-            for e in (edge, TopoDS.Edge(edge.Reversed())):
+            # A seam has one node list per side, found by asking with both
+            # orientations; any other edge gives the same list both ways, so it is
+            # asked (and its nodes read from Python) once.
+            sides = (edge, TopoDS.Edge(edge.Reversed())) if BRep_Tool.IsClosed_s(edge, tri, loc) else (edge,)
+            for e in sides:
                 poly = BRep_Tool.PolygonOnTriangulation_s(e, tri, loc)
                 if poly is not None:
-                    lists.append(np.array([poly.Node(k) for k in range(1, poly.NbNodes() + 1)], np.int64) - 1 + off)
+                    node = poly.Node
+                    lists.append(np.array([node(k) for k in range(1, poly.NbNodes() + 1)], np.int64) - 1 + off)
         if not lists:
             continue
         if BRep_Tool.Degenerated_s(edge):
