@@ -32,6 +32,16 @@ Methods (:class:`Sign`):
 * ``auto`` — inspects the mesh: ``pseudonormal`` when it is watertight, oriented,
   outward and free of self-intersections, else ``winding``.
 
+Holes: a mesh whose only defects are boundary loops (a scan's holes) is first
+closed by fans over its loops (:meth:`~distmap.converters._topology.Topology.hole_caps`)
+for the regions: the faces and caps together are closed and oriented, so their
+winding number ``w'`` is an integer, constant on every region, and regions of
+the capped band need no seeds. The mesh's own winding number is ``w = w' - w_C``
+with ``w_C`` that of the caps, so wherever ``|w_C| < 1/2`` the sign of ``|w| >
+1/2`` is that of ``|w'| > 1/2``; :func:`uncap` bounds ``|w_C|`` per block (cap area
+over squared distance), computes it exactly near the caps, and evaluates the
+mesh's own fast winding number only where ``|w_C| >= 1/2``.
+
 Sign confidence: a voxel is *uncertain* when its winding number is near 1/2
 (``0.25 < |w| < 0.75``), when its region's samples were ambiguous, or when the
 pseudonormal sign disagrees with the chosen one.
@@ -54,7 +64,7 @@ from distmap.converters._kernels import winding as _wn
 from distmap.converters._topology import MeshDiagnostics, Topology
 from distmap.errors import InvalidInputError
 
-__all__ = ["Sign", "SignField", "SignContext", "coerce_sign", "choose_sign", "sign_band"]
+__all__ = ["Sign", "SignField", "SignContext", "coerce_sign", "choose_sign", "sign_band", "uncap"]
 
 logger = logging.getLogger(__name__)
 
@@ -164,10 +174,15 @@ class SignContext:
         winding number provably stays on one side of 1/2.
     voxel_size : float
         World size of a voxel (the topology is in world units).
+    constant_regions : bool
+        The surface is closed and oriented and every pair was tested exactly (no
+        pseudonormal shortcut), so the winding number is an integer constant on each
+        region: pseudonormal disagreement (inexact near self-intersections, such as
+        caps crossing faces) does not split a region.
     """
 
     def __init__(self, tris, topology: Topology, block_origins, dist, nearest, block_grid, grid_lo,
-                 labels, regions: int, *, opened=None, voxel_size: float = 1.0):
+                 labels, regions: int, *, opened=None, voxel_size: float = 1.0, constant_regions: bool = False):
         self.tris = tris
         self.opened = opened
         self.voxel_size = voxel_size
@@ -181,6 +196,7 @@ class SignContext:
         self.regions = regions
         self.nv = dist.shape[0] * 512
         self.evaluations = 0
+        self.constant_regions = constant_regions
 
     # -- lazily built structures ----------------------------------------------------
     @cached_property
@@ -330,7 +346,9 @@ def _sign_by_samples(ctx: SignContext, evaluate) -> SignField:
     # not (a hole lets inside and outside meet), the samples may still all fall on the
     # larger side. The pseudonormal signs of its band voxels expose that: they disagree
     # within a region only through a hole, a flipped face or a self-intersection.
-    split = ((n_in > 0) & (n_out > 0)) | (n_amb > 0) | (n_in + n_out == 0) | ((pn_in > 0) & (pn_out > 0))
+    split = ((n_in > 0) & (n_out > 0)) | (n_amb > 0) | (n_in + n_out == 0)
+    if not ctx.constant_regions:
+        split |= (pn_in > 0) & (pn_out > 0)
     split &= ~on_surface
     state = n_in > n_out
 
@@ -523,6 +541,90 @@ def _sign_pseudonormal(ctx: SignContext) -> SignField:
     split = int(((n_in > 0) & (n_out > 0)).sum())
     return SignField(voxel_inside.reshape(-1, 512), grid_inside, uncertain.reshape(-1, 512),
                      k, split, ctx.evaluations)
+
+
+def uncap(field: SignField, ctx: SignContext, mesh_winding, cap_tris: np.ndarray, cap_loop: np.ndarray,
+          loops: int) -> SignField:
+    """Winding signs of an open mesh from those of the mesh closed by its hole caps.
+
+    Parameters
+    ----------
+    field : SignField
+        Winding signs of the capped mesh on ``ctx``'s band.
+    ctx : SignContext
+        The capped mesh's context (its band blocks cover the caps).
+    mesh_winding : callable
+        ``(M, 3)`` index-space points to ``(inside, ambiguous)`` by the open mesh's
+        own fast winding number.
+    cap_tris : (C, 9) float64
+        Cap triangles, index space.
+    cap_loop : (C,) int64
+        Loop of each cap triangle.
+    loops : int
+
+    ``ctx.dist`` must hold the distances to the open mesh's faces (``inf`` beyond its band).
+
+    Returns
+    -------
+    SignField
+        ``voxel_inside`` and ``grid_inside`` of ``|w| > 1/2`` for the open mesh. Voxels
+        where ``|w_C| > 1/4`` are uncertain (``|w|`` may lie within 1/4 of 1/2 there), as
+        are voxels whose sign differs from the capped mesh's.
+    """
+    order = np.argsort(cap_loop, kind="stable")
+    tris = np.ascontiguousarray(cap_tris[order])
+    loop = cap_loop[order]
+    start = np.searchsorted(loop, np.arange(loops + 1)).astype(np.int64)
+    c3 = tris.reshape(-1, 3, 3)
+    centre = c3[start[:-1], 2]  # corner 2 of every cap triangle is its loop's centre
+    radius = np.zeros(loops)
+    np.maximum.at(radius, loop, np.linalg.norm(c3[:, :2] - centre[loop][:, None], axis=2).max(1))
+    area = np.bincount(loop, 0.5 * np.linalg.norm(np.cross(c3[:, 1] - c3[:, 0], c3[:, 2] - c3[:, 0]), axis=1),
+                       minlength=loops)
+    inside = field.voxel_inside.copy()
+    uncertain = field.uncertain.copy()
+    evaluations = field.evaluations
+    lo = 0.5 - WINDING_AMBIGUITY
+    bound = _wn.cap_winding_bounds(ctx.block_origins + 3.5, 3.5 * np.sqrt(3.0), centre, radius, area)
+    near = np.flatnonzero(bound > lo)
+    # Blocks with no band voxel of the open mesh (the caps' own band) only become tiles,
+    # by their majority: as empty blocks of the open mesh, they take the sign at the centre.
+    quiet = ~np.isfinite(ctx.dist[near]).any(axis=1)
+    if quiet.any():
+        qb = near[quiet]
+        c = (ctx.block_origins[qb] + 3.5).astype(np.float64)
+        far = np.flatnonzero(np.abs(_wn.exact_winding_numbers(c, tris)) >= 0.5)
+        if len(far):
+            inside[qb[far]] = mesh_winding(c[far])[0][:, None]
+            evaluations += len(far)
+        near = near[~quiet]
+    if len(near):
+        classes = _wn.cap_classes(ctx.block_origins, near, ctx.dist, tris, start, centre, radius, area, lo, 0.5)
+        was = inside[near]
+        now = was.copy()
+        far = np.argwhere(classes & 2)
+        if len(far):
+            pts = (ctx.block_origins[near[far[:, 0]]] + _OFFSETS[far[:, 1]]).astype(np.float64)
+            now[far[:, 0], far[:, 1]] = mesh_winding(pts)[0]
+            evaluations += len(far)
+        inside[near] = now
+        uncertain[near] |= ((classes & 1) > 0) | (now != was)
+    grid_inside = field.grid_inside.copy()
+    coords, _ = ctx.empty_blocks
+    if len(coords):
+        c = (coords * 8 + 3.5).astype(np.float64)
+        sel = np.flatnonzero(_wn.cap_winding_bounds(c, 0.0, centre, radius, area) >= 0.5)
+        if len(sel):
+            far = sel[np.abs(_wn.exact_winding_numbers(c[sel], tris)) >= 0.5]
+            if len(far):
+                grid_inside[tuple((coords[far] - ctx.grid_lo).T)] = mesh_winding(c[far])[0]
+                evaluations += len(far)
+    logger.debug("caps: %d loops, %d blocks near them, %d evaluations of the open mesh", loops, len(near),
+                 evaluations - field.evaluations)
+    return SignField(inside, grid_inside, uncertain, field.regions, field.split_regions, evaluations)
+
+
+_OFFSETS = np.stack(np.meshgrid(np.arange(8), np.arange(8), np.arange(8), indexing="ij"), -1).reshape(512, 3)
 
 
 def sign_band(method: Sign, ctx: SignContext) -> SignField:

@@ -16,7 +16,7 @@ import numpy as np
 from distmap.converters._kernels import topology as _tk
 from distmap.converters._kernels.pseudonormal import feature_normals
 
-__all__ = ["Topology", "MeshDiagnostics"]
+__all__ = ["Topology", "MeshDiagnostics", "HoleCaps"]
 
 
 @dataclass(frozen=True)
@@ -93,6 +93,29 @@ class MeshDiagnostics:
         d[prefix + "watertight"] = self.watertight
         d[prefix + "oriented"] = self.oriented
         return d
+
+
+@dataclass(frozen=True, eq=False)
+class HoleCaps:
+    """Fans that close every boundary loop of a mesh (:meth:`Topology.hole_caps`).
+
+    Attributes
+    ----------
+    vertices : (U + L, 3) float64
+        The welded positions, then one centre (the mean of its loop's vertices) per loop.
+    faces : (C, 3) int64
+        Cap triangles into ``vertices``: for each boundary edge ``a -> b`` (as its face
+        runs it), the triangle ``(b, a, centre)``, so the mesh with its caps runs every
+        edge once each way.
+    loop : (C,) int64
+        Loop of each cap triangle.
+    loops : int
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    loop: np.ndarray
+    loops: int
 
 
 class Topology:
@@ -181,6 +204,60 @@ class Topology:
         # Orient each edge the way its faces' loops run it more often.
         e = np.where((net > 0)[:, None], ends, ends[:, ::-1])[keep]
         return pos[e], np.abs(net[keep])
+
+    def hole_caps(self, *, max_area: float = 0.5, max_loops: int = 1024) -> HoleCaps | None:
+        """Fans closing the boundary loops, or None when the holes are not simple loops.
+
+        Capping needs a mesh whose only open edges are boundary edges (no non-manifold
+        or inconsistently oriented edge) that form vertex-disjoint loops: each boundary
+        vertex starts exactly one boundary edge and ends exactly one. The faces and the
+        caps together are then closed and consistently oriented, so their winding number
+        is an integer off the surface (see :mod:`distmap.converters._sign`). Zero-area
+        cap triangles (a loop whose centre lies on one of its edges' lines) would leave
+        gaps in that surface, so such a mesh is not capped either.
+
+        Caps pay only for holes in a surface, not for an open sheet or a soup: a mesh
+        with more than ``max_loops`` loops, or whose caps' area exceeds ``max_area``
+        times its own, is not capped.
+        """
+        _, counts, same_dir = self.edges
+        if not (counts == 1).any() or (counts > 2).any() or ((counts == 2) & (same_dir > 0)).any():
+            return None
+        ids, pos = self.weld
+        _, ends, fwd, bwd = self._edge_table
+        one = (fwd + bwd) == 1
+        # Each boundary edge as its face runs it.
+        run = np.where((fwd[one] == 1)[:, None], ends[one], ends[one][:, ::-1]).astype(np.int64)
+        n = len(pos)
+        if (np.bincount(run[:, 0], minlength=n) > 1).any() or (np.bincount(run[:, 1], minlength=n) > 1).any():
+            return None  # two loops touch at a vertex: the loops are not vertex-disjoint
+        nxt = np.full(n, -1, np.int64)
+        nxt[run[:, 0]] = run[:, 1]
+        loop_of = np.full(n, -1, np.int64)
+        loops = 0
+        for a in run[:, 0]:
+            if loop_of[a] >= 0:
+                continue
+            x = a
+            while loop_of[x] < 0:
+                loop_of[x] = loops
+                x = nxt[x]
+            if x != a:
+                return None  # cannot happen with in = out = 1, kept as a guard
+            loops += 1
+        if loops > max_loops:
+            return None
+        lp = loop_of[run[:, 0]]
+        centres = np.zeros((loops, 3))
+        np.add.at(centres, lp, pos[run[:, 0]])
+        centres /= np.bincount(lp, minlength=loops)[:, None]
+        capf = np.stack([run[:, 1], run[:, 0], n + lp], axis=1)
+        verts = np.concatenate([pos, centres])
+        c = verts[capf]
+        area = 0.5 * np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), axis=1)
+        if not (area > 0.0).all() or area.sum() > max_area * float(self.face_geometry[1].sum()):
+            return None
+        return HoleCaps(vertices=verts, faces=capf, loop=lp, loops=loops)
 
     def diagnostics(self, *, self_intersections: np.ndarray | None = None) -> MeshDiagnostics:
         """Count the defects (see :class:`MeshDiagnostics`).

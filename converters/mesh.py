@@ -40,7 +40,7 @@ from distmap.converters._kernels import topology as _tk
 from distmap.converters._kernels import triangle_distance as _td
 from distmap.converters._mesh_io import Mesh, load_mesh
 from distmap.converters._repair import RepairReport, repair_mesh
-from distmap.converters._sign import Sign, SignContext, choose_sign, coerce_sign, sign_band
+from distmap.converters._sign import Sign, SignContext, choose_sign, coerce_sign, sign_band, uncap
 from distmap.converters._topology import MeshDiagnostics, Topology
 from distmap.errors import InvalidInputError, ResourceLimitError
 from distmap.formats import _grid_kernels as _gk
@@ -340,6 +340,7 @@ def mesh_to_sdf(
     name: str = "surface",
     memory_limit: int = DEFAULT_LIMIT_BYTES,
     ijk_box=None,
+    cap_holes: bool = True,
 ) -> MeshSDF:
     """Narrow-band signed distance grid of a triangle mesh.
 
@@ -380,6 +381,12 @@ def mesh_to_sdf(
         conversion (pointwise against the whole mesh), so the parts of boxes that
         tile space stitch into it; only the region counts in the metadata are the
         part's. ``sign="flood"`` cannot be clipped (it needs the whole exterior).
+    cap_holes : bool
+        With winding signs, close a mesh whose only defects are holes (simple boundary
+        loops) by fans over the loops to find its regions of constant sign, and correct
+        near the caps by their own winding number (:func:`~distmap.converters._sign.uncap`).
+        Distances, and signs wherever ``|w|`` is not within the fast winding error of
+        1/2, are those without capping; it is much faster on a scan with holes.
 
     Returns
     -------
@@ -406,6 +413,7 @@ def mesh_to_sdf(
     fill_interior = _check_flag(fill_interior, "fill_interior")
     repair = _check_flag(repair, "repair")
     confidence_mask = _check_flag(confidence_mask, "confidence_mask")
+    cap_holes = _check_flag(cap_holes, "cap_holes")
     requested = coerce_sign(sign)
     if not isinstance(name, str) or not name:
         raise InvalidInputError(f"name must be a non-empty str, got {name!r}")
@@ -454,19 +462,29 @@ def mesh_to_sdf(
         )
 
     tris = _tk.triangle_corners(v, f, h)  # bit for bit (v / h)[f]
+    diag = topo.diagnostics()
+    # Holes closed by caps for the regions (a non-watertight mesh's auto sign is winding).
+    caps = topo.hole_caps() if cap_holes and requested in (Sign.AUTO, Sign.WINDING) else None
     stages.mark("checks")
-    keys, origins, dist, nearest, (tlo, thi) = _band(tris, width, h, limit, box)
+    # The surface that separates regions: the faces, then the caps (indices from len(f)).
+    sep_tris, sep_topo = tris, topo
+    if caps is not None:
+        sep_tris = np.concatenate([tris, caps.vertices[caps.faces].reshape(-1, 9) / h])
+        sep_topo = Topology(caps.vertices, np.concatenate([topo.ids, caps.faces]))
+    keys, origins, dist, nearest, (tlo, thi) = _band(sep_tris, width, h, limit, box)
     stages.mark("band")
     tree = _bvh.build_bvh(tlo, thi, 8)
     stages.mark("bvh")
-    diag = topo.diagnostics()
+    sep_diag = diag if caps is None else sep_topo.diagnostics()
     stages.mark("diagnostics")
-    fn, en, cn = topo.pseudonormals()
-    pn = _pn.pseudonormal_signs(origins, nearest, tris, fn, en, cn)
+    fn, en, cn = sep_topo.pseudonormals()
+    pn = _pn.pseudonormal_signs(origins, nearest, sep_tris, fn, en, cn)
     stages.mark("pseudonormals")
-    # Exact pseudonormal signs (watertight, oriented) spare most segment searches.
+    # Exact pseudonormal signs (watertight, oriented) spare most segment searches. Caps
+    # may cross the faces, where pseudonormals are not exact, so not with caps.
     trust = diag.watertight and diag.oriented
-    opened = _cc.open_edges(origins, keys, dist, nearest, pn, trust, tris, *tree, _gk.KEY_BIAS, _gk.KEY_BITS)
+    opened = _cc.open_edges(origins, keys, dist, nearest, pn, trust, sep_tris, *tree, _gk.KEY_BIAS,
+                            _gk.KEY_BITS)
     stages.mark("open_edges")
     block_grid, glo, n_empty = _block_grid(origins, limit, h, box)
     labels, regions = _cc.band_components(origins, keys, dist, opened, block_grid, glo, n_empty,
@@ -484,12 +502,25 @@ def mesh_to_sdf(
     else:
         method, reason = requested, "requested"
 
-    ctx = SignContext(tris, topo, origins, dist, nearest, block_grid, glo, labels, regions,
-                      opened=opened, voxel_size=h)
+    ctx = SignContext(sep_tris, sep_topo, origins, dist, nearest, block_grid, glo, labels, regions,
+                      opened=opened, voxel_size=h,
+                      constant_regions=caps is not None and sep_diag.watertight and sep_diag.oriented)
     ctx.bvh = tree  # one hierarchy for segments, winding numbers and nearest queries
     ctx.pseudonormals = (fn, en, cn)
     ctx.voxel_pseudonormal = pn
     field = sign_band(method, ctx)
+    if caps is not None:
+        mesh_ctx = SignContext(tris, topo, origins, dist, nearest, block_grid, glo, labels, regions, voxel_size=h)
+        mesh_ctx.bvh = _bvh.build_bvh(np.ascontiguousarray(tlo[:len(f)]), np.ascontiguousarray(thi[:len(f)]), 8)
+        # Voxels nearest to a cap: their distance to the faces (bit for bit the band's:
+        # the same exact test, ties to the lowest index, nothing at or beyond the width).
+        flat = np.flatnonzero(nearest.reshape(-1) >= len(f))
+        if len(flat):
+            d2, t = _bvh.nearest_triangles(ctx.node_points(flat), tris, *mesh_ctx.bvh, float(width))
+            dist.reshape(-1)[flat] = np.where(t >= 0, np.sqrt(d2), np.inf)
+            nearest.reshape(-1)[flat] = t
+        field = uncap(field, ctx, mesh_ctx.winding, sep_tris[len(f):], caps.loop, caps.loops)
+        ctx = mesh_ctx
     stages.mark("signs")
     inside = field.voxel_inside
 
@@ -541,6 +572,7 @@ def mesh_to_sdf(
         "sign_regions": int(field.regions),
         "sign_split_regions": int(field.split_regions),
         "sign_evaluations": int(field.evaluations),
+        "sign_hole_caps": 0 if caps is None else int(caps.loops),
         "exterior_band_width": float(ext_w),
         "interior_band_width": float(int_w),
         "fill_interior": fill_interior,

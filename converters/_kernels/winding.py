@@ -22,6 +22,7 @@ import numpy as np
 
 from distmap._jit import njit, prange
 from distmap.converters._kernels.bvh import STACK
+from distmap.converters._kernels.triangle_distance import closest_point_triangle
 
 INV_4PI = 1.0 / (4.0 * np.pi)
 
@@ -399,4 +400,205 @@ def cell_gradient_bounds(block_origins, segments, weights, cell):
             cz = block_origins[b, 2] + cell * (q % m) + mid
             f, curv, close = _edge_field(cx, cy, cz, half, segments, weights)
             out[b, q] = np.inf if close else (f + half * curv) / (4.0 * np.pi)
+    return out
+
+
+@njit(parallel=True)
+def cap_winding_bounds(centres, half, ball_centre, ball_radius, area):
+    """Upper bound on ``|w|`` of a set of surfaces over boxes of points.
+
+    A surface of area ``A`` at distance at least ``d`` from ``q`` subtends a solid
+    angle of at most ``A / d^2`` (the integrand of the solid angle is at most
+    ``1 / |x - q|^2``); surface ``k`` lies in the ball ``(ball_centre[k],
+    ball_radius[k])``, so every point within ``half`` of a box centre ``c`` is at
+    least ``|c - ball_centre[k]| - ball_radius[k] - half`` from it.
+
+    Parameters
+    ----------
+    centres : (M, 3) float64
+        Box centres, index space.
+    half : float
+        Distance from a centre to its box's farthest point (0 for points).
+    ball_centre : (L, 3) float64
+    ball_radius, area : (L,) float64
+        Index space (voxels, voxels^2).
+
+    Returns
+    -------
+    (M,) float64
+        Bound on ``|sum_k w_k|``; ``inf`` where a ball comes within ``half`` of the centre.
+    """
+    m = centres.shape[0]
+    out = np.empty(m, np.float64)
+    for p in prange(m):
+        s = 0.0
+        for k in range(ball_centre.shape[0]):
+            dx = centres[p, 0] - ball_centre[k, 0]
+            dy = centres[p, 1] - ball_centre[k, 1]
+            dz = centres[p, 2] - ball_centre[k, 2]
+            d = np.sqrt(dx * dx + dy * dy + dz * dz) - ball_radius[k] - half
+            if d <= 0.0:
+                s = np.inf
+                break
+            s += area[k] / (d * d)
+        out[p] = s * INV_4PI
+    return out
+
+
+@njit
+def _cap_interval(cx, cy, cz, half, tris, segs, ones, start, near, nn):
+    """``(w at c, radius)`` of the near caps' summed ``w`` over the ball ``(c, half)``;
+    radius ``inf`` where the ball meets a cap (``w`` jumps by 1 across it) or comes
+    within a voxel of a cap's boundary."""
+    h2 = half * half
+    w = 0.0
+    grad = 0.0
+    for i in range(nn):
+        k = near[i]
+        for t in range(start[k], start[k + 1]):
+            tr = tris[t]
+            d2, _, _, _ = closest_point_triangle(cx, cy, cz, tr[0], tr[1], tr[2], tr[3], tr[4], tr[5],
+                                                 tr[6], tr[7], tr[8])
+            if d2 <= h2:
+                return 0.0, np.inf
+            w += solid_angle(cx, cy, cz, tr)
+        f, curv, close = _edge_field(cx, cy, cz, half, segs[start[k]:start[k + 1]], ones[start[k]:start[k + 1]])
+        if close:
+            return 0.0, np.inf
+        grad += (f + half * curv) * INV_4PI
+    return w * INV_4PI, grad * half
+
+
+@njit(parallel=True)
+def cap_classes(block_origins, blocks, dist, tris, start, ball_centre, ball_radius, area, lo, hi):
+    """Where the winding number of hole caps may exceed ``lo`` and reach ``hi``, per voxel.
+
+    Interval arithmetic from the centre of a ball that misses every cap: ``w`` there
+    exactly, plus the Biot-Savart bound on ``|grad w|`` from the caps' boundary loops
+    (:func:`_edge_field`) times the radius; a block first, then halves of undecided
+    boxes down to single voxels, which are summed exactly. The ``lo`` test is only
+    needed where a voxel is in the band (finite ``dist``): elsewhere only the sign
+    (``hi``) matters. Per block, caps whose ball bound (:func:`cap_winding_bounds`) is
+    below 1e-4 enter as that bound, and caps whose own interval over the block is
+    narrower than 0.01 as that interval; only the others are summed in smaller boxes.
+
+    Parameters
+    ----------
+    block_origins : (N, 3) int64
+    blocks : (B,) int64
+        Blocks to classify.
+    dist : (N, 512) float64
+        Band distances (``inf`` beyond the band).
+    tris : (C, 9) float64
+        Cap triangles grouped by cap, index space; corners 0 and 1 are the boundary edge.
+    start : (L + 1,) int64
+        Cap ``k`` owns ``tris[start[k]:start[k + 1]]``.
+    ball_centre : (L, 3) float64
+    ball_radius, area : (L,) float64
+    lo, hi : float
+
+    Returns
+    -------
+    (B, 512) uint8
+        Bit 0: ``|w|`` may exceed ``lo`` (band voxels only); bit 1: ``|w|`` may reach ``hi``.
+    """
+    nb = blocks.shape[0]
+    n_caps = ball_centre.shape[0]
+    out = np.zeros((nb, 512), np.uint8)
+    segs = np.ascontiguousarray(tris[:, :6])
+    ones = np.ones(tris.shape[0])
+    big = 3.5 * np.sqrt(3.0)
+    for i in prange(nb):
+        b = blocks[i]
+        ox = block_origins[b, 0]
+        oy = block_origins[b, 1]
+        oz = block_origins[b, 2]
+        near = np.empty(n_caps, np.int64)
+        one = np.empty(1, np.int64)
+        nn = 0
+        # The block's fixed part: w0 +- r0 from far and smooth caps.
+        w0 = 0.0
+        r0 = 0.0
+        refine = False
+        for k in range(n_caps):
+            dx = ox + 3.5 - ball_centre[k, 0]
+            dy = oy + 3.5 - ball_centre[k, 1]
+            dz = oz + 3.5 - ball_centre[k, 2]
+            d = np.sqrt(dx * dx + dy * dy + dz * dz) - ball_radius[k] - big
+            bound = np.inf if d <= 0.0 else area[k] * INV_4PI / (d * d)
+            if bound <= 1e-4:
+                r0 += bound
+                continue
+            one[0] = k
+            wk, rk = _cap_interval(ox + 3.5, oy + 3.5, oz + 3.5, big, tris, segs, ones, start, one, 1)
+            if rk < 0.01:
+                w0 += wk
+                r0 += rk
+            else:
+                near[nn] = k
+                nn += 1
+                refine = True
+        # Boxes (x0, y0, z0, size) still to classify: a stack, 7 per level at most.
+        stack = np.empty((32, 4), np.int64)
+        if refine:
+            stack[0, 0] = 0
+            stack[0, 1] = 0
+            stack[0, 2] = 0
+            stack[0, 3] = 8
+            top = 1
+        else:
+            # Every cap is far or smooth over the block: one interval decides, or else
+            # both bits are set (a threshold falls within 0.01 per cap of w0).
+            w = abs(w0)
+            code = 0 if w + r0 < lo else (1 if w + r0 < hi and w - r0 > lo else (1 if w + r0 < hi else 3))
+            for v in range(512):
+                out[i, v] = code if dist[b, v] < np.inf else code & 2
+            top = 0
+        while top > 0:
+            top -= 1
+            x0 = stack[top, 0]
+            y0 = stack[top, 1]
+            z0 = stack[top, 2]
+            size = stack[top, 3]
+            if size == 1:
+                px = float(ox + x0)
+                py = float(oy + y0)
+                pz = float(oz + z0)
+                w = 0.0
+                for j in range(nn):
+                    k = near[j]
+                    for t in range(start[k], start[k + 1]):
+                        w += solid_angle(px, py, pz, tris[t])
+                w = abs(w * INV_4PI + w0)
+                out[i, (x0 << 6) | (y0 << 3) | z0] = (1 if w + r0 > lo else 0) | (2 if w + r0 >= hi else 0)
+                continue
+            has = False
+            for x in range(x0, x0 + size):
+                for y in range(y0, y0 + size):
+                    for z in range(z0, z0 + size):
+                        if dist[b, (x << 6) | (y << 3) | z] < np.inf:
+                            has = True
+            m = 0.5 * (size - 1)
+            w, r = _cap_interval(ox + x0 + m, oy + y0 + m, oz + z0 + m, m * np.sqrt(3.0), tris, segs, ones, start,
+                                 near, nn)
+            w = abs(w + w0)
+            r += r0
+            code = -1
+            if w + r < lo:
+                code = 0
+            elif w + r < hi and (w - r > lo or not has):
+                code = 1 if has else 0  # boxes without a band voxel need only the sign
+            if code >= 0:
+                for x in range(x0, x0 + size):
+                    for y in range(y0, y0 + size):
+                        for z in range(z0, z0 + size):
+                            out[i, (x << 6) | (y << 3) | z] = code
+                continue
+            half = size // 2
+            for q in range(8):
+                stack[top, 0] = x0 + half * (q >> 2)
+                stack[top, 1] = y0 + half * ((q >> 1) & 1)
+                stack[top, 2] = z0 + half * (q & 1)
+                stack[top, 3] = half
+                top += 1
     return out

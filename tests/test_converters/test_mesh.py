@@ -361,7 +361,7 @@ def test_empty_blocks_decided_by_seeds_match_direct_winding_numbers():
 
     _sign._empty_by_seeds = spy
     try:
-        mesh_to_sdf(v, f, voxel_size=h, sign="winding")
+        mesh_to_sdf(v, f, voxel_size=h, sign="winding", cap_holes=False)  # the seeds, not the caps
     finally:
         _sign._empty_by_seeds = orig
     assert len(calls["coords"]) > 1000
@@ -377,18 +377,20 @@ def _boxes(grid, cut):
     return [tuple(zip(x, y, z)) for x in spans[0] for y in spans[1] for z in spans[2]]
 
 
-@pytest.mark.parametrize("case", ["closed", "holed"])
+@pytest.mark.parametrize("case", ["closed", "holed", "holed-uncapped"])
 def test_ijk_box_parts_stitch_into_the_whole_conversion_bit_for_bit(case):
     from distmap.converters.split import stitch
 
     v, f = icosphere(3, radius=1.0, center=(0.013, -0.021, 0.007))
     sign = "auto"
-    if case == "holed":
+    if case != "closed":
         f = f[v[f].mean(1)[:, 2] < 0.7]  # open: auto picks winding, one split region
         sign = "winding"
+    caps = case != "holed-uncapped"
     h = 0.04  # 25 voxels of radius: the central box [-8, 7]^3 lies wholly inside the band
-    whole = mesh_to_sdf(v, f, voxel_size=h, sign=sign).grid
-    parts = [mesh_to_sdf(v, f, voxel_size=h, sign=sign, ijk_box=b).grid for b in _boxes(whole, 8)]
+    whole = mesh_to_sdf(v, f, voxel_size=h, sign=sign, cap_holes=caps).grid
+    assert whole.metadata["sign_hole_caps"] == (1 if case == "holed" else 0)
+    parts = [mesh_to_sdf(v, f, voxel_size=h, sign=sign, ijk_box=b, cap_holes=caps).grid for b in _boxes(whole, 8)]
     assert sum(p.leaf_count > 0 for p in parts) > 12  # faces and edges of the 3x3x3 cut hold surface
     centre = parts[13]
     assert centre.leaf_count == 0 and centre.tile_count > 0 and np.all(centre.tile_values < 0)
@@ -405,11 +407,14 @@ def test_ijk_box_refuses_flood_and_bad_boxes():
         mesh_to_sdf(v, f, voxel_size=0.1, ijk_box=((1, 0, 0), (7, 7, 7)))
 
 
-def test_winding_signs_near_a_hole_equal_exact_winding_numbers():
-    """Seeds, octant seeds and one-by-one voxels together give the exact winding sign."""
+@pytest.mark.parametrize("caps", [False, True])
+def test_winding_signs_near_a_hole_equal_exact_winding_numbers(caps):
+    """Seeds, octant seeds and one-by-one voxels together give the exact winding sign;
+    so do the regions of the capped mesh."""
     v, f = icosphere(4, radius=1.0)
     f = f[v[f].mean(1)[:, 2] < 0.6]
-    g = mesh_to_sdf(v, f, voxel_size=0.01, sign="winding").grid
+    g = mesh_to_sdf(v, f, voxel_size=0.01, sign="winding", cap_holes=caps).grid
+    assert g.metadata["sign_hole_caps"] == int(caps)
     ijk, val = g.active_ijk()
     near_rim = np.abs(g.transform.index_to_world(ijk)[:, 2] - 0.6) < 0.1  # where seeds cannot reach far
     pick = np.random.default_rng(3).choice(np.flatnonzero(near_rim), 12000, replace=False)
@@ -418,3 +423,91 @@ def test_winding_signs_near_a_hole_equal_exact_winding_numbers():
     clear = np.abs(np.abs(w) - 0.5) > 0.1  # beyond the fast winding number's error
     assert clear.sum() > 0.8 * len(w)
     assert np.array_equal((val < 0)[clear], (np.abs(w) > 0.5)[clear])
+
+
+# -- holes closed by caps -----------------------------------------------------------------
+def wavy_holes(subdiv=4):
+    """An icosphere with a wavy hole around the top and a round one at the bottom: the top
+    loop rises and falls by 0.25, so its fan cap is far from where ``|w| = 1/2``."""
+    v, f = icosphere(subdiv, radius=1.0)
+    c = v[f].mean(1)
+    theta = np.arctan2(c[:, 1], c[:, 0])
+    keep = (c[:, 2] < 0.6 + 0.25 * np.sin(3 * theta)) & (c[:, 2] > -0.85)
+    return v, f[keep]
+
+
+def test_hole_caps_close_simple_loops_and_refuse_the_rest():
+    from distmap.converters._topology import Topology
+
+    v, f = wavy_holes(3)
+    topo = Topology(v, f)
+    caps = topo.hole_caps()
+    assert caps.loops == 2 and len(caps.faces) == topo.diagnostics().boundary_edges
+    closed = Topology(caps.vertices, np.concatenate([topo.ids, caps.faces])).diagnostics()
+    assert closed.watertight and closed.oriented and closed.boundary_edges == 0
+    # The closed mesh's winding number is an integer: 1 inside, 0 outside.
+    tris = np.ascontiguousarray(caps.vertices[np.concatenate([topo.ids, caps.faces])].reshape(-1, 9))
+    w = kw.exact_winding_numbers(np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -0.5], [0.0, 0.0, 2.0]]), tris)
+    np.testing.assert_allclose(w, [1.0, 1.0, 0.0], atol=1e-9)
+    assert Topology(*icosphere(2)).hole_caps() is None  # nothing to close
+    # Two squares sharing one corner: that vertex starts two boundary edges.
+    sv = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [-1, 0, 0], [-1, -1, 0], [0, -1, 0]], float)
+    sf = np.array([[0, 1, 2], [0, 2, 3], [0, 4, 5], [0, 5, 6]])
+    assert Topology(sv, sf).hole_caps() is None
+    # A non-manifold edge (a third face on a box edge) is not a hole either.
+    bv, bf = box((1.0, 1.0, 1.0))
+    e = bf[0]
+    nv = np.concatenate([bv, [[3.0, 3.0, 3.0]]])
+    nf = np.concatenate([bf, [[e[0], e[1], len(bv)]]])  # a fin: three faces on one edge
+    assert Topology(nv, nf).hole_caps() is None
+
+
+def test_capped_signs_equal_exact_winding_numbers_at_every_voxel_of_a_wavy_hole():
+    """Active and inactive voxels of every leaf, and the tiles, against exact winding
+    numbers of the open mesh; the caps alone would be wrong where the loop rises."""
+    from distmap.converters._topology import Topology
+
+    v, f = wavy_holes(3)
+    h = 0.025
+    r = mesh_to_sdf(v, f, voxel_size=h, sign="winding", confidence_mask=True)
+    g = r.grid
+    assert g.metadata["sign_hole_caps"] == 2
+    off = np.stack(np.meshgrid(np.arange(8), np.arange(8), np.arange(8), indexing="ij"), -1).reshape(-1, 3)
+    ijk = (g.leaf_origins[:, None, :] + off[None]).reshape(-1, 3)
+    val = g.leaf_values.reshape(-1)
+    # Every voxel near the wavy loop's cap, and a sample of the rest.
+    cap_zone = (np.abs(ijk[:, 2] * h - 0.6) < 0.3) & (np.hypot(ijk[:, 0], ijk[:, 1]) * h < 0.9)
+    rest = np.random.default_rng(0).choice(np.flatnonzero(~cap_zone), 20000, replace=False)
+    pick = np.concatenate([np.flatnonzero(cap_zone), rest])
+    ijk, val = ijk[pick], val[pick]
+    xyz = np.ascontiguousarray(g.transform.index_to_world(ijk))
+    w = kw.exact_winding_numbers(xyz, np.ascontiguousarray(v[f].reshape(-1, 9)))
+    clear = np.abs(np.abs(w) - 0.5) > 0.1
+    assert clear.mean() > 0.8  # the cap zone holds many voxels with |w| near 1/2
+    assert np.array_equal((val < 0)[clear], (np.abs(w) > 0.5)[clear])
+    # The capped mesh's own sign differs from the open mesh's at many of these voxels.
+    topo = Topology(v, f)
+    caps = topo.hole_caps()
+    closed = np.ascontiguousarray(caps.vertices[np.concatenate([topo.ids, caps.faces])].reshape(-1, 9))
+    w_closed = kw.exact_winding_numbers(xyz, closed)
+    assert ((np.abs(w_closed) > 0.5) != (np.abs(w) > 0.5))[clear].sum() > 20
+    # Tiles (empty blocks) take the open mesh's side at their centre.
+    t_xyz = np.ascontiguousarray(g.transform.index_to_world(g.tile_origins + 3.5))
+    leaf_tiles = g.tile_levels == 1
+    wt = kw.exact_winding_numbers(t_xyz[leaf_tiles], np.ascontiguousarray(v[f].reshape(-1, 9)))
+    assert len(wt) > 100 and (np.abs(wt) > 0.5).all()  # tiles are inside tiles
+    # Distances and the active set are those of the uncapped conversion, bit for bit.
+    u = mesh_to_sdf(v, f, voxel_size=h, sign="winding", cap_holes=False).grid
+    a = np.lexsort(g.leaf_origins.T[::-1])
+    b = np.lexsort(u.leaf_origins.T[::-1])
+    assert np.array_equal(g.leaf_origins[a], u.leaf_origins[b])
+    assert np.array_equal(g.leaf_active[a], u.leaf_active[b])
+    assert np.array_equal(np.abs(g.leaf_values[a]), np.abs(u.leaf_values[b]))
+    # Uncertain voxels: near the holes, and every voxel whose |w| is within 0.2 of 1/2.
+    mask_ijk, _ = r.mask.active_ijk()
+    act_ijk, act_val = g.active_ijk()
+    act_ijk = act_ijk[act_val != 0]  # voxel centres on the surface have no side
+    wa = kw.exact_winding_numbers(np.ascontiguousarray(g.transform.index_to_world(act_ijk)),
+                                  np.ascontiguousarray(v[f].reshape(-1, 9)))
+    must = {tuple(x) for x in act_ijk[np.abs(np.abs(wa) - 0.5) < 0.2]}
+    assert must and must <= {tuple(x) for x in mask_ijk}

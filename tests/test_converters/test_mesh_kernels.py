@@ -841,3 +841,60 @@ def test_triangle_corners_and_centroids_match_numpy_bit_for_bit():
     f = rng.integers(0, 50, size=(200, 3))
     assert np.array_equal(ktop.triangle_corners(v, f, 0.013), (v / 0.013)[f].reshape(-1, 9))
     assert np.allclose(ktop.centroids(v, f), v[f].mean(axis=1), rtol=0, atol=1e-15)
+
+
+def _wavy_caps(subdiv=3, radius=20.0, centre=(30.3, 30.1, 30.2)):
+    """Fan caps of an icosphere with a wavy hole (top) and a round one (bottom), grouped
+    by loop, with each loop's centre, ball radius and area."""
+    v, f = icosphere(subdiv, radius=radius, center=centre)
+    c = v[f].mean(1) - centre
+    theta = np.arctan2(c[:, 1], c[:, 0])
+    f = f[(c[:, 2] < radius * (0.6 + 0.25 * np.sin(3 * theta))) & (c[:, 2] > -0.85 * radius)]
+    caps = Topology(v, f).hole_caps(max_area=1.0)  # the kernels, not the policy
+    order = np.argsort(caps.loop, kind="stable")
+    tris = np.ascontiguousarray(caps.vertices[caps.faces[order]].reshape(-1, 9))
+    start = np.searchsorted(caps.loop[order], np.arange(caps.loops + 1)).astype(np.int64)
+    c3 = tris.reshape(-1, 3, 3)
+    ball = c3[start[:-1], 2]
+    loop = caps.loop[order]
+    radius_k = np.array([np.linalg.norm(c3[loop == k, :2] - ball[k], axis=2).max() for k in range(caps.loops)])
+    area = np.bincount(loop, 0.5 * np.linalg.norm(np.cross(c3[:, 1] - c3[:, 0], c3[:, 2] - c3[:, 0]), axis=1))
+    return tris, start, ball, radius_k, area
+
+
+def test_cap_winding_bounds_exceed_the_exact_winding_number():
+    tris, start, ball, radius, area = _wavy_caps()
+    rng = np.random.default_rng(5)
+    centres = rng.uniform(-60, 120, size=(400, 3))
+    half = 3.5 * np.sqrt(3.0)
+    b = kw.cap_winding_bounds(centres, half, ball, radius, area)
+    pts = centres[:, None, :] + rng.uniform(-3.5, 3.5, size=(400, 6, 3))
+    w = np.abs(kw.exact_winding_numbers(np.ascontiguousarray(pts.reshape(-1, 3)), tris)).reshape(400, 6)
+    finite = np.isfinite(b)
+    assert finite.sum() > 200 and (~finite).sum() > 5
+    assert np.all(w[finite] <= b[finite, None])
+    assert np.median(b[finite] / w[finite].max(1)) < 50  # a bound that can be used
+
+
+def test_cap_classes_are_conservative_and_sharp_against_exact_winding_numbers():
+    """Bit 0 wherever |w| > lo at a band voxel, bit 1 wherever |w| >= hi; few false alarms."""
+    tris, start, ball, radius, area = _wavy_caps()
+    lo_c = np.floor(tris.reshape(-1, 3).min(0) / 8).astype(np.int64) * 8 - 16
+    hi_c = np.ceil(tris.reshape(-1, 3).max(0) / 8).astype(np.int64) * 8 + 16
+    axes = [np.arange(lo_c[a], hi_c[a], 8) for a in range(3)]
+    origins = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    rng = np.random.default_rng(9)
+    dist = np.where(rng.random((len(origins), 512)) < 0.5, 1.0, np.inf)  # half the voxels in the band
+    blocks = np.arange(len(origins), dtype=np.int64)
+    lo, hi = 0.25, 0.5
+    got = kw.cap_classes(origins, blocks, dist, tris, start, ball, radius, area, lo, hi)
+    off = np.stack(np.meshgrid(np.arange(8), np.arange(8), np.arange(8), indexing="ij"), -1).reshape(-1, 3)
+    pts = np.ascontiguousarray((origins[:, None, :] + off[None]).reshape(-1, 3).astype(float))
+    w = np.abs(kw.exact_winding_numbers(pts, tris)).reshape(len(origins), 512)
+    band = np.isfinite(dist)
+    assert (w >= hi).sum() > 100 and ((w > lo) & band).sum() > 1000
+    assert np.all(got[(w > lo) & band] & 1)
+    assert np.all(got[w >= hi] & 2)
+    # Sharp: false alarms stay a small share (they only cost evaluations).
+    assert ((got & 2) > 0).sum() < 1.5 * (w >= hi - 0.02).sum()
+    assert ((got & 1) > 0)[band].sum() < 1.5 * ((w > lo - 0.02) & band).sum()
