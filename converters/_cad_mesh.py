@@ -393,31 +393,34 @@ def _lattice_deviation(faces: list) -> float:
     return worst
 
 
-#: Barycentric weights of the samples :func:`_uv_deviation` measures: centroid and edge midpoints.
-_UV_WEIGHTS = np.array([[1 / 3, 1 / 3, 1 / 3], [0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5]])
-
-
 def _uv_samples(face, tri, v: np.ndarray, t: np.ndarray):
     """A face's samples for :func:`_uv_deviation`: ``(p3, p2, bound)``, or a float when no projection is needed.
 
-    ``p3`` (M, 3): triangle centroids and edge midpoints; ``p2`` (M, 2): their
-    UV images (the same barycentric weights in the triangle's UV nodes);
+    ``p3`` (M, 3): triangle centroids, then edge midpoints (each edge once);
+    ``p2`` (M, 2): their UV images (the same barycentric weights in the UV nodes);
     ``bound`` (M,): ``|S(p2) - p3|``, an upper bound of each sample's distance
     to the surface (``S(p2)`` is a point of it). Elementary surfaces give their
     closed-form maximum (:func:`analytic_surface_distance`), a face without UV
     nodes BRepMesh's figure.
     """
-    w = _UV_WEIGHTS
+    third = 1 / 3
+    # Each edge inside the face is shared by two triangles: its midpoint is
+    # sampled once (about 2.5 samples per triangle instead of 4; the same points).
+    e = np.sort(np.concatenate([t[:, [0, 1]], t[:, [1, 2]], t[:, [2, 0]]]), axis=1)
+    key = np.unique(e[:, 0] * (int(e.max(initial=0)) + 1) + e[:, 1], return_index=True)[1]
+    e0, e1 = e[key, 0], e[key, 1]
+
+    def samples(x):
+        return np.concatenate([third * x[t[:, 0]] + third * x[t[:, 1]] + third * x[t[:, 2]], 0.5 * x[e0] + 0.5 * x[e1]])
+
     surf = BRepAdaptor_Surface(face)
-    p3 = np.concatenate([w[k, 0] * v[t[:, 0]] + w[k, 1] * v[t[:, 1]] + w[k, 2] * v[t[:, 2]] for k in range(len(w))])
+    p3 = samples(v)
     exact = analytic_surface_distance(surf, p3)
     if exact is not None:
         return float(exact.max())
     if not tri.HasUVNodes():
         return float(tri.Deflection())
-    uv = np.array([tri.UVNode(i).Coord() for i in range(1, tri.NbNodes() + 1)], dtype=np.float64)
-    p2 = np.concatenate([w[k, 0] * uv[t[:, 0]] + w[k, 1] * uv[t[:, 1]] + w[k, 2] * uv[t[:, 2]]
-                         for k in range(len(w))])
+    p2 = samples(np.array([tri.UVNode(i).Coord() for i in range(1, tri.NbNodes() + 1)], dtype=np.float64))
     value = surf.Value
     # Python floats, not numpy rows: unpacking a row into scalars costs more than the evaluation.
     s3 = np.array([value(a, b).Coord() for a, b in p2.tolist()])

@@ -478,6 +478,11 @@ def test_uv_deviation_branch_and_bound_matches_projecting_every_sample():
             continue
         faces.append((face, tri, v, t))
         p3, p2, bound = cm._uv_samples(face, tri, v, t)
+        # The samples: every triangle's centroid and edge midpoints, each shared midpoint once.
+        w = np.array([[1 / 3, 1 / 3, 1 / 3], [0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5]])
+        every = np.concatenate([k[0] * v[t[:, 0]] + k[1] * v[t[:, 1]] + k[2] * v[t[:, 2]] for k in w])
+        np.testing.assert_array_equal(np.unique(p3, axis=0), np.unique(every, axis=0))
+        assert len(p3) < len(every)
         loc = TopLoc_Location()
         analysis = ShapeAnalysis_Surface(BRep_Tool.Surface_s(face, loc))
         inv = loc.Transformation().Inverted()
