@@ -23,6 +23,7 @@ counts of the bodies before it; the copy keeps that order.
 
 from __future__ import annotations
 
+import io
 import math
 from dataclasses import dataclass
 
@@ -32,6 +33,7 @@ from OCP.BRepBuilderAPI import BRepBuilderAPI_Copy
 from OCP.BRepAdaptor import BRepAdaptor_Surface
 from OCP.BRepLProp import BRepLProp_SLProps
 from OCP.BRepMesh import BRepMesh_IncrementalMesh
+from OCP.BinTools import BinTools, BinTools_FormatVersion
 from OCP.GeomAbs import GeomAbs_SurfaceType
 from OCP.gp import gp_Pnt, gp_Pnt2d, gp_Vec
 from OCP.IMeshTools import IMeshTools_Parameters
@@ -40,7 +42,7 @@ from OCP.collections import IndexedDataMap_TopoDS_Shape_List_TopoDS_Shape_TopToo
 from OCP.TopAbs import TopAbs_Orientation, TopAbs_ShapeEnum
 from OCP.TopExp import TopExp
 from OCP.TopLoc import TopLoc_Location
-from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Iterator
+from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Face, TopoDS_Iterator
 
 from distmap.converters._cad_occt import ShapeMap, indexed, part_of, quiet, shape_list
 from distmap.converters._cad_topology import CadBody
@@ -112,6 +114,19 @@ def _mesh_copy(shape, deflection: float, angle: float):
     return copy
 
 
+def _placed_nodes(face, loc, v: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A triangulation's nodes under its location and triangles (1-based) 0-based, oriented as the face."""
+    if not loc.IsIdentity():
+        # The location's affine map in numpy, not gp_Pnt.Transformed per node from Python.
+        trsf = loc.Transformation()
+        m = np.array([[trsf.Value(r, c) for c in range(1, 5)] for r in range(1, 4)])
+        v = v @ m[:, :3].T + m[:, 3]
+    t = t.astype(np.int64) - 1
+    if face.Orientation() == TopAbs_Orientation.TopAbs_REVERSED:
+        t = t[:, ::-1]
+    return v, t
+
+
 def _face_nodes(face):
     """``(tri, loc, nodes (n, 3), triangles (t, 3) 0-based, oriented)`` of a meshed face, or None."""
     loc = TopLoc_Location()
@@ -121,15 +136,67 @@ def _face_nodes(face):
     n = tri.NbNodes()
     node, triangle = tri.Node, tri.Triangle
     v = np.array([p.Coord() for p in map(node, range(1, n + 1))], dtype=np.float64)
-    if not loc.IsIdentity():
-        # The location's affine map in numpy, not gp_Pnt.Transformed per node from Python.
-        trsf = loc.Transformation()
-        m = np.array([[trsf.Value(r, c) for c in range(1, 5)] for r in range(1, 4)])
-        v = v @ m[:, :3].T + m[:, 3]
-    t = np.array([k.Get() for k in map(triangle, range(1, tri.NbTriangles() + 1))], dtype=np.int64) - 1
-    if face.Orientation() == TopAbs_Orientation.TopAbs_REVERSED:
-        t = t[:, ::-1]
-    return tri, loc, v, t
+    t = np.array([k.Get() for k in map(triangle, range(1, tri.NbTriangles() + 1))], dtype=np.int64)
+    return (tri, loc) + _placed_nodes(face, loc, v, t)
+
+
+def _bulk_triangulations(tris: list) -> list | None:
+    """``(nodes (n, 3), triangles (t, 3) 1-based, uv (n, 2) or None)`` of each triangulation, or None.
+
+    From Python, OCP hands out a node or a triangle in about 3 us. OCCT's
+    binary shape format (``BinTools``, version 4) stores them as raw doubles and
+    32-bit ints, so a compound of faces that carry nothing but these
+    triangulations is written to memory once and its triangulation section
+    read with numpy: bit-identical, and on Motor's 223 faces 8-12 ms against
+    60-70 ms. None when the stream is not laid out as expected (the record
+    sizes and first nodes are checked against OCP's own answers): the caller
+    then reads node by node.
+    """
+    if not tris:
+        return []
+    # A triangulation shared by two faces (one face placed twice) is written once.
+    first: dict[int, int] = {}
+    index = [first.setdefault(id(tri), len(first)) for tri in tris]
+    unique = [tris[i] for i in sorted(set(first.values()), key=index.index)]
+    builder = BRep_Builder()
+    comp = TopoDS_Compound()
+    builder.MakeCompound(comp)
+    for tri in unique:
+        face = TopoDS_Face()
+        builder.MakeFace(face, tri)
+        builder.Add(comp, face)
+    stream = io.BytesIO()
+    BinTools.Write_s(comp, stream, True, False, BinTools_FormatVersion.BinTools_FormatVersion_VERSION_4)
+    data = stream.getvalue()
+    head = data.find(b"\nTriangulations ")
+    if head < 0:
+        return None
+    end = data.index(b"\n", head + 1)
+    if int(data[head + 16:end]) != len(unique):
+        return None
+    pos = end + 1
+    out = []
+    try:
+        for tri in unique:
+            nn, nt = (int(x) for x in np.frombuffer(data, "<i4", 2, pos))
+            has_uv, has_normals = data[pos + 8], data[pos + 9]
+            pos += 18  # two ints, two flags, the deflection
+            if nn != tri.NbNodes() or nt != tri.NbTriangles() or has_normals or bool(has_uv) != tri.HasUVNodes():
+                return None
+            v = np.frombuffer(data, "<f8", 3 * nn, pos).reshape(nn, 3)
+            pos += 24 * nn
+            uv = None
+            if has_uv:
+                uv = np.frombuffer(data, "<f8", 2 * nn, pos).reshape(nn, 2)
+                pos += 16 * nn
+            t = np.frombuffer(data, "<i4", 3 * nt, pos).reshape(nt, 3)
+            pos += 12 * nt
+            if nn and tuple(v[0]) != tri.Node(1).Coord():
+                return None
+            out.append((v, t, uv))
+    except ValueError:  # a record runs past the end
+        return None
+    return [out[i] for i in index]
 
 
 def _weld_pairs(shape, meshed: dict) -> tuple[list, list]:
@@ -393,7 +460,7 @@ def _lattice_deviation(faces: list) -> float:
     return worst
 
 
-def _uv_samples(face, tri, v: np.ndarray, t: np.ndarray):
+def _uv_samples(face, tri, v: np.ndarray, t: np.ndarray, *, uv: np.ndarray | None = None):
     """A face's samples for :func:`_uv_deviation`: ``(p3, p2, bound)``, or a float when no projection is needed.
 
     ``p3`` (M, 3): triangle centroids, then edge midpoints (each edge once);
@@ -401,7 +468,7 @@ def _uv_samples(face, tri, v: np.ndarray, t: np.ndarray):
     ``bound`` (M,): ``|S(p2) - p3|``, an upper bound of each sample's distance
     to the surface (``S(p2)`` is a point of it). Elementary surfaces give their
     closed-form maximum (:func:`analytic_surface_distance`), a face without UV
-    nodes BRepMesh's figure.
+    nodes BRepMesh's figure. ``uv`` (n, 2): the UV nodes, when the caller has them.
     """
     third = 1 / 3
     # Each edge inside the face is shared by two triangles: its midpoint is
@@ -420,7 +487,9 @@ def _uv_samples(face, tri, v: np.ndarray, t: np.ndarray):
         return float(exact.max())
     if not tri.HasUVNodes():
         return float(tri.Deflection())
-    p2 = samples(np.array([tri.UVNode(i).Coord() for i in range(1, tri.NbNodes() + 1)], dtype=np.float64))
+    if uv is None:
+        uv = np.array([tri.UVNode(i).Coord() for i in range(1, tri.NbNodes() + 1)], dtype=np.float64)
+    p2 = samples(uv)
     value = surf.Value
     # Python floats, not numpy rows: unpacking a row into scalars costs more than the evaluation.
     s3 = np.array([value(a, b).Coord() for a, b in p2.tolist()])
@@ -430,7 +499,8 @@ def _uv_samples(face, tri, v: np.ndarray, t: np.ndarray):
 def _uv_deviation(faces: list, *, floor: float = 0.0, max_projections: int = 256) -> float:
     """Largest distance from triangle centroids and edge midpoints to their faces' surfaces.
 
-    ``faces``: ``(face, tri, v, t)`` per face. On free-form surfaces each
+    ``faces``: ``(face, tri, v, t)`` per face, optionally with the UV nodes
+    ``(face, tri, v, t, uv)``. On free-form surfaces each
     sample's UV bound (:func:`_uv_samples`) is loose where the parametrisation
     is uneven (sphere poles; 25x the exact distance in the median on
     ``occt_shell1_open.brep``). Samples are taken in order of decreasing UV
@@ -460,8 +530,8 @@ def _uv_deviation(faces: list, *, floor: float = 0.0, max_projections: int = 256
     """
     best = 0.0
     bounds, owner, p3s, p2s, per_face = [], [], [], [], []
-    for face, tri, v, t in faces:
-        got = _uv_samples(face, tri, v, t)
+    for face, tri, v, t, *uv in faces:
+        got = _uv_samples(face, tri, v, t, uv=uv[0] if uv else None)
         if isinstance(got, float):
             best = max(best, got)
             continue
@@ -609,13 +679,22 @@ def _extract(shape, request: float, *, curvature_enough: float = math.inf):
     curvature = 0.0
     base = 0
     round_faces: list = []  # (centre or axis point, axis or None, radius, v, t) of spheres and cylinders
-    measure: list = []  # (face, tri, v, t) of free-form faces whose BRepMesh figure exceeds the request
+    measure: list = []  # (face, tri, v, t, uv) of free-form faces whose BRepMesh figure exceeds the request
     lattice_faces: list = []  # (is_cone, origin, axis, p, q, v, t) of cones and tori
+    meshed_faces = []  # (fid, face, tri, loc)
     for fid, face in enumerate(indexed(shape, _FACE)):
-        got = _face_nodes(face)
-        if got is None:
-            continue
-        tri, loc, v, t = got
+        loc = TopLoc_Location()
+        tri = BRep_Tool.Triangulation_s(face, loc)
+        if tri is not None and tri.NbTriangles() > 0:
+            meshed_faces.append((fid, face, tri, loc))
+    bulk = _bulk_triangulations([m[2] for m in meshed_faces])
+    for k, (fid, face, tri, loc) in enumerate(meshed_faces):
+        if bulk is None:
+            _, _, v, t = _face_nodes(face)
+            uv = None
+        else:
+            v, t, uv = bulk[k]
+            v, t = _placed_nodes(face, loc, v, t)
         surf = BRepAdaptor_Surface(face)
         kind = surf.GetType()
         # Elementary faces: the deviation itself (BRepMesh's own figure missed the
@@ -648,7 +727,7 @@ def _extract(shape, request: float, *, curvature_enough: float = math.inf):
             reached = float(tri.Deflection())
             if reached > request:
                 # Measured after every other face, above the maximum they reach.
-                measure.append((face, tri, v, t))
+                measure.append((face, tri, v, t, uv))
                 reached = 0.0
         worst = max(worst, reached)
         if curvature < curvature_enough:

@@ -324,6 +324,34 @@ def test_weld_is_topological_for_faces_with_locations():
         assert (counts == 2).all()
 
 
+@needs_data
+@pytest.mark.parametrize("name", ["occt_Motor-c.brep", "occt_shell1_open.brep"])
+def test_bulk_triangulation_read_is_node_by_node_bit_for_bit(name):
+    """The BinTools stream gives OCP's own nodes, triangles and UV nodes, also for a triangulation listed twice."""
+    from OCP.BRep import BRep_Tool
+    from OCP.TopLoc import TopLoc_Location
+
+    from distmap.converters import _cad_mesh as cm
+
+    m = cad.read_cad(CAD / name)
+    tris = []
+    for meshed in cm._mesh_bodies_raw(list(m.bodies), 0.5, 0.5):
+        for face in cm.indexed(meshed, cm._FACE):
+            tri = BRep_Tool.Triangulation_s(face, TopLoc_Location())
+            if tri is not None:
+                tris.append(tri)
+    tris = tris + tris[:3]  # the first three again: written once, read back for each
+    got = cm._bulk_triangulations(tris)
+    assert got is not None and len(got) == len(tris) > 50
+    for tri, (v, t, uv) in zip(tris, got):
+        n = tri.NbNodes()
+        np.testing.assert_array_equal(v, [tri.Node(i).Coord() for i in range(1, n + 1)])
+        np.testing.assert_array_equal(t, [tri.Triangle(i).Get() for i in range(1, tri.NbTriangles() + 1)])
+        assert (uv is None) == (not tri.HasUVNodes())
+        if uv is not None:
+            np.testing.assert_array_equal(uv, [tri.UVNode(i).Coord() for i in range(1, n + 1)])
+
+
 def test_quiet_nests_and_restores_the_printers_once():
     from OCP.Message import Message
 
