@@ -218,7 +218,10 @@ class Topology:
 
         Caps pay only for holes in a surface, not for an open sheet or a soup: a mesh
         with more than ``max_loops`` loops, or whose caps' area exceeds ``max_area``
-        times its own, is not capped.
+        times its own, is not capped. Nor is one with a crack: a loop most of whose
+        vertices lie on another loop (unwelded seams, as in an STL of a CAD part),
+        within 1e-3 of its mean edge length; such loops separate nothing, so capping
+        them costs and gains nothing.
         """
         _, counts, same_dir = self.edges
         if not (counts == 1).any() or (counts > 2).any() or ((counts == 2) & (same_dir > 0)).any():
@@ -248,6 +251,16 @@ class Topology:
         if loops > max_loops:
             return None
         lp = loop_of[run[:, 0]]
+        if loops > 1:
+            from scipy.spatial import cKDTree
+
+            p = pos[run[:, 0]]
+            edge = np.bincount(lp, np.linalg.norm(pos[run[:, 1]] - p, axis=1)) / np.bincount(lp)
+            d, j = cKDTree(p).query(p, k=2)
+            other = np.where(lp[j[:, 0]] != lp, d[:, 0], d[:, 1])  # first hit may be the vertex itself
+            crack = (other <= 1e-3 * edge[lp]) & (lp[np.where(lp[j[:, 0]] != lp, j[:, 0], j[:, 1])] != lp)
+            if (np.bincount(lp, crack) > 0.5 * np.bincount(lp)).any():
+                return None
         centres = np.zeros((loops, 3))
         np.add.at(centres, lp, pos[run[:, 0]])
         centres /= np.bincount(lp, minlength=loops)[:, None]

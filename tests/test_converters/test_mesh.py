@@ -460,6 +460,17 @@ def test_hole_caps_close_simple_loops_and_refuse_the_rest():
     nv = np.concatenate([bv, [[3.0, 3.0, 3.0]]])
     nf = np.concatenate([bf, [[e[0], e[1], len(bv)]]])  # a fin: three faces on one edge
     assert Topology(nv, nf).hole_caps() is None
+    # A crack: an icosphere's top cap on vertices of its own, 1e-12 away (an unwelded seam).
+    iv, jf = icosphere(2)
+    top = iv[jf].mean(1)[:, 2] > 0.7
+    used = np.unique(jf[top])
+    shifted = np.concatenate([iv, iv[used] + 1e-12])
+    remap = np.arange(len(iv))
+    remap[used] = len(iv) + np.arange(len(used))
+    cracked = np.concatenate([jf[~top], remap[jf[top]]])
+    assert Topology(shifted, cracked).diagnostics().boundary_edges > 0
+    assert Topology(shifted, cracked).hole_caps() is None
+    assert Topology(iv, jf[~top]).hole_caps().loops == 1  # the same hole without its lid
 
 
 def test_capped_signs_equal_exact_winding_numbers_at_every_voxel_of_a_wavy_hole():
