@@ -370,16 +370,6 @@ def box_gradient_bounds(centres, half, segments, weights):
     return out
 
 
-@njit
-def octant_gradient_bounds(block_origins, segments, weights):
-    """(N, 8) bounds on ``|grad w|`` over each block's 4^3 octants (see :func:`block_gradient_bounds`).
-
-    Octant ``q = (x >> 2) * 4 + (y >> 2) * 2 + (z >> 2)``; ``inf`` where an open edge
-    comes within a voxel of the octant.
-    """
-    return cell_gradient_bounds(block_origins, segments, weights, 4)
-
-
 @njit(parallel=True)
 def cell_gradient_bounds(block_origins, segments, weights, cell):
     """(N, (8 / cell)^3) bounds on ``|grad w|`` over each block's ``cell^3`` cells.

@@ -563,7 +563,7 @@ def test_gradient_bound_exceeds_the_true_winding_gradient():
         ok = np.isfinite(bound)
         assert np.all(fd[ok][off[ok]] <= bound[ok, None].repeat(6, 1)[off[ok]] * 1.0001)
     # Per octant: each point against its own octant's bound.
-    g8 = kw.octant_gradient_bounds(origins, s6, net.astype(float))
+    g8 = kw.cell_gradient_bounds(origins, s6, net.astype(float), 4)
     local = np.floor(pts - origins[:, None, :]).astype(int)
     q = (local[..., 0] >> 2) * 4 + (local[..., 1] >> 2) * 2 + (local[..., 2] >> 2)
     mine = np.take_along_axis(g8, q, axis=1)
@@ -589,8 +589,6 @@ def test_cell_gradient_bounds_exceed_the_true_winding_gradient_at_voxel_centres(
     g = kw.cell_gradient_bounds(origins, s6, net.astype(float), cell)
     m = 8 // cell
     assert g.shape == (40, m ** 3)
-    if cell == 4:
-        np.testing.assert_array_equal(g, kw.octant_gradient_bounds(origins, s6, net.astype(float)))
     local = rng.integers(0, 8, size=(40, 30, 3))
     pts = (origins[:, None, :] + local).astype(float)
     fd = _winding_gradient_norm(pts, t9)
@@ -602,7 +600,7 @@ def test_cell_gradient_bounds_exceed_the_true_winding_gradient_at_voxel_centres(
     assert np.all(fd[ok] <= mine[ok] * 1.0001)
     # Smaller cells are never looser than the block's octants that hold them.
     if cell == 2:
-        g8 = kw.octant_gradient_bounds(origins, s6, net.astype(float))
+        g8 = kw.cell_gradient_bounds(origins, s6, net.astype(float), 4)
         parent = np.array([((i // 2) * 2 + (j // 2)) * 2 + (k // 2) for i in range(4) for j in range(4) for k in range(4)])
         fin = np.isfinite(g8[:, parent])
         assert np.all(g[fin] <= g8[:, parent][fin] * 1.0001)
