@@ -205,7 +205,7 @@ class Topology:
         e = np.where((net > 0)[:, None], ends, ends[:, ::-1])[keep]
         return pos[e], np.abs(net[keep])
 
-    def hole_caps(self, *, max_area: float = 0.5, max_loops: int = 1024) -> HoleCaps | None:
+    def hole_caps(self, *, max_area: float = 0.25, max_loops: int = 1024) -> HoleCaps | None:
         """Fans closing the boundary loops, or None when the holes are not simple loops.
 
         Capping needs a mesh whose only open edges are boundary edges (no non-manifold

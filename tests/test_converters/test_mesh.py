@@ -428,11 +428,11 @@ def test_winding_signs_near_a_hole_equal_exact_winding_numbers(caps):
 # -- holes closed by caps -----------------------------------------------------------------
 def wavy_holes(subdiv=4):
     """An icosphere with a wavy hole around the top and a round one at the bottom: the top
-    loop rises and falls by 0.25, so its fan cap is far from where ``|w| = 1/2``."""
+    loop rises and falls by 0.2, so its fan cap is far from where ``|w| = 1/2``."""
     v, f = icosphere(subdiv, radius=1.0)
     c = v[f].mean(1)
     theta = np.arctan2(c[:, 1], c[:, 0])
-    keep = (c[:, 2] < 0.6 + 0.25 * np.sin(3 * theta)) & (c[:, 2] > -0.85)
+    keep = (c[:, 2] < 0.75 + 0.2 * np.sin(3 * theta)) & (c[:, 2] > -0.95)
     return v, f[keep]
 
 
@@ -487,7 +487,7 @@ def test_capped_signs_equal_exact_winding_numbers_at_every_voxel_of_a_wavy_hole(
     ijk = (g.leaf_origins[:, None, :] + off[None]).reshape(-1, 3)
     val = g.leaf_values.reshape(-1)
     # Every voxel near the wavy loop's cap, and a sample of the rest.
-    cap_zone = (np.abs(ijk[:, 2] * h - 0.6) < 0.3) & (np.hypot(ijk[:, 0], ijk[:, 1]) * h < 0.9)
+    cap_zone = (np.abs(ijk[:, 2] * h - 0.75) < 0.25) & (np.hypot(ijk[:, 0], ijk[:, 1]) * h < 0.75)
     rest = np.random.default_rng(0).choice(np.flatnonzero(~cap_zone), 20000, replace=False)
     pick = np.concatenate([np.flatnonzero(cap_zone), rest])
     ijk, val = ijk[pick], val[pick]
