@@ -205,7 +205,7 @@ class Topology:
         e = np.where((net > 0)[:, None], ends, ends[:, ::-1])[keep]
         return pos[e], np.abs(net[keep])
 
-    def hole_caps(self, *, max_area: float = 0.25, max_loops: int = 1024) -> HoleCaps | None:
+    def hole_caps(self, *, max_loops: int = 1024) -> HoleCaps | None:
         """Fans closing the boundary loops, or None when the holes are not simple loops.
 
         Capping needs a mesh whose only open edges are boundary edges (no non-manifold
@@ -216,9 +216,8 @@ class Topology:
         cap triangles (a loop whose centre lies on one of its edges' lines) would leave
         gaps in that surface, so such a mesh is not capped either.
 
-        Caps pay only for holes in a surface, not for an open sheet or a soup: a mesh
-        with more than ``max_loops`` loops, or whose caps' area exceeds ``max_area``
-        times its own, is not capped. Nor is one with a crack: a loop most of whose
+        A mesh with more than ``max_loops`` loops is not capped (a soup's every
+        triangle is a loop). Nor is one with a crack: a loop most of whose
         vertices lie on another loop (unwelded seams, as in an STL of a CAD part),
         within 1e-3 of its mean edge length; such loops separate nothing, so capping
         them costs and gains nothing.
@@ -268,7 +267,7 @@ class Topology:
         verts = np.concatenate([pos, centres])
         c = verts[capf]
         area = 0.5 * np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), axis=1)
-        if not (area > 0.0).all() or area.sum() > max_area * float(self.face_geometry[1].sum()):
+        if not (area > 0.0).all():
             return None
         return HoleCaps(vertices=verts, faces=capf, loop=lp, loops=loops)
 

@@ -293,6 +293,23 @@ def _block_grid(origins: np.ndarray, limit: int, h: float, box=None):
     return grid, glo, int(n_empty)
 
 
+def _enclosing_caps(caps, tris: np.ndarray, tree, h: float):
+    """``caps``, or None where a loop's fan lies on the faces (most of its triangles'
+    centroids within 1e-3 voxel of them).
+
+    A flat open sheet's fan lies in the sheet, and a soup triangle's fan is the
+    triangle: they close no volume, so the capped regions would separate nothing and
+    :func:`~distmap.converters._sign.uncap` would evaluate the whole band one voxel
+    at a time; such meshes keep the seeds.
+    """
+    c = caps.vertices[caps.faces].mean(axis=1) / h
+    d2, _ = _bvh.nearest_triangles(np.ascontiguousarray(c), tris, *tree, 1e-3)
+    on = d2 < 1e-6
+    if (np.bincount(caps.loop, on, minlength=caps.loops) > 0.5 * np.bincount(caps.loop, minlength=caps.loops)).any():
+        return None
+    return caps
+
+
 def _inside_tiles(block_coords: np.ndarray):
     """Level-1 tiles at the given block coordinates, folded into level 2/3 where complete."""
     from distmap.converters._band import merge_tiles
@@ -465,6 +482,10 @@ def mesh_to_sdf(
     diag = topo.diagnostics()
     # Holes closed by caps for the regions (a non-watertight mesh's auto sign is winding).
     caps = topo.hole_caps() if cap_holes and requested in (Sign.AUTO, Sign.WINDING) else None
+    mesh_tree = None
+    if caps is not None:
+        mesh_tree = _bvh.triangle_bvh(tris, 8)
+        caps = _enclosing_caps(caps, tris, mesh_tree, h)
     stages.mark("checks")
     # The surface that separates regions: the faces, then the caps (indices from len(f)).
     sep_tris, sep_topo = tris, topo
@@ -511,7 +532,7 @@ def mesh_to_sdf(
     field = sign_band(method, ctx)
     if caps is not None:
         mesh_ctx = SignContext(tris, topo, origins, dist, nearest, block_grid, glo, labels, regions, voxel_size=h)
-        mesh_ctx.bvh = _bvh.build_bvh(np.ascontiguousarray(tlo[:len(f)]), np.ascontiguousarray(thi[:len(f)]), 8)
+        mesh_ctx.bvh = mesh_tree
         # Voxels nearest to a cap: their distance to the faces (bit for bit the band's:
         # the same exact test, ties to the lowest index, nothing at or beyond the width).
         flat = np.flatnonzero(nearest.reshape(-1) >= len(f))

@@ -473,6 +473,25 @@ def test_hole_caps_close_simple_loops_and_refuse_the_rest():
     assert Topology(iv, jf[~top]).hole_caps().loops == 1  # the same hole without its lid
 
 
+def test_caps_that_close_no_volume_are_not_used():
+    """A flat sheet's fan lies in the sheet, a soup triangle's fan is the triangle itself."""
+    g = np.stack(np.meshgrid(np.linspace(0, 1, 9), np.linspace(0, 1, 9), indexing="ij"), -1).reshape(-1, 2)
+    sv = np.concatenate([g, np.zeros((len(g), 1))], 1)
+    i, j = np.meshgrid(np.arange(8), np.arange(8), indexing="ij")
+    a = (i * 9 + j).ravel()
+    sf = np.concatenate([np.stack([a, a + 9, a + 10], 1), np.stack([a, a + 10, a + 1], 1)])
+    r = mesh_to_sdf(sv, sf, voxel_size=0.05, sign="winding")
+    assert r.grid.metadata["sign_hole_caps"] == 0
+    soup_v = np.random.default_rng(2).uniform(0, 1, (30, 3))
+    r = mesh_to_sdf(soup_v, np.arange(30).reshape(10, 3), voxel_size=0.05, sign="winding")
+    assert r.grid.metadata["sign_hole_caps"] == 0
+    # Bent up into a bowl, the same sheet's fan encloses a volume and is used.
+    bowl = sv.copy()
+    bowl[:, 2] = 2.0 * ((sv[:, 0] - 0.5) ** 2 + (sv[:, 1] - 0.5) ** 2)
+    r = mesh_to_sdf(bowl, sf, voxel_size=0.05, sign="winding")
+    assert r.grid.metadata["sign_hole_caps"] == 1
+
+
 def test_capped_signs_equal_exact_winding_numbers_at_every_voxel_of_a_wavy_hole():
     """Active and inactive voxels of every leaf, and the tiles, against exact winding
     numbers of the open mesh; the caps alone would be wrong where the loop rises."""

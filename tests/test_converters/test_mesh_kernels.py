@@ -848,7 +848,7 @@ def _wavy_caps(subdiv=3, radius=20.0, centre=(30.3, 30.1, 30.2)):
     c = v[f].mean(1) - centre
     theta = np.arctan2(c[:, 1], c[:, 0])
     f = f[(c[:, 2] < radius * (0.75 + 0.2 * np.sin(3 * theta))) & (c[:, 2] > -0.95 * radius)]
-    caps = Topology(v, f).hole_caps(max_area=1.0)  # the kernels, not the policy
+    caps = Topology(v, f).hole_caps()
     order = np.argsort(caps.loop, kind="stable")
     tris = np.ascontiguousarray(caps.vertices[caps.faces[order]].reshape(-1, 9))
     start = np.searchsorted(caps.loop[order], np.arange(caps.loops + 1)).astype(np.int64)
