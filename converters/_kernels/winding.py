@@ -468,8 +468,7 @@ def cap_classes(block_origins, blocks, dist, tris, start, ball_centre, ball_radi
     (:func:`_edge_field`) times the radius; a block first, then halves of undecided
     boxes down to single voxels, which are summed exactly. The ``lo`` test is only
     needed where a voxel is in the band (finite ``dist``): elsewhere only the sign
-    (``hi``) matters. Bit 0 is conservative down to 2^3 cells: a cell whose interval
-    straddles ``lo`` but stays below ``hi`` is flagged whole. Per block, caps whose ball bound (:func:`cap_winding_bounds`) is
+    (``hi``) matters. Per block, caps whose ball bound (:func:`cap_winding_bounds`) is
     below 1e-4 enter as that bound, and caps whose own interval over the block is
     narrower than 0.01 as that interval; only the others are summed in smaller boxes.
 
@@ -577,10 +576,8 @@ def cap_classes(block_origins, blocks, dist, tris, start, ball_centre, ball_radi
             code = -1
             if w + r < lo:
                 code = 0
-            elif w + r < hi and (w - r > lo or not has or size == 2):
-                # Boxes without a band voxel need only the sign; 2^3 cells that straddle
-                # lo are all flagged rather than summed voxel by voxel.
-                code = 1 if has else 0
+            elif w + r < hi and (w - r > lo or not has):
+                code = 1 if has else 0  # boxes without a band voxel need only the sign
             if code >= 0:
                 for x in range(x0, x0 + size):
                     for y in range(y0, y0 + size):
