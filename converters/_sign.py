@@ -92,6 +92,8 @@ PARITY_RAYS = np.array([
     [0.1573194, 0.7314286, -0.6636210],
 ])
 _LEAF_SIZE = 8
+#: ``ijk`` offset of each of a block's 512 voxels, in offset order ``x*64 + y*8 + z``.
+_OFFSETS = np.stack(np.meshgrid(np.arange(8), np.arange(8), np.arange(8), indexing="ij"), -1).reshape(512, 3)
 
 
 class Sign(StrEnum):
@@ -588,7 +590,8 @@ def uncap(field: SignField, ctx: SignContext, mesh_winding, cap_tris: np.ndarray
     bound = _wn.cap_winding_bounds(ctx.block_origins + 3.5, 3.5 * np.sqrt(3.0), centre, radius, area)
     near = np.flatnonzero(bound > lo)
     # Blocks with no band voxel of the open mesh (the caps' own band) only become tiles,
-    # by their majority: as empty blocks of the open mesh, they take the sign at the centre.
+    # by their majority; where the caps may flip a block's centre, the block takes the
+    # open mesh's sign there, as an empty block of the open mesh would.
     quiet = ~np.isfinite(ctx.dist[near]).any(axis=1)
     if quiet.any():
         qb = near[quiet]
@@ -622,9 +625,6 @@ def uncap(field: SignField, ctx: SignContext, mesh_winding, cap_tris: np.ndarray
     logger.debug("caps: %d loops, %d blocks near them, %d evaluations of the open mesh", loops, len(near),
                  evaluations - field.evaluations)
     return SignField(inside, grid_inside, uncertain, field.regions, field.split_regions, evaluations)
-
-
-_OFFSETS = np.stack(np.meshgrid(np.arange(8), np.arange(8), np.arange(8), indexing="ij"), -1).reshape(512, 3)
 
 
 def sign_band(method: Sign, ctx: SignContext) -> SignField:
