@@ -63,6 +63,7 @@ from distmap.converters._kernels import pseudonormal as _pn
 from distmap.converters._kernels import winding as _wn
 from distmap.converters._topology import MeshDiagnostics, Topology
 from distmap.errors import InvalidInputError
+from distmap.formats.grid import LEAF_OFFSETS
 
 __all__ = ["Sign", "SignField", "SignContext", "coerce_sign", "choose_sign", "sign_band", "uncap"]
 
@@ -92,8 +93,6 @@ PARITY_RAYS = np.array([
     [0.1573194, 0.7314286, -0.6636210],
 ])
 _LEAF_SIZE = 8
-#: ``ijk`` offset of each of a block's 512 voxels, in offset order ``x*64 + y*8 + z``.
-_OFFSETS = np.stack(np.meshgrid(np.arange(8), np.arange(8), np.arange(8), indexing="ij"), -1).reshape(512, 3)
 
 
 class Sign(StrEnum):
@@ -607,7 +606,7 @@ def uncap(field: SignField, ctx: SignContext, mesh_winding, cap_tris: np.ndarray
         now = was.copy()
         far = np.argwhere(classes & 2)
         if len(far):
-            pts = (ctx.block_origins[near[far[:, 0]]] + _OFFSETS[far[:, 1]]).astype(np.float64)
+            pts = (ctx.block_origins[near[far[:, 0]]] + LEAF_OFFSETS[far[:, 1]]).astype(np.float64)
             now[far[:, 0], far[:, 1]] = mesh_winding(pts)[0]
             evaluations += len(far)
         inside[near] = now

@@ -44,7 +44,7 @@ from distmap.converters._sign import Sign, SignContext, choose_sign, coerce_sign
 from distmap.converters._topology import MeshDiagnostics, Topology
 from distmap.errors import InvalidInputError, ResourceLimitError
 from distmap.formats import _grid_kernels as _gk
-from distmap.formats.grid import LEAF_DIM, Grid, GridClass, GridSet
+from distmap.formats.grid import LEAF_DIM, LEAF_OFFSETS, Grid, GridClass, GridSet
 from distmap.formats.transform import Transform, check_voxel_size
 
 __all__ = [
@@ -572,8 +572,7 @@ def mesh_to_sdf(
                 f"{h:g}), over the limit of {_gib(limit)}; use a larger voxel size or fill_interior=False"
             )
         fo = tile_blocks * LEAF_DIM
-        off = np.stack(np.meshgrid(np.arange(8), np.arange(8), np.arange(8), indexing="ij"), -1).reshape(-1, 3)
-        pts = (fo[:, None, :] + off[None]).reshape(-1, 3).astype(np.float64)
+        pts = (fo[:, None, :] + LEAF_OFFSETS[None]).reshape(-1, 3).astype(np.float64)
         d2, _ = _bvh.nearest_triangles(pts, tris, *ctx.bvh, np.inf)
         fv = (-np.sqrt(d2) * h).astype(np.float32).reshape(-1, 512)
         leaf_origins = np.concatenate([leaf_origins, fo])

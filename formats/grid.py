@@ -37,6 +37,7 @@ from distmap.formats.transform import Transform
 
 __all__ = [
     "LEAF_DIM",
+    "LEAF_OFFSETS",
     "TILE_SPANS",
     "GridClass",
     "Grid",
@@ -49,6 +50,9 @@ __all__ = [
 LEAF_LOG2 = 3
 LEAF_DIM = 1 << LEAF_LOG2
 LEAF_VOXELS = LEAF_DIM**3
+#: (512, 3) int64 ``ijk`` offset of each voxel of a leaf, in value order ``x*64 + y*8 + z``.
+LEAF_OFFSETS = np.stack(np.meshgrid(*[np.arange(LEAF_DIM)] * 3, indexing="ij"), -1).reshape(LEAF_VOXELS, 3)
+LEAF_OFFSETS.setflags(write=False)
 #: Edge length in voxels of a tile at each level (OpenVDB 5-4-3 tree).
 TILE_SPANS = {1: 8, 2: 128, 3: 4096}
 _TILE_LOG2 = {1: 3, 2: 7, 3: 12}
