@@ -222,10 +222,10 @@ class Topology:
         within 1e-3 of its mean edge length; such loops separate nothing, so capping
         them costs and gains nothing.
         """
-        _, counts, same_dir = self.edges
-        if not (counts == 1).any() or (counts > 2).any() or ((counts == 2) & (same_dir > 0)).any():
+        d = self._diagnostics
+        if d.boundary_edges == 0 or d.nonmanifold_edges or d.inconsistent_edges:
             return None
-        ids, pos = self.weld
+        _, pos = self.weld
         _, ends, fwd, bwd = self._edge_table
         one = (fwd + bwd) == 1
         # Each boundary edge as its face runs it.
@@ -237,6 +237,8 @@ class Topology:
         nxt[run[:, 0]] = run[:, 1]
         loop_of = np.full(n, -1, np.int64)
         loops = 0
+        # With one edge in and one out at every boundary vertex, following the edges
+        # from any of them comes back to it: each walk is one loop.
         for a in run[:, 0]:
             if loop_of[a] >= 0:
                 continue
@@ -244,25 +246,25 @@ class Topology:
             while loop_of[x] < 0:
                 loop_of[x] = loops
                 x = nxt[x]
-            if x != a:
-                return None  # cannot happen with in = out = 1, kept as a guard
             loops += 1
         if loops > max_loops:
             return None
         lp = loop_of[run[:, 0]]
+        size = np.bincount(lp, minlength=loops)
+        p = pos[run[:, 0]]
         if loops > 1:
             from scipy.spatial import cKDTree
 
-            p = pos[run[:, 0]]
-            edge = np.bincount(lp, np.linalg.norm(pos[run[:, 1]] - p, axis=1)) / np.bincount(lp)
-            d, j = cKDTree(p).query(p, k=2)
-            other = np.where(lp[j[:, 0]] != lp, d[:, 0], d[:, 1])  # first hit may be the vertex itself
-            crack = (other <= 1e-3 * edge[lp]) & (lp[np.where(lp[j[:, 0]] != lp, j[:, 0], j[:, 1])] != lp)
-            if (np.bincount(lp, crack) > 0.5 * np.bincount(lp)).any():
+            edge = np.bincount(lp, np.linalg.norm(pos[run[:, 1]] - p, axis=1), minlength=loops) / size
+            dd, j = cKDTree(p).query(p, k=2)
+            col = (lp[j[:, 0]] == lp).astype(np.intp)  # the first hit is usually the vertex itself
+            k = np.arange(len(p))
+            crack = (lp[j[k, col]] != lp) & (dd[k, col] <= 1e-3 * edge[lp])
+            if (np.bincount(lp, crack, minlength=loops) > 0.5 * size).any():
                 return None
         centres = np.zeros((loops, 3))
-        np.add.at(centres, lp, pos[run[:, 0]])
-        centres /= np.bincount(lp, minlength=loops)[:, None]
+        np.add.at(centres, lp, p)
+        centres /= size[:, None]
         capf = np.stack([run[:, 1], run[:, 0], n + lp], axis=1)
         verts = np.concatenate([pos, centres])
         c = verts[capf]
