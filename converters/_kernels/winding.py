@@ -509,7 +509,6 @@ def cap_classes(block_origins, blocks, dist, tris, start, ball_centre, ball_radi
         # The block's fixed part: w0 +- r0 from far and smooth caps.
         w0 = 0.0
         r0 = 0.0
-        refine = False
         for k in range(n_caps):
             dx = ox + 3.5 - ball_centre[k, 0]
             dy = oy + 3.5 - ball_centre[k, 1]
@@ -527,10 +526,9 @@ def cap_classes(block_origins, blocks, dist, tris, start, ball_centre, ball_radi
             else:
                 near[nn] = k
                 nn += 1
-                refine = True
         # Boxes (x0, y0, z0, size) still to classify: a stack, 7 per level at most.
         stack = np.empty((32, 4), np.int64)
-        if refine:
+        if nn > 0:
             stack[0, 0] = 0
             stack[0, 1] = 0
             stack[0, 2] = 0
@@ -540,7 +538,7 @@ def cap_classes(block_origins, blocks, dist, tris, start, ball_centre, ball_radi
             # Every cap is far or smooth over the block: one interval decides, or else
             # both bits are set (a threshold falls within 0.01 per cap of w0).
             w = abs(w0)
-            code = 0 if w + r0 < lo else (1 if w + r0 < hi and w - r0 > lo else (1 if w + r0 < hi else 3))
+            code = 0 if w + r0 < lo else (1 if w + r0 < hi else 3)
             for v in range(512):
                 out[i, v] = code if dist[b, v] < np.inf else code & 2
             top = 0
