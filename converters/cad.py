@@ -73,6 +73,7 @@ from types import MappingProxyType
 import numpy as np
 
 from distmap._deps import optional_import
+from distmap._jit import thread_map
 from distmap.errors import FormatError, InvalidInputError, ResourceLimitError
 from distmap.formats.grid import Grid, GridClass, GridSet
 from distmap.formats.transform import check_voxel_size
@@ -678,13 +679,31 @@ def _convert_bodies(bodies, *, name, h, ext_w, int_w, fill_interior, sign, defle
         # call; groups are united by the voxelwise minimum, which keeps contact
         # faces between touching parts right (one mesh of all parts would need
         # winding numbers there, several times slower).
-        per_group = []
-        for group in _disjoint_groups(mesh, len(bodies)):
+        def group_grid(group):
             t = mesh.triangles[np.isin(mesh.body_ids, group)]
             used, tri = np.unique(t, return_inverse=True)
-            res = _mesh.mesh_to_sdf(mesh.vertices[used], tri.reshape(-1, 3).astype(np.int32), sign="pseudonormal",
-                                    name=name, **widths)
-            per_group.append(res.grid)
+            return _mesh.mesh_to_sdf(mesh.vertices[used], tri.reshape(-1, 3).astype(np.int32),
+                                     sign="pseudonormal", name=name, **widths).grid
+
+        groups = _disjoint_groups(mesh, len(bodies))
+        # Groups on threads of their own (single-threaded kernels) when they are
+        # small, where waking OpenMP threads for each parallel loop costs more than
+        # the loops, or balanced; a dominant group is faster with parallel kernels.
+        # Measured at 64 / 256 voxels, one after the other against threads:
+        # occt_Motor-c.brep (largest group 37% of the area) 0.135 / 0.83 s against
+        # 0.073 / 0.63 s; pythonocc_as1-oc-214.stp (54%) 0.100 / 0.90 s against
+        # 0.081 / 1.13 s.
+        c = mesh.vertices[mesh.triangles]
+        tri_area = 0.5 * np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), axis=1) / (h * h)
+        area = np.array([tri_area[np.isin(mesh.body_ids, g)].sum() for g in groups])  # in voxel faces
+        order = np.argsort(-area, kind="stable")  # largest first, so that the threads finish together
+        if area.sum() < 30_000 or area.max() <= 0.45 * area.sum():
+            grids = thread_map(group_grid, [groups[k] for k in order])
+        else:
+            grids = [group_grid(groups[k]) for k in order]
+        per_group = [None] * len(groups)  # united in group order
+        for k, grid in zip(order, grids):
+            per_group[k] = grid
         method = "pseudonormal"
         if len(per_group) == 1:
             grid = per_group[0]

@@ -919,6 +919,20 @@ def test_touching_solids_unite_by_minimum_like_winding_numbers():
     assert (values[~outside] <= 0).all()
 
 
+def test_groups_of_bodies_on_threads_unite_as_one_after_the_other(monkeypatch):
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox, BRepPrimAPI_MakeSphere
+    from OCP.gp import gp_Pnt
+
+    shapes = [BRepPrimAPI_MakeBox(gp_Pnt(0, 0, 0), 4.0, 4.0, 4.0).Shape(),
+              BRepPrimAPI_MakeBox(gp_Pnt(3, 1, 1), 4.0, 2.0, 2.0).Shape(),  # overlaps the first
+              BRepPrimAPI_MakeSphere(gp_Pnt(4, 2, 3.5), 1.5).Shape()]  # overlaps both
+    model = cad.as_cad_model(shapes)
+    spread = cad.cad_to_sdf(model, voxel_size=0.25).grids.surface
+    assert spread.metadata["cad_sign_method"].startswith("pseudonormal per group of disjoint bodies (3)")
+    monkeypatch.setattr(cad, "thread_map", lambda fn, items: [fn(x) for x in items])
+    assert spread.equals(cad.cad_to_sdf(model, voxel_size=0.25).grids.surface)
+
+
 def test_exact_distance_of_overlapping_solids_is_their_union_by_minimum():
     from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
     from OCP.gp import gp_Pnt
