@@ -44,6 +44,7 @@ from OCP.TopExp import TopExp
 from OCP.TopLoc import TopLoc_Location
 from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Face, TopoDS_Iterator
 
+from distmap.converters._kernels import cad_deviation as _kdev
 from distmap.converters._cad_occt import ShapeMap, indexed, part_of, quiet, shape_list
 from distmap.converters._cad_topology import CadBody
 
@@ -348,6 +349,7 @@ def _nearest_on_triangles(p0: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.nd
 #: lattice's maximum, where centroids and edge midpoints were 3% low).
 _LATTICE = np.array([(i, j, 8 - i - j) for i in range(9) for j in range(9 - i)
                      if max(i, j, 8 - i - j) < 8], dtype=np.float64) / 8.0
+_LATTICE_CENTROID = np.vstack([_LATTICE, [1 / 3, 1 / 3, 1 / 3]])
 
 
 def analytic_triangle_deviation(surf: BRepAdaptor_Surface, v: np.ndarray, t: np.ndarray) -> float | None:
@@ -381,24 +383,34 @@ def analytic_triangle_deviation(surf: BRepAdaptor_Surface, v: np.ndarray, t: np.
             if len(t) else 0.0
     if kind not in (GeomAbs_SurfaceType.GeomAbs_Cone, GeomAbs_SurfaceType.GeomAbs_Torus):
         return None
-    w = np.vstack([_LATTICE, [1 / 3, 1 / 3, 1 / 3]])
+    w = _LATTICE_CENTROID
     pts = (w[:, 0, None, None] * a[None] + w[:, 1, None, None] * b[None] + w[:, 2, None, None] * c[None]).reshape(-1, 3)
     d = analytic_surface_distance(surf, pts)
     return float(d.max()) if len(d) else 0.0
 
 
-def _round_deviation(faces: list) -> float:
+def _owner_max(values: np.ndarray, owner: np.ndarray, owners: int) -> np.ndarray:
+    """Maximum of ``values`` per owner, (owners,), 0 where none; each owner's values contiguous."""
+    out = np.zeros(owners)
+    if len(values):
+        starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
+        out[owner[starts]] = np.maximum.reduceat(values, starts)
+    return out
+
+
+def _round_deviation(faces: list, owners: int = 1) -> np.ndarray:
     """:func:`analytic_triangle_deviation` of many sphere and cylinder faces in one vectorised pass.
 
-    ``faces``: ``(point, axis, radius, v, t)`` per face, ``axis`` None for a sphere
-    (``point`` its centre), else the cylinder's axis through ``point``. Per
-    triangle the arithmetic is that of the per-face function; the maximum over
-    all faces is returned (0 for none).
+    ``faces``: ``(owner, point, axis, radius, v, t)`` per face, grouped by
+    owner (a body), ``axis`` None for a sphere (``point`` its centre), else the
+    cylinder's axis through ``point``. Per triangle the arithmetic is that of
+    the per-face function; the maximum per owner is returned, (owners,) (0 for
+    none).
     """
     if not faces:
-        return 0.0
-    a, b, c, p0, r = [], [], [], [], []
-    for point, axis, radius, v, t in faces:
+        return np.zeros(owners)
+    a, b, c, p0, r, own = [], [], [], [], [], []
+    for k, point, axis, radius, v, t in faces:
         ta, tb, tc = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
         if axis is not None:
             ta, tb, tc = (x - ((x - point) @ axis)[:, None] * axis for x in (ta, tb, tc))
@@ -407,26 +419,27 @@ def _round_deviation(faces: list) -> float:
         c.append(tc)
         p0.append(np.broadcast_to(point, ta.shape))
         r.append(np.full(len(t), radius))
+        own.append(np.full(len(t), k))
     near = _nearest_on_triangles(np.concatenate(p0), np.concatenate(a), np.concatenate(b), np.concatenate(c))
-    return float(np.max(np.abs(np.concatenate(r) - near)))
+    return _owner_max(np.abs(np.concatenate(r) - near), np.concatenate(own), owners)
 
 
-def _lattice_deviation(faces: list) -> float:
+def _lattice_deviation(faces: list, owners: int = 1) -> np.ndarray:
     """:func:`analytic_triangle_deviation` of many cone and torus faces in one vectorised pass.
 
-    ``faces``: ``(is_cone, origin, axis, p, q, v, t)`` per face, ``p, q`` the
-    semi-angle and reference radius of a cone, the major and minor radius of a
-    torus. The same samples (the order-8 lattice and the centroid) and closed
-    forms as :func:`analytic_surface_distance`; the height along the axis and
-    the offset from it are linear in the barycentric weights, so they are
-    formed per triangle corner and blended, not recomputed per sample. The
-    maximum over all faces is returned (0 for none).
+    ``faces``: ``(owner, is_cone, origin, axis, p, q, v, t)`` per face, grouped
+    by owner (a body), ``p, q`` the semi-angle and reference radius of a cone,
+    the major and minor radius of a torus. The same samples (the order-8
+    lattice and the centroid) and closed forms as
+    :func:`analytic_surface_distance`, in one kernel
+    (:func:`~distmap.converters._kernels.cad_deviation.lattice_deviation`:
+    Motor's 5583 cone and torus triangles took 13 ms in numpy). The maximum
+    per owner is returned, (owners,) (0 for none).
     """
     if not faces:
-        return 0.0
-    w = np.vstack([_LATTICE, [1 / 3, 1 / 3, 1 / 3]])
-    zs, qs, cone, p1, p2 = [], [], [], [], []
-    for is_cone, o, d, p, q, v, t in faces:
+        return np.zeros(owners)
+    zs, qs, cone, p1, p2, own = [], [], [], [], [], []
+    for k, is_cone, o, d, p, q, v, t in faces:
         rel = v - o
         z = rel @ d
         off = rel - z[:, None] * d
@@ -435,29 +448,10 @@ def _lattice_deviation(faces: list) -> float:
         cone.append(np.full(len(t), is_cone))
         p1.append(np.full(len(t), p))
         p2.append(np.full(len(t), q))
-    wt = np.ascontiguousarray(w.T)
-    z = np.concatenate(zs) @ wt  # (T, L)
-    corners = np.ascontiguousarray(np.concatenate(qs).transpose(2, 0, 1))  # (3, T, 3): coordinate, triangle, corner
-    rho = np.zeros_like(z)
-    for j in range(3):
-        qj = corners[j] @ wt
-        rho += qj * qj
-    np.sqrt(rho, out=rho)
-    cone = np.concatenate(cone)
-    p1 = np.concatenate(p1)[:, None]
-    p2 = np.concatenate(p2)[:, None]
-    worst = 0.0
-    c, r = np.flatnonzero(cone), np.flatnonzero(~cone)
-    if len(c):
-        ca, sa, rc, zc, r0 = np.cos(p1[c]), np.sin(p1[c]), rho[c], z[c], p2[c]
-        worst = max(worst, float(np.max(np.minimum(np.abs((rc - r0) * ca - zc * sa),
-                                                   np.abs((rc + r0) * ca + zc * sa)))))
-    if len(r):
-        # sqrt of squares, not np.hypot: eight times faster, and no overflow at model sizes.
-        rt, zt, big, small = rho[r], z[r] ** 2, p1[r], p2[r]
-        worst = max(worst, float(np.max(np.minimum(np.abs(np.sqrt((rt - big) ** 2 + zt) - small),
-                                                   np.abs(np.sqrt((rt + big) ** 2 + zt) - small)))))
-    return worst
+        own.append(np.full(len(t), k))
+    dev = _kdev.lattice_deviation(np.concatenate(zs), np.concatenate(qs), np.concatenate(cone),
+                                  np.concatenate(p1), np.concatenate(p2), _LATTICE_CENTROID)
+    return _owner_max(dev, np.concatenate(own), owners)
 
 
 def _uv_samples(face, tri, v: np.ndarray, t: np.ndarray, *, uv: np.ndarray | None = None):
@@ -656,15 +650,18 @@ def _curvature_sum(face, tri, v: np.ndarray, probes: int = 64, surf: BRepAdaptor
     return float(worst)
 
 
-def _extract(shape, request: float, *, curvature_enough: float = math.inf):
-    """Nodes, triangles and face ids of a meshed shape, welded along its edges.
+def _extract_all(shapes: list, request: float, *, curvature_enough: float = math.inf) -> list[tuple]:
+    """Nodes, triangles and face ids of meshed shapes, each welded along its edges.
 
-    Returns ``(vertices, triangles, face_ids, achieved_deflection, curvature)``,
-    the arrays None when no face has a triangulation. The achieved deflection is
-    BRepMesh's figure per face, replaced by :func:`_uv_deviation` where that
-    figure exceeds ``request``; the curvature is :func:`_curvature_sum`'s
-    maximum, or the first value found at or above ``curvature_enough``: free-form
-    faces are not probed beyond it.
+    Returns per shape ``(vertices, triangles, face_ids, achieved_deflection,
+    curvature)``, the arrays None when no face has a triangulation. The achieved
+    deflection is BRepMesh's figure per face, replaced by :func:`_uv_deviation`
+    where that figure exceeds ``request``; the curvature is
+    :func:`_curvature_sum`'s maximum. Free-form faces are probed until one
+    value reaches ``curvature_enough`` (in any shape, in order), none after.
+    The shapes of one BRepMesh call are read together: one bulk read of their
+    triangulations and one vectorised deviation pass (``occt_Motor-c.brep``'s 17
+    bodies paid numpy's per-call cost 17 times).
 
     Faces are triangulated separately; each edge is discretised once and its nodes
     are listed, in the same order, by every face that bounds it
@@ -674,26 +671,29 @@ def _extract(shape, request: float, *, curvature_enough: float = math.inf):
     distinct nodes of small features. Degenerate edges (sphere poles) weld all
     their nodes into one; triangles that collapse are dropped.
     """
-    verts, tris, fids, meshed = [], [], [], {}
-    worst = 0.0
-    curvature = 0.0
-    base = 0
-    round_faces: list = []  # (centre or axis point, axis or None, radius, v, t) of spheres and cylinders
-    measure: list = []  # (face, tri, v, t, uv) of free-form faces whose BRepMesh figure exceeds the request
-    lattice_faces: list = []  # (is_cone, origin, axis, p, q, v, t) of cones and tori
-    meshed_faces = []  # (fid, face, tri, loc)
-    for fid, face in enumerate(indexed(shape, _FACE)):
-        loc = TopLoc_Location()
-        tri = BRep_Tool.Triangulation_s(face, loc)
-        if tri is not None and tri.NbTriangles() > 0:
-            meshed_faces.append((fid, face, tri, loc))
-    bulk = _bulk_triangulations([m[2] for m in meshed_faces])
-    for k, (fid, face, tri, loc) in enumerate(meshed_faces):
+    owners = len(shapes)
+    worst = np.zeros(owners)
+    curvature = np.zeros(owners)
+    seen = 0.0  # the largest curvature probed so far, over all shapes
+    per_shape = [([], [], [], {}, []) for _ in shapes]  # verts, tris, fids, meshed, measure
+    round_faces: list = []  # (owner, centre or axis point, axis or None, radius, v, t) of spheres and cylinders
+    lattice_faces: list = []  # (owner, is_cone, origin, axis, p, q, v, t) of cones and tori
+    meshed_faces = []  # (owner, fid, face, tri, loc)
+    for k, shape in enumerate(shapes):
+        for fid, face in enumerate(indexed(shape, _FACE)):
+            loc = TopLoc_Location()
+            tri = BRep_Tool.Triangulation_s(face, loc)
+            if tri is not None and tri.NbTriangles() > 0:
+                meshed_faces.append((k, fid, face, tri, loc))
+    bulk = _bulk_triangulations([m[3] for m in meshed_faces])
+    base = np.zeros(owners, np.int64)
+    for j, (k, fid, face, tri, loc) in enumerate(meshed_faces):
+        verts, tris, fids, meshed, measure = per_shape[k]
         if bulk is None:
             _, _, v, t = _face_nodes(face)
             uv = None
         else:
-            v, t, uv = bulk[k]
+            v, t, uv = bulk[j]
             v, t = _placed_nodes(face, loc, v, t)
         surf = BRepAdaptor_Surface(face)
         kind = surf.GetType()
@@ -704,22 +704,22 @@ def _extract(shape, request: float, *, curvature_enough: float = math.inf):
         # Free-form faces: BRepMesh's figure, measured where it exceeds the request.
         if kind == GeomAbs_SurfaceType.GeomAbs_Sphere and len(t):
             sph = surf.Sphere()
-            round_faces.append((np.array(sph.Location().Coord()), None, sph.Radius(), v, t))
+            round_faces.append((k, np.array(sph.Location().Coord()), None, sph.Radius(), v, t))
             reached = 0.0
         elif kind == GeomAbs_SurfaceType.GeomAbs_Cylinder and len(t):
             cyl = surf.Cylinder()
             o, d = _axis_frame(cyl.Position())
-            round_faces.append((o, d, cyl.Radius(), v, t))
+            round_faces.append((k, o, d, cyl.Radius(), v, t))
             reached = 0.0
         elif kind == GeomAbs_SurfaceType.GeomAbs_Cone and len(t):
             cone = surf.Cone()
             o, d = _axis_frame(cone.Position())
-            lattice_faces.append((True, o, d, cone.SemiAngle(), cone.RefRadius(), v, t))
+            lattice_faces.append((k, True, o, d, cone.SemiAngle(), cone.RefRadius(), v, t))
             reached = 0.0
         elif kind == GeomAbs_SurfaceType.GeomAbs_Torus and len(t):
             torus = surf.Torus()
             o, d = _axis_frame(torus.Position())
-            lattice_faces.append((False, o, d, torus.MajorRadius(), torus.MinorRadius(), v, t))
+            lattice_faces.append((k, False, o, d, torus.MajorRadius(), torus.MinorRadius(), v, t))
             reached = 0.0
         else:
             reached = analytic_triangle_deviation(surf, v, t)
@@ -729,31 +729,39 @@ def _extract(shape, request: float, *, curvature_enough: float = math.inf):
                 # Measured after every other face, above the maximum they reach.
                 measure.append((face, tri, v, t, uv))
                 reached = 0.0
-        worst = max(worst, reached)
-        if curvature < curvature_enough:
-            curvature = max(curvature, _curvature_sum(face, tri, v, surf=surf, enough=curvature_enough))
+        worst[k] = max(worst[k], reached)
+        if seen < curvature_enough:
+            got = _curvature_sum(face, tri, v, surf=surf, enough=curvature_enough)
+            curvature[k] = max(curvature[k], got)
+            seen = max(seen, got)
         verts.append(v)
-        tris.append(t + base)
+        tris.append(t + base[k])
         fids.append(np.full(len(t), fid, np.int32))
-        meshed[fid] = (tri, loc, base)
-        base += len(v)
-    worst = max(worst, _round_deviation(round_faces), _lattice_deviation(lattice_faces))
-    if measure:
-        worst = max(worst, _uv_deviation(measure, floor=worst))
-    if not verts:
-        return None, None, None, worst, curvature
-    v = np.concatenate(verts)
-    t = np.concatenate(tris)
-    f = np.concatenate(fids)
-    a_list, b_list = _weld_pairs(shape, meshed)
-    if a_list:
-        first, label = _weld_components(len(v), np.concatenate(a_list), np.concatenate(b_list))
-        # Each welded node keeps the coordinates of its lowest-index member.
-        v = v[first]
-        t = label[t]
-    t = t.astype(np.int32)
-    keep = (t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 2] != t[:, 0])
-    return v, np.ascontiguousarray(t[keep]), f[keep], worst, curvature
+        meshed[fid] = (tri, loc, base[k])
+        base[k] += len(v)
+    worst = np.maximum(worst, np.maximum(_round_deviation(round_faces, owners),
+                                         _lattice_deviation(lattice_faces, owners)))
+    out = []
+    for k, (shape, (verts, tris, fids, meshed, measure)) in enumerate(zip(shapes, per_shape)):
+        reached = float(worst[k])
+        if measure:
+            reached = max(reached, _uv_deviation(measure, floor=reached))
+        if not verts:
+            out.append((None, None, None, reached, float(curvature[k])))
+            continue
+        v = np.concatenate(verts)
+        t = np.concatenate(tris)
+        f = np.concatenate(fids)
+        a_list, b_list = _weld_pairs(shape, meshed)
+        if a_list:
+            first, label = _weld_components(len(v), np.concatenate(a_list), np.concatenate(b_list))
+            # Each welded node keeps the coordinates of its lowest-index member.
+            v = v[first]
+            t = label[t]
+        t = t.astype(np.int32)
+        keep = (t[:, 0] != t[:, 1]) & (t[:, 1] != t[:, 2]) & (t[:, 2] != t[:, 0])
+        out.append((v, np.ascontiguousarray(t[keep]), f[keep], reached, float(curvature[k])))
+    return out
 
 
 def _mesh_bodies_raw(bodies: list[CadBody], deflection: float, angle: float) -> list:
@@ -807,7 +815,7 @@ def _instances(bodies: list[CadBody]) -> tuple[list, list[tuple[int, np.ndarray 
 
 
 def _place(got, placement: np.ndarray | None, reverse: bool):
-    """An :func:`_extract` result of a base shape, moved to one instance."""
+    """An :func:`_extract_all` result of a base shape, moved to one instance."""
     v, t, f, reached, kappa = got
     if v is None:
         return got
@@ -873,12 +881,9 @@ def tessellate_bodies(bodies: list[CadBody], *, deflection: float, angle: float 
     seen = [0.0]  # the largest curvature sampled in any pass
 
     def extract(shapes, request):
-        out = []
-        for m in _mesh_shapes_raw(shapes, request, angle):
-            enough = curvature_enough if seen[0] < curvature_enough else 0.0  # 0: reached, probe nothing
-            got = _extract(m, request, curvature_enough=enough)
-            seen[0] = max(seen[0], got[4])
-            out.append(got)
+        enough = curvature_enough if seen[0] < curvature_enough else 0.0  # 0: reached, probe nothing
+        out = _extract_all(_mesh_shapes_raw(shapes, request, angle), request, curvature_enough=enough)
+        seen[0] = max([seen[0]] + [got[4] for got in out])
         return out
 
     per_base = extract(bases, deflection)

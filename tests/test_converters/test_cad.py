@@ -615,6 +615,36 @@ def test_analytic_surface_distance_matches_projection():
     assert len(kinds) == 5  # plane, sphere, cylinder, cone, torus
 
 
+def test_lattice_deviation_kernel_matches_the_per_face_closed_forms():
+    """Cones and tori (a spindle torus too) in one kernel call: per owner, the per-face lattice maxima."""
+    from OCP.BRepAdaptor import BRepAdaptor_Surface
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeCone, BRepPrimAPI_MakeTorus
+    from OCP.GeomAbs import GeomAbs_SurfaceType
+    from OCP.TopAbs import TopAbs_ShapeEnum
+
+    from distmap.converters import _cad_mesh as cm
+    from distmap.converters._cad_occt import indexed
+
+    shapes = [BRepPrimAPI_MakeCone(3.0, 1.0, 4.0).Shape(), BRepPrimAPI_MakeTorus(5.0, 1.5).Shape(),
+              BRepPrimAPI_MakeTorus(1.0, 2.0).Shape()]
+    faces, expect = [], np.zeros(len(shapes))
+    for k, meshed in enumerate(cm._mesh_shapes_raw(shapes, 0.05, 0.5)):
+        for face in indexed(meshed, TopAbs_ShapeEnum.TopAbs_FACE):
+            surf = BRepAdaptor_Surface(face)
+            kind = surf.GetType()
+            if kind not in (GeomAbs_SurfaceType.GeomAbs_Cone, GeomAbs_SurfaceType.GeomAbs_Torus):
+                continue
+            _, _, v, t = cm._face_nodes(face)
+            prim = surf.Cone() if kind == GeomAbs_SurfaceType.GeomAbs_Cone else surf.Torus()
+            o, d = cm._axis_frame(prim.Position())
+            pq = (prim.SemiAngle(), prim.RefRadius()) if kind == GeomAbs_SurfaceType.GeomAbs_Cone else (
+                prim.MajorRadius(), prim.MinorRadius())
+            faces.append((k, kind == GeomAbs_SurfaceType.GeomAbs_Cone, o, d, *pq, v, t))
+            expect[k] = max(expect[k], cm.analytic_triangle_deviation(surf, v, t))
+    assert len({f[0] for f in faces}) == 3 and (expect > 1e-3).all()
+    np.testing.assert_allclose(cm._lattice_deviation(faces, 4), np.r_[expect, 0.0], rtol=1e-12, atol=0)
+
+
 # -- exact distances ------------------------------------------------------------------
 @needs_data
 @pytest.mark.parametrize("name", ["occt_screw.step", "occt_bearing.iges"], ids=["solid", "iges-surfaces"])
