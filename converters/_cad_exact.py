@@ -323,7 +323,7 @@ def _init_worker(folder: str, kinds: list[str], names: list[str]) -> None:
         shape = TopoDS_Shape()
         with quiet():
             BRepTools.Read_s(shape, str(Path(folder, f"body{n}.brep")), BRep_Builder())
-        bodies.append(CadBody(name=name, path=name, shape=shape, kind=BodyKind(kind)))
+        bodies.append(CadBody(name=name, path=name, raw_shape=shape, kind=BodyKind(kind)))  # written outward
     _WORKER = BrepQuery(bodies)
 
 

@@ -46,7 +46,7 @@ from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Face, TopoDS_Iterator
 
 from distmap.converters._kernels import cad_deviation as _kdev
 from distmap.converters._cad_occt import ShapeMap, indexed, part_of, quiet, shape_list
-from distmap.converters._cad_topology import CadBody
+from distmap.converters._cad_topology import BodyKind, CadBody, settle_orientation
 
 __all__ = ["CadMesh", "tessellate_bodies"]
 
@@ -766,7 +766,7 @@ def _extract_all(shapes: list, request: float, *, curvature_enough: float = math
 
 def _mesh_bodies_raw(bodies: list[CadBody], deflection: float, angle: float) -> list:
     """Meshed copies of bodies, from one BRepMesh call (faces of every body in parallel)."""
-    return _mesh_shapes_raw([body.shape for body in bodies], deflection, angle)
+    return _mesh_shapes_raw([_mesh_shape(body) for body in bodies], deflection, angle)
 
 
 def _mesh_shapes_raw(shapes: list, deflection: float, angle: float) -> list:
@@ -800,9 +800,10 @@ def _instances(bodies: list[CadBody]) -> tuple[list, list[tuple[int, np.ndarray 
     index: dict[int, int] = {}
     out = []
     for body in bodies:
-        got = part_of(body.shape)
+        shape = _mesh_shape(body)
+        got = part_of(shape)
         if got is None:
-            bases.append(body.shape)
+            bases.append(shape)
             out.append((len(bases) - 1, None, False))
             continue
         part, placement, reverse = got
@@ -812,6 +813,34 @@ def _instances(bodies: list[CadBody]) -> tuple[list, list[tuple[int, np.ndarray 
             bases.append(part)
         out.append((index[key], placement, reverse))
     return bases, out
+
+
+def _mesh_shape(body: CadBody):
+    """What to mesh: the body outward where its orientation is known, else as read (see :func:`_outward`)."""
+    return body.shape if body.orientation_known else body.raw_shape
+
+
+def _outward(body: CadBody, got):
+    """A body's :func:`_extract_all` result turned outward, settling an unknown orientation.
+
+    A solid meshed as read is inside out when its closed mesh's signed volume is
+    negative. The tessellation moves no surface point by more than the reached
+    deviation ``d``, so the volume by less than ``area * d``: a larger volume
+    has the sign of the solid's. Otherwise (thin parts, a mesh with holes) the
+    classifier decides. Turning the triangles gives the mesh of the reversed
+    solid exactly (the same nodes; each face's turn composes with the solid's).
+    """
+    v, t, f, reached, kappa = got
+    if body.orientation_known or body.kind is not BodyKind.SOLID or v is None:
+        return got
+    c = v[t] - 0.5 * (v.min(0) + v.max(0))  # (T, 3, 3) corners, about the centre
+    cross = np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])
+    volume = float(np.einsum("ij,ij->", c[:, 0], cross)) / 6.0
+    area = 0.5 * float(np.linalg.norm(cross, axis=1).sum())
+    edges = np.sort(t[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    closed = bool((np.unique(edges[:, 0] * len(v) + edges[:, 1], return_counts=True)[1] == 2).all())
+    flip = settle_orientation(body, volume < 0.0 if closed and abs(volume) > 2.0 * area * reached else None)
+    return (v, np.ascontiguousarray(t[:, ::-1]), f, reached, kappa) if flip else got
 
 
 def _place(got, placement: np.ndarray | None, reverse: bool):
@@ -898,7 +927,8 @@ def tessellate_bodies(bodies: list[CadBody], *, deflection: float, angle: float 
             (again,) = extract([bases[k]], 0.9 * deflection * deflection / got[3])
             if again[3] < got[3]:
                 per_base[k] = again
-    per_body = [_place(per_base[k], placement, reverse) for k, placement, reverse in placed]
+    per_body = [_outward(body, _place(per_base[k], placement, reverse))
+                for body, (k, placement, reverse) in zip(bodies, placed)]
     all_v, all_t, all_f, all_b = [], [], [], []
     offsets = [0]
     achieved = 0.0

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
+from functools import cached_property
 from enum import StrEnum
 
 import numpy as np
@@ -33,7 +34,7 @@ from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Shape
 from distmap.converters._cad_occt import ShapeMap, bbox, indexed, part_of, quiet, shape_list
 from distmap.converters._cad_read import RawCad
 
-__all__ = ["BodyKind", "CadBody", "make_bodies", "check_shape", "free_edge_count", "crease_edges"]
+__all__ = ["BodyKind", "CadBody", "make_bodies", "check_shape", "free_edge_count", "crease_edges", "settle_orientation"]
 
 logger = logging.getLogger(__name__)
 
@@ -60,8 +61,9 @@ class CadBody:
         Unique within the model (a grid name when solids are converted separately).
     path : str
         Assembly path of the instance it came from.
-    shape : TopoDS_Shape
-        A ``TopoDS_Solid`` for solids, a compound of shells and faces for open bodies.
+    raw_shape : TopoDS_Shape
+        The shape as read: a ``TopoDS_Solid`` for solids, a compound of shells
+        and faces for open bodies.
     kind : BodyKind
     free_edges : int
         Boundary edges (bounding one face only; seams and degenerate edges excluded).
@@ -71,16 +73,58 @@ class CadBody:
         ``BRepCheck_Analyzer`` verdict.
     invalid_faces : tuple of int
         Face ids (``TopExp::MapShapes`` order within the body) that fail BRepCheck alone.
+    inside_out : bool or None
+        Whether a solid's faces point inward as read. None: not known yet;
+        decided on the first use of :attr:`shape` (by the classifier, about 2
+        ms a solid: 17 solids of ``occt_Motor-c.brep``, 0.03 s, a fifth of the
+        read), or before that by the sign of the tessellation's volume
+        (:func:`settle_orientation`), which costs nothing.
     """
 
     name: str
     path: str
-    shape: TopoDS_Shape
+    raw_shape: TopoDS_Shape
     kind: BodyKind
     free_edges: int = 0
     sewn: bool = False
     valid: bool = True
     invalid_faces: tuple[int, ...] = ()
+    inside_out: bool | None = False
+
+    @cached_property
+    def shape(self) -> TopoDS_Shape:
+        """The body, faces outward: ``raw_shape``, reversed when the solid is inside out."""
+        flip = self.inside_out
+        if flip is None:
+            flip = self.kind is BodyKind.SOLID and _inside_out(self.raw_shape)
+            _log_flip(self, flip)
+        return self.raw_shape.Reversed() if flip else self.raw_shape
+
+    @property
+    def orientation_known(self) -> bool:
+        return self.inside_out is not None or "shape" in self.__dict__
+
+
+def settle_orientation(body: CadBody, inside_out: bool | None) -> bool:
+    """Fix a solid's unknown orientation; True when :attr:`CadBody.shape` is ``raw_shape`` reversed.
+
+    ``inside_out``: the caller's verdict (the tessellation's signed volume), or
+    None to ask the classifier. A body whose orientation is known keeps it.
+    """
+    if not body.orientation_known:
+        if inside_out is None:
+            inside_out = _inside_out(body.raw_shape)
+        _log_flip(body, inside_out)
+        # The cached_property's slot: the body stays immutable to its users.
+        body.__dict__["shape"] = body.raw_shape.Reversed() if inside_out else body.raw_shape
+    return body.shape is not body.raw_shape
+
+
+def _log_flip(body: CadBody, flip: bool) -> None:
+    if flip:
+        # An inside-out solid (faces oriented inward): reversed, so that the
+        # tessellation and the classifier agree on outside.
+        logger.info("%s: solid %r is oriented inside out; reversed", body.path, body.name)
 
 
 def free_edge_count(shape: TopoDS_Shape) -> int:
@@ -157,15 +201,6 @@ def _unique_names(names: list[str]) -> list[str]:
     return out
 
 
-def _solid_body(name: str, path: str, solid: TopoDS_Shape, *, inside_out: bool, sewn: bool = False) -> CadBody:
-    if inside_out:
-        # An inside-out solid (faces oriented inward): flip it so that the
-        # tessellation and the classifier agree on outside.
-        logger.info("%s: solid is oriented inside out; reversed", path)
-        solid = solid.Reversed()
-    return CadBody(name=name, path=path, shape=solid, kind=BodyKind.SOLID, sewn=sewn)
-
-
 def make_bodies(raw: RawCad, *, sew_tolerance: float | None = None) -> list[CadBody]:
     """Bodies of a raw model, with validity filled in.
 
@@ -230,28 +265,28 @@ def _make_bodies(raw: RawCad, sew_tolerance: float | None) -> list[CadBody]:
     names = _unique_names([p[0] for p in pending])
     bodies = []
     # Instances of one part under rigid placements (assembly parts placed many
-    # times: 18 bodies, 5 parts in pythonocc_as1-oc-214.stp) share the verdicts,
-    # which a rigid motion does not change: checked once per part and side.
+    # times: 18 bodies, 5 parts in pythonocc_as1-oc-214.stp) share the verdict,
+    # which neither a rigid motion nor a reversal changes: checked once per part.
     parts = ShapeMap()
-    seen: dict[tuple[int, bool], tuple[bool, bool, tuple[int, ...]]] = {}
+    seen: dict[int, tuple[bool, tuple[int, ...]]] = {}
     for name, (_, path, shape, how) in zip(names, pending):
         if how == "open":
-            body = CadBody(name=name, path=path, shape=shape, kind=BodyKind.OPEN,
-                           free_edges=free_edge_count(shape))
-            valid, bad = check_shape(body.shape)
+            valid, bad = check_shape(shape)
+            bodies.append(CadBody(name=name, path=path, raw_shape=shape, kind=BodyKind.OPEN,
+                                  free_edges=free_edge_count(shape), valid=valid, invalid_faces=bad))
+            continue
+        inst = part_of(shape)
+        key = None if inst is None else parts.Add(inst[0])
+        if key in seen:
+            valid, bad = seen[key]
         else:
-            inst = part_of(shape)
-            key = None if inst is None else (parts.Add(inst[0]), inst[2])
-            if key in seen:
-                flip, valid, bad = seen[key]
-            else:
-                flip = _inside_out(shape)
-                valid, bad = check_shape(shape.Reversed() if flip else shape)
-                if key is not None:
-                    seen[key] = (flip, valid, bad)
-            body = _solid_body(name, path, shape, inside_out=flip, sewn=how == "sewn")
-        bodies.append(CadBody(name=body.name, path=body.path, shape=body.shape, kind=body.kind,
-                              free_edges=body.free_edges, sewn=body.sewn, valid=valid, invalid_faces=bad))
+            valid, bad = check_shape(shape)  # the same verdict for the shape and its reverse
+            if key is not None:
+                seen[key] = (valid, bad)
+        # Orientation is left open: the tessellation's signed volume settles it for
+        # free, and anything else that needs it first asks the classifier.
+        bodies.append(CadBody(name=name, path=path, raw_shape=shape, kind=BodyKind.SOLID, sewn=how == "sewn",
+                              valid=valid, invalid_faces=bad, inside_out=None))
     return bodies
 
 

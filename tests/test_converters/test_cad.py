@@ -421,7 +421,7 @@ def test_instances_of_one_part_are_meshed_once_and_placed():
     mirror = gp_Trsf()
     mirror.SetMirror(gp_Ax2(gp_Pnt(-10.0, 0.0, 0.0), gp_Dir(1.0, 0.0, 0.0)))
     shapes = [part, part.Moved(TopLoc_Location(rigid)), part.Reversed(), part.Moved(TopLoc_Location(mirror))]
-    bodies = [CadBody(name=f"b{i}", path=f"b{i}", shape=s, kind=BodyKind.SOLID) for i, s in enumerate(shapes)]
+    bodies = [CadBody(name=f"b{i}", path=f"b{i}", raw_shape=s, kind=BodyKind.SOLID) for i, s in enumerate(shapes)]
     bases, placed = cm._instances(bodies)
     assert len(bases) == 2 and [p[0] for p in placed] == [0, 0, 0, 1] and [p[2] for p in placed] == [0, 0, 1, 0]
 
@@ -450,9 +450,65 @@ def test_instances_of_one_part_are_meshed_once_and_placed():
     assert 0.99 * full < abs(vols[3]) < full  # the mirror image, meshed on its own
 
 
+def _counting_classifier(monkeypatch):
+    from distmap.converters import _cad_topology as ct
+
+    calls = []
+    real = ct._inside_out
+
+    def counted(shape):
+        calls.append(1)
+        return real(shape)
+
+    monkeypatch.setattr(ct, "_inside_out", counted)
+    return calls
+
+
+def test_an_inside_out_solid_is_turned_by_its_mesh_volume_without_the_classifier(monkeypatch):
+    """A reversed box converts to the box's own grid; the tessellation's signed volume says which way it faces."""
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
+    from OCP.gp import gp_Pnt
+
+    from distmap.converters._cad_topology import _inside_out
+
+    box = BRepPrimAPI_MakeBox(gp_Pnt(-1, -1.5, -2), 2.0, 3.0, 4.0).Solid()
+    calls = _counting_classifier(monkeypatch)
+    models = [cad.as_cad_model(s) for s in (box, box.Reversed())]
+    assert calls == [] and not any(m.bodies[0].orientation_known for m in models)
+    grids = [cad.cad_to_sdf(m, voxel_size=0.25).grids.surface for m in models]
+    assert calls == []  # settled by the meshes' volumes
+    assert grids[1].equals(grids[0])
+    assert grids[0].sample_trilinear([[0.8, 0.0, 0.0], [1.3, 0.0, 0.0]]) == pytest.approx([-0.2, 0.3], abs=1e-6)
+    flipped = models[1].bodies[0]
+    assert flipped.shape is not flipped.raw_shape and not _inside_out(flipped.shape) and _inside_out(flipped.raw_shape)
+    assert models[0].bodies[0].shape is models[0].bodies[0].raw_shape
+
+
+def test_orientation_unknown_to_the_mesh_is_asked_of_the_classifier(monkeypatch):
+    """Exact queries before any tessellation, and a mesh that is not closed, fall back to the classifier."""
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
+    from OCP.gp import gp_Pnt
+
+    from distmap.converters import _cad_mesh as cm
+
+    box = BRepPrimAPI_MakeBox(gp_Pnt(0, 0, 0), 2.0, 2.0, 2.0).Solid().Reversed()
+    calls = _counting_classifier(monkeypatch)
+    model = cad.as_cad_model(box)
+    assert cad.cad_distance(model, [[1.0, 1.0, 0.5], [1.0, 1.0, -0.5]], workers=1) == pytest.approx([-0.5, 0.5])
+    assert calls == [1]
+    body = cad.as_cad_model(box).bodies[0]
+    (meshed,) = cm._mesh_shapes_raw([body.raw_shape], 0.01, 0.5)
+    v, t, f, reached, kappa = cm._extract_all([meshed], 0.01)[0]
+    assert _signed_volume(v, t) == pytest.approx(-8.0)
+    open_mesh = (v, t[1:], f[1:], reached, kappa)  # one triangle short: the volume is not trusted
+    out = cm._outward(body, open_mesh)
+    assert calls == [1, 1] and body.orientation_known
+    assert _signed_volume(out[0], out[1]) > 0
+
+
 @needs_data
 def test_assembly_instances_share_checks_and_meshes(monkeypatch):
-    """as1 places 5 parts 18 times: BRepCheck and the orientation test run once per part, meshes stay per body."""
+    """as1 places 5 parts 18 times: BRepCheck runs once per part, the tessellation orients every body, meshes stay per body."""
     from distmap.converters import _cad_topology as ct
 
     calls = {"check": 0, "inside_out": 0}
@@ -468,8 +524,10 @@ def test_assembly_instances_share_checks_and_meshes(monkeypatch):
     monkeypatch.setattr(ct, "_inside_out", counted("inside_out", inside_out))
     m = cad.read_cad(CAD / "pythonocc_as1-oc-214.stp")
     assert len(m.bodies) == 18 and all(b.valid for b in m.bodies)
-    assert calls == {"check": 5, "inside_out": 5}
+    assert calls == {"check": 5, "inside_out": 0}
+    assert not any(b.orientation_known for b in m.bodies)
     mesh = cad.tessellate(m, deflection=0.2)
+    assert calls == {"check": 5, "inside_out": 0} and all(b.orientation_known for b in m.bodies)
     vols = {}
     for b, body in enumerate(m.bodies):
         t = mesh.triangles[mesh.body_ids == b]
@@ -562,7 +620,7 @@ def test_triangle_deviation_against_a_dense_lattice(sphere, shape):
     n = 24
     w = np.array([(i, j, n - i - j) for i in range(n + 1) for j in range(n + 1 - i)], float) / n
     seen = 0
-    for raw in cm._mesh_bodies_raw([CadBody(name="b", path="b", shape=solid, kind=BodyKind.SOLID)], 0.02, 0.5):
+    for raw in cm._mesh_bodies_raw([CadBody(name="b", path="b", raw_shape=solid, kind=BodyKind.SOLID)], 0.02, 0.5):
         for face in cm.indexed(raw, cm._FACE):
             surf = BRepAdaptor_Surface(face)
             if surf.GetType().name.removeprefix("GeomAbs_").lower() != shape:
