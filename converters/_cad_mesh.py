@@ -115,12 +115,29 @@ def _mesh_copy(shape, deflection: float, angle: float):
     return copy
 
 
-def _placed_nodes(face, loc, v: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """A triangulation's nodes under its location and triangles (1-based) 0-based, oriented as the face."""
+def _location_matrix(loc, cache: dict | None = None) -> np.ndarray:
+    """A location's affine map, (3, 4) float64; ``cache`` keeps one per distinct location."""
+    key = loc.HashCode()
+    if cache is not None:
+        for other, m in cache.get(key, ()):
+            if other.IsEqual(loc):
+                return m
+    trsf = loc.Transformation()
+    m = np.array([[trsf.Value(r, c) for c in range(1, 5)] for r in range(1, 4)])
+    if cache is not None:
+        cache.setdefault(key, []).append((loc, m))
+    return m
+
+
+def _placed_nodes(face, loc, v: np.ndarray, t: np.ndarray, cache: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """A triangulation's nodes under its location and triangles (1-based) 0-based, oriented as the face.
+
+    ``cache``: location matrices already formed (the faces of a body share a few
+    locations; 12 calls from Python each otherwise).
+    """
     if not loc.IsIdentity():
         # The location's affine map in numpy, not gp_Pnt.Transformed per node from Python.
-        trsf = loc.Transformation()
-        m = np.array([[trsf.Value(r, c) for c in range(1, 5)] for r in range(1, 4)])
+        m = _location_matrix(loc, cache)
         v = v @ m[:, :3].T + m[:, 3]
     t = t.astype(np.int64) - 1
     if face.Orientation() == TopAbs_Orientation.TopAbs_REVERSED:
@@ -687,6 +704,7 @@ def _extract_all(shapes: list, request: float, *, curvature_enough: float = math
                 meshed_faces.append((k, fid, face, tri, loc))
     bulk = _bulk_triangulations([m[3] for m in meshed_faces])
     base = np.zeros(owners, np.int64)
+    locations: dict = {}
     for j, (k, fid, face, tri, loc) in enumerate(meshed_faces):
         verts, tris, fids, meshed, measure = per_shape[k]
         if bulk is None:
@@ -694,7 +712,7 @@ def _extract_all(shapes: list, request: float, *, curvature_enough: float = math
             uv = None
         else:
             v, t, uv = bulk[j]
-            v, t = _placed_nodes(face, loc, v, t)
+            v, t = _placed_nodes(face, loc, v, t, locations)
         surf = BRepAdaptor_Surface(face)
         kind = surf.GetType()
         # Elementary faces: the deviation itself (BRepMesh's own figure missed the

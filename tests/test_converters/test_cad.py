@@ -673,6 +673,25 @@ def test_analytic_surface_distance_matches_projection():
     assert len(kinds) == 5  # plane, sphere, cylinder, cone, torus
 
 
+def test_location_matrices_are_cached_per_equal_location():
+    from OCP.gp import gp_Ax1, gp_Dir, gp_Pnt, gp_Trsf, gp_Vec
+    from OCP.TopLoc import TopLoc_Location
+
+    from distmap.converters import _cad_mesh as cm
+
+    move, turn = gp_Trsf(), gp_Trsf()
+    move.SetTranslation(gp_Vec(1.0, -2.0, 3.0))
+    turn.SetRotation(gp_Ax1(gp_Pnt(0, 0, 0), gp_Dir(0, 0, 1)), 0.5)
+    a, b = TopLoc_Location(move), TopLoc_Location(turn)
+    cache: dict = {}
+    ma, mb = cm._location_matrix(a, cache), cm._location_matrix(b, cache)
+    assert cm._location_matrix(TopLoc_Location(a), cache) is ma  # an equal location: the cached matrix
+    np.testing.assert_array_equal(ma, [[1, 0, 0, 1], [0, 1, 0, -2], [0, 0, 1, 3]])
+    c, s_ = np.cos(0.5), np.sin(0.5)
+    np.testing.assert_allclose(mb, [[c, -s_, 0, 0], [s_, c, 0, 0], [0, 0, 1, 0]], atol=1e-15)
+    assert sum(len(v) for v in cache.values()) == 2
+
+
 def test_lattice_deviation_kernel_matches_the_per_face_closed_forms():
     """Cones and tori (a spindle torus too) in one kernel call: per owner, the per-face lattice maxima."""
     from OCP.BRepAdaptor import BRepAdaptor_Surface
