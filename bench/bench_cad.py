@@ -17,7 +17,8 @@ extent over ``--resolutions``):
   unit), same band (3 voxels each side).
 
 Both routes run one after the other in this process, so they see the same load,
-``--repeat`` times each (default 3), alternating; the fastest run of each is kept.
+``--repeat`` times each (default 3), alternating; the fastest run of each is kept,
+and the median over the repeats of each pair's own ratio is recorded beside it.
 The machine is shared: wall seconds follow the neighbours' load, so CPU seconds
 (``time.process_time``, all threads of the process; the least of the runs) are
 recorded beside them, with the load average, and both ratios are printed.
@@ -263,6 +264,10 @@ def bench_part(path: Path, resolution: int, samples: int, side: int, rng, tmp: P
         rec["stl_s"] = stl_t
         rec["repeats"] = len(stl_runs)
         rec["ratio"] = ours_t["total"] / stl_t["total"]
+        # Each repeat's own pair (run one after the other): this host's speed
+        # drifts by up to 2x within minutes, which a ratio of two minima taken
+        # at different moments does not cancel; the median pair does.
+        rec["ratio_paired"] = float(np.median([a[0]["total"] / b[0]["total"] for a, b in zip(ours_runs, stl_runs)]))
         # CPU seconds of all threads: on a shared machine wall time follows the
         # neighbours' load; both routes mesh with two threads (BRepMesh), and
         # lagrange's meshToLevelSet uses TBB.
@@ -487,7 +492,7 @@ def main(argv=None) -> int:
     chart(results, args.out.with_suffix(".png"))
     results["machine"]["load_avg_end"] = os.getloadavg()
     args.out.write_text(json.dumps(results, indent=1, default=float))
-    for key, what in (("ratio", "wall"), ("ratio_cpu", "CPU")):
+    for key, what in (("ratio", "wall"), ("ratio_paired", "wall, median pair"), ("ratio_cpu", "CPU")):
         ratios = [r[key] for r in results["runs"] if key in r]
         if ratios:
             print(f"{what} time ratio distmap / STL route: median {np.median(ratios):.2f}, max {max(ratios):.2f} "
@@ -505,8 +510,8 @@ def _print_run(r: dict) -> None:
     line = (f"{r['part']:<36} R={r['resolution']:<4} {r['active_voxels']:>9,} vox  distmap {d['total']:.2f} s "
             f"(read {d['read']:.2f} tess {d['tessellate']:.2f} dist+sign {d['distance_sign']:.2f} write {d['write']:.2f})")
     if s:
-        line += (f"  STL {s['total']:.2f} s  ratio {r['ratio']:.2f} (CPU {d['cpu']:.2f} / {s['cpu']:.2f} s = "
-                 f"{r['ratio_cpu']:.2f}, load {r['load_avg'][0]:.1f})")
+        line += (f"  STL {s['total']:.2f} s  ratio {r['ratio']:.2f}, median pair {r['ratio_paired']:.2f} (CPU "
+                 f"{d['cpu']:.2f} / {s['cpu']:.2f} s = {r['ratio_cpu']:.2f}, load {r['load_avg'][0]:.1f})")
     print(line)
     c = r["centres"]
     i = r["interpolated"]
