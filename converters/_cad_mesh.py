@@ -407,19 +407,22 @@ def analytic_triangle_deviation(surf: BRepAdaptor_Surface, v: np.ndarray, t: np.
 
 
 def _owner_max(values: np.ndarray, owner: np.ndarray, owners: int) -> np.ndarray:
-    """Maximum of ``values`` per owner, (owners,), 0 where none; each owner's values contiguous."""
+    """Maximum of ``values`` (n,) per owner (n,) int, (owners,) float64, 0 where none.
+
+    Per run of equal owners first (the faces come body by body), then per owner.
+    """
     out = np.zeros(owners)
     if len(values):
         starts = np.flatnonzero(np.r_[True, owner[1:] != owner[:-1]])
-        out[owner[starts]] = np.maximum.reduceat(values, starts)
+        np.maximum.at(out, owner[starts], np.maximum.reduceat(values, starts))
     return out
 
 
 def _round_deviation(faces: list, owners: int = 1) -> np.ndarray:
     """:func:`analytic_triangle_deviation` of many sphere and cylinder faces in one vectorised pass.
 
-    ``faces``: ``(owner, point, axis, radius, v, t)`` per face, grouped by
-    owner (a body), ``axis`` None for a sphere (``point`` its centre), else the
+    ``faces``: ``(owner, point, axis, radius, v, t)`` per face (the owner a
+    body's index), ``axis`` None for a sphere (``point`` its centre), else the
     cylinder's axis through ``point``. Per triangle the arithmetic is that of
     the per-face function; the maximum per owner is returned, (owners,) (0 for
     none).
@@ -444,8 +447,8 @@ def _round_deviation(faces: list, owners: int = 1) -> np.ndarray:
 def _lattice_deviation(faces: list, owners: int = 1) -> np.ndarray:
     """:func:`analytic_triangle_deviation` of many cone and torus faces in one vectorised pass.
 
-    ``faces``: ``(owner, is_cone, origin, axis, p, q, v, t)`` per face, grouped
-    by owner (a body), ``p, q`` the semi-angle and reference radius of a cone,
+    ``faces``: ``(owner, is_cone, origin, axis, p, q, v, t)`` per face (the
+    owner a body's index), ``p, q`` the semi-angle and reference radius of a cone,
     the major and minor radius of a torus. The same samples (the order-8
     lattice and the centroid) and closed forms as
     :func:`analytic_surface_distance`, in one kernel

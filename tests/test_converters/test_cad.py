@@ -673,6 +673,19 @@ def test_analytic_surface_distance_matches_projection():
     assert len(kinds) == 5  # plane, sphere, cylinder, cone, torus
 
 
+def test_owner_max_against_a_loop():
+    from distmap.converters._cad_mesh import _owner_max
+
+    rng = np.random.default_rng(5)
+    owner = np.repeat(rng.integers(0, 5, 30), rng.integers(1, 6, 30))  # runs, owners recurring
+    values = rng.random(len(owner))
+    expect = np.zeros(6)
+    for o, v in zip(owner, values):
+        expect[o] = max(expect[o], v)
+    np.testing.assert_array_equal(_owner_max(values, owner, 6), expect)
+    assert (_owner_max(np.zeros(0), np.zeros(0, int), 3) == 0).all()
+
+
 def test_location_matrices_are_cached_per_equal_location():
     from OCP.gp import gp_Ax1, gp_Dir, gp_Pnt, gp_Trsf, gp_Vec
     from OCP.TopLoc import TopLoc_Location
