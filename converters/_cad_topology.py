@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from functools import cached_property
 from enum import StrEnum
+from functools import cached_property
 
 import numpy as np
 from OCP.BRep import BRep_Builder, BRep_Tool
@@ -74,11 +74,14 @@ class CadBody:
     invalid_faces : tuple of int
         Face ids (``TopExp::MapShapes`` order within the body) that fail BRepCheck alone.
     inside_out : bool or None
-        Whether a solid's faces point inward as read. None: not known yet;
-        decided on the first use of :attr:`shape` (by the classifier, about 2
-        ms a solid: 17 solids of ``occt_Motor-c.brep``, 0.03 s, a fifth of the
-        read), or before that by the sign of the tessellation's volume
-        (:func:`settle_orientation`), which costs nothing.
+        Whether a solid's faces point inward as read: False (the default) takes
+        ``raw_shape`` as it is, True reverses it. None (solids as read from a
+        file): not known yet; decided on the first use of :attr:`shape` by the
+        classifier (about 2 ms a solid: 0.03 s for the 17 solids of
+        ``occt_Motor-c.brep``, a fifth of its read), or before that, for free,
+        by the sign of the tessellation's volume (:func:`settle_orientation`).
+    shape : TopoDS_Shape
+        The body with its faces outward (a property).
     """
 
     name: str

@@ -576,6 +576,31 @@ def _disjoint_groups(mesh, n_bodies: int) -> list[list[int]]:
     return [sorted(g) for g in groups]
 
 
+def _group_grids(mesh, groups: list[list[int]], convert, h: float) -> list:
+    """``[convert(g) for g in groups]``, on threads of their own when that is faster.
+
+    Each group on its own thread with single-threaded kernels
+    (:func:`distmap._jit.thread_map`) when the groups are small, where waking
+    OpenMP threads for each parallel loop costs more than the loops, or
+    balanced; a dominant group is faster with parallel kernels. Measured at 64
+    / 256 voxels, one after the other against threads: ``occt_Motor-c.brep``
+    (largest group 37% of the area) 0.135 / 0.83 s against 0.073 / 0.63 s;
+    ``pythonocc_as1-oc-214.stp`` (54%) 0.100 / 0.90 s against 0.081 / 1.13 s.
+    """
+    c = mesh.vertices[mesh.triangles]
+    tri_area = 0.5 * np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), axis=1) / (h * h)
+    area = np.array([tri_area[np.isin(mesh.body_ids, g)].sum() for g in groups])  # in voxel faces
+    order = np.argsort(-area, kind="stable")  # largest first, so that the threads finish together
+    if area.sum() < 30_000 or area.max() <= 0.45 * area.sum():
+        grids = thread_map(convert, [groups[k] for k in order])
+    else:
+        grids = [convert(groups[k]) for k in order]
+    out = [None] * len(groups)  # in group order, as the union expects
+    for k, grid in zip(order, grids):
+        out[k] = grid
+    return out
+
+
 def _tile_blocks(grid: Grid) -> np.ndarray:
     """Block coordinates (ijk >> 3) of every level-1 block a grid's inside tiles cover, (B, 3) int64."""
     from distmap.formats.grid import TILE_SPANS
@@ -686,24 +711,7 @@ def _convert_bodies(bodies, *, name, h, ext_w, int_w, fill_interior, sign, defle
                                      sign="pseudonormal", name=name, **widths).grid
 
         groups = _disjoint_groups(mesh, len(bodies))
-        # Groups on threads of their own (single-threaded kernels) when they are
-        # small, where waking OpenMP threads for each parallel loop costs more than
-        # the loops, or balanced; a dominant group is faster with parallel kernels.
-        # Measured at 64 / 256 voxels, one after the other against threads:
-        # occt_Motor-c.brep (largest group 37% of the area) 0.135 / 0.83 s against
-        # 0.073 / 0.63 s; pythonocc_as1-oc-214.stp (54%) 0.100 / 0.90 s against
-        # 0.081 / 1.13 s.
-        c = mesh.vertices[mesh.triangles]
-        tri_area = 0.5 * np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), axis=1) / (h * h)
-        area = np.array([tri_area[np.isin(mesh.body_ids, g)].sum() for g in groups])  # in voxel faces
-        order = np.argsort(-area, kind="stable")  # largest first, so that the threads finish together
-        if area.sum() < 30_000 or area.max() <= 0.45 * area.sum():
-            grids = thread_map(group_grid, [groups[k] for k in order])
-        else:
-            grids = [group_grid(groups[k]) for k in order]
-        per_group = [None] * len(groups)  # united in group order
-        for k, grid in zip(order, grids):
-            per_group[k] = grid
+        per_group = [group_grid(groups[0])] if len(groups) == 1 else _group_grids(mesh, groups, group_grid, h)
         method = "pseudonormal"
         if len(per_group) == 1:
             grid = per_group[0]
