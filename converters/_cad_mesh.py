@@ -418,7 +418,7 @@ def _owner_max(values: np.ndarray, owner: np.ndarray, owners: int) -> np.ndarray
     return out
 
 
-def _round_deviation(faces: list, owners: int = 1) -> np.ndarray:
+def _round_deviation(faces: list, owners: int) -> np.ndarray:
     """:func:`analytic_triangle_deviation` of many sphere and cylinder faces in one vectorised pass.
 
     ``faces``: ``(owner, point, axis, radius, v, t)`` per face (the owner a
@@ -444,7 +444,7 @@ def _round_deviation(faces: list, owners: int = 1) -> np.ndarray:
     return _owner_max(np.abs(np.concatenate(r) - near), np.concatenate(own), owners)
 
 
-def _lattice_deviation(faces: list, owners: int = 1) -> np.ndarray:
+def _lattice_deviation(faces: list, owners: int) -> np.ndarray:
     """:func:`analytic_triangle_deviation` of many cone and torus faces in one vectorised pass.
 
     ``faces``: ``(owner, is_cone, origin, axis, p, q, v, t)`` per face (the
