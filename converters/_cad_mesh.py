@@ -47,6 +47,7 @@ from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Face, TopoDS_Iterator
 from distmap.converters._kernels import cad_deviation as _kdev
 from distmap.converters._cad_occt import ShapeMap, indexed, part_of, quiet, shape_list
 from distmap.converters._cad_topology import BodyKind, CadBody, settle_orientation
+from distmap.converters._topology import Topology
 
 __all__ = ["CadMesh", "tessellate_bodies"]
 
@@ -854,13 +855,11 @@ def _outward(body: CadBody, got):
     v, t, f, reached, kappa = got
     if body.orientation_known or body.kind is not BodyKind.SOLID or v is None:
         return got
-    c = v[t] - 0.5 * (v.min(0) + v.max(0))  # (T, 3, 3) corners, about the centre
-    cross = np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])
-    volume = float(np.einsum("ij,ij->", c[:, 0], cross)) / 6.0
-    area = 0.5 * float(np.linalg.norm(cross, axis=1).sum())
-    edges = np.sort(t[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    closed = bool((np.unique(edges[:, 0] * len(v) + edges[:, 1], return_counts=True)[1] == 2).all())
-    flip = settle_orientation(body, volume < 0.0 if closed and abs(volume) > 2.0 * area * reached else None)
+    topo = Topology(v, t)
+    d = topo.diagnostics()
+    area = float(topo.face_geometry[1].sum())
+    trusted = d.watertight and abs(d.signed_volume) > 2.0 * area * reached
+    flip = settle_orientation(body, d.signed_volume < 0.0 if trusted else None)
     return (v, np.ascontiguousarray(t[:, ::-1]), f, reached, kappa) if flip else got
 
 
