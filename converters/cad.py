@@ -589,7 +589,8 @@ def _group_grids(mesh, groups: list[list[int]], convert, h: float) -> list:
     """
     c = mesh.vertices[mesh.triangles]
     tri_area = 0.5 * np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), axis=1) / (h * h)
-    area = np.array([tri_area[np.isin(mesh.body_ids, g)].sum() for g in groups])  # in voxel faces
+    body_area = np.bincount(mesh.body_ids, tri_area, minlength=max(max(g) for g in groups) + 1)
+    area = np.array([body_area[g].sum() for g in groups])  # in voxel faces
     order = np.argsort(-area, kind="stable")  # largest first, so that the threads finish together
     if area.sum() < 30_000 or area.max() <= 0.45 * area.sum():
         grids = thread_map(convert, [groups[k] for k in order])
