@@ -218,9 +218,14 @@ def _bulk_triangulations(tris: list) -> list | None:
     return [out[i] for i in index]
 
 
-def _weld_pairs(shape, meshed: dict) -> tuple[list, list]:
-    """Node index pairs to weld, from each edge's node lists in the faces it bounds."""
-    a_list, b_list = [], []
+def _weld_pairs(shape, meshed: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Node index pairs ``(a, b)`` to weld, from each edge's node lists in the faces it bounds.
+
+    The lists stay Python ints until one array per side at the end: numpy's cost
+    per small array was most of this loop's (``occt_Motor-c.brep``: 563 edges).
+    """
+    a_out: list[int] = []
+    b_out: list[int] = []
     anc = AncestorMap()
     TopExp.MapShapesAndUniqueAncestors_s(shape, _EDGE, _FACE, anc)
     face_index = ShapeMap()
@@ -233,6 +238,7 @@ def _weld_pairs(shape, meshed: dict) -> tuple[list, list]:
             if fid not in meshed:
                 continue
             tri, loc, off = meshed[fid]
+            shift = int(off) - 1
             # A seam has one node list per side, found by asking with both
             # orientations; any other edge gives the same list both ways, so it is
             # asked (and its nodes read from Python) once.
@@ -241,19 +247,19 @@ def _weld_pairs(shape, meshed: dict) -> tuple[list, list]:
                 poly = BRep_Tool.PolygonOnTriangulation_s(e, tri, loc)
                 if poly is not None:
                     node = poly.Node
-                    lists.append(np.array([node(k) for k in range(1, poly.NbNodes() + 1)], np.int64) - 1 + off)
+                    lists.append([node(k) + shift for k in range(1, poly.NbNodes() + 1)])
         if not lists:
             continue
         if BRep_Tool.Degenerated_s(edge):
-            nodes = np.concatenate(lists)
-            a_list.append(np.full(len(nodes), nodes[0]))
-            b_list.append(nodes)
+            nodes = [n for nodes_of in lists for n in nodes_of]
+            a_out += [nodes[0]] * len(nodes)
+            b_out += nodes
             continue
         for other in lists[1:]:
             if len(other) == len(lists[0]):
-                a_list.append(lists[0])
-                b_list.append(other)
-    return a_list, b_list
+                a_out += lists[0]
+                b_out += other
+    return np.array(a_out, np.int64), np.array(b_out, np.int64)
 
 
 def _weld_components(n: int, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -774,9 +780,9 @@ def _extract_all(shapes: list, request: float, *, curvature_enough: float = math
         v = np.concatenate(verts)
         t = np.concatenate(tris)
         f = np.concatenate(fids)
-        a_list, b_list = _weld_pairs(shape, meshed)
-        if a_list:
-            first, label = _weld_components(len(v), np.concatenate(a_list), np.concatenate(b_list))
+        a, b = _weld_pairs(shape, meshed)
+        if len(a):
+            first, label = _weld_components(len(v), a, b)
             # Each welded node keeps the coordinates of its lowest-index member.
             v = v[first]
             t = label[t]
