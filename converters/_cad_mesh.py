@@ -44,6 +44,7 @@ from OCP.TopExp import TopExp
 from OCP.TopLoc import TopLoc_Location
 from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Face, TopoDS_Iterator
 
+from distmap._jit import thread_map
 from distmap.converters._kernels import cad_deviation as _kdev
 from distmap.converters._cad_occt import ShapeMap, indexed, part_of, quiet, shape_list
 from distmap.converters._cad_topology import BodyKind, CadBody, settle_orientation
@@ -953,8 +954,10 @@ def tessellate_bodies(bodies: list[CadBody], *, deflection: float, angle: float 
             (again,) = extract([bases[k]], 0.9 * deflection * deflection / got[3])
             if again[3] < got[3]:
                 per_base[k] = again
-    per_body = [_outward(body, _place(per_base[k], placement, reverse))
-                for body, (k, placement, reverse) in zip(bodies, placed)]
+    # Each body's orientation check launches a few small kernels: on threads
+    # (single-threaded kernels) rather than waking the parallel ones per body.
+    per_body = thread_map(lambda item: _outward(item[0], _place(per_base[item[1][0]], item[1][1], item[1][2])),
+                          list(zip(bodies, placed)))
     all_v, all_t, all_f, all_b = [], [], [], []
     offsets = [0]
     achieved = 0.0
