@@ -8,6 +8,7 @@ extent over ``--resolutions``):
   what BRepMesh reaches is measured and stated; see ``tessellate_bodies`` for the
   second, coarser pass of a body over 1.5x),
   distance and sign (the mesh converter; one stage, it does not time them apart),
+  other (the rest of ``cad_to_sdf``'s wall time: budget, metadata, assembly),
   write (``.vdb``).
 * **STL route**, what a user does without distmap: OCCT reads the file, BRepMesh
   meshes it at the same absolute deflection, ``StlAPI_Writer`` writes a binary
@@ -167,9 +168,14 @@ def distmap_route(path: Path, h: float, tmp: Path):
     t0 = time.perf_counter()
     model = read_cad(path)
     t["read"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
     res = cad_to_sdf(model, voxel_size=h)
+    convert = time.perf_counter() - t0
     t["tessellate"] = res.seconds["tessellate"]
     t["distance_sign"] = res.seconds["distance"]
+    # The conversion's own wall time counts, not only its two timed stages: the
+    # rest (budget, metadata, grid assembly) was 1-12 ms a run at 64 voxels.
+    t["other"] = convert - t["tessellate"] - t["distance_sign"]
     t0 = time.perf_counter()
     vdb.write(tmp / "distmap.vdb", res.grids)
     t["write"] = time.perf_counter() - t0
@@ -402,8 +408,8 @@ def chart(results: dict, path: Path) -> None:
     x = np.arange(len(names))
     ax = axes[0]
     bottom = np.zeros(len(names))
-    for stage, col in (("read", "C0"), ("tessellate", "C1"), ("distance_sign", "C2"), ("write", "C3")):
-        v = np.array([finest[n]["distmap_s"][stage] for n in names])
+    for stage, col in (("read", "C0"), ("tessellate", "C1"), ("distance_sign", "C2"), ("other", "C6"), ("write", "C3")):
+        v = np.array([finest[n]["distmap_s"].get(stage, 0.0) for n in names])
         ax.bar(x - 0.2, v, 0.4, bottom=bottom, color=col, label=f"distmap {stage}")
         bottom += v
     bottom = np.zeros(len(names))
@@ -508,7 +514,8 @@ def _print_run(r: dict) -> None:
         return
     d, s = r["distmap_s"], r.get("stl_s")
     line = (f"{r['part']:<36} R={r['resolution']:<4} {r['active_voxels']:>9,} vox  distmap {d['total']:.2f} s "
-            f"(read {d['read']:.2f} tess {d['tessellate']:.2f} dist+sign {d['distance_sign']:.2f} write {d['write']:.2f})")
+            f"(read {d['read']:.2f} tess {d['tessellate']:.2f} dist+sign {d['distance_sign']:.2f} "
+            f"other {d.get('other', 0.0):.2f} write {d['write']:.2f})")
     if s:
         line += (f"  STL {s['total']:.2f} s  ratio {r['ratio']:.2f}, median pair {r['ratio_paired']:.2f} (CPU "
                  f"{d['cpu']:.2f} / {s['cpu']:.2f} s = {r['ratio_cpu']:.2f}, load {r['load_avg'][0]:.1f})")
