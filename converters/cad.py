@@ -479,7 +479,8 @@ def _model_tolerance(model: CadModel) -> float:
     from OCP.TopAbs import TopAbs_ShapeEnum
 
     kinds = (TopAbs_ShapeEnum.TopAbs_FACE, TopAbs_ShapeEnum.TopAbs_EDGE, TopAbs_ShapeEnum.TopAbs_VERTEX)
-    return max(BRep_Tool.MaxTolerance_s(b.shape, k) for b in model.bodies for k in kinds)
+    # raw_shape: a reversal changes no tolerance, and asking for .shape could run the classifier.
+    return max(BRep_Tool.MaxTolerance_s(b.raw_shape, k) for b in model.bodies for k in kinds)
 
 
 def _exact_values(bodies, grid: Grid, *, ext_w: float, int_w: float, deflection: float, signed: bool,
