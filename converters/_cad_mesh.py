@@ -223,7 +223,8 @@ def _weld_pairs(shape, meshed: dict) -> tuple[np.ndarray, np.ndarray]:
     """Node index pairs ``(a, b)`` to weld, from each edge's node lists in the faces it bounds.
 
     The lists stay Python ints until one array per side at the end: numpy's cost
-    per small array was most of this loop's (``occt_Motor-c.brep``: 563 edges).
+    per small array was a sixth of this loop's (``occt_Motor-c.brep``: 563 edges,
+    36 -> 30 ms).
     """
     a_out: list[int] = []
     b_out: list[int] = []
@@ -956,8 +957,11 @@ def tessellate_bodies(bodies: list[CadBody], *, deflection: float, angle: float 
                 per_base[k] = again
     # Each body's orientation check launches a few small kernels: on threads
     # (single-threaded kernels) rather than waking the parallel ones per body.
-    per_body = thread_map(lambda item: _outward(item[0], _place(per_base[item[1][0]], item[1][1], item[1][2])),
-                          list(zip(bodies, placed)))
+    def outward(item):
+        body, (k, placement, reverse) = item
+        return _outward(body, _place(per_base[k], placement, reverse))
+
+    per_body = thread_map(outward, zip(bodies, placed))
     all_v, all_t, all_f, all_b = [], [], [], []
     offsets = [0]
     achieved = 0.0
