@@ -7,6 +7,7 @@ installed first (``pip install 'distmap[cad]'``).
 from __future__ import annotations
 
 import contextlib
+import threading
 from collections.abc import Iterator
 
 import numpy as np
@@ -33,8 +34,11 @@ _DOWNCAST = {
 }
 
 
-#: Depth of nested :func:`quiet` blocks; only the outermost one detaches and restores.
+#: Open :func:`quiet` blocks, in all threads, and the printers the first one detached;
+#: only the last one to close puts them back.
 _QUIET_DEPTH = 0
+_QUIET_PRINTERS: list = []
+_QUIET_LOCK = threading.Lock()
 
 
 @contextlib.contextmanager
@@ -48,28 +52,29 @@ def quiet() -> Iterator[None]:
     Re-entrant: a block inside another costs nothing, where detaching and
     restoring costs about 1 ms from Python (reading OCP's printer sequence;
     ``occt_Motor-c.brep`` entered 40 blocks per conversion, one per body check).
-    Like OCCT's messenger, it is process-wide, not per thread.
+    Like OCCT's messenger, it is process-wide: blocks open in several threads
+    (conversions on ``thread_map``) count together, and the printers come back
+    when the last of them closes, whichever thread opened the first.
     """
     global _QUIET_DEPTH
-    if _QUIET_DEPTH:
+    with _QUIET_LOCK:
+        if _QUIET_DEPTH == 0:
+            messenger = Message.DefaultMessenger_s()
+            seq = messenger.Printers()
+            _QUIET_PRINTERS[:] = [seq.Value(i) for i in range(1, seq.Length() + 1)]
+            for p in _QUIET_PRINTERS:
+                messenger.RemovePrinter(p)
         _QUIET_DEPTH += 1
-        try:
-            yield
-        finally:
-            _QUIET_DEPTH -= 1
-        return
-    messenger = Message.DefaultMessenger_s()
-    seq = messenger.Printers()
-    printers = [seq.Value(i) for i in range(1, seq.Length() + 1)]
-    for p in printers:
-        messenger.RemovePrinter(p)
-    _QUIET_DEPTH = 1
     try:
         yield
     finally:
-        _QUIET_DEPTH = 0
-        for p in printers:
-            messenger.AddPrinter(p)
+        with _QUIET_LOCK:
+            _QUIET_DEPTH -= 1
+            if _QUIET_DEPTH == 0:
+                messenger = Message.DefaultMessenger_s()
+                for p in _QUIET_PRINTERS:
+                    messenger.AddPrinter(p)
+                _QUIET_PRINTERS.clear()
 
 
 def downcast(shape: TopoDS_Shape) -> TopoDS_Shape:

@@ -376,6 +376,47 @@ def test_quiet_nests_and_restores_the_printers_once():
     assert messenger.Printers().Length() == before
 
 
+def test_quiet_blocks_of_two_threads_overlap_and_restore_the_printers_once():
+    """A opens, B opens, A closes (B still inside: still quiet), B closes: restored."""
+    import threading
+
+    from OCP.Message import Message
+
+    from distmap.converters._cad_occt import quiet
+
+    messenger = Message.DefaultMessenger_s()
+    before = messenger.Printers().Length()
+    a_in, b_in, a_out, b_go = (threading.Event() for _ in range(4))
+    seen = {}
+
+    def a():
+        with quiet():
+            a_in.set()
+            b_in.wait(5)
+        a_out.set()
+
+    def b():
+        a_in.wait(5)
+        with quiet():
+            b_in.set()
+            a_out.wait(5)
+            seen["after_a"] = messenger.Printers().Length()
+            b_go.wait(5)
+
+    threads = [threading.Thread(target=a), threading.Thread(target=b)]
+    for th in threads:
+        th.start()
+    a_out.wait(5)
+    b_go.set()
+    for th in threads:
+        th.join(5)
+    assert seen["after_a"] == 0
+    assert messenger.Printers().Length() == before
+    with quiet():
+        assert messenger.Printers().Length() == 0
+    assert messenger.Printers().Length() == before
+
+
 @pytest.mark.parametrize("n, edges", [(1, 0), (50, 30), (2000, 1500), (400, 2000)], ids=["one", "sparse", "weld", "dense"])
 def test_weld_components_match_scipy_connected_components(n, edges):
     """Lowest member and component of every node, as scipy's labelling orders them (increasing lowest member)."""
