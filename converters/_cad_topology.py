@@ -114,13 +114,11 @@ def settle_orientation(body: CadBody, inside_out: bool | None) -> bool:
     ``inside_out``: the caller's verdict (the tessellation's signed volume), or
     None to ask the classifier. A body whose orientation is known keeps it.
     """
-    if not body.orientation_known:
-        if inside_out is None:
-            inside_out = _inside_out(body.raw_shape)
+    if inside_out is not None and not body.orientation_known:
         _log_flip(body, inside_out)
         # The cached_property's slot: the body stays immutable to its users.
         body.__dict__["shape"] = body.raw_shape.Reversed() if inside_out else body.raw_shape
-    return body.shape is not body.raw_shape
+    return body.shape is not body.raw_shape  # without a verdict, the property asks the classifier
 
 
 def _log_flip(body: CadBody, flip: bool) -> None:
