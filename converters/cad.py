@@ -588,8 +588,9 @@ def _group_grids(mesh, groups: list[list[int]], convert, h: float) -> list:
     (largest group 37% of the area) 0.135 / 0.83 s against 0.073 / 0.63 s;
     ``pythonocc_as1-oc-214.stp`` (54%) 0.100 / 0.90 s against 0.081 / 1.13 s.
     """
-    c = mesh.vertices[mesh.triangles]
-    tri_area = 0.5 * np.linalg.norm(np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]), axis=1) / (h * h)
+    from distmap.converters._kernels.topology import face_geometry
+
+    tri_area = face_geometry(mesh.vertices, mesh.triangles)[1] / (h * h)
     body_area = np.bincount(mesh.body_ids, tri_area, minlength=max(max(g) for g in groups) + 1)
     area = np.array([body_area[g].sum() for g in groups])  # in voxel faces
     order = np.argsort(-area, kind="stable")  # largest first, so that the threads finish together
