@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import subprocess
 import sys
@@ -97,6 +98,10 @@ class RawCad:
     source_unit : str or None
         The length unit as the file writes it (``"centimetre"``); None if it has none.
     leaves : tuple of Leaf
+    resolution : float or None
+        The smallest distance the file says is discernible, in ``unit`` (IGES
+        global parameter 19, "minimum user-intended resolution"); None where the
+        format states none. Loose faces are sewn at it (:func:`make_bodies`).
     """
 
     source: str
@@ -104,6 +109,7 @@ class RawCad:
     unit: str
     source_unit: str | None
     leaves: tuple[Leaf, ...]
+    resolution: float | None = None
 
 
 def unit_from_name(name: str | None) -> str | None:
@@ -257,7 +263,11 @@ def read_iges(path, *, unit: str | None = None) -> RawCad:
         if not reader.Transfer(doc):
             raise FormatError(f"{p}: the IGES file holds no shape that OCCT can transfer")
         leaves = _xcaf_leaves(doc, p.stem)
-    return RawCad(source=str(p), format="iges", unit=target, source_unit=source_unit, leaves=tuple(leaves))
+        res = float(glob.Resolution())
+    # The resolution is written in the file's unit; without a known unit it cannot be used.
+    resolution = res * UNIT_MM[key] / UNIT_MM[target] if key and math.isfinite(res) and res > 0.0 else None
+    return RawCad(source=str(p), format="iges", unit=target, source_unit=source_unit, leaves=tuple(leaves),
+                  resolution=resolution)
 
 
 def _read_brep_file(path: Path) -> TopoDS_Shape:

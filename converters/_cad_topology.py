@@ -43,6 +43,10 @@ _SHELL = TopAbs_ShapeEnum.TopAbs_SHELL
 _FACE = TopAbs_ShapeEnum.TopAbs_FACE
 _EDGE = TopAbs_ShapeEnum.TopAbs_EDGE
 
+#: Largest sewing tolerance taken from a file's stated resolution, as a fraction
+#: of the loose faces' bounding-box diagonal.
+_RESOLUTION_CAP = 1e-3
+
 
 class BodyKind(StrEnum):
     """What a body is, which decides how its sign is found."""
@@ -209,8 +213,10 @@ def make_bodies(raw: RawCad, *, sew_tolerance: float | None = None) -> list[CadB
     ----------
     raw : RawCad
     sew_tolerance : float, optional
-        Sewing tolerance in model units; default ``1e-6`` of the model's bounding
-        box diagonal (at least OCCT's confusion tolerance, 1e-7).
+        Sewing tolerance in model units; default ``1e-6`` of the loose faces'
+        bounding box diagonal (at least OCCT's confusion tolerance, 1e-7), or the
+        file's stated resolution (``RawCad.resolution``) where that is larger, up
+        to ``1e-3`` of the diagonal.
 
     Returns
     -------
@@ -241,6 +247,13 @@ def _make_bodies(raw: RawCad, sew_tolerance: float | None) -> list[CadBody]:
             box = bbox(_compound(loose))
             diag = float(np.linalg.norm(box[1] - box[0])) if box is not None else 1.0
             tol = max(1e-6 * diag, 1e-7)
+            if raw.resolution is not None:
+                # Gaps under the file's stated resolution are not meant to be
+                # there. Sewing at it is also cheaper: occt_bearing.iges (1e-4 mm,
+                # 6e-4 of its diagonal) sews in 0.26 s against 0.36 s at 1e-6 of
+                # the diagonal, to the same 25 free edges. Capped, since files
+                # carry exporters' defaults as well as real figures.
+                tol = max(tol, min(raw.resolution, _RESOLUTION_CAP * diag))
         with quiet():
             sewing = BRepBuilderAPI_Sewing(tol)
             for f in loose:

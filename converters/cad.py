@@ -65,7 +65,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from pathlib import Path
 from types import MappingProxyType
@@ -228,8 +228,6 @@ def _name_unnamed(bodies: list, stem: str) -> list:
     Open bodies are ``open_0``, ``open_1``... (they are not solids); numbers
     count in body order and skip names the file already uses.
     """
-    from dataclasses import replace
-
     unnamed = [b.name.startswith(_UNNAMED) for b in bodies]
     if not any(unnamed):
         return bodies
@@ -251,13 +249,13 @@ def _name_unnamed(bodies: list, stem: str) -> list:
 
 
 def _finish_model(raw, *, sew_tolerance) -> CadModel:
-    from distmap.converters._cad_read import Leaf, RawCad
+    from distmap.converters._cad_read import Leaf
     from distmap.converters._cad_topology import make_bodies
 
     stem = Path(raw.source).stem if raw.source != "<shape>" else "part"
     leaves = tuple(Leaf(name=_UNNAMED if _unnamed(lf.name, stem) else lf.name, path=lf.path, shape=lf.shape)
                    for lf in raw.leaves)
-    raw = RawCad(source=raw.source, format=raw.format, unit=raw.unit, source_unit=raw.source_unit, leaves=leaves)
+    raw = replace(raw, leaves=leaves)
     bodies = make_bodies(raw, sew_tolerance=sew_tolerance)
     if not bodies:
         raise InvalidInputError(f"{raw.source}: holds no solid and no face (an empty shape or an empty assembly)")
@@ -292,7 +290,9 @@ def read_cad(path, *, unit: str | None = None, sew_tolerance: float | None = Non
         ``in``, ``ft``, ``um``); default the file's own. BREP files and scripts
         carry no unit and are taken to be in ``unit`` (default ``mm``).
     sew_tolerance : float, optional
-        Sewing tolerance for loose faces, model units (default 1e-6 of the diagonal).
+        Sewing tolerance for loose faces, model units. Default 1e-6 of their
+        bounding box diagonal, or an IGES file's stated resolution (global
+        parameter 19) where that is larger, up to 1e-3 of the diagonal.
     script_timeout : float
         Seconds a build123d script may run.
 

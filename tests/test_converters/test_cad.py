@@ -131,6 +131,52 @@ def test_non_solids_are_sewn_and_reported_open(name, free_edges):
     assert m.warnings and "not a closed solid" in m.warnings[0]
 
 
+def _box_faces_apart(gap: float):
+    """The six faces of a unit cube, loose, the top one lifted by ``gap``."""
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_Transform
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
+    from OCP.gp import gp_Trsf, gp_Vec
+
+    from distmap.converters._cad_occt import bbox, indexed
+    from distmap.converters._cad_topology import _FACE, _compound
+
+    faces = indexed(BRepPrimAPI_MakeBox(1.0, 1.0, 1.0).Shape(), _FACE)
+    lift = gp_Trsf()
+    lift.SetTranslation(gp_Vec(0.0, 0.0, gap))
+    out = []
+    for f in faces:
+        lo, _ = bbox(f)
+        out.append(BRepBuilderAPI_Transform(f, lift, True).Shape() if lo[2] > 0.5 else f)
+    return _compound(out)
+
+
+@pytest.mark.parametrize("gap, resolution, sew_tolerance, kind", [
+    (1e-4, None, None, "open"),  # 1e-6 of the diagonal: the gap stays
+    (1e-4, 2e-4, None, "solid"),  # the file's resolution sews it
+    (1e-4, 2e-4, 1e-6, "open"),  # an explicit tolerance wins
+    (1e-2, 1.0, None, "open"),  # a resolution over 1e-3 of the diagonal is capped
+    (1e-2, None, 2e-2, "solid"),  # ... though the gap can be sewn
+], ids=["default", "resolution", "explicit", "capped", "sewable"])
+def test_loose_faces_are_sewn_at_the_files_resolution(gap, resolution, sew_tolerance, kind):
+    from distmap.converters._cad_read import Leaf, RawCad
+    from distmap.converters._cad_topology import make_bodies
+
+    raw = RawCad(source="<shape>", format="shape", unit="mm", source_unit=None,
+                 leaves=(Leaf(name="box", path="box", shape=_box_faces_apart(gap)),), resolution=resolution)
+    (body,) = make_bodies(raw, sew_tolerance=sew_tolerance)
+    assert body.kind.value == kind
+    assert body.free_edges == (0 if kind == "solid" else 8)
+
+
+@needs_data
+def test_iges_resolution_is_read_in_model_units():
+    from distmap.converters._cad_read import read_iges
+
+    # Global parameter 19 of occt_bearing.iges: 0.0001, in millimetres (parameter 14, flag 2).
+    assert read_iges(CAD / "occt_bearing.iges").resolution == pytest.approx(1e-4, rel=1e-12)
+    assert read_iges(CAD / "occt_bearing.iges", unit="cm").resolution == pytest.approx(1e-5, rel=1e-12)
+
+
 @pytest.mark.parametrize(
     "content, suffix, error, match",
     [
