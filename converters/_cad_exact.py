@@ -476,24 +476,25 @@ def sample_surface(bodies: list[CadBody], *, samples: int, seed: int = 0, deflec
     crease curves discretised within ``edge_deflection`` (default 1e-5 of the
     model's diagonal); inf when the model has no crease.
     """
-    from distmap.converters._cad_mesh import _face_nodes, _mesh_bodies_raw
+    from distmap.converters._cad_mesh import _face_nodes, _meshed_bodies
 
     rng = np.random.default_rng(seed)
     query = BrepQuery(bodies)
     uv_tris, tri_face, tri_area = [], [], []
     fid = 0
-    for meshed in _mesh_bodies_raw(bodies, deflection, 0.5):
-        for face in indexed(meshed, _FACE):
-            got = _face_nodes(face)
-            if got is not None and got[0].HasUVNodes():
-                tri, _, nodes, tr = got
-                uv = np.array([tri.UVNode(i).Coord() for i in range(1, tri.NbNodes() + 1)])
-                area = 0.5 * np.linalg.norm(np.cross(nodes[tr[:, 1]] - nodes[tr[:, 0]],
-                                                     nodes[tr[:, 2]] - nodes[tr[:, 0]]), axis=1)
-                uv_tris.append(uv[tr])
-                tri_face.append(np.full(len(tr), fid, np.int32))
-                tri_area.append(area)
-            fid += 1
+    with _meshed_bodies(bodies, deflection, 0.5) as shapes:
+        for meshed in shapes:
+            for face in indexed(meshed, _FACE):
+                got = _face_nodes(face)
+                if got is not None and got[0].HasUVNodes():
+                    tri, _, nodes, tr = got
+                    uv = np.array([tri.UVNode(i).Coord() for i in range(1, tri.NbNodes() + 1)])
+                    area = 0.5 * np.linalg.norm(np.cross(nodes[tr[:, 1]] - nodes[tr[:, 0]],
+                                                         nodes[tr[:, 2]] - nodes[tr[:, 0]]), axis=1)
+                    uv_tris.append(uv[tr])
+                    tri_face.append(np.full(len(tr), fid, np.int32))
+                    tri_area.append(area)
+                fid += 1
     if not uv_tris or np.concatenate(tri_area).sum() <= 0:
         raise ValueError("the model has no surface area to sample")
     uv_tris = np.concatenate(uv_tris)

@@ -1,11 +1,12 @@
 """Tessellate CAD bodies with an absolute chordal deflection.
 
 ``BRepMesh_IncrementalMesh`` with absolute linear deflection, angular deflection
-``angle`` (radians), in parallel, and ``ForceFaceDeflection`` (see :func:`_mesh_copy`). Unlike
+``angle`` (radians), in parallel, and ``ForceFaceDeflection`` (see :func:`_meshed`). Unlike
 build123d's ``tessellate(tolerance)`` (relative to the shape size, and a no-op on a
-shape that already has a triangulation), every call meshes a fresh topological copy
-(``BRepBuilderAPI_Copy``, geometry shared, no mesh copied), so the result never
-depends on an earlier, coarser or finer triangulation. Instances of one part
+shape that already has a triangulation), every pass strips the shapes of any
+triangulation first and again when it has been read (``BRepTools::Clean``), so
+the result never depends on an earlier, coarser or finer one, and the model's
+shapes never keep one. Instances of one part
 (an assembly's nuts and bolts) are meshed and measured once, unplaced, and moved
 to each placement (:func:`_instances`).
 
@@ -18,21 +19,24 @@ request is meshed once more at a coarser request and the better pass kept; one
 still over 2.5x is refined in proportion (:func:`tessellate_bodies`).
 
 Face ids are ``TopExp::MapShapes`` order within each body, offset by the face
-counts of the bodies before it; the copy keeps that order.
+counts of the bodies before it.
 """
 
 from __future__ import annotations
 
 import io
 import math
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
 from OCP.BRep import BRep_Builder, BRep_Tool
-from OCP.BRepBuilderAPI import BRepBuilderAPI_Copy
 from OCP.BRepAdaptor import BRepAdaptor_Surface
 from OCP.BRepLProp import BRepLProp_SLProps
 from OCP.BRepMesh import BRepMesh_IncrementalMesh
+from OCP.BRepTools import BRepTools
 from OCP.BinTools import BinTools, BinTools_FormatVersion
 from OCP.GeomAbs import GeomAbs_SurfaceType
 from OCP.gp import gp_Pnt, gp_Pnt2d, gp_Vec
@@ -42,7 +46,7 @@ from OCP.collections import IndexedDataMap_TopoDS_Shape_List_TopoDS_Shape_TopToo
 from OCP.TopAbs import TopAbs_Orientation, TopAbs_ShapeEnum
 from OCP.TopExp import TopExp
 from OCP.TopLoc import TopLoc_Location
-from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Face, TopoDS_Iterator
+from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Face
 
 from distmap._jit import thread_map
 from distmap.converters._kernels import cad_deviation as _kdev
@@ -101,8 +105,27 @@ class CadMesh:
         return int(self.triangles.shape[0])
 
 
-def _mesh_copy(shape, deflection: float, angle: float):
-    copy = BRepBuilderAPI_Copy(shape, False, False).Shape()
+#: Held while shapes carry a triangulation of :func:`_meshed` (two threads
+#: converting one model would otherwise mesh and strip each other's faces).
+_MESH_LOCK = threading.RLock()
+
+
+@contextmanager
+def _meshed(shapes: list, deflection: float, angle: float) -> Iterator[list]:
+    """The shapes meshed in place for the block (faces of every shape in parallel, one BRepMesh call).
+
+    Meshing in place and stripping the triangulations afterwards
+    (``BRepTools::Clean``, about 2.5 ms on ``occt_Motor-c.brep``) replaces a
+    topological copy per pass (``BRepBuilderAPI_Copy``, 16-22 ms there) and gives
+    the same triangulations. The shapes are the model's own (files are read into
+    new shapes and in-memory shapes copied, :func:`~distmap.converters.cad.as_cad_model`).
+    Read what is needed inside the block: the faces lose their triangulations at its end.
+    """
+    builder = BRep_Builder()
+    comp = TopoDS_Compound()
+    builder.MakeCompound(comp)
+    for shape in shapes:
+        builder.Add(comp, shape)
     params = IMeshTools_Parameters()
     params.Deflection = deflection
     params.Angle = angle
@@ -112,9 +135,17 @@ def _mesh_copy(shape, deflection: float, angle: float):
     # which IGES edge tolerances make coarse (a bearing face reached 9x the
     # request); forcing it keeps every face at the requested deflection.
     params.ForceFaceDeflection = True
-    with quiet():
-        BRepMesh_IncrementalMesh(copy, params)
-    return copy
+    with _MESH_LOCK:
+        # BRepMesh keeps a finer triangulation already there (a .brep file may
+        # carry one; a sphere meshed at 0.002 kept its 25,138 triangles when
+        # asked for 0.05): strip it, so the request alone decides.
+        BRepTools.Clean_s(comp)
+        try:
+            with quiet():
+                BRepMesh_IncrementalMesh(comp, params)
+            yield shapes
+        finally:
+            BRepTools.Clean_s(comp)
 
 
 def _location_matrix(loc, cache: dict | None = None) -> np.ndarray:
@@ -794,25 +825,9 @@ def _extract_all(shapes: list, request: float, *, curvature_enough: float = math
     return out
 
 
-def _mesh_bodies_raw(bodies: list[CadBody], deflection: float, angle: float) -> list:
-    """Meshed copies of bodies, from one BRepMesh call (faces of every body in parallel)."""
-    return _mesh_shapes_raw([_mesh_shape(body) for body in bodies], deflection, angle)
-
-
-def _mesh_shapes_raw(shapes: list, deflection: float, angle: float) -> list:
-    """Meshed copies of shapes, from one BRepMesh call (faces of every shape in parallel)."""
-    builder = BRep_Builder()
-    comp = TopoDS_Compound()
-    builder.MakeCompound(comp)
-    for shape in shapes:
-        builder.Add(comp, shape)
-    meshed = _mesh_copy(comp, deflection, angle)  # keep alive: the iterator does not own it
-    it = TopoDS_Iterator(meshed)
-    out = []
-    while it.More():
-        out.append(it.Value())
-        it.Next()
-    return out
+def _meshed_bodies(bodies: list[CadBody], deflection: float, angle: float):
+    """:func:`_meshed` of the bodies' shapes (see :func:`_mesh_shape`)."""
+    return _meshed([_mesh_shape(body) for body in bodies], deflection, angle)
 
 
 def _instances(bodies: list[CadBody]) -> tuple[list, list[tuple[int, np.ndarray | None, bool]]]:
@@ -939,7 +954,8 @@ def tessellate_bodies(bodies: list[CadBody], *, deflection: float, angle: float 
 
     def extract(shapes, request):
         enough = curvature_enough if seen[0] < curvature_enough else 0.0  # 0: reached, probe nothing
-        out = _extract_all(_mesh_shapes_raw(shapes, request, angle), request, curvature_enough=enough)
+        with _meshed(shapes, request, angle) as meshed:
+            out = _extract_all(meshed, request, curvature_enough=enough)
         seen[0] = max([seen[0]] + [got[4] for got in out])
         return out
 

@@ -295,6 +295,36 @@ def test_api_shapes_are_copied_not_meshed_in_place():
     assert BRep_Tool.Triangulation_s(face, TopLoc_Location()) is None
 
 
+def test_tessellation_ignores_earlier_and_stored_triangulations(tmp_path):
+    """Meshing in place strips what was there before and what it made: the request alone decides."""
+    from OCP.BRep import BRep_Tool
+    from OCP.BRepMesh import BRepMesh_IncrementalMesh
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeSphere
+    from OCP.BRepTools import BRepTools
+    from OCP.TopAbs import TopAbs_ShapeEnum
+    from OCP.TopLoc import TopLoc_Location
+
+    from distmap.converters._cad_occt import indexed
+
+    def triangulated(model):
+        faces = [f for b in model.bodies for f in indexed(b.raw_shape, TopAbs_ShapeEnum.TopAbs_FACE)]
+        return [BRep_Tool.Triangulation_s(f, TopLoc_Location()) is not None for f in faces]
+
+    plain = BRepPrimAPI_MakeSphere(5.0).Shape()
+    BRepTools.Write_s(plain, str(tmp_path / "plain.brep"))
+    BRepMesh_IncrementalMesh(plain, 0.002, False, 0.5, True)
+    BRepTools.Write_s(plain, str(tmp_path / "meshed.brep"))  # the fine triangulation goes with it
+    want = {d: cad.tessellate(cad.read_cad(tmp_path / "plain.brep"), deflection=d) for d in (0.05, 0.01)}
+    assert want[0.05].triangle_count < want[0.01].triangle_count < 0.5 * 25_000  # the stored mesh's size
+    m = cad.read_cad(tmp_path / "meshed.brep")
+    assert all(triangulated(m))
+    for deflection in (0.05, 0.01, 0.05):  # the stored mesh, then a finer pass before a coarser one
+        got = cad.tessellate(m, deflection=deflection)
+        assert not any(triangulated(m))
+        np.testing.assert_array_equal(got.vertices, want[deflection].vertices)
+        np.testing.assert_array_equal(got.triangles, want[deflection].triangles)
+
+
 # -- topology -------------------------------------------------------------------------
 def test_invalid_body_is_refused_unless_allowed():
     from OCP.BRep import BRep_Builder
@@ -381,11 +411,12 @@ def test_bulk_triangulation_read_is_node_by_node_bit_for_bit(name):
 
     m = cad.read_cad(CAD / name)
     tris = []
-    for meshed in cm._mesh_bodies_raw(list(m.bodies), 0.5, 0.5):
-        for face in cm.indexed(meshed, cm._FACE):
-            tri = BRep_Tool.Triangulation_s(face, TopLoc_Location())
-            if tri is not None:
-                tris.append(tri)
+    with cm._meshed_bodies(list(m.bodies), 0.5, 0.5) as shapes:
+        for meshed in shapes:
+            for face in cm.indexed(meshed, cm._FACE):
+                tri = BRep_Tool.Triangulation_s(face, TopLoc_Location())
+                if tri is not None:
+                    tris.append(tri)
     tris = tris + tris[:3]  # the first three again: written once, read back for each
     got = cm._bulk_triangulations(tris)
     assert got is not None and len(got) == len(tris) > 50
@@ -584,8 +615,8 @@ def test_orientation_unknown_to_the_mesh_is_asked_of_the_classifier(monkeypatch)
     assert cad.cad_distance(model, [[1.0, 1.0, 0.5], [1.0, 1.0, -0.5]], workers=1) == pytest.approx([-0.5, 0.5])
     assert calls == [1]
     body = cad.as_cad_model(box).bodies[0]
-    (meshed,) = cm._mesh_shapes_raw([body.raw_shape], 0.01, 0.5)
-    v, t, f, reached, kappa = cm._extract_all([meshed], 0.01)[0]
+    with cm._meshed([body.raw_shape], 0.01, 0.5) as meshed:
+        v, t, f, reached, kappa = cm._extract_all(meshed, 0.01)[0]
     assert _signed_volume(v, t) == pytest.approx(-8.0)
     open_mesh = (v, t[1:], f[1:], reached, kappa)  # one triangle short: the volume is not trusted
     out = cm._outward(body, open_mesh)
@@ -640,32 +671,32 @@ def test_uv_deviation_branch_and_bound_matches_projecting_every_sample():
     m = cad.read_cad(CAD / "occt_shell1_open.brep")
     lo, hi = m.bounds()
     d = 0.05 * float(np.max(hi - lo)) / 64
-    (meshed,) = cm._mesh_bodies_raw(list(m.bodies), d, 0.5)
-    faces, exact = [], 0.0
-    for face in cm.indexed(meshed, cm._FACE):
-        got = cm._face_nodes(face)
-        if got is None or cm.analytic_triangle_deviation(BRepAdaptor_Surface(face), got[2], got[3]) is not None:
-            continue
-        tri, _, v, t = got
-        if tri.Deflection() <= d:
-            continue
-        faces.append((face, tri, v, t))
-        p3, p2, bound = cm._uv_samples(face, tri, v, t)
-        # The samples: every triangle's centroid and edge midpoints, each shared midpoint once.
-        w = np.array([[1 / 3, 1 / 3, 1 / 3], [0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5]])
-        every = np.concatenate([k[0] * v[t[:, 0]] + k[1] * v[t[:, 1]] + k[2] * v[t[:, 2]] for k in w])
-        np.testing.assert_array_equal(np.unique(p3, axis=0), np.unique(every, axis=0))
-        assert len(p3) < len(every)
-        loc = TopLoc_Location()
-        analysis = ShapeAnalysis_Surface(BRep_Tool.Surface_s(face, loc))
-        inv = loc.Transformation().Inverted()
-        for q, uv, b in zip(p3, p2, bound):
-            analysis.NextValueOfUV(gp_Pnt2d(*uv), gp_Pnt(*q).Transformed(inv), 1e-12, -1.0)
-            exact = max(exact, min(analysis.Gap(), b))
-    assert len(faces) >= 50 and 0.5 * d < exact < d
-    assert cm._uv_deviation(faces) == pytest.approx(exact, rel=1e-12)
-    for floor in (0.5 * exact, 0.999 * exact, 1.5 * exact):
-        assert max(cm._uv_deviation(faces, floor=floor), floor) == pytest.approx(max(exact, floor), rel=1e-12)
+    with cm._meshed_bodies(list(m.bodies), d, 0.5) as (meshed,):
+        faces, exact = [], 0.0
+        for face in cm.indexed(meshed, cm._FACE):
+            got = cm._face_nodes(face)
+            if got is None or cm.analytic_triangle_deviation(BRepAdaptor_Surface(face), got[2], got[3]) is not None:
+                continue
+            tri, _, v, t = got
+            if tri.Deflection() <= d:
+                continue
+            faces.append((face, tri, v, t))
+            p3, p2, bound = cm._uv_samples(face, tri, v, t)
+            # The samples: every triangle's centroid and edge midpoints, each shared midpoint once.
+            w = np.array([[1 / 3, 1 / 3, 1 / 3], [0.5, 0.5, 0.0], [0.0, 0.5, 0.5], [0.5, 0.0, 0.5]])
+            every = np.concatenate([k[0] * v[t[:, 0]] + k[1] * v[t[:, 1]] + k[2] * v[t[:, 2]] for k in w])
+            np.testing.assert_array_equal(np.unique(p3, axis=0), np.unique(every, axis=0))
+            assert len(p3) < len(every)
+            loc = TopLoc_Location()
+            analysis = ShapeAnalysis_Surface(BRep_Tool.Surface_s(face, loc))
+            inv = loc.Transformation().Inverted()
+            for q, uv, b in zip(p3, p2, bound):
+                analysis.NextValueOfUV(gp_Pnt2d(*uv), gp_Pnt(*q).Transformed(inv), 1e-12, -1.0)
+                exact = max(exact, min(analysis.Gap(), b))
+        assert len(faces) >= 50 and 0.5 * d < exact < d
+        assert cm._uv_deviation(faces) == pytest.approx(exact, rel=1e-12)
+        for floor in (0.5 * exact, 0.999 * exact, 1.5 * exact):
+            assert max(cm._uv_deviation(faces, floor=floor), floor) == pytest.approx(max(exact, floor), rel=1e-12)
 
 
 @needs_data
@@ -707,22 +738,23 @@ def test_triangle_deviation_against_a_dense_lattice(sphere, shape):
     n = 24
     w = np.array([(i, j, n - i - j) for i in range(n + 1) for j in range(n + 1 - i)], float) / n
     seen = 0
-    for raw in cm._mesh_bodies_raw([CadBody(name="b", path="b", raw_shape=solid, kind=BodyKind.SOLID)], 0.02, 0.5):
-        for face in cm.indexed(raw, cm._FACE):
-            surf = BRepAdaptor_Surface(face)
-            if surf.GetType().name.removeprefix("GeomAbs_").lower() != shape:
-                continue
-            _, _, v, t = cm._face_nodes(face)
-            got = cm.analytic_triangle_deviation(surf, v, t)
-            a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
-            pts = (w[:, 0, None, None] * a + w[:, 1, None, None] * b + w[:, 2, None, None] * c).reshape(-1, 3)
-            dense = float(cm.analytic_surface_distance(surf, pts).max())
-            assert got > 0
-            if shape == "torus":
-                assert got == pytest.approx(dense, rel=0.01)
-            else:
-                assert dense * (1 - 1e-9) <= got <= dense * 1.01
-            seen += 1
+    with cm._meshed_bodies([CadBody(name="b", path="b", raw_shape=solid, kind=BodyKind.SOLID)], 0.02, 0.5) as raws:
+        for raw in raws:
+            for face in cm.indexed(raw, cm._FACE):
+                surf = BRepAdaptor_Surface(face)
+                if surf.GetType().name.removeprefix("GeomAbs_").lower() != shape:
+                    continue
+                _, _, v, t = cm._face_nodes(face)
+                got = cm.analytic_triangle_deviation(surf, v, t)
+                a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+                pts = (w[:, 0, None, None] * a + w[:, 1, None, None] * b + w[:, 2, None, None] * c).reshape(-1, 3)
+                dense = float(cm.analytic_surface_distance(surf, pts).max())
+                assert got > 0
+                if shape == "torus":
+                    assert got == pytest.approx(dense, rel=0.01)
+                else:
+                    assert dense * (1 - 1e-9) <= got <= dense * 1.01
+                seen += 1
     assert seen >= 1
 
 
@@ -805,19 +837,20 @@ def test_lattice_deviation_kernel_matches_the_per_face_closed_forms():
     shapes = [BRepPrimAPI_MakeCone(3.0, 1.0, 4.0).Shape(), BRepPrimAPI_MakeTorus(5.0, 1.5).Shape(),
               BRepPrimAPI_MakeTorus(1.0, 2.0).Shape()]
     faces, expect = [], np.zeros(len(shapes))
-    for k, meshed in enumerate(cm._mesh_shapes_raw(shapes, 0.05, 0.5)):
-        for face in indexed(meshed, TopAbs_ShapeEnum.TopAbs_FACE):
-            surf = BRepAdaptor_Surface(face)
-            kind = surf.GetType()
-            if kind not in (GeomAbs_SurfaceType.GeomAbs_Cone, GeomAbs_SurfaceType.GeomAbs_Torus):
-                continue
-            _, _, v, t = cm._face_nodes(face)
-            prim = surf.Cone() if kind == GeomAbs_SurfaceType.GeomAbs_Cone else surf.Torus()
-            o, d = cm._axis_frame(prim.Position())
-            pq = (prim.SemiAngle(), prim.RefRadius()) if kind == GeomAbs_SurfaceType.GeomAbs_Cone else (
-                prim.MajorRadius(), prim.MinorRadius())
-            faces.append((k, kind == GeomAbs_SurfaceType.GeomAbs_Cone, o, d, *pq, v, t))
-            expect[k] = max(expect[k], cm.analytic_triangle_deviation(surf, v, t))
+    with cm._meshed(shapes, 0.05, 0.5) as meshed_shapes:
+        for k, meshed in enumerate(meshed_shapes):
+            for face in indexed(meshed, TopAbs_ShapeEnum.TopAbs_FACE):
+                surf = BRepAdaptor_Surface(face)
+                kind = surf.GetType()
+                if kind not in (GeomAbs_SurfaceType.GeomAbs_Cone, GeomAbs_SurfaceType.GeomAbs_Torus):
+                    continue
+                _, _, v, t = cm._face_nodes(face)
+                prim = surf.Cone() if kind == GeomAbs_SurfaceType.GeomAbs_Cone else surf.Torus()
+                o, d = cm._axis_frame(prim.Position())
+                pq = (prim.SemiAngle(), prim.RefRadius()) if kind == GeomAbs_SurfaceType.GeomAbs_Cone else (
+                    prim.MajorRadius(), prim.MinorRadius())
+                faces.append((k, kind == GeomAbs_SurfaceType.GeomAbs_Cone, o, d, *pq, v, t))
+                expect[k] = max(expect[k], cm.analytic_triangle_deviation(surf, v, t))
     assert len({f[0] for f in faces}) == 3 and (expect > 1e-3).all()
     np.testing.assert_allclose(cm._lattice_deviation(faces, 4), np.r_[expect, 0.0], rtol=1e-12, atol=0)
 
