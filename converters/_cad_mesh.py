@@ -48,11 +48,9 @@ from OCP.TopExp import TopExp
 from OCP.TopLoc import TopLoc_Location
 from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Face
 
-from distmap._jit import thread_map
 from distmap.converters._kernels import cad_deviation as _kdev
 from distmap.converters._cad_occt import ShapeMap, indexed, part_of, quiet, shape_list
 from distmap.converters._cad_topology import BodyKind, CadBody, settle_orientation
-from distmap.converters._topology import Topology
 
 __all__ = ["CadMesh", "tessellate_bodies"]
 
@@ -865,8 +863,8 @@ def _mesh_shape(body: CadBody):
     return body.shape if body.orientation_known else body.raw_shape
 
 
-def _outward(body: CadBody, got):
-    """A body's :func:`_extract_all` result turned outward, settling an unknown orientation.
+def _outward(bodies: list[CadBody], per_body: list) -> list:
+    """Bodies' :func:`_extract_all` results turned outward, settling unknown orientations.
 
     A solid meshed as read is inside out when its closed mesh's signed volume is
     negative. The tessellation moves no surface point by more than the reached
@@ -874,16 +872,44 @@ def _outward(body: CadBody, got):
     has the sign of the solid's. Otherwise (thin parts, a mesh with holes) the
     classifier decides. Turning the triangles gives the mesh of the reversed
     solid exactly (the same nodes; each face's turn composes with the solid's).
+
+    Closed means every edge of the welded mesh (node indices) is used by two
+    triangles, once each way. All bodies are measured in one vectorised pass:
+    a mesh diagnosis per body launched a dozen small kernels each (18-22 ms on
+    ``occt_Motor-c.brep``'s 17 bodies, on threads).
     """
-    v, t, f, reached, kappa = got
-    if body.orientation_known or body.kind is not BodyKind.SOLID or v is None:
-        return got
-    topo = Topology(v, t)
-    d = topo.diagnostics()
-    area = float(topo.face_geometry[1].sum())
-    trusted = d.watertight and abs(d.signed_volume) > 2.0 * area * reached
-    flip = settle_orientation(body, d.signed_volume < 0.0 if trusted else None)
-    return (v, np.ascontiguousarray(t[:, ::-1]), f, reached, kappa) if flip else got
+    need = [k for k, (body, got) in enumerate(zip(bodies, per_body))
+            if not body.orientation_known and body.kind is BodyKind.SOLID and got[0] is not None]
+    if not need:
+        return per_body
+    vs, ts, owner = [], [], []
+    base = 0
+    for j, k in enumerate(need):
+        v, t = per_body[k][0], per_body[k][1]
+        vs.append(v)
+        ts.append(t.astype(np.int64) + base)
+        owner.append(np.full(len(t), j))
+        base += len(v)
+    v, t, owner = np.concatenate(vs), np.concatenate(ts), np.concatenate(owner)
+    a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+    area = np.bincount(owner, 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1), minlength=len(need))
+    volume = np.bincount(owner, np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0, minlength=len(need))
+    tail, head = t.reshape(-1), t[:, [1, 2, 0]].reshape(-1)
+    key = np.minimum(tail, head) * base + np.maximum(tail, head)
+    order = np.argsort(key, kind="stable")
+    key = key[order]
+    first = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    uses = np.diff(np.r_[first, len(key)])
+    forward = np.add.reduceat((tail < head)[order].astype(np.int64), first)
+    bad = (uses != 2) | (forward != 1)
+    open_ = np.bincount(np.repeat(owner, 3)[order][first][bad], minlength=len(need)) > 0
+    out = list(per_body)
+    for j, k in enumerate(need):
+        v, t, f, reached, kappa = per_body[k]
+        trusted = not open_[j] and abs(volume[j]) > 2.0 * area[j] * reached
+        if settle_orientation(bodies[k], volume[j] < 0.0 if trusted else None):
+            out[k] = (v, np.ascontiguousarray(t[:, ::-1]), f, reached, kappa)
+    return out
 
 
 def _place(got, placement: np.ndarray | None, reverse: bool):
@@ -971,13 +997,7 @@ def tessellate_bodies(bodies: list[CadBody], *, deflection: float, angle: float 
             (again,) = extract([bases[k]], 0.9 * deflection * deflection / got[3])
             if again[3] < got[3]:
                 per_base[k] = again
-    # Each body's orientation check launches a few small kernels: on threads
-    # (single-threaded kernels) rather than waking the parallel ones per body.
-    def outward(item):
-        body, (k, placement, reverse) = item
-        return _outward(body, _place(per_base[k], placement, reverse))
-
-    per_body = thread_map(outward, zip(bodies, placed))
+    per_body = _outward(bodies, [_place(per_base[k], placement, reverse) for k, placement, reverse in placed])
     all_v, all_t, all_f, all_b = [], [], [], []
     offsets = [0]
     achieved = 0.0

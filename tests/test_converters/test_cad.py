@@ -619,7 +619,7 @@ def test_orientation_unknown_to_the_mesh_is_asked_of_the_classifier(monkeypatch)
         v, t, f, reached, kappa = cm._extract_all(meshed, 0.01)[0]
     assert _signed_volume(v, t) == pytest.approx(-8.0)
     open_mesh = (v, t[1:], f[1:], reached, kappa)  # one triangle short: the volume is not trusted
-    out = cm._outward(body, open_mesh)
+    (out,) = cm._outward([body], [open_mesh])
     assert calls == [1, 1] and body.orientation_known
     assert _signed_volume(out[0], out[1]) > 0
 
