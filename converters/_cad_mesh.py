@@ -56,6 +56,9 @@ __all__ = ["CadMesh", "tessellate_bodies"]
 
 _FACE = TopAbs_ShapeEnum.TopAbs_FACE
 _EDGE = TopAbs_ShapeEnum.TopAbs_EDGE
+#: Surfaces :func:`analytic_triangle_deviation` measures besides planes.
+_ELEMENTARY = frozenset((GeomAbs_SurfaceType.GeomAbs_Sphere, GeomAbs_SurfaceType.GeomAbs_Cylinder,
+                         GeomAbs_SurfaceType.GeomAbs_Cone, GeomAbs_SurfaceType.GeomAbs_Torus))
 
 
 @dataclass(frozen=True, eq=False)
@@ -419,10 +422,12 @@ def analytic_triangle_deviation(surf: BRepAdaptor_Surface, v: np.ndarray, t: np.
     maximum on a sphere and 3% on a torus).
     """
     kind = surf.GetType()
-    a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
     if kind == GeomAbs_SurfaceType.GeomAbs_Plane:
         o, n = _axis_frame(surf.Plane().Position())
         return float(np.abs((v - o) @ n).max()) if len(v) else 0.0
+    if kind not in _ELEMENTARY:
+        return None  # before gathering corners: free-form faces are most of an IGES model's
+    a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
     if kind == GeomAbs_SurfaceType.GeomAbs_Sphere:
         sph = surf.Sphere()
         centre = np.array(sph.Location().Coord())
@@ -436,8 +441,6 @@ def analytic_triangle_deviation(surf: BRepAdaptor_Surface, v: np.ndarray, t: np.
 
         return float(np.max(np.abs(cyl.Radius() - _nearest_on_triangles(o, flat(a), flat(b), flat(c))))) \
             if len(t) else 0.0
-    if kind not in (GeomAbs_SurfaceType.GeomAbs_Cone, GeomAbs_SurfaceType.GeomAbs_Torus):
-        return None
     w = _LATTICE_CENTROID
     pts = (w[:, 0, None, None] * a[None] + w[:, 1, None, None] * b[None] + w[:, 2, None, None] * c[None]).reshape(-1, 3)
     d = analytic_surface_distance(surf, pts)
