@@ -16,7 +16,7 @@ from OCP.BRepBndLib import BRepBndLib
 from OCP.collections import IndexedMap_TopoDS_Shape_TopTools_ShapeMapHasher as ShapeMap
 from OCP.Message import Message
 from OCP.TopAbs import TopAbs_Orientation, TopAbs_ShapeEnum
-from OCP.TopExp import TopExp
+from OCP.TopExp import TopExp, TopExp_Explorer
 from OCP.TopLoc import TopLoc_Location
 from OCP.TopoDS import TopoDS, TopoDS_Shape
 
@@ -112,19 +112,69 @@ def shape_list(shapes) -> list:
 def bbox(shape: TopoDS_Shape, *, optimal: bool = False) -> tuple[np.ndarray, np.ndarray] | None:
     """Axis-aligned ``(lo, hi)`` of a shape as (3,) float64, or None when void.
 
-    ``optimal`` uses the exact geometry (``BRepBndLib::AddOptimal``) instead of
-    the control-point box, which can be much larger for B-splines.
+    ``optimal`` gives ``BRepBndLib::AddOptimal``'s box (the exact geometry, no
+    tolerance) instead of the control-point box, which can be much larger for
+    B-splines; see :func:`_optimal_box` for how it is found.
     """
-    box = Bnd_Box()
     if optimal:
-        BRepBndLib.AddOptimal_s(shape, box, False, False)
-    else:
-        BRepBndLib.Add_s(shape, box, False)
+        return _optimal_box(shape)
+    box = Bnd_Box()
+    BRepBndLib.Add_s(shape, box, False)
+    return _corners(box)
+
+
+def _corners(box: Bnd_Box) -> tuple[np.ndarray, np.ndarray] | None:
     if box.IsVoid():
         return None
     lo = np.array(box.CornerMin().Coord(), dtype=np.float64)
     hi = np.array(box.CornerMax().Coord(), dtype=np.float64)
     return lo, hi
+
+
+def _optimal_box(shape: TopoDS_Shape) -> tuple[np.ndarray, np.ndarray] | None:
+    """``BRepBndLib::AddOptimal``'s box, fitting only the faces that can reach its sides.
+
+    AddOptimal's box is the union of each face's exact extent (plus edges outside
+    faces and vertices outside edges), and fitting one is a minimisation: 1.0 s
+    for the 1,000-odd faces of ``occt_Motor-c.brep``, 0.8 s for the bearing's 213
+    B-spline faces. A face's quick box (``BRepBndLib::Add``: control points and
+    curve extents, enlarged by the tolerance) holds its exact extent, so along
+    each of the six directions faces are fitted in the order of their quick
+    bound until none can pass what is fitted: the same union, bit for bit, from
+    the few faces that make it.
+    """
+    faces = indexed(shape, TopAbs_ShapeEnum.TopAbs_FACE)
+    loose = (TopExp_Explorer(shape, TopAbs_ShapeEnum.TopAbs_EDGE, TopAbs_ShapeEnum.TopAbs_FACE).More()
+             or TopExp_Explorer(shape, TopAbs_ShapeEnum.TopAbs_VERTEX, TopAbs_ShapeEnum.TopAbs_EDGE).More())
+    if len(faces) < 2 or loose:
+        return _corners(_add_optimal(shape))
+    quick = np.empty((len(faces), 6))
+    for i, f in enumerate(faces):
+        box = Bnd_Box()
+        BRepBndLib.Add_s(f, box, False)
+        quick[i] = (np.inf,) * 3 + (-np.inf,) * 3 if box.IsVoid() else box.CornerMin().Coord() + box.CornerMax().Coord()
+    lo = np.full(3, np.inf)
+    hi = np.full(3, -np.inf)
+    fitted = np.zeros(len(faces), bool)
+    for axis in range(3):
+        for side in (-1, 1):
+            bound = quick[:, axis] if side < 0 else quick[:, 3 + axis]
+            for i in np.argsort(side * -bound, kind="stable"):
+                if (bound[i] >= lo[axis]) if side < 0 else (bound[i] <= hi[axis]):
+                    break  # no face left can pass this side
+                if not fitted[i]:
+                    fitted[i] = True
+                    got = _corners(_add_optimal(faces[i]))
+                    if got is not None:
+                        np.minimum(lo, got[0], out=lo)
+                        np.maximum(hi, got[1], out=hi)
+    return (lo, hi) if fitted.any() and np.isfinite(lo).all() else None
+
+
+def _add_optimal(shape: TopoDS_Shape) -> Bnd_Box:
+    box = Bnd_Box()
+    BRepBndLib.AddOptimal_s(shape, box, False, False)
+    return box
 
 
 def rigid_placement(shape: TopoDS_Shape) -> np.ndarray | None:

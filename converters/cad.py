@@ -192,11 +192,23 @@ class CadModel:
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """``(lo, hi)`` (3,) float64 bounding box of all bodies (exact geometry)."""
+        from OCP.BRep import BRep_Builder
+        from OCP.TopoDS import TopoDS_Compound
+
         from distmap.converters._cad_occt import bbox
 
-        boxes = [bbox(b.shape, optimal=True) for b in self.bodies]
-        boxes = [bx for bx in boxes if bx is not None]
-        return np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0)
+        # One box of all bodies: only the faces that reach the model's sides are
+        # fitted (occt_Motor-c.brep: 0.9 s body by body, far less at once).
+        # raw_shape: a reversal moves no point, and .shape could run the classifier.
+        comp = TopoDS_Compound()
+        builder = BRep_Builder()
+        builder.MakeCompound(comp)
+        for b in self.bodies:
+            builder.Add(comp, b.raw_shape)
+        box = bbox(comp, optimal=True)
+        if box is None:
+            raise InvalidInputError(f"{self.source}: the model has no geometry to bound")
+        return box
 
     def summary(self) -> dict:
         """JSON-friendly description."""

@@ -325,6 +325,51 @@ def test_tessellation_ignores_earlier_and_stored_triangulations(tmp_path):
         np.testing.assert_array_equal(got.triangles, want[deflection].triangles)
 
 
+def _add_optimal_box(shape):
+    """Oracle: ``BRepBndLib::AddOptimal`` over the whole shape."""
+    from OCP.Bnd import Bnd_Box
+    from OCP.BRepBndLib import BRepBndLib
+
+    box = Bnd_Box()
+    BRepBndLib.AddOptimal_s(shape, box, False, False)
+    return np.array([box.CornerMin().Coord(), box.CornerMax().Coord()])
+
+
+def test_optimal_box_fits_only_the_faces_at_its_sides_and_matches_add_optimal(monkeypatch):
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeEdge
+    from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox, BRepPrimAPI_MakeCylinder, BRepPrimAPI_MakeTorus
+    from OCP.gp import gp_Pnt
+
+    from distmap.converters import _cad_occt as co
+    from distmap.converters._cad_topology import _compound
+
+    fitted = []
+    real = co._add_optimal
+    monkeypatch.setattr(co, "_add_optimal", lambda s: (fitted.append(s.ShapeType().name), real(s))[1])
+    torus = BRepPrimAPI_MakeTorus(5.0, 1.0).Shape()
+    parts = [BRepPrimAPI_MakeBox(gp_Pnt(20, 0, 0), 1.0, 1.0, 1.0).Shape(), BRepPrimAPI_MakeCylinder(2.0, 3.0).Shape(),
+             torus]
+    shape = _compound(parts)
+    got = co.bbox(shape, optimal=True)
+    np.testing.assert_array_equal(np.array(got), _add_optimal_box(shape))  # bit for bit
+    n_faces = len(co.indexed(shape, co.TopAbs_ShapeEnum.TopAbs_FACE))
+    assert fitted and set(fitted) == {"TopAbs_FACE"} and len(fitted) < n_faces
+    fitted.clear()
+    # An edge outside any face is part of the box: the whole shape is fitted at once.
+    with_edge = _compound(parts + [BRepBuilderAPI_MakeEdge(gp_Pnt(0, 0, 9), gp_Pnt(0, 0, 12)).Edge()])
+    got = co.bbox(with_edge, optimal=True)
+    np.testing.assert_array_equal(np.array(got), _add_optimal_box(with_edge))
+    assert got[1][2] == pytest.approx(12.0) and fitted == ["TopAbs_COMPOUND"]
+
+
+@needs_data
+@pytest.mark.parametrize("name", ["occt_Motor-c.brep", "occt_bearing.iges", "pythonocc_as1-oc-214.stp"])
+def test_model_bounds_match_add_optimal_on_every_body(name):
+    m = cad.read_cad(CAD / name)
+    want = np.array([_add_optimal_box(b.raw_shape) for b in m.bodies])
+    np.testing.assert_array_equal(np.array(m.bounds()), [want[:, 0].min(0), want[:, 1].max(0)])
+
+
 # -- topology -------------------------------------------------------------------------
 def test_invalid_body_is_refused_unless_allowed():
     from OCP.BRep import BRep_Builder
@@ -593,6 +638,9 @@ def test_an_inside_out_solid_is_turned_by_its_mesh_volume_without_the_classifier
     calls = _counting_classifier(monkeypatch)
     models = [cad.as_cad_model(s) for s in (box, box.Reversed())]
     assert calls == [] and not any(m.bodies[0].orientation_known for m in models)
+    for m in models:  # a box does not depend on which way the faces point
+        np.testing.assert_array_equal(np.round(m.bounds(), 6), [[-1.0, -1.5, -2.0], [1.0, 1.5, 2.0]])
+    assert calls == []
     grids = [cad.cad_to_sdf(m, voxel_size=0.25).grids.surface for m in models]
     assert calls == []  # settled by the meshes' volumes
     assert grids[1].equals(grids[0])
