@@ -46,10 +46,10 @@ from OCP.collections import IndexedDataMap_TopoDS_Shape_List_TopoDS_Shape_TopToo
 from OCP.TopAbs import TopAbs_Orientation, TopAbs_ShapeEnum
 from OCP.TopExp import TopExp
 from OCP.TopLoc import TopLoc_Location
-from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Face
+from OCP.TopoDS import TopoDS, TopoDS_Face
 
 from distmap.converters._kernels import cad_deviation as _kdev
-from distmap.converters._cad_occt import ShapeMap, indexed, part_of, quiet, shape_list
+from distmap.converters._cad_occt import ShapeMap, compound, indexed, part_of, quiet, shape_list
 from distmap.converters._cad_topology import BodyKind, CadBody, settle_orientation
 
 __all__ = ["CadMesh", "tessellate_bodies"]
@@ -122,11 +122,7 @@ def _meshed(shapes: list, deflection: float, angle: float) -> Iterator[list]:
     new shapes and in-memory shapes copied, :func:`~distmap.converters.cad.as_cad_model`).
     Read what is needed inside the block: the faces lose their triangulations at its end.
     """
-    builder = BRep_Builder()
-    comp = TopoDS_Compound()
-    builder.MakeCompound(comp)
-    for shape in shapes:
-        builder.Add(comp, shape)
+    comp = compound(shapes)
     params = IMeshTools_Parameters()
     params.Deflection = deflection
     params.Angle = angle
@@ -211,12 +207,10 @@ def _bulk_triangulations(tris: list) -> list | None:
     index = [first.setdefault(id(tri), len(first)) for tri in tris]
     unique = [tris[i] for i in sorted(set(first.values()), key=index.index)]
     builder = BRep_Builder()
-    comp = TopoDS_Compound()
-    builder.MakeCompound(comp)
-    for tri in unique:
-        face = TopoDS_Face()
+    faces = [TopoDS_Face() for _ in unique]
+    for face, tri in zip(faces, unique):
         builder.MakeFace(face, tri)
-        builder.Add(comp, face)
+    comp = compound(faces)
     stream = io.BytesIO()
     BinTools.Write_s(comp, stream, True, False, BinTools_FormatVersion.BinTools_FormatVersion_VERSION_4)
     data = stream.getvalue()

@@ -12,15 +12,17 @@ from collections.abc import Iterator
 
 import numpy as np
 from OCP.Bnd import Bnd_Box
+from OCP.BRep import BRep_Builder
 from OCP.BRepBndLib import BRepBndLib
 from OCP.collections import IndexedMap_TopoDS_Shape_TopTools_ShapeMapHasher as ShapeMap
 from OCP.Message import Message
 from OCP.TopAbs import TopAbs_Orientation, TopAbs_ShapeEnum
 from OCP.TopExp import TopExp, TopExp_Explorer
 from OCP.TopLoc import TopLoc_Location
-from OCP.TopoDS import TopoDS, TopoDS_Shape
+from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Shape
 
-__all__ = ["quiet", "indexed", "bbox", "downcast", "ShapeMap", "shape_list", "rigid_placement", "part_of"]
+__all__ = ["quiet", "indexed", "bbox", "compound", "downcast", "ShapeMap", "shape_list", "rigid_placement",
+           "part_of"]
 
 _DOWNCAST = {
     TopAbs_ShapeEnum.TopAbs_COMPOUND: TopoDS.Compound,
@@ -91,6 +93,16 @@ def indexed(shape: TopoDS_Shape, kind: TopAbs_ShapeEnum) -> list:
     TopExp.MapShapes_s(shape, kind, m)
     cast = _DOWNCAST[kind]
     return [cast(m.FindKey(i)) for i in range(1, m.Extent() + 1)]
+
+
+def compound(shapes) -> TopoDS_Compound:
+    """A compound of ``shapes`` (shared, not copied)."""
+    comp = TopoDS_Compound()
+    builder = BRep_Builder()
+    builder.MakeCompound(comp)
+    for s in shapes:
+        builder.Add(comp, s)
+    return comp
 
 
 def shape_list(shapes) -> list:

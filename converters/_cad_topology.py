@@ -19,7 +19,7 @@ from enum import StrEnum
 from functools import cached_property
 
 import numpy as np
-from OCP.BRep import BRep_Builder, BRep_Tool
+from OCP.BRep import BRep_Tool
 from OCP.BRepAdaptor import BRepAdaptor_Curve2d, BRepAdaptor_Surface
 from OCP.BRepBuilderAPI import BRepBuilderAPI_Sewing
 from OCP.BRepCheck import BRepCheck_Analyzer
@@ -29,9 +29,9 @@ from OCP.collections import IndexedDataMap_TopoDS_Shape_List_TopoDS_Shape_TopToo
 from OCP.ShapeFix import ShapeFix_Solid
 from OCP.TopAbs import TopAbs_Orientation, TopAbs_ShapeEnum, TopAbs_State
 from OCP.TopExp import TopExp
-from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Shape
+from OCP.TopoDS import TopoDS, TopoDS_Shape
 
-from distmap.converters._cad_occt import ShapeMap, bbox, indexed, part_of, quiet, shape_list
+from distmap.converters._cad_occt import ShapeMap, bbox, compound, indexed, part_of, quiet, shape_list
 from distmap.converters._cad_read import RawCad
 
 __all__ = ["BodyKind", "CadBody", "make_bodies", "check_shape", "free_edge_count", "crease_edges", "settle_orientation"]
@@ -173,15 +173,6 @@ def _inside_out(solid: TopoDS_Shape) -> bool:
     return cls.State() == TopAbs_State.TopAbs_IN
 
 
-def _compound(shapes) -> TopoDS_Compound:
-    comp = TopoDS_Compound()
-    builder = BRep_Builder()
-    builder.MakeCompound(comp)
-    for s in shapes:
-        builder.Add(comp, s)
-    return comp
-
-
 def _unique_names(names: list[str]) -> list[str]:
     """``nut, nut, rod`` -> ``nut_1, nut_2, rod``: every repeated name gets a number."""
     counts: dict[str, int] = {}
@@ -244,7 +235,7 @@ def _make_bodies(raw: RawCad, sew_tolerance: float | None) -> list[CadBody]:
             continue
         tol = sew_tolerance
         if tol is None:
-            box = bbox(_compound(loose))
+            box = bbox(compound(loose))
             diag = float(np.linalg.norm(box[1] - box[0])) if box is not None else 1.0
             tol = max(1e-6 * diag, 1e-7)
             if raw.resolution is not None:
@@ -273,7 +264,7 @@ def _make_bodies(raw: RawCad, sew_tolerance: float | None) -> list[CadBody]:
                 open_parts.append(sh)
         open_parts += [f for f in indexed(sewn, _FACE) if not in_shell.Contains(f)]
         if open_parts:
-            pending.append((leaf.name, leaf.path, _compound(open_parts), "open"))
+            pending.append((leaf.name, leaf.path, compound(open_parts), "open"))
     order = sorted(range(len(pending)), key=lambda i: pending[i][3] == "open")
     pending = [pending[i] for i in order]
     names = _unique_names([p[0] for p in pending])

@@ -192,20 +192,12 @@ class CadModel:
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """``(lo, hi)`` (3,) float64 bounding box of all bodies (exact geometry)."""
-        from OCP.BRep import BRep_Builder
-        from OCP.TopoDS import TopoDS_Compound
-
-        from distmap.converters._cad_occt import bbox
+        from distmap.converters._cad_occt import bbox, compound
 
         # One box of all bodies: only the faces that reach the model's sides are
-        # fitted (occt_Motor-c.brep: 0.9 s body by body, far less at once).
+        # fitted (occt_Motor-c.brep: 0.57 s body by body, 0.018 s at once).
         # raw_shape: a reversal moves no point, and .shape could run the classifier.
-        comp = TopoDS_Compound()
-        builder = BRep_Builder()
-        builder.MakeCompound(comp)
-        for b in self.bodies:
-            builder.Add(comp, b.raw_shape)
-        box = bbox(comp, optimal=True)
+        box = bbox(compound(b.raw_shape for b in self.bodies), optimal=True)
         if box is None:
             raise InvalidInputError(f"{self.source}: the model has no geometry to bound")
         return box

@@ -137,8 +137,8 @@ def _box_faces_apart(gap: float):
     from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
     from OCP.gp import gp_Trsf, gp_Vec
 
-    from distmap.converters._cad_occt import bbox, indexed
-    from distmap.converters._cad_topology import _FACE, _compound
+    from distmap.converters._cad_occt import bbox, compound, indexed
+    from distmap.converters._cad_topology import _FACE
 
     faces = indexed(BRepPrimAPI_MakeBox(1.0, 1.0, 1.0).Shape(), _FACE)
     lift = gp_Trsf()
@@ -147,7 +147,7 @@ def _box_faces_apart(gap: float):
     for f in faces:
         lo, _ = bbox(f)
         out.append(BRepBuilderAPI_Transform(f, lift, True).Shape() if lo[2] > 0.5 else f)
-    return _compound(out)
+    return compound(out)
 
 
 @pytest.mark.parametrize("gap, resolution, sew_tolerance, kind", [
@@ -341,7 +341,6 @@ def test_optimal_box_fits_only_the_faces_at_its_sides_and_matches_add_optimal(mo
     from OCP.gp import gp_Pnt
 
     from distmap.converters import _cad_occt as co
-    from distmap.converters._cad_topology import _compound
 
     fitted = []
     real = co._add_optimal
@@ -349,14 +348,14 @@ def test_optimal_box_fits_only_the_faces_at_its_sides_and_matches_add_optimal(mo
     torus = BRepPrimAPI_MakeTorus(5.0, 1.0).Shape()
     parts = [BRepPrimAPI_MakeBox(gp_Pnt(20, 0, 0), 1.0, 1.0, 1.0).Shape(), BRepPrimAPI_MakeCylinder(2.0, 3.0).Shape(),
              torus]
-    shape = _compound(parts)
+    shape = co.compound(parts)
     got = co.bbox(shape, optimal=True)
     np.testing.assert_array_equal(np.array(got), _add_optimal_box(shape))  # bit for bit
     n_faces = len(co.indexed(shape, co.TopAbs_ShapeEnum.TopAbs_FACE))
     assert fitted and set(fitted) == {"TopAbs_FACE"} and len(fitted) < n_faces
     fitted.clear()
     # An edge outside any face is part of the box: the whole shape is fitted at once.
-    with_edge = _compound(parts + [BRepBuilderAPI_MakeEdge(gp_Pnt(0, 0, 9), gp_Pnt(0, 0, 12)).Edge()])
+    with_edge = co.compound(parts + [BRepBuilderAPI_MakeEdge(gp_Pnt(0, 0, 9), gp_Pnt(0, 0, 12)).Edge()])
     got = co.bbox(with_edge, optimal=True)
     np.testing.assert_array_equal(np.array(got), _add_optimal_box(with_edge))
     assert got[1][2] == pytest.approx(12.0) and fitted == ["TopAbs_COMPOUND"]
