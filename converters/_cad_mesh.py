@@ -49,6 +49,7 @@ from OCP.TopLoc import TopLoc_Location
 from OCP.TopoDS import TopoDS, TopoDS_Face
 
 from distmap.converters._kernels import cad_deviation as _kdev
+from distmap.converters._kernels import topology as _ktopo
 from distmap.converters._cad_occt import ShapeMap, compound, indexed, part_of, quiet, shape_list
 from distmap.converters._cad_topology import BodyKind, CadBody, settle_orientation
 
@@ -860,8 +861,9 @@ def _mesh_shape(body: CadBody):
     return body.shape if body.orientation_known else body.raw_shape
 
 
-def _outward(bodies: list[CadBody], per_body: list) -> list:
-    """Bodies' :func:`_extract_all` results turned outward, settling unknown orientations.
+def _outward(bodies: list[CadBody], v: np.ndarray, t: np.ndarray, body_ids: np.ndarray,
+             reached: list[float]) -> np.ndarray:
+    """The bodies' mesh turned outward, settling unknown orientations: ``t`` with flipped bodies' rows turned.
 
     A solid meshed as read is inside out when its closed mesh's signed volume is
     negative. The tessellation moves no surface point by more than the reached
@@ -870,43 +872,44 @@ def _outward(bodies: list[CadBody], per_body: list) -> list:
     classifier decides. Turning the triangles gives the mesh of the reversed
     solid exactly (the same nodes; each face's turn composes with the solid's).
 
-    Closed means every edge of the welded mesh (node indices) is used by two
-    triangles, once each way. All bodies are measured in one vectorised pass:
-    a mesh diagnosis per body launched a dozen small kernels each (18-22 ms on
-    ``occt_Motor-c.brep``'s 17 bodies, on threads).
+    Closed means every edge of the welded mesh (node indices; bodies share none)
+    is used by two triangles, once each way. All bodies are measured at once,
+    with one launch of each topology kernel: a mesh diagnosis per body launched
+    a dozen small kernels each (18-22 ms on ``occt_Motor-c.brep``'s 17 bodies,
+    on threads).
+
+    Parameters
+    ----------
+    v : (V, 3) float64
+    t : (T, 3) int32
+        All bodies' triangles, body by body.
+    body_ids : (T,) int32
+    reached : list of float
+        Each body's reached deviation, model units.
     """
-    need = [k for k, (body, got) in enumerate(zip(bodies, per_body))
-            if not body.orientation_known and body.kind is BodyKind.SOLID and got[0] is not None]
-    if not need:
-        return per_body
-    vs, ts, owner = [], [], []
-    base = 0
-    for j, k in enumerate(need):
-        v, t = per_body[k][0], per_body[k][1]
-        vs.append(v)
-        ts.append(t.astype(np.int64) + base)
-        owner.append(np.full(len(t), j))
-        base += len(v)
-    v, t, owner = np.concatenate(vs), np.concatenate(ts), np.concatenate(owner)
-    a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
-    area = np.bincount(owner, 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1), minlength=len(need))
-    volume = np.bincount(owner, np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0, minlength=len(need))
-    tail, head = t.reshape(-1), t[:, [1, 2, 0]].reshape(-1)
-    key = np.minimum(tail, head) * base + np.maximum(tail, head)
-    order = np.argsort(key, kind="stable")
-    key = key[order]
-    first = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
-    uses = np.diff(np.r_[first, len(key)])
-    forward = np.add.reduceat((tail < head)[order].astype(np.int64), first)
-    bad = (uses != 2) | (forward != 1)
-    open_ = np.bincount(np.repeat(owner, 3)[order][first][bad], minlength=len(need)) > 0
-    out = list(per_body)
-    for j, k in enumerate(need):
-        v, t, f, reached, kappa = per_body[k]
-        trusted = not open_[j] and abs(volume[j]) > 2.0 * area[j] * reached
-        if settle_orientation(bodies[k], volume[j] < 0.0 if trusted else None):
-            out[k] = (v, np.ascontiguousarray(t[:, ::-1]), f, reached, kappa)
-    return out
+    need = np.array([not b.orientation_known and b.kind is BodyKind.SOLID for b in bodies])
+    sel = need[body_ids]
+    if not sel.any():
+        return t
+    ts = np.ascontiguousarray(t[sel], dtype=np.int64)
+    owner = body_ids[sel]
+    _, area, _ = _ktopo.face_geometry(np.ascontiguousarray(v, np.float64), ts)
+    a, b, c = v[ts[:, 0]], v[ts[:, 1]], v[ts[:, 2]]
+    area = np.bincount(owner, area, minlength=len(bodies))
+    volume = np.bincount(owner, np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0, minlength=len(bodies))
+    edge_of, _, forward, backward = _ktopo.edge_table(ts, np.ones(len(ts), bool))
+    bad = (forward != 1) | (backward != 1)
+    open_ = np.bincount(owner[bad[edge_of].any(axis=1)], minlength=len(bodies)) > 0
+    flip = np.zeros(len(bodies), bool)
+    for k in np.flatnonzero(need & (np.bincount(owner, minlength=len(bodies)) > 0)):
+        trusted = not open_[k] and abs(volume[k]) > 2.0 * area[k] * reached[k]
+        flip[k] = settle_orientation(bodies[k], volume[k] < 0.0 if trusted else None)
+    if not flip.any():
+        return t
+    rows = flip[body_ids]
+    t = t.copy()
+    t[rows] = t[rows][:, ::-1]
+    return t
 
 
 def _place(got, placement: np.ndarray | None, reverse: bool):
@@ -994,7 +997,7 @@ def tessellate_bodies(bodies: list[CadBody], *, deflection: float, angle: float 
             (again,) = extract([bases[k]], 0.9 * deflection * deflection / got[3])
             if again[3] < got[3]:
                 per_base[k] = again
-    per_body = _outward(bodies, [_place(per_base[k], placement, reverse) for k, placement, reverse in placed])
+    per_body = [_place(per_base[k], placement, reverse) for k, placement, reverse in placed]
     all_v, all_t, all_f, all_b = [], [], [], []
     offsets = [0]
     achieved = 0.0
@@ -1009,12 +1012,14 @@ def tessellate_bodies(bodies: list[CadBody], *, deflection: float, angle: float 
             all_f.append(f + offsets[-1])
             all_b.append(np.full(len(t), b, np.int32))
             base += len(v)
-        offsets.append(offsets[-1] + len(indexed(body.shape, _FACE)))
+        # raw_shape: the face count does not depend on the orientation, still unknown here.
+        offsets.append(offsets[-1] + len(indexed(body.raw_shape, _FACE)))
     if all_v:
         v = np.concatenate(all_v)
         t = np.ascontiguousarray(np.concatenate(all_t), dtype=np.int32)
         f = np.concatenate(all_f).astype(np.int32)
         bi = np.concatenate(all_b)
+        t = _outward(bodies, v, t, bi, [got[3] for got in per_body])
     else:
         v = np.zeros((0, 3))
         t = np.zeros((0, 3), np.int32)

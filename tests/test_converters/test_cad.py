@@ -665,10 +665,10 @@ def test_orientation_unknown_to_the_mesh_is_asked_of_the_classifier(monkeypatch)
     with cm._meshed([body.raw_shape], 0.01, 0.5) as meshed:
         v, t, f, reached, kappa = cm._extract_all(meshed, 0.01)[0]
     assert _signed_volume(v, t) == pytest.approx(-8.0)
-    open_mesh = (v, t[1:], f[1:], reached, kappa)  # one triangle short: the volume is not trusted
-    (out,) = cm._outward([body], [open_mesh])
+    open_t = np.ascontiguousarray(t[1:], dtype=np.int32)  # one triangle short: the volume is not trusted
+    out = cm._outward([body], v, open_t, np.zeros(len(open_t), np.int32), [reached])
     assert calls == [1, 1] and body.orientation_known
-    assert _signed_volume(out[0], out[1]) > 0
+    assert _signed_volume(v, out) > 0
 
 
 @needs_data
