@@ -78,6 +78,7 @@ import math
 import os
 import re
 import socket
+import stat
 import subprocess
 import sys
 import threading
@@ -104,7 +105,7 @@ from distmap.errors import (
     InvalidInputError,
     ResourceLimitError,
 )
-from distmap.formats._atomic import atomic_path
+from distmap.formats._atomic import atomic_path, temporary_target
 
 #: Status of an asset's first task when it was split (never a final status).
 _SPLIT = "split"
@@ -119,6 +120,10 @@ __all__ = [
     "BatchResult",
     "DEFAULT_RESOLUTION",
     "collect_assets",
+    "Origin",
+    "SCRIPT_FIELD",
+    "output_path",
+    "sweep_stale_temporaries",
     "load_manifest",
     "load_config",
     "asset_key",
@@ -215,6 +220,11 @@ class AssetSpec:
         Ground truth for ``evaluate`` (default: the source itself).
     timeout : float, optional
         Seconds this asset may take (default: the run's timeout).
+    refusal : str, optional
+        Why the run will not convert this asset (set by :func:`collect_assets`: a
+        build123d script the user did not allow, a manifest row repeating another);
+        :func:`run_batch` records it as refused and converts the rest. Never read
+        from a manifest.
     """
 
     path: Path
@@ -229,9 +239,12 @@ class AssetSpec:
     converter: str | None = None
     truth: Path | None = None
     timeout: float | None = None
+    refusal: str | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "path", Path(self.path))
+        if self.output is not None:  # a CSV cell "7" arrives as a number
+            object.__setattr__(self, "output", str(self.output))
         object.__setattr__(self, "format", _coerce(OutputFormat, self.format, "format"))
         if self.truth is not None:
             object.__setattr__(self, "truth", Path(self.truth))
@@ -350,6 +363,9 @@ def _fields_to_spec(fields: Mapping, *, where: str) -> dict:
     for k, v in fields.items():
         if v is None:
             continue
+        if k == SCRIPT_FIELD:
+            raise FormatError(f"{where}: '{SCRIPT_FIELD}' allows one asset row to run its build123d script; "
+                              "give it in that [[asset]] row (or the CSV row), not as a default")
         if k == "options":
             if not isinstance(v, Mapping):
                 raise FormatError(f"{where}: 'options' must be a table, got {type(v).__name__}")
@@ -461,6 +477,12 @@ def is_manifest(path) -> bool:
     return isinstance(data.get("asset"), list)
 
 
+#: Manifest row field that lets that row's build123d script (``path`` or ``truth``
+#: ending in ``.py``) run: ``script = true`` (TOML) or a ``script`` column with
+#: ``true``/``yes`` (CSV). Only per row: in ``[defaults]`` or a config it is an error.
+SCRIPT_FIELD = "script"
+
+
 def load_manifest(path) -> tuple[dict, list[dict]]:
     """Read a TOML or CSV manifest.
 
@@ -470,7 +492,9 @@ def load_manifest(path) -> tuple[dict, list[dict]]:
     ``converter``, converter options (``sign = "winding"``, or an ``options`` table)
     and codec options (``compression``, ``half``). CSV: a header row naming the same
     fields as columns; empty cells take the defaults. Relative paths are relative to
-    the manifest's folder.
+    the manifest's folder. A row's ``script = true`` (:data:`SCRIPT_FIELD`) lets
+    :func:`collect_assets` run that row's build123d script; it is not part of the
+    returned rows.
 
     Returns
     -------
@@ -481,8 +505,26 @@ def load_manifest(path) -> tuple[dict, list[dict]]:
     Raises
     ------
     FormatError
-        If the manifest cannot be parsed or a row has no path.
+        If the manifest cannot be parsed, a row has no path, or ``script`` is not
+        true or false.
     """
+    defaults, rows = _read_manifest(path)
+    return defaults, [row for _, _, row in rows]
+
+
+def _script_flag(raw: Mapping, where: str) -> tuple[dict, bool]:
+    """A manifest row without its ``script`` field, and whether that field is true."""
+    row = dict(raw)
+    flag = row.pop(SCRIPT_FIELD, None)
+    if flag is None:
+        return row, False
+    if not isinstance(flag, bool):
+        raise FormatError(f"{where}: '{SCRIPT_FIELD}' must be true or false, got {flag!r}")
+    return row, flag
+
+
+def _read_manifest(path) -> tuple[dict, list[tuple[str, bool, dict]]]:
+    """:func:`load_manifest` with each row's place (``"lib.toml: asset 3"``) and script flag."""
     p = Path(path)
     base = p.parent.resolve()
     try:
@@ -517,7 +559,8 @@ def load_manifest(path) -> tuple[dict, list[dict]]:
         where = f"{p}: {'line' if p.suffix.lower() == '.csv' else 'asset'} {n}"
         if not isinstance(raw, Mapping) or not raw.get("path"):
             raise FormatError(f"{where} has no 'path'")
-        rows.append(_normalise(raw, base=base, where=where))
+        fields, script = _script_flag(raw, where)
+        rows.append((where, script, _normalise(fields, base=base, where=where)))
     return defaults, rows
 
 
@@ -603,7 +646,7 @@ def _unique_names(rows: list[dict]) -> None:
 
 
 def collect_assets(sources: Iterable, *, defaults: Mapping | None = None, overrides: Mapping | None = None,
-                   exclude: Iterable = ()) -> list[AssetSpec]:
+                   exclude: Iterable = (), allow_scripts: bool = False) -> list[AssetSpec]:
     """Turn folders, globs, files and manifests into asset specifications.
 
     Parameters
@@ -621,11 +664,21 @@ def collect_assets(sources: Iterable, *, defaults: Mapping | None = None, overri
         line's ``--voxel-size``, ``--resolution``, ``--format``...).
     exclude : iterable of path-like
         Folders not to walk (the output folder).
+    allow_scripts : bool
+        Let every build123d script (a ``.py`` ``path`` or ``truth``) run. Without
+        it a script runs only when it is a source of its own (a file named in
+        ``sources``, not found by a folder walk or a glob) or its manifest row says
+        ``script = true``; any other script is returned with a ``refusal`` (the run
+        records it as refused: scripts are code, not assets).
 
     Returns
     -------
     list of AssetSpec
-        In source order, each path once, names unique.
+        In source order, names unique. A file found by several folder walks, globs
+        or names is one asset. Manifest rows naming the same file (however the path
+        is spelled: ``a/x.obj``, ``a/../a/x.obj``, a symbolic link) are an asset
+        each when they differ in any other field; a row identical to an earlier one
+        comes back with a ``refusal`` naming both rows.
 
     Raises
     ------
@@ -638,16 +691,25 @@ def collect_assets(sources: Iterable, *, defaults: Mapping | None = None, overri
     base_defaults = _normalise(defaults or {}, base=Path.cwd(), where="defaults") if defaults else {}
     over = _normalise(overrides or {}, base=Path.cwd(), where="overrides") if overrides else {}
     exclude = [Path(e) for e in exclude]
-    rows: list[dict] = []
-    seen: set[Path] = set()
+    rows: list[_Row] = []
+    by_path: dict[Path, list[_Row]] = {}
 
-    def add(fields: dict) -> None:
+    def add(fields: dict, origin: _Origin) -> None:
         p = Path(fields["path"]).resolve()
-        if p in seen:
+        row = _Row({**fields, "path": p}, origin)
+        for earlier in by_path.get(p, ()):
+            if earlier.fields != row.fields:
+                continue
+            if origin.kind == earlier.origin.kind == Origin.MANIFEST:
+                row.refusal = (f"{origin.where} repeats {earlier.origin.where}: both name {p} with the same "
+                               "settings; remove the row, or give it its own name or settings to convert it again")
+                break
+            # The same file from two walks, globs or names (or a manifest and a walk): one asset,
+            # allowed to run as a script if either source allows it.
+            earlier.origin = max(earlier.origin, origin, key=lambda o: o.runs_scripts)
             return
-        seen.add(p)
-        fields["path"] = p
-        rows.append(fields)
+        by_path.setdefault(p, []).append(row)
+        rows.append(row)
 
     for src in sources:
         text = str(src)
@@ -658,21 +720,72 @@ def collect_assets(sources: Iterable, *, defaults: Mapping | None = None, overri
             if not p.exists():
                 raise InvalidInputError(f"{p}: no such file or folder")
             if p.is_file() and is_manifest(p):
-                mdef, mrows = load_manifest(p)
-                for r in mrows:
-                    add(_merge(base_defaults, mdef, r, over))
+                mdef, mrows = _read_manifest(p)
+                for where, script, r in mrows:
+                    add(_merge(base_defaults, mdef, r, over), _Origin(Origin.MANIFEST, where, script))
             elif p.is_dir() and not _looks_like_series(p):
                 for f in _walk(p, exclude):
-                    add(_merge(base_defaults, {"path": f}, over))
+                    add(_merge(base_defaults, {"path": f}, over), _Origin(Origin.FOLDER, f"found in folder {p}"))
+            elif has_magic(text):
+                add(_merge(base_defaults, {"path": p}, over), _Origin(Origin.GLOB, f"matched by {text!r}"))
             else:
-                add(_merge(base_defaults, {"path": p}, over))
+                add(_merge(base_defaults, {"path": p}, over), _Origin(Origin.NAMED, "named on its own", True))
     if not rows:
         raise InvalidInputError("no assets found in " + ", ".join(str(s) for s in sources))
     for r in rows:
-        if not Path(r["path"]).exists():
-            raise InvalidInputError(f"{r['path']}: no such file or folder (listed in a manifest)")
-    _unique_names(rows)
-    return [AssetSpec(**{k: v for k, v in r.items() if k in _SPEC_FIELDS}) for r in rows]
+        if not Path(r.fields["path"]).exists():
+            raise InvalidInputError(f"{r.fields['path']}: no such file or folder (listed in a manifest)")
+    fields = [r.fields for r in rows]
+    _unique_names(fields)
+    specs = []
+    for r, f in zip(rows, fields):
+        spec = AssetSpec(**{k: v for k, v in f.items() if k in _SPEC_FIELDS})
+        refusal = r.refusal or _script_refusal(spec, r.origin, allow_scripts=allow_scripts)
+        specs.append(replace(spec, refusal=refusal) if refusal else spec)
+    return specs
+
+
+class Origin(StrEnum):
+    """How :func:`collect_assets` found an asset (decides whether its script may run)."""
+
+    NAMED = "named"  #: a file given on its own: the user named it
+    MANIFEST = "manifest"  #: a manifest row (its script runs with ``script = true``)
+    FOLDER = "folder"  #: found by walking a folder
+    GLOB = "glob"  #: matched by a glob pattern
+
+
+@dataclass
+class _Origin:
+    kind: Origin
+    where: str  #: for messages: "lib.toml: asset 3", "found in folder assets"
+    runs_scripts: bool = False  #: named on its own, or a manifest row with script = true
+
+
+@dataclass
+class _Row:
+    fields: dict
+    origin: _Origin
+    refusal: str | None = None
+
+
+#: Suffix of the sources that are code: build123d scripts, run by the CAD converter.
+SCRIPT_SUFFIX = ".py"
+
+
+def _script_refusal(spec: AssetSpec, origin: _Origin, *, allow_scripts: bool) -> str | None:
+    """Why an asset's build123d script may not run, or None (no script, or allowed)."""
+    if allow_scripts or origin.runs_scripts:
+        return None
+    # A custom converter reads its path itself; the evaluator runs a .py truth as a script.
+    scripts = [p for p in ((None if spec.converter else spec.path), spec.truth)
+               if p is not None and p.suffix.lower() == SCRIPT_SUFFIX and p.is_file()]
+    if not scripts:
+        return None
+    how = {Origin.FOLDER: origin.where, Origin.GLOB: origin.where,
+           Origin.MANIFEST: f"listed in {origin.where} without {SCRIPT_FIELD} = true"}.get(origin.kind, origin.where)
+    return (f"{scripts[0]} is a build123d script, which is code, not an asset ({how}); distmap runs a script "
+            f"only when it is named on its own, in a manifest row with {SCRIPT_FIELD} = true, or with "
+            "--allow-scripts (allow_scripts=True)")
 
 
 def _looks_like_series(p: Path) -> bool:
@@ -1081,9 +1194,12 @@ def run_asset(spec: AssetSpec, out_dir, *, key: str, evaluate: bool = False, thu
         ``grids`` (summaries), ``file_bytes``, ``output``, ``thumbnail``,
         ``diagnostics`` (grid metadata), ``warnings``, ``evaluation``,
         ``peak_rss_mib``, ``worker``, ``attempt`` and, on failure, ``error``,
-        ``error_type``, ``deterministic``, ``traceback``.
+        ``error_type``, ``deterministic``, ``traceback``. A spec with a ``refusal``
+        is not converted: its sidecar says why (``error_type`` ``"Refused"``).
     """
     out = Path(out_dir)
+    if spec.refusal:
+        return _refused_record(spec, out, spec.refusal)
     rec: dict = {
         "name": spec.name, "source": str(spec.path), "status": Status.FAILED.value, "key": key,
         "settings": spec.settings(), "spec": spec.to_dict(), "stages": {}, "warnings": [],
@@ -1141,7 +1257,7 @@ def _run_stages(spec: AssetSpec, out: Path, rec: dict, stages: dict, *, evaluate
     rec["diagnostics"] = {"file": _jsonable(dict(grids.metadata)),
                           **{g.name: _jsonable(dict(g.metadata)) for g in grids.grids}}
     t = time.perf_counter()
-    target_path = out / spec.output_name
+    target_path = output_path(out, spec)
     write_path(target_path, grids, **dict(spec.export))
     stages["write_s"] = time.perf_counter() - t
     rec["output"] = spec.output_name
@@ -1835,6 +1951,8 @@ class BatchResult:
     records: tuple
     seconds: float
     executor: str
+    #: Stale temporaries of earlier, killed runs removed at the start (see :func:`sweep_stale_temporaries`).
+    swept: tuple = ()
 
     @property
     def failed(self) -> list[AssetRecord]:
@@ -1849,7 +1967,13 @@ class BatchResult:
         return [r for r in self.records if r["status"] == Status.UP_TO_DATE.value]
 
     @property
+    def refused(self) -> list[AssetRecord]:
+        """The failed assets that the run refused to convert (``error_type`` ``"Refused"``)."""
+        return [r for r in self.failed if r.get("error_type") == REFUSED]
+
+    @property
     def ok(self) -> bool:
+        """True when no asset failed or was refused (the CLI's exit code 0; else 1)."""
         return not self.failed
 
     def counts(self) -> dict:
@@ -1938,10 +2062,17 @@ def run_batch(specs: Sequence[AssetSpec], out_dir, *, jobs: int | None = None, s
         raise InvalidInputError(f"jobs must be 0 or more, got {jobs}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    lock = _lock_run(out)
+    # Before any worker starts, so no temporary of this run is swept.
+    swept = tuple(sweep_stale_temporaries(out, specs)) if lock is not None else ()
 
     records: dict[str, AssetRecord] = {}
+    refusals = {s.name: s.refusal for s in specs if s.refusal} | _output_refusals(out, specs)
     todo = []
     for spec in specs:
+        if spec.name in refusals:
+            records[spec.name] = _refused_record(spec, out, refusals[spec.name])
+            continue
         key = asset_key(spec, evaluate=evaluate)
         old = None if force else _previous(out, spec, key)
         if old is not None:
@@ -1986,9 +2117,157 @@ def run_batch(specs: Sequence[AssetSpec], out_dir, *, jobs: int | None = None, s
         if executor is not None:
             executor.close()
         done = [records[s.name] for s in specs if s.name in records]
-        result = BatchResult(out, tuple(done), time.perf_counter() - t0, name)
+        result = BatchResult(out, tuple(done), time.perf_counter() - t0, name, swept=tuple(str(p) for p in swept))
         write_summary(result)
+        if lock is not None:
+            lock.close()  # releases the lock
     return result
+
+
+# -- what a run refuses, and what it sweeps -------------------------------------------
+#: ``error_type`` of an asset the run refused to convert (status ``failed``).
+REFUSED = "Refused"
+#: File in the output folder a run holds locked while it runs (an exclusive ``flock``).
+RUN_LOCK = ".distmap-run.lock"
+#: Suffixes of what a run writes (grids, thumbnails, sidecars, summaries): the only
+#: temporaries :func:`sweep_stale_temporaries` removes are of files with these.
+_WRITTEN_SUFFIXES = (".vdb", ".nvdb", ".npz", ".nrrd", ".nii", ".nii.gz", ".png", ".json", ".csv", ".html", ".md")
+
+
+def output_path(out_dir, spec: AssetSpec) -> Path:
+    """``OUTDIR/OUTPUT`` of an asset, checked to stay inside the output folder.
+
+    Raises
+    ------
+    InvalidInputError
+        If the asset's ``output`` is an absolute path, has a ``..`` part, names the
+        folder itself or distmap's parts folder, or resolves outside ``out_dir``
+        through a symbolic link already there (a linked sub-folder or file).
+    """
+    out = Path(out_dir)
+    rel = Path(spec.output_name)
+    why = None
+    if rel.is_absolute() or rel.drive:
+        why = "is an absolute path"
+    elif ".." in rel.parts:
+        why = "has a '..' part"
+    elif not rel.parts:
+        why = "names the output folder itself"
+    elif rel.parts[0] == PARTS_DIR:
+        why = f"is inside {PARTS_DIR}, the folder of split assets' parts"
+    else:
+        try:
+            root, target = out.resolve(), (out / rel).resolve()
+        except (OSError, RuntimeError) as exc:  # a symbolic-link loop
+            why = f"cannot be resolved ({exc})"
+        else:
+            if target == root or not target.is_relative_to(root):
+                why = f"resolves to {target} through a symbolic link, outside the output folder {root}"
+    if why is not None:
+        raise InvalidInputError(f"{spec.path}: output {spec.output_name!r} {why}; an output must be a relative "
+                                "path inside the output folder (-o)")
+    return out / rel
+
+
+def _output_refusals(out: Path, specs: Sequence[AssetSpec]) -> dict[str, str]:
+    """Why each asset's output may not be written, by name: outside ``out``, or another file of the run."""
+    root = out.resolve()
+    taken = {root / n: f"the run's {n}" for n in _SUMMARY_FILES}
+    for s in specs:
+        taken[root / s.sidecar_name] = f"asset {s.name}'s sidecar"
+        taken[root / s.thumbnail_name] = f"asset {s.name}'s thumbnail"
+    refusals = {}
+    for s in specs:
+        if s.refusal:
+            continue
+        try:
+            target = output_path(out, s).resolve()
+        except InvalidInputError as exc:
+            refusals[s.name] = str(exc)
+            continue
+        if target in taken:
+            refusals[s.name] = f"{s.path}: output {s.output_name!r} is also {taken[target]}; give it another output"
+            continue
+        taken[target] = f"asset {s.name}'s output"
+    return refusals
+
+
+def _refused_record(spec: AssetSpec, out: Path, reason: str) -> AssetRecord:
+    """The sidecar of an asset the run will not convert (written; nothing else is)."""
+    rec = {
+        "name": spec.name, "source": str(spec.path), "status": Status.FAILED.value, "key": None,
+        "settings": spec.settings(), "spec": spec.to_dict(), "stages": {}, "warnings": [], "attempt": 0,
+        "distmap": __version__, "sidecar_version": SIDECAR_VERSION, "error": f"{REFUSED}: {reason}",
+        "error_type": REFUSED, "deterministic": True, "seconds": 0.0, "finished": time.time(),
+    }
+    _write_json(out / spec.sidecar_name, rec)
+    return rec
+
+
+def _lock_run(out: Path):
+    """``OUTDIR/.distmap-run.lock``, open and exclusively locked for this run, or None.
+
+    None when another run into the same folder holds it (its temporaries are live)
+    or the file system cannot lock: the run then sweeps nothing.
+    """
+    try:
+        import fcntl
+    except ImportError:  # not POSIX: no lock, no sweep
+        return None
+    fh = open(out / RUN_LOCK, "a")  # noqa: SIM115 - held open for the run; closed in run_batch
+    try:
+        fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError as exc:
+        fh.close()
+        logger.warning("%s: another run holds %s (or it cannot be locked: %s); stale temporaries are not swept",
+                       out, RUN_LOCK, exc)
+        return None
+    return fh
+
+
+def sweep_stale_temporaries(out_dir, specs: Sequence[AssetSpec] = ()) -> list[Path]:
+    """Remove what killed writers of earlier runs left: ``.NAME.vdb.XXXXXXXX.tmp`` files.
+
+    Only regular files named as :func:`~distmap.formats._atomic.atomic_path` names
+    its temporaries (:func:`~distmap.formats._atomic.temporary_target`) for a file a
+    run writes (grid, thumbnail, sidecar, summary), in the output folder itself, the
+    folders of the assets' outputs and the parts folders of split assets. Call it
+    only while no writer of this folder runs: :func:`run_batch` calls it under the
+    run lock, before its workers start.
+
+    Returns
+    -------
+    list of Path
+        The files removed.
+    """
+    out = Path(out_dir)
+    folders = {out}
+    for s in specs:
+        with contextlib.suppress(InvalidInputError):
+            folders.add(output_path(out, s).parent)
+    parts = out / PARTS_DIR
+    if parts.is_dir() and not parts.is_symlink():
+        folders |= {d for d in parts.iterdir() if d.is_dir() and not d.is_symlink()}
+    swept = []
+    for folder in sorted(folders):
+        try:
+            names = os.listdir(folder)
+        except OSError:  # not made yet
+            continue
+        for n in names:
+            final = temporary_target(n)
+            if final is None or not final.lower().endswith(_WRITTEN_SUFFIXES):
+                continue
+            p = folder / n
+            try:
+                if not stat.S_ISREG(p.lstat().st_mode):
+                    continue
+                p.unlink()
+            except FileNotFoundError:
+                continue
+            logger.info("removed %s, a temporary a killed writer left", p)
+            swept.append(p)
+    return swept
 
 
 # -- summaries ------------------------------------------------------------------------
@@ -2013,7 +2292,7 @@ def write_summary(result: BatchResult) -> list[Path]:
     out = result.out_dir
     _write_json(out / "summary.json", {
         "distmap": __version__, "executor": result.executor, "seconds": result.seconds,
-        "counts": result.counts(), "assets": [{k: v for k, v in r.items() if k != "traceback"}
+        "counts": result.counts(), "refused": len(result.refused), "swept_temporaries": list(result.swept), "assets": [{k: v for k, v in r.items() if k != "traceback"}
                                               for r in result.records],
     })
     buf = io.StringIO()
@@ -2035,8 +2314,8 @@ def _html(result: BatchResult) -> str:
     for r in result.records:
         thumb = r.get("thumbnail")
         img = f'<img src="{e(thumb)}" width="96" height="96" alt="">' if thumb else ""
-        status = r["status"]
-        cls = {"failed": "bad", "converted": "ok", "up_to_date": "same"}.get(status, "")
+        status = "refused" if r.get("error_type") == REFUSED else r["status"]
+        cls = {"failed": "bad", "refused": "bad", "converted": "ok", "up_to_date": "same"}.get(status, "")
         ev = r.get("evaluation") or {}
         ne = (ev.get("normal_error_deg") or {}).get("cd2", {}).get("mean") if isinstance(ev, dict) else None
         cells = [
@@ -2058,7 +2337,7 @@ def _html(result: BatchResult) -> str:
         "vertical-align:middle}td.msg{min-width:24em;max-width:48em;word-break:break-word;font-size:90%}"
         ".bad{color:#b00;font-weight:bold}.ok{color:#070}.same{color:#777}</style></head>\n"
         f"<body><h1>distmap batch</h1><p>{c['converted']} converted, {c['up_to_date']} up to date, "
-        f"{c['failed']} failed, {result.seconds:.1f} s"
+        f"{c['failed']} failed ({len(result.refused)} refused), {result.seconds:.1f} s"
         + (f" on {e(result.executor)}" if result.executor != "none" else " (nothing to convert)")
         + "; grey seconds: the earlier run that converted it</p>\n<table><tr>"
         + "".join(f"<th>{h}</th>" for h in head) + "</tr>\n" + "\n".join(rows) + "\n</table></body></html>\n"

@@ -190,6 +190,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="memory one worker may use, e.g. 4GiB (default: memory / jobs, or the Dask workers' "
                         "limit); an asset estimated over it is split into parts across workers")
     b.add_argument("--no-split", action="store_true", help="refuse assets over --worker-memory instead of splitting")
+    b.add_argument("--allow-scripts", action="store_true",
+                   help="run every build123d .py script found (they are code: without this, only scripts named "
+                        "on their own or in a manifest row with script = true run; the others are refused)")
     b.add_argument("--evaluate", action="store_true", help="evaluate each surface against its source")
     b.add_argument("--no-thumbnails", action="store_true", help="skip the thumbnails of the HTML summary")
     b.add_argument("-q", "--quiet", action="store_true", help="plain log lines, no progress bar")
@@ -383,14 +386,27 @@ examples:
   distmap batch library.toml -o /shared/out --scheduler tcp://10.0.0.5:8786
   distmap batch assets/ -o out/                      # again: only what changed is converted
 
-manifest.csv:  path,voxel_size,resolution,half_width,sign,format,name
-               parts/bracket.step,0.2mm,,3,,nvdb,bracket
-               scans/head.nii.gz,,192,,,,
+manifest.csv:  path,voxel_size,resolution,half_width,sign,format,name,script
+               parts/bracket.step,0.2mm,,3,,nvdb,bracket,
+               parts/hinge.py,0.5mm,,,,,,true
+               scans/head.nii.gz,,192,,,,,
+
+scripts: a build123d .py script is code. It runs only when named on its own
+  (distmap batch parts/hinge.py), in a manifest row with script = true, or with
+  --allow-scripts; a script found by a folder walk or a glob is refused (listed
+  with the reason in the summary), and the other assets are converted.
+outputs: a manifest's output must be a relative path that stays inside -o (no
+  absolute path, no '..', no symbolic link out); a row that does not is refused.
+exit code: 0 when every asset is converted or up to date; 1 when some failed or
+  were refused (the rest are converted; see summary.csv); 2 for bad arguments or
+  an unreadable manifest (nothing is run).
 """
 
 
 def _batch_line(n: int, total: int, rec: dict) -> str:
     name, status = rec["name"], rec["status"]
+    if status == "failed" and rec.get("error_type") == "Refused":
+        return f"[{n}/{total}] {name}: REFUSED: {rec.get('error', '').removeprefix('Refused: ')}"
     if status == "failed":
         return f"[{n}/{total}] {name}: FAILED: {rec.get('error')}"
     if status == "up_to_date":
@@ -418,7 +434,8 @@ def _cmd_batch(args) -> int:
     if args.voxel_size is not None:
         value, unit = args.voxel_size
         overrides["voxel_size"] = value if unit is None else f"{value}{unit}"
-    specs = collect_assets(args.sources, defaults=defaults, overrides=overrides, exclude=[args.output])
+    specs = collect_assets(args.sources, defaults=defaults, overrides=overrides, exclude=[args.output],
+                           allow_scripts=args.allow_scripts)
     limit = parse_bytes(args.memory_limit) if args.memory_limit is not None else None
     use_bar = sys.stderr.isatty() and not args.quiet
     state = {"n": 0, "total": len(specs), "t0": time.perf_counter()}
@@ -458,10 +475,12 @@ def _cmd_batch(args) -> int:
     c = result.counts()
     worked = sum(1 for r in result.records if not r.get("cached") and r["status"] != "up_to_date")
     rate = f", {worked / result.seconds * 60:.1f} assets/min on {result.executor}" if worked else ""
-    print(f"{c['converted']} converted, {c['up_to_date']} up to date, {c['failed']} failed in "
+    refused = f" ({len(result.refused)} refused)" if result.refused else ""
+    print(f"{c['converted']} converted, {c['up_to_date']} up to date, {c['failed']} failed{refused} in "
           f"{result.seconds:.1f} s{rate}")
     for rec in result.failed:
-        print(f"  failed: {rec['name']} ({rec['source']}): {rec.get('error')}")
+        what = "refused" if rec.get("error_type") == "Refused" else "failed"
+        print(f"  {what}: {rec['name']} ({rec['source']}): {rec.get('error')}")
     print(f"summary: {args.output / 'summary.html'} and summary.csv")
     return 0 if result.ok else 1
 

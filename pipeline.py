@@ -9,6 +9,7 @@
     half_width = 3             # voxels (optional)
     truth = "scene.toml"       # ground truth for the evaluator (optional)
     options = { sign = "winding" }   # converter options (optional)
+    script = true              # only for a build123d .py script: lets it run (it is code)
 
 Each asset goes through :func:`distmap.batch.run_asset`, the function every batch
 worker runs, in this process: ``NAME.vdb``, ``NAME.png`` (the reference renderer,
@@ -17,7 +18,8 @@ grid summaries, evaluator figures) and, at the end, ``summary.json`` and
 ``summary.md``. Two differences from ``distmap batch``, both for a demo: an asset
 without a voxel size keeps its converter's default (a scene's own, a scan's
 spacing) instead of 256 voxels across, and only assets with a ``truth`` are
-evaluated. One failing asset is recorded with its error and the rest go on.
+evaluated. One failing asset is recorded with its error and the rest go on; a
+script row without ``script = true`` is refused, as in ``distmap batch``.
 """
 
 from __future__ import annotations

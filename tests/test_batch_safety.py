@@ -1,0 +1,316 @@
+"""Batch runs over assets someone else made: no code runs unasked, nothing is written
+outside the output folder, killed runs leave nothing that lives on.
+
+Each test plays the hostile asset library or manifest of issue 18 (points 1, 2, 4, 11,
+12 and 13) against real worker processes and real build123d script runners.
+"""
+
+from __future__ import annotations
+
+import csv
+import fcntl
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+from batch_fake_converter import TARGET
+
+from distmap import batch
+from distmap.batch import REFUSED, AssetSpec, collect_assets, output_path, run_batch
+from distmap.cli import build_parser, main
+from distmap.errors import FormatError, InvalidInputError
+
+REPO = Path(__file__).resolve().parents[1]
+TESTS = Path(__file__).resolve().parent
+
+SPHERE = '[[shape]]\ntype = "sphere"\nradius = 1.0\n'
+
+
+def _write(p: Path, text: str) -> Path:
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(text)
+    return p
+
+
+def _fake(folder: Path, name: str, **fields) -> Path:
+    return _write(folder / f"{name}.fake", json.dumps({"radius": 0.5, **fields}))
+
+
+def _evil(folder: Path, marker: Path, name: str = "evil") -> Path:
+    """A script that leaves ``marker`` behind if it ever runs."""
+    return _write(folder / f"{name}.py", f"open({str(marker)!r}, 'w').write('ran')\n")
+
+
+def _by_name(result) -> dict:
+    return {r["name"]: r for r in result.records}
+
+
+def _alive(pid: int) -> bool:
+    """True while ``pid`` runs (a zombie waiting for a reaper that is not ours counts as gone)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError):
+        return False
+    return state not in ("Z", "X")
+
+
+# -- 1. scripts are code, not assets ---------------------------------------------------------------
+def test_a_folder_walk_refuses_its_scripts_and_converts_the_rest(tmp_path):
+    lib, out, marker = tmp_path / "a", tmp_path / "out", tmp_path / "PWNED"
+    _write(lib / "ball.toml", SPHERE)
+    _evil(lib, marker)
+    specs = collect_assets([lib], overrides={"resolution": 16, "format": "npz"})
+    r = run_batch(specs, out, jobs=0, thumbnails=False)
+    assert not marker.exists()  # the script never ran
+    recs = _by_name(r)
+    assert recs["ball"]["status"] == "converted"
+    evil = recs["evil"]
+    assert evil["status"] == "failed" and evil["error_type"] == REFUSED
+    assert "evil.py is a build123d script" in evil["error"] and "found in folder" in evil["error"]
+    assert "--allow-scripts" in evil["error"] and "script = true" in evil["error"]
+    assert not r.ok and [x["name"] for x in r.refused] == ["evil"]
+    # Said in every summary, not skipped silently.
+    assert json.loads((out / "evil.distmap.json").read_text())["error_type"] == REFUSED
+    rows = {row["name"]: row for row in csv.DictReader((out / "summary.csv").read_text().splitlines())}
+    assert rows["evil"]["status"] == "failed" and rows["evil"]["error"].startswith("Refused: ")
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["refused"] == 1 and summary["counts"]["failed"] == 1
+    assert '<span class="bad">refused</span>' in (out / "summary.html").read_text()
+
+
+def test_a_glob_refuses_scripts_too(tmp_path):
+    marker = tmp_path / "PWNED"
+    _evil(tmp_path / "a", marker)
+    [spec] = collect_assets([str(tmp_path / "a" / "*.py")])
+    assert spec.refusal and "matched by" in spec.refusal
+    run_batch([spec], tmp_path / "out", jobs=0, thumbnails=False)
+    assert not marker.exists()
+
+
+def test_cli_batch_over_a_folder_with_a_script_says_so_and_exits_1(tmp_path, capsys):
+    lib, out, marker = tmp_path / "a", tmp_path / "out", tmp_path / "PWNED"
+    _write(lib / "ball.toml", SPHERE)
+    _evil(lib, marker)
+    argv = ["batch", str(lib), "-o", str(out), "-j", "1", "--resolution", "16", "--no-thumbnails", "-q"]
+    assert main(argv) == 1  # some assets refused: the rest converted, exit 1 as for failures
+    text = capsys.readouterr().out
+    assert not marker.exists()
+    assert "evil: REFUSED: " in text and "1 converted, 0 up to date, 1 failed (1 refused)" in text
+    assert "  refused: evil (" in text
+    assert (out / "ball.vdb").is_file()
+
+
+def test_batch_help_states_the_script_rule_and_the_exit_codes():
+    sub = build_parser()._subparsers._group_actions[0].choices["batch"]
+    text = " ".join(sub.format_help().split())
+    assert "--allow-scripts" in text and "script = true" in text
+    assert "a script found by a folder walk or a glob is refused" in text
+    assert "1 when some failed or were refused" in text
+
+
+def test_scripts_run_when_named_marked_in_their_row_or_allowed(tmp_path):
+    lib, marker = tmp_path / "a", tmp_path / "PWNED"
+    script = _evil(lib, marker)
+    # Named on its own: the user asked for it.
+    [named] = collect_assets([script])
+    assert named.refusal is None
+    # A manifest row runs its script only when it says script = true.
+    toml = _write(lib / "lib.toml", '[[asset]]\npath = "evil.py"\nscript = true\n'
+                                    '[[asset]]\npath = "evil.py"\nname = "again"\n')
+    marked, unmarked = collect_assets([toml])
+    assert marked.refusal is None
+    assert "listed in" in unmarked.refusal and "asset 2 without script = true" in unmarked.refusal
+    csv_manifest = _write(lib / "lib.csv", "path,name,script\nevil.py,one,true\nevil.py,two,\n")
+    one, two = collect_assets([csv_manifest])
+    assert one.refusal is None and "line 3 without script = true" in two.refusal
+    # --allow-scripts lets a folder's scripts run.
+    assert all(s.refusal is None for s in collect_assets([lib / "evil.py", lib], allow_scripts=True))
+    # The same file found by a walk and named on its own is one asset, and it may run.
+    assert [s.refusal for s in collect_assets([lib, script]) if s.path == script.resolve()] == [None]
+    # And a named script really runs (it defines no part, so it then fails).
+    r = run_batch([named], tmp_path / "out", jobs=0, thumbnails=False, timeout=60)
+    assert marker.read_text() == "ran"
+    assert "defines no part" in r.records[0]["error"]
+
+
+def test_a_script_given_as_truth_is_gated_like_a_path(tmp_path):
+    lib = tmp_path / "a"
+    _write(lib / "ball.toml", SPHERE)
+    _evil(lib, tmp_path / "PWNED")
+    toml = _write(lib / "lib.toml", '[[asset]]\npath = "ball.toml"\ntruth = "evil.py"\n')
+    [spec] = collect_assets([toml])
+    assert spec.refusal and "evil.py is a build123d script" in spec.refusal
+
+
+@pytest.mark.parametrize("text, match", [
+    ('[defaults]\nscript = true\n[[asset]]\npath = "evil.py"\n', r"asset row .*not as a default"),
+    ('[[asset]]\npath = "evil.py"\nscript = "yes"\n', r"'script' must be true or false, got 'yes'"),
+], ids=["in-defaults", "not-a-bool"])
+def test_script_field_errors(tmp_path, text, match):
+    _evil(tmp_path, tmp_path / "PWNED")
+    with pytest.raises(FormatError, match=match):
+        collect_assets([_write(tmp_path / "lib.toml", text)])
+
+
+def test_the_samples_manifest_names_its_script_explicitly():
+    specs = collect_assets([REPO / "samples" / "samples.toml"])
+    assert "bracket" in [s.name for s in specs]
+    assert [s.name for s in specs if s.refusal] == []
+    # The samples folder also holds helper scripts (make_phantom_ct.py, contact_demo.py): a walk refuses them.
+    walked = {s.name: s.refusal for s in collect_assets([REPO / "samples"])}
+    assert walked["make_phantom_ct"] and walked["contact_demo"] and walked["bracket"]
+
+
+# -- 2. a manifest's output stays inside -o ---------------------------------------------------------
+def test_manifest_outputs_outside_the_output_folder_are_refused_and_the_rest_go_on(tmp_path):
+    src, out, elsewhere = tmp_path / "src", tmp_path / "out", tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    out.mkdir()
+    (out / "link").symlink_to(elsewhere)  # a sub-folder of -o that leads out of it
+    (out / "loop").symlink_to(out / "loop")
+    for n in ("ok", "abs", "up", "link", "loop", "clash", "deep"):
+        _fake(src, n)
+    rows = {"ok": "sub/ok.npz", "abs": str(elsewhere / "abs.npz"), "up": "../up.npz", "link": "link/link.npz",
+            "loop": "loop/x.npz", "clash": "summary.json", "deep": "sub/../../deep.npz"}
+    toml = "".join(f'[[asset]]\npath = "src/{n}.fake"\nconverter = "{TARGET}"\noutput = "{o}"\n'
+                   for n, o in rows.items())
+    manifest = _write(tmp_path / "lib.toml", toml)
+    r = run_batch(collect_assets([manifest], overrides={"resolution": 12, "format": "npz"}), out, jobs=0,
+                  thumbnails=False)
+    recs = _by_name(r)
+    assert recs["ok"]["status"] == "converted" and (out / "sub" / "ok.npz").is_file()
+    why = {"abs": "is an absolute path", "up": "has a '..' part", "deep": "has a '..' part",
+           "link": "through a symbolic link, outside the output folder", "loop": "cannot be resolved",
+           "clash": "is also the run's summary.json"}
+    for n, text in why.items():
+        assert recs[n]["error_type"] == REFUSED and text in recs[n]["error"], recs[n]["error"]
+    assert list(elsewhere.iterdir()) == [] and not (tmp_path / "up.npz").exists()
+    assert not (tmp_path / "deep.npz").exists()
+    assert json.loads((out / "summary.json").read_text())["refused"] == 6
+
+
+def test_csv_manifest_output_escape_is_refused(tmp_path):
+    src, out = tmp_path / "src", tmp_path / "out"
+    _fake(src, "a")
+    _fake(src, "b")
+    manifest = _write(tmp_path / "lib.csv", f"path,converter,output\nsrc/a.fake,{TARGET},../../a.npz\n"
+                                            f"src/b.fake,{TARGET},b.npz\n")
+    r = run_batch(collect_assets([manifest], overrides={"resolution": 12, "format": "npz"}), out, jobs=0,
+                  thumbnails=False)
+    recs = _by_name(r)
+    assert recs["a"]["error_type"] == REFUSED and "'../../a.npz' has a '..' part" in recs["a"]["error"]
+    assert recs["b"]["status"] == "converted"
+    assert not (tmp_path.parent / "a.npz").exists()
+
+
+def test_two_assets_cannot_share_an_output(tmp_path):
+    src = tmp_path / "src"
+    specs = [AssetSpec(path=_fake(src, n), name=n, converter=TARGET, resolution=12, format="npz", output="same.npz")
+             for n in ("a", "b")]
+    r = run_batch(specs, tmp_path / "out", jobs=0, thumbnails=False)
+    recs = _by_name(r)
+    assert recs["a"]["status"] == "converted"
+    assert recs["b"]["error_type"] == REFUSED and "is also asset a's output" in recs["b"]["error"]
+
+
+def test_the_worker_checks_the_output_again(tmp_path):
+    # run_asset is also called on its own (the samples job): it refuses an escaping output too.
+    spec = AssetSpec(path=_fake(tmp_path / "src", "a"), name="a", converter=TARGET, resolution=12, format="npz",
+                     output="../a.npz")
+    rec = batch.run_asset(spec, tmp_path / "out", key="k", thumbnails=False)
+    assert rec["error_type"] == "InvalidInputError" and "has a '..' part" in rec["error"]
+    assert not (tmp_path / "a.npz").exists()
+    with pytest.raises(InvalidInputError, match="absolute path"):
+        output_path(tmp_path, AssetSpec(path=tmp_path, name="x", output="/x.vdb"))
+
+
+# -- 12. rows naming the same file under different names ----------------------------------------------
+def test_manifest_rows_naming_one_file_are_converted_each_or_refused_with_row_numbers(tmp_path):
+    src, out = tmp_path / "a", tmp_path / "out"
+    _fake(src, "x")
+    (tmp_path / "link.fake").symlink_to(src / "x.fake")
+    manifest = _write(tmp_path / "lib.toml", "".join(
+        f'[[asset]]\npath = "{p}"\nconverter = "{TARGET}"\n{extra}'
+        for p, extra in (("a/x.fake", ""), ("a/../a/x.fake", ""), ("link.fake", "resolution = 20\n"),
+                         ("link.fake", 'name = "x_named"\n'))))
+    specs = collect_assets([manifest], defaults={"resolution": 12, "format": "npz"})
+    assert len(specs) == 4
+    first, repeat, finer, named = specs
+    assert repeat.refusal and "asset 2 repeats" in repeat.refusal and "asset 1" in repeat.refusal
+    assert first.refusal is finer.refusal is named.refusal is None
+    r = run_batch(specs, out, jobs=0, thumbnails=False)
+    recs = _by_name(r)
+    assert recs[repeat.name]["error_type"] == REFUSED
+    done = [rec for rec in r.records if rec["status"] == "converted"]
+    assert len(done) == 3 and len({rec["output"] for rec in done}) == 3
+    assert recs[finer.name]["voxel_size"] == pytest.approx(1.0 / 20)
+    assert recs[first.name]["voxel_size"] == pytest.approx(1.0 / 12)
+
+
+def test_the_same_file_from_a_walk_and_a_name_is_one_asset(tmp_path):
+    src = tmp_path / "a"
+    p = _write(src / "ball.toml", SPHERE)
+    specs = collect_assets([src, p, str(src / "*.toml")])
+    assert [s.name for s in specs] == ["ball"] and specs[0].refusal is None
+
+
+# -- 11. stale temporaries of killed writers --------------------------------------------------------------
+def _killed_writer(target: Path) -> Path:
+    """Start a real atomic write of ``target`` in a process that dies in the middle of it."""
+    code = ("import os, sys; from distmap.formats._atomic import atomic_path\n"
+            "with atomic_path(sys.argv[1]) as tmp:\n"
+            "    tmp.write_bytes(b'partial' * 1000); print(tmp, flush=True); os._exit(9)\n")
+    proc = subprocess.run([sys.executable, "-c", code, str(target)], capture_output=True, text=True, check=False)
+    assert proc.returncode == 9
+    tmp = Path(proc.stdout.strip())
+    assert tmp.is_file() and tmp.parent == target.parent
+    return tmp
+
+
+def test_a_rerun_sweeps_stale_temporaries_of_its_own_naming_only(tmp_path):
+    src, out = tmp_path / "src", tmp_path / "out"
+    spec = AssetSpec(path=_fake(src, "ball"), name="ball", converter=TARGET, resolution=12, format="npz",
+                     output="sub/ball.npz")
+    stale = [_killed_writer(out / "ball.vdb"), _killed_writer(out / "sub" / "ball.npz"),
+             _killed_writer(out / "summary.json"), _killed_writer(out / ".distmap-parts" / "b-1" / "part-0000.npz")]
+    outside = tmp_path / "outside.bin"
+    outside.write_bytes(b"keep")
+    keep = [
+        _write(out / ".notes.txt.abcd1234.tmp", "not a file distmap writes"),
+        _write(out / ".ball.vdb.tmp", "no random part"),
+        _write(out / "ball.vdb.abcd1234.tmp", "not hidden"),
+        _write(out / ".ball.vdb.ABCD1234.tmp", "not mkstemp's alphabet"),
+        _write(out / "other" / ".q.vdb.abcdefgh.tmp", "not a folder of this run's outputs"),
+        _write(out / "mine.vdb", "a user's file"),
+    ]
+    (out / ".link.vdb.abcdefgh.tmp").symlink_to(outside)  # not a regular file: left alone
+    (out / ".dir.vdb.abcdefgh.tmp").mkdir()
+    r = run_batch([spec], out, jobs=0, thumbnails=False)
+    assert r.ok
+    assert sorted(r.swept) == sorted(str(p) for p in stale)
+    assert not any(p.exists() for p in stale)
+    assert all(p.exists() for p in keep) and (out / ".link.vdb.abcdefgh.tmp").is_symlink()
+    assert outside.read_bytes() == b"keep" and (out / ".dir.vdb.abcdefgh.tmp").is_dir()
+    assert sorted(json.loads((out / "summary.json").read_text())["swept_temporaries"]) == sorted(r.swept)
+
+
+def test_no_sweep_while_another_run_holds_the_folder(tmp_path):
+    src, out = tmp_path / "src", tmp_path / "out"
+    out.mkdir()
+    live = _killed_writer(out / "ball.vdb")  # could be another live run's write
+    with open(out / batch.RUN_LOCK, "a") as other:
+        fcntl.flock(other.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        r = run_batch(_fake_specs(src), out, jobs=0, thumbnails=False)
+    assert r.ok and r.swept == () and live.exists()
+    again = run_batch(_fake_specs(src), out, jobs=0, thumbnails=False)  # the other run is gone
+    assert again.swept == (str(live),) and not live.exists()
+
+
+def _fake_specs(src: Path) -> list[AssetSpec]:
+    return [AssetSpec(path=_fake(src, "ball"), name="ball", converter=TARGET, resolution=12, format="npz")]
