@@ -1308,8 +1308,8 @@ def _convert(spec: AssetSpec, rec: dict, stages: dict, *, memory_limit, split, d
         voxel_size, how = None, {"voxel_size_from": f"resolution {res} (by the converter)", "resolution": res}
         options["resolution"] = res
     else:
-        voxel_size, how = resolve_voxel_size(spec if spec.resolution else replace(spec, resolution=default_resolution),
-                                             kind)
+        given = spec.resolution is not None or spec.voxel_size is not None
+        voxel_size, how = resolve_voxel_size(spec if given else replace(spec, resolution=default_resolution), kind)
         bounds = how.get("bounds")
         if "voxel_unit" in how and "voxel_unit" not in options:
             options["voxel_unit"] = how["voxel_unit"]
@@ -1546,30 +1546,78 @@ def _failure(task: dict, error_type: str, message: str, *, deterministic: bool =
 
 
 # -- executors ------------------------------------------------------------------------
-def _worker_main(rfd: int, wfd: int) -> None:  # pragma: no cover - runs in the worker process
-    """Loop of a local worker: receive ``(id, task)``, send ``(id, record)``; ``None`` ends it."""
+#: Seconds a local worker has to unwind after SIGTERM (end a build123d script's
+#: process group, remove its temporary folder) before it is killed.
+_STOP_GRACE = 3.0
+
+
+def _worker_main(rfd: int, wfd: int, parent: int | None = None) -> None:  # pragma: no cover - in the worker
+    """Loop of a local worker: receive ``(id, task)``, send ``(id, record)``; ``None`` ends it.
+
+    SIGTERM (the parent ending a task past its timeout, or the run) unwinds the
+    worker as ``SystemExit``, so a running script's process group is killed and its
+    temporary folder removed (see :func:`distmap.converters._cad_read.read_script`).
+    When the parent is gone (killed), the worker ends itself the same way, quietly.
+    """
     import signal
     from multiprocessing.connection import Connection
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and ends us
+    signal.signal(signal.SIGTERM, _exit_on_signal)
+    _watch_parent(os.getppid() if parent is None else parent)
     logging.getLogger().addHandler(logging.NullHandler())  # warnings go to the sidecar, not stderr
     inbox, outbox = Connection(rfd, writable=False), Connection(wfd, readable=False)
     import distmap.converters.dispatch  # noqa: F401 - numpy, numba, the grid: loaded before the clock starts
 
-    outbox.send(("ready", os.getpid()))
-    while True:
+    try:
+        outbox.send(("ready", os.getpid()))
+        while True:
+            try:
+                msg = inbox.recv()
+            except (EOFError, OSError):
+                return
+            if msg is None:
+                return
+            tid, task = msg
+            outbox.send((tid, _execute(task)))
+    except OSError:  # BrokenPipeError: the parent is gone, nobody wants the record
+        return
+
+
+def _exit_on_signal(signum, frame):  # pragma: no cover - runs in the worker process
+    raise SystemExit(0)
+
+
+def _watch_parent(parent: int) -> None:  # pragma: no cover - runs in the worker process
+    """End this worker when ``parent`` is gone: SIGTERM to unwind, then a hard exit."""
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(0.5)
+        import signal
+
+        os.kill(os.getpid(), signal.SIGTERM)
+        # The main thread may sit in a compiled kernel that does not return to Python soon.
+        time.sleep(_STOP_GRACE)
+        os._exit(0)
+
+    threading.Thread(target=watch, daemon=True, name="distmap-parent-watch").start()
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """End a local worker: SIGTERM, and SIGKILL if it has not unwound in :data:`_STOP_GRACE` s."""
+    if proc.poll() is None:
+        proc.terminate()
         try:
-            msg = inbox.recv()
-        except (EOFError, OSError):
-            return
-        if msg is None:
-            return
-        tid, task = msg
-        outbox.send((tid, _execute(task)))
+            proc.wait(_STOP_GRACE)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        proc.wait(5)
 
 
 _WORKER_CMD = ("import sys; from distmap.batch import _worker_main; "
-               "_worker_main(int(sys.argv[1]), int(sys.argv[2]))")
+               "_worker_main(int(sys.argv[1]), int(sys.argv[2]), int(sys.argv[3]))")
 
 
 @dataclass
@@ -1622,7 +1670,8 @@ class LocalExecutor:
         # The worker finds what this process finds (distmap, plug-in converters).
         env["PYTHONPATH"] = os.pathsep.join(p if p else os.getcwd() for p in sys.path)
         try:
-            proc = subprocess.Popen([sys.executable, "-c", _WORKER_CMD, str(to_child_r), str(to_parent_w)],
+            proc = subprocess.Popen([sys.executable, "-c", _WORKER_CMD, str(to_child_r), str(to_parent_w),
+                                     str(os.getpid())],
                                     pass_fds=(to_child_r, to_parent_w), stdin=subprocess.DEVNULL,
                                     stdout=subprocess.DEVNULL, env=env)
         finally:
@@ -1660,10 +1709,7 @@ class LocalExecutor:
         for c in (slot.send, slot.recv):
             with contextlib.suppress(OSError):
                 c.close()
-        if slot.proc.poll() is None:
-            slot.proc.kill()
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            slot.proc.wait(5)
+        _stop(slot.proc)
         self._slots.remove(slot)
 
     @property

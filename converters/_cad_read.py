@@ -19,9 +19,11 @@ import json
 import logging
 import math
 import os
+import signal
 import subprocess
 import sys
 import tempfile
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -311,6 +313,14 @@ def read_script(path, *, unit: str | None = None, timeout: float = 600.0) -> Raw
     list or tuple of those (one body each, named by their ``label``). The child
     writes the shape as BREP; nothing of the script runs in this process.
 
+    The child runs in a session of its own, and its whole process group (the
+    script and anything it started) is killed when it ends, runs past
+    ``timeout``, or this process is interrupted (Ctrl-C, ``SystemExit`` from a
+    SIGTERM handler); its ``distmap-cad-*`` temporary folder is removed. If this
+    process dies without unwinding (SIGKILL), the child notices within half a
+    second, removes that folder and kills its group itself. A process the script
+    moves into a session of its own escapes both.
+
     Parameters
     ----------
     path : path-like
@@ -334,16 +344,12 @@ def read_script(path, *, unit: str | None = None, timeout: float = 600.0) -> Raw
     with tempfile.TemporaryDirectory(prefix="distmap-cad-") as tmp:
         env = dict(os.environ)
         env.setdefault("PYTHONHASHSEED", "0")
-        try:
-            proc = subprocess.run(
-                [sys.executable, str(_RUNNER), str(p.resolve()), tmp],
-                capture_output=True, text=True, timeout=timeout, env=env, check=False,
-            )
-        except subprocess.TimeoutExpired as exc:
-            raise ResourceLimitError(f"{p}: the build123d script ran over {timeout:g} s") from exc
-        if proc.returncode != 0:
-            lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
-            last = lines[-1].strip() if lines else f"exit code {proc.returncode}"
+        code, stderr = _run_script_group(p, Path(tmp), timeout=timeout, env=env)
+        if code is None:
+            raise ResourceLimitError(f"{p}: the build123d script ran over {timeout:g} s")
+        if code != 0:
+            lines = [ln for ln in stderr.strip().splitlines() if ln.strip()]
+            last = lines[-1].strip() if lines else f"exit code {code}"
             raise InvalidInputError(f"{p}: the build123d script failed: {last}")
         try:
             info = json.loads(Path(tmp, "part.json").read_text())
@@ -354,3 +360,40 @@ def read_script(path, *, unit: str | None = None, timeout: float = 600.0) -> Raw
             shape = _read_brep_file(Path(tmp, f"body{n}.brep"))
             shapes.append(Leaf(name=name or p.stem, path=f"{p.stem}/{name or n}", shape=shape))
     return RawCad(source=str(p), format="build123d", unit=unit, source_unit=None, leaves=tuple(shapes))
+
+
+def _run_script_group(script: Path, tmp: Path, *, timeout: float, env: dict) -> tuple[int | None, str]:
+    """Run the script runner in its own session; ``(exit code or None on timeout, stderr)``.
+
+    Whatever happens here, the runner's process group is killed before its leader is
+    reaped: the leader stays a zombie until then (``WNOWAIT``), so its pid, which is
+    the group's id, cannot be reused by another process meanwhile.
+    """
+    err_path = tmp / "runner-stderr.txt"
+    with open(err_path, "w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, str(_RUNNER), str(script.resolve()), str(tmp), str(os.getpid())],
+            stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=err, env=env, start_new_session=True,
+        )
+    try:
+        exited = _wait_exited(proc.pid, timeout)
+    finally:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):  # the group is empty already
+            pass
+        proc.wait()
+    return (proc.returncode if exited else None), err_path.read_text(errors="replace")
+
+
+def _wait_exited(pid: int, timeout: float) -> bool:
+    """Wait up to ``timeout`` s for child ``pid`` to exit, leaving it unreaped; False on timeout."""
+    end = time.monotonic() + timeout
+    pause = 0.01
+    while os.waitid(os.P_PID, pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is None:
+        left = end - time.monotonic()
+        if left <= 0:
+            return False
+        time.sleep(min(pause, left))
+        pause = min(pause * 2, 0.1)
+    return True

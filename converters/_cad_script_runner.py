@@ -1,17 +1,39 @@
-"""Child-process runner for build123d scripts (run as ``python _cad_script_runner.py SCRIPT OUTDIR``).
+"""Child-process runner for build123d scripts (``python _cad_script_runner.py SCRIPT OUTDIR [PARENT_PID]``).
 
 Runs SCRIPT with :func:`runpy.run_path`, takes its part (``build()``, else
 ``result``, else ``part``; see :func:`distmap.converters._cad_read.read_script`)
 and writes ``OUTDIR/body<n>.brep`` plus ``OUTDIR/part.json`` (the body names).
 It imports nothing from distmap, so a script cannot disturb the converter's
 process. Errors go to stderr, last line first-class, and the exit code is 1.
+
+With PARENT_PID, a watcher thread ends the run when that process is gone (it
+was killed without killing us: a batch worker past its timeout, the OOM
+killer): it removes OUTDIR, a ``distmap-cad-*`` temporary folder, and kills
+this process group (the runner leads its own session), the script's children
+with it. It needs the interpreter lock, so a script stuck in one long OCCT call
+is ended when that call returns.
 """
 
 import json
+import os
 import runpy
+import shutil
+import signal
 import sys
+import threading
+import time
 import traceback
 from pathlib import Path
+
+
+def _watch_parent(parent: int, out: Path) -> None:
+    while os.getppid() == parent:
+        time.sleep(0.5)
+    if out.name.startswith("distmap-cad-"):
+        shutil.rmtree(out, ignore_errors=True)
+    if os.getpgid(0) == os.getpid():  # we lead our own group: it holds only the script's processes
+        os.killpg(os.getpid(), signal.SIGKILL)
+    os._exit(1)
 
 
 def _fail(message: str) -> None:
@@ -44,6 +66,8 @@ def _shapes(obj, name):
 
 def main() -> None:
     script, out = Path(sys.argv[1]), Path(sys.argv[2])
+    if len(sys.argv) > 3:
+        threading.Thread(target=_watch_parent, args=(int(sys.argv[3]), out), daemon=True).start()
     sys.argv = [str(script)]
     sys.path.insert(0, str(script.parent))
     try:

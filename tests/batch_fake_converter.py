@@ -1,6 +1,7 @@
 """A tiny converter for the batch tests: ``*.fake`` files are JSON describing a sphere.
 
 Fields: ``radius`` (world units), ``center``; and behaviours for the isolation tests:
+``pidfile`` (a path: the converting process writes its pid there first),
 ``sleep`` (seconds), ``crash`` (the process kills itself), ``fail`` (raise a
 ConversionError), ``flaky`` (a marker file path: fail while it does not exist yet,
 creating it), ``warn`` (log a warning). Invalid JSON is a FormatError.
@@ -43,6 +44,8 @@ def bounds(path):
 
 def convert_file(path, *, voxel_size=None, half_width=3.0, scale=1.0):
     d = _load(path)
+    if d.get("pidfile"):
+        Path(d["pidfile"]).write_text(str(os.getpid()))
     if d.get("sleep"):
         time.sleep(float(d["sleep"]))
     if d.get("crash"):

@@ -7,6 +7,7 @@ Each test plays the hostile asset library or manifest of issue 18 (points 1, 2, 
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import fcntl
 import json
@@ -314,3 +315,167 @@ def test_no_sweep_while_another_run_holds_the_folder(tmp_path):
 
 def _fake_specs(src: Path) -> list[AssetSpec]:
     return [AssetSpec(path=_fake(src, "ball"), name="ball", converter=TARGET, resolution=12, format="npz")]
+
+
+# -- 4. a timed-out or interrupted script leaves nothing running ------------------------------------------
+def _sleeper(folder: Path, info: Path) -> Path:
+    """A build123d script that starts a grandchild, says who they are, and sleeps."""
+    return _write(folder / "sleeper.py", textwrap.dedent(f"""\
+        import json, os, subprocess, time
+        child = subprocess.Popen(["sleep", "300"])
+        with open({str(info)!r} + ".part", "w") as f:
+            json.dump({{"pid": os.getpid(), "pgid": os.getpgid(0), "child": child.pid}}, f)
+        os.replace({str(info)!r} + ".part", {str(info)!r})
+        time.sleep(300)
+        """))
+
+
+def _group_members(pgid: int) -> list[int]:
+    """Live processes of process group ``pgid``, from /proc."""
+    found = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                fields = (d / "stat").read_text().rsplit(")", 1)[1].split()
+            except (FileNotFoundError, ProcessLookupError):
+                continue
+            if int(fields[2]) == pgid and fields[0] not in ("Z", "X"):
+                found.append(int(d.name))
+    return found
+
+
+def _wait_for(predicate, seconds: float) -> bool:
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        if predicate():
+            return True
+        time.sleep(0.1)
+    return predicate()
+
+
+def _assert_script_gone(info: Path, tmpdir: Path, *, within: float = 0.0) -> None:
+    d = json.loads(info.read_text())
+    assert d["pgid"] == d["pid"]  # the runner leads a group of its own: the script is the runner
+    assert _wait_for(lambda: not _alive(d["pid"]) and not _alive(d["child"]) and not _group_members(d["pgid"]),
+                     within), f"still running: {_group_members(d['pgid'])}"
+    assert _wait_for(lambda: not list(tmpdir.glob("distmap-cad-*")), within), list(tmpdir.iterdir())
+
+
+@pytest.fixture
+def script_tmpdir(tmp_path, monkeypatch):
+    """A TMPDIR of the test's own, for this process and every child, so leftovers can be counted."""
+    import tempfile
+
+    pytest.importorskip("OCP")
+    d = tmp_path / "tmpdir"
+    d.mkdir()
+    monkeypatch.setenv("TMPDIR", str(d))
+    monkeypatch.setattr(tempfile, "tempdir", str(d))
+    return d
+
+
+def _kill_leftovers(info: Path) -> None:
+    if info.exists():
+        d = json.loads(info.read_text())
+        for pid in (d["pid"], d["child"]):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+
+
+def test_a_batch_timeout_kills_the_script_group_and_removes_its_folder(tmp_path, script_tmpdir):
+    info = tmp_path / "info.json"
+    spec = AssetSpec(path=_sleeper(tmp_path / "lib", info), name="sleeper", voxel_size=0.5)
+    try:
+        r = run_batch([spec], tmp_path / "out", jobs=1, timeout=15, thumbnails=False)
+        assert r.records[0]["error_type"] == "Timeout"
+        assert info.exists(), "the script never started: raise the timeout"
+        _assert_script_gone(info, script_tmpdir)  # at once: the batch waited for the worker to unwind
+    finally:
+        _kill_leftovers(info)
+
+
+def test_the_script_timeout_of_read_script_kills_the_group(tmp_path, script_tmpdir):
+    from distmap.converters._cad_read import read_script
+    from distmap.errors import ResourceLimitError
+
+    info = tmp_path / "info.json"
+    try:
+        with pytest.raises(ResourceLimitError, match=r"sleeper\.py: the build123d script ran over 4 s"):
+            read_script(_sleeper(tmp_path, info), timeout=4)
+        _assert_script_gone(info, script_tmpdir)
+    finally:
+        _kill_leftovers(info)
+
+
+def test_a_killed_reader_leaves_no_script_behind(tmp_path, script_tmpdir):
+    # The process running read_script dies without unwinding (SIGKILL, the OOM killer):
+    # the runner sees its parent go and ends its own group.
+    info = tmp_path / "info.json"
+    script = _sleeper(tmp_path, info)
+    code = "import sys; from distmap.converters._cad_read import read_script; read_script(sys.argv[1])"
+    reader = subprocess.Popen([sys.executable, "-c", code, str(script)], stderr=subprocess.PIPE)
+    try:
+        assert _wait_for(info.exists, 120)
+        reader.kill()
+        reader.wait()
+        _assert_script_gone(info, script_tmpdir, within=5)
+    finally:
+        _kill_leftovers(info)
+        reader.stderr.close()
+
+
+def test_ctrl_c_on_a_batch_ends_the_running_script(tmp_path, script_tmpdir):
+    info = tmp_path / "info.json"
+    script = _sleeper(tmp_path / "lib", info)
+    batch_cli = subprocess.Popen([sys.executable, "-m", "distmap", "batch", str(script), "-o", str(tmp_path / "out"),
+                                  "-j", "1", "--voxel-size", "0.5", "--no-thumbnails", "-q"],
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        assert _wait_for(info.exists, 120)
+        batch_cli.send_signal(signal.SIGINT)
+        _, err = batch_cli.communicate(timeout=30)
+        assert batch_cli.returncode == 130 and "interrupted" in err
+        _assert_script_gone(info, script_tmpdir)
+    finally:
+        _kill_leftovers(info)
+        if batch_cli.poll() is None:
+            batch_cli.kill()
+            batch_cli.communicate()
+
+
+# -- 13. workers of a killed batch exit quietly ------------------------------------------------------------
+def test_workers_exit_quietly_when_the_batch_is_killed(tmp_path):
+    src, pids = tmp_path / "src", tmp_path / "pids"
+    pids.mkdir()
+    for n in ("a", "b"):
+        _fake(src, n, sleep=120, pidfile=str(pids / n))
+    manifest = _write(tmp_path / "lib.csv", "path,converter\n" + "".join(f"src/{n}.fake,{TARGET}\n" for n in "ab"))
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
+    parent = subprocess.Popen([sys.executable, "-m", "distmap", "batch", str(manifest), "-o", str(tmp_path / "out"),
+                               "-j", "2", "--resolution", "12", "--format", "npz", "--no-thumbnails", "-q"],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
+    workers: list[int] = []
+    try:
+        assert _wait_for(lambda: len(list(pids.iterdir())) == 2, 120), parent.stderr
+        workers = [int((pids / n).read_text()) for n in "ab"]
+        parent.kill()
+        parent.wait()
+        t = time.monotonic()
+        assert _wait_for(lambda: not any(_alive(w) for w in workers), 8), "workers outlived their batch"
+        gone = time.monotonic() - t
+        err = parent.stderr.read()  # every writer of the pipe is gone: it ends
+        assert "Traceback" not in err and "BrokenPipeError" not in err, err
+        assert gone < 8
+    finally:
+        for w in workers:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(w, signal.SIGKILL)
+        parent.stderr.close()
+
+
+# -- found on the way ------------------------------------------------------------------------------------
+def test_an_explicit_voxel_size_converts_in_a_batch(tmp_path):
+    # It used to fail every asset: "give voxel_size or resolution, not both".
+    spec = AssetSpec(path=_fake(tmp_path / "src", "a"), name="a", converter=TARGET, voxel_size=0.1, format="npz")
+    r = run_batch([spec], tmp_path / "out", jobs=0, thumbnails=False)
+    assert r.records[0]["status"] == "converted" and r.records[0]["voxel_size"] == pytest.approx(0.1)
