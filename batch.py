@@ -1569,22 +1569,34 @@ def _worker_main(rfd: int, wfd: int, parent: int | None = None) -> None:  # prag
     inbox, outbox = Connection(rfd, writable=False), Connection(wfd, readable=False)
     import distmap.converters.dispatch  # noqa: F401 - numpy, numba, the grid: loaded before the clock starts
 
-    try:
-        outbox.send(("ready", os.getpid()))
-        while True:
-            try:
-                msg = inbox.recv()
-            except (EOFError, OSError):
-                return
-            if msg is None:
-                return
-            tid, task = msg
-            outbox.send((tid, _execute(task)))
-    except OSError:  # BrokenPipeError: the parent is gone, nobody wants the record
+    if not _send(outbox, ("ready", os.getpid())):
         return
+    while True:
+        try:
+            msg = inbox.recv()
+        except (EOFError, OSError):
+            return
+        if msg is None:
+            return
+        tid, task = msg
+        if not _send(outbox, (tid, _execute(task))):
+            return
+
+
+def _send(outbox, msg) -> bool:  # pragma: no cover - runs in the worker process
+    """Send to the parent; False when it is gone (a broken pipe: nobody wants the record)."""
+    try:
+        outbox.send(msg)
+    except (BrokenPipeError, ConnectionResetError):
+        return False
+    return True
 
 
 def _exit_on_signal(signum, frame):  # pragma: no cover - runs in the worker process
+    import signal
+
+    # Once: a second SIGTERM must not interrupt the cleanup the first one started.
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     raise SystemExit(0)
 
 
@@ -1778,6 +1790,8 @@ class LocalExecutor:
             if s.task is None:
                 with contextlib.suppress(OSError):
                     s.send.send(None)
+            elif s.proc.poll() is None:
+                s.proc.terminate()  # all busy workers unwind at once (see _stop)
         for s in list(self._slots):
             if s.task is None:
                 with contextlib.suppress(subprocess.TimeoutExpired):
@@ -2108,9 +2122,6 @@ def run_batch(specs: Sequence[AssetSpec], out_dir, *, jobs: int | None = None, s
         raise InvalidInputError(f"jobs must be 0 or more, got {jobs}")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    lock = _lock_run(out)
-    # Before any worker starts, so no temporary of this run is swept.
-    swept = tuple(sweep_stale_temporaries(out, specs)) if lock is not None else ()
 
     records: dict[str, AssetRecord] = {}
     refusals = {s.name: s.refusal for s in specs if s.refusal} | _output_refusals(out, specs)
@@ -2138,7 +2149,11 @@ def run_batch(specs: Sequence[AssetSpec], out_dir, *, jobs: int | None = None, s
 
     executor = None
     name = "none"
+    swept: tuple = ()
+    lock = _lock_run(out)
     try:
+        # Before any worker starts, so no temporary of this run is swept.
+        swept = tuple(sweep_stale_temporaries(out, specs)) if lock is not None else ()
         if todo:
             if scheduler is not None:
                 executor = DaskExecutor(scheduler)
@@ -2164,9 +2179,11 @@ def run_batch(specs: Sequence[AssetSpec], out_dir, *, jobs: int | None = None, s
             executor.close()
         done = [records[s.name] for s in specs if s.name in records]
         result = BatchResult(out, tuple(done), time.perf_counter() - t0, name, swept=tuple(str(p) for p in swept))
-        write_summary(result)
-        if lock is not None:
-            lock.close()  # releases the lock
+        try:
+            write_summary(result)
+        finally:
+            if lock is not None:
+                lock.close()  # releases the lock
     return result
 
 
@@ -2218,7 +2235,7 @@ def output_path(out_dir, spec: AssetSpec) -> Path:
 def _output_refusals(out: Path, specs: Sequence[AssetSpec]) -> dict[str, str]:
     """Why each asset's output may not be written, by name: outside ``out``, or another file of the run."""
     root = out.resolve()
-    taken = {root / n: f"the run's {n}" for n in _SUMMARY_FILES}
+    taken = {root / n: f"the run's {n}" for n in (*_SUMMARY_FILES, RUN_LOCK)}
     for s in specs:
         taken[root / s.sidecar_name] = f"asset {s.name}'s sidecar"
         taken[root / s.thumbnail_name] = f"asset {s.name}'s thumbnail"
@@ -2338,8 +2355,8 @@ def write_summary(result: BatchResult) -> list[Path]:
     out = result.out_dir
     _write_json(out / "summary.json", {
         "distmap": __version__, "executor": result.executor, "seconds": result.seconds,
-        "counts": result.counts(), "refused": len(result.refused), "swept_temporaries": list(result.swept), "assets": [{k: v for k, v in r.items() if k != "traceback"}
-                                              for r in result.records],
+        "counts": result.counts(), "refused": len(result.refused), "swept_temporaries": list(result.swept),
+        "assets": [{k: v for k, v in r.items() if k != "traceback"} for r in result.records],
     })
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=_CSV_COLUMNS, lineterminator="\n")
