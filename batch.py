@@ -2142,7 +2142,7 @@ def run_batch(specs: Sequence[AssetSpec], out_dir, *, jobs: int | None = None, s
         else:
             todo.append((spec, key))
     if on_start is not None:
-        on_start(len(specs), len(records))
+        on_start(len(specs), len(records) - len(refusals))
     for spec in specs:
         if spec.name in records and on_record is not None:
             on_record(records[spec.name])

@@ -479,8 +479,10 @@ def _cmd_batch(args) -> int:
     print(f"{c['converted']} converted, {c['up_to_date']} up to date, {c['failed']} failed{refused} in "
           f"{result.seconds:.1f} s{rate}")
     for rec in result.failed:
-        what = "refused" if rec.get("error_type") == "Refused" else "failed"
-        print(f"  {what}: {rec['name']} ({rec['source']}): {rec.get('error')}")
+        if rec.get("error_type") == "Refused":
+            print(f"  refused: {rec['name']}: {rec.get('error', '').removeprefix('Refused: ')}")
+        else:
+            print(f"  failed: {rec['name']} ({rec['source']}): {rec.get('error')}")
     print(f"summary: {args.output / 'summary.html'} and summary.csv")
     return 0 if result.ok else 1
 

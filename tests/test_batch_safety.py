@@ -102,8 +102,9 @@ def test_cli_batch_over_a_folder_with_a_script_says_so_and_exits_1(tmp_path, cap
     assert main(argv) == 1  # some assets refused: the rest converted, exit 1 as for failures
     text = capsys.readouterr().out
     assert not marker.exists()
+    assert "2 assets, 0 up to date" in text  # a refused asset is not up to date
     assert "evil: REFUSED: " in text and "1 converted, 0 up to date, 1 failed (1 refused)" in text
-    assert "  refused: evil (" in text
+    assert "  refused: evil: " in text and "Refused:" not in text
     assert (out / "ball.vdb").is_file()
 
 
