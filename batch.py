@@ -674,11 +674,12 @@ def collect_assets(sources: Iterable, *, defaults: Mapping | None = None, overri
     Returns
     -------
     list of AssetSpec
-        In source order, names unique. A file found by several folder walks, globs
-        or names is one asset. Manifest rows naming the same file (however the path
-        is spelled: ``a/x.obj``, ``a/../a/x.obj``, a symbolic link) are an asset
-        each when they differ in any other field; a row identical to an earlier one
-        comes back with a ``refusal`` naming both rows.
+        In source order, names unique. A file found by several folder walks, globs,
+        names, or by a manifest and one of those, is one asset with the first one's
+        settings. Manifest rows naming the same file (however the path is spelled:
+        ``a/x.obj``, ``a/../a/x.obj``, a symbolic link) are an asset each when they
+        differ in any other field; a row identical to an earlier one comes back
+        with a ``refusal`` naming both rows.
 
     Raises
     ------
@@ -698,14 +699,15 @@ def collect_assets(sources: Iterable, *, defaults: Mapping | None = None, overri
         p = Path(fields["path"]).resolve()
         row = _Row({**fields, "path": p}, origin)
         for earlier in by_path.get(p, ()):
-            if earlier.fields != row.fields:
-                continue
-            if origin.kind == earlier.origin.kind == Origin.MANIFEST:
+            rows_of_manifests = origin.kind == earlier.origin.kind == Origin.MANIFEST
+            if rows_of_manifests and earlier.fields != row.fields:
+                continue  # another asset made from the same file
+            if rows_of_manifests:
                 row.refusal = (f"{origin.where} repeats {earlier.origin.where}: both name {p} with the same "
                                "settings; remove the row, or give it its own name or settings to convert it again")
                 break
-            # The same file from two walks, globs or names (or a manifest and a walk): one asset,
-            # allowed to run as a script if either source allows it.
+            # The same file from two walks, globs or names, or a manifest and one of those: one
+            # asset with the first one's settings, allowed to run as a script if either allows it.
             earlier.origin = max(earlier.origin, origin, key=lambda o: o.runs_scripts)
             return
         by_path.setdefault(p, []).append(row)

@@ -260,6 +260,10 @@ def test_the_same_file_from_a_walk_and_a_name_is_one_asset(tmp_path):
     p = _write(src / "ball.toml", SPHERE)
     specs = collect_assets([src, p, str(src / "*.toml")])
     assert [s.name for s in specs] == ["ball"] and specs[0].refusal is None
+    # A manifest row and a walk of its folder: one asset, the first one's settings (as before).
+    manifest = _write(tmp_path / "lib.toml", '[[asset]]\npath = "a/ball.toml"\nresolution = 20\n')
+    [spec] = collect_assets([manifest, src])
+    assert (spec.name, spec.resolution, spec.refusal) == ("ball", 20, None)
 
 
 # -- 11. stale temporaries of killed writers --------------------------------------------------------------
