@@ -37,6 +37,15 @@ times within a run). ``force=True`` redoes everything.
 The run writes ``summary.json``, ``summary.csv`` (one row per asset) and
 ``summary.html`` (a table with thumbnails) into the output folder.
 
+Asset libraries are untrusted. :func:`collect_assets` refuses a build123d script
+(code) found by a folder walk or a glob unless ``allow_scripts``; one named on its
+own or in a manifest row with ``script = true`` runs. :func:`run_batch` refuses an
+output outside the output folder (:func:`output_path`) or on another file of the
+run, records every refusal as a failure with ``error_type`` ``"Refused"`` and goes
+on, and first sweeps the temporaries killed writers left
+(:func:`sweep_stale_temporaries`). Workers end a script's whole process group when
+stopped, and end themselves when the parent is gone.
+
 Several machines (a shared folder, the same distmap install on each)::
 
     host-a$ dask scheduler --host 0.0.0.0 --port 8786
