@@ -81,6 +81,21 @@ def _label(text: str):
         raise argparse.ArgumentTypeError(f"--label takes an integer or 'all', got {text!r}") from None
 
 
+def _output_flags(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--parents", action="store_true", help="create the output's missing folders")
+    p.add_argument("--overwrite", action="store_true", help="allow the output to replace an input file")
+
+
+def _check_output(path: Path | None, args, *, suffixes, inputs=()) -> None:
+    """Refuse a bad output before any work: suffix, folder, writability, an input."""
+    if path is None:
+        return
+    from distmap.formats._atomic import check_output
+
+    check_output(path, suffixes=suffixes, inputs=[i for i in inputs if i is not None],
+                 overwrite=args.overwrite, parents=args.parents)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="distmap",
@@ -138,6 +153,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--compression", choices=("blosc", "zip", "none"), default=None, help=".vdb compression")
     c.add_argument("--half", action="store_true", default=None, help=".vdb: store values as half floats")
     c.add_argument("--grid", default=None, help="dense export: which grid (default surface)")
+    _output_flags(c)
 
     i = sub.add_parser("info", help="describe the grids in a .vdb or .npz file")
     i.add_argument("file", type=Path)
@@ -152,6 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--bits", type=int, choices=(8, 16), default=8, help="PNG bits per channel")
     r.add_argument("--exr-type", choices=("half", "float"), default="half",
                    help="an .exr output (linear, unclipped, uncompressed): half or float samples")
+    _output_flags(r)
 
     e = sub.add_parser("evaluate", help="normal and position error of a grid against ground truth")
     e.add_argument("grid", type=Path, nargs="?")
@@ -162,6 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--samples", type=int, default=20000)
     e.add_argument("--json", type=Path, default=None, dest="json_out")
     e.add_argument("--html", type=Path, default=None)
+    _output_flags(e)
 
     s = sub.add_parser("samples", help="convert, render and evaluate every bundled sample")
     s.add_argument("folder", type=Path, nargs="?", default=Path("samples"))
@@ -212,8 +230,9 @@ def _status(message: str):
 
 
 def _cmd_convert(args) -> int:
-    from distmap.converters.dispatch import convert_path, write_path
+    from distmap.converters.dispatch import OUTPUT_FORMATS, convert_path, write_path
 
+    _check_output(args.output, args, suffixes=OUTPUT_FORMATS, inputs=[args.input])
     voxel_size = voxel_unit = None
     if args.voxel_size is not None:
         voxel_size, voxel_unit = args.voxel_size
@@ -297,6 +316,7 @@ def _cmd_render(args) -> int:
     from distmap.converters.dispatch import read_path
     from distmap.render import render_grid, write_png
 
+    _check_output(args.output, args, suffixes=(".png", ".exr"), inputs=[args.grid])
     grids = read_path(args.grid)
     with _status(f"rendering {args.grid}"):
         image = render_grid(grids, size=(args.size, args.size), mode=args.mode, normals=args.normals)
@@ -318,6 +338,8 @@ def _cmd_evaluate(args) -> int:
     from distmap.render import evaluate_phantom, truth_from_source, write_report_html
     from distmap.render.evaluate import evaluate
 
+    _check_output(args.json_out, args, suffixes=(".json",), inputs=[args.grid, args.truth])
+    _check_output(args.html, args, suffixes=(".html", ".htm"), inputs=[args.grid, args.truth])
     grid = truth = None
     if args.phantom is not None:
         result = evaluate_phantom(args.phantom, radius_voxels=args.radius_voxels, field=args.field)
@@ -358,8 +380,10 @@ def _cmd_evaluate(args) -> int:
 
 
 def _cmd_samples(args) -> int:
+    from distmap.formats._atomic import check_output_folder
     from distmap.pipeline import headline, run_samples
 
+    check_output_folder(args.output)
     summary = run_samples(args.folder, args.output)
     ok = [rec["status"] == "converted" for rec in summary["assets"]]
     for rec, good in zip(summary["assets"], ok):

@@ -19,6 +19,7 @@ import json
 import re
 import struct
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from xml.etree import ElementTree
@@ -26,6 +27,7 @@ from xml.etree import ElementTree
 import numpy as np
 
 from distmap.errors import FormatError, InvalidInputError, UnsupportedFormatError
+from distmap.formats._safe_io import MAX_DEFLATE_RATIO, check_input_file, check_payload, resolve_reference
 
 __all__ = ["Mesh", "load_mesh", "MESH_SUFFIXES", "triangulate", "decode_tristrips"]
 
@@ -482,7 +484,12 @@ def parse_ply_header(data: bytes, path: Path) -> tuple[str, list[_PlyElement], i
         if t[0] == "format":
             fmt = t[1]
         elif t[0] == "element":
-            elements.append(_PlyElement(t[1], int(t[2]), []))
+            try:
+                elements.append(_PlyElement(t[1], int(t[2]), []))
+            except (IndexError, ValueError) as exc:
+                raise FormatError(f"{path}: bad PLY element line {raw!r}") from exc
+            if elements[-1].count < 0:
+                raise FormatError(f"{path}: PLY element {t[1]} has a negative count {t[2]}")
         elif t[0] == "property":
             if not elements:
                 raise FormatError(f"{path}: PLY property before any element")
@@ -495,6 +502,18 @@ def parse_ply_header(data: bytes, path: Path) -> tuple[str, list[_PlyElement], i
                 raise FormatError(f"{path}: bad PLY property line {raw!r}") from exc
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise FormatError(f"{path}: unknown PLY format {fmt!r}")
+    # Every row takes at least its scalars' (and list counts') bytes, or two characters
+    # per value in ASCII: a count the payload cannot hold is refused before any loop.
+    left = len(data) - end.end()
+    need = 0
+    for el in elements:
+        if fmt == "ascii":
+            row = 2 * max(1, len(el.props))
+        else:
+            row = max(1, sum(np.dtype(p[1]).itemsize for p in el.props))
+        need += el.count * row
+    check_payload(path, need, available=left, what="PLY elements",
+                  claim=", ".join(f"{el.count} {el.name}" for el in elements))
     return fmt, elements, end.end()
 
 
@@ -693,7 +712,7 @@ def _gltf_buffers(doc: dict, binchunk: bytes | None, path: Path) -> list[bytes]:
             if binchunk is None:
                 raise FormatError(f"{path}: buffer {i} refers to a missing GLB binary chunk")
             data = binchunk
-        elif uri.startswith("data:"):
+        elif isinstance(uri, str) and uri.startswith("data:"):
             try:
                 data = base64.b64decode(uri.split(",", 1)[1])
             except (ValueError, IndexError) as exc:
@@ -701,9 +720,14 @@ def _gltf_buffers(doc: dict, binchunk: bytes | None, path: Path) -> list[bytes]:
         else:
             from urllib.parse import unquote
 
-            p = (path.parent / unquote(uri)).resolve()
-            if not p.is_file():
-                raise FormatError(f"{path}: buffer {i} file {uri!r} not found")
+            if not isinstance(uri, str):
+                raise FormatError(f"{path}: buffer {i} uri is not a string")
+            # Only a file inside the glTF's own folder (symlinks followed) may be read.
+            p = resolve_reference(path, unquote(uri), what=f"buffer {i} uri")
+            length = b.get("byteLength", 0)
+            if not isinstance(length, int) or length < 0:
+                raise FormatError(f"{path}: buffer {i} has a bad byteLength {length!r}")
+            check_payload(path, length, available=p.stat().st_size, what=f"buffer {i} ({uri!r})")
             data = p.read_bytes()
         if len(data) < b.get("byteLength", 0):
             raise FormatError(f"{path}: buffer {i} holds {len(data)} bytes, expected {b['byteLength']}")
@@ -869,17 +893,32 @@ def _matrix_3mf(text: str | None, path: Path) -> np.ndarray:
     return m
 
 
+def _zip_member(zf: zipfile.ZipFile, name: str, path: Path) -> bytes:
+    """One member of a 3MF archive, its announced size checked first (zip bombs) and
+    its CRC by :mod:`zipfile`."""
+    info = zf.getinfo(name)
+    check_payload(path, info.file_size, available=info.compress_size, compressed=info.compress_type != 0,
+                  what=f"3MF part {name}")
+    try:
+        return zf.read(info)
+    except (zipfile.BadZipFile, zlib.error, EOFError, OSError, NotImplementedError, RuntimeError) as exc:
+        raise FormatError(f"{path}: 3MF part {name} is corrupt ({exc})") from exc
+
+
 def read_3mf(path: Path) -> dict:
     """3MF core: every build item's objects (mesh or components), transformed."""
     try:
         zf = zipfile.ZipFile(path)
-    except zipfile.BadZipFile as exc:
+    except (zipfile.BadZipFile, OSError, EOFError, ValueError) as exc:
         raise FormatError(f"{path}: not a 3MF file (not a zip archive)") from exc
     with zf:
         names = zf.namelist()
         model_name = None
         if "_rels/.rels" in names:
-            rels = ElementTree.fromstring(zf.read("_rels/.rels"))
+            try:
+                rels = ElementTree.fromstring(_zip_member(zf, "_rels/.rels", path))
+            except ElementTree.ParseError as exc:
+                raise FormatError(f"{path}: 3MF relationships XML does not parse ({exc})") from exc
             for r in rels:
                 if r.get("Type", "").endswith("/3dmodel"):
                     model_name = r.get("Target", "").lstrip("/")
@@ -889,7 +928,7 @@ def read_3mf(path: Path) -> dict:
                 raise FormatError(f"{path}: 3MF archive has no .model part")
             model_name = cand[0]
         try:
-            root = ElementTree.fromstring(zf.read(model_name))
+            root = ElementTree.fromstring(_zip_member(zf, model_name, path))
         except ElementTree.ParseError as exc:
             raise FormatError(f"{path}: 3MF model XML does not parse ({exc})") from exc
     if root.tag != _NS3MF + "model":
@@ -1017,8 +1056,7 @@ def load_mesh(path, *, scale: float = 1.0) -> Mesh:
         raise InvalidInputError(f"scale must be a positive number, got {scale!r}") from exc
     if not (np.isfinite(s) and s > 0):
         raise InvalidInputError(f"scale must be a finite positive number, got {scale!r}")
-    if not p.is_file():
-        raise InvalidInputError(f"{p}: no such file")
+    check_input_file(p)
     suffix = p.suffix.lower()
     if suffix not in _READERS:
         raise InvalidInputError(f"{p}: unknown mesh suffix {suffix!r}; known: {', '.join(MESH_SUFFIXES)}")

@@ -13,6 +13,7 @@ import inspect
 from pathlib import Path
 
 from distmap.errors import InvalidInputError, UnsupportedFormatError
+from distmap.formats._safe_io import check_input_file
 from distmap.formats.grid import GridSet
 
 __all__ = ["INPUT_KINDS", "OUTPUT_FORMATS", "input_kind", "convert_path", "write_path", "read_path"]
@@ -79,8 +80,8 @@ def convert_path(path, *, voxel_size=None, half_width: float | None = None, **op
     refused, naming them.
     """
     p = Path(path)
-    if not p.exists():
-        raise InvalidInputError(f"{p}: no such file or directory")
+    # Stat first, open nothing: a FIFO or a device is named for what it is, never read.
+    check_input_file(p, allow_dir=True)
     kind = input_kind(p)
     target = "distmap.converters.scan:convert_file" if p.is_dir() else INPUT_KINDS[_suffix(p, INPUT_KINDS)][1]
     func = _load(target)

@@ -119,6 +119,7 @@ import numpy as np
 from distmap.converters import _band
 from distmap.converters._kernels import implicit as _k
 from distmap.errors import FormatError, InvalidInputError
+from distmap.formats._safe_io import check_input_file
 from distmap.formats.grid import LEAF_DIM, Grid, GridClass, GridSet
 from distmap.formats.transform import Transform, check_voxel_size
 
@@ -934,13 +935,19 @@ def implicit_to_sdf(
     empty = dict(transform=transform, background=bg, grid_class=GridClass.LEVEL_SET, name=name, metadata=meta)
     if np.any(box[0] > box[1]):
         return Grid(np.zeros((0, 3), np.int32), np.zeros((0, 8, 8, 8), np.float32), **empty)
-    lo, hi = _band.index_box(box[0], box[1], voxel_size=h, pad=bg)
     limit = (1 << 20) * LEAF_DIM - 4096
-    if np.abs(lo).max() >= limit or np.abs(hi).max() >= limit:
+    # The index range in float first: a huge shape at a tiny voxel overflows int64
+    # (and warns) if cast before it is checked. Overflow to inf is what is checked for.
+    with np.errstate(over="ignore", invalid="ignore"):
+        span = np.concatenate([(np.asarray(box[0], np.float64) - bg) / h, (np.asarray(box[1], np.float64) + bg) / h])
+    if not np.all(np.isfinite(span)) or np.abs(span).max() >= limit:
+        lo_s = ", ".join(f"{v:.3g}" for v in span[:3])
+        hi_s = ", ".join(f"{v:.3g}" for v in span[3:])
         raise InvalidInputError(
-            f"the shape spans index {lo.tolist()}..{hi.tolist()} at voxel size {h:g}, beyond the grid's "
+            f"the shape spans index [{lo_s}]..[{hi_s}] at voxel size {h:g}, beyond the grid's "
             f"+-{limit} voxels; use a larger voxel size"
         )
+    lo, hi = _band.index_box(box[0], box[1], voxel_size=h, pad=bg)
     comp = shape._compiled
     # The tolerances scale with the whole box, clipped or not, so a clipped leaf is
     # evaluated exactly as in the whole conversion.
@@ -1173,8 +1180,7 @@ def read_scene(path) -> Scene:
         and the key.
     """
     p = Path(os.fspath(path))
-    if not p.is_file():
-        raise InvalidInputError(f"{p}: no such file")
+    check_input_file(p)
     try:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:

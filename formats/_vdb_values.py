@@ -270,7 +270,7 @@ def _unblosc(r: ByteReader, comp, nbytes: int, what: str) -> bytes:
         return b""
     try:
         out = blosc.decompress(comp)
-    except (RuntimeError, ValueError) as exc:
+    except (RuntimeError, ValueError, TypeError, blosc.blosc_extension.error) as exc:
         raise r.error(f"corrupt file: blosc frame of {what} does not decompress ({exc})") from exc
     if len(out) != nbytes:
         raise r.error(f"corrupt file: blosc frame of {what} gave {len(out)} bytes, expected {nbytes}")

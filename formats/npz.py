@@ -20,12 +20,14 @@ from __future__ import annotations
 
 import json
 import zipfile
+import zlib
 from pathlib import Path
 
 import numpy as np
 
 from distmap.errors import FormatError, InvalidInputError
 from distmap.formats._atomic import atomic_path
+from distmap.formats._safe_io import check_input_file, check_payload
 from distmap.formats.grid import Grid, GridSet, as_gridset
 from distmap.formats.transform import Transform
 
@@ -90,6 +92,28 @@ def write(path, grids, *, compress: bool = True) -> None:
             saver(fh, **arrays)
 
 
+def _check_members(p: Path, fh) -> None:
+    """Each member's announced size and its array header's shape against what the
+    archive holds and the memory limit, before numpy allocates the array."""
+    fh.seek(0)
+    with zipfile.ZipFile(fh) as zf:
+        for info in zf.infolist():
+            check_payload(p, info.file_size, available=info.compress_size, compressed=info.compress_type != 0,
+                          what=f"member {info.filename}")
+            with zf.open(info) as m:
+                version = np.lib.format.read_magic(m)
+                read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                               else np.lib.format.read_array_header_2_0)
+                shape, _, dtype = read_header(m)
+                n = dtype.itemsize
+                for s in shape:
+                    n *= int(s)
+                if n > info.file_size:
+                    raise FormatError(f"{p}: member {info.filename} claims {shape} {dtype}, more than its "
+                                      f"{info.file_size} bytes")
+    fh.seek(0)
+
+
 def read(path) -> GridSet:
     """Read a distmap ``.npz`` file.
 
@@ -99,9 +123,11 @@ def read(path) -> GridSet:
         If the file is not a distmap npz archive, is truncated, or has an unknown version.
     """
     p = Path(path)
+    check_input_file(p)
     try:
         # Open the file ourselves: np.load leaks its handle when the zip is corrupt.
         with open(p, "rb") as fh, np.load(fh, allow_pickle=False) as z:
+            _check_members(p, fh)
             if "header.json" not in z.files:
                 raise FormatError(f"{p}: not a distmap .npz file (no header.json member)")
             header = json.loads(bytes(z["header.json"]).decode("utf-8"))
@@ -134,6 +160,7 @@ def read(path) -> GridSet:
         raise
     except FileNotFoundError as exc:
         raise FormatError(f"{p}: no such file") from exc
-    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile, json.JSONDecodeError) as exc:
+    except (OSError, ValueError, KeyError, TypeError, IndexError, EOFError, zipfile.BadZipFile, zlib.error,
+            json.JSONDecodeError) as exc:
         raise FormatError(f"{p}: corrupt or truncated distmap .npz file ({exc})") from exc
     return GridSet(grids, metadata=header.get("metadata") or {})

@@ -42,6 +42,7 @@ import numpy as np
 
 from distmap.errors import FormatError, InvalidInputError, UnsupportedFormatError
 from distmap.formats._atomic import atomic_path
+from distmap.formats._safe_io import check_input_file
 from distmap.formats.grid import Grid, GridClass, GridSet, as_gridset
 from distmap.formats.transform import Transform
 
@@ -552,10 +553,11 @@ def read(path) -> GridSet:
         If a grid has a value type other than float or double.
     """
     p = Path(path)
+    check_input_file(p)
     try:
         raw = p.read_bytes()
-    except FileNotFoundError as exc:
-        raise FormatError(f"{p}: no such file") from exc
+    except OSError as exc:
+        raise FormatError(f"{p}: cannot read ({exc.strerror})") from exc
     data = memoryview(raw)
     try:
         magic, version, count, codec_id = _FILE_HEADER.unpack_from(data, 0)

@@ -50,6 +50,7 @@ import distmap
 from distmap.errors import FormatError, InvalidInputError, UnsupportedFormatError
 from distmap.formats import _vdb_meta as M
 from distmap.formats._atomic import atomic_path
+from distmap.formats._safe_io import check_input_file
 from distmap.formats._vdb_stream import I32, U32, ByteReader
 from distmap.formats._vdb_tree import TreeArrays, TreeStats, decode_tree, encode_tree
 from distmap.formats._vdb_values import ValueCodec
@@ -257,6 +258,11 @@ def _read_grid(r: ByteReader, gd: M.GridDescriptor, name: str, parent_tree: Tree
         raise r.error(f"corrupt file: {what} has unknown compression flags 0x{flags:x}", at=r.pos - 4)
     meta = M.read_metadata(r, f"metadata of {what}")
     transform = M.read_transform(r, f"transform of {what}")
+    m = np.asarray(transform.matrix, dtype=np.float64)
+    # Entries past 1e30 (or not finite) overflow distances and bounds downstream.
+    if not np.all(np.isfinite(m)) or np.abs(m).max() > 1e30 or np.any(np.abs(m[:3, :3]).sum(axis=0) < 1e-30):
+        raise r.error(f"corrupt file: the transform of {what} is not a usable affine map "
+                      f"(voxel size or offset not finite, zero or over 1e30)")
     if gd.instance_parent:
         return meta, transform, parent_tree
     dtype = _TREE_TYPES[gd.type_name]
@@ -266,7 +272,36 @@ def _read_grid(r: ByteReader, gd: M.GridDescriptor, name: str, parent_tree: Tree
     return meta, transform, tree
 
 
+#: Relative slack of the level-set range check: half floats round to 2**-11.
+_RANGE_SLACK = 1e-3
+
+
+def _check_values(source: str, name: str, meta: dict, tree: TreeArrays) -> None:
+    """Range-check what the format cannot checksum: every value finite, and a level
+    set's values within +-background (OpenVDB clamps its narrow band there), so a
+    flipped payload byte that gives a wild value is refused instead of read."""
+    bg = float(tree.background)
+    if not np.isfinite(bg):
+        raise FormatError(f"{source}: corrupt file: grid {name!r} has a non-finite background {bg}")
+    level_set = _grid_class(meta) is GridClass.LEVEL_SET
+    limit = abs(bg) * (1 + _RANGE_SLACK) + np.finfo(np.float32).tiny
+    for what, values, origins in (("leaf", tree.leaf_values, tree.leaf_origins),
+                                  ("tile", tree.tile_values, tree.tile_origins)):
+        v = np.asarray(values).reshape(len(origins), -1) if len(origins) else np.zeros((0, 1))
+        bad = ~np.isfinite(v)
+        kind = "a non-finite value"
+        if level_set and not bad.any():
+            bad = np.abs(v) > limit
+            kind = f"a value outside the level set's +-{bg:g} background"
+        if bad.any():
+            k = int(np.flatnonzero(bad.any(axis=1))[0])
+            val = v[k][bad[k]][0]
+            raise FormatError(f"{source}: corrupt file: grid {name!r}: {what} at {tuple(int(c) for c in origins[k])} "
+                              f"holds {kind} ({val:g})")
+
+
 def _make_grid(source: str, name: str, meta: dict, transform, tree: TreeArrays) -> Grid:
+    _check_values(source, name, meta, tree)
     n = tree.leaf_origins.shape[0]
     extra = {k: v for k, v in meta.items() if k not in RESERVED_GRID_METADATA}
     try:
@@ -312,8 +347,7 @@ def read(path, *, names: str | Iterable[str] | None = None) -> GridSet:
     """
     p = Path(path)
     wanted = _names_arg(names)
-    if not p.is_file():
-        raise InvalidInputError(f"{p}: no such file")
+    check_input_file(p)
     source = str(p)
     r = ByteReader(p.read_bytes(), source=source)
     header = M.read_header(r)

@@ -25,10 +25,10 @@ UnsupportedFormatError
 
 from __future__ import annotations
 
-import bz2
-import gzip
 import logging
+import warnings
 import os
+import struct
 import re
 import zlib
 from collections.abc import Mapping
@@ -41,6 +41,7 @@ import numpy as np
 
 from distmap._deps import optional_import
 from distmap.errors import FormatError, InvalidInputError, UnsupportedFormatError
+from distmap.formats._safe_io import bounded_decompress, check_input_file, check_payload, resolve_reference
 from distmap.formats.transform import Transform
 
 __all__ = [
@@ -174,9 +175,17 @@ def _scale_affine(spacing, origin=(0.0, 0.0, 0.0), directions=None) -> np.ndarra
     return m
 
 
+def _prod(shape) -> int:
+    """Product of a header's sizes as a Python int (no int64 overflow)."""
+    n = 1
+    for s in shape:
+        n *= int(s)
+    return n
+
+
 def _payload_to_array(buf: bytes, dtype: np.dtype, shape, path, *, what="data") -> np.ndarray:
     """Fortran-order (X fastest) array from raw bytes; checks the byte count."""
-    need = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+    need = _prod(shape) * dtype.itemsize
     if len(buf) != need:
         raise FormatError(
             f"{path}: header says {'x'.join(str(s) for s in shape)} voxels of {dtype} "
@@ -200,7 +209,8 @@ def read_nifti(path) -> Volume:
     nib = optional_import("nibabel", extra="scan")
     try:
         img = nib.load(str(p))
-    except (nib.filebasedimages.ImageFileError, OSError, EOFError, ValueError) as exc:
+    except (nib.filebasedimages.ImageFileError, OSError, EOFError, ValueError, zlib.error,
+            nib.spatialimages.HeaderDataError) as exc:
         raise FormatError(f"{p}: not a readable NIfTI file ({exc})") from exc
     hdr = img.header
     shape = img.shape
@@ -208,7 +218,13 @@ def read_nifti(path) -> Volume:
         shape = shape[:-1]
     if len(shape) != 3:
         raise UnsupportedFormatError(f"{p}: a {len(img.shape)}-D image {img.shape}; distmap reads 3-D volumes")
-    _check_dtype(hdr.get_data_dtype(), p)
+    dt = _check_dtype(hdr.get_data_dtype(), p)
+    # The header's size against the file (a .nii.gz against what its bytes can
+    # inflate to) and the memory limit, before nibabel allocates it.
+    need = int(hdr.get_data_offset()) + _prod(img.shape) * dt.itemsize
+    gz = p.name.lower().endswith(".gz")
+    check_payload(p, need, available=p.stat().st_size, compressed=gz, what="NIfTI data",
+                  claim=f"{'x'.join(str(int(s)) for s in img.shape)} {dt}")
     try:
         raw = np.asarray(img.dataobj.get_unscaled()).reshape(shape, order="F")
     except (OSError, EOFError, ValueError, zlib.error) as exc:
@@ -307,15 +323,15 @@ def _nrrd_vectors(text: str) -> list:
     return vecs
 
 
-def _decode_nrrd(buf: bytes, encoding: str, path) -> bytes:
+def _decode_nrrd(buf: bytes, encoding: str, path, *, max_bytes: int) -> bytes:
     enc = encoding.lower()
     try:
         if enc == "raw":
             return buf
         if enc in ("gzip", "gz"):
-            return gzip.decompress(buf)
+            return bounded_decompress(buf, codec="gzip", max_bytes=max_bytes, path=path, what="NRRD data")
         if enc in ("bzip2", "bz2"):
-            return bz2.decompress(buf)
+            return bounded_decompress(buf, codec="bzip2", max_bytes=max_bytes, path=path, what="NRRD data")
     except (OSError, EOFError, ValueError, zlib.error) as exc:
         raise FormatError(f"{path}: corrupt {enc} NRRD data ({exc})") from exc
     raise UnsupportedFormatError(f"{path}: NRRD encoding {encoding!r} is not supported (raw, gzip, bzip2, ascii)")
@@ -361,6 +377,8 @@ def read_nrrd(path) -> Volume:
         raise FormatError(f"{p}: bad NRRD dimension/sizes ({exc})") from exc
     if len(sizes) != dim:
         raise FormatError(f"{p}: NRRD dimension {dim} but {len(sizes)} sizes")
+    if sizes and min(sizes) < 1:
+        raise FormatError(f"{p}: NRRD sizes {sizes} must be positive")
     sizes_sp = sizes
     if dim == 4 and sizes[0] == 1:
         sizes_sp = sizes[1:]
@@ -382,6 +400,9 @@ def read_nrrd(path) -> Volume:
             raise FormatError(f"{p}: NRRD header has no blank line before the data")
         chunks = [blob[end + 2:]]
         files = [p]
+        if encoding != "raw":  # raw data are a view of the file, its size checked exactly below
+            check_payload(p, _prod(sizes) * dtype.itemsize, available=None if ascii_enc else len(chunks[0]),
+                          compressed=True, what="NRRD data", claim=f"{'x'.join(map(str, sizes))} {dtype}")
     else:
         spec = hdr["data file"]
         if "data file list" in hdr:
@@ -393,10 +414,24 @@ def read_nrrd(path) -> Volume:
                 if step == 0:
                     raise FormatError(f"{p}: NRRD data file step is 0")
                 stop = hi + (1 if step > 0 else -1)
-                names = [fmt % n for n in range(lo, stop, step)]
+                count = len(range(lo, stop, step))
+                if count > max(sizes):
+                    raise FormatError(f"{p}: NRRD data file pattern names {count} files, more than the "
+                                      f"{max(sizes)} slices of sizes {sizes}")
+                try:
+                    names = [fmt % n for n in range(lo, stop, step)]
+                except (TypeError, ValueError) as exc:
+                    raise FormatError(f"{p}: bad NRRD data file pattern {fmt!r} ({exc})") from exc
             else:
                 names = [spec]
-        files = [(p.parent / n) if not os.path.isabs(n) else Path(n) for n in names]
+        # Detached data only from the header's own folder (no absolute path, '..' or symlink out).
+        files = [resolve_reference(p, n, what="NRRD data file") for n in names]
+        if not files:
+            raise FormatError(f"{p}: NRRD data file list is empty")
+        held = sum(f.stat().st_size for f in files)
+        if encoding != "raw":
+            check_payload(p, _prod(sizes) * dtype.itemsize, available=None if ascii_enc else held,
+                          compressed=True, what="NRRD data", claim=f"{'x'.join(map(str, sizes))} {dtype}")
         chunks = []
         for f in files:
             try:
@@ -404,8 +439,8 @@ def read_nrrd(path) -> Volume:
             except OSError as exc:
                 raise FormatError(f"{p}: NRRD data file {f.name} cannot be read ({exc})") from exc
 
-    n_each = int(np.prod(sizes, dtype=np.int64)) // max(1, len(files))
-    if int(np.prod(sizes, dtype=np.int64)) % len(files):
+    n_each = _prod(sizes) // max(1, len(files))
+    if _prod(sizes) % len(files):
         raise FormatError(f"{p}: {len(files)} data files do not divide {sizes} evenly")
     parts = []
     for f, c in zip(files, chunks):
@@ -432,7 +467,8 @@ def read_nrrd(path) -> Volume:
                 c = c[byte_skip:]
             dec = c
         else:
-            dec = _decode_nrrd(c[byte_skip:] if byte_skip > 0 else c, encoding, f)
+            dec = _decode_nrrd(c[byte_skip:] if byte_skip > 0 else c, encoding, f,
+                               max_bytes=n_each * dtype.itemsize)
         parts.append(dec)
     if ascii_enc:
         dtype = dtype.newbyteorder("=")
@@ -558,7 +594,7 @@ def read_mhd(path) -> Volume:
         dims = dims[:3]
     if len(dims) != 3:
         raise UnsupportedFormatError(f"{p}: a {ndims}-D MetaImage {dims}; distmap reads 3-D volumes")
-    if int(h.get("ElementNumberOfChannels", "1")) != 1:
+    if h.get("ElementNumberOfChannels", "1").strip() != "1":
         raise UnsupportedFormatError(f"{p}: {h['ElementNumberOfChannels']} channels per voxel; distmap reads scalars")
     et = h.get("ElementType", "")
     if et not in _MET_TYPES:
@@ -566,28 +602,47 @@ def read_mhd(path) -> Volume:
     msb = _mhd_bool(h.get("ElementByteOrderMSB", h.get("BinaryDataByteOrderMSB", "False")))
     dtype = np.dtype(_MET_TYPES[et]).newbyteorder(">" if msb else "<")
     compressed = _mhd_bool(h.get("CompressedData", "False"))
-    header_size = int(h.get("HeaderSize", "0"))
-    need = int(np.prod(dims, dtype=np.int64)) * dtype.itemsize
+    try:
+        header_size = int(h.get("HeaderSize", "0"))
+    except ValueError as exc:
+        raise FormatError(f"{p}: bad MetaImage HeaderSize ({exc})") from exc
+    if min(dims) < 1:
+        raise FormatError(f"{p}: MetaImage DimSize {dims} must be positive")
+    need = _prod(dims) * dtype.itemsize
 
     edf = h["ElementDataFile"]
     if edf.upper() == "LOCAL":
-        payloads = [blob[head_end:]]
+        files = []
     elif "ElementDataFileList" in h:
-        payloads = [_read_part(p.parent / n, p) for n in h["ElementDataFileList"]]
+        files = [resolve_reference(p, n, what="data file") for n in h["ElementDataFileList"]]
     else:
         mm = re.match(r"^(\S*%\d*d\S*)\s+(-?\d+)\s+(-?\d+)\s+(-?\d+)", edf)
         if mm:
             fmt, lo, hi, step = mm.group(1), int(mm.group(2)), int(mm.group(3)), int(mm.group(4))
-            payloads = [_read_part(p.parent / (fmt % n), p) for n in range(lo, hi + 1, step or 1)]
+            count = len(range(lo, hi + 1, step or 1))
+            if count > max(dims):
+                raise FormatError(f"{p}: ElementDataFile pattern names {count} files, more than the "
+                                  f"{max(dims)} slices of DimSize {dims}")
+            try:
+                names = [fmt % n for n in range(lo, hi + 1, step or 1)]
+            except (TypeError, ValueError) as exc:
+                raise FormatError(f"{p}: bad ElementDataFile pattern {fmt!r} ({exc})") from exc
+            files = [resolve_reference(p, n, what="data file") for n in names]
         else:
-            payloads = [_read_part(p.parent / edf, p)]
+            files = [resolve_reference(p, edf, what="data file")]
+    # What the header claims against the bytes there (zlib data: what they can
+    # inflate to) and the memory limit, before reading or inflating.
+    # (Raw data are read as they are, their size checked exactly below.)
+    if compressed:
+        held = len(blob) - head_end if not files else sum(f.stat().st_size for f in files)
+        check_payload(p, need, available=held, compressed=True, what="MetaImage data",
+                      claim=f"{'x'.join(map(str, dims))} {et}")
+    payloads = [blob[head_end:]] if not files else [_read_part(f, p) for f in files]
     if compressed:
         if len(payloads) != 1:
             raise UnsupportedFormatError(f"{p}: compressed MetaImage split over files is not supported")
-        try:
-            buf = zlib.decompress(payloads[0][header_size:] if header_size > 0 else payloads[0])
-        except zlib.error as exc:
-            raise FormatError(f"{p}: corrupt compressed MetaImage data ({exc})") from exc
+        buf = bounded_decompress(payloads[0][header_size:] if header_size > 0 else payloads[0], codec="zlib",
+                                 max_bytes=need, path=p, what="compressed MetaImage data")
     else:
         if header_size == -1:
             per = need // len(payloads)
@@ -684,13 +739,14 @@ def read_raw(path, *, shape, dtype, spacing=(1.0, 1.0, 1.0), origin=(0.0, 0.0, 0
         size = p.stat().st_size
     except OSError as exc:
         raise FormatError(f"{p}: cannot read ({exc})") from exc
-    need = int(np.prod(shp, dtype=np.int64)) * dt.itemsize
+    need = _prod(shp) * dt.itemsize
     if size != int(offset) + need:
         raise FormatError(
             f"{p}: {'x'.join(map(str, shp))} voxels of {np.dtype(dtype)} after {int(offset)} header bytes "
             f"need {int(offset) + need} bytes, the file has {size}"
         )
-    a = np.fromfile(p, dtype=dt, offset=int(offset), count=int(np.prod(shp)))
+    check_payload(p, need, available=size, what="raw volume")
+    a = np.fromfile(p, dtype=dt, offset=int(offset), count=_prod(shp))
     a = a.reshape(shp, order=order)
     return Volume(a, _scale_affine(sp, origin), source=str(p), format="raw", metadata={"space": "unknown"})
 
@@ -698,6 +754,40 @@ def read_raw(path, *, shape, dtype, spacing=(1.0, 1.0, 1.0), origin=(0.0, 0.0, 0
 # ---------------------------------------------------------------------------------
 # TIFF stacks (tifffile)
 # ---------------------------------------------------------------------------------
+_TIFF_ERRORS = (OSError, ValueError, TypeError, KeyError, IndexError, EOFError, ArithmeticError, struct.error,
+                zlib.error)
+
+
+def _tiff_array(tifffile, f: Path, owner: Path) -> np.ndarray:
+    """One TIFF file's first series, its size checked against the file and the memory
+    limit before tifffile allocates it (compressed pages: what they can inflate to)."""
+    try:
+        with tifffile.TiffFile(str(f)) as tf:
+            series = tf.series[0]
+            shape, dtype = tuple(int(s) for s in series.shape), np.dtype(series.dtype)
+            compressed = any(int(getattr(pg, "compression", 1)) != 1 for pg in tf.pages[:1])
+            check_payload(f, _prod(shape) * dtype.itemsize, available=f.stat().st_size, compressed=compressed,
+                          what="TIFF pixels", claim=f"{'x'.join(map(str, shape))} {dtype}")
+            return series.asarray()
+    except (tifffile.TiffFileError, *_TIFF_ERRORS) as exc:
+        raise FormatError(f"{owner}: not a readable TIFF{'' if f == owner else f' slice {f.name}'} ({exc})") from exc
+
+
+def folder_files(folder: Path, *, suffixes: tuple[str, ...] | None = None) -> list[Path]:
+    """The regular files of a scan folder (no hidden ones), sorted by name; a symlink
+    that leads out of the folder is refused, naming it, and a FIFO or device is left out
+    (never opened)."""
+    out = []
+    for f in sorted(folder.iterdir()):
+        if f.name.startswith(".") or (suffixes is not None and f.suffix.lower() not in suffixes):
+            continue
+        if f.is_symlink():
+            resolve_reference(f, os.path.relpath(f.resolve(), folder.resolve()), what=f"slice {f.name}")
+        if f.is_file():
+            out.append(f)
+    return out
+
+
 def read_tiff(path, *, spacing=None) -> Volume:
     """Read a multi-page TIFF, or a directory of single-page TIFF slices sorted by name.
 
@@ -707,19 +797,17 @@ def read_tiff(path, *, spacing=None) -> Volume:
     p = Path(path)
     tifffile = optional_import("tifffile", extra="scan")
     if p.is_dir():
-        files = sorted(f for f in p.iterdir() if f.suffix.lower() in (".tif", ".tiff"))
+        files = folder_files(p, suffixes=(".tif", ".tiff"))
         if not files:
             raise FormatError(f"{p}: no .tif/.tiff files in the directory")
+        slices = [_tiff_array(tifffile, f, p) for f in files]
         try:
-            arr = np.stack([tifffile.imread(str(f)) for f in files])
-        except (OSError, ValueError, tifffile.TiffFileError) as exc:
-            raise FormatError(f"{p}: cannot read the TIFF slices ({exc})") from exc
+            arr = np.stack(slices)
+        except ValueError as exc:
+            raise FormatError(f"{p}: the TIFF slices differ in shape ({exc})") from exc
         probe = files[0]
     else:
-        try:
-            arr = tifffile.imread(str(p))
-        except (OSError, ValueError, tifffile.TiffFileError) as exc:
-            raise FormatError(f"{p}: not a readable TIFF ({exc})") from exc
+        arr = _tiff_array(tifffile, p, p)
         probe = p
     if arr.ndim != 3:
         raise UnsupportedFormatError(f"{p}: TIFF holds an array of shape {arr.shape}; need a 3-D (Z, Y, X) stack")
@@ -738,7 +826,7 @@ def read_tiff(path, *, spacing=None) -> Volume:
                         num, den = t.value
                         if num and den and ij:
                             sp[axis] = den / num
-        except (OSError, ValueError, tifffile.TiffFileError) as exc:
+        except (tifffile.TiffFileError, *_TIFF_ERRORS) as exc:
             raise FormatError(f"{p}: cannot read the TIFF tags ({exc})") from exc
     else:
         sp = [float(s) for s in np.asarray(spacing, dtype=np.float64).reshape(3)]
@@ -832,6 +920,13 @@ def read_slc(path) -> Volume:
     if f["bits"] != 8:
         raise UnsupportedFormatError(f"{p}: SLC with {f['bits']} bits per voxel; only 8 is defined")
     plane = nx * ny
+    # Raw slices hold a byte per voxel; a run-length slice at most 127 voxels per 2 bytes.
+    held = len(blob) - pos
+    if f["compression"] == 0 and plane * nz > held:
+        raise FormatError(f"{p}: SLC file ends in slice {held // plane} of {nz} ({nx}x{ny}x{nz} voxels claimed, "
+                          f"{held} bytes held)")
+    check_payload(p, plane * nz, available=held if f["compression"] == 0 else 64 * held, what="SLC voxels",
+                  claim=f"{nx}x{ny}x{nz} uint8")
     out = np.empty((nz, plane), dtype=np.uint8)
     size_pat = re.compile(rb"\s*(\d+)\s*X")
     for z in range(nz):
@@ -863,6 +958,22 @@ def read_slc(path) -> Volume:
 # ---------------------------------------------------------------------------------
 # DICOM series (pydicom)
 # ---------------------------------------------------------------------------------
+# What pydicom raises on a corrupt file, besides its own InvalidDicomError.
+_DICOM_ERRORS = (OSError, EOFError, ValueError, TypeError, KeyError, IndexError, AttributeError, struct.error,
+                 OverflowError)
+
+
+def _dcmread(pydicom, f: Path, **kw):
+    """``pydicom.dcmread``, with its warnings about a damaged file logged (not printed):
+    the reader goes on and the checks below decide."""
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        ds = pydicom.dcmread(str(f), **kw)
+    for w in caught:
+        logger.info("%s: %s", f, w.message)
+    return ds
+
+
 def read_dicom_series(path, *, series_uid: str | None = None, spacing_rtol: float = 0.01) -> Volume:
     """Read a DICOM series: a directory of slices, or one ``.dcm`` file (and its
     directory's slices of the same series).
@@ -892,17 +1003,26 @@ def read_dicom_series(path, *, series_uid: str | None = None, spacing_rtol: floa
     """
     p = Path(path)
     pydicom = optional_import("pydicom", extra="scan")
+    try:
+        return _read_dicom_series(p, pydicom, series_uid=series_uid, spacing_rtol=spacing_rtol)
+    except (ArithmeticError, *_DICOM_ERRORS) as exc:
+        # A damaged element (a bad number, a missing or short tag) in a file pydicom
+        # could parse: the series is refused, naming the error.
+        raise FormatError(f"{p}: damaged DICOM header or pixel data ({type(exc).__name__}: {exc})") from exc
+
+
+def _read_dicom_series(p: Path, pydicom, *, series_uid, spacing_rtol) -> Volume:
     from pydicom.errors import InvalidDicomError
 
     if p.is_dir():
-        folder, files = p, sorted(f for f in p.iterdir() if f.is_file() and not f.name.startswith("."))
+        folder, files = p, folder_files(p)
     else:
-        folder, files = p.parent, sorted(f for f in p.parent.iterdir() if f.is_file() and f.suffix.lower() == ".dcm")
+        folder, files = p.parent, folder_files(p.parent, suffixes=(".dcm",))
     headers = []
     for f in files:
         try:
-            ds = pydicom.dcmread(str(f), stop_before_pixels=True)
-        except (InvalidDicomError, OSError, EOFError, ValueError) as exc:
+            ds = _dcmread(pydicom, f, stop_before_pixels=True)
+        except (InvalidDicomError, *_DICOM_ERRORS) as exc:
             if not p.is_dir() and f == p:
                 raise FormatError(f"{p}: not a readable DICOM file ({exc})") from exc
             if f.suffix.lower() == ".dcm":
@@ -974,12 +1094,15 @@ def read_dicom_series(path, *, series_uid: str | None = None, spacing_rtol: floa
     else:
         kvec = normal * float(ds0.get("SpacingBetweenSlices", ds0.get("SliceThickness", 1.0)) or 1.0)
     # Pixel data: [row r, column c]; our i runs along the columns (the row cosine).
+    bits = int(ds0.get("BitsAllocated", 16) or 16)
+    check_payload(folder, rows * cols * n * max(4, (bits + 7) // 8), available=None, what="DICOM series",
+                  claim=f"{n} slices of {rows}x{cols}, {bits} bits")
     planes = []
     for f, _ in sl:
         try:
-            ds = pydicom.dcmread(str(f))
+            ds = _dcmread(pydicom, f)
             px = ds.pixel_array
-        except (OSError, EOFError) as exc:
+        except (OSError, EOFError, struct.error) as exc:
             raise FormatError(f"{f}: cannot read the pixel data ({exc})") from exc
         except (RuntimeError, NotImplementedError) as exc:
             raise UnsupportedFormatError(
@@ -1057,8 +1180,7 @@ def read_volume(path, **raw_options) -> Volume:
         See the module docstring.
     """
     p = Path(path)
-    if not p.exists():
-        raise InvalidInputError(f"{p}: no such file or directory")
+    check_input_file(p, allow_dir=True)
     kind = volume_kind(p)
     takes = {
         "nifti": (), "nrrd": (), "mhd": (), "slc": (),
