@@ -278,21 +278,30 @@ _RANGE_SLACK = 1e-3
 
 def _check_values(source: str, name: str, meta: dict, tree: TreeArrays) -> None:
     """Range-check what the format cannot checksum: every value finite, and a level
-    set's values within +-background (OpenVDB clamps its narrow band there), so a
-    flipped payload byte that gives a wild value is refused instead of read."""
+    set's values at most +background (OpenVDB's exterior band ends there) and, where
+    the metadata states the interior band (distmap's files), at least -background
+    scaled by interior/exterior width; so a flipped payload byte that gives a wild
+    value is refused instead of read. A level set from elsewhere may have a wider
+    interior band (OpenVDB's meshToVolume), so its negative side is not bounded."""
     bg = float(tree.background)
     if not np.isfinite(bg):
         raise FormatError(f"{source}: corrupt file: grid {name!r} has a non-finite background {bg}")
     level_set = _grid_class(meta) is GridClass.LEVEL_SET
     limit = abs(bg) * (1 + _RANGE_SLACK) + np.finfo(np.float32).tiny
+    ew, iw = meta.get("exterior_band_width"), meta.get("interior_band_width")
+    filled = meta.get("fill_interior") is True or meta.get("distmap_interior") == "fill"
+    if filled or not all(isinstance(w, (int, float)) and w > 0 for w in (ew, iw)):
+        low = -np.inf
+    else:
+        low = -limit * float(iw) / float(ew)
     for what, values, origins in (("leaf", tree.leaf_values, tree.leaf_origins),
                                   ("tile", tree.tile_values, tree.tile_origins)):
         v = np.asarray(values).reshape(len(origins), -1) if len(origins) else np.zeros((0, 1))
         bad = ~np.isfinite(v)
         kind = "a non-finite value"
         if level_set and not bad.any():
-            bad = np.abs(v) > limit
-            kind = f"a value outside the level set's +-{bg:g} background"
+            bad = (v > limit) | (v < low)
+            kind = f"a value outside the level set's band [{low:g}, {bg:g}]"
         if bad.any():
             k = int(np.flatnonzero(bad.any(axis=1))[0])
             val = v[k][bad[k]][0]

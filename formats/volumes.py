@@ -964,14 +964,8 @@ _DICOM_ERRORS = (OSError, EOFError, ValueError, TypeError, KeyError, IndexError,
 
 
 def _dcmread(pydicom, f: Path, **kw):
-    """``pydicom.dcmread``, with its warnings about a damaged file logged (not printed):
-    the reader goes on and the checks below decide."""
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        ds = pydicom.dcmread(str(f), **kw)
-    for w in caught:
-        logger.info("%s: %s", f, w.message)
-    return ds
+    """``pydicom.dcmread`` (its warnings are collected by :func:`read_dicom_series`)."""
+    return pydicom.dcmread(str(f), **kw)
 
 
 def read_dicom_series(path, *, series_uid: str | None = None, spacing_rtol: float = 0.01) -> Volume:
@@ -1004,7 +998,14 @@ def read_dicom_series(path, *, series_uid: str | None = None, spacing_rtol: floa
     p = Path(path)
     pydicom = optional_import("pydicom", extra="scan")
     try:
-        return _read_dicom_series(p, pydicom, series_uid=series_uid, spacing_rtol=spacing_rtol)
+        # pydicom warns about damaged elements as it parses them (lazily, so anywhere
+        # below): the warnings are logged, and the checks here decide.
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            vol = _read_dicom_series(p, pydicom, series_uid=series_uid, spacing_rtol=spacing_rtol)
+        for w in caught:
+            logger.info("%s: %s", p, w.message)
+        return vol
     except (ArithmeticError, *_DICOM_ERRORS) as exc:
         # A damaged element (a bad number, a missing or short tag) in a file pydicom
         # could parse: the series is refused, naming the error.

@@ -217,7 +217,7 @@ def test_level_set_values_outside_the_background_are_refused(tmp_path):
     struct.pack_into("<f", data, k, 2 * bg)
     q = tmp_path / "flipped.vdb"
     q.write_bytes(bytes(data))
-    with pytest.raises(FormatError, match=r"outside the level set's \+-"):
+    with pytest.raises(FormatError, match=r"outside the level set's band \[-0\.\d+, 0\.\d+\]"):
         vdb.read(q)
     assert g.background == pytest.approx(bg)
 
