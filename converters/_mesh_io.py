@@ -789,6 +789,17 @@ def _node_matrix(node: dict) -> np.ndarray:
 def read_gltf(path: Path) -> dict:
     """glTF 2.0 (``.gltf`` + buffers, or ``.glb``): every mesh node of the scene, transformed."""
     doc, binchunk = _gltf_load(path)
+    try:
+        return _read_gltf(path, doc, binchunk)
+    except (KeyError, IndexError, TypeError, AttributeError, ValueError) as exc:
+        if isinstance(exc, (FormatError, InvalidInputError)):
+            raise
+        # The JSON parsed but is not the glTF structure (a missing index, a wrong type):
+        # refused naming the file, whatever the lookup that failed.
+        raise FormatError(f"{path}: malformed glTF document ({type(exc).__name__}: {exc})") from exc
+
+
+def _read_gltf(path: Path, doc: dict, binchunk) -> dict:
     required = set(doc.get("extensionsRequired", []))
     if required:
         raise UnsupportedFormatError(f"{path}: required glTF extensions {sorted(required)} are not supported")

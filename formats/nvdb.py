@@ -42,7 +42,7 @@ import numpy as np
 
 from distmap.errors import FormatError, InvalidInputError, UnsupportedFormatError
 from distmap.formats._atomic import atomic_path
-from distmap.formats._safe_io import check_input_file
+from distmap.formats._safe_io import bounded_decompress, check_input_file, check_payload
 from distmap.formats.grid import Grid, GridClass, GridSet, as_gridset
 from distmap.formats.transform import Transform
 
@@ -522,19 +522,35 @@ def write(path, grids, *, compression: Codec | str = Codec.NONE) -> None:
 
 # -- reader (for round trips and tests) ----------------------------------------------
 def _decompress(data: memoryview, pos: int, size: int, disk: int, codec: Codec, p: Path) -> bytes:
+    # The header's size against the memory limit first; then no codec may produce
+    # more than it (a corrupt count or stream is refused, not allocated).
+    check_payload(p, size, available=None, what="NanoVDB grid buffer")
     if codec is Codec.NONE:
         out = bytes(data[pos:pos + size])
     elif codec is Codec.ZIP:
         (n,) = struct.unpack_from("<Q", data, pos)
-        out = zlib.decompress(bytes(data[pos + 8:pos + 8 + n]))
+        out = bounded_decompress(data[pos + 8:pos + 8 + n], codec="zlib", max_bytes=size, path=p,
+                                 what="NanoVDB grid buffer")
     else:
         from distmap._deps import optional_import
 
         blosc = optional_import("blosc", extra="all")
-        parts, q = [], pos
+        parts, q, total = [], pos, 0
         while q < pos + disk:
             (n,) = struct.unpack_from("<Q", data, q)
-            parts.append(blosc.decompress(bytes(data[q + 8:q + 8 + n])))
+            frame = bytes(data[q + 8:q + 8 + n])
+            if len(frame) < 16:
+                raise FormatError(f"{p}: corrupt NanoVDB file: blosc chunk at byte {q} is truncated")
+            nbytes, cbytes = struct.unpack_from("<II", frame, 4)[0], struct.unpack_from("<I", frame, 12)[0]
+            if cbytes != len(frame) or total + nbytes > size:
+                raise FormatError(f"{p}: corrupt NanoVDB file: blosc chunk at byte {q} says {nbytes} bytes in "
+                                  f"{cbytes}, expected at most {size - total} in {len(frame)}")
+            try:
+                parts.append(blosc.decompress(frame))
+            except (RuntimeError, ValueError, TypeError, blosc.blosc_extension.error) as exc:
+                raise FormatError(f"{p}: corrupt NanoVDB file: blosc chunk at byte {q} does not decompress "
+                                  f"({exc})") from exc
+            total += len(parts[-1])
             q += 8 + n
         out = b"".join(parts)
     if len(out) != size:
@@ -584,6 +600,9 @@ def read(path) -> GridSet:
             pos += disk
     except struct.error as exc:
         raise FormatError(f"{p}: truncated NanoVDB file ({exc})") from exc
+    except UnicodeDecodeError as exc:
+        raise FormatError(f"{p}: corrupt NanoVDB file: a grid name is not UTF-8 ({exc.reason} at byte {exc.start})") \
+            from exc
     return GridSet(grids)
 
 

@@ -234,9 +234,13 @@ def read_nifti(path) -> Volume:
     inter = float(getattr(img.dataobj, "inter", 0.0))
     if slope != 1.0 or inter != 0.0:
         raw = raw.astype(np.float32) * np.float32(slope) + np.float32(inter)
-    units = hdr.get_xyzt_units()[0]
+    try:
+        units = hdr.get_xyzt_units()[0]
+        affine = np.array(img.affine, dtype=np.float64)
+    except (KeyError, ValueError, TypeError, IndexError, np.linalg.LinAlgError) as exc:
+        raise FormatError(f"{p}: corrupt NIfTI header: bad units or orientation ({type(exc).__name__}: {exc})") \
+            from exc
     scale = {"meter": 1000.0, "mm": 1.0, "micron": 1e-3}.get(units, 1.0)
-    affine = np.array(img.affine, dtype=np.float64)
     affine[:3, :] *= scale
     meta = {
         "space": "RAS",
