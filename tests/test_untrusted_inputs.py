@@ -8,6 +8,7 @@ import base64
 import gzip
 import json
 import os
+import re
 import socket
 import stat
 import struct
@@ -159,16 +160,27 @@ def test_other_header_claims_are_refused(tmp_path, kind):
         p.write_bytes(b"11111 60000 60000 60000 8 1 1 1 1 0 0 1 0 0 X" + b"\0" * 100)
         read, match = read_volume, "SLC voxels: the header claims"
     else:
+        import io
+        import zipfile
+
         from distmap.formats import npz
 
-        src = tmp_path / "a.npz"
-        np.savez(src, **{"header.json": np.frombuffer(b"{}", np.uint8), "x": np.zeros(4)})
-        data = bytearray(src.read_bytes())
-        k = data.find(b"'shape': (4,)")
-        data[k:k + 13] = b"'shape': (9999999999,)"[:13]
+        def member(a=None, shape=None):
+            f = io.BytesIO()
+            if a is not None:
+                np.lib.format.write_array(f, a)
+            else:
+                np.lib.format.write_array_header_1_0(f, {"descr": "<f8", "fortran_order": False, "shape": shape})
+                f.write(b"\0" * 64)
+            return f.getvalue()
+
+        head = json.dumps({"format": npz.FORMAT_NAME, "version": npz.FORMAT_VERSION,
+                           "grids": [{"name": "surface"}]}).encode()
         p = tmp_path / "b.npz"
-        p.write_bytes(bytes(data).replace(b"'shape': (999", b"'shape': (999"))
-        read, match = npz.read, "claims|corrupt"
+        with zipfile.ZipFile(p, "w") as z:
+            z.writestr("header.json.npy", member(np.frombuffer(head, np.uint8)))
+            z.writestr("g0.leaf_origins.npy", member(shape=(10**12, 3)))
+        read, match = npz.read, r"member g0\.leaf_origins\.npy claims"
     with pytest.raises((FormatError, MemoryError), match=match):
         read(p)
 
@@ -184,25 +196,26 @@ def _levelset_vdb(tmp_path, compression):
 
 
 def test_corrupt_blosc_frames_are_format_errors_naming_grid_and_block(tmp_path, capsys):
+    from distmap.formats._vdb_values import _BLOSC_HEADER
+
     p, _ = _levelset_vdb(tmp_path, "blosc")
     data = p.read_bytes()
-    # Damage the first byte of every blosc frame's payload in turn (past its 16-byte header).
-    starts = [i for i in range(len(data) - 16) if data[i] == 2 and data[i + 1] == 1 and data[i + 3] == 4][:12]
-    seen = 0
-    for s in starts:
+    # Each node's blosc frame: an int64 byte count, then a frame header whose cbytes is it.
+    starts = [i for i in range(8, len(data) - 16)
+              if 16 < struct.unpack_from("<q", data, i - 8)[0] < 1 << 20
+              and _BLOSC_HEADER.unpack_from(data, i)[-1] == struct.unpack_from("<q", data, i - 8)[0]]
+    assert len(starts) > 20
+    for s in starts[:40]:
         bad = bytearray(data)
-        for j in range(16, 40):
-            if s + j < len(bad):
-                bad[s + j] ^= 0xFF
+        n = struct.unpack_from("<q", data, s - 8)[0]
+        for j in range(16, min(n, 48)):  # damage the compressed payload, not the frame header
+            bad[s + j] ^= 0xA5
         q = tmp_path / "bad.vdb"
         q.write_bytes(bytes(bad))
-        rc, text = run_cli(["info", q], capsys)
-        assert rc in (0, 2), text
-        assert "Traceback" not in text
-        if rc == 2:
-            seen += 1
-            assert "grid" in text
-    assert seen >= 1
+        for cmd in (["info", q], ["convert", q, "-o", tmp_path / "o.npz"]):
+            rc, text = run_cli(cmd, capsys)
+            assert rc == 2 and "Traceback" not in text, text
+            assert re.search(r"grid 'surface'", text) and re.search(r"node \d+", text), text
 
 
 def test_level_set_values_outside_the_background_are_refused(tmp_path):
