@@ -19,6 +19,7 @@ import json
 import logging
 import math
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -41,6 +42,7 @@ from OCP.XCAFDoc import XCAFDoc_DocumentTool, XCAFDoc_ShapeTool
 
 from distmap.converters._cad_occt import quiet
 from distmap.errors import FormatError, InvalidInputError, ResourceLimitError
+from distmap.formats._safe_io import resolve_reference
 from distmap.units import UNIT_MM
 
 __all__ = ["Leaf", "RawCad", "read_step", "read_iges", "read_brep", "read_script", "unit_from_name"]
@@ -192,6 +194,26 @@ def _resolve_unit(path: Path, requested: str | None, source_unit: str | None) ->
     return key
 
 
+_STEP_DOCUMENT_FILE = re.compile(rb"DOCUMENT_FILE\s*\(([^;]*)\)\s*;", re.IGNORECASE)
+_STEP_STRING = re.compile(rb"'((?:[^']|'')*)'")
+
+
+def _check_step_references(p: Path) -> None:
+    """Refuse external references (``DOCUMENT_FILE`` entities, which OCCT's CAF reader
+    opens as further STEP files) that leave the file's own folder, before OCCT sees
+    them: every quoted name in such an entity must stay inside that folder."""
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise FormatError(f"{p}: cannot read ({exc.strerror})") from exc
+    for m in _STEP_DOCUMENT_FILE.finditer(data):
+        for s in _STEP_STRING.findall(m.group(1)):
+            name = s.replace(b"''", b"'").decode("latin-1").strip()
+            if name and ("/" in name or "\\" in name or ":" in name or name.startswith(".")
+                         or name.lower().endswith((".stp", ".step", ".p21"))):
+                resolve_reference(p, name, what="STEP external reference (DOCUMENT_FILE)", must_exist=False)
+
+
 def read_step(path, *, unit: str | None = None) -> RawCad:
     """Read a STEP file (AP203, AP214, AP242) with its assembly structure.
 
@@ -209,6 +231,7 @@ def read_step(path, *, unit: str | None = None) -> RawCad:
     """
     p = Path(path)
     _check_file(p)
+    _check_step_references(p)
     unit = _check_unit(unit)
     with quiet():
         reader = STEPCAFControl_Reader()

@@ -103,7 +103,7 @@ def check_input_file(path, *, allow_dir: bool = False) -> os.stat_result:
 _SCHEME = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*:")
 
 
-def resolve_reference(owner, ref: str, *, what: str) -> Path:
+def resolve_reference(owner, ref: str, *, what: str, must_exist: bool = True) -> Path:
     """The file that ``ref``, named inside the file ``owner``, may refer to.
 
     Parameters
@@ -115,6 +115,9 @@ def resolve_reference(owner, ref: str, *, what: str) -> Path:
         says so).
     what : str
         What the reference is, for messages ("buffer 0 uri", "data file").
+    must_exist : bool
+        Refuse a reference inside the folder that names no regular file (default);
+        False only refuses references that leave the folder.
 
     Returns
     -------
@@ -139,6 +142,8 @@ def resolve_reference(owner, ref: str, *, what: str) -> Path:
     target = (folder / ref).resolve()
     if not target.is_relative_to(folder) or target == folder:
         raise outside
+    if not must_exist:
+        return target
     try:
         st = os.stat(target)
     except OSError:

@@ -347,3 +347,23 @@ def test_fifo_socket_and_device_inputs_say_what_they_are(tmp_path, capsys):
             assert "no such file" not in text
     finally:
         sock.close()
+
+
+@pytest.mark.parametrize("ref", ["../secret.stp", "/etc/passwd", "link.stp"], ids=["up", "abs", "symlink"])
+def test_step_external_references_must_stay_in_the_folder(tmp_path, ref):
+    pytest.importorskip("OCP")
+    from distmap.converters._cad_read import read_step
+
+    src = Path(__file__).resolve().parents[2] / "shared" / "data" / "cad" / "axom_tet.step"
+    if not src.is_file():
+        pytest.skip("shared CAD data not found")
+    (tmp_path / "secret.stp").write_bytes(src.read_bytes())
+    d = tmp_path / "assets"
+    d.mkdir()
+    (d / "link.stp").symlink_to(tmp_path / "secret.stp")
+    text = src.read_text(encoding="latin-1")
+    k = text.rindex("ENDSEC;")
+    p = d / "part.step"
+    p.write_text(text[:k] + f"#99999=DOCUMENT_FILE('{ref}','',$,$,'','');\n" + text[k:], encoding="latin-1")
+    with pytest.raises(FormatError, match=r"STEP external reference \(DOCUMENT_FILE\) .* is refused"):
+        read_step(p)
