@@ -626,10 +626,27 @@ def uncap(field: SignField, ctx: SignContext, mesh_winding, cap_tris: np.ndarray
     return SignField(inside, grid_inside, uncertain, field.regions, field.split_regions, evaluations)
 
 
+def _oriented_pseudonormal(pn: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    """The voxels' pseudonormal signs for a mesh oriented as its signs say, fixed once.
+
+    ``|w| > 1/2`` (and parity) do not depend on the winding direction, the
+    pseudonormal does: on a mesh wound inward every one of its signs is reversed.
+    The orientation is the one most voxels agree with, so an inside-out mesh (closed
+    or not) is compared with the signs of its reversed faces, and only voxels that
+    disagree with the chosen sign beyond that (flipped faces, self-intersections,
+    holes) are flagged.
+    """
+    has = pn != 0
+    disagree = np.count_nonzero(has & ((pn < 0) != inside))
+    agree = np.count_nonzero(has) - disagree
+    return pn if disagree <= agree else np.negative(pn)
+
+
 def sign_band(method: Sign, ctx: SignContext) -> SignField:
     """Signs of the band voxels and empty blocks by ``method`` (not ``AUTO``).
 
-    Voxels where the pseudonormal sign (where it exists) disagrees with the chosen
+    Voxels where the pseudonormal sign (where it exists, for the orientation most
+    voxels agree with: see :func:`_oriented_pseudonormal`) disagrees with the chosen
     method are added to ``uncertain``.
     """
     method = coerce_sign(method)
@@ -644,7 +661,8 @@ def sign_band(method: Sign, ctx: SignContext) -> SignField:
     else:
         field = _sign_by_samples(ctx, ctx.parity)
     if method is not Sign.PSEUDONORMAL:
-        uncertain = _pn.with_disagreement(ctx.voxel_pseudonormal, field.voxel_inside, field.uncertain)
+        uncertain = _pn.with_disagreement(_oriented_pseudonormal(ctx.voxel_pseudonormal, field.voxel_inside),
+                                          field.voxel_inside, field.uncertain)
         field = SignField(field.voxel_inside, field.grid_inside, uncertain, field.regions,
                           field.split_regions, field.evaluations)
     logger.debug("sign %s: %d regions, %d split, %d evaluations", method.value, field.regions,

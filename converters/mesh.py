@@ -28,7 +28,7 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -467,6 +467,19 @@ def mesh_to_sdf(
     topo = Topology(v, f)
     if topo.degenerate.all():
         raise InvalidInputError(f"all {len(f)} faces have zero area: nothing to measure a distance to")
+    # A closed, consistently oriented mesh wound inward (negative volume) is the
+    # outward mesh with every face reversed: fix the orientation once, here, so that
+    # the pseudonormal signs, the regions they trust and the confidence test all see
+    # an outward surface. Signing from |w| alone would give the right signs but flag
+    # nearly every voxel uncertain, since each pseudonormal disagrees with them.
+    # A hollow shell (outward outer skin, inward cavity) has positive total volume
+    # and is left as it is.
+    reversed_faces = False
+    first = topo.diagnostics()
+    if first.watertight and first.oriented and first.signed_volume < 0.0:
+        f = np.ascontiguousarray(f[:, ::-1])
+        topo = Topology(v, f)
+        reversed_faces = True
 
     # A first estimate from the area, before any per-triangle work.
     width = max(ext_w, int_w)
@@ -518,10 +531,15 @@ def mesh_to_sdf(
         selfx = _bvh.self_intersecting(tris, topo.ids, *tree)
         diag = topo.diagnostics(self_intersections=selfx)
         stages.mark("self_intersections")
+    if reversed_faces:
+        # Diagnostics describe the mesh as given: inside out, so auto signs it by |w|.
+        diag = replace(diag, signed_volume=-diag.signed_volume)
     if requested is Sign.AUTO:
         method, reason = choose_sign(diag)
     else:
         method, reason = requested, "requested"
+    if reversed_faces:
+        reason = f"{reason}; every face reversed once for the pseudonormal signs"
 
     ctx = SignContext(sep_tris, sep_topo, origins, dist, nearest, block_grid, glo, labels, regions,
                       opened=opened, voxel_size=h,
@@ -593,6 +611,7 @@ def mesh_to_sdf(
         "sign_split_regions": int(field.split_regions),
         "sign_evaluations": int(field.evaluations),
         "sign_hole_caps": 0 if caps is None else int(caps.loops),
+        "mesh_faces_reversed": reversed_faces,
         "exterior_band_width": float(ext_w),
         "interior_band_width": float(int_w),
         "fill_interior": fill_interior,
