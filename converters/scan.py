@@ -85,6 +85,14 @@ SLAB_BYTES = 192 * 2**20
 #: that step past the output array.
 _SPLINE_MARGIN = 4
 _DEFAULT_SIGMA = 1.0
+#: The raw-preserving default (see :func:`_blend_fields`): the filtered surface is kept
+#: where it lies within ``lo`` output voxels of the raw one, ``lo`` being this many
+#: times the raw surface's noise jitter (:func:`surface_noise`), clamped to
+#: [_BLEND_LO, _BLEND_LO_MAX]; the raw surface is taken from ``lo + _BLEND_RAMP`` on.
+_BLEND_NOISE = 4.0
+_BLEND_LO = 0.05
+_BLEND_LO_MAX = 0.4
+_BLEND_RAMP = 0.15
 
 
 class Method(StrEnum):
@@ -320,7 +328,7 @@ def _block_classes(volume, prep, tout, in_lo, in_hi, iso, sigma, lo_b, hi_b):
 
 
 def _reinit_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_width, name, metadata,
-                      slab_bytes=None, ijk_box=None):
+                      slab_bytes=None, ijk_box=None, blend=None):
     """Level set of ``{prep(volume.data) > iso}`` within the input index box [in_lo, in_hi].
 
     With ``ijk_box`` (inclusive, leaf-aligned) only the output blocks inside it are
@@ -332,6 +340,10 @@ def _reinit_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_widt
     taps plus the spline's support beyond that, and the prefilter and box sums are
     finite sums in a fixed order. So slabs of any thickness and boxes that tile the
     output give the grid of one conversion bit for bit.
+
+    ``blend = (lo, hi)`` (output voxels) keeps the raw iso-surface: the level set of
+    the unfiltered density is computed beside the filtered one and taken wherever
+    the two differ (see :func:`_blend_fields`).
     """
     h = tout.voxel_size
     bg = half_width * h
@@ -345,7 +357,9 @@ def _reinit_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_widt
     lo_b = (lo // 8) * 8
     hi_b = -(-(hi + 1) // 8) * 8  # exclusive
     layers = int(math.ceil(half_width)) + 1
-    margin = _reinit_margin(half_width)
+    # The blend's maximum reads the band's width beyond the voxels it decides.
+    blend_reach = int(math.ceil(half_width))
+    margin = _reinit_margin(half_width) + (blend_reach if blend is not None else 0)
     # The core: the output blocks this call converts.
     c_lo, c_hi = lo_b.copy(), hi_b.copy()
     if ijk_box is not None:
@@ -387,6 +401,8 @@ def _reinit_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_widt
     span = int(c_hi[0] - c_lo[0])
     thick = -(-span // -(-span // thick) // 8) * 8 if span > 0 else thick
     margin_in = int(math.ceil(4.0 * float(sigma.max()))) + _k.FIR_TAPS + _SPLINE_MARGIN
+    # Output voxel centres off the input samples (tilted, anisotropic or resized voxels).
+    resampled = not np.allclose(Ainv @ Lout, np.eye(3), atol=1e-9)
     parts = []
     tol = 1e-4 * h
     for c0 in range(int(c_lo[0]), int(c_hi[0]), thick) if w_core.any() else ():
@@ -419,15 +435,24 @@ def _reinit_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_widt
         if np.any(g_hi < g_lo):
             continue
         raw = volume.data[g_lo[0]:g_hi[0] + 1, g_lo[1]:g_hi[1] + 1, g_lo[2]:g_hi[2] + 1]
-        dens = _smooth(np.ascontiguousarray(prep(raw), dtype=np.float32), sigma)
-        coef = _k.bspline_prefilter3_fir(dens)
         off = g_lo.astype(np.float64)
-        inside, valid = _k.slab_signs(dens, off, Ainv, Lout, t_rel, a_lo, a_shape, np.asarray(in_lo, np.float64),
-                                      np.asarray(in_hi, np.float64), float(iso))
-        del dens  # the signs are all the kernel needs of it
-        values, active = _k.reinit_from_signs(coef, inside, valid, off, Ainv, Sigma, Lout, t_rel, a_lo,
-                                              float(iso), float(bg), layers, 12, tol, h)
-        del coef, inside, valid
+
+        def field(dens, Sigma):
+            coef = _k.bspline_prefilter3_fir(dens)
+            inside, valid = _k.slab_signs(dens, off, Ainv, Lout, t_rel, a_lo, a_shape,
+                                          np.asarray(in_lo, np.float64), np.asarray(in_hi, np.float64), float(iso))
+            if resampled:
+                _keep_slivers(dens, inside, valid, volume, tout, g_lo, a_lo, iso, in_lo, in_hi)
+            del dens  # the signs are all the kernel needs of it
+            return _k.reinit_from_signs(coef, inside, valid, off, Ainv, Sigma, Lout, t_rel, a_lo,
+                                        float(iso), float(bg), layers, 12, tol, h)
+
+        values, active = field(_smooth(np.ascontiguousarray(prep(raw), dtype=np.float32), sigma), Sigma)
+        if blend is not None:
+            v0, a0 = field(np.ascontiguousarray(prep(raw), dtype=np.float32), np.zeros((3, 3)))
+            values, active = _blend_fields(v0, a0, values, active, h=h, background=bg, lo=blend[0], hi=blend[1],
+                                           reach=blend_reach)
+            del v0, a0
         # The slab's work blocks inside the array (block-aligned: the array's cut is).
         s_lo = np.maximum(k_lo, a_lo)
         s_hi = np.minimum(k_hi, a_hi)
@@ -443,6 +468,155 @@ def _reinit_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_widt
                       np.zeros((0, 8, 8, 8), bool), rest.astype(np.int64)))
     return _assemble(parts, transform=tout, background=bg, grid_class=GridClass.LEVEL_SET, name=name,
                      metadata=metadata)
+
+
+def _keep_slivers(dens, inside, valid, volume, tout, g_lo, a_lo, iso, in_lo, in_hi):
+    """Give the nearest output voxel the side of every input sample by the iso-surface
+    whose side no output voxel around it has (in place).
+
+    The sign test samples the density at output voxel centres; where they do not
+    fall on the input samples, a sheet or blob thinner than an output voxel (a
+    sliver between two slices of an anisotropic scan) can lie between them and be
+    missed, though its samples hold values above ``iso`` and the spline, which
+    interpolates them, has its surface there. Marking one output voxel beside such
+    a sample lets the closest-point projection find that surface; the same holds for
+    a pocket below ``iso`` within the inside. Samples with an output voxel of their
+    side among the 8 around them (every sample of a structure the output resolves)
+    change nothing.
+    """
+    g_hi = g_lo + np.array(dens.shape) - 1
+    lo = np.maximum(g_lo, in_lo)
+    hi = np.minimum(g_hi, in_hi)
+    sub = dens[tuple(slice(int(lo[k] - g_lo[k]), int(hi[k] - g_lo[k]) + 1) for k in range(3))]
+    above = sub > iso
+    # Only samples with a neighbour on the other side can hold a sliver's surface.
+    from scipy import ndimage
+
+    edge = above != ndimage.binary_erosion(above, border_value=1)
+    edge |= ~above & ndimage.binary_dilation(above)
+    hits = np.argwhere(edge)
+    if not len(hits):
+        return
+    side = above[tuple(hits.T)]
+    u = (hits + lo).astype(np.float64)
+    q = tout.world_to_index(volume.transform.index_to_world(u)) - a_lo
+    c = np.floor(q).astype(np.int64)
+    shp = np.array(inside.shape)
+    ok = np.all((c >= 0) & (c + 1 < shp), axis=1)
+    c, q, side = c[ok], q[ok], side[ok]
+    seen = np.zeros(len(c), bool)
+    for corner in range(8):
+        e = c + np.array([(corner >> k) & 1 for k in range(3)])
+        seen |= inside[e[:, 0], e[:, 1], e[:, 2]] == side
+    n = np.rint(q[~seen]).astype(np.int64)
+    side = side[~seen]
+    keep = valid[n[:, 0], n[:, 1], n[:, 2]]
+    n, side = n[keep], side[keep]
+    # A pocket of outside within the inside (a small hole) as well as a sliver of inside.
+    inside[n[:, 0], n[:, 1], n[:, 2]] = side
+
+
+def _blend_fields(v0, a0, vs, as_, *, h, background, lo, hi, reach):
+    """The filtered level set where it agrees with the raw one, the raw one elsewhere.
+
+    ``d`` is the largest ``|v0 - vs|`` (output voxels) at voxels within half a voxel
+    of either surface, over the ``(2 reach + 1)^3`` neighbourhood of a voxel: where the pre-filter moved the surface by less than ``lo`` (the
+    noise's own jitter of the raw surface) the filtered value is kept, where by more
+    than ``hi`` (a thin vessel, branch or fold the filter thinned, moved or erased)
+    the raw one, with a smoothstep between. Inactive values are ``+-background``, so
+    a structure that vanished from the filtered field differs by up to the band
+    width and keeps its raw surface; a surface only the filter made (two close
+    sheets fused) lies far from any raw surface and is dropped the same way.
+
+    Parameters
+    ----------
+    v0, vs : (X, Y, Z) float32
+        Raw and filtered level sets, world units; ``+-background`` where inactive.
+    a0, as_ : (X, Y, Z) bool
+    h, background : float
+    lo, hi : float
+        Output voxels, ``0 <= lo < hi``.
+    reach : int
+        Output voxels (the band's half-width, rounded up).
+
+    Returns
+    -------
+    values : (X, Y, Z) float32
+    active : (X, Y, Z) bool
+    """
+    from scipy import ndimage
+
+    inv_h = np.float32(1.0 / h)
+    bgf = np.float32(background)
+    # Where only one field is active the other is beyond the band: the difference is
+    # at least the band left above the active value (small at the band's edge, large
+    # at a structure the filter erased or made).
+    d = np.where(a0 & as_, np.abs(v0 - vs), np.where(a0, bgf - np.abs(v0), np.where(as_, bgf - np.abs(vs), 0)))
+    # Measured only next to either surface (deeper, the difference is the two
+    # propagations' error, not a moved surface), then carried across the band.
+    d[(np.abs(v0) >= 0.5 * h) & (np.abs(vs) >= 0.5 * h)] = 0
+    d = ndimage.maximum_filter(d * inv_h, size=2 * reach + 1, mode="nearest")
+    t = np.clip((d - np.float32(lo)) / np.float32(hi - lo), 0.0, 1.0)
+    w = t * t * (3.0 - 2.0 * t)
+    del d, t
+    values = (vs + w * (v0 - vs)).astype(np.float32)
+    # The raw field's own values where only it is active: exact distances to the raw
+    # surface (a clamped filtered value would pull them towards the background).
+    only0 = a0 & ~as_
+    values[only0] = v0[only0]
+    active = (a0 | as_) & (np.abs(values) < np.float32(background))
+    values = np.where(active, values, np.where(values < 0, -np.float32(background),
+                                               np.float32(background))).astype(np.float32)
+    return values, active
+
+
+def surface_noise(data: np.ndarray, iso: float) -> tuple[float, float]:
+    """Noise of a density and how far it moves the iso-surface, in input voxels.
+
+    The noise standard deviation is the median absolute response to the separable
+    second difference ``[1, -2, 1]`` along all three axes (norm ``sqrt(216)``),
+    scaled as a Gaussian's (1.4826 MAD), over the voxels whose 3^3 neighbourhood is
+    not constant: a 3-D form of Immerkaer's estimator (Computer Vision and Image
+    Understanding 64(2), 1996) that ignores flat padding. Linear ramps and steps
+    along one axis give no response, so partial-volume edges barely count. The
+    jitter of the raw iso-surface is that noise over the median gradient magnitude
+    (central differences) at voxels next to an iso crossing.
+
+    Parameters
+    ----------
+    data : (X, Y, Z) array
+    iso : float
+
+    Returns
+    -------
+    noise : float
+        Standard deviation, the data's units.
+    jitter : float
+        ``noise / |grad|`` at the iso-surface, input voxels (``inf`` when the gradient
+        there is zero).
+    """
+    from scipy import ndimage
+
+    a = np.asarray(data, dtype=np.float32)
+    if min(a.shape) < 3:
+        return 0.0, 0.0
+    r = a
+    for ax in range(3):
+        r = ndimage.correlate1d(r, np.array([1.0, -2.0, 1.0], np.float32), axis=ax, mode="nearest")
+    flat = ndimage.maximum_filter(a, size=3, mode="nearest") == ndimage.minimum_filter(a, size=3, mode="nearest")
+    vals = np.abs(r[~flat])
+    noise = float(1.4826 * np.median(vals) / math.sqrt(216.0)) if vals.size else 0.0
+    above = a > iso
+    edge = (above & ~ndimage.binary_erosion(above, border_value=1)) | (~above & ndimage.binary_dilation(above))
+    g = np.sqrt(sum(np.gradient(a, axis=ax) ** 2 for ax in range(3)))[edge]
+    gm = float(np.median(g)) if g.size else 0.0
+    return noise, (noise / gm if gm > 0 else (0.0 if noise == 0 else math.inf))
+
+
+def _blend_thresholds(jitter: float) -> tuple[float, float]:
+    """(lo, hi) of :func:`_blend_fields`, output voxels, from the raw surface's jitter."""
+    lo = min(max(_BLEND_NOISE * jitter, _BLEND_LO), _BLEND_LO_MAX)
+    return lo, lo + _BLEND_RAMP
 
 
 def _reinit_margin(half_width: float) -> int:
@@ -696,6 +870,7 @@ def scan_to_sdf(
     d = volume.data
     shape = np.array(volume.shape)
     jobs = []  # (name, prep, iso, in_lo, in_hi, meta)
+    blend = None
 
     if label is not None:
         labs = _labels_to_do(volume, label)
@@ -754,6 +929,18 @@ def scan_to_sdf(
         default = _DEFAULT_SIGMA if (binary or method is Method.REINIT) else 0.0
         sig = _check_sigma(sigma, default, src)
         meta = dict(base_meta, iso=iso_v, iso_method=how, binary=bool(binary))
+        if sigma is None and method is Method.REINIT and not binary:
+            # The default keeps the data's iso-surface: filtered only where filtering
+            # moves it no more than the noise does (a binary volume has no such
+            # surface to keep; its staircase is what the filter is for).
+            # Thresholds in input voxels of the coarsest axis (where a resampled raw
+            # surface is least sure), converted to output voxels.
+            noise, jitter = surface_noise(d, iso_v)
+            scale = float(spacing.max()) / tout.voxel_size
+            lo_in, hi_in = _blend_thresholds(jitter)
+            blend = (lo_in * scale, hi_in * scale)
+            meta.update(smoothing="raw-preserving", noise=noise, noise_jitter_voxels=jitter,
+                        blend_lo_voxels=blend[0], blend_hi_voxels=blend[1])
         jobs.append(("surface", (lambda r: r), iso_v, np.zeros(3, np.int64), shape - 1, sig, meta))
 
     grids = []
@@ -763,6 +950,8 @@ def scan_to_sdf(
                     sigma_mm=tuple(float(s) for s in sig * spacing), half_width=hw)
         run = {Method.REINIT: _reinit_level_set, Method.EDT: _edt_level_set, Method.MC: _mc_level_set}[method]
         kw = {} if ijk_box is None else {"ijk_box": ijk_box}
+        if blend is not None:
+            kw["blend"] = blend
         g = run(volume, prep, in_lo=np.asarray(in_lo, np.int64), in_hi=np.asarray(in_hi, np.int64), iso=iso_v,
                 sigma=sig, tout=tout, half_width=hw, name=name, metadata=meta, slab_bytes=slab_memory, **kw)
         if g.active_voxels == 0 and ijk_box is None:

@@ -131,3 +131,83 @@ def rotation(axis, angle_deg):
     t = np.radians(angle_deg)
     k = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
     return np.eye(3) + np.sin(t) * k + (1 - np.cos(t)) * k @ k
+
+
+# -- fidelity to the data's own iso-surface ------------------------------------------------
+def raw_surface(volume, iso):
+    """Marching cubes of the raw volume (Lewiner), vertices in world units by the file's affine.
+
+    Returns ``(vertices (V, 3) world, component (V,) int, sizes (C,) extent in input voxels)``;
+    components are the mesh's connected pieces (through shared vertices), ``sizes`` the
+    largest edge of each piece's index-space bounding box.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from skimage.measure import marching_cubes
+
+    d = np.asarray(volume.data, np.float32)
+    v, f, _, _ = marching_cubes(d, level=float(iso), method="lewiner", allow_degenerate=False)
+    n = len(v)
+    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]]])
+    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    nc, comp = connected_components(g, directed=False)
+    lo = np.full((nc, 3), np.inf)
+    hi = np.full((nc, 3), -np.inf)
+    np.minimum.at(lo, comp, v)
+    np.maximum.at(hi, comp, v)
+    return volume.transform.index_to_world(v.astype(np.float64)), comp, (hi - lo).max(1)
+
+
+def fidelity(grid, volume, iso, *, min_size=2.0):
+    """The grid's zero set against the raw iso-surface, output voxels.
+
+    ``|phi|`` (trilinear) at the raw marching-cubes vertices: median, p95 and max;
+    a component of that surface larger than ``min_size`` input voxels is *lost* when
+    fewer than half of its vertices lie within half a voxel of the zero set.
+    """
+    xyz, comp, size = raw_surface(volume, iso)
+    phi = np.abs(grid.sample_trilinear(xyz)) / grid.voxel_size
+    near = np.bincount(comp, phi < 0.5, minlength=len(size)) / np.bincount(comp, minlength=len(size))
+    big = size > min_size
+    return dict(median=float(np.median(phi)), p95=float(np.percentile(phi, 95)), max=float(phi.max()),
+                components=int(big.sum()), lost=int((big & (near < 0.5)).sum()))
+
+
+def thin_structures(shape=(64, 64, 64), *, noise=0.0, seed=0):
+    """Density (0..1, float64) of thin tubes and sheets, partial-volume, with optional noise.
+
+    Tubes of diameter 0.6, 0.8, 1.0 and 1.5 voxels along tilted lines and sheets of
+    thickness 0.5, 0.8 and 1.0 voxels on tilted planes (each a capped slab), sampled
+    as the fraction of each voxel (4^3 sub-samples) inside. Iso 0.5 of such a
+    structure thinner than a voxel still has a raw surface wherever a voxel is more
+    than half covered: those are what a filter must not erase.
+    """
+    rng = np.random.default_rng(seed)
+    s = (np.arange(4) + 0.5) / 4 - 0.5
+    sub = np.stack(np.meshgrid(s, s, s, indexing="ij"), -1).reshape(-1, 3)
+    ijk = np.stack(np.meshgrid(*[np.arange(n) for n in shape], indexing="ij"), -1).reshape(-1, 3).astype(float)
+    inside = np.zeros((len(ijk), len(sub)), bool)
+    tubes = [((10.3, 12.2, 8.1), (0.9, 0.3, 0.3), 0.6), ((12.1, 30.4, 10.3), (0.8, 0.1, 0.55), 0.8),
+             ((8.6, 48.3, 12.7), (0.7, -0.2, 0.65), 1.0), ((30.2, 10.5, 40.1), (0.1, 0.95, 0.2), 1.5)]
+    sheets = [((40.3, 32.2, 20.1), (0.95, 0.2, 0.25), 0.5), ((48.6, 32.1, 32.4), (0.9, -0.3, 0.3), 0.8),
+              ((56.2, 30.3, 44.7), (0.85, 0.25, -0.45), 1.0)]
+    for chunk in np.array_split(np.arange(len(ijk)), 16):
+        p = ijk[chunk][:, None, :] + sub[None]
+        acc = np.zeros(p.shape[:2], bool)
+        for c, d, dia in tubes:
+            d = np.asarray(d) / np.linalg.norm(d)
+            q = p - np.asarray(c)
+            t = q @ d
+            r = np.linalg.norm(q - t[..., None] * d, axis=-1)
+            acc |= (r < dia / 2) & (np.abs(t) < 24)
+        for c, nrm, th in sheets:
+            nrm = np.asarray(nrm) / np.linalg.norm(nrm)
+            q = p - np.asarray(c)
+            t = q @ nrm
+            lat = np.linalg.norm(q - t[..., None] * nrm, axis=-1)
+            acc |= (np.abs(t) < th / 2) & (lat < 10)
+        inside[chunk] = acc
+    f = inside.mean(1).reshape(shape)
+    if noise:
+        f = f + rng.normal(0.0, noise, f.shape)
+    return f
