@@ -613,10 +613,12 @@ def surface_noise(data: np.ndarray, iso: float) -> tuple[float, float]:
     return noise, (noise / gm if gm > 0 else (0.0 if noise == 0 else math.inf))
 
 
-def _blend_thresholds(jitter: float) -> tuple[float, float]:
-    """(lo, hi) of :func:`_blend_fields`, output voxels, from the raw surface's jitter."""
-    lo = min(max(_BLEND_NOISE * jitter, _BLEND_LO), _BLEND_LO_MAX)
-    return lo, lo + _BLEND_RAMP
+def _blend_thresholds(jitter: float, *, coarse: float = 1.0, mean: float = 1.0) -> tuple[float, float]:
+    """(lo, hi) of :func:`_blend_fields`, output voxels, from the raw surface's jitter
+    (input voxels); ``coarse`` and ``mean`` are output voxels per input voxel of the
+    coarsest axis and of the geometric mean of the coarsest and finest."""
+    lo = min(max(_BLEND_NOISE * jitter * coarse, _BLEND_LO * mean), _BLEND_LO_MAX * coarse)
+    return lo, lo + _BLEND_RAMP * mean
 
 
 def _reinit_margin(half_width: float) -> int:
@@ -933,12 +935,12 @@ def scan_to_sdf(
             # The default keeps the data's iso-surface: filtered only where filtering
             # moves it no more than the noise does (a binary volume has no such
             # surface to keep; its staircase is what the filter is for).
-            # Thresholds in input voxels of the coarsest axis (where a resampled raw
-            # surface is least sure), converted to output voxels.
+            # The noise's jitter is in input voxels; the coarsest axis is where a
+            # resampled raw surface moves most, so the jitter counts in its voxels,
+            # the floor in the geometric mean of the coarsest and finest.
             noise, jitter = surface_noise(d, iso_v)
-            scale = float(spacing.max()) / tout.voxel_size
-            lo_in, hi_in = _blend_thresholds(jitter)
-            blend = (lo_in * scale, hi_in * scale)
+            blend = _blend_thresholds(jitter, coarse=float(spacing.max()) / tout.voxel_size,
+                                      mean=math.sqrt(float(spacing.max() * spacing.min())) / tout.voxel_size)
             meta.update(smoothing="raw-preserving", noise=noise, noise_jitter_voxels=jitter,
                         blend_lo_voxels=blend[0], blend_hi_voxels=blend[1])
         jobs.append(("surface", (lambda r: r), iso_v, np.zeros(3, np.int64), shape - 1, sig, meta))
