@@ -514,9 +514,18 @@ def mesh_to_sdf(
     fn, en, cn = sep_topo.pseudonormals()
     pn = _pn.pseudonormal_signs(origins, nearest, sep_tris, fn, en, cn)
     stages.mark("pseudonormals")
-    # Exact pseudonormal signs (watertight, oriented) spare most segment searches. Caps
-    # may cross the faces, where pseudonormals are not exact, so not with caps.
-    trust = diag.watertight and diag.oriented
+    selfx = None
+    if diag.watertight and diag.oriented:
+        # Pseudonormal signs are exact only without self-intersections (Baerentzen &
+        # Aanaes 2005): where two sheets cross, a voxel nearest to one may lie inside
+        # the other, and trusting its sign joins regions across the other sheet.
+        selfx = _bvh.self_intersecting(tris, topo.ids, *tree)
+        diag = topo.diagnostics(self_intersections=selfx)
+        stages.mark("self_intersections")
+    # Exact pseudonormal signs (watertight, oriented, no self-intersections) spare most
+    # segment searches. Caps may cross the faces, where pseudonormals are not exact, so
+    # not with caps.
+    trust = diag.watertight and diag.oriented and diag.self_intersecting_faces == 0
     opened = _cc.open_edges(origins, keys, dist, nearest, pn, trust, sep_tris, *tree, _gk.KEY_BIAS,
                             _gk.KEY_BITS)
     stages.mark("open_edges")
@@ -525,12 +534,6 @@ def mesh_to_sdf(
                                           _gk.KEY_BIAS, _gk.KEY_BITS)
     stages.mark("regions")
 
-    selfx = None
-    if requested is Sign.AUTO and diag.watertight and diag.oriented:
-        # Only worth the search when the mesh could otherwise be clean.
-        selfx = _bvh.self_intersecting(tris, topo.ids, *tree)
-        diag = topo.diagnostics(self_intersections=selfx)
-        stages.mark("self_intersections")
     if reversed_faces:
         # Diagnostics describe the mesh as given: inside out, so auto signs it by |w|.
         diag = replace(diag, signed_volume=-diag.signed_volume)

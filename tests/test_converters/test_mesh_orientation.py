@@ -80,3 +80,43 @@ def test_one_percent_flipped_faces_change_signs_only_next_to_them(data_dir, name
     only = np.setdiff1d(np.arange(len(ia)), xa)
     if len(only):
         assert mesh_distance(v, f[flip], out.grid.transform.index_to_world(ia[only])).max() <= h * (1 + 1e-9)
+
+
+def _pushed_through(v, f, k, seed=0):
+    """``k`` vertices of a closed mesh moved through the body and out the other side:
+    their fans cross the surface (self-intersections), the mesh stays watertight."""
+    rng = np.random.default_rng(seed)
+    c = v.mean(0)
+    w = v.copy()
+    for i in rng.choice(len(v), k, replace=False):
+        w[i] = c - 1.15 * (v[i] - c)
+    return w, f
+
+
+SELF = [("two overlapping spots", "spot.obj", 0), ("spot with 3 vertices pushed through", "spot.obj", 3),
+        ("two overlapping knights", "decimated_knight.off", 0),
+        ("bob with 2 vertices pushed through", "bob_small.ply", 2)]
+
+
+@pytest.mark.parametrize("case, base, pushed", SELF, ids=[c[0] for c in SELF])
+def test_self_intersecting_closed_meshes_match_exact_winding_numbers(data_dir, case, base, pushed):
+    """Watertight meshes with a few self-intersections: the sign of every band voxel
+    against brute-force winding numbers; at most 1e-4 of them wrong (the issue's bar).
+    Before the fix, pseudonormal signs were trusted to join regions across crossing
+    sheets: 429 of 19,663 voxels of the two spots were wrong."""
+    v, f = _mesh(data_dir, base)
+    if pushed:
+        v, f = _pushed_through(v, f, pushed)
+    else:
+        v, f = np.concatenate([v, v + 0.31 * np.ptp(v, 0)]), np.concatenate([f, f + len(v)])
+    h = float(np.ptp(v, 0).max()) / 40
+    r = mesh_to_sdf(v, f, voxel_size=h)
+    assert r.diagnostics.watertight and r.diagnostics.self_intersecting_faces > 0
+    ijk, val = r.grid.active_ijk()
+    off = val != 0
+    w = _exact_w(v, f, r.grid.transform.index_to_world(ijk[off]))
+    wrong = (val[off] < 0) != (w > 0.5)
+    assert wrong.sum() <= 1e-4 * off.sum(), f"{int(wrong.sum())} of {int(off.sum())} wrong"
+    # The confidence report flags the voxels whose pseudonormal disagrees (near the
+    # crossings), not the band: measured 1.0-6.2 %.
+    assert r.uncertain_voxels < 0.1 * off.sum()
