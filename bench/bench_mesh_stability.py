@@ -9,6 +9,11 @@ bunny, at ``n`` voxels across the largest extent (default 64):
 * OpenVDB ``meshToLevelSet`` with flood fill and with winding numbers
   (``lagrange.volume.Grid.from_mesh``)
 
+and watertight meshes with a few self-intersections made from the classic ones (two
+overlapping copies concatenated; three vertices pushed through the body, also wound
+inside out), where every active voxel within two voxels of the intersections is
+checked too (``wrong_near_intersections`` of ``near_intersection_voxels``).
+
 Truth is the exact generalized winding number (``igl.winding_number``; inside where
 ``|w| > 1/2``) at a seeded sample of each grid's active voxels, voxels on the surface
 excepted. For distmap the fraction of voxels flagged uncertain is reported too, and
@@ -44,6 +49,46 @@ def files():
     out = sorted((DATA / "meshes/broken").iterdir())
     out.append(DATA / "meshes/classic/stanford_bunny.obj")  # 5 holes in the base
     return out
+
+
+def _pushed_through(v, f, k, seed=0):
+    """``k`` vertices moved through the body and out the other side (their fans cross
+    the surface); the faces of those fans."""
+    rng = np.random.default_rng(seed)
+    c = v.mean(0)
+    w = v.copy()
+    moved = rng.choice(len(v), k, replace=False)
+    w[moved] = c - 1.15 * (v[moved] - c)
+    return w, f, np.isin(f, moved).any(1)
+
+
+def self_intersecting_cases():
+    """Watertight meshes with a few self-intersections (issue 17), each with the faces
+    whose neighbourhood holds the intersections (two overlapping copies: both copies'
+    faces, near both; pushed-through vertices: their fans)."""
+    from distmap.converters.mesh import load_mesh
+
+    out = []
+    for base in ("spot.obj", "decimated_knight.off", "bob_small.ply"):
+        m = load_mesh(DATA / "meshes/classic" / base)
+        v, f = np.asarray(m.vertices, float), np.asarray(m.faces, np.int64)
+        stem = base.split(".")[0]
+        v2 = np.concatenate([v, v + 0.31 * np.ptp(v, 0)])
+        f2 = np.concatenate([f, f + len(v)])
+        out.append((f"{stem}: two overlapping copies", v2, f2, (np.arange(len(f2)) < len(f), np.arange(len(f2)) >= len(f))))
+        w, g, fan = _pushed_through(v, f, 3)
+        out.append((f"{stem}: 3 vertices pushed through", w, g, (fan,)))
+        out.append((f"{stem}: 3 pushed through, inside out", w, g[:, ::-1], (fan,)))
+    return out
+
+
+def near_intersections(igl, v, f, groups, xyz, h):
+    """Voxels within 2 voxels of every face group (see :func:`self_intersecting_cases`)."""
+    near = np.ones(len(xyz), bool)
+    for g in groups:
+        d2, _, _ = igl.point_mesh_squared_distance(xyz, v, f[g])
+        near &= np.sqrt(d2) < 2 * h
+    return near
 
 
 def run(method: str, v, f, h):
@@ -87,14 +132,18 @@ def main(argv=None) -> int:
     vw, fw = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1.0]]), np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
     for s in ("winding", "pseudonormal", "flood", "parity"):
         run(f"distmap {s}", vw, fw, 0.1)
+    cases = []
     for path in files():
-        name = path.name
         try:
             mesh = load_mesh(path)
         except DistmapError as exc:
-            rows.append({"file": name, "error": str(exc)})
+            rows.append({"file": path.name, "error": str(exc)})
             continue
-        v, f = mesh.vertices, mesh.faces
+        cases.append((path.name, mesh.vertices, mesh.faces, None))
+    cases += self_intersecting_cases()
+    for name, v, f, groups in cases:
+        v = np.ascontiguousarray(v, np.float64)
+        f = np.ascontiguousarray(f, np.int64)
         h = float(np.max(v.max(0) - v.min(0))) / args.n
         for method in args.methods:
             rec = {"file": name, "method": method, "triangles": int(len(f))}
@@ -113,6 +162,17 @@ def main(argv=None) -> int:
             keep = np.sqrt(d2) > 1e-9 * h
             wrong = ((np.abs(w) > 0.5) != (val[sel] < 0)) & keep
             rec.update(seconds=dt, active_voxels=int(len(ijk)), wrong_sign_fraction=float(wrong.sum() / keep.sum()))
+            if groups is not None:
+                # Every active voxel near the intersections against exact winding numbers.
+                all_xyz = grid.transform.index_to_world(ijk)
+                near = near_intersections(igl, v, f, groups, all_xyz, h)
+                wn = igl.winding_number(v, f, all_xyz[near])
+                dn, _, _ = igl.point_mesh_squared_distance(all_xyz[near], v, f)
+                kn = np.sqrt(dn) > 1e-9 * h
+                bad = ((np.abs(wn) > 0.5) != (val[near] < 0)) & kn
+                rec.update(near_intersection_voxels=int(kn.sum()), wrong_near_intersections=int(bad.sum()))
+                if mask is not None:
+                    rec["uncertain_near_intersections"] = int((mask.is_active_ijk(ijk[near]) & kn).sum())
             if mask is not None:
                 flagged = mask.is_active_ijk(ijk[sel])
                 rec["uncertain_fraction"] = float(mask.active_voxels / max(grid.active_voxels, 1))
@@ -121,6 +181,8 @@ def main(argv=None) -> int:
             rows.append(rec)
             extra = (f"  uncertain {rec['uncertain_fraction']:.3f}  silent {rec['silent_wrong_fraction']:.4f}"
                      if mask is not None else "")
+            if groups is not None:
+                extra += f"  near intersections: {rec['wrong_near_intersections']} of {rec['near_intersection_voxels']} wrong"
             print(f"{name:34s} {method:22s} {dt:7.2f} s  wrong {rec['wrong_sign_fraction']:.4f}{extra}", flush=True)
     out = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count()}, "n": args.n, "runs": rows}
     (RESULTS / "mesh_stability.json").write_text(json.dumps(out, indent=1))

@@ -30,10 +30,18 @@ Route (patent paragraph 0020), one :class:`Method` each:
 
 Pre-filter: a Gaussian of ``sigma`` input voxels per axis. Partial-volume edges
 are about one voxel wide, narrower than any cubic can reconstruct without aliasing,
-so ``reinit`` defaults to ``sigma = 1`` voxel, and removes the first-order shrinkage
+so ``reinit`` smooths with ``sigma = 1`` voxel, and removes the first-order shrinkage
 that smoothing causes on curved step edges (``-1/2 tr(Sigma P H P)``, mean-curvature
-motion) at each closest point. ``sigma=0`` turns smoothing off. The sigma used is
-recorded in the grid metadata.
+motion) at each closest point. But a filter also moves the surface of real scans
+(0.1-0.6 voxel median on CT and MRI) and erases vessels, branches and sheets
+thinner than itself, so by default (``sigma=None`` on a density) the level set of
+the raw density is computed beside the filtered one and taken wherever the filter
+moved the surface by more than the noise does (:func:`_blend_fields`; thresholds
+from a per-volume noise estimate, :func:`surface_noise`), recorded as
+``smoothing = "raw-preserving"`` with ``noise``, ``noise_jitter_voxels``,
+``blend_lo_voxels`` and ``blend_hi_voxels``. A given ``sigma`` (``0`` turns
+smoothing off) filters everywhere. The sigma used is recorded in the grid metadata.
+Binary volumes and label maps are always smoothed: their raw surface is a staircase.
 
 Work and memory: before any filtering, each output 8^3 block is classified by the
 raw values its footprint can see (per-input-block "above iso" / "at or below"
@@ -74,7 +82,7 @@ from distmap.formats.transform import Transform, check_voxel_size
 from distmap.formats.volumes import Volume, read_volume
 
 __all__ = ["Method", "scan_to_sdf", "convert_file", "otsu_threshold", "output_transform", "read_volume", "index_box",
-           "clip_refusal"]
+           "clip_refusal", "surface_noise"]
 
 logger = logging.getLogger(__name__)
 
@@ -800,10 +808,12 @@ def scan_to_sdf(
         ``"reinit"`` (default), ``"mc"`` (marching cubes, then exact distances to
         the triangles; needs scikit-image) or ``"edt"`` (baseline).
     sigma : float or (3,) float, optional
-        Gaussian pre-filter, input voxels per axis. Default 1 for ``reinit`` (anti-
-        aliasing, with the curvature shift corrected) and 0 for ``mc`` and ``edt``
-        on densities (neither corrects the shrinkage smoothing causes), 1 for
-        segmentations with any method.
+        Gaussian pre-filter, input voxels per axis. Default for ``reinit`` on a
+        density: 1, kept only where it moves the surface no more than the noise
+        does, the unfiltered surface elsewhere (twice the kernel work; see the
+        module docstring). 0 for ``mc`` and ``edt`` on densities (neither corrects
+        the shrinkage smoothing causes), 1 for binary volumes and segmentations
+        with any method. A value given filters everywhere.
     keep_density : bool
         Also return the intensities as a ``density`` fog grid on the input transform.
     slab_memory : int, optional
@@ -830,7 +840,8 @@ def scan_to_sdf(
         ``surface`` (or ``label_<n>``) level sets, float32, negative where the
         density exceeds ``iso``; ``density`` if kept. Level-set metadata records
         ``iso``, ``iso_method``, ``sigma_voxels``, ``sigma_mm``, ``method``,
-        ``source`` and ``space``.
+        ``source`` and ``space``, and for the raw-preserving default ``smoothing``,
+        ``noise``, ``noise_jitter_voxels``, ``blend_lo_voxels``, ``blend_hi_voxels``.
 
     Raises
     ------
