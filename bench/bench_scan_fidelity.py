@@ -9,6 +9,7 @@ surface elsewhere; :func:`distmap.converters.scan._blend_fields`):
   5 % noise): ``|phi|`` (trilinear, output voxels) at the vertices of the raw volume's
   marching-cubes surface placed by the file's affine (median, p95, max) and that
   surface's components (larger than 2 voxels) that the zero set lost;
+  (a setting that erases the whole surface loses every component);
 * smoothness: mean normal error on the radius-16 sphere phantom without and with 5 %
   noise, and on the real scans the angular roughness, the median angle (degrees)
   between the grid's normals at the two ends of each raw marching-cubes edge.
@@ -96,8 +97,10 @@ def main() -> int:
     for label, vol, iso in cases:
         for name, s in SETTINGS.items():
             g = convert(vol, iso, s)
-            if g is None:
-                fid = dict(median=np.nan, p95=np.nan, max=np.nan, lost=-1, components=-1)
+            if g is None:  # nothing left: every raw component is lost
+                _, _, size = ph.raw_surface(vol, iso)
+                big = int((size > 2.0).sum())
+                fid = dict(median=np.nan, p95=np.nan, max=np.nan, lost=big, components=big)
                 rough = np.nan
             else:
                 fid = ph.fidelity(g, vol, iso)
@@ -139,7 +142,7 @@ def chart(rows, out: Path):
     for name in SETTINGS:
         noisy = next(r for r in rows if r["case"] == "sphere r16 + 5% noise" and r["setting"] == name)
         clean = next(r for r in rows if r["case"] == "sphere r16" and r["setting"] == name)
-        lost = sum(max(r["lost"], 0) for r in vols if r["setting"] == name)
+        lost = sum(r["lost"] for r in vols if r["setting"] == name)
         axes[2].scatter(noisy["normal_mean_deg"], lost, color=colours[name], s=60, label=f"{name} (5% noise)")
         axes[2].scatter(clean["normal_mean_deg"], lost, color=colours[name], s=60, marker="x")
     axes[2].set_xlabel("mean normal error, sphere r16 (deg; x: no noise, o: 5% noise)")

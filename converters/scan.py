@@ -49,7 +49,8 @@ flags): only blocks that see both sides, and the band around them, reach the
 filters and kernels; the others become inside tiles or stay empty. The rest is
 processed in slabs along the first output axis (``slab_memory`` bytes of working
 set each, default :data:`SLAB_BYTES`), with float32 working arrays and about 30
-bytes of state per output voxel of the slab; nothing is copied to float64. On
+bytes of state per output voxel of the slab (56 for the raw-preserving default, whose
+slabs are thinner to keep the target); nothing is copied to float64. On
 ``engine.nii.gz`` (256 x 256 x 128 uint8) the default makes two slabs and peaks at
 about 120 MiB above the input; ``slab_memory=64 * 2**20`` halves that for about
 20 % more CPU time (each slab recomputes its margin planes).
@@ -398,7 +399,9 @@ def _reinit_level_set(volume, prep, *, in_lo, in_hi, iso, sigma, tout, half_widt
     else:
         ext = np.zeros(3, np.int64)
     # Slab thickness (output planes, multiple of 8) from the working-set target.
-    plane_out = int(ext[1] * ext[2]) * 30  # bytes of kernel state per output voxel
+    # Bytes of kernel state per output voxel; the blend holds a second field and its
+    # float32 weights beside it.
+    plane_out = int(ext[1] * ext[2]) * (30 if blend is None else 56)
     ratio = np.abs(np.linalg.inv(A) @ Lout).sum(1)  # input voxels per output voxel, per axis
     in_plane = float((ratio[1] * ext[1] + 20) * (ratio[2] * ext[2] + 20)) * 12
     per_plane = plane_out + in_plane * ratio[0]
@@ -605,18 +608,34 @@ def surface_noise(data: np.ndarray, iso: float) -> tuple[float, float]:
     """
     from scipy import ndimage
 
-    a = np.asarray(data, dtype=np.float32)
-    if min(a.shape) < 3:
+    data = np.asarray(data)
+    if min(data.shape) < 3:
         return 0.0, 0.0
-    r = a
-    for ax in range(3):
-        r = ndimage.correlate1d(r, np.array([1.0, -2.0, 1.0], np.float32), axis=ax, mode="nearest")
-    flat = ndimage.maximum_filter(a, size=3, mode="nearest") == ndimage.minimum_filter(a, size=3, mode="nearest")
-    vals = np.abs(r[~flat])
+    # Chunks of planes with a one-plane halo: every step is a 3^3 operation, so the
+    # values equal those of the whole volume, at a few float32 planes of memory.
+    step = 32
+    resp, grads = [], []
+    nx = data.shape[0]
+    for x0 in range(0, nx, step):
+        x1 = min(nx, x0 + step)
+        h0, h1 = max(0, x0 - 1), min(nx, x1 + 1)
+        a = np.asarray(data[h0:h1], dtype=np.float32)
+        core = slice(x0 - h0, x0 - h0 + (x1 - x0))
+        r = a
+        for ax in range(3):
+            r = ndimage.correlate1d(r, np.array([1.0, -2.0, 1.0], np.float32), axis=ax, mode="nearest")
+        flat = ndimage.maximum_filter(a, size=3, mode="nearest") == ndimage.minimum_filter(a, size=3,
+                                                                                             mode="nearest")
+        resp.append(np.abs(r[core][~flat[core]]))
+        del r, flat
+        above = a > iso
+        edge = (above & ~ndimage.binary_erosion(above, border_value=1)) | (~above & ndimage.binary_dilation(above))
+        g = np.sqrt(sum(np.gradient(a, axis=ax) ** 2 for ax in range(3)))
+        grads.append(g[core][edge[core]])
+        del a, above, edge, g
+    vals = np.concatenate(resp)
     noise = float(1.4826 * np.median(vals) / math.sqrt(216.0)) if vals.size else 0.0
-    above = a > iso
-    edge = (above & ~ndimage.binary_erosion(above, border_value=1)) | (~above & ndimage.binary_dilation(above))
-    g = np.sqrt(sum(np.gradient(a, axis=ax) ** 2 for ax in range(3)))[edge]
+    g = np.concatenate(grads)
     gm = float(np.median(g)) if g.size else 0.0
     return noise, (noise / gm if gm > 0 else (0.0 if noise == 0 else math.inf))
 
