@@ -276,6 +276,11 @@ class AssetSpec:
     def thumbnail_name(self) -> str:
         return f"{self.name}.png"
 
+    @property
+    def viewer_name(self) -> str:
+        """The interactive normal-error viewer written with ``evaluate``."""
+        return f"{self.name}.view.html"
+
     def settings(self) -> dict:
         """The settings that decide the output (what the key hashes, with the input)."""
         return {
@@ -1022,14 +1027,20 @@ def _thumbnail(grids, out: Path, size: int) -> str | None:
     return out.name
 
 
-def _evaluate(surface, truth: Path, samples: int):
+def _evaluate(surface, truth: Path, samples: int, viewer: Path | None = None):
     # distmap.render.evaluate is also a submodule name, so ask the submodule for the function.
     evaluate = _optional("distmap.render.evaluate", "evaluate")
     truth_from = (_optional("distmap.render", "truth_from_source")
                   or _optional("distmap.render.truth", "truth_from_source"))
     if evaluate is None or truth_from is None:
         return None
-    return evaluate(surface, truth_from(truth), samples=samples).to_dict()
+    tr = truth_from(truth)
+    result = evaluate(surface, tr, samples=samples)
+    if viewer is not None:
+        from distmap.render.view import write_error_viewer_html
+
+        write_error_viewer_html(surface, tr, result, viewer)
+    return result.to_dict()
 
 
 def run_asset(spec: AssetSpec, out_dir, *, key: str, evaluate: bool = False, thumbnails: bool = True,
@@ -1161,9 +1172,11 @@ def _run_stages(spec: AssetSpec, out: Path, rec: dict, stages: dict, *, evaluate
     if evaluate:
         t = time.perf_counter()
         truth = spec.truth or spec.path
-        rec["evaluation"] = _evaluate(surface, truth, samples)
+        rec["evaluation"] = _evaluate(surface, truth, samples, out / spec.viewer_name)
         if rec["evaluation"] is None:
             rec["warnings"].append("evaluation skipped: distmap.render.evaluate is not available")
+        else:
+            rec["viewer"] = spec.viewer_name
         stages["evaluate_s"] = time.perf_counter() - t
     return Status.CONVERTED.value
 
@@ -2039,8 +2052,10 @@ def _html(result: BatchResult) -> str:
         cls = {"failed": "bad", "converted": "ok", "up_to_date": "same"}.get(status, "")
         ev = r.get("evaluation") or {}
         ne = (ev.get("normal_error_deg") or {}).get("cd2", {}).get("mean") if isinstance(ev, dict) else None
+        viewer = r.get("viewer")
+        name = f'<a href="{e(viewer)}">{e(r["name"])}</a>' if viewer else e(r["name"])
         cells = [
-            img, e(r["name"]), f'<span class="{cls}">{e(status)}</span>', e(Path(r.get("source", "")).name),
+            img, name, f'<span class="{cls}">{e(status)}</span>', e(Path(r.get("source", "")).name),
             e(r.get("output") or ""), f"{r.get('active_voxels') or '':,}" if r.get("active_voxels") else "",
             f"{r['voxel_size']:.4g}" if r.get("voxel_size") else "",
             f"{r.get('file_bytes', 0) / 2**20:.2f}" if r.get("file_bytes") else "",

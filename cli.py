@@ -153,6 +153,14 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--exr-type", choices=("half", "float"), default="half",
                    help="an .exr output (linear, unclipped, uncompressed): half or float samples")
 
+    v = sub.add_parser("view", help="write a self-contained interactive WebGL2 viewer (HTML) of a grid")
+    v.add_argument("grid", type=Path)
+    v.add_argument("-o", "--output", type=Path, required=True)
+    v.add_argument("--mode", choices=("surface", "volume"), default=None,
+                   help="surface (default for level sets) or volume (default for densities)")
+    v.add_argument("--max-mb", type=_positive, default=50.0,
+                   help="size limit of the HTML in MiB; larger grids are downsampled (default 50)")
+
     e = sub.add_parser("evaluate", help="normal and position error of a grid against ground truth")
     e.add_argument("grid", type=Path, nargs="?")
     e.add_argument("--truth", type=Path, default=None, help="mesh, CAD file (STEP, IGES, BREP or a build123d .py script) or scene .toml")
@@ -162,6 +170,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--samples", type=int, default=20000)
     e.add_argument("--json", type=Path, default=None, dest="json_out")
     e.add_argument("--html", type=Path, default=None)
+    e.add_argument("--compare", type=Path, default=None,
+                   help="a second grid of the same source: evaluated too, shown beside GRID in the --html viewer")
 
     s = sub.add_parser("samples", help="convert, render and evaluate every bundled sample")
     s.add_argument("folder", type=Path, nargs="?", default=Path("samples"))
@@ -310,9 +320,22 @@ def _cmd_render(args) -> int:
     return 0
 
 
+def _cmd_view(args) -> int:
+    from distmap.converters.dispatch import read_path
+    from distmap.render.view import write_view_html
+
+    grids = read_path(args.grid)
+    with _status(f"packing {args.grid}"):
+        write_view_html(grids, args.output, mode=args.mode, size_limit_bytes=int(args.max_mb * 2**20))
+    print(f"wrote {args.output} ({args.output.stat().st_size / 2**20:.2f} MiB)")
+    return 0
+
+
 def _cmd_evaluate(args) -> int:
     if args.phantom is not None and (args.grid is not None or args.truth is not None):
         raise _usage("--phantom takes no GRID and no --truth")
+    if args.compare is not None and (args.phantom is not None or args.html is None):
+        raise _usage("--compare needs GRID, --truth and --html")
     if args.phantom is None and (args.grid is None or args.truth is None):
         raise _usage("give GRID and --truth SOURCE, or --phantom")
     from distmap.render import evaluate_phantom, truth_from_source, write_report_html
@@ -330,6 +353,7 @@ def _cmd_evaluate(args) -> int:
         from distmap.converters.dispatch import read_path
 
         grid, truth = read_path(args.grid).surface, truth_from_source(args.truth)
+        other = None if args.compare is None else read_path(args.compare).surface
         result = evaluate(grid, truth, samples=args.samples)
     d = result.to_dict()
     if args.json_out is not None:
@@ -340,7 +364,15 @@ def _cmd_evaluate(args) -> int:
     if args.html is not None:
         from distmap.render.raycast import render_grid
 
-        write_report_html(result, args.html, grid=grid, truth=truth, render=render_grid(grid, size=384))
+        from distmap.render.view import error_viewer_html
+
+        viewer = None
+        if grid.grid_class.value == "level_set":
+            other_result = None if args.compare is None else evaluate(other, truth, samples=args.samples)
+            viewer = error_viewer_html(grid, truth, result, compare=other if args.compare else None,
+                                       compare_result=other_result)
+        write_report_html(result, args.html, grid=grid, truth=truth, render=render_grid(grid, size=384),
+                          viewer_html=viewer)
     print(f"samples: {d['samples']}")
     for est, st in d["normal_error_deg"].items():
         print(f"  normal error {est:>8}: mean {st['mean']:.4f} deg  p95 {st['p95']:.4f}  max {st['max']:.4f}")
@@ -478,6 +510,7 @@ COMMANDS = {
     "convert": _cmd_convert,
     "info": _cmd_info,
     "render": _cmd_render,
+    "view": _cmd_view,
     "evaluate": _cmd_evaluate,
     "samples": _cmd_samples,
     "batch": _cmd_batch,

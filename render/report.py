@@ -147,7 +147,7 @@ def _error_view_png(image: np.ndarray, vmax: float, cmap: str) -> bytes:
 
 def report_html(result: EvaluationResult, *, title: str | None = None, grid=None, truth=None,
                 estimator: str = "cd2", view_size=(384, 384), error_image=None, render=None,
-                cmap: str = "inferno") -> str:
+                cmap: str = "inferno", viewer_html: str | None = None) -> str:
     """The report as an HTML string (see :func:`write_report_html`)."""
     if not isinstance(result, EvaluationResult):
         raise InvalidInputError(f"result must be an EvaluationResult, got {type(result).__name__}")
@@ -232,6 +232,14 @@ def report_html(result: EvaluationResult, *, title: str | None = None, grid=None
                          "<th>mean (deg)</th><th>p95</th><th>max</th><th>|phi| mean (voxels)</th></tr>"
                          + "".join(rows) + "</table>")
 
+    if viewer_html is not None:
+        # The viewer is a page of its own in a frame: its scripts stay out of this page,
+        # which keeps working (and printing) without them.
+        parts.append("<h2>Interactive view</h2><p class='note'>Drag to orbit, wheel to zoom, shift-drag to pan, "
+                     "R to reset; the layer menu switches estimator; click a marked sample (worst 1%) for its "
+                     "error. Needs WebGL2; the static images below need nothing.</p>")
+        parts.append(f'<iframe title="interactive normal-error view" style="width:100%;height:640px;border:1px '
+                     f'solid #ccc" srcdoc="{html.escape(viewer_html, quote=True)}"></iframe>')
     if error_image is None and grid is not None and truth is not None:
         img, _, vmax = error_view(grid, truth, estimator=estimator, size=view_size, cmap=cmap)
         error_image = (img, vmax)
@@ -259,7 +267,7 @@ def report_html(result: EvaluationResult, *, title: str | None = None, grid=None
 
 def write_report_html(result: EvaluationResult, path, *, title: str | None = None, grid=None, truth=None,
                       estimator: str = "cd2", view_size=(384, 384), error_image=None, render=None,
-                      cmap: str = "inferno") -> None:
+                      cmap: str = "inferno", viewer_html: str | None = None) -> None:
     """Write a self-contained HTML report of an evaluation.
 
     Parameters
@@ -277,6 +285,9 @@ def write_report_html(result: EvaluationResult, path, *, title: str | None = Non
         A shaded render to include.
     cmap : str
         Colour map of the error view.
+    viewer_html : str, optional
+        An interactive viewer page (:func:`distmap.render.view.error_viewer_html`),
+        embedded in a frame.
 
     Raises
     ------
@@ -286,6 +297,6 @@ def write_report_html(result: EvaluationResult, path, *, title: str | None = Non
         If matplotlib is not installed (``pip install 'distmap[render]'``).
     """
     text = report_html(result, title=title, grid=grid, truth=truth, estimator=estimator, view_size=view_size,
-                       error_image=error_image, render=render, cmap=cmap)
+                       error_image=error_image, render=render, cmap=cmap, viewer_html=viewer_html)
     with atomic_path(Path(path)) as tmp:
         tmp.write_text(text, encoding="utf-8")

@@ -243,16 +243,22 @@ def pack_field(grid: Grid, *, stride: int = 1) -> PackedField:
                        outside, inside, n, ijk_atlas)
 
 
-def _estimated_bricks(grid: Grid, stride: int) -> int:
-    return len(_packed_cells(grid, stride))
+#: Bytes kept for the page, its scripts and the scene description.
+_OVERHEAD_BYTES = 256 * 1024
+
+
+def _packed_bytes(grid: Grid, stride: int, bytes_per_texel: int) -> int:
+    """Base64 bytes of the atlas (``bytes_per_texel`` per texel) and the index texture."""
+    cells = _packed_cells(grid, stride)
+    index = int(np.prod(cells.max(0) - cells.min(0) + 4)) * 4
+    return (len(cells) * BRICK**3 * bytes_per_texel + index) * 4 // 3
 
 
 def _choose_stride(grid: Grid, budget: int, bytes_per_texel: int) -> int:
-    """Smallest power-of-two stride whose atlas (base64) fits ``budget`` bytes."""
+    """Smallest power-of-two stride whose textures (base64) fit ``budget`` bytes."""
     stride = 1
     while True:
-        n = _estimated_bricks(grid, stride)
-        if n * BRICK**3 * bytes_per_texel * 4 // 3 <= budget:
+        if _packed_bytes(grid, stride, bytes_per_texel) <= budget:
             return stride
         if stride >= 64:
             raise ResourceLimitError(f"grid {grid.name!r} does not fit {budget} bytes even at stride {stride}")
@@ -386,7 +392,9 @@ def view_html(grids_or_grid, *, mode: ViewMode | str | None = None, title: str |
     """The viewer of one grid as an HTML string (see :func:`write_view_html`)."""
     lim = _check_limit(size_limit_bytes)
     g, mode = _pick_grid(grids_or_grid, mode)
-    stride = _choose_stride(g, lim - 2**20, 2)
+    stride = _choose_stride(g, lim - _OVERHEAD_BYTES, 2)
+    if stride > 1:
+        logger.info("viewer of %r downsampled %dx to fit %d bytes", g.name, stride, lim)
     p = pack_field(g, stride=stride)
     blobs = _Blobs()
     pane = {"title": g.name or "grid", "field": _field_json(p, blobs, grid=g, mode=mode), "layers": [], "points": None}
@@ -481,7 +489,15 @@ def _quantize(values: np.ndarray, lo: float, hi: float) -> np.ndarray:
     return np.where(np.isfinite(values), np.rint(u * 255.0), 255.0).astype(np.uint8)
 
 
-def _worst_points(result, *, stride_voxels: float) -> dict:
+def _rgba(channels: list[np.ndarray], fill: int) -> np.ndarray:
+    """(AZ, AY, AX, 4) uint8 from up to 4 channels (WebGL has no 3-channel 8-bit 3D filter path we rely on)."""
+    out = np.full(channels[0].shape + (4,), fill, dtype=np.uint8)
+    for i, c in enumerate(channels):
+        out[..., i] = c
+    return out
+
+
+def _worst_points(result) -> dict:
     """The worst :data:`WORST_FRACTION` of the samples of every estimator."""
     names = [e for e in ERROR_ESTIMATORS if e in result.normal_errors] or list(result.normal_errors)
     n = result.samples
@@ -565,36 +581,39 @@ def error_viewer_html(grid, truth, result, *, compare=None, compare_result=None,
     if not (np.isfinite(vmax) and vmax > 0):
         vmax = 1.0
     n_grids = 1 if gb is None else 2
-    per_grid = (lim - 2**20) // n_grids
+    # Worst samples: about 200 bytes of JSON each.
+    n_points = sum(math.ceil(WORST_FRACTION * r.samples) * len(ERROR_ESTIMATORS)
+                   for r in (result, compare_result) if r is not None)
+    per_grid = (lim - _OVERHEAD_BYTES - 200 * n_points) // n_grids
     blobs = _Blobs()
     panes = []
     notes = []
     # Grid A (with B's errors at A's points for the difference view).
-    sa = _choose_stride(ga, per_grid, 2 + 3 + (3 if gb is not None else 0))
+    sa = _choose_stride(ga, per_grid, 2 + 4 + (4 if gb is not None else 0))
     pa = pack_field(ga, stride=sa)
-    ea, _, eb_at_a = _voxel_errors(ga, tr, pa, others=None if gb is None else {"grid": gb})
+    ea, near_a, eb_at_a = _voxel_errors(ga, tr, pa, others=None if gb is None else {"grid": gb})
     fa = _field_json(pa, blobs, grid=ga, mode=ViewMode.SURFACE)
-    err_a = blobs.add(np.stack([_quantize(ea[e], 0.0, vmax) for e in ERROR_ESTIMATORS], -1))
+    err_a = blobs.add(_rgba([np.where(near_a, _quantize(ea[e], 0.0, vmax), 0) for e in ERROR_ESTIMATORS], 0))
     notes += _stride_note(pa, ga, lim)
     panes.append({"title": ga.name or "grid", "field": fa, "errors": err_a, "palette": "error",
-                  "points": _worst_points(result, stride_voxels=sa)})
+                  "points": _worst_points(result)})
     dmax = None
     if gb is not None:
-        sb = _choose_stride(gb, per_grid, 2 + 3)
+        sb = _choose_stride(gb, per_grid, 2 + 4)
         pb = pack_field(gb, stride=sb)
-        eb, _, _ = _voxel_errors(gb, tr, pb)
+        eb, near_b, _ = _voxel_errors(gb, tr, pb)
         fb = _field_json(pb, blobs, grid=gb, mode=ViewMode.SURFACE)
         notes += _stride_note(pb, gb, lim)
         panes.append({"title": gb.name or "compare", "field": fb,
-                      "errors": blobs.add(np.stack([_quantize(eb[e], 0.0, vmax) for e in ERROR_ESTIMATORS], -1)),
+                      "errors": blobs.add(_rgba([np.where(near_b, _quantize(eb[e], 0.0, vmax), 0) for e in ERROR_ESTIMATORS], 0)),
                       "palette": "error",
-                      "points": None if compare_result is None else _worst_points(compare_result, stride_voxels=sb)})
+                      "points": None if compare_result is None else _worst_points(compare_result)})
         diffs = {e: ea[e] - eb_at_a[e] for e in ERROR_ESTIMATORS}
         allv = np.concatenate([np.abs(d[np.isfinite(d)]) for d in diffs.values()] or [np.ones(1)])
         dmax = float(np.percentile(allv, 99)) if allv.size else 1.0
         dmax = dmax if dmax > 0 else 1.0
-        diff_q = np.stack([np.where(np.isfinite(diffs[e]), _quantize(diffs[e], -dmax, dmax), 128).astype(np.uint8)
-                           for e in ERROR_ESTIMATORS], -1)
+        diff_q = _rgba([np.where(np.isfinite(diffs[e]), _quantize(diffs[e], -dmax, dmax), 128).astype(np.uint8)
+                        for e in ERROR_ESTIMATORS], 128)
         panes.append({"title": f"{ga.name or 'A'} minus {gb.name or 'B'}", "field": dict(fa),
                       "errors": blobs.add(diff_q), "palette": "difference", "points": None})
     layers = [{"name": e, "kind": "error", "channel": i} for i, e in enumerate(ERROR_ESTIMATORS)]
