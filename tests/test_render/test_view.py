@@ -75,13 +75,14 @@ def _object(img: np.ndarray) -> np.ndarray:
     return np.abs(img - BACKGROUND).sum(-1) > 6.0
 
 
-def _compare(view: np.ndarray, ref: np.ndarray) -> tuple[float, float]:
-    """(silhouette IoU, Pearson r of the grey level on pixels both cover)."""
+def _compare(view: np.ndarray, ref: np.ndarray) -> tuple[float, float, float]:
+    """(silhouette IoU, Pearson r of the grey level on pixels both cover, mean absolute
+    difference there in 8-bit levels)."""
     a, b = _object(view), _object(ref)
     iou = float((a & b).sum() / max((a | b).sum(), 1))
     both = a & b
     r = float(np.corrcoef(view[both].mean(1), ref[both].mean(1))[0, 1])
-    return iou, r
+    return iou, r, float(np.abs(view[both] - ref[both]).mean())
 
 
 # -- the JavaScript's own tests ---------------------------------------------------------
@@ -201,10 +202,13 @@ def test_view_matches_the_reference_render(torus, tmp_path):
     view = _screenshot(torus / "view.html", tmp_path)
     ref = np.asarray(Image.open(torus / "ref.png").convert("RGB"), dtype=float)
     assert view.shape == ref.shape == (512, 512, 3)
-    iou, r = _compare(view, ref)
+    iou, r, mad = _compare(view, ref)
     assert 0.05 < _object(ref).mean() < 0.6
     assert iou >= 0.98, iou
     assert r >= 0.95, r
+    # Tighter than the issue asks: a 5% wider field of view still gives IoU 0.99 and r
+    # 0.9996, but 0.73 levels apart (measured: IoU 1.0, r 0.99999, 0.004 levels).
+    assert mad < 0.25, mad
     assert (torus / "view.html").stat().st_size < SIZE_LIMIT_BYTES
 
 
@@ -360,7 +364,7 @@ def test_density_grid_is_composited_like_the_reference_volume_render(data_dir, t
     assert scene["panes"][0]["field"]["mode"] == "volume"
     view = _screenshot(page, tmp_path)
     ref = np.clip(render_grid(gs, size=512, mode="volume"), 0, 1) * 255.0
-    iou, r = _compare(view, np.rint(ref))
+    iou, r, _ = _compare(view, np.rint(ref))
     assert _object(ref).mean() > 0.05
     assert iou >= 0.98, iou
     assert r >= 0.95, r
@@ -383,6 +387,37 @@ def test_acceptance_a_mesh_grid_of_650k_voxels_matches_the_reference(data_dir, t
     assert (tmp_path / "view.html").stat().st_size < SIZE_LIMIT_BYTES
     view = _screenshot(tmp_path / "view.html", tmp_path)
     ref = np.asarray(Image.open(tmp_path / "ref.png").convert("RGB"), dtype=float)
-    iou, r = _compare(view, ref)
+    iou, r, mad = _compare(view, ref)
     assert iou >= 0.98, iou
     assert r >= 0.95, r
+    assert mad < 0.25, mad
+
+
+@pytest.mark.parametrize(("extra", "match"), [
+    (["--max-mb", "0.5"], "size_limit_bytes must be at least 1 MiB"),
+    (["--mode", "xray"], None),
+], ids=["tiny-limit", "bad-mode"])
+def test_cli_view_refuses_bad_input_with_exit_2_and_no_output(extra, match, tmp_path, capsys):
+    from distmap.cli import main
+    from distmap.formats import npz
+
+    grid, _ = make_phantom("sphere", radius_voxels=5)
+    src = tmp_path / "s.npz"
+    npz.write(src, grid)
+    out = tmp_path / "v.html"
+    if match is None:  # argparse refuses the choice
+        with pytest.raises(SystemExit) as e:
+            main(["view", str(src), "-o", str(out), *extra])
+        assert e.value.code == 2
+    else:
+        assert main(["view", str(src), "-o", str(out), *extra]) == 2
+        assert match in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_cli_compare_needs_html(tmp_path, capsys):
+    from distmap.cli import main
+
+    assert main(["evaluate", str(tmp_path / "a.vdb"), "--truth", str(tmp_path / "s.toml"),
+                 "--compare", str(tmp_path / "b.vdb")]) == 2
+    assert "--compare needs GRID, --truth and --html" in capsys.readouterr().err
