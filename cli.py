@@ -362,12 +362,14 @@ def _cmd_evaluate(args) -> int:
         with atomic_path(args.json_out) as tmp:
             tmp.write_text(json.dumps(d, indent=2, default=str))
     if args.html is not None:
+        from distmap.formats.grid import GridClass
         from distmap.render.raycast import render_grid
-
         from distmap.render.view import error_viewer_html
 
+        # The error layers live on a level set's surface; a phantom's binary or Gaussian
+        # field keeps the static report only.
         viewer = None
-        if grid.grid_class.value == "level_set":
+        if grid.grid_class is GridClass.LEVEL_SET:
             other_result = None if args.compare is None else evaluate(other, truth, samples=args.samples)
             viewer = error_viewer_html(grid, truth, result, compare=other if args.compare else None,
                                        compare_result=other_result)
