@@ -170,6 +170,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="an .exr output (linear, unclipped, uncompressed): half or float samples")
     _output_flags(r)
 
+    v = sub.add_parser("view", help="write a self-contained interactive WebGL2 viewer (HTML) of a grid")
+    v.add_argument("grid", type=Path)
+    v.add_argument("-o", "--output", type=Path, required=True)
+    v.add_argument("--mode", choices=("surface", "volume"), default=None,
+                   help="surface (default for level sets) or volume (default for densities)")
+    v.add_argument("--max-mb", type=_positive, default=50.0,
+                   help="size limit of the HTML in MiB; larger grids are downsampled (default 50)")
+    _output_flags(v)
+
     e = sub.add_parser("evaluate", help="normal and position error of a grid against ground truth")
     e.add_argument("grid", type=Path, nargs="?")
     e.add_argument("--truth", type=Path, default=None, help="mesh, CAD file (STEP, IGES, BREP or a build123d .py script) or scene .toml")
@@ -179,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--samples", type=int, default=20000)
     e.add_argument("--json", type=Path, default=None, dest="json_out")
     e.add_argument("--html", type=Path, default=None)
+    e.add_argument("--compare", type=Path, default=None,
+                   help="a second grid of the same source: evaluated too, shown beside GRID in the --html viewer")
     _output_flags(e)
 
     s = sub.add_parser("samples", help="convert, render and evaluate every bundled sample")
@@ -333,16 +344,30 @@ def _cmd_render(args) -> int:
     return 0
 
 
+def _cmd_view(args) -> int:
+    from distmap.converters.dispatch import read_path
+    from distmap.render.view import write_view_html
+
+    _check_output(args.output, args, suffixes=(".html", ".htm"), inputs=[args.grid])
+    grids = read_path(args.grid)
+    with _status(f"packing {args.grid}"):
+        write_view_html(grids, args.output, mode=args.mode, size_limit_bytes=int(args.max_mb * 2**20))
+    print(f"wrote {args.output} ({args.output.stat().st_size / 2**20:.2f} MiB)")
+    return 0
+
+
 def _cmd_evaluate(args) -> int:
     if args.phantom is not None and (args.grid is not None or args.truth is not None):
         raise _usage("--phantom takes no GRID and no --truth")
+    if args.compare is not None and (args.phantom is not None or args.html is None):
+        raise _usage("--compare needs GRID, --truth and --html")
     if args.phantom is None and (args.grid is None or args.truth is None):
         raise _usage("give GRID and --truth SOURCE, or --phantom")
     from distmap.render import evaluate_phantom, truth_from_source, write_report_html
     from distmap.render.evaluate import evaluate
 
-    _check_output(args.json_out, args, suffixes=(".json",), inputs=[args.grid, args.truth])
-    _check_output(args.html, args, suffixes=(".html", ".htm"), inputs=[args.grid, args.truth])
+    _check_output(args.json_out, args, suffixes=(".json",), inputs=[args.grid, args.truth, args.compare])
+    _check_output(args.html, args, suffixes=(".html", ".htm"), inputs=[args.grid, args.truth, args.compare])
     grid = truth = None
     if args.phantom is not None:
         result = evaluate_phantom(args.phantom, radius_voxels=args.radius_voxels, field=args.field)
@@ -355,6 +380,7 @@ def _cmd_evaluate(args) -> int:
         from distmap.converters.dispatch import read_path
 
         grid, truth = read_path(args.grid).surface, truth_from_source(args.truth)
+        other = None if args.compare is None else read_path(args.compare).surface
         result = evaluate(grid, truth, samples=args.samples)
     d = result.to_dict()
     if args.json_out is not None:
@@ -363,9 +389,19 @@ def _cmd_evaluate(args) -> int:
         with atomic_path(args.json_out) as tmp:
             tmp.write_text(json.dumps(d, indent=2, default=str))
     if args.html is not None:
+        from distmap.formats.grid import GridClass
         from distmap.render.raycast import render_grid
+        from distmap.render.view import error_viewer_html
 
-        write_report_html(result, args.html, grid=grid, truth=truth, render=render_grid(grid, size=384))
+        # The error layers live on a level set's surface; a phantom's binary or Gaussian
+        # field keeps the static report only.
+        viewer = None
+        if grid.grid_class is GridClass.LEVEL_SET:
+            other_result = None if args.compare is None else evaluate(other, truth, samples=args.samples)
+            viewer = error_viewer_html(grid, truth, result, compare=other if args.compare else None,
+                                       compare_result=other_result)
+        write_report_html(result, args.html, grid=grid, truth=truth, render=render_grid(grid, size=384),
+                          viewer_html=viewer)
     print(f"samples: {d['samples']}")
     for est, st in d["normal_error_deg"].items():
         print(f"  normal error {est:>8}: mean {st['mean']:.4f} deg  p95 {st['p95']:.4f}  max {st['max']:.4f}")
@@ -523,6 +559,7 @@ COMMANDS = {
     "convert": _cmd_convert,
     "info": _cmd_info,
     "render": _cmd_render,
+    "view": _cmd_view,
     "evaluate": _cmd_evaluate,
     "samples": _cmd_samples,
     "batch": _cmd_batch,
