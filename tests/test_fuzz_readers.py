@@ -60,7 +60,8 @@ def test_fuzz_readers_large(tmp_path, inputs, seed):
 
 def test_fuzzed_files_through_the_real_cli(tmp_path, inputs):
     """A few cases as a user runs them: a subprocess, exit 0 or 2, no traceback."""
-    cases = F.make_cases(5, len(inputs), tmp_path, inputs=inputs)[:: max(1, len(inputs) // 6)]
+    made = F.make_cases(5, len(inputs), tmp_path, inputs=inputs)
+    cases = [next(c for c in made if c["reader"] == kind) for kind in ("mesh", "scan", "grid")]
     for c in cases:
         out = tmp_path / f"o{c['id']}.npz"
         argv = ["info", c["path"]] if c["reader"] == "grid" else ["convert", c["path"], "-o", str(out),
