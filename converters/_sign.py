@@ -69,6 +69,9 @@ __all__ = ["Sign", "SignField", "SignContext", "coerce_sign", "choose_sign", "si
 
 logger = logging.getLogger(__name__)
 
+#: Pseudonormal signs are taken reversed (an inside-out mesh) when this many times more
+#: voxels disagree with the chosen signs than agree (see _oriented_pseudonormal).
+ORIENTATION_MAJORITY = 3.0
 #: Samples per region (plus its farthest voxel).
 SAMPLES_PER_REGION = 16
 #: ``|w|`` within this of 1/2 counts as ambiguous.
@@ -631,15 +634,19 @@ def _oriented_pseudonormal(pn: np.ndarray, inside: np.ndarray) -> np.ndarray:
 
     ``|w| > 1/2`` (and parity) do not depend on the winding direction, the
     pseudonormal does: on a mesh wound inward every one of its signs is reversed.
-    The orientation is the one most voxels agree with, so an inside-out mesh (closed
-    or not) is compared with the signs of its reversed faces, and only voxels that
+    The orientation is the one a clear majority of voxels agrees with, so an
+    inside-out mesh (closed or not) is compared with the signs of its reversed
+    faces, and only voxels that
     disagree with the chosen sign beyond that (flipped faces, self-intersections,
     holes) are flagged.
     """
     has = pn != 0
     disagree = np.count_nonzero(has & ((pn < 0) != inside))
     agree = np.count_nonzero(has) - disagree
-    return pn if disagree <= agree else np.negative(pn)
+    # Only a clear majority fixes it: where the faces are wound every which way (a
+    # soup, internal walls) neither orientation is the mesh's, and the disagreement
+    # keeps flagging what a sign method may have got wrong.
+    return np.negative(pn) if disagree > ORIENTATION_MAJORITY * agree else pn
 
 
 def sign_band(method: Sign, ctx: SignContext) -> SignField:
