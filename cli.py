@@ -17,21 +17,67 @@ from pathlib import Path
 from distmap import __version__
 from distmap.errors import DistmapError, InputError, InvalidInputError
 
-EXAMPLES = """\
+UNITS = ("mm", "cm", "m", "in", "model")
+
+CONVERT_EXAMPLES = """\
 examples:
   distmap convert samples/scene.toml -o out/scene.vdb --voxel-size 0.01 --half-width 3
-  distmap convert bunny.obj -o bunny.vdb --voxel-size 0.005 --sign auto
-  distmap convert part.step -o part.vdb --voxel-size 0.2mm
-  distmap convert assembly.step -o parts.vdb --voxel-size 0.5mm --assembly separate --normals exact
-  distmap convert head.nii.gz -o head.vdb --iso 500
+  distmap convert samples/bob_small.ply -o bob.vdb --voxel-size 0.005 --sign auto
+  distmap convert samples/joint.obj -o joint.vdb --resolution 128 --scale 0.001 --unit m
+  distmap convert samples/axom_tet.step -o tet.vdb --voxel-size 0.2mm          # CAD in mm (--unit)
+  distmap convert samples/axom_tet.step -o tet.vdb --voxel-size 0.2mm --unit m # for Blender, Houdini
+  distmap convert samples/axom_revolved_sphere.step -o sphere.vdb --voxel-size 0.5mm --normals exact
+  distmap convert samples/phantom_ct.nii.gz -o head.vdb --iso 100 --density normalized
+  distmap convert samples/phantom_ct.nii.gz -o head.vdb --iso 100 --density window=-200,1200 \\
+      --density-on-surface --air-below -500                                   # for volume shaders
   distmap convert in.vdb -o out.npz            # copy through our reader and writer
   distmap convert samples/scene.toml -o out/scene.vdb --max-normal-error 0.05   # voxel size from the target
-  distmap info out/scene.vdb --json
+  distmap convert samples/bob_small.ply -o bob.vdb --json > bob.json            # what was written
+"""
+
+INFO_EXAMPLES = """\
+examples:
+  distmap info out/scene.vdb
+  distmap info out/scene.vdb --json | jq '.grids[0].bbox_world'
+"""
+
+RENDER_EXAMPLES = """\
+examples:
   distmap render out/scene.vdb -o scene.png --size 512
+  distmap render out/scene.vdb -o scene.jpg --normals cd4
+  distmap render head.vdb -o head.png --mode volume
   distmap render out/scene.vdb -o scene.exr --exr-type float
+"""
+
+EVALUATE_EXAMPLES = """\
+examples:
   distmap evaluate out/scene.vdb --truth samples/scene.toml --json err.json
+  distmap evaluate tet.vdb --truth samples/axom_tet.step --html tet.html
   distmap evaluate --phantom sphere --radius-voxels 16 --field distance
+"""
+
+SAMPLES_EXAMPLES = """\
+examples:
   distmap samples samples -o out/samples       # the whole demo on the bundled samples
+  ./run.sh samples out/samples                 # the same, from a checkout
+
+samples/samples.toml lists the assets, one [[asset]] table each (keys as a batch manifest's):
+  [[asset]]
+  path = "bob_small.ply"       # relative to the manifest
+  voxel_size = 0.01            # or resolution = 128; a length may carry a unit: "0.2mm"
+  truth = "bob_small.ply"      # evaluate against this source (optional)
+  options = { sign = "winding" }
+"""
+
+EXAMPLES = """\
+examples:
+  distmap convert samples/scene.toml -o out/scene.vdb --voxel-size 0.01
+  distmap info out/scene.vdb
+  distmap render out/scene.vdb -o scene.png
+  distmap evaluate out/scene.vdb --truth samples/scene.toml
+  distmap samples samples -o out/samples
+  distmap batch samples/ -o out/batch
+Each command has its own examples: distmap COMMAND --help.
 """
 
 
@@ -63,6 +109,15 @@ def _iso(text: str):
         raise argparse.ArgumentTypeError(f"--iso takes a number or 'auto', got {text!r}") from None
 
 
+def _density(text: str):
+    from distmap.converters._density import parse_density
+
+    try:
+        return parse_density(text)
+    except InputError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from exc
+
+
 def _size(text: str) -> int:
     from distmap.batch import parse_bytes
 
@@ -91,12 +146,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"distmap {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    c = sub.add_parser("convert", help="convert a source into a grid file", epilog=EXAMPLES,
+    c = sub.add_parser("convert", help="convert a source into a grid file", epilog=CONVERT_EXAMPLES,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     c.add_argument("input", type=Path, help="scene .toml, mesh, CAD file, scan, or a .vdb/.npz grid")
     c.add_argument("-o", "--output", type=Path, required=True, help="output .vdb, .npz, .nrrd, .nii[.gz], .nvdb")
-    c.add_argument("--voxel-size", type=_length, default=None,
-                   help="voxel edge length; a bare number is in the model's units, or give one: 0.2mm")
+    csize = c.add_mutually_exclusive_group()
+    csize.add_argument("--voxel-size", type=_length, default=None,
+                       help="voxel edge length; a bare number is in the output unit (--unit), or give one: 0.2mm")
     c.add_argument("--max-normal-error", type=_positive, default=None, metavar="DEG",
                    help="choose the voxel size from this normal-error target in degrees (CD2 mean on smooth "
                         "parts, from the curvature and the measured error model), then check it; "
@@ -105,9 +161,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help="band half-width in voxels (default 3, or the scene file's)")
     c.add_argument("--interior", choices=("band", "fill"), default=None,
                    help="fill: store distances through the whole interior")
-    c.add_argument("--resolution", type=int, default=None,
-                   help="mesh: voxels across the largest extent when no --voxel-size is given (256)")
-    c.add_argument("--scale", type=_positive, default=None, help="mesh: multiply coordinates (unit change)")
+    csize.add_argument("--resolution", type=int, default=None,
+                       help="mesh: voxels across the largest extent when no --voxel-size is given (256)")
+    c.add_argument("--scale", type=_positive, default=None,
+                   help="mesh: multiply coordinates (a unit change; say the unit it gives with --unit)")
+    c.add_argument("--unit", choices=UNITS, default=None,
+                   help="length unit of the grid: CAD geometry is converted to it (default mm; 'model' keeps "
+                        "the file's own); a mesh, which carries no unit, is declared in it (after --scale); "
+                        "always recorded as metadata 'unit'")
     c.add_argument("--sign", default=None, help="mesh sign method: auto, winding, pseudonormal, flood, parity")
     c.add_argument("--repair", action="store_true", default=None, help="repair the mesh first (reported)")
     c.add_argument("--exterior-width", type=_positive, default=None,
@@ -128,6 +189,15 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--slab-memory", type=_size, default=None,
                    help="scan: working memory per slab, e.g. 64MiB (a larger volume is done in more slabs; "
                         "the same grid)")
+    c.add_argument("--density", type=_density, default=None, metavar="raw|normalized|window=LO,HI",
+                   help="scan: values of the 'density' grid: raw intensities (default, HU for CT), normalized "
+                        "to 0-1 over the volume's range, or window=LO,HI mapped to 0-1 and clipped (what "
+                        "Blender and Houdini volume shaders expect); recorded as metadata 'density_mapping'")
+    c.add_argument("--density-on-surface", action="store_true", default=None,
+                   help="scan: resample the density onto the surface grid's transform (one voxel grid for both)")
+    c.add_argument("--air-below", type=float, default=None, metavar="VALUE",
+                   help="scan: density below VALUE (raw units) is air: stored as inactive background tiles, "
+                        "not active voxels")
     c.add_argument("--exact", action="store_true", default=None, help="CAD: exact B-rep distances")
     c.add_argument("--assembly", choices=("union", "separate"), default=None,
                    help="CAD: one 'surface' grid for the union of all solids (default), or one grid per solid "
@@ -138,22 +208,32 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--compression", choices=("blosc", "zip", "none"), default=None, help=".vdb compression")
     c.add_argument("--half", action="store_true", default=None, help=".vdb: store values as half floats")
     c.add_argument("--grid", default=None, help="dense export: which grid (default surface)")
+    c.add_argument("--json", action="store_true", help="print what was written (grids, timings) as JSON on stdout")
 
-    i = sub.add_parser("info", help="describe the grids in a .vdb or .npz file")
+    i = sub.add_parser("info", help="describe the grids in a .vdb or .npz file", epilog=INFO_EXAMPLES,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
     i.add_argument("file", type=Path)
     i.add_argument("--json", action="store_true", help="print a JSON object for scripts")
 
-    r = sub.add_parser("render", help="render a grid to PNG with the reference renderer")
+    r = sub.add_parser("render", help="render a grid to PNG, JPEG or EXR with the reference renderer",
+                       epilog=RENDER_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     r.add_argument("grid", type=Path)
-    r.add_argument("-o", "--output", type=Path, required=True)
-    r.add_argument("--size", type=int, default=512)
-    r.add_argument("--mode", choices=("surface", "volume"), default="surface")
-    r.add_argument("--normals", choices=("cd2", "cd4", "bspline"), default="cd2")
+    r.add_argument("-o", "--output", type=Path, required=True, help="output .png, .jpg/.jpeg or .exr")
+    r.add_argument("--size", type=int, default=512, help="image width and height in pixels")
+    r.add_argument("--mode", choices=("surface", "volume"), default="surface",
+                   help="surface: sphere-trace the zero level set and shade it (Phong); volume: the patent's "
+                        "ray caster, compositing the 'density' grid (or one made from the level set) front to "
+                        "back through a colour and opacity table")
+    r.add_argument("--normals", choices=("cd2", "cd4", "bspline"), default="cd2",
+                   help="how shading normals are estimated from the grid: cd2 central differences (the "
+                        "patent's), cd4 fourth-order differences (smoother on fine grids), bspline the "
+                        "gradient of a cubic B-spline fit (smoothest, slowest)")
     r.add_argument("--bits", type=int, choices=(8, 16), default=8, help="PNG bits per channel")
     r.add_argument("--exr-type", choices=("half", "float"), default="half",
                    help="an .exr output (linear, unclipped, uncompressed): half or float samples")
 
-    e = sub.add_parser("evaluate", help="normal and position error of a grid against ground truth")
+    e = sub.add_parser("evaluate", help="normal and position error of a grid against ground truth",
+                       epilog=EVALUATE_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     e.add_argument("grid", type=Path, nargs="?")
     e.add_argument("--truth", type=Path, default=None, help="mesh, CAD file (STEP, IGES, BREP or a build123d .py script) or scene .toml")
     e.add_argument("--phantom", choices=("sphere",), default=None)
@@ -163,7 +243,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", type=Path, default=None, dest="json_out")
     e.add_argument("--html", type=Path, default=None)
 
-    s = sub.add_parser("samples", help="convert, render and evaluate every bundled sample")
+    s = sub.add_parser("samples", help="convert, render and evaluate every bundled sample",
+                       epilog=SAMPLES_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     s.add_argument("folder", type=Path, nargs="?", default=Path("samples"))
     s.add_argument("-o", "--output", type=Path, default=Path("out/samples"))
 
@@ -192,76 +273,155 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--no-split", action="store_true", help="refuse assets over --worker-memory instead of splitting")
     b.add_argument("--evaluate", action="store_true", help="evaluate each surface against its source")
     b.add_argument("--no-thumbnails", action="store_true", help="skip the thumbnails of the HTML summary")
-    b.add_argument("-q", "--quiet", action="store_true", help="plain log lines, no progress bar")
+    for command in sub.choices.values():
+        _add_common_options(command)
     return p
 
 
-@contextlib.contextmanager
-def _status(message: str):
-    """A spinner with elapsed time on a terminal; nothing otherwise."""
-    if sys.stderr.isatty():
-        try:
-            from rich.console import Console
-        except ImportError:
-            Console = None
-        if Console is not None:
-            with Console(stderr=True).status(message):
-                yield
-            return
-    yield
+def _add_common_options(parser: argparse.ArgumentParser) -> None:
+    """The options every command takes (added in one place, so a new command gets them too)."""
+    loud = parser.add_mutually_exclusive_group()
+    loud.add_argument("-q", "--quiet", action="store_const", const=0, dest="verbosity", default=1,
+                      help="print nothing but warnings, errors and the command's own results")
+    loud.add_argument("-v", "--verbose", action="store_const", const=2, dest="verbosity",
+                      help="also every stage and the time each step took")
+
+
+def _say(args, text: str = "") -> None:
+    """An informational line on stdout, silenced by ``-q``."""
+    if args.verbosity > 0:
+        print(text, flush=True)
+
+
+def _warn(text: str) -> None:
+    from distmap._console import warn
+
+    warn(text)
+
+
+#: Share of a level set's active voxels of uncertain sign above which convert warns.
+UNCERTAIN_WARN_SHARE = 0.01
+#: Overall normal error over the target by more than this factor is warned about.
+OVERALL_WARN_FACTOR = 2.0
+
+
+def _unit_of(g) -> str:
+    unit = g.metadata.get("unit")
+    return "" if unit in (None, "", "model", "unknown") else f" {unit}"
+
+
+def _convert_warnings(grids) -> list[str]:
+    """What a user should hear about before trusting ``grids``."""
+    out = []
+    for g in grids.grids:
+        n = g.metadata.get("sign_uncertain_voxels")
+        if isinstance(n, (int, float)) and not isinstance(n, bool) and g.active_voxels:
+            share = float(n) / g.active_voxels
+            if share > UNCERTAIN_WARN_SHARE:
+                out.append(f"{g.name}: {100 * share:.1f}% of the band voxels ({int(n):,} of {g.active_voxels:,}) "
+                           "have an uncertain sign (the mesh has holes or overlaps); try --repair, or "
+                           "--confidence-mask to store them as grid 'sign_uncertain'")
+    return out
 
 
 def _cmd_convert(args) -> int:
-    from distmap.converters.dispatch import convert_path, write_path
+    from distmap.progress import stage
 
     voxel_size = voxel_unit = None
     if args.voxel_size is not None:
         voxel_size, voxel_unit = args.voxel_size
-    options = dict(
-        interior=args.interior, sign=args.sign, repair=args.repair, iso=args.iso, label=args.label,
-        exterior_width=args.exterior_width, interior_width=args.interior_width,
-        confidence_mask=args.confidence_mask, split_parts=args.split_parts,
-        resolution=args.resolution, scale=args.scale, sigma=args.sigma, method=args.method, exact=args.exact, voxel_unit=voxel_unit,
-        slab_memory=args.slab_memory,
-        assembly=args.assembly, normals=None if args.normals in (None, "none") else True,
-    )
-    t0 = time.perf_counter()
-    planned = None
-    if args.max_normal_error is not None:
-        if args.voxel_size is not None or args.resolution is not None:
-            raise InvalidInputError("--max-normal-error chooses the voxel size: give it without --voxel-size "
-                                    "and --resolution")
-        from distmap.render.error_model import convert_for_normal_error
+    with stage(f"convert {args.input}") as top:
+        from distmap.converters.dispatch import convert_path, input_kind, write_path
 
-        options.pop("resolution")
-        options.pop("voxel_unit")
-        with _status(f"converting {args.input} for {args.max_normal_error:g} deg"):
-            planned = convert_for_normal_error(args.input, args.max_normal_error, half_width=args.half_width,
-                                               **options)
+        kind = input_kind(args.input) if args.input.exists() else None
+        options = dict(
+            interior=args.interior, sign=args.sign, repair=args.repair, iso=args.iso, label=args.label,
+            exterior_width=args.exterior_width, interior_width=args.interior_width,
+            confidence_mask=args.confidence_mask, split_parts=args.split_parts,
+            resolution=args.resolution, scale=args.scale, sigma=args.sigma, method=args.method, exact=args.exact,
+            voxel_unit=voxel_unit, slab_memory=args.slab_memory,
+            assembly=args.assembly, normals=None if args.normals in (None, "none") else True,
+            density=args.density, density_on_surface=args.density_on_surface, air_below=args.air_below,
+        )
+        # CAD comes out in millimetres unless asked otherwise, as OCCT, build123d and FreeCAD read it.
+        unit = args.unit if args.unit is not None else ("mm" if kind == "cad" else None)
+        options["unit"] = unit
+        t0 = time.perf_counter()
+        planned = None
+        timings = {}
+        if args.max_normal_error is not None:
+            if args.voxel_size is not None or args.resolution is not None:
+                raise InvalidInputError("--max-normal-error chooses the voxel size: give it without --voxel-size "
+                                        "and --resolution")
+            from distmap.render.error_model import convert_for_normal_error
+
+            options.pop("resolution")
+            options.pop("voxel_unit")
+            with stage(f"converting for {args.max_normal_error:g} deg"):
+                planned = convert_for_normal_error(args.input, args.max_normal_error, half_width=args.half_width,
+                                                   **options)
             grids = planned.grids
+        else:
+            with stage("converting"):
+                grids = convert_path(args.input, voxel_size=voxel_size, half_width=args.half_width, **options)
+        timings["convert_s"] = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        with stage(f"writing {args.output}"):
             write_path(args.output, grids, compression=args.compression, half=args.half, grid=args.grid)
-    else:
-        with _status(f"converting {args.input}"):
-            grids = convert_path(args.input, voxel_size=voxel_size, half_width=args.half_width, **options)
-            write_path(args.output, grids, compression=args.compression, half=args.half, grid=args.grid)
-    dt = time.perf_counter() - t0
+        timings["write_s"] = time.perf_counter() - t1
+    timings["total_s"] = top.elapsed
+    for w in _convert_warnings(grids):
+        _warn(w)
     if planned is not None:
         p, chk = planned.plan, planned.check
 
         def deg(v):
             return "n/a" if v is None else f"{v:.4g} deg"
 
-        print(f"model: voxel size {p.voxel_size:.6g} for {p.target_deg:g} deg {p.estimator} {p.statistic} "
-              f"(curvature {p.curvature:.4g}), predicted {deg(p.predicted_deg)}")
+        lines = [f"model: voxel size {p.voxel_size:.6g} for {p.target_deg:g} deg {p.estimator} {p.statistic} "
+                 f"(curvature {p.curvature:.4g}), predicted {deg(p.predicted_deg)}"]
         for a in planned.attempts:
-            print(f"  voxel size {a['voxel_size']:.6g}: measured {deg(a['measured_smooth_deg'])} away from sharp "
-                  f"edges ({deg(a['measured_deg'])} overall)" + ("" if a["meets_target"] else ", above the target"))
+            lines.append(f"  voxel size {a['voxel_size']:.6g}: measured {deg(a['measured_smooth_deg'])} on smooth "
+                         f"parts, the figure the target applies to; {deg(a['measured_deg'])} overall, sharp edges "
+                         "included" + ("" if a["meets_target"] else "; above the target"))
         if chk is not None and not chk["meets_target"]:
-            print(f"target {p.target_deg:g} deg NOT met at voxel size {planned.voxel_size:.6g}")
+            lines.append(f"target {p.target_deg:g} deg NOT met at voxel size {planned.voxel_size:.6g}")
+        if not args.json:
+            for line in lines:
+                _say(args, line)
+        last = planned.attempts[-1] if planned.attempts else None
+        overall = None if last is None else last.get("measured_deg")
+        if overall is not None and overall > OVERALL_WARN_FACTOR * p.target_deg:
+            _warn(f"the overall normal error {overall:.4g} deg, sharp edges included, is {overall / p.target_deg:.0f}x "
+                  f"the {p.target_deg:g} deg target, which applies away from sharp edges only; use "
+                  "'--normals exact' (CAD) or a smaller voxel size where edges matter")
+    if args.json:
+        out = {"input": str(args.input), "output": str(args.output),
+               "bytes": args.output.stat().st_size if args.output.is_file() else None,
+               "grids": [g.summary() for g in grids.grids], "timings": timings,
+               "warnings": _convert_warnings(grids)}
+        if planned is not None:
+            out["normal_error_plan"] = {"voxel_size": planned.voxel_size, "attempts": planned.attempts}
+        print(json.dumps(out, indent=2, default=str))
+        return 0
     for g in grids.grids:
-        print(f"{g.name}: {g.grid_class.value}, voxel {g.voxel_size:g}, {g.active_voxels:,} active voxels")
-    print(f"wrote {args.output} in {dt:.2f} s")
+        _say(args, f"{g.name}: {g.grid_class.value}, voxel {g.voxel_size:g}{_unit_of(g)}, "
+                   f"{g.active_voxels:,} active voxels")
+    _say(args, f"wrote {args.output} in {timings['total_s']:.2f} s")
     return 0
+
+
+def _meta_text(key: str, value) -> str:
+    """A metadata value for people: -1 counts as 'not checked', float32 noise rounded."""
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, int) and value == -1 and key.startswith(("mesh_", "sign_", "cad_")):
+        return "not checked"
+    if isinstance(value, float):
+        return f"{value:.7g}"  # float32 holds about 7 significant digits
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_meta_text(key, v) for v in value) + "]"
+    return str(value)
 
 
 def _cmd_info(args) -> int:
@@ -276,37 +436,43 @@ def _cmd_info(args) -> int:
         return 0
     print(f"{args.file} ({summary['bytes']:,} bytes), {len(grids)} grid(s)")
     for s in summary["grids"]:
+        unit = s["metadata"].get("unit")
+        unit = "" if unit in (None, "", "model", "unknown") else f" {unit}"
         print(f"  {s['name'] or '(unnamed)'}: {s['class']}, {s['dtype']}")
-        print(f"    voxel size {s['voxel_size']:g}  background {s['background']:g}"
-              + (f"  half-width {s['half_width']:g} voxels" if s["half_width"] is not None else ""))
+        print(f"    voxel size {s['voxel_size']:.7g}{unit}  background {s['background']:.7g}"
+              + (f"  half-width {s['half_width']:.7g} voxels" if s["half_width"] is not None else ""))
         print(f"    active voxels {s['active_voxels']:,} in {s['leaf_count']:,} leaves, {s['tile_count']:,} tiles")
         if s["bbox_world"] is not None:
             lo, hi = s["bbox_world"]
-            print("    bbox world  [" + ", ".join(f"{v:g}" for v in lo) + "] -> [" + ", ".join(f"{v:g}" for v in hi) + "]")
+            print("    bbox world  [" + ", ".join(f"{v:.7g}" for v in lo) + "] -> ["
+                  + ", ".join(f"{v:.7g}" for v in hi) + "]" + unit)
         if s["value_range"] is not None:
-            print(f"    values      {s['value_range'][0]:g} .. {s['value_range'][1]:g}")
+            print(f"    values      {s['value_range'][0]:.7g} .. {s['value_range'][1]:.7g}")
         print(f"    memory      {s['memory_bytes'] / 2**20:.2f} MiB")
         m = s["transform"]
-        print("    transform   " + "; ".join(" ".join(f"{v:g}" for v in row) for row in m[:3]))
+        print("    transform   index to world, rows of [R|t]: "
+              + "; ".join(" ".join(f"{v:.7g}" for v in row) for row in m[:3]))
         for k, v in s["metadata"].items():
-            print(f"    {k}: {v}")
+            print(f"    {k}: {_meta_text(k, v)}")
     return 0
 
 
 def _cmd_render(args) -> int:
-    from distmap.converters.dispatch import read_path
-    from distmap.render import render_grid, write_png
+    from distmap.progress import stage
 
-    grids = read_path(args.grid)
-    with _status(f"rendering {args.grid}"):
+    with stage(f"render {args.grid}"):
+        from distmap.converters.dispatch import read_path
+        from distmap.render.image import check_image_path, write_image
+
+        check_image_path(args.output)  # before any work: a suffix we cannot write is refused
+        with stage(f"reading {args.grid}"):
+            grids = read_path(args.grid)
+        from distmap.render import render_grid
+
         image = render_grid(grids, size=(args.size, args.size), mode=args.mode, normals=args.normals)
-        if args.output.suffix.lower() == ".exr":
-            from distmap.render.exr import write_exr
-
-            write_exr(args.output, image, pixel_type=args.exr_type)
-        else:
-            write_png(args.output, image, bits=args.bits)
-    print(f"wrote {args.output}")
+        with stage(f"writing {args.output}"):
+            write_image(args.output, image, bits=args.bits, exr_type=args.exr_type)
+    _say(args, f"wrote {args.output}")
     return 0
 
 
@@ -315,32 +481,39 @@ def _cmd_evaluate(args) -> int:
         raise _usage("--phantom takes no GRID and no --truth")
     if args.phantom is None and (args.grid is None or args.truth is None):
         raise _usage("give GRID and --truth SOURCE, or --phantom")
-    from distmap.render import evaluate_phantom, truth_from_source, write_report_html
-    from distmap.render.evaluate import evaluate
+    from distmap.progress import stage
 
-    grid = truth = None
-    if args.phantom is not None:
-        result = evaluate_phantom(args.phantom, radius_voxels=args.radius_voxels, field=args.field)
+    with stage(f"evaluate {args.grid if args.phantom is None else args.phantom + ' phantom'}"):
+        from distmap.render import evaluate_phantom, truth_from_source, write_report_html
+        from distmap.render.evaluate import evaluate
+
+        grid = truth = None
+        if args.phantom is not None:
+            result = evaluate_phantom(args.phantom, radius_voxels=args.radius_voxels, field=args.field)
+            if args.html is not None:
+                from distmap.render.evaluate import make_phantom
+
+                # The same phantom again (same seed), for the report's error view and render.
+                grid, truth = make_phantom(args.phantom, radius_voxels=args.radius_voxels, field=args.field)
+        else:
+            from distmap.converters.dispatch import read_path
+
+            with stage(f"reading {args.grid}"):
+                grid = read_path(args.grid).surface
+            with stage(f"ground truth from {args.truth}"):
+                truth = truth_from_source(args.truth)
+            result = evaluate(grid, truth, samples=args.samples)
+        d = result.to_dict()
+        if args.json_out is not None:
+            from distmap.formats._atomic import atomic_path
+
+            with atomic_path(args.json_out) as tmp:
+                tmp.write_text(json.dumps(d, indent=2, default=str))
         if args.html is not None:
-            from distmap.render.evaluate import make_phantom
+            from distmap.render.raycast import render_grid
 
-            # The same phantom again (same seed), for the report's error view and render.
-            grid, truth = make_phantom(args.phantom, radius_voxels=args.radius_voxels, field=args.field)
-    else:
-        from distmap.converters.dispatch import read_path
-
-        grid, truth = read_path(args.grid).surface, truth_from_source(args.truth)
-        result = evaluate(grid, truth, samples=args.samples)
-    d = result.to_dict()
-    if args.json_out is not None:
-        from distmap.formats._atomic import atomic_path
-
-        with atomic_path(args.json_out) as tmp:
-            tmp.write_text(json.dumps(d, indent=2, default=str))
-    if args.html is not None:
-        from distmap.render.raycast import render_grid
-
-        write_report_html(result, args.html, grid=grid, truth=truth, render=render_grid(grid, size=384))
+            with stage(f"report {args.html}"):
+                write_report_html(result, args.html, grid=grid, truth=truth, render=render_grid(grid, size=384))
     print(f"samples: {d['samples']}")
     for est, st in d["normal_error_deg"].items():
         print(f"  normal error {est:>8}: mean {st['mean']:.4f} deg  p95 {st['p95']:.4f}  max {st['max']:.4f}")
@@ -360,7 +533,10 @@ def _cmd_evaluate(args) -> int:
 def _cmd_samples(args) -> int:
     from distmap.pipeline import headline, run_samples
 
-    summary = run_samples(args.folder, args.output)
+    from distmap.progress import stage
+
+    with stage(f"samples {args.folder} -> {args.output}"):
+        summary = run_samples(args.folder, args.output)
     ok = [rec["status"] == "converted" for rec in summary["assets"]]
     for rec, good in zip(summary["assets"], ok):
         status = "ok" if good else f"FAILED: {rec['error']}"
@@ -420,13 +596,13 @@ def _cmd_batch(args) -> int:
         overrides["voxel_size"] = value if unit is None else f"{value}{unit}"
     specs = collect_assets(args.sources, defaults=defaults, overrides=overrides, exclude=[args.output])
     limit = parse_bytes(args.memory_limit) if args.memory_limit is not None else None
-    use_bar = sys.stderr.isatty() and not args.quiet
+    use_bar = sys.stderr.isatty() and args.verbosity > 0
     state = {"n": 0, "total": len(specs), "t0": time.perf_counter()}
     bar = None
 
     def on_start(total, up_to_date):
         state["total"] = total
-        if not use_bar:
+        if not use_bar and args.verbosity > 0:
             print(f"{total} assets, {up_to_date} up to date", flush=True)
 
     def on_record(rec):
@@ -437,7 +613,7 @@ def _cmd_batch(args) -> int:
             progress.console.print(line, highlight=False, markup=False)
             elapsed = time.perf_counter() - state["t0"]
             progress.update(task, advance=1, rate=f"{state['n'] / elapsed * 60:.1f} assets/min" if elapsed else "")
-        else:
+        elif args.verbosity > 0 or rec["status"] == "failed":
             print(line, flush=True)
 
     kwargs = dict(jobs=args.jobs, scheduler=args.scheduler, force=args.force, retry=args.retry,
@@ -484,12 +660,47 @@ COMMANDS = {
 }
 
 
+def _parse(parser: argparse.ArgumentParser, argv) -> argparse.Namespace:
+    """Parse ``argv``; an unknown option is reported under its own command's usage, with the
+    options it was probably meant to be."""
+    import difflib
+
+    args, extra = parser.parse_known_args(argv)
+    if not extra:
+        return args
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    command = sub.choices[args.command]
+    known = [o for a in command._actions for o in a.option_strings if o.startswith("--")]
+    hints = []
+    for word in extra:
+        if word.startswith("-"):
+            near = difflib.get_close_matches(word.split("=", 1)[0], known, n=3, cutoff=0.6)
+            if near:
+                hints.append(f"{word}: did you mean {' or '.join(near)}?")
+    command.error(f"unrecognized arguments: {' '.join(extra)}" + "".join(f"\n  {h}" for h in hints))
+    raise AssertionError("unreachable: error() exits")
+
+
 def main(argv=None) -> int:
     """Entry point; returns the exit code."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = _parse(parser, argv)
     try:
-        return COMMANDS[args.command](args)
+        from distmap._console import make_reporter
+        from distmap.progress import reporting
+
+        # batch draws its own progress (assets, not stages) and says so per asset.
+        with reporting(make_reporter(args.verbosity) if args.command != "batch" else None):
+            code = COMMANDS[args.command](args)
+        sys.stdout.flush()  # here, where a closed pipe is caught, not at interpreter exit
+        return code
+    except BrokenPipeError:
+        # The reader went away (``distmap info x.vdb | head``): stop quietly, as a Unix tool does.
+        import os
+
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
     except InputError as exc:
         print(f"distmap {args.command}: error: {exc}", file=sys.stderr)
         return 2

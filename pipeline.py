@@ -28,6 +28,7 @@ from pathlib import Path
 from distmap.batch import Status, asset_key, collect_assets, run_asset
 from distmap.errors import InvalidInputError
 from distmap.formats._atomic import atomic_path
+from distmap.progress import stage
 
 __all__ = ["RENDER_SIZE", "run_samples", "headline"]
 
@@ -72,10 +73,14 @@ def run_samples(folder, out, *, render_size: int = RENDER_SIZE) -> dict:
     specs = collect_assets([manifest])
     out.mkdir(parents=True, exist_ok=True)
     records = []
-    for spec in specs:
-        evaluate = spec.truth is not None
-        records.append(run_asset(spec, out, key=asset_key(spec, evaluate=evaluate), evaluate=evaluate,
-                                 thumbnail_size=render_size, default_resolution=None))
+    with stage("samples", total=len(specs)) as all_assets:
+        for n, spec in enumerate(specs, 1):
+            evaluate = spec.truth is not None
+            # One stage per asset: its start and its end are what a user watching a log sees.
+            with stage(f"[{n}/{len(specs)}] {spec.path.name}"):
+                records.append(run_asset(spec, out, key=asset_key(spec, evaluate=evaluate), evaluate=evaluate,
+                                         thumbnail_size=render_size, default_resolution=None))
+            all_assets.advance()
     summary = {"folder": str(folder), "assets": records}
     with atomic_path(out / "summary.json") as tmp:
         tmp.write_text(json.dumps(summary, indent=2, default=str))

@@ -26,6 +26,7 @@ from xml.etree import ElementTree
 import numpy as np
 
 from distmap.errors import FormatError, InvalidInputError, UnsupportedFormatError
+from distmap.progress import staged
 
 __all__ = ["Mesh", "load_mesh", "MESH_SUFFIXES", "triangulate", "decode_tristrips"]
 
@@ -986,6 +987,7 @@ def _unique_names(names: list[str]) -> tuple[str, ...]:
     return tuple(out)
 
 
+@staged("mesh: reading")
 def load_mesh(path, *, scale: float = 1.0) -> Mesh:
     """Read a triangle mesh from a file, completely or not at all.
 

@@ -77,6 +77,7 @@ from distmap._jit import thread_map
 from distmap.errors import FormatError, InvalidInputError, ResourceLimitError
 from distmap.formats.grid import Grid, GridClass, GridSet
 from distmap.formats.transform import check_voxel_size
+from distmap.progress import staged
 from distmap.units import UNIT_MM
 
 __all__ = [
@@ -275,6 +276,7 @@ def _finish_model(raw, *, sew_tolerance) -> CadModel:
                     bodies=tuple(bodies), warnings=tuple(notes))
 
 
+@staged("CAD: reading")
 def read_cad(path, *, unit: str | None = None, sew_tolerance: float | None = None,
              script_timeout: float = 600.0) -> CadModel:
     """Read a CAD file into bodies.
@@ -391,6 +393,7 @@ def as_cad_model(obj, *, unit: str = "mm", name: str = "part", sew_tolerance: fl
     return _finish_model(raw, sew_tolerance=sew_tolerance)
 
 
+@staged("CAD: tessellating")
 def tessellate(model, *, deflection: float, angle: float = 0.5):
     """Triangle mesh of a model with an absolute chordal deflection.
 
@@ -487,6 +490,7 @@ def _model_tolerance(model: CadModel) -> float:
     return max(BRep_Tool.MaxTolerance_s(b.raw_shape, k) for b in model.bodies for k in kinds)
 
 
+@staged("CAD: exact B-rep distances")
 def _exact_values(bodies, grid: Grid, *, ext_w: float, int_w: float, deflection: float, signed: bool,
                   workers: int | None, normals: bool = False, fill_interior: bool = False
                   ) -> tuple[Grid, dict, list]:
@@ -744,6 +748,7 @@ def _convert_bodies(bodies, *, name, h, ext_w, int_w, fill_interior, sign, defle
     return grid, mesh, method, stats, channels
 
 
+@staged("CAD: signed distances")
 def cad_to_sdf(
     source,
     *,
@@ -1026,7 +1031,8 @@ def convert_file(
     exact, sign, assembly, deflection, allow_invalid, normals, workers
         As :func:`cad_to_sdf`; ``deflection`` in model units.
     unit : str, optional
-        Convert the geometry to this unit (see :func:`read_cad`).
+        Convert the geometry to this unit (see :func:`read_cad`); None or ``model``
+        keep the file's own (the command line's default is ``mm``).
     ijk_box : optional
         As :func:`cad_to_sdf`: only the leaves of this index box (for a split
         conversion; the voxel size must then be the same in every part).
@@ -1044,7 +1050,7 @@ def convert_file(
         if exact or normals:
             raise InvalidInputError(f"{p}: ijk_box cannot be combined with exact or normals (see cad_to_sdf)")
     try:
-        model = read_cad(p, unit=unit)
+        model = read_cad(p, unit=None if unit == "model" else unit)
     except (InvalidInputError, FormatError) as exc:
         if str(p) in str(exc):
             raise

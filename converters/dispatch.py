@@ -105,7 +105,20 @@ def convert_path(path, *, voxel_size=None, half_width: float | None = None, **op
         kwargs["fill_interior"] = interior == "fill"
     if half_width is not None:
         kwargs["half_width"] = half_width
-    return func(p, voxel_size=voxel_size, **kwargs)
+    return _with_unit(func(p, voxel_size=voxel_size, **kwargs), kind)
+
+
+#: The length unit of a kind's world coordinates when its converter records none.
+_KIND_UNIT = {"scan": "mm"}  # NIfTI, NRRD and DICOM spacings are millimetres
+
+
+def _with_unit(grids: GridSet, kind: str) -> GridSet:
+    """Every grid of a conversion says its length unit (metadata ``unit``; ``model``: the source's own)."""
+    if all("unit" in g.metadata for g in grids.grids):
+        return grids
+    unit = _KIND_UNIT.get(kind, "model")
+    out = [g if "unit" in g.metadata else g.replace(metadata={**g.metadata, "unit": unit}) for g in grids.grids]
+    return GridSet(out, metadata=grids.metadata)
 
 
 def read_path(path) -> GridSet:

@@ -25,6 +25,7 @@ integer multiples of the voxel size (as OpenVDB's ``createLinearTransform``).
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -46,6 +47,8 @@ from distmap.errors import InvalidInputError, ResourceLimitError
 from distmap.formats import _grid_kernels as _gk
 from distmap.formats.grid import LEAF_DIM, LEAF_OFFSETS, Grid, GridClass, GridSet
 from distmap.formats.transform import Transform, check_voxel_size
+from distmap.progress import staged
+from distmap.progress import step as _progress_step
 
 __all__ = [
     "Sign",
@@ -135,6 +138,7 @@ class _Stages:
         w, c = self.times.get(name, (0.0, 0.0))
         self.times[name] = (w + now[0] - self.last[0], c + now[1] - self.last[1])
         self.last = now
+        _progress_step(name)
 
     def __str__(self) -> str:
         return " ".join(f"{k}={w:.3f}/{c:.3f}" for k, (w, c) in self.times.items())
@@ -168,6 +172,30 @@ def _check_mesh(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
     if lo < 0 or hi >= len(v):
         raise InvalidInputError(f"face indices must lie in [0, {len(v) - 1}], got [{lo}, {hi}]")
     return v, f
+
+
+def _mesh_arrays(mesh) -> tuple[np.ndarray, np.ndarray]:
+    """``(vertices, faces)`` of a mesh object given without ``faces``."""
+    vertices, faces = getattr(mesh, "vertices", None), getattr(mesh, "faces", None)
+    if vertices is None or faces is None:
+        raise InvalidInputError(f"give vertices and faces, or a mesh with .vertices and .faces; got a "
+                                f"{type(mesh).__name__} without faces")
+    return np.asarray(vertices), np.asarray(faces)
+
+
+def _voxel_size_for(v: np.ndarray, voxel_size, resolution) -> float:
+    """``voxel_size``, or the largest extent of ``v`` over ``resolution`` (default 256)."""
+    if voxel_size is not None:
+        if resolution is not None:
+            raise InvalidInputError("give voxel_size or resolution, not both")
+        return voxel_size
+    res = DEFAULT_RESOLUTION if resolution is None else resolution
+    if isinstance(res, bool) or not isinstance(res, (int, np.integer)) or res < 1:
+        raise InvalidInputError(f"resolution must be a positive int, got {resolution!r}")
+    ext = float(np.max(v.max(0) - v.min(0)))
+    if not ext > 0:
+        raise InvalidInputError("the mesh has no extent, so no voxel size from a resolution")
+    return ext / int(res)
 
 
 def _check_width(value, name: str) -> float:
@@ -319,8 +347,8 @@ def _inside_tiles(block_coords: np.ndarray):
     return merge_tiles(block_coords * LEAF_DIM, np.ones(len(block_coords), np.uint8))
 
 
-def mesh_distance(vertices, faces, points) -> np.ndarray:
-    """Exact unsigned distance from points to a triangle mesh (a BVH query).
+def mesh_distance(vertices, faces, points, *, signed: bool = False) -> np.ndarray:
+    """Exact distance from points to a triangle mesh (a BVH query): unsigned unless ``signed``.
 
     Parameters
     ----------
@@ -328,25 +356,38 @@ def mesh_distance(vertices, faces, points) -> np.ndarray:
     faces : (F, 3) int
     points : (M, 3) float
         Query points, same units as ``vertices``.
+    signed : bool
+        Negative inside, by the generalized winding number (inside where ``|w| >= 1/2``;
+        Jacobson, Kavan and Sorkine-Hornung, *Robust inside-outside segmentation using
+        generalized winding numbers*, ACM TOG 32(4), 2013), summed exactly over every
+        triangle: cost ``M x F``, for checks on small meshes, not for grids.
 
     Returns
     -------
     (M,) float64
-        Euclidean distance to the nearest triangle.
+        Euclidean distance to the nearest triangle (with ``signed``, negative inside).
     """
     v, f = _check_mesh(vertices, faces)
+    signed = _check_flag(signed, "signed")
     p = np.ascontiguousarray(np.asarray(points, np.float64).reshape(-1, 3))
     tris = np.ascontiguousarray(v[f].reshape(-1, 9))
     tree = _bvh.triangle_bvh(tris)
     d2, _ = _bvh.nearest_triangles(p, tris, *tree, np.inf)
-    return np.sqrt(d2)
+    d = np.sqrt(d2)
+    if signed:
+        from distmap.converters._kernels import winding as _wn
+
+        d = np.where(np.abs(_wn.exact_winding_numbers(p, tris)) >= 0.5, -d, d)
+    return d
 
 
+@staged("mesh: signed distances", total=10)  # the steps _Stages marks, about
 def mesh_to_sdf(
     vertices,
-    faces,
+    faces=None,
     *,
-    voxel_size: float,
+    voxel_size: float | None = None,
+    resolution: int | None = None,
     half_width: float = 3.0,
     exterior_width: float | None = None,
     interior_width: float | None = None,
@@ -363,12 +404,16 @@ def mesh_to_sdf(
 
     Parameters
     ----------
-    vertices : (V, 3) array_like of float
-        Vertex positions, world units.
+    vertices : (V, 3) array_like of float, or a mesh
+        Vertex positions, world units; or, with ``faces`` left out, a mesh object
+        with ``.vertices`` and ``.faces`` (a ``trimesh.Trimesh``, a :class:`Mesh`).
     faces : (F, 3) array_like of int
         Triangles as vertex indices (any orientation; see ``sign``).
-    voxel_size : float
+    voxel_size : float, optional
         Voxel edge length, world units. Cost grows as ``1 / voxel_size**2``.
+    resolution : int, optional
+        Instead of ``voxel_size``: voxels across the largest extent of the mesh
+        (default :data:`DEFAULT_RESOLUTION`, 256, when neither is given).
     half_width : float
         Band half-width in voxels (default 3, OpenVDB's), used for both sides
         unless ``exterior_width``/``interior_width`` are given; >= 1.
@@ -422,8 +467,10 @@ def mesh_to_sdf(
     """
     t_start = time.perf_counter()
     stages = _Stages()
+    if faces is None:
+        vertices, faces = _mesh_arrays(vertices)
     v, f = _check_mesh(vertices, faces)
-    h = check_voxel_size(voxel_size)
+    h = check_voxel_size(_voxel_size_for(v, voxel_size, resolution))
     hw = _check_width(half_width, "half_width")
     ext_w = hw if exterior_width is None else _check_width(exterior_width, "exterior_width")
     int_w = hw if interior_width is None else _check_width(interior_width, "interior_width")
@@ -637,6 +684,7 @@ def convert_file(
     split_parts: bool | None = None,
     resolution: int | None = None,
     voxel_unit: str | None = None,
+    unit: str | None = None,
     ijk_box=None,
 ) -> GridSet:
     """Read a mesh file and convert it (the dispatcher's entry point).
@@ -661,7 +709,12 @@ def convert_file(
         Voxels across the largest extent when ``voxel_size`` is not given.
     voxel_unit : str, optional
         Unit of ``voxel_size`` (``mm``, ``m``...); only for files that declare their
-        unit (3MF, glTF).
+        unit (3MF, glTF), or with ``unit``.
+    unit : str, optional
+        Length unit of the grid (``mm``, ``cm``, ``m``, ``in``...; ``model`` or None:
+        the file's, if it declares one). A file that declares its unit (3MF, glTF) is
+        converted to it when no ``scale`` is given; otherwise the coordinates (times
+        ``scale``) are taken to be in it. Recorded as metadata ``unit``.
     ijk_box : optional
         As :func:`mesh_to_sdf`: only the leaves of this index box.
 
@@ -679,7 +732,17 @@ def convert_file(
     """
     from distmap.units import UNIT_MM
 
+    out_unit = None if unit in (None, "model") else str(unit).lower()
+    if out_unit is not None and out_unit not in UNIT_MM:
+        raise InvalidInputError(f"unit must be model or one of {', '.join(UNIT_MM)}, got {unit!r}")
     mesh = load_mesh(path, scale=1.0 if scale is None else scale)
+    source_unit = mesh.unit
+    if out_unit is not None:
+        if mesh.unit is not None and scale is None:
+            factor = UNIT_MM[mesh.unit] / UNIT_MM[out_unit]
+            mesh = dataclasses.replace(mesh, vertices=mesh.vertices * factor, scale=factor)
+        # The coordinates are now in out_unit: voxel sizes in other units convert from it.
+        mesh = dataclasses.replace(mesh, unit=out_unit, scale=1.0)
     if resolution is None:
         resolution = DEFAULT_RESOLUTION
     if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 1:
@@ -713,8 +776,9 @@ def convert_file(
         ijk_box=ijk_box,
     )
     file_meta = {"source_path": str(mesh.path), "source_format": mesh.format,
-                 "source_triangles": int(len(mesh.faces)), "source_scale": float(mesh.scale),
-                 "source_unit": mesh.unit or "unknown"}
+                 "source_triangles": int(len(mesh.faces)), "source_scale": float(scale or 1.0),
+                 "source_unit": source_unit or "unknown",
+                 "unit": out_unit or (source_unit if mesh.scale == 1.0 and source_unit else "model")}
     parts = [(None, mesh.vertices, mesh.faces)]
     if split_parts:
         parts = [(name, *mesh.part(i)) for i, name in enumerate(mesh.part_names)]

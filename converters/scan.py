@@ -67,11 +67,13 @@ from pathlib import Path
 import numpy as np
 
 from distmap.converters._band import check_ijk_box
+from distmap.converters._density import DensityKind, DensityMapping, parse_density
 from distmap.converters._kernels import scan as _k
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import LEAF_DIM, Grid, GridClass, GridSet
 from distmap.formats.transform import Transform, check_voxel_size
 from distmap.formats.volumes import Volume, read_volume
+from distmap.progress import staged
 
 __all__ = ["Method", "scan_to_sdf", "convert_file", "otsu_threshold", "output_transform", "read_volume", "index_box",
            "clip_refusal"]
@@ -221,30 +223,115 @@ def _assemble(parts, *, transform, background, grid_class, name, metadata) -> Gr
                 name=name, metadata=metadata, **tiles)
 
 
-def density_grid(volume: Volume, *, name: str = "density", chunk: int = 64, leaves=None) -> Grid:
-    """The volume's values as a fog grid on the input transform (background 0).
+@staged("scan: density grid")
+def density_grid(volume: Volume, *, name: str = "density", chunk: int = 64, leaves=None,
+                 mapping: DensityMapping | str | None = None, air_below: float | None = None,
+                 transform: Transform | None = None) -> Grid:
+    """The volume's values as a fog grid, on the input transform or on ``transform``.
 
-    Voxels whose value is not 0 are active; float32 leaves built ``chunk`` planes at a
-    time so no whole-volume float copy is made. ``leaves`` (one flag per 8^3 block
-    of the volume) keeps only the blocks flagged, and reads only their planes.
+    Float32 leaves are built ``chunk`` planes at a time so no whole-volume float copy
+    is made. ``leaves`` (one flag per 8^3 block of the volume) keeps only the blocks
+    flagged, and reads only their planes (input transform only).
+
+    Parameters
+    ----------
+    volume : Volume
+    mapping : DensityMapping or str, optional
+        ``raw`` (default: the scan's values), ``normalized`` (0-1 over the volume's
+        range) or ``window=LO,HI`` (0-1 over the window, clipped); see
+        :mod:`distmap.converters._density`. Recorded as metadata ``density_mapping``.
+    air_below : float, optional
+        Scan values below this (raw units, e.g. -500 HU) are air: inactive, holding
+        the background (the mapped minimum of the volume), so whole blocks of air are
+        no leaves at all. Without it, background 0 and every voxel not 0 is active.
+    transform : Transform, optional
+        Resample onto this transform (trilinear in the input's index space; the
+        surface grid's, so both channels share one voxel lattice). Default: the
+        input's own (the values as they are).
+
+    Returns
+    -------
+    Grid
+        Fog volume, float32.
     """
+    m = parse_density("raw" if mapping is None else mapping)
     d = volume.data
-    nx, ny, nz = d.shape
-    py, pz = -ny % 8, -nz % 8
+    vmin = vmax = 0.0
+    if m.kind is DensityKind.NORMALIZED or air_below is not None:
+        vmin, vmax = float(np.min(d)), float(np.max(d))
+    background = 0.0
+    if air_below is not None:
+        air_below = float(air_below)
+        if not math.isfinite(air_below):
+            raise InvalidInputError(f"{volume.source}: air_below must be a finite number, got {air_below!r}")
+        background = float(m.apply(np.array([vmin]), vmin=vmin, vmax=vmax)[0])
+
+    def blocks(raw, inside, lo, keep):
+        vals = m.apply(raw, vmin=vmin, vmax=vmax)
+        if air_below is None:
+            act = inside & (vals != 0.0)
+        else:
+            act = inside & (raw >= air_below)
+        vals = np.where(act, vals, np.float32(background)).astype(np.float32)
+        return _blocks(vals, act, lo, background=background, level_set=False, keep=keep)
+
     parts = []
     chunk = max(8, chunk // 8 * 8)
-    for x0 in range(0, nx, chunk):
-        x1 = min(nx, x0 + chunk)
-        keep = None if leaves is None else leaves[x0 // 8:-(-x1 // 8)]
-        if keep is not None and not keep.any():
-            continue
-        block = np.zeros((-(-(x1 - x0) // 8) * 8, ny + py, nz + pz), np.float32)
-        block[: x1 - x0, :ny, :nz] = d[x0:x1]
-        parts.append(_blocks(block, block != 0.0, (x0, 0, 0), background=0.0, level_set=False, keep=keep))
+    if transform is None:
+        nx, ny, nz = d.shape
+        py, pz = -ny % 8, -nz % 8
+        for x0 in range(0, nx, chunk):
+            x1 = min(nx, x0 + chunk)
+            keep = None if leaves is None else leaves[x0 // 8:-(-x1 // 8)]
+            if keep is not None and not keep.any():
+                continue
+            raw = np.zeros((-(-(x1 - x0) // 8) * 8, ny + py, nz + pz), np.float32)
+            raw[: x1 - x0, :ny, :nz] = d[x0:x1]
+            inside = np.zeros(raw.shape, bool)
+            inside[: x1 - x0, :ny, :nz] = True
+            parts.append(blocks(raw, inside, (x0, 0, 0), keep))
+        out_transform = volume.transform
+    else:
+        if leaves is not None:
+            raise InvalidInputError(f"{volume.source}: density leaves cannot be picked on another transform")
+        parts = _resampled_density(volume, transform, 8, blocks)  # 8 planes: 24 bytes of coordinates a voxel
+        out_transform = transform
     meta = {"source": volume.source, "source_format": volume.format,
-            "space": str(volume.metadata.get("space", "unknown")), "units": "source intensity"}
-    return _assemble(parts, transform=volume.transform, background=0.0, grid_class=GridClass.FOG_VOLUME,
+            "space": str(volume.metadata.get("space", "unknown")),
+            "units": "source intensity" if m.kind is DensityKind.RAW else "0-1",
+            "density_mapping": m.label(), "density_transform": "input" if transform is None else "surface",
+            "density_air_below": "none" if air_below is None else air_below}
+    return _assemble(parts, transform=out_transform, background=background, grid_class=GridClass.FOG_VOLUME,
                      name=name, metadata=meta)
+
+
+def _resampled_density(volume: Volume, tout: Transform, chunk: int, blocks) -> list:
+    """Leaves of the volume resampled trilinearly at the voxel centres of ``tout``, ``chunk``
+    output planes at a time (only the input planes each chunk reaches are read)."""
+    from scipy import ndimage
+
+    d = volume.data
+    shape = np.array(d.shape)
+    lo, hi = _box_to_output(volume, tout, np.zeros(3), shape - 1.0)
+    lo = (lo // LEAF_DIM) * LEAF_DIM
+    hi = -(-(hi + 1) // LEAF_DIM) * LEAF_DIM  # exclusive, block aligned
+    ny, nz = int(hi[1] - lo[1]), int(hi[2] - lo[2])
+    parts = []
+    for x0 in range(int(lo[0]), int(hi[0]), chunk):
+        x1 = min(int(hi[0]), x0 + chunk)
+        ijk = np.stack(np.meshgrid(np.arange(x0, x1), np.arange(lo[1], hi[1]), np.arange(lo[2], hi[2]),
+                                   indexing="ij"), -1).reshape(-1, 3)
+        uvw = volume.transform.world_to_index(tout.index_to_world(ijk))
+        inside = np.all((uvw >= -0.5) & (uvw <= shape - 0.5), axis=1)
+        if not inside.any():
+            continue
+        a = np.maximum(np.floor(uvw[inside].min(0)).astype(np.int64), 0)
+        b = np.minimum(np.ceil(uvw[inside].max(0)).astype(np.int64) + 1, shape)
+        sub = np.asarray(d[a[0]:b[0], a[1]:b[1], a[2]:b[2]], dtype=np.float32)
+        raw = ndimage.map_coordinates(sub, (uvw - a).T, order=1, mode="nearest").astype(np.float32)
+        raw = raw.reshape(x1 - x0, ny, nz)
+        parts.append(blocks(raw, inside.reshape(x1 - x0, ny, nz), (x0, int(lo[1]), int(lo[2])), None))
+    return parts
 
 
 # ---------------------------------------------------------------------------------
@@ -585,6 +672,7 @@ def _labels_to_do(volume: Volume, label) -> list[int]:
     return out
 
 
+@staged("scan: signed distances")
 def scan_to_sdf(
     volume: Volume,
     *,
@@ -595,6 +683,9 @@ def scan_to_sdf(
     method: Method | str = Method.REINIT,
     sigma=None,
     keep_density: bool = True,
+    density: DensityMapping | str | None = None,
+    density_on_surface: bool = False,
+    air_below: float | None = None,
     slab_memory: int | None = None,
     ijk_box=None,
 ) -> GridSet:
@@ -630,6 +721,13 @@ def scan_to_sdf(
         segmentations with any method.
     keep_density : bool
         Also return the intensities as a ``density`` fog grid on the input transform.
+    density : DensityMapping or str, optional
+        What the density grid holds: ``raw`` (default), ``normalized`` or
+        ``window=LO,HI`` (see :func:`density_grid`).
+    density_on_surface : bool
+        Resample the density onto the surface grid's transform.
+    air_below : float, optional
+        Scan values below this are air: inactive background in the density grid.
     slab_memory : int, optional
         Working-memory target of ``reinit``, bytes (default :data:`SLAB_BYTES`):
         the band is computed in slabs of output planes (multiples of 8) sized to
@@ -667,6 +765,11 @@ def scan_to_sdf(
         raise InvalidInputError(f"volume must be a Volume (see read_volume), got {type(volume).__name__}")
     src = volume.source
     method = _coerce_method(method)
+    dmap = parse_density("raw" if density is None else density)
+    if not isinstance(density_on_surface, bool):
+        raise InvalidInputError(f"{src}: density_on_surface must be a bool, got {density_on_surface!r}")
+    if density_on_surface and ijk_box is not None:
+        raise InvalidInputError(f"{src}: density_on_surface cannot be combined with an ijk_box (a split)")
     if ijk_box is not None:
         ijk_box = check_ijk_box(ijk_box)
         reason = clip_refusal(method=method)
@@ -692,6 +795,7 @@ def scan_to_sdf(
         "method": method.value,
         "sign": "negative where density > iso",
         "units": "mm",
+        "unit": "mm",
     }
     d = volume.data
     shape = np.array(volume.shape)
@@ -779,7 +883,8 @@ def scan_to_sdf(
         raise InvalidInputError(f"{src}: no label has a surface after the pre-filter; try sigma=0")
     if keep_density:
         pick = None if ijk_box is None else _density_leaves_in(volume, tout, ijk_box)
-        grids.append(density_grid(volume, leaves=pick))
+        grids.append(density_grid(volume, leaves=pick, mapping=dmap, air_below=air_below,
+                                  transform=tout if density_on_surface else None))
     gmeta = {"source": src, "converter": "distmap.converters.scan"}
     if skipped:
         gmeta["skipped"] = ",".join(skipped)
@@ -787,7 +892,8 @@ def scan_to_sdf(
 
 
 def convert_file(path, *, voxel_size=None, half_width: float = 3.0, iso=None, label=None, sigma=None,
-                 method=None, slab_memory=None, ijk_box=None) -> GridSet:
+                 method=None, slab_memory=None, density=None, density_on_surface=None, air_below=None,
+                 ijk_box=None) -> GridSet:
     """Read a scan (see :func:`read_volume`) and convert it with :func:`scan_to_sdf`.
 
     ``iso`` and ``label`` may be strings as a command line gives them
@@ -807,7 +913,8 @@ def convert_file(path, *, voxel_size=None, half_width: float = 3.0, iso=None, la
             raise InvalidInputError(f"{path}: label must be an int or 'all', got {label!r}") from exc
     return scan_to_sdf(vol, iso=iso, label=label, voxel_size=voxel_size, half_width=half_width,
                        method=Method.REINIT if method is None else method, sigma=sigma,
-                       slab_memory=slab_memory, ijk_box=ijk_box)
+                       slab_memory=slab_memory, density=density, density_on_surface=bool(density_on_surface),
+                       air_below=air_below, ijk_box=ijk_box)
 
 
 def clip_refusal(*, method=None, **options) -> str | None:

@@ -245,8 +245,11 @@ class Grid:
         cls,
         array,
         *,
-        transform: Transform,
-        background: float,
+        transform: Transform | None = None,
+        background: float | None = None,
+        voxel_size: float | None = None,
+        origin=None,
+        half_width: float = 3.0,
         ijk_min=(0, 0, 0),
         active=None,
         grid_class: GridClass | str = GridClass.LEVEL_SET,
@@ -264,18 +267,52 @@ class Grid:
         Parameters
         ----------
         array : (X, Y, Z) array_like of float
-        transform : Transform
-        background : float
+            Values, world units for a level set (negative inside).
+        transform : Transform, optional
+            Index to world. Or give ``voxel_size`` (and ``origin``) for a uniform one.
+        background : float, optional
+            Default for a level set ``half_width * voxel_size`` (as pyopenvdb's
+            ``copyFromArray`` into a level set with a linear transform), else 0.
+        voxel_size : float, optional
+            Instead of ``transform``: voxel edge, world units.
+        origin : (3,) float, optional
+            With ``voxel_size``: the world position of ``array[0, 0, 0]`` (default the
+            world origin).
+        half_width : float
+            Band half-width in voxels, for the default background (3, OpenVDB's).
         ijk_min : (3,) int
             Index of ``array[0, 0, 0]``.
         active : (X, Y, Z) array_like of bool, optional
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> from distmap.formats.grid import Grid
+        >>> x = np.arange(-8, 8) * 0.25
+        >>> phi = np.sqrt(x[:, None, None]**2 + x[None, :, None]**2 + x[None, None, :]**2) - 1.0
+        >>> g = Grid.from_dense(phi, voxel_size=0.25, origin=(-2.0, -2.0, -2.0))
+        >>> g.background, g.half_width
+        (0.75, 3.0)
+        >>> [float(c) for c in g.transform.index_to_world([0, 0, 0])]
+        [-2.0, -2.0, -2.0]
         """
+        grid_class = GridClass(grid_class)
+        if transform is None:
+            if voxel_size is None:
+                raise InvalidInputError("give transform, or voxel_size (and origin)")
+            # ``origin`` places array[0, 0, 0], which sits at index ijk_min.
+            o = np.zeros(3) if origin is None else np.asarray(origin, dtype=np.float64).reshape(3)
+            o = o - float(voxel_size) * np.asarray(ijk_min, dtype=np.float64).reshape(3)
+            transform = Transform.uniform(voxel_size, origin=o)
+        elif voxel_size is not None or origin is not None:
+            raise InvalidInputError("give transform, or voxel_size and origin, not both")
+        if background is None:
+            background = float(half_width) * transform.voxel_size if grid_class is GridClass.LEVEL_SET else 0.0
         a = np.asarray(array)
         if a.ndim != 3:
             raise InvalidInputError(f"array must be 3-D, got shape {a.shape}")
         if a.dtype not in (np.float32, np.float64):
             a = a.astype(np.float32)
-        grid_class = GridClass(grid_class)
         lo = np.asarray(ijk_min, dtype=np.int64).reshape(3)
         if active is None:
             if grid_class is GridClass.LEVEL_SET:

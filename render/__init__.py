@@ -33,6 +33,7 @@ _EXPORTS = {
     "turntable": "camera",
     "write_png": "png",
     "write_exr": "exr",
+    "write_image": "image",
     "Estimator": "normals",
     "estimate_normals": "normals",
     "evaluate_phantom": "evaluate",

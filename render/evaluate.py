@@ -29,6 +29,8 @@ import numpy as np
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import Grid, GridClass, GridSet
 from distmap.formats.transform import Transform
+from distmap.progress import staged
+from distmap.progress import step as _progress_step
 from distmap.render.camera import Camera
 from distmap.render.normals import Estimator, _check_sigma, _coerce_estimator, estimate_gradient
 from distmap.render.raycast import default_camera, trace_surface
@@ -446,6 +448,7 @@ def local_thickness(truth, points, normals, *, voxel_size: float, reach_voxels: 
     return out
 
 
+@staged("evaluate: normal and position error", total=7)  # the steps marked below
 def evaluate(grid, truth, *, estimators=("cd2", "cd4", "bspline"), samples: int = 20000, seed: int = 0,
              sigma: float = 1.0, isovalue: float | None = None, edge_angle_deg: float = 30.0,
              eikonal_samples: int = 100_000, sign_samples: int = 20_000,
@@ -504,12 +507,14 @@ def evaluate(grid, truth, *, estimators=("cd2", "cd4", "bspline"), samples: int 
     h = g.voxel_size
 
     points, true_n = tr.sample_surface(samples, rng, spacing=h, bounds=g.bbox_world)
+    _progress_step(f"{samples} surface samples")
     errors = {}
     est_normals = {}
     for e in ests:
         gr = estimate_gradient(g, points, estimator=e, sigma=sigma) * outward
         est_normals[str(e)] = gr
         errors[str(e)] = angle_deg(gr, true_n)
+    _progress_step("normals " + ", ".join(str(e) for e in ests))
 
     phi = g.sample_trilinear(points)
     if level_set:
@@ -520,8 +525,10 @@ def evaluate(grid, truth, *, estimators=("cd2", "cd4", "bspline"), samples: int 
             gr = estimate_gradient(g, points, estimator=Estimator.CD2)
         with np.errstate(invalid="ignore", divide="ignore"):
             pos = np.abs(phi - iso) / np.linalg.norm(gr, axis=1) / h
+    _progress_step("positions")
 
     edge = tr.edge_distance(points, angle_deg=edge_angle_deg)
+    _progress_step("sharp-edge distances")
     edge_vox = None if edge is None else np.asarray(edge, dtype=np.float64) / h
 
     facet = None
@@ -532,8 +539,11 @@ def evaluate(grid, truth, *, estimators=("cd2", "cd4", "bspline"), samples: int 
         ref_err = {k: angle_deg(v, ref_n) for k, v in est_normals.items()}
 
     eik = _eikonal(g, rng, int(eikonal_samples)) if level_set else None
+    _progress_step("eikonal residual")
     sign = _sign_errors(g, tr, rng, int(sign_samples), iso, float(sign_tolerance_voxels))
+    _progress_step("sign errors")
     thick = local_thickness(tr, points, true_n, voxel_size=h)
+    _progress_step("local thickness")
 
     info = {"name": g.name, "class": g.grid_class.value, "voxel_size": h, "background": g.background,
             "half_width": g.half_width if level_set else None, "active_voxels": g.active_voxels}

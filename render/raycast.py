@@ -30,6 +30,7 @@ import numpy as np
 from distmap._jit import get_num_threads
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import TILE_SPANS, Grid, GridClass, GridSet, as_gridset
+from distmap.progress import stage
 from distmap.render import _kernels as _k
 from distmap.render.camera import Camera, Projection, frame_bbox, image_size
 from distmap.render.normals import Estimator, _check_sigma, estimator_code, field_sign, grid_arrays
@@ -773,16 +774,18 @@ def render_grid(grids_or_grid, *, size=(512, 512), mode: Mode | str | None = Non
     lights = default_lights(camera) if lights is None else tuple(lights)
     _light_arrays(lights)
 
-    if mode is Mode.SURFACE:
-        rgba = _render_surface(target, camera, w, h, normals=normals, sigma=sigma, isovalue=isovalue,
-                               lights=lights, material=material)
-    else:
-        rgba = _render_volume(
-            surface, dens, camera, w, h, est=est, sigma=sigma, lights=lights, material=material,
-            color_lut=color_lut, opacity_lut=opacity_lut, lut_range=lut_range,
-            classification=_coerce(Classification, classification, "classification"), step_voxels=step_voxels,
-            max_opacity=max_opacity, surface_width_voxels=surface_width_voxels, interior_only=interior_only,
-        )
+    with stage(f"render: {mode.value}, {w}x{h} pixels"):
+        if mode is Mode.SURFACE:
+            rgba = _render_surface(target, camera, w, h, normals=normals, sigma=sigma, isovalue=isovalue,
+                                   lights=lights, material=material)
+        else:
+            rgba = _render_volume(
+                surface, dens, camera, w, h, est=est, sigma=sigma, lights=lights, material=material,
+                color_lut=color_lut, opacity_lut=opacity_lut, lut_range=lut_range,
+                classification=_coerce(Classification, classification, "classification"),
+                step_voxels=step_voxels, max_opacity=max_opacity, surface_width_voxels=surface_width_voxels,
+                interior_only=interior_only,
+            )
     rgba = rgba.reshape(h, w, 4)
     if bgc is None:
         return rgba.astype(np.float32)
