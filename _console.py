@@ -5,7 +5,7 @@ and ETA (rich, when installed); otherwise plain timestamped lines on stderr, one
 a stage starts, "<stage> completed in X ms" when it ends (as OpenVDB's ``vdb_tool``
 logs), and a line with percent and ETA at most every few seconds in between.
 
-Verbosity: 0 (``-q``) shows nothing but warnings and errors; 1 (default) the outer two
+Verbosity: 0 (``-q``) shows nothing but warnings and errors; 1 (default) the outer three
 levels of stages; 2 (``-v``) every stage and the time of each named step.
 """
 
@@ -19,6 +19,8 @@ from distmap.progress import Stage
 
 __all__ = ["LineReporter", "make_reporter", "warn"]
 
+#: Deepest stage shown without -v (0: the command; 1: a converter; 2: its parts, as CAD's exact distances).
+_DEFAULT_DEPTH = 2
 #: Seconds between two progress lines of one stage on a pipe.
 _LINE_INTERVAL = 2.0
 
@@ -47,7 +49,7 @@ class LineReporter:
         self._steps: dict[int, int] = {}
 
     def _shown(self, s: Stage) -> bool:
-        return self.verbosity >= 2 or s.depth <= 1
+        return self.verbosity >= 2 or s.depth <= _DEFAULT_DEPTH
 
     def _print(self, s: Stage, text: str) -> None:
         print(f"{_stamp()} {'  ' * s.depth}{text}", file=self.stream, flush=True)
@@ -97,7 +99,7 @@ class _RichReporter:
         self._open = 0
 
     def _shown(self, s: Stage) -> bool:
-        return self.verbosity >= 2 or s.depth <= 1
+        return self.verbosity >= 2 or s.depth <= _DEFAULT_DEPTH
 
     def stage_started(self, s: Stage) -> None:
         if not self._shown(s):

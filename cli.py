@@ -357,13 +357,11 @@ def _cmd_convert(args) -> int:
 
             options.pop("resolution")
             options.pop("voxel_unit")
-            with stage(f"converting for {args.max_normal_error:g} deg"):
-                planned = convert_for_normal_error(args.input, args.max_normal_error, half_width=args.half_width,
-                                                   **options)
+            planned = convert_for_normal_error(args.input, args.max_normal_error, half_width=args.half_width,
+                                               **options)
             grids = planned.grids
         else:
-            with stage("converting"):
-                grids = convert_path(args.input, voxel_size=voxel_size, half_width=args.half_width, **options)
+            grids = convert_path(args.input, voxel_size=voxel_size, half_width=args.half_width, **options)
         timings["convert_s"] = time.perf_counter() - t0
         t1 = time.perf_counter()
         with stage(f"writing {args.output}"):
@@ -533,10 +531,7 @@ def _cmd_evaluate(args) -> int:
 def _cmd_samples(args) -> int:
     from distmap.pipeline import headline, run_samples
 
-    from distmap.progress import stage
-
-    with stage(f"samples {args.folder} -> {args.output}"):
-        summary = run_samples(args.folder, args.output)
+    summary = run_samples(args.folder, args.output)  # a stage per asset, which the reporter shows
     ok = [rec["status"] == "converted" for rec in summary["assets"]]
     for rec, good in zip(summary["assets"], ok):
         status = "ok" if good else f"FAILED: {rec['error']}"

@@ -28,6 +28,7 @@ from enum import StrEnum
 import numpy as np
 
 from distmap.errors import InvalidInputError
+from distmap.progress import staged
 from distmap.render.normals import Estimator, _coerce_estimator
 from distmap.render.truth import MeshTruth, truth_from_source
 
@@ -291,6 +292,7 @@ class ErrorTargetResult:
     attempts: list
 
 
+@staged("normal-error target: voxel size, conversion, check")
 def convert_for_normal_error(path, max_normal_error_deg: float, *, estimator: Estimator | str = "cd2",
                              statistic: Statistic | str = "mean", half_width: float | None = None,
                              check: bool = True, max_refinements: int = 3, samples: int = 20000,

@@ -32,19 +32,19 @@ def _obj(path, v, f):
 def _timed_run(argv, cwd=REPO):
     """Run ``distmap ARGV`` with stderr to a pipe; (seconds to each stderr line, total seconds, rc, stdout)."""
     t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "distmap", *argv], cwd=cwd, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, env={**os.environ, "COLUMNS": "200"})
     lines = []
+    with subprocess.Popen([sys.executable, "-m", "distmap", *argv], cwd=cwd, stdout=subprocess.PIPE,
+                          stderr=subprocess.PIPE, text=True) as proc:
 
-    def read():
-        for line in proc.stderr:
-            lines.append((time.perf_counter() - t0, line.rstrip("\n")))
+        def read():
+            for line in proc.stderr:
+                lines.append((time.perf_counter() - t0, line.rstrip("\n")))
 
-    reader = threading.Thread(target=read)
-    reader.start()
-    out = proc.stdout.read()
-    rc = proc.wait()
-    reader.join()
+        reader = threading.Thread(target=read)
+        reader.start()
+        out = proc.stdout.read()
+        rc = proc.wait()
+        reader.join()
     return lines, time.perf_counter() - t0, rc, out
 
 
@@ -253,3 +253,127 @@ def test_mesh_takes_unit_with_scale(tmp_path, capsys):
     # Without --unit a mesh's unit is unknown, and the metadata says so.
     assert main(["convert", str(src), "-o", str(out), "--voxel-size", "100", "-q"]) == 0
     assert vdb.read(out).surface.metadata["unit"] == "model"
+
+
+INCH_BOX = """\
+from OCP.BRepPrimAPI import BRepPrimAPI_MakeBox
+from OCP.IFSelect import IFSelect_RetDone
+from OCP.Interface import Interface_Static
+from OCP.STEPControl import STEPControl_AsIs, STEPControl_Controller, STEPControl_Writer
+
+STEPControl_Controller.Init_s()
+Interface_Static.SetCVal_s("write.step.unit", "INCH")  # before the writer reads it
+w = STEPControl_Writer()
+assert w.Transfer(BRepPrimAPI_MakeBox(25.4, 50.8, 76.2).Shape(), STEPControl_AsIs) == IFSelect_RetDone
+assert w.Write({path!r}) == IFSelect_RetDone
+"""
+
+
+@pytest.fixture(scope="module")
+def inch_step(tmp_path_factory):
+    """A 1 x 2 x 3 inch box written by OCCT's STEP writer in inches (its own process: the unit is global)."""
+    pytest.importorskip("OCP")
+    path = tmp_path_factory.mktemp("cad") / "box_in.step"
+    subprocess.run([sys.executable, "-c", INCH_BOX.format(path=str(path))], check=True, capture_output=True)
+    text = path.read_text()
+    assert "INCH" in text and "(0.,0.,3.)" in text  # really inches in the file
+    return path
+
+
+def _face_centres(lo, hi):
+    """The centres of the six faces of the box [lo, hi], (6, 3)."""
+    c = (np.asarray(lo) + hi) / 2
+    out = []
+    for axis in range(3):
+        for end in (lo, hi):
+            p = c.copy()
+            p[axis] = end[axis]
+            out.append(p)
+    return np.array(out)
+
+
+def test_cad_in_inches_comes_out_in_millimetres(inch_step, tmp_path, capsys):
+    from distmap.converters.cad import read_cad
+
+    out = tmp_path / "box.vdb"
+    assert main(["convert", str(inch_step), "-o", str(out), "--voxel-size", "1mm"]) == 0
+    assert "surface: level_set, voxel 1 mm," in capsys.readouterr().out
+    g = vdb.read(out).surface
+    assert g.metadata["unit"] == "mm" and g.voxel_size == pytest.approx(1.0)
+    # OCCT's own bounding box of the part, in millimetres: the inside voxels fill it to a voxel.
+    lo, hi = read_cad(inch_step, unit="mm").bounds()
+    np.testing.assert_allclose(lo, [0, 0, 0], atol=1e-6)
+    np.testing.assert_allclose(hi, [25.4, 50.8, 76.2], atol=1e-6)
+    # The zero level set passes through the centres of the six faces of that box (to a
+    # hundredth of a voxel: a box's faces are exact in any tessellation), in millimetres.
+    np.testing.assert_allclose(g.sample_trilinear(_face_centres(lo, hi)), 0.0, atol=0.01)
+    assert g.sample_trilinear([(lo + hi) / 2])[0] < -2.0  # and it is inside
+    assert main(["info", str(out)]) == 0
+    assert "    unit: mm\n" in capsys.readouterr().out
+    # --unit model keeps the file's inches; --unit m gives metres.
+    for unit, h, scale in (("model", 1 / 25.4, 1 / 25.4), ("m", 0.001, 0.001)):
+        assert main(["convert", str(inch_step), "-o", str(out), "--voxel-size", "1mm", "--unit", unit, "-q"]) == 0
+        g = vdb.read(out).surface
+        assert g.metadata["unit"] == ("in" if unit == "model" else unit)
+        assert g.voxel_size == pytest.approx(h)
+        np.testing.assert_allclose(g.sample_trilinear(_face_centres(lo * scale, hi * scale)), 0.0,
+                                   atol=0.01 * scale)
+
+
+# -- scans for renderers --------------------------------------------------------------------
+def _ramp_volume(tmp_path):
+    """A CT-like volume (1 x 1 x 1.5 mm): air -1000 HU around a ball of 1000 HU, plus a linear
+    ramp along x, so trilinear resampling has an exact answer."""
+    from distmap.formats.volumes import Volume
+
+    shape = (40, 40, 28)
+    ijk = np.indices(shape).astype(np.float64)
+    xyz = np.stack([ijk[0] * 1.0, ijk[1] * 1.0, ijk[2] * 1.5])
+    r = np.linalg.norm(xyz - np.array([20.0, 20.0, 20.25])[:, None, None, None], axis=0)
+    data = np.where(r < 12.0, 1000.0, -1000.0) + 5.0 * ijk[0]
+    return Volume(data.astype(np.float32), np.diag([1.0, 1.0, 1.5, 1.0]), source=str(tmp_path / "ramp"))
+
+
+def test_density_mappings_are_exact_and_recorded(tmp_path):
+    from distmap.converters.scan import scan_to_sdf
+
+    vol = _ramp_volume(tmp_path)
+    d = np.asarray(vol.data)
+    raw = scan_to_sdf(vol, iso=0.0)["density"]
+    assert raw.metadata["density_mapping"] == "raw" and raw.active_voxels == d.size  # the whole box today
+    ijk, val = raw.active_ijk()
+    np.testing.assert_array_equal(val, d[tuple(ijk.T)])
+    norm = scan_to_sdf(vol, iso=0.0, density="normalized")["density"]
+    ijk, val = norm.active_ijk()
+    np.testing.assert_allclose(val, (d[tuple(ijk.T)] - d.min()) / (d.max() - d.min()), atol=1e-6)
+    win = scan_to_sdf(vol, iso=0.0, density="window=-200,1200", air_below=-500.0)["density"]
+    assert win.metadata["density_mapping"] == "window=-200,1200" and win.metadata["density_air_below"] == -500.0
+    ijk, val = win.active_ijk()
+    assert win.active_voxels == int(np.count_nonzero(d >= -500.0))  # air is not active
+    np.testing.assert_allclose(val, np.clip((d[tuple(ijk.T)] + 200) / 1400, 0, 1), atol=1e-6)
+    assert win.leaf_count < raw.leaf_count // 2  # whole blocks of air are no leaves
+    assert win.background == 0.0 and win.sample_nearest([[1.0, 1.0, 1.5]])[0] == 0.0
+
+
+def test_density_on_the_surface_transform(tmp_path):
+    from distmap.converters.scan import scan_to_sdf
+
+    vol = _ramp_volume(tmp_path)
+    gs = scan_to_sdf(vol, iso=0.0, density_on_surface=True)
+    s, dens = gs["surface"], gs["density"]
+    np.testing.assert_array_equal(dens.transform.matrix, s.transform.matrix)
+    assert dens.metadata["density_transform"] == "surface"
+    ijk, val = dens.active_ijk()
+    uvw = vol.transform.world_to_index(dens.transform.index_to_world(ijk))
+    # Inside the ball, away from its edge, the values are the linear ramp: trilinear is exact there.
+    deep = np.linalg.norm(dens.transform.index_to_world(ijk) - [20.0, 20.0, 20.25], axis=1) < 10.0
+    deep &= np.all((uvw >= 0) & (uvw <= np.array(vol.shape) - 1), axis=1)
+    assert deep.sum() > 1000
+    np.testing.assert_allclose(val[deep], 1000.0 + 5.0 * uvw[deep, 0], rtol=1e-6)
+
+
+def test_cli_density_options(tmp_path, capsys):
+    out = tmp_path / "ct.vdb"
+    with pytest.raises(SystemExit):
+        main(["convert", "samples/phantom_ct.nii.gz", "-o", str(out), "--density", "window=5,1"])
+    assert "HI > LO" in capsys.readouterr().err
