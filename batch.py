@@ -1029,7 +1029,8 @@ def _evaluate(surface, truth: Path, samples: int):
                   or _optional("distmap.render.truth", "truth_from_source"))
     if evaluate is None or truth_from is None:
         return None
-    return evaluate(surface, truth_from(truth), samples=samples).to_dict()
+    # A CAD truth is read in the unit the grid was converted to.
+    return evaluate(surface, truth_from(truth, unit=surface.metadata.get("unit")), samples=samples).to_dict()
 
 
 def run_asset(spec: AssetSpec, out_dir, *, key: str, evaluate: bool = False, thumbnails: bool = True,

@@ -499,7 +499,8 @@ def _cmd_evaluate(args) -> int:
             with stage(f"reading {args.grid}"):
                 grid = read_path(args.grid).surface
             with stage(f"ground truth from {args.truth}"):
-                truth = truth_from_source(args.truth)
+                # A CAD file is read in the grid's unit (convert writes CAD in mm unless --unit).
+                truth = truth_from_source(args.truth, unit=grid.metadata.get("unit"))
             result = evaluate(grid, truth, samples=args.samples)
         d = result.to_dict()
         if args.json_out is not None:

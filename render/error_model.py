@@ -358,7 +358,7 @@ def convert_for_normal_error(path, max_normal_error_deg: float, *, estimator: Es
     target = _positive(max_normal_error_deg, "max_normal_error_deg")
     if isinstance(max_refinements, bool) or not isinstance(max_refinements, int) or max_refinements < 0:
         raise InvalidInputError(f"max_refinements must be a non-negative integer, got {max_refinements!r}")
-    truth = truth_from_source(path)
+    truth = truth_from_source(path, unit=options.get("unit"))  # a CAD part in the unit it is converted to
     plan = plan_voxel_size(truth, target, estimator=estimator, statistic=statistic)
     if not math.isfinite(plan.voxel_size):
         raise InvalidInputError(f"{path}: the surface has no curvature, so the normal-error model sets no voxel "

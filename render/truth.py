@@ -752,7 +752,7 @@ def _mesh_arrays(obj):
     return v, f
 
 
-def truth_from_source(path_or_shape, *, reference: Truth | None = None) -> Truth:
+def truth_from_source(path_or_shape, *, reference: Truth | None = None, unit: str | None = None) -> Truth:
     """Ground truth from a source.
 
     Parameters
@@ -770,6 +770,10 @@ def truth_from_source(path_or_shape, *, reference: Truth | None = None) -> Truth
         object with ``sample_surface`` and ``normals_near`` is delegated to as well.
     reference : Truth, optional
         For meshes: the analytic shape they tessellate.
+    unit : str, optional
+        For CAD files: the length unit to read the geometry in (the grid's metadata
+        ``unit``, so a grid converted to millimetres is compared with millimetres);
+        None or ``model``: the file's own.
 
     Raises
     ------
@@ -795,7 +799,9 @@ def truth_from_source(path_or_shape, *, reference: Truth | None = None) -> Truth
             return MeshTruth(v, f, reference=reference, name=p.name)
         if name.endswith(_CAD_SUFFIXES + _SCRIPT_SUFFIXES):
             mod = _import("distmap.converters.cad", "CAD files and build123d scripts")
-            return DelegateTruth(mod.CadSurface(p), name=p.name)
+            if unit in (None, "model"):
+                return DelegateTruth(mod.CadSurface(p), name=p.name)
+            return DelegateTruth(mod.CadSurface(mod.read_cad(p, unit=unit)), name=p.name)
         raise UnsupportedFormatError(
             f"{p}: no ground truth for this kind of file; use an implicit scene (.toml), a mesh "
             f"({', '.join(_MESH_SUFFIXES)}), a CAD file ({', '.join(_CAD_SUFFIXES)}) or a build123d "

@@ -79,7 +79,9 @@ def _wire_assembly(path):
 def test_separate_grids_are_named_after_the_step_products(tmp_path, capsys):
     src = CAD / "vtkdata_red_cube_blue_cylinder.step"  # metres: a 10 mm cube at x <= 0, a cylinder at x >= 5 mm
     out = tmp_path / "parts.vdb"
-    assert main(["convert", str(src), "-o", str(out), "--voxel-size", "1mm", "--assembly", "separate"]) == 0
+    # --unit model: the file's metres (the command line's default is mm, tested in test_cli_usability).
+    assert main(["convert", str(src), "-o", str(out), "--voxel-size", "1mm", "--assembly", "separate",
+                 "--unit", "model"]) == 0
     printed = capsys.readouterr().out
     assert "red_cube: level_set, voxel 0.001" in printed and "blue_cylinder: level_set" in printed
     grids = vdb.read(out)
@@ -94,7 +96,8 @@ def test_separate_grids_are_named_after_the_step_products(tmp_path, capsys):
     assert cyl.sample_trilinear([[0.01, 0.005, 0.005]])[0] < 0  # the cylinder's own centre
 
     union = tmp_path / "union.vdb"
-    assert main(["convert", str(src), "-o", str(union), "--voxel-size", "1mm", "--assembly", "union"]) == 0
+    assert main(["convert", str(src), "-o", str(union), "--voxel-size", "1mm", "--assembly", "union",
+                 "--unit", "model"]) == 0
     (g,) = vdb.read(union).grids
     assert g.name == "surface" and float(g.sample_trilinear(p)[0]) == pytest.approx(-0.0005, abs=1e-6)
 
@@ -119,7 +122,8 @@ def test_exact_normals_agree_with_brep_normals(tmp_path, capsys):
 
     src = SAMPLES / "axom_tet.step"  # centimetres
     out = tmp_path / "tet.vdb"
-    assert main(["convert", str(src), "-o", str(out), "--voxel-size", "2.5mm", "--normals", "exact"]) == 0
+    assert main(["convert", str(src), "-o", str(out), "--voxel-size", "2.5mm", "--normals", "exact",
+                 "--unit", "model"]) == 0
     grids = vdb.read(out)
     assert {g.name for g in grids.grids} == {"surface", "normal_x", "normal_y", "normal_z"}
     g = grids.surface
@@ -177,7 +181,8 @@ def test_bad_cad_input_exits_2_names_the_file_and_writes_nothing(tmp_path, capsy
     else:
         src.write_text(textwrap.dedent(make))
     out = tmp_path / "out.vdb"
-    assert main(["convert", str(src), "-o", str(out), "--voxel-size", "0.5"]) == 2
+    # -q: no progress lines on stderr before the error (a slow first read may print them).
+    assert main(["convert", str(src), "-o", str(out), "--voxel-size", "0.5", "-q"]) == 2
     err = capsys.readouterr().err
     assert err.startswith("distmap convert: error: ") and str(src) in err and match in err
     assert list(tmp_path.iterdir()) == [src]

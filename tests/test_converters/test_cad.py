@@ -1075,7 +1075,9 @@ def test_cli_converts_a_step_file_with_units(tmp_path, capsys, extra):
     from distmap.formats import npz
 
     out = tmp_path / "tet.npz"
-    assert main(["convert", str(SAMPLES / "axom_tet.step"), "-o", str(out), "--voxel-size", "2.5mm"] + extra) == 0
+    # --unit model: the file's centimetres (the command line's default is mm).
+    assert main(["convert", str(SAMPLES / "axom_tet.step"), "-o", str(out), "--voxel-size", "2.5mm", "--unit", "model"]
+                + extra) == 0
     assert "surface: level_set, voxel 0.25" in capsys.readouterr().out
     meta = npz.read(out).surface.metadata
     assert meta["unit"] == "cm" and meta["cad_exact"] is bool(extra)
