@@ -558,6 +558,24 @@ examples:
 manifest.csv:  path,voxel_size,resolution,half_width,sign,format,name
                parts/bracket.step,0.2mm,,3,,nvdb,bracket
                scans/head.nii.gz,,192,,,,
+
+manifest.toml (paths relative to it; [defaults] apply to every asset):
+  [defaults]
+  half_width = 3
+  format = "vdb"
+
+  [[asset]]
+  path = "parts/bracket.step"
+  voxel_size = "0.2mm"            # a number (model units) or with a unit
+  name = "bracket"                # output base name
+  truth = "parts/bracket.step"    # with --evaluate: evaluate against this
+  options = { exact = true }      # converter options, by their library names
+
+  [[asset]]
+  path = "scans/head.nii.gz"
+  resolution = 192
+  iso = 300                       # a converter option given directly
+  timeout = 600                   # seconds
 """
 
 

@@ -377,3 +377,42 @@ def test_cli_density_options(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["convert", "samples/phantom_ct.nii.gz", "-o", str(out), "--density", "window=5,1"])
     assert "HI > LO" in capsys.readouterr().err
+
+
+# -- help -----------------------------------------------------------------------------------
+def test_each_command_has_its_own_examples_and_render_explains_its_choices(capsys):
+    from distmap.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    epilogs = {name: command.epilog for name, command in sub.choices.items()}
+    assert all(epilogs.values()) and len(set(epilogs.values())) == len(epilogs)  # none repeats another
+    for name, text in epilogs.items():
+        assert f"distmap {name} " in text or f"./run.sh {name}" in text, name
+    with pytest.raises(SystemExit):
+        main(["render", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "sphere-trace the zero level set" in text and "central differences" in text and "B-spline" in text
+
+
+def test_the_manifest_formats_in_batch_help_parse(tmp_path):
+    import tomllib
+
+    from distmap.batch import load_manifest
+    from distmap.cli import BATCH_EXAMPLES
+
+    toml_text = BATCH_EXAMPLES.split("manifest.toml", 1)[1].split("\n", 1)[1]
+    (tmp_path / "parts").mkdir()
+    (tmp_path / "scans").mkdir()
+    (tmp_path / "parts" / "bracket.step").write_text("x")
+    (tmp_path / "scans" / "head.nii.gz").write_text("x")
+    manifest = tmp_path / "library.toml"
+    manifest.write_text("\n".join(line[2:] for line in toml_text.splitlines()))
+    tomllib.loads(manifest.read_text())
+    defaults, rows = load_manifest(manifest)
+    assert defaults["half_width"] == 3 and [r["path"].name for r in rows] == ["bracket.step", "head.nii.gz"]
+    csv_text = BATCH_EXAMPLES.split("manifest.csv:", 1)[1].split("\n\n", 1)[0]
+    csv = tmp_path / "library.csv"
+    csv.write_text("\n".join(line.strip() for line in csv_text.splitlines()) + "\n")
+    _, rows = load_manifest(csv)
+    assert [r["path"].name for r in rows] == ["bracket.step", "head.nii.gz"]
