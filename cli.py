@@ -225,9 +225,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "ray caster, compositing the 'density' grid (or one made from the level set) front to "
                         "back through a colour and opacity table")
     r.add_argument("--normals", choices=("cd2", "cd4", "bspline"), default="cd2",
-                   help="how shading normals are estimated from the grid: cd2 central differences (the "
-                        "patent's), cd4 fourth-order differences (smoother on fine grids), bspline the "
-                        "gradient of a cubic B-spline fit (smoothest, slowest)")
+                   help="how shading normals are estimated from the grid: cd2 central differences one "
+                        "voxel either side (the patent's), cd4 fourth-order central differences (more accurate "
+                        "on smooth surfaces, twice the samples), bspline the derivative of the approximating "
+                        "cubic B-spline over 4x4x4 voxels (smoothest, slowest)")
     r.add_argument("--bits", type=int, choices=(8, 16), default=8, help="PNG bits per channel")
     r.add_argument("--exr-type", choices=("half", "float"), default="half",
                    help="an .exr output (linear, unclipped, uncompressed): half or float samples")
