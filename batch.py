@@ -1158,7 +1158,8 @@ def _evaluate(surface, truth: Path, samples: int, viewer: Path | None = None):
                   or _optional("distmap.render.truth", "truth_from_source"))
     if evaluate is None or truth_from is None:
         return None
-    tr = truth_from(truth)
+    # A CAD truth is read in the unit the grid was converted to.
+    tr = truth_from(truth, unit=surface.metadata.get("unit"))
     result = evaluate(surface, tr, samples=samples)
     if viewer is not None:
         from distmap.render.view import write_error_viewer_html

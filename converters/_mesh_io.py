@@ -28,6 +28,7 @@ import numpy as np
 
 from distmap.errors import FormatError, InvalidInputError, UnsupportedFormatError
 from distmap.formats._safe_io import MAX_DEFLATE_RATIO, check_input_file, check_payload, resolve_reference
+from distmap.progress import staged
 
 __all__ = ["Mesh", "load_mesh", "MESH_SUFFIXES", "triangulate", "decode_tristrips"]
 
@@ -1036,6 +1037,7 @@ def _unique_names(names: list[str]) -> tuple[str, ...]:
     return tuple(out)
 
 
+@staged("mesh: reading")
 def load_mesh(path, *, scale: float = 1.0) -> Mesh:
     """Read a triangle mesh from a file, completely or not at all.
 
