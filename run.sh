@@ -2,7 +2,7 @@
 # distmap's two entry points on a fresh machine; each does all set-up itself.
 #   ./run.sh samples   convert, render and evaluate every bundled sample into out/samples
 #   ./run.sh test      run the test suite (what .ci/run calls)
-# Set-up: Debian's OpenVDB tools and pyopenvdb (the reference implementation the tests
+# Set-up: g++ (the C++ kernels build at install), Debian's OpenVDB tools and pyopenvdb (the reference implementation the tests
 # check our files against), Chromium (the HTML report test), then uv and the locked
 # Python environment in .venv.
 set -euo pipefail
@@ -13,6 +13,9 @@ setup() {
   command -v vdb_print >/dev/null 2>&1 || need+=(libopenvdb-tools)
   /usr/bin/python3 -c 'import pyopenvdb' >/dev/null 2>&1 || need+=(python3-openvdb)
   command -v chromium >/dev/null 2>&1 || need+=(chromium)
+  # The C++ kernels compile at install (CMake and ninja come from PyPI; the compiler and
+  # OpenMP runtime from Debian).
+  command -v g++ >/dev/null 2>&1 || need+=(g++ libgomp1)
   if ((${#need[@]})); then
     if [ "$(id -u)" = 0 ]; then
       echo "run.sh: installing Debian packages: ${need[*]}" >&2
