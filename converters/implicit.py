@@ -42,7 +42,8 @@ Conversion
 ----------
 :func:`implicit_to_sdf` visits nodes top-down from OpenVDB's root nodes (4096^3
 voxels) by octree bisection, cull by the bound (:mod:`distmap.converters._band`),
-and evaluates only the 8^3 leaves that straddle the band, in parallel with numba:
+and evaluates only the 8^3 leaves that straddle the band, in parallel (compiled
+C++ with OpenMP, :mod:`distmap.converters._kernels.implicit`):
 the cost grows with the surface area, not the volume. Band voxels
 (``|d| < background``) are active and hold the exact distance (float32); inactive
 voxels in leaves hold ``+-background`` by sign; constant inside regions become
