@@ -44,8 +44,8 @@ Several machines (a shared folder, the same distmap install on each)::
     host-c$ dask worker tcp://host-a:8786 --nworkers 4 --nthreads 1 --memory-limit 8GiB
     host-a$ distmap batch /shared/assets -o /shared/out --scheduler tcp://host-a:8786
 
-One thread per worker process: converters use numba's threads themselves, and a
-timed-out task is ended by ending its worker process.
+One thread per worker process: converters run their compiled kernels on OpenMP
+threads themselves, and a timed-out task is ended by ending its worker process.
 
 Split assets: an asset whose memory estimate is over the per-worker limit is not
 refused but split (:mod:`distmap.converters.split`) when its converter takes
@@ -1438,7 +1438,7 @@ def _worker_main(rfd: int, wfd: int) -> None:  # pragma: no cover - runs in the 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and ends us
     logging.getLogger().addHandler(logging.NullHandler())  # warnings go to the sidecar, not stderr
     inbox, outbox = Connection(rfd, writable=False), Connection(wfd, readable=False)
-    import distmap.converters.dispatch  # noqa: F401 - numpy, numba, the grid: loaded before the clock starts
+    import distmap.converters.dispatch  # noqa: F401 - numpy, the kernels, the grid: loaded before the clock starts
 
     outbox.send(("ready", os.getpid()))
     while True:
