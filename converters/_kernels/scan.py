@@ -131,7 +131,8 @@ def otsu_threshold_hist(counts, centers):
     return _native.otsu_threshold_hist(counts, centers)
 
 
-# Kinds the compiled block_sign_flags reads in place (any strides, native byte order).
+# Kinds the compiled block_sign_flags reads in place (any strides, negative ones too;
+# native byte order).
 _FLAG_DTYPES = frozenset(np.dtype(t) for t in (np.bool_, np.int8, np.uint8, np.int16, np.uint16, np.int32,
                                                 np.uint32, np.int64, np.uint64, np.float32, np.float64))
 
@@ -152,8 +153,6 @@ def block_sign_flags(data, iso):
     a = np.asarray(data)
     if a.dtype not in _FLAG_DTYPES:  # float16, byte-swapped data: compared as float64
         a = a.astype(np.float64)
-    elif any(s < 0 for s in a.strides):
-        a = a.copy()
     return _native.block_sign_flags(a, float(iso))
 
 
