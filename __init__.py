@@ -16,9 +16,18 @@ Everything heavy is imported on first use, so ``import distmap`` is cheap.
 'level_set'
 """
 
+import os as _os
 from typing import TYPE_CHECKING
 
-from distmap.errors import DistmapError
+# The kernels' OpenMP runtime reads these when it loads, which is after this package
+# runs and before any kernel module's first import: idle threads sleep between parallel
+# loops instead of spinning (batch workers and the serial numpy between kernels keep
+# their CPU), and DISTMAP_THREADS, when set, is every loop's thread count.
+_os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+if _os.environ.get("DISTMAP_THREADS", "").strip():
+    _os.environ.setdefault("OMP_NUM_THREADS", _os.environ["DISTMAP_THREADS"].strip())
+
+from distmap.errors import DistmapError  # noqa: E402
 
 if TYPE_CHECKING:  # what the lazy names below resolve to, for type checkers
     from distmap.api import convert, read, write
