@@ -167,7 +167,7 @@ def encode_nodes(values: np.ndarray, active: np.ndarray, child: np.ndarray | Non
 
     Notes
     -----
-    Classification and byte assembly run in numba kernels
+    Classification and byte assembly run in compiled kernels
     (:mod:`._vdb_kernels`); the Python loop over nodes only hands each node's
     values to zlib or blosc, since each node is its own zlib stream or blosc frame.
     Without compression there is no loop at all.
