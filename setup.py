@@ -24,6 +24,7 @@ ROOT = Path(__file__).resolve().parent
 MODULES = [
     "distmap._omp",
     "distmap.formats._native",
+    "distmap.render._native",
 ]
 
 

@@ -27,7 +27,7 @@ from enum import StrEnum
 
 import numpy as np
 
-from distmap._jit import get_num_threads
+from distmap._threads import get_num_threads
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import TILE_SPANS, Grid, GridClass, GridSet, as_gridset
 from distmap.render import _kernels as _k
@@ -298,8 +298,6 @@ def _proximity(grid: Grid, box, *, tiles: bool, crossing_iso: float | None = Non
     where that level may be crossed (:func:`_crossing_blocks`). Returns
     ``(prox (X, Y, Z) int32, lo (3,) float64, cell float)``.
     """
-    from scipy.ndimage import distance_transform_cdt
-
     lo, hi = box
     cell = 8
     while True:
@@ -337,7 +335,7 @@ def _proximity(grid: Grid, box, *, tiles: bool, crossing_iso: float | None = Non
     if not mask.any():
         # Nothing to find: one big skip everywhere.
         return np.full(mask.shape, np.iinfo(np.int32).max // (2 * cell), np.int32), plo.astype(np.float64), float(cell)
-    prox = distance_transform_cdt(~mask, metric="chessboard").astype(np.int32)
+    prox = _k.chessboard_distance(mask)
     return np.ascontiguousarray(prox), plo.astype(np.float64), float(cell)
 
 

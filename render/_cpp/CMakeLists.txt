@@ -1,0 +1,4 @@
+# distmap.render._native: the ray caster, the normal estimators and shading
+# (render/_kernels.py). Targets are unique per project, modules are named `_native`.
+distmap_extension(render_native distmap/render render.cpp)
+set_target_properties(render_native PROPERTIES OUTPUT_NAME _native)
