@@ -28,7 +28,6 @@ import zlib
 from dataclasses import dataclass
 from enum import IntEnum
 
-import blosc
 import numpy as np
 
 from distmap.errors import FormatError
@@ -136,7 +135,16 @@ def classify_inactive(values: np.ndarray, active: np.ndarray, child: np.ndarray 
     return _k.mask_compress(v, a, c, v.dtype.type(background))
 
 
+def _blosc():
+    # Imported when a file uses blosc: the package imports its own test suite (unittest)
+    # at import, a fifth of a second that zip and uncompressed files need not pay.
+    import blosc
+
+    return blosc
+
+
 def _blosc_chunk(raw) -> bytes:
+    blosc = _blosc()
     return blosc.compress(raw, typesize=BLOSC_TYPESIZE, clevel=BLOSC_LEVEL, shuffle=blosc.SHUFFLE, cname="lz4")
 
 
@@ -269,7 +277,7 @@ def _unblosc(r: ByteReader, comp, nbytes: int, what: str) -> bytes:
     if nbytes == 0:
         return b""
     try:
-        out = blosc.decompress(comp)
+        out = _blosc().decompress(comp)
     except (RuntimeError, ValueError) as exc:
         raise r.error(f"corrupt file: blosc frame of {what} does not decompress ({exc})") from exc
     if len(out) != nbytes:
