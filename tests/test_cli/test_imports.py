@@ -1,0 +1,85 @@
+"""Each command imports only what it needs (issue 16, point 4).
+
+The commands run in a fresh interpreter, as a user starts them, and the test reads the
+modules the process ended up with: ``--help``, ``info`` and ``render`` load no converter,
+no scipy submodule (``scipy.ndimage`` and ``scipy.special`` generate docstrings at
+import), no numba, OCP or trimesh; a mesh conversion loads no CAD or scan module.
+"""
+
+import json
+import subprocess
+import sys
+
+import pytest
+from conftest import REPO, dense_sphere_grid
+
+from distmap.formats import vdb
+from distmap.formats.grid import GridSet
+
+# Runs distmap's CLI in this process, then prints the modules it loaded.
+_RUN = """
+import json, sys
+from distmap.cli import main
+try:
+    code = main(sys.argv[1:])
+except SystemExit as exc:  # --help
+    code = exc.code
+sys.stdout.flush()
+print("\\nMODULES " + json.dumps(sorted(sys.modules)))
+sys.exit(code)
+"""
+
+#: Never loaded by a command that only reads or renders grids.
+VIEWER_FORBIDDEN = ("distmap.converters.mesh", "distmap.converters.implicit", "distmap.converters.cad",
+                    "distmap.converters.scan", "distmap.converters._kernels", "distmap.batch", "numba", "OCP",
+                    "trimesh", "scipy.ndimage", "scipy.special", "scipy.spatial", "scipy.sparse", "build123d")
+#: Never loaded by a mesh conversion.
+MESH_FORBIDDEN = ("distmap.converters.cad", "distmap.converters._cad_exact", "distmap.converters._cad_occt",
+                  "distmap.converters.scan", "distmap.converters._kernels.scan", "distmap.converters._kernels.cad_deviation",
+                  "OCP", "build123d")
+
+
+def modules_of(*args) -> set[str]:
+    r = subprocess.run([sys.executable, "-c", _RUN, *args], capture_output=True, text=True, cwd=REPO.parent,
+                       timeout=600)
+    assert r.returncode == 0, r.stderr
+    line = [s for s in r.stdout.splitlines() if s.startswith("MODULES ")][-1]
+    return set(json.loads(line[len("MODULES "):]))
+
+
+def loaded(mods: set[str], forbidden) -> list[str]:
+    return sorted(m for m in mods if any(m == f or m.startswith(f + ".") for f in forbidden))
+
+
+@pytest.fixture(scope="module")
+def small_vdb(tmp_path_factory):
+    path = tmp_path_factory.mktemp("imports") / "sphere.vdb"
+    vdb.write(path, GridSet([dense_sphere_grid(radius=0.5, voxel_size=0.1)]))
+    return path
+
+
+def test_help_imports_no_converter():
+    mods = modules_of("--help")
+    assert loaded(mods, VIEWER_FORBIDDEN) == []
+    assert "numpy" not in mods  # argument parsing alone needs nothing heavy
+
+
+def test_info_imports_no_converter(small_vdb):
+    mods = modules_of("info", str(small_vdb))
+    assert "distmap.formats.vdb" in mods  # the check sees the reader it ran
+    assert loaded(mods, VIEWER_FORBIDDEN) == []
+
+
+def test_render_imports_no_converter_and_no_scipy(small_vdb, tmp_path):
+    mods = modules_of("render", str(small_vdb), "-o", str(tmp_path / "s.png"), "--size", "32")
+    assert "distmap.render._native" in mods
+    assert loaded(mods, VIEWER_FORBIDDEN) == []
+    assert (tmp_path / "s.png").stat().st_size > 0
+
+
+def test_mesh_conversion_imports_no_cad_or_scan_module(tmp_path):
+    obj = tmp_path / "tet.obj"
+    obj.write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n")
+    mods = modules_of("convert", str(obj), "-o", str(tmp_path / "tet.vdb"), "--voxel-size", "0.1")
+    assert "distmap.converters.mesh" in mods
+    assert loaded(mods, MESH_FORBIDDEN) == []
