@@ -11,7 +11,7 @@ same perspective camera (eye, look-at point, up vector and field of view from
   too.
 * **distmap** ``render_grid(..., mode="surface", normals=...)``: sphere tracing,
   CD2 / CD4 / B-spline normals and two-light Blinn-Phong shading, after a warm-up
-  render so JIT compilation is not counted. Wall time of the call and process CPU
+  render so loading the kernels is not counted. Wall time of the call and process CPU
   seconds.
 
 Each round renders distmap and then vdb_render, so both see the same machine load;
@@ -41,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from distmap._jit import get_num_threads, set_num_threads
+from distmap._threads import get_num_threads, set_num_threads
 from distmap.converters.implicit import Sphere, Torus, implicit_to_sdf, read_scene
 from distmap.formats import vdb
 from distmap.render.camera import frame_bbox
@@ -107,7 +107,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--repeats", type=int, default=3)
-    ap.add_argument("--threads", type=int, default=None, help="cores for both renderers (default: all numba threads)")
+    ap.add_argument("--threads", type=int, default=None, help="cores for both renderers (default: all kernel threads)")
     ap.add_argument("--quick", action="store_true", help="one grid only")
     args = ap.parse_args(argv)
     if shutil.which("vdb_render") is None:
@@ -123,7 +123,7 @@ def main(argv=None) -> int:
             path = tmp / f"{name}.vdb"
             vdb.write(path, grid)
             cam = frame_bbox(*grid.bbox_world, size=args.size, fov_deg=30.0)
-            render_grid(grid, camera=cam, size=32)  # JIT warm-up
+            render_grid(grid, camera=cam, size=32)  # warm-up: kernels loaded, caches filled
             for est in ("cd4", "bspline"):
                 render_grid(grid, camera=cam, size=8, normals=est)
             best = {}
