@@ -28,7 +28,6 @@ import zlib
 from dataclasses import dataclass
 from enum import IntEnum
 
-import blosc
 import numpy as np
 
 from distmap.errors import FormatError
@@ -136,7 +135,16 @@ def classify_inactive(values: np.ndarray, active: np.ndarray, child: np.ndarray 
     return _k.mask_compress(v, a, c, v.dtype.type(background))
 
 
+def _blosc():
+    # Imported when a file uses blosc: the package imports its own test suite (unittest)
+    # at import, a fifth of a second that zip and uncompressed files need not pay.
+    import blosc
+
+    return blosc
+
+
 def _blosc_chunk(raw) -> bytes:
+    blosc = _blosc()
     return blosc.compress(raw, typesize=BLOSC_TYPESIZE, clevel=BLOSC_LEVEL, shuffle=blosc.SHUFFLE, cname="lz4")
 
 
@@ -167,7 +175,7 @@ def encode_nodes(values: np.ndarray, active: np.ndarray, child: np.ndarray | Non
 
     Notes
     -----
-    Classification and byte assembly run in numba kernels
+    Classification and byte assembly run in compiled kernels
     (:mod:`._vdb_kernels`); the Python loop over nodes only hands each node's
     values to zlib or blosc, since each node is its own zlib stream or blosc frame.
     Without compression there is no loop at all.
@@ -269,8 +277,9 @@ def _unblosc(r: ByteReader, comp, nbytes: int, what: str) -> bytes:
     if nbytes == 0:
         return b""
     try:
-        out = blosc.decompress(comp)
-    except (RuntimeError, ValueError, TypeError, blosc.blosc_extension.error) as exc:
+        codec = _blosc()
+        out = codec.decompress(comp)
+    except (RuntimeError, ValueError, TypeError, codec.blosc_extension.error) as exc:
         raise r.error(f"corrupt file: blosc frame of {what} does not decompress ({exc})") from exc
     if len(out) != nbytes:
         raise r.error(f"corrupt file: blosc frame of {what} gave {len(out)} bytes, expected {nbytes}")
