@@ -23,6 +23,7 @@ ROOT = Path(__file__).resolve().parent
 # Import names of the compiled modules; each is one `distmap_extension` in CMake.
 MODULES = [
     "distmap._omp",
+    "distmap.converters._kernels._mesh_native",
 ]
 
 

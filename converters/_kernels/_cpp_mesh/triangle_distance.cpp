@@ -1,0 +1,301 @@
+// Narrow-band distance kernels: triangle planes, (block, triangle) pairs, the band's exact
+// unsigned distances, Morton codes. See converters/_kernels/triangle_distance.py.
+#include <nanobind/stl/tuple.h>
+
+#include "common.h"
+#include "geometry.h"
+
+namespace distmap::mesh {
+
+// Centre of an 8^3 block to its farthest voxel centre, voxels.
+static const double BLOCK_REACH = 3.5 * std::sqrt(3.0);
+
+static auto closest_points(In<double> points, In<double> tris) {
+    need(points, "points", {-1, 3});
+    need(tris, "tris", {int64_t(points.shape(0)), 9});
+    int64_t m = points.shape(0);
+    auto d2 = new_array<double>({size_t(m)});
+    auto region = new_array<int8_t>({size_t(m)});
+    auto vw = new_array<double>({size_t(m), 2});
+    const double *p = points.data(), *t = tris.data();
+    double *od = d2.data(), *ovw = vw.data();
+    int8_t *orr = region.data();
+    {
+        nb::gil_scoped_release release;
+#pragma omp parallel for if(m > 1024) schedule(static)
+        for (int64_t i = 0; i < m; ++i) {
+            Closest c = closest_point_triangle(p[3 * i], p[3 * i + 1], p[3 * i + 2], t + 9 * i);
+            od[i] = c.d2;
+            orr[i] = int8_t(c.region);
+            ovw[2 * i] = c.v;
+            ovw[2 * i + 1] = c.w;
+        }
+    }
+    return std::make_tuple(d2, region, vw);
+}
+
+static auto triangle_planes(In<double> tris) {
+    need(tris, "tris", {-1, 9});
+    int64_t f = tris.shape(0);
+    auto out = new_array<double>({size_t(f), 4});
+    const double *T = tris.data();
+    double *o = out.data();
+    {
+        nb::gil_scoped_release release;
+#pragma omp parallel for if(f > 4096) schedule(static)
+        for (int64_t t = 0; t < f; ++t) {
+            const double *tr = T + 9 * t;
+            double *ot = o + 4 * t;
+            ot[0] = ot[1] = ot[2] = ot[3] = 0.0;
+            double e1x = tr[3] - tr[0], e1y = tr[4] - tr[1], e1z = tr[5] - tr[2];
+            double e2x = tr[6] - tr[0], e2y = tr[7] - tr[1], e2z = tr[8] - tr[2];
+            double e3x = tr[6] - tr[3], e3y = tr[7] - tr[4], e3z = tr[8] - tr[5];
+            double nx = e1y * e2z - e1z * e2y;
+            double ny = e1z * e2x - e1x * e2z;
+            double nz = e1x * e2y - e1y * e2x;
+            double nn = nx * nx + ny * ny + nz * nz;
+            double l1 = e1x * e1x + e1y * e1y + e1z * e1z;
+            double l2 = e2x * e2x + e2y * e2y + e2z * e2z;
+            double l3 = e3x * e3x + e3y * e3y + e3z * e3z;
+            // |n|^2 = l_i l_j sin^2 for each corner; the largest pair gives the smallest sine.
+            double big = pmax(pmax(l1 * l2, l1 * l3), l2 * l3);
+            if (!(nn > 1e-8 * big)) continue;
+            double inv = 1.0 / std::sqrt(nn);
+            nx *= inv;
+            ny *= inv;
+            nz *= inv;
+            ot[0] = nx;
+            ot[1] = ny;
+            ot[2] = nz;
+            ot[3] = nx * tr[0] + ny * tr[1] + nz * tr[2];
+        }
+    }
+    return out;
+}
+
+// Can a voxel of block (bx, by, bz) lie within the band width of triangle tr? Its
+// centre is then within width + BLOCK_REACH of the triangle (reach2 is that squared).
+static inline bool block_near(const double *tr, int64_t bx, int64_t by, int64_t bz, double reach2) {
+    return closest_point_triangle(8.0 * double(bx) + 3.5, 8.0 * double(by) + 3.5, 8.0 * double(bz) + 3.5, tr).d2 <=
+           reach2;
+}
+
+static nb::ndarray<nb::numpy, int64_t> count_block_pairs(In<int64_t> block_lo, In<int64_t> block_hi,
+                                                         In<double> tris, double width) {
+    need(block_lo, "block_lo", {-1, 3});
+    int64_t f = block_lo.shape(0);
+    need(block_hi, "block_hi", {f, 3});
+    need(tris, "tris", {f, 9});
+    auto out = new_array<int64_t>({size_t(f)});
+    const int64_t *lo = block_lo.data(), *hi = block_hi.data();
+    const double *T = tris.data();
+    int64_t *o = out.data();
+    double reach = width + BLOCK_REACH;
+    double reach2 = reach * reach;
+    {
+        nb::gil_scoped_release release;
+#pragma omp parallel for if(f > 256) schedule(dynamic, 64)
+        for (int64_t t = 0; t < f; ++t) {
+            const int64_t *l = lo + 3 * t, *h = hi + 3 * t;
+            int64_t nx = h[0] - l[0] + 1, ny = h[1] - l[1] + 1, nz = h[2] - l[2] + 1;
+            if (nx <= 0 || ny <= 0 || nz <= 0) {
+                o[t] = 0;
+                continue;
+            }
+            if (nx * ny * nz <= 8) {  // testing so few blocks costs more than the pairs
+                o[t] = nx * ny * nz;
+                continue;
+            }
+            int64_t c = 0;
+            for (int64_t bx = l[0]; bx <= h[0]; ++bx)
+                for (int64_t by = l[1]; by <= h[1]; ++by)
+                    for (int64_t bz = l[2]; bz <= h[2]; ++bz)
+                        if (block_near(T + 9 * t, bx, by, bz, reach2)) ++c;
+            o[t] = c;
+        }
+    }
+    return out;
+}
+
+static auto block_pairs(In<int64_t> block_lo, In<int64_t> block_hi, In<int64_t> offsets, int64_t key_bias,
+                        int64_t key_bits, In<double> tris, double width) {
+    need(block_lo, "block_lo", {-1, 3});
+    int64_t f = block_lo.shape(0);
+    need(block_hi, "block_hi", {f, 3});
+    need(offsets, "offsets", {f + 1});
+    need(tris, "tris", {f, 9});
+    const int64_t *lo = block_lo.data(), *hi = block_hi.data(), *off = offsets.data();
+    int64_t p = off[f];
+    auto keys = new_array<int64_t>({size_t(p)});
+    auto out_t = new_array<int32_t>({size_t(p)});
+    const double *T = tris.data();
+    int64_t *ok = keys.data();
+    int32_t *ot = out_t.data();
+    double reach = width + BLOCK_REACH;
+    double reach2 = reach * reach;
+    {
+        nb::gil_scoped_release release;
+#pragma omp parallel for if(f > 256) schedule(dynamic, 64)
+        for (int64_t t = 0; t < f; ++t) {
+            int64_t o = off[t];
+            if (o == off[t + 1]) continue;
+            const int64_t *l = lo + 3 * t, *h = hi + 3 * t;
+            bool whole = ((h[0] - l[0] + 1) * (h[1] - l[1] + 1) * (h[2] - l[2] + 1)) <= 8;
+            for (int64_t bx = l[0]; bx <= h[0]; ++bx)
+                for (int64_t by = l[1]; by <= h[1]; ++by)
+                    for (int64_t bz = l[2]; bz <= h[2]; ++bz)
+                        if (whole || block_near(T + 9 * t, bx, by, bz, reach2)) {
+                            ok[o] = ((bx + key_bias) << (2 * key_bits)) | ((by + key_bias) << key_bits) |
+                                    (bz + key_bias);
+                            ot[o] = int32_t(t);
+                            ++o;
+                        }
+        }
+    }
+    return std::make_tuple(keys, out_t);
+}
+
+// Exact unsigned distance to the nearest triangle for the voxels of each 8^3 block: the
+// scan conversion of OpenVDB's meshToVolume (Museth, VDB, ACM TOG 32(3), 2013, section 6).
+// Blocks are the unit of parallel work, so each voxel's minimum is owned by one thread;
+// ties go to the lower triangle index.
+static auto band_distance(In<double> tris, In<double> tri_lo, In<double> tri_hi, In<double> planes,
+                          In<int64_t> block_origins, In<int64_t> starts, In<int32_t> pair_tris, double width) {
+    need(tris, "tris", {-1, 9});
+    int64_t f = tris.shape(0);
+    need(tri_lo, "tri_lo", {f, 3});
+    need(tri_hi, "tri_hi", {f, 3});
+    need(planes, "planes", {f, 4});
+    need(block_origins, "block_origins", {-1, 3});
+    int64_t n = block_origins.shape(0);
+    need(starts, "starts", {n + 1});
+    need(pair_tris, "pair_tris", {-1});
+    auto dist = new_array<double>({size_t(n), 512});
+    auto nearest = new_array<int32_t>({size_t(n), 512});
+    const double *T = tris.data(), *TL = tri_lo.data(), *TH = tri_hi.data(), *PL = planes.data();
+    const int64_t *BO = block_origins.data(), *ST = starts.data();
+    const int32_t *PT = pair_tris.data();
+    double *D = dist.data();
+    int32_t *NR = nearest.data();
+    double w2 = width * width;
+    {
+        nb::gil_scoped_release release;
+#pragma omp parallel for if(n > 1) schedule(dynamic, 1)
+        for (int64_t b = 0; b < n; ++b) {
+            double *best = D + 512 * b;
+            int32_t *bt = NR + 512 * b;
+            for (int v = 0; v < 512; ++v) {
+                best[v] = w2;
+                bt[v] = -1;
+            }
+            int64_t ox = BO[3 * b], oy = BO[3 * b + 1], oz = BO[3 * b + 2];
+            for (int64_t q = ST[b]; q < ST[b + 1]; ++q) {
+                int32_t t = PT[q];
+                double lx = TL[3 * t], ly = TL[3 * t + 1], lz = TL[3 * t + 2];
+                double hx = TH[3 * t], hy = TH[3 * t + 1], hz = TH[3 * t + 2];
+                double nx = PL[4 * t], ny = PL[4 * t + 1], nz = PL[4 * t + 2], nd = PL[4 * t + 3];
+                const double *tr = T + 9 * t;
+                double ax = tr[0], ay = tr[1], az = tr[2], bx = tr[3], by = tr[4], bz = tr[5], cx = tr[6],
+                       cy = tr[7], cz = tr[8];
+                // Voxels of this block inside the triangle's box grown by the width.
+                int64_t i0 = std::max(ox, int64_t(std::ceil(lx - width)));
+                int64_t i1 = std::min(ox + 7, int64_t(std::floor(hx + width)));
+                int64_t j0 = std::max(oy, int64_t(std::ceil(ly - width)));
+                int64_t j1 = std::min(oy + 7, int64_t(std::floor(hy + width)));
+                int64_t k0 = std::max(oz, int64_t(std::ceil(lz - width)));
+                int64_t k1 = std::min(oz + 7, int64_t(std::floor(hz + width)));
+                for (int64_t i = i0; i <= i1; ++i) {
+                    double fi = double(i);
+                    double dx = 0.0;
+                    if (fi < lx)
+                        dx = lx - fi;
+                    else if (fi > hx)
+                        dx = fi - hx;
+                    for (int64_t j = j0; j <= j1; ++j) {
+                        double fj = double(j);
+                        double dy = 0.0;
+                        if (fj < ly)
+                            dy = ly - fj;
+                        else if (fj > hy)
+                            dy = fj - hy;
+                        double dxy = dx * dx + dy * dy;
+                        if (dxy >= w2) continue;
+                        int64_t base = ((i - ox) << 6) | ((j - oy) << 3);
+                        double pxy = nx * fi + ny * fj - nd;
+                        for (int64_t k = k0; k <= k1; ++k) {
+                            double fk = double(k);
+                            double dz = 0.0;
+                            if (fk < lz)
+                                dz = lz - fk;
+                            else if (fk > hz)
+                                dz = fk - hz;
+                            int64_t o = base | (k - oz);
+                            double cur = best[o];
+                            // Box and plane distances are lower bounds: skip triangles that
+                            // cannot win. Within a block triangles come in index order, so a
+                            // bound that only ties cannot win the tie either.
+                            if (dxy + dz * dz >= cur) continue;
+                            double s = pxy + nz * fk;
+                            if (s * s >= cur) continue;
+                            double d2 = closest_point_triangle(fi, fj, fk, ax, ay, az, bx, by, bz, cx, cy, cz).d2;
+                            if (d2 < cur || (d2 == cur && t < bt[o])) {
+                                best[o] = d2;
+                                bt[o] = t;
+                            }
+                        }
+                    }
+                }
+            }
+            for (int v = 0; v < 512; ++v) best[v] = bt[v] < 0 ? INF : std::sqrt(best[v]);
+        }
+    }
+    return std::make_tuple(dist, nearest);
+}
+
+// Spread the low 21 bits of x to every third bit (for Morton codes).
+static inline int64_t spread_bits(int64_t x) {
+    x &= 0x1FFFFF;
+    x = (x | (x << 32)) & 0x1F00000000FFFF;
+    x = (x | (x << 16)) & 0x1F0000FF0000FF;
+    x = (x | (x << 8)) & 0x100F00F00F00F00F;
+    x = (x | (x << 4)) & 0x10C30C30C30C30C3;
+    x = (x | (x << 2)) & 0x1249249249249249;
+    return x;
+}
+
+static nb::ndarray<nb::numpy, int64_t> morton_codes(In<double> points, In<double> lo, double scale) {
+    need(points, "points", {-1, 3});
+    need(lo, "lo", {3});
+    int64_t m = points.shape(0);
+    auto out = new_array<int64_t>({size_t(m)});
+    const double *P = points.data(), *L = lo.data();
+    int64_t *o = out.data();
+    {
+        nb::gil_scoped_release release;
+#pragma omp parallel for if(m > 4096) schedule(static)
+        for (int64_t i = 0; i < m; ++i) {
+            int64_t c = 0;
+            for (int a = 0; a < 3; ++a) {
+                int64_t q = int64_t((P[3 * i + a] - L[a]) * scale);
+                q = std::min(std::max(q, int64_t(0)), (int64_t(1) << 21) - 1);
+                c |= spread_bits(q) << a;
+            }
+            o[i] = c;
+        }
+    }
+    return out;
+}
+
+void register_triangle_distance(nb::module_ &m) {
+    m.def("closest_points", &closest_points, nb::arg("points"), nb::arg("tris"));
+    m.def("triangle_planes", &triangle_planes, nb::arg("tris"));
+    m.def("count_block_pairs", &count_block_pairs, nb::arg("block_lo"), nb::arg("block_hi"), nb::arg("tris"),
+          nb::arg("width"));
+    m.def("block_pairs", &block_pairs, nb::arg("block_lo"), nb::arg("block_hi"), nb::arg("offsets"),
+          nb::arg("key_bias"), nb::arg("key_bits"), nb::arg("tris"), nb::arg("width"));
+    m.def("band_distance", &band_distance, nb::arg("tris"), nb::arg("tri_lo"), nb::arg("tri_hi"),
+          nb::arg("planes"), nb::arg("block_origins"), nb::arg("starts"), nb::arg("pair_tris"), nb::arg("width"));
+    m.def("morton_codes", &morton_codes, nb::arg("points"), nb::arg("lo"), nb::arg("scale"));
+}
+
+}  // namespace distmap::mesh
