@@ -345,7 +345,7 @@ def exact_signed_distance(bodies: list[CadBody], points, *, upper=None, workers:
         small costs a second search, never a wrong answer).
     workers : int, optional
         Processes; default all CPUs when there are more than ``4 * chunk`` points,
-        else 1 (in this process). Workers start with ``spawn`` (OCCT and numba
+        else 1 (in this process). Workers start with ``spawn`` (OCCT and OpenMP
         run threads, which ``fork`` would copy mid-state) and import OCP, about
         2 s each; a script that calls this with workers must guard its entry
         point with ``if __name__ == "__main__":``.

@@ -73,7 +73,7 @@ from types import MappingProxyType
 import numpy as np
 
 from distmap._deps import optional_import
-from distmap._jit import thread_map
+from distmap._threads import thread_map
 from distmap.errors import FormatError, InvalidInputError, ResourceLimitError
 from distmap.formats.grid import Grid, GridClass, GridSet
 from distmap.formats.transform import check_voxel_size
@@ -585,7 +585,7 @@ def _group_grids(mesh, groups: list[list[int]], convert, h: float) -> list:
     """``[convert(g) for g in groups]``, on threads of their own when that is faster.
 
     Each group on its own thread with single-threaded kernels
-    (:func:`distmap._jit.thread_map`) when the groups are small, where waking
+    (:func:`distmap._threads.thread_map`) when the groups are small, where waking
     OpenMP threads for each parallel loop costs more than the loops, or
     balanced; a dominant group is faster with parallel kernels. Measured at 64
     / 256 voxels, one after the other against threads: ``occt_Motor-c.brep``

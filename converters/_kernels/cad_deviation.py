@@ -1,17 +1,14 @@
 """Kernel for the chordal deviation of cone and torus triangles (:mod:`distmap.converters._cad_mesh`).
 
-Pure numba over contiguous arrays; ``_cad_mesh._lattice_deviation`` builds the
-inputs from the faces and owns the API.
+A thin wrapper of ``_cpp_mesh/cad_deviation.cpp`` (module ``_mesh_native``);
+``_cad_mesh._lattice_deviation`` builds the inputs from the faces and owns the API.
 """
 
 from __future__ import annotations
 
-import numpy as np
-
-from distmap._jit import njit, prange
+from distmap.converters._kernels import _mesh_native as _native
 
 
-@njit(parallel=True)
 def lattice_deviation(z, off, is_cone, p, q, weights):
     """Largest closed-form distance to a cone or torus over barycentric samples of each triangle.
 
@@ -39,28 +36,4 @@ def lattice_deviation(z, off, is_cone, p, q, weights):
     (T,) float64
         Each triangle's largest sample distance, model units.
     """
-    n = z.shape[0]
-    out = np.zeros(n)
-    for i in prange(n):
-        cone = is_cone[i]
-        ca = np.cos(p[i])
-        sa = np.sin(p[i])
-        best = 0.0
-        for s in range(weights.shape[0]):
-            w0 = weights[s, 0]
-            w1 = weights[s, 1]
-            w2 = weights[s, 2]
-            zz = z[i, 0] * w0 + z[i, 1] * w1 + z[i, 2] * w2
-            rx = off[i, 0, 0] * w0 + off[i, 1, 0] * w1 + off[i, 2, 0] * w2
-            ry = off[i, 0, 1] * w0 + off[i, 1, 1] * w1 + off[i, 2, 1] * w2
-            rz = off[i, 0, 2] * w0 + off[i, 1, 2] * w1 + off[i, 2, 2] * w2
-            rho = np.sqrt(rx * rx + ry * ry + rz * rz)
-            if cone:
-                d = min(abs((rho - q[i]) * ca - zz * sa), abs((rho + q[i]) * ca + zz * sa))
-            else:
-                d = min(abs(np.sqrt((rho - p[i]) ** 2 + zz * zz) - q[i]),
-                        abs(np.sqrt((rho + p[i]) ** 2 + zz * zz) - q[i]))
-            if d > best:
-                best = d
-        out[i] = best
-    return out
+    return _native.lattice_deviation(z, off, is_cone, p, q, weights)

@@ -1,11 +1,12 @@
 """Hash-table kernels for mesh topology: welding, edge tables, pieces, duplicates.
 
-Thin wrappers of the C++ kernels in ``_cpp_mesh/topology.cpp`` (module ``_mesh_native``); :class:`distmap.converters._topology.Topology`
-checks inputs and owns the API. Sorting-based equivalents (``np.unique`` on
-void views and edge keys) cost seconds on meshes of a million triangles; open
-addressing with linear probing (Knuth, *The Art of Computer Programming* vol. 3,
-section 6.4, algorithm L) does each table in one pass. Every id is numbered in
-order of first occurrence, so results do not depend on hashing.
+Thin wrappers of the C++ kernels in ``_cpp_mesh/topology.cpp`` (module ``_mesh_native``);
+:class:`distmap.converters._topology.Topology` checks inputs and owns the API.
+Sorting-based equivalents (``np.unique`` on void views and edge keys) cost seconds on
+meshes of a million triangles; open addressing with linear probing (Knuth, *The Art
+of Computer Programming* vol. 3, section 6.4, algorithm L) does each table in one
+pass. Every id is numbered in order of first occurrence, so results do not depend on
+hashing.
 """
 
 from __future__ import annotations

@@ -5,9 +5,10 @@ arrays of fixed dtypes in, arrays out, the GIL released; the wrapper in
 :mod:`distmap.converters.mesh` checks inputs and owns the API.
 
 * ``closest_point_triangle`` (``_cpp_mesh/geometry.h``, :func:`closest_points` here):
-  Ericson's closest point on a triangle by Voronoi regions (C. Ericson, *Real-Time Collision Detection*, Morgan Kaufmann 2005,
-  section 5.1.5), with degenerate triangles (zero area) handled as their three
-  edges (section 5.1.2, closest point on a segment).
+  Ericson's closest point on a triangle by Voronoi regions (C. Ericson, *Real-Time
+  Collision Detection*, Morgan Kaufmann 2005, section 5.1.5), with degenerate
+  triangles (zero area) handled as their three edges (section 5.1.2, closest point
+  on a segment).
 * :func:`band_distance`: for every 8^3 leaf block, the triangles whose band box
   touches it, and within the block only the voxels inside each triangle's band
   box: the scan-conversion scheme of OpenVDB's ``meshToVolume`` (Museth, *VDB*,

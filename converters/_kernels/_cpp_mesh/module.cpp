@@ -10,14 +10,18 @@ void register_winding(nb::module_ &m);
 void register_pseudonormal(nb::module_ &m);
 void register_topology(nb::module_ &m);
 void register_band(nb::module_ &m);
+void register_cad_deviation(nb::module_ &m);
+void register_components(nb::module_ &m);
 }  // namespace distmap::mesh
 
 NB_MODULE(_mesh_native, m) {
-    m.doc() = "Mesh kernels: triangle distance, BVH queries, winding numbers, pseudonormals, topology, band assembly.";
+    m.doc() = "Mesh kernels: triangle distance, BVH queries, winding numbers, pseudonormals, topology, band assembly, CAD chordal deviation, sign regions.";
     distmap::mesh::register_triangle_distance(m);
     distmap::mesh::register_bvh(m);
     distmap::mesh::register_winding(m);
     distmap::mesh::register_pseudonormal(m);
     distmap::mesh::register_topology(m);
     distmap::mesh::register_band(m);
+    distmap::mesh::register_cad_deviation(m);
+    distmap::mesh::register_components(m);
 }
