@@ -26,6 +26,7 @@ MODULES = [
     "distmap.formats._native",
     "distmap.render._native",
     "distmap.converters._kernels._grid_native",
+    "distmap.converters._kernels._mesh_native",
 ]
 
 
