@@ -31,7 +31,7 @@ setup() {
   local uv
   uv=$(command -v uv || echo "$(python3 -m site --user-base)/bin/uv")
   # Bytecode compiled once at install: with PYTHONDONTWRITEBYTECODE set, every process
-  # would otherwise recompile numba's own sources (8-15 s each here).
+  # would otherwise recompile the dependencies' sources. The C++ kernels build here too.
   UV_PYTHON_DOWNLOADS=never "$uv" sync -q --frozen --compile-bytecode --extra test --extra bench --python "$(command -v python3)"
 }
 

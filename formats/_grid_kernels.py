@@ -35,29 +35,3 @@ from distmap.formats._native import (
 
 __all__ = ["KEY_BIAS", "KEY_BITS", "KEY_MASK", "active_ijk_mask", "lookup_ijk", "pack_key", "trilinear"]
 
-
-def __getattr__(name: str):
-    # converters/_kernels/components.py still calls the binary search from its numba
-    # kernels until it is ported to C++ (it then includes _cpp/grid_search.h); build the
-    # numba version only when asked, so that loading a grid never imports numba.
-    if name == "_search":
-        from distmap._jit import njit
-
-        @njit
-        def _search(keys, key):
-            """Index of ``key`` in sorted ``keys`` or -1."""
-            lo = 0
-            hi = keys.shape[0]
-            while lo < hi:
-                mid = (lo + hi) >> 1
-                if keys[mid] < key:
-                    lo = mid + 1
-                else:
-                    hi = mid
-            if lo < keys.shape[0] and keys[lo] == key:
-                return lo
-            return -1
-
-        globals()["_search"] = _search
-        return _search
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

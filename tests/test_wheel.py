@@ -1,10 +1,10 @@
-"""The built wheel works with no compiler and no source tree (issue 16, point 5).
+"""The built wheel works with no compiler and no source tree.
 
 Builds the wheel from a copy of the project's files (``uv build --wheel``, offline, its
 build requirements from uv's cache), installs it into a new virtual environment and
 converts, renders and evaluates a small mesh there, from a folder outside the source
-tree, with ``CC``/``CXX`` pointing at ``false`` and a fresh numba cache: every compiled
-kernel must come inside the wheel.
+tree, with ``CC``/``CXX`` pointing at ``false``: every compiled kernel must come inside
+the wheel.
 
 The runtime dependencies come from the locked packages already in this project's venv
 (a path entry in the new venv): ``uv pip install --offline`` cannot install them from
@@ -80,7 +80,7 @@ def test_wheel_converts_renders_and_evaluates_without_a_compiler(wheel, tmp_path
     work.mkdir()
     (work / "tet.obj").write_text(TET)
     env = {"PATH": f"{venv / 'bin'}:/usr/bin:/bin", "HOME": str(work), "CC": "/bin/false", "CXX": "/bin/false",
-           "NUMBA_CACHE_DIR": str(work / "numba-cache"), "LANG": "C.UTF-8"}
+           "LANG": "C.UTF-8"}
     where = _run([str(py), "-c", "import distmap.render._native as n, distmap; print(distmap.__file__, n.__file__)"],
                  env=env, cwd=work).stdout.split()
     assert all(p.startswith(site) for p in where), where  # the wheel's files, not the source tree

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from distmap._jit import get_num_threads, set_num_threads
+from distmap._threads import get_num_threads, set_num_threads
 from distmap.converters._kernels import winding as kw
 from distmap.converters.mesh import MASK_NAME, Sign, mesh_distance, mesh_to_sdf
 from distmap.errors import InvalidInputError, ResourceLimitError

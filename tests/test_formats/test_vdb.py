@@ -20,8 +20,6 @@ import pytest
 from conftest import SYSTEM_PYTHON, dense_sphere_grid, have_pyopenvdb, have_vdb_print
 
 try:
-    # Import before any parallel numba kernel runs: numba's TBB threading layer loads
-    # Debian's older libtbb, after which lagrange's extension fails to load.
     import lagrange
 except ImportError:
     lagrange = None
