@@ -72,13 +72,15 @@ def test_mesh_conversion_to_a_pipe_reports_early_and_says_what_completed(tmp_pat
 
 
 def test_render_and_evaluate_report_early(sphere_vdb, tmp_path):
-    for argv in (["render", str(sphere_vdb), "-o", str(tmp_path / "s.png"), "--size", "800"],
-                 ["evaluate", "--phantom", "sphere", "--radius-voxels", "24"]):
+    # Runs long enough to need progress (the compiled kernels make small ones sub-second).
+    for argv in (["render", str(sphere_vdb), "-o", str(tmp_path / "s.png"), "--size", "3072"],
+                 ["evaluate", "--phantom", "sphere", "--radius-voxels", "96", "--samples", "400000"]):
         lines, total, rc, _ = _timed_run(argv)
         assert rc == 0, lines
+        assert total > 2.0, (argv[0], total)
         assert lines and lines[0][0] < 0.25 * total, (argv[0], lines, total)
         text = "\n".join(t for _, t in lines)
-        assert ("render: surface, 800x800 pixels completed in" in text if argv[0] == "render"
+        assert ("render: surface, 3072x3072 pixels completed in" in text if argv[0] == "render"
                 else "evaluate: normal and position error completed in" in text)
 
 
