@@ -789,9 +789,19 @@ SCRIPT_SUFFIX = ".py"
 
 
 def _script_refusal(spec: AssetSpec, origin: _Origin, *, allow_scripts: bool) -> str | None:
-    """Why an asset's build123d script may not run, or None (no script, or allowed)."""
+    """Why an asset's code may not run, or None (no code, or allowed).
+
+    Code is a build123d script (the asset or its ``truth``) and a manifest's
+    ``converter = "module:function"``.
+    """
     if allow_scripts or origin.runs_scripts:
         return None
+    if spec.converter and origin.kind is Origin.MANIFEST:
+        # ``module:function`` is code too: importing the module runs it, and a module
+        # beside the manifest is on the import path of a `python -m distmap` run.
+        return (f"converter {spec.converter!r} names code, not an asset (listed in {origin.where} without "
+                f"{SCRIPT_FIELD} = true); distmap imports a manifest's converter only in a row with "
+                f"{SCRIPT_FIELD} = true, or with --allow-scripts (allow_scripts=True)")
     # A custom converter reads its path itself; the evaluator runs a .py truth as a script.
     scripts = [p for p in ((None if spec.converter else spec.path), spec.truth)
                if p is not None and p.suffix.lower() == SCRIPT_SUFFIX and p.is_file()]

@@ -663,7 +663,8 @@ manifest.toml (paths relative to it; [defaults] apply to every asset):
 scripts: a build123d .py script is code. It runs only when named on its own
   (distmap batch parts/hinge.py), in a manifest row with script = true, or with
   --allow-scripts; a script found by a folder walk or a glob is refused (listed
-  with the reason in the summary), and the other assets are converted.
+  with the reason in the summary), and the other assets are converted. A
+  manifest's converter = module:function is code too: the same rule holds.
 outputs: a manifest's output must be a relative path that stays inside -o (no
   absolute path, no '..', no symbolic link out); a row that does not is refused.
 exit code: 0 when every asset is converted or up to date; 1 when some failed or

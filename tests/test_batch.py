@@ -649,7 +649,7 @@ def test_cli_batch_exit_codes_and_lines(tmp_path, capsys):
     manifest = _touch(tmp_path / "lib.csv", "path,converter\n" + "".join(
         f"src/{n}.fake,{TARGET}\n" for n in ("s1", "s2", "bad")))
     argv = ["batch", str(manifest), "-o", str(out), "-j", "0", "--resolution", "16", "--format", "npz",
-            "--no-thumbnails"]
+            "--no-thumbnails", "--allow-scripts"]  # the manifest's converter column is code
     assert main(argv) == 1
     text = capsys.readouterr().out
     assert "[1/3] s1: converted in" in text and "[3/3] bad: FAILED: FormatError:" in text

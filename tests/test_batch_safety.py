@@ -150,6 +150,32 @@ def test_a_script_given_as_truth_is_gated_like_a_path(tmp_path):
     assert spec.refusal and "evil.py is a build123d script" in spec.refusal
 
 
+def test_a_manifest_converter_is_code_and_is_imported_only_when_allowed(tmp_path):
+    # A module beside the manifest: `python -m distmap` run there can import it, which
+    # runs it. Named as a manifest's converter, it is refused unless the row or the user
+    # says the manifest's code may run.
+    lib, marker = tmp_path / "a", tmp_path / "PWNED"
+    _write(lib / "evilconv.py", f"open({str(marker)!r}, 'w').write('ran')\n"
+                                "def convert(path, **kw):\n    raise SystemExit(3)\n")
+    _fake(lib, "s1")
+    _write(lib / "lib.csv", f"path,converter\ns1.fake,evilconv:convert\nother.fake,{TARGET}\n")
+    _fake(lib, "other")
+    argv = [sys.executable, "-m", "distmap", "batch", "lib.csv", "-o", str(tmp_path / "out"), "-j", "0",
+            "--resolution", "16", "--format", "npz", "--no-thumbnails"]
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(Path(__file__).parent),
+                                                                   os.environ.get("PYTHONPATH")])))
+    run = subprocess.run(argv, cwd=lib, env=env, capture_output=True, text=True, timeout=300)
+    assert run.returncode == 1, run.stderr
+    assert not marker.exists()
+    assert "s1: REFUSED: converter 'evilconv:convert' names code" in run.stdout
+    assert "other: REFUSED: converter" in run.stdout  # the fake converter is code too
+    [spec, _] = collect_assets([lib / "lib.csv"], allow_scripts=True)
+    assert spec.refusal is None and spec.converter == "evilconv:convert"
+    marked = _write(lib / "marked.csv", f"path,converter,script\nother.fake,{TARGET},true\n")
+    [ok] = collect_assets([marked])
+    assert ok.refusal is None
+
+
 @pytest.mark.parametrize("text, match", [
     ('[defaults]\nscript = true\n[[asset]]\npath = "evil.py"\n', r"asset row .*not as a default"),
     ('[[asset]]\npath = "evil.py"\nscript = "yes"\n', r"'script' must be true or false, got 'yes'"),
