@@ -913,10 +913,13 @@ def _load(target: str):
     return getattr(importlib.import_module(mod), func)
 
 
-def probe_bounds(path, kind: str, *, converter: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+def probe_bounds(path, kind: str, *, converter: str | None = None,
+                 unit: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """World bounds ``(lo, hi)`` of a source, read as cheaply as its format allows.
 
-    The converter module's own ``bounds(path)`` is used when it has one; otherwise
+    ``unit`` (CAD only): the bounds in that unit, as the CAD converter converts with the
+    same ``unit``; None keeps the file's own. The converter module's own
+    ``bounds(path)`` is used when it has one; otherwise
     meshes are read with trimesh (vertices only matter), CAD files with OCP's
     readers and ``Bnd_Box``, scans by their volume's index box through its affine.
 
@@ -939,7 +942,7 @@ def probe_bounds(path, kind: str, *, converter: str | None = None) -> tuple[np.n
         with contextlib.suppress(ImportError):
             mod = importlib.import_module(module)
             if hasattr(mod, "bounds"):
-                lo, hi = mod.bounds(p)
+                lo, hi = mod.bounds(p, unit=unit) if kind == "cad" else mod.bounds(p)
                 return np.asarray(lo, float), np.asarray(hi, float)
     if kind == "mesh":
         load_mesh = _optional("distmap.converters._mesh_io", "load_mesh")
@@ -1022,7 +1025,7 @@ def resolve_voxel_size(spec: AssetSpec, kind: str) -> tuple[float | None, dict]:
     if kind == "grid":
         return None, {"voxel_size_from": "grid file"}
     res = spec.resolution or DEFAULT_RESOLUTION
-    lo, hi = probe_bounds(spec.path, kind, converter=spec.converter)
+    lo, hi = probe_bounds(spec.path, kind, converter=spec.converter, unit=cad_unit(spec, kind))
     extent = float(np.max(hi - lo))
     if not (math.isfinite(extent) and extent > 0):
         raise FormatError(f"{spec.path}: bounds {lo.tolist()} .. {hi.tolist()} have no extent")
@@ -1033,6 +1036,20 @@ def resolve_voxel_size(spec: AssetSpec, kind: str) -> tuple[float | None, dict]:
         # say the voxel size is in mm.
         how["voxel_unit"] = "mm"
     return extent / res, how
+
+
+#: The length unit CAD assets are converted to unless their options say otherwise (the
+#: command line's default too): a batch of STEP files in inches, centimetres and
+#: millimetres comes out at one scale. ``unit = "model"`` keeps each file's own.
+DEFAULT_CAD_UNIT = "mm"
+
+
+def cad_unit(spec: AssetSpec, kind: str) -> str | None:
+    """The unit a CAD asset converts in (None: the file's own, or not CAD)."""
+    if kind != "cad" or spec.converter:
+        return None
+    unit = spec.options.get("unit") or DEFAULT_CAD_UNIT
+    return None if unit == "model" else unit
 
 
 def _optional_module(name: str):
@@ -1332,6 +1349,8 @@ def _convert(spec: AssetSpec, rec: dict, stages: dict, *, memory_limit, split, d
     rec["input_bytes"] = input_bytes
     t = time.perf_counter()
     options = {k: v for k, v in spec.options.items() if v is not None}
+    if cad_unit(spec, kind) is not None:
+        options["unit"] = cad_unit(spec, kind)
     bounds = None
     if kind == "grid":
         voxel_size, how = None, {"voxel_size_from": "grid file"}
@@ -1350,7 +1369,8 @@ def _convert(spec: AssetSpec, rec: dict, stages: dict, *, memory_limit, split, d
             options["voxel_unit"] = how["voxel_unit"]
     if bounds is None and kind != "grid" and memory_limit is not None:
         with contextlib.suppress(InvalidInputError):  # unprobeable kinds go without an estimate
-            bounds = [b.tolist() for b in probe_bounds(spec.path, kind, converter=spec.converter)]
+            bounds = [b.tolist() for b in probe_bounds(spec.path, kind, converter=spec.converter,
+                                                       unit=cad_unit(spec, kind))]
             how["bounds"] = bounds
     stages["bounds_s"] = time.perf_counter() - t
     rec.update(how)

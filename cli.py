@@ -645,7 +645,7 @@ manifest.toml (paths relative to it; [defaults] apply to every asset):
 
   [[asset]]
   path = "parts/bracket.step"
-  voxel_size = "0.2mm"            # a number (model units) or with a unit
+  voxel_size = "0.2mm"            # a number (mm for CAD, else model units) or with a unit
   name = "bracket"                # output base name
   truth = "parts/bracket.step"    # with --evaluate: evaluate against this
   options = { exact = true }      # converter options, by their library names

@@ -418,3 +418,35 @@ def test_the_manifest_formats_in_batch_help_parse(tmp_path):
     csv.write_text("\n".join(line.strip() for line in csv_text.splitlines()) + "\n")
     _, rows = load_manifest(csv)
     assert [r["path"].name for r in rows] == ["bracket.step", "head.nii.gz"]
+
+
+def test_batch_converts_cad_in_millimetres_too(inch_step, tmp_path):
+    # A batch of files in mixed units comes out at one scale: the inch box and the same
+    # box in millimetres give the same grid, sized by resolution from bounds probed in mm;
+    # `unit = "model"` keeps the file's inches. A split conversion keeps the unit as well.
+    from distmap.batch import AssetSpec, run_batch
+    from distmap.converters.cad import read_cad
+
+    mm_step = tmp_path / "box_mm.step"
+    subprocess.run([sys.executable, "-c", INCH_BOX.format(path=str(mm_step)).replace('"INCH"', '"MM"')],
+                   check=True, capture_output=True)
+    lo, hi = read_cad(inch_step, unit="mm").bounds()
+    specs = [AssetSpec(path=inch_step, name="inch", resolution=32, format="vdb"),
+             AssetSpec(path=mm_step, name="mm", resolution=32, format="vdb"),
+             AssetSpec(path=inch_step, name="model", resolution=32, format="vdb", options={"unit": "model"})]
+    out = tmp_path / "out"
+    r = run_batch(specs, out, jobs=0, thumbnails=False)
+    assert [rec["status"] for rec in r.records] == ["converted"] * 3, [rec.get("error") for rec in r.records]
+    inch, mm, model = (vdb.read(out / f"{n}.vdb").surface for n in ("inch", "mm", "model"))
+    assert inch.metadata["unit"] == mm.metadata["unit"] == "mm" and model.metadata["unit"] == "in"
+    assert inch.voxel_size == pytest.approx(76.2 / 32) and mm.voxel_size == pytest.approx(inch.voxel_size)
+    assert model.voxel_size == pytest.approx(3.0 / 32)
+    np.testing.assert_allclose(inch.sample_trilinear(_face_centres(lo, hi)), 0.0, atol=0.01 * inch.voxel_size)
+    np.testing.assert_allclose(mm.sample_trilinear(_face_centres(lo, hi)), 0.0, atol=0.01 * mm.voxel_size)
+    # Split across parts (a tiny memory limit per worker): the same grid as the whole.
+    limit = r.records[0]["memory_estimate_bytes"] // 4
+    split = run_batch([AssetSpec(path=inch_step, name="split", resolution=32, format="vdb")], tmp_path / "split",
+                      jobs=0, thumbnails=False, memory_limit=limit)
+    [rec] = split.records
+    assert rec["status"] == "converted" and rec["split"]["parts"] >= 2, rec.get("error")
+    assert vdb.read(tmp_path / "split" / "split.vdb").surface.equals(inch)
