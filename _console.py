@@ -103,6 +103,8 @@ class LineReporter:
             return
         with self._lock:
             self._open[id(s)] = s
+            if s.announce:
+                self._say_started(s, time.perf_counter())
             if self._ticker is None:
                 self._stop = threading.Event()
                 self._ticker = threading.Thread(target=self._tick, name="distmap-progress", daemon=True)

@@ -502,7 +502,8 @@ def _cmd_info(args) -> int:
 def _cmd_render(args) -> int:
     from distmap.progress import stage
 
-    _check_output(args.output, args, suffixes=(".png", ".exr", ".jpg", ".jpeg"), inputs=[args.grid])
+    # The image suffixes are render/image.py's to know (check_image_path, below).
+    _check_output(args.output, args, suffixes=None, inputs=[args.grid])
     with stage(f"render {args.grid}"):
         from distmap.converters.dispatch import read_path
         from distmap.render.image import check_image_path, write_image
@@ -633,10 +634,21 @@ examples:
   distmap batch library.toml -o /shared/out --scheduler tcp://10.0.0.5:8786
   distmap batch assets/ -o out/                      # again: only what changed is converted
 
-manifest.csv:  path,voxel_size,resolution,half_width,sign,format,name,script
-               parts/bracket.step,0.2mm,,3,,nvdb,bracket,
-               parts/hinge.py,0.5mm,,,,,,true
-               scans/head.nii.gz,,192,,,,,
+scripts: a build123d .py script is code. It runs only when named on its own
+  (distmap batch parts/hinge.py), in a manifest row with script = true (a
+  'script' column with true in CSV), or with --allow-scripts; a script found by
+  a folder walk or a glob is refused (listed with the reason in the summary),
+  and the other assets are converted. A manifest's converter = module:function
+  is code too: the same rule holds.
+outputs: a manifest's output must be a relative path that stays inside -o (no
+  absolute path, no '..', no symbolic link out); a row that does not is refused.
+exit code: 0 when every asset is converted or up to date; 1 when some failed or
+  were refused (the rest are converted; see summary.csv); 2 for bad arguments or
+  an unreadable manifest (nothing is run).
+
+manifest.csv:  path,voxel_size,resolution,half_width,sign,format,name
+               parts/bracket.step,0.2mm,,3,,nvdb,bracket
+               scans/head.nii.gz,,192,,,,
 
 manifest.toml (paths relative to it; [defaults] apply to every asset):
   [defaults]
@@ -655,21 +667,6 @@ manifest.toml (paths relative to it; [defaults] apply to every asset):
   resolution = 192
   iso = 300                       # a converter option given directly
   timeout = 600                   # seconds
-
-  [[asset]]
-  path = "parts/hinge.py"         # a build123d script: code, so it runs only
-  script = true                   # because this row says so
-
-scripts: a build123d .py script is code. It runs only when named on its own
-  (distmap batch parts/hinge.py), in a manifest row with script = true, or with
-  --allow-scripts; a script found by a folder walk or a glob is refused (listed
-  with the reason in the summary), and the other assets are converted. A
-  manifest's converter = module:function is code too: the same rule holds.
-outputs: a manifest's output must be a relative path that stays inside -o (no
-  absolute path, no '..', no symbolic link out); a row that does not is refused.
-exit code: 0 when every asset is converted or up to date; 1 when some failed or
-  were refused (the rest are converted; see summary.csv); 2 for bad arguments or
-  an unreadable manifest (nothing is run).
 """
 
 

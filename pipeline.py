@@ -79,7 +79,7 @@ def run_samples(folder, out, *, render_size: int = RENDER_SIZE) -> dict:
         for n, spec in enumerate(specs, 1):
             evaluate = spec.truth is not None
             # One stage per asset: its start and its end are what a user watching a log sees.
-            with stage(f"[{n}/{len(specs)}] {spec.path.name}"):
+            with stage(f"[{n}/{len(specs)}] {spec.path.name}", announce=True):
                 records.append(run_asset(spec, out, key=asset_key(spec, evaluate=evaluate), evaluate=evaluate,
                                          thumbnail_size=render_size, default_resolution=None))
             all_assets.advance()

@@ -73,6 +73,9 @@ class Stage:
         Named steps marked with :meth:`step`: name and seconds each took.
     failed : bool
         True when the stage ended by an exception.
+    announce : bool
+        Say the start at once, however quick the stage turns out (a reporter may
+        otherwise hold back the start of a quick step and print only its end).
     """
 
     name: str
@@ -83,6 +86,7 @@ class Stage:
     ended: float | None = None
     steps: list[tuple[str, float]] = field(default_factory=list)
     failed: bool = False
+    announce: bool = False
     _reporter: Reporter | None = field(default=None, repr=False)
     _last: float = field(default=0.0, repr=False)
 
@@ -169,7 +173,7 @@ def reporting(reporter: Reporter | None) -> Iterator[Reporter | None]:
 
 
 @contextmanager
-def stage(name: str, *, total: float | None = None) -> Iterator[Stage]:
+def stage(name: str, *, total: float | None = None, announce: bool = False) -> Iterator[Stage]:
     """Open a stage named ``name`` for the ``with`` block; yields the :class:`Stage`.
 
     Parameters
@@ -178,9 +182,11 @@ def stage(name: str, *, total: float | None = None) -> Iterator[Stage]:
         What is being done.
     total : float, optional
         Work units the block will :meth:`~Stage.advance` through (or steps it will mark).
+    announce : bool
+        Have the start said at once (:attr:`Stage.announce`).
     """
     rep = _REPORTER.get()
-    s = Stage(name, None if total is None else float(total), depth=_DEPTH.get(), _reporter=rep)
+    s = Stage(name, None if total is None else float(total), depth=_DEPTH.get(), announce=announce, _reporter=rep)
     token = _DEPTH.set(s.depth + 1)
     current = _CURRENT.set(s)
     if rep is not None:

@@ -43,7 +43,8 @@ def check_image_path(path) -> ImageFormat:
     p = Path(path)
     fmt = _SUFFIXES.get(p.suffix.lower())
     if fmt is None:
-        raise UnsupportedFormatError(f"{p}: cannot write images of suffix {p.suffix or '(none)'!r}; "
+        raise UnsupportedFormatError(f"{p}: unknown output suffix: cannot write images of suffix "
+                                     f"{p.suffix or '(none)'!r}; "
                                      f"known: {', '.join(_SUFFIXES)}")
     return fmt
 

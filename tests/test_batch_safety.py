@@ -98,7 +98,7 @@ def test_cli_batch_over_a_folder_with_a_script_says_so_and_exits_1(tmp_path, cap
     lib, out, marker = tmp_path / "a", tmp_path / "out", tmp_path / "PWNED"
     _write(lib / "ball.toml", SPHERE)
     _evil(lib, marker)
-    argv = ["batch", str(lib), "-o", str(out), "-j", "1", "--resolution", "16", "--no-thumbnails", "-q"]
+    argv = ["batch", str(lib), "-o", str(out), "-j", "1", "--resolution", "16", "--no-thumbnails"]
     assert main(argv) == 1  # some assets refused: the rest converted, exit 1 as for failures
     text = capsys.readouterr().out
     assert not marker.exists()
@@ -209,8 +209,9 @@ def test_manifest_outputs_outside_the_output_folder_are_refused_and_the_rest_go_
     toml = "".join(f'[[asset]]\npath = "src/{n}.fake"\nconverter = "{TARGET}"\noutput = "{o}"\n'
                    for n, o in rows.items())
     manifest = _write(tmp_path / "lib.toml", toml)
-    r = run_batch(collect_assets([manifest], overrides={"resolution": 12, "format": "npz"}), out, jobs=0,
-                  thumbnails=False)
+    # allow_scripts: the rows name the test converter, which is code.
+    r = run_batch(collect_assets([manifest], overrides={"resolution": 12, "format": "npz"}, allow_scripts=True),
+                  out, jobs=0, thumbnails=False)
     recs = _by_name(r)
     assert recs["ok"]["status"] == "converted" and (out / "sub" / "ok.npz").is_file()
     why = {"abs": "is an absolute path", "up": "has a '..' part", "deep": "has a '..' part",
@@ -229,8 +230,8 @@ def test_csv_manifest_output_escape_is_refused(tmp_path):
     _fake(src, "b")
     manifest = _write(tmp_path / "lib.csv", f"path,converter,output\nsrc/a.fake,{TARGET},../../a.npz\n"
                                             f"src/b.fake,{TARGET},b.npz\n")
-    r = run_batch(collect_assets([manifest], overrides={"resolution": 12, "format": "npz"}), out, jobs=0,
-                  thumbnails=False)
+    r = run_batch(collect_assets([manifest], overrides={"resolution": 12, "format": "npz"}, allow_scripts=True),
+                  out, jobs=0, thumbnails=False)
     recs = _by_name(r)
     assert recs["a"]["error_type"] == REFUSED and "'../../a.npz' has a '..' part" in recs["a"]["error"]
     assert recs["b"]["status"] == "converted"
@@ -267,7 +268,7 @@ def test_manifest_rows_naming_one_file_are_converted_each_or_refused_with_row_nu
         f'[[asset]]\npath = "{p}"\nconverter = "{TARGET}"\n{extra}'
         for p, extra in (("a/x.fake", ""), ("a/../a/x.fake", ""), ("link.fake", "resolution = 20\n"),
                          ("link.fake", 'name = "x_named"\n'))))
-    specs = collect_assets([manifest], defaults={"resolution": 12, "format": "npz"})
+    specs = collect_assets([manifest], defaults={"resolution": 12, "format": "npz"}, allow_scripts=True)
     assert len(specs) == 4
     first, repeat, finer, named = specs
     assert repeat.refusal and "asset 2 repeats" in repeat.refusal and "asset 1" in repeat.refusal
@@ -483,7 +484,8 @@ def test_workers_exit_quietly_when_the_batch_is_killed(tmp_path):
     manifest = _write(tmp_path / "lib.csv", "path,converter\n" + "".join(f"src/{n}.fake,{TARGET}\n" for n in "ab"))
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), os.environ.get("PYTHONPATH", "")])}
     parent = subprocess.Popen([sys.executable, "-m", "distmap", "batch", str(manifest), "-o", str(tmp_path / "out"),
-                               "-j", "2", "--resolution", "12", "--format", "npz", "--no-thumbnails", "-q"],
+                               "-j", "2", "--resolution", "12", "--format", "npz", "--no-thumbnails", "-q",
+                               "--allow-scripts"],
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=env)
     workers: list[int] = []
     try:

@@ -126,7 +126,10 @@ def test_nifti_claim_grows_no_memory_under_a_limit(tmp_path):
     code = ("import resource,sys; resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30));"
             "from distmap.cli import main; rc = main(['info', sys.argv[1]]) if False else "
             "main(['convert', sys.argv[1], '-o', sys.argv[2]]);"
-            "print('peak', resource.getrusage(resource.RUSAGE_SELF).ru_maxrss); sys.exit(rc)")
+            # VmHWM, not ru_maxrss: Linux keeps ru_maxrss across fork and exec, so it would
+            # start at the RSS of the test process that started this one.
+            "hwm = [l for l in open('/proc/self/status') if l.startswith('VmHWM:')][0].split()[1];"
+            "print('peak', hwm); sys.exit(rc)")
     r = subprocess.run([sys.executable, "-c", code, str(p), str(tmp_path / "o.vdb")], capture_output=True,
                        text=True, cwd=REPO.parent, timeout=300)
     assert r.returncode == 2, r.stderr
@@ -264,7 +267,7 @@ def test_parents_creates_the_missing_folder(tmp_path, capsys):
 def test_render_and_evaluate_outputs_are_checked_first(tmp_path, capsys):
     grid = tmp_path / "g.vdb"
     assert run_cli(["convert", JOINT, "-o", grid, "--resolution", "16"], capsys)[0] == 0
-    rc, text = run_cli(["render", grid, "-o", tmp_path / "x.jpg"], capsys)
+    rc, text = run_cli(["render", grid, "-o", tmp_path / "x.gif"], capsys)  # (.jpg is written since)
     assert rc == 2 and "unknown output suffix" in text
     rc, text = run_cli(["evaluate", grid, "--truth", JOINT, "--json", tmp_path / "no" / "e.json"], capsys)
     assert rc == 2 and "--parents" in text

@@ -73,8 +73,10 @@ def test_mesh_conversion_to_a_pipe_reports_early_and_says_what_completed(tmp_pat
 
 def test_render_and_evaluate_report_early(sphere_vdb, tmp_path):
     # Runs long enough to need progress (the compiled kernels make small ones sub-second).
+    ball = tmp_path / "ball.toml"
+    ball.write_text('voxel_size = 0.05\n[[shape]]\ntype = "sphere"\nradius = 1.0\n')
     for argv in (["render", str(sphere_vdb), "-o", str(tmp_path / "s.png"), "--size", "3072"],
-                 ["evaluate", "--phantom", "sphere", "--radius-voxels", "96", "--samples", "400000"]):
+                 ["evaluate", str(sphere_vdb), "--truth", str(ball), "--samples", "150000"]):
         lines, total, rc, _ = _timed_run(argv)
         assert rc == 0, lines
         assert total > 2.0, (argv[0], total)
