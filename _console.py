@@ -78,9 +78,10 @@ class LineReporter:
                 self._said[id(o)] = now
                 self._print(o, f"{o.name} ...")
 
-    def _tick(self) -> None:
-        assert self._stop is not None
-        while not self._stop.wait(_TICK):
+    def _tick(self, stop: threading.Event) -> None:
+        # Its own event, not self._stop: the last stage to finish clears that attribute
+        # (under the lock) while this loop may be between two looks.
+        while not stop.wait(_TICK):
             now = time.perf_counter()
             with self._lock:
                 for s in list(self._open.values()):
@@ -107,7 +108,8 @@ class LineReporter:
                 self._say_started(s, time.perf_counter())
             if self._ticker is None:
                 self._stop = threading.Event()
-                self._ticker = threading.Thread(target=self._tick, name="distmap-progress", daemon=True)
+                self._ticker = threading.Thread(target=self._tick, args=(self._stop,), name="distmap-progress",
+                                                daemon=True)
                 self._ticker.start()
 
     def stage_updated(self, s: Stage) -> None:
