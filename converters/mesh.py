@@ -298,8 +298,6 @@ def _block_grid(origins: np.ndarray, limit: int, h: float, box=None):
     it may hold surface the clipped band does not know of, so they must not join
     regions.
     """
-    from scipy import ndimage
-
     b = origins >> 3
     if box is not None:
         glo = box[0] >> 3
@@ -316,7 +314,7 @@ def _block_grid(origins: np.ndarray, limit: int, h: float, box=None):
         )
     band = np.zeros(shape, bool)
     band[tuple((b - glo).T)] = True
-    labels, n_empty = ndimage.label(~band)
+    labels, n_empty = _cc.label_6(~band)
     grid = labels.astype(np.int32) - 1  # band blocks -> -1, empty regions 0..n-1
     return grid, glo, int(n_empty)
 

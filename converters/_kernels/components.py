@@ -20,6 +20,8 @@ their thin wrappers.
 
 from __future__ import annotations
 
+import numpy as np
+
 from distmap.converters._kernels import _mesh_native as _native
 
 # Pairs whose distances sum to at most 1 + SAFE_MARGIN (voxels) are not joined.
@@ -30,6 +32,24 @@ SAFE_MARGIN = 1e-9
 #: of index coordinates, so a segment through a shared edge never slips between the
 #: two triangles (the test errs towards "crossed", which only splits regions).
 SEGMENT_TOL = 1e-9
+
+
+def label_6(mask):
+    """Connected components of a 3-D mask, 6-connected (faces), as ``scipy.ndimage.label``.
+
+    Parameters
+    ----------
+    mask : (X, Y, Z) bool
+
+    Returns
+    -------
+    labels : (X, Y, Z) int32
+        1..n on the components, numbered in the order of their first voxel in C order
+        (scipy's numbering with its default structure), 0 elsewhere.
+    n : int
+    """
+    labels, n = _native.label_6(np.ascontiguousarray(mask, dtype=bool))
+    return labels, int(n)
 
 
 def open_edges(block_origins, keys, dist, nearest, signs, trust_signs, tris, node_lo, node_hi, child,

@@ -44,3 +44,19 @@ def test_wrong_shapes_raise_before_any_read():
     with pytest.raises(ValueError, match="order: unexpected shape"):
         kb.nearest_triangles(np.zeros((2, 3)), t9[:2].copy(), *tree, np.inf)
 
+
+
+@pytest.mark.parametrize("shape, fill", [((1, 1, 1), 1.0), ((7, 5, 3), 0.5), ((16, 9, 12), 0.35), ((20, 20, 20), 0.7),
+                                         ((4, 0, 3), 0.5)], ids=str)
+def test_label_6_numbers_components_as_scipy_does(shape, fill):
+    from scipy import ndimage
+
+    from distmap.converters._kernels.components import label_6
+
+    mask = np.random.default_rng(7).random(shape) < fill
+    labels, n = label_6(mask)
+    want, n_want = ndimage.label(mask)
+    assert n == n_want and labels.dtype == np.int32
+    np.testing.assert_array_equal(labels, want)  # the same numbers, not only the same partition
+    with pytest.raises(ValueError, match="mask: unexpected shape"):
+        label_6(mask.reshape(-1))

@@ -859,7 +859,48 @@ static auto region_counts(In<int32_t> vox_labels, In<double> dist, In<int8_t> pn
     return std::make_tuple(off, pin, pout);
 }
 
+// Connected components of the true voxels of a 3-D mask, 6-connected, numbered 1..n in
+// the order of their first voxel in C (raster) order, as scipy.ndimage.label numbers them
+// with its default structure; 0 elsewhere. The empty blocks around a band are labelled
+// here: importing scipy.ndimage for it cost a quarter second of every mesh conversion.
+static auto label_6(In<bool> mask) {
+    need(mask, "mask", {-1, -1, -1});
+    const int64_t nx = mask.shape(0), ny = mask.shape(1), nz = mask.shape(2);
+    const int64_t n = nx * ny * nz;
+    auto labels = new_array<int32_t>({size_t(nx), size_t(ny), size_t(nz)});
+    const bool *M = mask.data();
+    int32_t *L = labels.data();
+    int64_t count = 0;
+    {
+        nb::gil_scoped_release release;
+        std::fill(L, L + n, 0);
+        std::vector<int64_t> queue;
+        const int64_t sx = ny * nz, sy = nz;
+        for (int64_t start = 0; start < n; ++start) {
+            if (!M[start] || L[start] != 0) continue;
+            const int32_t label = int32_t(++count);
+            L[start] = label;
+            queue.assign(1, start);
+            for (size_t q = 0; q < queue.size(); ++q) {
+                const int64_t v = queue[q];
+                const int64_t i = v / sx, j = (v / sy) % ny, k = v % nz;
+                const int64_t nb6[6] = {i > 0 ? v - sx : -1, i + 1 < nx ? v + sx : -1,
+                                        j > 0 ? v - sy : -1, j + 1 < ny ? v + sy : -1,
+                                        k > 0 ? v - 1 : -1,  k + 1 < nz ? v + 1 : -1};
+                for (int64_t w : nb6) {
+                    if (w >= 0 && M[w] && L[w] == 0) {
+                        L[w] = label;
+                        queue.push_back(w);
+                    }
+                }
+            }
+        }
+    }
+    return std::make_tuple(labels, count);
+}
+
 void register_components(nb::module_ &m) {
+    m.def("label_6", &label_6, nb::arg("mask"));
     m.def("open_edges", &open_edges, nb::arg("block_origins"), nb::arg("keys"), nb::arg("dist"), nb::arg("nearest"),
           nb::arg("signs"), nb::arg("trust_signs"), nb::arg("tris"), nb::arg("node_lo"), nb::arg("node_hi"),
           nb::arg("child"), nb::arg("start"), nb::arg("count"), nb::arg("order"), nb::arg("key_bias"),
