@@ -33,7 +33,8 @@ function(distmap_extension name destination)
 endfunction()
 
 # Each layer's sources sit in a `_cpp` folder beside its Python (never shipped as files).
-foreach(dir _cpp formats/_cpp render/_cpp converters/_kernels/_cpp_mesh converters/_kernels/_cpp_grid)
+foreach(dir _cpp formats/_cpp render/_cpp converters/_kernels/_cpp_mesh converters/_kernels/_cpp_grid
+    levelset/_cpp levelset/_cpp_mesh levelset/_cpp_filter)
   if(EXISTS "${PROJECT_SOURCE_DIR}/${dir}/CMakeLists.txt")
     add_subdirectory(${dir})
   endif()

@@ -287,6 +287,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("folder", type=Path, nargs="?", default=Path("samples"))
     s.add_argument("-o", "--output", type=Path, default=Path("out/samples"))
 
+    from distmap._cli_levelset import add_commands
+
+    add_commands(sub, output_flags=_output_flags)
+
     b = sub.add_parser("batch", help="convert folders, globs or manifests of assets (resumable, parallel)",
                        epilog=BATCH_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     b.add_argument("sources", nargs="+", help="folders, globs, files, or manifests (.toml with [[asset]], .csv)")
@@ -773,6 +777,14 @@ COMMANDS = {
 }
 
 
+def _command(name: str):
+    if name in COMMANDS:
+        return COMMANDS[name]
+    from distmap._cli_levelset import COMMANDS as LEVELSET_COMMANDS
+
+    return LEVELSET_COMMANDS[name]
+
+
 def _parse(parser: argparse.ArgumentParser, argv) -> argparse.Namespace:
     """Parse ``argv``; an unknown option is reported under its own command's usage, with the
     options it was probably meant to be."""
@@ -804,7 +816,7 @@ def main(argv=None) -> int:
 
         # batch draws its own progress (assets, not stages) and says so per asset.
         with reporting(make_reporter(args.verbosity) if args.command != "batch" else None):
-            code = COMMANDS[args.command](args)
+            code = _command(args.command)(args)
         sys.stdout.flush()  # here, where a closed pipe is caught, not at interpreter exit
         return code
     except BrokenPipeError:
