@@ -45,7 +45,7 @@ from OCP.XCAFDoc import XCAFDoc_DocumentTool, XCAFDoc_ShapeTool
 from distmap.converters._cad_occt import quiet
 from distmap.errors import FormatError, InvalidInputError, ResourceLimitError
 from distmap.formats._safe_io import resolve_reference
-from distmap.units import UNIT_MM
+from distmap.units import UNIT_MM, check_unit
 
 __all__ = ["Leaf", "RawCad", "read_step", "read_iges", "read_brep", "read_script", "unit_from_name"]
 
@@ -126,10 +126,7 @@ def unit_from_name(name: str | None) -> str | None:
 def _check_unit(unit: str | None) -> str | None:
     if unit is None:
         return None
-    u = str(unit).strip().lower()
-    if u not in UNIT_MM:
-        raise InvalidInputError(f"unit must be one of {', '.join(UNIT_MM)}, got {unit!r}")
-    return u
+    return check_unit(str(unit).strip(), name="unit")
 
 
 def _check_file(path: Path) -> None:
@@ -216,6 +213,38 @@ def _check_step_references(p: Path) -> None:
                 resolve_reference(p, name, what="STEP external reference (DOCUMENT_FILE)", must_exist=False)
 
 
+def _checked(path, unit: str | None) -> tuple[Path, str | None]:
+    """The file as a checked :class:`Path` and the requested unit as a unit key (or None)."""
+    p = Path(path)
+    _check_file(p)
+    return p, _check_unit(unit)
+
+
+def _xcaf_reader(reader_type, p: Path, kind: str):
+    """An OCCT XCAF reader (names on) that has read ``p``; call it inside :func:`quiet`.
+
+    Raises
+    ------
+    FormatError
+        If OCCT cannot parse the file (``kind``: ``"STEP"`` or ``"IGES"``, for the message).
+    """
+    reader = reader_type()
+    reader.SetNameMode(True)
+    status = reader.ReadFile(str(p))
+    if status != IFSelect_ReturnStatus.IFSelect_RetDone:
+        # Transferring after a failed read crashes OCCT, so stop here.
+        raise FormatError(f"{p}: not a readable {kind} file (OCCT reader status {status.name})")
+    return reader
+
+
+def _xcaf_transfer(reader, p: Path, target: str, kind: str) -> list:
+    """The leaves of what ``reader`` read, transferred into a document in unit ``target``."""
+    doc = _new_doc(target)
+    if not reader.Transfer(doc):
+        raise FormatError(f"{p}: the {kind} file holds no shape that OCCT can transfer")
+    return _xcaf_leaves(doc, p.stem)
+
+
 def read_step(path, *, unit: str | None = None) -> RawCad:
     """Read a STEP file (AP203, AP214, AP242) with its assembly structure.
 
@@ -231,26 +260,16 @@ def read_step(path, *, unit: str | None = None) -> RawCad:
     FormatError
         If OCCT cannot parse the file or it transfers no shape.
     """
-    p = Path(path)
-    _check_file(p)
+    p, unit = _checked(path, unit)
     _check_step_references(p)
-    unit = _check_unit(unit)
     with quiet():
-        reader = STEPCAFControl_Reader()
-        reader.SetNameMode(True)
-        status = reader.ReadFile(str(p))
-        if status != IFSelect_ReturnStatus.IFSelect_RetDone:
-            # Transferring after a failed read crashes OCCT, so stop here.
-            raise FormatError(f"{p}: not a readable STEP file (OCCT reader status {status.name})")
+        reader = _xcaf_reader(STEPCAFControl_Reader, p, "STEP")
         names, angles, solid_angles = (Sequence_TCollection_AsciiString() for _ in range(3))
         reader.Reader().FileUnits(names, angles, solid_angles)
         units = [names.Value(i).ToCString() for i in range(1, names.Length() + 1)]
         source_unit = units[0] if units else None
         target = _resolve_unit(p, unit, source_unit)
-        doc = _new_doc(target)
-        if not reader.Transfer(doc):
-            raise FormatError(f"{p}: the STEP file holds no shape that OCCT can transfer")
-        leaves = _xcaf_leaves(doc, p.stem)
+        leaves = _xcaf_transfer(reader, p, target, "STEP")
     if len(set(units)) > 1:
         logger.info("%s: several length units %s; geometry converted to %s", p, sorted(set(units)), target)
     return RawCad(source=str(p), format="step", unit=target, source_unit=source_unit, leaves=tuple(leaves))
@@ -270,24 +289,15 @@ def read_iges(path, *, unit: str | None = None) -> RawCad:
     FormatError
         If OCCT cannot parse the file or it transfers no shape.
     """
-    p = Path(path)
-    _check_file(p)
-    unit = _check_unit(unit)
+    p, unit = _checked(path, unit)
     with quiet():
-        reader = IGESCAFControl_Reader()
-        reader.SetNameMode(True)
-        status = reader.ReadFile(str(p))
-        if status != IFSelect_ReturnStatus.IFSelect_RetDone:
-            raise FormatError(f"{p}: not a readable IGES file (OCCT reader status {status.name})")
+        reader = _xcaf_reader(IGESCAFControl_Reader, p, "IGES")
         glob = reader.IGESModel().GlobalSection()
         flag = int(glob.UnitFlag())
         source_unit = glob.UnitName().ToCString() if glob.UnitName() is not None else None
         key = _IGES_UNIT_FLAGS.get(flag) or unit_from_name(source_unit)
         target = unit if unit is not None else (key or _resolve_unit(p, None, source_unit))
-        doc = _new_doc(target)
-        if not reader.Transfer(doc):
-            raise FormatError(f"{p}: the IGES file holds no shape that OCCT can transfer")
-        leaves = _xcaf_leaves(doc, p.stem)
+        leaves = _xcaf_transfer(reader, p, target, "IGES")
         res = float(glob.Resolution())
     # The resolution is written in the file's unit; without a known unit it cannot be used.
     resolution = res * UNIT_MM[key] / UNIT_MM[target] if key and math.isfinite(res) and res > 0.0 else None

@@ -750,7 +750,7 @@ def convert_file(
     InvalidInputError, ResourceLimitError
         As :func:`mesh_to_sdf`, and for a ``voxel_unit`` the file gives no unit for.
     """
-    from distmap.units import UNIT_MM
+    from distmap.units import UNIT_MM, check_unit, to_model_units
 
     out_unit = None if unit in (None, "model") else str(unit).lower()
     if out_unit is not None and out_unit not in UNIT_MM:
@@ -774,15 +774,13 @@ def convert_file(
             raise InvalidInputError("interior and fill_interior disagree")
         fill_interior = interior == "fill"
     if voxel_unit is not None and voxel_size is not None:
-        vu = str(voxel_unit).lower()
-        if vu not in UNIT_MM:
-            raise InvalidInputError(f"voxel_unit must be one of {', '.join(UNIT_MM)}, got {voxel_unit!r}")
+        vu = check_unit(voxel_unit, name="voxel_unit")
         if mesh.unit is None:
             raise InvalidInputError(
                 f"{mesh.path}: {mesh.format.upper()} files declare no unit; give the voxel size as a bare "
                 "number in the file's units (and --scale to change units)"
             )
-        voxel_size = float(voxel_size) * UNIT_MM[vu] / UNIT_MM[mesh.unit] * mesh.scale
+        voxel_size = to_model_units(voxel_size, vu, mesh.unit) * mesh.scale
     if voxel_size is None:
         ext = float(np.max(mesh.vertices.max(0) - mesh.vertices.min(0)))
         if not ext > 0:
