@@ -41,15 +41,24 @@ def _fail(message: str) -> None:
     sys.exit(1)
 
 
-def _shapes(obj, name):
-    """(name, TopoDS_Shape) pairs for a build123d object, an OCP shape, or a list of them."""
+def _shapes(obj, name, expected: str = "a build123d shape or a BuildPart"):
+    """(name, TopoDS_Shape) pairs for a build123d object, an OCP shape, or a list of them.
+
+    Also what :func:`distmap.converters.cad.as_cad_model` flattens shapes handed to the
+    API with (``expected`` words its error); it imports only OCP, never distmap.
+
+    Raises
+    ------
+    TypeError
+        ``"expected {expected}, got TYPE"`` for an object that is none of them.
+    """
     from OCP.TopoDS import TopoDS_Shape
 
     if isinstance(obj, (list, tuple)):
         out = []
         for item in obj:
             # Unlabelled items stay unnamed: the converter numbers them solid_0, solid_1...
-            out += _shapes(item, getattr(item, "label", "") or "")
+            out += _shapes(item, getattr(item, "label", "") or "", expected)
         return out
     if isinstance(obj, TopoDS_Shape):
         return [(name, obj)]
@@ -57,10 +66,10 @@ def _shapes(obj, name):
         obj = obj.part
     wrapped = getattr(obj, "wrapped", None)
     if not isinstance(wrapped, TopoDS_Shape):
-        raise TypeError(f"expected a build123d shape or a BuildPart, got {type(obj).__name__}")
+        raise TypeError(f"expected {expected}, got {type(obj).__name__}")
     children = [c for c in (getattr(obj, "children", None) or ()) if getattr(c, "wrapped", None) is not None]
     if children:
-        return _shapes(list(children), getattr(obj, "label", "") or name)
+        return _shapes(list(children), getattr(obj, "label", "") or name, expected)
     return [(getattr(obj, "label", "") or name, wrapped)]
 
 

@@ -1,6 +1,6 @@
 """Parametric CAD (STEP, IGES, BREP, build123d) to narrow-band signed distance grids.
 
-The route (issue 5):
+The route:
 
 1. **Read** (:func:`read_cad`): STEP/STP (AP203, AP214, AP242, with the assembly
    tree and part names, through OCCT's XCAF reader), IGES, OpenCASCADE ``.brep``,
@@ -51,10 +51,9 @@ creases the field is not C2 and ``bench/bench_cad.py`` reports the measured
 error against distance to the nearest crease. ``cad_error_budget`` is the sum.
 In exact mode only float32 rounding is left at the centres.
 
-Ground truth for the evaluator: :func:`cad_truth` samples points on the exact
-faces with exact normals, face ids and the distance to the nearest crease;
-:func:`cad_distance` gives exact signed distances at any points;
-:class:`CadSurface` bundles these behind the methods of the evaluator's truths.
+Reading and tessellation are :mod:`distmap.converters._cad_model`, the evaluator's
+exact ground truth (:func:`cad_truth`, :func:`cad_distance`, :class:`CadSurface`)
+:mod:`distmap.converters._cad_truth`; this module re-exports both.
 
 Command line: ``distmap convert part.step -o part.vdb --voxel-size 0.2mm``
 (``voxel_unit="mm"``; a bare number is in the model's unit) and ``--exact``.
@@ -65,20 +64,22 @@ from __future__ import annotations
 import logging
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
 from types import MappingProxyType
 
 import numpy as np
 
-from distmap._deps import optional_import
 from distmap._threads import thread_map
+from distmap.choices import coerce_choice
+from distmap.converters._cad_model import CAD_SUFFIXES, CadModel, as_cad_model, read_cad, tessellate
+from distmap.converters._cad_truth import CadSurface, CadTruth, cad_distance, cad_truth
 from distmap.errors import FormatError, InvalidInputError, ResourceLimitError
 from distmap.formats.grid import Grid, GridClass, GridSet
 from distmap.formats.transform import check_voxel_size
 from distmap.progress import staged
-from distmap.units import UNIT_MM
+from distmap.units import to_model_units
 
 __all__ = [
     "Assembly",
@@ -104,17 +105,12 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-#: File suffixes and their readers.
-CAD_SUFFIXES = {".step": "step", ".stp": "step", ".iges": "iges", ".igs": "iges",
-                ".brep": "brep", ".brp": "brep", ".py": "build123d"}
 #: Voxels across the largest extent when no voxel size is given (as the mesh converter).
 DEFAULT_RESOLUTION = 256
 #: Default chordal deflection, in voxels.
 DEFAULT_DEFLECTION_VOXELS = 0.05
 #: Most active voxels the exact pass takes on by default (about 0.2-3 ms each per process).
 DEFAULT_EXACT_LIMIT = 1_000_000
-#: Names OCCT gives unnamed shapes; replaced by the file stem.
-_GENERIC_NAMES = {"COMPOUND", "COMPSOLID", "SOLID", "SHELL", "FACE", "SHAPE"}
 
 
 class Assembly(StrEnum):
@@ -139,285 +135,6 @@ class CadSign(StrEnum):
     AUTO = "auto"
     WINDING = "winding"
     UNSIGNED = "unsigned"
-
-
-def _ocp():
-    optional_import("OCP", extra="cad")
-
-
-def _coerce(enum, value, name):
-    try:
-        return enum(value)
-    except ValueError as exc:
-        valid = ", ".join(e.value for e in enum)
-        raise InvalidInputError(f"{name} must be one of {valid}, got {value!r}") from exc
-
-
-# -- the model ------------------------------------------------------------------------
-@dataclass(frozen=True, eq=False)
-class CadModel:
-    """A CAD model as bodies, in one length unit.
-
-    Attributes
-    ----------
-    source : str
-        The file, or ``"<shape>"`` for an in-memory shape.
-    format : str
-        ``step``, ``iges``, ``brep``, ``build123d`` or ``shape``.
-    unit : str
-        Length unit of the geometry (a :data:`~distmap.units.UNIT_MM` key).
-    source_unit : str or None
-        The unit as the file writes it.
-    bodies : tuple of CadBody
-        See :class:`distmap.converters._cad_topology.CadBody` (``name``, ``path``,
-        ``shape``, ``kind`` solid/open, ``free_edges``, ``sewn``, ``valid``,
-        ``invalid_faces``).
-    warnings : tuple of str
-        What the caller should know (open bodies, invalid bodies, unknown units).
-    """
-
-    source: str
-    format: str
-    unit: str
-    source_unit: str | None
-    bodies: tuple
-    warnings: tuple[str, ...] = ()
-
-    @property
-    def solids(self) -> int:
-        return sum(b.kind.value == "solid" for b in self.bodies)
-
-    @property
-    def open_bodies(self) -> int:
-        return sum(b.kind.value == "open" for b in self.bodies)
-
-    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """``(lo, hi)`` (3,) float64 bounding box of all bodies (exact geometry)."""
-        from distmap.converters._cad_occt import bbox, compound
-
-        # One box of all bodies: only the faces that reach the model's sides are
-        # fitted (occt_Motor-c.brep: 0.57 s body by body, 0.018 s at once).
-        # raw_shape: a reversal moves no point, and .shape could run the classifier.
-        box = bbox(compound(b.raw_shape for b in self.bodies), optimal=True)
-        if box is None:
-            raise InvalidInputError(f"{self.source}: the model has no geometry to bound")
-        return box
-
-    def summary(self) -> dict:
-        """JSON-friendly description."""
-        return {
-            "source": self.source, "format": self.format, "unit": self.unit, "source_unit": self.source_unit,
-            "bodies": [{"name": b.name, "path": b.path, "kind": b.kind.value, "free_edges": b.free_edges,
-                        "sewn": b.sewn, "valid": b.valid, "invalid_faces": list(b.invalid_faces)}
-                       for b in self.bodies],
-            "warnings": list(self.warnings),
-        }
-
-
-#: Placeholder name of bodies whose file gives them none (see :func:`_name_unnamed`).
-_UNNAMED = "\x00unnamed"
-
-
-def _unnamed(name: str, stem: str) -> bool:
-    """True for a name the file did not really give: empty, OCCT's generic type names, or the file stem.
-
-    The readers fall back to the file stem for unnamed STEP/IGES labels and for
-    BREP files and unlabelled script shapes.
-    """
-    return not name.strip() or name.upper() in _GENERIC_NAMES or name == stem
-
-
-def _name_unnamed(bodies: list, stem: str) -> list:
-    """Names for bodies the file leaves unnamed: the file stem for a lone body, else ``solid_0``, ``solid_1``...
-
-    Open bodies are ``open_0``, ``open_1``... (they are not solids); numbers
-    count in body order and skip names the file already uses.
-    """
-    unnamed = [b.name.startswith(_UNNAMED) for b in bodies]
-    if not any(unnamed):
-        return bodies
-    if len(bodies) == 1:
-        return [replace(bodies[0], name=stem)]
-    taken = {b.name for b, u in zip(bodies, unnamed) if not u}
-    counts = {"solid": 0, "open": 0}
-    out = []
-    for b, u in zip(bodies, unnamed):
-        if u:
-            kind = b.kind.value
-            while f"{kind}_{counts[kind]}" in taken:
-                counts[kind] += 1
-            b = replace(b, name=f"{kind}_{counts[kind]}")
-            taken.add(b.name)
-            counts[kind] += 1
-        out.append(b)
-    return out
-
-
-def _finish_model(raw, *, sew_tolerance) -> CadModel:
-    from distmap.converters._cad_read import Leaf
-    from distmap.converters._cad_topology import make_bodies
-
-    stem = Path(raw.source).stem if raw.source != "<shape>" else "part"
-    leaves = tuple(Leaf(name=_UNNAMED if _unnamed(lf.name, stem) else lf.name, path=lf.path, shape=lf.shape)
-                   for lf in raw.leaves)
-    raw = replace(raw, leaves=leaves)
-    bodies = make_bodies(raw, sew_tolerance=sew_tolerance)
-    if not bodies:
-        raise InvalidInputError(f"{raw.source}: holds no solid and no face (an empty shape or an empty assembly)")
-    bodies = _name_unnamed(bodies, stem)
-    notes = []
-    for b in bodies:
-        if b.kind.value == "open":
-            notes.append(f"body {b.name!r} is not a closed solid ({b.free_edges} free edges after sewing)")
-        if not b.valid:
-            faces = f" (faces {list(b.invalid_faces)[:10]})" if b.invalid_faces else ""
-            notes.append(f"body {b.name!r} fails BRepCheck{faces}")
-    return CadModel(source=raw.source, format=raw.format, unit=raw.unit, source_unit=raw.source_unit,
-                    bodies=tuple(bodies), warnings=tuple(notes))
-
-
-@staged("CAD: reading")
-def read_cad(path, *, unit: str | None = None, sew_tolerance: float | None = None,
-             script_timeout: float = 600.0) -> CadModel:
-    """Read a CAD file into bodies.
-
-    Parameters
-    ----------
-    path : path-like
-        ``.step``/``.stp``, ``.iges``/``.igs``, ``.brep``/``.brp``, or a build123d
-        script ``.py``. A script defines its part as (first found) the return value
-        of a module-level ``build()`` function, a module-level ``result``, or a
-        module-level ``part``; each may be a build123d shape, a ``BuildPart``
-        context, an OCP shape, or a list of them (one body each). It runs in a
-        child interpreter (``__name__ == "__distmap__"``, so a
-        ``if __name__ == "__main__":`` viewer block is skipped).
-    unit : str, optional
-        Length unit to convert STEP/IGES geometry into (``mm``, ``cm``, ``m``,
-        ``in``, ``ft``, ``um``); default the file's own. BREP files and scripts
-        carry no unit and are taken to be in ``unit`` (default ``mm``).
-    sew_tolerance : float, optional
-        Sewing tolerance for loose faces, model units. Default 1e-6 of their
-        bounding box diagonal, or an IGES file's stated resolution (global
-        parameter 19) where that is larger, up to 1e-3 of the diagonal.
-    script_timeout : float
-        Seconds a build123d script may run.
-
-    Returns
-    -------
-    CadModel
-
-    Raises
-    ------
-    InvalidInputError
-        Missing file, unknown suffix, a script that fails, a model with no face.
-    FormatError
-        A file OCCT cannot read.
-    MissingDependencyError
-        Without OCP (``pip install 'distmap[cad]'``).
-    """
-    _ocp()
-    from distmap.converters import _cad_read as rd
-
-    p = Path(path)
-    kind = CAD_SUFFIXES.get(p.suffix.lower())
-    if kind is None:
-        raise InvalidInputError(f"{p}: not a CAD file; known suffixes: {', '.join(CAD_SUFFIXES)}")
-    if kind == "step":
-        raw = rd.read_step(p, unit=unit)
-    elif kind == "iges":
-        raw = rd.read_iges(p, unit=unit)
-    elif kind == "brep":
-        raw = rd.read_brep(p, unit=unit)
-    else:
-        raw = rd.read_script(p, unit=unit, timeout=script_timeout)
-    if not raw.leaves:
-        raise InvalidInputError(f"{p}: holds no shape (an empty model)")
-    return _finish_model(raw, sew_tolerance=sew_tolerance)
-
-
-def as_cad_model(obj, *, unit: str = "mm", name: str = "part", sew_tolerance: float | None = None) -> CadModel:
-    """A :class:`CadModel` from a path, a build123d object, an OCP shape, or a list of them.
-
-    build123d objects (``Part``, ``Solid``, ``Compound``, ``BuildPart``) and OCP
-    ``TopoDS_Shape`` are copied (topology only, geometry shared), so later
-    tessellation never touches the caller's shape. A build123d ``Compound`` with
-    labelled children becomes one body per child.
-
-    Parameters
-    ----------
-    obj : CadModel, path-like, build123d object, TopoDS_Shape, or list of those
-    unit : str
-        Unit of in-memory shapes (they carry none); for paths see :func:`read_cad`.
-    name : str
-        Body name for unlabelled shapes.
-    """
-    if isinstance(obj, CadModel):
-        return obj
-    if isinstance(obj, (str, Path)):
-        return read_cad(obj, unit=None if unit == "mm" else unit, sew_tolerance=sew_tolerance)
-    _ocp()
-    from OCP.BRepBuilderAPI import BRepBuilderAPI_Copy
-    from OCP.TopoDS import TopoDS_Shape
-
-    from distmap.converters._cad_read import Leaf, RawCad
-
-    def leaves(o, label):
-        if isinstance(o, (list, tuple)):
-            out = []
-            for item in o:
-                # Unlabelled items stay unnamed: _finish_model numbers them solid_0, solid_1...
-                out += leaves(item, getattr(item, "label", "") or "")
-            return out
-        if isinstance(o, TopoDS_Shape):
-            if o.IsNull():
-                raise InvalidInputError("the shape is null (empty)")
-            return [(label, o)]
-        if hasattr(o, "part") and not hasattr(o, "wrapped"):
-            o = o.part
-        wrapped = getattr(o, "wrapped", None)
-        if not isinstance(wrapped, TopoDS_Shape):
-            raise InvalidInputError(
-                f"expected a CAD path, a build123d shape, a BuildPart or an OCP TopoDS_Shape, got {type(o).__name__}")
-        kids = [c for c in (getattr(o, "children", None) or ()) if getattr(c, "wrapped", None) is not None]
-        if kids:
-            return leaves(list(kids), getattr(o, "label", "") or label)
-        return leaves(wrapped, getattr(o, "label", "") or label)
-
-    from distmap.converters._cad_read import _check_unit
-
-    unit = _check_unit(unit) or "mm"
-    pairs = leaves(obj, name)
-    raw = RawCad(source="<shape>", format="shape", unit=unit, source_unit=None,
-                 leaves=tuple(Leaf(name=n, path=n, shape=BRepBuilderAPI_Copy(s, False, False).Shape())
-                              for n, s in pairs))
-    return _finish_model(raw, sew_tolerance=sew_tolerance)
-
-
-@staged("CAD: tessellating")
-def tessellate(model, *, deflection: float, angle: float = 0.5):
-    """Triangle mesh of a model with an absolute chordal deflection.
-
-    Parameters
-    ----------
-    model : CadModel or anything :func:`as_cad_model` takes
-    deflection : float
-        Absolute chordal deflection, model units (> 0).
-    angle : float
-        Angular deflection, radians (> 0).
-
-    Returns
-    -------
-    CadMesh
-        ``vertices`` (V, 3) float64, ``triangles`` (T, 3) int32 (outward),
-        ``face_ids``, ``body_ids``, ``achieved_deflection``, ``curvature``; see
-        :class:`distmap.converters._cad_mesh.CadMesh`.
-    """
-    model = as_cad_model(model)
-    deflection = check_voxel_size(deflection, name="deflection")
-    angle = check_voxel_size(angle, name="angle")
-    from distmap.converters._cad_mesh import tessellate_bodies
-
-    return tessellate_bodies(list(model.bodies), deflection=deflection, angle=angle)
 
 
 # -- conversion -----------------------------------------------------------------------
@@ -843,8 +560,8 @@ def cad_to_sdf(
     model = as_cad_model(source, unit=unit)
     t_read = time.perf_counter() - t_read
     h = check_voxel_size(voxel_size)
-    assembly = _coerce(Assembly, assembly, "assembly")
-    sign = _coerce(CadSign, sign, "sign")
+    assembly = coerce_choice(Assembly, assembly, "assembly")
+    sign = coerce_choice(CadSign, sign, "sign")
     for flag, nm in ((exact, "exact"), (fill_interior, "fill_interior"), (allow_invalid, "allow_invalid"),
                      (normals, "normals")):
         if not isinstance(flag, (bool, np.bool_)):
@@ -1062,10 +779,7 @@ def convert_file(
     else:
         h = check_voxel_size(voxel_size)
         if voxel_unit is not None:
-            vu = str(voxel_unit).lower()
-            if vu not in UNIT_MM:
-                raise InvalidInputError(f"voxel_unit must be one of {', '.join(UNIT_MM)}, got {voxel_unit!r}")
-            h = h * UNIT_MM[vu] / UNIT_MM[model.unit]
+            h = to_model_units(h, voxel_unit, model.unit)
     try:
         res = cad_to_sdf(
             model, voxel_size=h, half_width=half_width, fill_interior=interior == "fill", exact=bool(exact),
@@ -1110,233 +824,3 @@ def bounds(path, *, unit: str | None = None) -> tuple[np.ndarray, np.ndarray]:
         As :func:`read_cad`.
     """
     return read_cad(path, unit=unit).bounds()
-
-
-# -- ground truth ---------------------------------------------------------------------
-@dataclass(frozen=True, eq=False)
-class CadTruth:
-    """Exact surface samples of a CAD model, for the evaluator.
-
-    Attributes
-    ----------
-    points : (M, 3) float64
-        On the exact faces, model units.
-    normals : (M, 3) float64
-        Exact outward unit normals (face orientation applied; for open bodies the
-        faces' own orientation).
-    face_ids : (M,) int32
-        Global face id (``TopExp::MapShapes`` order per body, offset by body).
-    body_ids : (M,) int32
-    edge_distance : (M,) float64
-        Distance to the nearest crease edge (normal jump above ``crease_angle``
-        degrees, or a free boundary), model units; inf when there is none.
-    unit : str
-    source : str
-    face_types : tuple of str
-        Surface type of each face (``plane``, ``cylinder``, ``bspline``...).
-    creases : int
-        Number of crease edges.
-    solid : bool
-        True when every body is a closed solid (signed distances are meaningful).
-    """
-
-    points: np.ndarray
-    normals: np.ndarray
-    face_ids: np.ndarray
-    body_ids: np.ndarray
-    edge_distance: np.ndarray
-    unit: str
-    source: str
-    face_types: tuple[str, ...]
-    creases: int
-    solid: bool
-    metadata: MappingProxyType = field(default_factory=lambda: MappingProxyType({}))
-
-    def __len__(self) -> int:
-        return int(self.points.shape[0])
-
-    def summary(self) -> dict:
-        return {"source": self.source, "unit": self.unit, "samples": len(self), "faces": len(self.face_types),
-                "creases": self.creases, "solid": self.solid}
-
-
-def cad_truth(source, *, samples: int = 20000, seed: int = 0, unit: str = "mm", crease_angle: float = 1.0,
-              deflection: float | None = None) -> CadTruth:
-    """Points on the exact surface with exact normals: the evaluator's CAD ground truth.
-
-    Usage for the evaluator: sample the grid's normal (or position) at
-    ``truth.points`` and compare with ``truth.normals``; split the error by
-    ``truth.edge_distance / voxel_size`` to see creases, by ``face_ids`` or
-    ``face_types[face_ids]`` to see surface kinds. The tessellation part of a
-    grid's normal error is the angle between ``truth.normals`` and the normals of
-    the triangles nearest to ``truth.points`` in the grid's tessellation
-    (:func:`tessellate` with the grid's ``cad_deflection_achieved``); the rest is
-    the voxel part.
-
-    Parameters
-    ----------
-    source : CadModel, path-like, build123d object or OCP shape
-    samples : int
-        Number of points (> 0).
-    seed : int
-        Seed of ``np.random.default_rng``; same seed, same points.
-    unit : str
-        Unit of in-memory shapes.
-    crease_angle : float
-        Normal jump, degrees, above which an edge is a crease.
-    deflection : float, optional
-        Tessellation used to draw faces by area (default 1e-3 of the diagonal).
-
-    Returns
-    -------
-    CadTruth
-    """
-    model = as_cad_model(source, unit=unit)
-    if isinstance(samples, bool) or not isinstance(samples, (int, np.integer)) or samples < 1:
-        raise InvalidInputError(f"samples must be a positive int, got {samples!r}")
-    crease_angle = float(crease_angle)
-    if not 0.0 < crease_angle < 180.0:
-        raise InvalidInputError(f"crease_angle must be in (0, 180) degrees, got {crease_angle!r}")
-    from OCP.BRepAdaptor import BRepAdaptor_Surface
-
-    from distmap.converters._cad_exact import sample_surface
-
-    lo, hi = model.bounds()
-    diag = float(np.linalg.norm(hi - lo))
-    defl = 1e-3 * diag if deflection is None else check_voxel_size(deflection, name="deflection")
-    try:
-        s = sample_surface(list(model.bodies), samples=int(samples), seed=int(seed), deflection=defl,
-                           crease_angle=crease_angle)
-    except ValueError as exc:
-        raise InvalidInputError(f"{model.source}: {exc}") from exc
-    from distmap.converters._cad_occt import indexed
-    from OCP.TopAbs import TopAbs_ShapeEnum
-
-    types = []
-    for b in model.bodies:
-        for f in indexed(b.shape, TopAbs_ShapeEnum.TopAbs_FACE):
-            types.append(BRepAdaptor_Surface(f).GetType().name.removeprefix("GeomAbs_").removesuffix("Surface").lower())
-    return CadTruth(points=s.points, normals=s.normals, face_ids=s.face_ids, body_ids=s.body_ids,
-                    edge_distance=s.edge_distance, unit=model.unit, source=model.source, face_types=tuple(types),
-                    creases=s.creases, solid=model.open_bodies == 0,
-                    metadata=MappingProxyType({"crease_angle_deg": crease_angle, "seed": int(seed)}))
-
-
-class CadSurface:
-    """Exact queries on a CAD model's surface, with the methods of the evaluator's truths.
-
-    ``render.truth.Truth`` lives above the converters; a CAD truth there can
-    delegate every method to this object:
-
-    * :meth:`sample_surface` ``(n, rng)`` -> points and exact outward normals;
-    * :meth:`normals_near` -> exact normal of the nearest surface point;
-    * :meth:`sdf` -> exact signed distance (:func:`cad_distance`);
-    * :meth:`edge_distance` -> distance to the nearest crease;
-    * :meth:`bounds`, :attr:`max_curvature`, :attr:`query_cost`.
-
-    Parameters
-    ----------
-    source : CadModel, path-like, build123d object or OCP shape
-    unit : str
-        Unit of in-memory shapes.
-    """
-
-    kind = "cad"
-
-    def __init__(self, source, *, unit: str = "mm"):
-        self.model = as_cad_model(source, unit=unit)
-        self._query = None
-        self._creases: dict[float, np.ndarray] = {}
-        self._mesh = None
-
-    @property
-    def query(self):
-        """The :class:`~distmap.converters._cad_exact.BrepQuery` (built on first use)."""
-        if self._query is None:
-            from distmap.converters._cad_exact import BrepQuery
-
-            self._query = BrepQuery(list(self.model.bodies))
-        return self._query
-
-    @property
-    def max_curvature(self) -> float:
-        """Largest principal curvature sampled on the faces (1 / model units)."""
-        if self._mesh is None:
-            lo, hi = self.model.bounds()
-            self._mesh = tessellate(self.model, deflection=1e-3 * float(np.linalg.norm(hi - lo)))
-        return float(self._mesh.curvature)
-
-    @property
-    def query_cost(self) -> float:
-        """Relative cost of one :meth:`sdf` query (faces and edges searched)."""
-        return float(len(self.query.faces) + len(self.query.edges))
-
-    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.model.bounds()
-
-    def sample_surface(self, n, rng=None, *, spacing=None, bounds=None) -> tuple[np.ndarray, np.ndarray]:
-        """``n`` points on the exact faces and their exact unit outward normals, (n, 3) each."""
-        seed = int(np.random.default_rng(rng).integers(2**31)) if not isinstance(rng, (int, np.integer)) else int(rng)
-        t = cad_truth(self.model, samples=int(n), seed=seed)
-        return np.array(t.points), np.array(t.normals)
-
-    def sdf(self, xyz, *, workers: int | None = None) -> np.ndarray:
-        """Exact signed distance at (M, 3) points (negative inside solids)."""
-        return cad_distance(self.model, xyz, workers=workers)
-
-    def normals_near(self, xyz) -> np.ndarray:
-        """Exact unit normal of the nearest surface point to each of (M, 3) points.
-
-        On a face: the face's outward normal there; off the surface: the gradient
-        of the signed distance (the direction from the nearest point, outward),
-        which is the nearest point's normal inside a face and the only normal an
-        edge or vertex has.
-        """
-        _, _, _, g = self.query.signed_many(np.asarray(xyz, np.float64).reshape(-1, 3))
-        return g
-
-    def edge_distance(self, xyz, *, angle_deg: float = 30.0) -> np.ndarray:
-        """Distance from (M, 3) points to the nearest crease sharper than ``angle_deg``; inf if none."""
-        from distmap.converters._cad_exact import _crease_polylines, segment_distance
-
-        key = float(angle_deg)
-        segs = self._creases.get(key)
-        if segs is None:
-            lo, hi = self.model.bounds()
-            segs, _ = _crease_polylines(list(self.model.bodies), 1e-5 * float(np.linalg.norm(hi - lo)), key)
-            self._creases[key] = segs
-        return segment_distance(np.asarray(xyz, np.float64).reshape(-1, 3), segs)
-
-    def describe(self) -> dict:
-        return {"kind": self.kind, **self.model.summary()}
-
-
-def cad_distance(source, points, *, upper=None, workers: int | None = None, unit: str = "mm") -> np.ndarray:
-    """Exact signed distances from points to a CAD model's B-rep.
-
-    Parameters
-    ----------
-    source : CadModel, path-like, build123d object or OCP shape
-    points : (M, 3) array_like of float
-        Model units.
-    upper : (M,) array_like of float, optional
-        Known upper bounds of ``|d|`` (speed only).
-    workers : int, optional
-        Processes (default: all CPUs for more than 2048 points).
-
-    Returns
-    -------
-    (M,) float64
-        Negative inside a solid; unsigned for models without a solid body, and
-        outside everything else when the model mixes solids and open bodies.
-    """
-    model = as_cad_model(source, unit=unit)
-    p = np.asarray(points, dtype=np.float64)
-    if p.ndim == 1 and p.shape[0] == 3:
-        p = p[None]
-    if p.ndim != 2 or p.shape[1] != 3 or not np.all(np.isfinite(p)):
-        raise InvalidInputError(f"points must be finite (M, 3) coordinates, got shape {p.shape}")
-    from distmap.converters._cad_exact import exact_signed_distance
-
-    d, _, _, _ = exact_signed_distance(list(model.bodies), p, upper=upper, workers=workers)
-    return d

@@ -1,7 +1,7 @@
-"""Kernel for the chordal deviation of cone and torus triangles (:mod:`distmap.converters._cad_mesh`).
+"""Kernel for the chordal deviation of cone and torus triangles (:mod:`distmap.converters._cad_measure`).
 
 A thin wrapper of ``_cpp_mesh/cad_deviation.cpp`` (module ``_mesh_native``);
-``_cad_mesh._lattice_deviation`` builds the inputs from the faces and owns the API.
+``_cad_measure._lattice_deviation`` builds the inputs from the faces and owns the API.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ def lattice_deviation(z, off, is_cone, p, q, weights):
     the ``(rho, z)`` half-plane a cone is two generator lines (through
     ``(q, 0)`` along ``(sin p, cos p)`` and its mirror image) and a torus two
     generator circles (radius ``q`` about ``(+-p, 0)``): the distance is the
-    nearer of the two, as in ``_cad_mesh.analytic_surface_distance``.
+    nearer of the two, as in ``_cad_measure.analytic_surface_distance``.
 
     Parameters
     ----------

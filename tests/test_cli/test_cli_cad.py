@@ -231,3 +231,34 @@ def test_evaluate_takes_a_build123d_script_as_truth(tmp_path, capsys):
     broken.write_text("raise RuntimeError('no part today')\n")
     assert main(["evaluate", str(out), "--truth", str(broken)]) == 2
     assert "broken.py" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra", [[], ["--exact"]], ids=["tessellated", "exact"])
+def test_cli_converts_a_step_file_with_units(tmp_path, capsys, extra):
+    from distmap.formats import npz
+
+    out = tmp_path / "tet.npz"
+    # --unit model: the file's centimetres (the command line's default is mm).
+    assert main(["convert", str(SAMPLES / "axom_tet.step"), "-o", str(out), "--voxel-size", "2.5mm", "--unit", "model"]
+                + extra) == 0
+    assert "surface: level_set, voxel 0.25" in capsys.readouterr().out
+    meta = npz.read(out).surface.metadata
+    assert meta["unit"] == "cm" and meta["cad_exact"] is bool(extra)
+
+
+@pytest.mark.parametrize(
+    "name, content, match",
+    [
+        ("broken.step", "this is not STEP\n", "not a readable STEP file"),
+        ("raises.py", "raise ValueError('no part today')\n", "ValueError: no part today"),
+    ],
+    ids=["unreadable-step", "raising-script"],
+)
+def test_cli_bad_cad_input_exits_2_and_writes_nothing(tmp_path, capsys, name, content, match):
+    src = tmp_path / name
+    src.write_text(textwrap.dedent(content))
+    out = tmp_path / "out.vdb"
+    assert main(["convert", str(src), "-o", str(out), "--voxel-size", "0.5"]) == 2
+    err = capsys.readouterr().err
+    assert str(src) in err and match in err
+    assert not out.exists() and list(tmp_path.iterdir()) == [src]
