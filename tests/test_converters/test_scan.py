@@ -11,6 +11,7 @@ from scipy import ndimage
 
 from distmap.converters import scan
 from distmap.converters._kernels import scan as ks
+from distmap.converters._kernels.scan import reinit
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import GridClass
 from distmap.formats.volumes import Volume
@@ -159,7 +160,7 @@ def test_average_shift_box_matches_a_gather():
     st = np.where(rng.random(shape) < 0.3, 1, rng.integers(0, 3, shape) * 2).astype(np.int16).ravel()
     corr = np.where(st == 1, rng.normal(size=st.size), 0.0).astype(np.float32)  # as the near pass leaves it
     idx = np.flatnonzero(st > 0)
-    got = ks._average_shift_box(idx, st, corr.copy(), *shape, 2)
+    got = reinit._average_shift_box(idx, st, corr.copy(), *shape, 2)
     ring1 = (st == 1).reshape(shape).astype(float)
     box = np.ones((5, 5, 5))
     s = ndimage.convolve(np.where(st == 1, corr, 0).reshape(shape).astype(float), box, mode="constant")

@@ -1,9 +1,6 @@
-"""Kernels behind :mod:`distmap.converters.scan`: sub-voxel re-initialisation.
+"""Sub-voxel re-initialisation: signed distances to the tricubic B-spline's iso-surface.
 
-The density is reconstructed by a tricubic B-spline (Unser, "Splines: a perfect fit
-for signal and image processing", IEEE Signal Processing Magazine 16(6), 1999); the
-caller supplies the spline coefficients (``scipy.ndimage.spline_filter``). Each
-output voxel next to the iso-surface is projected onto the spline's iso-surface by
+Each output voxel next to the iso-surface is projected onto the spline's iso-surface by
 Chopp's Newton iteration (D. L. Chopp, "Some improvements of the fast marching
 method", SIAM J. Sci. Comput. 23(1), 2001, section 3), which converges to the
 closest point ``p`` of the reconstructed surface; its distance ``|x - p|`` is exact
@@ -16,12 +13,6 @@ it by the same iteration.
 All geometry is done in world units: ``w`` is a world position relative to the
 input voxel ``(0, 0, 0)``, input index ``u = Ainv @ w - off`` (``off``: the index
 of the coefficient array's first voxel), world gradient ``Ainv.T @ grad_u``.
-
-The per-voxel loops are compiled C++ (``_cpp_grid/scan.cpp``, built at install time
-into :mod:`distmap.converters._kernels._grid_native`), parallel with OpenMP and the GIL
-released; this module keeps the drivers that allocate and sequence them, and the
-kernels' Python signatures. Pure functions of contiguous arrays and scalars; no I/O,
-no logging.
 """
 
 from __future__ import annotations
@@ -30,35 +21,7 @@ import numpy as np
 
 from distmap.converters._kernels import _grid_native as _native
 
-__all__ = [
-    "bspline_value_grad",
-    "bspline_hessian",
-    "project_point",
-    "project_point_newton",
-    "reinit_slab",
-    "otsu_threshold_hist",
-]
-
-def bspline_value_grad(coef, u0, u1, u2):
-    """Value and index-space gradient of the tricubic B-spline with coefficients ``coef``.
-
-    Parameters
-    ----------
-    coef : (X, Y, Z) float32 or float64
-        B-spline coefficients; indices outside the array are clamped to its edge.
-    u0, u1, u2 : float
-        Continuous index position (voxel centres at integers).
-
-    Returns
-    -------
-    (f, g0, g1, g2) : floats
-    """
-    return _native.bspline_value_grad(coef, u0, u1, u2)
-
-
-def bspline_hessian(coef, u0, u1, u2):
-    """(3, 3) index-space Hessian of the tricubic B-spline at ``u``."""
-    return _native.bspline_hessian(coef, u0, u1, u2)
+__all__ = ["project_point", "project_point_newton", "reinit_slab", "slab_signs", "reinit_from_signs"]
 
 
 def project_point(coef, Ainv, off, iso, x0, x1, x2, s0, s1, s2, maxit, tol, maxstep):
@@ -112,48 +75,6 @@ def project_point_newton(coef, Ainv, off, iso, x0, x1, x2, s0, s1, s2, maxit, to
     (p0, p1, p2, last_step) : as :func:`project_point`.
     """
     return _native.project_point_newton(coef, Ainv, off, iso, x0, x1, x2, s0, s1, s2, maxit, tol, maxstep)
-
-
-def otsu_threshold_hist(counts, centers):
-    """Otsu's threshold from a histogram (N. Otsu, "A threshold selection method from
-    gray-level histograms", IEEE Trans. SMC 9(1), 1979): the bin boundary that
-    maximises the between-class variance.
-
-    Parameters
-    ----------
-    counts : (B,) float64
-    centers : (B,) float64 bin centres
-
-    Returns
-    -------
-    float : the centre of the last bin of the lower class (as scikit-image).
-    """
-    return _native.otsu_threshold_hist(counts, centers)
-
-
-# Kinds the compiled block_sign_flags reads in place (any strides, negative ones too;
-# native byte order).
-_FLAG_DTYPES = frozenset(np.dtype(t) for t in (np.bool_, np.int8, np.uint8, np.int16, np.uint16, np.int32,
-                                                np.uint32, np.int64, np.uint64, np.float32, np.float64))
-
-
-def block_sign_flags(data, iso):
-    """Which 8^3 blocks of ``data`` hold a value above ``iso`` and which one at or below it.
-
-    Parameters
-    ----------
-    data : (X, Y, Z) numeric array, any layout
-    iso : float
-
-    Returns
-    -------
-    above, below : (ceil(X/8), ceil(Y/8), ceil(Z/8)) bool
-        A block holds at least one value ``> iso`` / ``<= iso``.
-    """
-    a = np.asarray(data)
-    if a.dtype not in _FLAG_DTYPES:  # float16, byte-swapped data: compared as float64
-        a = a.astype(np.float64)
-    return _native.block_sign_flags(a, float(iso))
 
 
 def _average_shift_box(idx, st, corr, nx, ny, nz, radius):
@@ -285,106 +206,3 @@ def reinit_from_signs(coef, inside, valid, off, Ainv, Sigma, Lout, tout, out_lo,
     # whole-slab arrays at the working set's peak.
     _native.final_values(st, dist, corr, ins, background, dist, cand)
     return dist.reshape((nx, ny, nz)), cand.reshape((nx, ny, nz))
-
-
-def gaussian_filter3(a, sigma, truncate=4.0, overwrite_input=False):
-    """Separable Gaussian of ``sigma`` voxels per axis, edges clamped, float32 out.
-
-    The kernel is scipy.ndimage's: radius ``int(truncate * sigma + 0.5)``, weights
-    ``exp(-x^2 / (2 sigma^2))`` normalised; an axis with sigma 0 is copied.
-
-    Parameters
-    ----------
-    a : (X, Y, Z) float32, C-contiguous
-    sigma : (3,) float
-    truncate : float
-    overwrite_input : bool
-        Let the passes reuse ``a``'s memory (two volume-sized arrays live instead
-        of three); its contents are then undefined.
-
-    Returns
-    -------
-    (X, Y, Z) float32
-    """
-    cur = np.ascontiguousarray(a, dtype=np.float32)
-    owned = bool(overwrite_input) or (cur is not a and not np.shares_memory(cur, a))
-    spare = None
-    for axis in range(3):
-        s = float(sigma[axis])
-        if s <= 0.0:
-            continue
-        r = int(truncate * s + 0.5)
-        x = np.arange(-r, r + 1, dtype=np.float64)
-        w = np.exp(-0.5 * (x / s) ** 2)
-        w /= w.sum()
-        if spare is None:
-            spare = np.empty_like(cur)
-        _native.correlate_axis(cur, w, axis, spare)
-        cur, spare = spare, cur
-        if not owned:
-            spare, owned = None, True  # never write into the caller's array
-    return cur if owned else cur.copy()
-
-
-_POLE = np.sqrt(3.0) - 2.0
-
-
-def bspline_prefilter3(a, horizon=16):
-    """Cubic B-spline interpolation coefficients of a 3-D array (float32 copy).
-
-    Parameters
-    ----------
-    a : (X, Y, Z) float array
-    horizon : int
-        Terms of the causal start sum (|z|^16 = 7e-10).
-
-    Returns
-    -------
-    (X, Y, Z) float32, such that the tricubic B-spline through them interpolates ``a``.
-    """
-    c = np.array(a, dtype=np.float32, order="C", copy=True)
-    for axis in range(3):
-        _native.spline_axis(c, axis, int(horizon))
-    return c
-
-
-#: Half-length of the truncated cubic B-spline prefilter (:func:`bspline_prefilter3_fir`):
-#: the weights beyond it sum to ``2 sqrt(3) |z|^13 / (1 - |z|) = 1.8e-7`` of the data.
-FIR_TAPS = 12
-
-
-def bspline_prefilter3_fir(a, taps=FIR_TAPS):
-    """Cubic B-spline interpolation coefficients by the truncated direct filter.
-
-    The inverse of the cubic B-spline's sampled kernel ``(1, 4, 1) / 6`` has the
-    impulse response ``sqrt(3) z^|k|``, ``z = sqrt(3) - 2`` (Unser, Aldroubi &
-    Eden, IEEE Trans. Signal Process. 41(2), 1993); it is applied here as a
-    finite filter of ``2 taps + 1`` weights per axis with mirror boundaries at
-    the array's ends. Unlike the recursive filter (:func:`bspline_prefilter3`),
-    a coefficient depends only on the data within ``taps`` samples per axis, so
-    any two regions holding that neighbourhood give it bit for bit: slabs and
-    split boxes of one conversion agree exactly.
-
-    Parameters
-    ----------
-    a : (X, Y, Z) float array
-    taps : int
-        Half-length (default :data:`FIR_TAPS`).
-
-    Returns
-    -------
-    (X, Y, Z) float32
-    """
-    k = np.arange(-int(taps), int(taps) + 1)
-    w = np.sqrt(3.0) * _POLE ** np.abs(k).astype(np.float64)
-    cur = np.ascontiguousarray(a, dtype=np.float32)
-    spare = np.empty_like(cur)
-    for axis in range(3):
-        if cur.shape[axis] == 1:
-            continue
-        _native.fir_axis(cur, w, axis, spare)
-        if cur is a or np.shares_memory(cur, a):
-            cur, spare = spare, np.empty_like(spare)
-        else:
-            cur, spare = spare, cur
-    return cur if not np.shares_memory(cur, a) else cur.copy()
