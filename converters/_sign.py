@@ -57,6 +57,7 @@ from functools import cached_property
 
 import numpy as np
 
+from distmap.choices import coerce_choice
 from distmap.converters._kernels import bvh as _bvh
 from distmap.converters._kernels import components as _cc
 from distmap.converters._kernels import pseudonormal as _pn
@@ -110,11 +111,7 @@ class Sign(StrEnum):
 
 def coerce_sign(sign) -> Sign:
     """``Sign(sign)`` with an error that lists the valid names."""
-    try:
-        return Sign(sign)
-    except ValueError as exc:
-        valid = ", ".join(s.value for s in Sign)
-        raise InvalidInputError(f"sign must be one of {valid}, got {sign!r}") from exc
+    return coerce_choice(Sign, sign, "sign")
 
 
 def choose_sign(diag: MeshDiagnostics) -> tuple[Sign, str]:

@@ -17,8 +17,8 @@ import numpy as np
 
 from distmap._deps import optional_import
 from distmap.errors import InvalidInputError
-from distmap.formats._atomic import atomic_path
-from distmap.formats.grid import DEFAULT_DENSE_LIMIT_BYTES, Grid, GridSet, as_gridset
+from distmap.formats.atomic import atomic_path
+from distmap.formats.grid import DEFAULT_DENSE_LIMIT_BYTES, Grid, as_gridset
 
 __all__ = ["dense_region", "write_nrrd", "write_nifti"]
 

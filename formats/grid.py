@@ -31,6 +31,7 @@ from types import MappingProxyType
 
 import numpy as np
 
+from distmap.choices import coerce_choice
 from distmap.errors import InvalidInputError, ResourceLimitError
 from distmap.formats import _grid_kernels as _k
 from distmap.formats.transform import Transform
@@ -137,11 +138,7 @@ class Grid:
     ):
         if not isinstance(transform, Transform):
             raise InvalidInputError(f"transform must be a Transform, got {type(transform).__name__}")
-        try:
-            grid_class = GridClass(grid_class)
-        except ValueError as exc:
-            valid = ", ".join(c.value for c in GridClass)
-            raise InvalidInputError(f"grid_class must be one of {valid}, got {grid_class!r}") from exc
+        grid_class = coerce_choice(GridClass, grid_class, "grid_class")
         background = float(background)
         if not np.isfinite(background):
             raise InvalidInputError(f"background must be finite, got {background}")
@@ -498,12 +495,28 @@ class Grid:
         }
 
     # -- queries ------------------------------------------------------------------
-    def _tables(self):
-        t = self._tile_tables
-        return (t[1][0], t[1][1], t[2][0], t[2][1], t[3][0], t[3][1])
+    def search_tables(self) -> tuple[np.ndarray, ...]:
+        """The sorted block-key tables that the compiled voxel lookups search.
 
-    def _flat_values(self) -> np.ndarray:
-        return self.leaf_values.reshape(self.leaf_count, LEAF_VOXELS)
+        What :meth:`values_at_ijk` and :meth:`sample_index` hand their kernels, in that
+        argument order, for other kernels (the renderer's, the normal estimators') that
+        look voxels up the same way.
+
+        Returns
+        -------
+        (leaf_keys, leaf_values, t1_keys, t1_values, t2_keys, t2_values, t3_keys, t3_values)
+            ``leaf_keys`` (N,) int64, the packed keys (:func:`block_keys`) of the leaves
+            in ``leaf_origins`` order, sorted; ``leaf_values`` (N, 512), each leaf
+            flattened in OpenVDB's order (offset ``x*64 + y*8 + z``); for tile levels 1,
+            2 and 3, their sorted (T,) int64 keys and (T,) float64 values. Read-only.
+        """
+        t = self._tile_tables
+        flat = self.leaf_values.reshape(self.leaf_count, LEAF_VOXELS)
+        return (self._leaf_keys, flat, t[1][0], t[1][1], t[2][0], t[2][1], t[3][0], t[3][1])
+
+    def tile_keys(self, level: int) -> np.ndarray:
+        """(T,) int64 sorted packed keys of the tiles at ``level`` (1, 2 or 3), as in :meth:`search_tables`."""
+        return self._tile_tables[level][0]
 
     def values_at_ijk(self, ijk) -> np.ndarray:
         """Values at integer voxels.
@@ -517,7 +530,7 @@ class Grid:
         (M,) float64
         """
         p = np.ascontiguousarray(np.asarray(ijk, dtype=np.int64).reshape(-1, 3))
-        return _k.lookup_ijk(p, self._leaf_keys, self._flat_values(), *self._tables(), self.background)
+        return _k.lookup_ijk(p, *self.search_tables(), self.background)
 
     def is_active_ijk(self, ijk) -> np.ndarray:
         """(M,) bool active state at integer voxels."""
@@ -531,7 +544,7 @@ class Grid:
     def sample_index(self, uvw) -> np.ndarray:
         """Trilinear samples at (M, 3) continuous index coordinates; (M,) float64."""
         p = _as_points(uvw, "uvw")
-        return _k.trilinear(p, self._leaf_keys, self._flat_values(), *self._tables(), self.background)
+        return _k.trilinear(p, *self.search_tables(), self.background)
 
     def sample_nearest(self, xyz) -> np.ndarray:
         """Value of the nearest voxel centre at (M, 3) world points; (M,) float64."""

@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from distmap.errors import FormatError, InvalidInputError
-from distmap.formats._atomic import atomic_path
+from distmap.errors import FormatError
 from distmap.formats._safe_io import check_input_file, check_payload
+from distmap.formats.atomic import atomic_path
 from distmap.formats.grid import Grid, GridSet, as_gridset
 from distmap.formats.transform import Transform
 

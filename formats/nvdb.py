@@ -40,9 +40,10 @@ from pathlib import Path
 
 import numpy as np
 
+from distmap.choices import coerce_choice
 from distmap.errors import FormatError, InvalidInputError, UnsupportedFormatError
-from distmap.formats._atomic import atomic_path
 from distmap.formats._safe_io import bounded_decompress, check_input_file, check_payload
+from distmap.formats.atomic import atomic_path
 from distmap.formats.grid import Grid, GridClass, GridSet, as_gridset
 from distmap.formats.transform import Transform
 
@@ -487,11 +488,7 @@ def write(path, grids, *, compression: Codec | str = Codec.NONE) -> None:
     UnsupportedFormatError
         If a grid is neither float32 nor float64.
     """
-    try:
-        codec = Codec(compression)
-    except ValueError:
-        valid = ", ".join(c.value for c in Codec)
-        raise InvalidInputError(f"compression must be one of {valid}, got {compression!r}") from None
+    codec = coerce_choice(Codec, compression, "compression")
     gs = as_gridset(grids)
     if len(gs) == 0:
         raise InvalidInputError("a NanoVDB file needs at least one grid")

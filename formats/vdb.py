@@ -47,13 +47,14 @@ from pathlib import Path
 import numpy as np
 
 import distmap
+from distmap.choices import coerce_choice
 from distmap.errors import FormatError, InvalidInputError, UnsupportedFormatError
 from distmap.formats import _vdb_meta as M
-from distmap.formats._atomic import atomic_path
 from distmap.formats._safe_io import check_input_file
 from distmap.formats._vdb_stream import I32, U32, ByteReader
 from distmap.formats._vdb_tree import TreeArrays, TreeStats, decode_tree, encode_tree
 from distmap.formats._vdb_values import ValueCodec
+from distmap.formats.atomic import atomic_path
 from distmap.formats.grid import Grid, GridClass, GridSet, as_gridset
 
 __all__ = ["Compression", "read", "write", "CREATOR"]
@@ -176,11 +177,7 @@ def write(path, grids, *, compression: Compression | str = Compression.BLOSC, ha
     (str, bool, int -> int64, float -> double, 3-vectors -> vec3i/vec3d).
     """
     gs = as_gridset(grids)
-    try:
-        comp = Compression(compression)
-    except ValueError as exc:
-        valid = ", ".join(c.value for c in Compression)
-        raise InvalidInputError(f"compression must be one of {valid}, got {compression!r}") from exc
+    comp = coerce_choice(Compression, compression, "compression")
     half = _check_flag(half, "half")
     active_mask = _check_flag(active_mask, "active_mask")
     flags = _CODEC_FLAGS[comp] | (M.COMPRESS_ACTIVE_MASK if active_mask else 0)

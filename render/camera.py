@@ -13,6 +13,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from distmap.choices import coerce_choice
 from distmap.errors import InvalidInputError
 
 __all__ = ["Projection", "Camera", "frame_bbox", "turntable", "image_size"]
@@ -54,14 +55,6 @@ def image_size(size) -> tuple[int, int]:
     return w, h
 
 
-def _coerce_projection(projection) -> Projection:
-    try:
-        return Projection(projection)
-    except ValueError:
-        valid = ", ".join(p.value for p in Projection)
-        raise InvalidInputError(f"projection must be one of {valid}, got {projection!r}") from None
-
-
 @dataclass(frozen=True, eq=False)
 class Camera:
     """A look-at camera.
@@ -88,7 +81,7 @@ class Camera:
     height: float = 1.0
 
     def __post_init__(self):
-        object.__setattr__(self, "projection", _coerce_projection(self.projection))
+        object.__setattr__(self, "projection", coerce_choice(Projection, self.projection, "projection"))
         f = _unit(self.forward, "forward")
         u = _vec3(self.up, "up")
         u = u - f * (u @ f)
@@ -226,7 +219,7 @@ def frame_bbox(lo, hi, *, size=(512, 512), view=DEFAULT_VIEW, up=(0.0, 1.0, 0.0)
     if not margin >= 1.0:
         raise InvalidInputError(f"margin must be >= 1, got {margin}")
     w, h = image_size(size)
-    projection = _coerce_projection(projection)
+    projection = coerce_choice(Projection, projection, "projection")
     centre = 0.5 * (lo + hi)
     radius = max(0.5 * float(np.linalg.norm(hi - lo)), 1e-9) * margin
     v = _unit(view, "view")

@@ -10,8 +10,8 @@ constants ``c`` below were measured by ``bench/bench_error_model.py`` on spheres
 (randomly rotated) tori of 4 to 24 voxels' curvature radius, 20 000 area-uniform
 samples each, and rounded up; the torus, whose two curvatures differ, is the worse
 case and sets them. They hold for ``h * kappa <= 0.25`` (at least 4 voxels per
-curvature radius). The issue's numpy experiments found ``theta_max ~= 0.3 (h kappa)^2``
-for CD2; the measured 0.27 agrees.
+curvature radius). A NumPy estimate gives ``theta_max ~= 0.3 (h kappa)^2`` for CD2;
+the measured 0.27 agrees.
 
 Sharp edges are not smooth: within a voxel or two of a crease the estimated normal
 blends both sides whatever the voxel size (see the evaluator's edge bins), so the
@@ -27,9 +27,10 @@ from enum import StrEnum
 
 import numpy as np
 
+from distmap.choices import coerce_choice
 from distmap.errors import InvalidInputError
 from distmap.progress import staged
-from distmap.render.normals import Estimator, _coerce_estimator
+from distmap.render.normals import Estimator
 from distmap.render.truth import MeshTruth, truth_from_source
 
 __all__ = [
@@ -66,20 +67,12 @@ ERROR_MODEL: dict[Estimator, dict[Statistic, float]] = {
 MAX_H_KAPPA = 0.25
 
 
-def _coerce_stat(statistic) -> Statistic:
-    try:
-        return Statistic(statistic)
-    except ValueError:
-        valid = ", ".join(s.value for s in Statistic)
-        raise InvalidInputError(f"statistic must be one of {valid}, got {statistic!r}") from None
-
-
 def _coefficient(estimator, statistic) -> float:
-    est = _coerce_estimator(estimator)
+    est = coerce_choice(Estimator, estimator, "estimator")
     if est not in ERROR_MODEL:
         valid = ", ".join(e.value for e in ERROR_MODEL)
         raise InvalidInputError(f"the error model covers estimators {valid}, got {est.value!r}")
-    return ERROR_MODEL[est][_coerce_stat(statistic)]
+    return ERROR_MODEL[est][coerce_choice(Statistic, statistic, "statistic")]
 
 
 def _positive(value, name) -> float:
@@ -247,8 +240,8 @@ def plan_voxel_size(source, max_normal_error_deg: float, *, estimator: Estimator
     -------
     VoxelSizePlan
     """
-    est = _coerce_estimator(estimator)
-    stat = _coerce_stat(statistic)
+    est = coerce_choice(Estimator, estimator, "estimator")
+    stat = coerce_choice(Statistic, statistic, "statistic")
     c = _coefficient(est, stat)
     target = _positive(max_normal_error_deg, "max_normal_error_deg")
     if curvature is None:

@@ -26,13 +26,14 @@ from functools import cached_property
 
 import numpy as np
 
+from distmap.choices import coerce_choice
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import Grid, GridClass, GridSet
 from distmap.formats.transform import Transform
 from distmap.progress import staged
 from distmap.progress import step as _progress_step
 from distmap.render.camera import Camera
-from distmap.render.normals import Estimator, _check_sigma, _coerce_estimator, estimate_gradient
+from distmap.render.normals import Estimator, _check_sigma, estimate_gradient
 from distmap.render.raycast import default_camera, trace_surface
 from distmap.render.truth import BoxTruth, SphereTruth, TorusTruth, Truth, random_rotation, truth_from_source
 
@@ -83,14 +84,6 @@ class Phantom(StrEnum):
     SPHERE = "sphere"  #: radius ``radius_voxels``
     TORUS = "torus"  #: tube radius ``radius_voxels``, ring radius 2.5 times that, random axis
     BOX = "box"  #: half-edge ``radius_voxels``, randomly rotated (sharp edges)
-
-
-def _coerce(enum, value, name):
-    try:
-        return enum(value)
-    except ValueError:
-        valid = ", ".join(e.value for e in enum)
-        raise InvalidInputError(f"{name} must be one of {valid}, got {value!r}") from None
 
 
 def angle_deg(a, b) -> np.ndarray:
@@ -293,7 +286,7 @@ class EvaluationResult:
 
     def worst(self, estimator: str = "cd2", n: int = 10) -> list[dict]:
         """The ``n`` samples with the largest error for one estimator."""
-        e = self.normal_errors[str(_coerce_estimator(estimator))]
+        e = self.normal_errors[str(coerce_choice(Estimator, estimator, "estimator"))]
         order = np.argsort(np.where(np.isfinite(e), e, np.inf))[::-1][:n]
         rows = []
         for i in order:
@@ -492,7 +485,7 @@ def evaluate(grid, truth, *, estimators=("cd2", "cd4", "bspline"), samples: int 
     """
     g = _pick_grid(grid)
     tr = truth_from_source(truth)
-    ests = [_coerce_estimator(e) for e in (estimators if not isinstance(estimators, str) else [estimators])]
+    ests = [coerce_choice(Estimator, e, "estimator") for e in (estimators if not isinstance(estimators, str) else [estimators])]
     if not ests:
         raise InvalidInputError("estimators must name at least one estimator")
     ests = list(dict.fromkeys(ests))
@@ -582,8 +575,8 @@ def make_phantom(kind: Phantom | str = Phantom.SPHERE, *, radius_voxels: float =
     -------
     (Grid, Truth)
     """
-    kind = _coerce(Phantom, kind, "kind")
-    fld = _coerce(Field, field, "field")
+    kind = coerce_choice(Phantom, kind, "kind")
+    fld = coerce_choice(Field, field, "field")
     r = float(radius_voxels)
     if not (np.isfinite(r) and 1.0 <= r <= 512.0):
         raise InvalidInputError(f"radius_voxels must be in [1, 512], got {radius_voxels!r}")
@@ -645,7 +638,7 @@ def evaluate_phantom(kind: Phantom | str = Phantom.SPHERE, *, radius_voxels: flo
     grid, truth = make_phantom(kind, radius_voxels=radius_voxels, field=field, half_width=half_width,
                                sigma=sigma, seed=seed)
     res = evaluate(grid, truth, estimators=estimators, samples=samples, seed=seed, sigma=sigma, **kwargs)
-    params = dict(res.params, phantom=str(_coerce(Phantom, kind, "kind")), field=str(_coerce(Field, field, "field")),
+    params = dict(res.params, phantom=str(coerce_choice(Phantom, kind, "kind")), field=str(coerce_choice(Field, field, "field")),
                   radius_voxels=float(radius_voxels))
     return EvaluationResult(res.grid_info, res.truth_info, res.points, res.true_normals, res.normal_errors,
                             res.position_error_voxels, res.edge_distance_voxels, res.eikonal, res.sign,

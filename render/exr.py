@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
+from distmap.choices import coerce_choice
 from distmap.errors import InvalidInputError
-from distmap.formats._atomic import atomic_path
+from distmap.formats.atomic import atomic_path
 
 __all__ = ["PixelType", "encode_exr", "write_exr"]
 
@@ -62,10 +63,7 @@ def encode_exr(image, *, pixel_type: PixelType | str = PixelType.HALF) -> bytes:
     InvalidInputError
         For an image of another shape or dtype, or an unknown pixel type.
     """
-    try:
-        pt = PixelType(pixel_type)
-    except ValueError:
-        raise InvalidInputError(f"pixel_type must be one of half, float, got {pixel_type!r}") from None
+    pt = coerce_choice(PixelType, pixel_type, "pixel_type")
     a = np.asarray(image)
     if a.ndim == 2:
         a = a[..., None]

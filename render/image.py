@@ -12,7 +12,7 @@ from enum import StrEnum
 from pathlib import Path
 
 from distmap.errors import UnsupportedFormatError
-from distmap.formats._atomic import atomic_path
+from distmap.formats.atomic import atomic_path
 
 __all__ = ["ImageFormat", "check_image_path", "write_image"]
 

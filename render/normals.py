@@ -18,6 +18,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from distmap.choices import coerce_choice
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import Grid, GridClass, block_keys
 from distmap.render import _kernels as _k
@@ -68,17 +69,9 @@ _CODES = {
 }
 
 
-def _coerce_estimator(estimator) -> Estimator:
-    try:
-        return Estimator(estimator)
-    except ValueError:
-        valid = ", ".join(e.value for e in Estimator)
-        raise InvalidInputError(f"estimator must be one of {valid}, got {estimator!r}") from None
-
-
 def estimator_code(estimator) -> int:
     """Kernel code of an estimator name (raises listing the valid names)."""
-    return _CODES[_coerce_estimator(estimator)]
+    return _CODES[coerce_choice(Estimator, estimator, "estimator")]
 
 
 def _check_sigma(sigma) -> float:
@@ -113,7 +106,7 @@ def block_table(grid: Grid, *, limit: int = MAX_BLOCK_TABLE) -> tuple[np.ndarray
     if t1.size:
         order = np.argsort(block_keys(t1), kind="stable")
         t1 = t1[order]
-        if not np.array_equal(block_keys(t1), grid._tile_tables[1][0]):
+        if not np.array_equal(block_keys(t1), grid.tile_keys(1)):
             # The codes would not index the kernels' tile values: search instead.
             return _EMPTY_TABLE, np.zeros(3, np.int64)
     allb = np.concatenate([b_leaf, t1])
@@ -151,7 +144,7 @@ def grid_arrays(grid: Grid, *, table: bool = False) -> tuple:
     if not isinstance(grid, Grid):
         raise InvalidInputError(f"grid must be a Grid, got {type(grid).__name__}")
     bidx, blo = block_table(grid) if table else (_EMPTY_TABLE, np.zeros(3, np.int64))
-    return (bidx, blo, grid._leaf_keys, grid._flat_values(), *grid._tables(), float(grid.background))
+    return (bidx, blo, *grid.search_tables(), float(grid.background))
 
 
 def _points(xyz) -> np.ndarray:

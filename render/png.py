@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from distmap.errors import InvalidInputError
-from distmap.formats._atomic import atomic_path
+from distmap.formats.atomic import atomic_path
 
 __all__ = ["quantize", "encode_png", "write_png"]
 

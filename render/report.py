@@ -18,7 +18,7 @@ import numpy as np
 
 from distmap._deps import optional_import
 from distmap.errors import InvalidInputError
-from distmap.formats._atomic import atomic_path
+from distmap.formats.atomic import atomic_path
 from distmap.render.evaluate import EDGE_BINS_VOXELS, EvaluationResult, error_view
 from distmap.render.png import encode_png
 

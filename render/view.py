@@ -45,8 +45,9 @@ from pathlib import Path
 
 import numpy as np
 
+from distmap.choices import coerce_choice
 from distmap.errors import InvalidInputError, ResourceLimitError
-from distmap.formats._atomic import atomic_path
+from distmap.formats.atomic import atomic_path
 from distmap.formats.grid import Grid, GridClass, as_gridset
 from distmap.render.camera import DEFAULT_VIEW
 from distmap.render.raycast import Material, default_luts, density_from_level_set
@@ -359,10 +360,7 @@ def _pick_grid(grids_or_grid, mode) -> tuple[Grid, ViewMode]:
                 (x for x in gs.grids if x.grid_class is GridClass.FOG_VOLUME), gs.grids[0])
     if mode is None:
         mode = ViewMode.SURFACE if g.grid_class is GridClass.LEVEL_SET else ViewMode.VOLUME
-    try:
-        mode = ViewMode(mode)
-    except ValueError:
-        raise InvalidInputError(f"mode must be one of {', '.join(m.value for m in ViewMode)}, got {mode!r}") from None
+    mode = coerce_choice(ViewMode, mode, "mode")
     if g.bbox_world is None or not g.leaf_count:
         raise InvalidInputError(f"grid {g.name!r} has no active voxels to view")
     if mode is ViewMode.VOLUME and g.grid_class is GridClass.LEVEL_SET:

@@ -296,7 +296,7 @@ def test_the_same_file_from_a_walk_and_a_name_is_one_asset(tmp_path):
 # -- 11. stale temporaries of killed writers --------------------------------------------------------------
 def _killed_writer(target: Path) -> Path:
     """Start a real atomic write of ``target`` in a process that dies in the middle of it."""
-    code = ("import os, sys; from distmap.formats._atomic import atomic_path\n"
+    code = ("import os, sys; from distmap.formats.atomic import atomic_path\n"
             "with atomic_path(sys.argv[1]) as tmp:\n"
             "    tmp.write_bytes(b'partial' * 1000); print(tmp, flush=True); os._exit(9)\n")
     proc = subprocess.run([sys.executable, "-c", code, str(target)], capture_output=True, text=True, check=False)

@@ -1,4 +1,4 @@
-"""Issue 18, readers and writers: hostile inputs and outputs get exit 2 and a clear
+"""Readers and writers: hostile inputs and outputs get exit 2 and a clear
 message, read nothing outside what the user named, allocate nothing a header merely
 claims, and outputs are checked before any work and written with the umask's mode."""
 
@@ -22,9 +22,9 @@ import pytest
 
 from distmap.cli import main
 from distmap.converters._mesh_io import load_mesh
-from distmap.errors import FormatError, InvalidInputError
+from distmap.errors import FormatError
 from distmap.formats import vdb
-from distmap.formats._atomic import atomic_path
+from distmap.formats.atomic import atomic_path
 from distmap.formats.volumes import read_volume
 
 REPO = Path(__file__).resolve().parents[1]
