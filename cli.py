@@ -127,7 +127,7 @@ def _density(text: str):
 
 
 def _size(text: str) -> int:
-    from distmap.batch import parse_bytes
+    from distmap.units import parse_bytes
 
     try:
         return parse_bytes(text)
@@ -144,7 +144,7 @@ def _label(text: str):
         raise argparse.ArgumentTypeError(f"--label takes an integer or 'all', got {text!r}") from None
 
 
-def _output_flags(p: argparse.ArgumentParser) -> None:
+def _output_flags(p: argparse.ArgumentParser | argparse._ArgumentGroup) -> None:
     p.add_argument("--parents", action="store_true", help="create the output's missing folders")
     p.add_argument("--overwrite", action="store_true", help="allow the output to replace an input file")
 
@@ -153,7 +153,7 @@ def _check_output(path: Path | None, args, *, suffixes, inputs=()) -> None:
     """Refuse a bad output before any work: suffix, folder, writability, an input."""
     if path is None:
         return
-    from distmap.formats._atomic import check_output
+    from distmap.formats.atomic import check_output
 
     check_output(path, suffixes=suffixes, inputs=[i for i in inputs if i is not None],
                  overwrite=args.overwrite, parents=args.parents)
@@ -172,67 +172,72 @@ def build_parser() -> argparse.ArgumentParser:
     c = sub.add_parser("convert", help="convert a source into a grid file", epilog=CONVERT_EXAMPLES,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
     c.add_argument("input", type=Path, help="scene .toml, mesh, CAD file, scan, or a .vdb/.npz grid")
-    c.add_argument("-o", "--output", type=Path, required=True, help="output .vdb, .npz, .nrrd, .nii[.gz], .nvdb")
-    csize = c.add_mutually_exclusive_group()
+    gsize = c.add_argument_group("voxels", "voxel size, band and unit (every input kind)")
+    csize = gsize.add_mutually_exclusive_group()
     csize.add_argument("--voxel-size", type=_length, default=None,
                        help="voxel edge length; a bare number is in the output unit (--unit), or give one: 0.2mm")
-    c.add_argument("--max-normal-error", type=_positive, default=None, metavar="DEG",
-                   help="choose the voxel size from this normal-error target in degrees (CD2 mean on smooth "
-                        "parts, from the curvature and the measured error model), then check it; "
-                        "instead of --voxel-size / --resolution")
-    c.add_argument("--half-width", type=_positive, default=None,
-                   help="band half-width in voxels (default 3, or the scene file's)")
-    c.add_argument("--interior", choices=("band", "fill"), default=None,
-                   help="fill: store distances through the whole interior")
     csize.add_argument("--resolution", type=int, default=None,
                        help="mesh: voxels across the largest extent when no --voxel-size is given (256)")
-    c.add_argument("--scale", type=_positive, default=None,
-                   help="mesh: multiply coordinates (a unit change; say the unit it gives with --unit)")
-    c.add_argument("--unit", choices=UNITS, default=None,
-                   help="length unit of the grid: CAD geometry is converted to it (default mm; 'model' keeps "
-                        "the file's own); a mesh, which carries no unit, is declared in it (after --scale); "
-                        "always recorded as metadata 'unit'")
-    c.add_argument("--sign", default=None, help="mesh sign method: auto, winding, pseudonormal, flood, parity")
-    c.add_argument("--repair", action="store_true", default=None, help="repair the mesh first (reported)")
-    c.add_argument("--exterior-width", type=_positive, default=None,
-                   help="mesh: band width outside the surface, voxels (default --half-width)")
-    c.add_argument("--interior-width", type=_positive, default=None,
-                   help="mesh: band width inside the surface, voxels (default --half-width)")
-    c.add_argument("--confidence-mask", action="store_true", default=None,
-                   help="mesh: also write grid 'sign_uncertain', the band voxels whose sign is uncertain")
-    c.add_argument("--split-parts", action="store_true", default=None,
-                   help="mesh: one grid per part (glTF mesh node, 3MF object, OBJ object), named after it")
-    c.add_argument("--iso", type=_iso, default=None, help="scan iso-value, or 'auto' (Otsu)")
-    c.add_argument("--label", type=_label, default=None, help="label map: one label, or 'all'")
-    c.add_argument("--sigma", type=float, default=None,
-                   help="scan Gaussian pre-filter sigma in voxels (0 turns it off)")
-    c.add_argument("--method", default=None,
-                   help="scan route: reinit (default, sub-voxel), mc (marching cubes, then exact distances "
-                        "to its triangles) or edt (baseline)")
-    c.add_argument("--slab-memory", type=_size, default=None,
-                   help="scan: working memory per slab, e.g. 64MiB (a larger volume is done in more slabs; "
-                        "the same grid)")
-    c.add_argument("--density", type=_density, default=None, metavar="raw|normalized|window=LO,HI",
-                   help="scan: values of the 'density' grid: raw intensities (default, HU for CT), normalized "
-                        "to 0-1 over the volume's range, or window=LO,HI mapped to 0-1 and clipped (what "
-                        "Blender and Houdini volume shaders expect); recorded as metadata 'density_mapping'")
-    c.add_argument("--density-on-surface", action="store_true", default=None,
-                   help="scan: resample the density onto the surface grid's transform (one voxel grid for both)")
-    c.add_argument("--air-below", type=float, default=None, metavar="VALUE",
-                   help="scan: density below VALUE (raw units) is air: stored as inactive background tiles, "
-                        "not active voxels")
-    c.add_argument("--exact", action="store_true", default=None, help="CAD: exact B-rep distances")
-    c.add_argument("--assembly", choices=("union", "separate"), default=None,
-                   help="CAD: one 'surface' grid for the union of all solids (default), or one grid per solid "
-                        "named after its STEP product or label (solid_0, solid_1... when unnamed)")
-    c.add_argument("--normals", choices=("none", "exact"), default=None,
-                   help="CAD: 'exact' also stores grids normal_x/y/z, the exact B-rep normal at each active voxel "
-                        "(a side channel for sharp creases; implies --exact and its cost)")
-    c.add_argument("--compression", choices=("blosc", "zip", "none"), default=None, help=".vdb compression")
-    c.add_argument("--half", action="store_true", default=None, help=".vdb: store values as half floats")
-    c.add_argument("--grid", default=None, help="dense export: which grid (default surface)")
-    c.add_argument("--json", action="store_true", help="print what was written (grids, timings) as JSON on stdout")
-    _output_flags(c)
+    gsize.add_argument("--max-normal-error", type=_positive, default=None, metavar="DEG",
+                       help="choose the voxel size from this normal-error target in degrees (CD2 mean on smooth "
+                            "parts, from the curvature and the measured error model), then check it; "
+                            "instead of --voxel-size / --resolution")
+    gsize.add_argument("--half-width", type=_positive, default=None,
+                       help="band half-width in voxels (default 3, or the scene file's)")
+    gsize.add_argument("--interior", choices=("band", "fill"), default=None,
+                       help="fill: store distances through the whole interior")
+    gsize.add_argument("--unit", choices=UNITS, default=None,
+                       help="length unit of the grid: CAD geometry is converted to it (default mm; 'model' keeps "
+                            "the file's own); a mesh, which carries no unit, is declared in it (after --scale); "
+                            "always recorded as metadata 'unit'")
+    gmesh = c.add_argument_group("mesh", "mesh input (STL OBJ PLY OFF glTF 3MF)")
+    gmesh.add_argument("--scale", type=_positive, default=None,
+                       help="mesh: multiply coordinates (a unit change; say the unit it gives with --unit)")
+    gmesh.add_argument("--sign", default=None, help="mesh sign method: auto, winding, pseudonormal, flood, parity")
+    gmesh.add_argument("--repair", action="store_true", default=None, help="repair the mesh first (reported)")
+    gmesh.add_argument("--exterior-width", type=_positive, default=None,
+                       help="mesh: band width outside the surface, voxels (default --half-width)")
+    gmesh.add_argument("--interior-width", type=_positive, default=None,
+                       help="mesh: band width inside the surface, voxels (default --half-width)")
+    gmesh.add_argument("--confidence-mask", action="store_true", default=None,
+                       help="mesh: also write grid 'sign_uncertain', the band voxels whose sign is uncertain")
+    gmesh.add_argument("--split-parts", action="store_true", default=None,
+                       help="mesh: one grid per part (glTF mesh node, 3MF object, OBJ object), named after it")
+    gcad = c.add_argument_group("CAD", "CAD input (STEP IGES BREP build123d .py)")
+    gcad.add_argument("--exact", action="store_true", default=None, help="CAD: exact B-rep distances")
+    gcad.add_argument("--assembly", choices=("union", "separate"), default=None,
+                      help="CAD: one 'surface' grid for the union of all solids (default), or one grid per solid "
+                           "named after its STEP product or label (solid_0, solid_1... when unnamed)")
+    gcad.add_argument("--normals", choices=("none", "exact"), default=None,
+                      help="CAD: 'exact' also stores grids normal_x/y/z, the exact B-rep normal at each active voxel "
+                           "(a side channel for sharp creases; implies --exact and its cost)")
+    gscan = c.add_argument_group("scan", "scan input (NIfTI NRRD DICOM MHD TIFF SLC raw)")
+    gscan.add_argument("--iso", type=_iso, default=None, help="scan iso-value, or 'auto' (Otsu)")
+    gscan.add_argument("--label", type=_label, default=None, help="label map: one label, or 'all'")
+    gscan.add_argument("--sigma", type=float, default=None,
+                       help="scan Gaussian pre-filter sigma in voxels (0 turns it off)")
+    gscan.add_argument("--method", default=None,
+                       help="scan route: reinit (default, sub-voxel), mc (marching cubes, then exact distances "
+                            "to its triangles) or edt (baseline)")
+    gscan.add_argument("--slab-memory", type=_size, default=None,
+                       help="scan: working memory per slab, e.g. 64MiB (a larger volume is done in more slabs; "
+                            "the same grid)")
+    gscan.add_argument("--density", type=_density, default=None, metavar="raw|normalized|window=LO,HI",
+                       help="scan: values of the 'density' grid: raw intensities (default, HU for CT), normalized "
+                            "to 0-1 over the volume's range, or window=LO,HI mapped to 0-1 and clipped (what "
+                            "Blender and Houdini volume shaders expect); recorded as metadata 'density_mapping'")
+    gscan.add_argument("--density-on-surface", action="store_true", default=None,
+                       help="scan: resample the density onto the surface grid's transform (one voxel grid for both)")
+    gscan.add_argument("--air-below", type=float, default=None, metavar="VALUE",
+                       help="scan: density below VALUE (raw units) is air: stored as inactive background tiles, "
+                            "not active voxels")
+    gout = c.add_argument_group("output", "output file")
+    gout.add_argument("-o", "--output", type=Path, required=True, help="output .vdb, .npz, .nrrd, .nii[.gz], .nvdb")
+    gout.add_argument("--compression", choices=("blosc", "zip", "none"), default=None, help=".vdb compression")
+    gout.add_argument("--half", action="store_true", default=None, help=".vdb: store values as half floats")
+    gout.add_argument("--grid", default=None, help="dense export: which grid (default surface)")
+    gout.add_argument("--json", action="store_true", help="print what was written (grids, timings) as JSON on stdout")
+    _output_flags(gout)
 
     i = sub.add_parser("info", help="describe the grids in a .vdb or .npz file", epilog=INFO_EXAMPLES,
                        formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -575,7 +580,7 @@ def _cmd_evaluate(args) -> int:
             result = evaluate(grid, truth, samples=args.samples)
         d = result.to_dict()
         if args.json_out is not None:
-            from distmap.formats._atomic import atomic_path
+            from distmap.formats.atomic import atomic_path
 
             with atomic_path(args.json_out) as tmp:
                 tmp.write_text(json.dumps(d, indent=2, default=str))
@@ -611,7 +616,7 @@ def _cmd_evaluate(args) -> int:
 
 
 def _cmd_samples(args) -> int:
-    from distmap.formats._atomic import check_output_folder
+    from distmap.formats.atomic import check_output_folder
     from distmap.pipeline import headline, run_samples
 
     check_output_folder(args.output)
