@@ -21,7 +21,7 @@ from OCP.TopExp import TopExp, TopExp_Explorer
 from OCP.TopLoc import TopLoc_Location
 from OCP.TopoDS import TopoDS, TopoDS_Compound, TopoDS_Shape
 
-__all__ = ["quiet", "indexed", "bbox", "compound", "downcast", "ShapeMap", "shape_list", "rigid_placement",
+__all__ = ["quiet", "indexed", "bbox", "compound", "ShapeMap", "shape_list", "rigid_placement",
            "part_of"]
 
 _DOWNCAST = {
@@ -77,11 +77,6 @@ def quiet() -> Iterator[None]:
                 for p in _QUIET_PRINTERS:
                     messenger.AddPrinter(p)
                 _QUIET_PRINTERS.clear()
-
-
-def downcast(shape: TopoDS_Shape) -> TopoDS_Shape:
-    """The shape as its concrete ``TopoDS_*`` type (OCP returns the base class)."""
-    return _DOWNCAST[shape.ShapeType()](shape)
 
 
 def indexed(shape: TopoDS_Shape, kind: TopAbs_ShapeEnum) -> list:

@@ -29,7 +29,7 @@ import numpy as np
 
 from distmap._threads import get_num_threads
 from distmap.errors import InvalidInputError
-from distmap.formats.grid import TILE_SPANS, Grid, GridClass, GridSet, as_gridset
+from distmap.formats.grid import TILE_SPANS, Grid, GridClass, as_gridset
 from distmap.progress import stage
 from distmap.render import _kernels as _k
 from distmap.render.camera import Camera, Projection, frame_bbox, image_size

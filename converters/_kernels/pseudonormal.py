@@ -39,11 +39,6 @@ def pseudonormal_signs(block_origins, nearest, tris, face_n, edge_n, corner_n):
     return _native.pseudonormal_signs(block_origins, nearest, tris, face_n, edge_n, corner_n)
 
 
-def pseudonormal_signs_at(points, nearest, tris, face_n, edge_n, corner_n):
-    """Same as :func:`pseudonormal_signs` for (M, 3) points with known nearest triangles: (M,) int8."""
-    return _native.pseudonormal_signs_at(points, nearest, tris, face_n, edge_n, corner_n)
-
-
 def feature_normals(vertices, faces, ids, edge_of, n_edges, n_ids):
     """Face, edge and vertex pseudonormals (Bærentzen & Aanæs 2005).
 

@@ -8,7 +8,6 @@ the reference renderer's image of the same grid from the same default camera.
 from __future__ import annotations
 
 import html
-import io
 import json
 import re
 import shutil

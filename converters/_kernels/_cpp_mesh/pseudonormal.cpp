@@ -70,29 +70,6 @@ static nb::ndarray<nb::numpy, int8_t> pseudonormal_signs(In<int64_t> block_origi
     return out;
 }
 
-static nb::ndarray<nb::numpy, int8_t> pseudonormal_signs_at(In<double> points, In<int32_t> nearest, In<double> tris,
-                                                            In<double> face_n, In<double> edge_n,
-                                                            In<double> corner_n) {
-    need(points, "points", {-1, 3});
-    int64_t m = points.shape(0);
-    need(nearest, "nearest", {m});
-    Normals N = normals_of(tris, face_n, edge_n, corner_n);
-    int64_t f = tris.shape(0);
-    auto out = new_array<int8_t>({size_t(m)});
-    const double *P = points.data();
-    const int32_t *NR = nearest.data();
-    int8_t *o = out.data();
-    {
-        nb::gil_scoped_release release;
-#pragma omp parallel for if(m > 1024) schedule(static)
-        for (int64_t p = 0; p < m; ++p) {
-            int64_t t = NR[p];
-            o[p] = (t >= 0 && t < f) ? sign_at(P[3 * p], P[3 * p + 1], P[3 * p + 2], t, N) : 0;
-        }
-    }
-    return out;
-}
-
 static auto feature_normals(In<double> vertices, In<int64_t> faces, In<int64_t> ids, In<int64_t> edge_of,
                             int64_t n_edges, int64_t n_ids) {
     need(vertices, "vertices", {-1, 3});
@@ -187,8 +164,6 @@ static nb::ndarray<nb::numpy, bool> with_disagreement(In<int8_t> pn, In<bool> in
 
 void register_pseudonormal(nb::module_ &m) {
     m.def("pseudonormal_signs", &pseudonormal_signs, nb::arg("block_origins"), nb::arg("nearest"), nb::arg("tris"),
-          nb::arg("face_n"), nb::arg("edge_n"), nb::arg("corner_n"));
-    m.def("pseudonormal_signs_at", &pseudonormal_signs_at, nb::arg("points"), nb::arg("nearest"), nb::arg("tris"),
           nb::arg("face_n"), nb::arg("edge_n"), nb::arg("corner_n"));
     m.def("feature_normals", &feature_normals, nb::arg("vertices"), nb::arg("faces"), nb::arg("ids"),
           nb::arg("edge_of"), nb::arg("n_edges"), nb::arg("n_ids"));
