@@ -1,4 +1,4 @@
-"""Issue 7's acceptance run: every shared mesh, CAD part and scan plus corrupt files.
+"""The batch acceptance run: every shared mesh, CAD part and scan plus corrupt files.
 
 Through the command line, as a user would run it:
 

@@ -1,4 +1,4 @@
-"""Fuzz summary (issue 18): mutated real files through every reader, outcomes and peak memory.
+"""Fuzz summary: mutated real files through every reader, outcomes and peak memory.
 
 Makes ``--cases`` seeded cases (``tests/fuzz_readers.py``: truncations, header and
 payload byte flips, huge header claims) over every reader, runs them in a worker under

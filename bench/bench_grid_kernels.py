@@ -1,4 +1,4 @@
-"""Implicit-scene and scan kernels, before and after the C++ port (issue 16).
+"""Implicit-scene and scan kernels, before and after the C++ port.
 
 Two checkouts are compared, each with its own synced ``.venv``: ``--before`` (default
 ``/work/main``, the numba kernels) and ``--after`` (this repository). For each:

@@ -1,8 +1,8 @@
-"""Fidelity to the data's iso-surface against normal smoothness, per pre-filter (issue 17).
+"""Fidelity to the data's iso-surface against normal smoothness, per pre-filter.
 
 For ``sigma`` 0, 0.5, 1 (fixed Gaussian pre-filters) and the default (raw-preserving:
 filtered where the filter moves the surface no more than the noise does, the raw
-surface elsewhere; :func:`distmap.converters.scan._blend_fields`):
+surface elsewhere; :func:`distmap.converters._scan_levelset._blend_fields`):
 
 * fidelity on the real CT and MRI volumes of ``shared/data/scans`` at their Otsu
   iso-values and on a generated volume of thin tubes and sheets (0.5-1.5 voxels, with

@@ -1,6 +1,6 @@
 """Benchmark: start-up and whole-process times of distmap's commands beside OpenVDB's tools.
 
-Issue 16's tables, each figure the median of ``farm-bench`` runs (the whole process, timed
+Each figure is the median of ``farm-bench`` runs (the whole process, timed
 from outside), with the machine's load average beside it:
 
 * **Start-up**, warm (caches filled by a warm-up run) and cold (each run with an empty

@@ -1,4 +1,4 @@
-"""Seeded fuzzing of every reader (issue 18): mutated real files end in success or exit 2.
+"""Seeded fuzzing of every reader: mutated real files end in success or exit 2.
 
 Each case is a real input (shared data, samples, or a glTF/3MF/TIFF/NRRD/grid made
 from them) truncated at a random offset, with bytes flipped in its header or payload,

@@ -1,4 +1,4 @@
-"""``distmap convert`` on scans: every route, and each bad input of issue 6 (exit 2, file named, nothing written)."""
+"""``distmap convert`` on scans: every route, and each bad input (exit 2, file named, nothing written)."""
 
 from __future__ import annotations
 

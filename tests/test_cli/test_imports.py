@@ -1,4 +1,4 @@
-"""Each command imports only what it needs (issue 16, point 4).
+"""Each command imports only what it needs.
 
 The commands run in a fresh interpreter, as a user starts them, and the test reads the
 modules the process ended up with: ``--help``, ``info`` and ``render`` load no converter,

@@ -1,5 +1,5 @@
 """Meshes wound inside out or partly flipped: signs and the confidence report against
-exact (brute-force) winding numbers (issue 17).
+exact (brute-force) winding numbers.
 
 Truth: the generalized winding number summed over every triangle
 (:func:`~distmap.converters._kernels.winding.exact_winding_numbers`); inside where

@@ -1,4 +1,4 @@
-"""The default scan route keeps the data's iso-surface (issue 17).
+"""The default scan route keeps the data's iso-surface.
 
 Fidelity: ``|phi|`` (trilinear, output voxels) at the vertices of a marching-cubes
 surface of the raw volume placed by the file's affine, and the surface components
