@@ -78,8 +78,6 @@ import csv
 import functools
 import hashlib
 import html
-import importlib
-import inspect
 import io
 import json
 import logging
@@ -98,7 +96,7 @@ import uuid
 import warnings
 from collections import deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from enum import StrEnum
 from glob import glob, has_magic
 from pathlib import Path
@@ -107,6 +105,7 @@ from types import MappingProxyType
 import numpy as np
 
 from distmap import __version__
+from distmap.converters import registry
 from distmap.errors import (
     ConversionError,
     FormatError,
@@ -578,19 +577,6 @@ def _read_manifest(path) -> tuple[dict, list[tuple[str, bool, dict]]]:
     return defaults, rows
 
 
-_HEADER_SUFFIXES = {".mhd": (".raw", ".zraw"), ".nhdr": (".raw", ".gz", ".bz2")}
-
-
-def _input_suffix(p: Path) -> str | None:
-    from distmap.converters.dispatch import INPUT_KINDS
-
-    name = p.name.lower()
-    for s in sorted(INPUT_KINDS, key=len, reverse=True):
-        if name.endswith(s):
-            return s
-    return None
-
-
 def _walk(folder: Path, exclude: Sequence[Path]) -> list[Path]:
     """Asset paths under ``folder``: known input files, DICOM series and TIFF stacks as folders."""
     found: list[Path] = []
@@ -606,15 +592,16 @@ def _walk(folder: Path, exclude: Sequence[Path]) -> list[Path]:
             found.append(d)  # one series or stack is one asset
             dirnames[:] = []
             continue
-        stems_with_header = {f.rsplit(".", 1)[0] for f in lower if f.endswith(tuple(_HEADER_SUFFIXES))}
+        companions = registry.companions()
+        stems_with_header = {f.rsplit(".", 1)[0] for f in lower if f.endswith(tuple(companions))}
+        data_suffixes = tuple(sorted({x for data in companions.values() for x in data}))
         for f, low in zip(files, lower):
             path = d / f
-            s = _input_suffix(path)
-            if s is None:
+            if registry.suffix_of(path) is None:
                 continue
-            if low.endswith((".raw", ".zraw")) and low.rsplit(".", 1)[0] in stems_with_header:
+            if low.endswith(data_suffixes) and low.rsplit(".", 1)[0] in stems_with_header:
                 continue  # data file of a .mhd / .nhdr header next to it
-            if s == ".toml" and is_manifest(path):
+            if is_manifest(path):
                 continue
             found.append(path)
     return found
@@ -834,7 +821,7 @@ def file_digest(path) -> str:
     h = hashlib.sha256()
     if p.is_dir():
         files = sorted(f for f in p.rglob("*") if f.is_file())
-    elif p.suffix.lower() in _HEADER_SUFFIXES:
+    elif p.suffix.lower() in registry.companions():
         files = [p] + sorted(f for f in p.parent.iterdir() if f.is_file() and f != p)
     else:
         files = [p]
@@ -894,34 +881,20 @@ def asset_key(spec: AssetSpec, *, digest: str | None = None, evaluate: bool = Fa
 
 
 # -- bounds, voxel size, memory -----------------------------------------------------
-def _converter_target(spec: AssetSpec) -> tuple[str, str]:
-    """``(kind, "module:function")`` of the converter for an asset."""
-    from distmap.converters.dispatch import INPUT_KINDS, input_kind
-
-    if spec.converter:
-        if ":" not in spec.converter:
-            raise InvalidInputError(f"converter must be 'module:function', got {spec.converter!r}")
-        return "custom", spec.converter
-    kind = input_kind(spec.path)
-    if spec.path.is_dir():
-        return kind, "distmap.converters.scan:convert_file"
-    return kind, INPUT_KINDS[_input_suffix(spec.path)][1]
-
-
-def _load(target: str):
-    mod, func = target.split(":")
-    return getattr(importlib.import_module(mod), func)
+def _record(spec: AssetSpec):
+    """The converter record of an asset: its own converter's, or the one its path's suffix names."""
+    return registry.custom_record(spec.converter) if spec.converter else registry.record_for(spec.path)
 
 
 def probe_bounds(path, kind: str, *, converter: str | None = None,
                  unit: str | None = None) -> tuple[np.ndarray, np.ndarray]:
     """World bounds ``(lo, hi)`` of a source, read as cheaply as its format allows.
 
-    ``unit`` (CAD only): the bounds in that unit, as the CAD converter converts with the
-    same ``unit``; None keeps the file's own. The converter module's own
-    ``bounds(path)`` is used when it has one; otherwise
-    meshes are read with trimesh (vertices only matter), CAD files with OCP's
-    readers and ``Bnd_Box``, scans by their volume's index box through its affine.
+    The ``bounds`` function of the converter's record (``converter``'s module's
+    ``bounds(path)`` for a custom converter): a mesh's vertices, a CAD model's exact
+    box, a scan's index box through its affine, a scene's shape bounds. ``unit``
+    (converters whose record has a ``unit``, CAD): the bounds in that unit, as the
+    converter converts with the same ``unit``; None keeps the file's own.
 
     Raises
     ------
@@ -931,86 +904,11 @@ def probe_bounds(path, kind: str, *, converter: str | None = None,
         If the file holds no geometry.
     """
     p = Path(path)
-    if converter:
-        mod = importlib.import_module(converter.split(":")[0])
-        if hasattr(mod, "bounds"):
-            lo, hi = mod.bounds(p)
-            return np.asarray(lo, float), np.asarray(hi, float)
-    module = {"mesh": "distmap.converters.mesh", "cad": "distmap.converters.cad", "scan": "distmap.converters.scan",
-              "implicit": "distmap.converters.implicit"}.get(kind)
-    if module is not None:
-        with contextlib.suppress(ImportError):
-            mod = importlib.import_module(module)
-            if hasattr(mod, "bounds"):
-                lo, hi = mod.bounds(p, unit=unit) if kind == "cad" else mod.bounds(p)
-                return np.asarray(lo, float), np.asarray(hi, float)
-    if kind == "mesh":
-        load_mesh = _optional("distmap.converters._mesh_io", "load_mesh")
-        if load_mesh is not None:  # the mesh converter's own reader (tristrips, 3MF, glTF...)
-            v = np.asarray(load_mesh(p).vertices, float)
-        else:
-            from distmap._deps import optional_import
-
-            trimesh = optional_import("trimesh", extra="mesh")
-            try:
-                m = trimesh.load(str(p), force="mesh", process=False)
-            except (ValueError, KeyError, IndexError, OSError, TypeError) as exc:
-                raise FormatError(f"{p}: cannot read the mesh ({exc})") from exc
-            v = np.asarray(getattr(m, "vertices", np.zeros((0, 3))), float)
-        v = v[np.isfinite(v).all(1)] if v.size else v
-        if not len(v):
-            raise FormatError(f"{p}: the mesh has no vertices")
-        return v.min(0), v.max(0)
-    if kind == "scan":
-        from distmap.formats.volumes import read_volume
-
-        vol = read_volume(p)
-        n = np.array(vol.shape) - 1
-        corners = np.array([[(n[d] if (c >> d) & 1 else 0) for d in range(3)] for c in range(8)], float)
-        w = vol.transform.index_to_world(corners)
-        return w.min(0), w.max(0)
-    if kind == "cad" and p.suffix.lower() in CAD_PROBE_SUFFIXES:
-        return _cad_bounds(p)
-    raise InvalidInputError(f"{p}: cannot read the bounds of a {kind} source; give a voxel_size")
-
-
-#: CAD files whose bounds OCP reads, in millimetres (OCCT's readers convert to mm).
-CAD_PROBE_SUFFIXES = (".step", ".stp", ".iges", ".igs", ".brep", ".brp")
-
-
-def _cad_bounds(p: Path) -> tuple[np.ndarray, np.ndarray]:
-    from distmap._deps import optional_import
-
-    optional_import("OCP", extra="cad")
-    from OCP.Bnd import Bnd_Box
-    from OCP.BRepBndLib import BRepBndLib
-    from OCP.IFSelect import IFSelect_RetDone
-
-    suffix = p.suffix.lower()
-    if suffix in (".brep", ".brp"):
-        from OCP.BRep import BRep_Builder
-        from OCP.BRepTools import BRepTools
-        from OCP.TopoDS import TopoDS_Shape
-
-        shape = TopoDS_Shape()
-        if not BRepTools.Read_s(shape, str(p), BRep_Builder()):
-            raise FormatError(f"{p}: not a readable BREP file")
-    else:
-        if suffix in (".step", ".stp"):
-            from OCP.STEPControl import STEPControl_Reader as Reader
-        else:
-            from OCP.IGESControl import IGESControl_Reader as Reader
-        r = Reader()
-        if r.ReadFile(str(p)) != IFSelect_RetDone:
-            raise FormatError(f"{p}: not a readable {suffix[1:].upper()} file")
-        r.TransferRoots()
-        shape = r.OneShape()
-    box = Bnd_Box()
-    BRepBndLib.Add_s(shape, box)
-    if box.IsVoid():
-        raise FormatError(f"{p}: the CAD file holds no geometry")
-    lo, hi = box.CornerMin(), box.CornerMax()
-    return np.array([lo.X(), lo.Y(), lo.Z()]), np.array([hi.X(), hi.Y(), hi.Z()])
+    rec = registry.custom_record(converter) if converter else registry.record_of_kind(kind)
+    if rec is None or rec.bounds is None:
+        raise InvalidInputError(f"{p}: cannot read the bounds of a {kind} source; give a voxel_size")
+    lo, hi = rec.load("bounds")(p, unit=unit) if rec.unit is not None else rec.load("bounds")(p)
+    return np.asarray(lo, float), np.asarray(hi, float)
 
 
 def resolve_voxel_size(spec: AssetSpec, kind: str) -> tuple[float | None, dict]:
@@ -1030,33 +928,20 @@ def resolve_voxel_size(spec: AssetSpec, kind: str) -> tuple[float | None, dict]:
     if not (math.isfinite(extent) and extent > 0):
         raise FormatError(f"{spec.path}: bounds {lo.tolist()} .. {hi.tolist()} have no extent")
     how = {"voxel_size_from": f"resolution {res}", "resolution": res, "bounds": [lo.tolist(), hi.tolist()]}
-    if (kind == "cad" and not spec.converter and spec.path.suffix.lower() in CAD_PROBE_SUFFIXES
-            and not hasattr(_optional_module("distmap.converters.cad"), "bounds")):
-        # OCP's bounds are in mm whatever the file's unit, which the CAD converter keeps:
-        # say the voxel size is in mm.
-        how["voxel_unit"] = "mm"
     return extent / res, how
 
 
-#: The length unit CAD assets are converted to unless their options say otherwise (the
-#: command line's default too): a batch of STEP files in inches, centimetres and
-#: millimetres comes out at one scale. ``unit = "model"`` keeps each file's own.
-DEFAULT_CAD_UNIT = "mm"
-
-
 def cad_unit(spec: AssetSpec, kind: str) -> str | None:
-    """The unit a CAD asset converts in (None: the file's own, or not CAD)."""
-    if kind != "cad" or spec.converter:
+    """The unit an asset converts in: its ``unit`` option, else its record's (CAD: mm).
+
+    None: the file's own (``unit = "model"``), or a kind without a unit policy. A batch
+    of STEP files in inches, centimetres and millimetres comes out at one scale.
+    """
+    rec = None if spec.converter else registry.record_of_kind(kind)
+    if rec is None or rec.unit is None:
         return None
-    unit = spec.options.get("unit") or DEFAULT_CAD_UNIT
+    unit = spec.options.get("unit") or rec.unit
     return None if unit == "model" else unit
-
-
-def _optional_module(name: str):
-    try:
-        return importlib.import_module(name)
-    except ImportError:
-        return None
 
 
 def estimate_memory(kind: str, *, extent, voxel_size: float, half_width: float, input_bytes: int = 0) -> int:
@@ -1148,45 +1033,23 @@ def _write_json(path: Path, data) -> None:
         tmp.write_text(json.dumps(_jsonable(data), indent=2, default=str))
 
 
-def _call_converter(target: str, path: Path, *, voxel_size, half_width, options: Mapping):
-    func = _load(target)
-    params = inspect.signature(func).parameters
-    takes_any = any(v.kind is inspect.Parameter.VAR_KEYWORD for v in params.values())
-    given = {k: v for k, v in options.items() if v is not None}
-    unknown = sorted(k for k in given if k not in params and not takes_any)
-    if unknown:
-        raise InvalidInputError(f"{path}: options {unknown} do not apply to this converter ({target})")
-    return func(path, voxel_size=voxel_size, half_width=half_width, **given)
+def _thumbnail(grids, out: Path, size: int) -> str:
+    """Render a thumbnail with the reference renderer; the file's name."""
+    from distmap.render import render_grid, write_png
 
-
-def _optional(module: str, name: str):
-    """``module.name`` if that module can be imported and has it, else None."""
-    try:
-        return getattr(importlib.import_module(module), name, None)
-    except ImportError:
-        return None
-
-
-def _thumbnail(grids, out: Path, size: int) -> str | None:
-    """Render a thumbnail with the reference renderer when it is there."""
-    render_grid = _optional("distmap.render", "render_grid") or _optional("distmap.render.raycast", "render_grid")
-    write_png = _optional("distmap.render", "write_png") or _optional("distmap.render.png", "write_png")
-    if render_grid is None or write_png is None:
-        return None
     image = render_grid(grids, size=(size, size))
     write_png(out, image)
     return out.name
 
 
-def _evaluate(surface, truth: Path, samples: int, viewer: Path | None = None):
+def _evaluate(surface, truth: Path, samples: int, viewer: Path | None = None) -> dict:
+    """The evaluator's summary of ``surface`` against ``truth``; the error viewer written to ``viewer``."""
     # distmap.render.evaluate is also a submodule name, so ask the submodule for the function.
-    evaluate = _optional("distmap.render.evaluate", "evaluate")
-    truth_from = (_optional("distmap.render", "truth_from_source")
-                  or _optional("distmap.render.truth", "truth_from_source"))
-    if evaluate is None or truth_from is None:
-        return None
+    from distmap.render.evaluate import evaluate
+    from distmap.render.truth import truth_from_source
+
     # A CAD truth is read in the unit the grid was converted to.
-    tr = truth_from(truth, unit=surface.metadata.get("unit"))
+    tr = truth_from_source(truth, unit=surface.metadata.get("unit"))
     result = evaluate(surface, tr, samples=samples)
     if viewer is not None:
         from distmap.render.view import write_error_viewer_html
@@ -1297,7 +1160,8 @@ def _run_stages(spec: AssetSpec, out: Path, rec: dict, stages: dict, *, evaluate
     else:
         grids = _convert(spec, rec, stages, memory_limit=memory_limit, split=split,
                          default_resolution=default_resolution)
-        if grids is None:
+        if isinstance(grids, SplitPlan):
+            rec["split"] = grids.to_dict()
             return _SPLIT
     surface = grids.surface if any(g.grid_class.value == "level_set" for g in grids.grids) else grids.grids[0]
     rec["voxel_size"] = float(surface.voxel_size)
@@ -1321,28 +1185,26 @@ def _run_stages(spec: AssetSpec, out: Path, rec: dict, stages: dict, *, evaluate
     if thumbnails:
         t = time.perf_counter()
         rec["thumbnail"] = _thumbnail(grids, out / spec.thumbnail_name, thumbnail_size)
-        if rec["thumbnail"] is None:
-            rec["warnings"].append("thumbnail skipped: distmap.render.render_grid is not available")
         stages["thumbnail_s"] = time.perf_counter() - t
     if evaluate:
         t = time.perf_counter()
         truth = spec.truth or spec.path
         rec["evaluation"] = _evaluate(surface, truth, samples, out / spec.viewer_name)
-        if rec["evaluation"] is None:
-            rec["warnings"].append("evaluation skipped: distmap.render.evaluate is not available")
-        else:
-            rec["viewer"] = spec.viewer_name
+        rec["viewer"] = spec.viewer_name
         stages["evaluate_s"] = time.perf_counter() - t
     return Status.CONVERTED.value
 
 
 def _convert(spec: AssetSpec, rec: dict, stages: dict, *, memory_limit, split, default_resolution):
-    """Bounds, voxel size, memory estimate and conversion; None when the asset is to be split."""
-    from distmap.converters.dispatch import convert_path
+    """Bounds, voxel size, memory estimate and conversion: the grids, or the plan of a split."""
+    from distmap.converters.dispatch import convert_with
+    from distmap.converters.registry import Sizing
+    from distmap.formats._safe_io import check_input_file
 
     if not spec.path.exists():
         raise InvalidInputError(f"{spec.path}: no such file or folder")
-    kind, target = _converter_target(spec)
+    record = _record(spec)
+    kind = record.kind
     rec["kind"] = kind
     input_bytes = (sum(f.stat().st_size for f in spec.path.rglob("*") if f.is_file())
                    if spec.path.is_dir() else spec.path.stat().st_size)
@@ -1356,7 +1218,7 @@ def _convert(spec: AssetSpec, rec: dict, stages: dict, *, memory_limit, split, d
         voxel_size, how = None, {"voxel_size_from": "grid file"}
     elif spec.voxel_size is None and spec.resolution is None and default_resolution is None:
         voxel_size, how = None, {"voxel_size_from": "the converter's default"}
-    elif spec.voxel_size is None and "resolution" in inspect.signature(_load(target)).parameters:
+    elif spec.voxel_size is None and record.sizing is Sizing.CONVERTER:
         # The converter sizes its voxels itself (it knows its own scale options).
         res = spec.resolution or default_resolution
         voxel_size, how = None, {"voxel_size_from": f"resolution {res} (by the converter)", "resolution": res}
@@ -1388,17 +1250,14 @@ def _convert(spec: AssetSpec, rec: dict, stages: dict, *, memory_limit, split, d
     rec["memory_estimate_bytes"] = need
     if memory_limit is not None and need is not None and need > memory_limit:
         t = time.perf_counter()
-        rec["split"] = _split_plan(spec, kind, target, options, bounds=bounds, voxel_size=voxel_size, how=how,
-                                   need=need, limit=memory_limit, allowed=split)
+        plan = _split_plan(spec, record, options, bounds=bounds, voxel_size=voxel_size, how=how,
+                           need=need, limit=memory_limit, allowed=split)
         stages["plan_s"] = time.perf_counter() - t
-        return None
+        return plan
     t = time.perf_counter()
-    if kind == "grid" and not spec.converter:
-        grids = convert_path(spec.path, **options)
-    elif spec.converter or spec.path.is_dir():
-        grids = _call_converter(target, spec.path, voxel_size=voxel_size, half_width=spec.half_width, options=options)
-    else:
-        grids = convert_path(spec.path, voxel_size=voxel_size, half_width=spec.half_width, **options)
+    if not spec.converter:
+        check_input_file(spec.path, allow_dir=True)
+    grids = convert_with(record, spec.path, voxel_size=voxel_size, half_width=spec.half_width, options=options)
     stages["convert_s"] = time.perf_counter() - t
     return grids
 
@@ -1408,8 +1267,42 @@ _PLAN_FIELDS = ("kind", "input_bytes", "voxel_size_from", "resolution", "bounds"
                 "memory_estimate_bytes")
 
 
-def _split_plan(spec: AssetSpec, kind: str, target: str, options: Mapping, *, bounds, voxel_size, how, need: int,
-                limit: int, allowed: bool) -> dict:
+@dataclass(frozen=True)
+class SplitPlan:
+    """Leaf-aligned index boxes that convert an asset over the memory limit part by part.
+
+    Attributes
+    ----------
+    voxel_size : float
+        The whole conversion's, world units; every part converts with it.
+    options : dict
+        The converter options every part converts with (a mesh's ``auto`` sign made ``winding``).
+    sign : str
+        How signs are decided, for the sidecar.
+    limit_bytes : int
+    index_box : list
+        ``[lo, hi]`` inclusive index box of the whole conversion.
+    boxes : list
+        ``[lo, hi]`` of each part, in order.
+    part_estimate_bytes : int
+        The largest part's memory estimate.
+    """
+
+    voxel_size: float
+    options: dict
+    sign: str
+    limit_bytes: int
+    index_box: list
+    boxes: list
+    part_estimate_bytes: int
+
+    def to_dict(self) -> dict:
+        """The sidecar's ``split`` (before the parts ran)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+def _split_plan(spec: AssetSpec, record, options: Mapping, *, bounds, voxel_size, how, need: int,
+                limit: int, allowed: bool) -> SplitPlan:
     """Leaf-aligned index boxes for an asset over the memory limit, or why it cannot be split.
 
     Raises
@@ -1419,20 +1312,20 @@ def _split_plan(spec: AssetSpec, kind: str, target: str, options: Mapping, *, bo
         given in another unit, the sign method is not decided voxel by voxel, or even
         the smallest boxes are over the limit.
     """
-    from distmap.converters.split import conversion_box, plan_boxes, splittable
+    from distmap.converters.split import conversion_box, plan_boxes
 
+    kind = record.kind
     over = (f"{spec.path}: converting needs about {need / 2**20:,.0f} MiB, over the limit of "
             f"{limit / 2**20:,.0f} MiB per worker")
     if not allowed:
         raise ResourceLimitError(f"{over}; give a larger voxel size or a smaller resolution (splitting is off)")
-    if kind == "grid" or not splittable(_load(target)):
+    if record.split is None:
         raise ResourceLimitError(
             f"{over}, and the {kind} converter cannot convert one index box (it takes no ijk_box), so the asset "
             "cannot be split across workers; give a larger voxel size or a smaller resolution"
         )
-    module = importlib.import_module(target.split(":")[0])
-    refusal = getattr(module, "clip_refusal", None)
-    reason = refusal(**{k: v for k, v in options.items() if k != "resolution"}) if refusal is not None else None
+    reason = (record.load("clip_refusal")(**{k: v for k, v in options.items() if k != "resolution"})
+              if record.clip_refusal is not None else None)
     if reason:
         raise ResourceLimitError(f"{over}, and {reason}, so the asset cannot be split across workers; give a larger "
                                  "voxel size or a smaller resolution")
@@ -1445,31 +1338,14 @@ def _split_plan(spec: AssetSpec, kind: str, target: str, options: Mapping, *, bo
     lo_w, hi_w = (np.asarray(b, float) for b in bounds)
     # The converter's own arithmetic for a resolution, so every part has the voxels of the whole.
     h = voxel_size if voxel_size is not None else float(np.max(hi_w - lo_w)) / how["resolution"]
-    opts = {k: v for k, v in options.items() if k != "resolution"}
-    if kind in ("mesh", "cad"):
-        sign = str(opts.get("sign") or "auto").lower()
-        if sign == "flood":
-            raise ResourceLimitError(f"{over}; sign 'flood' decides signs from the outside in over the whole band, "
-                                     "so the parts of a split could disagree: use sign=winding")
-        if sign == "auto" and kind == "mesh":
-            opts["sign"] = "winding"
-            note = "winding (auto becomes winding when split: each voxel's winding number sums over every triangle)"
-        elif sign == "auto":
-            # The CAD converter's own choice is made from the whole shape in every part
-            # and its boxes stitch bit for bit; one winding mesh of touching solids would
-            # measure distances to their shared faces.
-            note = "auto (the CAD converter's choice, the same in every part)"
-        else:
-            note = f"{sign} (requested)"
-    elif kind == "scan":
-        note = ("reinit: each box from the input its blocks can see plus the filter and sign margins, "
-                "bit for bit the whole conversion's")
-    else:
-        note = "exact at each voxel (from the source at that voxel alone)"
-    if hasattr(module, "index_box"):
+    # Every voxel's sign must be decided where it lies: the record's split policy says how.
+    opts, note, refusal = record.split.for_parts({k: v for k, v in options.items() if k != "resolution"})
+    if refusal:
+        raise ResourceLimitError(f"{over}; {refusal}")
+    if record.index_box is not None:
         # The converter's own index space (a scan's keeps the volume's rotation and origin).
-        lo, hi = (np.asarray(b, np.int64) for b in module.index_box(spec.path, voxel_size=h,
-                                                                    half_width=spec.half_width))
+        lo, hi = (np.asarray(b, np.int64) for b in record.load("index_box")(spec.path, voxel_size=h,
+                                                                           half_width=spec.half_width))
     else:
         lo, hi = conversion_box(lo_w, hi_w, voxel_size=h, half_width=spec.half_width)
 
@@ -1477,9 +1353,9 @@ def _split_plan(spec: AssetSpec, kind: str, target: str, options: Mapping, *, bo
         return estimate_memory(kind, extent=(b - a + 1) * h, voxel_size=h, half_width=spec.half_width)
 
     boxes = plan_boxes(lo, hi, need=need_box, limit=limit)
-    return {"voxel_size": h, "options": _jsonable(opts), "sign": note, "limit_bytes": int(limit),
-            "index_box": [lo.tolist(), hi.tolist()], "boxes": [[a.tolist(), b.tolist()] for a, b in boxes],
-            "part_estimate_bytes": int(max(need_box(a, b) for a, b in boxes))}
+    return SplitPlan(voxel_size=h, options=_jsonable(opts), sign=note, limit_bytes=int(limit),
+                     index_box=[lo.tolist(), hi.tolist()], boxes=[[a.tolist(), b.tolist()] for a, b in boxes],
+                     part_estimate_bytes=int(max(need_box(a, b) for a, b in boxes)))
 
 
 def _part_task(task: dict, rec: AssetRecord, n: int) -> dict:
@@ -1493,7 +1369,7 @@ def _part_task(task: dict, rec: AssetRecord, n: int) -> dict:
 
 def _run_part(task: dict) -> dict:
     """Convert one box of a split asset into its part file; return a small record."""
-    from distmap.converters.dispatch import convert_path
+    from distmap.converters.dispatch import convert_with
     from distmap.formats import npz
 
     spec = AssetSpec.from_dict(task["spec"])
@@ -1503,13 +1379,9 @@ def _run_part(task: dict) -> dict:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            _, target = _converter_target(spec)
             options = {**task["options"], "ijk_box": task["box"]}
-            if spec.converter or spec.path.is_dir():
-                grids = _call_converter(target, spec.path, voxel_size=task["voxel_size"],
-                                        half_width=spec.half_width, options=options)
-            else:
-                grids = convert_path(spec.path, voxel_size=task["voxel_size"], half_width=spec.half_width, **options)
+            grids = convert_with(_record(spec), spec.path, voxel_size=task["voxel_size"], half_width=spec.half_width,
+                                 options=options)
             path = Path(task["out_dir"]) / task["file"]
             path.parent.mkdir(parents=True, exist_ok=True)
             npz.write(path, grids)

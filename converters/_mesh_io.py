@@ -30,9 +30,7 @@ from distmap.errors import FormatError, InvalidInputError, UnsupportedFormatErro
 from distmap.formats._safe_io import MAX_DEFLATE_RATIO, check_input_file, check_payload, resolve_reference
 from distmap.progress import staged
 
-__all__ = ["Mesh", "load_mesh", "MESH_SUFFIXES", "triangulate", "decode_tristrips"]
-
-MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".glb", ".gltf", ".3mf")
+__all__ = ["Mesh", "load_mesh", "bounds", "MESH_SUFFIXES", "triangulate", "decode_tristrips"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -1025,6 +1023,8 @@ def read_3mf(path: Path) -> dict:
 _READERS = {".stl": ("stl", read_stl), ".obj": ("obj", read_obj), ".ply": ("ply", read_ply),
             ".off": ("off", read_off), ".glb": ("gltf", read_gltf), ".gltf": ("gltf", read_gltf),
             ".3mf": ("3mf", read_3mf)}
+#: The suffixes the readers read (the mesh converter's record lists the same; a test checks).
+MESH_SUFFIXES = tuple(_READERS)
 
 
 def _unique_names(names: list[str]) -> tuple[str, ...]:
@@ -1122,3 +1122,21 @@ def load_mesh(path, *, scale: float = 1.0) -> Mesh:
         notes.append(f"scaled by {s:g}")
     return Mesh(np.ascontiguousarray(v), np.ascontiguousarray(f), p, fmt, s,
                 part_ids.astype(np.int32), _unique_names(names), int(polygons), tuple(notes), raw.get("unit"))
+
+
+def bounds(path) -> tuple[np.ndarray, np.ndarray]:
+    """World bounds ``(lo, hi)`` of a mesh file's vertices, as :func:`load_mesh` reads it.
+
+    What ``distmap batch`` divides by a resolution and plans splits with (the mesh
+    converter's record names it).
+
+    Raises
+    ------
+    FormatError
+        If the file holds no vertices (and as :func:`load_mesh`).
+    """
+    v = np.asarray(load_mesh(path).vertices, float)
+    v = v[np.isfinite(v).all(1)] if v.size else v
+    if not len(v):
+        raise FormatError(f"{path}: the mesh has no vertices")
+    return v.min(0), v.max(0)

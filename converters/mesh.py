@@ -719,7 +719,8 @@ def convert_file(
     half_width, exterior_width, interior_width, fill_interior, sign, repair, confidence_mask
         As :func:`mesh_to_sdf` (``None`` means its default).
     interior : {"band", "fill"}, optional
-        The CLI's spelling of ``fill_interior``.
+        The CLI's (and the other converters') spelling of ``fill_interior``; translated
+        here only.
     scale : float, optional
         Multiply coordinates by this (a unit change, e.g. 0.001 for mm to m).
     split_parts : bool, optional
@@ -769,7 +770,7 @@ def convert_file(
         raise InvalidInputError(f"resolution must be a positive int, got {resolution!r}")
     if interior is not None:
         if interior not in ("band", "fill"):
-            raise InvalidInputError(f"interior must be 'band' or 'fill', got {interior!r}")
+            raise InvalidInputError(f"{path}: interior must be 'band' or 'fill', got {interior!r}")
         if fill_interior is not None and fill_interior != (interior == "fill"):
             raise InvalidInputError("interior and fill_interior disagree")
         fill_interior = interior == "fill"

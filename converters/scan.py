@@ -85,7 +85,7 @@ from distmap.formats.volumes import Volume, read_volume
 from distmap.progress import staged
 
 __all__ = ["Method", "scan_to_sdf", "convert_file", "otsu_threshold", "output_transform", "read_volume", "index_box",
-           "clip_refusal", "surface_noise"]
+           "clip_refusal", "bounds", "surface_noise"]
 
 logger = logging.getLogger(__name__)
 
@@ -1178,6 +1178,18 @@ def index_box(path, *, voxel_size=None, half_width: float = 3.0, volume: Volume 
     tout = output_transform(vol, None if voxel_size is None else check_voxel_size(voxel_size))
     lo, hi = _box_to_output(vol, tout, np.zeros(3, np.int64), np.array(vol.shape) - 1)
     return (lo // 8) * 8, -(-(hi + 1) // 8) * 8 - 1
+
+
+def bounds(path) -> tuple[np.ndarray, np.ndarray]:
+    """World bounds ``(lo, hi)`` of a scan: its volume's index box through its affine.
+
+    What ``distmap batch`` divides by a resolution (the scan converter's record names it).
+    """
+    vol = read_volume(Path(path))
+    n = np.array(vol.shape) - 1
+    corners = np.array([[(n[d] if (c >> d) & 1 else 0) for d in range(3)] for c in range(8)], float)
+    w = vol.transform.index_to_world(corners)
+    return w.min(0), w.max(0)
 
 
 def _density_leaves_in(volume: Volume, tout: Transform, ijk_box) -> np.ndarray:

@@ -3,7 +3,7 @@
 An asset whose band does not fit one worker's memory is converted box by box: the
 index box of the whole conversion is bisected (:func:`plan_boxes`) into boxes whose
 faces lie between 8^3 leaves, each box is converted on its own by a converter that
-takes ``ijk_box`` (see :func:`splittable`), and :func:`stitch` joins the parts.
+takes ``ijk_box`` (its record's ``split`` policy, :mod:`distmap.converters.registry`), and :func:`stitch` joins the parts.
 
 Leaves never straddle a box face, so each leaf is computed by exactly one part. A
 part's leaves equal the whole conversion's leaves in its box when every voxel's
@@ -25,12 +25,12 @@ boundaries is merged by concatenation.
 
 from __future__ import annotations
 
-import inspect
 from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from distmap.converters._band import merge_tiles
+from distmap.converters.registry import keyword_parameters
 from distmap.errors import InvalidInputError, ResourceLimitError
 from distmap.formats.grid import LEAF_DIM, Grid, GridSet
 
@@ -44,11 +44,13 @@ MAX_BOXES = 4096
 
 
 def splittable(func: Callable) -> bool:
-    """True when a converter function takes ``ijk_box`` (converts one index box)."""
-    try:
-        return "ijk_box" in inspect.signature(func).parameters
-    except (TypeError, ValueError):
-        return False
+    """True when a function takes ``ijk_box`` (converts one index box).
+
+    For a function without a record (a user's converter, a converter's inner
+    function); a registered converter says so in its record's ``split`` policy.
+    """
+    params = keyword_parameters(func)
+    return params is not None and "ijk_box" in params
 
 
 def conversion_box(lo_world, hi_world, *, voxel_size: float, half_width: float) -> tuple[np.ndarray, np.ndarray]:

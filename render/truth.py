@@ -43,11 +43,6 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-_MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".glb", ".gltf", ".3mf")
-_CAD_SUFFIXES = (".step", ".stp", ".iges", ".igs", ".brep", ".brp")
-#: build123d scripts: the CAD converter's convention (build(), else result, else part).
-_SCRIPT_SUFFIXES = (".py",)
-
 
 def _pts(xyz) -> np.ndarray:
     p = np.asarray(xyz, dtype=np.float64)
@@ -789,22 +784,27 @@ def truth_from_source(path_or_shape, *, reference: Truth | None = None, unit: st
         p = Path(src)
         if not p.exists():
             raise InvalidInputError(f"{p}: no such file")
-        name = p.name.lower()
-        if name.endswith(".toml"):
+        from distmap.converters import registry
+
+        s = registry.suffix_of(p)
+        kind = next(r.kind for r in registry.records() if s in r.suffixes) if s is not None else None
+        if kind == "implicit":
             mod = _import("distmap.converters.implicit", "implicit scenes")
             return ImplicitTruth(mod.load_scene(p), name=p.name)
-        if name.endswith(_MESH_SUFFIXES):
+        if kind == "mesh":
             mod = _import("distmap.converters.mesh", "mesh files")
             v, f = _mesh_arrays(mod.load_mesh(p))
             return MeshTruth(v, f, reference=reference, name=p.name)
-        if name.endswith(_CAD_SUFFIXES + _SCRIPT_SUFFIXES):
+        if kind == "cad":
+            # build123d scripts run as the CAD converter runs them (build(), else result, else part).
             mod = _import("distmap.converters.cad", "CAD files and build123d scripts")
             if unit in (None, "model"):
                 return DelegateTruth(mod.CadSurface(p), name=p.name)
             return DelegateTruth(mod.CadSurface(mod.read_cad(p, unit=unit)), name=p.name)
+        cad = [x for x in registry.suffixes("cad") if x != ".py"]
         raise UnsupportedFormatError(
             f"{p}: no ground truth for this kind of file; use an implicit scene (.toml), a mesh "
-            f"({', '.join(_MESH_SUFFIXES)}), a CAD file ({', '.join(_CAD_SUFFIXES)}) or a build123d "
+            f"({', '.join(registry.suffixes('mesh'))}), a CAD file ({', '.join(cad)}) or a build123d "
             "script (.py)"
         )
     if all(callable(getattr(src, a, None)) for a in ("sdf", "normal", "closest_point")):
