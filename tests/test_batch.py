@@ -196,7 +196,7 @@ def test_digest_follows_content_and_detached_data(tmp_path):
 def test_code_fingerprint_follows_the_converter_source_only(tmp_path):
     import shutil
 
-    root = Path(batch.__file__).resolve().parent
+    root = Path(batch.__file__).resolve().parents[1]  # distmap/, above the batch package
     copy = tmp_path / "distmap"
     shutil.copytree(root, copy, ignore=shutil.ignore_patterns(".venv", ".git", "__pycache__", "*.egg-info", "bench",
                                                               "samples", "render", "tests"))

@@ -836,7 +836,7 @@ def file_digest(path) -> str:
 #: Parts of the package whose source a conversion runs: the converters, the formats
 #: and the top-level modules (``tests/``, ``bench/`` and ``render/`` are not hashed;
 #: the renderer only draws thumbnails and evaluates).
-CODE_FOLDERS = ("converters", "formats")
+CODE_FOLDERS = ("converters", "formats", "batch")
 
 
 @functools.lru_cache(maxsize=1)
@@ -849,7 +849,7 @@ def code_fingerprint() -> str:
     output up to date. Edits made after the first call in a process are not seen
     by that process.
     """
-    return source_fingerprint(Path(__file__).resolve().parent)
+    return source_fingerprint(Path(__file__).resolve().parents[1])  # distmap/, above batch/
 
 
 def source_fingerprint(root) -> str:
