@@ -612,7 +612,7 @@ def _cmd_evaluate(args) -> int:
 
 def _cmd_samples(args) -> int:
     from distmap.formats._atomic import check_output_folder
-    from distmap.pipeline import headline, run_samples
+    from distmap.samples_job import headline, run_samples
 
     check_output_folder(args.output)
     summary = run_samples(args.folder, args.output)  # a stage per asset, which the reporter shows

@@ -221,7 +221,7 @@ def test_changed_converter_code_redoes_and_unchanged_code_skips(tmp_path, monkey
     assert _sidecar(out, "s1")["code"] == batch.code_fingerprint()
     assert [r["status"] for r in run_batch(specs, out, jobs=0, thumbnails=False).records] == ["up_to_date"] * 2
     key = batch.asset_key(specs[0])
-    monkeypatch.setattr(batch, "code_fingerprint", lambda: "0" * 64)
+    monkeypatch.setattr(batch.keys, "code_fingerprint", lambda: "0" * 64)
     assert batch.asset_key(specs[0]) != key
     redone = run_batch(specs, out, jobs=0, thumbnails=False)
     assert [r["status"] for r in redone.records] == ["converted"] * 2
@@ -623,7 +623,7 @@ def test_split_refused_when_off_or_when_the_converter_cannot_clip(tmp_path):
 
 def test_a_failing_part_fails_its_asset_with_the_box(tmp_path, monkeypatch):
     specs = _scene_spec(tmp_path)
-    real = batch._run_part
+    real = batch.asset._run_part
     ran = []
 
     def flaky(task):
@@ -631,7 +631,7 @@ def test_a_failing_part_fails_its_asset_with_the_box(tmp_path, monkeypatch):
         return {**real(task), "status": "failed", "error": "ConversionError: boom", "error_type": "ConversionError",
                 "deterministic": False} if task["part"] == 1 else real(task)
 
-    monkeypatch.setattr(batch, "_run_part", flaky)
+    monkeypatch.setattr(batch.asset, "_run_part", flaky)
     r = run_batch(specs, tmp_path / "out", jobs=0, thumbnails=False, memory_limit=8 * 2**20)
     rec = r.records[0]
     assert rec["status"] == "failed" and rec["error_type"] == "ConversionError"

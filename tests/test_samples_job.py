@@ -8,7 +8,7 @@ import pytest
 
 from distmap import batch
 from distmap.cli import main
-from distmap.pipeline import headline, run_samples
+from distmap.samples_job import headline, run_samples
 
 _SCENE = """
 voxel_size = 0.05
@@ -25,7 +25,7 @@ def _quick_render(monkeypatch):
         out.write_bytes(b"\x89PNG fake " + str(size).encode())
         return out.name
 
-    monkeypatch.setattr(batch, "_thumbnail", fake)
+    monkeypatch.setattr(batch.asset, "_thumbnail", fake)
 
 
 def _folder(tmp_path):
