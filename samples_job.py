@@ -83,7 +83,7 @@ def run_samples(folder, out, *, render_size: int = RENDER_SIZE) -> dict:
                 records.append(run_asset(spec, out, key=asset_key(spec, evaluate=evaluate), evaluate=evaluate,
                                          thumbnail_size=render_size, default_resolution=None))
             all_assets.advance()
-    summary = {"folder": str(folder), "assets": records}
+    summary = {"folder": str(folder), "assets": [dict(r) for r in records]}
     with atomic_path(out / "summary.json") as tmp:
         tmp.write_text(json.dumps(summary, indent=2, default=str))
     lines = ["| asset | ok | active voxels | voxel size | seconds | CD2 normal error (mean deg) | "

@@ -62,7 +62,8 @@ manifests to specs), :mod:`~distmap.batch.keys` (content keys), :mod:`~distmap.b
 (bounds, voxel size, memory, the plan of a split), :mod:`~distmap.batch.asset` (one
 asset in a worker: whole, part, stitch), :mod:`~distmap.batch.executors` (local pool,
 Dask, inline), :mod:`~distmap.batch.run` (the run loop, refusals, the sweep) and
-:mod:`~distmap.batch.summary`. What each converter can do (bounds, sizing, split
+:mod:`~distmap.batch.summary`; :mod:`~distmap.batch.tasks` holds the :class:`Task` a worker
+runs and the :class:`Record` (an asset's sidecar) it returns. What each converter can do (bounds, sizing, split
 policy) is its record in :mod:`distmap.converters.registry`.
 
 Split assets: an asset whose memory estimate is over the per-worker limit is not
@@ -112,12 +113,16 @@ from distmap.batch.specs import (
     safe_name,
 )
 from distmap.batch.summary import write_summary
+from distmap.batch.tasks import Record, Task, TaskKind
 
 __all__ = [
     "OutputFormat",
     "Status",
     "AssetSpec",
     "AssetRecord",
+    "Record",
+    "Task",
+    "TaskKind",
     "BatchResult",
     "SplitPlan",
     "DEFAULT_RESOLUTION",

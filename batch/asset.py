@@ -28,6 +28,7 @@ from distmap.batch.sizing import (
     probe_bounds,
     resolve_voxel_size,
 )
+from distmap.batch.tasks import Record, Task, TaskKind
 from distmap.batch.specs import (
     _SPLIT,
     DEFAULT_RESOLUTION,
@@ -46,8 +47,8 @@ from distmap.errors import InputError, InvalidInputError, ResourceLimitError
 logger = logging.getLogger("distmap.batch")
 
 # -- one asset (runs in a worker) ---------------------------------------------------
-AssetRecord = dict
-"""The sidecar of one asset (a JSON object); see :func:`run_asset`."""
+AssetRecord = Record
+"""The sidecar of one asset (a read-only mapping over its JSON object); see :func:`run_asset`."""
 
 
 class _Capture(logging.Handler):
@@ -187,7 +188,7 @@ def run_asset(spec: AssetSpec, out_dir, *, key: str, evaluate: bool = False, thu
     rec["peak_rss_mib"] = _peak_rss_mib()
     rec["finished"] = time.time()
     _write_json(out / spec.sidecar_name, rec)
-    return rec
+    return Record(rec)
 
 
 def _run_stages(spec: AssetSpec, out: Path, rec: dict, stages: dict, *, evaluate, thumbnails, memory_limit,
@@ -307,31 +308,31 @@ _PLAN_FIELDS = ("kind", "input_bytes", "voxel_size_from", "resolution", "bounds"
                 "memory_estimate_bytes")
 
 
-def _part_task(task: dict, rec: AssetRecord, n: int) -> dict:
-    """The task converting box ``n`` of a split asset (plain data, like every task)."""
+def _part_task(task: Task, rec: AssetRecord, n: int) -> Task:
+    """The task converting box ``n`` of a split asset (from its first task and record)."""
     plan = rec["split"]
-    folder = f"{PARTS_DIR}/{rec['name']}-{task['key'][:12]}"
-    return {**task, "kind": "part", "part": n, "part_count": len(plan["boxes"]), "box": plan["boxes"][n],
-            "voxel_size": plan["voxel_size"], "options": plan["options"], "folder": folder,
-            "file": f"{folder}/part-{n:04d}.npz", "attempt": 1}
+    folder = f"{PARTS_DIR}/{rec.name}-{task.key[:12]}"
+    return task.replace(kind=TaskKind.PART, part=n, part_count=len(plan["boxes"]), box=plan["boxes"][n],
+                        voxel_size=plan["voxel_size"], options=plan["options"], folder=folder,
+                        file=f"{folder}/part-{n:04d}.npz", attempt=1)
 
 
-def _run_part(task: dict) -> dict:
+def _run_part(task: Task) -> Record:
     """Convert one box of a split asset into its part file; return a small record."""
     from distmap.converters.dispatch import convert_with
     from distmap.formats import npz
 
-    spec = AssetSpec.from_dict(task["spec"])
-    rec = {"name": spec.name, "part": task["part"], "box": task["box"], "status": Status.FAILED.value,
-           "worker": f"{socket.gethostname()}:{os.getpid()}", "attempt": task["attempt"], "warnings": []}
+    spec = AssetSpec.from_dict(task.spec)
+    rec = {"name": spec.name, "part": task.part, "box": task.box, "status": Status.FAILED.value,
+           "worker": f"{socket.gethostname()}:{os.getpid()}", "attempt": task.attempt, "warnings": []}
     t = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         try:
-            options = {**task["options"], "ijk_box": task["box"]}
-            grids = convert_with(_record(spec), spec.path, voxel_size=task["voxel_size"], half_width=spec.half_width,
+            options = {**task.options, "ijk_box": task.box}
+            grids = convert_with(_record(spec), spec.path, voxel_size=task.voxel_size, half_width=spec.half_width,
                                  options=options)
-            path = Path(task["out_dir"]) / task["file"]
+            path = Path(task.out_dir) / task.file
             path.parent.mkdir(parents=True, exist_ok=True)
             npz.write(path, grids)
             rec["status"] = Status.CONVERTED.value
@@ -344,18 +345,18 @@ def _run_part(task: dict) -> dict:
     rec["warnings"] = [f"{w.category.__name__}: {w.message}" for w in caught]
     rec["seconds"] = round(time.perf_counter() - t, 6)
     rec["peak_rss_mib"] = _peak_rss_mib()
-    return rec
+    return Record(rec)
 
 
-def _stitch_task(task: dict, plan_rec: AssetRecord, part_recs: list, started: float) -> dict:
+def _stitch_task(task: Task, plan_rec: AssetRecord, part_recs: list, started: float) -> Task:
     """The task that stitches a split asset's parts and finishes it."""
     pre = {k: plan_rec[k] for k in _PLAN_FIELDS if k in plan_rec}
     parts = {"plan": plan_rec["split"], "pre": pre, "pre_stages": plan_rec.get("stages", {}),
-             "folder": f"{PARTS_DIR}/{plan_rec['name']}-{task['key'][:12]}",
+             "folder": f"{PARTS_DIR}/{plan_rec.name}-{task.key[:12]}",
              "records": [{k: r.get(k) for k in ("part", "box", "seconds", "worker", "peak_rss_mib", "leaf_count",
                                                 "warnings")} for r in part_recs],
              "started": started}
-    return {**task, "kind": "stitch", "parts": parts, "attempt": 1}
+    return task.replace(kind=TaskKind.STITCH, parts=parts, attempt=1)
 
 
 def _stitch_parts(spec: AssetSpec, out: Path, rec: dict, stages: dict, parts: Mapping):
@@ -387,38 +388,37 @@ def _grid_summary(g) -> dict:
     return s
 
 
-def _execute(task: dict) -> AssetRecord:
+def _execute(task: Task) -> AssetRecord:
     """Entry point of a worker: ``task`` is plain data (picklable, Dask-friendly).
 
-    ``kind`` is ``asset`` (convert, or plan a split), ``part`` (one box of a split
+    Its ``kind`` is ``asset`` (convert, or plan a split), ``part`` (one box of a split
     asset) or ``stitch`` (join a split asset's parts and finish it).
     """
-    if task.get("kind") == "part":
-        return _run_part(task)
-    spec = AssetSpec.from_dict(task["spec"])
-    return run_asset(spec, task["out_dir"], key=task["key"], evaluate=task["evaluate"],
-                     thumbnails=task["thumbnails"], memory_limit=task["memory_limit"], attempt=task["attempt"],
-                     split=task.get("split", True), parts=task.get("parts"))
+    if task.kind is TaskKind.PART:
+        return Record.of(_run_part(task))
+    spec = AssetSpec.from_dict(task.spec)
+    return run_asset(spec, task.out_dir, key=task.key, evaluate=task.evaluate, thumbnails=task.thumbnails,
+                     memory_limit=task.memory_limit, attempt=task.attempt, split=task.split, parts=task.parts)
 
 
-def _failure(task: dict, error_type: str, message: str, *, deterministic: bool = False) -> AssetRecord:
+def _failure(task: Task, error_type: str, message: str, *, deterministic: bool = False) -> AssetRecord:
     """The sidecar the parent writes when a worker could not (timeout, death).
 
     For a part of a split asset nothing is written: the run fails the asset.
     """
-    spec = AssetSpec.from_dict(task["spec"])
+    spec = AssetSpec.from_dict(task.spec)
     rec = {
-        "name": spec.name, "source": str(spec.path), "status": Status.FAILED.value, "key": task["key"],
+        "name": spec.name, "source": str(spec.path), "status": Status.FAILED.value, "key": task.key,
         "settings": spec.settings(), "spec": spec.to_dict(), "stages": {}, "warnings": [],
-        "attempt": task["attempt"], "distmap": __version__, "sidecar_version": SIDECAR_VERSION,
+        "attempt": task.attempt, "distmap": __version__, "sidecar_version": SIDECAR_VERSION,
         "error": f"{error_type}: {message}", "error_type": error_type, "deterministic": bool(deterministic),
-        "seconds": task.get("elapsed", 0.0), "finished": time.time(),
+        "seconds": task.elapsed, "finished": time.time(),
     }
-    if task.get("kind") == "part":
-        rec["part"] = task["part"]
+    if task.kind is TaskKind.PART:
+        rec["part"] = task.part
     else:
-        _write_json(Path(task["out_dir"]) / spec.sidecar_name, rec)
-    return rec
+        _write_json(Path(task.out_dir) / spec.sidecar_name, rec)
+    return Record(rec)
 
 
 def _refused_record(spec: AssetSpec, out: Path, reason: str) -> AssetRecord:
@@ -430,4 +430,4 @@ def _refused_record(spec: AssetSpec, out: Path, reason: str) -> AssetRecord:
         "error_type": REFUSED, "deterministic": True, "seconds": 0.0, "finished": time.time(),
     }
     _write_json(out / spec.sidecar_name, rec)
-    return rec
+    return Record(rec)

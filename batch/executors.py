@@ -14,6 +14,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from distmap.batch.asset import AssetRecord, _execute, _failure
+from distmap.batch.tasks import Task, TaskKind
 from distmap.batch.sizing import _total_memory
 from distmap.errors import ConversionError, InvalidInputError
 
@@ -111,7 +112,7 @@ class _Slot:
     proc: subprocess.Popen
     send: object
     recv: object
-    task: dict | None = None
+    task: Task | None = None
     tid: int | None = None
     started: float = 0.0
     ready: bool = False
@@ -142,7 +143,7 @@ class LocalExecutor:
         self._queue: deque = deque()
         self._next = 0
         self._failed_starts = 0
-        self._done: list[tuple[dict, AssetRecord]] = []
+        self._done: list[tuple[Task, AssetRecord]] = []
 
     def memory_limit(self) -> int:
         return _total_memory() // self.jobs
@@ -167,7 +168,7 @@ class LocalExecutor:
         self._slots.append(slot)
         return slot
 
-    def submit(self, task: dict) -> None:
+    def submit(self, task: Task) -> None:
         self._queue.append(task)
         self._dispatch()
 
@@ -202,7 +203,7 @@ class LocalExecutor:
     def pending(self) -> int:
         return len(self._queue) + sum(1 for s in self._slots if s.task is not None)
 
-    def poll(self, wait: float) -> list[tuple[dict, AssetRecord]]:
+    def poll(self, wait: float) -> list[tuple[Task, AssetRecord]]:
         """Wait up to ``wait`` seconds; return ``(task, record)`` of finished assets."""
         from multiprocessing.connection import wait as mp_wait
 
@@ -210,7 +211,7 @@ class LocalExecutor:
         starting = [s for s in self._slots if not s.ready]
         if busy or starting:
             now = time.monotonic()
-            deadlines = [s.started + s.task["timeout"] for s in busy if s.task.get("timeout")]
+            deadlines = [s.started + s.task.timeout for s in busy if s.task.timeout]
             limit = max(0.0, min([wait] + [d - now for d in deadlines]))
             ready = mp_wait([s.recv for s in busy + starting], timeout=limit)
             for slot in starting:
@@ -242,13 +243,13 @@ class LocalExecutor:
                         slot.proc.wait(2)
                     code = slot.proc.returncode
                     why = f"signal {-code}" if code is not None and code < 0 else f"exit code {code}"
-                    task = {**task, "elapsed": elapsed}
+                    task = task.replace(elapsed=elapsed)
                     self._retire(slot)
                     self._done.append((task, _failure(task, "WorkerDied", f"the worker process died ({why})")))
-                elif task.get("timeout") and elapsed > task["timeout"]:
-                    task = {**task, "elapsed": elapsed}
+                elif task.timeout and elapsed > task.timeout:
+                    task = task.replace(elapsed=elapsed)
                     self._retire(slot)
-                    self._done.append((task, _failure(task, "Timeout", f"did not finish in {task['timeout']:g} s")))
+                    self._done.append((task, _failure(task, "Timeout", f"did not finish in {task.timeout:g} s")))
         else:
             time.sleep(min(wait, 0.05))
         self._dispatch()
@@ -257,7 +258,7 @@ class LocalExecutor:
 
     def discard(self, name: str) -> None:
         """Drop the queued parts of asset ``name`` (its running ones finish; the run ignores them)."""
-        self._queue = deque(t for t in self._queue if not (t.get("kind") == "part" and t["spec"]["name"] == name))
+        self._queue = deque(t for t in self._queue if not (t.kind is TaskKind.PART and t.name == name))
 
     def close(self) -> None:
         for s in list(self._slots):
@@ -317,10 +318,9 @@ class DaskExecutor:
         limits = [w.get("memory_limit") for w in workers.values() if w.get("memory_limit")]
         return int(min(limits)) if limits else None
 
-    def submit(self, task: dict) -> None:
-        kind = task.get("kind", "asset")
-        what = f"part{task['part']}" if kind == "part" else kind
-        key = f"distmap-batch-{task['spec']['name']}-{what}-{uuid.uuid4().hex[:8]}"
+    def submit(self, task: Task) -> None:
+        what = f"part{task.part}" if task.kind is TaskKind.PART else task.kind.value
+        key = f"distmap-batch-{task.name}-{what}-{uuid.uuid4().hex[:8]}"
         fut = self.client.submit(_execute, task, key=key, pure=False)
         self._futures[key] = (fut, task)
 
@@ -328,7 +328,7 @@ class DaskExecutor:
     def pending(self) -> int:
         return len(self._futures)
 
-    def poll(self, wait: float) -> list[tuple[dict, AssetRecord]]:
+    def poll(self, wait: float) -> list[tuple[Task, AssetRecord]]:
         done_out = []
         if not self._futures:
             time.sleep(min(wait, 0.05))
@@ -356,7 +356,7 @@ class DaskExecutor:
         return done_out
 
     def _check_timeouts(self, done_out: list) -> None:
-        timed = {k: t for k, (_, t) in self._futures.items() if t.get("timeout")}
+        timed = {k: t for k, (_, t) in self._futures.items() if t.timeout}
         if not timed or time.monotonic() - self._last_check < 1.0:
             return
         self._last_check = now = time.monotonic()
@@ -373,7 +373,7 @@ class DaskExecutor:
             else:  # not (or no longer, after a worker died) running anywhere
                 self._started.pop(key, None)
             start = self._started.get(key)
-            if start is not None and now - start > task["timeout"]:
+            if start is not None and now - start > task.timeout:
                 fut, _ = self._futures.pop(key)
                 self._started.pop(key, None)
                 fut.cancel()
@@ -383,13 +383,13 @@ class DaskExecutor:
                     self.client.run(_exit_worker, workers=[where[key]], wait=False)
                 except Exception as exc:  # noqa: BLE001 - distributed re-raises remote errors as Exception
                     logger.warning("could not stop Dask worker %s: %s", where[key], exc)
-                task = {**task, "elapsed": now - start}
-                done_out.append((task, _failure(task, "Timeout", f"did not finish in {task['timeout']:g} s")))
+                task = task.replace(elapsed=now - start)
+                done_out.append((task, _failure(task, "Timeout", f"did not finish in {task.timeout:g} s")))
 
     def discard(self, name: str) -> None:
         """Cancel the parts of asset ``name`` that have not finished (the run ignores any result)."""
         for key, (fut, task) in list(self._futures.items()):
-            if task.get("kind") == "part" and task["spec"]["name"] == name:
+            if task.kind is TaskKind.PART and task.name == name:
                 fut.cancel()
                 del self._futures[key]
                 self._started.pop(key, None)
@@ -412,19 +412,19 @@ class _InlineExecutor:
     def memory_limit(self) -> None:
         return None
 
-    def submit(self, task: dict) -> None:
+    def submit(self, task: Task) -> None:
         self._queue.append(task)
 
     @property
     def pending(self) -> int:
         return len(self._queue)
 
-    def poll(self, wait: float) -> list[tuple[dict, AssetRecord]]:
+    def poll(self, wait: float) -> list[tuple[Task, AssetRecord]]:
         task = self._queue.popleft()
         return [(task, _execute(task))]
 
     def discard(self, name: str) -> None:
-        self._queue = deque(t for t in self._queue if not (t.get("kind") == "part" and t["spec"]["name"] == name))
+        self._queue = deque(t for t in self._queue if not (t.kind is TaskKind.PART and t.name == name))
 
     def close(self) -> None:
         self._queue.clear()

@@ -16,7 +16,6 @@ from distmap.batch.asset import AssetRecord, _failure, _part_task, _refused_reco
 from distmap.batch.executors import DaskExecutor, LocalExecutor, _InlineExecutor
 from distmap.batch.keys import asset_key
 from distmap.batch.specs import (
-    _SPLIT,
     _SUMMARY_FILES,
     PARTS_DIR,
     REFUSED,
@@ -25,13 +24,14 @@ from distmap.batch.specs import (
     output_path,
 )
 from distmap.batch.summary import write_summary
+from distmap.batch.tasks import Record, Task, TaskKind
 from distmap.errors import InvalidInputError
 from distmap.formats._atomic import temporary_target
 from distmap.formats.writers import OUTPUT_FORMATS
 
 logger = logging.getLogger("distmap.batch")
 
-def _drive(executor, tasks: list[dict], *, retry: int, finished: Callable[[AssetRecord], None]) -> None:
+def _drive(executor, tasks: list[Task], *, retry: int, finished: Callable[[AssetRecord], None]) -> None:
     """Run tasks to the end: retries, and the parts and stitching of split assets.
 
     A failure that may be transient is tried again up to ``retry`` times (each part
@@ -43,31 +43,30 @@ def _drive(executor, tasks: list[dict], *, retry: int, finished: Callable[[Asset
         executor.submit(task)
     while executor.pending:
         for task, rec in executor.poll(0.5):
-            name = task["spec"]["name"]
-            failed = rec["status"] == Status.FAILED.value
-            if failed and not rec.get("deterministic") and task["attempt"] <= retry:
-                logger.info("retrying %s after %s", name, rec.get("error"))
-                executor.submit({**task, "attempt": task["attempt"] + 1})
+            rec = Record.of(rec)
+            name = task.name
+            if rec.failed and not rec.deterministic and task.attempt <= retry:
+                logger.info("retrying %s after %s", name, rec.error)
+                executor.submit(task.replace(attempt=task.attempt + 1))
                 continue
-            kind = task.get("kind", "asset")
-            if kind == "part":
+            if task.kind is TaskKind.PART:
                 state = splits.get(name)
                 if state is None:  # the asset has failed already
                     continue
-                if failed:
+                if rec.failed:
                     del splits[name]
                     executor.discard(name)
-                    a, b = task["box"]
-                    finished(_failure(state["task"], rec.get("error_type") or "Error",
-                                      f"part {task['part'] + 1} of {task['part_count']} (index box {a}..{b}): "
-                                      f"{rec.get('error')}", deterministic=bool(rec.get("deterministic"))))
+                    a, b = task.box
+                    finished(_failure(state["task"], rec.error_type or "Error",
+                                      f"part {task.part + 1} of {task.part_count} (index box {a}..{b}): "
+                                      f"{rec.error}", deterministic=rec.deterministic))
                     continue
-                state["parts"][task["part"]] = rec
+                state["parts"][task.part] = rec
                 if all(r is not None for r in state["parts"]):
                     del splits[name]
                     executor.submit(_stitch_task(state["task"], state["record"], state["parts"], state["started"]))
                 continue
-            if rec["status"] == _SPLIT:
+            if rec.planned_split:
                 n = len(rec["split"]["boxes"])
                 logger.info("%s: split into %d parts", name, n)
                 splits[name] = {"task": task, "record": rec, "parts": [None] * n, "started": time.time()}
@@ -116,7 +115,7 @@ class BatchResult:
         return {s.value: sum(1 for r in self.records if r["status"] == s.value) for s in Status}
 
 
-def _previous(out: Path, spec: AssetSpec, key: str) -> AssetRecord | None:
+def _previous(out: Path, spec: AssetSpec, key: str) -> dict | None:
     """The earlier sidecar if it has this key and its result still stands."""
     p = out / spec.sidecar_name
     try:
@@ -210,10 +209,10 @@ def run_batch(specs: Sequence[AssetSpec], out_dir, *, jobs: int | None = None, s
         old = None if force else _previous(out, spec, key)
         if old is not None:
             if old["status"] == Status.CONVERTED.value:
-                rec = {**old, "status": Status.UP_TO_DATE.value, "stages": {}, "seconds": 0.0,
-                       "converted_seconds": old.get("seconds")}
+                rec = Record({**old, "status": Status.UP_TO_DATE.value, "stages": {}, "seconds": 0.0,
+                              "converted_seconds": old.get("seconds")})
             else:
-                rec = {**old, "cached": True}
+                rec = Record({**old, "cached": True})
             records[spec.name] = rec
         else:
             todo.append((spec, key))
@@ -240,9 +239,8 @@ def run_batch(specs: Sequence[AssetSpec], out_dir, *, jobs: int | None = None, s
                 executor = LocalExecutor(jobs)
             name = executor.name
             limit = memory_limit if memory_limit is not None else executor.memory_limit()
-            tasks = [{"kind": "asset", "spec": spec.to_dict(), "out_dir": str(out), "key": key,
-                      "evaluate": evaluate, "thumbnails": thumbnails, "memory_limit": limit, "attempt": 1,
-                      "timeout": spec.timeout or timeout, "split": split} for spec, key in todo]
+            tasks = [Task(TaskKind.ASSET, spec.to_dict(), str(out), key, evaluate=evaluate, thumbnails=thumbnails,
+                          memory_limit=limit, timeout=spec.timeout or timeout, split=split) for spec, key in todo]
 
             def finished(rec):
                 records[rec["name"]] = rec
