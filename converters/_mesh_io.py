@@ -30,7 +30,57 @@ from distmap.errors import FormatError, InvalidInputError, UnsupportedFormatErro
 from distmap.formats._safe_io import MAX_DEFLATE_RATIO, check_input_file, check_payload, resolve_reference
 from distmap.progress import staged
 
-__all__ = ["Mesh", "load_mesh", "bounds", "MESH_SUFFIXES", "triangulate", "decode_tristrips"]
+__all__ = ["Mesh", "RawMesh", "load_mesh", "bounds", "MESH_SUFFIXES", "triangulate", "decode_tristrips"]
+
+
+@dataclass(frozen=True, eq=False)
+class RawMesh:
+    """What a mesh reader found in a file, before triangulation and the checks of :func:`load_mesh`.
+
+    Every reader returns one; :func:`load_mesh` makes it a :class:`Mesh`. The faces
+    come as one of two payloads: ``triangles`` (the file stores triangles), or
+    polygons as ``flat`` corner indices with ``sizes`` corners each (triangulated by
+    :func:`load_mesh`), plus ``extra_triangles`` (decoded strips).
+
+    Attributes
+    ----------
+    vertices : (V, 3) float
+        Positions in the file's units.
+    triangles : (T, 3) int, optional
+    flat : (N,) int, optional
+        Corner indices of the polygons, concatenated.
+    sizes : (P,) int, optional
+        Corners per polygon (``sizes.sum() == N``).
+    part_ids : (T,) or (P,) int, optional
+        Part of each triangle (with ``triangles``) or polygon (with ``flat``); None: one part.
+    part_names : tuple of str
+        Names of the parts (empty: one part named ``mesh``).
+    extra_triangles : (E, 3) int, optional
+        Triangles beside the polygons (PLY triangle strips), in part 0.
+    polygons : int, optional
+        Faces the file counts (STL facets); None: the faces read.
+    unit : str, optional
+        Length unit the file declares (a :data:`distmap.units.UNIT_MM` key).
+    notes : tuple of str
+        What the reader did beyond copying.
+    """
+
+    vertices: np.ndarray
+    triangles: np.ndarray | None = None
+    flat: np.ndarray | None = None
+    sizes: np.ndarray | None = None
+    part_ids: np.ndarray | None = None
+    part_names: tuple[str, ...] = ()
+    extra_triangles: np.ndarray | None = None
+    polygons: int | None = None
+    unit: str | None = None
+    notes: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        if (self.triangles is None) == (self.flat is None) or (self.flat is None) != (self.sizes is None):
+            raise ValueError("a raw mesh has triangles, or flat polygon corners with their sizes")
+        object.__setattr__(self, "part_names", tuple(self.part_names))
+        object.__setattr__(self, "notes", tuple(self.notes))
 
 
 @dataclass(frozen=True, eq=False)
@@ -245,7 +295,7 @@ def _weld(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return p[first], inv.reshape(-1, 3).astype(np.int64)
 
 
-def read_stl(path: Path) -> dict:
+def read_stl(path: Path) -> RawMesh:
     """STL, binary or ASCII, as a raw record."""
     data = path.read_bytes()
     if len(data) >= 84:
@@ -254,7 +304,7 @@ def read_stl(path: Path) -> dict:
             rec = np.frombuffer(data, dtype=np.dtype([("n", "<f4", 3), ("v", "<f4", (3, 3)), ("a", "<u2")]),
                                 count=n, offset=84)
             v, f = _weld(rec["v"].reshape(-1, 3).astype(np.float64))
-            return dict(vertices=v, faces=f, polygons=n, notes=["binary STL"])
+            return RawMesh(v, triangles=f, polygons=n, notes=("binary STL",))
     if data.lstrip()[:5].lower() == b"solid":
         text = data
         facets = len(re.findall(rb"\bfacet\s+normal\b", text, re.IGNORECASE))
@@ -269,7 +319,7 @@ def read_stl(path: Path) -> dict:
             raise FormatError(f"{path}: ASCII STL is truncated (no endsolid)")
         v = np.array(vs, dtype=np.float64).reshape(-1, 3) if vs else np.zeros((0, 3))
         v, f = _weld(v)
-        return dict(vertices=v, faces=f, polygons=facets, notes=["ASCII STL"])
+        return RawMesh(v, triangles=f, polygons=facets, notes=("ASCII STL",))
     if len(data) >= 84:
         n = struct.unpack("<I", data[80:84])[0]
         raise FormatError(
@@ -302,7 +352,7 @@ def _bulk_rows(lines: list[str], path: Path, what: str, ncol: int) -> np.ndarray
 _OBJ_SLASH = re.compile(r"/\S*")
 
 
-def read_obj(path: Path) -> dict:
+def read_obj(path: Path) -> RawMesh:
     """Wavefront OBJ (``v``, ``f``, ``o``/``g``) as a raw record."""
     try:
         text = path.read_text(encoding="utf-8", errors="strict")
@@ -369,11 +419,11 @@ def read_obj(path: Path) -> dict:
     for tag in ("l", "p"):
         if tag in tags_seen:
             notes.append(f"ignored {tags_seen[tag]} {'line' if tag == 'l' else 'point'} elements")
-    return dict(vertices=v, flat=flat, sizes=sizes, part_of=part_of, part_names=names, notes=notes)
+    return RawMesh(v, flat=flat, sizes=sizes, part_ids=part_of, part_names=names, notes=notes)
 
 
 # -- OFF ----------------------------------------------------------------------------------
-def read_off(path: Path) -> dict:
+def read_off(path: Path) -> RawMesh:
     """Object File Format (OFF, COFF, NOFF, CNOFF, STOFF) as a raw record."""
     raw = path.read_bytes()
     try:
@@ -449,7 +499,7 @@ def read_off(path: Path) -> dict:
         flat, sizes = _polygons_from_lists(lists)
     if len(flat) and (flat.min() < 0 or flat.max() >= nv):
         raise FormatError(f"{path}: OFF face indices must lie in [0, {nv - 1}]")
-    return dict(vertices=v, flat=flat, sizes=sizes, notes=[])
+    return RawMesh(v, flat=flat, sizes=sizes)
 
 
 # -- PLY ----------------------------------------------------------------------------------
@@ -611,7 +661,7 @@ def _ply_ascii_elements(text: str, elements: list[_PlyElement], path: Path) -> d
     return out
 
 
-def read_ply(path: Path) -> dict:
+def read_ply(path: Path) -> RawMesh:
     """PLY (ASCII or binary; ``face`` lists and ``tristrips``) as a raw record."""
     data = path.read_bytes()
     fmt, elements, off = parse_ply_header(data, path)
@@ -657,7 +707,7 @@ def read_ply(path: Path) -> dict:
     others = [e.name for e in elements if e.name not in ("vertex", "face", "tristrips") and e.count]
     if others:
         notes.append(f"ignored PLY elements {others}")
-    return dict(vertices=v, flat=flat, sizes=sizes, extra_triangles=strips, notes=notes)
+    return RawMesh(v, flat=flat, sizes=sizes, extra_triangles=strips, notes=notes)
 
 
 # -- glTF ---------------------------------------------------------------------------------
@@ -785,7 +835,7 @@ def _node_matrix(node: dict) -> np.ndarray:
     return m
 
 
-def read_gltf(path: Path) -> dict:
+def read_gltf(path: Path) -> RawMesh:
     """glTF 2.0 (``.gltf`` + buffers, or ``.glb``): every mesh node of the scene, transformed."""
     doc, binchunk = _gltf_load(path)
     try:
@@ -798,7 +848,7 @@ def read_gltf(path: Path) -> dict:
         raise FormatError(f"{path}: malformed glTF document ({type(exc).__name__}: {exc})") from exc
 
 
-def _read_gltf(path: Path, doc: dict, binchunk) -> dict:
+def _read_gltf(path: Path, doc: dict, binchunk) -> RawMesh:
     required = set(doc.get("extensionsRequired", []))
     if required:
         raise UnsupportedFormatError(f"{path}: required glTF extensions {sorted(required)} are not supported")
@@ -879,7 +929,7 @@ def _read_gltf(path: Path, doc: dict, binchunk) -> dict:
     v = np.concatenate(verts) if verts else np.zeros((0, 3))
     f = np.concatenate(faces) if faces else np.zeros((0, 3), np.int64)
     pid = np.concatenate(part_of) if part_of else np.zeros(0, np.int64)
-    return dict(vertices=v, triangles=f, part_ids=pid, part_names=names, notes=notes, unit="m")
+    return RawMesh(v, triangles=f, part_ids=pid, part_names=names, notes=notes, unit="m")
 
 
 # -- 3MF ----------------------------------------------------------------------------------
@@ -915,7 +965,7 @@ def _zip_member(zf: zipfile.ZipFile, name: str, path: Path) -> bytes:
         raise FormatError(f"{path}: 3MF part {name} is corrupt ({exc})") from exc
 
 
-def read_3mf(path: Path) -> dict:
+def read_3mf(path: Path) -> RawMesh:
     """3MF core: every build item's objects (mesh or components), transformed."""
     try:
         zf = zipfile.ZipFile(path)
@@ -1015,8 +1065,8 @@ def read_3mf(path: Path) -> dict:
     pid = np.concatenate(part_of) if part_of else np.zeros(0, np.int64)
     if unit not in _UNITS_3MF:
         raise FormatError(f"{path}: unknown 3MF unit {unit!r}; known: {', '.join(_UNITS_3MF)}")
-    return dict(vertices=v, triangles=f, part_ids=pid, part_names=pnames, unit=_UNITS_3MF[unit],
-                notes=[f"3MF unit {unit}"])
+    return RawMesh(v, triangles=f, part_ids=pid, part_names=pnames, unit=_UNITS_3MF[unit],
+                   notes=(f"3MF unit {unit}",))
 
 
 # -- the loader ---------------------------------------------------------------------------
@@ -1075,30 +1125,24 @@ def load_mesh(path, *, scale: float = 1.0) -> Mesh:
         raise InvalidInputError(f"{p}: unknown mesh suffix {suffix!r}; known: {', '.join(MESH_SUFFIXES)}")
     fmt, reader = _READERS[suffix]
     raw = reader(p)
-    v = np.asarray(raw["vertices"], np.float64).reshape(-1, 3)
-    notes = list(raw.get("notes", []))
-    if "triangles" in raw:
-        f = np.asarray(raw["triangles"], np.int64).reshape(-1, 3)
-        part_ids = np.asarray(raw.get("part_ids", np.zeros(len(f))), np.int64)
-        polygons = len(f)
-        names = list(raw.get("part_names") or ["mesh"])
-    elif "faces" in raw:
-        f = raw["faces"]
-        part_ids = np.zeros(len(f), np.int64)
-        polygons = raw.get("polygons", len(f))
-        names = ["mesh"]
+    v = np.asarray(raw.vertices, np.float64).reshape(-1, 3)
+    notes = list(raw.notes)
+    names = list(raw.part_names or ["mesh"])
+    if raw.triangles is not None:
+        f = np.asarray(raw.triangles, np.int64).reshape(-1, 3)
+        part_ids = np.asarray(raw.part_ids if raw.part_ids is not None else np.zeros(len(f)), np.int64)
+        polygons = len(f) if raw.polygons is None else raw.polygons
     else:
-        flat, sizes = raw["flat"], raw["sizes"]
+        flat, sizes = raw.flat, raw.sizes
         if len(flat) and (flat.min() < 0 or flat.max() >= len(v)):
             raise FormatError(f"{p}: face indices out of range [0, {len(v) - 1}]")
         f, src, split = triangulate(flat, sizes, v)
         polygons = len(sizes)
         if split:
             notes.append(f"triangulated {split} polygons with more than 3 corners")
-        part_of = raw.get("part_of")
+        part_of = raw.part_ids
         part_ids = part_of[src] if part_of is not None and len(part_of) else np.zeros(len(f), np.int64)
-        names = list(raw.get("part_names") or ["mesh"])
-        extra = raw.get("extra_triangles")
+        extra = raw.extra_triangles
         if extra is not None and len(extra):
             f = np.concatenate([f.reshape(-1, 3), extra])
             part_ids = np.concatenate([part_ids, np.zeros(len(extra), np.int64)])
@@ -1121,7 +1165,7 @@ def load_mesh(path, *, scale: float = 1.0) -> Mesh:
         v = v * s
         notes.append(f"scaled by {s:g}")
     return Mesh(np.ascontiguousarray(v), np.ascontiguousarray(f), p, fmt, s,
-                part_ids.astype(np.int32), _unique_names(names), int(polygons), tuple(notes), raw.get("unit"))
+                part_ids.astype(np.int32), _unique_names(names), int(polygons), tuple(notes), raw.unit)
 
 
 def bounds(path) -> tuple[np.ndarray, np.ndarray]:
