@@ -40,16 +40,10 @@ OUTPUT_FORMATS: dict[str, str] = {w.suffix: w.target for w in WRITERS}
 
 
 def writer_for(path) -> Writer:
-    """The writer of a path's suffix (the longest that matches: ``.nii.gz`` before ``.gz``).
-
-    Raises
-    ------
-    UnsupportedFormatError
-        If no codec writes that suffix.
-    """
+    """The writer of a path's suffix (the longest that matches: ``.nii.gz`` before ``.gz``);
+    :class:`~distmap.errors.UnsupportedFormatError` listing the known suffixes if none does."""
     p = Path(path)
-    name = p.name.lower()
-    found = [w for w in WRITERS if name.endswith(w.suffix)]
+    found = [w for w in WRITERS if p.name.lower().endswith(w.suffix)]
     if not found:
         known = ", ".join(sorted(OUTPUT_FORMATS))
         raise UnsupportedFormatError(f"{p}: unknown output suffix; known: {known}")
@@ -59,15 +53,9 @@ def writer_for(path) -> Writer:
 def write_path(path, grids, **options) -> None:
     """Write ``grids`` to ``path`` with the codec its suffix names.
 
-    Options set to None are left to the codec's defaults; an option the codec does
-    not take is refused before anything is written.
-
-    Raises
-    ------
-    UnsupportedFormatError
-        For an unknown suffix.
-    InvalidInputError
-        For an option the codec does not take.
+    Options set to None are left to the codec's defaults. An unknown suffix raises
+    :class:`~distmap.errors.UnsupportedFormatError` and an option the codec does not
+    take :class:`~distmap.errors.InvalidInputError`, before anything is written.
     """
     p = Path(path)
     w = writer_for(p)
