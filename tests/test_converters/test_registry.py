@@ -12,6 +12,7 @@ from distmap.converters import registry
 from distmap.converters.registry import ConverterRecord, Sizing, SplitPolicy
 from distmap.errors import InvalidInputError, UnsupportedFormatError
 from distmap.formats import vdb
+from distmap.formats.volumes import VOLUME_SUFFIXES
 from distmap.formats.writers import WRITERS
 
 
@@ -93,6 +94,7 @@ def test_records_agree_with_their_readers_and_converters():
 
     assert registry.suffixes("mesh") == _mesh_io.MESH_SUFFIXES
     assert registry.suffixes("cad") == tuple(cad.CAD_SUFFIXES)
+    assert sorted(registry.suffixes("scan")) == sorted(VOLUME_SUFFIXES)
     for rec in registry.RECORDS:
         params = registry.keyword_parameters(rec.load("convert"))
         if rec.sizing is Sizing.FILE:
