@@ -756,6 +756,13 @@ def convert_file(
     out_unit = None if unit in (None, "model") else str(unit).lower()
     if out_unit is not None and out_unit not in UNIT_MM:
         raise InvalidInputError(f"unit must be model or one of {', '.join(UNIT_MM)}, got {unit!r}")
+    # Checked before the file is read (the dispatcher used to; it is translated here only).
+    if interior is not None:
+        if interior not in ("band", "fill"):
+            raise InvalidInputError(f"{path}: interior must be 'band' or 'fill', got {interior!r}")
+        if fill_interior is not None and fill_interior != (interior == "fill"):
+            raise InvalidInputError("interior and fill_interior disagree")
+        fill_interior = interior == "fill"
     mesh = load_mesh(path, scale=1.0 if scale is None else scale)
     source_unit = mesh.unit
     if out_unit is not None:
@@ -768,12 +775,6 @@ def convert_file(
         resolution = DEFAULT_RESOLUTION
     if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 1:
         raise InvalidInputError(f"resolution must be a positive int, got {resolution!r}")
-    if interior is not None:
-        if interior not in ("band", "fill"):
-            raise InvalidInputError(f"{path}: interior must be 'band' or 'fill', got {interior!r}")
-        if fill_interior is not None and fill_interior != (interior == "fill"):
-            raise InvalidInputError("interior and fill_interior disagree")
-        fill_interior = interior == "fill"
     if voxel_unit is not None and voxel_size is not None:
         vu = str(voxel_unit).lower()
         if vu not in UNIT_MM:

@@ -129,3 +129,12 @@ def test_split_policy_decides_signs_for_parts(policy, options, sign, note, refus
     opts, got_note, refusal = policy.for_parts(options)
     assert opts.get("sign") == sign
     assert got_note == note and (refusal is not None) == refused
+
+
+def test_a_bad_interior_is_refused_before_the_mesh_is_read(tmp_path):
+    from distmap.converters.dispatch import convert_path
+
+    bad = tmp_path / "broken.stl"
+    bad.write_bytes(b"not an stl file")
+    with pytest.raises(InvalidInputError, match="broken.stl: interior must be 'band' or 'fill'"):
+        convert_path(bad, voxel_size=0.1, interior="solid")
