@@ -28,7 +28,6 @@ from distmap.batch.sizing import (
     probe_bounds,
     resolve_voxel_size,
 )
-from distmap.batch.tasks import Record, Task, TaskKind
 from distmap.batch.specs import (
     _SPLIT,
     DEFAULT_RESOLUTION,
@@ -42,6 +41,7 @@ from distmap.batch.specs import (
     _write_json,
     output_path,
 )
+from distmap.batch.tasks import Record, Task, TaskKind
 from distmap.errors import InputError, InvalidInputError, ResourceLimitError
 
 logger = logging.getLogger("distmap.batch")

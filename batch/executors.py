@@ -14,8 +14,8 @@ from collections import deque
 from dataclasses import dataclass
 
 from distmap.batch.asset import AssetRecord, _execute, _failure
-from distmap.batch.tasks import Task, TaskKind
 from distmap.batch.sizing import _total_memory
+from distmap.batch.tasks import Task, TaskKind
 from distmap.errors import ConversionError, InvalidInputError
 
 logger = logging.getLogger("distmap.batch")
