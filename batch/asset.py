@@ -117,9 +117,9 @@ def run_asset(spec: AssetSpec, out_dir, *, key: str, evaluate: bool = False, thu
         The asset's key (:func:`asset_key`), stored in the sidecar.
     evaluate : bool
         Evaluate the surface against ``spec.truth`` (default: the source) with
-        :func:`distmap.render.evaluate`, when that exists.
+        :func:`distmap.render.evaluate.evaluate`, and write its error viewer.
     thumbnails : bool
-        Render ``NAME.png`` with :func:`distmap.render.render_grid`, when that exists.
+        Render ``NAME.png`` with :func:`distmap.render.render_grid`.
     memory_limit : int, optional
         Bytes one worker may use; an asset whose :func:`estimate_memory` is over it
         is planned as a split (status ``"split"``, the plan in ``split``; the run
@@ -142,8 +142,8 @@ def run_asset(spec: AssetSpec, out_dir, *, key: str, evaluate: bool = False, thu
 
     Returns
     -------
-    dict
-        The sidecar: ``name``, ``source``, ``kind``, ``status``, ``key``, ``settings``,
+    Record
+        The sidecar (a read-only mapping, as written): ``name``, ``source``, ``kind``, ``status``, ``key``, ``settings``,
         ``voxel_size``, ``stages`` (seconds per stage), ``seconds``, ``active_voxels``,
         ``grids`` (summaries), ``file_bytes``, ``output``, ``thumbnail``,
         ``diagnostics`` (grid metadata), ``warnings``, ``evaluation``,
