@@ -316,8 +316,8 @@ def _lock_run(out: Path):
 def sweep_stale_temporaries(out_dir, specs: Sequence[AssetSpec] = ()) -> list[Path]:
     """Remove what killed writers of earlier runs left: ``.NAME.vdb.XXXXXXXX.tmp`` files.
 
-    Only regular files named as :func:`~distmap.formats._atomic.atomic_path` names
-    its temporaries (:func:`~distmap.formats._atomic.temporary_target`) for a file a
+    Only regular files named as :func:`~distmap.formats.atomic.atomic_path` names
+    its temporaries (:func:`~distmap.formats.atomic.temporary_target`) for a file a
     run writes (grid, thumbnail, sidecar, summary), in the output folder itself, the
     folders of the assets' outputs and the parts folders of split assets. Call it
     only while no writer of this folder runs: :func:`run_batch` calls it under the
