@@ -96,7 +96,7 @@ from distmap.batch.manifests import (
     load_manifest,
 )
 from distmap.batch.run import RUN_LOCK, BatchResult, run_batch, sweep_stale_temporaries
-from distmap.batch.sizing import SplitPlan, cad_unit, estimate_memory, parse_bytes, probe_bounds, resolve_voxel_size
+from distmap.batch.sizing import SplitPlan, cad_unit, estimate_memory, probe_bounds, resolve_voxel_size
 from distmap.batch.specs import (
     CONVERTER_OPTIONS,
     DEFAULT_RESOLUTION,
@@ -114,6 +114,7 @@ from distmap.batch.specs import (
 )
 from distmap.batch.summary import write_summary
 from distmap.batch.tasks import Record, Task, TaskKind
+from distmap.units import parse_bytes
 
 __all__ = [
     "OutputFormat",

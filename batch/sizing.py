@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import os
-import re
 from collections.abc import Mapping
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -14,6 +13,7 @@ import numpy as np
 from distmap.batch.specs import DEFAULT_RESOLUTION, AssetSpec, _jsonable
 from distmap.converters import registry
 from distmap.errors import FormatError, InvalidInputError, ResourceLimitError
+
 
 # -- bounds, voxel size, memory -----------------------------------------------------
 def _record(spec: AssetSpec):
@@ -109,30 +109,6 @@ def _total_memory() -> int:
         return 8 * 2**30
 
 
-_BYTES = re.compile(r"^\s*(\d+(?:\.\d*)?|\.\d+)\s*([kmgt]?i?b?)\s*$", re.IGNORECASE)
-
-
-def parse_bytes(text) -> int:
-    """``"4GiB"``, ``"512MB"``, ``"2e9"`` or a number of bytes -> int."""
-    if isinstance(text, (int, float)) and not isinstance(text, bool):
-        v = float(text)
-    else:
-        m = _BYTES.match(str(text))
-        if m is None:
-            try:
-                v = float(str(text))
-            except ValueError:
-                raise InvalidInputError(f"expected a size such as 4GiB or 512MB, got {text!r}") from None
-        else:
-            unit = m.group(2).lower().rstrip("b")
-            scale = {"": 1, "k": 1e3, "m": 1e6, "g": 1e9, "t": 1e12,
-                     "ki": 2**10, "mi": 2**20, "gi": 2**30, "ti": 2**40}.get(unit)
-            if scale is None:
-                raise InvalidInputError(f"unknown size unit in {text!r}")
-            v = float(m.group(1)) * scale
-    if not (math.isfinite(v) and v > 0):
-        raise InvalidInputError(f"a size must be positive, got {text!r}")
-    return int(v)
 
 
 
