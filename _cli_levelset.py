@@ -9,7 +9,9 @@ below. Handlers get the parsed ``args`` and return the exit code, as ``cli``'s o
 from __future__ import annotations
 
 import argparse
+import json
 from collections.abc import Callable
+from pathlib import Path
 
 __all__ = ["add_commands", "COMMANDS"]
 
@@ -31,6 +33,24 @@ def add_commands(sub, *, output_flags: Callable[[argparse.ArgumentParser], None]
     _add_fog(sub, output_flags)
     _add_segment(sub, output_flags)
     _add_clip(sub, output_flags)
+
+
+def _positive(text: str) -> float:
+    """A finite positive number (a world distance, in the grid's units)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not 0 < v < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite positive number, got {text!r}")
+    return v
+
+
+def run(path, output, operation, *, op: str, grid=None) -> dict:
+    """:func:`distmap.levelset._io.run_operation`, imported when a command runs."""
+    from distmap.levelset._io import run_operation
+
+    return run_operation(path, output, operation, op=op, grid=grid)
 
 
 # -- csg -------------------------------------------------------------------------------
@@ -78,8 +98,63 @@ def _add_mesh(sub, output_flags) -> None:
 # -- fog -------------------------------------------------------------------------------
 
 
+FOG_EXAMPLES = """examples:
+  distmap fog bunny.vdb -o bunny_fog.vdb                # grid 'density', class fog_volume
+  distmap fog bunny.vdb -o both.vdb --keep              # density beside the level set
+  distmap fog scan.vdb -o scan_fog.vdb --cutoff 0.5     # ramp 0 -> 1 over 0.5 units inside
+  distmap render bunny_fog.vdb --mode volume -o fog.png
+"""
+
+#: Output suffixes of the grid-writing level-set commands (every format distmap writes).
+GRID_SUFFIXES = (".vdb", ".nvdb", ".npz", ".nrrd", ".nii", ".nii.gz")
+
+
+def _common(p, output_flags, *, grid_help="the level set to work on (default: 'surface', else the first level set)"):
+    """Flags every grid-to-grid level-set command takes: -o, --grid, --json, --parents/--overwrite."""
+    p.add_argument("-o", "--output", type=Path, required=True, help="output .vdb, .nvdb, .npz, .nrrd, .nii[.gz]")
+    p.add_argument("--grid", default=None, metavar="NAME", help=grid_help)
+    p.add_argument("--json", action="store_true", help="print what was done (grids, voxels, times) as JSON")
+    output_flags(p)
+
+
+def _check_out(args, *inputs) -> None:
+    from distmap.formats._atomic import check_output
+
+    check_output(args.output, suffixes=GRID_SUFFIXES, inputs=[args.input, *inputs],
+                 overwrite=args.overwrite, parents=args.parents, what="-o")
+
+
+def _report(args, summary: dict, line: str) -> int:
+    if args.json:
+        print(json.dumps(summary, indent=2, default=str))
+    elif args.verbosity > 0:
+        print(line)
+        print(f"wrote {args.output} in {summary['time_s']['total']:.2f} s")
+    return 0
+
+
 def _add_fog(sub, output_flags) -> None:
-    pass
+    p = sub.add_parser("fog", help="level set to fog volume (OpenVDB's sdfToFogVolume): grid 'density'",
+                       epilog=FOG_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("input", type=Path, help="a .vdb, .nvdb or .npz holding a level set")
+    _common(p, output_flags)
+    p.add_argument("--cutoff", type=_positive, default=None, metavar="D",
+                   help="world distance inside the surface where the density reaches 1 "
+                        "(default and at most: the interior band width)")
+    p.add_argument("--keep", action="store_true", help="keep the level set beside the density grid")
+    COMMANDS["fog"] = _cmd_fog
+
+
+def _cmd_fog(args) -> int:
+    from distmap.levelset.fog import FOG_NAME
+    from distmap.levelset.fog import fog_operation
+
+    _check_out(args)
+    summary = run(args.input, args.output, fog_operation(cutoff=args.cutoff, keep=args.keep), op="fog",
+                  grid=args.grid)
+    g = summary["grids"][0]
+    return _report(args, summary, f"{FOG_NAME}: fog volume, {g['active_voxels']:,} active voxels "
+                                  f"(ramp over {summary['cutoff']:g} inside)")
 
 
 # -- segment ---------------------------------------------------------------------------

@@ -12,12 +12,15 @@ it as an opaque string (OpenVDB, Houdini and Blender do).
 from __future__ import annotations
 
 import json
-from collections.abc import Mapping, Sequence
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
 
-from distmap.errors import InvalidInputError
+from distmap.errors import InputError, InvalidInputError
 from distmap.formats.grid import Grid, GridClass, GridSet
 
-__all__ = ["HISTORY_KEY", "pick_level_set", "history_of", "with_history", "replace_grids"]
+__all__ = ["HISTORY_KEY", "pick_level_set", "history_of", "with_history", "replace_grids",
+           "check_not_empty", "Outcome", "run_operation"]
 
 #: Metadata key of a grid's operation history (a JSON list).
 HISTORY_KEY = "distmap_history"
@@ -89,3 +92,120 @@ def replace_grids(grids: GridSet, results: Sequence[Grid], *, remove: Sequence[s
     meta = dict(grids.metadata)
     meta.update(metadata or {})
     return GridSet(out.values(), metadata=meta)
+
+
+def check_not_empty(results: Sequence[Grid], *, what: str, op: str) -> None:
+    """Refuse results an operation emptied (no active voxel and no interior).
+
+    Raises
+    ------
+    InvalidInputError
+        Naming ``what`` (the input) and ``op`` when there is no result, or a result
+        grid has no active voxel.
+    """
+    if not results:
+        raise InvalidInputError(f"{what}: {op} leaves no grid")
+    for g in results:
+        if g.active_voxels == 0:
+            raise InvalidInputError(f"{what}: {op} empties grid {g.name!r} (no active voxel left)")
+
+
+@dataclass(frozen=True)
+class Outcome:
+    """What an operation run by :func:`run_operation` returns.
+
+    Attributes
+    ----------
+    grids : sequence of Grid
+        The result grids, put into the input set by name (:func:`replace_grids`).
+    remove : sequence of str
+        Names of input grids to drop (the source grid when it is replaced by grids
+        of other names, as ``segment`` and ``fog`` do).
+    info : dict
+        Numbers a user wants in the ``--json`` summary (voxels, error bounds...).
+    """
+
+    grids: Sequence[Grid]
+    remove: Sequence[str] = ()
+    info: Mapping = field(default_factory=dict)
+
+
+def run_operation(path, output, operation: Callable[[Grid, GridSet], Outcome], *, op: str,
+                  grid: str | None = None, level_set: bool = True, write_options: Mapping | None = None,
+                  metadata: Mapping | None = None) -> dict:
+    """Read ``path``, pick its grid, run ``operation``, write ``output``; the summary.
+
+    Every level-set command does the same around its own call: read any grid file
+    distmap reads, pick the grid (:func:`pick_level_set`, or any grid by name when
+    ``level_set`` is False), refuse an empty result, keep the untouched grids and the
+    file metadata, write atomically (nothing is written when anything fails).
+
+    Parameters
+    ----------
+    path : path-like
+        Input grid file (``.vdb``, ``.nvdb``, ``.npz``).
+    output : path-like
+        Output file, any format :func:`~distmap.converters.dispatch.write_path` writes;
+        its checks (suffix, folder, not an input) are the caller's, before this call.
+    operation : callable
+        ``operation(grid, grids) -> Outcome``: the picked grid and the whole input set.
+    op : str
+        The operation's name, for messages and the summary.
+    grid : str, optional
+        Name of the grid to work on (default the set's level set).
+    level_set : bool
+        Require a level set (a fog volume is refused).
+    write_options : mapping, optional
+        Codec options for :func:`~distmap.converters.dispatch.write_path`.
+    metadata : mapping, optional
+        File metadata to add.
+
+    Returns
+    -------
+    dict
+        JSON-ready: ``op``, ``input``, ``output``, ``grid`` (the source grid's name),
+        ``grids`` (a summary of each result grid), ``removed``, ``kept`` (the other
+        grids), ``time_s`` and the operation's ``info``.
+
+    Raises
+    ------
+    InputError
+        Bad input, its message naming ``path``: an unreadable file, no such grid, a
+        fog volume given as a level set, an operation that empties the grid.
+    """
+    from distmap.converters.dispatch import read_path, write_path
+
+    what = str(path)
+    t0 = time.perf_counter()
+    grids = read_path(path)
+    if level_set:
+        src = pick_level_set(grids, grid, what=what)
+    else:
+        if grid is None:
+            src = grids.grids[0] if len(grids) else None
+        elif grid in grids:
+            src = grids[grid]
+        else:
+            raise InvalidInputError(f"{what}: no grid named {grid!r}; have {list(grids)}")
+        if src is None or src.active_voxels == 0:
+            raise InvalidInputError(f"{what}: no grid with active voxels to work on")
+    try:
+        outcome = operation(src, grids)
+    except InputError as exc:
+        if str(exc).startswith(what):
+            raise
+        raise type(exc)(f"{what}: {exc}") from exc
+    check_not_empty(outcome.grids, what=what, op=op)
+    out = replace_grids(grids, outcome.grids, remove=outcome.remove, metadata=metadata)
+    t1 = time.perf_counter()
+    write_path(output, out, **dict(write_options or {}))
+    t2 = time.perf_counter()
+    made = {g.name for g in outcome.grids}
+    return {
+        "op": op, "input": what, "output": str(output), "grid": src.name,
+        "grids": [g.summary() for g in outcome.grids],
+        "removed": [n for n in outcome.remove if n not in made],
+        "kept": [n for n in out if n not in made],
+        **dict(outcome.info),
+        "time_s": {"read_and_compute": t1 - t0, "write": t2 - t1, "total": t2 - t0},
+    }
