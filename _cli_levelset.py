@@ -160,12 +160,66 @@ def _cmd_fog(args) -> int:
 # -- segment ---------------------------------------------------------------------------
 
 
+SEGMENT_EXAMPLES = """examples:
+  distmap segment parts.vdb -o pieces.vdb         # surface_0 (largest), surface_1, ...
+  distmap segment parts.vdb -o pieces.vdb --json  # piece sizes, re-valued voxels
+"""
+
+
 def _add_segment(sub, output_flags) -> None:
-    pass
+    p = sub.add_parser("segment", help="one level set per connected piece of the interior, largest first",
+                       epilog=SEGMENT_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("input", type=Path, help="a .vdb, .nvdb or .npz holding a level set")
+    _common(p, output_flags)
+    COMMANDS["segment"] = _cmd_segment
+
+
+def _cmd_segment(args) -> int:
+    from distmap.levelset.segment import segment_operation
+
+    _check_out(args)
+    summary = run(args.input, args.output, segment_operation(), op="segment", grid=args.grid)
+    names = ", ".join(g["name"] for g in summary["grids"][:5]) + (", ..." if summary["pieces"] > 5 else "")
+    return _report(args, summary, f"{summary['pieces']} piece(s): {names}")
 
 
 # -- clip ------------------------------------------------------------------------------
 
 
+CLIP_EXAMPLES = """examples:
+  distmap clip bunny.vdb --bbox -1 -1 0 1 1 2 -o top.vdb           # closed cut face (default)
+  distmap clip bunny.vdb --bbox -1 -1 0 1 1 2 --cut openvdb -o t.vdb  # as vdb_tool -clip
+  distmap clip bunny.vdb --like mask.vdb -o inside.vdb             # inside another level set
+"""
+
+
 def _add_clip(sub, output_flags) -> None:
-    pass
+    p = sub.add_parser("clip", help="keep the part of a level set inside a box or another grid",
+                       epilog=CLIP_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("input", type=Path, help="a .vdb, .nvdb or .npz holding a level set")
+    region = p.add_mutually_exclusive_group(required=True)
+    region.add_argument("--bbox", type=float, nargs=6, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
+                        help="world box to keep")
+    region.add_argument("--like", type=Path, metavar="GRID",
+                        help="a grid file: keep the inside of its level set, or else its active bounding box")
+    p.add_argument("--like-grid", default=None, metavar="NAME", help="the grid of --like to use (default its first)")
+    p.add_argument("--cut", default="closed", metavar="MODE",
+                   help="closed (default: the cut face is a surface with a distance band, a valid level set) "
+                        "or openvdb (values kept inside, background outside, as vdb_tool -clip)")
+    _common(p, output_flags)
+    COMMANDS["clip"] = _cmd_clip
+
+
+def _cmd_clip(args) -> int:
+    from distmap.levelset.clip import clip_operation
+
+    _check_out(args, *([args.like] if args.like is not None else []))
+    like = None
+    if args.like is not None:
+        from distmap.levelset.clip import read_like
+
+        like = read_like(args.like, grid=args.like_grid)
+    summary = run(args.input, args.output, clip_operation(bbox=args.bbox, like=like, cut=args.cut),
+                  op="clip", grid=args.grid)
+    g = summary["grids"][0]
+    return _report(args, summary, f"{g['name']}: clipped ({summary['cut']} cut), {g['active_voxels']:,} active voxels")

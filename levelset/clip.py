@@ -1,0 +1,310 @@
+"""Keep the part of a level set inside a box or inside another grid.
+
+Two ways to cut (:class:`Cut`):
+
+* ``closed`` (default): the intersection of the level set with the region, a valid
+  level set whose cut face is a surface with its own distance band. Values are
+  ``max(phi, f)`` for the region's signed distance ``f`` (the box's exact one, or the
+  ``like`` level set's trilinear samples): exact everywhere inside the result (the
+  distance to the boundary of an intersection, from inside, is the smaller of the two
+  distances) and outside wherever the nearest point of the result is not on the rim
+  where the cut face meets the surface; near that rim, outside, ``max`` is a lower
+  bound of the distance (as OpenVDB's CSG), never more. The band is complete: every
+  voxel within the half-width of the result's surface is active. The summary counts
+  the voxels where the bound applies (outside both the surface and the region).
+* ``openvdb``: OpenVDB's ``tools::clip`` (``tools/Clip.h``) as ``vdb_tool -clip`` runs it:
+  the voxels inside the region keep their values and active states, everything else
+  becomes exterior background. The world box is mapped to the index box
+  ``[floor(min), floor(max)]`` of its corners, as OpenVDB does. The cut face is then a
+  step from the interior to the background, not a distance band (OpenVDB warns that
+  the result is "likely no longer a valid level set"); use it to match OpenVDB.
+
+The region is a world box ``(x0, y0, z0, x1, y1, z1)``, or a grid ``like``: a level set
+``like`` stands for its interior (what OpenVDB's docs advise for a level-set mask,
+``sdfInteriorMask``), any other grid for the box of its active voxels.
+
+Interior tiles are kept where the region holds them whole, dropped where it misses
+them and split (down to voxels) where the cut crosses them, so no dense array of the
+grid's box is built.
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+
+import numpy as np
+
+from distmap.choices import coerce_choice
+from distmap.errors import InvalidInputError
+from distmap.formats.grid import LEAF_OFFSETS, Grid, GridClass, GridSet
+from distmap.levelset._io import Outcome, with_history
+
+__all__ = ["Cut", "clip", "clip_operation", "read_like", "box_sdf"]
+
+_SPAN = {1: 8, 2: 128, 3: 4096}
+
+
+class Cut(StrEnum):
+    """How the cut face is made (see the module docstring)."""
+
+    CLOSED = "closed"  #: intersection with the region's signed distance: a band across the cut
+    OPENVDB = "openvdb"  #: OpenVDB's tools::clip: values kept inside, background outside
+
+
+def box_sdf(xyz: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Exact signed distance (M,) from world points (M, 3) to the box ``[lo, hi]``."""
+    c = 0.5 * (lo + hi)
+    e = 0.5 * (hi - lo)
+    q = np.abs(xyz - c) - e
+    outside = np.linalg.norm(np.maximum(q, 0.0), axis=1)
+    inside = np.minimum(q.max(1), 0.0)
+    return outside + inside
+
+
+class _Region:
+    """A clip region: per-voxel values and a whole-tile classification."""
+
+    def __init__(self, grid: Grid, *, bbox=None, like: Grid | None = None, cut: Cut):
+        self.grid = grid
+        self.cut = cut
+        self.like = None
+        self.index_box = None
+        self.world_box = None
+        if like is not None and like.grid_class is GridClass.LEVEL_SET:
+            self.like = like
+            b = like.bbox_index
+            if b is None:
+                raise InvalidInputError(f"--like grid {like.name!r} has no active voxels")
+            # World box of the like's band, one like voxel wider: beyond it its values
+            # are its background, inside or outside as their sign says.
+            lo, hi = b[0] - 1.0, b[1] + 1.0
+            corners = np.array([[(hi if (c >> d) & 1 else lo)[d] for d in range(3)] for c in range(8)])
+            w = like.transform.index_to_world(corners)
+            self.like_box = (w.min(0), w.max(0))
+            return
+        if like is not None:
+            b = like.bbox_index
+            if b is None:
+                raise InvalidInputError(f"--like grid {like.name!r} has no active voxels")
+            lo, hi = b[0] - 0.5, b[1] + 0.5
+            corners = np.array([[(hi if (c >> d) & 1 else lo)[d] for d in range(3)] for c in range(8)])
+            w = like.transform.index_to_world(corners)
+            bbox = (*w.min(0), *w.max(0))
+        lo = np.asarray(bbox[:3], np.float64)
+        hi = np.asarray(bbox[3:], np.float64)
+        if cut is Cut.OPENVDB:
+            # OpenVDB's tools::clip(grid, BBoxd): the index bounds of the box's corners,
+            # floored at both ends (math::calculateBounds, CoordBBox(floor, floor)).
+            corners = np.array([[(hi if (c >> d) & 1 else lo)[d] for d in range(3)] for c in range(8)])
+            idx = grid.transform.world_to_index(corners)
+            self.index_box = (np.floor(idx.min(0)).astype(np.int64), np.floor(idx.max(0)).astype(np.int64))
+        else:
+            self.world_box = (lo, hi)
+
+    # -- per voxel -------------------------------------------------------------------
+    def sdf(self, ijk: np.ndarray) -> np.ndarray:
+        """Region signed distance at voxels (``closed``); beyond a ``like``'s band +-inf."""
+        xyz = self.grid.transform.index_to_world(ijk)
+        if self.like is not None:
+            f = self.like.sample_trilinear(xyz)
+            far = np.abs(f) >= self.like.background
+            return np.where(far, np.copysign(np.inf, f), f)
+        return box_sdf(xyz, *self.world_box)
+
+    def member(self, ijk: np.ndarray) -> np.ndarray:
+        """Voxels inside the region (``openvdb``)."""
+        if self.index_box is not None:
+            a, b = self.index_box
+            return np.all((ijk >= a) & (ijk <= b), axis=1)
+        return self.sdf(ijk) < 0
+
+    # -- whole tiles -----------------------------------------------------------------
+    def classify(self, origins: np.ndarray, span: int) -> np.ndarray:
+        """Per tile: -1 the region holds it whole (for ``closed``: at least a band deep),
+        +1 it misses it (``closed``: by at least a band), 0 the cut crosses it."""
+        lo = origins.astype(np.int64)
+        hi = lo + span - 1
+        if self.index_box is not None:
+            a, b = self.index_box
+            whole = np.all((lo >= a) & (hi <= b), axis=1)
+            miss = np.any((hi < a) | (lo > b), axis=1)
+            return np.where(whole, -1, np.where(miss, 1, 0))
+        t = self.grid.transform
+        half = 0.5 * (span - 1)
+        centre = t.index_to_world(lo + half)
+        radius = float(np.abs(t.linear).sum(1).max()) * half * np.sqrt(3.0)
+        if self.like is not None:
+            wlo = t.index_to_world(lo)
+            whi = t.index_to_world(hi)
+            tlo, thi = np.minimum(wlo, whi), np.maximum(wlo, whi)
+            blo, bhi = self.like_box
+            apart = np.any((thi < blo) | (tlo > bhi), axis=1)
+            inside = self.like.sample_trilinear(centre) < 0
+            return np.where(apart, np.where(inside, -1, 1), 0)
+        f = box_sdf(centre, *self.world_box)
+        band = self.grid.background if self.cut is Cut.CLOSED else 0.0
+        return np.where(f + radius <= -band, -1, np.where(f - radius >= band, 1, 0))
+
+
+def _split(origins: np.ndarray, level: int) -> np.ndarray:
+    """The children (one level down) of tiles at ``level``."""
+    child = _SPAN[level - 1]
+    r = np.arange(0, _SPAN[level], child, dtype=np.int64)
+    offs = np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+    return (origins.astype(np.int64)[:, None, :] + offs[None]).reshape(-1, 3)
+
+
+def clip(grid: Grid, *, bbox=None, like: Grid | None = None, cut: Cut | str = Cut.CLOSED) -> Grid:
+    """The part of a level set inside a world box or inside another grid.
+
+    Parameters
+    ----------
+    grid : Grid
+        A level set.
+    bbox : sequence of 6 float, optional
+        World box ``(x0, y0, z0, x1, y1, z1)`` to keep, ``x0 <= x1`` and so on.
+    like : Grid, optional
+        Instead of ``bbox``: keep the inside of this level set, or the box of this
+        grid's active voxels when it is not a level set. Any transform.
+    cut : Cut or str
+        ``closed`` (a valid level set, the cut face with a band) or ``openvdb`` (as
+        ``vdb_tool -clip``); see the module docstring.
+
+    Returns
+    -------
+    Grid
+        Same name, transform, background, dtype and metadata, plus its history.
+
+    Raises
+    ------
+    InvalidInputError
+        If ``grid`` is not a level set, neither or both of ``bbox`` and ``like`` are
+        given, the box is not six finite numbers with min <= max, or nothing of the
+        grid lies inside the region.
+    """
+    return _clip(grid, bbox=bbox, like=like, cut=cut)[0]
+
+
+def _clip(grid: Grid, *, bbox, like, cut) -> tuple[Grid, int]:
+    """:func:`clip`, and the number of voxels where ``closed`` gives a lower bound."""
+    cut = coerce_choice(Cut, cut, "cut")
+    if grid.grid_class is not GridClass.LEVEL_SET:
+        raise InvalidInputError(f"grid {grid.name!r} is a {grid.grid_class.value}, not a level set")
+    if (bbox is None) == (like is None):
+        raise InvalidInputError("give a box (bbox) or a grid (like) to clip against, one of them")
+    if bbox is not None:
+        try:
+            b = np.asarray(bbox, dtype=np.float64).reshape(6)
+        except (TypeError, ValueError):
+            raise InvalidInputError(f"bbox must be six numbers x0 y0 z0 x1 y1 z1, got {bbox!r}") from None
+        if not np.all(np.isfinite(b)) or np.any(b[:3] > b[3:]):
+            raise InvalidInputError(f"bbox must be six finite numbers with x0 <= x1, y0 <= y1, z0 <= z1, got "
+                                    f"{b.tolist()}")
+        bbox = b
+    elif not isinstance(like, Grid):
+        raise InvalidInputError(f"like must be a Grid, got {type(like).__name__}")
+    region = _Region(grid, bbox=bbox, like=like, cut=cut)
+    bg = grid.background
+
+    # Tiles: keep the whole, drop the missed, split the crossed down to leaves.
+    keep_tiles = []
+    new_leaves = []  # (origins (n, 3), values (n, 8, 8, 8), active (n, 8, 8, 8))
+    for lev in (3, 2, 1):
+        sel = grid.tile_levels == lev
+        if not sel.any():
+            continue
+        work = [(grid.tile_origins[sel].astype(np.int64), grid.tile_values[sel], grid.tile_active[sel], lev)]
+        while work:
+            o, val, act, lv = work.pop()
+            # Exterior tiles stay exterior inside any region: drop them (background).
+            inner = val < 0
+            o, val, act = o[inner], val[inner], act[inner]
+            if not len(o):
+                continue
+            c = region.classify(o, _SPAN[lv])
+            whole = c < 0
+            if whole.any():
+                keep_tiles.append((o[whole], np.full(int(whole.sum()), lv, np.uint8), val[whole], act[whole]))
+            x = c == 0
+            if not x.any():
+                continue
+            if lv > 1:
+                n_child = (_SPAN[lv] // _SPAN[lv - 1]) ** 3
+                work.append((_split(o[x], lv), np.repeat(val[x], n_child), np.repeat(act[x], n_child), lv - 1))
+            else:
+                m = int(x.sum())
+                new_leaves.append((o[x], np.broadcast_to(val[x].astype(grid.dtype)[:, None, None, None],
+                                                         (m, 8, 8, 8)).copy(),
+                                   np.broadcast_to(act[x][:, None, None, None], (m, 8, 8, 8)).copy()))
+    origins = [grid.leaf_origins.astype(np.int64)] + [n[0] for n in new_leaves]
+    values = [grid.leaf_values] + [n[1] for n in new_leaves]
+    actives = [grid.leaf_active] + [n[2] for n in new_leaves]
+    origins = np.concatenate(origins)
+    values = np.concatenate(values)
+    actives = np.concatenate(actives)
+    ijk = (origins[:, None, :] + LEAF_OFFSETS[None]).reshape(-1, 3)
+    v = values.reshape(-1).astype(np.float64)
+    bound = 0
+    if cut is Cut.CLOSED:
+        f = region.sdf(ijk)
+        u = np.maximum(v, f)
+        bound = int(np.count_nonzero((v > 0) & (f > 0) & (u < bg)))
+        act = np.abs(u) < bg
+        out_v = np.where(act, u, np.copysign(bg, u)).astype(grid.dtype)
+    else:
+        inside = region.member(ijk)
+        act = inside & actives.reshape(-1)
+        out_v = np.where(inside, v, bg).astype(grid.dtype)
+    out_v = out_v.reshape(-1, 8, 8, 8)
+    act = act.reshape(-1, 8, 8, 8)
+    # A leaf with nothing active and nothing inside is background: drop it.
+    keep = act.reshape(len(origins), -1).any(1) | (out_v.reshape(len(origins), -1) < 0).any(1)
+    if keep_tiles:
+        to, tl, tv, ta = (np.concatenate(z) for z in zip(*keep_tiles))
+    else:
+        to, tl, tv, ta = np.zeros((0, 3), np.int64), np.zeros(0, np.uint8), np.zeros(0), np.zeros(0, bool)
+    if not keep.any() and not len(to):
+        raise InvalidInputError(f"grid {grid.name!r} has nothing inside the clip region: the result would be empty")
+    out = Grid(origins[keep], out_v[keep], act[keep], transform=grid.transform, background=bg,
+               grid_class=GridClass.LEVEL_SET, name=grid.name, tile_origins=to, tile_levels=tl,
+               tile_values=tv, tile_active=ta, metadata=dict(grid.metadata))
+    params = {"cut": cut.value}
+    if bbox is not None:
+        params["bbox"] = [float(x) for x in bbox]
+    else:
+        params["like"] = like.name
+    return with_history(out, "clip", **params), bound
+
+
+def read_like(path, *, grid: str | None = None) -> Grid:
+    """The grid of a ``--like`` file: the named one, else its level set, else its first.
+
+    Raises
+    ------
+    InputError
+        If the file cannot be read or holds no such grid (the message names it).
+    """
+    from distmap.converters.dispatch import read_path
+
+    grids = read_path(path)
+    if grid is not None:
+        if grid not in grids:
+            raise InvalidInputError(f"{path}: no grid named {grid!r}; have {list(grids)}")
+        return grids[grid]
+    if not len(grids):
+        raise InvalidInputError(f"{path}: holds no grid")
+    try:
+        return grids.surface
+    except KeyError:
+        return grids.grids[0]
+
+
+def clip_operation(*, bbox=None, like: Grid | None = None, cut: Cut | str = Cut.CLOSED):
+    """The ``distmap clip`` step for :func:`~distmap.levelset._io.run_operation`."""
+    cut = coerce_choice(Cut, cut, "--cut")
+
+    def run(grid: Grid, grids: GridSet) -> Outcome:
+        out, bound = _clip(grid, bbox=bbox, like=like, cut=cut)
+        return Outcome([out], info={"cut": cut.value, "lower_bound_voxels": bound})
+
+    return run

@@ -1,0 +1,388 @@
+"""Split a level set into one level set per connected piece of its interior.
+
+Where OpenVDB's ``segmentSDF`` (``tools/LevelSetUtil.h``) splits the *surface* (the
+zero-crossing voxels, grouped by connectivity, each grown over the band along rising
+``|phi|`` and copied), :func:`segment` splits the *interior*: the voxels with
+``phi < 0`` (tiles included), 6-connected, as a solid modeller counts bodies. The two
+agree whenever each body has one closed boundary; a hollow body (a shell with a cavity)
+is one segment here and two surfaces (one of them inside out) in OpenVDB.
+
+Each result is a complete level set of its piece alone: its band holds every voxel of
+the input band within the half-width of *that piece's* surface, with the signed
+distance to that surface. Where two pieces come closer than two half-widths, a band
+voxel near both holds, in each grid, the distance to that grid's own piece (the input
+held the distance to the nearer one; OpenVDB copies that value into both). Those
+voxels are re-valued from closest points on the piece's surface: each interior voxel
+next to the surface projects to ``x - phi(x) grad(phi)/|grad(phi)|`` (Chopp's
+first-order closest point, *Some improvements of the fast marching method*, SIAM J.
+Sci. Comput. 23(1), 2001), and a voxel takes the distance to the tangent plane at the
+nearest such point; the error is about ``kappa t^2 / 2`` for curvature ``kappa`` and a
+point spacing ``t`` under a voxel. Everywhere else the input's values are kept as
+they are (they already are the distance to the piece's surface).
+
+Pieces are ordered by size, largest first: by interior voxel count (ties by position),
+and named ``<grid>_0``, ``<grid>_1``... (``surface_0``... for the default grid).
+
+The interior is labelled leaf by leaf (8^3 blocks, with
+:func:`~distmap.converters._kernels.components.label_6`) and the labels joined across
+leaf faces and interior tiles (union-find over the block graph; Tarjan, JACM 22(2),
+1975), so no dense array of the grid's box is ever built.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from distmap.errors import InvalidInputError
+from distmap.formats.grid import Grid, GridClass, GridSet, block_keys
+from distmap.levelset._io import Outcome, with_history
+
+__all__ = ["Segments", "segment", "segment_operation"]
+
+_LOG2 = {1: 3, 2: 7, 3: 12}
+_SPAN = {1: 8, 2: 128, 3: 4096}
+_E = np.eye(3, dtype=np.int64)
+#: Closest-point iterations for the band voxels near two pieces (each moves at most
+#: half a voxel; starting from a sample under a voxel away, a few suffice).
+_CHOPP_ITERATIONS = 12
+
+
+class Segments(tuple):
+    """The level sets of :func:`segment`, largest first (a tuple of Grid), with
+    ``interior_voxels`` (per piece) and ``revalued_voxels`` (band voxels near two
+    pieces, whose values were recomputed)."""
+
+    interior_voxels: tuple[int, ...]
+    revalued_voxels: int
+
+
+def _lookup(keys: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """Index of each query key in the sorted ``keys``, or -1."""
+    if not keys.size:
+        return np.full(query.shape, -1, np.int64)
+    i = np.searchsorted(keys, query)
+    i = np.minimum(i, keys.size - 1)
+    return np.where(keys[i] == query, i, -1)
+
+
+class _Tree:
+    """Leaf and tile lookups by 8^3 block origin."""
+
+    def __init__(self, grid: Grid):
+        self.leaf_keys = block_keys(grid.leaf_origins.astype(np.int64) >> 3)
+        self.tiles = {}
+        for lev in (1, 2, 3):
+            idx = np.flatnonzero(grid.tile_levels == lev)
+            k = block_keys(grid.tile_origins[idx].astype(np.int64) >> _LOG2[lev])
+            o = np.argsort(k, kind="stable")
+            self.tiles[lev] = (k[o], idx[o])
+
+    def leaf(self, origins: np.ndarray) -> np.ndarray:
+        return _lookup(self.leaf_keys, block_keys(origins >> 3))
+
+    def tile(self, origins: np.ndarray) -> np.ndarray:
+        """Index (into the grid's tile arrays) of the tile holding each block, or -1."""
+        out = np.full(len(origins), -1, np.int64)
+        for lev, (k, idx) in self.tiles.items():
+            if not k.size:
+                continue
+            j = _lookup(k, block_keys(origins >> _LOG2[lev]))
+            hit = j >= 0
+            out[hit] = idx[j[hit]]
+        return out
+
+
+def _face(a: np.ndarray, axis: int, side: int) -> np.ndarray:
+    """The (n, 8, 8) face of (n, 8, 8, 8) leaf arrays at ``side`` (0 or 7) of ``axis``."""
+    return np.take(a, side, axis=axis + 1).reshape(len(a), 64)
+
+
+def _interior_components(grid: Grid, tree: _Tree):
+    """Component of every interior leaf voxel and interior tile.
+
+    Returns (comp (N, 8, 8, 8) int64 with -1 outside, tile_comp (T,) int64 with -1 for
+    exterior tiles, n_components).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from distmap.converters._kernels.components import label_6
+
+    n_leaf = grid.leaf_count
+    neg = grid.leaf_values < 0
+    stacked = np.zeros((n_leaf, 9, 8, 8), bool)
+    stacked[:, :8] = neg
+    lab, n_lab = label_6(stacked.reshape(n_leaf * 9, 8, 8))
+    lab = lab.reshape(n_leaf, 9, 8, 8)[:, :8].astype(np.int64)  # 1..n_lab, 0 outside
+    tneg = grid.tile_values < 0
+    n_nodes = n_lab + grid.tile_count
+    src, dst = [], []
+    origins = grid.leaf_origins.astype(np.int64)
+    for axis in range(3):
+        # Leaf to leaf across the +axis face.
+        nb = tree.leaf(origins + 8 * _E[axis])
+        a = np.flatnonzero(nb >= 0)
+        fa, fb = _face(lab[a], axis, 7), _face(lab[nb[a]], axis, 0)
+        m = (fa > 0) & (fb > 0)
+        src.append(fa[m] - 1)
+        dst.append(fb[m] - 1)
+        # Leaf to an interior tile on either side.
+        for sign, side in ((1, 7), (-1, 0)):
+            q = origins + sign * 8 * _E[axis]
+            t = np.where(nb >= 0, -1, tree.tile(q)) if sign > 0 else np.where(tree.leaf(q) >= 0, -1, tree.tile(q))
+            a = np.flatnonzero(t >= 0)
+            a = a[tneg[t[a]]]
+            fa = _face(lab[a], axis, side)
+            m = fa > 0
+            src.append(fa[m] - 1)
+            dst.append(np.broadcast_to((n_lab + t[a])[:, None], fa.shape)[m])
+    # Tile to tile: the blocks just outside each interior tile's faces.
+    for lev in (1, 2, 3):
+        ti = np.flatnonzero(tneg & (grid.tile_levels == lev))
+        if not ti.size:
+            continue
+        s = _SPAN[lev]
+        r = np.arange(0, s, 8, dtype=np.int64)
+        uu, vv = (x.ravel() for x in np.meshgrid(r, r, indexing="ij"))
+        to = grid.tile_origins[ti].astype(np.int64)
+        for axis in range(3):
+            o1, o2 = [d for d in range(3) if d != axis]
+            for off in (s, -8):
+                face = np.zeros((uu.size, 3), np.int64)
+                face[:, axis] = off
+                face[:, o1] = uu
+                face[:, o2] = vv
+                q = (to[:, None, :] + face[None]).reshape(-1, 3)
+                t = tree.tile(q)
+                rep = np.repeat(ti, uu.size)
+                m = t >= 0
+                m[m] = tneg[t[m]]
+                src.append(n_lab + rep[m])
+                dst.append(n_lab + t[m])
+    src = np.concatenate(src) if src else np.zeros(0, np.int64)
+    dst = np.concatenate(dst) if dst else np.zeros(0, np.int64)
+    graph = coo_matrix((np.ones(src.size, np.int8), (src, dst)), shape=(n_nodes, n_nodes))
+    _, cc = connected_components(graph, directed=False)
+    # Renumber the components that hold an interior node 0..n-1, by first node.
+    interior = np.concatenate([np.ones(n_lab, bool), tneg])
+    uniq, first = np.unique(cc[interior], return_index=True)
+    order = np.argsort(first, kind="stable")
+    remap = np.full(cc.max() + 1 if cc.size else 0, -1, np.int64)
+    remap[uniq[order]] = np.arange(uniq.size)
+    node_comp = np.where(interior, remap[cc], -1)
+    comp = np.where(lab > 0, node_comp[np.maximum(lab - 1, 0)], -1)
+    tile_comp = node_comp[n_lab:]
+    return comp, tile_comp, int(uniq.size)
+
+
+def _surface_samples(grid: Grid, origins: np.ndarray, values: np.ndarray, inside: np.ndarray):
+    """Closest points and unit normals (world) of the interior voxels next to the surface.
+
+    ``inside`` (n, 8, 8, 8) marks one piece's interior voxels in the leaves at ``origins``.
+    """
+    from distmap.formats.grid import LEAF_OFFSETS
+
+    n, x = np.nonzero(inside.reshape(len(origins), -1))
+    # Band voxels only: deeper ones are as far as a band's worth from the surface.
+    ijk = origins[n] + LEAF_OFFSETS[x]
+    near = np.zeros(len(ijk), bool)
+    for axis in range(3):
+        for sign in (1, -1):
+            near |= grid.values_at_ijk(ijk + sign * _E[axis]) >= 0
+    ijk = ijk[near]
+    phi = values.reshape(len(origins), -1)[n[near], x[near]].astype(np.float64)
+    xyz = grid.transform.index_to_world(ijk)
+    g = grid.gradient(xyz)
+    norm = np.linalg.norm(g, axis=1)
+    ok = norm > 0
+    nrm = g[ok] / norm[ok, None]
+    return xyz[ok] - phi[ok, None] * nrm, nrm
+
+
+def _distance_to_samples(grid: Grid, points: np.ndarray, cp: np.ndarray) -> np.ndarray:
+    """Unsigned distance from ``points`` (M, 3) world to the piece of the input's zero
+    set sampled by closest points ``cp``: Chopp's closest-point iteration on the
+    trilinear field, started at the nearest sample so that it stays on that piece."""
+    from scipy.spatial import cKDTree
+
+    _, idx = cKDTree(cp).query(points, k=1)
+    p = cp[idx].copy()
+    h = grid.voxel_size
+    best = np.linalg.norm(points - p, axis=1)
+    for _ in range(_CHOPP_ITERATIONS):
+        f = grid.sample_trilinear(p)
+        g = grid.gradient(p)
+        g2 = np.einsum("mc,mc->m", g, g)
+        ok = g2 > 0
+        g2 = np.where(ok, g2, 1.0)
+        onto = -(f / g2)[:, None] * g                       # onto the zero set
+        r = points - p
+        along = r - (np.einsum("mc,mc->m", r, g) / g2)[:, None] * g   # tangential part of x - p
+        step = onto + along
+        n = np.linalg.norm(step, axis=1)
+        cap = np.minimum(1.0, 0.5 * h / np.maximum(n, 1e-300))  # at most half a voxel a step
+        p = np.where(ok[:, None], p + step * cap[:, None], p)
+        on = np.abs(grid.sample_trilinear(p)) < 1e-4 * h
+        d = np.linalg.norm(points - p, axis=1)
+        best = np.where(on, np.minimum(best, d), best)
+        if n.max(initial=0.0) < 1e-6 * h:
+            break
+    return best
+
+
+def segment(grid: Grid) -> Segments:
+    """One level set per connected piece of ``grid``'s interior, largest first.
+
+    Parameters
+    ----------
+    grid : Grid
+        A level set (negative inside).
+
+    Returns
+    -------
+    Segments
+        A tuple of level sets named ``<grid.name>_<i>``, ``i = 0`` the largest piece
+        (by interior voxel count), each with the input's transform, background,
+        dtype and metadata (plus its history). See the module docstring for the
+        values near two pieces.
+
+    Raises
+    ------
+    InvalidInputError
+        If ``grid`` is not a level set or has no interior.
+    """
+    if grid.grid_class is not GridClass.LEVEL_SET:
+        raise InvalidInputError(f"grid {grid.name!r} is a {grid.grid_class.value}, not a level set")
+    bg = grid.background
+    h = grid.voxel_size
+    tree = _Tree(grid)
+    comp, tile_comp, n = _interior_components(grid, tree)
+    if n == 0:
+        raise InvalidInputError(f"grid {grid.name!r} has no interior (no value below zero): nothing to segment")
+    spans = np.array([0, 8, 128, 4096], np.int64)[grid.tile_levels] ** 3
+    size = np.bincount(comp[comp >= 0], minlength=n)
+    size += np.bincount(tile_comp[tile_comp >= 0], weights=spans[tile_comp >= 0], minlength=n).astype(np.int64)
+
+    # Leaves each piece may reach: those holding its interior, dilated by enough leaves
+    # to cover its band (the band lies within half_width + 1 voxels of the interior).
+    n_leaf = grid.leaf_count
+    flat = comp.reshape(n_leaf, -1)
+    li, ci = np.nonzero(flat >= 0)
+    pairs = np.unique(li * n + flat[li, ci])
+    # Interior tiles also reach the leaves next to them.
+    origins = grid.leaf_origins.astype(np.int64)
+    reach = max(1, math.ceil((grid.half_width + 1.0) / 8.0))
+    r = np.arange(-reach, reach + 1, dtype=np.int64) * 8
+    offs = np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
+    leaf_of, comp_of = pairs // n, pairs % n
+    q = (origins[leaf_of][:, None, :] + offs[None]).reshape(-1, 3)
+    nb = tree.leaf(q)
+    cq = np.repeat(comp_of, len(offs))
+    ok = nb >= 0
+    pairs = np.unique(nb[ok] * n + cq[ok])
+    leaf_of, comp_of = pairs // n, pairs % n
+    per_leaf = np.bincount(leaf_of, minlength=n_leaf)
+    conflict = per_leaf > 1
+
+    values = grid.leaf_values
+    active = grid.leaf_active
+    dt = grid.dtype.type
+    results = []
+    revalued = 0
+    by_comp = np.argsort(comp_of, kind="stable")
+    starts = np.searchsorted(comp_of[by_comp], np.arange(n + 1))
+    # Closest points on the surface of every piece present in a conflict leaf, from
+    # the leaves around those (the interior voxels next to a surface lie there).
+    samples = {}
+    if conflict.any():
+        hot = np.flatnonzero(conflict)
+        near = tree.leaf((origins[hot][:, None, :] + offs[None]).reshape(-1, 3))
+        near = np.unique(near[near >= 0])
+        for k in np.unique(comp_of[conflict[leaf_of]]):
+            inside = comp[near] == k
+            if inside.any():
+                samples[int(k)] = _surface_samples(grid, origins[near], values[near], inside)[0]
+    trees = {}
+    for k in range(n):
+        leaves = np.sort(leaf_of[by_comp[starts[k]:starts[k + 1]]])
+        v = values[leaves].copy()
+        a = active[leaves].copy()
+        mine = comp[leaves] == k
+        hard = conflict[leaves]
+        if hard.any() and k in samples:
+            from scipy.spatial import cKDTree
+
+            from distmap.formats.grid import LEAF_OFFSETS
+
+            sel = leaves[hard]
+            hn, hx = np.nonzero(~mine[hard].reshape(len(sel), -1))
+            ijk = origins[sel][hn] + LEAF_OFFSETS[hx]
+            pts = grid.transform.index_to_world(ijk)
+            phi = values[sel].reshape(len(sel), -1)[hn, hx].astype(np.float64)
+            if k not in trees:
+                trees[k] = cKDTree(samples[k])
+            s_k, _ = trees[k].query(pts, k=1)
+            s_other = np.full(len(pts), np.inf)
+            for j in {int(c) for c in np.unique(comp[sel][comp[sel] >= 0])} - {k}:
+                if j in samples:
+                    if j not in trees:
+                        trees[j] = cKDTree(samples[j])
+                    s_other = np.minimum(s_other, trees[j].query(pts, k=1)[0])
+            # A voxel outside every piece whose nearest sample is clearly this piece's
+            # holds the distance to it already; one far from this piece is outside
+            # its band; the rest (near two surfaces) are projected onto its surface.
+            far = s_k > bg + 2.0 * h
+            mine_already = (phi > 0) & (s_other - s_k > h) & ~far
+            redo = ~far & ~mine_already
+            d = np.where(mine_already, phi, np.inf)
+            if redo.any():
+                d[redo] = _distance_to_samples(grid, pts[redo], samples[k])
+            vh = v[hard].reshape(len(sel), -1)
+            ah = a[hard].reshape(len(sel), -1)
+            vh[hn, hx] = np.minimum(d, bg).astype(grid.dtype)
+            ah[hn, hx] = d < bg
+            v[hard] = vh.reshape(-1, 8, 8, 8)
+            a[hard] = ah.reshape(-1, 8, 8, 8)
+            revalued += int(redo.sum())
+        # Other pieces' interiors (in non-conflict leaves there are none) become outside.
+        other = (~mine) & (v < 0)
+        v[other] = dt(bg)
+        a[other] = False
+        keep = a.reshape(len(leaves), -1).any(1) | mine.reshape(len(leaves), -1).any(1)
+        tsel = tile_comp == k
+        g = Grid(
+            origins[leaves][keep], v[keep], a[keep], transform=grid.transform, background=bg,
+            grid_class=GridClass.LEVEL_SET, name=grid.name,
+            tile_origins=grid.tile_origins[tsel], tile_levels=grid.tile_levels[tsel],
+            tile_values=grid.tile_values[tsel], tile_active=grid.tile_active[tsel], metadata=dict(grid.metadata),
+        )
+        results.append((int(size[k]), k, g))
+    results.sort(key=lambda t: (-t[0], t[1]))
+    grids = [
+        with_history(g.replace(name=f"{grid.name}_{i}"), "segment", source=grid.name, piece=i, pieces=n,
+                     interior_voxels=s)
+        for i, (s, _, g) in enumerate(results)
+    ]
+    out = Segments(grids)
+    out.interior_voxels = tuple(s for s, _, _ in results)
+    out.revalued_voxels = revalued
+    return out
+
+
+def segment_operation():
+    """The ``distmap segment`` step for :func:`~distmap.levelset._io.run_operation`:
+    the picked level set is replaced by its pieces."""
+
+    def run(grid: Grid, grids: GridSet) -> Outcome:
+        pieces = segment(grid)
+        clash = [g.name for g in pieces if g.name in grids and g.name != grid.name]
+        if clash:
+            raise InvalidInputError(f"the file already holds grids named {clash}: segmenting {grid.name!r} "
+                                    "would replace them")
+        return Outcome(list(pieces), remove=(grid.name,),
+                       info={"pieces": len(pieces), "interior_voxels": list(pieces.interior_voxels),
+                             "revalued_voxels": pieces.revalued_voxels})
+
+    return run
