@@ -118,6 +118,8 @@ def _interior_components(grid: Grid, tree: _Tree):
     lab = lab.reshape(n_leaf, 9, 8, 8)[:, :8].astype(np.int64)  # 1..n_lab, 0 outside
     tneg = grid.tile_values < 0
     n_nodes = n_lab + grid.tile_count
+    if n_lab == 0 and not tneg.any():
+        return np.full(lab.shape, -1, np.int64), np.full(grid.tile_count, -1, np.int64), 0
     src, dst = [], []
     origins = grid.leaf_origins.astype(np.int64)
     for axis in range(3):
