@@ -242,21 +242,28 @@ def _clip(grid: Grid, *, bbox, like, cut) -> tuple[Grid, int]:
     origins = np.concatenate(origins)
     values = np.concatenate(values)
     actives = np.concatenate(actives)
-    ijk = (origins[:, None, :] + LEAF_OFFSETS[None]).reshape(-1, 3)
-    v = values.reshape(-1).astype(np.float64)
+    # Leaves the region holds whole keep their values and states; leaves it misses go;
+    # only the leaves the cut crosses are worked voxel by voxel.
+    c = region.classify(origins, 8)
+    part = np.flatnonzero(c == 0)
+    out_v = values.copy()
+    act = actives.copy()
+    out_v[c > 0] = bg
+    act[c > 0] = False
+    ijk = (origins[part][:, None, :] + LEAF_OFFSETS[None]).reshape(-1, 3)
+    v = values[part].reshape(-1).astype(np.float64)
     bound = 0
     if cut is Cut.CLOSED:
         f = region.sdf(ijk)
         u = np.maximum(v, f)
         bound = int(np.count_nonzero((v > 0) & (f > 0) & (u < bg)))
-        act = np.abs(u) < bg
-        out_v = np.where(act, u, np.copysign(bg, u)).astype(grid.dtype)
+        a = np.abs(u) < bg
+        out_v[part] = np.where(a, u, np.copysign(bg, u)).astype(grid.dtype).reshape(-1, 8, 8, 8)
     else:
         inside = region.member(ijk)
-        act = inside & actives.reshape(-1)
-        out_v = np.where(inside, v, bg).astype(grid.dtype)
-    out_v = out_v.reshape(-1, 8, 8, 8)
-    act = act.reshape(-1, 8, 8, 8)
+        a = inside & actives[part].reshape(-1)
+        out_v[part] = np.where(inside, v, bg).astype(grid.dtype).reshape(-1, 8, 8, 8)
+    act[part] = a.reshape(-1, 8, 8, 8)
     # A leaf with nothing active and nothing inside is background: drop it.
     keep = act.reshape(len(origins), -1).any(1) | (out_v.reshape(len(origins), -1) < 0).any(1)
     if keep_tiles:

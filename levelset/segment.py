@@ -99,15 +99,33 @@ def _face(a: np.ndarray, axis: int, side: int) -> np.ndarray:
     return np.take(a, side, axis=axis + 1).reshape(len(a), 64)
 
 
+def _union_find(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Root (the smallest node) of each of ``n`` nodes joined by the edges ``a``-``b``:
+    hooking every edge's larger root under its smaller one, then pointer jumping, until
+    no edge joins two roots (Shiloach and Vishkin, J. Algorithms 3(1), 1982)."""
+    parent = np.arange(n, dtype=np.int64)
+    while a.size:
+        pa, pb = parent[a], parent[b]
+        differ = pa != pb
+        if not differ.any():
+            break
+        a, b, pa, pb = a[differ], b[differ], pa[differ], pb[differ]
+        lo, hi = np.minimum(pa, pb), np.maximum(pa, pb)
+        np.minimum.at(parent, hi, lo)
+        while True:
+            nxt = parent[parent]
+            if np.array_equal(nxt, parent):
+                break
+            parent = nxt
+    return parent
+
+
 def _interior_components(grid: Grid, tree: _Tree):
     """Component of every interior leaf voxel and interior tile.
 
     Returns (comp (N, 8, 8, 8) int64 with -1 outside, tile_comp (T,) int64 with -1 for
     exterior tiles, n_components).
     """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
     from distmap.converters._kernels.components import label_6
 
     n_leaf = grid.leaf_count
@@ -115,7 +133,7 @@ def _interior_components(grid: Grid, tree: _Tree):
     stacked = np.zeros((n_leaf, 9, 8, 8), bool)
     stacked[:, :8] = neg
     lab, n_lab = label_6(stacked.reshape(n_leaf * 9, 8, 8))
-    lab = lab.reshape(n_leaf, 9, 8, 8)[:, :8].astype(np.int64)  # 1..n_lab, 0 outside
+    lab = lab.reshape(n_leaf, 9, 8, 8)[:, :8]  # 1..n_lab, 0 outside
     tneg = grid.tile_values < 0
     n_nodes = n_lab + grid.tile_count
     if n_lab == 0 and not tneg.any():
@@ -165,8 +183,7 @@ def _interior_components(grid: Grid, tree: _Tree):
                 dst.append(n_lab + t[m])
     src = np.concatenate(src) if src else np.zeros(0, np.int64)
     dst = np.concatenate(dst) if dst else np.zeros(0, np.int64)
-    graph = coo_matrix((np.ones(src.size, np.int8), (src, dst)), shape=(n_nodes, n_nodes))
-    _, cc = connected_components(graph, directed=False)
+    cc = _union_find(n_nodes, src.astype(np.int64), dst.astype(np.int64))
     # Renumber the components that hold an interior node 0..n-1, by first node.
     interior = np.concatenate([np.ones(n_lab, bool), tneg])
     uniq, first = np.unique(cc[interior], return_index=True)
@@ -174,7 +191,7 @@ def _interior_components(grid: Grid, tree: _Tree):
     remap = np.full(cc.max() + 1 if cc.size else 0, -1, np.int64)
     remap[uniq[order]] = np.arange(uniq.size)
     node_comp = np.where(interior, remap[cc], -1)
-    comp = np.where(lab > 0, node_comp[np.maximum(lab - 1, 0)], -1)
+    comp = np.concatenate([[-1], node_comp])[lab]
     tile_comp = node_comp[n_lab:]
     return comp, tile_comp, int(uniq.size)
 
