@@ -125,10 +125,6 @@ def to_fog(grid: Grid, *, cutoff: float | None = None, name: str = FOG_NAME) -> 
     keep = active.reshape(grid.leaf_count, -1).any(1)
     origins = grid.leaf_origins[keep].astype(np.int64)
 
-    # The tree OpenVDB's tile pass reads: the input with its leaves taken out.
-    tiles_only = grid.replace(leaf_origins=np.zeros((0, 3), np.int64),
-                              leaf_values=np.zeros((0, 8, 8, 8), grid.dtype),
-                              leaf_active=np.zeros((0, 8, 8, 8), bool))
     lower = np.unique(block_keys(origins >> _LOG2[2]))   # 128^3 nodes that keep a leaf
     upper = np.unique(origins >> _LOG2[3], axis=0)       # 4096^3 nodes that keep a leaf
     tile_o, tile_l = [], []
@@ -140,17 +136,21 @@ def to_fog(grid: Grid, *, cutoff: float | None = None, name: str = FOG_NAME) -> 
         o = o[np.isin(block_keys(o >> _LOG2[2]), lower)]
         tile_o.append(o)
         tile_l.append(np.full(len(o), 1, np.uint8))
-    # Level 2: every 128^3 slot of a kept 4096^3 node that holds no kept leaf becomes a
-    # tile of 1 when the voxel at its origin is inside (OpenVDB reads that one voxel).
+    # Level 2: a 128^3 slot of a kept 4096^3 node that keeps no leaf becomes a tile of 1
+    # when the voxel at its origin is inside (OpenVDB reads that one voxel of the input
+    # with its leaves taken out): an interior 128^3 tile there, or an interior 8^3 tile
+    # at the slot's origin. Every other slot reads a stolen leaf or empty space: outside.
     if len(upper):
-        r = np.arange(32, dtype=np.int64) << _LOG2[2]
-        slots = np.stack(np.meshgrid(r, r, r, indexing="ij"), -1).reshape(-1, 3)
-        for u in upper:
-            o = slots + (u << _LOG2[3])
-            o = o[~np.isin(block_keys(o >> _LOG2[2]), lower)]
-            o = o[tiles_only.values_at_ijk(o) < 0]
-            tile_o.append(o)
-            tile_l.append(np.full(len(o), 2, np.uint8))
+        up_keys = block_keys(upper)
+        cand = []
+        sel = (grid.tile_levels == 2) & (grid.tile_values < 0)
+        cand.append(grid.tile_origins[sel].astype(np.int64))
+        sel = (grid.tile_levels == 1) & (grid.tile_values < 0) & np.all(grid.tile_origins % 128 == 0, axis=1)
+        cand.append(grid.tile_origins[sel].astype(np.int64))
+        o = np.concatenate(cand)
+        o = o[np.isin(block_keys(o >> _LOG2[3]), up_keys) & ~np.isin(block_keys(o >> _LOG2[2]), lower)]
+        tile_o.append(o)
+        tile_l.append(np.full(len(o), 2, np.uint8))
     # Level 3: interior root tiles.
     sel = (grid.tile_levels == 3) & (grid.tile_values < 0)
     if sel.any():
