@@ -163,3 +163,26 @@ def test_render_volume_mode_uses_the_density_grid(sphere_vdb, tmp_path):
     # Opaque through the middle of the sphere, clear in the corners (outside it).
     assert alpha[12, 12] > 0.5
     assert alpha[0, 0] == 0.0 and alpha[-1, -1] == 0.0
+
+
+@pytest.mark.openvdb
+def test_openvdb_reads_the_fog_as_houdini_and_blender_expect(sphere_vdb, tmp_path):
+    from pathlib import Path
+
+    from tests.conftest import SYSTEM_PYTHON, have_pyopenvdb
+
+    if not have_pyopenvdb():
+        pytest.skip("Debian's pyopenvdb not installed")
+    fog = tmp_path / "fog.vdb"
+    assert main(["fog", str(sphere_vdb), "-o", str(fog), "-q"]) == 0
+    dump = Path(__file__).resolve().parents[1] / "pyopenvdb_dump.py"
+    subprocess.run([SYSTEM_PYTHON, str(dump), str(fog), str(tmp_path / "d.npz")], check=True, capture_output=True,
+                   timeout=120)
+    with np.load(tmp_path / "d.npz") as z:
+        info = json.loads(bytes(z["info"]))
+        by_name = {g["name"]: (k, g) for k, g in enumerate(x for x in info["grids"] if not x.get("skipped"))}
+        k, g = by_name["density"]
+        assert g["class"] == "fog volume" and g["background"] == 0.0
+        ours = read_path(fog)["density"]
+        assert g["active_voxels"] == ours.active_voxels
+        np.testing.assert_array_equal(z[f"g{k}_values"], ours.values_at_ijk(z[f"g{k}_ijk"]))
