@@ -4,7 +4,8 @@ the results agree with OpenVDB's.
 
 Cases (the issue's): two overlapping spheres (radii 1 and 0.8, centres 0.9 apart,
 voxel 0.02, united by ``vdb_tool -union``), a sphere and a box (``-platonic faces=6``),
-a classic mesh (the Stanford bunny by ``vdb_tool -mesh2ls``, 256 voxels across) and a
+a classic mesh (the Stanford bunny, 256 voxels across, by ``distmap convert``: it has holes,
+which ``vdb_tool -mesh2ls``'s flood fill leaks through) and a
 CT scan (``CT_pitch.nii.gz`` converted by ``distmap convert``, its level set alone).
 Every input is written once to ``--work``; both tools then read that same file.
 
@@ -115,8 +116,12 @@ def _inputs(work: Path) -> dict[str, Path]:
     out["sphere_box"] = p
     p = work / "bunny.vdb"
     if not p.exists():
-        _vdb_tool("-read", str(DATA / "meshes/classic/stanford_bunny.obj"), "-mesh2ls", "dim=256",
-                  "-write", p.name, cwd=work)
+        # distmap's robust sign: the bunny has holes, which OpenVDB's flood fill leaks
+        # through (its -mesh2ls grid has hundreds of scattered "interiors").
+        full = work / "bunny_full.vdb"
+        subprocess.run([*DISTMAP, "convert", str(DATA / "meshes/classic/stanford_bunny.obj"), "-o", str(full),
+                        "--resolution", "256", "-q"], check=True, timeout=1200)
+        write_path(p, GridSet([read_path(full)["surface"]]))
     out["bunny"] = p
     p = work / "ct.vdb"
     if not p.exists():

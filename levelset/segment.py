@@ -196,15 +196,15 @@ def _interior_components(grid: Grid, tree: _Tree):
     return comp, tile_comp, int(uniq.size)
 
 
-def _surface_samples(grid: Grid, origins: np.ndarray, values: np.ndarray, inside: np.ndarray):
-    """Closest points and unit normals (world) of the interior voxels next to the surface.
+def _surface_samples(grid: Grid, origins: np.ndarray, values: np.ndarray, label: np.ndarray):
+    """Closest points (world) of the interior voxels next to the surface, and their piece.
 
-    ``inside`` (n, 8, 8, 8) marks one piece's interior voxels in the leaves at ``origins``.
+    ``label`` (n, 8, 8, 8) holds the piece of each voxel of the leaves at ``origins``
+    (-1 outside). Returns ((M, 3) closest points, (M,) pieces).
     """
     from distmap.formats.grid import LEAF_OFFSETS
 
-    n, x = np.nonzero(inside.reshape(len(origins), -1))
-    # Band voxels only: deeper ones are as far as a band's worth from the surface.
+    n, x = np.nonzero(label.reshape(len(origins), -1) >= 0)
     ijk = origins[n] + LEAF_OFFSETS[x]
     near = np.zeros(len(ijk), bool)
     for axis in range(3):
@@ -212,22 +212,20 @@ def _surface_samples(grid: Grid, origins: np.ndarray, values: np.ndarray, inside
             near |= grid.values_at_ijk(ijk + sign * _E[axis]) >= 0
     ijk = ijk[near]
     phi = values.reshape(len(origins), -1)[n[near], x[near]].astype(np.float64)
+    piece = label.reshape(len(origins), -1)[n[near], x[near]]
     xyz = grid.transform.index_to_world(ijk)
     g = grid.gradient(xyz)
     norm = np.linalg.norm(g, axis=1)
     ok = norm > 0
     nrm = g[ok] / norm[ok, None]
-    return xyz[ok] - phi[ok, None] * nrm, nrm
+    return xyz[ok] - phi[ok, None] * nrm, piece[ok]
 
 
-def _distance_to_samples(grid: Grid, points: np.ndarray, cp: np.ndarray) -> np.ndarray:
-    """Unsigned distance from ``points`` (M, 3) world to the piece of the input's zero
-    set sampled by closest points ``cp``: Chopp's closest-point iteration on the
-    trilinear field, started at the nearest sample so that it stays on that piece."""
-    from scipy.spatial import cKDTree
-
-    _, idx = cKDTree(cp).query(points, k=1)
-    p = cp[idx].copy()
+def _distance_to_samples(grid: Grid, points: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """Unsigned distance from ``points`` (M, 3) world to the input's trilinear zero set
+    near ``start`` (M, 3), each point's nearest closest-point sample of its own piece:
+    Chopp's closest-point iteration, started there so that it stays on that piece."""
+    p = start.copy()
     h = grid.voxel_size
     best = np.linalg.norm(points - p, axis=1)
     for _ in range(_CHOPP_ITERATIONS):
@@ -249,6 +247,94 @@ def _distance_to_samples(grid: Grid, points: np.ndarray, cp: np.ndarray) -> np.n
         if n.max(initial=0.0) < 1e-6 * h:
             break
     return best
+
+
+def _revalue(grid: Grid, tree: _Tree, comp, origins, offs, leaf_of, comp_of, conflict, n, boxes):
+    """Distances to its own piece's surface for the voxels of conflict leaves that are
+    not that piece's interior, every piece at once.
+
+    Returns ``(d, start, projected)``: ``d`` (P, 512) for the P (piece, conflict leaf)
+    pairs sorted by piece then leaf, NaN at the piece's own interior voxels, the
+    distance elsewhere (inf beyond the band); ``start`` (n + 1,) the first pair of each
+    piece; ``projected`` the number of voxels that needed a closest-point projection.
+    """
+    hot = conflict[leaf_of]
+    hl, hk = leaf_of[hot], comp_of[hot]
+    order = np.lexsort((hl, hk))
+    hl, hk = hl[order], hk[order]
+    start = np.searchsorted(hk, np.arange(n + 1))
+    d = np.full((len(hl), 512), np.nan)
+    if not len(hl):
+        return d, start, 0
+    from scipy.spatial import cKDTree
+
+    from distmap.formats.grid import LEAF_OFFSETS
+
+    bg, h = grid.background, grid.voxel_size
+    values = grid.leaf_values
+    near = tree.leaf((origins[np.unique(hl)][:, None, :] + offs[None]).reshape(-1, 3))
+    near = np.unique(near[near >= 0])
+    cp, sp = _surface_samples(grid, origins[near], values[near], comp[near])
+    pr, x = np.nonzero(comp[hl].reshape(len(hl), -1) != hk[:, None])
+    piece = hk[pr]
+    ijk = origins[hl[pr]] + LEAF_OFFSETS[x]
+    # Voxels beyond the band's reach of the piece's index box are outside its band.
+    gap = np.maximum(boxes[0][piece] - ijk, ijk - boxes[1][piece]).max(1)
+    keep = gap <= grid.half_width + 1.0
+    d = np.full((len(hl), 512), np.nan)
+    d[pr[~keep], x[~keep]] = np.inf
+    pr, x, piece, ijk = pr[keep], x[keep], piece[keep], ijk[keep]
+    pts = grid.transform.index_to_world(ijk)
+    phi = values[hl[pr]].reshape(len(pr), -1)[np.arange(len(pr)), x].astype(np.float64)
+    out = np.full(len(pr), np.inf)
+    if len(cp):
+        # Nearest sample of the voxel's own piece: a fourth coordinate keeps pieces apart.
+        lo, hi = np.minimum(cp.min(0), pts.min(0)), np.maximum(cp.max(0), pts.max(0))
+        big = 4.0 * float(np.linalg.norm(hi - lo)) + 1.0
+        own = cKDTree(np.column_stack([cp, sp * big]))
+        reach = bg + 2.0 * h
+        s_k, idx = own.query(np.column_stack([pts, piece * big]), k=1, distance_upper_bound=reach)
+        near_k = np.flatnonzero(s_k <= reach)  # beyond: outside this piece's band
+        pts_n, phi_n, s_n = pts[near_k], phi[near_k], s_k[near_k]
+        # Nearest sample of any other piece (at least the 8th nearest when all 8 are own).
+        k8 = min(8, len(cp))
+        dist, nb = cKDTree(cp).query(pts_n, k=k8)
+        dist, nb = dist.reshape(len(pts_n), k8), nb.reshape(len(pts_n), k8)
+        foreign = sp[nb] != piece[near_k][:, None]
+        s_other = np.where(foreign.any(1), np.where(foreign, dist, np.inf).min(1), dist[:, -1])
+        # A voxel outside every piece whose nearest sample is clearly this piece's holds
+        # the distance to it already; the rest (near two surfaces, or inside another
+        # piece) are projected onto this piece's surface.
+        mine_already = (phi_n > 0) & (s_other - s_n > h)
+        redo = ~mine_already
+        out[near_k[mine_already]] = phi_n[mine_already]
+        if redo.any():
+            out[near_k[redo]] = _distance_to_samples(grid, pts_n[redo], cp[idx[near_k[redo]]])
+        projected = int(redo.sum())
+    else:
+        projected = 0
+    d[pr, x] = out
+    return d, start, projected
+
+
+def _piece_boxes(grid: Grid, comp: np.ndarray, tile_comp: np.ndarray, n: int):
+    """Inclusive index boxes (n, 3) lo and hi of each piece's interior voxels and tiles."""
+    from distmap.formats.grid import LEAF_OFFSETS
+
+    lo = np.full((n, 3), np.iinfo(np.int64).max, np.int64)
+    hi = np.full((n, 3), np.iinfo(np.int64).min, np.int64)
+    li, x = np.nonzero(comp.reshape(len(comp), -1) >= 0)
+    ijk = grid.leaf_origins[li].astype(np.int64) + LEAF_OFFSETS[x]
+    c = comp.reshape(len(comp), -1)[li, x]
+    t = np.flatnonzero(tile_comp >= 0)
+    span = np.array([0, 8, 128, 4096], np.int64)[grid.tile_levels[t]]
+    to = grid.tile_origins[t].astype(np.int64)
+    for d in range(3):
+        np.minimum.at(lo[:, d], c, ijk[:, d])
+        np.maximum.at(hi[:, d], c, ijk[:, d])
+        np.minimum.at(lo[:, d], tile_comp[t], to[:, d])
+        np.maximum.at(hi[:, d], tile_comp[t], to[:, d] + span - 1)
+    return lo, hi
 
 
 def segment(grid: Grid) -> Segments:
@@ -302,6 +388,12 @@ def segment(grid: Grid) -> Segments:
     ok = nb >= 0
     pairs = np.unique(nb[ok] * n + cq[ok])
     leaf_of, comp_of = pairs // n, pairs % n
+    # Keep a leaf for a piece only when it lies within the band's reach of the piece's
+    # index box (a small piece does not reach all 26 neighbours of its leaf).
+    box_lo, box_hi = _piece_boxes(grid, comp, tile_comp, n)
+    gap = np.maximum(box_lo[comp_of] - (origins[leaf_of] + 7), origins[leaf_of] - box_hi[comp_of]).max(1)
+    near = gap <= grid.half_width + 1.0
+    leaf_of, comp_of = leaf_of[near], comp_of[near]
     per_leaf = np.bincount(leaf_of, minlength=n_leaf)
     conflict = per_leaf > 1
 
@@ -309,62 +401,29 @@ def segment(grid: Grid) -> Segments:
     active = grid.leaf_active
     dt = grid.dtype.type
     results = []
-    revalued = 0
     by_comp = np.argsort(comp_of, kind="stable")
     starts = np.searchsorted(comp_of[by_comp], np.arange(n + 1))
     # Closest points on the surface of every piece present in a conflict leaf, from
     # the leaves around those (the interior voxels next to a surface lie there).
-    samples = {}
-    if conflict.any():
-        hot = np.flatnonzero(conflict)
-        near = tree.leaf((origins[hot][:, None, :] + offs[None]).reshape(-1, 3))
-        near = np.unique(near[near >= 0])
-        for k in np.unique(comp_of[conflict[leaf_of]]):
-            inside = comp[near] == k
-            if inside.any():
-                samples[int(k)] = _surface_samples(grid, origins[near], values[near], inside)[0]
-    trees = {}
+    # Band voxels of a piece in a leaf that another piece reaches too: the distance to
+    # this piece's own surface, for every piece at once.
+    hard_d, hard_start, revalued = _revalue(grid, tree, comp, origins, offs, leaf_of, comp_of, conflict, n,
+                                            (box_lo, box_hi))
     for k in range(n):
         leaves = np.sort(leaf_of[by_comp[starts[k]:starts[k + 1]]])
         v = values[leaves].copy()
         a = active[leaves].copy()
         mine = comp[leaves] == k
         hard = conflict[leaves]
-        if hard.any() and k in samples:
-            from scipy.spatial import cKDTree
-
-            from distmap.formats.grid import LEAF_OFFSETS
-
-            sel = leaves[hard]
-            hn, hx = np.nonzero(~mine[hard].reshape(len(sel), -1))
-            ijk = origins[sel][hn] + LEAF_OFFSETS[hx]
-            pts = grid.transform.index_to_world(ijk)
-            phi = values[sel].reshape(len(sel), -1)[hn, hx].astype(np.float64)
-            if k not in trees:
-                trees[k] = cKDTree(samples[k])
-            s_k, _ = trees[k].query(pts, k=1)
-            s_other = np.full(len(pts), np.inf)
-            for j in {int(c) for c in np.unique(comp[sel][comp[sel] >= 0])} - {k}:
-                if j in samples:
-                    if j not in trees:
-                        trees[j] = cKDTree(samples[j])
-                    s_other = np.minimum(s_other, trees[j].query(pts, k=1)[0])
-            # A voxel outside every piece whose nearest sample is clearly this piece's
-            # holds the distance to it already; one far from this piece is outside
-            # its band; the rest (near two surfaces) are projected onto its surface.
-            far = s_k > bg + 2.0 * h
-            mine_already = (phi > 0) & (s_other - s_k > h) & ~far
-            redo = ~far & ~mine_already
-            d = np.where(mine_already, phi, np.inf)
-            if redo.any():
-                d[redo] = _distance_to_samples(grid, pts[redo], samples[k])
-            vh = v[hard].reshape(len(sel), -1)
-            ah = a[hard].reshape(len(sel), -1)
-            vh[hn, hx] = np.minimum(d, bg).astype(grid.dtype)
-            ah[hn, hx] = d < bg
+        if hard.any():
+            dk = hard_d[hard_start[k]:hard_start[k + 1]]  # (hard leaves of k, 512), NaN: this piece's
+            redo = ~np.isnan(dk)
+            vh = v[hard].reshape(len(dk), -1)
+            ah = a[hard].reshape(len(dk), -1)
+            vh[redo] = np.minimum(dk[redo], bg).astype(grid.dtype)
+            ah[redo] = dk[redo] < bg
             v[hard] = vh.reshape(-1, 8, 8, 8)
             a[hard] = ah.reshape(-1, 8, 8, 8)
-            revalued += int(redo.sum())
         # Other pieces' interiors (in non-conflict leaves there are none) become outside.
         other = (~mine) & (v < 0)
         v[other] = dt(bg)
