@@ -175,6 +175,21 @@ def _agree_clip(ours: Path, theirs: Path, source: Path) -> dict:
             "active_state_mismatches": int(np.count_nonzero(a.is_active_ijk(ijk) != b.is_active_ijk(ijk)))}
 
 
+def _agree_closed(src: Path, box, work: Path) -> dict:
+    """The closed cut against OpenVDB's clip: the cut faces' band it adds, and the
+    voxels where its value is a lower bound (outside, near the rims)."""
+    from distmap.converters.dispatch import read_path
+
+    r = subprocess.run([*DISTMAP, "clip", src.name, "--bbox", *map(str, box), "-o", "d_clipc.vdb", "--overwrite",
+                        "--json"], cwd=work, check=True, capture_output=True, text=True, timeout=600)
+    summary = json.loads(r.stdout)
+    ours = read_path(work / "d_clipc.vdb").grids[0]
+    theirs = read_path(work / "v_clip.vdb").grids[0]
+    return {"lower_bound_voxels": summary["lower_bound_voxels"], "active_voxels": ours.active_voxels,
+            "openvdb_active_voxels": theirs.active_voxels,
+            "active_voxel_diff": int(ours.active_voxels - theirs.active_voxels)}
+
+
 def _chart(rows: list[dict], out: Path) -> None:
     import matplotlib
 
@@ -230,7 +245,7 @@ def main(argv=None) -> int:
             "clip_closed": ([*DISTMAP, "clip", src.name, "--bbox", *map(str, box), "-o", "d_clipc.vdb",
                              "--overwrite", "-q"],
                             ["vdb_tool", "-read", src.name, "-clip", vbox, "-write", "v_clip.vdb"],
-                            lambda: {"lower_bound_voxels": "see distmap clip --json"}),
+                            lambda: _agree_closed(src, box, work)),
         }
         for op, (a, b, agree) in ops.items():
             t = _paired(a, b, work, args.runs)

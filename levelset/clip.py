@@ -270,7 +270,8 @@ def _clip(grid: Grid, *, bbox, like, cut) -> tuple[Grid, int]:
         to, tl, tv, ta = (np.concatenate(z) for z in zip(*keep_tiles))
     else:
         to, tl, tv, ta = np.zeros((0, 3), np.int64), np.zeros(0, np.uint8), np.zeros(0), np.zeros(0, bool)
-    if not keep.any() and not len(to):
+    # Nothing of the interior left (at most some exterior band): an empty level set.
+    if not (out_v[keep] < 0).any() and not (tv < 0).any():
         raise InvalidInputError(f"grid {grid.name!r} has nothing inside the clip region: the result would be empty")
     out = Grid(origins[keep], out_v[keep], act[keep], transform=grid.transform, background=bg,
                grid_class=GridClass.LEVEL_SET, name=grid.name, tile_origins=to, tile_levels=tl,

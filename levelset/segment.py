@@ -12,13 +12,13 @@ the input band within the half-width of *that piece's* surface, with the signed
 distance to that surface. Where two pieces come closer than two half-widths, a band
 voxel near both holds, in each grid, the distance to that grid's own piece (the input
 held the distance to the nearer one; OpenVDB copies that value into both). Those
-voxels are re-valued from closest points on the piece's surface: each interior voxel
-next to the surface projects to ``x - phi(x) grad(phi)/|grad(phi)|`` (Chopp's
-first-order closest point, *Some improvements of the fast marching method*, SIAM J.
-Sci. Comput. 23(1), 2001), and a voxel takes the distance to the tangent plane at the
-nearest such point; the error is about ``kappa t^2 / 2`` for curvature ``kappa`` and a
-point spacing ``t`` under a voxel. Everywhere else the input's values are kept as
-they are (they already are the distance to the piece's surface).
+voxels are re-valued by Chopp's closest-point iteration on the input's trilinear field
+(*Some improvements of the fast marching method*, SIAM J. Sci. Comput. 23(1), 2001),
+started from the nearest sample of the piece's own surface (each interior voxel next
+to it projected to ``x - phi(x) grad(phi)/|grad(phi)|``) so that it converges on that
+piece: the distance to the piece's part of the input's zero set, as exact as that zero
+set. Everywhere else the input's values are kept as they are (they already are the
+distance to the piece's surface).
 
 Pieces are ordered by size, largest first: by interior voxel count (ties by position),
 and named ``<grid>_0``, ``<grid>_1``... (``surface_0``... for the default grid).

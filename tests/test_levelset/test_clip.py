@@ -185,3 +185,11 @@ def test_cli_clip(tmp_path, capsys):
     # --like a file that is not there: exit 2 before any work.
     assert main(["clip", str(path), "--like", str(tmp_path / "nope.vdb"), "-o", str(empty)]) == 2
     assert not empty.exists()
+
+
+@pytest.mark.parametrize("cut", ["closed", "openvdb"])
+def test_a_box_that_holds_only_exterior_band_is_an_empty_result(cut):
+    a = dense_sphere_grid(radius=1.0, voxel_size=0.1)
+    # Just outside the sphere: band voxels (phi in 0..3 voxels), no interior.
+    with pytest.raises(InvalidInputError, match="nothing inside the clip region"):
+        clip(a, bbox=(1.05, -0.2, -0.2, 1.25, 0.2, 0.2), cut=cut)
