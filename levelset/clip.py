@@ -8,10 +8,13 @@ Two ways to cut (:class:`Cut`):
   ``like`` level set's trilinear samples): exact everywhere inside the result (the
   distance to the boundary of an intersection, from inside, is the smaller of the two
   distances) and outside wherever the nearest point of the result is not on the rim
-  where the cut face meets the surface; near that rim, outside, ``max`` is a lower
-  bound of the distance (as OpenVDB's CSG), never more. The band is complete: every
-  voxel within the half-width of the result's surface is active. The summary counts
-  the voxels where the bound applies (outside both the surface and the region).
+  where the cut face meets the surface; near that rim, outside, ``max`` is only a
+  lower bound (as OpenVDB's CSG). For a box those voxels (outside both the surface and
+  the box) get the exact distance to the intersection: the nearest of its closest
+  points on the surface inside the box, on a face inside the surface, and on the rims
+  (a closest-point iteration in each face's plane). For a ``like`` grid they keep the
+  bound; the summary counts them (``lower_bound_voxels``). The band is complete: every
+  voxel within the half-width of the result's surface is active.
 * ``openvdb``: OpenVDB's ``tools::clip`` (``tools/Clip.h``) as ``vdb_tool -clip`` runs it:
   the voxels inside the region keep their values and active states, everything else
   becomes exterior background. The world box is mapped to the index box
@@ -146,6 +149,108 @@ class _Region:
         return np.where(f + radius <= -band, -1, np.where(f - radius >= band, 1, 0))
 
 
+#: Iterations of the closest-point search on a box face's rim (each moves at most half
+#: a voxel, from the face point nearest the voxel).
+_RIM_ITERATIONS = 24
+
+
+def _outside_box_cut(grid: Grid, ijk: np.ndarray, phi: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Distance (M,) from voxels outside both the level set's interior A and the box B
+    to ``A & B``: the nearest of its closest-point candidates, each kept only where it
+    lies on the solid. On the surface inside the box (``phi``, when the surface point
+    nearest the voxel, ``x - phi n``, is in the box), on a box face inside the surface
+    (the box distance, when the box point nearest the voxel is inside), or on the rim
+    where a face cuts the surface: Chopp's closest-point iteration restricted to each
+    face's plane (SIAM J. Sci. Comput. 23(1), 2001). Returns the distances and where a
+    candidate was found; elsewhere ``phi`` (a lower bound)."""
+    h = grid.voxel_size
+    x = grid.transform.index_to_world(ijk)
+    best = np.full(len(x), np.inf)
+    # On the surface, inside the box.
+    n = grid.normal(x)
+    ca = x - phi[:, None] * n
+    ok = np.all(np.isfinite(ca), axis=1)
+    ok[ok] = box_sdf(ca[ok], lo, hi) <= 1e-9 * h
+    best[ok] = phi[ok]
+    # On a face (or edge, corner) of the box, inside the surface.
+    cb = np.clip(x, lo, hi)
+    ok = grid.sample_trilinear(cb) <= 0.0
+    best = np.where(ok, np.minimum(best, np.linalg.norm(x - cb, axis=1)), best)
+    # On the rim of each face.
+    for axis in range(3):
+        other = [d for d in range(3) if d != axis]
+        for plane in (lo[axis], hi[axis]):
+            p = x.copy()
+            p[:, axis] = plane
+            p[:, other] = np.clip(p[:, other], lo[other], hi[other])
+            for _ in range(_RIM_ITERATIONS):
+                fp = grid.sample_trilinear(p)
+                g = grid.gradient(p)
+                g[:, axis] = 0.0
+                g2 = np.einsum("mc,mc->m", g, g)
+                good = g2 > 0
+                g2 = np.where(good, g2, 1.0)
+                onto = -(fp / g2)[:, None] * g
+                t = np.zeros_like(g)
+                t[:, other[0]], t[:, other[1]] = -g[:, other[1]], g[:, other[0]]  # along the rim
+                t /= np.sqrt(g2)[:, None]
+                along = (np.einsum("mc,mc->m", x - p, t))[:, None] * t
+                step = onto + along
+                size = np.linalg.norm(step, axis=1)
+                step *= np.minimum(1.0, 0.5 * h / np.maximum(size, 1e-300))[:, None]
+                p = np.where(good[:, None], p + step, p)
+                p[:, other] = np.clip(p[:, other], lo[other], hi[other])
+            on = np.abs(grid.sample_trilinear(p)) < 1e-4 * h
+            best = np.where(on, np.minimum(best, np.linalg.norm(x - p, axis=1)), best)
+    # Where the rims meet the box's edges (a rim search stops at a face's border).
+    v = _edge_crossings(grid, lo, hi)
+    if len(v):
+        for i in range(0, len(x), 4096):
+            d = np.linalg.norm(x[i:i + 4096, None, :] - v[None], axis=2).min(1)
+            best[i:i + 4096] = np.minimum(best[i:i + 4096], d)
+    found = np.isfinite(best)
+    return np.where(found, best, phi), found
+
+
+def _edge_crossings(grid: Grid, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(K, 3) world points where the box's 12 edges cross the level set's zero set:
+    sign changes of trilinear samples every half voxel, refined by bisection."""
+    h = grid.voxel_size
+    b = grid.bbox_world
+    if b is None:
+        return np.zeros((0, 3))
+    glo, ghi = b[0] - h, b[1] + h
+    out = []
+    for axis in range(3):
+        other = [d for d in range(3) if d != axis]
+        a0, a1 = max(lo[axis], glo[axis]), min(hi[axis], ghi[axis])
+        if a1 <= a0:
+            continue
+        t = np.linspace(a0, a1, max(2, int(np.ceil((a1 - a0) / (0.5 * h))) + 1))
+        for u in (lo[other[0]], hi[other[0]]):
+            for w in (lo[other[1]], hi[other[1]]):
+                p = np.empty((len(t), 3))
+                p[:, axis], p[:, other[0]], p[:, other[1]] = t, u, w
+                f = grid.sample_trilinear(p)
+                k = np.flatnonzero(np.sign(f[:-1]) * np.sign(f[1:]) < 0)
+                if not k.size:
+                    continue
+                ta, tb = t[k], t[k + 1]
+                fa = f[k]
+                for _ in range(40):
+                    tm = 0.5 * (ta + tb)
+                    q = np.empty((len(tm), 3))
+                    q[:, axis], q[:, other[0]], q[:, other[1]] = tm, u, w
+                    fm = grid.sample_trilinear(q)
+                    left = np.sign(fm) == np.sign(fa)
+                    ta, fa = np.where(left, tm, ta), np.where(left, fm, fa)
+                    tb = np.where(left, tb, tm)
+                q = np.empty((len(ta), 3))
+                q[:, axis], q[:, other[0]], q[:, other[1]] = 0.5 * (ta + tb), u, w
+                out.append(q)
+    return np.concatenate(out) if out else np.zeros((0, 3))
+
+
 def _split(origins: np.ndarray, level: int) -> np.ndarray:
     """The children (one level down) of tiles at ``level``."""
     child = _SPAN[level - 1]
@@ -256,7 +361,15 @@ def _clip(grid: Grid, *, bbox, like, cut) -> tuple[Grid, int]:
     if cut is Cut.CLOSED:
         f = region.sdf(ijk)
         u = np.maximum(v, f)
-        bound = int(np.count_nonzero((v > 0) & (f > 0) & (u < bg)))
+        wedge = np.flatnonzero((v > 0) & (f > 0) & (u < bg))
+        if region.world_box is not None and wedge.size:
+            # Outside both the surface and the box: the exact distance to their
+            # intersection (max is only a lower bound near the rim).
+            exact, found = _outside_box_cut(grid, ijk[wedge], v[wedge], *region.world_box)
+            u[wedge] = np.maximum(u[wedge], exact)
+            bound = int(np.count_nonzero(~found))
+        else:
+            bound = int(wedge.size)
         a = np.abs(u) < bg
         out_v[part] = np.where(a, u, np.copysign(bg, u)).astype(grid.dtype).reshape(-1, 8, 8, 8)
     else:

@@ -50,8 +50,9 @@ def test_openvdb_cut_is_vdb_tool_clip_everywhere(tmp_path):
 
 def _ball_cut_distance(x, c=0.3, xmin=-0.5):
     """Exact signed distance to the unit ball cut to x >= xmin, y <= c (a convex solid):
-    the nearest of its candidate closest points (sphere, the two disks, their rims and
-    the rims' crossings), each kept only where it lies on the solid."""
+    the nearest of its candidate closest points (sphere, the two disks, their rims, the
+    planes' common line and the rims' crossings), each kept only where it lies on the
+    solid."""
     def on_solid(p, tol=1e-9):
         return (np.linalg.norm(p, axis=1) <= 1 + tol) & (p[:, 0] >= xmin - tol) & (p[:, 1] <= c + tol)
 
@@ -70,6 +71,8 @@ def _ball_cut(x, c, xmin, on_solid):
         rho = np.sqrt(1 - value**2)
         q = p - centre
         cands.append(centre + rho * q / np.linalg.norm(q, axis=1, keepdims=True))  # onto its rim
+    # The line where the two planes meet (inside the ball between the rims' crossings).
+    cands.append(np.column_stack([np.full(len(x), xmin), np.full(len(x), c), x[:, 2]]))
     # The two rims cross at two points (x = xmin, y = c, z = +-sqrt(1 - xmin^2 - c^2)).
     z = np.sqrt(1 - xmin**2 - c**2)
     for s in (1, -1):
@@ -98,15 +101,15 @@ def test_closed_cut_is_a_valid_level_set_of_the_cut_ball():
     # Inside: exact (max of the two distances is the distance to the intersection).
     ins = (truth < 0) & (truth > -bg)
     assert np.abs(val[ins] - truth[ins]).max() < 1e-5 * h
-    # Outside: never more than the distance, and exact away from the rims.
+    # Outside: exact too, near the rims included (max alone is a lower bound there).
     out_band = (truth > 0) & act
-    assert np.all(val[out_band] <= truth[out_band] + 1e-5 * h)
     sphere_part = np.maximum(np.linalg.norm(x, axis=1) - 1, box_sdf(x, np.array(BOX[:3]), np.array(BOX[3:])))
-    exact = np.isclose(sphere_part, truth, atol=1e-9) & (truth > 0) & (truth < bg)
-    assert exact.sum() > 1000
-    assert np.abs(val[exact] - truth[exact]).max() < 1e-5 * h
+    rim = out_band & (sphere_part < truth - 0.01 * h)
+    assert rim.sum() > 100
+    err = np.abs(val[out_band] - truth[out_band])
+    assert err.max() < 0.01 * h  # the trilinear sphere lies within ~0.006 voxel of the sphere
     # The band is complete, across the cut faces too.
-    assert act[np.abs(truth) < bg - 1e-6].all()
+    assert act[np.abs(truth) < bg - 0.01 * h].all()
     assert np.all(np.abs(val[act]) < bg + 1e-6)  # (float32 rounding of the band's edge)
 
 
@@ -117,11 +120,12 @@ def test_closed_cut_splits_interior_tiles(tmp_path):
     out = clip(g, bbox=(-2, -2, -2, 2, 0.0, 2))
     pts = _all_voxels(g)
     x = g.transform.index_to_world(pts)
-    truth = np.maximum(np.linalg.norm(x, axis=1) - 1, x[:, 1])
+    truth = _ball_cut_distance(x, c=0.0, xmin=-2.0)  # the lower half ball
     inside = (truth < 0) & (truth > -g.background)
     np.testing.assert_allclose(out.values_at_ijk(pts)[inside], truth[inside], atol=1e-6)
     assert np.array_equal(out.values_at_ijk(pts) < 0, truth < 0)
-    assert out.is_active_ijk(pts)[np.abs(truth) < g.background - 1e-6].all()
+    # (to the band's edge, less the trilinear zero set's own 0.01 voxel off the sphere)
+    assert out.is_active_ijk(pts)[np.abs(truth) < g.background - 0.01 * g.voxel_size].all()
 
 
 def test_clip_like_a_level_set_keeps_its_inside():
@@ -171,7 +175,7 @@ def test_cli_clip(tmp_path, capsys):
     out = tmp_path / "c.vdb"
     assert main(["clip", str(path), "--bbox", *map(str, BOX), "-o", str(out), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
-    assert summary["cut"] == "closed" and summary["lower_bound_voxels"] > 0
+    assert summary["cut"] == "closed" and summary["lower_bound_voxels"] == 0  # a box: exact
     got = read_path(out)
     assert got.metadata["asset"] == "ball"
     assert json.loads(got["surface"].metadata["distmap_history"])[-1] == {"op": "clip", "cut": "closed",
