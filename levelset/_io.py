@@ -181,14 +181,13 @@ def run_operation(path, output, operation: Callable[[Grid, GridSet], Outcome], *
     if level_set:
         src = pick_level_set(grids, grid, what=what)
     else:
-        if grid is None:
-            src = grids.grids[0] if len(grids) else None
-        elif grid in grids:
-            src = grids[grid]
-        else:
+        if grid is not None and grid not in grids:
             raise InvalidInputError(f"{what}: no grid named {grid!r}; have {list(grids)}")
-        if src is None or src.active_voxels == 0:
-            raise InvalidInputError(f"{what}: no grid with active voxels to work on")
+        if not len(grids):
+            raise InvalidInputError(f"{what}: holds no grid")
+        src = grids[grid] if grid is not None else grids.grids[0]
+        if src.active_voxels == 0:
+            raise InvalidInputError(f"{what}: grid {src.name!r} has no active voxels")
     try:
         outcome = operation(src, grids)
     except InputError as exc:

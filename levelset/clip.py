@@ -72,7 +72,7 @@ class _Region:
         self.cut = cut
         self.like = None
         self.index_box = None
-        self.world_box = None
+        self.world_box: tuple[np.ndarray, np.ndarray] | None = None
         if like is not None and like.grid_class is GridClass.LEVEL_SET:
             self.like = like
             b = like.bbox_index
@@ -112,6 +112,7 @@ class _Region:
             f = self.like.sample_trilinear(xyz)
             far = np.abs(f) >= self.like.background
             return np.where(far, np.copysign(np.inf, f), f)
+        assert self.world_box is not None  # set whenever there is no like (see __init__)
         return box_sdf(xyz, *self.world_box)
 
     def member(self, ijk: np.ndarray) -> np.ndarray:
@@ -144,6 +145,7 @@ class _Region:
             apart = np.any((thi < blo) | (tlo > bhi), axis=1)
             inside = self.like.sample_trilinear(centre) < 0
             return np.where(apart, np.where(inside, -1, 1), 0)
+        assert self.world_box is not None
         f = box_sdf(centre, *self.world_box)
         band = self.grid.background if self.cut is Cut.CLOSED else 0.0
         return np.where(f + radius <= -band, -1, np.where(f - radius >= band, 1, 0))
@@ -154,7 +156,8 @@ class _Region:
 _RIM_ITERATIONS = 24
 
 
-def _outside_box_cut(grid: Grid, ijk: np.ndarray, phi: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+def _outside_box_cut(grid: Grid, ijk: np.ndarray, phi: np.ndarray, lo: np.ndarray,
+                     hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Distance (M,) from voxels outside both the level set's interior A and the box B
     to ``A & B``: the nearest of its closest-point candidates, each kept only where it
     lies on the solid. On the surface inside the box (``phi``, when the surface point
@@ -341,12 +344,9 @@ def _clip(grid: Grid, *, bbox, like, cut) -> tuple[Grid, int]:
                 new_leaves.append((o[x], np.broadcast_to(val[x].astype(grid.dtype)[:, None, None, None],
                                                          (m, 8, 8, 8)).copy(),
                                    np.broadcast_to(act[x][:, None, None, None], (m, 8, 8, 8)).copy()))
-    origins = [grid.leaf_origins.astype(np.int64)] + [n[0] for n in new_leaves]
-    values = [grid.leaf_values] + [n[1] for n in new_leaves]
-    actives = [grid.leaf_active] + [n[2] for n in new_leaves]
-    origins = np.concatenate(origins)
-    values = np.concatenate(values)
-    actives = np.concatenate(actives)
+    origins = np.concatenate([grid.leaf_origins.astype(np.int64)] + [n[0] for n in new_leaves])
+    values = np.concatenate([grid.leaf_values] + [n[1] for n in new_leaves])
+    actives = np.concatenate([grid.leaf_active] + [n[2] for n in new_leaves])
     # Leaves the region holds whole keep their values and states; leaves it misses go;
     # only the leaves the cut crosses are worked voxel by voxel.
     c = region.classify(origins, 8)

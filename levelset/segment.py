@@ -181,9 +181,9 @@ def _interior_components(grid: Grid, tree: _Tree):
                 m[m] = tneg[t[m]]
                 src.append(n_lab + rep[m])
                 dst.append(n_lab + t[m])
-    src = np.concatenate(src) if src else np.zeros(0, np.int64)
-    dst = np.concatenate(dst) if dst else np.zeros(0, np.int64)
-    cc = _union_find(n_nodes, src.astype(np.int64), dst.astype(np.int64))
+    a = np.concatenate(src).astype(np.int64) if src else np.zeros(0, np.int64)
+    b = np.concatenate(dst).astype(np.int64) if dst else np.zeros(0, np.int64)
+    cc = _union_find(n_nodes, a, b)
     # Renumber the components that hold an interior node 0..n-1, by first node.
     interior = np.concatenate([np.ones(n_lab, bool), tneg])
     uniq, first = np.unique(cc[interior], return_index=True)
