@@ -115,6 +115,22 @@ class _Region:
         assert self.world_box is not None  # set whenever there is no like (see __init__)
         return box_sdf(xyz, *self.world_box)
 
+    def sdf_leaves(self, origins: np.ndarray) -> np.ndarray:
+        """:meth:`sdf` at every voxel of the leaves at ``origins``, (n * 512,) in leaf
+        order; for a box on axis-aligned voxels, axis by axis (no point list)."""
+        t = self.grid.transform
+        if self.like is not None or not t.is_scale_translate:
+            return self.sdf((origins[:, None, :] + LEAF_OFFSETS[None]).reshape(-1, 3))
+        assert self.world_box is not None
+        lo, hi = self.world_box
+        c, e = 0.5 * (lo + hi), 0.5 * (hi - lo)
+        k = np.arange(8)
+        q = [np.abs(t.linear[a, a] * (origins[:, a, None] + k) + t.translation[a] - c[a]) - e[a] for a in range(3)]
+        qx, qy, qz = q[0][:, :, None, None], q[1][:, None, :, None], q[2][:, None, None, :]
+        outside = np.sqrt(np.maximum(qx, 0) ** 2 + np.maximum(qy, 0) ** 2 + np.maximum(qz, 0) ** 2)
+        inside = np.minimum(np.maximum(np.maximum(qx, qy), qz), 0.0)
+        return (outside + inside).reshape(-1)
+
     def member(self, ijk: np.ndarray) -> np.ndarray:
         """Voxels inside the region (``openvdb``)."""
         if self.index_box is not None:
@@ -179,16 +195,25 @@ def _outside_box_cut(grid: Grid, ijk: np.ndarray, phi: np.ndarray, lo: np.ndarra
     cb = np.clip(x, lo, hi)
     ok = grid.sample_trilinear(cb) <= 0.0
     best = np.where(ok, np.minimum(best, np.linalg.norm(x - cb, axis=1)), best)
-    # On the rim of each face.
+    # On the rim of a face. Only where neither candidate above holds (either is then
+    # the distance: it equals the lower bound max(phi, f)), and only the faces the voxel
+    # lies beyond (a face it lies inside of is farther than the surface or the box).
+    todo = ~np.isfinite(best)
     for axis in range(3):
         other = [d for d in range(3) if d != axis]
-        for plane in (lo[axis], hi[axis]):
-            p = x.copy()
+        for plane, beyond in ((lo[axis], x[:, axis] < lo[axis]), (hi[axis], x[:, axis] > hi[axis])):
+            sel = np.flatnonzero(todo & beyond)
+            if not sel.size:
+                continue
+            xs = x[sel]
+            p = xs.copy()
             p[:, axis] = plane
             p[:, other] = np.clip(p[:, other], lo[other], hi[other])
+            live = np.arange(len(sel))  # points still moving
             for _ in range(_RIM_ITERATIONS):
-                fp = grid.sample_trilinear(p)
-                g = grid.gradient(p)
+                q, xq = p[live], xs[live]
+                fp = grid.sample_trilinear(q)
+                g = grid.gradient(q)
                 g[:, axis] = 0.0
                 g2 = np.einsum("mc,mc->m", g, g)
                 good = g2 > 0
@@ -197,20 +222,24 @@ def _outside_box_cut(grid: Grid, ijk: np.ndarray, phi: np.ndarray, lo: np.ndarra
                 t = np.zeros_like(g)
                 t[:, other[0]], t[:, other[1]] = -g[:, other[1]], g[:, other[0]]  # along the rim
                 t /= np.sqrt(g2)[:, None]
-                along = (np.einsum("mc,mc->m", x - p, t))[:, None] * t
+                along = (np.einsum("mc,mc->m", xq - q, t))[:, None] * t
                 step = onto + along
                 size = np.linalg.norm(step, axis=1)
                 step *= np.minimum(1.0, 0.5 * h / np.maximum(size, 1e-300))[:, None]
-                p = np.where(good[:, None], p + step, p)
-                p[:, other] = np.clip(p[:, other], lo[other], hi[other])
+                q = np.where(good[:, None], q + step, q)
+                q[:, other] = np.clip(q[:, other], lo[other], hi[other])
+                p[live] = q
+                live = live[good & (size >= 1e-6 * h)]
+                if not live.size:
+                    break
             on = np.abs(grid.sample_trilinear(p)) < 1e-4 * h
-            best = np.where(on, np.minimum(best, np.linalg.norm(x - p, axis=1)), best)
+            best[sel] = np.where(on, np.minimum(best[sel], np.linalg.norm(xs - p, axis=1)), best[sel])
     # Where the rims meet the box's edges (a rim search stops at a face's border).
     v = _edge_crossings(grid, lo, hi)
-    if len(v):
-        for i in range(0, len(x), 4096):
-            d = np.linalg.norm(x[i:i + 4096, None, :] - v[None], axis=2).min(1)
-            best[i:i + 4096] = np.minimum(best[i:i + 4096], d)
+    rest = np.flatnonzero(todo)
+    for i in range(0, rest.size if len(v) else 0, 2048):
+        r = rest[i:i + 2048]
+        best[r] = np.minimum(best[r], np.linalg.norm(x[r, None, :] - v[None], axis=2).min(1))
     found = np.isfinite(best)
     return np.where(found, best, phi), found
 
@@ -359,7 +388,7 @@ def _clip(grid: Grid, *, bbox, like, cut) -> tuple[Grid, int]:
     v = values[part].reshape(-1).astype(np.float64)
     bound = 0
     if cut is Cut.CLOSED:
-        f = region.sdf(ijk)
+        f = region.sdf_leaves(origins[part])
         u = np.maximum(v, f)
         wedge = np.flatnonzero((v > 0) & (f > 0) & (u < bg))
         if region.world_box is not None and wedge.size:
