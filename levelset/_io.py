@@ -20,7 +20,7 @@ from distmap.errors import InputError, InvalidInputError
 from distmap.formats.grid import Grid, GridClass, GridSet
 
 __all__ = ["HISTORY_KEY", "pick_level_set", "history_of", "with_history", "replace_grids",
-           "check_not_empty", "Outcome", "run_operation"]
+           "check_not_empty", "read_level_set", "Outcome", "run_operation"]
 
 #: Metadata key of a grid's operation history (a JSON list).
 HISTORY_KEY = "distmap_history"
@@ -108,6 +108,21 @@ def check_not_empty(results: Sequence[Grid], *, what: str, op: str) -> None:
     for g in results:
         if g.active_voxels == 0:
             raise InvalidInputError(f"{what}: {op} empties grid {g.name!r} (no active voxel left)")
+
+
+def read_level_set(path, name: str | None = None) -> Grid:
+    """The level set of a second input file (CSG's B, ``--like``...): read it and pick
+    its grid as :func:`pick_level_set` does, every error naming ``path``.
+
+    Raises
+    ------
+    InputError
+        If the file cannot be read, has no such grid, or the grid is not a level set
+        (a fog volume is refused) or is empty.
+    """
+    from distmap.converters.dispatch import read_path
+
+    return pick_level_set(read_path(path), name, what=str(path))
 
 
 @dataclass(frozen=True)

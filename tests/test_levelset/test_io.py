@@ -104,3 +104,17 @@ def test_every_command_checks_its_output_before_work(argv, two_grids, tmp_path, 
     assert main([argv[0], str(two_grids), *argv[1:], "-o", str(tmp_path / "no" / "dir" / "o.vdb")]) == 2
     assert not (tmp_path / "out.txt").exists()
     assert read_path(two_grids)["surface"].active_voxels > 0
+
+
+def test_read_level_set_names_the_second_file(tmp_path):
+    good = tmp_path / "b.vdb"
+    write_path(good, GridSet([dense_sphere_grid(radius=1.0, voxel_size=0.1)]))
+    from distmap.levelset._io import read_level_set
+
+    assert read_level_set(good).name == "surface"
+    fog = tmp_path / "fog.vdb"
+    write_path(fog, GridSet([to_fog(dense_sphere_grid(radius=1.0, voxel_size=0.1))]))
+    with pytest.raises(InvalidInputError, match=rf"^{fog}: no level set to work on; grids: density \(fog_volume\)"):
+        read_level_set(fog)
+    with pytest.raises(InvalidInputError, match=rf"^{fog}: grid 'density' is a fog_volume, not a level set"):
+        read_level_set(fog, "density")
