@@ -407,7 +407,7 @@ def _clip(grid: Grid, *, bbox, like, cut) -> tuple[Grid, int]:
         out_v[part] = np.where(inside, v, bg).astype(grid.dtype).reshape(-1, 8, 8, 8)
     act[part] = a.reshape(-1, 8, 8, 8)
     # A leaf with nothing active and nothing inside is background: drop it.
-    keep = act.reshape(len(origins), -1).any(1) | (out_v.reshape(len(origins), -1) < 0).any(1)
+    keep = act.reshape(len(origins), 512).any(1) | (out_v.reshape(len(origins), 512) < 0).any(1)
     if keep_tiles:
         to, tl, tv, ta = (np.concatenate(z) for z in zip(*keep_tiles))
     else:

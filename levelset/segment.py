@@ -204,15 +204,15 @@ def _surface_samples(grid: Grid, origins: np.ndarray, values: np.ndarray, label:
     """
     from distmap.formats.grid import LEAF_OFFSETS
 
-    n, x = np.nonzero(label.reshape(len(origins), -1) >= 0)
+    n, x = np.nonzero(label.reshape(len(origins), 512) >= 0)
     ijk = origins[n] + LEAF_OFFSETS[x]
     near = np.zeros(len(ijk), bool)
     for axis in range(3):
         for sign in (1, -1):
             near |= grid.values_at_ijk(ijk + sign * _E[axis]) >= 0
     ijk = ijk[near]
-    phi = values.reshape(len(origins), -1)[n[near], x[near]].astype(np.float64)
-    piece = label.reshape(len(origins), -1)[n[near], x[near]]
+    phi = values.reshape(len(origins), 512)[n[near], x[near]].astype(np.float64)
+    piece = label.reshape(len(origins), 512)[n[near], x[near]]
     xyz = grid.transform.index_to_world(ijk)
     g = grid.gradient(xyz)
     norm = np.linalg.norm(g, axis=1)
@@ -275,7 +275,7 @@ def _revalue(grid: Grid, tree: _Tree, comp, origins, offs, leaf_of, comp_of, con
     near = tree.leaf((origins[np.unique(hl)][:, None, :] + offs[None]).reshape(-1, 3))
     near = np.unique(near[near >= 0])
     cp, sp = _surface_samples(grid, origins[near], values[near], comp[near])
-    pr, x = np.nonzero(comp[hl].reshape(len(hl), -1) != hk[:, None])
+    pr, x = np.nonzero(comp[hl].reshape(len(hl), 512) != hk[:, None])
     piece = hk[pr]
     ijk = origins[hl[pr]] + LEAF_OFFSETS[x]
     # Voxels beyond the band's reach of the piece's index box are outside its band.
@@ -285,7 +285,7 @@ def _revalue(grid: Grid, tree: _Tree, comp, origins, offs, leaf_of, comp_of, con
     d[pr[~keep], x[~keep]] = np.inf
     pr, x, piece, ijk = pr[keep], x[keep], piece[keep], ijk[keep]
     pts = grid.transform.index_to_world(ijk)
-    phi = values[hl[pr]].reshape(len(pr), -1)[np.arange(len(pr)), x].astype(np.float64)
+    phi = values[hl[pr]].reshape(len(pr), 512)[np.arange(len(pr)), x].astype(np.float64)
     out = np.full(len(pr), np.inf)
     if len(cp):
         # Nearest sample of the voxel's own piece: a fourth coordinate keeps pieces apart.
@@ -323,9 +323,9 @@ def _piece_boxes(grid: Grid, comp: np.ndarray, tile_comp: np.ndarray, n: int):
 
     lo = np.full((n, 3), np.iinfo(np.int64).max, np.int64)
     hi = np.full((n, 3), np.iinfo(np.int64).min, np.int64)
-    li, x = np.nonzero(comp.reshape(len(comp), -1) >= 0)
+    li, x = np.nonzero(comp.reshape(len(comp), 512) >= 0)
     ijk = grid.leaf_origins[li].astype(np.int64) + LEAF_OFFSETS[x]
-    c = comp.reshape(len(comp), -1)[li, x]
+    c = comp.reshape(len(comp), 512)[li, x]
     t = np.flatnonzero(tile_comp >= 0)
     span = np.array([0, 8, 128, 4096], np.int64)[grid.tile_levels[t]]
     to = grid.tile_origins[t].astype(np.int64)
@@ -418,8 +418,8 @@ def segment(grid: Grid) -> Segments:
         if hard.any():
             dk = hard_d[hard_start[k]:hard_start[k + 1]]  # (hard leaves of k, 512), NaN: this piece's
             redo = ~np.isnan(dk)
-            vh = v[hard].reshape(len(dk), -1)
-            ah = a[hard].reshape(len(dk), -1)
+            vh = v[hard].reshape(len(dk), 512)
+            ah = a[hard].reshape(len(dk), 512)
             vh[redo] = np.minimum(dk[redo], bg).astype(grid.dtype)
             ah[redo] = dk[redo] < bg
             v[hard] = vh.reshape(-1, 8, 8, 8)
@@ -428,7 +428,7 @@ def segment(grid: Grid) -> Segments:
         other = (~mine) & (v < 0)
         v[other] = dt(bg)
         a[other] = False
-        keep = a.reshape(len(leaves), -1).any(1) | mine.reshape(len(leaves), -1).any(1)
+        keep = a.reshape(len(leaves), 512).any(1) | mine.reshape(len(leaves), 512).any(1)
         tsel = tile_comp == k
         g = Grid(
             origins[leaves][keep], v[keep], a[keep], transform=grid.transform, background=bg,

@@ -145,3 +145,13 @@ def test_cli_segment_writes_every_piece(tmp_path, capsys):
     hist = json.loads(got["surface_1"].metadata["distmap_history"])[-1]
     assert hist == {"op": "segment", "source": "surface", "piece": 1, "pieces": 2,
                     "interior_voxels": summary["interior_voxels"][1]}
+
+
+def test_segment_joins_tiles_of_every_level():
+    # Interior tiles at 8^3, 128^3 and 4096^3, touching or not, and a leaf: the pieces
+    # are the face-connected groups, largest first (a root tile is 4096^3 voxels).
+    from tests.test_levelset.test_fog import _tile_zoo
+
+    pieces = segment(_tile_zoo())
+    assert pieces.interior_voxels == (4096**3, 128**3 + 8**3, 128**3, 8**3, 4 * 64)
+    assert [(p.leaf_count, p.tile_count) for p in pieces] == [(0, 1), (0, 2), (0, 1), (0, 1), (1, 0)]
