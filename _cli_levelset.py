@@ -9,9 +9,7 @@ below. Handlers get the parsed ``args`` and return the exit code, as ``cli``'s o
 from __future__ import annotations
 
 import argparse
-import json
 from collections.abc import Callable
-from pathlib import Path
 
 __all__ = ["add_commands", "COMMANDS"]
 
@@ -33,24 +31,6 @@ def add_commands(sub, *, output_flags: Callable[[argparse.ArgumentParser], None]
     _add_fog(sub, output_flags)
     _add_segment(sub, output_flags)
     _add_clip(sub, output_flags)
-
-
-def _positive(text: str) -> float:
-    """A finite positive number (a world distance, in the grid's units)."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
-    if not 0 < v < float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a finite positive number, got {text!r}")
-    return v
-
-
-def run(path, output, operation, *, op: str, grid=None) -> dict:
-    """:func:`distmap.levelset._io.run_operation`, imported when a command runs."""
-    from distmap.levelset._io import run_operation
-
-    return run_operation(path, output, operation, op=op, grid=grid)
 
 
 # -- csg -------------------------------------------------------------------------------
@@ -98,6 +78,24 @@ def _add_mesh(sub, output_flags) -> None:
 # -- fog -------------------------------------------------------------------------------
 
 
+def _distance_arg(text: str) -> float:
+    """A finite positive number (a world distance, in the grid's units)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}") from None
+    if not 0 < v < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite positive number, got {text!r}")
+    return v
+
+
+def _run_op(path, output, operation, *, op: str, grid=None) -> dict:
+    """:func:`distmap.levelset._io.run_operation`, imported when a command runs."""
+    from distmap.levelset._io import run_operation
+
+    return run_operation(path, output, operation, op=op, grid=grid)
+
+
 FOG_EXAMPLES = """examples:
   distmap fog bunny.vdb -o bunny_fog.vdb                # grid 'density', class fog_volume
   distmap fog bunny.vdb -o both.vdb --keep              # density beside the level set
@@ -106,25 +104,30 @@ FOG_EXAMPLES = """examples:
 """
 
 #: Output suffixes of the grid-writing level-set commands (every format distmap writes).
-GRID_SUFFIXES = (".vdb", ".nvdb", ".npz", ".nrrd", ".nii", ".nii.gz")
+GRID_OUTPUT_SUFFIXES = (".vdb", ".nvdb", ".npz", ".nrrd", ".nii", ".nii.gz")
 
 
-def _common(p, output_flags, *, grid_help="the level set to work on (default: 'surface', else the first level set)"):
+def _grid_flags(p, output_flags, *, grid_help="the level set to work on (default: 'surface', else the first level set)"):
     """Flags every grid-to-grid level-set command takes: -o, --grid, --json, --parents/--overwrite."""
+    from pathlib import Path
+
     p.add_argument("-o", "--output", type=Path, required=True, help="output .vdb, .nvdb, .npz, .nrrd, .nii[.gz]")
     p.add_argument("--grid", default=None, metavar="NAME", help=grid_help)
     p.add_argument("--json", action="store_true", help="print what was done (grids, voxels, times) as JSON")
     output_flags(p)
 
 
-def _check_out(args, *inputs) -> None:
+def _check_grid_output(args, *inputs) -> None:
     from distmap.formats._atomic import check_output
 
-    check_output(args.output, suffixes=GRID_SUFFIXES, inputs=[args.input, *inputs],
+    check_output(args.output, suffixes=GRID_OUTPUT_SUFFIXES, inputs=[args.input, *inputs],
                  overwrite=args.overwrite, parents=args.parents, what="-o")
 
 
-def _report(args, summary: dict, line: str) -> int:
+def _report_op(args, summary: dict, line: str) -> int:
+    """Print the summary (``--json``) or a line and the time; exit code 0."""
+    import json
+
     if args.json:
         print(json.dumps(summary, indent=2, default=str))
     elif args.verbosity > 0:
@@ -134,11 +137,13 @@ def _report(args, summary: dict, line: str) -> int:
 
 
 def _add_fog(sub, output_flags) -> None:
+    from pathlib import Path
+
     p = sub.add_parser("fog", help="level set to fog volume (OpenVDB's sdfToFogVolume): grid 'density'",
                        epilog=FOG_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("input", type=Path, help="a .vdb, .nvdb or .npz holding a level set")
-    _common(p, output_flags)
-    p.add_argument("--cutoff", type=_positive, default=None, metavar="D",
+    _grid_flags(p, output_flags)
+    p.add_argument("--cutoff", type=_distance_arg, default=None, metavar="D",
                    help="world distance inside the surface where the density reaches 1 "
                         "(default and at most: the interior band width)")
     p.add_argument("--keep", action="store_true", help="keep the level set beside the density grid")
@@ -149,11 +154,11 @@ def _cmd_fog(args) -> int:
     from distmap.levelset.fog import FOG_NAME
     from distmap.levelset.fog import fog_operation
 
-    _check_out(args)
-    summary = run(args.input, args.output, fog_operation(cutoff=args.cutoff, keep=args.keep), op="fog",
+    _check_grid_output(args)
+    summary = _run_op(args.input, args.output, fog_operation(cutoff=args.cutoff, keep=args.keep), op="fog",
                   grid=args.grid)
     g = summary["grids"][0]
-    return _report(args, summary, f"{FOG_NAME}: fog volume, {g['active_voxels']:,} active voxels "
+    return _report_op(args, summary, f"{FOG_NAME}: fog volume, {g['active_voxels']:,} active voxels "
                                   f"(ramp over {summary['cutoff']:g} inside)")
 
 
@@ -167,20 +172,22 @@ SEGMENT_EXAMPLES = """examples:
 
 
 def _add_segment(sub, output_flags) -> None:
+    from pathlib import Path
+
     p = sub.add_parser("segment", help="one level set per connected piece of the interior, largest first",
                        epilog=SEGMENT_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("input", type=Path, help="a .vdb, .nvdb or .npz holding a level set")
-    _common(p, output_flags)
+    _grid_flags(p, output_flags)
     COMMANDS["segment"] = _cmd_segment
 
 
 def _cmd_segment(args) -> int:
     from distmap.levelset.segment import segment_operation
 
-    _check_out(args)
-    summary = run(args.input, args.output, segment_operation(), op="segment", grid=args.grid)
+    _check_grid_output(args)
+    summary = _run_op(args.input, args.output, segment_operation(), op="segment", grid=args.grid)
     names = ", ".join(g["name"] for g in summary["grids"][:5]) + (", ..." if summary["pieces"] > 5 else "")
-    return _report(args, summary, f"{summary['pieces']} piece(s): {names}")
+    return _report_op(args, summary, f"{summary['pieces']} piece(s): {names}")
 
 
 # -- clip ------------------------------------------------------------------------------
@@ -194,6 +201,8 @@ CLIP_EXAMPLES = """examples:
 
 
 def _add_clip(sub, output_flags) -> None:
+    from pathlib import Path
+
     p = sub.add_parser("clip", help="keep the part of a level set inside a box or another grid",
                        epilog=CLIP_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("input", type=Path, help="a .vdb, .nvdb or .npz holding a level set")
@@ -206,20 +215,20 @@ def _add_clip(sub, output_flags) -> None:
     p.add_argument("--cut", default="closed", metavar="MODE",
                    help="closed (default: the cut face is a surface with a distance band, a valid level set) "
                         "or openvdb (values kept inside, background outside, as vdb_tool -clip)")
-    _common(p, output_flags)
+    _grid_flags(p, output_flags)
     COMMANDS["clip"] = _cmd_clip
 
 
 def _cmd_clip(args) -> int:
     from distmap.levelset.clip import clip_operation
 
-    _check_out(args, *([args.like] if args.like is not None else []))
+    _check_grid_output(args, *([args.like] if args.like is not None else []))
     like = None
     if args.like is not None:
         from distmap.levelset.clip import read_like
 
         like = read_like(args.like, grid=args.like_grid)
-    summary = run(args.input, args.output, clip_operation(bbox=args.bbox, like=like, cut=args.cut),
+    summary = _run_op(args.input, args.output, clip_operation(bbox=args.bbox, like=like, cut=args.cut),
                   op="clip", grid=args.grid)
     g = summary["grids"][0]
-    return _report(args, summary, f"{g['name']}: clipped ({summary['cut']} cut), {g['active_voxels']:,} active voxels")
+    return _report_op(args, summary, f"{g['name']}: clipped ({summary['cut']} cut), {g['active_voxels']:,} active voxels")
