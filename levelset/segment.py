@@ -317,21 +317,24 @@ def _revalue(grid: Grid, tree: _Tree, comp, origins, offs, leaf_of, comp_of, con
     return d, start, projected
 
 
-def _piece_boxes(grid: Grid, comp: np.ndarray, tile_comp: np.ndarray, n: int):
-    """Inclusive index boxes (n, 3) lo and hi of each piece's interior voxels and tiles."""
-    from distmap.formats.grid import LEAF_OFFSETS
-
+def _piece_boxes(grid: Grid, comp: np.ndarray, tile_comp: np.ndarray, n: int, leaf_of: np.ndarray,
+                 comp_of: np.ndarray):
+    """Inclusive index boxes (n, 3) lo and hi of each piece's interior voxels and tiles;
+    ``leaf_of``, ``comp_of`` list the (leaf, piece) pairs that hold interior voxels."""
     lo = np.full((n, 3), np.iinfo(np.int64).max, np.int64)
     hi = np.full((n, 3), np.iinfo(np.int64).min, np.int64)
-    li, x = np.nonzero(comp.reshape(len(comp), 512) >= 0)
-    ijk = grid.leaf_origins[li].astype(np.int64) + LEAF_OFFSETS[x]
-    c = comp.reshape(len(comp), 512)[li, x]
+    m = comp[leaf_of] == comp_of[:, None, None, None]  # (P, 8, 8, 8)
+    o = grid.leaf_origins[leaf_of].astype(np.int64)
+    for d in range(3):
+        line = m.any(axis=tuple(a for a in (1, 2, 3) if a != d + 1))  # (P, 8) along axis d
+        first = np.argmax(line, axis=1)
+        last = 7 - np.argmax(line[:, ::-1], axis=1)
+        np.minimum.at(lo[:, d], comp_of, o[:, d] + first)
+        np.maximum.at(hi[:, d], comp_of, o[:, d] + last)
     t = np.flatnonzero(tile_comp >= 0)
     span = np.array([0, 8, 128, 4096], np.int64)[grid.tile_levels[t]]
     to = grid.tile_origins[t].astype(np.int64)
     for d in range(3):
-        np.minimum.at(lo[:, d], c, ijk[:, d])
-        np.maximum.at(hi[:, d], c, ijk[:, d])
         np.minimum.at(lo[:, d], tile_comp[t], to[:, d])
         np.maximum.at(hi[:, d], tile_comp[t], to[:, d] + span - 1)
     return lo, hi
@@ -376,6 +379,7 @@ def segment(grid: Grid) -> Segments:
     flat = comp.reshape(n_leaf, -1)
     li, ci = np.nonzero(flat >= 0)
     pairs = np.unique(li * n + flat[li, ci])
+    box_lo, box_hi = _piece_boxes(grid, comp, tile_comp, n, pairs // n, pairs % n)
     # Interior tiles also reach the leaves next to them.
     origins = grid.leaf_origins.astype(np.int64)
     reach = max(1, math.ceil((grid.half_width + 1.0) / 8.0))
@@ -390,7 +394,6 @@ def segment(grid: Grid) -> Segments:
     leaf_of, comp_of = pairs // n, pairs % n
     # Keep a leaf for a piece only when it lies within the band's reach of the piece's
     # index box (a small piece does not reach all 26 neighbours of its leaf).
-    box_lo, box_hi = _piece_boxes(grid, comp, tile_comp, n)
     gap = np.maximum(box_lo[comp_of] - (origins[leaf_of] + 7), origins[leaf_of] - box_hi[comp_of]).max(1)
     near = gap <= grid.half_width + 1.0
     leaf_of, comp_of = leaf_of[near], comp_of[near]
