@@ -220,15 +220,14 @@ def _add_clip(sub, output_flags) -> None:
 
 
 def _cmd_clip(args) -> int:
-    from distmap.levelset.clip import clip_operation
+    from distmap.choices import coerce_choice
+    from distmap.levelset.clip import Cut, clip_operation, read_like
 
+    cut = coerce_choice(Cut, args.cut, "--cut")  # options first, before any file is read
+    clip_operation(bbox=args.bbox, cut=cut)
     _check_grid_output(args, *([args.like] if args.like is not None else []))
-    like = None
-    if args.like is not None:
-        from distmap.levelset.clip import read_like
-
-        like = read_like(args.like, grid=args.like_grid)
-    summary = _run_op(args.input, args.output, clip_operation(bbox=args.bbox, like=like, cut=args.cut),
-                  op="clip", grid=args.grid)
+    like = None if args.like is None else read_like(args.like, grid=args.like_grid)
+    summary = _run_op(args.input, args.output, clip_operation(bbox=args.bbox, like=like, cut=cut),
+                      op="clip", grid=args.grid)
     g = summary["grids"][0]
     return _report_op(args, summary, f"{g['name']}: clipped ({summary['cut']} cut), {g['active_voxels']:,} active voxels")

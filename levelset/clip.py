@@ -64,6 +64,18 @@ def box_sdf(xyz: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     return outside + inside
 
 
+def _check_bbox(bbox) -> np.ndarray:
+    """``bbox`` as (6,) float64 ``x0 y0 z0 x1 y1 z1``, or InvalidInputError."""
+    try:
+        b = np.asarray(bbox, dtype=np.float64).reshape(6)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"bbox must be six numbers x0 y0 z0 x1 y1 z1, got {bbox!r}") from None
+    if not np.all(np.isfinite(b)) or np.any(b[:3] > b[3:]):
+        raise InvalidInputError(f"bbox must be six finite numbers with x0 <= x1, y0 <= y1, z0 <= z1, got "
+                                f"{b.tolist()}")
+    return b
+
+
 class _Region:
     """A clip region: per-voxel values and a whole-tile classification."""
 
@@ -330,14 +342,7 @@ def _clip(grid: Grid, *, bbox, like, cut) -> tuple[Grid, int]:
     if (bbox is None) == (like is None):
         raise InvalidInputError("give a box (bbox) or a grid (like) to clip against, one of them")
     if bbox is not None:
-        try:
-            b = np.asarray(bbox, dtype=np.float64).reshape(6)
-        except (TypeError, ValueError):
-            raise InvalidInputError(f"bbox must be six numbers x0 y0 z0 x1 y1 z1, got {bbox!r}") from None
-        if not np.all(np.isfinite(b)) or np.any(b[:3] > b[3:]):
-            raise InvalidInputError(f"bbox must be six finite numbers with x0 <= x1, y0 <= y1, z0 <= z1, got "
-                                    f"{b.tolist()}")
-        bbox = b
+        bbox = _check_bbox(bbox)
     elif not isinstance(like, Grid):
         raise InvalidInputError(f"like must be a Grid, got {type(like).__name__}")
     region = _Region(grid, bbox=bbox, like=like, cut=cut)
@@ -450,8 +455,11 @@ def read_like(path, *, grid: str | None = None) -> Grid:
 
 
 def clip_operation(*, bbox=None, like: Grid | None = None, cut: Cut | str = Cut.CLOSED):
-    """The ``distmap clip`` step for :func:`~distmap.levelset._io.run_operation`."""
+    """The ``distmap clip`` step for :func:`~distmap.levelset._io.run_operation` (its
+    options checked now, before any grid is read)."""
     cut = coerce_choice(Cut, cut, "--cut")
+    if bbox is not None:
+        bbox = _check_bbox(bbox)
 
     def run(grid: Grid, grids: GridSet) -> Outcome:
         out, bound = _clip(grid, bbox=bbox, like=like, cut=cut)

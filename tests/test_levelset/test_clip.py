@@ -197,3 +197,18 @@ def test_a_box_that_holds_only_exterior_band_is_an_empty_result(cut):
     # Just outside the sphere: band voxels (phi in 0..3 voxels), no interior.
     with pytest.raises(InvalidInputError, match="nothing inside the clip region"):
         clip(a, bbox=(1.05, -0.2, -0.2, 1.25, 0.2, 0.2), cut=cut)
+
+
+def test_cli_clip_bad_options(tmp_path, capsys):
+    a = dense_sphere_grid(radius=1.0, voxel_size=0.1)
+    path = tmp_path / "a.vdb"
+    write_path(path, GridSet([a]))
+    out = tmp_path / "c.vdb"
+    assert main(["clip", str(path), "--bbox", *map(str, BOX), "--cut", "round", "-o", str(out)]) == 2
+    assert "--cut must be one of closed, openvdb, got 'round'" in capsys.readouterr().err
+    assert main(["clip", str(path), "--bbox", "1", "0", "0", "0", "1", "1", "-o", str(out)]) == 2
+    assert "x0 <= x1" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as e:  # both regions: argparse refuses, exit 2
+        main(["clip", str(path), "--bbox", *map(str, BOX), "--like", str(path), "-o", str(out)])
+    assert e.value.code == 2
+    assert not out.exists()
