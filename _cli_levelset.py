@@ -107,7 +107,8 @@ FOG_EXAMPLES = """examples:
 GRID_OUTPUT_SUFFIXES = (".vdb", ".nvdb", ".npz", ".nrrd", ".nii", ".nii.gz")
 
 
-def _grid_flags(p, output_flags, *, grid_help="the level set to work on (default: 'surface', else the first level set)"):
+def _grid_flags(p, output_flags,
+                *, grid_help="the level set to work on (default: 'surface', else the first level set)"):
     """Flags every grid-to-grid level-set command takes: -o, --grid, --json, --parents/--overwrite."""
     from pathlib import Path
 
@@ -147,18 +148,19 @@ def _add_fog(sub, output_flags) -> None:
                    help="world distance inside the surface where the density reaches 1 "
                         "(default and at most: the interior band width)")
     p.add_argument("--keep", action="store_true", help="keep the level set beside the density grid")
+    p.add_argument("--name", default="density", metavar="NAME",
+                   help="name of the fog grid (default 'density', what Houdini and Blender read)")
     COMMANDS["fog"] = _cmd_fog
 
 
 def _cmd_fog(args) -> int:
-    from distmap.levelset.fog import FOG_NAME
     from distmap.levelset.fog import fog_operation
 
     _check_grid_output(args)
-    summary = _run_op(args.input, args.output, fog_operation(cutoff=args.cutoff, keep=args.keep), op="fog",
-                  grid=args.grid)
+    step = fog_operation(cutoff=args.cutoff, keep=args.keep, name=args.name)
+    summary = _run_op(args.input, args.output, step, op="fog", grid=args.grid)
     g = summary["grids"][0]
-    return _report_op(args, summary, f"{FOG_NAME}: fog volume, {g['active_voxels']:,} active voxels "
+    return _report_op(args, summary, f"{args.name}: fog volume, {g['active_voxels']:,} active voxels "
                                   f"(ramp over {summary['cutoff']:g} inside)")
 
 
@@ -230,4 +232,5 @@ def _cmd_clip(args) -> int:
     summary = _run_op(args.input, args.output, clip_operation(bbox=args.bbox, like=like, cut=cut),
                       op="clip", grid=args.grid)
     g = summary["grids"][0]
-    return _report_op(args, summary, f"{g['name']}: clipped ({summary['cut']} cut), {g['active_voxels']:,} active voxels")
+    return _report_op(args, summary,
+                      f"{g['name']}: clipped ({summary['cut']} cut), {g['active_voxels']:,} active voxels")

@@ -10,7 +10,8 @@ CT scan (``CT_pitch.nii.gz`` converted by ``distmap convert``, its level set alo
 Every input is written once to ``--work``; both tools then read that same file.
 
 Timing: each command is started as a process (``subprocess``; start-up, reading and
-writing included; Python's bytecode cached, as for an installed distmap), A and B in turns (A B A B ...), ``--runs`` pairs; wall seconds by a
+writing included; Python's bytecode cached, as for an installed distmap), A and B in
+turns (A B A B ...), ``--runs`` pairs; wall seconds by a
 monotonic clock around the child, CPU seconds (user + system) from ``os.wait4``. The
 median of the pair ratios is reported. ``clip`` is timed both ways: ``--cut openvdb``
 (what ``vdb_tool -clip`` does, the pair compared) and the default ``closed`` cut.

@@ -169,15 +169,19 @@ def to_fog(grid: Grid, *, cutoff: float | None = None, name: str = FOG_NAME) -> 
     return with_history(fog, "fog", source=grid.name, cutoff=float(-cut))
 
 
-def fog_operation(*, cutoff: float | None = None, keep: bool = False):
+def fog_operation(*, cutoff: float | None = None, keep: bool = False, name: str = FOG_NAME):
     """The ``distmap fog`` step for :func:`~distmap.levelset._io.run_operation`: the
-    picked level set becomes ``density`` (kept beside it with ``keep``; a density grid
-    already in the file is replaced)."""
+    picked level set becomes the fog grid ``name`` (kept beside it with ``keep``). A
+    grid of that name already in the file (a scan's own density) is never replaced."""
 
     def run(grid: Grid, grids: GridSet) -> Outcome:
-        if grid.name == FOG_NAME and keep:
-            raise InvalidInputError(f"the level set is named {FOG_NAME!r}: --keep would need two grids of that name")
-        fog = to_fog(grid, cutoff=cutoff)
+        if name in grids and grids[name] is not grid:
+            raise InvalidInputError(f"already holds a grid named {name!r} ({grids[name].grid_class.value}): "
+                                    "name the fog grid otherwise (--name)")
+        if grid.name == name and keep:
+            raise InvalidInputError(f"the level set is named {name!r}: --keep needs another name for the fog "
+                                    "grid (--name)")
+        fog = to_fog(grid, cutoff=cutoff, name=name)
         used = history_of(fog)[-1]["cutoff"]
         return Outcome([fog], remove=() if keep else (grid.name,),
                        info={"cutoff": used, "density_voxels": fog.active_voxels})

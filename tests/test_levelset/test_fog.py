@@ -186,3 +186,20 @@ def test_openvdb_reads_the_fog_as_houdini_and_blender_expect(sphere_vdb, tmp_pat
         ours = read_path(fog)["density"]
         assert g["active_voxels"] == ours.active_voxels
         np.testing.assert_array_equal(z[f"g{k}_values"], ours.values_at_ijk(z[f"g{k}_ijk"]))
+
+
+def test_cli_fog_never_replaces_a_density_grid_already_there(tmp_path, capsys):
+    # A scan's file: its level set and its own density (raw intensities).
+    g = dense_sphere_grid(radius=1.0, voxel_size=0.1)
+    raw = Grid.from_dense(np.full((8, 8, 8), 7.0, np.float32), voxel_size=0.1, grid_class="fog_volume",
+                          name="density")
+    path = tmp_path / "scan.vdb"
+    write_path(path, GridSet([g, raw]))
+    out = tmp_path / "fog.vdb"
+    assert main(["fog", str(path), "-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and "already holds a grid named 'density'" in err and "--name" in err
+    assert not out.exists()
+    assert main(["fog", str(path), "-o", str(out), "--name", "ls_density", "-q"]) == 0
+    got = read_path(out)
+    assert set(got) == {"density", "ls_density"} and got["density"].value_range == (7.0, 7.0)
