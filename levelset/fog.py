@@ -5,8 +5,8 @@ Principled Volume read a float grid named ``density``): 1 deep inside, 0 outside
 linear ramp across the interior half of the narrow band::
 
     density = 0                 where phi > 0 (inactive)
-    density = phi / cutoff      where cutoff <= phi <= 0 (active where > 0)
-    density = 1                 inactive interior, as active tiles of 1
+    density = -phi / cutoff     where -cutoff <= phi <= 0 (active where above 0)
+    density = 1                 deeper inside, as active tiles of 1
 
 ``cutoff`` is the world distance inside the surface where the ramp reaches 1; by
 default the interior band width, i.e. the smallest value in the grid (``-background``
@@ -17,9 +17,10 @@ would leave ``phi / cutoff`` above 1 there: a density stays in [0, 1] here).
 The conversion follows ``openvdb::tools::sdfToFogVolume`` (``tools/LevelSetUtil.h``)
 step for step, tiles included, so the result is identical to ``vdb_tool -ls2fog`` on
 the same grid, to the bit: leaf values are ``phi * (1 / cutoff)`` in the grid's float
-type, a leaf with no density left is dropped, and an interior tile becomes an active
-tile of 1 where OpenVDB's tree walk reaches it (inside an 8^3 block's node that keeps
-a leaf, or, one level up, a 128^3 node whose origin voxel is inside, or a root tile).
+type (``cutoff`` negated, as OpenVDB holds it), a leaf with no density left is dropped, and an interior tile becomes an active
+tile of 1 where OpenVDB's tree walk reaches it: an 8^3 tile in a 128^3 node that keeps
+a leaf, a 128^3 slot (of a 4096^3 node that keeps a leaf) whose origin voxel is inside,
+a root tile. Interior tiles elsewhere are dropped, as OpenVDB drops them.
 
 Example
 -------
