@@ -213,7 +213,8 @@ def _add_clip(sub, output_flags) -> None:
                         help="world box to keep")
     region.add_argument("--like", type=Path, metavar="GRID",
                         help="a grid file: keep the inside of its level set, or else its active bounding box")
-    p.add_argument("--like-grid", default=None, metavar="NAME", help="the grid of --like to use (default its level set, else its first grid)")
+    p.add_argument("--like-grid", default=None, metavar="NAME",
+                   help="the grid of --like to use (default its level set, else its first grid)")
     p.add_argument("--cut", default="closed", metavar="MODE",
                    help="closed (default: the cut face is a surface with a distance band, a valid level set) "
                         "or openvdb (values kept inside, background outside, as vdb_tool -clip)")
