@@ -119,7 +119,7 @@ def _grid_flags(p, output_flags,
 
 
 def _check_grid_output(args, *inputs) -> None:
-    from distmap.formats._atomic import check_output
+    from distmap.formats.atomic import check_output
 
     check_output(args.output, suffixes=GRID_OUTPUT_SUFFIXES, inputs=[args.input, *inputs],
                  overwrite=args.overwrite, parents=args.parents, what="-o")
