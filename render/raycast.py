@@ -544,13 +544,18 @@ class _SurfaceSetup:
                 self.prox, self.plo, self.cell)
 
 
-def _render_surface(grid, camera: Camera, w: int, h: int, *, normals, sigma, isovalue, lights, material) -> np.ndarray:
+def _render_surface(grid, camera: Camera, w: int, h: int, *, normals, sigma, isovalue, lights, material,
+                    background) -> np.ndarray:
     """Surface render in one fused kernel (rays, trace, normals and shading per pixel):
-    the same result as :func:`trace_surface` followed by :func:`phong`."""
+    the same result as :func:`trace_surface` followed by :func:`phong`; the finished
+    (h, w, 3) float32 image over ``background`` ((3,) float64), or (h, w, 4) RGBA when it
+    is None."""
     setup = _SurfaceSetup.make(grid, normals=normals, sigma=sigma, isovalue=isovalue, step_scale=0.9,
                                relax=1.6, min_step_voxels=0.05, max_steps=4096, refine_iters=12)
     if setup.box is None:
-        return np.zeros((h * w, 4))
+        if background is None:
+            return np.zeros((h, w, 4), np.float32)
+        return np.broadcast_to(background.astype(np.float32), (h, w, 3)).copy()
     ld, lc = _light_arrays(lights)
     persp = camera.projection is Projection.PERSPECTIVE
     out = _k.render_surface(
@@ -559,8 +564,9 @@ def _render_surface(grid, camera: Camera, w: int, h: int, *, normals, sigma, iso
         *setup.trace_args(), setup.est, setup.sigma, field_sign(grid),
         np.ascontiguousarray(np.asarray(material.color, dtype=np.float64)), ld, lc,
         material.ka, material.kd, material.ks, material.shininess,
+        np.zeros(0) if background is None else np.ascontiguousarray(background, dtype=np.float64),
     )
-    return out.reshape(h * w, 4)
+    return out
 
 
 # -- volume mode helpers ----------------------------------------------------------------
@@ -774,8 +780,9 @@ def render_grid(grids_or_grid, *, size=(512, 512), mode: Mode | str | None = Non
 
     with stage(f"render: {mode.value}, {w}x{h} pixels"):
         if mode is Mode.SURFACE:
-            rgba = _render_surface(target, camera, w, h, normals=normals, sigma=sigma, isovalue=isovalue,
-                                   lights=lights, material=material)
+            # composited over the background in the kernel, as below
+            return _render_surface(target, camera, w, h, normals=normals, sigma=sigma, isovalue=isovalue,
+                                   lights=lights, material=material, background=bgc)
         else:
             rgba = _render_volume(
                 surface, dens, camera, w, h, est=est, sigma=sigma, lights=lights, material=material,

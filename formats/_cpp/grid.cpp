@@ -29,22 +29,28 @@ void check_points(size_t ndim, size_t cols, const char *name) {
     if (ndim != 2 || cols != 3) throw nb::value_error((std::string(name) + " must be (M, 3)").c_str());
 }
 
+// (M,) float64 of fn(point) for every row of (M, 3) points, on the kernel threads.
+template <typename P, typename Fn>
+nb::ndarray<nb::numpy, double> per_point(const In<P> &points, Fn fn) {
+    const int64_t m = points.shape(0);
+    auto out = new_array<double>({size_t(m)});
+    double *o = out.data();
+    const P *p = points.data();
+    {
+        nb::gil_scoped_release release;
+#pragma omp parallel for schedule(static)
+        for (int64_t q = 0; q < m; ++q) o[q] = fn(p + 3 * q);
+    }
+    return out;
+}
+
 template <typename T>
 nb::ndarray<nb::numpy, double> lookup_ijk(In<int64_t> ijk, In<int64_t> keys, In<T> values, In<int64_t> t1k,
                                           In<double> t1v, In<int64_t> t2k, In<double> t2v, In<int64_t> t3k,
                                           In<double> t3v, double background) {
     check_points(ijk.ndim(), ijk.shape(1), "ijk");
-    GridView<T> g = view(keys, values, t1k, t1v, t2k, t2v, t3k, t3v, background);
-    const int64_t m = ijk.shape(0);
-    auto out = new_array<double>({size_t(m)});
-    double *o = out.data();
-    const int64_t *p = ijk.data();
-    {
-        nb::gil_scoped_release release;
-#pragma omp parallel for schedule(static)
-        for (int64_t q = 0; q < m; ++q) o[q] = g.value(p[3 * q], p[3 * q + 1], p[3 * q + 2]);
-    }
-    return out;
+    const GridView<T> g = view(keys, values, t1k, t1v, t2k, t2v, t3k, t3v, background);
+    return per_point(ijk, [&g](const int64_t *c) { return g.value(c[0], c[1], c[2]); });
 }
 
 nb::ndarray<nb::numpy, bool> active_ijk_mask(In<int64_t> ijk, In<int64_t> keys, In<bool> active, In<int64_t> t1k,
@@ -95,39 +101,14 @@ nb::ndarray<nb::numpy, double> trilinear(In<double> uvw, In<int64_t> keys, In<T>
                                          In<double> t1v, In<int64_t> t2k, In<double> t2v, In<int64_t> t3k,
                                          In<double> t3v, double background) {
     check_points(uvw.ndim(), uvw.shape(1), "uvw");
-    GridView<T> g = view(keys, values, t1k, t1v, t2k, t2v, t3k, t3v, background);
-    const int64_t m = uvw.shape(0);
-    auto out = new_array<double>({size_t(m)});
-    double *o = out.data();
-    const double *p = uvw.data();
-    {
-        nb::gil_scoped_release release;
-#pragma omp parallel for schedule(static)
-        for (int64_t q = 0; q < m; ++q) {
-            const double x = p[3 * q], y = p[3 * q + 1], z = p[3 * q + 2];
-            if (!(std::isfinite(x) && std::isfinite(y) && std::isfinite(z))) {
-                o[q] = NAN;
-                continue;
-            }
-            const double fx = std::floor(x), fy = std::floor(y), fz = std::floor(z);
-            const int64_t i0 = int64_t(fx), j0 = int64_t(fy), k0 = int64_t(fz);
-            const double tx = x - fx, ty = y - fy, tz = z - fz;
-            double acc = 0.0;
-            for (int di = 0; di < 2; ++di) {
-                const double wx = di == 1 ? tx : 1.0 - tx;
-                for (int dj = 0; dj < 2; ++dj) {
-                    const double wy = dj == 1 ? ty : 1.0 - ty;
-                    for (int dk = 0; dk < 2; ++dk) {
-                        const double wz = dk == 1 ? tz : 1.0 - tz;
-                        const double w = wx * wy * wz;
-                        if (w != 0.0) acc += w * g.value(i0 + di, j0 + dj, k0 + dk);
-                    }
-                }
-            }
-            o[q] = acc;
-        }
-    }
-    return out;
+    const GridView<T> g = view(keys, values, t1k, t1v, t2k, t2v, t3k, t3v, background);
+    return per_point(uvw, [&g](const double *c) {
+        const double x = c[0], y = c[1], z = c[2];
+        if (!(std::isfinite(x) && std::isfinite(y) && std::isfinite(z))) return double(NAN);
+        const double fx = std::floor(x), fy = std::floor(y), fz = std::floor(z);
+        return trilinear_stencil([&g](int64_t i, int64_t j, int64_t k) { return g.value(i, j, k); }, int64_t(fx),
+                                 int64_t(fy), int64_t(fz), x - fx, y - fy, z - fz);
+    });
 }
 
 }  // namespace

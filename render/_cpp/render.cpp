@@ -25,19 +25,14 @@ constexpr double INF = std::numeric_limits<double>::infinity();
 
 using AnyArray = nb::ndarray<nb::ro, nb::c_contig, nb::device::cpu>;  // any dtype, read-only
 
-// One grid's lookup tables. A block code is the leaf index (>= 0), -2 - t for level-1 tile t,
-// or -1 for a block with neither (an upper tile or the background). With a dense block table
-// (covering every leaf and level-1 tile) the code is one load; without one, two searches.
+// One grid's lookup tables: the tree (grid_search.h's GridView: block codes, tiles, the
+// background) and a dense block table of the codes (covering every leaf and level-1 tile), so
+// that a block's code is one load; without a table (nx == 0), the tree's searches.
 template <typename T>
 struct Field {
+    GridView<T> tree;
     const int32_t *bidx; int64_t nx, ny, nz;
     int64_t blo0, blo1, blo2;
-    const int64_t *keys; int64_t n_leaves;
-    const T *vals;
-    const int64_t *t1k; int64_t n1; const double *t1v;
-    const int64_t *t2k; int64_t n2; const double *t2v;
-    const int64_t *t3k; int64_t n3; const double *t3v;
-    double bg;
 
     int64_t block(int64_t bx, int64_t by, int64_t bz) const {
         if (nx > 0) {
@@ -45,38 +40,14 @@ struct Field {
             if (0 <= x && x < nx && 0 <= y && y < ny && 0 <= z && z < nz) return bidx[(x * ny + y) * nz + z];
             return -1;
         }
-        const int64_t n = search_key(keys, n_leaves, pack_key(bx, by, bz));
-        if (n >= 0) return n;
-        if (n1 > 0) {
-            const int64_t t = search_key(t1k, n1, pack_key(bx, by, bz));
-            if (t >= 0) return -2 - t;
-        }
-        return -1;
-    }
-
-    // Value of voxel (i, j, k) in a block without a leaf, from its code.
-    double constant(int64_t code, int64_t i, int64_t j, int64_t k) const {
-        if (code <= -2) return t1v[-2 - code];
-        if (n2 > 0) {
-            const int64_t t = search_key(t2k, n2, pack_key(i >> 7, j >> 7, k >> 7));
-            if (t >= 0) return t2v[t];
-        }
-        if (n3 > 0) {
-            const int64_t t = search_key(t3k, n3, pack_key(i >> 12, j >> 12, k >> 12));
-            if (t >= 0) return t3v[t];
-        }
-        return bg;
-    }
-
-    double leaf(int64_t c, int64_t i, int64_t j, int64_t k) const {
-        return double(vals[c * 512 + leaf_offset(i, j, k)]);
+        return tree.block_code(bx, by, bz);
     }
 
     // Value of voxel (i, j, k).
     double value(int64_t i, int64_t j, int64_t k) const {
         const int64_t c = block(i >> 3, j >> 3, k >> 3);
-        if (c >= 0) return leaf(c, i, j, k);
-        return constant(c, i, j, k);
+        if (c >= 0) return tree.leaf(c, i, j, k);
+        return tree.constant(c, i, j, k);
     }
 
     // The rare corners outside the block table or in an upper tile, kept out of line so
@@ -88,17 +59,17 @@ struct Field {
         const int64_t x = (i >> 3) - blo0, y = (j >> 3) - blo1, z = (k >> 3) - blo2;
         if (0 <= x && x < nx && 0 <= y && y < ny && 0 <= z && z < nz) {
             const int64_t c = bidx[(x * ny + y) * nz + z];
-            if (c >= 0) return leaf(c, i, j, k);
-            if (c <= -2) return t1v[-2 - c];
-            if (n2 == 0 && n3 == 0) return bg;
+            if (c >= 0) return tree.leaf(c, i, j, k);
+            if (c <= -2) return tree.t1v[-2 - c];
+            if (tree.n2 == 0 && tree.n3 == 0) return tree.background;
         }
         return value_cold(i, j, k);
     }
 
-    // Trilinear interpolation at one index point (voxel centres at integers). Two out of
-    // three points have their 2x2x2 stencil inside one 8^3 block: one block lookup serves
-    // all eight corners there.
-    inline double trilinear(double x, double y, double z) const {
+    // Trilinear interpolation at one index point (grid_search.h's stencil). Two out of three
+    // points have their 2x2x2 stencil inside one 8^3 block: one block lookup serves all eight
+    // corners there.
+    __attribute__((always_inline)) inline double trilinear(double x, double y, double z) const {
         const double fx = std::floor(x), fy = std::floor(y), fz = std::floor(z);
         const int64_t i0 = int64_t(fx), j0 = int64_t(fy), k0 = int64_t(fz);
         const double tx = x - fx, ty = y - fy, tz = z - fz;
@@ -108,30 +79,17 @@ struct Field {
             if (0 <= bx && bx < nx && 0 <= by && by < ny && 0 <= bz && bz < nz) {
                 const int64_t n = bidx[(bx * ny + by) * nz + bz];
                 if (n >= 0) {
-                    const T *v = vals + n * 512 + ((li << 6) | (lj << 3) | lk);
-                    const double c00 = double(v[0]) * (1.0 - tz) + double(v[1]) * tz;
-                    const double c01 = double(v[8]) * (1.0 - tz) + double(v[9]) * tz;
-                    const double c10 = double(v[64]) * (1.0 - tz) + double(v[65]) * tz;
-                    const double c11 = double(v[72]) * (1.0 - tz) + double(v[73]) * tz;
-                    const double c0 = c00 * (1.0 - ty) + c01 * ty;
-                    const double c1 = c10 * (1.0 - ty) + c11 * ty;
-                    return c0 * (1.0 - tx) + c1 * tx;
+                    const T *v = tree.values + n * 512;
+                    return trilinear_stencil(
+                        [v](int64_t i, int64_t j, int64_t k) { return double(v[leaf_offset(i, j, k)]); }, i0, j0,
+                        k0, tx, ty, tz);
                 }
-                if (n <= -2) return t1v[-2 - n];
-                if (n2 == 0 && n3 == 0) return bg;
+                if (n <= -2) return tree.t1v[-2 - n];
+                if (tree.n2 == 0 && tree.n3 == 0) return tree.background;
             }
         }
-        const double c000 = corner(i0, j0, k0), c001 = corner(i0, j0, k0 + 1);
-        const double c010 = corner(i0, j0 + 1, k0), c011 = corner(i0, j0 + 1, k0 + 1);
-        const double c100 = corner(i0 + 1, j0, k0), c101 = corner(i0 + 1, j0, k0 + 1);
-        const double c110 = corner(i0 + 1, j0 + 1, k0), c111 = corner(i0 + 1, j0 + 1, k0 + 1);
-        const double c00 = c000 * (1.0 - tz) + c001 * tz;
-        const double c01 = c010 * (1.0 - tz) + c011 * tz;
-        const double c10 = c100 * (1.0 - tz) + c101 * tz;
-        const double c11 = c110 * (1.0 - tz) + c111 * tz;
-        const double c0 = c00 * (1.0 - ty) + c01 * ty;
-        const double c1 = c10 * (1.0 - ty) + c11 * ty;
-        return c0 * (1.0 - tx) + c1 * tx;
+        return trilinear_stencil([this](int64_t i, int64_t j, int64_t k) { return corner(i, j, k); }, i0, j0, k0,
+                                 tx, ty, tz);
     }
 };
 
@@ -161,12 +119,12 @@ struct GridArgs {
         if (t1v.shape(0) != t1k.shape(0) || t2v.shape(0) != t2k.shape(0) || t3v.shape(0) != t3k.shape(0))
             throw nb::value_error("each tile table needs one value per key");
         const int64_t *b = blo.data();
-        return Field<T>{bidx.data(), int64_t(bidx.shape(0)), int64_t(bidx.shape(1)), int64_t(bidx.shape(2)),
-                        b[0], b[1], b[2], keys.data(), int64_t(keys.shape(0)),
-                        static_cast<const T *>(vals.data()),
-                        t1k.data(), int64_t(t1k.shape(0)), t1v.data(),
-                        t2k.data(), int64_t(t2k.shape(0)), t2v.data(),
-                        t3k.data(), int64_t(t3k.shape(0)), t3v.data(), bg};
+        const GridView<T> tree{keys.data(), int64_t(keys.shape(0)), static_cast<const T *>(vals.data()),
+                               t1k.data(), int64_t(t1k.shape(0)), t1v.data(),
+                               t2k.data(), int64_t(t2k.shape(0)), t2v.data(),
+                               t3k.data(), int64_t(t3k.shape(0)), t3v.data(), bg};
+        return Field<T>{tree, bidx.data(), int64_t(bidx.shape(0)), int64_t(bidx.shape(1)), int64_t(bidx.shape(2)),
+                        b[0], b[1], b[2]};
     }
 };
 
@@ -395,7 +353,7 @@ inline double exit_at(double u, double d, double lo, double hi) {
 // Computer 11 (1994)).
 struct Proximity {
     const int32_t *d; int64_t nx, ny, nz;
-    double lo0, lo1, lo2, cell;
+    double lo0, lo1, lo2, cell, inv_cell;
 
     // Ray parameter (world units) that is safe to advance from index point u along the
     // index-space direction d (dlen = |d|, voxels per world unit) without any trilinear
@@ -404,31 +362,35 @@ struct Proximity {
     // occupied one (k == 1) the ray may still cross the part [lo, hi - 1) per axis.
     inline double skip(double ux, double uy, double uz, double dx, double dy, double dz, double dlen) const {
         if (nx == 0) return 0.0;
-        const int64_t cx = int64_t(std::floor((ux - lo0) / cell));
-        const int64_t cy = int64_t(std::floor((uy - lo1) / cell));
-        const int64_t cz = int64_t(std::floor((uz - lo2) / cell));
+        // (times the reciprocal of a power of two: the same as dividing by it, and cheaper)
+        const int64_t cx = int64_t(std::floor((ux - lo0) * inv_cell));
+        const int64_t cy = int64_t(std::floor((uy - lo1) * inv_cell));
+        const int64_t cz = int64_t(std::floor((uz - lo2) * inv_cell));
         if (cx < 0 || cy < 0 || cz < 0 || cx >= nx || cy >= ny || cz >= nz) return 0.0;
         const int32_t dcell = d[(cx * ny + cy) * nz + cz];
-        if (dcell >= 2) return (double(dcell - 1) * cell - 1.0) / dlen;
-        if (dcell == 1) {
-            const double lx = lo0 + double(cx) * cell, ly = lo1 + double(cy) * cell, lz = lo2 + double(cz) * cell;
-            if (ux < lx || uy < ly || uz < lz || ux >= lx + cell - 1.0 || uy >= ly + cell - 1.0 ||
-                uz >= lz + cell - 1.0)
-                return 0.0;
-            const double t = std::min(std::min(exit_at(ux, dx, lx, lx + cell - 1.0), exit_at(uy, dy, ly, ly + cell - 1.0)),
-                                      exit_at(uz, dz, lz, lz + cell - 1.0));
-            return t < INF ? t : 0.0;
-        }
-        return 0.0;
+        if (dcell < 1) return 0.0;
+        // Every cell within chessboard distance dcell - 1 of this one is empty: the cube of
+        // them, less the one voxel a trilinear stencil reaches beyond its point on the upper
+        // side, is safe; the ray may go on to where it leaves that box.
+        const double r = double(dcell - 1) * cell;
+        const double lx = lo0 + double(cx) * cell - r, ly = lo1 + double(cy) * cell - r,
+                     lz = lo2 + double(cz) * cell - r;
+        const double span = cell + 2.0 * r - 1.0;
+        if (ux < lx || uy < ly || uz < lz || ux >= lx + span || uy >= ly + span || uz >= lz + span) return 0.0;
+        const double t = std::min(std::min(exit_at(ux, dx, lx, lx + span), exit_at(uy, dy, ly, ly + span)),
+                                  exit_at(uz, dz, lz, lz + span));
+        return t < INF ? t : 0.0;
     }
 };
 
 Proximity proximity(const nb::ndarray<const int32_t, nb::c_contig, nb::device::cpu> &prox, const In<double> &plo,
                     double cell) {
     if (prox.ndim() != 3 || plo.shape(0) != 3) throw nb::value_error("prox must be 3-D and plo (3,)");
+    int ex = 0;
+    if (!(cell > 0.0) || std::frexp(cell, &ex) != 0.5) throw nb::value_error("cell must be a power of two");
     const double *p = plo.data();
     return Proximity{prox.data(), int64_t(prox.shape(0)), int64_t(prox.shape(1)), int64_t(prox.shape(2)),
-                     p[0], p[1], p[2], cell};
+                     p[0], p[1], p[2], cell, 1.0 / cell};
 }
 
 // Options of the surface trace (see trace_surface's docstring in render/_kernels.py).
@@ -688,19 +650,25 @@ nb::tuple trace_surface(In<double> origins, In<double> dirs, In<double> inv, In<
 
 // A whole surface image: per pixel the camera ray (as render.camera.Camera.rays), the trace,
 // the normal by estimator `est` mapped to world space (times `sign`) and Blinn-Phong shading;
-// (h, w, 4) RGB and coverage. Rows go to the threads one at a time (dynamic schedule: the
-// object fills the middle rows, so equal chunks would leave threads idle); `rows` is the order
-// in which they are dealt.
-nb::ndarray<nb::numpy, double> render_surface(
+// float32 (h, w, 4) RGB and coverage, or with a (3,) `background` (h, w, 3) RGB over it,
+// composited in float64 as raycast.render_grid did (rgb + (1 - coverage) background) and then
+// rounded once. Rows go to the threads one at a time (dynamic schedule: the object fills the
+// middle rows, so equal chunks would leave threads idle); `rows` is the order in which they are
+// dealt. Every pixel is written by its thread, so the image's pages are first touched there
+// and no serial pass fills it beforehand.
+nb::ndarray<nb::numpy, float> render_surface(
     In<double> eye, In<double> fwd, In<double> right, In<double> up, bool perspective, double tan_half,
     double half_height, int64_t w, int64_t h, In<int64_t> rows, In<double> inv, In<double> lo, In<double> hi,
     Int32Grid bidx, In<int64_t> blo, In<int64_t> keys, AnyArray vals, In<int64_t> t1k, In<double> t1v,
     In<int64_t> t2k, In<double> t2v, In<int64_t> t3k, In<double> t3v, double bg, double iso, bool distance_step,
     double step_scale, double relax, double min_step, double fixed_step, int64_t max_steps, int64_t refine_iters,
     double tol, Int32Grid prox, In<double> plo, double cell, int est, double sigma, double sign, In<double> color,
-    In<double> light_dirs, In<double> light_cols, double ka, double kd, double ks, double shininess) {
+    In<double> light_dirs, In<double> light_cols, double ka, double kd, double ks, double shininess,
+    In<double> background) {
     if (eye.shape(0) != 3 || fwd.shape(0) != 3 || right.shape(0) != 3 || up.shape(0) != 3 || color.shape(0) != 3)
         throw nb::value_error("eye, fwd, right, up and color must be (3,)");
+    if (background.ndim() != 1 || (background.shape(0) != 0 && background.shape(0) != 3))
+        throw nb::value_error("background must be (0,) or (3,)");
     if (w < 1 || h < 1 || int64_t(rows.shape(0)) != h) throw nb::value_error("rows must list the h image rows");
     GridArgs g{bidx, blo, keys, vals, t1k, t1v, t2k, t2v, t3k, t3v, bg};
     const Affine A = affine(inv);
@@ -717,17 +685,33 @@ nb::ndarray<nb::numpy, double> render_surface(
     const double R[3] = {right.data()[0], right.data()[1], right.data()[2]};
     const double U[3] = {up.data()[0], up.data()[1], up.data()[2]};
     const double C[3] = {color.data()[0], color.data()[1], color.data()[2]};
-    auto out = new_array<double>({size_t(h), size_t(w), 4});
-    double *o = out.data();
+    const bool over = background.shape(0) == 3;
+    const int64_t nc = over ? 3 : 4;
+    const double BG[3] = {over ? background.data()[0] : 0.0, over ? background.data()[1] : 0.0,
+                          over ? background.data()[2] : 0.0};
+    auto out = new_array<float>({size_t(h), size_t(w), size_t(nc)});
+    float *o = out.data();
     const double aspect = double(w) / double(h);
+    // One pixel's RGB and coverage, as float32 (the coverage is 0 or 1).
+    auto put = [&](float *px, double r, double g, double b, double a) {
+        if (over) {
+            px[0] = float(r + (1.0 - a) * BG[0]);
+            px[1] = float(g + (1.0 - a) * BG[1]);
+            px[2] = float(b + (1.0 - a) * BG[2]);
+        } else {
+            px[0] = float(r);
+            px[1] = float(g);
+            px[2] = float(b);
+            px[3] = float(a);
+        }
+    };
     with_field(g, [&](auto f) {
         nb::gil_scoped_release release;
-        std::fill(o, o + h * w * 4, 0.0);
 #pragma omp parallel for schedule(dynamic, 1)
         for (int64_t q = 0; q < h; ++q) {
             const int64_t r = rw[q];
             const double y = 1.0 - 2.0 * (double(r) + 0.5) / double(h);
-            double *orow = o + r * w * 4;
+            float *orow = o + r * w * nc;
             for (int64_t c = 0; c < w; ++c) {
                 const double x = (2.0 * (double(c) + 0.5) / double(w) - 1.0) * aspect;
                 double ox, oy, oz, dx, dy, dz;
@@ -752,7 +736,10 @@ nb::ndarray<nb::numpy, double> render_surface(
                 }
                 const Hit hit = trace_ray(f, A, O, P, ox, oy, oz, dx, dy, dz);
                 const double t = hit.t;
-                if (!(t == t)) continue;
+                if (!(t == t)) {
+                    put(orow + nc * c, 0.0, 0.0, 0.0, 0.0);
+                    continue;
+                }
                 const Vec3 u = A.apply(ox + t * dx, oy + t * dy, oz + t * dz);
                 const Vec3 gi = gradient(f, u.x, u.y, u.z, est, sigma);
                 double wx = sign * (gi.x * A.m[0] + gi.y * A.m[4] + gi.z * A.m[8]);
@@ -768,10 +755,7 @@ nb::ndarray<nb::numpy, double> render_surface(
                     wx = wy = wz = 0.0;
                 }
                 const Vec3 col = phong(wx, wy, wz, -dx, -dy, -dz, C[0], C[1], C[2], L, M, 1.0);
-                orow[4 * c] = col.x;
-                orow[4 * c + 1] = col.y;
-                orow[4 * c + 2] = col.z;
-                orow[4 * c + 3] = 1.0;
+                put(orow + nc * c, col.x, col.y, col.z, 1.0);
             }
         }
         return 0;
@@ -1044,6 +1028,8 @@ nb::ndarray<nb::numpy, int32_t> chessboard_distance(nb::ndarray<const bool, nb::
 
 }  // namespace
 
+void bind_png(nb::module_ &m);  // png.cpp
+
 }  // namespace distmap
 
 NB_MODULE(_native, m) {
@@ -1063,4 +1049,5 @@ NB_MODULE(_native, m) {
     m.def("chessboard_distance", &chessboard_distance,
           "Chessboard distance (X, Y, Z) int32 from every cell to the nearest occupied one.");
     m.def("classify", &classify_one, "Colour and opacity (r, g, b, a) of one value through the lookup tables.");
+    bind_png(m);
 }

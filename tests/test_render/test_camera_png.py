@@ -166,3 +166,45 @@ def test_package_exports_are_lazy_and_complete():
         assert getattr(r, name) is getattr(importlib.import_module(f"distmap.render.{r._EXPORTS[name]}"), name)
     with pytest.raises(AttributeError, match="has no attribute 'nope'"):
         r.nope  # noqa: B018
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64], ids=["f32", "f64"])
+@pytest.mark.parametrize("bits", [8, 16])
+def test_quantize_is_numpys_formula(dtype, bits):
+    from distmap.render.png import quantize
+
+    rng = np.random.default_rng(bits)
+    img = rng.uniform(-0.2, 1.2, (13, 7, 3)).astype(dtype)
+    img.flat[:6] = [np.nan, np.inf, -np.inf, 0.5, 1.0, 0.0]
+    img.flat[6:9] = (np.arange(3) + 0.5) / ((1 << bits) - 1)  # ties round to even
+    q = quantize(img, bits=bits)
+    want = np.rint(np.clip(np.nan_to_num(img.astype(np.float64), nan=0.0), 0.0, 1.0) * ((1 << bits) - 1))
+    assert q.dtype == (np.uint8 if bits == 8 else np.dtype(">u2")) and q.shape == img.shape
+    np.testing.assert_array_equal(q.astype(np.int64), want.astype(np.int64))
+
+
+@pytest.mark.parametrize("shape", [(700, 401, 3), (1, 3000, 4), (90000, 4, 1)], ids=["rgb", "one-row", "narrow"])
+def test_png_in_many_deflate_blocks_decodes_to_its_pixels(tmp_path, shape):
+    # Images larger than one deflate block (256 KiB): the blocks, deflated apart, make one
+    # valid zlib stream, the same bytes with one thread or two.
+    from distmap._threads import get_num_threads, set_num_threads
+    from distmap.render.png import quantize
+
+    rng = np.random.default_rng(shape[0])
+    img = rng.random(shape).astype(np.float32)
+    img[: shape[0] // 2] = 0.25  # flat and noisy parts, as a render has
+    n = get_num_threads()
+    try:
+        set_num_threads(1)
+        one = encode_png(img)
+        set_num_threads(2)
+        two = encode_png(img)
+    finally:
+        set_num_threads(n)
+    assert one == two
+    px, bits = _decode_png(two)
+    assert bits == 8
+    np.testing.assert_array_equal(px, quantize(img))
+    (tmp_path / "p.png").write_bytes(two)
+    got = np.asarray(Image.open(tmp_path / "p.png"))
+    np.testing.assert_array_equal(got.reshape(shape), quantize(img))

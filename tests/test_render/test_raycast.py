@@ -326,3 +326,43 @@ def test_fused_render_equals_trace_then_phong(sphere, projection, normals):
     np.testing.assert_array_equal(img[..., 3] > 0, hits.hit)
     want = phong(hits.normals[hits.hit], hits.view[hits.hit], mat.color, lights=lights, material=mat)
     np.testing.assert_allclose(img[hits.hit][:, :3], want, rtol=1e-5, atol=1e-6)
+
+
+def test_empty_space_skips_never_pass_a_surface():
+    # Small spheres scattered through a large box: rays cross wide empty regions in the
+    # proximity map's long skips and pass close by, or just graze, small objects. Every
+    # hit must be the first crossing the brute-force marcher finds.
+    n = 96
+    rng = np.random.default_rng(7)
+    centres = rng.uniform(10, n - 10, (16, 3))
+    radii = rng.uniform(3.0, 7.0, 16)
+    ii = np.indices((n, n, n)).astype(np.float64)
+    d = np.full((n, n, n), np.inf)
+    for c, r in zip(centres, radii):
+        d = np.minimum(d, np.sqrt(((ii - c[:, None, None, None]) ** 2).sum(0)) - r)
+    g = Grid.from_dense((d * H).astype(np.float32), transform=Transform.uniform(H), background=3 * H)
+    for view in ((0.4, 0.3, 1.0), (-1.0, 0.2, 0.1), (0.3, -1.0, -0.6)):
+        cam = frame_bbox(*g.bbox_world, size=(36, 36), view=view)
+        hits = trace_surface(g, cam, (36, 36))
+        o, dirs = cam.rays((36, 36))
+        depth = float((0.5 * n * H - cam.eye) @ cam.forward)
+        want = _brute_march(g, o, dirs, t_min=max(0.0, depth - n * H), t_max=depth + n * H, dt=0.02 * H)
+        got = hits.t.reshape(-1)
+        both = np.isfinite(got) & np.isfinite(want)
+        assert (np.isfinite(got) != np.isfinite(want)).sum() <= 2
+        assert both.sum() > 50, both.sum()
+        np.testing.assert_allclose(got[both], want[both], rtol=0, atol=4e-3 * H)
+
+
+def test_surface_image_over_a_background_is_the_rgba_composited(sphere):
+    # The kernel composites over the background itself (no float64 RGBA image in between):
+    # the same float32 numbers as compositing its RGBA in float64.
+    g, c, r = sphere
+    cam = frame_bbox(*g.bbox_world, size=(31, 23), view=(0.2, 0.5, 1.0))
+    bg = np.array([0.11, 0.3, 0.13])
+    rgba = render_grid(g, camera=cam, size=(31, 23), background=None)
+    img = render_grid(g, camera=cam, size=(31, 23), background=bg)
+    assert img.dtype == np.float32 and img.shape == (23, 31, 3)
+    assert 0 < (rgba[..., 3] > 0).mean() < 1
+    want = (rgba[..., :3].astype(np.float64) + (1.0 - rgba[..., 3:4]) * bg).astype(np.float32)
+    np.testing.assert_array_equal(img, want)
