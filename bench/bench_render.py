@@ -22,6 +22,24 @@ images side by side ``bench/results/render_<grid>.png``; the ratios are printed 
 goal is a 512x512 Phong render no slower than vdb_render's diffuse render, ratio <= 1).
 
 Run: ``.venv/bin/python bench/bench_render.py [--size 512] [--repeats 3] [--quick]``
+
+**Whole process** (``--process``, issue 16's render rows): ``distmap render BUNNY.vdb -o
+x.png --size N`` against ``vdb_render BUNNY.vdb v.png -res NxN -shader diffuse`` with the
+camera ``distmap render`` picks (:func:`distmap.render.raycast.default_camera`), both
+writing an 8-bit RGB PNG of the same size and framing, at 512², 1024² and 2048². The grid
+is the Stanford bunny (shared/data) converted by this checkout at 256 voxels across. Each
+command is started by this script and reaped with ``os.wait4``, so wall seconds and the
+child's own user + system CPU seconds are measured from outside; the commands run in
+turns (this, baseline, vdb_render, this, ...) after one warm-up each, and the medians and
+the medians of the per-round ratios are kept. Each checkout's bytecode goes to a
+``PYTHONPYCACHEPREFIX`` of its own in a temporary folder, written by the warm-up, so
+neither pays compilation and the baseline tree is only read. In-process ``render_grid``
+time (kernels loaded, best of 3) is measured beside it for each checkout. ``--baseline
+DIR`` names another checkout with a synced ``.venv`` (main's code, for "before").
+Writes ``bench/results/render_process.json`` (with ``uptime``) and
+``render_process.png``.
+
+Run: ``.venv/bin/python bench/bench_render.py --process --baseline /work/main [--runs 7]``
 """
 
 from __future__ import annotations
@@ -103,8 +121,171 @@ def silhouette_iou(ours: np.ndarray, theirs_png: Path) -> float:
     return float(inter / union) if union else 1.0
 
 
+# -- whole process ------------------------------------------------------------------
+PROCESS_SIZES = (512, 1024, 2048)
+BUNNY = REPO.parent / "shared" / "data" / "meshes" / "classic" / "stanford_bunny.obj"
+
+IN_PROCESS = """
+import json, sys, time
+from distmap.formats import vdb
+from distmap.render.raycast import render_grid
+g = vdb.read(sys.argv[1]).grids[0]
+render_grid(g, size=64)
+out = {}
+for size in map(int, sys.argv[2:]):
+    best, cpu = 1e9, 0.0
+    for _ in range(3):
+        c = time.process_time(); t = time.perf_counter(); render_grid(g, size=size)
+        w = time.perf_counter() - t
+        if w < best:
+            best, cpu = w, time.process_time() - c
+    out[size] = {"wall_s": best, "cpu_s": cpu}
+print(json.dumps(out))
+"""
+
+
+def timed(cmd: list[str], env: dict) -> tuple[float, float]:
+    """(wall s, user + system CPU s) of one run of ``cmd``, measured from outside."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE)
+    _, status, ru = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    err = proc.stderr.read().decode(errors="replace")
+    proc.stderr.close()
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}:\n{err[-2000:]}")
+    return wall, ru.ru_utime + ru.ru_stime
+
+
+def uptime() -> str:
+    try:
+        return subprocess.run(["uptime"], capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "load average: " + " ".join(f"{v:.2f}" for v in os.getloadavg())
+
+
+def process_main(args) -> int:
+    from bench_startup import vdb_render_args
+    from PIL import Image
+
+    from distmap.formats import vdb as vdb_io
+
+    checkouts = {"this": REPO}
+    if args.baseline is not None:
+        checkouts["baseline"] = args.baseline.resolve()
+    for name, root in checkouts.items():
+        if not (root / ".venv" / "bin" / "python").exists():
+            print(f"{root}: no .venv/bin/python", file=sys.stderr)
+            return 1
+    cpus = len(os.sched_getaffinity(0))
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    report = {"benchmark": "render_process", "machine": platform.platform(), "cpus": cpus,
+              "python": sys.version.split()[0], "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+              "uptime_before": uptime(), "runs": args.runs, "checkouts": {k: str(v) for k, v in checkouts.items()},
+              "sizes": {}, "in_process": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        grid_path = tmp / "bunny.vdb"
+        base_env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+        base_env["PYTHONWARNINGS"] = "ignore"
+        subprocess.run([str(REPO / ".venv" / "bin" / "python"), "-m", "distmap", "convert", str(BUNNY), "-o",
+                        str(grid_path), "--resolution", "256", "-q"], env=base_env, check=True)
+        grid = vdb_io.read(grid_path).grids[0]
+        report["grid"] = {"source": BUNNY.name, "resolution": 256, "active_voxels": grid.active_voxels,
+                          "leaves": grid.leaf_count, "bytes": grid_path.stat().st_size}
+        envs = {name: dict(base_env, PYTHONPYCACHEPREFIX=str(tmp / f"pyc-{name}")) for name in checkouts}
+        for name, root in checkouts.items():
+            py = str(root / ".venv" / "bin" / "python")
+            r = subprocess.run([py, "-c", IN_PROCESS, str(grid_path), *map(str, args.sizes)], env=envs[name],
+                               capture_output=True, text=True, check=True, cwd=tmp)
+            report["in_process"][name] = json.loads(r.stdout.strip().splitlines()[-1])
+            print(name, "in-process render_grid", report["in_process"][name], flush=True)
+        for size in args.sizes:
+            cmds = {name: ([str(root / ".venv" / "bin" / "python"), "-m", "distmap", "render", str(grid_path), "-o",
+                            str(tmp / f"{name}.png"), "--size", str(size)], envs[name])
+                    for name, root in checkouts.items()}
+            cmds["vdb_render"] = (vdb_render_args(grid_path, tmp / "vdb.png", grid, size, cpus), base_env)
+            for cmd, env in cmds.values():  # warm-up: caches, bytecode, page cache
+                timed(cmd, env)
+            runs = {k: [] for k in cmds}
+            load0 = os.getloadavg()
+            for _ in range(args.runs):
+                for k, (cmd, env) in cmds.items():
+                    runs[k].append(timed(cmd, env))
+            cell = {"load_before": load0, "load_after": os.getloadavg()}
+            for k, rs in runs.items():
+                w = np.array([r[0] for r in rs])
+                c = np.array([r[1] for r in rs])
+                cell[k] = {"wall_s": float(np.median(w)), "wall_min_s": float(w.min()), "wall_max_s": float(w.max()),
+                           "cpu_s": float(np.median(c))}
+            vw = np.array([r[0] for r in runs["vdb_render"]])
+            vc = np.array([r[1] for r in runs["vdb_render"]])
+            for name in checkouts:
+                w = np.array([r[0] for r in runs[name]])
+                c = np.array([r[1] for r in runs[name]])
+                cell[name]["ratio_wall_to_vdb_render"] = float(np.median(w / vw))
+                cell[name]["ratio_cpu_to_vdb_render"] = float(np.median(c / vc))
+            report["sizes"][str(size)] = cell
+            print(f"{size}²: " + "  ".join(
+                f"{k} {cell[k]['wall_s']:.3f} s wall {cell[k]['cpu_s']:.3f} s cpu"
+                + (f" (x{cell[k]['ratio_wall_to_vdb_render']:.2f} wall, x{cell[k]['ratio_cpu_to_vdb_render']:.2f} cpu"
+                   " of vdb_render)" if k in checkouts else "") for k in cmds), flush=True)
+            # the images compared: same size, same silhouette
+            # (distmap's background is a dark grey, vdb_render's black)
+            ours = np.asarray(Image.open(tmp / "this.png").convert("L")) > 40
+            theirs = np.asarray(Image.open(tmp / "vdb.png").convert("L")) > 0
+            cell["silhouette_iou"] = float((ours & theirs).sum() / max(1, (ours | theirs).sum()))
+    report["uptime_after"] = uptime()
+    report["finished"] = time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
+    (RESULTS / "render_process.json").write_text(json.dumps(report, indent=2, ensure_ascii=False) + "\n")
+    process_chart(report, RESULTS / "render_process.png")
+    print(f"uptime: {report['uptime_after']}")
+    print(f"wrote {RESULTS / 'render_process.json'} and {RESULTS / 'render_process.png'}")
+    return 0
+
+
+def process_chart(report: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sizes = list(report["sizes"])
+    names = [k for k in ("baseline", "this") if k in report["checkouts"]]
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    x = np.arange(len(sizes))
+    series = [(f"distmap render [{n}]", n) for n in names] + [("vdb_render", "vdb_render")]
+    w = 0.8 / (len(series) + len(names))
+    i = 0
+    for label, key in series:
+        for ax, fig_key in zip(axes, ("wall_s", "cpu_s")):
+            ax.bar(x + (i - 1) * w, [report["sizes"][s][key][fig_key] for s in sizes], w, label=label)
+        i += 1
+    for n in names:
+        for ax, fig_key in zip(axes, ("wall_s", "cpu_s")):
+            vals = [report["in_process"][n][s][fig_key] for s in sizes]
+            ax.bar(x + (i - 1) * w, vals, w, label=f"in-process render_grid [{n}]", hatch="//", alpha=0.6)
+        i += 1
+    for ax, what in zip(axes, ("wall s (median)", "user + system CPU s (median)")):
+        ax.set_xticks(x, [f"{s}²" for s in sizes])
+        ax.set_ylabel(what)
+        ax.grid(axis="y", alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"whole-process render, {report['grid']['source']} at 256 voxels; {report['uptime_after']}",
+                 fontsize=8)
+    fig.savefig(path, dpi=100, bbox_inches="tight")
+    plt.close(fig)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--process", action="store_true",
+                    help="whole-process distmap render against vdb_render on the bunny (issue 16)")
+    ap.add_argument("--baseline", type=Path, default=None, help="with --process: another checkout with a .venv")
+    ap.add_argument("--runs", type=int, default=7, help="with --process: timed rounds per size")
+    ap.add_argument("--sizes", type=int, nargs="+", default=list(PROCESS_SIZES), help="with --process")
     ap.add_argument("--size", type=int, default=512)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--threads", type=int, default=None, help="cores for both renderers (default: all kernel threads)")
@@ -113,6 +294,8 @@ def main(argv=None) -> int:
     if shutil.which("vdb_render") is None:
         print("vdb_render not found (apt-get install libopenvdb-tools)", file=sys.stderr)
         return 1
+    if args.process:
+        return process_main(args)
     threads = args.threads or get_num_threads()
     set_num_threads(threads)
     RESULTS.mkdir(parents=True, exist_ok=True)
