@@ -40,9 +40,9 @@ render_surface(eye, fwd, right, up, perspective, tan_half, half_height, w, h, ro
     A whole surface image: camera ray, trace, normal and Blinn-Phong shading per pixel;
     (h, w, 4) float32 RGB and coverage, or with a (3,) ``background`` (h, w, 3) float32
     RGB composited over it in float64.
-quantize(image, bits), deflate_rows(rows, level)
-    The PNG writer's byte work (``render/_cpp/png.cpp``): float samples to 8- or 16-bit
-    integers, and the zlib stream of the image rows deflated in blocks on the threads.
+quantize(image, bits)
+    The PNG writer's quantising (``render/_cpp/png.cpp``): float samples to 8- or 16-bit
+    integers as ``np.rint(np.clip(np.nan_to_num(x), 0, 1) * (2**bits - 1))``.
 composite_volume(origins, dirs, t_near, t_far, dinv, <density grid>, sinv, <distance grid>,
                  has_distance, lut_lo, lut_scale, color_lut, opacity_lut, preclassify, step,
                  step_voxels, max_opacity, est, sigma, light_dirs, light_cols, ka, kd, ks,

@@ -1,9 +1,12 @@
 """PNG output: 8-bit or 16-bit greyscale, RGB or RGBA, written atomically.
 
 The encoder is the PNG specification's minimum (ISO/IEC 15948: IHDR, one zlib IDAT,
-IEND, filter type 0 on every row), so 16-bit colour needs no imaging library. The
-rows are deflated at zlib level 1, in blocks of about 256 KiB on the kernel threads
-that make one zlib stream (``render/_cpp/png.cpp``): on a rendered 1024x1024 image
+IEND, filter type 0 on every row), so 16-bit colour needs no imaging library. Floats
+are quantised in one compiled pass (``render/_cpp/png.cpp``). The rows are deflated at
+zlib level 1 in blocks of 256 KiB on the kernel threads (zlib releases the GIL), joined
+as pigz does into one zlib stream: every block but the last ends on a byte boundary
+(``Z_FULL_FLUSH``) and the stream ends with the Adler-32 of the whole. The block size is
+fixed, so the bytes do not depend on the thread count. On a rendered 1024x1024 image
 level 1 took a third of level 6's time for a file 6% larger (385 kB against 361 kB).
 """
 
@@ -15,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from distmap._threads import thread_map
 from distmap.errors import InvalidInputError
 from distmap.formats._atomic import atomic_path
 from distmap.render import _native
@@ -25,6 +29,9 @@ _COLOR_TYPES = {1: 0, 2: 4, 3: 2, 4: 6}  # channels -> PNG colour type (grey, gr
 
 #: zlib level of the image data, chosen by measurement (see the module docstring).
 DEFAULT_LEVEL = 1
+
+#: Bytes of filtered rows deflated as one block.
+_BLOCK_BYTES = 1 << 18
 
 
 def _check_image(image) -> np.ndarray:
@@ -70,6 +77,25 @@ def _chunk(tag: bytes, data: bytes) -> bytes:
     return struct.pack(">I", len(data)) + tag + data + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF)
 
 
+def _deflate(raw: memoryview, level: int) -> bytes:
+    """One zlib stream of ``raw``, deflated in blocks of :data:`_BLOCK_BYTES` in parallel."""
+    n = len(raw)
+    starts = list(range(0, n, _BLOCK_BYTES)) or [0]
+
+    def block(k: int) -> bytes:
+        c = zlib.compressobj(level, zlib.DEFLATED, -15)  # raw deflate: no header of its own
+        s = starts[k]
+        last = k == len(starts) - 1
+        return c.compress(raw[s:s + _BLOCK_BYTES]) + c.flush(zlib.Z_FINISH if last else zlib.Z_FULL_FLUSH)
+
+    # zlib header (RFC 1950, 2.2): deflate, 32 KiB window, FLEVEL from the level, FCHECK.
+    flevel = 0 if level <= 1 else 1 if level < 6 else 2 if level == 6 else 3
+    cmf, flg = 0x78, flevel << 6
+    flg += (31 - (cmf * 256 + flg) % 31) % 31
+    return b"".join([bytes((cmf, flg)), *thread_map(block, range(len(starts))),
+                     struct.pack(">I", zlib.adler32(raw) & 0xFFFFFFFF)])
+
+
 def encode_png(image, *, bits: int = 8, level: int = DEFAULT_LEVEL) -> bytes:
     """PNG file bytes of an image (see :func:`write_png`); ``level`` is zlib's, 0-9."""
     if not (isinstance(level, int) and 0 <= level <= 9):
@@ -78,7 +104,10 @@ def encode_png(image, *, bits: int = 8, level: int = DEFAULT_LEVEL) -> bytes:
     h, w, c = q.shape
     header = struct.pack(">IIBBBBB", w, h, bits, _COLOR_TYPES[c], 0, 0, 0)
     rows = np.ascontiguousarray(q).reshape(h, -1).view(np.uint8)
-    return (b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", header) + _chunk(b"IDAT", _native.deflate_rows(rows, level))
+    raw = np.empty((h, rows.shape[1] + 1), np.uint8)
+    raw[:, 0] = 0  # filter type None
+    raw[:, 1:] = rows
+    return (b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", header) + _chunk(b"IDAT", _deflate(memoryview(raw).cast("B"), level))
             + _chunk(b"IEND", b""))
 
 

@@ -181,6 +181,8 @@ def test_quantize_is_numpys_formula(dtype, bits):
     want = np.rint(np.clip(np.nan_to_num(img.astype(np.float64), nan=0.0), 0.0, 1.0) * ((1 << bits) - 1))
     assert q.dtype == (np.uint8 if bits == 8 else np.dtype(">u2")) and q.shape == img.shape
     np.testing.assert_array_equal(q.astype(np.int64), want.astype(np.int64))
+    if dtype is np.float64:  # exact ties there: 0.5, 1.5 and 2.5 go to 0, 2 and 2
+        assert q.flat[6:9].tolist() == [0, 2, 2]
 
 
 @pytest.mark.parametrize("shape", [(700, 401, 3), (1, 3000, 4), (90000, 4, 1)], ids=["rgb", "one-row", "narrow"])
