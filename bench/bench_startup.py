@@ -1,7 +1,7 @@
 """Benchmark: start-up and whole-process times of distmap's commands beside OpenVDB's tools.
 
-Each figure is the median of ``farm-bench`` runs (the whole process, timed
-from outside), with the machine's load average beside it:
+Each figure is the median of whole-process runs (``bench/_process.py``: each
+child reaped with ``os.wait4``), with the machine's load average beside it:
 
 * **Start-up**, warm (caches filled by a warm-up run) and cold (each run with an empty
   bytecode cache, ``PYTHONPYCACHEPREFIX``, and an empty numba cache, ``NUMBA_CACHE_DIR``,
@@ -28,7 +28,6 @@ import argparse
 import json
 import os
 import platform
-import re
 import shlex
 import shutil
 import subprocess
@@ -39,32 +38,17 @@ from pathlib import Path
 
 import numpy as np
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _process import load, time_process  # noqa: E402
+
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 RESULTS = HERE / "results"
-MEDIAN_WALL = re.compile(r"^A wall s\s+([0-9.]+)\s+([0-9.]+)\s+([0-9.]+)", re.M)
-MEDIAN_CPU = re.compile(r"^A cpu s\s+([0-9.]+)\s+([0-9.]+)\s+([0-9.]+)", re.M)
 
 
-def load() -> float:
-    return os.getloadavg()[0]
-
-
-def farm_bench(cmd: list[str], *, runs: int, warmup: int, env: dict | None = None, timeout: int = 900) -> dict:
+def timed(cmd: list[str], *, runs: int, warmup: int, env: dict | None = None, timeout: int = 900) -> dict:
     """Median whole-process wall and cpu seconds of ``cmd`` (a list, run without a shell)."""
-    prefix = []
-    if env:
-        prefix = ["env", *(f"{k}={v}" for k, v in env.items())]
-    args = ["farm-bench", "-n", str(runs), "--warmup", str(warmup), "--timeout", str(timeout), "--", *prefix, *cmd]
-    l0 = load()
-    r = subprocess.run(args, capture_output=True, text=True, timeout=timeout + 60)
-    out = r.stdout + r.stderr
-    w, c = MEDIAN_WALL.search(out), MEDIAN_CPU.search(out)
-    if not w or "exit 0" not in out:
-        raise RuntimeError(f"farm-bench failed for {shlex.join(cmd)}:\n{out[-2000:]}")
-    return {"wall_s": float(w.group(2)), "wall_min_s": float(w.group(1)), "wall_max_s": float(w.group(3)),
-            "cpu_s": float(c.group(2)), "load_before": round(l0, 2), "load_after": round(load(), 2),
-            "command": shlex.join(cmd)}
+    return time_process(cmd, runs=runs, warmup=warmup, env=env, timeout=timeout)
 
 
 def cold(cmd: list[str], scratch: Path) -> list[str]:
@@ -181,7 +165,7 @@ def main(argv=None) -> int:
     ap.add_argument("--baseline-cold", action="store_true", help="cold runs for the baseline too")
     ap.add_argument("--quick", action="store_true", help="no cold runs, one render size")
     args = ap.parse_args(argv)
-    for tool in ("farm-bench", "vdb_print", "vdb_tool", "vdb_render"):
+    for tool in ("vdb_print", "vdb_tool", "vdb_render"):
         if shutil.which(tool) is None:
             print(f"{tool} not found", file=sys.stderr)
             return 1
@@ -222,11 +206,11 @@ def main(argv=None) -> int:
                 if not full and label not in BASELINE_ROWS:
                     continue
                 key = f"{label} [{name}]"
-                rows[key] = {"warm": farm_bench(cmd, runs=args.runs, warmup=1, env=env)}
+                rows[key] = {"warm": timed(cmd, runs=args.runs, warmup=1, env=env)}
                 print(key, "warm", rows[key]["warm"]["wall_s"], "s, load", rows[key]["warm"]["load_before"], flush=True)
                 if not args.quick and (name == "this" or args.baseline_cold):
                     cold_env = {k: v for k, v in env.items() if k != "NUMBA_CACHE_DIR"}
-                    rows[key]["cold"] = farm_bench(cold(cmd, tmp), runs=args.cold_runs, warmup=0, env=cold_env,
+                    rows[key]["cold"] = timed(cold(cmd, tmp), runs=args.cold_runs, warmup=0, env=cold_env,
                                                    timeout=1800)
                     print(key, "cold", rows[key]["cold"]["wall_s"], "s", flush=True)
             if not full:
@@ -239,7 +223,7 @@ def main(argv=None) -> int:
                                                    "load": round(load(), 2)}
             for size in sizes:
                 key = f"distmap render {size}² [{name}]"
-                report["render"][key] = farm_bench(
+                report["render"][key] = timed(
                     [*dm, "render", str(big), "-o", str(tmp / f"big-{name}.png"), "--size", str(size)],
                     runs=args.runs, warmup=1, env=env)
                 print(key, report["render"][key]["wall_s"], "s", flush=True)
@@ -250,11 +234,11 @@ def main(argv=None) -> int:
             "vdb_render 256²": vdb_render_args(small, tmp / "vr.png", vdb.read(small).grids[0], 256, cpus),
         }
         for label, cmd in tools.items():
-            rows[label] = {"warm": farm_bench(cmd, runs=args.runs, warmup=1)}
+            rows[label] = {"warm": timed(cmd, runs=args.runs, warmup=1)}
             print(label, rows[label]["warm"]["wall_s"], "s", flush=True)
         for size in sizes:
             key = f"vdb_render {size}²"
-            report["render"][key] = farm_bench(vdb_render_args(big, tmp / "vr.png", big_grid, size, cpus),
+            report["render"][key] = timed(vdb_render_args(big, tmp / "vr.png", big_grid, size, cpus),
                                                runs=args.runs, warmup=1)
             print(key, report["render"][key]["wall_s"], "s", flush=True)
         report["startup"] = rows
