@@ -31,6 +31,7 @@ from enum import IntEnum
 import numpy as np
 
 from distmap.errors import FormatError
+from distmap.formats import _blosc
 from distmap.formats import _vdb_kernels as _k
 from distmap.formats._vdb_meta import COMPRESS_ACTIVE_MASK, COMPRESS_BLOSC, COMPRESS_ZIP
 from distmap.formats._vdb_stream import I64, ByteReader
@@ -135,17 +136,8 @@ def classify_inactive(values: np.ndarray, active: np.ndarray, child: np.ndarray 
     return _k.mask_compress(v, a, c, v.dtype.type(background))
 
 
-def _blosc():
-    # Imported when a file uses blosc: the package imports its own test suite (unittest)
-    # at import, a fifth of a second that zip and uncompressed files need not pay.
-    import blosc
-
-    return blosc
-
-
 def _blosc_chunk(raw) -> bytes:
-    blosc = _blosc()
-    return blosc.compress(raw, typesize=BLOSC_TYPESIZE, clevel=BLOSC_LEVEL, shuffle=blosc.SHUFFLE, cname="lz4")
+    return _blosc.compress(raw, typesize=BLOSC_TYPESIZE, clevel=BLOSC_LEVEL, cname="lz4")
 
 
 def encode_nodes(values: np.ndarray, active: np.ndarray, child: np.ndarray | None, codec: ValueCodec,
@@ -276,10 +268,10 @@ def _unblosc(r: ByteReader, comp, nbytes: int, what: str) -> bytes:
         )
     if nbytes == 0:
         return b""
+    ext = _blosc.codec()
     try:
-        codec = _blosc()
-        out = codec.decompress(comp)
-    except (RuntimeError, ValueError, TypeError, codec.blosc_extension.error) as exc:
+        out = ext.decompress(comp, False)
+    except (RuntimeError, ValueError, TypeError, ext.error) as exc:
         raise r.error(f"corrupt file: blosc frame of {what} does not decompress ({exc})") from exc
     if len(out) != nbytes:
         raise r.error(f"corrupt file: blosc frame of {what} gave {len(out)} bytes, expected {nbytes}")

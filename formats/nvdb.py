@@ -458,12 +458,11 @@ def _compress(data: bytes, codec: Codec) -> bytes:
     if codec is Codec.ZIP:
         z = zlib.compress(data)
         return struct.pack("<Q", len(z)) + z
-    from distmap._deps import optional_import
+    from distmap.formats import _blosc
 
-    blosc = optional_import("blosc", extra="all")
     out = []
     for start in range(0, len(data), _BLOSC_CHUNK):
-        c = blosc.compress(data[start:start + _BLOSC_CHUNK], typesize=4, clevel=9, cname="lz4")
+        c = _blosc.compress(data[start:start + _BLOSC_CHUNK], typesize=4, clevel=9, cname="lz4")
         out.append(struct.pack("<Q", len(c)) + c)
     return b"".join(out)
 
@@ -529,9 +528,9 @@ def _decompress(data: memoryview, pos: int, size: int, disk: int, codec: Codec, 
         out = bounded_decompress(data[pos + 8:pos + 8 + n], codec="zlib", max_bytes=size, path=p,
                                  what="NanoVDB grid buffer")
     else:
-        from distmap._deps import optional_import
+        from distmap.formats import _blosc
 
-        blosc = optional_import("blosc", extra="all")
+        ext = _blosc.codec()
         parts, q, total = [], pos, 0
         while q < pos + disk:
             (n,) = struct.unpack_from("<Q", data, q)
@@ -543,8 +542,8 @@ def _decompress(data: memoryview, pos: int, size: int, disk: int, codec: Codec, 
                 raise FormatError(f"{p}: corrupt NanoVDB file: blosc chunk at byte {q} says {nbytes} bytes in "
                                   f"{cbytes}, expected at most {size - total} in {len(frame)}")
             try:
-                parts.append(blosc.decompress(frame))
-            except (RuntimeError, ValueError, TypeError, blosc.blosc_extension.error) as exc:
+                parts.append(ext.decompress(frame, False))
+            except (RuntimeError, ValueError, TypeError, ext.error) as exc:
                 raise FormatError(f"{p}: corrupt NanoVDB file: blosc chunk at byte {q} does not decompress "
                                   f"({exc})") from exc
             total += len(parts[-1])
