@@ -200,7 +200,7 @@ class Grid:
         active = np.asarray(active if active is not None else np.zeros(t), dtype=bool).reshape(-1)
         if not (levels.shape[0] == values.shape[0] == active.shape[0] == t):
             raise InvalidInputError("tile_origins, tile_levels, tile_values, tile_active lengths differ")
-        if t and not np.all(np.isin(levels, (1, 2, 3))):
+        if t and not np.all((levels >= 1) & (levels <= 3)):
             raise InvalidInputError(f"tile_levels must be 1, 2 or 3, got {np.unique(levels)}")
         spans = np.array([0, 8, 128, 4096], dtype=np.int64)[levels]
         if t and np.any(origins % spans[:, None]):
@@ -233,7 +233,11 @@ class Grid:
                 finer = [self.leaf_origins.astype(np.int64)]
                 finer += [self.tile_origins[self.tile_levels == f].astype(np.int64) for f in (1, 2) if f < lev]
                 f = np.concatenate(finer) if finer else np.zeros((0, 3), np.int64)
-                if f.size and np.isin(block_keys(f >> shift), keys).any():
+                # keys are sorted and unique: a binary search, not np.isin (whose np.unique
+                # imports numpy.ma, a cost every read paid at start-up)
+                q = block_keys(f >> shift)
+                pos = np.minimum(np.searchsorted(keys, q), keys.size - 1)
+                if f.size and np.any(keys[pos] == q):
                     raise InvalidInputError(f"a level-{lev} tile overlaps a leaf or a finer tile")
 
     # -- construction helpers -----------------------------------------------------
