@@ -9,7 +9,9 @@ below. Handlers get the parsed ``args`` and return the exit code, as ``cli``'s o
 from __future__ import annotations
 
 import argparse
+import json
 from collections.abc import Callable
+from pathlib import Path
 
 __all__ = ["add_commands", "COMMANDS"]
 
@@ -49,23 +51,196 @@ def _add_offset(sub, output_flags) -> None:
 
 # -- filter ----------------------------------------------------------------------------
 
+FILTER_EXAMPLES = """examples:
+  distmap filter scan.vdb --mode gaussian --width 1 --iterations 2 -o smooth.vdb
+  distmap filter part.vdb --mode curvature --iterations 10 -o smooth.vdb --json
+"""
+
 
 def _add_filter(sub, output_flags) -> None:
-    pass
+    p = sub.add_parser("filter", help="smooth a level set (mean, gaussian, median, curvature), re-distanced",
+                       epilog=FILTER_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("input", type=Path, help="a level set: .vdb, .npz or .nvdb")
+    p.add_argument("-o", "--output", type=Path, required=True, help="output .vdb, .npz, .nvdb, .nrrd, .nii[.gz]")
+    p.add_argument("--mode", required=True, choices=("mean", "gaussian", "median", "curvature"),
+                   help="mean: box mean; gaussian: four box means; median: window median; curvature: one "
+                        "mean-curvature flow step per iteration (as OpenVDB's LevelSetFilter)")
+    p.add_argument("--width", type=int, default=1, help="kernel radius in voxels (window 2W+1; default 1)")
+    p.add_argument("--iterations", type=int, default=1, help="passes, each re-distanced (default 1)")
+    _level_set_flags(p, output_flags)
+    COMMANDS["filter"] = _cmd_filter
+
+
+def _level_set_flags(p: argparse.ArgumentParser, output_flags) -> None:
+    p.add_argument("--grid", default=None, help="the level set to work on (default surface)")
+    p.add_argument("--json", action="store_true", help="print what was done as JSON on stdout")
+    output_flags(p)
+
+
+def _read_level_set_input(args, *, also=()):
+    """Check ``-o`` before any work (it may not be the input or a file in ``also``), then
+    read the input and pick its level set."""
+    from distmap.converters.dispatch import OUTPUT_FORMATS, read_path
+    from distmap.formats._atomic import check_output
+    from distmap.levelset._io import pick_level_set
+
+    check_output(args.output, suffixes=OUTPUT_FORMATS, inputs=[args.input, *(a for a in also if a)],
+                 overwrite=args.overwrite, parents=args.parents)
+    grids = read_path(args.input)
+    return grids, pick_level_set(grids, args.grid, what=str(args.input))
+
+
+def _write_level_set_output(args, grids, results, *, remove=(), report: dict) -> None:
+    from distmap.converters.dispatch import write_path
+    from distmap.levelset._io import replace_grids
+
+    write_path(args.output, replace_grids(grids, results, remove=remove))
+    if args.json:
+        print(json.dumps({"input": str(args.input), "output": str(args.output), **report}, indent=2,
+                         default=str))
+
+
+def _cmd_filter(args) -> int:
+    import time
+
+    t0 = time.perf_counter()
+    grids, grid = _read_level_set_input(args)
+    from distmap.levelset.filter import filter as filter_level_set
+
+    r = filter_level_set(grid, mode=args.mode, width=args.width, iterations=args.iterations)
+    report = r.to_dict()
+    report["seconds_total"] = time.perf_counter() - t0
+    _write_level_set_output(args, grids, [r.grid], report=report)
+    if not args.json and args.verbosity > 0:
+        print(f"wrote {args.output}: {args.mode} x{args.iterations} (width {args.width}), zero set moved "
+              f"max {r.moved_max:.6g} ({r.moved_max_voxels:.4f} voxels), rms {r.moved_rms:.6g} "
+              f"({r.moved_rms_voxels:.4f} voxels)")
+    return 0
 
 
 # -- resample --------------------------------------------------------------------------
 
+RESAMPLE_EXAMPLES = """examples:
+  distmap resample part.vdb --voxel-size 0.5 -o part_coarse.vdb
+  distmap resample part.vdb --like other.vdb -o matched.vdb --json
+"""
+
 
 def _add_resample(sub, output_flags) -> None:
-    pass
+    p = sub.add_parser("resample", help="put a level set on a new voxel size or another grid's transform, "
+                       "re-distanced", epilog=RESAMPLE_EXAMPLES,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("input", type=Path, help="a level set: .vdb, .npz or .nvdb")
+    p.add_argument("-o", "--output", type=Path, required=True, help="output .vdb, .npz, .nvdb, .nrrd, .nii[.gz]")
+    target = p.add_mutually_exclusive_group(required=True)
+    target.add_argument("--voxel-size", type=float, default=None, help="output voxel edge, world units")
+    target.add_argument("--like", type=Path, default=None,
+                        help="a grid file whose transform (of its surface grid) the output takes")
+    p.add_argument("--half-width", type=float, default=None,
+                   help="band half-width in output voxels (default the input's)")
+    _level_set_flags(p, output_flags)
+    COMMANDS["resample"] = _cmd_resample
+
+
+def _cmd_resample(args) -> int:
+    import time
+
+    t0 = time.perf_counter()
+    grids, grid = _read_level_set_input(args, also=[args.like])
+    like = None
+    if args.like is not None:
+        from distmap.converters.dispatch import read_path
+        from distmap.errors import InvalidInputError
+
+        like_grids = read_path(args.like)
+        if not len(like_grids):
+            raise InvalidInputError(f"{args.like}: holds no grid")
+        try:
+            like = like_grids.surface
+        except KeyError:  # no level set: any grid's transform will do
+            like = like_grids.grids[0]
+    from distmap.levelset.resample import resample
+
+    out = resample(grid, voxel_size=args.voxel_size, like=like, half_width=args.half_width)
+    report = {"grid": out.name, "voxel_size_from": grid.voxel_size, "voxel_size": out.voxel_size,
+              "factor": out.voxel_size / grid.voxel_size, "half_width": out.half_width,
+              "active_voxels": out.active_voxels, "seconds_total": time.perf_counter() - t0}
+    _write_level_set_output(args, grids, [out], report=report)
+    if not args.json and args.verbosity > 0:
+        print(f"wrote {args.output}: voxel size {grid.voxel_size:.7g} -> {out.voxel_size:.7g}, "
+              f"{out.active_voxels:,} active voxels")
+    return 0
 
 
 # -- lod -------------------------------------------------------------------------------
 
+LOD_EXAMPLES = """examples:
+  distmap lod part.vdb --levels 4 -o part_lod.vdb
+  distmap lod part.vdb --levels 5 --max-normal-error 2 --truth part.stl -o part_lod.vdb --json
+"""
+
 
 def _add_lod(sub, output_flags) -> None:
-    pass
+    p = sub.add_parser("lod", help="levels of detail: the level set at 1, 2, 4... times the voxel size",
+                       epilog=LOD_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("input", type=Path, help="a level set: .vdb, .npz or .nvdb")
+    p.add_argument("-o", "--output", type=Path, required=True, help="output .vdb, .npz or .nvdb")
+    p.add_argument("--levels", type=int, required=True, help="number of levels, the finest included")
+    p.add_argument("--max-normal-error", type=float, default=None, metavar="DEG",
+                   help="keep levels up to the coarsest whose normal error (CD2 mean, degrees, as "
+                        "'distmap evaluate' reports it) meets this target")
+    p.add_argument("--truth", type=Path, default=None,
+                   help="with --max-normal-error: the ground truth (as 'distmap evaluate' takes it); "
+                        "default the finest level's own surface")
+    p.add_argument("--samples", type=int, default=20000, help="with --max-normal-error: surface samples")
+    _level_set_flags(p, output_flags)
+    COMMANDS["lod"] = _cmd_lod
+
+
+def _cmd_lod(args) -> int:
+    import time
+
+    from distmap.errors import InvalidInputError
+
+    if args.truth is not None and args.max_normal_error is None:
+        raise InvalidInputError("--truth is used only with --max-normal-error")
+    if args.max_normal_error is not None and not args.max_normal_error > 0:
+        raise InvalidInputError(f"--max-normal-error must be a positive angle, got {args.max_normal_error}")
+    if args.truth is not None and not args.truth.exists():
+        raise InvalidInputError(f"{args.truth}: no such file")
+    t0 = time.perf_counter()
+    grids, grid = _read_level_set_input(args, also=[args.truth])
+    from distmap.levelset.lod import levels_of_detail, lod
+
+    levels = lod(grid, levels=args.levels)
+    old = [g.name for g in levels_of_detail(grids, grid.name) if g.name not in {x.name for x in levels}]
+    report = {"levels": [{"name": g.name, "level": int(g.metadata["lod_level"]), "voxel_size": g.voxel_size,
+                          "active_voxels": g.active_voxels} for g in levels]}
+    if args.max_normal_error is not None:
+        from distmap.render.evaluate import pick_level
+
+        truth = args.truth
+        if truth is not None:
+            from distmap.render.truth import truth_from_source
+
+            truth = truth_from_source(truth, unit=grid.metadata.get("unit"))
+        pick = pick_level(levels, max_normal_error=args.max_normal_error, truth=truth, samples=args.samples)
+        for row, err in zip(report["levels"], pick.errors):
+            row["normal_error_deg"] = err
+        report["max_normal_error"] = args.max_normal_error
+        report["picked"] = levels[pick.level].name
+        report["truth"] = str(args.truth) if args.truth is not None else f"finest level {grid.name!r}"
+        old += [g.name for g in levels[pick.level + 1:]]
+        levels = levels[:pick.level + 1]
+    report["seconds_total"] = time.perf_counter() - t0
+    _write_level_set_output(args, grids, levels, remove=old, report=report)
+    if not args.json and args.verbosity > 0:
+        text = ", ".join(f"{g.name} ({g.voxel_size:.7g})" for g in levels)
+        print(f"wrote {args.output}: levels of detail {text}")
+        if "picked" in report:
+            errs = ", ".join(f"{r['name']} {r['normal_error_deg']:.4g}" for r in report["levels"])
+            print(f"  normal error (deg, cd2 mean): {errs}; picked {report['picked']}")
+    return 0
 
 
 # -- mesh ------------------------------------------------------------------------------

@@ -500,7 +500,22 @@ def _cmd_info(args) -> int:
               + "; ".join(" ".join(f"{v:.7g}" for v in row) for row in m[:3]))
         for k, v in s["metadata"].items():
             print(f"    {k}: {_meta_text(k, v)}")
+    for levels in _lod_sequences(summary["grids"]).values():
+        print("  levels of detail: "
+              + ", ".join(f"{g['name']} ({g['voxel_size']:.7g})" for g in levels))
     return 0
+
+
+def _lod_sequences(summaries) -> dict[str, list[dict]]:
+    """Grid summaries grouped by their ``lod_of`` metadata, each finest first (only
+    sequences of two or more levels). The keys are :mod:`distmap.levelset.lod`'s; read
+    here from the metadata so ``info`` imports no level-set code."""
+    seqs: dict[str, list[dict]] = {}
+    for g in summaries:
+        m = g["metadata"]
+        if "lod_of" in m and "lod_level" in m:
+            seqs.setdefault(str(m["lod_of"]), []).append(g)
+    return {k: sorted(v, key=lambda g: int(g["metadata"]["lod_level"])) for k, v in seqs.items() if len(v) > 1}
 
 
 def _cmd_render(args) -> int:
@@ -567,13 +582,26 @@ def _cmd_evaluate(args) -> int:
             from distmap.converters.dispatch import read_path
 
             with stage(f"reading {args.grid}"):
-                grid = read_path(args.grid).surface
+                grid_set = read_path(args.grid)
+                grid = grid_set.surface
                 other = None if args.compare is None else read_path(args.compare).surface
             with stage(f"ground truth from {args.truth}"):
                 # A CAD file is read in the grid's unit (convert writes CAD in mm unless --unit).
                 truth = truth_from_source(args.truth, unit=grid.metadata.get("unit"))
             result = evaluate(grid, truth, samples=args.samples)
         d = result.to_dict()
+        if args.phantom is None and "lod_of" in grid.metadata:
+            from distmap.levelset.lod import levels_of_detail
+            from distmap.render.evaluate import evaluate_levels
+
+            levels = levels_of_detail(grid_set, str(grid.metadata["lod_of"]))
+            if len(levels) > 1:
+                with stage(f"{len(levels)} levels of detail"):
+                    level_results = evaluate_levels(levels, truth, samples=args.samples)
+                d["levels"] = [{"name": g.name, "level": int(g.metadata["lod_level"]), "voxel_size": g.voxel_size,
+                                "normal_error_deg": r.normal_error_stats,
+                                "position_error_voxels": r.to_dict()["position_error_voxels"]}
+                               for g, r in zip(levels, level_results)]
         if args.json_out is not None:
             from distmap.formats._atomic import atomic_path
 
@@ -607,6 +635,10 @@ def _cmd_evaluate(args) -> int:
         rest = "n/a" if r["rest_mean_deg"] is None else f"{r['rest_mean_deg']:.4f}"
         print(f"  {r['region']}: {100 * r['fraction']:.1f}% of samples, mean {r['mean_deg']:.4f} deg "
               f"(rest {rest}), |phi| mean {r['position_mean_voxels']:.4f} voxels{mark}")
+    for lev in d.get("levels", ()):
+        st = lev["normal_error_deg"]["cd2"]
+        print(f"  level {lev['level']} {lev['name']} (voxel {lev['voxel_size']:.7g}): normal error cd2 mean "
+              f"{st['mean']:.4f} deg  p95 {st['p95']:.4f}  max {st['max']:.4f}")
     return 0
 
 

@@ -49,6 +49,10 @@ __all__ = [
     "EDGE_BINS_VOXELS",
     "THICKNESS_BINS_VOXELS",
     "local_thickness",
+    "LevelSetTruth",
+    "LevelPick",
+    "evaluate_levels",
+    "pick_level",
 ]
 
 logger = logging.getLogger(__name__)
@@ -650,6 +654,141 @@ def evaluate_phantom(kind: Phantom | str = Phantom.SPHERE, *, radius_voxels: flo
     return EvaluationResult(res.grid_info, res.truth_info, res.points, res.true_normals, res.normal_errors,
                             res.position_error_voxels, res.edge_distance_voxels, res.eikonal, res.sign,
                             res.faceting_error_deg, res.reference_errors, params, res.thickness_voxels)
+
+# -- levels of detail -------------------------------------------------------------------
+class LevelSetTruth(Truth):
+    """The zero set of a level set as ground truth (the finest level of a LOD sequence).
+
+    Surface samples are voxel centres near the zero set, jittered within their voxel and
+    projected onto the trilinear zero set by Newton steps (Chopp 2001); roughly
+    area-uniform (a voxel's share of the surface varies by up to sqrt(3) with the
+    normal's direction). Normals are the grid's fourth-order central differences (CD4).
+    """
+
+    kind = "level_set"
+
+    def __init__(self, grid: Grid):
+        if not isinstance(grid, Grid) or grid.grid_class is not GridClass.LEVEL_SET:
+            raise InvalidInputError("a level-set truth needs a level-set Grid")
+        self.grid = grid
+
+    def _project(self, p: np.ndarray, steps: int = 8) -> np.ndarray:
+        g = self.grid
+        for _ in range(steps):
+            phi = g.sample_trilinear(p)
+            gr = g.gradient(p)
+            g2 = np.einsum("ij,ij->i", gr, gr)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                p = p - np.where(g2[:, None] > 0, (phi / g2)[:, None] * gr, 0.0)
+        return p
+
+    def sample_surface(self, n, rng, *, spacing=None, bounds=None):
+        g = self.grid
+        ijk, vals = g.active_ijk()
+        near = ijk[np.abs(vals) < 0.87 * g.voxel_size]
+        if not len(near):
+            raise InvalidInputError(f"grid {g.name!r} has no zero set to sample")
+        pick = near[rng.integers(0, len(near), int(n))].astype(np.float64)
+        p = g.transform.index_to_world(pick + rng.uniform(-0.5, 0.5, pick.shape))
+        p = self._project(p)
+        ok = np.abs(g.sample_trilinear(p)) < 1e-3 * g.voxel_size
+        p = p[ok]
+        return p, self.normals_near(p)
+
+    def normals_near(self, xyz):
+        p = self._project(np.asarray(xyz, dtype=np.float64).reshape(-1, 3))
+        gr = estimate_gradient(self.grid, p, estimator=Estimator.CD4)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return gr / np.linalg.norm(gr, axis=1, keepdims=True)
+
+    def sdf(self, xyz):
+        return self.grid.sample_trilinear(xyz)
+
+    def bounds(self):
+        return self.grid.bbox_world
+
+    def describe(self):
+        return {"kind": self.kind, "grid": self.grid.name, "voxel_size": self.grid.voxel_size}
+
+
+def evaluate_levels(levels, truth=None, *, samples: int = 20000, seed: int = 0,
+                    estimators=("cd2", "cd4", "bspline")) -> list[EvaluationResult]:
+    """Evaluate every level of detail against one truth.
+
+    Parameters
+    ----------
+    levels : sequence of Grid, or GridSet
+        Levels of detail, finest first; from a set, the sequence that
+        :func:`distmap.levelset.lod.levels_of_detail` finds.
+    truth : Truth or source, optional
+        Anything :func:`evaluate` takes; default the finest level's zero set
+        (:class:`LevelSetTruth`), so the error is each level's against the finest.
+    samples, seed, estimators
+        As :func:`evaluate`; every level is measured at the same truth points.
+
+    Returns
+    -------
+    list of EvaluationResult
+        One per level, finest first.
+    """
+    if isinstance(levels, GridSet):
+        from distmap.levelset.lod import levels_of_detail
+
+        levels = levels_of_detail(levels)
+    levels = list(levels)
+    if not levels:
+        raise InvalidInputError("no levels of detail to evaluate")
+    tr = LevelSetTruth(levels[0]) if truth is None else truth_from_source(truth)
+    return [evaluate(g, tr, samples=samples, seed=seed, estimators=estimators) for g in levels]
+
+
+@dataclass(frozen=True)
+class LevelPick:
+    """The coarsest level of detail that meets a normal-error target.
+
+    Attributes
+    ----------
+    level : int
+        Index of the picked level (0 the finest).
+    errors : list of float
+        Each level's CD2 mean normal error, degrees, finest first.
+    results : list of EvaluationResult
+    """
+
+    level: int
+    errors: list
+    results: list = field(repr=False)
+
+
+def pick_level(levels, *, max_normal_error: float, truth=None, samples: int = 20000,
+               seed: int = 0) -> LevelPick:
+    """The coarsest level whose CD2 mean normal error is at most ``max_normal_error``.
+
+    Parameters
+    ----------
+    levels : sequence of Grid
+        Finest first.
+    max_normal_error : float
+        Degrees, the CD2 mean as :func:`evaluate` reports it.
+    truth : Truth or source, optional
+        Default the finest level (see :func:`evaluate_levels`).
+
+    Raises
+    ------
+    InvalidInputError
+        If the target is not positive, or no level meets it (the message gives the
+        finest level's error).
+    """
+    target = float(max_normal_error)
+    if not target > 0:
+        raise InvalidInputError(f"max_normal_error must be a positive angle in degrees, got {max_normal_error!r}")
+    results = evaluate_levels(levels, truth, samples=samples, seed=seed, estimators=("cd2",))
+    errors = [float(r.normal_error_stats["cd2"]["mean"]) for r in results]
+    ok = [k for k, e in enumerate(errors) if e <= target]
+    if not ok:
+        raise InvalidInputError(
+            f"no level meets a normal error of {target:g} deg; the finest has {errors[0]:.4g} deg (cd2 mean)")
+    return LevelPick(max(ok), errors, results)
 
 
 # -- error view -------------------------------------------------------------------------

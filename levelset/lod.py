@@ -1,0 +1,137 @@
+"""Levels of detail: one level set at 1, 2, 4... times the voxel size, all in one set.
+
+:func:`lod` is distmap's counterpart of OpenVDB's ``tools::MultiResGrid`` (``vdb_tool
+-multires``): level ``k`` has voxels ``2**k`` times the finest level's, with index
+``(0, 0, 0)`` at the same world point, so each coarse voxel centre is a fine voxel centre.
+OpenVDB restricts each level from the one below by averaging values; here every coarse
+level is built from the *finest* level's zero set directly
+(:func:`distmap.levelset._redistance.redistance` at the coarse voxel centres), so each
+level is a true signed distance to the same surface and the surface does not drift from
+level to level.
+
+The grids are named ``NAME``, ``NAME_lod1``, ``NAME_lod2``... (``NAME`` is the source
+grid's, ``surface`` by default) and carry metadata ``lod_level`` (int, 0 for the finest)
+and ``lod_of`` (the finest grid's name). :func:`levels_of_detail` finds them again in a
+set, finest first.
+
+Example
+-------
+>>> from distmap.levelset.lod import lod
+>>> levels = lod(grid, levels=4)        # doctest: +SKIP
+>>> [g.voxel_size / grid.voxel_size for g in levels]   # doctest: +SKIP
+[1.0, 2.0, 4.0, 8.0]
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+
+from distmap.errors import InvalidInputError
+from distmap.formats.grid import Grid, GridClass
+from distmap.levelset._io import with_history
+from distmap.levelset.resample import scaled_transform
+
+__all__ = ["LOD_LEVEL_KEY", "LOD_OF_KEY", "MAX_LEVELS", "lod", "level_name", "levels_of_detail"]
+
+#: Metadata key of a level's index (int, 0 for the finest).
+LOD_LEVEL_KEY = "lod_level"
+#: Metadata key naming the finest grid of a level's sequence.
+LOD_OF_KEY = "lod_of"
+#: Most levels :func:`lod` builds (level 15 has voxels 32768 times the finest's).
+MAX_LEVELS = 16
+
+
+def level_name(name: str, level: int) -> str:
+    """The grid name of ``level`` of the sequence whose finest grid is ``name``."""
+    return name if level == 0 else f"{name}_lod{level}"
+
+
+def lod(grid: Grid, *, levels: int, half_width: float | None = None) -> list[Grid]:
+    """Levels of detail of a level set.
+
+    Parameters
+    ----------
+    grid : Grid
+        The finest level: a non-empty level set (negative inside, world units).
+    levels : int
+        How many levels, the finest included (1 to :data:`MAX_LEVELS`); level ``k`` has
+        voxel size ``2**k * grid.voxel_size``.
+    half_width : float, optional
+        Band half-width of every coarse level, in that level's voxels; default the
+        finest's.
+
+    Returns
+    -------
+    list of Grid
+        ``levels`` level sets, finest first: level 0 is ``grid`` itself (values untouched,
+        metadata added), level ``k`` the exact signed distance at its own voxel centres to
+        the trilinear zero set of ``grid``, over a complete band. Each has metadata
+        ``lod_level`` and ``lod_of`` and the operation in ``distmap_history``.
+
+    Raises
+    ------
+    InvalidInputError
+        If ``grid`` is not a non-empty level set or ``levels`` is out of range.
+
+    Notes
+    -----
+    Coarse levels are re-distanced by closest-point projection onto the finest level's
+    trilinear zero set (Chopp 2001, see :mod:`distmap.levelset._redistance`), not
+    restricted by averaging as in OpenVDB's ``MultiResGrid`` (Museth, "VDB: High-resolution
+    sparse volumes with dynamic topology", ACM TOG 32(3), 2013).
+    """
+    n = _check_levels(levels)
+    if not isinstance(grid, Grid):
+        raise InvalidInputError(f"grid must be a Grid, got {type(grid).__name__}")
+    if grid.grid_class is not GridClass.LEVEL_SET:
+        raise InvalidInputError(f"grid {grid.name!r} is a {grid.grid_class.value}, not a level set")
+    if grid.active_voxels == 0:
+        raise InvalidInputError(f"grid {grid.name!r} has no active voxels")
+    hw = grid.half_width if half_width is None else float(half_width)
+    if not hw > 0:
+        raise InvalidInputError(f"half_width must be a positive number of voxels, got {half_width!r}")
+    from distmap.levelset._redistance import redistance
+
+    base = grid.name
+    out = [_tag(grid, 0, base, n)]
+    for k in range(1, n):
+        target = scaled_transform(grid.transform, grid.voxel_size * 2**k)
+        g = redistance(grid, transform=target, half_width=hw, name=level_name(base, k))
+        out.append(_tag(g.replace(metadata=dict(grid.metadata)), k, base, n))
+    return out
+
+
+def levels_of_detail(grids: Mapping[str, Grid], name: str | None = None) -> list[Grid]:
+    """The levels of detail in a set, finest first (empty when it has none).
+
+    Parameters
+    ----------
+    grids : GridSet or mapping of name to Grid
+    name : str, optional
+        The finest grid's name; default the first sequence found.
+    """
+    seqs: dict[str, list[Grid]] = {}
+    for g in grids.values():
+        if LOD_OF_KEY in g.metadata and LOD_LEVEL_KEY in g.metadata:
+            seqs.setdefault(str(g.metadata[LOD_OF_KEY]), []).append(g)
+    if not seqs:
+        return []
+    key = name if name is not None else next(iter(seqs))
+    return sorted(seqs.get(key, []), key=lambda g: int(g.metadata[LOD_LEVEL_KEY]))
+
+
+def _tag(grid: Grid, level: int, base: str, levels: int) -> Grid:
+    meta = dict(grid.metadata)
+    meta[LOD_LEVEL_KEY] = int(level)
+    meta[LOD_OF_KEY] = base
+    g = grid.replace(metadata=meta)
+    return with_history(g, "lod", level=level, levels=levels, voxel_size=g.voxel_size,
+                        voxel_size_finest=g.voxel_size / 2**level)
+
+
+def _check_levels(levels) -> int:
+    if isinstance(levels, bool) or not isinstance(levels, int):
+        raise InvalidInputError(f"levels must be an int from 1 to {MAX_LEVELS}, got {levels!r}")
+    if not 1 <= levels <= MAX_LEVELS:
+        raise InvalidInputError(f"levels must be from 1 to {MAX_LEVELS}, got {levels}")
+    return int(levels)
