@@ -1,0 +1,5 @@
+# distmap.levelset._native: exact re-distancing of level sets (levelset/_redistance.py) and
+# its two-field variant for CSG (levelset/csg.py). Targets are unique per project, modules
+# are named `_native`.
+distmap_extension(levelset_native distmap/levelset redistance.cpp)
+set_target_properties(levelset_native PROPERTIES OUTPUT_NAME _native)

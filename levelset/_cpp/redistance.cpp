@@ -1,0 +1,1012 @@
+// distmap.levelset._native: exact signed distance to the zero set of trilinear fields.
+//
+// The field F is the trilinear interpolant of a sparse grid's voxel values: inside each
+// cell (the box between eight voxel centres) it is the polynomial
+//   P(s) = c0 + c1 x + c2 y + c3 z + c4 xy + c5 xz + c6 yz + c7 xyz,   s = (x, y, z) in [0, 1]^3.
+// A multilinear function takes its extremes at the cell's corners, so only cells whose
+// corners change sign hold a piece of the zero set Z ("crossing cells").
+//
+// The distance from a point x to Z is the minimum over crossing cells of the distance to
+// Z restricted to the cell: min |p - x| subject to P(p) = 0 and p in the cell. Each cell's
+// problem is solved by Newton's method on the Lagrangian (R. I. Saye, "High-order methods
+// for computing distances to implicitly defined surfaces", Commun. Appl. Math. Comput.
+// Sci. 9(1), 2014, section 3) with an active set for the cell's faces: a solution that
+// leaves the cell is re-solved on the face it crossed (a bilinear curve) and then on the
+// edge (a linear equation), so the points found always lie on Z inside their cell and
+// every distance is an upper bound that is exact at the true closest point's cell.
+//
+// Which cells to try: voxels within one output voxel of a crossing cell's box try every
+// such cell (exact by construction); further voxels take the cells of their 26
+// neighbours' closest points and walk from cell to cell across the faces their solutions
+// end on (closest-point propagation: D. L. Chopp, "Some improvements of the fast marching
+// method", SIAM J. Sci. Comput. 23(1), 2001, section 3, and OpenVDB's primitive-index
+// propagation in mesh-to-volume). The band grows layer by layer until no voxel is nearer
+// than the cut-off, so it is complete: every voxel within the half-width is reached.
+//
+// Two fields (CSG): the zero set of min(Fa, Fb), max(Fa, Fb) or max(Fa, -Fb) is the part
+// of Za where Fb has the right sign, the part of Zb where Fa has, and their intersection
+// curve. A cell's solution on Za that lands where Fb has the wrong sign is re-solved with
+// Pb = 0 as a second constraint (a point of the curve: the seam), so seams are distances
+// to the true crease, not the chamfer that the trilinear interpolant of min/max would give.
+//
+// Index conventions: input index u = Ainv_in (w - t_in); the metric G = A_in^T A_in turns
+// index steps into world lengths, so anisotropic and rotated grids need nothing special.
+#include "distmap_native.h"
+#include "grid_search.h"
+
+#include <nanobind/stl/tuple.h>
+
+#include <algorithm>
+#include <cmath>
+#include <limits>
+#include <stdexcept>
+#include <string>
+#include <unordered_map>
+#include <vector>
+
+namespace distmap::levelset {
+
+namespace {
+
+constexpr double INF = std::numeric_limits<double>::infinity();
+
+using View = GridView<float>;
+
+// ---------------------------------------------------------------------------------------
+// the trilinear polynomial of one cell
+// ---------------------------------------------------------------------------------------
+struct Poly {
+    double c[8];
+    // Corner values v[a*4 + b*2 + c] at corner offset (a, b, c).
+    void set(const double *v) {
+        c[0] = v[0];
+        c[1] = v[4] - v[0];
+        c[2] = v[2] - v[0];
+        c[3] = v[1] - v[0];
+        c[4] = v[6] - v[4] - v[2] + v[0];
+        c[5] = v[5] - v[4] - v[1] + v[0];
+        c[6] = v[3] - v[2] - v[1] + v[0];
+        c[7] = v[7] - v[6] - v[5] - v[3] + v[4] + v[2] + v[1] - v[0];
+    }
+    double val(const double *s) const {
+        double x = s[0], y = s[1], z = s[2];
+        return c[0] + c[1] * x + c[2] * y + c[3] * z + c[4] * x * y + c[5] * x * z + c[6] * y * z +
+               c[7] * x * y * z;
+    }
+    void grad(const double *s, double *g) const {
+        double x = s[0], y = s[1], z = s[2];
+        g[0] = c[1] + c[4] * y + c[5] * z + c[7] * y * z;
+        g[1] = c[2] + c[4] * x + c[6] * z + c[7] * x * z;
+        g[2] = c[3] + c[5] * x + c[6] * y + c[7] * x * y;
+    }
+    // Hessian (zero diagonal): H[0][1], H[0][2], H[1][2].
+    void hess(const double *s, double *h) const {
+        h[0] = c[4] + c[7] * s[2];
+        h[1] = c[5] + c[7] * s[1];
+        h[2] = c[6] + c[7] * s[0];
+    }
+    double scale() const { return std::fabs(c[1]) + std::fabs(c[2]) + std::fabs(c[3]) + 1e-300; }
+};
+
+inline double hess_at(const double *h, int a, int b) {
+    if (a == b) return 0.0;
+    int lo = a < b ? a : b, hi = a < b ? b : a;
+    return lo == 0 ? (hi == 1 ? h[0] : h[1]) : h[2];
+}
+
+// Solve the n x n system K x = r in place (partial pivoting); false if singular.
+bool gauss(double K[5][5], double *r, int n) {
+    for (int col = 0; col < n; ++col) {
+        int piv = col;
+        double best = std::fabs(K[col][col]);
+        for (int row = col + 1; row < n; ++row)
+            if (std::fabs(K[row][col]) > best) {
+                best = std::fabs(K[row][col]);
+                piv = row;
+            }
+        if (!(best > 1e-300)) return false;
+        if (piv != col) {
+            for (int j = 0; j < n; ++j) std::swap(K[col][j], K[piv][j]);
+            std::swap(r[col], r[piv]);
+        }
+        for (int row = col + 1; row < n; ++row) {
+            double f = K[row][col] / K[col][col];
+            if (f == 0.0) continue;
+            for (int j = col; j < n; ++j) K[row][j] -= f * K[col][j];
+            r[row] -= f * r[col];
+        }
+    }
+    for (int row = n - 1; row >= 0; --row) {
+        double acc = r[row];
+        for (int j = row + 1; j < n; ++j) acc -= K[row][j] * r[j];
+        r[row] = acc / K[row][row];
+    }
+    for (int i = 0; i < n; ++i)
+        if (!std::isfinite(r[i])) return false;
+    return true;
+}
+
+struct Metric {
+    double G[9];
+    double dist2(const double *a, const double *b) const {
+        double d0 = a[0] - b[0], d1 = a[1] - b[1], d2 = a[2] - b[2];
+        return G[0] * d0 * d0 + G[4] * d1 * d1 + G[8] * d2 * d2 + 2.0 * (G[1] * d0 * d1 + G[2] * d0 * d2 + G[5] * d1 * d2);
+    }
+};
+
+// Newton on the Lagrangian of  min |s - xs|_G  s.t.  P_e(s) = 0 for the neq polynomials in
+// eq, with the coordinates marked fixed held where they are. When as many free coordinates
+// as constraints remain the problem is a root: plain Newton on the constraints.
+enum Status { FAIL = 0, OK = 1, LEFT = 2 };
+
+Status newton(const Poly *const *eq, int neq, const bool *fixed, double *s, const double *xs, const Metric &M) {
+    int fi[3], nf = 0;
+    for (int a = 0; a < 3; ++a)
+        if (!fixed[a]) fi[nf++] = a;
+    if (nf < neq || nf == 0) return FAIL;
+    double lam[2] = {0.0, 0.0};
+    bool have_lam = false;
+    int nudges = 0;
+    const int maxit = 40;
+    for (int it = 0; it < maxit; ++it) {
+        double P[2], g[2][3];
+        for (int k = 0; k < neq; ++k) {
+            P[k] = eq[k]->val(s);
+            eq[k]->grad(s, g[k]);
+        }
+        double ds[3] = {0, 0, 0}, dl[2] = {0, 0};
+        // The first steps only move onto the constraints (minimum-norm Gauss-Newton), so
+        // the Lagrangian iteration starts on the surface, where it converges quadratically.
+        bool project_only = (nf == neq) || it < 2;
+        if (project_only) {
+            if (neq == 1) {
+                double gg = 0.0;
+                for (int i = 0; i < nf; ++i) gg += g[0][fi[i]] * g[0][fi[i]];
+                double tiny = 1e-8 * eq[0]->scale();
+                if (!(gg > tiny * tiny)) {
+                    // A critical point of the polynomial (where two zero faces meet): step
+                    // towards the cell's centre and try again.
+                    if (++nudges > 3) return FAIL;
+                    for (int i = 0; i < nf; ++i) s[fi[i]] = 0.8 * s[fi[i]] + 0.1;
+                    --it;
+                    continue;
+                }
+                for (int i = 0; i < nf; ++i) ds[i] = -P[0] * g[0][fi[i]] / gg;
+            } else {
+                // J (2 x nf); dx = -J^T (J J^T)^-1 P  (nf == 2: the square solve).
+                double a = 0, b = 0, c = 0;
+                for (int i = 0; i < nf; ++i) {
+                    a += g[0][fi[i]] * g[0][fi[i]];
+                    b += g[0][fi[i]] * g[1][fi[i]];
+                    c += g[1][fi[i]] * g[1][fi[i]];
+                }
+                double det = a * c - b * b;
+                if (!(std::fabs(det) > 1e-300 * (a * c + 1e-300)) || !(std::fabs(det) > 0.0)) return FAIL;
+                double y0 = (c * P[0] - b * P[1]) / det, y1 = (a * P[1] - b * P[0]) / det;
+                for (int i = 0; i < nf; ++i) ds[i] = -(g[0][fi[i]] * y0 + g[1][fi[i]] * y1);
+            }
+        } else {
+            double r[3];
+            double d[3] = {s[0] - xs[0], s[1] - xs[1], s[2] - xs[2]};
+            for (int a = 0; a < 3; ++a) r[a] = M.G[a * 3 + 0] * d[0] + M.G[a * 3 + 1] * d[1] + M.G[a * 3 + 2] * d[2];
+            if (!have_lam) {
+                // Least-squares multipliers for the current point.
+                if (neq == 1) {
+                    double gg = 0.0, gr = 0.0;
+                    for (int i = 0; i < nf; ++i) {
+                        gg += g[0][fi[i]] * g[0][fi[i]];
+                        gr += g[0][fi[i]] * r[fi[i]];
+                    }
+                    if (!(gg > 1e-300)) return FAIL;
+                    lam[0] = -gr / gg;
+                } else {
+                    double a = 0, b = 0, c = 0, r0 = 0, r1 = 0;
+                    for (int i = 0; i < nf; ++i) {
+                        a += g[0][fi[i]] * g[0][fi[i]];
+                        b += g[0][fi[i]] * g[1][fi[i]];
+                        c += g[1][fi[i]] * g[1][fi[i]];
+                        r0 += g[0][fi[i]] * r[fi[i]];
+                        r1 += g[1][fi[i]] * r[fi[i]];
+                    }
+                    double det = a * c - b * b;
+                    if (!(std::fabs(det) > 0.0)) return FAIL;
+                    lam[0] = -(c * r0 - b * r1) / det;
+                    lam[1] = -(a * r1 - b * r0) / det;
+                }
+                have_lam = true;
+            }
+            double h[2][3];
+            for (int k = 0; k < neq; ++k) eq[k]->hess(s, h[k]);
+            int n = nf + neq;
+            double K[5][5] = {{0}}, rhs[5];
+            for (int i = 0; i < nf; ++i) {
+                for (int j = 0; j < nf; ++j) {
+                    double v = M.G[fi[i] * 3 + fi[j]];
+                    for (int k = 0; k < neq; ++k) v += lam[k] * hess_at(h[k], fi[i], fi[j]);
+                    K[i][j] = v;
+                }
+                for (int k = 0; k < neq; ++k) K[i][nf + k] = K[nf + k][i] = g[k][fi[i]];
+                double v = r[fi[i]];
+                for (int k = 0; k < neq; ++k) v += lam[k] * g[k][fi[i]];
+                rhs[i] = -v;
+            }
+            for (int k = 0; k < neq; ++k) rhs[nf + k] = -P[k];
+            if (!gauss(K, rhs, n)) return FAIL;
+            for (int i = 0; i < nf; ++i) ds[i] = rhs[i];
+            for (int k = 0; k < neq; ++k) dl[k] = rhs[nf + k];
+        }
+        double dn = 0.0;
+        for (int i = 0; i < nf; ++i) dn = std::max(dn, std::fabs(ds[i]));
+        if (!std::isfinite(dn)) return FAIL;
+        // Keep the iteration local: a cell is one unit wide.
+        double k = dn > 0.5 ? 0.5 / dn : 1.0;
+        for (int i = 0; i < nf; ++i) s[fi[i]] += k * ds[i];
+        for (int q = 0; q < neq; ++q) lam[q] += k * dl[q];
+        // Well outside the cell the minimum over the cell lies on its boundary: hand the
+        // point back so the caller holds the coordinate that left on its face.
+        for (int i = 0; i < nf; ++i)
+            if (s[fi[i]] < -0.5 || s[fi[i]] > 1.5) return LEFT;
+        if (!project_only && dn < 1e-11) break;
+        if (project_only && nf == neq && dn < 1e-12) break;
+    }
+    for (int k = 0; k < neq; ++k) {
+        double g[3];
+        eq[k]->grad(s, g);
+        double gn = std::sqrt(g[0] * g[0] + g[1] * g[1] + g[2] * g[2]);
+        if (!(std::fabs(eq[k]->val(s)) <= 1e-9 * (gn + 1e-300))) return FAIL;
+    }
+    return OK;
+}
+
+// ---------------------------------------------------------------------------------------
+// crossing cells and the problem constants
+// ---------------------------------------------------------------------------------------
+struct Cell {
+    int64_t key;
+    int32_t o[3];
+    float v[2][8];
+    uint8_t cross;  // bit k: field k changes sign over the corners; bit 2 + k: and has a zero corner
+};
+
+struct Result {
+    double d2 = INF;
+    double s[3] = {0, 0, 0};
+    int32_t cell = -1;
+    int faces = 0;
+};
+
+struct Problem {
+    const std::vector<Cell> *cells;
+    std::vector<int64_t> keys;  // sorted cell keys
+    Metric M;
+    double Lm[9], bm[3];  // output ijk -> input index: u = Lm ijk + bm
+    int nfields, op;
+    double sig[2];  // feasibility: a point on field k's zero set needs sig[k] * P_other >= 0
+    double rcell;   // world radius of a cell around its centre
+    double cutoff;  // world half-width of the output band
+
+    int64_t find(int64_t i, int64_t j, int64_t k) const {
+        return search_key(keys.data(), (int64_t)keys.size(), pack_key(i, j, k));
+    }
+    void to_input(int64_t i, int64_t j, int64_t k, double *u) const {
+        double a = (double)i, b = (double)j, c = (double)k;
+        for (int r = 0; r < 3; ++r) u[r] = Lm[r * 3] * a + Lm[r * 3 + 1] * b + Lm[r * 3 + 2] * c + bm[r];
+    }
+};
+
+// The closest point on the cell's piece of the result's zero set to xs (local coords).
+bool solve_surface(const Problem &pb, const Cell &cell, const Poly *P, int k0, const double *start,
+                   const double *xs, Result &out) {
+    const Poly *eq[2] = {&P[k0], nullptr};
+    int neq = 1;
+    bool fixed[3] = {false, false, false};
+    double s[3];
+    for (int a = 0; a < 3; ++a) s[a] = std::min(1.0, std::max(0.0, start[a]));
+    for (int round = 0; round < 8; ++round) {
+        Status st = newton(eq, neq, fixed, s, xs, pb.M);
+        if (st == FAIL) return false;
+        int worst = -1, nfree = 0;
+        double wv = 1e-9;
+        for (int a = 0; a < 3; ++a) {
+            if (fixed[a]) continue;
+            ++nfree;
+            double v = s[a] < 0.0 ? -s[a] : (s[a] > 1.0 ? s[a] - 1.0 : 0.0);
+            if (v > wv) {
+                wv = v;
+                worst = a;
+            }
+        }
+        if (worst >= 0) {
+            if (nfree - 1 < neq) return false;
+            fixed[worst] = true;
+            s[worst] = s[worst] < 0.0 ? 0.0 : 1.0;
+            continue;
+        }
+        for (int a = 0; a < 3; ++a) s[a] = std::min(1.0, std::max(0.0, s[a]));
+        if (pb.nfields == 2 && neq == 1) {
+            int other = 1 - k0;
+            if (pb.sig[k0] * P[other].val(s) < -1e-12 * P[other].scale()) {
+                if (nfree < 2) return false;
+                eq[1] = &P[other];
+                neq = 2;
+                continue;
+            }
+        }
+        double d2 = pb.M.dist2(s, xs);
+        if (d2 < out.d2) {
+            out.d2 = d2;
+            for (int a = 0; a < 3; ++a) out.s[a] = s[a];
+            int f = 0;
+            for (int a = 0; a < 3; ++a) {
+                if (s[a] <= 1e-9) f |= 1 << (2 * a);
+                if (s[a] >= 1.0 - 1e-9) f |= 2 << (2 * a);
+            }
+            out.faces = f;
+        }
+        return true;
+    }
+    return false;
+}
+
+// When the active-set chain finds nothing (the cell's piece is nearest at a corner of the
+// piece), the piece's corners on the cell's edges still are points of the zero set: the
+// nearest of them keeps the walk going towards the cell that holds the closest point.
+bool edge_points(const Problem &pb, const Cell &cell, const Poly *P, int k0, const double *xs, Result &out) {
+    bool any = false;
+    // Faces whose four corners are zero lie wholly on the zero set (faces of boxes through
+    // voxel centres): the projection onto the face, clamped to it, is exact.
+    for (int axis = 0; axis < 3; ++axis)
+        for (int side = 0; side < 2; ++side) {
+            int a1 = (axis + 1) % 3, a2 = (axis + 2) % 3;
+            bool zero = true;
+            for (int q = 0; q < 4 && zero; ++q) {
+                double c[3];
+                c[axis] = side;
+                c[a1] = q & 1;
+                c[a2] = q >> 1;
+                zero = P[k0].val(c) == 0.0;
+            }
+            if (!zero) continue;
+            // Minimise |s - xs|_G over the face: a 2x2 solve, then clamp (exact for the
+            // uniform and axis-aligned metrics; a close upper bound otherwise).
+            double d[3] = {xs[0], xs[1], xs[2]};
+            d[axis] = side;
+            double g11 = pb.M.G[a1 * 3 + a1], g12 = pb.M.G[a1 * 3 + a2], g22 = pb.M.G[a2 * 3 + a2];
+            double r1 = pb.M.G[a1 * 3 + axis] * (side - xs[axis]), r2 = pb.M.G[a2 * 3 + axis] * (side - xs[axis]);
+            double det = g11 * g22 - g12 * g12;
+            double s[3];
+            s[axis] = side;
+            s[a1] = xs[a1] - (g22 * r1 - g12 * r2) / det;
+            s[a2] = xs[a2] - (g11 * r2 - g12 * r1) / det;
+            s[a1] = std::min(1.0, std::max(0.0, s[a1]));
+            s[a2] = std::min(1.0, std::max(0.0, s[a2]));
+            if (pb.nfields == 2 && pb.sig[k0] * P[1 - k0].val(s) < 0.0) continue;
+            double d2 = pb.M.dist2(s, xs);
+            if (d2 < out.d2) {
+                out.d2 = d2;
+                for (int a = 0; a < 3; ++a) out.s[a] = s[a];
+                int f = (side ? 2 : 1) << (2 * axis);
+                for (int a : {a1, a2}) {
+                    if (s[a] <= 1e-9) f |= 1 << (2 * a);
+                    if (s[a] >= 1.0 - 1e-9) f |= 2 << (2 * a);
+                }
+                out.faces = f;
+                any = true;
+            }
+        }
+    for (int axis = 0; axis < 3; ++axis) {
+        int a1 = (axis + 1) % 3, a2 = (axis + 2) % 3;
+        for (int q = 0; q < 4; ++q) {
+            double s[3];
+            s[axis] = 0.0;
+            s[a1] = (double)(q & 1);
+            s[a2] = (double)(q >> 1);
+            double p0 = P[k0].val(s);
+            s[axis] = 1.0;
+            double p1 = P[k0].val(s);
+            if (p0 == 0.0 && p1 == 0.0) {
+                // The whole edge lies on the zero set: its nearest point.
+                double e[3] = {0, 0, 0}, z[3] = {0, 0, 0};
+                e[axis] = 1.0;
+                double ee = pb.M.dist2(e, z), ex = 0.0;
+                for (int a = 0; a < 3; ++a) {
+                    double d = xs[a] - (a == axis ? 0.0 : s[a]);
+                    ex += pb.M.G[axis * 3 + a] * d;
+                }
+                s[axis] = std::min(1.0, std::max(0.0, ex / ee));
+            } else if (p0 == 0.0) {
+                s[axis] = 0.0;
+            } else if (p1 == 0.0) {
+                s[axis] = 1.0;
+            } else if ((p0 < 0.0) == (p1 < 0.0)) {
+                continue;
+            } else {
+                s[axis] = p0 / (p0 - p1);
+            }
+            if (pb.nfields == 2 && pb.sig[k0] * P[1 - k0].val(s) < 0.0) continue;
+            double d2 = pb.M.dist2(s, xs);
+            if (d2 < out.d2) {
+                out.d2 = d2;
+                for (int a = 0; a < 3; ++a) out.s[a] = s[a];
+                out.faces = (s[a1] > 0.5 ? 2 : 1) << (2 * a1) | (s[a2] > 0.5 ? 2 : 1) << (2 * a2);
+                any = true;
+            }
+        }
+    }
+    return any;
+}
+
+// Best point of cell ci for input-index point u; updates best, returns whether it improved.
+bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double *u, Result &best) {
+    const Cell &c = (*pb.cells)[ci];
+    double xs[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
+    // Prune: the cell's box is no nearer than its centre minus its radius.
+    double ctr[3] = {0.5, 0.5, 0.5};
+    double dc = std::sqrt(pb.M.dist2(ctr, xs)) - pb.rcell;
+    if (dc > 0.0 && dc * dc >= best.d2) return false;
+    Poly P[2];
+    double v[8];
+    for (int k = 0; k < pb.nfields; ++k) {
+        for (int q = 0; q < 8; ++q) v[q] = c.v[k][q];
+        P[k].set(v);
+    }
+    Result r;
+    r.d2 = best.d2;
+    bool any = false;
+    for (int k = 0; k < pb.nfields; ++k) {
+        if (!(c.cross & (1 << k))) continue;
+        Result t;
+        t.d2 = r.d2;
+        bool found = solve_surface(pb, c, P, k, start, xs, t) || solve_surface(pb, c, P, k, xs, xs, t);
+        if ((c.cross >> 2) & (1 << k)) found = edge_points(pb, c, P, k, xs, t) || found;
+        else if (!found) found = edge_points(pb, c, P, k, xs, t);
+        if (found && t.d2 < r.d2) {
+            r = t;
+            any = true;
+        }
+    }
+    if (any && r.d2 < best.d2) {
+        best = r;
+        best.cell = ci;
+        return true;
+    }
+    return false;
+}
+
+// Walk from the start cells across the faces the solutions end on.
+void walk(const Problem &pb, const int32_t *starts, const float (*start_s)[3], int nstart, const double *u,
+          Result &best) {
+    constexpr int CAP = 64;
+    int32_t visited[CAP];
+    int nvis = 0;
+    int32_t qc[CAP];
+    double qs[CAP][3];
+    int qh = 0, qt = 0;
+    for (int i = 0; i < nstart && qt < CAP; ++i) {
+        qc[qt] = starts[i];
+        for (int a = 0; a < 3; ++a) qs[qt][a] = start_s[i][a];
+        ++qt;
+    }
+    int rings = 0;
+    int32_t ringed = -1;
+    for (;;) {
+        if (qh >= qt || nvis >= CAP) {
+            // The queue ran dry on a point on a cell's boundary: a minimum inside a cell would
+            // lie in its interior (save at a crease), so look at the whole ring of cells
+            // around the best one before giving up (a greedy walk can stall on a corner).
+            if (best.cell < 0 || !best.faces || best.cell == ringed || rings >= 3) break;
+            ringed = best.cell;
+            ++rings;
+            qh = qt = 0;
+            const Cell &c = (*pb.cells)[best.cell];
+            for (int q = 0; q < 27; ++q) {
+                if (q == 13) continue;
+                int d[3] = {q / 9 - 1, (q / 3) % 3 - 1, q % 3 - 1};
+                int64_t n = pb.find(c.o[0] + d[0], c.o[1] + d[1], c.o[2] + d[2]);
+                if (n < 0) continue;
+                bool seen = false;
+                for (int i = 0; i < nvis; ++i)
+                    if (visited[i] == (int32_t)n) {
+                        seen = true;
+                        break;
+                    }
+                if (seen) continue;
+                qc[qt] = (int32_t)n;
+                for (int a = 0; a < 3; ++a) qs[qt][a] = best.s[a] - d[a];
+                ++qt;
+            }
+            if (qt == 0) break;
+            nvis = std::min(nvis, CAP - 27);
+        }
+        int32_t ci = qc[qh];
+        double s0[3] = {qs[qh][0], qs[qh][1], qs[qh][2]};
+        ++qh;
+        bool seen = false;
+        for (int i = 0; i < nvis; ++i)
+            if (visited[i] == ci) {
+                seen = true;
+                break;
+            }
+        if (seen) continue;
+        visited[nvis++] = ci;
+        if (!solve_cell(pb, ci, s0, u, best)) continue;
+        int f = best.faces;
+        if (!f) continue;
+        const Cell &c = (*pb.cells)[ci];
+        int dir[3];
+        for (int a = 0; a < 3; ++a) dir[a] = (f >> (2 * a) & 1) ? -1 : ((f >> (2 * a) & 2) ? 1 : 0);
+        for (int m = 1; m < 8; ++m) {
+            int d[3];
+            bool okm = true;
+            for (int a = 0; a < 3; ++a) {
+                d[a] = (m >> a & 1) ? dir[a] : 0;
+                if ((m >> a & 1) && dir[a] == 0) okm = false;
+            }
+            if (!okm) continue;
+            int64_t n = pb.find(c.o[0] + d[0], c.o[1] + d[1], c.o[2] + d[2]);
+            if (n < 0 || qt >= CAP) continue;
+            qc[qt] = (int32_t)n;
+            for (int a = 0; a < 3; ++a) qs[qt][a] = best.s[a] - d[a];
+            ++qt;
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// the sparse output band
+// ---------------------------------------------------------------------------------------
+enum : uint8_t { UNKNOWN = 0, KEPT = 1, FAR = 2, PENDING = 3 };
+
+struct Block {
+    double d[512];
+    int32_t cell[512];
+    float s[512][3];
+    uint8_t st[512];
+};
+
+struct Band {
+    std::unordered_map<int64_t, int32_t> index;
+    std::vector<int64_t> keys;
+    std::vector<Block> blocks;
+    int32_t get(int64_t bx, int64_t by, int64_t bz, bool create) {
+        int64_t key = pack_key(bx, by, bz);
+        auto it = index.find(key);
+        if (it != index.end()) return it->second;
+        if (!create) return -1;
+        int32_t id = (int32_t)blocks.size();
+        blocks.emplace_back();
+        Block &b = blocks.back();
+        std::fill(b.st, b.st + 512, (uint8_t)UNKNOWN);
+        std::fill(b.cell, b.cell + 512, -1);
+        index.emplace(key, id);
+        keys.push_back(key);
+        return id;
+    }
+    int32_t find(int64_t bx, int64_t by, int64_t bz) const {
+        auto it = index.find(pack_key(bx, by, bz));
+        return it == index.end() ? -1 : it->second;
+    }
+};
+
+inline int64_t unpack(int64_t key, int axis) {
+    int shift = (2 - axis) * (int)KEY_BITS;
+    return ((key >> shift) & KEY_MASK) - KEY_BIAS;
+}
+
+double sample(const View &g, const double *u) {
+    double f0 = std::floor(u[0]), f1 = std::floor(u[1]), f2 = std::floor(u[2]);
+    int64_t i = (int64_t)f0, j = (int64_t)f1, k = (int64_t)f2;
+    double x = u[0] - f0, y = u[1] - f1, z = u[2] - f2;
+    double v[8];
+    for (int q = 0; q < 8; ++q) v[q] = g.value(i + (q >> 2 & 1), j + (q >> 1 & 1), k + (q & 1));
+    double c00 = v[0] * (1 - z) + v[1] * z, c01 = v[2] * (1 - z) + v[3] * z;
+    double c10 = v[4] * (1 - z) + v[5] * z, c11 = v[6] * (1 - z) + v[7] * z;
+    double c0 = c00 * (1 - y) + c01 * y, c1 = c10 * (1 - y) + c11 * y;
+    return c0 * (1 - x) + c1 * x;
+}
+
+View make_view(const In<int64_t> &keys, const In<float> &values, const In<int64_t> &t1k, const In<double> &t1v,
+               const In<int64_t> &t2k, const In<double> &t2v, const In<int64_t> &t3k, const In<double> &t3v,
+               double bg) {
+    if (values.size() != keys.size() * 512) throw std::invalid_argument("values must be (N, 512) for N keys");
+    if (t1k.size() != t1v.size() || t2k.size() != t2v.size() || t3k.size() != t3v.size())
+        throw std::invalid_argument("tile keys and values differ in length");
+    return View{keys.data(), (int64_t)keys.size(), values.data(), t1k.data(), (int64_t)t1k.size(), t1v.data(),
+                t2k.data(), (int64_t)t2k.size(), t2v.data(), t3k.data(), (int64_t)t3k.size(), t3v.data(), bg};
+}
+
+using OutTuple = std::tuple<nb::ndarray<nb::numpy, int32_t>, nb::ndarray<nb::numpy, float>,
+                            nb::ndarray<nb::numpy, bool>, int64_t, int64_t, int64_t>;
+
+// The kernel. Fields share one input index space (Ain, tin); values are field - level for
+// field 0 (level applied here), field 1 as stored. op: 0 one field, 1 union, 2 intersection,
+// 3 difference (field 0 minus field 1).
+OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1v, In<int64_t> a2k,
+                    In<double> a2v, In<int64_t> a3k, In<double> a3v, double bga, In<int64_t> kb, In<float> vb,
+                    In<int64_t> b1k, In<double> b1v, In<int64_t> b2k, In<double> b2v, In<int64_t> b3k,
+                    In<double> b3v, double bgb, int64_t op, double level, In<double> Ain_a, In<double> tin_a,
+                    In<double> Aout_a, In<double> tout_a, double cutoff, double margin) {
+    if (op < 0 || op > 3) throw std::invalid_argument("op must be 0..3");
+    if (Ain_a.size() != 9 || tin_a.size() != 3 || Aout_a.size() != 9 || tout_a.size() != 3)
+        throw std::invalid_argument("transforms must be 3x3 and 3");
+    View F[2] = {make_view(ka, va, a1k, a1v, a2k, a2v, a3k, a3v, bga),
+                 make_view(kb, vb, b1k, b1v, b2k, b2v, b3k, b3v, bgb)};
+    const int nfields = op == 0 ? 1 : 2;
+    const double lev[2] = {op == 0 ? level : 0.0, 0.0};
+    const double snap[2] = {1e-9 * std::fabs(bga), 1e-9 * std::fabs(bgb)};
+
+    Problem pb;
+    pb.nfields = nfields;
+    pb.op = (int)op;
+    pb.sig[0] = op == 2 ? -1.0 : 1.0;  // on Za: union/difference need Fb >= 0, intersection Fb <= 0
+    pb.sig[1] = op == 1 ? 1.0 : -1.0;  // on Zb: union needs Fa >= 0, intersection/difference Fa <= 0
+    pb.cutoff = cutoff;
+    const double *Ain = Ain_a.data(), *tin = tin_a.data(), *Aout = Aout_a.data(), *tout = tout_a.data();
+    // Inverse of Ain.
+    double inv[9];
+    {
+        const double *m = Ain;
+        double det = m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6]) +
+                     m[2] * (m[3] * m[7] - m[4] * m[6]);
+        if (!(std::fabs(det) > 0.0)) throw std::invalid_argument("input transform is singular");
+        inv[0] = (m[4] * m[8] - m[5] * m[7]) / det;
+        inv[1] = (m[2] * m[7] - m[1] * m[8]) / det;
+        inv[2] = (m[1] * m[5] - m[2] * m[4]) / det;
+        inv[3] = (m[5] * m[6] - m[3] * m[8]) / det;
+        inv[4] = (m[0] * m[8] - m[2] * m[6]) / det;
+        inv[5] = (m[2] * m[3] - m[0] * m[5]) / det;
+        inv[6] = (m[3] * m[7] - m[4] * m[6]) / det;
+        inv[7] = (m[1] * m[6] - m[0] * m[7]) / det;
+        inv[8] = (m[0] * m[4] - m[1] * m[3]) / det;
+    }
+    for (int r = 0; r < 3; ++r) {
+        for (int c = 0; c < 3; ++c) {
+            pb.Lm[r * 3 + c] = inv[r * 3] * Aout[c] + inv[r * 3 + 1] * Aout[3 + c] + inv[r * 3 + 2] * Aout[6 + c];
+            double g = 0.0;
+            for (int q = 0; q < 3; ++q) g += Ain[q * 3 + r] * Ain[q * 3 + c];
+            pb.M.G[r * 3 + c] = g;
+        }
+        double dt[3] = {tout[0] - tin[0], tout[1] - tin[1], tout[2] - tin[2]};
+        pb.bm[r] = inv[r * 3] * dt[0] + inv[r * 3 + 1] * dt[1] + inv[r * 3 + 2] * dt[2];
+    }
+    {
+        double rc = 0.0;
+        for (int q = 0; q < 4; ++q) {
+            double a[3] = {0.5, (q & 1) ? 0.5 : -0.5, (q & 2) ? 0.5 : -0.5}, z[3] = {0, 0, 0};
+            rc = std::max(rc, std::sqrt(pb.M.dist2(a, z)));
+        }
+        pb.rcell = rc * (1.0 + 1e-12);
+    }
+    // Output index -> world, and world -> output index (for the seeds' boxes).
+    double oinv[9];
+    {
+        const double *m = Aout;
+        double det = m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6]) +
+                     m[2] * (m[3] * m[7] - m[4] * m[6]);
+        if (!(std::fabs(det) > 0.0)) throw std::invalid_argument("output transform is singular");
+        oinv[0] = (m[4] * m[8] - m[5] * m[7]) / det;
+        oinv[1] = (m[2] * m[7] - m[1] * m[8]) / det;
+        oinv[2] = (m[1] * m[5] - m[2] * m[4]) / det;
+        oinv[3] = (m[5] * m[6] - m[3] * m[8]) / det;
+        oinv[4] = (m[0] * m[8] - m[2] * m[6]) / det;
+        oinv[5] = (m[2] * m[3] - m[0] * m[5]) / det;
+        oinv[6] = (m[3] * m[7] - m[4] * m[6]) / det;
+        oinv[7] = (m[1] * m[6] - m[0] * m[7]) / det;
+        oinv[8] = (m[0] * m[4] - m[1] * m[3]) / det;
+    }
+    // A seed voxel whose distance is at most `guard` is exact: its closest point's cell box,
+    // widened by `margin` output voxels along each axis, holds it.
+    double guard;
+    {
+        double rmax = 0.0;
+        for (int r = 0; r < 3; ++r)
+            rmax = std::max(rmax, std::sqrt(oinv[r * 3] * oinv[r * 3] + oinv[r * 3 + 1] * oinv[r * 3 + 1] +
+                                            oinv[r * 3 + 2] * oinv[r * 3 + 2]));
+        guard = margin / rmax;
+    }
+
+    std::vector<Cell> cells;
+    Band band;
+    int64_t layers = 0;
+    std::vector<std::vector<std::pair<int64_t, int32_t>>> per_thread;
+    {
+        nb::gil_scoped_release release;
+        // 1. crossing cells: each leaf contributes the cells whose minimum corner lies in it
+        //    or one voxel below it (cells straddling its lower faces).
+        const int nthreads = omp_get_max_threads();
+        std::vector<std::vector<Cell>> found(nthreads);
+        for (int f = 0; f < nfields; ++f) {
+            const View &g = F[f];
+#pragma omp parallel for schedule(dynamic, 4)
+            for (int64_t n = 0; n < g.n_leaves; ++n) {
+                auto &out = found[omp_get_thread_num()];
+                int64_t key = g.keys[n];
+                int64_t ox = unpack(key, 0) * 8, oy = unpack(key, 1) * 8, oz = unpack(key, 2) * 8;
+                for (int64_t i = ox - 1; i < ox + 8; ++i)
+                    for (int64_t j = oy - 1; j < oy + 8; ++j)
+                        for (int64_t k = oz - 1; k < oz + 8; ++k) {
+                            bool lower = i < ox || j < oy || k < oz;
+                            // A cell below the leaf is owned by this leaf only when its
+                            // own minimum corner has no leaf of this field.
+                            if (lower && search_key(g.keys, g.n_leaves, pack_key(i >> 3, j >> 3, k >> 3)) >= 0)
+                                continue;
+                            Cell c;
+                            c.cross = 0;
+                            for (int ff = 0; ff < nfields; ++ff) {
+                                bool neg = false, pos = false, zeros = false;
+                                for (int q = 0; q < 8; ++q) {
+                                    double v = F[ff].value(i + (q >> 2 & 1), j + (q >> 1 & 1), k + (q & 1)) - lev[ff];
+                                    // Round-off next to an exact zero (a face through voxel
+                                    // centres) would make a sliver of surface at a corner.
+                                    if (std::fabs(v) < snap[ff]) v = 0.0;
+                                    zeros = zeros || v == 0.0;
+                                    c.v[ff][q] = (float)v;
+                                    if (v < 0.0)
+                                        neg = true;
+                                    else
+                                        pos = true;
+                                }
+                                if (neg && pos) c.cross |= (uint8_t)(1 << ff);
+                                if (neg && zeros) c.cross |= (uint8_t)(4 << ff);
+                            }
+                            if (!(c.cross & (1 << f))) continue;
+                            c.key = pack_key(i, j, k);
+                            c.o[0] = (int32_t)i;
+                            c.o[1] = (int32_t)j;
+                            c.o[2] = (int32_t)k;
+                            out.push_back(c);
+                        }
+            }
+        }
+        size_t total = 0;
+        for (auto &v : found) total += v.size();
+        cells.reserve(total);
+        for (auto &v : found) {
+            cells.insert(cells.end(), v.begin(), v.end());
+            std::vector<Cell>().swap(v);
+        }
+        std::sort(cells.begin(), cells.end(), [](const Cell &a, const Cell &b) { return a.key < b.key; });
+        cells.erase(std::unique(cells.begin(), cells.end(), [](const Cell &a, const Cell &b) { return a.key == b.key; }),
+                    cells.end());
+        pb.cells = &cells;
+        pb.keys.resize(cells.size());
+        for (size_t i = 0; i < cells.size(); ++i) pb.keys[i] = cells[i].key;
+    }
+    const int64_t ncells = (int64_t)cells.size();
+    if (ncells > 0) {
+        nb::gil_scoped_release release;
+        const int nthreads = omp_get_max_threads();
+        // 2. seeds: every output voxel within `margin` output voxels of a crossing cell's box.
+        per_thread.assign(nthreads, {});
+#pragma omp parallel for schedule(dynamic, 64)
+        for (int64_t ci = 0; ci < ncells; ++ci) {
+            auto &out = per_thread[omp_get_thread_num()];
+            const Cell &c = cells[ci];
+            double lo[3] = {INF, INF, INF}, hi[3] = {-INF, -INF, -INF};
+            for (int q = 0; q < 8; ++q) {
+                double u[3] = {(double)c.o[0] + (q >> 2 & 1), (double)c.o[1] + (q >> 1 & 1), (double)c.o[2] + (q & 1)};
+                double w[3];
+                for (int r = 0; r < 3; ++r) w[r] = Ain[r * 3] * u[0] + Ain[r * 3 + 1] * u[1] + Ain[r * 3 + 2] * u[2] + tin[r] - tout[r];
+                for (int r = 0; r < 3; ++r) {
+                    double x = oinv[r * 3] * w[0] + oinv[r * 3 + 1] * w[1] + oinv[r * 3 + 2] * w[2];
+                    lo[r] = std::min(lo[r], x);
+                    hi[r] = std::max(hi[r], x);
+                }
+            }
+            int64_t a0 = (int64_t)std::ceil(lo[0] - margin), a1 = (int64_t)std::floor(hi[0] + margin);
+            int64_t b0 = (int64_t)std::ceil(lo[1] - margin), b1 = (int64_t)std::floor(hi[1] + margin);
+            int64_t c0 = (int64_t)std::ceil(lo[2] - margin), c1 = (int64_t)std::floor(hi[2] + margin);
+            for (int64_t i = a0; i <= a1; ++i)
+                for (int64_t j = b0; j <= b1; ++j)
+                    for (int64_t k = c0; k <= c1; ++k) out.emplace_back(pack_key(i, j, k), (int32_t)ci);
+        }
+        std::vector<std::pair<int64_t, int32_t>> pairs;
+        {
+            size_t total = 0;
+            for (auto &v : per_thread) total += v.size();
+            pairs.reserve(total);
+            for (auto &v : per_thread) {
+                pairs.insert(pairs.end(), v.begin(), v.end());
+                std::vector<std::pair<int64_t, int32_t>>().swap(v);
+            }
+        }
+        std::sort(pairs.begin(), pairs.end());
+        std::vector<int64_t> starts;
+        for (size_t i = 0; i < pairs.size(); ++i)
+            if (i == 0 || pairs[i].first != pairs[i - 1].first) starts.push_back((int64_t)i);
+        starts.push_back((int64_t)pairs.size());
+        const int64_t nseed = (int64_t)starts.size() - 1;
+        std::vector<Result> seed(nseed);
+#pragma omp parallel for schedule(dynamic, 64)
+        for (int64_t g = 0; g < nseed; ++g) {
+            int64_t key = pairs[starts[g]].first;
+            double u[3];
+            pb.to_input(unpack(key, 0), unpack(key, 1), unpack(key, 2), u);
+            Result best;
+            // Nearest cells first, so the pruning bites.
+            int64_t n = starts[g + 1] - starts[g];
+            std::vector<std::pair<double, int32_t>> order(n);
+            for (int64_t q = 0; q < n; ++q) {
+                const Cell &c = cells[pairs[starts[g] + q].second];
+                double ctr[3] = {c.o[0] + 0.5, c.o[1] + 0.5, c.o[2] + 0.5};
+                order[q] = {pb.M.dist2(ctr, u), pairs[starts[g] + q].second};
+            }
+            std::sort(order.begin(), order.end());
+            for (auto &oc : order) {
+                const Cell &c = cells[oc.second];
+                double st[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
+                solve_cell(pb, oc.second, st, u, best);
+            }
+            seed[g] = best;
+        }
+        // 3. keep the exact seeds.
+        std::vector<std::pair<int32_t, int32_t>> front;  // (block, offset)
+        for (int64_t g = 0; g < nseed; ++g) {
+            const Result &r = seed[g];
+            int64_t key = pairs[starts[g]].first;
+            int64_t i = unpack(key, 0), j = unpack(key, 1), k = unpack(key, 2);
+            if (!(r.d2 <= guard * guard)) continue;
+            int32_t b = band.get(i >> 3, j >> 3, k >> 3, true);
+            int off = (int)leaf_offset(i, j, k);
+            Block &B = band.blocks[b];
+            double d = std::sqrt(r.d2);
+            B.d[off] = d;
+            B.cell[off] = r.cell;
+            for (int a = 0; a < 3; ++a) B.s[off][a] = (float)r.s[a];
+            B.st[off] = d < cutoff ? KEPT : FAR;
+            if (d < cutoff) front.emplace_back(b, off);
+        }
+        std::vector<std::pair<int64_t, int32_t>>().swap(pairs);
+        // 4. grow the band a layer at a time from the kept voxels.
+        std::vector<std::pair<int32_t, int32_t>> pending;
+        std::vector<Result> res;
+        while (!front.empty()) {
+            ++layers;
+            pending.clear();
+            for (auto &fv : front) {
+                int64_t key = band.keys[fv.first];
+                int64_t i = unpack(key, 0) * 8 + (fv.second >> 6), j = unpack(key, 1) * 8 + ((fv.second >> 3) & 7),
+                        k = unpack(key, 2) * 8 + (fv.second & 7);
+                for (int q = 0; q < 27; ++q) {
+                    if (q == 13) continue;
+                    int64_t ni = i + q / 9 - 1, nj = j + (q / 3) % 3 - 1, nk = k + q % 3 - 1;
+                    int32_t b = ((ni >> 3) == (i >> 3) && (nj >> 3) == (j >> 3) && (nk >> 3) == (k >> 3))
+                                    ? fv.first
+                                    : band.get(ni >> 3, nj >> 3, nk >> 3, true);
+                    int off = (int)leaf_offset(ni, nj, nk);
+                    uint8_t &st = band.blocks[b].st[off];
+                    if (st == UNKNOWN) {
+                        st = PENDING;
+                        pending.emplace_back(b, off);
+                    }
+                }
+            }
+            res.assign(pending.size(), Result());
+            const int64_t np = (int64_t)pending.size();
+#pragma omp parallel for schedule(dynamic, 64)
+            for (int64_t p = 0; p < np; ++p) {
+                int32_t bi = pending[p].first;
+                int off = pending[p].second;
+                int64_t key = band.keys[bi];
+                int64_t i = unpack(key, 0) * 8 + (off >> 6), j = unpack(key, 1) * 8 + ((off >> 3) & 7),
+                        k = unpack(key, 2) * 8 + (off & 7);
+                double u[3];
+                pb.to_input(i, j, k, u);
+                int32_t sc[26];
+                float ss[26][3];
+                double sd[26];
+                int ns = 0;
+                for (int q = 0; q < 27; ++q) {
+                    if (q == 13) continue;
+                    int64_t ni = i + q / 9 - 1, nj = j + (q / 3) % 3 - 1, nk = k + q % 3 - 1;
+                    int32_t b = ((ni >> 3) == (i >> 3) && (nj >> 3) == (j >> 3) && (nk >> 3) == (k >> 3))
+                                    ? bi
+                                    : band.find(ni >> 3, nj >> 3, nk >> 3);
+                    if (b < 0) continue;
+                    int no = (int)leaf_offset(ni, nj, nk);
+                    const Block &B = band.blocks[b];
+                    if (!(B.st[no] == KEPT || B.st[no] == FAR) || B.cell[no] < 0) continue;
+                    int32_t ci = B.cell[no];
+                    bool dup = false;
+                    for (int t = 0; t < ns; ++t)
+                        if (sc[t] == ci) {
+                            dup = true;
+                            break;
+                        }
+                    if (dup) continue;
+                    const Cell &c = cells[ci];
+                    double pnt[3] = {c.o[0] + (double)B.s[no][0], c.o[1] + (double)B.s[no][1], c.o[2] + (double)B.s[no][2]};
+                    sc[ns] = ci;
+                    for (int a = 0; a < 3; ++a) ss[ns][a] = B.s[no][a];
+                    sd[ns] = pb.M.dist2(pnt, u);
+                    ++ns;
+                }
+                // Nearest neighbour closest points first.
+                for (int a = 1; a < ns; ++a)
+                    for (int b2 = a; b2 > 0 && sd[b2] < sd[b2 - 1]; --b2) {
+                        std::swap(sd[b2], sd[b2 - 1]);
+                        std::swap(sc[b2], sc[b2 - 1]);
+                        for (int t = 0; t < 3; ++t) std::swap(ss[b2][t], ss[b2 - 1][t]);
+                    }
+                Result best;
+                walk(pb, sc, ss, ns, u, best);
+                res[p] = best;
+            }
+            front.clear();
+            for (int64_t p = 0; p < np; ++p) {
+                Block &B = band.blocks[pending[p].first];
+                int off = pending[p].second;
+                const Result &r = res[p];
+                double d = std::sqrt(r.d2);
+                B.d[off] = d;
+                B.cell[off] = r.cell;
+                for (int a = 0; a < 3; ++a) B.s[off][a] = (float)r.s[a];
+                if (d < cutoff) {
+                    B.st[off] = KEPT;
+                    front.emplace_back(pending[p].first, off);
+                } else {
+                    B.st[off] = FAR;
+                }
+            }
+        }
+    }
+    // 5. the leaves: signed distances where kept, +-cutoff elsewhere, signs from the result
+    //    field at each voxel centre. Blocks with no kept voxel are dropped.
+    std::vector<int32_t> keep;
+    for (size_t b = 0; b < band.blocks.size(); ++b) {
+        const Block &B = band.blocks[b];
+        bool any = false;
+        for (int q = 0; q < 512; ++q)
+            if (B.st[q] == KEPT) {
+                any = true;
+                break;
+            }
+        if (any) keep.push_back((int32_t)b);
+    }
+    std::sort(keep.begin(), keep.end(), [&](int32_t a, int32_t b) { return band.keys[a] < band.keys[b]; });
+    const size_t nl = keep.size();
+    auto origins = new_array<int32_t>({nl, 3});
+    auto values = new_array<float>({nl, 512});
+    auto active = new_array<bool>({nl, 512});
+    {
+        int32_t *po = origins.data();
+        float *pv = values.data();
+        bool *pa = active.data();
+        nb::gil_scoped_release release;
+#pragma omp parallel for schedule(dynamic, 4)
+        for (int64_t n = 0; n < (int64_t)nl; ++n) {
+            const Block &B = band.blocks[keep[n]];
+            int64_t key = band.keys[keep[n]];
+            int64_t ox = unpack(key, 0) * 8, oy = unpack(key, 1) * 8, oz = unpack(key, 2) * 8;
+            po[n * 3] = (int32_t)ox;
+            po[n * 3 + 1] = (int32_t)oy;
+            po[n * 3 + 2] = (int32_t)oz;
+            for (int q = 0; q < 512; ++q) {
+                double u[3];
+                pb.to_input(ox + (q >> 6), oy + ((q >> 3) & 7), oz + (q & 7), u);
+                double fa = sample(F[0], u) - lev[0], r = fa;
+                if (nfields == 2) {
+                    double fb = sample(F[1], u);
+                    r = op == 1 ? std::min(fa, fb) : (op == 2 ? std::max(fa, fb) : std::max(fa, -fb));
+                }
+                double sgn = r < 0.0 ? -1.0 : 1.0;
+                bool kept = B.st[q] == KEPT;
+                pv[n * 512 + q] = (float)(sgn * (kept ? B.d[q] : cutoff));
+                pa[n * 512 + q] = kept;
+            }
+        }
+    }
+    return {origins, values, active, ncells, (int64_t)nl, layers};
+}
+
+}  // namespace
+
+}  // namespace distmap::levelset
+
+NB_MODULE(_native, m) {
+    using namespace nanobind::literals;
+    m.doc() = "Compiled kernels of distmap.levelset: exact re-distancing to trilinear zero sets.";
+    m.def("redistance", &distmap::levelset::redistance, "ka"_a, "va"_a, "a1k"_a, "a1v"_a, "a2k"_a, "a2v"_a,
+          "a3k"_a, "a3v"_a, "bga"_a, "kb"_a, "vb"_a, "b1k"_a, "b1v"_a, "b2k"_a, "b2v"_a, "b3k"_a, "b3v"_a,
+          "bgb"_a, "op"_a, "level"_a, "Ain"_a, "tin"_a, "Aout"_a, "tout"_a, "cutoff"_a, "margin"_a);
+}

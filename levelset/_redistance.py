@@ -1,0 +1,265 @@
+"""Exact re-distancing: a level set whose band holds the true distance to a field's zero set.
+
+:func:`redistance` takes any sparse field whose sign is right (a level set, a filtered or
+resampled one, an offset one) and returns, on any output transform, a level set whose
+active voxels are exactly those within the half-width of the zero set ``Z = {F = level}``
+of ``F``, the trilinear interpolant of the field's voxel values, each holding the exact
+signed distance to ``Z`` in world units (negative inside, ``F < level``).
+
+Method (compiled, :mod:`distmap.levelset._native`): ``Z`` is the union of the pieces of
+trilinear polynomials in the cells whose corners change sign. A voxel's distance is the
+minimum over cells of the distance to the cell's piece, each found by Newton's method on
+the Lagrangian with the cell's faces as an active set (R. I. Saye, "High-order methods for
+computing distances to implicitly defined surfaces", Commun. Appl. Math. Comput. Sci.
+9(1), 2014). Voxels within one voxel of ``Z`` try every nearby cell; further voxels start
+from their neighbours' closest points and walk across cell faces (closest-point
+propagation; D. L. Chopp, "Some improvements of the fast marching method", SIAM J. Sci.
+Comput. 23(1), 2001). The band grows one layer of voxels at a time until no new voxel is
+within the half-width, so it is complete; memory is proportional to the band, never to
+the bounding box.
+
+The two-field kernel behind :func:`distmap.levelset.csg.csg` lives here too
+(:func:`redistance_pair`), so every module re-distances through one code path.
+"""
+
+from __future__ import annotations
+
+from enum import IntEnum
+
+import numpy as np
+
+from distmap.converters._band import merge_tiles
+from distmap.errors import InvalidInputError
+from distmap.formats.grid import LEAF_DIM, Grid, GridClass, block_keys
+from distmap.formats.transform import Transform
+
+__all__ = ["redistance", "redistance_pair", "PairOp"]
+
+# Voxel coordinates pack 21 bits per axis in the kernel's keys.
+_COORD_LIMIT = (1 << 20) - 64
+# Seeds: output voxels within this many output voxels of a crossing cell's box try the cell.
+_SEED_MARGIN = 0.99
+
+
+class PairOp(IntEnum):
+    """How two fields combine in :func:`redistance_pair` (the kernel's op codes)."""
+
+    UNION = 1  #: min(Fa, Fb)
+    INTERSECT = 2  #: max(Fa, Fb)
+    SUBTRACT = 3  #: max(Fa, -Fb)
+
+
+def _tables(grid: Grid):
+    """The grid's leaf keys and values (float32) and its three tile tables, as the kernel
+    reads them (the layout of :class:`distmap.formats.grid.Grid`)."""
+    keys = np.ascontiguousarray(block_keys(grid.leaf_origins.astype(np.int64) >> 3))
+    values = np.ascontiguousarray(grid.leaf_values.reshape(grid.leaf_count, 512), dtype=np.float32)
+    out = [keys, values]
+    for lev, log2 in ((1, 3), (2, 7), (3, 12)):
+        sel = grid.tile_levels == lev
+        k = block_keys(grid.tile_origins[sel].astype(np.int64) >> log2)
+        order = np.argsort(k, kind="stable")
+        out += [np.ascontiguousarray(k[order]), np.ascontiguousarray(grid.tile_values[sel][order], dtype=np.float64)]
+    return out
+
+
+def _check_field(field, what: str) -> Grid:
+    if not isinstance(field, Grid):
+        raise InvalidInputError(f"{what} must be a Grid, got {type(field).__name__}")
+    if field.leaf_count == 0:
+        raise InvalidInputError(f"{what} {field.name!r} has no leaves: no zero set to re-distance to")
+    bb = field.bbox_index
+    if bb is not None and (np.abs(bb[0]).max() > _COORD_LIMIT or np.abs(bb[1]).max() > _COORD_LIMIT):
+        raise InvalidInputError(f"{what} {field.name!r} reaches beyond +-{_COORD_LIMIT} voxels")
+    return field
+
+
+def _check_output(transform: Transform, cutoff: float, fields: list[Grid]) -> None:
+    """Refuse outputs whose band would leave the kernel's coordinate range."""
+    for f in fields:
+        bw = f.bbox_world
+        if bw is None:
+            continue
+        lo, hi = bw[0] - cutoff, bw[1] + cutoff
+        corners = np.array([[(hi if (c >> d) & 1 else lo)[d] for d in range(3)] for c in range(8)])
+        ijk = transform.world_to_index(corners)
+        if np.abs(ijk).max() > _COORD_LIMIT:
+            raise InvalidInputError(
+                f"the output transform puts {f.name!r} beyond +-{_COORD_LIMIT} voxels; use a coarser "
+                "voxel size or a nearer origin")
+
+
+def _half_width(half_width, default: float) -> float:
+    hw = default if half_width is None else half_width
+    try:
+        hw = float(hw)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"half_width must be a number of voxels, got {half_width!r}") from None
+    if not np.isfinite(hw) or hw < 1.0:
+        raise InvalidInputError(f"half_width must be at least 1 voxel, got {hw}")
+    return hw
+
+
+def _inside_tiles(leaf_origins: np.ndarray, transform: Transform, inside_at) -> tuple[np.ndarray, np.ndarray]:
+    """Inside tiles of the new grid: blocks with no leaf are on one side of the surface (the
+    band is complete and at least a voxel wide, so a block the surface crosses has a leaf),
+    and ``inside_at(xyz)`` at the block's centre says which. Nodes of 128^3 voxels with no
+    leaf become level-2 tiles whole; :func:`merge_tiles` folds complete sets upward."""
+    if leaf_origins.shape[0] == 0:
+        return np.zeros((0, 3), np.int64), np.zeros(0, np.uint8)
+    lo = leaf_origins.min(0).astype(np.int64)
+    hi = leaf_origins.max(0).astype(np.int64) + LEAF_DIM
+    n0 = lo // 128
+    n1 = (hi - 1) // 128
+    nodes = np.stack(np.meshgrid(*[np.arange(n0[d], n1[d] + 1) for d in range(3)], indexing="ij"), -1).reshape(-1, 3)
+    node_of_leaf = np.unique(block_keys(leaf_origins.astype(np.int64) >> 7))
+    has = np.isin(block_keys(nodes), node_of_leaf)
+    origins, levels = [], []
+    empty = nodes[~has] * 128
+    if empty.size:
+        inside = inside_at(transform.index_to_world(empty + 63.5))
+        origins.append(empty[inside])
+        levels.append(np.full(int(inside.sum()), 2, np.uint8))
+    busy = nodes[has] * 128
+    if busy.size:
+        sub = np.stack(np.meshgrid(*[np.arange(16)] * 3, indexing="ij"), -1).reshape(-1, 3) * LEAF_DIM
+        leaf_keys = block_keys(leaf_origins.astype(np.int64) >> 3)
+        for start in range(0, busy.shape[0], 64):
+            blocks = (busy[start:start + 64, None, :] + sub[None]).reshape(-1, 3)
+            blocks = blocks[~np.isin(block_keys(blocks >> 3), leaf_keys)]
+            if not blocks.size:
+                continue
+            inside = inside_at(transform.index_to_world(blocks + 3.5))
+            origins.append(blocks[inside])
+            levels.append(np.ones(int(inside.sum()), np.uint8))
+    if not origins:
+        return np.zeros((0, 3), np.int64), np.zeros(0, np.uint8)
+    return merge_tiles(np.concatenate(origins), np.concatenate(levels))
+
+
+def _run(a: Grid, b: Grid | None, op: int, level: float, transform: Transform, half_width: float,
+         name: str, metadata) -> Grid:
+    from distmap.levelset import _native
+
+    cutoff = half_width * transform.voxel_size
+    fields = [a] if b is None else [a, b]
+    _check_output(transform, cutoff, fields)
+    ta = _tables(a)
+    tb = _tables(b) if b is not None else _tables(a)
+    origins, values, active, ncells, nleaves, layers = _native.redistance(
+        ta[0], ta[1], ta[2], ta[3], ta[4], ta[5], ta[6], ta[7], float(a.background),
+        tb[0], tb[1], tb[2], tb[3], tb[4], tb[5], tb[6], tb[7], float((b or a).background),
+        int(op), float(level),
+        np.ascontiguousarray(a.transform.linear).reshape(9), np.ascontiguousarray(a.transform.translation),
+        np.ascontiguousarray(transform.linear).reshape(9), np.ascontiguousarray(transform.translation),
+        float(cutoff), _SEED_MARGIN,
+    )
+    if nleaves == 0:
+        raise InvalidInputError(f"{a.name!r}: the result has no surface (no voxel changes sign"
+                                + (f" at level {level:g})" if b is None else ")"))
+
+    def inside_at(xyz):
+        fa = a.sample_trilinear(xyz) - (level if b is None else 0.0)
+        if b is None:
+            return fa < 0.0
+        fb = b.sample_trilinear(xyz)
+        r = {PairOp.UNION: np.minimum(fa, fb), PairOp.INTERSECT: np.maximum(fa, fb),
+             PairOp.SUBTRACT: np.maximum(fa, -fb)}[PairOp(op)]
+        return r < 0.0
+
+    t_org, t_lev = _inside_tiles(origins, transform, inside_at)
+    return Grid(
+        origins, values.reshape(-1, 8, 8, 8), active.reshape(-1, 8, 8, 8), transform=transform,
+        background=cutoff, grid_class=GridClass.LEVEL_SET, name=name,
+        tile_origins=t_org, tile_levels=t_lev, tile_values=np.full(t_lev.shape[0], -cutoff),
+        tile_active=np.zeros(t_lev.shape[0], bool), metadata=metadata,
+    )
+
+
+def redistance(field: Grid, *, transform: Transform | None = None, half_width: float | None = None,
+               level: float = 0.0, name: str | None = None) -> Grid:
+    """A level set holding the exact signed distance to the zero set of ``field``.
+
+    Parameters
+    ----------
+    field : Grid
+        Any scalar grid whose sign is right where it crosses ``level`` (a level set, or
+        a filtered, resampled or shifted one): ``F``, the trilinear interpolant of its
+        voxel values, is what is re-distanced; inactive space counts with its value
+        (``+-background`` for level sets).
+    transform : Transform, optional
+        Output index-to-world map (default ``field.transform``): finer, coarser, shifted,
+        rotated or anisotropic.
+    half_width : float, optional
+        Band half-width in output voxels (default ``field.half_width``), at least 1. The
+        output background is ``half_width * transform.voxel_size``.
+    level : float
+        The iso-value whose set is the surface, world units of the field's values;
+        ``|level|`` must lie within the field's band.
+    name : str, optional
+        Output grid name (default the field's).
+
+    Returns
+    -------
+    Grid
+        A float32 level set on ``transform``: active exactly where the distance to ``Z``
+        is below ``half_width`` output voxels, holding that signed distance (world units,
+        negative where ``F < level``), ``+-background`` elsewhere, inside tiles where the
+        interior has no band. The field's metadata is kept.
+
+    Raises
+    ------
+    InvalidInputError
+        If the field has no leaves or no zero set at ``level``, ``level`` lies outside its
+        band, ``half_width`` is below 1, or the output would leave the coordinate range.
+    """
+    field = _check_field(field, "field")
+    if transform is None:
+        transform = field.transform
+    if not isinstance(transform, Transform):
+        raise InvalidInputError(f"transform must be a Transform, got {type(transform).__name__}")
+    default_hw = field.half_width if field.grid_class is GridClass.LEVEL_SET else 3.0
+    hw = _half_width(half_width, default_hw)
+    try:
+        level = float(level)
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"level must be a number, got {level!r}") from None
+    if not np.isfinite(level) or (field.grid_class is GridClass.LEVEL_SET and abs(level) >= field.background):
+        raise InvalidInputError(
+            f"level {level:g} lies outside {field.name!r}'s band (+-{field.background:g}); widen the band first")
+    return _run(field, None, 0, level, transform, hw, field.name if name is None else str(name),
+                dict(field.metadata))
+
+
+def redistance_pair(a: Grid, b: Grid, op: PairOp | int, *, transform: Transform | None = None,
+                    half_width: float | None = None, name: str | None = None) -> Grid:
+    """The exact signed distance to the zero set of ``min(Fa, Fb)`` (union), ``max(Fa, Fb)``
+    (intersection) or ``max(Fa, -Fb)`` (difference) of two trilinear fields on one index
+    space: the pieces of each zero set on the right side of the other, and their
+    intersection curve (the seam), each found exactly (see the module docstring).
+
+    Parameters
+    ----------
+    a, b : Grid
+        Level sets with the same transform.
+    op : PairOp
+    transform : Transform, optional
+        Output transform (default ``a.transform``).
+    half_width : float, optional
+        Output voxels (default ``a.half_width``).
+    name : str, optional
+        Default ``a.name``.
+
+    Raises
+    ------
+    InvalidInputError
+        If the transforms differ or the result is empty.
+    """
+    a = _check_field(a, "a")
+    b = _check_field(b, "b")
+    if a.transform != b.transform:
+        raise InvalidInputError("redistance_pair needs both fields on one transform; resample b first")
+    op = PairOp(op)
+    transform = a.transform if transform is None else transform
+    hw = _half_width(half_width, a.half_width)
+    return _run(a, b, int(op), 0.0, transform, hw, a.name if name is None else str(name), dict(a.metadata))
