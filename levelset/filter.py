@@ -117,7 +117,7 @@ class FilterResult:
 
 
 def filter(grid: Grid, *, mode: FilterMode | str, width: int = 1, iterations: int = 1,
-           samples: int = 100_000, seed: int = 0) -> FilterResult:  # noqa: A001 - the command's name
+           samples: int = 20_000, seed: int = 0) -> FilterResult:  # noqa: A001 - the command's name
     """Filter a level set and re-distance it after each pass.
 
     Parameters
@@ -166,8 +166,10 @@ def filter(grid: Grid, *, mode: FilterMode | str, width: int = 1, iterations: in
     # clamping leaks into the surface: widen it (exactly) while filtering.
     reach = {FilterMode.MEAN: width, FilterMode.GAUSSIAN: 4 * width, FilterMode.MEDIAN: width,
              FilterMode.CURVATURE: 1}[mode]
-    work_hw = max(hw, reach + 2.0)
-    work = grid if work_hw <= hw else redistance(grid, half_width=work_hw, name=grid.name)
+    # (half_width is background / voxel_size, which float32 rounding leaves a hair off 3.)
+    widen = reach + 2.0 > hw + 1e-3
+    work_hw = reach + 2.0 if widen else hw
+    work = redistance(grid, half_width=work_hw, name=grid.name) if widen else grid
     start = work
     for it in range(iterations):
         field_ = _PASSES[mode](work, width)
@@ -344,7 +346,7 @@ def _crosses_zero(grid: Grid) -> bool:
 
 
 # -- zero-set movement -------------------------------------------------------------------
-def zero_set_samples(grid: Grid, *, samples: int = 100_000, seed: int = 0) -> np.ndarray:
+def zero_set_samples(grid: Grid, *, samples: int = 20_000, seed: int = 0) -> np.ndarray:
     """Points on a level set's trilinear zero set: (M, 3) float64 world points.
 
     Voxel centres within a voxel of the surface, projected onto it by Newton steps along
@@ -368,7 +370,7 @@ def zero_set_samples(grid: Grid, *, samples: int = 100_000, seed: int = 0) -> np
     return p[ok]
 
 
-def zero_set_movement(before: Grid, after: Grid, *, samples: int = 100_000, seed: int = 0):
+def zero_set_movement(before: Grid, after: Grid, *, samples: int = 20_000, seed: int = 0):
     """How far the zero set moved between two level sets.
 
     Both grids must hold distances near their zero sets (``after`` exactly, as
