@@ -2,8 +2,8 @@
 
 Two inputs: an exact sphere (radius 1, voxel 0.02, the analytic truth known) and a CT head
 (``scans/headsq_quarter``, converted by ``distmap convert --iso 500``, the skin surface).
-For each operation both tools run on the same ``.vdb`` file, timed as whole processes by
-``farm-bench`` in pairs (distmap, vdb_tool, distmap, ...; medians), then both outputs are
+For each operation both tools run on the same ``.vdb`` file, timed as whole processes
+(``bench/_process.py``) in pairs (distmap, vdb_tool, distmap, ...; medians), then both outputs are
 read back and measured the same way:
 
 * ``resample`` by factors 0.5, 1.7 and 3 (vdb_tool ``-resample`` onto a target grid of the
@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import re
 import shlex
 import subprocess
 import sys
@@ -42,15 +41,12 @@ RESULTS = HERE / "results"
 DATA = REPO.parent / "shared" / "data"
 PY = sys.executable
 
+sys.path.insert(0, str(HERE))
+import _process  # noqa: E402
 from distmap.converters.dispatch import read_path, write_path  # noqa: E402
 from distmap.formats.grid import Grid, GridSet  # noqa: E402
 from distmap.levelset.filter import zero_set_samples  # noqa: E402
 from distmap.levelset.resample import scaled_transform  # noqa: E402
-
-ROW = {k: re.compile(rf"^{k} s\s+([0-9.]+)\s+([0-9.]+)\s+([0-9.]+)", re.M)
-       for k in ("A wall", "A cpu", "B wall", "B cpu")}
-RATIO = re.compile(r"^A/B wall\s+([0-9.]+)\s+([0-9.]+)\s+([0-9.]+)", re.M)
-
 
 def uptime() -> str:
     return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
@@ -58,17 +54,10 @@ def uptime() -> str:
 
 def paired(ours: list[str], theirs: list[str], *, runs: int) -> dict:
     """Median whole-process wall and cpu seconds of both commands, run in turn."""
-    args = ["farm-bench", "-n", str(runs), "--warmup", "1", "--timeout", "900", "--vs", shlex.join(theirs),
-            "--", *ours]
-    r = subprocess.run(args, capture_output=True, text=True, timeout=1000)
-    out = r.stdout + r.stderr
-    m = {k: rx.search(out) for k, rx in ROW.items()}
-    ratio = RATIO.search(out)
-    if not all(m.values()) or ratio is None or out.count("exit 0") < 2:
-        raise RuntimeError(f"farm-bench failed for {shlex.join(ours)}:\n{out[-2000:]}")
-    return {"distmap_wall_s": float(m["A wall"].group(2)), "distmap_cpu_s": float(m["A cpu"].group(2)),
-            "vdb_tool_wall_s": float(m["B wall"].group(2)), "vdb_tool_cpu_s": float(m["B cpu"].group(2)),
-            "wall_ratio": float(ratio.group(2)), "distmap": shlex.join(ours), "vdb_tool": shlex.join(theirs)}
+    r = _process.paired(ours, theirs, runs=runs, warmup=1)
+    return {"distmap_wall_s": r["a"]["wall_s"], "distmap_cpu_s": r["a"]["cpu_s"],
+            "vdb_tool_wall_s": r["b"]["wall_s"], "vdb_tool_cpu_s": r["b"]["cpu_s"],
+            "wall_ratio": r["wall_ratio"], "distmap": shlex.join(ours), "vdb_tool": shlex.join(theirs)}
 
 
 def stats(d: np.ndarray) -> dict:
