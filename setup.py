@@ -27,6 +27,7 @@ MODULES = [
     "distmap.render._native",
     "distmap.converters._kernels._grid_native",
     "distmap.converters._kernels._mesh_native",
+    "distmap.levelset._mesh_native",
 ]
 
 
