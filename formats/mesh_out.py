@@ -6,8 +6,8 @@ a failed write leaves nothing behind and an existing file untouched. Layers, as 
 readers in :mod:`distmap.converters._mesh_io`: a header, then the payload in explicit
 byte order.
 
-* OBJ: ``v x y z`` lines (17 significant digits: the float64 round-trips exactly), then
-  ``f a b c`` lines, 1-based.
+* OBJ: ``v x y z`` lines (9 significant digits: float32 round-trips exactly, float64
+  to 1e-9 relative; OpenVDB writes 6), then ``f a b c`` lines, 1-based.
 * PLY 1.0 ``binary_little_endian``: ``vertex`` with ``double x, y, z``, ``face`` with
   ``list uchar int vertex_indices``.
 * STL binary: 80-byte header, little-endian ``uint32`` count, per triangle a float32
@@ -74,7 +74,7 @@ def write_obj(path, vertices, faces) -> Path:
     """Write a Wavefront OBJ file (see the module docstring). Returns ``path``."""
     v, f = _check(vertices, faces)
     head = f"# distmap mesh: {len(v)} vertices, {len(f)} triangles\n"
-    vtext = ("v %.17g %.17g %.17g\n" * len(v)) % tuple(v.ravel().tolist())
+    vtext = ("v %.9g %.9g %.9g\n" * len(v)) % tuple(v.ravel().tolist())
     ftext = ("f %d %d %d\n" * len(f)) % tuple((f + 1).ravel().tolist())
     p = Path(path)
     with atomic_path(p) as tmp:

@@ -184,8 +184,16 @@ def _clean_faces(faces: np.ndarray) -> np.ndarray:
     if len(faces) == 0:
         return faces.reshape(0, 3).astype(np.int64)
     s = np.sort(faces, axis=1)
-    _, first, inv, counts = np.unique(s, axis=0, return_index=True, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
+    nv = int(s[:, 2].max()) + 1
+    if nv < (1 << 21):  # one int64 key per triangle: a 1-D sort, not a row sort
+        key = (s[:, 0] << 42) | (s[:, 1] << 21) | s[:, 2]
+    else:
+        key = np.unique(s, axis=0, return_inverse=True)[1].reshape(-1)
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    if not np.any(ks[1:] == ks[:-1]):
+        return faces
+    _, first, inv, counts = np.unique(key, return_index=True, return_inverse=True, return_counts=True)
     keep = np.zeros(len(faces), bool)
     keep[first] = True
     dup = counts[inv] > 1
