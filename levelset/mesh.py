@@ -10,9 +10,11 @@ sharp instead of cut, as a marching-cubes or averaged vertex would. A cell cross
 several sheets gets one vertex per sheet (Schaefer, Ju & Warren, *Manifold dual
 contouring*, TVCG 2007), which keeps the mesh manifold. ``adaptivity`` merges cells
 inside each 8^3 leaf block, as OpenVDB's ``volumeToMesh`` does, into 2^3, 4^3 and 8^3
-octree nodes wherever Ju et al.'s topological safety test passes and the merged node's
-quadric error stays under a bound that grows with ``adaptivity``: flat regions become
-large triangles, curved and sharp ones keep their cells.
+octree nodes wherever Ju et al.'s topological safety test passes, the merged vertex lies
+within a bound that grows with ``adaptivity`` of every tangent plane it replaces, the
+node is no corner or tip (its quadric not of full rank) and a smooth node's normals stay
+within a cone: flat regions become large triangles, straight creases merge along their
+length, tips and tight bends keep their cells.
 
 :func:`zero_set_distance` measures a mesh against the grid's own zero set (vertices and
 face samples projected onto it by Newton steps on the trilinear field), and
@@ -37,6 +39,7 @@ __all__ = [
     "TriangleMesh",
     "extract_mesh",
     "adaptivity_tolerance",
+    "adaptivity_min_cos",
     "ZeroSetDistance",
     "zero_set_distance",
     "HausdorffDistance",
@@ -78,6 +81,15 @@ def adaptivity_tolerance(adaptivity: float) -> float:
     smaller Hausdorff distance to the source (see bench/bench_levelset_mesh.py).
     """
     return 2.0 * math.sqrt(float(adaptivity))
+
+
+#: A merged node whose quadric has three eigenvalues over this fraction of the largest is
+#: a corner or tip and keeps its cells. Lower values (0.02, 0.01) kept more tips but cost
+#: 15-60 % more triangles on the bunny and knight at adaptivity 0.2 (measured).
+_RANK_CUTOFF = 0.05
+#: The normal cone applies to smooth (rank-1) nodes only: applied to creases too it cut
+#: merging along them without helping at tips (measured on bob, knight, bunny).
+_CONE_ALL = False
 
 
 def adaptivity_min_cos(adaptivity: float) -> float:
@@ -143,7 +155,8 @@ def extract_mesh(grid: Grid, *, adaptivity: float = 0.0, level: float = 0.0) -> 
         0 (one vertex per crossed cell) to 1 (merge up to whole 8^3 leaf blocks where the
         surface is flat); OpenVDB's ``volumeToMesh`` scale. Merging stops where the
         merged vertex would leave a tangent plane of the merged cells by more than
-        :func:`adaptivity_tolerance` voxels.
+        :func:`adaptivity_tolerance` voxels, at corners and tips, and where a smooth
+        patch's normals leave the cone of :func:`adaptivity_min_cos`.
     level : float
         Iso-value, world units (0 is the surface).
 
@@ -168,7 +181,7 @@ def extract_mesh(grid: Grid, *, adaptivity: float = 0.0, level: float = 0.0) -> 
     v_idx, faces = _mesh_native.dual_contour(origins, values, ghost_values, level, tol,
                                              _QEF_RELATIVE_CUTOFF, 8 if adaptivity > 0 else 1,
                                              float(grid.background), float(grid.voxel_size),
-                                             adaptivity_min_cos(adaptivity))
+                                             adaptivity_min_cos(adaptivity), _RANK_CUTOFF, _CONE_ALL)
     faces = _clean_faces(faces)
     used, inverse = np.unique(faces, return_inverse=True)
     faces = inverse.reshape(-1, 3).astype(np.int64)

@@ -13,8 +13,10 @@
 // (as OpenVDB's volumeToMesh merges voxels within a leaf), an octree of 2^3, 4^3 and
 // 8^3 nodes is collapsed bottom-up where every child collapsed, the node passes Ju et
 // al.'s topological safety test (signs at edge, face and cube midpoints agree with a
-// corner; one surface component) and the summed QEF's residual at the node's vertex is
-// under the caller's bound. All geometry is in index space (voxel units).
+// corner; one surface component), its vertex lies within the caller's bound of every
+// tangent plane it replaces, its quadric is not of full rank (no corner or tip) and, for
+// a smooth (rank-1) node, its normals stay within the caller's cone. All geometry is in
+// index space (voxel units).
 #include <nanobind/stl/tuple.h>
 
 #include <algorithm>
@@ -312,7 +314,8 @@ struct Contour {
     const Field<T> &F;
     double level, tol2, rel;
     int max_node;
-    double tol, min_cos;
+    double tol, min_cos, rank_rel;
+    bool cone_all;
     double inv_h, ftol;  // 1 / voxel size (values to voxels); bound on |F| at a merged vertex
     const Tables &tb = tables();
 
@@ -496,13 +499,15 @@ struct Contour {
                             double hi[3] = {double(x + s), double(y + s), double(z + s)};
                             double v[3];
                             int rank = 0;
-                            double err = solve(q, lo, hi, rel, v, &rank);
+                            double err = solve(q, lo, hi, rel, v);
+                            double vr[3];
+                            solve(q, lo, hi, rank_rel, vr, &rank);
                             if (err > tol2 * q.n) continue;
                             // a corner or tip (normals spanning space) keeps its cells, as
                             // does a smooth patch bending more than the normal cone; a
                             // crease (rank 2) merges along its length
                             if (rank >= 3) continue;
-                            if (max_plane_distance(g, x, y, z, s, v, rank == 1) > tol) continue;
+                            if (max_plane_distance(g, x, y, z, s, v, cone_all || rank == 1) > tol) continue;
                             // the planes can agree on a point the field does not: keep the
                             // merged vertex near the zero set too (values in voxels)
                             double fv = F.trilinear(o[0] + v[0], o[1] + v[1], o[2] + v[2]) - level;
@@ -561,7 +566,7 @@ struct Contour {
 template <typename T>
 auto dual_contour(In<int32_t> origins, In<T> leaf_values, In<double> ghost_values, double level,
                   double tol, double rel, int max_node, double fallback, double voxel_size,
-                  double min_cos) {
+                  double min_cos, double rank_rel, bool cone_all) {
     if (origins.ndim() != 2 || origins.shape(1) != 3) throw std::invalid_argument("origins must be (M, 3)");
     if (leaf_values.ndim() != 2 || leaf_values.shape(1) != 512)
         throw std::invalid_argument("leaf_values must be (N, 512)");
@@ -590,7 +595,7 @@ auto dual_contour(In<int32_t> origins, In<T> leaf_values, In<double> ghost_value
             }
         int64_t nt = int64_t(tlist.size());
         std::vector<BlockOut> outs(nt);
-        Contour<T> C{F, level, tol < 0 ? -1.0 : tol * tol, rel, max_node, tol, min_cos, 1.0 / voxel_size, 0.25 + 2 * tol};
+        Contour<T> C{F, level, tol < 0 ? -1.0 : tol * tol, rel, max_node, tol, min_cos, rank_rel, cone_all, 1.0 / voxel_size, 0.25 + 2 * tol};
 #pragma omp parallel
         {
             std::vector<double> g(729);
@@ -737,10 +742,12 @@ NB_MODULE(_mesh_native, m) {
     m.doc() = "Adaptive dual contouring of sparse level sets (Ju et al. 2002).";
     m.def("dual_contour", &dual_contour<float>, nb::arg("origins"), nb::arg("leaf_values").noconvert(),
           nb::arg("ghost_values"), nb::arg("level"), nb::arg("tol"), nb::arg("rel"), nb::arg("max_node"),
-          nb::arg("fallback"), nb::arg("voxel_size"), nb::arg("min_cos"));
+          nb::arg("fallback"), nb::arg("voxel_size"), nb::arg("min_cos"),
+          nb::arg("rank_rel"), nb::arg("cone_all"));
     m.def("dual_contour", &dual_contour<double>, nb::arg("origins"), nb::arg("leaf_values").noconvert(),
           nb::arg("ghost_values"), nb::arg("level"), nb::arg("tol"), nb::arg("rel"), nb::arg("max_node"),
-          nb::arg("fallback"), nb::arg("voxel_size"), nb::arg("min_cos"));
+          nb::arg("fallback"), nb::arg("voxel_size"), nb::arg("min_cos"),
+          nb::arg("rank_rel"), nb::arg("cone_all"));
     m.def("sample", &sample<float>, nb::arg("origins"), nb::arg("leaf_values").noconvert(), nb::arg("ghost_values"),
           nb::arg("points"), nb::arg("fallback"));
     m.def("sample", &sample<double>, nb::arg("origins"), nb::arg("leaf_values").noconvert(), nb::arg("ghost_values"),
