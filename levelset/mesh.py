@@ -83,13 +83,17 @@ def adaptivity_tolerance(adaptivity: float) -> float:
     return 2.0 * math.sqrt(float(adaptivity))
 
 
-#: A merged node whose quadric has three eigenvalues over this fraction of the largest is
-#: a corner or tip and keeps its cells. Lower values (0.02, 0.01) kept more tips but cost
-#: 15-60 % more triangles on the bunny and knight at adaptivity 0.2 (measured).
-_RANK_CUTOFF = 0.05
+#: A quadric with three eigenvalues over this fraction of the largest is a corner or tip:
+#: such a node is not merged and such a cell keeps its own vertex (``_KEEP_CORNERS``).
+#: Measured at adaptivity 0.2 and 0.5 on fandisk, bunny, knight, joint, spot, armadillo:
+#: 0.1 with kept corners gave fewer triangles and smaller distances than 0.05 without;
+#: 0.02 and 0.01 kept more tips but cost 15-60 % more triangles.
+_RANK_CUTOFF = 0.1
 #: The normal cone applies to smooth (rank-1) nodes only: applied to creases too it cut
 #: merging along them without helping at tips (measured on bob, knight, bunny).
 _CONE_ALL = False
+#: Cells holding a corner or tip keep their own vertex when their neighbours merge.
+_KEEP_CORNERS = True
 
 
 def adaptivity_min_cos(adaptivity: float) -> float:
@@ -181,7 +185,8 @@ def extract_mesh(grid: Grid, *, adaptivity: float = 0.0, level: float = 0.0) -> 
     v_idx, faces = _mesh_native.dual_contour(origins, values, ghost_values, level, tol,
                                              _QEF_RELATIVE_CUTOFF, 8 if adaptivity > 0 else 1,
                                              float(grid.background), float(grid.voxel_size),
-                                             adaptivity_min_cos(adaptivity), _RANK_CUTOFF, _CONE_ALL)
+                                             adaptivity_min_cos(adaptivity), _RANK_CUTOFF, _CONE_ALL,
+                                             _KEEP_CORNERS)
     faces = _clean_faces(faces)
     used, inverse = np.unique(faces, return_inverse=True)
     faces = inverse.reshape(-1, 3).astype(np.int64)

@@ -315,7 +315,7 @@ struct Contour {
     double level, tol2, rel;
     int max_node;
     double tol, min_cos, rank_rel;
-    bool cone_all;
+    bool cone_all, keep_corners;
     double inv_h, ftol;  // 1 / voxel size (values to voxels); bound on |F| at a merged vertex
     const Tables &tb = tables();
 
@@ -444,7 +444,17 @@ struct Contour {
                         q[k].add(p, n);
                     }
                     cq[ci] = q[0];
-                    if (nc > 1 || tol2 < 0 || max_node < 2) {
+                    bool corner = false;
+                    if (nc == 1 && tol2 >= 0 && max_node >= 2 && keep_corners) {
+                        // a cell whose own planes span space holds a corner or a tip: it
+                        // keeps its vertex, so no merged neighbour can cut the feature off
+                        double lo[3] = {double(x), double(y), double(z)}, hi[3] = {x + 1.0, y + 1.0, z + 1.0};
+                        double v[3];
+                        int rank = 0;
+                        solve(q[0], lo, hi, rank_rel, v, &rank);
+                        corner = rank >= 3;
+                    }
+                    if (nc > 1 || tol2 < 0 || max_node < 2 || corner) {
                         // solved now: this cell keeps its own vertices
                         out.first[ci] = int32_t(out.pos.size() / 3);
                         double lo[3] = {double(x), double(y), double(z)}, hi[3] = {x + 1.0, y + 1.0, z + 1.0};
@@ -566,7 +576,7 @@ struct Contour {
 template <typename T>
 auto dual_contour(In<int32_t> origins, In<T> leaf_values, In<double> ghost_values, double level,
                   double tol, double rel, int max_node, double fallback, double voxel_size,
-                  double min_cos, double rank_rel, bool cone_all) {
+                  double min_cos, double rank_rel, bool cone_all, bool keep_corners) {
     if (origins.ndim() != 2 || origins.shape(1) != 3) throw std::invalid_argument("origins must be (M, 3)");
     if (leaf_values.ndim() != 2 || leaf_values.shape(1) != 512)
         throw std::invalid_argument("leaf_values must be (N, 512)");
@@ -595,7 +605,7 @@ auto dual_contour(In<int32_t> origins, In<T> leaf_values, In<double> ghost_value
             }
         int64_t nt = int64_t(tlist.size());
         std::vector<BlockOut> outs(nt);
-        Contour<T> C{F, level, tol < 0 ? -1.0 : tol * tol, rel, max_node, tol, min_cos, rank_rel, cone_all, 1.0 / voxel_size, 0.25 + 2 * tol};
+        Contour<T> C{F, level, tol < 0 ? -1.0 : tol * tol, rel, max_node, tol, min_cos, rank_rel, cone_all, keep_corners, 1.0 / voxel_size, 0.25 + 2 * tol};
 #pragma omp parallel
         {
             std::vector<double> g(729);
@@ -609,15 +619,16 @@ auto dual_contour(In<int32_t> origins, In<T> leaf_values, In<double> ghost_value
         for (int64_t t = 0; t < nt; ++t)
             std::copy(outs[t].pos.begin(), outs[t].pos.end(), verts.begin() + 3 * off[t]);
         const Tables &tb = tables();
-        int nthreads = omp_get_max_threads();
-        std::vector<std::vector<int64_t>> parts(nthreads);
+        // one triangle list per block, joined in block order: the output does not depend
+        // on how the threads shared the blocks
+        std::vector<std::vector<int64_t>> parts(nt);
         const double *P = verts.data();
 #pragma omp parallel
         {
-            std::vector<int64_t> &mine = parts[omp_get_thread_num()];
             std::vector<double> g(729);
 #pragma omp for schedule(dynamic, 16)
             for (int64_t t = 0; t < nt; ++t) {
+                std::vector<int64_t> &mine = parts[t];
                 int32_t b = tlist[t];
                 const int32_t *o = O + 3 * int64_t(b);
                 C.gather(o, b, g.data());
@@ -743,11 +754,11 @@ NB_MODULE(_mesh_native, m) {
     m.def("dual_contour", &dual_contour<float>, nb::arg("origins"), nb::arg("leaf_values").noconvert(),
           nb::arg("ghost_values"), nb::arg("level"), nb::arg("tol"), nb::arg("rel"), nb::arg("max_node"),
           nb::arg("fallback"), nb::arg("voxel_size"), nb::arg("min_cos"),
-          nb::arg("rank_rel"), nb::arg("cone_all"));
+          nb::arg("rank_rel"), nb::arg("cone_all"), nb::arg("keep_corners"));
     m.def("dual_contour", &dual_contour<double>, nb::arg("origins"), nb::arg("leaf_values").noconvert(),
           nb::arg("ghost_values"), nb::arg("level"), nb::arg("tol"), nb::arg("rel"), nb::arg("max_node"),
           nb::arg("fallback"), nb::arg("voxel_size"), nb::arg("min_cos"),
-          nb::arg("rank_rel"), nb::arg("cone_all"));
+          nb::arg("rank_rel"), nb::arg("cone_all"), nb::arg("keep_corners"));
     m.def("sample", &sample<float>, nb::arg("origins"), nb::arg("leaf_values").noconvert(), nb::arg("ghost_values"),
           nb::arg("points"), nb::arg("fallback"));
     m.def("sample", &sample<double>, nb::arg("origins"), nb::arg("leaf_values").noconvert(), nb::arg("ghost_values"),

@@ -352,7 +352,7 @@ def test_against_vdb_tool_on_analytic_shapes(tmp_path, grids, name):
     (ROOT / "samples" / "joint.obj", 96),
     pytest.param(ROOT / "samples" / "bob_small.ply", 96, marks=pytest.mark.xfail(
         strict=True, reason="known shortfall: the tip of Bob's tuft is cut by merged nodes; at adaptivity 0.2 "
-                            "Hausdorff 2.52 voxels against OpenVDB's 2.24 (1.12x), at 0.5 2748 triangles against "
+                            "Hausdorff 2.52 voxels against OpenVDB's 2.24 (1.12x), at 0.5 2592 triangles against "
                             "2454")),
     (DATA / "decimated_knight.off", 128),
     (DATA / "fandisk.off", 128),
@@ -368,3 +368,19 @@ def test_against_vdb_tool_on_converted_meshes(tmp_path, path, resolution):
     h = grid.voxel_size
     rows = _compare(tmp_path, grid, lambda v, f: hausdorff(v, f, src.vertices, src.faces, spacing=h / 4).hausdorff)
     _check_acceptance(rows)
+
+
+def test_output_does_not_depend_on_the_thread_count():
+    """Triangles are joined in block order, not in the order threads finish."""
+    from distmap._threads import get_num_threads, set_num_threads
+
+    g = implicit_to_sdf(SPHERE, voxel_size=0.03)
+    before = get_num_threads()
+    try:
+        set_num_threads(1)
+        one = extract_mesh(g, adaptivity=0.3)
+        set_num_threads(4)
+        four = extract_mesh(g, adaptivity=0.3)
+    finally:
+        set_num_threads(before)
+    assert np.array_equal(one.faces, four.faces) and np.array_equal(one.vertices, four.vertices)
