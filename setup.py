@@ -28,6 +28,7 @@ MODULES = [
     "distmap.converters._kernels._grid_native",
     "distmap.converters._kernels._mesh_native",
     "distmap.levelset._native",
+    "distmap.levelset._mesh_native",
 ]
 
 
