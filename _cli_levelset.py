@@ -81,7 +81,7 @@ def _read_level_set_input(args, *, also=()):
     """Check ``-o`` before any work (it may not be the input or a file in ``also``), then
     read the input and pick its level set."""
     from distmap.converters.dispatch import OUTPUT_FORMATS, read_path
-    from distmap.formats._atomic import check_output
+    from distmap.formats.atomic import check_output
     from distmap.levelset._io import pick_level_set
 
     check_output(args.output, suffixes=OUTPUT_FORMATS, inputs=[args.input, *(a for a in also if a)],
@@ -278,7 +278,7 @@ def _cmd_mesh(args) -> int:
 
     from distmap.converters.dispatch import read_path
     from distmap.errors import InvalidInputError
-    from distmap.formats._atomic import check_output
+    from distmap.formats.atomic import check_output
     from distmap.formats.mesh_out import MESH_OUT_SUFFIXES, write_mesh
     from distmap.levelset._io import pick_level_set
 

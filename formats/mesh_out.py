@@ -1,7 +1,7 @@
 """Triangle-mesh writers: Wavefront OBJ, binary little-endian PLY, binary STL.
 
 Each writer takes ``(V, 3)`` float vertices and ``(F, 3)`` integer faces (counter-clockwise
-seen from outside) and writes the file atomically (:func:`distmap.formats._atomic.atomic_path`):
+seen from outside) and writes the file atomically (:func:`distmap.formats.atomic.atomic_path`):
 a failed write leaves nothing behind and an existing file untouched. Layers, as the
 readers in :mod:`distmap.converters._mesh_io`: a header, then the payload in explicit
 byte order.
@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from distmap.errors import InvalidInputError
-from distmap.formats._atomic import atomic_path
+from distmap.formats.atomic import atomic_path
 
 __all__ = ["MeshFormat", "MESH_OUT_SUFFIXES", "mesh_format_of", "write_mesh", "write_obj", "write_ply", "write_stl"]
 
