@@ -253,13 +253,15 @@ class Topology:
         size = np.bincount(lp, minlength=loops)
         p = pos[run[:, 0]]
         if loops > 1:
-            from scipy.spatial import cKDTree
-
             edge = np.bincount(lp, np.linalg.norm(pos[run[:, 1]] - p, axis=1), minlength=loops) / size
-            dd, j = cKDTree(p).query(p, k=2)
-            col = (lp[j[:, 0]] == lp).astype(np.intp)  # the first hit is usually the vertex itself
-            k = np.arange(len(p))
-            crack = (lp[j[k, col]] != lp) & (dd[k, col] <= 1e-3 * edge[lp])
+            # The welded boundary vertices are distinct points: a crack vertex's nearest
+            # other vertex lies on another loop, within the tolerance (a grid search in
+            # cells of the tolerance, not a k-d tree: scipy.spatial costs a third of a
+            # second to import, more than the rest of a mesh's checks).
+            q = _tk.nearest_within(np.ascontiguousarray(p), 1e-3 * edge[lp])
+            crack = np.zeros(len(p), bool)
+            found = q >= 0
+            crack[found] = lp[q[found]] != lp[found]
             if (np.bincount(lp, crack, minlength=loops) > 0.5 * size).any():
                 return None
         centres = np.zeros((loops, 3))

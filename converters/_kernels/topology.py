@@ -107,3 +107,25 @@ def triangle_corners(vertices, faces, h):
 def centroids(vertices, faces):
     """(F, 3) centroid of each face."""
     return _native.centroids(vertices, faces)
+
+
+def nearest_within(points, radius):
+    """Nearest other point of each point within its own radius.
+
+    A uniform grid of cells twice the largest radius, so only the 27 cells around a
+    point's own are searched: for near-coincident points (seams, cracks), not a
+    general k-nearest-neighbour query.
+
+    Parameters
+    ----------
+    points : (P, 3) float64
+    radius : (P,) float64
+        Search radius of each point, same units; finite, >= 0.
+
+    Returns
+    -------
+    (P,) int64
+        Index of the nearest other point at distance ``<= radius`` (ties to the lowest
+        index), or -1 where there is none.
+    """
+    return _native.nearest_within(points, radius)

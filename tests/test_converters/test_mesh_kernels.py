@@ -831,6 +831,27 @@ def test_group_by_key_is_a_stable_argsort():
     assert np.array_equal(np.diff(starts), np.unique(keys, return_counts=True)[1])
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_nearest_within_is_the_brute_force_nearest_other_point(seed):
+    from distmap.converters._kernels import topology as ktop
+
+    rng = np.random.default_rng(seed)
+    p = rng.random((400, 3))
+    # Near-coincident pairs (a crack's seam) among scattered points, radii per point.
+    p = np.concatenate([p, p[:150] + rng.normal(0.0, 1e-4, (150, 3))])
+    r = rng.random(len(p)) * 3e-4
+    r[:5] = 0.0
+    d = np.linalg.norm(p[:, None] - p[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    j = np.argmin(d, axis=1)  # ties to the lowest index
+    ref = np.where(d[np.arange(len(p)), j] <= r, j, -1)
+    got = ktop.nearest_within(p, r)
+    assert np.array_equal(got, ref)
+    assert 50 < np.count_nonzero(got >= 0) < len(p)  # both outcomes are exercised
+    with pytest.raises(ValueError, match="radius"):
+        ktop.nearest_within(p, -r)
+
+
 def test_triangle_corners_and_centroids_match_numpy_bit_for_bit():
     from distmap.converters._kernels import topology as ktop
 

@@ -4,6 +4,8 @@
 #include <nanobind/stl/tuple.h>
 
 #include <algorithm>
+#include <array>
+#include <cmath>
 #include <numeric>
 
 #include "common.h"
@@ -328,6 +330,66 @@ static nb::ndarray<nb::numpy, double> centroids(In<double> vertices, In<int64_t>
     return out;
 }
 
+// For each point, the nearest other point within its own radius (ties to the lowest
+// index), or -1: a uniform grid of cells twice the largest radius, so every point within
+// a radius lies in one of the 27 cells around a point's own, even after the rounding of
+// the cell coordinates. Each point's search is independent: parallel over points.
+static auto nearest_within(In<double> points_a, In<double> radius_a) {
+    need(points_a, "points", {-1, 3});
+    int64_t n = points_a.shape(0);
+    need(radius_a, "radius", {n});
+    const double *P = points_a.data(), *R = radius_a.data();
+    double rmax = 0.0;
+    for (int64_t i = 0; i < n; ++i) {
+        if (!(R[i] >= 0.0) || !std::isfinite(R[i])) throw std::invalid_argument("radius: must be finite and >= 0");
+        rmax = std::max(rmax, R[i]);
+    }
+    for (int64_t i = 0; i < 3 * n; ++i)
+        if (!std::isfinite(P[i])) throw std::invalid_argument("points: must be finite");
+    auto near_a = new_array<int64_t>({size_t(n)});
+    int64_t *near = near_a.data();
+    {
+        nb::gil_scoped_release release;
+        double cell = rmax > 0.0 ? 2.0 * rmax : 1.0;
+        // Cell coordinates, clamped where a radius is far below the coordinates' spacing
+        // (there only coincident points are within it, and they share a cell).
+        constexpr double LIM = 4.0e18;
+        std::vector<std::array<int64_t, 3>> c(n);
+        for (int64_t i = 0; i < n; ++i)
+            for (int a = 0; a < 3; ++a) c[i][a] = int64_t(std::clamp(std::floor(P[3 * i + a] / cell), -LIM, LIM));
+        std::vector<int64_t> order(n);
+        std::iota(order.begin(), order.end(), int64_t(0));
+        std::sort(order.begin(), order.end(), [&](int64_t x, int64_t y) { return c[x] < c[y] || (c[x] == c[y] && x < y); });
+        std::vector<std::array<int64_t, 3>> sorted(n);
+        for (int64_t r = 0; r < n; ++r) sorted[r] = c[order[r]];
+#pragma omp parallel for if(n > 4096) schedule(static)
+        for (int64_t i = 0; i < n; ++i) {
+            int64_t best = -1;
+            double best_d = 0.0;
+            for (int dx = -1; dx <= 1; ++dx)
+                for (int dy = -1; dy <= 1; ++dy)
+                    for (int dz = -1; dz <= 1; ++dz) {
+                        std::array<int64_t, 3> key = {c[i][0] + dx, c[i][1] + dy, c[i][2] + dz};
+                        auto lo = std::lower_bound(sorted.begin(), sorted.end(), key);
+                        for (auto it = lo; it != sorted.end() && *it == key; ++it) {
+                            int64_t j = order[it - sorted.begin()];
+                            if (j == i) continue;
+                            double ex = P[3 * j] - P[3 * i], ey = P[3 * j + 1] - P[3 * i + 1],
+                                   ez = P[3 * j + 2] - P[3 * i + 2];
+                            double d = std::sqrt(ex * ex + ey * ey + ez * ez);
+                            if (d > R[i]) continue;
+                            if (best < 0 || d < best_d || (d == best_d && j < best)) {
+                                best = j;
+                                best_d = d;
+                            }
+                        }
+                    }
+            near[i] = best;
+        }
+    }
+    return near_a;
+}
+
 void register_topology(nb::module_ &m) {
     m.def("weld", &weld, nb::arg("bits"));
     m.def("edge_table", &edge_table, nb::arg("ids"), nb::arg("keep"));
@@ -337,6 +399,7 @@ void register_topology(nb::module_ &m) {
     m.def("group_by_key", &group_by_key, nb::arg("keys"));
     m.def("triangle_corners", &triangle_corners, nb::arg("vertices"), nb::arg("faces"), nb::arg("h"));
     m.def("centroids", &centroids, nb::arg("vertices"), nb::arg("faces"));
+    m.def("nearest_within", &nearest_within, nb::arg("points"), nb::arg("radius"));
 }
 
 }  // namespace distmap::mesh
