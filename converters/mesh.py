@@ -41,8 +41,8 @@ from distmap.converters._kernels import topology as _tk
 from distmap.converters._kernels import triangle_distance as _td
 from distmap.converters._mesh_io import Mesh, load_mesh
 from distmap.converters._repair import RepairReport, repair_mesh
-from distmap.converters._sign import Sign, SignContext, choose_sign, coerce_sign, sign_band, uncap
-from distmap.converters._topology import MeshDiagnostics, Topology
+from distmap.converters._sign import Sign, SignContext, SignField, choose_sign, coerce_sign, sign_band, uncap
+from distmap.converters._topology import HoleCaps, MeshDiagnostics, Topology
 from distmap.errors import InvalidInputError, ResourceLimitError
 from distmap.formats import _grid_kernels as _gk
 from distmap.formats.grid import LEAF_DIM, LEAF_OFFSETS, Grid, GridClass, GridSet
@@ -379,6 +379,339 @@ def mesh_distance(vertices, faces, points, *, signed: bool = False) -> np.ndarra
     return d
 
 
+# -- the stages of mesh_to_sdf, at the seams _Stages marks ----------------------------
+@dataclass(frozen=True)
+class _Options:
+    """The checked options of one :func:`mesh_to_sdf` call."""
+
+    h: float  #: voxel size, world units
+    ext_w: float  #: exterior band width, voxels
+    int_w: float  #: interior band width, voxels
+    fill_interior: bool
+    repair: bool
+    confidence_mask: bool
+    cap_holes: bool
+    requested: Sign
+    name: str
+    limit: int  #: working-memory limit, bytes
+    box: tuple | None  #: checked ijk_box, or None
+
+    @property
+    def width(self) -> float:
+        return max(self.ext_w, self.int_w)
+
+
+@dataclass
+class _Surface:
+    """The mesh as the band sees it: ordered, repaired, oriented, in index space."""
+
+    v: np.ndarray  #: (V, 3) float64 vertices, world units
+    f: np.ndarray  #: (F, 3) int64 faces, Morton order
+    topo: Topology
+    diag: MeshDiagnostics
+    tris: np.ndarray  #: (F, 9) float64 corners in index space
+    caps: HoleCaps | None  #: fans over the boundary loops
+    mesh_tree: tuple | None  #: BVH of ``tris`` (with caps only)
+    report: RepairReport | None
+    reversed_faces: bool
+
+
+@dataclass
+class _BandField:
+    """Exact unsigned distances on the band's blocks, and the surface that bounds regions."""
+
+    sep_tris: np.ndarray  #: faces, then caps (indices from len(f))
+    sep_topo: Topology
+    sep_diag: MeshDiagnostics
+    keys: np.ndarray
+    origins: np.ndarray  #: (n, 3) int64 block origins
+    dist: np.ndarray  #: (n, 512) float64 distances, voxels
+    nearest: np.ndarray  #: (n, 512) int32 nearest triangle
+    tree: tuple  #: BVH of the triangles' boxes
+
+
+@dataclass
+class _Regions:
+    """Pseudonormal signs, open edges and the regions of constant sign."""
+
+    diag: MeshDiagnostics  #: with self-intersections counted where looked for
+    pseudonormals: tuple
+    pn: np.ndarray
+    opened: np.ndarray
+    block_grid: np.ndarray
+    glo: np.ndarray
+    labels: np.ndarray
+    regions: int
+
+
+@dataclass
+class _Signed:
+    """The sign decision: the field, the context it came from, and why."""
+
+    field: SignField
+    ctx: SignContext
+    method: Sign
+    reason: str
+    requested: Sign
+    diag: MeshDiagnostics  #: as given (inside-out volume restored)
+    dist: np.ndarray  #: the band's distances (those nearest a cap, to the faces)
+
+
+def _options(v: np.ndarray, *, voxel_size, resolution, half_width, exterior_width, interior_width,
+             fill_interior, sign, repair, confidence_mask, name, memory_limit, ijk_box, cap_holes) -> _Options:
+    """Check every option of :func:`mesh_to_sdf` before any heavy work."""
+    h = check_voxel_size(_voxel_size_for(v, voxel_size, resolution))
+    hw = _check_width(half_width, "half_width")
+    ext_w = hw if exterior_width is None else _check_width(exterior_width, "exterior_width")
+    int_w = hw if interior_width is None else _check_width(interior_width, "interior_width")
+    fill_interior = _check_flag(fill_interior, "fill_interior")
+    repair = _check_flag(repair, "repair")
+    confidence_mask = _check_flag(confidence_mask, "confidence_mask")
+    cap_holes = _check_flag(cap_holes, "cap_holes")
+    requested = coerce_sign(sign)
+    if not isinstance(name, str) or not name:
+        raise InvalidInputError(f"name must be a non-empty str, got {name!r}")
+    try:
+        limit = int(memory_limit)
+    except (TypeError, ValueError) as exc:
+        raise InvalidInputError(f"memory_limit must be a number of bytes, got {memory_limit!r}") from exc
+    if limit <= 0:
+        raise InvalidInputError(f"memory_limit must be positive, got {memory_limit!r}")
+    box = None
+    if ijk_box is not None:
+        from distmap.converters._band import check_ijk_box
+
+        box = check_ijk_box(ijk_box)
+        if requested is Sign.FLOOD:
+            raise InvalidInputError("sign='flood' cannot be clipped to an ijk_box: the flood fill needs the "
+                                    "whole exterior; use winding or pseudonormal")
+    extent = float(np.max(np.abs(v))) / h
+    if extent >= _COORD_LIMIT:
+        raise InvalidInputError(
+            f"the mesh reaches {extent:.3g} voxels from the origin at voxel size {h:g}; "
+            f"the grid allows {_COORD_LIMIT}; use a larger voxel size or move the mesh"
+        )
+    return _Options(h, ext_w, int_w, fill_interior, repair, confidence_mask, cap_holes, requested, name, limit, box)
+
+
+def _prepare(v: np.ndarray, f: np.ndarray, opts: _Options) -> _Surface:
+    """Order, repair and orient the mesh, estimate the band's memory, find hole caps."""
+    h, limit, box, requested = opts.h, opts.limit, opts.box, opts.requested
+    # Triangles in Morton order of their centroids: neighbours in space are neighbours
+    # in memory, which every kernel below reads block by block or node by node.
+    f = f[_spatial_order(v, f)]
+
+    report = None
+    if opts.repair:
+        v, f, report = repair_mesh(v, f)
+        if not len(f):
+            raise InvalidInputError("repair removed every face: the mesh has no area")
+    topo = Topology(v, f)
+    if topo.degenerate.all():
+        raise InvalidInputError(f"all {len(f)} faces have zero area: nothing to measure a distance to")
+    # A closed, consistently oriented mesh wound inward (negative volume) is the
+    # outward mesh with every face reversed: fix the orientation once, here, so that
+    # the pseudonormal signs, the regions they trust and the confidence test all see
+    # an outward surface. Signing from |w| alone would give the right signs but flag
+    # nearly every voxel uncertain, since each pseudonormal disagrees with them.
+    # A hollow shell (outward outer skin, inward cavity) has positive total volume
+    # and is left as it is.
+    reversed_faces = False
+    first = topo.diagnostics()
+    if first.watertight and first.oriented and first.signed_volume < 0.0:
+        f = np.ascontiguousarray(f[:, ::-1])
+        topo = Topology(v, f)
+        reversed_faces = True
+
+    # A first estimate from the area, before any per-triangle work.
+    width = opts.width
+    area = float(topo.face_geometry[1].sum()) / (h * h)
+    est = area * 2.0 * width * _BYTES_PER_BAND_VOXEL
+    if est > limit and box is None:  # a box's share is checked on its pairs in _band
+        raise ResourceLimitError(
+            f"the band needs about {_gib(est)} (surface area {area:.3g} voxels^2 x {2 * width:g} voxels "
+            f"at voxel size {h:g}), over the limit of {_gib(limit)}; use a larger voxel size"
+        )
+
+    tris = _tk.triangle_corners(v, f, h)  # bit for bit (v / h)[f]
+    diag = topo.diagnostics()
+    # Holes closed by caps for the regions (a non-watertight mesh's auto sign is winding).
+    caps = topo.hole_caps() if opts.cap_holes and requested in (Sign.AUTO, Sign.WINDING) else None
+    mesh_tree = None
+    if caps is not None:
+        mesh_tree = _bvh.triangle_bvh(tris, 8)
+        caps = _enclosing_caps(caps, tris, mesh_tree, h)
+    return _Surface(v, f, topo, diag, tris, caps, mesh_tree, report, reversed_faces)
+
+
+def _distances(surf: _Surface, opts: _Options, stages: _Stages) -> _BandField:
+    """The band's exact distances to the faces and caps, and the hierarchy over them."""
+    caps, tris, topo = surf.caps, surf.tris, surf.topo
+    # The surface that separates regions: the faces, then the caps (indices from len(f)).
+    sep_tris, sep_topo = tris, topo
+    if caps is not None:
+        sep_tris = np.concatenate([tris, caps.vertices[caps.faces].reshape(-1, 9) / opts.h])
+        sep_topo = Topology(caps.vertices, np.concatenate([topo.ids, caps.faces]))
+    keys, origins, dist, nearest, (tlo, thi) = _band(sep_tris, opts.width, opts.h, opts.limit, opts.box)
+    stages.mark("band")
+    tree = _bvh.build_bvh(tlo, thi, 8)
+    stages.mark("bvh")
+    sep_diag = surf.diag if caps is None else sep_topo.diagnostics()
+    stages.mark("diagnostics")
+    return _BandField(sep_tris, sep_topo, sep_diag, keys, origins, dist, nearest, tree)
+
+
+def _regions(surf: _Surface, band: _BandField, opts: _Options, stages: _Stages) -> _Regions:
+    """Pseudonormal signs, self-intersections, open edges and regions of constant sign."""
+    diag, tris, topo = surf.diag, surf.tris, surf.topo
+    origins, keys, dist, nearest, tree = band.origins, band.keys, band.dist, band.nearest, band.tree
+    fn, en, cn = band.sep_topo.pseudonormals()
+    pn = _pn.pseudonormal_signs(origins, nearest, band.sep_tris, fn, en, cn)
+    stages.mark("pseudonormals")
+    selfx = None
+    if diag.watertight and diag.oriented:
+        # Pseudonormal signs are exact only without self-intersections (Baerentzen &
+        # Aanaes 2005): where two sheets cross, a voxel nearest to one may lie inside
+        # the other, and trusting its sign joins regions across the other sheet.
+        selfx = _bvh.self_intersecting(tris, topo.ids, *tree)
+        diag = topo.diagnostics(self_intersections=selfx)
+        stages.mark("self_intersections")
+    # Exact pseudonormal signs (watertight, oriented, no self-intersections) spare most
+    # segment searches. Caps may cross the faces, where pseudonormals are not exact, so
+    # not with caps.
+    trust = diag.watertight and diag.oriented and diag.self_intersecting_faces == 0
+    opened = _cc.open_edges(origins, keys, dist, nearest, pn, trust, band.sep_tris, *tree, _gk.KEY_BIAS,
+                            _gk.KEY_BITS)
+    stages.mark("open_edges")
+    block_grid, glo, n_empty = _block_grid(origins, opts.limit, opts.h, opts.box)
+    labels, regions = _cc.band_components(origins, keys, dist, opened, block_grid, glo, n_empty,
+                                          _gk.KEY_BIAS, _gk.KEY_BITS)
+    stages.mark("regions")
+    return _Regions(diag, (fn, en, cn), pn, opened, block_grid, glo, labels, regions)
+
+
+def _signs(surf: _Surface, band: _BandField, reg: _Regions, opts: _Options) -> _Signed:
+    """Choose the sign method (``auto`` from the diagnostics) and sign the band."""
+    diag, h, requested = reg.diag, opts.h, opts.requested
+    caps, tris, f = surf.caps, surf.tris, surf.f
+    origins, dist, nearest = band.origins, band.dist, band.nearest
+    if surf.reversed_faces:
+        # Diagnostics describe the mesh as given: inside out, so auto signs it by |w|.
+        diag = replace(diag, signed_volume=-diag.signed_volume)
+    if requested is Sign.AUTO:
+        method, reason = choose_sign(diag)
+    else:
+        method, reason = requested, "requested"
+    if surf.reversed_faces:
+        reason = f"{reason}; every face reversed once for the pseudonormal signs"
+
+    ctx = SignContext(band.sep_tris, band.sep_topo, origins, dist, nearest, reg.block_grid, reg.glo, reg.labels,
+                      reg.regions, opened=reg.opened, voxel_size=h,
+                      constant_regions=caps is not None and band.sep_diag.watertight and band.sep_diag.oriented)
+    ctx.bvh = band.tree  # one hierarchy for segments, winding numbers and nearest queries
+    ctx.pseudonormals = reg.pseudonormals
+    ctx.voxel_pseudonormal = reg.pn
+    field = sign_band(method, ctx)
+    if caps is not None:
+        mesh_ctx = SignContext(tris, surf.topo, origins, dist, nearest, reg.block_grid, reg.glo, reg.labels,
+                               reg.regions, voxel_size=h)
+        mesh_ctx.bvh = surf.mesh_tree
+        # Voxels nearest to a cap: their distance to the faces (bit for bit the band's:
+        # the same exact test, ties to the lowest index, nothing at or beyond the width).
+        flat = np.flatnonzero(nearest.reshape(-1) >= len(f))
+        if len(flat):
+            d2, t = _bvh.nearest_triangles(ctx.node_points(flat), tris, *mesh_ctx.bvh, float(opts.width))
+            dist.reshape(-1)[flat] = np.where(t >= 0, np.sqrt(d2), np.inf)
+            nearest.reshape(-1)[flat] = t
+        field = uncap(field, ctx, mesh_ctx.winding, band.sep_tris[len(f):], caps.loop, caps.loops)
+        ctx = mesh_ctx
+    return _Signed(field, ctx, method, reason, requested, diag, dist)
+
+
+def _assemble(surf: _Surface, band: _BandField, reg: _Regions, signed: _Signed, opts: _Options):
+    """Active voxels, values, inside tiles and metadata: the level set and its mask.
+
+    Returns ``(grid, mask or None, uncertain voxel count)``.
+    """
+    h, int_w, ext_w, limit, fill_interior = opts.h, opts.int_w, opts.ext_w, opts.limit, opts.fill_interior
+    field, ctx, tris, origins = signed.field, signed.ctx, surf.tris, band.origins
+    block_grid, glo, dist = reg.block_grid, reg.glo, signed.dist
+    inside = field.voxel_inside
+
+    # Active voxels: within the width of their side.
+    active = _kband.signed_band(inside, dist, float(int_w), float(ext_w))
+    background = ext_w * h
+    if fill_interior:
+        need_fill = inside & ~active
+        if need_fill.any():
+            pts = ctx.node_points(np.flatnonzero(need_fill.reshape(-1)))
+            d2, _ = _bvh.nearest_triangles(pts, tris, *ctx.bvh, np.inf)
+            dist = dist.copy()
+            dist.reshape(-1)[np.flatnonzero(need_fill.reshape(-1))] = np.sqrt(d2)
+            active = active | need_fill
+    values, keep, n_inside = _kband.signed_values(inside, dist, active, float(h), float(background))
+
+    # Inside blocks without active voxels become tiles (or, filled, leaves).
+    quiet_inside = (~keep) & (n_inside > 256)
+    coords_empty = np.argwhere((block_grid >= 0) & field.grid_inside) + glo
+    tile_blocks = np.concatenate([origins[quiet_inside] >> 3, coords_empty])
+    leaf_origins = origins[keep]
+    leaf_values, leaf_active, uncertain = _kband.kept_leaves(keep, values, active, field.uncertain, dist)
+    if fill_interior and len(tile_blocks):
+        nfill = len(tile_blocks)
+        if nfill * 512 * 16 > limit:
+            raise ResourceLimitError(
+                f"filling the interior needs about {_gib(nfill * 512 * 16)} ({nfill} blocks at voxel size "
+                f"{h:g}), over the limit of {_gib(limit)}; use a larger voxel size or fill_interior=False"
+            )
+        fo = tile_blocks * LEAF_DIM
+        pts = (fo[:, None, :] + LEAF_OFFSETS[None]).reshape(-1, 3).astype(np.float64)
+        d2, _ = _bvh.nearest_triangles(pts, tris, *ctx.bvh, np.inf)
+        fv = (-np.sqrt(d2) * h).astype(np.float32).reshape(-1, 512)
+        leaf_origins = np.concatenate([leaf_origins, fo])
+        leaf_values = np.concatenate([leaf_values, fv])
+        leaf_active = np.concatenate([leaf_active, np.ones((nfill, 512), bool)])
+        uncertain = np.concatenate([uncertain, np.zeros((nfill, 512), bool)])
+        tile_blocks = np.zeros((0, 3), np.int64)
+    t_o, t_l = _inside_tiles(tile_blocks)
+    n_uncertain = int(np.count_nonzero(uncertain))
+
+    caps, report, method = surf.caps, surf.report, signed.method
+    meta = {
+        "converter": "distmap.converters.mesh",
+        "sign_method": method.value,
+        "sign_requested": signed.requested.value,
+        "sign_reason": signed.reason,
+        "sign_uncertain_voxels": n_uncertain,
+        "sign_regions": int(field.regions),
+        "sign_split_regions": int(field.split_regions),
+        "sign_evaluations": int(field.evaluations),
+        "sign_hole_caps": 0 if caps is None else int(caps.loops),
+        "mesh_faces_reversed": surf.reversed_faces,
+        "exterior_band_width": float(ext_w),
+        "interior_band_width": float(int_w),
+        "fill_interior": fill_interior,
+        "repair": report.summary() if report is not None else "not requested",
+        **signed.diag.to_metadata(),
+    }
+    grid = Grid(
+        leaf_origins, leaf_values.reshape(-1, 8, 8, 8), leaf_active.reshape(-1, 8, 8, 8),
+        transform=Transform.uniform(h), background=background, grid_class=GridClass.LEVEL_SET,
+        name=opts.name, tile_origins=t_o, tile_levels=t_l, tile_values=np.full(len(t_o), -background),
+        tile_active=np.zeros(len(t_o), bool), metadata=meta,
+    )
+    mask = None
+    if opts.confidence_mask:
+        has = uncertain.any(axis=1)
+        mask = Grid(
+            leaf_origins[has], uncertain[has].astype(np.float32).reshape(-1, 8, 8, 8),
+            uncertain[has].reshape(-1, 8, 8, 8), transform=grid.transform, background=0.0,
+            grid_class=GridClass.FOG_VOLUME, name=MASK_NAME,
+            metadata={"description": "band voxels whose sign is uncertain", "sign_method": method.value},
+        )
+    return grid, mask, n_uncertain
+
+
 @staged("mesh: signed distances", total=10)  # the steps _Stages marks, about
 def mesh_to_sdf(
     vertices,
@@ -468,224 +801,22 @@ def mesh_to_sdf(
     if faces is None:
         vertices, faces = _mesh_arrays(vertices)
     v, f = _check_mesh(vertices, faces)
-    h = check_voxel_size(_voxel_size_for(v, voxel_size, resolution))
-    hw = _check_width(half_width, "half_width")
-    ext_w = hw if exterior_width is None else _check_width(exterior_width, "exterior_width")
-    int_w = hw if interior_width is None else _check_width(interior_width, "interior_width")
-    fill_interior = _check_flag(fill_interior, "fill_interior")
-    repair = _check_flag(repair, "repair")
-    confidence_mask = _check_flag(confidence_mask, "confidence_mask")
-    cap_holes = _check_flag(cap_holes, "cap_holes")
-    requested = coerce_sign(sign)
-    if not isinstance(name, str) or not name:
-        raise InvalidInputError(f"name must be a non-empty str, got {name!r}")
-    try:
-        limit = int(memory_limit)
-    except (TypeError, ValueError) as exc:
-        raise InvalidInputError(f"memory_limit must be a number of bytes, got {memory_limit!r}") from exc
-    if limit <= 0:
-        raise InvalidInputError(f"memory_limit must be positive, got {memory_limit!r}")
-    box = None
-    if ijk_box is not None:
-        from distmap.converters._band import check_ijk_box
-
-        box = check_ijk_box(ijk_box)
-        if requested is Sign.FLOOD:
-            raise InvalidInputError("sign='flood' cannot be clipped to an ijk_box: the flood fill needs the "
-                                    "whole exterior; use winding or pseudonormal")
-    extent = float(np.max(np.abs(v))) / h
-    if extent >= _COORD_LIMIT:
-        raise InvalidInputError(
-            f"the mesh reaches {extent:.3g} voxels from the origin at voxel size {h:g}; "
-            f"the grid allows {_COORD_LIMIT}; use a larger voxel size or move the mesh"
-        )
-
-    # Triangles in Morton order of their centroids: neighbours in space are neighbours
-    # in memory, which every kernel below reads block by block or node by node.
-    f = f[_spatial_order(v, f)]
-
-    report = None
-    if repair:
-        v, f, report = repair_mesh(v, f)
-        if not len(f):
-            raise InvalidInputError("repair removed every face: the mesh has no area")
-    topo = Topology(v, f)
-    if topo.degenerate.all():
-        raise InvalidInputError(f"all {len(f)} faces have zero area: nothing to measure a distance to")
-    # A closed, consistently oriented mesh wound inward (negative volume) is the
-    # outward mesh with every face reversed: fix the orientation once, here, so that
-    # the pseudonormal signs, the regions they trust and the confidence test all see
-    # an outward surface. Signing from |w| alone would give the right signs but flag
-    # nearly every voxel uncertain, since each pseudonormal disagrees with them.
-    # A hollow shell (outward outer skin, inward cavity) has positive total volume
-    # and is left as it is.
-    reversed_faces = False
-    first = topo.diagnostics()
-    if first.watertight and first.oriented and first.signed_volume < 0.0:
-        f = np.ascontiguousarray(f[:, ::-1])
-        topo = Topology(v, f)
-        reversed_faces = True
-
-    # A first estimate from the area, before any per-triangle work.
-    width = max(ext_w, int_w)
-    area = float(topo.face_geometry[1].sum()) / (h * h)
-    est = area * 2.0 * width * _BYTES_PER_BAND_VOXEL
-    if est > limit and box is None:  # a box's share is checked on its pairs in _band
-        raise ResourceLimitError(
-            f"the band needs about {_gib(est)} (surface area {area:.3g} voxels^2 x {2 * width:g} voxels "
-            f"at voxel size {h:g}), over the limit of {_gib(limit)}; use a larger voxel size"
-        )
-
-    tris = _tk.triangle_corners(v, f, h)  # bit for bit (v / h)[f]
-    diag = topo.diagnostics()
-    # Holes closed by caps for the regions (a non-watertight mesh's auto sign is winding).
-    caps = topo.hole_caps() if cap_holes and requested in (Sign.AUTO, Sign.WINDING) else None
-    mesh_tree = None
-    if caps is not None:
-        mesh_tree = _bvh.triangle_bvh(tris, 8)
-        caps = _enclosing_caps(caps, tris, mesh_tree, h)
+    opts = _options(v, voxel_size=voxel_size, resolution=resolution, half_width=half_width,
+                    exterior_width=exterior_width, interior_width=interior_width, fill_interior=fill_interior,
+                    sign=sign, repair=repair, confidence_mask=confidence_mask, name=name,
+                    memory_limit=memory_limit, ijk_box=ijk_box, cap_holes=cap_holes)
+    surf = _prepare(v, f, opts)
     stages.mark("checks")
-    # The surface that separates regions: the faces, then the caps (indices from len(f)).
-    sep_tris, sep_topo = tris, topo
-    if caps is not None:
-        sep_tris = np.concatenate([tris, caps.vertices[caps.faces].reshape(-1, 9) / h])
-        sep_topo = Topology(caps.vertices, np.concatenate([topo.ids, caps.faces]))
-    keys, origins, dist, nearest, (tlo, thi) = _band(sep_tris, width, h, limit, box)
-    stages.mark("band")
-    tree = _bvh.build_bvh(tlo, thi, 8)
-    stages.mark("bvh")
-    sep_diag = diag if caps is None else sep_topo.diagnostics()
-    stages.mark("diagnostics")
-    fn, en, cn = sep_topo.pseudonormals()
-    pn = _pn.pseudonormal_signs(origins, nearest, sep_tris, fn, en, cn)
-    stages.mark("pseudonormals")
-    selfx = None
-    if diag.watertight and diag.oriented:
-        # Pseudonormal signs are exact only without self-intersections (Baerentzen &
-        # Aanaes 2005): where two sheets cross, a voxel nearest to one may lie inside
-        # the other, and trusting its sign joins regions across the other sheet.
-        selfx = _bvh.self_intersecting(tris, topo.ids, *tree)
-        diag = topo.diagnostics(self_intersections=selfx)
-        stages.mark("self_intersections")
-    # Exact pseudonormal signs (watertight, oriented, no self-intersections) spare most
-    # segment searches. Caps may cross the faces, where pseudonormals are not exact, so
-    # not with caps.
-    trust = diag.watertight and diag.oriented and diag.self_intersecting_faces == 0
-    opened = _cc.open_edges(origins, keys, dist, nearest, pn, trust, sep_tris, *tree, _gk.KEY_BIAS,
-                            _gk.KEY_BITS)
-    stages.mark("open_edges")
-    block_grid, glo, n_empty = _block_grid(origins, limit, h, box)
-    labels, regions = _cc.band_components(origins, keys, dist, opened, block_grid, glo, n_empty,
-                                          _gk.KEY_BIAS, _gk.KEY_BITS)
-    stages.mark("regions")
-
-    if reversed_faces:
-        # Diagnostics describe the mesh as given: inside out, so auto signs it by |w|.
-        diag = replace(diag, signed_volume=-diag.signed_volume)
-    if requested is Sign.AUTO:
-        method, reason = choose_sign(diag)
-    else:
-        method, reason = requested, "requested"
-    if reversed_faces:
-        reason = f"{reason}; every face reversed once for the pseudonormal signs"
-
-    ctx = SignContext(sep_tris, sep_topo, origins, dist, nearest, block_grid, glo, labels, regions,
-                      opened=opened, voxel_size=h,
-                      constant_regions=caps is not None and sep_diag.watertight and sep_diag.oriented)
-    ctx.bvh = tree  # one hierarchy for segments, winding numbers and nearest queries
-    ctx.pseudonormals = (fn, en, cn)
-    ctx.voxel_pseudonormal = pn
-    field = sign_band(method, ctx)
-    if caps is not None:
-        mesh_ctx = SignContext(tris, topo, origins, dist, nearest, block_grid, glo, labels, regions, voxel_size=h)
-        mesh_ctx.bvh = mesh_tree
-        # Voxels nearest to a cap: their distance to the faces (bit for bit the band's:
-        # the same exact test, ties to the lowest index, nothing at or beyond the width).
-        flat = np.flatnonzero(nearest.reshape(-1) >= len(f))
-        if len(flat):
-            d2, t = _bvh.nearest_triangles(ctx.node_points(flat), tris, *mesh_ctx.bvh, float(width))
-            dist.reshape(-1)[flat] = np.where(t >= 0, np.sqrt(d2), np.inf)
-            nearest.reshape(-1)[flat] = t
-        field = uncap(field, ctx, mesh_ctx.winding, sep_tris[len(f):], caps.loop, caps.loops)
-        ctx = mesh_ctx
+    band = _distances(surf, opts, stages)
+    regions = _regions(surf, band, opts, stages)
+    signed = _signs(surf, band, regions, opts)
     stages.mark("signs")
-    inside = field.voxel_inside
-
-    # Active voxels: within the width of their side.
-    active = _kband.signed_band(inside, dist, float(int_w), float(ext_w))
-    background = ext_w * h
-    if fill_interior:
-        need_fill = inside & ~active
-        if need_fill.any():
-            pts = ctx.node_points(np.flatnonzero(need_fill.reshape(-1)))
-            d2, _ = _bvh.nearest_triangles(pts, tris, *ctx.bvh, np.inf)
-            dist = dist.copy()
-            dist.reshape(-1)[np.flatnonzero(need_fill.reshape(-1))] = np.sqrt(d2)
-            active = active | need_fill
-    values, keep, n_inside = _kband.signed_values(inside, dist, active, float(h), float(background))
-
-    # Inside blocks without active voxels become tiles (or, filled, leaves).
-    quiet_inside = (~keep) & (n_inside > 256)
-    coords_empty = np.argwhere((block_grid >= 0) & field.grid_inside) + glo
-    tile_blocks = np.concatenate([origins[quiet_inside] >> 3, coords_empty])
-    leaf_origins = origins[keep]
-    leaf_values, leaf_active, uncertain = _kband.kept_leaves(keep, values, active, field.uncertain, dist)
-    if fill_interior and len(tile_blocks):
-        nfill = len(tile_blocks)
-        if nfill * 512 * 16 > limit:
-            raise ResourceLimitError(
-                f"filling the interior needs about {_gib(nfill * 512 * 16)} ({nfill} blocks at voxel size "
-                f"{h:g}), over the limit of {_gib(limit)}; use a larger voxel size or fill_interior=False"
-            )
-        fo = tile_blocks * LEAF_DIM
-        pts = (fo[:, None, :] + LEAF_OFFSETS[None]).reshape(-1, 3).astype(np.float64)
-        d2, _ = _bvh.nearest_triangles(pts, tris, *ctx.bvh, np.inf)
-        fv = (-np.sqrt(d2) * h).astype(np.float32).reshape(-1, 512)
-        leaf_origins = np.concatenate([leaf_origins, fo])
-        leaf_values = np.concatenate([leaf_values, fv])
-        leaf_active = np.concatenate([leaf_active, np.ones((nfill, 512), bool)])
-        uncertain = np.concatenate([uncertain, np.zeros((nfill, 512), bool)])
-        tile_blocks = np.zeros((0, 3), np.int64)
-    t_o, t_l = _inside_tiles(tile_blocks)
-    n_uncertain = int(np.count_nonzero(uncertain))
-
-    meta = {
-        "converter": "distmap.converters.mesh",
-        "sign_method": method.value,
-        "sign_requested": requested.value,
-        "sign_reason": reason,
-        "sign_uncertain_voxels": n_uncertain,
-        "sign_regions": int(field.regions),
-        "sign_split_regions": int(field.split_regions),
-        "sign_evaluations": int(field.evaluations),
-        "sign_hole_caps": 0 if caps is None else int(caps.loops),
-        "mesh_faces_reversed": reversed_faces,
-        "exterior_band_width": float(ext_w),
-        "interior_band_width": float(int_w),
-        "fill_interior": fill_interior,
-        "repair": report.summary() if report is not None else "not requested",
-        **diag.to_metadata(),
-    }
-    grid = Grid(
-        leaf_origins, leaf_values.reshape(-1, 8, 8, 8), leaf_active.reshape(-1, 8, 8, 8),
-        transform=Transform.uniform(h), background=background, grid_class=GridClass.LEVEL_SET,
-        name=name, tile_origins=t_o, tile_levels=t_l, tile_values=np.full(len(t_o), -background),
-        tile_active=np.zeros(len(t_o), bool), metadata=meta,
-    )
-    mask = None
-    if confidence_mask:
-        has = uncertain.any(axis=1)
-        mask = Grid(
-            leaf_origins[has], uncertain[has].astype(np.float32).reshape(-1, 8, 8, 8),
-            uncertain[has].reshape(-1, 8, 8, 8), transform=grid.transform, background=0.0,
-            grid_class=GridClass.FOG_VOLUME, name=MASK_NAME,
-            metadata={"description": "band voxels whose sign is uncertain", "sign_method": method.value},
-        )
+    grid, mask, n_uncertain = _assemble(surf, band, regions, signed, opts)
     stages.mark("assembly")
     seconds = time.perf_counter() - t_start
-    logger.debug("mesh_to_sdf: %d triangles, %d leaves, %d tiles, %.3f s (%s)", len(f), grid.leaf_count,
+    logger.debug("mesh_to_sdf: %d triangles, %d leaves, %d tiles, %.3f s (%s)", len(surf.f), grid.leaf_count,
                  grid.tile_count, seconds, stages)
-    return MeshSDF(grid, mask, method, reason, diag, report, n_uncertain, seconds)
+    return MeshSDF(grid, mask, signed.method, signed.reason, signed.diag, surf.report, n_uncertain, seconds)
 
 
 def convert_file(
