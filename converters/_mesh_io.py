@@ -306,26 +306,37 @@ _OBJ_SLASH = re.compile(r"/\S*")
 
 def read_obj(path: Path) -> dict:
     """Wavefront OBJ (``v``, ``f``, ``o``/``g``) as a raw record."""
-    try:
-        text = path.read_text(encoding="utf-8", errors="strict")
-    except UnicodeDecodeError as exc:
-        raise FormatError(f"{path}: not a text OBJ file ({exc.reason} at byte {exc.start})") from exc
-    text = text.replace("\\\r\n", " ").replace("\\\n", " ")
-    lines = text.splitlines()
-    heads = np.array([ln[:2] for ln in lines], dtype="<U2")
-    is_v = heads == "v "
-    is_f = heads == "f "
-    vlines = [lines[i] for i in np.flatnonzero(is_v)]
-    flines = [lines[i] for i in np.flatnonzero(is_f)]
-    # Vertices defined before each face (for negative indices) and faces before each line.
-    face_nv = np.cumsum(is_v)[is_f]
-    faces_before = np.cumsum(is_f) - is_f
+    from distmap.converters._kernels.mesh_io import obj_scan
+
+    # Plain files (ASCII, decimal numbers) in one compiled pass; the rest, and every
+    # error message, through the strings below. Both give the same record.
+    raw = path.read_bytes()
+    scan = obj_scan(raw)
+    if scan is not None:
+        v, flat, sizes, face_nv, other_at = scan
+        other = [(i, raw[a:b].decode("ascii"), fb) for a, b, i, fb in other_at.tolist()]
+    else:
+        try:
+            text = path.read_text(encoding="utf-8", errors="strict")
+        except UnicodeDecodeError as exc:
+            raise FormatError(f"{path}: not a text OBJ file ({exc.reason} at byte {exc.start})") from exc
+        text = text.replace("\\\r\n", " ").replace("\\\n", " ")
+        lines = text.splitlines()
+        heads = np.array([ln[:2] for ln in lines], dtype="<U2")
+        is_v = heads == "v "
+        is_f = heads == "f "
+        vlines = [lines[i] for i in np.flatnonzero(is_v)]
+        flines = [lines[i] for i in np.flatnonzero(is_f)]
+        # Vertices defined before each face (for negative indices) and faces before each line.
+        face_nv = np.cumsum(is_v)[is_f]
+        faces_before = np.cumsum(is_f) - is_f
+        other = [(int(i), lines[i], int(faces_before[i])) for i in np.flatnonzero(
+            ~(is_v | is_f | (heads == "vt") | (heads == "vn") | (heads == "# ") | (heads == "")))]
     parts: list[tuple[int, str]] = []  # (first face, name)
     tags_seen: dict[str, int] = {}
-    other = np.flatnonzero(~(is_v | is_f | (heads == "vt") | (heads == "vn") | (heads == "# ") | (heads == "")))
-    have_o = any(lines[i].lstrip().startswith("o ") for i in other)
-    for i in other:
-        s = lines[i].strip()
+    have_o = any(ln.lstrip().startswith("o ") for _, ln, _ in other)
+    for i, ln, before in other:
+        s = ln.strip()
         if not s or s[0] == "#":
             continue
         tag, _, rest = s.partition(" ")
@@ -333,24 +344,25 @@ def read_obj(path: Path) -> dict:
             # Indented or tab-separated statements: rare enough to refuse politely.
             raise UnsupportedFormatError(f"{path}:{i + 1}: indented or tab-separated '{tag}' lines are not supported")
         if tag == "o" or (tag == "g" and not have_o):
-            parts.append((int(faces_before[i]), rest.strip() or f"part{len(parts)}"))
+            parts.append((before, rest.strip() or f"part{len(parts)}"))
         elif tag in ("cstype", "curv", "curv2", "surf", "deg", "bmat", "step"):
             raise UnsupportedFormatError(f"{path}:{i + 1}: freeform geometry ({tag}) is not supported")
         else:
             tags_seen[tag] = tags_seen.get(tag, 0) + 1
-    v = _bulk_rows(vlines, path, "vertex", 3)
-    # Faces: drop texture/normal references, then corner counts from the 'f' tokens.
-    toks = np.array(_OBJ_SLASH.sub("", " ".join(flines)).split(), dtype=object)
-    is_f = toks == "f"
-    starts = np.flatnonzero(is_f)
-    sizes = np.diff(np.append(starts, len(toks))) - 1
-    if len(sizes) and sizes.min() < 3:
-        k = int(np.flatnonzero(sizes < 3)[0])
-        raise FormatError(f"{path}: face {k} ({flines[k].strip()!r}) has fewer than 3 corners")
-    try:
-        flat = toks[~is_f].astype(np.int64)
-    except ValueError as exc:
-        raise FormatError(f"{path}: a face index is not an integer ({exc})") from exc
+    if scan is None:
+        v = _bulk_rows(vlines, path, "vertex", 3)
+        # Faces: drop texture/normal references, then corner counts from the 'f' tokens.
+        toks = np.array(_OBJ_SLASH.sub("", " ".join(flines)).split(), dtype=object)
+        is_f = toks == "f"
+        starts = np.flatnonzero(is_f)
+        sizes = np.diff(np.append(starts, len(toks))) - 1
+        if len(sizes) and sizes.min() < 3:
+            k = int(np.flatnonzero(sizes < 3)[0])
+            raise FormatError(f"{path}: face {k} ({flines[k].strip()!r}) has fewer than 3 corners")
+        try:
+            flat = toks[~is_f].astype(np.int64)
+        except ValueError as exc:
+            raise FormatError(f"{path}: a face index is not an integer ({exc})") from exc
     nv_at = np.repeat(face_nv.astype(np.int64), sizes)
     if np.any(flat == 0):
         raise FormatError(f"{path}: face index 0 (OBJ indices start at 1)")

@@ -12,10 +12,11 @@ void register_topology(nb::module_ &m);
 void register_band(nb::module_ &m);
 void register_cad_deviation(nb::module_ &m);
 void register_components(nb::module_ &m);
+void register_mesh_io(nb::module_ &m);
 }  // namespace distmap::mesh
 
 NB_MODULE(_mesh_native, m) {
-    m.doc() = "Mesh kernels: triangle distance, BVH queries, winding numbers, pseudonormals, topology, band assembly, CAD chordal deviation, sign regions.";
+    m.doc() = "Mesh kernels: triangle distance, BVH queries, winding numbers, pseudonormals, topology, band assembly, CAD chordal deviation, sign regions, OBJ scanning.";
     distmap::mesh::register_triangle_distance(m);
     distmap::mesh::register_bvh(m);
     distmap::mesh::register_winding(m);
@@ -24,4 +25,5 @@ NB_MODULE(_mesh_native, m) {
     distmap::mesh::register_band(m);
     distmap::mesh::register_cad_deviation(m);
     distmap::mesh::register_components(m);
+    distmap::mesh::register_mesh_io(m);
 }
