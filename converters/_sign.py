@@ -535,9 +535,8 @@ def _sign_pseudonormal(ctx: SignContext) -> SignField:
         ok = nodes >= 0
         ins, _ = ctx.winding(ctx.node_points(nodes[ok]))
         state[reg[ok]] = ins
-    voxel_inside = np.where(pn != 0, pn < 0, state[vox_labels])
     # A region is sign-constant by construction; voxels outvoted in theirs are suspect.
-    uncertain = (pn != 0) & ((pn < 0) != state[vox_labels])
+    voxel_inside, uncertain = _cc.pseudonormal_field(pn, vox_labels, state)
     grid_inside = np.zeros(ctx.block_grid.shape, bool)
     coords, lab = ctx.empty_blocks
     if len(lab):

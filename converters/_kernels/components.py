@@ -285,3 +285,25 @@ def region_counts(vox_labels, dist, pn, k):
     off_surface, pn_in, pn_out : (k,) int64
     """
     return _native.region_counts(vox_labels, dist, pn, k)
+
+
+def pseudonormal_field(pn, vox_labels, state):
+    """Voxel signs from their pseudonormal where it has one, else from their region.
+
+    Parameters
+    ----------
+    pn : (M,) int8
+        Pseudonormal sign (-1 inside, +1 outside, 0 undecided).
+    vox_labels : (M,) int32
+        Region of each band voxel.
+    state : (k,) bool
+        Inside state of each region.
+
+    Returns
+    -------
+    inside : (M,) bool
+        ``pn < 0`` where ``pn != 0``, else ``state[vox_labels]``.
+    uncertain : (M,) bool
+        ``pn != 0`` and ``(pn < 0) != state[vox_labels]``.
+    """
+    return _native.pseudonormal_field(pn, vox_labels, state)

@@ -852,6 +852,26 @@ def test_nearest_within_is_the_brute_force_nearest_other_point(seed):
         ktop.nearest_within(p, -r)
 
 
+@pytest.mark.parametrize("k", [3, 5000])
+def test_region_counts_and_pseudonormal_field_match_numpy(k):
+    # Over 65,536 voxels and few regions, the counts are summed from per-thread tables.
+    rng = np.random.default_rng(k)
+    m = 200_000
+    labels = rng.integers(0, k, m).astype(np.int32)
+    dist = np.where(rng.random(m) < 0.1, 0.0, rng.random(m))
+    pn = rng.integers(-1, 2, m).astype(np.int8)
+    off, pin, pout = kc.region_counts(labels, dist, pn, k)
+    assert np.array_equal(off, np.bincount(labels, dist > 0, minlength=k).astype(np.int64))
+    assert np.array_equal(pin, np.bincount(labels[pn < 0], minlength=k))
+    assert np.array_equal(pout, np.bincount(labels[pn > 0], minlength=k))
+    state = rng.random(k) < 0.5
+    inside, uncertain = kc.pseudonormal_field(pn, labels, state)
+    assert np.array_equal(inside, np.where(pn != 0, pn < 0, state[labels]))
+    assert np.array_equal(uncertain, (pn != 0) & ((pn < 0) != state[labels]))
+    with pytest.raises(ValueError, match="region out of range"):
+        kc.pseudonormal_field(pn, labels, state[:-1])
+
+
 def test_triangle_corners_and_centroids_match_numpy_bit_for_bit():
     from distmap.converters._kernels import topology as ktop
 

@@ -445,8 +445,11 @@ static nb::ndarray<nb::numpy, int64_t> flat_nonzero(const std::vector<char> &fla
 }
 
 static void check_labels(const int32_t *L, int64_t n, int64_t k) {
+    bool bad = false;
+#pragma omp parallel for if(n > 65536) schedule(static) reduction(|| : bad)
     for (int64_t i = 0; i < n; ++i)
-        if (L[i] < 0 || L[i] >= k) throw std::invalid_argument("labels: region out of range");
+        if (L[i] < 0 || L[i] >= k) bad = true;
+    if (bad) throw std::invalid_argument("labels: region out of range");
 }
 
 static nb::ndarray<nb::numpy, int64_t> gather_nodes(In<int32_t> labels, In<bool> selected, int64_t nv) {
@@ -847,16 +850,60 @@ static auto region_counts(In<int32_t> vox_labels, In<double> dist, In<int8_t> pn
         std::fill(o, o + k, 0);
         std::fill(pi, pi + k, 0);
         std::fill(po, po + k, 0);
-        for (int64_t i = 0; i < m; ++i) {
-            int32_t r = L[i];
-            if (D[i] > 0.0) o[r] += 1;
-            if (P[i] < 0)
-                pi[r] += 1;
-            else if (P[i] > 0)
-                po[r] += 1;
+        // Counts are integers, so per-thread tables summed afterwards give exactly the
+        // serial counts; with more regions than a table per thread is worth, one pass.
+        int nt = m > 65536 && k <= m / 64 ? omp_get_max_threads() : 1;
+        std::vector<int64_t> part(size_t(nt > 1 ? nt : 0) * 3 * size_t(k), 0);
+#pragma omp parallel num_threads(nt) if(nt > 1)
+        {
+            int t = omp_get_thread_num();
+            int64_t *to = nt > 1 ? part.data() + size_t(t) * 3 * k : o;
+            int64_t *ti = nt > 1 ? to + k : pi, *tp = nt > 1 ? to + 2 * k : po;
+#pragma omp for schedule(static)
+            for (int64_t i = 0; i < m; ++i) {
+                int32_t r = L[i];
+                if (D[i] > 0.0) to[r] += 1;
+                if (P[i] < 0)
+                    ti[r] += 1;
+                else if (P[i] > 0)
+                    tp[r] += 1;
+            }
         }
+        if (nt > 1)
+            for (int t = 0; t < nt; ++t)
+                for (int64_t r = 0; r < k; ++r) {
+                    o[r] += part[size_t(t) * 3 * k + r];
+                    pi[r] += part[size_t(t) * 3 * k + k + r];
+                    po[r] += part[size_t(t) * 3 * k + 2 * k + r];
+                }
     }
     return std::make_tuple(off, pin, pout);
+}
+
+// The pseudonormal sign where there is one, else the region's; uncertain where the two
+// disagree (one pass for numpy's where/compare/gather over every band voxel).
+static auto pseudonormal_field(In<int8_t> pn, In<int32_t> vox_labels, In<bool> state) {
+    need(pn, "pn", {-1});
+    int64_t m = pn.shape(0);
+    need(vox_labels, "vox_labels", {m});
+    need(state, "state", {-1});
+    const int32_t *L = vox_labels.data();
+    check_labels(L, m, state.shape(0));
+    const int8_t *P = pn.data();
+    const bool *S = state.data();
+    auto inside_a = new_array<bool>({size_t(m)});
+    auto uncertain_a = new_array<bool>({size_t(m)});
+    bool *ins = inside_a.data(), *unc = uncertain_a.data();
+    {
+        nb::gil_scoped_release release;
+#pragma omp parallel for if(m > 65536) schedule(static)
+        for (int64_t i = 0; i < m; ++i) {
+            bool s = S[L[i]];
+            ins[i] = P[i] != 0 ? P[i] < 0 : s;
+            unc[i] = P[i] != 0 && (P[i] < 0) != s;
+        }
+    }
+    return std::make_tuple(inside_a, uncertain_a);
 }
 
 // Connected components of the true voxels of a 3-D mask, 6-connected, numbered 1..n in
@@ -923,6 +970,7 @@ void register_components(nb::module_ &m) {
           nb::arg("cell") = 4);
     m.def("coarse_seeds", &coarse_seeds, nb::arg("redo"), nb::arg("s"), nb::arg("cells"));
     m.def("region_counts", &region_counts, nb::arg("vox_labels"), nb::arg("dist"), nb::arg("pn"), nb::arg("k"));
+    m.def("pseudonormal_field", &pseudonormal_field, nb::arg("pn"), nb::arg("vox_labels"), nb::arg("state"));
 }
 
 }  // namespace distmap::mesh
