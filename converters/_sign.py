@@ -70,7 +70,7 @@ __all__ = ["Sign", "SignField", "SignContext", "coerce_sign", "choose_sign", "si
 logger = logging.getLogger(__name__)
 
 #: Pseudonormal signs are taken reversed (an inside-out mesh) when this many times more
-#: voxels disagree with the chosen signs than agree (see _oriented_pseudonormal).
+#: voxels disagree with the chosen signs than agree (see _pseudonormal_reversed).
 ORIENTATION_MAJORITY = 3.0
 #: Samples per region (plus its farthest voxel).
 SAMPLES_PER_REGION = 16
@@ -356,7 +356,7 @@ def _sign_by_samples(ctx: SignContext, evaluate) -> SignField:
     split &= ~on_surface
     state = n_in > n_out
 
-    voxel_inside = state[vox_labels]
+    voxel_inside = _cc.region_state(vox_labels, state)
     uncertain = np.zeros(ctx.nv, bool)
     if split.any():
         t0 = time.perf_counter()
@@ -628,8 +628,9 @@ def uncap(field: SignField, ctx: SignContext, mesh_winding, cap_tris: np.ndarray
     return SignField(inside, grid_inside, uncertain, field.regions, field.split_regions, evaluations)
 
 
-def _oriented_pseudonormal(pn: np.ndarray, inside: np.ndarray) -> np.ndarray:
-    """The voxels' pseudonormal signs for a mesh oriented as its signs say, fixed once.
+def _pseudonormal_reversed(pn: np.ndarray, inside: np.ndarray) -> bool:
+    """Whether the voxels' pseudonormal signs are to be read reversed, for a mesh oriented
+    as its signs say (fixed once).
 
     ``|w| > 1/2`` (and parity) do not depend on the winding direction, the
     pseudonormal does: on a mesh wound inward every one of its signs is reversed.
@@ -639,20 +640,18 @@ def _oriented_pseudonormal(pn: np.ndarray, inside: np.ndarray) -> np.ndarray:
     disagree with the chosen sign beyond that (flipped faces, self-intersections,
     holes) are flagged.
     """
-    has = pn != 0
-    disagree = np.count_nonzero(has & ((pn < 0) != inside))
-    agree = np.count_nonzero(has) - disagree
+    agree, disagree = _pn.pseudonormal_agreement(pn, inside)
     # Only a clear majority fixes it: where the faces are wound every which way (a
     # soup, internal walls) neither orientation is the mesh's, and the disagreement
     # keeps flagging what a sign method may have got wrong.
-    return np.negative(pn) if disagree > ORIENTATION_MAJORITY * agree else pn
+    return bool(disagree > ORIENTATION_MAJORITY * agree)
 
 
 def sign_band(method: Sign, ctx: SignContext) -> SignField:
     """Signs of the band voxels and empty blocks by ``method`` (not ``AUTO``).
 
     Voxels where the pseudonormal sign (where it exists, for the orientation most
-    voxels agree with: see :func:`_oriented_pseudonormal`) disagrees with the chosen
+    voxels agree with: see :func:`_pseudonormal_reversed`) disagrees with the chosen
     method are added to ``uncertain``.
     """
     method = coerce_sign(method)
@@ -667,8 +666,8 @@ def sign_band(method: Sign, ctx: SignContext) -> SignField:
     else:
         field = _sign_by_samples(ctx, ctx.parity)
     if method is not Sign.PSEUDONORMAL:
-        uncertain = _pn.with_disagreement(_oriented_pseudonormal(ctx.voxel_pseudonormal, field.voxel_inside),
-                                          field.voxel_inside, field.uncertain)
+        uncertain = _pn.with_disagreement(ctx.voxel_pseudonormal, field.voxel_inside, field.uncertain,
+                                          flip=_pseudonormal_reversed(ctx.voxel_pseudonormal, field.voxel_inside))
         field = SignField(field.voxel_inside, field.grid_inside, uncertain, field.regions,
                           field.split_regions, field.evaluations)
     logger.debug("sign %s: %d regions, %d split, %d evaluations", method.value, field.regions,

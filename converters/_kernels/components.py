@@ -307,3 +307,11 @@ def pseudonormal_field(pn, vox_labels, state):
         ``pn != 0`` and ``(pn < 0) != state[vox_labels]``.
     """
     return _native.pseudonormal_field(pn, vox_labels, state)
+
+
+def region_state(vox_labels, state):
+    """``state[vox_labels]``: (M,) bool, each band voxel's region state, in parallel.
+
+    ``vox_labels`` (M,) int32 regions, ``state`` (k,) bool.
+    """
+    return _native.region_state(vox_labels, state)

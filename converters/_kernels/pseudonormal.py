@@ -70,9 +70,18 @@ def feature_normals(vertices, faces, ids, edge_of, n_edges, n_ids):
     return _native.feature_normals(vertices, faces, ids, edge_of, n_edges, n_ids)
 
 
-def with_disagreement(pn, inside, uncertain):
+def with_disagreement(pn, inside, uncertain, *, flip: bool = False):
     """``uncertain`` or where a pseudonormal sign exists and disagrees with ``inside``.
 
-    All (N, 512); ``pn`` int8 (0: none), ``inside`` and ``uncertain`` bool.
+    All (N, 512); ``pn`` int8 (0: none), ``inside`` and ``uncertain`` bool. With
+    ``flip`` every pseudonormal sign is read reversed (a mesh wound inward).
     """
-    return _native.with_disagreement(pn, inside, uncertain)
+    return _native.with_disagreement(pn, inside, uncertain, bool(flip))
+
+
+def pseudonormal_agreement(pn, inside):
+    """``(agree, disagree)``: voxels whose pseudonormal sign agrees / disagrees with ``inside``.
+
+    ``pn`` (N, 512) int8 (0: no sign, not counted), ``inside`` (N, 512) bool.
+    """
+    return _native.pseudonormal_agreement(pn, inside)

@@ -853,7 +853,7 @@ def test_nearest_within_is_the_brute_force_nearest_other_point(seed):
 
 
 @pytest.mark.parametrize("k", [3, 5000])
-def test_region_counts_and_pseudonormal_field_match_numpy(k):
+def test_region_counts_and_sign_gathers_match_numpy(k):
     # Over 65,536 voxels and few regions, the counts are summed from per-thread tables.
     rng = np.random.default_rng(k)
     m = 200_000
@@ -868,8 +868,20 @@ def test_region_counts_and_pseudonormal_field_match_numpy(k):
     inside, uncertain = kc.pseudonormal_field(pn, labels, state)
     assert np.array_equal(inside, np.where(pn != 0, pn < 0, state[labels]))
     assert np.array_equal(uncertain, (pn != 0) & ((pn < 0) != state[labels]))
+    assert np.array_equal(kc.region_state(labels, state), state[labels])
     with pytest.raises(ValueError, match="region out of range"):
         kc.pseudonormal_field(pn, labels, state[:-1])
+    # The orientation test and the disagreement flags, read straight or reversed.
+    rows = m // 512
+    pn2, ins2 = pn[: 512 * rows].reshape(rows, 512), inside[: 512 * rows].reshape(rows, 512)
+    unc2 = rng.random((rows, 512)) < 0.01
+    has = pn2 != 0
+    dis = np.count_nonzero(has & ((pn2 < 0) != ins2))
+    assert kp.pseudonormal_agreement(pn2, ins2) == (np.count_nonzero(has) - dis, dis)
+    for flip in (False, True):
+        s = -pn2 if flip else pn2
+        want = unc2 | ((s != 0) & ((s < 0) != ins2))
+        assert np.array_equal(kp.with_disagreement(pn2, ins2, unc2, flip=flip), want)
 
 
 def test_triangle_corners_and_centroids_match_numpy_bit_for_bit():

@@ -880,6 +880,24 @@ static auto region_counts(In<int32_t> vox_labels, In<double> dist, In<int8_t> pn
     return std::make_tuple(off, pin, pout);
 }
 
+// Each band voxel's region state: numpy's state[vox_labels], in parallel.
+static nb::ndarray<nb::numpy, bool> region_state(In<int32_t> vox_labels, In<bool> state) {
+    need(vox_labels, "vox_labels", {-1});
+    int64_t m = vox_labels.shape(0);
+    need(state, "state", {-1});
+    const int32_t *L = vox_labels.data();
+    check_labels(L, m, state.shape(0));
+    const bool *S = state.data();
+    auto out = new_array<bool>({size_t(m)});
+    bool *o = out.data();
+    {
+        nb::gil_scoped_release release;
+#pragma omp parallel for if(m > 65536) schedule(static)
+        for (int64_t i = 0; i < m; ++i) o[i] = S[L[i]];
+    }
+    return out;
+}
+
 // The pseudonormal sign where there is one, else the region's; uncertain where the two
 // disagree (one pass for numpy's where/compare/gather over every band voxel).
 static auto pseudonormal_field(In<int8_t> pn, In<int32_t> vox_labels, In<bool> state) {
@@ -971,6 +989,7 @@ void register_components(nb::module_ &m) {
     m.def("coarse_seeds", &coarse_seeds, nb::arg("redo"), nb::arg("s"), nb::arg("cells"));
     m.def("region_counts", &region_counts, nb::arg("vox_labels"), nb::arg("dist"), nb::arg("pn"), nb::arg("k"));
     m.def("pseudonormal_field", &pseudonormal_field, nb::arg("pn"), nb::arg("vox_labels"), nb::arg("state"));
+    m.def("region_state", &region_state, nb::arg("vox_labels"), nb::arg("state"));
 }
 
 }  // namespace distmap::mesh

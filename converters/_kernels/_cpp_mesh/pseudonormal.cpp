@@ -165,7 +165,8 @@ static auto feature_normals(In<double> vertices, In<int64_t> faces, In<int64_t> 
     return std::make_tuple(face_n, edge_n, corner_n);
 }
 
-static nb::ndarray<nb::numpy, bool> with_disagreement(In<int8_t> pn, In<bool> inside, In<bool> uncertain) {
+static nb::ndarray<nb::numpy, bool> with_disagreement(In<int8_t> pn, In<bool> inside, In<bool> uncertain,
+                                                      bool flip) {
     need(pn, "pn", {-1, 512});
     int64_t n = pn.shape(0);
     need(inside, "inside", {n, 512});
@@ -178,11 +179,33 @@ static nb::ndarray<nb::numpy, bool> with_disagreement(In<int8_t> pn, In<bool> in
         nb::gil_scoped_release release;
 #pragma omp parallel for if(n > 16) schedule(static)
         for (int64_t i = 0; i < 512 * n; ++i) {
-            int8_t s = P[i];
+            int8_t s = flip ? int8_t(-P[i]) : P[i];
             o[i] = U[i] || (s != 0 && (s < 0) != I[i]);
         }
     }
     return out;
+}
+
+// Voxels whose pseudonormal sign agrees and disagrees with ``inside`` (those with one).
+static auto pseudonormal_agreement(In<int8_t> pn, In<bool> inside) {
+    need(pn, "pn", {-1, 512});
+    int64_t n = pn.shape(0);
+    need(inside, "inside", {n, 512});
+    const int8_t *P = pn.data();
+    const bool *I = inside.data();
+    int64_t agree = 0, disagree = 0;
+    {
+        nb::gil_scoped_release release;
+#pragma omp parallel for if(n > 16) schedule(static) reduction(+ : agree, disagree)
+        for (int64_t i = 0; i < 512 * n; ++i) {
+            if (P[i] == 0) continue;
+            if ((P[i] < 0) != I[i])
+                ++disagree;
+            else
+                ++agree;
+        }
+    }
+    return std::make_tuple(agree, disagree);
 }
 
 void register_pseudonormal(nb::module_ &m) {
@@ -192,7 +215,9 @@ void register_pseudonormal(nb::module_ &m) {
           nb::arg("face_n"), nb::arg("edge_n"), nb::arg("corner_n"));
     m.def("feature_normals", &feature_normals, nb::arg("vertices"), nb::arg("faces"), nb::arg("ids"),
           nb::arg("edge_of"), nb::arg("n_edges"), nb::arg("n_ids"));
-    m.def("with_disagreement", &with_disagreement, nb::arg("pn"), nb::arg("inside"), nb::arg("uncertain"));
+    m.def("with_disagreement", &with_disagreement, nb::arg("pn"), nb::arg("inside"), nb::arg("uncertain"),
+          nb::arg("flip") = false);
+    m.def("pseudonormal_agreement", &pseudonormal_agreement, nb::arg("pn"), nb::arg("inside"));
 }
 
 }  // namespace distmap::mesh
