@@ -831,6 +831,59 @@ def test_group_by_key_is_a_stable_argsort():
     assert np.array_equal(np.diff(starts), np.unique(keys, return_counts=True)[1])
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_nearest_within_is_the_brute_force_nearest_other_point(seed):
+    from distmap.converters._kernels import topology as ktop
+
+    rng = np.random.default_rng(seed)
+    p = rng.random((400, 3))
+    # Near-coincident pairs (a crack's seam) among scattered points, radii per point.
+    p = np.concatenate([p, p[:150] + rng.normal(0.0, 1e-4, (150, 3))])
+    r = rng.random(len(p)) * 3e-4
+    r[:5] = 0.0
+    d = np.linalg.norm(p[:, None] - p[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    j = np.argmin(d, axis=1)  # ties to the lowest index
+    ref = np.where(d[np.arange(len(p)), j] <= r, j, -1)
+    got = ktop.nearest_within(p, r)
+    assert np.array_equal(got, ref)
+    assert 50 < np.count_nonzero(got >= 0) < len(p)  # both outcomes are exercised
+    with pytest.raises(ValueError, match="radius"):
+        ktop.nearest_within(p, -r)
+
+
+@pytest.mark.parametrize("k", [3, 5000])
+def test_region_counts_and_sign_gathers_match_numpy(k):
+    # Over 65,536 voxels and few regions, the counts are summed from per-thread tables.
+    rng = np.random.default_rng(k)
+    m = 200_000
+    labels = rng.integers(0, k, m).astype(np.int32)
+    dist = np.where(rng.random(m) < 0.1, 0.0, rng.random(m))
+    pn = rng.integers(-1, 2, m).astype(np.int8)
+    off, pin, pout = kc.region_counts(labels, dist, pn, k)
+    assert np.array_equal(off, np.bincount(labels, dist > 0, minlength=k).astype(np.int64))
+    assert np.array_equal(pin, np.bincount(labels[pn < 0], minlength=k))
+    assert np.array_equal(pout, np.bincount(labels[pn > 0], minlength=k))
+    state = rng.random(k) < 0.5
+    inside, uncertain = kc.pseudonormal_field(pn, labels, state)
+    assert np.array_equal(inside, np.where(pn != 0, pn < 0, state[labels]))
+    assert np.array_equal(uncertain, (pn != 0) & ((pn < 0) != state[labels]))
+    assert np.array_equal(kc.region_state(labels, state), state[labels])
+    with pytest.raises(ValueError, match="region out of range"):
+        kc.pseudonormal_field(pn, labels, state[:-1])
+    # The orientation test and the disagreement flags, read straight or reversed.
+    rows = m // 512
+    pn2, ins2 = pn[: 512 * rows].reshape(rows, 512), inside[: 512 * rows].reshape(rows, 512)
+    unc2 = rng.random((rows, 512)) < 0.01
+    has = pn2 != 0
+    dis = np.count_nonzero(has & ((pn2 < 0) != ins2))
+    assert kp.pseudonormal_agreement(pn2, ins2) == (np.count_nonzero(has) - dis, dis)
+    for flip in (False, True):
+        s = -pn2 if flip else pn2
+        want = unc2 | ((s != 0) & ((s < 0) != ins2))
+        assert np.array_equal(kp.with_disagreement(pn2, ins2, unc2, flip=flip), want)
+
+
 def test_triangle_corners_and_centroids_match_numpy_bit_for_bit():
     from distmap.converters._kernels import topology as ktop
 
