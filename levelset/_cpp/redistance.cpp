@@ -273,6 +273,7 @@ struct Result {
     double s[3] = {0, 0, 0};
     int32_t cell = -1;
     int faces = 0;
+    uint8_t surf = 0;  // 0, 1: a point of field 0's or 1's zero set; 2: of their intersection
 };
 
 struct Problem {
@@ -296,9 +297,10 @@ struct Problem {
 
 // The closest point on the cell's piece of the result's zero set to xs (local coords).
 bool solve_surface(const Problem &pb, const Cell &cell, const Poly *P, int k0, const double *start,
-                   const double *xs, Result &out) {
-    const Poly *eq[2] = {&P[k0], nullptr};
-    int neq = 1;
+                   const double *xs, Result &out, bool curve = false) {
+    // curve: start on the intersection of both zero sets (the seam) rather than on one.
+    const Poly *eq[2] = {&P[k0], curve ? &P[1 - k0] : nullptr};
+    int neq = curve ? 2 : 1;
     bool fixed[3] = {false, false, false};
     double s[3];
     for (int a = 0; a < 3; ++a) s[a] = std::min(1.0, std::max(0.0, start[a]));
@@ -342,6 +344,7 @@ bool solve_surface(const Problem &pb, const Cell &cell, const Poly *P, int k0, c
                 if (s[a] >= 1.0 - 1e-9) f |= 2 << (2 * a);
             }
             out.faces = f;
+            out.surf = (uint8_t)(neq == 2 ? 2 : k0);
         }
         return true;
     }
@@ -391,6 +394,7 @@ bool edge_points(const Problem &pb, const Cell &cell, const Poly *P, int k0, con
                     if (s[a] >= 1.0 - 1e-9) f |= 2 << (2 * a);
                 }
                 out.faces = f;
+                out.surf = (uint8_t)k0;
                 any = true;
             }
         }
@@ -429,6 +433,7 @@ bool edge_points(const Problem &pb, const Cell &cell, const Poly *P, int k0, con
                 out.d2 = d2;
                 for (int a = 0; a < 3; ++a) out.s[a] = s[a];
                 out.faces = (s[a1] > 0.5 ? 2 : 1) << (2 * a1) | (s[a2] > 0.5 ? 2 : 1) << (2 * a2);
+                out.surf = (uint8_t)k0;
                 any = true;
             }
         }
@@ -460,6 +465,17 @@ bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double
         bool found = solve_surface(pb, c, P, k, start, xs, t) || solve_surface(pb, c, P, k, xs, xs, t);
         if ((c.cross >> 2) & (1 << k)) found = edge_points(pb, c, P, k, xs, t) || found;
         else if (!found) found = edge_points(pb, c, P, k, xs, t);
+        if (found && t.d2 < r.d2) {
+            r = t;
+            any = true;
+        }
+    }
+    if ((c.cross & 3) == 3) {
+        // Both zero sets cross the cell: the seam's nearest point is a candidate of its own
+        // (the active set above reaches it only when its first point is on the wrong side).
+        Result t;
+        t.d2 = r.d2;
+        bool found = solve_surface(pb, c, P, 0, start, xs, t, true) || solve_surface(pb, c, P, 0, xs, xs, t, true);
         if (found && t.d2 < r.d2) {
             r = t;
             any = true;
@@ -562,6 +578,7 @@ struct Block {
     int32_t cell[512];
     float s[512][3];
     uint8_t st[512];
+    uint8_t surf[512];
 };
 
 struct Band {
@@ -707,7 +724,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
 
     std::vector<Cell> cells;
     Band band;
-    int64_t layers = 0;
+    int64_t layers = 0, repaired = 0;
     std::vector<std::vector<std::pair<int64_t, int32_t>>> per_thread;
     {
         nb::gil_scoped_release release;
@@ -852,6 +869,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             double d = std::sqrt(r.d2);
             B.d[off] = d;
             B.cell[off] = r.cell;
+            B.surf[off] = r.surf;
             for (int a = 0; a < 3; ++a) B.s[off][a] = (float)r.s[a];
             B.st[off] = d < cutoff ? KEPT : FAR;
             if (d < cutoff) front.emplace_back(b, off);
@@ -860,6 +878,110 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         // 4. grow the band a layer at a time from the kept voxels.
         std::vector<std::pair<int32_t, int32_t>> pending;
         std::vector<Result> res;
+        // The closest point of a voxel from its neighbours' closest points (walks from each
+        // of their cells). With `only_if_better`, nothing is done unless a neighbour's point
+        // is nearer than the voxel's own (a repair sweep).
+        auto compute = [&](int32_t bi, int off, bool only_if_better, Result &best) -> bool {
+            int64_t key = band.keys[bi];
+            int64_t i = unpack(key, 0) * 8 + (off >> 6), j = unpack(key, 1) * 8 + ((off >> 3) & 7),
+                    k = unpack(key, 2) * 8 + (off & 7);
+            double u[3];
+            pb.to_input(i, j, k, u);
+            int32_t sc[27];
+            float ss[27][3];
+            double sd[27];
+            uint8_t su[27];
+            int ns = 0;
+            bool better = false;
+            double own = INF;
+            const Block &self = band.blocks[bi];
+            if (only_if_better) {
+                own = self.d[off];
+                if (self.cell[off] >= 0) {
+                    sc[0] = self.cell[off];
+                    su[0] = self.surf[off];
+                    for (int a = 0; a < 3; ++a) ss[0][a] = self.s[off][a];
+                    sd[0] = own * own;
+                    ns = 1;
+                }
+            }
+            const double tol = 1e-6 * pb.rcell;
+            for (int q = 0; q < 27; ++q) {
+                if (q == 13) continue;
+                int64_t ni = i + q / 9 - 1, nj = j + (q / 3) % 3 - 1, nk = k + q % 3 - 1;
+                int32_t b = ((ni >> 3) == (i >> 3) && (nj >> 3) == (j >> 3) && (nk >> 3) == (k >> 3))
+                                ? bi
+                                : band.find(ni >> 3, nj >> 3, nk >> 3);
+                if (b < 0) continue;
+                int no = (int)leaf_offset(ni, nj, nk);
+                const Block &B = band.blocks[b];
+                if (!(B.st[no] == KEPT || B.st[no] == FAR) || B.cell[no] < 0) continue;
+                int32_t ci = B.cell[no];
+                const Cell &c = cells[ci];
+                double pnt[3] = {c.o[0] + (double)B.s[no][0], c.o[1] + (double)B.s[no][1], c.o[2] + (double)B.s[no][2]};
+                double d2 = pb.M.dist2(pnt, u);
+                // A neighbour nearer through its point, or on another piece of the
+                // surface (the far side of a medial surface between the two fields).
+                if (std::sqrt(d2) < own - tol || (only_if_better && B.surf[no] != self.surf[off])) better = true;
+                if (only_if_better && self.cell[off] >= 0 && !better) {
+                    const Cell &co = cells[self.cell[off]];
+                    double dd = 0.0;
+                    for (int a = 0; a < 3; ++a) {
+                        double e = pnt[a] - (co.o[a] + (double)self.s[off][a]);
+                        dd += e * e;
+                    }
+                    better = dd > 4.0;
+                }
+                bool dup = false;
+                for (int t = 0; t < ns; ++t)
+                    if (sc[t] == ci) {
+                        dup = true;
+                        break;
+                    }
+                if (dup) continue;
+                sc[ns] = ci;
+                su[ns] = B.surf[no];
+                for (int a = 0; a < 3; ++a) ss[ns][a] = B.s[no][a];
+                sd[ns] = d2;
+                ++ns;
+            }
+            if (only_if_better && !better) return false;
+            // Nearest neighbour closest points first.
+            for (int a = 1; a < ns; ++a)
+                for (int b2 = a; b2 > 0 && sd[b2] < sd[b2 - 1]; --b2) {
+                    std::swap(sd[b2], sd[b2 - 1]);
+                    std::swap(sc[b2], sc[b2 - 1]);
+                    std::swap(su[b2], su[b2 - 1]);
+                    for (int t = 0; t < 3; ++t) std::swap(ss[b2][t], ss[b2 - 1][t]);
+                }
+            // Walk from the nearest, and from others only where they lie on another sheet of
+            // the surface (more than two cells from every start taken): neighbours on one
+            // sheet lead to the same closest point, so one walk finds it.
+            int nk = 0;
+            for (int a = 0; a < ns; ++a) {
+                const Cell &ca = cells[sc[a]];
+                double pa[3] = {ca.o[0] + (double)ss[a][0], ca.o[1] + (double)ss[a][1], ca.o[2] + (double)ss[a][2]};
+                bool near = false;
+                for (int t = 0; t < nk && !near; ++t) {
+                    const Cell &ct = cells[sc[t]];
+                    double pt[3] = {ct.o[0] + (double)ss[t][0], ct.o[1] + (double)ss[t][1], ct.o[2] + (double)ss[t][2]};
+                    double dd = 0.0;
+                    for (int q = 0; q < 3; ++q) dd += (pa[q] - pt[q]) * (pa[q] - pt[q]);
+                    near = dd < 4.0 && su[t] == su[a];
+                }
+                if (near) continue;
+                if (nk != a) {
+                    sc[nk] = sc[a];
+                    su[nk] = su[a];
+                    sd[nk] = sd[a];
+                    for (int t = 0; t < 3; ++t) ss[nk][t] = ss[a][t];
+                }
+                ++nk;
+            }
+            walk(pb, sc, ss, nk, u, best);
+            return !only_if_better || std::sqrt(best.d2) < own - tol;
+        };
+        for (int sweep = 0;; ++sweep) {
         while (!front.empty()) {
             ++layers;
             pending.clear();
@@ -884,54 +1006,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             res.assign(pending.size(), Result());
             const int64_t np = (int64_t)pending.size();
 #pragma omp parallel for schedule(dynamic, 64)
-            for (int64_t p = 0; p < np; ++p) {
-                int32_t bi = pending[p].first;
-                int off = pending[p].second;
-                int64_t key = band.keys[bi];
-                int64_t i = unpack(key, 0) * 8 + (off >> 6), j = unpack(key, 1) * 8 + ((off >> 3) & 7),
-                        k = unpack(key, 2) * 8 + (off & 7);
-                double u[3];
-                pb.to_input(i, j, k, u);
-                int32_t sc[26];
-                float ss[26][3];
-                double sd[26];
-                int ns = 0;
-                for (int q = 0; q < 27; ++q) {
-                    if (q == 13) continue;
-                    int64_t ni = i + q / 9 - 1, nj = j + (q / 3) % 3 - 1, nk = k + q % 3 - 1;
-                    int32_t b = ((ni >> 3) == (i >> 3) && (nj >> 3) == (j >> 3) && (nk >> 3) == (k >> 3))
-                                    ? bi
-                                    : band.find(ni >> 3, nj >> 3, nk >> 3);
-                    if (b < 0) continue;
-                    int no = (int)leaf_offset(ni, nj, nk);
-                    const Block &B = band.blocks[b];
-                    if (!(B.st[no] == KEPT || B.st[no] == FAR) || B.cell[no] < 0) continue;
-                    int32_t ci = B.cell[no];
-                    bool dup = false;
-                    for (int t = 0; t < ns; ++t)
-                        if (sc[t] == ci) {
-                            dup = true;
-                            break;
-                        }
-                    if (dup) continue;
-                    const Cell &c = cells[ci];
-                    double pnt[3] = {c.o[0] + (double)B.s[no][0], c.o[1] + (double)B.s[no][1], c.o[2] + (double)B.s[no][2]};
-                    sc[ns] = ci;
-                    for (int a = 0; a < 3; ++a) ss[ns][a] = B.s[no][a];
-                    sd[ns] = pb.M.dist2(pnt, u);
-                    ++ns;
-                }
-                // Nearest neighbour closest points first.
-                for (int a = 1; a < ns; ++a)
-                    for (int b2 = a; b2 > 0 && sd[b2] < sd[b2 - 1]; --b2) {
-                        std::swap(sd[b2], sd[b2 - 1]);
-                        std::swap(sc[b2], sc[b2 - 1]);
-                        for (int t = 0; t < 3; ++t) std::swap(ss[b2][t], ss[b2 - 1][t]);
-                    }
-                Result best;
-                walk(pb, sc, ss, ns, u, best);
-                res[p] = best;
-            }
+            for (int64_t p = 0; p < np; ++p) compute(pending[p].first, pending[p].second, false, res[p]);
             front.clear();
             for (int64_t p = 0; p < np; ++p) {
                 Block &B = band.blocks[pending[p].first];
@@ -940,6 +1015,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 double d = std::sqrt(r.d2);
                 B.d[off] = d;
                 B.cell[off] = r.cell;
+                B.surf[off] = r.surf;
                 for (int a = 0; a < 3; ++a) B.s[off][a] = (float)r.s[a];
                 if (d < cutoff) {
                     B.st[off] = KEPT;
@@ -948,6 +1024,37 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                     B.st[off] = FAR;
                 }
             }
+        }
+        // Repair: a voxel reached first from one side of a medial surface (a crease, a
+        // thin part) may have a neighbour whose closest point is nearer than its own; walk
+        // from those, a Jacobi sweep at a time, and grow the band again where it widens.
+        if (sweep >= 4) break;
+        pending.clear();
+        for (size_t b = 0; b < band.blocks.size(); ++b)
+            for (int q = 0; q < 512; ++q)
+                if (band.blocks[b].st[q] == KEPT || band.blocks[b].st[q] == FAR) pending.emplace_back((int32_t)b, q);
+        res.assign(pending.size(), Result());
+        std::vector<uint8_t> changed(pending.size(), 0);
+        const int64_t np = (int64_t)pending.size();
+#pragma omp parallel for schedule(dynamic, 256)
+        for (int64_t p = 0; p < np; ++p) changed[p] = compute(pending[p].first, pending[p].second, true, res[p]);
+        int64_t nchanged = 0;
+        for (int64_t p = 0; p < np; ++p) {
+            if (!changed[p]) continue;
+            ++nchanged;
+            Block &B = band.blocks[pending[p].first];
+            int off = pending[p].second;
+            const Result &r = res[p];
+            double d = std::sqrt(r.d2);
+            B.d[off] = d;
+            B.cell[off] = r.cell;
+            B.surf[off] = r.surf;
+            for (int a = 0; a < 3; ++a) B.s[off][a] = (float)r.s[a];
+            if (d < cutoff && B.st[off] == FAR) front.emplace_back(pending[p].first, off);
+            B.st[off] = d < cutoff ? KEPT : FAR;
+        }
+        repaired += nchanged;
+        if (!nchanged) break;
         }
     }
     // 5. the leaves: signed distances where kept, +-cutoff elsewhere, signs from the result

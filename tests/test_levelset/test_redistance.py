@@ -21,7 +21,7 @@ def box_sd(x, half, center=(0.0, 0.0, 0.0)):
     return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(1), 0.0)
 
 
-def band_errors(out: Grid, truth, *, lo, hi):
+def band_errors(out: Grid, truth, *, lo, hi, tol=0.01):
     """(max value error in output voxels, missing band voxels, extra band voxels).
 
     Every voxel of the output's index box over the world box [lo, hi] is checked: the
@@ -36,9 +36,9 @@ def band_errors(out: Grid, truth, *, lo, hi):
     d = truth(out.transform.index_to_world(grid))
     act = out.is_active_ijk(grid)
     bw = out.background
-    # Within 0.01 voxel of the half-width either answer is right.
-    missing = int(np.count_nonzero((np.abs(d) < bw - 0.01 * out.voxel_size) & ~act))
-    extra = int(np.count_nonzero((np.abs(d) > bw + 0.01 * out.voxel_size) & act))
+    # Within the value tolerance of the half-width either answer is right.
+    missing = int(np.count_nonzero((np.abs(d) < bw - tol * out.voxel_size) & ~act))
+    extra = int(np.count_nonzero((np.abs(d) > bw + tol * out.voxel_size) & act))
     vals = out.values_at_ijk(grid[~act])
     wrong_sign = int(np.count_nonzero(np.sign(vals) != np.sign(d[~act])))
     return err, missing, extra + wrong_sign

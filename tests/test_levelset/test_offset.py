@@ -1,0 +1,136 @@
+"""Offsets and morphology (levelset/offset.py): exact spheres, and a concave mesh against a
+brute-force point-triangle distance."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from distmap.converters.implicit import Sphere, implicit_to_sdf
+from distmap.converters.mesh import mesh_to_sdf
+from distmap.errors import InvalidInputError
+from distmap.levelset._io import history_of
+from distmap.levelset.offset import close, offset, open_
+from test_converters.test_mesh_kernels import tri_d2
+from test_levelset.test_redistance import band_errors, sphere_sd
+
+H = 0.02
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    return implicit_to_sdf(Sphere(1.0), voxel_size=H)
+
+
+@pytest.mark.parametrize("voxels", [5.0, -5.0])
+def test_sphere_offset_is_the_exact_sphere(sphere, voxels):
+    out = offset(sphere, voxels * H)
+    r = 1.0 + voxels * H
+    err, missing, extra = band_errors(out, lambda x: sphere_sd(x, r), lo=np.full(3, -1.25), hi=np.full(3, 1.25))
+    assert err < 0.01
+    assert missing == 0 and extra == 0
+    assert out.half_width == pytest.approx(sphere.half_width)
+    assert history_of(out)[-1] == {"op": "offset", "distance": voxels * H}
+
+
+def l_prism():
+    """A closed L-shaped prism (a concave vertical edge), outward faces."""
+    poly = np.array([(0, 0), (2, 0), (2, 1), (1, 1), (1, 2), (0, 2), (0, 1)], float) * 0.45 - 0.45
+    n = len(poly)
+    v = np.concatenate([np.c_[poly, np.full(n, -0.22)], np.c_[poly, np.full(n, 0.23)]])
+    # caps: the L as the rectangles (0,1,2,6) and (6,3,4,5) (vertex 6 is (0, 1), 3 is (1, 1))
+    bottom = [(0, 2, 1), (0, 6, 2), (6, 3, 2), (6, 5, 3), (5, 4, 3)]
+    top = [(a + n, b + n, c + n) for a, c, b in bottom]
+    sides = []
+    for i in range(n):
+        j = (i + 1) % n
+        sides += [(i, j, j + n), (i, j + n, i + n)]
+    return v, np.array(bottom + top + sides, np.int64)
+
+
+def mesh_sd(x, v, f):
+    d2 = np.min(np.stack([tri_d2(x, *v[t]) for t in f], 1), 1)
+    return np.sqrt(d2)
+
+
+def test_concave_mesh_offset_by_two_voxels():
+    # "Exact for distances within the band": a band of 6 voxels holds the mesh's exact
+    # distances out to the grown surface's own band (2 + 3 voxels).
+    v, f = l_prism()
+    g = mesh_to_sdf(v, f, voxel_size=H, half_width=6.0).grid
+    out = offset(g, 2 * H, half_width=3.0)
+    assert out.half_width == pytest.approx(3.0)
+    ijk, val = out.active_ijk()
+    x = out.transform.index_to_world(ijk)
+    inside_mesh = g.sample_trilinear(x) < 0
+    d = mesh_sd(x, v, f) * np.where(inside_mesh, -1.0, 1.0)
+    truth = d - 2 * H
+    # Outside the grown surface, distance to the mesh minus 2 voxels is the exact distance.
+    outside = truth > 0
+    assert outside.sum() > 1000
+    assert np.abs(val[outside] - truth[outside]).max() / H < 0.05
+    # Inside it is an upper bound of the (negative) distance, reached away from the crease
+    # that the grown concave edge makes (there the distance is larger). Around the grown
+    # convex corners (spheres of radius 2 voxels) the re-distanced trilinear zero set is
+    # h / 8 from the sphere: the one place the inside misses 0.05 voxel.
+    inner = ~outside
+    assert np.all(val[inner] <= truth[inner] + 0.15 * H)
+    assert np.mean(np.abs(val[inner] - truth[inner]) < 0.05 * H) > 0.95
+
+
+def test_open_close_and_empty(sphere):
+    # Two offsets, each re-distancing a trilinear zero set h / (4 R) = 0.005 voxel inside
+    # the sphere it samples: the errors add up.
+    opened = open_(sphere, 3 * H)
+    err, missing, extra = band_errors(opened, sphere_sd, lo=np.full(3, -1.2), hi=np.full(3, 1.2), tol=0.02)
+    assert err < 0.02 and missing == 0 and extra == 0
+    assert [e["op"] for e in history_of(opened)] == ["open"]
+    closed = close(sphere, 3 * H)
+    err, _, _ = band_errors(closed, sphere_sd, lo=np.full(3, -1.2), hi=np.full(3, 1.2))
+    assert err < 0.02
+    with pytest.raises(InvalidInputError, match="empty"):
+        offset(sphere, -1.5)
+    with pytest.raises(InvalidInputError, match="finite"):
+        offset(sphere, float("nan"))
+    with pytest.raises(InvalidInputError, match=">= 0"):
+        open_(sphere, -H)
+
+
+# -- CLI ---------------------------------------------------------------------------------
+@pytest.fixture
+def small_file(tmp_path):
+    from distmap.formats.grid import GridSet
+    from distmap.formats.vdb import write
+
+    g = implicit_to_sdf(Sphere(0.5), voxel_size=0.05)
+    write(tmp_path / "s.vdb", GridSet([g]))
+    return tmp_path / "s.vdb"
+
+
+@pytest.mark.parametrize("flag, value, radius", [("--distance", 0.1, 0.6), ("--distance", -0.1, 0.4),
+                                                 ("--open", 0.1, 0.5), ("--close", 0.1, 0.5)])
+def test_cli_offset_modes(small_file, tmp_path, capsys, flag, value, radius):
+    import json
+
+    from distmap.cli import main
+    from distmap.converters.dispatch import read_path
+
+    out = tmp_path / "o.npz"
+    assert main(["offset", str(small_file), flag, str(value), "-o", str(out), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["op"] == {"--distance": "offset", "--open": "open", "--close": "close"}[flag]
+    g = read_path(out).surface
+    ijk, v = g.active_ijk()
+    err = np.abs(v - sphere_sd(g.transform.index_to_world(ijk), radius)).max() / g.voxel_size
+    assert err < 0.1  # a 10-voxel sphere: its trilinear zero set is a few hundredths of a voxel off
+
+
+def test_cli_offset_bad_input_exit_2(small_file, tmp_path, capsys):
+    from distmap.cli import main
+
+    out = tmp_path / "o.vdb"
+    assert main(["offset", str(small_file), "--distance", "-2", "-o", str(out)]) == 2
+    assert "empty" in capsys.readouterr().err and not out.exists()
+    with pytest.raises(SystemExit):
+        main(["offset", str(small_file), "--distance", "1", "--open", "1", "-o", str(out)])
+    assert not out.exists()
