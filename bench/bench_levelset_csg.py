@@ -6,9 +6,9 @@ Cases (voxel 0.02, half-width 3):
 * two overlapping spheres (radii 1 and 0.8, centres 0.9 apart): union, intersection,
   difference; truth analytic, seams included (tests/test_levelset/test_csg.py);
 * a sphere and a box (union): truth ``min(sphere, box)`` where it is exact, outside both;
-* a mesh grid (an L-shaped prism, a concave edge; band 3, and a band of 15 voxels as a
-  "wide" input): offsets of +-2, +-5, +-12 voxels; truth: brute-force point-triangle
-  distance minus the offset, on the far side of the new surface where that is exact.
+* a mesh grid (an L-shaped prism 1.8 x 1.8 x 0.9 with a concave edge, band 3): offsets
+  of +-2, +-5, +-12 voxels; truth: brute-force point-triangle distance minus the offset,
+  on the far side of the new surface where that is exact.
 
 Each command runs ``--runs`` times in turns (ours, theirs, ours, ...); wall and CPU
 (user + system of the child, ``os.wait4``) medians are kept, and the median of the pair
@@ -118,6 +118,7 @@ def main(argv=None) -> int:
         for name, g in (("a", a), ("b", b), ("box", box)):
             write(tmp / f"{name}.vdb", GridSet([g]))
         v, f = l_prism()
+        v = v * 2.0  # 0.9 thick: a shrink by 12 voxels leaves something
         mesh_grid = mesh_to_sdf(v, f, voxel_size=H).grid
         write(tmp / "mesh.vdb", GridSet([mesh_grid]))
 

@@ -462,7 +462,11 @@ bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double
         if (!(c.cross & (1 << k))) continue;
         Result t;
         t.d2 = r.d2;
-        bool found = solve_surface(pb, c, P, k, start, xs, t) || solve_surface(pb, c, P, k, xs, xs, t);
+        // A second start, the voxel itself (clamped to the cell), unless it was the first.
+        bool same = true;
+        for (int a = 0; a < 3; ++a)
+            same = same && std::min(1.0, std::max(0.0, start[a])) == std::min(1.0, std::max(0.0, xs[a]));
+        bool found = solve_surface(pb, c, P, k, start, xs, t) || (!same && solve_surface(pb, c, P, k, xs, xs, t));
         if ((c.cross >> 2) & (1 << k)) found = edge_points(pb, c, P, k, xs, t) || found;
         else if (!found) found = edge_points(pb, c, P, k, xs, t);
         if (found && t.d2 < r.d2) {
@@ -475,7 +479,11 @@ bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double
         // (the active set above reaches it only when its first point is on the wrong side).
         Result t;
         t.d2 = r.d2;
-        bool found = solve_surface(pb, c, P, 0, start, xs, t, true) || solve_surface(pb, c, P, 0, xs, xs, t, true);
+        bool same = true;
+        for (int a = 0; a < 3; ++a)
+            same = same && std::min(1.0, std::max(0.0, start[a])) == std::min(1.0, std::max(0.0, xs[a]));
+        bool found = solve_surface(pb, c, P, 0, start, xs, t, true) ||
+                     (!same && solve_surface(pb, c, P, 0, xs, xs, t, true));
         if (found && t.d2 < r.d2) {
             r = t;
             any = true;
@@ -981,6 +989,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             walk(pb, sc, ss, nk, u, best);
             return !only_if_better || std::sqrt(best.d2) < own - tol;
         };
+        std::vector<std::pair<int32_t, int32_t>> touched;
         for (int sweep = 0;; ++sweep) {
         while (!front.empty()) {
             ++layers;
@@ -1023,6 +1032,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 } else {
                     B.st[off] = FAR;
                 }
+                if (sweep > 0) touched.emplace_back(pending[p].first, off);
             }
         }
         // Repair: a voxel reached first from one side of a medial surface (a crease, a
@@ -1030,9 +1040,32 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         // from those, a Jacobi sweep at a time, and grow the band again where it widens.
         if (sweep >= 4) break;
         pending.clear();
-        for (size_t b = 0; b < band.blocks.size(); ++b)
-            for (int q = 0; q < 512; ++q)
-                if (band.blocks[b].st[q] == KEPT || band.blocks[b].st[q] == FAR) pending.emplace_back((int32_t)b, q);
+        if (sweep == 0) {
+            for (size_t b = 0; b < band.blocks.size(); ++b)
+                for (int q = 0; q < 512; ++q)
+                    if (band.blocks[b].st[q] == KEPT || band.blocks[b].st[q] == FAR) pending.emplace_back((int32_t)b, q);
+        } else {
+            // Later sweeps look only around what the last one changed (and what grew).
+            constexpr uint8_t QUEUED = 0x80;
+            for (auto &tv : touched) {
+                int64_t key = band.keys[tv.first];
+                int64_t i = unpack(key, 0) * 8 + (tv.second >> 6), j = unpack(key, 1) * 8 + ((tv.second >> 3) & 7),
+                        k = unpack(key, 2) * 8 + (tv.second & 7);
+                for (int q = 0; q < 27; ++q) {
+                    int64_t ni = i + q / 9 - 1, nj = j + (q / 3) % 3 - 1, nk = k + q % 3 - 1;
+                    int32_t b = band.find(ni >> 3, nj >> 3, nk >> 3);
+                    if (b < 0) continue;
+                    int off = (int)leaf_offset(ni, nj, nk);
+                    uint8_t &st = band.blocks[b].st[off];
+                    if (st == KEPT || st == FAR) {
+                        st |= QUEUED;
+                        pending.emplace_back(b, off);
+                    }
+                }
+            }
+            for (auto &pv : pending) band.blocks[pv.first].st[pv.second] &= (uint8_t)~QUEUED;
+        }
+        touched.clear();
         res.assign(pending.size(), Result());
         std::vector<uint8_t> changed(pending.size(), 0);
         const int64_t np = (int64_t)pending.size();
@@ -1052,6 +1085,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             for (int a = 0; a < 3; ++a) B.s[off][a] = (float)r.s[a];
             if (d < cutoff && B.st[off] == FAR) front.emplace_back(pending[p].first, off);
             B.st[off] = d < cutoff ? KEPT : FAR;
+            touched.emplace_back(pending[p].first, off);
         }
         repaired += nchanged;
         if (!nchanged) break;
