@@ -126,6 +126,7 @@ def main(argv=None) -> int:
             q = np.abs(x - np.array([0.6, 0.3, 0.0])) - np.array([0.6, 0.4, 0.3])
             return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(1), 0.0)
 
+        # vdb_tool's "vdb=0,1" default takes the most recent grid first: b - a; ask for a - b.
         csg_cases = [("two spheres", "a", "b", op, vop, lambda x, op=op: two_spheres_truth(x, op), None)
                      for op, vop in (("union", "-union"), ("intersect", "-intersection"),
                                      ("subtract", "-difference"))]
@@ -136,8 +137,8 @@ def main(argv=None) -> int:
             ours, theirs = tmp / "ours.vdb", tmp / "theirs.vdb"
             t = _paired(py + ["csg", op, str(tmp / f"{na}.vdb"), str(tmp / f"{nb}.vdb"), "-o", str(ours),
                               "--overwrite"],
-                        ["vdb_tool", "-read", str(tmp / f"{na}.vdb"), "-read", str(tmp / f"{nb}.vdb"), vop,
-                         "-write", str(theirs)], args.runs)
+                        ["vdb_tool", "-read", str(tmp / f"{na}.vdb"), "-read", str(tmp / f"{nb}.vdb"), vop]
+                        + (["vdb=1,0"] if vop == "-difference" else []) + ["-write", str(theirs)], args.runs)
             row = {"case": case, "op": f"csg {op}", **t, "ours_max_error_voxels": _error(ours, truth, where),
                    "vdb_tool_max_error_voxels": _error(theirs, truth, where, openvdb_like=a),
                    "error_where": "every band voxel" if where is None else "outside both (exact truth)"}
