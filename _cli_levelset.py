@@ -64,7 +64,7 @@ def _cmd_csg(args) -> int:
     import time
 
     from distmap.converters.dispatch import OUTPUT_FORMATS, read_path, write_path
-    from distmap.formats._atomic import check_output
+    from distmap.formats.atomic import check_output
     from distmap.levelset._io import pick_level_set, replace_grids
     from distmap.levelset.csg import csg
 
@@ -119,7 +119,7 @@ def _cmd_offset(args) -> int:
     import time
 
     from distmap.converters.dispatch import OUTPUT_FORMATS, read_path, write_path
-    from distmap.formats._atomic import check_output
+    from distmap.formats.atomic import check_output
     from distmap.levelset._io import pick_level_set, replace_grids
     from distmap.levelset.offset import close, offset, open_
 
