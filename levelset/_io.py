@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from distmap.errors import InputError, InvalidInputError
 from distmap.formats.grid import Grid, GridClass, GridSet
 
-__all__ = ["HISTORY_KEY", "pick_level_set", "history_of", "with_history", "replace_grids",
+__all__ = ["check_level_set", "HISTORY_KEY", "pick_level_set", "history_of", "with_history", "replace_grids",
            "check_not_empty", "read_level_set", "Outcome", "run_operation"]
 
 #: Metadata key of a grid's operation history (a JSON list).
@@ -58,6 +58,19 @@ def pick_level_set(grids: GridSet, name: str | None = None, *, what: str) -> Gri
             f"{what}: grid {grid.name!r} is a {grid.grid_class.value}, not a level set")
     if grid.active_voxels == 0:
         raise InvalidInputError(f"{what}: grid {grid.name!r} has no active voxels")
+    return grid
+
+
+def check_level_set(grid, what: str = "grid", *, need_active: bool = True) -> Grid:
+    """``grid`` if it is a level set with active voxels (``need_active``), else an
+    :class:`InvalidInputError` naming it as ``what``: the one input check every
+    operation's library function makes."""
+    if not isinstance(grid, Grid):
+        raise InvalidInputError(f"{what} must be a Grid, got {type(grid).__name__}")
+    if grid.grid_class is not GridClass.LEVEL_SET:
+        raise InvalidInputError(f"{what} {grid.name!r} is a {grid.grid_class.value}, not a level set")
+    if need_active and grid.active_voxels == 0:
+        raise InvalidInputError(f"{what} {grid.name!r} has no active voxels")
     return grid
 
 

@@ -22,8 +22,8 @@ from enum import StrEnum
 
 from distmap.choices import coerce_choice
 from distmap.errors import InvalidInputError
-from distmap.formats.grid import Grid, GridClass
-from distmap.levelset._io import with_history
+from distmap.formats.grid import Grid
+from distmap.levelset._io import check_level_set, with_history
 from distmap.levelset._redistance import PairOp, redistance, redistance_pair
 
 __all__ = ["CsgOp", "csg"]
@@ -38,16 +38,6 @@ class CsgOp(StrEnum):
 
 
 _PAIR = {CsgOp.UNION: PairOp.UNION, CsgOp.INTERSECT: PairOp.INTERSECT, CsgOp.SUBTRACT: PairOp.SUBTRACT}
-
-
-def _check_level_set(grid, what: str) -> Grid:
-    if not isinstance(grid, Grid):
-        raise InvalidInputError(f"{what} must be a Grid, got {type(grid).__name__}")
-    if grid.grid_class is not GridClass.LEVEL_SET:
-        raise InvalidInputError(f"{what} {grid.name!r} is a {grid.grid_class.value}, not a level set")
-    if grid.active_voxels == 0:
-        raise InvalidInputError(f"{what} {grid.name!r} has no active voxels")
-    return grid
 
 
 def csg(a: Grid, b: Grid, op: CsgOp | str, *, half_width: float | None = None, name: str | None = None) -> Grid:
@@ -77,8 +67,8 @@ def csg(a: Grid, b: Grid, op: CsgOp | str, *, half_width: float | None = None, n
         If either grid is not a level set or is empty, ``op`` is unknown, or the result
         has no surface (say, the intersection of disjoint shapes).
     """
-    a = _check_level_set(a, "a")
-    b = _check_level_set(b, "b")
+    a = check_level_set(a, "a")
+    b = check_level_set(b, "b")
     op = coerce_choice(CsgOp, op, "op")
     hw = a.half_width if half_width is None else half_width
     if b.transform != a.transform:

@@ -27,8 +27,8 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 from distmap.errors import InvalidInputError
-from distmap.formats.grid import Grid, GridClass
-from distmap.levelset._io import with_history
+from distmap.formats.grid import Grid
+from distmap.levelset._io import check_level_set, with_history
 from distmap.levelset.resample import scaled_transform
 
 __all__ = ["LOD_LEVEL_KEY", "LOD_OF_KEY", "MAX_LEVELS", "lod", "level_name", "levels_of_detail"]
@@ -81,12 +81,7 @@ def lod(grid: Grid, *, levels: int, half_width: float | None = None) -> list[Gri
     sparse volumes with dynamic topology", ACM TOG 32(3), 2013).
     """
     n = _check_levels(levels)
-    if not isinstance(grid, Grid):
-        raise InvalidInputError(f"grid must be a Grid, got {type(grid).__name__}")
-    if grid.grid_class is not GridClass.LEVEL_SET:
-        raise InvalidInputError(f"grid {grid.name!r} is a {grid.grid_class.value}, not a level set")
-    if grid.active_voxels == 0:
-        raise InvalidInputError(f"grid {grid.name!r} has no active voxels")
+    check_level_set(grid)
     hw = grid.half_width if half_width is None else float(half_width)
     if not hw > 0:
         raise InvalidInputError(f"half_width must be a positive number of voxels, got {half_width!r}")

@@ -33,7 +33,8 @@ from typing import NamedTuple
 import numpy as np
 
 from distmap.errors import InvalidInputError
-from distmap.formats.grid import Grid, GridClass, block_keys
+from distmap.formats.grid import Grid, block_keys
+from distmap.levelset._io import check_level_set
 
 __all__ = [
     "TriangleMesh",
@@ -107,10 +108,7 @@ def adaptivity_min_cos(adaptivity: float) -> float:
 
 
 def _check_level_set(grid) -> Grid:
-    if not isinstance(grid, Grid):
-        raise InvalidInputError(f"grid must be a Grid, got {type(grid).__name__}")
-    if grid.grid_class is not GridClass.LEVEL_SET:
-        raise InvalidInputError(f"grid {grid.name!r} is a {grid.grid_class.value}, not a level set")
+    check_level_set(grid, need_active=False)
     if grid.leaf_count == 0:
         raise InvalidInputError(f"grid {grid.name!r} has no leaves, so no surface to mesh")
     return grid

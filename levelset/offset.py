@@ -27,8 +27,8 @@ import math
 import numpy as np
 
 from distmap.errors import InvalidInputError
-from distmap.formats.grid import Grid, GridClass
-from distmap.levelset._io import with_history
+from distmap.formats.grid import Grid
+from distmap.levelset._io import check_level_set, with_history
 from distmap.levelset._redistance import redistance
 
 __all__ = ["offset", "open_", "close"]
@@ -39,12 +39,7 @@ _STENCIL = 2.0
 
 
 def _check(grid, distance, what: str) -> tuple[Grid, float]:
-    if not isinstance(grid, Grid):
-        raise InvalidInputError(f"grid must be a Grid, got {type(grid).__name__}")
-    if grid.grid_class is not GridClass.LEVEL_SET:
-        raise InvalidInputError(f"grid {grid.name!r} is a {grid.grid_class.value}, not a level set")
-    if grid.active_voxels == 0:
-        raise InvalidInputError(f"grid {grid.name!r} has no active voxels")
+    check_level_set(grid)
     try:
         d = float(distance)
     except (TypeError, ValueError):

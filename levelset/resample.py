@@ -28,9 +28,9 @@ from __future__ import annotations
 import numpy as np
 
 from distmap.errors import InvalidInputError
-from distmap.formats.grid import Grid, GridClass
+from distmap.formats.grid import Grid
 from distmap.formats.transform import Transform, check_voxel_size
-from distmap.levelset._io import with_history
+from distmap.levelset._io import check_level_set, with_history
 
 __all__ = ["resample", "scaled_transform"]
 
@@ -119,12 +119,7 @@ def _check_half_width(hw) -> float:
 
 
 def _target_transform(grid: Grid, *, voxel_size, like, transform) -> Transform:
-    if not isinstance(grid, Grid):
-        raise InvalidInputError(f"grid must be a Grid, got {type(grid).__name__}")
-    if grid.grid_class is not GridClass.LEVEL_SET:
-        raise InvalidInputError(f"grid {grid.name!r} is a {grid.grid_class.value}, not a level set")
-    if grid.active_voxels == 0:
-        raise InvalidInputError(f"grid {grid.name!r} has no active voxels")
+    check_level_set(grid)
     given = [k for k, v in (("voxel_size", voxel_size), ("like", like), ("transform", transform))
              if v is not None]
     if len(given) != 1:

@@ -3,14 +3,20 @@ sends the file to it."""
 
 from __future__ import annotations
 
+import dataclasses
 import re
 
 import numpy as np
 import pytest
 
 import distmap.converters._kernels.mesh_io as kio
-from distmap.converters import _mesh_io as io
+from distmap.converters import _mesh_read as io
 from distmap.errors import FormatError, UnsupportedFormatError
+
+
+def _fields(raw) -> dict:
+    """A raw-mesh record's fields by name (RawMesh is a frozen dataclass)."""
+    return {f.name: getattr(raw, f.name) for f in dataclasses.fields(raw)}
 
 
 def _python_record(path, monkeypatch):
@@ -19,7 +25,8 @@ def _python_record(path, monkeypatch):
         return io.read_obj(path)
 
 
-def _same(a: dict, b: dict) -> None:
+def _same(a, b) -> None:
+    a, b = _fields(a), _fields(b)
     assert a.keys() == b.keys()
     for k in a:
         if isinstance(a[k], np.ndarray):
