@@ -35,6 +35,16 @@ def add_commands(sub, *, output_flags: Callable[[argparse.ArgumentParser], None]
     _add_clip(sub, output_flags)
 
 
+def _report(args, summary: dict, text: str) -> int:
+    """A command's result: ``summary`` as JSON with ``--json``, else ``text`` (not with
+    ``-q``); exit code 0."""
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    elif args.verbosity > 0:
+        print(text)
+    return 0
+
+
 # -- csg -------------------------------------------------------------------------------
 
 
@@ -80,12 +90,9 @@ def _cmd_csg(args) -> int:
                "grid": out.name, "active_voxels": out.active_voxels, "leaves": out.leaf_count,
                "voxel_size": out.voxel_size, "half_width": round(out.half_width, 6),
                "seconds": round(time.perf_counter() - t0, 3)}
-    if args.json:
-        print(json.dumps(summary, indent=2))
-    else:
-        print(f"{args.op} of {args.a} and {args.b} -> {args.output}: {out.active_voxels:,} active voxels, "
-              f"exact distances to the new surface ({summary['seconds']} s)")
-    return 0
+    return _report(args, summary, f"{args.op} of {args.a} and {args.b} -> {args.output}: "
+                   f"{out.active_voxels:,} active voxels, exact distances to the new surface "
+                   f"({summary['seconds']} s)")
 
 
 # -- offset ----------------------------------------------------------------------------
@@ -139,12 +146,8 @@ def _cmd_offset(args) -> int:
                "input": str(args.input), "output": str(args.output), "grid": out.name,
                "active_voxels": out.active_voxels, "leaves": out.leaf_count,
                "seconds": round(time.perf_counter() - t0, 3)}
-    if args.json:
-        print(json.dumps(summary, indent=2))
-    else:
-        print(f"{mode} {args.input} by {d:g} ({summary['distance_voxels']:g} voxels) -> {args.output}: "
-              f"{out.active_voxels:,} active voxels ({summary['seconds']} s)")
-    return 0
+    return _report(args, summary, f"{mode} {args.input} by {d:g} ({summary['distance_voxels']:g} voxels) -> "
+                   f"{args.output}: {out.active_voxels:,} active voxels ({summary['seconds']} s)")
 
 
 # -- filter ----------------------------------------------------------------------------

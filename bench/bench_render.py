@@ -69,6 +69,9 @@ from distmap.render.raycast import render_grid, trace_surface
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 RESULTS = HERE / "results"
+sys.path.insert(0, str(HERE))
+import _process  # noqa: E402
+
 TRACE_LINE = re.compile(r"ray-tracing surface.*?completed in ([0-9.]+) sec", re.S)
 
 
@@ -146,17 +149,7 @@ print(json.dumps(out))
 
 def timed(cmd: list[str], env: dict) -> tuple[float, float]:
     """(wall s, user + system CPU s) of one run of ``cmd``, measured from outside."""
-    t0 = time.perf_counter()
-    proc = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
-    _, status, ru = os.wait4(proc.pid, 0)
-    wall = time.perf_counter() - t0
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    err = proc.stderr.read().decode(errors="replace")
-    proc.stderr.close()
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}:\n{err[-2000:]}")
-    return wall, ru.ru_utime + ru.ru_stime
+    return _process.run_once(cmd, env=env)
 
 
 def uptime() -> str:

@@ -145,6 +145,7 @@ def write_mesh(path, vertices, faces) -> Path:
     Returns
     -------
     Path
+        The file written.
 
     Raises
     ------

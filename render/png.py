@@ -128,6 +128,7 @@ def write_png(path, image, *, bits: int = 8) -> Path:
     Returns
     -------
     Path
+        The PNG file written.
 
     Raises
     ------

@@ -426,6 +426,7 @@ def write_view_html(grids_or_grid, path, *, mode: ViewMode | str | None = None, 
     Returns
     -------
     Path
+        The HTML file written.
 
     Raises
     ------
