@@ -278,6 +278,33 @@ def _unblosc(r: ByteReader, comp, nbytes: int, what: str) -> bytes:
     return out
 
 
+def _unblosc_all(whole: np.ndarray, buf, data_at: np.ndarray, data_len: np.ndarray, compressed: np.ndarray,
+                 nbytes: np.ndarray) -> np.ndarray | None:
+    """Every node's blosc frame decompressed, the frames' header checks made for all nodes
+    at once (what :func:`_unblosc` checks one by one); ``None`` if any frame fails a check
+    (the caller then goes node by node, for the message naming it)."""
+    c = np.flatnonzero(compressed)
+    at, ln, nb = data_at[c], data_len[c], nbytes[c]
+    if np.any(ln < _BLOSC_HEADER.size) or np.any(nb == 0):
+        return None
+    # The header's nbytes and cbytes, little-endian uint32 at offsets 4 and 12.
+    head = whole[at[:, None] + np.arange(16)].view("<u4")
+    if not (np.array_equal(head[:, 1], nb) and np.array_equal(head[:, 3], ln)):
+        return None
+    decompress = _blosc.codec().decompress
+    ext_error = _blosc.codec().error
+    at_l, len_l, comp_l = data_at.tolist(), data_len.tolist(), compressed.tolist()
+    try:
+        pieces = [decompress(buf[a : a + m], False) if z else buf[a : a + m]
+                  for a, m, z in zip(at_l, len_l, comp_l)]
+    except (RuntimeError, ValueError, TypeError, ext_error):
+        return None
+    got = np.fromiter(map(len, pieces), np.int64, count=len(pieces))
+    if not np.array_equal(got[c], nb):
+        return None
+    return np.frombuffer(b"".join(pieces), dtype=np.uint8)
+
+
 def decode_nodes(r: ByteReader, active: np.ndarray, codec: ValueCodec, *, with_masks: bool,
                  what: str) -> np.ndarray:
     """Read ``n`` nodes' value buffers (the inverse of :func:`encode_nodes`).
@@ -329,15 +356,21 @@ def decode_nodes(r: ByteReader, active: np.ndarray, codec: ValueCodec, *, with_m
         # Raw values: one gather, no Python loop.
         flat_b = _k.gather_bytes(whole, data_at, data_len)
     else:
-        pieces = []
-        at_l, len_l, comp_l = data_at.tolist(), data_len.tolist(), compressed.tolist()
-        nb_l = (counts * isz).tolist()
-        buf = r.buf
-        unpack = _unblosc if codec.flags & COMPRESS_BLOSC else _inflate
-        for k in range(n):
-            chunk = buf[at_l[k] : at_l[k] + len_l[k]]
-            pieces.append(unpack(r, chunk, nb_l[k], f"node {k} of {what}") if comp_l[k] else chunk)
-        flat_b = np.frombuffer(b"".join(pieces), dtype=np.uint8)
+        flat_b = None
+        if codec.flags & COMPRESS_BLOSC:
+            flat_b = _unblosc_all(whole, r.buf, data_at, data_len, compressed, counts * isz)
+        if flat_b is None:
+            # Node by node, each check with its own message (zip, or a blosc frame that
+            # failed the checks of the fast path).
+            pieces = []
+            at_l, len_l, comp_l = data_at.tolist(), data_len.tolist(), compressed.tolist()
+            nb_l = (counts * isz).tolist()
+            buf = r.buf
+            unpack = _unblosc if codec.flags & COMPRESS_BLOSC else _inflate
+            for k in range(n):
+                chunk = buf[at_l[k] : at_l[k] + len_l[k]]
+                pieces.append(unpack(r, chunk, nb_l[k], f"node {k} of {what}") if comp_l[k] else chunk)
+            flat_b = np.frombuffer(b"".join(pieces), dtype=np.uint8)
     flat = flat_b.view(st).astype(vdt, copy=False)
     if flat.size != int(counts.sum()):
         raise r.error(f"corrupt file: values of {what} do not add up to the node counts")
