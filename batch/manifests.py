@@ -251,9 +251,7 @@ def _walk(folder: Path, exclude: Sequence[Path]) -> list[Path]:
                              and not any(_same(d / n, e) for e in exclude))
         files = sorted(f for f in filenames if not f.startswith("."))
         lower = [f.lower() for f in files]
-        dcm = [f for f in lower if f.endswith(".dcm")]
-        tif = [f for f in lower if f.endswith((".tif", ".tiff"))]
-        if d != folder and (len(dcm) >= 2 or (len(tif) >= 2 and len(tif) == len(files))):
+        if d != folder and registry.is_series_folder(files, given=False):
             found.append(d)  # one series or stack is one asset
             dirnames[:] = []
             continue
@@ -471,5 +469,4 @@ def _looks_like_series(p: Path) -> bool:
     files = [f for f in p.iterdir() if f.is_file() and not f.name.startswith(".")]
     if not files or any(f.is_dir() for f in p.iterdir() if not f.name.startswith(".")):
         return False
-    low = [f.name.lower() for f in files]
-    return all(n.endswith(".dcm") for n in low) or all(n.endswith((".tif", ".tiff")) for n in low)
+    return registry.is_series_folder([f.name for f in files], given=True)

@@ -34,6 +34,8 @@ __all__ = [
     "Sizing",
     "SplitPolicy",
     "ConverterRecord",
+    "FolderSeries",
+    "is_series_folder",
     "RECORDS",
     "records",
     "register",
@@ -116,6 +118,24 @@ class SplitPolicy:
 
 
 @dataclass(frozen=True)
+class FolderSeries:
+    """Slice files whose folder is one input: a DICOM series, a TIFF stack.
+
+    Parameters
+    ----------
+    suffixes : tuple of str
+        Lower-case suffixes of the slices.
+    alone : bool
+        Found in a folder walk, the folder is a series only if it holds nothing but
+        slices (a TIFF stack); otherwise two slices make it one, whatever else is there
+        (a DICOM series beside its DICOMDIR).
+    """
+
+    suffixes: tuple[str, ...]
+    alone: bool
+
+
+@dataclass(frozen=True)
 class ConverterRecord:
     """What one converter is and can do.
 
@@ -152,8 +172,9 @@ class ConverterRecord:
         Metadata ``unit`` of the grids when the converter records none (``model``: the
         source's own; a scan's spacings are millimetres). None: grids are left as the
         converter made them (a user's converter).
-    folders : bool
-        A folder is an input of this kind (a DICOM series or a TIFF stack).
+    series : tuple of FolderSeries
+        The slice files whose folder is one input of this kind (a DICOM series, a TIFF
+        stack); empty when a folder is never an input.
     companions : mapping of str to tuple of str
         Header suffix -> suffixes of the detached data files beside it (``.mhd`` ->
         ``.raw``): a folder walk skips those, and an asset's key hashes its folder.
@@ -170,7 +191,7 @@ class ConverterRecord:
     split: SplitPolicy | None = None
     unit: str | None = None
     world_unit: str | None = "model"
-    folders: bool = False
+    series: tuple[FolderSeries, ...] = ()
     companions: Mapping[str, tuple[str, ...]] = field(default_factory=dict)
 
     def __post_init__(self):
@@ -257,7 +278,8 @@ RECORDS: tuple[ConverterRecord, ...] = (
         split=SplitPolicy(note=("reinit: each box from the input its blocks can see plus the filter and sign "
                                 "margins, bit for bit the whole conversion's")),
         world_unit="mm",  # NIfTI, NRRD and DICOM spacings are millimetres
-        folders=True, companions={".mhd": (".raw", ".zraw"), ".nhdr": (".raw", ".gz", ".bz2")}),
+        series=(FolderSeries((".dcm",), alone=False), FolderSeries((".tif", ".tiff"), alone=True)),
+        companions={".mhd": (".raw", ".zraw"), ".nhdr": (".raw", ".gz", ".bz2")}),
 )
 
 #: Records added by :func:`register` (a plug-in's formats), looked up before the built-in ones.
@@ -312,12 +334,29 @@ def record_for(path) -> ConverterRecord:
     """
     p = Path(path)
     if p.is_dir():
-        return next(r for r in records() if r.folders)
+        return next(r for r in records() if r.series)
     s = suffix_of(p)
     if s is None:
         known = ", ".join(sorted(suffixes()))
         raise UnsupportedFormatError(f"{p}: unknown input suffix; known: {known}")
     return next(r for r in records() if s in r.suffixes)
+
+
+def is_series_folder(names, *, given: bool) -> bool:
+    """Whether a folder holding the files ``names`` is one input (a series of slices).
+
+    ``given``: the folder was named by the user, so it is a series when every file is a
+    slice of one kind; found in a folder walk, by each series' own rule
+    (:class:`FolderSeries`), with at least two slices.
+    """
+    low = [n.lower() for n in names]
+    for series in (x for r in records() for x in r.series):
+        hits = sum(n.endswith(series.suffixes) for n in low)
+        if given and low and hits == len(low):
+            return True
+        if not given and hits >= 2 and (not series.alone or hits == len(low)):
+            return True
+    return False
 
 
 def companions() -> dict[str, tuple[str, ...]]:

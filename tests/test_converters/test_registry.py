@@ -138,3 +138,16 @@ def test_a_bad_interior_is_refused_before_the_mesh_is_read(tmp_path):
     bad.write_bytes(b"not an stl file")
     with pytest.raises(InvalidInputError, match="broken.stl: interior must be 'band' or 'fill'"):
         convert_path(bad, voxel_size=0.1, interior="solid")
+
+
+def test_series_folders_are_declared_by_the_scan_record():
+    # Found in a walk: two DICOM slices make a series beside other files, a TIFF stack only alone.
+    assert registry.is_series_folder(["1.dcm", "2.DCM", "DICOMDIR"], given=False)
+    assert not registry.is_series_folder(["1.dcm", "notes.txt"], given=False)
+    assert registry.is_series_folder(["a.tif", "b.tiff"], given=False)
+    assert not registry.is_series_folder(["a.tif", "b.tif", "notes.txt"], given=False)
+    # Named by the user: every file a slice of one kind.
+    assert registry.is_series_folder(["only.tif"], given=True)
+    assert not registry.is_series_folder(["1.dcm", "a.tif"], given=True)
+    assert not registry.is_series_folder([], given=True)
+    assert registry.record_of_kind("scan").series
