@@ -273,13 +273,24 @@ def _read_grid(r: ByteReader, gd: M.GridDescriptor, name: str, parent_tree: Tree
 _RANGE_SLACK = 1e-3
 
 
-def _check_values(source: str, name: str, meta: dict, tree: TreeArrays) -> None:
+def _check_values(source: str, name: str, meta: dict, tree: TreeArrays) -> tuple[np.ndarray, np.ndarray]:
     """Range-check what the format cannot checksum: every value finite, and a level
     set's values at most +background (OpenVDB's exterior band ends there) and, where
     the metadata states the interior band (distmap's files), at least -background
     scaled by interior/exterior width; so a flipped payload byte that gives a wild
     value is refused instead of read. A level set from elsewhere may have a wider
-    interior band (OpenVDB's meshToVolume), so its negative side is not bounded."""
+    interior band (OpenVDB's meshToVolume), so its negative side is not bounded.
+
+    Inactive voxels are not part of the band: OpenVDB leaves whatever its operations
+    left there (``-union`` writes values like 1e24), so a level set's inactive values
+    beyond the band are read as the background with their sign, as OpenVDB treats
+    them, instead of refusing the file; a non-finite value is refused wherever it is.
+
+    Returns
+    -------
+    leaf_values, tile_values : ndarray
+        The tree's arrays, copied and clamped only where an inactive value needed it.
+    """
     bg = float(tree.background)
     if not np.isfinite(bg):
         raise FormatError(f"{source}: corrupt file: grid {name!r} has a non-finite background {bg}")
@@ -291,30 +302,40 @@ def _check_values(source: str, name: str, meta: dict, tree: TreeArrays) -> None:
         low = -np.inf
     else:
         low = -limit * float(iw) / float(ew)
-    for what, values, origins in (("leaf", tree.leaf_values, tree.leaf_origins),
-                                  ("tile", tree.tile_values, tree.tile_origins)):
+    out = []
+    for what, values, active, origins in (("leaf", tree.leaf_values, tree.leaf_active, tree.leaf_origins),
+                                          ("tile", tree.tile_values, tree.tile_active, tree.tile_origins)):
         v = np.asarray(values).reshape(len(origins), -1) if len(origins) else np.zeros((0, 1))
         bad = ~np.isfinite(v)
         kind = "a non-finite value"
+        outside = None
         if level_set and not bad.any():
-            bad = (v > limit) | (v < low)
+            outside = (v > limit) | (v < low)
+            act = np.asarray(active, dtype=bool).reshape(v.shape) if len(origins) else np.zeros(v.shape, bool)
+            bad = outside & act
             kind = f"a value outside the level set's band [{low:g}, {bg:g}]"
         if bad.any():
             k = int(np.flatnonzero(bad.any(axis=1))[0])
             val = v[k][bad[k]][0]
             raise FormatError(f"{source}: corrupt file: grid {name!r}: {what} at {tuple(int(c) for c in origins[k])} "
                               f"holds {kind} ({val:g})")
+        if outside is not None and outside.any():
+            v = v.copy()
+            v[outside] = np.copysign(abs(bg), v[outside])
+            values = v.reshape(np.shape(values))
+        out.append(values)
+    return out[0], out[1]
 
 
 def _make_grid(source: str, name: str, meta: dict, transform, tree: TreeArrays) -> Grid:
-    _check_values(source, name, meta, tree)
+    leaf_values, tile_values = _check_values(source, name, meta, tree)
     n = tree.leaf_origins.shape[0]
     extra = {k: v for k, v in meta.items() if k not in RESERVED_GRID_METADATA}
     try:
         return Grid(
-            tree.leaf_origins, tree.leaf_values.reshape(n, 8, 8, 8), tree.leaf_active.reshape(n, 8, 8, 8),
+            tree.leaf_origins, leaf_values.reshape(n, 8, 8, 8), tree.leaf_active.reshape(n, 8, 8, 8),
             transform=transform, background=tree.background, grid_class=_grid_class(meta), name=name,
-            tile_origins=tree.tile_origins, tile_levels=tree.tile_levels, tile_values=tree.tile_values,
+            tile_origins=tree.tile_origins, tile_levels=tree.tile_levels, tile_values=tile_values,
             tile_active=tree.tile_active, metadata=extra,
         )
     except InvalidInputError as exc:

@@ -770,3 +770,25 @@ def test_value_chunks_follow_openvdb_framing():
         assert check(raw[9:]) == v.tobytes()
         if flags == M.COMPRESS_BLOSC:
             assert blosc.get_clib(raw[9:]) == "LZ4"
+
+
+@pytest.mark.skipif(shutil.which("vdb_tool") is None, reason="needs OpenVDB's vdb_tool")
+def test_openvdb_csg_output_with_wild_inactive_values_reads(tmp_path):
+    # vdb_tool -union leaves values like 1e24 in inactive voxels; OpenVDB treats them as
+    # background, and so must the reader (it refused the file before).
+    from distmap.converters.implicit import Sphere, implicit_to_sdf
+
+    a, b, c = tmp_path / "a.vdb", tmp_path / "b.vdb", tmp_path / "c.vdb"
+    vdb.write(a, implicit_to_sdf(Sphere(1.0), voxel_size=0.04))
+    vdb.write(b, implicit_to_sdf(Sphere(0.8, center=(0.9, 0.0, 0.0)), voxel_size=0.04))
+    subprocess.run(["vdb_tool", "-read", str(a), "-read", str(b), "-union", "-write", str(c)], check=True,
+                   capture_output=True, timeout=120)
+    g = vdb.read(c).surface
+    bg = g.background
+    inactive = g.leaf_values[~g.leaf_active]
+    active = g.leaf_values[g.leaf_active]
+    assert g.active_voxels > 1000
+    assert np.all(inactive <= bg * (1 + 1e-3)) and np.all(np.isfinite(inactive))
+    assert np.all(np.abs(active) <= bg * 1.001)
+    # Inside stays inside: the union's centre voxel is negative.
+    assert g.sample_trilinear(np.array([[0.45, 0.0, 0.0]]))[0] < 0
