@@ -124,8 +124,8 @@ def test_openvdb_min_max_is_no_distance_at_the_seam(spheres, tmp_path):
     write(tmp_path / "b.vdb", GridSet([b]))
     subprocess.run(["vdb_tool", "-read", str(tmp_path / "a.vdb"), "-read", str(tmp_path / "b.vdb"),
                     "-union", "-write", str(tmp_path / "c.vdb")], check=True, capture_output=True)
-    # distmap's reader refuses the result (its inactive voxels hold garbage such as 1e24):
-    # read the active voxels with OpenVDB itself. The transform is a's (voxel 0.02, origin 0).
+    # Read the active voxels with OpenVDB itself (an independent reader of its own output;
+    # its inactive voxels hold values such as 1e24). The transform is a's (voxel 0.02, origin 0).
     dump = tmp_path / "c.npz"
     subprocess.run(["/usr/bin/python3", str(Path(__file__).parents[1] / "pyopenvdb_dump.py"),
                     str(tmp_path / "c.vdb"), str(dump)], check=True, capture_output=True)
