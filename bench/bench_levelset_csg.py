@@ -73,8 +73,7 @@ def _paired(ours: list[str], theirs: list[str], runs: int) -> dict:
 def _error(path: Path, truth, where=None, *, openvdb_like=None) -> float:
     """Max |value - truth| over the result's active voxels, in voxels. ``openvdb_like``: a
     grid whose transform the file shares; the file is then read by OpenVDB itself (Debian's
-    pyopenvdb in a subprocess), as vdb_tool's CSG leaves garbage in inactive voxels that
-    distmap's reader refuses."""
+    pyopenvdb in a subprocess), an independent reader of vdb_tool's output."""
     from distmap.converters.dispatch import read_path
 
     if openvdb_like is None:
