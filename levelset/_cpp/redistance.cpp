@@ -613,6 +613,22 @@ struct Band {
     }
 };
 
+// The inverse of the row-major 3x3 matrix m (by cofactors); throws `what` if it is singular.
+void invert3(const double *m, double *inv, const char *what) {
+    double det = m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6]) +
+                 m[2] * (m[3] * m[7] - m[4] * m[6]);
+    if (!(std::fabs(det) > 0.0)) throw std::invalid_argument(what);
+    inv[0] = (m[4] * m[8] - m[5] * m[7]) / det;
+    inv[1] = (m[2] * m[7] - m[1] * m[8]) / det;
+    inv[2] = (m[1] * m[5] - m[2] * m[4]) / det;
+    inv[3] = (m[5] * m[6] - m[3] * m[8]) / det;
+    inv[4] = (m[0] * m[8] - m[2] * m[6]) / det;
+    inv[5] = (m[2] * m[3] - m[0] * m[5]) / det;
+    inv[6] = (m[3] * m[7] - m[4] * m[6]) / det;
+    inv[7] = (m[1] * m[6] - m[0] * m[7]) / det;
+    inv[8] = (m[0] * m[4] - m[1] * m[3]) / det;
+}
+
 inline int64_t unpack(int64_t key, int axis) {
     int shift = (2 - axis) * (int)KEY_BITS;
     return ((key >> shift) & KEY_MASK) - KEY_BIAS;
@@ -669,21 +685,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
     const double *Ain = Ain_a.data(), *tin = tin_a.data(), *Aout = Aout_a.data(), *tout = tout_a.data();
     // Inverse of Ain.
     double inv[9];
-    {
-        const double *m = Ain;
-        double det = m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6]) +
-                     m[2] * (m[3] * m[7] - m[4] * m[6]);
-        if (!(std::fabs(det) > 0.0)) throw std::invalid_argument("input transform is singular");
-        inv[0] = (m[4] * m[8] - m[5] * m[7]) / det;
-        inv[1] = (m[2] * m[7] - m[1] * m[8]) / det;
-        inv[2] = (m[1] * m[5] - m[2] * m[4]) / det;
-        inv[3] = (m[5] * m[6] - m[3] * m[8]) / det;
-        inv[4] = (m[0] * m[8] - m[2] * m[6]) / det;
-        inv[5] = (m[2] * m[3] - m[0] * m[5]) / det;
-        inv[6] = (m[3] * m[7] - m[4] * m[6]) / det;
-        inv[7] = (m[1] * m[6] - m[0] * m[7]) / det;
-        inv[8] = (m[0] * m[4] - m[1] * m[3]) / det;
-    }
+    invert3(Ain, inv, "input transform is singular");
     for (int r = 0; r < 3; ++r) {
         for (int c = 0; c < 3; ++c) {
             pb.Lm[r * 3 + c] = inv[r * 3] * Aout[c] + inv[r * 3 + 1] * Aout[3 + c] + inv[r * 3 + 2] * Aout[6 + c];
@@ -704,21 +706,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
     }
     // Output index -> world, and world -> output index (for the seeds' boxes).
     double oinv[9];
-    {
-        const double *m = Aout;
-        double det = m[0] * (m[4] * m[8] - m[5] * m[7]) - m[1] * (m[3] * m[8] - m[5] * m[6]) +
-                     m[2] * (m[3] * m[7] - m[4] * m[6]);
-        if (!(std::fabs(det) > 0.0)) throw std::invalid_argument("output transform is singular");
-        oinv[0] = (m[4] * m[8] - m[5] * m[7]) / det;
-        oinv[1] = (m[2] * m[7] - m[1] * m[8]) / det;
-        oinv[2] = (m[1] * m[5] - m[2] * m[4]) / det;
-        oinv[3] = (m[5] * m[6] - m[3] * m[8]) / det;
-        oinv[4] = (m[0] * m[8] - m[2] * m[6]) / det;
-        oinv[5] = (m[2] * m[3] - m[0] * m[5]) / det;
-        oinv[6] = (m[3] * m[7] - m[4] * m[6]) / det;
-        oinv[7] = (m[1] * m[6] - m[0] * m[7]) / det;
-        oinv[8] = (m[0] * m[4] - m[1] * m[3]) / det;
-    }
+    invert3(Aout, oinv, "output transform is singular");
     // A seed voxel whose distance is at most `guard` is exact: its closest point's cell box,
     // widened by `margin` output voxels along each axis, holds it.
     double guard;
