@@ -322,6 +322,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--allow-scripts", action="store_true",
                    help="run every build123d .py script found (they are code: without this, only scripts named "
                         "on their own or in a manifest row with script = true run; the others are refused)")
+    b.add_argument("--allow-outside", action="store_true",
+                   help="read files outside the folder that lists or holds them (a manifest row's absolute or "
+                        "'..' path, a symbolic link out of a walked folder); without this they are refused")
     b.add_argument("--evaluate", action="store_true", help="evaluate each surface against its source")
     b.add_argument("--no-thumbnails", action="store_true", help="skip the thumbnails of the HTML summary")
     for command in sub.choices.values():
@@ -681,6 +684,9 @@ scripts: a build123d .py script is code. It runs only when named on its own
   a folder walk or a glob is refused (listed with the reason in the summary),
   and the other assets are converted. A manifest's converter = module:function
   is code too: the same rule holds.
+inputs: a manifest row's path and truth must resolve inside the manifest's
+  folder, and a file found by a folder walk or a glob inside the folder walked
+  (no symbolic link out); the others are refused unless --allow-outside.
 outputs: a manifest's output must be a relative path that stays inside -o (no
   absolute path, no '..', no symbolic link out); a row that does not is refused.
 exit code: 0 when every asset is converted or up to date; 1 when some failed or
@@ -743,7 +749,7 @@ def _cmd_batch(args) -> int:
         value, unit = args.voxel_size
         overrides["voxel_size"] = value if unit is None else f"{value}{unit}"
     specs = collect_assets(args.sources, defaults=defaults, overrides=overrides, exclude=[args.output],
-                           allow_scripts=args.allow_scripts)
+                           allow_scripts=args.allow_scripts, allow_outside=args.allow_outside)
     limit = parse_bytes(args.memory_limit) if args.memory_limit is not None else None
     use_bar = sys.stderr.isatty() and args.verbosity > 0
     state = {"n": 0, "total": len(specs), "t0": time.perf_counter()}

@@ -310,7 +310,8 @@ def _unique_names(rows: list[dict]) -> None:
 
 
 def collect_assets(sources: Iterable, *, defaults: Mapping | None = None, overrides: Mapping | None = None,
-                   exclude: Iterable = (), allow_scripts: bool = False) -> list[AssetSpec]:
+                   exclude: Iterable = (), allow_scripts: bool = False,
+                   allow_outside: bool = False) -> list[AssetSpec]:
     """Turn folders, globs, files and manifests into asset specifications.
 
     Parameters
@@ -328,6 +329,14 @@ def collect_assets(sources: Iterable, *, defaults: Mapping | None = None, overri
         line's ``--voxel-size``, ``--resolution``, ``--format``...).
     exclude : iterable of path-like
         Folders not to walk (the output folder).
+    allow_outside : bool
+        Read files outside the folder that found them. Without it an asset found by
+        a folder walk or a glob whose real path (symbolic links followed) is outside
+        the walked folder or the glob's fixed leading folder, and a manifest row whose
+        ``path`` or ``truth`` resolves outside the manifest's folder (an absolute
+        path, ``..``, a link), is returned with a ``refusal``: a library someone else
+        made must not make distmap read, and copy into the outputs, files the user
+        did not name. A file named on its own is always read.
     allow_scripts : bool
         Let every build123d script (a ``.py`` ``path`` or ``truth``) run. Without
         it a script runs only when it is a source of its own (a file named in
@@ -388,12 +397,15 @@ def collect_assets(sources: Iterable, *, defaults: Mapping | None = None, overri
             if p.is_file() and is_manifest(p):
                 mdef, mrows = _read_manifest(p)
                 for where, script, r in mrows:
-                    add(_merge(base_defaults, mdef, r, over), _Origin(Origin.MANIFEST, where, script))
+                    add(_merge(base_defaults, mdef, r, over),
+                        _Origin(Origin.MANIFEST, where, script, root=p.parent.resolve()))
             elif p.is_dir() and not _looks_like_series(p):
                 for f in _walk(p, exclude):
-                    add(_merge(base_defaults, {"path": f}, over), _Origin(Origin.FOLDER, f"found in folder {p}"))
+                    add(_merge(base_defaults, {"path": f}, over),
+                        _Origin(Origin.FOLDER, f"found in folder {p}", root=p.resolve()))
             elif has_magic(text):
-                add(_merge(base_defaults, {"path": p}, over), _Origin(Origin.GLOB, f"matched by {text!r}"))
+                add(_merge(base_defaults, {"path": p}, over),
+                    _Origin(Origin.GLOB, f"matched by {text!r}", root=_glob_root(text)))
             else:
                 add(_merge(base_defaults, {"path": p}, over), _Origin(Origin.NAMED, "named on its own", True))
     if not rows:
@@ -406,7 +418,8 @@ def collect_assets(sources: Iterable, *, defaults: Mapping | None = None, overri
     specs = []
     for r, f in zip(rows, fields):
         spec = AssetSpec(**{k: v for k, v in f.items() if k in _SPEC_FIELDS})
-        refusal = r.refusal or _script_refusal(spec, r.origin, allow_scripts=allow_scripts)
+        refusal = (r.refusal or (None if allow_outside else _outside_refusal(spec, r.origin))
+                   or _script_refusal(spec, r.origin, allow_scripts=allow_scripts))
         specs.append(replace(spec, refusal=refusal) if refusal else spec)
     return specs
 
@@ -425,6 +438,7 @@ class _Origin:
     kind: Origin
     where: str  #: for messages: "lib.toml: asset 3", "found in folder assets"
     runs_scripts: bool = False  #: named on its own, or a manifest row with script = true
+    root: Path | None = None  #: the resolved folder its files must stay in (None: named by the user)
 
 
 @dataclass
@@ -436,6 +450,33 @@ class _Row:
 
 #: Suffix of the sources that are code: build123d scripts, run by the CAD converter.
 SCRIPT_SUFFIX = ".py"
+
+
+def _glob_root(pattern: str) -> Path:
+    """The folder a glob pattern cannot leave: its leading components without wildcards."""
+    fixed = []
+    for part in Path(pattern).parts:
+        if has_magic(part):
+            break
+        fixed.append(part)
+    return Path(*fixed).resolve() if fixed else Path.cwd().resolve()
+
+
+def _outside_refusal(spec: AssetSpec, origin: _Origin) -> str | None:
+    """Why an asset's files may not be read: they resolve outside the folder that found them."""
+    if origin.root is None:
+        return None
+    whose = {Origin.MANIFEST: "the manifest's folder", Origin.FOLDER: "the folder walked",
+             Origin.GLOB: "the glob's folder"}[origin.kind]
+    for what, p in (("path", spec.path), ("truth", spec.truth)):
+        if p is None:
+            continue
+        real = Path(p).resolve()
+        if not real.is_relative_to(origin.root):
+            return (f"{what} {p} resolves to {real}, outside {whose} {origin.root} ({origin.where}); distmap "
+                    "reads only files inside the folder a manifest, walk or glob covers, unless "
+                    "--allow-outside (allow_outside=True)")
+    return None
 
 
 def _script_refusal(spec: AssetSpec, origin: _Origin, *, allow_scripts: bool) -> str | None:

@@ -512,3 +512,76 @@ def test_an_explicit_voxel_size_converts_in_a_batch(tmp_path):
     spec = AssetSpec(path=_fake(tmp_path / "src", "a"), name="a", converter=TARGET, voxel_size=0.1, format="npz")
     r = run_batch([spec], tmp_path / "out", jobs=0, thumbnails=False)
     assert r.records[0]["status"] == "converted" and r.records[0]["voxel_size"] == pytest.approx(0.1)
+
+
+# -- inputs stay inside the folder that lists or holds them ---------------------------------------
+def _secret(tmp_path: Path) -> Path:
+    """A file the user never named: a sphere scene outside the library."""
+    return _write(tmp_path / "private" / "secret.toml", SPHERE)
+
+
+@pytest.mark.parametrize("spelling", ["relative", "absolute"])
+def test_manifest_rows_outside_the_manifest_folder_are_refused_and_the_rest_go_on(tmp_path, spelling):
+    lib, out, secret = tmp_path / "lib", tmp_path / "out", _secret(tmp_path)
+    _write(lib / "ball.toml", SPHERE)
+    ref = "../private/secret.toml" if spelling == "relative" else str(secret)
+    manifest = _write(lib / "lib.toml", f'[[asset]]\npath = "ball.toml"\n\n[[asset]]\npath = "{ref}"\n')
+    specs = collect_assets([manifest], overrides={"resolution": 16, "format": "npz"})
+    r = run_batch(specs, out, jobs=0, thumbnails=False)
+    recs = _by_name(r)
+    assert recs["ball"]["status"] == "converted"
+    bad = recs["secret"]
+    assert bad["status"] == "failed" and bad["error_type"] == REFUSED
+    assert f"resolves to {secret}" in bad["error"] and "outside the manifest's folder" in bad["error"]
+    assert "lib.toml: asset 2" in bad["error"] and "--allow-outside" in bad["error"]
+    assert not (out / "secret.npz").exists()
+    # Allowed, it converts.
+    [_, ok] = collect_assets([manifest], overrides={"resolution": 16}, allow_outside=True)
+    assert ok.refusal is None and ok.path == secret
+
+
+def test_a_manifest_truth_outside_its_folder_is_refused(tmp_path):
+    lib, secret = tmp_path / "lib", _secret(tmp_path)
+    _write(lib / "ball.toml", SPHERE)
+    manifest = _write(lib / "lib.toml", '[[asset]]\npath = "ball.toml"\ntruth = "../private/secret.toml"\n')
+    [spec] = collect_assets([manifest])
+    assert spec.refusal and spec.refusal.startswith("truth ") and f"resolves to {secret}, outside" in spec.refusal
+
+
+def test_a_symbolic_link_out_of_a_walked_folder_is_refused_one_inside_is_read(tmp_path):
+    lib, out, secret = tmp_path / "lib", tmp_path / "out", _secret(tmp_path)
+    _write(lib / "ball.toml", SPHERE)
+    (lib / "sub").mkdir()
+    # A link to a store inside the library (hidden, so not walked itself) is fine.
+    (lib / "sub" / "again.toml").symlink_to(_write(lib / ".store" / "ball2.toml", SPHERE))
+    (lib / "leak.toml").symlink_to(secret)
+    specs = {s.name: s for s in collect_assets([lib], overrides={"resolution": 16, "format": "npz"})}
+    assert specs["ball"].refusal is None and specs["ball2"].refusal is None  # named after the file it reads
+    assert specs["secret"].refusal and f"resolves to {secret}" in specs["secret"].refusal
+    assert "outside the folder walked" in specs["secret"].refusal
+    r = run_batch(list(specs.values()), out, jobs=0, thumbnails=False)
+    assert _by_name(r)["secret"]["error_type"] == REFUSED and not (out / "secret.npz").exists()
+    assert _by_name(r)["ball2"]["status"] == "converted"
+
+
+def test_a_glob_stays_in_its_fixed_folder(tmp_path):
+    lib, secret = tmp_path / "lib", _secret(tmp_path)
+    _write(lib / "ball.toml", SPHERE)
+    (lib / "leak.toml").symlink_to(secret)
+    specs = {s.name: s for s in collect_assets([str(lib / "*.toml")])}
+    assert specs["ball"].refusal is None
+    assert specs["secret"].refusal and "outside the glob's folder" in specs["secret"].refusal
+    # A file named on its own is the user's choice, link or not.
+    [named] = collect_assets([lib / "leak.toml"])
+    assert named.refusal is None
+
+
+def test_cli_batch_allow_outside(tmp_path, capsys):
+    lib, secret = tmp_path / "lib", _secret(tmp_path)
+    (lib).mkdir()
+    (lib / "leak.toml").symlink_to(secret)
+    argv = ["batch", str(lib), "-j", "0", "--resolution", "16", "--no-thumbnails", "--format", "npz"]
+    assert main([*argv, "-o", str(tmp_path / "o1")]) == 1
+    assert "secret: REFUSED: " in capsys.readouterr().out
+    assert main([*argv, "-o", str(tmp_path / "o2"), "--allow-outside"]) == 0
+    assert (tmp_path / "o2" / "secret.npz").is_file()
