@@ -43,6 +43,7 @@ from OCP.TopoDS import TopoDS_Shape
 from OCP.XCAFDoc import XCAFDoc_DocumentTool, XCAFDoc_ShapeTool
 
 from distmap.converters._cad_occt import quiet
+from distmap.converters._cad_script_runner import kill_descendants
 from distmap.errors import FormatError, InvalidInputError, ResourceLimitError
 from distmap.formats._safe_io import resolve_reference
 from distmap.units import UNIT_MM, check_unit
@@ -398,8 +399,8 @@ def read_script(path, *, unit: str | None = None, timeout: float = 600.0) -> Raw
 def _run_script_group(script: Path, tmp: Path, *, timeout: float, env: dict) -> tuple[int | None, str]:
     """Run the script runner in its own session; ``(exit code or None on timeout, stderr)``.
 
-    Whatever happens here, the runner's process group is killed before its leader is
-    reaped: the leader stays a zombie until then (``WNOWAIT``), so its pid, which is
+    Whatever happens here, the runner's descendants (whatever their session) and its
+    process group are killed before its leader is reaped: the leader stays a zombie until then (``WNOWAIT``), so its pid, which is
     the group's id, cannot be reused by another process meanwhile.
     """
     err_path = tmp / "runner-stderr.txt"
@@ -411,6 +412,9 @@ def _run_script_group(script: Path, tmp: Path, *, timeout: float, env: dict) -> 
     try:
         exited = _wait_exited(proc.pid, timeout)
     finally:
+        # The runner adopts orphans (a child subreaper): its tree holds every process the
+        # script started, also those that left the group with setsid.
+        kill_descendants(proc.pid)
         try:
             os.killpg(proc.pid, signal.SIGKILL)
         except (ProcessLookupError, PermissionError):  # the group is empty already

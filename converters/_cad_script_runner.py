@@ -10,7 +10,8 @@ With PARENT_PID, a watcher thread ends the run when that process is gone (it
 was killed without killing us: a batch worker past its timeout, the OOM
 killer): it removes OUTDIR, a ``distmap-cad-*`` temporary folder, and kills
 this process group (the runner leads its own session), the script's children
-with it. It needs the interpreter lock, so a script stuck in one long OCCT call
+with it, and every other descendant: the runner is a child subreaper, so a
+child that left the group with ``setsid`` and was orphaned stays in its tree. It needs the interpreter lock, so a script stuck in one long OCCT call
 is ended when that call returns.
 """
 
@@ -26,11 +27,80 @@ import traceback
 from pathlib import Path
 
 
+_PR_SET_CHILD_SUBREAPER = 36  # <linux/prctl.h>
+
+
+def become_subreaper() -> None:
+    """Adopt this process's orphaned descendants (Linux ``PR_SET_CHILD_SUBREAPER``).
+
+    A script's child that leaves our process group (``setsid``) and then loses its
+    parent (a double fork) would otherwise be re-parented to init, out of reach; as
+    a subreaper the runner keeps every descendant in its own tree, where
+    :func:`kill_descendants` finds it.
+    """
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(_PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0) != 0:
+        raise OSError(ctypes.get_errno(), "prctl(PR_SET_CHILD_SUBREAPER) failed")
+
+
+def _parents() -> dict[int, int]:
+    """pid -> parent pid of every live process, from /proc."""
+    out = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as f:
+                    fields = f.read().rsplit(")", 1)[1].split()
+            except OSError:  # gone meanwhile
+                continue
+            if fields[0] not in ("Z", "X"):
+                out[int(d)] = int(fields[1])
+    return out
+
+
+def kill_descendants(root: int) -> None:
+    """SIGKILL every descendant of ``root`` (not ``root`` itself), whatever its session.
+
+    Each one found is stopped first (SIGSTOP), and the tree is walked again until no
+    new process turns up, so a descendant cannot fork a new one between the walk and
+    the kill.
+    """
+    stopped: set[int] = set()
+    while True:
+        parents = _parents()
+        children: dict[int, list[int]] = {}
+        for pid, ppid in parents.items():
+            children.setdefault(ppid, []).append(pid)
+        found, todo = set(), [root]
+        while todo:
+            for c in children.get(todo.pop(), ()):
+                if c not in found:
+                    found.add(c)
+                    todo.append(c)
+        new = found - stopped
+        if not new:
+            break
+        for pid in new:
+            try:
+                os.kill(pid, signal.SIGSTOP)
+            except ProcessLookupError:
+                pass
+        stopped |= new
+    for pid in stopped:
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+
 def _watch_parent(parent: int, out: Path) -> None:
     while os.getppid() == parent:
         time.sleep(0.5)
     if out.name.startswith("distmap-cad-"):
         shutil.rmtree(out, ignore_errors=True)
+    kill_descendants(os.getpid())  # also those that left our group with setsid
     if os.getpgid(0) == os.getpid():  # we lead our own group: it holds only the script's processes
         os.killpg(os.getpid(), signal.SIGKILL)
     os._exit(1)
@@ -75,6 +145,7 @@ def _shapes(obj, name, expected: str = "a build123d shape or a BuildPart"):
 
 def main() -> None:
     script, out = Path(sys.argv[1]), Path(sys.argv[2])
+    become_subreaper()
     if len(sys.argv) > 3:
         threading.Thread(target=_watch_parent, args=(int(sys.argv[3]), out), daemon=True).start()
     sys.argv = [str(script)]
@@ -113,4 +184,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    finally:  # nothing the script started outlives the run (only os._exit skips this)
+        kill_descendants(os.getpid())

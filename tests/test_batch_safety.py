@@ -351,12 +351,30 @@ def _fake_specs(src: Path) -> list[AssetSpec]:
 
 # -- 4. a timed-out or interrupted script leaves nothing running ------------------------------------------
 def _sleeper(folder: Path, info: Path) -> Path:
-    """A build123d script that starts a grandchild, says who they are, and sleeps."""
+    """A build123d script that starts grandchildren, says who they are, and sleeps.
+
+    One grandchild stays in the script's process group; two leave it as a script
+    escaping a group kill would: one in a session of its own (``setsid``), one
+    also orphaned by a double fork (re-parented away from the script).
+    """
     return _write(folder / "sleeper.py", textwrap.dedent(f"""\
         import json, os, subprocess, time
         child = subprocess.Popen(["sleep", "300"])
+        own_session = subprocess.Popen(["sleep", "300"], start_new_session=True)
+        r, w = os.pipe()
+        first = os.fork()
+        if first == 0:
+            os.setsid()
+            if os.fork() == 0:
+                os.write(w, str(os.getpid()).encode())
+                os.execvp("sleep", ["sleep", "300"])
+            os._exit(0)
+        os.waitpid(first, 0)
+        os.close(w)
+        daemon = int(os.read(r, 32))
         with open({str(info)!r} + ".part", "w") as f:
-            json.dump({{"pid": os.getpid(), "pgid": os.getpgid(0), "child": child.pid}}, f)
+            json.dump({{"pid": os.getpid(), "pgid": os.getpgid(0), "child": child.pid,
+                        "escaped": [own_session.pid, daemon]}}, f)
         os.replace({str(info)!r} + ".part", {str(info)!r})
         time.sleep(300)
         """))
@@ -390,6 +408,8 @@ def _assert_script_gone(info: Path, tmpdir: Path, *, within: float = 0.0) -> Non
     assert d["pgid"] == d["pid"]  # the runner leads a group of its own: the script is the runner
     assert _wait_for(lambda: not _alive(d["pid"]) and not _alive(d["child"]) and not _group_members(d["pgid"]),
                      within), f"still running: {_group_members(d['pgid'])}"
+    assert _wait_for(lambda: not any(_alive(p) for p in d["escaped"]), within), \
+        f"left the group and still running: {[p for p in d['escaped'] if _alive(p)]}"
     assert _wait_for(lambda: not list(tmpdir.glob("distmap-cad-*")), within), list(tmpdir.iterdir())
 
 
@@ -409,7 +429,7 @@ def script_tmpdir(tmp_path, monkeypatch):
 def _kill_leftovers(info: Path) -> None:
     if info.exists():
         d = json.loads(info.read_text())
-        for pid in (d["pid"], d["child"]):
+        for pid in (d["pid"], d["child"], *d["escaped"]):
             with contextlib.suppress(ProcessLookupError):
                 os.kill(pid, signal.SIGKILL)
 
