@@ -32,6 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from distmap.formats import _native
+from distmap.formats._vdb_meta import COMPRESS_ZIP
 from distmap.formats._vdb_stream import I32, U32, ByteReader
 from distmap.formats._vdb_values import ValueCodec, decode_nodes, encode_nodes
 
@@ -91,10 +93,6 @@ def _slot_coords(slots: np.ndarray, log2: int) -> np.ndarray:
     m = (1 << log2) - 1
     s = slots.astype(np.int64)
     return np.stack([(s >> (2 * log2)) & m, (s >> log2) & m, s & m], axis=1)
-
-
-def _pack_mask(mask: np.ndarray) -> bytes:
-    return np.packbits(mask, axis=-1, bitorder="little").tobytes()
 
 
 def _node_parts(values, active, child, codec) -> tuple[list, list]:
@@ -176,8 +174,8 @@ def encode_tree(grid, codec: ValueCodec) -> tuple[list, list, TreeStats]:
 
     up_parts, up_starts = _node_parts(up_vals, up_act, up_child, codec)
     lo_parts, lo_starts = _node_parts(lo_vals, lo_act, lo_child, codec)
-    leaf_active = grid.leaf_active.reshape(n_leaf, LEAF_SLOTS)[leaf_order]
-    leaf_masks = _pack_mask(leaf_active)
+    leaf_active = grid.leaf_active.reshape(n_leaf, LEAF_SLOTS)
+    leaf_masks = np.packbits(leaf_active, axis=1, bitorder="little")[leaf_order].tobytes()
     # Leaves per lower (in depth-first order) and lowers per upper, as offsets.
     leaf_end = np.cumsum(np.bincount(lower_rank[leaf_lower], minlength=n_low)).tolist()
     low_end = np.cumsum(np.bincount(lower_upper, minlength=n_up)).tolist()
@@ -209,8 +207,8 @@ def encode_tree(grid, codec: ValueCodec) -> tuple[list, list, TreeStats]:
 
     buffers: list = []
     if n_leaf:
-        values = grid.leaf_values.reshape(n_leaf, LEAF_SLOTS)[leaf_order]
-        encode_nodes(values, leaf_active, None, codec, with_masks=True, parts=buffers)
+        encode_nodes(grid.leaf_values.reshape(n_leaf, LEAF_SLOTS), leaf_active, None, codec, with_masks=True,
+                     parts=buffers, order=leaf_order)
     return topo, buffers, TreeStats(n_leaf, n_low, n_up, int(root_tiles.shape[0]))
 
 
@@ -222,6 +220,20 @@ def _read_mask(r: ByteReader, slots: int, what: str) -> np.ndarray:
 def _tiles_of(vals, act, child, bg):
     """Slots of one internal node that hold a tile (active, or a non-background value)."""
     return np.flatnonzero(~child & (act | (vals != bg)))
+
+
+def _decode_nodes_native(r: ByteReader, n_up: int, codec: ValueCodec, bg):
+    """Every internal node and leaf buffer in one compiled pass (``_native.decode_tree_*``),
+    the reader left past them; ``None`` (the reader where it was) when the pass refuses the
+    file: something is truncated or corrupt, or a blosc frame is not LZ4."""
+    decode = _native.decode_tree_double if codec.value_dtype == np.float64 else _native.decode_tree_float
+    whole = np.frombuffer(r.buf, dtype=np.uint8)
+    status, end, *arrays = decode(whole, r.pos, n_up, float(bg), codec.half,
+                                  codec.mask_compressed, codec.chunked)
+    if status != _native.TREE_OK:
+        return None
+    r.seek(int(end), "end of the tree")
+    return arrays
 
 
 def decode_tree(r: ByteReader, codec_for, what: str) -> TreeArrays:
@@ -264,6 +276,22 @@ def decode_tree(r: ByteReader, codec_for, what: str) -> TreeArrays:
     keep = t_a[0] | (root["v"] != bg)
     t_o[0], t_l[0], t_v[0], t_a[0] = t_o[0][keep], t_l[0][keep], t_v[0][keep], t_a[0][keep]
 
+    if not codec.flags & COMPRESS_ZIP:
+        fast = _decode_nodes_native(r, n_up, codec, bg)
+        if fast is not None:
+            origins, values, masks, n_o, n_l, n_v, n_a = fast
+            return TreeArrays(
+                background=float(bg),
+                leaf_origins=origins,
+                leaf_values=values,
+                leaf_active=masks,
+                tile_origins=np.concatenate([t_o[0], n_o]).astype(np.int32),
+                tile_levels=np.concatenate([t_l[0], n_l]),
+                tile_values=np.concatenate([t_v[0], n_v]),
+                tile_active=np.concatenate([t_a[0], n_a]),
+            )
+    # Node by node: zip, blosc frames of other codecs, and files the compiled pass refused
+    # (this pass names what is wrong).
     leaf_origins = []
     leaf_masks = []
     for u in range(n_up):

@@ -32,12 +32,15 @@ import numpy as np
 
 from distmap.errors import FormatError
 from distmap.formats import _blosc
+from distmap.formats import _native
 from distmap.formats import _vdb_kernels as _k
 from distmap.formats._vdb_meta import COMPRESS_ACTIVE_MASK, COMPRESS_BLOSC, COMPRESS_ZIP
 from distmap.formats._vdb_stream import I64, ByteReader
 
 __all__ = ["NodeFlag", "ValueCodec", "classify_inactive", "encode_nodes", "decode_nodes"]
 
+_NO_CHILD = np.zeros((0, 0), dtype=bool)
+_NO_ORDER = np.zeros(0, dtype=np.int64)
 ZIP_LEVEL = 6  # zlib's Z_DEFAULT_COMPRESSION, what OpenVDB uses
 BLOSC_LEVEL = 9
 BLOSC_TYPESIZE = 4  # OpenVDB always passes sizeof(float), for floats, doubles and halves
@@ -136,19 +139,16 @@ def classify_inactive(values: np.ndarray, active: np.ndarray, child: np.ndarray 
     return _k.mask_compress(v, a, c, v.dtype.type(background))
 
 
-def _blosc_chunk(raw) -> bytes:
-    return _blosc.compress(raw, typesize=BLOSC_TYPESIZE, clevel=BLOSC_LEVEL, cname="lz4")
-
-
 def encode_nodes(values: np.ndarray, active: np.ndarray, child: np.ndarray | None, codec: ValueCodec,
-                 *, with_masks: bool, parts: list, per_node: bool = False) -> list[int] | None:
+                 *, with_masks: bool, parts: list, per_node: bool = False,
+                 order: np.ndarray | None = None) -> list[int] | None:
     """Append the stored form of ``n`` nodes' value buffers to ``parts``.
 
     Parameters
     ----------
-    values : (n, S) float array
-    active : (n, S) bool
-    child : (n, S) bool or None
+    values : (rows, S) float array
+    active : (rows, S) bool
+    child : (rows, S) bool or None
         Child masks (internal nodes only).
     codec : ValueCodec
         Background is the full-precision tree background.
@@ -158,6 +158,8 @@ def encode_nodes(values: np.ndarray, active: np.ndarray, child: np.ndarray | Non
         Bytes-like pieces are appended here (one ``writelines`` at the end).
     per_node : bool
         Keep each node's bytes in separate parts and return where they start.
+    order : (n,) int64, optional
+        Write rows ``order[k]`` (default: every row in order), without gathering them.
 
     Returns
     -------
@@ -167,15 +169,33 @@ def encode_nodes(values: np.ndarray, active: np.ndarray, child: np.ndarray | Non
 
     Notes
     -----
-    Classification and byte assembly run in compiled kernels
-    (:mod:`._vdb_kernels`); the Python loop over nodes only hands each node's
-    values to zlib or blosc, since each node is its own zlib stream or blosc frame.
-    Without compression there is no loop at all.
+    Blosc and raw buffers are encoded by one compiled call for all nodes
+    (``_native.encode_value_nodes``: classification, half floats, blosc frames of LZ4
+    blocks, over the kernel threads). Zip runs the classification and byte assembly
+    in compiled kernels (:mod:`._vdb_kernels`) and hands each node's values to zlib
+    from Python, since each node is its own zlib stream.
     """
-    n, size = values.shape
     vdt = codec.value_dtype
     v = np.ascontiguousarray(values, dtype=vdt)
     a = np.ascontiguousarray(active, dtype=bool)
+    if not codec.flags & COMPRESS_ZIP:
+        c = _NO_CHILD if child is None else np.ascontiguousarray(child, dtype=bool)
+        o = _NO_ORDER if order is None else np.ascontiguousarray(order, dtype=np.int64)
+        out, starts = _native.encode_value_nodes(v, a, c, o, vdt.type(codec.background), codec.half,
+                                                 codec.mask_compressed, bool(codec.flags & COMPRESS_BLOSC),
+                                                 with_masks)
+        if not per_node:
+            parts.append(out)
+            return None
+        m = memoryview(out)
+        s = starts.tolist()
+        first = len(parts)
+        parts.extend(m[s[k] : s[k + 1]] for k in range(len(s) - 1))
+        return list(range(first, first + len(s)))
+    if order is not None:
+        v, a = v[order], a[order]
+        child = None if child is None else np.asarray(child)[order]
+    n, size = v.shape
     if codec.mask_compressed:
         flags, iv0, iv1, selection = classify_inactive(v, a, child, codec.background)
     else:
@@ -193,52 +213,32 @@ def encode_nodes(values: np.ndarray, active: np.ndarray, child: np.ndarray | Non
     else:
         stored = v
     isz = codec.stored_dtype.itemsize
-    inline = not codec.chunked
     out, data, hdr, dat = _k.pack_nodes(
         stored.view(np.uint8).reshape(n, size, isz), keep, flags,
         np.ascontiguousarray(iv0, dtype=vdt).view(np.uint8).reshape(n, vdt.itemsize),
         np.ascontiguousarray(iv1, dtype=vdt).view(np.uint8).reshape(n, vdt.itemsize),
-        selection, a, with_masks, inline,
+        selection, a, with_masks, False,
     )
     hdr_l = hdr.tolist()
     out_m = memoryview(out)
-    if inline:
-        if not per_node:
-            parts.append(out)
-            return None
-        first = len(parts)
-        parts.extend(out_m[hdr_l[k] : hdr_l[k + 1]] for k in range(n))
-        return list(range(first, first + n + 1))
     data_m = memoryview(data)
     dat_l = dat.tolist()
     append = parts.append
     pack = I64.pack
     bounds = []
-    if codec.flags & COMPRESS_BLOSC:
-        compress = _blosc_chunk
-        for k in range(n):
-            bounds.append(len(parts))
-            append(out_m[hdr_l[k] : hdr_l[k + 1]])
-            s, e = dat_l[k], dat_l[k + 1]
-            if codec.half and s == e:
-                continue  # OpenVDB's HalfWriter writes nothing for an empty buffer
-            c = compress(data_m[s:e])
+    for k in range(n):
+        bounds.append(len(parts))
+        append(out_m[hdr_l[k] : hdr_l[k + 1]])
+        s, e = dat_l[k], dat_l[k + 1]
+        if codec.half and s == e:
+            continue  # OpenVDB's HalfWriter writes nothing for an empty buffer
+        c = zlib.compress(data_m[s:e], ZIP_LEVEL)
+        if len(c) < e - s:  # OpenVDB keeps raw bytes when zlib does not shrink them
             append(pack(len(c)))
             append(c)
-    else:
-        for k in range(n):
-            bounds.append(len(parts))
-            append(out_m[hdr_l[k] : hdr_l[k + 1]])
-            s, e = dat_l[k], dat_l[k + 1]
-            if codec.half and s == e:
-                continue
-            c = zlib.compress(data_m[s:e], ZIP_LEVEL)
-            if len(c) < e - s:  # OpenVDB keeps raw bytes when zlib does not shrink them
-                append(pack(len(c)))
-                append(c)
-            else:
-                append(pack(-(e - s)))
-                append(data_m[s:e])
+        else:
+            append(pack(-(e - s)))
+            append(data_m[s:e])
     bounds.append(len(parts))
     return bounds if per_node else None
 

@@ -2,7 +2,8 @@
 #include "formats.h"
 
 NB_MODULE(_native, m) {
-    m.doc() = "Compiled kernels of distmap.formats: grid lookups and the .vdb value-buffer codec.";
+    m.doc() = "Compiled kernels of distmap.formats: grid lookups and the .vdb value codec (blosc/LZ4 frames included).";
     distmap::bind_grid(m);
     distmap::bind_vdb(m);
+    distmap::bind_vdb_codec(m);
 }

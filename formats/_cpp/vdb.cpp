@@ -10,11 +10,15 @@
 #include <vector>
 
 #include "formats.h"
+#include "vdb_node.h"
 
 namespace distmap {
 namespace {
 
-enum Scan : int { SCAN_OK = 0, SCAN_TRUNCATED = 1, SCAN_BAD_FLAG = 2, SCAN_BAD_RAW_SIZE = 3 };
+using vdbnode::SCAN_BAD_FLAG;
+using vdbnode::SCAN_BAD_RAW_SIZE;
+using vdbnode::SCAN_OK;
+using vdbnode::SCAN_TRUNCATED;
 
 void check_nodes(const char *name, size_t ndim, size_t n, size_t s, size_t want_n, size_t want_s) {
     if (ndim != 2 || n != want_n || s != want_s)
@@ -41,49 +45,12 @@ nb::tuple mask_compress(In<T> values, In<bool> active, In<bool> child, T backgro
     const bool *act = active.data(), *chi = child.data();
     {
         nb::gil_scoped_release release;
-        const T bg = background, nbg = -background;
 #pragma omp parallel for schedule(static)
         for (int64_t k = 0; k < n; ++k) {
             const T *vk = v + k * size;
             const bool *ak = act + k * size, *ck = chi + k * size;
-            int cnt = 0;
-            T a0 = bg, a1 = bg;
-            bool has_nan = false;
-            for (int64_t i = 0; i < size; ++i) {
-                if (ak[i] || ck[i]) continue;
-                const T x = vk[i];
-                if (x != x) {
-                    has_nan = true;
-                    break;
-                }
-                if ((cnt > 0 && x == a0) || (cnt > 1 && x == a1)) continue;
-                if (cnt == 0)
-                    a0 = x;
-                else if (cnt == 1)
-                    a1 = x;
-                if (++cnt >= 3) break;
-            }
-            int f = 6;
-            if (has_nan || cnt > 2) {
-                f = 6;
-            } else if (cnt == 0) {
-                f = 0;
-            } else if (cnt == 1) {
-                f = a0 == bg ? 0 : (a0 == nbg ? 1 : 2);
-            } else if (a0 != bg && a1 != bg) {
-                f = 5;
-            } else if (a1 == bg) {
-                f = a0 == nbg ? 3 : 4;
-            } else {  // a0 is the background: swap so the stored value comes first
-                std::swap(a0, a1);
-                f = a0 == nbg ? 3 : 4;
-            }
-            if (f == 0 || f == 6)
-                a0 = bg;
-            else if (f == 1)
-                a0 = nbg;
-            if (f != 5) a1 = bg;
-            if (f == 3) a0 = nbg;
+            T a0, a1;
+            const int f = vdbnode::classify(vk, ak, ck, size, background, a0, a1);
             fl[k] = uint8_t(f);
             o0[k] = a0;
             o1[k] = a1;
@@ -207,47 +174,22 @@ nb::tuple scan_nodes(In<uint8_t> buf, int64_t start, In<int64_t> counts_active, 
     {
         nb::gil_scoped_release release;
         for (int64_t k = 0; k < n; ++k) {
-            if (with_masks) {
-                if (p + msz > end) { status = SCAN_TRUNCATED; bad = k; break; }
-                p += msz;
+            vdbnode::Layout L;
+            const int st = vdbnode::scan_one(b, end, p, size, ca[k], vsz, isz, with_masks, mask_compressed, chunked,
+                                             half, L);
+            fl[k] = L.flag;
+            a0[k] = L.iv0_at;
+            a1[k] = L.iv1_at;
+            sa[k] = L.sel_at;
+            da[k] = L.data_at;
+            dl[k] = L.data_len;
+            co[k] = L.count;
+            cp[k] = L.compressed;
+            if (st != SCAN_OK) {
+                status = st;
+                bad = k;
+                break;
             }
-            if (p + 1 > end) { status = SCAN_TRUNCATED; bad = k; break; }
-            const int f = b[p];
-            if (f > 6) { status = SCAN_BAD_FLAG; bad = k; break; }
-            fl[k] = uint8_t(f);
-            p += 1;
-            if (f == 2 || f == 4 || f == 5) { a0[k] = p; p += vsz; }
-            if (f == 5) { a1[k] = p; p += vsz; }
-            if (f == 3 || f == 4 || f == 5) { sa[k] = p; p += msz; }
-            if (p > end) { status = SCAN_TRUNCATED; bad = k; break; }
-            const int64_t cnt = (mask_compressed && f != 6) ? ca[k] : size;
-            co[k] = cnt;
-            const int64_t nbytes = cnt * isz;
-            if (half && cnt == 0) {
-                da[k] = p;
-                continue;  // HalfWriter writes nothing for an empty buffer
-            }
-            if (chunked) {
-                if (p + 8 > end) { status = SCAN_TRUNCATED; bad = k; break; }
-                uint64_t u = 0;
-                for (int i = 0; i < 8; ++i) u |= uint64_t(b[p + i]) << (8 * i);
-                const int64_t c = int64_t(u);
-                p += 8;
-                if (c <= 0) {
-                    if (-c != nbytes) { status = SCAN_BAD_RAW_SIZE; bad = k; p -= 8; break; }
-                    da[k] = p;
-                    dl[k] = nbytes;
-                } else {
-                    da[k] = p;
-                    dl[k] = c;
-                    cp[k] = true;
-                }
-            } else {
-                da[k] = p;
-                dl[k] = nbytes;
-            }
-            if (p + dl[k] > end) { status = SCAN_TRUNCATED; bad = k; break; }
-            p += dl[k];
         }
     }
     return nb::make_tuple(status, bad, p, flags, iv0_at, iv1_at, sel_at, data_at, data_len, compressed, counts);
