@@ -28,7 +28,11 @@ distmap's do. Results go to ``bench/results/vdb_io.json`` and a chart
 ``bench/results/vdb_io.png``; the ratios are printed (write time <= 2x and file size
 <= 1.1x are issue 2's acceptance bounds).
 
-Run: ``.venv/bin/python bench/bench_vdb_io.py [--repeats 5] [--quick]``
+Each row prints distmap's and OpenVDB's write and read times (ms), their ratios and the
+file sizes. ``--grid FILE`` adds a level set read from a file (a mesh converted at 512
+voxels across is the case issue 16 measures).
+
+Run: ``.venv/bin/python bench/bench_vdb_io.py [--repeats 5] [--quick] [--grid bunny512.vdb]``
 """
 
 from __future__ import annotations
@@ -225,11 +229,28 @@ def chart(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+def _surface(path: Path) -> Grid:
+    """A file's level set, named as the cases expect."""
+    gs = vdb.read(path)
+    g = next((g for g in gs.grids if g.grid_class is GridClass.LEVEL_SET), gs.grids[0])
+    return g.replace(name="surface")
+
+
+def print_row(row: dict) -> None:
+    r, d, o = row["ratios"], row["distmap"], row["openvdb"]
+    print(f"{row['shape'][:14]:14s} h={row['voxel_size']:<8.3g} {row['case']:12s} leaves={row['leaves']:6d}  "
+          f"write {d['write_s'] * 1e3:7.1f} ms vs {o['write_s'] * 1e3:7.1f} ms = {r['write_time']:4.2f}x   "
+          f"read {d['read_s'] * 1e3:7.1f} ms vs {o['read_s'] * 1e3:7.1f} ms = {r['read_time']:4.2f}x   "
+          f"size {d['size'] / 1e6:6.2f} MB vs {o['size'] / 1e6:6.2f} MB = {r['file_size']:5.3f}x", flush=True)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--quick", action="store_true", help="coarsest resolution only")
     ap.add_argument("--out", type=Path, default=RESULTS / "vdb_io.json")
+    ap.add_argument("--grid", type=Path, action="append", default=[],
+                    help="also a level set from this .vdb (e.g. a mesh converted at 512 voxels)")
     args = ap.parse_args(argv)
     if not (Path(SYSTEM_PYTHON).exists() and shutil.which("vdb_tool")):
         print("needs /usr/bin/python3 with pyopenvdb and vdb_tool (Debian libopenvdb-tools, python3-openvdb)")
@@ -245,28 +266,27 @@ def main(argv=None) -> int:
         tmp = Path(td)
         vdb.write(tmp / "warm.vdb", dense_level_set("sphere", 0.1))  # compile the kernels once
         vdb.read(tmp / "warm.vdb")
-        for shape in ("sphere", "torus"):
-            for h in sizes:
-                grid = dense_level_set(shape, h)
-                for case in CASES:
-                    row = run_case(grid, case, tmp, args.repeats)
-                    row.update(shape=shape, voxel_size=h, leaves=grid.leaf_count,
-                               active_voxels=grid.active_voxels)
-                    rows.append(row)
-                    r = row["ratios"]
-                    print(f"{shape:6s} h={h:<5g} {case:12s} leaves={grid.leaf_count:6d}  "
-                          f"write {row['distmap']['write_s'] * 1e3:7.1f} ms vs {row['openvdb']['write_s'] * 1e3:7.1f} ms"
-                          f" = {r['write_time']:4.2f}x   read {r['read_time']:4.2f}x   "
-                          f"size {row['distmap']['size'] / 1e6:6.2f} MB vs {row['openvdb']['size'] / 1e6:6.2f} MB"
-                          f" = {r['file_size']:5.3f}x", flush=True)
+        jobs = [(shape, h, None) for shape in ("sphere", "torus") for h in sizes]
+        jobs += [(p.stem, None, p) for p in args.grid]
+        for shape, h, path in jobs:
+            grid = dense_level_set(shape, h) if path is None else _surface(path)
+            h = h if path is None else float(grid.voxel_size)
+            for case in CASES:
+                row = run_case(grid, case, tmp, args.repeats)
+                row.update(shape=shape, voxel_size=h, leaves=grid.leaf_count,
+                           active_voxels=grid.active_voxels)
+                rows.append(row)
+                print_row(row)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     meta = {"python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),
-            "repeats": args.repeats, "date": time.strftime("%Y-%m-%d %H:%M:%S")}
+            "repeats": args.repeats, "date": time.strftime("%Y-%m-%d %H:%M:%S"), "load": os.getloadavg()}
     args.out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=1))
     chart(rows, args.out.with_suffix(".png"))
     w = [r["ratios"]["write_time"] for r in rows]
+    rd = [r["ratios"]["read_time"] for r in rows]
     s = [r["ratios"]["file_size"] for r in rows]
     print(f"write time ratio: max {max(w):.2f}x, median {np.median(w):.2f}x (bound 2x)")
+    print(f"read time ratio:  max {max(rd):.2f}x, median {np.median(rd):.2f}x (own files, in process)")
     print(f"file size ratio:  max {max(s):.3f}x, median {np.median(s):.3f}x (bound 1.1x)")
     print(f"wrote {args.out} and {args.out.with_suffix('.png')}")
     return 0

@@ -2,9 +2,12 @@
 
 Pure functions of contiguous arrays: no files, no compression libraries, no
 logging. They do the per-node byte work of OpenVDB's ``io/Compression.h``
-(``MaskCompress``, ``writeCompressedValues``, ``readCompressedValues``) so that
-the Python wrapper loops over nodes only to call zlib or blosc. The C++ is
-``formats/_cpp/vdb.cpp``; every function releases the GIL.
+(``MaskCompress``, ``writeCompressedValues``, ``readCompressedValues``) for the
+node-by-node path, where the Python wrapper loops over nodes only to call zlib or
+python-blosc (zip files, other blosc codecs, files the one-pass decoder refuses). The
+C++ is ``formats/_cpp/vdb.cpp``; every function releases the GIL. Blosc and raw
+buffers of whole levels and trees go through ``formats/_cpp/vdb_codec.cpp``
+(``_native.encode_value_nodes``, ``decode_tree_float``/``decode_tree_double``).
 
 Per-node layout (S values per node, M = S/8 mask bytes)::
 

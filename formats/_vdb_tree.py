@@ -121,10 +121,10 @@ def encode_tree(grid, codec: ValueCodec) -> tuple[list, list, TreeStats]:
     -----
     Node membership, ordering (root map order, then slot order, depth first), masks
     and slot values are computed with vectorised NumPy over all leaves and tiles, and
-    all nodes of a level are encoded in one kernel call; the only Python loops
-    interleave the internal nodes' parts (tens to thousands of nodes) and, inside
-    :func:`~distmap.formats._vdb_values.encode_nodes`, hand each node to zlib or
-    blosc.
+    all nodes of a level are encoded in one kernel call (blosc frames included; the
+    leaves in depth-first order without gathering them); the only Python loops
+    interleave the internal nodes' parts (tens to thousands of nodes) and, for zip,
+    hand each node to zlib.
     """
     vdt = codec.value_dtype
     bg = vdt.type(codec.background)
@@ -253,6 +253,13 @@ def decode_tree(r: ByteReader, codec_for, what: str) -> TreeArrays:
     ------
     FormatError
         Truncated data, misaligned node origins or impossible counts.
+
+    Notes
+    -----
+    Blosc and raw trees are read in one compiled pass over every internal node and
+    leaf buffer (:func:`_decode_nodes_native`, the LZ4 frames decoded on the kernel
+    threads). Zip trees, blosc frames of other codecs and anything that pass refuses
+    are read node by node below, whose checks name the node that is wrong.
     """
     vdt = codec_for(0.0).value_dtype
     count = r.i32(f"buffer count of {what}")

@@ -19,6 +19,12 @@ nodes). Each node's values are stored as::
 With active-mask compression a level set stores no inactive value at all: its
 inactive voxels are ``+background`` or ``-background`` and the selection mask says
 which (Museth, "VDB", ACM TOG 32(3), 2013, section 5.2 describes the scheme).
+
+Blosc and raw buffers are encoded by one compiled call per level
+(``_native.encode_value_nodes``) and decoded with the whole tree in
+:mod:`._vdb_tree`; :func:`decode_nodes` and the zip encoder here are the
+node-by-node path, for zip, for blosc frames of codecs other than LZ4 (python-blosc)
+and for files the compiled pass refuses (its checks name what is wrong).
 """
 
 from __future__ import annotations
@@ -42,8 +48,6 @@ __all__ = ["NodeFlag", "ValueCodec", "classify_inactive", "encode_nodes", "decod
 _NO_CHILD = np.zeros((0, 0), dtype=bool)
 _NO_ORDER = np.zeros(0, dtype=np.int64)
 ZIP_LEVEL = 6  # zlib's Z_DEFAULT_COMPRESSION, what OpenVDB uses
-BLOSC_LEVEL = 9
-BLOSC_TYPESIZE = 4  # OpenVDB always passes sizeof(float), for floats, doubles and halves
 _BLOSC_HEADER = struct.Struct("<BBBBIII")  # version, versionlz, flags, typesize, nbytes, blocksize, cbytes
 
 
