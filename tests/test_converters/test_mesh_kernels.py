@@ -949,3 +949,28 @@ def test_cap_classes_are_conservative_and_sharp_against_exact_winding_numbers():
     # Sharp: false alarms stay a small share (they only cost evaluations).
     assert ((got & 2) > 0).sum() < 1.5 * (w >= hi - 0.02).sum()
     assert ((got & 1) > 0)[band].sum() < 1.5 * ((w > lo - 0.02) & band).sum()
+
+
+def test_open_edges_see_triangles_within_the_segment_tolerance():
+    """A pair whose segment passes within SEGMENT_TOL of a triangle, outside the triangle's
+    own box, is closed as the exact test says: the boxes open_edges uses to skip that
+    test must cover its tolerance band (a box without the margin would open this pair)."""
+    gap = 0.5 * kc.SEGMENT_TOL
+    # T0: a wide sheet at y = 9.3, nearest to both ends of the pair (9,9,9)-(10,9,9), which it
+    # does not cross; T1: the plane x = 9.5, whose edge at y = 9 + gap misses the segment
+    # by gap < SEGMENT_TOL, so only the hierarchy's walk finds it; T2, far off, shares
+    # T1's leaf and takes the leaf's box below y = 9, so the walk reaches T1.
+    t3 = np.array([[[7.0, 9.3, 7.0], [13.0, 9.3, 7.0], [10.0, 9.3, 13.0]],
+                   [[9.5, 9.0 + gap, 8.0], [9.5, 10.0, 8.0], [9.5, 9.0 + gap, 10.0]],
+                   [[12.0, 8.0, 12.0], [13.0, 8.0, 12.0], [12.5, 8.2, 13.0]]])
+    t9 = np.ascontiguousarray(t3.reshape(-1, 9))
+    ukeys, origins, starts, ptris, lo, hi, planes = _band_inputs(t9, 1.5)
+    dist, nearest = kt.band_distance(t9, lo, hi, planes, origins, starts, ptris, 1.5)
+    tree = kb.build_bvh(lo, hi, 4)
+    got = kc.open_edges(origins, ukeys, dist, nearest, np.zeros(dist.shape, np.int8), False, t9, *tree,
+                        gk.KEY_BIAS, gk.KEY_BITS)
+    b = np.flatnonzero((origins == 8).all(axis=1))[0]
+    voxel = (1 << 6) | (1 << 3) | 1  # (9, 9, 9) in the block at (8, 8, 8)
+    assert nearest[b, voxel] == 0 and nearest[b, voxel + 64] == 0
+    assert not got[b, voxel] & 1  # closed by T1, found within the tolerance
+    np.testing.assert_array_equal(got, _open_oracle(origins, dist, t9))

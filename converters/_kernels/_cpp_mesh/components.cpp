@@ -83,9 +83,42 @@ struct TreeC {
     const int32_t *order;
 };
 
+// A box around each triangle that every point segment_crosses accepts lies in: the
+// corners' box grown by 1e-5 voxel, which covers the tolerance band (SEGMENT_TOL from the
+// plane and from each edge's line, which near a corner of angle theta reaches
+// SEGMENT_TOL / sin(theta / 2) beyond it) for corners of sine >= 1e-3, plus the rounding
+// of coordinates up to 1e7 voxels. Sharper triangles get an unbounded box (always tested).
+// A triangle whose box misses a segment cannot touch it, so skipping it leaves
+// segment_blocked's answer as it was; it only spares the exact test.
+static std::vector<double> crossing_boxes(const double *tris, int64_t f) {
+    std::vector<double> box(6 * f);
+#pragma omp parallel for if(f > 4096) schedule(static)
+    for (int64_t t = 0; t < f; ++t) {
+        const double *tr = tris + 9 * t;
+        double *b = box.data() + 6 * t;
+        double e1x = tr[3] - tr[0], e1y = tr[4] - tr[1], e1z = tr[5] - tr[2];
+        double e2x = tr[6] - tr[0], e2y = tr[7] - tr[1], e2z = tr[8] - tr[2];
+        double e3x = tr[6] - tr[3], e3y = tr[7] - tr[4], e3z = tr[8] - tr[5];
+        double nx = e1y * e2z - e1z * e2y, ny = e1z * e2x - e1x * e2z, nz = e1x * e2y - e1y * e2x;
+        double nn = nx * nx + ny * ny + nz * nz;
+        double l1 = e1x * e1x + e1y * e1y + e1z * e1z, l2 = e2x * e2x + e2y * e2y + e2z * e2z,
+               l3 = e3x * e3x + e3y * e3y + e3z * e3z;
+        double big = std::max(std::max(l1 * l2, l1 * l3), l2 * l3);
+        bool ok = nn > 1e-6 * big;  // every corner's sine above 1e-3
+        double m = 0.0;
+        for (int c = 0; c < 9; ++c) m = std::max(m, std::abs(tr[c]));
+        double eps = ok && std::isfinite(m) && m < 1e7 ? 1e-5 + 1e-12 * m : INF;
+        for (int a = 0; a < 3; ++a) {
+            b[a] = std::min(std::min(tr[a], tr[3 + a]), tr[6 + a]) - eps;
+            b[3 + a] = std::max(std::max(tr[a], tr[3 + a]), tr[6 + a]) + eps;
+        }
+    }
+    return box;
+}
+
 // Does any triangle touch the axis-aligned segment ab (a <= b)? BVH walk.
 static inline bool segment_blocked(double ax, double ay, double az, double bx, double by, double bz, const double *tris,
-                                   const TreeC &T, int64_t *stack) {
+                                   const double *boxes, const TreeC &T, int64_t *stack) {
     int top = 1;
     stack[0] = 0;
     while (top > 0) {
@@ -99,8 +132,12 @@ static inline bool segment_blocked(double ax, double ay, double az, double bx, d
             top += 2;
             continue;
         }
-        for (int64_t q = T.start[n]; q < T.start[n] + T.count[n]; ++q)
-            if (segment_crosses(ax, ay, az, bx, by, bz, tris + 9 * int64_t(T.order[q]))) return true;
+        for (int64_t q = T.start[n]; q < T.start[n] + T.count[n]; ++q) {
+            int64_t t = T.order[q];
+            const double *bb = boxes + 6 * t;
+            if (bb[0] > bx || bb[3] < ax || bb[1] > by || bb[4] < ay || bb[2] > bz || bb[5] < az) continue;
+            if (segment_crosses(ax, ay, az, bx, by, bz, tris + 9 * t)) return true;
+        }
     }
     return false;
 }
@@ -139,6 +176,8 @@ static nb::ndarray<nb::numpy, uint8_t> open_edges(In<int64_t> block_origins, In<
     const double lim = 1.0 + SAFE_MARGIN;
     {
         nb::gil_scoped_release release;
+        std::vector<double> boxes = crossing_boxes(TR, int64_t(tris.shape(0)));
+        const double *BX = boxes.data();
 #pragma omp parallel for if(n > 1) schedule(dynamic, 1)
         for (int64_t b = 0; b < n; ++b) {
             int64_t stack[STACK];
@@ -189,7 +228,7 @@ static nb::ndarray<nb::numpy, uint8_t> open_edges(In<int64_t> block_origins, In<
                             continue;
                         }
                     }
-                    if (!segment_blocked(ax, ay, az, bx, by, bz, TR, T, stack)) mask |= 1 << axis;
+                    if (!segment_blocked(ax, ay, az, bx, by, bz, TR, BX, T, stack)) mask |= 1 << axis;
                 }
                 o[512 * b + off] = uint8_t(mask);
             }

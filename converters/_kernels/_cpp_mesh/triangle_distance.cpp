@@ -155,6 +155,88 @@ static auto block_pairs(In<int64_t> block_lo, In<int64_t> block_hi, In<int64_t> 
     return std::make_tuple(keys, out_t);
 }
 
+// closest_point_triangle(...).d2 for the voxels of one (i, j) row of a band box, with
+// everything that does not depend on k computed once per triangle or per row. Each
+// expression is the one closest_point_triangle evaluates, in its order (sums left to
+// right, no contraction: -ffp-contract=off), so the x + y part of a three-term sum is
+// the same rounded value whether it is kept or recomputed: the result is bit for bit
+// that of closest_point_triangle.
+struct TriangleRow {
+    // Per triangle (as closest_point_triangle's first lines).
+    double ax, ay, az, bx, by, bz, cx, cy, cz;
+    double abx, aby, abz, acx, acy, acz, bcx, bcy, bcz, nx, ny, nz, nn;
+    bool degenerate;
+    // Per row (px, py fixed).
+    double px, py, apx, apy, bpx, bpy, cpx, cpy;
+    double d1xy, d2xy, d3xy, d4xy, d5xy, d6xy, aaxy, bbxy, ccxy, sxy;
+
+    explicit TriangleRow(const double *tr)
+        : ax(tr[0]), ay(tr[1]), az(tr[2]), bx(tr[3]), by(tr[4]), bz(tr[5]), cx(tr[6]), cy(tr[7]), cz(tr[8]) {
+        abx = bx - ax, aby = by - ay, abz = bz - az;
+        acx = cx - ax, acy = cy - ay, acz = cz - az;
+        bcx = cx - bx, bcy = cy - by, bcz = cz - bz;
+        nx = aby * acz - abz * acy;
+        ny = abz * acx - abx * acz;
+        nz = abx * acy - aby * acx;
+        nn = nx * nx + ny * ny + nz * nz;
+        double scale = (abx * abx + aby * aby + abz * abz) * (acx * acx + acy * acy + acz * acz);
+        degenerate = !(nn > 1e-16 * scale) || scale == 0.0;
+    }
+
+    void row(double x, double y) {
+        px = x, py = y;
+        apx = px - ax, apy = py - ay;
+        bpx = px - bx, bpy = py - by;
+        cpx = px - cx, cpy = py - cy;
+        d1xy = abx * apx + aby * apy;
+        d2xy = acx * apx + acy * apy;
+        d3xy = abx * bpx + aby * bpy;
+        d4xy = acx * bpx + acy * bpy;
+        d5xy = abx * cpx + aby * cpy;
+        d6xy = acx * cpx + acy * cpy;
+        aaxy = apx * apx + apy * apy;
+        bbxy = bpx * bpx + bpy * bpy;
+        ccxy = cpx * cpx + cpy * cpy;
+        sxy = apx * nx + apy * ny;
+    }
+
+    inline double dist2(double pz) const {
+        if (degenerate) return degenerate_closest(px, py, pz, ax, ay, az, bx, by, bz, cx, cy, cz).d2;
+        double apz = pz - az;
+        double d1 = d1xy + abz * apz;
+        double d2 = d2xy + acz * apz;
+        if (d1 <= 0.0 && d2 <= 0.0) return aaxy + apz * apz;
+        double bpz = pz - bz;
+        double d3 = d3xy + abz * bpz;
+        double d4 = d4xy + acz * bpz;
+        if (d3 >= 0.0 && d4 <= d3) return bbxy + bpz * bpz;
+        double vc = d1 * d4 - d3 * d2;
+        if (vc <= 0.0 && d1 >= 0.0 && d3 <= 0.0) {
+            double v = d1 / (d1 - d3);
+            double qx = ax + v * abx - px, qy = ay + v * aby - py, qz = az + v * abz - pz;
+            return qx * qx + qy * qy + qz * qz;
+        }
+        double cpz = pz - cz;
+        double d5 = d5xy + abz * cpz;
+        double d6 = d6xy + acz * cpz;
+        if (d6 >= 0.0 && d5 <= d6) return ccxy + cpz * cpz;
+        double vb = d5 * d2 - d1 * d6;
+        if (vb <= 0.0 && d2 >= 0.0 && d6 <= 0.0) {
+            double w = d2 / (d2 - d6);
+            double qx = ax + w * acx - px, qy = ay + w * acy - py, qz = az + w * acz - pz;
+            return qx * qx + qy * qy + qz * qz;
+        }
+        double va = d3 * d6 - d5 * d4;
+        if (va <= 0.0 && (d4 - d3) >= 0.0 && (d5 - d6) >= 0.0) {
+            double w = (d4 - d3) / ((d4 - d3) + (d5 - d6));
+            double qx = bx + w * bcx - px, qy = by + w * bcy - py, qz = bz + w * bcz - pz;
+            return qx * qx + qy * qy + qz * qz;
+        }
+        double s = sxy + apz * nz;
+        return s * s / nn;
+    }
+};
+
 // Exact unsigned distance to the nearest triangle for the voxels of each 8^3 block: the
 // scan conversion of OpenVDB's meshToVolume (Museth, VDB, ACM TOG 32(3), 2013, section 6).
 // Blocks are the unit of parallel work, so each voxel's minimum is owned by one thread;
@@ -194,9 +276,7 @@ static auto band_distance(In<double> tris, In<double> tri_lo, In<double> tri_hi,
                 double lx = TL[3 * t], ly = TL[3 * t + 1], lz = TL[3 * t + 2];
                 double hx = TH[3 * t], hy = TH[3 * t + 1], hz = TH[3 * t + 2];
                 double nx = PL[4 * t], ny = PL[4 * t + 1], nz = PL[4 * t + 2], nd = PL[4 * t + 3];
-                const double *tr = T + 9 * t;
-                double ax = tr[0], ay = tr[1], az = tr[2], bx = tr[3], by = tr[4], bz = tr[5], cx = tr[6],
-                       cy = tr[7], cz = tr[8];
+                TriangleRow tri(T + 9 * t);
                 // Voxels of this block inside the triangle's box grown by the width.
                 int64_t i0 = std::max(ox, int64_t(std::ceil(lx - width)));
                 int64_t i1 = std::min(ox + 7, int64_t(std::floor(hx + width)));
@@ -222,6 +302,7 @@ static auto band_distance(In<double> tris, In<double> tri_lo, In<double> tri_hi,
                         if (dxy >= w2) continue;
                         int64_t base = ((i - ox) << 6) | ((j - oy) << 3);
                         double pxy = nx * fi + ny * fj - nd;
+                        bool row_ready = false;  // the row's part of the exact test, at its first use
                         for (int64_t k = k0; k <= k1; ++k) {
                             double fk = double(k);
                             double dz = 0.0;
@@ -237,7 +318,11 @@ static auto band_distance(In<double> tris, In<double> tri_lo, In<double> tri_hi,
                             if (dxy + dz * dz >= cur) continue;
                             double s = pxy + nz * fk;
                             if (s * s >= cur) continue;
-                            double d2 = closest_point_triangle(fi, fj, fk, ax, ay, az, bx, by, bz, cx, cy, cz).d2;
+                            if (!row_ready) {
+                                tri.row(fi, fj);
+                                row_ready = true;
+                            }
+                            double d2 = tri.dist2(fk);
                             if (d2 < cur || (d2 == cur && t < bt[o])) {
                                 best[o] = d2;
                                 bt[o] = t;
