@@ -21,8 +21,10 @@ no import and no first-call cost): the kernel and Python work alone.
 Meshes of 20k-100k triangles: the Stanford bunny (open: 5 holes, winding-number signs
 by ``auto``), the armadillo and Nefertiti (watertight), the open face scan (winding
 signs) from shared/data, and three written to ``--cache`` that are not in shared/data:
-a trimesh icosphere of 81,920 triangles, a (3, 7) torus knot tube of 48,000 and a
-bumpy sphere (81,920 triangles, radial noise of low order).
+a trimesh icosphere of 81,920 triangles, a (3, 7) torus knot tube of 48,000, a
+bumpy sphere (81,920 triangles, radial noise of low order), a bumpy sphere with five
+round holes (open: winding signs with hole caps, 80,940 triangles) and three
+interpenetrating icospheres in one mesh (self-intersecting: winding signs, 61,440).
 
 Run (one command, from the repository root)::
 
@@ -117,6 +119,37 @@ def _torus_knot(path: Path) -> None:
     m.export(path)
 
 
+def _holed_sphere(path: Path) -> None:
+    """A bumpy sphere (another seed) with five round holes cut out: open, 80,940 triangles,
+    winding-number signs with hole caps (as a scan with holes)."""
+    import trimesh
+
+    m = trimesh.creation.icosphere(subdivisions=6)
+    v = m.vertices
+    rng = np.random.default_rng(11)
+    r = np.ones(len(v))
+    for _ in range(6):
+        k = rng.normal(size=3) * 4.0
+        r += 0.03 * np.sin(v @ k + rng.uniform(0, 2 * np.pi))
+    centres = rng.normal(size=(5, 3))
+    centres /= np.linalg.norm(centres, axis=1, keepdims=True)
+    c = v[m.faces].mean(axis=1)
+    c /= np.linalg.norm(c, axis=1, keepdims=True)
+    # Holes of 8-20 degrees across (about 10-25 voxels at 512).
+    keep = ((c @ centres.T) < np.cos(np.radians(rng.uniform(4, 10, 5)))[None]).all(axis=1)
+    trimesh.Trimesh(v * r[:, None], m.faces[keep], process=False).export(path)
+
+
+def _overlapping_spheres(path: Path) -> None:
+    """Three interpenetrating icospheres in one mesh: watertight and oriented, but
+    self-intersecting (61,440 triangles), so ``auto`` signs it by winding numbers."""
+    import trimesh
+
+    parts = [trimesh.creation.icosphere(subdivisions=5, radius=rad).apply_translation(off)
+             for rad, off in ((1.0, (0, 0, 0)), (0.8, (0.9, 0.2, 0.0)), (0.7, (0.1, 0.8, 0.5)))]
+    trimesh.util.concatenate(parts).export(path)
+
+
 def meshes(cache: Path) -> dict[str, Path]:
     """Name -> path of every bench mesh (the generated ones written to ``cache`` once)."""
     import trimesh
@@ -130,7 +163,9 @@ def meshes(cache: Path) -> dict[str, Path]:
     }
     gen = {"icosphere": (cache / "icosphere6.obj", lambda p: trimesh.creation.icosphere(subdivisions=6).export(p)),
            "torus_knot": (cache / "torus_knot.obj", _torus_knot),
-           "bumpy_sphere": (cache / "bumpy_sphere.obj", _bumpy)}
+           "bumpy_sphere": (cache / "bumpy_sphere.obj", _bumpy),
+           "holed_sphere": (cache / "holed_sphere.obj", _holed_sphere),
+           "overlapping_spheres": (cache / "overlapping_spheres.obj", _overlapping_spheres)}
     for name, (p, make) in gen.items():
         if not p.exists():
             make(p)
