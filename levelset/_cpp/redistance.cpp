@@ -646,6 +646,25 @@ double sample(const View &g, const double *u) {
     return c0 * (1 - x) + c1 * x;
 }
 
+// Values of the voxels [x0, x0 + n) x [y0, y0 + n) x [z0, z0 + n) of g into out (row-major, z
+// fastest), each 8^3 block looked up once: the same values as g.value at each voxel.
+void gather(const View &g, int64_t x0, int64_t y0, int64_t z0, int n, double *out) {
+    for (int64_t bx = x0 >> 3; bx <= (x0 + n - 1) >> 3; ++bx)
+        for (int64_t by = y0 >> 3; by <= (y0 + n - 1) >> 3; ++by)
+            for (int64_t bz = z0 >> 3; bz <= (z0 + n - 1) >> 3; ++bz) {
+                const int64_t code = g.block_code(bx, by, bz);
+                const int64_t i0 = std::max(x0, bx * 8), i1 = std::min(x0 + n, bx * 8 + 8);
+                const int64_t j0 = std::max(y0, by * 8), j1 = std::min(y0 + n, by * 8 + 8);
+                const int64_t k0 = std::max(z0, bz * 8), k1 = std::min(z0 + n, bz * 8 + 8);
+                // A block without a leaf is one value (its tile's, or the background).
+                const double c = code >= 0 ? 0.0 : g.constant(code, bx * 8, by * 8, bz * 8);
+                for (int64_t i = i0; i < i1; ++i)
+                    for (int64_t j = j0; j < j1; ++j)
+                        for (int64_t k = k0; k < k1; ++k)
+                            out[((i - x0) * n + (j - y0)) * n + (k - z0)] = code >= 0 ? g.leaf(code, i, j, k) : c;
+            }
+}
+
 View make_view(const In<int64_t> &keys, const In<float> &values, const In<int64_t> &t1k, const In<double> &t1v,
                const In<int64_t> &t2k, const In<double> &t2v, const In<int64_t> &t3k, const In<double> &t3v,
                double bg) {
@@ -735,23 +754,36 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 auto &out = found[omp_get_thread_num()];
                 int64_t key = g.keys[n];
                 int64_t ox = unpack(key, 0) * 8, oy = unpack(key, 1) * 8, oz = unpack(key, 2) * 8;
-                for (int64_t i = ox - 1; i < ox + 8; ++i)
-                    for (int64_t j = oy - 1; j < oy + 8; ++j)
-                        for (int64_t k = oz - 1; k < oz + 8; ++k) {
-                            bool lower = i < ox || j < oy || k < oz;
-                            // A cell below the leaf is owned by this leaf only when its
-                            // own minimum corner has no leaf of this field.
-                            if (lower && search_key(g.keys, g.n_leaves, pack_key(i >> 3, j >> 3, k >> 3)) >= 0)
-                                continue;
+                // The corner values of the leaf's cells (voxels ox-1 .. ox+8 of each field),
+                // each 8^3 block looked up once, not each corner.
+                double box[2][10][10][10];
+                for (int ff = 0; ff < nfields; ++ff) {
+                    gather(F[ff], ox - 1, oy - 1, oz - 1, 10, &box[ff][0][0][0]);
+                    for (double *v = &box[ff][0][0][0]; v < &box[ff][0][0][0] + 1000; ++v) {
+                        *v -= lev[ff];
+                        // Round-off next to an exact zero (a face through voxel centres)
+                        // would make a sliver of surface at a corner.
+                        if (std::fabs(*v) < snap[ff]) *v = 0.0;
+                    }
+                }
+                // A cell below the leaf is owned by this leaf only when its own minimum
+                // corner has no leaf of this field (blocks -1 / 0 along each axis).
+                bool owned[2][2][2];
+                for (int q = 0; q < 8; ++q)
+                    owned[q >> 2][(q >> 1) & 1][q & 1] =
+                        q == 7 || search_key(g.keys, g.n_leaves,
+                                             pack_key((ox >> 3) - 1 + (q >> 2), (oy >> 3) - 1 + ((q >> 1) & 1),
+                                                      (oz >> 3) - 1 + (q & 1))) < 0;
+                for (int a = 0; a < 9; ++a)
+                    for (int b = 0; b < 9; ++b)
+                        for (int d = 0; d < 9; ++d) {
+                            if (!owned[a > 0][b > 0][d > 0]) continue;
                             Cell c;
                             c.cross = 0;
                             for (int ff = 0; ff < nfields; ++ff) {
                                 bool neg = false, pos = false, zeros = false;
                                 for (int q = 0; q < 8; ++q) {
-                                    double v = F[ff].value(i + (q >> 2 & 1), j + (q >> 1 & 1), k + (q & 1)) - lev[ff];
-                                    // Round-off next to an exact zero (a face through voxel
-                                    // centres) would make a sliver of surface at a corner.
-                                    if (std::fabs(v) < snap[ff]) v = 0.0;
+                                    double v = box[ff][a + (q >> 2 & 1)][b + (q >> 1 & 1)][d + (q & 1)];
                                     zeros = zeros || v == 0.0;
                                     c.v[ff][q] = (float)v;
                                     if (v < 0.0)
@@ -763,6 +795,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                                 if (neg && zeros) c.cross |= (uint8_t)(4 << ff);
                             }
                             if (!(c.cross & (1 << f))) continue;
+                            int64_t i = ox - 1 + a, j = oy - 1 + b, k = oz - 1 + d;
                             c.key = pack_key(i, j, k);
                             c.o[0] = (int32_t)i;
                             c.o[1] = (int32_t)j;
@@ -1102,7 +1135,8 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         float *pv = values.data();
         bool *pa = active.data();
         nb::gil_scoped_release release;
-#pragma omp parallel for schedule(dynamic, 4)
+        std::vector<double> local_vals[2];
+#pragma omp parallel for schedule(dynamic, 4) firstprivate(local_vals)
         for (int64_t n = 0; n < (int64_t)nl; ++n) {
             const Block &B = band.blocks[keep[n]];
             int64_t key = band.keys[keep[n]];
@@ -1110,12 +1144,49 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             po[n * 3] = (int32_t)ox;
             po[n * 3 + 1] = (int32_t)oy;
             po[n * 3 + 2] = (int32_t)oz;
+            // The input voxels under the block's voxel centres, fetched once per field (a
+            // rotated or much coarser output may cover too many: then sample one by one).
+            double lo[3] = {INF, INF, INF}, hi[3] = {-INF, -INF, -INF};
+            for (int q = 0; q < 8; ++q) {
+                double u[3];
+                pb.to_input(ox + 7 * (q >> 2), oy + 7 * ((q >> 1) & 1), oz + 7 * (q & 1), u);
+                for (int a = 0; a < 3; ++a) {
+                    lo[a] = std::min(lo[a], u[a]);
+                    hi[a] = std::max(hi[a], u[a]);
+                }
+            }
+            int64_t b0[3];
+            int64_t ext = 0;
+            for (int a = 0; a < 3; ++a) {
+                b0[a] = (int64_t)std::floor(lo[a]);
+                ext = std::max(ext, (int64_t)std::floor(hi[a]) + 2 - b0[a]);
+            }
+            const bool local = ext <= 48;
+            if (local)
+                for (int f = 0; f < nfields; ++f) {
+                    local_vals[f].resize((size_t)(ext * ext * ext));
+                    gather(F[f], b0[0], b0[1], b0[2], (int)ext, local_vals[f].data());
+                }
+            auto field_at = [&](int f, const double *u) -> double {
+                if (!local) return sample(F[f], u);
+                double f0 = std::floor(u[0]), f1 = std::floor(u[1]), f2 = std::floor(u[2]);
+                int64_t i = (int64_t)f0 - b0[0], j = (int64_t)f1 - b0[1], k = (int64_t)f2 - b0[2];
+                double x = u[0] - f0, y = u[1] - f1, z = u[2] - f2;
+                const double *L = local_vals[f].data();
+                double v[8];
+                for (int q = 0; q < 8; ++q) v[q] = L[((i + (q >> 2 & 1)) * ext + (j + (q >> 1 & 1))) * ext + k + (q & 1)];
+                // The same arithmetic as sample(), so the signs agree to the last bit.
+                double c00 = v[0] * (1 - z) + v[1] * z, c01 = v[2] * (1 - z) + v[3] * z;
+                double c10 = v[4] * (1 - z) + v[5] * z, c11 = v[6] * (1 - z) + v[7] * z;
+                double c0 = c00 * (1 - y) + c01 * y, c1 = c10 * (1 - y) + c11 * y;
+                return c0 * (1 - x) + c1 * x;
+            };
             for (int q = 0; q < 512; ++q) {
                 double u[3];
                 pb.to_input(ox + (q >> 6), oy + ((q >> 3) & 7), oz + (q & 7), u);
-                double fa = sample(F[0], u) - lev[0], r = fa;
+                double fa = field_at(0, u) - lev[0], r = fa;
                 if (nfields == 2) {
-                    double fb = sample(F[1], u);
+                    double fb = field_at(1, u);
                     r = op == 1 ? std::min(fa, fb) : (op == 2 ? std::max(fa, fb) : std::max(fa, -fb));
                 }
                 double sgn = r < 0.0 ? -1.0 : 1.0;
