@@ -145,7 +145,7 @@ Status newton(const Poly *const *eq, int neq, const bool *fixed, double *s, cons
         if (!fixed[a]) fi[nf++] = a;
     if (nf < neq || nf == 0) return FAIL;
     double lam[2] = {0.0, 0.0};
-    bool have_lam = false;
+    bool have_lam = false, on_surface = false;
     int nudges = 0;
     const int maxit = 40;
     for (int it = 0; it < maxit; ++it) {
@@ -157,7 +157,12 @@ Status newton(const Poly *const *eq, int neq, const bool *fixed, double *s, cons
         double ds[3] = {0, 0, 0}, dl[2] = {0, 0};
         // The first steps only move onto the constraints (minimum-norm Gauss-Newton), so
         // the Lagrangian iteration starts on the surface, where it converges quadratically.
-        bool project_only = (nf == neq) || it < 2;
+        // A start already on the constraints (a neighbour's closest point) needs none.
+        if (it == 0) {
+            on_surface = true;
+            for (int q = 0; q < neq; ++q) on_surface = on_surface && std::fabs(P[q]) <= 1e-7 * eq[q]->scale();
+        }
+        bool project_only = (nf == neq) || (it < 2 && !on_surface);
         if (project_only) {
             if (neq == 1) {
                 double gg = 0.0;
@@ -584,9 +589,11 @@ enum : uint8_t { UNKNOWN = 0, KEPT = 1, FAR = 2, PENDING = 3 };
 struct Block {
     double d[512];
     int32_t cell[512];
+    int32_t co[512][3];  // the origin of `cell` (so neighbours' points need no cell lookup)
     float s[512][3];
     uint8_t st[512];
     uint8_t surf[512];
+    int32_t nb[27];  // the 26 neighbouring blocks and itself (13), -1 where none yet
 };
 
 struct Band {
@@ -605,11 +612,33 @@ struct Band {
         std::fill(b.cell, b.cell + 512, -1);
         index.emplace(key, id);
         keys.push_back(key);
+        // Link the neighbours both ways, so the sweeps find them without hashing.
+        for (int q = 0; q < 27; ++q) {
+            int32_t n = q == 13 ? id : find(bx + q / 9 - 1, by + (q / 3) % 3 - 1, bz + q % 3 - 1);
+            blocks[id].nb[q] = n;
+            if (n >= 0) blocks[n].nb[26 - q] = id;
+        }
         return id;
     }
     int32_t find(int64_t bx, int64_t by, int64_t bz) const {
         auto it = index.find(pack_key(bx, by, bz));
         return it == index.end() ? -1 : it->second;
+    }
+    // The block of voxel (ni, nj, nk), a neighbour of voxel (i, j, k) of block bi.
+    int32_t near(int32_t bi, int64_t i, int64_t j, int64_t k, int64_t ni, int64_t nj, int64_t nk) const {
+        int q = (int)(((ni >> 3) - (i >> 3) + 1) * 9 + ((nj >> 3) - (j >> 3) + 1) * 3 + ((nk >> 3) - (k >> 3) + 1));
+        return blocks[bi].nb[q];
+    }
+    // Set voxel off of block b from a solution.
+    void store(int32_t b, int off, const Result &r, const std::vector<Cell> &cells) {
+        Block &B = blocks[b];
+        B.d[off] = std::sqrt(r.d2);
+        B.cell[off] = r.cell;
+        B.surf[off] = r.surf;
+        for (int a = 0; a < 3; ++a) {
+            B.s[off][a] = (float)r.s[a];
+            B.co[off][a] = r.cell >= 0 ? cells[r.cell].o[a] : 0;
+        }
     }
 };
 
@@ -894,12 +923,9 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             if (!(r.d2 <= guard * guard)) continue;
             int32_t b = band.get(i >> 3, j >> 3, k >> 3, true);
             int off = (int)leaf_offset(i, j, k);
+            band.store(b, off, r, cells);
             Block &B = band.blocks[b];
-            double d = std::sqrt(r.d2);
-            B.d[off] = d;
-            B.cell[off] = r.cell;
-            B.surf[off] = r.surf;
-            for (int a = 0; a < 3; ++a) B.s[off][a] = (float)r.s[a];
+            double d = B.d[off];
             B.st[off] = d < cutoff ? KEPT : FAR;
             if (d < cutoff) front.emplace_back(b, off);
         }
@@ -918,49 +944,61 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             pb.to_input(i, j, k, u);
             int32_t sc[27];
             float ss[27][3];
+            double sp[27][3];  // the points, input index space
             double sd[27];
             uint8_t su[27];
             int ns = 0;
-            bool better = false;
             double own = INF;
             const Block &self = band.blocks[bi];
+            const double tol = 1e-6 * pb.rcell;
             if (only_if_better) {
+                // A repair sweep first only asks whether any neighbour's point is nearer
+                // than the voxel's own, lies on another piece of the surface (the far side
+                // of a medial surface between the two fields), or far from its own.
                 own = self.d[off];
-                if (self.cell[off] >= 0) {
+                const bool has = self.cell[off] >= 0;
+                double po[3] = {0, 0, 0};
+                if (has)
+                    for (int a = 0; a < 3; ++a) po[a] = self.co[off][a] + (double)self.s[off][a];
+                bool better = false;
+                for (int q = 0; q < 27 && !better; ++q) {
+                    if (q == 13) continue;
+                    int64_t ni = i + q / 9 - 1, nj = j + (q / 3) % 3 - 1, nk = k + q % 3 - 1;
+                    int32_t b = band.near(bi, i, j, k, ni, nj, nk);
+                    if (b < 0) continue;
+                    int no = (int)leaf_offset(ni, nj, nk);
+                    const Block &B = band.blocks[b];
+                    if (!(B.st[no] == KEPT || B.st[no] == FAR) || B.cell[no] < 0) continue;
+                    double pnt[3] = {B.co[no][0] + (double)B.s[no][0], B.co[no][1] + (double)B.s[no][1],
+                                     B.co[no][2] + (double)B.s[no][2]};
+                    if (std::sqrt(pb.M.dist2(pnt, u)) < own - tol || B.surf[no] != self.surf[off]) better = true;
+                    if (has && !better) {
+                        double dd = 0.0;
+                        for (int a = 0; a < 3; ++a) dd += (pnt[a] - po[a]) * (pnt[a] - po[a]);
+                        better = dd > 4.0;
+                    }
+                }
+                if (!better) return false;
+                if (has) {
                     sc[0] = self.cell[off];
                     su[0] = self.surf[off];
-                    for (int a = 0; a < 3; ++a) ss[0][a] = self.s[off][a];
+                    for (int a = 0; a < 3; ++a) {
+                        ss[0][a] = self.s[off][a];
+                        sp[0][a] = po[a];
+                    }
                     sd[0] = own * own;
                     ns = 1;
                 }
             }
-            const double tol = 1e-6 * pb.rcell;
             for (int q = 0; q < 27; ++q) {
                 if (q == 13) continue;
                 int64_t ni = i + q / 9 - 1, nj = j + (q / 3) % 3 - 1, nk = k + q % 3 - 1;
-                int32_t b = ((ni >> 3) == (i >> 3) && (nj >> 3) == (j >> 3) && (nk >> 3) == (k >> 3))
-                                ? bi
-                                : band.find(ni >> 3, nj >> 3, nk >> 3);
+                int32_t b = band.near(bi, i, j, k, ni, nj, nk);
                 if (b < 0) continue;
                 int no = (int)leaf_offset(ni, nj, nk);
                 const Block &B = band.blocks[b];
                 if (!(B.st[no] == KEPT || B.st[no] == FAR) || B.cell[no] < 0) continue;
                 int32_t ci = B.cell[no];
-                const Cell &c = cells[ci];
-                double pnt[3] = {c.o[0] + (double)B.s[no][0], c.o[1] + (double)B.s[no][1], c.o[2] + (double)B.s[no][2]};
-                double d2 = pb.M.dist2(pnt, u);
-                // A neighbour nearer through its point, or on another piece of the
-                // surface (the far side of a medial surface between the two fields).
-                if (std::sqrt(d2) < own - tol || (only_if_better && B.surf[no] != self.surf[off])) better = true;
-                if (only_if_better && self.cell[off] >= 0 && !better) {
-                    const Cell &co = cells[self.cell[off]];
-                    double dd = 0.0;
-                    for (int a = 0; a < 3; ++a) {
-                        double e = pnt[a] - (co.o[a] + (double)self.s[off][a]);
-                        dd += e * e;
-                    }
-                    better = dd > 4.0;
-                }
                 bool dup = false;
                 for (int t = 0; t < ns; ++t)
                     if (sc[t] == ci) {
@@ -968,32 +1006,33 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                         break;
                     }
                 if (dup) continue;
+                for (int a = 0; a < 3; ++a) sp[ns][a] = B.co[no][a] + (double)B.s[no][a];
+                sd[ns] = pb.M.dist2(sp[ns], u);
                 sc[ns] = ci;
                 su[ns] = B.surf[no];
                 for (int a = 0; a < 3; ++a) ss[ns][a] = B.s[no][a];
-                sd[ns] = d2;
                 ++ns;
             }
-            if (only_if_better && !better) return false;
             // Nearest neighbour closest points first.
             for (int a = 1; a < ns; ++a)
                 for (int b2 = a; b2 > 0 && sd[b2] < sd[b2 - 1]; --b2) {
                     std::swap(sd[b2], sd[b2 - 1]);
                     std::swap(sc[b2], sc[b2 - 1]);
                     std::swap(su[b2], su[b2 - 1]);
-                    for (int t = 0; t < 3; ++t) std::swap(ss[b2][t], ss[b2 - 1][t]);
+                    for (int t = 0; t < 3; ++t) {
+                        std::swap(ss[b2][t], ss[b2 - 1][t]);
+                        std::swap(sp[b2][t], sp[b2 - 1][t]);
+                    }
                 }
             // Walk from the nearest, and from others only where they lie on another sheet of
             // the surface (more than two cells from every start taken): neighbours on one
             // sheet lead to the same closest point, so one walk finds it.
             int nk = 0;
             for (int a = 0; a < ns; ++a) {
-                const Cell &ca = cells[sc[a]];
-                double pa[3] = {ca.o[0] + (double)ss[a][0], ca.o[1] + (double)ss[a][1], ca.o[2] + (double)ss[a][2]};
+                const double *pa = sp[a];
                 bool near = false;
                 for (int t = 0; t < nk && !near; ++t) {
-                    const Cell &ct = cells[sc[t]];
-                    double pt[3] = {ct.o[0] + (double)ss[t][0], ct.o[1] + (double)ss[t][1], ct.o[2] + (double)ss[t][2]};
+                    const double *pt = sp[t];
                     double dd = 0.0;
                     for (int q = 0; q < 3; ++q) dd += (pa[q] - pt[q]) * (pa[q] - pt[q]);
                     near = dd < 4.0 && su[t] == su[a];
@@ -1003,7 +1042,10 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                     sc[nk] = sc[a];
                     su[nk] = su[a];
                     sd[nk] = sd[a];
-                    for (int t = 0; t < 3; ++t) ss[nk][t] = ss[a][t];
+                    for (int t = 0; t < 3; ++t) {
+                        ss[nk][t] = ss[a][t];
+                        sp[nk][t] = sp[a][t];
+                    }
                 }
                 ++nk;
             }
@@ -1022,9 +1064,8 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 for (int q = 0; q < 27; ++q) {
                     if (q == 13) continue;
                     int64_t ni = i + q / 9 - 1, nj = j + (q / 3) % 3 - 1, nk = k + q % 3 - 1;
-                    int32_t b = ((ni >> 3) == (i >> 3) && (nj >> 3) == (j >> 3) && (nk >> 3) == (k >> 3))
-                                    ? fv.first
-                                    : band.get(ni >> 3, nj >> 3, nk >> 3, true);
+                    int32_t b = band.near(fv.first, i, j, k, ni, nj, nk);
+                    if (b < 0) b = band.get(ni >> 3, nj >> 3, nk >> 3, true);
                     int off = (int)leaf_offset(ni, nj, nk);
                     uint8_t &st = band.blocks[b].st[off];
                     if (st == UNKNOWN) {
@@ -1039,14 +1080,10 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             for (int64_t p = 0; p < np; ++p) compute(pending[p].first, pending[p].second, false, res[p]);
             front.clear();
             for (int64_t p = 0; p < np; ++p) {
-                Block &B = band.blocks[pending[p].first];
                 int off = pending[p].second;
-                const Result &r = res[p];
-                double d = std::sqrt(r.d2);
-                B.d[off] = d;
-                B.cell[off] = r.cell;
-                B.surf[off] = r.surf;
-                for (int a = 0; a < 3; ++a) B.s[off][a] = (float)r.s[a];
+                band.store(pending[p].first, off, res[p], cells);
+                Block &B = band.blocks[pending[p].first];
+                double d = B.d[off];
                 if (d < cutoff) {
                     B.st[off] = KEPT;
                     front.emplace_back(pending[p].first, off);
@@ -1074,7 +1111,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                         k = unpack(key, 2) * 8 + (tv.second & 7);
                 for (int q = 0; q < 27; ++q) {
                     int64_t ni = i + q / 9 - 1, nj = j + (q / 3) % 3 - 1, nk = k + q % 3 - 1;
-                    int32_t b = band.find(ni >> 3, nj >> 3, nk >> 3);
+                    int32_t b = band.near(tv.first, i, j, k, ni, nj, nk);
                     if (b < 0) continue;
                     int off = (int)leaf_offset(ni, nj, nk);
                     uint8_t &st = band.blocks[b].st[off];
@@ -1096,14 +1133,10 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         for (int64_t p = 0; p < np; ++p) {
             if (!changed[p]) continue;
             ++nchanged;
-            Block &B = band.blocks[pending[p].first];
             int off = pending[p].second;
-            const Result &r = res[p];
-            double d = std::sqrt(r.d2);
-            B.d[off] = d;
-            B.cell[off] = r.cell;
-            B.surf[off] = r.surf;
-            for (int a = 0; a < 3; ++a) B.s[off][a] = (float)r.s[a];
+            band.store(pending[p].first, off, res[p], cells);
+            Block &B = band.blocks[pending[p].first];
+            double d = B.d[off];
             if (d < cutoff && B.st[off] == FAR) front.emplace_back(pending[p].first, off);
             B.st[off] = d < cutoff ? KEPT : FAR;
             touched.emplace_back(pending[p].first, off);
