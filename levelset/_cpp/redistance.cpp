@@ -289,6 +289,10 @@ struct Problem {
     int nfields, op;
     double sig[2];  // feasibility: a point on field k's zero set needs sig[k] * P_other >= 0
     double rcell;   // world radius of a cell around its centre
+    // Squared distance (input index units) beyond which two neighbouring voxels' closest
+    // points lie on different sheets of the surface: two output voxels, at least two cells.
+    double sheet2;
+    bool diagonal;  // the metric has no off-diagonal terms (axis-aligned input grid)
     double cutoff;  // world half-width of the output band
 
     int64_t find(int64_t i, int64_t j, int64_t k) const {
@@ -459,6 +463,36 @@ bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double
     for (int k = 0; k < pb.nfields; ++k) {
         for (int q = 0; q < 8; ++q) v[q] = c.v[k][q];
         P[k].set(v);
+    }
+    if (pb.diagonal) {
+        // A sharper bound (axis-aligned metrics): q, the nearest point of the cell's box,
+        // is xs clamped, and every point p of the box has |xs - p|^2 >= |xs - q|^2 +
+        // |q - p|^2 (projection onto a convex set); a zero p of P_k is at least
+        // |P_k(q)| / L_k from q, L_k bounding |grad P_k| over the box (each partial
+        // derivative is multilinear in the others, so its extremes are edge differences).
+        double q[3], b2 = 0.0;
+        for (int a = 0; a < 3; ++a) {
+            q[a] = std::min(1.0, std::max(0.0, xs[a]));
+            b2 += pb.M.G[a * 4] * (xs[a] - q[a]) * (xs[a] - q[a]);
+        }
+        double lb2 = INF;
+        for (int k = 0; k < pb.nfields; ++k) {
+            if (!(c.cross & (1 << k))) continue;
+            const float *w = c.v[k];
+            double m[3] = {0, 0, 0};
+            for (int e = 0; e < 4; ++e) {
+                // corner index a*4 + b*2 + c: x-edges pair e with e + 4, y-edges ..., z-edges ...
+                int ex = e, ey = (e & 1) | ((e & 2) << 1), ez = e << 1;
+                m[0] = std::max(m[0], std::fabs((double)w[ex + 4] - w[ex]));
+                m[1] = std::max(m[1], std::fabs((double)w[ey + 2] - w[ey]));
+                m[2] = std::max(m[2], std::fabs((double)w[ez + 1] - w[ez]));
+            }
+            double L2 = m[0] * m[0] / pb.M.G[0] + m[1] * m[1] / pb.M.G[4] + m[2] * m[2] / pb.M.G[8];
+            double pq = P[k].val(q);
+            lb2 = std::min(lb2, L2 > 0.0 ? pq * pq / L2 : 0.0);
+        }
+        // (a little slack for the rounding of the bound itself)
+        if ((b2 + lb2) * (1.0 - 1e-9) >= best.d2) return false;
     }
     Result r;
     r.d2 = best.d2;
@@ -751,6 +785,14 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             rc = std::max(rc, std::sqrt(pb.M.dist2(a, z)));
         }
         pb.rcell = rc * (1.0 + 1e-12);
+        // Neighbouring output voxels are one output step apart, so on one sheet their
+        // closest points are too: on a coarser output that is several input cells.
+        double step = 1.0;
+        for (int c = 0; c < 3; ++c)
+            step = std::max(step, std::sqrt(pb.Lm[c] * pb.Lm[c] + pb.Lm[3 + c] * pb.Lm[3 + c] + pb.Lm[6 + c] * pb.Lm[6 + c]));
+        pb.sheet2 = 4.0 * step * step;
+        pb.diagonal = pb.M.G[1] == 0.0 && pb.M.G[2] == 0.0 && pb.M.G[5] == 0.0 && pb.M.G[3] == 0.0 &&
+                      pb.M.G[6] == 0.0 && pb.M.G[7] == 0.0;
     }
     // Output index -> world, and world -> output index (for the seeds' boxes).
     double oinv[9];
@@ -975,7 +1017,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                     if (has && !better) {
                         double dd = 0.0;
                         for (int a = 0; a < 3; ++a) dd += (pnt[a] - po[a]) * (pnt[a] - po[a]);
-                        better = dd > 4.0;
+                        better = dd > pb.sheet2;
                     }
                 }
                 if (!better) return false;
@@ -1035,7 +1077,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                     const double *pt = sp[t];
                     double dd = 0.0;
                     for (int q = 0; q < 3; ++q) dd += (pa[q] - pt[q]) * (pa[q] - pt[q]);
-                    near = dd < 4.0 && su[t] == su[a];
+                    near = dd < pb.sheet2 && su[t] == su[a];
                 }
                 if (near) continue;
                 if (nk != a) {
