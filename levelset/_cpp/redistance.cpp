@@ -450,6 +450,40 @@ bool edge_points(const Problem &pb, const Cell &cell, const Poly *P, int k0, con
     return any;
 }
 
+// A lower bound on the squared distance from xs (the cell's local coordinates) to the
+// cell's piece of the zero set, for axis-aligned metrics (pb.diagonal).
+double bound2(const Problem &pb, const Cell &c, const Poly *P, const double *xs) {
+    // A sharper bound (axis-aligned metrics): q, the nearest point of the cell's box,
+    // is xs clamped, and every point p of the box has |xs - p|^2 >= |xs - q|^2 +
+    // |q - p|^2 (projection onto a convex set); a zero p of P_k is at least
+    // |P_k(q)| / L_k from q, L_k bounding |grad P_k| over the box (each partial
+    // derivative is multilinear in the others, so its extremes are edge differences).
+    double q[3], b2 = 0.0;
+    for (int a = 0; a < 3; ++a) {
+        q[a] = std::min(1.0, std::max(0.0, xs[a]));
+        b2 += pb.M.G[a * 4] * (xs[a] - q[a]) * (xs[a] - q[a]);
+    }
+    double lb2 = INF;
+    for (int k = 0; k < pb.nfields; ++k) {
+        if (!(c.cross & (1 << k))) continue;
+        const float *w = c.v[k];
+        double m[3] = {0, 0, 0};
+        for (int e = 0; e < 4; ++e) {
+            // corners a*4 + b*2 + c: the x-edges join e and e + 4, y-edges ey and ey + 2,
+            // z-edges ez and ez + 1
+            int ex = e, ey = (e & 1) | ((e & 2) << 1), ez = e << 1;
+            m[0] = std::max(m[0], std::fabs((double)w[ex + 4] - w[ex]));
+            m[1] = std::max(m[1], std::fabs((double)w[ey + 2] - w[ey]));
+            m[2] = std::max(m[2], std::fabs((double)w[ez + 1] - w[ez]));
+        }
+        double L2 = m[0] * m[0] / pb.M.G[0] + m[1] * m[1] / pb.M.G[4] + m[2] * m[2] / pb.M.G[8];
+        double pq = P[k].val(q);
+        lb2 = std::min(lb2, L2 > 0.0 ? pq * pq / L2 : 0.0);
+    }
+    // (a little slack for the rounding of the bound itself)
+    return (b2 + lb2) * (1.0 - 1e-9);
+}
+
 // Best point of cell ci for input-index point u; updates best, returns whether it improved.
 bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double *u, Result &best) {
     const Cell &c = (*pb.cells)[ci];
@@ -464,36 +498,7 @@ bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double
         for (int q = 0; q < 8; ++q) v[q] = c.v[k][q];
         P[k].set(v);
     }
-    if (pb.diagonal) {
-        // A sharper bound (axis-aligned metrics): q, the nearest point of the cell's box,
-        // is xs clamped, and every point p of the box has |xs - p|^2 >= |xs - q|^2 +
-        // |q - p|^2 (projection onto a convex set); a zero p of P_k is at least
-        // |P_k(q)| / L_k from q, L_k bounding |grad P_k| over the box (each partial
-        // derivative is multilinear in the others, so its extremes are edge differences).
-        double q[3], b2 = 0.0;
-        for (int a = 0; a < 3; ++a) {
-            q[a] = std::min(1.0, std::max(0.0, xs[a]));
-            b2 += pb.M.G[a * 4] * (xs[a] - q[a]) * (xs[a] - q[a]);
-        }
-        double lb2 = INF;
-        for (int k = 0; k < pb.nfields; ++k) {
-            if (!(c.cross & (1 << k))) continue;
-            const float *w = c.v[k];
-            double m[3] = {0, 0, 0};
-            for (int e = 0; e < 4; ++e) {
-                // corner index a*4 + b*2 + c: x-edges pair e with e + 4, y-edges ..., z-edges ...
-                int ex = e, ey = (e & 1) | ((e & 2) << 1), ez = e << 1;
-                m[0] = std::max(m[0], std::fabs((double)w[ex + 4] - w[ex]));
-                m[1] = std::max(m[1], std::fabs((double)w[ey + 2] - w[ey]));
-                m[2] = std::max(m[2], std::fabs((double)w[ez + 1] - w[ez]));
-            }
-            double L2 = m[0] * m[0] / pb.M.G[0] + m[1] * m[1] / pb.M.G[4] + m[2] * m[2] / pb.M.G[8];
-            double pq = P[k].val(q);
-            lb2 = std::min(lb2, L2 > 0.0 ? pq * pq / L2 : 0.0);
-        }
-        // (a little slack for the rounding of the bound itself)
-        if ((b2 + lb2) * (1.0 - 1e-9) >= best.d2) return false;
-    }
+    if (pb.diagonal && bound2(pb, c, P, xs) >= best.d2) return false;
     Result r;
     r.d2 = best.d2;
     bool any = false;
@@ -940,13 +945,25 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             double u[3];
             pb.to_input(unpack(key, 0), unpack(key, 1), unpack(key, 2), u);
             Result best;
-            // Nearest cells first, so the pruning bites.
+            // Nearest cells first (by the lower bound where there is one), so the pruning
+            // bites: the cell of the closest point usually comes first.
             int64_t n = starts[g + 1] - starts[g];
             std::vector<std::pair<double, int32_t>> order(n);
             for (int64_t q = 0; q < n; ++q) {
                 const Cell &c = cells[pairs[starts[g] + q].second];
                 double ctr[3] = {c.o[0] + 0.5, c.o[1] + 0.5, c.o[2] + 0.5};
-                order[q] = {pb.M.dist2(ctr, u), pairs[starts[g] + q].second};
+                double key = pb.M.dist2(ctr, u);
+                if (pb.diagonal) {
+                    Poly P[2];
+                    double v[8];
+                    for (int k = 0; k < pb.nfields; ++k) {
+                        for (int t = 0; t < 8; ++t) v[t] = c.v[k][t];
+                        P[k].set(v);
+                    }
+                    double xs[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
+                    key = bound2(pb, c, P, xs);
+                }
+                order[q] = {key, pairs[starts[g] + q].second};
             }
             std::sort(order.begin(), order.end());
             for (auto &oc : order) {
