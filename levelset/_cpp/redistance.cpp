@@ -126,6 +126,36 @@ bool gauss(double K[5][5], double *r, int n) {
     return true;
 }
 
+// The KKT system of one constraint in three free coordinates, [A g; g^T 0] x = r (K, r
+// as gauss takes them), by its Schur complement: A^-1 by cofactors (A symmetric), then the
+// multiplier step. False where A is near singular: gauss, which pivots, takes over.
+bool kkt_one(const double K[5][5], double *r) {
+    const double a = K[0][0], b = K[0][1], c = K[0][2], d = K[1][1], e = K[1][2], f = K[2][2];
+    const double c00 = d * f - e * e, c01 = c * e - b * f, c02 = b * e - c * d;
+    const double c11 = a * f - c * c, c12 = b * c - a * e, c22 = a * d - b * b;
+    const double det = a * c00 + b * c01 + c * c02;
+    double amax = 0.0;
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) amax = std::max(amax, std::fabs(K[i][j]));
+    if (!(std::fabs(det) > 1e-8 * amax * amax * amax)) return false;
+    const double g[3] = {K[0][3], K[1][3], K[2][3]}, v[3] = {r[0], r[1], r[2]};
+    // y = A^-1 v, z = A^-1 g (times det)
+    const double y[3] = {c00 * v[0] + c01 * v[1] + c02 * v[2], c01 * v[0] + c11 * v[1] + c12 * v[2],
+                         c02 * v[0] + c12 * v[1] + c22 * v[2]};
+    const double z[3] = {c00 * g[0] + c01 * g[1] + c02 * g[2], c01 * g[0] + c11 * g[1] + c12 * g[2],
+                         c02 * g[0] + c12 * g[1] + c22 * g[2]};
+    const double gz = g[0] * z[0] + g[1] * z[1] + g[2] * z[2], gy = g[0] * y[0] + g[1] * y[1] + g[2] * y[2];
+    const double gg = g[0] * g[0] + g[1] * g[1] + g[2] * g[2];
+    if (!(std::fabs(gz) > 1e-8 * gg * std::fabs(det) / (amax + 1e-300))) return false;
+    // g.x = -P (r[3]):  g.(y - z l)/det = r[3]  ->  l = (gy - det r[3]) / gz
+    const double l = (gy - det * r[3]) / gz;
+    for (int i = 0; i < 3; ++i) r[i] = (y[i] - z[i] * l) / det;
+    r[3] = l;
+    for (int i = 0; i < 4; ++i)
+        if (!std::isfinite(r[i])) return false;
+    return true;
+}
+
 struct Metric {
     double G[9];
     double dist2(const double *a, const double *b) const {
@@ -236,7 +266,7 @@ Status newton(const Poly *const *eq, int neq, const bool *fixed, double *s, cons
                 rhs[i] = -v;
             }
             for (int k = 0; k < neq; ++k) rhs[nf + k] = -P[k];
-            if (!gauss(K, rhs, n)) return FAIL;
+            if (!(nf == 3 && neq == 1 && kkt_one(K, rhs)) && !gauss(K, rhs, n)) return FAIL;
             for (int i = 0; i < nf; ++i) ds[i] = rhs[i];
             for (int k = 0; k < neq; ++k) dl[k] = rhs[nf + k];
         }
