@@ -974,7 +974,10 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             int64_t key = pairs[starts[g]].first;
             double u[3];
             pb.to_input(unpack(key, 0), unpack(key, 1), unpack(key, 2), u);
+            // Only a seed within the guard is kept, so no cell needs solving that cannot
+            // come nearer (the bounds prune those, and nothing farther is recorded).
             Result best;
+            best.d2 = guard * guard;
             // Nearest cells first (by the lower bound where there is one), so the pruning
             // bites: the cell of the closest point usually comes first.
             int64_t n = starts[g + 1] - starts[g];
@@ -1009,7 +1012,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             const Result &r = seed[g];
             int64_t key = pairs[starts[g]].first;
             int64_t i = unpack(key, 0), j = unpack(key, 1), k = unpack(key, 2);
-            if (!(r.d2 <= guard * guard)) continue;
+            if (r.cell < 0 || !(r.d2 <= guard * guard)) continue;
             int32_t b = band.get(i >> 3, j >> 3, k >> 3, true);
             int off = (int)leaf_offset(i, j, k);
             band.store(b, off, r, cells);
