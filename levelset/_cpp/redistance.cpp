@@ -22,6 +22,10 @@
 // method", SIAM J. Sci. Comput. 23(1), 2001, section 3, and OpenVDB's primitive-index
 // propagation in mesh-to-volume). The band grows layer by layer until no voxel is nearer
 // than the cut-off, so it is complete: every voxel within the half-width is reached.
+// A cell is skipped only where a lower bound on its distance already exceeds the best found:
+// its bounding sphere, and on axis-aligned grids the nearest point q of its box with
+// |P(q)| / max|grad P| (the gradient's bound from the corner values' edge differences), so
+// pruning never changes a result. A seed looks only for points within the guard that keeps it.
 //
 // Two fields (CSG): the zero set of min(Fa, Fb), max(Fa, Fb) or max(Fa, -Fb) is the part
 // of Za where Fb has the right sign, the part of Zb where Fa has, and their intersection
