@@ -22,6 +22,10 @@
 // method", SIAM J. Sci. Comput. 23(1), 2001, section 3, and OpenVDB's primitive-index
 // propagation in mesh-to-volume). The band grows layer by layer until no voxel is nearer
 // than the cut-off, so it is complete: every voxel within the half-width is reached.
+// A cell is skipped only where a lower bound on its distance already exceeds the best found:
+// its bounding sphere, and on axis-aligned grids the nearest point q of its box with
+// |P(q)| / max|grad P| (the gradient's bound from the corner values' edge differences), so
+// pruning never changes a result. A seed looks only for points within the guard that keeps it.
 //
 // Two fields (CSG): the zero set of min(Fa, Fb), max(Fa, Fb) or max(Fa, -Fb) is the part
 // of Za where Fb has the right sign, the part of Zb where Fa has, and their intersection
@@ -126,6 +130,36 @@ bool gauss(double K[5][5], double *r, int n) {
     return true;
 }
 
+// The KKT system of one constraint in three free coordinates, [A g; g^T 0] x = r (K, r
+// as gauss takes them), by its Schur complement: A^-1 by cofactors (A symmetric), then the
+// multiplier step. False where A is near singular: gauss, which pivots, takes over.
+bool kkt_one(const double K[5][5], double *r) {
+    const double a = K[0][0], b = K[0][1], c = K[0][2], d = K[1][1], e = K[1][2], f = K[2][2];
+    const double c00 = d * f - e * e, c01 = c * e - b * f, c02 = b * e - c * d;
+    const double c11 = a * f - c * c, c12 = b * c - a * e, c22 = a * d - b * b;
+    const double det = a * c00 + b * c01 + c * c02;
+    double amax = 0.0;
+    for (int i = 0; i < 3; ++i)
+        for (int j = 0; j < 3; ++j) amax = std::max(amax, std::fabs(K[i][j]));
+    if (!(std::fabs(det) > 1e-8 * amax * amax * amax)) return false;
+    const double g[3] = {K[0][3], K[1][3], K[2][3]}, v[3] = {r[0], r[1], r[2]};
+    // y = A^-1 v, z = A^-1 g (times det)
+    const double y[3] = {c00 * v[0] + c01 * v[1] + c02 * v[2], c01 * v[0] + c11 * v[1] + c12 * v[2],
+                         c02 * v[0] + c12 * v[1] + c22 * v[2]};
+    const double z[3] = {c00 * g[0] + c01 * g[1] + c02 * g[2], c01 * g[0] + c11 * g[1] + c12 * g[2],
+                         c02 * g[0] + c12 * g[1] + c22 * g[2]};
+    const double gz = g[0] * z[0] + g[1] * z[1] + g[2] * z[2], gy = g[0] * y[0] + g[1] * y[1] + g[2] * y[2];
+    const double gg = g[0] * g[0] + g[1] * g[1] + g[2] * g[2];
+    if (!(std::fabs(gz) > 1e-8 * gg * std::fabs(det) / (amax + 1e-300))) return false;
+    // g.x = -P (r[3]):  g.(y - z l)/det = r[3]  ->  l = (gy - det r[3]) / gz
+    const double l = (gy - det * r[3]) / gz;
+    for (int i = 0; i < 3; ++i) r[i] = (y[i] - z[i] * l) / det;
+    r[3] = l;
+    for (int i = 0; i < 4; ++i)
+        if (!std::isfinite(r[i])) return false;
+    return true;
+}
+
 struct Metric {
     double G[9];
     double dist2(const double *a, const double *b) const {
@@ -145,7 +179,7 @@ Status newton(const Poly *const *eq, int neq, const bool *fixed, double *s, cons
         if (!fixed[a]) fi[nf++] = a;
     if (nf < neq || nf == 0) return FAIL;
     double lam[2] = {0.0, 0.0};
-    bool have_lam = false;
+    bool have_lam = false, on_surface = false;
     int nudges = 0;
     const int maxit = 40;
     for (int it = 0; it < maxit; ++it) {
@@ -157,7 +191,12 @@ Status newton(const Poly *const *eq, int neq, const bool *fixed, double *s, cons
         double ds[3] = {0, 0, 0}, dl[2] = {0, 0};
         // The first steps only move onto the constraints (minimum-norm Gauss-Newton), so
         // the Lagrangian iteration starts on the surface, where it converges quadratically.
-        bool project_only = (nf == neq) || it < 2;
+        // A start already on the constraints (a neighbour's closest point) needs none.
+        if (it == 0) {
+            on_surface = true;
+            for (int q = 0; q < neq; ++q) on_surface = on_surface && std::fabs(P[q]) <= 1e-7 * eq[q]->scale();
+        }
+        bool project_only = (nf == neq) || (it < 2 && !on_surface);
         if (project_only) {
             if (neq == 1) {
                 double gg = 0.0;
@@ -231,7 +270,7 @@ Status newton(const Poly *const *eq, int neq, const bool *fixed, double *s, cons
                 rhs[i] = -v;
             }
             for (int k = 0; k < neq; ++k) rhs[nf + k] = -P[k];
-            if (!gauss(K, rhs, n)) return FAIL;
+            if (!(nf == 3 && neq == 1 && kkt_one(K, rhs)) && !gauss(K, rhs, n)) return FAIL;
             for (int i = 0; i < nf; ++i) ds[i] = rhs[i];
             for (int k = 0; k < neq; ++k) dl[k] = rhs[nf + k];
         }
@@ -284,6 +323,10 @@ struct Problem {
     int nfields, op;
     double sig[2];  // feasibility: a point on field k's zero set needs sig[k] * P_other >= 0
     double rcell;   // world radius of a cell around its centre
+    // Squared distance (input index units) beyond which two neighbouring voxels' closest
+    // points lie on different sheets of the surface: two output voxels, at least two cells.
+    double sheet2;
+    bool diagonal;  // the metric has no off-diagonal terms (axis-aligned input grid)
     double cutoff;  // world half-width of the output band
 
     int64_t find(int64_t i, int64_t j, int64_t k) const {
@@ -441,6 +484,40 @@ bool edge_points(const Problem &pb, const Cell &cell, const Poly *P, int k0, con
     return any;
 }
 
+// A lower bound on the squared distance from xs (the cell's local coordinates) to the
+// cell's piece of the zero set, for axis-aligned metrics (pb.diagonal).
+double bound2(const Problem &pb, const Cell &c, const Poly *P, const double *xs) {
+    // A sharper bound (axis-aligned metrics): q, the nearest point of the cell's box,
+    // is xs clamped, and every point p of the box has |xs - p|^2 >= |xs - q|^2 +
+    // |q - p|^2 (projection onto a convex set); a zero p of P_k is at least
+    // |P_k(q)| / L_k from q, L_k bounding |grad P_k| over the box (each partial
+    // derivative is multilinear in the others, so its extremes are edge differences).
+    double q[3], b2 = 0.0;
+    for (int a = 0; a < 3; ++a) {
+        q[a] = std::min(1.0, std::max(0.0, xs[a]));
+        b2 += pb.M.G[a * 4] * (xs[a] - q[a]) * (xs[a] - q[a]);
+    }
+    double lb2 = INF;
+    for (int k = 0; k < pb.nfields; ++k) {
+        if (!(c.cross & (1 << k))) continue;
+        const float *w = c.v[k];
+        double m[3] = {0, 0, 0};
+        for (int e = 0; e < 4; ++e) {
+            // corners a*4 + b*2 + c: the x-edges join e and e + 4, y-edges ey and ey + 2,
+            // z-edges ez and ez + 1
+            int ex = e, ey = (e & 1) | ((e & 2) << 1), ez = e << 1;
+            m[0] = std::max(m[0], std::fabs((double)w[ex + 4] - w[ex]));
+            m[1] = std::max(m[1], std::fabs((double)w[ey + 2] - w[ey]));
+            m[2] = std::max(m[2], std::fabs((double)w[ez + 1] - w[ez]));
+        }
+        double L2 = m[0] * m[0] / pb.M.G[0] + m[1] * m[1] / pb.M.G[4] + m[2] * m[2] / pb.M.G[8];
+        double pq = P[k].val(q);
+        lb2 = std::min(lb2, L2 > 0.0 ? pq * pq / L2 : 0.0);
+    }
+    // (a little slack for the rounding of the bound itself)
+    return (b2 + lb2) * (1.0 - 1e-9);
+}
+
 // Best point of cell ci for input-index point u; updates best, returns whether it improved.
 bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double *u, Result &best) {
     const Cell &c = (*pb.cells)[ci];
@@ -455,6 +532,7 @@ bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double
         for (int q = 0; q < 8; ++q) v[q] = c.v[k][q];
         P[k].set(v);
     }
+    if (pb.diagonal && bound2(pb, c, P, xs) >= best.d2) return false;
     Result r;
     r.d2 = best.d2;
     bool any = false;
@@ -584,9 +662,11 @@ enum : uint8_t { UNKNOWN = 0, KEPT = 1, FAR = 2, PENDING = 3 };
 struct Block {
     double d[512];
     int32_t cell[512];
+    int32_t co[512][3];  // the origin of `cell` (so neighbours' points need no cell lookup)
     float s[512][3];
     uint8_t st[512];
     uint8_t surf[512];
+    int32_t nb[27];  // the 26 neighbouring blocks and itself (13), -1 where none yet
 };
 
 struct Band {
@@ -605,11 +685,33 @@ struct Band {
         std::fill(b.cell, b.cell + 512, -1);
         index.emplace(key, id);
         keys.push_back(key);
+        // Link the neighbours both ways, so the sweeps find them without hashing.
+        for (int q = 0; q < 27; ++q) {
+            int32_t n = q == 13 ? id : find(bx + q / 9 - 1, by + (q / 3) % 3 - 1, bz + q % 3 - 1);
+            blocks[id].nb[q] = n;
+            if (n >= 0) blocks[n].nb[26 - q] = id;
+        }
         return id;
     }
     int32_t find(int64_t bx, int64_t by, int64_t bz) const {
         auto it = index.find(pack_key(bx, by, bz));
         return it == index.end() ? -1 : it->second;
+    }
+    // The block of voxel (ni, nj, nk), a neighbour of voxel (i, j, k) of block bi.
+    int32_t near(int32_t bi, int64_t i, int64_t j, int64_t k, int64_t ni, int64_t nj, int64_t nk) const {
+        int q = (int)(((ni >> 3) - (i >> 3) + 1) * 9 + ((nj >> 3) - (j >> 3) + 1) * 3 + ((nk >> 3) - (k >> 3) + 1));
+        return blocks[bi].nb[q];
+    }
+    // Set voxel off of block b from a solution.
+    void store(int32_t b, int off, const Result &r, const std::vector<Cell> &cells) {
+        Block &B = blocks[b];
+        B.d[off] = std::sqrt(r.d2);
+        B.cell[off] = r.cell;
+        B.surf[off] = r.surf;
+        for (int a = 0; a < 3; ++a) {
+            B.s[off][a] = (float)r.s[a];
+            B.co[off][a] = r.cell >= 0 ? cells[r.cell].o[a] : 0;
+        }
     }
 };
 
@@ -644,6 +746,25 @@ double sample(const View &g, const double *u) {
     double c10 = v[4] * (1 - z) + v[5] * z, c11 = v[6] * (1 - z) + v[7] * z;
     double c0 = c00 * (1 - y) + c01 * y, c1 = c10 * (1 - y) + c11 * y;
     return c0 * (1 - x) + c1 * x;
+}
+
+// Values of the voxels [x0, x0 + n) x [y0, y0 + n) x [z0, z0 + n) of g into out (row-major, z
+// fastest), each 8^3 block looked up once: the same values as g.value at each voxel.
+void gather(const View &g, int64_t x0, int64_t y0, int64_t z0, int n, double *out) {
+    for (int64_t bx = x0 >> 3; bx <= (x0 + n - 1) >> 3; ++bx)
+        for (int64_t by = y0 >> 3; by <= (y0 + n - 1) >> 3; ++by)
+            for (int64_t bz = z0 >> 3; bz <= (z0 + n - 1) >> 3; ++bz) {
+                const int64_t code = g.block_code(bx, by, bz);
+                const int64_t i0 = std::max(x0, bx * 8), i1 = std::min(x0 + n, bx * 8 + 8);
+                const int64_t j0 = std::max(y0, by * 8), j1 = std::min(y0 + n, by * 8 + 8);
+                const int64_t k0 = std::max(z0, bz * 8), k1 = std::min(z0 + n, bz * 8 + 8);
+                // A block without a leaf is one value (its tile's, or the background).
+                const double c = code >= 0 ? 0.0 : g.constant(code, bx * 8, by * 8, bz * 8);
+                for (int64_t i = i0; i < i1; ++i)
+                    for (int64_t j = j0; j < j1; ++j)
+                        for (int64_t k = k0; k < k1; ++k)
+                            out[((i - x0) * n + (j - y0)) * n + (k - z0)] = code >= 0 ? g.leaf(code, i, j, k) : c;
+            }
 }
 
 View make_view(const In<int64_t> &keys, const In<float> &values, const In<int64_t> &t1k, const In<double> &t1v,
@@ -703,6 +824,14 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             rc = std::max(rc, std::sqrt(pb.M.dist2(a, z)));
         }
         pb.rcell = rc * (1.0 + 1e-12);
+        // Neighbouring output voxels are one output step apart, so on one sheet their
+        // closest points are too: on a coarser output that is several input cells.
+        double step = 1.0;
+        for (int c = 0; c < 3; ++c)
+            step = std::max(step, std::sqrt(pb.Lm[c] * pb.Lm[c] + pb.Lm[3 + c] * pb.Lm[3 + c] + pb.Lm[6 + c] * pb.Lm[6 + c]));
+        pb.sheet2 = 4.0 * step * step;
+        pb.diagonal = pb.M.G[1] == 0.0 && pb.M.G[2] == 0.0 && pb.M.G[5] == 0.0 && pb.M.G[3] == 0.0 &&
+                      pb.M.G[6] == 0.0 && pb.M.G[7] == 0.0;
     }
     // Output index -> world, and world -> output index (for the seeds' boxes).
     double oinv[9];
@@ -735,23 +864,36 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 auto &out = found[omp_get_thread_num()];
                 int64_t key = g.keys[n];
                 int64_t ox = unpack(key, 0) * 8, oy = unpack(key, 1) * 8, oz = unpack(key, 2) * 8;
-                for (int64_t i = ox - 1; i < ox + 8; ++i)
-                    for (int64_t j = oy - 1; j < oy + 8; ++j)
-                        for (int64_t k = oz - 1; k < oz + 8; ++k) {
-                            bool lower = i < ox || j < oy || k < oz;
-                            // A cell below the leaf is owned by this leaf only when its
-                            // own minimum corner has no leaf of this field.
-                            if (lower && search_key(g.keys, g.n_leaves, pack_key(i >> 3, j >> 3, k >> 3)) >= 0)
-                                continue;
+                // The corner values of the leaf's cells (voxels ox-1 .. ox+8 of each field),
+                // each 8^3 block looked up once, not each corner.
+                double box[2][10][10][10];
+                for (int ff = 0; ff < nfields; ++ff) {
+                    gather(F[ff], ox - 1, oy - 1, oz - 1, 10, &box[ff][0][0][0]);
+                    for (double *v = &box[ff][0][0][0]; v < &box[ff][0][0][0] + 1000; ++v) {
+                        *v -= lev[ff];
+                        // Round-off next to an exact zero (a face through voxel centres)
+                        // would make a sliver of surface at a corner.
+                        if (std::fabs(*v) < snap[ff]) *v = 0.0;
+                    }
+                }
+                // A cell below the leaf is owned by this leaf only when its own minimum
+                // corner has no leaf of this field (blocks -1 / 0 along each axis).
+                bool owned[2][2][2];
+                for (int q = 0; q < 8; ++q)
+                    owned[q >> 2][(q >> 1) & 1][q & 1] =
+                        q == 7 || search_key(g.keys, g.n_leaves,
+                                             pack_key((ox >> 3) - 1 + (q >> 2), (oy >> 3) - 1 + ((q >> 1) & 1),
+                                                      (oz >> 3) - 1 + (q & 1))) < 0;
+                for (int a = 0; a < 9; ++a)
+                    for (int b = 0; b < 9; ++b)
+                        for (int d = 0; d < 9; ++d) {
+                            if (!owned[a > 0][b > 0][d > 0]) continue;
                             Cell c;
                             c.cross = 0;
                             for (int ff = 0; ff < nfields; ++ff) {
                                 bool neg = false, pos = false, zeros = false;
                                 for (int q = 0; q < 8; ++q) {
-                                    double v = F[ff].value(i + (q >> 2 & 1), j + (q >> 1 & 1), k + (q & 1)) - lev[ff];
-                                    // Round-off next to an exact zero (a face through voxel
-                                    // centres) would make a sliver of surface at a corner.
-                                    if (std::fabs(v) < snap[ff]) v = 0.0;
+                                    double v = box[ff][a + (q >> 2 & 1)][b + (q >> 1 & 1)][d + (q & 1)];
                                     zeros = zeros || v == 0.0;
                                     c.v[ff][q] = (float)v;
                                     if (v < 0.0)
@@ -763,6 +905,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                                 if (neg && zeros) c.cross |= (uint8_t)(4 << ff);
                             }
                             if (!(c.cross & (1 << f))) continue;
+                            int64_t i = ox - 1 + a, j = oy - 1 + b, k = oz - 1 + d;
                             c.key = pack_key(i, j, k);
                             c.o[0] = (int32_t)i;
                             c.o[1] = (int32_t)j;
@@ -835,14 +978,29 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             int64_t key = pairs[starts[g]].first;
             double u[3];
             pb.to_input(unpack(key, 0), unpack(key, 1), unpack(key, 2), u);
+            // Only a seed within the guard is kept, so no cell needs solving that cannot
+            // come nearer (the bounds prune those, and nothing farther is recorded).
             Result best;
-            // Nearest cells first, so the pruning bites.
+            best.d2 = guard * guard;
+            // Nearest cells first (by the lower bound where there is one), so the pruning
+            // bites: the cell of the closest point usually comes first.
             int64_t n = starts[g + 1] - starts[g];
             std::vector<std::pair<double, int32_t>> order(n);
             for (int64_t q = 0; q < n; ++q) {
                 const Cell &c = cells[pairs[starts[g] + q].second];
                 double ctr[3] = {c.o[0] + 0.5, c.o[1] + 0.5, c.o[2] + 0.5};
-                order[q] = {pb.M.dist2(ctr, u), pairs[starts[g] + q].second};
+                double key = pb.M.dist2(ctr, u);
+                if (pb.diagonal) {
+                    Poly P[2];
+                    double v[8];
+                    for (int k = 0; k < pb.nfields; ++k) {
+                        for (int t = 0; t < 8; ++t) v[t] = c.v[k][t];
+                        P[k].set(v);
+                    }
+                    double xs[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
+                    key = bound2(pb, c, P, xs);
+                }
+                order[q] = {key, pairs[starts[g] + q].second};
             }
             std::sort(order.begin(), order.end());
             for (auto &oc : order) {
@@ -858,15 +1016,12 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             const Result &r = seed[g];
             int64_t key = pairs[starts[g]].first;
             int64_t i = unpack(key, 0), j = unpack(key, 1), k = unpack(key, 2);
-            if (!(r.d2 <= guard * guard)) continue;
+            if (r.cell < 0 || !(r.d2 <= guard * guard)) continue;
             int32_t b = band.get(i >> 3, j >> 3, k >> 3, true);
             int off = (int)leaf_offset(i, j, k);
+            band.store(b, off, r, cells);
             Block &B = band.blocks[b];
-            double d = std::sqrt(r.d2);
-            B.d[off] = d;
-            B.cell[off] = r.cell;
-            B.surf[off] = r.surf;
-            for (int a = 0; a < 3; ++a) B.s[off][a] = (float)r.s[a];
+            double d = B.d[off];
             B.st[off] = d < cutoff ? KEPT : FAR;
             if (d < cutoff) front.emplace_back(b, off);
         }
@@ -885,49 +1040,61 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             pb.to_input(i, j, k, u);
             int32_t sc[27];
             float ss[27][3];
+            double sp[27][3];  // the points, input index space
             double sd[27];
             uint8_t su[27];
             int ns = 0;
-            bool better = false;
             double own = INF;
             const Block &self = band.blocks[bi];
+            const double tol = 1e-6 * pb.rcell;
             if (only_if_better) {
+                // A repair sweep first only asks whether any neighbour's point is nearer
+                // than the voxel's own, lies on another piece of the surface (the far side
+                // of a medial surface between the two fields), or far from its own.
                 own = self.d[off];
-                if (self.cell[off] >= 0) {
+                const bool has = self.cell[off] >= 0;
+                double po[3] = {0, 0, 0};
+                if (has)
+                    for (int a = 0; a < 3; ++a) po[a] = self.co[off][a] + (double)self.s[off][a];
+                bool better = false;
+                for (int q = 0; q < 27 && !better; ++q) {
+                    if (q == 13) continue;
+                    int64_t ni = i + q / 9 - 1, nj = j + (q / 3) % 3 - 1, nk = k + q % 3 - 1;
+                    int32_t b = band.near(bi, i, j, k, ni, nj, nk);
+                    if (b < 0) continue;
+                    int no = (int)leaf_offset(ni, nj, nk);
+                    const Block &B = band.blocks[b];
+                    if (!(B.st[no] == KEPT || B.st[no] == FAR) || B.cell[no] < 0) continue;
+                    double pnt[3] = {B.co[no][0] + (double)B.s[no][0], B.co[no][1] + (double)B.s[no][1],
+                                     B.co[no][2] + (double)B.s[no][2]};
+                    if (std::sqrt(pb.M.dist2(pnt, u)) < own - tol || B.surf[no] != self.surf[off]) better = true;
+                    if (has && !better) {
+                        double dd = 0.0;
+                        for (int a = 0; a < 3; ++a) dd += (pnt[a] - po[a]) * (pnt[a] - po[a]);
+                        better = dd > pb.sheet2;
+                    }
+                }
+                if (!better) return false;
+                if (has) {
                     sc[0] = self.cell[off];
                     su[0] = self.surf[off];
-                    for (int a = 0; a < 3; ++a) ss[0][a] = self.s[off][a];
+                    for (int a = 0; a < 3; ++a) {
+                        ss[0][a] = self.s[off][a];
+                        sp[0][a] = po[a];
+                    }
                     sd[0] = own * own;
                     ns = 1;
                 }
             }
-            const double tol = 1e-6 * pb.rcell;
             for (int q = 0; q < 27; ++q) {
                 if (q == 13) continue;
                 int64_t ni = i + q / 9 - 1, nj = j + (q / 3) % 3 - 1, nk = k + q % 3 - 1;
-                int32_t b = ((ni >> 3) == (i >> 3) && (nj >> 3) == (j >> 3) && (nk >> 3) == (k >> 3))
-                                ? bi
-                                : band.find(ni >> 3, nj >> 3, nk >> 3);
+                int32_t b = band.near(bi, i, j, k, ni, nj, nk);
                 if (b < 0) continue;
                 int no = (int)leaf_offset(ni, nj, nk);
                 const Block &B = band.blocks[b];
                 if (!(B.st[no] == KEPT || B.st[no] == FAR) || B.cell[no] < 0) continue;
                 int32_t ci = B.cell[no];
-                const Cell &c = cells[ci];
-                double pnt[3] = {c.o[0] + (double)B.s[no][0], c.o[1] + (double)B.s[no][1], c.o[2] + (double)B.s[no][2]};
-                double d2 = pb.M.dist2(pnt, u);
-                // A neighbour nearer through its point, or on another piece of the
-                // surface (the far side of a medial surface between the two fields).
-                if (std::sqrt(d2) < own - tol || (only_if_better && B.surf[no] != self.surf[off])) better = true;
-                if (only_if_better && self.cell[off] >= 0 && !better) {
-                    const Cell &co = cells[self.cell[off]];
-                    double dd = 0.0;
-                    for (int a = 0; a < 3; ++a) {
-                        double e = pnt[a] - (co.o[a] + (double)self.s[off][a]);
-                        dd += e * e;
-                    }
-                    better = dd > 4.0;
-                }
                 bool dup = false;
                 for (int t = 0; t < ns; ++t)
                     if (sc[t] == ci) {
@@ -935,42 +1102,46 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                         break;
                     }
                 if (dup) continue;
+                for (int a = 0; a < 3; ++a) sp[ns][a] = B.co[no][a] + (double)B.s[no][a];
+                sd[ns] = pb.M.dist2(sp[ns], u);
                 sc[ns] = ci;
                 su[ns] = B.surf[no];
                 for (int a = 0; a < 3; ++a) ss[ns][a] = B.s[no][a];
-                sd[ns] = d2;
                 ++ns;
             }
-            if (only_if_better && !better) return false;
             // Nearest neighbour closest points first.
             for (int a = 1; a < ns; ++a)
                 for (int b2 = a; b2 > 0 && sd[b2] < sd[b2 - 1]; --b2) {
                     std::swap(sd[b2], sd[b2 - 1]);
                     std::swap(sc[b2], sc[b2 - 1]);
                     std::swap(su[b2], su[b2 - 1]);
-                    for (int t = 0; t < 3; ++t) std::swap(ss[b2][t], ss[b2 - 1][t]);
+                    for (int t = 0; t < 3; ++t) {
+                        std::swap(ss[b2][t], ss[b2 - 1][t]);
+                        std::swap(sp[b2][t], sp[b2 - 1][t]);
+                    }
                 }
             // Walk from the nearest, and from others only where they lie on another sheet of
             // the surface (more than two cells from every start taken): neighbours on one
             // sheet lead to the same closest point, so one walk finds it.
             int nk = 0;
             for (int a = 0; a < ns; ++a) {
-                const Cell &ca = cells[sc[a]];
-                double pa[3] = {ca.o[0] + (double)ss[a][0], ca.o[1] + (double)ss[a][1], ca.o[2] + (double)ss[a][2]};
+                const double *pa = sp[a];
                 bool near = false;
                 for (int t = 0; t < nk && !near; ++t) {
-                    const Cell &ct = cells[sc[t]];
-                    double pt[3] = {ct.o[0] + (double)ss[t][0], ct.o[1] + (double)ss[t][1], ct.o[2] + (double)ss[t][2]};
+                    const double *pt = sp[t];
                     double dd = 0.0;
                     for (int q = 0; q < 3; ++q) dd += (pa[q] - pt[q]) * (pa[q] - pt[q]);
-                    near = dd < 4.0 && su[t] == su[a];
+                    near = dd < pb.sheet2 && su[t] == su[a];
                 }
                 if (near) continue;
                 if (nk != a) {
                     sc[nk] = sc[a];
                     su[nk] = su[a];
                     sd[nk] = sd[a];
-                    for (int t = 0; t < 3; ++t) ss[nk][t] = ss[a][t];
+                    for (int t = 0; t < 3; ++t) {
+                        ss[nk][t] = ss[a][t];
+                        sp[nk][t] = sp[a][t];
+                    }
                 }
                 ++nk;
             }
@@ -989,9 +1160,8 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 for (int q = 0; q < 27; ++q) {
                     if (q == 13) continue;
                     int64_t ni = i + q / 9 - 1, nj = j + (q / 3) % 3 - 1, nk = k + q % 3 - 1;
-                    int32_t b = ((ni >> 3) == (i >> 3) && (nj >> 3) == (j >> 3) && (nk >> 3) == (k >> 3))
-                                    ? fv.first
-                                    : band.get(ni >> 3, nj >> 3, nk >> 3, true);
+                    int32_t b = band.near(fv.first, i, j, k, ni, nj, nk);
+                    if (b < 0) b = band.get(ni >> 3, nj >> 3, nk >> 3, true);
                     int off = (int)leaf_offset(ni, nj, nk);
                     uint8_t &st = band.blocks[b].st[off];
                     if (st == UNKNOWN) {
@@ -1006,14 +1176,10 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             for (int64_t p = 0; p < np; ++p) compute(pending[p].first, pending[p].second, false, res[p]);
             front.clear();
             for (int64_t p = 0; p < np; ++p) {
-                Block &B = band.blocks[pending[p].first];
                 int off = pending[p].second;
-                const Result &r = res[p];
-                double d = std::sqrt(r.d2);
-                B.d[off] = d;
-                B.cell[off] = r.cell;
-                B.surf[off] = r.surf;
-                for (int a = 0; a < 3; ++a) B.s[off][a] = (float)r.s[a];
+                band.store(pending[p].first, off, res[p], cells);
+                Block &B = band.blocks[pending[p].first];
+                double d = B.d[off];
                 if (d < cutoff) {
                     B.st[off] = KEPT;
                     front.emplace_back(pending[p].first, off);
@@ -1041,7 +1207,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                         k = unpack(key, 2) * 8 + (tv.second & 7);
                 for (int q = 0; q < 27; ++q) {
                     int64_t ni = i + q / 9 - 1, nj = j + (q / 3) % 3 - 1, nk = k + q % 3 - 1;
-                    int32_t b = band.find(ni >> 3, nj >> 3, nk >> 3);
+                    int32_t b = band.near(tv.first, i, j, k, ni, nj, nk);
                     if (b < 0) continue;
                     int off = (int)leaf_offset(ni, nj, nk);
                     uint8_t &st = band.blocks[b].st[off];
@@ -1063,14 +1229,10 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         for (int64_t p = 0; p < np; ++p) {
             if (!changed[p]) continue;
             ++nchanged;
-            Block &B = band.blocks[pending[p].first];
             int off = pending[p].second;
-            const Result &r = res[p];
-            double d = std::sqrt(r.d2);
-            B.d[off] = d;
-            B.cell[off] = r.cell;
-            B.surf[off] = r.surf;
-            for (int a = 0; a < 3; ++a) B.s[off][a] = (float)r.s[a];
+            band.store(pending[p].first, off, res[p], cells);
+            Block &B = band.blocks[pending[p].first];
+            double d = B.d[off];
             if (d < cutoff && B.st[off] == FAR) front.emplace_back(pending[p].first, off);
             B.st[off] = d < cutoff ? KEPT : FAR;
             touched.emplace_back(pending[p].first, off);
@@ -1102,7 +1264,8 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         float *pv = values.data();
         bool *pa = active.data();
         nb::gil_scoped_release release;
-#pragma omp parallel for schedule(dynamic, 4)
+        std::vector<double> local_vals[2];
+#pragma omp parallel for schedule(dynamic, 4) firstprivate(local_vals)
         for (int64_t n = 0; n < (int64_t)nl; ++n) {
             const Block &B = band.blocks[keep[n]];
             int64_t key = band.keys[keep[n]];
@@ -1110,12 +1273,49 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             po[n * 3] = (int32_t)ox;
             po[n * 3 + 1] = (int32_t)oy;
             po[n * 3 + 2] = (int32_t)oz;
+            // The input voxels under the block's voxel centres, fetched once per field (a
+            // rotated or much coarser output may cover too many: then sample one by one).
+            double lo[3] = {INF, INF, INF}, hi[3] = {-INF, -INF, -INF};
+            for (int q = 0; q < 8; ++q) {
+                double u[3];
+                pb.to_input(ox + 7 * (q >> 2), oy + 7 * ((q >> 1) & 1), oz + 7 * (q & 1), u);
+                for (int a = 0; a < 3; ++a) {
+                    lo[a] = std::min(lo[a], u[a]);
+                    hi[a] = std::max(hi[a], u[a]);
+                }
+            }
+            int64_t b0[3];
+            int64_t ext = 0;
+            for (int a = 0; a < 3; ++a) {
+                b0[a] = (int64_t)std::floor(lo[a]);
+                ext = std::max(ext, (int64_t)std::floor(hi[a]) + 2 - b0[a]);
+            }
+            const bool local = ext <= 48;
+            if (local)
+                for (int f = 0; f < nfields; ++f) {
+                    local_vals[f].resize((size_t)(ext * ext * ext));
+                    gather(F[f], b0[0], b0[1], b0[2], (int)ext, local_vals[f].data());
+                }
+            auto field_at = [&](int f, const double *u) -> double {
+                if (!local) return sample(F[f], u);
+                double f0 = std::floor(u[0]), f1 = std::floor(u[1]), f2 = std::floor(u[2]);
+                int64_t i = (int64_t)f0 - b0[0], j = (int64_t)f1 - b0[1], k = (int64_t)f2 - b0[2];
+                double x = u[0] - f0, y = u[1] - f1, z = u[2] - f2;
+                const double *L = local_vals[f].data();
+                double v[8];
+                for (int q = 0; q < 8; ++q) v[q] = L[((i + (q >> 2 & 1)) * ext + (j + (q >> 1 & 1))) * ext + k + (q & 1)];
+                // The same arithmetic as sample(), so the signs agree to the last bit.
+                double c00 = v[0] * (1 - z) + v[1] * z, c01 = v[2] * (1 - z) + v[3] * z;
+                double c10 = v[4] * (1 - z) + v[5] * z, c11 = v[6] * (1 - z) + v[7] * z;
+                double c0 = c00 * (1 - y) + c01 * y, c1 = c10 * (1 - y) + c11 * y;
+                return c0 * (1 - x) + c1 * x;
+            };
             for (int q = 0; q < 512; ++q) {
                 double u[3];
                 pb.to_input(ox + (q >> 6), oy + ((q >> 3) & 7), oz + (q & 7), u);
-                double fa = sample(F[0], u) - lev[0], r = fa;
+                double fa = field_at(0, u) - lev[0], r = fa;
                 if (nfields == 2) {
-                    double fb = sample(F[1], u);
+                    double fb = field_at(1, u);
                     r = op == 1 ? std::min(fa, fb) : (op == 2 ? std::max(fa, fb) : std::max(fa, -fb));
                 }
                 double sgn = r < 0.0 ? -1.0 : 1.0;
