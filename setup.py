@@ -29,6 +29,7 @@ MODULES = [
     "distmap.converters._kernels._mesh_native",
     "distmap.levelset._native",
     "distmap.levelset._mesh_native",
+    "distmap.levelset._offset_native",
 ]
 
 

@@ -2,15 +2,32 @@
 
 ``offset(grid, d)`` grows the surface by ``d`` world units (shrinks it for ``d < 0``): the
 new surface is the level set ``{F = d}`` of the grid's distance field, and its band holds
-the exact signed distance to it. Where ``|d|`` plus the trilinear stencil fits inside the
-band the level is taken from the grid as it is; otherwise the distance field is first
-rebuilt exactly from the surface out to ``|d|`` plus a margin (sparse, see
-:func:`~distmap.levelset._redistance.redistance`), then the shifted level is re-distanced.
-The second pass matters: the shifted distance field is not a distance near the creases
-that an offset makes (concave parts of a grown surface, convex parts of a shrunk one).
-On the far side of the new surface (outside a grown one, inside a shrunk one) the
-distance to it is the old distance minus ``d`` exactly, so there the grid's own values,
-shifted, are kept where its band holds them.
+the signed distance to it. Where ``|d|`` plus the trilinear stencil fits inside the band the
+level is taken from the grid as it is; otherwise the field is first widened out to ``|d|``
+plus a margin: the grid's own band values where it holds them, beyond that the nearer of
+the distance to the band's trilinear zero set (:func:`~distmap.levelset._redistance.
+redistance`) and the distance to the band's closest points propagated outwards
+(:mod:`distmap.levelset._offset_native`: closest points from central differences of
+``d**2``, exact for the faces, edges and vertices of a polyhedron; H. Pottmann and M. Hofer,
+"Geometry of the squared distance function to curves and surfaces", 2003; D. L. Chopp,
+SIAM J. Sci. Comput. 23(1), 2001). Then the shifted level is re-distanced: the shifted field
+is not a distance near the creases that an offset makes (concave parts of a grown surface,
+convex parts of a shrunk one).
+
+What is exact, for a grid whose band holds true distances (a mesh or an analytic shape):
+
+* on the far side of the new surface (outside a grown one, inside a shrunk one) the
+  distance to it is the old distance minus ``d``: the widened field's values, shifted.
+  Within the grid's band that is exact; beyond it the closest-point distance is an upper
+  bound, exact where the voxel's closest point is a propagated one (a convex vertex, a face
+  covered by the samples' discs, axis-aligned faces and edges) and otherwise too far by
+  about ``delta**2 / (2 |F|)``, ``delta`` the gap between samples (up to ~0.1 voxel along
+  oblique convex edges, where few stencils see the edge alone); the trilinear zero set's
+  distance caps it. On non-uniform voxels only the trilinear zero set is used;
+* on the near side the distance is at least ``|F - d|`` (distance is 1-Lipschitz), equal to
+  it away from the offset's creases, so the re-distanced value is clamped to that bound
+  where the grid's band holds ``F``: this restores the offset's rounded convex corners,
+  which the trilinear level set flattens by up to ``h / 8``.
 
 OpenVDB's ``dilate``/``erode`` move the band with a level-set PDE and renormalise, so
 their error grows with the distance; here it does not.
@@ -27,7 +44,7 @@ import math
 import numpy as np
 
 from distmap.errors import InvalidInputError
-from distmap.formats.grid import Grid
+from distmap.formats.grid import Grid, block_keys
 from distmap.levelset._io import check_level_set, with_history
 from distmap.levelset._redistance import redistance
 
@@ -49,13 +66,42 @@ def _check(grid, distance, what: str) -> tuple[Grid, float]:
     return grid, d
 
 
+def _extend(grid: Grid, wide: Grid) -> Grid:
+    """``wide`` (``grid`` re-distanced to a wider band) with ``grid``'s own values wherever
+    its band holds them, and beyond that band the closest-point extension of those values
+    (:mod:`distmap.levelset._offset_native`): exact distances where the band is exact, not
+    the distances to its trilinear zero set, which cuts sharp convex corners."""
+    from distmap.levelset import _offset_native
+
+    h = grid.voxel_size
+    n, i, j, k = np.nonzero(wide.leaf_active)
+    ijk = wide.leaf_origins[n].astype(np.int64) + np.stack([i, j, k], 1)
+    f = grid.values_at_ijk(ijk)
+    known = grid.is_active_ijk(ijk) & (np.abs(f) < grid.background)
+    values = wide.leaf_values.astype(np.float64) / h
+    values[n[known], i[known], j[known], k[known]] = f[known] / h
+    if grid.transform.is_uniform:
+        # Index-space lengths are world lengths over h only on uniform voxels.
+        keys = block_keys(wide.leaf_origins.astype(np.int64) >> 3)
+        order = np.argsort(keys, kind="stable")
+        kn = np.zeros(wide.leaf_active.shape, np.uint8)
+        kn[n[known], i[known], j[known], k[known]] = 1
+        new, _ = _offset_native.extend(
+            np.ascontiguousarray(keys[order]), np.ascontiguousarray(wide.leaf_origins[order], dtype=np.int32),
+            np.ascontiguousarray(values[order]).reshape(-1),
+            np.ascontiguousarray(wide.leaf_active[order], dtype=np.uint8).reshape(-1),
+            np.ascontiguousarray(kn[order]).reshape(-1))
+        values[order] = new.reshape(-1, 8, 8, 8)
+    return wide.replace(leaf_values=(values * h).astype(np.float32))
+
+
 def _offset(grid: Grid, d: float, half_width: float | None = None) -> Grid:
     h = grid.voxel_size
     hw = grid.half_width if half_width is None else half_width
     src = grid
     if abs(d) > (grid.half_width - _STENCIL) * h:
-        # Rebuild the distance field exactly out to the new level plus the stencil.
-        src = redistance(grid, half_width=abs(d) / h + _STENCIL + 1.0)
+        # Widen the distance field out to the new level plus the stencil.
+        src = _extend(grid, redistance(grid, half_width=abs(d) / h + _STENCIL + 1.0))
     try:
         out = redistance(src, level=d, half_width=hw, name=grid.name)
     except InvalidInputError as exc:
@@ -65,19 +111,28 @@ def _offset(grid: Grid, d: float, half_width: float | None = None) -> Grid:
         raise
     if d == 0.0:
         return out
-    # On the far side of the new surface (outside a grown one, inside a shrunk one) the
-    # distance to the offset surface is the grid's own distance minus d, exactly: use the
-    # grid's values there, where its band holds them. They keep what the trilinear zero set
-    # cannot show (a sharp convex corner of a mesh, which trilinear interpolation cuts).
     n, i, j, k = np.nonzero(out.leaf_active)
     ijk = out.leaf_origins[n].astype(np.int64) + np.stack([i, j, k], 1)
-    f = grid.values_at_ijk(ijk)
-    shifted = f - d
     v = out.leaf_values[n, i, j, k].astype(np.float64)
-    use = (grid.is_active_ijk(ijk) & (np.abs(f) < grid.background) & (np.sign(shifted) == np.sign(d))
-           & (np.sign(v) == np.sign(d)))
+    s = np.sign(d)
+    # On the far side of the new surface (outside a grown one, inside a shrunk one) the
+    # distance to the offset surface is the distance minus d, exactly: the widened field's
+    # values there, shifted. They keep what the trilinear level set cannot show (a sharp
+    # convex corner of a mesh, which trilinear interpolation cuts).
+    f = src.values_at_ijk(ijk)
+    shifted = f - d
+    far = (src.is_active_ijk(ijk) & (np.abs(f) < src.background) & (np.sign(shifted) == s) & (np.sign(v) == s))
     values = out.leaf_values.copy()
-    values[n[use], i[use], j[use], k[use]] = shifted[use]
+    values[n[far], i[far], j[far], k[far]] = shifted[far]
+    # On the near side the distance is Lipschitz: |value| >= |F - d| where F is a true
+    # distance (the grid's own band), with equality away from the creases that the offset
+    # makes. The trilinear level set falls short of it around the offset's convex corners
+    # (spheres of radius |d| about a mesh's corners), so take the bound there.
+    fg = grid.values_at_ijk(ijk)
+    near = (~far & grid.is_active_ijk(ijk) & (np.abs(fg) < grid.background) & (np.sign(v) == -s))
+    bound = fg - d
+    fix = near & (s * (v - bound) > 0)
+    values[n[fix], i[fix], j[fix], k[fix]] = bound[fix]
     return out.replace(leaf_values=values)
 
 

@@ -3,3 +3,6 @@
 # are named `_native`.
 distmap_extension(levelset_native distmap/levelset redistance.cpp)
 set_target_properties(levelset_native PROPERTIES OUTPUT_NAME _native)
+# distmap.levelset._offset_native: closest-point extension of a band (levelset/offset.py).
+distmap_extension(levelset_offset_native distmap/levelset offset_extend.cpp)
+set_target_properties(levelset_offset_native PROPERTIES OUTPUT_NAME _offset_native)

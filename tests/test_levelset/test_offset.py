@@ -78,6 +78,31 @@ def test_concave_mesh_offset_by_two_voxels():
     assert np.mean(np.abs(val[inner] - truth[inner]) < 0.05 * H) > 0.95
 
 
+@pytest.mark.parametrize("voxels", [2, -2])
+def test_mesh_offset_beyond_the_band_is_exact(voxels):
+    # Issue 19's acceptance: a mesh grid (band 3) offset by +2 voxels lies within 0.05
+    # voxel of the exact distance to the mesh minus 2 voxels. Beyond the source band (3 to
+    # 5 voxels out) the values were the distances to the band's trilinear zero set, which
+    # cuts the convex edges and corners (0.14 voxel off there); the closest-point
+    # extension gives the exact distances. Truth: brute-force point-triangle distance.
+    v, f = l_prism()
+    v = v * 2.0
+    g = mesh_to_sdf(v, f, voxel_size=H).grid
+    assert g.half_width == pytest.approx(3.0)
+    d = voxels * H
+    out = offset(g, d)
+    ijk, val = out.active_ijk()
+    x = out.transform.index_to_world(ijk)
+    truth = mesh_sd(x, v, f) * np.where(g.sample_trilinear(x) < 0, -1.0, 1.0) - d
+    far = truth * np.sign(d) > 0
+    beyond = np.abs(truth + d) >= g.background  # the voxels the source band does not hold
+    assert far.sum() > 50000 and (far & beyond).sum() > 10000
+    assert np.abs(val[far] - truth[far]).max() / H < 0.05
+    # Near side: never nearer than the Lipschitz bound |F - d|, mostly on it.
+    assert np.all(np.sign(d) * (val[~far] - truth[~far]) <= 1e-5 * H)
+    assert np.mean(np.abs(val[~far] - truth[~far]) < 0.05 * H) > 0.9
+
+
 def test_open_close_and_empty(sphere):
     # Two offsets, each re-distancing a trilinear zero set h / (4 R) = 0.005 voxel inside
     # the sphere it samples: the errors add up.
