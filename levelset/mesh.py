@@ -12,9 +12,10 @@ contouring*, TVCG 2007), which keeps the mesh manifold. ``adaptivity`` merges ce
 inside each 8^3 leaf block, as OpenVDB's ``volumeToMesh`` does, into 2^3, 4^3 and 8^3
 octree nodes wherever Ju et al.'s topological safety test passes, the merged vertex lies
 within a bound that grows with ``adaptivity`` of every tangent plane it replaces, the
-node is no corner or tip (its quadric not of full rank) and a smooth node's normals stay
-within a cone: flat regions become large triangles, straight creases merge along their
-length, tips and tight bends keep their cells.
+node is no corner or tip (its quadric not of full rank, and no voxel in it ends a spike
+one voxel thin: one whose sign differs from five of its six neighbours) and a smooth
+node's normals stay within a cone: flat regions become large triangles, straight creases
+merge along their length, tips and tight bends keep their cells.
 
 :func:`zero_set_distance` measures a mesh against the grid's own zero set (vertices and
 face samples projected onto it by Newton steps on the trilinear field), and
@@ -74,14 +75,17 @@ class TriangleMesh(NamedTuple):
 
 
 def adaptivity_tolerance(adaptivity: float) -> float:
-    """The error bound, in voxels, that ``adaptivity`` stands for: ``2 sqrt(adaptivity)``.
+    """The error bound, in voxels, that ``adaptivity`` stands for: ``2.4 sqrt(adaptivity)``.
 
     0 merges nothing. A merged node's vertex must lie within this distance of every
     tangent plane of the crossings it replaces. The scale was fitted so that at OpenVDB's
     settings 0.2 and 0.5 the meshes have fewer triangles than ``volumeToMesh``'s and a
-    smaller Hausdorff distance to the source (see bench/bench_levelset_mesh.py).
+    smaller Hausdorff distance to the source (see bench/bench_levelset_mesh.py). It was 2
+    until the ends of one-voxel spikes kept their cells (Bob's tuft, cut back 2.5 voxels
+    by merged nodes): that costs triangles at tips, and 2.4 wins them back on flat parts
+    (Bob at 0.5: 2448 triangles against OpenVDB's 2454, Hausdorff 1.58 voxels against 2.24).
     """
-    return 2.0 * math.sqrt(float(adaptivity))
+    return 2.4 * math.sqrt(float(adaptivity))
 
 
 #: A quadric with three eigenvalues over this fraction of the largest is a corner or tip:

@@ -15,8 +15,11 @@
 // al.'s topological safety test (signs at edge, face and cube midpoints agree with a
 // corner; one surface component), its vertex lies within the caller's bound of every
 // tangent plane it replaces, its quadric is not of full rank (no corner or tip) and, for
-// a smooth (rank-1) node, its normals stay within the caller's cone. All geometry is in
-// index space (voxel units).
+// a smooth (rank-1) node, its normals stay within the caller's cone. Cells that keep
+// their vertex (no node holding them merges): those whose own quadric is of full rank,
+// and the eight around a voxel whose sign differs from five or six of its six
+// neighbours (the end of a spike one voxel thin, whose tip no single cell or node sees
+// as a corner). All geometry is in index space (voxel units).
 #include <nanobind/stl/tuple.h>
 
 #include <algorithm>
@@ -423,6 +426,30 @@ struct Contour {
         std::vector<Qef> cq(512);
         std::vector<uint8_t> ok(512, 0);  // 1: empty or one component (may collapse)
         bool any = false;
+        // Voxels whose sign differs from five or six of their six neighbours: the end of
+        // a spike (or pit) one voxel thin. The cells around one keep their vertices: the
+        // tip's crossings spread over up to eight cells and nodes, none of which alone
+        // sees a corner, and merging them cuts the spike back (Bob's tuft).
+        uint8_t spike[729];
+        const bool tips = tol2 >= 0 && max_node >= 2 && keep_corners;
+        if (tips) {
+            for (int x = 0; x < 9; ++x)
+                for (int y = 0; y < 9; ++y)
+                    for (int z = 0; z < 9; ++z) {
+                        const bool in0 = g[x * 81 + y * 9 + z] < level;
+                        int differ = 0;
+                        for (int a = 0; a < 3; ++a)
+                            for (int sd = -1; sd <= 1; sd += 2) {
+                                int p[3] = {x, y, z};
+                                p[a] += sd;
+                                double val = (p[0] >= 0 && p[0] < 9 && p[1] >= 0 && p[1] < 9 && p[2] >= 0 && p[2] < 9)
+                                                 ? g[p[0] * 81 + p[1] * 9 + p[2]]
+                                                 : F.at(o[0] + p[0], o[1] + p[1], o[2] + p[2]);
+                                differ += (val < level) != in0;
+                            }
+                        spike[x * 81 + y * 9 + z] = differ >= 5;
+                    }
+        }
         for (int x = 0; x < 8; ++x)
             for (int y = 0; y < 8; ++y)
                 for (int z = 0; z < 8; ++z) {
@@ -453,6 +480,8 @@ struct Contour {
                         int rank = 0;
                         solve(q[0], lo, hi, rank_rel, v, &rank);
                         corner = rank >= 3;
+                        for (int q = 0; q < 8 && tips && !corner; ++q)
+                            corner = spike[(x + (q & 1)) * 81 + (y + ((q >> 1) & 1)) * 9 + (z + (q >> 2))];
                     }
                     if (nc > 1 || tol2 < 0 || max_node < 2 || corner) {
                         // solved now: this cell keeps its own vertices

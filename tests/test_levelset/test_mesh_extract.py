@@ -350,10 +350,9 @@ def test_against_vdb_tool_on_analytic_shapes(tmp_path, grids, name):
 @pytest.mark.skipif(not HAVE_VDB_TOOL, reason="vdb_tool (libopenvdb-tools) not installed")
 @pytest.mark.parametrize("path,resolution", [
     (ROOT / "samples" / "joint.obj", 96),
-    pytest.param(ROOT / "samples" / "bob_small.ply", 96, marks=pytest.mark.xfail(
-        strict=True, reason="known shortfall: the tip of Bob's tuft is cut by merged nodes; at adaptivity 0.2 "
-                            "Hausdorff 2.52 voxels against OpenVDB's 2.24 (1.12x), at 0.5 2592 triangles against "
-                            "2454")),
+    # Bob's tuft ends in a spike one voxel thin, whose tip merged nodes used to cut back by
+    # 2.5 voxels (1.12x OpenVDB's Hausdorff distance at adaptivity 0.2 and 0.5).
+    (ROOT / "samples" / "bob_small.ply", 96),
     (DATA / "decimated_knight.off", 128),
     (DATA / "fandisk.off", 128),
 ], ids=lambda x: Path(x).stem if isinstance(x, Path) else str(x))
