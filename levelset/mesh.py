@@ -75,17 +75,22 @@ class TriangleMesh(NamedTuple):
 
 
 def adaptivity_tolerance(adaptivity: float) -> float:
-    """The error bound, in voxels, that ``adaptivity`` stands for: ``2.4 sqrt(adaptivity)``.
+    """The error bound, in voxels, that ``adaptivity`` stands for:
+    ``sqrt(adaptivity) (5.2 + 4 adaptivity) / 3`` (0.89 at 0.2, 1.70 at 0.5, 3.07 at 1).
 
     0 merges nothing. A merged node's vertex must lie within this distance of every
     tangent plane of the crossings it replaces. The scale was fitted so that at OpenVDB's
     settings 0.2 and 0.5 the meshes have fewer triangles than ``volumeToMesh``'s and a
-    smaller Hausdorff distance to the source (see bench/bench_levelset_mesh.py). It was 2
-    until the ends of one-voxel spikes kept their cells (Bob's tuft, cut back 2.5 voxels
-    by merged nodes): that costs triangles at tips, and 2.4 wins them back on flat parts
-    (Bob at 0.5: 2448 triangles against OpenVDB's 2454, Hausdorff 1.58 voxels against 2.24).
+    smaller Hausdorff distance to the source (see bench/bench_levelset_mesh.py). It was
+    ``2 sqrt(adaptivity)`` until the ends of one-voxel spikes kept their cells (Bob's
+    tuft, cut back 2.5 voxels by merged nodes): that costs triangles at tips, which a
+    larger bound at 0.5 wins back on flat parts (Bob: 2448 triangles against OpenVDB's
+    2454; 2 sqrt gave 2648), while at 0.2 the old bound keeps the bunny's ears and the
+    knight within 1.1x OpenVDB's distance (2.4 sqrt gave the bunny 1.60 voxels against
+    1.35; 3.4 adaptivity gave the knight 2.01 against 1.82 and the sphere more triangles).
     """
-    return 2.4 * math.sqrt(float(adaptivity))
+    a = float(adaptivity)
+    return math.sqrt(a) * (5.2 + 4.0 * a) / 3.0
 
 
 #: A quadric with three eigenvalues over this fraction of the largest is a corner or tip:
