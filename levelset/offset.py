@@ -21,7 +21,7 @@ What is exact, for a grid whose band holds true distances (a mesh or an analytic
   Within the grid's band that is exact; beyond it the closest-point distance is an upper
   bound, exact where the voxel's closest point is a propagated one (a convex vertex, a face
   covered by the samples' discs, axis-aligned faces and edges) and otherwise too far by
-  about ``delta**2 / (2 |F|)``, ``delta`` the gap between samples (up to ~0.1 voxel along
+  about ``delta**2 / (2 |F|)``, ``delta`` the gap between samples (up to 0.12 voxel along
   oblique convex edges, where few stencils see the edge alone); the trilinear zero set's
   distance caps it. On non-uniform voxels only the trilinear zero set is used;
 * on the near side the distance is at least ``|F - d|`` (distance is 1-Lipschitz), equal to
