@@ -2,43 +2,41 @@
 mesh, fog, segment, clip): argument parsing and calls into :mod:`distmap.levelset`.
 
 :mod:`distmap.cli` calls :func:`add_commands` while building its parser and dispatches
-through :data:`COMMANDS`; each command's parser and handler sit together in one section
-below. Handlers get the parsed ``args`` and return the exit code, as ``cli``'s own do.
+through :data:`COMMANDS`; each command's arguments and handler sit together in one section
+below, and the table at the end lists them with their help lines. Handlers get the parsed
+``args`` and return the exit code, as ``cli``'s own do.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 from collections.abc import Callable
 from pathlib import Path
 
 __all__ = ["add_commands", "COMMANDS"]
 
-#: command name -> handler(args) -> exit code; filled by each section's ``_add_*``.
-COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {}
 
-
-def add_commands(sub, *, output_flags: Callable[[argparse.ArgumentParser], None]) -> None:
+def add_commands(sub, *, output_flags: Callable[[argparse.ArgumentParser], None],
+                 only: str | None = None) -> None:
     """Add every level-set command to the subparsers ``sub``.
 
     ``output_flags`` is ``cli``'s helper that adds ``--parents`` and ``--overwrite``.
+    ``only``: fill in that command's arguments alone (``cli.build_parser``'s ``command``);
+    the others get their name and help line.
     """
-    _add_csg(sub, output_flags)
-    _add_offset(sub, output_flags)
-    _add_filter(sub, output_flags)
-    _add_resample(sub, output_flags)
-    _add_lod(sub, output_flags)
-    _add_mesh(sub, output_flags)
-    _add_fog(sub, output_flags)
-    _add_segment(sub, output_flags)
-    _add_clip(sub, output_flags)
+    for name, (help_text, examples, fill) in _PARSERS.items():
+        p = sub.add_parser(name, help=help_text, epilog=examples,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        if only in (None, name):
+            fill(p, output_flags)
 
 
 def _report(args, summary: dict, text: str) -> int:
     """A command's result: ``summary`` as JSON with ``--json``, else ``text`` (not with
     ``-q``); exit code 0."""
     if args.json:
+        import json
+
         print(json.dumps(summary, indent=2))
     elif args.verbosity > 0:
         print(text)
@@ -55,9 +53,7 @@ The result is on A's transform (B is re-distanced onto it when they differ) and 
 holds the exact signed distance to the new surface, seams included."""
 
 
-def _add_csg(sub, output_flags) -> None:
-    p = sub.add_parser("csg", help="union, intersection or difference of two level sets (exact distances)",
-                       epilog=CSG_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+def _add_csg(p: argparse.ArgumentParser, output_flags) -> None:
     p.add_argument("op", choices=["union", "intersect", "subtract"], help="subtract is A minus B")
     p.add_argument("a", type=Path, help="level-set grid file A (.vdb, .npz, .nvdb)")
     p.add_argument("b", type=Path, help="level-set grid file B")
@@ -66,7 +62,6 @@ def _add_csg(sub, output_flags) -> None:
     p.add_argument("--half-width", type=float, help="result band half-width in voxels (default A's)")
     p.add_argument("--json", action="store_true", help="print what was done as JSON")
     output_flags(p)
-    COMMANDS["csg"] = _cmd_csg
 
 
 def _cmd_csg(args) -> int:
@@ -106,9 +101,7 @@ OFFSET_EXAMPLES = """examples:
 Distances are world units; the result's band holds the exact distance to the new surface."""
 
 
-def _add_offset(sub, output_flags) -> None:
-    p = sub.add_parser("offset", help="grow or shrink a level set, or open/close it (exact distances)",
-                       epilog=OFFSET_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+def _add_offset(p: argparse.ArgumentParser, output_flags) -> None:
     p.add_argument("input", type=Path, help="level-set grid file (.vdb, .npz, .nvdb)")
     how = p.add_mutually_exclusive_group(required=True)
     how.add_argument("--distance", type=float, help="world units: positive grows, negative shrinks")
@@ -118,7 +111,6 @@ def _add_offset(sub, output_flags) -> None:
     p.add_argument("--grid", help="grid to offset (default: surface, or the first level set)")
     p.add_argument("--json", action="store_true", help="print what was done as JSON")
     output_flags(p)
-    COMMANDS["offset"] = _cmd_offset
 
 
 def _cmd_offset(args) -> int:
@@ -158,9 +150,7 @@ FILTER_EXAMPLES = """examples:
 """
 
 
-def _add_filter(sub, output_flags) -> None:
-    p = sub.add_parser("filter", help="smooth a level set (mean, gaussian, median, curvature), re-distanced",
-                       epilog=FILTER_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+def _add_filter(p: argparse.ArgumentParser, output_flags) -> None:
     p.add_argument("input", type=Path, help="a level set: .vdb, .npz or .nvdb")
     p.add_argument("-o", "--output", type=Path, required=True, help="output .vdb, .npz, .nvdb, .nrrd, .nii[.gz]")
     p.add_argument("--mode", required=True, choices=("mean", "gaussian", "median", "curvature"),
@@ -169,7 +159,6 @@ def _add_filter(sub, output_flags) -> None:
     p.add_argument("--width", type=int, default=1, help="kernel radius in voxels (window 2W+1; default 1)")
     p.add_argument("--iterations", type=int, default=1, help="passes, each re-distanced (default 1)")
     _level_set_flags(p, output_flags)
-    COMMANDS["filter"] = _cmd_filter
 
 
 def _level_set_flags(p: argparse.ArgumentParser, output_flags) -> None:
@@ -197,6 +186,8 @@ def _write_level_set_output(args, grids, results, *, remove=(), report: dict) ->
 
     write_path(args.output, replace_grids(grids, results, remove=remove))
     if args.json:
+        import json
+
         print(json.dumps({"input": str(args.input), "output": str(args.output), **report}, indent=2,
                          default=str))
 
@@ -227,10 +218,7 @@ RESAMPLE_EXAMPLES = """examples:
 """
 
 
-def _add_resample(sub, output_flags) -> None:
-    p = sub.add_parser("resample", help="put a level set on a new voxel size or another grid's transform, "
-                       "re-distanced", epilog=RESAMPLE_EXAMPLES,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+def _add_resample(p: argparse.ArgumentParser, output_flags) -> None:
     p.add_argument("input", type=Path, help="a level set: .vdb, .npz or .nvdb")
     p.add_argument("-o", "--output", type=Path, required=True, help="output .vdb, .npz, .nvdb, .nrrd, .nii[.gz]")
     target = p.add_mutually_exclusive_group(required=True)
@@ -240,7 +228,6 @@ def _add_resample(sub, output_flags) -> None:
     p.add_argument("--half-width", type=float, default=None,
                    help="band half-width in output voxels (default the input's)")
     _level_set_flags(p, output_flags)
-    COMMANDS["resample"] = _cmd_resample
 
 
 def _cmd_resample(args) -> int:
@@ -281,9 +268,7 @@ LOD_EXAMPLES = """examples:
 """
 
 
-def _add_lod(sub, output_flags) -> None:
-    p = sub.add_parser("lod", help="levels of detail: the level set at 1, 2, 4... times the voxel size",
-                       epilog=LOD_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+def _add_lod(p: argparse.ArgumentParser, output_flags) -> None:
     p.add_argument("input", type=Path, help="a level set: .vdb, .npz or .nvdb")
     p.add_argument("-o", "--output", type=Path, required=True, help="output .vdb, .npz or .nvdb")
     p.add_argument("--levels", type=int, required=True, help="number of levels, the finest included")
@@ -295,7 +280,6 @@ def _add_lod(sub, output_flags) -> None:
                         "default the finest level's own surface")
     p.add_argument("--samples", type=int, default=20000, help="with --max-normal-error: surface samples")
     _level_set_flags(p, output_flags)
-    COMMANDS["lod"] = _cmd_lod
 
 
 def _cmd_lod(args) -> int:
@@ -354,9 +338,7 @@ MESH_EXAMPLES = """examples:
 """
 
 
-def _add_mesh(sub, output_flags) -> None:
-    m = sub.add_parser("mesh", help="extract a triangle mesh from a level set (adaptive dual contouring)",
-                       epilog=MESH_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+def _add_mesh(m: argparse.ArgumentParser, output_flags) -> None:
     m.add_argument("input", help="a .vdb, .npz or .nvdb level set")
     m.add_argument("-o", "--output", required=True, help="output mesh: .obj, .ply (binary) or .stl (binary)")
     m.add_argument("--adaptivity", type=float, default=0.0,
@@ -369,7 +351,6 @@ def _add_mesh(sub, output_flags) -> None:
                    help="print triangles, distance to the grid's zero set and, for a grid converted "
                         "from a mesh, the Hausdorff distance to that mesh")
     output_flags(m)
-    COMMANDS["mesh"] = _cmd_mesh
 
 
 def _cmd_mesh(args) -> int:
@@ -491,11 +472,9 @@ def _report_op(args, summary: dict, line: str) -> int:
     return 0
 
 
-def _add_fog(sub, output_flags) -> None:
+def _add_fog(p: argparse.ArgumentParser, output_flags) -> None:
     from pathlib import Path
 
-    p = sub.add_parser("fog", help="level set to fog volume (OpenVDB's sdfToFogVolume): grid 'density'",
-                       epilog=FOG_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("input", type=Path, help="a .vdb, .nvdb or .npz holding a level set")
     _grid_flags(p, output_flags)
     p.add_argument("--cutoff", type=_distance_arg, default=None, metavar="D",
@@ -504,7 +483,6 @@ def _add_fog(sub, output_flags) -> None:
     p.add_argument("--keep", action="store_true", help="keep the level set beside the density grid")
     p.add_argument("--name", default="density", metavar="NAME",
                    help="name of the fog grid (default 'density', what Houdini and Blender read)")
-    COMMANDS["fog"] = _cmd_fog
 
 
 def _cmd_fog(args) -> int:
@@ -527,14 +505,11 @@ SEGMENT_EXAMPLES = """examples:
 """
 
 
-def _add_segment(sub, output_flags) -> None:
+def _add_segment(p: argparse.ArgumentParser, output_flags) -> None:
     from pathlib import Path
 
-    p = sub.add_parser("segment", help="one level set per connected piece of the interior, largest first",
-                       epilog=SEGMENT_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("input", type=Path, help="a .vdb, .nvdb or .npz holding a level set")
     _grid_flags(p, output_flags)
-    COMMANDS["segment"] = _cmd_segment
 
 
 def _cmd_segment(args) -> int:
@@ -556,11 +531,9 @@ CLIP_EXAMPLES = """examples:
 """
 
 
-def _add_clip(sub, output_flags) -> None:
+def _add_clip(p: argparse.ArgumentParser, output_flags) -> None:
     from pathlib import Path
 
-    p = sub.add_parser("clip", help="keep the part of a level set inside a box or another grid",
-                       epilog=CLIP_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("input", type=Path, help="a .vdb, .nvdb or .npz holding a level set")
     region = p.add_mutually_exclusive_group(required=True)
     region.add_argument("--bbox", type=float, nargs=6, metavar=("X0", "Y0", "Z0", "X1", "Y1", "Z1"),
@@ -573,7 +546,6 @@ def _add_clip(sub, output_flags) -> None:
                    help="closed (default: the cut face is a surface with a distance band, a valid level set) "
                         "or openvdb (values kept inside, background outside, as vdb_tool -clip)")
     _grid_flags(p, output_flags)
-    COMMANDS["clip"] = _cmd_clip
 
 
 def _cmd_clip(args) -> int:
@@ -589,3 +561,41 @@ def _cmd_clip(args) -> int:
     g = summary["grids"][0]
     return _report_op(args, summary,
                       f"{g['name']}: clipped ({summary['cut']} cut), {g['active_voxels']:,} active voxels")
+
+
+# -- the table ----------------------------------------------------------------------
+
+#: command -> (help line, examples, function adding its arguments), in ``--help``'s order.
+_PARSERS = {
+    "csg": ("union, intersection or difference of two level sets (exact distances)",
+           CSG_EXAMPLES, _add_csg),
+    "offset": ("grow or shrink a level set, or open/close it (exact distances)",
+              OFFSET_EXAMPLES, _add_offset),
+    "filter": ("smooth a level set (mean, gaussian, median, curvature), re-distanced",
+              FILTER_EXAMPLES, _add_filter),
+    "resample": ("put a level set on a new voxel size or another grid's transform, re-distanced",
+                RESAMPLE_EXAMPLES, _add_resample),
+    "lod": ("levels of detail: the level set at 1, 2, 4... times the voxel size",
+           LOD_EXAMPLES, _add_lod),
+    "mesh": ("extract a triangle mesh from a level set (adaptive dual contouring)",
+            MESH_EXAMPLES, _add_mesh),
+    "fog": ("level set to fog volume (OpenVDB's sdfToFogVolume): grid 'density'",
+           FOG_EXAMPLES, _add_fog),
+    "segment": ("one level set per connected piece of the interior, largest first",
+               SEGMENT_EXAMPLES, _add_segment),
+    "clip": ("keep the part of a level set inside a box or another grid",
+            CLIP_EXAMPLES, _add_clip),
+}
+
+#: command name -> handler(args) -> exit code.
+COMMANDS: dict[str, Callable[[argparse.Namespace], int]] = {
+    "csg": _cmd_csg,
+    "offset": _cmd_offset,
+    "filter": _cmd_filter,
+    "resample": _cmd_resample,
+    "lod": _cmd_lod,
+    "mesh": _cmd_mesh,
+    "fog": _cmd_fog,
+    "segment": _cmd_segment,
+    "clip": _cmd_clip,
+}

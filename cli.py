@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import json
 import signal
 import sys
 import time
@@ -75,6 +74,49 @@ samples/samples.toml lists the assets, one [[asset]] table each (keys as a batch
   voxel_size = 0.01            # or resolution = 128; a length may carry a unit: "0.2mm"
   truth = "bob_small.ply"      # evaluate against this source (optional)
   options = { sign = "winding" }
+"""
+
+BATCH_EXAMPLES = """\
+examples:
+  distmap batch assets/ -o out/                      # every mesh, CAD part and scan, 256 voxels across
+  distmap batch "meshes/**/*.obj" cad/ -o out/ --resolution 128 --format nvdb -j 4
+  distmap batch library.csv -o out/ --timeout 600 --retry 1 --worker-memory 8GiB  # larger: split
+  distmap batch library.toml -o /shared/out --scheduler tcp://10.0.0.5:8786
+  distmap batch assets/ -o out/                      # again: only what changed is converted
+
+scripts: a build123d .py script is code. It runs only when named on its own
+  (distmap batch parts/hinge.py), in a manifest row with script = true (a
+  'script' column with true in CSV), or with --allow-scripts; a script found by
+  a folder walk or a glob is refused (listed with the reason in the summary),
+  and the other assets are converted. A manifest's converter = module:function
+  is code too: the same rule holds.
+outputs: a manifest's output must be a relative path that stays inside -o (no
+  absolute path, no '..', no symbolic link out); a row that does not is refused.
+exit code: 0 when every asset is converted or up to date; 1 when some failed or
+  were refused (the rest are converted; see summary.csv); 2 for bad arguments or
+  an unreadable manifest (nothing is run).
+
+manifest.csv:  path,voxel_size,resolution,half_width,sign,format,name
+               parts/bracket.step,0.2mm,,3,,nvdb,bracket
+               scans/head.nii.gz,,192,,,,
+
+manifest.toml (paths relative to it; [defaults] apply to every asset):
+  [defaults]
+  half_width = 3
+  format = "vdb"
+
+  [[asset]]
+  path = "parts/bracket.step"
+  voxel_size = "0.2mm"            # a number (mm for CAD, else model units) or with a unit
+  name = "bracket"                # output base name
+  truth = "parts/bracket.step"    # with --evaluate: evaluate against this
+  options = { exact = true }      # converter options, by their library names
+
+  [[asset]]
+  path = "scans/head.nii.gz"
+  resolution = 192
+  iso = 300                       # a converter option given directly
+  timeout = 600                   # seconds
 """
 
 EXAMPLES = """\
@@ -159,7 +201,18 @@ def _check_output(path: Path | None, args, *, suffixes, inputs=()) -> None:
                  overwrite=args.overwrite, parents=args.parents)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``distmap`` argument parser.
+
+    Parameters
+    ----------
+    command : str, optional
+        Add the arguments of this command only: the others keep their name and help, all
+        that ``distmap --help`` and a mistyped command show. Adding every command's
+        options costs more than the run of a small command needs (argparse sizes its
+        help formatter for each one), and a run parses one. None: every command's
+        arguments (tests, documentation).
+    """
     p = argparse.ArgumentParser(
         prog="distmap",
         description="Narrow-band signed distance grids from implicit scenes, meshes, CAD and scans.",
@@ -169,8 +222,33 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"distmap {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    c = sub.add_parser("convert", help="convert a source into a grid file", epilog=CONVERT_EXAMPLES,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    def add(name: str) -> None:
+        help_text, examples, fill = _COMMAND_PARSERS[name]
+        c = sub.add_parser(name, help=help_text, epilog=examples,
+                           formatter_class=argparse.RawDescriptionHelpFormatter)
+        if command in (None, name):
+            fill(c)
+
+    for name in ("convert", "info", "render", "view", "evaluate", "samples"):
+        add(name)
+    from distmap._cli_levelset import add_commands
+
+    add_commands(sub, output_flags=_output_flags, only=command)
+    add("batch")
+    for name, parser in sub.choices.items():
+        if command in (None, name):
+            _add_common_options(parser)
+    return p
+
+
+def _command_word(argv) -> str | None:
+    """The command ``argv`` names: its first word that is not an option (the top-level
+    parser's options, ``-h`` and ``--version``, take no value), or None."""
+    return next((a for a in argv if not a.startswith("-")), None)
+
+
+def _convert_options(c: argparse.ArgumentParser) -> None:
+    """The options of ``distmap convert``."""
     c.add_argument("input", type=Path, help="scene .toml, mesh, CAD file, scan, or a .vdb/.npz grid")
     gsize = c.add_argument_group("voxels", "voxel size, band and unit (every input kind)")
     csize = gsize.add_mutually_exclusive_group()
@@ -239,13 +317,15 @@ def build_parser() -> argparse.ArgumentParser:
     gout.add_argument("--json", action="store_true", help="print what was written (grids, timings) as JSON on stdout")
     _output_flags(gout)
 
-    i = sub.add_parser("info", help="describe the grids in a .vdb or .npz file", epilog=INFO_EXAMPLES,
-                       formatter_class=argparse.RawDescriptionHelpFormatter)
+
+def _info_options(i: argparse.ArgumentParser) -> None:
+    """The options of ``distmap info``."""
     i.add_argument("file", type=Path)
     i.add_argument("--json", action="store_true", help="print a JSON object for scripts")
 
-    r = sub.add_parser("render", help="render a grid to PNG, JPEG or EXR with the reference renderer",
-                       epilog=RENDER_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+
+def _render_options(r: argparse.ArgumentParser) -> None:
+    """The options of ``distmap render``."""
     r.add_argument("grid", type=Path)
     r.add_argument("-o", "--output", type=Path, required=True, help="output .png, .jpg/.jpeg or .exr")
     r.add_argument("--size", type=int, default=512, help="image width and height in pixels")
@@ -263,8 +343,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="an .exr output (linear, unclipped, uncompressed): half or float samples")
     _output_flags(r)
 
-    v = sub.add_parser("view", help="write a self-contained interactive WebGL2 viewer (HTML) of a grid",
-                       epilog=VIEW_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+
+def _view_options(v: argparse.ArgumentParser) -> None:
+    """The options of ``distmap view``."""
     v.add_argument("grid", type=Path)
     v.add_argument("-o", "--output", type=Path, required=True)
     v.add_argument("--mode", choices=("surface", "volume"), default=None,
@@ -273,8 +354,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="size limit of the HTML in MiB; larger grids are downsampled (default 50)")
     _output_flags(v)
 
-    e = sub.add_parser("evaluate", help="normal and position error of a grid against ground truth",
-                       epilog=EVALUATE_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+
+def _evaluate_options(e: argparse.ArgumentParser) -> None:
+    """The options of ``distmap evaluate``."""
     e.add_argument("grid", type=Path, nargs="?")
     e.add_argument("--truth", type=Path, default=None, help="mesh, CAD file (STEP, IGES, BREP or a build123d .py script) or scene .toml")
     e.add_argument("--phantom", choices=("sphere",), default=None)
@@ -287,17 +369,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a second grid of the same source: evaluated too, shown beside GRID in the --html viewer")
     _output_flags(e)
 
-    s = sub.add_parser("samples", help="convert, render and evaluate every bundled sample",
-                       epilog=SAMPLES_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+
+def _samples_options(s: argparse.ArgumentParser) -> None:
+    """The options of ``distmap samples``."""
     s.add_argument("folder", type=Path, nargs="?", default=Path("samples"))
     s.add_argument("-o", "--output", type=Path, default=Path("out/samples"))
 
-    from distmap._cli_levelset import add_commands
 
-    add_commands(sub, output_flags=_output_flags)
-
-    b = sub.add_parser("batch", help="convert folders, globs or manifests of assets (resumable, parallel)",
-                       epilog=BATCH_EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+def _batch_options(b: argparse.ArgumentParser) -> None:
+    """The options of ``distmap batch``."""
     b.add_argument("sources", nargs="+", help="folders, globs, files, or manifests (.toml with [[asset]], .csv)")
     b.add_argument("-o", "--output", type=Path, required=True, help="output folder")
     b.add_argument("--config", type=Path, default=None, help="TOML file whose [defaults] apply to every asset")
@@ -324,9 +404,26 @@ def build_parser() -> argparse.ArgumentParser:
                         "on their own or in a manifest row with script = true run; the others are refused)")
     b.add_argument("--evaluate", action="store_true", help="evaluate each surface against its source")
     b.add_argument("--no-thumbnails", action="store_true", help="skip the thumbnails of the HTML summary")
-    for command in sub.choices.values():
-        _add_common_options(command)
-    return p
+
+
+#: command -> (help line, examples, function adding its arguments); the level-set commands
+#: are :mod:`distmap._cli_levelset`'s.
+_COMMAND_PARSERS = {
+    "convert": ("convert a source into a grid file",
+               CONVERT_EXAMPLES, _convert_options),
+    "info": ("describe the grids in a .vdb or .npz file",
+            INFO_EXAMPLES, _info_options),
+    "render": ("render a grid to PNG, JPEG or EXR with the reference renderer",
+              RENDER_EXAMPLES, _render_options),
+    "view": ("write a self-contained interactive WebGL2 viewer (HTML) of a grid",
+            VIEW_EXAMPLES, _view_options),
+    "evaluate": ("normal and position error of a grid against ground truth",
+                EVALUATE_EXAMPLES, _evaluate_options),
+    "samples": ("convert, render and evaluate every bundled sample",
+               SAMPLES_EXAMPLES, _samples_options),
+    "batch": ("convert folders, globs or manifests of assets (resumable, parallel)",
+             BATCH_EXAMPLES, _batch_options),
+}
 
 
 def _add_common_options(parser: argparse.ArgumentParser) -> None:
@@ -447,6 +544,8 @@ def _cmd_convert(args) -> int:
                   f"the {p.target_deg:g} deg target, which applies away from sharp edges only; use "
                   "'--normals exact' (CAD) or a smaller voxel size where edges matter")
     if args.json:
+        import json
+
         out = {"input": str(args.input), "output": str(args.output),
                "bytes": args.output.stat().st_size if args.output.is_file() else None,
                "grids": [g.summary() for g in grids.grids], "timings": timings,
@@ -483,6 +582,8 @@ def _cmd_info(args) -> int:
                "metadata": {k: v for k, v in grids.metadata.items()},
                "grids": [g.summary() for g in grids.grids]}
     if args.json:
+        import json
+
         print(json.dumps(summary, indent=2, default=str))
         return 0
     print(f"{args.file} ({summary['bytes']:,} bytes), {len(grids)} grid(s)")
@@ -608,6 +709,8 @@ def _cmd_evaluate(args) -> int:
                                 "position_error_voxels": r.to_dict()["position_error_voxels"]}
                                for g, r in zip(levels, level_results)]
         if args.json_out is not None:
+            import json
+
             from distmap.formats.atomic import atomic_path
 
             with atomic_path(args.json_out) as tmp:
@@ -665,50 +768,6 @@ def _cmd_samples(args) -> int:
         print(f"{Path(rec['source']).name}: {status} {extra}")
     print(f"results in {args.output} (summary.json, summary.md)")
     return 0 if all(ok) else 1
-
-
-BATCH_EXAMPLES = """\
-examples:
-  distmap batch assets/ -o out/                      # every mesh, CAD part and scan, 256 voxels across
-  distmap batch "meshes/**/*.obj" cad/ -o out/ --resolution 128 --format nvdb -j 4
-  distmap batch library.csv -o out/ --timeout 600 --retry 1 --worker-memory 8GiB  # larger: split
-  distmap batch library.toml -o /shared/out --scheduler tcp://10.0.0.5:8786
-  distmap batch assets/ -o out/                      # again: only what changed is converted
-
-scripts: a build123d .py script is code. It runs only when named on its own
-  (distmap batch parts/hinge.py), in a manifest row with script = true (a
-  'script' column with true in CSV), or with --allow-scripts; a script found by
-  a folder walk or a glob is refused (listed with the reason in the summary),
-  and the other assets are converted. A manifest's converter = module:function
-  is code too: the same rule holds.
-outputs: a manifest's output must be a relative path that stays inside -o (no
-  absolute path, no '..', no symbolic link out); a row that does not is refused.
-exit code: 0 when every asset is converted or up to date; 1 when some failed or
-  were refused (the rest are converted; see summary.csv); 2 for bad arguments or
-  an unreadable manifest (nothing is run).
-
-manifest.csv:  path,voxel_size,resolution,half_width,sign,format,name
-               parts/bracket.step,0.2mm,,3,,nvdb,bracket
-               scans/head.nii.gz,,192,,,,
-
-manifest.toml (paths relative to it; [defaults] apply to every asset):
-  [defaults]
-  half_width = 3
-  format = "vdb"
-
-  [[asset]]
-  path = "parts/bracket.step"
-  voxel_size = "0.2mm"            # a number (mm for CAD, else model units) or with a unit
-  name = "bracket"                # output base name
-  truth = "parts/bracket.step"    # with --evaluate: evaluate against this
-  options = { exact = true }      # converter options, by their library names
-
-  [[asset]]
-  path = "scans/head.nii.gz"
-  resolution = 192
-  iso = 300                       # a converter option given directly
-  timeout = 600                   # seconds
-"""
 
 
 def _batch_line(n: int, total: int, rec: dict) -> str:
@@ -825,11 +884,11 @@ def _command(name: str):
 def _parse(parser: argparse.ArgumentParser, argv) -> argparse.Namespace:
     """Parse ``argv``; an unknown option is reported under its own command's usage, with the
     options it was probably meant to be."""
-    import difflib
-
     args, extra = parser.parse_known_args(argv)
     if not extra:
         return args
+    import difflib
+
     sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
     command = sub.choices[args.command]
     known = [o for a in command._actions for o in a.option_strings if o.startswith("--")]
@@ -845,7 +904,8 @@ def _parse(parser: argparse.ArgumentParser, argv) -> argparse.Namespace:
 
 def main(argv=None) -> int:
     """Entry point; returns the exit code."""
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(_command_word(argv))
     args = _parse(parser, argv)
     try:
         from distmap._console import make_reporter
