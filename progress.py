@@ -37,20 +37,21 @@ Example
 from __future__ import annotations
 
 import contextvars
-import logging
-import time
 import functools
+import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import ParamSpec, Protocol, TypeVar
+
+from distmap._log import get_logger
 
 _P = ParamSpec("_P")
 _R = TypeVar("_R")
 
 __all__ = ["Reporter", "Stage", "reporting", "stage", "staged", "step", "current_reporter", "current_stage"]
 
-logger = logging.getLogger(__name__)
+logger = get_logger(__name__)
 
 
 @dataclass(eq=False)

@@ -27,12 +27,12 @@ know. Strings are ``uint32 length`` plus bytes.
 
 from __future__ import annotations
 
-import logging
-import uuid as _uuid
+import os
 from dataclasses import dataclass
 
 import numpy as np
 
+from distmap._log import get_logger
 from distmap.errors import FormatError, InvalidInputError, UnsupportedFormatError
 from distmap.formats._vdb_stream import I64, U32, ByteReader, pack_string
 from distmap.formats.transform import Transform
@@ -63,7 +63,7 @@ __all__ = [
     "NAME_SEP",
 ]
 
-logger = logging.getLogger(__name__)
+logger = get_logger(__name__)
 
 MAGIC = 0x56444220
 #: The format version written (OpenVDB 6 to 12 write 224).
@@ -147,9 +147,19 @@ def read_header(r: ByteReader) -> FileHeader:
     return FileHeader(version, (major, minor), bool(offsets), uid)
 
 
+def _random_uuid() -> str:
+    """``str(uuid.uuid4()).upper()`` (RFC 4122 version 4, as OpenVDB writes it), without
+    importing :mod:`uuid`, which imports :mod:`platform`: a few ms of every write command."""
+    b = bytearray(os.urandom(16))
+    b[6] = (b[6] & 0x0F) | 0x40  # version 4
+    b[8] = (b[8] & 0x3F) | 0x80  # RFC 4122 variant
+    h = b.hex().upper()
+    return f"{h[:8]}-{h[8:12]}-{h[12:16]}-{h[16:20]}-{h[20:]}"
+
+
 def encode_header(*, has_grid_offsets: bool = True, uuid: str | None = None) -> bytes:
     """The header OpenVDB 10 writes (format 224), with a fresh random UUID."""
-    uid = (uuid or str(_uuid.uuid4()).upper()).encode("ascii")
+    uid = (uuid or _random_uuid()).encode("ascii")
     if len(uid) != 36:
         raise InvalidInputError(f"uuid must be 36 characters, got {len(uid)}")
     return (

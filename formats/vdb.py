@@ -39,7 +39,6 @@ Choices
 
 from __future__ import annotations
 
-import logging
 from collections.abc import Iterable
 from enum import StrEnum
 from pathlib import Path
@@ -47,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 import distmap
+from distmap._log import get_logger
 from distmap.choices import coerce_choice
 from distmap.errors import FormatError, InvalidInputError, UnsupportedFormatError
 from distmap.formats import _vdb_meta as M
@@ -59,7 +59,7 @@ from distmap.formats.grid import Grid, GridClass, GridSet, as_gridset
 
 __all__ = ["Compression", "read", "write", "CREATOR"]
 
-logger = logging.getLogger(__name__)
+logger = get_logger(__name__)
 
 #: Value of the ``creator`` metadata in files we write.
 CREATOR = f"distmap {distmap.__version__}"

@@ -13,7 +13,6 @@ The kernels are in :mod:`distmap.render._kernels`; this module checks inputs.
 
 from __future__ import annotations
 
-import logging
 from enum import StrEnum
 
 import numpy as np
@@ -32,8 +31,6 @@ __all__ = [
     "estimate_gradient",
     "estimate_normals",
 ]
-
-logger = logging.getLogger(__name__)
 
 
 class Estimator(StrEnum):

@@ -21,7 +21,6 @@ The kernels are in :mod:`distmap.render._kernels`; this module checks inputs.
 
 from __future__ import annotations
 
-import logging
 from dataclasses import dataclass
 from enum import StrEnum
 
@@ -50,8 +49,6 @@ __all__ = [
     "density_from_level_set",
     "default_luts",
 ]
-
-logger = logging.getLogger(__name__)
 
 #: Most cells a proximity map may have; coarser cells are used beyond it.
 _MAX_PROX_CELLS = 1 << 22
