@@ -11,7 +11,6 @@ between kernels, batch workers sharing the cores and other processes keep their 
 from __future__ import annotations
 
 import os
-from concurrent.futures import ThreadPoolExecutor
 from typing import Callable, Iterable, TypeVar
 
 from distmap import _omp
@@ -62,13 +61,31 @@ def thread_map(fn: Callable[[T], R], items: Iterable[T]) -> list[R]:
     n = min(get_num_threads(), len(items))
     if n < 2:
         return [fn(x) for x in items]
+    # Plain threads, not concurrent.futures: that package and the logging it imports cost
+    # a command such as ``distmap render`` (which deflates its PNG here) a few percent of
+    # its start-up, and a pool adds nothing for one batch of jobs.
+    import threading
 
-    def one(x: T) -> R:
+    results: list = [None] * len(items)
+    errors: list[BaseException | None] = [None] * len(items)
+    todo = iter(range(len(items)))  # shared: next() on it is atomic under the GIL
+
+    def work() -> None:
         _omp.set_num_threads(1)
-        return fn(x)
+        for i in todo:
+            try:
+                results[i] = fn(items[i])
+            except BaseException as exc:  # noqa: BLE001 - re-raised below, in the items' order
+                errors[i] = exc
 
-    with ThreadPoolExecutor(n) as pool:
-        return list(pool.map(one, items))
-
+    threads = [threading.Thread(target=work, name=f"distmap-thread_map-{k}") for k in range(n)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    first = next((e for e in errors if e is not None), None)
+    if first is not None:
+        raise first
+    return results
 
 set_num_threads(default_num_threads())

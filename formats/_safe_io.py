@@ -19,7 +19,6 @@ Assets come from other people. Three rules follow, each one function here:
 
 from __future__ import annotations
 
-import bz2
 import os
 import re
 import resource
@@ -244,6 +243,8 @@ def bounded_decompress(data, *, codec: str, max_bytes: int, path, what: str) -> 
         If the data are corrupt, or decompress to more than ``max_bytes``.
     """
     if codec == "bzip2":
+        import bz2
+
         d = bz2.BZ2Decompressor()
     elif codec in ("zlib", "gzip"):
         d = zlib.decompressobj(zlib.MAX_WBITS | (16 if codec == "gzip" else 32))

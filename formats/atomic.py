@@ -7,7 +7,6 @@ import contextlib
 import os
 import re
 import stat
-import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
@@ -36,6 +35,33 @@ def default_file_mode() -> int:
     return 0o666 & ~mask
 
 
+#: ``tempfile``'s alphabet for the random part of a temporary name.
+_NAME_CHARS = "abcdefghijklmnopqrstuvwxyz0123456789_"
+
+
+def _mkstemp(*, prefix: str, suffix: str, dir: Path) -> tuple[int, str]:
+    """``tempfile.mkstemp(prefix=..., suffix=..., dir=...)``: a new file opened
+    exclusively, mode 0600, named ``prefix`` + 8 random characters + ``suffix``; its
+    descriptor and path. Written out here because importing :mod:`tempfile` (with the
+    :mod:`shutil`, :mod:`random` and compression modules it pulls in) cost every
+    writing command a few percent of its start-up.
+
+    Raises
+    ------
+    OSError
+        As ``os.open`` raises it (``FileExistsError`` only after 10,000 names taken).
+    """
+    flags = os.O_RDWR | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW | os.O_CLOEXEC
+    for _ in range(10000):  # tempfile.TMP_MAX
+        name = "".join(_NAME_CHARS[b % len(_NAME_CHARS)] for b in os.urandom(8))
+        path = os.path.join(dir, prefix + name + suffix)
+        try:
+            return os.open(path, flags, 0o600), os.path.abspath(path)
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"no unused temporary name in {dir}")
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
@@ -48,7 +74,7 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """
     final = Path(path)
     final.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent)
+    fd, tmp = _mkstemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent)
     try:
         os.fchmod(fd, default_file_mode())
     finally:
@@ -63,9 +89,9 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
         raise
 
 
-#: Name of an :func:`atomic_path` temporary: ``mkstemp``'s ``.NAME.`` prefix, its 8
-#: random characters (``tempfile``'s alphabet) and the ``.tmp`` suffix. Keep it in
-#: step with the ``mkstemp`` call above.
+#: Name of an :func:`atomic_path` temporary: the ``.NAME.`` prefix, 8 random
+#: characters (:data:`_NAME_CHARS`) and the ``.tmp`` suffix. Keep it in step with the
+#: ``_mkstemp`` call above.
 _TEMPORARY = re.compile(r"\.(?P<final>.+)\.[a-z0-9_]{8}\.tmp")
 
 
@@ -158,7 +184,7 @@ def check_output(path, *, suffixes: Iterable[str] | None = None, inputs: Iterabl
     # Try what the writer will do: create its temporary file there (os.access says
     # yes to root on read-only file systems and on /proc).
     try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=folder)
+        fd, tmp = _mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=folder)
     except OSError as exc:
         raise InvalidInputError(f"{what} {p}: folder {folder} is not writable ({exc.strerror})") from exc
     os.close(fd)
@@ -184,7 +210,7 @@ def check_output_folder(path, *, what: str = "-o") -> Path:
     if not probe.is_dir():
         raise InvalidInputError(f"{what} {p}: {probe} is not a folder")
     try:
-        fd, tmp = tempfile.mkstemp(prefix=".distmap-probe.", suffix=".tmp", dir=probe)
+        fd, tmp = _mkstemp(prefix=".distmap-probe.", suffix=".tmp", dir=probe)
     except OSError as exc:
         raise InvalidInputError(f"{what} {p}: folder {probe} is not writable ({exc.strerror})") from exc
     os.close(fd)
