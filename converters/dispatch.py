@@ -8,14 +8,18 @@ Writing is :func:`distmap.formats.writers.write_path` (re-exported here).
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from distmap.converters.registry import ConverterRecord, Sizing, record_for, suffixes
 from distmap.errors import UnsupportedFormatError
 from distmap.formats._safe_io import check_input_file
-from distmap.formats.grid import GridSet
 from distmap.formats.writers import OUTPUT_FORMATS, write_path
+
+if TYPE_CHECKING:
+    from distmap.converters.registry import ConverterRecord
+    from distmap.formats.grid import GridSet
 
 __all__ = ["OUTPUT_FORMATS", "input_kind", "convert_path", "convert_with", "write_path", "read_path"]
 
@@ -25,6 +29,8 @@ def input_kind(path) -> str:
 
     A directory is a scan (a DICOM series or a TIFF stack).
     """
+    from distmap.converters.registry import record_for
+
     return record_for(path).kind
 
 
@@ -35,6 +41,8 @@ def convert_path(path, *, voxel_size=None, half_width: float | None = None, **op
     scene file's) own default. Options that the chosen converter does not take are
     refused, naming them; options set to None are left out.
     """
+    from distmap.converters.registry import record_for
+
     p = Path(path)
     # Stat first, open nothing: a FIFO or a device is named for what it is, never read.
     check_input_file(p, allow_dir=True)
@@ -50,6 +58,8 @@ def convert_with(record: ConverterRecord, path, *, voxel_size=None, half_width: 
     InvalidInputError
         If an option set (not None) is one the converter does not take.
     """
+    from distmap.converters.registry import Sizing
+
     p = Path(path)
     kwargs = record.check_options(p, options)
     func = record.load("convert")
@@ -64,6 +74,8 @@ def _with_unit(grids: GridSet, unit: str | None) -> GridSet:
     """Every grid of a conversion says its length unit (metadata ``unit``; ``model``: the source's own)."""
     if unit is None or all("unit" in g.metadata for g in grids.grids):
         return grids
+    from distmap.formats.grid import GridSet
+
     out = [g if "unit" in g.metadata else g.replace(metadata={**g.metadata, "unit": unit}) for g in grids.grids]
     return GridSet(out, metadata=grids.metadata)
 
@@ -71,6 +83,26 @@ def _with_unit(grids: GridSet, unit: str | None) -> GridSet:
 def read_path(path) -> GridSet:
     """Read a grid file (``.vdb``, ``.nvdb`` or ``.npz``)."""
     p = Path(path)
+    reader = _grid_reader(p)
+    if reader is not None:
+        check_input_file(p, allow_dir=True)  # as convert_path checks it
+        return reader(p)
+    from distmap.converters.registry import suffixes
+
     if input_kind(p) != "grid":
         raise UnsupportedFormatError(f"{p}: not a grid file ({', '.join(suffixes('grid'))})")
     return convert_path(p)
+
+
+def _grid_reader(p: Path):
+    """The codec that reads grid file ``p``, found without the converter registry (whose
+    records and dataclasses a command that only reads grids need not load); None to ask
+    the registry: for a folder, a name with no grid suffix, or once the registry is
+    imported, since only then can a plug-in have claimed a longer suffix
+    (``register``) that the registry would pick instead."""
+    if "distmap.converters.registry" in sys.modules:
+        return None
+    from distmap.formats.readers import reader_for
+
+    reader = reader_for(p)
+    return None if reader is None or p.is_dir() else reader

@@ -29,6 +29,7 @@ from enum import StrEnum
 from pathlib import Path
 
 from distmap.errors import InvalidInputError, UnsupportedFormatError
+from distmap.formats.readers import READERS
 
 __all__ = [
     "Sizing",
@@ -240,7 +241,6 @@ def load_target(target: str) -> Callable:
 
 
 _C = "distmap.converters"
-_F = "distmap.formats"
 _MESH_OPTIONS = ("sign", "repair", "scale", "exterior_width", "interior_width", "fill_interior", "interior",
                  "confidence_mask", "split_parts", "resolution", "voxel_unit", "unit", "ijk_box")
 _CAD_OPTIONS = ("voxel_unit", "exact", "sign", "interior", "assembly", "unit", "deflection", "allow_invalid",
@@ -254,9 +254,7 @@ RECORDS: tuple[ConverterRecord, ...] = (
         "implicit", (".toml",), f"{_C}.implicit:convert_file",
         options=frozenset(("interior", "resolution", "ijk_box")), bounds=f"{_C}.implicit:bounds",
         sizing=Sizing.CONVERTER, split=SplitPolicy()),
-    ConverterRecord("grid", (".vdb",), f"{_F}.vdb:read", sizing=Sizing.FILE),
-    ConverterRecord("grid", (".npz",), f"{_F}.npz:read", sizing=Sizing.FILE),
-    ConverterRecord("grid", (".nvdb",), f"{_F}.nvdb:read", sizing=Sizing.FILE),
+    *(ConverterRecord("grid", (suffix,), reader, sizing=Sizing.FILE) for suffix, reader in READERS.items()),
     ConverterRecord(
         "mesh", (".stl", ".obj", ".ply", ".off", ".glb", ".gltf", ".3mf"), f"{_C}.mesh:convert_file",
         options=frozenset(_MESH_OPTIONS), bounds=f"{_C}._mesh_io:bounds", sizing=Sizing.CONVERTER,
