@@ -423,16 +423,21 @@ class Grid:
             act = self.leaf_active
             has = act.reshape(self.leaf_count, -1).any(1)
             if has.any():
-                o = self.leaf_origins[has].astype(np.int64)
-                a = act[has]
+                o = self.leaf_origins.astype(np.int64)
+                lo, hi = np.empty(3, np.int64), np.empty(3, np.int64)
                 for axis in range(3):
+                    # Only the leaves at the smallest (largest) origin along an axis can
+                    # hold the first (last) active voxel: a leaf 8 voxels further starts
+                    # beyond every voxel of one there. So look inside those alone.
                     other = tuple(d for d in (1, 2, 3) if d != axis + 1)
-                    line = a.any(axis=other)  # (n, 8)
-                    first = np.argmax(line, axis=1)
-                    last = 7 - np.argmax(line[:, ::-1], axis=1)
-                    los.append((o[:, axis] + first).min())
-                    his.append((o[:, axis] + last).max())
-                los, his = [np.array(los)], [np.array(his)]
+                    oa = o[has, axis]
+                    m = oa.min()
+                    line = act[has & (o[:, axis] == m)].any(axis=other)  # (k, 8)
+                    lo[axis] = m + np.argmax(line, axis=1).min()
+                    m = oa.max()
+                    line = act[has & (o[:, axis] == m)].any(axis=other)
+                    hi[axis] = m + (7 - np.argmax(line[:, ::-1], axis=1)).max()
+                los, his = [lo], [hi]
         sel = self.tile_active
         if sel.any():
             spans = np.array([0, 8, 128, 4096], dtype=np.int64)[self.tile_levels[sel]]
@@ -459,8 +464,9 @@ class Grid:
         """(min, max) of active leaf and tile values, or None if nothing is active."""
         parts = []
         if self.leaf_count and self.leaf_active.any():
-            v = self.leaf_values[self.leaf_active]
-            parts += [v.min(), v.max()]
+            # Reductions over the active voxels in place (no copy of them gathered first).
+            v, act = self.leaf_values, self.leaf_active
+            parts += [v.min(where=act, initial=np.inf), v.max(where=act, initial=-np.inf)]
         if self.tile_active.any():
             v = self.tile_values[self.tile_active]
             parts += [v.min(), v.max()]
