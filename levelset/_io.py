@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 from distmap.errors import InputError, InvalidInputError
 from distmap.formats.grid import Grid, GridClass, GridSet
 
-__all__ = ["check_level_set", "HISTORY_KEY", "pick_level_set", "history_of", "with_history", "replace_grids",
-           "check_not_empty", "read_level_set", "Outcome", "run_operation"]
+__all__ = ["check_level_set", "HISTORY_KEY", "pick_level_set", "history_of", "with_history", "history_metadata",
+           "replace_grids", "check_not_empty", "read_level_set", "Outcome", "run_operation"]
 
 #: Metadata key of a grid's operation history (a JSON list).
 HISTORY_KEY = "distmap_history"
@@ -76,7 +76,11 @@ def check_level_set(grid, what: str = "grid", *, need_active: bool = True) -> Gr
 
 def history_of(grid: Grid) -> list[dict]:
     """The operations recorded on ``grid``, oldest first (empty when none)."""
-    text = grid.metadata.get(HISTORY_KEY)
+    return _history(grid.metadata)
+
+
+def _history(metadata: Mapping) -> list[dict]:
+    text = metadata.get(HISTORY_KEY)
     if not text:
         return []
     try:
@@ -88,10 +92,17 @@ def history_of(grid: Grid) -> list[dict]:
 
 def with_history(grid: Grid, op: str, **params) -> Grid:
     """``grid`` with ``{"op": op, **params}`` appended to its history (JSON-safe values)."""
-    entry = {"op": op, **params}
-    meta = dict(grid.metadata)
-    meta[HISTORY_KEY] = json.dumps(history_of(grid) + [entry], default=str, separators=(",", ":"))
-    return grid.replace(metadata=meta)
+    return grid.replace(metadata=history_metadata(grid.metadata, op, **params))
+
+
+def history_metadata(metadata: Mapping, op: str, **params) -> dict:
+    """``metadata`` with ``{"op": op, **params}`` appended to its history: the metadata
+    :func:`with_history` gives a grid, for an operation that builds its result with it
+    (one :class:`Grid` construction, with its checks and sorts, instead of two)."""
+    meta = dict(metadata)
+    meta[HISTORY_KEY] = json.dumps(_history(metadata) + [{"op": op, **params}], default=str,
+                                   separators=(",", ":"))
+    return meta
 
 
 def replace_grids(grids: GridSet, results: Sequence[Grid], *, remove: Sequence[str] = (),

@@ -40,7 +40,7 @@ import numpy as np
 from distmap.choices import coerce_choice
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import LEAF_OFFSETS, Grid, GridClass, GridSet
-from distmap.levelset._io import Outcome, with_history
+from distmap.levelset._io import Outcome, history_metadata
 
 __all__ = ["Cut", "clip", "clip_operation", "read_like", "box_sdf"]
 
@@ -149,6 +149,17 @@ class _Region:
             a, b = self.index_box
             return np.all((ijk >= a) & (ijk <= b), axis=1)
         return self.sdf(ijk) < 0
+
+    def member_leaves(self, origins: np.ndarray) -> np.ndarray:
+        """:meth:`member` at every voxel of the leaves at ``origins``, (n, 8, 8, 8); for an
+        index box, axis by axis (no point list)."""
+        if self.index_box is None:
+            ijk = (origins[:, None, :] + LEAF_OFFSETS[None]).reshape(-1, 3)
+            return self.member(ijk).reshape(-1, 8, 8, 8)
+        a, b = self.index_box
+        k = np.arange(8)
+        m = [(origins[:, d, None] + k >= a[d]) & (origins[:, d, None] + k <= b[d]) for d in range(3)]
+        return m[0][:, :, None, None] & m[1][:, None, :, None] & m[2][:, None, None, :]
 
     # -- whole tiles -----------------------------------------------------------------
     def classify(self, origins: np.ndarray, span: int) -> np.ndarray:
@@ -379,40 +390,44 @@ def _clip(grid: Grid, *, bbox, like, cut) -> tuple[Grid, int]:
                                                          (m, 8, 8, 8)).copy(),
                                    np.broadcast_to(act[x][:, None, None, None], (m, 8, 8, 8)).copy()))
     origins = np.concatenate([grid.leaf_origins.astype(np.int64)] + [n[0] for n in new_leaves])
-    values = np.concatenate([grid.leaf_values] + [n[1] for n in new_leaves])
-    actives = np.concatenate([grid.leaf_active] + [n[2] for n in new_leaves])
+    # New arrays (concatenate copies), so worked on in place: the leaves the cut crosses
+    # are read below before they are written, and only the others are written first.
+    out_v = np.concatenate([grid.leaf_values] + [n[1] for n in new_leaves])
+    act = np.concatenate([grid.leaf_active] + [n[2] for n in new_leaves])
     # Leaves the region holds whole keep their values and states; leaves it misses go;
     # only the leaves the cut crosses are worked voxel by voxel.
     c = region.classify(origins, 8)
     part = np.flatnonzero(c == 0)
-    out_v = values.copy()
-    act = actives.copy()
     out_v[c > 0] = bg
     act[c > 0] = False
-    ijk = (origins[part][:, None, :] + LEAF_OFFSETS[None]).reshape(-1, 3)
-    v = values[part].reshape(-1).astype(np.float64)
     bound = 0
     if cut is Cut.CLOSED:
+        v = out_v[part].reshape(-1).astype(np.float64)
         f = region.sdf_leaves(origins[part])
         u = np.maximum(v, f)
         wedge = np.flatnonzero((v > 0) & (f > 0) & (u < bg))
         if region.world_box is not None and wedge.size:
             # Outside both the surface and the box: the exact distance to their
             # intersection (max is only a lower bound near the rim).
-            exact, found = _outside_box_cut(grid, ijk[wedge], v[wedge], *region.world_box)
+            ijk = origins[part[wedge // 512]] + LEAF_OFFSETS[wedge % 512]
+            exact, found = _outside_box_cut(grid, ijk, v[wedge], *region.world_box)
             u[wedge] = np.maximum(u[wedge], exact)
             bound = int(np.count_nonzero(~found))
         else:
             bound = int(wedge.size)
         a = np.abs(u) < bg
         out_v[part] = np.where(a, u, np.copysign(bg, u)).astype(grid.dtype).reshape(-1, 8, 8, 8)
+        act[part] = a.reshape(-1, 8, 8, 8)
     else:
-        inside = region.member(ijk)
-        a = inside & actives[part].reshape(-1)
-        out_v[part] = np.where(inside, v, bg).astype(grid.dtype).reshape(-1, 8, 8, 8)
-    act[part] = a.reshape(-1, 8, 8, 8)
+        # In the grid's own precision: a float32 value, and the background, are exact
+        # as float64 and back, so this is where(inside, v, bg) computed in float64.
+        inside = region.member_leaves(origins[part])
+        act[part] = inside & act[part]
+        out_v[part] = np.where(inside, out_v[part], grid.dtype.type(bg))
     # A leaf with nothing active and nothing inside is background: drop it.
     keep = act.reshape(len(origins), 512).any(1) | (out_v.reshape(len(origins), 512) < 0).any(1)
+    if keep.all():
+        keep = slice(None)  # a view, not a copy of every leaf
     if keep_tiles:
         to, tl, tv, ta = (np.concatenate(z) for z in zip(*keep_tiles))
     else:
@@ -420,15 +435,15 @@ def _clip(grid: Grid, *, bbox, like, cut) -> tuple[Grid, int]:
     # Nothing of the interior left (at most some exterior band): an empty level set.
     if not (out_v[keep] < 0).any() and not (tv < 0).any():
         raise InvalidInputError(f"grid {grid.name!r} has nothing inside the clip region: the result would be empty")
-    out = Grid(origins[keep], out_v[keep], act[keep], transform=grid.transform, background=bg,
-               grid_class=GridClass.LEVEL_SET, name=grid.name, tile_origins=to, tile_levels=tl,
-               tile_values=tv, tile_active=ta, metadata=dict(grid.metadata))
     params = {"cut": cut.value}
     if bbox is not None:
         params["bbox"] = [float(x) for x in bbox]
     else:
         params["like"] = like.name
-    return with_history(out, "clip", **params), bound
+    out = Grid(origins[keep], out_v[keep], act[keep], transform=grid.transform, background=bg,
+               grid_class=GridClass.LEVEL_SET, name=grid.name, tile_origins=to, tile_levels=tl,
+               tile_values=tv, tile_active=ta, metadata=history_metadata(grid.metadata, "clip", **params))
+    return out, bound
 
 
 def read_like(path, *, grid: str | None = None) -> Grid:

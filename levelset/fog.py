@@ -36,7 +36,8 @@ import numpy as np
 
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import Grid, GridClass, GridSet, block_keys
-from distmap.levelset._io import Outcome, history_of, with_history
+from distmap.levelset._io import Outcome, history_metadata, history_of
+from distmap.levelset._keys import member, unique
 
 __all__ = ["to_fog", "fog_operation", "FOG_NAME"]
 
@@ -53,7 +54,7 @@ def _min_sdf(grid: Grid) -> float:
     leaf_nodes = grid.leaf_origins.astype(np.int64) >> _LOG2[2]
     l1 = grid.tile_levels == 1
     tile_nodes = grid.tile_origins[l1].astype(np.int64) >> _LOG2[2]
-    nodes = np.unique(block_keys(np.concatenate([leaf_nodes, tile_nodes])))
+    nodes = unique(block_keys(np.concatenate([leaf_nodes, tile_nodes])))
     m = np.inf
     if nodes.size:
         # A node has 16^3 slots; slots holding neither a leaf nor a tile hold the background.
@@ -117,39 +118,44 @@ def to_fog(grid: Grid, *, cutoff: float | None = None, name: str = FOG_NAME) -> 
     weight = dt(1) / cut
     v = grid.leaf_values
     with np.errstate(invalid="ignore"):
-        dens = np.where(v > 0, dt(0), v * weight).astype(grid.dtype, copy=False)
+        # One product, then the positive side set to 0 in place: the same values as
+        # np.where(v > 0, 0, v * weight), in a fifth of its time.
+        dens = v * weight
+        np.copyto(dens, dt(0), where=v > 0)
         if cutoff is not None:
             # OpenVDB leaves phi / cutoff > 1 deeper than a cutoff inside the band; a
             # density stays in [0, 1] here (the default cutoff never reaches past 1).
-            dens = np.minimum(dens, dt(1))
+            np.minimum(dens, dt(1), out=dens)
         active = dens > 0
     keep = active.reshape(grid.leaf_count, -1).any(1)
-    origins = grid.leaf_origins[keep].astype(np.int64)
+    if keep.all():  # no copy of the leaves when every one keeps some density
+        origins, dens_kept, active_kept = grid.leaf_origins.astype(np.int64), dens, active
+    else:
+        origins, dens_kept, active_kept = grid.leaf_origins[keep].astype(np.int64), dens[keep], active[keep]
 
-    lower = np.unique(block_keys(origins >> _LOG2[2]))   # 128^3 nodes that keep a leaf
-    upper = np.unique(origins >> _LOG2[3], axis=0)       # 4096^3 nodes that keep a leaf
+    lower = unique(block_keys(origins >> _LOG2[2]))     # 128^3 nodes that keep a leaf
+    up_keys = unique(block_keys(origins >> _LOG2[3]))   # 4096^3 nodes that keep a leaf
     tile_o, tile_l = [], []
 
     # Level 1: interior 8^3 tiles inside a kept 128^3 node.
     sel = (grid.tile_levels == 1) & (grid.tile_values < 0)
     if sel.any():
         o = grid.tile_origins[sel].astype(np.int64)
-        o = o[np.isin(block_keys(o >> _LOG2[2]), lower)]
+        o = o[member(lower, block_keys(o >> _LOG2[2]))]
         tile_o.append(o)
         tile_l.append(np.full(len(o), 1, np.uint8))
     # Level 2: a 128^3 slot of a kept 4096^3 node that keeps no leaf becomes a tile of 1
     # when the voxel at its origin is inside (OpenVDB reads that one voxel of the input
     # with its leaves taken out): an interior 128^3 tile there, or an interior 8^3 tile
     # at the slot's origin. Every other slot reads a stolen leaf or empty space: outside.
-    if len(upper):
-        up_keys = block_keys(upper)
+    if len(up_keys):
         cand = []
         sel = (grid.tile_levels == 2) & (grid.tile_values < 0)
         cand.append(grid.tile_origins[sel].astype(np.int64))
         sel = (grid.tile_levels == 1) & (grid.tile_values < 0) & np.all(grid.tile_origins % 128 == 0, axis=1)
         cand.append(grid.tile_origins[sel].astype(np.int64))
         o = np.concatenate(cand)
-        o = o[np.isin(block_keys(o >> _LOG2[3]), up_keys) & ~np.isin(block_keys(o >> _LOG2[2]), lower)]
+        o = o[member(up_keys, block_keys(o >> _LOG2[3])) & ~member(lower, block_keys(o >> _LOG2[2]))]
         tile_o.append(o)
         tile_l.append(np.full(len(o), 2, np.uint8))
     # Level 3: interior root tiles.
@@ -162,12 +168,12 @@ def to_fog(grid: Grid, *, cutoff: float | None = None, name: str = FOG_NAME) -> 
     tl = np.concatenate(tile_l) if tile_l else np.zeros(0, np.uint8)
     if not keep.any() and not len(to):
         raise InvalidInputError(f"grid {grid.name!r} has no voxel inside the surface: its fog volume is empty")
-    fog = Grid(
-        origins, dens[keep], active[keep], transform=grid.transform, background=0.0,
+    return Grid(
+        origins, dens_kept, active_kept, transform=grid.transform, background=0.0,
         grid_class=GridClass.FOG_VOLUME, name=name, tile_origins=to, tile_levels=tl,
-        tile_values=np.ones(len(to)), tile_active=np.ones(len(to), bool), metadata=dict(grid.metadata),
+        tile_values=np.ones(len(to)), tile_active=np.ones(len(to), bool),
+        metadata=history_metadata(grid.metadata, "fog", source=grid.name, cutoff=float(-cut)),
     )
-    return with_history(fog, "fog", source=grid.name, cutoff=float(-cut))
 
 
 def fog_operation(*, cutoff: float | None = None, keep: bool = False, name: str = FOG_NAME):

@@ -37,7 +37,8 @@ import numpy as np
 
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import Grid, GridClass, GridSet, block_keys
-from distmap.levelset._io import Outcome, with_history
+from distmap.levelset._io import Outcome, history_metadata
+from distmap.levelset._keys import unique, unique_first
 
 __all__ = ["Segments", "segment", "segment_operation"]
 
@@ -186,7 +187,7 @@ def _interior_components(grid: Grid, tree: _Tree):
     cc = _union_find(n_nodes, a, b)
     # Renumber the components that hold an interior node 0..n-1, by first node.
     interior = np.concatenate([np.ones(n_lab, bool), tneg])
-    uniq, first = np.unique(cc[interior], return_index=True)
+    uniq, first = unique_first(cc[interior])
     order = np.argsort(first, kind="stable")
     remap = np.full(cc.max() + 1 if cc.size else 0, -1, np.int64)
     remap[uniq[order]] = np.arange(uniq.size)
@@ -272,8 +273,8 @@ def _revalue(grid: Grid, tree: _Tree, comp, origins, offs, leaf_of, comp_of, con
 
     bg, h = grid.background, grid.voxel_size
     values = grid.leaf_values
-    near = tree.leaf((origins[np.unique(hl)][:, None, :] + offs[None]).reshape(-1, 3))
-    near = np.unique(near[near >= 0])
+    near = tree.leaf((origins[unique(hl)][:, None, :] + offs[None]).reshape(-1, 3))
+    near = unique(near[near >= 0])
     cp, sp = _surface_samples(grid, origins[near], values[near], comp[near])
     pr, x = np.nonzero(comp[hl].reshape(len(hl), 512) != hk[:, None])
     piece = hk[pr]
@@ -378,7 +379,7 @@ def segment(grid: Grid) -> Segments:
     n_leaf = grid.leaf_count
     flat = comp.reshape(n_leaf, -1)
     li, ci = np.nonzero(flat >= 0)
-    pairs = np.unique(li * n + flat[li, ci])
+    pairs = unique(li * n + flat[li, ci])
     box_lo, box_hi = _piece_boxes(grid, comp, tile_comp, n, pairs // n, pairs % n)
     # Interior tiles also reach the leaves next to them.
     origins = grid.leaf_origins.astype(np.int64)
@@ -390,7 +391,7 @@ def segment(grid: Grid) -> Segments:
     nb = tree.leaf(q)
     cq = np.repeat(comp_of, len(offs))
     ok = nb >= 0
-    pairs = np.unique(nb[ok] * n + cq[ok])
+    pairs = unique(nb[ok] * n + cq[ok])
     leaf_of, comp_of = pairs // n, pairs % n
     # Keep a leaf for a piece only when it lies within the band's reach of the piece's
     # index box (a small piece does not reach all 26 neighbours of its leaf).
@@ -432,19 +433,17 @@ def segment(grid: Grid) -> Segments:
         v[other] = dt(bg)
         a[other] = False
         keep = a.reshape(len(leaves), 512).any(1) | mine.reshape(len(leaves), 512).any(1)
-        tsel = tile_comp == k
-        g = Grid(
-            origins[leaves][keep], v[keep], a[keep], transform=grid.transform, background=bg,
-            grid_class=GridClass.LEVEL_SET, name=grid.name,
-            tile_origins=grid.tile_origins[tsel], tile_levels=grid.tile_levels[tsel],
-            tile_values=grid.tile_values[tsel], tile_active=grid.tile_active[tsel], metadata=dict(grid.metadata),
-        )
-        results.append((int(size[k]), k, g))
+        results.append((int(size[k]), k, (origins[leaves][keep], v[keep], a[keep], tile_comp == k)))
     results.sort(key=lambda t: (-t[0], t[1]))
+    # Each grid built once, with its final name and history (a Grid checks and sorts its
+    # arrays whenever it is made).
     grids = [
-        with_history(g.replace(name=f"{grid.name}_{i}"), "segment", source=grid.name, piece=i, pieces=n,
-                     interior_voxels=s)
-        for i, (s, _, g) in enumerate(results)
+        Grid(o, vals, act, transform=grid.transform, background=bg, grid_class=GridClass.LEVEL_SET,
+             name=f"{grid.name}_{i}", tile_origins=grid.tile_origins[tsel], tile_levels=grid.tile_levels[tsel],
+             tile_values=grid.tile_values[tsel], tile_active=grid.tile_active[tsel],
+             metadata=history_metadata(grid.metadata, "segment", source=grid.name, piece=i, pieces=n,
+                                       interior_voxels=s))
+        for i, (s, _, (o, vals, act, tsel)) in enumerate(results)
     ]
     out = Segments(grids)
     out.interior_voxels = tuple(s for s, _, _ in results)
