@@ -306,6 +306,14 @@ def _check_values(source: str, name: str, meta: dict, tree: TreeArrays) -> tuple
     for what, values, active, origins in (("leaf", tree.leaf_values, tree.leaf_active, tree.leaf_origins),
                                           ("tile", tree.tile_values, tree.tile_active, tree.tile_origins)):
         v = np.asarray(values).reshape(len(origins), -1) if len(origins) else np.zeros((0, 1))
+        if v.size:
+            # The common case in two reductions and no temporaries: every value finite
+            # (min and max are NaN if any value is, +-inf if any is infinite) and, for a
+            # level set, inside the band (the same comparisons as below, on the extremes).
+            lo_v, hi_v = v.min(), v.max()
+            if np.isfinite(lo_v) and np.isfinite(hi_v) and not (level_set and (hi_v > limit or lo_v < low)):
+                out.append(values)
+                continue
         bad = ~np.isfinite(v)
         kind = "a non-finite value"
         outside = None
