@@ -6,7 +6,7 @@ no scipy submodule (``scipy.ndimage`` and ``scipy.special`` generate docstrings 
 import), no numba, OCP or trimesh; a mesh conversion loads no CAD or scan module.
 """
 
-import json
+import ast
 import subprocess
 import sys
 
@@ -16,16 +16,17 @@ from conftest import REPO, dense_sphere_grid
 from distmap.formats import vdb
 from distmap.formats.grid import GridSet
 
-# Runs distmap's CLI in this process, then prints the modules it loaded.
+# Runs distmap's CLI in this process, then prints the modules it loaded (as a repr: json
+# would be one of them).
 _RUN = """
-import json, sys
+import sys
 from distmap.cli import main
 try:
     code = main(sys.argv[1:])
 except SystemExit as exc:  # --help
     code = exc.code
 sys.stdout.flush()
-print("\\nMODULES " + json.dumps(sorted(sys.modules)))
+print("\\nMODULES " + repr(sorted(sys.modules)))
 sys.exit(code)
 """
 
@@ -33,6 +34,14 @@ sys.exit(code)
 VIEWER_FORBIDDEN = ("distmap.converters.mesh", "distmap.converters.implicit", "distmap.converters.cad",
                     "distmap.converters.scan", "distmap.converters._kernels", "distmap.batch", "numba", "OCP",
                     "trimesh", "scipy.ndimage", "scipy.special", "scipy.spatial", "scipy.sparse", "build123d")
+#: Never loaded by a command that reads grids and writes a grid or an image: each was a
+#: fixed cost of every run that the command does not need (issue 16). The converter
+#: registry (a grid file is read through formats.readers); numpy.ma (np.unique and
+#: np.isin import it); logging (distmap._log imports it when a record can be seen);
+#: concurrent.futures (thread_map), tempfile (atomic_path), uuid (the .vdb header) and
+#: difflib (only for an unknown option).
+READER_FORBIDDEN = ("distmap.converters.registry", "numpy.ma", "logging", "concurrent.futures", "tempfile",
+                    "uuid", "difflib")
 #: Never loaded by a mesh conversion.
 MESH_FORBIDDEN = ("distmap.converters.cad", "distmap.converters._cad_exact", "distmap.converters._cad_occt",
                   "distmap.converters.scan", "distmap.converters._kernels.scan", "distmap.converters._kernels.cad_deviation",
@@ -44,7 +53,7 @@ def modules_of(*args) -> set[str]:
                        timeout=600)
     assert r.returncode == 0, r.stderr
     line = [s for s in r.stdout.splitlines() if s.startswith("MODULES ")][-1]
-    return set(json.loads(line[len("MODULES "):]))
+    return set(ast.literal_eval(line[len("MODULES "):]))
 
 
 def loaded(mods: set[str], forbidden) -> list[str]:
@@ -83,3 +92,33 @@ def test_mesh_conversion_imports_no_cad_or_scan_module(tmp_path):
     mods = modules_of("convert", str(obj), "-o", str(tmp_path / "tet.vdb"), "--voxel-size", "0.1")
     assert "distmap.converters.mesh" in mods
     assert loaded(mods, MESH_FORBIDDEN) == []
+
+
+def test_info_and_render_import_none_of_the_fixed_costs(small_vdb, tmp_path):
+    for args in (["info", str(small_vdb)], ["render", str(small_vdb), "-o", str(tmp_path / "s.png"), "--size", "32"]):
+        mods = modules_of(*args)
+        assert "distmap.formats.vdb" in mods
+        assert loaded(mods, READER_FORBIDDEN + ("json",)) == [], args[0]  # json: only for --json
+
+
+@pytest.mark.parametrize("command", [
+    ["fog"],
+    ["clip", "--bbox", "-1", "-1", "-1", "0", "1", "1"],
+    ["clip", "--bbox", "-1", "-1", "-1", "0", "1", "1", "--cut", "openvdb"],
+    ["segment"],
+], ids=["fog", "clip", "clip-openvdb", "segment"])
+def test_level_set_commands_import_none_of_the_fixed_costs(small_vdb, tmp_path, command):
+    out = tmp_path / "out.vdb"
+    mods = modules_of(command[0], str(small_vdb), *command[1:], "-o", str(out))
+    assert out.stat().st_size > 0
+    assert f"distmap.levelset.{command[0]}" in mods
+    assert loaded(mods, READER_FORBIDDEN) == []
+
+
+def test_a_command_builds_only_its_own_arguments():
+    from distmap.cli import build_parser
+
+    sub = next(a for a in build_parser("fog")._actions if a.dest == "command")
+    filled = {name for name, p in sub.choices.items() if any("-q" in a.option_strings for a in p._actions)}
+    assert filled == {"fog"}
+    assert set(sub.choices) == set(next(a for a in build_parser()._actions if a.dest == "command").choices)
