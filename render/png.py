@@ -2,7 +2,8 @@
 
 The encoder is the PNG specification's minimum (ISO/IEC 15948: IHDR, one zlib IDAT,
 IEND, filter type 0 on every row), so 16-bit colour needs no imaging library. Floats
-are quantised in one compiled pass (``render/_cpp/png.cpp``). The rows are deflated at
+are quantised in one compiled pass (``render/_cpp/png.cpp``), straight into the filtered
+rows. The rows are deflated at
 zlib level 1 in blocks of 256 KiB on the kernel threads (zlib releases the GIL), joined
 as pigz does into one zlib stream: every block but the last ends on a byte boundary
 (``Z_FULL_FLUSH``) and the stream ends with the Adler-32 of the whole. The block size is
@@ -100,13 +101,19 @@ def encode_png(image, *, bits: int = 8, level: int = DEFAULT_LEVEL) -> bytes:
     """PNG file bytes of an image (see :func:`write_png`); ``level`` is zlib's, 0-9."""
     if not (isinstance(level, int) and 0 <= level <= 9):
         raise InvalidInputError(f"level must be an integer 0-9, got {level!r}")
-    q = quantize(image, bits=bits)
-    h, w, c = q.shape
+    if bits not in (8, 16):
+        raise InvalidInputError(f"bits must be 8 or 16, got {bits!r}")
+    a = _check_image(image)
+    h, w, c = a.shape
     header = struct.pack(">IIBBBBB", w, h, bits, _COLOR_TYPES[c], 0, 0, 0)
-    rows = np.ascontiguousarray(q).reshape(h, -1).view(np.uint8)
-    raw = np.empty((h, rows.shape[1] + 1), np.uint8)
-    raw[:, 0] = 0  # filter type None
-    raw[:, 1:] = rows
+    if a.dtype == np.float32 or a.dtype == np.float64:
+        # Quantised straight into the filtered rows (filter type None): no second copy.
+        raw = _native.quantize_rows(np.ascontiguousarray(a), bits)
+    else:
+        rows = np.ascontiguousarray(quantize(a, bits=bits)).reshape(h, -1).view(np.uint8)
+        raw = np.empty((h, rows.shape[1] + 1), np.uint8)
+        raw[:, 0] = 0  # filter type None
+        raw[:, 1:] = rows
     return (b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", header) + _chunk(b"IDAT", _deflate(memoryview(raw).cast("B"), level))
             + _chunk(b"IEND", b""))
 
