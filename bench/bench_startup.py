@@ -128,13 +128,14 @@ BASELINE_ROWS = ("import numpy", "distmap --help", "distmap info")
 
 def checkouts(baseline: Path | None, tmp: Path) -> dict[str, dict]:
     # This checkout runs warm as a user's install does (its own caches); the baseline's
-    # numba cache goes to a scratch folder and it writes no bytecode: that tree is only read.
+    # bytecode (and a numba cache, for a checkout from before the C++ port) goes to a
+    # scratch folder, so it too runs warm and that tree is only read.
     out = {"this": {"python": str(REPO / ".venv" / "bin" / "python"), "env": {}}}
     if baseline is not None:
         cache = tmp / "numba-baseline"
         cache.mkdir()
         out["baseline"] = {"python": str(baseline / ".venv" / "bin" / "python"),
-                           "env": {"PYTHONDONTWRITEBYTECODE": "1", "NUMBA_CACHE_DIR": str(cache)}}
+                           "env": {"PYTHONPYCACHEPREFIX": str(tmp / "pyc-baseline"), "NUMBA_CACHE_DIR": str(cache)}}
     return out
 
 
