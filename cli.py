@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import signal
 import sys
 import time
@@ -910,6 +911,12 @@ def _parse(parser: argparse.ArgumentParser, argv) -> argparse.Namespace:
 
 def main(argv=None) -> int:
     """Entry point; returns the exit code."""
+    # numpy's OpenBLAS starts a thread per core when numpy loads, and idle BLAS threads
+    # spin for a while: on a small machine they take the cores from the kernels' own
+    # OpenMP threads (a 512x512 render took 0.1 s longer on 2 cores, numpy's import alone
+    # 0.05 s). The commands make no large BLAS calls, so a command runs BLAS on one thread
+    # unless told otherwise. Set before any command imports numpy.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     argv = sys.argv[1:] if argv is None else list(argv)
     parser = build_parser(_command_word(argv))
     args = _parse(parser, argv)
@@ -924,8 +931,6 @@ def main(argv=None) -> int:
         return code
     except BrokenPipeError:
         # The reader went away (``distmap info x.vdb | head``): stop quietly, as a Unix tool does.
-        import os
-
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 128 + signal.SIGPIPE

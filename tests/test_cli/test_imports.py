@@ -122,3 +122,19 @@ def test_a_command_builds_only_its_own_arguments():
     filled = {name for name, p in sub.choices.items() if any("-q" in a.option_strings for a in p._actions)}
     assert filled == {"fog"}
     assert set(sub.choices) == set(next(a for a in build_parser()._actions if a.dest == "command").choices)
+
+
+@pytest.mark.parametrize("given", [None, "3"], ids=["unset", "set"])
+def test_a_command_runs_blas_on_one_thread_unless_told(small_vdb, given):
+    # Idle OpenBLAS threads spin on the cores the kernels' OpenMP threads need.
+    import os
+
+    code = ("import os, sys\nfrom distmap.cli import main\nmain(sys.argv[1:])\n"
+            "print('BLAS', os.environ.get('OPENBLAS_NUM_THREADS'))")
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    if given is not None:
+        env["OPENBLAS_NUM_THREADS"] = given
+    r = subprocess.run([sys.executable, "-c", code, "info", str(small_vdb)], capture_output=True, text=True,
+                       cwd=REPO.parent, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.splitlines()[-1] == f"BLAS {given or '1'}"
