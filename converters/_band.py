@@ -19,13 +19,13 @@ voxels); a node between two levels is written as tiles of the level below it, an
 
 from __future__ import annotations
 
-import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
+from distmap._log import get_logger
 from distmap.converters._kernels import band as _kb
 from distmap.errors import InvalidInputError, ResourceLimitError
 from distmap.formats.grid import LEAF_DIM, TILE_SPANS, block_keys
@@ -43,7 +43,7 @@ __all__ = [
     "clip_tiles",
 ]
 
-logger = logging.getLogger(__name__)
+logger = get_logger(__name__)
 
 #: Default ceiling on the memory of a converted band (leaf values, masks, origins).
 DEFAULT_LIMIT_BYTES = 8 * 1024**3

@@ -32,6 +32,7 @@ from distmap.converters._band import merge_tiles
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import LEAF_DIM, Grid, GridClass, block_keys
 from distmap.formats.transform import Transform
+from distmap.levelset import _keys
 
 __all__ = ["redistance", "redistance_pair", "PairOp"]
 
@@ -112,8 +113,8 @@ def _inside_tiles(leaf_origins: np.ndarray, transform: Transform, inside_at) -> 
     n0 = lo // 128
     n1 = (hi - 1) // 128
     nodes = np.stack(np.meshgrid(*[np.arange(n0[d], n1[d] + 1) for d in range(3)], indexing="ij"), -1).reshape(-1, 3)
-    node_of_leaf = np.unique(block_keys(leaf_origins.astype(np.int64) >> 7))
-    has = np.isin(block_keys(nodes), node_of_leaf)
+    node_of_leaf = _keys.unique(block_keys(leaf_origins.astype(np.int64) >> 7))
+    has = _keys.member(node_of_leaf, block_keys(nodes))
     origins, levels = [], []
     empty = nodes[~has] * 128
     if empty.size:
@@ -123,10 +124,10 @@ def _inside_tiles(leaf_origins: np.ndarray, transform: Transform, inside_at) -> 
     busy = nodes[has] * 128
     if busy.size:
         sub = np.stack(np.meshgrid(*[np.arange(16)] * 3, indexing="ij"), -1).reshape(-1, 3) * LEAF_DIM
-        leaf_keys = block_keys(leaf_origins.astype(np.int64) >> 3)
+        leaf_keys = _keys.unique(block_keys(leaf_origins.astype(np.int64) >> 3))
         for start in range(0, busy.shape[0], 64):
             blocks = (busy[start:start + 64, None, :] + sub[None]).reshape(-1, 3)
-            blocks = blocks[~np.isin(block_keys(blocks >> 3), leaf_keys)]
+            blocks = blocks[~_keys.member(leaf_keys, block_keys(blocks >> 3))]
             if not blocks.size:
                 continue
             inside = inside_at(transform.index_to_world(blocks + 3.5))
