@@ -100,34 +100,13 @@ def _face(a: np.ndarray, axis: int, side: int) -> np.ndarray:
     return np.take(a, side, axis=axis + 1).reshape(len(a), 64)
 
 
-def _union_find(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Root (the smallest node) of each of ``n`` nodes joined by the edges ``a``-``b``:
-    hooking every edge's larger root under its smaller one, then pointer jumping, until
-    no edge joins two roots (Shiloach and Vishkin, J. Algorithms 3(1), 1982)."""
-    parent = np.arange(n, dtype=np.int64)
-    while a.size:
-        pa, pb = parent[a], parent[b]
-        differ = pa != pb
-        if not differ.any():
-            break
-        a, b, pa, pb = a[differ], b[differ], pa[differ], pb[differ]
-        lo, hi = np.minimum(pa, pb), np.maximum(pa, pb)
-        np.minimum.at(parent, hi, lo)
-        while True:
-            nxt = parent[parent]
-            if np.array_equal(nxt, parent):
-                break
-            parent = nxt
-    return parent
-
-
 def _interior_components(grid: Grid, tree: _Tree):
     """Component of every interior leaf voxel and interior tile.
 
     Returns (comp (N, 8, 8, 8) int64 with -1 outside, tile_comp (T,) int64 with -1 for
     exterior tiles, n_components).
     """
-    from distmap.converters._kernels.components import label_6
+    from distmap.converters._kernels.components import label_6, union_roots
 
     n_leaf = grid.leaf_count
     neg = grid.leaf_values < 0
@@ -184,7 +163,7 @@ def _interior_components(grid: Grid, tree: _Tree):
                 dst.append(n_lab + t[m])
     a = np.concatenate(src).astype(np.int64) if src else np.zeros(0, np.int64)
     b = np.concatenate(dst).astype(np.int64) if dst else np.zeros(0, np.int64)
-    cc = _union_find(n_nodes, a, b)
+    cc = union_roots(n_nodes, a, b)
     # Renumber the components that hold an interior node 0..n-1, by first node.
     interior = np.concatenate([np.ones(n_lab, bool), tneg])
     uniq, first = unique_first(cc[interior])

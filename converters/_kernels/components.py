@@ -52,6 +52,24 @@ def label_6(mask):
     return labels, int(n)
 
 
+def union_roots(n: int, a, b) -> np.ndarray:
+    """Components of a graph from its edge list: the root of each node.
+
+    Parameters
+    ----------
+    n : int
+        Number of nodes, ``0..n-1``.
+    a, b : (m,) int64
+        Edge ends, each in ``0..n-1``.
+
+    Returns
+    -------
+    (n,) int64
+        The smallest node of each node's component.
+    """
+    return _native.union_roots(int(n), np.ascontiguousarray(a, np.int64), np.ascontiguousarray(b, np.int64))
+
+
 def open_edges(block_origins, keys, dist, nearest, signs, trust_signs, tris, node_lo, node_hi, child,
                start, count, order, key_bias, key_bits):
     """Which +x/+y/+z neighbour pairs of each voxel cannot be separated by the surface.

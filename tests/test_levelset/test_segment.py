@@ -155,3 +155,38 @@ def test_segment_joins_tiles_of_every_level():
     pieces = segment(_tile_zoo())
     assert pieces.interior_voxels == (4096**3, 128**3 + 8**3, 128**3, 8**3, 4 * 64)
     assert [(p.leaf_count, p.tile_count) for p in pieces] == [(0, 1), (0, 2), (0, 1), (0, 1), (1, 0)]
+
+
+def _roots_oracle(n: int, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Smallest node of each node's component, by hooking and pointer jumping in numpy
+    (Shiloach and Vishkin, J. Algorithms 3(1), 1982): the numpy reference of union_roots."""
+    parent = np.arange(n, dtype=np.int64)
+    while a.size:
+        pa, pb = parent[a], parent[b]
+        differ = pa != pb
+        if not differ.any():
+            break
+        a, b, pa, pb = a[differ], b[differ], pa[differ], pb[differ]
+        np.minimum.at(parent, np.maximum(pa, pb), np.minimum(pa, pb))
+        while not np.array_equal(parent[parent], parent):
+            parent = parent[parent]
+    return parent
+
+
+@pytest.mark.parametrize("n,m,seed", [(1, 0, 0), (50, 20, 1), (2000, 1500, 2), (100_000, 99_000, 3)])
+def test_union_roots_against_a_numpy_oracle(n, m, seed):
+    from distmap.converters._kernels.components import union_roots
+
+    rng = np.random.default_rng(seed)
+    a, b = rng.integers(0, n, m), rng.integers(0, n, m)
+    got = union_roots(n, a, b)
+    assert np.array_equal(got, _roots_oracle(n, a, b))
+    # Each root is its component's smallest node, and the edges' ends share roots.
+    assert np.all(got <= np.arange(n)) and np.array_equal(got[a], got[b])
+
+
+def test_union_roots_refuses_edges_out_of_range():
+    from distmap.converters._kernels.components import union_roots
+
+    with pytest.raises(ValueError, match="out of range"):
+        union_roots(3, np.array([0, 3]), np.array([1, 1]))

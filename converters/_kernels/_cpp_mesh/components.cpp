@@ -1003,8 +1003,30 @@ static auto label_6(In<bool> mask) {
     return std::make_tuple(labels, count);
 }
 
+// Root (the smallest node) of each of n nodes after joining the edges a[i]-b[i]: the
+// components of a graph given by its edge list (segment.py's interior components).
+static nb::ndarray<nb::numpy, int64_t> union_roots(int64_t n, In<int64_t> a, In<int64_t> b) {
+    need(a, "a", {-1});
+    need(b, "b", {a.shape(0)});
+    if (n < 0) throw std::invalid_argument("n must be >= 0");
+    const int64_t m = a.shape(0);
+    const int64_t *A = a.data(), *B = b.data();
+    for (int64_t i = 0; i < m; ++i)
+        if (A[i] < 0 || A[i] >= n || B[i] < 0 || B[i] >= n) throw std::invalid_argument("edge node out of range");
+    auto out = new_array<int64_t>({size_t(n)});
+    int64_t *P = out.data();
+    {
+        nb::gil_scoped_release release;
+        for (int64_t i = 0; i < n; ++i) P[i] = i;
+        for (int64_t i = 0; i < m; ++i) uf_union(P, A[i], B[i]);
+        for (int64_t i = 0; i < n; ++i) P[i] = P[P[i]];  // roots are smaller: one pass flattens
+    }
+    return out;
+}
+
 void register_components(nb::module_ &m) {
     m.def("label_6", &label_6, nb::arg("mask"));
+    m.def("union_roots", &union_roots, nb::arg("n"), nb::arg("a"), nb::arg("b"));
     m.def("open_edges", &open_edges, nb::arg("block_origins"), nb::arg("keys"), nb::arg("dist"), nb::arg("nearest"),
           nb::arg("signs"), nb::arg("trust_signs"), nb::arg("tris"), nb::arg("node_lo"), nb::arg("node_hi"),
           nb::arg("child"), nb::arg("start"), nb::arg("count"), nb::arg("order"), nb::arg("key_bias"),
