@@ -59,7 +59,7 @@ def sphere_vdb(tmp_path_factory):
 def test_mesh_conversion_to_a_pipe_reports_early_and_says_what_completed(tmp_path):
     out = tmp_path / "bob.vdb"
     lines, total, rc, stdout = _timed_run(["convert", "samples/bob_small.ply", "-o", str(out),
-                                           "--voxel-size", "0.002"])
+                                           "--voxel-size", "0.0015"])
     assert rc == 0, lines
     assert total > 2.0  # a conversion long enough to need progress
     first = lines[0][0]
@@ -75,14 +75,14 @@ def test_render_and_evaluate_report_early(sphere_vdb, tmp_path):
     # Runs long enough to need progress (the compiled kernels make small ones sub-second).
     ball = tmp_path / "ball.toml"
     ball.write_text('voxel_size = 0.05\n[[shape]]\ntype = "sphere"\nradius = 1.0\n')
-    for argv in (["render", str(sphere_vdb), "-o", str(tmp_path / "s.png"), "--size", "3072"],
+    for argv in (["render", str(sphere_vdb), "-o", str(tmp_path / "s.png"), "--size", "4096"],
                  ["evaluate", str(sphere_vdb), "--truth", str(ball), "--samples", "150000"]):
         lines, total, rc, _ = _timed_run(argv)
         assert rc == 0, lines
         assert total > 2.0, (argv[0], total)
         assert lines and lines[0][0] < 0.25 * total, (argv[0], lines, total)
         text = "\n".join(t for _, t in lines)
-        assert ("render: surface, 3072x3072 pixels completed in" in text if argv[0] == "render"
+        assert ("render: surface, 4096x4096 pixels completed in" in text if argv[0] == "render"
                 else "evaluate: normal and position error completed in" in text)
 
 
