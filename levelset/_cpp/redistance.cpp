@@ -606,13 +606,7 @@ void walk(const Problem &pb, const int32_t *starts, const float (*start_s)[3], i
                 int d[3] = {q / 9 - 1, (q / 3) % 3 - 1, q % 3 - 1};
                 int64_t n = pb.find(c.o[0] + d[0], c.o[1] + d[1], c.o[2] + d[2]);
                 if (n < 0) continue;
-                bool seen = false;
-                for (int i = 0; i < nvis; ++i)
-                    if (visited[i] == (int32_t)n) {
-                        seen = true;
-                        break;
-                    }
-                if (seen) continue;
+                if (std::find(visited, visited + nvis, (int32_t)n) != visited + nvis) continue;
                 qc[qt] = (int32_t)n;
                 for (int a = 0; a < 3; ++a) qs[qt][a] = best.s[a] - d[a];
                 ++qt;
@@ -623,13 +617,7 @@ void walk(const Problem &pb, const int32_t *starts, const float (*start_s)[3], i
         int32_t ci = qc[qh];
         double s0[3] = {qs[qh][0], qs[qh][1], qs[qh][2]};
         ++qh;
-        bool seen = false;
-        for (int i = 0; i < nvis; ++i)
-            if (visited[i] == ci) {
-                seen = true;
-                break;
-            }
-        if (seen) continue;
+        if (std::find(visited, visited + nvis, ci) != visited + nvis) continue;
         visited[nvis++] = ci;
         if (!solve_cell(pb, ci, s0, u, best)) continue;
         int f = best.faces;
@@ -1095,13 +1083,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 const Block &B = band.blocks[b];
                 if (!(B.st[no] == KEPT || B.st[no] == FAR) || B.cell[no] < 0) continue;
                 int32_t ci = B.cell[no];
-                bool dup = false;
-                for (int t = 0; t < ns; ++t)
-                    if (sc[t] == ci) {
-                        dup = true;
-                        break;
-                    }
-                if (dup) continue;
+                if (std::find(sc, sc + ns, ci) != sc + ns) continue;
                 for (int a = 0; a < 3; ++a) sp[ns][a] = B.co[no][a] + (double)B.s[no][a];
                 sd[ns] = pb.M.dist2(sp[ns], u);
                 sc[ns] = ci;
