@@ -78,3 +78,18 @@ def paired(a: list[str], b: list[str], *, runs: int = 5, warmup: int = 1, env_a:
         "cpu_ratio": med(x[1] / y[1] for x, y in zip(ra, rb)),
         "runs": runs, "load_before": round(l0, 2), "load_after": round(load(), 2),
     }
+
+
+def checkouts(repo, baseline=None) -> dict:
+    """``{"this": repo, "baseline": baseline}`` (the latter only when given, resolved), the
+    checkouts a bench times side by side; raises SystemExit naming one without a
+    ``.venv/bin/python``."""
+    from pathlib import Path
+
+    out = {"this": Path(repo)}
+    if baseline is not None:
+        out["baseline"] = Path(baseline).resolve()
+    for root in out.values():
+        if not (root / ".venv" / "bin" / "python").exists():
+            raise SystemExit(f"{root}: no .venv/bin/python")
+    return out

@@ -135,13 +135,7 @@ def main(argv=None) -> int:
     ap.add_argument("--work", type=Path, default=Path("/tmp/distmap_bench_fixed_cost"))
     ap.add_argument("--out", type=Path, default=RESULTS / "fixed_cost.json")
     args = ap.parse_args(argv)
-    checkouts = {"this": REPO}
-    if args.baseline is not None:
-        checkouts["baseline"] = args.baseline.resolve()
-    for name, root in checkouts.items():
-        if not (root / ".venv" / "bin" / "python").exists():
-            print(f"{root}: no .venv/bin/python", file=sys.stderr)
-            return 1
+    checkouts = _process.checkouts(REPO, args.baseline)
     inputs = _inputs(args.work, args.cases)
     base_env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
     base_env["PYTHONWARNINGS"] = "ignore"

@@ -78,18 +78,27 @@ print(json.dumps({"wall_s": wall, "cpu_s": cpu, "import_s": t_import, "active_vo
 """
 
 
-def _bumpy(path: Path) -> None:
+def _bumpy_sphere(seed: int):
+    """An icosphere (6 subdivisions): its unit vertices, the same with bumps, its faces, and
+    the generator after the bumps."""
     import trimesh
 
     m = trimesh.creation.icosphere(subdivisions=6)
     v = m.vertices
-    rng = np.random.default_rng(7)
+    rng = np.random.default_rng(seed)
     # A sum of a few low-order waves: bumps several voxels high at 512, no self-crossings.
     r = np.ones(len(v))
     for _ in range(6):
         k = rng.normal(size=3) * 4.0
         r += 0.03 * np.sin(v @ k + rng.uniform(0, 2 * np.pi))
-    trimesh.Trimesh(v * r[:, None], m.faces, process=False).export(path)
+    return v, v * r[:, None], m.faces, rng
+
+
+def _bumpy(path: Path) -> None:
+    import trimesh
+
+    _, v, f, _ = _bumpy_sphere(7)
+    trimesh.Trimesh(v, f, process=False).export(path)
 
 
 def _torus_knot(path: Path) -> None:
@@ -124,20 +133,14 @@ def _holed_sphere(path: Path) -> None:
     winding-number signs with hole caps (as a scan with holes)."""
     import trimesh
 
-    m = trimesh.creation.icosphere(subdivisions=6)
-    v = m.vertices
-    rng = np.random.default_rng(11)
-    r = np.ones(len(v))
-    for _ in range(6):
-        k = rng.normal(size=3) * 4.0
-        r += 0.03 * np.sin(v @ k + rng.uniform(0, 2 * np.pi))
+    unit, v, f, rng = _bumpy_sphere(11)
     centres = rng.normal(size=(5, 3))
     centres /= np.linalg.norm(centres, axis=1, keepdims=True)
-    c = v[m.faces].mean(axis=1)
+    c = unit[f].mean(axis=1)
     c /= np.linalg.norm(c, axis=1, keepdims=True)
     # Holes of 8-20 degrees across (about 10-25 voxels at 512).
     keep = ((c @ centres.T) < np.cos(np.radians(rng.uniform(4, 10, 5)))[None]).all(axis=1)
-    trimesh.Trimesh(v * r[:, None], m.faces[keep], process=False).export(path)
+    trimesh.Trimesh(v, f[keep], process=False).export(path)
 
 
 def _overlapping_spheres(path: Path) -> None:

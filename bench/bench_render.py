@@ -165,13 +165,7 @@ def process_main(args) -> int:
 
     from distmap.formats import vdb as vdb_io
 
-    checkouts = {"this": REPO}
-    if args.baseline is not None:
-        checkouts["baseline"] = args.baseline.resolve()
-    for name, root in checkouts.items():
-        if not (root / ".venv" / "bin" / "python").exists():
-            print(f"{root}: no .venv/bin/python", file=sys.stderr)
-            return 1
+    checkouts = _process.checkouts(REPO, args.baseline)
     cpus = len(os.sched_getaffinity(0))
     RESULTS.mkdir(parents=True, exist_ok=True)
     report = {"benchmark": "render_process", "machine": platform.platform(), "cpus": cpus,
