@@ -40,9 +40,11 @@ def _mesh_arrays(source: object):
         return source
     vertices = getattr(source, "vertices", None)
     faces = getattr(source, "faces", None)
-    if vertices is not None and faces is not None:
-        return vertices, faces
-    return None
+    # A build123d shape also has ``vertices`` and ``faces``, as methods listing its
+    # topology: a mesh holds them as arrays.
+    if vertices is None or faces is None or callable(vertices) or callable(faces):
+        return None
+    return vertices, faces
 
 
 def convert(source: str | PathLike[str] | Any, *, voxel_size: float | None = None,

@@ -79,6 +79,19 @@ def test_convert_takes_pairs_paths_and_refuses_both_sizes(tmp_path):
     assert distmap.convert(scene, voxel_size=0.05).surface.voxel_size == pytest.approx(0.05)
 
 
+@pytest.mark.parametrize("wrapped", [False, True], ids=["build123d", "OCP"])
+def test_convert_takes_a_cad_shape_and_a_resolution(wrapped):
+    """A build123d shape has ``vertices()`` and ``faces()`` methods: it is CAD, not a mesh."""
+    build123d = pytest.importorskip("build123d")
+    box = build123d.Box(10, 20, 30)  # [-5, 5] x [-10, 10] x [-15, 15], millimetres
+    g = distmap.convert(box.wrapped if wrapped else box, resolution=30).surface
+    assert g.voxel_size == pytest.approx(1.0, rel=1e-9)
+    ijk, val = g.active_ijk()
+    q = np.abs(g.transform.index_to_world(ijk)) - [5.0, 10.0, 15.0]
+    truth = np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0)
+    assert np.abs(val - truth).max() < 0.04
+
+
 def test_mesh_to_sdf_takes_a_mesh_object_and_a_resolution():
     trimesh = pytest.importorskip("trimesh")
     from distmap.converters.mesh import mesh_to_sdf
