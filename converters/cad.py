@@ -164,12 +164,18 @@ class CadSDF:
     seconds: MappingProxyType
 
 
-def _default_voxel(model: CadModel) -> float:
+def _default_voxel(model: CadModel, resolution: int = DEFAULT_RESOLUTION) -> float:
     lo, hi = model.bounds()
     ext = float(np.max(hi - lo))
     if not ext > 0:
-        raise InvalidInputError(f"{model.source}: the model has no extent, so no default voxel size")
-    return ext / DEFAULT_RESOLUTION
+        raise InvalidInputError(f"{model.source}: the model has no extent, so no voxel size from a resolution")
+    return ext / resolution
+
+
+def _check_resolution(resolution) -> int:
+    if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 1:
+        raise InvalidInputError(f"resolution must be a positive int, got {resolution!r}")
+    return int(resolution)
 
 
 def _voxel_part(h: float, curvature: float) -> float:
@@ -721,6 +727,7 @@ def convert_file(
     voxel_size: float | None = None,
     half_width: float = 3.0,
     voxel_unit: str | None = None,
+    resolution: int | None = None,
     exact: bool | None = None,
     sign: str | None = None,
     interior: str | None = None,
@@ -740,9 +747,12 @@ def convert_file(
         ``.step``, ``.stp``, ``.iges``, ``.igs``, ``.brep``, ``.brp`` or a build123d ``.py``.
     voxel_size : float, optional
         In ``voxel_unit`` if given, else in the model's unit (the file's, or mm).
-        Default: the largest extent over 256.
+        Default: the largest extent of the model's exact bounding box over ``resolution``.
     voxel_unit : str, optional
         Unit of ``voxel_size`` (``mm``, ``cm``, ``m``, ``in``, ``ft``, ``um``).
+    resolution : int, optional
+        Voxels across the largest extent when no ``voxel_size`` is given (default 256);
+        the box is the one ``distmap batch`` sizes CAD from (:func:`bounds`).
     interior : str, optional
         ``band`` (default) or ``fill``.
     exact, sign, assembly, deflection, allow_invalid, normals, workers
@@ -760,6 +770,10 @@ def convert_file(
         Naming the file.
     """
     p = Path(path)
+    if resolution is not None:
+        if voxel_size is not None:
+            raise InvalidInputError(f"{p}: give voxel_size or resolution, not both")
+        resolution = _check_resolution(resolution)  # before reading the file
     if ijk_box is not None:
         from distmap.converters._band import check_ijk_box
 
@@ -775,7 +789,7 @@ def convert_file(
     if interior not in (None, "band", "fill"):
         raise InvalidInputError(f"interior must be 'band' or 'fill', got {interior!r}")
     if voxel_size is None:
-        h = _default_voxel(model)
+        h = _default_voxel(model, DEFAULT_RESOLUTION if resolution is None else resolution)
     else:
         h = check_voxel_size(voxel_size)
         if voxel_unit is not None:

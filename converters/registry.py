@@ -243,7 +243,7 @@ def load_target(target: str) -> Callable:
 _C = "distmap.converters"
 _MESH_OPTIONS = ("sign", "repair", "scale", "exterior_width", "interior_width", "fill_interior", "interior",
                  "confidence_mask", "split_parts", "resolution", "voxel_unit", "unit", "ijk_box")
-_CAD_OPTIONS = ("voxel_unit", "exact", "sign", "interior", "assembly", "unit", "deflection", "allow_invalid",
+_CAD_OPTIONS = ("voxel_unit", "resolution", "exact", "sign", "interior", "assembly", "unit", "deflection", "allow_invalid",
                 "normals", "workers", "ijk_box")
 _SCAN_OPTIONS = ("iso", "label", "sigma", "method", "slab_memory", "density", "density_on_surface", "air_below",
                  "ijk_box")

@@ -262,3 +262,36 @@ def test_cli_bad_cad_input_exits_2_and_writes_nothing(tmp_path, capsys, name, co
     err = capsys.readouterr().err
     assert str(src) in err and match in err
     assert not out.exists() and list(tmp_path.iterdir()) == [src]
+
+
+def _box_sdf(p, lo, hi):
+    """Exact signed distance to an axis-aligned box (negative inside)."""
+    c, r = (np.asarray(lo) + hi) / 2, (np.asarray(hi) - lo) / 2
+    q = np.abs(p - c) - r
+    return np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(axis=1), 0)
+
+
+def test_resolution_sizes_cad_voxels_from_the_exact_box(tmp_path):
+    """``--resolution N``: the largest extent of the model's exact box (30 mm) over N, as batch sizes CAD."""
+    src, out = tmp_path / "two.brep", tmp_path / "two.vdb"
+    _two_boxes(src)
+    assert main(["convert", str(src), "-o", str(out), "--resolution", "60"]) == 0
+    g = vdb.read(out)["surface"]
+    assert g.voxel_size == pytest.approx(0.5, rel=1e-12)
+    ijk, val = g.active_ijk()
+    xyz = g.transform.index_to_world(ijk)
+    truth = np.minimum(_box_sdf(xyz, (0, 0, 0), (10, 10, 10)), _box_sdf(xyz, (20, 0, 0), (30, 10, 10)))
+    assert np.abs(val - truth).max() < 0.04 * 0.5
+    assert g.metadata["unit"] == "mm"
+
+
+def test_resolution_and_voxel_size_together_are_refused_for_cad(tmp_path):
+    from distmap.converters.dispatch import convert_path
+    from distmap.errors import InvalidInputError
+
+    src = tmp_path / "two.brep"
+    _two_boxes(src)
+    with pytest.raises(InvalidInputError, match="two.brep: give voxel_size or resolution, not both"):
+        convert_path(src, voxel_size=0.5, resolution=60)
+    with pytest.raises(InvalidInputError, match="resolution must be a positive int"):
+        convert_path(src, resolution=0)

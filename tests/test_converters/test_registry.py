@@ -101,7 +101,11 @@ def test_records_agree_with_their_readers_and_converters():
             continue
         assert rec.options == params - {"path", "voxel_size", "half_width"}, rec.kind
         assert (rec.split is not None) == ("ijk_box" in params), rec.kind
-        assert (rec.sizing is Sizing.CONVERTER) == ("resolution" in params), rec.kind
+        # A converter that sizes its own voxels takes a resolution; CAD also takes one (for
+        # convert and the API) but batch sizes it from its probed bounds, to plan memory first.
+        if rec.sizing is Sizing.CONVERTER:
+            assert "resolution" in params, rec.kind
+        assert ("resolution" in params) == (rec.kind in ("implicit", "mesh", "cad")), rec.kind
         for name in ("bounds", "index_box", "clip_refusal"):
             if getattr(rec, name) is not None:
                 assert callable(rec.load(name))
