@@ -394,6 +394,10 @@ def _execute(task: Task) -> AssetRecord:
     Its ``kind`` is ``asset`` (convert, or plan a split), ``part`` (one box of a split
     asset) or ``stitch`` (join a split asset's parts and finish it).
     """
+    if task.records:
+        from distmap.converters.registry import adopt
+
+        adopt(task.records)
     if task.kind is TaskKind.PART:
         return Record.of(_run_part(task))
     spec = AssetSpec.from_dict(task.spec)

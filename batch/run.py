@@ -239,8 +239,11 @@ def run_batch(specs: Sequence[AssetSpec], out_dir, *, jobs: int | None = None, s
                 executor = LocalExecutor(jobs)
             name = executor.name
             limit = memory_limit if memory_limit is not None else executor.memory_limit()
+            from distmap.converters.registry import added
+
             tasks = [Task(TaskKind.ASSET, spec.to_dict(), str(out), key, evaluate=evaluate, thumbnails=thumbnails,
-                          memory_limit=limit, timeout=spec.timeout or timeout, split=split) for spec, key in todo]
+                          memory_limit=limit, timeout=spec.timeout or timeout, split=split, records=added())
+                     for spec, key in todo]
 
             def finished(rec):
                 records[rec["name"]] = rec

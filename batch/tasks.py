@@ -51,6 +51,9 @@ class Task:
         A stitch task's plan, part records and part folder.
     elapsed : float
         Seconds it ran before it was stopped (set by an executor for a failure record).
+    records : tuple of ConverterRecord
+        The converters the caller registered (:func:`distmap.converters.registry.register`);
+        a worker registers them before it runs the task.
     """
 
     kind: TaskKind
@@ -72,6 +75,7 @@ class Task:
     file: str | None = None
     parts: Mapping | None = None
     elapsed: float = 0.0
+    records: tuple = ()
 
     def __post_init__(self):
         object.__setattr__(self, "kind", TaskKind(self.kind))

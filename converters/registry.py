@@ -290,7 +290,11 @@ def records() -> tuple[ConverterRecord, ...]:
 
 
 def register(record: ConverterRecord) -> ConverterRecord:
-    """Add a converter for new suffixes (in this process; batch workers import their own).
+    """Add a converter for new suffixes.
+
+    In this process; :func:`distmap.batch.run_batch` hands the records registered when
+    it starts to its workers (local or Dask), which register them in turn
+    (:func:`adopt`), so a ``module:function`` they name must be importable there.
 
     Raises
     ------
@@ -303,6 +307,27 @@ def register(record: ConverterRecord) -> ConverterRecord:
         raise InvalidInputError(f"suffixes {clash} are already read by the {taken[clash[0]]} converter")
     _ADDED.insert(0, record)
     return record
+
+
+def added() -> tuple[ConverterRecord, ...]:
+    """The records :func:`register` added, newest first (what a batch hands its workers)."""
+    return tuple(_ADDED)
+
+
+def adopt(records: tuple[ConverterRecord, ...]) -> None:
+    """Register each of ``records`` this process lacks (a batch worker, for its caller's).
+
+    Records already registered (equal) are left as they are, so adopting twice, or in
+    the caller's own process, changes nothing.
+
+    Raises
+    ------
+    InvalidInputError
+        If one takes a suffix another record in this process reads.
+    """
+    for record in reversed(records):  # oldest first, so the order of added() is kept
+        if record not in _ADDED:
+            register(record)
 
 
 def unregister(record: ConverterRecord) -> None:

@@ -155,3 +155,30 @@ def test_series_folders_are_declared_by_the_scan_record():
     assert not registry.is_series_folder(["1.dcm", "a.tif"], given=True)
     assert not registry.is_series_folder([], given=True)
     assert registry.record_of_kind("scan").series
+
+
+def test_a_registered_format_converts_on_the_local_pool_and_when_split(tmp_path, toy):
+    """Workers are fresh interpreters: the caller's registered records travel with each task."""
+    from distmap.batch import collect_assets, run_batch
+
+    _ball(tmp_path / "lib" / "b.ball")
+    specs = collect_assets([tmp_path / "lib"], overrides={"resolution": 40})
+    r = run_batch(specs, tmp_path / "out", jobs=2, thumbnails=False)
+    rec = r.records[0]
+    assert r.executor == "local" and r.ok, rec.get("error")
+    _check_sphere(vdb.read(tmp_path / "out" / "b.vdb").surface)
+    split = run_batch(specs, tmp_path / "split", jobs=2, thumbnails=False,
+                      memory_limit=rec["memory_estimate_bytes"] // 4)
+    assert split.ok and split.records[0]["split"]["parts"] >= 4, split.records[0].get("error")
+    assert vdb.read(tmp_path / "split" / "b.vdb").surface.equals(vdb.read(tmp_path / "out" / "b.vdb").surface)
+
+
+def test_adopt_registers_what_is_missing_once():
+    assert registry.added() == ()
+    registry.adopt((toy_format.RECORD,))
+    try:
+        registry.adopt((toy_format.RECORD,))  # already there: nothing changes, nothing is refused
+        assert registry.added() == (toy_format.RECORD,)
+        assert registry.record_for("x.ball") == toy_format.RECORD
+    finally:
+        registry.unregister(toy_format.RECORD)
