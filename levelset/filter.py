@@ -215,6 +215,14 @@ class _Neighbours:
             [grid.leaf_values, np.broadcast_to(uniq[:, None, None, None], (len(uniq), 8, 8, 8))
              .astype(grid.dtype)])
 
+    def tables(self, grid: Grid):
+        """The compiled passes' arguments: the block table (N + U, 512), the neighbour
+        blocks (N, 27) int64 and the active voxels (N, 512) uint8, C-contiguous."""
+        n = self.index.shape[0]
+        return (np.ascontiguousarray(self.values.reshape(-1, LEAF_DIM ** 3)),
+                np.ascontiguousarray(self.index.reshape(n, 27), dtype=np.int64),
+                np.ascontiguousarray(grid.leaf_active.reshape(n, LEAF_DIM ** 3)).view(np.uint8))
+
     def gather(self, sub: slice, lo, hi) -> np.ndarray:
         """Leaves ``sub``'s values with a halo of ``lo``/``hi`` voxels (at most 8) below and
         above along each axis: (n, 8 + lo[0] + hi[0], ...) float64."""
@@ -227,18 +235,6 @@ class _Neighbours:
         return big[:, cut[0], cut[1], cut[2]].astype(np.float64)
 
 
-def _gather(grid: Grid, lo, hi) -> np.ndarray:
-    """Each leaf's values with a halo: (N, 8 + lo[0] + hi[0], ...) float64, from the tree
-    (neighbour leaves, tiles, background with its sign)."""
-    nb = _Neighbours(grid)
-    shape = [LEAF_DIM + lo[d] + hi[d] for d in range(3)]
-    out = np.empty((grid.leaf_count, *shape), np.float64)
-    for s in range(0, grid.leaf_count, _CHUNK_LEAVES):
-        sub = slice(s, s + _CHUNK_LEAVES)
-        out[sub] = nb.gather(sub, lo, hi)
-    return out
-
-
 def _with_values(grid: Grid, values: np.ndarray) -> Grid:
     """``grid`` with new values at its active voxels (inactive voxels keep theirs)."""
     v = np.where(grid.leaf_active, values, grid.leaf_values).astype(grid.dtype)
@@ -247,29 +243,12 @@ def _with_values(grid: Grid, values: np.ndarray) -> Grid:
 
 def _box(grid: Grid, width: int, passes: int = 1) -> Grid:
     # Separable, in OpenVDB's order x, z, y; each 1-D pass reads the previous pass's values
-    # in the neighbouring leaves (the block table is updated between passes).
-    k = 2 * width + 1
+    # in the neighbouring leaves (compiled: levelset/_cpp/filter.cpp).
+    from distmap.levelset import _filter_native
+
     nb = _Neighbours(grid)
-    n = grid.leaf_count
-    act = grid.leaf_active
-    for _ in range(passes):
-        for axis in (0, 2, 1):
-            lo = [0, 0, 0]
-            hi = [0, 0, 0]
-            lo[axis] = hi[axis] = width
-            new = np.empty((n, 8, 8, 8), np.float64)
-            for s in range(0, n, _CHUNK_LEAVES):
-                sub = slice(s, s + _CHUNK_LEAVES)
-                p = nb.gather(sub, lo, hi)
-                acc = np.zeros((p.shape[0], 8, 8, 8))
-                for o in range(k):
-                    sl = [slice(None)] * 4
-                    sl[axis + 1] = slice(o, o + 8)
-                    acc += p[tuple(sl)]
-                new[sub] = acc / k
-            leaf = nb.values[:n]
-            leaf[act] = new[act].astype(leaf.dtype)
-    return grid.replace(leaf_values=np.array(nb.values[:n]))
+    new = _filter_native.box(*nb.tables(grid), int(width), int(passes))
+    return grid.replace(leaf_values=new.reshape(grid.leaf_values.shape))
 
 
 def _mean(grid: Grid, width: int) -> Grid:
@@ -281,20 +260,11 @@ def _gaussian(grid: Grid, width: int) -> Grid:
 
 
 def _median(grid: Grid, width: int) -> Grid:
-    k = 2 * width + 1
-    out = np.array(grid.leaf_values, dtype=np.float64)
-    step = max(1, _CHUNK_LEAVES // (k * k))
+    from distmap.levelset import _filter_native
+
     nb = _Neighbours(grid)
-    for s in range(0, grid.leaf_count, step):
-        sub = slice(s, s + step)
-        p = nb.gather(sub, [width] * 3, [width] * 3)
-        win = np.lib.stride_tricks.sliding_window_view(p, (k, k, k), axis=(1, 2, 3))
-        act = grid.leaf_active[sub]
-        vals = win[act].reshape(-1, k * k * k)
-        o = out[sub]
-        o[act] = np.median(vals, axis=1)
-        out[sub] = o
-    return _with_values(grid, out)
+    new = _filter_native.median(*nb.tables(grid), int(width))
+    return grid.replace(leaf_values=new.reshape(grid.leaf_values.shape))
 
 
 def _curvature(grid: Grid, width: int) -> Grid:

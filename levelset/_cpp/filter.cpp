@@ -1,0 +1,142 @@
+// distmap.levelset._filter_native: the filter passes of levelset/filter.py over a sparse
+// grid's leaves, each leaf read with a halo from its 26 neighbour blocks.
+//
+// The block table holds the grid's leaves (N blocks of 8^3 float32 or float64, OpenVDB's offset
+// x*64 + y*8 + z) followed by constant blocks standing in for the neighbours that have no
+// leaf (a tile's value, or the background with its sign); `nbr` (N, 27) names, for each
+// leaf, the block of each neighbour (dx, dy, dz in -1..1, index (dx+1)*9 + (dy+1)*3 + dz+1).
+// Radii are at most 8 voxels, so a halo never reaches past the 26 neighbours.
+//
+// The arithmetic is the NumPy passes' it replaces, step for step (values read as
+// float64, sums in window order from the lowest offset, one division, one rounding to
+// the grid's dtype), so the results are the same to the last bit:
+// * box: OpenVDB's LevelSetFilter::mean (tools/LevelSetFilter.h, the separable box
+//   filter, axes x, z, y in turn); each axis pass reads the values the previous one left,
+//   everywhere (Jacobi), and writes active voxels only. `passes` box filters in a row are
+//   the Gaussian of W. M. Wells, "Efficient synthesis of Gaussian filters by cascaded
+//   uniform filters", IEEE TPAMI 8(2), 1986.
+// * median: the median of the (2w+1)^3 window at each active voxel (J. W. Tukey's
+//   running median, as LevelSetFilter::median); the window has an odd count, so the
+//   median is its middle element, found by selection.
+#include "distmap_native.h"
+
+#include <algorithm>
+#include <stdexcept>
+#include <vector>
+
+namespace distmap::levelset {
+
+namespace {
+
+template <typename T>
+struct Table {
+    const T *blocks;  // (B, 512)
+    const int64_t *nbr;   // (N, 27)
+    int64_t n;            // leaves
+    int64_t nblocks;
+    // The value at leaf-local voxel (x, y, z) of leaf l, each coordinate in -8 .. 15.
+    T at(int64_t l, int x, int y, int z) const {
+        const int bx = (x >> 3) + 1, by = (y >> 3) + 1, bz = (z >> 3) + 1;
+        const int64_t b = nbr[l * 27 + bx * 9 + by * 3 + bz];
+        return blocks[b * 512 + (x & 7) * 64 + (y & 7) * 8 + (z & 7)];
+    }
+};
+
+template <typename T>
+void check(In<T> blocks, In<int64_t> nbr, In<uint8_t> active, int64_t width) {
+    if (blocks.ndim() != 2 || blocks.shape(1) != 512) throw std::invalid_argument("blocks must be (B, 512)");
+    if (nbr.ndim() != 2 || nbr.shape(1) != 27) throw std::invalid_argument("nbr must be (N, 27)");
+    if (active.size() != nbr.shape(0) * 512) throw std::invalid_argument("active must be (N, 512)");
+    if ((int64_t)blocks.shape(0) < (int64_t)nbr.shape(0)) throw std::invalid_argument("blocks must start with the N leaves");
+    if (width < 1 || width > 8) throw std::invalid_argument("width must be 1..8");
+    const int64_t *p = nbr.data(), nb_ = (int64_t)blocks.shape(0);
+    for (size_t q = 0; q < nbr.size(); ++q)
+        if (p[q] < 0 || p[q] >= nb_) throw std::invalid_argument("nbr names a block outside the table");
+}
+
+}  // namespace
+
+// `passes` separable box filters of radius `width`; returns the leaves' new values (N, 512).
+template <typename T>
+nb::ndarray<nb::numpy, T> box(In<T> blocks, In<int64_t> nbr, In<uint8_t> active, int64_t width, int64_t passes) {
+    check(blocks, nbr, active, width);
+    const int64_t n = (int64_t)nbr.shape(0), nb_ = (int64_t)blocks.shape(0);
+    // A private copy of the table: the leaves are updated between axis passes.
+    std::vector<T> cur(blocks.data(), blocks.data() + nb_ * 512);
+    std::vector<T> next((size_t)n * 512);
+    const uint8_t *act = active.data();
+    const int w = (int)width;
+    const double k = 2.0 * w + 1.0;
+    {
+        nb::gil_scoped_release release;
+        Table<T> t{cur.data(), nbr.data(), n, nb_};
+        for (int64_t p = 0; p < passes; ++p)
+            for (int axis : {0, 2, 1}) {
+#pragma omp parallel for schedule(static)
+                for (int64_t l = 0; l < n; ++l) {
+                    for (int q = 0; q < 512; ++q) {
+                        const int x = q >> 6, y = (q >> 3) & 7, z = q & 7;
+                        double acc = 0.0;
+                        for (int o = -w; o <= w; ++o)
+                            acc += (double)(axis == 0   ? t.at(l, x + o, y, z)
+                                            : axis == 1 ? t.at(l, x, y + o, z)
+                                                        : t.at(l, x, y, z + o));
+                        next[l * 512 + q] = act[l * 512 + q] ? (T)(acc / k) : cur[l * 512 + q];
+                    }
+                }
+                std::copy(next.begin(), next.end(), cur.begin());
+            }
+    }
+    auto out = new_array<T>({(size_t)n, 512});
+    std::copy(cur.begin(), cur.begin() + n * 512, out.data());
+    return out;
+}
+
+// The median of the (2 width + 1)^3 window at each active voxel; inactive voxels keep
+// their values. Returns the leaves' new values (N, 512).
+template <typename T>
+nb::ndarray<nb::numpy, T> median(In<T> blocks, In<int64_t> nbr, In<uint8_t> active, int64_t width) {
+    check(blocks, nbr, active, width);
+    const int64_t n = (int64_t)nbr.shape(0), nb_ = (int64_t)blocks.shape(0);
+    auto out = new_array<T>({(size_t)n, 512});
+    T *o = out.data();
+    const uint8_t *act = active.data();
+    const int w = (int)width, k = 2 * w + 1, m = k * k * k;
+    {
+        nb::gil_scoped_release release;
+        Table<T> t{blocks.data(), nbr.data(), n, nb_};
+#pragma omp parallel
+        {
+            std::vector<T> win((size_t)m);
+#pragma omp for schedule(static)
+            for (int64_t l = 0; l < n; ++l)
+                for (int q = 0; q < 512; ++q) {
+                    if (!act[l * 512 + q]) {
+                        o[l * 512 + q] = t.blocks[l * 512 + q];
+                        continue;
+                    }
+                    const int x = q >> 6, y = (q >> 3) & 7, z = q & 7;
+                    int c = 0;
+                    for (int a = -w; a <= w; ++a)
+                        for (int b = -w; b <= w; ++b)
+                            for (int d = -w; d <= w; ++d) win[c++] = t.at(l, x + a, y + b, z + d);
+                    // Values compare as their float64 images do: the middle element is NumPy's
+                    // median of the window read as float64, rounded back exactly.
+                    std::nth_element(win.begin(), win.begin() + m / 2, win.end());
+                    o[l * 512 + q] = win[m / 2];
+                }
+        }
+    }
+    return out;
+}
+
+}  // namespace distmap::levelset
+
+NB_MODULE(_filter_native, m) {
+    using namespace nanobind::literals;
+    m.doc() = "Compiled kernels of distmap.levelset.filter: box and median passes over a sparse grid's leaves.";
+    m.def("box", &distmap::levelset::box<float>, "blocks"_a, "nbr"_a, "active"_a, "width"_a, "passes"_a);
+    m.def("box", &distmap::levelset::box<double>, "blocks"_a, "nbr"_a, "active"_a, "width"_a, "passes"_a);
+    m.def("median", &distmap::levelset::median<float>, "blocks"_a, "nbr"_a, "active"_a, "width"_a);
+    m.def("median", &distmap::levelset::median<double>, "blocks"_a, "nbr"_a, "active"_a, "width"_a);
+}
