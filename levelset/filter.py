@@ -331,13 +331,22 @@ def zero_set_samples(grid: Grid, *, samples: int = 20_000, seed: int = 0) -> np.
         ijk = ijk[np.random.default_rng(seed).choice(len(ijk), int(samples), replace=False)]
     p = grid.transform.index_to_world(ijk.astype(np.float64))
     for _ in range(6):
-        phi = grid.sample_trilinear(p)
-        g = grid.gradient(p)
+        phi, g = _value_and_gradient(grid, p)
         g2 = np.einsum("ij,ij->i", g, g)
         with np.errstate(invalid="ignore", divide="ignore"):
             p = p - np.where(g2[:, None] > 0, (phi / g2)[:, None] * g, 0.0)
     ok = np.abs(grid.sample_trilinear(p)) < 0.01 * h
     return p[ok]
+
+
+def _value_and_gradient(grid: Grid, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``grid.sample_trilinear(xyz)`` and ``grid.gradient(xyz)``, the same numbers, in one
+    compiled pass over the points (levelset/_cpp/filter.cpp ``probe``)."""
+    from distmap.levelset import _filter_native
+
+    uvw = np.ascontiguousarray(grid.transform.world_to_index(np.asarray(xyz, dtype=np.float64)))
+    r = _filter_native.probe(uvw, *grid.search_tables(), float(grid.background))
+    return r[:, 0], grid.transform.gradient_to_world(np.ascontiguousarray(r[:, 1:]))
 
 
 def zero_set_movement(before: Grid, after: Grid, *, samples: int = 20_000, seed: int = 0):
