@@ -26,8 +26,12 @@ band is widened first when the kernel would otherwise read clamped band-edge val
 the zero set (four Gaussian passes of width 1 reach four voxels, further than a three-voxel
 band), so clamping never moves the surface.
 
-The work is sparse: each leaf block is filtered with a halo of its neighbours' values
-gathered from the tree, never a dense array of the bounding box.
+The work is sparse: each leaf block is filtered with a halo read from its 26 neighbour
+blocks (a leaf, or a constant block standing in for a tile or the background), never a
+dense array of the bounding box. The mean, Gaussian and median passes and the Newton
+projections of the movement report are compiled (:mod:`distmap.levelset._filter_native`,
+``levelset/_cpp/filter.cpp``), with the arithmetic of the NumPy they replaced, so their
+numbers are the same to the last bit; the curvature step stays in NumPy.
 """
 
 from __future__ import annotations
