@@ -69,6 +69,33 @@ def test_median_pass_matches_the_dense_oracle(sphere):
     assert np.abs(got - median_oracle(d, act, 1))[act].max() == 0.0
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64], ids=["float32", "float64"])
+def test_compiled_passes_match_the_dense_oracles_in_either_dtype(sphere, dtype):
+    # The compiled passes keep the grid's dtype and read float64 grids without narrowing.
+    g = sphere.replace(leaf_values=sphere.leaf_values.astype(dtype))
+    lo, shape, d, act = dense_of(g)
+    box = F._gaussian(g, 1)
+    assert box.leaf_values.dtype == dtype
+    want = box_oracle(box_oracle(box_oracle(box_oracle(d, act, 1), act, 1), act, 1), act, 1)
+    assert np.abs(box.to_dense(lo, shape) - want)[act].max() < (1e-6 if dtype is np.float32 else 1e-12)
+    med = F._median(g, 2)
+    assert med.leaf_values.dtype == dtype
+    assert np.abs(med.to_dense(lo, shape) - median_oracle(d, act, 2))[act].max() == 0.0
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64], ids=["float32", "float64"])
+def test_movement_probe_is_the_grids_own_sampling(sphere, dtype):
+    # Value and gradient in one compiled pass: the very numbers of sample_trilinear and
+    # gradient, at points in leaves, across leaf faces, in the inside tile and beyond the band.
+    g = sphere.replace(leaf_values=sphere.leaf_values.astype(dtype))
+    rng = np.random.default_rng(5)
+    p = np.concatenate([rng.normal(size=(3000, 3)) * 0.6, rng.uniform(-1.3, 1.3, (3000, 3)),
+                        np.array([[0.0, 0.0, 0.0], [4 * H, 0.0, 0.0], [2.0, 2.0, 2.0]])])
+    phi, grad = F._value_and_gradient(g, p)
+    assert np.array_equal(phi, g.sample_trilinear(p))
+    assert np.array_equal(grad, g.gradient(p))
+
+
 def test_curvature_step_is_the_sphere_speed(sphere):
     # phi_t = H |grad phi| with H = 1/R on a unit sphere: each voxel near it rises by
     # dt / r, dt = h^2 / 3 (OpenVDB's step).
