@@ -34,7 +34,7 @@ endfunction()
 
 # Each layer's sources sit in a `_cpp` folder beside its Python (never shipped as files).
 foreach(dir _cpp formats/_cpp render/_cpp converters/_kernels/_cpp_mesh converters/_kernels/_cpp_grid
-    levelset/_cpp levelset/_cpp_mesh levelset/_cpp_filter)
+    levelset/_cpp levelset/_cpp_mesh levelset/_cpp_filter levelset/_cpp_ops)
   if(EXISTS "${PROJECT_SOURCE_DIR}/${dir}/CMakeLists.txt")
     add_subdirectory(${dir})
   endif()

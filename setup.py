@@ -30,6 +30,7 @@ MODULES = [
     "distmap.levelset._native",
     "distmap.levelset._mesh_native",
     "distmap.levelset._offset_native",
+    "distmap.levelset._ops_native",
 ]
 
 

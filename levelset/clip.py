@@ -40,6 +40,7 @@ import numpy as np
 from distmap.choices import coerce_choice
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import LEAF_OFFSETS, Grid, GridClass, GridSet
+from distmap.levelset import _ops_native
 from distmap.levelset._io import Outcome, history_metadata
 
 __all__ = ["Cut", "clip", "clip_operation", "read_like", "box_sdf"]
@@ -129,19 +130,15 @@ class _Region:
 
     def sdf_leaves(self, origins: np.ndarray) -> np.ndarray:
         """:meth:`sdf` at every voxel of the leaves at ``origins``, (n * 512,) in leaf
-        order; for a box on axis-aligned voxels, axis by axis (no point list)."""
+        order; for a box, one compiled pass (no point list; on axis-aligned voxels the
+        arithmetic of :func:`box_sdf` axis by axis)."""
         t = self.grid.transform
-        if self.like is not None or not t.is_scale_translate:
+        if self.like is not None:
             return self.sdf((origins[:, None, :] + LEAF_OFFSETS[None]).reshape(-1, 3))
         assert self.world_box is not None
         lo, hi = self.world_box
-        c, e = 0.5 * (lo + hi), 0.5 * (hi - lo)
-        k = np.arange(8)
-        q = [np.abs(t.linear[a, a] * (origins[:, a, None] + k) + t.translation[a] - c[a]) - e[a] for a in range(3)]
-        qx, qy, qz = q[0][:, :, None, None], q[1][:, None, :, None], q[2][:, None, None, :]
-        outside = np.sqrt(np.maximum(qx, 0) ** 2 + np.maximum(qy, 0) ** 2 + np.maximum(qz, 0) ** 2)
-        inside = np.minimum(np.maximum(np.maximum(qx, qy), qz), 0.0)
-        return (outside + inside).reshape(-1)
+        return _ops_native.box_sdf_leaves(np.ascontiguousarray(origins, np.int64), np.ascontiguousarray(t.linear),
+                                          np.ascontiguousarray(t.translation), lo, hi)
 
     def member(self, ijk: np.ndarray) -> np.ndarray:
         """Voxels inside the region (``openvdb``)."""

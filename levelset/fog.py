@@ -36,6 +36,7 @@ import numpy as np
 
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import Grid, GridClass, GridSet, block_keys
+from distmap.levelset import _ops_native
 from distmap.levelset._io import Outcome, history_metadata, history_of
 from distmap.levelset._keys import member, unique
 
@@ -115,19 +116,13 @@ def to_fog(grid: Grid, *, cutoff: float | None = None, name: str = FOG_NAME) -> 
 
     # Leaves: phi > 0 -> 0 (inactive), else phi * (1 / cutoff), active where above 0;
     # float arithmetic in the grid's type, exactly as OpenVDB's SDFVoxelsToFogVolume.
+    # One compiled pass (the same IEEE products NumPy's ``v * weight`` makes); OpenVDB
+    # leaves phi / cutoff > 1 deeper than a given cutoff inside the band, a density stays
+    # in [0, 1] here (the default cutoff never reaches past 1).
     weight = dt(1) / cut
-    v = grid.leaf_values
-    with np.errstate(invalid="ignore"):
-        # One product, then the positive side set to 0 in place: the same values as
-        # np.where(v > 0, 0, v * weight), in a fifth of its time.
-        dens = v * weight
-        np.copyto(dens, dt(0), where=v > 0)
-        if cutoff is not None:
-            # OpenVDB leaves phi / cutoff > 1 deeper than a cutoff inside the band; a
-            # density stays in [0, 1] here (the default cutoff never reaches past 1).
-            np.minimum(dens, dt(1), out=dens)
-        active = dens > 0
-    keep = active.reshape(grid.leaf_count, -1).any(1)
+    n = grid.leaf_count
+    dens, active, keep = _ops_native.fog_leaves(grid.leaf_values.reshape(-1), float(weight), cutoff is not None)
+    dens, active = dens.reshape(n, 8, 8, 8), active.reshape(n, 8, 8, 8)
     if keep.all():  # no copy of the leaves when every one keeps some density
         origins, dens_kept, active_kept = grid.leaf_origins.astype(np.int64), dens, active
     else:

@@ -23,10 +23,10 @@ distance to the piece's surface).
 Pieces are ordered by size, largest first: by interior voxel count (ties by position),
 and named ``<grid>_0``, ``<grid>_1``... (``surface_0``... for the default grid).
 
-The interior is labelled leaf by leaf (8^3 blocks, with
-:func:`~distmap.converters._kernels.components.label_6`) and the labels joined across
-leaf faces and interior tiles (union-find over the block graph; Tarjan, JACM 22(2),
-1975), so no dense array of the grid's box is ever built.
+The interior is labelled leaf by leaf and the labels joined across leaf faces and
+interior tiles (union-find over the block graph; Tarjan, JACM 22(2), 1975), in one
+compiled pass (``levelset/_cpp_ops/ops.cpp``) that also counts each piece and bounds
+it, so no dense array of the grid's box is ever built.
 """
 
 from __future__ import annotations
@@ -37,13 +37,12 @@ import numpy as np
 
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import Grid, GridClass, GridSet, block_keys
+from distmap.levelset import _ops_native
 from distmap.levelset._io import Outcome, history_metadata
-from distmap.levelset._keys import unique, unique_first
+from distmap.levelset._keys import unique
 
 __all__ = ["Segments", "segment", "segment_operation"]
 
-_LOG2 = {1: 3, 2: 7, 3: 12}
-_SPAN = {1: 8, 2: 128, 3: 4096}
 _E = np.eye(3, dtype=np.int64)
 #: Closest-point iterations for the band voxels near two pieces (each moves at most
 #: half a voxel; starting from a sample under a voxel away, a few suffice).
@@ -69,111 +68,27 @@ def _lookup(keys: np.ndarray, query: np.ndarray) -> np.ndarray:
 
 
 class _Tree:
-    """Leaf and tile lookups by 8^3 block origin."""
+    """Leaf lookups by 8^3 block origin."""
 
     def __init__(self, grid: Grid):
-        self.leaf_keys = block_keys(grid.leaf_origins.astype(np.int64) >> 3)
-        self.tiles = {}
-        for lev in (1, 2, 3):
-            idx = np.flatnonzero(grid.tile_levels == lev)
-            k = block_keys(grid.tile_origins[idx].astype(np.int64) >> _LOG2[lev])
-            o = np.argsort(k, kind="stable")
-            self.tiles[lev] = (k[o], idx[o])
+        self.leaf_keys = grid.search_tables()[0]
 
     def leaf(self, origins: np.ndarray) -> np.ndarray:
         return _lookup(self.leaf_keys, block_keys(origins >> 3))
 
-    def tile(self, origins: np.ndarray) -> np.ndarray:
-        """Index (into the grid's tile arrays) of the tile holding each block, or -1."""
-        out = np.full(len(origins), -1, np.int64)
-        for lev, (k, idx) in self.tiles.items():
-            if not k.size:
-                continue
-            j = _lookup(k, block_keys(origins >> _LOG2[lev]))
-            hit = j >= 0
-            out[hit] = idx[j[hit]]
-        return out
 
+def _interior_components(grid: Grid):
+    """Pieces of the interior (the compiled pass, ``_ops_native.interior_components``).
 
-def _face(a: np.ndarray, axis: int, side: int) -> np.ndarray:
-    """The (n, 8, 8) face of (n, 8, 8, 8) leaf arrays at ``side`` (0 or 7) of ``axis``."""
-    return np.take(a, side, axis=axis + 1).reshape(len(a), 64)
-
-
-def _interior_components(grid: Grid, tree: _Tree):
-    """Component of every interior leaf voxel and interior tile.
-
-    Returns (comp (N, 8, 8, 8) int64 with -1 outside, tile_comp (T,) int64 with -1 for
-    exterior tiles, n_components).
+    Returns (comp (N, 8, 8, 8) int32 with -1 outside, tile_comp (T,) int64 with -1 for
+    exterior tiles, n, size (n,) int64 interior voxels per piece (tiles counted whole),
+    (lo, hi) (n, 3) int64 inclusive index boxes, pairs (P,) int64: ``leaf * n + piece``
+    of every leaf holding some of a piece's interior, sorted).
     """
-    from distmap.converters._kernels.components import label_6, union_roots
-
-    n_leaf = grid.leaf_count
-    neg = grid.leaf_values < 0
-    stacked = np.zeros((n_leaf, 9, 8, 8), bool)
-    stacked[:, :8] = neg
-    lab, n_lab = label_6(stacked.reshape(n_leaf * 9, 8, 8))
-    lab = lab.reshape(n_leaf, 9, 8, 8)[:, :8]  # 1..n_lab, 0 outside
-    tneg = grid.tile_values < 0
-    n_nodes = n_lab + grid.tile_count
-    if n_lab == 0 and not tneg.any():
-        return np.full(lab.shape, -1, np.int64), np.full(grid.tile_count, -1, np.int64), 0
-    src, dst = [], []
-    origins = grid.leaf_origins.astype(np.int64)
-    for axis in range(3):
-        # Leaf to leaf across the +axis face.
-        nb = tree.leaf(origins + 8 * _E[axis])
-        a = np.flatnonzero(nb >= 0)
-        fa, fb = _face(lab[a], axis, 7), _face(lab[nb[a]], axis, 0)
-        m = (fa > 0) & (fb > 0)
-        src.append(fa[m] - 1)
-        dst.append(fb[m] - 1)
-        # Leaf to an interior tile on either side.
-        for sign, side in ((1, 7), (-1, 0)):
-            q = origins + sign * 8 * _E[axis]
-            t = np.where(nb >= 0, -1, tree.tile(q)) if sign > 0 else np.where(tree.leaf(q) >= 0, -1, tree.tile(q))
-            a = np.flatnonzero(t >= 0)
-            a = a[tneg[t[a]]]
-            fa = _face(lab[a], axis, side)
-            m = fa > 0
-            src.append(fa[m] - 1)
-            dst.append(np.broadcast_to((n_lab + t[a])[:, None], fa.shape)[m])
-    # Tile to tile: the blocks just outside each interior tile's faces.
-    for lev in (1, 2, 3):
-        ti = np.flatnonzero(tneg & (grid.tile_levels == lev))
-        if not ti.size:
-            continue
-        s = _SPAN[lev]
-        r = np.arange(0, s, 8, dtype=np.int64)
-        uu, vv = (x.ravel() for x in np.meshgrid(r, r, indexing="ij"))
-        to = grid.tile_origins[ti].astype(np.int64)
-        for axis in range(3):
-            o1, o2 = [d for d in range(3) if d != axis]
-            for off in (s, -8):
-                face = np.zeros((uu.size, 3), np.int64)
-                face[:, axis] = off
-                face[:, o1] = uu
-                face[:, o2] = vv
-                q = (to[:, None, :] + face[None]).reshape(-1, 3)
-                t = tree.tile(q)
-                rep = np.repeat(ti, uu.size)
-                m = t >= 0
-                m[m] = tneg[t[m]]
-                src.append(n_lab + rep[m])
-                dst.append(n_lab + t[m])
-    a = np.concatenate(src).astype(np.int64) if src else np.zeros(0, np.int64)
-    b = np.concatenate(dst).astype(np.int64) if dst else np.zeros(0, np.int64)
-    cc = union_roots(n_nodes, a, b)
-    # Renumber the components that hold an interior node 0..n-1, by first node.
-    interior = np.concatenate([np.ones(n_lab, bool), tneg])
-    uniq, first = unique_first(cc[interior])
-    order = np.argsort(first, kind="stable")
-    remap = np.full(cc.max() + 1 if cc.size else 0, -1, np.int64)
-    remap[uniq[order]] = np.arange(uniq.size)
-    node_comp = np.where(interior, remap[cc], -1)
-    comp = np.concatenate([[-1], node_comp])[lab]
-    tile_comp = node_comp[n_lab:]
-    return comp, tile_comp, int(uniq.size)
+    comp, tile_comp, n, size, lo, hi, pairs = _ops_native.interior_components(
+        grid.search_tables()[0], grid.leaf_origins, grid.leaf_values.reshape(-1), grid.tile_origins,
+        grid.tile_levels, grid.tile_values)
+    return comp.reshape(grid.leaf_count, 8, 8, 8), tile_comp, int(n), size, (lo, hi), pairs
 
 
 def _surface_samples(grid: Grid, origins: np.ndarray, values: np.ndarray, label: np.ndarray):
@@ -297,29 +212,6 @@ def _revalue(grid: Grid, tree: _Tree, comp, origins, offs, leaf_of, comp_of, con
     return d, start, projected
 
 
-def _piece_boxes(grid: Grid, comp: np.ndarray, tile_comp: np.ndarray, n: int, leaf_of: np.ndarray,
-                 comp_of: np.ndarray):
-    """Inclusive index boxes (n, 3) lo and hi of each piece's interior voxels and tiles;
-    ``leaf_of``, ``comp_of`` list the (leaf, piece) pairs that hold interior voxels."""
-    lo = np.full((n, 3), np.iinfo(np.int64).max, np.int64)
-    hi = np.full((n, 3), np.iinfo(np.int64).min, np.int64)
-    m = comp[leaf_of] == comp_of[:, None, None, None]  # (P, 8, 8, 8)
-    o = grid.leaf_origins[leaf_of].astype(np.int64)
-    for d in range(3):
-        line = m.any(axis=tuple(a for a in (1, 2, 3) if a != d + 1))  # (P, 8) along axis d
-        first = np.argmax(line, axis=1)
-        last = 7 - np.argmax(line[:, ::-1], axis=1)
-        np.minimum.at(lo[:, d], comp_of, o[:, d] + first)
-        np.maximum.at(hi[:, d], comp_of, o[:, d] + last)
-    t = np.flatnonzero(tile_comp >= 0)
-    span = np.array([0, 8, 128, 4096], np.int64)[grid.tile_levels[t]]
-    to = grid.tile_origins[t].astype(np.int64)
-    for d in range(3):
-        np.minimum.at(lo[:, d], tile_comp[t], to[:, d])
-        np.maximum.at(hi[:, d], tile_comp[t], to[:, d] + span - 1)
-    return lo, hi
-
-
 def segment(grid: Grid) -> Segments:
     """One level set per connected piece of ``grid``'s interior, largest first.
 
@@ -346,20 +238,13 @@ def segment(grid: Grid) -> Segments:
     bg = grid.background
     h = grid.voxel_size
     tree = _Tree(grid)
-    comp, tile_comp, n = _interior_components(grid, tree)
+    comp, tile_comp, n, size, (box_lo, box_hi), pairs = _interior_components(grid)
     if n == 0:
         raise InvalidInputError(f"grid {grid.name!r} has no interior (no value below zero): nothing to segment")
-    spans = np.array([0, 8, 128, 4096], np.int64)[grid.tile_levels] ** 3
-    size = np.bincount(comp[comp >= 0], minlength=n)
-    size += np.bincount(tile_comp[tile_comp >= 0], weights=spans[tile_comp >= 0], minlength=n).astype(np.int64)
 
     # Leaves each piece may reach: those holding its interior, dilated by enough leaves
     # to cover its band (the band lies within half_width + 1 voxels of the interior).
     n_leaf = grid.leaf_count
-    flat = comp.reshape(n_leaf, -1)
-    li, ci = np.nonzero(flat >= 0)
-    pairs = unique(li * n + flat[li, ci])
-    box_lo, box_hi = _piece_boxes(grid, comp, tile_comp, n, pairs // n, pairs % n)
     # Interior tiles also reach the leaves next to them.
     origins = grid.leaf_origins.astype(np.int64)
     reach = max(1, math.ceil((grid.half_width + 1.0) / 8.0))
