@@ -424,11 +424,12 @@ def _distance_arg(text: str) -> float:
     return v
 
 
-def _run_op(path, output, operation, *, op: str, grid=None) -> dict:
-    """:func:`distmap.levelset._io.run_operation`, imported when a command runs."""
+def _run_op(path, output, operation, *, op: str, grid=None, details: bool = True) -> dict:
+    """:func:`distmap.levelset._io.run_operation`, imported when a command runs;
+    ``details``: whole grid summaries (for ``--json``; a pass over every leaf)."""
     from distmap.levelset._io import run_operation
 
-    return run_operation(path, output, operation, op=op, grid=grid)
+    return run_operation(path, output, operation, op=op, grid=grid, details=details)
 
 
 FOG_EXAMPLES = """examples:
@@ -490,7 +491,7 @@ def _cmd_fog(args) -> int:
 
     _check_grid_output(args)
     step = fog_operation(cutoff=args.cutoff, keep=args.keep, name=args.name)
-    summary = _run_op(args.input, args.output, step, op="fog", grid=args.grid)
+    summary = _run_op(args.input, args.output, step, op="fog", grid=args.grid, details=args.json)
     g = summary["grids"][0]
     return _report_op(args, summary, f"{args.name}: fog volume, {g['active_voxels']:,} active voxels "
                                   f"(ramp over {summary['cutoff']:g} inside)")
@@ -516,7 +517,8 @@ def _cmd_segment(args) -> int:
     from distmap.levelset.segment import segment_operation
 
     _check_grid_output(args)
-    summary = _run_op(args.input, args.output, segment_operation(), op="segment", grid=args.grid)
+    summary = _run_op(args.input, args.output, segment_operation(), op="segment", grid=args.grid,
+                      details=args.json)
     names = ", ".join(g["name"] for g in summary["grids"][:5]) + (", ..." if summary["pieces"] > 5 else "")
     return _report_op(args, summary, f"{summary['pieces']} piece(s): {names}")
 
@@ -557,7 +559,7 @@ def _cmd_clip(args) -> int:
     _check_grid_output(args, *([args.like] if args.like is not None else []))
     like = None if args.like is None else read_like(args.like, grid=args.like_grid)
     summary = _run_op(args.input, args.output, clip_operation(bbox=args.bbox, like=like, cut=cut),
-                      op="clip", grid=args.grid)
+                      op="clip", grid=args.grid, details=args.json)
     g = summary["grids"][0]
     return _report_op(args, summary,
                       f"{g['name']}: clipped ({summary['cut']} cut), {g['active_voxels']:,} active voxels")

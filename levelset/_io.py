@@ -149,6 +149,13 @@ def read_level_set(path, name: str | None = None) -> Grid:
     return pick_level_set(read_path(path), name, what=str(path))
 
 
+def _brief(grid: Grid) -> dict:
+    """The part of :meth:`Grid.summary` known without a pass over the leaves (the active
+    count is the writer's, already counted)."""
+    return {"name": grid.name, "class": grid.grid_class.value, "active_voxels": grid.active_voxels,
+            "leaf_count": grid.leaf_count}
+
+
 @dataclass(frozen=True)
 class Outcome:
     """What an operation run by :func:`run_operation` returns.
@@ -171,7 +178,7 @@ class Outcome:
 
 def run_operation(path, output, operation: Callable[[Grid, GridSet], Outcome], *, op: str,
                   grid: str | None = None, level_set: bool = True, write_options: Mapping | None = None,
-                  metadata: Mapping | None = None) -> dict:
+                  metadata: Mapping | None = None, details: bool = True) -> dict:
     """Read ``path``, pick its grid, run ``operation``, write ``output``; the summary.
 
     Every level-set command does the same around its own call: read any grid file
@@ -198,6 +205,11 @@ def run_operation(path, output, operation: Callable[[Grid, GridSet], Outcome], *
         Codec options for :func:`~distmap.converters.dispatch.write_path`.
     metadata : mapping, optional
         File metadata to add.
+    details : bool
+        Give each result grid's whole :meth:`~distmap.formats.grid.Grid.summary`
+        (value range, bounding boxes: passes over every leaf); else only its ``name``,
+        ``class``, ``active_voxels`` and ``leaf_count``, which cost nothing (what a
+        command prints when it is not asked for ``--json``).
 
     Returns
     -------
@@ -241,7 +253,7 @@ def run_operation(path, output, operation: Callable[[Grid, GridSet], Outcome], *
     made = {g.name for g in outcome.grids}
     return {
         "op": op, "input": what, "output": str(output), "grid": src.name,
-        "grids": [g.summary() for g in outcome.grids],
+        "grids": [g.summary() if details else _brief(g) for g in outcome.grids],
         "removed": [n for n in outcome.remove if n not in made],
         "kept": [n for n in out if n not in made],
         **dict(outcome.info),

@@ -202,58 +202,15 @@ def _outside_box_cut(grid: Grid, ijk: np.ndarray, phi: np.ndarray, lo: np.ndarra
     where a face cuts the surface: Chopp's closest-point iteration restricted to each
     face's plane (SIAM J. Sci. Comput. 23(1), 2001). Returns the distances and where a
     candidate was found; elsewhere ``phi`` (a lower bound)."""
-    h = grid.voxel_size
-    x = grid.transform.index_to_world(ijk)
-    best = np.full(len(x), np.inf)
-    # On the surface, inside the box.
-    n = grid.normal(x)
-    ca = x - phi[:, None] * n
-    ok = np.all(np.isfinite(ca), axis=1)
-    ok[ok] = box_sdf(ca[ok], lo, hi) <= 1e-9 * h
-    best[ok] = phi[ok]
-    # On a face (or edge, corner) of the box, inside the surface.
-    cb = np.clip(x, lo, hi)
-    ok = grid.sample_trilinear(cb) <= 0.0
-    best = np.where(ok, np.minimum(best, np.linalg.norm(x - cb, axis=1)), best)
-    # On the rim of a face. Only where neither candidate above holds (either is then
-    # the distance: it equals the lower bound max(phi, f)), and only the faces the voxel
-    # lies beyond (a face it lies inside of is farther than the surface or the box).
-    todo = ~np.isfinite(best)
-    for axis in range(3):
-        other = [d for d in range(3) if d != axis]
-        for plane, beyond in ((lo[axis], x[:, axis] < lo[axis]), (hi[axis], x[:, axis] > hi[axis])):
-            sel = np.flatnonzero(todo & beyond)
-            if not sel.size:
-                continue
-            xs = x[sel]
-            p = xs.copy()
-            p[:, axis] = plane
-            p[:, other] = np.clip(p[:, other], lo[other], hi[other])
-            live = np.arange(len(sel))  # points still moving
-            for _ in range(_RIM_ITERATIONS):
-                q, xq = p[live], xs[live]
-                fp = grid.sample_trilinear(q)
-                g = grid.gradient(q)
-                g[:, axis] = 0.0
-                g2 = np.einsum("mc,mc->m", g, g)
-                good = g2 > 0
-                g2 = np.where(good, g2, 1.0)
-                onto = -(fp / g2)[:, None] * g
-                t = np.zeros_like(g)
-                t[:, other[0]], t[:, other[1]] = -g[:, other[1]], g[:, other[0]]  # along the rim
-                t /= np.sqrt(g2)[:, None]
-                along = (np.einsum("mc,mc->m", xq - q, t))[:, None] * t
-                step = onto + along
-                size = np.linalg.norm(step, axis=1)
-                step *= np.minimum(1.0, 0.5 * h / np.maximum(size, 1e-300))[:, None]
-                q = np.where(good[:, None], q + step, q)
-                q[:, other] = np.clip(q[:, other], lo[other], hi[other])
-                p[live] = q
-                live = live[good & (size >= 1e-6 * h)]
-                if not live.size:
-                    break
-            on = np.abs(grid.sample_trilinear(p)) < 1e-4 * h
-            best[sel] = np.where(on, np.minimum(best[sel], np.linalg.norm(xs - p, axis=1)), best[sel])
+    t = grid.transform
+    x = t.index_to_world(ijk)
+    # Each voxel's candidates in one compiled pass, in the float64 operations of Grid's
+    # queries (normal, sample_trilinear, gradient) and the same order.
+    best, todo = _ops_native.box_cut_distance(
+        np.ascontiguousarray(ijk, np.int64), np.ascontiguousarray(phi, np.float64), *grid.search_tables(),
+        grid.background, np.ascontiguousarray(t.linear), np.ascontiguousarray(t.translation),
+        np.ascontiguousarray(t.inverse_matrix), np.ascontiguousarray(lo, np.float64),
+        np.ascontiguousarray(hi, np.float64), grid.voxel_size, _RIM_ITERATIONS)
     # Where the rims meet the box's edges (a rim search stops at a face's border).
     v = _edge_crossings(grid, lo, hi)
     rest = np.flatnonzero(todo)

@@ -394,6 +394,189 @@ static nb::ndarray<nb::numpy, double> box_sdf_leaves(In<int64_t> origins, In<dou
     return out;
 }
 
+
+// The exact distance from voxels outside both a level set's interior A and a world box B to
+// A & B, where a closest point is found (clip.py's _outside_box_cut, candidate by candidate,
+// in the same float64 operations and order as its NumPy): on the surface inside the box
+// (x - phi n), on a box face inside the surface (the box point nearest x), or on the rim where
+// a face beyond which x lies cuts the surface (Chopp's closest-point iteration in the face's
+// plane: D. L. Chopp, SIAM J. Sci. Comput. 23(1), 2001). ijk (M, 3) int64 voxels, phi (M,)
+// their values; the grid's tables as Grid.search_tables gives them; linear (3, 3),
+// translation (3) index-to-world, inv (4, 4) its inverse; lo, hi (3) the box; h the voxel
+// size; iterations the rim search's cap. Returns best (M,) float64, the nearest candidate
+// (+inf where none was found), and rim (M,) bool, where the rims were searched (neither of
+// the first two candidates held).
+template <typename T>
+static nb::tuple box_cut_distance(
+        In<int64_t> ijk, In<double> phi, In<int64_t> keys, In<T> values, In<int64_t> t1k, In<double> t1v,
+        In<int64_t> t2k, In<double> t2v, In<int64_t> t3k, In<double> t3v, double background, In<double> linear,
+        In<double> translation, In<double> inv, In<double> lo_a, In<double> hi_a, double h, int64_t iterations) {
+    const int64_t M = int64_t(phi.size());
+    if (int64_t(ijk.size()) != 3 * M || values.size() != keys.size() * 512 || linear.size() != 9
+        || translation.size() != 3 || inv.size() != 16 || lo_a.size() != 3 || hi_a.size() != 3
+        || t1v.size() != t1k.size() || t2v.size() != t2k.size() || t3v.size() != t3k.size())
+        throw std::invalid_argument("box_cut_distance: bad shapes");
+    const GridView<T> g{keys.data(), int64_t(keys.shape(0)), values.data(),
+                        t1k.data(), int64_t(t1k.shape(0)), t1v.data(),
+                        t2k.data(), int64_t(t2k.shape(0)), t2v.data(),
+                        t3k.data(), int64_t(t3k.shape(0)), t3v.data(), background};
+    double L[9], t[3], Iv[16], lo[3], hi[3], c[3], e[3];
+    for (int i = 0; i < 9; ++i) L[i] = linear.data()[i];
+    for (int i = 0; i < 16; ++i) Iv[i] = inv.data()[i];
+    for (int a = 0; a < 3; ++a) {
+        t[a] = translation.data()[a];
+        lo[a] = lo_a.data()[a];
+        hi[a] = hi_a.data()[a];
+        c[a] = 0.5 * (lo[a] + hi[a]);
+        e[a] = 0.5 * (hi[a] - lo[a]);
+    }
+    const int64_t *ip = ijk.data();
+    const double *ph = phi.data();
+    auto out = new_array<double>({size_t(M)});
+    auto rim = new_array<bool>({size_t(M)});
+    double *best_out = out.data();
+    bool *rim_out = rim.data();
+    auto npmax = [](double a, double b) { return a >= b ? a : b; };
+    auto npmin = [](double a, double b) { return a <= b ? a : b; };
+    auto clipv = [&](double x, double a, double b) { return npmin(npmax(x, a), b); };
+    // Grid.sample_index: trilinear at an index point (NaN where it is not finite), the same
+    // stencil and corner values as GridView::value, each of the (at most 8, mostly 1) blocks
+    // the corners lie in searched once.
+    auto sample_index = [&](const double *u) {
+        if (!(std::isfinite(u[0]) && std::isfinite(u[1]) && std::isfinite(u[2]))) return double(NAN);
+        const double fx = std::floor(u[0]), fy = std::floor(u[1]), fz = std::floor(u[2]);
+        const int64_t i0 = int64_t(fx), j0 = int64_t(fy), k0 = int64_t(fz);
+        int64_t code[2][2][2];
+        const int64_t bx[2] = {i0 >> 3, (i0 + 1) >> 3}, by[2] = {j0 >> 3, (j0 + 1) >> 3},
+                      bz[2] = {k0 >> 3, (k0 + 1) >> 3};
+        for (int a = 0; a < 2; ++a)
+            for (int b = 0; b < 2; ++b)
+                for (int d = 0; d < 2; ++d) {
+                    if (a && bx[1] == bx[0]) code[a][b][d] = code[0][b][d];
+                    else if (b && by[1] == by[0]) code[a][b][d] = code[a][0][d];
+                    else if (d && bz[1] == bz[0]) code[a][b][d] = code[a][b][0];
+                    else code[a][b][d] = g.block_code(bx[a], by[b], bz[d]);
+                }
+        auto corner = [&](int64_t i, int64_t j, int64_t k) {
+            const int64_t c = code[i - i0][j - j0][k - k0];
+            return c >= 0 ? g.leaf(c, i, j, k) : g.constant(c, i, j, k);
+        };
+        return trilinear_stencil(corner, i0, j0, k0, u[0] - fx, u[1] - fy, u[2] - fz);
+    };
+    // Transform.world_to_index: p @ inv[:3, :3].T + inv[:3, 3].
+    auto to_index = [&](const double *x, double *u) {
+        for (int a = 0; a < 3; ++a) u[a] = x[0] * Iv[4 * a] + x[1] * Iv[4 * a + 1] + x[2] * Iv[4 * a + 2] + Iv[4 * a + 3];
+    };
+    auto sample_world = [&](const double *x) {
+        double u[3];
+        to_index(x, u);
+        return sample_index(u);
+    };
+    // Grid.gradient: central differences one voxel either side along each index axis, to
+    // world by the chain rule (g @ inv[:3, :3]).
+    auto gradient = [&](const double *x, double *gw) {
+        double u[3], gi[3];
+        to_index(x, u);
+        for (int a = 0; a < 3; ++a) {
+            double up[3] = {u[0], u[1], u[2]}, dn[3] = {u[0], u[1], u[2]};
+            up[a] = u[a] + 1.0;
+            dn[a] = u[a] - 1.0;
+            gi[a] = 0.5 * (sample_index(up) - sample_index(dn));
+        }
+        for (int j = 0; j < 3; ++j) gw[j] = gi[0] * Iv[j] + gi[1] * Iv[4 + j] + gi[2] * Iv[8 + j];
+    };
+    {
+        nb::gil_scoped_release release;
+#pragma omp parallel for schedule(dynamic, 64)
+        for (int64_t m = 0; m < M; ++m) {
+            double x[3];
+            for (int a = 0; a < 3; ++a) {
+                const double p0 = double(ip[3 * m]), p1 = double(ip[3 * m + 1]), p2 = double(ip[3 * m + 2]);
+                x[a] = p0 * L[3 * a] + p1 * L[3 * a + 1] + p2 * L[3 * a + 2] + t[a];
+            }
+            double best = INFINITY;
+            // On the surface, inside the box.
+            {
+                double gw[3];
+                gradient(x, gw);
+                const double n = std::sqrt(gw[0] * gw[0] + gw[1] * gw[1] + gw[2] * gw[2]);
+                double ca[3];
+                bool finite = true;
+                for (int a = 0; a < 3; ++a) {
+                    const double na = n > 0 ? gw[a] / n : double(NAN);
+                    ca[a] = x[a] - ph[m] * na;
+                    finite &= bool(std::isfinite(ca[a]));
+                }
+                if (finite) {
+                    double q[3];
+                    for (int a = 0; a < 3; ++a) q[a] = std::abs(ca[a] - c[a]) - e[a];
+                    const double mx = npmax(q[0], 0.0), my = npmax(q[1], 0.0), mz = npmax(q[2], 0.0);
+                    const double f = std::sqrt(mx * mx + my * my + mz * mz) + npmin(npmax(npmax(q[0], q[1]), q[2]), 0.0);
+                    if (f <= 1e-9 * h) best = ph[m];
+                }
+            }
+            // On a face (or edge, corner) of the box, inside the surface.
+            {
+                double cb[3];
+                for (int a = 0; a < 3; ++a) cb[a] = clipv(x[a], lo[a], hi[a]);
+                if (sample_world(cb) <= 0.0) {
+                    const double d0 = x[0] - cb[0], d1 = x[1] - cb[1], d2 = x[2] - cb[2];
+                    best = npmin(best, std::sqrt(d0 * d0 + d1 * d1 + d2 * d2));
+                }
+            }
+            // On the rim of each face the voxel lies beyond, where neither candidate holds.
+            rim_out[m] = !std::isfinite(best);
+            if (rim_out[m]) {
+                for (int axis = 0; axis < 3; ++axis) {
+                    const int o0 = axis == 0 ? 1 : 0, o1 = axis == 2 ? 1 : 2;
+                    for (int side = 0; side < 2; ++side) {
+                        const double plane = side ? hi[axis] : lo[axis];
+                        if (!(side ? x[axis] > hi[axis] : x[axis] < lo[axis])) continue;
+                        double q[3] = {x[0], x[1], x[2]};
+                        q[axis] = plane;
+                        q[o0] = clipv(q[o0], lo[o0], hi[o0]);
+                        q[o1] = clipv(q[o1], lo[o1], hi[o1]);
+                        for (int64_t it = 0; it < iterations; ++it) {
+                            const double fp = sample_world(q);
+                            double gr[3];
+                            gradient(q, gr);
+                            gr[axis] = 0.0;
+                            double g2 = gr[0] * gr[0] + gr[1] * gr[1] + gr[2] * gr[2];
+                            const bool good = g2 > 0;
+                            if (!good) g2 = 1.0;
+                            double onto[3], tg[3] = {0.0, 0.0, 0.0};
+                            const double s_onto = -(fp / g2);
+                            for (int a = 0; a < 3; ++a) onto[a] = s_onto * gr[a];
+                            tg[o0] = -gr[o1];
+                            tg[o1] = gr[o0];
+                            const double rg = std::sqrt(g2);
+                            for (int a = 0; a < 3; ++a) tg[a] /= rg;
+                            const double r0 = x[0] - q[0], r1 = x[1] - q[1], r2 = x[2] - q[2];
+                            const double along = r0 * tg[0] + r1 * tg[1] + r2 * tg[2];
+                            double step[3];
+                            for (int a = 0; a < 3; ++a) step[a] = onto[a] + along * tg[a];
+                            const double size = std::sqrt(step[0] * step[0] + step[1] * step[1] + step[2] * step[2]);
+                            const double scale = npmin(1.0, 0.5 * h / npmax(size, 1e-300));
+                            for (int a = 0; a < 3; ++a) step[a] *= scale;
+                            if (good)
+                                for (int a = 0; a < 3; ++a) q[a] = q[a] + step[a];
+                            q[o0] = clipv(q[o0], lo[o0], hi[o0]);
+                            q[o1] = clipv(q[o1], lo[o1], hi[o1]);
+                            if (!(good && size >= 1e-6 * h)) break;
+                        }
+                        if (std::abs(sample_world(q)) < 1e-4 * h) {
+                            const double d0 = x[0] - q[0], d1 = x[1] - q[1], d2 = x[2] - q[2];
+                            best = npmin(best, std::sqrt(d0 * d0 + d1 * d1 + d2 * d2));
+                        }
+                    }
+                }
+            }
+            best_out[m] = best;
+        }
+    }
+    return nb::make_tuple(out, rim);
+}
+
 }  // namespace distmap::levelset
 
 NB_MODULE(_ops_native, m) {
@@ -408,6 +591,13 @@ NB_MODULE(_ops_native, m) {
     m.def("interior_components", &interior_components<double>, "keys"_a, "origins"_a, "values"_a.noconvert(),
           "tile_origins"_a, "tile_levels"_a, "tile_values"_a,
           "Connected pieces of a level set's interior: (comp, tile_comp, n, size, lo, hi, pairs).");
+    m.def("box_cut_distance", &box_cut_distance<float>, "ijk"_a, "phi"_a, "keys"_a, "values"_a.noconvert(), "t1k"_a,
+          "t1v"_a, "t2k"_a, "t2v"_a, "t3k"_a, "t3v"_a, "background"_a, "linear"_a, "translation"_a, "inv"_a, "lo"_a,
+          "hi"_a, "h"_a, "iterations"_a);
+    m.def("box_cut_distance", &box_cut_distance<double>, "ijk"_a, "phi"_a, "keys"_a, "values"_a.noconvert(), "t1k"_a,
+          "t1v"_a, "t2k"_a, "t2v"_a, "t3k"_a, "t3v"_a, "background"_a, "linear"_a, "translation"_a, "inv"_a, "lo"_a,
+          "hi"_a, "h"_a, "iterations"_a,
+          "Distance from voxels outside a level set and a box to their intersection; +inf where not found.");
     m.def("box_sdf_leaves", &box_sdf_leaves, "origins"_a, "linear"_a, "translation"_a, "lo"_a, "hi"_a,
           "Signed distance to a world box at every voxel of the leaves at origins; (P*512,) float64.");
 }
