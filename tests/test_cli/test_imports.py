@@ -113,6 +113,10 @@ def test_level_set_commands_import_none_of_the_fixed_costs(small_vdb, tmp_path, 
     assert out.stat().st_size > 0
     assert f"distmap.levelset.{command[0]}" in mods
     assert loaded(mods, READER_FORBIDDEN) == []
+    # Their per-voxel passes are levelset/_cpp_ops' (segment took its labelling from the
+    # converters' mesh kernels, a 200 kB module, before).
+    assert "distmap.levelset._ops_native" in mods
+    assert loaded(mods, ("distmap.converters._kernels",)) == []
 
 
 def test_a_command_builds_only_its_own_arguments():

@@ -44,6 +44,22 @@ def test_run_operation_replaces_one_grid_and_keeps_the_rest(two_grids, tmp_path)
     json.dumps(summary, default=str)
 
 
+@pytest.mark.parametrize("details", [True, False], ids=["details", "brief"])
+def test_run_operation_summaries_are_whole_only_when_asked(two_grids, tmp_path, details):
+    def same(grid, grids):
+        return Outcome([with_history(grid, "same")])
+
+    summary = run_operation(two_grids, tmp_path / "out.vdb", same, op="same", details=details)
+    (g,) = summary["grids"]
+    whole = read_path(two_grids)["surface"].summary()
+    assert {k: g[k] for k in ("name", "class", "active_voxels", "leaf_count")} == \
+        {k: whole[k] for k in ("name", "class", "active_voxels", "leaf_count")}
+    # The value range and boxes are passes over every leaf: only with details (--json).
+    assert ("value_range" in g) is details and ("bbox_world" in g) is details
+    if details:
+        assert g["value_range"] == whole["value_range"]
+
+
 def test_run_operation_refuses_empty_results_and_names_the_file(two_grids, tmp_path):
     out = tmp_path / "out.vdb"
 
