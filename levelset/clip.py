@@ -355,7 +355,25 @@ def _clip(grid: Grid, *, bbox, like, cut) -> tuple[Grid, int]:
     out_v[c > 0] = bg
     act[c > 0] = False
     bound = 0
-    if cut is Cut.CLOSED:
+    if cut is Cut.CLOSED and region.world_box is not None:
+        # One compiled pass: max(phi, f), the band's values and states, and the wedge
+        # outside both the surface and the box, whose values get the exact distance to
+        # their intersection (max is only a lower bound near the rim).
+        t = grid.transform
+        vals, a, wedge, vw, uw = _ops_native.closed_cut_leaves(
+            out_v[part].reshape(-1), np.ascontiguousarray(origins[part], np.int64), np.ascontiguousarray(t.linear),
+            np.ascontiguousarray(t.translation), *region.world_box, float(bg))
+        if wedge.size:
+            ijk = origins[part[wedge // 512]] + LEAF_OFFSETS[wedge % 512]
+            exact, found = _outside_box_cut(grid, ijk, vw, *region.world_box)
+            uw = np.maximum(uw, exact)
+            bound = int(np.count_nonzero(~found))
+            aw = np.abs(uw) < bg
+            vals[wedge] = np.where(aw, uw, np.copysign(bg, uw)).astype(grid.dtype)
+            a[wedge] = aw
+        out_v[part] = vals.reshape(-1, 8, 8, 8)
+        act[part] = a.reshape(-1, 8, 8, 8)
+    elif cut is Cut.CLOSED:
         v = out_v[part].reshape(-1).astype(np.float64)
         f = region.sdf_leaves(origins[part])
         u = np.maximum(v, f)

@@ -439,27 +439,38 @@ static nb::tuple box_cut_distance(
     auto npmax = [](double a, double b) { return a >= b ? a : b; };
     auto npmin = [](double a, double b) { return a <= b ? a : b; };
     auto clipv = [&](double x, double a, double b) { return npmin(npmax(x, a), b); };
+    // Block codes (GridView::block_code) of the blocks a voxel's samples touch, cached by
+    // the parity of their coordinates: any 2x2x2 blocks (all a trilinear stencil, or the
+    // seven samples of a value and its central differences, can reach) fill distinct slots,
+    // and a rim search's point moves at most half a voxel a step.
+    // A block without a leaf holds one value (its tile's or the background: tiles cover
+    // whole blocks), kept beside its code.
+    struct BlockCache {
+        int64_t key[8];
+        int64_t code[8];
+        double value[8];
+    };
+    auto block_slot = [&g](BlockCache &bc, int64_t bx, int64_t by, int64_t bz) {
+        const int slot = int((bx & 1) | ((by & 1) << 1) | ((bz & 1) << 2));
+        const int64_t k = pack_key(bx, by, bz);
+        if (bc.key[slot] != k) {
+            bc.key[slot] = k;
+            const int64_t c = g.block_code(bx, by, bz);
+            bc.code[slot] = c;
+            if (c < 0) bc.value[slot] = g.constant(c, bx << 3, by << 3, bz << 3);
+        }
+        return slot;
+    };
     // Grid.sample_index: trilinear at an index point (NaN where it is not finite), the same
-    // stencil and corner values as GridView::value, each of the (at most 8, mostly 1) blocks
-    // the corners lie in searched once.
-    auto sample_index = [&](const double *u) {
+    // stencil and corner values as GridView::value.
+    auto sample_index = [&](BlockCache &bc, const double *u) {
         if (!(std::isfinite(u[0]) && std::isfinite(u[1]) && std::isfinite(u[2]))) return double(NAN);
         const double fx = std::floor(u[0]), fy = std::floor(u[1]), fz = std::floor(u[2]);
         const int64_t i0 = int64_t(fx), j0 = int64_t(fy), k0 = int64_t(fz);
-        int64_t code[2][2][2];
-        const int64_t bx[2] = {i0 >> 3, (i0 + 1) >> 3}, by[2] = {j0 >> 3, (j0 + 1) >> 3},
-                      bz[2] = {k0 >> 3, (k0 + 1) >> 3};
-        for (int a = 0; a < 2; ++a)
-            for (int b = 0; b < 2; ++b)
-                for (int d = 0; d < 2; ++d) {
-                    if (a && bx[1] == bx[0]) code[a][b][d] = code[0][b][d];
-                    else if (b && by[1] == by[0]) code[a][b][d] = code[a][0][d];
-                    else if (d && bz[1] == bz[0]) code[a][b][d] = code[a][b][0];
-                    else code[a][b][d] = g.block_code(bx[a], by[b], bz[d]);
-                }
         auto corner = [&](int64_t i, int64_t j, int64_t k) {
-            const int64_t c = code[i - i0][j - j0][k - k0];
-            return c >= 0 ? g.leaf(c, i, j, k) : g.constant(c, i, j, k);
+            const int slot = block_slot(bc, i >> 3, j >> 3, k >> 3);
+            const int64_t c = bc.code[slot];
+            return c >= 0 ? g.leaf(c, i, j, k) : bc.value[slot];
         };
         return trilinear_stencil(corner, i0, j0, k0, u[0] - fx, u[1] - fy, u[2] - fz);
     };
@@ -467,21 +478,21 @@ static nb::tuple box_cut_distance(
     auto to_index = [&](const double *x, double *u) {
         for (int a = 0; a < 3; ++a) u[a] = x[0] * Iv[4 * a] + x[1] * Iv[4 * a + 1] + x[2] * Iv[4 * a + 2] + Iv[4 * a + 3];
     };
-    auto sample_world = [&](const double *x) {
+    auto sample_world = [&](BlockCache &bc, const double *x) {
         double u[3];
         to_index(x, u);
-        return sample_index(u);
+        return sample_index(bc, u);
     };
     // Grid.gradient: central differences one voxel either side along each index axis, to
     // world by the chain rule (g @ inv[:3, :3]).
-    auto gradient = [&](const double *x, double *gw) {
+    auto gradient = [&](BlockCache &bc, const double *x, double *gw) {
         double u[3], gi[3];
         to_index(x, u);
         for (int a = 0; a < 3; ++a) {
             double up[3] = {u[0], u[1], u[2]}, dn[3] = {u[0], u[1], u[2]};
             up[a] = u[a] + 1.0;
             dn[a] = u[a] - 1.0;
-            gi[a] = 0.5 * (sample_index(up) - sample_index(dn));
+            gi[a] = 0.5 * (sample_index(bc, up) - sample_index(bc, dn));
         }
         for (int j = 0; j < 3; ++j) gw[j] = gi[0] * Iv[j] + gi[1] * Iv[4 + j] + gi[2] * Iv[8 + j];
     };
@@ -489,6 +500,8 @@ static nb::tuple box_cut_distance(
         nb::gil_scoped_release release;
 #pragma omp parallel for schedule(dynamic, 64)
         for (int64_t m = 0; m < M; ++m) {
+            BlockCache bc;
+            for (int k = 0; k < 8; ++k) bc.key[k] = -1;  // no packed key is negative
             double x[3];
             for (int a = 0; a < 3; ++a) {
                 const double p0 = double(ip[3 * m]), p1 = double(ip[3 * m + 1]), p2 = double(ip[3 * m + 2]);
@@ -498,7 +511,7 @@ static nb::tuple box_cut_distance(
             // On the surface, inside the box.
             {
                 double gw[3];
-                gradient(x, gw);
+                gradient(bc, x, gw);
                 const double n = std::sqrt(gw[0] * gw[0] + gw[1] * gw[1] + gw[2] * gw[2]);
                 double ca[3];
                 bool finite = true;
@@ -519,7 +532,7 @@ static nb::tuple box_cut_distance(
             {
                 double cb[3];
                 for (int a = 0; a < 3; ++a) cb[a] = clipv(x[a], lo[a], hi[a]);
-                if (sample_world(cb) <= 0.0) {
+                if (sample_world(bc, cb) <= 0.0) {
                     const double d0 = x[0] - cb[0], d1 = x[1] - cb[1], d2 = x[2] - cb[2];
                     best = npmin(best, std::sqrt(d0 * d0 + d1 * d1 + d2 * d2));
                 }
@@ -537,9 +550,9 @@ static nb::tuple box_cut_distance(
                         q[o0] = clipv(q[o0], lo[o0], hi[o0]);
                         q[o1] = clipv(q[o1], lo[o1], hi[o1]);
                         for (int64_t it = 0; it < iterations; ++it) {
-                            const double fp = sample_world(q);
+                            const double fp = sample_world(bc, q);
                             double gr[3];
-                            gradient(q, gr);
+                            gradient(bc, q, gr);
                             gr[axis] = 0.0;
                             double g2 = gr[0] * gr[0] + gr[1] * gr[1] + gr[2] * gr[2];
                             const bool good = g2 > 0;
@@ -564,7 +577,7 @@ static nb::tuple box_cut_distance(
                             q[o1] = clipv(q[o1], lo[o1], hi[o1]);
                             if (!(good && size >= 1e-6 * h)) break;
                         }
-                        if (std::abs(sample_world(q)) < 1e-4 * h) {
+                        if (std::abs(sample_world(bc, q)) < 1e-4 * h) {
                             const double d0 = x[0] - q[0], d1 = x[1] - q[1], d2 = x[2] - q[2];
                             best = npmin(best, std::sqrt(d0 * d0 + d1 * d1 + d2 * d2));
                         }
@@ -575,6 +588,52 @@ static nb::tuple box_cut_distance(
         }
     }
     return nb::make_tuple(out, rim);
+}
+
+// The closed cut's pass over the leaves a box cuts (clip.py's _clip): u = max(phi, f) with f
+// the box's signed distance (box_sdf_leaves' arithmetic), the new value where |u| < bg
+// (active) else +-bg by u's sign, in the grid's type; and the voxels outside both the
+// surface and the box with u inside the band (the wedge near the rims, where max is only a
+// lower bound), with their phi and u in float64, for the exact pass. values (P*512) of T.
+template <typename T>
+static nb::tuple closed_cut_leaves(In<T> values, In<int64_t> origins, In<double> linear, In<double> translation,
+                                   In<double> lo, In<double> hi, double bg) {
+    const int64_t P = int64_t(origins.size()) / 3;
+    if (int64_t(values.size()) != P * 512) throw std::invalid_argument("closed_cut_leaves: bad shapes");
+    auto f_arr = box_sdf_leaves(origins, linear, translation, lo, hi);
+    const double *f = f_arr.data();
+    const T *v = values.data();
+    auto out = new_array<T>({size_t(P * 512)});
+    auto act = new_array<bool>({size_t(P * 512)});
+    T *o = out.data();
+    bool *a = act.data();
+    std::vector<int64_t> wedge;
+    {
+        nb::gil_scoped_release release;
+        // np.maximum(v, f): v unless f is strictly greater (both finite here).
+        auto npmax = [](double x, double y) { return x >= y ? x : y; };
+#pragma omp parallel for schedule(static)
+        for (int64_t s = 0; s < P * 512; ++s) {
+            const double u = npmax(double(v[s]), f[s]);
+            const bool in = std::abs(u) < bg;
+            a[s] = in;
+            o[s] = T(in ? u : std::copysign(bg, u));
+        }
+        for (int64_t s = 0; s < P * 512; ++s) {
+            const double x = double(v[s]);
+            if (x > 0 && f[s] > 0 && npmax(x, f[s]) < bg) wedge.push_back(s);
+        }
+    }
+    auto w = new_array<int64_t>({wedge.size()});
+    auto wv = new_array<double>({wedge.size()});
+    auto wu = new_array<double>({wedge.size()});
+    for (size_t k = 0; k < wedge.size(); ++k) {
+        const int64_t s = wedge[k];
+        w.data()[k] = s;
+        wv.data()[k] = double(v[s]);
+        wu.data()[k] = (double(v[s]) >= f[s] ? double(v[s]) : f[s]);
+    }
+    return nb::make_tuple(out, act, w, wv, wu);
 }
 
 }  // namespace distmap::levelset
@@ -598,6 +657,11 @@ NB_MODULE(_ops_native, m) {
           "t1v"_a, "t2k"_a, "t2v"_a, "t3k"_a, "t3v"_a, "background"_a, "linear"_a, "translation"_a, "inv"_a, "lo"_a,
           "hi"_a, "h"_a, "iterations"_a,
           "Distance from voxels outside a level set and a box to their intersection; +inf where not found.");
+    m.def("closed_cut_leaves", &closed_cut_leaves<float>, "values"_a.noconvert(), "origins"_a, "linear"_a,
+          "translation"_a, "lo"_a, "hi"_a, "bg"_a);
+    m.def("closed_cut_leaves", &closed_cut_leaves<double>, "values"_a.noconvert(), "origins"_a, "linear"_a,
+          "translation"_a, "lo"_a, "hi"_a, "bg"_a,
+          "The closed box cut over the leaves it crosses: (values, active, wedge, wedge phi, wedge u).");
     m.def("box_sdf_leaves", &box_sdf_leaves, "origins"_a, "linear"_a, "translation"_a, "lo"_a, "hi"_a,
           "Signed distance to a world box at every voxel of the leaves at origins; (P*512,) float64.");
 }
