@@ -31,6 +31,7 @@ MODULES = [
     "distmap.levelset._mesh_native",
     "distmap.levelset._offset_native",
     "distmap.levelset._filter_native",
+    "distmap.levelset._ops_native",
 ]
 
 
