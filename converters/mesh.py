@@ -507,9 +507,9 @@ def _assemble(surf: _Surface, band: _BandField, reg: _Regions, signed: _Signed, 
     inside = field.voxel_inside
 
     # Active voxels: within the width of their side.
-    active = _kband.signed_band(inside, dist, float(int_w), float(ext_w))
     background = ext_w * h
     if fill_interior:
+        active = _kband.signed_band(inside, dist, float(int_w), float(ext_w))
         need_fill = inside & ~active
         if need_fill.any():
             pts = ctx.node_points(np.flatnonzero(need_fill.reshape(-1)))
@@ -517,14 +517,18 @@ def _assemble(surf: _Surface, band: _BandField, reg: _Regions, signed: _Signed, 
             dist = dist.copy()
             dist.reshape(-1)[np.flatnonzero(need_fill.reshape(-1))] = np.sqrt(d2)
             active = active | need_fill
-    values, keep, n_inside = _kband.signed_values(inside, dist, active, float(h), float(background))
+        values, keep, n_inside = _kband.signed_values(inside, dist, active, float(h), float(background))
+        leaf_values, leaf_active, uncertain = _kband.kept_leaves(keep, values, active, field.uncertain, dist)
+    else:
+        # One kernel: no values or masks of the blocks that are dropped.
+        keep, n_inside, leaf_values, leaf_active, uncertain = _kband.band_leaves(
+            inside, dist, field.uncertain, int_w, ext_w, h, background)
 
     # Inside blocks without active voxels become tiles (or, filled, leaves).
     quiet_inside = (~keep) & (n_inside > 256)
     coords_empty = np.argwhere((block_grid >= 0) & field.grid_inside) + glo
     tile_blocks = np.concatenate([origins[quiet_inside] >> 3, coords_empty])
     leaf_origins = origins[keep]
-    leaf_values, leaf_active, uncertain = _kband.kept_leaves(keep, values, active, field.uncertain, dist)
     if fill_interior and len(tile_blocks):
         nfill = len(tile_blocks)
         if nfill * 512 * 16 > limit:

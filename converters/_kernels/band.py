@@ -54,3 +54,33 @@ def kept_leaves(keep, values, active, uncertain, dist):
         ``uncertain & active & (dist > 0)``: on the surface no side is wrong.
     """
     return _native.kept_leaves(keep, values, active, uncertain, dist)
+
+
+def band_leaves(inside, dist, uncertain, int_w, ext_w, h, background):
+    """The leaves of a signed band: :func:`signed_band`, :func:`signed_values` and
+    :func:`kept_leaves` in one kernel, without the values and masks of the dropped blocks.
+
+    Parameters
+    ----------
+    inside, uncertain : (N, 512) bool
+    dist : (N, 512) float64
+        Unsigned distances, voxels.
+    int_w, ext_w : float
+        Band widths inside and outside, voxels.
+    h, background : float
+        Voxel size and background value, world units.
+
+    Returns
+    -------
+    keep : (N,) bool
+        Blocks with an active voxel.
+    n_inside : (N,) int64
+        Inside voxels per block.
+    values : (K, 512) float32
+        Of the kept blocks: ``-dist * h`` inside, ``dist * h`` outside where active,
+        ``-/+ background`` elsewhere.
+    active : (K, 512) bool
+    uncertain : (K, 512) bool
+        ``uncertain & active & (dist > 0)``.
+    """
+    return _native.band_leaves(inside, dist, uncertain, float(int_w), float(ext_w), float(h), float(background))

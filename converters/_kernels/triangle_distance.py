@@ -101,7 +101,7 @@ def block_pairs(block_lo, block_hi, offsets, key_bias, key_bits, tris, width):
     return _native.block_pairs(block_lo, block_hi, offsets, key_bias, key_bits, tris, width)
 
 
-def band_distance(tris, tri_lo, tri_hi, planes, block_origins, starts, pair_tris, width):
+def band_distance(tris, tri_lo, tri_hi, planes, block_origins, starts, pair_tris, width, *, vector=True):
     """Exact unsigned distance to the nearest triangle for the voxels of each block.
 
     Parameters
@@ -120,6 +120,9 @@ def band_distance(tris, tri_lo, tri_hi, planes, block_origins, starts, pair_tris
         Triangles whose band box touches each block, grouped by block.
     width : float
         Band width in voxels; voxels at or beyond it keep ``inf``.
+    vector : bool
+        Four voxels of a row at once where the CPU has AVX2 (x86-64); False: the scalar
+        loop everywhere. The results are bit for bit the same (the tests compare them).
 
     Returns
     -------
@@ -128,7 +131,7 @@ def band_distance(tris, tri_lo, tri_hi, planes, block_origins, starts, pair_tris
     nearest : (N, 512) int32
         Index of the nearest triangle (lowest index among ties), -1 beyond ``width``.
     """
-    return _native.band_distance(tris, tri_lo, tri_hi, planes, block_origins, starts, pair_tris, width)
+    return _native.band_distance(tris, tri_lo, tri_hi, planes, block_origins, starts, pair_tris, width, bool(vector))
 
 
 def morton_codes(points, lo, scale):

@@ -974,3 +974,50 @@ def test_open_edges_see_triangles_within_the_segment_tolerance():
     assert nearest[b, voxel] == 0 and nearest[b, voxel + 64] == 0
     assert not got[b, voxel] & 1  # closed by T1, found within the tolerance
     np.testing.assert_array_equal(got, _open_oracle(origins, dist, t9))
+
+
+@pytest.mark.parametrize("width", [1.0, 3.0], ids=["w1", "w3"])
+def test_band_distance_vector_rows_are_the_scalar_loop_bit_for_bit(width):
+    """The four-voxel rows (AVX2) give the scalar loop's distances and nearest triangles exactly:
+    triangles of many sizes, on half-integer and integer coordinates (ties between edges,
+    corners on voxel centres), a duplicate, a needle and a zero-area one."""
+    rng = np.random.default_rng(21)
+    tris = np.concatenate([random_tris(rng, 200) * 6.0 + 20.0, rng.uniform(10, 40, (40, 3, 3))])
+    tris[:60] = np.round(tris[:60] * 2.0) / 2.0  # on the half-voxel lattice
+    tris[7] = tris[8]  # a duplicate
+    tris[9, 2] = tris[9, 0] + 1e-9 * (tris[9, 1] - tris[9, 0])  # a needle
+    tris[10, 2] = tris[10, 1]  # zero area
+    t9 = np.ascontiguousarray(tris.reshape(-1, 9))
+    ukeys, origins, starts, ptris, lo, hi, planes = _band_inputs(t9, width)
+    d_vec, n_vec = kt.band_distance(t9, lo, hi, planes, origins, starts, ptris, width)
+    d_sca, n_sca = kt.band_distance(t9, lo, hi, planes, origins, starts, ptris, width, vector=False)
+    assert np.isfinite(d_vec).sum() > 10000
+    assert d_vec.tobytes() == d_sca.tobytes()
+    np.testing.assert_array_equal(n_vec, n_sca)
+
+
+def test_band_leaves_is_signed_band_values_and_kept_leaves():
+    """The fused leaf kernel returns bit for bit what the three passes it replaces return."""
+    from distmap.converters._kernels import band as kband
+
+    rng = np.random.default_rng(5)
+    n = 40
+    dist = rng.uniform(0.0, 5.0, (n, 512))
+    dist[rng.random((n, 512)) < 0.3] = np.inf
+    dist[3] = np.inf  # a block with no active voxel
+    dist[4, :7] = 0.0
+    inside = rng.random((n, 512)) < 0.5
+    inside[5] = True
+    dist[5] = 4.0  # inside, beyond the band: dropped, counted inside
+    uncertain = rng.random((n, 512)) < 0.2
+    int_w, ext_w, h, bg = 2.0, 3.0, 0.01, 0.03
+    active = kband.signed_band(inside, dist, int_w, ext_w)
+    values, keep, n_inside = kband.signed_values(inside, dist, active, h, bg)
+    lv, la, lu = kband.kept_leaves(keep, values, active, uncertain, dist)
+    keep2, n_inside2, lv2, la2, lu2 = kband.band_leaves(inside, dist, uncertain, int_w, ext_w, h, bg)
+    assert not keep[3] and not keep[5] and n_inside[5] == 512 and keep.sum() < n
+    np.testing.assert_array_equal(keep2, keep)
+    np.testing.assert_array_equal(n_inside2, n_inside)
+    assert lv2.tobytes() == lv.tobytes()
+    np.testing.assert_array_equal(la2, la)
+    np.testing.assert_array_equal(lu2, lu)

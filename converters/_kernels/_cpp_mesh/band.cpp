@@ -118,6 +118,66 @@ static auto kept_leaves(In<bool> keep, In<T> values, In<bool> active, In<bool> u
     return std::make_tuple(out_v, out_a, out_u);
 }
 
+// signed_band, signed_values and kept_leaves in two passes over the blocks, without the
+// (N, 512) active mask and values of every block: the first pass counts each block's
+// inside voxels and finds whether any voxel is active, the second writes the kept
+// blocks' rows only. Every value is the expression those three compute, so the output is
+// bit for bit theirs.
+static auto band_leaves(In<bool> inside, In<double> dist, In<bool> uncertain, double int_w, double ext_w, double h,
+                        double background) {
+    need(dist, "dist", {-1, 512});
+    int64_t n = dist.shape(0);
+    need(inside, "inside", {n, 512});
+    need(uncertain, "uncertain", {n, 512});
+    const bool *I = inside.data(), *U = uncertain.data();
+    const double *D = dist.data();
+    auto keep = new_array<bool>({size_t(n)});
+    auto n_inside = new_array<int64_t>({size_t(n)});
+    bool *K = keep.data();
+    int64_t *NI = n_inside.data();
+    std::vector<int64_t> ptr(n + 1, 0);
+    {
+        nb::gil_scoped_release release;
+#pragma omp parallel for if(n > 16) schedule(static)
+        for (int64_t b = 0; b < n; ++b) {
+            int64_t c = 0;
+            bool k = false;
+            for (int64_t v = 512 * b; v < 512 * (b + 1); ++v) {
+                bool ins = I[v];
+                c += ins;
+                k |= D[v] < (ins ? int_w : ext_w);
+            }
+            K[b] = k;
+            NI[b] = c;
+        }
+        for (int64_t b = 0; b < n; ++b) ptr[b + 1] = ptr[b] + (K[b] ? 1 : 0);
+    }
+    size_t m = size_t(ptr[n]);
+    auto out_v = new_array<float>({m, 512});
+    auto out_a = new_array<bool>({m, 512});
+    auto out_u = new_array<bool>({m, 512});
+    float *ov = out_v.data();
+    bool *oa = out_a.data(), *ou = out_u.data();
+    {
+        nb::gil_scoped_release release;
+#pragma omp parallel for if(n > 16) schedule(static)
+        for (int64_t b = 0; b < n; ++b) {
+            if (!K[b]) continue;
+            int64_t r = ptr[b];
+            for (int v = 0; v < 512; ++v) {
+                int64_t i = 512 * b + v;
+                bool ins = I[i];
+                double d = D[i];
+                bool a = d < (ins ? int_w : ext_w);
+                ov[512 * r + v] = a ? float(ins ? -d * h : d * h) : float(ins ? -background : background);
+                oa[512 * r + v] = a;
+                ou[512 * r + v] = U[i] && a && d > 0.0;
+            }
+        }
+    }
+    return std::make_tuple(keep, n_inside, out_v, out_a, out_u);
+}
+
 void register_band(nb::module_ &m) {
     m.def("compact_rows", &compact_rows<float>, nb::arg("values").noconvert(), nb::arg("active").noconvert(),
           nb::arg("keep"));
@@ -126,6 +186,8 @@ void register_band(nb::module_ &m) {
     m.def("signed_band", &signed_band, nb::arg("inside"), nb::arg("dist"), nb::arg("int_w"), nb::arg("ext_w"));
     m.def("signed_values", &signed_values, nb::arg("inside"), nb::arg("dist"), nb::arg("active"), nb::arg("h"),
           nb::arg("background"));
+    m.def("band_leaves", &band_leaves, nb::arg("inside"), nb::arg("dist"), nb::arg("uncertain"), nb::arg("int_w"),
+          nb::arg("ext_w"), nb::arg("h"), nb::arg("background"));
     m.def("kept_leaves", &kept_leaves<float>, nb::arg("keep"), nb::arg("values").noconvert(), nb::arg("active"),
           nb::arg("uncertain"), nb::arg("dist"));
     m.def("kept_leaves", &kept_leaves<double>, nb::arg("keep"), nb::arg("values").noconvert(), nb::arg("active"),

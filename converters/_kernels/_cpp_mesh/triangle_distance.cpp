@@ -2,6 +2,8 @@
 // unsigned distances, Morton codes. See converters/_kernels/triangle_distance.py.
 #include <nanobind/stl/tuple.h>
 
+#include <cstring>
+
 #include "common.h"
 #include "geometry.h"
 
@@ -237,12 +239,193 @@ struct TriangleRow {
     }
 };
 
+// Four voxels of a row at once where the CPU has AVX2 (x86-64 with GCC or Clang; elsewhere
+// the scalar loop below is the only one). Each lane evaluates every expression of
+// TriangleRow::dist2 and keeps the value of the first branch whose condition holds, the
+// branch the scalar code returns from: the same IEEE operations in the same order (no
+// contraction), so each lane's value is bit for bit the scalar one. The culls and the
+// update are the scalar ones too, lane by lane, and triangles still come in index order,
+// so the distances and nearest triangles are exactly those of the scalar loop.
+#if defined(__x86_64__) && defined(__GNUC__)
+#define DISTMAP_BAND_AVX2 1
+typedef double v4d __attribute__((vector_size(32)));
+typedef long long v4m __attribute__((vector_size(32)));
+
+__attribute__((always_inline)) static inline v4d dist2_x4(const TriangleRow &r, v4d pz) {
+    v4d apz = pz - r.az;
+    v4d d1 = r.d1xy + r.abz * apz;
+    v4d d2 = r.d2xy + r.acz * apz;
+    v4d bpz = pz - r.bz;
+    v4d d3 = r.d3xy + r.abz * bpz;
+    v4d d4 = r.d4xy + r.acz * bpz;
+    v4d vc = d1 * d4 - d3 * d2;
+    v4d cpz = pz - r.cz;
+    v4d d5 = r.d5xy + r.abz * cpz;
+    v4d d6 = r.d6xy + r.acz * cpz;
+    v4d vb = d5 * d2 - d1 * d6;
+    v4d va = d3 * d6 - d5 * d4;
+    v4d s = r.sxy + apz * r.nz;
+    v4d out = s * s / r.nn;  // face
+    {                        // edge bc
+        v4d w = (d4 - d3) / ((d4 - d3) + (d5 - d6));
+        v4d qx = r.bx + w * r.bcx - r.px, qy = r.by + w * r.bcy - r.py, qz = r.bz + w * r.bcz - pz;
+        v4m c = (va <= 0.0) & ((d4 - d3) >= 0.0) & ((d5 - d6) >= 0.0);
+        out = c ? qx * qx + qy * qy + qz * qz : out;
+    }
+    {  // edge ca
+        v4d w = d2 / (d2 - d6);
+        v4d qx = r.ax + w * r.acx - r.px, qy = r.ay + w * r.acy - r.py, qz = r.az + w * r.acz - pz;
+        v4m c = (vb <= 0.0) & (d2 >= 0.0) & (d6 <= 0.0);
+        out = c ? qx * qx + qy * qy + qz * qz : out;
+    }
+    out = ((d6 >= 0.0) & (d5 <= d6)) ? r.ccxy + cpz * cpz : out;  // vertex c
+    {                                                              // edge ab
+        v4d v = d1 / (d1 - d3);
+        v4d qx = r.ax + v * r.abx - r.px, qy = r.ay + v * r.aby - r.py, qz = r.az + v * r.abz - pz;
+        v4m c = (vc <= 0.0) & (d1 >= 0.0) & (d3 <= 0.0);
+        out = c ? qx * qx + qy * qy + qz * qz : out;
+    }
+    out = ((d3 >= 0.0) & (d4 <= d3)) ? r.bbxy + bpz * bpz : out;  // vertex b
+    out = ((d1 <= 0.0) & (d2 <= 0.0)) ? r.aaxy + apz * apz : out;  // vertex a
+    return out;
+}
+#endif
+
+// The arrays band_distance reads and writes.
+struct BandArgs {
+    const double *T, *TL, *TH, *PL;
+    const int64_t *BO, *ST;
+    const int32_t *PT;
+    double *D;
+    int32_t *NR;
+    double width, w2;
+};
+
+// One block of band_distance; with X4, rows four voxels at a time (see dist2_x4).
+template <bool X4>
+__attribute__((always_inline)) static inline void band_block(const BandArgs &A, int64_t b) {
+    const double width = A.width, w2 = A.w2;
+    double *best = A.D + 512 * b;
+    int32_t *bt = A.NR + 512 * b;
+    for (int v = 0; v < 512; ++v) {
+        best[v] = w2;
+        bt[v] = -1;
+    }
+    int64_t ox = A.BO[3 * b], oy = A.BO[3 * b + 1], oz = A.BO[3 * b + 2];
+    for (int64_t q = A.ST[b]; q < A.ST[b + 1]; ++q) {
+        int32_t t = A.PT[q];
+        double lx = A.TL[3 * t], ly = A.TL[3 * t + 1], lz = A.TL[3 * t + 2];
+        double hx = A.TH[3 * t], hy = A.TH[3 * t + 1], hz = A.TH[3 * t + 2];
+        double nx = A.PL[4 * t], ny = A.PL[4 * t + 1], nz = A.PL[4 * t + 2], nd = A.PL[4 * t + 3];
+        TriangleRow tri(A.T + 9 * t);
+        // Voxels of this block inside the triangle's box grown by the width.
+        int64_t i0 = std::max(ox, int64_t(std::ceil(lx - width)));
+        int64_t i1 = std::min(ox + 7, int64_t(std::floor(hx + width)));
+        int64_t j0 = std::max(oy, int64_t(std::ceil(ly - width)));
+        int64_t j1 = std::min(oy + 7, int64_t(std::floor(hy + width)));
+        int64_t k0 = std::max(oz, int64_t(std::ceil(lz - width)));
+        int64_t k1 = std::min(oz + 7, int64_t(std::floor(hz + width)));
+        for (int64_t i = i0; i <= i1; ++i) {
+            double fi = double(i);
+            double dx = 0.0;
+            if (fi < lx)
+                dx = lx - fi;
+            else if (fi > hx)
+                dx = fi - hx;
+            for (int64_t j = j0; j <= j1; ++j) {
+                double fj = double(j);
+                double dy = 0.0;
+                if (fj < ly)
+                    dy = ly - fj;
+                else if (fj > hy)
+                    dy = fj - hy;
+                double dxy = dx * dx + dy * dy;
+                if (dxy >= w2) continue;
+                int64_t base = ((i - ox) << 6) | ((j - oy) << 3);
+                double pxy = nx * fi + ny * fj - nd;
+                bool row_ready = false;  // the row's part of the exact test, at its first use
+#ifdef DISTMAP_BAND_AVX2
+                if constexpr (X4) if (!tri.degenerate) {
+                    const v4d lane = {0.0, 1.0, 2.0, 3.0};
+                    for (int64_t h0 = (k0 - oz) & 4; h0 <= k1 - oz; h0 += 4) {
+                        v4d kk = lane + double(h0);
+                        v4d fk = kk + double(oz);
+                        v4m valid = (kk >= double(k0 - oz)) & (kk <= double(k1 - oz));
+                        v4d cur;
+                        std::memcpy(&cur, best + base + h0, sizeof cur);
+                        v4d zero = {0.0, 0.0, 0.0, 0.0};
+                        v4d dz = fk < lz ? lz - fk : (fk > hz ? fk - hz : zero);
+                        v4d s = pxy + nz * fk;
+                        // The scalar culls below, lane by lane (negated as written, for NaN).
+                        v4m pass = valid & ~((dxy + dz * dz) >= cur) & ~((s * s) >= cur);
+                        if (!(pass[0] | pass[1] | pass[2] | pass[3])) continue;
+                        if (!row_ready) {
+                            tri.row(fi, fj);
+                            row_ready = true;
+                        }
+                        v4d d2 = dist2_x4(tri, fk);
+                        for (int l = 0; l < 4; ++l) {
+                            if (!pass[l]) continue;
+                            int64_t o = base + h0 + l;
+                            if (d2[l] < cur[l] || (d2[l] == cur[l] && t < bt[o])) {
+                                best[o] = d2[l];
+                                bt[o] = t;
+                            }
+                        }
+                    }
+                    continue;
+                }
+#endif
+                for (int64_t k = k0; k <= k1; ++k) {
+                    double fk = double(k);
+                    double dz = 0.0;
+                    if (fk < lz)
+                        dz = lz - fk;
+                    else if (fk > hz)
+                        dz = fk - hz;
+                    int64_t o = base | (k - oz);
+                    double cur = best[o];
+                    // Box and plane distances are lower bounds: skip triangles that
+                    // cannot win. Within a block triangles come in index order, so a
+                    // bound that only ties cannot win the tie either.
+                    if (dxy + dz * dz >= cur) continue;
+                    double s = pxy + nz * fk;
+                    if (s * s >= cur) continue;
+                    if (!row_ready) {
+                        tri.row(fi, fj);
+                        row_ready = true;
+                    }
+                    double d2 = tri.dist2(fk);
+                    if (d2 < cur || (d2 == cur && t < bt[o])) {
+                        best[o] = d2;
+                        bt[o] = t;
+                    }
+                }
+            }
+        }
+    }
+    for (int v = 0; v < 512; ++v) best[v] = bt[v] < 0 ? INF : std::sqrt(best[v]);
+}
+
+static void band_blocks_scalar(const BandArgs &A, int64_t n) {
+#pragma omp parallel for if(n > 1) schedule(dynamic, 1)
+    for (int64_t b = 0; b < n; ++b) band_block<false>(A, b);
+}
+
+#ifdef DISTMAP_BAND_AVX2
+__attribute__((target("avx2"))) static void band_blocks_avx2(const BandArgs &A, int64_t n) {
+#pragma omp parallel for if(n > 1) schedule(dynamic, 1)
+    for (int64_t b = 0; b < n; ++b) band_block<true>(A, b);
+}
+#endif
+
 // Exact unsigned distance to the nearest triangle for the voxels of each 8^3 block: the
 // scan conversion of OpenVDB's meshToVolume (Museth, VDB, ACM TOG 32(3), 2013, section 6).
 // Blocks are the unit of parallel work, so each voxel's minimum is owned by one thread;
 // ties go to the lower triangle index.
 static auto band_distance(In<double> tris, In<double> tri_lo, In<double> tri_hi, In<double> planes,
-                          In<int64_t> block_origins, In<int64_t> starts, In<int32_t> pair_tris, double width) {
+                          In<int64_t> block_origins, In<int64_t> starts, In<int32_t> pair_tris, double width,
+                          bool vector) {
     need(tris, "tris", {-1, 9});
     int64_t f = tris.shape(0);
     need(tri_lo, "tri_lo", {f, 3});
@@ -262,77 +445,13 @@ static auto band_distance(In<double> tris, In<double> tri_lo, In<double> tri_hi,
     double w2 = width * width;
     {
         nb::gil_scoped_release release;
-#pragma omp parallel for if(n > 1) schedule(dynamic, 1)
-        for (int64_t b = 0; b < n; ++b) {
-            double *best = D + 512 * b;
-            int32_t *bt = NR + 512 * b;
-            for (int v = 0; v < 512; ++v) {
-                best[v] = w2;
-                bt[v] = -1;
-            }
-            int64_t ox = BO[3 * b], oy = BO[3 * b + 1], oz = BO[3 * b + 2];
-            for (int64_t q = ST[b]; q < ST[b + 1]; ++q) {
-                int32_t t = PT[q];
-                double lx = TL[3 * t], ly = TL[3 * t + 1], lz = TL[3 * t + 2];
-                double hx = TH[3 * t], hy = TH[3 * t + 1], hz = TH[3 * t + 2];
-                double nx = PL[4 * t], ny = PL[4 * t + 1], nz = PL[4 * t + 2], nd = PL[4 * t + 3];
-                TriangleRow tri(T + 9 * t);
-                // Voxels of this block inside the triangle's box grown by the width.
-                int64_t i0 = std::max(ox, int64_t(std::ceil(lx - width)));
-                int64_t i1 = std::min(ox + 7, int64_t(std::floor(hx + width)));
-                int64_t j0 = std::max(oy, int64_t(std::ceil(ly - width)));
-                int64_t j1 = std::min(oy + 7, int64_t(std::floor(hy + width)));
-                int64_t k0 = std::max(oz, int64_t(std::ceil(lz - width)));
-                int64_t k1 = std::min(oz + 7, int64_t(std::floor(hz + width)));
-                for (int64_t i = i0; i <= i1; ++i) {
-                    double fi = double(i);
-                    double dx = 0.0;
-                    if (fi < lx)
-                        dx = lx - fi;
-                    else if (fi > hx)
-                        dx = fi - hx;
-                    for (int64_t j = j0; j <= j1; ++j) {
-                        double fj = double(j);
-                        double dy = 0.0;
-                        if (fj < ly)
-                            dy = ly - fj;
-                        else if (fj > hy)
-                            dy = fj - hy;
-                        double dxy = dx * dx + dy * dy;
-                        if (dxy >= w2) continue;
-                        int64_t base = ((i - ox) << 6) | ((j - oy) << 3);
-                        double pxy = nx * fi + ny * fj - nd;
-                        bool row_ready = false;  // the row's part of the exact test, at its first use
-                        for (int64_t k = k0; k <= k1; ++k) {
-                            double fk = double(k);
-                            double dz = 0.0;
-                            if (fk < lz)
-                                dz = lz - fk;
-                            else if (fk > hz)
-                                dz = fk - hz;
-                            int64_t o = base | (k - oz);
-                            double cur = best[o];
-                            // Box and plane distances are lower bounds: skip triangles that
-                            // cannot win. Within a block triangles come in index order, so a
-                            // bound that only ties cannot win the tie either.
-                            if (dxy + dz * dz >= cur) continue;
-                            double s = pxy + nz * fk;
-                            if (s * s >= cur) continue;
-                            if (!row_ready) {
-                                tri.row(fi, fj);
-                                row_ready = true;
-                            }
-                            double d2 = tri.dist2(fk);
-                            if (d2 < cur || (d2 == cur && t < bt[o])) {
-                                best[o] = d2;
-                                bt[o] = t;
-                            }
-                        }
-                    }
-                }
-            }
-            for (int v = 0; v < 512; ++v) best[v] = bt[v] < 0 ? INF : std::sqrt(best[v]);
-        }
+        BandArgs A{T, TL, TH, PL, BO, ST, PT, D, NR, width, w2};
+#ifdef DISTMAP_BAND_AVX2
+        if (vector && __builtin_cpu_supports("avx2"))
+            band_blocks_avx2(A, n);
+        else
+#endif
+            band_blocks_scalar(A, n);
     }
     return std::make_tuple(dist, nearest);
 }
@@ -379,7 +498,8 @@ void register_triangle_distance(nb::module_ &m) {
     m.def("block_pairs", &block_pairs, nb::arg("block_lo"), nb::arg("block_hi"), nb::arg("offsets"),
           nb::arg("key_bias"), nb::arg("key_bits"), nb::arg("tris"), nb::arg("width"));
     m.def("band_distance", &band_distance, nb::arg("tris"), nb::arg("tri_lo"), nb::arg("tri_hi"),
-          nb::arg("planes"), nb::arg("block_origins"), nb::arg("starts"), nb::arg("pair_tris"), nb::arg("width"));
+          nb::arg("planes"), nb::arg("block_origins"), nb::arg("starts"), nb::arg("pair_tris"), nb::arg("width"),
+          nb::arg("vector") = true);
     m.def("morton_codes", &morton_codes, nb::arg("points"), nb::arg("lo"), nb::arg("scale"));
 }
 
