@@ -381,6 +381,20 @@ def test_open_edges_match_brute_force():
         np.testing.assert_array_equal(got, want)
 
 
+def test_open_edges_match_brute_force_on_dense_triangles():
+    """Blocks with more triangles than the per-block candidate list holds walk the hierarchy
+    per segment, and give the brute-force answer as the list does (the test above)."""
+    v, f = icosphere(3, radius=4.3, center=(8.2, 8.4, 8.1))
+    t9 = np.ascontiguousarray(v[f].reshape(-1, 9))
+    ukeys, origins, starts, ptris, lo, hi, planes = _band_inputs(t9, 1.5)
+    assert np.diff(starts).min() > 4 * 48  # every block: hundreds of triangles
+    dist, nearest = kt.band_distance(t9, lo, hi, planes, origins, starts, ptris, 1.5)
+    tree = kb.build_bvh(lo, hi, 4)
+    got = kc.open_edges(origins, ukeys, dist, nearest, np.zeros(dist.shape, np.int8), False, t9, *tree,
+                        gk.KEY_BIAS, gk.KEY_BITS)
+    np.testing.assert_array_equal(got, _open_oracle(origins, dist, t9))
+
+
 def _empty_block_grid(origins, margin):
     """Block grid of empty-region labels around band blocks, as the converter builds it
     (``margin`` blocks below the band, one above), by scipy's labelling."""

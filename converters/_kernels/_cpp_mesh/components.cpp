@@ -142,6 +142,61 @@ static inline bool segment_blocked(double ax, double ay, double az, double bx, d
     return false;
 }
 
+// The triangles segment_blocked can test for some segment inside the box q (lo[3], hi[3]),
+// each with the box of its BVH leaf: segment_blocked tests triangle t for segment ab exactly
+// when t's crossing box and every node box on the way to t's leaf meet ab's box, and each
+// node box holds its children's, so exactly when t's crossing box and its leaf's box meet
+// it. Collected by one walk with q; a segment inside q then needs only these.
+struct Candidate {
+    int64_t t;
+    const double *leaf_lo, *leaf_hi;
+};
+
+static void segment_candidates(const double *q_lo, const double *q_hi, const double *boxes, const TreeC &T,
+                               int64_t *stack, std::vector<Candidate> &out) {
+    out.clear();
+    int top = 1;
+    stack[0] = 0;
+    while (top > 0) {
+        int64_t n = stack[--top];
+        const double *l = T.lo + 3 * n, *h = T.hi + 3 * n;
+        if (l[0] > q_hi[0] || h[0] < q_lo[0] || l[1] > q_hi[1] || h[1] < q_lo[1] || l[2] > q_hi[2] || h[2] < q_lo[2])
+            continue;
+        int64_t c = T.child[n];
+        if (c >= 0) {
+            stack[top] = c;
+            stack[top + 1] = c + 1;
+            top += 2;
+            continue;
+        }
+        for (int64_t k = T.start[n]; k < T.start[n] + T.count[n]; ++k) {
+            int64_t t = T.order[k];
+            const double *bb = boxes + 6 * t;
+            if (bb[0] > q_hi[0] || bb[3] < q_lo[0] || bb[1] > q_hi[1] || bb[4] < q_lo[1] || bb[2] > q_hi[2] ||
+                bb[5] < q_lo[2])
+                continue;
+            out.push_back({t, l, h});
+        }
+    }
+}
+
+// segment_blocked's answer from the candidates of a box holding ab (the same triangles
+// tested, each by the same exact test; the answer is whether any of them touches ab).
+static inline bool segment_blocked_by(double ax, double ay, double az, double bx, double by, double bz,
+                                      const double *tris, const double *boxes, const std::vector<Candidate> &cand) {
+    for (const Candidate &c : cand) {
+        const double *l = c.leaf_lo, *h = c.leaf_hi;
+        if (l[0] > bx || h[0] < ax || l[1] > by || h[1] < ay || l[2] > bz || h[2] < az) continue;
+        const double *bb = boxes + 6 * c.t;
+        if (bb[0] > bx || bb[3] < ax || bb[1] > by || bb[4] < ay || bb[2] > bz || bb[5] < az) continue;
+        if (segment_crosses(ax, ay, az, bx, by, bz, tris + 9 * c.t)) return true;
+    }
+    return false;
+}
+
+// Blocks with more candidates than this walk the hierarchy for each segment instead.
+constexpr size_t MAX_CANDIDATES = 48;
+
 static inline int64_t pack(int64_t cx, int64_t cy, int64_t cz, int64_t bias, int64_t bits) {
     return ((cx + bias) << (2 * bits)) | ((cy + bias) << bits) | (cz + bias);
 }
@@ -178,10 +233,14 @@ static nb::ndarray<nb::numpy, uint8_t> open_edges(In<int64_t> block_origins, In<
         nb::gil_scoped_release release;
         std::vector<double> boxes = crossing_boxes(TR, int64_t(tris.shape(0)));
         const double *BX = boxes.data();
-#pragma omp parallel for if(n > 1) schedule(dynamic, 1)
+#pragma omp parallel if(n > 1)
+        {
+        std::vector<Candidate> cand;
+#pragma omp for schedule(dynamic, 1)
         for (int64_t b = 0; b < n; ++b) {
             int64_t stack[STACK];
             int64_t ox = BO[3 * b], oy = BO[3 * b + 1], oz = BO[3 * b + 2];
+            int listed = 0;  // 0: not yet collected; 1: use cand; 2: too many, walk per segment
             int64_t nbs[3];
             for (int axis = 0; axis < 3; ++axis)
                 nbs[axis] = search_key(K, n, pack((ox >> 3) + (axis == 0), (oy >> 3) + (axis == 1),
@@ -228,10 +287,20 @@ static nb::ndarray<nb::numpy, uint8_t> open_edges(In<int64_t> block_origins, In<
                             continue;
                         }
                     }
-                    if (!segment_blocked(ax, ay, az, bx, by, bz, TR, BX, T, stack)) mask |= 1 << axis;
+                    if (listed == 0) {
+                        // Every segment of this block lies in [o, o + 8]^3.
+                        const double q_lo[3] = {double(ox), double(oy), double(oz)};
+                        const double q_hi[3] = {double(ox + 8), double(oy + 8), double(oz + 8)};
+                        segment_candidates(q_lo, q_hi, BX, T, stack, cand);
+                        listed = cand.size() <= MAX_CANDIDATES ? 1 : 2;
+                    }
+                    bool blocked = listed == 1 ? segment_blocked_by(ax, ay, az, bx, by, bz, TR, BX, cand)
+                                               : segment_blocked(ax, ay, az, bx, by, bz, TR, BX, T, stack);
+                    if (!blocked) mask |= 1 << axis;
                 }
                 o[512 * b + off] = uint8_t(mask);
             }
+        }
         }
     }
     return out;
