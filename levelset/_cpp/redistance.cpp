@@ -893,6 +893,22 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                                 if (neg && zeros) c.cross |= (uint8_t)(4 << ff);
                             }
                             if (!(c.cross & (1 << f))) continue;
+                            // A cell where one field crosses and the other lies strictly on
+                            // the wrong side at all eight corners (inside b, for a union) holds
+                            // no point of the result's zero set: the other field's polynomial
+                            // takes its extremes at the corners, so every candidate there fails
+                            // the side test (and the seam needs it to vanish). Dropping such
+                            // cells changes no result; it spares the seeds around the buried
+                            // parts of each surface. (The margin is twice the side test's.)
+                            if (nfields == 2 && (c.cross & 3) != 3) {
+                                const int k = (c.cross & 1) ? 0 : 1, j = 1 - k;
+                                const float *w = c.v[j];
+                                double worst = -INF;
+                                for (int q = 0; q < 8; ++q) worst = std::max(worst, pb.sig[k] * (double)w[q]);
+                                const double sc = std::fabs((double)w[4] - w[0]) + std::fabs((double)w[2] - w[0]) +
+                                                  std::fabs((double)w[1] - w[0]) + 1e-300;
+                                if (worst < 0.0 && worst < -2e-12 * sc) continue;
+                            }
                             int64_t i = ox - 1 + a, j = oy - 1 + b, k = oz - 1 + d;
                             c.key = pack_key(i, j, k);
                             c.o[0] = (int32_t)i;
