@@ -313,6 +313,7 @@ struct Result {
     int32_t cell = -1;
     int faces = 0;
     uint8_t surf = 0;  // 0, 1: a point of field 0's or 1's zero set; 2: of their intersection
+    bool exact = false;  // set by the CSG shortcut (csg_shortcut): no repair sweep revisits it
 };
 
 struct Problem {
@@ -654,6 +655,7 @@ struct Block {
     float s[512][3];
     uint8_t st[512];
     uint8_t surf[512];
+    uint8_t exact[512];  // Result::exact of the stored solution
     int32_t nb[27];  // the 26 neighbouring blocks and itself (13), -1 where none yet
 };
 
@@ -671,6 +673,7 @@ struct Band {
         Block &b = blocks.back();
         std::fill(b.st, b.st + 512, (uint8_t)UNKNOWN);
         std::fill(b.cell, b.cell + 512, -1);
+        std::fill(b.exact, b.exact + 512, (uint8_t)0);
         index.emplace(key, id);
         keys.push_back(key);
         // Link the neighbours both ways, so the sweeps find them without hashing.
@@ -696,6 +699,7 @@ struct Band {
         B.d[off] = std::sqrt(r.d2);
         B.cell[off] = r.cell;
         B.surf[off] = r.surf;
+        B.exact[off] = r.exact ? 1 : 0;
         for (int a = 0; a < 3; ++a) {
             B.s[off][a] = (float)r.s[a];
             B.co[off][a] = r.cell >= 0 ? cells[r.cell].o[a] : 0;
@@ -753,6 +757,133 @@ void gather(const View &g, int64_t x0, int64_t y0, int64_t z0, int n, double *ou
                         for (int64_t k = k0; k < k1; ++k)
                             out[((i - x0) * n + (j - y0)) * n + (k - z0)] = code >= 0 ? g.leaf(code, i, j, k) : c;
             }
+}
+
+// The trilinear value at index point u from one 2^3 gather (the arithmetic of sample()).
+double sample_gathered(const View &g, const double *u) {
+    double f0 = std::floor(u[0]), f1 = std::floor(u[1]), f2 = std::floor(u[2]);
+    double v[8];
+    gather(g, (int64_t)f0, (int64_t)f1, (int64_t)f2, 2, v);
+    double x = u[0] - f0, y = u[1] - f1, z = u[2] - f2;
+    double c00 = v[0] * (1 - z) + v[1] * z, c01 = v[2] * (1 - z) + v[3] * z;
+    double c10 = v[4] * (1 - z) + v[5] * z, c11 = v[6] * (1 - z) + v[7] * z;
+    double c0 = c00 * (1 - y) + c01 * y, c1 = c10 * (1 - y) + c11 * y;
+    return c0 * (1 - x) + c1 * x;
+}
+
+// ---------------------------------------------------------------------------------------
+// the CSG shortcut: voxels whose distance to the result is one input's own value
+// ---------------------------------------------------------------------------------------
+// Write the result as R = K_a ∩ K_b with K_k = {g_k <= 0}, g_k = role_k F_k: intersection
+// (+, +), difference (+, -), and a union as the complement of the intersection of the
+// complements (-, -): a boundary and its complement's are one set, so are the distances.
+// Where F_k is a signed distance to K_k's boundary (what a level set's band holds) two set
+// identities give the distance to the boundary of R without solving anything:
+//  * x inside both (g_a, g_b < 0): the nearest point of R's complement, K_a^c ∪ K_b^c, is
+//    the nearer of the two nearest points, so d = min(|g_a|, |g_b|) (a field clamped at
+//    its background is no nearer than that background: the level-set contract);
+//  * x outside K_k (g_k > 0): R ⊂ K_k, so d >= g_k; and d <= g_k where K_k's closest point
+//    p = x - F_k grad F_k / |grad F_k| lies inside the other set K_j (g_j(p) < 0), where R
+//    and K_k coincide near p: then d = g_k.
+// The premise is checked at each voxel, never assumed: F_k's central-difference gradient
+// has length 1 within `eik` (a filtered or scaled field fails it), F_k vanishes at p within
+// `tau` (p is on the trilinear zero set the kernel measures to, within its interpolation
+// error), and g_j(p) <= -margin, a voxel clear of the seam, which covers the error in p
+// (|F_k| |grad error|, far below a voxel in a band). Voxels failing any check are solved.
+// The values are the inputs' own, which are the distances to the surfaces they sample;
+// the solver's distance to the trilinear zero set differs from them by that zero set's
+// interpolation error (h^2 |kappa| / 8 and below). The closest point p (in the cell that
+// holds it) seeds the propagation of the neighbouring solved voxels as a solution would.
+// The identities: the distance to a union of closed sets is the least of the distances,
+// and the nearest point of a set from outside lies on its boundary (e.g. H. Federer,
+// "Curvature measures", Trans. AMS 93, 1959, section 4).
+struct Shortcut {
+    bool on = false;
+    const View *F = nullptr;
+    double role[2] = {1.0, 1.0};
+    double bg[2] = {INF, INF};  // |F| at or beyond: clamped, only a lower bound
+    double Gi[3] = {1, 1, 1};   // the inverse metric (diagonal)
+    double eik = 1e-3;
+    double tau = 0.0, margin = 0.0;  // world units
+};
+
+bool csg_shortcut(const Problem &pb, const Shortcut &sc, int64_t i, int64_t j, int64_t k, Result &out) {
+    double g[2], pnt[2][3];
+    int state[2];  // 0: clamped (a lower bound); 1: a distance, with its closest point; -1: neither
+    const double x[3] = {(double)i, (double)j, (double)k};
+    for (int f = 0; f < 2; ++f) {
+        double w[125];  // voxels x +- 2: row-major, z fastest; the voxel itself is w[62]
+        gather(sc.F[f], i - 2, j - 2, k - 2, 5, w);
+        const double v = w[62];
+        g[f] = sc.role[f] * v;
+        if (std::fabs(v) >= sc.bg[f]) {
+            state[f] = 0;
+            continue;
+        }
+        state[f] = -1;
+        // The gradient by central differences, or one-sided second-order ones where the
+        // band ends on one side (both are exact for a linear field, O(h^2) otherwise).
+        auto in = [&](double q) { return std::fabs(q) < sc.bg[f]; };
+        double gr[3];
+        bool ok = true;
+        for (int a = 0; a < 3 && ok; ++a) {
+            const int st = a == 0 ? 25 : (a == 1 ? 5 : 1);
+            const double p1 = w[62 + st], m1 = w[62 - st], p2 = w[62 + 2 * st], m2 = w[62 - 2 * st];
+            if (in(p1) && in(m1))
+                gr[a] = 0.5 * (p1 - m1);
+            else if (in(m1) && in(m2))
+                gr[a] = 0.5 * (3.0 * v - 4.0 * m1 + m2);
+            else if (in(p1) && in(p2))
+                gr[a] = 0.5 * (4.0 * p1 - 3.0 * v - p2);
+            else
+                ok = false;
+        }
+        if (!ok) continue;
+        const double n = std::sqrt(gr[0] * gr[0] * sc.Gi[0] + gr[1] * gr[1] * sc.Gi[1] + gr[2] * gr[2] * sc.Gi[2]);
+        if (!(std::fabs(n - 1.0) <= sc.eik)) continue;
+        for (int a = 0; a < 3; ++a) pnt[f][a] = x[a] - v * sc.Gi[a] * gr[a] / n;
+        if (!(std::fabs(sample_gathered(sc.F[f], pnt[f])) <= sc.tau)) continue;
+        state[f] = 1;
+    }
+    // A lower bound on d that reaches the cut-off settles the voxel as outside the band:
+    // inside both, the nearer of two lower bounds; outside K_k, g_k itself.
+    double lb = -INF;
+    if (g[0] < 0.0 && g[1] < 0.0) {
+        if (state[0] >= 0 && state[1] >= 0) lb = std::min(-g[0], -g[1]);
+    } else {
+        for (int f = 0; f < 2; ++f)
+            if (g[f] > 0.0 && state[f] >= 0) lb = std::max(lb, g[f]);
+    }
+    if (lb >= pb.cutoff) {
+        out = Result();
+        out.d2 = lb * lb;
+        out.exact = true;
+        return true;
+    }
+    int kb = -1;
+    if (g[0] < 0.0 && g[1] < 0.0) {
+        const int k0 = -g[0] <= -g[1] ? 0 : 1;
+        if (state[k0] != 1 || state[1 - k0] < 0) return false;
+        kb = k0;
+    } else {
+        for (int f = 0; f < 2; ++f) {
+            if (!(g[f] > 0.0) || state[f] != 1) continue;
+            if (!(sc.role[1 - f] * sample_gathered(sc.F[1 - f], pnt[f]) <= -sc.margin)) continue;
+            if (kb < 0 || g[f] > g[kb]) kb = f;
+        }
+        if (kb < 0) return false;
+    }
+    const double *p = pnt[kb];
+    const double c[3] = {std::floor(p[0]), std::floor(p[1]), std::floor(p[2])};
+    const int64_t ci = pb.find((int64_t)c[0], (int64_t)c[1], (int64_t)c[2]);
+    if (ci < 0) return false;
+    out.d2 = g[kb] * g[kb];
+    for (int a = 0; a < 3; ++a) out.s[a] = std::min(1.0, std::max(0.0, p[a] - c[a]));
+    out.cell = (int32_t)ci;
+    out.faces = 0;
+    out.surf = (uint8_t)kb;
+    out.exact = true;
+    return true;
 }
 
 View make_view(const In<int64_t> &keys, const In<float> &values, const In<int64_t> &t1k, const In<double> &t1v,
@@ -833,6 +964,32 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             rmax = std::max(rmax, std::sqrt(oinv[r * 3] * oinv[r * 3] + oinv[r * 3 + 1] * oinv[r * 3 + 1] +
                                             oinv[r * 3 + 2] * oinv[r * 3 + 2]));
         guard = margin / rmax;
+    }
+    // The CSG shortcut (csg_shortcut) reads the inputs at the output's voxels: only where
+    // the output is the input's own axis-aligned index space.
+    Shortcut sc;
+    {
+        bool same = true;
+        for (int r = 0; r < 3; ++r) {
+            for (int c = 0; c < 3; ++c) same = same && std::fabs(pb.Lm[r * 3 + c] - (r == c ? 1.0 : 0.0)) < 1e-12;
+            same = same && std::fabs(pb.bm[r]) < 1e-9;
+        }
+        if (nfields == 2 && pb.diagonal && same) {
+            sc.on = true;
+            sc.F = F;
+            sc.role[0] = op == 1 ? -1.0 : 1.0;
+            sc.role[1] = op == 2 ? 1.0 : -1.0;
+            sc.bg[0] = std::fabs(bga) * (1.0 - 1e-6);
+            sc.bg[1] = std::fabs(bgb) * (1.0 - 1e-6);
+            double g2 = INF;
+            for (int a = 0; a < 3; ++a) {
+                sc.Gi[a] = 1.0 / pb.M.G[a * 4];
+                g2 = std::min(g2, pb.M.G[a * 4]);
+            }
+            const double hmin = std::sqrt(g2);
+            sc.tau = 0.01 * hmin;
+            sc.margin = hmin;
+        }
     }
 
     std::vector<Cell> cells;
@@ -985,6 +1142,13 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             // Only a seed within the guard is kept, so no cell needs solving that cannot
             // come nearer (the bounds prune those, and nothing farther is recorded).
             Result best;
+            if (sc.on) {
+                Result r;
+                if (csg_shortcut(pb, sc, unpack(key, 0), unpack(key, 1), unpack(key, 2), r)) {
+                    seed[g] = r;
+                    continue;
+                }
+            }
             best.d2 = guard * guard;
             // Nearest cells first (by the lower bound where there is one), so the pruning
             // bites: the cell of the closest point usually comes first.
@@ -1040,9 +1204,12 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             int64_t key = band.keys[bi];
             int64_t i = unpack(key, 0) * 8 + (off >> 6), j = unpack(key, 1) * 8 + ((off >> 3) & 7),
                     k = unpack(key, 2) * 8 + (off & 7);
+            if (!only_if_better && sc.on && csg_shortcut(pb, sc, i, j, k, best)) return true;
+            // (what the shortcut set is exact: no repair sweep revisits it)
+            if (only_if_better && band.blocks[bi].exact[off]) return false;
             double u[3];
             pb.to_input(i, j, k, u);
-            int32_t sc[27];
+            int32_t scell[27];
             float ss[27][3];
             double sp[27][3];  // the points, input index space
             double sd[27];
@@ -1080,7 +1247,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 }
                 if (!better) return false;
                 if (has) {
-                    sc[0] = self.cell[off];
+                    scell[0] = self.cell[off];
                     su[0] = self.surf[off];
                     for (int a = 0; a < 3; ++a) {
                         ss[0][a] = self.s[off][a];
@@ -1099,10 +1266,10 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 const Block &B = band.blocks[b];
                 if (!(B.st[no] == KEPT || B.st[no] == FAR) || B.cell[no] < 0) continue;
                 int32_t ci = B.cell[no];
-                if (std::find(sc, sc + ns, ci) != sc + ns) continue;
+                if (std::find(scell, scell + ns, ci) != scell + ns) continue;
                 for (int a = 0; a < 3; ++a) sp[ns][a] = B.co[no][a] + (double)B.s[no][a];
                 sd[ns] = pb.M.dist2(sp[ns], u);
-                sc[ns] = ci;
+                scell[ns] = ci;
                 su[ns] = B.surf[no];
                 for (int a = 0; a < 3; ++a) ss[ns][a] = B.s[no][a];
                 ++ns;
@@ -1111,7 +1278,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             for (int a = 1; a < ns; ++a)
                 for (int b2 = a; b2 > 0 && sd[b2] < sd[b2 - 1]; --b2) {
                     std::swap(sd[b2], sd[b2 - 1]);
-                    std::swap(sc[b2], sc[b2 - 1]);
+                    std::swap(scell[b2], scell[b2 - 1]);
                     std::swap(su[b2], su[b2 - 1]);
                     for (int t = 0; t < 3; ++t) {
                         std::swap(ss[b2][t], ss[b2 - 1][t]);
@@ -1133,7 +1300,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 }
                 if (near) continue;
                 if (nk != a) {
-                    sc[nk] = sc[a];
+                    scell[nk] = scell[a];
                     su[nk] = su[a];
                     sd[nk] = sd[a];
                     for (int t = 0; t < 3; ++t) {
@@ -1143,7 +1310,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 }
                 ++nk;
             }
-            walk(pb, sc, ss, nk, u, best);
+            walk(pb, scell, ss, nk, u, best);
             return !only_if_better || std::sqrt(best.d2) < own - tol;
         };
         std::vector<std::pair<int32_t, int32_t>> touched;
