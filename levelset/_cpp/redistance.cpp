@@ -759,11 +759,36 @@ void gather(const View &g, int64_t x0, int64_t y0, int64_t z0, int n, double *ou
             }
 }
 
-// The trilinear value at index point u from one 2^3 gather (the arithmetic of sample()).
-double sample_gathered(const View &g, const double *u) {
+// Voxel values of one grid around one place: the few 8^3 blocks a stencil touches are
+// looked up once each (leaf index, or the constant of a block without one), the same
+// values as View::value.
+struct Blocks {
+    const View *g;
+    int n = 0;
+    int64_t key[16];
+    int64_t code[16];
+    double cst[16];
+    double value(int64_t i, int64_t j, int64_t k) {
+        const int64_t bx = i >> 3, by = j >> 3, bz = k >> 3, kk = pack_key(bx, by, bz);
+        int e = 0;
+        while (e < n && key[e] != kk) ++e;
+        if (e == n) {
+            if (n == 16) e = n = 0;  // (a stencil touches 8 at most: never, in practice)
+            key[e] = kk;
+            code[e] = g->block_code(bx, by, bz);
+            cst[e] = code[e] >= 0 ? 0.0 : g->constant(code[e], bx * 8, by * 8, bz * 8);
+            ++n;
+        }
+        return code[e] >= 0 ? g->leaf(code[e], i, j, k) : cst[e];
+    }
+};
+
+// The trilinear value at index point u (the arithmetic of sample()).
+double sample_blocks(Blocks &g, const double *u) {
     double f0 = std::floor(u[0]), f1 = std::floor(u[1]), f2 = std::floor(u[2]);
+    const int64_t i = (int64_t)f0, j = (int64_t)f1, k = (int64_t)f2;
     double v[8];
-    gather(g, (int64_t)f0, (int64_t)f1, (int64_t)f2, 2, v);
+    for (int q = 0; q < 8; ++q) v[q] = g.value(i + (q >> 2 & 1), j + (q >> 1 & 1), k + (q & 1));
     double x = u[0] - f0, y = u[1] - f1, z = u[2] - f2;
     double c00 = v[0] * (1 - z) + v[1] * z, c01 = v[2] * (1 - z) + v[3] * z;
     double c10 = v[4] * (1 - z) + v[5] * z, c11 = v[6] * (1 - z) + v[7] * z;
@@ -811,10 +836,11 @@ bool csg_shortcut(const Problem &pb, const Shortcut &sc, int64_t i, int64_t j, i
     double g[2], pnt[2][3];
     int state[2];  // 0: clamped (a lower bound); 1: a distance, with its closest point; -1: neither
     const double x[3] = {(double)i, (double)j, (double)k};
+    Blocks G[2];
+    G[0].g = &sc.F[0];
+    G[1].g = &sc.F[1];
     for (int f = 0; f < 2; ++f) {
-        double w[125];  // voxels x +- 2: row-major, z fastest; the voxel itself is w[62]
-        gather(sc.F[f], i - 2, j - 2, k - 2, 5, w);
-        const double v = w[62];
+        const double v = G[f].value(i, j, k);
         g[f] = sc.role[f] * v;
         if (std::fabs(v) >= sc.bg[f]) {
             state[f] = 0;
@@ -827,8 +853,10 @@ bool csg_shortcut(const Problem &pb, const Shortcut &sc, int64_t i, int64_t j, i
         double gr[3];
         bool ok = true;
         for (int a = 0; a < 3 && ok; ++a) {
-            const int st = a == 0 ? 25 : (a == 1 ? 5 : 1);
-            const double p1 = w[62 + st], m1 = w[62 - st], p2 = w[62 + 2 * st], m2 = w[62 - 2 * st];
+            const int64_t e[3] = {a == 0, a == 1, a == 2};
+            const double p1 = G[f].value(i + e[0], j + e[1], k + e[2]), m1 = G[f].value(i - e[0], j - e[1], k - e[2]);
+            const double p2 = G[f].value(i + 2 * e[0], j + 2 * e[1], k + 2 * e[2]),
+                         m2 = G[f].value(i - 2 * e[0], j - 2 * e[1], k - 2 * e[2]);
             if (in(p1) && in(m1))
                 gr[a] = 0.5 * (p1 - m1);
             else if (in(m1) && in(m2))
@@ -842,7 +870,7 @@ bool csg_shortcut(const Problem &pb, const Shortcut &sc, int64_t i, int64_t j, i
         const double n = std::sqrt(gr[0] * gr[0] * sc.Gi[0] + gr[1] * gr[1] * sc.Gi[1] + gr[2] * gr[2] * sc.Gi[2]);
         if (!(std::fabs(n - 1.0) <= sc.eik)) continue;
         for (int a = 0; a < 3; ++a) pnt[f][a] = x[a] - v * sc.Gi[a] * gr[a] / n;
-        if (!(std::fabs(sample_gathered(sc.F[f], pnt[f])) <= sc.tau)) continue;
+        if (!(std::fabs(sample_blocks(G[f], pnt[f])) <= sc.tau)) continue;
         state[f] = 1;
     }
     // A lower bound on d that reaches the cut-off settles the voxel as outside the band:
@@ -868,7 +896,7 @@ bool csg_shortcut(const Problem &pb, const Shortcut &sc, int64_t i, int64_t j, i
     } else {
         for (int f = 0; f < 2; ++f) {
             if (!(g[f] > 0.0) || state[f] != 1) continue;
-            if (!(sc.role[1 - f] * sample_gathered(sc.F[1 - f], pnt[f]) <= -sc.margin)) continue;
+            if (!(sc.role[1 - f] * sample_blocks(G[1 - f], pnt[f]) <= -sc.margin)) continue;
             if (kb < 0 || g[f] > g[kb]) kb = f;
         }
         if (kb < 0) return false;
@@ -1062,9 +1090,9 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                                 const float *w = c.v[j];
                                 double worst = -INF;
                                 for (int q = 0; q < 8; ++q) worst = std::max(worst, pb.sig[k] * (double)w[q]);
-                                const double sc = std::fabs((double)w[4] - w[0]) + std::fabs((double)w[2] - w[0]) +
+                                const double scale_j = std::fabs((double)w[4] - w[0]) + std::fabs((double)w[2] - w[0]) +
                                                   std::fabs((double)w[1] - w[0]) + 1e-300;
-                                if (worst < 0.0 && worst < -2e-12 * sc) continue;
+                                if (worst < 0.0 && worst < -2e-12 * scale_j) continue;
                             }
                             int64_t i = ox - 1 + a, j = oy - 1 + b, k = oz - 1 + d;
                             c.key = pack_key(i, j, k);
