@@ -783,8 +783,38 @@ struct Blocks {
     }
 };
 
+// The same for every voxel of one 8^3 output block: the 27 blocks around it, each looked up
+// on first use (a stencil or closest point beyond them goes through View::value).
+struct Around {
+    const View *g;
+    int64_t b0[3];
+    int64_t code[27];
+    double cst[27];
+    bool have[27];
+    void reset(const View *gv, int64_t bx, int64_t by, int64_t bz) {
+        g = gv;
+        b0[0] = bx - 1;
+        b0[1] = by - 1;
+        b0[2] = bz - 1;
+        std::fill(have, have + 27, false);
+    }
+    double value(int64_t i, int64_t j, int64_t k) {
+        const int64_t dx = (i >> 3) - b0[0], dy = (j >> 3) - b0[1], dz = (k >> 3) - b0[2];
+        if (dx < 0 || dx > 2 || dy < 0 || dy > 2 || dz < 0 || dz > 2) return g->value(i, j, k);
+        const int e = (int)((dx * 3 + dy) * 3 + dz);
+        if (!have[e]) {
+            const int64_t bx = b0[0] + dx, by = b0[1] + dy, bz = b0[2] + dz;
+            code[e] = g->block_code(bx, by, bz);
+            cst[e] = code[e] >= 0 ? 0.0 : g->constant(code[e], bx * 8, by * 8, bz * 8);
+            have[e] = true;
+        }
+        return code[e] >= 0 ? g->leaf(code[e], i, j, k) : cst[e];
+    }
+};
+
 // The trilinear value at index point u (the arithmetic of sample()).
-double sample_blocks(Blocks &g, const double *u) {
+template <typename Acc>
+double sample_blocks(Acc &g, const double *u) {
     double f0 = std::floor(u[0]), f1 = std::floor(u[1]), f2 = std::floor(u[2]);
     const int64_t i = (int64_t)f0, j = (int64_t)f1, k = (int64_t)f2;
     double v[8];
@@ -832,13 +862,11 @@ struct Shortcut {
     double tau = 0.0, margin = 0.0;  // world units
 };
 
-bool csg_shortcut(const Problem &pb, const Shortcut &sc, int64_t i, int64_t j, int64_t k, Result &out) {
+template <typename Acc>
+bool csg_shortcut(const Problem &pb, const Shortcut &sc, Acc *G, int64_t i, int64_t j, int64_t k, Result &out) {
     double g[2], pnt[2][3];
     int state[2];  // 0: clamped (a lower bound); 1: a distance, with its closest point; -1: neither
     const double x[3] = {(double)i, (double)j, (double)k};
-    Blocks G[2];
-    G[0].g = &sc.F[0];
-    G[1].g = &sc.F[1];
     for (int f = 0; f < 2; ++f) {
         const double v = G[f].value(i, j, k);
         g[f] = sc.role[f] * v;
@@ -912,6 +940,14 @@ bool csg_shortcut(const Problem &pb, const Shortcut &sc, int64_t i, int64_t j, i
     out.surf = (uint8_t)kb;
     out.exact = true;
     return true;
+}
+
+// One voxel on its own (a seed or a grown voxel).
+bool csg_shortcut(const Problem &pb, const Shortcut &sc, int64_t i, int64_t j, int64_t k, Result &out) {
+    Blocks G[2];
+    G[0].g = &sc.F[0];
+    G[1].g = &sc.F[1];
+    return csg_shortcut(pb, sc, G, i, j, k, out);
 }
 
 View make_view(const In<int64_t> &keys, const In<float> &values, const In<int64_t> &t1k, const In<double> &t1v,
@@ -1121,7 +1157,60 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
     if (ncells > 0) {
         nb::gil_scoped_release release;
         const int nthreads = omp_get_max_threads();
-        // 2. seeds: every output voxel within `margin` output voxels of a crossing cell's box.
+        std::vector<std::pair<int32_t, int32_t>> front;  // (block, offset)
+        if (sc.on) {
+            // 1b. the CSG shortcut over every voxel of the inputs' leaves at once (the band
+            //     lies in them: a voxel within the half-width of the result is within it of
+            //     one input's surface), a block per task; what it settles needs no seed and
+            //     no growth, and its kept voxels next to unsettled ones start the growth.
+            std::vector<int64_t> bk(F[0].keys, F[0].keys + F[0].n_leaves);
+            bk.insert(bk.end(), F[1].keys, F[1].keys + F[1].n_leaves);
+            std::sort(bk.begin(), bk.end());
+            bk.erase(std::unique(bk.begin(), bk.end()), bk.end());
+            band.blocks.reserve(bk.size() + bk.size() / 4 + 64);
+            std::vector<int32_t> ids(bk.size());
+            for (size_t q = 0; q < bk.size(); ++q) ids[q] = band.get(unpack(bk[q], 0), unpack(bk[q], 1), unpack(bk[q], 2), true);
+            const int64_t nbk = (int64_t)bk.size();
+#pragma omp parallel for schedule(dynamic, 4)
+            for (int64_t q = 0; q < nbk; ++q) {
+                const int64_t bx = unpack(bk[q], 0), by = unpack(bk[q], 1), bz = unpack(bk[q], 2);
+                Around G[2];
+                G[0].reset(&F[0], bx, by, bz);
+                G[1].reset(&F[1], bx, by, bz);
+                Block &B = band.blocks[ids[q]];
+                for (int off = 0; off < 512; ++off) {
+                    Result r;
+                    if (!csg_shortcut(pb, sc, G, bx * 8 + (off >> 6), by * 8 + ((off >> 3) & 7), bz * 8 + (off & 7), r))
+                        continue;
+                    band.store(ids[q], off, r, cells);
+                    B.st[off] = B.d[off] < cutoff ? KEPT : FAR;
+                }
+            }
+            per_thread.assign(nthreads, {});
+#pragma omp parallel for schedule(dynamic, 8)
+            for (int64_t q = 0; q < nbk; ++q) {
+                auto &out = per_thread[omp_get_thread_num()];
+                const int32_t b = ids[q];
+                const Block &B = band.blocks[b];
+                const int64_t bx = unpack(bk[q], 0), by = unpack(bk[q], 1), bz = unpack(bk[q], 2);
+                for (int off = 0; off < 512; ++off) {
+                    if (B.st[off] != KEPT) continue;
+                    const int64_t i = bx * 8 + (off >> 6), j = by * 8 + ((off >> 3) & 7), k = bz * 8 + (off & 7);
+                    bool open = false;
+                    for (int t = 0; t < 27 && !open; ++t) {
+                        if (t == 13) continue;
+                        const int64_t ni = i + t / 9 - 1, nj = j + (t / 3) % 3 - 1, nk = k + t % 3 - 1;
+                        const int32_t nbi = band.near(b, i, j, k, ni, nj, nk);
+                        open = nbi < 0 || band.blocks[nbi].st[leaf_offset(ni, nj, nk)] == UNKNOWN;
+                    }
+                    if (open) out.emplace_back((int64_t)b, off);
+                }
+            }
+            for (auto &v : per_thread)
+                for (auto &e : v) front.emplace_back((int32_t)e.first, e.second);
+        }
+        // 2. seeds: every output voxel within `margin` output voxels of a crossing cell's box
+        //    (and not settled above).
         per_thread.assign(nthreads, {});
 #pragma omp parallel for schedule(dynamic, 64)
         for (int64_t ci = 0; ci < ncells; ++ci) {
@@ -1143,7 +1232,13 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             int64_t c0 = (int64_t)std::ceil(lo[2] - margin), c1 = (int64_t)std::floor(hi[2] + margin);
             for (int64_t i = a0; i <= a1; ++i)
                 for (int64_t j = b0; j <= b1; ++j)
-                    for (int64_t k = c0; k <= c1; ++k) out.emplace_back(pack_key(i, j, k), (int32_t)ci);
+                    for (int64_t k = c0; k <= c1; ++k) {
+                        if (sc.on) {
+                            const int32_t b = band.find(i >> 3, j >> 3, k >> 3);
+                            if (b >= 0 && band.blocks[b].st[leaf_offset(i, j, k)] != UNKNOWN) continue;
+                        }
+                        out.emplace_back(pack_key(i, j, k), (int32_t)ci);
+                    }
         }
         std::vector<std::pair<int64_t, int32_t>> pairs;
         {
@@ -1207,7 +1302,6 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             seed[g] = best;
         }
         // 3. keep the exact seeds.
-        std::vector<std::pair<int32_t, int32_t>> front;  // (block, offset)
         for (int64_t g = 0; g < nseed; ++g) {
             const Result &r = seed[g];
             int64_t key = pairs[starts[g]].first;
@@ -1390,7 +1484,8 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         if (sweep == 0) {
             for (size_t b = 0; b < band.blocks.size(); ++b)
                 for (int q = 0; q < 512; ++q)
-                    if (band.blocks[b].st[q] == KEPT || band.blocks[b].st[q] == FAR) pending.emplace_back((int32_t)b, q);
+                    if ((band.blocks[b].st[q] == KEPT || band.blocks[b].st[q] == FAR) && !band.blocks[b].exact[q])
+                        pending.emplace_back((int32_t)b, q);
         } else {
             // Later sweeps look only around what the last one changed (and what grew).
             constexpr uint8_t QUEUED = 0x80;
