@@ -1097,6 +1097,16 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                     for (int b = 0; b < 9; ++b)
                         for (int d = 0; d < 9; ++d) {
                             if (!owned[a > 0][b > 0][d > 0]) continue;
+                            {
+                                // (most cells: field f does not cross; say so before the rest)
+                                bool neg = false, pos = false;
+                                for (int q = 0; q < 8; ++q) {
+                                    const double v = box[f][a + (q >> 2 & 1)][b + (q >> 1 & 1)][d + (q & 1)];
+                                    neg = neg || v < 0.0;
+                                    pos = pos || !(v < 0.0);
+                                }
+                                if (!(neg && pos)) continue;
+                            }
                             Cell c;
                             c.cross = 0;
                             for (int ff = 0; ff < nfields; ++ff) {
@@ -1186,12 +1196,22 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                     B.st[off] = B.d[off] < cutoff ? KEPT : FAR;
                 }
             }
+            // (a block with no unsettled voxel in it or around it starts nothing)
+            std::vector<uint8_t> open_blk(band.blocks.size(), 0);
+#pragma omp parallel for schedule(static)
+            for (int64_t q = 0; q < nbk; ++q) {
+                const Block &B = band.blocks[ids[q]];
+                open_blk[ids[q]] = std::find(B.st, B.st + 512, (uint8_t)UNKNOWN) != B.st + 512;
+            }
             per_thread.assign(nthreads, {});
 #pragma omp parallel for schedule(dynamic, 8)
             for (int64_t q = 0; q < nbk; ++q) {
                 auto &out = per_thread[omp_get_thread_num()];
                 const int32_t b = ids[q];
                 const Block &B = band.blocks[b];
+                bool near_open = false;
+                for (int t = 0; t < 27 && !near_open; ++t) near_open = B.nb[t] < 0 || open_blk[B.nb[t]];
+                if (!near_open) continue;
                 const int64_t bx = unpack(bk[q], 0), by = unpack(bk[q], 1), bz = unpack(bk[q], 2);
                 for (int off = 0; off < 512; ++off) {
                     if (B.st[off] != KEPT) continue;
