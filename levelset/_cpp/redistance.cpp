@@ -1198,6 +1198,15 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             }
             // (a block with no unsettled voxel in it or around it starts nothing)
             std::vector<uint8_t> open_blk(band.blocks.size(), 0);
+            bool closed_outside = cutoff <= std::min(sc.bg[0], sc.bg[1]);
+            for (int f = 0; f < 2; ++f) {
+                // (tiles are +-background in a level set; any other value voids the argument)
+                const View &g = F[f];
+                for (int64_t t = 0; t < g.n1; ++t) closed_outside = closed_outside && std::fabs(g.t1v[t]) >= sc.bg[f];
+                for (int64_t t = 0; t < g.n2; ++t) closed_outside = closed_outside && std::fabs(g.t2v[t]) >= sc.bg[f];
+                for (int64_t t = 0; t < g.n3; ++t) closed_outside = closed_outside && std::fabs(g.t3v[t]) >= sc.bg[f];
+                closed_outside = closed_outside && std::fabs(g.background) >= sc.bg[f];
+            }
 #pragma omp parallel for schedule(static)
             for (int64_t q = 0; q < nbk; ++q) {
                 const Block &B = band.blocks[ids[q]];
@@ -1209,8 +1218,12 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 auto &out = per_thread[omp_get_thread_num()];
                 const int32_t b = ids[q];
                 const Block &B = band.blocks[b];
+                // Beyond both inputs' leaves both fields are clamped, so there the shortcut's
+                // lower bound is a background: at least the cut-off when that is no wider than
+                // the inputs' bands, and then nothing grows into a block that is not here.
                 bool near_open = false;
-                for (int t = 0; t < 27 && !near_open; ++t) near_open = B.nb[t] < 0 || open_blk[B.nb[t]];
+                for (int t = 0; t < 27 && !near_open; ++t)
+                    near_open = B.nb[t] < 0 ? !closed_outside : open_blk[B.nb[t]] != 0;
                 if (!near_open) continue;
                 const int64_t bx = unpack(bk[q], 0), by = unpack(bk[q], 1), bz = unpack(bk[q], 2);
                 for (int off = 0; off < 512; ++off) {
@@ -1221,7 +1234,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                         if (t == 13) continue;
                         const int64_t ni = i + t / 9 - 1, nj = j + (t / 3) % 3 - 1, nk = k + t % 3 - 1;
                         const int32_t nbi = band.near(b, i, j, k, ni, nj, nk);
-                        open = nbi < 0 || band.blocks[nbi].st[leaf_offset(ni, nj, nk)] == UNKNOWN;
+                        open = nbi < 0 ? !closed_outside : band.blocks[nbi].st[leaf_offset(ni, nj, nk)] == UNKNOWN;
                     }
                     if (open) out.emplace_back((int64_t)b, off);
                 }
