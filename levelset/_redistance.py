@@ -18,6 +18,24 @@ Comput. 23(1), 2001). The band grows one layer of voxels at a time until no new 
 within the half-width, so it is complete; memory is proportional to the band, never to
 the bounding box.
 
+Shortcuts (output on the inputs' own axis-aligned transform; always for the two-field
+kernel, for one field with ``assume_distance``): where an input's voxel values are signed
+distances, most voxels' distances to the result follow from them without a solve. With
+``F`` a signed distance, ``|F - level|`` is a lower bound on the distance to ``{F =
+level}`` (1-Lipschitz) and the point ``p = x - (F - level) grad F`` is a point of that set
+at that distance where ``F(p) = level``; for two fields, inside both sets of an
+intersection the distance to its boundary is the nearer of the two, and outside one set
+it is that set's distance where that set's closest point lies inside the other (a union
+and a difference are intersections of complements). Each premise is checked at each voxel:
+``|grad F| = 1`` within 1e-3 by central (or one-sided second-order) differences, ``F(p) =
+level`` within 0.01 voxel, the other field at ``p`` a voxel clear of its surface; a voxel
+failing any check is solved as above, so a field that is no distance (a filtered one) is
+still re-distanced, and seams and creases are still solved. The values taken are the
+inputs' own distances, which differ from the distance to their trilinear zero set by that
+zero set's interpolation error (``h**2 kappa / 8`` and below: 0.003 voxel on the spheres of
+the tests). A voxel whose clamped values (``|F|`` at the background) bound its distance
+beyond the half-width is outside the band.
+
 The two-field kernel behind :func:`distmap.levelset.csg.csg` lives here too
 (:func:`redistance_pair`), so every module re-distances through one code path.
 """
@@ -139,7 +157,7 @@ def _inside_tiles(leaf_origins: np.ndarray, transform: Transform, inside_at) -> 
 
 
 def _run(a: Grid, b: Grid | None, op: int, level: float, transform: Transform, half_width: float,
-         name: str, metadata) -> Grid:
+         name: str, metadata, shortcut: bool) -> Grid:
     from distmap.levelset import _native
 
     cutoff = half_width * transform.voxel_size
@@ -153,7 +171,7 @@ def _run(a: Grid, b: Grid | None, op: int, level: float, transform: Transform, h
         int(op), float(level),
         np.ascontiguousarray(a.transform.linear).reshape(9), np.ascontiguousarray(a.transform.translation),
         np.ascontiguousarray(transform.linear).reshape(9), np.ascontiguousarray(transform.translation),
-        float(cutoff), _SEED_MARGIN,
+        float(cutoff), _SEED_MARGIN, bool(shortcut),
     )
     if nleaves == 0:
         raise InvalidInputError(f"{a.name!r}: the result has no surface (no voxel changes sign"
@@ -178,7 +196,7 @@ def _run(a: Grid, b: Grid | None, op: int, level: float, transform: Transform, h
 
 
 def redistance(field: Grid, *, transform: Transform | None = None, half_width: float | None = None,
-               level: float = 0.0, name: str | None = None) -> Grid:
+               level: float = 0.0, name: str | None = None, assume_distance: bool = False) -> Grid:
     """A level set holding the exact signed distance to the zero set of ``field``.
 
     Parameters
@@ -199,6 +217,12 @@ def redistance(field: Grid, *, transform: Transform | None = None, half_width: f
         ``|level|`` must lie within the field's band.
     name : str, optional
         Output grid name (default the field's).
+    assume_distance : bool
+        The field's band is expected to hold signed distances (a level set from a mesh or
+        an analytic shape, not a filtered one): on the field's own transform, voxels where
+        that checks out (see the module docstring) take ``|F - level|`` without a solve.
+        Voxels where it does not are solved, so the result is right either way; the flag
+        only spares the checks where they would fail everywhere.
 
     Returns
     -------
@@ -229,7 +253,7 @@ def redistance(field: Grid, *, transform: Transform | None = None, half_width: f
         raise InvalidInputError(
             f"level {level:g} lies outside {field.name!r}'s band (+-{field.background:g}); widen the band first")
     return _run(field, None, 0, level, transform, hw, field.name if name is None else str(name),
-                dict(field.metadata))
+                dict(field.metadata), bool(assume_distance))
 
 
 def redistance_pair(a: Grid, b: Grid, op: PairOp | int, *, transform: Transform | None = None,
@@ -263,4 +287,4 @@ def redistance_pair(a: Grid, b: Grid, op: PairOp | int, *, transform: Transform 
     op = PairOp(op)
     transform = a.transform if transform is None else transform
     hw = _half_width(half_width, a.half_width)
-    return _run(a, b, int(op), 0.0, transform, hw, a.name if name is None else str(name), dict(a.metadata))
+    return _run(a, b, int(op), 0.0, transform, hw, a.name if name is None else str(name), dict(a.metadata), True)

@@ -101,9 +101,12 @@ def _offset(grid: Grid, d: float, half_width: float | None = None) -> Grid:
     src = grid
     if abs(d) > (grid.half_width - _STENCIL) * h:
         # Widen the distance field out to the new level plus the stencil.
-        src = _extend(grid, redistance(grid, half_width=abs(d) / h + _STENCIL + 1.0))
+        src = _extend(grid, redistance(grid, half_width=abs(d) / h + _STENCIL + 1.0, assume_distance=True))
     try:
-        out = redistance(src, level=d, half_width=hw, name=grid.name)
+        # The band holds distances (or their closest-point extension): most voxels' distance
+        # to {F = d} is |F - d| with a witness on it, checked voxel by voxel (the
+        # shortcuts of distmap.levelset._redistance); the offset's creases are solved.
+        out = redistance(src, level=d, half_width=hw, name=grid.name, assume_distance=True)
     except InvalidInputError as exc:
         if "no surface" in str(exc):
             raise InvalidInputError(

@@ -857,49 +857,95 @@ struct Shortcut {
     const View *F = nullptr;
     double role[2] = {1.0, 1.0};
     double bg[2] = {INF, INF};  // |F| at or beyond: clamped, only a lower bound
+    double bg_hi[2] = {INF, INF};  // ... up to this (the background and its rounding)
     double Gi[3] = {1, 1, 1};   // the inverse metric (diagonal)
     double eik = 1e-3;
     double tau = 0.0, margin = 0.0;  // world units
+    double level = 0.0;              // one field: the iso-value re-distanced to
 };
+
+// One field at voxel x = (i, j, k): 0 where it is clamped (|F| at its background: a lower
+// bound only), 1 where it passes for a signed distance there, with p its closest point on
+// {F = level}, -1 otherwise. v: F(x).
+template <typename Acc>
+int field_state(const Shortcut &sc, Acc &G, int f, int64_t i, int64_t j, int64_t k, double level, double &v,
+                double *p) {
+    v = G.value(i, j, k);
+    // At the background: a level set's inactive value, at least that far from the surface
+    // (OpenVDB's narrow-band contract); beyond it: no level set's value, so no bound either.
+    if (std::fabs(v) >= sc.bg[f]) return std::fabs(v) <= sc.bg_hi[f] ? 0 : -1;
+    // The gradient by central differences, or one-sided second-order ones where the band
+    // ends on one side (both are exact for a linear field, O(h^2) otherwise).
+    auto in = [&](double q) { return std::fabs(q) < sc.bg[f]; };
+    double gr[3];
+    for (int a = 0; a < 3; ++a) {
+        const int64_t e[3] = {a == 0, a == 1, a == 2};
+        const double p1 = G.value(i + e[0], j + e[1], k + e[2]), m1 = G.value(i - e[0], j - e[1], k - e[2]);
+        const double p2 = G.value(i + 2 * e[0], j + 2 * e[1], k + 2 * e[2]),
+                     m2 = G.value(i - 2 * e[0], j - 2 * e[1], k - 2 * e[2]);
+        if (in(p1) && in(m1))
+            gr[a] = 0.5 * (p1 - m1);
+        else if (in(m1) && in(m2))
+            gr[a] = 0.5 * (3.0 * v - 4.0 * m1 + m2);
+        else if (in(p1) && in(p2))
+            gr[a] = 0.5 * (4.0 * p1 - 3.0 * v - p2);
+        else
+            return -1;
+    }
+    const double n = std::sqrt(gr[0] * gr[0] * sc.Gi[0] + gr[1] * gr[1] * sc.Gi[1] + gr[2] * gr[2] * sc.Gi[2]);
+    if (!(std::fabs(n - 1.0) <= sc.eik)) return -1;
+    const double x[3] = {(double)i, (double)j, (double)k};
+    for (int a = 0; a < 3; ++a) p[a] = x[a] - (v - level) * sc.Gi[a] * gr[a] / n;
+    if (!(std::fabs(sample_blocks(G, p) - level) <= sc.tau)) return -1;
+    return 1;
+}
+
+template <typename Acc>
+bool finish_shortcut(const Problem &pb, const double *p, double d, int surf, Result &out) {
+    const double c[3] = {std::floor(p[0]), std::floor(p[1]), std::floor(p[2])};
+    const int64_t ci = pb.find((int64_t)c[0], (int64_t)c[1], (int64_t)c[2]);
+    if (ci < 0) return false;
+    out.d2 = d * d;
+    for (int a = 0; a < 3; ++a) out.s[a] = std::min(1.0, std::max(0.0, p[a] - c[a]));
+    out.cell = (int32_t)ci;
+    out.faces = 0;
+    out.surf = (uint8_t)surf;
+    out.exact = true;
+    return true;
+}
+
+// One field, re-distanced to its set {F = level} (an offset: Saye's and our kernel's
+// problem with a shifted level). Where F is a signed distance, |F - level| is a lower bound
+// on the distance to that set (F is 1-Lipschitz), and the point p = x - (F - level) grad F
+// with F(p) = level (checked) is a point of the set at that distance: so d = |F - level|.
+// This holds on both sides, the offset's creases included: there F(p) falls short of the
+// level (the ray crosses the medial surface), the check fails, and the voxel is solved.
+// A clamped voxel's |F| is at least the background, so d >= background - sign(F) level.
+template <typename Acc>
+bool level_shortcut(const Problem &pb, const Shortcut &sc, Acc *G, int64_t i, int64_t j, int64_t k, Result &out) {
+    double v, p[3];
+    const int st = field_state(sc, G[0], 0, i, j, k, sc.level, v, p);
+    if (st == 0) {
+        const double lb = sc.bg[0] - (v > 0.0 ? sc.level : -sc.level);
+        if (!(lb >= pb.cutoff)) return false;
+        out = Result();
+        out.d2 = lb * lb;
+        out.exact = true;
+        return true;
+    }
+    if (st < 0) return false;
+    return finish_shortcut<Acc>(pb, p, std::fabs(v - sc.level), 0, out);
+}
 
 template <typename Acc>
 bool csg_shortcut(const Problem &pb, const Shortcut &sc, Acc *G, int64_t i, int64_t j, int64_t k, Result &out) {
+    if (pb.nfields == 1) return level_shortcut(pb, sc, G, i, j, k, out);
     double g[2], pnt[2][3];
     int state[2];  // 0: clamped (a lower bound); 1: a distance, with its closest point; -1: neither
-    const double x[3] = {(double)i, (double)j, (double)k};
     for (int f = 0; f < 2; ++f) {
-        const double v = G[f].value(i, j, k);
+        double v;
+        state[f] = field_state(sc, G[f], f, i, j, k, 0.0, v, pnt[f]);
         g[f] = sc.role[f] * v;
-        if (std::fabs(v) >= sc.bg[f]) {
-            state[f] = 0;
-            continue;
-        }
-        state[f] = -1;
-        // The gradient by central differences, or one-sided second-order ones where the
-        // band ends on one side (both are exact for a linear field, O(h^2) otherwise).
-        auto in = [&](double q) { return std::fabs(q) < sc.bg[f]; };
-        double gr[3];
-        bool ok = true;
-        for (int a = 0; a < 3 && ok; ++a) {
-            const int64_t e[3] = {a == 0, a == 1, a == 2};
-            const double p1 = G[f].value(i + e[0], j + e[1], k + e[2]), m1 = G[f].value(i - e[0], j - e[1], k - e[2]);
-            const double p2 = G[f].value(i + 2 * e[0], j + 2 * e[1], k + 2 * e[2]),
-                         m2 = G[f].value(i - 2 * e[0], j - 2 * e[1], k - 2 * e[2]);
-            if (in(p1) && in(m1))
-                gr[a] = 0.5 * (p1 - m1);
-            else if (in(m1) && in(m2))
-                gr[a] = 0.5 * (3.0 * v - 4.0 * m1 + m2);
-            else if (in(p1) && in(p2))
-                gr[a] = 0.5 * (4.0 * p1 - 3.0 * v - p2);
-            else
-                ok = false;
-        }
-        if (!ok) continue;
-        const double n = std::sqrt(gr[0] * gr[0] * sc.Gi[0] + gr[1] * gr[1] * sc.Gi[1] + gr[2] * gr[2] * sc.Gi[2]);
-        if (!(std::fabs(n - 1.0) <= sc.eik)) continue;
-        for (int a = 0; a < 3; ++a) pnt[f][a] = x[a] - v * sc.Gi[a] * gr[a] / n;
-        if (!(std::fabs(sample_blocks(G[f], pnt[f])) <= sc.tau)) continue;
-        state[f] = 1;
     }
     // A lower bound on d that reaches the cut-off settles the voxel as outside the band:
     // inside both, the nearer of two lower bounds; outside K_k, g_k itself.
@@ -929,17 +975,7 @@ bool csg_shortcut(const Problem &pb, const Shortcut &sc, Acc *G, int64_t i, int6
         }
         if (kb < 0) return false;
     }
-    const double *p = pnt[kb];
-    const double c[3] = {std::floor(p[0]), std::floor(p[1]), std::floor(p[2])};
-    const int64_t ci = pb.find((int64_t)c[0], (int64_t)c[1], (int64_t)c[2]);
-    if (ci < 0) return false;
-    out.d2 = g[kb] * g[kb];
-    for (int a = 0; a < 3; ++a) out.s[a] = std::min(1.0, std::max(0.0, p[a] - c[a]));
-    out.cell = (int32_t)ci;
-    out.faces = 0;
-    out.surf = (uint8_t)kb;
-    out.exact = true;
-    return true;
+    return finish_shortcut<Acc>(pb, pnt[kb], std::fabs(g[kb]), kb, out);
 }
 
 // One voxel on its own (a seed or a grown voxel).
@@ -970,7 +1006,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                     In<double> a2v, In<int64_t> a3k, In<double> a3v, double bga, In<int64_t> kb, In<float> vb,
                     In<int64_t> b1k, In<double> b1v, In<int64_t> b2k, In<double> b2v, In<int64_t> b3k,
                     In<double> b3v, double bgb, int64_t op, double level, In<double> Ain_a, In<double> tin_a,
-                    In<double> Aout_a, In<double> tout_a, double cutoff, double margin) {
+                    In<double> Aout_a, In<double> tout_a, double cutoff, double margin, bool shortcut) {
     if (op < 0 || op > 3) throw std::invalid_argument("op must be 0..3");
     if (Ain_a.size() != 9 || tin_a.size() != 3 || Aout_a.size() != 9 || tout_a.size() != 3)
         throw std::invalid_argument("transforms must be 3x3 and 3");
@@ -1038,13 +1074,15 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             for (int c = 0; c < 3; ++c) same = same && std::fabs(pb.Lm[r * 3 + c] - (r == c ? 1.0 : 0.0)) < 1e-12;
             same = same && std::fabs(pb.bm[r]) < 1e-9;
         }
-        if (nfields == 2 && pb.diagonal && same) {
+        if (shortcut && pb.diagonal && same) {
             sc.on = true;
             sc.F = F;
             sc.role[0] = op == 1 ? -1.0 : 1.0;
             sc.role[1] = op == 2 ? 1.0 : -1.0;
             sc.bg[0] = std::fabs(bga) * (1.0 - 1e-6);
             sc.bg[1] = std::fabs(bgb) * (1.0 - 1e-6);
+            sc.bg_hi[0] = std::fabs(bga) * (1.0 + 1e-6);
+            sc.bg_hi[1] = std::fabs(bgb) * (1.0 + 1e-6);
             double g2 = INF;
             for (int a = 0; a < 3; ++a) {
                 sc.Gi[a] = 1.0 / pb.M.G[a * 4];
@@ -1053,6 +1091,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             const double hmin = std::sqrt(g2);
             sc.tau = 0.01 * hmin;
             sc.margin = hmin;
+            sc.level = nfields == 1 ? level : 0.0;
         }
     }
 
@@ -1174,7 +1213,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             //     one input's surface), a block per task; what it settles needs no seed and
             //     no growth, and its kept voxels next to unsettled ones start the growth.
             std::vector<int64_t> bk(F[0].keys, F[0].keys + F[0].n_leaves);
-            bk.insert(bk.end(), F[1].keys, F[1].keys + F[1].n_leaves);
+            if (nfields == 2) bk.insert(bk.end(), F[1].keys, F[1].keys + F[1].n_leaves);
             std::sort(bk.begin(), bk.end());
             bk.erase(std::unique(bk.begin(), bk.end()), bk.end());
             band.blocks.reserve(bk.size() + bk.size() / 4 + 64);
@@ -1198,8 +1237,8 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             }
             // (a block with no unsettled voxel in it or around it starts nothing)
             std::vector<uint8_t> open_blk(band.blocks.size(), 0);
-            bool closed_outside = cutoff <= std::min(sc.bg[0], sc.bg[1]);
-            for (int f = 0; f < 2; ++f) {
+            bool closed_outside = cutoff <= (nfields == 1 ? sc.bg[0] - std::fabs(sc.level) : std::min(sc.bg[0], sc.bg[1]));
+            for (int f = 0; f < nfields; ++f) {
                 // (tiles are +-background in a level set; any other value voids the argument)
                 const View &g = F[f];
                 for (int64_t t = 0; t < g.n1; ++t) closed_outside = closed_outside && std::fabs(g.t1v[t]) >= sc.bg[f];
@@ -1658,5 +1697,5 @@ NB_MODULE(_native, m) {
     m.doc() = "Compiled kernels of distmap.levelset: exact re-distancing to trilinear zero sets.";
     m.def("redistance", &distmap::levelset::redistance, "ka"_a, "va"_a, "a1k"_a, "a1v"_a, "a2k"_a, "a2v"_a,
           "a3k"_a, "a3v"_a, "bga"_a, "kb"_a, "vb"_a, "b1k"_a, "b1v"_a, "b2k"_a, "b2v"_a, "b3k"_a, "b3v"_a,
-          "bgb"_a, "op"_a, "level"_a, "Ain"_a, "tin"_a, "Aout"_a, "tout"_a, "cutoff"_a, "margin"_a);
+          "bgb"_a, "op"_a, "level"_a, "Ain"_a, "tin"_a, "Aout"_a, "tout"_a, "cutoff"_a, "margin"_a, "shortcut"_a);
 }
