@@ -6,7 +6,11 @@ or ``max(Fa, -Fb)`` (``a`` minus ``b``), where ``Fa`` and ``Fb`` are the triline
 interpolants of the two grids. The result's zero set is made of the part of each zero set
 on the right side of the other and of their intersection curve, the seam; each voxel's
 distance is the minimum over closest points on the three, found by constrained Newton
-iterations (:mod:`distmap.levelset._redistance`). OpenVDB's ``csgUnion`` and friends take
+iterations (:mod:`distmap.levelset._redistance`), except where it follows from the inputs'
+own distances by two set identities (inside both sets of an intersection the distance to
+its boundary is the nearer of theirs; outside one set it is that set's, where its closest
+point lies inside the other; a union and a difference are intersections of complements),
+each premise checked at the voxel. OpenVDB's ``csgUnion`` and friends take
 the voxel-wise min/max instead, which is only a bound near the seams (a distance there
 would be the distance to the crease, not to either surface), and whose trilinear
 interpolant chamfers the crease.
