@@ -657,6 +657,9 @@ struct Block {
     uint8_t surf[512];
     uint8_t exact[512];  // Result::exact of the stored solution
     int32_t nb[27];  // the 26 neighbouring blocks and itself (13), -1 where none yet
+    // No zeroing: Band::get sets st, cell, exact and nb, and the rest is read only where st
+    // says a solution was stored (20 KB a block; zeroing thousands of them was a serial cost).
+    Block() {}
 };
 
 struct Band {
