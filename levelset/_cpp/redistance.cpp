@@ -313,6 +313,7 @@ struct Result {
     int32_t cell = -1;
     int faces = 0;
     uint8_t surf = 0;  // 0, 1: a point of field 0's or 1's zero set; 2: of their intersection
+    bool exact = false;  // set by the CSG shortcut (csg_shortcut): no repair sweep revisits it
 };
 
 struct Problem {
@@ -654,7 +655,11 @@ struct Block {
     float s[512][3];
     uint8_t st[512];
     uint8_t surf[512];
+    uint8_t exact[512];  // Result::exact of the stored solution
     int32_t nb[27];  // the 26 neighbouring blocks and itself (13), -1 where none yet
+    // No zeroing: Band::get sets st, cell, exact and nb, and the rest is read only where st
+    // says a solution was stored (20 KB a block; zeroing thousands of them was a serial cost).
+    Block() {}
 };
 
 struct Band {
@@ -671,6 +676,7 @@ struct Band {
         Block &b = blocks.back();
         std::fill(b.st, b.st + 512, (uint8_t)UNKNOWN);
         std::fill(b.cell, b.cell + 512, -1);
+        std::fill(b.exact, b.exact + 512, (uint8_t)0);
         index.emplace(key, id);
         keys.push_back(key);
         // Link the neighbours both ways, so the sweeps find them without hashing.
@@ -696,6 +702,7 @@ struct Band {
         B.d[off] = std::sqrt(r.d2);
         B.cell[off] = r.cell;
         B.surf[off] = r.surf;
+        B.exact[off] = r.exact ? 1 : 0;
         for (int a = 0; a < 3; ++a) {
             B.s[off][a] = (float)r.s[a];
             B.co[off][a] = r.cell >= 0 ? cells[r.cell].o[a] : 0;
@@ -755,6 +762,233 @@ void gather(const View &g, int64_t x0, int64_t y0, int64_t z0, int n, double *ou
             }
 }
 
+// Voxel values of one grid around one place: the few 8^3 blocks a stencil touches are
+// looked up once each (leaf index, or the constant of a block without one), the same
+// values as View::value.
+struct Blocks {
+    const View *g;
+    int n = 0;
+    int64_t key[16];
+    int64_t code[16];
+    double cst[16];
+    double value(int64_t i, int64_t j, int64_t k) {
+        const int64_t bx = i >> 3, by = j >> 3, bz = k >> 3, kk = pack_key(bx, by, bz);
+        int e = 0;
+        while (e < n && key[e] != kk) ++e;
+        if (e == n) {
+            if (n == 16) e = n = 0;  // (a stencil touches 8 at most: never, in practice)
+            key[e] = kk;
+            code[e] = g->block_code(bx, by, bz);
+            cst[e] = code[e] >= 0 ? 0.0 : g->constant(code[e], bx * 8, by * 8, bz * 8);
+            ++n;
+        }
+        return code[e] >= 0 ? g->leaf(code[e], i, j, k) : cst[e];
+    }
+};
+
+// The same for every voxel of one 8^3 output block: the 27 blocks around it, each looked up
+// on first use (a stencil or closest point beyond them goes through View::value).
+struct Around {
+    const View *g;
+    int64_t b0[3];
+    int64_t code[27];
+    double cst[27];
+    bool have[27];
+    void reset(const View *gv, int64_t bx, int64_t by, int64_t bz) {
+        g = gv;
+        b0[0] = bx - 1;
+        b0[1] = by - 1;
+        b0[2] = bz - 1;
+        std::fill(have, have + 27, false);
+    }
+    double value(int64_t i, int64_t j, int64_t k) {
+        const int64_t dx = (i >> 3) - b0[0], dy = (j >> 3) - b0[1], dz = (k >> 3) - b0[2];
+        if (dx < 0 || dx > 2 || dy < 0 || dy > 2 || dz < 0 || dz > 2) return g->value(i, j, k);
+        const int e = (int)((dx * 3 + dy) * 3 + dz);
+        if (!have[e]) {
+            const int64_t bx = b0[0] + dx, by = b0[1] + dy, bz = b0[2] + dz;
+            code[e] = g->block_code(bx, by, bz);
+            cst[e] = code[e] >= 0 ? 0.0 : g->constant(code[e], bx * 8, by * 8, bz * 8);
+            have[e] = true;
+        }
+        return code[e] >= 0 ? g->leaf(code[e], i, j, k) : cst[e];
+    }
+};
+
+// The trilinear value at index point u (the arithmetic of sample()).
+template <typename Acc>
+double sample_blocks(Acc &g, const double *u) {
+    double f0 = std::floor(u[0]), f1 = std::floor(u[1]), f2 = std::floor(u[2]);
+    const int64_t i = (int64_t)f0, j = (int64_t)f1, k = (int64_t)f2;
+    double v[8];
+    for (int q = 0; q < 8; ++q) v[q] = g.value(i + (q >> 2 & 1), j + (q >> 1 & 1), k + (q & 1));
+    double x = u[0] - f0, y = u[1] - f1, z = u[2] - f2;
+    double c00 = v[0] * (1 - z) + v[1] * z, c01 = v[2] * (1 - z) + v[3] * z;
+    double c10 = v[4] * (1 - z) + v[5] * z, c11 = v[6] * (1 - z) + v[7] * z;
+    double c0 = c00 * (1 - y) + c01 * y, c1 = c10 * (1 - y) + c11 * y;
+    return c0 * (1 - x) + c1 * x;
+}
+
+// ---------------------------------------------------------------------------------------
+// the CSG shortcut: voxels whose distance to the result is one input's own value
+// ---------------------------------------------------------------------------------------
+// Write the result as R = K_a ∩ K_b with K_k = {g_k <= 0}, g_k = role_k F_k: intersection
+// (+, +), difference (+, -), and a union as the complement of the intersection of the
+// complements (-, -): a boundary and its complement's are one set, so are the distances.
+// Where F_k is a signed distance to K_k's boundary (what a level set's band holds) two set
+// identities give the distance to the boundary of R without solving anything:
+//  * x inside both (g_a, g_b < 0): the nearest point of R's complement, K_a^c ∪ K_b^c, is
+//    the nearer of the two nearest points, so d = min(|g_a|, |g_b|) (a field clamped at
+//    its background is no nearer than that background: the level-set contract);
+//  * x outside K_k (g_k > 0): R ⊂ K_k, so d >= g_k; and d <= g_k where K_k's closest point
+//    p = x - F_k grad F_k / |grad F_k| lies inside the other set K_j (g_j(p) < 0), where R
+//    and K_k coincide near p: then d = g_k.
+// The premise is checked at each voxel, never assumed: F_k's central-difference gradient
+// has length 1 within `eik` (a filtered or scaled field fails it), F_k vanishes at p within
+// `tau` (p is on the trilinear zero set the kernel measures to, within its interpolation
+// error), and g_j(p) <= -margin, a voxel clear of the seam, which covers the error in p
+// (|F_k| |grad error|, far below a voxel in a band). Voxels failing any check are solved.
+// The values are the inputs' own, which are the distances to the surfaces they sample;
+// the solver's distance to the trilinear zero set differs from them by that zero set's
+// interpolation error (h^2 |kappa| / 8 and below). The closest point p (in the cell that
+// holds it) seeds the propagation of the neighbouring solved voxels as a solution would.
+// The identities: the distance to a union of closed sets is the least of the distances,
+// and the nearest point of a set from outside lies on its boundary (e.g. H. Federer,
+// "Curvature measures", Trans. AMS 93, 1959, section 4).
+struct Shortcut {
+    bool on = false;
+    const View *F = nullptr;
+    double role[2] = {1.0, 1.0};
+    double bg[2] = {INF, INF};  // |F| at or beyond: clamped, only a lower bound
+    double bg_hi[2] = {INF, INF};  // ... up to this (the background and its rounding)
+    double Gi[3] = {1, 1, 1};   // the inverse metric (diagonal)
+    double eik = 1e-3;
+    double tau = 0.0, margin = 0.0;  // world units
+    double level = 0.0;              // one field: the iso-value re-distanced to
+};
+
+// One field at voxel x = (i, j, k): 0 where it is clamped (|F| at its background: a lower
+// bound only), 1 where it passes for a signed distance there, with p its closest point on
+// {F = level}, -1 otherwise. v: F(x).
+template <typename Acc>
+int field_state(const Shortcut &sc, Acc &G, int f, int64_t i, int64_t j, int64_t k, double level, double &v,
+                double *p) {
+    v = G.value(i, j, k);
+    // At the background: a level set's inactive value, at least that far from the surface
+    // (OpenVDB's narrow-band contract); beyond it: no level set's value, so no bound either.
+    if (std::fabs(v) >= sc.bg[f]) return std::fabs(v) <= sc.bg_hi[f] ? 0 : -1;
+    // The gradient by central differences, or one-sided second-order ones where the band
+    // ends on one side (both are exact for a linear field, O(h^2) otherwise).
+    auto in = [&](double q) { return std::fabs(q) < sc.bg[f]; };
+    double gr[3];
+    for (int a = 0; a < 3; ++a) {
+        const int64_t e[3] = {a == 0, a == 1, a == 2};
+        const double p1 = G.value(i + e[0], j + e[1], k + e[2]), m1 = G.value(i - e[0], j - e[1], k - e[2]);
+        const double p2 = G.value(i + 2 * e[0], j + 2 * e[1], k + 2 * e[2]),
+                     m2 = G.value(i - 2 * e[0], j - 2 * e[1], k - 2 * e[2]);
+        if (in(p1) && in(m1))
+            gr[a] = 0.5 * (p1 - m1);
+        else if (in(m1) && in(m2))
+            gr[a] = 0.5 * (3.0 * v - 4.0 * m1 + m2);
+        else if (in(p1) && in(p2))
+            gr[a] = 0.5 * (4.0 * p1 - 3.0 * v - p2);
+        else
+            return -1;
+    }
+    const double n = std::sqrt(gr[0] * gr[0] * sc.Gi[0] + gr[1] * gr[1] * sc.Gi[1] + gr[2] * gr[2] * sc.Gi[2]);
+    if (!(std::fabs(n - 1.0) <= sc.eik)) return -1;
+    const double x[3] = {(double)i, (double)j, (double)k};
+    for (int a = 0; a < 3; ++a) p[a] = x[a] - (v - level) * sc.Gi[a] * gr[a] / n;
+    if (!(std::fabs(sample_blocks(G, p) - level) <= sc.tau)) return -1;
+    return 1;
+}
+
+template <typename Acc>
+bool finish_shortcut(const Problem &pb, const double *p, double d, int surf, Result &out) {
+    const double c[3] = {std::floor(p[0]), std::floor(p[1]), std::floor(p[2])};
+    const int64_t ci = pb.find((int64_t)c[0], (int64_t)c[1], (int64_t)c[2]);
+    if (ci < 0) return false;
+    out.d2 = d * d;
+    for (int a = 0; a < 3; ++a) out.s[a] = std::min(1.0, std::max(0.0, p[a] - c[a]));
+    out.cell = (int32_t)ci;
+    out.faces = 0;
+    out.surf = (uint8_t)surf;
+    out.exact = true;
+    return true;
+}
+
+// One field, re-distanced to its set {F = level} (an offset: Saye's and our kernel's
+// problem with a shifted level). Where F is a signed distance, |F - level| is a lower bound
+// on the distance to that set (F is 1-Lipschitz), and the point p = x - (F - level) grad F
+// with F(p) = level (checked) is a point of the set at that distance: so d = |F - level|.
+// This holds on both sides, the offset's creases included: there F(p) falls short of the
+// level (the ray crosses the medial surface), the check fails, and the voxel is solved.
+// A clamped voxel's |F| is at least the background, so d >= background - sign(F) level.
+template <typename Acc>
+bool level_shortcut(const Problem &pb, const Shortcut &sc, Acc *G, int64_t i, int64_t j, int64_t k, Result &out) {
+    double v, p[3];
+    const int st = field_state(sc, G[0], 0, i, j, k, sc.level, v, p);
+    if (st == 0) {
+        const double lb = sc.bg[0] - (v > 0.0 ? sc.level : -sc.level);
+        if (!(lb >= pb.cutoff)) return false;
+        out = Result();
+        out.d2 = lb * lb;
+        out.exact = true;
+        return true;
+    }
+    if (st < 0) return false;
+    return finish_shortcut<Acc>(pb, p, std::fabs(v - sc.level), 0, out);
+}
+
+template <typename Acc>
+bool csg_shortcut(const Problem &pb, const Shortcut &sc, Acc *G, int64_t i, int64_t j, int64_t k, Result &out) {
+    if (pb.nfields == 1) return level_shortcut(pb, sc, G, i, j, k, out);
+    double g[2], pnt[2][3];
+    int state[2];  // 0: clamped (a lower bound); 1: a distance, with its closest point; -1: neither
+    for (int f = 0; f < 2; ++f) {
+        double v;
+        state[f] = field_state(sc, G[f], f, i, j, k, 0.0, v, pnt[f]);
+        g[f] = sc.role[f] * v;
+    }
+    // A lower bound on d that reaches the cut-off settles the voxel as outside the band:
+    // inside both, the nearer of two lower bounds; outside K_k, g_k itself.
+    double lb = -INF;
+    if (g[0] < 0.0 && g[1] < 0.0) {
+        if (state[0] >= 0 && state[1] >= 0) lb = std::min(-g[0], -g[1]);
+    } else {
+        for (int f = 0; f < 2; ++f)
+            if (g[f] > 0.0 && state[f] >= 0) lb = std::max(lb, g[f]);
+    }
+    if (lb >= pb.cutoff) {
+        out = Result();
+        out.d2 = lb * lb;
+        out.exact = true;
+        return true;
+    }
+    int kb = -1;
+    if (g[0] < 0.0 && g[1] < 0.0) {
+        const int k0 = -g[0] <= -g[1] ? 0 : 1;
+        if (state[k0] != 1 || state[1 - k0] < 0) return false;
+        kb = k0;
+    } else {
+        for (int f = 0; f < 2; ++f) {
+            if (!(g[f] > 0.0) || state[f] != 1) continue;
+            if (!(sc.role[1 - f] * sample_blocks(G[1 - f], pnt[f]) <= -sc.margin)) continue;
+            if (kb < 0 || g[f] > g[kb]) kb = f;
+        }
+        if (kb < 0) return false;
+    }
+    return finish_shortcut<Acc>(pb, pnt[kb], std::fabs(g[kb]), kb, out);
+}
+
+// One voxel on its own (a seed or a grown voxel).
+bool csg_shortcut(const Problem &pb, const Shortcut &sc, int64_t i, int64_t j, int64_t k, Result &out) {
+    Blocks G[2];
+    G[0].g = &sc.F[0];
+    G[1].g = &sc.F[1];
+    return csg_shortcut(pb, sc, G, i, j, k, out);
+}
+
 View make_view(const In<int64_t> &keys, const In<float> &values, const In<int64_t> &t1k, const In<double> &t1v,
                const In<int64_t> &t2k, const In<double> &t2v, const In<int64_t> &t3k, const In<double> &t3v,
                double bg) {
@@ -775,7 +1009,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                     In<double> a2v, In<int64_t> a3k, In<double> a3v, double bga, In<int64_t> kb, In<float> vb,
                     In<int64_t> b1k, In<double> b1v, In<int64_t> b2k, In<double> b2v, In<int64_t> b3k,
                     In<double> b3v, double bgb, int64_t op, double level, In<double> Ain_a, In<double> tin_a,
-                    In<double> Aout_a, In<double> tout_a, double cutoff, double margin) {
+                    In<double> Aout_a, In<double> tout_a, double cutoff, double margin, bool shortcut) {
     if (op < 0 || op > 3) throw std::invalid_argument("op must be 0..3");
     if (Ain_a.size() != 9 || tin_a.size() != 3 || Aout_a.size() != 9 || tout_a.size() != 3)
         throw std::invalid_argument("transforms must be 3x3 and 3");
@@ -834,6 +1068,35 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                                             oinv[r * 3 + 2] * oinv[r * 3 + 2]));
         guard = margin / rmax;
     }
+    // The CSG shortcut (csg_shortcut) reads the inputs at the output's voxels: only where
+    // the output is the input's own axis-aligned index space.
+    Shortcut sc;
+    {
+        bool same = true;
+        for (int r = 0; r < 3; ++r) {
+            for (int c = 0; c < 3; ++c) same = same && std::fabs(pb.Lm[r * 3 + c] - (r == c ? 1.0 : 0.0)) < 1e-12;
+            same = same && std::fabs(pb.bm[r]) < 1e-9;
+        }
+        if (shortcut && pb.diagonal && same) {
+            sc.on = true;
+            sc.F = F;
+            sc.role[0] = op == 1 ? -1.0 : 1.0;
+            sc.role[1] = op == 2 ? 1.0 : -1.0;
+            sc.bg[0] = std::fabs(bga) * (1.0 - 1e-6);
+            sc.bg[1] = std::fabs(bgb) * (1.0 - 1e-6);
+            sc.bg_hi[0] = std::fabs(bga) * (1.0 + 1e-6);
+            sc.bg_hi[1] = std::fabs(bgb) * (1.0 + 1e-6);
+            double g2 = INF;
+            for (int a = 0; a < 3; ++a) {
+                sc.Gi[a] = 1.0 / pb.M.G[a * 4];
+                g2 = std::min(g2, pb.M.G[a * 4]);
+            }
+            const double hmin = std::sqrt(g2);
+            sc.tau = 0.01 * hmin;
+            sc.margin = hmin;
+            sc.level = nfields == 1 ? level : 0.0;
+        }
+    }
 
     std::vector<Cell> cells;
     Band band;
@@ -876,6 +1139,16 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                     for (int b = 0; b < 9; ++b)
                         for (int d = 0; d < 9; ++d) {
                             if (!owned[a > 0][b > 0][d > 0]) continue;
+                            {
+                                // (most cells: field f does not cross; say so before the rest)
+                                bool neg = false, pos = false;
+                                for (int q = 0; q < 8; ++q) {
+                                    const double v = box[f][a + (q >> 2 & 1)][b + (q >> 1 & 1)][d + (q & 1)];
+                                    neg = neg || v < 0.0;
+                                    pos = pos || !(v < 0.0);
+                                }
+                                if (!(neg && pos)) continue;
+                            }
                             Cell c;
                             c.cross = 0;
                             for (int ff = 0; ff < nfields; ++ff) {
@@ -893,6 +1166,22 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                                 if (neg && zeros) c.cross |= (uint8_t)(4 << ff);
                             }
                             if (!(c.cross & (1 << f))) continue;
+                            // A cell where one field crosses and the other lies strictly on
+                            // the wrong side at all eight corners (inside b, for a union) holds
+                            // no point of the result's zero set: the other field's polynomial
+                            // takes its extremes at the corners, so every candidate there fails
+                            // the side test (and the seam needs it to vanish). Dropping such
+                            // cells changes no result; it spares the seeds around the buried
+                            // parts of each surface. (The margin is twice the side test's.)
+                            if (nfields == 2 && (c.cross & 3) != 3) {
+                                const int k = (c.cross & 1) ? 0 : 1, j = 1 - k;
+                                const float *w = c.v[j];
+                                double worst = -INF;
+                                for (int q = 0; q < 8; ++q) worst = std::max(worst, pb.sig[k] * (double)w[q]);
+                                const double scale_j = std::fabs((double)w[4] - w[0]) + std::fabs((double)w[2] - w[0]) +
+                                                  std::fabs((double)w[1] - w[0]) + 1e-300;
+                                if (worst < 0.0 && worst < -2e-12 * scale_j) continue;
+                            }
                             int64_t i = ox - 1 + a, j = oy - 1 + b, k = oz - 1 + d;
                             c.key = pack_key(i, j, k);
                             c.o[0] = (int32_t)i;
@@ -920,7 +1209,83 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
     if (ncells > 0) {
         nb::gil_scoped_release release;
         const int nthreads = omp_get_max_threads();
-        // 2. seeds: every output voxel within `margin` output voxels of a crossing cell's box.
+        std::vector<std::pair<int32_t, int32_t>> front;  // (block, offset)
+        if (sc.on) {
+            // 1b. the CSG shortcut over every voxel of the inputs' leaves at once (the band
+            //     lies in them: a voxel within the half-width of the result is within it of
+            //     one input's surface), a block per task; what it settles needs no seed and
+            //     no growth, and its kept voxels next to unsettled ones start the growth.
+            std::vector<int64_t> bk(F[0].keys, F[0].keys + F[0].n_leaves);
+            if (nfields == 2) bk.insert(bk.end(), F[1].keys, F[1].keys + F[1].n_leaves);
+            std::sort(bk.begin(), bk.end());
+            bk.erase(std::unique(bk.begin(), bk.end()), bk.end());
+            band.blocks.reserve(bk.size() + bk.size() / 4 + 64);
+            std::vector<int32_t> ids(bk.size());
+            for (size_t q = 0; q < bk.size(); ++q) ids[q] = band.get(unpack(bk[q], 0), unpack(bk[q], 1), unpack(bk[q], 2), true);
+            const int64_t nbk = (int64_t)bk.size();
+#pragma omp parallel for schedule(dynamic, 4)
+            for (int64_t q = 0; q < nbk; ++q) {
+                const int64_t bx = unpack(bk[q], 0), by = unpack(bk[q], 1), bz = unpack(bk[q], 2);
+                Around G[2];
+                G[0].reset(&F[0], bx, by, bz);
+                G[1].reset(&F[1], bx, by, bz);
+                Block &B = band.blocks[ids[q]];
+                for (int off = 0; off < 512; ++off) {
+                    Result r;
+                    if (!csg_shortcut(pb, sc, G, bx * 8 + (off >> 6), by * 8 + ((off >> 3) & 7), bz * 8 + (off & 7), r))
+                        continue;
+                    band.store(ids[q], off, r, cells);
+                    B.st[off] = B.d[off] < cutoff ? KEPT : FAR;
+                }
+            }
+            // (a block with no unsettled voxel in it or around it starts nothing)
+            std::vector<uint8_t> open_blk(band.blocks.size(), 0);
+            bool closed_outside = cutoff <= (nfields == 1 ? sc.bg[0] - std::fabs(sc.level) : std::min(sc.bg[0], sc.bg[1]));
+            for (int f = 0; f < nfields; ++f) {
+                // (tiles are +-background in a level set; any other value voids the argument)
+                const View &g = F[f];
+                for (int64_t t = 0; t < g.n1; ++t) closed_outside = closed_outside && std::fabs(g.t1v[t]) >= sc.bg[f];
+                for (int64_t t = 0; t < g.n2; ++t) closed_outside = closed_outside && std::fabs(g.t2v[t]) >= sc.bg[f];
+                for (int64_t t = 0; t < g.n3; ++t) closed_outside = closed_outside && std::fabs(g.t3v[t]) >= sc.bg[f];
+                closed_outside = closed_outside && std::fabs(g.background) >= sc.bg[f];
+            }
+#pragma omp parallel for schedule(static)
+            for (int64_t q = 0; q < nbk; ++q) {
+                const Block &B = band.blocks[ids[q]];
+                open_blk[ids[q]] = std::find(B.st, B.st + 512, (uint8_t)UNKNOWN) != B.st + 512;
+            }
+            per_thread.assign(nthreads, {});
+#pragma omp parallel for schedule(dynamic, 8)
+            for (int64_t q = 0; q < nbk; ++q) {
+                auto &out = per_thread[omp_get_thread_num()];
+                const int32_t b = ids[q];
+                const Block &B = band.blocks[b];
+                // Beyond both inputs' leaves both fields are clamped, so there the shortcut's
+                // lower bound is a background: at least the cut-off when that is no wider than
+                // the inputs' bands, and then nothing grows into a block that is not here.
+                bool near_open = false;
+                for (int t = 0; t < 27 && !near_open; ++t)
+                    near_open = B.nb[t] < 0 ? !closed_outside : open_blk[B.nb[t]] != 0;
+                if (!near_open) continue;
+                const int64_t bx = unpack(bk[q], 0), by = unpack(bk[q], 1), bz = unpack(bk[q], 2);
+                for (int off = 0; off < 512; ++off) {
+                    if (B.st[off] != KEPT) continue;
+                    const int64_t i = bx * 8 + (off >> 6), j = by * 8 + ((off >> 3) & 7), k = bz * 8 + (off & 7);
+                    bool open = false;
+                    for (int t = 0; t < 27 && !open; ++t) {
+                        if (t == 13) continue;
+                        const int64_t ni = i + t / 9 - 1, nj = j + (t / 3) % 3 - 1, nk = k + t % 3 - 1;
+                        const int32_t nbi = band.near(b, i, j, k, ni, nj, nk);
+                        open = nbi < 0 ? !closed_outside : band.blocks[nbi].st[leaf_offset(ni, nj, nk)] == UNKNOWN;
+                    }
+                    if (open) out.emplace_back((int64_t)b, off);
+                }
+            }
+            for (auto &v : per_thread)
+                for (auto &e : v) front.emplace_back((int32_t)e.first, e.second);
+        }
+        // 2. seeds: every output voxel within `margin` output voxels of a crossing cell's box
+        //    (and not settled above).
         per_thread.assign(nthreads, {});
 #pragma omp parallel for schedule(dynamic, 64)
         for (int64_t ci = 0; ci < ncells; ++ci) {
@@ -942,7 +1307,13 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             int64_t c0 = (int64_t)std::ceil(lo[2] - margin), c1 = (int64_t)std::floor(hi[2] + margin);
             for (int64_t i = a0; i <= a1; ++i)
                 for (int64_t j = b0; j <= b1; ++j)
-                    for (int64_t k = c0; k <= c1; ++k) out.emplace_back(pack_key(i, j, k), (int32_t)ci);
+                    for (int64_t k = c0; k <= c1; ++k) {
+                        if (sc.on) {
+                            const int32_t b = band.find(i >> 3, j >> 3, k >> 3);
+                            if (b >= 0 && band.blocks[b].st[leaf_offset(i, j, k)] != UNKNOWN) continue;
+                        }
+                        out.emplace_back(pack_key(i, j, k), (int32_t)ci);
+                    }
         }
         std::vector<std::pair<int64_t, int32_t>> pairs;
         {
@@ -969,6 +1340,13 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             // Only a seed within the guard is kept, so no cell needs solving that cannot
             // come nearer (the bounds prune those, and nothing farther is recorded).
             Result best;
+            if (sc.on) {
+                Result r;
+                if (csg_shortcut(pb, sc, unpack(key, 0), unpack(key, 1), unpack(key, 2), r)) {
+                    seed[g] = r;
+                    continue;
+                }
+            }
             best.d2 = guard * guard;
             // Nearest cells first (by the lower bound where there is one), so the pruning
             // bites: the cell of the closest point usually comes first.
@@ -999,7 +1377,6 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             seed[g] = best;
         }
         // 3. keep the exact seeds.
-        std::vector<std::pair<int32_t, int32_t>> front;  // (block, offset)
         for (int64_t g = 0; g < nseed; ++g) {
             const Result &r = seed[g];
             int64_t key = pairs[starts[g]].first;
@@ -1024,9 +1401,12 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             int64_t key = band.keys[bi];
             int64_t i = unpack(key, 0) * 8 + (off >> 6), j = unpack(key, 1) * 8 + ((off >> 3) & 7),
                     k = unpack(key, 2) * 8 + (off & 7);
+            if (!only_if_better && sc.on && csg_shortcut(pb, sc, i, j, k, best)) return true;
+            // (what the shortcut set is exact: no repair sweep revisits it)
+            if (only_if_better && band.blocks[bi].exact[off]) return false;
             double u[3];
             pb.to_input(i, j, k, u);
-            int32_t sc[27];
+            int32_t scell[27];
             float ss[27][3];
             double sp[27][3];  // the points, input index space
             double sd[27];
@@ -1064,7 +1444,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 }
                 if (!better) return false;
                 if (has) {
-                    sc[0] = self.cell[off];
+                    scell[0] = self.cell[off];
                     su[0] = self.surf[off];
                     for (int a = 0; a < 3; ++a) {
                         ss[0][a] = self.s[off][a];
@@ -1083,10 +1463,10 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 const Block &B = band.blocks[b];
                 if (!(B.st[no] == KEPT || B.st[no] == FAR) || B.cell[no] < 0) continue;
                 int32_t ci = B.cell[no];
-                if (std::find(sc, sc + ns, ci) != sc + ns) continue;
+                if (std::find(scell, scell + ns, ci) != scell + ns) continue;
                 for (int a = 0; a < 3; ++a) sp[ns][a] = B.co[no][a] + (double)B.s[no][a];
                 sd[ns] = pb.M.dist2(sp[ns], u);
-                sc[ns] = ci;
+                scell[ns] = ci;
                 su[ns] = B.surf[no];
                 for (int a = 0; a < 3; ++a) ss[ns][a] = B.s[no][a];
                 ++ns;
@@ -1095,7 +1475,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             for (int a = 1; a < ns; ++a)
                 for (int b2 = a; b2 > 0 && sd[b2] < sd[b2 - 1]; --b2) {
                     std::swap(sd[b2], sd[b2 - 1]);
-                    std::swap(sc[b2], sc[b2 - 1]);
+                    std::swap(scell[b2], scell[b2 - 1]);
                     std::swap(su[b2], su[b2 - 1]);
                     for (int t = 0; t < 3; ++t) {
                         std::swap(ss[b2][t], ss[b2 - 1][t]);
@@ -1117,7 +1497,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 }
                 if (near) continue;
                 if (nk != a) {
-                    sc[nk] = sc[a];
+                    scell[nk] = scell[a];
                     su[nk] = su[a];
                     sd[nk] = sd[a];
                     for (int t = 0; t < 3; ++t) {
@@ -1127,7 +1507,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 }
                 ++nk;
             }
-            walk(pb, sc, ss, nk, u, best);
+            walk(pb, scell, ss, nk, u, best);
             return !only_if_better || std::sqrt(best.d2) < own - tol;
         };
         std::vector<std::pair<int32_t, int32_t>> touched;
@@ -1179,7 +1559,8 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         if (sweep == 0) {
             for (size_t b = 0; b < band.blocks.size(); ++b)
                 for (int q = 0; q < 512; ++q)
-                    if (band.blocks[b].st[q] == KEPT || band.blocks[b].st[q] == FAR) pending.emplace_back((int32_t)b, q);
+                    if ((band.blocks[b].st[q] == KEPT || band.blocks[b].st[q] == FAR) && !band.blocks[b].exact[q])
+                        pending.emplace_back((int32_t)b, q);
         } else {
             // Later sweeps look only around what the last one changed (and what grew).
             constexpr uint8_t QUEUED = 0x80;
@@ -1319,5 +1700,5 @@ NB_MODULE(_native, m) {
     m.doc() = "Compiled kernels of distmap.levelset: exact re-distancing to trilinear zero sets.";
     m.def("redistance", &distmap::levelset::redistance, "ka"_a, "va"_a, "a1k"_a, "a1v"_a, "a2k"_a, "a2v"_a,
           "a3k"_a, "a3v"_a, "bga"_a, "kb"_a, "vb"_a, "b1k"_a, "b1v"_a, "b2k"_a, "b2v"_a, "b3k"_a, "b3v"_a,
-          "bgb"_a, "op"_a, "level"_a, "Ain"_a, "tin"_a, "Aout"_a, "tout"_a, "cutoff"_a, "margin"_a);
+          "bgb"_a, "op"_a, "level"_a, "Ain"_a, "tin"_a, "Aout"_a, "tout"_a, "cutoff"_a, "margin"_a, "shortcut"_a);
 }
