@@ -179,7 +179,7 @@ def cap_winding_bounds(centres, half, ball_centre, ball_radius, area):
     return _native.cap_winding_bounds(centres, half, ball_centre, ball_radius, area)
 
 
-def cap_classes(block_origins, blocks, dist, tris, start, ball_centre, ball_radius, area, lo, hi):
+def cap_classes(block_origins, blocks, dist, tris, start, ball_centre, ball_radius, area, lo, hi, *, exact=False):
     """Where the winding number of hole caps may exceed ``lo`` and reach ``hi``, per voxel.
 
     Interval arithmetic from the centre of a ball that misses every cap: ``w`` there
@@ -190,6 +190,18 @@ def cap_classes(block_origins, blocks, dist, tris, start, ball_centre, ball_radi
     (``hi``) matters. Per block, caps whose ball bound (:func:`cap_winding_bounds`) is
     below 1e-4 enter as that bound, and caps whose own interval over the block is
     narrower than 0.01 as that interval; only the others are summed in smaller boxes.
+
+    The sums that decide each box and voxel are first taken four triangles (or edges)
+    at a time (AVX2, where the CPU has it): the solid angles with a rational arctangent
+    (Cephes, Moshier 1989) instead of the C library's, every term's ``det`` and ``den``
+    being the scalar ones bit for bit, and the boxes' Biot-Savart radii with the scalar
+    operations per edge in another summation order. Each fast sum is within a proven
+    bound of the scalar one (``fast_sum_gap``, ``fast_radius`` in
+    ``_cpp_mesh/winding.cpp``); every comparison is monotone in the sums, so it is made
+    at the corners of their intervals, and only where the corners disagree are the
+    scalar sums taken. Whether a box meets a cap is tested exactly, only for the
+    triangles whose distance lower bound (plane and edge half-spaces) does not clear
+    it. The output is the scalar code's, bit for bit (``exact=True`` runs only that).
 
     Parameters
     ----------
@@ -205,10 +217,13 @@ def cap_classes(block_origins, blocks, dist, tris, start, ball_centre, ball_radi
     ball_centre : (L, 3) float64
     ball_radius, area : (L,) float64
     lo, hi : float
+    exact : bool
+        Only the scalar sums (the reference the fast path is proven equal to).
 
     Returns
     -------
     (B, 512) uint8
         Bit 0: ``|w|`` may exceed ``lo`` (band voxels only); bit 1: ``|w|`` may reach ``hi``.
     """
-    return _native.cap_classes(block_origins, blocks, dist, tris, start, ball_centre, ball_radius, area, lo, hi)
+    return _native.cap_classes(block_origins, blocks, dist, tris, start, ball_centre, ball_radius, area, lo, hi,
+                               exact)

@@ -951,6 +951,49 @@ def test_cap_classes_are_conservative_and_sharp_against_exact_winding_numbers():
     assert ((got & 1) > 0)[band].sum() < 1.5 * ((w > lo - 0.02) & band).sum()
 
 
+def _cap_case(tris, start, ball, radius, area, margin=16):
+    lo_c = np.floor(tris.reshape(-1, 3).min(0) / 8).astype(np.int64) * 8 - margin
+    hi_c = np.ceil(tris.reshape(-1, 3).max(0) / 8).astype(np.int64) * 8 + margin
+    axes = [np.arange(lo_c[a], hi_c[a], 8) for a in range(3)]
+    origins = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    dist = np.where(np.random.default_rng(9).random((len(origins), 512)) < 0.5, 1.0, np.inf)
+    return (origins, np.arange(len(origins), dtype=np.int64), dist, tris, start, ball, radius, area)
+
+
+def _flat_cap(n=64, radius=37.0, centre=(40.0, 41.0, 24.0)):
+    """One fan cap over a wavy loop in the plane z = 24: voxel centres lie on it, and
+    on spokes and rim edges, where the solid angles are ill-conditioned or jump."""
+    t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    r = radius * (1 + 0.2 * np.sin(5 * t))
+    rim = np.stack([centre[0] + r * np.cos(t), centre[1] + r * np.sin(t), np.full(n, centre[2])], 1)
+    rim[::8, :2] = np.round(rim[::8, :2])  # some rim vertices on voxel centres
+    c = np.asarray(centre, float)
+    tris = np.ascontiguousarray(np.concatenate([rim, np.roll(rim, -1, 0), np.repeat(c[None], n, 0)], 1))
+    area = 0.5 * np.linalg.norm(np.cross(tris[:, 3:6] - tris[:, :3], tris[:, 6:] - tris[:, :3]), axis=1).sum()
+    return tris, np.array([0, n], np.int64), c[None], np.array([np.linalg.norm(rim - c, axis=1).max()]), np.array([area])
+
+
+@pytest.mark.parametrize("case", ["wavy", "wavy-small", "flat", "flat-tilted"])
+def test_cap_classes_fast_path_equals_the_scalar_sums_bit_for_bit(case):
+    """The AVX2 sums decide only where the scalar ones provably decide the same: both
+    thresholds of the classes of a flat cap whose plane holds voxel centres (|w| = 1/2
+    on the cap, the rule for points on it), and of curved caps, at two scales."""
+    if case.startswith("wavy"):
+        parts = _wavy_caps(radius=8.0 if case == "wavy-small" else 20.0)
+    else:
+        parts = _flat_cap()
+        if case == "flat-tilted":
+            tris = parts[0].reshape(-1, 3, 3).copy()
+            tris[..., 2] += 0.25 * (tris[..., 0] - 40.0)  # a plane through voxel centres x = 40 + 4 k
+            parts = (np.ascontiguousarray(tris.reshape(-1, 9)),) + parts[1:]
+    args = _cap_case(*parts)
+    for lo, hi in ((0.25, 0.5), (0.4999, 0.5), (0.45, 0.499)):
+        want = kw.cap_classes(*args, lo, hi, exact=True)
+        got = kw.cap_classes(*args, lo, hi)
+        assert len(np.unique(want)) >= 2 or lo > 0.25
+        assert np.array_equal(got, want)
+
+
 def test_open_edges_see_triangles_within_the_segment_tolerance():
     """A pair whose segment passes within SEGMENT_TOL of a triangle, outside the triangle's
     own box, is closed as the exact test says: the boxes open_edges uses to skip that

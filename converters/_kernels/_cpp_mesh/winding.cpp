@@ -4,6 +4,10 @@
 // See converters/_kernels/winding.py.
 #include <nanobind/stl/tuple.h>
 
+#include <immintrin.h>
+
+#include <vector>
+
 #include "common.h"
 #include "geometry.h"
 
@@ -392,9 +396,384 @@ static inline Interval cap_interval(double cx, double cy, double cz, double half
     return {w * INV_4PI, grad * half};
 }
 
+
+// -- cap_classes' fast path: the same decisions, from sums that are provably close enough --
+//
+// cap_classes compares sums of solid angles (S, radians) of the near caps' triangles with
+// its thresholds. The fast path computes every term's det and den with the very same
+// operations (no FMA, same order: bit for bit the scalar ones), 4 triangles at a time, and
+// only replaces the C library's atan2 by Cephes' rational atan (Moshier, Methods and
+// Programs for Mathematical Functions, 1989; about 2e-16 relative on the reduced range).
+// So each term differs from the scalar one by at most 2 * ATAN2_GAP, and the sum by at
+// most n * 2 * ATAN2_GAP plus the rounding of the two summation orders (gamma_n times the
+// sum of |terms| each, Higham, Accuracy and Stability of Numerical Algorithms, 2002, 4.2).
+// Every comparison cap_classes makes is monotone in S, so it is evaluated at both ends of
+// S_fast +- that bound (with the same rounded operations as the scalar code: rounding is
+// monotone too); where the two ends agree, the scalar code would have decided the same,
+// and only where they differ is the exact sum taken, in the scalar code's order.
+
+//: Bound on |atan2_fast(y, x) - atan2(y, x)| (C library), radians: both are within a few
+//: units in the last place of pi (about 1e-15), so 1e-13 leaves a factor of 100.
+constexpr double ATAN2_GAP = 1e-13;
+
+// Cap triangles as structure of arrays (ax ay az bx by bz cx cy cz), each cap padded to a
+// multiple of 4 with triangles at the origin, whose solid angle is exactly 0 from anywhere
+// (det = 0, den >= 0: atan2(0, +x) = 0, and the scalar rule's 0 at den = 0).
+struct CapSoA {
+    std::vector<double> c[9];
+    // Distance lower bound: unit normal and offset of the plane, then of the three edges'
+    // outward half-spaces (normal n x e, in the plane) at 4 j .. 4 j + 3.
+    std::vector<double> lb[16];
+    std::vector<int64_t> ps;  // padded start of cap k
+    double margin = 0.0;      // what the lower bound may exceed the true distance by
+};
+
+static CapSoA cap_soa(const double *T, const int64_t *ST, int64_t n_caps) {
+    CapSoA s;
+    s.ps.resize(size_t(n_caps + 1));
+    int64_t n = 0;
+    for (int64_t k = 0; k < n_caps; ++k) {
+        s.ps[size_t(k)] = n;
+        n += (ST[k + 1] - ST[k] + 3) / 4 * 4;
+    }
+    s.ps[size_t(n_caps)] = n;
+    for (auto &v : s.c) v.assign(size_t(n), 0.0);
+    for (auto &v : s.lb) v.assign(size_t(n), 0.0);
+    double scale = 1.0;
+    for (int64_t k = 0; k < n_caps; ++k)
+        for (int64_t t = ST[k]; t < ST[k + 1]; ++t) {
+            size_t q = size_t(s.ps[size_t(k)] + t - ST[k]);
+            const double *tr = T + 9 * t;
+            for (int j = 0; j < 9; ++j) {
+                s.c[j][q] = tr[j];
+                scale = pmax(scale, std::abs(tr[j]));
+            }
+            double e1[3] = {tr[3] - tr[0], tr[4] - tr[1], tr[5] - tr[2]};
+            double e2[3] = {tr[6] - tr[0], tr[7] - tr[1], tr[8] - tr[2]};
+            double nv[3] = {e1[1] * e2[2] - e1[2] * e2[1], e1[2] * e2[0] - e1[0] * e2[2], e1[0] * e2[1] - e1[1] * e2[0]};
+            double nl = std::sqrt(nv[0] * nv[0] + nv[1] * nv[1] + nv[2] * nv[2]);
+            double l1 = std::sqrt(e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2]);
+            double l2 = std::sqrt(e2[0] * e2[0] + e2[1] * e2[1] + e2[2] * e2[2]);
+            // Nearly degenerate triangles (normal direction ill-conditioned) keep a bound
+            // of 0: always tested exactly.
+            if (!(nl > 1e-6 * l1 * l2)) continue;
+            double nn[3] = {nv[0] / nl, nv[1] / nl, nv[2] / nl};
+            for (int j = 0; j < 3; ++j) s.lb[j][q] = nn[j];
+            s.lb[3][q] = nn[0] * tr[0] + nn[1] * tr[1] + nn[2] * tr[2];
+            for (int e = 0; e < 3; ++e) {
+                const double *p0 = tr + 3 * e, *p1 = tr + 3 * ((e + 1) % 3), *p2 = tr + 3 * ((e + 2) % 3);
+                double d[3] = {p1[0] - p0[0], p1[1] - p0[1], p1[2] - p0[2]};
+                double m[3] = {d[1] * nn[2] - d[2] * nn[1], d[2] * nn[0] - d[0] * nn[2], d[0] * nn[1] - d[1] * nn[0]};
+                double ml = std::sqrt(m[0] * m[0] + m[1] * m[1] + m[2] * m[2]);
+                if (!(ml > 0.0)) continue;
+                for (int j = 0; j < 3; ++j) m[j] /= ml;
+                double off = m[0] * p0[0] + m[1] * p0[1] + m[2] * p0[2];
+                if (m[0] * p2[0] + m[1] * p2[1] + m[2] * p2[2] > off)  // outward: away from the third corner
+                    for (int j = 0; j < 3; ++j) m[j] = -m[j], off = -off;
+                for (int j = 0; j < 3; ++j) s.lb[4 + 4 * e + j][q] = m[j];
+                s.lb[7 + 4 * e][q] = off;
+            }
+        }
+    // Padding lanes: a plane 1e300 away.
+    for (int64_t k = 0; k < n_caps; ++k)
+        for (int64_t q = s.ps[size_t(k)] + ST[k + 1] - ST[k]; q < s.ps[size_t(k + 1)]; ++q) s.lb[3][size_t(q)] = -1e300;
+    // Rounding of the unit normals and of the dot products with points up to ~scale away.
+    s.margin = 1e-6 + 1e-9 * scale;
+    return s;
+}
+
+static const bool HAVE_AVX2 = __builtin_cpu_supports("avx2");
+
+struct FastSum {
+    double s, abs;  // sum of the terms, sum of their |.|
+    int64_t n;      // terms (padding included: exact zeros)
+};
+
+// atan2(y, x) for 4 lanes (Cephes atan after reducing to min/max <= 1 and, above 0.66,
+// to (t - 1) / (t + 1)); lanes with y = 0 and x <= 0 give 0, as solid_angle's rule.
+__attribute__((target("avx2"))) static inline __m256d atan2_4(__m256d y, __m256d x) {
+    const __m256d sign = _mm256_set1_pd(-0.0);
+    __m256d ay = _mm256_andnot_pd(sign, y), ax = _mm256_andnot_pd(sign, x);
+    __m256d mn = _mm256_min_pd(ay, ax), mx = _mm256_max_pd(ay, ax);
+    __m256d big = _mm256_cmp_pd(mn, _mm256_mul_pd(_mm256_set1_pd(0.66), mx), _CMP_GT_OQ);
+    __m256d num = _mm256_blendv_pd(mn, _mm256_sub_pd(mn, mx), big);
+    __m256d den = _mm256_blendv_pd(mx, _mm256_add_pd(mn, mx), big);
+    __m256d u = _mm256_div_pd(num, den);
+    __m256d z = _mm256_mul_pd(u, u);
+    __m256d p = _mm256_set1_pd(-8.750608600031904122785e-1);
+    p = _mm256_add_pd(_mm256_mul_pd(p, z), _mm256_set1_pd(-1.615753718733365076637e1));
+    p = _mm256_add_pd(_mm256_mul_pd(p, z), _mm256_set1_pd(-7.500855792314704667340e1));
+    p = _mm256_add_pd(_mm256_mul_pd(p, z), _mm256_set1_pd(-1.228866684490136173410e2));
+    p = _mm256_add_pd(_mm256_mul_pd(p, z), _mm256_set1_pd(-6.485021904942025371773e1));
+    __m256d q = _mm256_add_pd(z, _mm256_set1_pd(2.485846490142306297962e1));
+    q = _mm256_add_pd(_mm256_mul_pd(q, z), _mm256_set1_pd(1.650270098316988542046e2));
+    q = _mm256_add_pd(_mm256_mul_pd(q, z), _mm256_set1_pd(4.328810604912902668951e2));
+    q = _mm256_add_pd(_mm256_mul_pd(q, z), _mm256_set1_pd(4.853903996359136964868e2));
+    q = _mm256_add_pd(_mm256_mul_pd(q, z), _mm256_set1_pd(1.945506571482613964425e2));
+    __m256d r = _mm256_add_pd(_mm256_mul_pd(u, _mm256_div_pd(_mm256_mul_pd(z, p), q)), u);
+    r = _mm256_blendv_pd(r, _mm256_add_pd(r, _mm256_set1_pd(0.25 * PI)), big);
+    r = _mm256_blendv_pd(r, _mm256_sub_pd(_mm256_set1_pd(0.5 * PI), r), _mm256_cmp_pd(ay, ax, _CMP_GT_OQ));
+    r = _mm256_blendv_pd(r, _mm256_sub_pd(_mm256_set1_pd(PI), r), _mm256_cmp_pd(x, _mm256_setzero_pd(), _CMP_LT_OQ));
+    r = _mm256_or_pd(r, _mm256_and_pd(sign, y));  // r >= 0 here: take y's sign
+    __m256d zero = _mm256_and_pd(_mm256_cmp_pd(y, _mm256_setzero_pd(), _CMP_EQ_OQ),
+                                 _mm256_cmp_pd(x, _mm256_setzero_pd(), _CMP_LE_OQ));
+    return _mm256_andnot_pd(zero, r);
+}
+
+// Sum of solid angles (radians) of the padded triangles q0..q1 seen from (px, py, pz):
+// det and den exactly as solid_angle computes them.
+__attribute__((target("avx2"))) static void solid_sum_4(double px, double py, double pz, const CapSoA &s, int64_t q0,
+                                                        int64_t q1, __m256d &acc, __m256d &aabs) {
+    const __m256d qx = _mm256_set1_pd(px), qy = _mm256_set1_pd(py), qz = _mm256_set1_pd(pz);
+    const __m256d sign = _mm256_set1_pd(-0.0), two = _mm256_set1_pd(2.0);
+    for (int64_t q = q0; q < q1; q += 4) {
+        __m256d ax = _mm256_sub_pd(_mm256_loadu_pd(&s.c[0][size_t(q)]), qx);
+        __m256d ay = _mm256_sub_pd(_mm256_loadu_pd(&s.c[1][size_t(q)]), qy);
+        __m256d az = _mm256_sub_pd(_mm256_loadu_pd(&s.c[2][size_t(q)]), qz);
+        __m256d bx = _mm256_sub_pd(_mm256_loadu_pd(&s.c[3][size_t(q)]), qx);
+        __m256d by = _mm256_sub_pd(_mm256_loadu_pd(&s.c[4][size_t(q)]), qy);
+        __m256d bz = _mm256_sub_pd(_mm256_loadu_pd(&s.c[5][size_t(q)]), qz);
+        __m256d cx = _mm256_sub_pd(_mm256_loadu_pd(&s.c[6][size_t(q)]), qx);
+        __m256d cy = _mm256_sub_pd(_mm256_loadu_pd(&s.c[7][size_t(q)]), qy);
+        __m256d cz = _mm256_sub_pd(_mm256_loadu_pd(&s.c[8][size_t(q)]), qz);
+#define DOT(a, b) _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(a##x, b##x), _mm256_mul_pd(a##y, b##y)), _mm256_mul_pd(a##z, b##z))
+        __m256d la = _mm256_sqrt_pd(DOT(a, a)), lb = _mm256_sqrt_pd(DOT(b, b)), lc = _mm256_sqrt_pd(DOT(c, c));
+        // ax * (by * cz - bz * cy) - ay * (bx * cz - bz * cx) + az * (bx * cy - by * cx)
+        __m256d det = _mm256_add_pd(
+            _mm256_sub_pd(_mm256_mul_pd(ax, _mm256_sub_pd(_mm256_mul_pd(by, cz), _mm256_mul_pd(bz, cy))),
+                          _mm256_mul_pd(ay, _mm256_sub_pd(_mm256_mul_pd(bx, cz), _mm256_mul_pd(bz, cx)))),
+            _mm256_mul_pd(az, _mm256_sub_pd(_mm256_mul_pd(bx, cy), _mm256_mul_pd(by, cx))));
+        // la * lb * lc + (a.b) * lc + (a.c) * lb + (b.c) * la
+        __m256d den = _mm256_add_pd(
+            _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_mul_pd(la, lb), lc), _mm256_mul_pd(DOT(a, b), lc)),
+                          _mm256_mul_pd(DOT(a, c), lb)),
+            _mm256_mul_pd(DOT(b, c), la));
+#undef DOT
+        __m256d t = _mm256_mul_pd(two, atan2_4(det, den));
+        acc = _mm256_add_pd(acc, t);
+        aabs = _mm256_add_pd(aabs, _mm256_andnot_pd(sign, t));
+    }
+}
+
+__attribute__((target("avx2"))) static FastSum fast_solid_sum(double px, double py, double pz, const CapSoA &s,
+                                                              const int64_t *near, int64_t nn) {
+    __m256d acc = _mm256_setzero_pd(), aabs = _mm256_setzero_pd();
+    int64_t n = 0;
+    for (int64_t i = 0; i < nn; ++i) {
+        int64_t k = near[i];
+        solid_sum_4(px, py, pz, s, s.ps[size_t(k)], s.ps[size_t(k + 1)], acc, aabs);
+        n += s.ps[size_t(k + 1)] - s.ps[size_t(k)];
+    }
+    alignas(32) double a[4], b[4];
+    _mm256_store_pd(a, acc);
+    _mm256_store_pd(b, aabs);
+    return {(a[0] + a[1]) + (a[2] + a[3]), (b[0] + b[1]) + (b[2] + b[3]), n};
+}
+
+// Whether the ball (c, half) meets a near cap (closest_point_triangle's d2 <= half^2 for
+// one of its triangles), as cap_interval decides it: the exact test only for triangles whose
+// distance lower bound (plane and edge half-spaces, the triangle's convex hull: each at most
+// the true distance, up to soa.margin) does not already clear the ball.
+__attribute__((target("avx2"))) static bool fast_meets(double px, double py, double pz, double half,
+                                                       const CapSoA &s, const double *T, const int64_t *ST,
+                                                       const int64_t *near, int64_t nn) {
+    const __m256d qx = _mm256_set1_pd(px), qy = _mm256_set1_pd(py), qz = _mm256_set1_pd(pz);
+    const __m256d clear = _mm256_set1_pd(half + s.margin), sign = _mm256_set1_pd(-0.0);
+    double h2 = half * half;
+    for (int64_t i = 0; i < nn; ++i) {
+        int64_t k = near[i];
+        for (int64_t q = s.ps[size_t(k)]; q < s.ps[size_t(k + 1)]; q += 4) {
+#define PLANE(j)                                                                                                   \
+    _mm256_sub_pd(_mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_loadu_pd(&s.lb[j][size_t(q)]), qx),            \
+                                              _mm256_mul_pd(_mm256_loadu_pd(&s.lb[j + 1][size_t(q)]), qy)),       \
+                                _mm256_mul_pd(_mm256_loadu_pd(&s.lb[j + 2][size_t(q)]), qz)),                     \
+                  _mm256_loadu_pd(&s.lb[j + 3][size_t(q)]))
+            __m256d d = _mm256_andnot_pd(sign, PLANE(0));
+            d = _mm256_max_pd(d, PLANE(4));
+            d = _mm256_max_pd(d, PLANE(8));
+            d = _mm256_max_pd(d, PLANE(12));
+#undef PLANE
+            int m = _mm256_movemask_pd(_mm256_cmp_pd(d, clear, _CMP_GT_OQ));
+            if (m == 15) continue;
+            for (int l = 0; l < 4; ++l) {
+                int64_t t = ST[k] + (q - s.ps[size_t(k)]) + l;
+                if ((m >> l) & 1 || t >= ST[k + 1]) continue;
+                if (closest_point_triangle(px, py, pz, T + 9 * t).d2 <= h2) return true;
+            }
+        }
+    }
+    return false;
+}
+
+// edge_field over cap k's boundary edges (corners 0 and 1), 4 at a time with the same
+// operations per edge; sums in 4 lanes, with the sums of |terms| that bound the reordering.
+struct FastEdge {
+    double f[3], fabs[3], curv;
+    int64_t n;
+    bool close;
+};
+
+__attribute__((target("avx2"))) static FastEdge fast_edge_field(double px, double py, double pz, double half,
+                                                                const CapSoA &s, int64_t q0, int64_t q1) {
+    const __m256d cx = _mm256_set1_pd(px), cy = _mm256_set1_pd(py), cz = _mm256_set1_pd(pz);
+    const __m256d zero = _mm256_setzero_pd(), one = _mm256_set1_pd(1.0), three = _mm256_set1_pd(3.0);
+    const __m256d vhalf = _mm256_set1_pd(half), sign = _mm256_set1_pd(-0.0);
+    __m256d fx = zero, fy = zero, fz = zero, ax_ = zero, ay_ = zero, az_ = zero, cv = zero;
+    int closem = 0;
+    for (int64_t q = q0; q < q1; q += 4) {
+        __m256d ax = _mm256_sub_pd(_mm256_loadu_pd(&s.c[0][size_t(q)]), cx);
+        __m256d ay = _mm256_sub_pd(_mm256_loadu_pd(&s.c[1][size_t(q)]), cy);
+        __m256d az = _mm256_sub_pd(_mm256_loadu_pd(&s.c[2][size_t(q)]), cz);
+        __m256d bx = _mm256_sub_pd(_mm256_loadu_pd(&s.c[3][size_t(q)]), cx);
+        __m256d by = _mm256_sub_pd(_mm256_loadu_pd(&s.c[4][size_t(q)]), cy);
+        __m256d bz = _mm256_sub_pd(_mm256_loadu_pd(&s.c[5][size_t(q)]), cz);
+        __m256d ex = _mm256_sub_pd(bx, ax), ey = _mm256_sub_pd(by, ay), ez = _mm256_sub_pd(bz, az);
+#define DOT3(a, b) _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(a##x, b##x), _mm256_mul_pd(a##y, b##y)), _mm256_mul_pd(a##z, b##z))
+        __m256d el = _mm256_sqrt_pd(DOT3(e, e));
+        __m256d live = _mm256_cmp_pd(el, zero, _CMP_NEQ_UQ);  // el == 0: skipped
+        __m256d t = _mm256_div_pd(_mm256_xor_pd(sign, DOT3(a, e)), _mm256_mul_pd(el, el));
+        t = _mm256_blendv_pd(t, zero, _mm256_cmp_pd(zero, t, _CMP_GT_OQ));  // pmax(t, 0)
+        t = _mm256_blendv_pd(t, one, _mm256_cmp_pd(one, t, _CMP_LT_OQ));   // pmin(t, 1)
+        __m256d qx = _mm256_add_pd(ax, _mm256_mul_pd(t, ex)), qy = _mm256_add_pd(ay, _mm256_mul_pd(t, ey)),
+                qz = _mm256_add_pd(az, _mm256_mul_pd(t, ez));
+        __m256d d = _mm256_sub_pd(_mm256_sqrt_pd(DOT3(q, q)), vhalf);
+        closem |= _mm256_movemask_pd(_mm256_and_pd(live, _mm256_cmp_pd(d, one, _CMP_LT_OQ)));
+        __m256d c = _mm256_div_pd(_mm256_mul_pd(three, el), _mm256_mul_pd(_mm256_mul_pd(d, d), d));
+        cv = _mm256_add_pd(cv, _mm256_and_pd(live, c));
+        __m256d ux = _mm256_div_pd(ex, el), uy = _mm256_div_pd(ey, el), uz = _mm256_div_pd(ez, el);
+        __m256d kx = _mm256_sub_pd(_mm256_mul_pd(uy, az), _mm256_mul_pd(uz, ay));
+        __m256d ky = _mm256_sub_pd(_mm256_mul_pd(uz, ax), _mm256_mul_pd(ux, az));
+        __m256d kz = _mm256_sub_pd(_mm256_mul_pd(ux, ay), _mm256_mul_pd(uy, ax));
+        __m256d kk = DOT3(k, k);
+        __m256d use = _mm256_and_pd(live, _mm256_cmp_pd(kk, zero, _CMP_NEQ_UQ));
+        __m256d la = _mm256_sqrt_pd(DOT3(a, a)), lb = _mm256_sqrt_pd(DOT3(b, b));
+        __m256d f = _mm256_div_pd(_mm256_sub_pd(_mm256_div_pd(DOT3(u, b), lb), _mm256_div_pd(DOT3(u, a), la)), kk);
+#undef DOT3
+        __m256d tx = _mm256_and_pd(use, _mm256_mul_pd(f, kx)), ty = _mm256_and_pd(use, _mm256_mul_pd(f, ky)),
+                tz = _mm256_and_pd(use, _mm256_mul_pd(f, kz));
+        fx = _mm256_add_pd(fx, tx);
+        fy = _mm256_add_pd(fy, ty);
+        fz = _mm256_add_pd(fz, tz);
+        ax_ = _mm256_add_pd(ax_, _mm256_andnot_pd(sign, tx));
+        ay_ = _mm256_add_pd(ay_, _mm256_andnot_pd(sign, ty));
+        az_ = _mm256_add_pd(az_, _mm256_andnot_pd(sign, tz));
+    }
+    alignas(32) double v[7][4];
+    _mm256_store_pd(v[0], fx);
+    _mm256_store_pd(v[1], fy);
+    _mm256_store_pd(v[2], fz);
+    _mm256_store_pd(v[3], ax_);
+    _mm256_store_pd(v[4], ay_);
+    _mm256_store_pd(v[5], az_);
+    _mm256_store_pd(v[6], cv);
+    double h[7];
+    for (int i = 0; i < 7; ++i) h[i] = (v[i][0] + v[i][1]) + (v[i][2] + v[i][3]);
+    return {{h[0], h[1], h[2]}, {h[3], h[4], h[5]}, h[6], q1 - q0, closem != 0};
+}
+
+struct RRange {
+    double lo, hi;
+    bool inf;
+};
+
+// cap_interval's radius (grad * half) over the near caps, as an interval that holds the
+// scalar code's value: each sum within 2 gamma_n of its |terms| of the scalar one, and
+// every later operation monotone (evaluated at both ends); inf as cap_interval's.
+static RRange fast_radius(double px, double py, double pz, double half, const CapSoA &s, const double *T,
+                          const int64_t *ST, const int64_t *near, int64_t nn) {
+    double glo = 0.0, ghi = 0.0;
+    for (int64_t i = 0; i < nn; ++i) {
+        int64_t k = near[i];
+        FastEdge e = fast_edge_field(px, py, pz, half, s, s.ps[size_t(k)], s.ps[size_t(k + 1)]);
+        if (e.close) return {0.0, 0.0, true};
+        double n = double(e.n) + 4.0;
+        double g2 = 4.0 * n * 0x1p-53 / (1.0 - n * 0x1p-53);
+        double m[2][3];
+        for (int j = 0; j < 3; ++j) {
+            double a = std::abs(e.f[j]), gap = g2 * e.fabs[j] + 1e-300;
+            m[0][j] = pmax(a - gap, 0.0);
+            m[1][j] = a + gap;
+        }
+        double flo = std::sqrt(m[0][0] * m[0][0] + m[0][1] * m[0][1] + m[0][2] * m[0][2]);
+        double fhi = std::sqrt(m[1][0] * m[1][0] + m[1][1] * m[1][1] + m[1][2] * m[1][2]);
+        double cgap = g2 * e.curv + 1e-300;
+        glo += (flo + half * pmax(e.curv - cgap, 0.0)) * INV_4PI;
+        ghi += (fhi + half * (e.curv + cgap)) * INV_4PI;
+    }
+    (void)T;
+    (void)ST;
+    return {glo * half, ghi * half, false};
+}
+
+// Bound on |S_scalar - S_fast| (see above), inflated fourfold to cover the rounding of
+// S_fast +- it and of the bound itself.
+static inline double fast_sum_gap(const FastSum &f) {
+    double n = double(f.n) + 4.0;
+    double gamma = n * 0x1p-53 / (1.0 - n * 0x1p-53);
+    double spread = 2.0 * ATAN2_GAP * n;
+    return 4.0 * (spread + 2.0 * gamma * (f.abs + spread)) + 1e-300;
+}
+
+// The scalar code's u = S * INV_4PI + w0 (before |.|) at both ends of S_fast +- gap, and
+// the interval of |u| over them.
+struct WRange {
+    double lo, hi;
+};
+
+static inline WRange w_range(const FastSum &f, double w0) {
+    double g = fast_sum_gap(f);
+    double u0 = (f.s - g) * INV_4PI + w0, u1 = (f.s + g) * INV_4PI + w0;
+    if (u0 <= 0.0 && u1 >= 0.0) return {0.0, pmax(-u0, u1)};
+    return {pmin(std::abs(u0), std::abs(u1)), pmax(std::abs(u0), std::abs(u1))};
+}
+
+// cap_interval's radius alone: inf where the ball (c, half) meets a near cap or comes within
+// a voxel of a cap's boundary, else the same grad * half, from the same operations.
+static inline double cap_radius(double cx, double cy, double cz, double half, const double *tris,
+                                const int64_t *start, const int64_t *near, int64_t nn) {
+    double h2 = half * half;
+    double grad = 0.0;
+    for (int64_t i = 0; i < nn; ++i) {
+        int64_t k = near[i];
+        for (int64_t t = start[k]; t < start[k + 1]; ++t)
+            if (closest_point_triangle(cx, cy, cz, tris + 9 * t).d2 <= h2) return INF;
+        EdgeField e = edge_field(cx, cy, cz, half, tris, 9, nullptr, start[k], start[k + 1]);
+        if (e.close) return INF;
+        grad += (e.f + half * e.curv) * INV_4PI;
+    }
+    return grad * half;
+}
+
+// The near caps' solid angles summed in cap_interval's (and the voxels') order.
+static inline double exact_solid_sum(double px, double py, double pz, const double *tris, const int64_t *start,
+                                     const int64_t *near, int64_t nn) {
+    double w = 0.0;
+    for (int64_t j = 0; j < nn; ++j) {
+        int64_t k = near[j];
+        for (int64_t t = start[k]; t < start[k + 1]; ++t) w += solid_angle(px, py, pz, tris + 9 * t);
+    }
+    return w;
+}
+
+// A box's class from |w| and its radius r: 0 or 1 decided, else split: -1 where w + r < hi
+// (w - r too low), -2 where not. Each value holds on one interval of w (its comparisons
+// are monotone in w), so equal values at both ends of an interval hold all over it.
+static inline int box_code(double w, double r, bool has, double lo, double hi) {
+    if (w + r < lo) return 0;
+    if (!(w + r < hi)) return -2;
+    if (w - r > lo || !has) return has ? 1 : 0;  // boxes without a band voxel need only the sign
+    return -1;
+}
+
+// A voxel's bits: |w| may exceed lo (bit 0), may reach hi (bit 1).
+static inline int voxel_code(double w, double r0, double lo, double hi) {
+    return (w + r0 > lo ? 1 : 0) | (w + r0 >= hi ? 2 : 0);
+}
+
 static nb::ndarray<nb::numpy, uint8_t> cap_classes(In<int64_t> block_origins, In<int64_t> blocks, In<double> dist,
                                                    In<double> tris, In<int64_t> start, In<double> ball_centre,
-                                                   In<double> ball_radius, In<double> area, double lo, double hi) {
+                                                   In<double> ball_radius, In<double> area, double lo, double hi,
+                                                   bool exact) {
     need(block_origins, "block_origins", {-1, 3});
     int64_t nblk = block_origins.shape(0);
     need(blocks, "blocks", {-1});
@@ -414,6 +793,8 @@ static nb::ndarray<nb::numpy, uint8_t> cap_classes(In<int64_t> block_origins, In
     const double big = 3.5 * std::sqrt(3.0);
     {
         nb::gil_scoped_release release;
+        const bool fast = !exact && HAVE_AVX2;
+        const CapSoA soa = fast ? cap_soa(T, ST, n_caps) : CapSoA{};
         std::fill(o, o + 512 * nb_, uint8_t(0));
 #pragma omp parallel if(nb_ > 1)
         {
@@ -463,13 +844,16 @@ static nb::ndarray<nb::numpy, uint8_t> cap_classes(In<int64_t> block_origins, In
                     int64_t x0 = stack[top][0], y0 = stack[top][1], z0 = stack[top][2], size = stack[top][3];
                     if (size == 1) {
                         double px = double(ox + x0), py = double(oy + y0), pz = double(oz + z0);
-                        double w = 0.0;
-                        for (int64_t j = 0; j < nn; ++j) {
-                            int64_t k = near[j];
-                            for (int64_t t = ST[k]; t < ST[k + 1]; ++t) w += solid_angle(px, py, pz, T + 9 * t);
+                        int code = -1;
+                        if (fast) {
+                            WRange wr = w_range(fast_solid_sum(px, py, pz, soa, near.data(), nn), w0);
+                            int c0 = voxel_code(wr.lo, r0, lo, hi), c1 = voxel_code(wr.hi, r0, lo, hi);
+                            if (c0 == c1) code = c0;
                         }
-                        w = std::abs(w * INV_4PI + w0);
-                        oi[(x0 << 6) | (y0 << 3) | z0] = uint8_t((w + r0 > lo ? 1 : 0) | (w + r0 >= hi ? 2 : 0));
+                        if (code < 0)
+                            code = voxel_code(std::abs(exact_solid_sum(px, py, pz, T, ST, near.data(), nn) * INV_4PI + w0),
+                                              r0, lo, hi);
+                        oi[(x0 << 6) | (y0 << 3) | z0] = uint8_t(code);
                         continue;
                     }
                     bool has = false;
@@ -478,15 +862,29 @@ static nb::ndarray<nb::numpy, uint8_t> cap_classes(In<int64_t> block_origins, In
                             for (int64_t z = z0; z < z0 + size; ++z)
                                 if (db[(x << 6) | (y << 3) | z] < INF) has = true;
                     double mm = 0.5 * double(size - 1);
-                    Interval it = cap_interval(double(ox + x0) + mm, double(oy + y0) + mm, double(oz + z0) + mm,
-                                               mm * std::sqrt(3.0), T, ST, near.data(), nn);
-                    double w = std::abs(it.w + w0);
-                    double r = it.r + r0;
+                    double cx = double(ox + x0) + mm, cy = double(oy + y0) + mm, cz = double(oz + z0) + mm;
                     int code = -1;
-                    if (w + r < lo)
-                        code = 0;
-                    else if (w + r < hi && (w - r > lo || !has))
-                        code = has ? 1 : 0;  // boxes without a band voxel need only the sign
+                    if (!fast) {
+                        Interval it = cap_interval(cx, cy, cz, mm * std::sqrt(3.0), T, ST, near.data(), nn);
+                        code = box_code(std::abs(it.w + w0), it.r + r0, has, lo, hi);
+                    } else {
+                        double hb = mm * std::sqrt(3.0);
+                        RRange rr = fast_radius(cx, cy, cz, hb, soa, T, ST, near.data(), nn);
+                        if (!rr.inf && !fast_meets(cx, cy, cz, hb, soa, T, ST, near.data(), nn)) {
+                            double rl = rr.lo + r0, rh = rr.hi + r0;
+                            WRange wr = w_range(fast_solid_sum(cx, cy, cz, soa, near.data(), nn), w0);
+                            // Every zone of box_code is monotone in w and r: equal at the four
+                            // corners of the interval, it holds over all of it.
+                            int c0 = box_code(wr.lo, rl, has, lo, hi);
+                            if (c0 != box_code(wr.hi, rh, has, lo, hi) || c0 != box_code(wr.lo, rh, has, lo, hi) ||
+                                c0 != box_code(wr.hi, rl, has, lo, hi)) {
+                                Interval it = cap_interval(cx, cy, cz, hb, T, ST, near.data(), nn);
+                                code = box_code(std::abs(it.w + w0), it.r + r0, has, lo, hi);
+                            } else
+                                code = c0;
+                        }
+                    }
+                    code = code < 0 ? -1 : code;
                     if (code >= 0) {
                         for (int64_t x = x0; x < x0 + size; ++x)
                             for (int64_t y = y0; y < y0 + size; ++y)
@@ -526,7 +924,7 @@ void register_winding(nb::module_ &m) {
           nb::arg("ball_radius"), nb::arg("area"));
     m.def("cap_classes", &cap_classes, nb::arg("block_origins"), nb::arg("blocks"), nb::arg("dist"), nb::arg("tris"),
           nb::arg("start"), nb::arg("ball_centre"), nb::arg("ball_radius"), nb::arg("area"), nb::arg("lo"),
-          nb::arg("hi"));
+          nb::arg("hi"), nb::arg("exact") = false);
 }
 
 }  // namespace distmap::mesh
