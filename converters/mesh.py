@@ -473,9 +473,12 @@ def _signs(surf: _Surface, band: _BandField, reg: _Regions, opts: _Options) -> _
     if surf.reversed_faces:
         reason = f"{reason}; every face reversed once for the pseudonormal signs"
 
+    # Closed and oriented with every pair tested exactly (caps, or self-intersections: no
+    # pseudonormal shortcut in open_edges), w is an integer constant on each region.
+    constant = band.sep_diag.watertight and band.sep_diag.oriented and (
+        caps is not None or reg.diag.self_intersecting_faces > 0)
     ctx = SignContext(band.sep_tris, band.sep_topo, origins, dist, nearest, reg.block_grid, reg.glo, reg.labels,
-                      reg.regions, opened=reg.opened, voxel_size=h,
-                      constant_regions=caps is not None and band.sep_diag.watertight and band.sep_diag.oriented)
+                      reg.regions, opened=reg.opened, voxel_size=h, constant_regions=constant)
     ctx.bvh = band.tree  # one hierarchy for segments, winding numbers and nearest queries
     ctx.pseudonormals = reg.pseudonormals
     ctx.voxel_pseudonormal = reg.pn
