@@ -594,7 +594,7 @@ def uncap(field: SignField, ctx: SignContext, mesh_winding, cap_tris: np.ndarray
     if quiet.any():
         qb = near[quiet]
         c = (ctx.block_origins[qb] + 3.5).astype(np.float64)
-        far = np.flatnonzero(np.abs(_wn.exact_winding_numbers(c, tris)) >= 0.5)
+        far = np.flatnonzero(_wn.winding_reaches(c, tris, 0.5))
         if len(far):
             inside[qb[far]] = mesh_winding(c[far])[0][:, None]
             evaluations += len(far)
@@ -616,7 +616,7 @@ def uncap(field: SignField, ctx: SignContext, mesh_winding, cap_tris: np.ndarray
         c = (coords * 8 + 3.5).astype(np.float64)
         sel = np.flatnonzero(_wn.cap_winding_bounds(c, 0.0, centre, radius, area) >= 0.5)
         if len(sel):
-            far = sel[np.abs(_wn.exact_winding_numbers(c[sel], tris)) >= 0.5]
+            far = sel[_wn.winding_reaches(np.ascontiguousarray(c[sel]), tris, 0.5)]
             if len(far):
                 grid_inside[tuple((coords[far] - ctx.grid_lo).T)] = mesh_winding(c[far])[0]
                 evaluations += len(far)

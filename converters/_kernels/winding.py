@@ -30,6 +30,20 @@ def exact_winding_numbers(points, tris):
     return _native.exact_winding_numbers(points, tris)
 
 
+def winding_reaches(points, tris, level):
+    """``abs(exact_winding_numbers(points, tris)) >= level``, bit for bit, faster.
+
+    The sums are taken as in :func:`cap_classes`' fast path (AVX2, a proven bound on
+    their distance from the scalar sums); only points whose interval straddles
+    ``level`` are summed as :func:`exact_winding_numbers` sums them.
+
+    Returns
+    -------
+    (M,) bool
+    """
+    return _native.winding_reaches(points, tris, float(level))
+
+
 def winding_moments(tris, node_lo, node_hi, child, start, count, order):
     """Per-node expansion data for :func:`fast_winding_numbers`.
 

@@ -994,6 +994,21 @@ def test_cap_classes_fast_path_equals_the_scalar_sums_bit_for_bit(case):
         assert np.array_equal(got, want)
 
 
+@pytest.mark.parametrize("case", ["wavy", "flat"])
+def test_winding_reaches_equals_the_exact_winding_numbers_test(case):
+    """``|w| >= level`` as exact_winding_numbers gives it, at voxel centres around and on
+    the caps and at levels that some points meet exactly (0 and 1/2 on a flat cap)."""
+    tris = (_wavy_caps() if case == "wavy" else _flat_cap())[0]
+    lo = np.floor(tris.reshape(-1, 3).min(0)) - 6
+    hi = np.ceil(tris.reshape(-1, 3).max(0)) + 6
+    axes = [np.arange(lo[a], hi[a] + 1, 1.0 if case == "flat" else 2.0) for a in range(3)]
+    pts = np.ascontiguousarray(np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3))
+    w = np.abs(kw.exact_winding_numbers(pts, tris))
+    for level in (0.0, 0.25, 0.5, float(np.median(w)), float(w.max())):
+        want = w >= level
+        assert np.array_equal(kw.winding_reaches(pts, tris, level), want)
+
+
 def test_open_edges_see_triangles_within_the_segment_tolerance():
     """A pair whose segment passes within SEGMENT_TOL of a triangle, outside the triangle's
     own box, is closed as the exact test says: the boxes open_edges uses to skip that

@@ -906,7 +906,39 @@ static nb::ndarray<nb::numpy, uint8_t> cap_classes(In<int64_t> block_origins, In
     return out;
 }
 
+static nb::ndarray<nb::numpy, bool> winding_reaches(In<double> points, In<double> tris, double level) {
+    need(points, "points", {-1, 3});
+    need(tris, "tris", {-1, 9});
+    int64_t m = points.shape(0), f = tris.shape(0);
+    auto out = new_array<bool>({size_t(m)});
+    const double *P = points.data(), *T = tris.data();
+    bool *o = out.data();
+    {
+        nb::gil_scoped_release release;
+        const int64_t st[2] = {0, f}, one = 0;
+        const bool fast = HAVE_AVX2;
+        const CapSoA soa = fast ? cap_soa(T, st, 1) : CapSoA{};
+#pragma omp parallel for if(m * f > 4096) schedule(dynamic, 16)
+        for (int64_t p = 0; p < m; ++p) {
+            double qx = P[3 * p], qy = P[3 * p + 1], qz = P[3 * p + 2];
+            if (fast) {
+                // exact_winding_numbers' value is s * INV_4PI + 0 at the ends of the interval.
+                WRange wr = w_range(fast_solid_sum(qx, qy, qz, soa, &one, 1), 0.0);
+                if ((wr.lo >= level) == (wr.hi >= level)) {
+                    o[p] = wr.lo >= level;
+                    continue;
+                }
+            }
+            double s = 0.0;
+            for (int64_t t = 0; t < f; ++t) s += solid_angle(qx, qy, qz, T + 9 * t);
+            o[p] = std::abs(s * INV_4PI) >= level;
+        }
+    }
+    return out;
+}
+
 void register_winding(nb::module_ &m) {
+    m.def("winding_reaches", &winding_reaches, nb::arg("points"), nb::arg("tris"), nb::arg("level"));
     m.def("exact_winding_numbers", &exact_winding_numbers, nb::arg("points"), nb::arg("tris"));
     m.def("winding_moments", &winding_moments, nb::arg("tris"), nb::arg("node_lo"), nb::arg("node_hi"),
           nb::arg("child"), nb::arg("start"), nb::arg("count"), nb::arg("order"));
