@@ -679,8 +679,8 @@ struct RRange {
 // cap_interval's radius (grad * half) over the near caps, as an interval that holds the
 // scalar code's value: each sum within 2 gamma_n of its |terms| of the scalar one, and
 // every later operation monotone (evaluated at both ends); inf as cap_interval's.
-static RRange fast_radius(double px, double py, double pz, double half, const CapSoA &s, const double *T,
-                          const int64_t *ST, const int64_t *near, int64_t nn) {
+static RRange fast_radius(double px, double py, double pz, double half, const CapSoA &s, const int64_t *near,
+                          int64_t nn) {
     double glo = 0.0, ghi = 0.0;
     for (int64_t i = 0; i < nn; ++i) {
         int64_t k = near[i];
@@ -700,8 +700,6 @@ static RRange fast_radius(double px, double py, double pz, double half, const Ca
         glo += (flo + half * pmax(e.curv - cgap, 0.0)) * INV_4PI;
         ghi += (fhi + half * (e.curv + cgap)) * INV_4PI;
     }
-    (void)T;
-    (void)ST;
     return {glo * half, ghi * half, false};
 }
 
@@ -725,23 +723,6 @@ static inline WRange w_range(const FastSum &f, double w0) {
     double u0 = (f.s - g) * INV_4PI + w0, u1 = (f.s + g) * INV_4PI + w0;
     if (u0 <= 0.0 && u1 >= 0.0) return {0.0, pmax(-u0, u1)};
     return {pmin(std::abs(u0), std::abs(u1)), pmax(std::abs(u0), std::abs(u1))};
-}
-
-// cap_interval's radius alone: inf where the ball (c, half) meets a near cap or comes within
-// a voxel of a cap's boundary, else the same grad * half, from the same operations.
-static inline double cap_radius(double cx, double cy, double cz, double half, const double *tris,
-                                const int64_t *start, const int64_t *near, int64_t nn) {
-    double h2 = half * half;
-    double grad = 0.0;
-    for (int64_t i = 0; i < nn; ++i) {
-        int64_t k = near[i];
-        for (int64_t t = start[k]; t < start[k + 1]; ++t)
-            if (closest_point_triangle(cx, cy, cz, tris + 9 * t).d2 <= h2) return INF;
-        EdgeField e = edge_field(cx, cy, cz, half, tris, 9, nullptr, start[k], start[k + 1]);
-        if (e.close) return INF;
-        grad += (e.f + half * e.curv) * INV_4PI;
-    }
-    return grad * half;
 }
 
 // The near caps' solid angles summed in cap_interval's (and the voxels') order.
@@ -869,7 +850,7 @@ static nb::ndarray<nb::numpy, uint8_t> cap_classes(In<int64_t> block_origins, In
                         code = box_code(std::abs(it.w + w0), it.r + r0, has, lo, hi);
                     } else {
                         double hb = mm * std::sqrt(3.0);
-                        RRange rr = fast_radius(cx, cy, cz, hb, soa, T, ST, near.data(), nn);
+                        RRange rr = fast_radius(cx, cy, cz, hb, soa, near.data(), nn);
                         if (!rr.inf && !fast_meets(cx, cy, cz, hb, soa, T, ST, near.data(), nn)) {
                             double rl = rr.lo + r0, rh = rr.hi + r0;
                             WRange wr = w_range(fast_solid_sum(cx, cy, cz, soa, near.data(), nn), w0);
