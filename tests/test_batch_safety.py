@@ -479,9 +479,13 @@ def test_a_killed_reader_leaves_no_script_behind(tmp_path, script_tmpdir):
 def test_ctrl_c_on_a_batch_ends_the_running_script(tmp_path, script_tmpdir):
     info = tmp_path / "info.json"
     script = _sleeper(tmp_path / "lib", info)
+    # Ctrl-C in a terminal reaches a batch whose SIGINT is the default. A test run started
+    # in the background of a non-interactive shell ignores SIGINT, and the batch would
+    # inherit that (Python then installs no KeyboardInterrupt handler): reset it.
     batch_cli = subprocess.Popen([sys.executable, "-m", "distmap", "batch", str(script), "-o", str(tmp_path / "out"),
                                   "-j", "1", "--voxel-size", "0.5", "--no-thumbnails", "-q"],
-                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+                                 preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         assert _wait_for(info.exists, 120)
         batch_cli.send_signal(signal.SIGINT)
