@@ -102,7 +102,7 @@ def convert(source: str | PathLike[str] | Any, *, voxel_size: float | None = Non
 
         return mesh_to_sdf(arrays[0], arrays[1], voxel_size=voxel_size, resolution=resolution,
                            **options).grids()
-    from distmap.converters.cad import as_cad_model, cad_to_sdf
+    from distmap.converters.cad import as_cad_model, cad_to_sdf, voxel_size_for
 
     try:
         model = as_cad_model(source)
@@ -112,12 +112,7 @@ def convert(source: str | PathLike[str] | Any, *, voxel_size: float | None = Non
             f"(vertices, faces) pair, or a build123d or OCP shape ({exc})"
         ) from exc
     if voxel_size is None:
-        import numpy as np
-
-        from distmap.converters.mesh import DEFAULT_RESOLUTION
-
-        lo, hi = model.bounds()
-        voxel_size = float(np.max(np.asarray(hi) - np.asarray(lo))) / (resolution or DEFAULT_RESOLUTION)
+        voxel_size = voxel_size_for(model, resolution)
     return cad_to_sdf(model, voxel_size=voxel_size, **options).grids
 
 

@@ -89,6 +89,19 @@ def index_box(lo_world, hi_world, *, voxel_size: float, pad: float) -> tuple[np.
     return lo, hi
 
 
+def check_resolution(resolution) -> int:
+    """A converter's ``resolution`` (voxels across the largest extent) as an int.
+
+    Raises
+    ------
+    InvalidInputError
+        Unless it is a positive int (a bool is not).
+    """
+    if isinstance(resolution, bool) or not isinstance(resolution, int | np.integer) or resolution < 1:
+        raise InvalidInputError(f"resolution must be a positive int, got {resolution!r}")
+    return int(resolution)
+
+
 def check_ijk_box(ijk_box) -> tuple[np.ndarray, np.ndarray]:
     """Validate a converter's ``ijk_box``: inclusive ``(lo, hi)`` on 8^3 leaf boundaries.
 

@@ -72,6 +72,7 @@ from types import MappingProxyType
 import numpy as np
 
 from distmap._threads import thread_map
+from distmap.converters._band import check_resolution
 from distmap.choices import coerce_choice
 from distmap.converters._cad_model import CAD_SUFFIXES, CadModel, as_cad_model, read_cad, tessellate
 from distmap.converters._cad_truth import CadSurface, CadTruth, cad_distance, cad_truth
@@ -99,6 +100,7 @@ __all__ = [
     "bounds",
     "CAD_SUFFIXES",
     "DEFAULT_RESOLUTION",
+    "voxel_size_for",
     "DEFAULT_DEFLECTION_VOXELS",
     "DEFAULT_EXACT_LIMIT",
 ]
@@ -164,18 +166,20 @@ class CadSDF:
     seconds: MappingProxyType
 
 
-def _default_voxel(model: CadModel, resolution: int = DEFAULT_RESOLUTION) -> float:
+def voxel_size_for(model: CadModel, resolution: int | None = None) -> float:
+    """The largest extent of ``model``'s exact box over ``resolution`` (default 256), model units.
+
+    Raises
+    ------
+    InvalidInputError
+        If ``resolution`` is not a positive int, or the model has no extent.
+    """
+    res = DEFAULT_RESOLUTION if resolution is None else check_resolution(resolution)
     lo, hi = model.bounds()
     ext = float(np.max(hi - lo))
     if not ext > 0:
         raise InvalidInputError(f"{model.source}: the model has no extent, so no voxel size from a resolution")
-    return ext / resolution
-
-
-def _check_resolution(resolution) -> int:
-    if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 1:
-        raise InvalidInputError(f"resolution must be a positive int, got {resolution!r}")
-    return int(resolution)
+    return ext / res
 
 
 def _voxel_part(h: float, curvature: float) -> float:
@@ -773,7 +777,7 @@ def convert_file(
     if resolution is not None:
         if voxel_size is not None:
             raise InvalidInputError(f"{p}: give voxel_size or resolution, not both")
-        resolution = _check_resolution(resolution)  # before reading the file
+        check_resolution(resolution)  # before reading the file
     if ijk_box is not None:
         from distmap.converters._band import check_ijk_box
 
@@ -789,7 +793,7 @@ def convert_file(
     if interior not in (None, "band", "fill"):
         raise InvalidInputError(f"interior must be 'band' or 'fill', got {interior!r}")
     if voxel_size is None:
-        h = _default_voxel(model, DEFAULT_RESOLUTION if resolution is None else resolution)
+        h = voxel_size_for(model, resolution)
     else:
         h = check_voxel_size(voxel_size)
         if voxel_unit is not None:

@@ -228,8 +228,7 @@ def convert_file(path, *, voxel_size=None, half_width=None, interior=None, resol
     scene = read_scene(path)
     vs = voxel_size
     if vs is None and resolution is not None:
-        if isinstance(resolution, bool) or not isinstance(resolution, int | np.integer) or resolution < 1:
-            raise InvalidInputError(f"resolution must be a positive int, got {resolution!r}")
+        resolution = _band.check_resolution(resolution)
         box = scene.shape.bounds()
         if box is None or np.any(box[0] > box[1]):
             raise InvalidInputError(f"{path}: resolution needs a bounded, non-empty shape; give a voxel size")

@@ -33,6 +33,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from distmap.converters._band import check_resolution
 from distmap.converters._kernels import band as _kband
 from distmap.converters._kernels import bvh as _bvh
 from distmap.converters._kernels import components as _cc
@@ -187,13 +188,11 @@ def _voxel_size_for(v: np.ndarray, voxel_size, resolution) -> float:
         if resolution is not None:
             raise InvalidInputError("give voxel_size or resolution, not both")
         return voxel_size
-    res = DEFAULT_RESOLUTION if resolution is None else resolution
-    if isinstance(res, bool) or not isinstance(res, (int, np.integer)) or res < 1:
-        raise InvalidInputError(f"resolution must be a positive int, got {resolution!r}")
+    res = DEFAULT_RESOLUTION if resolution is None else check_resolution(resolution)
     ext = float(np.max(v.max(0) - v.min(0)))
     if not ext > 0:
         raise InvalidInputError("the mesh has no extent, so no voxel size from a resolution")
-    return ext / int(res)
+    return ext / res
 
 
 def _check_width(value, name: str) -> float:
@@ -777,10 +776,7 @@ def convert_file(
             mesh = dataclasses.replace(mesh, vertices=mesh.vertices * factor, scale=factor)
         # The coordinates are now in out_unit: voxel sizes in other units convert from it.
         mesh = dataclasses.replace(mesh, unit=out_unit, scale=1.0)
-    if resolution is None:
-        resolution = DEFAULT_RESOLUTION
-    if isinstance(resolution, bool) or not isinstance(resolution, (int, np.integer)) or resolution < 1:
-        raise InvalidInputError(f"resolution must be a positive int, got {resolution!r}")
+    resolution = DEFAULT_RESOLUTION if resolution is None else check_resolution(resolution)
     if voxel_unit is not None and voxel_size is not None:
         vu = check_unit(voxel_unit, name="voxel_unit")
         if mesh.unit is None:
