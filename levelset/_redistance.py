@@ -18,8 +18,10 @@ Comput. 23(1), 2001). The band grows one layer of voxels at a time until no new 
 within the half-width, so it is complete; memory is proportional to the band, never to
 the bounding box.
 
-Shortcuts (output on the inputs' own axis-aligned transform; always for the two-field
-kernel, for one field with ``assume_distance``): where an input's voxel values are signed
+Shortcuts (output voxel centres on input voxel centres of an axis-aligned input: the
+inputs' own transform, or one an integer factor coarser with index offsets in whole input
+voxels, as every level of detail; always for the two-field kernel, for one field with
+``assume_distance``): where an input's voxel values are signed
 distances, most voxels' distances to the result follow from them without a solve. With
 ``F`` a signed distance, ``|F - level|`` is a lower bound on the distance to ``{F =
 level}`` (1-Lipschitz) and the point ``p = x - (F - level) grad F`` is a point of that set
@@ -28,8 +30,11 @@ intersection the distance to its boundary is the nearer of the two, and outside 
 it is that set's distance where that set's closest point lies inside the other (a union
 and a difference are intersections of complements). Each premise is checked at each voxel:
 ``|grad F| = 1`` within 1e-3 by central (or one-sided second-order) differences, ``F(p) =
-level`` within 0.01 voxel, the other field at ``p`` a voxel clear of its surface; a voxel
-failing any check is solved as above, so a field that is no distance (a filtered one) is
+level`` within 0.01 voxel, the other field at ``p`` a voxel clear of its surface, and no
+crossing cell within the input's band of the voxel has an edge whose corner values change
+sign by more than the edge's length (a band cut off by the end of the data, inside values
+next to the outside background: its zero set closes there, nearer than the values say); a
+voxel failing any check is solved as above, so a field that is no distance (a filtered one) is
 still re-distanced, and seams and creases are still solved. The values taken are the
 inputs' own distances, which differ from the distance to their trilinear zero set by that
 zero set's interpolation error (``h**2 kappa / 8`` and below: 0.003 voxel on the spheres of
@@ -219,8 +224,9 @@ def redistance(field: Grid, *, transform: Transform | None = None, half_width: f
         Output grid name (default the field's).
     assume_distance : bool
         The field's band is expected to hold signed distances (a level set from a mesh or
-        an analytic shape, not a filtered one): on the field's own transform, voxels where
-        that checks out (see the module docstring) take ``|F - level|`` without a solve.
+        an analytic shape, not a filtered one): on the field's own transform, or one whose
+        voxel centres are the field's (an integer factor coarser), voxels where that checks
+        out (see the module docstring) take ``|F - level|`` without a solve.
         Voxels where it does not are solved, so the result is right either way; the flag
         only spares the checks where they would fail everywhere.
 

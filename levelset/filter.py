@@ -173,7 +173,9 @@ def filter(grid: Grid, *, mode: FilterMode | str, width: int = 1, iterations: in
     # (half_width is background / voxel_size, which float32 rounding leaves a hair off 3.)
     widen = reach + 2.0 > hw + 1e-3
     work_hw = reach + 2.0 if widen else hw
-    work = redistance(grid, half_width=work_hw, name=grid.name) if widen else grid
+    # (the input is a level set: where its band holds distances, checked voxel by voxel,
+    # the widened band keeps them without a solve)
+    work = redistance(grid, half_width=work_hw, name=grid.name, assume_distance=True) if widen else grid
     start = work
     for it in range(iterations):
         field_ = _PASSES[mode](work, width)
@@ -327,12 +329,15 @@ def zero_set_samples(grid: Grid, *, samples: int = 20_000, seed: int = 0) -> np.
     the gradient (Chopp 2001); points that do not converge to a hundredth of a voxel are
     dropped. At most ``samples`` points, chosen with ``seed``.
     """
-    ijk, vals = grid.active_ijk()
     h = grid.voxel_size
-    near = np.abs(vals) < h
-    ijk = ijk[near]
-    if len(ijk) > samples:
-        ijk = ijk[np.random.default_rng(seed).choice(len(ijk), int(samples), replace=False)]
+    # The active voxels within a voxel of the surface, in :meth:`Grid.active_ijk`'s order
+    # (so the same ones are drawn), as flat indices: only the drawn ones become ijk.
+    near = np.flatnonzero(grid.leaf_active.reshape(-1) & (np.abs(grid.leaf_values.reshape(-1)) < h))
+    if len(near) > samples:
+        near = near[np.random.default_rng(seed).choice(len(near), int(samples), replace=False)]
+    leaf, off = np.divmod(near, LEAF_DIM ** 3)
+    local = np.stack([off >> 6, (off >> 3) & 7, off & 7], 1).astype(np.int32)
+    ijk = grid.leaf_origins[leaf] + local
     p = grid.transform.index_to_world(ijk.astype(np.float64))
     for _ in range(6):
         phi, g = _value_and_gradient(grid, p)

@@ -91,7 +91,9 @@ def lod(grid: Grid, *, levels: int, half_width: float | None = None) -> list[Gri
     out = [_tag(grid, 0, base, n)]
     for k in range(1, n):
         target = scaled_transform(grid.transform, grid.voxel_size * 2**k)
-        g = redistance(grid, transform=target, half_width=hw, name=level_name(base, k))
+        # (every coarse voxel centre is a fine one: where the fine band holds a distance,
+        # checked voxel by voxel, it is taken without a solve)
+        g = redistance(grid, transform=target, half_width=hw, name=level_name(base, k), assume_distance=True)
         out.append(_tag(g.replace(metadata=dict(grid.metadata)), k, base, n))
     return out
 

@@ -102,7 +102,9 @@ def resample(grid: Grid, *, voxel_size: float | None = None, like: Grid | None =
     hw = _check_half_width(grid.half_width if half_width is None else half_width)
     from distmap.levelset._redistance import redistance
 
-    out = redistance(grid, transform=target, half_width=hw, name=name or grid.name)
+    # (a level set's band holds distances: on a target whose voxel centres are source voxel
+    # centres, an integer factor coarser, they are taken where they check out voxel by voxel)
+    out = redistance(grid, transform=target, half_width=hw, name=name or grid.name, assume_distance=True)
     out = out.replace(metadata=dict(grid.metadata))
     return with_history(out, "resample", voxel_size_from=grid.voxel_size, voxel_size=target.voxel_size,
                         half_width=hw, factor=target.voxel_size / grid.voxel_size)

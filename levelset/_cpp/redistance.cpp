@@ -847,7 +847,12 @@ double sample_blocks(Acc &g, const double *u) {
 // has length 1 within `eik` (a filtered or scaled field fails it), F_k vanishes at p within
 // `tau` (p is on the trilinear zero set the kernel measures to, within its interpolation
 // error), and g_j(p) <= -margin, a voxel clear of the seam, which covers the error in p
-// (|F_k| |grad error|, far below a voxel in a band). Voxels failing any check are solved.
+// (|F_k| |grad error|, far below a voxel in a band); and no crossing cell within the band of
+// the voxel has corner values that jump across the zero set by more than the edge's length
+// (Shortcut::taint: a band cut off by the end of the data, where the trilinear zero set
+// closes between inside values and the outside background, nearer than the values say).
+// Voxels failing any check are solved. The output voxels may be coarser than the input's
+// where each centre is an input voxel centre (Shortcut::m, b): the checks read the input.
 // The values are the inputs' own, which are the distances to the surfaces they sample;
 // the solver's distance to the trilinear zero set differs from them by that zero set's
 // interpolation error (h^2 |kappa| / 8 and below). The closest point p (in the cell that
@@ -865,6 +870,14 @@ struct Shortcut {
     double eik = 1e-3;
     double tau = 0.0, margin = 0.0;  // world units
     double level = 0.0;              // one field: the iso-value re-distanced to
+    // Output voxel (i, j, k) is input voxel (m0 i + b0, m1 j + b1, m2 k + b2): the output is
+    // the inputs' own index space (m = 1, b = 0) or a coarser one whose voxel centres are
+    // input voxel centres (integer factors and offsets: every level of detail).
+    int64_t m[3] = {1, 1, 1}, b[3] = {0, 0, 0};
+    bool unit = true;  // m = 1, b = 0
+    // Input 8^3 blocks (sorted keys) near a crossing cell whose values are no distance
+    // across the crossing (see step 1): no voxel there takes the shortcut.
+    std::vector<int64_t> taint;
 };
 
 // One field at voxel x = (i, j, k): 0 where it is clamped (|F| at its background: a lower
@@ -941,7 +954,11 @@ bool level_shortcut(const Problem &pb, const Shortcut &sc, Acc *G, int64_t i, in
 }
 
 template <typename Acc>
-bool csg_shortcut(const Problem &pb, const Shortcut &sc, Acc *G, int64_t i, int64_t j, int64_t k, Result &out) {
+bool csg_shortcut(const Problem &pb, const Shortcut &sc, Acc *G, int64_t oi, int64_t oj, int64_t ok, Result &out) {
+    // (the input voxel under the output voxel: the fields' values are read there)
+    const int64_t i = sc.m[0] * oi + sc.b[0], j = sc.m[1] * oj + sc.b[1], k = sc.m[2] * ok + sc.b[2];
+    if (!sc.taint.empty() && std::binary_search(sc.taint.begin(), sc.taint.end(), pack_key(i >> 3, j >> 3, k >> 3)))
+        return false;
     if (pb.nfields == 1) return level_shortcut(pb, sc, G, i, j, k, out);
     double g[2], pnt[2][3];
     int state[2];  // 0: clamped (a lower bound); 1: a distance, with its closest point; -1: neither
@@ -1069,14 +1086,22 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         guard = margin / rmax;
     }
     // The CSG shortcut (csg_shortcut) reads the inputs at the output's voxels: only where
-    // the output is the input's own axis-aligned index space.
+    // each output voxel centre is an input voxel centre on an axis-aligned grid (the input's
+    // own index space, or one scaled by integers: u = m ijk + b, m >= 1 and b integers).
     Shortcut sc;
     {
         bool same = true;
         for (int r = 0; r < 3; ++r) {
-            for (int c = 0; c < 3; ++c) same = same && std::fabs(pb.Lm[r * 3 + c] - (r == c ? 1.0 : 0.0)) < 1e-12;
-            same = same && std::fabs(pb.bm[r]) < 1e-9;
+            const double mr = std::nearbyint(pb.Lm[r * 4]), br = std::nearbyint(pb.bm[r]);
+            for (int c = 0; c < 3; ++c)
+                same = same && std::fabs(pb.Lm[r * 3 + c] - (r == c ? mr : 0.0)) < 1e-12 * std::max(1.0, mr);
+            same = same && mr >= 1.0 && mr <= 4096.0 && std::fabs(pb.bm[r] - br) < 1e-9 * std::max(1.0, mr);
+            if (same) {
+                sc.m[r] = (int64_t)mr;
+                sc.b[r] = (int64_t)br;
+            }
         }
+        sc.unit = same && sc.m[0] == 1 && sc.m[1] == 1 && sc.m[2] == 1 && sc.b[0] == 0 && sc.b[1] == 0 && sc.b[2] == 0;
         if (shortcut && pb.diagonal && same) {
             sc.on = true;
             sc.F = F;
@@ -1108,6 +1133,13 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         //    or one voxel below it (cells straddling its lower faces).
         const int nthreads = omp_get_max_threads();
         std::vector<std::vector<Cell>> found(nthreads);
+        // Crossing cells where a field is no distance across its own zero set: an edge whose
+        // corners differ in sign by more than the edge's length (a 1-Lipschitz field cannot),
+        // such as a band cut off by the end of the data (inside values next to the outside
+        // background: the trilinear zero set closes there, nearer than the values say).
+        std::vector<std::vector<int64_t>> suspect(nthreads);
+        double edge_len[3];
+        for (int a = 0; a < 3; ++a) edge_len[a] = std::sqrt(pb.M.G[a * 4]) * (1.0 + 1e-3);
         for (int f = 0; f < nfields; ++f) {
             const View &g = F[f];
 #pragma omp parallel for schedule(dynamic, 4)
@@ -1148,6 +1180,18 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                                     pos = pos || !(v < 0.0);
                                 }
                                 if (!(neg && pos)) continue;
+                                if (sc.on) {
+                                    bool bad = false;
+                                    for (int q = 0; q < 8 && !bad; ++q)
+                                        for (int ax = 0; ax < 3 && !bad; ++ax) {
+                                            if (q & (4 >> ax)) continue;
+                                            const int q2 = q | (4 >> ax);
+                                            const double v1 = box[f][a + (q >> 2 & 1)][b + (q >> 1 & 1)][d + (q & 1)];
+                                            const double v2 = box[f][a + (q2 >> 2 & 1)][b + (q2 >> 1 & 1)][d + (q2 & 1)];
+                                            bad = (v1 < 0.0) != (v2 < 0.0) && std::fabs(v1 - v2) > edge_len[ax];
+                                        }
+                                    if (bad) suspect[omp_get_thread_num()].push_back(pack_key(ox - 1 + a, oy - 1 + b, oz - 1 + d));
+                                }
                             }
                             Cell c;
                             c.cross = 0;
@@ -1201,6 +1245,23 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         std::sort(cells.begin(), cells.end(), [](const Cell &a, const Cell &b) { return a.key < b.key; });
         cells.erase(std::unique(cells.begin(), cells.end(), [](const Cell &a, const Cell &b) { return a.key == b.key; }),
                     cells.end());
+        if (sc.on) {
+            // Every input block within the fields' band of a suspect cell: a voxel whose value
+            // is below the background may be that near its zero set, not its value's distance.
+            int64_t reach[3];
+            const double bgmax = std::max(sc.bg_hi[0], nfields == 2 ? sc.bg_hi[1] : 0.0);
+            for (int a = 0; a < 3; ++a) reach[a] = (int64_t)std::ceil(bgmax * std::sqrt(sc.Gi[a])) + 2;
+            for (auto &v : suspect)
+                for (const int64_t key : v) {
+                    const int64_t ci = unpack(key, 0), cj = unpack(key, 1), ck = unpack(key, 2);
+                    for (int64_t x = (ci - reach[0]) >> 3; x <= (ci + 1 + reach[0]) >> 3; ++x)
+                        for (int64_t y = (cj - reach[1]) >> 3; y <= (cj + 1 + reach[1]) >> 3; ++y)
+                            for (int64_t z = (ck - reach[2]) >> 3; z <= (ck + 1 + reach[2]) >> 3; ++z)
+                                sc.taint.push_back(pack_key(x, y, z));
+                }
+            std::sort(sc.taint.begin(), sc.taint.end());
+            sc.taint.erase(std::unique(sc.taint.begin(), sc.taint.end()), sc.taint.end());
+        }
         pb.cells = &cells;
         pb.keys.resize(cells.size());
         for (size_t i = 0; i < cells.size(); ++i) pb.keys[i] = cells[i].key;
@@ -1217,6 +1278,28 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             //     no growth, and its kept voxels next to unsettled ones start the growth.
             std::vector<int64_t> bk(F[0].keys, F[0].keys + F[0].n_leaves);
             if (nfields == 2) bk.insert(bk.end(), F[1].keys, F[1].keys + F[1].n_leaves);
+            if (!sc.unit) {
+                // On a scaled output: the output blocks holding the output voxels that lie on
+                // the inputs' leaves' voxels (at most two along each axis per leaf).
+                auto fdiv = [](int64_t a, int64_t d) { return a >= 0 ? a / d : -((-a + d - 1) / d); };
+                std::vector<int64_t> ob;
+                ob.reserve(bk.size() * 2);
+                for (const int64_t key : bk) {
+                    int64_t lo[3], hi[3];
+                    bool any = true;
+                    for (int a = 0; a < 3; ++a) {
+                        const int64_t o = unpack(key, a) * 8 - sc.b[a];
+                        lo[a] = -fdiv(-o, sc.m[a]);
+                        hi[a] = fdiv(o + 7, sc.m[a]);
+                        any = any && lo[a] <= hi[a];
+                    }
+                    if (!any) continue;
+                    for (int64_t x = lo[0] >> 3; x <= hi[0] >> 3; ++x)
+                        for (int64_t y = lo[1] >> 3; y <= hi[1] >> 3; ++y)
+                            for (int64_t z = lo[2] >> 3; z <= hi[2] >> 3; ++z) ob.push_back(pack_key(x, y, z));
+                }
+                bk.swap(ob);
+            }
             std::sort(bk.begin(), bk.end());
             bk.erase(std::unique(bk.begin(), bk.end()), bk.end());
             band.blocks.reserve(bk.size() + bk.size() / 4 + 64);
@@ -1226,9 +1309,12 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
 #pragma omp parallel for schedule(dynamic, 4)
             for (int64_t q = 0; q < nbk; ++q) {
                 const int64_t bx = unpack(bk[q], 0), by = unpack(bk[q], 1), bz = unpack(bk[q], 2);
+                // (the inputs' blocks around the one under the output block's middle)
+                const int64_t ix = (sc.m[0] * (bx * 8 + 4) + sc.b[0]) >> 3, iy = (sc.m[1] * (by * 8 + 4) + sc.b[1]) >> 3,
+                              iz = (sc.m[2] * (bz * 8 + 4) + sc.b[2]) >> 3;
                 Around G[2];
-                G[0].reset(&F[0], bx, by, bz);
-                G[1].reset(&F[1], bx, by, bz);
+                G[0].reset(&F[0], ix, iy, iz);
+                G[1].reset(&F[1], ix, iy, iz);
                 Block &B = band.blocks[ids[q]];
                 for (int off = 0; off < 512; ++off) {
                     Result r;
@@ -1325,13 +1411,30 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 std::vector<std::pair<int64_t, int32_t>>().swap(v);
             }
         }
-        std::sort(pairs.begin(), pairs.end());
+        {
+            // Sorted in parallel pieces, then merged (the pairs are distinct: one order).
+            const int64_t np = (int64_t)pairs.size();
+            const int pieces = np < 65536 ? 1 : std::min(nthreads, 16);
+            std::vector<int64_t> cut(pieces + 1);
+            for (int q = 0; q <= pieces; ++q) cut[q] = np * q / pieces;
+#pragma omp parallel for schedule(static, 1)
+            for (int q = 0; q < pieces; ++q) std::sort(pairs.begin() + cut[q], pairs.begin() + cut[q + 1]);
+            for (int w = 1; w < pieces; w *= 2) {
+#pragma omp parallel for schedule(static, 1)
+                for (int q = 0; q < pieces; q += 2 * w) {
+                    if (q + w >= pieces) continue;
+                    const int64_t e = cut[std::min(pieces, q + 2 * w)];
+                    std::inplace_merge(pairs.begin() + cut[q], pairs.begin() + cut[q + w], pairs.begin() + e);
+                }
+            }
+        }
         std::vector<int64_t> starts;
         for (size_t i = 0; i < pairs.size(); ++i)
             if (i == 0 || pairs[i].first != pairs[i - 1].first) starts.push_back((int64_t)i);
         starts.push_back((int64_t)pairs.size());
         const int64_t nseed = (int64_t)starts.size() - 1;
         std::vector<Result> seed(nseed);
+        std::vector<std::vector<std::pair<double, int32_t>>> orders(nthreads);
 #pragma omp parallel for schedule(dynamic, 64)
         for (int64_t g = 0; g < nseed; ++g) {
             int64_t key = pairs[starts[g]].first;
@@ -1351,7 +1454,8 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             // Nearest cells first (by the lower bound where there is one), so the pruning
             // bites: the cell of the closest point usually comes first.
             int64_t n = starts[g + 1] - starts[g];
-            std::vector<std::pair<double, int32_t>> order(n);
+            auto &order = orders[omp_get_thread_num()];
+            order.resize(n);
             for (int64_t q = 0; q < n; ++q) {
                 const Cell &c = cells[pairs[starts[g] + q].second];
                 double ctr[3] = {c.o[0] + 0.5, c.o[1] + 0.5, c.o[2] + 0.5};
@@ -1370,6 +1474,8 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             }
             std::sort(order.begin(), order.end());
             for (auto &oc : order) {
+                // (sorted by the very bound solve_cell prunes with: the rest is pruned too)
+                if (pb.diagonal && oc.first >= best.d2) break;
                 const Cell &c = cells[oc.second];
                 double st[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
                 solve_cell(pb, oc.second, st, u, best);
