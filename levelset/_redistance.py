@@ -41,6 +41,10 @@ zero set's interpolation error (``h**2 kappa / 8`` and below: 0.003 voxel on the
 the tests). A voxel whose clamped values (``|F|`` at the background) bound its distance
 beyond the half-width is outside the band.
 
+Levels of detail (:func:`redistance_levels`): each level after the first takes, at its
+voxels that are the level before's voxel centres within that level's band, that level's
+closest points and distances as solved (exact, not revisited), and solves the rest.
+
 The two-field kernel behind :func:`distmap.levelset.csg.csg` lives here too
 (:func:`redistance_pair`), so every module re-distances through one code path.
 """
@@ -57,7 +61,7 @@ from distmap.formats.grid import LEAF_DIM, Grid, GridClass, block_keys
 from distmap.formats.transform import Transform
 from distmap.levelset import _keys
 
-__all__ = ["redistance", "redistance_pair", "PairOp"]
+__all__ = ["redistance", "redistance_levels", "redistance_pair", "PairOp"]
 
 # Voxel coordinates pack 21 bits per axis in the kernel's keys.
 _COORD_LIMIT = (1 << 20) - 64
@@ -161,8 +165,15 @@ def _inside_tiles(leaf_origins: np.ndarray, transform: Transform, inside_at) -> 
     return merge_tiles(np.concatenate(origins), np.concatenate(levels))
 
 
+_NO_PRIOR = (np.zeros((0, 3), np.int32), np.zeros((0, 3), np.int32), np.zeros((0, 3), np.float32), np.zeros(0))
+
+
 def _run(a: Grid, b: Grid | None, op: int, level: float, transform: Transform, half_width: float,
-         name: str, metadata, shortcut: bool) -> Grid:
+         name: str, metadata, shortcut: bool, prior=_NO_PRIOR, want_points: bool = False):
+    """The kernel's grid, and with ``want_points`` its kept voxels' closest points
+    ``(ijk (K, 3) int32, cell origins (K, 3) int32, local coordinates (K, 3) float32,
+    distances (K,) float64)`` (else None); ``prior``: such points of an earlier call on the
+    same zero set, at this transform's voxels, taken as solved."""
     from distmap.levelset import _native
 
     cutoff = half_width * transform.voxel_size
@@ -170,13 +181,14 @@ def _run(a: Grid, b: Grid | None, op: int, level: float, transform: Transform, h
     _check_output(transform, cutoff, fields)
     ta = _tables(a)
     tb = _tables(b) if b is not None else _tables(a)
-    origins, values, active, ncells, nleaves, layers = _native.redistance(
+    origins, values, active, ncells, nleaves, layers, pco, ps, pd = _native.redistance(
         ta[0], ta[1], ta[2], ta[3], ta[4], ta[5], ta[6], ta[7], float(a.background),
         tb[0], tb[1], tb[2], tb[3], tb[4], tb[5], tb[6], tb[7], float((b or a).background),
         int(op), float(level),
         np.ascontiguousarray(a.transform.linear).reshape(9), np.ascontiguousarray(a.transform.translation),
         np.ascontiguousarray(transform.linear).reshape(9), np.ascontiguousarray(transform.translation),
         float(cutoff), _SEED_MARGIN, bool(shortcut),
+        *(np.ascontiguousarray(x) for x in prior), bool(want_points),
     )
     if nleaves == 0:
         raise InvalidInputError(f"{a.name!r}: the result has no surface (no voxel changes sign"
@@ -192,12 +204,33 @@ def _run(a: Grid, b: Grid | None, op: int, level: float, transform: Transform, h
         return r < 0.0
 
     t_org, t_lev = _inside_tiles(origins, transform, inside_at)
-    return Grid(
+    grid = Grid(
         origins, values.reshape(-1, 8, 8, 8), active.reshape(-1, 8, 8, 8), transform=transform,
         background=cutoff, grid_class=GridClass.LEVEL_SET, name=name,
         tile_origins=t_org, tile_levels=t_lev, tile_values=np.full(t_lev.shape[0], -cutoff),
         tile_active=np.zeros(t_lev.shape[0], bool), metadata=metadata,
     )
+    if not want_points:
+        return grid, None
+    n, off = np.nonzero(active)
+    local = np.stack([off >> 6, (off >> 3) & 7, off & 7], 1).astype(np.int32)
+    return grid, (origins[n] + local, pco[n, off], ps[n, off], pd[n, off])
+
+
+def _coarser_prior(points, finer: Transform, coarser: Transform):
+    """The points of a call on ``finer`` at the voxels of ``coarser`` that are ``finer``'s
+    voxel centres (``coarser`` = ``finer`` scaled by whole numbers about an index point of
+    it), in ``coarser``'s index; no points when it is not such a transform."""
+    m = np.linalg.solve(finer.linear, coarser.linear)
+    b = np.linalg.solve(finer.linear, coarser.translation - finer.translation)
+    mi, bi = np.rint(np.diag(m)), np.rint(b)
+    if (np.abs(m - np.diag(mi)).max() > 1e-9 * mi.max() or (mi < 1).any()
+            or np.abs(b - bi).max() > 1e-6 * mi.max()):
+        return _NO_PRIOR
+    ijk, co, s, d = points
+    rel = ijk.astype(np.int64) - bi.astype(np.int64)
+    on = (rel % mi.astype(np.int64) == 0).all(1)
+    return ((rel[on] // mi.astype(np.int64)).astype(np.int32), co[on], s[on], d[on])
 
 
 def redistance(field: Grid, *, transform: Transform | None = None, half_width: float | None = None,
@@ -259,7 +292,57 @@ def redistance(field: Grid, *, transform: Transform | None = None, half_width: f
         raise InvalidInputError(
             f"level {level:g} lies outside {field.name!r}'s band (+-{field.background:g}); widen the band first")
     return _run(field, None, 0, level, transform, hw, field.name if name is None else str(name),
-                dict(field.metadata), bool(assume_distance))
+                dict(field.metadata), bool(assume_distance))[0]
+
+
+def redistance_levels(field: Grid, transforms: list[Transform], *, half_width: float, names: list[str],
+                      assume_distance: bool = False) -> list[Grid]:
+    """:func:`redistance` of one field onto several transforms, coarser one after another
+    (levels of detail): the same grids, each level's voxels that are the level before's
+    voxel centres taking that level's solutions (the distance to the same zero set at the
+    same point) rather than solving them again.
+
+    Parameters
+    ----------
+    field : Grid
+        As for :func:`redistance` (level 0).
+    transforms : list of Transform
+        Output transforms, each (best) the one before scaled by whole numbers about one of
+        its voxels; any other is solved on its own.
+    half_width : float
+        Band half-width in each output's voxels, at least 1.
+    names : list of str
+        One name per transform.
+    assume_distance : bool
+        As for :func:`redistance`.
+
+    Returns
+    -------
+    list of Grid
+        One level set per transform, as :func:`redistance` makes them.
+
+    Raises
+    ------
+    InvalidInputError
+        As :func:`redistance`, or if ``names`` and ``transforms`` differ in length.
+    """
+    field = _check_field(field, "field")
+    if len(names) != len(transforms):
+        raise InvalidInputError(f"{len(names)} names for {len(transforms)} transforms")
+    for t in transforms:
+        if not isinstance(t, Transform):
+            raise InvalidInputError(f"transforms must be Transforms, got {type(t).__name__}")
+    hw = _half_width(half_width, 3.0)
+    out, prior, prev = [], _NO_PRIOR, None
+    for k, (t, nm) in enumerate(zip(transforms, names)):
+        if prev is not None:
+            prior = _coarser_prior(pts, prev, t)
+        last = k == len(transforms) - 1
+        g, pts = _run(field, None, 0, 0.0, t, hw, str(nm), dict(field.metadata), bool(assume_distance),
+                      prior, not last)
+        out.append(g)
+        prev = t
+    return out
 
 
 def redistance_pair(a: Grid, b: Grid, op: PairOp | int, *, transform: Transform | None = None,
@@ -293,4 +376,4 @@ def redistance_pair(a: Grid, b: Grid, op: PairOp | int, *, transform: Transform 
     op = PairOp(op)
     transform = a.transform if transform is None else transform
     hw = _half_width(half_width, a.half_width)
-    return _run(a, b, int(op), 0.0, transform, hw, a.name if name is None else str(name), dict(a.metadata), True)
+    return _run(a, b, int(op), 0.0, transform, hw, a.name if name is None else str(name), dict(a.metadata), True)[0]

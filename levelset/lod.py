@@ -7,7 +7,10 @@ OpenVDB restricts each level from the one below by averaging values; here every 
 level is built from the *finest* level's zero set directly
 (:func:`distmap.levelset._redistance.redistance` at the coarse voxel centres), so each
 level is a true signed distance to the same surface and the surface does not drift from
-level to level.
+level to level. The levels are computed finest first, and level ``k``'s voxels that lie in
+level ``k - 1``'s band take its solutions (the distance to the same surface at the same
+point: :func:`distmap.levelset._redistance.redistance_levels`), so the coarse levels agree
+with each other where they overlap and only their outer band is solved again.
 
 The grids are named ``NAME``, ``NAME_lod1``, ``NAME_lod2``... (``NAME`` is the source
 grid's, ``surface`` by default) and carry metadata ``lod_level`` (int, 0 for the finest)
@@ -85,15 +88,17 @@ def lod(grid: Grid, *, levels: int, half_width: float | None = None) -> list[Gri
     hw = grid.half_width if half_width is None else float(half_width)
     if not hw > 0:
         raise InvalidInputError(f"half_width must be a positive number of voxels, got {half_width!r}")
-    from distmap.levelset._redistance import redistance
+    from distmap.levelset._redistance import redistance_levels
 
     base = grid.name
     out = [_tag(grid, 0, base, n)]
-    for k in range(1, n):
-        target = scaled_transform(grid.transform, grid.voxel_size * 2**k)
-        # (every coarse voxel centre is a fine one: where the fine band holds a distance,
-        # checked voxel by voxel, it is taken without a solve)
-        g = redistance(grid, transform=target, half_width=hw, name=level_name(base, k), assume_distance=True)
+    targets = [scaled_transform(grid.transform, grid.voxel_size * 2**k) for k in range(1, n)]
+    # Every coarse voxel centre is a fine one: where the fine band holds a distance, checked
+    # voxel by voxel, it is taken without a solve; and level k's voxels that are level
+    # k - 1's take that level's solutions (the same distance to the same surface).
+    levels = redistance_levels(grid, targets, half_width=hw, names=[level_name(base, k) for k in range(1, n)],
+                               assume_distance=True)
+    for k, g in enumerate(levels, start=1):
         out.append(_tag(g.replace(metadata=dict(grid.metadata)), k, base, n))
     return out
 

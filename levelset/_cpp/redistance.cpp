@@ -1017,7 +1017,8 @@ View make_view(const In<int64_t> &keys, const In<float> &values, const In<int64_
 }
 
 using OutTuple = std::tuple<nb::ndarray<nb::numpy, int32_t>, nb::ndarray<nb::numpy, float>,
-                            nb::ndarray<nb::numpy, bool>, int64_t, int64_t, int64_t>;
+                            nb::ndarray<nb::numpy, bool>, int64_t, int64_t, int64_t, nb::ndarray<nb::numpy, int32_t>,
+                            nb::ndarray<nb::numpy, float>, nb::ndarray<nb::numpy, double>>;
 
 // The kernel. Fields share one input index space (Ain, tin); values are field - level for
 // field 0 (level applied here), field 1 as stored. op: 0 one field, 1 union, 2 intersection,
@@ -1026,8 +1027,15 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                     In<double> a2v, In<int64_t> a3k, In<double> a3v, double bga, In<int64_t> kb, In<float> vb,
                     In<int64_t> b1k, In<double> b1v, In<int64_t> b2k, In<double> b2v, In<int64_t> b3k,
                     In<double> b3v, double bgb, int64_t op, double level, In<double> Ain_a, In<double> tin_a,
-                    In<double> Aout_a, In<double> tout_a, double cutoff, double margin, bool shortcut) {
+                    In<double> Aout_a, In<double> tout_a, double cutoff, double margin, bool shortcut,
+                    In<int32_t> prior_ijk, In<int32_t> prior_co, In<float> prior_s, In<double> prior_d,
+                    bool want_points) {
     if (op < 0 || op > 3) throw std::invalid_argument("op must be 0..3");
+    const int64_t nprior = (int64_t)prior_d.size();
+    if (prior_ijk.size() != (size_t)nprior * 3 || prior_co.size() != (size_t)nprior * 3 ||
+        prior_s.size() != (size_t)nprior * 3)
+        throw std::invalid_argument("prior_ijk, prior_co and prior_s must be (P, 3) for P distances");
+    if (nprior > 0 && op != 0) throw std::invalid_argument("prior solutions are for one field");
     if (Ain_a.size() != 9 || tin_a.size() != 3 || Aout_a.size() != 9 || tout_a.size() != 3)
         throw std::invalid_argument("transforms must be 3x3 and 3");
     View F[2] = {make_view(ka, va, a1k, a1v, a2k, a2v, a3k, a3v, bga),
@@ -1370,6 +1378,47 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             for (auto &v : per_thread)
                 for (auto &e : v) front.emplace_back((int32_t)e.first, e.second);
         }
+        // 1c. prior solutions: output voxels whose closest point on this zero set an earlier
+        //     call found (a finer level of detail, at the same world points): taken as they
+        //     are and exact (that call's repairs are done), and those kept next to unsettled
+        //     voxels start the growth. A point whose cell is no crossing cell here is dropped.
+        if (nprior > 0) {
+            const int32_t *pi = prior_ijk.data(), *pc = prior_co.data();
+            const float *ps = prior_s.data();
+            const double *pd = prior_d.data();
+            std::vector<std::pair<int32_t, int32_t>> got;
+            got.reserve((size_t)nprior);
+            for (int64_t q = 0; q < nprior; ++q) {
+                const int64_t ci = pb.find(pc[3 * q], pc[3 * q + 1], pc[3 * q + 2]);
+                if (ci < 0 || !(pd[q] >= 0.0)) continue;
+                const int64_t i = pi[3 * q], j = pi[3 * q + 1], k = pi[3 * q + 2];
+                const int32_t b = band.get(i >> 3, j >> 3, k >> 3, true);
+                const int off = (int)leaf_offset(i, j, k);
+                if (band.blocks[b].st[off] != UNKNOWN) continue;
+                Result r;
+                r.d2 = pd[q] * pd[q];
+                for (int a = 0; a < 3; ++a) r.s[a] = ps[3 * q + a];
+                r.cell = (int32_t)ci;
+                r.exact = true;
+                band.store(b, off, r, cells);
+                Block &B = band.blocks[b];
+                B.st[off] = B.d[off] < cutoff ? KEPT : FAR;
+                if (B.st[off] == KEPT) got.emplace_back(b, off);
+            }
+            for (auto &e : got) {
+                const int64_t key = band.keys[e.first];
+                const int64_t i = unpack(key, 0) * 8 + (e.second >> 6), j = unpack(key, 1) * 8 + ((e.second >> 3) & 7),
+                              k = unpack(key, 2) * 8 + (e.second & 7);
+                bool open = false;
+                for (int t = 0; t < 27 && !open; ++t) {
+                    if (t == 13) continue;
+                    const int64_t ni = i + t / 9 - 1, nj = j + (t / 3) % 3 - 1, nk = k + t % 3 - 1;
+                    const int32_t nbi = band.near(e.first, i, j, k, ni, nj, nk);
+                    open = nbi < 0 || band.blocks[nbi].st[leaf_offset(ni, nj, nk)] == UNKNOWN;
+                }
+                if (open) front.push_back(e);
+            }
+        }
         // 2. seeds: every output voxel within `margin` output voxels of a crossing cell's box
         //    (and not settled above).
         per_thread.assign(nthreads, {});
@@ -1394,7 +1443,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             for (int64_t i = a0; i <= a1; ++i)
                 for (int64_t j = b0; j <= b1; ++j)
                     for (int64_t k = c0; k <= c1; ++k) {
-                        if (sc.on) {
+                        if (sc.on || nprior > 0) {
                             const int32_t b = band.find(i >> 3, j >> 3, k >> 3);
                             if (b >= 0 && band.blocks[b].st[leaf_offset(i, j, k)] != UNKNOWN) continue;
                         }
@@ -1728,7 +1777,16 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
     auto origins = new_array<int32_t>({nl, 3});
     auto values = new_array<float>({nl, 512});
     auto active = new_array<bool>({nl, 512});
+    // (with want_points: each kept voxel's closest point, as its cell's origin and the local
+    // coordinates in it, input index space, and its distance: what a later call takes as prior)
+    const size_t np_out = want_points ? nl : 0;
+    auto pco = new_array<int32_t>({np_out, 512, 3});
+    auto ps_out = new_array<float>({np_out, 512, 3});
+    auto pdist = new_array<double>({np_out, 512});
     {
+        int32_t *oco = pco.data();
+        float *os = ps_out.data();
+        double *od = pdist.data();
         int32_t *po = origins.data();
         float *pv = values.data();
         bool *pa = active.data();
@@ -1791,10 +1849,17 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 bool kept = B.st[q] == KEPT;
                 pv[n * 512 + q] = (float)(sgn * (kept ? B.d[q] : cutoff));
                 pa[n * 512 + q] = kept;
+                if (want_points) {
+                    for (int a = 0; a < 3; ++a) {
+                        oco[(n * 512 + q) * 3 + a] = kept ? B.co[q][a] : 0;
+                        os[(n * 512 + q) * 3 + a] = kept ? B.s[q][a] : 0.0f;
+                    }
+                    od[n * 512 + q] = kept ? B.d[q] : -1.0;
+                }
             }
         }
     }
-    return {origins, values, active, ncells, (int64_t)nl, layers};
+    return {origins, values, active, ncells, (int64_t)nl, layers, pco, ps_out, pdist};
 }
 
 }  // namespace
@@ -1806,5 +1871,6 @@ NB_MODULE(_native, m) {
     m.doc() = "Compiled kernels of distmap.levelset: exact re-distancing to trilinear zero sets.";
     m.def("redistance", &distmap::levelset::redistance, "ka"_a, "va"_a, "a1k"_a, "a1v"_a, "a2k"_a, "a2v"_a,
           "a3k"_a, "a3v"_a, "bga"_a, "kb"_a, "vb"_a, "b1k"_a, "b1v"_a, "b2k"_a, "b2v"_a, "b3k"_a, "b3v"_a,
-          "bgb"_a, "op"_a, "level"_a, "Ain"_a, "tin"_a, "Aout"_a, "tout"_a, "cutoff"_a, "margin"_a, "shortcut"_a);
+          "bgb"_a, "op"_a, "level"_a, "Ain"_a, "tin"_a, "Aout"_a, "tout"_a, "cutoff"_a, "margin"_a, "shortcut"_a,
+          "prior_ijk"_a, "prior_co"_a, "prior_s"_a, "prior_d"_a, "want_points"_a);
 }

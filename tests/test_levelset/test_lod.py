@@ -76,6 +76,18 @@ def test_each_level_is_exact_to_the_finest_zero_set(sphere, levels):
         assert (np.abs(r - 1.0) <= (3.0 + 0.05) * h).all(), g.name
 
 
+def test_each_level_holds_the_finer_levels_distances_at_its_voxel_centres(levels):
+    # A coarse voxel centre is a voxel centre of every finer level, and the distance there
+    # to the one surface is one number: each level holds the finer level's own value at
+    # the voxels that level's band covers (taken from it, not solved again).
+    for fine, coarse in zip(levels[1:], levels[2:]):
+        ijk, v = coarse.active_ijk()
+        f = fine.values_at_ijk(ijk * 2)
+        inner = np.abs(f) < fine.background * (1 - 1e-6)
+        assert inner.sum() > 500, coarse.name
+        assert np.array_equal(v[inner], f[inner]), coarse.name
+
+
 def test_coarse_levels_follow_the_finest_surface_not_the_analytic_one():
     # A finest level whose surface is a sphere of radius 1.01 stored in a grid that
     # says nothing of it: the coarse levels must find 1.01, the surface they are given.
