@@ -590,7 +590,7 @@ def uncap(field: SignField, ctx: SignContext, mesh_winding, cap_tris: np.ndarray
     # Blocks with no band voxel of the open mesh (the caps' own band) only become tiles,
     # by their majority; where the caps may flip a block's centre, the block takes the
     # open mesh's sign there, as an empty block of the open mesh would.
-    quiet = ~np.isfinite(ctx.dist[near]).any(axis=1)
+    quiet = ~np.isfinite(ctx.dist.min(axis=1)[near])  # no finite distance (distances are never NaN)
     if quiet.any():
         qb = near[quiet]
         c = (ctx.block_origins[qb] + 3.5).astype(np.float64)

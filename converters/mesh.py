@@ -488,11 +488,7 @@ def _signs(surf: _Surface, band: _BandField, reg: _Regions, opts: _Options) -> _
         mesh_ctx.bvh = surf.mesh_tree
         # Voxels nearest to a cap: their distance to the faces (bit for bit the band's:
         # the same exact test, ties to the lowest index, nothing at or beyond the width).
-        flat = np.flatnonzero(nearest.reshape(-1) >= len(f))
-        if len(flat):
-            d2, t = _bvh.nearest_triangles(ctx.node_points(flat), tris, *mesh_ctx.bvh, float(opts.width))
-            dist.reshape(-1)[flat] = np.where(t >= 0, np.sqrt(d2), np.inf)
-            nearest.reshape(-1)[flat] = t
+        _bvh.renearest_band(dist, nearest, origins, len(f), tris, *mesh_ctx.bvh, float(opts.width))
         field = uncap(field, ctx, mesh_ctx.winding, band.sep_tris[len(f):], caps.loop, caps.loops)
         ctx = mesh_ctx
     return _Signed(field, ctx, method, reason, requested, diag, dist)

@@ -71,6 +71,37 @@ def nearest_triangles(points, tris, node_lo, node_hi, child, start, count, order
     return _native.nearest_triangles(points, tris, node_lo, node_hi, child, start, count, order, upper)
 
 
+def renearest_band(dist, nearest, block_origins, first, tris, node_lo, node_hi, child, start, count, order, upper):
+    """In place: band voxels nearest to a triangle ``first`` or beyond take their nearest of ``tris``.
+
+    The voxel-by-voxel :func:`nearest_triangles` at those voxels' centres, written
+    back: the distance (``inf`` where nothing is nearer than ``upper``) and the
+    triangle (-1 there), without the points' arrays.
+
+    Parameters
+    ----------
+    dist : (N, 512) float64, C-contiguous, written
+        Distance in voxels.
+    nearest : (N, 512) int32, C-contiguous, written
+        Nearest triangle; voxels with ``nearest >= first`` are redone.
+    block_origins : (N, 3) int64
+        ``ijk`` of each block's minimum corner.
+    first : int
+        First index of the triangles to replace (the caps after the faces).
+    tris : (F, 9) float64
+        The triangles to search (index space), with their tree from :func:`build_bvh`.
+    upper : float
+        Only distances below ``upper`` are searched.
+
+    Returns
+    -------
+    int
+        The number of voxels redone.
+    """
+    return _native.renearest_band(dist, nearest, block_origins, int(first), tris, node_lo, node_hi, child, start,
+                                  count, order, float(upper))
+
+
 def ray_parity_votes(points, directions, tris, node_lo, node_hi, child, start, count, order):
     """Number of rays (of ``directions``) from each point that cross the mesh an odd number of times.
 

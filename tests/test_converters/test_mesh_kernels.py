@@ -256,6 +256,42 @@ def test_nearest_triangles_bvh_is_brute_force():
     assert np.all(idxb[far] == -1) and np.all(idxb[~far] >= 0)
 
 
+def test_renearest_band_is_nearest_triangles_at_the_redone_voxels():
+    # Band voxels nearest to a "cap" (index >= first) take their nearest of the faces,
+    # in place, as nearest_triangles at their centres would give, bit for bit; the others
+    # keep their values.
+    rng = np.random.default_rng(15)
+    tris = rng.uniform(0, 16, size=(40, 3, 3))
+    t9 = np.ascontiguousarray(tris.reshape(-1, 9))
+    tree = kb.build_bvh(np.ascontiguousarray(tris.min(1)), np.ascontiguousarray(tris.max(1)), 4)
+    origins = np.array([[0, 0, 0], [8, 0, 0], [0, 8, 8], [16, 16, 8], [-8, 0, 0]], np.int64)
+    first = 40
+    nearest = rng.integers(-1, 50, size=(len(origins), 512)).astype(np.int32)
+    dist = rng.uniform(0, 3, size=nearest.shape)
+    dist[nearest < 0] = np.inf
+    before_d, before_n = dist.copy(), nearest.copy()
+    upper = 2.5
+    redone = kb.renearest_band(dist, nearest, origins, first, t9, *tree, upper)
+    sel = before_n >= first
+    assert redone == sel.sum() > 0
+    np.testing.assert_array_equal(dist[~sel], before_d[~sel])
+    np.testing.assert_array_equal(nearest[~sel], before_n[~sel])
+    off = np.arange(512)
+    pts = (origins[:, None, :] + np.stack([off >> 6, (off >> 3) & 7, off & 7], 1)[None]).reshape(-1, 3)
+    pts = pts[sel.reshape(-1)].astype(np.float64)
+    d2, t = kb.nearest_triangles(pts, t9, *tree, upper)
+    np.testing.assert_array_equal(nearest[sel], t)
+    np.testing.assert_array_equal(dist[sel], np.where(t >= 0, np.sqrt(d2), np.inf))
+    # And against brute force: the lowest index among the nearest, nothing at or beyond upper.
+    want = all_pairs_d2(pts, t9)
+    best = want.min(1)
+    found = best < upper * upper
+    assert 0 < found.sum() < len(found)
+    np.testing.assert_allclose(dist[sel][found], np.sqrt(best[found]), rtol=1e-12)
+    assert np.all(np.isinf(dist[sel][~found])) and np.all(nearest[sel][~found] == -1)
+    assert np.all(want[np.flatnonzero(found), nearest[sel][found]] <= best[found] * (1 + 1e-12))
+
+
 def test_bvh_covers_every_triangle_once():
     rng = np.random.default_rng(6)
     tris = random_tris(rng, 500, degenerate=False)

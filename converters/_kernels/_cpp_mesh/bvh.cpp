@@ -153,6 +153,43 @@ static inline double box_d2(double px, double py, double pz, const Tree &T, int6
     return d;
 }
 
+// The nearest triangle to a point below sqrt(best2): (squared distance, triangle), the
+// lowest index among ties; (best2, -1) where none is nearer.
+static inline std::pair<double, int32_t> nearest_in_tree(double px, double py, double pz, const Tree &T,
+                                                         const double *TR, double best2, bool empty) {
+    double best = best2;
+    int32_t bt = -1;
+    int64_t stack[STACK];
+    int top = empty ? 0 : 1;
+    stack[0] = 0;
+    while (top > 0) {
+        int64_t n = stack[--top];
+        if (box_d2(px, py, pz, T, n) > best) continue;
+        int64_t c = T.child[n];
+        if (c < 0) {
+            for (int64_t q = T.start[n]; q < T.start[n] + T.count[n]; ++q) {
+                int32_t t = T.order[q];
+                double d2 = closest_point_triangle(px, py, pz, TR + 9 * int64_t(t)).d2;
+                if (d2 < best || (d2 == best && t < bt)) {
+                    best = d2;
+                    bt = t;
+                }
+            }
+            continue;
+        }
+        // Visit the nearer child first: push it last.
+        double da = box_d2(px, py, pz, T, c), db = box_d2(px, py, pz, T, c + 1);
+        if (da <= db) {
+            if (db <= best) stack[top++] = c + 1;
+            if (da <= best) stack[top++] = c;
+        } else {
+            if (da <= best) stack[top++] = c;
+            if (db <= best) stack[top++] = c + 1;
+        }
+    }
+    return {best, bt};
+}
+
 static auto nearest_triangles(In<double> points, In<double> tris, In<double> node_lo, In<double> node_hi,
                               In<int32_t> child, In<int64_t> start, In<int64_t> count, In<int32_t> order,
                               double upper) {
@@ -171,42 +208,50 @@ static auto nearest_triangles(In<double> points, In<double> tris, In<double> nod
         nb::gil_scoped_release release;
 #pragma omp parallel for if(m > 64) schedule(dynamic, 64)
         for (int64_t p = 0; p < m; ++p) {
-            double px = P[3 * p], py = P[3 * p + 1], pz = P[3 * p + 2];
-            double best = u2;
-            int32_t bt = -1;
-            int64_t stack[STACK];
-            int top = empty ? 0 : 1;
-            stack[0] = 0;
-            while (top > 0) {
-                int64_t n = stack[--top];
-                if (box_d2(px, py, pz, T, n) > best) continue;
-                int64_t c = T.child[n];
-                if (c < 0) {
-                    for (int64_t q = T.start[n]; q < T.start[n] + T.count[n]; ++q) {
-                        int32_t t = T.order[q];
-                        double d2 = closest_point_triangle(px, py, pz, TR + 9 * int64_t(t)).d2;
-                        if (d2 < best || (d2 == best && t < bt)) {
-                            best = d2;
-                            bt = t;
-                        }
-                    }
-                    continue;
-                }
-                // Visit the nearer child first: push it last.
-                double da = box_d2(px, py, pz, T, c), db = box_d2(px, py, pz, T, c + 1);
-                if (da <= db) {
-                    if (db <= best) stack[top++] = c + 1;
-                    if (da <= best) stack[top++] = c;
-                } else {
-                    if (da <= best) stack[top++] = c;
-                    if (db <= best) stack[top++] = c + 1;
-                }
-            }
+            auto [best, bt] = nearest_in_tree(P[3 * p], P[3 * p + 1], P[3 * p + 2], T, TR, u2, empty);
             od[p] = best;
             ot[p] = bt;
         }
     }
     return std::make_tuple(out, tri);
+}
+
+// In place, for the band voxels whose nearest triangle is `first` or beyond (a hole cap):
+// their nearest of the triangles the tree holds, below `upper` (the distance then, else
+// inf; the triangle, else -1). The voxel-by-voxel nearest_triangles at the voxel centres,
+// without their (M, 3) points and index arrays. Returns the number of voxels redone.
+static int64_t renearest_band(Out<double> dist, Out<int32_t> nearest, In<int64_t> block_origins, int64_t first,
+                              In<double> tris, In<double> node_lo, In<double> node_hi, In<int32_t> child,
+                              In<int64_t> start, In<int64_t> count, In<int32_t> order, double upper) {
+    need(block_origins, "block_origins", {-1, 3});
+    int64_t n = block_origins.shape(0);
+    need(dist, "dist", {n, 512});
+    need(nearest, "nearest", {n, 512});
+    need(tris, "tris", {-1, 9});
+    Tree T = tree_of(node_lo, node_hi, child, start, count, order, tris.shape(0));
+    double *D = dist.data();
+    int32_t *NR = nearest.data();
+    const int64_t *BO = block_origins.data();
+    const double *TR = tris.data();
+    double u2 = upper * upper;
+    bool empty = node_lo.shape(0) == 0;
+    int64_t redone = 0;
+    {
+        nb::gil_scoped_release release;
+#pragma omp parallel for if(n > 8) schedule(dynamic, 4) reduction(+ : redone)
+        for (int64_t b = 0; b < n; ++b)
+            for (int off = 0; off < 512; ++off) {
+                int64_t i = 512 * b + off;
+                if (NR[i] < first) continue;
+                double px = double(BO[3 * b] + (off >> 6)), py = double(BO[3 * b + 1] + ((off >> 3) & 7)),
+                       pz = double(BO[3 * b + 2] + (off & 7));
+                auto [best, bt] = nearest_in_tree(px, py, pz, T, TR, u2, empty);
+                D[i] = bt >= 0 ? std::sqrt(best) : INF;
+                NR[i] = bt;
+                ++redone;
+            }
+    }
+    return redone;
 }
 
 // Slab test for a ray o + s d (s >= 0) given 1/d.
@@ -385,6 +430,9 @@ void register_bvh(nb::module_ &m) {
     m.def("nearest_triangles", &nearest_triangles, nb::arg("points"), nb::arg("tris"), nb::arg("node_lo"),
           nb::arg("node_hi"), nb::arg("child"), nb::arg("start"), nb::arg("count"), nb::arg("order"),
           nb::arg("upper"));
+    m.def("renearest_band", &renearest_band, nb::arg("dist").noconvert(), nb::arg("nearest").noconvert(),
+          nb::arg("block_origins"), nb::arg("first"), nb::arg("tris"), nb::arg("node_lo"), nb::arg("node_hi"),
+          nb::arg("child"), nb::arg("start"), nb::arg("count"), nb::arg("order"), nb::arg("upper"));
     m.def("ray_parity_votes", &ray_parity_votes, nb::arg("points"), nb::arg("directions"), nb::arg("tris"),
           nb::arg("node_lo"), nb::arg("node_hi"), nb::arg("child"), nb::arg("start"), nb::arg("count"),
           nb::arg("order"));

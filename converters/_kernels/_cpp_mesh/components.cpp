@@ -371,16 +371,16 @@ static auto band_components(In<int64_t> block_origins, In<int64_t> keys, In<doub
     if (total >= (int64_t(1) << 31)) throw std::invalid_argument("band_components: over 2**31 nodes");
     const int64_t gshape[3] = {int64_t(block_grid.shape(0)), int64_t(block_grid.shape(1)),
                                int64_t(block_grid.shape(2))};
+    // The union-find forest lives in the output array itself, and is turned into labels
+    // in place: no second array of every node (tens of MB of fresh pages at 512 voxels).
     auto labels = new_array<int32_t>({size_t(total)});
     const int64_t *BO = block_origins.data(), *K = keys.data(), *GL = grid_lo.data();
     const uint8_t *OP = opened.data();
     const int32_t *G = block_grid.data();
-    int32_t *L = labels.data();
+    int32_t *parent = labels.data();
     int64_t k = 0;
     {
         nb::gil_scoped_release release;
-        std::vector<int32_t> parent_v(total);
-        int32_t *parent = parent_v.data();
 #pragma omp parallel for if(total > 65536) schedule(static)
         for (int64_t i = 0; i < total; ++i) parent[i] = int32_t(i);
         // Steps inside a block, in parallel: a block's trees stay within its own 512 nodes;
@@ -406,30 +406,45 @@ static auto band_components(In<int64_t> block_origins, In<int64_t> keys, In<doub
         for (int64_t b = 0; b < n; ++b)
             for (size_t q = 0; q < pairs[b].size(); q += 2)
                 uf_union(parent, int32_t(pairs[b][q]), int32_t(pairs[b][q + 1]));
-        // Roots ranked by a chunked prefix count, then every node takes its root's rank.
+        // Every root is its tree's smallest node and stays fixed from here on. In chunks, in
+        // parallel: each node points straight at its root (a concurrent reader sees either
+        // the old pointer or the root, both on the way to the same root: relaxed atomics),
+        // and the roots of each chunk are counted.
         const int64_t chunk = int64_t(1) << 16;
         int64_t nchunk = (total + chunk - 1) / chunk;
         std::vector<int64_t> base(nchunk + 1, 0);
 #pragma omp parallel for if(nchunk > 1) schedule(static)
         for (int64_t c = 0; c < nchunk; ++c) {
             int64_t s = 0;
-            for (int64_t i = c * chunk; i < std::min(total, (c + 1) * chunk); ++i) s += parent[i] == i;
+            for (int64_t i = c * chunk; i < std::min(total, (c + 1) * chunk); ++i) {
+                int32_t x = __atomic_load_n(parent + i, __ATOMIC_RELAXED);
+                if (x == i) {
+                    ++s;
+                    continue;
+                }
+                for (int32_t y; (y = __atomic_load_n(parent + x, __ATOMIC_RELAXED)) != x;) x = y;
+                __atomic_store_n(parent + i, x, __ATOMIC_RELAXED);
+            }
             base[c + 1] = s;
         }
         for (int64_t c = 0; c < nchunk; ++c) base[c + 1] += base[c];
+        // Roots ranked in node order, stored complemented (negative: told apart from the
+        // node indices still held by the other nodes); then each other node takes its
+        // root's rank (roots only read), and last the roots' ranks are uncomplemented.
 #pragma omp parallel for if(nchunk > 1) schedule(static)
         for (int64_t c = 0; c < nchunk; ++c) {
-            int64_t r = base[c];
+            int32_t r = int32_t(base[c]);
             for (int64_t i = c * chunk; i < std::min(total, (c + 1) * chunk); ++i)
-                if (parent[i] == i) L[i] = int32_t(r++);
+                if (parent[i] == i) parent[i] = ~r++;
         }
 #pragma omp parallel for if(nchunk > 1) schedule(static)
         for (int64_t c = 0; c < nchunk; ++c)
-            for (int64_t i = c * chunk; i < std::min(total, (c + 1) * chunk); ++i) {
-                int64_t x = i;
-                while (parent[x] != x) x = parent[x];  // read only: roots are fixed now
-                if (x != i) L[i] = L[x];
-            }
+            for (int64_t i = c * chunk; i < std::min(total, (c + 1) * chunk); ++i)
+                if (parent[i] >= 0) parent[i] = ~parent[parent[i]];
+#pragma omp parallel for if(nchunk > 1) schedule(static)
+        for (int64_t c = 0; c < nchunk; ++c)
+            for (int64_t i = c * chunk; i < std::min(total, (c + 1) * chunk); ++i)
+                if (parent[i] < 0) parent[i] = ~parent[i];
         k = base[nchunk];
     }
     return std::make_tuple(labels, k);
