@@ -675,18 +675,21 @@ def mesh_to_sdf(
                     exterior_width=exterior_width, interior_width=interior_width, fill_interior=fill_interior,
                     sign=sign, repair=repair, confidence_mask=confidence_mask, name=name,
                     memory_limit=memory_limit, ijk_box=ijk_box, cap_holes=cap_holes)
-    surf = _prepare(v, f, opts)
-    stages.mark("checks")
-    band = _distances(surf, opts, stages)
-    regions = _regions(surf, band, opts, stages)
-    signed = _signs(surf, band, regions, opts)
-    stages.mark("signs")
-    grid, mask, n_uncertain = _assemble(surf, band, regions, signed, opts)
-    stages.mark("assembly")
+    with _kband.freed_memory_kept():  # each stage's temporaries reuse the last one's pages
+        surf = _prepare(v, f, opts)
+        stages.mark("checks")
+        band = _distances(surf, opts, stages)
+        regions = _regions(surf, band, opts, stages)
+        signed = _signs(surf, band, regions, opts)
+        stages.mark("signs")
+        grid, mask, n_uncertain = _assemble(surf, band, regions, signed, opts)
+        n_faces, method, reason, diag, report = len(surf.f), signed.method, signed.reason, signed.diag, surf.report
+        del surf, band, regions, signed  # the band's arrays freed before the memory goes back
+        stages.mark("assembly")
     seconds = time.perf_counter() - t_start
-    logger.debug("mesh_to_sdf: %d triangles, %d leaves, %d tiles, %.3f s (%s)", len(surf.f), grid.leaf_count,
+    logger.debug("mesh_to_sdf: %d triangles, %d leaves, %d tiles, %.3f s (%s)", n_faces, grid.leaf_count,
                  grid.tile_count, seconds, stages)
-    return MeshSDF(grid, mask, signed.method, signed.reason, signed.diag, surf.report, n_uncertain, seconds)
+    return MeshSDF(grid, mask, method, reason, diag, report, n_uncertain, seconds)
 
 
 def convert_file(

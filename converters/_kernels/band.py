@@ -3,7 +3,28 @@
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 from distmap.converters._kernels import _mesh_native as _native
+
+
+@contextmanager
+def freed_memory_kept():
+    """Keep freed memory in the process for reuse while the block runs (glibc).
+
+    A conversion allocates and frees arrays over every band voxel in turn; glibc
+    would map each large one afresh and unmap it when freed, paying its page faults
+    and zeroing again. Inside the block large allocations come from the heap and
+    freed memory stays there; when the last such block running in the process ends,
+    free memory is returned to the system (``malloc_trim``), so a batch worker
+    keeps only its results between jobs. Values are never affected; elsewhere than
+    glibc it does nothing.
+    """
+    _native.hold_freed_memory()
+    try:
+        yield
+    finally:
+        _native.release_freed_memory()
 
 
 def compact_rows(values, active, keep):

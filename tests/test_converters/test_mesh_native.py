@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -60,3 +62,44 @@ def test_label_6_numbers_components_as_scipy_does(shape, fill):
     np.testing.assert_array_equal(labels, want)  # the same numbers, not only the same partition
     with pytest.raises(ValueError, match="mask: unexpected shape"):
         label_6(mask.reshape(-1))
+
+
+# A conversion in a fresh process: resident memory before it, after it (its grid alive)
+# and at its peak, MiB. ``extra_hold`` leaves one hold open (as a conversion that never
+# ended), to show what the measure sees when nothing is given back.
+_MEMORY_AFTER = """
+import resource, sys
+sys.path.insert(0, {tests!r})
+from mesh_shapes import icosphere
+from distmap.converters import mesh as M
+from distmap.converters._kernels import _mesh_native
+def rss():
+    return int(open("/proc/self/statm").read().split()[1]) * 4096 / 2**20
+v, f = icosphere(5)
+M.mesh_to_sdf(v, f, resolution=16)
+if {extra_hold}:
+    _mesh_native.hold_freed_memory()
+before = rss()
+res = M.mesh_to_sdf(v, f, resolution=384)
+print(before, rss(), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, res.grid.active_voxels)
+"""
+
+
+def _memory_after(extra_hold: bool) -> tuple[float, float, float]:
+    code = _MEMORY_AFTER.format(tests=str(Path(__file__).resolve().parents[1]), extra_hold=extra_hold)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    before, after, peak, _ = map(float, out.split())
+    return before, after, peak
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc/self/statm (glibc's allocator)")
+def test_conversion_gives_its_freed_memory_back():
+    # Within a conversion freed arrays stay in the heap for the next ones
+    # (band.freed_memory_kept); when it ends the free memory goes back to the system, so
+    # a batch worker between jobs holds its results, not its peak.
+    before, after, peak = _memory_after(False)
+    assert peak - before > 40  # the band's working arrays: a peak worth measuring
+    assert after - before < 0.35 * (peak - before), (before, after, peak)
+    # Had it kept them (a hold never released), the process would stay near its peak.
+    before, after, peak = _memory_after(True)
+    assert after - before > 0.6 * (peak - before), (before, after, peak)

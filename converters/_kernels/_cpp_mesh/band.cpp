@@ -1,7 +1,11 @@
 // Narrow-band assembly kernels shared by the converters. See converters/_kernels/band.py.
 #include <nanobind/stl/tuple.h>
 
+#include <atomic>
 #include <cstring>
+#if defined(__GLIBC__)
+#include <malloc.h>
+#endif
 
 #include "common.h"
 
@@ -178,7 +182,41 @@ static auto band_leaves(In<bool> inside, In<double> dist, In<bool> uncertain, do
     return std::make_tuple(keep, n_inside, out_v, out_a, out_u);
 }
 
+// Freed memory kept for reuse while a conversion runs. A conversion allocates and frees
+// arrays of every band voxel in turn (distances, labels, signs, copies: 300 MB at 512
+// voxels across); glibc maps each one over 32 MB afresh and unmaps it when freed, so
+// every one of them is paid again in page faults and in zeroing pages (a third of the
+// conversion's system time). Held: allocations come from the heap (mmap threshold 1
+// GiB) and freed memory stays there (trim threshold 2 GiB) for the next array. Released
+// when the last conversion running ends: the free memory goes back to the system
+// (malloc_trim, so a batch worker holds no more than its results between jobs) and the
+// thresholds become the fixed 32 / 64 MiB that glibc's own sliding ones reach after such
+// a conversion. Only the placement of memory changes, never a value.
+static std::atomic<int> held_conversions{0};
+
+static void hold_freed_memory() {
+#if defined(__GLIBC__)
+    if (held_conversions.fetch_add(1) == 0) {
+        mallopt(M_MMAP_THRESHOLD, 1 << 30);
+        mallopt(M_TRIM_THRESHOLD, 0x7fffffff);
+    }
+#endif
+}
+
+static void release_freed_memory() {
+#if defined(__GLIBC__)
+    if (held_conversions.fetch_sub(1) == 1) {
+        nb::gil_scoped_release release;
+        mallopt(M_MMAP_THRESHOLD, 32 << 20);
+        mallopt(M_TRIM_THRESHOLD, 64 << 20);
+        malloc_trim(0);
+    }
+#endif
+}
+
 void register_band(nb::module_ &m) {
+    m.def("hold_freed_memory", &hold_freed_memory);
+    m.def("release_freed_memory", &release_freed_memory);
     m.def("compact_rows", &compact_rows<float>, nb::arg("values").noconvert(), nb::arg("active").noconvert(),
           nb::arg("keep"));
     m.def("compact_rows", &compact_rows<double>, nb::arg("values").noconvert(), nb::arg("active").noconvert(),
