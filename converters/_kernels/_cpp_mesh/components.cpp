@@ -381,12 +381,24 @@ static auto band_components(In<int64_t> block_origins, In<int64_t> keys, In<doub
     int64_t k = 0;
     {
         nb::gil_scoped_release release;
-#pragma omp parallel for if(total > 65536) schedule(static)
-        for (int64_t i = 0; i < total; ++i) parent[i] = int32_t(i);
+        for (int64_t i = nv; i < total; ++i) parent[i] = int32_t(i);  // the empty regions
         // Steps inside a block, in parallel: a block's trees stay within its own 512 nodes;
         // then each voxel points straight at its in-block root.
 #pragma omp parallel for if(n > 8) schedule(dynamic, 4)
         for (int64_t b = 0; b < n; ++b) {
+            // Every step inside the block open (about half the blocks: those without
+            // surface): one tree, whose root is its smallest node, as the unions give.
+            bool all_open = true;
+            for (int off = 0; off < 512 && all_open; ++off) {
+                int x = off >> 6, y = (off >> 3) & 7, z = off & 7;
+                int want = (x < 7 ? 1 : 0) | (y < 7 ? 2 : 0) | (z < 7 ? 4 : 0);
+                all_open = (OP[512 * b + off] & want) == want;
+            }
+            if (all_open) {
+                for (int off = 0; off < 512; ++off) parent[b * 512 + off] = int32_t(b * 512);
+                continue;
+            }
+            for (int off = 0; off < 512; ++off) parent[b * 512 + off] = int32_t(b * 512 + off);
             for (int off = 0; off < 512; ++off) {
                 int32_t a = int32_t(b * 512 + off);
                 int x = off >> 6, y = (off >> 3) & 7, z = off & 7;
