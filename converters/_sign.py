@@ -616,6 +616,8 @@ def uncap(field: SignField, ctx: SignContext, mesh_winding, cap_tris: np.ndarray
         c = (coords * 8 + 3.5).astype(np.float64)
         sel = np.flatnonzero(_wn.cap_winding_bounds(c, 0.0, centre, radius, area) >= 0.5)
         if len(sel):
+            sel = _below_in_cubes(coords, sel, tris, start)
+        if len(sel):
             far = sel[_wn.winding_reaches(np.ascontiguousarray(c[sel]), tris, 0.5)]
             if len(far):
                 grid_inside[tuple((coords[far] - ctx.grid_lo).T)] = mesh_winding(c[far])[0]
@@ -623,6 +625,32 @@ def uncap(field: SignField, ctx: SignContext, mesh_winding, cap_tris: np.ndarray
     logger.debug("caps: %d loops, %d blocks near them, %d evaluations of the open mesh", loops, len(near),
                  evaluations - field.evaluations)
     return SignField(inside, grid_inside, uncertain, field.regions, field.split_regions, evaluations)
+
+
+#: Empty blocks per cube edge whose centres one cap interval may clear at once.
+_CUBE_BLOCKS = 4
+#: Margin on 1/2 for a cube's interval: far above the rounding of w and of the sums that
+#: winding_reaches compares (about 1e-14), so a cleared centre is one it finds below 1/2.
+_CLEAR_MARGIN = 1e-9
+
+
+def _below_in_cubes(coords: np.ndarray, sel: np.ndarray, tris: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """``sel`` without the empty blocks whose centres provably have ``|w_C| < 1/2``.
+
+    Blocks are grouped in cubes of ``_CUBE_BLOCKS^3``; where the caps' interval over the
+    ball around a cube's centre that holds its block centres (``w`` there plus the
+    Biot-Savart bound on ``|grad w|`` times the radius, as
+    :func:`~distmap.converters._kernels.winding.cap_classes` decides
+    boxes) stays below 1/2, none of its blocks reaches 1/2, so
+    :func:`~distmap.converters._kernels.winding.winding_reaches` would say False for
+    each: they are dropped before it, leaving its answer unchanged.
+    """
+    s = _CUBE_BLOCKS
+    cube, inv = np.unique(coords[sel] // s, axis=0, return_inverse=True)
+    centres = (cube * (8 * s) + (8 * (s - 1) / 2 + 3.5)).astype(np.float64)
+    w, r = _wn.cap_intervals(centres, 8 * (s - 1) / 2 * np.sqrt(3.0), tris, start)
+    clear = np.abs(w) + r < 0.5 - _CLEAR_MARGIN  # inf radius: not clear
+    return sel[~clear[inv.reshape(-1)]]
 
 
 def _pseudonormal_reversed(pn: np.ndarray, inside: np.ndarray) -> bool:

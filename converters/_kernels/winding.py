@@ -193,6 +193,35 @@ def cap_winding_bounds(centres, half, ball_centre, ball_radius, area):
     return _native.cap_winding_bounds(centres, half, ball_centre, ball_radius, area)
 
 
+def cap_intervals(centres, half, tris, start):
+    """Every cap's summed winding number at ball centres, with a bound over each ball.
+
+    As :func:`cap_classes` bounds its boxes: ``w`` at the centre exactly, and the
+    Biot-Savart bound on ``|grad w|`` from the caps' boundary loops times ``half``.
+
+    Parameters
+    ----------
+    centres : (M, 3) float64
+        Ball centres, index space.
+    half : float
+        Ball radius, voxels.
+    tris : (C, 9) float64
+        Cap triangles grouped by cap, index space; corners 0 and 1 are the boundary edge.
+    start : (L + 1,) int64
+        Cap ``k`` owns ``tris[start[k]:start[k + 1]]``.
+
+    Returns
+    -------
+    w : (M,) float64
+        Signed sum of the caps' winding numbers at each centre.
+    r : (M,) float64
+        ``|w(p) - w(centre)| <= r`` for every ``p`` within ``half``; ``inf`` where the
+        ball meets a cap or comes within a voxel of a cap's boundary.
+    """
+    return _native.cap_intervals(np.ascontiguousarray(centres, np.float64), float(half),
+                                 np.ascontiguousarray(tris, np.float64), np.ascontiguousarray(start, np.int64))
+
+
 def cap_classes(block_origins, blocks, dist, tris, start, ball_centre, ball_radius, area, lo, hi, *, exact=False):
     """Where the winding number of hole caps may exceed ``lo`` and reach ``hi``, per voxel.
 

@@ -977,6 +977,26 @@ def test_cap_winding_bounds_exceed_the_exact_winding_number():
     assert np.median(b[finite] / w[finite].max(1)) < 50  # a bound that can be used
 
 
+@pytest.mark.parametrize("half", [0.0, 6.0, 20.8])
+def test_cap_intervals_bound_the_exact_winding_number_over_their_balls(half):
+    tris, start, ball, radius, area = _wavy_caps()
+    rng = np.random.default_rng(12)
+    centres = rng.uniform(-40, 100, size=(300, 3))
+    centres[0] = tris[5].reshape(3, 3).mean(0) + 0.1  # by a cap: no bound over a ball around it
+    w, r = kw.cap_intervals(centres, half, tris, start)
+    finite = np.isfinite(r)
+    np.testing.assert_allclose(w[finite], kw.exact_winding_numbers(centres[finite], tris), rtol=0, atol=1e-12)
+    u = rng.normal(size=(300, 8, 3))
+    u *= half * rng.uniform(0, 1, size=(300, 8, 1)) ** (1 / 3) / np.linalg.norm(u, axis=2, keepdims=True)
+    pts = np.ascontiguousarray((centres[:, None, :] + u).reshape(-1, 3))
+    wp = kw.exact_winding_numbers(pts, tris).reshape(300, 8)
+    assert finite.sum() > 100
+    assert np.all(np.abs(wp[finite] - w[finite, None]) <= r[finite, None] + 1e-12)
+    if half:
+        assert not finite[0]
+        assert np.median(r[finite]) < 0.25  # a bound that can clear boxes
+
+
 def test_cap_classes_are_conservative_and_sharp_against_exact_winding_numbers():
     """Bit 0 wherever |w| > lo at a band voxel, bit 1 wherever |w| >= hi; few false alarms."""
     tris, start, ball, radius, area = _wavy_caps()

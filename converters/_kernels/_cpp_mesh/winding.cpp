@@ -6,6 +6,7 @@
 
 #include <immintrin.h>
 
+#include <numeric>
 #include <vector>
 
 #include "common.h"
@@ -887,6 +888,37 @@ static nb::ndarray<nb::numpy, uint8_t> cap_classes(In<int64_t> block_origins, In
     return out;
 }
 
+// cap_interval of all caps over balls (c, half): (w at c, radius), radius inf where a ball
+// meets a cap or comes within a voxel of a cap's boundary.
+static auto cap_intervals(In<double> centres, double half, In<double> tris, In<int64_t> start) {
+    need(centres, "centres", {-1, 3});
+    need(tris, "tris", {-1, 9});
+    need(start, "start", {-1});
+    int64_t n_caps = int64_t(start.shape(0)) - 1;
+    if (n_caps < 0) throw std::invalid_argument("start: empty");
+    const int64_t *ST = start.data();
+    if (ST[0] < 0 || ST[n_caps] > int64_t(tris.shape(0))) throw std::invalid_argument("start: out of range");
+    for (int64_t k = 0; k < n_caps; ++k)
+        if (ST[k + 1] < ST[k]) throw std::invalid_argument("start: not ascending");
+    int64_t m = centres.shape(0);
+    auto w_out = new_array<double>({size_t(m)});
+    auto r_out = new_array<double>({size_t(m)});
+    const double *C = centres.data(), *T = tris.data();
+    double *W = w_out.data(), *R = r_out.data();
+    {
+        nb::gil_scoped_release release;
+        std::vector<int64_t> all(static_cast<size_t>(n_caps));
+        std::iota(all.begin(), all.end(), int64_t(0));
+#pragma omp parallel for if(m * (ST[n_caps] - ST[0]) > 4096) schedule(dynamic, 16)
+        for (int64_t p = 0; p < m; ++p) {
+            Interval it = cap_interval(C[3 * p], C[3 * p + 1], C[3 * p + 2], half, T, ST, all.data(), n_caps);
+            W[p] = it.w;
+            R[p] = it.r;
+        }
+    }
+    return std::make_tuple(w_out, r_out);
+}
+
 static nb::ndarray<nb::numpy, bool> winding_reaches(In<double> points, In<double> tris, double level) {
     need(points, "points", {-1, 3});
     need(tris, "tris", {-1, 9});
@@ -933,6 +965,7 @@ void register_winding(nb::module_ &m) {
           nb::arg("weights"));
     m.def("cell_gradient_bounds", &cell_gradient_bounds, nb::arg("block_origins"), nb::arg("segments"),
           nb::arg("weights"), nb::arg("cell"));
+    m.def("cap_intervals", &cap_intervals, nb::arg("centres"), nb::arg("half"), nb::arg("tris"), nb::arg("start"));
     m.def("cap_winding_bounds", &cap_winding_bounds, nb::arg("centres"), nb::arg("half"), nb::arg("ball_centre"),
           nb::arg("ball_radius"), nb::arg("area"));
     m.def("cap_classes", &cap_classes, nb::arg("block_origins"), nb::arg("blocks"), nb::arg("dist"), nb::arg("tris"),
