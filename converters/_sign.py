@@ -601,15 +601,17 @@ def uncap(field: SignField, ctx: SignContext, mesh_winding, cap_tris: np.ndarray
         near = near[~quiet]
     if len(near):
         classes = _wn.cap_classes(ctx.block_origins, near, ctx.dist, tris, start, centre, radius, area, lo, 0.5)
-        was = inside[near]
-        now = was.copy()
+        uncertain[near] |= (classes & 1) > 0
         far = np.argwhere(classes & 2)
         if len(far):
-            pts = (ctx.block_origins[near[far[:, 0]]] + LEAF_OFFSETS[far[:, 1]]).astype(np.float64)
-            now[far[:, 0], far[:, 1]] = mesh_winding(pts)[0]
+            # Only these voxels change: set them, and flag those whose sign moved (no
+            # copies of the near blocks' signs).
+            blk, off = near[far[:, 0]], far[:, 1]
+            now = mesh_winding((ctx.block_origins[blk] + LEAF_OFFSETS[off]).astype(np.float64))[0]
+            moved = now != inside[blk, off]
+            inside[blk, off] = now
+            uncertain[blk[moved], off[moved]] = True
             evaluations += len(far)
-        inside[near] = now
-        uncertain[near] |= ((classes & 1) > 0) | (now != was)
     grid_inside = field.grid_inside.copy()
     coords, _ = ctx.empty_blocks
     if len(coords):
