@@ -519,6 +519,99 @@ double bound2(const Problem &pb, const Cell &c, const Poly *P, const double *xs)
     return (b2 + lb2) * (1.0 - 1e-9);
 }
 
+// A sharper lower bound than bound2 (axis-aligned metrics), for cells that bound2 keeps:
+// the piece of P_k = 0 in the cell lies in the slab where the linear part of P_k about the
+// cell's centre m is within R of zero, R bounding the rest over the box (the bilinear and
+// trilinear terms: P = P(m) + grad P(m).(s - m) + c4' ab + c5' ac + c6' bc + c7 abc with
+// a, b, c = s - m in [-1/2, 1/2] and c4' = c4 + c7 / 2, ...). The distance from xs to the
+// intersection of the box and the slab is a convex problem with one linear constraint: in
+// coordinates where the metric is the identity its solution is clamp(xs - mu n) for the
+// mu that puts it on the slab's near face (a piecewise linear equation in mu, solved
+// across its breakpoints). Where the surface is nearly flat the slab is thin, so a cell
+// beside the one holding the closest point is pruned by how far its box lies to the side,
+// which bound2 (the box distance plus |P(q)| / max|grad P|) cannot see.
+double slab_bound2(const Problem &pb, const Cell &c, const Poly *P, const double *xs) {
+    double w[3], y0[3];
+    for (int a = 0; a < 3; ++a) {
+        w[a] = std::sqrt(pb.M.G[a * 4]);
+        y0[a] = w[a] * xs[a];
+    }
+    double lb = INF;
+    for (int k = 0; k < pb.nfields; ++k) {
+        if (!(c.cross & (1 << k))) continue;
+        const double *cc = P[k].c;
+        const double m[3] = {0.5, 0.5, 0.5};
+        double g[3];
+        P[k].grad(m, g);
+        const double pm = P[k].val(m);
+        double R = 0.25 * (std::fabs(cc[4] + 0.5 * cc[7]) + std::fabs(cc[5] + 0.5 * cc[7]) +
+                           std::fabs(cc[6] + 0.5 * cc[7])) +
+                   0.125 * std::fabs(cc[7]);
+        // Slack for rounding and for the solver's points, zeros only to 1e-9 |grad P|.
+        R = R * (1.0 + 1e-9) + 1e-8 * (std::fabs(g[0]) + std::fabs(g[1]) + std::fabs(g[2]) + 4.0 * R + std::fabs(pm));
+        // n.y in [A, B] in the scaled coordinates y = w s.
+        double n[3], k0 = pm;
+        for (int a = 0; a < 3; ++a) {
+            n[a] = g[a] / w[a];
+            k0 -= g[a] * 0.5;
+        }
+        const double A = -R - k0, B = R - k0;
+        double q[3], phi0 = 0.0, b2 = 0.0;
+        for (int a = 0; a < 3; ++a) {
+            q[a] = std::min(w[a], std::max(0.0, y0[a]));
+            phi0 += n[a] * q[a];
+            b2 += (q[a] - y0[a]) * (q[a] - y0[a]);
+        }
+        if (phi0 >= A && phi0 <= B) {
+            lb = std::min(lb, b2);
+            continue;
+        }
+        // Move along v (-n above the slab, +n below) until n.clamp(y0 + lam v) reaches T.
+        const bool above = phi0 > B;
+        const double T = above ? B : A;
+        double v[3];
+        for (int a = 0; a < 3; ++a) v[a] = above ? -n[a] : n[a];
+        double bp[7];
+        int nb = 0;
+        for (int a = 0; a < 3; ++a) {
+            if (v[a] == 0.0) continue;
+            const double l1 = -y0[a] / v[a], l2 = (w[a] - y0[a]) / v[a];
+            if (l1 > 0.0 && std::isfinite(l1)) bp[nb++] = l1;
+            if (l2 > 0.0 && std::isfinite(l2)) bp[nb++] = l2;
+        }
+        std::sort(bp, bp + nb);
+        auto phi = [&](double lam) {
+            double f = 0.0;
+            for (int a = 0; a < 3; ++a) f += n[a] * std::min(w[a], std::max(0.0, y0[a] + lam * v[a]));
+            return f;
+        };
+        double lp = 0.0, fp = phi0, lam = -1.0;
+        for (int e = 0; e < nb; ++e) {
+            const double fe = phi(bp[e]);
+            if (above ? fe <= T : fe >= T) {
+                lam = fe != fp ? lp + (T - fp) * (bp[e] - lp) / (fe - fp) : bp[e];
+                lam = std::min(bp[e], std::max(lp, lam));
+                break;
+            }
+            lp = bp[e];
+            fp = fe;
+        }
+        // (no crossing: the slab misses the box, which a crossing cell's piece cannot, save
+        // by rounding: fall back to the box distance)
+        if (!(lam >= 0.0)) {
+            lb = std::min(lb, b2);
+            continue;
+        }
+        double d2 = 0.0;
+        for (int a = 0; a < 3; ++a) {
+            const double ya = std::min(w[a], std::max(0.0, y0[a] + lam * v[a]));
+            d2 += (ya - y0[a]) * (ya - y0[a]);
+        }
+        lb = std::min(lb, std::max(d2, b2));
+    }
+    return lb * (1.0 - 1e-9);
+}
+
 // Best point of cell ci for input-index point u; updates best, returns whether it improved.
 bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double *u, Result &best) {
     const Cell &c = (*pb.cells)[ci];
@@ -534,6 +627,7 @@ bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double
         P[k].set(v);
     }
     if (pb.diagonal && bound2(pb, c, P, xs) >= best.d2) return false;
+    if (pb.diagonal && best.d2 < INF && slab_bound2(pb, c, P, xs) >= best.d2) return false;
     Result r;
     r.d2 = best.d2;
     bool any = false;
