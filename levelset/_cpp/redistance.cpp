@@ -333,6 +333,37 @@ struct Problem {
     int64_t find(int64_t i, int64_t j, int64_t k) const {
         return search_key(keys.data(), (int64_t)keys.size(), pack_key(i, j, k));
     }
+    // The same, searching outwards from index `from` (a nearby cell: the cells around it
+    // lie a few entries away along k and j, so this takes a few probes, not log n).
+    int64_t find_near(int64_t from, int64_t i, int64_t j, int64_t k) const {
+        const int64_t key = pack_key(i, j, k), n = (int64_t)keys.size();
+        const int64_t *K = keys.data();
+        if (K[from] == key) return from;
+        int64_t lo, hi;
+        if (K[from] < key) {
+            int64_t step = 1;
+            lo = from + 1;
+            hi = from + 1;
+            while (hi < n && K[hi] < key) {
+                lo = hi + 1;
+                step <<= 1;
+                hi = from + step;
+            }
+            hi = std::min(hi + 1, n);
+        } else {
+            int64_t step = 1;
+            hi = from;
+            lo = from - 1;
+            while (lo >= 0 && K[lo] > key) {
+                hi = lo;
+                step <<= 1;
+                lo = from - step;
+            }
+            lo = std::max(lo, (int64_t)0);
+        }
+        const int64_t *p = std::lower_bound(K + lo, K + hi, key);
+        return (p < K + n && *p == key) ? (int64_t)(p - K) : -1;
+    }
     void to_input(int64_t i, int64_t j, int64_t k, double *u) const {
         double a = (double)i, b = (double)j, c = (double)k;
         for (int r = 0; r < 3; ++r) u[r] = Lm[r * 3] * a + Lm[r * 3 + 1] * b + Lm[r * 3 + 2] * c + bm[r];
@@ -613,21 +644,28 @@ double slab_bound2(const Problem &pb, const Cell &c, const Poly *P, const double
 }
 
 // Best point of cell ci for input-index point u; updates best, returns whether it improved.
-bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double *u, Result &best) {
-    const Cell &c = (*pb.cells)[ci];
-    double xs[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
-    // Prune: the cell's box is no nearer than its centre minus its radius.
+// Whether cell c's piece is provably no nearer to xs (its local coordinates) than d2 (the
+// bounds above); sets P to the cell's polynomials when it is not.
+bool pruned(const Problem &pb, const Cell &c, const double *xs, double d2, Poly *P) {
+    // The cell's box is no nearer than its centre minus its radius.
     double ctr[3] = {0.5, 0.5, 0.5};
     double dc = std::sqrt(pb.M.dist2(ctr, xs)) - pb.rcell;
-    if (dc > 0.0 && dc * dc >= best.d2) return false;
-    Poly P[2];
+    if (dc > 0.0 && dc * dc >= d2) return true;
     double v[8];
     for (int k = 0; k < pb.nfields; ++k) {
         for (int q = 0; q < 8; ++q) v[q] = c.v[k][q];
         P[k].set(v);
     }
-    if (pb.diagonal && bound2(pb, c, P, xs) >= best.d2) return false;
-    if (pb.diagonal && best.d2 < INF && slab_bound2(pb, c, P, xs) >= best.d2) return false;
+    if (pb.diagonal && bound2(pb, c, P, xs) >= d2) return true;
+    if (pb.diagonal && d2 < INF && slab_bound2(pb, c, P, xs) >= d2) return true;
+    return false;
+}
+
+bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double *u, Result &best) {
+    const Cell &c = (*pb.cells)[ci];
+    double xs[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
+    Poly P[2];
+    if (pruned(pb, c, xs, best.d2, P)) return false;
     Result r;
     r.d2 = best.d2;
     bool any = false;
@@ -699,7 +737,7 @@ void walk(const Problem &pb, const int32_t *starts, const float (*start_s)[3], i
             for (int q = 0; q < 27; ++q) {
                 if (q == 13) continue;
                 int d[3] = {q / 9 - 1, (q / 3) % 3 - 1, q % 3 - 1};
-                int64_t n = pb.find(c.o[0] + d[0], c.o[1] + d[1], c.o[2] + d[2]);
+                int64_t n = pb.find_near(best.cell, c.o[0] + d[0], c.o[1] + d[1], c.o[2] + d[2]);
                 if (n < 0) continue;
                 if (std::find(visited, visited + nvis, (int32_t)n) != visited + nvis) continue;
                 qc[qt] = (int32_t)n;
@@ -728,7 +766,7 @@ void walk(const Problem &pb, const int32_t *starts, const float (*start_s)[3], i
                 if ((m >> a & 1) && dir[a] == 0) okm = false;
             }
             if (!okm) continue;
-            int64_t n = pb.find(c.o[0] + d[0], c.o[1] + d[1], c.o[2] + d[2]);
+            int64_t n = pb.find_near(ci, c.o[0] + d[0], c.o[1] + d[1], c.o[2] + d[2]);
             if (n < 0 || qt >= CAP) continue;
             qc[qt] = (int32_t)n;
             for (int a = 0; a < 3; ++a) qs[qt][a] = best.s[a] - d[a];
