@@ -709,6 +709,7 @@ bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double
 }
 
 // Walk from the start cells across the faces the solutions end on.
+constexpr double NEAR_FACE = 0.05;
 void walk(const Problem &pb, const int32_t *starts, const float (*start_s)[3], int nstart, const double *u,
           Result &best) {
     constexpr int CAP = 64;
@@ -753,7 +754,14 @@ void walk(const Problem &pb, const int32_t *starts, const float (*start_s)[3], i
         if (std::find(visited, visited + nvis, ci) != visited + nvis) continue;
         visited[nvis++] = ci;
         if (!solve_cell(pb, ci, s0, u, best)) continue;
+        // Cross the faces the point lies on, and those it lies within NEAR_FACE of: where
+        // a crease of the trilinear surface runs along a face, the pieces on either side
+        // each have a local minimum next to it, and the nearer may be across the face.
         int f = best.faces;
+        for (int a = 0; a < 3; ++a) {
+            if (best.s[a] < NEAR_FACE) f |= 1 << (2 * a);
+            if (best.s[a] > 1.0 - NEAR_FACE) f |= 2 << (2 * a);
+        }
         if (!f) continue;
         const Cell &c = (*pb.cells)[ci];
         int dir[3];
@@ -1543,6 +1551,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             double sp[27][3];  // the points, input index space
             double sd[27];
             uint8_t su[27];
+            uint8_t sq[27];  // which neighbour (13: the voxel itself)
             int ns = 0;
             double own = INF;
             const Block &self = band.blocks[bi];
@@ -1583,6 +1592,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                         sp[0][a] = po[a];
                     }
                     sd[0] = own * own;
+                    sq[0] = 13;
                     ns = 1;
                 }
             }
@@ -1600,6 +1610,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 sd[ns] = pb.M.dist2(sp[ns], u);
                 scell[ns] = ci;
                 su[ns] = B.surf[no];
+                sq[ns] = (uint8_t)q;
                 for (int a = 0; a < 3; ++a) ss[ns][a] = B.s[no][a];
                 ++ns;
             }
@@ -1609,6 +1620,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                     std::swap(sd[b2], sd[b2 - 1]);
                     std::swap(scell[b2], scell[b2 - 1]);
                     std::swap(su[b2], su[b2 - 1]);
+                    std::swap(sq[b2], sq[b2 - 1]);
                     for (int t = 0; t < 3; ++t) {
                         std::swap(ss[b2][t], ss[b2 - 1][t]);
                         std::swap(sp[b2][t], sp[b2 - 1][t]);
@@ -1631,6 +1643,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 if (nk != a) {
                     scell[nk] = scell[a];
                     su[nk] = su[a];
+                    sq[nk] = sq[a];
                     sd[nk] = sd[a];
                     for (int t = 0; t < 3; ++t) {
                         ss[nk][t] = ss[a][t];
@@ -1639,7 +1652,51 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 }
                 ++nk;
             }
-            walk(pb, scell, ss, nk, u, best);
+            // (each start behind the predicted one: the walk from the neighbour's own cell is
+            // kept, so no point the walk reached before is lost; the bounds prune it where
+            // the predicted cell's point is nearer)
+            int32_t wc[54];
+            float ws[54][3];
+            int nw = 0;
+            for (int a = 0; a < nk; ++a) {
+                if (!only_if_better) {
+                    // Start where the closest point is expected: the neighbour's point moved
+                    // by the tangential part of the step from the neighbour to this voxel
+                    // (on one sheet the closest point follows the voxel along the surface),
+                    // so the walk's first cell usually holds it, not a cell beside it.
+                    const int q = sq[a];
+                    double xn[3];
+                    pb.to_input(i + q / 9 - 1, j + (q / 3) % 3 - 1, k + q % 3 - 1, xn);
+                    double nu[3], dl[3];
+                    for (int t = 0; t < 3; ++t) {
+                        nu[t] = xn[t] - sp[a][t];
+                        dl[t] = u[t] - xn[t];
+                    }
+                    double Gnu[3];
+                    for (int r = 0; r < 3; ++r) Gnu[r] = pb.M.G[r * 3] * nu[0] + pb.M.G[r * 3 + 1] * nu[1] + pb.M.G[r * 3 + 2] * nu[2];
+                    const double nn = nu[0] * Gnu[0] + nu[1] * Gnu[1] + nu[2] * Gnu[2];
+                    const double tdot = nn > 1e-12 ? (dl[0] * Gnu[0] + dl[1] * Gnu[1] + dl[2] * Gnu[2]) / nn : 0.0;
+                    double pp[3];
+                    int64_t o[3];
+                    for (int t = 0; t < 3; ++t) {
+                        pp[t] = sp[a][t] + dl[t] - tdot * nu[t];
+                        o[t] = (int64_t)std::floor(pp[t]);
+                    }
+                    const Cell &c0 = cells[scell[a]];
+                    const int64_t n = (!(nn > 1e-12) || (o[0] == c0.o[0] && o[1] == c0.o[1] && o[2] == c0.o[2]))
+                                          ? -1
+                                          : pb.find_near(scell[a], o[0], o[1], o[2]);
+                    if (n >= 0) {
+                        wc[nw] = (int32_t)n;
+                        for (int t = 0; t < 3; ++t) ws[nw][t] = (float)(pp[t] - (double)o[t]);
+                        ++nw;
+                    }
+                }
+                wc[nw] = scell[a];
+                for (int t = 0; t < 3; ++t) ws[nw][t] = ss[a][t];
+                ++nw;
+            }
+            walk(pb, wc, ws, nw, u, best);
             return !only_if_better || std::sqrt(best.d2) < own - tol;
         };
         std::vector<std::pair<int32_t, int32_t>> touched;
