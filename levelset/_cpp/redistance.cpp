@@ -257,7 +257,11 @@ Status newton(const Poly *const *eq, int neq, const bool *fixed, double *s, cons
             double h[2][3];
             for (int k = 0; k < neq; ++k) eq[k]->hess(s, h[k]);
             int n = nf + neq;
-            double K[5][5] = {{0}}, rhs[5];
+            // (only the n x n block is read: filled below, the multipliers' block zeroed, no
+            // memset of the whole array at every iteration)
+            double K[5][5], rhs[5];
+            for (int k = 0; k < neq; ++k)
+                for (int l = 0; l < neq; ++l) K[nf + k][nf + l] = 0.0;
             for (int i = 0; i < nf; ++i) {
                 for (int j = 0; j < nf; ++j) {
                     double v = M.G[fi[i] * 3 + fi[j]];
@@ -1566,6 +1570,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 if (has)
                     for (int a = 0; a < 3; ++a) po[a] = self.co[off][a] + (double)self.s[off][a];
                 bool better = false;
+                const double lim = own - tol, lim2_lo = lim * lim * (1.0 - 1e-12), lim2_hi = lim * lim * (1.0 + 1e-12);
                 for (int q = 0; q < 27 && !better; ++q) {
                     if (q == 13) continue;
                     int64_t ni = i + q / 9 - 1, nj = j + (q / 3) % 3 - 1, nk = k + q % 3 - 1;
@@ -1576,7 +1581,12 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                     if (!(B.st[no] == KEPT || B.st[no] == FAR) || B.cell[no] < 0) continue;
                     double pnt[3] = {B.co[no][0] + (double)B.s[no][0], B.co[no][1] + (double)B.s[no][1],
                                      B.co[no][2] + (double)B.s[no][2]};
-                    if (std::sqrt(pb.M.dist2(pnt, u)) < own - tol || B.surf[no] != self.surf[off]) better = true;
+                    if (B.surf[no] != self.surf[off]) better = true;
+                    else if (lim > 0.0) {
+                        // sqrt(d2) < lim, the square root taken only next to the limit
+                        const double d2 = pb.M.dist2(pnt, u);
+                        better = d2 < lim2_lo || (d2 <= lim2_hi && std::sqrt(d2) < lim);
+                    }
                     if (has && !better) {
                         double dd = 0.0;
                         for (int a = 0; a < 3; ++a) dd += (pnt[a] - po[a]) * (pnt[a] - po[a]);
