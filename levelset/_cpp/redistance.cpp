@@ -92,12 +92,6 @@ struct Poly {
     double scale() const { return std::fabs(c[1]) + std::fabs(c[2]) + std::fabs(c[3]) + 1e-300; }
 };
 
-inline double hess_at(const double *h, int a, int b) {
-    if (a == b) return 0.0;
-    int lo = a < b ? a : b, hi = a < b ? b : a;
-    return lo == 0 ? (hi == 1 ? h[0] : h[1]) : h[2];
-}
-
 // Solve the n x n system K x = r in place (partial pivoting); false if singular.
 bool gauss(double K[5][5], double *r, int n) {
     for (int col = 0; col < n; ++col) {
@@ -256,6 +250,14 @@ Status newton(const Poly *const *eq, int neq, const bool *fixed, double *s, cons
             }
             double h[2][3];
             for (int k = 0; k < neq; ++k) eq[k]->hess(s, h[k]);
+            // the full (symmetric, zero-diagonal) Hessians, indexed without branches
+            double H[2][3][3];
+            for (int k = 0; k < neq; ++k) {
+                H[k][0][0] = H[k][1][1] = H[k][2][2] = 0.0;
+                H[k][0][1] = H[k][1][0] = h[k][0];
+                H[k][0][2] = H[k][2][0] = h[k][1];
+                H[k][1][2] = H[k][2][1] = h[k][2];
+            }
             int n = nf + neq;
             // (only the n x n block is read: filled below, the multipliers' block zeroed, no
             // memset of the whole array at every iteration)
@@ -265,7 +267,7 @@ Status newton(const Poly *const *eq, int neq, const bool *fixed, double *s, cons
             for (int i = 0; i < nf; ++i) {
                 for (int j = 0; j < nf; ++j) {
                     double v = M.G[fi[i] * 3 + fi[j]];
-                    for (int k = 0; k < neq; ++k) v += lam[k] * hess_at(h[k], fi[i], fi[j]);
+                    for (int k = 0; k < neq; ++k) v += lam[k] * H[k][fi[i]][fi[j]];
                     K[i][j] = v;
                 }
                 for (int k = 0; k < neq; ++k) K[i][nf + k] = K[nf + k][i] = g[k][fi[i]];
@@ -1624,43 +1626,29 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 for (int a = 0; a < 3; ++a) ss[ns][a] = B.s[no][a];
                 ++ns;
             }
-            // Nearest neighbour closest points first.
+            // Nearest neighbour closest points first (an insertion sort of their indices,
+            // stable like the swaps it replaces).
+            uint8_t ord[27];
+            for (int a = 0; a < ns; ++a) ord[a] = (uint8_t)a;
             for (int a = 1; a < ns; ++a)
-                for (int b2 = a; b2 > 0 && sd[b2] < sd[b2 - 1]; --b2) {
-                    std::swap(sd[b2], sd[b2 - 1]);
-                    std::swap(scell[b2], scell[b2 - 1]);
-                    std::swap(su[b2], su[b2 - 1]);
-                    std::swap(sq[b2], sq[b2 - 1]);
-                    for (int t = 0; t < 3; ++t) {
-                        std::swap(ss[b2][t], ss[b2 - 1][t]);
-                        std::swap(sp[b2][t], sp[b2 - 1][t]);
-                    }
-                }
+                for (int b2 = a; b2 > 0 && sd[ord[b2]] < sd[ord[b2 - 1]]; --b2) std::swap(ord[b2], ord[b2 - 1]);
             // Walk from the nearest, and from others only where they lie on another sheet of
             // the surface (more than two cells from every start taken): neighbours on one
             // sheet lead to the same closest point, so one walk finds it.
+            uint8_t tk[27];
             int nk = 0;
             for (int a = 0; a < ns; ++a) {
-                const double *pa = sp[a];
+                const int e = ord[a];
+                const double *pa = sp[e];
                 bool near = false;
                 for (int t = 0; t < nk && !near; ++t) {
-                    const double *pt = sp[t];
+                    const double *pt = sp[tk[t]];
                     double dd = 0.0;
                     for (int q = 0; q < 3; ++q) dd += (pa[q] - pt[q]) * (pa[q] - pt[q]);
-                    near = dd < pb.sheet2 && su[t] == su[a];
+                    near = dd < pb.sheet2 && su[tk[t]] == su[e];
                 }
                 if (near) continue;
-                if (nk != a) {
-                    scell[nk] = scell[a];
-                    su[nk] = su[a];
-                    sq[nk] = sq[a];
-                    sd[nk] = sd[a];
-                    for (int t = 0; t < 3; ++t) {
-                        ss[nk][t] = ss[a][t];
-                        sp[nk][t] = sp[a][t];
-                    }
-                }
-                ++nk;
+                tk[nk++] = (uint8_t)e;
             }
             // (each start behind the predicted one: the walk from the neighbour's own cell is
             // kept, so no point the walk reached before is lost; the bounds prune it where
@@ -1668,7 +1656,8 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             int32_t wc[54];
             float ws[54][3];
             int nw = 0;
-            for (int a = 0; a < nk; ++a) {
+            for (int t0 = 0; t0 < nk; ++t0) {
+                const int a = tk[t0];
                 if (!only_if_better) {
                     // Start where the closest point is expected: the neighbour's point moved
                     // by the tangential part of the step from the neighbour to this voxel
