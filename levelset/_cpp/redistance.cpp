@@ -17,15 +17,19 @@
 //
 // Which cells to try: voxels within one output voxel of a crossing cell's box try every
 // such cell (exact by construction); further voxels take the cells of their 26
-// neighbours' closest points and walk from cell to cell across the faces their solutions
-// end on (closest-point propagation: D. L. Chopp, "Some improvements of the fast marching
-// method", SIAM J. Sci. Comput. 23(1), 2001, section 3, and OpenVDB's primitive-index
-// propagation in mesh-to-volume). The band grows layer by layer until no voxel is nearer
-// than the cut-off, so it is complete: every voxel within the half-width is reached.
+// neighbours' closest points (first the cell where the neighbour's point, moved by the
+// tangential part of the step, is expected) and walk from cell to cell across the faces
+// their solutions end on or lie next to (closest-point propagation: D. L. Chopp, "Some
+// improvements of the fast marching method", SIAM J. Sci. Comput. 23(1), 2001, section 3,
+// and OpenVDB's primitive-index propagation in mesh-to-volume). The band grows layer by
+// layer until no voxel is nearer than the cut-off, so it is complete: every voxel within
+// the half-width is reached.
 // A cell is skipped only where a lower bound on its distance already exceeds the best found:
 // its bounding sphere, and on axis-aligned grids the nearest point q of its box with
-// |P(q)| / max|grad P| (the gradient's bound from the corner values' edge differences), so
-// pruning never changes a result. A seed looks only for points within the guard that keeps it.
+// |P(q)| / max|grad P| (the gradient's bound from the corner values' edge differences), and
+// the distance to the part of its box where the linear part of P is within the bound of the
+// rest (slab_bound2), so pruning never changes a result. A seed looks only for points within
+// the guard that keeps it.
 //
 // Two fields (CSG): the zero set of min(Fa, Fb), max(Fa, Fb) or max(Fa, -Fb) is the part
 // of Za where Fb has the right sign, the part of Zb where Fa has, and their intersection
