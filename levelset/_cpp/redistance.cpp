@@ -17,15 +17,19 @@
 //
 // Which cells to try: voxels within one output voxel of a crossing cell's box try every
 // such cell (exact by construction); further voxels take the cells of their 26
-// neighbours' closest points and walk from cell to cell across the faces their solutions
-// end on (closest-point propagation: D. L. Chopp, "Some improvements of the fast marching
-// method", SIAM J. Sci. Comput. 23(1), 2001, section 3, and OpenVDB's primitive-index
-// propagation in mesh-to-volume). The band grows layer by layer until no voxel is nearer
-// than the cut-off, so it is complete: every voxel within the half-width is reached.
+// neighbours' closest points (first the cell where the neighbour's point, moved by the
+// tangential part of the step, is expected) and walk from cell to cell across the faces
+// their solutions end on or lie next to (closest-point propagation: D. L. Chopp, "Some
+// improvements of the fast marching method", SIAM J. Sci. Comput. 23(1), 2001, section 3,
+// and OpenVDB's primitive-index propagation in mesh-to-volume). The band grows layer by
+// layer until no voxel is nearer than the cut-off, so it is complete: every voxel within
+// the half-width is reached.
 // A cell is skipped only where a lower bound on its distance already exceeds the best found:
 // its bounding sphere, and on axis-aligned grids the nearest point q of its box with
-// |P(q)| / max|grad P| (the gradient's bound from the corner values' edge differences), so
-// pruning never changes a result. A seed looks only for points within the guard that keeps it.
+// |P(q)| / max|grad P| (the gradient's bound from the corner values' edge differences), and
+// the distance to the part of its box where the linear part of P is within the bound of the
+// rest (slab_bound2), so pruning never changes a result. A seed looks only for points within
+// the guard that keeps it.
 //
 // Two fields (CSG): the zero set of min(Fa, Fb), max(Fa, Fb) or max(Fa, -Fb) is the part
 // of Za where Fb has the right sign, the part of Zb where Fa has, and their intersection
@@ -91,12 +95,6 @@ struct Poly {
     }
     double scale() const { return std::fabs(c[1]) + std::fabs(c[2]) + std::fabs(c[3]) + 1e-300; }
 };
-
-inline double hess_at(const double *h, int a, int b) {
-    if (a == b) return 0.0;
-    int lo = a < b ? a : b, hi = a < b ? b : a;
-    return lo == 0 ? (hi == 1 ? h[0] : h[1]) : h[2];
-}
 
 // Solve the n x n system K x = r in place (partial pivoting); false if singular.
 bool gauss(double K[5][5], double *r, int n) {
@@ -256,12 +254,24 @@ Status newton(const Poly *const *eq, int neq, const bool *fixed, double *s, cons
             }
             double h[2][3];
             for (int k = 0; k < neq; ++k) eq[k]->hess(s, h[k]);
+            // the full (symmetric, zero-diagonal) Hessians, indexed without branches
+            double H[2][3][3];
+            for (int k = 0; k < neq; ++k) {
+                H[k][0][0] = H[k][1][1] = H[k][2][2] = 0.0;
+                H[k][0][1] = H[k][1][0] = h[k][0];
+                H[k][0][2] = H[k][2][0] = h[k][1];
+                H[k][1][2] = H[k][2][1] = h[k][2];
+            }
             int n = nf + neq;
-            double K[5][5] = {{0}}, rhs[5];
+            // (only the n x n block is read: filled below, the multipliers' block zeroed, no
+            // memset of the whole array at every iteration)
+            double K[5][5], rhs[5];
+            for (int k = 0; k < neq; ++k)
+                for (int l = 0; l < neq; ++l) K[nf + k][nf + l] = 0.0;
             for (int i = 0; i < nf; ++i) {
                 for (int j = 0; j < nf; ++j) {
                     double v = M.G[fi[i] * 3 + fi[j]];
-                    for (int k = 0; k < neq; ++k) v += lam[k] * hess_at(h[k], fi[i], fi[j]);
+                    for (int k = 0; k < neq; ++k) v += lam[k] * H[k][fi[i]][fi[j]];
                     K[i][j] = v;
                 }
                 for (int k = 0; k < neq; ++k) K[i][nf + k] = K[nf + k][i] = g[k][fi[i]];
@@ -332,6 +342,37 @@ struct Problem {
 
     int64_t find(int64_t i, int64_t j, int64_t k) const {
         return search_key(keys.data(), (int64_t)keys.size(), pack_key(i, j, k));
+    }
+    // The same, searching outwards from index `from` (a nearby cell: the cells around it
+    // lie a few entries away along k and j, so this takes a few probes, not log n).
+    int64_t find_near(int64_t from, int64_t i, int64_t j, int64_t k) const {
+        const int64_t key = pack_key(i, j, k), n = (int64_t)keys.size();
+        const int64_t *K = keys.data();
+        if (K[from] == key) return from;
+        int64_t lo, hi;
+        if (K[from] < key) {
+            int64_t step = 1;
+            lo = from + 1;
+            hi = from + 1;
+            while (hi < n && K[hi] < key) {
+                lo = hi + 1;
+                step <<= 1;
+                hi = from + step;
+            }
+            hi = std::min(hi + 1, n);
+        } else {
+            int64_t step = 1;
+            hi = from;
+            lo = from - 1;
+            while (lo >= 0 && K[lo] > key) {
+                hi = lo;
+                step <<= 1;
+                lo = from - step;
+            }
+            lo = std::max(lo, (int64_t)0);
+        }
+        const int64_t *p = std::lower_bound(K + lo, K + hi, key);
+        return (p < K + n && *p == key) ? (int64_t)(p - K) : -1;
     }
     void to_input(int64_t i, int64_t j, int64_t k, double *u) const {
         double a = (double)i, b = (double)j, c = (double)k;
@@ -519,21 +560,122 @@ double bound2(const Problem &pb, const Cell &c, const Poly *P, const double *xs)
     return (b2 + lb2) * (1.0 - 1e-9);
 }
 
+// A sharper lower bound than bound2 (axis-aligned metrics), for cells that bound2 keeps:
+// the piece of P_k = 0 in the cell lies in the slab where the linear part of P_k about the
+// cell's centre m is within R of zero, R bounding the rest over the box (the bilinear and
+// trilinear terms: P = P(m) + grad P(m).(s - m) + c4' ab + c5' ac + c6' bc + c7 abc with
+// a, b, c = s - m in [-1/2, 1/2] and c4' = c4 + c7 / 2, ...). The distance from xs to the
+// intersection of the box and the slab is a convex problem with one linear constraint: in
+// coordinates where the metric is the identity its solution is clamp(xs - mu n) for the
+// mu that puts it on the slab's near face (a piecewise linear equation in mu, solved
+// across its breakpoints). Where the surface is nearly flat the slab is thin, so a cell
+// beside the one holding the closest point is pruned by how far its box lies to the side,
+// which bound2 (the box distance plus |P(q)| / max|grad P|) cannot see.
+double slab_bound2(const Problem &pb, const Cell &c, const Poly *P, const double *xs) {
+    double w[3], y0[3];
+    for (int a = 0; a < 3; ++a) {
+        w[a] = std::sqrt(pb.M.G[a * 4]);
+        y0[a] = w[a] * xs[a];
+    }
+    double lb = INF;
+    for (int k = 0; k < pb.nfields; ++k) {
+        if (!(c.cross & (1 << k))) continue;
+        const double *cc = P[k].c;
+        const double m[3] = {0.5, 0.5, 0.5};
+        double g[3];
+        P[k].grad(m, g);
+        const double pm = P[k].val(m);
+        double R = 0.25 * (std::fabs(cc[4] + 0.5 * cc[7]) + std::fabs(cc[5] + 0.5 * cc[7]) +
+                           std::fabs(cc[6] + 0.5 * cc[7])) +
+                   0.125 * std::fabs(cc[7]);
+        // Slack for rounding and for the solver's points, zeros only to 1e-9 |grad P|.
+        R = R * (1.0 + 1e-9) + 1e-8 * (std::fabs(g[0]) + std::fabs(g[1]) + std::fabs(g[2]) + 4.0 * R + std::fabs(pm));
+        // n.y in [A, B] in the scaled coordinates y = w s.
+        double n[3], k0 = pm;
+        for (int a = 0; a < 3; ++a) {
+            n[a] = g[a] / w[a];
+            k0 -= g[a] * 0.5;
+        }
+        const double A = -R - k0, B = R - k0;
+        double q[3], phi0 = 0.0, b2 = 0.0;
+        for (int a = 0; a < 3; ++a) {
+            q[a] = std::min(w[a], std::max(0.0, y0[a]));
+            phi0 += n[a] * q[a];
+            b2 += (q[a] - y0[a]) * (q[a] - y0[a]);
+        }
+        if (phi0 >= A && phi0 <= B) {
+            lb = std::min(lb, b2);
+            continue;
+        }
+        // Move along v (-n above the slab, +n below) until n.clamp(y0 + lam v) reaches T.
+        const bool above = phi0 > B;
+        const double T = above ? B : A;
+        double v[3];
+        for (int a = 0; a < 3; ++a) v[a] = above ? -n[a] : n[a];
+        double bp[7];
+        int nb = 0;
+        for (int a = 0; a < 3; ++a) {
+            if (v[a] == 0.0) continue;
+            const double l1 = -y0[a] / v[a], l2 = (w[a] - y0[a]) / v[a];
+            if (l1 > 0.0 && std::isfinite(l1)) bp[nb++] = l1;
+            if (l2 > 0.0 && std::isfinite(l2)) bp[nb++] = l2;
+        }
+        std::sort(bp, bp + nb);
+        auto phi = [&](double lam) {
+            double f = 0.0;
+            for (int a = 0; a < 3; ++a) f += n[a] * std::min(w[a], std::max(0.0, y0[a] + lam * v[a]));
+            return f;
+        };
+        double lp = 0.0, fp = phi0, lam = -1.0;
+        for (int e = 0; e < nb; ++e) {
+            const double fe = phi(bp[e]);
+            if (above ? fe <= T : fe >= T) {
+                lam = fe != fp ? lp + (T - fp) * (bp[e] - lp) / (fe - fp) : bp[e];
+                lam = std::min(bp[e], std::max(lp, lam));
+                break;
+            }
+            lp = bp[e];
+            fp = fe;
+        }
+        // (no crossing: the slab misses the box, which a crossing cell's piece cannot, save
+        // by rounding: fall back to the box distance)
+        if (!(lam >= 0.0)) {
+            lb = std::min(lb, b2);
+            continue;
+        }
+        double d2 = 0.0;
+        for (int a = 0; a < 3; ++a) {
+            const double ya = std::min(w[a], std::max(0.0, y0[a] + lam * v[a]));
+            d2 += (ya - y0[a]) * (ya - y0[a]);
+        }
+        lb = std::min(lb, std::max(d2, b2));
+    }
+    return lb * (1.0 - 1e-9);
+}
+
 // Best point of cell ci for input-index point u; updates best, returns whether it improved.
-bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double *u, Result &best) {
-    const Cell &c = (*pb.cells)[ci];
-    double xs[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
-    // Prune: the cell's box is no nearer than its centre minus its radius.
+// Whether cell c's piece is provably no nearer to xs (its local coordinates) than d2 (the
+// bounds above); sets P to the cell's polynomials when it is not.
+bool pruned(const Problem &pb, const Cell &c, const double *xs, double d2, Poly *P) {
+    // The cell's box is no nearer than its centre minus its radius.
     double ctr[3] = {0.5, 0.5, 0.5};
     double dc = std::sqrt(pb.M.dist2(ctr, xs)) - pb.rcell;
-    if (dc > 0.0 && dc * dc >= best.d2) return false;
-    Poly P[2];
+    if (dc > 0.0 && dc * dc >= d2) return true;
     double v[8];
     for (int k = 0; k < pb.nfields; ++k) {
         for (int q = 0; q < 8; ++q) v[q] = c.v[k][q];
         P[k].set(v);
     }
-    if (pb.diagonal && bound2(pb, c, P, xs) >= best.d2) return false;
+    if (pb.diagonal && bound2(pb, c, P, xs) >= d2) return true;
+    if (pb.diagonal && d2 < INF && slab_bound2(pb, c, P, xs) >= d2) return true;
+    return false;
+}
+
+bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double *u, Result &best) {
+    const Cell &c = (*pb.cells)[ci];
+    double xs[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
+    Poly P[2];
+    if (pruned(pb, c, xs, best.d2, P)) return false;
     Result r;
     r.d2 = best.d2;
     bool any = false;
@@ -577,6 +719,7 @@ bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double
 }
 
 // Walk from the start cells across the faces the solutions end on.
+constexpr double NEAR_FACE = 0.05;
 void walk(const Problem &pb, const int32_t *starts, const float (*start_s)[3], int nstart, const double *u,
           Result &best) {
     constexpr int CAP = 64;
@@ -605,7 +748,7 @@ void walk(const Problem &pb, const int32_t *starts, const float (*start_s)[3], i
             for (int q = 0; q < 27; ++q) {
                 if (q == 13) continue;
                 int d[3] = {q / 9 - 1, (q / 3) % 3 - 1, q % 3 - 1};
-                int64_t n = pb.find(c.o[0] + d[0], c.o[1] + d[1], c.o[2] + d[2]);
+                int64_t n = pb.find_near(best.cell, c.o[0] + d[0], c.o[1] + d[1], c.o[2] + d[2]);
                 if (n < 0) continue;
                 if (std::find(visited, visited + nvis, (int32_t)n) != visited + nvis) continue;
                 qc[qt] = (int32_t)n;
@@ -621,7 +764,14 @@ void walk(const Problem &pb, const int32_t *starts, const float (*start_s)[3], i
         if (std::find(visited, visited + nvis, ci) != visited + nvis) continue;
         visited[nvis++] = ci;
         if (!solve_cell(pb, ci, s0, u, best)) continue;
+        // Cross the faces the point lies on, and those it lies within NEAR_FACE of: where
+        // a crease of the trilinear surface runs along a face, the pieces on either side
+        // each have a local minimum next to it, and the nearer may be across the face.
         int f = best.faces;
+        for (int a = 0; a < 3; ++a) {
+            if (best.s[a] < NEAR_FACE) f |= 1 << (2 * a);
+            if (best.s[a] > 1.0 - NEAR_FACE) f |= 2 << (2 * a);
+        }
         if (!f) continue;
         const Cell &c = (*pb.cells)[ci];
         int dir[3];
@@ -634,7 +784,7 @@ void walk(const Problem &pb, const int32_t *starts, const float (*start_s)[3], i
                 if ((m >> a & 1) && dir[a] == 0) okm = false;
             }
             if (!okm) continue;
-            int64_t n = pb.find(c.o[0] + d[0], c.o[1] + d[1], c.o[2] + d[2]);
+            int64_t n = pb.find_near(ci, c.o[0] + d[0], c.o[1] + d[1], c.o[2] + d[2]);
             if (n < 0 || qt >= CAP) continue;
             qc[qt] = (int32_t)n;
             for (int a = 0; a < 3; ++a) qs[qt][a] = best.s[a] - d[a];
@@ -1566,6 +1716,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             double sp[27][3];  // the points, input index space
             double sd[27];
             uint8_t su[27];
+            uint8_t sq[27];  // which neighbour (13: the voxel itself)
             int ns = 0;
             double own = INF;
             const Block &self = band.blocks[bi];
@@ -1580,6 +1731,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 if (has)
                     for (int a = 0; a < 3; ++a) po[a] = self.co[off][a] + (double)self.s[off][a];
                 bool better = false;
+                const double lim = own - tol, lim2_lo = lim * lim * (1.0 - 1e-12), lim2_hi = lim * lim * (1.0 + 1e-12);
                 for (int q = 0; q < 27 && !better; ++q) {
                     if (q == 13) continue;
                     int64_t ni = i + q / 9 - 1, nj = j + (q / 3) % 3 - 1, nk = k + q % 3 - 1;
@@ -1590,7 +1742,12 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                     if (!(B.st[no] == KEPT || B.st[no] == FAR) || B.cell[no] < 0) continue;
                     double pnt[3] = {B.co[no][0] + (double)B.s[no][0], B.co[no][1] + (double)B.s[no][1],
                                      B.co[no][2] + (double)B.s[no][2]};
-                    if (std::sqrt(pb.M.dist2(pnt, u)) < own - tol || B.surf[no] != self.surf[off]) better = true;
+                    if (B.surf[no] != self.surf[off]) better = true;
+                    else if (lim > 0.0) {
+                        // sqrt(d2) < lim, the square root taken only next to the limit
+                        const double d2 = pb.M.dist2(pnt, u);
+                        better = d2 < lim2_lo || (d2 <= lim2_hi && std::sqrt(d2) < lim);
+                    }
                     if (has && !better) {
                         double dd = 0.0;
                         for (int a = 0; a < 3; ++a) dd += (pnt[a] - po[a]) * (pnt[a] - po[a]);
@@ -1606,6 +1763,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                         sp[0][a] = po[a];
                     }
                     sd[0] = own * own;
+                    sq[0] = 13;
                     ns = 1;
                 }
             }
@@ -1623,46 +1781,80 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 sd[ns] = pb.M.dist2(sp[ns], u);
                 scell[ns] = ci;
                 su[ns] = B.surf[no];
+                sq[ns] = (uint8_t)q;
                 for (int a = 0; a < 3; ++a) ss[ns][a] = B.s[no][a];
                 ++ns;
             }
-            // Nearest neighbour closest points first.
+            // Nearest neighbour closest points first (an insertion sort of their indices,
+            // stable like the swaps it replaces).
+            uint8_t ord[27];
+            for (int a = 0; a < ns; ++a) ord[a] = (uint8_t)a;
             for (int a = 1; a < ns; ++a)
-                for (int b2 = a; b2 > 0 && sd[b2] < sd[b2 - 1]; --b2) {
-                    std::swap(sd[b2], sd[b2 - 1]);
-                    std::swap(scell[b2], scell[b2 - 1]);
-                    std::swap(su[b2], su[b2 - 1]);
-                    for (int t = 0; t < 3; ++t) {
-                        std::swap(ss[b2][t], ss[b2 - 1][t]);
-                        std::swap(sp[b2][t], sp[b2 - 1][t]);
-                    }
-                }
+                for (int b2 = a; b2 > 0 && sd[ord[b2]] < sd[ord[b2 - 1]]; --b2) std::swap(ord[b2], ord[b2 - 1]);
             // Walk from the nearest, and from others only where they lie on another sheet of
             // the surface (more than two cells from every start taken): neighbours on one
             // sheet lead to the same closest point, so one walk finds it.
+            uint8_t tk[27];
             int nk = 0;
             for (int a = 0; a < ns; ++a) {
-                const double *pa = sp[a];
+                const int e = ord[a];
+                const double *pa = sp[e];
                 bool near = false;
                 for (int t = 0; t < nk && !near; ++t) {
-                    const double *pt = sp[t];
+                    const double *pt = sp[tk[t]];
                     double dd = 0.0;
                     for (int q = 0; q < 3; ++q) dd += (pa[q] - pt[q]) * (pa[q] - pt[q]);
-                    near = dd < pb.sheet2 && su[t] == su[a];
+                    near = dd < pb.sheet2 && su[tk[t]] == su[e];
                 }
                 if (near) continue;
-                if (nk != a) {
-                    scell[nk] = scell[a];
-                    su[nk] = su[a];
-                    sd[nk] = sd[a];
+                tk[nk++] = (uint8_t)e;
+            }
+            // (each start behind the predicted one: the walk from the neighbour's own cell is
+            // kept, so no point the walk reached before is lost; the bounds prune it where
+            // the predicted cell's point is nearer)
+            int32_t wc[54];
+            float ws[54][3];
+            int nw = 0;
+            for (int t0 = 0; t0 < nk; ++t0) {
+                const int a = tk[t0];
+                if (!only_if_better) {
+                    // Start where the closest point is expected: the neighbour's point moved
+                    // by the tangential part of the step from the neighbour to this voxel
+                    // (on one sheet the closest point follows the voxel along the surface),
+                    // so the walk's first cell usually holds it, not a cell beside it.
+                    const int q = sq[a];
+                    double xn[3];
+                    pb.to_input(i + q / 9 - 1, j + (q / 3) % 3 - 1, k + q % 3 - 1, xn);
+                    double nu[3], dl[3];
                     for (int t = 0; t < 3; ++t) {
-                        ss[nk][t] = ss[a][t];
-                        sp[nk][t] = sp[a][t];
+                        nu[t] = xn[t] - sp[a][t];
+                        dl[t] = u[t] - xn[t];
+                    }
+                    double Gnu[3];
+                    for (int r = 0; r < 3; ++r) Gnu[r] = pb.M.G[r * 3] * nu[0] + pb.M.G[r * 3 + 1] * nu[1] + pb.M.G[r * 3 + 2] * nu[2];
+                    const double nn = nu[0] * Gnu[0] + nu[1] * Gnu[1] + nu[2] * Gnu[2];
+                    const double tdot = nn > 1e-12 ? (dl[0] * Gnu[0] + dl[1] * Gnu[1] + dl[2] * Gnu[2]) / nn : 0.0;
+                    double pp[3];
+                    int64_t o[3];
+                    for (int t = 0; t < 3; ++t) {
+                        pp[t] = sp[a][t] + dl[t] - tdot * nu[t];
+                        o[t] = (int64_t)std::floor(pp[t]);
+                    }
+                    const Cell &c0 = cells[scell[a]];
+                    const int64_t n = (!(nn > 1e-12) || (o[0] == c0.o[0] && o[1] == c0.o[1] && o[2] == c0.o[2]))
+                                          ? -1
+                                          : pb.find_near(scell[a], o[0], o[1], o[2]);
+                    if (n >= 0) {
+                        wc[nw] = (int32_t)n;
+                        for (int t = 0; t < 3; ++t) ws[nw][t] = (float)(pp[t] - (double)o[t]);
+                        ++nw;
                     }
                 }
-                ++nk;
+                wc[nw] = scell[a];
+                for (int t = 0; t < 3; ++t) ws[nw][t] = ss[a][t];
+                ++nw;
             }
-            walk(pb, scell, ss, nk, u, best);
+            walk(pb, wc, ws, nw, u, best);
             return !only_if_better || std::sqrt(best.d2) < own - tol;
         };
         std::vector<std::pair<int32_t, int32_t>> touched;
