@@ -64,7 +64,7 @@ from distmap.converters._kernels import pseudonormal as _pn
 from distmap.converters._kernels import winding as _wn
 from distmap.converters._topology import MeshDiagnostics, Topology
 from distmap.errors import InvalidInputError
-from distmap.formats.grid import LEAF_OFFSETS
+from distmap.formats.grid import LEAF_OFFSETS, block_keys
 
 __all__ = ["Sign", "SignField", "SignContext", "coerce_sign", "choose_sign", "sign_band", "uncap"]
 
@@ -648,7 +648,11 @@ def _below_in_cubes(coords: np.ndarray, sel: np.ndarray, tris: np.ndarray, start
     each: they are dropped before it, leaving its answer unchanged.
     """
     s = _CUBE_BLOCKS
-    cube, inv = np.unique(coords[sel] // s, axis=0, return_inverse=True)
+    # (np.unique over rows sorts them as opaque records: packed keys sort 4x faster, in the
+    # same order)
+    c = coords[sel] // s
+    _, first, inv = np.unique(block_keys(c), return_index=True, return_inverse=True)
+    cube = c[first]
     centres = (cube * (8 * s) + (8 * (s - 1) / 2 + 3.5)).astype(np.float64)
     w, r = _wn.cap_intervals(centres, 8 * (s - 1) / 2 * np.sqrt(3.0), tris, start)
     clear = np.abs(w) + r < 0.5 - _CLEAR_MARGIN  # inf radius: not clear
