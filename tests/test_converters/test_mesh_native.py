@@ -68,7 +68,7 @@ def test_label_6_numbers_components_as_scipy_does(shape, fill):
 # and at its peak, MiB. ``extra_hold`` leaves one hold open (as a conversion that never
 # ended), to show what the measure sees when nothing is given back.
 _MEMORY_AFTER = """
-import resource, sys
+import sys
 sys.path.insert(0, {tests!r})
 from mesh_shapes import icosphere
 from distmap.converters import mesh as M
@@ -81,7 +81,10 @@ if {extra_hold}:
     _mesh_native.hold_freed_memory()
 before = rss()
 res = M.mesh_to_sdf(v, f, resolution=384)
-print(before, rss(), resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, res.grid.active_voxels)
+# (the peak of this process's own memory: ru_maxrss would carry over the forking
+# parent's, which in a long pytest run is far above this conversion's)
+peak = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmHWM:")) / 1024
+print(before, rss(), peak, res.grid.active_voxels)
 """
 
 
