@@ -64,7 +64,34 @@ class _Capture(logging.Handler):
             self.messages.append(f"{record.name}: {record.getMessage()}")
 
 
+def _reset_peak_rss() -> None:
+    """Start the worker's peak-memory count afresh, so the next figure is this asset's.
+
+    Linux keeps the high-water mark of resident memory per process (``VmHWM``) and resets
+    it when ``5`` is written to ``/proc/self/clear_refs``; elsewhere nothing is reset and
+    the figure is the process's peak so far. A worker running several assets at once (Dask
+    threads) has one count: each figure is then the process's peak since the latest start.
+    """
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:  # not Linux, or /proc read-only: the figure stays the process's peak
+        pass
+
+
 def _peak_rss_mib() -> float | None:
+    """Peak resident memory since :func:`_reset_peak_rss`, MiB (``None`` where unknown).
+
+    ``VmHWM`` on Linux: ``ru_maxrss`` would count the forking parent's peak (Linux carries
+    it over fork and exec) and every earlier asset's in the same worker.
+    """
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return round(int(line.split()[1]) / 1024.0, 1)
+    except OSError:  # not Linux: the process's peak so far
+        pass
     try:
         import resource
 
@@ -147,7 +174,8 @@ def run_asset(spec: AssetSpec, out_dir, *, key: str, evaluate: bool = False, thu
         ``voxel_size``, ``stages`` (seconds per stage), ``seconds``, ``active_voxels``,
         ``grids`` (summaries), ``file_bytes``, ``output``, ``thumbnail``,
         ``diagnostics`` (grid metadata), ``warnings``, ``evaluation``,
-        ``peak_rss_mib``, ``worker``, ``attempt`` and, on failure, ``error``,
+        ``peak_rss_mib`` (the worker's peak resident memory while this asset ran), ``worker``,
+        ``attempt`` and, on failure, ``error``,
         ``error_type``, ``deterministic``, ``traceback``. A spec with a ``refusal``
         is not converted: its sidecar says why (``error_type`` ``"Refused"``).
     """
@@ -161,6 +189,7 @@ def run_asset(spec: AssetSpec, out_dir, *, key: str, evaluate: bool = False, thu
         "distmap": __version__, "code": keys.code_fingerprint(), "sidecar_version": SIDECAR_VERSION,
         "started": time.time(),
     }
+    _reset_peak_rss()
     capture = _Capture()
     root = logging.getLogger("distmap")
     root.addHandler(capture)
@@ -325,6 +354,7 @@ def _run_part(task: Task) -> Record:
     spec = AssetSpec.from_dict(task.spec)
     rec = {"name": spec.name, "part": task.part, "box": task.box, "status": Status.FAILED.value,
            "worker": f"{socket.gethostname()}:{os.getpid()}", "attempt": task.attempt, "warnings": []}
+    _reset_peak_rss()
     t = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

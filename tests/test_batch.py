@@ -693,3 +693,34 @@ def test_real_converters_with_corrupt_files(tmp_path, data_dir):
     again = run_batch(specs, out, jobs=2, thumbnails=False)
     assert all(x["status"] in ("up_to_date", "failed") and x.get("cached", x["status"] != "failed")
                for x in again.records)
+
+
+_PEAK_AFTER_A_BIG_ONE = """
+import json, sys
+from pathlib import Path
+import numpy as np
+from distmap import batch
+from distmap.batch import AssetSpec, Status
+big = np.ones(600 * 2**20 // 8)  # an earlier job's 600 MiB, written (resident), then freed
+del big
+spec = AssetSpec(path=Path(sys.argv[1]), name="ball", converter=sys.argv[3], resolution=12, format="npz")
+rec = batch.run_asset(spec, Path(sys.argv[2]), key="k", thumbnails=False)
+print(json.dumps([rec["status"], rec["peak_rss_mib"]]))
+"""
+
+
+def test_an_assets_peak_memory_is_its_own(tmp_path):
+    # A worker converts asset after asset: each record's peak_rss_mib is the peak while
+    # that asset ran, not the worker's (or its forking parent's) earlier high-water mark.
+    import subprocess
+    import sys
+
+    src = tmp_path / "ball.fake"
+    src.write_text(json.dumps({"radius": 0.5}))
+    tests = str(Path(__file__).resolve().parent)
+    r = subprocess.run([sys.executable, "-c", _PEAK_AFTER_A_BIG_ONE, str(src), str(tmp_path / "out"), TARGET],
+                       capture_output=True, text=True, env={**os.environ, "PYTHONPATH": tests})
+    assert r.returncode == 0, r.stderr
+    status, peak = json.loads(r.stdout.strip().splitlines()[-1])
+    assert status == Status.CONVERTED.value
+    assert 10 < peak < 400, peak  # the interpreter, numpy and a 12-voxel ball: not the 600 MiB before
