@@ -521,6 +521,14 @@ __attribute__((target("avx2"))) static inline __m256d atan2_4(__m256d y, __m256d
     return _mm256_andnot_pd(zero, r);
 }
 
+// The four lanes' dot product of vectors held as ax, ay, az and bx, by, bz (the sums in
+// the order the scalar code takes them), and corner k's coordinate of the padded
+// triangles q..q+3 relative to p: the two pieces every four-wide sum below starts from.
+#define DOT(a, b) _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(a##x, b##x), _mm256_mul_pd(a##y, b##y)), _mm256_mul_pd(a##z, b##z))
+__attribute__((target("avx2"))) static inline __m256d rel4(const CapSoA &s, int k, int64_t q, __m256d p) {
+    return _mm256_sub_pd(_mm256_loadu_pd(&s.c[k][size_t(q)]), p);
+}
+
 // Sum of solid angles (radians) of the padded triangles q0..q1 seen from (px, py, pz):
 // det and den exactly as solid_angle computes them.
 __attribute__((target("avx2"))) static void solid_sum_4(double px, double py, double pz, const CapSoA &s, int64_t q0,
@@ -528,16 +536,15 @@ __attribute__((target("avx2"))) static void solid_sum_4(double px, double py, do
     const __m256d qx = _mm256_set1_pd(px), qy = _mm256_set1_pd(py), qz = _mm256_set1_pd(pz);
     const __m256d sign = _mm256_set1_pd(-0.0), two = _mm256_set1_pd(2.0);
     for (int64_t q = q0; q < q1; q += 4) {
-        __m256d ax = _mm256_sub_pd(_mm256_loadu_pd(&s.c[0][size_t(q)]), qx);
-        __m256d ay = _mm256_sub_pd(_mm256_loadu_pd(&s.c[1][size_t(q)]), qy);
-        __m256d az = _mm256_sub_pd(_mm256_loadu_pd(&s.c[2][size_t(q)]), qz);
-        __m256d bx = _mm256_sub_pd(_mm256_loadu_pd(&s.c[3][size_t(q)]), qx);
-        __m256d by = _mm256_sub_pd(_mm256_loadu_pd(&s.c[4][size_t(q)]), qy);
-        __m256d bz = _mm256_sub_pd(_mm256_loadu_pd(&s.c[5][size_t(q)]), qz);
-        __m256d cx = _mm256_sub_pd(_mm256_loadu_pd(&s.c[6][size_t(q)]), qx);
-        __m256d cy = _mm256_sub_pd(_mm256_loadu_pd(&s.c[7][size_t(q)]), qy);
-        __m256d cz = _mm256_sub_pd(_mm256_loadu_pd(&s.c[8][size_t(q)]), qz);
-#define DOT(a, b) _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(a##x, b##x), _mm256_mul_pd(a##y, b##y)), _mm256_mul_pd(a##z, b##z))
+        __m256d ax = rel4(s, 0, q, qx);
+        __m256d ay = rel4(s, 1, q, qy);
+        __m256d az = rel4(s, 2, q, qz);
+        __m256d bx = rel4(s, 3, q, qx);
+        __m256d by = rel4(s, 4, q, qy);
+        __m256d bz = rel4(s, 5, q, qz);
+        __m256d cx = rel4(s, 6, q, qx);
+        __m256d cy = rel4(s, 7, q, qy);
+        __m256d cz = rel4(s, 8, q, qz);
         __m256d la = _mm256_sqrt_pd(DOT(a, a)), lb = _mm256_sqrt_pd(DOT(b, b)), lc = _mm256_sqrt_pd(DOT(c, c));
         // ax * (by * cz - bz * cy) - ay * (bx * cz - bz * cx) + az * (bx * cy - by * cx)
         __m256d det = _mm256_add_pd(
@@ -549,7 +556,6 @@ __attribute__((target("avx2"))) static void solid_sum_4(double px, double py, do
             _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_mul_pd(la, lb), lc), _mm256_mul_pd(DOT(a, b), lc)),
                           _mm256_mul_pd(DOT(a, c), lb)),
             _mm256_mul_pd(DOT(b, c), la));
-#undef DOT
         __m256d t = _mm256_mul_pd(two, atan2_4(det, den));
         acc = _mm256_add_pd(acc, t);
         aabs = _mm256_add_pd(aabs, _mm256_andnot_pd(sign, t));
@@ -622,22 +628,21 @@ __attribute__((target("avx2"))) static FastEdge fast_edge_field(double px, doubl
     __m256d fx = zero, fy = zero, fz = zero, ax_ = zero, ay_ = zero, az_ = zero, cv = zero;
     int closem = 0;
     for (int64_t q = q0; q < q1; q += 4) {
-        __m256d ax = _mm256_sub_pd(_mm256_loadu_pd(&s.c[0][size_t(q)]), cx);
-        __m256d ay = _mm256_sub_pd(_mm256_loadu_pd(&s.c[1][size_t(q)]), cy);
-        __m256d az = _mm256_sub_pd(_mm256_loadu_pd(&s.c[2][size_t(q)]), cz);
-        __m256d bx = _mm256_sub_pd(_mm256_loadu_pd(&s.c[3][size_t(q)]), cx);
-        __m256d by = _mm256_sub_pd(_mm256_loadu_pd(&s.c[4][size_t(q)]), cy);
-        __m256d bz = _mm256_sub_pd(_mm256_loadu_pd(&s.c[5][size_t(q)]), cz);
+        __m256d ax = rel4(s, 0, q, cx);
+        __m256d ay = rel4(s, 1, q, cy);
+        __m256d az = rel4(s, 2, q, cz);
+        __m256d bx = rel4(s, 3, q, cx);
+        __m256d by = rel4(s, 4, q, cy);
+        __m256d bz = rel4(s, 5, q, cz);
         __m256d ex = _mm256_sub_pd(bx, ax), ey = _mm256_sub_pd(by, ay), ez = _mm256_sub_pd(bz, az);
-#define DOT3(a, b) _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(a##x, b##x), _mm256_mul_pd(a##y, b##y)), _mm256_mul_pd(a##z, b##z))
-        __m256d el = _mm256_sqrt_pd(DOT3(e, e));
+        __m256d el = _mm256_sqrt_pd(DOT(e, e));
         __m256d live = _mm256_cmp_pd(el, zero, _CMP_NEQ_UQ);  // el == 0: skipped
-        __m256d t = _mm256_div_pd(_mm256_xor_pd(sign, DOT3(a, e)), _mm256_mul_pd(el, el));
+        __m256d t = _mm256_div_pd(_mm256_xor_pd(sign, DOT(a, e)), _mm256_mul_pd(el, el));
         t = _mm256_blendv_pd(t, zero, _mm256_cmp_pd(zero, t, _CMP_GT_OQ));  // pmax(t, 0)
         t = _mm256_blendv_pd(t, one, _mm256_cmp_pd(one, t, _CMP_LT_OQ));   // pmin(t, 1)
         __m256d qx = _mm256_add_pd(ax, _mm256_mul_pd(t, ex)), qy = _mm256_add_pd(ay, _mm256_mul_pd(t, ey)),
                 qz = _mm256_add_pd(az, _mm256_mul_pd(t, ez));
-        __m256d d = _mm256_sub_pd(_mm256_sqrt_pd(DOT3(q, q)), vhalf);
+        __m256d d = _mm256_sub_pd(_mm256_sqrt_pd(DOT(q, q)), vhalf);
         closem |= _mm256_movemask_pd(_mm256_and_pd(live, _mm256_cmp_pd(d, one, _CMP_LT_OQ)));
         __m256d c = _mm256_div_pd(_mm256_mul_pd(three, el), _mm256_mul_pd(_mm256_mul_pd(d, d), d));
         cv = _mm256_add_pd(cv, _mm256_and_pd(live, c));
@@ -645,11 +650,10 @@ __attribute__((target("avx2"))) static FastEdge fast_edge_field(double px, doubl
         __m256d kx = _mm256_sub_pd(_mm256_mul_pd(uy, az), _mm256_mul_pd(uz, ay));
         __m256d ky = _mm256_sub_pd(_mm256_mul_pd(uz, ax), _mm256_mul_pd(ux, az));
         __m256d kz = _mm256_sub_pd(_mm256_mul_pd(ux, ay), _mm256_mul_pd(uy, ax));
-        __m256d kk = DOT3(k, k);
+        __m256d kk = DOT(k, k);
         __m256d use = _mm256_and_pd(live, _mm256_cmp_pd(kk, zero, _CMP_NEQ_UQ));
-        __m256d la = _mm256_sqrt_pd(DOT3(a, a)), lb = _mm256_sqrt_pd(DOT3(b, b));
-        __m256d f = _mm256_div_pd(_mm256_sub_pd(_mm256_div_pd(DOT3(u, b), lb), _mm256_div_pd(DOT3(u, a), la)), kk);
-#undef DOT3
+        __m256d la = _mm256_sqrt_pd(DOT(a, a)), lb = _mm256_sqrt_pd(DOT(b, b));
+        __m256d f = _mm256_div_pd(_mm256_sub_pd(_mm256_div_pd(DOT(u, b), lb), _mm256_div_pd(DOT(u, a), la)), kk);
         __m256d tx = _mm256_and_pd(use, _mm256_mul_pd(f, kx)), ty = _mm256_and_pd(use, _mm256_mul_pd(f, ky)),
                 tz = _mm256_and_pd(use, _mm256_mul_pd(f, kz));
         fx = _mm256_add_pd(fx, tx);
@@ -671,6 +675,7 @@ __attribute__((target("avx2"))) static FastEdge fast_edge_field(double px, doubl
     for (int i = 0; i < 7; ++i) h[i] = (v[i][0] + v[i][1]) + (v[i][2] + v[i][3]);
     return {{h[0], h[1], h[2]}, {h[3], h[4], h[5]}, h[6], q1 - q0, closem != 0};
 }
+#undef DOT
 
 struct RRange {
     double lo, hi;
