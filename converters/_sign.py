@@ -315,7 +315,7 @@ class SignContext:
         vox = nodes < self.nv
         b = nodes[vox] >> 9
         off = nodes[vox] & 511
-        out[vox] = self.block_origins[b] + np.stack([off >> 6, (off >> 3) & 7, off & 7], 1)
+        out[vox] = self.block_origins[b] + LEAF_OFFSETS[off]
         out[~vox] = self.empty_representatives[nodes[~vox] - self.nv]
         return out
 

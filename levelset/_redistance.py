@@ -57,7 +57,7 @@ import numpy as np
 
 from distmap.converters._band import merge_tiles
 from distmap.errors import InvalidInputError
-from distmap.formats.grid import LEAF_DIM, Grid, GridClass, block_keys
+from distmap.formats.grid import LEAF_DIM, LEAF_OFFSETS, Grid, GridClass, block_keys
 from distmap.formats.transform import Transform
 from distmap.levelset import _keys
 
@@ -213,8 +213,7 @@ def _run(a: Grid, b: Grid | None, op: int, level: float, transform: Transform, h
     if not want_points:
         return grid, None
     n, off = np.nonzero(active)
-    local = np.stack([off >> 6, (off >> 3) & 7, off & 7], 1).astype(np.int32)
-    return grid, (origins[n] + local, pco[n, off], ps[n, off], pd[n, off])
+    return grid, ((origins[n] + LEAF_OFFSETS[off]).astype(np.int32), pco[n, off], ps[n, off], pd[n, off])
 
 
 def _coarser_prior(points, finer: Transform, coarser: Transform):

@@ -44,7 +44,7 @@ import numpy as np
 
 from distmap.choices import coerce_choice
 from distmap.errors import InvalidInputError
-from distmap.formats.grid import LEAF_DIM, Grid, GridClass, block_keys
+from distmap.formats.grid import LEAF_DIM, LEAF_OFFSETS, Grid, GridClass, block_keys
 from distmap.levelset._io import with_history
 
 __all__ = ["FilterMode", "FilterResult", "filter", "zero_set_samples", "zero_set_movement", "MAX_WIDTH"]
@@ -336,8 +336,7 @@ def zero_set_samples(grid: Grid, *, samples: int = 20_000, seed: int = 0) -> np.
     if len(near) > samples:
         near = near[np.random.default_rng(seed).choice(len(near), int(samples), replace=False)]
     leaf, off = np.divmod(near, LEAF_DIM ** 3)
-    local = np.stack([off >> 6, (off >> 3) & 7, off & 7], 1).astype(np.int32)
-    ijk = grid.leaf_origins[leaf] + local
+    ijk = grid.leaf_origins[leaf] + LEAF_OFFSETS[off]
     p = grid.transform.index_to_world(ijk.astype(np.float64))
     for _ in range(6):
         phi, g = _value_and_gradient(grid, p)
