@@ -1,5 +1,3 @@
-import sys
+from distmap.cli import run
 
-from distmap.cli import main
-
-sys.exit(main())
+run()

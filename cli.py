@@ -945,5 +945,33 @@ def main(argv=None) -> int:
         return 130
 
 
+#: Commands that end through the interpreter's own exit: they may leave worker processes,
+#: a Dask client or pools whose exit handlers shut them down.
+_FULL_EXIT = frozenset({"batch", "samples"})
+
+
+def run() -> None:
+    """The ``distmap`` command (console script and ``python -m distmap``): :func:`main`, then exit.
+
+    After a command, the interpreter's teardown frees every object and module one by
+    one, each extension's types and bindings too: 0.3 s for OCP's alone, so a CAD
+    conversion paid it after its work was done, and 0.03-0.1 s after a large mesh
+    conversion or a small command (more than ``vdb_tool``'s whole run on a small grid).
+    Every file a command writes is complete, closed and renamed into place before
+    :func:`main` returns, so once the standard streams and the log handlers are
+    flushed the process ends at once (``os._exit``) and the kernel frees its memory.
+    ``batch`` and ``samples`` exit as usual, for the exit handlers of their pools.
+    """
+    code = main()
+    if _command_word(sys.argv[1:]) in _FULL_EXIT:
+        sys.exit(code)
+    import logging
+
+    logging.shutdown()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

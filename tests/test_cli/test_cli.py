@@ -86,3 +86,30 @@ def test_bad_voxel_size_is_refused_by_the_parser(value, sphere_npz, tmp_path, ca
 def test_module_entry_point_help():
     r = subprocess.run([sys.executable, "-m", "distmap", "--help"], capture_output=True, text=True)
     assert r.returncode == 0 and "distmap convert" in r.stdout
+
+
+def test_module_entry_point_ends_with_every_output_complete(sphere_npz, tmp_path, capsys):
+    """``python -m distmap`` skips the interpreter's teardown (``cli.run``): what the command
+    printed to a pipe, the files it wrote and its exit code are all there, as from ``main``."""
+    import os
+
+    path, g = sphere_npz
+    assert main(["info", str(path), "--json"]) == 0
+    expect = json.loads(capsys.readouterr().out)
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # stdout buffered, as in a pipe
+    r = subprocess.run([sys.executable, "-m", "distmap", "info", str(path), "--json"], capture_output=True, text=True,
+                       env=env)
+    assert r.returncode == 0 and json.loads(r.stdout) == expect
+    out = tmp_path / "copy.vdb"
+    r = subprocess.run([sys.executable, "-m", "distmap", "convert", str(path), "-o", str(out)], capture_output=True,
+                       text=True, env=env)
+    assert r.returncode == 0 and f"wrote {out}" in r.stdout + r.stderr
+    from distmap.formats import vdb
+
+    back = vdb.read(out)["surface"]
+    assert back.active_voxels == g.active_voxels
+    before = set(tmp_path.iterdir())
+    r = subprocess.run([sys.executable, "-m", "distmap", "convert", str(tmp_path / "missing.toml"), "-o",
+                        str(tmp_path / "o.vdb")], capture_output=True, text=True, env=env)
+    assert r.returncode == 2 and "no such file" in r.stderr
+    assert set(tmp_path.iterdir()) == before
