@@ -962,8 +962,14 @@ def run() -> None:
     flushed the process ends at once (``os._exit``) and the kernel frees its memory.
     ``batch`` and ``samples`` exit as usual, for the exit handlers of their pools.
     """
+    command = _command_word(sys.argv[1:])
+    if command == "convert":
+        # One conversion, then the process ends: no memory to give back in between.
+        from distmap.converters.dispatch import keep_freed_memory
+
+        keep_freed_memory()
     code = main()
-    if _command_word(sys.argv[1:]) in _FULL_EXIT:
+    if command in _FULL_EXIT:
         sys.exit(code)
     import logging
 

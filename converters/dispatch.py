@@ -21,7 +21,16 @@ if TYPE_CHECKING:
     from distmap.converters.registry import ConverterRecord
     from distmap.formats.grid import GridSet
 
-__all__ = ["OUTPUT_FORMATS", "input_kind", "convert_path", "convert_with", "write_path", "read_path"]
+__all__ = ["OUTPUT_FORMATS", "input_kind", "convert_path", "convert_with", "keep_freed_memory", "write_path",
+           "read_path"]
+
+
+def keep_freed_memory() -> None:
+    """For a process that converts once and exits: freed memory stays for reuse until it ends
+    (:func:`distmap.converters._kernels.band.keep_freed_memory`)."""
+    from distmap.converters._kernels.band import keep_freed_memory as keep
+
+    keep()
 
 
 def input_kind(path) -> str:

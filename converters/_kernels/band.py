@@ -27,6 +27,18 @@ def freed_memory_kept():
         _native.release_freed_memory()
 
 
+def keep_freed_memory() -> None:
+    """Keep freed memory in the process for reuse from now until it exits (glibc).
+
+    As :func:`freed_memory_kept` holds it inside a conversion, with no end: for a
+    process that converts and then exits (the ``distmap convert`` command), where
+    giving the memory back after the conversion (``malloc_trim``, 40-50 ms after a
+    512-voxel mesh) only makes the file's writing fault its pages in again. A
+    long-lived process (a batch worker) leaves it alone.
+    """
+    _native.hold_freed_memory()
+
+
 def compact_rows(values, active, keep):
     """Move the rows with ``keep`` to the front of ``values`` and ``active``, in place.
 

@@ -65,20 +65,21 @@ def test_label_6_numbers_components_as_scipy_does(shape, fill):
 
 
 # A conversion in a fresh process: resident memory before it, after it (its grid alive)
-# and at its peak, MiB. ``extra_hold`` leaves one hold open (as a conversion that never
-# ended), to show what the measure sees when nothing is given back.
+# and at its peak, MiB. ``extra_hold`` keeps freed memory until the process ends, as the
+# ``distmap convert`` command does (dispatch.keep_freed_memory), to show what the measure
+# sees when nothing is given back.
 _MEMORY_AFTER = """
 import sys
 sys.path.insert(0, {tests!r})
 from mesh_shapes import icosphere
 from distmap.converters import mesh as M
-from distmap.converters._kernels import _mesh_native
+from distmap.converters.dispatch import keep_freed_memory
 def rss():
     return int(open("/proc/self/statm").read().split()[1]) * 4096 / 2**20
 v, f = icosphere(5)
 M.mesh_to_sdf(v, f, resolution=16)
 if {extra_hold}:
-    _mesh_native.hold_freed_memory()
+    keep_freed_memory()
 before = rss()
 res = M.mesh_to_sdf(v, f, resolution=384)
 # (the peak of this process's own memory: ru_maxrss would carry over the forking
@@ -103,6 +104,6 @@ def test_conversion_gives_its_freed_memory_back():
     before, after, peak = _memory_after(False)
     assert peak - before > 40  # the band's working arrays: a peak worth measuring
     assert after - before < 0.35 * (peak - before), (before, after, peak)
-    # Had it kept them (a hold never released), the process would stay near its peak.
+    # Kept until the process ends (the convert command's choice), it stays near its peak.
     before, after, peak = _memory_after(True)
     assert after - before > 0.6 * (peak - before), (before, after, peak)
