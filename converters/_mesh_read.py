@@ -543,8 +543,22 @@ def read_ply(path: Path) -> RawMesh:
 
 
 
-# glTF and 3MF hold scenes (node transforms, several meshes, zip members): their own module.
-from distmap.converters._mesh_read_scene import read_3mf, read_gltf  # noqa: E402
+# glTF and 3MF hold scenes (node transforms, several meshes, zip members): their own
+# module, imported when such a file is read (with json, zipfile, base64 and xml.etree it
+# costs 8-13 ms, paid before every STL or OBJ conversion when imported here).
+def read_gltf(path: Path) -> RawMesh:
+    """glTF 2.0 (``.gltf`` + buffers, or ``.glb``): :func:`distmap.converters._mesh_read_scene.read_gltf`."""
+    from distmap.converters._mesh_read_scene import read_gltf as read
+
+    return read(path)
+
+
+def read_3mf(path: Path) -> RawMesh:
+    """3MF core: :func:`distmap.converters._mesh_read_scene.read_3mf`."""
+    from distmap.converters._mesh_read_scene import read_3mf as read
+
+    return read(path)
+
 
 #: suffix -> (format name, reader): the readers' table.
 READERS = {".stl": ("stl", read_stl), ".obj": ("obj", read_obj), ".ply": ("ply", read_ply),
