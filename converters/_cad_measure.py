@@ -4,7 +4,9 @@ The chordal deviation reached by a tessellation is measured per face: closed for
 for planes, spheres, cylinders, cones and tori (:func:`analytic_surface_distance`,
 :func:`analytic_triangle_deviation`, a barycentric lattice on cones and tori through
 :mod:`distmap.converters._kernels.cad_deviation`), and projections of triangle
-centroids and edge midpoints onto free-form surfaces (:func:`_uv_deviation`).
+centroids and edge midpoints onto free-form surfaces (:func:`_uv_deviation`; a B-spline
+face's surface points all come from one kernel call on its poles and knots,
+:class:`_BSpline`).
 :func:`_curvature_sum` samples ``|k1| + |k2|`` on a face for the voxel part of the
 error budget. :mod:`distmap.converters._cad_mesh` meshes and calls these.
 """
@@ -12,6 +14,7 @@ error budget. :mod:`distmap.converters._cad_mesh` meshes and calls these.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from OCP.BRep import BRep_Tool
@@ -227,6 +230,71 @@ def _lattice_deviation(faces: list, owners: int) -> np.ndarray:
     return _owner_max(dev, np.concatenate(own), owners)
 
 
+@dataclass(frozen=True)
+class _BSpline:
+    """A face's B-spline surface as arrays, for many parameters in one kernel call.
+
+    ``period_u``, ``period_v``: ``(first, period)`` of a periodic direction (its
+    parameters are wrapped into ``[first, first + period)``), else None.
+    """
+
+    poles: np.ndarray  # (NU, NV, 3)
+    weights: np.ndarray  # (NU, NV), or (0, 0) for a polynomial surface
+    u_knots: np.ndarray
+    v_knots: np.ndarray
+    p: int
+    q: int
+    period_u: tuple[float, float] | None
+    period_v: tuple[float, float] | None
+
+    def derivatives(self, u: np.ndarray, v: np.ndarray, order: int) -> np.ndarray:
+        """(M, R, 3): ``S`` (and ``S_u, S_v``; ``S_uu, S_uv, S_vv``) at ``(u[i], v[i])``."""
+        u, v = (np.ascontiguousarray(t, dtype=np.float64) for t in (u, v))
+        if self.period_u is not None:
+            u = self.period_u[0] + np.mod(u - self.period_u[0], self.period_u[1])
+        if self.period_v is not None:
+            v = self.period_v[0] + np.mod(v - self.period_v[0], self.period_v[1])
+        return _kdev.bspline_derivatives(self.poles, self.weights, self.u_knots, self.v_knots, self.p, self.q,
+                                         u, v, order)
+
+
+def _bspline_of(surf: BRepAdaptor_Surface) -> _BSpline | None:
+    """A face's B-spline surface (its location applied) as arrays, or None for another kind.
+
+    Read once per face (about 0.1 ms from Python), so that its points come from one
+    kernel call rather than one ``Adaptor3d_Surface::Value`` call (about 2-3 us) each.
+    A periodic direction is taken in its non-periodic form (``SetUNotPeriodic``, the
+    same surface over one period, on a copy) with its parameters wrapped.
+    """
+    if surf.GetType() != GeomAbs_SurfaceType.GeomAbs_BSplineSurface:
+        return None
+    b = surf.BSpline()  # a transformed copy where the face has a location, else the face's own
+    period_u = period_v = None
+    if b.IsUPeriodic() or b.IsVPeriodic():
+        u1, _, v1, _ = b.Bounds()
+        periodic_u, periodic_v = b.IsUPeriodic(), b.IsVPeriodic()
+        b = b.Copy()
+        if periodic_u:
+            period_u = (u1, b.UPeriod())
+            b.SetUNotPeriodic()
+        if periodic_v:
+            period_v = (v1, b.VPeriod())
+            b.SetVNotPeriodic()
+    nu, nv = b.NbUPoles(), b.NbVPoles()
+    pole = b.Pole
+    poles = np.array([[pole(i, j).Coord() for j in range(1, nv + 1)] for i in range(1, nu + 1)], dtype=np.float64)
+    weights = np.zeros((0, 0))
+    if b.IsURational() or b.IsVRational():
+        weight = b.Weight
+        weights = np.array([[weight(i, j) for j in range(1, nv + 1)] for i in range(1, nu + 1)], dtype=np.float64)
+
+    def sequence(arr) -> np.ndarray:
+        return np.array([arr.Value(i) for i in range(arr.Lower(), arr.Upper() + 1)], dtype=np.float64)
+
+    return _BSpline(poles, weights, sequence(b.UKnotSequence()), sequence(b.VKnotSequence()), b.UDegree(),
+                    b.VDegree(), period_u, period_v)
+
+
 def _uv_samples(face, tri, v: np.ndarray, t: np.ndarray, *, uv: np.ndarray | None = None):
     """A face's samples for :func:`_uv_deviation`: ``(p3, p2, bound)``, or a float when no projection is needed.
 
@@ -257,9 +325,13 @@ def _uv_samples(face, tri, v: np.ndarray, t: np.ndarray, *, uv: np.ndarray | Non
     if uv is None:
         uv = np.array([tri.UVNode(i).Coord() for i in range(1, tri.NbNodes() + 1)], dtype=np.float64)
     p2 = samples(uv)
-    value = surf.Value
-    # Python floats, not numpy rows: unpacking a row into scalars costs more than the evaluation.
-    s3 = np.array([value(a, b).Coord() for a, b in p2.tolist()])
+    spline = _bspline_of(surf)
+    if spline is not None:
+        s3 = spline.derivatives(p2[:, 0], p2[:, 1], 0)[:, 0]
+    else:
+        value = surf.Value
+        # Python floats, not numpy rows: unpacking a row into scalars costs more than the evaluation.
+        s3 = np.array([value(a, b).Coord() for a, b in p2.tolist()])
     return p3, p2, np.sqrt(((s3 - p3) ** 2).sum(1))
 
 

@@ -37,3 +37,34 @@ def lattice_deviation(z, off, is_cone, p, q, weights):
         Each triangle's largest sample distance, model units.
     """
     return _native.lattice_deviation(z, off, is_cone, p, q, weights)
+
+
+def bspline_derivatives(poles, weights, u_knots, v_knots, p, q, u, v, order):
+    """Points and partial derivatives of a B-spline surface at many parameters.
+
+    The span search and basis-function derivatives of Piegl & Tiller, *The NURBS
+    Book*, 2nd ed., Springer 1997 (A2.1, A2.3), the surface derivatives from them
+    (A3.6) and, for a rational surface, those of ``A / w`` from the homogeneous
+    form's (A4.4). Parameters beyond the knot range take the end span's polynomial
+    (OCCT's extrapolation of a non-periodic surface); periodic parameters are
+    wrapped by the caller.
+
+    Parameters
+    ----------
+    poles : (NU, NV, 3) float64
+    weights : (NU, NV) float64, or (0, 0) for a polynomial surface
+    u_knots, v_knots : (NU + p + 1,), (NV + q + 1,) float64
+        Full, non-decreasing knot sequences (each knot repeated by its multiplicity).
+    p, q : int
+        Degrees, 1 to 25.
+    u, v : (M,) float64
+    order : int
+        0, 1 or 2.
+
+    Returns
+    -------
+    (M, R, 3) float64
+        Rows ``S``; ``S_u``, ``S_v`` from order 1; ``S_uu``, ``S_uv``, ``S_vv`` at order 2
+        (``R`` = 1, 3 or 6), in the poles' units per parameter unit.
+    """
+    return _native.bspline_derivatives(poles, weights, u_knots, v_knots, int(p), int(q), u, v, int(order))

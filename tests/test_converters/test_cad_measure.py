@@ -194,3 +194,106 @@ def test_lattice_deviation_kernel_matches_the_per_face_closed_forms():
                 expect[k] = max(expect[k], ms.analytic_triangle_deviation(surf, v, t))
     assert len({f[0] for f in faces}) == 3 and (expect > 1e-3).all()
     np.testing.assert_allclose(ms._lattice_deviation(faces, 4), np.r_[expect, 0.0], rtol=1e-12, atol=0)
+
+
+def _bspline_faces(path):
+    from OCP.BRepAdaptor import BRepAdaptor_Surface
+    from OCP.GeomAbs import GeomAbs_SurfaceType
+
+    from distmap.converters import _cad_mesh as cm
+
+    m = cad.read_cad(path)
+    for body in m.bodies:
+        for face in cm.indexed(body.shape, cm._FACE):
+            surf = BRepAdaptor_Surface(face)
+            if surf.GetType() == GeomAbs_SurfaceType.GeomAbs_BSplineSurface:
+                yield face, surf
+
+
+def _occt_d2(surf, u, v) -> np.ndarray:
+    """(6, 3): S, S_u, S_v, S_uu, S_uv, S_vv from OCCT at one parameter."""
+    from OCP.gp import gp_Pnt, gp_Vec
+
+    p, du, dv, duu, dvv, duv = gp_Pnt(), gp_Vec(), gp_Vec(), gp_Vec(), gp_Vec(), gp_Vec()
+    surf.D2(u, v, p, du, dv, duu, dvv, duv)
+    return np.array([p.Coord(), du.Coord(), dv.Coord(), duu.Coord(), duv.Coord(), dvv.Coord()])
+
+
+@needs_data
+@pytest.mark.parametrize("part", ["occt_Motor-c.brep", "occt_bearing.iges", "pythonocc_as1-oc-214.stp"])
+def test_bspline_kernel_matches_occts_evaluation(part):
+    """Points and first and second derivatives of every B-spline face (rational ones in Motor and as1)
+    inside the face's parameter box (polynomial faces also a little beyond it), as OCCT's adaptor gives them."""
+    from distmap.converters._cad_measure import _bspline_of
+
+    rng = np.random.default_rng(11)
+    faces = rational = 0
+    for face, surf in _bspline_faces(CAD / part):
+        spline = _bspline_of(surf)
+        faces += 1
+        rational += spline.weights.size > 0
+        u0, u1, v0, v1 = surf.FirstUParameter(), surf.LastUParameter(), surf.FirstVParameter(), surf.LastVParameter()
+        # Beyond the box only for polynomial faces: a rational one's extrapolation is ill-conditioned
+        # in both codes (its weights' sum heads for zero), and no triangulation node lies there.
+        out = 0.1 if spline.weights.size == 0 else 0.0
+        u = rng.uniform(u0 - out * (u1 - u0), u1 + out * (u1 - u0), 12)
+        v = rng.uniform(v0 - out * (v1 - v0), v1 + out * (v1 - v0), 12)
+        got = spline.derivatives(u, v, 2)  # (M, 6, 3)
+        ref = np.array([_occt_d2(surf, a, b) for a, b in zip(u, v)])
+        scale = np.abs(ref).max(axis=(0, 2), keepdims=True) + np.abs(spline.poles).max()
+        np.testing.assert_allclose(got / scale, ref / scale, rtol=0, atol=1e-10)
+        np.testing.assert_array_equal(spline.derivatives(u, v, 0)[:, 0], got[:, 0])
+        np.testing.assert_array_equal(spline.derivatives(u, v, 1), got[:, :3])
+    assert faces >= 10
+    assert rational >= (0 if part == "occt_bearing.iges" else 1)
+
+
+def test_periodic_bspline_wraps_its_parameters():
+    """A cylinder of radius 2 as a periodic B-spline: its non-periodic form with wrapped parameters gives
+    OCCT's points and derivatives several periods away; the face's own surface stays periodic."""
+    from OCP.BRepAdaptor import BRepAdaptor_Surface
+    from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeFace
+    from OCP.Geom import Geom_CylindricalSurface, Geom_RectangularTrimmedSurface
+    from OCP.GeomConvert import GeomConvert
+    from OCP.gp import gp_Ax3, gp_Dir, gp_Pnt
+
+    from distmap.converters._cad_measure import _bspline_of
+
+    cyl = Geom_CylindricalSurface(gp_Ax3(gp_Pnt(1, 2, 3), gp_Dir(0, 0.6, 0.8)), 2.0)
+    b = GeomConvert.SurfaceToBSplineSurface_s(Geom_RectangularTrimmedSurface(cyl, 0.0, 2 * np.pi, -1.0, 3.0))
+    assert b.IsUPeriodic()
+    surf = BRepAdaptor_Surface(BRepBuilderAPI_MakeFace(b, 1e-7).Face())
+    spline = _bspline_of(surf)
+    assert spline.period_u == pytest.approx((0.0, 2 * np.pi)) and spline.period_v is None
+    assert surf.BSpline().IsUPeriodic()
+    rng = np.random.default_rng(2)
+    u = rng.uniform(-15.0, 15.0, 40)
+    v = rng.uniform(-1.0, 3.0, 40)
+    d = spline.derivatives(u, v, 2)
+    ref = np.array([_occt_d2(surf, a, c) for a, c in zip(u, v)])
+    np.testing.assert_allclose(d[:, 0], ref[:, 0], atol=1e-9)
+    np.testing.assert_allclose(d[:, 1], ref[:, 1], atol=1e-8)
+    np.testing.assert_allclose(d[:, 3], ref[:, 3], atol=1e-7)
+    axis = np.array([0, 0.6, 0.8])
+    rel = d[:, 0] - np.array([1, 2, 3])
+    radial = rel - (rel @ axis)[:, None] * axis
+    np.testing.assert_allclose(np.linalg.norm(radial, axis=1), 2.0, rtol=0.01)  # a polynomial approximation
+
+
+def test_bspline_kernel_refuses_bad_arrays():
+    from distmap.converters._kernels.cad_deviation import bspline_derivatives
+
+    poles = np.zeros((4, 4, 3))
+    knots = np.r_[np.zeros(4), np.ones(4)]
+    uv = np.zeros(3)
+    assert bspline_derivatives(poles, np.zeros((0, 0)), knots, knots, 3, 3, uv, uv, 0).shape == (3, 1, 3)
+    with pytest.raises(ValueError, match="u_knots: unexpected shape"):
+        bspline_derivatives(poles, np.zeros((0, 0)), knots[:-1], knots, 3, 3, uv, uv, 0)
+    with pytest.raises(ValueError, match="degrees"):
+        bspline_derivatives(poles, np.zeros((0, 0)), knots, knots, 0, 3, uv, uv, 0)
+    with pytest.raises(ValueError, match="fewer than degree"):
+        bspline_derivatives(poles, np.zeros((0, 0)), np.r_[np.zeros(5), np.ones(5)], knots, 4, 3, uv, uv, 0)
+    with pytest.raises(ValueError, match="weights: unexpected shape"):
+        bspline_derivatives(poles, np.ones((4, 3)), knots, knots, 3, 3, uv, uv, 0)
+    with pytest.raises(ValueError, match="order"):
+        bspline_derivatives(poles, np.zeros((0, 0)), knots, knots, 3, 3, uv, uv, 3)
