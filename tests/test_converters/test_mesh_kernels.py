@@ -1043,19 +1043,25 @@ def _flat_cap(n=64, radius=37.0, centre=(40.0, 41.0, 24.0)):
     return tris, np.array([0, n], np.int64), c[None], np.array([np.linalg.norm(rim - c, axis=1).max()]), np.array([area])
 
 
-@pytest.mark.parametrize("case", ["wavy", "wavy-small", "flat", "flat-tilted"])
+@pytest.mark.parametrize("case", ["wavy", "wavy-small", "flat", "flat-tilted", "flat-shuffled", "flat-not-a-fan"])
 def test_cap_classes_fast_path_equals_the_scalar_sums_bit_for_bit(case):
     """The AVX2 sums decide only where the scalar ones provably decide the same: both
     thresholds of the classes of a flat cap whose plane holds voxel centres (|w| = 1/2
-    on the cap, the rule for points on it), and of curved caps, at two scales."""
+    on the cap, the rule for points on it), and of curved caps, at two scales. Fans
+    (hole caps) share their corner terms in any triangle order; a cap that is no fan
+    (one spoke's centre moved) takes every term per triangle."""
     if case.startswith("wavy"):
         parts = _wavy_caps(radius=8.0 if case == "wavy-small" else 20.0)
     else:
         parts = _flat_cap()
+        tris = parts[0].reshape(-1, 3, 3).copy()
         if case == "flat-tilted":
-            tris = parts[0].reshape(-1, 3, 3).copy()
             tris[..., 2] += 0.25 * (tris[..., 0] - 40.0)  # a plane through voxel centres x = 40 + 4 k
-            parts = (np.ascontiguousarray(tris.reshape(-1, 9)),) + parts[1:]
+        elif case == "flat-shuffled":
+            tris = tris[np.random.default_rng(4).permutation(len(tris))]
+        elif case == "flat-not-a-fan":
+            tris[7, 2] += 1e-9
+        parts = (np.ascontiguousarray(tris.reshape(-1, 9)),) + parts[1:]
     args = _cap_case(*parts)
     for lo, hi in ((0.25, 0.5), (0.4999, 0.5), (0.45, 0.499)):
         want = kw.cap_classes(*args, lo, hi, exact=True)

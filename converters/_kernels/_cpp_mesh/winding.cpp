@@ -427,6 +427,14 @@ struct CapSoA {
     std::vector<double> lb[16];
     std::vector<int64_t> ps;  // padded start of cap k
     double margin = 0.0;      // what the lower bound may exceed the true distance by
+    // Caps that are fans (hole_caps' kind): triangle j is (V_j, V_{j+1}, C) of one loop
+    // V_0 .. V_{L-1} (V_L = V_0) and one centre C, coordinates equal bit for bit. Their
+    // corner lengths and products with C are then shared: solid_sum_4 forms them once
+    // per loop vertex instead of once per corner.
+    std::vector<char> fan;
+    std::vector<int64_t> count;  // cap k's own triangles (before padding)
+    std::vector<int64_t> tri;    // the triangle (row of T) in each lane, -1 for padding
+    int64_t longest = 0;         // the most padded triangles of one cap
 };
 
 static CapSoA cap_soa(const double *T, const int64_t *ST, int64_t n_caps) {
@@ -440,11 +448,59 @@ static CapSoA cap_soa(const double *T, const int64_t *ST, int64_t n_caps) {
     s.ps[size_t(n_caps)] = n;
     for (auto &v : s.c) v.assign(size_t(n), 0.0);
     for (auto &v : s.lb) v.assign(size_t(n), 0.0);
+    s.tri.assign(size_t(n), -1);
+    s.fan.assign(size_t(n_caps), 0);
+    s.count.assign(size_t(n_caps), 0);
+    // Each cap's triangles in its SoA: in loop order where the cap is a fan (triangle j
+    // is (V_j, V_{j+1}, C), coordinates equal bit for bit), else as given. The fast sums
+    // may take their terms in any order (their bounds cover it), and fast_meets maps
+    // each lane back to its triangle (s.tri).
+    std::vector<int64_t> order;
+    for (int64_t k = 0; k < n_caps; ++k) {
+        int64_t l = ST[k + 1] - ST[k];
+        s.count[size_t(k)] = l;
+        s.longest = std::max(s.longest, s.ps[size_t(k + 1)] - s.ps[size_t(k)]);
+        order.resize(size_t(l));
+        std::iota(order.begin(), order.end(), ST[k]);
+        bool fan = l >= 3;
+        if (fan) {
+            // Corner a of each triangle, sorted, to find the triangle whose a is this one's b.
+            std::vector<int64_t> by_a(order);
+            auto less = [T](int64_t x, int64_t y) {
+                return std::lexicographical_compare(T + 9 * x, T + 9 * x + 3, T + 9 * y, T + 9 * y + 3);
+            };
+            std::sort(by_a.begin(), by_a.end(), less);
+            const double *c0 = T + 9 * ST[k] + 6;
+            int64_t t = ST[k];
+            for (int64_t j = 0; fan && j < l; ++j) {
+                order[size_t(j)] = t;
+                const double *tr = T + 9 * t;
+                fan = tr[6] == c0[0] && tr[7] == c0[1] && tr[8] == c0[2];
+                auto it = std::lower_bound(by_a.begin(), by_a.end(), int64_t(-1), [&](int64_t x, int64_t) {
+                    return std::lexicographical_compare(T + 9 * x, T + 9 * x + 3, tr + 3, tr + 6);
+                });
+                if (!fan || it == by_a.end() || !std::equal(tr + 3, tr + 6, T + 9 * *it)) {
+                    fan = false;
+                    break;
+                }
+                t = *it;
+            }
+            fan = fan && t == ST[k];  // one cycle through every triangle
+            if (fan) {
+                std::vector<int64_t> seen(order);
+                std::sort(seen.begin(), seen.end());
+                fan = std::adjacent_find(seen.begin(), seen.end()) == seen.end();
+            }
+            if (!fan) std::iota(order.begin(), order.end(), ST[k]);
+        }
+        s.fan[size_t(k)] = fan;
+        for (int64_t j = 0; j < l; ++j) s.tri[size_t(s.ps[size_t(k)] + j)] = order[size_t(j)];
+    }
     double scale = 1.0;
     for (int64_t k = 0; k < n_caps; ++k)
-        for (int64_t t = ST[k]; t < ST[k + 1]; ++t) {
-            size_t q = size_t(s.ps[size_t(k)] + t - ST[k]);
-            const double *tr = T + 9 * t;
+        for (int64_t j = 0; j < ST[k + 1] - ST[k]; ++j) {
+            size_t q = size_t(s.ps[size_t(k)] + j);
+            const double *tr = T + 9 * s.tri[q];
             for (int j = 0; j < 9; ++j) {
                 s.c[j][q] = tr[j];
                 scale = pmax(scale, std::abs(tr[j]));
@@ -562,13 +618,71 @@ __attribute__((target("avx2"))) static void solid_sum_4(double px, double py, do
     }
 }
 
+// solid_sum_4 of a fan cap k (CapSoA::fan): the same terms bit for bit, with each loop
+// vertex's |V_j - p| and (V_j - p).(C - p) formed once into `lv` (two rows of
+// longest + 4) and |C - p| once. Padding lanes (all three corners at the origin, read
+// per lane as solid_sum_4 does) keep det exactly 0, so they still add exactly 0 whatever
+// the shared rows hold there.
+__attribute__((target("avx2"))) static void fan_sum_4(double px, double py, double pz, const CapSoA &s, int64_t k,
+                                                      double *lv, __m256d &acc, __m256d &aabs) {
+    const int64_t q0 = s.ps[size_t(k)], q1 = s.ps[size_t(k + 1)], l = s.count[size_t(k)];
+    const __m256d qx = _mm256_set1_pd(px), qy = _mm256_set1_pd(py), qz = _mm256_set1_pd(pz);
+    const __m256d sign = _mm256_set1_pd(-0.0), two = _mm256_set1_pd(2.0);
+    double *len = lv, *dotc = lv + (s.longest + 4);
+    {
+        // The centre relative to p in every lane (lane 0's triangle is a real one: l >= 1).
+        const __m256d cx = _mm256_set1_pd(s.c[6][size_t(q0)] - px), cy = _mm256_set1_pd(s.c[7][size_t(q0)] - py),
+                      cz = _mm256_set1_pd(s.c[8][size_t(q0)] - pz);
+        for (int64_t q = q0; q < q1; q += 4) {
+            __m256d ax = rel4(s, 0, q, qx), ay = rel4(s, 1, q, qy), az = rel4(s, 2, q, qz);
+            _mm256_storeu_pd(len + (q - q0), _mm256_sqrt_pd(DOT(a, a)));
+            _mm256_storeu_pd(dotc + (q - q0), DOT(a, c));
+        }
+    }
+    // V_L = V_0: the last triangle's corner b is the first one's corner a.
+    len[l] = len[0];
+    dotc[l] = dotc[0];
+    for (int64_t j = l + 1; j <= q1 - q0; ++j) len[j] = dotc[j] = 1.0;
+    const double ccx = s.c[6][size_t(q0)] - px, ccy = s.c[7][size_t(q0)] - py, ccz = s.c[8][size_t(q0)] - pz;
+    const __m256d lc = _mm256_set1_pd(std::sqrt(ccx * ccx + ccy * ccy + ccz * ccz));  // DOT's order
+    for (int64_t q = q0; q < q1; q += 4) {
+        __m256d ax = rel4(s, 0, q, qx);
+        __m256d ay = rel4(s, 1, q, qy);
+        __m256d az = rel4(s, 2, q, qz);
+        __m256d bx = rel4(s, 3, q, qx);
+        __m256d by = rel4(s, 4, q, qy);
+        __m256d bz = rel4(s, 5, q, qz);
+        __m256d cx = rel4(s, 6, q, qx);
+        __m256d cy = rel4(s, 7, q, qy);
+        __m256d cz = rel4(s, 8, q, qz);
+        __m256d la = _mm256_loadu_pd(len + (q - q0)), lb = _mm256_loadu_pd(len + (q - q0) + 1);
+        __m256d ac = _mm256_loadu_pd(dotc + (q - q0)), bc = _mm256_loadu_pd(dotc + (q - q0) + 1);
+        __m256d det = _mm256_add_pd(
+            _mm256_sub_pd(_mm256_mul_pd(ax, _mm256_sub_pd(_mm256_mul_pd(by, cz), _mm256_mul_pd(bz, cy))),
+                          _mm256_mul_pd(ay, _mm256_sub_pd(_mm256_mul_pd(bx, cz), _mm256_mul_pd(bz, cx)))),
+            _mm256_mul_pd(az, _mm256_sub_pd(_mm256_mul_pd(bx, cy), _mm256_mul_pd(by, cx))));
+        __m256d den = _mm256_add_pd(
+            _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_mul_pd(la, lb), lc), _mm256_mul_pd(DOT(a, b), lc)),
+                          _mm256_mul_pd(ac, lb)),
+            _mm256_mul_pd(bc, la));
+        __m256d t = _mm256_mul_pd(two, atan2_4(det, den));
+        acc = _mm256_add_pd(acc, t);
+        aabs = _mm256_add_pd(aabs, _mm256_andnot_pd(sign, t));
+    }
+}
+
 __attribute__((target("avx2"))) static FastSum fast_solid_sum(double px, double py, double pz, const CapSoA &s,
                                                               const int64_t *near, int64_t nn) {
     __m256d acc = _mm256_setzero_pd(), aabs = _mm256_setzero_pd();
     int64_t n = 0;
+    thread_local std::vector<double> lv;
     for (int64_t i = 0; i < nn; ++i) {
         int64_t k = near[i];
-        solid_sum_4(px, py, pz, s, s.ps[size_t(k)], s.ps[size_t(k + 1)], acc, aabs);
+        if (s.fan[size_t(k)]) {
+            lv.resize(size_t(2 * (s.longest + 4)));
+            fan_sum_4(px, py, pz, s, k, lv.data(), acc, aabs);
+        } else
+            solid_sum_4(px, py, pz, s, s.ps[size_t(k)], s.ps[size_t(k + 1)], acc, aabs);
         n += s.ps[size_t(k + 1)] - s.ps[size_t(k)];
     }
     alignas(32) double a[4], b[4];
@@ -603,8 +717,8 @@ __attribute__((target("avx2"))) static bool fast_meets(double px, double py, dou
             int m = _mm256_movemask_pd(_mm256_cmp_pd(d, clear, _CMP_GT_OQ));
             if (m == 15) continue;
             for (int l = 0; l < 4; ++l) {
-                int64_t t = ST[k] + (q - s.ps[size_t(k)]) + l;
-                if ((m >> l) & 1 || t >= ST[k + 1]) continue;
+                int64_t t = s.tri[size_t(q + l)];
+                if ((m >> l) & 1 || t < 0) continue;
                 if (closest_point_triangle(px, py, pz, T + 9 * t).d2 <= h2) return true;
             }
         }
