@@ -63,10 +63,30 @@ struct Field {
     const int64_t *keys;  // sorted block keys of the leaves
     int64_t n;
     const int32_t *org;   // (n, 3) leaf origins
-    // Slot of voxel (i, j, k): leaf * 512 + offset, or -1 outside every leaf.
-    int64_t slot(int64_t i, int64_t j, int64_t k) const {
-        const int64_t l = search_key(keys, n, pack_key(i >> 3, j >> 3, k >> 3));
-        return l < 0 ? -1 : l * 512 + leaf_offset(i, j, k);
+    // Each leaf's 27 neighbour leaves (itself in the middle), index or -1: both passes look
+    // only at voxels one step from a voxel of a known leaf, so one binary search per
+    // neighbour block is done once here rather than once per voxel and neighbour.
+    std::vector<int64_t> nbr;
+    void build_neighbours() {
+        nbr.assign(size_t(n) * 27, -1);
+#pragma omp parallel for schedule(static)
+        for (int64_t l = 0; l < n; ++l) {
+            const int64_t bx = int64_t(org[3 * l]) >> 3, by = int64_t(org[3 * l + 1]) >> 3,
+                          bz = int64_t(org[3 * l + 2]) >> 3;
+            for (int dx = -1; dx <= 1; ++dx)
+                for (int dy = -1; dy <= 1; ++dy)
+                    for (int dz = -1; dz <= 1; ++dz)
+                        nbr[size_t(l) * 27 + size_t((dx + 1) * 9 + (dy + 1) * 3 + (dz + 1))] =
+                            search_key(keys, n, pack_key(bx + dx, by + dy, bz + dz));
+        }
+    }
+    // Slot of voxel (i, j, k), at most one step from leaf l's blocks (the 3^3 blocks about
+    // it): leaf * 512 + offset, or -1 outside every leaf.
+    int64_t slot_near(int64_t l, int64_t i, int64_t j, int64_t k) const {
+        const int64_t bx = (i >> 3) - (int64_t(org[3 * l]) >> 3) + 1, by = (j >> 3) - (int64_t(org[3 * l + 1]) >> 3) + 1,
+                      bz = (k >> 3) - (int64_t(org[3 * l + 2]) >> 3) + 1;
+        const int64_t b = nbr[size_t(l) * 27 + size_t(bx * 9 + by * 3 + bz)];
+        return b < 0 ? -1 : b * 512 + leaf_offset(i, j, k);
     }
 };
 
@@ -83,7 +103,7 @@ static std::tuple<nb::ndarray<nb::numpy, double>, int64_t> extend(
     if (int64_t(values.size()) != S || int64_t(active.size()) != S || int64_t(known.size()) != S
         || int64_t(origins.size()) != 3 * L)
         throw std::invalid_argument("extend: inconsistent table sizes");
-    const Field f{keys.data(), L, origins.data()};
+    Field f{keys.data(), L, origins.data(), {}};
     const double *v = values.data();
     const uint8_t *act = active.data();
     const uint8_t *kn = known.data();
@@ -98,6 +118,7 @@ static std::tuple<nb::ndarray<nb::numpy, double>, int64_t> extend(
     {
         nb::gil_scoped_release release;
         std::copy(v, v + S, o);
+        f.build_neighbours();
         auto coords = [&](int64_t s, int64_t &i, int64_t &j, int64_t &k) {
             const int64_t l = s >> 9, off = s & 511;
             i = int64_t(f.org[3 * l]) + (off >> 6);
@@ -117,8 +138,8 @@ static std::tuple<nb::ndarray<nb::numpy, double>, int64_t> extend(
                 bool ok = true;
                 for (int a = 0; a < 3 && ok; ++a) {
                     const int64_t e[3] = {a == 0, a == 1, a == 2};
-                    const int64_t sp = f.slot(i + e[0], j + e[1], k + e[2]);
-                    const int64_t sm = f.slot(i - e[0], j - e[1], k - e[2]);
+                    const int64_t sp = f.slot_near(l, i + e[0], j + e[1], k + e[2]);
+                    const int64_t sm = f.slot_near(l, i - e[0], j - e[1], k - e[2]);
                     if (sp < 0 || sm < 0 || !act[sp] || !act[sm] || !kn[sp] || !kn[sm]
                         || v[sp] * dq <= 0.0 || v[sm] * dq <= 0.0) {
                         ok = false;
@@ -139,7 +160,7 @@ static std::tuple<nb::ndarray<nb::numpy, double>, int64_t> extend(
                 for (int dx = -1; dx <= 1 && ok; ++dx)
                     for (int dy = -1; dy <= 1 && ok; ++dy)
                         for (int dz = -1; dz <= 1 && ok; ++dz) {
-                            const int64_t sn = f.slot(i + dx, j + dy, k + dz);
+                            const int64_t sn = f.slot_near(l, i + dx, j + dy, k + dz);
                             if (sn < 0 || !act[sn] || !kn[sn]) continue;
                             const double x = double(i + dx) - c[0], y = double(j + dy) - c[1],
                                          z = double(k + dz) - c[2];
@@ -185,7 +206,7 @@ static std::tuple<nb::ndarray<nb::numpy, double>, int64_t> extend(
                 for (int dy = -R; dy <= R; ++dy)
                     for (int dz = -R; dz <= R; ++dz) {
                         if (!dx && !dy && !dz) continue;
-                        const int64_t sn = f.slot(i + dx, j + dy, k + dz);
+                        const int64_t sn = f.slot_near(s >> 9, i + dx, j + dy, k + dz);
                         if (sn < 0 || src[sn] < 0) continue;
                         const int64_t q = src[sn];
                         const double dd = sample_dist2(q, double(i), double(j), double(k));
