@@ -9,8 +9,10 @@ import pytest
 from distmap.converters.implicit import Sphere, implicit_to_sdf
 from distmap.converters.mesh import mesh_to_sdf
 from distmap.errors import InvalidInputError
+from distmap.formats.grid import Grid
 from distmap.levelset._io import history_of
-from distmap.levelset.offset import close, offset, open_
+from distmap.levelset._redistance import redistance
+from distmap.levelset.offset import _extend, close, offset, open_
 from test_converters.test_mesh_kernels import tri_d2
 from test_levelset.test_redistance import band_errors, sphere_sd
 
@@ -159,3 +161,36 @@ def test_cli_offset_bad_input_exit_2(small_file, tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["offset", str(small_file), "--distance", "1", "--open", "1", "-o", str(out)])
     assert not out.exists()
+
+
+def _shifted(grid, s, box):
+    """``grid`` moved by the whole voxels ``s`` (values and active states at ``ijk + s``),
+    re-blocked: leaf boundaries fall elsewhere on the shape."""
+    lo, hi = box
+    lo = lo - 2
+    shape = tuple(int(x) for x in hi - lo + 3)
+    ijk, _ = grid.active_ijk()
+    act = np.zeros(shape, bool)
+    act[tuple((ijk - lo).T)] = True
+    return Grid.from_dense(grid.to_dense(lo, shape), transform=grid.transform, background=grid.background,
+                           ijk_min=lo + np.asarray(s), active=act, name=grid.name)
+
+
+@pytest.mark.parametrize("s", [(3, 5, 1), (1, 7, 4)], ids=["3-5-1", "1-7-4"])
+def test_band_extension_does_not_see_leaf_boundaries(s):
+    # The closest-point extension beyond the band reads each voxel's 26 neighbours through
+    # a table of each leaf's neighbour leaves: moved by whole voxels that are not whole
+    # leaves, the same shape gives the same values (to float32 rounding of the index
+    # coordinates), though it moves 8k of 21k voxels by up to 0.65 voxel.
+    v, f = l_prism()
+    h = 0.04
+    g = mesh_to_sdf(v, f, voxel_size=h).grid
+    wide = redistance(g, half_width=6.0, assume_distance=True)
+    ref = _extend(g, wide)
+    ijk, val = ref.active_ijk()
+    moved = np.abs(wide.values_at_ijk(ijk) - val)
+    assert moved.max() > 0.3 * h and np.count_nonzero(moved > 1e-3 * h) > 1000
+    box = wide.bbox_index
+    out = _extend(_shifted(g, s, box), _shifted(wide, s, box))
+    assert out.active_voxels == ref.active_voxels
+    assert np.abs(out.values_at_ijk(ijk + np.asarray(s)) - val).max() < 1e-5 * h
