@@ -44,7 +44,7 @@ import math
 import numpy as np
 
 from distmap.errors import InvalidInputError
-from distmap.formats.grid import Grid, block_keys
+from distmap.formats.grid import LEAF_DIM, LEAF_OFFSETS, Grid
 from distmap.levelset._io import check_level_set, with_history
 from distmap.levelset._redistance import redistance
 
@@ -74,25 +74,28 @@ def _extend(grid: Grid, wide: Grid) -> Grid:
     from distmap.levelset import _offset_native
 
     h = grid.voxel_size
-    n, i, j, k = np.nonzero(wide.leaf_active)
-    ijk = wide.leaf_origins[n].astype(np.int64) + np.stack([i, j, k], 1)
+    # Active voxels as flat indices into the (L, 8, 8, 8) leaves (np.nonzero's order).
+    flat = np.flatnonzero(wide.leaf_active)
+    ijk = _flat_ijk(wide, flat)
     f = grid.values_at_ijk(ijk)
     known = grid.is_active_ijk(ijk) & (np.abs(f) < grid.background)
     values = wide.leaf_values.astype(np.float64) / h
-    values[n[known], i[known], j[known], k[known]] = f[known] / h
+    values.reshape(-1)[flat[known]] = f[known] / h
     if grid.transform.is_uniform:
-        # Index-space lengths are world lengths over h only on uniform voxels.
-        keys = block_keys(wide.leaf_origins.astype(np.int64) >> 3)
-        order = np.argsort(keys, kind="stable")
-        kn = np.zeros(wide.leaf_active.shape, np.uint8)
-        kn[n[known], i[known], j[known], k[known]] = 1
+        # Index-space lengths are world lengths over h only on uniform voxels. A Grid keeps
+        # its leaves sorted by block key, as the kernel searches them.
+        kn = np.zeros(wide.leaf_active.size, np.uint8)
+        kn[flat[known]] = 1
         new, _ = _offset_native.extend(
-            np.ascontiguousarray(keys[order]), np.ascontiguousarray(wide.leaf_origins[order], dtype=np.int32),
-            np.ascontiguousarray(values[order]).reshape(-1),
-            np.ascontiguousarray(wide.leaf_active[order], dtype=np.uint8).reshape(-1),
-            np.ascontiguousarray(kn[order]).reshape(-1))
-        values[order] = new.reshape(-1, 8, 8, 8)
+            wide.search_tables()[0], np.ascontiguousarray(wide.leaf_origins, dtype=np.int32), values.reshape(-1),
+            np.ascontiguousarray(wide.leaf_active, dtype=np.uint8).reshape(-1), kn)
+        values = new.reshape(values.shape)
     return wide.replace(leaf_values=(values * h).astype(np.float32))
+
+
+def _flat_ijk(grid: Grid, flat: np.ndarray) -> np.ndarray:
+    """(M, 3) int64 voxel indices of the flat leaf-voxel indices ``flat`` (leaf * 512 + offset)."""
+    return grid.leaf_origins[flat >> 9].astype(np.int64) + LEAF_OFFSETS[flat & (LEAF_DIM ** 3 - 1)]
 
 
 def _offset(grid: Grid, d: float, half_width: float | None = None) -> Grid:
@@ -114,9 +117,9 @@ def _offset(grid: Grid, d: float, half_width: float | None = None) -> Grid:
         raise
     if d == 0.0:
         return out
-    n, i, j, k = np.nonzero(out.leaf_active)
-    ijk = out.leaf_origins[n].astype(np.int64) + np.stack([i, j, k], 1)
-    v = out.leaf_values[n, i, j, k].astype(np.float64)
+    flat = np.flatnonzero(out.leaf_active)
+    ijk = _flat_ijk(out, flat)
+    v = out.leaf_values.reshape(-1)[flat].astype(np.float64)
     s = np.sign(d)
     # On the far side of the new surface (outside a grown one, inside a shrunk one) the
     # distance to the offset surface is the distance minus d, exactly: the widened field's
@@ -126,7 +129,7 @@ def _offset(grid: Grid, d: float, half_width: float | None = None) -> Grid:
     shifted = f - d
     far = (src.is_active_ijk(ijk) & (np.abs(f) < src.background) & (np.sign(shifted) == s) & (np.sign(v) == s))
     values = out.leaf_values.copy()
-    values[n[far], i[far], j[far], k[far]] = shifted[far]
+    values.reshape(-1)[flat[far]] = shifted[far]
     # On the near side the distance is Lipschitz: |value| >= |F - d| where F is a true
     # distance (the grid's own band), with equality away from the creases that the offset
     # makes. The trilinear level set falls short of it around the offset's convex corners
@@ -135,7 +138,7 @@ def _offset(grid: Grid, d: float, half_width: float | None = None) -> Grid:
     near = (~far & grid.is_active_ijk(ijk) & (np.abs(fg) < grid.background) & (np.sign(v) == -s))
     bound = fg - d
     fix = near & (s * (v - bound) > 0)
-    values[n[fix], i[fix], j[fix], k[fix]] = bound[fix]
+    values.reshape(-1)[flat[fix]] = bound[fix]
     return out.replace(leaf_values=values)
 
 
