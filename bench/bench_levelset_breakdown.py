@@ -12,8 +12,11 @@ inputs of the other ``bench_levelset_*`` scripts, three figures:
   command twice through ``distmap.cli.main``: the first run pays the imports, the second
   is timed phase by phase (reading, writing, the exact re-distancing kernel
   ``levelset._redistance._run``, the offset's closest-point extension kernel, the filter's
-  zero-set movement report, and the rest). ``imports_s`` is the first run's time less the
-  second's; ``interpreter_s`` the whole-process wall less the probe's first run.
+  zero-set movement report, and the rest). ``imports_s`` is the first run's time (from the
+  probe's start, ``distmap.cli`` included) less the second's: the imports, and what a first
+  call pays once (page faults of fresh allocations, OpenMP's thread start); ``interpreter_s``
+  the whole-process wall less that first run (noisy: two different processes). The second
+  run's phases are a warm process's, so they can fall below the first run's.
 
 The phases are what the issue's speed criterion leaves to this branch: everything but the
 re-distancing kernel. Run: ``.venv/bin/python bench/bench_levelset_breakdown.py [--runs N]
