@@ -198,11 +198,15 @@ def _run_case(name, ours, theirs, tmp: Path, runs: int) -> dict:
     return row
 
 
-PHASES = ["interpreter_s", "imports_s", "read_s", "write_s", "redistance_kernel_s", "offset_extend_kernel_s",
+PHASES = ["imports_s", "read_s", "write_s", "redistance_kernel_s", "offset_extend_kernel_s",
           "filter_movement_report_s", "rest_s"]
 
 
 def _chart(report: dict, path: Path) -> None:
+    """Each command in units of vdb_tool's whole-process wall time: the numpy floor, then the
+    probe's phases stacked (imports and first-call costs, then the warm run's phases), and
+    the whole-process ratio as a marker (the phases come from one run: under load they need
+    not add up to it)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -211,23 +215,23 @@ def _chart(report: dict, path: Path) -> None:
 
     rows = report["cases"]
     x = np.arange(len(rows))
+    ref = np.array([r["vdb_tool_wall_s"] for r in rows])
     fig, ax = plt.subplots(figsize=(15, 5.5))
-    bottom = np.zeros(len(rows))
+    bottom = np.array([r["numpy_floor_s"] for r in rows]) / ref
+    ax.bar(x, bottom, 0.6, color="0.8", label='python -c "import numpy"')
     for ph in PHASES:
-        v = np.array([max(r["phases"].get(ph, 0.0), 0.0) for r in rows])
-        ax.bar(x - 0.2, v, 0.4, bottom=bottom, label=ph.removesuffix("_s"))
+        v = np.array([max(r["phases"].get(ph, 0.0), 0.0) for r in rows]) / ref
+        ax.bar(x, v, 0.6, bottom=bottom, label=ph.removesuffix("_s").replace("_", " "))
         bottom += v
-    ax.bar(x + 0.2, [r["vdb_tool_wall_s"] for r in rows], 0.4, color="k", label="vdb_tool (whole process)")
-    ax.scatter(x + 0.2, [1.5 * r["vdb_tool_wall_s"] for r in rows], marker="_", s=200, color="r",
-               label="1.5x vdb_tool", zorder=3)
-    ax.scatter(x - 0.2, [r["numpy_floor_s"] for r in rows], marker="_", s=200, color="b",
-               label='python -c "import numpy"', zorder=3)
+    ax.scatter(x, [r["wall_ratio"] for r in rows], marker="D", color="k", zorder=3,
+               label="whole process / vdb_tool (median of pairs)")
+    ax.axhline(1.5, color="r", ls="--", lw=1, label="1.5x vdb_tool (issue 19)")
     ax.set_xticks(x, [r["case"] for r in rows], rotation=60, ha="right", fontsize=7)
-    ax.set_yscale("log")
-    ax.set_ylabel("seconds (phases from one probe run; whole process: medians)")
-    ax.set_title(f"distmap level-set commands: where the time goes (load {report['uptime_before'].split('average:')[-1]})",
-                 fontsize=9)
-    ax.legend(fontsize=7, ncol=2)
+    ax.set_ylabel("seconds / vdb_tool's whole-process seconds")
+    ax.set_title("distmap level-set commands by phase, in vdb_tool's time (load "
+                 f"{report['uptime_before'].split('average:')[-1].strip()} -> "
+                 f"{report['uptime_after'].split('average:')[-1].strip()})", fontsize=9)
+    ax.legend(fontsize=7, ncol=2, loc="upper left")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
 
