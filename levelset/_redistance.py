@@ -16,7 +16,16 @@ from their neighbours' closest points and walk across cell faces (closest-point
 propagation; D. L. Chopp, "Some improvements of the fast marching method", SIAM J. Sci.
 Comput. 23(1), 2001). The band grows one layer of voxels at a time until no new voxel is
 within the half-width, so it is complete; memory is proportional to the band, never to
-the bounding box.
+the bounding box. On a crumpled zero set (a filtered scan) a walk can end on a local
+minimum while a nearer piece lies where no neighbour's point leads, so (one field) every
+voxel not settled exactly, within six input voxels of ``Z``, is then checked against every
+crossing cell within its distance, each cell solved only where its lower bounds cannot
+rule it out; and a cell whose solution ends on its boundary (where the active set may
+have held the wrong face) is searched by subdivision, octants down to an eighth of a cell,
+each bounded on its own polynomial (branch and bound). Improvements are grown and
+repaired around and checked again, so each value is within 0.01 input voxel of the
+distance to the nearest point of ``Z``, save where Newton's method stops at a minimum
+inside a cell that is not the cell's nearest. Two-field (CSG) results are not checked so.
 
 Shortcuts (output voxel centres on input voxel centres of an axis-aligned input: the
 inputs' own transform, or one an integer factor coarser with index offsets in whole input

@@ -23,7 +23,10 @@
 // improvements of the fast marching method", SIAM J. Sci. Comput. 23(1), 2001, section 3,
 // and OpenVDB's primitive-index propagation in mesh-to-volume). The band grows layer by
 // layer until no voxel is nearer than the cut-off, so it is complete: every voxel within
-// the half-width is reached.
+// the half-width is reached. Then (one field) each voxel a walk set is checked against every
+// crossing cell within its distance (check_cells), each cell's piece searched for its
+// nearest point by branch and bound where its solution ends on the cell's boundary
+// (solve_cell_all); what improves is grown and repaired around and checked again.
 // A cell is skipped only where a lower bound on its distance already exceeds the best found:
 // its bounding sphere, and on axis-aligned grids the nearest point q of its box with
 // |P(q)| / max|grad P| (the gradient's bound from the corner values' edge differences), and
@@ -382,11 +385,12 @@ struct Problem {
 
 // The closest point on the cell's piece of the result's zero set to xs (local coords).
 bool solve_surface(const Problem &pb, const Cell &cell, const Poly *P, int k0, const double *start,
-                   const double *xs, Result &out, bool curve = false) {
+                   const double *xs, Result &out, bool curve = false, int face_axis = -1) {
     // curve: start on the intersection of both zero sets (the seam) rather than on one.
+    // face_axis: start with that coordinate held where start has it (a face of the cell).
     const Poly *eq[2] = {&P[k0], curve ? &P[1 - k0] : nullptr};
     int neq = curve ? 2 : 1;
-    bool fixed[3] = {false, false, false};
+    bool fixed[3] = {face_axis == 0, face_axis == 1, face_axis == 2};
     double s[3];
     for (int a = 0; a < 3; ++a) s[a] = std::min(1.0, std::max(0.0, start[a]));
     for (int round = 0; round < 8; ++round) {
@@ -571,20 +575,19 @@ double bound2(const Problem &pb, const Cell &c, const Poly *P, const double *xs)
 // across its breakpoints). Where the surface is nearly flat the slab is thin, so a cell
 // beside the one holding the closest point is pruned by how far its box lies to the side,
 // which bound2 (the box distance plus |P(q)| / max|grad P|) cannot see.
-double slab_bound2(const Problem &pb, const Cell &c, const Poly *P, const double *xs) {
+// The bound for one polynomial on the unit box, metric diag(Gd).
+double slab_lb2(const double *Gd, const Poly &Pk, const double *xs) {
     double w[3], y0[3];
     for (int a = 0; a < 3; ++a) {
-        w[a] = std::sqrt(pb.M.G[a * 4]);
+        w[a] = std::sqrt(Gd[a]);
         y0[a] = w[a] * xs[a];
     }
-    double lb = INF;
-    for (int k = 0; k < pb.nfields; ++k) {
-        if (!(c.cross & (1 << k))) continue;
-        const double *cc = P[k].c;
+    {
+        const double *cc = Pk.c;
         const double m[3] = {0.5, 0.5, 0.5};
         double g[3];
-        P[k].grad(m, g);
-        const double pm = P[k].val(m);
+        Pk.grad(m, g);
+        const double pm = Pk.val(m);
         double R = 0.25 * (std::fabs(cc[4] + 0.5 * cc[7]) + std::fabs(cc[5] + 0.5 * cc[7]) +
                            std::fabs(cc[6] + 0.5 * cc[7])) +
                    0.125 * std::fabs(cc[7]);
@@ -603,10 +606,7 @@ double slab_bound2(const Problem &pb, const Cell &c, const Poly *P, const double
             phi0 += n[a] * q[a];
             b2 += (q[a] - y0[a]) * (q[a] - y0[a]);
         }
-        if (phi0 >= A && phi0 <= B) {
-            lb = std::min(lb, b2);
-            continue;
-        }
+        if (phi0 >= A && phi0 <= B) return b2;
         // Move along v (-n above the slab, +n below) until n.clamp(y0 + lam v) reaches T.
         const bool above = phi0 > B;
         const double T = above ? B : A;
@@ -639,16 +639,22 @@ double slab_bound2(const Problem &pb, const Cell &c, const Poly *P, const double
         }
         // (no crossing: the slab misses the box, which a crossing cell's piece cannot, save
         // by rounding: fall back to the box distance)
-        if (!(lam >= 0.0)) {
-            lb = std::min(lb, b2);
-            continue;
-        }
+        if (!(lam >= 0.0)) return b2;
         double d2 = 0.0;
         for (int a = 0; a < 3; ++a) {
             const double ya = std::min(w[a], std::max(0.0, y0[a] + lam * v[a]));
             d2 += (ya - y0[a]) * (ya - y0[a]);
         }
-        lb = std::min(lb, std::max(d2, b2));
+        return std::max(d2, b2);
+    }
+}
+
+double slab_bound2(const Problem &pb, const Cell &c, const Poly *P, const double *xs) {
+    const double Gd[3] = {pb.M.G[0], pb.M.G[4], pb.M.G[8]};
+    double lb = INF;
+    for (int k = 0; k < pb.nfields; ++k) {
+        if (!(c.cross & (1 << k))) continue;
+        lb = std::min(lb, slab_lb2(Gd, P[k], xs));
     }
     return lb * (1.0 - 1e-9);
 }
@@ -794,6 +800,225 @@ void walk(const Problem &pb, const int32_t *starts, const float (*start_s)[3], i
 }
 
 // ---------------------------------------------------------------------------------------
+// the final check of grown voxels: every cell that may hold a nearer point
+// ---------------------------------------------------------------------------------------
+// A grown voxel's closest point is the end of a walk from its neighbours' points: on a
+// smooth surface the nearest, but on a crumpled one (a filtered scan) the walk can end on a
+// local minimum while a nearer piece lies where no walk from the neighbours leads. So each
+// grown voxel is checked against every crossing cell within its distance: the cells of the
+// input columns (i, j) within reach, each pruned by the bounds of `pruned` and solved only
+// where they cannot rule it out. Most cells fall to the bounds (the nearest piece of a
+// smooth surface is the one already found), so the check costs bound evaluations, not solves.
+
+// The first index of the sorted keys[from, n) that is >= key, searching outwards from
+// `from` (keys[from - 1] < key): consecutive columns of one block lie close together.
+inline int64_t gallop(const int64_t *K, int64_t from, int64_t n, int64_t key) {
+    int64_t lo = from, step = 1, hi = from;
+    while (hi < n && K[hi] < key) {
+        lo = hi + 1;
+        hi = from + step;
+        step <<= 1;
+    }
+    hi = std::min(hi, n);
+    return (int64_t)(std::lower_bound(K + lo, K + hi, key) - K);
+}
+
+// The crossing cells that the voxels of one output block can reach within `reach` (world
+// units), column by column: cells (i, j, k) with k in the block's reach are the keys
+// [beg, end) of column (i - i0) * nj + (j - j0).
+struct Columns {
+    int64_t i0 = 0, j0 = 0, ni = 0, nj = 0;
+    std::vector<int32_t> beg, end;
+};
+
+void block_columns(const Problem &pb, const double *ginv, int64_t bx, int64_t by, int64_t bz, double reach,
+                   Columns &C) {
+    double lo[3] = {INF, INF, INF}, hi[3] = {-INF, -INF, -INF};
+    for (int q = 0; q < 8; ++q) {
+        double u[3];
+        pb.to_input(bx * 8 + 7 * (q >> 2), by * 8 + 7 * ((q >> 1) & 1), bz * 8 + 7 * (q & 1), u);
+        for (int a = 0; a < 3; ++a) {
+            lo[a] = std::min(lo[a], u[a]);
+            hi[a] = std::max(hi[a], u[a]);
+        }
+    }
+    int64_t c0[3], c1[3];
+    for (int a = 0; a < 3; ++a) {
+        // (a cell [o, o + 1] meets [lo - e, hi + e] where o >= ceil(lo - e) - 1, o <= floor(hi + e))
+        const double e = reach * std::sqrt(ginv[a * 4]) * (1.0 + 1e-9) + 1e-9;
+        c0[a] = (int64_t)std::ceil(lo[a] - e) - 1;
+        c1[a] = (int64_t)std::floor(hi[a] + e);
+    }
+    C.i0 = c0[0];
+    C.j0 = c0[1];
+    C.ni = c1[0] - c0[0] + 1;
+    C.nj = c1[1] - c0[1] + 1;
+    C.beg.resize((size_t)(C.ni * C.nj));
+    C.end.resize((size_t)(C.ni * C.nj));
+    const int64_t *K = pb.keys.data(), n = (int64_t)pb.keys.size();
+    int64_t pos = std::lower_bound(K, K + n, pack_key(c0[0], c0[1], c0[2])) - K;
+    for (int64_t i = 0; i < C.ni; ++i)
+        for (int64_t j = 0; j < C.nj; ++j) {
+            const int64_t b = gallop(K, pos, n, pack_key(c0[0] + i, c0[1] + j, c0[2]));
+            const int64_t e = gallop(K, b, n, pack_key(c0[0] + i, c0[1] + j, c1[2] + 1));
+            C.beg[i * C.nj + j] = (int32_t)b;
+            C.end[i * C.nj + j] = (int32_t)e;
+            pos = e;
+        }
+}
+
+// The nearest point of cell ci's piece to u within `eps` (input index, world metric), not
+// only a local one: a cell's piece of a crumpled surface can hold several local minima of
+// the distance, and Newton's method with an active set finds the one its start leads to.
+// After the solve from the voxel (solve_cell), a lower bound on the distance to the piece
+// (bound2, slab_bound2) within eps of the point found settles the cell (most cells: a
+// nearly flat piece lies in a thin slab); otherwise the cell is cut into octants, down to
+// boxes an eighth of a cell wide, each box bounded the same way on its own polynomial (the
+// restriction of a trilinear polynomial to a box is trilinear: the slab thins as the box
+// shrinks) and dropped when it holds no sign change or cannot come within eps of the best,
+// and each box left solved from its point nearest the voxel, on the cell's faces the box
+// touches as well (the active set holds the first coordinate that leaves the cell, which
+// need not be the nearest point's face, and never lets it go). Axis-aligned metrics only;
+// elsewhere the solve from the voxel is the cell's answer.
+bool solve_cell_all(const Problem &pb, int32_t ci, const double *u, double eps, Result &best) {
+    const Cell &c = (*pb.cells)[ci];
+    const double xs[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
+    Poly P[2];
+    if (pruned(pb, c, xs, best.d2, P)) return false;
+    Result loc;
+    const bool found = solve_cell(pb, ci, xs, u, loc);
+    bool any = false;
+    if (found && loc.d2 < best.d2) {
+        best = loc;
+        best.cell = ci;
+        any = true;
+    }
+    // A point inside the cell (no face held) is a minimum of the distance on the piece's
+    // smooth sheet, taken as the cell's answer; one on the cell's boundary may be where the
+    // active set went astray.
+    if (!pb.diagonal || (found && loc.faces == 0)) return any;
+    auto beat2 = [&]() {
+        const double t = std::sqrt(best.d2) - eps;
+        return t > 0.0 ? t * t : 0.0;
+    };
+    if (std::max(bound2(pb, c, P, xs), slab_bound2(pb, c, P, xs)) >= beat2()) return any;
+    constexpr int DEPTH = 3;
+    struct Box {
+        double lo[3], w;
+        int depth;
+    };
+    for (int k = 0; k < pb.nfields; ++k) {
+        if (!(c.cross & (1 << k))) continue;
+        Box stack[7 * DEPTH + 1];
+        int ns = 0;
+        stack[ns++] = {{0.0, 0.0, 0.0}, 1.0, 0};
+        while (ns > 0) {
+            const Box bx = stack[--ns];
+            double v[8];
+            bool neg = false, pos = false;
+            for (int q = 0; q < 8; ++q) {
+                const double p[3] = {bx.lo[0] + bx.w * (q >> 2 & 1), bx.lo[1] + bx.w * (q >> 1 & 1), bx.lo[2] + bx.w * (q & 1)};
+                v[q] = P[k].val(p);
+                neg = neg || v[q] < 0.0;
+                pos = pos || v[q] > 0.0;
+            }
+            if (!(neg && pos)) continue;
+            double qp[3], xt[3], Gs[3];
+            for (int a = 0; a < 3; ++a) {
+                qp[a] = std::min(bx.lo[a] + bx.w, std::max(bx.lo[a], xs[a]));
+                xt[a] = (xs[a] - bx.lo[a]) / bx.w;
+                Gs[a] = pb.M.G[a * 4] * bx.w * bx.w;
+            }
+            if (bx.depth > 0) {
+                // (the box's own polynomial, in its own unit coordinates)
+                Poly Q;
+                Q.set(v);
+                double b2 = 0.0, L2 = 0.0, m[3] = {0, 0, 0};
+                for (int a = 0; a < 3; ++a) b2 += pb.M.G[a * 4] * (xs[a] - qp[a]) * (xs[a] - qp[a]);
+                for (int e = 0; e < 4; ++e) {
+                    const int ex = e, ey = (e & 1) | ((e & 2) << 1), ez = e << 1;
+                    m[0] = std::max(m[0], std::fabs(v[ex + 4] - v[ex]));
+                    m[1] = std::max(m[1], std::fabs(v[ey + 2] - v[ey]));
+                    m[2] = std::max(m[2], std::fabs(v[ez + 1] - v[ez]));
+                }
+                for (int a = 0; a < 3; ++a) L2 += m[a] * m[a] / Gs[a];
+                const double pq = P[k].val(qp);
+                const double lb = std::max(b2 + (L2 > 0.0 ? pq * pq / L2 : 0.0), slab_lb2(Gs, Q, xt)) * (1.0 - 1e-9);
+                if (lb >= beat2()) continue;
+            }
+            if (bx.depth == DEPTH) {
+                Result t;
+                t.d2 = best.d2;
+                bool got = solve_surface(pb, c, P, k, qp, xs, t);
+                for (int a = 0; a < 3; ++a)
+                    for (int side = 0; side < 2; ++side) {
+                        const double f = (double)side;
+                        if (bx.lo[a] + (side ? bx.w : 0.0) != f) continue;
+                        bool fneg = false, fpos = false;
+                        for (int q = 0; q < 8; ++q) {
+                            if ((q >> (2 - a) & 1) != side) continue;
+                            fneg = fneg || v[q] < 0.0;
+                            fpos = fpos || v[q] > 0.0;
+                        }
+                        if (!(fneg && fpos)) continue;
+                        double sf[3] = {qp[0], qp[1], qp[2]};
+                        sf[a] = f;
+                        got = solve_surface(pb, c, P, k, sf, xs, t, false, a) || got;
+                    }
+                // (only a point nearer by eps: the same point found again from another start
+                // leaves the result as it was, to the last bit)
+                if (got && t.d2 < beat2()) {
+                    best = t;
+                    best.cell = ci;
+                    any = true;
+                }
+                continue;
+            }
+            const double h = 0.5 * bx.w;
+            for (int q = 0; q < 8; ++q)
+                stack[ns++] = {{bx.lo[0] + h * (q >> 2 & 1), bx.lo[1] + h * (q >> 1 & 1), bx.lo[2] + h * (q & 1)}, h,
+                               bx.depth + 1};
+        }
+    }
+    return any;
+}
+
+// Solve every cell of C that may hold a point nearer to u (input index) than best.d2;
+// best is updated where one does. `own`: a cell to pass over (the voxel's own, where its
+// point lies inside it: solving it again finds that point again).
+void check_cells(const Problem &pb, const double *ginv, const Columns &C, const double *u, int32_t own,
+                 double eps, Result &best) {
+    if (!(best.d2 > 0.0)) return;
+    const std::vector<Cell> &cells = *pb.cells;
+    double e[3];
+    for (int a = 0; a < 3; ++a) e[a] = std::sqrt(best.d2 * ginv[a * 4]) * (1.0 + 1e-9) + 1e-9;
+    const int64_t ia = std::max(C.i0, (int64_t)std::ceil(u[0] - e[0]) - 1),
+                  ib = std::min(C.i0 + C.ni - 1, (int64_t)std::floor(u[0] + e[0]));
+    const int64_t ja = std::max(C.j0, (int64_t)std::ceil(u[1] - e[1]) - 1),
+                  jb = std::min(C.j0 + C.nj - 1, (int64_t)std::floor(u[1] + e[1]));
+    // (the box distance of a cell, axis by axis, on axis-aligned metrics)
+    auto gap2 = [&](int a, double o) {
+        const double d = u[a] < o ? o - u[a] : (u[a] > o + 1.0 ? u[a] - o - 1.0 : 0.0);
+        return pb.M.G[a * 4] * d * d;
+    };
+    for (int64_t i = ia; i <= ib; ++i) {
+        const double gi = pb.diagonal ? gap2(0, (double)i) : 0.0;
+        if (gi >= best.d2) continue;
+        for (int64_t j = ja; j <= jb; ++j) {
+            const double gj = gi + (pb.diagonal ? gap2(1, (double)j) : 0.0);
+            if (gj >= best.d2) continue;
+            const int64_t col = (i - C.i0) * C.nj + (j - C.j0);
+            for (int32_t ci = C.beg[col]; ci < C.end[col]; ++ci) {
+                if (ci == own) continue;
+                const Cell &c = cells[ci];
+                if (pb.diagonal && gj + gap2(2, (double)c.o[2]) >= best.d2) continue;
+                solve_cell_all(pb, ci, u, eps, best);
+            }
+        }
+    }
+}
+
+// ---------------------------------------------------------------------------------------
 // the sparse output band
 // ---------------------------------------------------------------------------------------
 enum : uint8_t { UNKNOWN = 0, KEPT = 1, FAR = 2, PENDING = 3 };
@@ -806,6 +1031,7 @@ struct Block {
     uint8_t st[512];
     uint8_t surf[512];
     uint8_t exact[512];  // Result::exact of the stored solution
+    uint8_t ver[512];    // the stored solution is the nearest over every cell within its distance
     int32_t nb[27];  // the 26 neighbouring blocks and itself (13), -1 where none yet
     // No zeroing: Band::get sets st, cell, exact and nb, and the rest is read only where st
     // says a solution was stored (20 KB a block; zeroing thousands of them was a serial cost).
@@ -827,6 +1053,7 @@ struct Band {
         std::fill(b.st, b.st + 512, (uint8_t)UNKNOWN);
         std::fill(b.cell, b.cell + 512, -1);
         std::fill(b.exact, b.exact + 512, (uint8_t)0);
+        std::fill(b.ver, b.ver + 512, (uint8_t)0);
         index.emplace(key, id);
         keys.push_back(key);
         // Link the neighbours both ways, so the sweeps find them without hashing.
@@ -853,6 +1080,7 @@ struct Band {
         B.cell[off] = r.cell;
         B.surf[off] = r.surf;
         B.exact[off] = r.exact ? 1 : 0;
+        B.ver[off] = 0;
         for (int a = 0; a < 3; ++a) {
             B.s[off][a] = (float)r.s[a];
             B.co[off][a] = r.cell >= 0 ? cells[r.cell].o[a] : 0;
@@ -1283,7 +1511,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
 
     std::vector<Cell> cells;
     Band band;
-    int64_t layers = 0, repaired = 0;
+    int64_t layers = 0, repaired = 0, checked = 0;
     std::vector<std::vector<std::pair<int64_t, int32_t>>> per_thread;
     {
         nb::gil_scoped_release release;
@@ -1569,6 +1797,9 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 if (open) front.push_back(e);
             }
         }
+        // (the check of cells, solve_cell_all and check_cells, finds every point nearer by
+        // more than a hundredth of the smallest input voxel edge)
+        const double veps = 1e-2 * std::sqrt(std::min(pb.M.G[0], std::min(pb.M.G[4], pb.M.G[8])));
         // 2. seeds: every output voxel within `margin` output voxels of a crossing cell's box
         //    (and not settled above).
         per_thread.assign(nthreads, {});
@@ -1675,9 +1906,14 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             for (auto &oc : order) {
                 // (sorted by the very bound solve_cell prunes with: the rest is pruned too)
                 if (pb.diagonal && oc.first >= best.d2) break;
-                const Cell &c = cells[oc.second];
-                double st[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
-                solve_cell(pb, oc.second, st, u, best);
+                // (each cell's nearest point, not only a local one: solve_cell_all)
+                if (nfields == 1) {
+                    solve_cell_all(pb, oc.second, u, veps, best);
+                } else {
+                    const Cell &c = cells[oc.second];
+                    double st[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
+                    solve_cell(pb, oc.second, st, u, best);
+                }
             }
             seed[g] = best;
         }
@@ -1691,6 +1927,8 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             int off = (int)leaf_offset(i, j, k);
             band.store(b, off, r, cells);
             Block &B = band.blocks[b];
+            // (a seed tried every cell whose box is within the guard, and its distance is)
+            B.ver[off] = 1;
             double d = B.d[off];
             B.st[off] = d < cutoff ? KEPT : FAR;
             if (d < cutoff) front.emplace_back(b, off);
@@ -1858,7 +2096,18 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             return !only_if_better || std::sqrt(best.d2) < own - tol;
         };
         std::vector<std::pair<int32_t, int32_t>> touched;
-        for (int sweep = 0;; ++sweep) {
+        double ginv[9];
+        invert3(pb.M.G, ginv, "input transform is singular");
+        const double vtol = 1e-6 * pb.rcell;
+        // (one field only: the two-field results keep the walks' points, seams and all; the
+        // check there is not measured yet and costs several times the rest)
+        const bool check = nfields == 1;
+        // (and only within six input voxels of the surface, where a crumpled surface's
+        // pieces compete: a cell is checked for every voxel within this reach of it, so a
+        // band of w voxels would cost w^2 cells a voxel; farther the walks' points stand)
+        const double creach = std::min(cutoff, 6.0 * std::sqrt(std::min(pb.M.G[0], std::min(pb.M.G[4], pb.M.G[8]))));
+        for (int pass = 0;; ++pass) {
+        for (int sweep = pass == 0 ? 0 : 1;; ++sweep) {
         while (!front.empty()) {
             ++layers;
             pending.clear();
@@ -1901,6 +2150,8 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         // Repair: a voxel reached first from one side of a medial surface (a crease, a
         // thin part) may have a neighbour whose closest point is nearer than its own; walk
         // from those, a Jacobi sweep at a time, and grow the band again where it widens.
+        // (the repair sweeps run before the check as they did without it, so the check
+        // only ever lowers a value: it keeps what the walks found wherever that is nearest)
         if (sweep >= 4) break;
         pending.clear();
         if (sweep == 0) {
@@ -1949,6 +2200,63 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         }
         repaired += nchanged;
         if (!nchanged) break;
+        }
+        // 4b. the check (check_cells) of every voxel whose value came from a walk and is not
+        //     checked yet; what it improves is repaired and grown around as above, and
+        //     checked again, until a check changes nothing.
+        if (!check || pass >= 16) break;
+        std::vector<int32_t> vblk;
+        for (size_t b = 0; b < band.blocks.size(); ++b) {
+            const Block &B = band.blocks[b];
+            for (int q = 0; q < 512; ++q)
+                if ((B.st[q] == KEPT || B.st[q] == FAR) && !B.exact[q] && !B.ver[q]) {
+                    vblk.push_back((int32_t)b);
+                    break;
+                }
+        }
+        std::vector<std::vector<std::pair<std::pair<int32_t, int32_t>, Result>>> found(nthreads);
+        const int64_t nvb = (int64_t)vblk.size();
+#pragma omp parallel for schedule(dynamic, 1)
+        for (int64_t q = 0; q < nvb; ++q) {
+            const int32_t b = vblk[q];
+            Block &B = band.blocks[b];
+            const int64_t key = band.keys[b];
+            const int64_t bx = unpack(key, 0), by = unpack(key, 1), bz = unpack(key, 2);
+            Columns C;
+            block_columns(pb, ginv, bx, by, bz, creach, C);
+            auto &out = found[omp_get_thread_num()];
+            for (int off = 0; off < 512; ++off) {
+                if (!((B.st[off] == KEPT || B.st[off] == FAR) && !B.exact[off] && !B.ver[off])) continue;
+                B.ver[off] = 1;
+                const double own = B.cell[off] >= 0 ? B.d[off] : INF;
+                const double lim = std::min(own - vtol, cutoff);
+                if (!(lim > 0.0) || lim > creach) continue;
+                double u[3];
+                pb.to_input(bx * 8 + (off >> 6), by * 8 + ((off >> 3) & 7), bz * 8 + (off & 7), u);
+                Result r;
+                r.d2 = lim * lim;
+                // (a stored point inside its cell, no face held: its cell's answer, as above)
+                bool inner = B.cell[off] >= 0;
+                for (int a = 0; a < 3; ++a) inner = inner && B.s[off][a] > 1e-6f && B.s[off][a] < 1.0f - 1e-6f;
+                check_cells(pb, ginv, C, u, inner ? B.cell[off] : -1, veps, r);
+                if (r.cell >= 0) out.push_back({{b, off}, r});
+            }
+        }
+        touched.clear();
+        for (auto &v : found)
+            for (auto &e : v) {
+                const int32_t b = e.first.first;
+                const int off = e.first.second;
+                band.store(b, off, e.second, cells);
+                Block &B = band.blocks[b];
+                B.ver[off] = 1;
+                const double d = B.d[off];
+                if (d < cutoff && B.st[off] == FAR) front.emplace_back(b, off);
+                B.st[off] = d < cutoff ? KEPT : FAR;
+                touched.emplace_back(b, off);
+                ++checked;
+            }
+        if (touched.empty()) break;
         }
     }
     // 5. the leaves: signed distances where kept, +-cutoff elsewhere, signs from the result
