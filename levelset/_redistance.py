@@ -23,8 +23,9 @@ crossing cell within its distance, each cell solved only where its lower bounds 
 rule it out; and a cell whose solution ends on its boundary (where the active set may
 have held the wrong face) is searched by subdivision, octants down to an eighth of a cell,
 each bounded on its own polynomial (branch and bound). Improvements are grown and
-repaired around and checked again, so each value is within 0.01 input voxel of the
-distance to the nearest point of ``Z``, save where Newton's method stops at a minimum
+repaired around and checked again (a point is taken where it is nearer by 0.01 input
+voxel), so each value is within about 0.01 input voxel of the distance to the nearest
+point of ``Z``, save where Newton's method stops at a minimum
 inside a cell that is not the cell's nearest. Two-field (CSG) results are not checked so.
 
 Shortcuts (output voxel centres on input voxel centres of an axis-aligned input: the

@@ -2229,7 +2229,9 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 if (!((B.st[off] == KEPT || B.st[off] == FAR) && !B.exact[off] && !B.ver[off])) continue;
                 B.ver[off] = 1;
                 const double own = B.cell[off] >= 0 ? B.d[off] : INF;
-                const double lim = std::min(own - vtol, cutoff);
+                // (only a point nearer by the check's eps is looked for: the bounds prune the
+                // cells beside the one holding the point, whose pieces come that near)
+                const double lim = std::min(own - std::max(vtol, veps), cutoff);
                 if (!(lim > 0.0) || lim > creach) continue;
                 double u[3];
                 pb.to_input(bx * 8 + (off >> 6), by * 8 + ((off >> 3) & 7), bz * 8 + (off & 7), u);
