@@ -585,36 +585,48 @@ __attribute__((target("avx2"))) static inline __m256d rel4(const CapSoA &s, int 
     return _mm256_sub_pd(_mm256_loadu_pd(&s.c[k][size_t(q)]), p);
 }
 
-// Sum of solid angles (radians) of the padded triangles q0..q1 seen from (px, py, pz):
-// det and den exactly as solid_angle computes them.
+// The corners of the padded triangles q..q+3 relative to p, four lanes each.
+struct Corners4 {
+    __m256d ax, ay, az, bx, by, bz, cx, cy, cz;
+};
+
+__attribute__((target("avx2"))) static inline Corners4 corners4(const CapSoA &s, int64_t q, __m256d qx, __m256d qy,
+                                                                __m256d qz) {
+    return {rel4(s, 0, q, qx), rel4(s, 1, q, qy), rel4(s, 2, q, qz), rel4(s, 3, q, qx), rel4(s, 4, q, qy),
+            rel4(s, 5, q, qz), rel4(s, 6, q, qx), rel4(s, 7, q, qy), rel4(s, 8, q, qz)};
+}
+
+// Four triangles' solid angles 2 atan2(det, den), det and den exactly as solid_angle
+// computes them, from their corners and den's pieces: the corners' lengths la, lb, lc and
+// the products a.c, b.c (a.b is formed here), added to the running sums and their |.|.
+__attribute__((target("avx2"))) static inline void add_terms4(const Corners4 &r, __m256d la, __m256d lb, __m256d lc,
+                                                              __m256d ac, __m256d bc, __m256d &acc, __m256d &aabs) {
+    const __m256d ax = r.ax, ay = r.ay, az = r.az, bx = r.bx, by = r.by, bz = r.bz, cx = r.cx, cy = r.cy, cz = r.cz;
+    // ax * (by * cz - bz * cy) - ay * (bx * cz - bz * cx) + az * (bx * cy - by * cx)
+    __m256d det = _mm256_add_pd(
+        _mm256_sub_pd(_mm256_mul_pd(ax, _mm256_sub_pd(_mm256_mul_pd(by, cz), _mm256_mul_pd(bz, cy))),
+                      _mm256_mul_pd(ay, _mm256_sub_pd(_mm256_mul_pd(bx, cz), _mm256_mul_pd(bz, cx)))),
+        _mm256_mul_pd(az, _mm256_sub_pd(_mm256_mul_pd(bx, cy), _mm256_mul_pd(by, cx))));
+    // la * lb * lc + (a.b) * lc + (a.c) * lb + (b.c) * la
+    __m256d den = _mm256_add_pd(
+        _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_mul_pd(la, lb), lc), _mm256_mul_pd(DOT(a, b), lc)),
+                      _mm256_mul_pd(ac, lb)),
+        _mm256_mul_pd(bc, la));
+    __m256d t = _mm256_mul_pd(_mm256_set1_pd(2.0), atan2_4(det, den));
+    acc = _mm256_add_pd(acc, t);
+    aabs = _mm256_add_pd(aabs, _mm256_andnot_pd(_mm256_set1_pd(-0.0), t));
+}
+
+// Sum of solid angles (radians) of the padded triangles q0..q1 seen from (px, py, pz).
 __attribute__((target("avx2"))) static void solid_sum_4(double px, double py, double pz, const CapSoA &s, int64_t q0,
                                                         int64_t q1, __m256d &acc, __m256d &aabs) {
     const __m256d qx = _mm256_set1_pd(px), qy = _mm256_set1_pd(py), qz = _mm256_set1_pd(pz);
-    const __m256d sign = _mm256_set1_pd(-0.0), two = _mm256_set1_pd(2.0);
     for (int64_t q = q0; q < q1; q += 4) {
-        __m256d ax = rel4(s, 0, q, qx);
-        __m256d ay = rel4(s, 1, q, qy);
-        __m256d az = rel4(s, 2, q, qz);
-        __m256d bx = rel4(s, 3, q, qx);
-        __m256d by = rel4(s, 4, q, qy);
-        __m256d bz = rel4(s, 5, q, qz);
-        __m256d cx = rel4(s, 6, q, qx);
-        __m256d cy = rel4(s, 7, q, qy);
-        __m256d cz = rel4(s, 8, q, qz);
-        __m256d la = _mm256_sqrt_pd(DOT(a, a)), lb = _mm256_sqrt_pd(DOT(b, b)), lc = _mm256_sqrt_pd(DOT(c, c));
-        // ax * (by * cz - bz * cy) - ay * (bx * cz - bz * cx) + az * (bx * cy - by * cx)
-        __m256d det = _mm256_add_pd(
-            _mm256_sub_pd(_mm256_mul_pd(ax, _mm256_sub_pd(_mm256_mul_pd(by, cz), _mm256_mul_pd(bz, cy))),
-                          _mm256_mul_pd(ay, _mm256_sub_pd(_mm256_mul_pd(bx, cz), _mm256_mul_pd(bz, cx)))),
-            _mm256_mul_pd(az, _mm256_sub_pd(_mm256_mul_pd(bx, cy), _mm256_mul_pd(by, cx))));
-        // la * lb * lc + (a.b) * lc + (a.c) * lb + (b.c) * la
-        __m256d den = _mm256_add_pd(
-            _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_mul_pd(la, lb), lc), _mm256_mul_pd(DOT(a, b), lc)),
-                          _mm256_mul_pd(DOT(a, c), lb)),
-            _mm256_mul_pd(DOT(b, c), la));
-        __m256d t = _mm256_mul_pd(two, atan2_4(det, den));
-        acc = _mm256_add_pd(acc, t);
-        aabs = _mm256_add_pd(aabs, _mm256_andnot_pd(sign, t));
+        const Corners4 r = corners4(s, q, qx, qy, qz);
+        const __m256d ax = r.ax, ay = r.ay, az = r.az, bx = r.bx, by = r.by, bz = r.bz, cx = r.cx, cy = r.cy,
+                      cz = r.cz;
+        add_terms4(r, _mm256_sqrt_pd(DOT(a, a)), _mm256_sqrt_pd(DOT(b, b)), _mm256_sqrt_pd(DOT(c, c)), DOT(a, c),
+                   DOT(b, c), acc, aabs);
     }
 }
 
@@ -627,10 +639,9 @@ __attribute__((target("avx2"))) static void fan_sum_4(double px, double py, doub
                                                       double *lv, __m256d &acc, __m256d &aabs) {
     const int64_t q0 = s.ps[size_t(k)], q1 = s.ps[size_t(k + 1)], l = s.count[size_t(k)];
     const __m256d qx = _mm256_set1_pd(px), qy = _mm256_set1_pd(py), qz = _mm256_set1_pd(pz);
-    const __m256d sign = _mm256_set1_pd(-0.0), two = _mm256_set1_pd(2.0);
     double *len = lv, *dotc = lv + (s.longest + 4);
     {
-        // The centre relative to p in every lane (lane 0's triangle is a real one: l >= 1).
+        // The centre relative to p in every lane (lane 0's triangle is a real one: l >= 3).
         const __m256d cx = _mm256_set1_pd(s.c[6][size_t(q0)] - px), cy = _mm256_set1_pd(s.c[7][size_t(q0)] - py),
                       cz = _mm256_set1_pd(s.c[8][size_t(q0)] - pz);
         for (int64_t q = q0; q < q1; q += 4) {
@@ -645,30 +656,9 @@ __attribute__((target("avx2"))) static void fan_sum_4(double px, double py, doub
     for (int64_t j = l + 1; j <= q1 - q0; ++j) len[j] = dotc[j] = 1.0;
     const double ccx = s.c[6][size_t(q0)] - px, ccy = s.c[7][size_t(q0)] - py, ccz = s.c[8][size_t(q0)] - pz;
     const __m256d lc = _mm256_set1_pd(std::sqrt(ccx * ccx + ccy * ccy + ccz * ccz));  // DOT's order
-    for (int64_t q = q0; q < q1; q += 4) {
-        __m256d ax = rel4(s, 0, q, qx);
-        __m256d ay = rel4(s, 1, q, qy);
-        __m256d az = rel4(s, 2, q, qz);
-        __m256d bx = rel4(s, 3, q, qx);
-        __m256d by = rel4(s, 4, q, qy);
-        __m256d bz = rel4(s, 5, q, qz);
-        __m256d cx = rel4(s, 6, q, qx);
-        __m256d cy = rel4(s, 7, q, qy);
-        __m256d cz = rel4(s, 8, q, qz);
-        __m256d la = _mm256_loadu_pd(len + (q - q0)), lb = _mm256_loadu_pd(len + (q - q0) + 1);
-        __m256d ac = _mm256_loadu_pd(dotc + (q - q0)), bc = _mm256_loadu_pd(dotc + (q - q0) + 1);
-        __m256d det = _mm256_add_pd(
-            _mm256_sub_pd(_mm256_mul_pd(ax, _mm256_sub_pd(_mm256_mul_pd(by, cz), _mm256_mul_pd(bz, cy))),
-                          _mm256_mul_pd(ay, _mm256_sub_pd(_mm256_mul_pd(bx, cz), _mm256_mul_pd(bz, cx)))),
-            _mm256_mul_pd(az, _mm256_sub_pd(_mm256_mul_pd(bx, cy), _mm256_mul_pd(by, cx))));
-        __m256d den = _mm256_add_pd(
-            _mm256_add_pd(_mm256_add_pd(_mm256_mul_pd(_mm256_mul_pd(la, lb), lc), _mm256_mul_pd(DOT(a, b), lc)),
-                          _mm256_mul_pd(ac, lb)),
-            _mm256_mul_pd(bc, la));
-        __m256d t = _mm256_mul_pd(two, atan2_4(det, den));
-        acc = _mm256_add_pd(acc, t);
-        aabs = _mm256_add_pd(aabs, _mm256_andnot_pd(sign, t));
-    }
+    for (int64_t q = q0; q < q1; q += 4)
+        add_terms4(corners4(s, q, qx, qy, qz), _mm256_loadu_pd(len + (q - q0)), _mm256_loadu_pd(len + (q - q0) + 1), lc,
+                   _mm256_loadu_pd(dotc + (q - q0)), _mm256_loadu_pd(dotc + (q - q0) + 1), acc, aabs);
 }
 
 __attribute__((target("avx2"))) static FastSum fast_solid_sum(double px, double py, double pz, const CapSoA &s,
