@@ -247,15 +247,14 @@ class _BSpline:
     period_u: tuple[float, float] | None
     period_v: tuple[float, float] | None
 
-    def derivatives(self, u: np.ndarray, v: np.ndarray, order: int) -> np.ndarray:
-        """(M, R, 3): ``S`` (and ``S_u, S_v``; ``S_uu, S_uv, S_vv``) at ``(u[i], v[i])``."""
+    def points(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """(M, 3): ``S(u[i], v[i])``."""
         u, v = (np.ascontiguousarray(t, dtype=np.float64) for t in (u, v))
         if self.period_u is not None:
             u = self.period_u[0] + np.mod(u - self.period_u[0], self.period_u[1])
         if self.period_v is not None:
             v = self.period_v[0] + np.mod(v - self.period_v[0], self.period_v[1])
-        return _kdev.bspline_derivatives(self.poles, self.weights, self.u_knots, self.v_knots, self.p, self.q,
-                                         u, v, order)
+        return _kdev.bspline_points(self.poles, self.weights, self.u_knots, self.v_knots, self.p, self.q, u, v)
 
 
 def _bspline_of(surf: BRepAdaptor_Surface) -> _BSpline | None:
@@ -327,7 +326,7 @@ def _uv_samples(face, tri, v: np.ndarray, t: np.ndarray, *, uv: np.ndarray | Non
     p2 = samples(uv)
     spline = _bspline_of(surf)
     if spline is not None:
-        s3 = spline.derivatives(p2[:, 0], p2[:, 1], 0)[:, 0]
+        s3 = spline.points(p2[:, 0], p2[:, 1])
     else:
         value = surf.Value
         # Python floats, not numpy rows: unpacking a row into scalars costs more than the evaluation.

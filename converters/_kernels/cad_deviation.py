@@ -39,15 +39,14 @@ def lattice_deviation(z, off, is_cone, p, q, weights):
     return _native.lattice_deviation(z, off, is_cone, p, q, weights)
 
 
-def bspline_derivatives(poles, weights, u_knots, v_knots, p, q, u, v, order):
-    """Points and partial derivatives of a B-spline surface at many parameters.
+def bspline_points(poles, weights, u_knots, v_knots, p, q, u, v):
+    """Points of a B-spline surface at many parameters.
 
-    The span search and basis-function derivatives of Piegl & Tiller, *The NURBS
-    Book*, 2nd ed., Springer 1997 (A2.1, A2.3), the surface derivatives from them
-    (A3.6) and, for a rational surface, those of ``A / w`` from the homogeneous
-    form's (A4.4). Parameters beyond the knot range take the end span's polynomial
-    (OCCT's extrapolation of a non-periodic surface); periodic parameters are
-    wrapped by the caller.
+    The span search and basis functions of Piegl & Tiller, *The NURBS Book*, 2nd ed.,
+    Springer 1997 (A2.1, A2.2), the point from them (A3.5) and, for a rational surface,
+    from its homogeneous form (A4.3). Parameters beyond the knot range take the end
+    span's polynomial (OCCT's extrapolation of a non-periodic surface); periodic
+    parameters are wrapped by the caller.
 
     Parameters
     ----------
@@ -58,13 +57,10 @@ def bspline_derivatives(poles, weights, u_knots, v_knots, p, q, u, v, order):
     p, q : int
         Degrees, 1 to 25.
     u, v : (M,) float64
-    order : int
-        0, 1 or 2.
 
     Returns
     -------
-    (M, R, 3) float64
-        Rows ``S``; ``S_u``, ``S_v`` from order 1; ``S_uu``, ``S_uv``, ``S_vv`` at order 2
-        (``R`` = 1, 3 or 6), in the poles' units per parameter unit.
+    (M, 3) float64
+        ``S(u[i], v[i])``, in the poles' units.
     """
-    return _native.bspline_derivatives(poles, weights, u_knots, v_knots, int(p), int(q), u, v, int(order))
+    return _native.bspline_points(poles, weights, u_knots, v_knots, int(p), int(q), u, v)

@@ -210,20 +210,16 @@ def _bspline_faces(path):
                 yield face, surf
 
 
-def _occt_d2(surf, u, v) -> np.ndarray:
-    """(6, 3): S, S_u, S_v, S_uu, S_uv, S_vv from OCCT at one parameter."""
-    from OCP.gp import gp_Pnt, gp_Vec
-
-    p, du, dv, duu, dvv, duv = gp_Pnt(), gp_Vec(), gp_Vec(), gp_Vec(), gp_Vec(), gp_Vec()
-    surf.D2(u, v, p, du, dv, duu, dvv, duv)
-    return np.array([p.Coord(), du.Coord(), dv.Coord(), duu.Coord(), duv.Coord(), dvv.Coord()])
+def _occt_points(surf, u, v) -> np.ndarray:
+    """(M, 3): OCCT's points of a face's surface at (u[i], v[i])."""
+    return np.array([surf.Value(a, b).Coord() for a, b in zip(u, v)])
 
 
 @needs_data
 @pytest.mark.parametrize("part", ["occt_Motor-c.brep", "occt_bearing.iges", "pythonocc_as1-oc-214.stp"])
 def test_bspline_kernel_matches_occts_evaluation(part):
-    """Points and first and second derivatives of every B-spline face (rational ones in Motor and as1)
-    inside the face's parameter box (polynomial faces also a little beyond it), as OCCT's adaptor gives them."""
+    """Points of every B-spline face (rational ones in Motor and as1) inside the face's parameter
+    box (polynomial faces also a little beyond it), as OCCT's adaptor gives them."""
     from distmap.converters._cad_measure import _bspline_of
 
     rng = np.random.default_rng(11)
@@ -238,19 +234,16 @@ def test_bspline_kernel_matches_occts_evaluation(part):
         out = 0.1 if spline.weights.size == 0 else 0.0
         u = rng.uniform(u0 - out * (u1 - u0), u1 + out * (u1 - u0), 12)
         v = rng.uniform(v0 - out * (v1 - v0), v1 + out * (v1 - v0), 12)
-        got = spline.derivatives(u, v, 2)  # (M, 6, 3)
-        ref = np.array([_occt_d2(surf, a, b) for a, b in zip(u, v)])
-        scale = np.abs(ref).max(axis=(0, 2), keepdims=True) + np.abs(spline.poles).max()
-        np.testing.assert_allclose(got / scale, ref / scale, rtol=0, atol=1e-10)
-        np.testing.assert_array_equal(spline.derivatives(u, v, 0)[:, 0], got[:, 0])
-        np.testing.assert_array_equal(spline.derivatives(u, v, 1), got[:, :3])
+        ref = _occt_points(surf, u, v)
+        scale = np.abs(ref).max() + np.abs(spline.poles).max()
+        np.testing.assert_allclose(spline.points(u, v), ref, rtol=0, atol=1e-12 * scale)
     assert faces >= 10
     assert rational >= (0 if part == "occt_bearing.iges" else 1)
 
 
 def test_periodic_bspline_wraps_its_parameters():
     """A cylinder of radius 2 as a periodic B-spline: its non-periodic form with wrapped parameters gives
-    OCCT's points and derivatives several periods away; the face's own surface stays periodic."""
+    OCCT's points several periods away; the face's own surface stays periodic."""
     from OCP.BRepAdaptor import BRepAdaptor_Surface
     from OCP.BRepBuilderAPI import BRepBuilderAPI_MakeFace
     from OCP.Geom import Geom_CylindricalSurface, Geom_RectangularTrimmedSurface
@@ -269,31 +262,29 @@ def test_periodic_bspline_wraps_its_parameters():
     rng = np.random.default_rng(2)
     u = rng.uniform(-15.0, 15.0, 40)
     v = rng.uniform(-1.0, 3.0, 40)
-    d = spline.derivatives(u, v, 2)
-    ref = np.array([_occt_d2(surf, a, c) for a, c in zip(u, v)])
-    np.testing.assert_allclose(d[:, 0], ref[:, 0], atol=1e-9)
-    np.testing.assert_allclose(d[:, 1], ref[:, 1], atol=1e-8)
-    np.testing.assert_allclose(d[:, 3], ref[:, 3], atol=1e-7)
+    got = spline.points(u, v)
+    np.testing.assert_allclose(got, _occt_points(surf, u, v), atol=1e-9)
     axis = np.array([0, 0.6, 0.8])
-    rel = d[:, 0] - np.array([1, 2, 3])
+    rel = got - np.array([1, 2, 3])
     radial = rel - (rel @ axis)[:, None] * axis
     np.testing.assert_allclose(np.linalg.norm(radial, axis=1), 2.0, rtol=0.01)  # a polynomial approximation
 
 
 def test_bspline_kernel_refuses_bad_arrays():
-    from distmap.converters._kernels.cad_deviation import bspline_derivatives
+    from distmap.converters._kernels.cad_deviation import bspline_points
 
     poles = np.zeros((4, 4, 3))
     knots = np.r_[np.zeros(4), np.ones(4)]
     uv = np.zeros(3)
-    assert bspline_derivatives(poles, np.zeros((0, 0)), knots, knots, 3, 3, uv, uv, 0).shape == (3, 1, 3)
+    none = np.zeros((0, 0))
+    assert bspline_points(poles, none, knots, knots, 3, 3, uv, uv).shape == (3, 3)
     with pytest.raises(ValueError, match="u_knots: unexpected shape"):
-        bspline_derivatives(poles, np.zeros((0, 0)), knots[:-1], knots, 3, 3, uv, uv, 0)
+        bspline_points(poles, none, knots[:-1], knots, 3, 3, uv, uv)
     with pytest.raises(ValueError, match="degrees"):
-        bspline_derivatives(poles, np.zeros((0, 0)), knots, knots, 0, 3, uv, uv, 0)
+        bspline_points(poles, none, knots, knots, 0, 3, uv, uv)
     with pytest.raises(ValueError, match="fewer than degree"):
-        bspline_derivatives(poles, np.zeros((0, 0)), np.r_[np.zeros(5), np.ones(5)], knots, 4, 3, uv, uv, 0)
+        bspline_points(poles, none, np.r_[np.zeros(5), np.ones(5)], knots, 4, 3, uv, uv)
     with pytest.raises(ValueError, match="weights: unexpected shape"):
-        bspline_derivatives(poles, np.ones((4, 3)), knots, knots, 3, 3, uv, uv, 0)
-    with pytest.raises(ValueError, match="order"):
-        bspline_derivatives(poles, np.zeros((0, 0)), knots, knots, 3, 3, uv, uv, 3)
+        bspline_points(poles, np.ones((4, 3)), knots, knots, 3, 3, uv, uv)
+    with pytest.raises(ValueError, match="v: unexpected shape"):
+        bspline_points(poles, none, knots, knots, 3, 3, uv, uv[:2])
