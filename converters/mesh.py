@@ -444,9 +444,13 @@ def _regions(surf: _Surface, band: _BandField, opts: _Options, stages: _Stages) 
         diag = topo.diagnostics(self_intersections=selfx)
         stages.mark("self_intersections")
     # Exact pseudonormal signs (watertight, oriented, no self-intersections) spare most
-    # segment searches. Caps may cross the faces, where pseudonormals are not exact, so
-    # not with caps.
+    # segment searches. The pseudonormals are the separating surface's: with caps, the
+    # mesh closed by them, whose signs are exact on the same terms, looked for on it (a
+    # cap may cross the faces).
     trust = diag.watertight and diag.oriented and diag.self_intersecting_faces == 0
+    if surf.caps is not None and band.sep_diag.watertight and band.sep_diag.oriented:
+        trust = not _bvh.self_intersecting(band.sep_tris, band.sep_topo.ids, *tree).any()
+        stages.mark("self_intersections")
     opened = _cc.open_edges(origins, keys, dist, nearest, pn, trust, band.sep_tris, *tree, _gk.KEY_BIAS,
                             _gk.KEY_BITS)
     stages.mark("open_edges")

@@ -541,3 +541,43 @@ def test_capped_signs_equal_exact_winding_numbers_at_every_voxel_of_a_wavy_hole(
                                   np.ascontiguousarray(v[f].reshape(-1, 9)))
     must = {tuple(x) for x in act_ijk[np.abs(np.abs(wa) - 0.5) < 0.2]}
     assert must and must <= {tuple(x) for x in mask_ijk}
+
+
+def _holed_with_a_ball_in_the_hole():
+    """The icosphere open above z = 0.6 and a closed ball on the hole's plane: the fan cap
+    cuts the ball, so the capped mesh crosses itself."""
+    v, f = icosphere(3, radius=1.0)
+    sv, sf = icosphere(2, radius=0.2, center=(0.05, -0.03, 0.58))
+    return merge((v, f[v[f].mean(1)[:, 2] < 0.6]), (sv, sf))
+
+
+@pytest.mark.parametrize("case", ["wavy", "ball in the hole"])
+def test_capped_regions_from_pseudonormals_give_the_signs_of_exact_segment_tests(case, monkeypatch):
+    """Where the capped mesh is closed, oriented and free of self-intersections, its
+    pseudonormal signs stand in for the segment tests between neighbours (open_edges'
+    shortcut); the signs are those of testing every segment, bit for bit."""
+    import distmap.converters.mesh as mesh_module
+
+    v, f = wavy_holes(3) if case == "wavy" else _holed_with_a_ball_in_the_hole()
+    seen = []
+    real = mesh_module._bvh.self_intersecting
+
+    def spy(tris, *args):
+        out = real(tris, *args)
+        seen.append(int(out.sum()))
+        return out
+
+    monkeypatch.setattr(mesh_module._bvh, "self_intersecting", spy)
+    fast = mesh_to_sdf(v, f, voxel_size=0.02, sign="winding").grid
+    assert fast.metadata["sign_hole_caps"] >= 1
+    # The capped mesh is looked at once; the ball crosses the cap, so no shortcut there.
+    assert len(seen) == 1 and (seen[0] > 0) == (case == "ball in the hole")
+    monkeypatch.setattr(mesh_module._bvh, "self_intersecting", lambda tris, *a: np.ones(len(tris), bool))
+    exact = mesh_to_sdf(v, f, voxel_size=0.02, sign="winding").grid
+    assert fast.equals(exact)
+    ijk, val = fast.active_ijk()
+    xyz = np.ascontiguousarray(fast.transform.index_to_world(ijk))
+    w = kw.exact_winding_numbers(xyz, np.ascontiguousarray(v[f].reshape(-1, 9)))
+    clear = np.abs(np.abs(w) - 0.5) > 0.1
+    assert clear.mean() > 0.8
+    assert np.array_equal((val < 0)[clear], (np.abs(w) > 0.5)[clear])

@@ -264,7 +264,9 @@ def test_renearest_band_is_nearest_triangles_at_the_redone_voxels():
     tris = rng.uniform(0, 16, size=(40, 3, 3))
     t9 = np.ascontiguousarray(tris.reshape(-1, 9))
     tree = kb.build_bvh(np.ascontiguousarray(tris.min(1)), np.ascontiguousarray(tris.max(1)), 4)
-    origins = np.array([[0, 0, 0], [8, 0, 0], [0, 8, 8], [16, 16, 8], [-8, 0, 0]], np.int64)
+    # The last two blocks lie beyond the width of every triangle's box: culled whole.
+    origins = np.array([[0, 0, 0], [8, 0, 0], [0, 8, 8], [16, 16, 8], [-8, 0, 0], [-16, 0, 0], [24, 24, 24]],
+                       np.int64)
     first = 40
     nearest = rng.integers(-1, 50, size=(len(origins), 512)).astype(np.int32)
     dist = rng.uniform(0, 3, size=nearest.shape)

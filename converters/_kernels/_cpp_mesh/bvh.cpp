@@ -190,6 +190,37 @@ static inline std::pair<double, int32_t> nearest_in_tree(double px, double py, d
     return {best, bt};
 }
 
+// box_d2 from the nearest point of the box [l, h] (no larger than box_d2 from any point
+// of it: each term is rounded from a smaller or equal difference).
+static inline double boxes_d2(const double *bl, const double *bh, const Tree &T, int64_t n) {
+    const double *l = T.lo + 3 * n, *h = T.hi + 3 * n;
+    double d = 0.0, v;
+    for (int a = 0; a < 3; ++a) {
+        v = l[a] - bh[a];
+        if (v > 0.0) d += v * v;
+        v = bl[a] - h[a];
+        if (v > 0.0) d += v * v;
+    }
+    return d;
+}
+
+// Whether nearest_in_tree from some point of the box [l, h] could reach a leaf with
+// bound best2: if not, it finds no triangle from any point of the box.
+static bool leaf_within(const double *bl, const double *bh, const Tree &T, double best2, bool empty) {
+    int64_t stack[STACK];
+    int top = empty ? 0 : 1;
+    stack[0] = 0;
+    while (top > 0) {
+        int64_t n = stack[--top];
+        if (boxes_d2(bl, bh, T, n) > best2) continue;
+        int64_t c = T.child[n];
+        if (c < 0) return true;
+        stack[top++] = c;
+        stack[top++] = c + 1;
+    }
+    return false;
+}
+
 static auto nearest_triangles(In<double> points, In<double> tris, In<double> node_lo, In<double> node_hi,
                               In<int32_t> child, In<int64_t> start, In<int64_t> count, In<int32_t> order,
                               double upper) {
@@ -239,7 +270,24 @@ static int64_t renearest_band(Out<double> dist, Out<int32_t> nearest, In<int64_t
     {
         nb::gil_scoped_release release;
 #pragma omp parallel for if(n > 8) schedule(dynamic, 4) reduction(+ : redone)
-        for (int64_t b = 0; b < n; ++b)
+        for (int64_t b = 0; b < n; ++b) {
+            int64_t todo = 0;
+            for (int off = 0; off < 512; ++off) todo += NR[512 * b + off] >= first;
+            if (todo == 0) continue;
+            // Most voxels nearest to a cap lie over its middle, beyond the width of every
+            // face: a block whose box no leaf reaches gets what each query would give.
+            const double bl[3] = {double(BO[3 * b]), double(BO[3 * b + 1]), double(BO[3 * b + 2])};
+            const double bh[3] = {bl[0] + 7.0, bl[1] + 7.0, bl[2] + 7.0};
+            if (!leaf_within(bl, bh, T, u2, empty)) {
+                for (int off = 0; off < 512; ++off) {
+                    int64_t i = 512 * b + off;
+                    if (NR[i] < first) continue;
+                    D[i] = INF;
+                    NR[i] = -1;
+                }
+                redone += todo;
+                continue;
+            }
             for (int off = 0; off < 512; ++off) {
                 int64_t i = 512 * b + off;
                 if (NR[i] < first) continue;
@@ -250,6 +298,7 @@ static int64_t renearest_band(Out<double> dist, Out<int32_t> nearest, In<int64_t
                 NR[i] = bt;
                 ++redone;
             }
+        }
     }
     return redone;
 }

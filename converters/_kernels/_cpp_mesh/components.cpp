@@ -470,36 +470,70 @@ static inline uint64_t mix(uint64_t x) {
     return z ^ (z >> 31);
 }
 
+static void check_labels(const int32_t *L, int64_t n, int64_t k) {
+    bool bad = false;
+#pragma omp parallel for if(n > 65536) schedule(static) reduction(|| : bad)
+    for (int64_t i = 0; i < n; ++i)
+        if (L[i] < 0 || L[i] >= k) bad = true;
+    if (bad) throw std::invalid_argument("labels: region out of range");
+}
+
 // Fold nodes [lo, hi) into per-region lists of the lowest (priority, node).
+// Labels come in long runs (a region fills whole blocks), so a run's region keeps its
+// count, farthest voxel and list threshold in registers; a node whose distance class
+// alone puts it past the threshold needs no hash. The lists are those of one plain pass
+// in node order (ties keep the earlier node).
 static void sample_range(const int32_t *labels, int64_t nv, const double *dist, int64_t lo, int64_t hi,
                          int64_t *samples, uint64_t *prio, int64_t *far, double *fard, int64_t *size, int64_t per) {
-    for (int64_t i = lo; i < hi; ++i) {
-        int64_t lab = labels[i];
-        uint64_t h;
-        if (i < nv) {
-            size[lab] += 1;
-            double d = dist[i];
-            if (std::isfinite(d) && d > fard[lab]) {
-                fard[lab] = d;
-                far[lab] = i;
-            }
-            // Far voxels first (top bits), then a fixed hash.
-            uint64_t cls = (!std::isfinite(d) || d >= 2.0) ? 0 : (d >= 1.0 ? 1 : 2);
-            h = (cls << 62) | (mix(uint64_t(i)) >> 2) | 1ull;
-        } else
-            h = 0;  // empty regions lie beyond the band: the most telling samples
+    int64_t i = lo, vend = std::min(hi, nv);
+    while (i < vend) {
+        int64_t lab = labels[i], start = i;
         uint64_t *pl = prio + lab * per;
         int64_t *sl = samples + lab * (per + 1);
-        if (h < pl[per - 1]) {
-            int64_t j = per - 1;
-            while (j > 0 && pl[j - 1] > h) {
-                pl[j] = pl[j - 1];
-                sl[j] = sl[j - 1];
-                --j;
+        uint64_t thr = pl[per - 1];
+        double fd = fard[lab];
+        int64_t fi = far[lab];
+        for (; i < vend && labels[i] == lab; ++i) {
+            double d = dist[i];
+            bool fin = std::isfinite(d);
+            if (fin && d > fd) {
+                fd = d;
+                fi = i;
             }
-            pl[j] = h;
-            sl[j] = i;
+            // Far voxels first (top bits), then a fixed hash: h > (cls << 62).
+            uint64_t cls = (!fin || d >= 2.0) ? 0 : (d >= 1.0 ? 1 : 2);
+            if ((cls << 62) >= thr) continue;
+            uint64_t h = (cls << 62) | (mix(uint64_t(i)) >> 2) | 1ull;
+            if (h < thr) {
+                int64_t j = per - 1;
+                while (j > 0 && pl[j - 1] > h) {
+                    pl[j] = pl[j - 1];
+                    sl[j] = sl[j - 1];
+                    --j;
+                }
+                pl[j] = h;
+                sl[j] = i;
+                thr = pl[per - 1];
+            }
         }
+        size[lab] += i - start;
+        fard[lab] = fd;
+        far[lab] = fi;
+    }
+    for (i = std::max(lo, nv); i < hi; ++i) {
+        // Empty regions lie beyond the band: the most telling samples (priority 0).
+        int64_t lab = labels[i];
+        uint64_t *pl = prio + lab * per;
+        if (pl[per - 1] == 0) continue;
+        int64_t *sl = samples + lab * (per + 1);
+        int64_t j = per - 1;
+        while (j > 0 && pl[j - 1] > 0) {
+            pl[j] = pl[j - 1];
+            sl[j] = sl[j - 1];
+            --j;
+        }
+        pl[j] = 0;
+        sl[j] = i;
     }
 }
 
@@ -510,8 +544,7 @@ static auto component_samples(In<int32_t> labels, int64_t k, In<double> dist, in
     if (per_component < 1) throw std::invalid_argument("per_component: must be at least 1");
     int64_t nv = int64_t(dist.shape(0)) * 512, total = labels.shape(0);
     const int32_t *L = labels.data();
-    for (int64_t i = 0; i < total; ++i)
-        if (L[i] < 0 || L[i] >= k) throw std::invalid_argument("labels: region out of range");
+    check_labels(L, total, k);
     if (parts <= 0) parts = (k <= (int64_t(1) << 16) && total > (int64_t(1) << 20)) ? 2 : 1;
     int64_t pc = per_component;
     auto out = new_array<int64_t>({size_t(k), size_t(pc + 1)});
@@ -579,13 +612,6 @@ static nb::ndarray<nb::numpy, int64_t> flat_nonzero(const std::vector<char> &fla
     return out;
 }
 
-static void check_labels(const int32_t *L, int64_t n, int64_t k) {
-    bool bad = false;
-#pragma omp parallel for if(n > 65536) schedule(static) reduction(|| : bad)
-    for (int64_t i = 0; i < n; ++i)
-        if (L[i] < 0 || L[i] >= k) bad = true;
-    if (bad) throw std::invalid_argument("labels: region out of range");
-}
 
 static nb::ndarray<nb::numpy, int64_t> gather_nodes(In<int32_t> labels, In<bool> selected, int64_t nv) {
     need(labels, "labels", {-1});
@@ -994,14 +1020,20 @@ static auto region_counts(In<int32_t> vox_labels, In<double> dist, In<int8_t> pn
             int t = omp_get_thread_num();
             int64_t *to = nt > 1 ? part.data() + size_t(t) * 3 * k : o;
             int64_t *ti = nt > 1 ? to + k : pi, *tp = nt > 1 ? to + 2 * k : po;
-#pragma omp for schedule(static)
-            for (int64_t i = 0; i < m; ++i) {
+            int nth = omp_get_num_threads();
+            int64_t lo = m * t / nth, hi = m * (t + 1) / nth;
+            for (int64_t i = lo; i < hi;) {
+                // Runs of one region (whole blocks) count in registers.
                 int32_t r = L[i];
-                if (D[i] > 0.0) to[r] += 1;
-                if (P[i] < 0)
-                    ti[r] += 1;
-                else if (P[i] > 0)
-                    tp[r] += 1;
+                int64_t co = 0, ci = 0, cp = 0;
+                for (; i < hi && L[i] == r; ++i) {
+                    co += D[i] > 0.0;
+                    ci += P[i] < 0;
+                    cp += P[i] > 0;
+                }
+                to[r] += co;
+                ti[r] += ci;
+                tp[r] += cp;
             }
         }
         if (nt > 1)
