@@ -602,11 +602,11 @@ def uncap(field: SignField, ctx: SignContext, mesh_winding, cap_tris: np.ndarray
     if len(near):
         classes = _wn.cap_classes(ctx.block_origins, near, ctx.dist, tris, start, centre, radius, area, lo, 0.5)
         uncertain[near] |= (classes & 1) > 0
-        far = np.argwhere(classes & 2)
+        far = np.flatnonzero(classes >= 2)  # bit 1 (classes are 0 to 3), row-major
         if len(far):
             # Only these voxels change: set them, and flag those whose sign moved (no
             # copies of the near blocks' signs).
-            blk, off = near[far[:, 0]], far[:, 1]
+            blk, off = near[far >> 9], far & 511
             now = mesh_winding((ctx.block_origins[blk] + LEAF_OFFSETS[off]).astype(np.float64))[0]
             moved = now != inside[blk, off]
             inside[blk, off] = now

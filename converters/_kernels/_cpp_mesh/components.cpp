@@ -274,6 +274,12 @@ static nb::ndarray<nb::numpy, uint8_t> open_edges(In<int64_t> block_origins, In<
                         mask |= 1 << axis;
                         continue;
                     }
+                    // Exact signs that differ: the segment crosses the surface, so it is
+                    // blocked whatever the nearest triangles' tests below would find.
+                    if (trust_signs) {
+                        int8_t sa = S[512 * b + off], sb = S[512 * nbk + o2];
+                        if (sa != 0 && sb != 0 && sa != sb) continue;
+                    }
                     int32_t tb = NR[512 * nbk + o2];
                     double ax = double(ox + x), ay = double(oy + y), az = double(oz + z);
                     double bx = ax + (axis == 0 ? 1.0 : 0.0), by = ay + (axis == 1 ? 1.0 : 0.0),
