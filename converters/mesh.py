@@ -449,7 +449,7 @@ def _regions(surf: _Surface, band: _BandField, opts: _Options, stages: _Stages) 
     # cap may cross the faces).
     trust = diag.watertight and diag.oriented and diag.self_intersecting_faces == 0
     if surf.caps is not None and band.sep_diag.watertight and band.sep_diag.oriented:
-        trust = not _bvh.self_intersecting(band.sep_tris, band.sep_topo.ids, *tree).any()
+        trust = not _bvh.any_self_intersection(band.sep_tris, band.sep_topo.ids, *tree)
         stages.mark("self_intersections")
     opened = _cc.open_edges(origins, keys, dist, nearest, pn, trust, band.sep_tris, *tree, _gk.KEY_BIAS,
                             _gk.KEY_BITS)

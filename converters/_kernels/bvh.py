@@ -139,3 +139,8 @@ def self_intersecting(tris, ids, node_lo, node_hi, child, start, count, order):
         shared vertex. Coplanar overlaps are not detected.
     """
     return _native.self_intersecting(tris, ids, node_lo, node_hi, child, start, count, order)
+
+
+def any_self_intersection(tris, ids, node_lo, node_hi, child, start, count, order) -> bool:
+    """``self_intersecting(...).any()``, testing each pair once and stopping at the first."""
+    return _native.any_self_intersection(tris, ids, node_lo, node_hi, child, start, count, order)

@@ -560,19 +560,20 @@ def test_capped_regions_from_pseudonormals_give_the_signs_of_exact_segment_tests
 
     v, f = wavy_holes(3) if case == "wavy" else _holed_with_a_ball_in_the_hole()
     seen = []
-    real = mesh_module._bvh.self_intersecting
+    real = mesh_module._bvh.any_self_intersection
 
-    def spy(tris, *args):
-        out = real(tris, *args)
-        seen.append(int(out.sum()))
+    def spy(tris, ids, *tree):
+        out = real(tris, ids, *tree)
+        seen.append(out)
+        assert out == bool(mesh_module._bvh.self_intersecting(tris, ids, *tree).any())
         return out
 
-    monkeypatch.setattr(mesh_module._bvh, "self_intersecting", spy)
+    monkeypatch.setattr(mesh_module._bvh, "any_self_intersection", spy)
     fast = mesh_to_sdf(v, f, voxel_size=0.02, sign="winding").grid
     assert fast.metadata["sign_hole_caps"] >= 1
     # The capped mesh is looked at once; the ball crosses the cap, so no shortcut there.
-    assert len(seen) == 1 and (seen[0] > 0) == (case == "ball in the hole")
-    monkeypatch.setattr(mesh_module._bvh, "self_intersecting", lambda tris, *a: np.ones(len(tris), bool))
+    assert seen == [case == "ball in the hole"]
+    monkeypatch.setattr(mesh_module._bvh, "any_self_intersection", lambda *a: True)
     exact = mesh_to_sdf(v, f, voxel_size=0.02, sign="winding").grid
     assert fast.equals(exact)
     ijk, val = fast.active_ijk()

@@ -378,6 +378,23 @@ def test_self_intersections_found_only_where_faces_cross():
         hit |= segments_cross_oracle(b[:, k], b[:, (k + 1) % 3], a).T
     want = np.concatenate([hit.any(1), hit.any(0), np.zeros(n, bool)])
     np.testing.assert_array_equal(flags, want)
+    # any_self_intersection: each pair once, stopping at the first; True with the two
+    # overlapping spheres in the set, False for any one sphere, alone or with the far one.
+    ids = Topology(v, f).ids
+    assert kb.any_self_intersection(t9, ids, *tree)
+    for keep in (slice(0, n), slice(n, 2 * n), np.r_[0:n, 2 * n:3 * n]):
+        sub = np.ascontiguousarray(t9[keep])
+        s3 = sub.reshape(-1, 3, 3)
+        st = kb.build_bvh(np.ascontiguousarray(s3.min(1)), np.ascontiguousarray(s3.max(1)), 8)
+        assert not kb.any_self_intersection(sub, np.ascontiguousarray(ids[keep]), *st)
+    # One crossing pair among many clean faces is found whichever index is larger.
+    for order in (slice(None), slice(None, None, -1)):
+        pair = np.concatenate([t9[:2 * n][flags[:2 * n]][:1], t9[n:2 * n], t9[:n][::-1]])
+        pids = np.concatenate([ids[:2 * n][flags[:2 * n]][:1], ids[n:2 * n], ids[:n][::-1]])
+        pair, pids = np.ascontiguousarray(pair[order]), np.ascontiguousarray(pids[order])
+        p3 = pair.reshape(-1, 3, 3)
+        pt = kb.build_bvh(np.ascontiguousarray(p3.min(1)), np.ascontiguousarray(p3.max(1)), 8)
+        assert kb.any_self_intersection(pair, pids, *pt) == kb.self_intersecting(pair, pids, *pt).any()
 
 
 # -- regions ------------------------------------------------------------------------------

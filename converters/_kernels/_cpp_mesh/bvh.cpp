@@ -407,6 +407,52 @@ static inline bool one_side(const double *ta, const int64_t *ia, const double *t
 static inline double min3(double a, double b, double c) { return pmin(pmin(a, b), c); }
 static inline double max3(double a, double b, double c) { return pmax(pmax(a, b), c); }
 
+// Whether triangle a crosses another triangle it shares no edge with (b > a only, with
+// `later`): the pair test is symmetric, so any() over every a needs each pair once.
+static bool crosses_another(int64_t a, const double *TR, const int64_t *ID, const Tree &T, bool empty, bool later) {
+    const double *ta = TR + 9 * a;
+    const int64_t *ia = ID + 3 * a;
+    if (ia[0] == ia[1] || ia[1] == ia[2] || ia[0] == ia[2]) return false;
+    double lx = min3(ta[0], ta[3], ta[6]), ly = min3(ta[1], ta[4], ta[7]), lz = min3(ta[2], ta[5], ta[8]);
+    double hx = max3(ta[0], ta[3], ta[6]), hy = max3(ta[1], ta[4], ta[7]), hz = max3(ta[2], ta[5], ta[8]);
+    int64_t stack[STACK];
+    int top = empty ? 0 : 1;
+    stack[0] = 0;
+    while (top > 0) {
+        int64_t n = stack[--top];
+        const double *nl = T.lo + 3 * n, *nh = T.hi + 3 * n;
+        if (nl[0] > hx || nh[0] < lx || nl[1] > hy || nh[1] < ly || nl[2] > hz || nh[2] < lz) continue;
+        int64_t c = T.child[n];
+        if (c >= 0) {
+            stack[top] = c;
+            stack[top + 1] = c + 1;
+            top += 2;
+            continue;
+        }
+        for (int64_t q = T.start[n]; q < T.start[n] + T.count[n]; ++q) {
+            int64_t b = T.order[q];
+            if (b == a || (later && b < a)) continue;
+            const double *tb = TR + 9 * b;
+            if (min3(tb[0], tb[3], tb[6]) > hx || max3(tb[0], tb[3], tb[6]) < lx ||
+                min3(tb[1], tb[4], tb[7]) > hy || max3(tb[1], tb[4], tb[7]) < ly ||
+                min3(tb[2], tb[5], tb[8]) > hz || max3(tb[2], tb[5], tb[8]) < lz)
+                continue;
+            const int64_t *ib = ID + 3 * b;
+            if (ib[0] == ib[1] || ib[1] == ib[2] || ib[0] == ib[2]) continue;
+            int nshared = 0;
+            for (int x = 0; x < 3; ++x)
+                for (int y = 0; y < 3; ++y)
+                    if (ia[x] == ib[y]) ++nshared;
+            if (nshared >= 2) continue;
+            // Möller's early rejection: all corners of one triangle strictly on one
+            // side of the other's plane (a shared corner, at distance 0, aside).
+            if (one_side(ta, ia, tb, ib) || one_side(tb, ib, ta, ia)) continue;
+            if (edges_cross(ta, ia, tb, ib) || edges_cross(tb, ib, ta, ia)) return true;
+        }
+    }
+    return false;
+}
+
 static nb::ndarray<nb::numpy, bool> self_intersecting(In<double> tris, In<int64_t> ids, In<double> node_lo,
                                                       In<double> node_hi, In<int32_t> child, In<int64_t> start,
                                                       In<int64_t> count, In<int32_t> order) {
@@ -422,56 +468,31 @@ static nb::ndarray<nb::numpy, bool> self_intersecting(In<double> tris, In<int64_
     {
         nb::gil_scoped_release release;
 #pragma omp parallel for if(f > 64) schedule(dynamic, 16)
-        for (int64_t a = 0; a < f; ++a) {
-            const double *ta = TR + 9 * a;
-            const int64_t *ia = ID + 3 * a;
-            o[a] = false;
-            if (ia[0] == ia[1] || ia[1] == ia[2] || ia[0] == ia[2]) continue;
-            double lx = min3(ta[0], ta[3], ta[6]), ly = min3(ta[1], ta[4], ta[7]), lz = min3(ta[2], ta[5], ta[8]);
-            double hx = max3(ta[0], ta[3], ta[6]), hy = max3(ta[1], ta[4], ta[7]), hz = max3(ta[2], ta[5], ta[8]);
-            int64_t stack[STACK];
-            int top = empty ? 0 : 1;
-            stack[0] = 0;
-            bool found = false;
-            while (top > 0 && !found) {
-                int64_t n = stack[--top];
-                const double *nl = T.lo + 3 * n, *nh = T.hi + 3 * n;
-                if (nl[0] > hx || nh[0] < lx || nl[1] > hy || nh[1] < ly || nl[2] > hz || nh[2] < lz) continue;
-                int64_t c = T.child[n];
-                if (c >= 0) {
-                    stack[top] = c;
-                    stack[top + 1] = c + 1;
-                    top += 2;
-                    continue;
-                }
-                for (int64_t q = T.start[n]; q < T.start[n] + T.count[n]; ++q) {
-                    int64_t b = T.order[q];
-                    if (b == a) continue;
-                    const double *tb = TR + 9 * b;
-                    if (min3(tb[0], tb[3], tb[6]) > hx || max3(tb[0], tb[3], tb[6]) < lx ||
-                        min3(tb[1], tb[4], tb[7]) > hy || max3(tb[1], tb[4], tb[7]) < ly ||
-                        min3(tb[2], tb[5], tb[8]) > hz || max3(tb[2], tb[5], tb[8]) < lz)
-                        continue;
-                    const int64_t *ib = ID + 3 * b;
-                    if (ib[0] == ib[1] || ib[1] == ib[2] || ib[0] == ib[2]) continue;
-                    int nshared = 0;
-                    for (int x = 0; x < 3; ++x)
-                        for (int y = 0; y < 3; ++y)
-                            if (ia[x] == ib[y]) ++nshared;
-                    if (nshared >= 2) continue;
-                    // Möller's early rejection: all corners of one triangle strictly on one
-                    // side of the other's plane (a shared corner, at distance 0, aside).
-                    if (one_side(ta, ia, tb, ib) || one_side(tb, ib, ta, ia)) continue;
-                    if (edges_cross(ta, ia, tb, ib) || edges_cross(tb, ib, ta, ia)) {
-                        found = true;
-                        break;
-                    }
-                }
-            }
-            o[a] = found;
-        }
+        for (int64_t a = 0; a < f; ++a) o[a] = crosses_another(a, TR, ID, T, empty, false);
     }
     return out;
+}
+
+// self_intersecting(...).any(), each pair tested once, stopping at the first crossing.
+static bool any_self_intersection(In<double> tris, In<int64_t> ids, In<double> node_lo, In<double> node_hi,
+                                  In<int32_t> child, In<int64_t> start, In<int64_t> count, In<int32_t> order) {
+    need(tris, "tris", {-1, 9});
+    int64_t f = tris.shape(0);
+    need(ids, "ids", {f, 3});
+    Tree T = tree_of(node_lo, node_hi, child, start, count, order, f);
+    const double *TR = tris.data();
+    const int64_t *ID = ids.data();
+    bool empty = node_lo.shape(0) == 0;
+    int found = 0;
+    {
+        nb::gil_scoped_release release;
+#pragma omp parallel for if(f > 64) schedule(dynamic, 16)
+        for (int64_t a = 0; a < f; ++a) {
+            if (__atomic_load_n(&found, __ATOMIC_RELAXED)) continue;
+            if (crosses_another(a, TR, ID, T, empty, true)) __atomic_store_n(&found, 1, __ATOMIC_RELAXED);
+        }
+    }
+    return found != 0;
 }
 
 void register_bvh(nb::module_ &m) {
@@ -485,6 +506,8 @@ void register_bvh(nb::module_ &m) {
     m.def("ray_parity_votes", &ray_parity_votes, nb::arg("points"), nb::arg("directions"), nb::arg("tris"),
           nb::arg("node_lo"), nb::arg("node_hi"), nb::arg("child"), nb::arg("start"), nb::arg("count"),
           nb::arg("order"));
+    m.def("any_self_intersection", &any_self_intersection, nb::arg("tris"), nb::arg("ids"), nb::arg("node_lo"),
+          nb::arg("node_hi"), nb::arg("child"), nb::arg("start"), nb::arg("count"), nb::arg("order"));
     m.def("self_intersecting", &self_intersecting, nb::arg("tris"), nb::arg("ids"), nb::arg("node_lo"),
           nb::arg("node_hi"), nb::arg("child"), nb::arg("start"), nb::arg("count"), nb::arg("order"));
 }
