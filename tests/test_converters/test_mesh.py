@@ -551,14 +551,17 @@ def _holed_with_a_ball_in_the_hole():
     return merge((v, f[v[f].mean(1)[:, 2] < 0.6]), (sv, sf))
 
 
-@pytest.mark.parametrize("case", ["wavy", "ball in the hole"])
+@pytest.mark.parametrize("case", ["wavy", "wavy inside out", "ball in the hole"])
 def test_capped_regions_from_pseudonormals_give_the_signs_of_exact_segment_tests(case, monkeypatch):
     """Where the capped mesh is closed, oriented and free of self-intersections, its
     pseudonormal signs stand in for the segment tests between neighbours (open_edges'
-    shortcut); the signs are those of testing every segment, bit for bit."""
+    shortcut: only whether two signs are equal counts, so an inward winding changes
+    nothing); the signs are those of testing every segment, bit for bit."""
     import distmap.converters.mesh as mesh_module
 
-    v, f = wavy_holes(3) if case == "wavy" else _holed_with_a_ball_in_the_hole()
+    v, f = wavy_holes(3) if case.startswith("wavy") else _holed_with_a_ball_in_the_hole()
+    if case.endswith("inside out"):
+        f = f[:, ::-1]
     seen = []
     real = mesh_module._bvh.any_self_intersection
 
