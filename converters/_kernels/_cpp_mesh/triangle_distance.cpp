@@ -3,6 +3,9 @@
 #include <nanobind/stl/tuple.h>
 
 #include <cstring>
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
 
 #include "common.h"
 #include "geometry.h"
@@ -240,16 +243,20 @@ struct TriangleRow {
 };
 
 // Four voxels of a row at once where the CPU has AVX2 (x86-64 with GCC or Clang; elsewhere
-// the scalar loop below is the only one). Each lane evaluates every expression of
-// TriangleRow::dist2 and keeps the value of the first branch whose condition holds, the
-// branch the scalar code returns from: the same IEEE operations in the same order (no
-// contraction), so each lane's value is bit for bit the scalar one. The culls and the
-// update are the scalar ones too, lane by lane, and triangles still come in index order,
-// so the distances and nearest triangles are exactly those of the scalar loop.
+// the scalar loop below is the only one). Each lane takes the region of the first branch
+// of TriangleRow::dist2 whose condition holds (the branch the scalar code returns from)
+// and evaluates that branch's expression: the same IEEE operations on the same operands
+// in the same order (no contraction), so each lane's value is bit for bit the scalar one.
+// The branches share one division (an edge's parameter, or the face's s^2 / |n|^2, by
+// the lane's region) and one edge point, their operands chosen lane by lane, where
+// evaluating every branch took four divisions. The culls and the update are the scalar
+// ones too, lane by lane, and triangles still come in index order, so the distances and
+// nearest triangles are exactly those of the scalar loop.
 #if defined(__x86_64__) && defined(__GNUC__)
 #define DISTMAP_BAND_AVX2 1
 typedef double v4d __attribute__((vector_size(32)));
 typedef long long v4m __attribute__((vector_size(32)));
+typedef int v4i __attribute__((vector_size(16)));
 
 __attribute__((always_inline)) static inline v4d dist2_x4(const TriangleRow &r, v4d pz) {
     v4d apz = pz - r.az;
@@ -264,30 +271,37 @@ __attribute__((always_inline)) static inline v4d dist2_x4(const TriangleRow &r, 
     v4d d6 = r.d6xy + r.acz * cpz;
     v4d vb = d5 * d2 - d1 * d6;
     v4d va = d3 * d6 - d5 * d4;
+    v4d e43 = d4 - d3, e56 = d5 - d6;
+    // The scalar branches' conditions, and each lane's first one that holds.
+    v4m is_a = (d1 <= 0.0) & (d2 <= 0.0);
+    v4m is_b = ((d3 >= 0.0) & (d4 <= d3)) & ~is_a;
+    v4m taken = is_a | is_b;
+    v4m is_ab = ((vc <= 0.0) & (d1 >= 0.0) & (d3 <= 0.0)) & ~taken;
+    taken |= is_ab;
+    v4m is_c = ((d6 >= 0.0) & (d5 <= d6)) & ~taken;
+    taken |= is_c;
+    v4m is_ca = ((vb <= 0.0) & (d2 >= 0.0) & (d6 <= 0.0)) & ~taken;
+    taken |= is_ca;
+    v4m is_bc = ((va <= 0.0) & (e43 >= 0.0) & (e56 >= 0.0)) & ~taken;
+    taken |= is_bc;
+    v4m vertex = is_a | is_b | is_c;
     v4d s = r.sxy + apz * r.nz;
-    v4d out = s * s / r.nn;  // face
-    {                        // edge bc
-        v4d w = (d4 - d3) / ((d4 - d3) + (d5 - d6));
-        v4d qx = r.bx + w * r.bcx - r.px, qy = r.by + w * r.bcy - r.py, qz = r.bz + w * r.bcz - pz;
-        v4m c = (va <= 0.0) & ((d4 - d3) >= 0.0) & ((d5 - d6) >= 0.0);
-        out = c ? qx * qx + qy * qy + qz * qz : out;
-    }
-    {  // edge ca
-        v4d w = d2 / (d2 - d6);
-        v4d qx = r.ax + w * r.acx - r.px, qy = r.ay + w * r.acy - r.py, qz = r.az + w * r.acz - pz;
-        v4m c = (vb <= 0.0) & (d2 >= 0.0) & (d6 <= 0.0);
-        out = c ? qx * qx + qy * qy + qz * qz : out;
-    }
-    out = ((d6 >= 0.0) & (d5 <= d6)) ? r.ccxy + cpz * cpz : out;  // vertex c
-    {                                                              // edge ab
-        v4d v = d1 / (d1 - d3);
-        v4d qx = r.ax + v * r.abx - r.px, qy = r.ay + v * r.aby - r.py, qz = r.az + v * r.abz - pz;
-        v4m c = (vc <= 0.0) & (d1 >= 0.0) & (d3 <= 0.0);
-        out = c ? qx * qx + qy * qy + qz * qz : out;
-    }
-    out = ((d3 >= 0.0) & (d4 <= d3)) ? r.bbxy + bpz * bpz : out;  // vertex b
-    out = ((d1 <= 0.0) & (d2 <= 0.0)) ? r.aaxy + apz * apz : out;  // vertex a
-    return out;
+    // Face: s * s / nn; edge ab: d1 / (d1 - d3); ca: d2 / (d2 - d6); bc: e43 / (e43 + e56).
+    v4d num = taken ? (is_ab ? d1 : (is_ca ? d2 : e43)) : s * s;
+    v4d den = taken ? (is_ab ? d1 - d3 : (is_ca ? d2 - d6 : e43 + e56)) : r.nn;
+    v4d q = num / den;
+    // Edge point: a + v ab (ab), a + w ac (ca), b + w bc (bc), less p.
+    v4d ox = is_bc ? r.bx : r.ax, oy = is_bc ? r.by : r.ay, oz = is_bc ? r.bz : r.az;
+    v4d ex = is_ab ? r.abx : (is_ca ? r.acx : r.bcx);
+    v4d ey = is_ab ? r.aby : (is_ca ? r.acy : r.bcy);
+    v4d ez = is_ab ? r.abz : (is_ca ? r.acz : r.bcz);
+    v4d qx = ox + q * ex - r.px, qy = oy + q * ey - r.py, qz = oz + q * ez - pz;
+    v4d edge = qx * qx + qy * qy + qz * qz;
+    // Vertex: |p - a|^2 (a), |p - b|^2 (b), |p - c|^2 (c), the row's x, y part first.
+    v4d vxy = is_a ? r.aaxy : (is_b ? r.bbxy : r.ccxy);
+    v4d vz = is_a ? apz : (is_b ? bpz : cpz);
+    v4d vert = vxy + vz * vz;
+    return vertex ? vert : (taken ? edge : q);
 }
 #endif
 
@@ -364,14 +378,14 @@ __attribute__((always_inline)) static inline void band_block(const BandArgs &A, 
                             row_ready = true;
                         }
                         v4d d2 = dist2_x4(tri, fk);
-                        for (int l = 0; l < 4; ++l) {
-                            if (!pass[l]) continue;
-                            int64_t o = base + h0 + l;
-                            if (d2[l] < cur[l] || (d2[l] == cur[l] && t < bt[o])) {
-                                best[o] = d2[l];
-                                bt[o] = t;
-                            }
-                        }
+                        // The scalar update, lane by lane, without a branch per lane.
+                        v4i bt4;
+                        std::memcpy(&bt4, bt + base + h0, sizeof bt4);
+                        v4m win = pass & ((d2 < cur) | ((d2 == cur) & (__builtin_convertvector(bt4, v4m) > t)));
+                        v4d nb4 = win ? d2 : cur;
+                        v4i nt4 = __builtin_convertvector(win, v4i) ? t : bt4;
+                        std::memcpy(best + base + h0, &nb4, sizeof nb4);
+                        std::memcpy(bt + base + h0, &nt4, sizeof nt4);
                     }
                     continue;
                 }
@@ -419,6 +433,21 @@ __attribute__((target("avx2"))) static void band_blocks_avx2(const BandArgs &A, 
 }
 #endif
 
+// Ask the kernel for 2 MiB pages on the 2 MiB-aligned part of a new output buffer (Linux
+// transparent huge pages in "madvise" mode, the common default). The band's distances and
+// nearest triangles (12 bytes a voxel: 110 MB at 512 voxels across) are first touched
+// here, by the worker threads, one 4 KiB page fault (and a trip into the kernel) each
+// otherwise: the band stage's page faults on the face scan go from 28k to 8k. A hint
+// only: where huge pages are off or none are free the kernel uses small ones, and values
+// never change.
+static void huge_pages(void *p, size_t bytes) {
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+    const uintptr_t H = uintptr_t(2) << 20;
+    uintptr_t a = (uintptr_t(p) + H - 1) & ~(H - 1), e = (uintptr_t(p) + bytes) & ~(H - 1);
+    if (e > a) madvise((void *)a, e - a, MADV_HUGEPAGE);
+#endif
+}
+
 // Exact unsigned distance to the nearest triangle for the voxels of each 8^3 block: the
 // scan conversion of OpenVDB's meshToVolume (Museth, VDB, ACM TOG 32(3), 2013, section 6).
 // Blocks are the unit of parallel work, so each voxel's minimum is owned by one thread;
@@ -442,6 +471,8 @@ static auto band_distance(In<double> tris, In<double> tri_lo, In<double> tri_hi,
     const int32_t *PT = pair_tris.data();
     double *D = dist.data();
     int32_t *NR = nearest.data();
+    huge_pages(D, sizeof(double) * 512 * size_t(n));
+    huge_pages(NR, sizeof(int32_t) * 512 * size_t(n));
     double w2 = width * width;
     {
         nb::gil_scoped_release release;
