@@ -3,6 +3,9 @@
 #include <nanobind/stl/tuple.h>
 
 #include <cstring>
+#if defined(__x86_64__) && defined(__GNUC__)
+#include <immintrin.h>
+#endif
 #if defined(__linux__)
 #include <sys/mman.h>
 #endif
@@ -249,26 +252,43 @@ struct TriangleRow {
 // in the same order (no contraction), so each lane's value is bit for bit the scalar one.
 // The branches share one division (an edge's parameter, or the face's s^2 / |n|^2, by
 // the lane's region) and one edge point, their operands chosen lane by lane, where
-// evaluating every branch took four divisions. The culls and the update are the scalar
-// ones too, lane by lane, and triangles still come in index order, so the distances and
-// nearest triangles are exactly those of the scalar loop.
+// evaluating every branch took four divisions. The k terms come precomputed per pair and
+// half row (ZHalf). The culls and the update are the scalar ones too, lane by lane, and
+// triangles still come in index order (the culls' outcome depends on it: a bound can
+// round above a distance it bounds, so another order could visit other voxels), so the
+// distances and nearest triangles are exactly those of the scalar loop.
 #if defined(__x86_64__) && defined(__GNUC__)
 #define DISTMAP_BAND_AVX2 1
 typedef double v4d __attribute__((vector_size(32)));
 typedef long long v4m __attribute__((vector_size(32)));
 typedef int v4i __attribute__((vector_size(16)));
+typedef int v8i __attribute__((vector_size(32)));
 
-__attribute__((always_inline)) static inline v4d dist2_x4(const TriangleRow &r, v4d pz) {
-    v4d apz = pz - r.az;
-    v4d d1 = r.d1xy + r.abz * apz;
-    v4d d2 = r.d2xy + r.acz * apz;
-    v4d bpz = pz - r.bz;
-    v4d d3 = r.d3xy + r.abz * bpz;
-    v4d d4 = r.d4xy + r.acz * bpz;
+// The k terms of TriangleRow::dist2 (and the culls) for four voxels of a row.
+struct ZHalf {
+    v4d pz, apz, bpz, cpz, abz_apz, acz_apz, abz_bpz, acz_bpz, abz_cpz, acz_cpz, apz2, bpz2, cpz2, apz_nz;
+    v4d dzz, nzk;
+    v4m valid;
+
+    __attribute__((always_inline)) void set(const TriangleRow &r, v4d fk) {
+        pz = fk;
+        apz = fk - r.az, bpz = fk - r.bz, cpz = fk - r.cz;
+        abz_apz = r.abz * apz, acz_apz = r.acz * apz;
+        abz_bpz = r.abz * bpz, acz_bpz = r.acz * bpz;
+        abz_cpz = r.abz * cpz, acz_cpz = r.acz * cpz;
+        apz2 = apz * apz, bpz2 = bpz * bpz, cpz2 = cpz * cpz;
+        apz_nz = apz * r.nz;
+    }
+};
+
+__attribute__((always_inline)) static inline v4d dist2_x4(const TriangleRow &r, const ZHalf &Z) {
+    v4d d1 = r.d1xy + Z.abz_apz;
+    v4d d2 = r.d2xy + Z.acz_apz;
+    v4d d3 = r.d3xy + Z.abz_bpz;
+    v4d d4 = r.d4xy + Z.acz_bpz;
     v4d vc = d1 * d4 - d3 * d2;
-    v4d cpz = pz - r.cz;
-    v4d d5 = r.d5xy + r.abz * cpz;
-    v4d d6 = r.d6xy + r.acz * cpz;
+    v4d d5 = r.d5xy + Z.abz_cpz;
+    v4d d6 = r.d6xy + Z.acz_cpz;
     v4d vb = d5 * d2 - d1 * d6;
     v4d va = d3 * d6 - d5 * d4;
     v4d e43 = d4 - d3, e56 = d5 - d6;
@@ -285,7 +305,7 @@ __attribute__((always_inline)) static inline v4d dist2_x4(const TriangleRow &r, 
     v4m is_bc = ((va <= 0.0) & (e43 >= 0.0) & (e56 >= 0.0)) & ~taken;
     taken |= is_bc;
     v4m vertex = is_a | is_b | is_c;
-    v4d s = r.sxy + apz * r.nz;
+    v4d s = r.sxy + Z.apz_nz;
     // Face: s * s / nn; edge ab: d1 / (d1 - d3); ca: d2 / (d2 - d6); bc: e43 / (e43 + e56).
     v4d num = taken ? (is_ab ? d1 : (is_ca ? d2 : e43)) : s * s;
     v4d den = taken ? (is_ab ? d1 - d3 : (is_ca ? d2 - d6 : e43 + e56)) : r.nn;
@@ -295,12 +315,11 @@ __attribute__((always_inline)) static inline v4d dist2_x4(const TriangleRow &r, 
     v4d ex = is_ab ? r.abx : (is_ca ? r.acx : r.bcx);
     v4d ey = is_ab ? r.aby : (is_ca ? r.acy : r.bcy);
     v4d ez = is_ab ? r.abz : (is_ca ? r.acz : r.bcz);
-    v4d qx = ox + q * ex - r.px, qy = oy + q * ey - r.py, qz = oz + q * ez - pz;
+    v4d qx = ox + q * ex - r.px, qy = oy + q * ey - r.py, qz = oz + q * ez - Z.pz;
     v4d edge = qx * qx + qy * qy + qz * qz;
     // Vertex: |p - a|^2 (a), |p - b|^2 (b), |p - c|^2 (c), the row's x, y part first.
     v4d vxy = is_a ? r.aaxy : (is_b ? r.bbxy : r.ccxy);
-    v4d vz = is_a ? apz : (is_b ? bpz : cpz);
-    v4d vert = vxy + vz * vz;
+    v4d vert = vxy + (is_a ? Z.apz2 : (is_b ? Z.bpz2 : Z.cpz2));
     return vertex ? vert : (taken ? edge : q);
 }
 #endif
@@ -315,121 +334,188 @@ struct BandArgs {
     double width, w2;
 };
 
-// One block of band_distance; with X4, rows four voxels at a time (see dist2_x4).
-template <bool X4>
-__attribute__((always_inline)) static inline void band_block(const BandArgs &A, int64_t b) {
-    const double width = A.width, w2 = A.w2;
-    double *best = A.D + 512 * b;
-    int32_t *bt = A.NR + 512 * b;
+// One (block, triangle) pair of band_distance: the triangle's box and plane, and the
+// voxels of the block inside the box grown by the width.
+struct PairBox {
+    double lx, ly, lz, hx, hy, hz, nx, ny, nz, nd;
+    int64_t i0, i1, j0, j1, k0, k1;
+
+    PairBox(const BandArgs &A, int32_t t, int64_t ox, int64_t oy, int64_t oz) {
+        const double width = A.width;
+        lx = A.TL[3 * t], ly = A.TL[3 * t + 1], lz = A.TL[3 * t + 2];
+        hx = A.TH[3 * t], hy = A.TH[3 * t + 1], hz = A.TH[3 * t + 2];
+        nx = A.PL[4 * t], ny = A.PL[4 * t + 1], nz = A.PL[4 * t + 2], nd = A.PL[4 * t + 3];
+        i0 = std::max(ox, int64_t(std::ceil(lx - width)));
+        i1 = std::min(ox + 7, int64_t(std::floor(hx + width)));
+        j0 = std::max(oy, int64_t(std::ceil(ly - width)));
+        j1 = std::min(oy + 7, int64_t(std::floor(hy + width)));
+        k0 = std::max(oz, int64_t(std::ceil(lz - width)));
+        k1 = std::min(oz + 7, int64_t(std::floor(hz + width)));
+    }
+};
+
+// Box distance of a voxel coordinate to [lo, hi] on one axis.
+static inline double box_gap(double f, double lo, double hi) {
+    double d = 0.0;
+    if (f < lo)
+        d = lo - f;
+    else if (f > hi)
+        d = f - hi;
+    return d;
+}
+
+static inline void block_start(double *best, int32_t *bt, double w2) {
     for (int v = 0; v < 512; ++v) {
         best[v] = w2;
         bt[v] = -1;
     }
-    int64_t ox = A.BO[3 * b], oy = A.BO[3 * b + 1], oz = A.BO[3 * b + 2];
-    for (int64_t q = A.ST[b]; q < A.ST[b + 1]; ++q) {
-        int32_t t = A.PT[q];
-        double lx = A.TL[3 * t], ly = A.TL[3 * t + 1], lz = A.TL[3 * t + 2];
-        double hx = A.TH[3 * t], hy = A.TH[3 * t + 1], hz = A.TH[3 * t + 2];
-        double nx = A.PL[4 * t], ny = A.PL[4 * t + 1], nz = A.PL[4 * t + 2], nd = A.PL[4 * t + 3];
-        TriangleRow tri(A.T + 9 * t);
-        // Voxels of this block inside the triangle's box grown by the width.
-        int64_t i0 = std::max(ox, int64_t(std::ceil(lx - width)));
-        int64_t i1 = std::min(ox + 7, int64_t(std::floor(hx + width)));
-        int64_t j0 = std::max(oy, int64_t(std::ceil(ly - width)));
-        int64_t j1 = std::min(oy + 7, int64_t(std::floor(hy + width)));
-        int64_t k0 = std::max(oz, int64_t(std::ceil(lz - width)));
-        int64_t k1 = std::min(oz + 7, int64_t(std::floor(hz + width)));
-        for (int64_t i = i0; i <= i1; ++i) {
-            double fi = double(i);
-            double dx = 0.0;
-            if (fi < lx)
-                dx = lx - fi;
-            else if (fi > hx)
-                dx = fi - hx;
-            for (int64_t j = j0; j <= j1; ++j) {
-                double fj = double(j);
-                double dy = 0.0;
-                if (fj < ly)
-                    dy = ly - fj;
-                else if (fj > hy)
-                    dy = fj - hy;
-                double dxy = dx * dx + dy * dy;
-                if (dxy >= w2) continue;
-                int64_t base = ((i - ox) << 6) | ((j - oy) << 3);
-                double pxy = nx * fi + ny * fj - nd;
-                bool row_ready = false;  // the row's part of the exact test, at its first use
-#ifdef DISTMAP_BAND_AVX2
-                if constexpr (X4) if (!tri.degenerate) {
-                    const v4d lane = {0.0, 1.0, 2.0, 3.0};
-                    for (int64_t h0 = (k0 - oz) & 4; h0 <= k1 - oz; h0 += 4) {
-                        v4d kk = lane + double(h0);
-                        v4d fk = kk + double(oz);
-                        v4m valid = (kk >= double(k0 - oz)) & (kk <= double(k1 - oz));
-                        v4d cur;
-                        std::memcpy(&cur, best + base + h0, sizeof cur);
-                        v4d zero = {0.0, 0.0, 0.0, 0.0};
-                        v4d dz = fk < lz ? lz - fk : (fk > hz ? fk - hz : zero);
-                        v4d s = pxy + nz * fk;
-                        // The scalar culls below, lane by lane (negated as written, for NaN).
-                        v4m pass = valid & ~((dxy + dz * dz) >= cur) & ~((s * s) >= cur);
-                        if (!(pass[0] | pass[1] | pass[2] | pass[3])) continue;
-                        if (!row_ready) {
-                            tri.row(fi, fj);
-                            row_ready = true;
-                        }
-                        v4d d2 = dist2_x4(tri, fk);
-                        // The scalar update, lane by lane, without a branch per lane.
-                        v4i bt4;
-                        std::memcpy(&bt4, bt + base + h0, sizeof bt4);
-                        v4m win = pass & ((d2 < cur) | ((d2 == cur) & (__builtin_convertvector(bt4, v4m) > t)));
-                        v4d nb4 = win ? d2 : cur;
-                        v4i nt4 = __builtin_convertvector(win, v4i) ? t : bt4;
-                        std::memcpy(best + base + h0, &nb4, sizeof nb4);
-                        std::memcpy(bt + base + h0, &nt4, sizeof nt4);
-                    }
-                    continue;
+}
+
+static inline void block_finish(double *best, const int32_t *bt) {
+    for (int v = 0; v < 512; ++v) best[v] = bt[v] < 0 ? INF : std::sqrt(best[v]);
+}
+
+// The voxels of one pair, one at a time.
+__attribute__((always_inline)) static inline void pair_scalar(const PairBox &P, TriangleRow &tri, int32_t t,
+                                                              double w2, double *best, int32_t *bt, int64_t ox,
+                                                              int64_t oy, int64_t oz) {
+    for (int64_t i = P.i0; i <= P.i1; ++i) {
+        double fi = double(i);
+        double dx = box_gap(fi, P.lx, P.hx);
+        for (int64_t j = P.j0; j <= P.j1; ++j) {
+            double fj = double(j);
+            double dy = box_gap(fj, P.ly, P.hy);
+            double dxy = dx * dx + dy * dy;
+            if (dxy >= w2) continue;
+            int64_t base = ((i - ox) << 6) | ((j - oy) << 3);
+            double pxy = P.nx * fi + P.ny * fj - P.nd;
+            bool row_ready = false;  // the row's part of the exact test, at its first use
+            for (int64_t k = P.k0; k <= P.k1; ++k) {
+                double fk = double(k);
+                double dz = box_gap(fk, P.lz, P.hz);
+                int64_t o = base | (k - oz);
+                double cur = best[o];
+                // Box and plane distances are lower bounds: skip triangles that
+                // cannot win. Within a block triangles come in index order, so a
+                // bound that only ties cannot win the tie either.
+                if (dxy + dz * dz >= cur) continue;
+                double s = pxy + P.nz * fk;
+                if (s * s >= cur) continue;
+                if (!row_ready) {
+                    tri.row(fi, fj);
+                    row_ready = true;
                 }
-#endif
-                for (int64_t k = k0; k <= k1; ++k) {
-                    double fk = double(k);
-                    double dz = 0.0;
-                    if (fk < lz)
-                        dz = lz - fk;
-                    else if (fk > hz)
-                        dz = fk - hz;
-                    int64_t o = base | (k - oz);
-                    double cur = best[o];
-                    // Box and plane distances are lower bounds: skip triangles that
-                    // cannot win. Within a block triangles come in index order, so a
-                    // bound that only ties cannot win the tie either.
-                    if (dxy + dz * dz >= cur) continue;
-                    double s = pxy + nz * fk;
-                    if (s * s >= cur) continue;
-                    if (!row_ready) {
-                        tri.row(fi, fj);
-                        row_ready = true;
-                    }
-                    double d2 = tri.dist2(fk);
-                    if (d2 < cur || (d2 == cur && t < bt[o])) {
-                        best[o] = d2;
-                        bt[o] = t;
-                    }
+                double d2 = tri.dist2(fk);
+                if (d2 < cur || (d2 == cur && t < bt[o])) {
+                    best[o] = d2;
+                    bt[o] = t;
                 }
             }
         }
     }
-    for (int v = 0; v < 512; ++v) best[v] = bt[v] < 0 ? INF : std::sqrt(best[v]);
+}
+
+// One block of band_distance, a voxel at a time.
+static inline void band_block(const BandArgs &A, int64_t b) {
+    double *best = A.D + 512 * b;
+    int32_t *bt = A.NR + 512 * b;
+    block_start(best, bt, A.w2);
+    int64_t ox = A.BO[3 * b], oy = A.BO[3 * b + 1], oz = A.BO[3 * b + 2];
+    for (int64_t q = A.ST[b]; q < A.ST[b + 1]; ++q) {
+        int32_t t = A.PT[q];
+        PairBox P(A, t, ox, oy, oz);
+        TriangleRow tri(A.T + 9 * t);
+        pair_scalar(P, tri, t, A.w2, best, bt, ox, oy, oz);
+    }
+    block_finish(best, bt);
 }
 
 static void band_blocks_scalar(const BandArgs &A, int64_t n) {
 #pragma omp parallel for if(n > 1) schedule(dynamic, 1)
-    for (int64_t b = 0; b < n; ++b) band_block<false>(A, b);
+    for (int64_t b = 0; b < n; ++b) band_block(A, b);
 }
 
 #ifdef DISTMAP_BAND_AVX2
+// One block of band_distance, rows four voxels at a time (see dist2_x4); zero-area
+// triangles a voxel at a time. Everything of a lane that depends on k alone (the box
+// and plane culls' k terms, the z parts of the exact test) is the same in every row of
+// a pair, so it is computed once per pair and half row: the same expressions, so the
+// same values.
+__attribute__((target("avx2"))) static void band_block_x4(const BandArgs &A, int64_t b) {
+    const double w2 = A.w2;
+    double *best = A.D + 512 * b;
+    int32_t *bt = A.NR + 512 * b;
+    block_start(best, bt, w2);
+    int64_t ox = A.BO[3 * b], oy = A.BO[3 * b + 1], oz = A.BO[3 * b + 2];
+    const v4d lane = {0.0, 1.0, 2.0, 3.0};
+    const v4d zero = {0.0, 0.0, 0.0, 0.0};
+    ZHalf half[2];
+    for (int64_t q = A.ST[b]; q < A.ST[b + 1]; ++q) {
+        int32_t t = A.PT[q];
+        PairBox P(A, t, ox, oy, oz);
+        TriangleRow tri(A.T + 9 * t);
+        if (tri.degenerate) {
+            pair_scalar(P, tri, t, w2, best, bt, ox, oy, oz);
+            continue;
+        }
+        int h_lo = int((P.k0 - oz) >> 2), h_hi = int((P.k1 - oz) >> 2);
+        for (int h = h_lo; h <= h_hi; ++h) {
+            ZHalf &Z = half[h];
+            v4d kk = lane + double(4 * h);
+            v4d fk = kk + double(oz);
+            Z.valid = (kk >= double(P.k0 - oz)) & (kk <= double(P.k1 - oz));
+            v4d dz = fk < P.lz ? P.lz - fk : (fk > P.hz ? fk - P.hz : zero);
+            Z.dzz = dz * dz;
+            Z.nzk = P.nz * fk;
+            Z.set(tri, fk);
+        }
+        for (int64_t i = P.i0; i <= P.i1; ++i) {
+            double fi = double(i);
+            double dx = box_gap(fi, P.lx, P.hx);
+            for (int64_t j = P.j0; j <= P.j1; ++j) {
+                double fj = double(j);
+                double dy = box_gap(fj, P.ly, P.hy);
+                double dxy = dx * dx + dy * dy;
+                if (dxy >= w2) continue;
+                int64_t base = ((i - ox) << 6) | ((j - oy) << 3);
+                double pxy = P.nx * fi + P.ny * fj - P.nd;
+                bool row_ready = false;
+                for (int h = h_lo; h <= h_hi; ++h) {
+                    const ZHalf &Z = half[h];
+                    double *bh = best + base + 4 * h;
+                    int32_t *th = bt + base + 4 * h;
+                    v4d cur;
+                    std::memcpy(&cur, bh, sizeof cur);
+                    v4d s = pxy + Z.nzk;
+                    // The scalar culls, lane by lane (negated as written, for NaN).
+                    v4m pass = Z.valid & ~((dxy + Z.dzz) >= cur) & ~((s * s) >= cur);
+                    if (!_mm256_movemask_pd((__m256d)pass)) continue;
+                    if (!row_ready) {
+                        tri.row(fi, fj);
+                        row_ready = true;
+                    }
+                    v4d d2 = dist2_x4(tri, Z);
+                    // The scalar update, lane by lane, without a branch per lane.
+                    v4m win = pass & (d2 < cur);
+                    v4m tie = pass & (d2 == cur);
+                    v4i bt4;
+                    std::memcpy(&bt4, th, sizeof bt4);
+                    if (_mm256_movemask_pd((__m256d)tie)) win |= tie & (__builtin_convertvector(bt4, v4m) > t);
+                    v4d nb4 = win ? d2 : cur;
+                    v4i w4 = __builtin_shufflevector((v8i)win, (v8i)win, 0, 2, 4, 6);
+                    v4i nt4 = w4 ? t : bt4;
+                    std::memcpy(bh, &nb4, sizeof nb4);
+                    std::memcpy(th, &nt4, sizeof nt4);
+                }
+            }
+        }
+    }
+    block_finish(best, bt);
+}
+
 __attribute__((target("avx2"))) static void band_blocks_avx2(const BandArgs &A, int64_t n) {
 #pragma omp parallel for if(n > 1) schedule(dynamic, 1)
-    for (int64_t b = 0; b < n; ++b) band_block<true>(A, b);
+    for (int64_t b = 0; b < n; ++b) band_block_x4(A, b);
 }
 #endif
 
