@@ -59,18 +59,14 @@ def _band(tris: np.ndarray, width: float, h: float, limit: int, box=None):
     it: each triangle's block range is clipped first, so the pairs (and memory) are
     those of the box, and a block's minimum runs over the same triangles as unclipped.
     """
-    t3 = tris.reshape(-1, 3, 3)
-    lo = np.ascontiguousarray(t3.min(1))
-    hi = np.ascontiguousarray(t3.max(1))
-    blo = np.ceil(lo - width).astype(np.int64) >> 3
-    bhi = np.floor(hi + width).astype(np.int64) >> 3
+    lo, hi, blo, bhi = _td.triangle_boxes(tris, width)
     if box is not None:
         blo = np.maximum(blo, box[0] >> 3)
         bhi = np.minimum(bhi, box[1] >> 3)
         miss = (bhi < blo).any(axis=1)
         bhi[miss] = blo[miss] - 1  # no block on any axis: no pairs
-    dims = (bhi - blo + 1).astype(np.float64)
-    boxes = float(np.prod(np.maximum(dims, 0.0), axis=1).sum())
+    dims = np.maximum((bhi - blo + 1).astype(np.float64), 0.0)
+    boxes = float((dims[:, 0] * dims[:, 1] * dims[:, 2]).sum())
     if boxes > _MAX_BLOCK_TESTS:
         raise ResourceLimitError(
             f"the triangles' band boxes span {boxes:.3g} (block, triangle) candidates at voxel size {h:g}, "

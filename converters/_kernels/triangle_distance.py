@@ -68,6 +68,27 @@ def triangle_planes(tris):
 BLOCK_REACH = 3.5 * np.sqrt(3.0)
 
 
+def triangle_boxes(tris, width):
+    """Each triangle's bounding box and the blocks its band box touches.
+
+    Parameters
+    ----------
+    tris : (F, 9) float64
+        Triangles in index space.
+    width : float
+        Band width, voxels.
+
+    Returns
+    -------
+    lo, hi : (F, 3) float64
+        Corner-wise minimum and maximum.
+    block_lo, block_hi : (F, 3) int64
+        Inclusive 8^3 block range of the box grown by ``width``:
+        ``ceil(lo - width) >> 3`` and ``floor(hi + width) >> 3``.
+    """
+    return _native.triangle_boxes(tris, float(width))
+
+
 def count_block_pairs(block_lo, block_hi, tris, width):
     """Number of 8^3 blocks of each triangle's band box its band can reach: (F,) int64.
 

@@ -1130,6 +1130,24 @@ def test_band_distance_vector_rows_are_the_scalar_loop_bit_for_bit(width):
     np.testing.assert_array_equal(n_vec, n_sca)
 
 
+@pytest.mark.parametrize("width", [1.0, 3.0, 2.5], ids=["w1", "w3", "w2.5"])
+def test_triangle_boxes_is_the_numpy_boxes(width):
+    """Boxes and block ranges are numpy's min/max, ceil/floor and arithmetic shift exactly:
+    negative and positive coordinates, corners on integers and half-integers, block
+    boundaries (multiples of 8) just inside and outside the grown box."""
+    rng = np.random.default_rng(5)
+    t3 = rng.uniform(-40, 40, (500, 3, 3))
+    t3[:100] = np.round(t3[:100] * 2.0) / 2.0
+    t3[100:150] = np.round(t3[100:150] / 8.0) * 8.0 + rng.choice([-width, width, -1e-12, 1e-12], (50, 3, 3))
+    t9 = np.ascontiguousarray(t3.reshape(-1, 9))
+    lo, hi, blo, bhi = kt.triangle_boxes(t9, width)
+    want_lo, want_hi = t3.min(1), t3.max(1)
+    assert lo.tobytes() == want_lo.tobytes() and hi.tobytes() == want_hi.tobytes()
+    np.testing.assert_array_equal(blo, np.ceil(want_lo - width).astype(np.int64) >> 3)
+    np.testing.assert_array_equal(bhi, np.floor(want_hi + width).astype(np.int64) >> 3)
+    assert (blo < 0).any() and (bhi > 0).any()
+
+
 def test_band_leaves_is_signed_band_values_and_kept_leaves():
     """The fused leaf kernel returns bit for bit what the three passes it replaces return."""
     from distmap.converters._kernels import band as kband

@@ -81,6 +81,36 @@ static auto triangle_planes(In<double> tris) {
     return out;
 }
 
+// Each triangle's bounding box and the inclusive range of 8^3 blocks its band box (grown
+// by width) touches: numpy's t.min(1), t.max(1), (ceil(lo - width) as int64) >> 3 and
+// (floor(hi + width) as int64) >> 3 in one pass (min and max are exact, the rest the same
+// IEEE operations; >> on a negative int64 is the arithmetic shift numpy does).
+static auto triangle_boxes(In<double> tris, double width) {
+    need(tris, "tris", {-1, 9});
+    int64_t f = tris.shape(0);
+    auto lo = new_array<double>({size_t(f), 3});
+    auto hi = new_array<double>({size_t(f), 3});
+    auto blo = new_array<int64_t>({size_t(f), 3});
+    auto bhi = new_array<int64_t>({size_t(f), 3});
+    const double *T = tris.data();
+    double *L = lo.data(), *H = hi.data();
+    int64_t *BL = blo.data(), *BH = bhi.data();
+    {
+        nb::gil_scoped_release release;
+#pragma omp parallel for if(f > 16384) schedule(static)
+        for (int64_t t = 0; t < f; ++t)
+            for (int a = 0; a < 3; ++a) {
+                double x = T[9 * t + a], y = T[9 * t + 3 + a], z = T[9 * t + 6 + a];
+                double l = std::min(std::min(x, y), z), h = std::max(std::max(x, y), z);
+                L[3 * t + a] = l;
+                H[3 * t + a] = h;
+                BL[3 * t + a] = int64_t(std::ceil(l - width)) >> 3;
+                BH[3 * t + a] = int64_t(std::floor(h + width)) >> 3;
+            }
+    }
+    return std::make_tuple(lo, hi, blo, bhi);
+}
+
 // Can a voxel of block (bx, by, bz) lie within the band width of triangle tr? Its
 // centre is then within width + BLOCK_REACH of the triangle (reach2 is that squared).
 static inline bool block_near(const double *tr, int64_t bx, int64_t by, int64_t bz, double reach2) {
@@ -252,11 +282,9 @@ struct TriangleRow {
 // in the same order (no contraction), so each lane's value is bit for bit the scalar one.
 // The branches share one division (an edge's parameter, or the face's s^2 / |n|^2, by
 // the lane's region) and one edge point, their operands chosen lane by lane, where
-// evaluating every branch took four divisions. The k terms come precomputed per pair and
-// half row (ZHalf). The culls and the update are the scalar ones too, lane by lane, and
-// triangles still come in index order (the culls' outcome depends on it: a bound can
-// round above a distance it bounds, so another order could visit other voxels), so the
-// distances and nearest triangles are exactly those of the scalar loop.
+// evaluating every branch took four divisions. The culls and the update are the scalar
+// ones too, lane by lane, and triangles still come in index order, so the distances and
+// nearest triangles are exactly those of the scalar loop.
 #if defined(__x86_64__) && defined(__GNUC__)
 #define DISTMAP_BAND_AVX2 1
 typedef double v4d __attribute__((vector_size(32)));
@@ -610,6 +638,7 @@ static nb::ndarray<nb::numpy, int64_t> morton_codes(In<double> points, In<double
 void register_triangle_distance(nb::module_ &m) {
     m.def("closest_points", &closest_points, nb::arg("points"), nb::arg("tris"));
     m.def("triangle_planes", &triangle_planes, nb::arg("tris"));
+    m.def("triangle_boxes", &triangle_boxes, nb::arg("tris"), nb::arg("width"));
     m.def("count_block_pairs", &count_block_pairs, nb::arg("block_lo"), nb::arg("block_hi"), nb::arg("tris"),
           nb::arg("width"));
     m.def("block_pairs", &block_pairs, nb::arg("block_lo"), nb::arg("block_hi"), nb::arg("offsets"),
