@@ -282,9 +282,11 @@ struct TriangleRow {
 // in the same order (no contraction), so each lane's value is bit for bit the scalar one.
 // The branches share one division (an edge's parameter, or the face's s^2 / |n|^2, by
 // the lane's region) and one edge point, their operands chosen lane by lane, where
-// evaluating every branch took four divisions. The culls and the update are the scalar
-// ones too, lane by lane, and triangles still come in index order, so the distances and
-// nearest triangles are exactly those of the scalar loop.
+// evaluating every branch took four divisions. The k terms come precomputed per pair and
+// half row (ZHalf). The culls and the update are the scalar ones too, lane by lane, and
+// triangles still come in index order (the culls' outcome depends on it: a bound can
+// round above a distance it bounds, so another order could visit other voxels), so the
+// distances and nearest triangles are exactly those of the scalar loop.
 #if defined(__x86_64__) && defined(__GNUC__)
 #define DISTMAP_BAND_AVX2 1
 typedef double v4d __attribute__((vector_size(32)));
