@@ -3,6 +3,12 @@
 #include <nanobind/stl/tuple.h>
 
 #include <cstring>
+#if defined(__x86_64__) && defined(__GNUC__)
+#include <immintrin.h>
+#endif
+#if defined(__linux__)
+#include <sys/mman.h>
+#endif
 
 #include "common.h"
 #include "geometry.h"
@@ -73,6 +79,36 @@ static auto triangle_planes(In<double> tris) {
         }
     }
     return out;
+}
+
+// Each triangle's bounding box and the inclusive range of 8^3 blocks its band box (grown
+// by width) touches: numpy's t.min(1), t.max(1), (ceil(lo - width) as int64) >> 3 and
+// (floor(hi + width) as int64) >> 3 in one pass (min and max are exact, the rest the same
+// IEEE operations; >> on a negative int64 is the arithmetic shift numpy does).
+static auto triangle_boxes(In<double> tris, double width) {
+    need(tris, "tris", {-1, 9});
+    int64_t f = tris.shape(0);
+    auto lo = new_array<double>({size_t(f), 3});
+    auto hi = new_array<double>({size_t(f), 3});
+    auto blo = new_array<int64_t>({size_t(f), 3});
+    auto bhi = new_array<int64_t>({size_t(f), 3});
+    const double *T = tris.data();
+    double *L = lo.data(), *H = hi.data();
+    int64_t *BL = blo.data(), *BH = bhi.data();
+    {
+        nb::gil_scoped_release release;
+#pragma omp parallel for if(f > 16384) schedule(static)
+        for (int64_t t = 0; t < f; ++t)
+            for (int a = 0; a < 3; ++a) {
+                double x = T[9 * t + a], y = T[9 * t + 3 + a], z = T[9 * t + 6 + a];
+                double l = std::min(std::min(x, y), z), h = std::max(std::max(x, y), z);
+                L[3 * t + a] = l;
+                H[3 * t + a] = h;
+                BL[3 * t + a] = int64_t(std::ceil(l - width)) >> 3;
+                BH[3 * t + a] = int64_t(std::floor(h + width)) >> 3;
+            }
+    }
+    return std::make_tuple(lo, hi, blo, bhi);
 }
 
 // Can a voxel of block (bx, by, bz) lie within the band width of triangle tr? Its
@@ -240,54 +276,81 @@ struct TriangleRow {
 };
 
 // Four voxels of a row at once where the CPU has AVX2 (x86-64 with GCC or Clang; elsewhere
-// the scalar loop below is the only one). Each lane evaluates every expression of
-// TriangleRow::dist2 and keeps the value of the first branch whose condition holds, the
-// branch the scalar code returns from: the same IEEE operations in the same order (no
-// contraction), so each lane's value is bit for bit the scalar one. The culls and the
-// update are the scalar ones too, lane by lane, and triangles still come in index order,
-// so the distances and nearest triangles are exactly those of the scalar loop.
+// the scalar loop below is the only one). Each lane takes the region of the first branch
+// of TriangleRow::dist2 whose condition holds (the branch the scalar code returns from)
+// and evaluates that branch's expression: the same IEEE operations on the same operands
+// in the same order (no contraction), so each lane's value is bit for bit the scalar one.
+// The branches share one division (an edge's parameter, or the face's s^2 / |n|^2, by
+// the lane's region) and one edge point, their operands chosen lane by lane, where
+// evaluating every branch took four divisions. The k terms come precomputed per pair and
+// half row (ZHalf). The culls and the update are the scalar ones too, lane by lane, and
+// triangles still come in index order (the culls' outcome depends on it: a bound can
+// round above a distance it bounds, so another order could visit other voxels), so the
+// distances and nearest triangles are exactly those of the scalar loop.
 #if defined(__x86_64__) && defined(__GNUC__)
 #define DISTMAP_BAND_AVX2 1
 typedef double v4d __attribute__((vector_size(32)));
 typedef long long v4m __attribute__((vector_size(32)));
+typedef int v4i __attribute__((vector_size(16)));
+typedef int v8i __attribute__((vector_size(32)));
 
-__attribute__((always_inline)) static inline v4d dist2_x4(const TriangleRow &r, v4d pz) {
-    v4d apz = pz - r.az;
-    v4d d1 = r.d1xy + r.abz * apz;
-    v4d d2 = r.d2xy + r.acz * apz;
-    v4d bpz = pz - r.bz;
-    v4d d3 = r.d3xy + r.abz * bpz;
-    v4d d4 = r.d4xy + r.acz * bpz;
+// The k terms of TriangleRow::dist2 (and the culls) for four voxels of a row.
+struct ZHalf {
+    v4d pz, apz, bpz, cpz, abz_apz, acz_apz, abz_bpz, acz_bpz, abz_cpz, acz_cpz, apz2, bpz2, cpz2, apz_nz;
+    v4d dzz, nzk;
+    v4m valid;
+
+    __attribute__((always_inline)) void set(const TriangleRow &r, v4d fk) {
+        pz = fk;
+        apz = fk - r.az, bpz = fk - r.bz, cpz = fk - r.cz;
+        abz_apz = r.abz * apz, acz_apz = r.acz * apz;
+        abz_bpz = r.abz * bpz, acz_bpz = r.acz * bpz;
+        abz_cpz = r.abz * cpz, acz_cpz = r.acz * cpz;
+        apz2 = apz * apz, bpz2 = bpz * bpz, cpz2 = cpz * cpz;
+        apz_nz = apz * r.nz;
+    }
+};
+
+__attribute__((always_inline)) static inline v4d dist2_x4(const TriangleRow &r, const ZHalf &Z) {
+    v4d d1 = r.d1xy + Z.abz_apz;
+    v4d d2 = r.d2xy + Z.acz_apz;
+    v4d d3 = r.d3xy + Z.abz_bpz;
+    v4d d4 = r.d4xy + Z.acz_bpz;
     v4d vc = d1 * d4 - d3 * d2;
-    v4d cpz = pz - r.cz;
-    v4d d5 = r.d5xy + r.abz * cpz;
-    v4d d6 = r.d6xy + r.acz * cpz;
+    v4d d5 = r.d5xy + Z.abz_cpz;
+    v4d d6 = r.d6xy + Z.acz_cpz;
     v4d vb = d5 * d2 - d1 * d6;
     v4d va = d3 * d6 - d5 * d4;
-    v4d s = r.sxy + apz * r.nz;
-    v4d out = s * s / r.nn;  // face
-    {                        // edge bc
-        v4d w = (d4 - d3) / ((d4 - d3) + (d5 - d6));
-        v4d qx = r.bx + w * r.bcx - r.px, qy = r.by + w * r.bcy - r.py, qz = r.bz + w * r.bcz - pz;
-        v4m c = (va <= 0.0) & ((d4 - d3) >= 0.0) & ((d5 - d6) >= 0.0);
-        out = c ? qx * qx + qy * qy + qz * qz : out;
-    }
-    {  // edge ca
-        v4d w = d2 / (d2 - d6);
-        v4d qx = r.ax + w * r.acx - r.px, qy = r.ay + w * r.acy - r.py, qz = r.az + w * r.acz - pz;
-        v4m c = (vb <= 0.0) & (d2 >= 0.0) & (d6 <= 0.0);
-        out = c ? qx * qx + qy * qy + qz * qz : out;
-    }
-    out = ((d6 >= 0.0) & (d5 <= d6)) ? r.ccxy + cpz * cpz : out;  // vertex c
-    {                                                              // edge ab
-        v4d v = d1 / (d1 - d3);
-        v4d qx = r.ax + v * r.abx - r.px, qy = r.ay + v * r.aby - r.py, qz = r.az + v * r.abz - pz;
-        v4m c = (vc <= 0.0) & (d1 >= 0.0) & (d3 <= 0.0);
-        out = c ? qx * qx + qy * qy + qz * qz : out;
-    }
-    out = ((d3 >= 0.0) & (d4 <= d3)) ? r.bbxy + bpz * bpz : out;  // vertex b
-    out = ((d1 <= 0.0) & (d2 <= 0.0)) ? r.aaxy + apz * apz : out;  // vertex a
-    return out;
+    v4d e43 = d4 - d3, e56 = d5 - d6;
+    // The scalar branches' conditions, and each lane's first one that holds.
+    v4m is_a = (d1 <= 0.0) & (d2 <= 0.0);
+    v4m is_b = ((d3 >= 0.0) & (d4 <= d3)) & ~is_a;
+    v4m taken = is_a | is_b;
+    v4m is_ab = ((vc <= 0.0) & (d1 >= 0.0) & (d3 <= 0.0)) & ~taken;
+    taken |= is_ab;
+    v4m is_c = ((d6 >= 0.0) & (d5 <= d6)) & ~taken;
+    taken |= is_c;
+    v4m is_ca = ((vb <= 0.0) & (d2 >= 0.0) & (d6 <= 0.0)) & ~taken;
+    taken |= is_ca;
+    v4m is_bc = ((va <= 0.0) & (e43 >= 0.0) & (e56 >= 0.0)) & ~taken;
+    taken |= is_bc;
+    v4m vertex = is_a | is_b | is_c;
+    v4d s = r.sxy + Z.apz_nz;
+    // Face: s * s / nn; edge ab: d1 / (d1 - d3); ca: d2 / (d2 - d6); bc: e43 / (e43 + e56).
+    v4d num = taken ? (is_ab ? d1 : (is_ca ? d2 : e43)) : s * s;
+    v4d den = taken ? (is_ab ? d1 - d3 : (is_ca ? d2 - d6 : e43 + e56)) : r.nn;
+    v4d q = num / den;
+    // Edge point: a + v ab (ab), a + w ac (ca), b + w bc (bc), less p.
+    v4d ox = is_bc ? r.bx : r.ax, oy = is_bc ? r.by : r.ay, oz = is_bc ? r.bz : r.az;
+    v4d ex = is_ab ? r.abx : (is_ca ? r.acx : r.bcx);
+    v4d ey = is_ab ? r.aby : (is_ca ? r.acy : r.bcy);
+    v4d ez = is_ab ? r.abz : (is_ca ? r.acz : r.bcz);
+    v4d qx = ox + q * ex - r.px, qy = oy + q * ey - r.py, qz = oz + q * ez - Z.pz;
+    v4d edge = qx * qx + qy * qy + qz * qz;
+    // Vertex: |p - a|^2 (a), |p - b|^2 (b), |p - c|^2 (c), the row's x, y part first.
+    v4d vxy = is_a ? r.aaxy : (is_b ? r.bbxy : r.ccxy);
+    v4d vert = vxy + (is_a ? Z.apz2 : (is_b ? Z.bpz2 : Z.cpz2));
+    return vertex ? vert : (taken ? edge : q);
 }
 #endif
 
@@ -301,123 +364,205 @@ struct BandArgs {
     double width, w2;
 };
 
-// One block of band_distance; with X4, rows four voxels at a time (see dist2_x4).
-template <bool X4>
-__attribute__((always_inline)) static inline void band_block(const BandArgs &A, int64_t b) {
-    const double width = A.width, w2 = A.w2;
-    double *best = A.D + 512 * b;
-    int32_t *bt = A.NR + 512 * b;
+// One (block, triangle) pair of band_distance: the triangle's box and plane, and the
+// voxels of the block inside the box grown by the width.
+struct PairBox {
+    double lx, ly, lz, hx, hy, hz, nx, ny, nz, nd;
+    int64_t i0, i1, j0, j1, k0, k1;
+
+    PairBox(const BandArgs &A, int32_t t, int64_t ox, int64_t oy, int64_t oz) {
+        const double width = A.width;
+        lx = A.TL[3 * t], ly = A.TL[3 * t + 1], lz = A.TL[3 * t + 2];
+        hx = A.TH[3 * t], hy = A.TH[3 * t + 1], hz = A.TH[3 * t + 2];
+        nx = A.PL[4 * t], ny = A.PL[4 * t + 1], nz = A.PL[4 * t + 2], nd = A.PL[4 * t + 3];
+        i0 = std::max(ox, int64_t(std::ceil(lx - width)));
+        i1 = std::min(ox + 7, int64_t(std::floor(hx + width)));
+        j0 = std::max(oy, int64_t(std::ceil(ly - width)));
+        j1 = std::min(oy + 7, int64_t(std::floor(hy + width)));
+        k0 = std::max(oz, int64_t(std::ceil(lz - width)));
+        k1 = std::min(oz + 7, int64_t(std::floor(hz + width)));
+    }
+};
+
+// Box distance of a voxel coordinate to [lo, hi] on one axis.
+static inline double box_gap(double f, double lo, double hi) {
+    double d = 0.0;
+    if (f < lo)
+        d = lo - f;
+    else if (f > hi)
+        d = f - hi;
+    return d;
+}
+
+static inline void block_start(double *best, int32_t *bt, double w2) {
     for (int v = 0; v < 512; ++v) {
         best[v] = w2;
         bt[v] = -1;
     }
-    int64_t ox = A.BO[3 * b], oy = A.BO[3 * b + 1], oz = A.BO[3 * b + 2];
-    for (int64_t q = A.ST[b]; q < A.ST[b + 1]; ++q) {
-        int32_t t = A.PT[q];
-        double lx = A.TL[3 * t], ly = A.TL[3 * t + 1], lz = A.TL[3 * t + 2];
-        double hx = A.TH[3 * t], hy = A.TH[3 * t + 1], hz = A.TH[3 * t + 2];
-        double nx = A.PL[4 * t], ny = A.PL[4 * t + 1], nz = A.PL[4 * t + 2], nd = A.PL[4 * t + 3];
-        TriangleRow tri(A.T + 9 * t);
-        // Voxels of this block inside the triangle's box grown by the width.
-        int64_t i0 = std::max(ox, int64_t(std::ceil(lx - width)));
-        int64_t i1 = std::min(ox + 7, int64_t(std::floor(hx + width)));
-        int64_t j0 = std::max(oy, int64_t(std::ceil(ly - width)));
-        int64_t j1 = std::min(oy + 7, int64_t(std::floor(hy + width)));
-        int64_t k0 = std::max(oz, int64_t(std::ceil(lz - width)));
-        int64_t k1 = std::min(oz + 7, int64_t(std::floor(hz + width)));
-        for (int64_t i = i0; i <= i1; ++i) {
-            double fi = double(i);
-            double dx = 0.0;
-            if (fi < lx)
-                dx = lx - fi;
-            else if (fi > hx)
-                dx = fi - hx;
-            for (int64_t j = j0; j <= j1; ++j) {
-                double fj = double(j);
-                double dy = 0.0;
-                if (fj < ly)
-                    dy = ly - fj;
-                else if (fj > hy)
-                    dy = fj - hy;
-                double dxy = dx * dx + dy * dy;
-                if (dxy >= w2) continue;
-                int64_t base = ((i - ox) << 6) | ((j - oy) << 3);
-                double pxy = nx * fi + ny * fj - nd;
-                bool row_ready = false;  // the row's part of the exact test, at its first use
-#ifdef DISTMAP_BAND_AVX2
-                if constexpr (X4) if (!tri.degenerate) {
-                    const v4d lane = {0.0, 1.0, 2.0, 3.0};
-                    for (int64_t h0 = (k0 - oz) & 4; h0 <= k1 - oz; h0 += 4) {
-                        v4d kk = lane + double(h0);
-                        v4d fk = kk + double(oz);
-                        v4m valid = (kk >= double(k0 - oz)) & (kk <= double(k1 - oz));
-                        v4d cur;
-                        std::memcpy(&cur, best + base + h0, sizeof cur);
-                        v4d zero = {0.0, 0.0, 0.0, 0.0};
-                        v4d dz = fk < lz ? lz - fk : (fk > hz ? fk - hz : zero);
-                        v4d s = pxy + nz * fk;
-                        // The scalar culls below, lane by lane (negated as written, for NaN).
-                        v4m pass = valid & ~((dxy + dz * dz) >= cur) & ~((s * s) >= cur);
-                        if (!(pass[0] | pass[1] | pass[2] | pass[3])) continue;
-                        if (!row_ready) {
-                            tri.row(fi, fj);
-                            row_ready = true;
-                        }
-                        v4d d2 = dist2_x4(tri, fk);
-                        for (int l = 0; l < 4; ++l) {
-                            if (!pass[l]) continue;
-                            int64_t o = base + h0 + l;
-                            if (d2[l] < cur[l] || (d2[l] == cur[l] && t < bt[o])) {
-                                best[o] = d2[l];
-                                bt[o] = t;
-                            }
-                        }
-                    }
-                    continue;
+}
+
+static inline void block_finish(double *best, const int32_t *bt) {
+    for (int v = 0; v < 512; ++v) best[v] = bt[v] < 0 ? INF : std::sqrt(best[v]);
+}
+
+// The voxels of one pair, one at a time.
+__attribute__((always_inline)) static inline void pair_scalar(const PairBox &P, TriangleRow &tri, int32_t t,
+                                                              double w2, double *best, int32_t *bt, int64_t ox,
+                                                              int64_t oy, int64_t oz) {
+    for (int64_t i = P.i0; i <= P.i1; ++i) {
+        double fi = double(i);
+        double dx = box_gap(fi, P.lx, P.hx);
+        for (int64_t j = P.j0; j <= P.j1; ++j) {
+            double fj = double(j);
+            double dy = box_gap(fj, P.ly, P.hy);
+            double dxy = dx * dx + dy * dy;
+            if (dxy >= w2) continue;
+            int64_t base = ((i - ox) << 6) | ((j - oy) << 3);
+            double pxy = P.nx * fi + P.ny * fj - P.nd;
+            bool row_ready = false;  // the row's part of the exact test, at its first use
+            for (int64_t k = P.k0; k <= P.k1; ++k) {
+                double fk = double(k);
+                double dz = box_gap(fk, P.lz, P.hz);
+                int64_t o = base | (k - oz);
+                double cur = best[o];
+                // Box and plane distances are lower bounds: skip triangles that
+                // cannot win. Within a block triangles come in index order, so a
+                // bound that only ties cannot win the tie either.
+                if (dxy + dz * dz >= cur) continue;
+                double s = pxy + P.nz * fk;
+                if (s * s >= cur) continue;
+                if (!row_ready) {
+                    tri.row(fi, fj);
+                    row_ready = true;
                 }
-#endif
-                for (int64_t k = k0; k <= k1; ++k) {
-                    double fk = double(k);
-                    double dz = 0.0;
-                    if (fk < lz)
-                        dz = lz - fk;
-                    else if (fk > hz)
-                        dz = fk - hz;
-                    int64_t o = base | (k - oz);
-                    double cur = best[o];
-                    // Box and plane distances are lower bounds: skip triangles that
-                    // cannot win. Within a block triangles come in index order, so a
-                    // bound that only ties cannot win the tie either.
-                    if (dxy + dz * dz >= cur) continue;
-                    double s = pxy + nz * fk;
-                    if (s * s >= cur) continue;
-                    if (!row_ready) {
-                        tri.row(fi, fj);
-                        row_ready = true;
-                    }
-                    double d2 = tri.dist2(fk);
-                    if (d2 < cur || (d2 == cur && t < bt[o])) {
-                        best[o] = d2;
-                        bt[o] = t;
-                    }
+                double d2 = tri.dist2(fk);
+                if (d2 < cur || (d2 == cur && t < bt[o])) {
+                    best[o] = d2;
+                    bt[o] = t;
                 }
             }
         }
     }
-    for (int v = 0; v < 512; ++v) best[v] = bt[v] < 0 ? INF : std::sqrt(best[v]);
+}
+
+// One block of band_distance, a voxel at a time.
+static inline void band_block(const BandArgs &A, int64_t b) {
+    double *best = A.D + 512 * b;
+    int32_t *bt = A.NR + 512 * b;
+    block_start(best, bt, A.w2);
+    int64_t ox = A.BO[3 * b], oy = A.BO[3 * b + 1], oz = A.BO[3 * b + 2];
+    for (int64_t q = A.ST[b]; q < A.ST[b + 1]; ++q) {
+        int32_t t = A.PT[q];
+        PairBox P(A, t, ox, oy, oz);
+        TriangleRow tri(A.T + 9 * t);
+        pair_scalar(P, tri, t, A.w2, best, bt, ox, oy, oz);
+    }
+    block_finish(best, bt);
 }
 
 static void band_blocks_scalar(const BandArgs &A, int64_t n) {
 #pragma omp parallel for if(n > 1) schedule(dynamic, 1)
-    for (int64_t b = 0; b < n; ++b) band_block<false>(A, b);
+    for (int64_t b = 0; b < n; ++b) band_block(A, b);
 }
 
 #ifdef DISTMAP_BAND_AVX2
+// One block of band_distance, rows four voxels at a time (see dist2_x4); zero-area
+// triangles a voxel at a time. Everything of a lane that depends on k alone (the box
+// and plane culls' k terms, the z parts of the exact test) is the same in every row of
+// a pair, so it is computed once per pair and half row: the same expressions, so the
+// same values.
+__attribute__((target("avx2"))) static void band_block_x4(const BandArgs &A, int64_t b) {
+    const double w2 = A.w2;
+    double *best = A.D + 512 * b;
+    int32_t *bt = A.NR + 512 * b;
+    block_start(best, bt, w2);
+    int64_t ox = A.BO[3 * b], oy = A.BO[3 * b + 1], oz = A.BO[3 * b + 2];
+    const v4d lane = {0.0, 1.0, 2.0, 3.0};
+    const v4d zero = {0.0, 0.0, 0.0, 0.0};
+    ZHalf half[2];
+    for (int64_t q = A.ST[b]; q < A.ST[b + 1]; ++q) {
+        int32_t t = A.PT[q];
+        PairBox P(A, t, ox, oy, oz);
+        TriangleRow tri(A.T + 9 * t);
+        if (tri.degenerate) {
+            pair_scalar(P, tri, t, w2, best, bt, ox, oy, oz);
+            continue;
+        }
+        int h_lo = int((P.k0 - oz) >> 2), h_hi = int((P.k1 - oz) >> 2);
+        for (int h = h_lo; h <= h_hi; ++h) {
+            ZHalf &Z = half[h];
+            v4d kk = lane + double(4 * h);
+            v4d fk = kk + double(oz);
+            Z.valid = (kk >= double(P.k0 - oz)) & (kk <= double(P.k1 - oz));
+            v4d dz = fk < P.lz ? P.lz - fk : (fk > P.hz ? fk - P.hz : zero);
+            Z.dzz = dz * dz;
+            Z.nzk = P.nz * fk;
+            Z.set(tri, fk);
+        }
+        for (int64_t i = P.i0; i <= P.i1; ++i) {
+            double fi = double(i);
+            double dx = box_gap(fi, P.lx, P.hx);
+            for (int64_t j = P.j0; j <= P.j1; ++j) {
+                double fj = double(j);
+                double dy = box_gap(fj, P.ly, P.hy);
+                double dxy = dx * dx + dy * dy;
+                if (dxy >= w2) continue;
+                int64_t base = ((i - ox) << 6) | ((j - oy) << 3);
+                double pxy = P.nx * fi + P.ny * fj - P.nd;
+                bool row_ready = false;
+                for (int h = h_lo; h <= h_hi; ++h) {
+                    const ZHalf &Z = half[h];
+                    double *bh = best + base + 4 * h;
+                    int32_t *th = bt + base + 4 * h;
+                    v4d cur;
+                    std::memcpy(&cur, bh, sizeof cur);
+                    v4d s = pxy + Z.nzk;
+                    // The scalar culls, lane by lane (negated as written, for NaN).
+                    v4m pass = Z.valid & ~((dxy + Z.dzz) >= cur) & ~((s * s) >= cur);
+                    if (!_mm256_movemask_pd((__m256d)pass)) continue;
+                    if (!row_ready) {
+                        tri.row(fi, fj);
+                        row_ready = true;
+                    }
+                    v4d d2 = dist2_x4(tri, Z);
+                    // The scalar update, lane by lane, without a branch per lane.
+                    v4m win = pass & (d2 < cur);
+                    v4m tie = pass & (d2 == cur);
+                    v4i bt4;
+                    std::memcpy(&bt4, th, sizeof bt4);
+                    if (_mm256_movemask_pd((__m256d)tie)) win |= tie & (__builtin_convertvector(bt4, v4m) > t);
+                    v4d nb4 = win ? d2 : cur;
+                    v4i w4 = __builtin_shufflevector((v8i)win, (v8i)win, 0, 2, 4, 6);
+                    v4i nt4 = w4 ? t : bt4;
+                    std::memcpy(bh, &nb4, sizeof nb4);
+                    std::memcpy(th, &nt4, sizeof nt4);
+                }
+            }
+        }
+    }
+    block_finish(best, bt);
+}
+
 __attribute__((target("avx2"))) static void band_blocks_avx2(const BandArgs &A, int64_t n) {
 #pragma omp parallel for if(n > 1) schedule(dynamic, 1)
-    for (int64_t b = 0; b < n; ++b) band_block<true>(A, b);
+    for (int64_t b = 0; b < n; ++b) band_block_x4(A, b);
 }
 #endif
+
+// Ask the kernel for 2 MiB pages on the 2 MiB-aligned part of a new output buffer (Linux
+// transparent huge pages in "madvise" mode, the common default). The band's distances and
+// nearest triangles (12 bytes a voxel: 110 MB at 512 voxels across) are first touched
+// here, by the worker threads, one 4 KiB page fault (and a trip into the kernel) each
+// otherwise: the band stage's page faults on the face scan go from 28k to 8k. A hint
+// only: where huge pages are off or none are free the kernel uses small ones, and values
+// never change.
+static void huge_pages(void *p, size_t bytes) {
+#if defined(__linux__) && defined(MADV_HUGEPAGE)
+    const uintptr_t H = uintptr_t(2) << 20;
+    uintptr_t a = (uintptr_t(p) + H - 1) & ~(H - 1), e = (uintptr_t(p) + bytes) & ~(H - 1);
+    if (e > a) madvise((void *)a, e - a, MADV_HUGEPAGE);
+#endif
+}
 
 // Exact unsigned distance to the nearest triangle for the voxels of each 8^3 block: the
 // scan conversion of OpenVDB's meshToVolume (Museth, VDB, ACM TOG 32(3), 2013, section 6).
@@ -442,6 +587,8 @@ static auto band_distance(In<double> tris, In<double> tri_lo, In<double> tri_hi,
     const int32_t *PT = pair_tris.data();
     double *D = dist.data();
     int32_t *NR = nearest.data();
+    huge_pages(D, sizeof(double) * 512 * size_t(n));
+    huge_pages(NR, sizeof(int32_t) * 512 * size_t(n));
     double w2 = width * width;
     {
         nb::gil_scoped_release release;
@@ -493,6 +640,7 @@ static nb::ndarray<nb::numpy, int64_t> morton_codes(In<double> points, In<double
 void register_triangle_distance(nb::module_ &m) {
     m.def("closest_points", &closest_points, nb::arg("points"), nb::arg("tris"));
     m.def("triangle_planes", &triangle_planes, nb::arg("tris"));
+    m.def("triangle_boxes", &triangle_boxes, nb::arg("tris"), nb::arg("width"));
     m.def("count_block_pairs", &count_block_pairs, nb::arg("block_lo"), nb::arg("block_hi"), nb::arg("tris"),
           nb::arg("width"));
     m.def("block_pairs", &block_pairs, nb::arg("block_lo"), nb::arg("block_hi"), nb::arg("offsets"),
