@@ -18,15 +18,19 @@ Comput. 23(1), 2001). The band grows one layer of voxels at a time until no new 
 within the half-width, so it is complete; memory is proportional to the band, never to
 the bounding box. On a crumpled zero set (a filtered scan) a walk can end on a local
 minimum while a nearer piece lies where no neighbour's point leads, so (one field) every
-voxel not settled exactly, within six input voxels of ``Z``, is then checked against every
-crossing cell within its distance, each cell solved only where its lower bounds cannot
-rule it out; and a cell whose solution ends on its boundary (where the active set may
-have held the wrong face) is searched by subdivision, octants down to an eighth of a cell,
-each bounded on its own polynomial (branch and bound). Improvements are grown and
-repaired around and checked again (a point is taken where it is nearer by 0.01 input
-voxel), so each value is within about 0.01 input voxel of the distance to the nearest
-point of ``Z``, save where Newton's method stops at a minimum
-inside a cell that is not the cell's nearest. Two-field (CSG) results are not checked so.
+voxel not settled exactly, within six voxels of ``Z`` (input voxels, or output voxels
+where those are larger), is then checked against every crossing cell within its distance,
+each cell solved only where its lower bounds cannot rule it out; and a cell whose solution
+ends on its boundary (where the active set may have held the wrong face) is searched by
+subdivision, octants down to an eighth of a cell, each bounded on its own polynomial
+(branch and bound). Improvements are grown and repaired around and checked again (a point
+is taken where it is nearer by ``eps``, 0.01 of the larger of the input and output voxel
+edges), so each value is within about ``2 eps`` of the distance to the nearest point of
+``Z``, save where Newton's method stops at a minimum inside a cell that is not the cell's
+nearest. A voxel the check will search (axis-aligned input, output no finer than it) takes
+its walk's first end (no ring of cells around a point on a cell's boundary) and skips the
+first repair sweep: the check finds what those would. Two-field (CSG) results are not
+checked so.
 
 Shortcuts (output voxel centres on input voxel centres of an axis-aligned input: the
 inputs' own transform, or one an integer factor coarser with index offsets in whole input

@@ -329,8 +329,22 @@ struct Result {
     bool exact = false;  // set by the CSG shortcut (csg_shortcut): no repair sweep revisits it
 };
 
+// What the bounds read of one field's piece in one cell, formed once per cell (the same
+// arithmetic as forming it at each use): the polynomial, the squared bound on its
+// gradient over the box (bound2) and its slab (slab_lb2), for the problem's metric.
+struct Slab {
+    double w[3], n[3], A, B;
+};
+
+struct FieldAux {
+    Poly P;
+    double L2;
+    Slab S;
+};
+
 struct Problem {
     const std::vector<Cell> *cells;
+    std::vector<FieldAux> aux;  // cell ci, field k: aux[ci * nfields + k]
     std::vector<int64_t> keys;  // sorted cell keys
     Metric M;
     double Lm[9], bm[3];  // output ijk -> input index: u = Lm ijk + bm
@@ -532,7 +546,20 @@ bool edge_points(const Problem &pb, const Cell &cell, const Poly *P, int k0, con
 
 // A lower bound on the squared distance from xs (the cell's local coordinates) to the
 // cell's piece of the zero set, for axis-aligned metrics (pb.diagonal).
-double bound2(const Problem &pb, const Cell &c, const Poly *P, const double *xs) {
+double grad_bound2(const Problem &pb, const float *w) {
+    double m[3] = {0, 0, 0};
+    for (int e = 0; e < 4; ++e) {
+        // corners a*4 + b*2 + c: the x-edges join e and e + 4, y-edges ey and ey + 2,
+        // z-edges ez and ez + 1
+        int ex = e, ey = (e & 1) | ((e & 2) << 1), ez = e << 1;
+        m[0] = std::max(m[0], std::fabs((double)w[ex + 4] - w[ex]));
+        m[1] = std::max(m[1], std::fabs((double)w[ey + 2] - w[ey]));
+        m[2] = std::max(m[2], std::fabs((double)w[ez + 1] - w[ez]));
+    }
+    return m[0] * m[0] / pb.M.G[0] + m[1] * m[1] / pb.M.G[4] + m[2] * m[2] / pb.M.G[8];
+}
+
+double bound2(const Problem &pb, int32_t ci, const double *xs) {
     // A sharper bound (axis-aligned metrics): q, the nearest point of the cell's box,
     // is xs clamped, and every point p of the box has |xs - p|^2 >= |xs - q|^2 +
     // |q - p|^2 (projection onto a convex set); a zero p of P_k is at least
@@ -544,20 +571,12 @@ double bound2(const Problem &pb, const Cell &c, const Poly *P, const double *xs)
         b2 += pb.M.G[a * 4] * (xs[a] - q[a]) * (xs[a] - q[a]);
     }
     double lb2 = INF;
+    const Cell &c = (*pb.cells)[ci];
     for (int k = 0; k < pb.nfields; ++k) {
         if (!(c.cross & (1 << k))) continue;
-        const float *w = c.v[k];
-        double m[3] = {0, 0, 0};
-        for (int e = 0; e < 4; ++e) {
-            // corners a*4 + b*2 + c: the x-edges join e and e + 4, y-edges ey and ey + 2,
-            // z-edges ez and ez + 1
-            int ex = e, ey = (e & 1) | ((e & 2) << 1), ez = e << 1;
-            m[0] = std::max(m[0], std::fabs((double)w[ex + 4] - w[ex]));
-            m[1] = std::max(m[1], std::fabs((double)w[ey + 2] - w[ey]));
-            m[2] = std::max(m[2], std::fabs((double)w[ez + 1] - w[ez]));
-        }
-        double L2 = m[0] * m[0] / pb.M.G[0] + m[1] * m[1] / pb.M.G[4] + m[2] * m[2] / pb.M.G[8];
-        double pq = P[k].val(q);
+        const FieldAux &X = pb.aux[(size_t)ci * pb.nfields + k];
+        const double L2 = X.L2;
+        double pq = X.P.val(q);
         lb2 = std::min(lb2, L2 > 0.0 ? pq * pq / L2 : 0.0);
     }
     // (a little slack for the rounding of the bound itself)
@@ -576,30 +595,37 @@ double bound2(const Problem &pb, const Cell &c, const Poly *P, const double *xs)
 // beside the one holding the closest point is pruned by how far its box lies to the side,
 // which bound2 (the box distance plus |P(q)| / max|grad P|) cannot see.
 // The bound for one polynomial on the unit box, metric diag(Gd).
-double slab_lb2(const double *Gd, const Poly &Pk, const double *xs) {
-    double w[3], y0[3];
+// What of it depends on the polynomial alone (the slab, in the scaled coordinates).
+Slab slab_of(const double *Gd, const Poly &Pk) {
+    Slab S;
+    for (int a = 0; a < 3; ++a) S.w[a] = std::sqrt(Gd[a]);
+    const double *cc = Pk.c;
+    const double m[3] = {0.5, 0.5, 0.5};
+    double g[3];
+    Pk.grad(m, g);
+    const double pm = Pk.val(m);
+    double R = 0.25 * (std::fabs(cc[4] + 0.5 * cc[7]) + std::fabs(cc[5] + 0.5 * cc[7]) +
+                       std::fabs(cc[6] + 0.5 * cc[7])) +
+               0.125 * std::fabs(cc[7]);
+    // Slack for rounding and for the solver's points, zeros only to 1e-9 |grad P|.
+    R = R * (1.0 + 1e-9) + 1e-8 * (std::fabs(g[0]) + std::fabs(g[1]) + std::fabs(g[2]) + 4.0 * R + std::fabs(pm));
+    // n.y in [A, B] in the scaled coordinates y = w s.
+    double k0 = pm;
     for (int a = 0; a < 3; ++a) {
-        w[a] = std::sqrt(Gd[a]);
-        y0[a] = w[a] * xs[a];
+        S.n[a] = g[a] / S.w[a];
+        k0 -= g[a] * 0.5;
     }
+    S.A = -R - k0;
+    S.B = R - k0;
+    return S;
+}
+
+double slab_lb2(const Slab &S, const double *xs) {
+    const double *w = S.w, *n = S.n;
+    const double A = S.A, B = S.B;
+    double y0[3];
+    for (int a = 0; a < 3; ++a) y0[a] = w[a] * xs[a];
     {
-        const double *cc = Pk.c;
-        const double m[3] = {0.5, 0.5, 0.5};
-        double g[3];
-        Pk.grad(m, g);
-        const double pm = Pk.val(m);
-        double R = 0.25 * (std::fabs(cc[4] + 0.5 * cc[7]) + std::fabs(cc[5] + 0.5 * cc[7]) +
-                           std::fabs(cc[6] + 0.5 * cc[7])) +
-                   0.125 * std::fabs(cc[7]);
-        // Slack for rounding and for the solver's points, zeros only to 1e-9 |grad P|.
-        R = R * (1.0 + 1e-9) + 1e-8 * (std::fabs(g[0]) + std::fabs(g[1]) + std::fabs(g[2]) + 4.0 * R + std::fabs(pm));
-        // n.y in [A, B] in the scaled coordinates y = w s.
-        double n[3], k0 = pm;
-        for (int a = 0; a < 3; ++a) {
-            n[a] = g[a] / w[a];
-            k0 -= g[a] * 0.5;
-        }
-        const double A = -R - k0, B = R - k0;
         double q[3], phi0 = 0.0, b2 = 0.0;
         for (int a = 0; a < 3; ++a) {
             q[a] = std::min(w[a], std::max(0.0, y0[a]));
@@ -649,12 +675,14 @@ double slab_lb2(const double *Gd, const Poly &Pk, const double *xs) {
     }
 }
 
-double slab_bound2(const Problem &pb, const Cell &c, const Poly *P, const double *xs) {
-    const double Gd[3] = {pb.M.G[0], pb.M.G[4], pb.M.G[8]};
+double slab_lb2(const double *Gd, const Poly &Pk, const double *xs) { return slab_lb2(slab_of(Gd, Pk), xs); }
+
+double slab_bound2(const Problem &pb, int32_t ci, const double *xs) {
+    const Cell &c = (*pb.cells)[ci];
     double lb = INF;
     for (int k = 0; k < pb.nfields; ++k) {
         if (!(c.cross & (1 << k))) continue;
-        lb = std::min(lb, slab_lb2(Gd, P[k], xs));
+        lb = std::min(lb, slab_lb2(pb.aux[(size_t)ci * pb.nfields + k].S, xs));
     }
     return lb * (1.0 - 1e-9);
 }
@@ -662,18 +690,14 @@ double slab_bound2(const Problem &pb, const Cell &c, const Poly *P, const double
 // Best point of cell ci for input-index point u; updates best, returns whether it improved.
 // Whether cell c's piece is provably no nearer to xs (its local coordinates) than d2 (the
 // bounds above); sets P to the cell's polynomials when it is not.
-bool pruned(const Problem &pb, const Cell &c, const double *xs, double d2, Poly *P) {
+bool pruned(const Problem &pb, int32_t ci, const double *xs, double d2, Poly *P) {
     // The cell's box is no nearer than its centre minus its radius.
     double ctr[3] = {0.5, 0.5, 0.5};
     double dc = std::sqrt(pb.M.dist2(ctr, xs)) - pb.rcell;
     if (dc > 0.0 && dc * dc >= d2) return true;
-    double v[8];
-    for (int k = 0; k < pb.nfields; ++k) {
-        for (int q = 0; q < 8; ++q) v[q] = c.v[k][q];
-        P[k].set(v);
-    }
-    if (pb.diagonal && bound2(pb, c, P, xs) >= d2) return true;
-    if (pb.diagonal && d2 < INF && slab_bound2(pb, c, P, xs) >= d2) return true;
+    for (int k = 0; k < pb.nfields; ++k) P[k] = pb.aux[(size_t)ci * pb.nfields + k].P;
+    if (pb.diagonal && bound2(pb, ci, xs) >= d2) return true;
+    if (pb.diagonal && d2 < INF && slab_bound2(pb, ci, xs) >= d2) return true;
     return false;
 }
 
@@ -681,7 +705,7 @@ bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double
     const Cell &c = (*pb.cells)[ci];
     double xs[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
     Poly P[2];
-    if (pruned(pb, c, xs, best.d2, P)) return false;
+    if (pruned(pb, ci, xs, best.d2, P)) return false;
     Result r;
     r.d2 = best.d2;
     bool any = false;
@@ -727,7 +751,7 @@ bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double
 // Walk from the start cells across the faces the solutions end on.
 constexpr double NEAR_FACE = 0.05;
 void walk(const Problem &pb, const int32_t *starts, const float (*start_s)[3], int nstart, const double *u,
-          Result &best) {
+          Result &best, double ring_d2 = -1.0) {
     constexpr int CAP = 64;
     int32_t visited[CAP];
     int nvis = 0;
@@ -747,6 +771,8 @@ void walk(const Problem &pb, const int32_t *starts, const float (*start_s)[3], i
             // lie in its interior (save at a crease), so look at the whole ring of cells
             // around the best one before giving up (a greedy walk can stall on a corner).
             if (best.cell < 0 || !best.faces || best.cell == ringed || rings >= 3) break;
+            // (a voxel the check will search needs only a near point from the walk)
+            if (best.d2 <= ring_d2) break;
             ringed = best.cell;
             ++rings;
             qh = qt = 0;
@@ -884,7 +910,7 @@ bool solve_cell_all(const Problem &pb, int32_t ci, const double *u, double eps, 
     const Cell &c = (*pb.cells)[ci];
     const double xs[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
     Poly P[2];
-    if (pruned(pb, c, xs, best.d2, P)) return false;
+    if (pruned(pb, ci, xs, best.d2, P)) return false;
     Result loc;
     const bool found = solve_cell(pb, ci, xs, u, loc);
     bool any = false;
@@ -901,7 +927,7 @@ bool solve_cell_all(const Problem &pb, int32_t ci, const double *u, double eps, 
         const double t = std::sqrt(best.d2) - eps;
         return t > 0.0 ? t * t : 0.0;
     };
-    if (std::max(bound2(pb, c, P, xs), slab_bound2(pb, c, P, xs)) >= beat2()) return any;
+    if (std::max(bound2(pb, ci, xs), slab_bound2(pb, ci, xs)) >= beat2()) return any;
     constexpr int DEPTH = 3;
     struct Box {
         double lo[3], w;
@@ -1651,6 +1677,21 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         pb.cells = &cells;
         pb.keys.resize(cells.size());
         for (size_t i = 0; i < cells.size(); ++i) pb.keys[i] = cells[i].key;
+        pb.aux.resize(cells.size() * (size_t)nfields);
+        {
+            const double Gd[3] = {pb.M.G[0], pb.M.G[4], pb.M.G[8]};
+            const int64_t nc = (int64_t)cells.size();
+#pragma omp parallel for schedule(static)
+            for (int64_t ci = 0; ci < nc; ++ci)
+                for (int k = 0; k < nfields; ++k) {
+                    FieldAux &X = pb.aux[(size_t)ci * nfields + k];
+                    double v[8];
+                    for (int q = 0; q < 8; ++q) v[q] = cells[ci].v[k][q];
+                    X.P.set(v);
+                    X.L2 = grad_bound2(pb, cells[ci].v[k]);
+                    X.S = slab_of(Gd, X.P);
+                }
+        }
     }
     const int64_t ncells = (int64_t)cells.size();
     if (ncells > 0) {
@@ -1799,7 +1840,13 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         }
         // (the check of cells, solve_cell_all and check_cells, finds every point nearer by
         // more than a hundredth of the smallest input voxel edge)
-        const double veps = 1e-2 * std::sqrt(std::min(pb.M.G[0], std::min(pb.M.G[4], pb.M.G[8])));
+        // On a coarser output (a level of detail, a resample to larger voxels) a hundredth
+        // of the smallest output voxel edge instead: the accuracy asked of a result is in its
+        // own voxels, and a looser eps lets the bounds settle the cells beside the nearest.
+        double oh = INF;
+        for (int c = 0; c < 3; ++c)
+            oh = std::min(oh, std::sqrt(Aout[c] * Aout[c] + Aout[3 + c] * Aout[3 + c] + Aout[6 + c] * Aout[6 + c]));
+        const double veps = 1e-2 * std::max(std::sqrt(std::min(pb.M.G[0], std::min(pb.M.G[4], pb.M.G[8]))), oh);
         // 2. seeds: every output voxel within `margin` output voxels of a crossing cell's box
         //    (and not settled above).
         per_thread.assign(nthreads, {});
@@ -1891,14 +1938,8 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 double ctr[3] = {c.o[0] + 0.5, c.o[1] + 0.5, c.o[2] + 0.5};
                 double key = pb.M.dist2(ctr, u);
                 if (pb.diagonal) {
-                    Poly P[2];
-                    double v[8];
-                    for (int k = 0; k < pb.nfields; ++k) {
-                        for (int t = 0; t < 8; ++t) v[t] = c.v[k][t];
-                        P[k].set(v);
-                    }
                     double xs[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
-                    key = bound2(pb, c, P, xs);
+                    key = bound2(pb, pairs[starts[g] + q].second, xs);
                 }
                 order[q] = {key, pairs[starts[g] + q].second};
             }
@@ -1940,6 +1981,23 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         // The closest point of a voxel from its neighbours' closest points (walks from each
         // of their cells). With `only_if_better`, nothing is done unless a neighbour's point
         // is nearer than the voxel's own (a repair sweep).
+        const double vtol = 1e-6 * pb.rcell;
+        // (one field only: the two-field results keep the walks' points, seams and all; the
+        // check there is not measured yet and costs several times the rest)
+        const bool check = nfields == 1;
+        // (and only within six input voxels of the surface, where a crumpled surface's
+        // pieces compete: a cell is checked for every voxel within this reach of it, so a
+        // band of w voxels would cost w^2 cells a voxel; farther the walks' points stand)
+        // (six output voxels on a coarser output: its whole band, as a level of detail's
+        // voxels farther than six input voxels hold walks' points off by a tenth of a voxel)
+        const double creach = std::min(cutoff, 6.0 * std::max(std::sqrt(std::min(pb.M.G[0], std::min(pb.M.G[4], pb.M.G[8]))), oh));
+        // (the walks of voxels the check will search look no further than their first end;
+        // axis-aligned inputs only, where the check searches each cell by branch and bound,
+        // and outputs no finer than the input, whose values are asked to within a hundredth
+        // of a voxel the check's eps may take twice)
+        const double hin = std::sqrt(std::min(pb.M.G[0], std::min(pb.M.G[4], pb.M.G[8])));
+        const bool searched = check && pb.diagonal && oh >= hin * (1.0 - 1e-9);
+        const double ring_d2 = !searched ? -1.0 : (creach >= cutoff ? INF : (creach + veps) * (creach + veps));
         auto compute = [&](int32_t bi, int off, bool only_if_better, Result &best) -> bool {
             int64_t key = band.keys[bi];
             int64_t i = unpack(key, 0) * 8 + (off >> 6), j = unpack(key, 1) * 8 + ((off >> 3) & 7),
@@ -2092,20 +2150,12 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 for (int t = 0; t < 3; ++t) ws[nw][t] = ss[a][t];
                 ++nw;
             }
-            walk(pb, wc, ws, nw, u, best);
+            walk(pb, wc, ws, nw, u, best, ring_d2);
             return !only_if_better || std::sqrt(best.d2) < own - tol;
         };
         std::vector<std::pair<int32_t, int32_t>> touched;
         double ginv[9];
         invert3(pb.M.G, ginv, "input transform is singular");
-        const double vtol = 1e-6 * pb.rcell;
-        // (one field only: the two-field results keep the walks' points, seams and all; the
-        // check there is not measured yet and costs several times the rest)
-        const bool check = nfields == 1;
-        // (and only within six input voxels of the surface, where a crumpled surface's
-        // pieces compete: a cell is checked for every voxel within this reach of it, so a
-        // band of w voxels would cost w^2 cells a voxel; farther the walks' points stand)
-        const double creach = std::min(cutoff, 6.0 * std::sqrt(std::min(pb.M.G[0], std::min(pb.M.G[4], pb.M.G[8]))));
         for (int pass = 0;; ++pass) {
         for (int sweep = pass == 0 ? 0 : 1;; ++sweep) {
         while (!front.empty()) {
@@ -2155,10 +2205,16 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         if (sweep >= 4) break;
         pending.clear();
         if (sweep == 0) {
-            for (size_t b = 0; b < band.blocks.size(); ++b)
-                for (int q = 0; q < 512; ++q)
-                    if ((band.blocks[b].st[q] == KEPT || band.blocks[b].st[q] == FAR) && !band.blocks[b].exact[q])
-                        pending.emplace_back((int32_t)b, q);
+            // (with the check to follow, only the voxels it leaves alone: a seed is exact, and
+            // a voxel it searches gets the nearest point of every cell within its distance)
+            for (size_t b = 0; b < band.blocks.size(); ++b) {
+                const Block &B = band.blocks[b];
+                for (int q = 0; q < 512; ++q) {
+                    if (!((B.st[q] == KEPT || B.st[q] == FAR) && !B.exact[q])) continue;
+                    if (searched && (B.ver[q] || std::min(B.d[q] - std::max(vtol, veps), cutoff) <= creach)) continue;
+                    pending.emplace_back((int32_t)b, q);
+                }
+            }
         } else {
             // Later sweeps look only around what the last one changed (and what grew).
             constexpr uint8_t QUEUED = 0x80;
