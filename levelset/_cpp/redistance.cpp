@@ -929,38 +929,49 @@ bool solve_cell_all(const Problem &pb, int32_t ci, const double *u, double eps, 
     };
     if (std::max(bound2(pb, ci, xs), slab_bound2(pb, ci, xs)) >= beat2()) return any;
     constexpr int DEPTH = 3;
+    // (each box carries its corner values: a child's are its parent's at the 27 points of
+    // the halving lattice, which for a multilinear polynomial are the means of the corner
+    // values of the edge, face or box they sit in the middle of)
     struct Box {
         double lo[3], w;
         int depth;
+        double v[8];
     };
     for (int k = 0; k < pb.nfields; ++k) {
         if (!(c.cross & (1 << k))) continue;
         Box stack[7 * DEPTH + 1];
         int ns = 0;
-        stack[ns++] = {{0.0, 0.0, 0.0}, 1.0, 0};
+        stack[ns] = {{0.0, 0.0, 0.0}, 1.0, 0, {}};
+        for (int q = 0; q < 8; ++q) {
+            const double p[3] = {(double)(q >> 2 & 1), (double)(q >> 1 & 1), (double)(q & 1)};
+            stack[ns].v[q] = P[k].val(p);
+        }
+        ++ns;
         while (ns > 0) {
             const Box bx = stack[--ns];
-            double v[8];
+            const double *v = bx.v;
+            double qp[3];
+            for (int a = 0; a < 3; ++a) qp[a] = std::min(bx.lo[a] + bx.w, std::max(bx.lo[a], xs[a]));
+            double b2 = 0.0;
+            for (int a = 0; a < 3; ++a) b2 += pb.M.G[a * 4] * (xs[a] - qp[a]) * (xs[a] - qp[a]);
+            // (the box no nearer than the bound to beat: the bounds below could not keep it)
+            if (bx.depth > 0 && b2 * (1.0 - 1e-9) >= beat2()) continue;
             bool neg = false, pos = false;
             for (int q = 0; q < 8; ++q) {
-                const double p[3] = {bx.lo[0] + bx.w * (q >> 2 & 1), bx.lo[1] + bx.w * (q >> 1 & 1), bx.lo[2] + bx.w * (q & 1)};
-                v[q] = P[k].val(p);
                 neg = neg || v[q] < 0.0;
                 pos = pos || v[q] > 0.0;
             }
             if (!(neg && pos)) continue;
-            double qp[3], xt[3], Gs[3];
-            for (int a = 0; a < 3; ++a) {
-                qp[a] = std::min(bx.lo[a] + bx.w, std::max(bx.lo[a], xs[a]));
-                xt[a] = (xs[a] - bx.lo[a]) / bx.w;
-                Gs[a] = pb.M.G[a * 4] * bx.w * bx.w;
-            }
             if (bx.depth > 0) {
+                double xt[3], Gs[3];
+                for (int a = 0; a < 3; ++a) {
+                    xt[a] = (xs[a] - bx.lo[a]) / bx.w;
+                    Gs[a] = pb.M.G[a * 4] * bx.w * bx.w;
+                }
                 // (the box's own polynomial, in its own unit coordinates)
                 Poly Q;
                 Q.set(v);
-                double b2 = 0.0, L2 = 0.0, m[3] = {0, 0, 0};
-                for (int a = 0; a < 3; ++a) b2 += pb.M.G[a * 4] * (xs[a] - qp[a]) * (xs[a] - qp[a]);
+                double L2 = 0.0, m[3] = {0, 0, 0};
                 for (int e = 0; e < 4; ++e) {
                     const int ex = e, ey = (e & 1) | ((e & 2) << 1), ez = e << 1;
                     m[0] = std::max(m[0], std::fabs(v[ex + 4] - v[ex]));
@@ -969,8 +980,9 @@ bool solve_cell_all(const Problem &pb, int32_t ci, const double *u, double eps, 
                 }
                 for (int a = 0; a < 3; ++a) L2 += m[a] * m[a] / Gs[a];
                 const double pq = P[k].val(qp);
-                const double lb = std::max(b2 + (L2 > 0.0 ? pq * pq / L2 : 0.0), slab_lb2(Gs, Q, xt)) * (1.0 - 1e-9);
-                if (lb >= beat2()) continue;
+                // (the max of the two bounds, the slab's formed only where the other keeps it)
+                if ((b2 + (L2 > 0.0 ? pq * pq / L2 : 0.0)) * (1.0 - 1e-9) >= beat2()) continue;
+                if (slab_lb2(Gs, Q, xt) * (1.0 - 1e-9) >= beat2()) continue;
             }
             if (bx.depth == DEPTH) {
                 Result t;
@@ -1001,9 +1013,30 @@ bool solve_cell_all(const Problem &pb, int32_t ci, const double *u, double eps, 
                 continue;
             }
             const double h = 0.5 * bx.w;
-            for (int q = 0; q < 8; ++q)
-                stack[ns++] = {{bx.lo[0] + h * (q >> 2 & 1), bx.lo[1] + h * (q >> 1 & 1), bx.lo[2] + h * (q & 1)}, h,
-                               bx.depth + 1};
+            double L[3][3][3];
+            for (int q = 0; q < 8; ++q) L[2 * (q >> 2 & 1)][2 * (q >> 1 & 1)][2 * (q & 1)] = v[q];
+            for (int a = 0; a < 3; a += 2)
+                for (int b = 0; b < 3; b += 2) {
+                    L[a][b][1] = 0.5 * (L[a][b][0] + L[a][b][2]);
+                    L[a][1][b] = 0.5 * (L[a][0][b] + L[a][2][b]);
+                    L[1][a][b] = 0.5 * (L[0][a][b] + L[2][a][b]);
+                }
+            for (int a = 0; a < 3; a += 2) {
+                L[a][1][1] = 0.25 * (L[a][0][0] + L[a][0][2] + L[a][2][0] + L[a][2][2]);
+                L[1][a][1] = 0.25 * (L[0][a][0] + L[0][a][2] + L[2][a][0] + L[2][a][2]);
+                L[1][1][a] = 0.25 * (L[0][0][a] + L[0][2][a] + L[2][0][a] + L[2][2][a]);
+            }
+            L[1][1][1] = 0.125 * (v[0] + v[1] + v[2] + v[3] + v[4] + v[5] + v[6] + v[7]);
+            for (int q = 0; q < 8; ++q) {
+                const int qa = q >> 2 & 1, qb = q >> 1 & 1, qc = q & 1;
+                Box &ch = stack[ns++];
+                ch.lo[0] = bx.lo[0] + h * qa;
+                ch.lo[1] = bx.lo[1] + h * qb;
+                ch.lo[2] = bx.lo[2] + h * qc;
+                ch.w = h;
+                ch.depth = bx.depth + 1;
+                for (int t = 0; t < 8; ++t) ch.v[t] = L[qa + (t >> 2 & 1)][qb + (t >> 1 & 1)][qc + (t & 1)];
+            }
         }
     }
     return any;
