@@ -836,6 +836,11 @@ void walk(const Problem &pb, const int32_t *starts, const float (*start_s)[3], i
 // where they cannot rule it out. Most cells fall to the bounds (the nearest piece of a
 // smooth surface is the one already found), so the check costs bound evaluations, not solves.
 
+inline int64_t unpack(int64_t key, int axis) {
+    int shift = (2 - axis) * (int)KEY_BITS;
+    return ((key >> shift) & KEY_MASK) - KEY_BIAS;
+}
+
 // The first index of the sorted keys[from, n) that is >= key, searching outwards from
 // `from` (keys[from - 1] < key): consecutive columns of one block lie close together.
 inline int64_t gallop(const int64_t *K, int64_t from, int64_t n, int64_t key) {
@@ -879,18 +884,25 @@ void block_columns(const Problem &pb, const double *ginv, int64_t bx, int64_t by
     C.j0 = c0[1];
     C.ni = c1[0] - c0[0] + 1;
     C.nj = c1[1] - c0[1] + 1;
-    C.beg.resize((size_t)(C.ni * C.nj));
-    C.end.resize((size_t)(C.ni * C.nj));
+    // (one pass over the keys of each plane i within the columns' j range, rather than two
+    // searches per column: on a coarse output the reach spans hundreds of columns a side,
+    // most of them empty; a column's cells within the k range are consecutive keys)
+    C.beg.assign((size_t)(C.ni * C.nj), 0);
+    C.end.assign((size_t)(C.ni * C.nj), 0);
     const int64_t *K = pb.keys.data(), n = (int64_t)pb.keys.size();
     int64_t pos = std::lower_bound(K, K + n, pack_key(c0[0], c0[1], c0[2])) - K;
-    for (int64_t i = 0; i < C.ni; ++i)
-        for (int64_t j = 0; j < C.nj; ++j) {
-            const int64_t b = gallop(K, pos, n, pack_key(c0[0] + i, c0[1] + j, c0[2]));
-            const int64_t e = gallop(K, b, n, pack_key(c0[0] + i, c0[1] + j, c1[2] + 1));
-            C.beg[i * C.nj + j] = (int32_t)b;
-            C.end[i * C.nj + j] = (int32_t)e;
-            pos = e;
+    for (int64_t i = 0; i < C.ni; ++i) {
+        const int64_t b = gallop(K, pos, n, pack_key(c0[0] + i, c0[1], c0[2]));
+        const int64_t e = gallop(K, b, n, pack_key(c0[0] + i, c1[1], c1[2] + 1));
+        for (int64_t q = b; q < e; ++q) {
+            const int64_t kk = unpack(K[q], 2);
+            if (kk < c0[2] || kk > c1[2]) continue;
+            const size_t col = (size_t)(i * C.nj + (unpack(K[q], 1) - c0[1]));
+            if (C.end[col] == 0) C.beg[col] = (int32_t)q;
+            C.end[col] = (int32_t)(q + 1);
         }
+        pos = e;
+    }
 }
 
 // The nearest point of cell ci's piece to u within `eps` (input index, world metric), not
@@ -1048,7 +1060,6 @@ bool solve_cell_all(const Problem &pb, int32_t ci, const double *u, double eps, 
 void check_cells(const Problem &pb, const double *ginv, const Columns &C, const double *u, int32_t own,
                  double eps, Result &best) {
     if (!(best.d2 > 0.0)) return;
-    const std::vector<Cell> &cells = *pb.cells;
     double e[3];
     for (int a = 0; a < 3; ++a) e[a] = std::sqrt(best.d2 * ginv[a * 4]) * (1.0 + 1e-9) + 1e-9;
     const int64_t ia = std::max(C.i0, (int64_t)std::ceil(u[0] - e[0]) - 1),
@@ -1060,17 +1071,35 @@ void check_cells(const Problem &pb, const double *ginv, const Columns &C, const 
         const double d = u[a] < o ? o - u[a] : (u[a] > o + 1.0 ? u[a] - o - 1.0 : 0.0);
         return pb.M.G[a * 4] * d * d;
     };
+    // (the gaps along j, formed once for the voxel; the cells' k read from the keys, not
+    // the cells, whose corner values are read only for the cells that pass)
+    constexpr int64_t JTAB = 512;
+    double gjt[JTAB];
+    const bool tab = pb.diagonal && jb - ja + 1 <= JTAB;
+    if (tab)
+        for (int64_t j = ja; j <= jb; ++j) gjt[j - ja] = gap2(1, (double)j);
+    const int64_t *K = pb.keys.data();
     for (int64_t i = ia; i <= ib; ++i) {
         const double gi = pb.diagonal ? gap2(0, (double)i) : 0.0;
         if (gi >= best.d2) continue;
-        for (int64_t j = ja; j <= jb; ++j) {
-            const double gj = gi + (pb.diagonal ? gap2(1, (double)j) : 0.0);
+        // (the columns j whose gap could be under the rest of the budget: a superset of
+        // those the test below keeps, the budget only shrinking)
+        int64_t j0 = ja, j1 = jb;
+        if (pb.diagonal) {
+            const double r = std::sqrt((best.d2 - gi) / pb.M.G[4]) * (1.0 + 1e-9) + 1e-9;
+            j0 = std::max(ja, (int64_t)std::ceil(u[1] - r) - 1);
+            j1 = std::min(jb, (int64_t)std::floor(u[1] + r));
+        }
+        const int64_t row = (i - C.i0) * C.nj - C.j0;
+        for (int64_t j = j0; j <= j1; ++j) {
+            const int64_t col = row + j;
+            const int32_t cb = C.beg[col], ce = C.end[col];
+            if (cb >= ce) continue;
+            const double gj = gi + (pb.diagonal ? (tab ? gjt[j - ja] : gap2(1, (double)j)) : 0.0);
             if (gj >= best.d2) continue;
-            const int64_t col = (i - C.i0) * C.nj + (j - C.j0);
-            for (int32_t ci = C.beg[col]; ci < C.end[col]; ++ci) {
+            for (int32_t ci = cb; ci < ce; ++ci) {
                 if (ci == own) continue;
-                const Cell &c = cells[ci];
-                if (pb.diagonal && gj + gap2(2, (double)c.o[2]) >= best.d2) continue;
+                if (pb.diagonal && gj + gap2(2, (double)unpack(K[ci], 2)) >= best.d2) continue;
                 solve_cell_all(pb, ci, u, eps, best);
             }
         }
@@ -1163,10 +1192,6 @@ void invert3(const double *m, double *inv, const char *what) {
     inv[8] = (m[0] * m[4] - m[1] * m[3]) / det;
 }
 
-inline int64_t unpack(int64_t key, int axis) {
-    int shift = (2 - axis) * (int)KEY_BITS;
-    return ((key >> shift) & KEY_MASK) - KEY_BIAS;
-}
 
 double sample(const View &g, const double *u) {
     double f0 = std::floor(u[0]), f1 = std::floor(u[1]), f2 = std::floor(u[2]);
