@@ -183,11 +183,13 @@ _NO_PRIOR = (np.zeros((0, 3), np.int32), np.zeros((0, 3), np.int32), np.zeros((0
 
 
 def _run(a: Grid, b: Grid | None, op: int, level: float, transform: Transform, half_width: float,
-         name: str, metadata, shortcut: bool, prior=_NO_PRIOR, want_points: bool = False):
-    """The kernel's grid, and with ``want_points`` its kept voxels' closest points
+         name: str, metadata, shortcut: bool, prior=_NO_PRIOR, want_points: bool = False, cells=None):
+    """The kernel's grid, with ``want_points`` its kept voxels' closest points
     ``(ijk (K, 3) int32, cell origins (K, 3) int32, local coordinates (K, 3) float32,
-    distances (K,) float64)`` (else None); ``prior``: such points of an earlier call on the
-    same zero set, at this transform's voxels, taken as solved."""
+    distances (K,) float64)`` (else None), and the field's crossing cells (the kernel's
+    ``CellCache``); ``prior``: such points of an earlier call on the same zero set, at this
+    transform's voxels, taken as solved; ``cells``: the crossing cells an earlier call on
+    the same field and level returned (found again when they are of another field)."""
     from distmap.levelset import _native
 
     cutoff = half_width * transform.voxel_size
@@ -195,14 +197,14 @@ def _run(a: Grid, b: Grid | None, op: int, level: float, transform: Transform, h
     _check_output(transform, cutoff, fields)
     ta = _tables(a)
     tb = _tables(b) if b is not None else _tables(a)
-    origins, values, active, ncells, nleaves, layers, pco, ps, pd = _native.redistance(
+    origins, values, active, ncells, nleaves, layers, pco, ps, pd, cells = _native.redistance(
         ta[0], ta[1], ta[2], ta[3], ta[4], ta[5], ta[6], ta[7], float(a.background),
         tb[0], tb[1], tb[2], tb[3], tb[4], tb[5], tb[6], tb[7], float((b or a).background),
         int(op), float(level),
         np.ascontiguousarray(a.transform.linear).reshape(9), np.ascontiguousarray(a.transform.translation),
         np.ascontiguousarray(transform.linear).reshape(9), np.ascontiguousarray(transform.translation),
         float(cutoff), _SEED_MARGIN, bool(shortcut),
-        *(np.ascontiguousarray(x) for x in prior), bool(want_points),
+        *(np.ascontiguousarray(x) for x in prior), bool(want_points), cells, cells is not None or want_points,
     )
     if nleaves == 0:
         raise InvalidInputError(f"{a.name!r}: the result has no surface (no voxel changes sign"
@@ -225,9 +227,9 @@ def _run(a: Grid, b: Grid | None, op: int, level: float, transform: Transform, h
         tile_active=np.zeros(t_lev.shape[0], bool), metadata=metadata,
     )
     if not want_points:
-        return grid, None
+        return grid, None, cells
     n, off = np.nonzero(active)
-    return grid, ((origins[n] + LEAF_OFFSETS[off]).astype(np.int32), pco[n, off], ps[n, off], pd[n, off])
+    return grid, ((origins[n] + LEAF_OFFSETS[off]).astype(np.int32), pco[n, off], ps[n, off], pd[n, off]), cells
 
 
 def _coarser_prior(points, finer: Transform, coarser: Transform):
@@ -346,13 +348,14 @@ def redistance_levels(field: Grid, transforms: list[Transform], *, half_width: f
         if not isinstance(t, Transform):
             raise InvalidInputError(f"transforms must be Transforms, got {type(t).__name__}")
     hw = _half_width(half_width, 3.0)
-    out, prior, prev = [], _NO_PRIOR, None
+    out, prior, prev, cells = [], _NO_PRIOR, None, None
     for k, (t, nm) in enumerate(zip(transforms, names)):
         if prev is not None:
             prior = _coarser_prior(pts, prev, t)
         last = k == len(transforms) - 1
-        g, pts = _run(field, None, 0, 0.0, t, hw, str(nm), dict(field.metadata), bool(assume_distance),
-                      prior, not last)
+        # (the field's crossing cells are found once, by the first call, for every level)
+        g, pts, cells = _run(field, None, 0, 0.0, t, hw, str(nm), dict(field.metadata), bool(assume_distance),
+                             prior, not last, cells)
         out.append(g)
         prev = t
     return out

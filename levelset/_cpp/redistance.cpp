@@ -1468,6 +1468,16 @@ bool csg_shortcut(const Problem &pb, const Shortcut &sc, int64_t i, int64_t j, i
     return csg_shortcut(pb, sc, G, i, j, k, out);
 }
 
+// The crossing cells of one field and what the bounds read of them (step 1 below), kept
+// by a call for the next on the same field and level (the levels of detail: the cells are
+// the input's, whatever the output transform). `sig` guards against another field.
+struct CellCache {
+    std::vector<Cell> cells;
+    std::vector<int64_t> keys, taint;
+    std::vector<FieldAux> aux;
+    std::vector<double> sig;
+};
+
 View make_view(const In<int64_t> &keys, const In<float> &values, const In<int64_t> &t1k, const In<double> &t1v,
                const In<int64_t> &t2k, const In<double> &t2v, const In<int64_t> &t3k, const In<double> &t3v,
                double bg) {
@@ -1480,7 +1490,7 @@ View make_view(const In<int64_t> &keys, const In<float> &values, const In<int64_
 
 using OutTuple = std::tuple<nb::ndarray<nb::numpy, int32_t>, nb::ndarray<nb::numpy, float>,
                             nb::ndarray<nb::numpy, bool>, int64_t, int64_t, int64_t, nb::ndarray<nb::numpy, int32_t>,
-                            nb::ndarray<nb::numpy, float>, nb::ndarray<nb::numpy, double>>;
+                            nb::ndarray<nb::numpy, float>, nb::ndarray<nb::numpy, double>, nb::object>;
 
 // The kernel. Fields share one input index space (Ain, tin); values are field - level for
 // field 0 (level applied here), field 1 as stored. op: 0 one field, 1 union, 2 intersection,
@@ -1491,7 +1501,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                     In<double> b3v, double bgb, int64_t op, double level, In<double> Ain_a, In<double> tin_a,
                     In<double> Aout_a, In<double> tout_a, double cutoff, double margin, bool shortcut,
                     In<int32_t> prior_ijk, In<int32_t> prior_co, In<float> prior_s, In<double> prior_d,
-                    bool want_points) {
+                    bool want_points, nb::object cells_in, bool want_cells) {
     if (op < 0 || op > 3) throw std::invalid_argument("op must be 0..3");
     const int64_t nprior = (int64_t)prior_d.size();
     if (prior_ijk.size() != (size_t)nprior * 3 || prior_co.size() != (size_t)nprior * 3 ||
@@ -1593,12 +1603,33 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         }
     }
 
-    std::vector<Cell> cells;
+    // (a cache of the same field: leaves, tiles, background, level, metric and taint rule)
+    std::vector<double> sig = {(double)F[0].n_leaves, (double)F[0].n1, (double)F[0].n2, (double)F[0].n3, bga,
+                               level, (double)nfields, sc.on ? 1.0 : 0.0};
+    for (int q = 0; q < 9; ++q) sig.push_back(pb.M.G[q]);
+    if (F[0].n_leaves > 0) {
+        sig.push_back((double)F[0].keys[0]);
+        sig.push_back((double)F[0].keys[F[0].n_leaves - 1]);
+    }
+    CellCache *cache = nullptr;
+    if (!cells_in.is_none()) {
+        cache = nb::cast<CellCache *>(cells_in);
+        if (cache->sig != sig) cache = nullptr;
+    }
+    std::vector<Cell> own_cells;
+    const std::vector<Cell> &cells = cache ? cache->cells : own_cells;
     Band band;
     int64_t layers = 0, repaired = 0, checked = 0;
     std::vector<std::vector<std::pair<int64_t, int32_t>>> per_thread;
     {
         nb::gil_scoped_release release;
+        if (cache) {
+            // (the cells of an earlier call on this field: the same as step 1 makes them)
+            sc.taint = cache->taint;
+            pb.cells = &cache->cells;
+            pb.keys = cache->keys;
+            pb.aux = cache->aux;
+        } else {
         // 1. crossing cells: each leaf contributes the cells whose minimum corner lies in it
         //    or one voxel below it (cells straddling its lower faces).
         const int nthreads = omp_get_max_threads();
@@ -1707,14 +1738,14 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         }
         size_t total = 0;
         for (auto &v : found) total += v.size();
-        cells.reserve(total);
+        own_cells.reserve(total);
         for (auto &v : found) {
-            cells.insert(cells.end(), v.begin(), v.end());
+            own_cells.insert(own_cells.end(), v.begin(), v.end());
             std::vector<Cell>().swap(v);
         }
-        std::sort(cells.begin(), cells.end(), [](const Cell &a, const Cell &b) { return a.key < b.key; });
-        cells.erase(std::unique(cells.begin(), cells.end(), [](const Cell &a, const Cell &b) { return a.key == b.key; }),
-                    cells.end());
+        std::sort(own_cells.begin(), own_cells.end(), [](const Cell &a, const Cell &b) { return a.key < b.key; });
+        own_cells.erase(std::unique(own_cells.begin(), own_cells.end(), [](const Cell &a, const Cell &b) { return a.key == b.key; }),
+                    own_cells.end());
         if (sc.on) {
             // Every input block within the fields' band of a suspect cell: a voxel whose value
             // is below the background may be that near its zero set, not its value's distance.
@@ -1750,6 +1781,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                     X.S = slab_of(Gd, X.P);
                 }
         }
+            }
     }
     const int64_t ncells = (int64_t)cells.size();
     if (ncells > 0) {
@@ -2475,7 +2507,19 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             }
         }
     }
-    return {origins, values, active, ncells, (int64_t)nl, layers, pco, ps_out, pdist};
+    nb::object cells_out = nb::none();
+    if (want_cells && !cache) {
+        auto *c = new CellCache;
+        c->cells = std::move(own_cells);
+        c->keys = std::move(pb.keys);
+        c->taint = std::move(sc.taint);
+        c->aux = std::move(pb.aux);
+        c->sig = sig;
+        cells_out = nb::cast(c, nb::rv_policy::take_ownership);
+    } else if (want_cells) {
+        cells_out = cells_in;
+    }
+    return {origins, values, active, ncells, (int64_t)nl, layers, pco, ps_out, pdist, cells_out};
 }
 
 }  // namespace
@@ -2485,8 +2529,11 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
 NB_MODULE(_native, m) {
     using namespace nanobind::literals;
     m.doc() = "Compiled kernels of distmap.levelset: exact re-distancing to trilinear zero sets.";
+    nanobind::class_<distmap::levelset::CellCache>(m, "CellCache",
+                                             "The crossing cells of one field, kept for another call on it.");
     m.def("redistance", &distmap::levelset::redistance, "ka"_a, "va"_a, "a1k"_a, "a1v"_a, "a2k"_a, "a2v"_a,
           "a3k"_a, "a3v"_a, "bga"_a, "kb"_a, "vb"_a, "b1k"_a, "b1v"_a, "b2k"_a, "b2v"_a, "b3k"_a, "b3v"_a,
           "bgb"_a, "op"_a, "level"_a, "Ain"_a, "tin"_a, "Aout"_a, "tout"_a, "cutoff"_a, "margin"_a, "shortcut"_a,
-          "prior_ijk"_a, "prior_co"_a, "prior_s"_a, "prior_d"_a, "want_points"_a);
+          "prior_ijk"_a, "prior_co"_a, "prior_s"_a, "prior_d"_a, "want_points"_a,
+          "cells"_a.none(), "want_cells"_a);
 }
