@@ -2084,7 +2084,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         // (the walks of voxels the check will search look no further than their first end;
         // axis-aligned inputs only, where the check searches each cell by branch and bound,
         // and outputs no finer than the input, whose values are asked to within a hundredth
-        // of a voxel the check's eps may take twice)
+        // of a voxel the check's eps may take twice; the repair sweeps still run after)
         const double hin = std::sqrt(std::min(pb.M.G[0], std::min(pb.M.G[4], pb.M.G[8])));
         const bool searched = check && pb.diagonal && oh >= hin * (1.0 - 1e-9);
         const double ring_d2 = !searched ? -1.0 : (creach >= cutoff ? INF : (creach + veps) * (creach + veps));
@@ -2295,16 +2295,14 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         if (sweep >= 4) break;
         pending.clear();
         if (sweep == 0) {
-            // (with the check to follow, only the voxels it leaves alone: a seed is exact, and
-            // a voxel it searches gets the nearest point of every cell within its distance)
-            for (size_t b = 0; b < band.blocks.size(); ++b) {
-                const Block &B = band.blocks[b];
-                for (int q = 0; q < 512; ++q) {
-                    if (!((B.st[q] == KEPT || B.st[q] == FAR) && !B.exact[q])) continue;
-                    if (searched && (B.ver[q] || std::min(B.d[q] - std::max(vtol, veps), cutoff) <= creach)) continue;
-                    pending.emplace_back((int32_t)b, q);
-                }
-            }
+            // (every voxel, the checked ones too: on a near-degenerate piece, an offset box's
+            // faces two voxels in, where the values are zeros but for float rounding, the
+            // check left voxels beside its edges 0.2-0.6 voxel too far when this sweep was
+            // skipped for them)
+            for (size_t b = 0; b < band.blocks.size(); ++b)
+                for (int q = 0; q < 512; ++q)
+                    if ((band.blocks[b].st[q] == KEPT || band.blocks[b].st[q] == FAR) && !band.blocks[b].exact[q])
+                        pending.emplace_back((int32_t)b, q);
         } else {
             // Later sweeps look only around what the last one changed (and what grew).
             constexpr uint8_t QUEUED = 0x80;
