@@ -28,9 +28,9 @@ is taken where it is nearer by ``eps``, 0.01 of the larger of the input and outp
 edges), so each value is within about ``2 eps`` of the distance to the nearest point of
 ``Z``, save where Newton's method stops at a minimum inside a cell that is not the cell's
 nearest. A voxel the check will search (axis-aligned input, output no finer than it) takes
-its walk's first end (no ring of cells around a point on a cell's boundary) and skips the
-first repair sweep: the check finds what those would. Two-field (CSG) results are not
-checked so.
+its walk's first end (no ring of cells around a point on a cell's boundary): the repair
+sweeps and the check find what the rings would. Two-field (CSG) results are not checked
+so.
 
 Shortcuts (output voxel centres on input voxel centres of an axis-aligned input: the
 inputs' own transform, or one an integer factor coarser with index offsets in whole input
