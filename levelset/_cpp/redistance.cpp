@@ -329,8 +329,22 @@ struct Result {
     bool exact = false;  // set by the CSG shortcut (csg_shortcut): no repair sweep revisits it
 };
 
+// What the bounds read of one field's piece in one cell, formed once per cell (the same
+// arithmetic as forming it at each use): the polynomial, the squared bound on its
+// gradient over the box (bound2) and its slab (slab_lb2), for the problem's metric.
+struct Slab {
+    double w[3], n[3], A, B;
+};
+
+struct FieldAux {
+    Poly P;
+    double L2;
+    Slab S;
+};
+
 struct Problem {
     const std::vector<Cell> *cells;
+    std::vector<FieldAux> aux;  // cell ci, field k: aux[ci * nfields + k]
     std::vector<int64_t> keys;  // sorted cell keys
     Metric M;
     double Lm[9], bm[3];  // output ijk -> input index: u = Lm ijk + bm
@@ -532,7 +546,20 @@ bool edge_points(const Problem &pb, const Cell &cell, const Poly *P, int k0, con
 
 // A lower bound on the squared distance from xs (the cell's local coordinates) to the
 // cell's piece of the zero set, for axis-aligned metrics (pb.diagonal).
-double bound2(const Problem &pb, const Cell &c, const Poly *P, const double *xs) {
+double grad_bound2(const Problem &pb, const float *w) {
+    double m[3] = {0, 0, 0};
+    for (int e = 0; e < 4; ++e) {
+        // corners a*4 + b*2 + c: the x-edges join e and e + 4, y-edges ey and ey + 2,
+        // z-edges ez and ez + 1
+        int ex = e, ey = (e & 1) | ((e & 2) << 1), ez = e << 1;
+        m[0] = std::max(m[0], std::fabs((double)w[ex + 4] - w[ex]));
+        m[1] = std::max(m[1], std::fabs((double)w[ey + 2] - w[ey]));
+        m[2] = std::max(m[2], std::fabs((double)w[ez + 1] - w[ez]));
+    }
+    return m[0] * m[0] / pb.M.G[0] + m[1] * m[1] / pb.M.G[4] + m[2] * m[2] / pb.M.G[8];
+}
+
+double bound2(const Problem &pb, int32_t ci, const double *xs) {
     // A sharper bound (axis-aligned metrics): q, the nearest point of the cell's box,
     // is xs clamped, and every point p of the box has |xs - p|^2 >= |xs - q|^2 +
     // |q - p|^2 (projection onto a convex set); a zero p of P_k is at least
@@ -544,20 +571,12 @@ double bound2(const Problem &pb, const Cell &c, const Poly *P, const double *xs)
         b2 += pb.M.G[a * 4] * (xs[a] - q[a]) * (xs[a] - q[a]);
     }
     double lb2 = INF;
+    const Cell &c = (*pb.cells)[ci];
     for (int k = 0; k < pb.nfields; ++k) {
         if (!(c.cross & (1 << k))) continue;
-        const float *w = c.v[k];
-        double m[3] = {0, 0, 0};
-        for (int e = 0; e < 4; ++e) {
-            // corners a*4 + b*2 + c: the x-edges join e and e + 4, y-edges ey and ey + 2,
-            // z-edges ez and ez + 1
-            int ex = e, ey = (e & 1) | ((e & 2) << 1), ez = e << 1;
-            m[0] = std::max(m[0], std::fabs((double)w[ex + 4] - w[ex]));
-            m[1] = std::max(m[1], std::fabs((double)w[ey + 2] - w[ey]));
-            m[2] = std::max(m[2], std::fabs((double)w[ez + 1] - w[ez]));
-        }
-        double L2 = m[0] * m[0] / pb.M.G[0] + m[1] * m[1] / pb.M.G[4] + m[2] * m[2] / pb.M.G[8];
-        double pq = P[k].val(q);
+        const FieldAux &X = pb.aux[(size_t)ci * pb.nfields + k];
+        const double L2 = X.L2;
+        double pq = X.P.val(q);
         lb2 = std::min(lb2, L2 > 0.0 ? pq * pq / L2 : 0.0);
     }
     // (a little slack for the rounding of the bound itself)
@@ -576,30 +595,37 @@ double bound2(const Problem &pb, const Cell &c, const Poly *P, const double *xs)
 // beside the one holding the closest point is pruned by how far its box lies to the side,
 // which bound2 (the box distance plus |P(q)| / max|grad P|) cannot see.
 // The bound for one polynomial on the unit box, metric diag(Gd).
-double slab_lb2(const double *Gd, const Poly &Pk, const double *xs) {
-    double w[3], y0[3];
+// What of it depends on the polynomial alone (the slab, in the scaled coordinates).
+Slab slab_of(const double *Gd, const Poly &Pk) {
+    Slab S;
+    for (int a = 0; a < 3; ++a) S.w[a] = std::sqrt(Gd[a]);
+    const double *cc = Pk.c;
+    const double m[3] = {0.5, 0.5, 0.5};
+    double g[3];
+    Pk.grad(m, g);
+    const double pm = Pk.val(m);
+    double R = 0.25 * (std::fabs(cc[4] + 0.5 * cc[7]) + std::fabs(cc[5] + 0.5 * cc[7]) +
+                       std::fabs(cc[6] + 0.5 * cc[7])) +
+               0.125 * std::fabs(cc[7]);
+    // Slack for rounding and for the solver's points, zeros only to 1e-9 |grad P|.
+    R = R * (1.0 + 1e-9) + 1e-8 * (std::fabs(g[0]) + std::fabs(g[1]) + std::fabs(g[2]) + 4.0 * R + std::fabs(pm));
+    // n.y in [A, B] in the scaled coordinates y = w s.
+    double k0 = pm;
     for (int a = 0; a < 3; ++a) {
-        w[a] = std::sqrt(Gd[a]);
-        y0[a] = w[a] * xs[a];
+        S.n[a] = g[a] / S.w[a];
+        k0 -= g[a] * 0.5;
     }
+    S.A = -R - k0;
+    S.B = R - k0;
+    return S;
+}
+
+double slab_lb2(const Slab &S, const double *xs) {
+    const double *w = S.w, *n = S.n;
+    const double A = S.A, B = S.B;
+    double y0[3];
+    for (int a = 0; a < 3; ++a) y0[a] = w[a] * xs[a];
     {
-        const double *cc = Pk.c;
-        const double m[3] = {0.5, 0.5, 0.5};
-        double g[3];
-        Pk.grad(m, g);
-        const double pm = Pk.val(m);
-        double R = 0.25 * (std::fabs(cc[4] + 0.5 * cc[7]) + std::fabs(cc[5] + 0.5 * cc[7]) +
-                           std::fabs(cc[6] + 0.5 * cc[7])) +
-                   0.125 * std::fabs(cc[7]);
-        // Slack for rounding and for the solver's points, zeros only to 1e-9 |grad P|.
-        R = R * (1.0 + 1e-9) + 1e-8 * (std::fabs(g[0]) + std::fabs(g[1]) + std::fabs(g[2]) + 4.0 * R + std::fabs(pm));
-        // n.y in [A, B] in the scaled coordinates y = w s.
-        double n[3], k0 = pm;
-        for (int a = 0; a < 3; ++a) {
-            n[a] = g[a] / w[a];
-            k0 -= g[a] * 0.5;
-        }
-        const double A = -R - k0, B = R - k0;
         double q[3], phi0 = 0.0, b2 = 0.0;
         for (int a = 0; a < 3; ++a) {
             q[a] = std::min(w[a], std::max(0.0, y0[a]));
@@ -649,12 +675,14 @@ double slab_lb2(const double *Gd, const Poly &Pk, const double *xs) {
     }
 }
 
-double slab_bound2(const Problem &pb, const Cell &c, const Poly *P, const double *xs) {
-    const double Gd[3] = {pb.M.G[0], pb.M.G[4], pb.M.G[8]};
+double slab_lb2(const double *Gd, const Poly &Pk, const double *xs) { return slab_lb2(slab_of(Gd, Pk), xs); }
+
+double slab_bound2(const Problem &pb, int32_t ci, const double *xs) {
+    const Cell &c = (*pb.cells)[ci];
     double lb = INF;
     for (int k = 0; k < pb.nfields; ++k) {
         if (!(c.cross & (1 << k))) continue;
-        lb = std::min(lb, slab_lb2(Gd, P[k], xs));
+        lb = std::min(lb, slab_lb2(pb.aux[(size_t)ci * pb.nfields + k].S, xs));
     }
     return lb * (1.0 - 1e-9);
 }
@@ -662,18 +690,14 @@ double slab_bound2(const Problem &pb, const Cell &c, const Poly *P, const double
 // Best point of cell ci for input-index point u; updates best, returns whether it improved.
 // Whether cell c's piece is provably no nearer to xs (its local coordinates) than d2 (the
 // bounds above); sets P to the cell's polynomials when it is not.
-bool pruned(const Problem &pb, const Cell &c, const double *xs, double d2, Poly *P) {
+bool pruned(const Problem &pb, int32_t ci, const double *xs, double d2, Poly *P) {
     // The cell's box is no nearer than its centre minus its radius.
     double ctr[3] = {0.5, 0.5, 0.5};
     double dc = std::sqrt(pb.M.dist2(ctr, xs)) - pb.rcell;
     if (dc > 0.0 && dc * dc >= d2) return true;
-    double v[8];
-    for (int k = 0; k < pb.nfields; ++k) {
-        for (int q = 0; q < 8; ++q) v[q] = c.v[k][q];
-        P[k].set(v);
-    }
-    if (pb.diagonal && bound2(pb, c, P, xs) >= d2) return true;
-    if (pb.diagonal && d2 < INF && slab_bound2(pb, c, P, xs) >= d2) return true;
+    for (int k = 0; k < pb.nfields; ++k) P[k] = pb.aux[(size_t)ci * pb.nfields + k].P;
+    if (pb.diagonal && bound2(pb, ci, xs) >= d2) return true;
+    if (pb.diagonal && d2 < INF && slab_bound2(pb, ci, xs) >= d2) return true;
     return false;
 }
 
@@ -681,7 +705,7 @@ bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double
     const Cell &c = (*pb.cells)[ci];
     double xs[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
     Poly P[2];
-    if (pruned(pb, c, xs, best.d2, P)) return false;
+    if (pruned(pb, ci, xs, best.d2, P)) return false;
     Result r;
     r.d2 = best.d2;
     bool any = false;
@@ -727,7 +751,7 @@ bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double
 // Walk from the start cells across the faces the solutions end on.
 constexpr double NEAR_FACE = 0.05;
 void walk(const Problem &pb, const int32_t *starts, const float (*start_s)[3], int nstart, const double *u,
-          Result &best) {
+          Result &best, double ring_d2 = -1.0) {
     constexpr int CAP = 64;
     int32_t visited[CAP];
     int nvis = 0;
@@ -747,6 +771,8 @@ void walk(const Problem &pb, const int32_t *starts, const float (*start_s)[3], i
             // lie in its interior (save at a crease), so look at the whole ring of cells
             // around the best one before giving up (a greedy walk can stall on a corner).
             if (best.cell < 0 || !best.faces || best.cell == ringed || rings >= 3) break;
+            // (a voxel the check will search needs only a near point from the walk)
+            if (best.d2 <= ring_d2) break;
             ringed = best.cell;
             ++rings;
             qh = qt = 0;
@@ -810,6 +836,11 @@ void walk(const Problem &pb, const int32_t *starts, const float (*start_s)[3], i
 // where they cannot rule it out. Most cells fall to the bounds (the nearest piece of a
 // smooth surface is the one already found), so the check costs bound evaluations, not solves.
 
+inline int64_t unpack(int64_t key, int axis) {
+    int shift = (2 - axis) * (int)KEY_BITS;
+    return ((key >> shift) & KEY_MASK) - KEY_BIAS;
+}
+
 // The first index of the sorted keys[from, n) that is >= key, searching outwards from
 // `from` (keys[from - 1] < key): consecutive columns of one block lie close together.
 inline int64_t gallop(const int64_t *K, int64_t from, int64_t n, int64_t key) {
@@ -853,18 +884,25 @@ void block_columns(const Problem &pb, const double *ginv, int64_t bx, int64_t by
     C.j0 = c0[1];
     C.ni = c1[0] - c0[0] + 1;
     C.nj = c1[1] - c0[1] + 1;
-    C.beg.resize((size_t)(C.ni * C.nj));
-    C.end.resize((size_t)(C.ni * C.nj));
+    // (one pass over the keys of each plane i within the columns' j range, rather than two
+    // searches per column: on a coarse output the reach spans hundreds of columns a side,
+    // most of them empty; a column's cells within the k range are consecutive keys)
+    C.beg.assign((size_t)(C.ni * C.nj), 0);
+    C.end.assign((size_t)(C.ni * C.nj), 0);
     const int64_t *K = pb.keys.data(), n = (int64_t)pb.keys.size();
     int64_t pos = std::lower_bound(K, K + n, pack_key(c0[0], c0[1], c0[2])) - K;
-    for (int64_t i = 0; i < C.ni; ++i)
-        for (int64_t j = 0; j < C.nj; ++j) {
-            const int64_t b = gallop(K, pos, n, pack_key(c0[0] + i, c0[1] + j, c0[2]));
-            const int64_t e = gallop(K, b, n, pack_key(c0[0] + i, c0[1] + j, c1[2] + 1));
-            C.beg[i * C.nj + j] = (int32_t)b;
-            C.end[i * C.nj + j] = (int32_t)e;
-            pos = e;
+    for (int64_t i = 0; i < C.ni; ++i) {
+        const int64_t b = gallop(K, pos, n, pack_key(c0[0] + i, c0[1], c0[2]));
+        const int64_t e = gallop(K, b, n, pack_key(c0[0] + i, c1[1], c1[2] + 1));
+        for (int64_t q = b; q < e; ++q) {
+            const int64_t kk = unpack(K[q], 2);
+            if (kk < c0[2] || kk > c1[2]) continue;
+            const size_t col = (size_t)(i * C.nj + (unpack(K[q], 1) - c0[1]));
+            if (C.end[col] == 0) C.beg[col] = (int32_t)q;
+            C.end[col] = (int32_t)(q + 1);
         }
+        pos = e;
+    }
 }
 
 // The nearest point of cell ci's piece to u within `eps` (input index, world metric), not
@@ -884,7 +922,7 @@ bool solve_cell_all(const Problem &pb, int32_t ci, const double *u, double eps, 
     const Cell &c = (*pb.cells)[ci];
     const double xs[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
     Poly P[2];
-    if (pruned(pb, c, xs, best.d2, P)) return false;
+    if (pruned(pb, ci, xs, best.d2, P)) return false;
     Result loc;
     const bool found = solve_cell(pb, ci, xs, u, loc);
     bool any = false;
@@ -901,40 +939,51 @@ bool solve_cell_all(const Problem &pb, int32_t ci, const double *u, double eps, 
         const double t = std::sqrt(best.d2) - eps;
         return t > 0.0 ? t * t : 0.0;
     };
-    if (std::max(bound2(pb, c, P, xs), slab_bound2(pb, c, P, xs)) >= beat2()) return any;
+    if (std::max(bound2(pb, ci, xs), slab_bound2(pb, ci, xs)) >= beat2()) return any;
     constexpr int DEPTH = 3;
+    // (each box carries its corner values: a child's are its parent's at the 27 points of
+    // the halving lattice, which for a multilinear polynomial are the means of the corner
+    // values of the edge, face or box they sit in the middle of)
     struct Box {
         double lo[3], w;
         int depth;
+        double v[8];
     };
     for (int k = 0; k < pb.nfields; ++k) {
         if (!(c.cross & (1 << k))) continue;
         Box stack[7 * DEPTH + 1];
         int ns = 0;
-        stack[ns++] = {{0.0, 0.0, 0.0}, 1.0, 0};
+        stack[ns] = {{0.0, 0.0, 0.0}, 1.0, 0, {}};
+        for (int q = 0; q < 8; ++q) {
+            const double p[3] = {(double)(q >> 2 & 1), (double)(q >> 1 & 1), (double)(q & 1)};
+            stack[ns].v[q] = P[k].val(p);
+        }
+        ++ns;
         while (ns > 0) {
             const Box bx = stack[--ns];
-            double v[8];
+            const double *v = bx.v;
+            double qp[3];
+            for (int a = 0; a < 3; ++a) qp[a] = std::min(bx.lo[a] + bx.w, std::max(bx.lo[a], xs[a]));
+            double b2 = 0.0;
+            for (int a = 0; a < 3; ++a) b2 += pb.M.G[a * 4] * (xs[a] - qp[a]) * (xs[a] - qp[a]);
+            // (the box no nearer than the bound to beat: the bounds below could not keep it)
+            if (bx.depth > 0 && b2 * (1.0 - 1e-9) >= beat2()) continue;
             bool neg = false, pos = false;
             for (int q = 0; q < 8; ++q) {
-                const double p[3] = {bx.lo[0] + bx.w * (q >> 2 & 1), bx.lo[1] + bx.w * (q >> 1 & 1), bx.lo[2] + bx.w * (q & 1)};
-                v[q] = P[k].val(p);
                 neg = neg || v[q] < 0.0;
                 pos = pos || v[q] > 0.0;
             }
             if (!(neg && pos)) continue;
-            double qp[3], xt[3], Gs[3];
-            for (int a = 0; a < 3; ++a) {
-                qp[a] = std::min(bx.lo[a] + bx.w, std::max(bx.lo[a], xs[a]));
-                xt[a] = (xs[a] - bx.lo[a]) / bx.w;
-                Gs[a] = pb.M.G[a * 4] * bx.w * bx.w;
-            }
             if (bx.depth > 0) {
+                double xt[3], Gs[3];
+                for (int a = 0; a < 3; ++a) {
+                    xt[a] = (xs[a] - bx.lo[a]) / bx.w;
+                    Gs[a] = pb.M.G[a * 4] * bx.w * bx.w;
+                }
                 // (the box's own polynomial, in its own unit coordinates)
                 Poly Q;
                 Q.set(v);
-                double b2 = 0.0, L2 = 0.0, m[3] = {0, 0, 0};
-                for (int a = 0; a < 3; ++a) b2 += pb.M.G[a * 4] * (xs[a] - qp[a]) * (xs[a] - qp[a]);
+                double L2 = 0.0, m[3] = {0, 0, 0};
                 for (int e = 0; e < 4; ++e) {
                     const int ex = e, ey = (e & 1) | ((e & 2) << 1), ez = e << 1;
                     m[0] = std::max(m[0], std::fabs(v[ex + 4] - v[ex]));
@@ -943,8 +992,9 @@ bool solve_cell_all(const Problem &pb, int32_t ci, const double *u, double eps, 
                 }
                 for (int a = 0; a < 3; ++a) L2 += m[a] * m[a] / Gs[a];
                 const double pq = P[k].val(qp);
-                const double lb = std::max(b2 + (L2 > 0.0 ? pq * pq / L2 : 0.0), slab_lb2(Gs, Q, xt)) * (1.0 - 1e-9);
-                if (lb >= beat2()) continue;
+                // (the max of the two bounds, the slab's formed only where the other keeps it)
+                if ((b2 + (L2 > 0.0 ? pq * pq / L2 : 0.0)) * (1.0 - 1e-9) >= beat2()) continue;
+                if (slab_lb2(Gs, Q, xt) * (1.0 - 1e-9) >= beat2()) continue;
             }
             if (bx.depth == DEPTH) {
                 Result t;
@@ -975,9 +1025,30 @@ bool solve_cell_all(const Problem &pb, int32_t ci, const double *u, double eps, 
                 continue;
             }
             const double h = 0.5 * bx.w;
-            for (int q = 0; q < 8; ++q)
-                stack[ns++] = {{bx.lo[0] + h * (q >> 2 & 1), bx.lo[1] + h * (q >> 1 & 1), bx.lo[2] + h * (q & 1)}, h,
-                               bx.depth + 1};
+            double L[3][3][3];
+            for (int q = 0; q < 8; ++q) L[2 * (q >> 2 & 1)][2 * (q >> 1 & 1)][2 * (q & 1)] = v[q];
+            for (int a = 0; a < 3; a += 2)
+                for (int b = 0; b < 3; b += 2) {
+                    L[a][b][1] = 0.5 * (L[a][b][0] + L[a][b][2]);
+                    L[a][1][b] = 0.5 * (L[a][0][b] + L[a][2][b]);
+                    L[1][a][b] = 0.5 * (L[0][a][b] + L[2][a][b]);
+                }
+            for (int a = 0; a < 3; a += 2) {
+                L[a][1][1] = 0.25 * (L[a][0][0] + L[a][0][2] + L[a][2][0] + L[a][2][2]);
+                L[1][a][1] = 0.25 * (L[0][a][0] + L[0][a][2] + L[2][a][0] + L[2][a][2]);
+                L[1][1][a] = 0.25 * (L[0][0][a] + L[0][2][a] + L[2][0][a] + L[2][2][a]);
+            }
+            L[1][1][1] = 0.125 * (v[0] + v[1] + v[2] + v[3] + v[4] + v[5] + v[6] + v[7]);
+            for (int q = 0; q < 8; ++q) {
+                const int qa = q >> 2 & 1, qb = q >> 1 & 1, qc = q & 1;
+                Box &ch = stack[ns++];
+                ch.lo[0] = bx.lo[0] + h * qa;
+                ch.lo[1] = bx.lo[1] + h * qb;
+                ch.lo[2] = bx.lo[2] + h * qc;
+                ch.w = h;
+                ch.depth = bx.depth + 1;
+                for (int t = 0; t < 8; ++t) ch.v[t] = L[qa + (t >> 2 & 1)][qb + (t >> 1 & 1)][qc + (t & 1)];
+            }
         }
     }
     return any;
@@ -989,7 +1060,6 @@ bool solve_cell_all(const Problem &pb, int32_t ci, const double *u, double eps, 
 void check_cells(const Problem &pb, const double *ginv, const Columns &C, const double *u, int32_t own,
                  double eps, Result &best) {
     if (!(best.d2 > 0.0)) return;
-    const std::vector<Cell> &cells = *pb.cells;
     double e[3];
     for (int a = 0; a < 3; ++a) e[a] = std::sqrt(best.d2 * ginv[a * 4]) * (1.0 + 1e-9) + 1e-9;
     const int64_t ia = std::max(C.i0, (int64_t)std::ceil(u[0] - e[0]) - 1),
@@ -1001,17 +1071,35 @@ void check_cells(const Problem &pb, const double *ginv, const Columns &C, const 
         const double d = u[a] < o ? o - u[a] : (u[a] > o + 1.0 ? u[a] - o - 1.0 : 0.0);
         return pb.M.G[a * 4] * d * d;
     };
+    // (the gaps along j, formed once for the voxel; the cells' k read from the keys, not
+    // the cells, whose corner values are read only for the cells that pass)
+    constexpr int64_t JTAB = 512;
+    double gjt[JTAB];
+    const bool tab = pb.diagonal && jb - ja + 1 <= JTAB;
+    if (tab)
+        for (int64_t j = ja; j <= jb; ++j) gjt[j - ja] = gap2(1, (double)j);
+    const int64_t *K = pb.keys.data();
     for (int64_t i = ia; i <= ib; ++i) {
         const double gi = pb.diagonal ? gap2(0, (double)i) : 0.0;
         if (gi >= best.d2) continue;
-        for (int64_t j = ja; j <= jb; ++j) {
-            const double gj = gi + (pb.diagonal ? gap2(1, (double)j) : 0.0);
+        // (the columns j whose gap could be under the rest of the budget: a superset of
+        // those the test below keeps, the budget only shrinking)
+        int64_t j0 = ja, j1 = jb;
+        if (pb.diagonal) {
+            const double r = std::sqrt((best.d2 - gi) / pb.M.G[4]) * (1.0 + 1e-9) + 1e-9;
+            j0 = std::max(ja, (int64_t)std::ceil(u[1] - r) - 1);
+            j1 = std::min(jb, (int64_t)std::floor(u[1] + r));
+        }
+        const int64_t row = (i - C.i0) * C.nj - C.j0;
+        for (int64_t j = j0; j <= j1; ++j) {
+            const int64_t col = row + j;
+            const int32_t cb = C.beg[col], ce = C.end[col];
+            if (cb >= ce) continue;
+            const double gj = gi + (pb.diagonal ? (tab ? gjt[j - ja] : gap2(1, (double)j)) : 0.0);
             if (gj >= best.d2) continue;
-            const int64_t col = (i - C.i0) * C.nj + (j - C.j0);
-            for (int32_t ci = C.beg[col]; ci < C.end[col]; ++ci) {
+            for (int32_t ci = cb; ci < ce; ++ci) {
                 if (ci == own) continue;
-                const Cell &c = cells[ci];
-                if (pb.diagonal && gj + gap2(2, (double)c.o[2]) >= best.d2) continue;
+                if (pb.diagonal && gj + gap2(2, (double)unpack(K[ci], 2)) >= best.d2) continue;
                 solve_cell_all(pb, ci, u, eps, best);
             }
         }
@@ -1104,10 +1192,6 @@ void invert3(const double *m, double *inv, const char *what) {
     inv[8] = (m[0] * m[4] - m[1] * m[3]) / det;
 }
 
-inline int64_t unpack(int64_t key, int axis) {
-    int shift = (2 - axis) * (int)KEY_BITS;
-    return ((key >> shift) & KEY_MASK) - KEY_BIAS;
-}
 
 double sample(const View &g, const double *u) {
     double f0 = std::floor(u[0]), f1 = std::floor(u[1]), f2 = std::floor(u[2]);
@@ -1384,6 +1468,16 @@ bool csg_shortcut(const Problem &pb, const Shortcut &sc, int64_t i, int64_t j, i
     return csg_shortcut(pb, sc, G, i, j, k, out);
 }
 
+// The crossing cells of one field and what the bounds read of them (step 1 below), kept
+// by a call for the next on the same field and level (the levels of detail: the cells are
+// the input's, whatever the output transform). `sig` guards against another field.
+struct CellCache {
+    std::vector<Cell> cells;
+    std::vector<int64_t> keys, taint;
+    std::vector<FieldAux> aux;
+    std::vector<double> sig;
+};
+
 View make_view(const In<int64_t> &keys, const In<float> &values, const In<int64_t> &t1k, const In<double> &t1v,
                const In<int64_t> &t2k, const In<double> &t2v, const In<int64_t> &t3k, const In<double> &t3v,
                double bg) {
@@ -1396,7 +1490,7 @@ View make_view(const In<int64_t> &keys, const In<float> &values, const In<int64_
 
 using OutTuple = std::tuple<nb::ndarray<nb::numpy, int32_t>, nb::ndarray<nb::numpy, float>,
                             nb::ndarray<nb::numpy, bool>, int64_t, int64_t, int64_t, nb::ndarray<nb::numpy, int32_t>,
-                            nb::ndarray<nb::numpy, float>, nb::ndarray<nb::numpy, double>>;
+                            nb::ndarray<nb::numpy, float>, nb::ndarray<nb::numpy, double>, nb::object>;
 
 // The kernel. Fields share one input index space (Ain, tin); values are field - level for
 // field 0 (level applied here), field 1 as stored. op: 0 one field, 1 union, 2 intersection,
@@ -1407,7 +1501,7 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                     In<double> b3v, double bgb, int64_t op, double level, In<double> Ain_a, In<double> tin_a,
                     In<double> Aout_a, In<double> tout_a, double cutoff, double margin, bool shortcut,
                     In<int32_t> prior_ijk, In<int32_t> prior_co, In<float> prior_s, In<double> prior_d,
-                    bool want_points) {
+                    bool want_points, nb::object cells_in, bool want_cells) {
     if (op < 0 || op > 3) throw std::invalid_argument("op must be 0..3");
     const int64_t nprior = (int64_t)prior_d.size();
     if (prior_ijk.size() != (size_t)nprior * 3 || prior_co.size() != (size_t)nprior * 3 ||
@@ -1509,12 +1603,33 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         }
     }
 
-    std::vector<Cell> cells;
+    // (a cache of the same field: leaves, tiles, background, level, metric and taint rule)
+    std::vector<double> sig = {(double)F[0].n_leaves, (double)F[0].n1, (double)F[0].n2, (double)F[0].n3, bga,
+                               level, (double)nfields, sc.on ? 1.0 : 0.0};
+    for (int q = 0; q < 9; ++q) sig.push_back(pb.M.G[q]);
+    if (F[0].n_leaves > 0) {
+        sig.push_back((double)F[0].keys[0]);
+        sig.push_back((double)F[0].keys[F[0].n_leaves - 1]);
+    }
+    CellCache *cache = nullptr;
+    if (!cells_in.is_none()) {
+        cache = nb::cast<CellCache *>(cells_in);
+        if (cache->sig != sig) cache = nullptr;
+    }
+    std::vector<Cell> own_cells;
+    const std::vector<Cell> &cells = cache ? cache->cells : own_cells;
     Band band;
     int64_t layers = 0, repaired = 0, checked = 0;
     std::vector<std::vector<std::pair<int64_t, int32_t>>> per_thread;
     {
         nb::gil_scoped_release release;
+        if (cache) {
+            // (the cells of an earlier call on this field: the same as step 1 makes them)
+            sc.taint = cache->taint;
+            pb.cells = &cache->cells;
+            pb.keys = cache->keys;
+            pb.aux = cache->aux;
+        } else {
         // 1. crossing cells: each leaf contributes the cells whose minimum corner lies in it
         //    or one voxel below it (cells straddling its lower faces).
         const int nthreads = omp_get_max_threads();
@@ -1623,14 +1738,14 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         }
         size_t total = 0;
         for (auto &v : found) total += v.size();
-        cells.reserve(total);
+        own_cells.reserve(total);
         for (auto &v : found) {
-            cells.insert(cells.end(), v.begin(), v.end());
+            own_cells.insert(own_cells.end(), v.begin(), v.end());
             std::vector<Cell>().swap(v);
         }
-        std::sort(cells.begin(), cells.end(), [](const Cell &a, const Cell &b) { return a.key < b.key; });
-        cells.erase(std::unique(cells.begin(), cells.end(), [](const Cell &a, const Cell &b) { return a.key == b.key; }),
-                    cells.end());
+        std::sort(own_cells.begin(), own_cells.end(), [](const Cell &a, const Cell &b) { return a.key < b.key; });
+        own_cells.erase(std::unique(own_cells.begin(), own_cells.end(), [](const Cell &a, const Cell &b) { return a.key == b.key; }),
+                    own_cells.end());
         if (sc.on) {
             // Every input block within the fields' band of a suspect cell: a voxel whose value
             // is below the background may be that near its zero set, not its value's distance.
@@ -1651,6 +1766,22 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         pb.cells = &cells;
         pb.keys.resize(cells.size());
         for (size_t i = 0; i < cells.size(); ++i) pb.keys[i] = cells[i].key;
+        pb.aux.resize(cells.size() * (size_t)nfields);
+        {
+            const double Gd[3] = {pb.M.G[0], pb.M.G[4], pb.M.G[8]};
+            const int64_t nc = (int64_t)cells.size();
+#pragma omp parallel for schedule(static)
+            for (int64_t ci = 0; ci < nc; ++ci)
+                for (int k = 0; k < nfields; ++k) {
+                    FieldAux &X = pb.aux[(size_t)ci * nfields + k];
+                    double v[8];
+                    for (int q = 0; q < 8; ++q) v[q] = cells[ci].v[k][q];
+                    X.P.set(v);
+                    X.L2 = grad_bound2(pb, cells[ci].v[k]);
+                    X.S = slab_of(Gd, X.P);
+                }
+        }
+            }
     }
     const int64_t ncells = (int64_t)cells.size();
     if (ncells > 0) {
@@ -1799,7 +1930,13 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         }
         // (the check of cells, solve_cell_all and check_cells, finds every point nearer by
         // more than a hundredth of the smallest input voxel edge)
-        const double veps = 1e-2 * std::sqrt(std::min(pb.M.G[0], std::min(pb.M.G[4], pb.M.G[8])));
+        // On a coarser output (a level of detail, a resample to larger voxels) a hundredth
+        // of the smallest output voxel edge instead: the accuracy asked of a result is in its
+        // own voxels, and a looser eps lets the bounds settle the cells beside the nearest.
+        double oh = INF;
+        for (int c = 0; c < 3; ++c)
+            oh = std::min(oh, std::sqrt(Aout[c] * Aout[c] + Aout[3 + c] * Aout[3 + c] + Aout[6 + c] * Aout[6 + c]));
+        const double veps = 1e-2 * std::max(std::sqrt(std::min(pb.M.G[0], std::min(pb.M.G[4], pb.M.G[8]))), oh);
         // 2. seeds: every output voxel within `margin` output voxels of a crossing cell's box
         //    (and not settled above).
         per_thread.assign(nthreads, {});
@@ -1891,14 +2028,8 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 double ctr[3] = {c.o[0] + 0.5, c.o[1] + 0.5, c.o[2] + 0.5};
                 double key = pb.M.dist2(ctr, u);
                 if (pb.diagonal) {
-                    Poly P[2];
-                    double v[8];
-                    for (int k = 0; k < pb.nfields; ++k) {
-                        for (int t = 0; t < 8; ++t) v[t] = c.v[k][t];
-                        P[k].set(v);
-                    }
                     double xs[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
-                    key = bound2(pb, c, P, xs);
+                    key = bound2(pb, pairs[starts[g] + q].second, xs);
                 }
                 order[q] = {key, pairs[starts[g] + q].second};
             }
@@ -1940,6 +2071,23 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         // The closest point of a voxel from its neighbours' closest points (walks from each
         // of their cells). With `only_if_better`, nothing is done unless a neighbour's point
         // is nearer than the voxel's own (a repair sweep).
+        const double vtol = 1e-6 * pb.rcell;
+        // (one field only: the two-field results keep the walks' points, seams and all; the
+        // check there is not measured yet and costs several times the rest)
+        const bool check = nfields == 1;
+        // (and only within six input voxels of the surface, where a crumpled surface's
+        // pieces compete: a cell is checked for every voxel within this reach of it, so a
+        // band of w voxels would cost w^2 cells a voxel; farther the walks' points stand)
+        // (six output voxels on a coarser output: its whole band, as a level of detail's
+        // voxels farther than six input voxels hold walks' points off by a tenth of a voxel)
+        const double creach = std::min(cutoff, 6.0 * std::max(std::sqrt(std::min(pb.M.G[0], std::min(pb.M.G[4], pb.M.G[8]))), oh));
+        // (the walks of voxels the check will search look no further than their first end;
+        // axis-aligned inputs only, where the check searches each cell by branch and bound,
+        // and outputs no finer than the input, whose values are asked to within a hundredth
+        // of a voxel the check's eps may take twice; the repair sweeps still run after)
+        const double hin = std::sqrt(std::min(pb.M.G[0], std::min(pb.M.G[4], pb.M.G[8])));
+        const bool searched = check && pb.diagonal && oh >= hin * (1.0 - 1e-9);
+        const double ring_d2 = !searched ? -1.0 : (creach >= cutoff ? INF : (creach + veps) * (creach + veps));
         auto compute = [&](int32_t bi, int off, bool only_if_better, Result &best) -> bool {
             int64_t key = band.keys[bi];
             int64_t i = unpack(key, 0) * 8 + (off >> 6), j = unpack(key, 1) * 8 + ((off >> 3) & 7),
@@ -2092,20 +2240,12 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
                 for (int t = 0; t < 3; ++t) ws[nw][t] = ss[a][t];
                 ++nw;
             }
-            walk(pb, wc, ws, nw, u, best);
+            walk(pb, wc, ws, nw, u, best, ring_d2);
             return !only_if_better || std::sqrt(best.d2) < own - tol;
         };
         std::vector<std::pair<int32_t, int32_t>> touched;
         double ginv[9];
         invert3(pb.M.G, ginv, "input transform is singular");
-        const double vtol = 1e-6 * pb.rcell;
-        // (one field only: the two-field results keep the walks' points, seams and all; the
-        // check there is not measured yet and costs several times the rest)
-        const bool check = nfields == 1;
-        // (and only within six input voxels of the surface, where a crumpled surface's
-        // pieces compete: a cell is checked for every voxel within this reach of it, so a
-        // band of w voxels would cost w^2 cells a voxel; farther the walks' points stand)
-        const double creach = std::min(cutoff, 6.0 * std::sqrt(std::min(pb.M.G[0], std::min(pb.M.G[4], pb.M.G[8]))));
         for (int pass = 0;; ++pass) {
         for (int sweep = pass == 0 ? 0 : 1;; ++sweep) {
         while (!front.empty()) {
@@ -2155,6 +2295,10 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
         if (sweep >= 4) break;
         pending.clear();
         if (sweep == 0) {
+            // (every voxel, the checked ones too: on a near-degenerate piece, an offset box's
+            // faces two voxels in, where the values are zeros but for float rounding, the
+            // check left voxels beside its edges 0.2-0.6 voxel too far when this sweep was
+            // skipped for them)
             for (size_t b = 0; b < band.blocks.size(); ++b)
                 for (int q = 0; q < 512; ++q)
                     if ((band.blocks[b].st[q] == KEPT || band.blocks[b].st[q] == FAR) && !band.blocks[b].exact[q])
@@ -2361,7 +2505,19 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
             }
         }
     }
-    return {origins, values, active, ncells, (int64_t)nl, layers, pco, ps_out, pdist};
+    nb::object cells_out = nb::none();
+    if (want_cells && !cache) {
+        auto *c = new CellCache;
+        c->cells = std::move(own_cells);
+        c->keys = std::move(pb.keys);
+        c->taint = std::move(sc.taint);
+        c->aux = std::move(pb.aux);
+        c->sig = sig;
+        cells_out = nb::cast(c, nb::rv_policy::take_ownership);
+    } else if (want_cells) {
+        cells_out = cells_in;
+    }
+    return {origins, values, active, ncells, (int64_t)nl, layers, pco, ps_out, pdist, cells_out};
 }
 
 }  // namespace
@@ -2371,8 +2527,11 @@ OutTuple redistance(In<int64_t> ka, In<float> va, In<int64_t> a1k, In<double> a1
 NB_MODULE(_native, m) {
     using namespace nanobind::literals;
     m.doc() = "Compiled kernels of distmap.levelset: exact re-distancing to trilinear zero sets.";
+    nanobind::class_<distmap::levelset::CellCache>(m, "CellCache",
+                                             "The crossing cells of one field, kept for another call on it.");
     m.def("redistance", &distmap::levelset::redistance, "ka"_a, "va"_a, "a1k"_a, "a1v"_a, "a2k"_a, "a2v"_a,
           "a3k"_a, "a3v"_a, "bga"_a, "kb"_a, "vb"_a, "b1k"_a, "b1v"_a, "b2k"_a, "b2v"_a, "b3k"_a, "b3v"_a,
           "bgb"_a, "op"_a, "level"_a, "Ain"_a, "tin"_a, "Aout"_a, "tout"_a, "cutoff"_a, "margin"_a, "shortcut"_a,
-          "prior_ijk"_a, "prior_co"_a, "prior_s"_a, "prior_d"_a, "want_points"_a);
+          "prior_ijk"_a, "prior_co"_a, "prior_s"_a, "prior_d"_a, "want_points"_a,
+          "cells"_a.none(), "want_cells"_a);
 }
