@@ -618,7 +618,6 @@ static nb::ndarray<nb::numpy, int64_t> flat_nonzero(const std::vector<char> &fla
     return out;
 }
 
-
 static nb::ndarray<nb::numpy, int64_t> gather_nodes(In<int32_t> labels, In<bool> selected, int64_t nv) {
     need(labels, "labels", {-1});
     need(selected, "selected", {-1});
