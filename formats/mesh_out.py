@@ -7,7 +7,9 @@ readers in :mod:`distmap.converters._mesh_io`: a header, then the payload in exp
 byte order.
 
 * OBJ: ``v x y z`` lines (9 significant digits: float32 round-trips exactly, float64
-  to 1e-9 relative; OpenVDB writes 6), then ``f a b c`` lines, 1-based.
+  to 1e-9 relative; OpenVDB writes 6), then ``f a b c`` lines, 1-based. The text is
+  formatted by a compiled kernel (``formats/_cpp/mesh_text.cpp``), byte for byte what
+  Python's ``"%.9g"`` and ``"%d"`` make.
 * PLY 1.0 ``binary_little_endian``: ``vertex`` with ``double x, y, z``, ``face`` with
   ``list uchar int vertex_indices``.
 * STL binary: 80-byte header, little-endian ``uint32`` count, per triangle a float32
@@ -23,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from distmap.errors import InvalidInputError
+from distmap.formats import _native
 from distmap.formats.atomic import atomic_path
 
 __all__ = ["MeshFormat", "MESH_OUT_SUFFIXES", "mesh_format_of", "write_mesh", "write_obj", "write_ply", "write_stl"]
@@ -73,15 +76,13 @@ def _check(vertices, faces) -> tuple[np.ndarray, np.ndarray]:
 def write_obj(path, vertices, faces) -> Path:
     """Write a Wavefront OBJ file (see the module docstring). Returns ``path``."""
     v, f = _check(vertices, faces)
-    head = f"# distmap mesh: {len(v)} vertices, {len(f)} triangles\n"
-    vtext = ("v %.9g %.9g %.9g\n" * len(v)) % tuple(v.ravel().tolist())
-    ftext = ("f %d %d %d\n" * len(f)) % tuple((f + 1).ravel().tolist())
+    head = f"# distmap mesh: {len(v)} vertices, {len(f)} triangles\n".encode("ascii")
+    body = _native.obj_body(v, f)
     p = Path(path)
     with atomic_path(p) as tmp:
-        with open(tmp, "w", encoding="ascii", newline="\n") as fh:
+        with open(tmp, "wb") as fh:
             fh.write(head)
-            fh.write(vtext)
-            fh.write(ftext)
+            fh.write(body)
     return p
 
 

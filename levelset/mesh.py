@@ -35,6 +35,7 @@ import numpy as np
 
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import Grid, block_keys
+from distmap.levelset import _keys
 from distmap.levelset._io import check_level_set
 
 __all__ = [
@@ -133,8 +134,9 @@ def _blocks(grid: Grid):
     keys = block_keys(b)
     nb = (b[:, None, :] + _NEIGHBOURS[None]).reshape(-1, 3)
     nkeys = block_keys(nb)
-    nkeys, first = np.unique(nkeys, return_index=True)
-    ghost = nb[first[~np.isin(nkeys, keys)]]
+    nkeys, first = _keys.unique_first(nkeys)
+    # (a Grid keeps its leaves sorted by block key)
+    ghost = nb[first[~_keys.member(keys, nkeys)]]
     ghost_origins = ghost * 8
     ghost_values = np.ascontiguousarray(grid.values_at_ijk(ghost_origins), dtype=np.float64)
     origins = np.ascontiguousarray(np.concatenate([grid.leaf_origins.astype(np.int32),
@@ -195,8 +197,12 @@ def extract_mesh(grid: Grid, *, adaptivity: float = 0.0, level: float = 0.0) -> 
                                              adaptivity_min_cos(adaptivity), _RANK_CUTOFF, _CONE_ALL,
                                              _KEEP_CORNERS)
     faces = _clean_faces(faces)
-    used, inverse = np.unique(faces, return_inverse=True)
-    faces = inverse.reshape(-1, 3).astype(np.int64)
+    # The vertices the faces use, in index order, and the faces renumbered onto them
+    # (np.unique's values and inverse, by a mask rather than a sort).
+    mask = np.zeros(len(v_idx), bool)
+    mask[faces.reshape(-1)] = True
+    used = np.flatnonzero(mask)
+    faces = (np.cumsum(mask, dtype=np.int64) - 1)[faces].reshape(-1, 3)
     vertices = grid.transform.index_to_world(v_idx[used]) if used.size else np.zeros((0, 3))
     if np.linalg.det(grid.transform.linear) < 0:  # a mirroring transform turns the winding
         faces = faces[:, ::-1].copy()
@@ -214,8 +220,7 @@ def _clean_faces(faces: np.ndarray) -> np.ndarray:
         key = (s[:, 0] << 42) | (s[:, 1] << 21) | s[:, 2]
     else:
         key = np.unique(s, axis=0, return_inverse=True)[1].reshape(-1)
-    order = np.argsort(key, kind="stable")
-    ks = key[order]
+    ks = np.sort(key)
     if not np.any(ks[1:] == ks[:-1]):
         return faces
     _, first, inv, counts = np.unique(key, return_index=True, return_inverse=True, return_counts=True)

@@ -7,4 +7,5 @@ namespace distmap {
 void bind_grid(nb::module_ &m);
 void bind_vdb(nb::module_ &m);
 void bind_vdb_codec(nb::module_ &m);
+void bind_mesh_text(nb::module_ &m);
 }  // namespace distmap

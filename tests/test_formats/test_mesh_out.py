@@ -116,3 +116,22 @@ def test_write_replaces_an_existing_file_whole(tmp_path):
     write_mesh(p, TET_V, TET_F)
     text = p.read_text()
     assert text.count("\nv ") == 4 and text.count("\nf ") == 4 and "x" not in text
+
+
+def test_obj_text_is_what_printf_g9_writes(tmp_path):
+    """The compiled OBJ formatter writes each coordinate as ``"%.9g"`` and each index as
+    ``"%d"`` (1-based): the bytes Python's own formatting makes, for values that take
+    every branch of %g (exponents both ways, rounding up to a new digit, signed zero,
+    subnormals, float32 values)."""
+    rng = np.random.default_rng(7)
+    special = [0.0, -0.0, 1.0, -1.0, 1e-5, 1e-4, 9.9999999995e-5, 123456789.0, 999999999.5, 1234567890123.0,
+               1e300, -1e-300, 5e-324, 0.1, 1 / 3, 2 / 3, 1e16, 3.0000000005, 0.000123456789123, 1e9, 1e-9]
+    vals = np.concatenate([special, rng.standard_normal(3000) * 10.0 ** rng.integers(-12, 12, 3000),
+                           rng.random(300).astype(np.float32).astype(np.float64)])
+    v = vals[: len(vals) // 3 * 3].reshape(-1, 3)
+    f = rng.integers(0, len(v), (500, 3))
+    path = write_mesh(tmp_path / "m.obj", v, f)
+    body = path.read_bytes().split(b"\n", 1)[1]
+    want = (("v %.9g %.9g %.9g\n" * len(v)) % tuple(v.ravel().tolist())
+            + ("f %d %d %d\n" * len(f)) % tuple((f + 1).ravel().tolist())).encode("ascii")
+    assert body == want
