@@ -701,6 +701,132 @@ bool pruned(const Problem &pb, int32_t ci, const double *xs, double d2, Poly *P)
     return false;
 }
 
+// A box of the branch and bound of solve_cell_all: a cube [lo, lo + w]^3 of the cell's
+// local coordinates and its corner values (a child's are its parent's at the 27 points of
+// the halving lattice, which for a multilinear polynomial are the means of the corner
+// values of the edge, face or box they sit in the middle of).
+struct SubBox {
+    double lo[3], w;
+    int depth;
+    double v[8];
+};
+
+constexpr int SUB_DEPTH = 3;
+
+// Whether the box can hold no point of the piece of P nearer to xs than sqrt(target): no
+// sign change at its corners, or its box distance, its gradient bound or its slab (on the
+// box's own polynomial) reaching the target. qp: the box's point nearest xs. `zeros`: a
+// corner value of zero counts as a point of the piece (a box of the branch and bound after
+// a solve may drop it: the solve and the box beside it find that point).
+bool sub_box_pruned(const Problem &pb, const Poly &P, const SubBox &bx, const double *xs, double target,
+                    double *qp, bool zeros = false) {
+    const double *v = bx.v;
+    for (int a = 0; a < 3; ++a) qp[a] = std::min(bx.lo[a] + bx.w, std::max(bx.lo[a], xs[a]));
+    double b2 = 0.0;
+    for (int a = 0; a < 3; ++a) b2 += pb.M.G[a * 4] * (xs[a] - qp[a]) * (xs[a] - qp[a]);
+    // (the box no nearer than the bound to beat: the bounds below could not keep it)
+    if (bx.depth > 0 && b2 * (1.0 - 1e-9) >= target) return true;
+    bool neg = false, pos = false;
+    for (int q = 0; q < 8; ++q) {
+        neg = neg || v[q] < 0.0 || (zeros && v[q] == 0.0);
+        pos = pos || v[q] > 0.0 || (zeros && v[q] == 0.0);
+    }
+    if (!(neg && pos)) return true;
+    if (bx.depth == 0) return false;
+    double xt[3], Gs[3];
+    for (int a = 0; a < 3; ++a) {
+        xt[a] = (xs[a] - bx.lo[a]) / bx.w;
+        Gs[a] = pb.M.G[a * 4] * bx.w * bx.w;
+    }
+    // (the box's own polynomial, in its own unit coordinates)
+    Poly Q;
+    Q.set(v);
+    double L2 = 0.0, m[3] = {0, 0, 0};
+    for (int e = 0; e < 4; ++e) {
+        const int ex = e, ey = (e & 1) | ((e & 2) << 1), ez = e << 1;
+        m[0] = std::max(m[0], std::fabs(v[ex + 4] - v[ex]));
+        m[1] = std::max(m[1], std::fabs(v[ey + 2] - v[ey]));
+        m[2] = std::max(m[2], std::fabs(v[ez + 1] - v[ez]));
+    }
+    for (int a = 0; a < 3; ++a) L2 += m[a] * m[a] / Gs[a];
+    const double pq = P.val(qp);
+    // (the max of the two bounds, the slab's formed only where the other keeps it)
+    if ((b2 + (L2 > 0.0 ? pq * pq / L2 : 0.0)) * (1.0 - 1e-9) >= target) return true;
+    return slab_lb2(Gs, Q, xt) * (1.0 - 1e-9) >= target;
+}
+
+// The cell's whole box, with its corner values.
+SubBox root_box(const Poly &P) {
+    SubBox b{{0.0, 0.0, 0.0}, 1.0, 0, {}};
+    for (int q = 0; q < 8; ++q) {
+        const double p[3] = {(double)(q >> 2 & 1), (double)(q >> 1 & 1), (double)(q & 1)};
+        b.v[q] = P.val(p);
+    }
+    return b;
+}
+
+// Push the box's eight children (halves along each axis) onto the stack.
+void push_children(const SubBox &bx, SubBox *stack, int &ns) {
+    const double *v = bx.v;
+    const double h = 0.5 * bx.w;
+    double L[3][3][3];
+    for (int q = 0; q < 8; ++q) L[2 * (q >> 2 & 1)][2 * (q >> 1 & 1)][2 * (q & 1)] = v[q];
+    for (int a = 0; a < 3; a += 2)
+        for (int b = 0; b < 3; b += 2) {
+            L[a][b][1] = 0.5 * (L[a][b][0] + L[a][b][2]);
+            L[a][1][b] = 0.5 * (L[a][0][b] + L[a][2][b]);
+            L[1][a][b] = 0.5 * (L[0][a][b] + L[2][a][b]);
+        }
+    for (int a = 0; a < 3; a += 2) {
+        L[a][1][1] = 0.25 * (L[a][0][0] + L[a][0][2] + L[a][2][0] + L[a][2][2]);
+        L[1][a][1] = 0.25 * (L[0][a][0] + L[0][a][2] + L[2][a][0] + L[2][a][2]);
+        L[1][1][a] = 0.25 * (L[0][0][a] + L[0][2][a] + L[2][0][a] + L[2][2][a]);
+    }
+    L[1][1][1] = 0.125 * (v[0] + v[1] + v[2] + v[3] + v[4] + v[5] + v[6] + v[7]);
+    for (int q = 0; q < 8; ++q) {
+        const int qa = q >> 2 & 1, qb = q >> 1 & 1, qc = q & 1;
+        SubBox &ch = stack[ns++];
+        ch.lo[0] = bx.lo[0] + h * qa;
+        ch.lo[1] = bx.lo[1] + h * qb;
+        ch.lo[2] = bx.lo[2] + h * qc;
+        ch.w = h;
+        ch.depth = bx.depth + 1;
+        for (int t = 0; t < 8; ++t) ch.v[t] = L[qa + (t >> 2 & 1)][qb + (t >> 1 & 1)][qc + (t & 1)];
+    }
+}
+
+// Whether the bounds of the subdivision alone show that no point of the cell's piece lies
+// nearer to xs than sqrt(d2): every box down to the deepest level pruned at d2 (a box
+// budget caps the work; out of budget, or a deepest box kept, says no). Then no solve of
+// the cell can return a point nearer than d2, the solve from the voxel nor those of the
+// branch and bound, which look for points nearer still.
+bool no_point_within(const Problem &pb, const Cell &c, const Poly *P, const double *xs, double d2) {
+    constexpr int BUDGET = 96;
+    int visited = 0;
+    for (int k = 0; k < pb.nfields; ++k) {
+        if (!(c.cross & (1 << k))) continue;
+        SubBox stack[7 * SUB_DEPTH + 1];
+        int ns = 0;
+        push_children(root_box(P[k]), stack, ns);
+        while (ns > 0) {
+            const SubBox bx = stack[--ns];
+            if (++visited > BUDGET) return false;
+            double qp[3];
+            if (sub_box_pruned(pb, P[k], bx, xs, d2, qp, true)) continue;
+            if (bx.depth == SUB_DEPTH) return false;
+            push_children(bx, stack, ns);
+        }
+    }
+    return true;
+}
+
+// no_point_within where it applies: axis-aligned metrics, a finite distance to beat, and
+// not one of a ten-thousandth of a cell, where the bounds' rounding slack is no longer small
+// against it.
+bool ruled_out(const Problem &pb, const Cell &c, const Poly *P, const double *xs, double d2) {
+    return pb.diagonal && d2 < INF && d2 > 1e-8 * pb.rcell * pb.rcell && no_point_within(pb, c, P, xs, d2);
+}
+
 bool solve_cell(const Problem &pb, int32_t ci, const double *start, const double *u, Result &best) {
     const Cell &c = (*pb.cells)[ci];
     double xs[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
@@ -916,13 +1042,16 @@ void block_columns(const Problem &pb, const double *ginv, int64_t bx, int64_t by
 // shrinks) and dropped when it holds no sign change or cannot come within eps of the best,
 // and each box left solved from its point nearest the voxel, on the cell's faces the box
 // touches as well (the active set holds the first coordinate that leaves the cell, which
-// need not be the nearest point's face, and never lets it go). Axis-aligned metrics only;
-// elsewhere the solve from the voxel is the cell's answer.
+// need not be the nearest point's face, and never lets it go). Before any solve, a cell
+// whose boxes the bounds all rule out at the best distance so far is passed over
+// (no_point_within: what the solves would have found is no nearer). Axis-aligned metrics
+// only; elsewhere the solve from the voxel is the cell's answer.
 bool solve_cell_all(const Problem &pb, int32_t ci, const double *u, double eps, Result &best) {
     const Cell &c = (*pb.cells)[ci];
     const double xs[3] = {u[0] - c.o[0], u[1] - c.o[1], u[2] - c.o[2]};
     Poly P[2];
     if (pruned(pb, ci, xs, best.d2, P)) return false;
+    if (ruled_out(pb, c, P, xs, best.d2)) return false;
     Result loc;
     const bool found = solve_cell(pb, ci, xs, u, loc);
     bool any = false;
@@ -940,63 +1069,17 @@ bool solve_cell_all(const Problem &pb, int32_t ci, const double *u, double eps, 
         return t > 0.0 ? t * t : 0.0;
     };
     if (std::max(bound2(pb, ci, xs), slab_bound2(pb, ci, xs)) >= beat2()) return any;
-    constexpr int DEPTH = 3;
-    // (each box carries its corner values: a child's are its parent's at the 27 points of
-    // the halving lattice, which for a multilinear polynomial are the means of the corner
-    // values of the edge, face or box they sit in the middle of)
-    struct Box {
-        double lo[3], w;
-        int depth;
-        double v[8];
-    };
     for (int k = 0; k < pb.nfields; ++k) {
         if (!(c.cross & (1 << k))) continue;
-        Box stack[7 * DEPTH + 1];
+        SubBox stack[7 * SUB_DEPTH + 1];
         int ns = 0;
-        stack[ns] = {{0.0, 0.0, 0.0}, 1.0, 0, {}};
-        for (int q = 0; q < 8; ++q) {
-            const double p[3] = {(double)(q >> 2 & 1), (double)(q >> 1 & 1), (double)(q & 1)};
-            stack[ns].v[q] = P[k].val(p);
-        }
-        ++ns;
+        stack[ns++] = root_box(P[k]);
         while (ns > 0) {
-            const Box bx = stack[--ns];
+            const SubBox bx = stack[--ns];
             const double *v = bx.v;
             double qp[3];
-            for (int a = 0; a < 3; ++a) qp[a] = std::min(bx.lo[a] + bx.w, std::max(bx.lo[a], xs[a]));
-            double b2 = 0.0;
-            for (int a = 0; a < 3; ++a) b2 += pb.M.G[a * 4] * (xs[a] - qp[a]) * (xs[a] - qp[a]);
-            // (the box no nearer than the bound to beat: the bounds below could not keep it)
-            if (bx.depth > 0 && b2 * (1.0 - 1e-9) >= beat2()) continue;
-            bool neg = false, pos = false;
-            for (int q = 0; q < 8; ++q) {
-                neg = neg || v[q] < 0.0;
-                pos = pos || v[q] > 0.0;
-            }
-            if (!(neg && pos)) continue;
-            if (bx.depth > 0) {
-                double xt[3], Gs[3];
-                for (int a = 0; a < 3; ++a) {
-                    xt[a] = (xs[a] - bx.lo[a]) / bx.w;
-                    Gs[a] = pb.M.G[a * 4] * bx.w * bx.w;
-                }
-                // (the box's own polynomial, in its own unit coordinates)
-                Poly Q;
-                Q.set(v);
-                double L2 = 0.0, m[3] = {0, 0, 0};
-                for (int e = 0; e < 4; ++e) {
-                    const int ex = e, ey = (e & 1) | ((e & 2) << 1), ez = e << 1;
-                    m[0] = std::max(m[0], std::fabs(v[ex + 4] - v[ex]));
-                    m[1] = std::max(m[1], std::fabs(v[ey + 2] - v[ey]));
-                    m[2] = std::max(m[2], std::fabs(v[ez + 1] - v[ez]));
-                }
-                for (int a = 0; a < 3; ++a) L2 += m[a] * m[a] / Gs[a];
-                const double pq = P[k].val(qp);
-                // (the max of the two bounds, the slab's formed only where the other keeps it)
-                if ((b2 + (L2 > 0.0 ? pq * pq / L2 : 0.0)) * (1.0 - 1e-9) >= beat2()) continue;
-                if (slab_lb2(Gs, Q, xt) * (1.0 - 1e-9) >= beat2()) continue;
-            }
-            if (bx.depth == DEPTH) {
+            if (sub_box_pruned(pb, P[k], bx, xs, beat2(), qp)) continue;
+            if (bx.depth == SUB_DEPTH) {
                 Result t;
                 t.d2 = best.d2;
                 bool got = solve_surface(pb, c, P, k, qp, xs, t);
@@ -1024,31 +1107,7 @@ bool solve_cell_all(const Problem &pb, int32_t ci, const double *u, double eps, 
                 }
                 continue;
             }
-            const double h = 0.5 * bx.w;
-            double L[3][3][3];
-            for (int q = 0; q < 8; ++q) L[2 * (q >> 2 & 1)][2 * (q >> 1 & 1)][2 * (q & 1)] = v[q];
-            for (int a = 0; a < 3; a += 2)
-                for (int b = 0; b < 3; b += 2) {
-                    L[a][b][1] = 0.5 * (L[a][b][0] + L[a][b][2]);
-                    L[a][1][b] = 0.5 * (L[a][0][b] + L[a][2][b]);
-                    L[1][a][b] = 0.5 * (L[0][a][b] + L[2][a][b]);
-                }
-            for (int a = 0; a < 3; a += 2) {
-                L[a][1][1] = 0.25 * (L[a][0][0] + L[a][0][2] + L[a][2][0] + L[a][2][2]);
-                L[1][a][1] = 0.25 * (L[0][a][0] + L[0][a][2] + L[2][a][0] + L[2][a][2]);
-                L[1][1][a] = 0.25 * (L[0][0][a] + L[0][2][a] + L[2][0][a] + L[2][2][a]);
-            }
-            L[1][1][1] = 0.125 * (v[0] + v[1] + v[2] + v[3] + v[4] + v[5] + v[6] + v[7]);
-            for (int q = 0; q < 8; ++q) {
-                const int qa = q >> 2 & 1, qb = q >> 1 & 1, qc = q & 1;
-                Box &ch = stack[ns++];
-                ch.lo[0] = bx.lo[0] + h * qa;
-                ch.lo[1] = bx.lo[1] + h * qb;
-                ch.lo[2] = bx.lo[2] + h * qc;
-                ch.w = h;
-                ch.depth = bx.depth + 1;
-                for (int t = 0; t < 8; ++t) ch.v[t] = L[qa + (t >> 2 & 1)][qb + (t >> 1 & 1)][qc + (t & 1)];
-            }
+            push_children(bx, stack, ns);
         }
     }
     return any;

@@ -134,3 +134,26 @@ def test_keeps_metadata_and_refuses_bad_input(sphere):
     flat = Grid.from_dense(np.full((8, 8, 8), 0.1, np.float32), voxel_size=0.1)
     with pytest.raises(InvalidInputError, match="no surface"):
         redistance(flat)
+
+
+def test_two_valued_field_is_the_distance_to_its_mid_cell_planes():
+    # Voxels at +-background only (a band cut to one voxel, as where inside values meet the
+    # outside background at the end of a scan): the trilinear zero set is the plane halfway
+    # between voxel centres, where the halving boxes of the cells' branch and bound have
+    # corner values of exactly zero. Every voxel's distance is its distance to that plane.
+    h = 0.5
+    n = 12
+    i = np.arange(-n, n)
+    X, Y, Z = np.meshgrid(i, i, i, indexing="ij")
+    # a staircase in x: the plane x = 2.5 for y < 0, x = -1.5 for y >= 0 (voxels, index space)
+    wall = np.where(Y < 0, 2.5, -1.5)
+    f = Grid.from_dense(np.where(X < wall, -1.5, 1.5).astype(np.float32), voxel_size=h, origin=(-n * h,) * 3,
+                        ijk_min=(-n,) * 3, half_width=4.0)
+    out = redistance(f, half_width=3.0)
+    ijk, v = out.active_ijk()
+    x, y = ijk[:, 0].astype(float), ijk[:, 1].astype(float)
+    # (off the step's riser and the ends of the data, where the zero set closes the box)
+    keep = (np.abs(y + 0.5) > 4) & (y >= 4 - n) & (y <= n - 5) & (np.abs(ijk[:, 2]) < n - 4) & (np.abs(x) < n - 5)
+    w = np.where(y < 0, 2.5, -1.5)
+    assert keep.sum() > 500
+    np.testing.assert_allclose(v[keep], (x - w)[keep] * h, atol=1e-6 * h)
