@@ -30,8 +30,9 @@ The work is sparse: each leaf block is filtered with a halo read from its 26 nei
 blocks (a leaf, or a constant block standing in for a tile or the background), never a
 dense array of the bounding box. The mean, Gaussian and median passes and the Newton
 projections of the movement report are compiled (:mod:`distmap.levelset._filter_native`,
-``levelset/_cpp/filter.cpp``), with the arithmetic of the NumPy they replaced, so their
-numbers are the same to the last bit; the curvature step stays in NumPy.
+``levelset/_cpp/filter.cpp``): the passes with the arithmetic of the NumPy they replaced,
+the same numbers to the last bit; the projections take the world step in index space, the
+same points to rounding. The curvature step stays in NumPy.
 """
 
 from __future__ import annotations
@@ -337,24 +338,17 @@ def zero_set_samples(grid: Grid, *, samples: int = 20_000, seed: int = 0) -> np.
         near = near[np.random.default_rng(seed).choice(len(near), int(samples), replace=False)]
     leaf, off = np.divmod(near, LEAF_DIM ** 3)
     ijk = grid.leaf_origins[leaf] + LEAF_OFFSETS[off]
-    p = grid.transform.index_to_world(ijk.astype(np.float64))
-    for _ in range(6):
-        phi, g = _value_and_gradient(grid, p)
-        g2 = np.einsum("ij,ij->i", g, g)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            p = p - np.where(g2[:, None] > 0, (phi / g2)[:, None] * g, 0.0)
-    ok = np.abs(grid.sample_trilinear(p)) < 0.01 * h
-    return p[ok]
-
-
-def _value_and_gradient(grid: Grid, xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``grid.sample_trilinear(xyz)`` and ``grid.gradient(xyz)``, the same numbers, in one
-    compiled pass over the points (levelset/_cpp/filter.cpp ``probe``)."""
     from distmap.levelset import _filter_native
 
-    uvw = np.ascontiguousarray(grid.transform.world_to_index(np.asarray(xyz, dtype=np.float64)))
-    r = _filter_native.probe(uvw, *grid.search_tables(), float(grid.background))
-    return r[:, 0], grid.transform.gradient_to_world(np.ascontiguousarray(r[:, 1:]))
+    # The world step p <- p - phi grad / |grad|^2 taken in index space, where it is
+    # u <- u - phi W g / (g^T W g) with W = A^-1 A^-T (A the linear part): six of them per
+    # point in one compiled pass (levelset/_cpp/filter.cpp ``project``).
+    inv = grid.transform.inverse_matrix[:3, :3]
+    w = np.ascontiguousarray(inv @ inv.T)
+    uvw = _filter_native.project(ijk.astype(np.float64), w, 6, *grid.search_tables(), float(grid.background))
+    p = grid.transform.index_to_world(uvw)
+    ok = np.abs(grid.sample_trilinear(p)) < 0.01 * h
+    return p[ok]
 
 
 def zero_set_movement(before: Grid, after: Grid, *, samples: int = 20_000, seed: int = 0):

@@ -18,11 +18,12 @@
 // * median: the median of the (2w+1)^3 window at each active voxel (J. W. Tukey's
 //   running median, as LevelSetFilter::median); the window has an odd count, so the
 //   median is its middle element, found by selection.
-// * probe: the trilinear value at index points and its central differences one voxel
-//   either side along each axis (what Grid.sample_index and Grid.gradient compute, through
-//   the same trilinear_stencil, so the numbers agree to the last bit), for the Newton
-//   projections of the movement report; the seven stencils of a point share their leaves,
-//   so each of its (at most eight) blocks is looked up once, not once per corner.
+// * project: the Newton projections of the movement report onto the trilinear zero set,
+//   every step of a point in one pass, in index space (the world step mapped back through
+//   the inverse metric). Each step reads the trilinear value at the point and its central
+//   differences one voxel either side along each axis (what Grid.sample_index and
+//   Grid.gradient compute, through the same trilinear_stencil); the seven stencils of a
+//   point share their leaves, so each of its (at most eight) blocks is looked up once.
 #include "distmap_native.h"
 #include "grid_search.h"
 
@@ -138,59 +139,87 @@ nb::ndarray<nb::numpy, T> median(In<T> blocks, In<int64_t> nbr, In<uint8_t> acti
 }
 
 
-// Trilinear values at (M, 3) index points and, per axis, half the difference of the
-// samples one voxel above and below: (M, 4) float64 (value, three differences); NaN rows
-// for non-finite points.
+// The trilinear value at index point u and, per axis, half the difference of the samples
+// one voxel above and below, into r[0..3] (NaN for a non-finite point).
 template <typename T>
-nb::ndarray<nb::numpy, double> probe(In<double> uvw, In<int64_t> keys, In<T> values, In<int64_t> t1k,
-                                     In<double> t1v, In<int64_t> t2k, In<double> t2v, In<int64_t> t3k,
-                                     In<double> t3v, double background) {
-    if (uvw.ndim() != 2 || uvw.shape(1) != 3) throw std::invalid_argument("uvw must be (M, 3)");
+void probe_point(const GridView<T> &g, const double *u, double *r) {
+    if (!(std::isfinite(u[0]) && std::isfinite(u[1]) && std::isfinite(u[2]))) {
+        r[0] = r[1] = r[2] = r[3] = NAN;
+        return;
+    }
+    // The blocks under voxels floor(u) - 2 .. floor(u) + 3 (the shifted stencils'
+    // corners, with a voxel to spare for rounding): two per axis at most.
+    int64_t b0[3];
+    for (int a = 0; a < 3; ++a) b0[a] = ((int64_t)std::floor(u[a]) - 2) >> 3;
+    int64_t code[2][2][2];
+    bool known[2][2][2] = {};
+    auto value = [&](int64_t i, int64_t j, int64_t k) -> double {
+        const int64_t bi = (i >> 3) - b0[0], bj = (j >> 3) - b0[1], bk = (k >> 3) - b0[2];
+        if (bi < 0 || bi > 1 || bj < 0 || bj > 1 || bk < 0 || bk > 1) return g.value(i, j, k);
+        if (!known[bi][bj][bk]) {
+            code[bi][bj][bk] = g.block_code(i >> 3, j >> 3, k >> 3);
+            known[bi][bj][bk] = true;
+        }
+        const int64_t c = code[bi][bj][bk];
+        return c >= 0 ? g.leaf(c, i, j, k) : g.constant(c, i, j, k);
+    };
+    auto sample = [&](double x, double y, double z) -> double {
+        const double fx = std::floor(x), fy = std::floor(y), fz = std::floor(z);
+        return trilinear_stencil(value, int64_t(fx), int64_t(fy), int64_t(fz), x - fx, y - fy, z - fz);
+    };
+    r[0] = sample(u[0], u[1], u[2]);
+    for (int a = 0; a < 3; ++a) {
+        double hi[3] = {u[0], u[1], u[2]}, lo[3] = {u[0], u[1], u[2]};
+        hi[a] = u[a] + 1.0;
+        lo[a] = u[a] - 1.0;
+        r[1 + a] = 0.5 * (sample(hi[0], hi[1], hi[2]) - sample(lo[0], lo[1], lo[2]));
+    }
+}
+
+template <typename T>
+GridView<T> view_of(In<int64_t> &keys, In<T> &values, In<int64_t> &t1k, In<double> &t1v, In<int64_t> &t2k,
+                    In<double> &t2v, In<int64_t> &t3k, In<double> &t3v, double background) {
     if (values.size() != keys.size() * 512) throw std::invalid_argument("values must be (N, 512) for N keys");
-    const GridView<T> g{keys.data(), (int64_t)keys.size(), values.data(), t1k.data(), (int64_t)t1k.size(), t1v.data(),
-                        t2k.data(), (int64_t)t2k.size(), t2v.data(), t3k.data(), (int64_t)t3k.size(), t3v.data(),
-                        background};
+    return GridView<T>{keys.data(), (int64_t)keys.size(), values.data(), t1k.data(), (int64_t)t1k.size(), t1v.data(),
+                       t2k.data(), (int64_t)t2k.size(), t2v.data(), t3k.data(), (int64_t)t3k.size(), t3v.data(),
+                       background};
+}
+
+// `iterations` Newton steps of each (M, 3) index point towards the zero set of the
+// trilinear field (Chopp 2001): u <- u - phi (g^T W g)^-1 W g, g the central differences
+// and W (3 x 3, row-major) the inverse metric A^-1 A^-T of the index-to-world map A, which
+// is the world step x <- x - phi grad / |grad|^2 in index coordinates; no step where the
+// differences vanish. Returns the points, (M, 3) float64.
+template <typename T>
+nb::ndarray<nb::numpy, double> project(In<double> uvw, In<double> w, int64_t iterations, In<int64_t> keys,
+                                       In<T> values, In<int64_t> t1k, In<double> t1v, In<int64_t> t2k,
+                                       In<double> t2v, In<int64_t> t3k, In<double> t3v, double background) {
+    if (uvw.ndim() != 2 || uvw.shape(1) != 3) throw std::invalid_argument("uvw must be (M, 3)");
+    if (w.size() != 9) throw std::invalid_argument("w must be 3 x 3");
+    if (iterations < 0) throw std::invalid_argument("iterations must be >= 0");
+    const GridView<T> g = view_of(keys, values, t1k, t1v, t2k, t2v, t3k, t3v, background);
     const int64_t m = (int64_t)uvw.shape(0);
-    auto out = new_array<double>({(size_t)m, 4});
+    auto out = new_array<double>({(size_t)m, 3});
     double *o = out.data();
-    const double *pu = uvw.data();
+    const double *pu = uvw.data(), *W = w.data();
     {
         nb::gil_scoped_release release;
 #pragma omp parallel for schedule(static)
         for (int64_t q = 0; q < m; ++q) {
-            const double u[3] = {pu[3 * q], pu[3 * q + 1], pu[3 * q + 2]};
-            double *r = o + 4 * q;
-            if (!(std::isfinite(u[0]) && std::isfinite(u[1]) && std::isfinite(u[2]))) {
-                r[0] = r[1] = r[2] = r[3] = NAN;
-                continue;
+            double u[3] = {pu[3 * q], pu[3 * q + 1], pu[3 * q + 2]};
+            for (int64_t it = 0; it < iterations; ++it) {
+                double r[4];
+                probe_point(g, u, r);
+                double wg[3];
+                for (int a = 0; a < 3; ++a) wg[a] = W[3 * a] * r[1] + W[3 * a + 1] * r[2] + W[3 * a + 2] * r[3];
+                const double g2 = r[1] * wg[0] + r[2] * wg[1] + r[3] * wg[2];
+                // (no step where the differences vanish or are not numbers; a NaN value makes
+                // a NaN point, which the caller's final check drops)
+                if (!(g2 > 0.0)) continue;
+                const double f = r[0] / g2;
+                for (int a = 0; a < 3; ++a) u[a] -= f * wg[a];
             }
-            // The blocks under voxels floor(u) - 2 .. floor(u) + 3 (the shifted stencils'
-            // corners, with a voxel to spare for rounding): two per axis at most.
-            int64_t b0[3];
-            for (int a = 0; a < 3; ++a) b0[a] = ((int64_t)std::floor(u[a]) - 2) >> 3;
-            int64_t code[2][2][2];
-            bool known[2][2][2] = {};
-            auto value = [&](int64_t i, int64_t j, int64_t k) -> double {
-                const int64_t bi = (i >> 3) - b0[0], bj = (j >> 3) - b0[1], bk = (k >> 3) - b0[2];
-                if (bi < 0 || bi > 1 || bj < 0 || bj > 1 || bk < 0 || bk > 1) return g.value(i, j, k);
-                if (!known[bi][bj][bk]) {
-                    code[bi][bj][bk] = g.block_code(i >> 3, j >> 3, k >> 3);
-                    known[bi][bj][bk] = true;
-                }
-                const int64_t c = code[bi][bj][bk];
-                return c >= 0 ? g.leaf(c, i, j, k) : g.constant(c, i, j, k);
-            };
-            auto sample = [&](double x, double y, double z) -> double {
-                const double fx = std::floor(x), fy = std::floor(y), fz = std::floor(z);
-                return trilinear_stencil(value, int64_t(fx), int64_t(fy), int64_t(fz), x - fx, y - fy, z - fz);
-            };
-            r[0] = sample(u[0], u[1], u[2]);
-            for (int a = 0; a < 3; ++a) {
-                double hi[3] = {u[0], u[1], u[2]}, lo[3] = {u[0], u[1], u[2]};
-                hi[a] = u[a] + 1.0;
-                lo[a] = u[a] - 1.0;
-                r[1 + a] = 0.5 * (sample(hi[0], hi[1], hi[2]) - sample(lo[0], lo[1], lo[2]));
-            }
+            for (int a = 0; a < 3; ++a) o[3 * q + a] = u[a];
         }
     }
     return out;
@@ -206,8 +235,8 @@ NB_MODULE(_filter_native, m) {
     m.def("median", &distmap::levelset::median<float>, "blocks"_a, "nbr"_a, "active"_a, "width"_a);
     m.def("median", &distmap::levelset::median<double>, "blocks"_a, "nbr"_a, "active"_a, "width"_a);
     // Overloads by value type; the values never convert (a float64 grid stays float64).
-    m.def("probe", &distmap::levelset::probe<float>, "uvw"_a, "keys"_a, "values"_a.noconvert(), "t1k"_a, "t1v"_a,
-          "t2k"_a, "t2v"_a, "t3k"_a, "t3v"_a, "background"_a);
-    m.def("probe", &distmap::levelset::probe<double>, "uvw"_a, "keys"_a, "values"_a.noconvert(), "t1k"_a, "t1v"_a,
-          "t2k"_a, "t2v"_a, "t3k"_a, "t3v"_a, "background"_a);
+    m.def("project", &distmap::levelset::project<float>, "uvw"_a, "w"_a, "iterations"_a, "keys"_a,
+          "values"_a.noconvert(), "t1k"_a, "t1v"_a, "t2k"_a, "t2v"_a, "t3k"_a, "t3v"_a, "background"_a);
+    m.def("project", &distmap::levelset::project<double>, "uvw"_a, "w"_a, "iterations"_a, "keys"_a,
+          "values"_a.noconvert(), "t1k"_a, "t1v"_a, "t2k"_a, "t2v"_a, "t3k"_a, "t3v"_a, "background"_a);
 }

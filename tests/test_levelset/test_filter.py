@@ -84,16 +84,43 @@ def test_compiled_passes_match_the_dense_oracles_in_either_dtype(sphere, dtype):
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64], ids=["float32", "float64"])
-def test_movement_probe_is_the_grids_own_sampling(sphere, dtype):
-    # Value and gradient in one compiled pass: the very numbers of sample_trilinear and
-    # gradient, at points in leaves, across leaf faces, in the inside tile and beyond the band.
+@pytest.mark.parametrize("tilted", [False, True], ids=["axis-aligned", "tilted-anisotropic"])
+def test_zero_set_projection_is_newton_on_the_grids_own_sampling(sphere, dtype, tilted):
+    # The movement report's compiled projection: six world-space Newton steps
+    # x <- x - phi grad / |grad|^2 on the grid's own trilinear value and central-difference
+    # gradient (sample_trilinear, gradient), taken in index space; from points in leaves,
+    # across leaf faces, in the inside tile and beyond the band.
+    from distmap.formats.transform import Transform
+    from distmap.levelset import _filter_native
+
     g = sphere.replace(leaf_values=sphere.leaf_values.astype(dtype))
+    if tilted:
+        c, s = np.cos(0.4), np.sin(0.4)
+        lin = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ np.diag([H, 1.3 * H, 0.8 * H])
+        g = g.replace(transform=Transform.from_affine(np.vstack([np.hstack([lin, [[0.01], [-0.02], [0.03]]]),
+                                                                 [0, 0, 0, 1]])))
     rng = np.random.default_rng(5)
-    p = np.concatenate([rng.normal(size=(3000, 3)) * 0.6, rng.uniform(-1.3, 1.3, (3000, 3)),
+    d = rng.normal(size=(3000, 3))
+    shell = d / np.linalg.norm(d, axis=1, keepdims=True) * (1.0 + rng.uniform(-2 * H, 2 * H, (3000, 1)))
+    p = np.concatenate([shell, rng.normal(size=(3000, 3)) * 0.6, rng.uniform(-1.3, 1.3, (3000, 3)),
                         np.array([[0.0, 0.0, 0.0], [4 * H, 0.0, 0.0], [2.0, 2.0, 2.0]])])
-    phi, grad = F._value_and_gradient(g, p)
-    assert np.array_equal(phi, g.sample_trilinear(p))
-    assert np.array_equal(grad, g.gradient(p))
+    x = p.copy()
+    for _ in range(6):
+        phi, grad = g.sample_trilinear(x), g.gradient(x)
+        g2 = np.einsum("ij,ij->i", grad, grad)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            x = x - np.where(g2[:, None] > 0, (phi / g2)[:, None] * grad, 0.0)
+    inv = g.transform.inverse_matrix[:3, :3]
+    uvw = _filter_native.project(np.ascontiguousarray(g.transform.world_to_index(p)), np.ascontiguousarray(inv @ inv.T),
+                                 6, *g.search_tables(), float(g.background))
+    got = g.transform.index_to_world(uvw)
+    # the points the report keeps (on the zero set to a hundredth of a voxel): the same
+    # ones, at the same places; the others (from flat inside, where steps run off) differ
+    # only by rounding amplified along the way
+    keep = np.abs(g.sample_trilinear(x)) < 0.01 * H
+    assert np.array_equal(keep, np.abs(g.sample_trilinear(got)) < 0.01 * H)
+    assert keep.sum() > 3000 and (np.linalg.norm(x - p, axis=1)[keep] > H).sum() > 1000
+    np.testing.assert_allclose(got[keep], x[keep], rtol=0, atol=1e-9 * H)
 
 
 def test_curvature_step_is_the_sphere_speed(sphere):
