@@ -70,7 +70,7 @@ def _cmd_csg(args) -> int:
 
     from distmap.converters.dispatch import OUTPUT_FORMATS, read_path, write_path
     from distmap.formats.atomic import check_output
-    from distmap.levelset._io import pick_level_set, replace_grids
+    from distmap.levelset._io import naming, pick_level_set, replace_grids
     from distmap.levelset.csg import csg
 
     check_output(args.output, suffixes=OUTPUT_FORMATS, inputs=[args.a, args.b], overwrite=args.overwrite,
@@ -79,7 +79,8 @@ def _cmd_csg(args) -> int:
     ga, gb = read_path(args.a), read_path(args.b)
     a = pick_level_set(ga, args.grid, what=str(args.a))
     b = pick_level_set(gb, args.grid, what=str(args.b))
-    out = csg(a, b, args.op, half_width=args.half_width)
+    with naming(f"{args.a}, {args.b}"):
+        out = csg(a, b, args.op, half_width=args.half_width)
     write_path(args.output, replace_grids(ga, [out]))
     summary = {"op": args.op, "a": str(args.a), "b": str(args.b), "output": str(args.output),
                "grid": out.name, "active_voxels": out.active_voxels, "leaves": out.leaf_count,
@@ -119,7 +120,7 @@ def _cmd_offset(args) -> int:
 
     from distmap.converters.dispatch import OUTPUT_FORMATS, read_path, write_path
     from distmap.formats.atomic import check_output
-    from distmap.levelset._io import pick_level_set, replace_grids
+    from distmap.levelset._io import naming, pick_level_set, replace_grids
     from distmap.levelset.offset import close, offset, open_
 
     check_output(args.output, suffixes=OUTPUT_FORMATS, inputs=[args.input], overwrite=args.overwrite,
@@ -127,12 +128,13 @@ def _cmd_offset(args) -> int:
     t0 = time.perf_counter()
     grids = read_path(args.input)
     g = pick_level_set(grids, args.grid, what=str(args.input))
-    if args.distance is not None:
-        mode, d, out = "offset", args.distance, offset(g, args.distance)
-    elif args.open is not None:
-        mode, d, out = "open", args.open, open_(g, args.open)
-    else:
-        mode, d, out = "close", args.close, close(g, args.close)
+    with naming(str(args.input)):
+        if args.distance is not None:
+            mode, d, out = "offset", args.distance, offset(g, args.distance)
+        elif args.open is not None:
+            mode, d, out = "open", args.open, open_(g, args.open)
+        else:
+            mode, d, out = "close", args.close, close(g, args.close)
     write_path(args.output, replace_grids(grids, [out]))
     summary = {"op": mode, "distance": d, "distance_voxels": round(d / g.voxel_size, 6),
                "input": str(args.input), "output": str(args.output), "grid": out.name,
@@ -197,9 +199,11 @@ def _cmd_filter(args) -> int:
 
     t0 = time.perf_counter()
     grids, grid = _read_level_set_input(args)
+    from distmap.levelset._io import naming
     from distmap.levelset.filter import filter as filter_level_set
 
-    r = filter_level_set(grid, mode=args.mode, width=args.width, iterations=args.iterations)
+    with naming(str(args.input)):
+        r = filter_level_set(grid, mode=args.mode, width=args.width, iterations=args.iterations)
     report = r.to_dict()
     report["seconds_total"] = time.perf_counter() - t0
     _write_level_set_output(args, grids, [r.grid], report=report)
@@ -247,9 +251,11 @@ def _cmd_resample(args) -> int:
             like = like_grids.surface
         except KeyError:  # no level set: any grid's transform will do
             like = like_grids.grids[0]
+    from distmap.levelset._io import naming
     from distmap.levelset.resample import resample
 
-    out = resample(grid, voxel_size=args.voxel_size, like=like, half_width=args.half_width)
+    with naming(str(args.input)):
+        out = resample(grid, voxel_size=args.voxel_size, like=like, half_width=args.half_width)
     report = {"grid": out.name, "voxel_size_from": grid.voxel_size, "voxel_size": out.voxel_size,
               "factor": out.voxel_size / grid.voxel_size, "half_width": out.half_width,
               "active_voxels": out.active_voxels, "seconds_total": time.perf_counter() - t0}
@@ -295,9 +301,11 @@ def _cmd_lod(args) -> int:
         raise InvalidInputError(f"{args.truth}: no such file")
     t0 = time.perf_counter()
     grids, grid = _read_level_set_input(args, also=[args.truth])
+    from distmap.levelset._io import naming
     from distmap.levelset.lod import levels_of_detail, lod
 
-    levels = lod(grid, levels=args.levels)
+    with naming(str(args.input)):
+        levels = lod(grid, levels=args.levels)
     old = [g.name for g in levels_of_detail(grids, grid.name) if g.name not in {x.name for x in levels}]
     report = {"levels": [{"name": g.name, "level": int(g.metadata["lod_level"]), "voxel_size": g.voxel_size,
                           "active_voxels": g.active_voxels} for g in levels]}
@@ -362,7 +370,7 @@ def _cmd_mesh(args) -> int:
     from distmap.errors import InvalidInputError
     from distmap.formats.atomic import check_output
     from distmap.formats.mesh_out import MESH_OUT_SUFFIXES, write_mesh
-    from distmap.levelset._io import pick_level_set
+    from distmap.levelset._io import naming, pick_level_set
 
     out = Path(args.output)
     check_output(out, suffixes=MESH_OUT_SUFFIXES, inputs=[args.input], overwrite=args.overwrite,
@@ -376,7 +384,8 @@ def _cmd_mesh(args) -> int:
     t0 = time.perf_counter()
     grid = pick_level_set(read_path(args.input), args.grid, what=str(args.input))
     t1 = time.perf_counter()
-    mesh = extract_mesh(grid, adaptivity=args.adaptivity)
+    with naming(str(args.input)):
+        mesh = extract_mesh(grid, adaptivity=args.adaptivity)
     if len(mesh.faces) == 0:
         raise InvalidInputError(f"{args.input}: grid {grid.name!r} has no zero crossing, so no surface to mesh")
     t2 = time.perf_counter()

@@ -13,17 +13,30 @@ from __future__ import annotations
 
 import json
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
-from distmap.errors import InputError, InvalidInputError
+import numpy as np
+
+from distmap.errors import InputError, InvalidInputError, ResourceLimitError
 from distmap.formats.grid import Grid, GridClass, GridSet
 
 __all__ = ["check_level_set", "HISTORY_KEY", "pick_level_set", "history_of", "with_history", "history_metadata",
-           "replace_grids", "check_not_empty", "read_level_set", "Outcome", "run_operation"]
+           "replace_grids", "check_not_empty", "read_level_set", "Outcome", "run_operation", "naming",
+           "LIMIT_BYTES", "surface_area", "check_band_budget", "check_has_inside", "check_voxel_fits"]
 
 #: Metadata key of a grid's operation history (a JSON list).
 HISTORY_KEY = "distmap_history"
+
+#: Memory an operation may plan for, bytes: the converters' limit (8 GiB,
+#: ``distmap.converters._band.DEFAULT_LIMIT_BYTES``, not imported: its kernels would load
+#: for every small ``fog`` or ``segment``).
+LIMIT_BYTES = 8 * 1024**3
+
+#: Peak bytes per output band voxel of a re-distancing (leaves, search tables, closest
+#: points): about 450 measured (a sphere resampled to 750,000 band voxels, 354 MB peak).
+_BAND_VOXEL_BYTES = 512
 
 
 def pick_level_set(grids: GridSet, name: str | None = None, *, what: str) -> Grid:
@@ -58,7 +71,26 @@ def pick_level_set(grids: GridSet, name: str | None = None, *, what: str) -> Gri
             f"{what}: grid {grid.name!r} is a {grid.grid_class.value}, not a level set")
     if grid.active_voxels == 0:
         raise InvalidInputError(f"{what}: grid {grid.name!r} has no active voxels")
+    if grid.leaf_count == 0:
+        # Constant tiles hold no distances: without a leaf there is no narrow band, so no
+        # surface to re-distance, mesh or measure (OpenVDB writes a level set's band in leaves).
+        raise InvalidInputError(
+            f"{what}: grid {grid.name!r} holds only constant tiles, no leaf voxels: no narrow band, "
+            f"so no surface to work on")
     return grid
+
+
+@contextmanager
+def naming(what: str) -> Iterator[None]:
+    """Prefix the message of an :class:`~distmap.errors.InputError` raised inside with
+    ``what`` (the input's path), unless it already starts with it: a library function
+    names its arguments (``grid 'surface'``), the user needs to know which file."""
+    try:
+        yield
+    except InputError as exc:
+        if str(exc).startswith(what):
+            raise
+        raise type(exc)(f"{what}: {exc}") from exc
 
 
 def check_level_set(grid, what: str = "grid", *, need_active: bool = True) -> Grid:
@@ -72,6 +104,70 @@ def check_level_set(grid, what: str = "grid", *, need_active: bool = True) -> Gr
     if need_active and grid.active_voxels == 0:
         raise InvalidInputError(f"{what} {grid.name!r} has no active voxels")
     return grid
+
+
+def surface_area(grid: Grid) -> float:
+    """An estimate of the world area of ``grid``'s zero set, from its leaves alone.
+
+    The active voxels with ``|value| < t`` (``t`` the smaller of a voxel edge and the
+    background) fill a shell of thickness ``2 t`` about the surface, so there are about
+    ``2 t A / V`` of them (``V`` the voxel volume) whatever the band's width or a filled
+    interior. A bound for planning memory and time, not a measurement.
+    """
+    if not grid.leaf_count:
+        return 0.0
+    t = min(grid.voxel_size, grid.background)
+    shell = int(np.count_nonzero(grid.leaf_active & (np.abs(grid.leaf_values) < t)))
+    return shell * grid.transform.voxel_volume / (2.0 * t)
+
+
+def check_band_budget(voxels: float, *, what: str, hint: str, limit_bytes: int = LIMIT_BYTES) -> None:
+    """Refuse work whose band would hold about ``voxels`` voxels when that needs more than
+    ``limit_bytes``: the check before the heavy work, instead of a process that runs for
+    hours or is killed for memory.
+
+    Raises
+    ------
+    ResourceLimitError
+        Saying ``what`` needs how much, the limit, and ``hint`` (what to do instead).
+    """
+    need = float(voxels) * _BAND_VOXEL_BYTES
+    if need > limit_bytes:
+        raise ResourceLimitError(
+            f"{what} needs a band of about {voxels:.3g} voxels ({need / 2**30:.3g} GiB), over the limit of "
+            f"{limit_bytes / 2**30:.3g} GiB; {hint}")
+
+
+def check_has_inside(grid: Grid, *, what: str) -> Grid:
+    """``grid`` if some voxel or tile of it lies inside (a negative value), else an
+    :class:`InvalidInputError`: a level set none of whose values is negative has lost its
+    surface (the trilinear interpolant is positive everywhere), which happens when its
+    voxels are too coarse for the shape or an operation removed everything; ``what`` says
+    which result (``"the union of 'a' and 'b'"``)."""
+    low = [float(grid.leaf_values.min())] if grid.leaf_count else []
+    low += [float(grid.tile_values.min())] if grid.tile_count else []
+    if not low or min(low) >= 0.0:
+        raise InvalidInputError(f"{what} has no voxel inside the surface: the result would be empty "
+                                f"(voxel size {grid.voxel_size:g})")
+    return grid
+
+
+def check_voxel_fits(grid: Grid, voxel_size: float, *, what: str) -> None:
+    """Refuse a voxel edge larger than ``grid``'s whole extent (the largest side of its
+    active bounding box, world units): on such voxels the surface does not show (one voxel
+    inside at best), and re-distancing cost grows with the square of the ratio of the edges
+    (2.8 GB for a 26-voxel sphere on voxels 1024 times its own).
+
+    Raises
+    ------
+    InvalidInputError
+        Naming ``what``, the voxel size and the extent.
+    """
+    box = grid.bbox_world
+    extent = float(np.max(box[1] - box[0])) + grid.voxel_size if box is not None else 0.0
+    if voxel_size > extent:
+        raise InvalidInputError(f"{what}: voxel size {voxel_size:g} is larger than the whole grid "
+                                f"{grid.name!r} ({extent:g} across): the surface would not show")
 
 
 def history_of(grid: Grid) -> list[dict]:
@@ -239,12 +335,8 @@ def run_operation(path, output, operation: Callable[[Grid, GridSet], Outcome], *
         src = grids[grid] if grid is not None else grids.grids[0]
         if src.active_voxels == 0:
             raise InvalidInputError(f"{what}: grid {src.name!r} has no active voxels")
-    try:
+    with naming(what):
         outcome = operation(src, grids)
-    except InputError as exc:
-        if str(exc).startswith(what):
-            raise
-        raise type(exc)(f"{what}: {exc}") from exc
     check_not_empty(outcome.grids, what=what, op=op)
     out = replace_grids(grids, outcome.grids, remove=outcome.remove, metadata=metadata)
     t1 = time.perf_counter()

@@ -27,7 +27,7 @@ from enum import StrEnum
 from distmap.choices import coerce_choice
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import Grid
-from distmap.levelset._io import check_level_set, with_history
+from distmap.levelset._io import check_band_budget, check_has_inside, check_level_set, surface_area, with_history
 from distmap.levelset._redistance import PairOp, redistance, redistance_pair
 
 __all__ = ["CsgOp", "csg"]
@@ -75,13 +75,25 @@ def csg(a: Grid, b: Grid, op: CsgOp | str, *, half_width: float | None = None, n
     b = check_level_set(b, "b")
     op = coerce_choice(CsgOp, op, "op")
     hw = a.half_width if half_width is None else half_width
+    # Before any work: b's band on a's voxels and the result's, about 2 A w h / V voxels
+    # each (area A, half-width w voxels of edge h and volume V), must fit.
+    per_area = 2.0 * a.voxel_size / a.transform.voxel_volume
+    area_b = surface_area(b)
+    voxels = (surface_area(a) + area_b) * float(hw) * per_area
+    if b.transform != a.transform:
+        wb = max(3.0, b.background / a.voxel_size)
+        voxels += area_b * wb * per_area
+    check_band_budget(voxels, what=f"the {op.value} of {a.name!r} and {b.name!r} on a's voxels ({a.voxel_size:g})",
+                      hint="resample the finer grid to the other's voxel size first ('distmap resample --like')")
     if b.transform != a.transform:
         # Enough band on a's grid for b's zero set and signs; the result's band is rebuilt.
-        b = redistance(b, transform=a.transform, half_width=max(3.0, b.background / a.voxel_size))
+        b = redistance(b, transform=a.transform, half_width=wb)
     try:
         out = redistance_pair(a, b, _PAIR[op], half_width=hw, name=name)
     except InvalidInputError as exc:
         if "no surface" in str(exc):
             raise InvalidInputError(f"the {op.value} of {a.name!r} and {b.name!r} is empty") from None
         raise
+    # A zero set with no inside (a minus itself: |F| >= 0, zero on the surface) is no solid.
+    check_has_inside(out, what=f"the {op.value} of {a.name!r} and {b.name!r}")
     return with_history(out, "csg", csg=op.value, other=b.name, half_width=round(float(hw), 6))

@@ -31,7 +31,7 @@ from collections.abc import Mapping
 
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import Grid
-from distmap.levelset._io import check_level_set, with_history
+from distmap.levelset._io import check_has_inside, check_level_set, check_voxel_fits, with_history
 from distmap.levelset.resample import scaled_transform
 
 __all__ = ["LOD_LEVEL_KEY", "LOD_OF_KEY", "MAX_LEVELS", "lod", "level_name", "levels_of_detail"]
@@ -90,6 +90,7 @@ def lod(grid: Grid, *, levels: int, half_width: float | None = None) -> list[Gri
         raise InvalidInputError(f"half_width must be a positive number of voxels, got {half_width!r}")
     from distmap.levelset._redistance import redistance_levels
 
+    check_voxel_fits(grid, grid.voxel_size * 2 ** (n - 1), what=f"{n} levels of detail (level {n - 1})")
     base = grid.name
     out = [_tag(grid, 0, base, n)]
     targets = [scaled_transform(grid.transform, grid.voxel_size * 2**k) for k in range(1, n)]
@@ -99,6 +100,7 @@ def lod(grid: Grid, *, levels: int, half_width: float | None = None) -> list[Gri
     levels = redistance_levels(grid, targets, half_width=hw, names=[level_name(base, k) for k in range(1, n)],
                                assume_distance=True)
     for k, g in enumerate(levels, start=1):
+        check_has_inside(g, what=f"level {k} of {n} (voxel size {g.voxel_size:g})")
         out.append(_tag(g.replace(metadata=dict(grid.metadata)), k, base, n))
     return out
 

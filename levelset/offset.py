@@ -45,7 +45,7 @@ import numpy as np
 
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import LEAF_DIM, LEAF_OFFSETS, Grid
-from distmap.levelset._io import check_level_set, with_history
+from distmap.levelset._io import check_band_budget, check_level_set, surface_area, with_history
 from distmap.levelset._redistance import redistance
 
 __all__ = ["offset", "open_", "close"]
@@ -98,11 +98,58 @@ def _flat_ijk(grid: Grid, flat: np.ndarray) -> np.ndarray:
     return grid.leaf_origins[flat >> 9].astype(np.int64) + LEAF_OFFSETS[flat & (LEAF_DIM ** 3 - 1)]
 
 
+def _depth_bound(grid: Grid) -> float:
+    """World distance no point inside ``grid``'s surface lies beyond, from the surface.
+
+    ``F`` is at least the smallest value the tree holds (outside the leaves and tiles it
+    is the background): when that is above ``-background``, the interior is thinner than
+    the band and its deepest point is that deep. Otherwise the interior lies within the
+    leaves and inside tiles, widened by a voxel where the band meets the background, and
+    no ball is wider than the narrowest side of that box: half that side bounds the depth.
+    """
+    lows = [float(grid.leaf_values.min())] if grid.leaf_count else []
+    lows += [float(grid.tile_values.min())] if grid.tile_count else []
+    low = min(lows) if lows else grid.background
+    if low > -grid.background:
+        return max(-low, 0.0)
+    spans = np.array([0, 8, 128, 4096], dtype=np.int64)[grid.tile_levels]
+    lo = np.concatenate([grid.leaf_origins, grid.tile_origins]).astype(np.int64).min(0)
+    hi = np.concatenate([grid.leaf_origins.astype(np.int64) + LEAF_DIM,
+                         grid.tile_origins.astype(np.int64) + spans[:, None]]).max(0)
+    # hi is one past the last voxel: the box of voxel centres widened by a voxel each side
+    # spans (hi - lo + 1) voxels along each index axis
+    return float(np.min((hi - lo + 1) * grid.transform.voxel_sizes)) / 2.0
+
+
+def _check_size(grid: Grid, d: float, reach: float) -> None:
+    """Refuse before widening when the shift empties the grid or its band would not fit.
+
+    ``reach``: half-width, in voxels, the field is widened to. Its voxels are those
+    within ``reach`` voxels of the surface: on the outside at most the parallel body of
+    the surface's box (Steiner's formula, ``A r + pi (a + b + c) r**2 + 4/3 pi r**3`` for
+    a box of sides ``a, b, c`` and the surface's area ``A``), on the inside at most the
+    box itself.
+    """
+    if d < 0 and -d >= _depth_bound(grid):
+        raise InvalidInputError(f"offsetting {grid.name!r} by {d:g} leaves nothing: the grid would be empty "
+                                f"(it is nowhere deeper than {_depth_bound(grid):.6g} inside)")
+    h, r = grid.voxel_size, reach * grid.voxel_size
+    box = grid.bbox_world
+    sides = (box[1] - box[0] + h) if box is not None else np.zeros(3)
+    area = surface_area(grid)
+    outside = area * r + math.pi * float(sides.sum()) * r * r + 4.0 / 3.0 * math.pi * r ** 3
+    inside = min(area * r, float(np.prod(sides)))
+    check_band_budget((outside + inside) / grid.transform.voxel_volume,
+                      what=f"offsetting {grid.name!r} by {d:g} ({d / h:.4g} voxels)",
+                      hint="resample it to a coarser voxel size first ('distmap resample --voxel-size')")
+
+
 def _offset(grid: Grid, d: float, half_width: float | None = None) -> Grid:
     h = grid.voxel_size
     hw = grid.half_width if half_width is None else half_width
     src = grid
     if abs(d) > (grid.half_width - _STENCIL) * h:
+        _check_size(grid, d, abs(d) / h + _STENCIL + 1.0)
         # Widen the distance field out to the new level plus the stencil.
         src = _extend(grid, redistance(grid, half_width=abs(d) / h + _STENCIL + 1.0, assume_distance=True))
     try:

@@ -30,7 +30,8 @@ import numpy as np
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import Grid
 from distmap.formats.transform import Transform, check_voxel_size
-from distmap.levelset._io import check_level_set, with_history
+from distmap.levelset._io import (check_band_budget, check_has_inside, check_level_set, check_voxel_fits, surface_area,
+                                  with_history)
 
 __all__ = ["resample", "scaled_transform"]
 
@@ -100,11 +101,17 @@ def resample(grid: Grid, *, voxel_size: float | None = None, like: Grid | None =
     """
     target = _target_transform(grid, voxel_size=voxel_size, like=like, transform=transform)
     hw = _check_half_width(grid.half_width if half_width is None else half_width)
+    check_voxel_fits(grid, target.voxel_size, what=f"resampling {grid.name!r}")
+    # The output band holds about 2 A w h / V voxels (area A, w voxels of edge h, volume V).
+    check_band_budget(2.0 * surface_area(grid) * hw * target.voxel_size / target.voxel_volume,
+                      what=f"resampling {grid.name!r} to voxel size {target.voxel_size:g}",
+                      hint="give a coarser voxel size")
     from distmap.levelset._redistance import redistance
 
     # (a level set's band holds distances: on a target whose voxel centres are source voxel
     # centres, an integer factor coarser, they are taken where they check out voxel by voxel)
     out = redistance(grid, transform=target, half_width=hw, name=name or grid.name, assume_distance=True)
+    check_has_inside(out, what=f"{grid.name!r} resampled to voxel size {target.voxel_size:g}")
     out = out.replace(metadata=dict(grid.metadata))
     return with_history(out, "resample", voxel_size_from=grid.voxel_size, voxel_size=target.voxel_size,
                         half_width=hw, factor=target.voxel_size / grid.voxel_size)

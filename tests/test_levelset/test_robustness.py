@@ -1,0 +1,133 @@
+"""Every level-set command on hostile inputs: it works, or it exits 2 with a message that
+names the file and says what is wrong, before the heavy work and with nothing written.
+Never a hang, a process killed for memory, or a result that has lost its surface."""
+
+import numpy as np
+import pytest
+
+from distmap.cli import main
+from distmap.converters.dispatch import write_path
+from distmap.errors import InvalidInputError, ResourceLimitError
+from distmap.formats.grid import Grid, GridSet
+from distmap.formats.transform import Transform
+from distmap.levelset.csg import csg
+from distmap.levelset.lod import lod
+from distmap.levelset.offset import offset
+from distmap.levelset.resample import resample
+from tests.conftest import dense_sphere_grid
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    return dense_sphere_grid(radius=1.0, voxel_size=0.1, half_width=3.0)
+
+
+@pytest.fixture
+def files(tmp_path, sphere):
+    tiles = Grid(np.zeros((0, 3), int), np.zeros((0, 8, 8, 8), np.float32), transform=Transform.uniform(0.1),
+                 background=0.3, tile_origins=[[0, 0, 0], [8, 0, 0]], tile_levels=[1, 1],
+                 tile_values=[-0.3, -0.3], tile_active=[True, True])
+    paths = {"tiles": tmp_path / "tiles.vdb", "sphere": tmp_path / "sphere.vdb"}
+    write_path(paths["tiles"], GridSet([tiles]))
+    write_path(paths["sphere"], GridSet([sphere]))
+    return paths
+
+
+# (command words before the input, words after it, output suffix)
+COMMANDS = {
+    "csg": (["csg", "union", "{sphere}"], [], ".vdb"),
+    "offset": (["offset"], ["--distance", "0.1"], ".vdb"),
+    "filter": (["filter"], ["--mode", "mean"], ".vdb"),
+    "resample": (["resample"], ["--voxel-size", "0.2"], ".vdb"),
+    "lod": (["lod"], ["--levels", "2"], ".vdb"),
+    "mesh": (["mesh"], [], ".obj"),
+    "fog": (["fog"], [], ".vdb"),
+    "segment": (["segment"], [], ".vdb"),
+    "clip": (["clip"], ["--bbox", "0", "0", "0", "1", "1", "1"], ".vdb"),
+}
+
+
+@pytest.mark.parametrize("command", list(COMMANDS), ids=list(COMMANDS))
+def test_a_level_set_of_tiles_only_is_refused_by_every_command(command, files, tmp_path, capsys):
+    # Constant tiles hold no band: segment and clip used to write one as if it were a
+    # shape, the re-distancing commands refused it without naming the file.
+    before, after, suffix = COMMANDS[command]
+    before = [w.format(sphere=files["sphere"]) for w in before]
+    out = tmp_path / f"out{suffix}"
+    argv = [*before, str(files["tiles"]), *after, "-o", str(out)]
+    if command == "csg":  # the tiles as B: the check names the second file too
+        argv = ["csg", "union", str(files["sphere"]), str(files["tiles"]), "-o", str(out)]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert f"error: {files['tiles']}: grid 'surface' holds only constant tiles" in err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(("argv", "says"), [
+    (["offset", "{sphere}", "--distance", "-1"], "offsetting 'surface' by -1 leaves nothing"),
+    (["offset", "{sphere}", "--open", "1.2"], "offsetting 'surface' by -1.2 leaves nothing"),
+    (["csg", "subtract", "{sphere}", "{sphere}"], "the subtract of 'surface' and 'surface' has no voxel inside"),
+    (["resample", "{sphere}", "--voxel-size", "100"], "voxel size 100 is larger than the whole grid"),
+    (["lod", "{sphere}", "--levels", "16"], "voxel size 3276.8 is larger than the whole grid"),
+], ids=["offset-empties", "open-empties", "csg-a-minus-a", "resample-too-coarse", "lod-too-coarse"])
+def test_errors_of_the_operation_name_the_file(argv, says, files, tmp_path, capsys):
+    out = tmp_path / "out.vdb"
+    assert main([w.format(sphere=files["sphere"]) for w in argv] + ["-o", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"error: {files['sphere']}" in err and says in err, err
+    assert not out.exists()
+
+
+def test_a_huge_offset_is_refused_before_any_work(sphere, files, tmp_path, capsys):
+    # 500 voxels out: the widened field would hold some 6e8 voxels (hours of work and
+    # hundreds of GiB); the command used to run until it was killed.
+    with pytest.raises(ResourceLimitError, match=r"offsetting 'surface' by 50 \(500 voxels\) needs a band of about"):
+        offset(sphere, 50.0)
+    out = tmp_path / "out.vdb"
+    assert main(["offset", str(files["sphere"]), "--distance", "50", "-o", str(out)]) == 2
+    assert f"error: {files['sphere']}: offsetting" in capsys.readouterr().err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("d", [-5.0, -50.0], ids=["5x-band", "50x-band"])
+def test_a_shrink_deeper_than_the_shape_is_refused_at_once(sphere, d):
+    # No point of a sphere of radius 1 is deeper than 1: refused from the tree's extent,
+    # not after widening the field to |d| (which for -50 would not fit in memory).
+    with pytest.raises(InvalidInputError, match=rf"by {d:g} leaves nothing: the grid would be empty \(it is nowhere "):
+        offset(sphere, d)
+
+
+def test_a_shrink_within_reach_is_unchanged(sphere):
+    # The checks refuse nothing that has a result: -0.9 leaves a sphere of radius 0.1.
+    out = offset(sphere, -0.9)
+    assert out.leaf_values.min() < 0
+
+
+def test_resampling_finer_than_memory_allows_is_refused(sphere):
+    with pytest.raises(ResourceLimitError, match=r"resampling 'surface' to voxel size 0.0001 needs a band of about"):
+        resample(sphere, voxel_size=1e-4)
+
+
+def test_csg_across_voxel_sizes_that_do_not_fit_is_refused():
+    # B, a sphere of radius 50 on voxels of 2, brought onto A's voxels of 0.005: some
+    # 1e10 voxels. The command used to be killed for memory.
+    a = dense_sphere_grid(radius=0.05, voxel_size=0.005)
+    b = dense_sphere_grid(radius=50.0, voxel_size=2.0)
+    with pytest.raises(ResourceLimitError, match=r"the union of 'surface' and 'surface' on a's voxels \(0.005\) needs"):
+        csg(a, b, "union")
+
+
+def test_a_resample_whose_voxels_miss_the_inside_is_refused():
+    # A sphere of radius 0.5 at x = 10.65 on voxels of 1.4: no voxel centre lies inside it
+    # (the nearest, x = 11.2, is 0.55 from its centre), so the result's values are all
+    # positive and its trilinear field has no surface. It used to be written as a level set.
+    far = dense_sphere_grid(radius=0.5, voxel_size=0.1, center=(10.65, 0.0, 0.0))
+    with pytest.raises(InvalidInputError, match=r"resampled to voxel size 1.4 has no voxel inside the surface"):
+        resample(far, voxel_size=1.4)
+    assert resample(far, voxel_size=0.7).leaf_values.min() < 0  # finer voxels do see it
+
+
+def test_levels_coarser_than_the_shape_are_refused(sphere):
+    with pytest.raises(InvalidInputError, match=r"16 levels of detail \(level 15\): voxel size 3276.8 is larger"):
+        lod(sphere, levels=16)
+    assert len(lod(sphere, levels=3)) == 3
