@@ -383,6 +383,11 @@ def _cmd_mesh(args) -> int:
 
     t0 = time.perf_counter()
     grid = pick_level_set(read_path(args.input), args.grid, what=str(args.input))
+    src = None
+    if args.json:
+        from distmap.levelset.mesh import source_mesh_of
+
+        src = source_mesh_of(grid, source=args.source)  # read before any output is written
     t1 = time.perf_counter()
     with naming(str(args.input)):
         mesh = extract_mesh(grid, adaptivity=args.adaptivity)
@@ -395,7 +400,7 @@ def _cmd_mesh(args) -> int:
         if args.verbosity > 0:
             print(f"wrote {out}: {len(mesh.faces)} triangles, {len(mesh.vertices)} vertices")
         return 0
-    from distmap.levelset.mesh import hausdorff, source_mesh_of, zero_set_distance
+    from distmap.levelset.mesh import hausdorff, zero_set_distance
 
     h = grid.voxel_size
     z = zero_set_distance(grid, mesh.vertices, mesh.faces)
@@ -406,7 +411,12 @@ def _cmd_mesh(args) -> int:
                               "rms_voxels": z.rms_voxels, "samples": z.samples},
         "seconds": {"read": t1 - t0, "mesh": t2 - t1, "write": t3 - t2},
     }
-    src = source_mesh_of(grid, source=args.source)
+    from distmap.converters._mesh_io import MESH_SUFFIXES
+
+    recorded = grid.metadata.get("source_path")
+    if (src is None and args.source is None and recorded is not None
+            and Path(str(recorded)).suffix.lower() in MESH_SUFFIXES):
+        report["source_missing"] = str(recorded)  # recorded at conversion, not here: give --source
     if src is not None:
         hd = hausdorff(mesh.vertices, mesh.faces, src.vertices, src.faces, spacing=h / 4)
         report["source_distance"] = {

@@ -419,7 +419,9 @@ def source_mesh_of(grid: Grid, *, source: str | Path | None = None):
     Returns
     -------
     distmap.converters._mesh_io.Mesh or None
-        None when the grid records no source mesh and none is given.
+        None when the grid records no source mesh and none is given, or the recorded
+        one is not a regular file here (a grid from another machine, or moved: the path
+        was written where it was converted, maybe relative to another folder).
 
     Raises
     ------
@@ -435,6 +437,10 @@ def source_mesh_of(grid: Grid, *, source: str | Path | None = None):
         return None
     if source is None and Path(str(path)).suffix.lower() not in MESH_SUFFIXES:
         return None  # converted from something else (CAD, a scan, a scene)
+    if source is None and not Path(str(path)).is_file():
+        # A path a file recorded, not one the user gave: read it only if it is a regular
+        # file (never a FIFO or a device), and its absence is no error of this command.
+        return None
     scale = float(meta.get("source_scale", 1.0) or 1.0) if source is None else 1.0
     mesh = load_mesh(path, scale=scale)
     unit, src_unit = meta.get("unit"), meta.get("source_unit")

@@ -131,3 +131,27 @@ def test_levels_coarser_than_the_shape_are_refused(sphere):
     with pytest.raises(InvalidInputError, match=r"16 levels of detail \(level 15\): voxel size 3276.8 is larger"):
         lod(sphere, levels=16)
     assert len(lod(sphere, levels=3)) == 3
+
+
+def test_mesh_json_of_a_grid_whose_recorded_source_is_gone(sphere, tmp_path, capsys):
+    # A grid converted elsewhere records its mesh's path as given there (here relative,
+    # and gone): the mesh is still extracted and the report says the source was not found.
+    import json
+
+    path = tmp_path / "moved.vdb"
+    write_path(path, GridSet([sphere.replace(metadata={"source_path": "gone/bob.ply", "source_scale": 1.0})]))
+    out = tmp_path / "m.obj"
+    assert main(["mesh", str(path), "-o", str(out), "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["source_missing"] == "gone/bob.ply" and "source_distance" not in report
+    assert report["triangles"] > 0 and out.is_file()
+
+
+def test_mesh_json_with_a_source_that_is_no_mesh_writes_nothing(files, tmp_path, capsys):
+    # The source is read before the mesh is written: a bad one leaves no output behind.
+    bad = tmp_path / "notes.txt"
+    bad.write_text("not a mesh")
+    out = tmp_path / "m.obj"
+    assert main(["mesh", str(files["sphere"]), "-o", str(out), "--json", "--source", str(bad)]) == 2
+    assert "notes.txt" in capsys.readouterr().err
+    assert not out.exists()
