@@ -68,9 +68,9 @@ def _cmd_csg(args) -> int:
     import json
     import time
 
-    from distmap.converters.dispatch import OUTPUT_FORMATS, read_path, write_path
+    from distmap.converters.dispatch import OUTPUT_FORMATS, read_path
     from distmap.formats.atomic import check_output
-    from distmap.levelset._io import naming, pick_level_set, replace_grids
+    from distmap.levelset._io import naming, pick_level_set, write_result
     from distmap.levelset.csg import csg
 
     check_output(args.output, suffixes=OUTPUT_FORMATS, inputs=[args.a, args.b], overwrite=args.overwrite,
@@ -81,7 +81,7 @@ def _cmd_csg(args) -> int:
     b = pick_level_set(gb, args.grid, what=str(args.b))
     with naming(f"{args.a}, {args.b}"):
         out = csg(a, b, args.op, half_width=args.half_width)
-    write_path(args.output, replace_grids(ga, [out]))
+    write_result(args.output, ga, [out], op="csg")
     summary = {"op": args.op, "a": str(args.a), "b": str(args.b), "output": str(args.output),
                "grid": out.name, "active_voxels": out.active_voxels, "leaves": out.leaf_count,
                "voxel_size": out.voxel_size, "half_width": round(out.half_width, 6),
@@ -118,9 +118,9 @@ def _cmd_offset(args) -> int:
     import json
     import time
 
-    from distmap.converters.dispatch import OUTPUT_FORMATS, read_path, write_path
+    from distmap.converters.dispatch import OUTPUT_FORMATS, read_path
     from distmap.formats.atomic import check_output
-    from distmap.levelset._io import naming, pick_level_set, replace_grids
+    from distmap.levelset._io import naming, pick_level_set, write_result
     from distmap.levelset.offset import close, offset, open_
 
     check_output(args.output, suffixes=OUTPUT_FORMATS, inputs=[args.input], overwrite=args.overwrite,
@@ -135,7 +135,7 @@ def _cmd_offset(args) -> int:
             mode, d, out = "open", args.open, open_(g, args.open)
         else:
             mode, d, out = "close", args.close, close(g, args.close)
-    write_path(args.output, replace_grids(grids, [out]))
+    write_result(args.output, grids, [out], op=mode)
     summary = {"op": mode, "distance": d, "distance_voxels": round(d / g.voxel_size, 6),
                "input": str(args.input), "output": str(args.output), "grid": out.name,
                "active_voxels": out.active_voxels, "leaves": out.leaf_count,
@@ -183,10 +183,9 @@ def _read_level_set_input(args, *, also=()):
 
 
 def _write_level_set_output(args, grids, results, *, remove=(), report: dict) -> None:
-    from distmap.converters.dispatch import write_path
-    from distmap.levelset._io import replace_grids
+    from distmap.levelset._io import write_result
 
-    write_path(args.output, replace_grids(grids, results, remove=remove))
+    write_result(args.output, grids, results, op=args.command, remove=remove)
     if args.json:
         import json
 
@@ -299,6 +298,9 @@ def _cmd_lod(args) -> int:
         raise InvalidInputError(f"--max-normal-error must be a positive angle, got {args.max_normal_error}")
     if args.truth is not None and not args.truth.exists():
         raise InvalidInputError(f"{args.truth}: no such file")
+    from distmap.levelset._io import check_one_grid_output
+
+    check_one_grid_output(args.output, args.levels, op=f"lod --levels {args.levels}")  # before any work
     t0 = time.perf_counter()
     grids, grid = _read_level_set_input(args, also=[args.truth])
     from distmap.levelset._io import naming

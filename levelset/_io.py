@@ -24,7 +24,8 @@ from distmap.formats.grid import Grid, GridClass, GridSet
 
 __all__ = ["check_level_set", "HISTORY_KEY", "pick_level_set", "history_of", "with_history", "history_metadata",
            "replace_grids", "check_not_empty", "read_level_set", "Outcome", "run_operation", "naming",
-           "LIMIT_BYTES", "surface_area", "check_band_budget", "check_has_inside", "check_voxel_fits"]
+           "LIMIT_BYTES", "surface_area", "check_band_budget", "check_has_inside", "check_voxel_fits",
+           "ONE_GRID_SUFFIXES", "check_one_grid_output", "write_result"]
 
 #: Metadata key of a grid's operation history (a JSON list).
 HISTORY_KEY = "distmap_history"
@@ -214,6 +215,47 @@ def replace_grids(grids: GridSet, results: Sequence[Grid], *, remove: Sequence[s
     return GridSet(out.values(), metadata=meta)
 
 
+#: Output suffixes whose files hold one grid (dense NRRD and NIfTI): they get the
+#: operation's result grid, not the set's ``surface`` (which may be an untouched grid).
+ONE_GRID_SUFFIXES = (".nrrd", ".nii", ".nii.gz")
+
+
+def check_one_grid_output(output, count: int, *, op: str) -> None:
+    """Refuse ``count`` result grids for an output that holds one (``.nrrd``, ``.nii``),
+    instead of writing one of them and losing the rest.
+
+    Raises
+    ------
+    InvalidInputError
+        Naming the output, the count and the formats that hold several grids.
+    """
+    if count > 1 and str(output).lower().endswith(ONE_GRID_SUFFIXES):
+        raise InvalidInputError(f"output {output}: a dense file holds one grid and {op} makes {count}; "
+                                f"write .vdb, .nvdb or .npz")
+
+
+def write_result(output, grids: GridSet, results: Sequence[Grid], *, op: str, remove: Sequence[str] = (),
+                 metadata: Mapping | None = None, write_options: Mapping | None = None) -> GridSet:
+    """Write an operation's ``results`` put into ``grids`` (:func:`replace_grids`) to
+    ``output``, atomically; the set written.
+
+    A ``.vdb``, ``.nvdb`` or ``.npz`` gets the whole set (the other grids and the file
+    metadata kept); a dense ``.nrrd`` or ``.nii`` holds one grid, so it gets the one
+    result (:func:`check_one_grid_output` refuses several) and the other grids are not
+    written.
+    """
+    from distmap.converters.dispatch import write_path
+
+    check_one_grid_output(output, len(results), op=op)
+    out = replace_grids(grids, results, remove=remove, metadata=metadata)
+    options = dict(write_options or {})
+    if str(output).lower().endswith(ONE_GRID_SUFFIXES):
+        options["grid"] = results[0].name
+        out = GridSet([out[results[0].name]], metadata=out.metadata)
+    write_path(output, out, **options)
+    return out
+
+
 def check_not_empty(results: Sequence[Grid], *, what: str, op: str) -> None:
     """Refuse results an operation emptied (no active voxel and no interior).
 
@@ -320,7 +362,7 @@ def run_operation(path, output, operation: Callable[[Grid, GridSet], Outcome], *
         Bad input, its message naming ``path``: an unreadable file, no such grid, a
         fog volume given as a level set, an operation that empties the grid.
     """
-    from distmap.converters.dispatch import read_path, write_path
+    from distmap.converters.dispatch import read_path
 
     what = str(path)
     t0 = time.perf_counter()
@@ -338,9 +380,9 @@ def run_operation(path, output, operation: Callable[[Grid, GridSet], Outcome], *
     with naming(what):
         outcome = operation(src, grids)
     check_not_empty(outcome.grids, what=what, op=op)
-    out = replace_grids(grids, outcome.grids, remove=outcome.remove, metadata=metadata)
     t1 = time.perf_counter()
-    write_path(output, out, **dict(write_options or {}))
+    out = write_result(output, grids, outcome.grids, op=op, remove=outcome.remove, metadata=metadata,
+                       write_options=write_options)
     t2 = time.perf_counter()
     made = {g.name for g in outcome.grids}
     return {

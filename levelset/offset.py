@@ -176,7 +176,11 @@ def _offset(grid: Grid, d: float, half_width: float | None = None) -> Grid:
     shifted = f - d
     far = (src.is_active_ijk(ijk) & (np.abs(f) < src.background) & (np.sign(shifted) == s) & (np.sign(v) == s))
     values = out.leaf_values.copy()
-    values.reshape(-1)[flat[far]] = shifted[far]
+    # Clamped to the band: where the field is no distance (a scan's), F - d can pass the
+    # background at the band's edge, and a level set's active value never does (readers,
+    # distmap's own among them, refuse such a file).
+    bg = out.background
+    values.reshape(-1)[flat[far]] = np.clip(shifted[far], -bg, bg)
     # On the near side the distance is Lipschitz: |value| >= |F - d| where F is a true
     # distance (the grid's own band), with equality away from the creases that the offset
     # makes. The trilinear level set falls short of it around the offset's convex corners
@@ -185,7 +189,7 @@ def _offset(grid: Grid, d: float, half_width: float | None = None) -> Grid:
     near = (~far & grid.is_active_ijk(ijk) & (np.abs(fg) < grid.background) & (np.sign(v) == -s))
     bound = fg - d
     fix = near & (s * (v - bound) > 0)
-    values.reshape(-1)[flat[fix]] = bound[fix]
+    values.reshape(-1)[flat[fix]] = np.clip(bound[fix], -bg, bg)
     return out.replace(leaf_values=values)
 
 

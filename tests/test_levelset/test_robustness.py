@@ -155,3 +155,40 @@ def test_mesh_json_with_a_source_that_is_no_mesh_writes_nothing(files, tmp_path,
     assert main(["mesh", str(files["sphere"]), "-o", str(out), "--json", "--source", str(bad)]) == 2
     assert "notes.txt" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_an_offset_of_a_field_that_is_no_distance_stays_in_its_band(sphere, tmp_path):
+    # A scan's band is no distance: here one twice as steep. The near side's Lipschitz
+    # bound F - d then passes the background at the band's edge; such values were written
+    # and distmap's own reader refused the file (an MR head closed by 8 mm did this).
+    bg = sphere.background
+    steep = sphere.replace(leaf_values=np.clip(2.0 * sphere.leaf_values, -bg, bg))
+    out = offset(steep, 0.1)
+    v = out.leaf_values[out.leaf_active]
+    assert np.abs(v).max() <= out.background
+    assert v.min() < 0 < v.max()
+    path = tmp_path / "o.vdb"
+    write_path(path, GridSet([out]))
+    from distmap.converters.dispatch import read_path
+
+    assert read_path(path)["surface"].active_voxels == out.active_voxels
+
+
+def test_a_dense_output_gets_the_result_grid(sphere, tmp_path, capsys):
+    # A .nrrd holds one grid: it used to get the set's first level set, here the untouched
+    # 'big', not the offset 'small'; lod and segment lost all grids but one.
+    path = tmp_path / "two.vdb"
+    small = dense_sphere_grid(radius=0.5, voxel_size=0.1).replace(name="small")
+    write_path(path, GridSet([sphere.replace(name="big"), small]))
+    out = tmp_path / "o.nrrd"
+    assert main(["offset", str(path), "--grid", "small", "--distance", "0.1", "-o", str(out)]) == 0
+    header = out.read_bytes().split(b"\n\n", 1)[0].decode()
+    assert "distmap_name:=small" in header.splitlines()
+    pieces = tmp_path / "pieces.vdb"
+    write_path(pieces, GridSet([csg(dense_sphere_grid(radius=0.5, voxel_size=0.1, center=(-1.2, 0, 0)),
+                                    dense_sphere_grid(radius=0.5, voxel_size=0.1, center=(1.2, 0, 0)), "union")]))
+    for argv in (["lod", str(path), "--levels", "2"], ["segment", str(pieces)]):
+        out = tmp_path / f"{argv[0]}.nii.gz"
+        assert main([*argv, "-o", str(out)]) == 2
+        assert "a dense file holds one grid and" in capsys.readouterr().err
+        assert not out.exists()
