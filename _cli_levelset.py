@@ -218,6 +218,9 @@ def _cmd_filter(args) -> int:
 RESAMPLE_EXAMPLES = """examples:
   distmap resample part.vdb --voxel-size 0.5 -o part_coarse.vdb
   distmap resample part.vdb --like other.vdb -o matched.vdb --json
+  distmap resample part.vdb --transform 0.5 0 0 0  0 0.5 0 0  0 0 0.5 0 -o half.vdb
+--transform takes the 12 numbers of the index-to-world map row by row, [R|t] as
+'distmap info' prints them: world = R @ ijk + t (any rotation, scale or shear).
 """
 
 
@@ -228,6 +231,8 @@ def _add_resample(p: argparse.ArgumentParser, output_flags) -> None:
     target.add_argument("--voxel-size", type=float, default=None, help="output voxel edge, world units")
     target.add_argument("--like", type=Path, default=None,
                         help="a grid file whose transform (of its surface grid) the output takes")
+    target.add_argument("--transform", type=float, nargs=12, default=None, metavar="M",
+                        help="the output's index-to-world map: 12 numbers, the rows of [R|t]")
     p.add_argument("--half-width", type=float, default=None,
                    help="band half-width in output voxels (default the input's)")
     _level_set_flags(p, output_flags)
@@ -236,6 +241,13 @@ def _add_resample(p: argparse.ArgumentParser, output_flags) -> None:
 def _cmd_resample(args) -> int:
     import time
 
+    transform = None
+    if args.transform is not None:  # checked before any file is read
+        from distmap.formats.transform import Transform
+        from distmap.levelset._io import naming
+
+        with naming("--transform"):
+            transform = Transform.from_affine([args.transform[0:4], args.transform[4:8], args.transform[8:12]])
     t0 = time.perf_counter()
     grids, grid = _read_level_set_input(args, also=[args.like])
     like = None
@@ -254,7 +266,8 @@ def _cmd_resample(args) -> int:
     from distmap.levelset.resample import resample
 
     with naming(str(args.input)):
-        out = resample(grid, voxel_size=args.voxel_size, like=like, half_width=args.half_width)
+        out = resample(grid, voxel_size=args.voxel_size, like=like, transform=transform,
+                       half_width=args.half_width)
     report = {"grid": out.name, "voxel_size_from": grid.voxel_size, "voxel_size": out.voxel_size,
               "factor": out.voxel_size / grid.voxel_size, "half_width": out.half_width,
               "active_voxels": out.active_voxels, "seconds_total": time.perf_counter() - t0}

@@ -192,3 +192,25 @@ def test_a_dense_output_gets_the_result_grid(sphere, tmp_path, capsys):
         assert main([*argv, "-o", str(out)]) == 2
         assert "a dense file holds one grid and" in capsys.readouterr().err
         assert not out.exists()
+
+
+def test_resample_onto_a_full_transform(files, tmp_path, capsys):
+    # --transform: the rows of [R|t], here voxels of 0.0762 rotated by 23.2 degrees about
+    # z and shifted; the band is the distance to the sphere, as on any other transform.
+    from distmap.converters.dispatch import read_path
+
+    out = tmp_path / "rot.vdb"
+    rows = ["0.07", "-0.03", "0", "0.01", "0.03", "0.07", "0", "0", "0", "0", "0.0761577", "0.02"]
+    assert main(["resample", str(files["sphere"]), "--transform", *rows, "-o", str(out)]) == 0
+    g = read_path(out)["surface"]
+    assert np.allclose(g.transform.matrix[:3].reshape(-1), [float(r) for r in rows])
+    ijk = np.argwhere(g.leaf_active)
+    xyz = g.transform.index_to_world(g.leaf_origins[ijk[:, 0]] + ijk[:, 1:])
+    exact = np.linalg.norm(xyz, axis=1) - 1.0
+    err = np.abs(g.leaf_values[g.leaf_active] - exact) / g.voxel_size
+    assert err.max() < 0.05
+    bad = tmp_path / "bad.vdb"
+    singular = ["1", "0", "0", "0", "1", "0", "0", "0", "0", "0", "0", "0"]
+    assert main(["resample", str(files["sphere"]), "--transform", *singular, "-o", str(bad)]) == 2
+    assert "--transform: transform matrix is singular" in capsys.readouterr().err
+    assert not bad.exists()
