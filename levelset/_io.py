@@ -55,7 +55,8 @@ def pick_level_set(grids: GridSet, name: str | None = None, *, what: str) -> Gri
     ------
     InvalidInputError
         If there is no such grid, or it is not a level set (a fog volume given where a
-        level set is needed is refused, never silently treated as distances).
+        level set is needed is refused, never silently treated as distances), or it has
+        no active voxel, no leaf (constant tiles only) or a NaN or infinite value.
     """
     if name is not None:
         if name not in grids:
@@ -78,6 +79,11 @@ def pick_level_set(grids: GridSet, name: str | None = None, *, what: str) -> Gri
         raise InvalidInputError(
             f"{what}: grid {grid.name!r} holds only constant tiles, no leaf voxels: no narrow band, "
             f"so no surface to work on")
+    bad = int(np.count_nonzero(~np.isfinite(grid.leaf_values)) + np.count_nonzero(~np.isfinite(grid.tile_values)))
+    if bad:
+        # The .vdb reader refuses these; a .npz or .nvdb (or a grid built in memory) may
+        # still hold them, and one NaN near the surface poisons every distance around it.
+        raise InvalidInputError(f"{what}: grid {grid.name!r} holds {bad} non-finite value(s) (NaN or inf)")
     return grid
 
 

@@ -214,3 +214,25 @@ def test_resample_onto_a_full_transform(files, tmp_path, capsys):
     assert main(["resample", str(files["sphere"]), "--transform", *singular, "-o", str(bad)]) == 2
     assert "--transform: transform matrix is singular" in capsys.readouterr().err
     assert not bad.exists()
+
+
+@pytest.mark.parametrize("suffix", [".npz", ".nvdb"])
+@pytest.mark.parametrize("command", list(COMMANDS), ids=list(COMMANDS))
+def test_a_nan_in_a_npz_or_nvdb_is_refused_by_every_command(command, suffix, sphere, files, tmp_path, capsys):
+    # The .vdb reader refuses non-finite values; the .npz and .nvdb readers do not, and
+    # every command used to run on them (offset wrote a grid from one).
+    values = sphere.leaf_values.copy()
+    near = np.argwhere(sphere.leaf_active & (np.abs(values) < 0.05))[0]
+    values[tuple(near)] = np.nan
+    bad = tmp_path / f"nan{suffix}"
+    with np.errstate(invalid="ignore"):  # the .nvdb writer's statistics meet the NaN
+        write_path(bad, GridSet([sphere.replace(leaf_values=values)]))
+    before, after, out_suffix = COMMANDS[command]
+    out = tmp_path / f"out{out_suffix}"
+    if command == "csg":
+        argv = ["csg", "union", str(files["sphere"]), str(bad), "-o", str(out)]
+    else:
+        argv = [*before, str(bad), *after, "-o", str(out)]
+    assert main(argv) == 2
+    assert f"error: {bad}: grid 'surface' holds 1 non-finite value(s) (NaN or inf)" in capsys.readouterr().err
+    assert not out.exists()
