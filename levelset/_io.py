@@ -56,7 +56,8 @@ def pick_level_set(grids: GridSet, name: str | None = None, *, what: str) -> Gri
     InvalidInputError
         If there is no such grid, or it is not a level set (a fog volume given where a
         level set is needed is refused, never silently treated as distances), or it has
-        no active voxel, no leaf (constant tiles only) or a NaN or infinite value.
+        no active voxel, no positive background, no leaf (constant tiles only) or a NaN
+        or infinite value.
     """
     if name is not None:
         if name not in grids:
@@ -73,6 +74,9 @@ def pick_level_set(grids: GridSet, name: str | None = None, *, what: str) -> Gri
             f"{what}: grid {grid.name!r} is a {grid.grid_class.value}, not a level set")
     if grid.active_voxels == 0:
         raise InvalidInputError(f"{what}: grid {grid.name!r} has no active voxels")
+    if not grid.background > 0:
+        raise InvalidInputError(f"{what}: grid {grid.name!r} has background {grid.background:g}: a level set's "
+                                f"background is its band's outer value, positive (half-width x voxel size)")
     if grid.leaf_count == 0:
         # Constant tiles hold no distances: without a leaf there is no narrow band, so no
         # surface to re-distance, mesh or measure (OpenVDB writes a level set's band in leaves).

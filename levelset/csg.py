@@ -27,7 +27,8 @@ from enum import StrEnum
 from distmap.choices import coerce_choice
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import Grid
-from distmap.levelset._io import check_band_budget, check_has_inside, check_level_set, surface_area, with_history
+from distmap.levelset._io import (check_band_budget, check_has_inside, check_level_set, check_voxel_fits, surface_area,
+                                  with_history)
 from distmap.levelset._redistance import PairOp, redistance, redistance_pair
 
 __all__ = ["CsgOp", "csg"]
@@ -81,6 +82,7 @@ def csg(a: Grid, b: Grid, op: CsgOp | str, *, half_width: float | None = None, n
     area_b = surface_area(b)
     voxels = (surface_area(a) + area_b) * float(hw) * per_area
     if b.transform != a.transform:
+        check_voxel_fits(b, a.voxel_size, what=f"b ({b.name!r}) on a's voxels")
         wb = max(3.0, b.background / a.voxel_size)
         voxels += area_b * wb * per_area
     check_band_budget(voxels, what=f"the {op.value} of {a.name!r} and {b.name!r} on a's voxels ({a.voxel_size:g})",

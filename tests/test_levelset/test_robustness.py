@@ -236,3 +236,22 @@ def test_a_nan_in_a_npz_or_nvdb_is_refused_by_every_command(command, suffix, sph
     assert main(argv) == 2
     assert f"error: {bad}: grid 'surface' holds 1 non-finite value(s) (NaN or inf)" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_csg_with_b_smaller_than_a_voxel_of_a_is_refused():
+    # B (0.00025 across) on A's voxels of 1e4: the re-distancing kernel aborted the
+    # process ("cannot create std::vector larger than max_size()").
+    a = dense_sphere_grid(radius=1e5, voxel_size=1e4)
+    b = dense_sphere_grid(radius=1e-4, voxel_size=1e-5)
+    with pytest.raises(InvalidInputError, match=r"b \('surface'\) on a's voxels: voxel size 10000 is larger than the"):
+        csg(a, b, "subtract")
+
+
+def test_a_level_set_with_a_negative_background_is_refused(sphere, tmp_path, capsys):
+    # Positive inside, background -0.3: fog wrote a 'density' of the outside.
+    path = tmp_path / "flipped.vdb"
+    write_path(path, GridSet([sphere.replace(background=-0.3, leaf_values=-sphere.leaf_values)]))
+    out = tmp_path / "fog.vdb"
+    assert main(["fog", str(path), "-o", str(out)]) == 2
+    assert f"error: {path}: grid 'surface' has background -0.3: a level set's background" in capsys.readouterr().err
+    assert not out.exists()
