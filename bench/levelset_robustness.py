@@ -247,6 +247,38 @@ segment sphere.vdb -o OUT/a.txt
 """
 
 
+#: What the first run of these cases found (2026-12-24, session 8), each fixed with a test in
+#: tests/test_levelset/test_robustness.py; the table below is the run after the fixes.
+FINDINGS = """\
+Found before the fixes (each now fixed, with a test in `tests/test_levelset/test_robustness.py`):
+
+| command, input | was | now |
+|---|---|---|
+| `offset sphere --distance 50` (500 voxels) | ran > 120 s (hours: the field widened to 6e8 voxels) | exit 2 at once: band budget (8 GiB at 512 B a voxel) with the estimate |
+| `offset sphere --distance -50` | the same widening before "leaves nothing" | exit 2 at once: no point is deeper than half the tree's narrowest side |
+| `csg union bob.vdb ctpitch.vdb` (voxel 0.039 vs 0.81 mm) | killed for memory (rc -9) | exit 2: band budget |
+| `resample sphere --voxel-size 0.0001`, `resample ctpitch --like bob` | killed for memory | exit 2: band budget |
+| `lod sphere --levels 16` | killed for memory (coarse re-distancing grows with the square of the voxel ratio) | exit 2: voxels larger than the whole grid |
+| `csg subtract mega micro` (voxels 1e4 and 1e-5) | C++ abort (rc -6, std::vector past max_size) | exit 2: B smaller than one of A's voxels |
+| `resample far --voxel-size 3`, `resample offcentre --voxel-size 1.4` | exit 0, a level set with no voxel inside (no surface) | exit 2 |
+| `csg subtract sphere sphere` | exit 0, values 0..0.3, no inside | exit 2 |
+| `segment`/`clip` of a tiles-only level set | exit 0, the tiles written as a shape | exit 2 (every command): no leaves, no band |
+| `offset mrhead --close 8` (an MR scan) | exit 0, active values past the background: distmap's own reader refused the file | values clamped to the band |
+| any command on a `.npz`/`.nvdb` holding NaN | ran (the .vdb reader refuses NaN, these did not) | exit 2, naming the file |
+| `fog` of a level set with background -0.3 | exit 0, a density of the outside | exit 2 |
+| `offset multi.vdb --grid small -o x.nrrd` | wrote the untouched grid `big` | writes the result `small` |
+| `lod`/`segment` into `.nrrd`/`.nii` | exit 0, all grids but one lost | exit 2 (lod before any work) |
+| `mesh bob_moved.vdb --json` (recorded source gone) | wrote the .obj, then exit 2 | exit 0, `source_missing` in the report |
+| `mesh --json --source notes.txt` | wrote the .obj, then exit 2 | exit 2, nothing written |
+| errors of offset, csg, filter, resample, lod, mesh | did not name the file | `distmap offset: error: sphere.vdb: ...` |
+| `resample --transform ...` | no such option (issue 19 names it) | any [R\\|t] from the command line |
+
+Known, not changed: `--distance -5e-5` (a negative number in exponent notation) is taken by
+argparse for an option ("expected one argument"): write `--distance=-5e-5`. An existing output
+file is replaced without `--overwrite` (only the inputs are protected, as in `convert`).
+"""
+
+
 def _uptime() -> str:
     return subprocess.run(["uptime"], capture_output=True, text=True).stdout.strip()
 
@@ -411,6 +443,7 @@ def write_table(rows: list[dict], path: Path, *, load: list[str]) -> None:
         f"{len(rows)} cases: {n['works']} work, {n['refused']} refused, {n['FAIL']} fail. Load: "
         + " / ".join(load) + ".",
         "",
+        FINDINGS,
         "| command | outcome | s | message or output |",
         "|---|---|---|---|",
     ]
