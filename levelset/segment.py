@@ -47,6 +47,8 @@ _E = np.eye(3, dtype=np.int64)
 #: Closest-point iterations for the band voxels near two pieces (each moves at most
 #: half a voxel; starting from a sample under a voxel away, a few suffice).
 _CHOPP_ITERATIONS = 12
+#: Points per closest-point batch (about 3 KB of temporaries a point: 180 MB).
+_BATCH = 1 << 16
 
 
 class Segments(tuple):
@@ -180,7 +182,8 @@ def _revalue(grid: Grid, tree: _Tree, comp, origins, offs, leaf_of, comp_of, con
     d[pr[~keep], x[~keep]] = np.inf
     pr, x, piece, ijk = pr[keep], x[keep], piece[keep], ijk[keep]
     pts = grid.transform.index_to_world(ijk)
-    phi = values[hl[pr]].reshape(len(pr), 512)[np.arange(len(pr)), x].astype(np.float64)
+    # one value per voxel (gathering whole leaves first took 2 KB a voxel: 4.5 GB here)
+    phi = values.reshape(len(values), 512)[hl[pr], x].astype(np.float64)
     out = np.full(len(pr), np.inf)
     if len(cp):
         # Nearest sample of the voxel's own piece: a fourth coordinate keeps pieces apart.
@@ -204,7 +207,13 @@ def _revalue(grid: Grid, tree: _Tree, comp, origins, offs, leaf_of, comp_of, con
         redo = ~mine_already
         out[near_k[mine_already]] = phi_n[mine_already]
         if redo.any():
-            out[near_k[redo]] = _distance_to_samples(grid, pts_n[redo], cp[idx[near_k[redo]]])
+            # In batches: the iteration's temporaries are a few dozen floats a point, and a
+            # grid of many small pieces close together (3,375 specks in 64^3 voxels) has
+            # millions of such voxels (5 GB at once; each point's iteration is its own).
+            todo = np.flatnonzero(redo)
+            for b in range(0, len(todo), _BATCH):
+                sel = todo[b:b + _BATCH]
+                out[near_k[sel]] = _distance_to_samples(grid, pts_n[sel], cp[idx[near_k[sel]]])
         projected = int(redo.sum())
     else:
         projected = 0

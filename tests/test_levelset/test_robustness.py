@@ -255,3 +255,25 @@ def test_a_level_set_with_a_negative_background_is_refused(sphere, tmp_path, cap
     assert main(["fog", str(path), "-o", str(out)]) == 2
     assert f"error: {path}: grid 'surface' has background -0.3: a level set's background" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_segment_of_many_specks_keeps_its_memory_to_the_output():
+    # 343 one-voxel pieces 4 voxels apart: every band voxel is near several pieces. The
+    # re-valuing gathered a whole leaf (512 values) per voxel: 500 MB here, 5 GB for 3,375
+    # specks in 64^3 voxels. numpy's allocations are traced, so the peak is exact.
+    import tracemalloc
+
+    from distmap.levelset.segment import segment
+
+    n = 32
+    d = np.full((n, n, n), 0.3, np.float32)
+    d[2:n - 2:4, 2:n - 2:4, 2:n - 2:4] = -0.05
+    g = Grid.from_dense(d, transform=Transform.uniform(0.1), background=0.3)
+    tracemalloc.start()
+    try:
+        pieces = segment(g)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert len(pieces) == 7 ** 3
+    assert peak < 300 * 2**20, peak / 2**20
