@@ -215,6 +215,7 @@ mesh mega.vdb -o OUT/a.obj --json
 filter tiny.vdb --mode median --width 2 -o OUT/a.vdb
 filter tiny.vdb --mode curvature --iterations 50 -o OUT/a.vdb
 segment two.vdb -o OUT/a.npz --json
+segment dust.vdb -o OUT/a.vdb
 segment two.vdb -o OUT/a.nrrd
 # filter options
 filter sphere.vdb --mode mean --width 0 -o OUT/a.vdb
@@ -272,6 +273,7 @@ Found before the fixes (each now fixed, with a test in `tests/test_levelset/test
 | `mesh --json --source notes.txt` | wrote the .obj, then exit 2 | exit 2, nothing written |
 | errors of offset, csg, filter, resample, lod, mesh | did not name the file | `distmap offset: error: sphere.vdb: ...` |
 | `resample --transform ...` | no such option (issue 19 names it) | any [R\\|t] from the command line |
+| `segment dust.vdb` (3,375 one-voxel pieces in 64^3 voxels; found after the run below) | 5.2 GB peak, 39 s | 1.6 GB (the output's size), the same grids |
 
 Known, not changed: `--distance -5e-5` (a negative number in exponent notation) is taken by
 argparse for an option ("expected one argument"): write `--distance=-5e-5`. An existing output
@@ -348,6 +350,9 @@ def make_inputs(work: Path) -> None:
     put("tiny.vdb", dense_sphere_grid(radius=0.12, voxel_size=0.1))
     put("micro.vdb", dense_sphere_grid(radius=1e-4, voxel_size=1e-5))
     put("mega.vdb", dense_sphere_grid(radius=1e5, voxel_size=1e4))
+    dust = np.full((64, 64, 64), 0.3, np.float32)
+    dust[2:62:4, 2:62:4, 2:62:4] = -0.05  # 3,375 one-voxel pieces, 4 voxels apart
+    put("dust.vdb", Grid.from_dense(dust, transform=t, background=0.3))
 
 
 def _check_outputs(folder: Path) -> tuple[list[str], list[str]]:
@@ -384,8 +389,9 @@ def _check_outputs(folder: Path) -> tuple[list[str], list[str]]:
                 [float(g.tile_values.min())] if g.tile_count else [])
             if not lows or min(lows) >= 0:
                 problems.append(f"{g.name!r} has no voxel inside")
-        notes.append(f"{f.name}: " + ", ".join(f"{g.name or repr(g.name)} ({g.grid_class.value}, "
-                                                f"{g.active_voxels:,})" for g in gs.grids))
+        listed = ", ".join(f"{g.name or repr(g.name)} ({g.grid_class.value}, {g.active_voxels:,})"
+                           for g in gs.grids[:8])
+        notes.append(f"{f.name}: {listed}" + (f" and {len(gs) - 8} more" if len(gs) > 8 else ""))
     return notes, problems
 
 
