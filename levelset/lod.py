@@ -100,7 +100,10 @@ def lod(grid: Grid, *, levels: int, half_width: float | None = None) -> list[Gri
     levels = redistance_levels(grid, targets, half_width=hw, names=[level_name(base, k) for k in range(1, n)],
                                assume_distance=True)
     for k, g in enumerate(levels, start=1):
-        check_has_inside(g, what=f"level {k} of {n} (voxel size {g.voxel_size:g})")
+        try:
+            check_has_inside(g, what=f"level {k} of {n} (voxel size {g.voxel_size:g})")
+        except InvalidInputError as exc:
+            raise InvalidInputError(f"{exc}; --levels {k} or fewer keep the shape") from None
         out.append(_tag(g.replace(metadata=dict(grid.metadata)), k, base, n))
     return out
 

@@ -277,3 +277,14 @@ def test_segment_of_many_specks_keeps_its_memory_to_the_output():
         tracemalloc.stop()
     assert len(pieces) == 7 ** 3
     assert peak < 300 * 2**20, peak / 2**20
+
+
+def test_a_coarse_level_that_loses_the_shape_says_how_many_levels_keep_it():
+    # A sphere of radius 0.5 at x = 10.65: level 3 (voxels of 0.8) still has a voxel inside
+    # the sphere, level 4 (1.6, no larger than the grid) has none; it used to be written
+    # as a level set with no surface.
+    far = dense_sphere_grid(radius=0.5, voxel_size=0.1, center=(10.65, 0.0, 0.0))
+    assert lod(far, levels=4)[-1].leaf_values.min() < 0
+    with pytest.raises(InvalidInputError, match=r"level 4 of 5 \(voxel size 1.6\) has no voxel inside the surface.*"
+                                                r"--levels 4 or fewer keep the shape"):
+        lod(far, levels=5)
