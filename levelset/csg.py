@@ -69,8 +69,12 @@ def csg(a: Grid, b: Grid, op: CsgOp | str, *, half_width: float | None = None, n
     Raises
     ------
     InvalidInputError
-        If either grid is not a level set or is empty, ``op`` is unknown, or the result
-        has no surface (say, the intersection of disjoint shapes).
+        If either grid is not a level set or is empty, ``op`` is unknown, ``b`` is
+        smaller than one of ``a``'s voxels, or the result has no surface or no voxel
+        inside (say, the intersection of disjoint shapes, or ``a`` minus ``a``).
+    ResourceLimitError
+        If ``b``'s band on ``a``'s voxels and the result's would need more than
+        :data:`~distmap.levelset._io.LIMIT_BYTES` (estimated before the work).
     """
     a = check_level_set(a, "a")
     b = check_level_set(b, "b")

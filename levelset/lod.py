@@ -74,7 +74,9 @@ def lod(grid: Grid, *, levels: int, half_width: float | None = None) -> list[Gri
     Raises
     ------
     InvalidInputError
-        If ``grid`` is not a non-empty level set or ``levels`` is out of range.
+        If ``grid`` is not a non-empty level set, ``levels`` is out of range, the
+        coarsest level's voxels are larger than the whole grid (before any work), or a
+        coarse level has no voxel inside the surface.
 
     Notes
     -----

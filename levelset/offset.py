@@ -219,7 +219,11 @@ def offset(grid: Grid, distance: float, *, half_width: float | None = None) -> G
     ------
     InvalidInputError
         If ``grid`` is not a non-empty level set, ``distance`` is not finite, or a
-        shrink leaves nothing.
+        shrink leaves nothing (one deeper than the shape can be is refused before any
+        work).
+    ResourceLimitError
+        If the field widened out to ``|distance|`` would need more than
+        :data:`~distmap.levelset._io.LIMIT_BYTES` (estimated before the work).
     """
     grid, d = _check(grid, distance, "distance")
     return with_history(_offset(grid, d, half_width), "offset", distance=d)

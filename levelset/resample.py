@@ -89,8 +89,12 @@ def resample(grid: Grid, *, voxel_size: float | None = None, like: Grid | None =
     Raises
     ------
     InvalidInputError
-        If not exactly one target is given, the source is not a non-empty level set, or the
-        half-width is not positive.
+        If not exactly one target is given, the source is not a non-empty level set, the
+        half-width is not positive, the output voxels are larger than the whole grid, or
+        the result has no voxel inside the surface (voxels too coarse for the shape).
+    ResourceLimitError
+        If the output band would need more than :data:`~distmap.levelset._io.LIMIT_BYTES`
+        (estimated before the work).
 
     Notes
     -----
