@@ -68,9 +68,9 @@ def _cmd_csg(args) -> int:
     import json
     import time
 
-    from distmap.converters.dispatch import OUTPUT_FORMATS, read_path, write_path
+    from distmap.converters.dispatch import OUTPUT_FORMATS, read_path
     from distmap.formats.atomic import check_output
-    from distmap.levelset._io import pick_level_set, replace_grids
+    from distmap.levelset._io import naming, pick_level_set, write_result
     from distmap.levelset.csg import csg
 
     check_output(args.output, suffixes=OUTPUT_FORMATS, inputs=[args.a, args.b], overwrite=args.overwrite,
@@ -79,8 +79,9 @@ def _cmd_csg(args) -> int:
     ga, gb = read_path(args.a), read_path(args.b)
     a = pick_level_set(ga, args.grid, what=str(args.a))
     b = pick_level_set(gb, args.grid, what=str(args.b))
-    out = csg(a, b, args.op, half_width=args.half_width)
-    write_path(args.output, replace_grids(ga, [out]))
+    with naming(f"{args.a}, {args.b}"):
+        out = csg(a, b, args.op, half_width=args.half_width)
+    write_result(args.output, ga, [out], op="csg")
     summary = {"op": args.op, "a": str(args.a), "b": str(args.b), "output": str(args.output),
                "grid": out.name, "active_voxels": out.active_voxels, "leaves": out.leaf_count,
                "voxel_size": out.voxel_size, "half_width": round(out.half_width, 6),
@@ -117,9 +118,9 @@ def _cmd_offset(args) -> int:
     import json
     import time
 
-    from distmap.converters.dispatch import OUTPUT_FORMATS, read_path, write_path
+    from distmap.converters.dispatch import OUTPUT_FORMATS, read_path
     from distmap.formats.atomic import check_output
-    from distmap.levelset._io import pick_level_set, replace_grids
+    from distmap.levelset._io import naming, pick_level_set, write_result
     from distmap.levelset.offset import close, offset, open_
 
     check_output(args.output, suffixes=OUTPUT_FORMATS, inputs=[args.input], overwrite=args.overwrite,
@@ -127,13 +128,14 @@ def _cmd_offset(args) -> int:
     t0 = time.perf_counter()
     grids = read_path(args.input)
     g = pick_level_set(grids, args.grid, what=str(args.input))
-    if args.distance is not None:
-        mode, d, out = "offset", args.distance, offset(g, args.distance)
-    elif args.open is not None:
-        mode, d, out = "open", args.open, open_(g, args.open)
-    else:
-        mode, d, out = "close", args.close, close(g, args.close)
-    write_path(args.output, replace_grids(grids, [out]))
+    with naming(str(args.input)):
+        if args.distance is not None:
+            mode, d, out = "offset", args.distance, offset(g, args.distance)
+        elif args.open is not None:
+            mode, d, out = "open", args.open, open_(g, args.open)
+        else:
+            mode, d, out = "close", args.close, close(g, args.close)
+    write_result(args.output, grids, [out], op=mode)
     summary = {"op": mode, "distance": d, "distance_voxels": round(d / g.voxel_size, 6),
                "input": str(args.input), "output": str(args.output), "grid": out.name,
                "active_voxels": out.active_voxels, "leaves": out.leaf_count,
@@ -181,10 +183,9 @@ def _read_level_set_input(args, *, also=()):
 
 
 def _write_level_set_output(args, grids, results, *, remove=(), report: dict) -> None:
-    from distmap.converters.dispatch import write_path
-    from distmap.levelset._io import replace_grids
+    from distmap.levelset._io import write_result
 
-    write_path(args.output, replace_grids(grids, results, remove=remove))
+    write_result(args.output, grids, results, op=args.command, remove=remove)
     if args.json:
         import json
 
@@ -197,9 +198,11 @@ def _cmd_filter(args) -> int:
 
     t0 = time.perf_counter()
     grids, grid = _read_level_set_input(args)
+    from distmap.levelset._io import naming
     from distmap.levelset.filter import filter as filter_level_set
 
-    r = filter_level_set(grid, mode=args.mode, width=args.width, iterations=args.iterations)
+    with naming(str(args.input)):
+        r = filter_level_set(grid, mode=args.mode, width=args.width, iterations=args.iterations)
     report = r.to_dict()
     report["seconds_total"] = time.perf_counter() - t0
     _write_level_set_output(args, grids, [r.grid], report=report)
@@ -215,6 +218,9 @@ def _cmd_filter(args) -> int:
 RESAMPLE_EXAMPLES = """examples:
   distmap resample part.vdb --voxel-size 0.5 -o part_coarse.vdb
   distmap resample part.vdb --like other.vdb -o matched.vdb --json
+  distmap resample part.vdb --transform 0.5 0 0 0  0 0.5 0 0  0 0 0.5 0 -o half.vdb
+--transform takes the 12 numbers of the index-to-world map row by row, [R|t] as
+'distmap info' prints them: world = R @ ijk + t (any rotation, scale or shear).
 """
 
 
@@ -225,6 +231,8 @@ def _add_resample(p: argparse.ArgumentParser, output_flags) -> None:
     target.add_argument("--voxel-size", type=float, default=None, help="output voxel edge, world units")
     target.add_argument("--like", type=Path, default=None,
                         help="a grid file whose transform (of its surface grid) the output takes")
+    target.add_argument("--transform", type=float, nargs=12, default=None, metavar="M",
+                        help="the output's index-to-world map: 12 numbers, the rows of [R|t]")
     p.add_argument("--half-width", type=float, default=None,
                    help="band half-width in output voxels (default the input's)")
     _level_set_flags(p, output_flags)
@@ -233,6 +241,13 @@ def _add_resample(p: argparse.ArgumentParser, output_flags) -> None:
 def _cmd_resample(args) -> int:
     import time
 
+    transform = None
+    if args.transform is not None:  # checked before any file is read
+        from distmap.formats.transform import Transform
+        from distmap.levelset._io import naming
+
+        with naming("--transform"):
+            transform = Transform.from_affine([args.transform[0:4], args.transform[4:8], args.transform[8:12]])
     t0 = time.perf_counter()
     grids, grid = _read_level_set_input(args, also=[args.like])
     like = None
@@ -247,9 +262,12 @@ def _cmd_resample(args) -> int:
             like = like_grids.surface
         except KeyError:  # no level set: any grid's transform will do
             like = like_grids.grids[0]
+    from distmap.levelset._io import naming
     from distmap.levelset.resample import resample
 
-    out = resample(grid, voxel_size=args.voxel_size, like=like, half_width=args.half_width)
+    with naming(str(args.input)):
+        out = resample(grid, voxel_size=args.voxel_size, like=like, transform=transform,
+                       half_width=args.half_width)
     report = {"grid": out.name, "voxel_size_from": grid.voxel_size, "voxel_size": out.voxel_size,
               "factor": out.voxel_size / grid.voxel_size, "half_width": out.half_width,
               "active_voxels": out.active_voxels, "seconds_total": time.perf_counter() - t0}
@@ -293,11 +311,16 @@ def _cmd_lod(args) -> int:
         raise InvalidInputError(f"--max-normal-error must be a positive angle, got {args.max_normal_error}")
     if args.truth is not None and not args.truth.exists():
         raise InvalidInputError(f"{args.truth}: no such file")
+    from distmap.levelset._io import check_one_grid_output
+
+    check_one_grid_output(args.output, args.levels, op=f"lod --levels {args.levels}")  # before any work
     t0 = time.perf_counter()
     grids, grid = _read_level_set_input(args, also=[args.truth])
+    from distmap.levelset._io import naming
     from distmap.levelset.lod import levels_of_detail, lod
 
-    levels = lod(grid, levels=args.levels)
+    with naming(str(args.input)):
+        levels = lod(grid, levels=args.levels)
     old = [g.name for g in levels_of_detail(grids, grid.name) if g.name not in {x.name for x in levels}]
     report = {"levels": [{"name": g.name, "level": int(g.metadata["lod_level"]), "voxel_size": g.voxel_size,
                           "active_voxels": g.active_voxels} for g in levels]}
@@ -362,7 +385,7 @@ def _cmd_mesh(args) -> int:
     from distmap.errors import InvalidInputError
     from distmap.formats.atomic import check_output
     from distmap.formats.mesh_out import MESH_OUT_SUFFIXES, write_mesh
-    from distmap.levelset._io import pick_level_set
+    from distmap.levelset._io import naming, pick_level_set
 
     out = Path(args.output)
     check_output(out, suffixes=MESH_OUT_SUFFIXES, inputs=[args.input], overwrite=args.overwrite,
@@ -375,8 +398,14 @@ def _cmd_mesh(args) -> int:
 
     t0 = time.perf_counter()
     grid = pick_level_set(read_path(args.input), args.grid, what=str(args.input))
+    src = None
+    if args.json:
+        from distmap.levelset.mesh import source_mesh_of
+
+        src = source_mesh_of(grid, source=args.source)  # read before any output is written
     t1 = time.perf_counter()
-    mesh = extract_mesh(grid, adaptivity=args.adaptivity)
+    with naming(str(args.input)):
+        mesh = extract_mesh(grid, adaptivity=args.adaptivity)
     if len(mesh.faces) == 0:
         raise InvalidInputError(f"{args.input}: grid {grid.name!r} has no zero crossing, so no surface to mesh")
     t2 = time.perf_counter()
@@ -386,7 +415,7 @@ def _cmd_mesh(args) -> int:
         if args.verbosity > 0:
             print(f"wrote {out}: {len(mesh.faces)} triangles, {len(mesh.vertices)} vertices")
         return 0
-    from distmap.levelset.mesh import hausdorff, source_mesh_of, zero_set_distance
+    from distmap.levelset.mesh import hausdorff, zero_set_distance
 
     h = grid.voxel_size
     z = zero_set_distance(grid, mesh.vertices, mesh.faces)
@@ -397,7 +426,12 @@ def _cmd_mesh(args) -> int:
                               "rms_voxels": z.rms_voxels, "samples": z.samples},
         "seconds": {"read": t1 - t0, "mesh": t2 - t1, "write": t3 - t2},
     }
-    src = source_mesh_of(grid, source=args.source)
+    from distmap.converters._mesh_io import MESH_SUFFIXES
+
+    recorded = grid.metadata.get("source_path")
+    if (src is None and args.source is None and recorded is not None
+            and Path(str(recorded)).suffix.lower() in MESH_SUFFIXES):
+        report["source_missing"] = str(recorded)  # recorded at conversion, not here: give --source
     if src is not None:
         hd = hausdorff(mesh.vertices, mesh.faces, src.vertices, src.faces, spacing=h / 4)
         report["source_distance"] = {

@@ -27,7 +27,8 @@ from enum import StrEnum
 from distmap.choices import coerce_choice
 from distmap.errors import InvalidInputError
 from distmap.formats.grid import Grid
-from distmap.levelset._io import check_level_set, with_history
+from distmap.levelset._io import (check_band_budget, check_has_inside, check_level_set, check_voxel_fits, surface_area,
+                                  with_history)
 from distmap.levelset._redistance import PairOp, redistance, redistance_pair
 
 __all__ = ["CsgOp", "csg"]
@@ -68,20 +69,37 @@ def csg(a: Grid, b: Grid, op: CsgOp | str, *, half_width: float | None = None, n
     Raises
     ------
     InvalidInputError
-        If either grid is not a level set or is empty, ``op`` is unknown, or the result
-        has no surface (say, the intersection of disjoint shapes).
+        If either grid is not a level set or is empty, ``op`` is unknown, ``b`` is
+        smaller than one of ``a``'s voxels, or the result has no surface or no voxel
+        inside (say, the intersection of disjoint shapes, or ``a`` minus ``a``).
+    ResourceLimitError
+        If ``b``'s band on ``a``'s voxels and the result's would need more than
+        :data:`~distmap.levelset._io.LIMIT_BYTES` (estimated before the work).
     """
     a = check_level_set(a, "a")
     b = check_level_set(b, "b")
     op = coerce_choice(CsgOp, op, "op")
     hw = a.half_width if half_width is None else half_width
+    # Before any work: b's band on a's voxels and the result's, about 2 A w h / V voxels
+    # each (area A, half-width w voxels of edge h and volume V), must fit.
+    per_area = 2.0 * a.voxel_size / a.transform.voxel_volume
+    area_b = surface_area(b)
+    voxels = (surface_area(a) + area_b) * float(hw) * per_area
+    if b.transform != a.transform:
+        check_voxel_fits(b, a.voxel_size, what=f"b ({b.name!r}) on a's voxels")
+        wb = max(3.0, b.background / a.voxel_size)
+        voxels += area_b * wb * per_area
+    check_band_budget(voxels, what=f"the {op.value} of {a.name!r} and {b.name!r} on a's voxels ({a.voxel_size:g})",
+                      hint="resample the finer grid to the other's voxel size first ('distmap resample --like')")
     if b.transform != a.transform:
         # Enough band on a's grid for b's zero set and signs; the result's band is rebuilt.
-        b = redistance(b, transform=a.transform, half_width=max(3.0, b.background / a.voxel_size))
+        b = redistance(b, transform=a.transform, half_width=wb)
     try:
         out = redistance_pair(a, b, _PAIR[op], half_width=hw, name=name)
     except InvalidInputError as exc:
         if "no surface" in str(exc):
             raise InvalidInputError(f"the {op.value} of {a.name!r} and {b.name!r} is empty") from None
         raise
+    # A zero set with no inside (a minus itself: |F| >= 0, zero on the surface) is no solid.
+    check_has_inside(out, what=f"the {op.value} of {a.name!r} and {b.name!r}")
     return with_history(out, "csg", csg=op.value, other=b.name, half_width=round(float(hw), 6))
