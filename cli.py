@@ -205,6 +205,19 @@ def _check_output(path: Path | None, args, *, suffixes, inputs=()) -> None:
                  overwrite=args.overwrite, parents=args.parents)
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse's parser, reading a negative number in exponent form (``--distance -5e-5``,
+    a clip box's ``-1.5E+2``) as a value, as it reads ``-5`` and ``-0.5``: its own pattern
+    for numbers stops at the decimal point and takes ``-5e-5`` for an option. The
+    subcommands' parsers are of this class too (``add_subparsers`` makes its own kind)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        import re
+
+        self._negative_number_matcher = re.compile(r"^-(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?$")
+
+
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     """The ``distmap`` argument parser.
 
@@ -217,7 +230,7 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
         help formatter for each one), and a run parses one. None: every command's
         arguments (tests, documentation).
     """
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="distmap",
         description="Narrow-band signed distance grids from implicit scenes, meshes, CAD and scans.",
         epilog=EXAMPLES,

@@ -452,3 +452,14 @@ def test_batch_converts_cad_in_millimetres_too(inch_step, tmp_path):
     [rec] = split.records
     assert rec["status"] == "converted" and rec["split"]["parts"] >= 2, rec.get("error")
     assert vdb.read(tmp_path / "split" / "split.vdb").surface.equals(inch)
+
+
+@pytest.mark.parametrize("text, value", [("-5e-5", -5e-5), ("-1.5E+2", -150.0), ("-2", -2.0), ("-.25", -0.25)])
+def test_negative_numbers_in_any_notation_are_values(text, value):
+    # argparse's own pattern takes "-5e-5" for an option ("expected one argument")
+    from distmap.cli import build_parser
+
+    a = build_parser("offset").parse_args(["offset", "in.vdb", "--distance", text, "-o", "out.vdb"])
+    assert a.distance == value
+    b = build_parser("clip").parse_args(["clip", "in.vdb", "--bbox", text, text, text, "1", "2", "3", "-o", "o.vdb"])
+    assert b.bbox[:3] == [value] * 3
