@@ -369,7 +369,7 @@ def _add_mesh(m: argparse.ArgumentParser, output_flags) -> None:
                         "OpenVDB's volumeToMesh scale (default 0)")
     m.add_argument("--grid", help="the level set to mesh (default: 'surface' or the first level set)")
     m.add_argument("--source", help="the mesh the grid was converted from, for --json's distance to it "
-                                    "(default: the grid's source_path metadata, when it names a mesh)")
+                                    "(the path the grid records is reported, never opened: name it here)")
     m.add_argument("--json", action="store_true",
                    help="print triangles, distance to the grid's zero set and, for a grid converted "
                         "from a mesh, the Hausdorff distance to that mesh")
@@ -399,10 +399,10 @@ def _cmd_mesh(args) -> int:
     t0 = time.perf_counter()
     grid = pick_level_set(read_path(args.input), args.grid, what=str(args.input))
     src = None
-    if args.json:
+    if args.json and args.source is not None:
         from distmap.levelset.mesh import source_mesh_of
 
-        src = source_mesh_of(grid, source=args.source)  # read before any output is written
+        src = source_mesh_of(grid, args.source)  # read before any output is written
     t1 = time.perf_counter()
     with naming(str(args.input)):
         mesh = extract_mesh(grid, adaptivity=args.adaptivity)
@@ -426,12 +426,12 @@ def _cmd_mesh(args) -> int:
                               "rms_voxels": z.rms_voxels, "samples": z.samples},
         "seconds": {"read": t1 - t0, "mesh": t2 - t1, "write": t3 - t2},
     }
-    from distmap.converters._mesh_io import MESH_SUFFIXES
+    from distmap.levelset.mesh import recorded_source
 
-    recorded = grid.metadata.get("source_path")
-    if (src is None and args.source is None and recorded is not None
-            and Path(str(recorded)).suffix.lower() in MESH_SUFFIXES):
-        report["source_missing"] = str(recorded)  # recorded at conversion, not here: give --source
+    recorded = recorded_source(grid)
+    if src is None and recorded is not None:
+        # (a path the file names is the file's word, not the user's: shown, not opened)
+        report["source_recorded"] = recorded
     if src is not None:
         hd = hausdorff(mesh.vertices, mesh.faces, src.vertices, src.faces, spacing=h / 4)
         report["source_distance"] = {

@@ -175,7 +175,7 @@ def main(argv=None) -> int:
                 print(f"skip {name}: {path} missing", flush=True)
                 continue
             grid = convert_file(path, resolution=args.resolution).surface
-            src = source_mesh_of(grid)
+            src = source_mesh_of(grid, path)
             results.append(_case(name, grid, src.vertices, src.faces, work, args.pairs))
     doc = {
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),

@@ -269,7 +269,7 @@ Found before the fixes (each now fixed, with a test in `tests/test_levelset/test
 | `fog` of a level set with background -0.3 | exit 0, a density of the outside | exit 2 |
 | `offset multi.vdb --grid small -o x.nrrd` | wrote the untouched grid `big` | writes the result `small` |
 | `lod`/`segment` into `.nrrd`/`.nii` | exit 0, all grids but one lost | exit 2 (lod before any work) |
-| `mesh bob_moved.vdb --json` (recorded source gone) | wrote the .obj, then exit 2 | exit 0, `source_missing` in the report |
+| `mesh bob_moved.vdb --json` (recorded source gone) | wrote the .obj, then exit 2 | exit 0, the recorded path in the report as `source_recorded`, never opened |
 | `mesh --json --source notes.txt` | wrote the .obj, then exit 2 | exit 2, nothing written |
 | errors of offset, csg, filter, resample, lod, mesh | did not name the file | `distmap offset: error: sphere.vdb: ...` |
 | `resample --transform ...` | no such option (issue 19 names it) | any [R\\|t] from the command line |

@@ -48,6 +48,7 @@ __all__ = [
     "HausdorffDistance",
     "hausdorff",
     "surface_samples",
+    "recorded_source",
     "source_mesh_of",
 ]
 
@@ -414,42 +415,54 @@ def hausdorff(vertices_a, faces_a, vertices_b, faces_b, *, spacing: float) -> Ha
     )
 
 
-def source_mesh_of(grid: Grid, *, source: str | Path | None = None):
-    """The mesh a grid was converted from, in the grid's world units, or None.
+def recorded_source(grid: Grid) -> str | None:
+    """The mesh path a grid's metadata records as its source (``source_path``, when it
+    names a mesh file), or None. Only the string: the file is not looked at."""
+    from distmap.converters._mesh_io import MESH_SUFFIXES
 
-    ``distmap convert`` of a mesh records ``source_path``, ``source_scale``, and the
-    file's and the grid's ``source_unit``/``unit``; the mesh is read again and scaled as
-    the conversion did. ``source`` names the file instead (when it moved).
+    path = grid.metadata.get("source_path")
+    if path is None or Path(str(path)).suffix.lower() not in MESH_SUFFIXES:
+        return None  # none, or converted from something else (CAD, a scan, a scene)
+    return str(path)
+
+
+def source_mesh_of(grid: Grid, source: str | Path):
+    """The mesh ``source``, as the mesh ``grid`` was converted from, in the grid's world units.
+
+    ``distmap convert`` of a mesh records ``source_scale`` and the file's and the grid's
+    ``source_unit``/``unit``: the mesh is scaled as the conversion scaled it. The path the
+    grid records (:func:`recorded_source`) is never opened here: a grid is an input like
+    any other, and no input chooses the files distmap reads; the caller names the file.
+
+    Parameters
+    ----------
+    grid : Grid
+        The level set (its metadata says how its source was scaled).
+    source : path-like
+        The mesh file.
 
     Returns
     -------
-    distmap.converters._mesh_io.Mesh or None
-        None when the grid records no source mesh and none is given, or the recorded
-        one is not a regular file here (a grid from another machine, or moved: the path
-        was written where it was converted, maybe relative to another folder).
+    distmap.converters._mesh_io.Mesh
 
     Raises
     ------
     InvalidInputError, FormatError
         If the file is missing or cannot be read as a mesh.
     """
-    from distmap.converters._mesh_io import MESH_SUFFIXES, load_mesh
+    from distmap.converters._mesh_io import load_mesh
     from distmap.units import UNIT_MM
 
     meta = grid.metadata
-    path = source if source is not None else meta.get("source_path")
-    if path is None:
-        return None
-    if source is None and Path(str(path)).suffix.lower() not in MESH_SUFFIXES:
-        return None  # converted from something else (CAD, a scan, a scene)
-    if source is None and not Path(str(path)).is_file():
-        # A path a file recorded, not one the user gave: read it only if it is a regular
-        # file (never a FIFO or a device), and its absence is no error of this command.
-        return None
-    scale = float(meta.get("source_scale", 1.0) or 1.0) if source is None else 1.0
-    mesh = load_mesh(path, scale=scale)
+    try:
+        scale = float(meta.get("source_scale", 1.0) or 1.0)
+    except (TypeError, ValueError):
+        scale = 1.0
+    if not (math.isfinite(scale) and scale > 0):
+        scale = 1.0
+    mesh = load_mesh(source, scale=scale)
     unit, src_unit = meta.get("unit"), meta.get("source_unit")
-    if source is None and unit in UNIT_MM and src_unit in UNIT_MM and unit != src_unit and scale == 1.0:
+    if unit in UNIT_MM and src_unit in UNIT_MM and unit != src_unit and scale == 1.0:
         f = UNIT_MM[src_unit] / UNIT_MM[unit]
         import dataclasses
 

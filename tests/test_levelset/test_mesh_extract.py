@@ -259,7 +259,11 @@ def test_cli_reports_the_distance_to_the_source_mesh(tmp_path, capsys):
     grid = tmp_path / "bob.vdb"
     assert main(["convert", str(src), "-o", str(grid), "--resolution", "64", "-q"]) == 0
     capsys.readouterr()
-    assert main(["mesh", str(grid), "-o", str(tmp_path / "bob.obj"), "--json"]) == 0
+    # the path the grid records is reported, not opened (a grid's metadata is no user's word)
+    assert main(["mesh", str(grid), "-o", str(tmp_path / "bob0.obj"), "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert Path(rep["source_recorded"]).name == "bob_small.ply" and "source_distance" not in rep
+    assert main(["mesh", str(grid), "-o", str(tmp_path / "bob.obj"), "--json", "--source", rep["source_recorded"]]) == 0
     rep = json.loads(capsys.readouterr().out)
     sd = rep["source_distance"]
     assert Path(sd["source"]).name == "bob_small.ply"
@@ -363,7 +367,7 @@ def test_against_vdb_tool_on_converted_meshes(tmp_path, path, resolution):
     from distmap.levelset.mesh import source_mesh_of
 
     grid = convert_file(path, resolution=resolution).surface
-    src = source_mesh_of(grid)
+    src = source_mesh_of(grid, path)
     h = grid.voxel_size
     rows = _compare(tmp_path, grid, lambda v, f: hausdorff(v, f, src.vertices, src.faces, spacing=h / 4).hausdorff)
     _check_acceptance(rows)

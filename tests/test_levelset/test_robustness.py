@@ -133,18 +133,24 @@ def test_levels_coarser_than_the_shape_are_refused(sphere):
     assert len(lod(sphere, levels=3)) == 3
 
 
-def test_mesh_json_of_a_grid_whose_recorded_source_is_gone(sphere, tmp_path, capsys):
-    # A grid converted elsewhere records its mesh's path as given there (here relative,
-    # and gone): the mesh is still extracted and the report says the source was not found.
+def test_mesh_json_never_opens_the_source_a_grid_records(sphere, tmp_path, capsys):
+    # A grid's metadata may name any path (here one gone, and a FIFO, which an open would
+    # block on, and a file that is no mesh): the report shows it and opens nothing.
     import json
+    import os
 
-    path = tmp_path / "moved.vdb"
-    write_path(path, GridSet([sphere.replace(metadata={"source_path": "gone/bob.ply", "source_scale": 1.0})]))
-    out = tmp_path / "m.obj"
-    assert main(["mesh", str(path), "-o", str(out), "--json"]) == 0
-    report = json.loads(capsys.readouterr().out)
-    assert report["source_missing"] == "gone/bob.ply" and "source_distance" not in report
-    assert report["triangles"] > 0 and out.is_file()
+    fifo = tmp_path / "pipe.ply"
+    os.mkfifo(fifo)
+    junk = tmp_path / "junk.obj"
+    junk.write_text("not a mesh")
+    for recorded in ("gone/bob.ply", str(fifo), str(junk)):
+        path = tmp_path / "moved.vdb"
+        write_path(path, GridSet([sphere.replace(metadata={"source_path": recorded, "source_scale": 1.0})]))
+        out = tmp_path / "m.obj"
+        assert main(["mesh", str(path), "-o", str(out), "--json", "--overwrite"]) == 0
+        report = json.loads(capsys.readouterr().out)
+        assert report["source_recorded"] == recorded and "source_distance" not in report
+        assert report["triangles"] > 0 and out.is_file()
 
 
 def test_mesh_json_with_a_source_that_is_no_mesh_writes_nothing(files, tmp_path, capsys):
