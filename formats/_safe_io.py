@@ -15,6 +15,9 @@ Assets come from other people. Three rules follow, each one function here:
   checked against the bytes the file holds (for compressed data, against what that
   many bytes can decompress to) and against the memory this process may use, before
   anything is allocated; decompression stops at the expected size.
+
+And the values read: :func:`check_finite_values` refuses a grid holding NaN or inf (one
+NaN near a surface poisons every distance, normal and ray step around it).
 """
 
 from __future__ import annotations
@@ -31,6 +34,7 @@ from distmap.errors import FormatError, InvalidInputError, ResourceLimitError
 __all__ = [
     "MAX_DEFLATE_RATIO",
     "bounded_decompress",
+    "check_finite_values",
     "check_input_file",
     "check_payload",
     "file_kind",
@@ -274,3 +278,24 @@ def bounded_decompress(data, *, codec: str, max_bytes: int, path, what: str) -> 
     if len(out) > max_bytes:
         raise FormatError(f"{path}: {what}: decompresses to more than the {_fmt(max_bytes)} its header announces")
     return bytes(out)
+
+
+def check_finite_values(path, name: str, *arrays) -> None:
+    """Refuse grid ``name`` of ``path`` if any of its value arrays (leaves, tiles, the
+    background) holds a non-finite value.
+
+    Raises
+    ------
+    FormatError
+        Naming the file, the grid and how many values are NaN or infinite.
+    """
+    import numpy as np
+
+    bad = 0
+    for a in arrays:
+        a = np.asarray(a)
+        # (two reductions, no temporary, in the common all-finite case)
+        if a.size and not (np.isfinite(a.min()) and np.isfinite(a.max())):
+            bad += int(np.count_nonzero(~np.isfinite(a)))
+    if bad:
+        raise FormatError(f"{path}: grid {name!r} holds {bad} non-finite value(s) (NaN or inf)")

@@ -26,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from distmap.errors import FormatError
-from distmap.formats._safe_io import check_input_file, check_payload
+from distmap.formats._safe_io import check_finite_values, check_input_file, check_payload
 from distmap.formats.atomic import atomic_path
 from distmap.formats.grid import Grid, GridSet, as_gridset
 from distmap.formats.transform import Transform
@@ -146,6 +146,7 @@ def read(path) -> GridSet:
                 active = np.unpackbits(z[f"g{n}.leaf_active"], count=count).astype(bool)
                 if str(values.dtype) != gh["dtype"]:
                     raise FormatError(f"{p}: grid {gh['name']!r} values are {values.dtype}, header says {gh['dtype']}")
+                check_finite_values(p, gh["name"], values, z[f"g{n}.tile_values"], gh["background"])
                 grids.append(
                     Grid(
                         origins, values, active.reshape(values.shape),

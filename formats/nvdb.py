@@ -42,7 +42,7 @@ import numpy as np
 
 from distmap.choices import coerce_choice
 from distmap.errors import FormatError, InvalidInputError, UnsupportedFormatError
-from distmap.formats._safe_io import bounded_decompress, check_input_file, check_payload
+from distmap.formats._safe_io import bounded_decompress, check_finite_values, check_input_file, check_payload
 from distmap.formats.atomic import atomic_path
 from distmap.formats.grid import Grid, GridClass, GridSet, as_gridset
 from distmap.formats.transform import Transform
@@ -661,6 +661,7 @@ def _decode_grid(buf: bytes, p: Path) -> Grid:
     m[:3, :3] = np.array(mp[22:31]).reshape(3, 3)
     m[:3, 3] = mp[40:43]
     cat = lambda parts, shape, dt: np.concatenate(parts) if parts else np.zeros(shape, dt)  # noqa: E731
+    check_finite_values(p, name, leaves["values"], *t_v, bg)
     return Grid(
         leaf_origin, leaves["values"].reshape(-1, 8, 8, 8).copy(), leaf_active.reshape(-1, 8, 8, 8),
         transform=Transform(m), background=bg, grid_class=_CLASS_FROM.get(gclass, GridClass.UNKNOWN), name=name,

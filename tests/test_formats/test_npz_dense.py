@@ -97,3 +97,25 @@ def test_dense_export_refuses_large_regions_with_size(tmp_path, grids):
     with pytest.raises(ResourceLimitError, match=r"needs .* MiB, over the limit"):
         dense.write_nrrd(tmp_path / "big.nrrd", grids, limit_bytes=1000)
     assert not (tmp_path / "big.nrrd").exists()
+
+
+@pytest.mark.parametrize("where", ["leaf", "tile"])
+def test_npz_refuses_non_finite_values(tmp_path, where):
+    # (the .vdb reader refuses them too: one NaN by a surface poisons every distance,
+    # normal and ray step around it, in every command that reads the grid)
+    from distmap.converters.implicit import Sphere, implicit_to_sdf
+
+    g = implicit_to_sdf(Sphere(1.0), voxel_size=0.05)  # inside tiles too
+    if where == "leaf":
+        v = g.leaf_values.copy()
+        v.reshape(-1)[17] = np.nan
+        g = g.replace(leaf_values=v)
+    else:
+        assert g.tile_count > 0
+        t = g.tile_values.copy()
+        t[0] = np.inf
+        g = g.replace(tile_values=t)
+    path = tmp_path / "nan.npz"
+    npz.write(path, GridSet([g]))
+    with pytest.raises(FormatError, match=r"nan\.npz: grid 'surface' holds 1 non-finite value"):
+        npz.read(path)

@@ -270,3 +270,14 @@ def test_not_nanovdb_is_format_error(tmp_path):
     path.write_bytes(b"OpenVDB!" + bytes(200))
     with pytest.raises(FormatError, match="not a NanoVDB file"):
         nvdb.read(path)
+
+
+def test_nvdb_refuses_non_finite_values(tmp_path):
+    g = dense_sphere_grid(radius=1.0, voxel_size=0.1, half_width=3.0)
+    v = g.leaf_values.copy()
+    v.reshape(-1)[[5, 700]] = [np.nan, -np.inf]
+    path = tmp_path / "nan.nvdb"
+    with np.errstate(invalid="ignore"):  # the writer's statistics meet the NaN
+        nvdb.write(path, GridSet([g.replace(leaf_values=v)]))
+    with pytest.raises(FormatError, match=r"nan\.nvdb: grid 'surface' holds 2 non-finite value"):
+        nvdb.read(path)
