@@ -275,9 +275,9 @@ Found before the fixes (each now fixed, with a test in `tests/test_levelset/test
 | `resample --transform ...` | no such option (issue 19 names it) | any [R\\|t] from the command line |
 | `segment dust.vdb` (3,375 one-voxel pieces in 64^3 voxels; found after the run below) | 5.2 GB peak, 39 s | 1.6 GB (the output's size), the same grids |
 
-Known, not changed: `--distance -5e-5` (a negative number in exponent notation) is taken by
-argparse for an option ("expected one argument"): write `--distance=-5e-5`. An existing output
-file is replaced without `--overwrite` (only the inputs are protected, as in `convert`).
+Known, not changed: an existing output file is replaced without `--overwrite` (only the inputs
+are protected, as in `convert`). Fixed after the run: `--distance -5e-5` (a negative number in
+exponent notation, which argparse took for an option) is read as a value.
 """
 
 
