@@ -280,9 +280,12 @@ def bounded_decompress(data, *, codec: str, max_bytes: int, path, what: str) -> 
     return bytes(out)
 
 
-def check_finite_values(path, name: str, *arrays) -> None:
+def check_finite_values(path, name: str, *arrays, error: type[Exception] = FormatError) -> None:
     """Refuse grid ``name`` of ``path`` if any of its value arrays (leaves, tiles, the
     background) holds a non-finite value.
+
+    ``error``: the exception raised (a reader's is :class:`FormatError`; a check of a grid
+    built in memory raises :class:`InvalidInputError`, with ``path`` what names it).
 
     Raises
     ------
@@ -298,4 +301,4 @@ def check_finite_values(path, name: str, *arrays) -> None:
         if a.size and not (np.isfinite(a.min()) and np.isfinite(a.max())):
             bad += int(np.count_nonzero(~np.isfinite(a)))
     if bad:
-        raise FormatError(f"{path}: grid {name!r} holds {bad} non-finite value(s) (NaN or inf)")
+        raise error(f"{path}: grid {name!r} holds {bad} non-finite value(s) (NaN or inf)")

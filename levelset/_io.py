@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from distmap.errors import InputError, InvalidInputError, ResourceLimitError
+from distmap.formats._safe_io import check_finite_values
 from distmap.formats.grid import Grid, GridClass, GridSet
 
 __all__ = ["check_level_set", "HISTORY_KEY", "pick_level_set", "history_of", "with_history", "history_metadata",
@@ -83,11 +84,6 @@ def pick_level_set(grids: GridSet, name: str | None = None, *, what: str) -> Gri
         raise InvalidInputError(
             f"{what}: grid {grid.name!r} holds only constant tiles, no leaf voxels: no narrow band, "
             f"so no surface to work on")
-    bad = int(np.count_nonzero(~np.isfinite(grid.leaf_values)) + np.count_nonzero(~np.isfinite(grid.tile_values)))
-    if bad:
-        # The .vdb reader refuses these; a .npz or .nvdb (or a grid built in memory) may
-        # still hold them, and one NaN near the surface poisons every distance around it.
-        raise InvalidInputError(f"{what}: grid {grid.name!r} holds {bad} non-finite value(s) (NaN or inf)")
     return grid
 
 
@@ -114,6 +110,9 @@ def check_level_set(grid, what: str = "grid", *, need_active: bool = True) -> Gr
         raise InvalidInputError(f"{what} {grid.name!r} is a {grid.grid_class.value}, not a level set")
     if need_active and grid.active_voxels == 0:
         raise InvalidInputError(f"{what} {grid.name!r} has no active voxels")
+    # (the readers refuse these; a grid built in memory may still hold them, and one NaN
+    # near the surface poisons every distance around it)
+    check_finite_values("input", grid.name, grid.leaf_values, grid.tile_values, error=InvalidInputError)
     return grid
 
 

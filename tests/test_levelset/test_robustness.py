@@ -225,8 +225,8 @@ def test_resample_onto_a_full_transform(files, tmp_path, capsys):
 @pytest.mark.parametrize("suffix", [".npz", ".nvdb"])
 @pytest.mark.parametrize("command", list(COMMANDS), ids=list(COMMANDS))
 def test_a_nan_in_a_npz_or_nvdb_is_refused_by_every_command(command, suffix, sphere, files, tmp_path, capsys):
-    # The .vdb reader refuses non-finite values; the .npz and .nvdb readers do not, and
-    # every command used to run on them (offset wrote a grid from one).
+    # Every reader refuses non-finite values now; the .npz and .nvdb readers did not, and
+    # every command ran on them (offset wrote a grid from one).
     values = sphere.leaf_values.copy()
     near = np.argwhere(sphere.leaf_active & (np.abs(values) < 0.05))[0]
     values[tuple(near)] = np.nan
@@ -294,3 +294,14 @@ def test_a_coarse_level_that_loses_the_shape_says_how_many_levels_keep_it():
     with pytest.raises(InvalidInputError, match=r"level 4 of 5 \(voxel size 1.6\) has no voxel inside the surface.*"
                                                 r"--levels 4 or fewer keep the shape"):
         lod(far, levels=5)
+
+
+def test_a_nan_in_a_grid_built_in_memory_is_refused_by_the_operations(sphere):
+    # (no reader saw it: the operations' own input check)
+    from distmap.errors import InvalidInputError
+    from distmap.levelset.offset import offset
+
+    values = sphere.leaf_values.copy()
+    values.reshape(-1)[np.flatnonzero(sphere.leaf_active.reshape(-1))[:2]] = [np.nan, np.inf]
+    with pytest.raises(InvalidInputError, match=r"grid 'surface' holds 2 non-finite value\(s\)"):
+        offset(sphere.replace(leaf_values=values), 0.01)
