@@ -448,18 +448,21 @@ def source_mesh_of(grid: Grid, source: str | Path):
     Raises
     ------
     InvalidInputError, FormatError
-        If the file is missing or cannot be read as a mesh.
+        If the file is missing or cannot be read as a mesh, or the grid's ``source_scale``
+        is no positive number.
     """
     from distmap.converters._mesh_io import load_mesh
     from distmap.units import UNIT_MM
 
     meta = grid.metadata
+    raw = meta.get("source_scale", 1.0) or 1.0
     try:
-        scale = float(meta.get("source_scale", 1.0) or 1.0)
+        scale = float(raw)
     except (TypeError, ValueError):
-        scale = 1.0
+        scale = math.nan
     if not (math.isfinite(scale) and scale > 0):
-        scale = 1.0
+        raise InvalidInputError(f"grid {grid.name!r} records source_scale {raw!r}, not a positive number: "
+                                f"cannot scale {source} as the conversion did")
     mesh = load_mesh(source, scale=scale)
     unit, src_unit = meta.get("unit"), meta.get("source_unit")
     if unit in UNIT_MM and src_unit in UNIT_MM and unit != src_unit and scale == 1.0:
