@@ -7,6 +7,7 @@
 
 #include "common.h"
 #include "geometry.h"
+#include "tree.h"
 
 namespace distmap::mesh {
 
@@ -116,13 +117,6 @@ static auto build_bvh(In<double> lo_a, In<double> hi_a, int64_t leaf_size) {
 }
 
 // The tree's arrays, checked once per query.
-struct Tree {
-    const double *lo, *hi;
-    const int32_t *child;
-    const int64_t *start, *count;
-    const int32_t *order;
-};
-
 static Tree tree_of(In<double> &node_lo, In<double> &node_hi, In<int32_t> &child, In<int64_t> &start,
                     In<int64_t> &count, In<int32_t> &order, int64_t f) {
     need(node_lo, "node_lo", {-1, 3});
@@ -413,44 +407,28 @@ static bool crosses_another(int64_t a, const double *TR, const int64_t *ID, cons
     const double *ta = TR + 9 * a;
     const int64_t *ia = ID + 3 * a;
     if (ia[0] == ia[1] || ia[1] == ia[2] || ia[0] == ia[2]) return false;
-    double lx = min3(ta[0], ta[3], ta[6]), ly = min3(ta[1], ta[4], ta[7]), lz = min3(ta[2], ta[5], ta[8]);
-    double hx = max3(ta[0], ta[3], ta[6]), hy = max3(ta[1], ta[4], ta[7]), hz = max3(ta[2], ta[5], ta[8]);
+    const double lo[3] = {min3(ta[0], ta[3], ta[6]), min3(ta[1], ta[4], ta[7]), min3(ta[2], ta[5], ta[8])};
+    const double hi[3] = {max3(ta[0], ta[3], ta[6]), max3(ta[1], ta[4], ta[7]), max3(ta[2], ta[5], ta[8])};
     int64_t stack[STACK];
-    int top = empty ? 0 : 1;
-    stack[0] = 0;
-    while (top > 0) {
-        int64_t n = stack[--top];
-        const double *nl = T.lo + 3 * n, *nh = T.hi + 3 * n;
-        if (nl[0] > hx || nh[0] < lx || nl[1] > hy || nh[1] < ly || nl[2] > hz || nh[2] < lz) continue;
-        int64_t c = T.child[n];
-        if (c >= 0) {
-            stack[top] = c;
-            stack[top + 1] = c + 1;
-            top += 2;
-            continue;
-        }
-        for (int64_t q = T.start[n]; q < T.start[n] + T.count[n]; ++q) {
-            int64_t b = T.order[q];
-            if (b == a || (later && b < a)) continue;
-            const double *tb = TR + 9 * b;
-            if (min3(tb[0], tb[3], tb[6]) > hx || max3(tb[0], tb[3], tb[6]) < lx ||
-                min3(tb[1], tb[4], tb[7]) > hy || max3(tb[1], tb[4], tb[7]) < ly ||
-                min3(tb[2], tb[5], tb[8]) > hz || max3(tb[2], tb[5], tb[8]) < lz)
-                continue;
-            const int64_t *ib = ID + 3 * b;
-            if (ib[0] == ib[1] || ib[1] == ib[2] || ib[0] == ib[2]) continue;
-            int nshared = 0;
-            for (int x = 0; x < 3; ++x)
-                for (int y = 0; y < 3; ++y)
-                    if (ia[x] == ib[y]) ++nshared;
-            if (nshared >= 2) continue;
-            // Möller's early rejection: all corners of one triangle strictly on one
-            // side of the other's plane (a shared corner, at distance 0, aside).
-            if (one_side(ta, ia, tb, ib) || one_side(tb, ib, ta, ia)) continue;
-            if (edges_cross(ta, ia, tb, ib) || edges_cross(tb, ib, ta, ia)) return true;
-        }
-    }
-    return false;
+    return box_walk(T, lo, hi, stack, empty, [&](int64_t b, int64_t) {
+        if (b == a || (later && b < a)) return false;
+        const double *tb = TR + 9 * b;
+        if (min3(tb[0], tb[3], tb[6]) > hi[0] || max3(tb[0], tb[3], tb[6]) < lo[0] ||
+            min3(tb[1], tb[4], tb[7]) > hi[1] || max3(tb[1], tb[4], tb[7]) < lo[1] ||
+            min3(tb[2], tb[5], tb[8]) > hi[2] || max3(tb[2], tb[5], tb[8]) < lo[2])
+            return false;
+        const int64_t *ib = ID + 3 * b;
+        if (ib[0] == ib[1] || ib[1] == ib[2] || ib[0] == ib[2]) return false;
+        int nshared = 0;
+        for (int x = 0; x < 3; ++x)
+            for (int y = 0; y < 3; ++y)
+                if (ia[x] == ib[y]) ++nshared;
+        if (nshared >= 2) return false;
+        // Möller's early rejection: all corners of one triangle strictly on one
+        // side of the other's plane (a shared corner, at distance 0, aside).
+        if (one_side(ta, ia, tb, ib) || one_side(tb, ib, ta, ia)) return false;
+        return edges_cross(ta, ia, tb, ib) || edges_cross(tb, ib, ta, ia);
+    });
 }
 
 static nb::ndarray<nb::numpy, bool> self_intersecting(In<double> tris, In<int64_t> ids, In<double> node_lo,

@@ -6,6 +6,7 @@
 
 #include "common.h"
 #include "geometry.h"
+#include "tree.h"
 #include "grid_search.h"
 
 namespace distmap::mesh {
@@ -76,13 +77,6 @@ static inline bool segment_crosses(double ax, double ay, double az, double bx, d
     return true;
 }
 
-struct TreeC {
-    const double *lo, *hi;
-    const int32_t *child;
-    const int64_t *start, *count;
-    const int32_t *order;
-};
-
 // A box around each triangle that every point segment_crosses accepts lies in: the
 // corners' box grown by 1e-5 voxel, which covers the tolerance band (SEGMENT_TOL from the
 // plane and from each edge's line, which near a corner of angle theta reaches
@@ -118,28 +112,13 @@ static std::vector<double> crossing_boxes(const double *tris, int64_t f) {
 
 // Does any triangle touch the axis-aligned segment ab (a <= b)? BVH walk.
 static inline bool segment_blocked(double ax, double ay, double az, double bx, double by, double bz, const double *tris,
-                                   const double *boxes, const TreeC &T, int64_t *stack) {
-    int top = 1;
-    stack[0] = 0;
-    while (top > 0) {
-        int64_t n = stack[--top];
-        const double *l = T.lo + 3 * n, *h = T.hi + 3 * n;
-        if (l[0] > bx || h[0] < ax || l[1] > by || h[1] < ay || l[2] > bz || h[2] < az) continue;
-        int64_t c = T.child[n];
-        if (c >= 0) {
-            stack[top] = c;
-            stack[top + 1] = c + 1;
-            top += 2;
-            continue;
-        }
-        for (int64_t q = T.start[n]; q < T.start[n] + T.count[n]; ++q) {
-            int64_t t = T.order[q];
-            const double *bb = boxes + 6 * t;
-            if (bb[0] > bx || bb[3] < ax || bb[1] > by || bb[4] < ay || bb[2] > bz || bb[5] < az) continue;
-            if (segment_crosses(ax, ay, az, bx, by, bz, tris + 9 * t)) return true;
-        }
-    }
-    return false;
+                                   const double *boxes, const Tree &T, int64_t *stack) {
+    const double lo[3] = {ax, ay, az}, hi[3] = {bx, by, bz};
+    return box_walk(T, lo, hi, stack, false, [&](int64_t t, int64_t) {
+        const double *bb = boxes + 6 * t;
+        if (bb[0] > bx || bb[3] < ax || bb[1] > by || bb[4] < ay || bb[2] > bz || bb[5] < az) return false;
+        return segment_crosses(ax, ay, az, bx, by, bz, tris + 9 * t);
+    });
 }
 
 // The triangles segment_blocked can test for some segment inside the box q (lo[3], hi[3]),
@@ -152,32 +131,17 @@ struct Candidate {
     const double *leaf_lo, *leaf_hi;
 };
 
-static void segment_candidates(const double *q_lo, const double *q_hi, const double *boxes, const TreeC &T,
+static void segment_candidates(const double *q_lo, const double *q_hi, const double *boxes, const Tree &T,
                                int64_t *stack, std::vector<Candidate> &out) {
     out.clear();
-    int top = 1;
-    stack[0] = 0;
-    while (top > 0) {
-        int64_t n = stack[--top];
-        const double *l = T.lo + 3 * n, *h = T.hi + 3 * n;
-        if (l[0] > q_hi[0] || h[0] < q_lo[0] || l[1] > q_hi[1] || h[1] < q_lo[1] || l[2] > q_hi[2] || h[2] < q_lo[2])
-            continue;
-        int64_t c = T.child[n];
-        if (c >= 0) {
-            stack[top] = c;
-            stack[top + 1] = c + 1;
-            top += 2;
-            continue;
-        }
-        for (int64_t k = T.start[n]; k < T.start[n] + T.count[n]; ++k) {
-            int64_t t = T.order[k];
-            const double *bb = boxes + 6 * t;
-            if (bb[0] > q_hi[0] || bb[3] < q_lo[0] || bb[1] > q_hi[1] || bb[4] < q_lo[1] || bb[2] > q_hi[2] ||
-                bb[5] < q_lo[2])
-                continue;
-            out.push_back({t, l, h});
-        }
-    }
+    box_walk(T, q_lo, q_hi, stack, false, [&](int64_t t, int64_t n) {
+        const double *bb = boxes + 6 * t;
+        if (bb[0] > q_hi[0] || bb[3] < q_lo[0] || bb[1] > q_hi[1] || bb[4] < q_lo[1] || bb[2] > q_hi[2] ||
+            bb[5] < q_lo[2])
+            return false;
+        out.push_back({t, T.lo + 3 * n, T.hi + 3 * n});
+        return false;
+    });
 }
 
 // segment_blocked's answer from the candidates of a box holding ab (the same triangles
@@ -221,7 +185,7 @@ static nb::ndarray<nb::numpy, uint8_t> open_edges(In<int64_t> block_origins, In<
     need(start, "start", {m});
     need(count, "count", {m});
     need(order, "order", {int64_t(tris.shape(0))});
-    TreeC T{node_lo.data(), node_hi.data(), child.data(), start.data(), count.data(), order.data()};
+    Tree T{node_lo.data(), node_hi.data(), child.data(), start.data(), count.data(), order.data()};
     auto out = new_array<uint8_t>({size_t(n), 512});
     const int64_t *BO = block_origins.data(), *K = keys.data();
     const double *D = dist.data(), *TR = tris.data();
